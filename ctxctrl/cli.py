@@ -1,0 +1,45 @@
+"""Command line: ``ctxctrl <command> ...``; each command lives in the module that does the work.
+
+A command module provides ``configure_parser(parser)`` and ``run(args) -> int``. Errors meant for the user
+(:class:`ValueError`, :class:`FileNotFoundError`, :class:`PermissionError`) print one line and exit 2.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+__all__ = ["main", "COMMANDS"]
+
+#: command -> (module, one-line help)
+COMMANDS = {
+    "train": ("ctxctrl.train", "train a contextual controller through the curriculum (resumable)"),
+    "evaluate": ("ctxctrl.evaluate", "paper protocol, noise-free comparison and robustness map"),
+    "reproduce": ("ctxctrl.reproduce", "regenerate the paper's Fig. 3 and Table 3"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ctxctrl", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module)
+        importlib.import_module(module).configure_parser(p)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(importlib.import_module(args._module).run(args) or 0)
+    except (ValueError, FileNotFoundError, PermissionError, IsADirectoryError) as exc:
+        print(f"ctxctrl {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"ctxctrl {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

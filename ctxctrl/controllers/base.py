@@ -1,0 +1,61 @@
+"""The one controller interface every controller of ctxctrl implements.
+
+The closed-loop runner calls, for a batch of ``B`` episodes::
+
+    controller.reset(B, u_prev=u_prev, plants=plants)   # once per batch
+    u_k = controller.step(r_k, y_k, x=x_k)              # every sample
+
+``r_k`` and ``y_k`` are ``(B,)`` arrays in %, ``u_k`` a ``(B, 2)`` array ``[P100 kPa, F200 kg/min]``.
+``u_prev`` (the input before the first sample), ``plants`` (the true constants) and ``x`` (the true state)
+are information the runner offers; a controller uses only what it is entitled to. The contextual controller
+and the PID use ``u_prev`` only; the oracle NMPC uses all three, which is what makes it an oracle.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..plant import InitialConditions, paper_initial_conditions
+
+__all__ = ["Controller", "ConstantInput"]
+
+
+class Controller:
+    """Base class: stores the batch size and ``u_prev``; subclasses implement :meth:`step`."""
+
+    name: str = "controller"
+
+    def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
+        """Start ``batch_size`` new episodes; ``u_prev (B, 2)`` defaults to the paper's nominal input."""
+        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+            raise ValueError(f"batch_size must be an integer >= 1; got {batch_size!r}")
+        if u_prev is None:
+            u_prev = paper_initial_conditions(batch_size).u_prev
+        u_prev = np.broadcast_to(np.asarray(u_prev, dtype=float), (batch_size, 2)).copy()
+        InitialConditions(np.ones((batch_size, 2)), u_prev)  # validates range and finiteness
+        self.batch_size = int(batch_size)
+        self.u_prev = u_prev
+
+    def step(self, r, y, *, x=None) -> np.ndarray:
+        """Next input ``(B, 2)`` [kPa, kg/min] from reference ``r (B,)`` and measured output ``y (B,)`` [%]."""
+        raise NotImplementedError
+
+    def _check_step(self, r, y) -> tuple[np.ndarray, np.ndarray]:
+        if not hasattr(self, "batch_size"):
+            raise RuntimeError(f"{self.name}: call reset(batch_size) before step()")
+        r = np.asarray(r, dtype=float).reshape(-1)
+        y = np.asarray(y, dtype=float).reshape(-1)
+        if r.shape != (self.batch_size,) or y.shape != (self.batch_size,):
+            raise ValueError(f"{self.name}: r and y must have shape ({self.batch_size},); got {r.shape}, {y.shape}")
+        if not (np.all(np.isfinite(r)) and np.all(np.isfinite(y))):
+            raise ValueError(f"{self.name}: r and y must be finite")
+        return r, y
+
+
+class ConstantInput(Controller):
+    """Holds the input at ``u_prev`` (open loop at the operating point): the do-nothing baseline."""
+
+    name = "constant input"
+
+    def step(self, r, y, *, x=None) -> np.ndarray:
+        self._check_step(r, y)
+        return self.u_prev.copy()

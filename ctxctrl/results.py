@@ -1,0 +1,166 @@
+"""Result objects: a :class:`Trajectory` knows its metrics, its tidy table, its CSV and its figure."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["Trajectory", "metrics_frame", "comparison_figure"]
+
+_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf")
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Closed- or open-loop simulation of a batch of ``B`` episodes of ``N`` samples.
+
+    Samples are indexed ``k = 0 .. N-1`` (time ``k * Ts`` s): ``x[:, k]`` is the state at sample ``k`` and
+    ``u[:, k]`` the input applied from ``k`` to ``k + 1``. Samples after an episode diverged are NaN.
+    """
+
+    name: str               #: controller (or experiment) name
+    time_s: np.ndarray      #: (N,) time [s]
+    x: np.ndarray           #: (B, N, 2) true state [X2 %, P2 kPa]
+    y: np.ndarray           #: (B, N) measured output X2 [%] (true output plus measurement noise)
+    u: np.ndarray           #: (B, N, 2) applied input [P100 kPa, F200 kg/min], after saturation
+    saturated: np.ndarray   #: (B, N, 2) True where the runner clipped the controller's input
+    r: np.ndarray | None = None     #: (B, N) reference [%]; None for open loop
+    y_d: np.ndarray | None = None   #: (B, N) reference-model output [%]; None for open loop
+    diverged_at: np.ndarray | None = None  #: (B,) first sample where the plant left its physical range, -1 if never
+    step_time_s: np.ndarray | None = None  #: (N,) controller wall time per sample for the whole batch [s]
+    episode_info: dict = field(default_factory=dict)  #: extra per-episode (B,) counts, e.g. infeasible solves
+
+    def __post_init__(self):
+        if self.diverged_at is None:
+            object.__setattr__(self, "diverged_at", np.full(self.x.shape[0], -1))
+
+    @property
+    def batch_size(self) -> int:
+        return self.x.shape[0]
+
+    @property
+    def y_true(self) -> np.ndarray:
+        """(B, N) noise-free closed-loop output X2 [%]."""
+        return self.x[..., 0]
+
+    @property
+    def diverged(self) -> np.ndarray:
+        """(B,) True for episodes stopped because the plant left its physical range."""
+        return self.diverged_at >= 0
+
+    def _require_reference(self):
+        if self.y_d is None:
+            raise ValueError(f"trajectory {self.name!r} is open loop: it has no reference model output")
+
+    @property
+    def m_rmse(self) -> np.ndarray:
+        """(B,) paper's matching RMSE ``sqrt(mean_k (y_d - y)^2)`` [%] on the true output; inf if diverged."""
+        self._require_reference()
+        out = np.sqrt(np.mean((self.y_d - self.y_true) ** 2, axis=1))
+        return np.where(self.diverged, np.inf, out)
+
+    @property
+    def matching_error(self) -> np.ndarray:
+        """(B,) paper's matching error ``ε = ||y_d - y||_2`` over the episode [%]; inf if diverged."""
+        self._require_reference()
+        out = np.sqrt(np.sum((self.y_d - self.y_true) ** 2, axis=1))
+        return np.where(self.diverged, np.inf, out)
+
+    @property
+    def step_time_ms(self) -> float:
+        """Mean controller wall time per sample and per episode [ms] (NaN when not measured)."""
+        if self.step_time_s is None or len(self.step_time_s) == 0:
+            return float("nan")
+        return float(np.mean(self.step_time_s) * 1e3 / self.batch_size)
+
+    def to_frame(self):
+        """Tidy table: one row per (episode, sample), units in the column names."""
+        import pandas as pd
+
+        b, n = self.y.shape
+        cols = {
+            "controller": np.repeat(self.name, b * n),
+            "episode": np.repeat(np.arange(b), n),
+            "time [s]": np.tile(self.time_s, b),
+        }
+        if self.r is not None:
+            cols["r [%]"] = self.r.ravel()
+            cols["y_d [%]"] = self.y_d.ravel()
+        cols.update({
+            "y measured [%]": self.y.ravel(),
+            "X2 [%]": self.x[..., 0].ravel(),
+            "P2 [kPa]": self.x[..., 1].ravel(),
+            "P100 [kPa]": self.u[..., 0].ravel(),
+            "F200 [kg/min]": self.u[..., 1].ravel(),
+            "P100 saturated": self.saturated[..., 0].ravel(),
+            "F200 saturated": self.saturated[..., 1].ravel(),
+        })
+        return pd.DataFrame(cols)
+
+    def to_csv(self, path=None) -> str | None:
+        """Write :meth:`to_frame` as CSV to ``path``, or return it as a string when ``path`` is None."""
+        return self.to_frame().to_csv(path, index=False)
+
+    def metrics_frame(self):
+        """Per-episode metrics: M-RMSE and ε [%], saturated samples, divergence, time per step [ms]."""
+        import pandas as pd
+
+        cols = {"controller": [self.name] * self.batch_size, "episode": np.arange(self.batch_size)}
+        if self.y_d is not None:
+            cols["M-RMSE [%]"] = self.m_rmse
+            cols["ε [%]"] = self.matching_error
+        cols["saturated samples"] = self.saturated.any(axis=2).sum(axis=1)
+        cols["diverged"] = self.diverged
+        for key, value in self.episode_info.items():
+            cols[key] = np.asarray(value)
+        cols["time per step [ms]"] = self.step_time_ms
+        return pd.DataFrame(cols)
+
+    def figure(self, episodes=None, title: str | None = None):
+        """Plotly figure: output vs y_d vs r (top), P100 and F200 (below), for the chosen episodes."""
+        return comparison_figure([self], episodes=episodes, title=title or self.name)
+
+
+def metrics_frame(trajectories) -> "pd.DataFrame":  # noqa: F821
+    """Concatenated per-episode metrics of several trajectories."""
+    import pandas as pd
+
+    return pd.concat([t.metrics_frame() for t in trajectories], ignore_index=True)
+
+
+def comparison_figure(trajectories, episodes=None, title: str | None = None, max_episodes: int = 8):
+    """One figure overlaying several trajectories (e.g. controllers on the same plants).
+
+    ``episodes`` selects episode indices (default: the first ``max_episodes``). The reference and y_d are
+    drawn once, from the first closed-loop trajectory.
+    """
+    from plotly.subplots import make_subplots
+
+    trajectories = list(trajectories)
+    if not trajectories:
+        raise ValueError("comparison_figure needs at least one trajectory")
+    n_ep = trajectories[0].batch_size
+    episodes = list(range(min(n_ep, max_episodes))) if episodes is None else list(np.atleast_1d(episodes))
+    fig = make_subplots(rows=3, cols=1, shared_xaxes=True, vertical_spacing=0.05,
+                        subplot_titles=("product composition X2 [%]", "steam pressure P100 [kPa]",
+                                        "cooling water flow F200 [kg/min]"))
+    ref = next((t for t in trajectories if t.r is not None), None)
+    for j, ep in enumerate(episodes):
+        first = j == 0
+        if ref is not None:
+            fig.add_scatter(x=ref.time_s, y=ref.r[ep], name="r", legendgroup="r", showlegend=first,
+                            line=dict(color="black", dash="dot", shape="hv", width=1), row=1, col=1)
+            fig.add_scatter(x=ref.time_s, y=ref.y_d[ep], name="y_d (reference model)", legendgroup="yd",
+                            showlegend=first, line=dict(color="gray", dash="dash"), row=1, col=1)
+        for i, t in enumerate(trajectories):
+            color = _COLORS[i % len(_COLORS)]
+            label = t.name if len(trajectories) > 1 or len(episodes) == 1 else f"{t.name} #{ep}"
+            kw = dict(legendgroup=t.name, line=dict(color=color), opacity=1.0 if len(episodes) == 1 else 0.7)
+            fig.add_scatter(x=t.time_s, y=t.y_true[ep], name=label, showlegend=first, row=1, col=1, **kw)
+            fig.add_scatter(x=t.time_s, y=t.u[ep, :, 0], name=label, showlegend=False, row=2, col=1,
+                            line=dict(color=color, shape="hv"), legendgroup=t.name)
+            fig.add_scatter(x=t.time_s, y=t.u[ep, :, 1], name=label, showlegend=False, row=3, col=1,
+                            line=dict(color=color, shape="hv"), legendgroup=t.name)
+    fig.update_xaxes(title_text="time [s]", row=3, col=1)
+    fig.update_layout(title=title, height=720, margin=dict(l=60, r=20, t=60, b=40))
+    return fig

@@ -1,0 +1,204 @@
+"""Closed-loop and open-loop runners: any controller, any batch of plants, returning a Trajectory."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .plant import (INPUT_HIGH, INPUT_LOW, TS, InitialConditions, PlantBatch, paper_initial_conditions,
+                    torch_step)
+from .references import REFERENCE_MODEL, ReferenceModel, check_reference
+from .results import Trajectory
+
+__all__ = ["Noise", "PAPER_NOISE", "closed_loop", "open_loop", "physical_ok"]
+
+#: Physical range of the state; leaving it stops the episode: X2 in (0, 100] %, P2 in (0, 1000] kPa.
+STATE_LOW = np.array([0.0, 0.0])
+STATE_HIGH = np.array([100.0, 1000.0])
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Gaussian white noise of a simulation; off by default.
+
+    ``process_var`` is the variance added to each state component every sample (X2 in %², P2 in kPa²);
+    ``measurement_var`` the variance of the noise on the measured output y [%²].
+    """
+
+    process_var: float = 0.0
+    measurement_var: float = 0.0
+
+    def __post_init__(self):
+        for name in ("process_var", "measurement_var"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float, np.floating)) or not np.isfinite(v) or v < 0:
+                raise ValueError(f"{name} must be a finite variance >= 0; got {v!r}")
+
+    @property
+    def active(self) -> bool:
+        return self.process_var > 0 or self.measurement_var > 0
+
+
+#: The paper's test noise (Sec. 5.3): process N(0, 0.1 I), measurement N(0, 0.1).
+PAPER_NOISE = Noise(0.1, 0.1)
+
+
+def physical_ok(x: torch.Tensor) -> torch.Tensor:
+    """(B,) True where the state ``x (B, 2)`` is finite and inside its physical range."""
+    lo = torch.as_tensor(STATE_LOW, dtype=x.dtype)
+    hi = torch.as_tensor(STATE_HIGH, dtype=x.dtype)
+    return torch.isfinite(x).all(-1) & (x > lo).all(-1) & (x <= hi).all(-1)
+
+
+def _prepare(plants: PlantBatch, n_batch: int, initial: InitialConditions | None):
+    if not isinstance(plants, PlantBatch):
+        raise TypeError(f"plants must be a PlantBatch (see sample_plants); got {type(plants).__name__}")
+    if len(plants) not in (1, n_batch):
+        raise ValueError(f"{len(plants)} plants cannot serve {n_batch} episodes: give 1 or {n_batch}")
+    if len(plants) == 1 and n_batch > 1:
+        plants = PlantBatch(np.repeat(plants.theta, n_batch, 0))
+    initial = paper_initial_conditions(n_batch) if initial is None else initial
+    if not isinstance(initial, InitialConditions):
+        raise TypeError(f"initial must be InitialConditions; got {type(initial).__name__}")
+    return plants, initial.broadcast(n_batch)
+
+
+class _Plant:
+    """Steps a batch of plants (float64, no grad) with noise and stops episodes that leave their range."""
+
+    def __init__(self, plants: PlantBatch, initial: InitialConditions, noise: Noise, seed, substeps: int):
+        self.theta = plants.torch()
+        self.x = torch.as_tensor(initial.x0, dtype=torch.float64).clone()
+        self.noise = noise or Noise()
+        self.gen = torch.Generator().manual_seed(int(np.random.SeedSequence(seed).generate_state(1)[0]))
+        self.substeps = substeps
+        self.diverged_at = np.full(len(plants), -1)
+
+    def measure(self) -> np.ndarray:
+        y = self.x[:, 0].clone()
+        if self.noise.measurement_var > 0:
+            y += self.noise.measurement_var ** 0.5 * torch.randn(y.shape, generator=self.gen, dtype=y.dtype)
+        return y.numpy()
+
+    def advance(self, u: np.ndarray, k: int) -> None:
+        x_next = torch_step(self.x, torch.as_tensor(u), self.theta, TS, self.substeps)
+        if self.noise.process_var > 0:
+            x_next += self.noise.process_var ** 0.5 * torch.randn(x_next.shape, generator=self.gen,
+                                                                  dtype=x_next.dtype)
+        ok = physical_ok(x_next) & torch.as_tensor(self.diverged_at < 0)
+        newly = (~ok).numpy() & (self.diverged_at < 0)
+        self.diverged_at[newly] = k + 1
+        self.x = torch.where(ok[:, None], x_next, self.x)  # a stopped episode stays frozen, the rest go on
+
+
+def _mask_diverged(diverged_at, *arrays):
+    for b, k in enumerate(diverged_at):
+        if k >= 0:
+            for a in arrays:
+                a[b, k:] = np.nan
+
+
+def closed_loop(controller, plants: PlantBatch, reference, initial: InitialConditions | None = None,
+                noise: Noise | None = None, seed: int | None = None,
+                reference_model: ReferenceModel = REFERENCE_MODEL, substeps: int = 1,
+                name: str | None = None) -> Trajectory:
+    """Run ``controller`` in closed loop on a batch of plants.
+
+    Parameters
+    ----------
+    controller : Controller
+        Anything with ``reset(batch_size, u_prev=..., plants=...)`` and ``step(r, y, x=...) -> (B, 2)``.
+    plants : PlantBatch
+        ``B`` plants, or one plant shared by every episode.
+    reference : array_like
+        ``(N,)`` reference shared by every episode, or ``(B, N)`` [%].
+    initial : InitialConditions, optional
+        Initial states and ``u_{-1}``; default the paper's fixed condition.
+    noise : Noise, optional
+        Process and measurement noise; default none.
+    seed : int, optional
+        Seed of the noise.
+    substeps : int
+        RK4 sub-steps per 1 s sample of the plant.
+
+    Returns
+    -------
+    Trajectory
+        With ``r``, ``y_d`` (M started at ``1.25 y_0``), inputs after saturation to [0, 400] kPa and
+        [0, 400] kg/min, which samples were saturated, and the controller's time per sample.
+    """
+    ref = check_reference(reference)
+    n_batch = max(ref.shape[0], len(plants) if isinstance(plants, PlantBatch) else 1)
+    if ref.shape[0] not in (1, n_batch):
+        raise ValueError(f"reference has {ref.shape[0]} rows but there are {n_batch} episodes: give 1 or {n_batch}")
+    ref = np.broadcast_to(ref, (n_batch, ref.shape[1]))
+    plants, initial = _prepare(plants, n_batch, initial)
+    if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
+        raise ValueError(f"substeps must be an integer >= 1; got {substeps!r}")
+    n = ref.shape[1]
+    plant = _Plant(plants, initial, noise, seed, substeps)
+    xs, ys = np.empty((n_batch, n, 2)), np.empty((n_batch, n))
+    us, sat = np.empty((n_batch, n, 2)), np.zeros((n_batch, n, 2), bool)
+    times = np.empty(n)
+    controller.reset(n_batch, u_prev=initial.u_prev, plants=plants)
+    u_last = initial.u_prev.copy()
+    y_last = plant.x[:, 0].numpy().copy()
+    for k in range(n):
+        xs[:, k] = plant.x.numpy()
+        y = plant.measure()
+        live = plant.diverged_at < 0
+        y = np.where(live, y, y_last)  # stopped episodes keep feeding their last finite output
+        ys[:, k] = y
+        t0 = time.perf_counter()
+        u = np.asarray(controller.step(ref[:, k], y, x=plant.x.numpy().copy()), dtype=float)
+        times[k] = time.perf_counter() - t0
+        if u.shape != (n_batch, 2):
+            raise ValueError(f"controller {getattr(controller, 'name', controller)!r} returned shape {u.shape}; "
+                             f"expected ({n_batch}, 2)")
+        bad = ~np.all(np.isfinite(u), axis=1)
+        if np.any(bad & live):
+            plant.diverged_at[bad & live] = k
+        u = np.where(bad[:, None], u_last, u)
+        clipped = np.clip(u, INPUT_LOW, INPUT_HIGH)
+        sat[:, k] = clipped != u
+        us[:, k] = clipped
+        u_last, y_last = clipped, y
+        plant.advance(clipped, k)
+    _mask_diverged(plant.diverged_at, xs, ys, us)
+    y_d = reference_model.simulate(ref, initial.x0[:, 0])
+    info = dict(getattr(controller, "episode_info", lambda: {})())
+    return Trajectory(name=name or getattr(controller, "name", type(controller).__name__),
+                      time_s=np.arange(n) * TS, x=xs, y=ys, u=us, saturated=sat, r=np.array(ref), y_d=y_d,
+                      diverged_at=plant.diverged_at.copy(), step_time_s=times, episode_info=info)
+
+
+def open_loop(plants: PlantBatch, inputs, initial: InitialConditions | None = None,
+              noise: Noise | None = None, seed: int | None = None, substeps: int = 1,
+              name: str = "open loop") -> Trajectory:
+    """Apply given input sequences ``(N, 2)`` (shared) or ``(B, N, 2)`` [kPa, kg/min] to a batch of plants."""
+    u = np.asarray(inputs, dtype=float)
+    if u.ndim == 2:
+        u = u[None]
+    if u.ndim != 3 or u.shape[2] != 2 or u.shape[1] == 0:
+        raise ValueError(f"inputs must have shape (N, 2) or (B, N, 2) with N >= 1; got {np.shape(inputs)}")
+    if not np.all(np.isfinite(u)):
+        raise ValueError("inputs must be finite")
+    if np.any(u < INPUT_LOW) or np.any(u > INPUT_HIGH):
+        raise ValueError("inputs must lie in the physical range: P100 in [0, 400] kPa, F200 in [0, 400] kg/min")
+    n_batch = max(u.shape[0], len(plants) if isinstance(plants, PlantBatch) else 1)
+    if u.shape[0] not in (1, n_batch):
+        raise ValueError(f"inputs have {u.shape[0]} rows but there are {n_batch} plants: give 1 or {n_batch}")
+    u = np.broadcast_to(u, (n_batch,) + u.shape[1:]).copy()
+    plants, initial = _prepare(plants, n_batch, initial)
+    n = u.shape[1]
+    plant = _Plant(plants, initial, noise, seed, substeps)
+    xs, ys = np.empty((n_batch, n, 2)), np.empty((n_batch, n))
+    for k in range(n):
+        xs[:, k] = plant.x.numpy()
+        ys[:, k] = plant.measure()
+        plant.advance(u[:, k], k)
+    _mask_diverged(plant.diverged_at, xs, ys, u)
+    return Trajectory(name=name, time_s=np.arange(n) * TS, x=xs, y=ys, u=u,
+                      saturated=np.zeros_like(u, bool), diverged_at=plant.diverged_at.copy())

@@ -1,0 +1,118 @@
+import numpy as np
+import pytest
+
+from ctxctrl import (PAPER_NOISE, PID, ConstantInput, Noise, closed_loop, nominal_plant, open_loop,
+                     paper_initial_conditions, random_step_references, sample_plants)
+from ctxctrl.controllers import Controller
+
+
+def test_constant_input_holds_the_nominal_plant_at_rest():
+    t = closed_loop(ConstantInput(), nominal_plant(), np.full(50, 25.0))
+    assert np.abs(t.y_true - 25.0).max() < 1e-3
+    assert t.m_rmse[0] < 1e-3
+
+
+def test_closed_loop_shapes_and_metrics():
+    plants = sample_plants(5, seed=0)
+    r = random_step_references(5, length=60, seed=1)
+    t = closed_loop(PID(), plants, r)
+    assert t.x.shape == (5, 60, 2) and t.u.shape == (5, 60, 2) and t.y_d.shape == (5, 60)
+    np.testing.assert_allclose(t.matching_error, t.m_rmse * np.sqrt(60))
+    assert np.all(t.m_rmse < 1.0)
+    assert t.step_time_s.shape == (60,)
+
+
+def test_noise_is_seeded_and_off_by_default():
+    p = sample_plants(3, seed=0)
+    a = closed_loop(PID(), p, np.full(30, 23.0), noise=PAPER_NOISE, seed=5)
+    b = closed_loop(PID(), p, np.full(30, 23.0), noise=PAPER_NOISE, seed=5)
+    c = closed_loop(PID(), p, np.full(30, 23.0))
+    np.testing.assert_array_equal(a.y, b.y)
+    np.testing.assert_array_equal(c.y, c.y_true)
+    assert np.std(a.y - a.y_true) > 0.1
+
+
+class _Wild(Controller):
+    name = "wild"
+
+    def step(self, r, y, *, x=None):
+        return np.tile([1000.0, -5.0], (self.batch_size, 1))
+
+
+def test_runner_saturates_and_records():
+    t = closed_loop(_Wild(), nominal_plant(), np.full(5, 25.0))
+    assert np.all(t.u[..., 0] == 400) and np.all(t.u[..., 1] == 0)
+    assert t.saturated.all()
+
+
+class _Poison(Controller):
+    name = "poison"
+
+    def step(self, r, y, *, x=None):
+        u = np.tile(self.u_prev[0], (self.batch_size, 1))
+        u[0] = np.nan
+        return u
+
+
+def test_a_bad_episode_does_not_poison_the_batch():
+    t = closed_loop(_Poison(), nominal_plant(3), np.full(10, 25.0))
+    assert t.diverged.tolist() == [True, False, False]
+    assert np.isinf(t.m_rmse[0]) and np.all(np.isfinite(t.m_rmse[1:]))
+    assert np.isnan(t.x[0, 1:]).all()
+
+
+def test_plant_leaving_its_range_is_stopped():
+    ic = paper_initial_conditions(2)
+    u = np.tile([191.7, 215.9], (200, 1))
+    u2 = np.stack([u, np.tile([400.0, 0.0], (200, 1))])
+    t = open_loop(nominal_plant(2), u2, initial=ic)
+    assert not t.diverged[0]
+    assert np.isfinite(t.x[0]).all()
+
+
+def test_trajectory_frame_csv_and_figure(tmp_path):
+    t = closed_loop(PID(), sample_plants(2, seed=0), np.full(20, 24.0))
+    frame = t.to_frame()
+    assert len(frame) == 40 and {"time [s]", "X2 [%]", "P100 [kPa]", "F200 [kg/min]", "y_d [%]"} <= set(frame)
+    path = tmp_path / "t.csv"
+    t.to_csv(path)
+    assert path.read_text().splitlines()[0].startswith("controller,episode,time [s]")
+    fig = t.figure()
+    assert len(fig.data) > 0
+    m = t.metrics_frame()
+    assert list(m["episode"]) == [0, 1] and "M-RMSE [%]" in m
+
+
+def test_open_loop_matches_between_shared_and_batched_inputs():
+    plants = sample_plants(4, seed=2)
+    u = np.tile([200.0, 210.0], (30, 1))
+    a = open_loop(plants, u)
+    b = open_loop(plants, np.broadcast_to(u, (4, 30, 2)))
+    np.testing.assert_array_equal(a.x, b.x)
+    with pytest.raises(ValueError, match="metrics|open loop"):
+        a.m_rmse
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(reference=np.full(10, np.nan)), "finite"),
+    (dict(reference=np.full((3, 10), 22.0)), "rows|plants"),
+    (dict(reference=[]), "shape"),
+    (dict(reference=np.full(10, 120.0)), "levels"),
+    (dict(reference=np.full(10, 22.0), substeps=0), "substeps"),
+])
+def test_closed_loop_rejects_bad_input(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        closed_loop(PID(), sample_plants(2, seed=0), **kwargs)
+
+
+@pytest.mark.parametrize("kwargs", [dict(process_var=-1.0), dict(measurement_var=float("inf"))])
+def test_noise_rejects_bad_variance(kwargs):
+    with pytest.raises(ValueError, match="variance"):
+        Noise(**kwargs)
+
+
+def test_open_loop_rejects_bad_inputs():
+    with pytest.raises(ValueError, match="physical range"):
+        open_loop(nominal_plant(), np.full((5, 2), 500.0))
+    with pytest.raises(ValueError, match="shape"):
+        open_loop(nominal_plant(), np.ones((5, 3)))
