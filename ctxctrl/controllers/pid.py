@@ -1,12 +1,26 @@
-"""Discrete PID with anti-windup, the practitioner's baseline, one gain set per input channel."""
+"""Discrete PID with anti-windup, the practitioner's baseline, one gain set per input channel.
+
+The baseline of the evaluation is :meth:`PID.nominal_tuned`: a PID on the steam pressure P100 (the cooling
+water F200 held at its initial value), tuned ONCE on the nominal plant by :func:`tune_pid` and then used
+unchanged on every plant, as a practitioner would commission one loop on the design model.
+"""
 from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
-from ..plant import INPUT_HIGH, INPUT_LOW
+from ..plant import INPUT_HIGH, INPUT_LOW, PlantBatch, nominal_plant
 from .base import Controller
 
-__all__ = ["PID"]
+__all__ = ["PID", "PIDTuning", "tune_pid", "NOMINAL_TUNED_GAINS"]
+
+#: Gains (kp, ki, kd) on P100 [kPa/%, kPa/(%·s), kPa·s/%] found by ``tune_pid()`` with its defaults
+#: (compass search on the nominal plant, 32 seeded random step references of 100 s, noise-free); the
+#: F200 channel has zero gains. Regenerate with ``python -c "from ctxctrl.controllers.pid import tune_pid;
+#: print(tune_pid())"``.
+NOMINAL_TUNED_GAINS = (13.75, 3.90625, 1.5625)  # mean M-RMSE 0.1189 % (start 15, 5, 0: 0.1343 %)
 
 
 class PID(Controller):
@@ -47,3 +61,98 @@ class PID(Controller):
         windup = np.any(high | low, axis=1, keepdims=True)
         self.integral = np.where(windup, self.integral, candidate)
         return self.u_prev + self.kp * e + self.ki * self.integral + self.kd * dy
+
+    @classmethod
+    def nominal_tuned(cls, name: str = "PID") -> "PID":
+        """The evaluation's PID baseline: :data:`NOMINAL_TUNED_GAINS` on P100, F200 held."""
+        kp, ki, kd = NOMINAL_TUNED_GAINS
+        return cls(kp=(kp, 0.0), ki=(ki, 0.0), kd=(kd, 0.0), name=name)
+
+
+@dataclass(frozen=True)
+class PIDTuning:
+    """Outcome of :func:`tune_pid`."""
+
+    kp: float             #: proportional gain on P100 [kPa/%]
+    ki: float             #: integral gain on P100 [kPa/(%·s)]
+    kd: float             #: derivative gain on P100 [kPa·s/%]
+    m_rmse: float         #: mean M-RMSE [%] of the tuned PID on the tuning set
+    start_m_rmse: float   #: mean M-RMSE [%] of the starting gains on the same set
+    evaluations: int      #: closed-loop batch simulations spent
+
+    def controller(self, name: str = "PID") -> PID:
+        """A :class:`PID` with these gains on P100 and F200 held."""
+        return PID(kp=(self.kp, 0.0), ki=(self.ki, 0.0), kd=(self.kd, 0.0), name=name)
+
+
+def tune_pid(plants: PlantBatch | None = None, *, n_references: int = 32, length: int = 100, seed: int = 0,
+             start=(15.0, 5.0, 0.0), step=(8.0, 4.0, 4.0), min_step: float = 0.05, max_evaluations: int = 300,
+             tune_kd: bool = True, progress: Callable[[int, float], None] | None = None) -> PIDTuning:
+    """Tune the P100 loop of a PID on the nominal plant by compass (pattern) search on mean M-RMSE.
+
+    The objective is the mean matching RMSE [%] over ``n_references`` seeded random step references
+    (paper distribution: levels U[20, 25] %, holds U[20, 50] s) on ``plants`` (default the nominal plant),
+    noise-free, from the paper's initial condition. Compass search: try ``±step`` on each gain in turn,
+    move to any improvement, halve the steps when none improves, stop when every step is below
+    ``min_step`` or after ``max_evaluations``. Gains stay >= 0. Derivative-free and deterministic, so the
+    tuning is reproducible (no scipy needed).
+
+    Parameters
+    ----------
+    plants : PlantBatch, optional
+        Design plant(s); default :func:`~ctxctrl.plant.nominal_plant`.
+    n_references, length, seed : int
+        Size of the tuning set, its length [samples of 1 s] and its seed.
+    start, step : tuple of 3 floats
+        Initial ``(kp, ki, kd)`` and initial search steps (same units as the gains).
+    min_step : float
+        Stop when every step is below it (> 0).
+    max_evaluations : int
+        Budget of closed-loop batch simulations (>= 1).
+    tune_kd : bool
+        False keeps ``kd`` at its start value (a PI).
+    progress : callable, optional
+        ``progress(evaluations, best_m_rmse)`` after each evaluation.
+    """
+    from ..references import random_step_references
+    from ..simulate import closed_loop
+
+    if isinstance(max_evaluations, bool) or not isinstance(max_evaluations, (int, np.integer)) or max_evaluations < 1:
+        raise ValueError(f"max_evaluations must be an integer >= 1; got {max_evaluations!r}")
+    if not (np.isfinite(min_step) and min_step > 0):
+        raise ValueError(f"min_step must be > 0; got {min_step!r}")
+    gains = np.asarray(start, dtype=float)
+    steps = np.asarray(step, dtype=float)
+    if gains.shape != (3,) or steps.shape != (3,) or np.any(gains < 0) or np.any(steps <= 0):
+        raise ValueError("start must be 3 gains (kp, ki, kd) >= 0 and step 3 positive search steps")
+    plants = nominal_plant() if plants is None else plants
+    refs = random_step_references(n_references, length=length, seed=seed)
+    evaluations = 0
+
+    def cost(g) -> float:
+        nonlocal evaluations
+        evaluations += 1
+        pid = PID(kp=(g[0], 0.0), ki=(g[1], 0.0), kd=(g[2], 0.0))
+        value = float(np.mean(closed_loop(pid, plants, refs).m_rmse))
+        if progress is not None:
+            progress(evaluations, value)
+        return value if np.isfinite(value) else np.inf
+
+    best = start_cost = cost(gains)
+    axes = range(3) if tune_kd else range(2)
+    while evaluations < max_evaluations and np.any(steps[list(axes)] >= min_step):
+        improved = False
+        for i in axes:
+            for sign in (1.0, -1.0):
+                trial = gains.copy()
+                trial[i] = max(0.0, trial[i] + sign * steps[i])
+                if trial[i] == gains[i] or evaluations >= max_evaluations:
+                    continue
+                c = cost(trial)
+                if c < best - 1e-9:
+                    best, gains, improved = c, trial, True
+                    break
+        if not improved:
+            steps = steps / 2
+    return PIDTuning(kp=float(gains[0]), ki=float(gains[1]), kd=float(gains[2]), m_rmse=best,
+                     start_m_rmse=start_cost, evaluations=evaluations)

@@ -1,0 +1,339 @@
+"""Nonlinear MPC on CasADi + IPOPT: the paper's optimal-control competitor, oracle and identified variants.
+
+At every sample ``k`` the controller solves, for each episode of the batch (paper eq. OC_testing)::
+
+    min_{u_k..u_{k+N-1}}  1/N sum_{j=1..N} (y_d_{k+j} - X2_{k+j})^2  +  rho sum_{j=0..N-1} |(u_{k+j} - u_{k+j-1}) / 100|^2
+    s.t.  x_{k+j+1} = F(x_{k+j}, u_{k+j}; theta)        (ctxctrl.plant.casadi_step: one RK4 step per 1 s)
+          0 <= P100 <= 400 kPa,  0 <= F200 <= 400 kg/min
+
+and applies ``u_k``. ``y_d`` over the horizon is predicted by propagating the reference model M
+(:data:`ctxctrl.references.REFERENCE_MODEL`) forward from its current state with the reference held at
+``r_k`` (the contextual controller has no preview either), or with the true future reference when a
+``preview`` is given. ``X2_{k+j}`` for ``j >= 1`` because ``u_k`` cannot change the current output.
+
+Choices (see docs/baselines.md):
+
+- **Move penalty** ``rho = 1e-4`` (in %² per (100 kPa)² / (100 kg/min)²): two inputs drive one output, so
+  without it the minimiser is not unique (a valley of equally good (P100, F200) pairs) and IPOPT wanders
+  along it. At 1e-4 the penalty is below 1e-3 of the tracking term for any move the plant needs
+  (tens of kPa); ``move_penalty=0`` gives the paper's pure cost.
+- **Multiple shooting**: states ``x_{k+1..k+N}`` are decision variables tied by equality constraints;
+  variables are scaled (inputs / 100, X2 / 10, P2 / 50).
+- **One solver per horizon and options**, built once per process (``nlpsol`` of a parametric NLP with the
+  initial state, the 19 constants, the ``y_d`` targets and ``u_{k-1}`` as parameters; ``expand=True``) and
+  reused across episodes and steps. Each episode keeps its own warm start: the previous primal and dual
+  solution shifted by one sample.
+- **Failed solves**: when IPOPT does not report success (infeasible, iteration limit, NaN), the controller
+  applies the next input of its previous plan (shifted), or holds ``u_{k-1}`` if it has none, and counts
+  the event; :meth:`NMPC.episode_info` returns the per-episode counts under ``"infeasible solves"``.
+- **State**: the true plant state the runner passes (oracle information, as in the paper) or, with
+  ``state_estimate="ekf"``, an extended Kalman filter on the measured output with the controller's own
+  model constants.
+"""
+from __future__ import annotations
+
+import functools
+import time
+from typing import Callable
+
+import numpy as np
+
+from ..plant import INPUT_HIGH, INPUT_LOW, N_PARAMETERS, PAPER_X0, PlantBatch, casadi_step
+from ..references import REFERENCE_MODEL, ReferenceModel
+from .base import Controller
+
+__all__ = ["NMPC", "oracle_nmpc", "identified_nmpc", "STATE_ESTIMATES", "DEFAULT_MOVE_PENALTY"]
+
+STATE_ESTIMATES = ("true", "ekf")  #: where the NMPC takes its initial state from
+DEFAULT_MOVE_PENALTY = 1e-4  #: weight of the squared input moves [%² per (100 kPa)²], for well-posedness
+
+_U_SCALE = np.array([100.0, 100.0])  # decision-variable scaling of the inputs [kPa, kg/min]
+_X_SCALE = np.array([10.0, 50.0])    # ... and of the states [%, kPa]
+
+
+def _check_int(name: str, value, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}; got {value!r}")
+    return int(value)
+
+
+@functools.lru_cache(maxsize=16)
+def build_solver(horizon: int, move_penalty: float = DEFAULT_MOVE_PENALTY, max_iter: int = 100,
+                 tol: float = 1e-6):
+    """The parametric NLP of one NMPC problem and its IPOPT solver, cached per process.
+
+    Returns ``(solver, n_w)``: a CasADi ``nlpsol`` with parameters ``p = [x0 (2), theta (19), y_d (N),
+    u_prev (2)]`` and scaled decision variables ``w = [u_0 .. u_{N-1} (2N), x_1 .. x_N (2N)]``.
+    """
+    import casadi as ca
+
+    horizon = _check_int("horizon", horizon, 1)
+    step = casadi_step()
+    w = ca.SX.sym("w", 4 * horizon)
+    p = ca.SX.sym("p", 2 + N_PARAMETERS + horizon + 2)
+    x0, theta = p[0:2], p[2:2 + N_PARAMETERS]
+    y_d = p[2 + N_PARAMETERS:2 + N_PARAMETERS + horizon]
+    u_prev = p[2 + N_PARAMETERS + horizon:]
+    us = ca.DM(_U_SCALE)
+    xs = ca.DM(_X_SCALE)
+    cost, g = 0, []
+    x, u_last = x0, u_prev
+    for j in range(horizon):
+        u = w[2 * j:2 * j + 2] * us
+        x_next = w[2 * horizon + 2 * j:2 * horizon + 2 * j + 2] * xs
+        g.append((step(x, u, theta) - x_next) / xs)
+        cost += (y_d[j] - x_next[0]) ** 2 / horizon
+        cost += move_penalty * ca.sumsqr((u - u_last) / us)
+        x, u_last = x_next, u
+    nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)}
+    opts = {"expand": True, "print_time": False,
+            "ipopt": {"print_level": 0, "sb": "yes", "max_iter": int(max_iter), "tol": tol,
+                      "hessian_approximation": "exact", "mu_strategy": "adaptive",
+                      "warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
+                      "warm_start_mult_bound_push": 1e-6, "mu_init": 1e-3}}
+    solver = ca.nlpsol(f"nmpc_N{horizon}", "ipopt", nlp, opts)
+    return solver, 4 * horizon
+
+
+@functools.lru_cache(maxsize=1)
+def _ekf_functions():
+    import casadi as ca
+
+    step = casadi_step()
+    x, u, theta = ca.SX.sym("x", 2), ca.SX.sym("u", 2), ca.SX.sym("theta", N_PARAMETERS)
+    x_next = step(x, u, theta)
+    return ca.Function("ekf_predict", [x, u, theta], [x_next, ca.jacobian(x_next, x)])
+
+
+def predict_reference_output(model: ReferenceModel, state: float, r_future) -> np.ndarray:
+    """``y_d`` one to ``len(r_future)`` samples ahead of M's current ``state``, under the references
+    ``r_future = (r_k, r_{k+1}, ...)`` [%]: ``y_d_{k+j} = c x_{k+j} + d r_{k+j}`` for ``j = 1 .. N``.
+
+    ``r_future`` has ``N + 1`` entries (``r_k`` moves M's state to ``x_{k+1}``).
+    """
+    out = np.empty(len(r_future) - 1)
+    x = state
+    for j in range(1, len(r_future)):
+        x = model.a * x + model.b * r_future[j - 1]
+        out[j - 1] = model.c * x + model.d * r_future[j]
+    return out
+
+
+class NMPC(Controller):
+    """Receding-horizon NMPC of the evaporator (one IPOPT solve per episode per sample).
+
+    Parameters
+    ----------
+    horizon : int
+        Prediction horizon ``N_H`` [samples of 1 s], >= 1 (the paper uses 5 and 10).
+    model : "oracle", PlantBatch or callable
+        Constants the controller predicts with. ``"oracle"``: each episode's true constants (the
+        ``plants`` the runner gives to :meth:`reset`). A :class:`~ctxctrl.plant.PlantBatch`: fixed
+        constants, one row per episode (or one row for all), e.g. identified ones. A callable
+        ``plants -> PlantBatch`` is called at every :meth:`reset` with the true plants (e.g. an
+        identification routine that experiments on them).
+    preview : array_like, optional
+        The true future reference ``(N,)`` or ``(B, N)`` [%] of the episodes; when given, ``y_d`` over the
+        horizon is predicted from it instead of from ``r_k`` held constant.
+    move_penalty : float
+        Weight ``rho >= 0`` of the squared input moves (inputs in units of 100 kPa and 100 kg/min);
+        default :data:`DEFAULT_MOVE_PENALTY`.
+    state_estimate : {"true", "ekf"}
+        Initial state of each solve: the true plant state passed by the runner, or an EKF estimate
+        from the measured output.
+    process_var, measurement_var : float
+        EKF noise variances (state [%², kPa²] per sample and output [%²]); default the paper's 0.1.
+    max_iter : int
+        IPOPT iteration limit per solve (>= 0; 0 forces every solve to fail, for tests).
+    tol : float
+        IPOPT convergence tolerance (> 0).
+    reference_model : ReferenceModel
+        M, default the paper's.
+    name : str, optional
+        Default ``"NMPC oracle N=10"`` / ``"NMPC id N=10"`` / ``"NMPC N=10"``.
+    """
+
+    def __init__(self, horizon: int = 10, model="oracle", *, preview=None,
+                 move_penalty: float = DEFAULT_MOVE_PENALTY, state_estimate: str = "true",
+                 process_var: float = 0.1, measurement_var: float = 0.1, max_iter: int = 100,
+                 tol: float = 1e-6, reference_model: ReferenceModel = REFERENCE_MODEL,
+                 name: str | None = None):
+        self.horizon = _check_int("horizon", horizon, 1)
+        if not (isinstance(model, str) and model == "oracle") and not isinstance(model, PlantBatch) \
+                and not callable(model):
+            raise ValueError(f"model must be 'oracle', a PlantBatch of constants or a callable "
+                             f"plants -> PlantBatch; got {model!r}")
+        self.model = model
+        if not (isinstance(move_penalty, (int, float)) and np.isfinite(move_penalty) and move_penalty >= 0):
+            raise ValueError(f"move_penalty must be a finite number >= 0; got {move_penalty!r}")
+        self.move_penalty = float(move_penalty)
+        if state_estimate not in STATE_ESTIMATES:
+            raise ValueError(f"state_estimate must be one of {STATE_ESTIMATES}; got {state_estimate!r}")
+        self.state_estimate = state_estimate
+        for label, v in (("process_var", process_var), ("measurement_var", measurement_var)):
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{label} must be a finite variance > 0; got {v!r}")
+        self.process_var, self.measurement_var = float(process_var), float(measurement_var)
+        self.max_iter = _check_int("max_iter", max_iter, 0)
+        if not (np.isfinite(tol) and tol > 0):
+            raise ValueError(f"tol must be > 0; got {tol!r}")
+        self.tol = float(tol)
+        self.preview = None
+        if preview is not None:
+            arr = np.asarray(preview, dtype=float)
+            if arr.ndim not in (1, 2) or arr.shape[-1] == 0 or not np.all(np.isfinite(arr)):
+                raise ValueError(f"preview must be a finite (N,) or (B, N) reference [%]; got shape {arr.shape}")
+            self.preview = np.atleast_2d(arr)
+        self.reference_model = reference_model
+        kind = "oracle" if isinstance(model, str) else "id"
+        self.name = name or f"NMPC {kind} N={self.horizon}"
+        self.solver, self.n_w = build_solver(self.horizon, self.move_penalty, self.max_iter, self.tol)
+
+    # -- episode bookkeeping -------------------------------------------------------------------------
+    def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
+        super().reset(batch_size, u_prev=u_prev, plants=plants)
+        b = self.batch_size
+        if isinstance(self.model, str):
+            if plants is None:
+                raise ValueError("the oracle NMPC needs the true plants: reset(batch_size, plants=PlantBatch)")
+            constants = plants
+        elif isinstance(self.model, PlantBatch):
+            constants = self.model
+        else:
+            constants = self.model(plants)
+            if not isinstance(constants, PlantBatch):
+                raise ValueError(f"model callable must return a PlantBatch; got {type(constants).__name__}")
+        if len(constants) not in (1, b):
+            raise ValueError(f"{self.name}: {len(constants)} rows of constants cannot serve {b} episodes; "
+                             f"give 1 or {b}")
+        self.theta = np.broadcast_to(constants.theta, (b, N_PARAMETERS)).copy()
+        if self.preview is not None and self.preview.shape[0] not in (1, b):
+            raise ValueError(f"preview has {self.preview.shape[0]} rows; give 1 or {b}")
+        self.k = 0
+        self.u_last = self.u_prev.copy()
+        self.w = [None] * b          # warm start: scaled primal solution per episode
+        self.lam_g = [None] * b
+        self.lam_x = [None] * b
+        self.plan = [None] * b       # (N, 2) last accepted input plan [kPa, kg/min]
+        self.m_state = None          # reference-model state per episode
+        self.x_hat = None            # EKF estimate (B, 2) and covariance (B, 2, 2)
+        self.p_hat = None
+        self.infeasible = np.zeros(b, dtype=int)
+        self.solve_time = np.zeros(b)
+
+    def episode_info(self) -> dict:
+        """Per-episode ``"infeasible solves"`` (count) and ``"NMPC solve time [ms]"`` (mean per sample)."""
+        if not hasattr(self, "infeasible"):
+            return {}
+        return {"infeasible solves": self.infeasible.copy(),
+                "NMPC solve time [ms]": self.solve_time / max(self.k, 1) * 1e3}
+
+    # -- state and reference -------------------------------------------------------------------------
+    def _current_state(self, y, x) -> np.ndarray:
+        if self.state_estimate == "true":
+            if x is None:
+                raise ValueError(f"{self.name} uses the true state: the runner must pass x=(B, 2); "
+                                 "or use state_estimate='ekf'")
+            x = np.asarray(x, dtype=float).reshape(self.batch_size, 2)
+            return x
+        if self.x_hat is None:
+            self.x_hat = np.column_stack([y, np.full(self.batch_size, PAPER_X0[1])])
+            self.p_hat = np.tile(np.diag([self.measurement_var, 1.0]), (self.batch_size, 1, 1))
+        # measurement update, H = [1, 0]
+        s = self.p_hat[:, 0, 0] + self.measurement_var
+        gain = self.p_hat[:, :, 0] / s[:, None]
+        self.x_hat = self.x_hat + gain * (y - self.x_hat[:, 0])[:, None]
+        self.p_hat = self.p_hat - gain[:, :, None] * self.p_hat[:, 0, :][:, None, :]
+        return self.x_hat.copy()
+
+    def _ekf_predict(self, u) -> None:
+        f = _ekf_functions()
+        q = self.process_var * np.eye(2)
+        for i in range(self.batch_size):
+            x_next, a = f(self.x_hat[i], u[i], self.theta[i])
+            a = np.asarray(a)
+            self.x_hat[i] = np.asarray(x_next).ravel()
+            self.p_hat[i] = a @ self.p_hat[i] @ a.T + q
+
+    def _future_reference(self, i: int, r_k: float) -> np.ndarray:
+        n = self.horizon + 1
+        if self.preview is None:
+            return np.full(n, r_k)
+        row = self.preview[i if self.preview.shape[0] > 1 else 0]
+        idx = np.minimum(np.arange(self.k, self.k + n), row.shape[0] - 1)
+        out = row[idx]
+        out[0] = r_k
+        return out
+
+    # -- the control step ----------------------------------------------------------------------------
+    def _solve_one(self, i: int, x0: np.ndarray, y_d: np.ndarray) -> np.ndarray:
+        n = self.horizon
+        if self.w[i] is None:
+            w0 = np.concatenate([np.tile(self.u_last[i] / _U_SCALE, n), np.tile(x0 / _X_SCALE, n)])
+            kw = {}
+        else:
+            w = self.w[i]
+            u_part, x_part = w[:2 * n], w[2 * n:]
+            w0 = np.concatenate([u_part[2:], u_part[-2:], x_part[2:], x_part[-2:]])
+            lg = self.lam_g[i]
+            lx = self.lam_x[i]
+            kw = {"lam_g0": np.concatenate([lg[2:], lg[-2:]]),
+                  "lam_x0": np.concatenate([lx[2:2 * n], lx[2 * n - 2:2 * n], lx[2 * n + 2:], lx[-2:]])}
+        p = np.concatenate([x0, self.theta[i], y_d, self.u_last[i]])
+        lbw = np.concatenate([np.tile(INPUT_LOW / _U_SCALE, n), np.full(2 * n, -np.inf)])
+        ubw = np.concatenate([np.tile(INPUT_HIGH / _U_SCALE, n), np.full(2 * n, np.inf)])
+        t0 = time.perf_counter()
+        ok = False
+        try:
+            sol = self.solver(x0=w0, p=p, lbx=lbw, ubx=ubw, lbg=0, ubg=0, **kw)
+            ok = bool(self.solver.stats().get("success", False))
+            w_opt = np.asarray(sol["x"]).ravel()
+            ok = ok and bool(np.all(np.isfinite(w_opt)))
+        except RuntimeError:  # CasADi raises on NaN in function evaluations
+            ok = False
+        self.solve_time[i] += time.perf_counter() - t0
+        if ok:
+            self.w[i] = w_opt
+            self.lam_g[i] = np.asarray(sol["lam_g"]).ravel()
+            self.lam_x[i] = np.asarray(sol["lam_x"]).ravel()
+            self.plan[i] = w_opt[:2 * n].reshape(n, 2) * _U_SCALE
+            return np.clip(self.plan[i][0], INPUT_LOW, INPUT_HIGH)
+        self.infeasible[i] += 1
+        if self.plan[i] is None:
+            return self.u_last[i].copy()
+        self.plan[i] = np.vstack([self.plan[i][1:], self.plan[i][-1:]])  # shift: its next input now
+        if self.w[i] is not None:  # shift the warm start with it
+            w = self.w[i]
+            self.w[i] = np.concatenate([w[2:2 * n], w[2 * n - 2:2 * n], w[2 * n + 2:], w[-2:]])
+            self.lam_g[i] = np.concatenate([self.lam_g[i][2:], self.lam_g[i][-2:]])
+            lx = self.lam_x[i]
+            self.lam_x[i] = np.concatenate([lx[2:2 * n], lx[2 * n - 2:2 * n], lx[2 * n + 2:], lx[-2:]])
+        return np.clip(self.plan[i][0], INPUT_LOW, INPUT_HIGH)
+
+    def step(self, r, y, *, x=None) -> np.ndarray:
+        r, y = self._check_step(r, y)
+        x0 = self._current_state(y, x)
+        if self.m_state is None:  # M starts consistent with the initial output, as the runner's y_d does
+            self.m_state = self.reference_model.state_per_output * x0[:, 0]
+        u = np.empty((self.batch_size, 2))
+        for i in range(self.batch_size):
+            y_d = predict_reference_output(self.reference_model, self.m_state[i], self._future_reference(i, r[i]))
+            u[i] = self._solve_one(i, x0[i], y_d)
+        m = self.reference_model
+        self.m_state = m.a * self.m_state + m.b * r
+        if self.state_estimate == "ekf":
+            self._ekf_predict(u)
+        self.u_last = u.copy()
+        self.k += 1
+        return u
+
+
+def oracle_nmpc(horizon: int = 10, **kwargs) -> NMPC:
+    """NMPC with each plant's true constants (``model="oracle"``), named ``"NMPC oracle N=<horizon>"``."""
+    return NMPC(horizon, "oracle", **kwargs)
+
+
+def identified_nmpc(horizon: int, constants: PlantBatch | Callable, **kwargs) -> NMPC:
+    """NMPC with identified constants (a PlantBatch, one row per episode, or a callable ``plants ->
+    PlantBatch``), named ``"NMPC id N=<horizon>"``."""
+    return NMPC(horizon, constants, **kwargs)

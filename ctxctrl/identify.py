@@ -1,0 +1,307 @@
+"""Grey-box identification of the 19 evaporator constants from open-loop data (paper footnotes 2-3).
+
+Recipe (the paper's, as defaults): excite each plant from the paper's initial condition with both inputs
+as random steps uniform in [150, 250] (kPa, kg/min), each held a whole number of seconds uniform in
+[1, 10], for 1000 samples; then fit the constants ``theta = nominal * (1 + delta)`` by at most 100 gradient
+steps on the output mean squared error (output-error simulation of the whole record from the known
+initial state), starting from the nominal values, and stop a plant as soon as its MSE is below 1e-4 %².
+The optimiser is Adam on ``delta`` with a cosine-annealed step size (one SGDR cycle; the paper cites SGDR).
+
+Choices (see docs/baselines.md):
+
+- **Noise**: by default the data carry the paper's test noise (:data:`ctxctrl.simulate.PAPER_NOISE`,
+  process and measurement), because the identified NMPC is tested on noisy plants and the paper's
+  fresh-data RMSE of 0.7479 matches what open-loop process noise alone produces. With that noise the MSE
+  can never reach 1e-4, so all 100 steps run. ``noise=Noise()`` gives noise-free data.
+- **Gradients**: the same equations (:mod:`ctxctrl.plant`) through CasADi's reverse-mode AD by default
+  (``backend="casadi"``, about 1.5 ms per plant and step for 1000 samples), or through the differentiable
+  torch simulator batched over all plants (``backend="torch"``, about 2.5 s per step whatever the batch,
+  since 1000 sequential samples of tiny tensor ops are dominated by per-op overhead). Both give the same
+  gradient; the optimiser loop is shared.
+"""
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .plant import (NOMINAL, N_PARAMETERS, PARAMETER_NAMES, PARAMETERS, PlantBatch, casadi_step,
+                    paper_initial_conditions, torch_step)
+from .simulate import PAPER_NOISE, Noise, open_loop
+
+__all__ = ["IdentificationResult", "excitation_inputs", "identify", "BACKENDS", "PAPER_FRESH_RMSE"]
+
+BACKENDS = ("casadi", "torch")  #: how the gradient of the output MSE is computed
+PAPER_FRESH_RMSE = 0.7479  #: the paper's fresh-data output RMSE of its identified models [%]
+
+
+def _check_int(name, value, low):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}; got {value!r}")
+    return int(value)
+
+
+def excitation_inputs(n_plants: int, n_samples: int = 1000, seed: int | None = None,
+                      input_range=(150.0, 250.0), hold_range=(1, 10)) -> np.ndarray:
+    """Random-step excitation ``(n_plants, n_samples, 2)`` [kPa, kg/min] (paper footnote 3).
+
+    Each input of each plant independently holds a level uniform in ``input_range`` for a whole number
+    of samples uniform in ``hold_range`` [s], then draws the next.
+    """
+    _check_int("n_plants", n_plants, 1)
+    _check_int("n_samples", n_samples, 1)
+    lo, hi = input_range
+    if not (0.0 <= lo <= hi <= 400.0):
+        raise ValueError(f"input_range must be (low, high) inside [0, 400] with low <= high; got {input_range}")
+    hlo, hhi = hold_range
+    if not (1 <= hlo <= hhi) or int(hlo) != hlo or int(hhi) != hhi:
+        raise ValueError(f"hold_range must be whole samples (low, high) with 1 <= low <= high; got {hold_range}")
+    rng = np.random.default_rng(seed)
+    u = np.empty((n_plants, n_samples, 2))
+    for b in range(n_plants):
+        for j in range(2):
+            k = 0
+            while k < n_samples:
+                hold = int(rng.integers(int(hlo), int(hhi) + 1))
+                u[b, k:k + hold, j] = rng.uniform(lo, hi)
+                k += hold
+    return u
+
+
+@functools.lru_cache(maxsize=4)
+def _casadi_loss_grad(n_samples: int):
+    """CasADi ``(x0, U (2, N), theta, y (N)) -> (mse, d mse / d theta)`` of the output-error simulation."""
+    import casadi as ca
+
+    step = casadi_step()
+    x0, u = ca.SX.sym("x0", 2), ca.SX.sym("U", 2, n_samples)
+    theta, y = ca.SX.sym("theta", N_PARAMETERS), ca.SX.sym("y", n_samples)
+    sim = step.mapaccum("simulate", n_samples - 1)
+    xs = sim(x0, u[:, :n_samples - 1], ca.repmat(theta, 1, n_samples - 1))  # x_1 .. x_{N-1}
+    y_hat = ca.horzcat(x0[0], xs[0, :]).T
+    mse = ca.sumsqr(y - y_hat) / n_samples
+    return ca.Function("output_mse", [x0, u, theta, y], [mse, ca.gradient(mse, theta)]).expand()
+
+
+def _simulate_torch(x0, u, theta):
+    """(B, N) output X2 [%] of an output-error simulation (differentiable)."""
+    import torch
+
+    x, ys = x0, [x0[:, 0]]
+    for k in range(u.shape[1] - 1):
+        x = torch_step(x, u[:, k], theta)
+        ys.append(x[:, 0])
+    return torch.stack(ys, dim=1)
+
+
+def _loss_grad(backend: str, x0: np.ndarray, u: np.ndarray, y: np.ndarray, theta: np.ndarray):
+    """Per-plant output MSE ``(B,)`` [%²] and its gradient w.r.t. the constants ``(B, 19)``."""
+    if backend == "casadi":
+        f = _casadi_loss_grad(u.shape[1])
+        loss, grad = np.empty(len(theta)), np.empty_like(theta)
+        for b in range(len(theta)):
+            mse, g = f(x0[b], u[b].T, theta[b], y[b])
+            loss[b], grad[b] = float(mse), np.asarray(g).ravel()
+        return loss, grad
+    import torch
+
+    th = torch.tensor(theta, requires_grad=True)
+    y_hat = _simulate_torch(torch.as_tensor(x0), torch.as_tensor(u), th)
+    loss = ((torch.as_tensor(y) - y_hat) ** 2).mean(dim=1)
+    loss.sum().backward()
+    return loss.detach().numpy(), th.grad.numpy()
+
+
+def _predict(identified: PlantBatch, u: np.ndarray, initial) -> np.ndarray:
+    return open_loop(identified, u, initial=initial).y
+
+
+@dataclass(frozen=True)
+class IdentificationResult:
+    """Constants identified for a batch of plants, with the fit history and fresh-data errors."""
+
+    true: PlantBatch            #: the plants experimented on (their true constants)
+    identified: PlantBatch      #: the identified constants, one row per plant
+    loss_history: np.ndarray    #: (steps + 1, B) training output MSE [%²] before each step (NaN once stopped)
+    steps: np.ndarray           #: (B,) gradient steps taken per plant
+    train_mse: np.ndarray       #: (B,) final training output MSE [%²]
+    fresh_rmse: np.ndarray      #: (B,) output RMSE [%] on fresh data, measured as the data were (noise incl.)
+    fresh_rmse_noise_free: np.ndarray  #: (B,) RMSE [%] of the identified vs the true noise-free output
+    nominal_fresh_rmse: np.ndarray     #: (B,) the same noise-free RMSE [%] of the nominal model (no fit)
+    fresh_time_s: np.ndarray = field(repr=False)  #: (N,) time [s] of the fresh record
+    fresh_y: np.ndarray = field(repr=False)       #: (B, N) measured fresh output [%]
+    fresh_y_hat: np.ndarray = field(repr=False)   #: (B, N) predicted fresh output [%]
+    settings: dict = field(default_factory=dict)  #: the recipe that produced it
+
+    @property
+    def parameter_error(self) -> np.ndarray:
+        """(B, 19) relative error of each identified constant, ``identified / true - 1``."""
+        return self.identified.theta / self.true.theta - 1.0
+
+    @property
+    def pooled_fresh_rmse(self) -> float:
+        """Output RMSE [%] on the fresh data pooled over all plants (the paper's 0.7479 statistic)."""
+        return float(np.sqrt(np.mean(self.fresh_rmse ** 2)))
+
+    def to_frame(self):
+        """One row per plant: steps, training MSE, fresh RMSEs, largest and mean |parameter error| [%]."""
+        import pandas as pd
+
+        err = np.abs(self.parameter_error) * 100
+        return pd.DataFrame({
+            "plant": np.arange(len(self.steps)),
+            "gradient steps": self.steps,
+            "train MSE [%²]": self.train_mse,
+            "fresh RMSE [%]": self.fresh_rmse,
+            "fresh RMSE noise-free [%]": self.fresh_rmse_noise_free,
+            "nominal model fresh RMSE noise-free [%]": self.nominal_fresh_rmse,
+            "max |parameter error| [%]": err.max(axis=1),
+            "mean |parameter error| [%]": err.mean(axis=1),
+        })
+
+    def parameter_frame(self):
+        """One row per constant: true perturbation and error after identification, mean over plants [%]."""
+        import pandas as pd
+
+        return pd.DataFrame({
+            "constant": PARAMETER_NAMES,
+            "unit": [p.unit for p in PARAMETERS],
+            "mean |true deviation from nominal| [%]": np.abs(self.true.relative_deviation()).mean(0) * 100,
+            "mean |identification error| [%]": np.abs(self.parameter_error).mean(0) * 100,
+        })
+
+    def summary(self) -> dict:
+        """Scalars for a report: pooled fresh RMSE (noisy and noise-free), steps, parameter errors."""
+        return {
+            "plants": int(len(self.steps)),
+            "fresh RMSE pooled [%]": self.pooled_fresh_rmse,
+            "paper fresh RMSE [%]": PAPER_FRESH_RMSE,
+            "fresh RMSE noise-free pooled [%]": float(np.sqrt(np.mean(self.fresh_rmse_noise_free ** 2))),
+            "nominal model fresh RMSE noise-free pooled [%]": float(np.sqrt(np.mean(self.nominal_fresh_rmse ** 2))),
+            "mean gradient steps": float(np.mean(self.steps)),
+            "mean |parameter error| [%]": float(np.mean(np.abs(self.parameter_error)) * 100),
+            "mean |true deviation| [%]": float(np.mean(np.abs(self.true.relative_deviation())) * 100),
+        }
+
+    def figure(self):
+        """Plotly figure like the paper's identification figure: fresh observed vs predicted output,
+        mean (lines) and ± one standard deviation (bands) over the plants."""
+        import plotly.graph_objects as go
+
+        fig = go.Figure()
+        t = self.fresh_time_s
+        for label, data, color in (("observed y", self.fresh_y, "0,0,0"), ("predicted ŷ", self.fresh_y_hat, "214,39,40")):
+            mean, std = data.mean(0), data.std(0)
+            fig.add_scatter(x=np.concatenate([t, t[::-1]]), y=np.concatenate([mean + std, (mean - std)[::-1]]),
+                            fill="toself", fillcolor=f"rgba({color},0.15)", line=dict(width=0),
+                            name=f"{label} ± std", hoverinfo="skip")
+            fig.add_scatter(x=t, y=mean, name=f"{label} mean", line=dict(color=f"rgb({color})"))
+        fig.update_layout(title=f"identification, fresh data: pooled RMSE {self.pooled_fresh_rmse:.4f} % "
+                                f"(paper {PAPER_FRESH_RMSE})",
+                          xaxis_title="time [s]", yaxis_title="X2 [%]")
+        return fig
+
+
+def identify(plants: PlantBatch, *, seed: int | None = 0, n_samples: int = 1000, max_steps: int = 100,
+             tolerance: float = 1e-4, learning_rate: float = 0.02, noise: Noise = PAPER_NOISE,
+             input_range=(150.0, 250.0), hold_range=(1, 10), backend: str = "casadi",
+             progress: Callable[[int, int], None] | None = None) -> IdentificationResult:
+    """Identify the constants of each plant from its own open-loop experiment.
+
+    Parameters
+    ----------
+    plants : PlantBatch
+        The plants to experiment on (their constants are used only to generate the data and to score).
+    seed : int, optional
+        Seeds the excitation, the noise and the fresh test record (``seed + 1``).
+    n_samples : int
+        Length of the identification record [samples of 1 s], >= 2 (paper 1000).
+    max_steps : int
+        Largest number of gradient steps, >= 0 (paper 100).
+    tolerance : float
+        Stop a plant once its output MSE is below this [%²] (paper 1e-4).
+    learning_rate : float
+        Initial Adam step size on the relative deviations ``delta`` (0.02 = 2 % per step), > 0;
+        cosine-annealed to 0 over ``max_steps``.
+    noise : Noise
+        Noise of the identification and fresh records; default the paper's test noise.
+    input_range, hold_range : tuple
+        Excitation levels [kPa, kg/min] and hold times [s].
+    backend : {"casadi", "torch"}
+        How the gradient is computed (same equations, same result; CasADi is much faster here).
+    progress : callable, optional
+        Called as ``progress(step, max_steps)`` after each gradient step.
+
+    Returns
+    -------
+    IdentificationResult
+    """
+    if not isinstance(plants, PlantBatch):
+        raise TypeError(f"plants must be a PlantBatch; got {type(plants).__name__}")
+    _check_int("n_samples", n_samples, 2)
+    _check_int("max_steps", max_steps, 0)
+    if not (np.isfinite(tolerance) and tolerance >= 0):
+        raise ValueError(f"tolerance must be an MSE >= 0 [%²]; got {tolerance!r}")
+    if not (np.isfinite(learning_rate) and learning_rate > 0):
+        raise ValueError(f"learning_rate must be > 0; got {learning_rate!r}")
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}; got {backend!r}")
+    noise = Noise() if noise is None else noise
+    n = len(plants)
+    initial = paper_initial_conditions(n)
+    seeds = np.random.SeedSequence(seed).generate_state(4)
+    u = excitation_inputs(n, n_samples, seeds[0], input_range, hold_range)
+    y = open_loop(plants, u, initial=initial, noise=noise, seed=int(seeds[1])).y
+    x0 = initial.x0
+
+    delta = np.zeros((n, N_PARAMETERS))
+    m, v = np.zeros_like(delta), np.zeros_like(delta)
+    beta1, beta2, eps = 0.9, 0.999, 1e-8
+    active = np.ones(n, dtype=bool)
+    steps = np.zeros(n, dtype=int)
+    history = np.full((max_steps + 1, n), np.nan)
+    loss = np.full(n, np.nan)
+    for it in range(max_steps + 1):
+        idx = np.nonzero(active)[0]
+        if len(idx) == 0:
+            break
+        lo, g = _loss_grad(backend, x0[idx], u[idx], y[idx], NOMINAL * (1 + delta[idx]))
+        loss[idx] = lo
+        history[it, idx] = lo
+        done = ~np.isfinite(lo) | (lo < tolerance)
+        active[idx[done]] = False
+        if it == max_steps:
+            break
+        keep = idx[~done]
+        if len(keep) == 0:
+            break
+        grad = g[~done] * NOMINAL  # d mse / d delta
+        lr = learning_rate * 0.5 * (1 + np.cos(np.pi * it / max_steps))
+        t = it + 1
+        m[keep] = beta1 * m[keep] + (1 - beta1) * grad
+        v[keep] = beta2 * v[keep] + (1 - beta2) * grad ** 2
+        m_hat, v_hat = m[keep] / (1 - beta1 ** t), v[keep] / (1 - beta2 ** t)
+        delta[keep] -= lr * m_hat / (np.sqrt(v_hat) + eps)
+        delta[keep] = np.maximum(delta[keep], -0.5)  # constants stay positive (PlantBatch requires it)
+        steps[keep] += 1
+        if progress is not None:
+            progress(it + 1, max_steps)
+    identified = PlantBatch(NOMINAL * (1 + delta))
+
+    u_fresh = excitation_inputs(n, n_samples, seeds[2], input_range, hold_range)
+    fresh = open_loop(plants, u_fresh, initial=initial, noise=noise, seed=int(seeds[3]))
+    y_true = open_loop(plants, u_fresh, initial=initial).y
+    y_hat = _predict(identified, u_fresh, initial)
+    y_nominal = _predict(PlantBatch(np.tile(NOMINAL, (n, 1))), u_fresh, initial)
+    rms = lambda a, b: np.sqrt(np.mean((a - b) ** 2, axis=1))  # noqa: E731
+    return IdentificationResult(
+        true=plants, identified=identified, loss_history=history[:it + 1], steps=steps, train_mse=loss,
+        fresh_rmse=rms(fresh.y, y_hat), fresh_rmse_noise_free=rms(y_true, y_hat),
+        nominal_fresh_rmse=rms(y_true, y_nominal), fresh_time_s=fresh.time_s, fresh_y=fresh.y,
+        fresh_y_hat=y_hat,
+        settings=dict(seed=seed, n_samples=n_samples, max_steps=max_steps, tolerance=tolerance,
+                      learning_rate=learning_rate, process_var=noise.process_var,
+                      measurement_var=noise.measurement_var, input_range=list(input_range),
+                      hold_range=list(hold_range), backend=backend))
