@@ -1,0 +1,500 @@
+"""Background training runs: launch, watch, stop, and the checkpoints they leave behind.
+
+A run is a folder ``runs/<name>/`` written by ``python -m ctxctrl train --out runs/<name>``:
+``log.jsonl`` (one JSON event a line), ``ckpt.pt`` (resumable state), ``controller.pt`` (deployable
+weights) and, from this module, ``run.json`` (the command and when it started) and ``output.log`` (the
+process's stdout and stderr). Everything about a run is on disk, so a dashboard page that reloads, or a
+second browser tab, sees the same state.
+
+One training at a time. The lock is ``runs/.training.lock``: it holds the owner's PID and run name, and
+the *proof* of ownership is an exclusive ``flock`` on that file, taken by the launcher and inherited by the
+training process. The kernel releases it when the process exits, however it exits (SIGKILL included), so a
+lock left behind by a dead process never blocks a launch, and two launches racing each other cannot both
+win: exactly one ``flock`` succeeds.
+
+Processes start from an argument list (never a shell) in their own session; run names are confined to the
+runs folder (no separators, no ``..``, no hidden names).
+"""
+from __future__ import annotations
+
+import errno
+import fcntl
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Iterable, Mapping, Sequence
+
+__all__ = [
+    "RUNS_DIR", "CHECKPOINTS_DIR", "LOCK_NAME", "TrainingBusyError", "Run", "Checkpoint",
+    "runs_dir", "checkpoints_dir", "validate_run_name", "run_path", "default_run_name", "train_command",
+    "launch", "run_status", "list_runs", "current_run", "stop", "read_log", "list_checkpoints",
+]
+
+RUNS_DIR = "runs"                #: default runs folder, relative to the working directory (env CTXCTRL_RUNS)
+CHECKPOINTS_DIR = "checkpoints"  #: shipped checkpoints, relative to the project root (env CTXCTRL_CHECKPOINTS)
+LOCK_NAME = ".training.lock"     #: lock file inside the runs folder
+LOG_NAME = "log.jsonl"
+RUN_FILE = "run.json"
+OUTPUT_NAME = "output.log"
+CONTROLLER_NAME = "controller.pt"
+_NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+_KEY_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_.]*")
+_TERMINAL = {"done": "done", "stopped": "stopped", "error": "failed"}
+_CHILDREN: dict[int, tuple] = {}  # pid -> (Popen, run folder) this interpreter started, reaped by poll()
+
+
+class TrainingBusyError(RuntimeError):
+    """A training run is already going on; only one at a time is allowed."""
+
+
+def runs_dir(root=None) -> Path:
+    """The runs folder: ``root``, else ``$CTXCTRL_RUNS``, else ``./runs``."""
+    return Path(root if root is not None else os.environ.get("CTXCTRL_RUNS", RUNS_DIR))
+
+
+def checkpoints_dir(root=None) -> Path:
+    """Folder of the shipped checkpoints: ``root``, else ``$CTXCTRL_CHECKPOINTS``, else the project's."""
+    if root is not None:
+        return Path(root)
+    if "CTXCTRL_CHECKPOINTS" in os.environ:
+        return Path(os.environ["CTXCTRL_CHECKPOINTS"])
+    project = Path(__file__).resolve().parents[1] / CHECKPOINTS_DIR
+    return project if project.is_dir() else Path(CHECKPOINTS_DIR)
+
+
+def validate_run_name(name) -> str:
+    """Return ``name`` if it is a safe run name, else raise ValueError saying what is allowed.
+
+    Allowed: 1-64 characters from letters, digits, ``_``, ``-`` and ``.``, starting with a letter or digit,
+    without ``..``; so a run folder is always a direct child of the runs folder.
+    """
+    if not isinstance(name, str) or not _NAME_RE.fullmatch(name) or ".." in name:
+        raise ValueError(f"run name {name!r} is not allowed: use 1-64 letters, digits, '_', '-' or '.', "
+                         "starting with a letter or digit, without '..' or '/'")
+    return name
+
+
+def run_path(name, root=None) -> Path:
+    """Folder of run ``name`` inside the runs folder (checked to stay inside it)."""
+    base = runs_dir(root)
+    path = base / validate_run_name(name)
+    if path.resolve().parent != base.resolve():
+        raise ValueError(f"run name {name!r} would leave the runs folder {base}")
+    return path
+
+
+def default_run_name() -> str:
+    """A fresh name from the current time, e.g. ``run-20250101-120000``."""
+    return datetime.now().strftime("run-%Y%m%d-%H%M%S")
+
+
+def _positive_int(label, value):
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{label} must be a whole number >= 1; got {value!r}")
+    return value
+
+
+def train_command(out, *, stages=None, max_iters=None, batch_size=None, init=None, config=None,
+                  overrides: Mapping[str, object] | Iterable[str] | None = None) -> list[str]:
+    """Argument list of ``python -m ctxctrl train`` for a run writing to ``out``.
+
+    Parameters
+    ----------
+    out : path
+        Run folder.
+    stages : int or sequence of int, optional
+        ``--stages``: curriculum stage(s) to train, increasing, from 1 to 4.
+    max_iters : int, optional
+        ``--max-iters``: iterations per stage, >= 1.
+    batch_size : int, optional
+        ``--batch-size``: episodes per iteration, >= 1.
+    init : path, optional
+        ``--init``: checkpoint to start from; must be an existing file.
+    config : path, optional
+        ``--config``: a config file; must be an existing file.
+    overrides : mapping or iterable of "key=value", optional
+        ``--set key=value`` settings of the training config.
+    """
+    argv = [sys.executable, "-m", "ctxctrl", "train", "--out", str(out)]
+    if config is not None:
+        if not Path(config).is_file():
+            raise ValueError(f"config file {config} does not exist")
+        argv += ["--config", str(config)]
+    if stages is not None:
+        chosen = list(stages) if isinstance(stages, (list, tuple)) else [stages]
+        chosen = [int(s) if isinstance(s, str) and s.strip().isdigit() else s for s in chosen]
+        if not chosen or any(isinstance(s, bool) or not isinstance(s, int) or not 1 <= s <= 4 for s in chosen) \
+                or chosen != sorted(set(chosen)):
+            raise ValueError(f"stages must be increasing curriculum stages from 1 to 4; got {stages!r}")
+        argv += ["--stages", ",".join(map(str, chosen))]
+    if max_iters is not None:
+        argv += ["--max-iters", str(_positive_int("iterations", max_iters))]
+    if batch_size is not None:
+        argv += ["--batch-size", str(_positive_int("batch size", batch_size))]
+    if init is not None:
+        if not Path(init).is_file():
+            raise ValueError(f"initial checkpoint {init} does not exist; choose one of the listed checkpoints")
+        argv += ["--init", str(init)]
+    items = overrides.items() if isinstance(overrides, Mapping) else (
+        tuple(s.split("=", 1)) if isinstance(s, str) and "=" in s else (s, None) for s in overrides or ())
+    for key, value in items:
+        if not isinstance(key, str) or not _KEY_RE.fullmatch(key) or value is None:
+            raise ValueError(f"setting {key!r} is not of the form key=value with a dotted name as key")
+        text = str(value)
+        if "\n" in text or "\x00" in text:
+            raise ValueError(f"setting {key!r} holds a line break or NUL character")
+        argv += ["--set", f"{key}={text}"]
+    return argv
+
+
+# ---------------------------------------------------------------------------------------------- the lock
+def _lock_path(root=None) -> Path:
+    return runs_dir(root) / LOCK_NAME
+
+
+def _try_flock(fd: int, mode: int, wait_s: float) -> bool:
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            fcntl.flock(fd, mode | fcntl.LOCK_NB)
+            return True
+        except OSError as exc:
+            if exc.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                raise
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.02)
+
+
+def _read_lock(root=None) -> dict:
+    try:
+        data = json.loads(_lock_path(root).read_text())
+        return data if isinstance(data, dict) else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def _lock_held(root=None) -> bool:
+    """True while some process holds the training lock (probe with a shared, non-blocking flock)."""
+    path = _lock_path(root)
+    if not path.exists():
+        return False
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        if _try_flock(fd, fcntl.LOCK_SH, 0.05):
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            return False
+        return True
+    finally:
+        os.close(fd)
+
+
+def current_run(root=None) -> str | None:
+    """Name of the run that holds the training lock now, or None when no training is going on."""
+    _reap()
+    if not _lock_held(root):
+        return None
+    return _read_lock(root).get("run") or "?"
+
+
+# ---------------------------------------------------------------------------------------------- processes
+def _reap(wait_s: float = 0.0, folder_of: Path | None = None) -> None:
+    """Collect the exit codes of finished children into their ``run.json``.
+
+    ``wait_s`` waits that long for the child of run folder ``folder_of`` (one that released the lock is exiting).
+    """
+    for pid, (proc, folder) in list(_CHILDREN.items()):
+        try:
+            code = proc.wait(wait_s) if wait_s and folder == folder_of else proc.poll()
+        except subprocess.TimeoutExpired:
+            code = None
+        if code is not None:
+            _CHILDREN.pop(pid, None)
+            _update_run_file(folder, returncode=code)
+
+
+def _write_json_atomic(path: Path, data: dict) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
+
+
+def _update_run_file(folder: Path, **changes) -> None:
+    if not (folder / RUN_FILE).exists():
+        return
+    try:
+        data = json.loads((folder / RUN_FILE).read_text())
+        data.update(changes)
+        _write_json_atomic(folder / RUN_FILE, data)
+    except (OSError, ValueError):
+        pass
+
+
+def launch(name, *, root=None, command: Sequence[str] | None = None, lock_wait_s: float = 0.5,
+           env: Mapping[str, str] | None = None, **options) -> "Run":
+    """Start a training run in the background and return its status.
+
+    Parameters
+    ----------
+    name : str
+        Run name (see :func:`validate_run_name`); an existing run of that name resumes from its ``ckpt.pt``.
+    root : path, optional
+        Runs folder (default :func:`runs_dir`).
+    command : sequence of str, optional
+        Argument list to run instead of :func:`train_command` (tests use a tiny fake trainer). The string
+        ``{out}`` in it is replaced by the run folder.
+    lock_wait_s : float
+        How long to wait for the lock before refusing [s].
+    env : mapping, optional
+        Extra environment variables for the process.
+    **options
+        Keyword arguments of :func:`train_command` (``stages``, ``max_iters``, ``batch_size``, ``init``,
+        ``config``, ``overrides``).
+
+    Raises
+    ------
+    TrainingBusyError
+        When another training run is going on (its name and PID are in the message).
+    ValueError
+        For a bad run name or option.
+    PermissionError
+        When the runs folder cannot be written.
+    """
+    folder = run_path(name, root)
+    argv = list(command) if command is not None else train_command(folder, **options)
+    argv = [str(a).replace("{out}", str(folder)) for a in argv]
+    base = runs_dir(root)
+    try:
+        base.mkdir(parents=True, exist_ok=True)
+        fd = os.open(_lock_path(root), os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise PermissionError(f"cannot write the runs folder {base}: {exc.strerror}; "
+                              "choose a writable folder (CTXCTRL_RUNS)") from exc
+    try:
+        if not _try_flock(fd, fcntl.LOCK_EX, lock_wait_s):
+            owner = _read_lock(root)
+            raise TrainingBusyError(
+                f"a training run is already going on: {owner.get('run', '?')!r} (PID {owner.get('pid', '?')}, "
+                f"started {owner.get('started', '?')}); only one training at a time — stop it or wait for it "
+                "to finish")
+        folder.mkdir(exist_ok=True)
+        started = datetime.now(timezone.utc).isoformat(timespec="seconds")
+        _write_json_atomic(folder / RUN_FILE, {"name": name, "argv": argv, "started": started,
+                                               "pid": None, "returncode": None})
+        child_env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
+        with open(folder / OUTPUT_NAME, "ab") as out:
+            proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
+                                    env=child_env, start_new_session=True, pass_fds=(fd,), close_fds=True)
+        _CHILDREN[proc.pid] = (proc, folder)
+        _update_run_file(folder, pid=proc.pid)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps({"pid": proc.pid, "run": name, "started": started,
+                                  "launcher_pid": os.getpid()}).encode(), 0)
+    finally:
+        os.close(fd)  # the child keeps its inherited copy, and with it the lock, until it exits
+    return run_status(name, root)
+
+
+def stop(name, root=None, kill: bool = False) -> bool:
+    """Ask run ``name`` to stop (SIGTERM: it saves a checkpoint and exits), or SIGKILL it with ``kill``.
+
+    Returns True if a signal was sent, False if that run is not going on.
+    """
+    validate_run_name(name)
+    if current_run(root) != name:
+        return False
+    pid = _read_lock(root).get("pid")
+    if not isinstance(pid, int) or pid <= 1:
+        return False
+    try:
+        os.killpg(pid, signal.SIGKILL if kill else signal.SIGTERM)  # its own session: pgid == pid
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        os.kill(pid, signal.SIGKILL if kill else signal.SIGTERM)
+    return True
+
+
+# ---------------------------------------------------------------------------------------------- status
+def read_log(path) -> list[dict]:
+    """Events of a JSONL log, in order; tolerates a cut last line and skips lines that are not JSON objects.
+
+    A missing file gives an empty list.
+    """
+    try:
+        raw = Path(path).read_bytes()
+    except FileNotFoundError:
+        return []
+    events = []
+    for line in raw.split(b"\n"):
+        if not line.strip():
+            continue
+        try:
+            event = json.loads(line)
+        except ValueError:
+            continue  # a line being written (or cut by a kill): skip it
+        if isinstance(event, dict):
+            events.append(event)
+    return events
+
+
+@dataclass(frozen=True)
+class Run:
+    """What is known about one run, read from its folder."""
+
+    name: str
+    path: Path
+    state: str                   #: "running", "done", "stopped", "failed" or "interrupted"
+    pid: int | None = None       #: process id while running
+    started: str | None = None   #: ISO time of the launch
+    returncode: int | None = None
+    events: tuple = field(default=(), repr=False)  #: the log's events
+
+    @property
+    def running(self) -> bool:
+        return self.state == "running"
+
+    @property
+    def config(self) -> dict:
+        """The training config from the log's "start" event (empty before it is written)."""
+        start = next((e for e in self.events if e.get("event") == "start"), {})
+        return start.get("config", {}) if isinstance(start.get("config"), dict) else {}
+
+    @property
+    def message(self) -> str:
+        """One line on the run's state, with the error message of a failed run."""
+        if self.state == "failed":
+            err = next((e for e in reversed(self.events) if e.get("event") == "error"), None)
+            text = err.get("message") if err else None
+            return f"failed: {text or self.output_tail(1) or f'exit code {self.returncode}'}"
+        if self.state == "interrupted":
+            return "interrupted (the process ended without finishing); launch it again to resume"
+        last = self.last_iteration
+        return f"{self.state}" + (f", iteration {last}" if last is not None else "")
+
+    @property
+    def last_iteration(self) -> int | None:
+        its = [e["iter"] for e in self.events if e.get("event") == "iter" and isinstance(e.get("iter"), int)]
+        return its[-1] if its else None
+
+    @property
+    def checkpoint(self) -> Path | None:
+        """The deployable ``controller.pt`` once the run is no longer going on, else None."""
+        path = self.path / CONTROLLER_NAME
+        return path if not self.running and path.is_file() else None
+
+    def output_tail(self, lines: int = 20) -> str:
+        """Last lines of the process's stdout/stderr."""
+        try:
+            text = (self.path / OUTPUT_NAME).read_text(errors="replace")
+        except OSError:
+            return ""
+        return "\n".join(text.replace("\r", "\n").strip().splitlines()[-lines:])
+
+    def _frame(self, kind: str, columns: dict):
+        import pandas as pd
+
+        rows = [{label: e.get(key) for key, label in columns.items()}
+                for e in self.events if e.get("event") == kind]
+        return pd.DataFrame(rows, columns=list(columns.values())).apply(pd.to_numeric, errors="coerce")
+
+    def iterations(self):
+        """Training curve: one row per "iter" event."""
+        return self._frame("iter", {"iter": "iteration", "stage": "stage", "loss": "loss", "lr": "lr",
+                                    "grad_norm": "grad norm", "episodes_per_s": "episodes/s",
+                                    "elapsed_s": "elapsed [s]"})
+
+    def validations(self):
+        """Validation curve: one row per "val" event (M-RMSE in %)."""
+        return self._frame("val", {"iter": "iteration", "stage": "stage", "val_m_rmse": "median M-RMSE [%]",
+                                   "val_m_rmse_mean": "mean M-RMSE [%]"})
+
+    def figure(self):
+        """Plotly figure: training loss (log scale) and validation M-RMSE [%] against iteration."""
+        from plotly.subplots import make_subplots
+
+        it, val = self.iterations(), self.validations()
+        fig = make_subplots(rows=2, cols=1, shared_xaxes=True, vertical_spacing=0.08,
+                            subplot_titles=("training loss", "validation M-RMSE [%]"))
+        fig.add_scatter(x=it["iteration"], y=it["loss"], name="loss", mode="lines", row=1, col=1)
+        fig.add_scatter(x=val["iteration"], y=val["median M-RMSE [%]"], name="median M-RMSE [%]",
+                        mode="lines+markers", row=2, col=1)
+        fig.add_scatter(x=val["iteration"], y=val["mean M-RMSE [%]"], name="mean M-RMSE [%]",
+                        mode="lines+markers", line=dict(dash="dot"), row=2, col=1)
+        fig.update_yaxes(type="log", row=1, col=1)
+        fig.update_xaxes(title_text="iteration", row=2, col=1)
+        fig.update_layout(height=520, margin=dict(l=60, r=20, t=40, b=40), title=f"run {self.name}")
+        return fig
+
+
+def run_status(name, root=None) -> Run:
+    """Status of run ``name`` from its folder; raises ValueError when there is no such run."""
+    folder = run_path(name, root)
+    if not folder.is_dir():
+        raise ValueError(f"there is no run named {name!r} in {runs_dir(root)}")
+    running = current_run(root) == name  # before reading the log: a run ending meanwhile has logged its end
+    if not running:
+        _reap(wait_s=0.5, folder_of=folder)  # a child that released the lock is exiting: get its exit code
+    try:
+        info = json.loads((folder / RUN_FILE).read_text())
+        info = info if isinstance(info, dict) else {}
+    except (OSError, ValueError):
+        info = {}
+    events = tuple(read_log(folder / LOG_NAME))
+    returncode = info.get("returncode")
+    if running:
+        state, pid = "running", _read_lock(root).get("pid")
+    else:
+        pid = None
+        last = next((e.get("event") for e in reversed(events) if e.get("event") in _TERMINAL), None)
+        if last is not None:
+            state = _TERMINAL[last]
+        elif isinstance(returncode, int) and returncode > 0:
+            state = "failed"  # exited with an error before logging one (a signal, < 0, is an interruption)
+        else:
+            state = "interrupted"
+    return Run(name=name, path=folder, state=state, pid=pid, started=info.get("started"),
+               returncode=returncode, events=events)
+
+
+def list_runs(root=None) -> list[Run]:
+    """All runs in the runs folder, newest first."""
+    base = runs_dir(root)
+    if not base.is_dir():
+        return []
+    folders = [p for p in base.iterdir() if p.is_dir() and _NAME_RE.fullmatch(p.name) and ".." not in p.name]
+    folders.sort(key=lambda p: p.stat().st_mtime, reverse=True)
+    return [run_status(p.name, root) for p in folders]
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """A selectable controller checkpoint."""
+
+    label: str    #: what a user sees, e.g. "shipped: contextual" or "run: run-2025... (done)"
+    path: Path    #: the ``controller.pt`` file
+    source: str   #: "shipped" or "run"
+
+
+def list_checkpoints(checkpoints_root=None, runs_root=None) -> list[Checkpoint]:
+    """Shipped checkpoints (``checkpoints/**/controller.pt``) then those of runs no longer going on."""
+    out = []
+    ship = checkpoints_dir(checkpoints_root)
+    if ship.is_dir():
+        for path in sorted(ship.rglob(CONTROLLER_NAME)):
+            rel = path.parent.relative_to(ship)
+            out.append(Checkpoint(f"shipped: {rel.as_posix() if str(rel) != '.' else 'default'}", path, "shipped"))
+    for run in list_runs(runs_root):
+        if run.checkpoint is not None:
+            out.append(Checkpoint(f"run: {run.name} ({run.state})", run.checkpoint, "run"))
+    return out

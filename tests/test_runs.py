@@ -1,0 +1,219 @@
+"""Background training runs (ctxctrl.runs) driven by a tiny fake trainer that writes the real log format."""
+import json
+import os
+import signal
+import sys
+import threading
+import time
+
+import pytest
+
+from ctxctrl import runs
+
+# A stand-in for `python -m ctxctrl train`: writes the documented JSONL events, sleeps between iterations,
+# saves a checkpoint on SIGTERM and logs "stopped", or fails when asked to.
+FAKE_TRAINER = r"""
+import json, os, signal, sys, time
+out, n, pause, mode = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), sys.argv[4]
+os.makedirs(out, exist_ok=True)
+log = open(os.path.join(out, "log.jsonl"), "a")
+def emit(**e):
+    log.write(json.dumps(e) + "\n"); log.flush()
+def on_term(*_):
+    emit(event="stopped", iter=i); sys.exit(0)
+signal.signal(signal.SIGTERM, on_term)
+i = 0
+emit(event="start", config={"batch_size": 2, "fake": True})
+if mode == "fail":
+    emit(event="error", message="loss became NaN"); sys.exit(1)
+if mode == "crash":
+    sys.exit(3)
+for i in range(1, n + 1):
+    emit(event="iter", stage=1, iter=i, stage_iter=i, loss=1.0 / i, lr=1e-3, grad_norm=0.5,
+         episodes_per_s=10.0, elapsed_s=i * pause)
+    if i % 2 == 0:
+        emit(event="val", stage=1, iter=i, val_m_rmse=0.5 / i, val_m_rmse_mean=0.6 / i)
+    time.sleep(pause)
+open(os.path.join(out, "controller.pt"), "wb").write(b"weights")
+emit(event="done", iter=n, wall_s=n * pause)
+"""
+
+
+def fake(n=4, pause=0.01, mode="ok"):
+    return [sys.executable, "-c", FAKE_TRAINER, "{out}", str(n), str(pause), mode]
+
+
+def wait_until_finished(name, root, timeout=20.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        run = runs.run_status(name, root)
+        if not run.running:
+            return run
+        time.sleep(0.05)
+    raise AssertionError(f"run {name} still running after {timeout} s")
+
+
+def wait_for_iteration(name, root, timeout=20.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if runs.run_status(name, root).last_iteration:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"run {name} logged no iteration in {timeout} s")
+
+
+def test_launch_runs_to_done_and_its_checkpoint_becomes_selectable(tmp_path):
+    root = tmp_path / "runs"
+    run = runs.launch("tiny", root=root, command=fake())
+    assert run.state in ("running", "done")
+    run = wait_until_finished("tiny", root)
+    assert run.state == "done", run.message
+    assert run.returncode in (0, None)
+    assert list(run.iterations()["iteration"]) == [1, 2, 3, 4]
+    assert list(run.validations()["median M-RMSE [%]"]) == pytest.approx([0.25, 0.125])
+    assert run.config == {"batch_size": 2, "fake": True}
+    assert run.figure().data  # a Plotly figure with traces
+    ckpts = runs.list_checkpoints(checkpoints_root=tmp_path / "none", runs_root=root)
+    assert [c.path for c in ckpts] == [root / "tiny" / "controller.pt"]
+    assert ckpts[0].source == "run" and "tiny" in ckpts[0].label
+    assert runs.current_run(root) is None
+
+
+def test_running_run_offers_no_checkpoint_yet_and_stop_saves_and_ends_it(tmp_path):
+    root = tmp_path / "runs"
+    runs.launch("long", root=root, command=fake(n=500, pause=0.05))
+    wait_for_iteration("long", root)
+    run = runs.run_status("long", root)
+    assert run.running and run.pid and runs.current_run(root) == "long"
+    assert run.checkpoint is None and runs.list_checkpoints(tmp_path / "none", root) == []
+    assert runs.stop("long", root)
+    run = wait_until_finished("long", root)
+    assert run.state == "stopped"
+    assert not runs.stop("long", root)  # nothing to stop any more
+
+
+def test_second_launch_is_refused_while_one_runs(tmp_path):
+    root = tmp_path / "runs"
+    runs.launch("first", root=root, command=fake(n=500, pause=0.05))
+    with pytest.raises(runs.TrainingBusyError, match="first.*only one training at a time"):
+        runs.launch("second", root=root, command=fake())
+    assert not (root / "second").exists()
+    runs.stop("first", root, kill=True)
+    wait_until_finished("first", root)
+    assert wait_until_finished(runs.launch("second", root=root, command=fake()).name, root).state == "done"
+
+
+def test_two_simultaneous_launches_never_both_start(tmp_path):
+    root = tmp_path / "runs"
+    barrier = threading.Barrier(4)
+    outcome = {}
+
+    def go(name):
+        barrier.wait()
+        try:
+            runs.launch(name, root=root, command=fake(n=500, pause=0.05), lock_wait_s=0.2)
+            outcome[name] = "started"
+        except runs.TrainingBusyError:
+            outcome[name] = "refused"
+
+    threads = [threading.Thread(target=go, args=(f"race{i}",)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    started = [n for n, o in outcome.items() if o == "started"]
+    assert len(started) == 1 and len(outcome) == 4, outcome
+    runs.stop(started[0], root, kill=True)
+    wait_until_finished(started[0], root)
+
+
+def test_stale_lock_of_a_dead_process_does_not_block(tmp_path):
+    root = tmp_path / "runs"
+    root.mkdir()
+    (root / runs.LOCK_NAME).write_text(json.dumps({"pid": 999999, "run": "ghost", "started": "yesterday"}))
+    assert runs.current_run(root) is None
+    assert wait_until_finished(runs.launch("after", root=root, command=fake()).name, root).state == "done"
+
+
+def test_killed_run_releases_the_lock_and_reads_as_interrupted(tmp_path):
+    root = tmp_path / "runs"
+    run = runs.launch("victim", root=root, command=fake(n=500, pause=0.05))
+    wait_for_iteration("victim", root)
+    os.kill(run.pid, signal.SIGKILL)
+    run = wait_until_finished("victim", root)
+    assert run.state == "interrupted" and "resume" in run.message
+    assert runs.current_run(root) is None
+
+
+@pytest.mark.parametrize("mode, text", [("fail", "loss became NaN"), ("crash", "exit code 3")])
+def test_failed_runs_say_why(tmp_path, mode, text):
+    root = tmp_path / "runs"
+    runs.launch("bad", root=root, command=fake(mode=mode))
+    run = wait_until_finished("bad", root)
+    assert run.state == "failed" and text in run.message
+
+
+@pytest.mark.parametrize("name", ["", "../escape", "a/b", "/abs", ".hidden", "..", "a..b", "x" * 65, "bad name",
+                                  "semi;colon", None, 3])
+def test_run_names_are_confined_to_the_runs_folder(tmp_path, name):
+    with pytest.raises(ValueError, match="run name"):
+        runs.launch(name, root=tmp_path, command=fake())
+    assert not any(p.is_dir() for p in tmp_path.iterdir())
+
+
+def test_run_status_of_unknown_run_is_a_clear_error(tmp_path):
+    with pytest.raises(ValueError, match="no run named 'nope'"):
+        runs.run_status("nope", tmp_path)
+
+
+def test_read_log_tolerates_a_cut_last_line_and_garbage(tmp_path):
+    path = tmp_path / "log.jsonl"
+    path.write_text('{"event": "start"}\nnot json\n[1, 2]\n{"event": "iter", "iter": 1}\n{"event": "it')
+    assert [e["event"] for e in runs.read_log(path)] == ["start", "iter"]
+    assert runs.read_log(tmp_path / "missing.jsonl") == []
+
+
+def test_train_command_is_an_argument_list_with_validated_options(tmp_path):
+    init = tmp_path / "controller.pt"
+    init.write_bytes(b"x")
+    argv = runs.train_command(tmp_path / "r", stages=2, max_iters=3, batch_size=4, init=init,
+                              overrides={"model.n_layer": 2, "val_episodes": "8"})
+    assert argv[:4] == [sys.executable, "-m", "ctxctrl", "train"]
+    assert argv[4:] == ["--out", str(tmp_path / "r"), "--stages", "2", "--max-iters", "3", "--batch-size", "4",
+                        "--init", str(init), "--set", "model.n_layer=2", "--set", "val_episodes=8"]
+    assert runs.train_command("o", overrides=["a=1"])[-2:] == ["--set", "a=1"]
+    assert runs.train_command("o", stages=[1, 2, 3])[-2:] == ["--stages", "1,2,3"]
+
+
+@pytest.mark.parametrize("kwargs, text", [
+    (dict(max_iters=0), "iterations must be a whole number >= 1"),
+    (dict(batch_size=-1), "batch size must be a whole number >= 1"),
+    (dict(stages=1.5), "stages must be increasing curriculum stages"),
+    (dict(stages=5), "stages must be increasing curriculum stages"),
+    (dict(stages=[3, 2]), "stages must be increasing curriculum stages"),
+    (dict(init="/no/such/controller.pt"), "initial checkpoint .* does not exist"),
+    (dict(config="/no/such.toml"), "config file .* does not exist"),
+    (dict(overrides=["novalue"]), "key=value"),
+    (dict(overrides={"bad key": 1}), "key=value"),
+    (dict(overrides={"k": "a\nb"}), "line break"),
+])
+def test_train_command_rejects_bad_options(kwargs, text):
+    with pytest.raises(ValueError, match=text):
+        runs.train_command("out", **kwargs)
+
+
+def test_unwritable_runs_folder_is_a_clear_error(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    with pytest.raises(PermissionError, match="cannot write the runs folder"):
+        runs.launch("x", root=blocker / "runs", command=fake())
+
+
+def test_list_checkpoints_lists_shipped_ones_first(tmp_path):
+    ship = tmp_path / "checkpoints" / "contextual"
+    ship.mkdir(parents=True)
+    (ship / "controller.pt").write_bytes(b"x")
+    root = tmp_path / "runs"
+    wait_until_finished(runs.launch("r1", root=root, command=fake(n=1)).name, root)
+    labels = [c.label for c in runs.list_checkpoints(tmp_path / "checkpoints", root)]
+    assert labels == ["shipped: contextual", "run: r1 (done)"]
