@@ -1,9 +1,50 @@
-"""ctxctrl dashboard (placeholder until the dashboard issue lands)."""
+"""ctxctrl dashboard: ``streamlit run app.py`` (or ``make app``).
+
+The frame only: page navigation and the shared sidebar (controller checkpoint, seed). Pages live in
+``pages/`` and only call the ``ctxctrl`` library; every value a user picks lives in ``st.session_state``
+(per browser session), models and solvers in ``st.cache_resource`` (shared, never mutated).
+"""
 import streamlit as st
 
-import ctxctrl
+from ctxctrl import runs
+from pages._shared import checkpoint_meta
 
-st.set_page_config(page_title="ctxctrl", layout="wide")
-st.title("ctxctrl — one controller for a whole class of evaporators")
-st.write(f"ctxctrl {ctxctrl.__version__}: the core library is installed. The dashboard pages "
-         "(plants, closed loop, benchmark, training) are coming.")
+st.set_page_config(page_title="ctxctrl", page_icon=":material/tune:", layout="wide")
+
+PAGES = [
+    st.Page("pages/overview.py", title="Overview", icon=":material/home:", default=True),
+    st.Page("pages/plants.py", title="Plants", icon=":material/factory:"),
+    st.Page("pages/closed_loop.py", title="Closed loop", icon=":material/sync:"),
+    st.Page("pages/benchmark.py", title="Benchmark", icon=":material/leaderboard:"),
+    st.Page("pages/training.py", title="Training", icon=":material/model_training:"),
+]
+navigation = st.navigation(PAGES)
+
+with st.sidebar:
+    st.header("Shared settings")
+    checkpoints = runs.list_checkpoints()
+    if checkpoints:
+        labels = [c.label for c in checkpoints]
+        choice = st.selectbox("contextual controller checkpoint", labels, key="sidebar_checkpoint",
+                              help="Shipped checkpoints, then those of finished training runs (runs/).")
+        path = str(checkpoints[labels.index(choice)].path)
+        try:
+            meta = checkpoint_meta(path)
+        except (FileNotFoundError, ValueError) as exc:
+            st.error(f"{exc}. Choose another checkpoint.")
+            st.session_state["checkpoint_path"] = None
+        else:
+            st.session_state["checkpoint_path"] = path
+            shown = {k: meta[k] for k in ("stage", "iter", "iteration", "val_m_rmse") if k in meta}
+            if shown:
+                st.caption(" · ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
+                                      for k, v in shown.items()))
+    else:
+        st.session_state["checkpoint_path"] = None
+        st.info("No controller checkpoint yet: the shipped one is missing and no training run has finished. "
+                "Train one on the Training page.")
+    st.number_input("seed", min_value=0, max_value=2**31 - 1, value=0, step=1, key="sidebar_seed",
+                    help="Seeds every random draw of the pages (plants, noise).")
+    st.session_state["seed"] = int(st.session_state["sidebar_seed"])
+
+navigation.run()
