@@ -6,9 +6,11 @@ Groups:
 - references: :data:`REFERENCE_MODEL`, :func:`random_step_references`, :func:`step_reference`
 - simulation: :func:`closed_loop`, :func:`open_loop`, :class:`Noise`, :data:`PAPER_NOISE`
 - results: :class:`Trajectory`, :func:`metrics_frame`, :func:`comparison_figure`
-- controllers: :class:`Controller`, :class:`ConstantInput`, :class:`PID`
+- controllers: :class:`Controller`, :class:`ConstantInput`, :class:`PID`, :class:`NMPC`
+- experiments (submodules): :mod:`ctxctrl.identify`, :mod:`ctxctrl.evaluate`, :mod:`ctxctrl.reproduce`
 """
 from .controllers import ConstantInput, Controller
+from .controllers.nmpc import NMPC
 from .controllers.pid import PID
 from .plant import (NOMINAL, PARAMETER_NAMES, PARAMETERS, InitialConditions, PlantBatch, nominal_plant,
                     paper_initial_conditions, sample_initial_conditions, sample_plants)
@@ -24,5 +26,5 @@ __all__ = [
     "ReferenceModel", "REFERENCE_MODEL", "random_step_references", "step_reference",
     "Noise", "PAPER_NOISE", "closed_loop", "open_loop",
     "Trajectory", "metrics_frame", "comparison_figure",
-    "Controller", "ConstantInput", "PID",
+    "Controller", "ConstantInput", "PID", "NMPC",
 ]

@@ -1,4 +1,6 @@
 """Controllers behind one interface (:class:`Controller`): constant input, PID, NMPC, contextual."""
 from .base import ConstantInput, Controller
+from .nmpc import NMPC
+from .pid import PID
 
-__all__ = ["Controller", "ConstantInput"]
+__all__ = ["Controller", "ConstantInput", "PID", "NMPC"]

@@ -27,8 +27,9 @@ class PID(Controller):
     """Positional discrete PID around ``u_prev``, per input channel, derivative on the measurement.
 
     ``u_k = u_{-1} + Kp e_k + Ki sum_{j<=k} e_j Ts + Kd (y_{k-1} - y_k) / Ts`` with ``e = r - y`` [%], gains in
-    input units per % (kPa/% for P100, kg/min/% for F200). Anti-windup by conditional integration: the
-    integral does not grow in a direction that pushes a saturated input further out of [0, 400].
+    input units per % (kPa/% for P100, kg/min/% for F200). Anti-windup by integrator clamping: the integral
+    integrates up to the value that puts the input on its limit (0 or 400) and no further, so the output
+    reaches the limit at once and leaves it as soon as the error changes sign.
     """
 
     name = "PID"
@@ -55,11 +56,16 @@ class PID(Controller):
         dy = np.zeros_like(e) if self.y_last is None else (self.y_last - y)[:, None] / self.ts
         self.y_last = y
         candidate = self.integral + e * self.ts
-        u = self.u_prev + self.kp * e + self.ki * candidate + self.kd * dy
-        high = (u > INPUT_HIGH) & (self.ki * e > 0)
-        low = (u < INPUT_LOW) & (self.ki * e < 0)
-        windup = np.any(high | low, axis=1, keepdims=True)
-        self.integral = np.where(windup, self.integral, candidate)
+        base = self.u_prev + self.kp * e + self.kd * dy  # (B, 2) everything but the integral term
+        lo, hi = np.full_like(e, -np.inf), np.full_like(e, np.inf)
+        for j in np.flatnonzero(self.ki != 0):  # integral values that keep channel j inside [0, 400]
+            a, b = (INPUT_LOW[j] - base[:, j]) / self.ki[j], (INPUT_HIGH[j] - base[:, j]) / self.ki[j]
+            lo[:, 0] = np.maximum(lo[:, 0], np.minimum(a, b))
+            hi[:, 0] = np.minimum(hi[:, 0], np.maximum(a, b))
+        # clamp at the saturation boundary, but never push an integral that is already out further out
+        new = np.where(candidate > hi, np.maximum(hi, np.minimum(candidate, self.integral)), candidate)
+        new = np.where(candidate < lo, np.minimum(lo, np.maximum(candidate, self.integral)), new)
+        self.integral = new
         return self.u_prev + self.kp * e + self.ki * self.integral + self.kd * dy
 
     @classmethod

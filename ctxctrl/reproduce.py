@@ -1,0 +1,134 @@
+"""Reproduction commands for the paper's Fig. 3 (open-loop spread of the class) and Table 3 (training log).
+
+- :func:`fig3`: 20 random plants of the ±5 % class, all from the paper's initial condition and all driven
+  by the same constant input, the nominal steady-state input (191.713 kPa, 215.888 kg/min); X2 vs time.
+- :func:`table3`: per curriculum stage, iterations, training time [h] and validation M-RMSE, read from the
+  JSONL log the trainer writes (``stage_end`` events), next to the paper's values.
+
+CLI: ``ctxctrl reproduce [--what fig3,table3] [--out results/reproduce] [--log checkpoints/contextual/log.jsonl]``.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .plant import nominal_plant, paper_initial_conditions, sample_plants, PAPER_X0
+from .results import Trajectory
+from .simulate import open_loop
+
+__all__ = ["fig3", "fig3_figure", "table3", "PAPER_TABLE3", "DEFAULT_LOG", "configure_parser", "run"]
+
+DEFAULT_LOG = Path("checkpoints/contextual/log.jsonl")  #: the shipped controller's training log
+#: The paper's Table 3: stage -> (iterations, training time [h], validation M-RMSE; units not stated)
+PAPER_TABLE3 = {1: (19780, 36.0, 7e-4), 2: (6279, 12.0, 1e-2), 3: (26405, 99.0, 2e-2)}
+WHAT = ("fig3", "table3")
+
+
+def fig3(n_plants: int = 20, seed: int = 0, length: int = 100, perturbation: float = 0.05) -> Trajectory:
+    """Open-loop responses of ``n_plants`` random plants to the nominal steady-state input (paper Fig. 3).
+
+    Every plant starts at the paper's initial condition (X2 = 25 %, P2 = 49.743 kPa) and receives the
+    input that holds the NOMINAL plant there, constant for ``length`` samples of 1 s.
+    """
+    if isinstance(length, bool) or not isinstance(length, (int, np.integer)) or length < 1:
+        raise ValueError(f"length must be an integer >= 1 [samples of 1 s]; got {length!r}")
+    plants = sample_plants(n_plants, perturbation, seed=seed)
+    u = nominal_plant().steady_state_input(*PAPER_X0)  # (1, 2) [kPa, kg/min]
+    return open_loop(plants, np.repeat(u, length, 0), initial=paper_initial_conditions(n_plants),
+                     name=f"{n_plants} plants, nominal steady-state input")
+
+
+def fig3_figure(trajectory: Trajectory | None = None):
+    """Plotly figure of :func:`fig3`: X2 [%] of every plant vs time [s]."""
+    import plotly.graph_objects as go
+
+    t = fig3() if trajectory is None else trajectory
+    fig = go.Figure()
+    for i in range(t.batch_size):
+        fig.add_scatter(x=t.time_s, y=t.y_true[i], name=f"plant {i}", line=dict(width=1))
+    u = t.u[0, 0]
+    fig.update_layout(title=f"Fig. 3: {t.batch_size} plants of the class, same input "
+                            f"(P100 {u[0]:.3f} kPa, F200 {u[1]:.3f} kg/min)",
+                      xaxis_title="time [s]", yaxis_title="X2 [%]")
+    return fig
+
+
+def table3(log_path=DEFAULT_LOG):
+    """Table 3 from a training log: one row per finished stage, with the paper's values alongside.
+
+    Reads the ``{"event": "stage_end", "stage", "iters", "wall_s", "val_m_rmse", ...}`` lines of the JSONL
+    log; a stage that ended twice (a resumed run) keeps its last record.
+
+    Raises
+    ------
+    FileNotFoundError
+        If the log does not exist.
+    ValueError
+        If it holds no ``stage_end`` event or a line is not JSON.
+    """
+    import pandas as pd
+
+    path = Path(log_path)
+    if not path.is_file():
+        raise FileNotFoundError(f"training log {path} not found (train with `ctxctrl train` or pass --log)")
+    stages = {}
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            event = json.loads(line)
+        except json.JSONDecodeError:
+            raise ValueError(f"{path}:{n} is not a JSON line") from None
+        if event.get("event") == "stage_end":
+            stages[int(event["stage"])] = event
+    if not stages:
+        raise ValueError(f"{path} holds no 'stage_end' event: no curriculum stage has finished yet")
+    rows = []
+    for stage in sorted(stages):
+        e = stages[stage]
+        paper = PAPER_TABLE3.get(stage, (np.nan, np.nan, np.nan))
+        rows.append({"stage": stage, "name": e.get("name", ""), "iterations": int(e.get("iters", 0)),
+                     "training time [h]": float(e.get("wall_s", np.nan)) / 3600,
+                     "validation M-RMSE [%]": np.nan if e.get("val_m_rmse") is None else float(e["val_m_rmse"]),
+                     "end": e.get("reason", ""), "paper iterations": paper[0], "paper time [h]": paper[1],
+                     "paper M-RMSE": paper[2]})
+    return pd.DataFrame(rows)
+
+
+def configure_parser(parser) -> None:
+    """Arguments of ``ctxctrl reproduce``."""
+    parser.add_argument("--what", default=",".join(WHAT), help=f"comma-separated subset of {', '.join(WHAT)}")
+    parser.add_argument("--out", default="results/reproduce", help="output folder")
+    parser.add_argument("--log", default=None, help=f"training log (default {DEFAULT_LOG})")
+    parser.add_argument("--plants", type=int, default=20, help="plants of Fig. 3")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the Fig. 3 plants")
+
+
+def run(args) -> int:
+    """``ctxctrl reproduce``: write Fig. 3 (CSV + HTML) and Table 3 (CSV + printed) into ``--out``."""
+    from .evaluate import _markdown
+
+    what = [w.strip() for w in args.what.split(",") if w.strip()]
+    bad = [w for w in what if w not in WHAT]
+    if bad or not what:
+        raise ValueError(f"--what: unknown {bad or what}; allowed: {', '.join(WHAT)}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if "fig3" in what:
+        t = fig3(n_plants=args.plants, seed=args.seed)
+        t.to_csv(out / "fig3.csv")
+        fig3_figure(t).write_html(out / "fig3.html", include_plotlyjs="cdn")
+        x2 = t.y_true[:, -1]
+        print(f"Fig. 3: {t.batch_size} plants, same input; X2 after {t.time_s[-1] + 1:g} s ranges "
+              f"{np.nanmin(x2):.2f} to {np.nanmax(x2):.2f} % -> {out / 'fig3.html'}")
+    if "table3" in what:
+        log = Path(args.log) if args.log else DEFAULT_LOG
+        if args.log is None and not log.is_file():
+            print(f"Table 3: skipped, no training log at {log} yet (pass --log)")
+        else:
+            table = table3(log)
+            table.to_csv(out / "table3.csv", index=False)
+            print("Table 3 (this run vs the paper):\n" + _markdown(table))
+    return 0

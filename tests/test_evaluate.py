@@ -1,0 +1,96 @@
+import json
+
+import numpy as np
+import pytest
+
+from ctxctrl import PAPER_NOISE, cli, evaluate, sample_plants
+from ctxctrl.controllers.nmpc import NMPC
+from ctxctrl.controllers.pid import PID
+
+TINY_ID = {"n_samples": 60, "max_steps": 3}
+
+
+@pytest.mark.parametrize("name, kind, horizon", [
+    ("pid", "pid", None), ("contextual", "contextual", None), ("nmpc-oracle-10", "nmpc-oracle", 10),
+    ("nmpc-id-3", "nmpc-id", 3)])
+def test_parse_controller_name(name, kind, horizon):
+    assert evaluate.parse_controller_name(name) == (kind, horizon)
+
+
+@pytest.mark.parametrize("name, word", [("lqr", "allowed"), ("nmpc-oracle-0", "horizon"),
+                                        ("nmpc-id--2", "horizon"), ("nmpc-oracle-x", "allowed")])
+def test_bad_controller_names_raise(name, word):
+    with pytest.raises(ValueError, match=word):
+        evaluate.make_controller(name)
+
+
+def test_make_controller_builds_the_standard_set():
+    assert isinstance(evaluate.make_controller("pid"), PID)
+    c = evaluate.make_controller("nmpc-oracle-5")
+    assert isinstance(c, NMPC) and c.horizon == 5
+    with pytest.raises(ValueError, match="identified"):
+        evaluate.make_controller("nmpc-id-5")
+
+
+def test_paper_protocol_tiny_end_to_end(tmp_path):
+    calls = []
+    res = evaluate.paper_protocol(("pid", "nmpc-oracle-3", "nmpc-id-3", "contextual"), n_plants=2, length=15,
+                                  workers=1, identification=TINY_ID, progress=lambda f, m: calls.append(f))
+    assert set(res.trajectories) >= {"PID", "NMPC oracle N=3", "NMPC id N=3"}
+    summary = res.summary_frame()
+    assert summary.loc[summary.controller == "NMPC oracle N=3", "infeasible solves"].item() == 0
+    assert res.settings["process_var"] == PAPER_NOISE.process_var
+    assert calls and calls[-1] == pytest.approx(1.0)
+    if "contextual" not in res.trajectories:
+        assert any("contextual" in n for n in res.notes)
+    paths = res.save(tmp_path)
+    data = json.loads(paths["json"].read_text())
+    assert data["summary"] and data["identification"]["plants"] == 2
+    assert paths["html"].stat().st_size < 2_000_000
+    assert len(res.metrics_frame()) == 2 * len(res.trajectories)
+
+
+def test_noise_is_the_same_for_every_controller_and_batching():
+    a = evaluate.paper_protocol(("pid",), n_plants=3, length=10, workers=1, seed=4)
+    b = evaluate.paper_protocol(("pid", "nmpc-oracle-2"), n_plants=3, length=10, workers=2, seed=4)
+    np.testing.assert_array_equal(a.trajectories["PID"].y, b.trajectories["PID"].y)
+    noise_pid = b.trajectories["PID"].y - b.trajectories["PID"].y_true
+    noise_nmpc = b.trajectories["NMPC oracle N=2"].y - b.trajectories["NMPC oracle N=2"].y_true
+    np.testing.assert_allclose(noise_pid[:, 0], noise_nmpc[:, 0])  # same measurement noise at k = 0
+
+
+def test_robustness_map_tiny(tmp_path):
+    res = evaluate.robustness_map(("pid", "nmpc-oracle-2"), levels=(0.0, 0.2), n_plants=2, length=12, workers=1)
+    table = res.summary_frame()
+    assert table["perturbation [%]"].tolist() == [0.0, 20.0]
+    assert res.summary_frame("diverged").shape == (2, 3)
+    assert res.save(tmp_path)["html"].is_file()
+    with pytest.raises(ValueError, match="levels"):
+        evaluate.robustness_map(("pid",), levels=(0.7,))
+
+
+@pytest.mark.parametrize("kwargs, word", [({"n_plants": 0}, "n_plants"), ({"workers": 0}, "workers"),
+                                          ({"controllers": ()}, "controllers")])
+def test_bad_experiment_settings_raise(kwargs, word):
+    kwargs = {"controllers": ("pid",), **kwargs}
+    with pytest.raises(ValueError, match=word):
+        evaluate.paper_protocol(kwargs.pop("controllers"), length=5, **kwargs)
+
+
+def test_compare_checks_reference_rows():
+    with pytest.raises(ValueError, match="references"):
+        evaluate.compare(("pid",), sample_plants(3, seed=0), np.full((2, 5), 24.0))
+
+
+def test_cli_evaluate_tiny(tmp_path, capsys):
+    out = tmp_path / "ev"
+    rc = cli.main(["evaluate", "--out", str(out), "--sections", "paper,noise-free,robustness",
+                   "--controllers", "pid,nmpc-oracle-2", "--paper-plants", "2", "--noise-free-plants", "2",
+                   "--robustness-plants", "2", "--levels", "0,20", "--length", "10", "--workers", "1"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "PID" in text and "NMPC oracle N=2" in text
+    for name in ("paper_protocol.json", "noise_free_summary.csv", "robustness.html", "summary.md"):
+        assert (out / name).is_file()
+    assert cli.main(["evaluate", "--out", str(out), "--controllers", "pid,mpc"]) == 2
+    assert "allowed" in capsys.readouterr().err

@@ -1,0 +1,96 @@
+import numpy as np
+import pytest
+
+from ctxctrl import PAPER_NOISE, closed_loop, nominal_plant, sample_plants, step_reference
+from ctxctrl.controllers import nmpc as nmpc_module
+from ctxctrl.controllers.nmpc import NMPC, identified_nmpc, oracle_nmpc, predict_reference_output
+from ctxctrl.references import REFERENCE_MODEL
+
+
+def test_oracle_holds_a_constant_set_point_on_the_nominal_plant():
+    t = closed_loop(oracle_nmpc(5), nominal_plant(), np.full(30, 25.0))
+    assert np.abs(t.y_true - 25.0).max() < 1e-3
+    assert t.episode_info["infeasible solves"].tolist() == [0]
+    assert t.name == "NMPC oracle N=5"
+
+
+@pytest.mark.parametrize("horizon", [5, 10])
+def test_tracks_a_step(horizon):
+    r = step_reference([(0, 25.0), (10, 22.0)], length=40)
+    t = closed_loop(NMPC(horizon), sample_plants(2, seed=3), r)
+    assert np.abs(t.y_true[:, -5:] - 22.0).max() < 0.01
+    assert np.all(t.m_rmse < 0.3)  # the feed-through floor of M is about 0.29 * 3 / sqrt(40)
+    assert np.all(t.u >= 0) and np.all(t.u <= 400)
+
+
+def test_identified_variant_uses_given_constants_and_ekf_runs_on_noise():
+    plants = sample_plants(2, seed=1)
+    ctrl = identified_nmpc(5, nominal_plant(), state_estimate="ekf")
+    t = closed_loop(ctrl, plants, np.full(25, 23.0), noise=PAPER_NOISE, seed=0)
+    assert ctrl.name == "NMPC id N=5" and not t.diverged.any()
+    assert np.all(np.abs(t.y_true[:, -5:] - 23.0) < 1.5)
+
+
+def test_forced_solver_failure_is_recorded_and_survived():
+    t = closed_loop(NMPC(5, max_iter=0), nominal_plant(2), np.full(10, 24.0))
+    assert t.episode_info["infeasible solves"].tolist() == [10, 10]
+    assert np.all(np.isfinite(t.u)) and not t.diverged.any()
+
+
+def test_failure_falls_back_to_the_shifted_previous_plan(monkeypatch):
+    ctrl = NMPC(5)
+    ctrl.reset(1, plants=nominal_plant())
+    x = np.array([[25.0, 49.743]])
+    ctrl.step([23.0], [25.0], x=x)
+    plan = ctrl.plan[0].copy()
+    real = ctrl.solver
+
+    class Failing:
+        def __call__(self, **kw):
+            return real(**kw)
+
+        def stats(self):
+            return {"success": False, "return_status": "Infeasible_Problem_Detected"}
+
+    monkeypatch.setattr(ctrl, "solver", Failing())
+    u = ctrl.step([23.0], [25.0], x=x)
+    np.testing.assert_allclose(u[0], plan[1])
+    assert ctrl.episode_info()["infeasible solves"].tolist() == [1]
+
+
+def test_solver_is_built_once_per_horizon():
+    assert NMPC(7).solver is NMPC(7).solver
+    assert nmpc_module.build_solver.cache_info().currsize >= 1
+
+
+def test_preview_of_the_future_reference_helps_at_steps():
+    r = step_reference([(0, 25.0), (15, 21.0)], length=40)
+    plain = closed_loop(NMPC(5), nominal_plant(), r).m_rmse[0]
+    preview = closed_loop(NMPC(5, preview=r), nominal_plant(), r).m_rmse[0]
+    assert preview < plain
+
+
+def test_reference_prediction_matches_the_reference_model():
+    r = np.array([25.0, 22.0, 22.0, 22.0, 22.0])
+    state = REFERENCE_MODEL.state_per_output * 25.0
+    yd = REFERENCE_MODEL.simulate(r[None], [25.0])[0]
+    np.testing.assert_allclose(predict_reference_output(REFERENCE_MODEL, state, r), yd[1:])
+
+
+@pytest.mark.parametrize("kwargs, word", [
+    ({"horizon": 0}, "horizon"), ({"horizon": -3}, "horizon"), ({"horizon": 2.5}, "horizon"),
+    ({"model": "truth"}, "model"), ({"state_estimate": "kalman"}, "state_estimate"),
+    ({"move_penalty": -1.0}, "move_penalty"), ({"max_iter": -1}, "max_iter"),
+])
+def test_bad_arguments_raise_value_error_naming_them(kwargs, word):
+    with pytest.raises(ValueError, match=word):
+        NMPC(**kwargs)
+
+
+def test_oracle_needs_plants_and_true_state():
+    ctrl = NMPC(5)
+    with pytest.raises(ValueError, match="plants"):
+        ctrl.reset(1)
+    ctrl.reset(1, plants=nominal_plant())
+    with pytest.raises(ValueError, match="true state"):
+        ctrl.step([25.0], [25.0])
