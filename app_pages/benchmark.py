@@ -4,7 +4,7 @@ import json
 import streamlit as st
 
 from ctxctrl import evaluate
-from pages._shared import checkpoint_path, csv_download, error, seed, solver_lock
+from app_pages._shared import checkpoint_path, csv_download, error, seed, solver_lock
 
 PAPER, NOISE_FREE, ROBUSTNESS = ("paper protocol (noisy, one shared reference)",
                                  "noise-free comparison (a reference per plant)",

@@ -6,7 +6,7 @@ from plotly.subplots import make_subplots
 
 import ctxctrl
 from ctxctrl.plant import MAX_PERTURBATION, PARAMETERS
-from pages._shared import csv_download, error, seed
+from app_pages._shared import csv_download, error, seed
 
 NOMINAL_INPUT = ctxctrl.paper_initial_conditions().u_prev[0]  # (P100 kPa, F200 kg/min) holding the nominal plant
 

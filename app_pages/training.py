@@ -7,7 +7,7 @@ import streamlit as st
 
 from ctxctrl import runs
 from ctxctrl.train import STAGE_NAMES
-from pages._shared import csv_download, error
+from app_pages._shared import csv_download, error
 
 REFRESH_S = 2.0  #: how often the watcher re-reads a running run's log [s]
 
