@@ -1,0 +1,103 @@
+"""Training and inference speed of the contextual controller, measured in one run.
+
+Prints: closed-loop training episodes per second (forward + backward + optimiser step through 100-sample
+closed loops, KV-cached), the speed ratio of the KV-cached rollout over re-running the whole prefix at
+every sample (the authors' approach), and inference time per control step at batch 1.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from ctxctrl.controllers.contextual import ContextualController
+from ctxctrl.model import ContextualControllerModel, ControllerConfig
+from ctxctrl.plant import torch_step
+from ctxctrl.train import ClosedLoopRollout, TrainConfig, draw_episodes
+
+
+def recompute_rollout(model, theta, r, x0, u_init):
+    """Closed loop that re-runs the Transformer over the whole prefix at every sample (no cache)."""
+    x, e_hist, u_hist, ys = x0, [], [u_init], []
+    low, high = torch.zeros(2), torch.full((2,), 400.0)
+    for k in range(r.shape[1]):
+        y = x[:, 0]
+        ys.append(y)
+        e_hist.append(r[:, k] - y)
+        u = model(torch.stack(e_hist, 1), torch.stack(u_hist, 1), u_init)[:, -1]
+        u = torch.clamp(u, low, high)
+        u_hist.append(u)
+        x = torch_step(x, u, theta)
+    return torch.stack(ys, 1)
+
+
+def time_training(config: ControllerConfig, batch: int, iters: int) -> float:
+    torch.manual_seed(0)
+    model = ContextualControllerModel(config)
+    rollout = ClosedLoopRollout(model)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    cfg = TrainConfig(model=config, batch_size=batch)
+    times = []
+    for i in range(iters):
+        t0 = time.perf_counter()
+        ep = draw_episodes(cfg, 3, batch, [0, 3, i])
+        loss = torch.mean((rollout(ep.theta, ep.r, ep.x0, ep.u_init) - ep.y_d) ** 2)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        times.append(time.perf_counter() - t0)
+    return batch / statistics.median(times)
+
+
+def time_rollouts(config: ControllerConfig, batch: int) -> tuple[float, float]:
+    torch.manual_seed(0)
+    model = ContextualControllerModel(config)
+    ep = draw_episodes(TrainConfig(model=config), 3, batch, [0, 3, 0])
+    out = []
+    for fn in (lambda: ClosedLoopRollout(model)(ep.theta, ep.r, ep.x0, ep.u_init),
+               lambda: recompute_rollout(model, ep.theta, ep.r, ep.x0, ep.u_init)):
+        t0 = time.perf_counter()
+        fn().square().mean().backward()
+        out.append(time.perf_counter() - t0)
+    return out[0], out[1]
+
+
+def time_inference(config: ControllerConfig, steps: int = 100, repeats: int = 5) -> float:
+    torch.manual_seed(0)
+    ctrl = ContextualController(ContextualControllerModel(config))
+    per_step = []
+    for _ in range(repeats):
+        ctrl.reset(1)
+        for k in range(steps):
+            t0 = time.perf_counter()
+            ctrl.step(np.array([25.0]), np.array([24.9]))
+            per_step.append(time.perf_counter() - t0)
+    return statistics.median(per_step) * 1e3
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--batch", type=int, default=128, help="episodes per training iteration")
+    p.add_argument("--iters", type=int, default=3, help="timed training iterations per configuration")
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    shipped = ControllerConfig(n_layer=4)
+    paper = ControllerConfig()
+    for label, cfg in (("shipped (4 layers)", shipped), ("paper (8 layers)", paper)):
+        eps = time_training(cfg, args.batch, args.iters)
+        print(f"training, {label}, batch {args.batch}: {eps:.1f} closed-loop episodes/s "
+              f"(target >= 200/s; the paper: about 0.1/s)")
+    cached, full = time_rollouts(paper, 32)
+    print(f"rollout + backward, paper model, batch 32, 100 samples: KV cache {cached:.2f} s, "
+          f"full-prefix recompute {full:.2f} s -> {full / cached:.1f}x (target >= 10x)")
+    for label, cfg in (("shipped (4 layers)", shipped), ("paper (8 layers)", paper)):
+        print(f"inference per control step, batch 1, {label}: {time_inference(cfg):.3f} ms "
+              f"(target <= 0.3 ms; the paper: 2.8 ms)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,127 @@
+"""The trained contextual controller behind the project's controller interface, and its checkpoint format.
+
+A deployable checkpoint is a plain dict of tensors and plain values, read with ``torch.load(...,
+weights_only=True)`` so that a file can never execute code::
+
+    {"format": "ctxctrl-controller", "version": 1, "config": {...ControllerConfig...},
+     "model": state_dict, "meta": {...plain values: stage, iteration, validation M-RMSE...}}
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..model import ContextualControllerModel, ControllerConfig
+from ..plant import INPUT_HIGH, INPUT_LOW
+from .base import Controller
+
+__all__ = ["ContextualController", "load_controller", "load_model", "save_model", "atomic_save",
+           "SHIPPED_CHECKPOINT", "read_checkpoint"]
+
+CHECKPOINT_FORMAT = "ctxctrl-controller"
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "contextual" / "controller.pt"
+
+
+def atomic_save(obj, path) -> None:
+    """``torch.save`` to a temporary file in the same folder, fsync, then rename over ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def read_checkpoint(path) -> dict:
+    """Load a checkpoint file safely (``weights_only=True``); any failure is a ValueError naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist (or is not a file)")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated, corrupt, or carrying pickled code that weights_only refuses
+        raise ValueError(f"{path} is not a valid ctxctrl checkpoint (refused to load: "
+                         f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path} is not a valid ctxctrl checkpoint: expected a dict, got {type(data).__name__}")
+    return data
+
+
+def save_model(model: ContextualControllerModel, path, meta: dict | None = None) -> None:
+    """Write a deployable checkpoint (weights, config as a dict, plain metadata) atomically."""
+    state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+    atomic_save({"format": CHECKPOINT_FORMAT, "version": 1, "config": model.config.to_dict(),
+                 "model": state, "meta": dict(meta or {})}, path)
+
+
+def load_model(path=None) -> tuple[ContextualControllerModel, dict]:
+    """Model and metadata from a deployable checkpoint, or from a training checkpoint (``ckpt.pt``)."""
+    path = Path(path) if path is not None else SHIPPED_CHECKPOINT
+    data = read_checkpoint(path)
+    if data.get("format") == "ctxctrl-train":  # a training checkpoint carries the same model entries
+        data = {"config": data.get("config", {}).get("model"), "model": data.get("model"), "meta": data.get("meta", {})}
+    elif data.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is not a ctxctrl controller checkpoint (format {data.get('format')!r})")
+    if not isinstance(data.get("config"), dict) or not isinstance(data.get("model"), dict):
+        raise ValueError(f"{path} is missing its model config or weights")
+    try:
+        model = ContextualControllerModel(ControllerConfig.from_dict(data["config"]))
+        model.load_state_dict(data["model"], strict=True)
+    except (RuntimeError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path} does not match the contextual controller architecture: "
+                         f"{str(exc).splitlines()[0][:300]}") from None
+    model.eval()
+    return model, dict(data.get("meta") or {})
+
+
+class ContextualController(Controller):
+    """A trained :class:`ContextualControllerModel` deployed through ``reset`` / ``step`` (numpy in/out).
+
+    Inference runs incrementally with the KV cache; past ``n_ctx`` samples the attention window slides.
+    The input fed back into the next token is the saturated one, as the plant received it.
+    """
+
+    name = "contextual"
+
+    def __init__(self, model: ContextualControllerModel, name: str | None = None, meta: dict | None = None):
+        self.model = model.eval()
+        self.meta = dict(meta or {})
+        if name:
+            self.name = name
+        self._low = torch.as_tensor(INPUT_LOW, dtype=torch.float32)
+        self._high = torch.as_tensor(INPUT_HIGH, dtype=torch.float32)
+
+    def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
+        super().reset(batch_size, u_prev=u_prev, plants=plants)
+        u0 = torch.as_tensor(self.u_prev, dtype=torch.float32)
+        self._state = self.model.start(u0)
+        self._u_applied = u0
+
+    @torch.inference_mode()
+    def step(self, r, y, *, x=None) -> np.ndarray:
+        r, y = self._check_step(r, y)
+        e = torch.as_tensor(r - y, dtype=torch.float32)
+        u = self.model.step(e, self._u_applied, self._state)
+        self._u_applied = torch.clamp(u, self._low, self._high)
+        return u.double().numpy()
+
+
+def load_controller(path=None, name: str | None = None) -> ContextualController:
+    """A ready contextual controller from ``path`` (default: the shipped ``checkpoints/contextual/controller.pt``).
+
+    Raises FileNotFoundError for a missing file and ValueError (naming the file) for anything that is not
+    a valid checkpoint of this architecture; a file is never executed (``weights_only=True``).
+    """
+    model, meta = load_model(path)
+    return ContextualController(model, name=name, meta=meta)

@@ -1,0 +1,256 @@
+"""The contextual controller: a GPT-like decoder-only Transformer followed by a learned PID output layer.
+
+Read bottom-up, as nanoGPT: attention -> MLP -> block -> config -> Transformer -> PID layer -> controller.
+
+At sample ``k`` the controller reads the token ``(e_k, u_{k-1})`` (tracking error ``e_k = r_k - y_k`` [%] and
+previous input [kPa, kg/min], normalised with fixed constants of :class:`ControllerConfig`), the Transformer
+turns the token history into an output sequence ``o_k`` (2 channels), and the PID layer gives
+
+    u_k = u_{-1} + u_scale * (Kp o_k + Ki sum_{j<=k} o_j + Kd (o_k - o_{k-1}))
+
+with one learned gain of each kind per input channel. The Transformer's head is initialised at zero and its
+output carries a skip connection of the normalised error, so the untrained controller *is* the PI of the
+initial gains (a sane starting loop for closed-loop training) and training learns the correction.
+
+Positions are encoded by ALiBi (a per-head attention penalty linear in the distance between samples) over a
+window of the last ``n_ctx`` samples. Past ``n_ctx`` samples the window slides: the controller keeps
+working indefinitely, each layer attending to its most recent ``n_ctx`` positions (so the output depends on
+at most the last ``n_layer * (n_ctx - 1) + 1`` tokens), exactly as a full recompute with the same window. Two computation paths give the same numbers: :meth:`ContextualTransformer.forward` over a
+whole sequence (teacher forcing, tests) and :meth:`ContextualTransformer.step` with a KV cache (closed-loop
+rollouts, deployment).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+__all__ = ["ControllerConfig", "ContextualTransformer", "PIDLayer", "ContextualControllerModel"]
+
+
+def alibi_slopes(n_head: int) -> torch.Tensor:
+    """Geometric ALiBi slopes ``2^(-8 i / n_head)``, i = 1..n_head (Press et al. 2022)."""
+    return torch.tensor([2.0 ** (-8.0 * (i + 1) / n_head) for i in range(n_head)])
+
+
+class CausalSelfAttention(nn.Module):
+    """Multi-head causal self-attention with ALiBi bias over a sliding window of ``n_ctx`` samples."""
+
+    def __init__(self, config: "ControllerConfig"):
+        super().__init__()
+        self.n_head, self.n_ctx = config.n_head, config.n_ctx
+        self.c_attn = nn.Linear(config.n_embd, 3 * config.n_embd)  # q, k, v in one matmul
+        self.c_proj = nn.Linear(config.n_embd, config.n_embd)
+        distance = torch.arange(config.n_ctx - 1, -1, -1, dtype=torch.float32)  # oldest .. newest in window
+        self.register_buffer("window_bias", -alibi_slopes(config.n_head)[:, None, None] * distance, persistent=False)
+
+    def _split(self, x: torch.Tensor):
+        b, t, c = x.shape
+        q, k, v = self.c_attn(x).split(c, dim=2)
+        hd = c // self.n_head
+        return (z.view(b, t, self.n_head, hd).transpose(1, 2) for z in (q, k, v))  # 3 x (B, H, T, hd)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Whole sequence ``x (B, T, C) -> (B, T, C)``."""
+        b, t, c = x.shape
+        q, k, v = self._split(x)
+        i = torch.arange(t, device=x.device)
+        dist = (i[:, None] - i[None, :]).to(x.dtype)  # (T, T) query minus key position
+        slopes = alibi_slopes(self.n_head).to(x)
+        bias = -slopes[:, None, None] * dist  # (H, T, T)
+        visible = (dist >= 0) & (dist < self.n_ctx)
+        bias = bias.masked_fill(~visible, float("-inf"))
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)  # (B, H, T, hd)
+        return self.c_proj(y.transpose(1, 2).reshape(b, t, c))
+
+    def step(self, x: torch.Tensor, cache: list) -> torch.Tensor:
+        """One new sample ``x (B, 1, C) -> (B, 1, C)``; ``cache`` is ``[keys, values]`` of this layer."""
+        b, _, c = x.shape
+        q, k, v = self._split(x)  # (B, H, 1, hd)
+        keys = k if cache[0] is None else torch.cat((cache[0], k), dim=2)[:, :, -self.n_ctx:]  # (B, H, w, hd)
+        values = v if cache[1] is None else torch.cat((cache[1], v), dim=2)[:, :, -self.n_ctx:]
+        cache[0], cache[1] = keys, values
+        bias = self.window_bias[:, 0, -keys.shape[2]:].to(x.dtype)  # (H, w)
+        # one query against a short window: broadcast products beat batched 1 x hd matmuls on CPU
+        scores = (q * keys).sum(-1) * keys.shape[-1] ** -0.5 + bias  # (B, H, w)
+        y = (scores.softmax(-1)[..., None] * values).sum(2)  # (B, H, hd)
+        return self.c_proj(y.reshape(b, 1, c))
+
+
+class MLP(nn.Module):
+    """Position-wise feed-forward network ``C -> d_mlp -> C`` with GELU."""
+
+    def __init__(self, config: "ControllerConfig"):
+        super().__init__()
+        self.c_fc = nn.Linear(config.n_embd, config.d_mlp)
+        self.c_proj = nn.Linear(config.d_mlp, config.n_embd)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.c_proj(F.gelu(self.c_fc(x)))
+
+
+class Block(nn.Module):
+    """Pre-norm Transformer block: ``x + attn(ln(x))`` then ``x + mlp(ln(x))``."""
+
+    def __init__(self, config: "ControllerConfig"):
+        super().__init__()
+        self.ln_1 = nn.LayerNorm(config.n_embd)
+        self.attn = CausalSelfAttention(config)
+        self.ln_2 = nn.LayerNorm(config.n_embd)
+        self.mlp = MLP(config)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x + self.attn(self.ln_1(x))
+        return x + self.mlp(self.ln_2(x))
+
+    def step(self, x: torch.Tensor, cache: list) -> torch.Tensor:
+        x = x + self.attn.step(self.ln_1(x), cache)
+        return x + self.mlp(self.ln_2(x))
+
+
+@dataclass
+class ControllerConfig:
+    """Architecture and fixed normalisation of the contextual controller (defaults: the paper's Table 2)."""
+
+    n_layer: int = 8            #: Transformer blocks (paper: 8)
+    n_head: int = 4             #: attention heads per block (paper: 4)
+    n_embd: int = 32            #: width of the residual stream (paper: 32)
+    d_mlp: int = 128            #: hidden width of each MLP (paper: 128)
+    n_ctx: int = 100            #: attention window in samples (paper: context 100 = one episode)
+    e_scale: float = 1.0        #: tracking error [%] that maps to 1.0 in the token and in the PID skip
+    u_nominal: tuple = (191.713, 215.888)  #: input [kPa, kg/min] that maps to 0 in the token (nominal rest)
+    u_scale: tuple = (50.0, 50.0)          #: input change [kPa, kg/min] per unit of the PID layer's output
+    kp_init: tuple = (0.3, 0.0)  #: initial proportional gain per channel (0.3 -> 15 kPa per % on P100)
+    ki_init: tuple = (0.1, 0.0)  #: initial integral gain per channel per sample (0.1 -> 5 kPa per %·s)
+    kd_init: tuple = (0.0, 0.0)  #: initial derivative gain per channel
+
+    def __post_init__(self):
+        for f in ("n_layer", "n_head", "n_embd", "d_mlp", "n_ctx"):
+            v = getattr(self, f)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"model.{f} must be an integer >= 1; got {v!r}")
+        if self.n_embd % self.n_head:
+            raise ValueError(f"model.n_embd ({self.n_embd}) must be a multiple of model.n_head ({self.n_head})")
+        if not self.e_scale > 0:
+            raise ValueError(f"model.e_scale must be > 0 %; got {self.e_scale!r}")
+        for f in ("u_nominal", "u_scale", "kp_init", "ki_init", "kd_init"):
+            v = tuple(float(x) for x in getattr(self, f))
+            if len(v) != 2 or not all(math.isfinite(x) for x in v):
+                raise ValueError(f"model.{f} must be two finite numbers (P100, F200); got {getattr(self, f)!r}")
+            setattr(self, f, v)
+        if min(self.u_scale) <= 0:
+            raise ValueError(f"model.u_scale must be positive; got {self.u_scale}")
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ControllerConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown model setting(s) {unknown}; allowed: {sorted(known)}")
+        return cls(**d)
+
+
+class ContextualTransformer(nn.Module):
+    """Decoder-only Transformer: tokens ``(B, T, 3)`` -> outputs ``(B, T, 2)`` (zero-initialised head)."""
+
+    def __init__(self, config: ControllerConfig):
+        super().__init__()
+        self.config = config
+        self.wte = nn.Linear(3, config.n_embd)  # token embedding of (e, u_{k-1}) after normalisation
+        self.h = nn.ModuleList(Block(config) for _ in range(config.n_layer))
+        self.ln_f = nn.LayerNorm(config.n_embd)
+        self.head = nn.Linear(config.n_embd, 2)
+        self.apply(self._init_weights)
+        for name, p in self.named_parameters():  # GPT-2 scaled init of the residual projections
+            if name.endswith("c_proj.weight"):
+                nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * config.n_layer))
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+
+    @staticmethod
+    def _init_weights(module: nn.Module) -> None:
+        if isinstance(module, nn.Linear):
+            nn.init.normal_(module.weight, mean=0.0, std=0.02)
+            nn.init.zeros_(module.bias)
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Whole sequence (teacher forcing / recompute): ``(B, T, 3) -> (B, T, 2)``."""
+        x = self.wte(tokens)  # (B, T, C)
+        for block in self.h:
+            x = block(x)
+        return self.head(self.ln_f(x)) + tokens[..., :1]  # skip: normalised error on both channels
+
+    def new_cache(self) -> list:
+        """Empty KV cache: per layer ``[keys (B, H, w, hd), values (B, H, w, hd)]``, filled by :meth:`step`."""
+        return [[None, None] for _ in self.h]
+
+    def step(self, token: torch.Tensor, cache: list) -> torch.Tensor:
+        """One sample with the KV cache: ``(B, 3) -> (B, 2)``; appends to ``cache``."""
+        x = self.wte(token[:, None])  # (B, 1, C)
+        for block, layer_cache in zip(self.h, cache):
+            x = block.step(x, layer_cache)
+        return (self.head(self.ln_f(x)) + token[:, None, :1])[:, 0]  # (B, 2)
+
+
+class PIDLayer(nn.Module):
+    """Learned PID on the Transformer's output, one (Kp, Ki, Kd) per input channel (6 parameters)."""
+
+    def __init__(self, config: ControllerConfig):
+        super().__init__()
+        self.kp = nn.Parameter(torch.tensor(config.kp_init))
+        self.ki = nn.Parameter(torch.tensor(config.ki_init))
+        self.kd = nn.Parameter(torch.tensor(config.kd_init))
+
+    def forward(self, o: torch.Tensor) -> torch.Tensor:
+        """Whole sequence ``o (B, T, 2) -> Δu (B, T, 2)`` in units of ``u_scale``; no derivative kick at k=0."""
+        prev = torch.cat((o[:, :1], o[:, :-1]), dim=1)
+        return self.kp * o + self.ki * o.cumsum(dim=1) + self.kd * (o - prev)
+
+    def step(self, o: torch.Tensor, state: dict) -> torch.Tensor:
+        """One sample ``o (B, 2) -> Δu (B, 2)``; ``state`` holds the running sum and the previous output."""
+        prev = o if state.get("prev") is None else state["prev"]
+        state["sum"] = o if state.get("sum") is None else state["sum"] + o
+        state["prev"] = o
+        return self.kp * o + self.ki * state["sum"] + self.kd * (o - prev)
+
+
+class ContextualControllerModel(nn.Module):
+    """Tokens from ``(e_k, u_{k-1})``, Transformer, PID layer -> ``u_k`` in physical units [kPa, kg/min]."""
+
+    def __init__(self, config: ControllerConfig):
+        super().__init__()
+        self.config = config
+        self.transformer = ContextualTransformer(config)
+        self.pid = PIDLayer(config)
+        self.register_buffer("u_nominal", torch.tensor(config.u_nominal), persistent=False)
+        self.register_buffer("u_scale", torch.tensor(config.u_scale), persistent=False)
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def tokens(self, e: torch.Tensor, u_prev: torch.Tensor) -> torch.Tensor:
+        """Normalised tokens: ``e (...,) [%], u_prev (..., 2) -> (..., 3)``."""
+        return torch.cat(((e / self.config.e_scale)[..., None], (u_prev - self.u_nominal) / self.u_scale), dim=-1)
+
+    def forward(self, e: torch.Tensor, u_prev: torch.Tensor, u_init: torch.Tensor) -> torch.Tensor:
+        """Teacher-forced: errors ``e (B, T)``, previous inputs ``u_prev (B, T, 2)``, ``u_{-1} (B, 2)`` -> ``u (B, T, 2)``."""
+        o = self.transformer(self.tokens(e, u_prev))
+        return u_init[:, None] + self.u_scale * self.pid(o)
+
+    def start(self, u_init: torch.Tensor) -> dict:
+        """Incremental state (KV cache, PID sums) for a batch starting from ``u_{-1} = u_init (B, 2)``."""
+        return {"cache": self.transformer.new_cache(), "pid": {}, "u_init": u_init}
+
+    def step(self, e: torch.Tensor, u_prev: torch.Tensor, state: dict) -> torch.Tensor:
+        """One sample: ``e_k (B,) [%]`` and the applied ``u_{k-1} (B, 2)`` -> ``u_k (B, 2)`` [kPa, kg/min].
+
+        ``u_k`` is before saturation; the caller saturates it and passes the applied value back next sample.
+        """
+        o = self.transformer.step(self.tokens(e, u_prev), state["cache"])
+        return state["u_init"] + self.u_scale * self.pid.step(o, state["pid"])

@@ -1,0 +1,616 @@
+"""Closed-loop training of the contextual controller with curriculum learning (paper Algorithms 1 and 2).
+
+Each iteration simulates a batch of closed loops (controller + differentiable evaporator, one RK4 step per
+sample, KV-cached Transformer), compares the output with the reference model's ``y_d`` and back-propagates
+the mean squared matching error through the whole loop. The curriculum's stages:
+
+1. one fixed plant (nominal), reference and initial condition;
+2. random plants, the fixed reference;
+3. random plants and random references;
+4. random plants, references and (consistent) initial conditions.
+
+A stage ends when the median validation M-RMSE falls to its tolerance or its iteration budget is spent.
+
+Every batch is a pure function of ``(seed, rank, stage, stage_iter)``, so a run resumed from a checkpoint
+continues *exactly* as the uninterrupted run would (given the same thread count), and every rank of a
+distributed run (``torchrun``) draws its own plants. Rank 0 alone writes the log and checkpoints.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import os
+import signal
+import sys
+import time
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from .controllers.contextual import atomic_save, load_model, read_checkpoint, save_model
+from .model import ContextualControllerModel, ControllerConfig
+from .plant import (INPUT_HIGH, INPUT_LOW, nominal_plant, paper_initial_conditions, sample_initial_conditions,
+                    sample_plants, torch_step)
+from .references import REFERENCE_MODEL, random_step_references
+
+__all__ = ["StageConfig", "TrainConfig", "ClosedLoopRollout", "Trainer", "read_log", "load_config",
+           "configure_parser", "run", "STAGE_NAMES"]
+
+STAGE_NAMES = {1: "fixed plant, reference and initial condition", 2: "random plants",
+               3: "random plants and references", 4: "random plants, references and initial conditions"}
+
+
+@dataclass
+class StageConfig:
+    """One curriculum stage."""
+
+    tolerance: float          #: advance when the median validation M-RMSE [%] is at or below this
+    max_iters: int            #: iteration budget of the stage
+    batch_size: int | None = None  #: episodes per iteration and rank (None: the run's batch_size)
+
+
+def _default_stages() -> list:
+    return [StageConfig(0.05, 100, batch_size=1), StageConfig(0.08, 100),
+            StageConfig(0.12, 2000), StageConfig(0.13, 500)]
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on; saved in every checkpoint as a plain dict."""
+
+    model: ControllerConfig = field(default_factory=ControllerConfig)  #: architecture (paper's by default)
+    stages: list = field(default_factory=_default_stages)  #: the four curriculum stages, in order
+    run_stages: list = field(default_factory=lambda: [1, 2, 3, 4])  #: which stages this run trains
+    batch_size: int = 256         #: episodes (plants) per iteration and rank
+    episode_length: int = 100     #: samples per closed-loop episode (paper N = 100, Ts = 1 s)
+    perturbation: float = 0.05    #: relative perturbation of the plant class (paper: ±5 %)
+    lr: float = 1e-3              #: peak AdamW step size
+    min_lr_ratio: float = 0.1     #: cosine floor as a fraction of lr
+    weight_decay: float = 0.0     #: AdamW decoupled weight decay
+    warmup_iters: int = 20        #: linear warm-up at the start of every stage
+    restart_iters: int = 400      #: first cosine period (SGDR T_0), iterations
+    restart_mult: int = 2         #: period multiplier after each warm restart (SGDR T_mult)
+    grad_clip: float = 1.0        #: max global gradient norm
+    val_size: int = 128           #: validation episodes (fixed, seeded)
+    val_every: int = 25           #: iterations between validations (and checks of the tolerance)
+    checkpoint_every: int = 25    #: iterations between checkpoints
+    seed: int = 0                 #: seeds model init, training batches and the fixed stage-1 episode
+    val_seed: int = 1_000_003     #: seeds the validation set (disjoint from training draws)
+    substeps: int = 1             #: RK4 sub-steps per sample of the simulator
+    threads: int = 0              #: torch CPU threads (0: leave torch's default)
+    device: str = "cpu"           #: "cpu" or "cuda"
+    max_rollbacks: int = 5        #: consecutive non-finite steps tolerated (each halves the step size)
+
+    def __post_init__(self):
+        if isinstance(self.model, dict):
+            self.model = ControllerConfig.from_dict(self.model)
+        self.stages = [s if isinstance(s, StageConfig) else _stage_from_dict(s, i) for i, s in enumerate(self.stages)]
+        if len(self.stages) != 4:
+            raise ValueError(f"stages must list exactly 4 curriculum stages; got {len(self.stages)}")
+        for i, s in enumerate(self.stages, 1):
+            _check_int(f"stages[{i}].max_iters", s.max_iters, 0)
+            if s.batch_size is not None:
+                _check_int(f"stages[{i}].batch_size", s.batch_size, 1)
+            if not (isinstance(s.tolerance, (int, float)) and math.isfinite(s.tolerance) and s.tolerance >= 0):
+                raise ValueError(f"stages[{i}].tolerance must be a finite M-RMSE >= 0 %; got {s.tolerance!r}")
+        if isinstance(self.run_stages, (int, str)):
+            self.run_stages = [int(x) for x in str(self.run_stages).split(",") if x.strip()]
+        if not self.run_stages or any(s not in STAGE_NAMES for s in self.run_stages) \
+                or list(self.run_stages) != sorted(set(self.run_stages)):
+            raise ValueError(f"run_stages must be increasing stages from {sorted(STAGE_NAMES)}; got {self.run_stages!r}")
+        for name in ("batch_size", "episode_length", "val_size", "val_every", "checkpoint_every", "restart_iters",
+                     "restart_mult", "substeps"):
+            _check_int(name, getattr(self, name), 1)
+        for name in ("warmup_iters", "threads", "max_rollbacks", "seed", "val_seed"):
+            _check_int(name, getattr(self, name), 0)
+        for name, lo in (("lr", 0.0), ("grad_clip", 0.0)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > lo):
+                raise ValueError(f"{name} must be a finite number > {lo}; got {v!r}")
+        if not (0 <= self.min_lr_ratio <= 1) or not (self.weight_decay >= 0):
+            raise ValueError("min_lr_ratio must be in [0, 1] and weight_decay >= 0")
+        if not (0 <= self.perturbation <= 0.5):
+            raise ValueError(f"perturbation must be a fraction in [0, 0.5]; got {self.perturbation!r}")
+        if self.device not in ("cpu", "cuda"):
+            raise ValueError(f"device must be 'cpu' or 'cuda'; got {self.device!r}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["model"] = self.model.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown training setting(s) {unknown}; allowed: {sorted(known)}")
+        try:
+            return cls(**d)
+        except TypeError as exc:
+            raise ValueError(f"bad training config: {exc}") from None
+
+
+def _check_int(name, value, low):
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}; got {value!r}")
+
+
+def _stage_from_dict(d, i) -> StageConfig:
+    if not isinstance(d, dict):
+        raise ValueError(f"stages[{i + 1}] must be a table with tolerance, max_iters (and batch_size)")
+    unknown = sorted(set(d) - {"tolerance", "max_iters", "batch_size"})
+    if unknown:
+        raise ValueError(f"unknown stage setting(s) {unknown} in stages[{i + 1}]; allowed: tolerance, max_iters, batch_size")
+    try:
+        return StageConfig(**d)
+    except TypeError as exc:
+        raise ValueError(f"stages[{i + 1}]: {exc}") from None
+
+
+def _set_dotted(d: dict, key: str, value) -> None:
+    parts = key.split(".")
+    node = d
+    for p in parts[:-1]:
+        if isinstance(node, list):
+            node = node[int(p) - 1]  # stages.3.max_iters: 1-based like the curriculum
+        else:
+            node = node.setdefault(p, {})
+    if isinstance(node, list):
+        node[int(parts[-1]) - 1] = value
+    else:
+        node[parts[-1]] = value
+
+
+def load_config(path=None, overrides=()) -> TrainConfig:
+    """Config from a TOML or JSON file (optional) plus ``key=value`` overrides (dotted keys, JSON values)."""
+    d = TrainConfig().to_dict()
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"config file {path} does not exist")
+        text = path.read_text()
+        try:
+            loaded = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+        except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"config file {path} is not valid {path.suffix[1:].upper() or 'JSON'}: {exc}") from None
+        unknown = sorted(set(loaded) - set(d))
+        if unknown:
+            raise ValueError(f"unknown training setting(s) {unknown} in {path}; allowed: {sorted(d)}")
+        for k, v in loaded.items():
+            if k == "model":
+                if not isinstance(v, dict):
+                    raise ValueError(f"model in {path} must be a table of model settings")
+                d["model"].update(v)
+            else:
+                d[k] = v
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"override {item!r} must look like key=value (e.g. model.n_layer=4)")
+        key, raw = item.split("=", 1)
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        top = key.split(".")[0]
+        if top not in d:
+            raise ValueError(f"unknown training setting {key!r}; allowed: {sorted(d)}")
+        _set_dotted(d, key, value)
+    return TrainConfig.from_dict(d)
+
+
+# --------------------------------------------------------------------------------------------- rollout
+
+
+class ClosedLoopRollout(nn.Module):
+    """Algorithm 1 as a module: closed loop of the controller and a batch of evaporators, differentiable.
+
+    ``forward(theta (B, 19), r (B, N), x0 (B, 2), u_init (B, 2)) -> y (B, N)`` closed-loop outputs X2 [%].
+    A module so that ``DistributedDataParallel`` can wrap it.
+    """
+
+    def __init__(self, model: ContextualControllerModel, substeps: int = 1):
+        super().__init__()
+        self.model = model
+        self.substeps = substeps
+        self.register_buffer("u_low", torch.as_tensor(INPUT_LOW, dtype=torch.float32), persistent=False)
+        self.register_buffer("u_high", torch.as_tensor(INPUT_HIGH, dtype=torch.float32), persistent=False)
+
+    def forward(self, theta, r, x0, u_init):
+        state = self.model.start(u_init)
+        x, u_prev, ys = x0, u_init, []
+        for k in range(r.shape[1]):
+            y = x[:, 0]
+            ys.append(y)
+            u = self.model.step(r[:, k] - y, u_prev, state)
+            u_prev = torch.maximum(torch.minimum(u, self.u_high), self.u_low)  # saturation as in the runner
+            x = torch_step(x, u_prev, theta, 1.0, self.substeps)
+        return torch.stack(ys, dim=1)
+
+
+@dataclass
+class Episodes:
+    """A batch of training or validation episodes as tensors."""
+
+    theta: torch.Tensor   # (B, 19)
+    r: torch.Tensor       # (B, N) [%]
+    x0: torch.Tensor      # (B, 2)
+    u_init: torch.Tensor  # (B, 2)
+    y_d: torch.Tensor     # (B, N) [%]
+
+
+def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="cpu") -> Episodes:
+    """``n`` episodes of a curriculum stage, a pure function of ``seed_words`` (a list of ints)."""
+    ss = np.random.SeedSequence([config.seed if stage == 1 else 0, *seed_words])
+    s_plant, s_ref, s_ic = (int(s.generate_state(1)[0]) for s in ss.spawn(3))
+    fixed = np.random.SeedSequence([config.seed, 99])  # the one fixed reference of stages 1-2
+    fixed_ref = random_step_references(1, config.episode_length, seed=int(fixed.generate_state(1)[0]))
+    plants = nominal_plant(n) if stage == 1 else sample_plants(n, config.perturbation, seed=s_plant)
+    r = np.repeat(fixed_ref, n, 0) if stage <= 2 else random_step_references(n, config.episode_length, seed=s_ref)
+    ic = sample_initial_conditions(n, seed=s_ic) if stage == 4 else paper_initial_conditions(n)
+    y_d = REFERENCE_MODEL.simulate(r, ic.x0[:, 0])
+    t = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
+    return Episodes(t(plants.theta), t(r), t(ic.x0), t(ic.u_prev), t(y_d))
+
+
+def learning_rate(config: TrainConfig, stage_iter: int) -> float:
+    """Linear warm-up, then cosine annealing with warm restarts (SGDR), restarted at every stage."""
+    if stage_iter < config.warmup_iters:
+        return config.lr * (stage_iter + 1) / config.warmup_iters
+    t, period = stage_iter - config.warmup_iters, config.restart_iters
+    while t >= period:
+        t -= period
+        period *= config.restart_mult
+    floor = config.lr * config.min_lr_ratio
+    return floor + 0.5 * (config.lr - floor) * (1 + math.cos(math.pi * t / period))
+
+
+def m_rmse(y: torch.Tensor, y_d: torch.Tensor) -> torch.Tensor:
+    """(B,) matching RMSE [%]."""
+    return torch.sqrt(torch.mean((y_d - y) ** 2, dim=1))
+
+
+# --------------------------------------------------------------------------------------------- logs
+
+
+def read_log(path) -> list[dict]:
+    """Events of a JSONL training log; a cut or garbled line (a killed writer) is skipped, never fatal."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    events = []
+    with open(path, "rb") as f:
+        for raw in f:
+            try:
+                event = json.loads(raw)
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                continue
+            if isinstance(event, dict):
+                events.append(event)
+    return events
+
+
+class JsonlLog:
+    """Append-only JSONL log, one flushed line per event, for other processes to follow."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def truncate_after(self, iteration: int) -> None:
+        """Keep the events up to ``iteration`` (used on resume: later ones will be recomputed exactly)."""
+        keep = [e for e in read_log(self.path) if e.get("iter", -1) <= iteration]
+        tmp = self.path.with_suffix(".jsonl.tmp")
+        tmp.write_text("".join(json.dumps(e) + "\n" for e in keep))
+        os.replace(tmp, self.path)
+
+    def write(self, event: str, **data) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps({"event": event, "time": time.time(), **data}) + "\n")
+            f.flush()
+
+
+# --------------------------------------------------------------------------------------------- trainer
+
+
+class Trainer:
+    """A training run in folder ``out``: curriculum, validation, checkpoints, exact resume, JSONL log.
+
+    Files in ``out``: ``ckpt.pt`` (full training state, atomic), ``controller.pt`` (deployable weights of
+    the best validation in the latest stage), ``log.jsonl``, ``config.json``, ``stages.json`` (Table 3).
+    """
+
+    def __init__(self, config: TrainConfig, out, init: str | None = None, progress: bool = True):
+        self.config, self.out = config, Path(out)
+        self.rank, self.world = _dist_rank_world()
+        self.device = torch.device("cuda", _local_rank()) if config.device == "cuda" else torch.device("cpu")
+        if config.threads:
+            torch.set_num_threads(config.threads)
+        self.is_main = self.rank == 0
+        if self.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            probe = self.out / ".write-test"
+            try:
+                probe.write_text("")
+                probe.unlink()
+            except OSError as exc:
+                raise PermissionError(f"output folder {self.out} is not writable: {exc}") from None
+        self.log = JsonlLog(self.out / "log.jsonl")
+        self.progress = progress and self.is_main
+        torch.manual_seed(config.seed)
+        self.model = ContextualControllerModel(config.model).to(self.device)
+        self.rollout = ClosedLoopRollout(self.model, config.substeps).to(self.device)
+        self.net = self.rollout
+        if self.world > 1:
+            from torch.nn.parallel import DistributedDataParallel
+
+            self.net = DistributedDataParallel(self.rollout, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+        self.opt = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+        self.state = {"iter": 0, "stage_index": 0, "stage_iter": 0, "stage_wall_s": 0.0, "wall_s": 0.0,
+                      "lr_scale": 1.0, "rollbacks": 0, "stages": [], "best_val": None, "done": False}
+        self.best_weights = None
+        self._stop = False
+        ckpt = self.out / "ckpt.pt"
+        if ckpt.exists():
+            self._resume(ckpt)
+        elif init is not None:
+            model, _ = load_model(init)
+            if model.config != config.model:
+                raise ValueError(f"initial checkpoint {init} has a different architecture than this run's model config")
+            self.model.load_state_dict(model.state_dict())
+        self._val_cache = {}
+
+    # ---- persistence
+    def _resume(self, path: Path) -> None:
+        data = read_checkpoint(path)
+        if data.get("format") != "ctxctrl-train":
+            raise ValueError(f"{path} is not a training checkpoint (format {data.get('format')!r})")
+        saved = TrainConfig.from_dict(data["config"])
+        if saved.model != self.config.model:
+            raise ValueError(f"{path} was trained with another model config; resume with the same settings "
+                             "or choose a new output folder")
+        self.model.load_state_dict(data["model"])
+        self.opt.load_state_dict(data["optimizer"])
+        self.state = json.loads(data["state"])
+        self.best_weights = data.get("best_model")
+        if self.is_main:
+            self.log.truncate_after(self.state["iter"])
+            self.log.write("resume", iter=self.state["iter"], world_size=self.world)
+
+    def _checkpoint(self) -> None:
+        if not self.is_main:
+            return
+        atomic_save({"format": "ctxctrl-train", "version": 1, "config": self.config.to_dict(),
+                     "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
+                     "best_model": self.best_weights, "state": json.dumps(self.state),
+                     "meta": self._meta()}, self.out / "ckpt.pt")
+        self.log.write("checkpoint", iter=self.state["iter"], path=str(self.out / "ckpt.pt"))
+
+    def _meta(self) -> dict:
+        stage = self.config.run_stages[min(self.state["stage_index"], len(self.config.run_stages) - 1)]
+        return {"stage": stage, "iter": self.state["iter"], "val_m_rmse": self.state["best_val"],
+                "stages": copy.deepcopy(self.state["stages"])}
+
+    def _save_controller(self) -> None:
+        if not self.is_main:
+            return
+        model = copy.deepcopy(self.model).cpu()
+        if self.best_weights is not None:
+            model.load_state_dict(self.best_weights)
+        save_model(model, self.out / "controller.pt", meta=self._meta())
+
+    # ---- validation
+    def validate(self, stage: int) -> tuple[float, float]:
+        """Median and mean validation M-RMSE [%] on the stage's fixed, seeded validation set (noise-free)."""
+        if stage not in self._val_cache:
+            n = 1 if stage == 1 else self.config.val_size
+            self._val_cache[stage] = draw_episodes(self.config, stage, n, [self.config.val_seed, stage], self.device)
+        ep = self._val_cache[stage]
+        with torch.no_grad():
+            err = m_rmse(self.rollout(ep.theta, ep.r, ep.x0, ep.u_init), ep.y_d)
+        err = torch.where(torch.isfinite(err), err, torch.full_like(err, float("inf")))
+        return float(err.median()), float(err.mean())
+
+    # ---- the loop
+    def request_stop(self, *_):
+        self._stop = True
+
+    def train(self) -> dict:
+        cfg, st = self.config, self.state
+        if self.is_main:
+            (self.out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+            self.log.write("start", iter=st["iter"], config=cfg.to_dict(), world_size=self.world,
+                           n_parameters=self.model.num_parameters())
+        good = (copy.deepcopy(self.model.state_dict()), copy.deepcopy(self.opt.state_dict()))
+        while st["stage_index"] < len(cfg.run_stages) and not self._stop:
+            stage = cfg.run_stages[st["stage_index"]]
+            scfg = cfg.stages[stage - 1]
+            batch = scfg.batch_size or cfg.batch_size
+            bar = _progress(self.progress, scfg.max_iters, st["stage_iter"], f"stage {stage}")
+            while st["stage_iter"] < scfg.max_iters and not self._stop:
+                t0 = time.perf_counter()
+                ep = draw_episodes(cfg, stage, batch, [self.rank, stage, st["stage_iter"]], self.device)
+                lr = learning_rate(cfg, st["stage_iter"]) * st["lr_scale"]
+                for g in self.opt.param_groups:
+                    g["lr"] = lr
+                y = self.net(ep.theta, ep.r, ep.x0, ep.u_init)
+                loss = torch.mean((ep.y_d - y) ** 2)
+                self.opt.zero_grad(set_to_none=True)
+                loss.backward()
+                grad_norm = float(torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip))
+                loss = float(loss.detach())
+                if not (math.isfinite(loss) and math.isfinite(grad_norm)):
+                    self._rollback(good, loss, grad_norm)
+                    continue
+                self.opt.step()
+                st["rollbacks"] = 0
+                dt = time.perf_counter() - t0
+                st["iter"] += 1
+                st["stage_iter"] += 1
+                st["stage_wall_s"] += dt
+                st["wall_s"] += dt
+                if self.is_main:
+                    self.log.write("iter", stage=stage, iter=st["iter"], stage_iter=st["stage_iter"], loss=loss,
+                                   lr=lr, grad_norm=grad_norm, episodes_per_s=batch * self.world / dt,
+                                   elapsed_s=st["wall_s"])
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{loss:.4f}", val=_fmt(st["best_val"]))
+                reached = False
+                if st["stage_iter"] % cfg.val_every == 0 or st["stage_iter"] == scfg.max_iters:
+                    reached = self._validate_and_keep_best(stage, scfg)
+                if st["stage_iter"] % cfg.checkpoint_every == 0 or reached:
+                    good = (copy.deepcopy(self.model.state_dict()), copy.deepcopy(self.opt.state_dict()))
+                    self._checkpoint()
+                if reached:
+                    break
+            if bar is not None:
+                bar.close()
+            if self._stop:
+                break
+            self._end_stage(stage, scfg)
+        if self._stop:
+            self._checkpoint()
+            if self.is_main:
+                self.log.write("stopped", iter=st["iter"])
+        else:
+            st["done"] = True
+            self._checkpoint()
+            self._save_controller()
+            if self.is_main:
+                self.log.write("done", iter=st["iter"], wall_s=st["wall_s"])
+        return st
+
+    def _validate_and_keep_best(self, stage: int, scfg: StageConfig) -> bool:
+        st = self.state
+        med, mean = self.validate(stage)
+        if self.is_main:
+            self.log.write("val", stage=stage, iter=st["iter"], val_m_rmse=med, val_m_rmse_mean=mean)
+        if st["best_val"] is None or med < st["best_val"]:
+            st["best_val"] = med
+            self.best_weights = {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()}
+            self._save_controller()
+        return med <= scfg.tolerance
+
+    def _end_stage(self, stage: int, scfg: StageConfig) -> None:
+        st = self.state
+        if st["stage_iter"] % self.config.val_every and st["stage_iter"] != scfg.max_iters:
+            self._validate_and_keep_best(stage, scfg)
+        val = st["best_val"]
+        record = {"stage": stage, "name": STAGE_NAMES[stage], "iters": st["stage_iter"],
+                  "wall_s": st["stage_wall_s"], "val_m_rmse": val,
+                  "reason": "tolerance" if val is not None and val <= scfg.tolerance else "budget"}
+        st["stages"].append(record)
+        if self.is_main:
+            self.log.write("stage_end", iter=st["iter"], **record)
+            (self.out / "stages.json").write_text(json.dumps(st["stages"], indent=2))
+        self._save_controller()
+        if self.best_weights is not None:  # the next stage starts from this stage's best controller
+            self.model.load_state_dict(self.best_weights)
+        st.update(stage_index=st["stage_index"] + 1, stage_iter=0, stage_wall_s=0.0, best_val=None)
+        self.best_weights = None
+        self.opt = torch.optim.AdamW(self.model.parameters(), lr=self.config.lr, weight_decay=self.config.weight_decay)
+        self._checkpoint()
+
+    def _rollback(self, good, loss: float, grad_norm: float) -> None:
+        """A non-finite loss or gradient: restore the last good state and halve the step size, or stop."""
+        st = self.state
+        st["rollbacks"] += 1
+        st["lr_scale"] *= 0.5
+        self.model.load_state_dict(good[0])
+        self.opt.load_state_dict(good[1])
+        if self.is_main:
+            self.log.write("rollback", iter=st["iter"], loss=loss, grad_norm=grad_norm, lr_scale=st["lr_scale"])
+        if st["rollbacks"] > self.config.max_rollbacks:
+            msg = (f"training diverged: {st['rollbacks']} non-finite steps in a row at iteration {st['iter']} "
+                   f"even after lowering the step size to {st['lr_scale']:.3g} x lr; the last checkpoint is intact")
+            if self.is_main:
+                self.log.write("error", iter=st["iter"], message=msg)
+            raise RuntimeError(msg)
+
+
+def _fmt(v):
+    return "-" if v is None else f"{v:.4f}"
+
+
+def _progress(enabled: bool, total: int, initial: int, desc: str):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit="it", dynamic_ncols=True, file=sys.stderr)
+
+
+def _dist_rank_world() -> tuple[int, int]:
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _local_rank() -> int:
+    return int(os.environ.get("LOCAL_RANK", 0))
+
+
+# --------------------------------------------------------------------------------------------- CLI
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, help="run folder (created; an existing ckpt.pt there is resumed)")
+    p.add_argument("--config", help="TOML or JSON file of training settings (see TrainConfig)")
+    p.add_argument("--stages", help="comma-separated curriculum stages to train, e.g. 3 or 1,2,3,4")
+    p.add_argument("--max-iters", type=int, help="iteration budget of every selected stage")
+    p.add_argument("--batch-size", type=int, help="episodes per iteration (and rank)")
+    p.add_argument("--init", help="start from this controller or training checkpoint's weights")
+    p.add_argument("--device", choices=["cpu", "cuda"], help="where to train (default: config's, cpu)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a setting, e.g. model.n_layer=4 or stages.3.tolerance=0.1 (repeatable)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    overrides = list(args.set)
+    if args.stages:
+        overrides.append(f"run_stages={json.dumps([int(s) for s in args.stages.split(',') if s.strip()])}"
+                         if all(s.strip().isdigit() for s in args.stages.split(",")) else f"run_stages={args.stages}")
+    if args.batch_size is not None:
+        overrides.append(f"batch_size={args.batch_size}")
+    if args.device:
+        overrides.append(f"device={json.dumps(args.device)}")
+    config = load_config(args.config, overrides)
+    if args.max_iters is not None:
+        _check_int("--max-iters", args.max_iters, 1)
+        for s in config.run_stages:
+            config.stages[s - 1].max_iters = args.max_iters
+    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+    if distributed:
+        import torch.distributed as dist
+
+        dist.init_process_group(backend="nccl" if config.device == "cuda" else "gloo")
+    if config.device == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError("device 'cuda' requested but no CUDA device is available; use --device cpu")
+        torch.cuda.set_device(_local_rank())
+    try:
+        trainer = Trainer(config, args.out, init=args.init,
+                          progress=not args.quiet and not os.environ.get("CTXCTRL_QUIET"))
+        signal.signal(signal.SIGTERM, trainer.request_stop)
+        state = trainer.train()
+    finally:
+        if distributed:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+    if trainer.is_main:
+        for rec in state["stages"]:
+            print(f"stage {rec['stage']}: {rec['iters']} iterations, {rec['wall_s'] / 60:.1f} min, "
+                  f"validation M-RMSE {_fmt(rec['val_m_rmse'])} % ({rec['reason']})")
+        print(f"{'stopped' if not state['done'] else 'done'} at iteration {state['iter']}; "
+              f"controller: {Path(args.out) / 'controller.pt'}")
+    return 0

@@ -1,0 +1,78 @@
+import pytest
+import torch
+
+from ctxctrl.model import ContextualControllerModel, ControllerConfig
+
+TINY = dict(n_layer=2, n_head=2, n_embd=8, d_mlp=16, n_ctx=12)
+
+
+def _model(seed=0, **kw):
+    torch.manual_seed(seed)
+    m = ContextualControllerModel(ControllerConfig(**{**TINY, **kw})).double()
+    for p in m.transformer.head.parameters():  # leave the PI start so the Transformer matters
+        torch.nn.init.normal_(p, std=0.3)
+    return m
+
+
+def _incremental(m, e, u0):
+    state, u_prev, out = m.start(u0), u0, []
+    for k in range(e.shape[1]):
+        u_prev = m.step(e[:, k], u_prev, state)
+        out.append(u_prev)
+    return torch.stack(out, 1)
+
+
+@pytest.mark.parametrize("length", [5, 12, 40])  # below, at and past the context length
+def test_kv_cache_equals_full_recompute(length):
+    m = _model()
+    e = torch.randn(3, length, dtype=torch.float64)
+    u0 = torch.tensor([[191.7, 215.9], [180.0, 200.0], [200.0, 230.0]], dtype=torch.float64)
+    u_inc = _incremental(m, e, u0)
+    u_prev = torch.cat([u0[:, None], u_inc[:, :-1]], 1)
+    torch.testing.assert_close(u_inc, m(e, u_prev, u0), rtol=0, atol=1e-5)
+
+
+def test_past_the_context_only_the_last_window_matters():
+    m = _model()
+    u0 = torch.tensor([[191.7, 215.9]], dtype=torch.float64)
+    e = torch.randn(1, 40, dtype=torch.float64)
+    e2 = e.clone()
+    e2[:, :5] += 3.0  # differs only long before the window
+    o1 = m.transformer(m.tokens(e, u0[:, None].expand(1, 40, 2)))
+    o2 = m.transformer(m.tokens(e2, u0[:, None].expand(1, 40, 2)))
+    reach = 2 * (12 - 1)  # each of the 2 layers looks n_ctx - 1 samples back
+    assert torch.allclose(o1[:, 5 + reach:], o2[:, 5 + reach:])
+    assert not torch.allclose(o1[:, 4 + reach], o2[:, 4 + reach])
+    assert not torch.allclose(o1[:, :5], o2[:, :5])
+
+
+def test_untrained_controller_is_the_initial_pi():
+    torch.manual_seed(0)
+    m = ContextualControllerModel(ControllerConfig(**TINY)).double()
+    e = torch.randn(2, 10, dtype=torch.float64)
+    u0 = torch.tensor([[191.7, 215.9]] * 2, dtype=torch.float64)
+    u = _incremental(m, e, u0)
+    expected_p100 = u0[:, :1] + 50.0 * (0.3 * e + 0.1 * e.cumsum(1))
+    torch.testing.assert_close(u[..., 0], expected_p100)
+    torch.testing.assert_close(u[..., 1], u0[:, 1:].expand(2, 10))
+
+
+def test_paper_size_is_about_1e5_parameters():
+    n = ContextualControllerModel(ControllerConfig()).num_parameters()
+    assert 0.9e5 < n < 1.1e5
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(n_layer=0), "n_layer"), (dict(n_embd=10, n_head=4), "multiple"), (dict(e_scale=0), "e_scale"),
+    (dict(u_scale=(1.0,)), "u_scale"), (dict(kp_init=(float("nan"), 0)), "kp_init"),
+])
+def test_config_rejects_bad_values(kw, match):
+    with pytest.raises(ValueError, match=match):
+        ControllerConfig(**kw)
+
+
+def test_config_round_trip_and_unknown_keys():
+    c = ControllerConfig(**TINY)
+    assert ControllerConfig.from_dict(c.to_dict()) == c
+    with pytest.raises(ValueError, match="unknown model setting"):
+        ControllerConfig.from_dict({"n_layers": 3})

@@ -1,0 +1,131 @@
+import json
+
+import pytest
+import torch
+
+from ctxctrl import train as train_mod
+from ctxctrl.controllers.contextual import load_controller, read_checkpoint
+from ctxctrl.train import TrainConfig, Trainer, learning_rate, load_config, read_log
+
+TINY_MODEL = dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16)
+
+
+def tiny_config(**kw):
+    base = dict(model=TINY_MODEL, batch_size=4, episode_length=30, val_size=4, val_every=3, checkpoint_every=2,
+                warmup_iters=2, restart_iters=5, threads=1,
+                stages=[dict(tolerance=0.0, max_iters=6, batch_size=1), dict(tolerance=0.0, max_iters=3),
+                        dict(tolerance=0.0, max_iters=3), dict(tolerance=0.0, max_iters=2)])
+    base.update(kw)
+    return TrainConfig.from_dict(base)
+
+
+def test_loss_decreases_on_stage_one(tmp_path):
+    cfg = tiny_config(run_stages=[1], lr=3e-3, stages=[dict(tolerance=0.0, max_iters=25, batch_size=1)] + [
+        dict(tolerance=0.0, max_iters=1)] * 3)
+    Trainer(cfg, tmp_path, progress=False).train()
+    losses = [e["loss"] for e in read_log(tmp_path / "log.jsonl") if e["event"] == "iter"]
+    assert len(losses) == 25
+    assert sum(losses[-5:]) / 5 < 0.9 * sum(losses[:5]) / 5
+
+
+def _final_state(out):
+    return read_checkpoint(out / "ckpt.pt")["model"]
+
+
+def test_resume_after_a_simulated_kill_continues_identically(tmp_path, monkeypatch):
+    cfg = tiny_config()
+    Trainer(cfg, tmp_path / "a", progress=False).train()
+
+    real_draw = train_mod.draw_episodes
+    calls = {"n": 0}
+
+    def dying_draw(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 9:  # mid stage 2, one iteration after a checkpoint: that work is lost
+            raise KeyboardInterrupt("simulated kill")
+        return real_draw(*args, **kwargs)
+
+    monkeypatch.setattr(train_mod, "draw_episodes", dying_draw)
+    with pytest.raises(KeyboardInterrupt):
+        Trainer(cfg, tmp_path / "b", progress=False).train()
+    monkeypatch.setattr(train_mod, "draw_episodes", real_draw)
+    state = Trainer(cfg, tmp_path / "b", progress=False).train()
+    assert state["done"] and state["iter"] == 14
+    a, b = _final_state(tmp_path / "a"), _final_state(tmp_path / "b")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    la = [(e["iter"], e["loss"]) for e in read_log(tmp_path / "a" / "log.jsonl") if e["event"] == "iter"]
+    lb = [(e["iter"], e["loss"]) for e in read_log(tmp_path / "b" / "log.jsonl") if e["event"] == "iter"]
+    assert la == lb
+    stages = json.loads((tmp_path / "b" / "stages.json").read_text())
+    assert [s["stage"] for s in stages] == [1, 2, 3, 4]
+
+
+def test_checkpoints_round_trip_with_weights_only(tmp_path):
+    cfg = tiny_config(run_stages=[1])
+    Trainer(cfg, tmp_path, progress=False).train()
+    data = torch.load(tmp_path / "ckpt.pt", weights_only=True)
+    assert data["format"] == "ctxctrl-train" and isinstance(data["config"], dict)
+    ctrl = load_controller(tmp_path / "controller.pt")
+    assert ctrl.model.config.n_layer == 1
+    ctrl_from_ckpt = load_controller(tmp_path / "ckpt.pt")
+    assert ctrl_from_ckpt.model.config == ctrl.model.config
+
+
+def test_stage_advances_on_tolerance(tmp_path):
+    cfg = tiny_config(run_stages=[1, 2], stages=[dict(tolerance=10.0, max_iters=50, batch_size=1),
+                                                 dict(tolerance=10.0, max_iters=50),
+                                                 dict(tolerance=0.0, max_iters=1), dict(tolerance=0.0, max_iters=1)])
+    state = Trainer(cfg, tmp_path, progress=False).train()
+    assert [(s["stage"], s["iters"], s["reason"]) for s in state["stages"]] == [(1, 3, "tolerance"), (2, 3, "tolerance")]
+
+
+def test_learning_rate_warmup_and_restarts():
+    cfg = tiny_config(lr=1.0, min_lr_ratio=0.0, warmup_iters=2, restart_iters=4, restart_mult=2)
+    lrs = [learning_rate(cfg, i) for i in range(14)]
+    assert lrs[0] == 0.5 and lrs[1] == 1.0 and lrs[2] == 1.0
+    assert lrs[6] == 1.0  # warm restart after the first period of 4
+    assert min(lrs[2:6]) < 0.2
+
+
+def test_non_finite_loss_rolls_back_and_never_reaches_a_checkpoint(tmp_path, monkeypatch):
+    cfg = tiny_config(run_stages=[1], max_rollbacks=2)
+    real = train_mod.ClosedLoopRollout.forward
+
+    def nan_forward(self, *args):
+        return real(self, *args) * float("nan")
+
+    monkeypatch.setattr(train_mod.ClosedLoopRollout, "forward", nan_forward)
+    with pytest.raises(RuntimeError, match="diverged"):
+        Trainer(cfg, tmp_path, progress=False).train()
+    events = [e["event"] for e in read_log(tmp_path / "log.jsonl")]
+    assert events.count("rollback") == 3 and events[-1] == "error"
+    assert not (tmp_path / "ckpt.pt").exists()
+
+
+@pytest.mark.parametrize("overrides, match", [
+    (["nope=1"], "unknown training setting"), (["batch_size=0"], "batch_size"), (["lr=-1"], "lr"),
+    (["run_stages=[5]"], "run_stages"), (["model.n_layers=2"], "unknown model setting"),
+    (["stages.2.max_iters=-3"], "max_iters"), (["batch_size"], "key=value"), (["device=\"tpu\""], "device"),
+])
+def test_bad_config_is_refused_with_a_clear_message(overrides, match):
+    with pytest.raises(ValueError, match=match):
+        load_config(None, overrides)
+
+
+def test_config_file_unknown_keys_and_bad_syntax(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("batch_sise = 3\n")
+    with pytest.raises(ValueError, match="unknown training setting"):
+        load_config(bad)
+    broken = tmp_path / "broken.toml"
+    broken.write_text("batch_size = [\n")
+    with pytest.raises(ValueError, match="not valid TOML"):
+        load_config(broken)
+    with pytest.raises(FileNotFoundError):
+        load_config(tmp_path / "missing.toml")
+
+
+def test_read_log_tolerates_a_cut_last_line(tmp_path):
+    p = tmp_path / "log.jsonl"
+    p.write_text('{"event": "iter", "iter": 1}\n{"event": "iter", "it')
+    assert read_log(p) == [{"event": "iter", "iter": 1}]
