@@ -5,6 +5,7 @@ shared by all browser sessions and never mutated; every controller a page runs i
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 
@@ -44,6 +45,21 @@ def solver_lock() -> threading.Lock:
     return threading.Lock()
 
 
+@contextlib.contextmanager
+def solver_turn(controllers, bar):
+    """Hold :func:`solver_lock` while ``controllers`` (names) include an NMPC; say so on ``bar`` while waiting."""
+    needed = any(str(c).startswith("nmpc") for c in controllers)
+    lock = solver_lock()
+    if needed and not lock.acquire(blocking=False):
+        bar.progress(0.0, text="waiting for another session's NMPC to finish…")
+        lock.acquire()
+    try:
+        yield
+    finally:
+        if needed:
+            lock.release()
+
+
 def error(what: str, exc: BaseException) -> None:
     """Show a user error as ``st.error``: what failed and the library's message (which says what to change)."""
     st.error(f"**{what}:** {exc}")
@@ -61,5 +77,5 @@ def previous_plants():
     return (entry["plants"], entry["label"]) if entry else None
 
 
-__all__ = ["seed", "checkpoint_path", "checkpoint_meta", "solver_lock", "error", "csv_download",
+__all__ = ["seed", "checkpoint_path", "checkpoint_meta", "solver_lock", "error", "csv_download", "solver_turn",
            "previous_plants"]

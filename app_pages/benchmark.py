@@ -4,7 +4,7 @@ import json
 import streamlit as st
 
 from ctxctrl import evaluate
-from app_pages._shared import checkpoint_path, csv_download, error, seed, solver_lock
+from app_pages._shared import checkpoint_path, csv_download, error, seed, solver_turn
 
 PAPER, NOISE_FREE, ROBUSTNESS = ("paper protocol (noisy, one shared reference)",
                                  "noise-free comparison (a reference per plant)",
@@ -19,7 +19,8 @@ with st.form("bench_form"):
     experiment = st.radio("experiment", [PAPER, NOISE_FREE, ROBUSTNESS], key="bench_experiment")
     c1, c2 = st.columns([3, 1])
     controllers = c1.multiselect("controllers (nmpc-<oracle|id>-<horizon>)", list(evaluate.CONTROLLER_NAMES),
-                                 default=["contextual", "pid"], key="bench_controllers")
+                                 default=["contextual", "pid"] if checkpoint_path() else ["pid"],
+                                 key="bench_controllers")
     n_plants = c2.number_input("plants (episodes)", 1, 200, 8, key="bench_n")
     levels = st.multiselect("robustness map: perturbation levels [± %]", [0, 5, 10, 15, 20, 25, 30, 40, 50],
                             default=[0, 5, 10, 20], key="bench_levels")
@@ -34,25 +35,18 @@ if go:
         bar = st.progress(0.0, text="starting…")
         options = dict(seed=seed(), n_plants=int(n_plants), workers=1, contextual_path=checkpoint_path(),
                        progress=lambda f, msg: bar.progress(min(1.0, max(0.0, f)), text=msg))
-        lock = solver_lock()
-        needs_solver = any(c.startswith("nmpc") for c in controllers)
-        if needs_solver and not lock.acquire(blocking=False):
-            bar.progress(0.0, text="waiting for another session's NMPC to finish…")
-            lock.acquire()
         try:
-            if experiment == PAPER:
-                result = evaluate.paper_protocol(controllers, **options)
-            elif experiment == NOISE_FREE:
-                result = evaluate.noise_free_comparison(controllers, **options)
-            else:
-                result = evaluate.robustness_map(controllers, levels=sorted(v / 100 for v in levels), **options)
+            with solver_turn(controllers, bar):
+                if experiment == PAPER:
+                    result = evaluate.paper_protocol(controllers, **options)
+                elif experiment == NOISE_FREE:
+                    result = evaluate.noise_free_comparison(controllers, **options)
+                else:
+                    result = evaluate.robustness_map(controllers, levels=sorted(v / 100 for v in levels), **options)
             st.session_state["bench_result"] = result
             bar.progress(1.0, text="done")
         except (ValueError, FileNotFoundError) as exc:
             error("Cannot run this benchmark", exc)
-        finally:
-            if needs_solver:
-                lock.release()
 
 result = st.session_state.get("bench_result")
 if result is None:

@@ -7,7 +7,7 @@ from plotly.subplots import make_subplots
 import ctxctrl
 from ctxctrl import evaluate
 from ctxctrl.plant import MAX_PERTURBATION, PAPER_X0
-from app_pages._shared import checkpoint_path, csv_download, error, previous_plants, seed, solver_lock
+from app_pages._shared import checkpoint_path, csv_download, error, previous_plants, seed, solver_turn
 
 CONTEXTUAL, ORACLE, IDENTIFIED, PID = ("contextual controller", "NMPC oracle", "NMPC identified",
                                        "PID (tuned on the nominal plant)")
@@ -119,19 +119,11 @@ if run:
             noise = ctxctrl.Noise(process_var, meas_var) if noisy else ctxctrl.Noise()
             names = controller_names()
             bar = st.progress(0.0, text="starting…")
-            needs_solver = any(n.startswith("nmpc") for n in names)
-            lock = solver_lock()
-            if needs_solver and not lock.acquire(blocking=False):
-                bar.progress(0.0, text="waiting for another session's NMPC to finish…")
-                lock.acquire()
-            try:
+            with solver_turn(names, bar):
                 # workers=1: NMPC solves in this process (never fork the server); the lock serialises IPOPT
                 result = evaluate.compare(names, plants, reference, noise=noise, seed=seed(), workers=1,
                                           contextual_path=checkpoint, title="closed loop",
                                           progress=lambda f, msg: bar.progress(min(1.0, f), text=msg))
-            finally:
-                if needs_solver:
-                    lock.release()
             bar.progress(1.0, text="done")
             st.session_state["cl_results"] = {"result": result,
                                               "label": label + (", noisy" if noisy else ", noise-free")}

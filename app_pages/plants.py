@@ -1,11 +1,14 @@
-"""Plants: sample evaporators of the class and see their open-loop responses (the paper's Fig. 3)."""
+"""Plants: sample evaporators of the class and see their open-loop responses (the paper's Fig. 3).
+
+The constants table has every plant's 19 values; the CSV of the responses also holds P2.
+"""
 import numpy as np
 import pandas as pd
 import streamlit as st
-from plotly.subplots import make_subplots
 
 import ctxctrl
 from ctxctrl.plant import MAX_PERTURBATION, PARAMETERS
+from ctxctrl.reproduce import fig3_figure
 from app_pages._shared import csv_download, error, seed
 
 NOMINAL_INPUT = ctxctrl.paper_initial_conditions().u_prev[0]  # (P100 kPa, F200 kg/min) holding the nominal plant
@@ -28,19 +31,6 @@ def sample(n: int, level_pct: float, overrides: dict, plant_seed: int) -> ctxctr
         return ctxctrl.nominal_plant(n)
     drawn = ctxctrl.sample_plants(n, perturbation=top, seed=plant_seed)
     return ctxctrl.PlantBatch(ctxctrl.NOMINAL * (1.0 + drawn.relative_deviation() * (levels / top)))
-
-
-def response_figure(traj, title: str):
-    """Open-loop X2 [%] and P2 [kPa] of every plant (one line each), like the paper's Fig. 3."""
-    fig = make_subplots(rows=2, cols=1, shared_xaxes=True, vertical_spacing=0.08,
-                        subplot_titles=("product composition X2 [%]", "operating pressure P2 [kPa]"))
-    for b in range(traj.batch_size):
-        for row, j in ((1, 0), (2, 1)):
-            fig.add_scatter(x=traj.time_s, y=traj.x[b, :, j], name=f"plant {b}", legendgroup=str(b),
-                            showlegend=row == 1, mode="lines", row=row, col=1)
-    fig.update_xaxes(title_text="time [s]", row=2, col=1)
-    fig.update_layout(title=title, height=600, margin=dict(l=60, r=20, t=60, b=40))
-    return fig
 
 
 with st.form("plants_form"):
@@ -92,8 +82,9 @@ if entry is None:
 else:
     traj, plants = entry["trajectory"], entry["plants"]
     p100_used, f200_used = entry["input"]
-    st.plotly_chart(response_figure(traj, f"{entry['label']}: open loop at P100 = {p100_used:g} kPa, "
-                                          f"F200 = {f200_used:g} kg/min"), key="plants_chart")
+    fig = fig3_figure(traj)
+    fig.update_layout(title=f"{entry['label']}: X2 in open loop, P100 = {p100_used:g} kPa, F200 = {f200_used:g} kg/min")
+    st.plotly_chart(fig, key="plants_chart")
     if traj.diverged.any():
         st.warning(f"Plants {np.nonzero(traj.diverged)[0].tolist()} left their physical range "
                    "(their curves stop there).")

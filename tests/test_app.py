@@ -88,17 +88,19 @@ def test_plants_page_out_of_range_override_is_an_error_not_a_crash(app):
     assert not app.exception  # zero input is allowed; the page stays up whatever the plants do
 
 
-def test_closed_loop_compares_pid_and_oracle_nmpc_side_by_side(app):
+def test_closed_loop_compares_pid_and_both_nmpcs_side_by_side(app):
     app.switch_page("app_pages/closed_loop.py").run()
     app.number_input(key="cl_length").set_value(70)
     app.run()
-    app.multiselect(key="cl_controllers").set_value(["PID (tuned on the nominal plant)", "NMPC oracle"])
+    app.multiselect(key="cl_controllers").set_value(["PID (tuned on the nominal plant)", "NMPC oracle",
+                                                     "NMPC identified"])
     app.number_input(key="cl_horizon").set_value(3)
     app.toggle(key="cl_noise").set_value(True)
     button(app, "Run comparison").click().run()
     ok(app)
     result = app.session_state["cl_results"]["result"]
-    assert list(result.trajectories) == ["PID", "NMPC oracle N=3"]
+    assert list(result.trajectories) == ["PID", "NMPC oracle N=3", "NMPC id N=3"]
+    assert result.identification is not None
     assert all(t.y.shape == (1, 70) for t in result.trajectories.values())
     summary = next(d.value for d in app.dataframe if "controller" in d.value.columns)
     assert {"M-RMSE mean [%]", "ε mean [%]", "time per step [ms]", "infeasible solves"} <= set(summary.columns)

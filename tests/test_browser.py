@@ -1,0 +1,267 @@
+"""The dashboard in a real browser: `streamlit run app.py` on a free port, driven by headless Chromium.
+
+Visits every page (saving docs/screenshots/<page>.png), runs a closed-loop comparison, checks a Plotly
+chart rendered and the CSV download holds the trajectories, and runs two browser sessions at the same time
+to check each gets its own results. Needs Debian's chromium and chromedriver (`make test` installs them).
+"""
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+pytestmark = pytest.mark.browser
+
+ROOT = Path(__file__).resolve().parents[1]
+SHOTS = ROOT / "docs" / "screenshots"
+CHROMIUM, CHROMEDRIVER = shutil.which("chromium") or "/usr/bin/chromium", shutil.which("chromedriver") or "/usr/bin/chromedriver"
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+         "--disable-component-update", "--disable-sync", "--disable-dev-shm-usage", "--window-size=1400,1800"]
+PID = "PID (tuned on the nominal plant)"
+# The page a session opens on, and what it shows when it is ready.
+PAGES = {"overview": ("", "one controller for a whole class"), "plants": ("plants", "Plants"),
+         "closed_loop": ("closed_loop", "Closed loop"), "benchmark": ("benchmark", "Benchmark"),
+         "training": ("training", "Training")}
+
+if not (os.path.exists(CHROMIUM) and os.path.exists(CHROMEDRIVER)):
+    pytest.skip(f"the browser test needs Debian's chromium and chromedriver ({CHROMIUM}, {CHROMEDRIVER} absent): "
+                "apt-get install -y chromium chromium-driver", allow_module_level=True)
+webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is not installed (pip install -e '.[test]')")
+from selenium.webdriver.common.by import By  # noqa: E402
+from selenium.webdriver.common.keys import Keys  # noqa: E402
+from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
+
+TIMEOUT = 120  # [s] for a page or a run to show up on a shared 2-core machine
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    """`streamlit run app.py` on a free localhost port, its runs folder in a temporary directory."""
+    port = free_port()
+    runs = tmp_path_factory.mktemp("runs")
+    log = open(tmp_path_factory.mktemp("log") / "streamlit.log", "w")
+    env = dict(os.environ, CTXCTRL_RUNS=str(runs), CTXCTRL_QUIET="1")
+    proc = subprocess.Popen([sys.executable, "-m", "streamlit", "run", "app.py", "--server.headless", "true",
+                             "--server.port", str(port), "--server.address", "127.0.0.1",
+                             "--server.fileWatcherType", "none", "--browser.gatherUsageStats", "false",
+                             "--client.toolbarMode", "viewer"],
+                            cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            if urllib.request.urlopen(f"{url}/_stcore/health", timeout=2).read() == b"ok":
+                break
+        except OSError:
+            pass
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            pytest.fail(f"streamlit did not start (see {log.name})")
+        time.sleep(0.5)
+    yield url
+    proc.terminate()
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+    log.close()
+
+
+def make_driver(download_dir: Path):
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for flag in FLAGS:
+        options.add_argument(flag)
+    options.add_experimental_option("prefs", {"download.default_directory": str(download_dir),
+                                              "download.prompt_for_download": False,
+                                              "safebrowsing.enabled": False})
+    driver = webdriver.Chrome(service=webdriver.ChromeService(executable_path=CHROMEDRIVER), options=options)
+    driver.execute_cdp_cmd("Page.setDownloadBehavior", {"behavior": "allow", "downloadPath": str(download_dir)})
+    return driver
+
+
+@pytest.fixture
+def browser(tmp_path):
+    driver = make_driver(tmp_path)
+    driver.download_dir = tmp_path
+    yield driver
+    driver.quit()
+
+
+def wait(driver, condition, timeout=TIMEOUT, what="the page"):
+    return WebDriverWait(driver, timeout, poll_frequency=0.25).until(
+        lambda d: condition(d), message=f"timed out waiting for {what}")
+
+
+def idle(driver):
+    """True once the app is not running a script (no 'Running…' status widget) and has rendered."""
+    running = driver.find_elements(By.CSS_SELECTOR, '[data-testid="stStatusWidget"] *')
+    return not any("Running" in (e.text or "") for e in running) and \
+        driver.find_elements(By.CSS_SELECTOR, '[data-testid="stMain"] h1')
+
+
+def open_page(driver, url, page):
+    path, text = PAGES[page]
+    driver.get(f"{url}/{path}")
+    wait(driver, lambda d: any(text in h.text for h in d.find_elements(By.CSS_SELECTOR, "h1")), what=page)
+    wait(driver, idle, what=f"{page} to finish rendering")
+    assert_no_exception(driver)
+
+
+def assert_no_exception(driver):
+    errors = driver.find_elements(By.CSS_SELECTOR, '[data-testid="stException"]')
+    assert not errors, errors[0].text
+
+
+def button(driver, label):
+    return wait(driver, lambda d: next((b for b in d.find_elements(By.TAG_NAME, "button")
+                                        if b.text.strip().endswith(label) and b.is_enabled()), None),
+                what=f"button {label!r}")
+
+
+def click(driver, element):
+    driver.execute_script("arguments[0].scrollIntoView({block: 'center'});", element)
+    driver.execute_script("arguments[0].click();", element)
+
+
+def set_number(driver, label, value):
+    """Type into the number input with this aria-label and commit it (Enter)."""
+    box = wait(driver, lambda d: next(iter(d.find_elements(By.CSS_SELECTOR, f'input[aria-label="{label}"]')), None),
+               what=f"input {label!r}")
+    driver.execute_script("arguments[0].scrollIntoView({block: 'center'});", box)
+    box.send_keys(Keys.CONTROL, "a")
+    box.send_keys(str(value), Keys.ENTER)
+    time.sleep(0.5)
+    wait(driver, idle, what="the rerun")
+
+
+def choose_radio(driver, text):
+    label = wait(driver, lambda d: next((e for e in d.find_elements(By.CSS_SELECTOR, '[role="radiogroup"] label')
+                                         if e.text.strip() == text), None), what=f"radio {text!r}")
+    click(driver, label)
+    time.sleep(0.5)
+    wait(driver, idle, what="the rerun")
+
+
+def plotly_charts(driver):
+    return driver.find_elements(By.CSS_SELECTOR, ".js-plotly-plot")
+
+
+def shot(driver, name, scroll_to=None):
+    """Save docs/screenshots/<name>.png, scrolled to the element holding ``scroll_to`` text if given."""
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    if scroll_to:
+        target = driver.find_elements(By.XPATH, f"//*[contains(text(), {scroll_to!r})]")
+        if target:
+            driver.execute_script("arguments[0].scrollIntoView({block: 'start'});", target[0])
+    time.sleep(1.0)  # let Plotly finish drawing
+    driver.save_screenshot(str(SHOTS / f"{name}.png"))
+
+
+def download_csv(driver, label, timeout=30):
+    before = set(driver.download_dir.glob("*.csv"))
+    click(driver, button(driver, label))
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        new = [p for p in set(driver.download_dir.glob("*.csv")) - before if p.stat().st_size > 0]
+        if new and not list(driver.download_dir.glob("*.crdownload")):
+            return pd.read_csv(new[0])
+        time.sleep(0.25)
+    raise AssertionError(f"no CSV downloaded for {label!r}")
+
+
+def run_comparison(driver, url, seed):
+    """On Closed loop: the sidebar seed, 4 plants (the default) sampled at ± 5 %; returns the downloaded CSV."""
+    open_page(driver, url, "closed_loop")
+    set_number(driver, "seed", seed)
+    choose_radio(driver, "sampled at a chosen perturbation")
+    click(driver, button(driver, "Run comparison"))
+    wait(driver, lambda d: len(plotly_charts(d)) >= 2 and d.find_elements(By.XPATH, "//*[contains(text(), '3 · Results')]")
+         and idle(d), what="the comparison's results")
+    assert_no_exception(driver)
+    return download_csv(driver, "All trajectories (CSV)")
+
+
+def expected_pid_frame(seed):
+    from ctxctrl import evaluate, sample_plants, step_reference
+
+    ref = step_reference([(0, 25.0), (20, 21.0), (60, 23.5)], length=100)
+    result = evaluate.compare(["pid"], sample_plants(4, 0.05, seed=seed), ref, seed=seed, workers=1)
+    return result.trajectories["PID"].to_frame()
+
+
+def test_every_page_renders_and_a_comparison_downloads_its_trajectories(server, browser):
+    for page in ("overview", "training"):
+        open_page(browser, server, page)
+        assert browser.find_elements(By.CSS_SELECTOR, '[data-testid="stSidebar"] input[aria-label="seed"]')
+        shot(browser, page)
+
+    open_page(browser, server, "plants")
+    click(browser, button(browser, "Sample plants"))
+    wait(browser, lambda d: plotly_charts(d) and idle(d), what="the open-loop chart")
+    assert_no_exception(browser)
+    shot(browser, "plants")
+
+    open_page(browser, server, "closed_loop")
+    assert plotly_charts(browser)  # the y_d preview
+    click(browser, button(browser, "Run comparison"))
+    wait(browser, lambda d: len(plotly_charts(d)) >= 2 and idle(d), what="the comparison")
+    assert_no_exception(browser)
+    shot(browser, "closed_loop", scroll_to="2 · Plants")
+    frame = download_csv(browser, "All trajectories (CSV)")
+    assert {"controller", "episode", "time [s]", "r [%]", "y_d [%]", "X2 [%]", "P100 [kPa]",
+            "F200 [kg/min]"} <= set(frame.columns)
+    assert "PID" in set(frame["controller"]) and len(frame) == 100 * frame["controller"].nunique()
+    assert frame["X2 [%]"].notna().all()
+
+    open_page(browser, server, "benchmark")
+    click(browser, button(browser, "Run benchmark"))
+    wait(browser, lambda d: plotly_charts(d) and idle(d), what="the benchmark")
+    assert_no_exception(browser)
+    shot(browser, "benchmark")
+
+
+def test_two_sessions_running_at_the_same_time_get_their_own_results(server, tmp_path):
+    import threading
+
+    drivers = [make_driver(tmp_path / "a"), make_driver(tmp_path / "b")]
+    for d, sub in zip(drivers, ("a", "b")):
+        d.download_dir = tmp_path / sub
+        d.download_dir.mkdir()
+    frames, failures = {}, []
+
+    def go(driver, seed):
+        try:
+            frames[seed] = run_comparison(driver, server, seed)
+        except Exception as exc:  # reported below, with the other session's outcome
+            failures.append(f"seed {seed}: {type(exc).__name__}: {exc}")
+
+    try:
+        threads = [threading.Thread(target=go, args=(d, s)) for d, s in zip(drivers, (11, 22))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        for d in drivers:
+            d.quit()
+    assert not failures, failures
+    for seed in (11, 22):
+        got, want = frames[seed], expected_pid_frame(seed)
+        pid = got[got["controller"] == "PID"].reset_index(drop=True)
+        assert len(pid) == len(want) == 400
+        np.testing.assert_allclose(pid["X2 [%]"], want["X2 [%]"], rtol=1e-9)
+    assert not np.allclose(frames[11]["X2 [%]"], frames[22]["X2 [%]"])
