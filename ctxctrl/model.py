@@ -22,11 +22,13 @@ rollouts, deployment).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+from .settings import from_plain_dict
 
 __all__ = ["ControllerConfig", "ContextualTransformer", "PIDLayer", "ContextualControllerModel"]
 
@@ -149,11 +151,7 @@ class ControllerConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ControllerConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown model setting(s) {unknown}; allowed: {sorted(known)}")
-        return cls(**d)
+        return from_plain_dict(cls, d, "model")
 
 
 class ContextualTransformer(nn.Module):

@@ -26,7 +26,7 @@ import signal
 import sys
 import time
 import tomllib
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +38,7 @@ from .model import ContextualControllerModel, ControllerConfig
 from .plant import (INPUT_HIGH, INPUT_LOW, nominal_plant, paper_initial_conditions, sample_initial_conditions,
                     sample_plants, torch_step)
 from .references import REFERENCE_MODEL, random_step_references
+from .settings import from_plain_dict
 
 __all__ = ["StageConfig", "TrainConfig", "ClosedLoopRollout", "Trainer", "read_log", "load_config",
            "configure_parser", "run", "STAGE_NAMES"]
@@ -127,14 +128,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown training setting(s) {unknown}; allowed: {sorted(known)}")
-        try:
-            return cls(**d)
-        except TypeError as exc:
-            raise ValueError(f"bad training config: {exc}") from None
+        return from_plain_dict(cls, d, "training")
 
 
 def _check_int(name, value, low):
@@ -143,15 +137,7 @@ def _check_int(name, value, low):
 
 
 def _stage_from_dict(d, i) -> StageConfig:
-    if not isinstance(d, dict):
-        raise ValueError(f"stages[{i + 1}] must be a table with tolerance, max_iters (and batch_size)")
-    unknown = sorted(set(d) - {"tolerance", "max_iters", "batch_size"})
-    if unknown:
-        raise ValueError(f"unknown stage setting(s) {unknown} in stages[{i + 1}]; allowed: tolerance, max_iters, batch_size")
-    try:
-        return StageConfig(**d)
-    except TypeError as exc:
-        raise ValueError(f"stages[{i + 1}]: {exc}") from None
+    return from_plain_dict(StageConfig, d, f"stages[{i + 1}]")
 
 
 def _set_dotted(d: dict, key: str, value) -> None:

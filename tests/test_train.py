@@ -129,3 +129,66 @@ def test_read_log_tolerates_a_cut_last_line(tmp_path):
     p = tmp_path / "log.jsonl"
     p.write_text('{"event": "iter", "iter": 1}\n{"event": "iter", "it')
     assert read_log(p) == [{"event": "iter", "iter": 1}]
+
+
+KILL_ARGS = ["--quiet", "--max-iters", "12", "--stages", "1,2", "--batch-size", "4",
+             "--set", "model.n_layer=1", "--set", "model.n_embd=8", "--set", "model.n_head=2", "--set", "model.d_mlp=16",
+             "--set", "episode_length=30", "--set", "val_size=4", "--set", "val_every=4", "--set", "checkpoint_every=1",
+             "--set", "threads=1", "--set", "stages.1.batch_size=1"]
+
+
+def _train_cmd(out):
+    import sys
+
+    return [sys.executable, "-m", "ctxctrl", "train", "--out", str(out), *KILL_ARGS]
+
+
+@pytest.mark.slow
+def test_sigkill_at_random_moments_then_resume_equals_an_uninterrupted_run(tmp_path):
+    import random
+    import signal
+    import subprocess
+    import time
+
+    subprocess.run(_train_cmd(tmp_path / "ref"), check=True, capture_output=True, timeout=300)
+    rng = random.Random(0)
+    out = tmp_path / "killed"
+    kills = 0
+    for _ in range(3):
+        proc = subprocess.Popen(_train_cmd(out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(rng.uniform(2.5, 6.0))  # import and start-up take ~2 s, then a few iterations
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+            kills += 1
+        proc.wait()
+        if (out / "ckpt.pt").exists():
+            read_checkpoint(out / "ckpt.pt")  # never unreadable, whatever the moment of the kill
+        with open(out / "log.jsonl", "a") as f:
+            f.write('{"event": "iter", "it')  # a cut last line, as a kill mid-write leaves it
+    assert kills >= 1
+    subprocess.run(_train_cmd(out), check=True, capture_output=True, timeout=300)
+    a, b = _final_state(tmp_path / "ref"), _final_state(out)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    la = [(e["iter"], e["loss"]) for e in read_log(tmp_path / "ref" / "log.jsonl") if e["event"] == "iter"]
+    lb = [(e["iter"], e["loss"]) for e in read_log(out / "log.jsonl") if e["event"] == "iter"]
+    assert la == lb
+
+
+@pytest.mark.slow
+def test_sigterm_saves_a_checkpoint_and_stops_cleanly(tmp_path):
+    import signal
+    import subprocess
+    import time
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen(_train_cmd(out), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not any(e["event"] == "iter" for e in read_log(out / "log.jsonl")):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    stdout, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0
+    events = [e["event"] for e in read_log(out / "log.jsonl")]
+    assert "stopped" in events or "done" in events
+    state = json.loads(read_checkpoint(out / "ckpt.pt")["state"])
+    assert state["iter"] >= 1
