@@ -1,7 +1,8 @@
 """Command line: ``ctxctrl <command> ...``; each command lives in the module that does the work.
 
 A command module provides ``configure_parser(parser)`` and ``run(args) -> int``. Errors meant for the user
-(:class:`ValueError`, :class:`FileNotFoundError`, :class:`PermissionError`) print one line and exit 2.
+(:class:`ValueError` and :class:`OSError` such as a missing file or an unwritable folder) print one line
+and exit 2.
 """
 from __future__ import annotations
 
@@ -37,7 +38,7 @@ def main(argv=None) -> int:
     args = build_parser(command).parse_args(argv)
     try:
         return int(importlib.import_module(args._module).run(args) or 0)
-    except (ValueError, FileNotFoundError, PermissionError, IsADirectoryError) as exc:
+    except (ValueError, OSError) as exc:
         print(f"ctxctrl {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -319,9 +319,9 @@ class Trainer:
             torch.set_num_threads(config.threads)
         self.is_main = self.rank == 0
         if self.is_main:
-            self.out.mkdir(parents=True, exist_ok=True)
             probe = self.out / ".write-test"
             try:
+                self.out.mkdir(parents=True, exist_ok=True)
                 probe.write_text("")
                 probe.unlink()
             except OSError as exc:
