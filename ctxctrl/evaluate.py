@@ -153,12 +153,16 @@ def _concat(trajectories: Sequence[Trajectory], name: str) -> Trajectory:
                       step_time_s=np.sum([t.step_time_s for t in trajectories], axis=0), episode_info=info)
 
 
-def _run_episodes(controller, plants: PlantBatch, refs: np.ndarray, initial: InitialConditions,
+def _run_episodes(make, plants: PlantBatch, refs: np.ndarray, initial: InitialConditions,
                   noise: Noise, seeds) -> Trajectory:
-    """Closed loop of a block of episodes: batched when noise-free, one episode per seed otherwise."""
+    """Closed loop of a block of episodes: batched when noise-free, one episode per seed otherwise.
+
+    ``make(index)`` returns the controller for the episodes ``index`` (an index array), so controllers
+    with per-episode constants (identified NMPC) get the right rows.
+    """
     if not noise.active:
-        return closed_loop(controller, plants, refs, initial=initial)
-    runs = [closed_loop(controller, plants[i], refs[i:i + 1],
+        return closed_loop(make(np.arange(len(plants))), plants, refs, initial=initial)
+    runs = [closed_loop(make(np.array([i])), plants[i], refs[i:i + 1],
                         initial=InitialConditions(initial.x0[i:i + 1], initial.u_prev[i:i + 1]),
                         noise=noise, seed=int(seeds[i]))
             for i in range(len(plants))]
@@ -170,9 +174,12 @@ def _nmpc_task(name, theta, refs, x0, u_prev, identified_theta, noise, seeds, nm
     import torch
 
     torch.set_num_threads(1)
-    identified = None if identified_theta is None else PlantBatch(identified_theta)
-    ctrl = make_controller(name, identified=identified, **nmpc_options)
-    return _run_episodes(ctrl, PlantBatch(theta), refs, InitialConditions(x0, u_prev), noise, seeds)
+
+    def make(index):
+        identified = None if identified_theta is None else PlantBatch(identified_theta[index])
+        return make_controller(name, identified=identified, **nmpc_options)  # the solver is cached
+
+    return _run_episodes(make, PlantBatch(theta), refs, InitialConditions(x0, u_prev), noise, seeds)
 
 
 def _blocks(n: int, workers: int) -> list[np.ndarray]:
@@ -284,7 +291,7 @@ def compare(controllers: Sequence[str], plants: PlantBatch, references, *, noise
                     continue
             else:
                 ctrl = make_controller(nm)
-            trajectories[nm] = _run_episodes(ctrl, plants, refs, initial, noise, seeds)
+            trajectories[nm] = _run_episodes(lambda index, c=ctrl: c, plants, refs, initial, noise, seeds)
             tick(f"{nm}: {n}/{n} episodes")
         for nm, futs in futures.items():
             for fut in futs:

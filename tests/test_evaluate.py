@@ -50,6 +50,13 @@ def test_paper_protocol_tiny_end_to_end(tmp_path):
     assert len(res.metrics_frame()) == 2 * len(res.trajectories)
 
 
+@pytest.mark.parametrize("noisy", [True, False])
+def test_identified_nmpc_gets_its_own_rows_in_blocks_of_episodes(noisy):
+    res = evaluate.compare(("nmpc-id-2",), sample_plants(5, seed=0), np.full(8, 24.0), workers=1,
+                           noise=PAPER_NOISE if noisy else None, identification=TINY_ID)
+    assert res.trajectories["NMPC id N=2"].batch_size == 5
+
+
 def test_noise_is_the_same_for_every_controller_and_batching():
     a = evaluate.paper_protocol(("pid",), n_plants=3, length=10, workers=1, seed=4)
     b = evaluate.paper_protocol(("pid", "nmpc-oracle-2"), n_plants=3, length=10, workers=2, seed=4)
