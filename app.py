@@ -38,9 +38,9 @@ with st.sidebar:
             st.session_state["checkpoint_path"] = None
         else:
             st.session_state["checkpoint_path"] = path
-            shown = {k: meta[k] for k in ("stage", "iter", "iteration", "val_m_rmse") if k in meta}
+            shown = {k: meta[k] for k in ("stage", "iter", "val_m_rmse") if meta.get(k) is not None}
             if shown:
-                st.caption(" · ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
+                st.caption(" · ".join(f"validation M-RMSE {v:.4g} %" if k == "val_m_rmse" else f"{k} {v}"
                                       for k, v in shown.items()))
     else:
         st.session_state["checkpoint_path"] = None

@@ -6,6 +6,7 @@ every browser tab; one training at a time on this machine.
 import streamlit as st
 
 from ctxctrl import runs
+from ctxctrl.reproduce import table3
 from ctxctrl.train import STAGE_NAMES
 from app_pages._shared import csv_download, error
 
@@ -96,6 +97,9 @@ def watch(name: str) -> None:
         csv_download("Training curve (CSV)", it, f"{name}_training.csv", key="train_csv")
     elif run.running:
         st.caption("Starting (importing, building the validation set)…")
+    if any(e.get("event") == "stage_end" for e in run.events):
+        st.markdown("finished stages (as the paper's Table 3)")
+        st.dataframe(table3(run.path / "log.jsonl"), hide_index=True, key="train_table3")
     with st.expander("process output"):
         st.code(run.output_tail(30) or "(nothing yet)", language=None)
     with st.expander("config"):

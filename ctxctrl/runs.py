@@ -31,6 +31,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
+from .train import load_config, read_log  # one config loader and one log reader, the trainer's
+
 __all__ = [
     "RUNS_DIR", "CHECKPOINTS_DIR", "LOCK_NAME", "TrainingBusyError", "Run", "Checkpoint",
     "runs_dir", "checkpoints_dir", "validate_run_name", "run_path", "default_run_name", "train_command",
@@ -121,6 +123,11 @@ def train_command(out, *, stages=None, max_iters=None, batch_size=None, init=Non
         ``--config``: a config file; must be an existing file.
     overrides : mapping or iterable of "key=value", optional
         ``--set key=value`` settings of the training config.
+
+    Raises
+    ------
+    ValueError
+        For a bad option or a setting the trainer's config (:func:`ctxctrl.train.load_config`) refuses.
     """
     argv = [sys.executable, "-m", "ctxctrl", "train", "--out", str(out)]
     if config is not None:
@@ -144,13 +151,19 @@ def train_command(out, *, stages=None, max_iters=None, batch_size=None, init=Non
         argv += ["--init", str(init)]
     items = overrides.items() if isinstance(overrides, Mapping) else (
         tuple(s.split("=", 1)) if isinstance(s, str) and "=" in s else (s, None) for s in overrides or ())
+    settings = []
     for key, value in items:
         if not isinstance(key, str) or not _KEY_RE.fullmatch(key) or value is None:
             raise ValueError(f"setting {key!r} is not of the form key=value with a dotted name as key")
         text = str(value)
         if "\n" in text or "\x00" in text:
             raise ValueError(f"setting {key!r} holds a line break or NUL character")
+        settings.append(f"{key}={text}")
         argv += ["--set", f"{key}={text}"]
+    try:  # the trainer's own checks, now rather than in a background process that fails later
+        load_config(config, settings)
+    except FileNotFoundError as exc:
+        raise ValueError(str(exc)) from None
     return argv
 
 
@@ -326,28 +339,6 @@ def stop(name, root=None, kill: bool = False) -> bool:
 
 
 # ---------------------------------------------------------------------------------------------- status
-def read_log(path) -> list[dict]:
-    """Events of a JSONL log, in order; tolerates a cut last line and skips lines that are not JSON objects.
-
-    A missing file gives an empty list.
-    """
-    try:
-        raw = Path(path).read_bytes()
-    except FileNotFoundError:
-        return []
-    events = []
-    for line in raw.split(b"\n"):
-        if not line.strip():
-            continue
-        try:
-            event = json.loads(line)
-        except ValueError:
-            continue  # a line being written (or cut by a kill): skip it
-        if isinstance(event, dict):
-            events.append(event)
-    return events
-
-
 @dataclass(frozen=True)
 class Run:
     """What is known about one run, read from its folder."""

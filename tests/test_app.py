@@ -177,6 +177,7 @@ def test_training_launch_finishes_and_its_checkpoint_reaches_the_sidebar(app):
     ok(app)
     assert "run: tiny (done)" in app.selectbox(key="sidebar_checkpoint").options
     assert app.get("plotly_chart")  # loss and validation curves
+    assert any("paper iterations" in d.value.columns for d in app.dataframe)  # the run's Table 3
 
 
 def test_second_training_launch_is_refused_with_a_clear_message(app, tmp_path):

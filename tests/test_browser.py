@@ -34,11 +34,14 @@ if not (os.path.exists(CHROMIUM) and os.path.exists(CHROMEDRIVER)):
     pytest.skip(f"the browser test needs Debian's chromium and chromedriver ({CHROMIUM}, {CHROMEDRIVER} absent): "
                 "apt-get install -y chromium chromium-driver", allow_module_level=True)
 webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is not installed (pip install -e '.[test]')")
+from selenium.common.exceptions import StaleElementReferenceException  # noqa: E402
 from selenium.webdriver.common.by import By  # noqa: E402
 from selenium.webdriver.common.keys import Keys  # noqa: E402
 from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
 
 TIMEOUT = 120  # [s] for a page or a run to show up on a shared 2-core machine
+# Training settings that finish in seconds whatever the initial checkpoint (the architecture stays the paper's).
+TINY_TRAINING = ["episode_length=20", "val_size=2", "val_every=1", "checkpoint_every=1", "warmup_iters=0"]
 
 
 def free_port() -> int:
@@ -102,7 +105,7 @@ def browser(tmp_path):
 
 
 def wait(driver, condition, timeout=TIMEOUT, what="the page"):
-    return WebDriverWait(driver, timeout, poll_frequency=0.25).until(
+    return WebDriverWait(driver, timeout, poll_frequency=0.25, ignored_exceptions=(StaleElementReferenceException,)).until(
         lambda d: condition(d), message=f"timed out waiting for {what}")
 
 
@@ -137,15 +140,22 @@ def click(driver, element):
     driver.execute_script("arguments[0].click();", element)
 
 
-def set_number(driver, label, value):
-    """Type into the number input with this aria-label and commit it (Enter)."""
-    box = wait(driver, lambda d: next(iter(d.find_elements(By.CSS_SELECTOR, f'input[aria-label="{label}"]')), None),
-               what=f"input {label!r}")
+def type_into(driver, label, value, tag="input", commit=True):
+    """Replace the text of the input (or textarea) with this aria-label; ``commit`` presses Enter and waits."""
+    box = wait(driver, lambda d: next(iter(d.find_elements(By.CSS_SELECTOR, f'{tag}[aria-label="{label}"]')), None),
+               what=f"{tag} {label!r}")
     driver.execute_script("arguments[0].scrollIntoView({block: 'center'});", box)
     box.send_keys(Keys.CONTROL, "a")
-    box.send_keys(str(value), Keys.ENTER)
-    time.sleep(0.5)
-    wait(driver, idle, what="the rerun")
+    box.send_keys(Keys.DELETE)
+    box.send_keys(str(value))
+    if commit:
+        box.send_keys(Keys.ENTER)
+        time.sleep(0.5)
+        wait(driver, idle, what="the rerun")
+
+
+def set_number(driver, label, value):
+    type_into(driver, label, value)
 
 
 def choose_radio(driver, text):
@@ -204,9 +214,10 @@ def expected_pid_frame(seed):
 
 
 def test_every_page_renders_and_a_comparison_downloads_its_trajectories(server, browser):
-    for page in ("overview", "training"):
+    for page in ("overview",):
         open_page(browser, server, page)
-        assert browser.find_elements(By.CSS_SELECTOR, '[data-testid="stSidebar"] input[aria-label="seed"]')
+        wait(browser, lambda d: d.find_elements(By.CSS_SELECTOR, '[data-testid="stSidebar"] input[aria-label="seed"]'),
+             what="the shared sidebar")
         shot(browser, page)
 
     open_page(browser, server, "plants")
@@ -232,6 +243,31 @@ def test_every_page_renders_and_a_comparison_downloads_its_trajectories(server, 
     wait(browser, lambda d: plotly_charts(d) and idle(d), what="the benchmark")
     assert_no_exception(browser)
     shot(browser, "benchmark")
+
+
+def metric_values(driver):
+    return [e.text for e in driver.find_elements(By.CSS_SELECTOR, '[data-testid="stMetricValue"]')]
+
+
+def test_training_runs_in_the_background_and_its_curves_update_live(server, browser):
+    open_page(browser, server, "training")
+    type_into(browser, "run name (a folder under runs/; an existing run resumes)", "browser-run", commit=False)
+    type_into(browser, "iterations", 3, commit=False)
+    type_into(browser, "batch size [episodes]", 2, commit=False)
+    type_into(browser, "more settings, one key=value a line (e.g. model.n_layer=4, val_size=32)",
+              "\n".join(TINY_TRAINING), tag="textarea", commit=False)
+    click(browser, button(browser, "Launch training"))
+    wait(browser, lambda d: d.find_elements(By.XPATH, "//*[contains(text(), 'Launched run')]"), what="the launch")
+    assert_no_exception(browser)
+    # no reload, no click: the fragment re-reads the log until the run is done
+    wait(browser, lambda d: "done" in metric_values(d), timeout=180, what="the run to finish")
+    wait(browser, lambda d: plotly_charts(d) and idle(d), what="the training curves")
+    assert_no_exception(browser)
+    browser.refresh()  # the state is on disk: a reload shows the same run and its checkpoint in the sidebar
+    wait(browser, lambda d: "done" in metric_values(d) and plotly_charts(d), what="the run after a reload")
+    sidebar = browser.find_element(By.CSS_SELECTOR, '[data-testid="stSidebar"]').text
+    assert "iter 3" in sidebar  # the sidebar shows the new checkpoint's metadata: it is the selected one
+    shot(browser, "training")
 
 
 def test_two_sessions_running_at_the_same_time_get_their_own_results(server, tmp_path):

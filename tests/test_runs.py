@@ -177,11 +177,11 @@ def test_train_command_is_an_argument_list_with_validated_options(tmp_path):
     init = tmp_path / "controller.pt"
     init.write_bytes(b"x")
     argv = runs.train_command(tmp_path / "r", stages=2, max_iters=3, batch_size=4, init=init,
-                              overrides={"model.n_layer": 2, "val_episodes": "8"})
+                              overrides={"model.n_layer": 2, "val_size": "8"})
     assert argv[:4] == [sys.executable, "-m", "ctxctrl", "train"]
     assert argv[4:] == ["--out", str(tmp_path / "r"), "--stages", "2", "--max-iters", "3", "--batch-size", "4",
-                        "--init", str(init), "--set", "model.n_layer=2", "--set", "val_episodes=8"]
-    assert runs.train_command("o", overrides=["a=1"])[-2:] == ["--set", "a=1"]
+                        "--init", str(init), "--set", "model.n_layer=2", "--set", "val_size=8"]
+    assert runs.train_command("o", overrides=["seed=1"])[-2:] == ["--set", "seed=1"]
     assert runs.train_command("o", stages=[1, 2, 3])[-2:] == ["--stages", "1,2,3"]
 
 
@@ -196,6 +196,9 @@ def test_train_command_is_an_argument_list_with_validated_options(tmp_path):
     (dict(overrides=["novalue"]), "key=value"),
     (dict(overrides={"bad key": 1}), "key=value"),
     (dict(overrides={"k": "a\nb"}), "line break"),
+    (dict(overrides=["no_such_setting=1"]), "unknown training setting"),
+    (dict(overrides=["model.n_layer=0"]), "model.n_layer must be an integer >= 1"),
+    (dict(overrides=["batch_size=many"]), "batch_size"),
 ])
 def test_train_command_rejects_bad_options(kwargs, text):
     with pytest.raises(ValueError, match=text):
