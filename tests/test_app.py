@@ -201,3 +201,38 @@ def test_bad_training_input_shows_an_error(app, name, extra, text):
     app.text_area(key="train_extra").set_value(extra)
     button(app, "Launch training").click().run()
     assert not app.exception and any(text in e.value for e in app.error)
+
+
+SLOW_TRAINER = r"""
+import json, signal, sys, time
+log = open(sys.argv[1] + "/log.jsonl", "a")
+def emit(**e):
+    log.write(json.dumps(e) + "\n"); log.flush()
+def on_term(*_):
+    emit(event="stopped", iter=i); sys.exit(0)
+signal.signal(signal.SIGTERM, on_term)
+emit(event="start", config={})
+for i in range(1, 10_000):
+    emit(event="iter", stage=2, iter=i, stage_iter=i, loss=1.0 / i, lr=1e-3, grad_norm=1.0, episodes_per_s=1.0,
+         elapsed_s=0.05 * i)
+    time.sleep(0.05)
+"""
+
+
+def test_stop_button_ends_a_running_training(app):
+    runs.launch("slow", command=[sys.executable, "-c", SLOW_TRAINER, "{out}"])
+    try:
+        deadline = time.monotonic() + 30
+        while runs.run_status("slow").last_iteration is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        app.switch_page("app_pages/training.py").run()
+        ok(app)
+        assert any(m.value == "running" for m in app.metric)
+        button(app, "Stop (save and exit)").click().run()
+        ok(app)
+        run = _wait_for_run(app, "slow", timeout=30)
+        assert run.state == "stopped"
+        app.run()
+        assert any(m.value == "stopped" for m in app.metric)
+    finally:
+        runs.stop("slow", kill=True)
