@@ -680,6 +680,8 @@ def configure_parser(parser) -> None:
     parser.add_argument("--workers", type=int, default=None,
                         help=f"NMPC worker processes (default min(2, cpu count) = {default_workers()})")
     parser.add_argument("--contextual", default=None, help="checkpoint of the contextual controller")
+    parser.add_argument("--state-estimate", default="true", choices=("true", "ekf"),
+                        help="NMPC initial state: the true plant state (paper) or an EKF on the measurement")
     parser.add_argument("--no-html", action="store_true", help="skip the HTML figures")
 
 
@@ -704,7 +706,8 @@ def run(args) -> int:
     except ValueError:
         raise ValueError(f"--levels must be numbers in % separated by commas; got {args.levels!r}") from None
     out = Path(args.out)
-    common = dict(workers=args.workers, contextual_path=args.contextual, length=args.length)
+    common = dict(workers=args.workers, contextual_path=args.contextual, length=args.length,
+                  nmpc_options={"state_estimate": args.state_estimate})
     if "contextual" in controllers:
         _, note = contextual_status(args.contextual)
         if note:

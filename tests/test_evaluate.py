@@ -99,5 +99,8 @@ def test_cli_evaluate_tiny(tmp_path, capsys):
     assert "PID" in text and "NMPC oracle N=2" in text
     for name in ("paper_protocol.json", "noise_free_summary.csv", "robustness.html", "summary.md"):
         assert (out / name).is_file()
+    rc = cli.main(["evaluate", "--out", str(out), "--sections", "paper", "--controllers", "nmpc-oracle-2",
+                   "--paper-plants", "1", "--length", "5", "--workers", "1", "--state-estimate", "ekf", "--no-html"])
+    assert rc == 0
     assert cli.main(["evaluate", "--out", str(out), "--controllers", "pid,mpc"]) == 2
     assert "allowed" in capsys.readouterr().err

@@ -27,7 +27,7 @@ def test_identified_variant_uses_given_constants_and_ekf_runs_on_noise():
     plants = sample_plants(2, seed=1)
     ctrl = identified_nmpc(5, nominal_plant(), state_estimate="ekf")
     t = closed_loop(ctrl, plants, np.full(25, 23.0), noise=PAPER_NOISE, seed=0)
-    assert ctrl.name == "NMPC id N=5" and not t.diverged.any()
+    assert ctrl.name == "NMPC id N=5 EKF" and not t.diverged.any()
     assert np.all(np.abs(t.y_true[:, -5:] - 23.0) < 1.5)
 
 

@@ -150,7 +150,8 @@ class NMPC(Controller):
     reference_model : ReferenceModel
         M, default the paper's.
     name : str, optional
-        Default ``"NMPC oracle N=10"`` / ``"NMPC id N=10"`` / ``"NMPC N=10"``.
+        Default ``"NMPC oracle N=10"`` or ``"NMPC id N=10"``, with ``" EKF"`` appended when the state is
+        estimated.
     """
 
     def __init__(self, horizon: int = 10, model="oracle", *, preview=None,
@@ -186,7 +187,7 @@ class NMPC(Controller):
             self.preview = np.atleast_2d(arr)
         self.reference_model = reference_model
         kind = "oracle" if isinstance(model, str) else "id"
-        self.name = name or f"NMPC {kind} N={self.horizon}"
+        self.name = name or f"NMPC {kind} N={self.horizon}" + (" EKF" if state_estimate == "ekf" else "")
         self.solver, self.n_w = build_solver(self.horizon, self.move_penalty, self.max_iter, self.tol)
 
     # -- episode bookkeeping -------------------------------------------------------------------------
