@@ -3,7 +3,10 @@
 One episode at a time (what a plant in operation sees), noise-free, 8 random plants x 100 samples of 1 s.
 The contextual controller is timed when ``ctxctrl.load_controller`` exists and loads its checkpoint;
 otherwise the PID step time is the reference and the output says so.
+
+Usage: ``python benchmarks/bench_nmpc.py [CHECKPOINT]`` (default: the shipped contextual checkpoint).
 """
+import sys
 import time
 
 import numpy as np
@@ -21,11 +24,11 @@ def step_times_ms(controller, plants, refs) -> np.ndarray:
                            for i in range(len(plants))])
 
 
-def main(n_plants: int = 8, length: int = 100) -> None:
+def main(n_plants: int = 8, length: int = 100, checkpoint=None) -> None:
     torch.set_num_threads(1)
     plants = sample_plants(n_plants, seed=123)
     refs = random_step_references(n_plants, length=length, seed=456)
-    ref_ctrl, note = contextual_status()
+    ref_ctrl, note = contextual_status(checkpoint)
     if ref_ctrl is None:
         ref_ctrl, ref_label = PID.nominal_tuned(), f"PID (reference; {note})"
     else:
@@ -45,4 +48,4 @@ def main(n_plants: int = 8, length: int = 100) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    main(checkpoint=sys.argv[1] if len(sys.argv) > 1 else None)
