@@ -16,9 +16,9 @@ st.title("Training")
 st.markdown("Train the contextual controller through a curriculum stage (paper Algorithm 2) as a background "
             "process. A finished run's `controller.pt` appears in the sidebar's checkpoint list.")
 
-busy = runs.current_run()
+busy = runs.active_run()
 if busy:
-    st.info(f"Training run **{busy}** is going on; a new launch waits until it ends or is stopped.")
+    st.info(f"Training run **{busy}** is going on; a new launch is refused until it ends or is stopped.")
 
 checkpoints = runs.list_checkpoints()
 with st.form("train_form"):
@@ -58,7 +58,7 @@ if not all_runs:
     st.info("No training runs yet.")
     st.stop()
 names = [r.name for r in all_runs]
-preferred = st.session_state.get("train_watch") or runs.current_run() or names[0]
+preferred = st.session_state.get("train_watch") or busy or names[0]
 watched = st.selectbox("run", names, index=names.index(preferred) if preferred in names else 0,
                        key="train_watch_select",
                        format_func=lambda n: f"{n} ({next(r.state for r in all_runs if r.name == n)})")
@@ -83,7 +83,9 @@ def watch(name: str) -> None:
     c[3].metric("last validation M-RMSE [%]", "–" if val.empty else f"{val['median M-RMSE [%]'].iloc[-1]:.4g}")
     if run.state in ("failed", "interrupted"):
         st.warning(run.message)
-    if run.running:
+    if run.external:
+        st.info(run.message)
+    elif run.running:
         b1, b2, _ = st.columns([1, 1, 4])
         if b1.button("Stop (save and exit)", key="train_stop", icon=":material/stop:"):
             runs.stop(name)
@@ -106,5 +108,5 @@ def watch(name: str) -> None:
         st.json(run.config or {})
 
 
-is_running = runs.current_run() == watched
+is_running = next(r.running for r in all_runs if r.name == watched)
 st.fragment(watch, run_every=REFRESH_S if is_running else None)(watched)

@@ -17,6 +17,7 @@ runs folder (no separators, no ``..``, no hidden names).
 """
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import json
@@ -36,7 +37,9 @@ from .train import load_config, read_log  # one config loader and one log reader
 __all__ = [
     "RUNS_DIR", "CHECKPOINTS_DIR", "LOCK_NAME", "TrainingBusyError", "Run", "Checkpoint",
     "runs_dir", "checkpoints_dir", "validate_run_name", "run_path", "default_run_name", "train_command",
-    "launch", "run_status", "list_runs", "current_run", "stop", "read_log", "list_checkpoints",
+    "launch", "run_status", "list_runs", "current_run", "stop", "read_log", "list_checkpoints", "training_lock",
+    "active_run",
+    "LOCK_FD_ENV", "ACTIVE_WINDOW_S",
 ]
 
 RUNS_DIR = "runs"                #: default runs folder, relative to the working directory (env CTXCTRL_RUNS)
@@ -49,6 +52,8 @@ CONTROLLER_NAME = "controller.pt"
 _NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 _KEY_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_.]*")
 _TERMINAL = {"done": "done", "stopped": "stopped", "error": "failed"}
+LOCK_FD_ENV = "CTXCTRL_TRAINING_LOCK_FD"  #: set for a launched trainer: the inherited fd holding the lock
+ACTIVE_WINDOW_S = 60.0  #: a run not started here, unfinished, whose log changed this recently, is taken as training
 _CHILDREN: dict[int, tuple] = {}  # pid -> (Popen, run folder) this interpreter started, reaped by poll()
 
 
@@ -220,6 +225,60 @@ def current_run(root=None) -> str | None:
     return _read_lock(root).get("run") or "?"
 
 
+def active_run(root=None) -> str | None:
+    """Name of the run training now: the lock's holder, else one training outside the dashboard, else None."""
+    held = current_run(root)
+    if held is not None:
+        return held
+    return next((r.name for r in list_runs(root) if r.external), None)
+
+
+@contextlib.contextmanager
+def training_lock(out, lock_wait_s: float = 0.5):
+    """Hold the training lock of ``out``'s runs folder while a trainer runs in this process.
+
+    For ``ctxctrl train``: a trainer started by :func:`launch` already holds it (inherited, see
+    :data:`LOCK_FD_ENV`) and this is a no-op; one started from a shell takes it here, so the dashboard
+    refuses a second training meanwhile, and is itself refused (TrainingBusyError) while another runs.
+    """
+    inherited = os.environ.get(LOCK_FD_ENV)
+    if inherited and inherited.isdigit():
+        try:
+            os.fstat(int(inherited))
+            yield
+            return
+        except OSError:
+            pass
+    out = Path(out)
+    root = out.resolve().parent
+    root.mkdir(parents=True, exist_ok=True)
+    fd = os.open(_lock_path(root), os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        if not _try_flock(fd, fcntl.LOCK_EX, lock_wait_s):
+            raise _busy(root)
+        _write_lock(fd, {"pid": os.getpid(), "run": out.name,
+                         "started": datetime.now(timezone.utc).isoformat(timespec="seconds")})
+        yield
+    finally:
+        os.close(fd)
+
+
+def _busy(root=None, name: str | None = None, age_s: float | None = None) -> TrainingBusyError:
+    if name is not None:
+        return TrainingBusyError(
+            f"run {name!r} is training outside the dashboard (its log was written {age_s:.0f} s ago); only one "
+            "training at a time — wait for it to finish or stop it where it was started")
+    owner = _read_lock(root)
+    return TrainingBusyError(
+        f"a training run is already going on: {owner.get('run', '?')!r} (PID {owner.get('pid', '?')}, "
+        f"started {owner.get('started', '?')}); only one training at a time — stop it or wait for it to finish")
+
+
+def _write_lock(fd: int, data: dict) -> None:
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, json.dumps(data).encode(), 0)
+
+
 # ---------------------------------------------------------------------------------------------- processes
 def _reap(wait_s: float = 0.0, folder_of: Path | None = None) -> None:
     """Collect the exit codes of finished children into their ``run.json``.
@@ -295,24 +354,22 @@ def launch(name, *, root=None, command: Sequence[str] | None = None, lock_wait_s
                               "choose a writable folder (CTXCTRL_RUNS)") from exc
     try:
         if not _try_flock(fd, fcntl.LOCK_EX, lock_wait_s):
-            owner = _read_lock(root)
-            raise TrainingBusyError(
-                f"a training run is already going on: {owner.get('run', '?')!r} (PID {owner.get('pid', '?')}, "
-                f"started {owner.get('started', '?')}); only one training at a time — stop it or wait for it "
-                "to finish")
+            raise _busy(root)
+        for other in list_runs(root):  # one started from a shell that does not take the lock
+            if other.external:
+                raise _busy(name=other.name, age_s=other.log_age_s)
         folder.mkdir(exist_ok=True)
-        started = datetime.now(timezone.utc).isoformat(timespec="seconds")
+        now = datetime.now(timezone.utc)
+        started = now.isoformat(timespec="seconds")
         _write_json_atomic(folder / RUN_FILE, {"name": name, "argv": argv, "started": started,
-                                               "pid": None, "returncode": None})
-        child_env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
+                                               "started_unix": now.timestamp(), "pid": None, "returncode": None})
+        child_env = dict(os.environ, PYTHONUNBUFFERED="1", **{LOCK_FD_ENV: str(fd)}, **(env or {}))
         with open(folder / OUTPUT_NAME, "ab") as out:
             proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
                                     env=child_env, start_new_session=True, pass_fds=(fd,), close_fds=True)
         _CHILDREN[proc.pid] = (proc, folder)
         _update_run_file(folder, pid=proc.pid)
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, json.dumps({"pid": proc.pid, "run": name, "started": started,
-                                  "launcher_pid": os.getpid()}).encode(), 0)
+        _write_lock(fd, {"pid": proc.pid, "run": name, "started": started, "launcher_pid": os.getpid()})
     finally:
         os.close(fd)  # the child keeps its inherited copy, and with it the lock, until it exits
     return run_status(name, root)
@@ -350,6 +407,8 @@ class Run:
     started: str | None = None   #: ISO time of the launch
     returncode: int | None = None
     events: tuple = field(default=(), repr=False)  #: the log's events
+    external: bool = False       #: training, but started outside the dashboard (no PID known, no stop here)
+    log_age_s: float | None = None  #: seconds since the log was last written
 
     @property
     def running(self) -> bool:
@@ -370,6 +429,9 @@ class Run:
             return f"failed: {text or self.output_tail(1) or f'exit code {self.returncode}'}"
         if self.state == "interrupted":
             return "interrupted (the process ended without finishing); launch it again to resume"
+        if self.external:
+            return (f"running outside the dashboard (log written {self.log_age_s:.0f} s ago); "
+                    "stop it where it was started")
         last = self.last_iteration
         return f"{self.state}" + (f", iteration {last}" if last is not None else "")
 
@@ -443,19 +505,42 @@ def run_status(name, root=None) -> Run:
         info = {}
     events = tuple(read_log(folder / LOG_NAME))
     returncode = info.get("returncode")
+    try:
+        age = time.time() - (folder / LOG_NAME).stat().st_mtime
+    except OSError:
+        age = None
+    external = False
     if running:
         state, pid = "running", _read_lock(root).get("pid")
     else:
         pid = None
         last = next((e.get("event") for e in reversed(events) if e.get("event") in _TERMINAL), None)
-        if last is not None:
+        if last is not None and _after_last_start(events, last):
             state = _TERMINAL[last]
-        elif isinstance(returncode, int) and returncode > 0:
+        elif isinstance(returncode, int) and returncode > 0 and _launched_here(info, events):
             state = "failed"  # exited with an error before logging one (a signal, < 0, is an interruption)
+        elif not _launched_here(info, events) and age is not None and age < ACTIVE_WINDOW_S:
+            state, external = "running", True  # e.g. `ctxctrl train` from a shell, without the lock
         else:
             state = "interrupted"
     return Run(name=name, path=folder, state=state, pid=pid, started=info.get("started"),
-               returncode=returncode, events=events)
+               returncode=returncode, events=events, external=external, log_age_s=age)
+
+
+def _after_last_start(events, terminal: str) -> bool:
+    """True if the last terminal event comes after the last "start" (a resumed run starts again)."""
+    kinds = [e.get("event") for e in events]
+    last_start = max((i for i, k in enumerate(kinds) if k == "start"), default=-1)
+    return max(i for i, k in enumerate(kinds) if k == terminal) > last_start
+
+
+def _launched_here(info: dict, events) -> bool:
+    """True if the latest start in the log belongs to the launch recorded in ``run.json`` (by :func:`launch`)."""
+    started = info.get("started_unix")
+    if not isinstance(started, (int, float)):
+        return False
+    starts = [e.get("time") for e in events if e.get("event") == "start" and isinstance(e.get("time"), (int, float))]
+    return not starts or starts[-1] >= started - 1.0
 
 
 def list_runs(root=None) -> list[Run]:

@@ -236,3 +236,19 @@ def test_stop_button_ends_a_running_training(app):
         assert any(m.value == "stopped" for m in app.metric)
     finally:
         runs.stop("slow", kill=True)
+
+
+def test_training_page_shows_a_run_started_outside_the_dashboard(app, tmp_path):
+    import json
+
+    folder = tmp_path / "runs" / "shell"
+    folder.mkdir(parents=True)
+    (folder / "log.jsonl").write_text(json.dumps({"event": "start", "time": time.time(), "config": {}}) + "\n"
+                                      + json.dumps({"event": "iter", "iter": 7, "stage": 3, "loss": 0.2}) + "\n")
+    app.switch_page("app_pages/training.py").run()
+    ok(app)
+    assert any("shell" in i.value and "going on" in i.value for i in app.info)
+    assert any("outside the dashboard" in i.value for i in app.info)
+    assert not [b for b in app.button if b.label.startswith("Stop")]  # no PID: nothing to stop from here
+    button(app, "Launch training").click().run()
+    assert any("training outside the dashboard" in e.value for e in app.error)

@@ -220,3 +220,64 @@ def test_list_checkpoints_lists_shipped_ones_first(tmp_path):
     wait_until_finished(runs.launch("r1", root=root, command=fake(n=1)).name, root)
     labels = [c.label for c in runs.list_checkpoints(tmp_path / "checkpoints", root)]
     assert labels == ["shipped: contextual", "run: r1 (done)"]
+
+
+def _external_run(root, name, age_s=0.0, with_checkpoint=True):
+    """A run folder as `ctxctrl train` from a shell leaves it: a log, maybe weights, no run.json."""
+    folder = root / name
+    folder.mkdir(parents=True)
+    log = folder / "log.jsonl"
+    log.write_text(json.dumps({"event": "start", "time": time.time() - age_s, "config": {}}) + "\n"
+                   + json.dumps({"event": "iter", "iter": 1, "loss": 0.5}) + "\n")
+    if with_checkpoint:
+        (folder / "controller.pt").write_bytes(b"x")
+    os.utime(log, (time.time() - age_s, time.time() - age_s))
+    return folder
+
+
+def test_run_training_outside_the_dashboard_counts_as_running_and_blocks_a_launch(tmp_path):
+    root = tmp_path / "runs"
+    _external_run(root, "shell")
+    run = runs.run_status("shell", root)
+    assert run.running and run.external and run.checkpoint is None and "outside the dashboard" in run.message
+    assert runs.list_checkpoints(tmp_path / "none", root) == []  # its weights are still being written
+    with pytest.raises(runs.TrainingBusyError, match="'shell' is training outside the dashboard"):
+        runs.launch("mine", root=root, command=fake())
+    assert not runs.stop("shell", root)  # no PID known: stop it where it was started
+
+
+def test_an_old_unfinished_external_run_reads_as_interrupted(tmp_path):
+    root = tmp_path / "runs"
+    _external_run(root, "old", age_s=10 * runs.ACTIVE_WINDOW_S)
+    run = runs.run_status("old", root)
+    assert run.state == "interrupted" and not run.external and run.checkpoint is not None
+    assert wait_until_finished(runs.launch("new", root=root, command=fake()).name, root).state == "done"
+
+
+def test_training_lock_lets_a_shell_trainer_and_the_dashboard_exclude_each_other(tmp_path):
+    root = tmp_path / "runs"
+    with runs.training_lock(root / "cli"):
+        assert runs.current_run(root) == "cli"
+        with pytest.raises(runs.TrainingBusyError, match="'cli'"):
+            runs.launch("dash", root=root, command=fake())
+        with pytest.raises(runs.TrainingBusyError):
+            with runs.training_lock(root / "cli2"):
+                pass
+    assert runs.current_run(root) is None
+    runs.launch("dash", root=root, command=fake(n=500, pause=0.05))
+    try:
+        with pytest.raises(runs.TrainingBusyError, match="'dash'"):
+            with runs.training_lock(root / "cli"):
+                pass
+    finally:
+        runs.stop("dash", root, kill=True)
+        wait_until_finished("dash", root)
+
+
+def test_a_launched_trainer_inherits_the_lock_and_training_lock_is_then_a_no_op(tmp_path):
+    root = tmp_path / "runs"
+    code = ("import os, sys\nfrom ctxctrl import runs\nwith runs.training_lock(sys.argv[1]):\n"
+            "    print('inherited', os.environ.get(runs.LOCK_FD_ENV) is not None, runs.current_run(sys.argv[2]))\n")
+    run = runs.launch("child", root=root, command=[sys.executable, "-c", code, "{out}", str(root)])
+    run = wait_until_finished(run.name, root)
+    assert "inherited True child" in run.output_tail(), run.output_tail()
