@@ -175,9 +175,13 @@ def _nmpc_task(name, theta, refs, x0, u_prev, identified_theta, noise, seeds, nm
 
     torch.set_num_threads(1)
 
+    options = dict(nmpc_options)
+    preview = options.pop("preview", None)
+
     def make(index):
         identified = None if identified_theta is None else PlantBatch(identified_theta[index])
-        return make_controller(name, identified=identified, **nmpc_options)  # the solver is cached
+        kw = dict(options, preview=refs[index]) if preview is True else dict(options, preview=preview)
+        return make_controller(name, identified=identified, **kw)  # the solver is cached
 
     return _run_episodes(make, PlantBatch(theta), refs, InitialConditions(x0, u_prev), noise, seeds)
 
@@ -218,7 +222,8 @@ def compare(controllers: Sequence[str], plants: PlantBatch, references, *, noise
         Keyword arguments of :func:`ctxctrl.identify.identify` for the ``nmpc-id-*`` controllers
         (default: the paper's recipe with the experiment's noise).
     nmpc_options : dict, optional
-        Extra :class:`~ctxctrl.controllers.nmpc.NMPC` options for every NMPC.
+        Extra :class:`~ctxctrl.controllers.nmpc.NMPC` options for every NMPC; ``preview=True`` gives each
+        NMPC episode its own true future reference.
     progress : callable, optional
         ``progress(fraction_done, message)``.
     """
@@ -682,6 +687,8 @@ def configure_parser(parser) -> None:
     parser.add_argument("--contextual", default=None, help="checkpoint of the contextual controller")
     parser.add_argument("--state-estimate", default="true", choices=("true", "ekf"),
                         help="NMPC initial state: the true plant state (paper) or an EKF on the measurement")
+    parser.add_argument("--preview", action="store_true",
+                        help="NMPC sees the true future reference (default: reference held over the horizon)")
     parser.add_argument("--no-html", action="store_true", help="skip the HTML figures")
 
 
@@ -707,7 +714,7 @@ def run(args) -> int:
         raise ValueError(f"--levels must be numbers in % separated by commas; got {args.levels!r}") from None
     out = Path(args.out)
     common = dict(workers=args.workers, contextual_path=args.contextual, length=args.length,
-                  nmpc_options={"state_estimate": args.state_estimate})
+                  nmpc_options={"state_estimate": args.state_estimate, **({"preview": True} if args.preview else {})})
     if "contextual" in controllers:
         _, note = contextual_status(args.contextual)
         if note:

@@ -57,6 +57,15 @@ def test_identified_nmpc_gets_its_own_rows_in_blocks_of_episodes(noisy):
     assert res.trajectories["NMPC id N=2"].batch_size == 5
 
 
+def test_preview_option_gives_each_episode_its_own_future_reference():
+    plants, refs = sample_plants(3, seed=0), np.array([[25.0] * 5 + [21.0] * 10, [25.0] * 8 + [23.0] * 7,
+                                                       [25.0] * 15])
+    plain = evaluate.compare(("nmpc-oracle-3",), plants, refs, workers=1)
+    ahead = evaluate.compare(("nmpc-oracle-3",), plants, refs, workers=1, nmpc_options={"preview": True})
+    a, b = plain.trajectories["NMPC oracle N=3"].m_rmse, ahead.trajectories["NMPC oracle N=3"].m_rmse
+    assert np.all(b[:2] < a[:2]) and b[2] == pytest.approx(a[2], abs=1e-6)
+
+
 def test_noise_is_the_same_for_every_controller_and_batching():
     a = evaluate.paper_protocol(("pid",), n_plants=3, length=10, workers=1, seed=4)
     b = evaluate.paper_protocol(("pid", "nmpc-oracle-2"), n_plants=3, length=10, workers=2, seed=4)
