@@ -252,3 +252,43 @@ def test_training_page_shows_a_run_started_outside_the_dashboard(app, tmp_path):
     assert not [b for b in app.button if b.label.startswith("Stop")]  # no PID: nothing to stop from here
     button(app, "Launch training").click().run()
     assert any("training outside the dashboard" in e.value for e in app.error)
+
+
+def test_a_corrupt_checkpoint_in_the_sidebar_is_an_error_not_a_crash(tmp_path, monkeypatch):
+    import json
+
+    folder = tmp_path / "runs" / "corrupt"
+    folder.mkdir(parents=True)
+    (folder / "log.jsonl").write_text(json.dumps({"event": "done", "iter": 1}) + "\n")
+    (folder / "controller.pt").write_bytes(b"not a checkpoint")
+    monkeypatch.setenv("CTXCTRL_RUNS", str(tmp_path / "runs"))
+    monkeypatch.setenv("CTXCTRL_CHECKPOINTS", str(tmp_path / "no-shipped"))
+    at = AppTest.from_file(str(ROOT / "app.py"), default_timeout=60).run()
+    assert not at.exception
+    assert at.selectbox(key="sidebar_checkpoint").value == "run: corrupt (done)"
+    assert any("not a valid ctxctrl checkpoint" in e.value and "Choose another" in e.value for e in at.error)
+    assert at.session_state["checkpoint_path"] is None  # no page will try to use it
+
+
+def test_closed_loop_runs_the_contextual_controller_of_the_sidebar_checkpoint(tmp_path, monkeypatch):
+    import json
+
+    from ctxctrl.controllers.contextual import save_model
+    from ctxctrl.model import ContextualControllerModel, ControllerConfig
+
+    folder = tmp_path / "runs" / "small"
+    folder.mkdir(parents=True)
+    config = ControllerConfig(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=100)
+    save_model(ContextualControllerModel(config), folder / "controller.pt", meta={"stage": 1, "iter": 5})
+    (folder / "log.jsonl").write_text(json.dumps({"event": "done", "iter": 5}) + "\n")
+    monkeypatch.setenv("CTXCTRL_RUNS", str(tmp_path / "runs"))
+    monkeypatch.setenv("CTXCTRL_CHECKPOINTS", str(tmp_path / "no-shipped"))
+    at = AppTest.from_file(str(ROOT / "app.py"), default_timeout=120).run()
+    ok(at)
+    assert any("stage 1 · iter 5" in c.value for c in at.caption)
+    at.switch_page("app_pages/closed_loop.py").run()
+    assert at.multiselect(key="cl_controllers").value == ["contextual controller", "PID (tuned on the nominal plant)"]
+    button(at, "Run comparison").click().run()
+    assert not at.exception
+    result = at.session_state["cl_results"]["result"]
+    assert list(result.trajectories) == ["contextual", "PID"] and not result.notes
