@@ -85,6 +85,8 @@ with st.form("cl_form"):
                             default=[c for c in (CONTEXTUAL, PID) if c in available], key="cl_controllers")
     horizon = c2.number_input("NMPC horizon [samples]", 1, 30, 10, key="cl_horizon",
                               help="The paper uses 5 and 10; about 10-30 ms per solve at 10.")
+    ekf = st.toggle("NMPC state from an EKF on the measured output (off: the true state, as in the paper)",
+                    value=False, key="cl_ekf")
     run = st.form_submit_button("Run comparison", type="primary", disabled=reference is None)
 
 
@@ -123,6 +125,7 @@ if run:
                 # workers=1: NMPC solves in this process (never fork the server); the lock serialises IPOPT
                 result = evaluate.compare(names, plants, reference, noise=noise, seed=seed(), workers=1,
                                           contextual_path=checkpoint, title="closed loop",
+                                          nmpc_options={"state_estimate": "ekf" if ekf else "true"},
                                           progress=lambda f, msg: bar.progress(min(1.0, f), text=msg))
             bar.progress(1.0, text="done")
             st.session_state["cl_results"] = {"result": result,
@@ -150,6 +153,8 @@ if entry:
     st.dataframe(summary, hide_index=True, key="cl_summary",
                  column_config={c: st.column_config.NumberColumn(format="%.4f")
                                 for c in summary.columns if "[%]" in c or "[ms]" in c})
+    st.caption("time per step: the controller's wall time per sample and episode; noise-free, the PID and the "
+               "contextual controller run all episodes in one call, so theirs is shared among them.")
     if summary["diverged"].sum():
         st.warning("Some episodes left the plant's physical range and were stopped (their M-RMSE is inf).")
     metrics = result.metrics_frame()

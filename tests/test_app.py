@@ -96,10 +96,11 @@ def test_closed_loop_compares_pid_and_both_nmpcs_side_by_side(app):
                                                      "NMPC identified"])
     app.number_input(key="cl_horizon").set_value(3)
     app.toggle(key="cl_noise").set_value(True)
+    app.toggle(key="cl_ekf").set_value(True)
     button(app, "Run comparison").click().run()
     ok(app)
     result = app.session_state["cl_results"]["result"]
-    assert list(result.trajectories) == ["PID", "NMPC oracle N=3", "NMPC id N=3"]
+    assert list(result.trajectories) == ["PID", "NMPC oracle N=3 EKF", "NMPC id N=3 EKF"]
     assert result.identification is not None
     assert all(t.y.shape == (1, 70) for t in result.trajectories.values())
     summary = next(d.value for d in app.dataframe if "controller" in d.value.columns)
