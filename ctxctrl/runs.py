@@ -503,7 +503,7 @@ def run_status(name, root=None) -> Run:
         info = info if isinstance(info, dict) else {}
     except (OSError, ValueError):
         info = {}
-    events = tuple(read_log(folder / LOG_NAME))
+    events = _events(folder / LOG_NAME)
     returncode = info.get("returncode")
     try:
         age = time.time() - (folder / LOG_NAME).stat().st_mtime
@@ -525,6 +525,26 @@ def run_status(name, root=None) -> Run:
             state = "interrupted"
     return Run(name=name, path=folder, state=state, pid=pid, started=info.get("started"),
                returncode=returncode, events=events, external=external, log_age_s=age)
+
+
+_LOG_CACHE: dict = {}  # path -> ((mtime_ns, size), events): a page rerun re-reads only logs that changed
+
+
+def _events(path: Path) -> tuple:
+    """The log's events as a tuple, re-read only when the file's modification time or size changed."""
+    try:
+        st = path.stat()
+    except OSError:
+        return ()
+    stamp = (st.st_mtime_ns, st.st_size)
+    hit = _LOG_CACHE.get(path)
+    if hit is not None and hit[0] == stamp:
+        return hit[1]
+    events = tuple(read_log(path))
+    if len(_LOG_CACHE) > 256:
+        _LOG_CACHE.clear()
+    _LOG_CACHE[path] = (stamp, events)
+    return events
 
 
 def _after_last_start(events, terminal: str) -> bool:
