@@ -514,8 +514,8 @@ def run_status(name, root=None) -> Run:
         state, pid = "running", _read_lock(root).get("pid")
     else:
         pid = None
-        last = next((e.get("event") for e in reversed(events) if e.get("event") in _TERMINAL), None)
-        if last is not None and _after_last_start(events, last):
+        last = _end_event(events)
+        if last is not None:
             state = _TERMINAL[last]
         elif isinstance(returncode, int) and returncode > 0 and _launched_here(info, events):
             state = "failed"  # exited with an error before logging one (a signal, < 0, is an interruption)
@@ -547,11 +547,18 @@ def _events(path: Path) -> tuple:
     return events
 
 
-def _after_last_start(events, terminal: str) -> bool:
-    """True if the last terminal event comes after the last "start" (a resumed run starts again)."""
-    kinds = [e.get("event") for e in events]
-    last_start = max((i for i, k in enumerate(kinds) if k == "start"), default=-1)
-    return max(i for i, k in enumerate(kinds) if k == terminal) > last_start
+def _end_event(events) -> str | None:
+    """The kind of the last "done" / "stopped" / "error" event if the run did nothing after it, else None.
+
+    A run resumed after an end logs on (iterations, a new "start"); only "checkpoint" lines may follow an end.
+    """
+    for e in reversed(events):
+        kind = e.get("event")
+        if kind in _TERMINAL:
+            return kind
+        if kind != "checkpoint":
+            return None
+    return None
 
 
 def _launched_here(info: dict, events) -> bool:

@@ -281,3 +281,16 @@ def test_a_launched_trainer_inherits_the_lock_and_training_lock_is_then_a_no_op(
     run = runs.launch("child", root=root, command=[sys.executable, "-c", code, "{out}", str(root)])
     run = wait_until_finished(run.name, root)
     assert "inherited True child" in run.output_tail(), run.output_tail()
+
+
+def test_a_run_that_went_on_after_a_stop_is_not_stopped(tmp_path):
+    root = tmp_path / "runs"
+    folder = _external_run(root, "resumed", age_s=10 * runs.ACTIVE_WINDOW_S)
+    with open(folder / "log.jsonl", "a") as f:
+        f.write(json.dumps({"event": "stopped", "iter": 1}) + "\n")
+        f.write(json.dumps({"event": "iter", "iter": 2, "loss": 0.4}) + "\n")
+    os.utime(folder / "log.jsonl", (time.time() - 600, time.time() - 600))
+    assert runs.run_status("resumed", root).state == "interrupted"
+    with open(folder / "log.jsonl", "a") as f:
+        f.write(json.dumps({"event": "done", "iter": 2}) + "\n" + json.dumps({"event": "checkpoint", "iter": 2}) + "\n")
+    assert runs.run_status("resumed", root).state == "done"
