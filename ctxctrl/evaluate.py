@@ -236,6 +236,8 @@ def compare(controllers: Sequence[str], plants: PlantBatch, references, *, noise
     workers = default_workers() if workers is None else workers
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
         raise ValueError(f"workers (NMPC worker processes) must be an integer >= 1; got {workers!r}")
+    if not isinstance(plants, PlantBatch):
+        raise TypeError(f"plants must be a PlantBatch (see ctxctrl.sample_plants); got {type(plants).__name__}")
     noise = Noise() if noise is None else noise
     refs = check_reference(references)
     n = len(plants)
