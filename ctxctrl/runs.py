@@ -10,7 +10,8 @@ One training at a time. The lock is ``runs/.training.lock``: it holds the owner'
 the *proof* of ownership is an exclusive ``flock`` on that file, taken by the launcher and inherited by the
 training process. The kernel releases it when the process exits, however it exits (SIGKILL included), so a
 lock left behind by a dead process never blocks a launch, and two launches racing each other cannot both
-win: exactly one ``flock`` succeeds.
+win: exactly one ``flock`` succeeds. A trainer started from a shell takes the same lock with
+:func:`training_lock`; one that does not (no ``run.json``, log still changing) is still seen as training.
 
 Processes start from an argument list (never a shell) in their own session; run names are confined to the
 runs folder (no separators, no ``..``, no hidden names).
@@ -37,9 +38,8 @@ from .train import load_config, read_log  # one config loader and one log reader
 __all__ = [
     "RUNS_DIR", "CHECKPOINTS_DIR", "LOCK_NAME", "TrainingBusyError", "Run", "Checkpoint",
     "runs_dir", "checkpoints_dir", "validate_run_name", "run_path", "default_run_name", "train_command",
-    "launch", "run_status", "list_runs", "current_run", "stop", "read_log", "list_checkpoints", "training_lock",
-    "active_run",
-    "LOCK_FD_ENV", "ACTIVE_WINDOW_S",
+    "launch", "run_status", "list_runs", "current_run", "active_run", "stop", "read_log", "list_checkpoints",
+    "training_lock", "LOCK_FD_ENV", "ACTIVE_WINDOW_S",
 ]
 
 RUNS_DIR = "runs"                #: default runs folder, relative to the working directory (env CTXCTRL_RUNS)
