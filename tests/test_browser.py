@@ -34,7 +34,7 @@ if not (os.path.exists(CHROMIUM) and os.path.exists(CHROMEDRIVER)):
     pytest.skip(f"the browser test needs Debian's chromium and chromedriver ({CHROMIUM}, {CHROMEDRIVER} absent): "
                 "apt-get install -y chromium chromium-driver", allow_module_level=True)
 webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is not installed (pip install -e '.[test]')")
-from selenium.common.exceptions import StaleElementReferenceException  # noqa: E402
+from selenium.common.exceptions import ElementNotInteractableException, StaleElementReferenceException  # noqa: E402
 from selenium.webdriver.common.by import By  # noqa: E402
 from selenium.webdriver.common.keys import Keys  # noqa: E402
 from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
@@ -105,7 +105,8 @@ def browser(tmp_path):
 
 
 def wait(driver, condition, timeout=TIMEOUT, what="the page"):
-    return WebDriverWait(driver, timeout, poll_frequency=0.25, ignored_exceptions=(StaleElementReferenceException,)).until(
+    return WebDriverWait(driver, timeout, poll_frequency=0.25,
+                         ignored_exceptions=(StaleElementReferenceException, ElementNotInteractableException)).until(
         lambda d: condition(d), message=f"timed out waiting for {what}")
 
 
@@ -193,11 +194,33 @@ def download_csv(driver, label, timeout=30):
     raise AssertionError(f"no CSV downloaded for {label!r}")
 
 
-def run_comparison(driver, url, seed):
-    """On Closed loop: the sidebar seed, 4 plants (the default) sampled at ± 5 %; returns the downloaded CSV."""
+def add_option(driver, label, option):
+    """Pick ``option`` in the multiselect with this aria-label (type it, then Enter)."""
+    box = wait(driver, lambda d: next(iter(d.find_elements(By.CSS_SELECTOR, f'input[aria-label^="{label}"]')), None),
+               what=f"multiselect {label!r}")
+    driver.execute_script("arguments[0].scrollIntoView({block: 'center'});", box)
+
+    def pick(d):
+        box.click()
+        box.send_keys(option)
+        time.sleep(0.3)
+        box.send_keys(Keys.ENTER)
+        time.sleep(0.3)
+        box.send_keys(Keys.ESCAPE)
+        return True
+
+    wait(driver, pick, timeout=20, what=f"{option!r} to be picked")  # a rerun may still be greying the form
+
+
+def run_comparison(driver, url, seed, nmpc_horizon=None):
+    """On Closed loop: the sidebar seed, 4 plants (the default) sampled at ± 5 %, the default controllers
+    (and the oracle NMPC at ``nmpc_horizon``); returns the downloaded CSV."""
     open_page(driver, url, "closed_loop")
     set_number(driver, "seed", seed)
     choose_radio(driver, "sampled at a chosen perturbation")
+    if nmpc_horizon:
+        add_option(driver, "controllers to compare", "NMPC oracle")
+        type_into(driver, "NMPC horizon [samples]", nmpc_horizon, commit=False)
     click(driver, button(driver, "Run comparison"))
     wait(driver, lambda d: len(plotly_charts(d)) >= 2 and d.find_elements(By.XPATH, "//*[contains(text(), '3 · Results')]")
          and idle(d), what="the comparison's results")
@@ -280,8 +303,8 @@ def test_two_sessions_running_at_the_same_time_get_their_own_results(server, tmp
     frames, failures = {}, []
 
     def go(driver, seed):
-        try:
-            frames[seed] = run_comparison(driver, server, seed)
+        try:  # one session also runs an NMPC: the sessions share the server's solver, one at a time
+            frames[seed] = run_comparison(driver, server, seed, nmpc_horizon=3 if seed == 11 else None)
         except Exception as exc:  # reported below, with the other session's outcome
             failures.append(f"seed {seed}: {type(exc).__name__}: {exc}")
 
@@ -300,4 +323,6 @@ def test_two_sessions_running_at_the_same_time_get_their_own_results(server, tmp
         pid = got[got["controller"] == "PID"].reset_index(drop=True)
         assert len(pid) == len(want) == 400
         np.testing.assert_allclose(pid["X2 [%]"], want["X2 [%]"], rtol=1e-9)
-    assert not np.allclose(frames[11]["X2 [%]"], frames[22]["X2 [%]"])
+    assert "NMPC oracle N=3" in set(frames[11]["controller"]) and "NMPC oracle N=3" not in set(frames[22]["controller"])
+    pid = [f[f["controller"] == "PID"]["X2 [%]"].to_numpy() for f in (frames[11], frames[22])]
+    assert not np.allclose(*pid)
