@@ -21,11 +21,11 @@ if busy:
     st.info(f"Training run **{busy}** is going on; a new launch is refused until it ends or is stopped.")
 
 checkpoints = runs.list_checkpoints()
+if st.session_state.pop("train_fresh_name", False) or "train_name" not in st.session_state:  # a launch used it
+    st.session_state["train_name"] = runs.default_run_name()
 with st.form("train_form"):
-    default_name = st.session_state.setdefault("train_default_name", runs.default_run_name())
     c1, c2 = st.columns(2)
-    name = c1.text_input("run name (a folder under runs/; an existing run resumes)", default_name, key="train_name",
-                         max_chars=64)
+    name = c1.text_input("run name (a folder under runs/; an existing run resumes)", key="train_name", max_chars=64)
     stage = c2.selectbox("curriculum stage", list(STAGE_NAMES), index=1, key="train_stage",
                          format_func=lambda s: f"{s}: {STAGE_NAMES[s]}")
     c1, c2, c3 = st.columns(3)
@@ -49,7 +49,7 @@ if launch:
         error("Not launched", exc)
     else:
         st.session_state["train_watch"] = run.name
-        st.session_state.pop("train_default_name", None)
+        st.session_state["train_fresh_name"] = True
         st.success(f"Launched run **{run.name}** (PID {run.pid}).")
 
 # ------------------------------------------------------------------------------------------ watch

@@ -177,6 +177,7 @@ def test_training_launch_finishes_and_its_checkpoint_reaches_the_sidebar(app):
     app.run()
     ok(app)
     assert "run: tiny (done)" in app.selectbox(key="sidebar_checkpoint").options
+    assert app.text_input(key="train_name").value.startswith("run-")  # a fresh name for the next launch
     assert app.get("plotly_chart")  # loss and validation curves
     assert any("paper iterations" in d.value.columns for d in app.dataframe)  # the run's Table 3
 
