@@ -18,6 +18,7 @@ distributed run (``torchrun``) draws its own plants. Rank 0 alone writes the log
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import json
 import math
@@ -40,8 +41,8 @@ from .plant import (INPUT_HIGH, INPUT_LOW, nominal_plant, paper_initial_conditio
 from .references import REFERENCE_MODEL, random_step_references
 from .settings import from_plain_dict
 
-__all__ = ["StageConfig", "TrainConfig", "ClosedLoopRollout", "Trainer", "read_log", "load_config",
-           "configure_parser", "run", "STAGE_NAMES"]
+__all__ = ["StageConfig", "TrainConfig", "ClosedLoopRollout", "Trainer", "TrainingDiverged", "read_log",
+           "load_config", "configure_parser", "run", "STAGE_NAMES"]
 
 STAGE_NAMES = {1: "fixed plant, reference and initial condition", 2: "random plants",
                3: "random plants and references", 4: "random plants, references and initial conditions"}
@@ -189,6 +190,10 @@ def load_config(path=None, overrides=()) -> TrainConfig:
             raise ValueError(f"unknown training setting {key!r}; allowed: {sorted(d)}")
         _set_dotted(d, key, value)
     return TrainConfig.from_dict(d)
+
+
+class TrainingDiverged(RuntimeError):
+    """Non-finite losses or gradients persisted after every rollback; the last checkpoint is intact."""
 
 
 # --------------------------------------------------------------------------------------------- rollout
@@ -517,7 +522,7 @@ class Trainer:
                    f"even after lowering the step size to {st['lr_scale']:.3g} x lr; the last checkpoint is intact")
             if self.is_main:
                 self.log.write("error", iter=st["iter"], message=msg)
-            raise RuntimeError(msg)
+            raise TrainingDiverged(msg)
 
 
 def _fmt(v):
@@ -583,11 +588,22 @@ def run(args) -> int:
         if not torch.cuda.is_available():
             raise ValueError("device 'cuda' requested but no CUDA device is available; use --device cpu")
         torch.cuda.set_device(_local_rank())
+    from .runs import TrainingBusyError, training_lock
+
+    rank, _ = _dist_rank_world()
     try:
-        trainer = Trainer(config, args.out, init=args.init,
-                          progress=not args.quiet and not os.environ.get("CTXCTRL_QUIET"))
-        signal.signal(signal.SIGTERM, trainer.request_stop)
-        state = trainer.train()
+        # one training at a time per runs folder (rank 0 holds the lock for the whole distributed run)
+        with training_lock(args.out) if rank == 0 else contextlib.nullcontext():
+            trainer = Trainer(config, args.out, init=args.init,
+                              progress=not args.quiet and not os.environ.get("CTXCTRL_QUIET"))
+            signal.signal(signal.SIGTERM, trainer.request_stop)
+            state = trainer.train()
+    except TrainingBusyError as exc:
+        print(f"ctxctrl train: refused: {exc}", file=sys.stderr)
+        return 3
+    except TrainingDiverged as exc:
+        print(f"ctxctrl train: {exc}", file=sys.stderr)
+        return 1
     finally:
         if distributed:
             import torch.distributed as dist

@@ -95,7 +95,7 @@ def test_non_finite_loss_rolls_back_and_never_reaches_a_checkpoint(tmp_path, mon
         return real(self, *args) * float("nan")
 
     monkeypatch.setattr(train_mod.ClosedLoopRollout, "forward", nan_forward)
-    with pytest.raises(RuntimeError, match="diverged"):
+    with pytest.raises(train_mod.TrainingDiverged, match="diverged"):
         Trainer(cfg, tmp_path, progress=False).train()
     events = [e["event"] for e in read_log(tmp_path / "log.jsonl")]
     assert events.count("rollback") == 3 and events[-1] == "error"
@@ -131,7 +131,7 @@ def test_read_log_tolerates_a_cut_last_line(tmp_path):
     assert read_log(p) == [{"event": "iter", "iter": 1}]
 
 
-KILL_ARGS = ["--quiet", "--max-iters", "12", "--stages", "1,2", "--batch-size", "4",
+KILL_ARGS = ["--quiet", "--max-iters", "40", "--stages", "1,2", "--batch-size", "4",
              "--set", "model.n_layer=1", "--set", "model.n_embd=8", "--set", "model.n_head=2", "--set", "model.d_mlp=16",
              "--set", "episode_length=30", "--set", "val_size=4", "--set", "val_every=4", "--set", "checkpoint_every=1",
              "--set", "threads=1", "--set", "stages.1.batch_size=1"]
@@ -192,3 +192,13 @@ def test_sigterm_saves_a_checkpoint_and_stops_cleanly(tmp_path):
     assert "stopped" in events or "done" in events
     state = json.loads(read_checkpoint(out / "ckpt.pt")["state"])
     assert state["iter"] >= 1
+
+
+def test_a_second_training_in_the_same_runs_folder_is_refused(tmp_path, capsys):
+    from ctxctrl import runs
+    from ctxctrl.cli import main
+
+    with runs.training_lock(tmp_path / "first"):
+        code = main(["train", "--out", str(tmp_path / "second"), "--max-iters", "1", "--quiet"])
+    assert code == 3 and "already going on" in capsys.readouterr().err
+    assert not (tmp_path / "second" / "ckpt.pt").exists()
