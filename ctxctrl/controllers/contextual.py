@@ -51,8 +51,9 @@ def read_checkpoint(path) -> dict:
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # truncated, corrupt, or carrying pickled code that weights_only refuses
+        detail = (str(exc).strip().splitlines() or ["empty or truncated file"])[0][:200]
         raise ValueError(f"{path} is not a valid ctxctrl checkpoint (refused to load: "
-                         f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from None
+                         f"{type(exc).__name__}: {detail})") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path} is not a valid ctxctrl checkpoint: expected a dict, got {type(data).__name__}")
     return data

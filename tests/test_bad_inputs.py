@@ -1,0 +1,139 @@
+"""The bad-input catalogue (issue "Reliability"): every row is a distinct bad input to the library, the CLI
+or the dashboard's run launcher; each must raise a clear error naming what was wrong and what is allowed,
+and leave no file behind. The README's Reliability section quotes the number of rows."""
+import os
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+import ctxctrl
+from ctxctrl import evaluate, runs
+from ctxctrl.cli import main as cli_main
+from ctxctrl.controllers.contextual import load_controller, save_model
+from ctxctrl.model import ContextualControllerModel, ControllerConfig
+from ctxctrl.plant import InitialConditions, PlantBatch
+
+P = ctxctrl.sample_plants(2, seed=0)
+R = np.full(20, 23.0)
+
+
+def _closed(**kw):
+    args = dict(controller=ctxctrl.PID(), plants=P, reference=R)
+    args.update(kw)
+    return ctxctrl.closed_loop(**args)
+
+
+class _Hostile:
+    def __reduce__(self):
+        return (os.system, ("touch pwned-marker",))
+
+
+def _checkpoint_file(tmp, kind):
+    path = tmp / f"{kind}.pt"
+    if kind == "missing":
+        return path
+    torch.manual_seed(0)
+    good = tmp / "good.pt"
+    save_model(ContextualControllerModel(ControllerConfig(n_layer=1, n_head=2, n_embd=8, d_mlp=16)), good)
+    if kind == "truncated":
+        path.write_bytes(good.read_bytes()[:300])
+    elif kind == "corrupt":
+        path.write_bytes(b"\x00garbage" * 100)
+    elif kind == "wrong-architecture":
+        data = torch.load(good, weights_only=True)
+        data["model"]["transformer.wte.weight"] = torch.zeros(4, 4)
+        torch.save(data, path)
+    elif kind == "hostile":
+        path.write_bytes(pickle.dumps({"format": "ctxctrl-controller", "x": _Hostile()}))
+    elif kind == "empty":
+        path.write_bytes(b"")
+    return path
+
+
+# (id, call, expected exception, words the message must contain)
+LIBRARY = [
+    ("reference NaN", lambda t: _closed(reference=np.full(20, np.nan)), ValueError, "finite"),
+    ("reference inf", lambda t: _closed(reference=np.r_[np.full(19, 23.0), np.inf]), ValueError, "finite"),
+    ("reference empty", lambda t: _closed(reference=[]), ValueError, "shape"),
+    ("reference 3-D", lambda t: _closed(reference=np.ones((2, 2, 2))), ValueError, "shape"),
+    ("reference rows vs plants", lambda t: _closed(reference=np.full((3, 20), 23.0)), ValueError, "cannot serve"),
+    ("reference level above 100 %", lambda t: _closed(reference=np.full(20, 130.0)), ValueError, "[0.0, 100.0]"),
+    ("reference level negative", lambda t: _closed(reference=np.full(20, -1.0)), ValueError, "levels"),
+    ("step rows empty", lambda t: ctxctrl.step_reference([]), ValueError, "empty"),
+    ("step rows unsorted", lambda t: ctxctrl.step_reference([(0, 22), (50, 23), (30, 21)]), ValueError, "increasing"),
+    ("step rows overlapping", lambda t: ctxctrl.step_reference([(0, 22), (30, 23), (30, 21)]), ValueError, "duplicate"),
+    ("step first time not 0", lambda t: ctxctrl.step_reference([(10, 22)]), ValueError, "time 0"),
+    ("step time past the episode", lambda t: ctxctrl.step_reference([(0, 22), (200, 23)]), ValueError, "below the episode length"),
+    ("step time fractional", lambda t: ctxctrl.step_reference([(0, 22), (10.5, 23)]), ValueError, "whole seconds"),
+    ("step level NaN", lambda t: ctxctrl.step_reference([(0, float("nan"))]), ValueError, "finite"),
+    ("perturbation negative", lambda t: ctxctrl.sample_plants(3, -0.01), ValueError, "[0, 0.5]"),
+    ("perturbation above 50 %", lambda t: ctxctrl.sample_plants(3, 0.8), ValueError, "[0, 0.5]"),
+    ("perturbation NaN", lambda t: ctxctrl.sample_plants(3, float("nan")), ValueError, "perturbation"),
+    ("zero plants", lambda t: ctxctrl.sample_plants(0), ValueError, ">= 1"),
+    ("unknown constant", lambda t: ctxctrl.sample_plants(3, only=["gama"]), ValueError, "allowed"),
+    ("plant constants wrong shape", lambda t: PlantBatch(np.ones((2, 7))), ValueError, "shape"),
+    ("plant constant negative", lambda t: PlantBatch(-ctxctrl.NOMINAL), ValueError, "positive"),
+    ("initial input out of range", lambda t: InitialConditions([[25, 50]], [[500, 200]]), ValueError, "[0, 400]"),
+    ("noise variance negative", lambda t: ctxctrl.Noise(process_var=-0.1), ValueError, ">= 0"),
+    ("noise variance inf", lambda t: ctxctrl.Noise(measurement_var=float("inf")), ValueError, "finite"),
+    ("open-loop input out of range", lambda t: ctxctrl.open_loop(P, np.full((5, 2), 450.0)), ValueError, "physical range"),
+    ("RK4 sub-steps zero", lambda t: _closed(substeps=0), ValueError, "substeps"),
+    ("NMPC horizon zero", lambda t: ctxctrl.NMPC(0), ValueError, "horizon"),
+    ("NMPC horizon negative", lambda t: ctxctrl.NMPC(-5), ValueError, "horizon"),
+    ("unknown controller name", lambda t: evaluate.parse_controller_name("lqr"), ValueError, "allowed"),
+    ("checkpoint missing", lambda t: load_controller(_checkpoint_file(t, "missing")), FileNotFoundError, "does not exist"),
+    ("checkpoint empty", lambda t: load_controller(_checkpoint_file(t, "empty")), ValueError, "empty.pt"),
+    ("checkpoint truncated", lambda t: load_controller(_checkpoint_file(t, "truncated")), ValueError, "truncated.pt"),
+    ("checkpoint corrupt", lambda t: load_controller(_checkpoint_file(t, "corrupt")), ValueError, "corrupt.pt"),
+    ("checkpoint wrong architecture", lambda t: load_controller(_checkpoint_file(t, "wrong-architecture")), ValueError, "architecture"),
+    ("checkpoint carrying a pickle payload", lambda t: load_controller(_checkpoint_file(t, "hostile")), ValueError, "hostile.pt"),
+    ("run name traversal", lambda t: runs.run_path("../../etc", root=t), ValueError, "not allowed"),
+    ("run name absolute path", lambda t: runs.run_path("/tmp/x", root=t), ValueError, "not allowed"),
+]
+
+
+def _cli(argv):
+    def call(t):
+        code = cli_main([a.replace("{tmp}", str(t)) for a in argv])
+        if code != 0:
+            raise SystemExit(code)
+    return call
+
+
+CLI = [
+    ("train: zero iterations", _cli(["train", "--out", "{tmp}/r", "--max-iters", "0"]), SystemExit, "--max-iters"),
+    ("train: negative batch", _cli(["train", "--out", "{tmp}/r", "--batch-size", "-2"]), SystemExit, "batch_size"),
+    ("train: unknown stage", _cli(["train", "--out", "{tmp}/r", "--stages", "5"]), SystemExit, "run_stages"),
+    ("train: horizon-like junk setting", _cli(["train", "--out", "{tmp}/r", "--set", "horizon=3"]), SystemExit, "unknown training setting"),
+    ("train: wrong type in a setting", _cli(["train", "--out", "{tmp}/r", "--set", "batch_size=\"big\""]), SystemExit, "batch_size"),
+    ("train: config with unknown keys", _cli(["train", "--out", "{tmp}/r", "--config", "{tmp}/unknown.toml"]), SystemExit, "unknown training setting"),
+    ("train: config with a wrong type", _cli(["train", "--out", "{tmp}/r", "--config", "{tmp}/wrongtype.toml"]), SystemExit, "lr"),
+    ("train: unwritable output folder", _cli(["train", "--out", "{tmp}/afile/r", "--max-iters", "1"]), SystemExit, "afile"),
+    ("evaluate: unknown controller", _cli(["evaluate", "--out", "{tmp}/e", "--controllers", "lqr"]), SystemExit, "unknown controller"),
+    ("evaluate: zero plants", _cli(["evaluate", "--out", "{tmp}/e", "--noise-free-plants", "0", "--sections", "noise-free"]), SystemExit, "plants"),
+    ("evaluate: unwritable output folder", _cli(["evaluate", "--out", "{tmp}/afile/e", "--sections", "noise-free", "--controllers", "pid", "--noise-free-plants", "1"]), SystemExit, "afile"),
+]
+
+
+@pytest.mark.parametrize("name, call, exc, words", LIBRARY + CLI, ids=[row[0] for row in LIBRARY + CLI])
+def test_bad_input_gets_a_clear_error(tmp_path, capsys, monkeypatch, name, call, exc, words):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "afile").write_text("a file where a folder is expected")
+    (tmp_path / "unknown.toml").write_text("batch_sise = 4\n")
+    (tmp_path / "wrongtype.toml").write_text('lr = "fast"\n')
+    before = {p for p in tmp_path.rglob("*")}
+    with pytest.raises(exc) as info:
+        call(tmp_path)
+    message = capsys.readouterr().err if exc is SystemExit else str(info.value)
+    assert words in message, message
+    assert "Traceback" not in message
+    assert not (tmp_path / "pwned-marker").exists()
+    fixtures = {"good.pt", "empty.pt", "truncated.pt", "corrupt.pt", "wrong-architecture.pt", "hostile.pt"}
+    left = [p for p in set(tmp_path.rglob("*")) - before if p.is_file() and p.name not in fixtures]
+    assert not [p for p in left if p.suffix in (".pt", ".tmp")], left  # no half-written checkpoint
+
+
+def test_the_catalogue_is_large_enough():
+    assert len(LIBRARY) + len(CLI) >= 30
