@@ -46,7 +46,7 @@ def _checkpoint_file(tmp, kind):
         data["model"]["transformer.wte.weight"] = torch.zeros(4, 4)
         torch.save(data, path)
     elif kind == "hostile":
-        path.write_bytes(pickle.dumps({"format": "ctxctrl-controller", "x": _Hostile()}))
+        path.write_bytes(pickle.dumps({"format": "ctxctrl-controller", "x": _Hostile()}, protocol=2))
     elif kind == "empty":
         path.write_bytes(b"")
     return path

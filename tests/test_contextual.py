@@ -86,7 +86,10 @@ def test_hostile_pickle_is_refused_without_running_it(tmp_path):
     marker = tmp_path / "pwned"
     evil = tmp_path / "evil.pt"
     with open(evil, "wb") as f:
-        pickle.dump({"format": "ctxctrl-controller", "x": _Payload(str(marker))}, f)
+        pickle.dump({"format": "ctxctrl-controller", "x": _Payload(str(marker))}, f, protocol=2)
+    pickle.loads(evil.read_bytes())  # positive control: unpickled naively, the payload does run
+    assert marker.exists()
+    marker.unlink()
     with pytest.raises(ValueError, match="evil.pt"):
         load_controller(evil)
     torch.save({"format": "ctxctrl-controller", "payload": _Payload(str(marker))}, tmp_path / "evil2.pt")
