@@ -333,7 +333,13 @@ def _mp_context():
 def _markdown(frame, floatfmt: str = "{:.4g}") -> str:
     """A pandas frame as a GitHub markdown table (no extra dependency)."""
     cols = list(frame.columns)
-    fmt = lambda v: floatfmt.format(v) if isinstance(v, (float, np.floating)) else str(v)  # noqa: E731
+    def fmt(v):
+        if isinstance(v, (float, np.floating)):
+            if not np.isfinite(v):
+                return "–" if np.isnan(v) else str(v)
+            return str(int(v)) if float(v).is_integer() and abs(v) < 1e9 else floatfmt.format(v)
+        return str(v)
+
     lines = ["| " + " | ".join(map(str, cols)) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(fmt(v) for v in row) + " |" for row in frame.itertuples(index=False)]
     return "\n".join(lines)
