@@ -88,6 +88,9 @@ class TrainConfig:
     threads: int = 0              #: torch CPU threads (0: leave torch's default)
     device: str = "cpu"           #: "cpu" or "cuda"
     max_rollbacks: int = 5        #: consecutive non-finite steps tolerated (each halves the step size)
+    process_var: float = 0.0      #: training process noise added to the state each sample (paper test: 0.1)
+    measurement_var: float = 0.0  #: training measurement noise on y [%²] (paper test: 0.1)
+    noise_fraction: float = 1.0   #: share of each batch (and validation set) that gets the noise
 
     def __post_init__(self):
         if isinstance(self.model, dict):
@@ -119,6 +122,12 @@ class TrainConfig:
             raise ValueError("min_lr_ratio must be in [0, 1] and weight_decay >= 0")
         if not (0 <= self.perturbation <= 0.5):
             raise ValueError(f"perturbation must be a fraction in [0, 0.5]; got {self.perturbation!r}")
+        for name in ("process_var", "measurement_var"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite variance >= 0; got {v!r}")
+        if not (isinstance(self.noise_fraction, (int, float)) and 0 <= self.noise_fraction <= 1):
+            raise ValueError(f"noise_fraction must be in [0, 1]; got {self.noise_fraction!r}")
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device must be 'cpu' or 'cuda'; got {self.device!r}")
 
@@ -213,15 +222,21 @@ class ClosedLoopRollout(nn.Module):
         self.register_buffer("u_low", torch.as_tensor(INPUT_LOW, dtype=torch.float32), persistent=False)
         self.register_buffer("u_high", torch.as_tensor(INPUT_HIGH, dtype=torch.float32), persistent=False)
 
-    def forward(self, theta, r, x0, u_init):
+    def forward(self, theta, r, x0, u_init, w=None, v=None):
+        """Optional noise: ``w (B, N, 2)`` added to the state after each sample, ``v (B, N)`` to the measured y.
+
+        The controller sees ``y + v``; the returned output is the true one (the loss measures the plant).
+        """
         state = self.model.start(u_init)
         x, u_prev, ys = x0, u_init, []
         for k in range(r.shape[1]):
             y = x[:, 0]
             ys.append(y)
-            u = self.model.step(r[:, k] - y, u_prev, state)
+            u = self.model.step(r[:, k] - (y if v is None else y + v[:, k]), u_prev, state)
             u_prev = torch.maximum(torch.minimum(u, self.u_high), self.u_low)  # saturation as in the runner
             x = torch_step(x, u_prev, theta, 1.0, self.substeps)
+            if w is not None:
+                x = x + w[:, k]
         return torch.stack(ys, dim=1)
 
 
@@ -234,12 +249,14 @@ class Episodes:
     x0: torch.Tensor      # (B, 2)
     u_init: torch.Tensor  # (B, 2)
     y_d: torch.Tensor     # (B, N) [%]
+    w: torch.Tensor | None = None  # (B, N, 2) process noise, or None
+    v: torch.Tensor | None = None  # (B, N) measurement noise [%], or None
 
 
 def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="cpu") -> Episodes:
     """``n`` episodes of a curriculum stage, a pure function of ``seed_words`` (a list of ints)."""
     ss = np.random.SeedSequence([config.seed if stage == 1 else 0, *seed_words])
-    s_plant, s_ref, s_ic = (int(s.generate_state(1)[0]) for s in ss.spawn(3))
+    s_plant, s_ref, s_ic, s_noise = (int(s.generate_state(1)[0]) for s in ss.spawn(4))
     fixed = np.random.SeedSequence([config.seed, 99])  # the one fixed reference of stages 1-2
     fixed_ref = random_step_references(1, config.episode_length, seed=int(fixed.generate_state(1)[0]))
     plants = nominal_plant(n) if stage == 1 else sample_plants(n, config.perturbation, seed=s_plant)
@@ -247,7 +264,13 @@ def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="c
     ic = sample_initial_conditions(n, seed=s_ic) if stage == 4 else paper_initial_conditions(n)
     y_d = REFERENCE_MODEL.simulate(r, ic.x0[:, 0])
     t = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
-    return Episodes(t(plants.theta), t(r), t(ic.x0), t(ic.u_prev), t(y_d))
+    w = v = None
+    if config.process_var > 0 or config.measurement_var > 0:
+        rng = np.random.default_rng(s_noise)
+        noisy = (np.arange(n) < round(config.noise_fraction * n)).astype(float)  # the first episodes are noisy
+        w = t(rng.normal(0, config.process_var ** 0.5, (n, config.episode_length, 2)) * noisy[:, None, None])
+        v = t(rng.normal(0, config.measurement_var ** 0.5, (n, config.episode_length)) * noisy[:, None])
+    return Episodes(t(plants.theta), t(r), t(ic.x0), t(ic.u_prev), t(y_d), w, v)
 
 
 def learning_rate(config: TrainConfig, stage_iter: int) -> float:
@@ -397,13 +420,16 @@ class Trainer:
 
     # ---- validation
     def validate(self, stage: int) -> tuple[float, float]:
-        """Median and mean validation M-RMSE [%] on the stage's fixed, seeded validation set (noise-free)."""
+        """Median and mean validation M-RMSE [%] on the stage's fixed, seeded validation set.
+
+        The set has the training distribution, noise included when the run trains with noise.
+        """
         if stage not in self._val_cache:
             n = 1 if stage == 1 else self.config.val_size
             self._val_cache[stage] = draw_episodes(self.config, stage, n, [self.config.val_seed, stage], self.device)
         ep = self._val_cache[stage]
         with torch.no_grad():
-            err = m_rmse(self.rollout(ep.theta, ep.r, ep.x0, ep.u_init), ep.y_d)
+            err = m_rmse(self.rollout(ep.theta, ep.r, ep.x0, ep.u_init, ep.w, ep.v), ep.y_d)
         err = torch.where(torch.isfinite(err), err, torch.full_like(err, float("inf")))
         return float(err.median()), float(err.mean())
 
@@ -429,7 +455,7 @@ class Trainer:
                 lr = learning_rate(cfg, st["stage_iter"]) * st["lr_scale"]
                 for g in self.opt.param_groups:
                     g["lr"] = lr
-                y = self.net(ep.theta, ep.r, ep.x0, ep.u_init)
+                y = self.net(ep.theta, ep.r, ep.x0, ep.u_init, ep.w, ep.v)
                 loss = torch.mean((ep.y_d - y) ** 2)
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()

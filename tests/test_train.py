@@ -202,3 +202,21 @@ def test_a_second_training_in_the_same_runs_folder_is_refused(tmp_path, capsys):
         code = main(["train", "--out", str(tmp_path / "second"), "--max-iters", "1", "--quiet"])
     assert code == 3 and "already going on" in capsys.readouterr().err
     assert not (tmp_path / "second" / "ckpt.pt").exists()
+
+
+def test_training_noise_is_seeded_and_applied_to_the_chosen_share():
+    cfg = tiny_config(process_var=0.1, measurement_var=0.1, noise_fraction=0.5)
+    a = train_mod.draw_episodes(cfg, 3, 4, [0, 3, 7])
+    b = train_mod.draw_episodes(cfg, 3, 4, [0, 3, 7])
+    assert torch.equal(a.v, b.v) and torch.equal(a.w, b.w)
+    assert a.v[:2].abs().sum() > 0 and a.v[2:].abs().sum() == 0
+    assert 0.2 < a.v[:2].std() < 0.45  # std of N(0, 0.1)
+    assert train_mod.draw_episodes(tiny_config(), 3, 4, [0, 3, 7]).v is None
+    torch.testing.assert_close(train_mod.draw_episodes(tiny_config(), 3, 4, [0, 3, 7]).r, a.r)
+    rollout = train_mod.ClosedLoopRollout(train_mod.ContextualControllerModel(cfg.model))
+    with torch.no_grad():
+        clean = rollout(a.theta, a.r, a.x0, a.u_init)
+        noisy = rollout(a.theta, a.r, a.x0, a.u_init, a.w, a.v)
+    assert torch.equal(clean[2:], noisy[2:]) and not torch.equal(clean[:2], noisy[:2])
+    with pytest.raises(ValueError, match="noise_fraction"):
+        tiny_config(noise_fraction=2.0)
