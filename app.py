@@ -1,26 +1,27 @@
 """ctxctrl dashboard: ``streamlit run app.py`` (or ``make app``).
 
 The frame only: page navigation and the shared sidebar (controller checkpoint, seed). Pages live in
-``app_pages/`` and only call the ``ctxctrl`` library; every value a user picks lives in ``st.session_state``
+``pages/views/`` (shared helpers in ``pages/__init__.py``) and only call the ``ctxctrl`` library; every value a user picks lives in ``st.session_state``
 (per browser session), models and solvers in ``st.cache_resource`` (shared, never mutated).
 """
 import streamlit as st
 
 from ctxctrl import runs
-from app_pages._shared import checkpoint_meta
+from pages import checkpoint_meta
 
 st.set_page_config(page_title="ctxctrl", page_icon=":material/tune:", layout="wide")
 
 PAGES = [
-    st.Page("app_pages/overview.py", title="Overview", icon=":material/home:", default=True),
-    st.Page("app_pages/plants.py", title="Plants", icon=":material/factory:"),
-    st.Page("app_pages/closed_loop.py", title="Closed loop", icon=":material/sync:"),
-    st.Page("app_pages/benchmark.py", title="Benchmark", icon=":material/leaderboard:"),
-    st.Page("app_pages/training.py", title="Training", icon=":material/model_training:"),
+    st.Page("pages/views/overview.py", title="Overview", icon=":material/home:", default=True),
+    st.Page("pages/views/plants.py", title="Plants", icon=":material/factory:"),
+    st.Page("pages/views/closed_loop.py", title="Closed loop", icon=":material/sync:"),
+    st.Page("pages/views/benchmark.py", title="Benchmark", icon=":material/leaderboard:"),
+    st.Page("pages/views/training.py", title="Training", icon=":material/model_training:"),
 ]
-# The folder is not called pages/: Streamlit treats a pages/ folder next to the entry script as a v1
-# multipage app and then runs a page file on its own instead of this frame (first run of a server, every
-# AppTest run), which loses the sidebar and lists helper modules as pages.
+# The page scripts are in pages/views/, not at the top of pages/: Streamlit treats top-level .py files of a
+# pages/ folder next to the entry script as a legacy (v1) multipage app and would then run a page on its
+# own, without this frame (the first run of a server, every AppTest run). pages/__init__.py holds what the
+# pages share; v1 discovery skips it.
 navigation = st.navigation(PAGES)
 
 with st.sidebar:

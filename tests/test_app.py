@@ -6,14 +6,14 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))  # the pages import their shared helpers as `app_pages._shared`, as under `streamlit run`
+sys.path.insert(0, str(ROOT))  # the pages import their shared helpers as `pages`, as under `streamlit run`
 
 from streamlit.testing.v1 import AppTest  # noqa: E402
 
 from ctxctrl import runs  # noqa: E402
 
-PAGES = ["app_pages/overview.py", "app_pages/plants.py", "app_pages/closed_loop.py", "app_pages/benchmark.py",
-         "app_pages/training.py"]
+PAGES = ["pages/views/overview.py", "pages/views/plants.py", "pages/views/closed_loop.py", "pages/views/benchmark.py",
+         "pages/views/training.py"]
 # A training run that finishes in seconds: one tiny block, short episodes, 2 validation episodes.
 TINY = ["model.n_layer=1", "model.n_head=2", "model.n_embd=8", "model.d_mlp=16", "model.n_ctx=20",
         "episode_length=20", "val_size=2", "val_every=1", "checkpoint_every=1", "warmup_iters=0"]
@@ -56,7 +56,7 @@ def test_every_page_renders_on_its_own(page, tmp_path, monkeypatch):
 
 
 def test_plants_page_samples_plants_and_keeps_them_for_the_closed_loop(app):
-    app.switch_page("app_pages/plants.py").run()
+    app.switch_page("pages/views/plants.py").run()
     app.slider(key="plants_level").set_value(20.0)
     app.number_input(key="plants_n").set_value(3)
     app.number_input(key="plants_duration").set_value(30)
@@ -68,7 +68,7 @@ def test_plants_page_samples_plants_and_keeps_them_for_the_closed_loop(app):
     assert dev.max() <= 0.2 and dev.max() > 0.05  # the slider's ± 20 % really reached the sampler
     assert len(app.get("plotly_chart")) == 1 and len(app.dataframe) == 2  # the override editor and the table
 
-    app.switch_page("app_pages/closed_loop.py").run()
+    app.switch_page("pages/views/closed_loop.py").run()
     app.radio(key="cl_plant_kind").set_value("previously sampled (Plants page)")
     app.number_input(key="cl_length").set_value(70)
     app.run()
@@ -81,7 +81,7 @@ def test_plants_page_samples_plants_and_keeps_them_for_the_closed_loop(app):
 
 
 def test_plants_page_out_of_range_override_is_an_error_not_a_crash(app):
-    app.switch_page("app_pages/plants.py").run()
+    app.switch_page("pages/views/plants.py").run()
     app.number_input(key="plants_p100").set_value(0.0)
     app.number_input(key="plants_f200").set_value(0.0)
     button(app, "Sample plants").click().run()
@@ -89,7 +89,7 @@ def test_plants_page_out_of_range_override_is_an_error_not_a_crash(app):
 
 
 def test_closed_loop_compares_pid_and_both_nmpcs_side_by_side(app):
-    app.switch_page("app_pages/closed_loop.py").run()
+    app.switch_page("pages/views/closed_loop.py").run()
     app.number_input(key="cl_length").set_value(70)
     app.run()
     app.multiselect(key="cl_controllers").set_value(["PID (tuned on the nominal plant)", "NMPC oracle",
@@ -110,7 +110,7 @@ def test_closed_loop_compares_pid_and_both_nmpcs_side_by_side(app):
 
 
 def test_closed_loop_bad_reference_says_what_to_change(app):
-    app.switch_page("app_pages/closed_loop.py").run()
+    app.switch_page("pages/views/closed_loop.py").run()
     app.number_input(key="cl_length").set_value(10)  # the default steps at 20 s and 60 s no longer fit
     app.run()
     assert not app.exception
@@ -118,7 +118,7 @@ def test_closed_loop_bad_reference_says_what_to_change(app):
 
 
 def test_closed_loop_needs_a_controller_and_previous_plants(app):
-    app.switch_page("app_pages/closed_loop.py").run()
+    app.switch_page("pages/views/closed_loop.py").run()
     app.multiselect(key="cl_controllers").set_value([])
     button(app, "Run comparison").click().run()
     assert not app.exception and any("at least one controller" in e.value for e in app.error)
@@ -129,7 +129,7 @@ def test_closed_loop_needs_a_controller_and_previous_plants(app):
 
 
 def test_benchmark_runs_a_small_noise_free_comparison(app):
-    app.switch_page("app_pages/benchmark.py").run()
+    app.switch_page("pages/views/benchmark.py").run()
     app.radio(key="bench_experiment").set_value(app.radio(key="bench_experiment").options[1])
     app.multiselect(key="bench_controllers").set_value(["pid"])
     app.number_input(key="bench_n").set_value(2)
@@ -140,7 +140,7 @@ def test_benchmark_runs_a_small_noise_free_comparison(app):
 
 
 def test_benchmark_robustness_map(app):
-    app.switch_page("app_pages/benchmark.py").run()
+    app.switch_page("pages/views/benchmark.py").run()
     app.radio(key="bench_experiment").set_value(app.radio(key="bench_experiment").options[2])
     app.multiselect(key="bench_controllers").set_value(["pid"])
     app.multiselect(key="bench_levels").set_value([0, 20])
@@ -161,7 +161,7 @@ def _wait_for_run(at, name, timeout=180):
 
 
 def test_training_launch_finishes_and_its_checkpoint_reaches_the_sidebar(app):
-    app.switch_page("app_pages/training.py").run()
+    app.switch_page("pages/views/training.py").run()
     app.text_input(key="train_name").set_value("tiny")
     app.selectbox(key="train_stage").set_value(1)
     app.number_input(key="train_iters").set_value(2)
@@ -185,7 +185,7 @@ def test_training_launch_finishes_and_its_checkpoint_reaches_the_sidebar(app):
 def test_second_training_launch_is_refused_with_a_clear_message(app, tmp_path):
     blocker = runs.launch("blocker", command=[sys.executable, "-c", "import time; time.sleep(60)"])
     try:
-        app.switch_page("app_pages/training.py").run()
+        app.switch_page("pages/views/training.py").run()
         assert any("blocker" in i.value for i in app.info)
         app.text_input(key="train_name").set_value("second")
         button(app, "Launch training").click().run()
@@ -198,7 +198,7 @@ def test_second_training_launch_is_refused_with_a_clear_message(app, tmp_path):
 
 @pytest.mark.parametrize("name, extra, text", [("../escape", "", "run name"), ("ok", "no-equals-sign", "key=value")])
 def test_bad_training_input_shows_an_error(app, name, extra, text):
-    app.switch_page("app_pages/training.py").run()
+    app.switch_page("pages/views/training.py").run()
     app.text_input(key="train_name").set_value(name)
     app.text_area(key="train_extra").set_value(extra)
     button(app, "Launch training").click().run()
@@ -227,7 +227,7 @@ def test_stop_button_ends_a_running_training(app):
         deadline = time.monotonic() + 30
         while runs.run_status("slow").last_iteration is None and time.monotonic() < deadline:
             time.sleep(0.1)
-        app.switch_page("app_pages/training.py").run()
+        app.switch_page("pages/views/training.py").run()
         ok(app)
         assert any(m.value == "running" for m in app.metric)
         button(app, "Stop (save and exit)").click().run()
@@ -247,7 +247,7 @@ def test_training_page_shows_a_run_started_outside_the_dashboard(app, tmp_path):
     folder.mkdir(parents=True)
     (folder / "log.jsonl").write_text(json.dumps({"event": "start", "time": time.time(), "config": {}}) + "\n"
                                       + json.dumps({"event": "iter", "iter": 7, "stage": 3, "loss": 0.2}) + "\n")
-    app.switch_page("app_pages/training.py").run()
+    app.switch_page("pages/views/training.py").run()
     ok(app)
     assert any("shell" in i.value and "going on" in i.value for i in app.info)
     assert any("outside the dashboard" in i.value for i in app.info)
@@ -288,7 +288,7 @@ def test_closed_loop_runs_the_contextual_controller_of_the_sidebar_checkpoint(tm
     at = AppTest.from_file(str(ROOT / "app.py"), default_timeout=120).run()
     ok(at)
     assert any("stage 1 · iter 5" in c.value for c in at.caption)
-    at.switch_page("app_pages/closed_loop.py").run()
+    at.switch_page("pages/views/closed_loop.py").run()
     assert at.multiselect(key="cl_controllers").value == ["contextual controller", "PID (tuned on the nominal plant)"]
     button(at, "Run comparison").click().run()
     assert not at.exception

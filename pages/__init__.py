@@ -1,6 +1,8 @@
-"""What several pages share: the sidebar's choices, cached models, the solver lock, error and CSV helpers.
+"""The dashboard's pages (``pages/views/*.py``, listed by ``st.navigation`` in ``app.py``) and what they share:
+the sidebar's choices, cached models, the solver lock, error and CSV helpers.
 
-Not a page (st.navigation in app.py lists the pages). Everything cached with ``st.cache_resource`` is
+The page scripts sit one folder down because Streamlit runs top-level ``pages/*.py`` files as a legacy
+multipage app, without the frame; this ``__init__.py`` is skipped by that discovery. Everything cached with ``st.cache_resource`` is
 shared by all browser sessions and never mutated; every controller a page runs is a fresh object.
 """
 from __future__ import annotations

@@ -8,7 +8,7 @@ import streamlit as st
 from ctxctrl import runs
 from ctxctrl.reproduce import table3
 from ctxctrl.train import STAGE_NAMES
-from app_pages._shared import csv_download, error
+from pages import csv_download, error
 
 REFRESH_S = 2.0  #: how often the watcher re-reads a running run's log [s]
 

@@ -9,7 +9,7 @@ import streamlit as st
 import ctxctrl
 from ctxctrl.plant import MAX_PERTURBATION, PARAMETERS
 from ctxctrl.reproduce import fig3_figure
-from app_pages._shared import csv_download, error, seed
+from pages import csv_download, error, seed
 
 NOMINAL_INPUT = ctxctrl.paper_initial_conditions().u_prev[0]  # (P100 kPa, F200 kg/min) holding the nominal plant
 

@@ -4,7 +4,7 @@ import json
 import streamlit as st
 
 from ctxctrl import evaluate
-from app_pages._shared import checkpoint_path, csv_download, error, seed, solver_turn
+from pages import checkpoint_path, csv_download, error, seed, solver_turn
 
 PAPER, NOISE_FREE, ROBUSTNESS = ("paper protocol (noisy, one shared reference)",
                                  "noise-free comparison (a reference per plant)",

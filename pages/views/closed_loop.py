@@ -7,7 +7,7 @@ from plotly.subplots import make_subplots
 import ctxctrl
 from ctxctrl import evaluate
 from ctxctrl.plant import MAX_PERTURBATION, PAPER_X0
-from app_pages._shared import checkpoint_path, csv_download, error, previous_plants, seed, solver_turn
+from pages import checkpoint_path, csv_download, error, previous_plants, seed, solver_turn
 
 CONTEXTUAL, ORACLE, IDENTIFIED, PID = ("contextual controller", "NMPC oracle", "NMPC identified",
                                        "PID (tuned on the nominal plant)")

@@ -11,8 +11,8 @@ st.markdown(
     "**Start** on *Plants* to see how different the evaporators of the class are, then compare controllers "
     "on your own step reference in *Closed loop*.")
 cols = st.columns(4)
-cols[0].page_link("app_pages/plants.py", label="Plants", icon=":material/factory:")
-cols[1].page_link("app_pages/closed_loop.py", label="Closed loop", icon=":material/sync:")
-cols[2].page_link("app_pages/benchmark.py", label="Benchmark", icon=":material/leaderboard:")
-cols[3].page_link("app_pages/training.py", label="Training", icon=":material/model_training:")
+cols[0].page_link("pages/views/plants.py", label="Plants", icon=":material/factory:")
+cols[1].page_link("pages/views/closed_loop.py", label="Closed loop", icon=":material/sync:")
+cols[2].page_link("pages/views/benchmark.py", label="Benchmark", icon=":material/leaderboard:")
+cols[3].page_link("pages/views/training.py", label="Training", icon=":material/model_training:")
 st.caption(f"ctxctrl {ctxctrl.__version__} · the sidebar's checkpoint and seed apply to every page.")
