@@ -123,7 +123,8 @@ def train_command(out, *, stages=None, max_iters=None, batch_size=None, init=Non
     batch_size : int, optional
         ``--batch-size``: episodes per iteration, >= 1.
     init : path, optional
-        ``--init``: checkpoint to start from; must be an existing file.
+        ``--init``: checkpoint to start from; must be a valid controller or training checkpoint. Its
+        architecture (``model.*`` settings) is passed on, except the ``model.*`` keys ``overrides`` sets.
     config : path, optional
         ``--config``: a config file; must be an existing file.
     overrides : mapping or iterable of "key=value", optional
@@ -165,6 +166,18 @@ def train_command(out, *, stages=None, max_iters=None, batch_size=None, init=Non
             raise ValueError(f"setting {key!r} holds a line break or NUL character")
         settings.append(f"{key}={text}")
         argv += ["--set", f"{key}={text}"]
+    if init is not None:  # fine-tuning keeps the initial checkpoint's architecture, unless a setting says otherwise
+        from .controllers.contextual import load_model
+
+        try:
+            arch = load_model(init)[0].config.to_dict()
+        except (FileNotFoundError, ValueError) as exc:
+            raise ValueError(f"initial checkpoint: {exc}") from None
+        given = {item.split("=", 1)[0] for item in settings}
+        for key, value in arch.items():
+            if f"model.{key}" not in given:
+                settings.append(f"model.{key}={json.dumps(value)}")
+                argv += ["--set", settings[-1]]
     try:  # the trainer's own checks, now rather than in a background process that fails later
         load_config(config, settings)
     except FileNotFoundError as exc:

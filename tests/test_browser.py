@@ -34,7 +34,8 @@ if not (os.path.exists(CHROMIUM) and os.path.exists(CHROMEDRIVER)):
     pytest.skip(f"the browser test needs Debian's chromium and chromedriver ({CHROMIUM}, {CHROMEDRIVER} absent): "
                 "apt-get install -y chromium chromium-driver", allow_module_level=True)
 webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is not installed (pip install -e '.[test]')")
-from selenium.common.exceptions import ElementNotInteractableException, StaleElementReferenceException  # noqa: E402
+from selenium.common.exceptions import (ElementNotInteractableException, NoSuchElementException,  # noqa: E402
+                                        StaleElementReferenceException)
 from selenium.webdriver.common.by import By  # noqa: E402
 from selenium.webdriver.common.keys import Keys  # noqa: E402
 from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
@@ -74,6 +75,14 @@ def server(tmp_path_factory):
             proc.kill()
             pytest.fail(f"streamlit did not start (see {log.name})")
         time.sleep(0.5)
+    # A server's very first script run takes the legacy pages/ path, which does not know the deep links
+    # (a "Page not found" dialog over the right page); open "/" once so the tests start from a warm server.
+    warm = make_driver(tmp_path_factory.mktemp("warm"))
+    try:
+        warm.get(url)
+        wait(warm, idle, what="the first page of the server")
+    finally:
+        warm.quit()
     yield url
     proc.terminate()
     try:
@@ -106,7 +115,8 @@ def browser(tmp_path):
 
 def wait(driver, condition, timeout=TIMEOUT, what="the page"):
     return WebDriverWait(driver, timeout, poll_frequency=0.25,
-                         ignored_exceptions=(StaleElementReferenceException, ElementNotInteractableException)).until(
+                         ignored_exceptions=(NoSuchElementException, StaleElementReferenceException,
+                                             ElementNotInteractableException)).until(
         lambda d: condition(d), message=f"timed out waiting for {what}")
 
 
@@ -143,14 +153,18 @@ def click(driver, element):
 
 def type_into(driver, label, value, tag="input", commit=True):
     """Replace the text of the input (or textarea) with this aria-label; ``commit`` presses Enter and waits."""
-    box = wait(driver, lambda d: next(iter(d.find_elements(By.CSS_SELECTOR, f'{tag}[aria-label="{label}"]')), None),
-               what=f"{tag} {label!r}")
-    driver.execute_script("arguments[0].scrollIntoView({block: 'center'});", box)
-    box.send_keys(Keys.CONTROL, "a")
-    box.send_keys(Keys.DELETE)
-    box.send_keys(str(value))
+    def replace(d):  # found afresh on every try: a rerun may replace or grey the element meanwhile
+        box = d.find_element(By.CSS_SELECTOR, f'{tag}[aria-label="{label}"]')
+        d.execute_script("arguments[0].scrollIntoView({block: 'center'});", box)
+        box.send_keys(Keys.CONTROL, "a")
+        box.send_keys(Keys.DELETE)
+        box.send_keys(str(value))
+        return True
+
+    wait(driver, replace, what=f"{tag} {label!r} to take the text")
     if commit:
-        box.send_keys(Keys.ENTER)
+        time.sleep(0.2)
+        driver.find_element(By.CSS_SELECTOR, f'{tag}[aria-label="{label}"]').send_keys(Keys.ENTER)
         time.sleep(0.5)
         wait(driver, idle, what="the rerun")
 
@@ -196,11 +210,9 @@ def download_csv(driver, label, timeout=30):
 
 def add_option(driver, label, option):
     """Pick ``option`` in the multiselect with this aria-label (type it, then Enter)."""
-    box = wait(driver, lambda d: next(iter(d.find_elements(By.CSS_SELECTOR, f'input[aria-label^="{label}"]')), None),
-               what=f"multiselect {label!r}")
-    driver.execute_script("arguments[0].scrollIntoView({block: 'center'});", box)
-
-    def pick(d):
+    def pick(d):  # found afresh on every try, as in type_into
+        box = d.find_element(By.CSS_SELECTOR, f'input[aria-label^="{label}"]')
+        d.execute_script("arguments[0].scrollIntoView({block: 'center'});", box)
         box.click()
         box.send_keys(option)
         time.sleep(0.3)
@@ -209,7 +221,7 @@ def add_option(driver, label, option):
         box.send_keys(Keys.ESCAPE)
         return True
 
-    wait(driver, pick, timeout=20, what=f"{option!r} to be picked")  # a rerun may still be greying the form
+    wait(driver, pick, timeout=30, what=f"{option!r} to be picked")
 
 
 def run_comparison(driver, url, seed, nmpc_horizon=None):
@@ -288,8 +300,12 @@ def test_training_runs_in_the_background_and_its_curves_update_live(server, brow
     assert_no_exception(browser)
     browser.refresh()  # the state is on disk: a reload shows the same run and its checkpoint in the sidebar
     wait(browser, lambda d: "done" in metric_values(d) and plotly_charts(d), what="the run after a reload")
-    sidebar = browser.find_element(By.CSS_SELECTOR, '[data-testid="stSidebar"]').text
-    assert "iter 3" in sidebar  # the sidebar shows the new checkpoint's metadata: it is the selected one
+    assert browser.find_elements(By.XPATH, "//p[contains(., 'is selectable in the sidebar')]")
+    click(browser, browser.find_element(By.CSS_SELECTOR, '[data-testid="stSidebar"] [data-testid="stSelectbox"] input'))
+    options = wait(browser, lambda d: [o.text for o in d.find_elements(By.CSS_SELECTOR, '[role="option"]')],
+                   what="the sidebar's checkpoint list")
+    assert "run: browser-run (done)" in options, options
+    browser.find_element(By.TAG_NAME, "body").send_keys(Keys.ESCAPE)
     shot(browser, "training")
 
 

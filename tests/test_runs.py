@@ -174,13 +174,23 @@ def test_read_log_tolerates_a_cut_last_line_and_garbage(tmp_path):
 
 
 def test_train_command_is_an_argument_list_with_validated_options(tmp_path):
+    from ctxctrl.controllers.contextual import save_model
+    from ctxctrl.model import ContextualControllerModel, ControllerConfig
+
     init = tmp_path / "controller.pt"
-    init.write_bytes(b"x")
+    save_model(ContextualControllerModel(ControllerConfig(n_layer=3, n_head=2, n_embd=8, d_mlp=16)), init)
     argv = runs.train_command(tmp_path / "r", stages=2, max_iters=3, batch_size=4, init=init,
-                              overrides={"model.n_layer": 2, "val_size": "8"})
+                              overrides={"model.n_head": 2, "val_size": "8"})
     assert argv[:4] == [sys.executable, "-m", "ctxctrl", "train"]
-    assert argv[4:] == ["--out", str(tmp_path / "r"), "--stages", "2", "--max-iters", "3", "--batch-size", "4",
-                        "--init", str(init), "--set", "model.n_layer=2", "--set", "val_size=8"]
+    assert argv[4:16] == ["--out", str(tmp_path / "r"), "--stages", "2", "--max-iters", "3", "--batch-size", "4",
+                          "--init", str(init), "--set", "model.n_head=2", "--set", "val_size=8"][:12]
+    sets = [argv[i + 1] for i, a in enumerate(argv) if a == "--set"]
+    assert "model.n_layer=3" in sets and "model.n_embd=8" in sets  # the initial checkpoint's architecture
+    assert sets.count("model.n_head=2") == 1  # what the user set wins
+    with pytest.raises(ValueError, match="initial checkpoint"):
+        bad = tmp_path / "bad.pt"
+        bad.write_bytes(b"not a checkpoint")
+        runs.train_command("o", init=bad)
     assert runs.train_command("o", overrides=["seed=1"])[-2:] == ["--set", "seed=1"]
     assert runs.train_command("o", stages=[1, 2, 3])[-2:] == ["--stages", "1,2,3"]
 
