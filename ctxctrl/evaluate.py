@@ -77,15 +77,15 @@ def parse_controller_name(name: str) -> tuple[str, int | None]:
                      f"(N >= 1 samples), e.g. {', '.join(CONTROLLER_NAMES)}")
 
 
-def contextual_status(path=None) -> tuple[object | None, str]:
-    """``(controller, note)``: the loaded contextual controller, or None and why it is not available."""
+def contextual_status(path=None, device: str = "cpu") -> tuple[object | None, str]:
+    """``(controller, note)``: the loaded contextual controller (on ``device``), or None and why not."""
     import ctxctrl
 
     loader = getattr(ctxctrl, "load_controller", None)
     if loader is None:
         return None, "contextual controller skipped: ctxctrl.load_controller is not available yet"
     try:
-        return loader(path), ""
+        return loader(path, device=device), ""
     except (FileNotFoundError, ValueError, OSError, RuntimeError, KeyError) as exc:
         return None, f"contextual controller skipped: no checkpoint loaded ({type(exc).__name__}: {exc})"
 
@@ -193,9 +193,9 @@ def _blocks(n: int, workers: int) -> list[np.ndarray]:
 
 def compare(controllers: Sequence[str], plants: PlantBatch, references, *, noise: Noise | None = None,
             seed: int | None = 0, initial: InitialConditions | None = None, title: str = "comparison",
-            workers: int | None = None, contextual_path=None, identification: dict | None = None,
-            nmpc_options: dict | None = None, progress: ProgressCallback | None = None,
-            settings: dict | None = None) -> "ComparisonResult":
+            workers: int | None = None, contextual_path=None, contextual_device: str = "cpu",
+            identification: dict | None = None, nmpc_options: dict | None = None,
+            progress: ProgressCallback | None = None, settings: dict | None = None) -> "ComparisonResult":
     """Run named controllers on the same plants, references and noise; the core of every experiment.
 
     Parameters
@@ -218,6 +218,8 @@ def compare(controllers: Sequence[str], plants: PlantBatch, references, *, noise
         Size of the NMPC process pool, >= 1 (default :func:`default_workers`).
     contextual_path : path, optional
         Checkpoint of the contextual controller.
+    contextual_device : str
+        Where the contextual controller runs: ``"cpu"`` (default), ``"cuda"`` or ``"cuda:N"``.
     identification : dict, optional
         Keyword arguments of :func:`ctxctrl.identify.identify` for the ``nmpc-id-*`` controllers
         (default: the paper's recipe with the experiment's noise).
@@ -291,7 +293,7 @@ def compare(controllers: Sequence[str], plants: PlantBatch, references, *, noise
         trajectories: dict[str, Trajectory] = {}
         for nm in local:
             if parsed[nm][0] == "contextual":
-                ctrl, note = contextual_status(contextual_path)
+                ctrl, note = contextual_status(contextual_path, contextual_device)
                 if ctrl is None:
                     notes.append(note)
                     tick(note)
@@ -693,6 +695,7 @@ def configure_parser(parser) -> None:
     parser.add_argument("--workers", type=int, default=None,
                         help=f"NMPC worker processes (default min(2, cpu count) = {default_workers()})")
     parser.add_argument("--contextual", default=None, help="checkpoint of the contextual controller")
+    parser.add_argument("--device", default="cpu", help="where the contextual controller runs: cpu, cuda or cuda:N")
     parser.add_argument("--state-estimate", default="true", choices=("true", "ekf"),
                         help="NMPC initial state: the true plant state (paper) or an EKF on the measurement")
     parser.add_argument("--preview", action="store_true",
@@ -720,11 +723,15 @@ def run(args) -> int:
         levels = [float(v) / 100 for v in _split(args.levels)]
     except ValueError:
         raise ValueError(f"--levels must be numbers in % separated by commas; got {args.levels!r}") from None
+    from .controllers.contextual import check_device
+
+    check_device(args.device)  # a bad --device is an error, not a skipped controller
     out = Path(args.out)
-    common = dict(workers=args.workers, contextual_path=args.contextual, length=args.length,
+    common = dict(workers=args.workers, contextual_path=args.contextual, contextual_device=args.device,
+                  length=args.length,
                   nmpc_options={"state_estimate": args.state_estimate, **({"preview": True} if args.preview else {})})
     if "contextual" in controllers:
-        _, note = contextual_status(args.contextual)
+        _, note = contextual_status(args.contextual, args.device)
         if note:
             print(f"note: {note}")
 

@@ -112,6 +112,7 @@ CLI = [
     ("train: config with a wrong type", _cli(["train", "--out", "{tmp}/r", "--config", "{tmp}/wrongtype.toml"]), SystemExit, "lr"),
     ("train: unwritable output folder", _cli(["train", "--out", "{tmp}/afile/r", "--max-iters", "1"]), SystemExit, "afile"),
     ("evaluate: unknown controller", _cli(["evaluate", "--out", "{tmp}/e", "--controllers", "lqr"]), SystemExit, "unknown controller"),
+    ("evaluate: unknown device", _cli(["evaluate", "--out", "{tmp}/e", "--device", "tpu", "--controllers", "pid"]), SystemExit, "device must be"),
     ("evaluate: zero plants", _cli(["evaluate", "--out", "{tmp}/e", "--noise-free-plants", "0", "--sections", "noise-free"]), SystemExit, "plants"),
     ("evaluate: unwritable output folder", _cli(["evaluate", "--out", "{tmp}/afile/e", "--sections", "noise-free", "--controllers", "pid", "--noise-free-plants", "1"]), SystemExit, "afile"),
 ]

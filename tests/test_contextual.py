@@ -96,3 +96,19 @@ def test_hostile_pickle_is_refused_without_running_it(tmp_path):
     with pytest.raises(ValueError, match="evil2.pt"):
         load_controller(tmp_path / "evil2.pt")
     assert not marker.exists()
+
+
+def test_device_is_checked_and_cpu_gives_the_same_controls(saved):
+    path, _ = saved
+    from ctxctrl.controllers.contextual import check_device
+
+    with pytest.raises(ValueError, match="device"):
+        load_controller(path, device="tpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA device"):
+            check_device("cuda")
+    a, b = load_controller(path), load_controller(path, device="cpu")
+    a.reset(2)
+    b.reset(2)
+    r, y = np.array([24.0, 22.0]), np.array([25.0, 21.5])
+    np.testing.assert_array_equal(a.step(r, y), b.step(r, y))

@@ -20,7 +20,7 @@ from ..plant import INPUT_HIGH, INPUT_LOW
 from .base import Controller
 
 __all__ = ["ContextualController", "load_controller", "load_model", "save_model", "atomic_save",
-           "SHIPPED_CHECKPOINT", "read_checkpoint"]
+           "SHIPPED_CHECKPOINT", "read_checkpoint", "check_device"]
 
 CHECKPOINT_FORMAT = "ctxctrl-controller"
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "contextual" / "controller.pt"
@@ -98,34 +98,48 @@ class ContextualController(Controller):
 
     name = "contextual"
 
-    def __init__(self, model: ContextualControllerModel, name: str | None = None, meta: dict | None = None):
-        self.model = model.eval()
+    def __init__(self, model: ContextualControllerModel, name: str | None = None, meta: dict | None = None,
+                 device: str = "cpu"):
+        self.device = check_device(device)
+        self.model = model.to(self.device).eval()
         self.meta = dict(meta or {})
         if name:
             self.name = name
-        self._low = torch.as_tensor(INPUT_LOW, dtype=torch.float32)
-        self._high = torch.as_tensor(INPUT_HIGH, dtype=torch.float32)
+        self._low = torch.as_tensor(INPUT_LOW, dtype=torch.float32, device=self.device)
+        self._high = torch.as_tensor(INPUT_HIGH, dtype=torch.float32, device=self.device)
 
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
         super().reset(batch_size, u_prev=u_prev, plants=plants)
-        u0 = torch.as_tensor(self.u_prev, dtype=torch.float32)
+        u0 = torch.as_tensor(self.u_prev, dtype=torch.float32, device=self.device)
         self._state = self.model.start(u0)
         self._u_applied = u0
 
     @torch.inference_mode()
     def step(self, r, y, *, x=None) -> np.ndarray:
         r, y = self._check_step(r, y)
-        e = torch.as_tensor(r - y, dtype=torch.float32)
+        e = torch.as_tensor(r - y, dtype=torch.float32, device=self.device)
         u = self.model.step(e, self._u_applied, self._state)
         self._u_applied = torch.clamp(u, self._low, self._high)
-        return u.double().numpy()
+        return u.double().cpu().numpy()
 
 
-def load_controller(path=None, name: str | None = None) -> ContextualController:
+def check_device(device) -> torch.device:
+    """``"cpu"``, ``"cuda"`` or ``"cuda:N"`` as a torch device; ValueError if unknown or not available."""
+    if not (isinstance(device, (str, torch.device)) and str(device).split(":")[0] in ("cpu", "cuda")):
+        raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N'; got {device!r}")
+    device = torch.device(device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' requested but no CUDA device is available; use 'cpu'")
+    return device
+
+
+def load_controller(path=None, name: str | None = None, device: str = "cpu") -> ContextualController:
     """A ready contextual controller from ``path`` (default: the shipped ``checkpoints/contextual/controller.pt``).
+
+    ``device`` ("cpu", "cuda" or "cuda:N") is where the Transformer runs; inputs and outputs stay numpy.
 
     Raises FileNotFoundError for a missing file and ValueError (naming the file) for anything that is not
     a valid checkpoint of this architecture; a file is never executed (``weights_only=True``).
     """
     model, meta = load_model(path)
-    return ContextualController(model, name=name, meta=meta)
+    return ContextualController(model, name=name, meta=meta, device=device)
