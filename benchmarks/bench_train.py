@@ -91,9 +91,10 @@ def main(argv=None) -> None:
         eps = time_training(cfg, args.batch, args.iters)
         print(f"training, {label}, batch {args.batch}: {eps:.1f} closed-loop episodes/s "
               f"(target >= 200/s; the paper: about 0.1/s)")
-    cached, full = time_rollouts(paper, 32)
-    print(f"rollout + backward, paper model, batch 32, 100 samples: KV cache {cached:.2f} s, "
-          f"full-prefix recompute {full:.2f} s -> {full / cached:.1f}x (target >= 10x)")
+    for batch in (1, 32, args.batch):
+        cached, full = time_rollouts(paper, batch)
+        print(f"rollout + backward, paper model, batch {batch}, 100 samples: KV cache {cached:.2f} s, "
+              f"full-prefix recompute {full:.2f} s -> {full / cached:.1f}x (target >= 10x)")
     for label, cfg in (("shipped (4 layers)", shipped), ("paper (8 layers)", paper)):
         print(f"inference per control step, batch 1, {label}: {time_inference(cfg):.3f} ms "
               f"(target <= 0.3 ms; the paper: 2.8 ms)")

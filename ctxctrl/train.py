@@ -406,9 +406,12 @@ class Trainer:
         self.log.write("checkpoint", iter=self.state["iter"], path=str(self.out / "ckpt.pt"))
 
     def _meta(self) -> dict:
-        stage = self.config.run_stages[min(self.state["stage_index"], len(self.config.run_stages) - 1)]
-        return {"stage": stage, "iter": self.state["iter"], "val_m_rmse": self.state["best_val"],
-                "stages": copy.deepcopy(self.state["stages"])}
+        st = self.state
+        stage = self.config.run_stages[min(st["stage_index"], len(self.config.run_stages) - 1)]
+        val = st["best_val"]
+        if val is None and st["stages"] and st["stages"][-1]["stage"] == stage:  # after the stage ended
+            val = st["stages"][-1]["val_m_rmse"]
+        return {"stage": stage, "iter": st["iter"], "val_m_rmse": val, "stages": copy.deepcopy(st["stages"])}
 
     def _save_controller(self) -> None:
         if not self.is_main:

@@ -67,6 +67,7 @@ def test_checkpoints_round_trip_with_weights_only(tmp_path):
     assert data["format"] == "ctxctrl-train" and isinstance(data["config"], dict)
     ctrl = load_controller(tmp_path / "controller.pt")
     assert ctrl.model.config.n_layer == 1
+    assert ctrl.meta["stage"] == 1 and ctrl.meta["val_m_rmse"] is not None
     ctrl_from_ckpt = load_controller(tmp_path / "ckpt.pt")
     assert ctrl_from_ckpt.model.config == ctrl.model.config
 
