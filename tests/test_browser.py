@@ -161,9 +161,12 @@ def type_into(driver, label, value, tag="input", commit=True):
         box.send_keys(Keys.CONTROL, "a")
         box.send_keys(Keys.DELETE)
         box.send_keys(str(value))
-        return True
+        return box.get_attribute("value") == str(value)  # under load a keystroke can be lost: try again
 
     wait(driver, replace, what=f"{tag} {label!r} to take the text")
+    if not commit and tag == "input":  # leave the field so the widget commits its value before a submit
+        driver.find_element(By.CSS_SELECTOR, f'{tag}[aria-label="{label}"]').send_keys(Keys.TAB)
+        time.sleep(0.2)
     if commit:
         time.sleep(0.2)
         driver.find_element(By.CSS_SELECTOR, f'{tag}[aria-label="{label}"]').send_keys(Keys.ENTER)
