@@ -105,6 +105,12 @@ def _ekf_functions():
     return ca.Function("ekf_predict", [x, u, theta], [x_next, ca.jacobian(x_next, x)])
 
 
+def _shift_w(v: np.ndarray, n: int) -> np.ndarray:
+    """Shift a vector laid out like ``w = [u_0 .. u_{N-1}, x_1 .. x_N]`` (pairs) by one sample, repeating
+    the last input and the last state."""
+    return np.concatenate([v[2:2 * n], v[2 * n - 2:2 * n], v[2 * n + 2:], v[-2:]])
+
+
 def predict_reference_output(model: ReferenceModel, state: float, r_future) -> np.ndarray:
     """``y_d`` one to ``len(r_future)`` samples ahead of M's current ``state``, under the references
     ``r_future = (r_k, r_{k+1}, ...)`` [%]: ``y_d_{k+j} = c x_{k+j} + d r_{k+j}`` for ``j = 1 .. N``.
@@ -189,6 +195,9 @@ class NMPC(Controller):
         kind = "oracle" if isinstance(model, str) else "id"
         self.name = name or f"NMPC {kind} N={self.horizon}" + (" EKF" if state_estimate == "ekf" else "")
         self.solver, self.n_w = build_solver(self.horizon, self.move_penalty, self.max_iter, self.tol)
+        n = self.horizon  # bounds of the scaled decision variables: the same for every solve
+        self._lbw = np.concatenate([np.tile(INPUT_LOW / _U_SCALE, n), np.full(2 * n, -np.inf)])
+        self._ubw = np.concatenate([np.tile(INPUT_HIGH / _U_SCALE, n), np.full(2 * n, np.inf)])
 
     # -- episode bookkeeping -------------------------------------------------------------------------
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
@@ -273,20 +282,14 @@ class NMPC(Controller):
             w0 = np.concatenate([np.tile(self.u_last[i] / _U_SCALE, n), np.tile(x0 / _X_SCALE, n)])
             kw = {}
         else:
-            w = self.w[i]
-            u_part, x_part = w[:2 * n], w[2 * n:]
-            w0 = np.concatenate([u_part[2:], u_part[-2:], x_part[2:], x_part[-2:]])
+            w0 = _shift_w(self.w[i], n)
             lg = self.lam_g[i]
-            lx = self.lam_x[i]
-            kw = {"lam_g0": np.concatenate([lg[2:], lg[-2:]]),
-                  "lam_x0": np.concatenate([lx[2:2 * n], lx[2 * n - 2:2 * n], lx[2 * n + 2:], lx[-2:]])}
+            kw = {"lam_g0": np.concatenate([lg[2:], lg[-2:]]), "lam_x0": _shift_w(self.lam_x[i], n)}
         p = np.concatenate([x0, self.theta[i], y_d, self.u_last[i]])
-        lbw = np.concatenate([np.tile(INPUT_LOW / _U_SCALE, n), np.full(2 * n, -np.inf)])
-        ubw = np.concatenate([np.tile(INPUT_HIGH / _U_SCALE, n), np.full(2 * n, np.inf)])
         t0 = time.perf_counter()
         ok = False
         try:
-            sol = self.solver(x0=w0, p=p, lbx=lbw, ubx=ubw, lbg=0, ubg=0, **kw)
+            sol = self.solver(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=0, ubg=0, **kw)
             ok = bool(self.solver.stats().get("success", False))
             w_opt = np.asarray(sol["x"]).ravel()
             ok = ok and bool(np.all(np.isfinite(w_opt)))
@@ -304,11 +307,9 @@ class NMPC(Controller):
             return self.u_last[i].copy()
         self.plan[i] = np.vstack([self.plan[i][1:], self.plan[i][-1:]])  # shift: its next input now
         if self.w[i] is not None:  # shift the warm start with it
-            w = self.w[i]
-            self.w[i] = np.concatenate([w[2:2 * n], w[2 * n - 2:2 * n], w[2 * n + 2:], w[-2:]])
+            self.w[i] = _shift_w(self.w[i], n)
             self.lam_g[i] = np.concatenate([self.lam_g[i][2:], self.lam_g[i][-2:]])
-            lx = self.lam_x[i]
-            self.lam_x[i] = np.concatenate([lx[2:2 * n], lx[2 * n - 2:2 * n], lx[2 * n + 2:], lx[-2:]])
+            self.lam_x[i] = _shift_w(self.lam_x[i], n)
         return np.clip(self.plan[i][0], INPUT_LOW, INPUT_HIGH)
 
     def step(self, r, y, *, x=None) -> np.ndarray:
