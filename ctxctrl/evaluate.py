@@ -42,7 +42,7 @@ from .controllers.nmpc import NMPC
 from .controllers.pid import PID
 from .plant import InitialConditions, PlantBatch, paper_initial_conditions, sample_plants
 from .references import check_reference, random_step_references
-from .results import Trajectory, comparison_figure
+from .results import Trajectory, comparison_figure, metrics_frame as _metrics_frame
 from .simulate import PAPER_NOISE, Noise, closed_loop
 
 __all__ = [
@@ -379,8 +379,7 @@ class ComparisonResult:
         """Per-episode metrics of every controller (M-RMSE, ε, infeasible solves, time per step)."""
         import pandas as pd
 
-        frames = [t.metrics_frame() for t in self.trajectories.values()]
-        frame = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+        frame = _metrics_frame(self.trajectories.values()) if self.trajectories else pd.DataFrame()
         if "infeasible solves" not in frame:
             frame["infeasible solves"] = np.nan
         return frame

@@ -28,7 +28,7 @@ from typing import Callable
 import numpy as np
 
 from .plant import (NOMINAL, N_PARAMETERS, PARAMETER_NAMES, PARAMETERS, PlantBatch, casadi_step,
-                    paper_initial_conditions, torch_step)
+                    nominal_plant, paper_initial_conditions, torch_step)
 from .simulate import PAPER_NOISE, Noise, open_loop
 
 __all__ = ["IdentificationResult", "excitation_inputs", "identify", "BACKENDS", "PAPER_FRESH_RMSE"]
@@ -294,7 +294,7 @@ def identify(plants: PlantBatch, *, seed: int | None = 0, n_samples: int = 1000,
     fresh = open_loop(plants, u_fresh, initial=initial, noise=noise, seed=int(seeds[3]))
     y_true = open_loop(plants, u_fresh, initial=initial).y
     y_hat = _predict(identified, u_fresh, initial)
-    y_nominal = _predict(PlantBatch(np.tile(NOMINAL, (n, 1))), u_fresh, initial)
+    y_nominal = _predict(nominal_plant(n), u_fresh, initial)
     rms = lambda a, b: np.sqrt(np.mean((a - b) ** 2, axis=1))  # noqa: E731
     return IdentificationResult(
         true=plants, identified=identified, loss_history=history[:it + 1], steps=steps, train_mse=loss,
