@@ -58,10 +58,11 @@ if not all_runs:
     st.info("No training runs yet.")
     st.stop()
 names = [r.name for r in all_runs]
+states = {r.name: r.state for r in all_runs}
 preferred = st.session_state.get("train_watch") or busy or names[0]
 watched = st.selectbox("run", names, index=names.index(preferred) if preferred in names else 0,
                        key="train_watch_select",
-                       format_func=lambda n: f"{n} ({next(r.state for r in all_runs if r.name == n)})")
+                       format_func=lambda n: f"{n} ({states[n]})")
 
 
 def watch(name: str) -> None:
@@ -108,5 +109,5 @@ def watch(name: str) -> None:
         st.json(run.config or {})
 
 
-is_running = next(r.running for r in all_runs if r.name == watched)
+is_running = states[watched] == "running"
 st.fragment(watch, run_every=REFRESH_S if is_running else None)(watched)
