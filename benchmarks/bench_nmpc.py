@@ -36,9 +36,9 @@ def main(n_plants: int = 8, length: int = 100, checkpoint=None) -> None:
     ref_ms = float(np.median(step_times_ms(ref_ctrl, plants, refs)))
     print(f"{ref_label}: median step {ref_ms:.3f} ms")
     for horizon in (5, 10):
-        ctrl = NMPC(horizon)
         t0 = time.perf_counter()
-        closed_loop(ctrl, plants[0], refs[0])  # warm-up: builds the solver (once per horizon and process)
+        ctrl = NMPC(horizon)  # builds the solver (once per horizon and process)
+        closed_loop(ctrl, plants[0], refs[0])  # warm-up episode
         build = time.perf_counter() - t0
         ms = step_times_ms(ctrl, plants, refs)
         med = float(np.median(ms))
