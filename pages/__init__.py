@@ -14,7 +14,6 @@ import threading
 import streamlit as st
 
 
-
 def seed() -> int:
     """The sidebar's seed (0 when a page runs on its own)."""
     return int(st.session_state.get("seed", 0))

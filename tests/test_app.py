@@ -80,7 +80,7 @@ def test_plants_page_samples_plants_and_keeps_them_for_the_closed_loop(app):
     assert traj.batch_size == 1 and "plant 1" in app.session_state["cl_results"]["label"]
 
 
-def test_plants_page_out_of_range_override_is_an_error_not_a_crash(app):
+def test_plants_page_with_zero_input_does_not_crash(app):
     app.switch_page("pages/views/plants.py").run()
     app.number_input(key="plants_p100").set_value(0.0)
     app.number_input(key="plants_f200").set_value(0.0)
