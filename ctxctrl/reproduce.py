@@ -9,7 +9,6 @@ CLI: ``ctxctrl reproduce [--what fig3,table3] [--out results/reproduce] [--log c
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -58,31 +57,25 @@ def fig3_figure(trajectory: Trajectory | None = None):
 def table3(log_path=DEFAULT_LOG):
     """Table 3 from a training log: one row per finished stage, with the paper's values alongside.
 
-    Reads the ``{"event": "stage_end", "stage", "iters", "wall_s", "val_m_rmse", ...}`` lines of the JSONL
-    log; a stage that ended twice (a resumed run) keeps its last record.
+    Reads the ``{"event": "stage_end", "stage", "iters", "wall_s", "val_m_rmse", ...}`` events of the JSONL
+    log with the trainer's own reader (:func:`ctxctrl.train.read_log`, which skips a line cut by a killed
+    writer); a stage that ended twice (a resumed run) keeps its last record.
 
     Raises
     ------
     FileNotFoundError
         If the log does not exist.
     ValueError
-        If it holds no ``stage_end`` event or a line is not JSON.
+        If it holds no ``stage_end`` event.
     """
     import pandas as pd
+
+    from .train import read_log
 
     path = Path(log_path)
     if not path.is_file():
         raise FileNotFoundError(f"training log {path} not found (train with `ctxctrl train` or pass --log)")
-    stages = {}
-    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            event = json.loads(line)
-        except json.JSONDecodeError:
-            raise ValueError(f"{path}:{n} is not a JSON line") from None
-        if event.get("event") == "stage_end":
-            stages[int(event["stage"])] = event
+    stages = {int(e["stage"]): e for e in read_log(path) if e.get("event") == "stage_end"}
     if not stages:
         raise ValueError(f"{path} holds no 'stage_end' event: no curriculum stage has finished yet")
     rows = []

@@ -32,6 +32,14 @@ def test_table3_from_a_training_log(tmp_path):
     assert table["paper iterations"].tolist() == [19780, 6279]
 
 
+def test_table3_tolerates_a_cut_last_line(tmp_path):
+    log = _log(tmp_path / "log.jsonl", [{"event": "stage_end", "stage": 1, "iters": 3, "wall_s": 36.0,
+                                         "val_m_rmse": 0.2, "reason": "budget"}])
+    with open(log, "a") as f:
+        f.write('{"event": "iter", "it')  # a run killed mid-write
+    assert table3(log)["iterations"].tolist() == [3]
+
+
 def test_table3_errors(tmp_path):
     with pytest.raises(FileNotFoundError):
         table3(tmp_path / "missing.jsonl")
