@@ -44,6 +44,7 @@ from .plant import InitialConditions, PlantBatch, paper_initial_conditions, samp
 from .references import check_reference, random_step_references
 from .results import Trajectory, comparison_figure, metrics_frame as _metrics_frame
 from .simulate import PAPER_NOISE, Noise, closed_loop
+from .settings import check_int
 
 __all__ = [
     "CONTROLLER_NAMES", "DEFAULT_CONTROLLERS", "ROBUSTNESS_LEVELS", "make_controller", "parse_controller_name",
@@ -236,8 +237,7 @@ def compare(controllers: Sequence[str], plants: PlantBatch, references, *, noise
         raise ValueError("controllers is empty; allowed names: " + ", ".join(CONTROLLER_NAMES))
     parsed = {name: parse_controller_name(name) for name in names}
     workers = default_workers() if workers is None else workers
-    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
-        raise ValueError(f"workers (NMPC worker processes) must be an integer >= 1; got {workers!r}")
+    check_int("workers (NMPC worker processes)", workers)
     if not isinstance(plants, PlantBatch):
         raise TypeError(f"plants must be a PlantBatch (see ctxctrl.sample_plants); got {type(plants).__name__}")
     noise = Noise() if noise is None else noise
@@ -610,11 +610,6 @@ class RobustnessResult:
 # ------------------------------------------------------------------------------------------ experiments
 
 
-def _check_count(name, value):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1; got {value!r}")
-
-
 def paper_protocol(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, n_plants: int = 20, seed: int = 0,
                    noise: Noise = PAPER_NOISE, reference=None, length: int = 100, **options) -> ComparisonResult:
     """The paper's test (Sec. 5.3): ``n_plants`` fresh plants of the ±5 % class, the paper's process and
@@ -623,8 +618,8 @@ def paper_protocol(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, n_plants
     ``reference`` overrides the drawn reference (``(length,)`` [%]). Other keyword arguments go to
     :func:`compare` (``workers``, ``progress``, ``contextual_path``, ``identification``, ``nmpc_options``).
     """
-    _check_count("n_plants", n_plants)
-    _check_count("length", length)
+    check_int("n_plants", n_plants)
+    check_int("length", length)
     plants = sample_plants(n_plants, 0.05, seed=_sub_seed(seed, 1))
     ref = random_step_references(1, length=length, seed=_sub_seed(seed, 2))[0] if reference is None \
         else check_reference(reference)[0]
@@ -636,8 +631,8 @@ def noise_free_comparison(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, n
                           seed: int = 1, perturbation: float = 0.05, length: int = 100,
                           **options) -> ComparisonResult:
     """Noise-free comparison on ``n_plants`` held-out plants, each with its own random step reference."""
-    _check_count("n_plants", n_plants)
-    _check_count("length", length)
+    check_int("n_plants", n_plants)
+    check_int("length", length)
     plants = sample_plants(n_plants, perturbation, seed=_sub_seed(seed, 1))
     refs = random_step_references(n_plants, length=length, seed=_sub_seed(seed, 2))
     return compare(controllers, plants, refs, noise=Noise(), seed=seed, title="noise-free comparison",
@@ -652,7 +647,7 @@ def robustness_map(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, levels: 
     Each level draws ``n_plants`` plants ``nominal * (1 + U[-p, p])``; the references are the same at every
     level (so only the plants change). Levels are fractions in [0, 0.5] (0.2 = ±20 %).
     """
-    _check_count("n_plants", n_plants)
+    check_int("n_plants", n_plants)
     levels = tuple(float(v) for v in levels)
     if not levels or any(not (np.isfinite(v) and 0 <= v <= 0.5) for v in levels):
         raise ValueError(f"levels must be perturbation fractions in [0, 0.5] (0.2 = ±20 %); got {levels}")

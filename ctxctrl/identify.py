@@ -30,17 +30,12 @@ import numpy as np
 from .plant import (NOMINAL, N_PARAMETERS, PARAMETER_NAMES, PARAMETERS, PlantBatch, casadi_step,
                     nominal_plant, paper_initial_conditions, torch_step)
 from .simulate import PAPER_NOISE, Noise, open_loop
+from .settings import check_int
 
 __all__ = ["IdentificationResult", "excitation_inputs", "identify", "BACKENDS", "PAPER_FRESH_RMSE"]
 
 BACKENDS = ("casadi", "torch")  #: how the gradient of the output MSE is computed
 PAPER_FRESH_RMSE = 0.7479  #: the paper's fresh-data output RMSE of its identified models [%]
-
-
-def _check_int(name, value, low):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}; got {value!r}")
-    return int(value)
 
 
 def excitation_inputs(n_plants: int, n_samples: int = 1000, seed: int | None = None,
@@ -50,8 +45,8 @@ def excitation_inputs(n_plants: int, n_samples: int = 1000, seed: int | None = N
     Each input of each plant independently holds a level uniform in ``input_range`` for a whole number
     of samples uniform in ``hold_range`` [s], then draws the next.
     """
-    _check_int("n_plants", n_plants, 1)
-    _check_int("n_samples", n_samples, 1)
+    check_int("n_plants", n_plants, 1)
+    check_int("n_samples", n_samples, 1)
     lo, hi = input_range
     if not (0.0 <= lo <= hi <= 400.0):
         raise ValueError(f"input_range must be (low, high) inside [0, 400] with low <= high; got {input_range}")
@@ -240,8 +235,8 @@ def identify(plants: PlantBatch, *, seed: int | None = 0, n_samples: int = 1000,
     """
     if not isinstance(plants, PlantBatch):
         raise TypeError(f"plants must be a PlantBatch; got {type(plants).__name__}")
-    _check_int("n_samples", n_samples, 2)
-    _check_int("max_steps", max_steps, 0)
+    check_int("n_samples", n_samples, 2)
+    check_int("max_steps", max_steps, 0)
     if not (np.isfinite(tolerance) and tolerance >= 0):
         raise ValueError(f"tolerance must be an MSE >= 0 [%²]; got {tolerance!r}")
     if not (np.isfinite(learning_rate) and learning_rate > 0):

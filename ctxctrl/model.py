@@ -28,7 +28,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .settings import from_plain_dict
+from .settings import check_int, from_plain_dict
 
 __all__ = ["ControllerConfig", "ContextualTransformer", "PIDLayer", "ContextualControllerModel"]
 
@@ -46,8 +46,9 @@ class CausalSelfAttention(nn.Module):
         self.n_head, self.n_ctx = config.n_head, config.n_ctx
         self.c_attn = nn.Linear(config.n_embd, 3 * config.n_embd)  # q, k, v in one matmul
         self.c_proj = nn.Linear(config.n_embd, config.n_embd)
+        self.register_buffer("slopes", alibi_slopes(config.n_head), persistent=False)  # (H,)
         distance = torch.arange(config.n_ctx - 1, -1, -1, dtype=torch.float32)  # oldest .. newest in window
-        self.register_buffer("window_bias", -alibi_slopes(config.n_head)[:, None, None] * distance, persistent=False)
+        self.register_buffer("window_bias", -self.slopes[:, None] * distance, persistent=False)  # (H, n_ctx)
 
     def _split(self, x: torch.Tensor):
         b, t, c = x.shape
@@ -61,8 +62,7 @@ class CausalSelfAttention(nn.Module):
         q, k, v = self._split(x)
         i = torch.arange(t, device=x.device)
         dist = (i[:, None] - i[None, :]).to(x.dtype)  # (T, T) query minus key position
-        slopes = alibi_slopes(self.n_head).to(x)
-        bias = -slopes[:, None, None] * dist  # (H, T, T)
+        bias = -self.slopes[:, None, None] * dist  # (H, T, T)
         visible = (dist >= 0) & (dist < self.n_ctx)
         bias = bias.masked_fill(~visible, float("-inf"))
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)  # (B, H, T, hd)
@@ -75,7 +75,7 @@ class CausalSelfAttention(nn.Module):
         keys = k if cache[0] is None else torch.cat((cache[0], k), dim=2)[:, :, -self.n_ctx:]  # (B, H, w, hd)
         values = v if cache[1] is None else torch.cat((cache[1], v), dim=2)[:, :, -self.n_ctx:]
         cache[0], cache[1] = keys, values
-        bias = self.window_bias[:, 0, -keys.shape[2]:].to(x.dtype)  # (H, w)
+        bias = self.window_bias[:, -keys.shape[2]:]  # (H, w)
         # one query against a short window: broadcast products beat batched 1 x hd matmuls on CPU
         scores = (q * keys).sum(-1) * keys.shape[-1] ** -0.5 + bias  # (B, H, w)
         y = (scores.softmax(-1)[..., None] * values).sum(2)  # (B, H, hd)
@@ -131,9 +131,7 @@ class ControllerConfig:
 
     def __post_init__(self):
         for f in ("n_layer", "n_head", "n_embd", "d_mlp", "n_ctx"):
-            v = getattr(self, f)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"model.{f} must be an integer >= 1; got {v!r}")
+            check_int(f"model.{f}", getattr(self, f))
         if self.n_embd % self.n_head:
             raise ValueError(f"model.n_embd ({self.n_embd}) must be a multiple of model.n_head ({self.n_head})")
         if not self.e_scale > 0:

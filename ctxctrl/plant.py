@@ -18,6 +18,8 @@ from typing import Mapping, Sequence
 import numpy as np
 import torch
 
+from .settings import check_int
+
 __all__ = [
     "Parameter", "PARAMETERS", "PARAMETER_NAMES", "NOMINAL", "TS", "STATE_NAMES", "INPUT_NAMES",
     "INPUT_LOW", "INPUT_HIGH", "MAX_PERTURBATION",
@@ -221,8 +223,7 @@ def sample_plants(n: int, perturbation: float = 0.05, seed: int | None = None,
     only : sequence of str, optional
         Perturb only these constants (names of :data:`PARAMETER_NAMES`); the others stay nominal.
     """
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"n (number of plants) must be an integer >= 1; got {n!r}")
+    check_int("n (number of plants)", n)
     if not np.isfinite(perturbation) or not 0.0 <= perturbation <= MAX_PERTURBATION:
         raise ValueError(f"perturbation must be a fraction in [0, {MAX_PERTURBATION}] "
                          f"(0.05 = ±5 %); got {perturbation!r}")
@@ -288,8 +289,7 @@ def sample_initial_conditions(n: int, seed: int | None = None, x2_range=(20.0, 2
     ``u_{-1}`` the nominal input that holds it (so a controller starting there starts at rest, as in the
     paper's fixed condition). Pairs whose input leaves the physical range are redrawn.
     """
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"n must be an integer >= 1; got {n!r}")
+    check_int("n", n)
     for name, (lo, hi) in (("x2_range", x2_range), ("p2_range", p2_range)):
         if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo <= hi):
             raise ValueError(f"{name} must be (low, high) with 0 < low <= high; got {(lo, hi)}")

@@ -18,6 +18,8 @@ from typing import Iterable, Sequence
 import numpy as np
 import torch
 
+from .settings import check_int
+
 __all__ = ["ReferenceModel", "REFERENCE_MODEL", "LEVEL_RANGE", "random_step_references", "step_reference",
            "check_reference"]
 
@@ -110,11 +112,6 @@ def check_reference(r, name: str = "reference") -> np.ndarray:
     return arr
 
 
-def _positive_int(name, value, low=1):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}; got {value!r}")
-
-
 def random_step_references(n: int, length: int = 100, levels: Sequence[float] = (20.0, 25.0),
                            durations: Sequence[float] = (20, 50), seed: int | None = None) -> np.ndarray:
     """Random piecewise-constant references as in the paper: ``(n, length)`` in %.
@@ -122,8 +119,8 @@ def random_step_references(n: int, length: int = 100, levels: Sequence[float] = 
     Each episode holds a level drawn uniformly in ``levels`` [%] for a whole number of samples drawn
     uniformly in ``durations`` [s], then draws the next, until ``length`` samples are filled.
     """
-    _positive_int("n", n)
-    _positive_int("length", length)
+    check_int("n", n)
+    check_int("length", length)
     lo, hi = levels
     dlo, dhi = durations
     if not (LEVEL_RANGE[0] <= lo <= hi <= LEVEL_RANGE[1]):
@@ -147,7 +144,7 @@ def step_reference(steps: Iterable[tuple[float, float]], length: int = 100) -> n
     The first row must start at time 0; times must be strictly increasing whole seconds below ``length``.
     Each level holds until the next row's time.
     """
-    _positive_int("length", length)
+    check_int("length", length)
     rows = [tuple(row) for row in steps]
     if not rows:
         raise ValueError("steps is empty: give at least one (time [s], level [%]) row starting at time 0")

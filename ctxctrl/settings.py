@@ -3,7 +3,16 @@ from __future__ import annotations
 
 from dataclasses import fields
 
-__all__ = ["from_plain_dict"]
+import numpy as np
+
+__all__ = ["from_plain_dict", "check_int"]
+
+
+def check_int(name: str, value, low: int = 1) -> int:
+    """``value`` as an int if it is a whole number >= ``low`` (bools refused), else a ValueError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}; got {value!r}")
+    return int(value)
 
 
 def from_plain_dict(cls, d, what: str):

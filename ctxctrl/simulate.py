@@ -11,6 +11,7 @@ from .plant import (INPUT_HIGH, INPUT_LOW, TS, InitialConditions, PlantBatch, pa
                     torch_step)
 from .references import REFERENCE_MODEL, ReferenceModel, check_reference
 from .results import Trajectory
+from .settings import check_int
 
 __all__ = ["Noise", "PAPER_NOISE", "closed_loop", "open_loop", "physical_ok"]
 
@@ -135,8 +136,7 @@ def closed_loop(controller, plants: PlantBatch, reference, initial: InitialCondi
         raise ValueError(f"reference has {ref.shape[0]} rows but there are {n_batch} episodes: give 1 or {n_batch}")
     ref = np.broadcast_to(ref, (n_batch, ref.shape[1]))
     plants, initial = _prepare(plants, n_batch, initial)
-    if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
-        raise ValueError(f"substeps must be an integer >= 1; got {substeps!r}")
+    check_int("substeps", substeps)
     n = ref.shape[1]
     plant = _Plant(plants, initial, noise, seed, substeps)
     xs, ys = np.empty((n_batch, n, 2)), np.empty((n_batch, n))

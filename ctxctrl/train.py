@@ -39,7 +39,7 @@ from .model import ContextualControllerModel, ControllerConfig
 from .plant import (INPUT_HIGH, INPUT_LOW, nominal_plant, paper_initial_conditions, sample_initial_conditions,
                     sample_plants, torch_step)
 from .references import REFERENCE_MODEL, random_step_references
-from .settings import from_plain_dict
+from .settings import check_int, from_plain_dict
 
 __all__ = ["StageConfig", "TrainConfig", "ClosedLoopRollout", "Trainer", "TrainingDiverged", "read_log",
            "load_config", "configure_parser", "run", "STAGE_NAMES"]
@@ -99,21 +99,24 @@ class TrainConfig:
         if len(self.stages) != 4:
             raise ValueError(f"stages must list exactly 4 curriculum stages; got {len(self.stages)}")
         for i, s in enumerate(self.stages, 1):
-            _check_int(f"stages[{i}].max_iters", s.max_iters, 0)
+            check_int(f"stages[{i}].max_iters", s.max_iters, 0)
             if s.batch_size is not None:
-                _check_int(f"stages[{i}].batch_size", s.batch_size, 1)
+                check_int(f"stages[{i}].batch_size", s.batch_size, 1)
             if not (isinstance(s.tolerance, (int, float)) and math.isfinite(s.tolerance) and s.tolerance >= 0):
                 raise ValueError(f"stages[{i}].tolerance must be a finite M-RMSE >= 0 %; got {s.tolerance!r}")
-        if isinstance(self.run_stages, (int, str)):
-            self.run_stages = [int(x) for x in str(self.run_stages).split(",") if x.strip()]
+        if isinstance(self.run_stages, (int, str)):  # "3" or "1,2" from the command line
+            parts = [x.strip() for x in str(self.run_stages).split(",")]
+            if not all(x.isdigit() for x in parts):
+                raise ValueError(f"run_stages must be comma-separated stage numbers 1-4; got {self.run_stages!r}")
+            self.run_stages = [int(x) for x in parts]
         if not self.run_stages or any(s not in STAGE_NAMES for s in self.run_stages) \
                 or list(self.run_stages) != sorted(set(self.run_stages)):
             raise ValueError(f"run_stages must be increasing stages from {sorted(STAGE_NAMES)}; got {self.run_stages!r}")
         for name in ("batch_size", "episode_length", "val_size", "val_every", "checkpoint_every", "restart_iters",
                      "restart_mult", "substeps"):
-            _check_int(name, getattr(self, name), 1)
+            check_int(name, getattr(self, name), 1)
         for name in ("warmup_iters", "threads", "max_rollbacks", "seed", "val_seed"):
-            _check_int(name, getattr(self, name), 0)
+            check_int(name, getattr(self, name), 0)
         for name, lo in (("lr", 0.0), ("grad_clip", 0.0)):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > lo):
@@ -139,11 +142,6 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
         return from_plain_dict(cls, d, "training")
-
-
-def _check_int(name, value, low):
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}; got {value!r}")
 
 
 def _stage_from_dict(d, i) -> StageConfig:
@@ -257,10 +255,12 @@ def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="c
     """``n`` episodes of a curriculum stage, a pure function of ``seed_words`` (a list of ints)."""
     ss = np.random.SeedSequence([config.seed if stage == 1 else 0, *seed_words])
     s_plant, s_ref, s_ic, s_noise = (int(s.generate_state(1)[0]) for s in ss.spawn(4))
-    fixed = np.random.SeedSequence([config.seed, 99])  # the one fixed reference of stages 1-2
-    fixed_ref = random_step_references(1, config.episode_length, seed=int(fixed.generate_state(1)[0]))
     plants = nominal_plant(n) if stage == 1 else sample_plants(n, config.perturbation, seed=s_plant)
-    r = np.repeat(fixed_ref, n, 0) if stage <= 2 else random_step_references(n, config.episode_length, seed=s_ref)
+    if stage <= 2:  # the one fixed reference of stages 1-2
+        fixed = np.random.SeedSequence([config.seed, 99])
+        r = np.repeat(random_step_references(1, config.episode_length, seed=int(fixed.generate_state(1)[0])), n, 0)
+    else:
+        r = random_step_references(n, config.episode_length, seed=s_ref)
     ic = sample_initial_conditions(n, seed=s_ic) if stage == 4 else paper_initial_conditions(n)
     y_d = REFERENCE_MODEL.simulate(r, ic.x0[:, 0])
     t = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
@@ -317,8 +317,13 @@ class JsonlLog:
         self.path = path
 
     def truncate_after(self, iteration: int) -> None:
-        """Keep the events up to ``iteration`` (used on resume: later ones will be recomputed exactly)."""
-        keep = [e for e in read_log(self.path) if e.get("iter", -1) <= iteration]
+        """Keep the events up to ``iteration`` (used on resume: later ones will be recomputed exactly).
+
+        An earlier run's end ("stopped", "done", "error") is dropped too: the run goes on, and says so again
+        when it ends.
+        """
+        keep = [e for e in read_log(self.path)
+                if e.get("iter", -1) <= iteration and e.get("event") not in ("stopped", "done", "error")]
         tmp = self.path.with_suffix(".jsonl.tmp")
         tmp.write_text("".join(json.dumps(e) + "\n" for e in keep))
         os.replace(tmp, self.path)
@@ -519,8 +524,6 @@ class Trainer:
 
     def _end_stage(self, stage: int, scfg: StageConfig) -> None:
         st = self.state
-        if st["stage_iter"] % self.config.val_every and st["stage_iter"] != scfg.max_iters:
-            self._validate_and_keep_best(stage, scfg)
         val = st["best_val"]
         record = {"stage": stage, "name": STAGE_NAMES[stage], "iters": st["stage_iter"],
                   "wall_s": st["stage_wall_s"], "val_m_rmse": val,
@@ -597,15 +600,14 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     overrides = list(args.set)
     if args.stages:
-        overrides.append(f"run_stages={json.dumps([int(s) for s in args.stages.split(',') if s.strip()])}"
-                         if all(s.strip().isdigit() for s in args.stages.split(",")) else f"run_stages={args.stages}")
+        overrides.append(f"run_stages={json.dumps(args.stages)}")  # TrainConfig parses and checks "1,2"
     if args.batch_size is not None:
         overrides.append(f"batch_size={args.batch_size}")
     if args.device:
         overrides.append(f"device={json.dumps(args.device)}")
     config = load_config(args.config, overrides)
     if args.max_iters is not None:
-        _check_int("--max-iters", args.max_iters, 1)
+        check_int("--max-iters", args.max_iters, 1)
         for s in config.run_stages:
             config.stages[s - 1].max_iters = args.max_iters
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1

@@ -41,6 +41,7 @@ import numpy as np
 from ..plant import INPUT_HIGH, INPUT_LOW, N_PARAMETERS, PAPER_X0, PlantBatch, casadi_step
 from ..references import REFERENCE_MODEL, ReferenceModel
 from .base import Controller
+from ..settings import check_int
 
 __all__ = ["NMPC", "oracle_nmpc", "identified_nmpc", "STATE_ESTIMATES", "DEFAULT_MOVE_PENALTY"]
 
@@ -49,12 +50,6 @@ DEFAULT_MOVE_PENALTY = 1e-4  #: weight of the squared input moves [%² per (100 
 
 _U_SCALE = np.array([100.0, 100.0])  # decision-variable scaling of the inputs [kPa, kg/min]
 _X_SCALE = np.array([10.0, 50.0])    # ... and of the states [%, kPa]
-
-
-def _check_int(name: str, value, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}; got {value!r}")
-    return int(value)
 
 
 @functools.lru_cache(maxsize=16)
@@ -67,7 +62,7 @@ def build_solver(horizon: int, move_penalty: float = DEFAULT_MOVE_PENALTY, max_i
     """
     import casadi as ca
 
-    horizon = _check_int("horizon", horizon, 1)
+    horizon = check_int("horizon", horizon, 1)
     step = casadi_step()
     w = ca.SX.sym("w", 4 * horizon)
     p = ca.SX.sym("p", 2 + N_PARAMETERS + horizon + 2)
@@ -165,7 +160,7 @@ class NMPC(Controller):
                  process_var: float = 0.1, measurement_var: float = 0.1, max_iter: int = 100,
                  tol: float = 1e-6, reference_model: ReferenceModel = REFERENCE_MODEL,
                  name: str | None = None):
-        self.horizon = _check_int("horizon", horizon, 1)
+        self.horizon = check_int("horizon", horizon, 1)
         if not (isinstance(model, str) and model == "oracle") and not isinstance(model, PlantBatch) \
                 and not callable(model):
             raise ValueError(f"model must be 'oracle', a PlantBatch of constants or a callable "
@@ -181,7 +176,7 @@ class NMPC(Controller):
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"{label} must be a finite variance > 0; got {v!r}")
         self.process_var, self.measurement_var = float(process_var), float(measurement_var)
-        self.max_iter = _check_int("max_iter", max_iter, 0)
+        self.max_iter = check_int("max_iter", max_iter, 0)
         if not (np.isfinite(tol) and tol > 0):
             raise ValueError(f"tol must be > 0; got {tol!r}")
         self.tol = float(tol)

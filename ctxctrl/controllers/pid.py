@@ -13,6 +13,7 @@ import numpy as np
 
 from ..plant import INPUT_HIGH, INPUT_LOW, PlantBatch, nominal_plant
 from .base import Controller
+from ..settings import check_int
 
 __all__ = ["PID", "PIDTuning", "tune_pid", "NOMINAL_TUNED_GAINS"]
 
@@ -123,8 +124,7 @@ def tune_pid(plants: PlantBatch | None = None, *, n_references: int = 32, length
     from ..references import random_step_references
     from ..simulate import closed_loop
 
-    if isinstance(max_evaluations, bool) or not isinstance(max_evaluations, (int, np.integer)) or max_evaluations < 1:
-        raise ValueError(f"max_evaluations must be an integer >= 1; got {max_evaluations!r}")
+    check_int("max_evaluations", max_evaluations)
     if not (np.isfinite(min_step) and min_step > 0):
         raise ValueError(f"min_step must be > 0; got {min_step!r}")
     gains = np.asarray(start, dtype=float)
