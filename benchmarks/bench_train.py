@@ -78,6 +78,17 @@ def time_inference(config: ControllerConfig, steps: int = 100, repeats: int = 5)
     return statistics.median(per_step) * 1e3
 
 
+def time_trivial_op(n: int = 2000) -> float:
+    """Median wall time of one trivial torch op on a (1, 32) tensor [us]: the per-op overhead floor."""
+    x, ts = torch.zeros(1, 32), []
+    with torch.inference_mode():
+        for _ in range(n):
+            t0 = time.perf_counter()
+            x.add(1.0)
+            ts.append(time.perf_counter() - t0)
+    return statistics.median(ts) * 1e6
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batch", type=int, default=128, help="episodes per training iteration")
@@ -87,10 +98,13 @@ def main(argv=None) -> None:
     torch.set_num_threads(args.threads)
     shipped = ControllerConfig(n_layer=4)
     paper = ControllerConfig()
-    for label, cfg in (("shipped (4 layers)", shipped), ("paper (8 layers)", paper)):
-        eps = time_training(cfg, args.batch, args.iters)
-        print(f"training, {label}, batch {args.batch}: {eps:.1f} closed-loop episodes/s "
+    print(f"one trivial torch op: {time_trivial_op():.1f} us (per-op overhead floor of this machine)")
+    for batch in sorted({32, args.batch}):
+        eps = time_training(shipped, batch, args.iters)
+        print(f"training, shipped (4 layers), batch {batch}: {eps:.1f} closed-loop episodes/s "
               f"(target >= 200/s; the paper: about 0.1/s)")
+    eps = time_training(paper, args.batch, args.iters)
+    print(f"training, paper (8 layers), batch {args.batch}: {eps:.1f} closed-loop episodes/s")
     for batch in (1, 32, args.batch):
         cached, full = time_rollouts(paper, batch)
         print(f"rollout + backward, paper model, batch {batch}, 100 samples: KV cache {cached:.2f} s, "
