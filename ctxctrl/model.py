@@ -38,6 +38,115 @@ def alibi_slopes(n_head: int) -> torch.Tensor:
     return torch.tensor([2.0 ** (-8.0 * (i + 1) / n_head) for i in range(n_head)])
 
 
+class KVCache:
+    """Fixed-shape key/value buffers of every layer for incremental (one sample at a time) inference.
+
+    ``slots`` ring-buffer slots per layer hold the keys and values of the latest samples: sample ``t``
+    goes to slot ``t % slots``. Every step has the same tensor shapes whatever ``t``, and the ALiBi bias is
+    computed from each slot's age, so a step can be compiled once. A slot is visible to the current query
+    when it has been written and is younger than ``n_ctx`` samples (the sliding attention window).
+
+    Deployment uses ``slots = n_ctx`` (the ring wraps, memory is constant). Training back-propagates
+    through the buffers without copying them (see :class:`_CachedAttention`), which needs every sample of
+    the episode kept until the backward pass: ``slots >= episode length``.
+    """
+
+    def __init__(self, n_layer: int, batch: int, n_head: int, head_dim: int, slots: int, n_ctx: int,
+                 slopes: torch.Tensor):
+        check_int("slots", slots)
+        if slots < n_ctx:
+            raise ValueError(f"a KV cache needs at least n_ctx = {n_ctx} slots; got {slots}")
+        shape = (n_layer, batch, n_head, slots, head_dim)
+        self.keys = torch.zeros(shape, dtype=slopes.dtype, device=slopes.device)  # (L, B, H, S, hd)
+        self.values = torch.zeros_like(self.keys)
+        self.key_grads = self.value_grads = None  # (L, B, H, S, hd), filled by the backward pass
+        self.backward_t = [None] * n_layer  # per layer, the sample whose backward ran last
+        self.slots, self.n_ctx, self.scale = slots, n_ctx, head_dim ** -0.5
+        self.t = -1  # the sample being processed
+        self.wrapped = False
+        self.slot_index = torch.arange(slots, device=slopes.device)  # (S,)
+        self.slopes = slopes[:, None]  # (H, 1)
+        self.slot = self.bias = None
+
+    def advance(self) -> None:
+        """Move to the next sample: its slot ``(1,)`` and the bias ``(H, S)`` of every slot's age."""
+        self.t += 1
+        self.wrapped = self.t >= self.slots  # slots are being reused: no backward through them any more
+        age = (self.t - self.slot_index) % self.slots  # (S,) samples since each slot was written
+        visible = (age <= self.t) & (age < self.n_ctx)
+        self.bias = torch.where(visible, -self.slopes * age, float("-inf"))  # (H, S)
+        self.slot = self.slot_index[self.t % self.slots: self.t % self.slots + 1]  # (1,)
+        # slots written so far: until the ring wraps, the attention can skip the empty ones
+        self.width = min(self.t + 1, self.slots)
+        self.bias = self.bias[:, :self.width]  # (H, W)
+
+    def attend(self, layer: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """Store this sample's ``k, v (B, H, hd)`` in ``layer``'s slot, attend with ``q (B, H, hd)`` -> ``(B, H, hd)``."""
+        if torch.is_grad_enabled() and (q.requires_grad or k.requires_grad or v.requires_grad):
+            return _CachedAttention.apply(q, k, v, self, layer)
+        w = self.width
+        return cached_attention(q, k, v, self.keys[layer, :, :, :w], self.values[layer, :, :, :w], self.slot,
+                                self.bias, self.scale)[0]
+
+
+def cached_attention(q, k, v, keys, values, slot, bias, scale):
+    """Write ``k, v (B, H, hd)`` into ``keys, values (B, H, W, hd)`` at ``slot (1,)``, then one query attends.
+
+    ``W`` is the number of slots in use (all ``S`` once the ring has wrapped), ``bias (H, W)`` their ALiBi
+    penalties (``-inf`` where not visible). Returns the output ``(B, H, hd)`` and the weights ``(B, H, W)``.
+    """
+    keys.index_copy_(2, slot, k[:, :, None])
+    values.index_copy_(2, slot, v[:, :, None])
+    # one query against S slots of hd = C / H numbers: broadcast products beat batched matmuls on CPU
+    scores = (keys * q[:, :, None]).sum(-1) * scale + bias  # (B, H, W)
+    p = scores.softmax(-1)
+    return (p[..., None] * values).sum(2), p
+
+
+class _CachedAttention(torch.autograd.Function):
+    """:func:`cached_attention` with a hand-written backward that accumulates into gradient buffers.
+
+    Autograd cannot see through in-place writes into a shared buffer, and copying the buffer every sample
+    (out of place) costs O(S) memory traffic per step. Instead the backward of sample ``t`` adds its
+    contributions to the gradients of all cached keys and values into ``cache.key_grads/value_grads``
+    and returns the (by then complete) gradient of sample ``t``'s own key and value: every later sample
+    depends on sample ``t`` through the closed loop, so autograd runs their backwards first.
+    """
+
+    @staticmethod
+    def forward(ctx, q, k, v, cache: KVCache, layer: int):
+        w = cache.width
+        y, p = cached_attention(q, k, v, cache.keys[layer, :, :, :w], cache.values[layer, :, :, :w], cache.slot,
+                                cache.bias, cache.scale)
+        ctx.save_for_backward(q, p)
+        ctx.cache, ctx.layer, ctx.slot, ctx.t, ctx.width = cache, layer, cache.slot, cache.t, w
+        return y
+
+    @staticmethod
+    def backward(ctx, dy):  # dy (B, H, hd)
+        q, p = ctx.saved_tensors
+        cache, layer, slot = ctx.cache, ctx.layer, ctx.slot
+        if cache.wrapped:
+            raise RuntimeError(f"the KV cache of {cache.slots} slots wrapped around, overwriting samples this "
+                               "backward pass needs: start the state with slots >= the episode length")
+        if cache.key_grads is None:
+            cache.key_grads, cache.value_grads = torch.zeros_like(cache.keys), torch.zeros_like(cache.values)
+        w = ctx.width
+        keys, values = cache.keys[layer, :, :, :w], cache.values[layer, :, :, :w]  # (B, H, W, hd)
+        key_grads, value_grads = cache.key_grads[layer, :, :, :w], cache.value_grads[layer, :, :, :w]
+        last = cache.backward_t[layer]
+        if last is not None and ctx.t >= last:  # samples come in decreasing order: a new backward pass
+            cache.key_grads[layer].zero_()
+            cache.value_grads[layer].zero_()
+        cache.backward_t[layer] = ctx.t
+        value_grads.add_(p[..., None] * dy[:, :, None])  # dL/dV_j += p_j dy
+        dp = (values * dy[:, :, None]).sum(-1)  # (B, H, W)
+        ds = p * (dp - (p * dp).sum(-1, keepdim=True)) * cache.scale  # softmax backward, with the 1/sqrt(hd)
+        dq = (ds[..., None] * keys).sum(2)  # (B, H, hd)
+        key_grads.add_(ds[..., None] * q[:, :, None])
+        return dq, key_grads.index_select(2, slot)[:, :, 0], value_grads.index_select(2, slot)[:, :, 0], None, None
+
+
 class CausalSelfAttention(nn.Module):
     """Multi-head causal self-attention with ALiBi bias over a sliding window of ``n_ctx`` samples."""
 
@@ -47,8 +156,6 @@ class CausalSelfAttention(nn.Module):
         self.c_attn = nn.Linear(config.n_embd, 3 * config.n_embd)  # q, k, v in one matmul
         self.c_proj = nn.Linear(config.n_embd, config.n_embd)
         self.register_buffer("slopes", alibi_slopes(config.n_head), persistent=False)  # (H,)
-        distance = torch.arange(config.n_ctx - 1, -1, -1, dtype=torch.float32)  # oldest .. newest in window
-        self.register_buffer("window_bias", -self.slopes[:, None] * distance, persistent=False)  # (H, n_ctx)
 
     def _split(self, x: torch.Tensor):
         b, t, c = x.shape
@@ -68,18 +175,11 @@ class CausalSelfAttention(nn.Module):
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)  # (B, H, T, hd)
         return self.c_proj(y.transpose(1, 2).reshape(b, t, c))
 
-    def step(self, x: torch.Tensor, cache: list) -> torch.Tensor:
-        """One new sample ``x (B, 1, C) -> (B, 1, C)``; ``cache`` is ``[keys, values]`` of this layer."""
-        b, _, c = x.shape
-        q, k, v = self._split(x)  # (B, H, 1, hd)
-        keys = k if cache[0] is None else torch.cat((cache[0], k), dim=2)[:, :, -self.n_ctx:]  # (B, H, w, hd)
-        values = v if cache[1] is None else torch.cat((cache[1], v), dim=2)[:, :, -self.n_ctx:]
-        cache[0], cache[1] = keys, values
-        bias = self.window_bias[:, -keys.shape[2]:]  # (H, w)
-        # one query against a short window: broadcast products beat batched 1 x hd matmuls on CPU
-        scores = (q * keys).sum(-1) * keys.shape[-1] ** -0.5 + bias  # (B, H, w)
-        y = (scores.softmax(-1)[..., None] * values).sum(2)  # (B, H, hd)
-        return self.c_proj(y.reshape(b, 1, c))
+    def step(self, x: torch.Tensor, cache: "KVCache", layer: int) -> torch.Tensor:
+        """One new sample ``x (B, C) -> (B, C)``; writes its key and value into ``cache`` (slot of this sample)."""
+        b, c = x.shape
+        q, k, v = self.c_attn(x).view(b, 3, self.n_head, c // self.n_head).unbind(1)  # 3 x (B, H, hd)
+        return self.c_proj(cache.attend(layer, q, k, v).reshape(b, c))
 
 
 class MLP(nn.Module):
@@ -108,8 +208,9 @@ class Block(nn.Module):
         x = x + self.attn(self.ln_1(x))
         return x + self.mlp(self.ln_2(x))
 
-    def step(self, x: torch.Tensor, cache: list) -> torch.Tensor:
-        x = x + self.attn.step(self.ln_1(x), cache)
+    def step(self, x: torch.Tensor, cache: "KVCache", layer: int) -> torch.Tensor:
+        """One sample ``x (B, C) -> (B, C)`` against the cached keys and values of earlier samples."""
+        x = x + self.attn.step(self.ln_1(x), cache, layer)
         return x + self.mlp(self.ln_2(x))
 
 
@@ -182,20 +283,33 @@ class ContextualTransformer(nn.Module):
             x = block(x)
         return self.head(self.ln_f(x)) + tokens[..., :1]  # skip: normalised error on both channels
 
-    def new_cache(self) -> list:
-        """Empty KV cache: per layer ``[keys (B, H, w, hd), values (B, H, w, hd)]``, filled by :meth:`step`."""
-        return [[None, None] for _ in self.h]
+    def new_cache(self, batch: int, slots: int | None = None) -> KVCache:
+        """Empty fixed-shape KV cache for ``batch`` sequences (``slots`` default ``n_ctx``), filled by :meth:`step`."""
+        c = self.config
+        return KVCache(c.n_layer, batch, c.n_head, c.n_embd // c.n_head, slots or c.n_ctx, c.n_ctx,
+                       self.h[0].attn.slopes.to(self.wte.weight.dtype))
 
-    def step(self, token: torch.Tensor, cache: list) -> torch.Tensor:
-        """One sample with the KV cache: ``(B, 3) -> (B, 2)``; appends to ``cache``."""
-        x = self.wte(token[:, None])  # (B, 1, C)
-        for block, layer_cache in zip(self.h, cache):
-            x = block.step(x, layer_cache)
-        return (self.head(self.ln_f(x)) + token[:, None, :1])[:, 0]  # (B, 2)
+    def step(self, token: torch.Tensor, cache: KVCache) -> torch.Tensor:
+        """One sample with the KV cache: ``(B, 3) -> (B, 2)``; writes the sample into ``cache``."""
+        cache.advance()
+        x = self.wte(token)  # (B, C)
+        for layer, block in enumerate(self.h):
+            x = block.step(x, cache, layer)
+        return self.head(self.ln_f(x)) + token[:, :1]  # (B, 2)
 
 
 class PIDLayer(nn.Module):
-    """Learned PID on the Transformer's output, one (Kp, Ki, Kd) per input channel (6 parameters)."""
+    """Learned PID on the Transformer's output, one (Kp, Ki, Kd) per input channel (6 parameters).
+
+    ``Δu_k = Kp o_k + Ki sum_{j<=k} ẽ_j + Kd (o_k - o_{k-1})`` in units of ``u_scale``: the proportional and
+    derivative terms act on the Transformer's output ``o``, the integral term on the normalised tracking
+    error ``ẽ = e / e_scale`` itself. The integral of the *error* makes the loop offset-free by
+    construction: a steady state (constant input and context, hence constant ``o``) forces ``Ki ẽ = 0``,
+    i.e. zero tracking error, whatever the network has learned; and both inputs integrate the same
+    error, so they cannot drift apart along the plant's two-input/one-output null direction. (The
+    paper's layer integrates ``o``; its steady offset is then whatever ``o`` settles to.) The untrained
+    controller (``o = ẽ``, see the Transformer's skip) is the same PI either way.
+    """
 
     def __init__(self, config: ControllerConfig):
         super().__init__()
@@ -203,15 +317,15 @@ class PIDLayer(nn.Module):
         self.ki = nn.Parameter(torch.tensor(config.ki_init))
         self.kd = nn.Parameter(torch.tensor(config.kd_init))
 
-    def forward(self, o: torch.Tensor) -> torch.Tensor:
-        """Whole sequence ``o (B, T, 2) -> Δu (B, T, 2)`` in units of ``u_scale``; no derivative kick at k=0."""
+    def forward(self, o: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+        """Whole sequence ``o (B, T, 2)``, ``ẽ (B, T, 1)`` -> ``Δu (B, T, 2)``; no derivative kick at k=0."""
         prev = torch.cat((o[:, :1], o[:, :-1]), dim=1)
-        return self.kp * o + self.ki * o.cumsum(dim=1) + self.kd * (o - prev)
+        return self.kp * o + self.ki * e.cumsum(dim=1) + self.kd * (o - prev)
 
-    def step(self, o: torch.Tensor, state: dict) -> torch.Tensor:
-        """One sample ``o (B, 2) -> Δu (B, 2)``; ``state`` holds the running sum and the previous output."""
+    def step(self, o: torch.Tensor, e: torch.Tensor, state: dict) -> torch.Tensor:
+        """One sample ``o (B, 2)``, ``ẽ (B, 1)`` -> ``Δu (B, 2)``; ``state`` holds the error sum and the previous output."""
         prev = o if state.get("prev") is None else state["prev"]
-        state["sum"] = o if state.get("sum") is None else state["sum"] + o
+        state["sum"] = e if state.get("sum") is None else state["sum"] + e
         state["prev"] = o
         return self.kp * o + self.ki * state["sum"] + self.kd * (o - prev)
 
@@ -236,17 +350,22 @@ class ContextualControllerModel(nn.Module):
 
     def forward(self, e: torch.Tensor, u_prev: torch.Tensor, u_init: torch.Tensor) -> torch.Tensor:
         """Teacher-forced: errors ``e (B, T)``, previous inputs ``u_prev (B, T, 2)``, ``u_{-1} (B, 2)`` -> ``u (B, T, 2)``."""
-        o = self.transformer(self.tokens(e, u_prev))
-        return u_init[:, None] + self.u_scale * self.pid(o)
+        tokens = self.tokens(e, u_prev)
+        o = self.transformer(tokens)
+        return u_init[:, None] + self.u_scale * self.pid(o, tokens[..., :1])
 
-    def start(self, u_init: torch.Tensor) -> dict:
-        """Incremental state (KV cache, PID sums) for a batch starting from ``u_{-1} = u_init (B, 2)``."""
-        return {"cache": self.transformer.new_cache(), "pid": {}, "u_init": u_init}
+    def start(self, u_init: torch.Tensor, slots: int | None = None) -> dict:
+        """Incremental state (KV cache, PID sums) for a batch starting from ``u_{-1} = u_init (B, 2)``.
+
+        ``slots``: KV-cache length, default ``n_ctx``; training needs one slot per sample of the episode.
+        """
+        return {"cache": self.transformer.new_cache(u_init.shape[0], slots), "pid": {}, "u_init": u_init}
 
     def step(self, e: torch.Tensor, u_prev: torch.Tensor, state: dict) -> torch.Tensor:
         """One sample: ``e_k (B,) [%]`` and the applied ``u_{k-1} (B, 2)`` -> ``u_k (B, 2)`` [kPa, kg/min].
 
         ``u_k`` is before saturation; the caller saturates it and passes the applied value back next sample.
         """
-        o = self.transformer.step(self.tokens(e, u_prev), state["cache"])
-        return state["u_init"] + self.u_scale * self.pid.step(o, state["pid"])
+        token = self.tokens(e, u_prev)
+        o = self.transformer.step(token, state["cache"])
+        return state["u_init"] + self.u_scale * self.pid.step(o, token[:, :1], state["pid"])

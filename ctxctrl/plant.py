@@ -122,6 +122,18 @@ def steady_state_input(x2, p2, th: Mapping[str, object]):
     return p100, f200
 
 
+def saturate(u):
+    """Inputs ``u (..., 2)`` clipped to their physical range :data:`INPUT_LOW` .. :data:`INPUT_HIGH`.
+
+    The one saturation of the project (numpy arrays or torch tensors, differentiable inside the range):
+    the closed-loop step applies it, controllers never do.
+    """
+    if isinstance(u, torch.Tensor):
+        return u.clip(torch.as_tensor(INPUT_LOW, dtype=u.dtype, device=u.device),
+                      torch.as_tensor(INPUT_HIGH, dtype=u.dtype, device=u.device))
+    return np.clip(u, INPUT_LOW, INPUT_HIGH)
+
+
 def _columns(theta: torch.Tensor) -> dict[str, torch.Tensor]:
     return {name: theta[..., i] for i, name in enumerate(PARAMETER_NAMES)}
 

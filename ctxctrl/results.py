@@ -29,6 +29,7 @@ class Trajectory:
     diverged_at: np.ndarray | None = None  #: (B,) first sample where the plant left its physical range, -1 if never
     step_time_s: np.ndarray | None = None  #: (N,) controller wall time per sample for the whole batch [s]
     episode_info: dict = field(default_factory=dict)  #: extra per-episode (B,) counts, e.g. infeasible solves
+    constants: np.ndarray | None = None  #: (B, N, 19) plant constants of each sample when disturbed, else None
 
     def __post_init__(self):
         if self.diverged_at is None:
@@ -95,6 +96,12 @@ class Trajectory:
             "P100 saturated": self.saturated[..., 0].ravel(),
             "F200 saturated": self.saturated[..., 1].ravel(),
         })
+        if self.constants is not None:  # the disturbed constants (those that change in some episode)
+            from .plant import PARAMETERS
+
+            changed = np.any(self.constants != self.constants[:, :1], axis=(0, 1))
+            for j in np.flatnonzero(changed):
+                cols[f"{PARAMETERS[j].name} [{PARAMETERS[j].unit}]"] = self.constants[..., j].ravel()
         return pd.DataFrame(cols)
 
     def to_csv(self, path=None) -> str | None:

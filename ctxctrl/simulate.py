@@ -7,13 +7,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .plant import (INPUT_HIGH, INPUT_LOW, TS, InitialConditions, PlantBatch, paper_initial_conditions,
-                    torch_step)
+from .disturbances import constants_over_time
+from .plant import TS, InitialConditions, PlantBatch, paper_initial_conditions, saturate, torch_step
 from .references import REFERENCE_MODEL, ReferenceModel, check_reference
 from .results import Trajectory
 from .settings import check_int
 
-__all__ = ["Noise", "PAPER_NOISE", "closed_loop", "open_loop", "physical_ok"]
+__all__ = ["Noise", "PAPER_NOISE", "closed_loop", "open_loop", "physical_ok", "loop_step"]
 
 #: Physical range of the state; leaving it stops the episode: X2 in (0, 100] %, P2 in (0, 1000] kPa.
 STATE_LOW = np.array([0.0, 0.0])
@@ -53,6 +53,25 @@ def physical_ok(x: torch.Tensor) -> torch.Tensor:
     return torch.isfinite(x).all(-1) & (x > lo).all(-1) & (x <= hi).all(-1)
 
 
+def loop_step(x: torch.Tensor, u: torch.Tensor, theta: torch.Tensor, w: torch.Tensor | None = None,
+              substeps: int = 1):
+    """One sample of the closed loop, shared by the runner and the training rollout.
+
+    The commanded input ``u (B, 2)`` is saturated (:func:`~ctxctrl.plant.saturate`), each plant
+    ``theta (B, 19)`` advances one sample from ``x (B, 2)`` under the *applied* input, process noise
+    ``w (B, 2)`` (optional) is added, and an episode whose next state leaves the physical range (or is not
+    finite) keeps its state: it is frozen there. Differentiable (the training rollout back-propagates
+    through it). Returns ``(u_applied (B, 2), x_next (B, 2), ok (B,))``; the applied input is what the
+    controller is told next sample.
+    """
+    u = saturate(u)
+    x_next = torch_step(x, u, theta, TS, substeps)
+    if w is not None:
+        x_next = x_next + w
+    ok = physical_ok(x_next)
+    return u, torch.where(ok[:, None], x_next, x), ok
+
+
 def _prepare(plants: PlantBatch, n_batch: int, initial: InitialConditions | None):
     if not isinstance(plants, PlantBatch):
         raise TypeError(f"plants must be a PlantBatch (see sample_plants); got {type(plants).__name__}")
@@ -69,8 +88,9 @@ def _prepare(plants: PlantBatch, n_batch: int, initial: InitialConditions | None
 class _Plant:
     """Steps a batch of plants (float64, no grad) with noise and stops episodes that leave their range."""
 
-    def __init__(self, plants: PlantBatch, initial: InitialConditions, noise: Noise, seed, substeps: int):
-        self.theta = plants.torch()
+    def __init__(self, plants: PlantBatch, initial: InitialConditions, noise: Noise, seed, substeps: int,
+                 length: int, disturbances=None):
+        self.theta = torch.as_tensor(constants_over_time(plants.theta, length, disturbances))  # (B, N, 19)
         self.x = torch.as_tensor(initial.x0, dtype=torch.float64).clone()
         self.noise = noise or Noise()
         self.gen = torch.Generator().manual_seed(int(np.random.SeedSequence(seed).generate_state(1)[0]))
@@ -83,15 +103,17 @@ class _Plant:
             y += self.noise.measurement_var ** 0.5 * torch.randn(y.shape, generator=self.gen, dtype=y.dtype)
         return y.numpy()
 
-    def advance(self, u: np.ndarray, k: int) -> None:
-        x_next = torch_step(self.x, torch.as_tensor(u), self.theta, TS, self.substeps)
+    def advance(self, u: np.ndarray, k: int) -> np.ndarray:
+        """Apply the commanded ``u (B, 2)`` during sample ``k``; returns the applied (saturated) input."""
+        w = None
         if self.noise.process_var > 0:
-            x_next += self.noise.process_var ** 0.5 * torch.randn(x_next.shape, generator=self.gen,
-                                                                  dtype=x_next.dtype)
-        ok = physical_ok(x_next) & torch.as_tensor(self.diverged_at < 0)
-        newly = (~ok).numpy() & (self.diverged_at < 0)
+            w = self.noise.process_var ** 0.5 * torch.randn(self.x.shape, generator=self.gen, dtype=self.x.dtype)
+        live = torch.as_tensor(self.diverged_at < 0)
+        applied, x_next, ok = loop_step(self.x, torch.as_tensor(u), self.theta[:, k], w, self.substeps)
+        newly = (~ok & live).numpy()
         self.diverged_at[newly] = k + 1
-        self.x = torch.where(ok[:, None], x_next, self.x)  # a stopped episode stays frozen, the rest go on
+        self.x = torch.where(live[:, None], x_next, self.x)  # a stopped episode stays frozen, the rest go on
+        return applied.numpy()
 
 
 def _mask_diverged(diverged_at, *arrays):
@@ -104,7 +126,7 @@ def _mask_diverged(diverged_at, *arrays):
 def closed_loop(controller, plants: PlantBatch, reference, initial: InitialConditions | None = None,
                 noise: Noise | None = None, seed: int | None = None,
                 reference_model: ReferenceModel = REFERENCE_MODEL, substeps: int = 1,
-                name: str | None = None) -> Trajectory:
+                name: str | None = None, disturbances=None) -> Trajectory:
     """Run ``controller`` in closed loop on a batch of plants.
 
     Parameters
@@ -123,12 +145,19 @@ def closed_loop(controller, plants: PlantBatch, reference, initial: InitialCondi
         Seed of the noise.
     substeps : int
         RK4 sub-steps per 1 s sample of the plant.
+    disturbances : DisturbanceSchedule or array, optional
+        Changes of the plants' constants during the episode (rows of time, constant, change), or the
+        constants of every sample ``(B, N, 19)``; the controller is never told.
 
     Returns
     -------
     Trajectory
         With ``r``, ``y_d`` (M started at ``1.25 y_0``), inputs after saturation to [0, 400] kPa and
-        [0, 400] kg/min, which samples were saturated, and the controller's time per sample.
+        [0, 400] kg/min, which samples were saturated, the controller's time per sample, and the
+        constants over time when disturbed.
+
+    Every sample the controller gets ``r_k``, the measured ``y_k`` and the input the plant actually
+    received at ``k - 1`` (``u_prev``, after saturation); the loop's step is :func:`loop_step`.
     """
     ref = check_reference(reference)
     n_batch = max(ref.shape[0], len(plants) if isinstance(plants, PlantBatch) else 1)
@@ -138,7 +167,7 @@ def closed_loop(controller, plants: PlantBatch, reference, initial: InitialCondi
     plants, initial = _prepare(plants, n_batch, initial)
     check_int("substeps", substeps)
     n = ref.shape[1]
-    plant = _Plant(plants, initial, noise, seed, substeps)
+    plant = _Plant(plants, initial, noise, seed, substeps, n, disturbances)
     xs, ys = np.empty((n_batch, n, 2)), np.empty((n_batch, n))
     us, sat = np.empty((n_batch, n, 2)), np.zeros((n_batch, n, 2), bool)
     times = np.empty(n)
@@ -152,7 +181,7 @@ def closed_loop(controller, plants: PlantBatch, reference, initial: InitialCondi
         y = np.where(live, y, y_last)  # stopped episodes keep feeding their last finite output
         ys[:, k] = y
         t0 = time.perf_counter()
-        u = np.asarray(controller.step(ref[:, k], y, x=plant.x.numpy().copy()), dtype=float)
+        u = np.asarray(controller.step(ref[:, k], y, u_prev=u_last, x=plant.x.numpy().copy()), dtype=float)
         times[k] = time.perf_counter() - t0
         if u.shape != (n_batch, 2):
             raise ValueError(f"controller {getattr(controller, 'name', controller)!r} returned shape {u.shape}; "
@@ -161,17 +190,18 @@ def closed_loop(controller, plants: PlantBatch, reference, initial: InitialCondi
         if np.any(bad & live):
             plant.diverged_at[bad & live] = k
         u = np.where(bad[:, None], u_last, u)
-        clipped = np.clip(u, INPUT_LOW, INPUT_HIGH)
-        sat[:, k] = clipped != u
-        us[:, k] = clipped
-        u_last, y_last = clipped, y
-        plant.advance(clipped, k)
+        applied = plant.advance(u, k)
+        sat[:, k] = applied != u
+        us[:, k] = applied
+        u_last, y_last = applied, y
     _mask_diverged(plant.diverged_at, xs, ys, us)
     y_d = reference_model.simulate(ref, initial.x0[:, 0])
     info = dict(getattr(controller, "episode_info", lambda: {})())
+    constants = None if disturbances is None else plant.theta.numpy()
     return Trajectory(name=name or getattr(controller, "name", type(controller).__name__),
                       time_s=np.arange(n) * TS, x=xs, y=ys, u=us, saturated=sat, r=np.array(ref), y_d=y_d,
-                      diverged_at=plant.diverged_at.copy(), step_time_s=times, episode_info=info)
+                      diverged_at=plant.diverged_at.copy(), step_time_s=times, episode_info=info,
+                      constants=constants)
 
 
 def open_loop(plants: PlantBatch, inputs, initial: InitialConditions | None = None,
@@ -185,7 +215,7 @@ def open_loop(plants: PlantBatch, inputs, initial: InitialConditions | None = No
         raise ValueError(f"inputs must have shape (N, 2) or (B, N, 2) with N >= 1; got {np.shape(inputs)}")
     if not np.all(np.isfinite(u)):
         raise ValueError("inputs must be finite")
-    if np.any(u < INPUT_LOW) or np.any(u > INPUT_HIGH):
+    if np.any(saturate(u) != u):
         raise ValueError("inputs must lie in the physical range: P100 in [0, 400] kPa, F200 in [0, 400] kg/min")
     n_batch = max(u.shape[0], len(plants) if isinstance(plants, PlantBatch) else 1)
     if u.shape[0] not in (1, n_batch):
@@ -193,7 +223,7 @@ def open_loop(plants: PlantBatch, inputs, initial: InitialConditions | None = No
     u = np.broadcast_to(u, (n_batch,) + u.shape[1:]).copy()
     plants, initial = _prepare(plants, n_batch, initial)
     n = u.shape[1]
-    plant = _Plant(plants, initial, noise, seed, substeps)
+    plant = _Plant(plants, initial, noise, seed, substeps, n)
     xs, ys = np.empty((n_batch, n, 2)), np.empty((n_batch, n))
     for k in range(n):
         xs[:, k] = plant.x.numpy()

@@ -36,10 +36,11 @@ import torch.nn as nn
 
 from .controllers.contextual import atomic_save, load_model, read_checkpoint, save_model
 from .model import ContextualControllerModel, ControllerConfig
-from .plant import (INPUT_HIGH, INPUT_LOW, nominal_plant, paper_initial_conditions, sample_initial_conditions,
-                    sample_plants, torch_step)
+from .disturbances import random_feed_disturbances
+from .plant import nominal_plant, paper_initial_conditions, sample_initial_conditions, sample_plants
 from .references import REFERENCE_MODEL, random_step_references
 from .settings import check_int, from_plain_dict
+from .simulate import loop_step
 
 __all__ = ["StageConfig", "TrainConfig", "ClosedLoopRollout", "Trainer", "TrainingDiverged", "read_log",
            "load_config", "configure_parser", "run", "STAGE_NAMES"]
@@ -55,6 +56,7 @@ class StageConfig:
     tolerance: float          #: advance when the median validation M-RMSE [%] is at or below this
     max_iters: int            #: iteration budget of the stage
     batch_size: int | None = None  #: episodes per iteration and rank (None: the run's batch_size)
+    episode_length: int | None = None  #: samples per episode in this stage (None: the run's episode_length)
 
 
 def _default_stages() -> list:
@@ -88,9 +90,14 @@ class TrainConfig:
     threads: int = 0              #: torch CPU threads (0: leave torch's default)
     device: str = "cpu"           #: "cpu" or "cuda"
     max_rollbacks: int = 5        #: consecutive non-finite steps tolerated (each halves the step size)
-    process_var: float = 0.0      #: training process noise added to the state each sample (paper test: 0.1)
-    measurement_var: float = 0.0  #: training measurement noise on y [%²] (paper test: 0.1)
-    noise_fraction: float = 1.0   #: share of each batch (and validation set) that gets the noise
+    max_process_var: float = 0.0      #: process-noise variance drawn per episode in [0, this] (paper test: 0.1)
+    max_measurement_var: float = 0.0  #: measurement-noise variance [%²] drawn per episode in [0, this] (paper: 0.1)
+    noise_fraction: float = 1.0   #: share of the episodes (training and validation) that get noise at all
+    noise_from_stage: int = 3     #: first curriculum stage with noise (stages 1-2 learn the plant noise-free)
+    disturbance_fraction: float = 0.0   #: share of the episodes with one unmeasured step in F1, X1, T1 or T200
+    disturbance_max_change: float = 0.2  #: largest relative size of such a step (0.2 = ±20 %)
+    disturbance_from_stage: int = 3  #: first curriculum stage with disturbances
+    move_penalty: float = 0.0     #: weight of the mean squared input move (units of u_scale) in the loss
 
     def __post_init__(self):
         if isinstance(self.model, dict):
@@ -102,6 +109,8 @@ class TrainConfig:
             check_int(f"stages[{i}].max_iters", s.max_iters, 0)
             if s.batch_size is not None:
                 check_int(f"stages[{i}].batch_size", s.batch_size, 1)
+            if s.episode_length is not None:
+                check_int(f"stages[{i}].episode_length", s.episode_length, 1)
             if not (isinstance(s.tolerance, (int, float)) and math.isfinite(s.tolerance) and s.tolerance >= 0):
                 raise ValueError(f"stages[{i}].tolerance must be a finite M-RMSE >= 0 %; got {s.tolerance!r}")
         if isinstance(self.run_stages, (int, str)):  # "3" or "1,2" from the command line
@@ -125,12 +134,18 @@ class TrainConfig:
             raise ValueError("min_lr_ratio must be in [0, 1] and weight_decay >= 0")
         if not (0 <= self.perturbation <= 0.5):
             raise ValueError(f"perturbation must be a fraction in [0, 0.5]; got {self.perturbation!r}")
-        for name in ("process_var", "measurement_var"):
+        for name in ("max_process_var", "max_measurement_var", "move_penalty"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite variance >= 0; got {v!r}")
-        if not (isinstance(self.noise_fraction, (int, float)) and 0 <= self.noise_fraction <= 1):
-            raise ValueError(f"noise_fraction must be in [0, 1]; got {self.noise_fraction!r}")
+                raise ValueError(f"{name} must be a finite number >= 0; got {v!r}")
+        for name in ("noise_fraction", "disturbance_fraction"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0 <= v <= 1):
+                raise ValueError(f"{name} must be a share in [0, 1]; got {v!r}")
+        if not (isinstance(self.disturbance_max_change, (int, float)) and 0 <= self.disturbance_max_change < 1):
+            raise ValueError(f"disturbance_max_change must be a fraction in [0, 1); got {self.disturbance_max_change!r}")
+        for name in ("noise_from_stage", "disturbance_from_stage"):
+            check_int(name, getattr(self, name), 1)
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device must be 'cpu' or 'cuda'; got {self.device!r}")
 
@@ -138,6 +153,10 @@ class TrainConfig:
         d = asdict(self)
         d["model"] = self.model.to_dict()
         return d
+
+    def episode_length_of(self, stage: int) -> int:
+        """Samples per episode in curriculum ``stage`` (1-4)."""
+        return self.stages[stage - 1].episode_length or self.episode_length
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
@@ -209,40 +228,41 @@ class TrainingDiverged(RuntimeError):
 class ClosedLoopRollout(nn.Module):
     """Algorithm 1 as a module: closed loop of the controller and a batch of evaporators, differentiable.
 
-    ``forward(theta (B, 19), r (B, N), x0 (B, 2), u_init (B, 2)) -> y (B, N)`` closed-loop outputs X2 [%].
-    A module so that ``DistributedDataParallel`` can wrap it.
+    ``forward(theta, r (B, N), x0 (B, 2), u_init (B, 2)) -> (y (B, N), u (B, N, 2))``: closed-loop outputs
+    X2 [%] and applied inputs. ``theta`` is ``(B, 19)``, or ``(B, N, 19)`` constants of each sample (a
+    disturbed plant). Each sample is the deployed controller's step followed by
+    :func:`~ctxctrl.simulate.loop_step`, exactly as in :func:`~ctxctrl.simulate.closed_loop`. A module so
+    that ``DistributedDataParallel`` can wrap it.
     """
 
     def __init__(self, model: ContextualControllerModel, substeps: int = 1):
         super().__init__()
         self.model = model
         self.substeps = substeps
-        self.register_buffer("u_low", torch.as_tensor(INPUT_LOW, dtype=torch.float32), persistent=False)
-        self.register_buffer("u_high", torch.as_tensor(INPUT_HIGH, dtype=torch.float32), persistent=False)
 
     def forward(self, theta, r, x0, u_init, w=None, v=None):
         """Optional noise: ``w (B, N, 2)`` added to the state after each sample, ``v (B, N)`` to the measured y.
 
         The controller sees ``y + v``; the returned output is the true one (the loss measures the plant).
         """
-        state = self.model.start(u_init)
-        x, u_prev, ys = x0, u_init, []
-        for k in range(r.shape[1]):
+        n = r.shape[1]
+        state = self.model.start(u_init, slots=max(n, self.model.config.n_ctx))  # a slot per sample
+        x, u_prev, ys, us = x0, u_init, [], []
+        for k in range(n):
             y = x[:, 0]
             ys.append(y)
             u = self.model.step(r[:, k] - (y if v is None else y + v[:, k]), u_prev, state)
-            u_prev = torch.maximum(torch.minimum(u, self.u_high), self.u_low)  # saturation as in the runner
-            x = torch_step(x, u_prev, theta, 1.0, self.substeps)
-            if w is not None:
-                x = x + w[:, k]
-        return torch.stack(ys, dim=1)
+            u_prev, x, _ = loop_step(x, u, theta if theta.dim() == 2 else theta[:, k],
+                                     None if w is None else w[:, k], self.substeps)
+            us.append(u_prev)
+        return torch.stack(ys, dim=1), torch.stack(us, dim=1)
 
 
 @dataclass
 class Episodes:
     """A batch of training or validation episodes as tensors."""
 
-    theta: torch.Tensor   # (B, 19)
+    theta: torch.Tensor   # (B, 19), or (B, N, 19) constants of each sample when disturbed
     r: torch.Tensor       # (B, N) [%]
     x0: torch.Tensor      # (B, 2)
     u_init: torch.Tensor  # (B, 2)
@@ -252,25 +272,51 @@ class Episodes:
 
 
 def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="cpu") -> Episodes:
-    """``n`` episodes of a curriculum stage, a pure function of ``seed_words`` (a list of ints)."""
-    ss = np.random.SeedSequence([config.seed if stage == 1 else 0, *seed_words])
-    s_plant, s_ref, s_ic, s_noise = (int(s.generate_state(1)[0]) for s in ss.spawn(4))
+    """``n`` episodes of a curriculum stage, a pure function of ``(config.seed, seed_words)``.
+
+    From ``config.noise_from_stage`` on, a ``noise_fraction`` share of the episodes gets process and
+    measurement noise whose variances are drawn per episode, independently, uniform in
+    ``[0, max_process_var]`` and ``[0, max_measurement_var]`` (the controller must read the noise level
+    from its context); from ``config.disturbance_from_stage`` on, a ``disturbance_fraction`` share gets one
+    unmeasured step in a feed constant (F1, X1, T1 or T200) of up to ``±disturbance_max_change``.
+    """
+    length = config.episode_length_of(stage)
+    ss = np.random.SeedSequence([config.seed, *seed_words])
+    s_plant, s_ref, s_ic, s_noise, s_dist = (int(s.generate_state(1)[0]) for s in ss.spawn(5))
     plants = nominal_plant(n) if stage == 1 else sample_plants(n, config.perturbation, seed=s_plant)
     if stage <= 2:  # the one fixed reference of stages 1-2
         fixed = np.random.SeedSequence([config.seed, 99])
-        r = np.repeat(random_step_references(1, config.episode_length, seed=int(fixed.generate_state(1)[0])), n, 0)
+        r = np.repeat(random_step_references(1, length, seed=int(fixed.generate_state(1)[0])), n, 0)
     else:
-        r = random_step_references(n, config.episode_length, seed=s_ref)
+        r = random_step_references(n, length, seed=s_ref)
     ic = sample_initial_conditions(n, seed=s_ic) if stage == 4 else paper_initial_conditions(n)
     y_d = REFERENCE_MODEL.simulate(r, ic.x0[:, 0])
     t = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
+    theta = plants.theta
+    if stage >= config.disturbance_from_stage and config.disturbance_fraction > 0:
+        theta = random_feed_disturbances(theta, length, np.random.default_rng(s_dist), config.disturbance_fraction,
+                                         config.disturbance_max_change)
     w = v = None
-    if config.process_var > 0 or config.measurement_var > 0:
+    noisy_stage = stage >= config.noise_from_stage and config.noise_fraction > 0
+    if noisy_stage and (config.max_process_var > 0 or config.max_measurement_var > 0):
         rng = np.random.default_rng(s_noise)
-        noisy = (np.arange(n) < round(config.noise_fraction * n)).astype(float)  # the first episodes are noisy
-        w = t(rng.normal(0, config.process_var ** 0.5, (n, config.episode_length, 2)) * noisy[:, None, None])
-        v = t(rng.normal(0, config.measurement_var ** 0.5, (n, config.episode_length)) * noisy[:, None])
-    return Episodes(t(plants.theta), t(r), t(ic.x0), t(ic.u_prev), t(y_d), w, v)
+        noisy = rng.random(n) < config.noise_fraction
+        sd_w = np.sqrt(rng.uniform(0, config.max_process_var, n) * noisy)  # (n,) per-episode level
+        sd_v = np.sqrt(rng.uniform(0, config.max_measurement_var, n) * noisy)
+        w = t(rng.standard_normal((n, length, 2)) * sd_w[:, None, None])
+        v = t(rng.standard_normal((n, length)) * sd_v[:, None])
+    return Episodes(t(theta), t(r), t(ic.x0), t(ic.u_prev), t(y_d), w, v)
+
+
+def episode_loss(config: TrainConfig, y: torch.Tensor, u: torch.Tensor, ep: Episodes) -> torch.Tensor:
+    """Mean squared matching error [%²] plus ``move_penalty`` times the mean squared input move
+    (in units of ``u_scale``, the first move taken from ``u_{-1}``)."""
+    loss = torch.mean((ep.y_d - y) ** 2)
+    if config.move_penalty > 0:
+        scale = torch.as_tensor(config.model.u_scale, dtype=u.dtype, device=u.device)
+        moves = torch.diff(torch.cat((ep.u_init[:, None], u), dim=1), dim=1) / scale
+        loss = loss + config.move_penalty * torch.mean(moves ** 2)
+    return loss
 
 
 def learning_rate(config: TrainConfig, stage_iter: int) -> float:
@@ -437,7 +483,7 @@ class Trainer:
             self._val_cache[stage] = draw_episodes(self.config, stage, n, [self.config.val_seed, stage], self.device)
         ep = self._val_cache[stage]
         with torch.no_grad():
-            err = m_rmse(self.rollout(ep.theta, ep.r, ep.x0, ep.u_init, ep.w, ep.v), ep.y_d)
+            err = m_rmse(self.rollout(ep.theta, ep.r, ep.x0, ep.u_init, ep.w, ep.v)[0], ep.y_d)
         err = torch.where(torch.isfinite(err), err, torch.full_like(err, float("inf")))
         return float(err.median()), float(err.mean())
 
@@ -463,8 +509,8 @@ class Trainer:
                 lr = learning_rate(cfg, st["stage_iter"]) * st["lr_scale"]
                 for g in self.opt.param_groups:
                     g["lr"] = lr
-                y = self.net(ep.theta, ep.r, ep.x0, ep.u_init, ep.w, ep.v)
-                loss = torch.mean((ep.y_d - y) ** 2)
+                y, u = self.net(ep.theta, ep.r, ep.x0, ep.u_init, ep.w, ep.v)
+                loss = episode_loss(cfg, y, u, ep)
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
                 grad_norm = float(torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip))

@@ -76,3 +76,61 @@ def test_config_round_trip_and_unknown_keys():
     assert ControllerConfig.from_dict(c.to_dict()) == c
     with pytest.raises(ValueError, match="unknown model setting"):
         ControllerConfig.from_dict({"n_layers": 3})
+
+
+@pytest.mark.parametrize("slots", [12, 16, 40])  # the ring wraps (12, 16) or holds the whole sequence (40)
+def test_ring_buffer_cache_any_length_equals_full_recompute(slots):
+    m = _model()
+    e = torch.randn(2, 37, dtype=torch.float64)
+    u0 = torch.tensor([[191.7, 215.9], [180.0, 200.0]], dtype=torch.float64)
+    state, u_prev, out = m.start(u0, slots=slots), u0, []
+    with torch.no_grad():
+        for k in range(e.shape[1]):
+            u_prev = m.step(e[:, k], u_prev, state)
+            out.append(u_prev)
+        u_inc = torch.stack(out, 1)
+        u_prev = torch.cat([u0[:, None], u_inc[:, :-1]], 1)
+        torch.testing.assert_close(u_inc, m(e, u_prev, u0), rtol=0, atol=1e-5)
+
+
+def test_cache_too_short_for_backpropagation_is_refused():
+    m = _model()
+    state = m.start(torch.tensor([[191.7, 215.9]], dtype=torch.float64))  # 12 slots (n_ctx)
+    u, us = state["u_init"], []
+    for k in range(13):
+        u = m.step(torch.ones(1, dtype=torch.float64), u, state)
+        us.append(u)
+    with pytest.raises(RuntimeError, match="slots >= the episode length"):
+        torch.stack(us).sum().backward()
+
+
+def test_closed_loop_gradient_through_the_cache_is_exact():
+    """The hand-written attention backward (gradient buffers) against finite differences, closed loop."""
+    m = _model()
+    u0 = torch.tensor([[191.7, 215.9], [185.0, 210.0]], dtype=torch.float64)
+
+    def loop(e0, w):  # the next error depends on the last input: a closed loop through the cache
+        state, u, e, out = m.start(u0, slots=20), u0, e0, []
+        for k in range(15):
+            u = m.step(e, u, state)
+            e = e0 * 0.5 + (u - u0) @ w
+            out.append(u)
+        return torch.stack(out, 1)
+
+    e0 = torch.randn(2, dtype=torch.float64, requires_grad=True)
+    w = (1e-2 * torch.randn(2, dtype=torch.float64)).requires_grad_()
+    assert torch.autograd.gradcheck(loop, (e0, w), eps=1e-6, atol=1e-6)
+    params = [p for p in m.parameters()]
+    g_cache = torch.autograd.grad(loop(e0, w).pow(2).sum(), params)
+    # the same loop with the teacher-forced model re-run over the prefix each sample (plain autograd)
+    e, u, us = e0, u0, []
+    es, u_prevs = [], [u0]
+    for k in range(15):
+        es.append(e)
+        u = m(torch.stack(es, 1), torch.stack(u_prevs, 1), u0)[:, -1]
+        u_prevs.append(u)
+        e = e0 * 0.5 + (u - u0) @ w
+        us.append(u)
+    g_full = torch.autograd.grad(torch.stack(us, 1).pow(2).sum(), params)
+    for a, b in zip(g_cache, g_full):
+        torch.testing.assert_close(a, b, rtol=1e-7, atol=1e-9)

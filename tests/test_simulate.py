@@ -35,7 +35,7 @@ def test_noise_is_seeded_and_off_by_default():
 class _Wild(Controller):
     name = "wild"
 
-    def step(self, r, y, *, x=None):
+    def step(self, r, y, *, u_prev=None, x=None):
         return np.tile([1000.0, -5.0], (self.batch_size, 1))
 
 
@@ -48,7 +48,7 @@ def test_runner_saturates_and_records():
 class _Poison(Controller):
     name = "poison"
 
-    def step(self, r, y, *, x=None):
+    def step(self, r, y, *, u_prev=None, x=None):
         u = np.tile(self.u_prev[0], (self.batch_size, 1))
         u[0] = np.nan
         return u

@@ -93,7 +93,8 @@ def test_non_finite_loss_rolls_back_and_never_reaches_a_checkpoint(tmp_path, mon
     real = train_mod.ClosedLoopRollout.forward
 
     def nan_forward(self, *args):
-        return real(self, *args) * float("nan")
+        y, u = real(self, *args)
+        return y * float("nan"), u
 
     monkeypatch.setattr(train_mod.ClosedLoopRollout, "forward", nan_forward)
     with pytest.raises(train_mod.TrainingDiverged, match="diverged"):
@@ -205,19 +206,79 @@ def test_a_second_training_in_the_same_runs_folder_is_refused(tmp_path, capsys):
     assert not (tmp_path / "second" / "ckpt.pt").exists()
 
 
-def test_training_noise_is_seeded_and_applied_to_the_chosen_share():
-    cfg = tiny_config(process_var=0.1, measurement_var=0.1, noise_fraction=0.5)
-    a = train_mod.draw_episodes(cfg, 3, 4, [0, 3, 7])
-    b = train_mod.draw_episodes(cfg, 3, 4, [0, 3, 7])
+def test_training_noise_levels_are_drawn_per_episode_seeded_and_start_at_their_stage():
+    cfg = tiny_config(max_process_var=0.15, max_measurement_var=0.15, noise_fraction=0.5, batch_size=64)
+    a = train_mod.draw_episodes(cfg, 3, 64, [0, 3, 7])
+    b = train_mod.draw_episodes(cfg, 3, 64, [0, 3, 7])
     assert torch.equal(a.v, b.v) and torch.equal(a.w, b.w)
-    assert a.v[:2].abs().sum() > 0 and a.v[2:].abs().sum() == 0
-    assert 0.2 < a.v[:2].std() < 0.45  # std of N(0, 0.1)
+    sd = a.v.std(dim=1)  # per-episode measurement-noise level
+    quiet = sd == 0
+    assert 15 < int(quiet.sum()) < 49  # about half the episodes are noise-free
+    assert float(sd.max()) < 0.15 ** 0.5 * 1.4 and float(sd[~quiet].std()) > 0.03  # levels differ
+    assert train_mod.draw_episodes(cfg, 2, 4, [0, 2, 7]).v is None  # noise from noise_from_stage (3) on
     assert train_mod.draw_episodes(tiny_config(), 3, 4, [0, 3, 7]).v is None
-    torch.testing.assert_close(train_mod.draw_episodes(tiny_config(), 3, 4, [0, 3, 7]).r, a.r)
+    torch.testing.assert_close(train_mod.draw_episodes(tiny_config(), 3, 64, [0, 3, 7]).r, a.r)
     rollout = train_mod.ClosedLoopRollout(train_mod.ContextualControllerModel(cfg.model))
     with torch.no_grad():
-        clean = rollout(a.theta, a.r, a.x0, a.u_init)
-        noisy = rollout(a.theta, a.r, a.x0, a.u_init, a.w, a.v)
-    assert torch.equal(clean[2:], noisy[2:]) and not torch.equal(clean[:2], noisy[:2])
+        clean, _ = rollout(a.theta, a.r, a.x0, a.u_init)
+        noisy, _ = rollout(a.theta, a.r, a.x0, a.u_init, a.w, a.v)
+    assert torch.equal(clean[quiet], noisy[quiet]) and not torch.equal(clean[~quiet], noisy[~quiet])
+
+
+def test_two_seeds_draw_different_batches_in_every_stage_one_seed_the_same():
+    for stage in (1, 2, 3, 4):
+        a = train_mod.draw_episodes(tiny_config(seed=1, disturbance_fraction=1.0), stage, 4, [0, stage, 5])
+        b = train_mod.draw_episodes(tiny_config(seed=1, disturbance_fraction=1.0), stage, 4, [0, stage, 5])
+        c = train_mod.draw_episodes(tiny_config(seed=2, disturbance_fraction=1.0), stage, 4, [0, stage, 5])
+        assert all(torch.equal(getattr(a, f), getattr(b, f)) for f in ("theta", "r", "x0"))
+        assert not all(torch.equal(getattr(a, f), getattr(c, f)) for f in ("theta", "r", "x0")), stage
+
+
+def test_disturbance_episodes_change_a_feed_constant_once():
+    cfg = tiny_config(disturbance_fraction=1.0, disturbance_max_change=0.2)
+    ep = train_mod.draw_episodes(cfg, 3, 8, [0, 3, 1])
+    assert ep.theta.shape == (8, 30, 19)
+    changed = (ep.theta != ep.theta[:, :1]).any(dim=1)  # (B, 19) constants that moved
+    from ctxctrl.plant import PARAMETER_NAMES
+    allowed = torch.tensor([n in ("F1", "X1", "T1", "T200") for n in PARAMETER_NAMES])
+    assert not changed[:, ~allowed].any() and (changed.sum(1) <= 1).all() and changed.any()
+    assert train_mod.draw_episodes(cfg, 2, 8, [0, 2, 1]).theta.dim() == 2  # from disturbance_from_stage on
+
+
     with pytest.raises(ValueError, match="noise_fraction"):
         tiny_config(noise_fraction=2.0)
+
+
+def test_training_rollout_equals_the_deployed_controller_in_the_runner():
+    """One closed-loop step: the training rollout and closed_loop(ContextualController) agree (noise, disturbance, saturation)."""
+    import numpy as np
+
+    from ctxctrl.controllers.contextual import ContextualController
+    from ctxctrl.plant import InitialConditions, PlantBatch
+    from ctxctrl.simulate import closed_loop
+
+    cfg = tiny_config(disturbance_fraction=1.0, max_process_var=0.1, max_measurement_var=0.1, episode_length=40)
+    torch.manual_seed(0)
+    model = train_mod.ContextualControllerModel(cfg.model)
+    with torch.no_grad():
+        model.pid.kp[1] = 2.0  # drive F200 hard so that some samples saturate
+    ep = train_mod.draw_episodes(cfg, 4, 3, [0, 4, 0])
+    with torch.no_grad():
+        y, u = train_mod.ClosedLoopRollout(model)(ep.theta, ep.r, ep.x0, ep.u_init, ep.w, ep.v)
+
+    class Replay(ContextualController):  # the runner's noise is its own: feed the rollout's instead
+        def step(self, r, y, *, u_prev=None, x=None):
+            k = self.k = getattr(self, "k", -1) + 1
+            return super().step(r, y + ep.v[:, k].double().numpy(), u_prev=u_prev, x=x)
+
+    theta = ep.theta.double().numpy()
+    traj = closed_loop(Replay(model), PlantBatch(theta[:, 0]), ep.r.double().numpy(),
+                       initial=InitialConditions(ep.x0.double().numpy(), ep.u_init.double().numpy()),
+                       disturbances=theta)
+    # the process noise enters as a state offset each sample: compare with it removed from the rollout
+    with torch.no_grad():
+        y0, u0 = train_mod.ClosedLoopRollout(model)(ep.theta, ep.r, ep.x0, ep.u_init, None, ep.v)
+    assert traj.saturated.any()
+    np.testing.assert_allclose(traj.x[..., 0], y0.double().numpy(), atol=1e-4)
+    np.testing.assert_allclose(traj.u, u0.double().numpy(), atol=1e-3, rtol=1e-5)
+    assert not torch.allclose(y, y0)  # the process noise was there in the first rollout

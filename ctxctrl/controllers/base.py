@@ -3,9 +3,12 @@
 The closed-loop runner calls, for a batch of ``B`` episodes::
 
     controller.reset(B, u_prev=u_prev, plants=plants)   # once per batch
-    u_k = controller.step(r_k, y_k, x=x_k)              # every sample
+    u_k = controller.step(r_k, y_k, u_prev=u_applied, x=x_k)  # every sample
 
-``r_k`` and ``y_k`` are ``(B,)`` arrays in %, ``u_k`` a ``(B, 2)`` array ``[P100 kPa, F200 kg/min]``.
+``r_k`` and ``y_k`` are ``(B,)`` arrays in %, ``u_k`` a ``(B, 2)`` array ``[P100 kPa, F200 kg/min]``: the
+commanded input, which the runner saturates to the physical range before the plant gets it; ``u_prev``
+is the input the plant actually received at ``k - 1`` (after saturation), so no controller re-clamps
+(called by hand without it, a controller takes its own last output, saturated, as applied).
 ``u_prev`` (the input before the first sample), ``plants`` (the true constants) and ``x`` (the true state)
 are information the runner offers; a controller uses only what it is entitled to. The contextual controller
 and the PID use ``u_prev`` only; the oracle NMPC uses all three, which is what makes it an oracle.
@@ -35,8 +38,11 @@ class Controller:
         self.batch_size = int(batch_size)
         self.u_prev = u_prev
 
-    def step(self, r, y, *, x=None) -> np.ndarray:
-        """Next input ``(B, 2)`` [kPa, kg/min] from reference ``r (B,)`` and measured output ``y (B,)`` [%]."""
+    def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
+        """Next input ``(B, 2)`` [kPa, kg/min] from reference ``r (B,)`` and measured output ``y (B,)`` [%].
+
+        ``u_prev (B, 2)``: the input applied at the previous sample, after saturation (the runner passes it).
+        """
         raise NotImplementedError
 
     def _check_step(self, r, y) -> tuple[np.ndarray, np.ndarray]:
@@ -56,6 +62,6 @@ class ConstantInput(Controller):
 
     name = "constant input"
 
-    def step(self, r, y, *, x=None) -> np.ndarray:
+    def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
         self._check_step(r, y)
         return self.u_prev.copy()

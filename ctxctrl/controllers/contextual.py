@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from ..model import ContextualControllerModel, ControllerConfig
-from ..plant import INPUT_HIGH, INPUT_LOW
+from ..plant import saturate
 from .base import Controller
 
 __all__ = ["ContextualController", "load_controller", "load_model", "save_model", "atomic_save",
@@ -105,8 +105,6 @@ class ContextualController(Controller):
         self.meta = dict(meta or {})
         if name:
             self.name = name
-        self._low = torch.as_tensor(INPUT_LOW, dtype=torch.float32, device=self.device)
-        self._high = torch.as_tensor(INPUT_HIGH, dtype=torch.float32, device=self.device)
 
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
         super().reset(batch_size, u_prev=u_prev, plants=plants)
@@ -115,11 +113,14 @@ class ContextualController(Controller):
         self._u_applied = u0
 
     @torch.inference_mode()
-    def step(self, r, y, *, x=None) -> np.ndarray:
+    def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
         r, y = self._check_step(r, y)
         e = torch.as_tensor(r - y, dtype=torch.float32, device=self.device)
+        if u_prev is not None:  # the input the plant received (the runner saturates), fed into the token
+            self._u_applied = torch.as_tensor(np.asarray(u_prev, dtype=float).reshape(self.batch_size, 2),
+                                              dtype=torch.float32, device=self.device)
         u = self.model.step(e, self._u_applied, self._state)
-        self._u_applied = torch.clamp(u, self._low, self._high)
+        self._u_applied = saturate(u)  # called by hand without u_prev: assume our input was applied
         return u.double().cpu().numpy()
 
 

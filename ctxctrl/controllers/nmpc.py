@@ -296,7 +296,7 @@ class NMPC(Controller):
             self.lam_g[i] = np.asarray(sol["lam_g"]).ravel()
             self.lam_x[i] = np.asarray(sol["lam_x"]).ravel()
             self.plan[i] = w_opt[:2 * n].reshape(n, 2) * _U_SCALE
-            return np.clip(self.plan[i][0], INPUT_LOW, INPUT_HIGH)
+            return self.plan[i][0].copy()  # inside the input bounds of the NLP
         self.infeasible[i] += 1
         if self.plan[i] is None:
             return self.u_last[i].copy()
@@ -305,10 +305,12 @@ class NMPC(Controller):
             self.w[i] = _shift_w(self.w[i], n)
             self.lam_g[i] = np.concatenate([self.lam_g[i][2:], self.lam_g[i][-2:]])
             self.lam_x[i] = _shift_w(self.lam_x[i], n)
-        return np.clip(self.plan[i][0], INPUT_LOW, INPUT_HIGH)
+        return self.plan[i][0].copy()
 
-    def step(self, r, y, *, x=None) -> np.ndarray:
+    def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
         r, y = self._check_step(r, y)
+        if u_prev is not None:  # what the plant really got (the runner's saturation), not our own plan
+            self.u_last = np.asarray(u_prev, dtype=float).reshape(self.batch_size, 2).copy()
         x0 = self._current_state(y, x)
         if self.m_state is None:  # M starts consistent with the initial output, as the runner's y_d does
             self.m_state = self.reference_model.state_per_output * x0[:, 0]

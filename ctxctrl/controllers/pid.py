@@ -51,7 +51,7 @@ class PID(Controller):
         self.integral = np.zeros((batch_size, 1))
         self.y_last = None
 
-    def step(self, r, y, *, x=None) -> np.ndarray:
+    def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
         r, y = self._check_step(r, y)
         e = (r - y)[:, None]
         dy = np.zeros_like(e) if self.y_last is None else (self.y_last - y)[:, None] / self.ts

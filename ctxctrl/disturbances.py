@@ -1,0 +1,159 @@
+"""Unmeasured disturbances: schedules of changes in the plant's constants during an episode.
+
+A :class:`DisturbanceSchedule` is a list of rows (time [s], constant, change, kind, ramp [s]) that turns the
+constants of a batch of plants ``theta (B, 19)`` into constants over time ``(B, N, 19)``; the closed-loop
+runner and the training rollout both step the plant with ``theta[:, k]`` during sample ``k`` (one
+implementation, see :func:`constants_over_time`), and no controller is told. The classic unmeasured
+disturbances of the evaporator are the feed flow F1, its composition X1 and temperature T1, and the
+cooling-water inlet temperature T200 (:data:`FEED_DISTURBANCES`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from .plant import N_PARAMETERS, PARAMETER_NAMES, PARAMETERS, TS
+from .settings import check_int
+
+__all__ = ["FEED_DISTURBANCES", "ConstantChange", "DisturbanceSchedule", "constants_over_time",
+           "random_feed_disturbances"]
+
+#: The evaporator's classic unmeasured disturbances (Newell & Lee 1989).
+FEED_DISTURBANCES = ("F1", "X1", "T1", "T200")
+KINDS = ("relative", "value")
+
+
+@dataclass(frozen=True)
+class ConstantChange:
+    """One row of a schedule.
+
+    From ``time_s`` on, ``constant`` moves to ``value_before * (1 + change)`` (``kind="relative"``: 0.1 is
+    +10 %) or to ``change`` itself (``kind="value"``, in the constant's unit), as a step (``ramp_s = 0``)
+    or a linear ramp over ``ramp_s`` seconds. ``value_before`` is the plant's own value when the row starts.
+    """
+
+    time_s: float
+    constant: str
+    change: float
+    kind: str = "relative"
+    ramp_s: float = 0.0
+
+
+def _number(row: int, label: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(float(value)):
+        raise ValueError(f"disturbance row {row}: {label} must be a finite number; got {value!r}")
+    return float(value)
+
+
+class DisturbanceSchedule:
+    """Validated rows of :class:`ConstantChange` (tuples or dicts with the same fields are accepted)."""
+
+    def __init__(self, changes: Iterable = ()):
+        rows = []
+        for i, c in enumerate(changes, 1):
+            if isinstance(c, dict):
+                unknown = sorted(set(c) - set(ConstantChange.__dataclass_fields__))
+                if unknown:
+                    raise ValueError(f"disturbance row {i}: unknown field(s) {unknown}; allowed: time_s, "
+                                     "constant, change, kind, ramp_s")
+                c = ConstantChange(**c)
+            elif not isinstance(c, ConstantChange):
+                c = ConstantChange(*c)
+            if c.constant not in PARAMETER_NAMES:
+                raise ValueError(f"disturbance row {i}: unknown constant {c.constant!r}; allowed: "
+                                 f"{', '.join(PARAMETER_NAMES)}")
+            if c.kind not in KINDS:
+                raise ValueError(f"disturbance row {i}: kind must be one of {KINDS}; got {c.kind!r}")
+            t, change, ramp = (_number(i, k, v) for k, v in (("time_s", c.time_s), ("change", c.change),
+                                                               ("ramp_s", c.ramp_s)))
+            if t < 0 or ramp < 0:
+                raise ValueError(f"disturbance row {i}: time_s and ramp_s must be >= 0 s; got {t}, {ramp}")
+            if c.kind == "relative" and change <= -1:
+                raise ValueError(f"disturbance row {i}: a relative change of {change:+.0%} drives {c.constant} "
+                                 "to <= 0; allowed: > -100 %")
+            if c.kind == "value" and change <= 0:
+                raise ValueError(f"disturbance row {i}: {c.constant} must stay > 0; got {change}")
+            rows.append(ConstantChange(t, c.constant, change, c.kind, ramp))
+        self.changes = tuple(sorted(rows, key=lambda r: r.time_s))
+        self._rows = {id(r): i for i, r in enumerate(rows, 1)}
+
+    def __len__(self) -> int:
+        return len(self.changes)
+
+    def __repr__(self) -> str:
+        return f"DisturbanceSchedule({list(self.changes)!r})"
+
+    def check_length(self, length: int) -> None:
+        """Every row must start inside an episode of ``length`` samples."""
+        check_int("episode length", length)
+        for c in self.changes:
+            if c.time_s >= length * TS:
+                raise ValueError(f"disturbance row {self._rows[id(c)]}: time {c.time_s:g} s is outside the "
+                                 f"episode (0 to {(length - 1) * TS:g} s)")
+
+    def apply(self, theta: np.ndarray, length: int) -> np.ndarray:
+        """Constants over time ``(B, length, 19)`` of plants ``theta (B, 19)`` under this schedule."""
+        self.check_length(length)
+        theta = np.asarray(theta, dtype=float)
+        out = np.repeat(theta[:, None, :], length, axis=1)
+        t = np.arange(length) * TS
+        for c in self.changes:
+            j = PARAMETER_NAMES.index(c.constant)
+            k0 = int(np.searchsorted(t, c.time_s))  # first sample at or after the row's time
+            before = out[:, k0, j].copy()  # (B,)
+            target = before * (1 + c.change) if c.kind == "relative" else np.full_like(before, c.change)
+            frac = (t >= c.time_s).astype(float) if c.ramp_s == 0 else np.clip((t - c.time_s) / c.ramp_s, 0, 1)
+            out[:, :, j] += frac[None, :] * (target - before)[:, None]
+        if np.any(out <= 0):
+            raise ValueError("the disturbance schedule drives a constant to <= 0 on some plant")
+        return out
+
+    def to_rows(self) -> list[dict]:
+        """Plain rows (for tables, CSV and JSON)."""
+        units = {p.name: p.unit for p in PARAMETERS}
+        return [{"time [s]": c.time_s, "constant": c.constant, "unit": units[c.constant], "change": c.change,
+                 "kind": c.kind, "ramp [s]": c.ramp_s} for c in self.changes]
+
+
+def constants_over_time(theta, length: int, disturbances=None) -> np.ndarray:
+    """``(B, length, 19)`` constants of each sample: ``theta (B, 19)`` held, or changed by ``disturbances``.
+
+    ``disturbances`` is a :class:`DisturbanceSchedule` (or its rows), an array ``(B, length, 19)`` given
+    directly, or None.
+    """
+    theta = np.asarray(theta, dtype=float)
+    if disturbances is None:
+        return np.repeat(theta[:, None, :], length, axis=1)
+    if isinstance(disturbances, np.ndarray):
+        if disturbances.shape != (theta.shape[0], length, N_PARAMETERS):
+            raise ValueError(f"constants over time must have shape ({theta.shape[0]}, {length}, "
+                             f"{N_PARAMETERS}); got {disturbances.shape}")
+        if not np.all(np.isfinite(disturbances)) or np.any(disturbances <= 0):
+            raise ValueError("constants over time must be finite and > 0")
+        return disturbances.astype(float)
+    if not isinstance(disturbances, DisturbanceSchedule):
+        disturbances = DisturbanceSchedule(disturbances)
+    return disturbances.apply(theta, length)
+
+
+def random_feed_disturbances(theta: np.ndarray, length: int, rng: np.random.Generator, share: float,
+                             max_change: float = 0.2, constants: Sequence[str] = FEED_DISTURBANCES,
+                             first_s: float = 10.0) -> np.ndarray:
+    """Training draws: on a ``share`` of the episodes one step of ``U[-max_change, max_change]`` (relative)
+    in one of ``constants`` at a time uniform in ``[first_s, length)`` s. Returns ``(B, length, 19)``."""
+    theta = np.asarray(theta, dtype=float)
+    n = theta.shape[0]
+    out = np.repeat(theta[:, None, :], length, axis=1)
+    hit = rng.random(n) < share
+    which = rng.integers(0, len(constants), n)
+    when = rng.uniform(min(first_s, length - 1), length, n)
+    change = rng.uniform(-max_change, max_change, n)
+    t = np.arange(length) * TS
+    for b in np.flatnonzero(hit):
+        j = PARAMETER_NAMES.index(constants[which[b]])
+        out[b, t >= when[b], j] *= 1 + change[b]
+    return out
