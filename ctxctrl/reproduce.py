@@ -58,7 +58,7 @@ def table3(log_path=DEFAULT_LOG):
     """Table 3 from a training log: one row per finished stage, with the paper's values alongside.
 
     Reads the ``{"event": "stage_end", "stage", "iters", "wall_s", "val_m_rmse", ...}`` events of the JSONL
-    log with the trainer's own reader (:func:`ctxctrl.train.read_log`, which skips a line cut by a killed
+    log with the trainer's own reader (:func:`ctxctrl.rundir.read_log`, which skips a line cut by a killed
     writer); a stage that ended twice (a resumed run) keeps its last record.
 
     Raises
@@ -70,7 +70,7 @@ def table3(log_path=DEFAULT_LOG):
     """
     import pandas as pd
 
-    from .train import read_log
+    from .rundir import read_log
 
     path = Path(log_path)
     if not path.is_file():
@@ -101,7 +101,7 @@ def configure_parser(parser) -> None:
 
 def run(args) -> int:
     """``ctxctrl reproduce``: write Fig. 3 (CSV + HTML) and Table 3 (CSV + printed) into ``--out``."""
-    from .evaluate import _markdown
+    from .reports import markdown_table
 
     what = [w.strip() for w in args.what.split(",") if w.strip()]
     bad = [w for w in what if w not in WHAT]
@@ -123,5 +123,5 @@ def run(args) -> int:
         else:
             table = table3(log)
             table.to_csv(out / "table3.csv", index=False)
-            print("Table 3 (this run vs the paper):\n" + _markdown(table))
+            print("Table 3 (this run vs the paper):\n" + markdown_table(table))
     return 0
