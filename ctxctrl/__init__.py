@@ -8,7 +8,8 @@ Groups:
 - results: :class:`Trajectory`, :func:`metrics_frame`, :func:`comparison_figure`
 - controllers: :class:`Controller`, :class:`ConstantInput`, :class:`PID`, :class:`NMPC`,
   :class:`ContextualController` and :func:`load_controller` (the shipped trained controller by default)
-- experiments (submodules): :mod:`ctxctrl.identify`, :mod:`ctxctrl.evaluate`, :mod:`ctxctrl.reproduce`
+- experiments (submodules): :mod:`ctxctrl.identify`, :mod:`ctxctrl.evaluate` (controllers by name in
+  :mod:`ctxctrl.registry`, result objects in :mod:`ctxctrl.reports`), :mod:`ctxctrl.reproduce`
 """
 from .controllers import ConstantInput, Controller
 from .controllers.contextual import ContextualController, load_controller

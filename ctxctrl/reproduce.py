@@ -101,7 +101,7 @@ def configure_parser(parser) -> None:
 
 def run(args) -> int:
     """``ctxctrl reproduce``: write Fig. 3 (CSV + HTML) and Table 3 (CSV + printed) into ``--out``."""
-    from .evaluate import _markdown
+    from .reports import markdown_table
 
     what = [w.strip() for w in args.what.split(",") if w.strip()]
     bad = [w for w in what if w not in WHAT]
@@ -123,5 +123,5 @@ def run(args) -> int:
         else:
             table = table3(log)
             table.to_csv(out / "table3.csv", index=False)
-            print("Table 3 (this run vs the paper):\n" + _markdown(table))
+            print("Table 3 (this run vs the paper):\n" + markdown_table(table))
     return 0

@@ -1,0 +1,96 @@
+"""The named controllers of the evaluation: names, parsing, building, and whether the contextual one loads.
+
+Names: ``"contextual"``, ``"pid"``, ``"nmpc-oracle-<N>"`` and ``"nmpc-id-<N>"`` for any horizon ``N >= 1``
+(samples of 1 s). :func:`make_controller` builds one; :func:`contextual_status` says whether the contextual
+controller's checkpoint loads (and why not), so an experiment can skip it with a note instead of making a
+result up. The dashboard and the CLI use the same functions (also re-exported by :mod:`ctxctrl.evaluate`).
+"""
+from __future__ import annotations
+
+import re
+
+from .controllers.nmpc import NMPC
+from .controllers.pid import PID
+from .plant import PlantBatch
+
+__all__ = ["CONTROLLER_NAMES", "DEFAULT_CONTROLLERS", "CONTROLLER_KINDS", "parse_controller_name",
+           "controller_kind", "contextual_status", "make_controller"]
+
+#: The standard controller set of the evaluation (any ``nmpc-oracle-<N>`` / ``nmpc-id-<N>`` also works).
+CONTROLLER_NAMES = ("contextual", "nmpc-oracle-5", "nmpc-oracle-10", "nmpc-id-5", "nmpc-id-10", "pid")
+DEFAULT_CONTROLLERS = CONTROLLER_NAMES
+#: The kinds :func:`parse_controller_name` returns.
+CONTROLLER_KINDS = ("contextual", "pid", "nmpc-oracle", "nmpc-id")
+_NMPC_RE = re.compile(r"^nmpc-(oracle|id)-(-?\d+)$")
+
+
+def parse_controller_name(name: str) -> tuple[str, int | None]:
+    """``"nmpc-oracle-10" -> ("nmpc-oracle", 10)``, ``"pid" -> ("pid", None)``; ValueError if unknown."""
+    if not isinstance(name, str):
+        raise ValueError(f"a controller name must be a string; got {type(name).__name__} {name!r}")
+    if name in ("contextual", "pid"):
+        return name, None
+    m = _NMPC_RE.match(name)
+    if m:
+        horizon = int(m.group(2))
+        if horizon < 1:
+            raise ValueError(f"controller {name!r}: the NMPC horizon must be an integer >= 1; got {horizon}")
+        return f"nmpc-{m.group(1)}", horizon
+    raise ValueError(f"unknown controller {name!r}; allowed: contextual, pid, nmpc-oracle-<N>, nmpc-id-<N> "
+                     f"(N >= 1 samples), e.g. {', '.join(CONTROLLER_NAMES)}")
+
+
+def controller_kind(name: str) -> str:
+    """The kind of a controller name (one of :data:`CONTROLLER_KINDS`); ValueError if the name is unknown."""
+    return parse_controller_name(name)[0]
+
+
+def contextual_status(path=None, device: str = "cpu") -> tuple[object | None, str]:
+    """``(controller, note)``: the loaded contextual controller (on ``device``), or None and why not."""
+    import ctxctrl
+
+    loader = getattr(ctxctrl, "load_controller", None)
+    if loader is None:
+        return None, "contextual controller skipped: ctxctrl.load_controller is not available yet"
+    try:
+        return loader(path, device=device), ""
+    except (FileNotFoundError, ValueError, OSError, RuntimeError, KeyError) as exc:
+        return None, f"contextual controller skipped: no checkpoint loaded ({type(exc).__name__}: {exc})"
+
+
+def make_controller(name: str, *, identified: PlantBatch | None = None, contextual_path=None,
+                    **nmpc_options):
+    """Build one standard controller by name.
+
+    Parameters
+    ----------
+    name : str
+        ``"contextual"``, ``"pid"`` (:meth:`PID.nominal_tuned`), ``"nmpc-oracle-<N>"`` or
+        ``"nmpc-id-<N>"`` (N = horizon, >= 1).
+    identified : PlantBatch, optional
+        Identified constants, one row per episode; required for ``nmpc-id-<N>``.
+    contextual_path : path, optional
+        Checkpoint of the contextual controller (None: the shipped one).
+    **nmpc_options
+        Passed to :class:`~ctxctrl.controllers.nmpc.NMPC` (e.g. ``state_estimate="ekf"``).
+
+    Raises
+    ------
+    ValueError
+        Unknown name, bad horizon, missing identified constants, or an unavailable contextual controller.
+    """
+    kind, horizon = parse_controller_name(name)
+    if kind == "pid":
+        return PID.nominal_tuned(name="PID")
+    if kind == "contextual":
+        ctrl, note = contextual_status(contextual_path)
+        if ctrl is None:
+            raise ValueError(note)
+        return ctrl
+    if kind == "nmpc-oracle":
+        return NMPC(horizon, "oracle", **nmpc_options)
+    if identified is None:
+        raise ValueError(f"controller {name!r} needs identified constants: pass identified=PlantBatch "
+                         "(see ctxctrl.identify.identify)")
+    return NMPC(horizon, identified, **nmpc_options)
+
