@@ -31,7 +31,6 @@ Fairness and reproducibility:
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -41,6 +40,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from . import evalfolder
+from .evalfolder import SECTION_PREFIX
 from .plant import MAX_PERTURBATION, InitialConditions, PlantBatch, paper_initial_conditions, sample_plants
 from .references import check_reference, random_step_references
 from .registry import (CONTROLLER_NAMES, DEFAULT_CONTROLLERS, contextual_status, make_controller,
@@ -400,7 +401,7 @@ def robustness_map(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, levels: 
 
 # ------------------------------------------------------------------------------------------------- CLI
 
-SECTIONS = ("paper", "noise-free", "robustness")
+SECTIONS = tuple(SECTION_PREFIX)  #: ("paper", "noise-free", "robustness")
 
 
 def configure_parser(parser) -> None:
@@ -432,68 +433,111 @@ def _split(text: str) -> list[str]:
     return [s.strip() for s in str(text).split(",") if s.strip()]
 
 
-def run(args) -> int:
-    """``ctxctrl evaluate``: run the chosen sections, write files into ``--out``, print summary tables."""
-    import sys
-    import time
+def _check_args(args) -> dict:
+    """Everything ``ctxctrl evaluate`` needs, checked before ``--out`` is touched: sections, controller
+    names, numbers in range, the device, and that a contextual checkpoint given with ``--contextual``
+    loads. Returns the parsed pieces; ValueError naming the argument otherwise."""
+    from .controllers.contextual import check_device
 
     sections = _split(args.sections)
     bad = [s for s in sections if s not in SECTIONS]
     if bad or not sections:
         raise ValueError(f"--sections: unknown {bad or sections}; allowed: {', '.join(SECTIONS)}")
-    controllers = _split(args.controllers)
+    sections = list(dict.fromkeys(sections))
+    controllers = list(dict.fromkeys(_split(args.controllers)))
+    if not controllers:
+        raise ValueError(f"--controllers is empty; allowed: contextual, pid, nmpc-oracle-<N>, nmpc-id-<N>")
     for name in controllers:
         parse_controller_name(name)
     try:
         levels = [float(v) / 100 for v in _split(args.levels)]
     except ValueError:
         raise ValueError(f"--levels must be numbers in % separated by commas; got {args.levels!r}") from None
-    from .controllers.contextual import check_device
-
+    if "robustness" in sections:
+        try:
+            check_levels(levels)
+        except ValueError:
+            raise ValueError(f"--levels must be distinct perturbation levels in [0, {MAX_PERTURBATION * 100:g}] %, "
+                             f"comma-separated; got {args.levels!r}") from None
+    plants = {"paper": ("--paper-plants", args.paper_plants), "noise-free": ("--noise-free-plants", args.noise_free_plants),
+              "robustness": ("--robustness-plants", args.robustness_plants)}
+    for section in sections:
+        check_int(*plants[section])
+    check_int("--length [samples]", args.length)
+    if args.workers is not None:
+        check_int("--workers", args.workers)
     check_device(args.device)  # a bad --device is an error, not a skipped controller
-    out = Path(args.out)
+    contextual = None
+    if "contextual" in controllers:
+        ctrl, note = contextual_status(args.contextual, args.device)
+        if ctrl is None and args.contextual is not None:
+            raise ValueError(f"--contextual {args.contextual}: {note.split(': ', 1)[-1]}; nothing was written")
+        if ctrl is None and controllers == ["contextual"]:
+            raise ValueError(f"no controller to run: {note}")
+        contextual = note or None
+    return {"sections": sections, "controllers": controllers, "levels": levels, "contextual_note": contextual}
+
+
+def _run_section(section: str, args, checked: dict, common: dict, progress, folder: Path):
+    """Run one section and save its files into ``folder``; returns ``(result, paths by kind)``."""
+    controllers = checked["controllers"]
+    prefix = SECTION_PREFIX[section]
+    if section == "paper":
+        res = paper_protocol(controllers, n_plants=args.paper_plants, seed=args.seed, progress=progress, **common)
+    elif section == "noise-free":
+        res = noise_free_comparison(controllers, n_plants=args.noise_free_plants, seed=args.seed + 1,
+                                    progress=progress, **common)
+    else:
+        res = robustness_map(controllers, levels=checked["levels"], n_plants=args.robustness_plants,
+                             seed=args.seed + 2, progress=progress, **common)
+    return res, res.save(folder, prefix, html=not args.no_html)
+
+
+def _section_text(res) -> str:
+    text = res.markdown()
+    if getattr(res, "identification", None) is not None:
+        s = res.identification.summary()
+        text += (f"\n\nidentification ({s['plants']} plants): fresh-data RMSE {s['fresh RMSE pooled [%]']:.4f} % "
+                 f"(paper {s['paper fresh RMSE [%]']}), noise-free prediction RMSE "
+                 f"{s['fresh RMSE noise-free pooled [%]']:.4f} % (nominal model "
+                 f"{s['nominal model fresh RMSE noise-free pooled [%]']:.4f} %)")
+    return text
+
+
+def run(args) -> int:
+    """``ctxctrl evaluate``: check every argument, run the chosen sections, swap the files into ``--out``.
+
+    Nothing in ``--out`` changes until every section has run and every file is written (see
+    :mod:`ctxctrl.evalfolder`); sections not chosen keep their files; a second concurrent run into the same
+    ``--out`` is refused.
+    """
+    import sys
+    import time
+
+    checked = _check_args(args)
+    if checked["contextual_note"]:
+        print(f"note: {checked['contextual_note']}")
     common = dict(workers=args.workers, contextual_path=args.contextual, contextual_device=args.device,
                   length=args.length,
                   nmpc_options={"state_estimate": args.state_estimate, **({"preview": True} if args.preview else {})})
-    if "contextual" in controllers:
-        _, note = contextual_status(args.contextual, args.device)
-        if note:
-            print(f"note: {note}")
 
     def progress(fraction, message):
         if not os.environ.get("CTXCTRL_QUIET"):
             print(f"\r  [{fraction * 100:5.1f} %] {message[:90]:<90}", end="", file=sys.stderr, flush=True)
 
-    index, markdown = {}, []
-    for section in sections:
-        t0 = time.perf_counter()
-        print(f"== {section} ==", flush=True)
-        if section == "paper":
-            res = paper_protocol(controllers, n_plants=args.paper_plants, seed=args.seed, progress=progress, **common)
-            paths = res.save(out, "paper_protocol", html=not args.no_html)
-        elif section == "noise-free":
-            res = noise_free_comparison(controllers, n_plants=args.noise_free_plants, seed=args.seed + 1,
-                                        progress=progress, **common)
-            paths = res.save(out, "noise_free", html=not args.no_html)
-        else:
-            res = robustness_map(controllers, levels=levels, n_plants=args.robustness_plants, seed=args.seed + 2,
-                                 progress=progress, **common)
-            paths = res.save(out, "robustness", html=not args.no_html)
-        if not os.environ.get("CTXCTRL_QUIET"):
-            print(file=sys.stderr)
-        text = res.markdown()
-        if getattr(res, "identification", None) is not None:
-            s = res.identification.summary()
-            text += (f"\n\nidentification ({s['plants']} plants): fresh-data RMSE {s['fresh RMSE pooled [%]']:.4f} % "
-                     f"(paper {s['paper fresh RMSE [%]']}), noise-free prediction RMSE "
-                     f"{s['fresh RMSE noise-free pooled [%]']:.4f} % (nominal model "
-                     f"{s['nominal model fresh RMSE noise-free pooled [%]']:.4f} %)")
-        wall = time.perf_counter() - t0
-        print(text)
-        print(f"({wall:.0f} s; files: {', '.join(str(p) for p in paths.values())})\n", flush=True)
-        markdown.append(f"## {section}\n\n{text}\n")
-        index[section] = {k: str(v) for k, v in paths.items()} | {"wall_s": round(wall, 1)}
-    (out / "summary.md").write_text("\n".join(markdown), encoding="utf-8")
-    (out / "index.json").write_text(json.dumps({"args": {k: v for k, v in vars(args).items() if not k.startswith("_")},
-                                                "sections": index}, indent=1, default=str))
+    printed = []
+    with evalfolder.writing(args.out, checked["sections"]) as staged:
+        staged.set_args({k: v for k, v in vars(args).items() if not k.startswith("_")})
+        for section in checked["sections"]:
+            t0 = time.perf_counter()
+            print(f"== {section} ==", flush=True)
+            res, paths = _run_section(section, args, checked, common, progress, staged.path)
+            if not os.environ.get("CTXCTRL_QUIET"):
+                print(file=sys.stderr)
+            text = _section_text(res)
+            wall = time.perf_counter() - t0
+            print(text, flush=True)
+            staged.add_section(section, paths, text, wall)
+            printed.append(f"({wall:.0f} s; files: {', '.join(str(staged.final_path(p)) for p in paths.values())})")
+    print("\n".join(printed) + f"\nwritten: {args.out}", flush=True)
     return 0

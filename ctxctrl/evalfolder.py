@@ -1,0 +1,246 @@
+"""The evaluation folder (``ctxctrl evaluate --out``): its file names, how one run is written, how it is read.
+
+Layout: per section a prefix (:data:`SECTION_PREFIX`) and its files ``<prefix>.json``,
+``<prefix>_summary.csv``, ``<prefix>_episodes.csv``, ``<prefix>_identification.csv`` (identified NMPC only)
+and ``<prefix>.html``; :data:`SUMMARY` (markdown of every section) and :data:`INDEX` (arguments, files and
+markdown per section) describe the folder as a whole.
+
+Writing (:func:`writing`) never destroys what was there:
+
+1. a lock file beside the folder (``.<name>.lock``, ``flock``) admits one writer at a time; a second one is
+   refused at once with :class:`EvaluationFolderBusy`;
+2. the run is written into a fresh staging folder beside ``--out`` (``.<name>.staging-*``) that starts as a
+   copy of the old folder minus the files of the sections being rewritten;
+3. only when every file is written, the staging folder is swapped in with one atomic
+   ``renameat2(RENAME_EXCHANGE)`` (or, where the file system lacks it, two renames with a backup that the
+   next writer restores if a kill fell between them).
+
+A run that fails or is killed before the swap leaves ``--out`` byte for byte as it was.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import errno
+import fcntl
+import json
+import os
+import shutil
+import tempfile
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+from .files import atomic_write_text, fsync_dir
+
+__all__ = ["SECTION_PREFIX", "SUMMARY", "INDEX", "EvaluationFolderBusy", "StagedEvaluation", "writing",
+           "read_index", "section_files"]
+
+#: Section of ``ctxctrl evaluate`` -> prefix of its files.
+SECTION_PREFIX = {"paper": "paper_protocol", "noise-free": "noise_free", "robustness": "robustness"}
+SUMMARY = "summary.md"  #: markdown of every section, in the order of the index
+INDEX = "index.json"    #: {"args": ..., "sections": {section: {kind: path, "wall_s": s, "markdown": text}}}
+_SUFFIXES = {"json": ".json", "summary_csv": "_summary.csv", "episodes_csv": "_episodes.csv",
+             "identification_csv": "_identification.csv", "html": ".html"}
+
+
+class EvaluationFolderBusy(OSError):
+    """Another process is writing into the same evaluation folder."""
+
+
+def section_files(section: str) -> dict[str, str]:
+    """File names a section may write, by kind (``"json"``, ``"summary_csv"``, ...)."""
+    prefix = SECTION_PREFIX[section]
+    return {kind: prefix + suffix for kind, suffix in _SUFFIXES.items()}
+
+
+def read_index(folder) -> dict:
+    """The folder's index as ``{"args": dict, "sections": {name: dict}}``; empty parts when the index is
+    missing, unreadable or malformed (a reader never fails on a bad index, it just knows less)."""
+    try:
+        data = json.loads((Path(folder) / INDEX).read_text(encoding="utf-8"))
+    except (OSError, ValueError, UnicodeDecodeError):
+        return {"args": {}, "sections": {}}
+    if not isinstance(data, dict):
+        return {"args": {}, "sections": {}}
+    args = data.get("args") if isinstance(data.get("args"), dict) else {}
+    sections = data.get("sections") if isinstance(data.get("sections"), dict) else {}
+    return {"args": args, "sections": {k: v for k, v in sections.items() if isinstance(v, dict)}}
+
+
+@dataclass
+class StagedEvaluation:
+    """A run being written: files go into ``path`` (the staging folder); ``out`` is where they will land."""
+
+    path: Path     #: staging folder (write here)
+    out: Path      #: the evaluation folder it replaces on success
+    index: dict    #: the index being built (starts as the old folder's, minus the rewritten sections)
+
+    def set_args(self, args: dict) -> None:
+        """Record the command's arguments in the index."""
+        self.index["args"] = dict(args)
+
+    def final_path(self, staged) -> Path:
+        """Where a file written into the staging folder will be once the run is swapped in."""
+        return self.out / Path(staged).relative_to(self.path)
+
+    def add_section(self, section: str, paths: dict, markdown: str, wall_s: float) -> None:
+        """Record a written section (``paths`` as returned by ``save`` into :attr:`path`)."""
+        entry = {kind: str(self.final_path(p)) for kind, p in paths.items()}
+        self.index["sections"][section] = entry | {"wall_s": round(float(wall_s), 1), "markdown": markdown}
+
+    def write_summary(self) -> None:
+        """Write :data:`SUMMARY` and :data:`INDEX` from the sections recorded so far (:func:`writing` calls
+        it after the body, before the swap)."""
+        order = [s for s in SECTION_PREFIX if s in self.index["sections"]]
+        order += [s for s in self.index["sections"] if s not in order]
+        texts = [f"## {s}\n\n{self.index['sections'][s].get('markdown', '(no summary recorded)')}\n" for s in order]
+        atomic_write_text(self.path / SUMMARY, "\n".join(texts))
+        atomic_write_text(self.path / INDEX, json.dumps(self.index, indent=1, default=str, ensure_ascii=False))
+
+
+def _summary_sections(folder: Path) -> dict[str, str]:
+    """Markdown per section from an old :data:`SUMMARY` (``## <section>`` headers); {} if unreadable."""
+    try:
+        text = (folder / SUMMARY).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError):
+        return {}
+    out = {}
+    for chunk in ("\n" + text).split("\n## ")[1:]:
+        name, _, body = chunk.partition("\n")
+        out[name.strip()] = body.strip("\n")
+    return out
+
+
+def _check_target(out: Path) -> None:
+    for parent in [out, *out.parents]:
+        if parent.exists() and not parent.is_dir():
+            raise ValueError(f"output folder {out}: {parent} exists and is not a folder; pick another --out")
+    if out.is_symlink():
+        raise ValueError(f"output folder {out} is a symbolic link; give the real folder as --out")
+
+
+def _lock(out: Path):
+    lock_path = out.parent / f".{out.name}.lock"
+    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise EvaluationFolderBusy(f"another `ctxctrl evaluate` is writing into {out} (lock {lock_path} is "
+                                   "held); wait for it to finish or pick another --out") from None
+    return fd
+
+
+def _backup(out: Path) -> Path:
+    return out.parent / f".{out.name}.previous"
+
+
+def _recover(out: Path) -> None:
+    """Under the lock: restore a backup a killed swap left behind, remove stale staging folders."""
+    backup = _backup(out)
+    if backup.is_dir():
+        if not out.exists():
+            os.rename(backup, out)
+        else:
+            shutil.rmtree(backup, ignore_errors=True)
+    for stale in out.parent.glob(f".{out.name}.staging-*"):
+        shutil.rmtree(stale, ignore_errors=True)
+
+
+def _copy_old(out: Path, staging: Path, drop: set[str]) -> None:
+    if not out.is_dir():
+        return
+    for item in out.iterdir():
+        if item.name in drop or item.name.startswith("."):
+            continue
+        if item.is_dir() and not item.is_symlink():
+            shutil.copytree(item, staging / item.name, symlinks=True)
+        else:
+            shutil.copy2(item, staging / item.name, follow_symlinks=False)
+
+
+_RENAME_EXCHANGE = 2
+_libc = None
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux ``renameat2``); False where the system cannot."""
+    global _libc
+    if _libc is None:
+        _libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+    fn = getattr(_libc, "renameat2", None)
+    if fn is None:
+        return False
+    at_fdcwd = -100
+    rc = fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), _RENAME_EXCHANGE)
+    if rc == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, f"cannot swap {a} and {b}: {os.strerror(err)}")
+
+
+def _swap_in(staging: Path, out: Path) -> None:
+    fsync_dir(staging)
+    if not out.exists():
+        os.rename(staging, out)
+    elif _exchange(staging, out):
+        shutil.rmtree(staging)  # now holds the previous run
+    else:
+        backup = _backup(out)
+        os.rename(out, backup)
+        os.rename(staging, out)
+        shutil.rmtree(backup)
+    fsync_dir(out.parent)
+
+
+@contextmanager
+def writing(out, sections):
+    """Write one evaluation run into ``out`` safely; yields a :class:`StagedEvaluation`.
+
+    Parameters
+    ----------
+    out : path
+        The evaluation folder (created if missing, with its parents).
+    sections : iterable of str
+        Sections this run rewrites (keys of :data:`SECTION_PREFIX`); their old files are not carried over,
+        every other section's files are.
+
+    Raises
+    ------
+    EvaluationFolderBusy
+        Another writer holds the folder's lock.
+    ValueError
+        ``out`` (or a parent) is a file, or ``out`` is a symbolic link.
+    """
+    out = Path(out)
+    _check_target(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd = _lock(out)
+    staging = None
+    try:
+        _recover(out)
+        old = read_index(out)
+        sections = list(sections)
+        drop = {SUMMARY, INDEX}
+        for s in sections:
+            drop |= set(section_files(s).values())
+            drop |= {Path(p).name for k, p in old["sections"].get(s, {}).items() if k in _SUFFIXES}
+        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.staging-", dir=out.parent))
+        _copy_old(out, staging, drop)
+        kept = {k: dict(v) for k, v in old["sections"].items() if k not in sections}
+        old_text = _summary_sections(out)
+        for k, v in kept.items():
+            v.setdefault("markdown", old_text.get(k, "(no summary recorded)"))
+        index = {"args": old["args"], "sections": kept}
+        staged = StagedEvaluation(staging, out, index)
+        yield staged
+        staged.write_summary()
+        _swap_in(staging, out)
+        staging = None
+    finally:
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
+        os.close(fd)
