@@ -58,7 +58,7 @@ def table3(log_path=DEFAULT_LOG):
     """Table 3 from a training log: one row per finished stage, with the paper's values alongside.
 
     Reads the ``{"event": "stage_end", "stage", "iters", "wall_s", "val_m_rmse", ...}`` events of the JSONL
-    log with the trainer's own reader (:func:`ctxctrl.train.read_log`, which skips a line cut by a killed
+    log with the trainer's own reader (:func:`ctxctrl.rundir.read_log`, which skips a line cut by a killed
     writer); a stage that ended twice (a resumed run) keeps its last record.
 
     Raises
@@ -70,7 +70,7 @@ def table3(log_path=DEFAULT_LOG):
     """
     import pandas as pd
 
-    from .train import read_log
+    from .rundir import read_log
 
     path = Path(log_path)
     if not path.is_file():

@@ -18,8 +18,6 @@ runs folder (no separators, no ``..``, no hidden names).
 """
 from __future__ import annotations
 
-import contextlib
-import errno
 import fcntl
 import json
 import os
@@ -33,7 +31,12 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
-from .train import load_config, read_log  # one config loader and one log reader, the trainer's
+from .files import atomic_write_text
+from .settings import check_int
+from .train import STAGE_NAMES, load_config  # the trainer's own config checks (train imports nothing of runs)
+from .rundir import (CONTROLLER_NAME, END_EVENTS, LOCK_FD_ENV, LOCK_NAME, LOG_NAME, OUTPUT_NAME, RUN_FILE, RUNS_DIR,
+                     TrainingBusyError, busy_error, lock_held, lock_path, read_lock, try_flock, write_lock, read_log,
+                     runs_dir, training_lock)
 
 __all__ = [
     "RUNS_DIR", "CHECKPOINTS_DIR", "LOCK_NAME", "TrainingBusyError", "Run", "Checkpoint",
@@ -42,28 +45,12 @@ __all__ = [
     "training_lock", "LOCK_FD_ENV", "ACTIVE_WINDOW_S",
 ]
 
-RUNS_DIR = "runs"                #: default runs folder, relative to the working directory (env CTXCTRL_RUNS)
 CHECKPOINTS_DIR = "checkpoints"  #: shipped checkpoints, relative to the project root (env CTXCTRL_CHECKPOINTS)
-LOCK_NAME = ".training.lock"     #: lock file inside the runs folder
-LOG_NAME = "log.jsonl"
-RUN_FILE = "run.json"
-OUTPUT_NAME = "output.log"
-CONTROLLER_NAME = "controller.pt"
 _NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 _KEY_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_.]*")
-_TERMINAL = {"done": "done", "stopped": "stopped", "error": "failed"}
-LOCK_FD_ENV = "CTXCTRL_TRAINING_LOCK_FD"  #: set for a launched trainer: the inherited fd holding the lock
+_TERMINAL = dict(zip(END_EVENTS, ("done", "stopped", "failed")))  #: end event -> run state
 ACTIVE_WINDOW_S = 60.0  #: a run not started here, unfinished, whose log changed this recently, is taken as training
 _CHILDREN: dict[int, tuple] = {}  # pid -> (Popen, run folder) this interpreter started, reaped by poll()
-
-
-class TrainingBusyError(RuntimeError):
-    """A training run is already going on; only one at a time is allowed."""
-
-
-def runs_dir(root=None) -> Path:
-    """The runs folder: ``root``, else ``$CTXCTRL_RUNS``, else ``./runs``."""
-    return Path(root if root is not None else os.environ.get("CTXCTRL_RUNS", RUNS_DIR))
 
 
 def checkpoints_dir(root=None) -> Path:
@@ -102,12 +89,6 @@ def default_run_name() -> str:
     return datetime.now().strftime("run-%Y%m%d-%H%M%S")
 
 
-def _positive_int(label, value):
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{label} must be a whole number >= 1; got {value!r}")
-    return value
-
-
 def train_command(out, *, stages=None, max_iters=None, batch_size=None, init=None, config=None,
                   overrides: Mapping[str, object] | Iterable[str] | None = None) -> list[str]:
     """Argument list of ``python -m ctxctrl train`` for a run writing to ``out``.
@@ -143,14 +124,14 @@ def train_command(out, *, stages=None, max_iters=None, batch_size=None, init=Non
     if stages is not None:
         chosen = list(stages) if isinstance(stages, (list, tuple)) else [stages]
         chosen = [int(s) if isinstance(s, str) and s.strip().isdigit() else s for s in chosen]
-        if not chosen or any(isinstance(s, bool) or not isinstance(s, int) or not 1 <= s <= 4 for s in chosen) \
+        if not chosen or any(isinstance(s, bool) or not isinstance(s, int) or s not in STAGE_NAMES for s in chosen) \
                 or chosen != sorted(set(chosen)):
-            raise ValueError(f"stages must be increasing curriculum stages from 1 to 4; got {stages!r}")
+            raise ValueError(f"stages must be increasing curriculum stages from {sorted(STAGE_NAMES)}; got {stages!r}")
         argv += ["--stages", ",".join(map(str, chosen))]
     if max_iters is not None:
-        argv += ["--max-iters", str(_positive_int("iterations", max_iters))]
+        argv += ["--max-iters", str(check_int("iterations", max_iters))]
     if batch_size is not None:
-        argv += ["--batch-size", str(_positive_int("batch size", batch_size))]
+        argv += ["--batch-size", str(check_int("batch size", batch_size))]
     if init is not None:
         if not Path(init).is_file():
             raise ValueError(f"initial checkpoint {init} does not exist; choose one of the listed checkpoints")
@@ -186,56 +167,12 @@ def train_command(out, *, stages=None, max_iters=None, batch_size=None, init=Non
 
 
 # ---------------------------------------------------------------------------------------------- the lock
-def _lock_path(root=None) -> Path:
-    return runs_dir(root) / LOCK_NAME
-
-
-def _try_flock(fd: int, mode: int, wait_s: float) -> bool:
-    deadline = time.monotonic() + wait_s
-    while True:
-        try:
-            fcntl.flock(fd, mode | fcntl.LOCK_NB)
-            return True
-        except OSError as exc:
-            if exc.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
-                raise
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(0.02)
-
-
-def _read_lock(root=None) -> dict:
-    try:
-        data = json.loads(_lock_path(root).read_text())
-        return data if isinstance(data, dict) else {}
-    except (OSError, ValueError):
-        return {}
-
-
-def _lock_held(root=None) -> bool:
-    """True while some process holds the training lock (probe with a shared, non-blocking flock)."""
-    path = _lock_path(root)
-    if not path.exists():
-        return False
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return False
-    try:
-        if _try_flock(fd, fcntl.LOCK_SH, 0.05):
-            fcntl.flock(fd, fcntl.LOCK_UN)
-            return False
-        return True
-    finally:
-        os.close(fd)
-
-
 def current_run(root=None) -> str | None:
     """Name of the run that holds the training lock now, or None when no training is going on."""
     _reap()
-    if not _lock_held(root):
+    if not lock_held(root):
         return None
-    return _read_lock(root).get("run") or "?"
+    return read_lock(root).get("run") or "?"
 
 
 def active_run(root=None) -> str | None:
@@ -244,52 +181,6 @@ def active_run(root=None) -> str | None:
     if held is not None:
         return held
     return next((r.name for r in list_runs(root) if r.external), None)
-
-
-@contextlib.contextmanager
-def training_lock(out, lock_wait_s: float = 0.5):
-    """Hold the training lock of ``out``'s runs folder while a trainer runs in this process.
-
-    For ``ctxctrl train``: a trainer started by :func:`launch` already holds it (inherited, see
-    :data:`LOCK_FD_ENV`) and this is a no-op; one started from a shell takes it here, so the dashboard
-    refuses a second training meanwhile, and is itself refused (TrainingBusyError) while another runs.
-    """
-    inherited = os.environ.get(LOCK_FD_ENV)
-    if inherited and inherited.isdigit():
-        try:
-            os.fstat(int(inherited))
-            yield
-            return
-        except OSError:
-            pass
-    out = Path(out)
-    root = out.resolve().parent
-    root.mkdir(parents=True, exist_ok=True)
-    fd = os.open(_lock_path(root), os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        if not _try_flock(fd, fcntl.LOCK_EX, lock_wait_s):
-            raise _busy(root)
-        _write_lock(fd, {"pid": os.getpid(), "run": out.name,
-                         "started": datetime.now(timezone.utc).isoformat(timespec="seconds")})
-        yield
-    finally:
-        os.close(fd)
-
-
-def _busy(root=None, name: str | None = None, age_s: float | None = None) -> TrainingBusyError:
-    if name is not None:
-        return TrainingBusyError(
-            f"run {name!r} is training outside the dashboard (its log was written {age_s:.0f} s ago); only one "
-            "training at a time — wait for it to finish or stop it where it was started")
-    owner = _read_lock(root)
-    return TrainingBusyError(
-        f"a training run is already going on: {owner.get('run', '?')!r} (PID {owner.get('pid', '?')}, "
-        f"started {owner.get('started', '?')}); only one training at a time — stop it or wait for it to finish")
-
-
-def _write_lock(fd: int, data: dict) -> None:
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, json.dumps(data).encode(), 0)
 
 
 # ---------------------------------------------------------------------------------------------- processes
@@ -309,9 +200,7 @@ def _reap(wait_s: float = 0.0, folder_of: Path | None = None) -> None:
 
 
 def _write_json_atomic(path: Path, data: dict) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(data, indent=1))
 
 
 def _update_run_file(folder: Path, **changes) -> None:
@@ -361,16 +250,16 @@ def launch(name, *, root=None, command: Sequence[str] | None = None, lock_wait_s
     base = runs_dir(root)
     try:
         base.mkdir(parents=True, exist_ok=True)
-        fd = os.open(_lock_path(root), os.O_RDWR | os.O_CREAT, 0o644)
+        fd = os.open(lock_path(root), os.O_RDWR | os.O_CREAT, 0o644)
     except OSError as exc:
         raise PermissionError(f"cannot write the runs folder {base}: {exc.strerror}; "
                               "choose a writable folder (CTXCTRL_RUNS)") from exc
     try:
-        if not _try_flock(fd, fcntl.LOCK_EX, lock_wait_s):
-            raise _busy(root)
+        if not try_flock(fd, fcntl.LOCK_EX, lock_wait_s):
+            raise busy_error(root)
         for other in list_runs(root):  # one started from a shell that does not take the lock
             if other.external:
-                raise _busy(name=other.name, age_s=other.log_age_s)
+                raise busy_error(name=other.name, age_s=other.log_age_s)
         folder.mkdir(exist_ok=True)
         now = datetime.now(timezone.utc)
         started = now.isoformat(timespec="seconds")
@@ -382,7 +271,7 @@ def launch(name, *, root=None, command: Sequence[str] | None = None, lock_wait_s
                                     env=child_env, start_new_session=True, pass_fds=(fd,), close_fds=True)
         _CHILDREN[proc.pid] = (proc, folder)
         _update_run_file(folder, pid=proc.pid)
-        _write_lock(fd, {"pid": proc.pid, "run": name, "started": started, "launcher_pid": os.getpid()})
+        write_lock(fd, {"pid": proc.pid, "run": name, "started": started, "launcher_pid": os.getpid()})
     finally:
         os.close(fd)  # the child keeps its inherited copy, and with it the lock, until it exits
     return run_status(name, root)
@@ -396,7 +285,7 @@ def stop(name, root=None, kill: bool = False) -> bool:
     validate_run_name(name)
     if current_run(root) != name:
         return False
-    pid = _read_lock(root).get("pid")
+    pid = read_lock(root).get("pid")
     if not isinstance(pid, int) or pid <= 1:
         return False
     try:
@@ -524,7 +413,7 @@ def run_status(name, root=None) -> Run:
         age = None
     external = False
     if running:
-        state, pid = "running", _read_lock(root).get("pid")
+        state, pid = "running", read_lock(root).get("pid")
     else:
         pid = None
         last = _end_event(events)

@@ -39,6 +39,7 @@ from .model import ContextualControllerModel, ControllerConfig
 from .disturbances import random_feed_disturbances
 from .plant import nominal_plant, paper_initial_conditions, sample_initial_conditions, sample_plants
 from .references import REFERENCE_MODEL, random_step_references
+from .rundir import CKPT_NAME, CONFIG_NAME, CONTROLLER_NAME, LOG_NAME, STAGES_NAME, JsonlLog, read_log
 from .settings import check_int, from_plain_dict
 from .simulate import loop_step
 
@@ -339,47 +340,6 @@ def m_rmse(y: torch.Tensor, y_d: torch.Tensor) -> torch.Tensor:
 # --------------------------------------------------------------------------------------------- logs
 
 
-def read_log(path) -> list[dict]:
-    """Events of a JSONL training log; a cut or garbled line (a killed writer) is skipped, never fatal."""
-    path = Path(path)
-    if not path.exists():
-        return []
-    events = []
-    with open(path, "rb") as f:
-        for raw in f:
-            try:
-                event = json.loads(raw)
-            except (json.JSONDecodeError, UnicodeDecodeError):
-                continue
-            if isinstance(event, dict):
-                events.append(event)
-    return events
-
-
-class JsonlLog:
-    """Append-only JSONL log, one flushed line per event, for other processes to follow."""
-
-    def __init__(self, path: Path):
-        self.path = path
-
-    def truncate_after(self, iteration: int) -> None:
-        """Keep the events up to ``iteration`` (used on resume: later ones will be recomputed exactly).
-
-        An earlier run's end ("stopped", "done", "error") is dropped too: the run goes on, and says so again
-        when it ends.
-        """
-        keep = [e for e in read_log(self.path)
-                if e.get("iter", -1) <= iteration and e.get("event") not in ("stopped", "done", "error")]
-        tmp = self.path.with_suffix(".jsonl.tmp")
-        tmp.write_text("".join(json.dumps(e) + "\n" for e in keep))
-        os.replace(tmp, self.path)
-
-    def write(self, event: str, **data) -> None:
-        with open(self.path, "a") as f:
-            f.write(json.dumps({"event": event, "time": time.time(), **data}) + "\n")
-            f.flush()
-
-
 # --------------------------------------------------------------------------------------------- trainer
 
 
@@ -405,7 +365,7 @@ class Trainer:
                 probe.unlink()
             except OSError as exc:
                 raise PermissionError(f"output folder {self.out} is not writable: {exc}") from None
-        self.log = JsonlLog(self.out / "log.jsonl")
+        self.log = JsonlLog(self.out / LOG_NAME)
         self.progress = progress and self.is_main
         torch.manual_seed(config.seed)
         self.model = ContextualControllerModel(config.model).to(self.device)
@@ -420,7 +380,7 @@ class Trainer:
                       "lr_scale": 1.0, "rollbacks": 0, "stages": [], "best_val": None, "done": False}
         self.best_weights = None
         self._stop = False
-        ckpt = self.out / "ckpt.pt"
+        ckpt = self.out / CKPT_NAME
         if ckpt.exists():
             self._resume(ckpt)
         elif init is not None:
@@ -453,8 +413,8 @@ class Trainer:
         atomic_save({"format": "ctxctrl-train", "version": 1, "config": self.config.to_dict(),
                      "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
                      "best_model": self.best_weights, "state": json.dumps(self.state),
-                     "meta": self._meta()}, self.out / "ckpt.pt")
-        self.log.write("checkpoint", iter=self.state["iter"], path=str(self.out / "ckpt.pt"))
+                     "meta": self._meta()}, self.out / CKPT_NAME)
+        self.log.write("checkpoint", iter=self.state["iter"], path=str(self.out / CKPT_NAME))
 
     def _meta(self) -> dict:
         st = self.state
@@ -470,7 +430,7 @@ class Trainer:
         model = copy.deepcopy(self.model).cpu()
         if self.best_weights is not None:
             model.load_state_dict(self.best_weights)
-        save_model(model, self.out / "controller.pt", meta=self._meta())
+        save_model(model, self.out / CONTROLLER_NAME, meta=self._meta())
 
     # ---- validation
     def validate(self, stage: int) -> tuple[float, float]:
@@ -494,7 +454,7 @@ class Trainer:
     def train(self) -> dict:
         cfg, st = self.config, self.state
         if self.is_main:
-            (self.out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+            (self.out / CONFIG_NAME).write_text(json.dumps(cfg.to_dict(), indent=2))
             self.log.write("start", iter=st["iter"], config=cfg.to_dict(), world_size=self.world,
                            n_parameters=self.model.num_parameters())
         good = (copy.deepcopy(self.model.state_dict()), copy.deepcopy(self.opt.state_dict()))
@@ -577,7 +537,7 @@ class Trainer:
         st["stages"].append(record)
         if self.is_main:
             self.log.write("stage_end", iter=st["iter"], **record)
-            (self.out / "stages.json").write_text(json.dumps(st["stages"], indent=2))
+            (self.out / STAGES_NAME).write_text(json.dumps(st["stages"], indent=2))
         self._save_controller()
         if self.best_weights is not None:  # the next stage starts from this stage's best controller
             self.model.load_state_dict(self.best_weights)
@@ -665,7 +625,7 @@ def run(args) -> int:
         if not torch.cuda.is_available():
             raise ValueError("device 'cuda' requested but no CUDA device is available; use --device cpu")
         torch.cuda.set_device(_local_rank())
-    from .runs import TrainingBusyError, training_lock
+    from .rundir import TrainingBusyError, training_lock
 
     rank, _ = _dist_rank_world()
     try:

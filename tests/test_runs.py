@@ -196,8 +196,8 @@ def test_train_command_is_an_argument_list_with_validated_options(tmp_path):
 
 
 @pytest.mark.parametrize("kwargs, text", [
-    (dict(max_iters=0), "iterations must be a whole number >= 1"),
-    (dict(batch_size=-1), "batch size must be a whole number >= 1"),
+    (dict(max_iters=0), "iterations must be an integer >= 1"),
+    (dict(batch_size=-1), "batch size must be an integer >= 1"),
     (dict(stages=1.5), "stages must be increasing curriculum stages"),
     (dict(stages=5), "stages must be increasing curriculum stages"),
     (dict(stages=[3, 2]), "stages must be increasing curriculum stages"),

@@ -1,0 +1,202 @@
+"""The run folder: its file names, its event names, the JSONL log (writer and defensive reader), the lock.
+
+One owner for the layout of a training run folder, imported by :mod:`ctxctrl.train` (which writes it),
+:mod:`ctxctrl.runs` (which launches and lists runs), :mod:`ctxctrl.reproduce` and the dashboard (which
+read it). Files of a run folder:
+
+- :data:`CKPT_NAME` ``ckpt.pt``: the full training state (resumable), atomic;
+- :data:`CONTROLLER_NAME` ``controller.pt``: deployable weights of the best validation;
+- :data:`LOG_NAME` ``log.jsonl``: one JSON event a line (:data:`EVENTS`), appended and flushed;
+- :data:`CONFIG_NAME` ``config.json`` and :data:`STAGES_NAME` ``stages.json`` (Table 3);
+- :data:`RUN_FILE` ``run.json`` and :data:`OUTPUT_NAME` ``output.log``, written by a dashboard launch.
+
+The training lock (:func:`training_lock`, ``<runs folder>/.training.lock``) admits one training at a time
+per runs folder. This module imports nothing else of ctxctrl, so it can be imported from anywhere.
+"""
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import json
+import os
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+from .files import atomic_write_text
+
+__all__ = ["CKPT_NAME", "CONTROLLER_NAME", "LOG_NAME", "CONFIG_NAME", "STAGES_NAME", "RUN_FILE", "OUTPUT_NAME",
+           "LOCK_NAME", "LOCK_FD_ENV", "RUNS_DIR", "EVENTS", "END_EVENTS", "RUN_MARKERS", "runs_dir", "read_log",
+           "JsonlLog", "event_iter", "TrainingBusyError", "training_lock", "lock_path", "lock_held", "read_lock",
+           "write_lock", "try_flock", "busy_error"]
+
+RUNS_DIR = "runs"                #: default runs folder, relative to the working directory (env CTXCTRL_RUNS)
+CKPT_NAME = "ckpt.pt"            #: full training state, resumable
+CONTROLLER_NAME = "controller.pt"  #: deployable controller weights
+LOG_NAME = "log.jsonl"           #: the training log, one JSON event a line
+CONFIG_NAME = "config.json"      #: the run's training config
+STAGES_NAME = "stages.json"      #: one record per finished curriculum stage (Table 3)
+RUN_FILE = "run.json"            #: the launch (command, start time, exit code), written by ctxctrl.runs
+OUTPUT_NAME = "output.log"       #: stdout and stderr of a launched trainer
+LOCK_NAME = ".training.lock"     #: lock file inside the runs folder
+LOCK_FD_ENV = "CTXCTRL_TRAINING_LOCK_FD"  #: set for a launched trainer: the inherited fd holding the lock
+#: Event names of the log: "start", "resume", "iter", "val", "checkpoint", "stage_end", "rollback", and the
+#: ends of a run, :data:`END_EVENTS`.
+EVENTS = ("start", "resume", "iter", "val", "checkpoint", "stage_end", "rollback", "done", "stopped", "error")
+END_EVENTS = ("done", "stopped", "error")  #: events that end a run (a resumed run goes on after them)
+#: Files whose presence says a folder holds (or held) a training run.
+RUN_MARKERS = (CKPT_NAME, CONTROLLER_NAME, LOG_NAME, STAGES_NAME, CONFIG_NAME)
+
+
+def runs_dir(root=None) -> Path:
+    """The runs folder: ``root``, else ``$CTXCTRL_RUNS``, else ``./runs``."""
+    return Path(root if root is not None else os.environ.get("CTXCTRL_RUNS", RUNS_DIR))
+
+
+
+def event_iter(event: dict, default=None):
+    """The event's ``"iter"`` if it is a whole number >= 0, else ``default`` (a string, null, float or
+    negative number in a hand-edited or foreign log is not an iteration)."""
+    value = event.get("iter")
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        return default
+    return value
+
+
+def read_log(path) -> list[dict]:
+    """Events of a JSONL training log; a cut or garbled line (a killed writer) is skipped, never fatal."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    events = []
+    with open(path, "rb") as f:
+        for raw in f:
+            try:
+                event = json.loads(raw)
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                continue
+            if isinstance(event, dict):
+                events.append(event)
+    return events
+
+
+class JsonlLog:
+    """Append-only JSONL log, one flushed line per event, for other processes to follow."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def truncate_after(self, iteration: int) -> None:
+        """Keep the events up to ``iteration`` (used on resume: later ones will be recomputed exactly).
+
+        An earlier run's end ("stopped", "done", "error") is dropped too: the run goes on, and says so again
+        when it ends.
+        """
+        keep = [e for e in read_log(self.path)
+                if event_iter(e, -1) <= iteration and e.get("event") not in END_EVENTS]
+        atomic_write_text(self.path, "".join(json.dumps(e) + "\n" for e in keep))
+
+    def write(self, event: str, **data) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps({"event": event, "time": time.time(), **data}) + "\n")
+            f.flush()
+
+
+class TrainingBusyError(RuntimeError):
+    """A training run is already going on; only one at a time is allowed."""
+
+
+def lock_path(root=None) -> Path:
+    """The training lock file of a runs folder."""
+    return runs_dir(root) / LOCK_NAME
+
+
+def try_flock(fd: int, mode: int, wait_s: float) -> bool:
+    """``flock(fd, mode)``, retried for up to ``wait_s`` seconds; False if it stayed held."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            fcntl.flock(fd, mode | fcntl.LOCK_NB)
+            return True
+        except OSError as exc:
+            if exc.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                raise
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.02)
+
+
+def read_lock(root=None) -> dict:
+    """What the lock's holder wrote into it (``pid``, ``run``, ``started``); {} if unreadable."""
+    try:
+        data = json.loads(lock_path(root).read_text())
+        return data if isinstance(data, dict) else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def lock_held(root=None) -> bool:
+    """True while some process holds the training lock (probe with a shared, non-blocking flock)."""
+    path = lock_path(root)
+    if not path.exists():
+        return False
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        if try_flock(fd, fcntl.LOCK_SH, 0.05):
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            return False
+        return True
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def training_lock(out, lock_wait_s: float = 0.5):
+    """Hold the training lock of ``out``'s runs folder while a trainer runs in this process.
+
+    For ``ctxctrl train``: a trainer started by :func:`launch` already holds it (inherited, see
+    :data:`LOCK_FD_ENV`) and this is a no-op; one started from a shell takes it here, so the dashboard
+    refuses a second training meanwhile, and is itself refused (TrainingBusyError) while another runs.
+    """
+    inherited = os.environ.get(LOCK_FD_ENV)
+    if inherited and inherited.isdigit():
+        try:
+            os.fstat(int(inherited))
+            yield
+            return
+        except OSError:
+            pass
+    out = Path(out)
+    root = out.resolve().parent
+    root.mkdir(parents=True, exist_ok=True)
+    fd = os.open(lock_path(root), os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        if not try_flock(fd, fcntl.LOCK_EX, lock_wait_s):
+            raise busy_error(root)
+        write_lock(fd, {"pid": os.getpid(), "run": out.name,
+                         "started": datetime.now(timezone.utc).isoformat(timespec="seconds")})
+        yield
+    finally:
+        os.close(fd)
+
+
+def busy_error(root=None, name: str | None = None, age_s: float | None = None) -> TrainingBusyError:
+    """The refusal of a second training: who holds the lock, or which run trains outside the dashboard."""
+    if name is not None:
+        return TrainingBusyError(
+            f"run {name!r} is training outside the dashboard (its log was written {age_s:.0f} s ago); only one "
+            "training at a time — wait for it to finish or stop it where it was started")
+    owner = read_lock(root)
+    return TrainingBusyError(
+        f"a training run is already going on: {owner.get('run', '?')!r} (PID {owner.get('pid', '?')}, "
+        f"started {owner.get('started', '?')}); only one training at a time — stop it or wait for it to finish")
+
+
+def write_lock(fd: int, data: dict) -> None:
+    """Replace the lock file's content (who holds it) through its open descriptor."""
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, json.dumps(data).encode(), 0)
