@@ -240,6 +240,9 @@ def sample_plants(n: int, perturbation: float = 0.05, seed: int | None = None,
         raise ValueError(f"perturbation must be a fraction in [0, {MAX_PERTURBATION}] "
                          f"(0.05 = ±5 %); got {perturbation!r}")
     mask = np.ones(N_PARAMETERS, dtype=bool)
+    if isinstance(only, str):
+        raise ValueError(f"only must be a list of constant names, e.g. [{only!r}]; got the string {only!r}; "
+                         f"allowed names: {', '.join(PARAMETER_NAMES)}")
     if only is not None:
         unknown = [name for name in only if name not in PARAMETER_NAMES]
         if unknown:

@@ -99,7 +99,10 @@ REFERENCE_MODEL = ReferenceModel.tustin(0.01, 1.25, 1.0)  #: the paper's M
 
 def check_reference(r, name: str = "reference") -> np.ndarray:
     """Validate references: shape (N,) or (B, N), N >= 1, finite, inside LEVEL_RANGE [%]; returns (B, N)."""
-    arr = np.asarray(r, dtype=float)
+    raw = np.asarray(r)
+    if raw.dtype.kind not in "iuf":  # bool, complex, strings, objects: not levels in %
+        raise ValueError(f"{name} must hold real numbers (levels of X2 in %); got dtype {raw.dtype}")
+    arr = raw.astype(float)
     if arr.ndim == 1:
         arr = arr[None]
     if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] == 0:

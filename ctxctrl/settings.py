@@ -1,24 +1,86 @@
-"""Settings dataclasses from plain dicts (config files, checkpoints), with errors that name what is wrong."""
+"""Settings dataclasses from plain dicts (config files, checkpoints), with errors that name what is wrong.
+
+One place for the ranges of the settings: :func:`check_int` (with the size bounds of :data:`MAX_SIZE`),
+:func:`check_number` and :func:`check_model_settings`, used by the training config parser and by the
+checkpoint loader before anything is allocated.
+"""
 from __future__ import annotations
 
+import math
 from dataclasses import fields
 
 import numpy as np
 
-__all__ = ["from_plain_dict", "check_int"]
+__all__ = ["from_plain_dict", "check_int", "check_number", "MAX_SIZE", "MAX_MODEL_PARAMETERS",
+           "check_model_settings"]
+
+#: Upper bounds of the size settings, one table for the config parser (files, ``--set``, the CLI flags) and
+#: the checkpoint loader, checked before anything is allocated.
+MAX_SIZE = {
+    "batch_size": 16_384,        # episodes per iteration and rank
+    "val_size": 16_384,          # validation episodes
+    "episode_length": 10_000,    # samples of 1 s
+    "substeps": 100,             # RK4 sub-steps per sample
+    "threads": 1024,
+    "model.n_layer": 64,
+    "model.n_head": 64,
+    "model.n_embd": 4096,
+    "model.d_mlp": 16_384,
+    "model.n_ctx": 10_000,       # attention window [samples]
+}
+MAX_MODEL_PARAMETERS = 50_000_000  #: a model config beyond this many weights (roughly) is refused
 
 
-def check_int(name: str, value, low: int = 1) -> int:
-    """``value`` as an int if it is a whole number >= ``low`` (bools refused), else a ValueError naming ``name``."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}; got {value!r}")
+def check_int(name: str, value, low: int = 1, high: int | None = None) -> int:
+    """``value`` as an int if it is a whole number in ``[low, high]`` (bools refused), else a ValueError naming
+    ``name``; ``high`` defaults to the name's bound in :data:`MAX_SIZE` (none if it has none)."""
+    if high is None:
+        high = MAX_SIZE.get(name.removeprefix("--").replace("-", "_"))
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low \
+            or (high is not None and value > high):
+        allowed = f">= {low}" if high is None else f"in [{low}, {high}]"
+        raise ValueError(f"{name} must be an integer {allowed}; got {value!r}")
     return int(value)
+
+
+def check_number(name: str, value, low: float | None = None, high: float | None = None,
+                 low_open: bool = False) -> float:
+    """``value`` as a float if it is a finite real number (bools and complex refused) within the bounds."""
+    real = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+    ok = real and math.isfinite(value) and (low is None or (value > low if low_open else value >= low)) \
+        and (high is None or value <= high)
+    if not ok:
+        parts = []
+        if low is not None:
+            parts.append(("> " if low_open else ">= ") + str(low))
+        if high is not None:
+            parts.append("<= " + str(high))
+        raise ValueError(f"{name} must be a finite number {' and '.join(parts)}; got {value!r}")
+    return float(value)
+
+
+def check_model_settings(d, what: str = "model") -> None:
+    """Size settings of a model config dict within :data:`MAX_SIZE` and :data:`MAX_MODEL_PARAMETERS`, and a
+    finite ``e_scale`` > 0, checked before a model is built; ValueError naming the setting otherwise."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{what} must be a table of model settings; got {type(d).__name__}")
+    sizes = {}
+    for key in ("n_layer", "n_head", "n_embd", "d_mlp", "n_ctx"):
+        if key in d:
+            sizes[key] = check_int(f"model.{key}", d[key])
+    if "e_scale" in d:
+        check_number("model.e_scale [%]", d["e_scale"], 0.0, low_open=True)
+    n_layer, n_embd, d_mlp = sizes.get("n_layer", 8), sizes.get("n_embd", 32), sizes.get("d_mlp", 128)
+    weights = n_layer * (4 * n_embd * n_embd + 2 * n_embd * d_mlp)
+    if weights > MAX_MODEL_PARAMETERS:
+        raise ValueError(f"{what}: n_layer={n_layer}, n_embd={n_embd}, d_mlp={d_mlp} make about {weights:.3g} "
+                         f"weights; at most {MAX_MODEL_PARAMETERS:.3g} are allowed")
 
 
 def from_plain_dict(cls, d, what: str):
     """``cls(**d)`` for a settings dataclass, refusing non-dicts, unknown keys and wrong arguments."""
     if not isinstance(d, dict):
-        raise ValueError(f"{what} must be a table of settings; got {type(d).__name__}")
+        raise ValueError(f"{what} settings must be a table (key = value); got {type(d).__name__}")
     known = {f.name for f in fields(cls)}
     unknown = sorted(set(d) - known)
     if unknown:

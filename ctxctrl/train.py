@@ -39,11 +39,12 @@ from .model import ContextualControllerModel, ControllerConfig
 from .disturbances import random_feed_disturbances
 from .plant import nominal_plant, paper_initial_conditions, sample_initial_conditions, sample_plants
 from .references import REFERENCE_MODEL, random_step_references
-from .rundir import CKPT_NAME, CONFIG_NAME, CONTROLLER_NAME, LOG_NAME, STAGES_NAME, JsonlLog, read_log
-from .settings import check_int, from_plain_dict
+from .rundir import (CKPT_NAME, CONFIG_NAME, CONTROLLER_NAME, LOG_NAME, RUN_MARKERS, STAGES_NAME, JsonlLog,
+                     read_log)
+from .settings import check_int, check_model_settings, from_plain_dict
 from .simulate import loop_step
 
-__all__ = ["StageConfig", "TrainConfig", "ClosedLoopRollout", "Trainer", "TrainingDiverged", "read_log",
+__all__ = ["StageConfig", "TrainConfig", "ClosedLoopRollout", "Trainer", "TrainingDiverged", "read_log", "check_run_folder",
            "load_config", "configure_parser", "run", "STAGE_NAMES"]
 
 STAGE_NAMES = {1: "fixed plant, reference and initial condition", 2: "random plants",
@@ -102,7 +103,12 @@ class TrainConfig:
 
     def __post_init__(self):
         if isinstance(self.model, dict):
+            check_model_settings(self.model)  # sizes bounded before anything is built
             self.model = ControllerConfig.from_dict(self.model)
+        elif not isinstance(self.model, ControllerConfig):
+            raise ValueError(f"model must be a table of model settings (e.g. model.n_layer=4); got {self.model!r}")
+        if not isinstance(self.stages, list):
+            raise ValueError(f"stages must be a list of 4 stage tables; got {self.stages!r}")
         self.stages = [s if isinstance(s, StageConfig) else _stage_from_dict(s, i) for i, s in enumerate(self.stages)]
         if len(self.stages) != 4:
             raise ValueError(f"stages must list exactly 4 curriculum stages; got {len(self.stages)}")
@@ -169,17 +175,25 @@ def _stage_from_dict(d, i) -> StageConfig:
 
 
 def _set_dotted(d: dict, key: str, value) -> None:
+    """``d[a][b]... = value`` for ``key = "a.b..."``; a list (the stages) is indexed 1-based like the
+    curriculum (``stages.3.max_iters``). ValueError for an index out of range or a path into a number."""
     parts = key.split(".")
-    node = d
-    for p in parts[:-1]:
+    node, where = d, []
+    for p in parts[:-1] + [None]:
+        last = p is None
+        p = parts[-1] if last else p
         if isinstance(node, list):
-            node = node[int(p) - 1]  # stages.3.max_iters: 1-based like the curriculum
+            if not p.isdigit() or not 1 <= int(p) <= len(node):
+                raise ValueError(f"setting {key!r}: {'.'.join(where)} is indexed by a stage number from 1 to "
+                                 f"{len(node)}; got {p!r}")
+            p = int(p) - 1
+        elif not isinstance(node, dict):
+            raise ValueError(f"setting {key!r}: {'.'.join(where)} is a single value, it has no {p!r}")
+        if last:
+            node[p] = value
         else:
-            node = node.setdefault(p, {})
-    if isinstance(node, list):
-        node[int(parts[-1]) - 1] = value
-    else:
-        node[parts[-1]] = value
+            node = node.setdefault(p, {}) if isinstance(node, dict) else node[p]
+            where.append(str(parts[len(where)]))
 
 
 def load_config(path=None, overrides=()) -> TrainConfig:
@@ -194,6 +208,9 @@ def load_config(path=None, overrides=()) -> TrainConfig:
             loaded = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
         except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
             raise ValueError(f"config file {path} is not valid {path.suffix[1:].upper() or 'JSON'}: {exc}") from None
+        if not isinstance(loaded, dict):
+            raise ValueError(f"config file {path} must hold a table of training settings (a JSON object); "
+                             f"got {type(loaded).__name__}")
         unknown = sorted(set(loaded) - set(d))
         if unknown:
             raise ValueError(f"unknown training setting(s) {unknown} in {path}; allowed: {sorted(d)}")
@@ -215,12 +232,16 @@ def load_config(path=None, overrides=()) -> TrainConfig:
         top = key.split(".")[0]
         if top not in d:
             raise ValueError(f"unknown training setting {key!r}; allowed: {sorted(d)}")
+        if top == "model" and key == "model":
+            raise ValueError("setting 'model' is a table: set one of its entries, e.g. model.n_layer=4")
+        if top == "model" and key.count(".") == 1 and key.split(".")[1] not in d["model"]:
+            raise ValueError(f"unknown model setting {key!r}; allowed: {sorted('model.' + k for k in d['model'])}")
         _set_dotted(d, key, value)
     return TrainConfig.from_dict(d)
 
 
 class TrainingDiverged(RuntimeError):
-    """Non-finite losses or gradients persisted after every rollback; the last checkpoint is intact."""
+    """Non-finite losses or gradients persisted after every rollback; a checkpoint written before is intact."""
 
 
 # --------------------------------------------------------------------------------------------- rollout
@@ -343,6 +364,38 @@ def m_rmse(y: torch.Tensor, y_d: torch.Tensor) -> torch.Tensor:
 # --------------------------------------------------------------------------------------------- trainer
 
 
+def check_run_folder(out, force: bool = False) -> None:
+    """Refuse to train into a folder this trainer did not create.
+
+    A folder with a ``ckpt.pt`` is resumed. A new or empty folder is trained into. A folder holding other
+    run files (``controller.pt``, ``log.jsonl``, ``stages.json``, ``config.json``) but no ``ckpt.pt`` (a
+    shipped controller, a run whose checkpoint was deleted) is refused unless ``force``, which trains from
+    scratch and replaces them. The shipped ``checkpoints/`` folder (and anything inside it) is refused
+    always.
+
+    Raises
+    ------
+    ValueError
+        Naming the folder, what is in it and what to do instead.
+    """
+    from .runs import checkpoints_dir
+
+    out = Path(out)
+    shipped = checkpoints_dir().resolve()
+    target = out.resolve()
+    if target == shipped or shipped in target.parents:
+        raise ValueError(f"{out} is inside the shipped checkpoints folder {shipped}, which training never writes; "
+                         "train into runs/<name> and start from it with --init")
+    if not out.is_dir() or (out / CKPT_NAME).exists():
+        return
+    found = [name for name in RUN_MARKERS if name != CKPT_NAME and (out / name).exists()]
+    if found and not force:
+        raise ValueError(f"{out} holds {', '.join(found)} but no {CKPT_NAME}: it is not a run this trainer can "
+                         f"resume; training there would replace them. Pick a new --out, start from its "
+                         f"controller with --init {out / CONTROLLER_NAME}, or pass --force to train from scratch "
+                         "and overwrite")
+
+
 class Trainer:
     """A training run in folder ``out``: curriculum, validation, checkpoints, exact resume, JSONL log.
 
@@ -350,8 +403,10 @@ class Trainer:
     the best validation in the latest stage), ``log.jsonl``, ``config.json``, ``stages.json`` (Table 3).
     """
 
-    def __init__(self, config: TrainConfig, out, init: str | None = None, progress: bool = True):
+    def __init__(self, config: TrainConfig, out, init: str | None = None, progress: bool = True,
+                 force: bool = False):
         self.config, self.out = config, Path(out)
+        check_run_folder(self.out, force=force)
         self.rank, self.world = _dist_rank_world()
         self.device = torch.device("cuda", _local_rank()) if config.device == "cuda" else torch.device("cpu")
         if config.threads:
@@ -399,9 +454,18 @@ class Trainer:
         if saved.model != self.config.model:
             raise ValueError(f"{path} was trained with another model config; resume with the same settings "
                              "or choose a new output folder")
+        state = json.loads(data["state"])
+        if not isinstance(state, dict) or not isinstance(state.get("iter"), int):
+            raise ValueError(f"{path} holds no readable training state; move it away to start a new run")
+        if saved.run_stages != self.config.run_stages:
+            trained = [rec.get("stage") for rec in state.get("stages", []) if isinstance(rec, dict)]
+            raise ValueError(f"{path} belongs to a run of stages {saved.run_stages} ({'finished' if state.get('done') else 'at iteration ' + str(state['iter'])}; "
+                             f"stages ended: {trained or 'none'}); resuming it with stages {self.config.run_stages} "
+                             f"is not supported. Resume with --stages {','.join(map(str, saved.run_stages))}, or "
+                             f"train the new stages into a new --out with --init {path.parent / CONTROLLER_NAME}")
         self.model.load_state_dict(data["model"])
         self.opt.load_state_dict(data["optimizer"])
-        self.state = json.loads(data["state"])
+        self.state = state
         self.best_weights = data.get("best_model")
         if self.is_main:
             self.log.truncate_after(self.state["iter"])
@@ -557,7 +621,9 @@ class Trainer:
             self.log.write("rollback", iter=st["iter"], loss=loss, grad_norm=grad_norm, lr_scale=st["lr_scale"])
         if st["rollbacks"] > self.config.max_rollbacks:
             msg = (f"training diverged: {st['rollbacks']} non-finite steps in a row at iteration {st['iter']} "
-                   f"even after lowering the step size to {st['lr_scale']:.3g} x lr; the last checkpoint is intact")
+                   f"even after lowering the step size to {st['lr_scale']:.3g} x lr; "
+                   + (f"the last checkpoint {self.out / CKPT_NAME} is intact" if (self.out / CKPT_NAME).exists()
+                      else "no checkpoint was written yet (nothing to resume from)"))
             if self.is_main:
                 self.log.write("error", iter=st["iter"], message=msg)
             raise TrainingDiverged(msg)
@@ -591,7 +657,13 @@ def _local_rank() -> int:
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", required=True, help="run folder (created; an existing ckpt.pt there is resumed)")
+    p.add_argument("--out", required=True,
+                   help="run folder. New or empty: a run starts there. Holding a ckpt.pt: that run is resumed "
+                        "exactly where it stopped, with the same settings and --stages (a finished run reports "
+                        "done). Holding run files but no ckpt.pt (e.g. a controller.pt): refused unless --force. "
+                        "checkpoints/ is never written")
+    p.add_argument("--force", action="store_true",
+                   help="train from scratch into a folder that holds run files but no ckpt.pt, replacing them")
     p.add_argument("--config", help="TOML or JSON file of training settings (see TrainConfig)")
     p.add_argument("--stages", help="comma-separated curriculum stages to train, e.g. 3 or 1,2,3,4")
     p.add_argument("--max-iters", type=int, help="iteration budget of every selected stage")
@@ -628,10 +700,11 @@ def run(args) -> int:
     from .rundir import TrainingBusyError, training_lock
 
     rank, _ = _dist_rank_world()
+    check_run_folder(args.out, force=args.force)  # before the lock file appears beside it
     try:
         # one training at a time per runs folder (rank 0 holds the lock for the whole distributed run)
         with training_lock(args.out) if rank == 0 else contextlib.nullcontext():
-            trainer = Trainer(config, args.out, init=args.init,
+            trainer = Trainer(config, args.out, init=args.init, force=args.force,
                               progress=not args.quiet and not os.environ.get("CTXCTRL_QUIET"))
             signal.signal(signal.SIGTERM, trainer.request_stop)
             state = trainer.train()

@@ -17,6 +17,7 @@ import torch
 
 from ..model import ContextualControllerModel, ControllerConfig
 from ..plant import saturate
+from ..settings import check_model_settings
 from .base import Controller
 
 __all__ = ["ContextualController", "load_controller", "load_model", "save_model", "atomic_save",
@@ -24,6 +25,7 @@ __all__ = ["ContextualController", "load_controller", "load_model", "save_model"
 
 CHECKPOINT_FORMAT = "ctxctrl-controller"
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "contextual" / "controller.pt"
+MAX_WEIGHT = 1e6  #: largest |weight| a loaded checkpoint may hold (trained ones stay far below)
 
 
 def atomic_save(obj, path) -> None:
@@ -69,6 +71,20 @@ def save_model(model: ContextualControllerModel, path, meta: dict | None = None)
                  "model": state, "meta": dict(meta or {})}, path)
 
 
+def _check_weights(path, weights: dict) -> None:
+    """Every entry a float32/float64 tensor with finite values (an int tensor would be cast silently, a NaN
+    or huge weight makes every episode diverge at k = 0); ValueError naming the file and the entry."""
+    for key, value in weights.items():
+        if not isinstance(value, torch.Tensor) or value.dtype not in (torch.float32, torch.float64):
+            kind = value.dtype if isinstance(value, torch.Tensor) else type(value).__name__
+            raise ValueError(f"{path}: weight {key!r} is {kind}; only float32 or float64 tensors are accepted")
+        if not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{path}: weight {key!r} holds NaN or infinite values")
+        if value.numel() and float(value.abs().max()) > MAX_WEIGHT:
+            raise ValueError(f"{path}: weight {key!r} reaches {float(value.abs().max()):.3g}, beyond "
+                             f"{MAX_WEIGHT:g}; not a trained controller")
+
+
 def load_model(path=None) -> tuple[ContextualControllerModel, dict]:
     """Model and metadata from a deployable checkpoint, or from a training checkpoint (``ckpt.pt``)."""
     path = Path(path) if path is not None else SHIPPED_CHECKPOINT
@@ -79,7 +95,9 @@ def load_model(path=None) -> tuple[ContextualControllerModel, dict]:
         raise ValueError(f"{path} is not a ctxctrl controller checkpoint (format {data.get('format')!r})")
     if not isinstance(data.get("config"), dict) or not isinstance(data.get("model"), dict):
         raise ValueError(f"{path} is missing its model config or weights")
+    _check_weights(path, data["model"])
     try:
+        check_model_settings(data["config"], what=f"{path}: model config")  # sizes checked before building
         model = ContextualControllerModel(ControllerConfig.from_dict(data["config"]))
         model.load_state_dict(data["model"], strict=True)
     except (RuntimeError, TypeError, ValueError) as exc:
