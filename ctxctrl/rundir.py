@@ -93,8 +93,8 @@ class JsonlLog:
         An earlier run's end ("stopped", "done", "error") is dropped too: the run goes on, and says so again
         when it ends.
         """
-        keep = [e for e in read_log(self.path)
-                if event_iter(e, -1) <= iteration and e.get("event") not in END_EVENTS]
+        keep = [e for e in read_log(self.path)  # a line without a valid "iter" is not this writer's: dropped
+                if event_iter(e, iteration + 1) <= iteration and e.get("event") not in END_EVENTS]
         atomic_write_text(self.path, "".join(json.dumps(e) + "\n" for e in keep))
 
     def write(self, event: str, **data) -> None:

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import ctxctrl
-from ctxctrl import evaluate, runs
+from ctxctrl import evaluate, runs, train
 from ctxctrl.cli import main as cli_main
 from ctxctrl.controllers.contextual import load_controller, save_model
 from ctxctrl.model import ContextualControllerModel, ControllerConfig
@@ -49,7 +49,22 @@ def _checkpoint_file(tmp, kind):
         path.write_bytes(pickle.dumps({"format": "ctxctrl-controller", "x": _Hostile()}, protocol=2))
     elif kind == "empty":
         path.write_bytes(b"")
+    elif kind in ("int64-weights", "nan-weights", "huge-weights", "huge-config", "inf-e_scale"):
+        data = torch.load(good, weights_only=True)
+        key = "transformer.wte.weight" if "transformer.wte.weight" in data["model"] else next(iter(data["model"]))
+        if kind == "int64-weights":
+            data["model"][key] = data["model"][key].to(torch.int64)
+        elif kind == "nan-weights":
+            data["model"][key] = data["model"][key] * float("nan")
+        elif kind == "huge-weights":
+            data["model"][key] = data["model"][key] + 1e30
+        elif kind == "huge-config":
+            data["config"]["n_layer"] = 10 ** 7
+        else:
+            data["config"]["e_scale"] = float("inf")
+        torch.save(data, path)
     return path
+
 
 
 # (id, call, expected exception, words the message must contain)
@@ -89,6 +104,26 @@ LIBRARY = [
     ("checkpoint corrupt", lambda t: load_controller(_checkpoint_file(t, "corrupt")), ValueError, "corrupt.pt"),
     ("checkpoint wrong architecture", lambda t: load_controller(_checkpoint_file(t, "wrong-architecture")), ValueError, "architecture"),
     ("checkpoint carrying a pickle payload", lambda t: load_controller(_checkpoint_file(t, "hostile")), ValueError, "hostile.pt"),
+    ("checkpoint with int64 weights", lambda t: load_controller(_checkpoint_file(t, "int64-weights")), ValueError, "float32 or float64"),
+    ("checkpoint with NaN weights", lambda t: load_controller(_checkpoint_file(t, "nan-weights")), ValueError, "NaN"),
+    ("checkpoint with 1e30 weights", lambda t: load_controller(_checkpoint_file(t, "huge-weights")), ValueError, "beyond"),
+    ("checkpoint config n_layer=1e7", lambda t: load_controller(_checkpoint_file(t, "huge-config")), ValueError, "[1, 64]"),
+    ("checkpoint config e_scale=inf", lambda t: load_controller(_checkpoint_file(t, "inf-e_scale")), ValueError, "e_scale"),
+    ("robustness levels repeated", lambda t: evaluate.check_levels([0.05, 0.05]), ValueError, "distinct"),
+    ("sample_plants only= a bare string", lambda t: ctxctrl.sample_plants(2, only="abc"), ValueError, "list of constant names"),
+    ("reference complex", lambda t: _closed(reference=np.full(20, 23.0 + 1j)), ValueError, "real numbers"),
+    ("reference bool", lambda t: _closed(reference=np.ones(20, bool)), ValueError, "real numbers"),
+    ("setting stages.0 (no stage 0)", lambda t: train.load_config(None, ["stages.0.max_iters=7"]), ValueError, "from 1 to 4"),
+    ("setting stages.5", lambda t: train.load_config(None, ["stages.5.max_iters=3"]), ValueError, "from 1 to 4"),
+    ("setting into a number (lr.foo)", lambda t: train.load_config(None, ["lr.foo=1"]), ValueError, "single value"),
+    ("setting model=5", lambda t: train.load_config(None, ["model=5"]), ValueError, "is a table"),
+    ("setting model.n_layer=1e6", lambda t: train.load_config(None, ["model.n_layer=1000000"]), ValueError, "[1, 64]"),
+    ("setting episode_length=1e8", lambda t: train.load_config(None, ["episode_length=100000000"]), ValueError, "[1, 10000]"),
+    ("setting model.e_scale=inf", lambda t: train.load_config(None, ["model.e_scale=1e999"]), ValueError, "finite"),
+    ("unknown model setting", lambda t: train.load_config(None, ["model.n_layers=4"]), ValueError, "unknown model setting"),
+    ("controller name not a string", lambda t: evaluate.parse_controller_name(5), ValueError, "string"),
+    ("train into a folder with run files but no ckpt.pt", lambda t: train.check_run_folder(t / "shipped"), ValueError, "--force"),
+    ("train into the shipped checkpoints folder", lambda t: train.check_run_folder(runs.checkpoints_dir() / "contextual", force=True), ValueError, "never writes"),
     ("run name traversal", lambda t: runs.run_path("../../etc", root=t), ValueError, "not allowed"),
     ("run name absolute path", lambda t: runs.run_path("/tmp/x", root=t), ValueError, "not allowed"),
 ]
@@ -114,6 +149,14 @@ CLI = [
     ("evaluate: unknown controller", _cli(["evaluate", "--out", "{tmp}/e", "--controllers", "lqr"]), SystemExit, "unknown controller"),
     ("evaluate: unknown device", _cli(["evaluate", "--out", "{tmp}/e", "--device", "tpu", "--controllers", "pid"]), SystemExit, "device must be"),
     ("evaluate: zero plants", _cli(["evaluate", "--out", "{tmp}/e", "--noise-free-plants", "0", "--sections", "noise-free"]), SystemExit, "plants"),
+    ("train: JSON config that is a list", _cli(["train", "--out", "{tmp}/r", "--config", "{tmp}/list.json"]), SystemExit, "table of training settings"),
+    ("train: JSON config that is null", _cli(["train", "--out", "{tmp}/r", "--config", "{tmp}/null.json"]), SystemExit, "table of training settings"),
+    ("train: JSON config that is a number", _cli(["train", "--out", "{tmp}/r", "--config", "{tmp}/number.json"]), SystemExit, "table of training settings"),
+    ("train: batch size 1e9", _cli(["train", "--out", "{tmp}/r", "--batch-size", "1000000000"]), SystemExit, "[1, 16384]"),
+    ("train: into a run folder it did not create", _cli(["train", "--out", "{tmp}/shipped", "--max-iters", "1"]), SystemExit, "--force"),
+    ("evaluate: repeated levels", _cli(["evaluate", "--out", "{tmp}/e", "--sections", "robustness", "--levels", "5,5", "--controllers", "pid"]), SystemExit, "distinct"),
+    ("evaluate: contextual checkpoint mistyped", _cli(["evaluate", "--out", "{tmp}/e", "--sections", "noise-free", "--controllers", "contextual", "--contextual", "{tmp}/controler.pt", "--noise-free-plants", "2"]), SystemExit, "controler.pt"),
+    ("evaluate: zero length", _cli(["evaluate", "--out", "{tmp}/e", "--sections", "noise-free", "--controllers", "pid", "--length", "0"]), SystemExit, "--length"),
     ("evaluate: unwritable output folder", _cli(["evaluate", "--out", "{tmp}/afile/e", "--sections", "noise-free", "--controllers", "pid", "--noise-free-plants", "1"]), SystemExit, "afile"),
 ]
 
@@ -124,6 +167,10 @@ def test_bad_input_gets_a_clear_error(tmp_path, capsys, monkeypatch, name, call,
     (tmp_path / "afile").write_text("a file where a folder is expected")
     (tmp_path / "unknown.toml").write_text("batch_sise = 4\n")
     (tmp_path / "wrongtype.toml").write_text('lr = "fast"\n')
+    for name, text in (("list.json", "[1, 2]"), ("null.json", "null"), ("number.json", "5")):
+        (tmp_path / name).write_text(text)
+    (tmp_path / "shipped").mkdir()
+    (tmp_path / "shipped" / "controller.pt").write_text("a shipped controller")
     before = {p for p in tmp_path.rglob("*")}
     with pytest.raises(exc) as info:
         call(tmp_path)
@@ -131,10 +178,23 @@ def test_bad_input_gets_a_clear_error(tmp_path, capsys, monkeypatch, name, call,
     assert words in message, message
     assert "Traceback" not in message
     assert not (tmp_path / "pwned-marker").exists()
-    fixtures = {"good.pt", "empty.pt", "truncated.pt", "corrupt.pt", "wrong-architecture.pt", "hostile.pt"}
+    fixtures = {"good.pt", "empty.pt", "truncated.pt", "corrupt.pt", "wrong-architecture.pt", "hostile.pt",
+                "int64-weights.pt", "nan-weights.pt", "huge-weights.pt", "huge-config.pt", "inf-e_scale.pt"}
     left = [p for p in set(tmp_path.rglob("*")) - before if p.is_file() and p.name not in fixtures]
     assert not [p for p in left if p.suffix in (".pt", ".tmp")], left  # no half-written checkpoint
+    assert not (tmp_path / "e").exists()  # a refused evaluate never creates --out
+    assert (tmp_path / "shipped" / "controller.pt").read_text() == "a shipped controller"
 
 
 def test_the_catalogue_is_large_enough():
-    assert len(LIBRARY) + len(CLI) >= 30
+    assert len(LIBRARY) + len(CLI) >= 77
+
+
+def test_log_lines_with_a_bad_iter_are_skipped_on_resume(tmp_path):
+    from ctxctrl.rundir import JsonlLog, read_log
+
+    log = tmp_path / "log.jsonl"
+    log.write_text('{"event": "iter", "iter": 1}\n{"event": "iter", "iter": "7"}\n{"event": "iter", "iter": null}\n'
+                   '{"event": "iter", "iter": 3}\n{"event": "done", "iter": 2}\n')
+    JsonlLog(log).truncate_after(2)
+    assert read_log(log) == [{"event": "iter", "iter": 1}]
