@@ -207,7 +207,7 @@ def test_train_command_is_an_argument_list_with_validated_options(tmp_path):
     (dict(overrides={"bad key": 1}), "key=value"),
     (dict(overrides={"k": "a\nb"}), "line break"),
     (dict(overrides=["no_such_setting=1"]), "unknown training setting"),
-    (dict(overrides=["model.n_layer=0"]), "model.n_layer must be an integer >= 1"),
+    (dict(overrides=["model.n_layer=0"]), r"model.n_layer must be an integer in \[1, 64\]"),
     (dict(overrides=["batch_size=many"]), "batch_size"),
 ])
 def test_train_command_rejects_bad_options(kwargs, text):
