@@ -517,6 +517,8 @@ class Trainer:
 
     def train(self) -> dict:
         cfg, st = self.config, self.state
+        if self.is_main and not (self.out / CKPT_NAME).exists():
+            self._checkpoint()  # first, so that a folder of this trainer's always holds a ckpt.pt (resumable)
         if self.is_main:
             (self.out / CONFIG_NAME).write_text(json.dumps(cfg.to_dict(), indent=2))
             self.log.write("start", iter=st["iter"], config=cfg.to_dict(), world_size=self.world,

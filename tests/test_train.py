@@ -101,7 +101,9 @@ def test_non_finite_loss_rolls_back_and_never_reaches_a_checkpoint(tmp_path, mon
         Trainer(cfg, tmp_path, progress=False).train()
     events = [e["event"] for e in read_log(tmp_path / "log.jsonl")]
     assert events.count("rollback") == 3 and events[-1] == "error"
-    assert not (tmp_path / "ckpt.pt").exists()
+    saved = read_checkpoint(tmp_path / "ckpt.pt")  # only the initial state, written before iteration 1
+    assert json.loads(saved["state"])["iter"] == 0
+    assert all(torch.isfinite(v).all() for v in saved["model"].values())
 
 
 @pytest.mark.parametrize("overrides, match", [
