@@ -17,6 +17,7 @@ COMMANDS = {
     "train": ("ctxctrl.train", "train a contextual controller through the curriculum (resumable)"),
     "evaluate": ("ctxctrl.evaluate", "paper protocol, noise-free comparison and robustness map"),
     "reproduce": ("ctxctrl.reproduce", "regenerate the paper's Fig. 3 and Table 3"),
+    "export": ("ctxctrl.export", "write a controller as a standalone ONNX step (runs with numpy + onnxruntime)"),
 }
 
 

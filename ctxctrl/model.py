@@ -52,7 +52,7 @@ class KVCache:
     """
 
     def __init__(self, n_layer: int, batch: int, n_head: int, head_dim: int, slots: int, n_ctx: int,
-                 slopes: torch.Tensor):
+                 slopes: torch.Tensor, fixed_shape: bool = False):
         check_int("slots", slots)
         if slots < n_ctx:
             raise ValueError(f"a KV cache needs at least n_ctx = {n_ctx} slots; got {slots}")
@@ -67,37 +67,48 @@ class KVCache:
         self.slot_index = torch.arange(slots, device=slopes.device)  # (S,)
         self.slopes = slopes[:, None]  # (H, 1)
         self.slot = self.bias = None
+        self.fixed_shape = fixed_shape  # attend over all slots every sample (same shapes: compilable)
 
-    def advance(self) -> None:
-        """Move to the next sample: its slot ``(1,)`` and the bias ``(H, S)`` of every slot's age."""
-        self.t += 1
-        self.wrapped = self.t >= self.slots  # slots are being reused: no backward through them any more
-        age = (self.t - self.slot_index) % self.slots  # (S,) samples since each slot was written
+    def advance(self, t: torch.Tensor | None = None) -> None:
+        """Move to the next sample (or to sample ``t``, a 0-d int64 tensor, inside an exported graph): its
+        slot ``(1,)`` and the ALiBi bias ``(H, W)`` of every slot's age."""
+        self.t = self.t + 1 if t is None else t
+        self.wrapped = bool(self.t >= self.slots) if t is None else False  # reused slots: no backward any more
+        age = (self.t + self.slots - self.slot_index) % self.slots  # (S,) samples since written (operands >= 0:
+        # exporters' integer modulo may follow the sign of the dividend)
         visible = (age <= self.t) & (age < self.n_ctx)
         self.bias = torch.where(visible, -self.slopes * age, float("-inf"))  # (H, S)
-        self.slot = self.slot_index[self.t % self.slots: self.t % self.slots + 1]  # (1,)
-        # slots written so far: until the ring wraps, the attention can skip the empty ones
-        self.width = min(self.t + 1, self.slots)
+        self.slot = self.slot_index[self.t % self.slots].reshape(1)  # (1,)
+        # slots written so far: until the ring wraps, the eager attention can skip the empty ones
+        self.width = self.slots if self.fixed_shape else min(self.t + 1, self.slots)
         self.bias = self.bias[:, :self.width]  # (H, W)
 
     def attend(self, layer: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """Store this sample's ``k, v (B, H, hd)`` in ``layer``'s slot, attend with ``q (B, H, hd)`` -> ``(B, H, hd)``."""
         if torch.is_grad_enabled() and (q.requires_grad or k.requires_grad or v.requires_grad):
             return _CachedAttention.apply(q, k, v, self, layer)
+        if self.fixed_shape:  # a functional write: compilers and exporters see a pure graph
+            at = torch.full((1,), layer, dtype=torch.long, device=self.keys.device)
+            self.keys = self.keys.index_copy(0, at, self.keys[layer].index_copy(2, self.slot, k[:, :, None])[None])
+            self.values = self.values.index_copy(0, at, self.values[layer].index_copy(2, self.slot, v[:, :, None])[None])
+        else:
+            self.write(layer, k, v)
         w = self.width
-        return cached_attention(q, k, v, self.keys[layer, :, :, :w], self.values[layer, :, :, :w], self.slot,
-                                self.bias, self.scale)[0]
+        return cached_attention(q, self.keys[layer, :, :, :w], self.values[layer, :, :, :w], self.bias, self.scale)[0]
+
+    def write(self, layer: int, k: torch.Tensor, v: torch.Tensor) -> None:
+        """``k, v (B, H, hd)`` into ``layer``'s slot of this sample, in place."""
+        self.keys[layer].index_copy_(2, self.slot, k[:, :, None])
+        self.values[layer].index_copy_(2, self.slot, v[:, :, None])
 
 
-def cached_attention(q, k, v, keys, values, slot, bias, scale):
-    """Write ``k, v (B, H, hd)`` into ``keys, values (B, H, W, hd)`` at ``slot (1,)``, then one query attends.
+def cached_attention(q, keys, values, bias, scale):
+    """One query ``q (B, H, hd)`` against the cached ``keys, values (B, H, W, hd)`` with ALiBi ``bias (H, W)``.
 
-    ``W`` is the number of slots in use (all ``S`` once the ring has wrapped), ``bias (H, W)`` their ALiBi
-    penalties (``-inf`` where not visible). Returns the output ``(B, H, hd)`` and the weights ``(B, H, W)``.
+    ``W`` is the number of slots in use (all ``S`` once the ring has wrapped); ``bias`` is ``-inf`` where a
+    slot is not visible. Returns the output ``(B, H, hd)`` and the attention weights ``(B, H, W)``.
     """
-    keys.index_copy_(2, slot, k[:, :, None])
-    values.index_copy_(2, slot, v[:, :, None])
-    # one query against S slots of hd = C / H numbers: broadcast products beat batched matmuls on CPU
+    # one query against W slots of hd = C / H numbers: broadcast products beat batched matmuls on CPU
     scores = (keys * q[:, :, None]).sum(-1) * scale + bias  # (B, H, W)
     p = scores.softmax(-1)
     return (p[..., None] * values).sum(2), p
@@ -116,8 +127,8 @@ class _CachedAttention(torch.autograd.Function):
     @staticmethod
     def forward(ctx, q, k, v, cache: KVCache, layer: int):
         w = cache.width
-        y, p = cached_attention(q, k, v, cache.keys[layer, :, :, :w], cache.values[layer, :, :, :w], cache.slot,
-                                cache.bias, cache.scale)
+        cache.write(layer, k, v)
+        y, p = cached_attention(q, cache.keys[layer, :, :, :w], cache.values[layer, :, :, :w], cache.bias, cache.scale)
         ctx.save_for_backward(q, p)
         ctx.cache, ctx.layer, ctx.slot, ctx.t, ctx.width = cache, layer, cache.slot, cache.t, w
         return y
@@ -283,15 +294,14 @@ class ContextualTransformer(nn.Module):
             x = block(x)
         return self.head(self.ln_f(x)) + tokens[..., :1]  # skip: normalised error on both channels
 
-    def new_cache(self, batch: int, slots: int | None = None) -> KVCache:
-        """Empty fixed-shape KV cache for ``batch`` sequences (``slots`` default ``n_ctx``), filled by :meth:`step`."""
+    def new_cache(self, batch: int, slots: int | None = None, fixed_shape: bool = False) -> KVCache:
+        """Empty KV cache for ``batch`` sequences (``slots`` default ``n_ctx``), filled by :meth:`step`."""
         c = self.config
         return KVCache(c.n_layer, batch, c.n_head, c.n_embd // c.n_head, slots or c.n_ctx, c.n_ctx,
-                       self.h[0].attn.slopes.to(self.wte.weight.dtype))
+                       self.h[0].attn.slopes.to(self.wte.weight.dtype), fixed_shape)
 
     def step(self, token: torch.Tensor, cache: KVCache) -> torch.Tensor:
-        """One sample with the KV cache: ``(B, 3) -> (B, 2)``; writes the sample into ``cache``."""
-        cache.advance()
+        """One sample with the KV cache: ``(B, 3) -> (B, 2)``; writes the sample into ``cache`` (advanced by the caller)."""
         x = self.wte(token)  # (B, C)
         for layer, block in enumerate(self.h):
             x = block.step(x, cache, layer)
@@ -323,9 +333,10 @@ class PIDLayer(nn.Module):
         return self.kp * o + self.ki * e.cumsum(dim=1) + self.kd * (o - prev)
 
     def step(self, o: torch.Tensor, e: torch.Tensor, state: dict) -> torch.Tensor:
-        """One sample ``o (B, 2)``, ``ẽ (B, 1)`` -> ``Δu (B, 2)``; ``state`` holds the error sum and the previous output."""
-        prev = o if state.get("prev") is None else state["prev"]
-        state["sum"] = e if state.get("sum") is None else state["sum"] + e
+        """One sample ``o (B, 2)``, ``ẽ (B, 1)`` -> ``Δu (B, 2)``; ``state`` holds the error sum ``(B, 1)`` and the
+        previous output ``(B, 2)`` (NaN before the first sample: no derivative kick)."""
+        prev = torch.where(state["prev"].isnan(), o, state["prev"])
+        state["sum"] = state["sum"] + e
         state["prev"] = o
         return self.kp * o + self.ki * state["sum"] + self.kd * (o - prev)
 
@@ -354,18 +365,50 @@ class ContextualControllerModel(nn.Module):
         o = self.transformer(tokens)
         return u_init[:, None] + self.u_scale * self.pid(o, tokens[..., :1])
 
-    def start(self, u_init: torch.Tensor, slots: int | None = None) -> dict:
+    def start(self, u_init: torch.Tensor, slots: int | None = None, fixed_shape: bool = False) -> dict:
         """Incremental state (KV cache, PID sums) for a batch starting from ``u_{-1} = u_init (B, 2)``.
 
         ``slots``: KV-cache length, default ``n_ctx``; training needs one slot per sample of the episode.
+        ``fixed_shape``: every step has the same shapes (for :func:`compiled_step`).
         """
-        return {"cache": self.transformer.new_cache(u_init.shape[0], slots), "pid": {}, "u_init": u_init}
+        pid = {"sum": torch.zeros_like(u_init[:, :1]), "prev": torch.full_like(u_init, float("nan"))}
+        return {"cache": self.transformer.new_cache(u_init.shape[0], slots, fixed_shape), "pid": pid,
+                "u_init": u_init}
 
     def step(self, e: torch.Tensor, u_prev: torch.Tensor, state: dict) -> torch.Tensor:
         """One sample: ``e_k (B,) [%]`` and the applied ``u_{k-1} (B, 2)`` -> ``u_k (B, 2)`` [kPa, kg/min].
 
         ``u_k`` is before saturation; the caller saturates it and passes the applied value back next sample.
         """
+        state["cache"].advance()
+        return self.step_advanced(e, u_prev, state)
+
+    def step_advanced(self, e: torch.Tensor, u_prev: torch.Tensor, state: dict) -> torch.Tensor:
+        """:meth:`step` once the cache has moved to the new sample: tensors in, tensors out, no Python
+        bookkeeping of its own, so that it can be compiled once for every sample (:func:`compiled_step`)."""
         token = self.tokens(e, u_prev)
         o = self.transformer.step(token, state["cache"])
         return state["u_init"] + self.u_scale * self.pid.step(o, token[:, :1], state["pid"])
+
+
+class DeployableStep(nn.Module):
+    """The controller's step as a pure function of tensors, for compilers and exporters (ONNX, inductor).
+
+    ``forward(e (B,), u_prev (B, 2), u_init (B, 2), keys, values (L, B, H, n_ctx, hd), pid_sum (B, 1),
+    pid_prev (B, 2), t ())`` -> ``(u (B, 2), keys, values, pid_sum, pid_prev)``: sample ``t`` (0, 1, ...) with
+    the ring buffers and PID sums of the samples before it; the returned buffers feed sample ``t + 1``.
+    Start from zero buffers, ``pid_sum = 0`` and ``pid_prev = NaN``. It calls the same
+    :meth:`ContextualControllerModel.step_advanced` as training and deployment (one implementation).
+    """
+
+    def __init__(self, model: ContextualControllerModel):
+        super().__init__()
+        self.model = model
+
+    def forward(self, e, u_prev, u_init, keys, values, pid_sum, pid_prev, t):
+        cache = self.model.transformer.new_cache(1, fixed_shape=True)
+        cache.keys, cache.values = keys.clone(), values.clone()  # written in place by the step
+        cache.advance(t)
+        state = {"cache": cache, "pid": {"sum": pid_sum, "prev": pid_prev}, "u_init": u_init}
+        u = self.model.step_advanced(e, u_prev, state)
+        return u, cache.keys, cache.values, state["pid"]["sum"], state["pid"]["prev"]
