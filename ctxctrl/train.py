@@ -481,12 +481,12 @@ class Trainer:
         self.log.write("checkpoint", iter=self.state["iter"], path=str(self.out / CKPT_NAME))
 
     def _meta(self) -> dict:
-        st = self.state
-        stage = self.config.run_stages[min(st["stage_index"], len(self.config.run_stages) - 1)]
-        val = st["best_val"]
-        if val is None and st["stages"] and st["stages"][-1]["stage"] == stage:  # after the stage ended
-            val = st["stages"][-1]["val_m_rmse"]
-        return {"stage": stage, "iter": st["iter"], "val_m_rmse": val, "stages": copy.deepcopy(st["stages"])}
+        state = self.state
+        stage = self.config.run_stages[min(state["stage_index"], len(self.config.run_stages) - 1)]
+        val = state["best_val"]
+        if val is None and state["stages"] and state["stages"][-1]["stage"] == stage:  # after the stage ended
+            val = state["stages"][-1]["val_m_rmse"]
+        return {"stage": stage, "iter": state["iter"], "val_m_rmse": val, "stages": copy.deepcopy(state["stages"])}
 
     def _save_controller(self) -> None:
         if not self.is_main:
@@ -516,23 +516,23 @@ class Trainer:
         self._stop = True
 
     def train(self) -> dict:
-        cfg, st = self.config, self.state
+        cfg, state = self.config, self.state
         if self.is_main and not (self.out / CKPT_NAME).exists():
             self._checkpoint()  # first, so that a folder of this trainer's always holds a ckpt.pt (resumable)
         if self.is_main:
             (self.out / CONFIG_NAME).write_text(json.dumps(cfg.to_dict(), indent=2))
-            self.log.write("start", iter=st["iter"], config=cfg.to_dict(), world_size=self.world,
+            self.log.write("start", iter=state["iter"], config=cfg.to_dict(), world_size=self.world,
                            n_parameters=self.model.num_parameters())
         good = (copy.deepcopy(self.model.state_dict()), copy.deepcopy(self.opt.state_dict()))
-        while st["stage_index"] < len(cfg.run_stages) and not self._stop:
-            stage = cfg.run_stages[st["stage_index"]]
+        while state["stage_index"] < len(cfg.run_stages) and not self._stop:
+            stage = cfg.run_stages[state["stage_index"]]
             scfg = cfg.stages[stage - 1]
             batch = scfg.batch_size or cfg.batch_size
-            bar = _progress(self.progress, scfg.max_iters, st["stage_iter"], f"stage {stage}")
-            while st["stage_iter"] < scfg.max_iters and not self._stop:
+            bar = _progress(self.progress, scfg.max_iters, state["stage_iter"], f"stage {stage}")
+            while state["stage_iter"] < scfg.max_iters and not self._stop:
                 t0 = time.perf_counter()
-                ep = draw_episodes(cfg, stage, batch, [self.rank, stage, st["stage_iter"]], self.device)
-                lr = learning_rate(cfg, st["stage_iter"]) * st["lr_scale"]
+                ep = draw_episodes(cfg, stage, batch, [self.rank, stage, state["stage_iter"]], self.device)
+                lr = learning_rate(cfg, state["stage_iter"]) * state["lr_scale"]
                 for g in self.opt.param_groups:
                     g["lr"] = lr
                 y, u = self.net(ep.theta, ep.r, ep.x0, ep.u_init, ep.w, ep.v)
@@ -545,23 +545,23 @@ class Trainer:
                     self._rollback(good, loss, grad_norm)
                     continue
                 self.opt.step()
-                st["rollbacks"] = 0
+                state["rollbacks"] = 0
                 dt = time.perf_counter() - t0
-                st["iter"] += 1
-                st["stage_iter"] += 1
-                st["stage_wall_s"] += dt
-                st["wall_s"] += dt
+                state["iter"] += 1
+                state["stage_iter"] += 1
+                state["stage_wall_s"] += dt
+                state["wall_s"] += dt
                 if self.is_main:
-                    self.log.write("iter", stage=stage, iter=st["iter"], stage_iter=st["stage_iter"], loss=loss,
+                    self.log.write("iter", stage=stage, iter=state["iter"], stage_iter=state["stage_iter"], loss=loss,
                                    lr=lr, grad_norm=grad_norm, episodes_per_s=batch * self.world / dt,
-                                   elapsed_s=st["wall_s"])
+                                   elapsed_s=state["wall_s"])
                 if bar is not None:
                     bar.update(1)
-                    bar.set_postfix(loss=f"{loss:.4f}", val=_fmt(st["best_val"]))
+                    bar.set_postfix(loss=f"{loss:.4f}", val=_fmt(state["best_val"]))
                 reached = False
-                if st["stage_iter"] % cfg.val_every == 0 or st["stage_iter"] == scfg.max_iters:
+                if state["stage_iter"] % cfg.val_every == 0 or state["stage_iter"] == scfg.max_iters:
                     reached = self._validate_and_keep_best(stage, scfg)
-                if st["stage_iter"] % cfg.checkpoint_every == 0 or reached:
+                if state["stage_iter"] % cfg.checkpoint_every == 0 or reached:
                     good = (copy.deepcopy(self.model.state_dict()), copy.deepcopy(self.opt.state_dict()))
                     self._checkpoint()
                 if reached:
@@ -574,60 +574,60 @@ class Trainer:
         if self._stop:
             self._checkpoint()
             if self.is_main:
-                self.log.write("stopped", iter=st["iter"])
+                self.log.write("stopped", iter=state["iter"])
         else:
-            st["done"] = True
+            state["done"] = True
             self._checkpoint()
             self._save_controller()
             if self.is_main:
-                self.log.write("done", iter=st["iter"], wall_s=st["wall_s"])
-        return st
+                self.log.write("done", iter=state["iter"], wall_s=state["wall_s"])
+        return state
 
     def _validate_and_keep_best(self, stage: int, scfg: StageConfig) -> bool:
-        st = self.state
+        state = self.state
         med, mean = self.validate(stage)
         if self.is_main:
-            self.log.write("val", stage=stage, iter=st["iter"], val_m_rmse=med, val_m_rmse_mean=mean)
-        if st["best_val"] is None or med < st["best_val"]:
-            st["best_val"] = med
+            self.log.write("val", stage=stage, iter=state["iter"], val_m_rmse=med, val_m_rmse_mean=mean)
+        if state["best_val"] is None or med < state["best_val"]:
+            state["best_val"] = med
             self.best_weights = {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()}
             self._save_controller()
         return med <= scfg.tolerance
 
     def _end_stage(self, stage: int, scfg: StageConfig) -> None:
-        st = self.state
-        val = st["best_val"]
-        record = {"stage": stage, "name": STAGE_NAMES[stage], "iters": st["stage_iter"],
-                  "wall_s": st["stage_wall_s"], "val_m_rmse": val,
+        state = self.state
+        val = state["best_val"]
+        record = {"stage": stage, "name": STAGE_NAMES[stage], "iters": state["stage_iter"],
+                  "wall_s": state["stage_wall_s"], "val_m_rmse": val,
                   "reason": "tolerance" if val is not None and val <= scfg.tolerance else "budget"}
-        st["stages"].append(record)
+        state["stages"].append(record)
         if self.is_main:
-            self.log.write("stage_end", iter=st["iter"], **record)
-            (self.out / STAGES_NAME).write_text(json.dumps(st["stages"], indent=2))
+            self.log.write("stage_end", iter=state["iter"], **record)
+            (self.out / STAGES_NAME).write_text(json.dumps(state["stages"], indent=2))
         self._save_controller()
         if self.best_weights is not None:  # the next stage starts from this stage's best controller
             self.model.load_state_dict(self.best_weights)
-        st.update(stage_index=st["stage_index"] + 1, stage_iter=0, stage_wall_s=0.0, best_val=None)
+        state.update(stage_index=state["stage_index"] + 1, stage_iter=0, stage_wall_s=0.0, best_val=None)
         self.best_weights = None
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=self.config.lr, weight_decay=self.config.weight_decay)
         self._checkpoint()
 
     def _rollback(self, good, loss: float, grad_norm: float) -> None:
         """A non-finite loss or gradient: restore the last good state and halve the step size, or stop."""
-        st = self.state
-        st["rollbacks"] += 1
-        st["lr_scale"] *= 0.5
+        state = self.state
+        state["rollbacks"] += 1
+        state["lr_scale"] *= 0.5
         self.model.load_state_dict(good[0])
         self.opt.load_state_dict(good[1])
         if self.is_main:
-            self.log.write("rollback", iter=st["iter"], loss=loss, grad_norm=grad_norm, lr_scale=st["lr_scale"])
-        if st["rollbacks"] > self.config.max_rollbacks:
-            msg = (f"training diverged: {st['rollbacks']} non-finite steps in a row at iteration {st['iter']} "
-                   f"even after lowering the step size to {st['lr_scale']:.3g} x lr; "
+            self.log.write("rollback", iter=state["iter"], loss=loss, grad_norm=grad_norm, lr_scale=state["lr_scale"])
+        if state["rollbacks"] > self.config.max_rollbacks:
+            msg = (f"training diverged: {state['rollbacks']} non-finite steps in a row at iteration {state['iter']} "
+                   f"even after lowering the step size to {state['lr_scale']:.3g} x lr; "
                    + (f"the last checkpoint {self.out / CKPT_NAME} is intact" if (self.out / CKPT_NAME).exists()
                       else "no checkpoint was written yet (nothing to resume from)"))
             if self.is_main:
-                self.log.write("error", iter=st["iter"], message=msg)
+                self.log.write("error", iter=state["iter"], message=msg)
             raise TrainingDiverged(msg)
 
 
