@@ -127,7 +127,7 @@ class NMPC(Controller):
     ----------
     horizon : int
         Prediction horizon ``N_H`` [samples of 1 s], >= 1 (the paper uses 5 and 10).
-    model : "oracle", PlantBatch or callable
+    constants : "oracle", PlantBatch or callable
         Constants the controller predicts with. ``"oracle"``: each episode's true constants (the
         ``plants`` the runner gives to :meth:`reset`). A :class:`~ctxctrl.plant.PlantBatch`: fixed
         constants, one row per episode (or one row for all), e.g. identified ones. A callable
@@ -155,17 +155,17 @@ class NMPC(Controller):
         estimated.
     """
 
-    def __init__(self, horizon: int = 10, model="oracle", *, preview=None,
+    def __init__(self, horizon: int = 10, constants="oracle", *, preview=None,
                  move_penalty: float = DEFAULT_MOVE_PENALTY, state_estimate: str = "true",
                  process_var: float = 0.1, measurement_var: float = 0.1, max_iter: int = 100,
                  tol: float = 1e-6, reference_model: ReferenceModel = REFERENCE_MODEL,
                  name: str | None = None):
         self.horizon = check_int("horizon", horizon, 1)
-        if not (isinstance(model, str) and model == "oracle") and not isinstance(model, PlantBatch) \
-                and not callable(model):
-            raise ValueError(f"model must be 'oracle', a PlantBatch of constants or a callable "
-                             f"plants -> PlantBatch; got {model!r}")
-        self.model = model
+        if not (isinstance(constants, str) and constants == "oracle") and not isinstance(constants, PlantBatch) \
+                and not callable(constants):
+            raise ValueError(f"constants must be 'oracle', a PlantBatch or a callable "
+                             f"plants -> PlantBatch; got {constants!r}")
+        self.constants = constants
         if not (isinstance(move_penalty, (int, float)) and np.isfinite(move_penalty) and move_penalty >= 0):
             raise ValueError(f"move_penalty must be a finite number >= 0; got {move_penalty!r}")
         self.move_penalty = float(move_penalty)
@@ -187,7 +187,7 @@ class NMPC(Controller):
                 raise ValueError(f"preview must be a finite (N,) or (B, N) reference [%]; got shape {arr.shape}")
             self.preview = np.atleast_2d(arr)
         self.reference_model = reference_model
-        kind = "oracle" if isinstance(model, str) else "id"
+        kind = "oracle" if isinstance(constants, str) else "id"
         self.name = name or f"NMPC {kind} N={self.horizon}" + (" EKF" if state_estimate == "ekf" else "")
         self.solver, self.n_w = build_solver(self.horizon, self.move_penalty, self.max_iter, self.tol)
         n = self.horizon  # bounds of the scaled decision variables: the same for every solve
@@ -198,16 +198,16 @@ class NMPC(Controller):
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
         super().reset(batch_size, u_prev=u_prev, plants=plants)
         b = self.batch_size
-        if isinstance(self.model, str):
+        if isinstance(self.constants, str):
             if plants is None:
                 raise ValueError("the oracle NMPC needs the true plants: reset(batch_size, plants=PlantBatch)")
             constants = plants
-        elif isinstance(self.model, PlantBatch):
-            constants = self.model
+        elif isinstance(self.constants, PlantBatch):
+            constants = self.constants
         else:
-            constants = self.model(plants)
+            constants = self.constants(plants)
             if not isinstance(constants, PlantBatch):
-                raise ValueError(f"model callable must return a PlantBatch; got {type(constants).__name__}")
+                raise ValueError(f"constants callable must return a PlantBatch; got {type(constants).__name__}")
         if len(constants) not in (1, b):
             raise ValueError(f"{self.name}: {len(constants)} rows of constants cannot serve {b} episodes; "
                              f"give 1 or {b}")
@@ -328,7 +328,7 @@ class NMPC(Controller):
 
 
 def oracle_nmpc(horizon: int = 10, **kwargs) -> NMPC:
-    """NMPC with each plant's true constants (``model="oracle"``), named ``"NMPC oracle N=<horizon>"``."""
+    """NMPC with each plant's true constants (``constants="oracle"``), named ``"NMPC oracle N=<horizon>"``."""
     return NMPC(horizon, "oracle", **kwargs)
 
 
