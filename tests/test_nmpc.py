@@ -59,8 +59,13 @@ def test_failure_falls_back_to_the_shifted_previous_plan(monkeypatch):
 
 
 def test_solver_is_built_once_per_horizon():
-    assert NMPC(7).solver is NMPC(7).solver
-    assert nmpc_module.build_solver.cache_info().currsize >= 1
+    tol = 1.2345e-6  # options no other test uses, so the first NMPC below must build its own solver
+    before = nmpc_module.build_solver.cache_info()
+    first, second = NMPC(3, tol=tol), NMPC(3, tol=tol)
+    after = nmpc_module.build_solver.cache_info()
+    assert first.solver is second.solver
+    assert (after.misses - before.misses, after.hits - before.hits) == (1, 1)  # built once, then reused
+    assert NMPC(4, tol=tol).solver is not first.solver  # another horizon is another problem
 
 
 def test_preview_of_the_future_reference_helps_at_steps():
@@ -79,7 +84,7 @@ def test_reference_prediction_matches_the_reference_model():
 
 @pytest.mark.parametrize("kwargs, word", [
     ({"horizon": 0}, "horizon"), ({"horizon": -3}, "horizon"), ({"horizon": 2.5}, "horizon"),
-    ({"model": "truth"}, "model"), ({"state_estimate": "kalman"}, "state_estimate"),
+    ({"constants": "truth"}, "constants"), ({"state_estimate": "kalman"}, "state_estimate"),
     ({"move_penalty": -1.0}, "move_penalty"), ({"max_iter": -1}, "max_iter"),
 ])
 def test_bad_arguments_raise_value_error_naming_them(kwargs, word):
