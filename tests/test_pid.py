@@ -3,6 +3,7 @@ import pytest
 
 from ctxctrl import PID, closed_loop, nominal_plant, sample_plants, step_reference
 from ctxctrl.controllers.pid import NOMINAL_TUNED_GAINS, tune_pid
+from ctxctrl.references import random_step_references
 
 
 def test_zero_steady_state_error_on_a_step():
@@ -31,8 +32,17 @@ def test_anti_windup_keeps_the_integral_bounded_under_saturation():
 def test_tuning_improves_on_its_start_and_is_reproducible():
     a = tune_pid(n_references=4, length=60, max_evaluations=12)
     b = tune_pid(n_references=4, length=60, max_evaluations=12)
-    assert a == b and a.m_rmse <= a.start_m_rmse and a.evaluations <= 12
-    assert isinstance(a.controller(), PID)
+    assert a == b and a.evaluations <= 12
+    assert (a.kp, a.ki, a.kd) != (15.0, 5.0, 0.0)  # moved away from the default start
+    assert a.m_rmse < 0.99 * a.start_m_rmse  # by a real improvement (about 4 % here), not a tie
+
+
+def test_tuned_controller_has_the_tuned_gains_and_reproduces_the_reported_cost():
+    a = tune_pid(n_references=4, length=60, max_evaluations=12)
+    pid = a.controller()
+    np.testing.assert_allclose([pid.kp, pid.ki, pid.kd], [[a.kp, 0.0], [a.ki, 0.0], [a.kd, 0.0]])
+    refs = random_step_references(4, length=60, seed=0)  # the tuning set tune_pid draws by default
+    np.testing.assert_allclose(closed_loop(pid, nominal_plant(), refs).m_rmse.mean(), a.m_rmse, rtol=1e-12)
 
 
 def test_tuning_rejects_bad_settings():
