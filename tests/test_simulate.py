@@ -1,9 +1,11 @@
 import numpy as np
 import pytest
+import torch
 
 from ctxctrl import (PAPER_NOISE, PID, ConstantInput, Noise, closed_loop, nominal_plant, open_loop,
                      paper_initial_conditions, random_step_references, sample_plants)
 from ctxctrl.controllers import Controller
+from ctxctrl.plant import NOMINAL, PARAMETER_NAMES, InitialConditions, PlantBatch, torch_step
 
 
 def test_constant_input_holds_the_nominal_plant_at_rest():
@@ -61,13 +63,37 @@ def test_a_bad_episode_does_not_poison_the_batch():
     assert np.isnan(t.x[0, 1:]).all()
 
 
-def test_plant_leaving_its_range_is_stopped():
-    ic = paper_initial_conditions(2)
-    u = np.tile([191.7, 215.9], (200, 1))
-    u2 = np.stack([u, np.tile([400.0, 0.0], (200, 1))])
-    t = open_loop(nominal_plant(2), u2, initial=ic)
-    assert not t.diverged[0]
-    assert np.isfinite(t.x[0]).all()
+def _first_sample_out_of_range(theta, x0, u, n):
+    """Index of the first sample whose state leaves (0, 100] % x (0, 1000] kPa, stepping the plant by hand."""
+    x = torch.as_tensor(x0, dtype=torch.float64)[None]
+    for k in range(1, n):
+        x = torch_step(x, torch.as_tensor(u, dtype=torch.float64)[None], torch.as_tensor(theta)[None])
+        if not (0 < x[0, 0] <= 100 and 0 < x[0, 1] <= 1000):
+            return k
+    return None
+
+
+@pytest.mark.parametrize("runner", ["closed loop", "open loop"])
+def test_plant_leaving_its_range_is_stopped(runner):
+    theta = np.repeat(NOMINAL[None], 3, 0)
+    theta[1, PARAMETER_NAMES.index("X1")] *= 10  # a feed ten times too concentrated: X2 climbs past 100 %
+    theta[2] = sample_plants(1, seed=4).theta[0]
+    ic, n = paper_initial_conditions(3), 60
+
+    def run(plants, initial):
+        if runner == "closed loop":  # ConstantInput holds u_prev: the same inputs as the open loop below
+            return closed_loop(ConstantInput(), plants, np.full(n, 25.0), initial=initial)
+        return open_loop(plants, np.tile(initial.u_prev[0], (n, 1)), initial=initial)
+
+    t = run(PlantBatch(theta), ic)
+    stop = _first_sample_out_of_range(theta[1], ic.x0[1], ic.u_prev[1], n)
+    assert stop is not None and 5 < stop < n - 5  # the bad plant really leaves its range, mid-episode
+    assert t.diverged_at.tolist() == [-1, stop, -1] and t.diverged.tolist() == [False, True, False]
+    assert np.isfinite(t.x[1, :stop]).all() and np.isfinite(t.y[1, :stop]).all()
+    assert np.isnan(t.x[1, stop:]).all() and np.isnan(t.y[1, stop:]).all() and np.isnan(t.u[1, stop:]).all()
+    rest = run(PlantBatch(theta[[0, 2]]), InitialConditions(ic.x0[[0, 2]], ic.u_prev[[0, 2]]))
+    np.testing.assert_array_equal(t.x[[0, 2]], rest.x)  # the other episodes ran on, unchanged
+    np.testing.assert_array_equal(t.u[[0, 2]], rest.u)
 
 
 def test_trajectory_frame_csv_and_figure(tmp_path):
