@@ -98,17 +98,42 @@ def test_hostile_pickle_is_refused_without_running_it(tmp_path):
     assert not marker.exists()
 
 
-def test_device_is_checked_and_cpu_gives_the_same_controls(saved):
-    path, _ = saved
+@pytest.mark.parametrize("device", ["tpu", "gpu", "cuda0", 0, None])
+def test_unknown_device_names_are_refused(saved, device):
+    with pytest.raises(ValueError, match="device"):
+        load_controller(saved[0], device=device)
+
+
+def test_cuda_is_refused_without_a_cuda_device_and_accepted_with_one(monkeypatch):
     from ctxctrl.controllers.contextual import check_device
 
-    with pytest.raises(ValueError, match="device"):
-        load_controller(path, device="tpu")
-    if not torch.cuda.is_available():
-        with pytest.raises(ValueError, match="no CUDA device"):
-            check_device("cuda")
-    a, b = load_controller(path), load_controller(path, device="cpu")
-    a.reset(2)
-    b.reset(2)
-    r, y = np.array([24.0, 22.0]), np.array([25.0, 21.5])
-    np.testing.assert_array_equal(a.step(r, y), b.step(r, y))
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ValueError, match="no CUDA device"):
+        check_device("cuda:0")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert check_device("cuda:1") == torch.device("cuda", 1)
+    assert check_device("cpu") == torch.device("cpu")
+
+
+def _random_network(tmp_path):
+    """A saved controller whose Transformer really contributes (random weights, not the zero-initialised PI)."""
+    torch.manual_seed(1)
+    model = ContextualControllerModel(ControllerConfig(**TINY))
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_(0.0, 0.3)
+    path = tmp_path / "random.pt"
+    save_model(model, path)
+    return path
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (none on this machine)")
+def test_cuda_controller_runs_on_the_gpu_and_gives_the_cpu_controls(tmp_path):
+    path = _random_network(tmp_path)
+    cpu, gpu = load_controller(path, device="cpu"), load_controller(path, device="cuda")
+    assert all(p.device.type == "cuda" for p in gpu.model.parameters())
+    plants, r = sample_plants(3, seed=1), random_step_references(3, length=40, seed=2)
+    a, b = closed_loop(cpu, plants, r), closed_loop(gpu, plants, r)
+    assert not a.diverged.any() and not b.diverged.any()  # NaN would compare equal below
+    assert isinstance(b.u, np.ndarray)  # inputs and outputs stay numpy on the host
+    np.testing.assert_allclose(b.u, a.u, rtol=1e-4, atol=1e-3)  # float32 on two devices: close, not bitwise
