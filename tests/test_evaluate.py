@@ -41,8 +41,8 @@ def test_paper_protocol_tiny_end_to_end(tmp_path):
     assert summary.loc[summary.controller == "NMPC oracle N=3", "infeasible solves"].item() == 0
     assert res.settings["process_var"] == PAPER_NOISE.process_var
     assert calls and calls[-1] == pytest.approx(1.0)
-    if "contextual" not in res.trajectories:
-        assert any("contextual" in n for n in res.notes)
+    assert "contextual" in res.trajectories  # the shipped checkpoint loads
+    assert not any("contextual" in n for n in res.notes)
     paths = res.save(tmp_path)
     data = json.loads(paths["json"].read_text())
     assert data["summary"] and data["identification"]["plants"] == 2
@@ -50,11 +50,34 @@ def test_paper_protocol_tiny_end_to_end(tmp_path):
     assert len(res.metrics_frame()) == 2 * len(res.trajectories)
 
 
+def test_a_contextual_checkpoint_that_does_not_load_is_skipped_with_a_note(tmp_path):
+    res = evaluate.compare(("pid", "contextual"), sample_plants(2, seed=0), np.full(8, 24.0), workers=1,
+                           contextual_path=tmp_path / "missing.pt")
+    assert set(res.trajectories) == {"PID"}
+    assert any("contextual" in n and "missing.pt" in n for n in res.notes)
+
+
 @pytest.mark.parametrize("noisy", [True, False])
-def test_identified_nmpc_gets_its_own_rows_in_blocks_of_episodes(noisy):
-    res = evaluate.compare(("nmpc-id-2",), sample_plants(5, seed=0), np.full(8, 24.0), workers=1,
+def test_identified_nmpc_gets_its_own_rows_in_blocks_of_episodes(noisy, monkeypatch):
+    used = []  # (true constants, prediction constants) of every episode an identified NMPC was reset for
+    reset = NMPC.reset
+
+    def spy(self, batch_size, **kw):
+        reset(self, batch_size, **kw)
+        used.extend(zip(kw["plants"].theta.copy(), self.theta.copy()))
+
+    monkeypatch.setattr(NMPC, "reset", spy)
+    plants = sample_plants(5, seed=0)
+    res = evaluate.compare(("nmpc-id-2",), plants, np.full(8, 24.0), workers=1,  # 1 worker: blocks of 2, 2, 1
                            noise=PAPER_NOISE if noisy else None, identification=TINY_ID)
     assert res.trajectories["NMPC id N=2"].batch_size == 5
+    ident = res.identification
+    np.testing.assert_array_equal(ident.true.theta, plants.theta)
+    assert len(np.unique(ident.identified.theta, axis=0)) == 5  # five different rows: a mix-up would show
+    episodes = [int(np.flatnonzero((plants.theta == true).all(1))[0]) for true, _ in used]
+    assert sorted(episodes) == [0, 1, 2, 3, 4]  # every episode reset once
+    for i, (_, constants) in zip(episodes, used):
+        np.testing.assert_array_equal(constants, ident.identified.theta[i])  # episode i predicts with its own row
 
 
 def test_preview_option_gives_each_episode_its_own_future_reference():
