@@ -189,13 +189,20 @@ def test_sigterm_saves_a_checkpoint_and_stops_cleanly(tmp_path):
     deadline = time.time() + 120
     while time.time() < deadline and not any(e["event"] == "iter" for e in read_log(out / "log.jsonl")):
         time.sleep(0.2)
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(signal.SIGTERM)  # after the first of 80 iterations: the run cannot have finished
     stdout, _ = proc.communicate(timeout=120)
     assert proc.returncode == 0
-    events = [e["event"] for e in read_log(out / "log.jsonl")]
-    assert "stopped" in events or "done" in events
+    log = read_log(out / "log.jsonl")
+    assert log[-1]["event"] == "stopped" and "done" not in [e["event"] for e in log]
+    stopped = log[-1]["iter"]
     state = json.loads(read_checkpoint(out / "ckpt.pt")["state"])
-    assert state["iter"] >= 1
+    assert 1 <= stopped < 80 and state["iter"] == stopped and not state.get("done")
+    subprocess.run(_train_cmd(out), check=True, capture_output=True, timeout=300)  # the same command resumes
+    log = read_log(out / "log.jsonl")
+    resumes = [i for i, e in enumerate(log) if e["event"] == "resume"]
+    assert len(resumes) == 1 and log[resumes[0]]["iter"] == stopped
+    assert next(e["iter"] for e in log[resumes[0]:] if e["event"] == "iter") == stopped + 1
+    assert log[-1]["event"] == "done" and json.loads(read_checkpoint(out / "ckpt.pt")["state"])["iter"] == 80
 
 
 def test_a_second_training_in_the_same_runs_folder_is_refused(tmp_path, capsys):
