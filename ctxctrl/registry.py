@@ -1,7 +1,11 @@
 """The named controllers of the evaluation: names, parsing, building, and whether the contextual one loads.
 
 Names: ``"contextual"``, ``"pid"``, ``"nmpc-oracle-<N>"`` and ``"nmpc-id-<N>"`` for any horizon ``N >= 1``
-(samples of 1 s). :func:`make_controller` builds one; :func:`contextual_status` says whether the contextual
+(samples of 1 s), each NMPC optionally with a suffix for where its state comes from
+(:data:`NMPC_ESTIMATORS`): none (the true plant state, the paper's oracle information), ``-ekf`` (an EKF on
+the measured output, what every other controller sees) or ``-of`` (offset-free MPC: the EKF also estimates
+an integrating output disturbance), e.g. ``"nmpc-id-10-ekf"``, ``"nmpc-oracle-10-of"``. The filters'
+variances are the noise of the experiment (:func:`filter_variances`). :func:`make_controller` builds one; :func:`contextual_status` says whether the contextual
 controller's checkpoint loads (and why not), so an experiment can skip it with a note instead of making a
 result up. The dashboard and the CLI use the same functions (also re-exported by :mod:`ctxctrl.evaluate`).
 """
@@ -13,19 +17,25 @@ from .controllers.nmpc import NMPC
 from .controllers.pid import PID
 from .plant import PlantBatch
 
-__all__ = ["CONTROLLER_NAMES", "DEFAULT_CONTROLLERS", "CONTROLLER_KINDS", "parse_controller_name",
-           "controller_kind", "contextual_status", "make_controller"]
+__all__ = ["CONTROLLER_NAMES", "DEFAULT_CONTROLLERS", "CONTROLLER_KINDS", "NMPC_ESTIMATORS", "MIN_FILTER_VAR",
+           "parse_controller_name", "nmpc_state_estimate", "filter_variances", "controller_kind",
+           "contextual_status", "make_controller"]
 
 #: The standard controller set of the evaluation (any ``nmpc-oracle-<N>`` / ``nmpc-id-<N>`` also works).
 CONTROLLER_NAMES = ("contextual", "nmpc-oracle-5", "nmpc-oracle-10", "nmpc-id-5", "nmpc-id-10", "pid")
 DEFAULT_CONTROLLERS = CONTROLLER_NAMES
 #: The kinds :func:`parse_controller_name` returns.
 CONTROLLER_KINDS = ("contextual", "pid", "nmpc-oracle", "nmpc-id")
-_NMPC_RE = re.compile(r"^nmpc-(oracle|id)-(-?\d+)$")
+#: Name suffix of an NMPC -> its ``state_estimate`` (:class:`~ctxctrl.controllers.nmpc.NMPC`).
+NMPC_ESTIMATORS = {"": "true", "-ekf": "ekf", "-of": "offset-free"}
+#: Smallest variance [%², kPa²] a filter is given: noise-free experiments still need a well-posed EKF.
+MIN_FILTER_VAR = 1e-3
+_NMPC_RE = re.compile(r"^nmpc-(oracle|id)-(-?\d+)(-ekf|-of)?$")
 
 
 def parse_controller_name(name: str) -> tuple[str, int | None]:
-    """``"nmpc-oracle-10" -> ("nmpc-oracle", 10)``, ``"pid" -> ("pid", None)``; ValueError if unknown."""
+    """``"nmpc-oracle-10" -> ("nmpc-oracle", 10)`` (also ``"nmpc-oracle-10-ekf"``), ``"pid" -> ("pid", None)``;
+    ValueError if unknown."""
     if not isinstance(name, str):
         raise ValueError(f"a controller name must be a string; got {type(name).__name__} {name!r}")
     if name in ("contextual", "pid"):
@@ -37,7 +47,24 @@ def parse_controller_name(name: str) -> tuple[str, int | None]:
             raise ValueError(f"controller {name!r}: the NMPC horizon must be an integer >= 1; got {horizon}")
         return f"nmpc-{m.group(1)}", horizon
     raise ValueError(f"unknown controller {name!r}; allowed: contextual, pid, nmpc-oracle-<N>, nmpc-id-<N> "
-                     f"(N >= 1 samples), e.g. {', '.join(CONTROLLER_NAMES)}")
+                     f"(N >= 1 samples), optionally ending in -ekf or -of (offset-free), e.g. "
+                     f"{', '.join(CONTROLLER_NAMES)}, nmpc-id-10-ekf, nmpc-id-10-of")
+
+
+def nmpc_state_estimate(name: str) -> str | None:
+    """Where the NMPC ``name`` takes its state from: ``"true"``, ``"ekf"`` or ``"offset-free"`` when the
+    name says so (suffix ``-ekf`` / ``-of``), None for a plain NMPC name or another controller."""
+    parse_controller_name(name)
+    m = _NMPC_RE.match(name)
+    return NMPC_ESTIMATORS[m.group(3)] if m and m.group(3) else None
+
+
+def filter_variances(noise) -> dict:
+    """EKF variances for an experiment's noise: ``{"process_var": ..., "measurement_var": ...}``, each the
+    experiment's own variance, floored at :data:`MIN_FILTER_VAR` (``noise`` None counts as noise-free)."""
+    pv = 0.0 if noise is None else float(noise.process_var)
+    mv = 0.0 if noise is None else float(noise.measurement_var)
+    return {"process_var": max(pv, MIN_FILTER_VAR), "measurement_var": max(mv, MIN_FILTER_VAR)}
 
 
 def controller_kind(name: str) -> str:
@@ -58,7 +85,7 @@ def contextual_status(path=None, device: str = "cpu") -> tuple[object | None, st
         return None, f"contextual controller skipped: no checkpoint loaded ({type(exc).__name__}: {exc})"
 
 
-def make_controller(name: str, *, identified: PlantBatch | None = None, contextual_path=None,
+def make_controller(name: str, *, identified: PlantBatch | None = None, contextual_path=None, noise=None,
                     **nmpc_options):
     """Build one standard controller by name.
 
@@ -66,13 +93,17 @@ def make_controller(name: str, *, identified: PlantBatch | None = None, contextu
     ----------
     name : str
         ``"contextual"``, ``"pid"`` (:meth:`PID.nominal_tuned`), ``"nmpc-oracle-<N>"`` or
-        ``"nmpc-id-<N>"`` (N = horizon, >= 1).
+        ``"nmpc-id-<N>"`` (N = horizon, >= 1), optionally ending in ``-ekf`` or ``-of``.
     identified : PlantBatch, optional
         Identified constants, one row per episode; required for ``nmpc-id-<N>``.
     contextual_path : path, optional
         Checkpoint of the contextual controller (None: the shipped one).
+    noise : Noise, optional
+        The experiment's noise: an NMPC with an estimator gets its variances (:func:`filter_variances`)
+        unless ``process_var`` / ``measurement_var`` are given.
     **nmpc_options
-        Passed to :class:`~ctxctrl.controllers.nmpc.NMPC` (e.g. ``state_estimate="ekf"``).
+        Passed to :class:`~ctxctrl.controllers.nmpc.NMPC` (e.g. ``state_estimate="ekf"``); a name's
+        ``-ekf`` / ``-of`` suffix overrides ``state_estimate``.
 
     Raises
     ------
@@ -87,10 +118,16 @@ def make_controller(name: str, *, identified: PlantBatch | None = None, contextu
         if ctrl is None:
             raise ValueError(note)
         return ctrl
+    options = dict(nmpc_options)
+    estimate = nmpc_state_estimate(name)
+    if estimate is not None:
+        options["state_estimate"] = estimate
+    if options.get("state_estimate", "true") != "true":
+        options = {**filter_variances(noise), **options}
     if kind == "nmpc-oracle":
-        return NMPC(horizon, "oracle", **nmpc_options)
+        return NMPC(horizon, "oracle", **options)
     if identified is None:
         raise ValueError(f"controller {name!r} needs identified constants: pass identified=PlantBatch "
                          "(see ctxctrl.identify.identify)")
-    return NMPC(horizon, identified, **nmpc_options)
+    return NMPC(horizon, identified, **options)
 

@@ -94,3 +94,36 @@ def test_oracle_needs_plants_and_true_state():
     ctrl.reset(1, plants=nominal_plant())
     with pytest.raises(ValueError, match="true state"):
         ctrl.step([25.0], [25.0])
+
+
+def _wrong_model():
+    """The nominal plant's constants with X1 +8 %, UA2 -10 %, F1 -5 %: a deliberately mismatched model."""
+    from ctxctrl.plant import PARAMETER_NAMES, PlantBatch
+
+    theta = nominal_plant().theta.copy()
+    for name, factor in (("X1", 1.08), ("UA2", 0.9), ("F1", 0.95)):
+        theta[:, PARAMETER_NAMES.index(name)] *= factor
+    return PlantBatch(theta)
+
+
+def test_offset_free_removes_the_offset_a_wrong_model_leaves():
+    r = np.full(90, 23.0)
+    filt = dict(process_var=1e-3, measurement_var=1e-3)
+    plain = closed_loop(NMPC(2, _wrong_model()), nominal_plant(), r)
+    free = closed_loop(NMPC(2, _wrong_model(), state_estimate="offset-free", **filt), nominal_plant(), r)
+    assert free.name == "NMPC id N=2 offset-free"
+    assert abs(plain.y_true[0, -1] - 23.0) > 0.1                 # the plain NMPC keeps a steady offset
+    assert np.ptp(plain.y_true[0, -20:]) < 1e-3                   # ... and it is steady
+    assert np.abs(free.y_true[0, -10:] - 23.0).max() <= 0.02      # the offset-free one removes it
+
+
+def test_offset_free_estimates_the_output_disturbance():
+    ctrl = NMPC(2, _wrong_model(), state_estimate="offset-free", process_var=1e-3, measurement_var=1e-3)
+    closed_loop(ctrl, nominal_plant(), np.full(60, 23.0))
+    assert ctrl.x_hat.shape == (1, 3) and abs(ctrl.x_hat[0, 2]) > 0.05  # the model error went into d
+
+
+@pytest.mark.parametrize("value", [0.0, -1.0, float("nan"), True])
+def test_bad_disturbance_var_is_refused(value):
+    with pytest.raises(ValueError, match="disturbance_var"):
+        NMPC(2, state_estimate="offset-free", disturbance_var=value)

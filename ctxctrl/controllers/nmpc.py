@@ -29,6 +29,12 @@ Choices (see docs/baselines.md):
 - **State**: the true plant state the runner passes (oracle information, as in the paper) or, with
   ``state_estimate="ekf"``, an extended Kalman filter on the measured output with the controller's own
   model constants.
+- **Offset-free** (``state_estimate="offset-free"``): standard offset-free MPC (Muske & Badgwell 2002;
+  Pannocchia & Rawlings 2003). The EKF estimates the augmented state ``[X2, P2, d]`` with the measured
+  output ``y = X2 + d`` and an integrating output disturbance ``d`` (random walk of variance
+  ``disturbance_var`` [%²] per sample); the prediction uses ``y_pred = X2 + d`` with ``d`` held over the
+  horizon. A constant model error (wrong constants, an unmeasured step in a feed constant) ends up in
+  ``d``, so the closed loop settles with zero offset in the output where a plain NMPC keeps one.
 """
 from __future__ import annotations
 
@@ -43,9 +49,11 @@ from ..references import REFERENCE_MODEL, ReferenceModel
 from .base import Controller
 from ..settings import check_int
 
-__all__ = ["NMPC", "oracle_nmpc", "identified_nmpc", "STATE_ESTIMATES", "DEFAULT_MOVE_PENALTY"]
+__all__ = ["NMPC", "oracle_nmpc", "identified_nmpc", "STATE_ESTIMATES", "DEFAULT_MOVE_PENALTY",
+           "DEFAULT_DISTURBANCE_VAR"]
 
-STATE_ESTIMATES = ("true", "ekf")  #: where the NMPC takes its initial state from
+STATE_ESTIMATES = ("true", "ekf", "offset-free")  #: where the NMPC takes its initial state from
+DEFAULT_DISTURBANCE_VAR = 1e-3  #: random-walk variance of the offset-free output disturbance [%² per sample]
 DEFAULT_MOVE_PENALTY = 1e-4  #: weight of the squared input moves [%² per (100 kPa)²], for well-posedness
 
 _U_SCALE = np.array([100.0, 100.0])  # decision-variable scaling of the inputs [kPa, kg/min]
@@ -58,17 +66,19 @@ def build_solver(horizon: int, move_penalty: float = DEFAULT_MOVE_PENALTY, max_i
     """The parametric NLP of one NMPC problem and its IPOPT solver, cached per process.
 
     Returns ``(solver, n_w)``: a CasADi ``nlpsol`` with parameters ``p = [x0 (2), theta (19), y_d (N),
-    u_prev (2)]`` and scaled decision variables ``w = [u_0 .. u_{N-1} (2N), x_1 .. x_N (2N)]``.
+    u_prev (2), d (1)]`` and scaled decision variables ``w = [u_0 .. u_{N-1} (2N), x_1 .. x_N (2N)]``;
+    ``d`` [%] is the output disturbance of offset-free MPC (predicted output ``X2 + d``; 0 otherwise).
     """
     import casadi as ca
 
     horizon = check_int("horizon", horizon, 1)
     step = casadi_step()
     w = ca.SX.sym("w", 4 * horizon)
-    p = ca.SX.sym("p", 2 + N_PARAMETERS + horizon + 2)
+    p = ca.SX.sym("p", 2 + N_PARAMETERS + horizon + 3)
     x0, theta = p[0:2], p[2:2 + N_PARAMETERS]
     y_d = p[2 + N_PARAMETERS:2 + N_PARAMETERS + horizon]
-    u_prev = p[2 + N_PARAMETERS + horizon:]
+    u_prev = p[2 + N_PARAMETERS + horizon:2 + N_PARAMETERS + horizon + 2]
+    d_out = p[-1]
     us = ca.DM(_U_SCALE)
     xs = ca.DM(_X_SCALE)
     cost, g = 0, []
@@ -77,7 +87,7 @@ def build_solver(horizon: int, move_penalty: float = DEFAULT_MOVE_PENALTY, max_i
         u = w[2 * j:2 * j + 2] * us
         x_next = w[2 * horizon + 2 * j:2 * horizon + 2 * j + 2] * xs
         g.append((step(x, u, theta) - x_next) / xs)
-        cost += (y_d[j] - x_next[0]) ** 2 / horizon
+        cost += (y_d[j] - (x_next[0] + d_out)) ** 2 / horizon
         cost += move_penalty * ca.sumsqr((u - u_last) / us)
         x, u_last = x_next, u
     nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)}
@@ -139,11 +149,15 @@ class NMPC(Controller):
     move_penalty : float
         Weight ``rho >= 0`` of the squared input moves (inputs in units of 100 kPa and 100 kg/min);
         default :data:`DEFAULT_MOVE_PENALTY`.
-    state_estimate : {"true", "ekf"}
-        Initial state of each solve: the true plant state passed by the runner, or an EKF estimate
-        from the measured output.
+    state_estimate : {"true", "ekf", "offset-free"}
+        Initial state of each solve: the true plant state passed by the runner, an EKF estimate from the
+        measured output, or the EKF of offset-free MPC (state and an integrating output disturbance ``d``,
+        predicted output ``X2 + d``).
     process_var, measurement_var : float
         EKF noise variances (state [%², kPa²] per sample and output [%²]); default the paper's 0.1.
+    disturbance_var : float
+        Offset-free only: random-walk variance of ``d`` [%² per sample] (> 0); default
+        :data:`DEFAULT_DISTURBANCE_VAR`. Larger: faster offset removal, more measurement noise passed on.
     max_iter : int
         IPOPT iteration limit per solve (>= 0; 0 forces every solve to fail, for tests).
     tol : float
@@ -152,12 +166,13 @@ class NMPC(Controller):
         M, default the paper's.
     name : str, optional
         Default ``"NMPC oracle N=10"`` or ``"NMPC id N=10"``, with ``" EKF"`` appended when the state is
-        estimated.
+        estimated and ``" offset-free"`` for the offset-free variant.
     """
 
     def __init__(self, horizon: int = 10, model="oracle", *, preview=None,
                  move_penalty: float = DEFAULT_MOVE_PENALTY, state_estimate: str = "true",
-                 process_var: float = 0.1, measurement_var: float = 0.1, max_iter: int = 100,
+                 process_var: float = 0.1, measurement_var: float = 0.1,
+                 disturbance_var: float = DEFAULT_DISTURBANCE_VAR, max_iter: int = 100,
                  tol: float = 1e-6, reference_model: ReferenceModel = REFERENCE_MODEL,
                  name: str | None = None):
         self.horizon = check_int("horizon", horizon, 1)
@@ -172,10 +187,13 @@ class NMPC(Controller):
         if state_estimate not in STATE_ESTIMATES:
             raise ValueError(f"state_estimate must be one of {STATE_ESTIMATES}; got {state_estimate!r}")
         self.state_estimate = state_estimate
-        for label, v in (("process_var", process_var), ("measurement_var", measurement_var)):
-            if not (np.isfinite(v) and v > 0):
+        for label, v in (("process_var", process_var), ("measurement_var", measurement_var),
+                         ("disturbance_var", disturbance_var)):
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                    or not (np.isfinite(v) and v > 0):
                 raise ValueError(f"{label} must be a finite variance > 0; got {v!r}")
         self.process_var, self.measurement_var = float(process_var), float(measurement_var)
+        self.disturbance_var = float(disturbance_var)
         self.max_iter = check_int("max_iter", max_iter, 0)
         if not (np.isfinite(tol) and tol > 0):
             raise ValueError(f"tol must be > 0; got {tol!r}")
@@ -188,7 +206,8 @@ class NMPC(Controller):
             self.preview = np.atleast_2d(arr)
         self.reference_model = reference_model
         kind = "oracle" if isinstance(model, str) else "id"
-        self.name = name or f"NMPC {kind} N={self.horizon}" + (" EKF" if state_estimate == "ekf" else "")
+        suffix = {"true": "", "ekf": " EKF", "offset-free": " offset-free"}[state_estimate]
+        self.name = name or f"NMPC {kind} N={self.horizon}{suffix}"
         self.solver, self.n_w = build_solver(self.horizon, self.move_penalty, self.max_iter, self.tol)
         n = self.horizon  # bounds of the scaled decision variables: the same for every solve
         self._lbw = np.concatenate([np.tile(INPUT_LOW / _U_SCALE, n), np.full(2 * n, -np.inf)])
@@ -221,7 +240,7 @@ class NMPC(Controller):
         self.lam_x = [None] * b
         self.plan = [None] * b       # (N, 2) last accepted input plan [kPa, kg/min]
         self.m_state = None          # reference-model state per episode
-        self.x_hat = None            # EKF estimate (B, 2) and covariance (B, 2, 2)
+        self.x_hat = None            # EKF estimate (B, 2) or (B, 3) offset-free, and its covariance
         self.p_hat = None
         self.infeasible = np.zeros(b, dtype=int)
         self.solve_time = np.zeros(b)
@@ -234,30 +253,40 @@ class NMPC(Controller):
                 "NMPC solve time [ms]": self.solve_time / max(self.k, 1) * 1e3}
 
     # -- state and reference -------------------------------------------------------------------------
-    def _current_state(self, y, x) -> np.ndarray:
+    def _current_state(self, y, x) -> tuple[np.ndarray, np.ndarray]:
+        """``(x0 (B, 2), d (B,))``: the initial state of each solve and the output disturbance [%]
+        (zero unless offset-free)."""
+        b = self.batch_size
         if self.state_estimate == "true":
             if x is None:
                 raise ValueError(f"{self.name} uses the true state: the runner must pass x=(B, 2); "
                                  "or use state_estimate='ekf'")
-            x = np.asarray(x, dtype=float).reshape(self.batch_size, 2)
-            return x
-        if self.x_hat is None:
-            self.x_hat = np.column_stack([y, np.full(self.batch_size, PAPER_X0[1])])
-            self.p_hat = np.tile(np.diag([self.measurement_var, 1.0]), (self.batch_size, 1, 1))
-        # measurement update, H = [1, 0]
-        s = self.p_hat[:, 0, 0] + self.measurement_var
-        gain = self.p_hat[:, :, 0] / s[:, None]
-        self.x_hat = self.x_hat + gain * (y - self.x_hat[:, 0])[:, None]
-        self.p_hat = self.p_hat - gain[:, :, None] * self.p_hat[:, 0, :][:, None, :]
-        return self.x_hat.copy()
+            return np.asarray(x, dtype=float).reshape(b, 2), np.zeros(b)
+        offset_free = self.state_estimate == "offset-free"
+        if self.x_hat is None:  # start at the measured output, the paper's P2, no disturbance
+            cols = [y, np.full(b, PAPER_X0[1])] + ([np.zeros(b)] if offset_free else [])
+            self.x_hat = np.column_stack(cols)
+            diag = [self.measurement_var, 1.0] + ([self.measurement_var] if offset_free else [])
+            self.p_hat = np.tile(np.diag(diag), (b, 1, 1))
+        # measurement update: y = H x_hat, H = [1, 0] (or [1, 0, 1] offset-free: y = X2 + d)
+        h = np.array([1.0, 0.0, 1.0] if offset_free else [1.0, 0.0])
+        ph = self.p_hat @ h                                      # (B, n)
+        s = ph @ h + self.measurement_var                        # (B,)
+        gain = ph / s[:, None]                                   # (B, n)
+        self.x_hat = self.x_hat + gain * (y - self.x_hat @ h)[:, None]
+        self.p_hat = self.p_hat - gain[:, :, None] * ph[:, None, :]
+        d = self.x_hat[:, 2].copy() if offset_free else np.zeros(b)
+        return self.x_hat[:, :2].copy(), d
 
     def _ekf_predict(self, u) -> None:
         f = _ekf_functions()
-        q = self.process_var * np.eye(2)
+        n = self.x_hat.shape[1]  # 2, or 3 with the output disturbance (a random walk: identity block)
+        q = np.diag([self.process_var, self.process_var] + [self.disturbance_var] * (n - 2))
+        a = np.eye(n)
         for i in range(self.batch_size):
-            x_next, a = f(self.x_hat[i], u[i], self.theta[i])
-            a = np.asarray(a)
-            self.x_hat[i] = np.asarray(x_next).ravel()
+            x_next, jac = f(self.x_hat[i, :2], u[i], self.theta[i])
+            a[:2, :2] = np.asarray(jac)
+            self.x_hat[i, :2] = np.asarray(x_next).ravel()
             self.p_hat[i] = a @ self.p_hat[i] @ a.T + q
 
     def _future_reference(self, i: int, r_k: float) -> np.ndarray:
@@ -271,7 +300,7 @@ class NMPC(Controller):
         return out
 
     # -- the control step ----------------------------------------------------------------------------
-    def _solve_one(self, i: int, x0: np.ndarray, y_d: np.ndarray) -> np.ndarray:
+    def _solve_one(self, i: int, x0: np.ndarray, y_d: np.ndarray, d: float = 0.0) -> np.ndarray:
         n = self.horizon
         if self.w[i] is None:
             w0 = np.concatenate([np.tile(self.u_last[i] / _U_SCALE, n), np.tile(x0 / _X_SCALE, n)])
@@ -280,7 +309,7 @@ class NMPC(Controller):
             w0 = _shift_w(self.w[i], n)
             lg = self.lam_g[i]
             kw = {"lam_g0": np.concatenate([lg[2:], lg[-2:]]), "lam_x0": _shift_w(self.lam_x[i], n)}
-        p = np.concatenate([x0, self.theta[i], y_d, self.u_last[i]])
+        p = np.concatenate([x0, self.theta[i], y_d, self.u_last[i], [d]])
         t0 = time.perf_counter()
         ok = False
         try:
@@ -311,16 +340,16 @@ class NMPC(Controller):
         r, y = self._check_step(r, y)
         if u_prev is not None:  # what the plant really got (the runner's saturation), not our own plan
             self.u_last = np.asarray(u_prev, dtype=float).reshape(self.batch_size, 2).copy()
-        x0 = self._current_state(y, x)
+        x0, d = self._current_state(y, x)
         if self.m_state is None:  # M starts consistent with the initial output, as the runner's y_d does
             self.m_state = self.reference_model.state_per_output * x0[:, 0]
         u = np.empty((self.batch_size, 2))
         for i in range(self.batch_size):
             y_d = predict_reference_output(self.reference_model, self.m_state[i], self._future_reference(i, r[i]))
-            u[i] = self._solve_one(i, x0[i], y_d)
+            u[i] = self._solve_one(i, x0[i], y_d, d[i])
         m = self.reference_model
         self.m_state = m.a * self.m_state + m.b * r
-        if self.state_estimate == "ekf":
+        if self.state_estimate != "true":
             self._ekf_predict(u)
         self.u_last = u.copy()
         self.k += 1
