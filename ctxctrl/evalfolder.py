@@ -37,7 +37,8 @@ __all__ = ["SECTION_PREFIX", "SUMMARY", "INDEX", "EvaluationFolderBusy", "Staged
            "read_index", "section_files"]
 
 #: Section of ``ctxctrl evaluate`` -> prefix of its files.
-SECTION_PREFIX = {"paper": "paper_protocol", "noise-free": "noise_free", "robustness": "robustness"}
+SECTION_PREFIX = {"paper": "paper_protocol", "noise-free": "noise_free", "robustness": "robustness",
+                  "noise-sweep": "noise_sweep", "long-run": "long_run", "disturbances": "disturbances"}
 SUMMARY = "summary.md"  #: markdown of every section, in the order of the index
 INDEX = "index.json"    #: {"args": ..., "sections": {section: {kind: path, "wall_s": s, "markdown": text}}}
 _SUFFIXES = {"json": ".json", "summary_csv": "_summary.csv", "episodes_csv": "_episodes.csv",

@@ -42,11 +42,13 @@ import numpy as np
 
 from . import evalfolder
 from .evalfolder import SECTION_PREFIX
-from .plant import MAX_PERTURBATION, InitialConditions, PlantBatch, paper_initial_conditions, sample_plants
+from .disturbances import FEED_DISTURBANCES, DisturbanceSchedule, constants_over_time
+from .plant import (MAX_PERTURBATION, N_PARAMETERS, InitialConditions, PlantBatch, paper_initial_conditions,
+                    sample_plants)
 from .references import check_reference, random_step_references
 from .registry import (CONTROLLER_NAMES, DEFAULT_CONTROLLERS, contextual_status, make_controller,
                        parse_controller_name)
-from .reports import ComparisonResult, RobustnessResult
+from .reports import ComparisonResult, DisturbanceResult, LongRunResult, NoiseSweepResult, RobustnessResult
 from .results import Trajectory
 from .simulate import PAPER_NOISE, Noise, closed_loop
 from .settings import check_int
@@ -55,7 +57,9 @@ __all__ = [
     "CONTROLLER_NAMES", "DEFAULT_CONTROLLERS", "ROBUSTNESS_LEVELS", "make_controller", "parse_controller_name",
     "contextual_status", "default_workers", "compare", "paper_protocol", "noise_free_comparison",
     "robustness_map", "check_levels", "ComparisonResult", "RobustnessResult", "SECTIONS", "configure_parser",
-    "run",
+    "run", "NOISE_LEVELS", "DISTURBANCE_CHANGES", "check_noise_levels", "noise_sweep", "long_run_references",
+    "long_run", "disturbance_scenarios", "disturbance_rejection", "NoiseSweepResult", "LongRunResult",
+    "DisturbanceResult", "SECTION_CONTROLLERS",
 ]
 
 ROBUSTNESS_LEVELS = (0.0, 0.05, 0.10, 0.15, 0.20, 0.25)  #: perturbation levels of the map (0.05 = ±5 %)
@@ -84,28 +88,35 @@ def _concat(trajectories: Sequence[Trajectory], name: str) -> Trajectory:
     keys = set().union(*(t.episode_info.keys() for t in trajectories))
     info = {k: np.concatenate([np.asarray(t.episode_info.get(k, np.full(t.batch_size, np.nan)))
                                for t in trajectories]) for k in sorted(keys)}
+    constants = None
+    if any(t.constants is not None for t in trajectories):  # undisturbed parts: their constants held
+        constants = np.concatenate([t.constants if t.constants is not None else
+                                    np.full(t.x.shape[:2] + (N_PARAMETERS,), np.nan) for t in trajectories])
     return Trajectory(name=name, time_s=trajectories[0].time_s, x=cat("x"), y=cat("y"), u=cat("u"),
                       saturated=cat("saturated"), r=cat("r"), y_d=cat("y_d"), diverged_at=cat("diverged_at"),
-                      step_time_s=np.sum([t.step_time_s for t in trajectories], axis=0), episode_info=info)
+                      step_time_s=np.sum([t.step_time_s for t in trajectories], axis=0), episode_info=info,
+                      constants=constants)
 
 
 def _run_episodes(make, plants: PlantBatch, refs: np.ndarray, initial: InitialConditions,
-                  noise: Noise, seeds) -> Trajectory:
+                  noise: Noise, seeds, constants: np.ndarray | None = None) -> Trajectory:
     """Closed loop of a block of episodes: batched when noise-free, one episode per seed otherwise.
 
     ``make(index)`` returns the controller for the episodes ``index`` (an index array), so controllers
-    with per-episode constants (identified NMPC) get the right rows.
+    with per-episode constants (identified NMPC) get the right rows. ``constants`` ``(B, N, 19)`` are the
+    plants' constants over time when disturbed (see :mod:`ctxctrl.disturbances`).
     """
     if not noise.active:
-        return closed_loop(make(np.arange(len(plants))), plants, refs, initial=initial)
+        return closed_loop(make(np.arange(len(plants))), plants, refs, initial=initial, disturbances=constants)
     runs = [closed_loop(make(np.array([i])), plants[i], refs[i:i + 1],
                         initial=InitialConditions(initial.x0[i:i + 1], initial.u_prev[i:i + 1]),
-                        noise=noise, seed=int(seeds[i]))
+                        noise=noise, seed=int(seeds[i]),
+                        disturbances=None if constants is None else constants[i:i + 1])
             for i in range(len(plants))]
     return _concat(runs, runs[0].name)
 
 
-def _nmpc_task(name, theta, refs, x0, u_prev, identified_theta, noise, seeds, nmpc_options):
+def _nmpc_task(name, theta, refs, x0, u_prev, identified_theta, noise, seeds, constants, nmpc_options):
     """Worker entry: one block of NMPC episodes (module-level so it pickles)."""
     import torch
 
@@ -117,9 +128,9 @@ def _nmpc_task(name, theta, refs, x0, u_prev, identified_theta, noise, seeds, nm
     def make(index):
         identified = None if identified_theta is None else PlantBatch(identified_theta[index])
         kw = dict(options, preview=refs[index]) if preview is True else dict(options, preview=preview)
-        return make_controller(name, identified=identified, **kw)  # the solver is cached
+        return make_controller(name, identified=identified, noise=noise, **kw)  # the solver is cached
 
-    return _run_episodes(make, PlantBatch(theta), refs, InitialConditions(x0, u_prev), noise, seeds)
+    return _run_episodes(make, PlantBatch(theta), refs, InitialConditions(x0, u_prev), noise, seeds, constants)
 
 
 def _blocks(n: int, workers: int) -> list[np.ndarray]:
@@ -131,13 +142,15 @@ def _blocks(n: int, workers: int) -> list[np.ndarray]:
 @dataclass(frozen=True)
 class _Episodes:
     """What every controller of one comparison runs on: ``B`` plants, ``(B, N)`` references [%], the
-    initial condition, the noise and one noise seed per episode."""
+    initial condition, the noise, one noise seed per episode and the constants over time ``(B, N, 19)``
+    when disturbed (else None)."""
 
     plants: PlantBatch
     refs: np.ndarray
     initial: InitialConditions
     noise: Noise
     seeds: list
+    constants: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.plants)
@@ -146,10 +159,10 @@ class _Episodes:
         """The episodes ``index`` as picklable arguments of :func:`_nmpc_task` (after the name)."""
         return (self.plants.theta[index], self.refs[index], self.initial.x0[index], self.initial.u_prev[index],
                 None if identified_theta is None else identified_theta[index], self.noise,
-                [self.seeds[i] for i in index])
+                [self.seeds[i] for i in index], None if self.constants is None else self.constants[index])
 
 
-def _episodes(plants, references, noise, seed, initial) -> _Episodes:
+def _episodes(plants, references, noise, seed, initial, disturbances=None) -> _Episodes:
     """Check the inputs of :func:`compare` and broadcast them to one row per episode."""
     if not isinstance(plants, PlantBatch):
         raise TypeError(f"plants must be a PlantBatch (see ctxctrl.sample_plants); got {type(plants).__name__}")
@@ -160,7 +173,8 @@ def _episodes(plants, references, noise, seed, initial) -> _Episodes:
         raise ValueError(f"references have {refs.shape[0]} rows for {n} plants: give 1 or {n}")
     refs = np.broadcast_to(refs, (n, refs.shape[1])).copy()
     initial = (paper_initial_conditions(n) if initial is None else initial).broadcast(n)
-    return _Episodes(plants, refs, initial, noise, [_sub_seed(seed, 7, i) for i in range(n)])
+    constants = None if disturbances is None else constants_over_time(plants.theta, refs.shape[1], disturbances)
+    return _Episodes(plants, refs, initial, noise, [_sub_seed(seed, 7, i) for i in range(n)], constants)
 
 
 class _Progress:
@@ -201,7 +215,7 @@ def _run_local(names, episodes: _Episodes, contextual_path, contextual_device, n
         else:
             ctrl = make_controller(nm)
         out[nm] = _run_episodes(lambda index, c=ctrl: c, episodes.plants, episodes.refs, episodes.initial,
-                                episodes.noise, episodes.seeds)
+                                episodes.noise, episodes.seeds, episodes.constants)
         progress.tick(f"{nm}: {len(episodes)}/{len(episodes)} episodes")
     return out
 
@@ -210,7 +224,8 @@ def compare(controllers: Sequence[str], plants: PlantBatch, references, *, noise
             seed: int | None = 0, initial: InitialConditions | None = None, title: str = "comparison",
             workers: int | None = None, contextual_path=None, contextual_device: str = "cpu",
             identification: dict | None = None, nmpc_options: dict | None = None,
-            progress: ProgressCallback | None = None, settings: dict | None = None) -> ComparisonResult:
+            progress: ProgressCallback | None = None, settings: dict | None = None,
+            disturbances=None) -> ComparisonResult:
     """Run named controllers on the same plants, references and noise; the core of every experiment.
 
     Parameters
@@ -245,6 +260,10 @@ def compare(controllers: Sequence[str], plants: PlantBatch, references, *, noise
         ``progress(fraction_done, message)``.
     settings : dict, optional
         Extra entries of the result's ``settings`` (what produced it).
+    disturbances : DisturbanceSchedule or array, optional
+        Unmeasured changes of the plants' constants: a schedule (rows of time, constant, change) applied
+        to every episode, or the constants of every episode and sample ``(B, N, 19)``; never told to
+        the controllers.
 
     Returns
     -------
@@ -256,7 +275,7 @@ def compare(controllers: Sequence[str], plants: PlantBatch, references, *, noise
         raise ValueError("controllers is empty; allowed names: " + ", ".join(CONTROLLER_NAMES))
     kinds = {name: parse_controller_name(name)[0] for name in names}
     workers = check_int("workers (NMPC worker processes)", default_workers() if workers is None else workers)
-    episodes = _episodes(plants, references, noise, seed, initial)
+    episodes = _episodes(plants, references, noise, seed, initial, disturbances)
     n = len(episodes)
     nmpc_options = dict(nmpc_options or {})
     oracle = [nm for nm in names if kinds[nm] == "nmpc-oracle"]
@@ -399,9 +418,189 @@ def robustness_map(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, levels: 
                                       "length": length, "controllers": list(controllers)}, notes=notes)
 
 
+#: Noise levels of the sweep, as multiples of the paper's variances (process 0.1, measurement 0.1).
+NOISE_LEVELS = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0)
+MAX_NOISE_LEVEL = 10.0  #: largest noise multiple accepted (10 × the paper's variances: 1.0 %² per sample)
+#: Steps of the disturbance-rejection section (relative changes of one feed constant).
+DISTURBANCE_CHANGES = (-0.2, -0.1, 0.1, 0.2)
+MIN_DISTURBANCE_LENGTH = 60  #: shortest disturbance episode [samples]: room for the loop to settle and react
+MAX_EPISODE_S = 86_400  #: longest long-run or disturbance episode [samples of 1 s]: one day
+
+
+def check_noise_levels(levels) -> tuple[float, ...]:
+    """Noise levels of a sweep as a tuple of floats; ValueError unless they are distinct real multiples of
+    the paper's variances in [0, ``MAX_NOISE_LEVEL``] (1.0 = the paper's noise)."""
+    try:
+        values = tuple(levels)
+    except TypeError:
+        raise ValueError(f"noise levels must be a sequence of multiples of the paper's variances; got {levels!r}") from None
+    bad = [v for v in values if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating))
+           or not math.isfinite(v) or not 0 <= v <= MAX_NOISE_LEVEL]
+    if not values or bad:
+        raise ValueError(f"noise levels must be multiples of the paper's variances in [0, {MAX_NOISE_LEVEL:g}] "
+                         f"(1 = process 0.1, measurement 0.1); got {bad or levels!r}")
+    values = tuple(float(v) for v in values)
+    if len(set(values)) < len(values):
+        raise ValueError(f"noise levels must be distinct; got {list(values)}")
+    return values
+
+
+def noise_sweep(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, levels: Sequence[float] = NOISE_LEVELS,
+                n_plants: int = 20, seed: int = 3, length: int = 100, progress: ProgressCallback | None = None,
+                **options) -> NoiseSweepResult:
+    """M-RMSE of each controller vs the noise level: process and measurement variance both ``level ×``
+    the paper's 0.1, on the same ``n_plants`` ±5 % plants and per-plant references at every level (the
+    noise seeds are the same too, so only the noise's size changes). NMPCs with an estimator (``-ekf``,
+    ``-of``) get each level's variances (:func:`ctxctrl.registry.filter_variances`)."""
+    check_int("n_plants", n_plants)
+    check_int("length [samples]", length)
+    levels = check_noise_levels(levels)
+    plants = sample_plants(n_plants, 0.05, seed=_sub_seed(seed, 1))
+    refs = random_step_references(n_plants, length=length, seed=_sub_seed(seed, 2))
+    results, notes = [], []
+    for j, level in enumerate(levels):
+        noise = Noise(PAPER_NOISE.process_var * level, PAPER_NOISE.measurement_var * level)
+        sub = None if progress is None else (
+            lambda f, msg, j=j, level=level: progress((j + f) / len(levels), f"noise ×{level:g}: {msg}"))
+        res = compare(controllers, plants, refs, noise=noise, seed=_sub_seed(seed, 3), progress=sub,
+                      title=f"noise ×{level:g}", settings={"noise level [× paper]": level, "perturbation": 0.05},
+                      **options)
+        results.append(res)
+        notes.extend(n for n in res.notes if n not in notes)
+    return NoiseSweepResult(levels=levels, results=tuple(results),
+                            settings={"levels": list(levels), "n_plants": n_plants, "seed": seed, "length": length,
+                                      "paper variances": [PAPER_NOISE.process_var, PAPER_NOISE.measurement_var],
+                                      "controllers": list(controllers)}, notes=notes)
+
+
+def long_run_references(n: int, *, length: int = 3600, step_s: int = 120, drift_start_s: int = 600,
+                        seed: int | None = None) -> tuple[np.ndarray, tuple[int, int]]:
+    """References of the long run: a new level uniform in [20, 25] % every ``step_s`` samples, with the
+    last hold at the same level as the hold that ends at ``drift_start_s``, so the inputs at the two
+    moments ``(drift_start_s - 1, length - 1)`` [s] (both at the end of a hold) serve the same set-point.
+
+    Returns ``(refs (n, length) [%], (t_a, t_b) [s])``.
+    """
+    check_int("n", n)
+    step_s = check_int("step_s (hold of each level) [s]", step_s)
+    length = check_int("length [samples]", length, 2 * step_s, MAX_EPISODE_S)
+    drift_start_s = check_int("drift_start_s [s]", drift_start_s, step_s)
+    if drift_start_s % step_s or drift_start_s > length - step_s:
+        raise ValueError(f"drift_start_s must be a multiple of step_s = {step_s} s and at most length - step_s = "
+                         f"{length - step_s} s (a later hold must follow it); got {drift_start_s}")
+    holds = -(-length // step_s)
+    levels = np.random.default_rng(seed).uniform(20.0, 25.0, (n, holds))
+    levels[:, -1] = levels[:, drift_start_s // step_s - 1]
+    refs = np.repeat(levels, step_s, axis=1)[:, :length]
+    return refs, (drift_start_s - 1, length - 1)
+
+
+def long_run(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, n_plants: int = 50, length: int = 3600,
+             step_s: int = 120, block_s: int = 600, warmup_s: int = 60, drift_start_s: int = 600,
+             perturbation: float = 0.05, seed: int = 4, noise: Noise | None = None,
+             **options) -> LongRunResult:
+    """One long closed loop per plant (default one hour, a new random step every 2 min, 50 plants at ±5 %,
+    noise-free): M-RMSE per ``block_s`` block, saturated share, the largest inputs after ``warmup_s``, the
+    input drift between two moments at the same set-point (:func:`long_run_references`), divergences."""
+    check_int("n_plants", n_plants)
+    block_s = check_int("block_s [s]", block_s)
+    warmup_s = check_int("warmup_s [s]", warmup_s, 0)
+    refs, moments = long_run_references(n_plants, length=length, step_s=step_s, drift_start_s=drift_start_s,
+                                        seed=_sub_seed(seed, 2))
+    if warmup_s >= length or block_s > length:
+        raise ValueError(f"warmup_s ({warmup_s} s) and block_s ({block_s} s) must be shorter than the run "
+                         f"({length} s)")
+    plants = sample_plants(n_plants, perturbation, seed=_sub_seed(seed, 1))
+    res = compare(controllers, plants, refs, noise=noise, seed=seed, title="long run",
+                  settings={"perturbation": perturbation}, **{k: v for k, v in options.items() if k != "length"})
+    settings = {"n_plants": n_plants, "length": length, "step_s": step_s, "block_s": block_s,
+                "warmup_s": warmup_s, "drift_s": list(moments), "perturbation": perturbation, "seed": seed,
+                "controllers": list(controllers)}
+    return LongRunResult(comparison=res, settings=settings, notes=list(res.notes))
+
+
+def disturbance_scenarios(n_plants: int, *, length: int = 600, constants: Sequence[str] = FEED_DISTURBANCES,
+                          changes: Sequence[float] = DISTURBANCE_CHANGES, seed: int | None = None):
+    """The seeded episodes of the disturbance-rejection section.
+
+    Per plant: one step of every ``change`` in every constant (at a time uniform in [1/3, 1/2] of the
+    episode, X2 held at a set-point uniform in [20, 25] %); one mixed case (a random one of those steps,
+    and a reference step of ±[1, 3] % 10-20 % of the episode later); one hold with no disturbance.
+
+    Returns ``(rows, refs (E, length) [%], schedules)``: a dict per episode (``plant``, ``scenario``,
+    ``constant``, ``change``, ``disturbance time [s]``, ``set-point [%]``), the references and one
+    :class:`~ctxctrl.disturbances.DisturbanceSchedule` per episode (empty for a hold).
+    """
+    check_int("n_plants", n_plants)
+    length = check_int("length [samples]", length, MIN_DISTURBANCE_LENGTH, MAX_EPISODE_S)
+    constants, changes = tuple(constants), tuple(changes)
+    if not constants or not changes:
+        raise ValueError("constants and changes must not be empty")
+    DisturbanceSchedule([(0.0, c, ch) for c in constants for ch in changes])  # names the bad row, if any
+    rng = np.random.default_rng(seed)
+    rows, refs, schedules = [], [], []
+    for p in range(n_plants):
+        cases = [("step", c, ch) for c in constants for ch in changes]
+        cases.append(("mixed",) + cases[int(rng.integers(len(cases)))][1:])
+        cases.append(("hold", "", 0.0))
+        for scenario, constant, change in cases:
+            level = float(rng.uniform(20.0, 25.0))
+            ref = np.full(length, level)
+            t_d = 0 if scenario == "hold" else int(rng.integers(length // 3, length // 2 + 1))
+            if scenario == "mixed":
+                t_r = t_d + int(rng.integers(length // 10, length // 5 + 1))
+                ref[t_r:] = np.clip(level + rng.choice([-1, 1]) * rng.uniform(1.0, 3.0), 20.0, 25.0)
+            rows.append({"plant": p, "scenario": scenario, "constant": constant or "none", "change": change,
+                         "disturbance time [s]": t_d, "set-point [%]": level})
+            refs.append(ref)
+            schedules.append(DisturbanceSchedule([] if scenario == "hold" else [(float(t_d), constant, change)]))
+    return rows, np.array(refs), schedules
+
+
+def disturbance_rejection(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, n_plants: int = 5,
+                          length: int = 600, constants: Sequence[str] = FEED_DISTURBANCES,
+                          changes: Sequence[float] = DISTURBANCE_CHANGES, perturbation: float = 0.05,
+                          seed: int = 5, noise: Noise | None = None, band_pct: float = 0.1, tail_s: int | None = None,
+                          **options) -> DisturbanceResult:
+    """Disturbance rejection (see :func:`disturbance_scenarios`) on ``n_plants`` plants of the ±5 % class,
+    noise-free by default: every controller on the same episodes, metrics against the set-point after
+    the disturbance (:class:`~ctxctrl.reports.DisturbanceResult`): settling to ±``band_pct`` [%], the steady
+    offset as the mean error over the last ``tail_s`` seconds (default 30 s, at most a third of the episode)."""
+    rows, refs, schedules = disturbance_scenarios(n_plants, length=length, constants=constants, changes=changes,
+                                                  seed=_sub_seed(seed, 2))
+    if not (isinstance(band_pct, (int, float)) and math.isfinite(band_pct) and band_pct > 0):
+        raise ValueError(f"band_pct (settling band) must be a number > 0 %; got {band_pct!r}")
+    tail_s = min(30, length // 3) if tail_s is None else check_int("tail_s (window of the steady offset) [s]", tail_s)
+    if tail_s > length // 3:
+        raise ValueError(f"tail_s must be at most a third of the episode ({length // 3} s); got {tail_s}")
+    base = sample_plants(n_plants, perturbation, seed=_sub_seed(seed, 1))
+    index = np.array([r["plant"] for r in rows])
+    plants = PlantBatch(base.theta[index])
+    theta_t = np.concatenate([sch.apply(plants.theta[i:i + 1], length) for i, sch in enumerate(schedules)])
+    res = compare(controllers, plants, refs, noise=noise, seed=seed, title="disturbance rejection",
+                  settings={"perturbation": perturbation}, disturbances=theta_t,
+                  **{k: v for k, v in options.items() if k != "length"})
+    settings = {"n_plants": n_plants, "length": length, "constants": list(constants), "changes": list(changes),
+                "perturbation": perturbation, "seed": seed, "band_pct": float(band_pct), "tail_s": tail_s,
+                "controllers": list(controllers)}
+    return DisturbanceResult(comparison=res, scenarios=rows, settings=settings, notes=list(res.notes))
+
+
 # ------------------------------------------------------------------------------------------------- CLI
 
-SECTIONS = tuple(SECTION_PREFIX)  #: ("paper", "noise-free", "robustness")
+SECTIONS = tuple(SECTION_PREFIX)  #: ("paper", "noise-free", "robustness", "noise-sweep", "long-run", "disturbances")
+_EKF_ROWS = ("nmpc-oracle-10-ekf", "nmpc-id-10-ekf")
+#: Controllers of each section when ``--controllers`` is not given: the paper protocol shows the NMPCs with
+#: the EKF beside the true-state rows; the noise sweep compares output-feedback controllers (plus the
+#: true-state oracle as a bound); the disturbance section adds the offset-free NMPCs.
+SECTION_CONTROLLERS = {
+    "paper": CONTROLLER_NAMES + _EKF_ROWS,
+    "noise-free": CONTROLLER_NAMES,
+    "robustness": CONTROLLER_NAMES,
+    "noise-sweep": ("contextual", "nmpc-oracle-10") + _EKF_ROWS + ("nmpc-id-10-of", "pid"),
+    "long-run": ("contextual", "nmpc-oracle-10", "nmpc-id-10", "nmpc-id-10-of", "pid"),
+    "disturbances": ("contextual", "nmpc-oracle-10", "nmpc-id-10", "nmpc-oracle-10-of", "nmpc-id-10-of", "pid"),
+}
 
 
 def configure_parser(parser) -> None:
@@ -409,15 +608,30 @@ def configure_parser(parser) -> None:
     parser.add_argument("--out", default="results/evaluate", help="output folder (JSON, CSV, HTML)")
     parser.add_argument("--sections", default=",".join(SECTIONS),
                         help=f"comma-separated subset of {', '.join(SECTIONS)}")
-    parser.add_argument("--controllers", default=",".join(DEFAULT_CONTROLLERS),
-                        help="comma-separated names: contextual, pid, nmpc-oracle-<N>, nmpc-id-<N>")
+    parser.add_argument("--controllers", default=None,
+                        help="comma-separated names: contextual, pid, nmpc-oracle-<N>, nmpc-id-<N>, each NMPC "
+                             "optionally ending in -ekf (EKF on the measured output) or -of (offset-free); "
+                             "default: each section's own set (ctxctrl.evaluate.SECTION_CONTROLLERS)")
     parser.add_argument("--seed", type=int, default=0, help="base seed; each section derives its own")
     parser.add_argument("--paper-plants", type=int, default=20, help="plants of the paper protocol")
     parser.add_argument("--noise-free-plants", type=int, default=100, help="plants of the noise-free comparison")
     parser.add_argument("--robustness-plants", type=int, default=50, help="plants per perturbation level")
     parser.add_argument("--levels", default=",".join(f"{v * 100:g}" for v in ROBUSTNESS_LEVELS),
                         help="perturbation levels of the robustness map [± %%], comma-separated")
-    parser.add_argument("--length", type=int, default=100, help="episode length [samples of 1 s]")
+    parser.add_argument("--length", type=int, default=100,
+                        help="episode length [samples of 1 s] of paper, noise-free, robustness and noise-sweep")
+    parser.add_argument("--noise-levels", default=",".join(f"{v:g}" for v in NOISE_LEVELS),
+                        help="noise sweep: multiples of the paper's variances (0.1 / 0.1), comma-separated")
+    parser.add_argument("--noise-plants", type=int, default=20, help="plants of the noise sweep")
+    parser.add_argument("--long-plants", type=int, default=50, help="plants of the long run")
+    parser.add_argument("--long-length", type=int, default=3600, help="long run length [samples of 1 s]")
+    parser.add_argument("--long-step", type=int, default=120, help="long run: hold of each reference level [s]")
+    parser.add_argument("--long-block", type=int, default=600, help="long run: block of the M-RMSE table [s]")
+    parser.add_argument("--drift-start", type=int, default=600,
+                        help="long run: first moment of the input drift [s] (a multiple of --long-step)")
+    parser.add_argument("--disturbance-plants", type=int, default=5, help="plants of the disturbance section")
+    parser.add_argument("--disturbance-length", type=int, default=600,
+                        help=f"disturbance episode length [samples of 1 s], >= {MIN_DISTURBANCE_LENGTH}")
     parser.add_argument("--workers", type=int, default=None,
                         help=f"NMPC worker processes (default min(2, cpu count) = {default_workers()})")
     parser.add_argument("--contextual", default=None, help="checkpoint of the contextual controller")
@@ -444,11 +658,13 @@ def _check_args(args) -> dict:
     if bad or not sections:
         raise ValueError(f"--sections: unknown {bad or sections}; allowed: {', '.join(SECTIONS)}")
     sections = list(dict.fromkeys(sections))
-    controllers = list(dict.fromkeys(_split(args.controllers)))
-    if not controllers:
+    chosen = None if args.controllers is None else list(dict.fromkeys(_split(args.controllers)))
+    if chosen is not None and not chosen:
         raise ValueError(f"--controllers is empty; allowed: contextual, pid, nmpc-oracle-<N>, nmpc-id-<N>")
-    for name in controllers:
+    for name in chosen or ():
         parse_controller_name(name)
+    per_section = {s: list(chosen or SECTION_CONTROLLERS[s]) for s in sections}
+    controllers = list(dict.fromkeys(n for s in sections for n in per_section[s]))
     try:
         levels = [float(v) / 100 for v in _split(args.levels)]
     except ValueError:
@@ -459,11 +675,29 @@ def _check_args(args) -> dict:
         except ValueError:
             raise ValueError(f"--levels must be distinct perturbation levels in [0, {MAX_PERTURBATION * 100:g}] %, "
                              f"comma-separated; got {args.levels!r}") from None
+    noise_levels = None
+    if "noise-sweep" in sections:
+        try:
+            noise_levels = check_noise_levels([float(v) for v in _split(args.noise_levels)])
+        except ValueError as exc:
+            raise ValueError(f"--noise-levels {args.noise_levels!r}: {exc}") from None
     plants = {"paper": ("--paper-plants", args.paper_plants), "noise-free": ("--noise-free-plants", args.noise_free_plants),
-              "robustness": ("--robustness-plants", args.robustness_plants)}
+              "robustness": ("--robustness-plants", args.robustness_plants),
+              "noise-sweep": ("--noise-plants", args.noise_plants), "long-run": ("--long-plants", args.long_plants),
+              "disturbances": ("--disturbance-plants", args.disturbance_plants)}
     for section in sections:
         check_int(*plants[section])
     check_int("--length [samples]", args.length)
+    if "long-run" in sections:  # the same checks the experiment makes, before --out is touched
+        check_int("--long-length [samples]", args.long_length, 1, MAX_EPISODE_S)
+        check_int("--long-step [s]", args.long_step)
+        check_int("--drift-start [s]", args.drift_start)
+        long_run_references(1, length=args.long_length, step_s=args.long_step, drift_start_s=args.drift_start)
+        block = check_int("--long-block [s]", args.long_block)
+        if block > args.long_length:
+            raise ValueError(f"--long-block ({block} s) must not exceed --long-length ({args.long_length} s)")
+    if "disturbances" in sections:
+        check_int("--disturbance-length [samples]", args.disturbance_length, MIN_DISTURBANCE_LENGTH, MAX_EPISODE_S)
     if args.workers is not None:
         check_int("--workers", args.workers)
     check_device(args.device)  # a bad --device is an error, not a skipped controller
@@ -475,21 +709,33 @@ def _check_args(args) -> dict:
         if ctrl is None and controllers == ["contextual"]:
             raise ValueError(f"no controller to run: {note}")
         contextual = note or None
-    return {"sections": sections, "controllers": controllers, "levels": levels, "contextual_note": contextual}
+    return {"sections": sections, "controllers": controllers, "per_section": per_section, "levels": levels,
+            "noise_levels": noise_levels, "contextual_note": contextual}
 
 
 def _run_section(section: str, args, checked: dict, common: dict, progress, folder: Path):
     """Run one section and save its files into ``folder``; returns ``(result, paths by kind)``."""
-    controllers = checked["controllers"]
+    controllers = checked["per_section"][section]
     prefix = SECTION_PREFIX[section]
     if section == "paper":
         res = paper_protocol(controllers, n_plants=args.paper_plants, seed=args.seed, progress=progress, **common)
     elif section == "noise-free":
         res = noise_free_comparison(controllers, n_plants=args.noise_free_plants, seed=args.seed + 1,
                                     progress=progress, **common)
-    else:
+    elif section == "robustness":
         res = robustness_map(controllers, levels=checked["levels"], n_plants=args.robustness_plants,
                              seed=args.seed + 2, progress=progress, **common)
+    elif section == "noise-sweep":
+        res = noise_sweep(controllers, levels=checked["noise_levels"], n_plants=args.noise_plants,
+                          seed=args.seed + 3, progress=progress, **common)
+    elif section == "long-run":
+        res = long_run(controllers, n_plants=args.long_plants, length=args.long_length, step_s=args.long_step,
+                       block_s=args.long_block, drift_start_s=args.drift_start, seed=args.seed + 4,
+                       progress=progress, **{k: v for k, v in common.items() if k != "length"})
+    else:
+        res = disturbance_rejection(controllers, n_plants=args.disturbance_plants, length=args.disturbance_length,
+                                    seed=args.seed + 5, progress=progress,
+                                    **{k: v for k, v in common.items() if k != "length"})
     return res, res.save(folder, prefix, html=not args.no_html)
 
 

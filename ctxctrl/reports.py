@@ -1,4 +1,5 @@
-"""Result objects of the experiments: :class:`ComparisonResult` and :class:`RobustnessResult`.
+"""Result objects of the experiments: :class:`ComparisonResult`, the sweeps (:class:`RobustnessResult`,
+:class:`NoiseSweepResult`), :class:`LongRunResult` and :class:`DisturbanceResult`.
 
 They live beside :class:`~ctxctrl.results.Trajectory` and, like it, know their tables (``summary_frame``,
 ``metrics_frame``), their markdown, their JSON (``to_dict``), their figures and their files (``save``).
@@ -20,7 +21,8 @@ from .files import atomic_write_frame, atomic_write_text
 from .plant import PlantBatch
 from .results import comparison_figure, metrics_frame
 
-__all__ = ["ComparisonResult", "RobustnessResult", "markdown_table", "jsonable", "write_html"]
+__all__ = ["ComparisonResult", "RobustnessResult", "NoiseSweepResult", "LongRunResult", "DisturbanceResult",
+           "markdown_table", "jsonable", "write_html"]
 
 
 def markdown_table(frame, floatfmt: str = "{:.4g}") -> str:
@@ -219,41 +221,47 @@ def write_html(path, title: str, summary_md: str, figures: dict) -> None:
 
 
 @dataclass(frozen=True)
-class RobustnessResult:
-    """Error of each controller vs the perturbation level of the plant class (one comparison per level)."""
+class _SweepResult:
+    """One comparison per level of a swept setting (shared by :class:`RobustnessResult` and
+    :class:`NoiseSweepResult`): tables with one row per level, a curve per controller, files."""
 
-    levels: tuple           #: perturbation levels (0.05 = ±5 %)
+    levels: tuple           #: the swept values, in the order run
     results: tuple          #: ComparisonResult per level, same order
     settings: dict = field(default_factory=dict)
     notes: list = field(default_factory=list)
 
+    level_column = "level"  #: column of the level in the tables (with its unit)
+    level_scale = 1.0       #: level -> value in that column
+    title = "sweep"
+    figure_title = "M-RMSE vs level"
+    default_prefix = "sweep"
+
     def to_frame(self):
-        """Per-episode metrics with a ``perturbation [%]`` column."""
+        """Per-episode metrics with a column for the level."""
         import pandas as pd
 
         frames = []
         for level, res in zip(self.levels, self.results):
             f = res.metrics_frame()
-            f.insert(0, "perturbation [%]", level * 100)
+            f.insert(0, self.level_column, level * self.level_scale)
             frames.append(f)
         return pd.concat(frames, ignore_index=True)
 
     def summary_frame(self, statistic: str = "median"):
-        """Rows = perturbation [%], columns = controllers; values: ``"median"`` M-RMSE [%] over all
+        """Rows = levels, columns = controllers; values: ``"median"`` M-RMSE [%] over all
         episodes (a diverged one counts as inf), ``"mean"`` M-RMSE [%] over the episodes that did not
         diverge, or ``"diverged"``, the number of episodes whose plant left its physical range."""
         if statistic not in ("mean", "median", "diverged"):
             raise ValueError(f"statistic must be 'mean', 'median' or 'diverged'; got {statistic!r}")
+        frame = self.to_frame()
         if statistic == "diverged":
-            frame = self.to_frame()
-            table = frame.pivot_table(index="perturbation [%]", columns="controller", values="diverged",
+            table = frame.pivot_table(index=self.level_column, columns="controller", values="diverged",
                                       aggfunc="sum", sort=False)
             table.columns.name = None
             return table.reset_index()
-        frame = self.to_frame()
         if statistic == "mean":  # over episodes that stayed physical; see the "diverged" table
             frame = frame[~frame["diverged"].astype(bool)]
-        table = frame.pivot_table(index="perturbation [%]", columns="controller", values="M-RMSE [%]",
+        table = frame.pivot_table(index=self.level_column, columns="controller", values="M-RMSE [%]",
                                   aggfunc=statistic, sort=False)
         table.columns.name = None
         return table.reset_index()
@@ -264,22 +272,24 @@ class RobustnessResult:
         text += "\n\ndiverged episodes (plant left its physical range)\n\n" + markdown_table(self.summary_frame("diverged"))
         return text + "".join(f"\n\n_{note}_" for note in self.notes)
 
+    def _decorate(self, fig) -> None:
+        """Hook for a sweep's own marks on the figure."""
+
     def figure(self):
-        """Median M-RMSE (line) and inter-quartile range (error bars) vs perturbation level."""
+        """Median M-RMSE (line) and inter-quartile range (error bars) vs level."""
         import plotly.graph_objects as go
 
         frame = self.to_frame()
         fig = go.Figure()
         for name, g in frame.groupby("controller", sort=False):
-            stats = g.groupby("perturbation [%]")["M-RMSE [%]"]
+            stats = g.groupby(self.level_column)["M-RMSE [%]"]
             med, q1, q3 = stats.median(), stats.quantile(0.25), stats.quantile(0.75)
             fig.add_scatter(x=med.index, y=med.values, name=name, mode="lines+markers",
                             error_y=dict(type="data", symmetric=False, array=(q3 - med).values,
                                          arrayminus=(med - q1).values))
-        fig.add_vline(x=5, line_dash="dot", annotation_text="training class ±5 %")
-        fig.update_layout(title="robustness: M-RMSE vs perturbation of the 19 constants",
-                          xaxis_title="perturbation level [± %]", yaxis_title="M-RMSE [%] (median, IQR)",
-                          yaxis_type="log")
+        self._decorate(fig)
+        fig.update_layout(title=self.figure_title, xaxis_title=self.level_column,
+                          yaxis_title="M-RMSE [%] (median, IQR)", yaxis_type="log")
         return fig
 
     def to_dict(self) -> dict:
@@ -290,16 +300,299 @@ class RobustnessResult:
                           "diverged": self.summary_frame("diverged").to_dict(orient="records"),
                           "per_level": [r.summary_frame().to_dict(orient="records") for r in self.results]})
 
-    def save(self, folder, prefix: str = "robustness", html: bool = True) -> dict:
-        folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        paths = {"json": folder / f"{prefix}.json", "summary_csv": folder / f"{prefix}_summary.csv",
-                 "episodes_csv": folder / f"{prefix}_episodes.csv"}
-        atomic_write_text(paths["json"], json.dumps(self.to_dict(), indent=1, ensure_ascii=False))
-        atomic_write_frame(paths["summary_csv"], self.summary_frame())
-        atomic_write_frame(paths["episodes_csv"], self.to_frame())
-        if html:
-            paths["html"] = folder / f"{prefix}.html"
-            write_html(paths["html"], "robustness map", self.markdown(), {"M-RMSE vs perturbation": self.figure()})
-        return paths
+    def save(self, folder, prefix: str | None = None, html: bool = True) -> dict:
+        """Write ``<prefix>.json``, ``<prefix>_summary.csv`` (median table), ``<prefix>_episodes.csv`` and
+        ``<prefix>.html`` into ``folder``; returns the paths by kind."""
+        return _save_files(self, folder, prefix or self.default_prefix, html,
+                           {self.figure_title: self.figure()} if html else {})
 
+
+def _save_files(result, folder, prefix: str, html: bool, figures: dict) -> dict:
+    """The files every section result writes: JSON (``to_dict``), summary and episode CSVs, HTML page."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = {"json": folder / f"{prefix}.json", "summary_csv": folder / f"{prefix}_summary.csv",
+             "episodes_csv": folder / f"{prefix}_episodes.csv"}
+    atomic_write_text(paths["json"], json.dumps(result.to_dict(), indent=1, ensure_ascii=False))
+    atomic_write_frame(paths["summary_csv"], result.summary_frame())
+    atomic_write_frame(paths["episodes_csv"], result.to_frame())
+    if html:
+        paths["html"] = folder / f"{prefix}.html"
+        write_html(paths["html"], result.title, result.markdown(), figures)
+    return paths
+
+
+class RobustnessResult(_SweepResult):
+    """Error of each controller vs the perturbation level of the plant class (one comparison per level;
+    ``levels`` are fractions, 0.05 = ±5 %)."""
+
+    level_column = "perturbation [%]"
+    level_scale = 100.0
+    title = "robustness map"
+    figure_title = "robustness: M-RMSE vs perturbation of the 19 constants"
+    default_prefix = "robustness"
+
+    def _decorate(self, fig) -> None:
+        fig.add_vline(x=5, line_dash="dot", annotation_text="training class ±5 %")
+
+
+class NoiseSweepResult(_SweepResult):
+    """Error of each controller vs the noise level (one comparison per level; ``levels`` are multiples of
+    the paper's variances, process 0.1 and measurement 0.1: 1.0 = the paper's noise)."""
+
+    level_column = "noise [× paper variances]"
+    title = "noise-level sweep"
+    figure_title = "noise sweep: M-RMSE vs noise level (× the paper's variances 0.1 / 0.1)"
+    default_prefix = "noise_sweep"
+
+    def _decorate(self, fig) -> None:
+        fig.add_vline(x=1, line_dash="dot", annotation_text="paper's noise")
+        fig.update_layout(yaxis_type="linear")
+
+
+def _summary_rows(frame, columns: dict):
+    """One row per controller of ``frame`` (per-episode rows): ``columns`` maps an output column to
+    ``(input column, statistic)`` with statistic a pandas aggregation name or a callable."""
+    import pandas as pd
+
+    rows = []
+    for name, g in frame.groupby("controller", sort=False):
+        row = {"controller": name, "episodes": len(g)}
+        for out, (col, stat) in columns.items():
+            values = g[col]
+            row[out] = float(stat(values) if callable(stat) else values.agg(stat))
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+@dataclass(frozen=True)
+class LongRunResult:
+    """Long closed-loop runs (one hour, a new step every 2 min): tracking per block, saturation, how large
+    the inputs get and how far they drift between two moments at the same set-point.
+
+    ``comparison`` holds the trajectories; ``settings`` has ``block_s`` (length of a block [s]),
+    ``warmup_s`` (the first seconds left out of the largest input) and ``drift_s`` (the two moments [s]
+    whose inputs are compared; the reference is the same at both).
+    """
+
+    comparison: ComparisonResult
+    settings: dict = field(default_factory=dict)
+    notes: list = field(default_factory=list)
+
+    title = "long run"
+
+    def _blocks(self, n: int) -> list[tuple[int, int]]:
+        size = int(self.settings["block_s"])
+        return [(k, min(n, k + size)) for k in range(0, n, size)]
+
+    def to_frame(self):
+        """Per episode: M-RMSE per block [%], share of saturated samples [%], largest P100 / F200 after
+        the warm-up, |Δu| between the two drift moments per input, diverged."""
+        import pandas as pd
+
+        warm, (ta, tb) = int(self.settings["warmup_s"]), (int(t) for t in self.settings["drift_s"])
+        frames = []
+        for name, t in self.comparison.trajectories.items():
+            n = t.time_s.shape[0]
+            err2 = (t.y_d - t.y_true) ** 2
+            cols = {"controller": [name] * t.batch_size, "episode": np.arange(t.batch_size)}
+            for a, b in self._blocks(n):
+                m = np.sqrt(np.mean(err2[:, a:b], axis=1))
+                cols[f"M-RMSE {a}-{b} s [%]"] = np.where(t.diverged, np.inf, m)
+            cols["saturated samples [%]"] = 100 * t.saturated.any(axis=2).mean(axis=1)
+            cols["max P100 after warm-up [kPa]"] = np.nanmax(t.u[:, warm:, 0], axis=1)
+            cols["max F200 after warm-up [kg/min]"] = np.nanmax(t.u[:, warm:, 1], axis=1)
+            cols["P100 drift [kPa]"] = np.abs(t.u[:, tb, 0] - t.u[:, ta, 0])
+            cols["F200 drift [kg/min]"] = np.abs(t.u[:, tb, 1] - t.u[:, ta, 1])
+            cols["diverged"] = t.diverged
+            frames.append(pd.DataFrame(cols))
+        return pd.concat(frames, ignore_index=True)
+
+    def block_columns(self) -> list[str]:
+        return [c for c in self.to_frame().columns if c.startswith("M-RMSE ")]
+
+    def summary_frame(self):
+        """One row per controller: median M-RMSE per block [%], worst block / first block (median), mean
+        share of saturated samples [%], largest P100 / F200 after the warm-up (over all episodes),
+        median and max drift per input, diverged episodes."""
+        frame = self.to_frame()
+        blocks = [c for c in frame.columns if c.startswith("M-RMSE ")]
+        cols = {f"{c[:-4]} median [%]": (c, "median") for c in blocks}
+        cols.update({"saturated samples mean [%]": ("saturated samples [%]", "mean"),
+                     "max P100 after warm-up [kPa]": ("max P100 after warm-up [kPa]", "max"),
+                     "max F200 after warm-up [kg/min]": ("max F200 after warm-up [kg/min]", "max"),
+                     "P100 drift median [kPa]": ("P100 drift [kPa]", "median"),
+                     "P100 drift max [kPa]": ("P100 drift [kPa]", "max"),
+                     "F200 drift median [kg/min]": ("F200 drift [kg/min]", "median"),
+                     "F200 drift max [kg/min]": ("F200 drift [kg/min]", "max"),
+                     "diverged": ("diverged", "sum")})
+        out = _summary_rows(frame, cols)
+        med = [f"{c[:-4]} median [%]" for c in blocks]
+        out.insert(2 + len(med), "worst / first block", out[med].max(axis=1) / out[med[0]])
+        return out
+
+    def markdown(self) -> str:
+        s = self.settings
+        text = (f"{s.get('n_plants')} plants ±{s.get('perturbation', 0) * 100:g} %, {s.get('length')} s, a new step "
+                f"every {s.get('step_s')} s; drift between {s['drift_s'][0]} s and {s['drift_s'][1]} s "
+                f"(same set-point); largest input after {s['warmup_s']} s\n\n")
+        text += markdown_table(self.summary_frame())
+        return text + "".join(f"\n\n_{note}_" for note in self.notes)
+
+    def block_figure(self):
+        """Median M-RMSE per block vs time, one line per controller."""
+        import plotly.graph_objects as go
+
+        frame = self.to_frame()
+        blocks = [c for c in frame.columns if c.startswith("M-RMSE ")]
+        fig = go.Figure()
+        for name, g in frame.groupby("controller", sort=False):
+            fig.add_scatter(x=[c[7:-4] for c in blocks], y=[g[c].median() for c in blocks], name=name,
+                            mode="lines+markers")
+        fig.update_layout(title="long run: M-RMSE per block (median over plants)", xaxis_title="block",
+                          yaxis_title="M-RMSE [%]")
+        return fig
+
+    def input_figure(self):
+        """Median and range over plants of both inputs vs time, per controller (shows drift)."""
+        from plotly.subplots import make_subplots
+
+        fig = make_subplots(rows=2, cols=1, shared_xaxes=True, subplot_titles=("P100 [kPa]", "F200 [kg/min]"))
+        for i, (name, t) in enumerate(self.comparison.trajectories.items()):
+            for j in range(2):
+                fig.add_scatter(x=t.time_s, y=np.nanmedian(t.u[:, :, j], axis=0), name=f"{name} median",
+                                legendgroup=name, showlegend=j == 0, row=j + 1, col=1)
+                fig.add_scatter(x=t.time_s, y=np.nanmax(t.u[:, :, j], axis=0), name=f"{name} max",
+                                legendgroup=name, showlegend=j == 0, line=dict(dash="dot"), row=j + 1, col=1)
+        fig.update_layout(title="long run: inputs over time (median and max over plants)", xaxis2_title="time [s]")
+        return fig
+
+    def to_dict(self) -> dict:
+        return jsonable({"title": self.title, "settings": self.settings, "notes": list(self.notes),
+                         "summary": self.summary_frame().to_dict(orient="records"),
+                         "episodes": self.to_frame().to_dict(orient="records")})
+
+    def save(self, folder, prefix: str = "long_run", html: bool = True) -> dict:
+        """JSON, summary and episode CSVs and an HTML page (block and input figures) into ``folder``."""
+        figures = {"M-RMSE per block": self.block_figure(), "inputs": self.input_figure()} if html else {}
+        return _save_files(self, folder, prefix, html, figures)
+
+
+@dataclass(frozen=True)
+class DisturbanceResult:
+    """Disturbance rejection: every controller on the same seeded scenarios (a step in one feed constant
+    while X2 is held at a set-point, a mixed case with a reference step too, and a hold with no
+    disturbance).
+
+    ``scenarios`` has one row per episode: ``scenario`` ("step", "mixed" or "hold"), ``constant``,
+    ``change`` (relative), ``disturbance time [s]`` (0 for a hold), ``set-point [%]``; the metrics are
+    taken against the reference ``r`` from the disturbance time on (the whole episode for a hold).
+    ``settings["band_pct"]`` is the settling band [%], ``settings["tail_s"]`` the end window of the steady
+    offset [s].
+    """
+
+    comparison: ComparisonResult
+    scenarios: list
+    settings: dict = field(default_factory=dict)
+    notes: list = field(default_factory=list)
+
+    title = "disturbance rejection"
+
+    def to_frame(self):
+        """Per episode: the scenario, M-RMSE against the set-point after the disturbance [%], integrated
+        absolute error [%·s], peak deviation [%], settling time to ±band [s] (inf: not settled at the
+        end), steady offset at the end [%] (|mean error| over the last ``tail_s``), diverged."""
+        import pandas as pd
+
+        band, tail = float(self.settings["band_pct"]), int(self.settings["tail_s"])
+        scen = pd.DataFrame(self.scenarios)
+        frames = []
+        for name, t in self.comparison.trajectories.items():
+            e = t.r - t.y_true  # (B, N) [%], NaN after a divergence
+            n = e.shape[1]
+            k0 = scen["disturbance time [s]"].to_numpy().astype(int)
+            after = np.arange(n)[None, :] >= k0[:, None]
+            err = np.where(after, e, np.nan)
+            outside = after & ~(np.abs(e) <= band)  # NaN counts as outside
+            last_out = np.where(outside.any(axis=1), n - 1 - np.argmax(outside[:, ::-1], axis=1), -1)
+            settle = np.where(last_out < 0, 0.0, (last_out + 1 - k0).astype(float))
+            settle = np.where(last_out == n - 1, np.inf, settle)
+            f = scen.copy()
+            f.insert(0, "controller", name)
+            f.insert(1, "episode", np.arange(t.batch_size))
+            f["M-RMSE after disturbance [%]"] = np.sqrt(np.nanmean(err ** 2, axis=1))
+            f["IAE [%·s]"] = np.nansum(np.abs(err), axis=1)
+            f["peak deviation [%]"] = np.nanmax(np.abs(err), axis=1)
+            f["settling time [s]"] = settle
+            f["steady offset [%]"] = np.abs(np.mean(e[:, n - tail:], axis=1))
+            f["diverged"] = t.diverged
+            for col in ("M-RMSE after disturbance [%]", "IAE [%·s]", "peak deviation [%]", "steady offset [%]"):
+                f[col] = np.where(t.diverged, np.inf, f[col])
+            frames.append(f)
+        return pd.concat(frames, ignore_index=True)
+
+    def summary_frame(self):
+        """One row per controller (disturbed episodes: steps and mixed): median M-RMSE after the
+        disturbance, median and mean IAE, median peak, median settling time, median and max steady
+        offset, and the largest offset of the undisturbed holds; diverged episodes."""
+        import pandas as pd
+
+        frame = self.to_frame()
+        dist = frame[frame["scenario"] != "hold"]
+        rows = _summary_rows(dist, {
+            "M-RMSE after disturbance median [%]": ("M-RMSE after disturbance [%]", "median"),
+            "IAE median [%·s]": ("IAE [%·s]", "median"), "IAE mean [%·s]": ("IAE [%·s]", "mean"),
+            "peak deviation median [%]": ("peak deviation [%]", "median"),
+            "settling time median [s]": ("settling time [s]", "median"),
+            "steady offset median [%]": ("steady offset [%]", "median"),
+            "steady offset max [%]": ("steady offset [%]", "max"),
+            "diverged": ("diverged", "sum")})
+        hold = frame[frame["scenario"] == "hold"].groupby("controller", sort=False)["steady offset [%]"].max()
+        if len(rows):
+            rows.insert(len(rows.columns) - 1, "hold offset max [%]",
+                        [float(hold.get(c, np.nan)) for c in rows["controller"]])
+        return rows if len(rows) else pd.DataFrame()
+
+    def hold_frame(self):
+        """Offset per plant [%] at the end of the undisturbed hold: rows = plant, columns = controllers."""
+        frame = self.to_frame()
+        hold = frame[frame["scenario"] == "hold"]
+        table = hold.pivot_table(index="plant", columns="controller", values="steady offset [%]", sort=False)
+        table.columns.name = None
+        return table.reset_index()
+
+    def markdown(self) -> str:
+        s = self.settings
+        text = (f"{s.get('n_plants')} plants ±{s.get('perturbation', 0) * 100:g} %, {s.get('length')} s episodes; "
+                f"steps of {', '.join(f'{c * 100:+g} %' for c in s.get('changes', []))} in "
+                f"{', '.join(s.get('constants', []))}; settling band ±{s['band_pct']:g} %, offset over the last "
+                f"{s['tail_s']} s\n\n")
+        text += markdown_table(self.summary_frame())
+        text += f"\n\nundisturbed {s.get('length')}-s hold: steady offset per plant [%]\n\n" + markdown_table(self.hold_frame())
+        return text + "".join(f"\n\n_{note}_" for note in self.notes)
+
+    def figure(self):
+        """IAE per controller and disturbed constant (boxes)."""
+        import plotly.graph_objects as go
+
+        frame = self.to_frame()
+        frame = frame[frame["scenario"] != "hold"]
+        fig = go.Figure()
+        for name, g in frame.groupby("controller", sort=False):
+            fig.add_box(x=g["constant"], y=g["IAE [%·s]"].replace(np.inf, np.nan), name=name)
+        fig.update_layout(boxmode="group", title="disturbance rejection: integrated absolute error",
+                          xaxis_title="disturbed constant", yaxis_title="IAE [%·s]")
+        return fig
+
+    def to_dict(self) -> dict:
+        return jsonable({"title": self.title, "settings": self.settings, "notes": list(self.notes),
+                         "summary": self.summary_frame().to_dict(orient="records"),
+                         "hold": self.hold_frame().to_dict(orient="records"),
+                         "episodes": self.to_frame().to_dict(orient="records")})
+
+    def save(self, folder, prefix: str = "disturbances", html: bool = True) -> dict:
+        """JSON, summary and episode CSVs and an HTML page (IAE boxes, a few responses) into ``folder``."""
+        figures = {}
+        if html:
+            figures = {"IAE": self.figure(), "responses": self.comparison.responses_figure()}
+        return _save_files(self, folder, prefix, html, figures)
