@@ -19,7 +19,7 @@ from .plant import N_PARAMETERS, PARAMETER_NAMES, PARAMETERS, TS
 from .settings import check_int
 
 __all__ = ["FEED_DISTURBANCES", "ConstantChange", "DisturbanceSchedule", "constants_over_time",
-           "random_feed_disturbances"]
+           "random_feed_disturbances", "TABLE_COLUMNS", "schedule_from_table"]
 
 #: The evaporator's classic unmeasured disturbances (Newell & Lee 1989).
 FEED_DISTURBANCES = ("F1", "X1", "T1", "T200")
@@ -157,3 +157,37 @@ def random_feed_disturbances(theta: np.ndarray, length: int, rng: np.random.Gene
         j = PARAMETER_NAMES.index(constants[which[b]])
         out[b, t >= when[b], j] *= 1 + change[b]
     return out
+
+
+#: Columns of a disturbance table (the dashboard's editor): time [s], constant, change, kind, ramp [s].
+TABLE_COLUMNS = ("time [s]", "constant", "change", "kind", "ramp [s]")
+
+
+def schedule_from_table(rows: Iterable[dict], length: int) -> DisturbanceSchedule:
+    """A checked schedule for an episode of ``length`` samples from table rows (dicts keyed by
+    :data:`TABLE_COLUMNS`; ``kind`` empty means ``"relative"``, ``ramp [s]`` empty means a step).
+
+    Rows with every cell empty are skipped; any other empty cell, an unknown constant, a change driving a
+    constant to <= 0, NaN or a time outside the episode is a ValueError naming the row (counted from 1,
+    as shown).
+    """
+    def empty(v) -> bool:
+        return v is None or (isinstance(v, str) and not v.strip()) or (isinstance(v, float) and math.isnan(v))
+
+    changes = []
+    for i, row in enumerate(rows, 1):
+        cells = {c: row.get(c) for c in TABLE_COLUMNS}
+        if all(empty(v) for v in cells.values()):
+            continue
+        missing = [c for c in ("time [s]", "constant", "change") if empty(cells[c])]
+        if missing:
+            raise ValueError(f"disturbance row {i}: {', '.join(missing)} missing")
+        changes.append((i, ConstantChange(cells["time [s]"], str(cells["constant"]).strip(), cells["change"],
+                                          "relative" if empty(cells["kind"]) else str(cells["kind"]).strip(),
+                                          0.0 if empty(cells["ramp [s]"]) else cells["ramp [s]"])))
+    for i, c in changes:  # each row alone first, so the message carries the row number the user sees
+        try:
+            DisturbanceSchedule([c]).check_length(length)
+        except ValueError as exc:
+            raise ValueError(str(exc).replace("disturbance row 1", f"disturbance row {i}")) from None
+    return DisturbanceSchedule([c for _, c in changes])

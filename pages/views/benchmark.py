@@ -9,6 +9,10 @@ from pages import checkpoint_path, csv_download, error, seed, solver_turn
 PAPER, NOISE_FREE, ROBUSTNESS = ("paper protocol (noisy, one shared reference)",
                                  "noise-free comparison (a reference per plant)",
                                  "robustness map (error vs perturbation level)")
+NOISE_SWEEP, LONG_RUN, DISTURBANCES = ("noise-level sweep (0-2 × the paper's noise)",
+                                       "long run (a step every 2 min; drift and saturation)",
+                                       "disturbance rejection (steps in F1, X1, T1, T200)")
+EXTRA_NAMES = ("nmpc-oracle-10-ekf", "nmpc-id-10-ekf", "nmpc-oracle-10-of", "nmpc-id-10-of")
 
 st.title("Benchmark")
 st.markdown("The paper's test (Sec. 5.3): fresh plants of the ± 5 % class, process and measurement noise, "
@@ -16,14 +20,19 @@ st.markdown("The paper's test (Sec. 5.3): fresh plants of the ± 5 % class, proc
             "NMPC runs one solve per plant and sample, so large runs take minutes.")
 
 with st.form("bench_form"):
-    experiment = st.radio("experiment", [PAPER, NOISE_FREE, ROBUSTNESS], key="bench_experiment")
+    experiment = st.radio("experiment", [PAPER, NOISE_FREE, ROBUSTNESS, NOISE_SWEEP, LONG_RUN, DISTURBANCES],
+                          key="bench_experiment")
     c1, c2 = st.columns([3, 1])
-    controllers = c1.multiselect("controllers (nmpc-<oracle|id>-<horizon>)", list(evaluate.CONTROLLER_NAMES),
+    controllers = c1.multiselect("controllers (nmpc-<oracle|id>-<horizon>[-ekf|-of])",
+                                 list(evaluate.CONTROLLER_NAMES) + list(EXTRA_NAMES),
                                  default=["contextual", "pid"] if checkpoint_path() else ["pid"],
                                  key="bench_controllers")
     n_plants = c2.number_input("plants (episodes)", 1, 200, 8, key="bench_n")
     levels = st.multiselect("robustness map: perturbation levels [± %]", [0, 5, 10, 15, 20, 25, 30, 40, 50],
                             default=[0, 5, 10, 20], key="bench_levels")
+    c1, c2 = st.columns(2)
+    long_s = c1.number_input("long run: length [s]", 240, 3600, 3600, 120, key="bench_long_s")
+    dist_s = c2.number_input("disturbances: episode length [s]", 60, 1200, 600, 30, key="bench_dist_s")
     go = st.form_submit_button("Run benchmark", type="primary")
 
 if go:
@@ -41,8 +50,14 @@ if go:
                     result = evaluate.paper_protocol(controllers, **options)
                 elif experiment == NOISE_FREE:
                     result = evaluate.noise_free_comparison(controllers, **options)
-                else:
+                elif experiment == ROBUSTNESS:
                     result = evaluate.robustness_map(controllers, levels=sorted(v / 100 for v in levels), **options)
+                elif experiment == NOISE_SWEEP:
+                    result = evaluate.noise_sweep(controllers, **options)
+                elif experiment == LONG_RUN:
+                    result = evaluate.long_run(controllers, length=int(long_s), **options)
+                else:
+                    result = evaluate.disturbance_rejection(controllers, length=int(dist_s), **options)
             st.session_state["bench_result"] = result
             bar.progress(1.0, text="done")
         except (ValueError, FileNotFoundError) as exc:
@@ -54,10 +69,23 @@ if result is None:
     st.stop()
 for note in result.notes:
     st.warning(note)
-if isinstance(result, evaluate.RobustnessResult):
-    st.subheader("Robustness map")
+if isinstance(result, (evaluate.LongRunResult, evaluate.DisturbanceResult)):
+    st.subheader(result.title)
+    st.dataframe(result.summary_frame(), hide_index=True, key="bench_section_summary")
+    figures = ({"M-RMSE per block": result.block_figure(), "inputs": result.input_figure()}
+               if isinstance(result, evaluate.LongRunResult) else
+               {"IAE": result.figure(), "responses": result.comparison.responses_figure()})
+    for i, (name, fig) in enumerate(figures.items()):
+        st.plotly_chart(fig, key=f"bench_section_fig{i}")
+    if isinstance(result, evaluate.DisturbanceResult):
+        st.markdown("undisturbed hold: steady offset per plant [%]")
+        st.dataframe(result.hold_frame(), hide_index=True, key="bench_hold")
+    csv_download("Per-episode metrics (CSV)", result.to_frame(), "benchmark_section_episodes.csv",
+                 key="bench_section_csv")
+elif isinstance(result, (evaluate.RobustnessResult, evaluate.NoiseSweepResult)):
+    st.subheader(result.title)
     st.plotly_chart(result.figure(), key="bench_robustness")
-    st.markdown("mean M-RMSE [%] per perturbation level")
+    st.markdown("mean M-RMSE [%] per level")
     st.dataframe(result.summary_frame("mean"), hide_index=True, key="bench_rob_table")
     episodes = result.to_frame()
     csv_download("Per-episode metrics (CSV)", episodes, "robustness_episodes.csv", key="bench_rob_csv")

@@ -6,12 +6,16 @@ from plotly.subplots import make_subplots
 
 import ctxctrl
 from ctxctrl import evaluate
-from ctxctrl.plant import MAX_PERTURBATION, PAPER_X0
+from ctxctrl.disturbances import schedule_from_table
+from ctxctrl.plant import MAX_PERTURBATION, PAPER_X0, PARAMETER_NAMES
 from pages import checkpoint_path, csv_download, error, previous_plants, seed, solver_turn
 
 CONTEXTUAL, ORACLE, IDENTIFIED, PID = ("contextual controller", "NMPC oracle", "NMPC identified",
                                        "PID (tuned on the nominal plant)")
 DEFAULT_STEPS = pd.DataFrame({"time [s]": [0, 20, 60], "level [%]": [25.0, 21.0, 23.5]})
+NO_DISTURBANCES = pd.DataFrame({"time [s]": pd.Series([], dtype=float), "constant": pd.Series([], dtype=str),
+                                "change": pd.Series([], dtype=float), "kind": pd.Series([], dtype=str),
+                                "ramp [s]": pd.Series([], dtype=float)})
 
 st.title("Closed loop")
 st.markdown("Give a step reference r; every controller must make X2 follow the reference model's output "
@@ -21,7 +25,7 @@ st.markdown("Give a step reference r; every controller must make X2 follow the r
 st.subheader("1 · Step reference")
 c_ed, c_prev = st.columns([1, 2])
 with c_ed:
-    length = st.number_input("episode length [s]", 2, 1000, 100, key="cl_length")
+    length = st.number_input("episode length [s]", 2, 3600, 100, key="cl_length")
     steps = st.data_editor(DEFAULT_STEPS, num_rows="dynamic", key="cl_steps", hide_index=True,
                            column_config={"time [s]": st.column_config.NumberColumn(step=1, format="%d"),
                                           "level [%]": st.column_config.NumberColumn(format="%.2f")})
@@ -52,6 +56,23 @@ with c_prev:
         fig.update_layout(height=260, margin=dict(l=50, r=10, t=30, b=30), title="preview: r and y_d",
                           xaxis_title="time [s]", yaxis_title="X2 [%]")
         st.plotly_chart(fig, key="cl_preview")
+
+with st.expander("Unmeasured disturbances (changes of the plant's constants; the controllers are not told)"):
+    st.caption("Rows of time [s], constant (e.g. F1, X1, T1, T200), change (kind relative: 0.1 = +10 %; kind "
+               "value: the new value in the constant's unit) and ramp [s] (0: a step).")
+    # the table starts from "cl_disturbance_rows" when a session set one (a preset), else empty
+    dist_rows = st.data_editor(st.session_state.get("cl_disturbance_rows", NO_DISTURBANCES), num_rows="dynamic",
+                               key="cl_disturbances", hide_index=True,
+                               column_config={
+                                   "constant": st.column_config.SelectboxColumn(options=list(PARAMETER_NAMES)),
+                                   "kind": st.column_config.SelectboxColumn(options=["relative", "value"]),
+                                   "change": st.column_config.NumberColumn(format="%.4g")})
+disturbances = None
+try:
+    disturbances = schedule_from_table(dist_rows.to_dict(orient="records"), int(length))
+except (ValueError, TypeError) as exc:
+    error("Fix the disturbances", exc)
+    reference = None  # nothing runs until the table is fixed
 
 # ------------------------------------------------------------------------------------------ plants etc.
 st.subheader("2 · Plants, noise and controllers")
@@ -125,11 +146,13 @@ if run:
                 # workers=1: NMPC solves in this process (never fork the server); the lock serialises IPOPT
                 result = evaluate.compare(names, plants, reference, noise=noise, seed=seed(), workers=1,
                                           contextual_path=checkpoint, title="closed loop",
+                                          disturbances=disturbances if len(disturbances) else None,
                                           nmpc_options={"state_estimate": "ekf" if ekf else "true"},
                                           progress=lambda f, msg: bar.progress(min(1.0, f), text=msg))
             bar.progress(1.0, text="done")
             st.session_state["cl_results"] = {"result": result,
-                                              "label": label + (", noisy" if noisy else ", noise-free")}
+                                              "label": label + (", noisy" if noisy else ", noise-free")
+                                              + (f", {len(disturbances)} disturbance(s)" if len(disturbances) else "")}
         except (ValueError, FileNotFoundError) as exc:
             error("Cannot run this comparison", exc)
 
