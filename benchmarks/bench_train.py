@@ -44,7 +44,7 @@ def time_training(config: ControllerConfig, batch: int, iters: int) -> float:
     for i in range(iters):
         t0 = time.perf_counter()
         ep = draw_episodes(cfg, 3, batch, [0, 3, i])
-        loss = torch.mean((rollout(ep.theta, ep.r, ep.x0, ep.u_init) - ep.y_d) ** 2)
+        loss = torch.mean((rollout(ep.theta, ep.r, ep.x0, ep.u_init)[0] - ep.y_d) ** 2)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -57,7 +57,7 @@ def time_rollouts(config: ControllerConfig, batch: int) -> tuple[float, float]:
     model = ContextualControllerModel(config)
     ep = draw_episodes(TrainConfig(model=config), 3, batch, [0, 3, 0])
     out = []
-    for fn in (lambda: ClosedLoopRollout(model)(ep.theta, ep.r, ep.x0, ep.u_init),
+    for fn in (lambda: ClosedLoopRollout(model)(ep.theta, ep.r, ep.x0, ep.u_init)[0],
                lambda: recompute_rollout(model, ep.theta, ep.r, ep.x0, ep.u_init)):
         t0 = time.perf_counter()
         fn().square().mean().backward()
@@ -76,6 +76,61 @@ def time_inference(config: ControllerConfig, steps: int = 100, repeats: int = 5)
             ctrl.step(np.array([25.0]), np.array([24.9]))
             per_step.append(time.perf_counter() - t0)
     return statistics.median(per_step) * 1e3
+
+
+def time_fast_paths(config: ControllerConfig, steps: int = 200) -> dict:
+    """Per-step time at batch 1 [ms] of the fixed-shape step compiled by inductor (with its compile time [s])
+    and of the ONNX export run by onnxruntime, against eager in the same run."""
+    import tempfile
+
+    import onnxruntime as ort
+
+    from ctxctrl.controllers.contextual import save_model
+    from ctxctrl.export import export_onnx, initial_onnx_state
+
+    torch.manual_seed(0)
+    model = ContextualControllerModel(config).eval()
+    u0 = torch.tensor([list(config.u_nominal)])
+    core = torch.compile(model.step_advanced, fullgraph=True, dynamic=False)
+
+    def run(fixed, step):
+        state, u, ts = model.start(u0, fixed_shape=fixed), u0, []
+        with torch.inference_mode():
+            for _ in range(steps):
+                t0 = time.perf_counter()
+                u = step(torch.tensor([0.1]), u, state)
+                ts.append(time.perf_counter() - t0)
+        return statistics.median(ts) * 1e3
+
+    def compiled(e, u, state):
+        state["cache"].advance()
+        return core(e, u, state)
+
+    out = {"eager": run(False, model.step)}
+    t0 = time.perf_counter()
+    with torch.inference_mode():
+        state = model.start(u0, fixed_shape=True)
+        compiled(torch.tensor([0.1]), u0, state)
+        compiled(torch.tensor([0.1]), u0, state)
+    out["compile_s"] = time.perf_counter() - t0
+    out["inductor"] = run(True, compiled)
+    with tempfile.TemporaryDirectory() as tmp:
+        save_model(model, f"{tmp}/c.pt")
+        export_onnx(f"{tmp}/c.pt", f"{tmp}/c.onnx")
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = so.inter_op_num_threads = 1
+        session = ort.InferenceSession(f"{tmp}/c.onnx", so)
+        shape = [config.n_layer, 1, config.n_head, config.n_ctx, config.n_embd // config.n_head]
+        inputs = initial_onnx_state({"buffer_shape": shape}, config.u_nominal)
+        inputs["e"] = np.array([0.1], np.float32)
+        ts = []
+        for k in range(steps):
+            t0 = time.perf_counter()
+            u, keys, values, s, p = session.run(None, inputs)
+            ts.append(time.perf_counter() - t0)
+            inputs.update(u_prev=u, keys=keys, values=values, pid_sum=s, pid_prev=p, t=np.array(k + 1, np.int64))
+        out["onnxruntime"] = statistics.median(ts) * 1e3
+    return out
 
 
 def time_trivial_op(n: int = 2000) -> float:
@@ -111,7 +166,12 @@ def main(argv=None) -> None:
               f"full-prefix recompute {full:.2f} s -> {full / cached:.1f}x (target >= 10x)")
     for label, cfg in (("shipped (4 layers)", shipped), ("paper (8 layers)", paper)):
         print(f"inference per control step, batch 1, {label}: {time_inference(cfg):.3f} ms "
-              f"(target <= 0.3 ms; the paper: 2.8 ms)")
+              f"(target <= 0.1 ms; the paper: 2.8 ms)")
+    fast = time_fast_paths(shipped)
+    print(f"fast paths, shipped (4 layers), batch 1, same run: eager {fast['eager']:.3f} ms, inductor-compiled "
+          f"fixed-shape step {fast['inductor']:.3f} ms ({fast['eager'] / fast['inductor']:.1f}x; compile "
+          f"{fast['compile_s']:.0f} s), ONNX Runtime {fast['onnxruntime']:.3f} ms "
+          f"({fast['eager'] / fast['onnxruntime']:.1f}x)")
 
 
 if __name__ == "__main__":

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from .controllers.contextual import atomic_save, load_model, read_checkpoint, save_model
+from .controllers.contextual import CHECKPOINT_VERSION, atomic_save, load_model, read_checkpoint, save_model
 from .model import ContextualControllerModel, ControllerConfig
 from .disturbances import random_feed_disturbances
 from .plant import nominal_plant, paper_initial_conditions, sample_initial_conditions, sample_plants
@@ -474,7 +474,7 @@ class Trainer:
     def _checkpoint(self) -> None:
         if not self.is_main:
             return
-        atomic_save({"format": "ctxctrl-train", "version": 1, "config": self.config.to_dict(),
+        atomic_save({"format": "ctxctrl-train", "version": CHECKPOINT_VERSION, "config": self.config.to_dict(),
                      "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
                      "best_model": self.best_weights, "state": json.dumps(self.state),
                      "meta": self._meta()}, self.out / CKPT_NAME)

@@ -3,7 +3,7 @@
 A deployable checkpoint is a plain dict of tensors and plain values, read with ``torch.load(...,
 weights_only=True)`` so that a file can never execute code::
 
-    {"format": "ctxctrl-controller", "version": 1, "config": {...ControllerConfig...},
+    {"format": "ctxctrl-controller", "version": 2, "config": {...ControllerConfig...},
      "model": state_dict, "meta": {...plain values: stage, iteration, validation M-RMSE...}}
 """
 from __future__ import annotations
@@ -24,6 +24,9 @@ __all__ = ["ContextualController", "load_controller", "load_model", "save_model"
            "SHIPPED_CHECKPOINT", "read_checkpoint", "check_device"]
 
 CHECKPOINT_FORMAT = "ctxctrl-controller"
+#: 2: the PID layer integrates the tracking error (version 1 integrated the Transformer's output: the same
+#: weights mean another controller, so a version-1 file is refused rather than run wrongly)
+CHECKPOINT_VERSION = 2
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "contextual" / "controller.pt"
 MAX_WEIGHT = 1e6  #: largest |weight| a loaded checkpoint may hold (trained ones stay far below)
 
@@ -67,7 +70,7 @@ def read_checkpoint(path) -> dict:
 def save_model(model: ContextualControllerModel, path, meta: dict | None = None) -> None:
     """Write a deployable checkpoint (weights, config as a dict, plain metadata) atomically."""
     state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-    atomic_save({"format": CHECKPOINT_FORMAT, "version": 1, "config": model.config.to_dict(),
+    atomic_save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": model.config.to_dict(),
                  "model": state, "meta": dict(meta or {})}, path)
 
 
@@ -89,10 +92,14 @@ def load_model(path=None) -> tuple[ContextualControllerModel, dict]:
     """Model and metadata from a deployable checkpoint, or from a training checkpoint (``ckpt.pt``)."""
     path = Path(path) if path is not None else SHIPPED_CHECKPOINT
     data = read_checkpoint(path)
+    if data.get("format") not in (CHECKPOINT_FORMAT, "ctxctrl-train"):
+        raise ValueError(f"{path} is not a ctxctrl controller checkpoint (format {data.get('format')!r})")
+    if data.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(f"{path} is a version-{data.get('version')!r} checkpoint; this ctxctrl reads version "
+                         f"{CHECKPOINT_VERSION} (since version 2 the PID layer integrates the tracking error, so "
+                         "older weights would run as a different controller): retrain it with `ctxctrl train`")
     if data.get("format") == "ctxctrl-train":  # a training checkpoint carries the same model entries
         data = {"config": data.get("config", {}).get("model"), "model": data.get("model"), "meta": data.get("meta", {})}
-    elif data.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a ctxctrl controller checkpoint (format {data.get('format')!r})")
     if not isinstance(data.get("config"), dict) or not isinstance(data.get("model"), dict):
         raise ValueError(f"{path} is missing its model config or weights")
     _check_weights(path, data["model"])
