@@ -486,7 +486,8 @@ class Trainer:
         val = state["best_val"]
         if val is None and state["stages"] and state["stages"][-1]["stage"] == stage:  # after the stage ended
             val = state["stages"][-1]["val_m_rmse"]
-        return {"stage": stage, "iter": state["iter"], "val_m_rmse": val, "stages": copy.deepcopy(state["stages"])}
+        return {"stage": stage, "iter": state["iter"], "val_m_rmse": val, "validated": val is not None,
+                "stages": copy.deepcopy(state["stages"])}
 
     def _save_controller(self) -> None:
         if not self.is_main:
@@ -573,8 +574,14 @@ class Trainer:
             self._end_stage(stage, scfg)
         if self._stop:
             self._checkpoint()
+            # controller.pt holds this stage's best validation or the last stage's end; stopped before either
+            # (or with the file gone), it gets the current weights, their meta saying "validated": False
+            controller, validated = self.out / "controller.pt", True
+            if self.best_weights is None and not state["stages"] or not controller.exists():
+                self._save_controller()
+                validated = self._meta()["validated"]
             if self.is_main:
-                self.log.write("stopped", iter=state["iter"])
+                self.log.write("stopped", iter=state["iter"], controller=str(controller), validated=validated)
         else:
             state["done"] = True
             self._checkpoint()
@@ -725,6 +732,7 @@ def run(args) -> int:
         for rec in state["stages"]:
             print(f"stage {rec['stage']}: {rec['iters']} iterations, {rec['wall_s'] / 60:.1f} min, "
                   f"validation M-RMSE {_fmt(rec['val_m_rmse'])} % ({rec['reason']})")
+        controller = Path(args.out) / "controller.pt"
         print(f"{'stopped' if not state['done'] else 'done'} at iteration {state['iter']}; "
-              f"controller: {Path(args.out) / 'controller.pt'}")
+              + (f"controller: {controller}" if controller.is_file() else "no controller saved"))
     return 0
