@@ -220,7 +220,7 @@ def nominal_plant(n: int = 1) -> PlantBatch:
 
 
 def sample_plants(n: int, perturbation: float = 0.05, seed: int | None = None,
-                  only: Sequence[str] | None = None) -> PlantBatch:
+                  only: Sequence[str] | None = None, levels: Mapping[str, float] | None = None) -> PlantBatch:
     """Draw ``n`` plants of the class: each constant ``nominal * (1 + U[-p, p])``, independently.
 
     Parameters
@@ -234,11 +234,36 @@ def sample_plants(n: int, perturbation: float = 0.05, seed: int | None = None,
         Seed of a private generator: the same seed gives the same plants.
     only : sequence of str, optional
         Perturb only these constants (names of :data:`PARAMETER_NAMES`); the others stay nominal.
+    levels : mapping of str to float, optional
+        Per-constant half-widths (name -> fraction in ``[0, MAX_PERTURBATION]``) replacing ``perturbation``
+        for those constants, e.g. ``{"UA2": 0.2}`` with ``perturbation=0``. Without it the draw is exactly
+        the one of ``sample_plants(n, perturbation, seed)``; with it that draw is rescaled per constant.
+
+    Examples
+    --------
+    >>> sample_plants(4, 0.0, seed=1, levels={"UA2": 0.2}).relative_deviation().std(0).argmax() \
+    ...     == PARAMETER_NAMES.index("UA2")
+    True
     """
     check_int("n (number of plants)", n)
     if not np.isfinite(perturbation) or not 0.0 <= perturbation <= MAX_PERTURBATION:
         raise ValueError(f"perturbation must be a fraction in [0, {MAX_PERTURBATION}] "
                          f"(0.05 = ±5 %); got {perturbation!r}")
+    half = np.full(N_PARAMETERS, float(perturbation))
+    for name, level in (levels or {}).items():
+        if name not in PARAMETER_NAMES:
+            raise ValueError(f"unknown constant {name!r} in levels; allowed: {', '.join(PARAMETER_NAMES)}")
+        if isinstance(level, bool) or not isinstance(level, (int, float, np.floating, np.integer)) \
+                or not np.isfinite(level) or not 0.0 <= level <= MAX_PERTURBATION:
+            raise ValueError(f"level of {name} must be a fraction in [0, {MAX_PERTURBATION}] "
+                             f"(0.05 = ±5 %); got {level!r}")
+        half[PARAMETER_NAMES.index(name)] = float(level)
+    if levels:
+        top = float(half.max())
+        if top == 0.0:
+            return nominal_plant(n)
+        drawn = sample_plants(n, top, seed, only)
+        return PlantBatch(NOMINAL * (1.0 + drawn.relative_deviation() * (half / top)))
     mask = np.ones(N_PARAMETERS, dtype=bool)
     if isinstance(only, str):
         raise ValueError(f"only must be a list of constant names, e.g. [{only!r}]; got the string {only!r}; "

@@ -21,6 +21,7 @@ import torch
 from .settings import check_int
 
 __all__ = ["ReferenceModel", "REFERENCE_MODEL", "LEVEL_RANGE", "random_step_references", "step_reference",
+           "step_reference_from_rows", "preview_figure",
            "check_reference"]
 
 LEVEL_RANGE = (0.0, 100.0)  #: physically meaningful product composition X2 [%]
@@ -169,3 +170,54 @@ def step_reference(steps: Iterable[tuple[float, float]], length: int = 100) -> n
     for k, level in enumerate(lv):
         out[bounds[k]:bounds[k + 1]] = level
     return out
+
+
+def step_reference_from_rows(rows: Iterable[tuple[object, object]], length: int = 100) -> np.ndarray:
+    """:func:`step_reference` from the rows of a table a user edits, where cells may be empty.
+
+    Rows with both cells empty (None or NaN) are skipped; a row with one empty cell is refused, counted from
+    the top (1 = the first row) as the user sees it in a table without row numbers.
+    """
+    def empty(v):
+        return v is None or (isinstance(v, float) and np.isnan(v))
+
+    filled, partial = [], []
+    for i, (time, level) in enumerate(rows, start=1):
+        if empty(time) and empty(level):
+            continue
+        if empty(time) or empty(level):
+            partial.append(i)
+        filled.append((time, level))
+    if partial:
+        ords = [_ordinal(i) for i in partial]
+        which = ords[0] if len(ords) == 1 else ", ".join(ords[:-1]) + " and " + ords[-1]
+        raise ValueError(f"the {which} row{'s' if len(partial) > 1 else ''} from the top "
+                         f"need{'' if len(partial) > 1 else 's'} both a time [s] and a level [%]")
+    try:
+        rows = [(float(t), float(v)) for t, v in filled]
+    except (TypeError, ValueError):
+        raise ValueError("step times and levels must be numbers") from None
+    return step_reference(rows, length=length)
+
+
+def _ordinal(i: int) -> str:
+    return f"{i}{'th' if 10 <= i % 100 <= 20 else {1: 'st', 2: 'nd', 3: 'rd'}.get(i % 10, 'th')}"
+
+
+def preview_figure(r, x0: float | None = None):
+    """Plotly figure of a reference ``r`` (N,) [%] and the reference model's ``y_d = M r`` from ``x0`` [%]
+    (default: the paper's initial X2), in the colours of :mod:`ctxctrl.names`."""
+    from plotly.subplots import make_subplots
+
+    from .names import DESIRED_COLOR, REFERENCE_COLOR
+    from .plant import PAPER_X0
+
+    r = check_reference(r)
+    y_d = REFERENCE_MODEL.simulate(r[None], [PAPER_X0[0] if x0 is None else x0])[0]
+    t = np.arange(len(r))
+    fig = make_subplots(rows=1, cols=1)
+    fig.add_scatter(x=t, y=r, name="r", line=dict(color=REFERENCE_COLOR, dash="dot", shape="hv"))
+    fig.add_scatter(x=t, y=y_d, name="y_d (reference model)", line=dict(color=DESIRED_COLOR, dash="dash"))
+    fig.update_layout(height=260, margin=dict(l=50, r=10, t=30, b=30), title="preview: r and y_d",
+                      xaxis_title="time [s]", yaxis_title="X2 [%]")
+    return fig

@@ -5,9 +5,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Trajectory", "metrics_frame", "comparison_figure"]
+from . import names
 
-_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf")
+__all__ = ["Trajectory", "metrics_frame", "comparison_figure", "style_figure"]
 
 
 @dataclass(frozen=True)
@@ -156,11 +156,11 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
         first = j == 0
         if ref is not None:
             fig.add_scatter(x=ref.time_s, y=ref.r[ep], name="r", legendgroup="r", showlegend=first,
-                            line=dict(color="black", dash="dot", shape="hv", width=1), row=1, col=1)
+                            line=dict(color=names.REFERENCE_COLOR, dash="dot", shape="hv", width=1), row=1, col=1)
             fig.add_scatter(x=ref.time_s, y=ref.y_d[ep], name="y_d (reference model)", legendgroup="yd",
-                            showlegend=first, line=dict(color="gray", dash="dash"), row=1, col=1)
-        for i, t in enumerate(trajectories):
-            color = _COLORS[i % len(_COLORS)]
+                            showlegend=first, line=dict(color=names.DESIRED_COLOR, dash="dash"), row=1, col=1)
+        for t in trajectories:
+            color = names.color(t.name)
             label = t.name if len(trajectories) > 1 or len(episodes) == 1 else f"{t.name} #{ep}"
             kw = dict(legendgroup=t.name, line=dict(color=color), opacity=1.0 if len(episodes) == 1 else 0.7)
             fig.add_scatter(x=t.time_s, y=t.y_true[ep], name=label, showlegend=first, row=1, col=1, **kw)
@@ -170,4 +170,41 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
                             line=dict(color=color, shape="hv"), legendgroup=t.name)
     fig.update_xaxes(title_text="time [s]", row=3, col=1)
     fig.update_layout(title=title, height=720, margin=dict(l=60, r=20, t=60, b=40))
+    return fig
+
+
+def style_figure(fig):
+    """Give a Plotly figure the project's colours and readable log axes, in place; returns it.
+
+    Traces named after a controller (registry or display name, :mod:`ctxctrl.names`) get its colour, ``r``
+    and ``y_d`` traces theirs; a log-scale y axis is labelled 1-2-5 with the full values (0.2, 0.5, 1, 2 …
+    rather than Plotly's bare digits 2 … 9 between decades).
+    """
+    for trace in fig.data:
+        name = str(trace.name or "")
+        if name.startswith("r") and (name == "r" or name.startswith("r ")):
+            color = names.REFERENCE_COLOR
+        elif name.startswith("y_d"):
+            color = names.DESIRED_COLOR
+        elif names.kind_of(name) is not None:
+            color = names.color(name)
+        else:
+            continue
+        if trace.type == "box":
+            trace.update(marker_color=color, line_color=color)
+        elif hasattr(trace, "line"):
+            trace.update(line_color=color)
+            if hasattr(trace, "marker"):
+                trace.update(marker_color=color)
+    for axis in [a for a in fig.layout if a.startswith("yaxis")]:
+        if fig.layout[axis].type == "log":
+            ref = "y" + axis[len("yaxis"):]
+            values = np.concatenate([np.ravel(np.asarray(t.y, dtype=float)) for t in fig.data
+                                     if t.y is not None and (getattr(t, "yaxis", None) or "y") == ref] or [[]])
+            values = values[np.isfinite(values) & (values > 0)]
+            if values.size:
+                lo, hi = np.floor(np.log10(values.min())), np.ceil(np.log10(values.max()))
+                ticks = [m * 10.0 ** e for e in np.arange(lo, hi + 1) for m in (1, 2, 5)]
+                ticks = [v for v in ticks if values.min() / 2.5 <= v <= values.max() * 2.5]
+                fig.layout[axis].update(tickmode="array", tickvals=ticks, ticktext=[f"{v:g}" for v in ticks])
     return fig

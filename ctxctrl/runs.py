@@ -42,7 +42,7 @@ __all__ = [
     "RUNS_DIR", "CHECKPOINTS_DIR", "LOCK_NAME", "TrainingBusyError", "Run", "Checkpoint",
     "runs_dir", "checkpoints_dir", "validate_run_name", "run_path", "default_run_name", "train_command",
     "launch", "run_status", "list_runs", "current_run", "active_run", "stop", "read_log", "list_checkpoints",
-    "training_lock", "LOCK_FD_ENV", "ACTIVE_WINDOW_S",
+    "training_lock", "LOCK_FD_ENV", "ACTIVE_WINDOW_S", "Progress",
 ]
 
 CHECKPOINTS_DIR = "checkpoints"  #: shipped checkpoints, relative to the project root (env CTXCTRL_CHECKPOINTS)
@@ -304,17 +304,59 @@ class Run:
 
     name: str
     path: Path
-    state: str                   #: "running", "done", "stopped", "failed" or "interrupted"
+    state: str                   #: "running", "done", "stopped", "failed", "interrupted" or "unreadable"
     pid: int | None = None       #: process id while running
     started: str | None = None   #: ISO time of the launch
     returncode: int | None = None
     events: tuple = field(default=(), repr=False)  #: the log's events
     external: bool = False       #: training, but started outside the dashboard (no PID known, no stop here)
     log_age_s: float | None = None  #: seconds since the log was last written
+    problem: str | None = None   #: why an "unreadable" folder cannot be a run (a symlink, a bad name …)
 
     @property
     def running(self) -> bool:
         return self.state == "running"
+
+    @property
+    def label(self) -> str:
+        """What a run picker shows: the name and the state, e.g. ``"walk1 (stopped, not validated)"``."""
+        extra = ", not validated" if self.state == "stopped" and not self.validated else ""
+        return f"{self.name} ({self.state}{extra})"
+
+    @property
+    def validated(self) -> bool:
+        """False when the run was stopped before any validation (its controller.pt holds unvalidated weights)."""
+        stopped = next((e for e in reversed(self.events) if e.get("event") == "stopped"), None)
+        if stopped is not None and self.state == "stopped":
+            return stopped.get("validated") is not False
+        return any(e.get("event") in ("val", "stage_end") for e in self.events)
+
+    def progress(self) -> "Progress":
+        """Iterations done and planned, speed and time left, from the log (see :class:`Progress`)."""
+        cfg = self.config
+        planned = None
+        stages, chosen = cfg.get("stages"), cfg.get("run_stages")
+        if isinstance(stages, list) and isinstance(chosen, list):
+            try:
+                planned = sum(int(stages[int(s) - 1]["max_iters"]) for s in chosen)
+            except (KeyError, IndexError, TypeError, ValueError):
+                planned = None
+        iters = [e for e in self.events if e.get("event") == "iter" and isinstance(e.get("iter"), int)]
+        elapsed = [float(e["elapsed_s"]) for e in iters[-11:] if isinstance(e.get("elapsed_s"), (int, float))]
+        per_iter = None
+        if len(elapsed) >= 3:  # the first iteration of a process is slow (set-up): use the later ones
+            steps = sorted(b - a for a, b in zip(elapsed[1:-1], elapsed[2:]))
+            per_iter = steps[len(steps) // 2] if steps else None
+        if per_iter is None and len(elapsed) >= 2:
+            per_iter = elapsed[-1] - elapsed[-2]
+        done = iters[-1]["iter"] if iters else 0
+        speed = iters[-1].get("episodes_per_s") if iters else None
+        eta = None
+        if planned is not None and per_iter is not None and self.running:
+            eta = max(0, planned - done) * per_iter
+        val_every = cfg.get("val_every") if isinstance(cfg.get("val_every"), int) else None
+        return Progress(done, planned, per_iter, speed if isinstance(speed, (int, float)) else None, eta,
+                        val_every)
 
     @property
     def config(self) -> dict:
@@ -331,6 +373,16 @@ class Run:
             return f"failed: {text or self.output_tail(1) or f'exit code {self.returncode}'}"
         if self.state == "interrupted":
             return "interrupted (the process ended without finishing); launch it again to resume"
+        if self.state == "unreadable":
+            return f"not a readable run: {self.problem}"
+        if self.state == "stopped":
+            last = self.last_iteration
+            at = f" at iteration {last}" if last is not None else " before its first iteration"
+            if self.checkpoint is None:
+                return f"stopped{at}; it left no controller.pt"
+            what = ("its best validated weights" if self.validated
+                    else f"the weights of iteration {last or 0}, never validated")
+            return f"stopped{at}; controller.pt holds {what} and is selectable in the sidebar"
         if self.external:
             return (f"running outside the dashboard (log written {self.log_age_s:.0f} s ago); "
                     "stop it where it was started")
@@ -345,6 +397,8 @@ class Run:
     @property
     def checkpoint(self) -> Path | None:
         """The deployable ``controller.pt`` once the run is no longer going on, else None."""
+        if self.problem is not None:
+            return None
         path = self.path / CONTROLLER_NAME
         return path if not self.running and path.is_file() else None
 
@@ -375,10 +429,14 @@ class Run:
                                    "val_m_rmse_mean": "mean M-RMSE [%]"})
 
     def figure(self):
-        """Plotly figure: training loss (log scale) and validation M-RMSE [%] against iteration."""
+        """Plotly figure: training loss (log scale) and validation M-RMSE [%] against iteration.
+
+        Before the first validation the lower panel says when it comes instead of drawing empty axes.
+        """
         from plotly.subplots import make_subplots
 
         it, val = self.iterations(), self.validations()
+        progress = self.progress()
         fig = make_subplots(rows=2, cols=1, shared_xaxes=True, vertical_spacing=0.08,
                             subplot_titles=("training loss", "validation M-RMSE [%]"))
         fig.add_scatter(x=it["iteration"], y=it["loss"], name="loss", mode="lines", row=1, col=1)
@@ -387,17 +445,55 @@ class Run:
         fig.add_scatter(x=val["iteration"], y=val["mean M-RMSE [%]"], name="mean M-RMSE [%]",
                         mode="lines+markers", line=dict(dash="dot"), row=2, col=1)
         fig.update_yaxes(type="log", row=1, col=1)
+        if val.empty:
+            when = f"at iteration {progress.val_every}" if progress.val_every else "later"
+            fig.add_annotation(text=f"no validation yet: the first comes {when}", showarrow=False,
+                               xref="x2 domain", yref="y2 domain", x=0.5, y=0.5, row=2, col=1)
+            fig.update_yaxes(showticklabels=False, showgrid=False, zeroline=False, row=2, col=1)
+        if progress.planned:
+            fig.update_xaxes(range=[0, max(progress.planned, progress.iteration) + 0.5])
         fig.update_xaxes(title_text="iteration", row=2, col=1)
         fig.update_layout(height=520, margin=dict(l=60, r=20, t=40, b=40), title=f"run {self.name}")
         return fig
 
 
+@dataclass(frozen=True)
+class Progress:
+    """How far a run is, from its log: for "iteration 7 of 200, 0.8 s each, 20 episodes/s, 2.6 min left"."""
+
+    iteration: int                 #: iterations done (0 before the first)
+    planned: int | None            #: iterations planned over the run's stages (a stage may end earlier)
+    seconds_per_iteration: float | None  #: median of the recent ones, the slow first iteration left out
+    episodes_per_s: float | None   #: of the last iteration
+    eta_s: float | None            #: time left at that pace while running, else None
+    val_every: int | None          #: validation period [iterations]
+
+    def describe(self) -> str:
+        """One line, e.g. ``"iteration 7 of 200 · 0.81 s per iteration · 19.8 episodes/s · about 2.6 min left"``."""
+        parts = [f"iteration {self.iteration}" + (f" of {self.planned}" if self.planned else "")]
+        if self.seconds_per_iteration is not None:
+            parts.append(f"{self.seconds_per_iteration:.2g} s per iteration")
+        if self.episodes_per_s is not None:
+            parts.append(f"{self.episodes_per_s:.3g} episodes/s")
+        if self.eta_s is not None:
+            parts.append(f"about {self.eta_s / 60:.1f} min left" if self.eta_s >= 90 else
+                         f"about {self.eta_s:.0f} s left")
+        return " · ".join(parts)
+
+
 def run_status(name, root=None) -> Run:
     """Status of run ``name`` from its folder; raises ValueError when there is no such run."""
+    return _status(name, root, current_run(root))
+
+
+def _status(name, root, holder: str | None) -> Run:
+    """:func:`run_status` with the lock's holder already known (one lock probe for a whole listing)."""
     folder = run_path(name, root)
+    if folder.is_symlink():
+        raise ValueError(f"{folder} is a symbolic link; a run folder must be a real folder inside {runs_dir(root)}")
     if not folder.is_dir():
         raise ValueError(f"there is no run named {name!r} in {runs_dir(root)}")
-    running = current_run(root) == name  # before reading the log: a run ending meanwhile has logged its end
+    running = holder == name  # probed before reading the log: a run ending meanwhile has logged its end
     if not running:
         _reap(wait_s=0.5, folder_of=folder)  # a child that released the lock is exiting: get its exit code
     try:
@@ -473,13 +569,32 @@ def _launched_here(info: dict, events) -> bool:
 
 
 def list_runs(root=None) -> list[Run]:
-    """All runs in the runs folder, newest first."""
+    """All runs in the runs folder, newest first.
+
+    The training lock is probed once for the whole list, never waited on. A folder that cannot be a run (a
+    symbolic link, a name outside the rules, one that cannot be read) is listed as state "unreadable" with
+    its :attr:`Run.problem`, so one bad entry never hides the others.
+    """
     base = runs_dir(root)
-    if not base.is_dir():
+    try:
+        entries = [p for p in base.iterdir() if not p.name.startswith(".") and (p.is_dir() or p.is_symlink())]
+    except OSError:
         return []
-    folders = [p for p in base.iterdir() if p.is_dir() and _NAME_RE.fullmatch(p.name) and ".." not in p.name]
-    folders.sort(key=lambda p: p.stat().st_mtime, reverse=True)
-    return [run_status(p.name, root) for p in folders]
+    holder = current_run(root)
+
+    def mtime(p):
+        try:
+            return p.lstat().st_mtime
+        except OSError:
+            return 0.0
+
+    out = []
+    for p in sorted(entries, key=mtime, reverse=True):
+        try:
+            out.append(_status(p.name, root, holder))
+        except (OSError, ValueError) as exc:
+            out.append(Run(name=p.name, path=p, state="unreadable", problem=str(exc)))
+    return out
 
 
 @dataclass(frozen=True)
@@ -501,5 +616,5 @@ def list_checkpoints(checkpoints_root=None, runs_root=None) -> list[Checkpoint]:
             out.append(Checkpoint(f"shipped: {rel.as_posix() if str(rel) != '.' else 'default'}", path, "shipped"))
     for run in list_runs(runs_root):
         if run.checkpoint is not None:
-            out.append(Checkpoint(f"run: {run.name} ({run.state})", run.checkpoint, "run"))
+            out.append(Checkpoint(f"run: {run.label}", run.checkpoint, "run"))
     return out

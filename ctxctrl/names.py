@@ -1,0 +1,71 @@
+"""Display names and colours of the controllers: one name map and one colour map for every page and figure.
+
+A controller has a registry name (``"contextual"``, ``"pid"``, ``"nmpc-oracle-10"``, ``"nmpc-id-5"``, see
+:func:`ctxctrl.evaluate.parse_controller_name`) and a display name, the one its trajectories carry and
+every table, legend and widget shows (``"contextual"``, ``"PID"``, ``"NMPC oracle N=10"``,
+``"NMPC id N=5"``, with ``" EKF"`` when the NMPC's state comes from an EKF). Each kind has its colour;
+the NMPC horizons 10 and 5 get a dark and a light shade of it.
+"""
+from __future__ import annotations
+
+import re
+
+__all__ = ["KIND_LABELS", "REFERENCE_COLOR", "DESIRED_COLOR", "display_name", "kind_of", "color"]
+
+#: what a widget offering a kind of controller shows (the horizon is chosen beside it)
+KIND_LABELS = {"contextual": "contextual", "pid": "PID", "nmpc-oracle": "NMPC oracle", "nmpc-id": "NMPC id"}
+REFERENCE_COLOR = "#000000"  #: the step reference r (dotted)
+DESIRED_COLOR = "#ff7f0e"    #: the reference model's output y_d = M r (dashed)
+_KIND_COLORS = {"contextual": ("#1f77b4",), "pid": ("#2ca02c",), "nmpc-oracle": ("#d62728", "#ff9896"),
+                "nmpc-id": ("#9467bd", "#c5b0d5")}
+_OTHER_COLORS = ("#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f")
+_REGISTRY_RE = re.compile(r"^nmpc-(oracle|id)-(\d+)$")
+_DISPLAY_RE = re.compile(r"^NMPC (oracle|id) N=(\d+)( EKF)?$")
+
+
+def _parse(name: str) -> tuple[str, int | None] | None:
+    """(kind, horizon) of a registry or display name, None for a name of no known kind."""
+    name = str(name)
+    if name in ("contextual", "pid", "PID"):
+        return name.lower(), None
+    m = _REGISTRY_RE.match(name) or _DISPLAY_RE.match(name)
+    return (f"nmpc-{m.group(1)}", int(m.group(2))) if m else None
+
+
+def display_name(name: str, ekf: bool = False) -> str:
+    """Display name of a registry name (``"nmpc-oracle-10"`` -> ``"NMPC oracle N=10"``); others unchanged.
+
+    Examples
+    --------
+    >>> display_name("nmpc-id-5", ekf=True), display_name("pid"), display_name("contextual")
+    ('NMPC id N=5 EKF', 'PID', 'contextual')
+    """
+    parsed = _parse(name)
+    if parsed is None:
+        return str(name)
+    kind, horizon = parsed
+    if horizon is None:
+        return KIND_LABELS[kind]
+    return f"{KIND_LABELS[kind]} N={horizon}" + (" EKF" if ekf or str(name).endswith(" EKF") else "")
+
+
+def kind_of(name: str) -> str | None:
+    """``"contextual"``, ``"pid"``, ``"nmpc-oracle"`` or ``"nmpc-id"`` for a registry or display name."""
+    parsed = _parse(name)
+    return parsed[0] if parsed else None
+
+
+def color(name: str) -> str:
+    """The colour of a controller, from its registry or display name (the same for both).
+
+    Examples
+    --------
+    >>> color("nmpc-oracle-10") == color("NMPC oracle N=10") != color("NMPC oracle N=5")
+    True
+    """
+    parsed = _parse(name)
+    if parsed is None:  # a name of no known kind: a stable colour from its characters
+        return _OTHER_COLORS[sum(map(ord, str(name))) % len(_OTHER_COLORS)]
+    kind, horizon = parsed
+    shades = _KIND_COLORS[kind]
+    return shades[0] if horizon is None or horizon >= 10 or len(shades) == 1 else shades[1]
