@@ -1,13 +1,14 @@
 """ctxctrl dashboard: ``streamlit run app.py`` (or ``make app``).
 
 The frame only: page navigation and the shared sidebar (controller checkpoint, seed). Pages live in
-``pages/views/`` (shared helpers in ``pages/__init__.py``) and only call the ``ctxctrl`` library; every value a user picks lives in ``st.session_state``
-(per browser session), models and solvers in ``st.cache_resource`` (shared, never mutated).
+``pages/views/`` (shared helpers in ``pages/__init__.py``) and only call the ``ctxctrl`` library; every value
+a user picks lives in ``st.session_state`` (per browser session, kept across pages by
+``pages.keep_widget_state``), models and solvers in ``st.cache_resource`` (shared, never mutated).
 """
 import streamlit as st
 
 from ctxctrl import runs
-from pages import checkpoint_meta
+from pages import checkpoint_caption, checkpoint_meta, keep_widget_state, out_of_range, remember, valid_choice
 
 st.set_page_config(page_title="ctxctrl", page_icon=":material/tune:", layout="wide")
 
@@ -23,14 +24,16 @@ PAGES = [
 # own, without this frame (the first run of a server, every AppTest run). pages/__init__.py holds what the
 # pages share; v1 discovery skips it.
 navigation = st.navigation(PAGES)
+keep_widget_state()  # before any widget: the pages' inputs survive a visit to the other pages
 
 with st.sidebar:
     st.header("Shared settings")
     checkpoints = runs.list_checkpoints()
     if checkpoints:
         labels = [c.label for c in checkpoints]
+        valid_choice("sidebar_checkpoint", labels)
         choice = st.selectbox("contextual controller checkpoint", labels, key="sidebar_checkpoint",
-                              help="Shipped checkpoints, then those of finished training runs (runs/).")
+                              help="Shipped checkpoints, then those of finished or stopped training runs (runs/).")
         path = str(checkpoints[labels.index(choice)].path)
         try:
             meta = checkpoint_meta(path)
@@ -39,16 +42,20 @@ with st.sidebar:
             st.session_state["checkpoint_path"] = None
         else:
             st.session_state["checkpoint_path"] = path
-            shown = {k: meta[k] for k in ("stage", "iter", "val_m_rmse") if meta.get(k) is not None}
-            if shown:
-                st.caption(" · ".join(f"validation M-RMSE {v:.4g} %" if k == "val_m_rmse" else f"{k} {v}"
-                                      for k, v in shown.items()))
+            st.caption(checkpoint_caption(meta))
     else:
         st.session_state["checkpoint_path"] = None
         st.info("No controller checkpoint yet: the shipped one is missing and no training run has finished. "
                 "Train one on the Training page.")
-    st.number_input("seed", min_value=0, max_value=2**31 - 1, value=0, step=1, key="sidebar_seed",
-                    help="Seeds every random draw of the pages (plants, noise).")
-    st.session_state["seed"] = int(st.session_state["sidebar_seed"])
+    remember(sidebar_seed=0)
+    st.number_input("seed", step=1, key="sidebar_seed", help="Seeds every random draw of the pages (plants, "
+                    "noise); a whole number in [0, 2147483647].")
+    bad_seed = out_of_range([("the seed", st.session_state["sidebar_seed"], 0, 2**31 - 1)])
+    if bad_seed:
+        st.error(bad_seed[0] + ". Pages wait until it is fixed.")
+    else:
+        st.session_state["seed"] = int(st.session_state["sidebar_seed"])
 
+if bad_seed:
+    st.stop()
 navigation.run()

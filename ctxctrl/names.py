@@ -3,8 +3,9 @@
 A controller has a registry name (``"contextual"``, ``"pid"``, ``"nmpc-oracle-10"``, ``"nmpc-id-5"``, see
 :func:`ctxctrl.evaluate.parse_controller_name`) and a display name, the one its trajectories carry and
 every table, legend and widget shows (``"contextual"``, ``"PID"``, ``"NMPC oracle N=10"``,
-``"NMPC id N=5"``, with ``" EKF"`` when the NMPC's state comes from an EKF). Each kind has its colour;
-the NMPC horizons 10 and 5 get a dark and a light shade of it.
+``"NMPC id N=5"``, with ``" EKF"`` or ``" offset-free"`` for the NMPC's state estimators, registry suffixes
+``-ekf`` and ``-of``). Each kind has its colour; the NMPC horizons 10 and 5 get a dark and a light shade
+of it, whatever the estimator.
 """
 from __future__ import annotations
 
@@ -19,17 +20,18 @@ DESIRED_COLOR = "#ff7f0e"    #: the reference model's output y_d = M r (dashed)
 _KIND_COLORS = {"contextual": ("#1f77b4",), "pid": ("#2ca02c",), "nmpc-oracle": ("#d62728", "#ff9896"),
                 "nmpc-id": ("#9467bd", "#c5b0d5")}
 _OTHER_COLORS = ("#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f")
-_REGISTRY_RE = re.compile(r"^nmpc-(oracle|id)-(\d+)$")
-_DISPLAY_RE = re.compile(r"^NMPC (oracle|id) N=(\d+)( EKF)?$")
+_REGISTRY_RE = re.compile(r"^nmpc-(oracle|id)-(\d+)(-ekf|-of)?$")
+_DISPLAY_RE = re.compile(r"^NMPC (oracle|id) N=(\d+)( EKF| offset-free)?$")
+_SUFFIXES = {"-ekf": " EKF", "-of": " offset-free", " EKF": " EKF", " offset-free": " offset-free"}
 
 
-def _parse(name: str) -> tuple[str, int | None] | None:
-    """(kind, horizon) of a registry or display name, None for a name of no known kind."""
+def _parse(name: str) -> tuple[str, int | None, str] | None:
+    """(kind, horizon, display suffix) of a registry or display name, None for a name of no known kind."""
     name = str(name)
     if name in ("contextual", "pid", "PID"):
-        return name.lower(), None
+        return name.lower(), None, ""
     m = _REGISTRY_RE.match(name) or _DISPLAY_RE.match(name)
-    return (f"nmpc-{m.group(1)}", int(m.group(2))) if m else None
+    return (f"nmpc-{m.group(1)}", int(m.group(2)), _SUFFIXES.get(m.group(3) or "", "")) if m else None
 
 
 def display_name(name: str, ekf: bool = False) -> str:
@@ -37,16 +39,16 @@ def display_name(name: str, ekf: bool = False) -> str:
 
     Examples
     --------
-    >>> display_name("nmpc-id-5", ekf=True), display_name("pid"), display_name("contextual")
-    ('NMPC id N=5 EKF', 'PID', 'contextual')
+    >>> display_name("nmpc-id-5", ekf=True), display_name("nmpc-oracle-10-of"), display_name("pid")
+    ('NMPC id N=5 EKF', 'NMPC oracle N=10 offset-free', 'PID')
     """
     parsed = _parse(name)
     if parsed is None:
         return str(name)
-    kind, horizon = parsed
+    kind, horizon, suffix = parsed
     if horizon is None:
         return KIND_LABELS[kind]
-    return f"{KIND_LABELS[kind]} N={horizon}" + (" EKF" if ekf or str(name).endswith(" EKF") else "")
+    return f"{KIND_LABELS[kind]} N={horizon}" + (suffix or (" EKF" if ekf else ""))
 
 
 def kind_of(name: str) -> str | None:
@@ -66,6 +68,6 @@ def color(name: str) -> str:
     parsed = _parse(name)
     if parsed is None:  # a name of no known kind: a stable colour from its characters
         return _OTHER_COLORS[sum(map(ord, str(name))) % len(_OTHER_COLORS)]
-    kind, horizon = parsed
+    kind, horizon, _ = parsed
     shades = _KIND_COLORS[kind]
     return shades[0] if horizon is None or horizon >= 10 or len(shades) == 1 else shades[1]

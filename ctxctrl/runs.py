@@ -488,9 +488,10 @@ def run_status(name, root=None) -> Run:
 
 def _status(name, root, holder: str | None) -> Run:
     """:func:`run_status` with the lock's holder already known (one lock probe for a whole listing)."""
+    if (runs_dir(root) / validate_run_name(name)).is_symlink():
+        raise ValueError(f"{runs_dir(root) / name} is a symbolic link; a run folder must be a real folder "
+                         f"inside {runs_dir(root)}")
     folder = run_path(name, root)
-    if folder.is_symlink():
-        raise ValueError(f"{folder} is a symbolic link; a run folder must be a real folder inside {runs_dir(root)}")
     if not folder.is_dir():
         raise ValueError(f"there is no run named {name!r} in {runs_dir(root)}")
     running = holder == name  # probed before reading the log: a run ending meanwhile has logged its end

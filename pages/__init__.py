@@ -8,10 +8,18 @@ shared by all browser sessions and never mutated; every controller a page runs i
 from __future__ import annotations
 
 import contextlib
+import datetime
+import math
 import os
+import re
 import threading
 
 import streamlit as st
+
+from ctxctrl.evaluate import parse_controller_name
+from ctxctrl.results import style_figure
+
+_KEPT = "_kept_widget_keys"  # the widget keys whose values outlive a visit to another page
 
 
 def seed() -> int:
@@ -40,6 +48,24 @@ def checkpoint_meta(path: str) -> dict:
     return dict(_contextual_model(path, os.path.getmtime(path))[1])
 
 
+def checkpoint_caption(meta: dict) -> str:
+    """The sidebar's line under a checkpoint: stage, iteration and validation M-RMSE (or "not validated").
+
+    A checkpoint saved at the end of a stage carries its validation in the stage record, not in
+    ``val_m_rmse``; that record is used then.
+    """
+    parts = [f"{k} {meta[k]}" for k in ("stage", "iter") if meta.get(k) is not None]
+    val = meta.get("val_m_rmse")
+    ends = [s for s in meta.get("stages") or () if isinstance(s, dict) and s.get("stage") == meta.get("stage")]
+    if val is None and ends and isinstance(ends[-1].get("val_m_rmse"), (int, float)):
+        val = ends[-1]["val_m_rmse"]
+    if isinstance(val, (int, float)):
+        parts.append(f"validation M-RMSE {val:.3g} %")
+    elif meta.get("validated") is False:
+        parts.append("not validated (stopped before its first validation)")
+    return " · ".join(parts) or "no training record in this checkpoint"
+
+
 @st.cache_resource
 def solver_lock() -> threading.Lock:
     """One lock per server around IPOPT solves and identifications (their solvers are shared, not re-entrant)."""
@@ -49,7 +75,7 @@ def solver_lock() -> threading.Lock:
 @contextlib.contextmanager
 def solver_turn(controllers, bar):
     """Hold :func:`solver_lock` while ``controllers`` (names) include an NMPC; say so on ``bar`` while waiting."""
-    needed = any(str(c).startswith("nmpc") for c in controllers)
+    needed = any(parse_controller_name(str(c))[0].startswith("nmpc") for c in controllers)
     lock = solver_lock()
     if needed and not lock.acquire(blocking=False):
         bar.progress(0.0, text="waiting for another session's NMPC to finish…")
@@ -72,6 +98,134 @@ def csv_download(label: str, frame, file_name: str, key: str) -> None:
                        key=key, icon=":material/download:")
 
 
+def remember(**defaults) -> None:
+    """Give these widget keys their defaults once, and keep their values while the user is on other pages.
+
+    Streamlit forgets a widget's value when a page without it runs; :func:`keep_widget_state` (called by
+    the frame before every page) re-assigns the registered keys so they survive. Widgets of these keys are
+    created without ``value``/``index``/``default``: their state is the value.
+    """
+    kept = st.session_state.setdefault(_KEPT, set())
+    for key, value in defaults.items():
+        kept.add(key)
+        if key not in st.session_state:
+            st.session_state[key] = value
+
+
+def keep_widget_state() -> None:
+    """Re-assign every key registered with :func:`remember` (the frame calls it before the page runs)."""
+    for key in st.session_state.get(_KEPT, ()):
+        if key in st.session_state:
+            st.session_state[key] = st.session_state[key]
+
+
+def valid_choice(key: str, options, multi: bool = False) -> None:
+    """Drop a remembered choice of ``key`` that is no longer among ``options`` (e.g. a deleted checkpoint)."""
+    options = list(options)
+    if key not in st.session_state:
+        return
+    value = st.session_state[key]
+    if multi:
+        st.session_state[key] = [v for v in (value or []) if v in options]
+    elif value not in options and options:
+        st.session_state[key] = options[0]
+
+
+def editor_data(key: str, default):
+    """The data to give ``st.data_editor(key=key)``: its last edited table after a visit to another page.
+
+    Streamlit keeps an editor's edits relative to the data it was created with; when that state was
+    forgotten (another page ran), the editor starts again from the table it last produced.
+    """
+    base_key, value_key = f"_{key}_base", f"_{key}_value"
+    if key not in st.session_state or base_key not in st.session_state:
+        st.session_state[base_key] = st.session_state.get(value_key, default)
+    return st.session_state[base_key]
+
+
+def editor_result(key: str, frame) -> None:
+    """Record what ``st.data_editor(key=key)`` returned, for :func:`editor_data`."""
+    st.session_state[f"_{key}_value"] = frame
+
+
+def out_of_range(checks) -> list[str]:
+    """Messages for the ``(label, value, low, high)`` entries whose value is missing or outside ``[low, high]``.
+
+    The dashboard's number inputs have no min/max of their own (the browser would silently keep the last
+    valid value); their values are checked here and the action is refused with these messages.
+    """
+    bad = []
+    for label, value, low, high in checks:
+        if value is None or not isinstance(value, (int, float)) or not math.isfinite(value) \
+                or not low <= value <= high:
+            bad.append(f"{label} must lie in [{_number(low)}, {_number(high)}]; got "
+                       + (_number(value) if isinstance(value, (int, float)) else "nothing"))
+    return bad
+
+
+def _number(v) -> str:
+    return str(int(v)) if isinstance(v, int) or (math.isfinite(v) and float(v).is_integer()) else f"{v:g}"
+
+
+def results_state(entry: dict | None, inputs: dict) -> None:
+    """Say which inputs made the results below, and warn when the inputs above have changed since."""
+    if not entry:
+        return
+    made = entry.get("inputs", {})
+    changed = [k for k in inputs if made.get(k) != inputs[k]]
+    if changed:
+        st.warning("These results are stale: " + ", ".join(f"{k} was {_show(made.get(k))}" for k in changed)
+                   + " when they were made. Run again to update them.", icon=":material/history:")
+    st.caption("made with " + " · ".join(f"{k} {_show(v)}" for k, v in made.items()))
+
+
+def _show(value) -> str:
+    if isinstance(value, (list, tuple)):
+        return ", ".join(map(str, value)) or "none"
+    if isinstance(value, dict):
+        return ", ".join(f"{k} {v}" for k, v in value.items()) or "none"
+    return "–" if value is None else str(value)
+
+
+def checkpoint_input() -> str | None:
+    """The sidebar's checkpoint as results record it: the file with its modification time."""
+    path = checkpoint_path()
+    if not path:
+        return None
+    try:
+        stamp = datetime.datetime.fromtimestamp(os.path.getmtime(path)).strftime("%Y-%m-%d %H:%M:%S")
+    except OSError:
+        return path
+    return f"{path} ({stamp})"
+
+
+def download_name(page: str, *parts, ext: str = "csv") -> str:
+    """A download's file name from the page, what made it and today's date, e.g.
+    ``closed_loop_trajectories_PID_NMPC-oracle-N10_seed0_2026-12-14.csv``."""
+    words = [page, *map(str, parts), datetime.date.today().isoformat()]
+    return "_".join(re.sub(r"[^A-Za-z0-9.+-]+", "-", w).strip("-") for w in words if w) + f".{ext}"
+
+
+def dash_for_missing(frame, columns=("infeasible solves", "episodes with infeasible")):
+    """A copy of a summary table for display: counts that do not apply (NaN, e.g. infeasible solves of a PID)
+    shown as "–" instead of Streamlit's "None"."""
+    out = frame.copy()
+    for c in columns:
+        if c in out:
+            out[c] = [("–" if v != v else f"{v:.0f}") for v in out[c]]
+    return out
+
+
+def show_figure(fig, key: str) -> None:
+    """``st.plotly_chart`` of a library figure in the project's colours (:func:`ctxctrl.results.style_figure`)."""
+    st.plotly_chart(style_figure(fig), key=key)
+
+
+def notify_when_done(what: str) -> None:
+    """A toast now, for a long job that just ended (the page also shows its results)."""
+    st.toast(f"{what} finished", icon=":material/check_circle:")
+
+
 def previous_plants():
     """The plants last sampled on the Plants page in this session, as (PlantBatch, description), or None."""
     entry = st.session_state.get("sampled_plants")
@@ -79,4 +233,6 @@ def previous_plants():
 
 
 __all__ = ["seed", "checkpoint_path", "checkpoint_meta", "solver_lock", "error", "csv_download", "solver_turn",
-           "previous_plants"]
+           "previous_plants", "checkpoint_caption", "remember", "keep_widget_state", "valid_choice", "editor_data", "editor_result",
+           "out_of_range", "results_state", "checkpoint_input", "dash_for_missing", "download_name", "show_figure",
+           "notify_when_done"]

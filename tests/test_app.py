@@ -1,4 +1,5 @@
 """The dashboard under Streamlit's AppTest: every page renders, a comparison runs, a training launch finishes."""
+import json
 import sys
 import time
 from pathlib import Path
@@ -36,15 +37,31 @@ def ok(at):
     assert not at.error, [e.value for e in at.error]
 
 
+def chart(at, i=0) -> dict:
+    """The i-th Plotly chart on the page as the figure's dict (data, layout)."""
+    return json.loads(at.get("plotly_chart")[i].proto.spec)
+
+
+def chart_title(at, i=0) -> str:
+    return chart(at, i)["layout"].get("title", {}).get("text", "")
+
+
 def button(at, label):
     return next(b for b in at.button if b.label == label)
+
+
+TITLES = dict(zip(PAGES, ["ctxctrl — one controller for a whole class of evaporators", "Plants", "Closed loop",
+                          "Benchmark", "Training"]))
 
 
 @pytest.mark.parametrize("page", PAGES)
 def test_every_page_renders_through_the_app(app, page):
     app.switch_page(page).run()
     ok(app)
+    assert [t.value for t in app.title] == [TITLES[page]]
     assert app.number_input(key="sidebar_seed").value == 0
+    assert app.selectbox(key="sidebar_checkpoint").value == "shipped: contextual"
+    assert any("validation M-RMSE 0.142 %" in c.value for c in app.caption)  # stage 4's, from its record
 
 
 @pytest.mark.parametrize("page", PAGES[1:])
@@ -53,6 +70,7 @@ def test_every_page_renders_on_its_own(page, tmp_path, monkeypatch):
     monkeypatch.chdir(ROOT)
     at = AppTest.from_file(str(ROOT / page), default_timeout=60).run()
     ok(at)
+    assert [t.value for t in at.title] == [TITLES[page]]
 
 
 def test_plants_page_samples_plants_and_keeps_them_for_the_closed_loop(app):
@@ -73,7 +91,7 @@ def test_plants_page_samples_plants_and_keeps_them_for_the_closed_loop(app):
     app.number_input(key="cl_length").set_value(70)
     app.run()
     app.selectbox(key="cl_pick").set_value("plant 1")  # form widgets: set, then submit
-    app.multiselect(key="cl_controllers").set_value(["PID (tuned on the nominal plant)"])
+    app.multiselect(key="cl_controllers").set_value(["pid"])
     button(app, "Run comparison").click().run()
     ok(app)
     traj = next(iter(app.session_state["cl_results"]["result"].trajectories.values()))
@@ -85,15 +103,16 @@ def test_plants_page_with_zero_input_does_not_crash(app):
     app.number_input(key="plants_p100").set_value(0.0)
     app.number_input(key="plants_f200").set_value(0.0)
     button(app, "Sample plants").click().run()
-    assert not app.exception  # zero input is allowed; the page stays up whatever the plants do
+    ok(app)  # zero input is allowed: the plants drain, and the page says where they left their range
+    assert app.session_state["sampled_plants"]["input"] == (0.0, 0.0)
+    assert "P100 = 0 kPa, F200 = 0 kg/min" in chart_title(app)
 
 
 def test_closed_loop_compares_pid_and_both_nmpcs_side_by_side(app):
     app.switch_page("pages/views/closed_loop.py").run()
     app.number_input(key="cl_length").set_value(70)
     app.run()
-    app.multiselect(key="cl_controllers").set_value(["PID (tuned on the nominal plant)", "NMPC oracle",
-                                                     "NMPC identified"])
+    app.multiselect(key="cl_controllers").set_value(["pid", "nmpc-oracle", "nmpc-id"])
     app.number_input(key="cl_horizon").set_value(3)
     app.toggle(key="cl_noise").set_value(True)
     app.toggle(key="cl_ekf").set_value(True)
@@ -123,7 +142,7 @@ def test_closed_loop_needs_a_controller_and_previous_plants(app):
     button(app, "Run comparison").click().run()
     assert not app.exception and any("at least one controller" in e.value for e in app.error)
     app.radio(key="cl_plant_kind").set_value("previously sampled (Plants page)").run()
-    app.multiselect(key="cl_controllers").set_value(["PID (tuned on the nominal plant)"])
+    app.multiselect(key="cl_controllers").set_value(["pid"])
     button(app, "Run comparison").click().run()
     assert not app.exception and any("no previously sampled plants" in e.value for e in app.error)
 
@@ -134,9 +153,11 @@ def test_benchmark_runs_a_small_noise_free_comparison(app):
     app.multiselect(key="bench_controllers").set_value(["pid"])
     app.number_input(key="bench_n").set_value(2)
     button(app, "Run benchmark").click().run()
-    assert not app.exception
-    assert app.session_state["bench_result"].trajectories["PID"].batch_size == 2
+    ok(app)
+    assert app.session_state["bench_result"]["result"].trajectories["PID"].batch_size == 2
     assert len(app.get("plotly_chart")) >= 1 and len(app.get("download_button")) == 3
+    summary = next(d.value for d in app.dataframe if "controller" in d.value.columns)
+    assert list(summary["controller"]) == ["PID"] and list(summary["infeasible solves"]) == ["–"]
 
 
 def test_benchmark_robustness_map(app):
@@ -146,8 +167,11 @@ def test_benchmark_robustness_map(app):
     app.multiselect(key="bench_levels").set_value([0, 20])
     app.number_input(key="bench_n").set_value(2)
     button(app, "Run benchmark").click().run()
-    assert not app.exception
-    assert app.session_state["bench_result"].levels == (0.0, 0.2)
+    ok(app)
+    result = app.session_state["bench_result"]["result"]
+    assert result.levels == (0.0, 0.2)
+    axis = chart(app)["layout"]["yaxis"]
+    assert axis["type"] == "log" and all(float(t) == v for t, v in zip(axis["ticktext"], axis["tickvals"]))
 
 
 def _wait_for_run(at, name, timeout=180):
@@ -173,10 +197,12 @@ def test_training_launch_finishes_and_its_checkpoint_reaches_the_sidebar(app):
     assert any("Launched run **tiny**" in s.value for s in app.success)
     run = _wait_for_run(app, "tiny")
     assert run.state == "done", run.message + "\n" + run.output_tail()
-    app.run()  # the watcher notices the end and refreshes the whole app
+    app.run()  # the watcher notices the end, says so and refreshes the whole app
+    toasts = [t.proto.body for t in app.get("toast")]
     app.run()
     ok(app)
     assert "run: tiny (done)" in app.selectbox(key="sidebar_checkpoint").options
+    assert any("Training run tiny done: controller.pt is selectable" in t for t in toasts), toasts
     assert app.text_input(key="train_name").value.startswith("run-")  # a fresh name for the next launch
     assert app.get("plotly_chart")  # loss and validation curves
     assert any("paper iterations" in d.value.columns for d in app.dataframe)  # the run's Table 3
@@ -213,7 +239,7 @@ def emit(**e):
 def on_term(*_):
     emit(event="stopped", iter=i); sys.exit(0)
 signal.signal(signal.SIGTERM, on_term)
-emit(event="start", config={})
+emit(event="start", config={"run_stages": [2], "stages": [{"max_iters": 1}, {"max_iters": 10_000}], "val_every": 25})
 for i in range(1, 10_000):
     emit(event="iter", stage=2, iter=i, stage_iter=i, loss=1.0 / i, lr=1e-3, grad_norm=1.0, episodes_per_s=1.0,
          elapsed_s=0.05 * i)
@@ -230,6 +256,8 @@ def test_stop_button_ends_a_running_training(app):
         app.switch_page("pages/views/training.py").run()
         ok(app)
         assert any(m.value == "running" for m in app.metric)
+        assert any(m.label == "iteration" and m.value.endswith(" of 10000") for m in app.metric)
+        assert any("s per iteration" in c.value and "min left" in c.value for c in app.caption)
         button(app, "Stop (save and exit)").click().run()
         ok(app)
         run = _wait_for_run(app, "slow", timeout=30)
@@ -289,8 +317,175 @@ def test_closed_loop_runs_the_contextual_controller_of_the_sidebar_checkpoint(tm
     ok(at)
     assert any("stage 1 · iter 5" in c.value for c in at.caption)
     at.switch_page("pages/views/closed_loop.py").run()
-    assert at.multiselect(key="cl_controllers").value == ["contextual controller", "PID (tuned on the nominal plant)"]
+    assert at.multiselect(key="cl_controllers").value == ["contextual", "pid"]
     button(at, "Run comparison").click().run()
     assert not at.exception
     result = at.session_state["cl_results"]["result"]
     assert list(result.trajectories) == ["contextual", "PID"] and not result.notes
+
+
+# ---------------------------------------------------------------------------------------------- issue 14 / 13
+def test_inputs_survive_a_round_trip_through_the_other_pages_and_results_say_when_they_are_stale(app):
+    app.switch_page("pages/views/plants.py").run()
+    app.slider(key="plants_level").set_value(10.0)
+    app.number_input(key="plants_n").set_value(8)
+    app.number_input(key="plants_duration").set_value(20)
+    button(app, "Sample plants").click().run()
+    ok(app)
+    for page in PAGES[2:] + PAGES[:1]:  # every other page, then back
+        app.switch_page(page).run()
+        ok(app)
+    app.switch_page("pages/views/plants.py").run()
+    ok(app)
+    assert app.slider(key="plants_level").value == 10.0 and app.number_input(key="plants_n").value == 8
+    assert app.number_input(key="plants_duration").value == 20
+    assert chart_title(app).startswith("8 plants at ± 10 %") and not app.warning
+    app.number_input(key="plants_n").set_value(5)
+    app.number_input(key="plants_duration").set_value(5000)  # beyond its limit: blocked, not replaced
+    button(app, "Sample plants").click().run()
+    assert not app.exception and any("duration [s] must lie in [2, 2000]; got 5000" in e.value for e in app.error)
+    assert len(app.session_state["sampled_plants"]["plants"]) == 8  # nothing was sampled
+    assert any("stale" in w.value and "plants was 8" in w.value for w in app.warning)
+
+
+def test_closed_loop_inputs_and_results_survive_navigation_and_carry_their_checkpoint(app):
+    app.switch_page("pages/views/closed_loop.py").run()
+    app.number_input(key="cl_length").set_value(80)
+    app.run()
+    app.multiselect(key="cl_controllers").set_value(["pid", "contextual"])
+    app.toggle(key="cl_noise").set_value(True)
+    app.number_input(key="cl_pvar").set_value(0.2)
+    button(app, "Run comparison").click().run()
+    ok(app)
+    inputs = app.session_state["cl_results"]["inputs"]
+    assert inputs["checkpoint"].startswith(str(runs.checkpoints_dir() / "contextual" / "controller.pt"))
+    assert inputs["noise"] == "0.2, 0.1" and inputs["controllers"] == ["PID", "contextual"]
+    assert any("made with" in c.value and "controller.pt" in c.value for c in app.caption)
+    app.switch_page("pages/views/training.py").run()
+    app.switch_page("pages/views/closed_loop.py").run()
+    ok(app)
+    assert app.number_input(key="cl_length").value == 80 and app.toggle(key="cl_noise").value is True
+    assert app.multiselect(key="cl_controllers").value == ["pid", "contextual"]
+    assert not app.warning  # the inputs are those of the results
+    app.toggle(key="cl_noise").set_value(False)
+    button(app, "Run comparison").click().run()
+    app.number_input(key="cl_length").set_value(90).run()
+    assert any("stale" in w.value and "length [s] was 80" in w.value for w in app.warning)
+
+
+def test_out_of_range_numbers_are_blocked_with_a_message(app):
+    app.switch_page("pages/views/closed_loop.py").run()
+    app.number_input(key="cl_horizon").set_value(99)
+    app.multiselect(key="cl_controllers").set_value(["nmpc-oracle"])
+    button(app, "Run comparison").click().run()
+    assert not app.exception and any("NMPC horizon must lie in [1, 30]; got 99" in e.value for e in app.error)
+    assert "cl_results" not in app.session_state
+    app.number_input(key="sidebar_seed").set_value(-3).run()
+    assert any("seed must lie in [0, 2147483647]; got -3" in e.value for e in app.error)
+    assert not app.title  # the page waits for a valid seed
+
+
+def test_names_and_colours_match_across_pages(app):
+    from ctxctrl import names
+
+    app.switch_page("pages/views/closed_loop.py").run()
+    app.number_input(key="cl_length").set_value(70)
+    app.run()
+    app.multiselect(key="cl_controllers").set_value(["pid", "nmpc-oracle"])
+    app.number_input(key="cl_horizon").set_value(3)
+    button(app, "Run comparison").click().run()
+    ok(app)
+    closed = chart(app, 1)["data"]
+    summary = next(d.value for d in app.dataframe if "controller" in d.value.columns)
+    app.switch_page("pages/views/benchmark.py").run()
+    assert app.multiselect(key="bench_controllers").format_func("nmpc-oracle-10") == "NMPC oracle N=10"
+    app.radio(key="bench_experiment").set_value(app.radio(key="bench_experiment").options[1])
+    app.multiselect(key="bench_controllers").set_value(["pid", "nmpc-oracle-5"])
+    app.number_input(key="bench_n").set_value(1)
+    button(app, "Run benchmark").click().run()
+    ok(app)
+    boxes = chart(app, 0)["data"]
+    assert list(summary["controller"]) == ["PID", "NMPC oracle N=3"]
+    assert [b["name"] for b in boxes] == ["PID", "NMPC oracle N=5"]
+    colour = {t["name"]: t["line"]["color"] for t in closed if t.get("showlegend", True) and "line" in t}
+    assert colour["PID"] == names.color("pid") == boxes[0]["marker"]["color"]
+    assert colour["NMPC oracle N=3"] == names.color("nmpc-oracle-3") == names.color("nmpc-oracle-5") \
+        == boxes[1]["marker"]["color"]
+    assert colour["r"] != colour["y_d (reference model)"]
+
+
+def test_a_symlinked_or_malformed_run_folder_is_listed_with_its_problem_and_no_page_breaks(tmp_path, monkeypatch):
+    base = tmp_path / "runs"
+    base.mkdir()
+    (tmp_path / "elsewhere").mkdir()
+    (base / "link").symlink_to(tmp_path / "elsewhere")
+    (base / "bad").mkdir()
+    (base / "bad" / "log.jsonl").write_text('{"event": "stage_end", "iter": "7"}\n{"event": "done", "iter": null}\n'
+                                            "not json\n")
+    (base / "bad" / "run.json").write_text("[1, 2]")
+    monkeypatch.setenv("CTXCTRL_RUNS", str(base))
+    monkeypatch.chdir(ROOT)
+    at = AppTest.from_file(str(ROOT / "app.py"), default_timeout=60).run()
+    ok(at)
+    for page in PAGES:
+        at.switch_page(page).run()
+        assert not at.exception, (page, [e.value for e in at.exception])
+        assert [t.value for t in at.title] == [TITLES[page]]
+    labels = at.selectbox(key="train_watch_select").options
+    assert "link (unreadable)" in labels and "bad (done)" in labels
+    at.selectbox(key="train_watch_select").set_value("link").run()
+    assert any("symbolic link" in e.value and "other runs are not affected" in e.value for e in at.error)
+    at.selectbox(key="train_watch_select").set_value("bad").run()
+    assert not at.exception and any("cannot be tabulated" in w.value for w in at.warning)
+
+
+def test_the_monitor_follows_a_new_launch(app):
+    first = runs.launch("first", command=[sys.executable, "-c", SLOW_TRAINER, "{out}"])
+    try:
+        app.switch_page("pages/views/training.py").run()
+        assert app.selectbox(key="train_watch_select").value == "first"
+        runs.stop("first")
+        _wait_for_run(app, "first", timeout=30)
+        app.run()
+        assert app.selectbox(key="train_watch_select").value == "first"
+        assert "first (stopped)" in app.selectbox(key="train_watch_select").options  # the label is fresh
+        runs.launch("second", command=[sys.executable, "-c", SLOW_TRAINER, "{out}"])  # e.g. from another tab
+        app.run()
+        assert app.selectbox(key="train_watch_select").value == "second"
+        assert any(m.label == "state" and m.value == "running" for m in app.metric)
+    finally:
+        for name in ("first", "second"):
+            runs.stop(name, kill=True)
+
+
+@pytest.mark.slow
+def test_stop_before_the_first_validation_leaves_a_selectable_controller(app):
+    app.switch_page("pages/views/training.py").run()
+    app.text_input(key="train_name").set_value("early")
+    app.selectbox(key="train_stage").set_value(2)
+    app.number_input(key="train_iters").set_value(10_000)
+    app.number_input(key="train_batch").set_value(2)
+    app.selectbox(key="train_init").set_value("fresh weights")
+    app.text_area(key="train_extra").set_value("\n".join(t for t in TINY if not t.startswith("val_every"))
+                                               + "\nval_every=1000")
+    button(app, "Launch training").click().run()
+    ok(app)
+    try:
+        deadline = time.monotonic() + 180
+        while runs.run_status("early").last_iteration is None and time.monotonic() < deadline:
+            time.sleep(0.5)
+        app.run()
+        assert app.selectbox(key="train_watch_select").value == "early"
+        button(app, "Stop (save and exit)").click().run()
+        run = _wait_for_run(app, "early", timeout=60)
+    finally:
+        runs.stop("early", kill=True)
+    assert run.state == "stopped" and run.checkpoint is not None, run.output_tail()
+    assert "no controller saved" not in run.output_tail() and "controller: " in run.output_tail()
+    app.run()
+    app.run()
+    ok(app)
+    assert "run: early (stopped, not validated)" in app.selectbox(key="sidebar_checkpoint").options
+    assert any("never validated" in s.value and "selectable in the sidebar" in s.value for s in app.success)
+    app.selectbox(key="sidebar_checkpoint").set_value("run: early (stopped, not validated)").run()
+    assert any("not validated" in c.value for c in app.caption)

@@ -9,82 +9,79 @@ import streamlit as st
 import ctxctrl
 from ctxctrl.plant import MAX_PERTURBATION, PARAMETERS
 from ctxctrl.reproduce import fig3_figure
-from pages import csv_download, error, seed
+from pages import (csv_download, download_name, editor_data, editor_result, error, out_of_range, remember,
+                   results_state, seed, show_figure)
 
 NOMINAL_INPUT = ctxctrl.paper_initial_conditions().u_prev[0]  # (P100 kPa, F200 kg/min) holding the nominal plant
+MAX_LEVEL = 100 * MAX_PERTURBATION  # [± %]
+OVERRIDES = pd.DataFrame({"constant": [p.name for p in PARAMETERS], "unit": [p.unit for p in PARAMETERS],
+                          "meaning": [p.meaning for p in PARAMETERS], "nominal": [p.nominal for p in PARAMETERS],
+                          "level [± %]": [None] * len(PARAMETERS)}).astype({"level [± %]": "float"})
 
 st.title("Plants")
 st.markdown("Each evaporator of the class has its 19 constants drawn uniformly within ± the perturbation "
             "level of their nominal values (the paper: ± 5 %). All start at X2 = 25 %, P2 = 49.743 kPa and get "
             "the same constant input: the spread of the responses is the spread of the class.")
-
-
-def sample(n: int, level_pct: float, overrides: dict, plant_seed: int) -> ctxctrl.PlantBatch:
-    """Plants with ``level_pct`` on every constant except those in ``overrides`` (name -> level %).
-
-    With no override this is exactly ``sample_plants(n, level, seed)``; an override rescales that
-    constant's draw to its own half-width.
-    """
-    levels = np.array([overrides.get(p.name, level_pct) for p in PARAMETERS]) / 100.0
-    top = float(levels.max())
-    if top == 0:
-        return ctxctrl.nominal_plant(n)
-    drawn = ctxctrl.sample_plants(n, perturbation=top, seed=plant_seed)
-    return ctxctrl.PlantBatch(ctxctrl.NOMINAL * (1.0 + drawn.relative_deviation() * (levels / top)))
-
+remember(plants_level=5.0, plants_n=10, plants_seed=None, plants_p100=float(round(NOMINAL_INPUT[0], 3)),
+         plants_f200=float(round(NOMINAL_INPUT[1], 3)), plants_duration=100, plants_show_dev=False)
 
 with st.form("plants_form"):
     c1, c2, c3 = st.columns(3)
-    level = c1.slider("perturbation level [± %]", 0.0, 100 * MAX_PERTURBATION, 5.0, 0.5, key="plants_level",
-                      help="Half-width of the uniform perturbation of every constant; the paper trains and "
-                           "tests at 5 %.")
-    n_plants = c2.number_input("number of plants", 1, 100, 10, key="plants_n")
-    plant_seed = c3.number_input("seed (empty: the sidebar's)", 0, 2**31 - 1, value=None, key="plants_seed")
+    c1.slider("perturbation level [± %]", 0.0, MAX_LEVEL, step=0.5, key="plants_level",
+              help="Half-width of the uniform perturbation of every constant; the paper trains and tests at 5 %.")
+    c2.number_input("number of plants (1-100)", step=1, key="plants_n")
+    c3.number_input("seed (empty: the sidebar's)", step=1, value=None, key="plants_seed")
     c4, c5, c6 = st.columns(3)
-    p100 = c4.number_input("input P100 [kPa]", 0.0, 400.0, float(round(NOMINAL_INPUT[0], 3)), key="plants_p100")
-    f200 = c5.number_input("input F200 [kg/min]", 0.0, 400.0, float(round(NOMINAL_INPUT[1], 3)), key="plants_f200")
-    duration = c6.number_input("duration [s]", 2, 2000, 100, key="plants_duration")
+    c4.number_input("input P100 [kPa] (0-400)", step=1.0, format="%.3f", key="plants_p100")
+    c5.number_input("input F200 [kg/min] (0-400)", step=1.0, format="%.3f", key="plants_f200")
+    c6.number_input("duration [s] (2-2000)", step=1, key="plants_duration")
     with st.expander("Per-constant override (empty: the level above)"):
-        table = pd.DataFrame({"constant": [p.name for p in PARAMETERS], "unit": [p.unit for p in PARAMETERS],
-                              "meaning": [p.meaning for p in PARAMETERS],
-                              "nominal": [p.nominal for p in PARAMETERS],
-                              "level [± %]": [None] * len(PARAMETERS)}).astype({"level [± %]": "float"})
         edited = st.data_editor(
-            table, key="plants_overrides", hide_index=True, disabled=["constant", "unit", "meaning", "nominal"],
-            column_config={"level [± %]": st.column_config.NumberColumn(min_value=0.0, max_value=100 * MAX_PERTURBATION,
-                                                                       step=0.5, format="%.1f")})
+            editor_data("plants_overrides", OVERRIDES), key="plants_overrides", hide_index=True,
+            disabled=["constant", "unit", "meaning", "nominal"],
+            column_config={"level [± %]": st.column_config.NumberColumn(step=0.5, format="%.1f")})
+        editor_result("plants_overrides", edited)
     submitted = st.form_submit_button("Sample plants", type="primary")
 
+ss = st.session_state
+overrides = {row["constant"]: float(row["level [± %]"]) for _, row in edited.iterrows()
+             if pd.notna(row["level [± %]"])}
+used_seed = seed() if ss.plants_seed is None else ss.plants_seed
+inputs = {"level [± %]": ss.plants_level, "plants": ss.plants_n, "seed": used_seed, "P100 [kPa]": ss.plants_p100,
+          "F200 [kg/min]": ss.plants_f200, "duration [s]": ss.plants_duration, "overrides [± %]": overrides}
+
 if submitted:
-    overrides = {row["constant"]: float(row["level [± %]"]) for _, row in edited.iterrows()
-                 if pd.notna(row["level [± %]"])}
-    bad = {k: v for k, v in overrides.items() if not 0 <= v <= 100 * MAX_PERTURBATION}
-    used_seed = seed() if plant_seed is None else int(plant_seed)
+    bad = out_of_range([("the number of plants", ss.plants_n, 1, 100), ("P100 [kPa]", ss.plants_p100, 0, 400),
+                        ("F200 [kg/min]", ss.plants_f200, 0, 400), ("the duration [s]", ss.plants_duration, 2, 2000),
+                        ("the seed", used_seed, 0, 2**31 - 1)]
+                       + [(f"the level of {k} [± %]", v, 0, MAX_LEVEL) for k, v in overrides.items()])
     if bad:
-        st.error(f"Per-constant levels must lie in [0, {100 * MAX_PERTURBATION:g}] %; change {bad}.")
+        st.error("**Not sampled:** " + "; ".join(bad) + ".")
     else:
         try:
-            plants = sample(int(n_plants), float(level), overrides, used_seed)
-            traj = ctxctrl.open_loop(plants, np.tile([p100, f200], (int(duration), 1)),
+            plants = ctxctrl.sample_plants(int(ss.plants_n), ss.plants_level / 100, seed=int(used_seed),
+                                           levels={k: v / 100 for k, v in overrides.items()})
+            traj = ctxctrl.open_loop(plants, np.tile([ss.plants_p100, ss.plants_f200], (int(ss.plants_duration), 1)),
                                      name="open loop")
         except ValueError as exc:
             error("Cannot sample these plants", exc)
         else:
-            extra = f", overrides {overrides}" if overrides else ""
-            st.session_state["sampled_plants"] = {
-                "plants": plants, "trajectory": traj,
-                "label": f"{len(plants)} plants at ± {level:g} %{extra}, seed {used_seed}",
-                "input": (float(p100), float(f200))}
+            extra = ", own levels for " + ", ".join(f"{k} ± {v:g} %" for k, v in overrides.items()) if overrides else ""
+            ss["sampled_plants"] = {
+                "plants": plants, "trajectory": traj, "inputs": inputs,
+                "label": f"{len(plants)} plants at ± {ss.plants_level:g} %{extra}, seed {used_seed}",
+                "input": (float(ss.plants_p100), float(ss.plants_f200))}
 
-entry = st.session_state.get("sampled_plants")
+entry = ss.get("sampled_plants")
 if entry is None:
     st.info("Choose the settings above and press **Sample plants**.")
 else:
     traj, plants = entry["trajectory"], entry["plants"]
     p100_used, f200_used = entry["input"]
+    results_state(entry, inputs)
     fig = fig3_figure(traj)
     fig.update_layout(title=f"{entry['label']}: X2 in open loop, P100 = {p100_used:g} kPa, F200 = {f200_used:g} kg/min")
-    st.plotly_chart(fig, key="plants_chart")
+    show_figure(fig, key="plants_chart")
     if traj.diverged.any():
         st.warning(f"Plants {np.nonzero(traj.diverged)[0].tolist()} left their physical range "
                    "(their curves stop there).")
@@ -97,8 +94,12 @@ else:
     else:
         st.dataframe(frame, hide_index=True, key="plants_table")
     st.caption("The Closed loop page can run controllers on these plants (\"previously sampled\").")
+    made = entry.get("inputs", {})
+    name_parts = (f"{len(plants)}plants", f"pm{made.get('level [± %]', 0):g}pct", f"seed{made.get('seed', '')}")
+    responses = traj.to_frame().rename(columns={"episode": "plant"})
     c1, c2 = st.columns(2)
     with c1:
-        csv_download("Constants (CSV)", frame, "plants.csv", key="plants_csv")
+        csv_download("Constants (CSV)", frame, download_name("plants_constants", *name_parts), key="plants_csv")
     with c2:
-        csv_download("Open-loop responses (CSV)", traj.to_frame(), "open_loop.csv", key="plants_traj_csv")
+        csv_download("Open-loop responses (CSV)", responses, download_name("plants_open_loop", *name_parts),
+                     key="plants_traj_csv")
