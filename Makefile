@@ -9,7 +9,7 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m pip install -q -c constraints.txt -e ".[test]"
 	touch $(STAMP)
 
-.PHONY: install app test browser bench
+.PHONY: install app test browser bench screenshots
 install: $(STAMP)
 
 app: $(STAMP)
@@ -24,3 +24,9 @@ browser:
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_simulate.py
+	$(PY) benchmarks/bench_dashboard.py
+
+# The README's and docs/dashboard.md's screenshots, taken by the browser test (`make test` writes its
+# screenshots into a temporary folder and leaves the tree as it was).
+screenshots: $(STAMP) browser
+	CTXCTRL_SCREENSHOTS=$(CURDIR)/docs/screenshots $(PY) -m pytest -m browser tests/test_browser.py

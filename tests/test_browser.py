@@ -1,14 +1,18 @@
 """The dashboard in a real browser: `streamlit run app.py` on a free port, driven by headless Chromium.
 
-Visits every page (saving docs/screenshots/<page>.png), runs a closed-loop comparison, checks a Plotly
-chart rendered and the CSV download holds the trajectories, and runs two browser sessions at the same time
-to check each gets its own results. Needs Debian's chromium and chromedriver (`make test` installs them).
+Visits every page (saving screenshots into a temporary folder, or into $CTXCTRL_SCREENSHOTS: `make
+screenshots` points it at docs/screenshots), runs a closed-loop comparison, checks a Plotly chart rendered
+and the CSV download holds the trajectories, that names and colours agree between pages, that inputs and
+results survive navigation, that a run stopped before its first validation becomes selectable, that the
+monitor follows a new launch, and runs two browser sessions at the same time to check each gets its own
+results. Needs Debian's chromium and chromedriver (`make test` installs them).
 """
 import os
 import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.request
 from pathlib import Path
@@ -20,11 +24,10 @@ import pytest
 pytestmark = pytest.mark.browser
 
 ROOT = Path(__file__).resolve().parents[1]
-SHOTS = ROOT / "docs" / "screenshots"
+SHOTS = Path(os.environ.get("CTXCTRL_SCREENSHOTS") or tempfile.mkdtemp(prefix="ctxctrl-screenshots-"))
 CHROMIUM, CHROMEDRIVER = shutil.which("chromium") or "/usr/bin/chromium", shutil.which("chromedriver") or "/usr/bin/chromedriver"
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
          "--disable-component-update", "--disable-sync", "--disable-dev-shm-usage", "--window-size=1400,1800"]
-PID = "PID (tuned on the nominal plant)"
 # The page a session opens on, and what it shows when it is ready.
 PAGES = {"overview": ("", "one controller for a whole class"), "plants": ("plants", "Plants"),
          "closed_loop": ("closed_loop", "Closed loop"), "benchmark": ("benchmark", "Benchmark"),
@@ -191,7 +194,7 @@ def plotly_charts(driver):
 
 
 def shot(driver, name, scroll_to=None):
-    """Save docs/screenshots/<name>.png, scrolled to the element holding ``scroll_to`` text if given."""
+    """Save <SHOTS>/<name>.png, scrolled to the element holding ``scroll_to`` text if given."""
     SHOTS.mkdir(parents=True, exist_ok=True)
     if scroll_to:
         target = driver.find_elements(By.XPATH, f"//*[contains(text(), {scroll_to!r})]")
@@ -237,7 +240,7 @@ def run_comparison(driver, url, seed, nmpc_horizon=None):
     choose_radio(driver, "sampled at a chosen perturbation")
     if nmpc_horizon:
         add_option(driver, "controllers to compare", "NMPC oracle")
-        type_into(driver, "NMPC horizon [samples]", nmpc_horizon, commit=False)
+        type_into(driver, "NMPC horizon N [samples] (1-30)", nmpc_horizon, commit=False)
     click(driver, button(driver, "Run comparison"))
     wait(driver, lambda d: len(plotly_charts(d)) >= 2 and d.find_elements(By.XPATH, "//*[contains(text(), '3 · Results')]")
          and idle(d), what="the comparison's results")
@@ -268,9 +271,12 @@ def test_every_page_renders_and_a_comparison_downloads_its_trajectories(server, 
 
     open_page(browser, server, "closed_loop")
     assert plotly_charts(browser)  # the y_d preview
+    preview = traces(browser, 0)
+    assert preview["r"] != preview["y_d (reference model)"]  # r and y_d in two colours
     click(browser, button(browser, "Run comparison"))
     wait(browser, lambda d: len(plotly_charts(d)) >= 2 and idle(d), what="the comparison")
     assert_no_exception(browser)
+    closed_loop_colours = traces(browser, 1)
     shot(browser, "closed_loop", scroll_to="2 · Plants")
     frame = download_csv(browser, "All trajectories (CSV)")
     assert {"controller", "episode", "time [s]", "r [%]", "y_d [%]", "X2 [%]", "P100 [kPa]",
@@ -282,7 +288,77 @@ def test_every_page_renders_and_a_comparison_downloads_its_trajectories(server, 
     click(browser, button(browser, "Run benchmark"))
     wait(browser, lambda d: plotly_charts(d) and idle(d), what="the benchmark")
     assert_no_exception(browser)
+    boxes = traces(browser, 0)
+    shared = set(boxes) & set(closed_loop_colours)
+    assert {"PID", "contextual"} <= shared  # one name per controller on both pages …
+    assert all(boxes[n] == closed_loop_colours[n] for n in shared)  # … and one colour
+    assert len({boxes[n] for n in shared}) == len(shared)
     shot(browser, "benchmark")
+
+
+def traces(driver, index):
+    """Name -> colour of the traces of the index-th Plotly chart on the page, as the browser drew them."""
+    return driver.execute_script("""
+        const out = {};
+        for (const t of document.querySelectorAll('.js-plotly-plot')[arguments[0]].data) {
+            const c = (t.line && t.line.color) || (t.marker && t.marker.color);
+            if (t.name && c && !(t.name in out)) out[t.name] = c;
+        }
+        return out;""", index)
+
+
+def nav(driver, title):
+    """Go to a page through the sidebar's menu (the same session, unlike a new URL)."""
+    link = wait(driver, lambda d: next((a for a in d.find_elements(By.CSS_SELECTOR, '[data-testid="stSidebarNav"] a')
+                                        if a.text.strip().endswith(title)), None), what=f"the menu entry {title!r}")
+    click(driver, link)
+    wait(driver, lambda d: any(title in h.text for h in d.find_elements(By.CSS_SELECTOR, "h1")), what=title)
+    wait(driver, idle, what=f"{title} to finish rendering")
+    assert_no_exception(driver)
+
+
+def test_inputs_and_results_survive_navigation(server, browser):
+    open_page(browser, server, "plants")
+    type_into(browser, "number of plants (1-100)", 3, commit=False)
+    click(browser, button(browser, "Sample plants"))
+    wait(browser, lambda d: plotly_charts(d) and idle(d), what="the open-loop chart")
+    for title in ("Closed loop", "Training", "Plants"):
+        nav(browser, title)
+    box = browser.find_element(By.CSS_SELECTOR, 'input[aria-label="number of plants (1-100)"]')
+    assert box.get_attribute("value") == "3"
+    assert browser.execute_script("return document.querySelector('.js-plotly-plot').layout.title.text"
+                                  ).startswith("3 plants at ± 5 %")
+    assert not browser.find_elements(By.XPATH, "//*[contains(text(), 'stale')]")
+
+
+def test_a_run_stopped_before_its_first_validation_is_selectable_and_the_monitor_follows_a_new_launch(server, browser):
+    from ctxctrl import runs
+
+    open_page(browser, server, "training")
+    type_into(browser, "run name (a folder under runs/; an existing run resumes)", "early-stop", commit=False)
+    type_into(browser, "iterations (1-100000)", 10000, commit=False)
+    type_into(browser, "batch size [episodes] (1-4096)", 2, commit=False)
+    type_into(browser, "more settings, one key=value a line (e.g. model.n_layer=4, val_size=32)",
+              "\n".join(t for t in TINY_TRAINING if not t.startswith("val_every")) + "\nval_every=5000",
+              tag="textarea", commit=False)
+    click(browser, button(browser, "Launch training"))
+    wait(browser, lambda d: d.find_elements(By.XPATH, "//*[contains(text(), 'Launched run')]"), what="the launch")
+    wait(browser, lambda d: any(v.endswith(" of 10000") for v in metric_values(d)), timeout=180,
+         what="the first iteration, shown with the planned total")
+    click(browser, button(browser, "Stop (save and exit)"))
+    wait(browser, lambda d: "stopped" in metric_values(d), timeout=120, what="the run to stop")
+    wait(browser, lambda d: d.find_elements(By.XPATH, "//p[contains(., 'never validated') and "
+                                                      "contains(., 'selectable in the sidebar')]"), what="what was saved")
+    labels = [c.label for c in runs.list_checkpoints(runs_root=SERVER_RUNS["dir"])]
+    assert "run: early-stop (stopped, not validated)" in labels
+    # a launch elsewhere (another tab, a script): the monitor switches to it by itself, no click
+    other = runs.launch("elsewhere", root=SERVER_RUNS["dir"],
+                        command=[sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        wait(browser, lambda d: d.find_elements(By.XPATH, "//*[contains(text(), 'elsewhere (running)')]"),
+             timeout=60, what="the monitor to follow the new run")
+    finally:
+        runs.stop(other.name, root=SERVER_RUNS["dir"], kill=True)
 
 
 def metric_values(driver):
@@ -292,8 +368,8 @@ def metric_values(driver):
 def test_training_runs_in_the_background_and_its_curves_update_live(server, browser):
     open_page(browser, server, "training")
     type_into(browser, "run name (a folder under runs/; an existing run resumes)", "browser-run", commit=False)
-    type_into(browser, "iterations", 3, commit=False)
-    type_into(browser, "batch size [episodes]", 2, commit=False)
+    type_into(browser, "iterations (1-100000)", 3, commit=False)
+    type_into(browser, "batch size [episodes] (1-4096)", 2, commit=False)
     type_into(browser, "more settings, one key=value a line (e.g. model.n_layer=4, val_size=32)",
               "\n".join(TINY_TRAINING), tag="textarea", commit=False)
     click(browser, button(browser, "Launch training"))
