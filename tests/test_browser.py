@@ -326,8 +326,8 @@ def test_inputs_and_results_survive_navigation(server, browser):
         nav(browser, title)
     box = browser.find_element(By.CSS_SELECTOR, 'input[aria-label="number of plants (1-100)"]')
     assert box.get_attribute("value") == "3"
-    assert browser.execute_script("return document.querySelector('.js-plotly-plot').layout.title.text"
-                                  ).startswith("3 plants at ± 5 %")
+    assert "3 plants at ± 5 %, seed 0" in browser.execute_script(
+        "return document.querySelector('.js-plotly-plot').layout.title.text")  # the results stayed too
     assert not browser.find_elements(By.XPATH, "//*[contains(text(), 'stale')]")
 
 

@@ -108,7 +108,7 @@ def show_run(run: runs.Run) -> None:
     if any(e.get("event") == "stage_end" for e in run.events):
         st.markdown("finished stages (as the paper's Table 3)")
         try:
-            st.dataframe(table3(run.path / "log.jsonl"), hide_index=True, key="train_table3", width="stretch")
+            st.dataframe(table3(run.path / runs.LOG_NAME), hide_index=True, key="train_table3", width="stretch")
         except (ValueError, KeyError, TypeError, OSError) as exc:
             st.warning(f"Its finished stages cannot be tabulated: the log's stage_end records are malformed ({exc}).")
     with st.expander("process output"):
