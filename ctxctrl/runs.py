@@ -607,15 +607,18 @@ class Checkpoint:
     source: str   #: "shipped" or "run"
 
 
-def list_checkpoints(checkpoints_root=None, runs_root=None) -> list[Checkpoint]:
-    """Shipped checkpoints (``checkpoints/**/controller.pt``) then those of runs no longer going on."""
+def list_checkpoints(checkpoints_root=None, runs_root=None, listed: Sequence[Run] | None = None) -> list[Checkpoint]:
+    """Shipped checkpoints (``checkpoints/**/controller.pt``) then those of runs no longer going on.
+
+    ``listed``: the runs as :func:`list_runs` just returned them (saves reading the runs folder again).
+    """
     out = []
     ship = checkpoints_dir(checkpoints_root)
     if ship.is_dir():
         for path in sorted(ship.rglob(CONTROLLER_NAME)):
             rel = path.parent.relative_to(ship)
             out.append(Checkpoint(f"shipped: {rel.as_posix() if str(rel) != '.' else 'default'}", path, "shipped"))
-    for run in list_runs(runs_root):
+    for run in list_runs(runs_root) if listed is None else listed:
         if run.checkpoint is not None:
             out.append(Checkpoint(f"run: {run.label}", run.checkpoint, "run"))
     return out

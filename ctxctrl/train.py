@@ -576,7 +576,7 @@ class Trainer:
             self._checkpoint()
             # controller.pt holds this stage's best validation or the last stage's end; stopped before either
             # (or with the file gone), it gets the current weights, their meta saying "validated": False
-            controller, validated = self.out / "controller.pt", True
+            controller, validated = self.out / CONTROLLER_NAME, True
             if self.best_weights is None and not state["stages"] or not controller.exists():
                 self._save_controller()
                 validated = self._meta()["validated"]
@@ -732,7 +732,7 @@ def run(args) -> int:
         for rec in state["stages"]:
             print(f"stage {rec['stage']}: {rec['iters']} iterations, {rec['wall_s'] / 60:.1f} min, "
                   f"validation M-RMSE {_fmt(rec['val_m_rmse'])} % ({rec['reason']})")
-        controller = Path(args.out) / "controller.pt"
+        controller = Path(args.out) / CONTROLLER_NAME
         print(f"{'stopped' if not state['done'] else 'done'} at iteration {state['iter']}; "
               + (f"controller: {controller}" if controller.is_file() else "no controller saved"))
     return 0

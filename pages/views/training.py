@@ -7,6 +7,7 @@ import streamlit as st
 
 from ctxctrl import runs
 from ctxctrl.reproduce import table3
+from ctxctrl.rundir import LOG_NAME
 from ctxctrl.train import STAGE_NAMES
 from pages import csv_download, download_name, error, out_of_range, remember, valid_choice
 
@@ -20,11 +21,12 @@ st.markdown("Train the contextual controller through a curriculum stage (paper A
 if "_train_toast" in ss:  # a run the watcher saw end (the page was rerun to refresh the sidebar)
     st.toast(ss.pop("_train_toast"), icon=":material/check_circle:")
 
-busy = runs.active_run()
+listed = runs.list_runs()  # one look at the runs folder for the launch form (the watcher looks again)
+busy = next((r.name for r in listed if r.running), None)
 if busy:
     st.info(f"Training run **{busy}** is going on; a new launch is refused until it ends or is stopped.")
 
-checkpoints = runs.list_checkpoints()
+checkpoints = runs.list_checkpoints(listed=listed)
 init_labels = ["fresh weights"] + [c.label for c in checkpoints]
 if ss.pop("_train_fresh_name", False):  # the last launch used the name: offer a new one
     ss["train_name"] = runs.default_run_name()
@@ -108,7 +110,7 @@ def show_run(run: runs.Run) -> None:
     if any(e.get("event") == "stage_end" for e in run.events):
         st.markdown("finished stages (as the paper's Table 3)")
         try:
-            st.dataframe(table3(run.path / runs.LOG_NAME), hide_index=True, key="train_table3", width="stretch")
+            st.dataframe(table3(run.path / LOG_NAME), hide_index=True, key="train_table3", width="stretch")
         except (ValueError, KeyError, TypeError, OSError) as exc:
             st.warning(f"Its finished stages cannot be tabulated: the log's stage_end records are malformed ({exc}).")
     with st.expander("process output"):
