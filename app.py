@@ -8,7 +8,8 @@ a user picks lives in ``st.session_state`` (per browser session, kept across pag
 import streamlit as st
 
 from ctxctrl import runs
-from pages import checkpoint_caption, checkpoint_meta, keep_widget_state, out_of_range, remember, valid_choice
+from pages import (checkpoint_caption, checkpoint_meta, keep_widget_state, out_of_range, remember, share_runs_listing,
+                   valid_choice)
 
 st.set_page_config(page_title="ctxctrl", page_icon=":material/tune:", layout="wide")
 
@@ -28,7 +29,9 @@ keep_widget_state()  # before any widget: the pages' inputs survive a visit to t
 
 with st.sidebar:
     st.header("Shared settings")
-    checkpoints = runs.list_checkpoints()
+    listed = runs.list_runs()
+    share_runs_listing(listed)  # the Training page uses this look at runs/ instead of its own
+    checkpoints = runs.list_checkpoints(listed=listed)
     if checkpoints:
         labels = [c.label for c in checkpoints]
         valid_choice("sidebar_checkpoint", labels)

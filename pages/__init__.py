@@ -226,6 +226,27 @@ def notify_when_done(what: str) -> None:
     st.toast(f"{what} finished", icon=":material/check_circle:")
 
 
+_LISTING = "_runs_listing"  # (runs, consumers yet to use them): the frame's look at runs/ in this script run
+
+
+def share_runs_listing(listed, consumers=("form", "watch")) -> None:
+    """The frame's :func:`ctxctrl.runs.list_runs` of this script run, offered once to each consumer."""
+    st.session_state[_LISTING] = (listed, set(consumers))
+
+
+def runs_listing(consumer: str):
+    """The runs as the frame listed them in this script run, the first time ``consumer`` asks; else a fresh
+    :func:`ctxctrl.runs.list_runs` (a fragment's own rerun, a page run without the frame). One look at the
+    runs folder per page run: each look probes the training lock."""
+    from ctxctrl import runs
+
+    listed, consumers = st.session_state.get(_LISTING, (None, set()))
+    if listed is not None and consumer in consumers:
+        consumers.discard(consumer)
+        return listed
+    return runs.list_runs()
+
+
 def previous_plants():
     """The plants last sampled on the Plants page in this session, as (PlantBatch, description), or None."""
     entry = st.session_state.get("sampled_plants")
@@ -235,4 +256,4 @@ def previous_plants():
 __all__ = ["seed", "checkpoint_path", "checkpoint_meta", "solver_lock", "error", "csv_download", "solver_turn",
            "previous_plants", "checkpoint_caption", "remember", "keep_widget_state", "valid_choice", "editor_data", "editor_result",
            "out_of_range", "results_state", "checkpoint_input", "dash_for_missing", "download_name", "show_figure",
-           "notify_when_done"]
+           "notify_when_done", "share_runs_listing", "runs_listing"]

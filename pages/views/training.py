@@ -9,7 +9,8 @@ from ctxctrl import runs
 from ctxctrl.reproduce import table3
 from ctxctrl.rundir import LOG_NAME
 from ctxctrl.train import STAGE_NAMES
-from pages import csv_download, download_name, error, out_of_range, remember, valid_choice
+from pages import (csv_download, download_name, error, out_of_range, remember, runs_listing, share_runs_listing,
+                   valid_choice)
 
 REFRESH_S = 2.0       #: how often the watcher re-reads the runs while one is training [s]
 IDLE_REFRESH_S = 10.0  #: how often it looks for a run launched elsewhere while none is training [s]
@@ -21,7 +22,7 @@ st.markdown("Train the contextual controller through a curriculum stage (paper A
 if "_train_toast" in ss:  # a run the watcher saw end (the page was rerun to refresh the sidebar)
     st.toast(ss.pop("_train_toast"), icon=":material/check_circle:")
 
-listed = runs.list_runs()  # one look at the runs folder for the launch form (the watcher looks again)
+listed = runs_listing("form")
 busy = next((r.name for r in listed if r.running), None)
 if busy:
     st.info(f"Training run **{busy}** is going on; a new launch is refused until it ends or is stopped.")
@@ -63,6 +64,7 @@ if launch:
         ss["train_watch_select"] = run.name  # the monitor follows the new run
         ss["_train_followed"] = run.name
         ss["_train_fresh_name"] = True
+        share_runs_listing(runs.list_runs(), ["watch"])  # the watcher below sees the new run
         busy = run.name
         st.success(f"Launched run **{run.name}** (PID {run.pid}).")
 
@@ -121,7 +123,7 @@ def show_run(run: runs.Run) -> None:
 
 def watch() -> None:
     """Pick a run and show it; re-run every few seconds, following a run launched elsewhere."""
-    all_runs = runs.list_runs()
+    all_runs = runs_listing("watch")
     if not all_runs:
         st.info("No training runs yet.")
         return
