@@ -73,13 +73,30 @@ def test_every_page_renders_on_its_own(page, tmp_path, monkeypatch):
     assert [t.value for t in at.title] == [TITLES[page]]
 
 
+def sample_on_the_plants_page(at, level, n, duration):
+    at.switch_page("pages/views/plants.py").run()
+    at.slider(key="plants_level").set_value(level)
+    at.number_input(key="plants_n").set_value(n)
+    at.number_input(key="plants_duration").set_value(duration)
+    button(at, "Sample plants").click().run()
+    ok(at)
+
+
+def launch_on_the_training_page(at, name, stage, iters, extra):
+    """Fill the Training page's form (batch 2, fresh weights) and launch."""
+    at.switch_page("pages/views/training.py").run()
+    at.text_input(key="train_name").set_value(name)
+    at.selectbox(key="train_stage").set_value(stage)
+    at.number_input(key="train_iters").set_value(iters)
+    at.number_input(key="train_batch").set_value(2)
+    at.selectbox(key="train_init").set_value("fresh weights")
+    at.text_area(key="train_extra").set_value("\n".join(extra))
+    button(at, "Launch training").click().run()
+    ok(at)
+
+
 def test_plants_page_samples_plants_and_keeps_them_for_the_closed_loop(app):
-    app.switch_page("pages/views/plants.py").run()
-    app.slider(key="plants_level").set_value(20.0)
-    app.number_input(key="plants_n").set_value(3)
-    app.number_input(key="plants_duration").set_value(30)
-    button(app, "Sample plants").click().run()
-    ok(app)
+    sample_on_the_plants_page(app, 20.0, 3, 30)
     entry = app.session_state["sampled_plants"]
     assert len(entry["plants"]) == 3 and entry["trajectory"].x.shape == (3, 30, 2)
     dev = abs(entry["plants"].relative_deviation())
@@ -185,15 +202,7 @@ def _wait_for_run(at, name, timeout=180):
 
 
 def test_training_launch_finishes_and_its_checkpoint_reaches_the_sidebar(app):
-    app.switch_page("pages/views/training.py").run()
-    app.text_input(key="train_name").set_value("tiny")
-    app.selectbox(key="train_stage").set_value(1)
-    app.number_input(key="train_iters").set_value(2)
-    app.number_input(key="train_batch").set_value(2)
-    app.selectbox(key="train_init").set_value("fresh weights")
-    app.text_area(key="train_extra").set_value("\n".join(TINY))
-    button(app, "Launch training").click().run()
-    ok(app)
+    launch_on_the_training_page(app, "tiny", 1, 2, TINY)
     assert any("Launched run **tiny**" in s.value for s in app.success)
     run = _wait_for_run(app, "tiny")
     assert run.state == "done", run.message + "\n" + run.output_tail()
@@ -326,12 +335,7 @@ def test_closed_loop_runs_the_contextual_controller_of_the_sidebar_checkpoint(tm
 
 # ---------------------------------------------------------------------------------------------- issue 14 / 13
 def test_inputs_survive_a_round_trip_through_the_other_pages_and_results_say_when_they_are_stale(app):
-    app.switch_page("pages/views/plants.py").run()
-    app.slider(key="plants_level").set_value(10.0)
-    app.number_input(key="plants_n").set_value(8)
-    app.number_input(key="plants_duration").set_value(20)
-    button(app, "Sample plants").click().run()
-    ok(app)
+    sample_on_the_plants_page(app, 10.0, 8, 20)
     for page in PAGES[2:] + PAGES[:1]:  # every other page, then back
         app.switch_page(page).run()
         ok(app)
@@ -460,16 +464,8 @@ def test_the_monitor_follows_a_new_launch(app):
 
 @pytest.mark.slow
 def test_stop_before_the_first_validation_leaves_a_selectable_controller(app):
-    app.switch_page("pages/views/training.py").run()
-    app.text_input(key="train_name").set_value("early")
-    app.selectbox(key="train_stage").set_value(2)
-    app.number_input(key="train_iters").set_value(10_000)
-    app.number_input(key="train_batch").set_value(2)
-    app.selectbox(key="train_init").set_value("fresh weights")
-    app.text_area(key="train_extra").set_value("\n".join(t for t in TINY if not t.startswith("val_every"))
-                                               + "\nval_every=1000")
-    button(app, "Launch training").click().run()
-    ok(app)
+    launch_on_the_training_page(app, "early", 2, 10_000, [t for t in TINY if not t.startswith("val_every")]
+                                + ["val_every=1000"])
     try:
         deadline = time.monotonic() + 180
         while runs.run_status("early").last_iteration is None and time.monotonic() < deadline:

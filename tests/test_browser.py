@@ -307,6 +307,18 @@ def traces(driver, index):
         return out;""", index)
 
 
+def selectbox_text(driver, label):
+    """What the selectbox with this label shows (its text, or its input's value)."""
+    return driver.execute_script("""
+        for (const box of document.querySelectorAll('[data-testid="stSelectbox"]')) {
+            const l = box.querySelector('label');
+            if (!l || l.innerText.trim() !== arguments[0]) continue;
+            const input = box.querySelector('input');
+            return box.innerText + ' ' + (input ? input.value : '');
+        }
+        return '';""", label)
+
+
 def nav(driver, title):
     """Go to a page through the sidebar's menu (the same session, unlike a new URL)."""
     link = wait(driver, lambda d: next((a for a in d.find_elements(By.CSS_SELECTOR, '[data-testid="stSidebarNav"] a')
@@ -328,21 +340,15 @@ def test_inputs_and_results_survive_navigation(server, browser):
     assert box.get_attribute("value") == "3"
     assert "3 plants at ± 5 %, seed 0" in browser.execute_script(
         "return document.querySelector('.js-plotly-plot').layout.title.text")  # the results stayed too
-    assert not browser.find_elements(By.XPATH, "//*[contains(text(), 'stale')]")
+    stale = [e.text for e in browser.find_elements(By.CSS_SELECTOR, '[data-testid="stAlert"]') if "stale" in e.text]
+    assert not stale, stale
 
 
 def test_a_run_stopped_before_its_first_validation_is_selectable_and_the_monitor_follows_a_new_launch(server, browser):
     from ctxctrl import runs
 
-    open_page(browser, server, "training")
-    type_into(browser, "run name (a folder under runs/; an existing run resumes)", "early-stop", commit=False)
-    type_into(browser, "iterations (1-100000)", 10000, commit=False)
-    type_into(browser, "batch size [episodes] (1-4096)", 2, commit=False)
-    type_into(browser, "more settings, one key=value a line (e.g. model.n_layer=4, val_size=32)",
-              "\n".join(t for t in TINY_TRAINING if not t.startswith("val_every")) + "\nval_every=5000",
-              tag="textarea", commit=False)
-    click(browser, button(browser, "Launch training"))
-    wait(browser, lambda d: d.find_elements(By.XPATH, "//*[contains(text(), 'Launched run')]"), what="the launch")
+    launch_training(browser, server, "early-stop", 10000,
+                    [t for t in TINY_TRAINING if not t.startswith("val_every")] + ["val_every=5000"])
     wait(browser, lambda d: any(v.endswith(" of 10000") for v in metric_values(d)), timeout=180,
          what="the first iteration, shown with the planned total")
     click(browser, button(browser, "Stop (save and exit)"))
@@ -355,8 +361,8 @@ def test_a_run_stopped_before_its_first_validation_is_selectable_and_the_monitor
     other = runs.launch("elsewhere", root=SERVER_RUNS["dir"],
                         command=[sys.executable, "-c", "import time; time.sleep(60)"])
     try:
-        wait(browser, lambda d: d.find_elements(By.XPATH, "//*[contains(text(), 'elsewhere (running)')]"),
-             timeout=60, what="the monitor to follow the new run")
+        wait(browser, lambda d: "elsewhere (running)" in selectbox_text(d, "run"), timeout=60,
+             what="the monitor to follow the new run")
     finally:
         runs.stop(other.name, root=SERVER_RUNS["dir"], kill=True)
 
@@ -365,15 +371,20 @@ def metric_values(driver):
     return [e.text for e in driver.find_elements(By.CSS_SELECTOR, '[data-testid="stMetricValue"]')]
 
 
+def launch_training(driver, url, name, iters, settings):
+    """Fill the Training page's form (batch size 2) and launch; wait for the launch message."""
+    open_page(driver, url, "training")
+    type_into(driver, "run name (a folder under runs/; an existing run resumes)", name, commit=False)
+    type_into(driver, "iterations (1-100000)", iters, commit=False)
+    type_into(driver, "batch size [episodes] (1-4096)", 2, commit=False)
+    type_into(driver, "more settings, one key=value a line (e.g. model.n_layer=4, val_size=32)",
+              "\n".join(settings), tag="textarea", commit=False)
+    click(driver, button(driver, "Launch training"))
+    wait(driver, lambda d: d.find_elements(By.XPATH, "//*[contains(text(), 'Launched run')]"), what="the launch")
+
+
 def test_training_runs_in_the_background_and_its_curves_update_live(server, browser):
-    open_page(browser, server, "training")
-    type_into(browser, "run name (a folder under runs/; an existing run resumes)", "browser-run", commit=False)
-    type_into(browser, "iterations (1-100000)", 3, commit=False)
-    type_into(browser, "batch size [episodes] (1-4096)", 2, commit=False)
-    type_into(browser, "more settings, one key=value a line (e.g. model.n_layer=4, val_size=32)",
-              "\n".join(TINY_TRAINING), tag="textarea", commit=False)
-    click(browser, button(browser, "Launch training"))
-    wait(browser, lambda d: d.find_elements(By.XPATH, "//*[contains(text(), 'Launched run')]"), what="the launch")
+    launch_training(browser, server, "browser-run", 3, TINY_TRAINING)
     assert_no_exception(browser)
     # no reload, no click: the fragment re-reads the log until the run is done
     wait(browser, lambda d: "done" in metric_values(d), timeout=180, what="the run to finish")
