@@ -26,7 +26,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_simulate.py
 	$(PY) benchmarks/bench_dashboard.py
 
-# The README's and docs/dashboard.md's screenshots, taken by the browser test (`make test` writes its
+# The README's dashboard screenshots (docs/screenshots/), taken by the browser test (`make test` writes its
 # screenshots into a temporary folder and leaves the tree as it was).
 screenshots: $(STAMP) browser
 	CTXCTRL_SCREENSHOTS=$(CURDIR)/docs/screenshots $(PY) -m pytest -m browser tests/test_browser.py

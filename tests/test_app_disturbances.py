@@ -33,7 +33,7 @@ def run_pid(at, length=70):
     at.run()
     at.number_input(key="cl_length").set_value(length)
     at.run()
-    at.multiselect(key="cl_controllers").set_value(["PID (tuned on the nominal plant)"])
+    at.multiselect(key="cl_controllers").set_value(["pid"])
     go = next(b for b in at.button if b.label == "Run comparison")
     if not go.disabled:  # a bad table disables it: nothing can run
         go.click().run()
@@ -81,5 +81,5 @@ def test_benchmark_runs_the_disturbance_section(tmp_path, monkeypatch):
     at.number_input(key="bench_dist_s").set_value(60)
     next(b for b in at.button if b.label == "Run benchmark").click().run()
     assert not at.exception and not at.error, [e.value for e in at.error]
-    result = at.session_state["bench_result"]
+    result = at.session_state["bench_result"]["result"]
     assert result.title == "disturbance rejection" and len(result.to_frame()) == 18  # 16 steps, mixed, hold
