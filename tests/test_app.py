@@ -5,6 +5,7 @@ import time
 from pathlib import Path
 
 import pytest
+import ctxctrl
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # the pages import their shared helpers as `pages`, as under `streamlit run`
@@ -61,7 +62,8 @@ def test_every_page_renders_through_the_app(app, page):
     assert [t.value for t in app.title] == [TITLES[page]]
     assert app.number_input(key="sidebar_seed").value == 0
     assert app.selectbox(key="sidebar_checkpoint").value == "shipped: contextual"
-    assert any("validation M-RMSE 0.142 %" in c.value for c in app.caption)  # stage 4's, from its record
+    shipped_val = ctxctrl.load_controller().meta["val_m_rmse"]  # the shipped checkpoint's own record
+    assert any(f"validation M-RMSE {shipped_val:.3f} %" in c.value for c in app.caption)
 
 
 @pytest.mark.parametrize("page", PAGES[1:])
