@@ -22,6 +22,7 @@ rollouts, deployment).
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import asdict, dataclass
 
 import torch
@@ -94,7 +95,8 @@ class KVCache:
         else:
             self.write(layer, k, v)
         w = self.width
-        return cached_attention(q, self.keys[layer, :, :, :w], self.values[layer, :, :, :w], self.bias, self.scale)[0]
+        return KERNELS["attention"](q, self.keys[layer, :, :, :w], self.values[layer, :, :, :w], self.bias,
+                                    self.scale)[0]
 
     def write(self, layer: int, k: torch.Tensor, v: torch.Tensor) -> None:
         """``k, v (B, H, hd)`` into ``layer``'s slot of this sample, in place."""
@@ -128,7 +130,8 @@ class _CachedAttention(torch.autograd.Function):
     def forward(ctx, q, k, v, cache: KVCache, layer: int):
         w = cache.width
         cache.write(layer, k, v)
-        y, p = cached_attention(q, cache.keys[layer, :, :, :w], cache.values[layer, :, :, :w], cache.bias, cache.scale)
+        y, p = KERNELS["attention"](q, cache.keys[layer, :, :, :w], cache.values[layer, :, :, :w], cache.bias,
+                                    cache.scale)
         ctx.save_for_backward(q, p)
         ctx.cache, ctx.layer, ctx.slot, ctx.t, ctx.width = cache, layer, cache.slot, cache.t, w
         return y
@@ -150,12 +153,47 @@ class _CachedAttention(torch.autograd.Function):
             cache.key_grads[layer].zero_()
             cache.value_grads[layer].zero_()
         cache.backward_t[layer] = ctx.t
-        value_grads.add_(p[..., None] * dy[:, :, None])  # dL/dV_j += p_j dy
-        dp = (values * dy[:, :, None]).sum(-1)  # (B, H, W)
-        ds = p * (dp - (p * dp).sum(-1, keepdim=True)) * cache.scale  # softmax backward, with the 1/sqrt(hd)
-        dq = (ds[..., None] * keys).sum(2)  # (B, H, hd)
-        key_grads.add_(ds[..., None] * q[:, :, None])
+        dq = KERNELS["attention_backward"](q, p, dy, keys, values, key_grads, value_grads, cache.scale)
         return dq, key_grads.index_select(2, slot)[:, :, 0], value_grads.index_select(2, slot)[:, :, 0], None, None
+
+
+def cached_attention_backward(q, p, dy, keys, values, key_grads, value_grads, scale):
+    """Backward of :func:`cached_attention` for output gradient ``dy (B, H, hd)``: adds into ``key_grads``
+    and ``value_grads (B, H, W, hd)`` in place and returns ``dq (B, H, hd)``."""
+    value_grads.add_(p[..., None] * dy[:, :, None])  # dL/dV_j += p_j dy
+    dp = (values * dy[:, :, None]).sum(-1)  # (B, H, W)
+    ds = p * (dp - (p * dp).sum(-1, keepdim=True)) * scale  # softmax backward, with the 1/sqrt(hd)
+    key_grads.add_(ds[..., None] * q[:, :, None])
+    return (ds[..., None] * keys).sum(2)
+
+
+#: The attention kernels the cache calls: eager by default; :func:`compile_attention` swaps in versions
+#: fused by inductor (the same functions, compiled), which read each cached key and value once per pass.
+KERNELS = {"attention": cached_attention, "attention_backward": cached_attention_backward}
+
+
+def compile_attention(enabled: bool = True) -> bool:
+    """Use inductor-compiled attention kernels (``enabled``) or the eager ones; returns whether compiled.
+
+    Compiling needs a C++ compiler; on any failure the eager kernels stay and one line says why.
+    Compiled once per process for any window width (dynamic shapes); inductor caches the code on disk.
+    """
+    if not enabled:
+        KERNELS.update(attention=cached_attention, attention_backward=cached_attention_backward)
+        return False
+    try:
+        fwd = torch.compile(cached_attention, dynamic=True)
+        bwd = torch.compile(cached_attention_backward, dynamic=True)
+        b, h, w, hd = 2, 2, 3, 4  # compile now, not in the middle of a rollout
+        q, keys = torch.randn(b, h, hd), torch.randn(b, h, w, hd)
+        _, p = fwd(q, keys, keys.clone(), torch.zeros(h, w), 0.5)
+        bwd(q, p, q.clone(), keys, keys.clone(), torch.zeros_like(keys), torch.zeros_like(keys), 0.5)
+    except Exception as exc:  # no compiler, unsupported platform: eager is always correct
+        print(f"ctxctrl: compiled attention unavailable ({type(exc).__name__}: {str(exc)[:120]}); using eager",
+              file=sys.stderr)
+        return False
+    KERNELS.update(attention=fwd, attention_backward=bwd)
+    return True
 
 
 class CausalSelfAttention(nn.Module):

@@ -35,7 +35,7 @@ import torch
 import torch.nn as nn
 
 from .controllers.contextual import CHECKPOINT_VERSION, atomic_save, load_model, read_checkpoint, save_model
-from .model import ContextualControllerModel, ControllerConfig
+from .model import ContextualControllerModel, ControllerConfig, compile_attention
 from .disturbances import random_feed_disturbances
 from .plant import nominal_plant, paper_initial_conditions, sample_initial_conditions, sample_plants
 from .references import REFERENCE_MODEL, random_step_references
@@ -91,6 +91,7 @@ class TrainConfig:
     substeps: int = 1             #: RK4 sub-steps per sample of the simulator
     threads: int = 0              #: torch CPU threads (0: leave torch's default)
     device: str = "cpu"           #: "cpu" or "cuda"
+    compile: bool = False         #: fuse the attention kernels and the plant step with inductor (CPU: ~1.3-1.5 x)
     max_rollbacks: int = 5        #: consecutive non-finite steps tolerated (each halves the step size)
     max_process_var: float = 0.0      #: process-noise variance drawn per episode in [0, this] (paper test: 0.1)
     max_measurement_var: float = 0.0  #: measurement-noise variance [%²] drawn per episode in [0, this] (paper: 0.1)
@@ -155,6 +156,8 @@ class TrainConfig:
             check_int(name, getattr(self, name), 1)
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device must be 'cpu' or 'cuda'; got {self.device!r}")
+        if not isinstance(self.compile, bool):
+            raise ValueError(f"compile must be true or false; got {self.compile!r}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -257,10 +260,14 @@ class ClosedLoopRollout(nn.Module):
     that ``DistributedDataParallel`` can wrap it.
     """
 
-    def __init__(self, model: ContextualControllerModel, substeps: int = 1):
+    def __init__(self, model: ContextualControllerModel, substeps: int = 1, compile: bool = False):
         super().__init__()
         self.model = model
         self.substeps = substeps
+        # compile: the same loop step and attention kernels, fused by inductor (falls back to eager)
+        self.loop_step = loop_step
+        if compile and compile_attention(True):
+            self.loop_step = torch.compile(loop_step, dynamic=False)
 
     def forward(self, theta, r, x0, u_init, w=None, v=None):
         """Optional noise: ``w (B, N, 2)`` added to the state after each sample, ``v (B, N)`` to the measured y.
@@ -274,7 +281,7 @@ class ClosedLoopRollout(nn.Module):
             y = x[:, 0]
             ys.append(y)
             u = self.model.step(r[:, k] - (y if v is None else y + v[:, k]), u_prev, state)
-            u_prev, x, _ = loop_step(x, u, theta if theta.dim() == 2 else theta[:, k],
+            u_prev, x, _ = self.loop_step(x, u, theta if theta.dim() == 2 else theta[:, k],
                                      None if w is None else w[:, k], self.substeps)
             us.append(u_prev)
         return torch.stack(ys, dim=1), torch.stack(us, dim=1)
@@ -424,7 +431,7 @@ class Trainer:
         self.progress = progress and self.is_main
         torch.manual_seed(config.seed)
         self.model = ContextualControllerModel(config.model).to(self.device)
-        self.rollout = ClosedLoopRollout(self.model, config.substeps).to(self.device)
+        self.rollout = ClosedLoopRollout(self.model, config.substeps, config.compile).to(self.device)
         self.net = self.rollout
         if self.world > 1:
             from torch.nn.parallel import DistributedDataParallel

@@ -291,3 +291,29 @@ def test_training_rollout_equals_the_deployed_controller_in_the_runner():
     np.testing.assert_allclose(traj.x[..., 0], y0.double().numpy(), atol=1e-4)
     np.testing.assert_allclose(traj.u, u0.double().numpy(), atol=1e-3, rtol=1e-5)
     assert not torch.allclose(y, y0)  # the process noise was there in the first rollout
+
+
+def test_compiled_rollout_equals_the_eager_one():
+    """compile = true fuses the same loop step and attention kernels: same outputs and gradients."""
+    from ctxctrl import model as model_mod
+
+    cfg = tiny_config(episode_length=20)
+    torch.manual_seed(0)
+    model = train_mod.ContextualControllerModel(cfg.model)
+    ep = train_mod.draw_episodes(cfg, 3, 3, [0, 3, 0])
+
+    def run(compile):
+        model.zero_grad()
+        y, _ = train_mod.ClosedLoopRollout(model, compile=compile)(ep.theta, ep.r, ep.x0, ep.u_init)
+        ((y - ep.y_d) ** 2).mean().backward()
+        return y.detach(), [p.grad.clone() for p in model.parameters()]
+
+    try:
+        y_eager, g_eager = run(False)
+        y_comp, g_comp = run(True)
+    finally:
+        model_mod.compile_attention(False)
+    assert model_mod.KERNELS["attention"] is model_mod.cached_attention
+    torch.testing.assert_close(y_comp, y_eager, rtol=1e-5, atol=1e-5)
+    for a, b in zip(g_comp, g_eager):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)

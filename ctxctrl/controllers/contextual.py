@@ -9,6 +9,7 @@ weights_only=True)`` so that a file can never execute code::
 from __future__ import annotations
 
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -119,23 +120,40 @@ class ContextualController(Controller):
 
     Inference runs incrementally with the KV cache; past ``n_ctx`` samples the attention window slides.
     The input fed back into the next token is the saturated one, as the plant received it.
+
+    ``compile=True`` runs the same step on the fixed-shape cache compiled by inductor (one graph for every
+    sample; the first step of each batch size compiles, 20-60 s on this CPU, cached on disk across
+    processes); if compiling fails the eager step is used and one line says why.
     """
 
     name = "contextual"
 
     def __init__(self, model: ContextualControllerModel, name: str | None = None, meta: dict | None = None,
-                 device: str = "cpu"):
+                 device: str = "cpu", compile: bool = False):
         self.device = check_device(device)
         self.model = model.to(self.device).eval()
         self.meta = dict(meta or {})
         if name:
             self.name = name
+        self._compiled = torch.compile(self.model.step_advanced, fullgraph=True, dynamic=False) if compile else None
 
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
         super().reset(batch_size, u_prev=u_prev, plants=plants)
         u0 = torch.as_tensor(self.u_prev, dtype=torch.float32, device=self.device)
-        self._state = self.model.start(u0)
+        self._state = self.model.start(u0, fixed_shape=self._compiled is not None)
         self._u_applied = u0
+
+    def _model_step(self, e, u_prev):
+        if self._compiled is not None:
+            self._state["cache"].advance()
+            try:
+                return self._compiled(e, u_prev, self._state)
+            except Exception as exc:  # no C++ compiler or an unsupported platform: eager is always right
+                print(f"ctxctrl: compiled controller step unavailable ({type(exc).__name__}); using eager",
+                      file=sys.stderr)
+                self._compiled = None
+                return self.model.step_advanced(e, u_prev, self._state)
+        return self.model.step(e, u_prev, self._state)
 
     @torch.inference_mode()
     def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
@@ -144,7 +162,7 @@ class ContextualController(Controller):
         if u_prev is not None:  # the input the plant received (the runner saturates), fed into the token
             self._u_applied = torch.as_tensor(np.asarray(u_prev, dtype=float).reshape(self.batch_size, 2),
                                               dtype=torch.float32, device=self.device)
-        u = self.model.step(e, self._u_applied, self._state)
+        u = self._model_step(e, self._u_applied)
         self._u_applied = saturate(u)  # called by hand without u_prev: assume our input was applied
         return u.double().cpu().numpy()
 
@@ -159,13 +177,15 @@ def check_device(device) -> torch.device:
     return device
 
 
-def load_controller(path=None, name: str | None = None, device: str = "cpu") -> ContextualController:
+def load_controller(path=None, name: str | None = None, device: str = "cpu",
+                    compile: bool = False) -> ContextualController:
     """A ready contextual controller from ``path`` (default: the shipped ``checkpoints/contextual/controller.pt``).
 
     ``device`` ("cpu", "cuda" or "cuda:N") is where the Transformer runs; inputs and outputs stay numpy.
+    ``compile``: the inductor-compiled fixed-shape step (see :class:`ContextualController`).
 
     Raises FileNotFoundError for a missing file and ValueError (naming the file) for anything that is not
     a valid checkpoint of this architecture; a file is never executed (``weights_only=True``).
     """
     model, meta = load_model(path)
-    return ContextualController(model, name=name, meta=meta, device=device)
+    return ContextualController(model, name=name, meta=meta, device=device, compile=compile)
