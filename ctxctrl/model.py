@@ -69,6 +69,7 @@ class KVCache:
         self.slopes = slopes[:, None]  # (H, 1)
         self.slot = self.bias = None
         self.fixed_shape = fixed_shape  # attend over all slots every sample (same shapes: compilable)
+        self.functional = False  # write out of place (set by DeployableStep for exporters)
 
     def advance(self, t: torch.Tensor | None = None) -> None:
         """Move to the next sample (or to sample ``t``, a 0-d int64 tensor, inside an exported graph): its
@@ -79,7 +80,7 @@ class KVCache:
         # exporters' integer modulo may follow the sign of the dividend)
         visible = (age <= self.t) & (age < self.n_ctx)
         self.bias = torch.where(visible, -self.slopes * age, float("-inf"))  # (H, S)
-        self.slot = self.slot_index[self.t % self.slots].reshape(1)  # (1,)
+        self.slot = torch.as_tensor(self.t % self.slots, device=self.slot_index.device).reshape(1)  # (1,)
         # slots written so far: until the ring wraps, the eager attention can skip the empty ones
         self.width = self.slots if self.fixed_shape else min(self.t + 1, self.slots)
         self.bias = self.bias[:, :self.width]  # (H, W)
@@ -88,7 +89,7 @@ class KVCache:
         """Store this sample's ``k, v (B, H, hd)`` in ``layer``'s slot, attend with ``q (B, H, hd)`` -> ``(B, H, hd)``."""
         if torch.is_grad_enabled() and (q.requires_grad or k.requires_grad or v.requires_grad):
             return _CachedAttention.apply(q, k, v, self, layer)
-        if self.fixed_shape:  # a functional write: compilers and exporters see a pure graph
+        if self.functional:  # a functional write: exporters see a pure graph (no in-place write into a view)
             at = torch.full((1,), layer, dtype=torch.long, device=self.keys.device)
             self.keys = self.keys.index_copy(0, at, self.keys[layer].index_copy(2, self.slot, k[:, :, None])[None])
             self.values = self.values.index_copy(0, at, self.values[layer].index_copy(2, self.slot, v[:, :, None])[None])
@@ -445,7 +446,7 @@ class DeployableStep(nn.Module):
 
     def forward(self, e, u_prev, u_init, keys, values, pid_sum, pid_prev, t):
         cache = self.model.transformer.new_cache(1, fixed_shape=True)
-        cache.keys, cache.values = keys.clone(), values.clone()  # written in place by the step
+        cache.keys, cache.values, cache.functional = keys, values, True  # each step returns new buffers
         cache.advance(t)
         state = {"cache": cache, "pid": {"sum": pid_sum, "prev": pid_prev}, "u_init": u_init}
         u = self.model.step_advanced(e, u_prev, state)
