@@ -13,7 +13,7 @@ Library API (the dashboard and the CLI call the same functions)::
     evaluate.robustness_map(...)          # error vs perturbation level of the plant class -> RobustnessResult
 
 Controllers are named (:mod:`ctxctrl.registry`: :data:`CONTROLLER_NAMES`, :func:`make_controller`):
-``"contextual"``, ``"pid"``, ``"nmpc-oracle-<N>"`` and ``"nmpc-id-<N>"`` for any horizon ``N >= 1``. The contextual controller is
+``"contextual"``, ``"pid"``, ``"nmpc-oracle-<N>"`` and ``"nmpc-id-<N>"`` for any horizon ``N`` from 1 to 100. The contextual controller is
 included when ``ctxctrl.load_controller`` exists and its checkpoint loads; otherwise it is skipped and
 the result's ``notes`` say why (no result is ever made up).
 

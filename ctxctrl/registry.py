@@ -1,7 +1,7 @@
 """The named controllers of the evaluation: names, parsing, building, and whether the contextual one loads.
 
-Names: ``"contextual"``, ``"pid"``, ``"nmpc-oracle-<N>"`` and ``"nmpc-id-<N>"`` for any horizon ``N >= 1``
-(samples of 1 s), each NMPC optionally with a suffix for where its state comes from
+Names: ``"contextual"``, ``"pid"``, ``"nmpc-oracle-<N>"`` and ``"nmpc-id-<N>"`` for any horizon ``N`` from 1 to
+``settings.MAX_SIZE["horizon"]`` (100 samples of 1 s), each NMPC optionally with a suffix for where its state comes from
 (:data:`NMPC_ESTIMATORS`): none (the true plant state, the paper's oracle information), ``-ekf`` (an EKF on
 the measured output, what every other controller sees) or ``-of`` (offset-free MPC: the EKF also estimates
 an integrating output disturbance), e.g. ``"nmpc-id-10-ekf"``, ``"nmpc-oracle-10-of"``. The filters'
@@ -16,6 +16,7 @@ import re
 from .controllers.nmpc import NMPC
 from .controllers.pid import PID
 from .plant import PlantBatch
+from .settings import MAX_SIZE, check_int
 
 __all__ = ["CONTROLLER_NAMES", "DEFAULT_CONTROLLERS", "CONTROLLER_KINDS", "NMPC_ESTIMATORS", "MIN_FILTER_VAR",
            "parse_controller_name", "nmpc_state_estimate", "filter_variances", "controller_kind",
@@ -42,12 +43,13 @@ def parse_controller_name(name: str) -> tuple[str, int | None]:
         return name, None
     m = _NMPC_RE.match(name)
     if m:
-        horizon = int(m.group(2))
-        if horizon < 1:
-            raise ValueError(f"controller {name!r}: the NMPC horizon must be an integer >= 1; got {horizon}")
+        try:
+            horizon = check_int("the NMPC horizon", int(m.group(2)), 1, MAX_SIZE["horizon"])
+        except ValueError as exc:
+            raise ValueError(f"controller {name!r}: {exc} (samples of 1 s)") from None
         return f"nmpc-{m.group(1)}", horizon
     raise ValueError(f"unknown controller {name!r}; allowed: contextual, pid, nmpc-oracle-<N>, nmpc-id-<N> "
-                     f"(N >= 1 samples), optionally ending in -ekf or -of (offset-free), e.g. "
+                     f"(N from 1 to {MAX_SIZE['horizon']} samples), optionally ending in -ekf or -of (offset-free), e.g. "
                      f"{', '.join(CONTROLLER_NAMES)}, nmpc-id-10-ekf, nmpc-id-10-of")
 
 
@@ -93,7 +95,7 @@ def make_controller(name: str, *, identified: PlantBatch | None = None, contextu
     ----------
     name : str
         ``"contextual"``, ``"pid"`` (:meth:`PID.nominal_tuned`), ``"nmpc-oracle-<N>"`` or
-        ``"nmpc-id-<N>"`` (N = horizon, >= 1), optionally ending in ``-ekf`` or ``-of``.
+        ``"nmpc-id-<N>"`` (N = horizon, 1 to 100), optionally ending in ``-ekf`` or ``-of``.
     identified : PlantBatch, optional
         Identified constants, one row per episode; required for ``nmpc-id-<N>``.
     contextual_path : path, optional

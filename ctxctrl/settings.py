@@ -11,7 +11,7 @@ from dataclasses import fields
 
 import numpy as np
 
-__all__ = ["from_plain_dict", "check_int", "check_number", "MAX_SIZE", "MAX_MODEL_PARAMETERS",
+__all__ = ["from_plain_dict", "check_int", "check_number", "MAX_SIZE", "MAX_MODEL_PARAMETERS", "MAX_NOISE_VAR",
            "check_model_settings"]
 
 #: Upper bounds of the size settings, one table for the config parser (files, ``--set``, the CLI flags) and
@@ -27,8 +27,10 @@ MAX_SIZE = {
     "model.n_embd": 4096,
     "model.d_mlp": 16_384,
     "model.n_ctx": 10_000,       # attention window [samples]
+    "horizon": 100,              # NMPC prediction horizon [samples]; one IPOPT variable block per sample
 }
 MAX_MODEL_PARAMETERS = 50_000_000  #: a model config beyond this many weights (roughly) is refused
+MAX_NOISE_VAR = 100.0  #: largest noise variance [%², kPa²] a setting may ask for (1000 x the paper's test 0.1)
 
 
 def check_int(name: str, value, low: int = 1, high: int | None = None) -> int:
@@ -44,17 +46,18 @@ def check_int(name: str, value, low: int = 1, high: int | None = None) -> int:
 
 
 def check_number(name: str, value, low: float | None = None, high: float | None = None,
-                 low_open: bool = False) -> float:
-    """``value`` as a float if it is a finite real number (bools and complex refused) within the bounds."""
+                 low_open: bool = False, high_open: bool = False) -> float:
+    """``value`` as a float if it is a finite real number (bools and complex refused) within the bounds
+    (``low_open`` / ``high_open``: the bound itself is excluded)."""
     real = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
     ok = real and math.isfinite(value) and (low is None or (value > low if low_open else value >= low)) \
-        and (high is None or value <= high)
+        and (high is None or (value < high if high_open else value <= high))
     if not ok:
         parts = []
         if low is not None:
             parts.append(("> " if low_open else ">= ") + str(low))
         if high is not None:
-            parts.append("<= " + str(high))
+            parts.append(("< " if high_open else "<= ") + str(high))
         raise ValueError(f"{name} must be a finite number {' and '.join(parts)}; got {value!r}")
     return float(value)
 

@@ -41,7 +41,7 @@ from .plant import nominal_plant, paper_initial_conditions, sample_initial_condi
 from .references import REFERENCE_MODEL, random_step_references
 from .rundir import (CKPT_NAME, CONFIG_NAME, CONTROLLER_NAME, LOG_NAME, RUN_MARKERS, STAGES_NAME, JsonlLog,
                      read_log)
-from .settings import check_int, check_model_settings, from_plain_dict
+from .settings import MAX_NOISE_VAR, MAX_SIZE, check_int, check_model_settings, check_number, from_plain_dict
 from .simulate import loop_step
 
 __all__ = ["StageConfig", "TrainConfig", "ClosedLoopRollout", "Trainer", "TrainingDiverged", "read_log", "check_run_folder",
@@ -115,12 +115,10 @@ class TrainConfig:
             raise ValueError(f"stages must list exactly 4 curriculum stages; got {len(self.stages)}")
         for i, s in enumerate(self.stages, 1):
             check_int(f"stages[{i}].max_iters", s.max_iters, 0)
-            if s.batch_size is not None:
-                check_int(f"stages[{i}].batch_size", s.batch_size, 1)
-            if s.episode_length is not None:
-                check_int(f"stages[{i}].episode_length", s.episode_length, 1)
-            if not (isinstance(s.tolerance, (int, float)) and math.isfinite(s.tolerance) and s.tolerance >= 0):
-                raise ValueError(f"stages[{i}].tolerance must be a finite M-RMSE >= 0 %; got {s.tolerance!r}")
+            for name in ("batch_size", "episode_length"):  # same bounds as the run's own setting
+                if getattr(s, name) is not None:
+                    check_int(f"stages[{i}].{name}", getattr(s, name), 1, MAX_SIZE[name])
+            check_number(f"stages[{i}].tolerance (an M-RMSE [%])", s.tolerance, 0.0)
         if isinstance(self.run_stages, (int, str)):  # "3" or "1,2" from the command line
             parts = [x.strip() for x in str(self.run_stages).split(",")]
             if not all(x.isdigit() for x in parts):
@@ -134,26 +132,20 @@ class TrainConfig:
             check_int(name, getattr(self, name), 1)
         for name in ("warmup_iters", "threads", "max_rollbacks", "seed", "val_seed"):
             check_int(name, getattr(self, name), 0)
-        for name, lo in (("lr", 0.0), ("grad_clip", 0.0)):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > lo):
-                raise ValueError(f"{name} must be a finite number > {lo}; got {v!r}")
-        if not (0 <= self.min_lr_ratio <= 1) or not (self.weight_decay >= 0):
-            raise ValueError("min_lr_ratio must be in [0, 1] and weight_decay >= 0")
-        if not (0 <= self.perturbation <= 0.5):
-            raise ValueError(f"perturbation must be a fraction in [0, 0.5]; got {self.perturbation!r}")
-        for name in ("max_process_var", "max_measurement_var", "move_penalty"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0; got {v!r}")
+        for name in ("lr", "grad_clip"):
+            check_number(name, getattr(self, name), 0.0, low_open=True)
+        check_number("min_lr_ratio", self.min_lr_ratio, 0.0, 1.0)
+        check_number("weight_decay", self.weight_decay, 0.0)
+        check_number("perturbation (a fraction)", self.perturbation, 0.0, 0.5)
+        for name in ("max_process_var", "max_measurement_var"):
+            check_number(name, getattr(self, name), 0.0, MAX_NOISE_VAR)
+        check_number("move_penalty", self.move_penalty, 0.0)
         for name in ("noise_fraction", "disturbance_fraction"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and 0 <= v <= 1):
-                raise ValueError(f"{name} must be a share in [0, 1]; got {v!r}")
-        if not (isinstance(self.disturbance_max_change, (int, float)) and 0 <= self.disturbance_max_change < 1):
-            raise ValueError(f"disturbance_max_change must be a fraction in [0, 1); got {self.disturbance_max_change!r}")
+            check_number(f"{name} (a share of the episodes)", getattr(self, name), 0.0, 1.0)
+        check_number("disturbance_max_change (a relative change)", self.disturbance_max_change, 0.0, 1.0,
+                     high_open=True)
         for name in ("noise_from_stage", "disturbance_from_stage"):
-            check_int(name, getattr(self, name), 1)
+            check_int(f"{name} (a curriculum stage)", getattr(self, name), min(STAGE_NAMES), max(STAGE_NAMES))
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device must be 'cpu' or 'cuda'; got {self.device!r}")
         if not isinstance(self.compile, bool):

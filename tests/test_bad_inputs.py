@@ -1,6 +1,7 @@
 """The bad-input catalogue (issue "Reliability"): every row is a distinct bad input to the library, the CLI
 or the dashboard's run launcher; each must raise a clear error naming what was wrong and what is allowed,
 and leave no file behind. The README's Reliability section quotes the number of rows."""
+import json
 import os
 import pickle
 
@@ -121,6 +122,21 @@ LIBRARY = [
     ("setting episode_length=1e8", lambda t: train.load_config(None, ["episode_length=100000000"]), ValueError, "[1, 10000]"),
     ("setting model.e_scale=inf", lambda t: train.load_config(None, ["model.e_scale=1e999"]), ValueError, "finite"),
     ("unknown model setting", lambda t: train.load_config(None, ["model.n_layers=4"]), ValueError, "unknown model setting"),
+    ("NMPC horizon without an upper bound", lambda t: evaluate.parse_controller_name("nmpc-oracle-99999999"), ValueError, "[1, 100]"),
+    ("NMPC object horizon 101", lambda t: ctxctrl.NMPC(101), ValueError, "[1, 100]"),
+    ("setting stages.2.episode_length=1e8", lambda t: train.load_config(None, ["stages.2.episode_length=100000000"]), ValueError, "[1, 10000]"),
+    ("setting stages.3.batch_size=1e9", lambda t: train.load_config(None, ["stages.3.batch_size=1000000000"]), ValueError, "[1, 16384]"),
+    ("setting max_process_var=1e9", lambda t: train.load_config(None, ["max_process_var=1e9"]), ValueError, "<= 100.0"),
+    ("setting max_measurement_var=true", lambda t: train.load_config(None, ["max_measurement_var=true"]), ValueError, "finite number"),
+    ("setting noise_fraction=1.5", lambda t: train.load_config(None, ["noise_fraction=1.5"]), ValueError, "<= 1.0"),
+    ("setting disturbance_fraction=-0.1", lambda t: train.load_config(None, ["disturbance_fraction=-0.1"]), ValueError, ">= 0.0"),
+    ("setting disturbance_max_change=1", lambda t: train.load_config(None, ["disturbance_max_change=1"]), ValueError, "< 1.0"),
+    ("setting noise_from_stage=5", lambda t: train.load_config(None, ["noise_from_stage=5"]), ValueError, "[1, 4]"),
+    ("setting disturbance_from_stage=0", lambda t: train.load_config(None, ["disturbance_from_stage=0"]), ValueError, "[1, 4]"),
+    ("setting move_penalty=-1", lambda t: train.load_config(None, ["move_penalty=-1"]), ValueError, ">= 0.0"),
+    ("setting compile=1 (not a bool)", lambda t: train.load_config(None, ["compile=1"]), ValueError, "true or false"),
+    ("setting lr=true", lambda t: train.load_config(None, ["lr=true"]), ValueError, "lr must be a finite number"),
+    ("setting stages.1.tolerance a string", lambda t: train.load_config(None, ['stages.1.tolerance="x"']), ValueError, "tolerance"),
     ("controller name not a string", lambda t: evaluate.parse_controller_name(5), ValueError, "string"),
     ("train into a folder with run files but no ckpt.pt", lambda t: train.check_run_folder(t / "shipped"), ValueError, "--force"),
     ("train into the shipped checkpoints folder", lambda t: train.check_run_folder(runs.checkpoints_dir() / "contextual", force=True), ValueError, "never writes"),
@@ -187,7 +203,7 @@ def test_bad_input_gets_a_clear_error(tmp_path, capsys, monkeypatch, name, call,
 
 
 def test_the_catalogue_is_large_enough():
-    assert len(LIBRARY) + len(CLI) >= 77
+    assert len(LIBRARY) + len(CLI) >= 92
 
 
 def test_log_lines_with_a_bad_iter_are_skipped_on_resume(tmp_path):
@@ -198,3 +214,25 @@ def test_log_lines_with_a_bad_iter_are_skipped_on_resume(tmp_path):
                    '{"event": "iter", "iter": 3}\n{"event": "done", "iter": 2}\n')
     JsonlLog(log).truncate_after(2)
     assert read_log(log) == [{"event": "iter", "iter": 1}]
+
+
+def test_resuming_a_finished_run_with_other_stages_is_refused_and_changes_nothing(tmp_path, capsys, monkeypatch):
+    """Issue 13: resuming a finished stage-1 run with ``--stages 3`` used to report "done" at once while its
+    ``controller.pt`` said stage 1; now it is refused, naming how to resume or start the new stages."""
+    monkeypatch.chdir(tmp_path)
+    config = tmp_path / "tiny.json"
+    config.write_text(json.dumps({"model": dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16), "batch_size": 2,
+                                  "episode_length": 10, "val_size": 2, "val_every": 1, "checkpoint_every": 1,
+                                  "threads": 1}))
+    run = tmp_path / "run"
+    args = ["train", "--out", str(run), "--config", str(config), "--max-iters", "1", "--quiet"]
+    assert cli_main(args + ["--stages", "1"]) == 0
+    capsys.readouterr()
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
+    assert {"ckpt.pt", "controller.pt", "log.jsonl"} <= set(before)
+    code = cli_main(args + ["--stages", "3"])
+    err = capsys.readouterr().err
+    assert code != 0, err
+    assert "stages [1] (finished" in err and "--stages 1" in err and "--init" in err, err
+    assert "Traceback" not in err
+    assert {p.name: p.read_bytes() for p in run.iterdir()} == before  # the finished run is untouched

@@ -136,7 +136,7 @@ class NMPC(Controller):
     Parameters
     ----------
     horizon : int
-        Prediction horizon ``N_H`` [samples of 1 s], >= 1 (the paper uses 5 and 10).
+        Prediction horizon ``N_H`` [samples of 1 s], from 1 to ``settings.MAX_SIZE["horizon"]`` (100; the paper uses 5 and 10).
     constants : "oracle", PlantBatch or callable
         Constants the controller predicts with. ``"oracle"``: each episode's true constants (the
         ``plants`` the runner gives to :meth:`reset`). A :class:`~ctxctrl.plant.PlantBatch`: fixed
