@@ -137,7 +137,9 @@ def read_lock(root=None) -> dict:
 
 
 def lock_held(root=None) -> bool:
-    """True while some process holds the training lock (probe with a shared, non-blocking flock)."""
+    """True while some process holds the training lock: one shared ``LOCK_NB`` probe that never waits (a
+    listing of many runs probes once per run while a training holds the lock); the training lock itself
+    (:func:`training_lock`) still waits its ``lock_wait_s``."""
     path = lock_path(root)
     if not path.exists():
         return False
@@ -146,7 +148,7 @@ def lock_held(root=None) -> bool:
     except OSError:
         return False
     try:
-        if try_flock(fd, fcntl.LOCK_SH, 0.05):
+        if try_flock(fd, fcntl.LOCK_SH, 0.0):  # one attempt, no retry
             fcntl.flock(fd, fcntl.LOCK_UN)
             return False
         return True

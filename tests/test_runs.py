@@ -304,3 +304,20 @@ def test_a_run_that_went_on_after_a_stop_is_not_stopped(tmp_path):
     with open(folder / "log.jsonl", "a") as f:
         f.write(json.dumps({"event": "done", "iter": 2}) + "\n" + json.dumps({"event": "checkpoint", "iter": 2}) + "\n")
     assert runs.run_status("resumed", root).state == "done"
+
+
+def test_the_lock_probe_never_waits_while_a_training_holds_the_lock(tmp_path, monkeypatch):
+    """Issue 14: ``list_runs`` probes the lock once per run; each probe used to retry for 50 ms."""
+    from ctxctrl import rundir
+
+    assert not rundir.lock_held(tmp_path)  # no lock file
+    with runs.training_lock(tmp_path / "cli"):
+        def no_waiting(seconds):
+            raise AssertionError(f"lock_held slept {seconds} s")
+
+        monkeypatch.setattr(rundir.time, "sleep", no_waiting)
+        assert rundir.lock_held(tmp_path)
+        monkeypatch.undo()
+    assert not rundir.lock_held(tmp_path)  # released: the probe gets its shared lock
+    with runs.training_lock(tmp_path / "cli"):  # and the training lock is taken again after the probes
+        assert rundir.lock_held(tmp_path)
