@@ -70,12 +70,12 @@ def table3(log_path=DEFAULT_LOG):
     """
     import pandas as pd
 
-    from .rundir import read_log
+    from .rundir import STAGE_END, read_log
 
     path = Path(log_path)
     if not path.is_file():
         raise FileNotFoundError(f"training log {path} not found (train with `ctxctrl train` or pass --log)")
-    stages = {int(e["stage"]): e for e in read_log(path) if e.get("event") == "stage_end"}
+    stages = {int(e["stage"]): e for e in read_log(path) if e.get("event") == STAGE_END}
     if not stages:
         raise ValueError(f"{path} holds no 'stage_end' event: no curriculum stage has finished yet")
     rows = []

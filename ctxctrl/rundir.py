@@ -27,7 +27,7 @@ from pathlib import Path
 from .files import atomic_write_text
 
 __all__ = ["CKPT_NAME", "CONTROLLER_NAME", "LOG_NAME", "CONFIG_NAME", "STAGES_NAME", "RUN_FILE", "OUTPUT_NAME",
-           "LOCK_NAME", "LOCK_FD_ENV", "RUNS_DIR", "EVENTS", "END_EVENTS", "RUN_MARKERS", "runs_dir", "read_log",
+           "LOCK_NAME", "LOCK_FD_ENV", "RUNS_DIR", "STAGE_END", "EVENTS", "END_EVENTS", "RUN_MARKERS", "runs_dir", "read_log",
            "JsonlLog", "event_iter", "TrainingBusyError", "training_lock", "lock_path", "lock_held", "read_lock",
            "write_lock", "try_flock", "busy_error"]
 
@@ -43,7 +43,8 @@ LOCK_NAME = ".training.lock"     #: lock file inside the runs folder
 LOCK_FD_ENV = "CTXCTRL_TRAINING_LOCK_FD"  #: set for a launched trainer: the inherited fd holding the lock
 #: Event names of the log: "start", "resume", "iter", "val", "checkpoint", "stage_end", "rollback", and the
 #: ends of a run, :data:`END_EVENTS`.
-EVENTS = ("start", "resume", "iter", "val", "checkpoint", "stage_end", "rollback", "done", "stopped", "error")
+STAGE_END = "stage_end"  #: the event of a finished curriculum stage (its Table 3 record: stage, iters, wall_s, ...)
+EVENTS = ("start", "resume", "iter", "val", "checkpoint", STAGE_END, "rollback", "done", "stopped", "error")
 END_EVENTS = ("done", "stopped", "error")  #: events that end a run (a resumed run goes on after them)
 #: Files whose presence says a folder holds (or held) a training run.
 RUN_MARKERS = (CKPT_NAME, CONTROLLER_NAME, LOG_NAME, STAGES_NAME, CONFIG_NAME)

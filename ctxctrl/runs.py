@@ -35,7 +35,7 @@ from .files import atomic_write_text
 from .settings import check_int
 from .train import STAGE_NAMES, load_config  # the trainer's own config checks (train imports nothing of runs)
 from .rundir import (CONTROLLER_NAME, END_EVENTS, LOCK_FD_ENV, LOCK_NAME, LOG_NAME, OUTPUT_NAME, RUN_FILE, RUNS_DIR,
-                     TrainingBusyError, busy_error, lock_held, lock_path, read_lock, try_flock, write_lock, read_log,
+                     STAGE_END, TrainingBusyError, busy_error, lock_held, lock_path, read_lock, try_flock, write_lock, read_log,
                      runs_dir, training_lock)
 
 __all__ = [
@@ -329,7 +329,7 @@ class Run:
         stopped = next((e for e in reversed(self.events) if e.get("event") == "stopped"), None)
         if stopped is not None and self.state == "stopped":
             return stopped.get("validated") is not False
-        return any(e.get("event") in ("val", "stage_end") for e in self.events)
+        return any(e.get("event") in ("val", STAGE_END) for e in self.events)
 
     def progress(self) -> "Progress":
         """Iterations done and planned, speed and time left, from the log (see :class:`Progress`)."""

@@ -7,7 +7,7 @@ import streamlit as st
 
 from ctxctrl import runs
 from ctxctrl.reproduce import table3
-from ctxctrl.rundir import LOG_NAME
+from ctxctrl.rundir import LOG_NAME, STAGE_END
 from ctxctrl.train import STAGE_NAMES
 from pages import (csv_download, download_name, error, out_of_range, remember, runs_listing, share_runs_listing,
                    valid_choice)
@@ -109,12 +109,12 @@ def show_run(run: runs.Run) -> None:
     if not it.empty or not val.empty:
         st.plotly_chart(run.figure(), key="train_chart")
         csv_download("Training curve (CSV)", it, download_name("training_curve", run.name), key="train_csv")
-    if any(e.get("event") == "stage_end" for e in run.events):
+    if any(e.get("event") == STAGE_END for e in run.events):
         st.markdown("finished stages (as the paper's Table 3)")
         try:
             st.dataframe(table3(run.path / LOG_NAME), hide_index=True, key="train_table3", width="stretch")
         except (ValueError, KeyError, TypeError, OSError) as exc:
-            st.warning(f"Its finished stages cannot be tabulated: the log's stage_end records are malformed ({exc}).")
+            st.warning(f"Its finished stages cannot be tabulated: the log's {STAGE_END} records are malformed ({exc}).")
     with st.expander("process output"):
         st.code(run.output_tail(30) or "(nothing yet)", language=None)
     with st.expander("config"):
