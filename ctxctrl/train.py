@@ -39,8 +39,8 @@ from .model import ContextualControllerModel, ControllerConfig, compile_attentio
 from .disturbances import random_feed_disturbances
 from .plant import nominal_plant, paper_initial_conditions, sample_initial_conditions, sample_plants
 from .references import REFERENCE_MODEL, random_step_references
-from .rundir import (CKPT_NAME, CONFIG_NAME, CONTROLLER_NAME, LOG_NAME, RUN_MARKERS, STAGES_NAME, JsonlLog,
-                     read_log)
+from .rundir import (CKPT_NAME, CONFIG_NAME, CONTROLLER_NAME, LOG_NAME, RUN_MARKERS, STAGE_END, STAGES_NAME,
+                     JsonlLog, read_log)
 from .settings import MAX_NOISE_VAR, MAX_SIZE, check_int, check_model_settings, check_number, from_plain_dict
 from .simulate import loop_step
 
@@ -608,7 +608,7 @@ class Trainer:
                   "reason": "tolerance" if val is not None and val <= scfg.tolerance else "budget"}
         state["stages"].append(record)
         if self.is_main:
-            self.log.write("stage_end", iter=state["iter"], **record)
+            self.log.write(STAGE_END, iter=state["iter"], **record)
             (self.out / STAGES_NAME).write_text(json.dumps(state["stages"], indent=2))
         self._save_controller()
         if self.best_weights is not None:  # the next stage starts from this stage's best controller
