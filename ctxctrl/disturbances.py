@@ -15,7 +15,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from .plant import N_PARAMETERS, PARAMETER_NAMES, PARAMETERS, TS
+from .plant import N_PARAMETERS, PARAMETER_NAMES, TS
 from .settings import check_int
 
 __all__ = ["FEED_DISTURBANCES", "ConstantChange", "DisturbanceSchedule", "constants_over_time",
@@ -111,12 +111,6 @@ class DisturbanceSchedule:
         if np.any(out <= 0):
             raise ValueError("the disturbance schedule drives a constant to <= 0 on some plant")
         return out
-
-    def to_rows(self) -> list[dict]:
-        """Plain rows (for tables, CSV and JSON)."""
-        units = {p.name: p.unit for p in PARAMETERS}
-        return [{"time [s]": c.time_s, "constant": c.constant, "unit": units[c.constant], "change": c.change,
-                 "kind": c.kind, "ramp [s]": c.ramp_s} for c in self.changes]
 
 
 def constants_over_time(theta, length: int, disturbances=None) -> np.ndarray:

@@ -31,7 +31,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from .files import atomic_write_text, fsync_dir
+from .files import atomic_write_text, fsync_dir, ordinary_permissions
 
 __all__ = ["SECTION_PREFIX", "SUMMARY", "INDEX", "EvaluationFolderBusy", "StagedEvaluation", "writing",
            "read_index", "section_files"]
@@ -230,6 +230,7 @@ def writing(out, sections):
             drop |= set(section_files(s).values())
             drop |= {Path(p).name for k, p in old["sections"].get(s, {}).items() if k in _SUFFIXES}
         staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.staging-", dir=out.parent))
+        ordinary_permissions(staging, folder=True)  # it becomes the output folder
         _copy_old(out, staging, drop)
         kept = {k: dict(v) for k, v in old["sections"].items() if k not in sections}
         old_text = _summary_sections(out)

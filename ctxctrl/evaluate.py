@@ -47,7 +47,7 @@ from .plant import (MAX_PERTURBATION, N_PARAMETERS, InitialConditions, PlantBatc
                     sample_plants)
 from .references import check_reference, random_step_references
 from .registry import (CONTROLLER_NAMES, DEFAULT_CONTROLLERS, contextual_status, make_controller,
-                       parse_controller_name)
+                       nmpc_state_estimate, parse_controller_name)
 from .reports import ComparisonResult, DisturbanceResult, LongRunResult, NoiseSweepResult, RobustnessResult
 from .results import Trajectory
 from .simulate import PAPER_NOISE, Noise, closed_loop
@@ -220,6 +220,22 @@ def _run_local(names, episodes: _Episodes, contextual_path, contextual_device, n
     return out
 
 
+def _drop_twins(names: Sequence[str], state_estimate: str, notes: list) -> list:
+    """``names`` without those that would run the same controller as an earlier one (e.g. ``nmpc-oracle-10``
+    under ``state_estimate="ekf"`` and ``nmpc-oracle-10-ekf``: one result row, one would silently replace the
+    other); each dropped name gets a note."""
+    seen, kept = {}, []
+    for name in names:
+        kind, horizon = parse_controller_name(name)
+        key = (kind, horizon, (nmpc_state_estimate(name) or state_estimate) if horizon else None)
+        if key in seen:
+            notes.append(f"{name} skipped: the same controller as {seen[key]} here (NMPC state {key[2]!r})")
+            continue
+        seen[key] = name
+        kept.append(name)
+    return kept
+
+
 def compare(controllers: Sequence[str], plants: PlantBatch, references, *, noise: Noise | None = None,
             seed: int | None = 0, initial: InitialConditions | None = None, title: str = "comparison",
             workers: int | None = None, contextual_path=None, contextual_device: str = "cpu",
@@ -278,12 +294,13 @@ def compare(controllers: Sequence[str], plants: PlantBatch, references, *, noise
     episodes = _episodes(plants, references, noise, seed, initial, disturbances)
     n = len(episodes)
     nmpc_options = dict(nmpc_options or {})
+    notes: list[str] = []
+    names = _drop_twins(names, nmpc_options.get("state_estimate", "true"), notes)
     oracle = [nm for nm in names if kinds[nm] == "nmpc-oracle"]
     identified = [nm for nm in names if kinds[nm] == "nmpc-id"]
     local = [nm for nm in names if kinds[nm] in ("pid", "contextual")]
     blocks = _blocks(n, workers)
     progress = _Progress(progress, (len(oracle) + len(identified)) * len(blocks) + len(local) + bool(identified))
-    notes: list[str] = []
     pool = (ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context())
             if workers > 1 and (oracle or identified) else _InProcess())
     pending: dict[str, list[Future]] = {}
@@ -512,7 +529,7 @@ def long_run(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, n_plants: int 
                          f"({length} s)")
     plants = sample_plants(n_plants, perturbation, seed=_sub_seed(seed, 1))
     res = compare(controllers, plants, refs, noise=noise, seed=seed, title="long run",
-                  settings={"perturbation": perturbation}, **{k: v for k, v in options.items() if k != "length"})
+                  settings={"perturbation": perturbation}, **options)
     settings = {"n_plants": n_plants, "length": length, "step_s": step_s, "block_s": block_s,
                 "warmup_s": warmup_s, "drift_s": list(moments), "perturbation": perturbation, "seed": seed,
                 "controllers": list(controllers)}
@@ -579,7 +596,7 @@ def disturbance_rejection(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, n
     theta_t = np.concatenate([sch.apply(plants.theta[i:i + 1], length) for i, sch in enumerate(schedules)])
     res = compare(controllers, plants, refs, noise=noise, seed=seed, title="disturbance rejection",
                   settings={"perturbation": perturbation}, disturbances=theta_t,
-                  **{k: v for k, v in options.items() if k != "length"})
+                  **options)
     settings = {"n_plants": n_plants, "length": length, "constants": list(constants), "changes": list(changes),
                 "perturbation": perturbation, "seed": seed, "band_pct": float(band_pct), "tail_s": tail_s,
                 "controllers": list(controllers)}

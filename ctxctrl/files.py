@@ -11,7 +11,16 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_frame", "atomic_torch_save", "fsync_dir"]
+__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_frame", "atomic_torch_save", "fsync_dir",
+           "ordinary_permissions"]
+
+
+def ordinary_permissions(path, folder: bool = False) -> None:
+    """Give ``path`` the mode a plain ``open``/``mkdir`` would (``0o666``/``0o777`` less the umask):
+    ``mkstemp``/``mkdtemp`` make owner-only files, but results and checkpoints are ordinary files."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, (0o777 if folder else 0o666) & ~umask)
 
 
 def fsync_dir(folder) -> None:
@@ -29,10 +38,13 @@ def fsync_dir(folder) -> None:
 
 
 def _atomic_write(path, write) -> Path:
-    """Call ``write(fileobj)`` on a temporary file beside ``path``, then rename it over ``path``."""
+    """Call ``write(fileobj)`` on a temporary file beside ``path`` (its folder created if need be), then
+    rename it over ``path``."""
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
     try:
+        ordinary_permissions(tmp)
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()

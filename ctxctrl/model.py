@@ -6,18 +6,20 @@ At sample ``k`` the controller reads the token ``(e_k, u_{k-1})`` (tracking erro
 previous input [kPa, kg/min], normalised with fixed constants of :class:`ControllerConfig`), the Transformer
 turns the token history into an output sequence ``o_k`` (2 channels), and the PID layer gives
 
-    u_k = u_{-1} + u_scale * (Kp o_k + Ki sum_{j<=k} o_j + Kd (o_k - o_{k-1}))
+    u_k = u_{-1} + u_scale * (Kp o_k + Ki sum_{j<=k} e_j / e_scale + Kd (o_k - o_{k-1}))
 
-with one learned gain of each kind per input channel. The Transformer's head is initialised at zero and its
+with one learned gain of each kind per input channel; the integral acts on the error itself, so the loop is
+offset-free by construction (see :class:`PIDLayer`). The Transformer's head is initialised at zero and its
 output carries a skip connection of the normalised error, so the untrained controller *is* the PI of the
 initial gains (a sane starting loop for closed-loop training) and training learns the correction.
 
 Positions are encoded by ALiBi (a per-head attention penalty linear in the distance between samples) over a
 window of the last ``n_ctx`` samples. Past ``n_ctx`` samples the window slides: the controller keeps
 working indefinitely, each layer attending to its most recent ``n_ctx`` positions (so the output depends on
-at most the last ``n_layer * (n_ctx - 1) + 1`` tokens), exactly as a full recompute with the same window. Two computation paths give the same numbers: :meth:`ContextualTransformer.forward` over a
-whole sequence (teacher forcing, tests) and :meth:`ContextualTransformer.step` with a KV cache (closed-loop
-rollouts, deployment).
+at most the last ``n_layer * (n_ctx - 1) + 1`` tokens), exactly as a full recompute with the same window. Two computation paths give the same numbers:
+:meth:`ContextualTransformer.forward` over a whole sequence (teacher forcing, tests) and
+:meth:`ContextualTransformer.step` with the fixed-shape :class:`KVCache` (closed-loop rollouts, deployment,
+compiled and exported steps).
 """
 from __future__ import annotations
 
@@ -31,7 +33,8 @@ import torch.nn.functional as F
 
 from .settings import check_int, from_plain_dict
 
-__all__ = ["ControllerConfig", "ContextualTransformer", "PIDLayer", "ContextualControllerModel"]
+__all__ = ["ControllerConfig", "KVCache", "ContextualTransformer", "PIDLayer", "ContextualControllerModel",
+           "DeployableStep", "compile_attention"]
 
 
 def alibi_slopes(n_head: int) -> torch.Tensor:
@@ -408,7 +411,7 @@ class ContextualControllerModel(nn.Module):
         """Incremental state (KV cache, PID sums) for a batch starting from ``u_{-1} = u_init (B, 2)``.
 
         ``slots``: KV-cache length, default ``n_ctx``; training needs one slot per sample of the episode.
-        ``fixed_shape``: every step has the same shapes (for :func:`compiled_step`).
+        ``fixed_shape``: every step has the same shapes (compilable: ``ContextualController(compile=True)``).
         """
         pid = {"sum": torch.zeros_like(u_init[:, :1]), "prev": torch.full_like(u_init, float("nan"))}
         return {"cache": self.transformer.new_cache(u_init.shape[0], slots, fixed_shape), "pid": pid,
@@ -424,7 +427,8 @@ class ContextualControllerModel(nn.Module):
 
     def step_advanced(self, e: torch.Tensor, u_prev: torch.Tensor, state: dict) -> torch.Tensor:
         """:meth:`step` once the cache has moved to the new sample: tensors in, tensors out, no Python
-        bookkeeping of its own, so that it can be compiled once for every sample (:func:`compiled_step`)."""
+        bookkeeping of its own, so that it can be compiled once for every sample
+        (``ContextualController(compile=True)``, :class:`DeployableStep`)."""
         token = self.tokens(e, u_prev)
         o = self.transformer.step(token, state["cache"])
         return state["u_init"] + self.u_scale * self.pid.step(o, token[:, :1], state["pid"])

@@ -27,11 +27,12 @@ from pathlib import Path
 from .files import atomic_write_text
 
 __all__ = ["CKPT_NAME", "CONTROLLER_NAME", "LOG_NAME", "CONFIG_NAME", "STAGES_NAME", "RUN_FILE", "OUTPUT_NAME",
-           "LOCK_NAME", "LOCK_FD_ENV", "RUNS_DIR", "STAGE_END", "EVENTS", "END_EVENTS", "RUN_MARKERS", "runs_dir", "read_log",
+           "LOCK_NAME", "LOCK_FD_ENV", "RUNS_DIR", "CHECKPOINTS_DIR", "checkpoints_dir", "STAGE_END", "EVENTS", "END_EVENTS", "RUN_MARKERS", "runs_dir", "read_log",
            "JsonlLog", "event_iter", "TrainingBusyError", "training_lock", "lock_path", "lock_held", "read_lock",
            "write_lock", "try_flock", "busy_error"]
 
 RUNS_DIR = "runs"                #: default runs folder, relative to the working directory (env CTXCTRL_RUNS)
+CHECKPOINTS_DIR = "checkpoints"  #: shipped checkpoints, relative to the project root (env CTXCTRL_CHECKPOINTS)
 CKPT_NAME = "ckpt.pt"            #: full training state, resumable
 CONTROLLER_NAME = "controller.pt"  #: deployable controller weights
 LOG_NAME = "log.jsonl"           #: the training log, one JSON event a line
@@ -48,6 +49,16 @@ EVENTS = ("start", "resume", "iter", "val", "checkpoint", STAGE_END, "rollback",
 END_EVENTS = ("done", "stopped", "error")  #: events that end a run (a resumed run goes on after them)
 #: Files whose presence says a folder holds (or held) a training run.
 RUN_MARKERS = (CKPT_NAME, CONTROLLER_NAME, LOG_NAME, STAGES_NAME, CONFIG_NAME)
+
+
+def checkpoints_dir(root=None) -> Path:
+    """Folder of the shipped checkpoints: ``root``, else ``$CTXCTRL_CHECKPOINTS``, else the project's."""
+    if root is not None:
+        return Path(root)
+    if "CTXCTRL_CHECKPOINTS" in os.environ:
+        return Path(os.environ["CTXCTRL_CHECKPOINTS"])
+    project = Path(__file__).resolve().parents[1] / CHECKPOINTS_DIR
+    return project if project.is_dir() else Path(CHECKPOINTS_DIR)
 
 
 def runs_dir(root=None) -> Path:

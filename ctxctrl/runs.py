@@ -32,11 +32,11 @@ from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
 from .files import atomic_write_text
-from .settings import check_int
+from .settings import MAX_SIZE, check_int
 from .train import STAGE_NAMES, load_config  # the trainer's own config checks (train imports nothing of runs)
-from .rundir import (CONTROLLER_NAME, END_EVENTS, LOCK_FD_ENV, LOCK_NAME, LOG_NAME, OUTPUT_NAME, RUN_FILE, RUNS_DIR,
+from .rundir import (CHECKPOINTS_DIR, CONTROLLER_NAME, END_EVENTS, LOCK_FD_ENV, LOCK_NAME, LOG_NAME, OUTPUT_NAME, RUN_FILE, RUNS_DIR,
                      STAGE_END, TrainingBusyError, busy_error, lock_held, lock_path, read_lock, try_flock, write_lock, read_log,
-                     runs_dir, training_lock)
+                     checkpoints_dir, runs_dir, training_lock)
 
 __all__ = [
     "RUNS_DIR", "CHECKPOINTS_DIR", "LOCK_NAME", "TrainingBusyError", "Run", "Checkpoint",
@@ -45,22 +45,11 @@ __all__ = [
     "training_lock", "LOCK_FD_ENV", "ACTIVE_WINDOW_S", "Progress",
 ]
 
-CHECKPOINTS_DIR = "checkpoints"  #: shipped checkpoints, relative to the project root (env CTXCTRL_CHECKPOINTS)
 _NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 _KEY_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_.]*")
 _TERMINAL = dict(zip(END_EVENTS, ("done", "stopped", "failed")))  #: end event -> run state
 ACTIVE_WINDOW_S = 60.0  #: a run not started here, unfinished, whose log changed this recently, is taken as training
 _CHILDREN: dict[int, tuple] = {}  # pid -> (Popen, run folder) this interpreter started, reaped by poll()
-
-
-def checkpoints_dir(root=None) -> Path:
-    """Folder of the shipped checkpoints: ``root``, else ``$CTXCTRL_CHECKPOINTS``, else the project's."""
-    if root is not None:
-        return Path(root)
-    if "CTXCTRL_CHECKPOINTS" in os.environ:
-        return Path(os.environ["CTXCTRL_CHECKPOINTS"])
-    project = Path(__file__).resolve().parents[1] / CHECKPOINTS_DIR
-    return project if project.is_dir() else Path(CHECKPOINTS_DIR)
 
 
 def validate_run_name(name) -> str:
@@ -131,7 +120,7 @@ def train_command(out, *, stages=None, max_iters=None, batch_size=None, init=Non
     if max_iters is not None:
         argv += ["--max-iters", str(check_int("iterations", max_iters))]
     if batch_size is not None:
-        argv += ["--batch-size", str(check_int("batch size", batch_size))]
+        argv += ["--batch-size", str(check_int("batch size", batch_size, 1, MAX_SIZE["batch_size"]))]
     if init is not None:
         if not Path(init).is_file():
             raise ValueError(f"initial checkpoint {init} does not exist; choose one of the listed checkpoints")

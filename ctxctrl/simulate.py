@@ -13,7 +13,7 @@ from .references import REFERENCE_MODEL, ReferenceModel, check_reference
 from .results import Trajectory
 from .settings import check_int
 
-__all__ = ["Noise", "PAPER_NOISE", "closed_loop", "open_loop", "physical_ok", "loop_step"]
+__all__ = ["Noise", "PAPER_NOISE", "closed_loop", "open_loop", "physical_ok", "loop_step", "constants_at"]
 
 #: Physical range of the state; leaving it stops the episode: X2 in (0, 100] %, P2 in (0, 1000] kPa.
 STATE_LOW = np.array([0.0, 0.0])
@@ -72,6 +72,12 @@ def loop_step(x: torch.Tensor, u: torch.Tensor, theta: torch.Tensor, w: torch.Te
     return u, torch.where(ok[:, None], x_next, x), ok
 
 
+def constants_at(theta: torch.Tensor, k: int) -> torch.Tensor:
+    """The plants' constants ``(B, 19)`` during sample ``k``: ``theta (B, 19)`` held, or row ``k`` of the
+    constants over time ``(B, N, 19)`` of a disturbed episode (:func:`~ctxctrl.disturbances.constants_over_time`)."""
+    return theta if theta.dim() == 2 else theta[:, k]
+
+
 def _prepare(plants: PlantBatch, n_batch: int, initial: InitialConditions | None):
     if not isinstance(plants, PlantBatch):
         raise TypeError(f"plants must be a PlantBatch (see sample_plants); got {type(plants).__name__}")
@@ -90,7 +96,9 @@ class _Plant:
 
     def __init__(self, plants: PlantBatch, initial: InitialConditions, noise: Noise, seed, substeps: int,
                  length: int, disturbances=None):
-        self.theta = torch.as_tensor(constants_over_time(plants.theta, length, disturbances))  # (B, N, 19)
+        # (B, 19), or (B, N, 19) only when disturbed (a long undisturbed run stays small)
+        self.theta = plants.torch() if disturbances is None else torch.as_tensor(
+            constants_over_time(plants.theta, length, disturbances))
         self.x = torch.as_tensor(initial.x0, dtype=torch.float64).clone()
         self.noise = noise or Noise()
         self.gen = torch.Generator().manual_seed(int(np.random.SeedSequence(seed).generate_state(1)[0]))
@@ -109,7 +117,7 @@ class _Plant:
         if self.noise.process_var > 0:
             w = self.noise.process_var ** 0.5 * torch.randn(self.x.shape, generator=self.gen, dtype=self.x.dtype)
         live = torch.as_tensor(self.diverged_at < 0)
-        applied, x_next, ok = loop_step(self.x, torch.as_tensor(u), self.theta[:, k], w, self.substeps)
+        applied, x_next, ok = loop_step(self.x, torch.as_tensor(u), constants_at(self.theta, k), w, self.substeps)
         newly = (~ok & live).numpy()
         self.diverged_at[newly] = k + 1
         self.x = torch.where(live[:, None], x_next, self.x)  # a stopped episode stays frozen, the rest go on

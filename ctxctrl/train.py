@@ -34,15 +34,16 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from .controllers.contextual import CHECKPOINT_VERSION, atomic_save, load_model, read_checkpoint, save_model
+from .controllers.contextual import CHECKPOINT_VERSION, load_model, read_checkpoint, save_model
+from .files import atomic_torch_save
 from .model import ContextualControllerModel, ControllerConfig, compile_attention
 from .disturbances import random_feed_disturbances
 from .plant import nominal_plant, paper_initial_conditions, sample_initial_conditions, sample_plants
 from .references import REFERENCE_MODEL, random_step_references
 from .rundir import (CKPT_NAME, CONFIG_NAME, CONTROLLER_NAME, LOG_NAME, RUN_MARKERS, STAGE_END, STAGES_NAME,
-                     JsonlLog, read_log)
+                     JsonlLog, checkpoints_dir, read_log)
 from .settings import MAX_NOISE_VAR, MAX_SIZE, check_int, check_model_settings, check_number, from_plain_dict
-from .simulate import loop_step
+from .simulate import constants_at, loop_step
 
 __all__ = ["StageConfig", "TrainConfig", "ClosedLoopRollout", "Trainer", "TrainingDiverged", "read_log", "check_run_folder",
            "load_config", "configure_parser", "run", "STAGE_NAMES"]
@@ -273,8 +274,8 @@ class ClosedLoopRollout(nn.Module):
             y = x[:, 0]
             ys.append(y)
             u = self.model.step(r[:, k] - (y if v is None else y + v[:, k]), u_prev, state)
-            u_prev, x, _ = self.loop_step(x, u, theta if theta.dim() == 2 else theta[:, k],
-                                     None if w is None else w[:, k], self.substeps)
+            u_prev, x, _ = self.loop_step(x, u, constants_at(theta, k), None if w is None else w[:, k],
+                                          self.substeps)
             us.append(u_prev)
         return torch.stack(ys, dim=1), torch.stack(us, dim=1)
 
@@ -377,8 +378,6 @@ def check_run_folder(out, force: bool = False) -> None:
     ValueError
         Naming the folder, what is in it and what to do instead.
     """
-    from .runs import checkpoints_dir
-
     out = Path(out)
     shipped = checkpoints_dir().resolve()
     target = out.resolve()
@@ -473,10 +472,10 @@ class Trainer:
     def _checkpoint(self) -> None:
         if not self.is_main:
             return
-        atomic_save({"format": "ctxctrl-train", "version": CHECKPOINT_VERSION, "config": self.config.to_dict(),
-                     "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
-                     "best_model": self.best_weights, "state": json.dumps(self.state),
-                     "meta": self._meta()}, self.out / CKPT_NAME)
+        atomic_torch_save(self.out / CKPT_NAME, {
+            "format": "ctxctrl-train", "version": CHECKPOINT_VERSION, "config": self.config.to_dict(),
+            "model": self.model.state_dict(), "optimizer": self.opt.state_dict(), "best_model": self.best_weights,
+            "state": json.dumps(self.state), "meta": self._meta()})
         self.log.write("checkpoint", iter=self.state["iter"], path=str(self.out / CKPT_NAME))
 
     def _meta(self) -> dict:
@@ -629,9 +628,8 @@ class Trainer:
             self.log.write("rollback", iter=state["iter"], loss=loss, grad_norm=grad_norm, lr_scale=state["lr_scale"])
         if state["rollbacks"] > self.config.max_rollbacks:
             msg = (f"training diverged: {state['rollbacks']} non-finite steps in a row at iteration {state['iter']} "
-                   f"even after lowering the step size to {state['lr_scale']:.3g} x lr; "
-                   + (f"the last checkpoint {self.out / CKPT_NAME} is intact" if (self.out / CKPT_NAME).exists()
-                      else "no checkpoint was written yet (nothing to resume from)"))
+                   f"even after lowering the step size to {state['lr_scale']:.3g} x lr; the last checkpoint "
+                   f"{self.out / CKPT_NAME} (written before iteration 1 at the latest) is intact")
             if self.is_main:
                 self.log.write("error", iter=state["iter"], message=msg)
             raise TrainingDiverged(msg)

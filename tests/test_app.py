@@ -62,8 +62,10 @@ def test_every_page_renders_through_the_app(app, page):
     assert [t.value for t in app.title] == [TITLES[page]]
     assert app.number_input(key="sidebar_seed").value == 0
     assert app.selectbox(key="sidebar_checkpoint").value == "shipped: contextual"
-    shipped_val = ctxctrl.load_controller().meta["val_m_rmse"]  # the shipped checkpoint's own record
-    assert any(f"validation M-RMSE {shipped_val:.3f} %" in c.value for c in app.caption)
+    from pages import checkpoint_caption
+
+    caption = checkpoint_caption(ctxctrl.load_controller().meta)  # from the shipped checkpoint's own record
+    assert "validation M-RMSE" in caption and any(caption in c.value for c in app.caption)
 
 
 @pytest.mark.parametrize("page", PAGES[1:])

@@ -183,8 +183,8 @@ def test_bad_input_gets_a_clear_error(tmp_path, capsys, monkeypatch, name, call,
     (tmp_path / "afile").write_text("a file where a folder is expected")
     (tmp_path / "unknown.toml").write_text("batch_sise = 4\n")
     (tmp_path / "wrongtype.toml").write_text('lr = "fast"\n')
-    for name, text in (("list.json", "[1, 2]"), ("null.json", "null"), ("number.json", "5")):
-        (tmp_path / name).write_text(text)
+    for file_name, text in (("list.json", "[1, 2]"), ("null.json", "null"), ("number.json", "5")):
+        (tmp_path / file_name).write_text(text)
     (tmp_path / "shipped").mkdir()
     (tmp_path / "shipped" / "controller.pt").write_text("a shipped controller")
     before = {p for p in tmp_path.rglob("*")}

@@ -136,3 +136,14 @@ def test_cli_evaluate_tiny(tmp_path, capsys):
     assert rc == 0
     assert cli.main(["evaluate", "--out", str(out), "--controllers", "pid,mpc"]) == 2
     assert "allowed" in capsys.readouterr().err
+
+
+def test_two_names_for_one_controller_run_once_with_a_note():
+    """Under state_estimate="ekf", nmpc-oracle-2 and nmpc-oracle-2-ekf are one controller: one row, a note."""
+    from ctxctrl.evaluate import compare
+    from ctxctrl.plant import sample_plants
+
+    res = compare(["pid", "nmpc-oracle-2", "nmpc-oracle-2-ekf"], sample_plants(1, 0.05, seed=0),
+                  np.full(8, 24.0), workers=1, nmpc_options={"state_estimate": "ekf"})
+    assert len(res.trajectories) == 2
+    assert any("nmpc-oracle-2-ekf skipped" in n for n in res.notes)

@@ -197,7 +197,7 @@ def test_train_command_is_an_argument_list_with_validated_options(tmp_path):
 
 @pytest.mark.parametrize("kwargs, text", [
     (dict(max_iters=0), "iterations must be an integer >= 1"),
-    (dict(batch_size=-1), "batch size must be an integer >= 1"),
+    (dict(batch_size=-1), r"batch size must be an integer in \[1, 16384\]"),
     (dict(stages=1.5), "stages must be increasing curriculum stages"),
     (dict(stages=5), "stages must be increasing curriculum stages"),
     (dict(stages=[3, 2]), "stages must be increasing curriculum stages"),
@@ -321,3 +321,8 @@ def test_the_lock_probe_never_waits_while_a_training_holds_the_lock(tmp_path, mo
     assert not rundir.lock_held(tmp_path)  # released: the probe gets its shared lock
     with runs.training_lock(tmp_path / "cli"):  # and the training lock is taken again after the probes
         assert rundir.lock_held(tmp_path)
+
+
+def test_train_command_bounds_the_batch_size_like_the_cli():
+    with pytest.raises(ValueError, match=r"batch size must be an integer in \[1, 16384\]"):
+        runs.train_command("/tmp/x", batch_size=10 ** 9)

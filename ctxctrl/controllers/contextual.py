@@ -8,20 +8,19 @@ weights_only=True)`` so that a file can never execute code::
 """
 from __future__ import annotations
 
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from ..files import atomic_torch_save
 from ..model import ContextualControllerModel, ControllerConfig
 from ..plant import saturate
 from ..settings import check_model_settings
 from .base import Controller
 
-__all__ = ["ContextualController", "load_controller", "load_model", "save_model", "atomic_save",
+__all__ = ["ContextualController", "load_controller", "load_model", "save_model",
            "SHIPPED_CHECKPOINT", "read_checkpoint", "check_device"]
 
 CHECKPOINT_FORMAT = "ctxctrl-controller"
@@ -30,26 +29,6 @@ CHECKPOINT_FORMAT = "ctxctrl-controller"
 CHECKPOINT_VERSION = 2
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "contextual" / "controller.pt"
 MAX_WEIGHT = 1e6  #: largest |weight| a loaded checkpoint may hold (trained ones stay far below)
-
-
-def atomic_save(obj, path) -> None:
-    """``torch.save`` to a temporary file in the same folder, fsync, then rename over ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it owner-only; a checkpoint is an ordinary file
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def read_checkpoint(path) -> dict:
@@ -71,8 +50,8 @@ def read_checkpoint(path) -> dict:
 def save_model(model: ContextualControllerModel, path, meta: dict | None = None) -> None:
     """Write a deployable checkpoint (weights, config as a dict, plain metadata) atomically."""
     state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-    atomic_save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": model.config.to_dict(),
-                 "model": state, "meta": dict(meta or {})}, path)
+    atomic_torch_save(path, {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+                             "config": model.config.to_dict(), "model": state, "meta": dict(meta or {})})
 
 
 def _check_weights(path, weights: dict) -> None:
