@@ -1,47 +1,51 @@
 """Training and inference speed of the contextual controller, measured in one run.
 
 Prints: closed-loop training episodes per second (forward + backward + optimiser step through 100-sample
-closed loops, KV-cached), the speed ratio of the KV-cached rollout over re-running the whole prefix at
-every sample (the authors' approach), and inference time per control step at batch 1.
+closed loops, KV-cached; eager and with ``compile=True``), the speed ratio of the KV-cached rollout over
+re-running the whole prefix at every sample (the authors' approach), and the controller's step against the
+oracle NMPC's at batch 1 (eager, compiled, the ONNX export) and per plant at 1000 plants in one batch.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from ctxctrl.controllers.contextual import ContextualController
-from ctxctrl.model import ContextualControllerModel, ControllerConfig
-from ctxctrl.plant import torch_step
+from ctxctrl.controllers.nmpc import oracle_nmpc
+from ctxctrl.model import ContextualControllerModel, ControllerConfig, compile_attention
+from ctxctrl.plant import nominal_plant
+from ctxctrl.references import step_reference
+from ctxctrl.simulate import closed_loop, loop_step
 from ctxctrl.train import ClosedLoopRollout, TrainConfig, draw_episodes
 
 
 def recompute_rollout(model, theta, r, x0, u_init):
     """Closed loop that re-runs the Transformer over the whole prefix at every sample (no cache)."""
     x, e_hist, u_hist, ys = x0, [], [u_init], []
-    low, high = torch.zeros(2), torch.full((2,), 400.0)
     for k in range(r.shape[1]):
         y = x[:, 0]
         ys.append(y)
         e_hist.append(r[:, k] - y)
-        u = model(torch.stack(e_hist, 1), torch.stack(u_hist, 1), u_init)[:, -1]
-        u = torch.clamp(u, low, high)
+        u, x, _ = loop_step(x, model(torch.stack(e_hist, 1), torch.stack(u_hist, 1), u_init)[:, -1], theta)
         u_hist.append(u)
-        x = torch_step(x, u, theta)
     return torch.stack(ys, 1)
 
 
-def time_training(config: ControllerConfig, batch: int, iters: int) -> float:
+def time_training(config: ControllerConfig, batch: int, iters: int, compile: bool = False) -> float:
+    """Closed-loop training episodes/s (rollout, backward, AdamW step), median over ``iters`` iterations."""
     torch.manual_seed(0)
     model = ContextualControllerModel(config)
-    rollout = ClosedLoopRollout(model)
+    rollout = ClosedLoopRollout(model, compile=compile)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
     cfg = TrainConfig(model=config, batch_size=batch)
     times = []
-    for i in range(iters):
+    for i in range(iters + compile):  # with compile, the first iteration compiles: not timed
         t0 = time.perf_counter()
         ep = draw_episodes(cfg, 3, batch, [0, 3, i])
         loss = torch.mean((rollout(ep.theta, ep.r, ep.x0, ep.u_init)[0] - ep.y_d) ** 2)
@@ -49,7 +53,8 @@ def time_training(config: ControllerConfig, batch: int, iters: int) -> float:
         loss.backward()
         opt.step()
         times.append(time.perf_counter() - t0)
-    return batch / statistics.median(times)
+    compile_attention(False)
+    return batch / statistics.median(times[compile:])
 
 
 def time_rollouts(config: ControllerConfig, batch: int) -> tuple[float, float]:
@@ -65,22 +70,29 @@ def time_rollouts(config: ControllerConfig, batch: int) -> tuple[float, float]:
     return out[0], out[1]
 
 
-def time_inference(config: ControllerConfig, steps: int = 100, repeats: int = 5) -> float:
+def time_inference(config: ControllerConfig, batch: int = 1, compile: bool = False, steps: int = 100,
+                   repeats: int = 3) -> tuple[float, float]:
+    """``ContextualController.step`` at ``batch`` episodes: (median ms per step, s until the first two steps
+    are done, i.e. the compile time with ``compile``)."""
     torch.manual_seed(0)
-    ctrl = ContextualController(ContextualControllerModel(config))
-    per_step = []
+    ctrl = ContextualController(ContextualControllerModel(config), compile=compile)
+    r, y, per_step = np.full(batch, 25.0), np.full(batch, 24.9), []
+    t0 = time.perf_counter()
+    ctrl.reset(batch)
+    ctrl.step(r, y)
+    ctrl.step(r, y)
+    first = time.perf_counter() - t0
     for _ in range(repeats):
-        ctrl.reset(1)
+        ctrl.reset(batch)
         for k in range(steps):
             t0 = time.perf_counter()
-            ctrl.step(np.array([25.0]), np.array([24.9]))
+            ctrl.step(r, y)
             per_step.append(time.perf_counter() - t0)
-    return statistics.median(per_step) * 1e3
+    return statistics.median(per_step) * 1e3, first
 
 
-def time_fast_paths(config: ControllerConfig, steps: int = 200) -> dict:
-    """Per-step time at batch 1 [ms] of the fixed-shape step compiled by inductor (with its compile time [s])
-    and of the ONNX export run by onnxruntime, against eager in the same run."""
+def time_onnx(config: ControllerConfig, steps: int = 200) -> float:
+    """Median ms per step at batch 1 of the ``ctxctrl export`` graph run by onnxruntime (one thread)."""
     import tempfile
 
     import onnxruntime as ort
@@ -89,48 +101,28 @@ def time_fast_paths(config: ControllerConfig, steps: int = 200) -> dict:
     from ctxctrl.export import export_onnx, initial_onnx_state
 
     torch.manual_seed(0)
-    model = ContextualControllerModel(config).eval()
-    u0 = torch.tensor([list(config.u_nominal)])
-    core = torch.compile(model.step_advanced, fullgraph=True, dynamic=False)
-
-    def run(fixed, step):
-        state, u, ts = model.start(u0, fixed_shape=fixed), u0, []
-        with torch.inference_mode():
-            for _ in range(steps):
-                t0 = time.perf_counter()
-                u = step(torch.tensor([0.1]), u, state)
-                ts.append(time.perf_counter() - t0)
-        return statistics.median(ts) * 1e3
-
-    def compiled(e, u, state):
-        state["cache"].advance()
-        return core(e, u, state)
-
-    out = {"eager": run(False, model.step)}
-    t0 = time.perf_counter()
-    with torch.inference_mode():
-        state = model.start(u0, fixed_shape=True)
-        compiled(torch.tensor([0.1]), u0, state)
-        compiled(torch.tensor([0.1]), u0, state)
-    out["compile_s"] = time.perf_counter() - t0
-    out["inductor"] = run(True, compiled)
     with tempfile.TemporaryDirectory() as tmp:
-        save_model(model, f"{tmp}/c.pt")
+        save_model(ContextualControllerModel(config), f"{tmp}/c.pt")
         export_onnx(f"{tmp}/c.pt", f"{tmp}/c.onnx")
         so = ort.SessionOptions()
         so.intra_op_num_threads = so.inter_op_num_threads = 1
         session = ort.InferenceSession(f"{tmp}/c.onnx", so)
-        shape = [config.n_layer, 1, config.n_head, config.n_ctx, config.n_embd // config.n_head]
-        inputs = initial_onnx_state({"buffer_shape": shape}, config.u_nominal)
-        inputs["e"] = np.array([0.1], np.float32)
-        ts = []
-        for k in range(steps):
-            t0 = time.perf_counter()
-            u, keys, values, s, p = session.run(None, inputs)
-            ts.append(time.perf_counter() - t0)
-            inputs.update(u_prev=u, keys=keys, values=values, pid_sum=s, pid_prev=p, t=np.array(k + 1, np.int64))
-        out["onnxruntime"] = statistics.median(ts) * 1e3
-    return out
+        meta = json.loads(Path(f"{tmp}/c.json").read_text())
+    inputs = {**initial_onnx_state(meta, config.u_nominal), "e": np.array([0.1], np.float32)}
+    ts = []
+    for k in range(steps):
+        t0 = time.perf_counter()
+        u, keys, values, s, p = session.run(None, inputs)
+        ts.append(time.perf_counter() - t0)
+        inputs.update(u_prev=u, keys=keys, values=values, pid_sum=s, pid_prev=p, t=np.array(k + 1, np.int64))
+    return statistics.median(ts) * 1e3
+
+
+def time_nmpc(horizon: int = 10, steps: int = 30) -> float:
+    """Median ms per step of the oracle NMPC at batch 1 on the nominal plant (the cost to undercut)."""
+    ctrl = oracle_nmpc(horizon)
+    traj = closed_loop(ctrl, nominal_plant(), step_reference([(0, 25.0), (5, 22.0)], steps))
+    return float(np.median(traj.step_time_s)) * 1e3
 
 
 def time_trivial_op(n: int = 2000) -> float:
@@ -164,14 +156,22 @@ def main(argv=None) -> None:
         cached, full = time_rollouts(paper, batch)
         print(f"rollout + backward, paper model, batch {batch}, 100 samples: KV cache {cached:.2f} s, "
               f"full-prefix recompute {full:.2f} s -> {full / cached:.1f}x (target >= 10x)")
+    eps_c = time_training(shipped, args.batch, args.iters, compile=True)
+    print(f"training, shipped (4 layers), batch {args.batch}, compile=True: {eps_c:.1f} episodes/s")
+    nmpc = time_nmpc()
+    print(f"NMPC oracle N_H=10, batch 1: {nmpc:.3f} ms per step (same run)")
     for label, cfg in (("shipped (4 layers)", shipped), ("paper (8 layers)", paper)):
-        print(f"inference per control step, batch 1, {label}: {time_inference(cfg):.3f} ms "
-              f"(target <= 0.1 ms; the paper: 2.8 ms)")
-    fast = time_fast_paths(shipped)
-    print(f"fast paths, shipped (4 layers), batch 1, same run: eager {fast['eager']:.3f} ms, inductor-compiled "
-          f"fixed-shape step {fast['inductor']:.3f} ms ({fast['eager'] / fast['inductor']:.1f}x; compile "
-          f"{fast['compile_s']:.0f} s), ONNX Runtime {fast['onnxruntime']:.3f} ms "
-          f"({fast['eager'] / fast['onnxruntime']:.1f}x)")
+        ms, _ = time_inference(cfg)
+        print(f"contextual step, batch 1, {label}, eager: {ms:.3f} ms ({nmpc / ms:.1f}x faster than the NMPC; "
+              f"target >= 10x, about <= 0.1 ms; the paper: 2.8 ms)")
+    ms, first = time_inference(shipped, compile=True)
+    print(f"contextual step, batch 1, shipped, compile=True: {ms:.3f} ms ({nmpc / ms:.1f}x the NMPC; "
+          f"first two steps incl. compiling {first:.1f} s, target <= 30 s or cached)")
+    ms = time_onnx(shipped)
+    print(f"contextual step, batch 1, shipped, ONNX Runtime (ctxctrl export): {ms:.3f} ms ({nmpc / ms:.1f}x the NMPC)")
+    ms, _ = time_inference(shipped, batch=1000, steps=20)
+    print(f"contextual step, 1000 plants in one batch, shipped, eager: {ms:.2f} ms = {ms * 1e3 / 1000:.2f} us "
+          f"per plant-step (target <= 2 us)")
 
 
 if __name__ == "__main__":
