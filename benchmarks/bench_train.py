@@ -9,13 +9,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from ctxctrl.compiled import CACHE_ENV
 from ctxctrl.controllers.contextual import ContextualController
 from ctxctrl.controllers.nmpc import oracle_nmpc
 from ctxctrl.model import ContextualControllerModel, ControllerConfig, compile_attention
@@ -73,7 +76,7 @@ def time_rollouts(config: ControllerConfig, batch: int) -> tuple[float, float]:
 def time_inference(config: ControllerConfig, batch: int = 1, compile: bool = False, steps: int = 100,
                    repeats: int = 3) -> tuple[float, float]:
     """``ContextualController.step`` at ``batch`` episodes: (median ms per step, s until the first two steps
-    are done, i.e. the compile time with ``compile``)."""
+    are done, i.e. the compile time with ``compile``; the package cache is the caller's)."""
     torch.manual_seed(0)
     ctrl = ContextualController(ContextualControllerModel(config), compile=compile)
     r, y, per_step = np.full(batch, 25.0), np.full(batch, 24.9), []
@@ -82,6 +85,8 @@ def time_inference(config: ControllerConfig, batch: int = 1, compile: bool = Fal
     ctrl.step(r, y)
     ctrl.step(r, y)
     first = time.perf_counter() - t0
+    if compile and ctrl._compiled is None:
+        raise RuntimeError("the compiled step fell back to eager: nothing compiled to time")
     for _ in range(repeats):
         ctrl.reset(batch)
         for k in range(steps):
@@ -93,8 +98,6 @@ def time_inference(config: ControllerConfig, batch: int = 1, compile: bool = Fal
 
 def time_onnx(config: ControllerConfig, steps: int = 200) -> float:
     """Median ms per step at batch 1 of the ``ctxctrl export`` graph run by onnxruntime (one thread)."""
-    import tempfile
-
     import onnxruntime as ort
 
     from ctxctrl.controllers.contextual import save_model
@@ -164,9 +167,13 @@ def main(argv=None) -> None:
         ms, _ = time_inference(cfg)
         print(f"contextual step, batch 1, {label}, eager: {ms:.3f} ms ({nmpc / ms:.1f}x faster than the NMPC; "
               f"target >= 10x, about <= 0.1 ms; the paper: 2.8 ms)")
-    ms, first = time_inference(shipped, compile=True)
-    print(f"contextual step, batch 1, shipped, compile=True: {ms:.3f} ms ({nmpc / ms:.1f}x the NMPC; "
-          f"first two steps incl. compiling {first:.1f} s, target <= 30 s or cached)")
+    with tempfile.TemporaryDirectory() as cache:  # an empty package cache: the first load compiles
+        os.environ[CACHE_ENV] = cache
+        ms, first = time_inference(shipped, compile=True)
+        _, cached = time_inference(shipped, compile=True, steps=1, repeats=1)  # a new controller: from the cache
+    print(f"contextual step, batch 1, shipped, compile=True (AOTInductor): {ms:.3f} ms ({nmpc / ms:.1f}x faster than "
+          f"the NMPC; target >= 10x); first two steps incl. compiling {first:.1f} s, from the disk cache "
+          f"{cached:.2f} s (target <= 30 s or cached)")
     ms = time_onnx(shipped)
     print(f"contextual step, batch 1, shipped, ONNX Runtime (ctxctrl export): {ms:.3f} ms ({nmpc / ms:.1f}x the NMPC)")
     ms, _ = time_inference(shipped, batch=1000, steps=20)

@@ -1,4 +1,5 @@
-"""``ctxctrl export``: a trained contextual controller as a standalone ONNX file (no ctxctrl, no torch).
+"""``ctxctrl export``: a trained contextual controller as a standalone ONNX file (no ctxctrl, no torch), or
+as an AOTInductor package (``.pt2``: torch alone, about 9 × faster at batch 1, see :mod:`ctxctrl.compiled`).
 
 The exported graph is :class:`~ctxctrl.model.DeployableStep`: one control step as a pure function of
 tensors (error, applied input, initial input, the KV ring buffers, the PID sums and the sample index).
@@ -14,11 +15,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .compiled import compile_package
 from .controllers.contextual import load_model
 from .files import atomic_write_bytes, atomic_write_text
 from .model import DeployableStep
 
-__all__ = ["export_onnx", "initial_onnx_state", "buffer_shape", "configure_parser", "run", "INPUT_NAMES", "OUTPUT_NAMES"]
+__all__ = ["export_onnx", "export_package", "initial_onnx_state", "buffer_shape", "configure_parser", "run", "INPUT_NAMES", "OUTPUT_NAMES"]
 
 INPUT_NAMES = ["e", "u_prev", "u_init", "keys", "values", "pid_sum", "pid_prev", "t"]
 OUTPUT_NAMES = ["u", "keys_next", "values_next", "pid_sum_next", "pid_prev_next"]
@@ -34,23 +36,32 @@ def initial_onnx_state(meta: dict, u_init) -> dict:
     (all but ``e``, the error of each sample)."""
     shape = meta["buffer_shape"]
     u_init = np.asarray(u_init, dtype=np.float32).reshape(1, 2)
-    return {"u_prev": u_init, "u_init": u_init, "keys": np.zeros(shape, np.float32),
+    return {"u_prev": u_init.copy(), "u_init": u_init, "keys": np.zeros(shape, np.float32),
             "values": np.zeros(shape, np.float32), "pid_sum": np.zeros((1, 1), np.float32),
             "pid_prev": np.full((1, 2), np.nan, np.float32), "t": np.array(0, np.int64)}
 
 
-def export_onnx(checkpoint, out) -> Path:
-    """Write ``out`` (.onnx) and ``out`` with ``.json`` (shapes, names, units, source checkpoint), atomically."""
+def _checked_path(out, suffix: str) -> Path:
     out = Path(out)
-    if out.suffix != ".onnx":
-        raise ValueError(f"the export file must end in .onnx; got {out}")
-    model, meta = load_model(checkpoint)
+    if out.suffix != suffix:
+        raise ValueError(f"the export file must end in {suffix}; got {out}")
+    return out
+
+
+def _export_info(checkpoint, model, meta, fmt: str) -> dict:
     c = model.config
-    info = {"format": "ctxctrl-onnx-step", "checkpoint": str(checkpoint or "shipped"), "inputs": INPUT_NAMES,
+    return {"format": fmt, "checkpoint": str(checkpoint or "shipped"), "inputs": INPUT_NAMES,
             "outputs": OUTPUT_NAMES, "buffer_shape": buffer_shape(c),
             "units": {"e": "% (r - y)", "u": "[P100 kPa, F200 kg/min], before saturation to [0, 400]"},
             "config": c.to_dict(), "meta": meta}
-    first = {"e": np.zeros(1, np.float32), **initial_onnx_state(info, c.u_nominal)}  # the traced sample
+
+
+def export_onnx(checkpoint, out) -> Path:
+    """Write ``out`` (.onnx) and ``out`` with ``.json`` (shapes, names, units, source checkpoint), atomically."""
+    out = _checked_path(out, ".onnx")
+    model, meta = load_model(checkpoint)
+    info = _export_info(checkpoint, model, meta, "ctxctrl-onnx-step")
+    first = {"e": np.zeros(1, np.float32), **initial_onnx_state(info, model.config.u_nominal)}  # the traced sample
     example = tuple(torch.from_numpy(np.asarray(first[name])) for name in INPUT_NAMES)
     graph = io.BytesIO()
     with torch.no_grad():
@@ -61,12 +72,29 @@ def export_onnx(checkpoint, out) -> Path:
     return out
 
 
+def export_package(checkpoint, out) -> Path:
+    """Write ``out`` (.pt2, batch 1; load with ``torch._inductor.aoti_load_package``) and its ``.json``."""
+    out = _checked_path(out, ".pt2")
+    model, meta = load_model(checkpoint)
+    compile_package(model, 1, out)
+    atomic_write_text(out.with_suffix(".json"), json.dumps(_export_info(checkpoint, model, meta, "ctxctrl-aoti-step"),
+                                                           indent=2, default=str))
+    return out
+
+
+EXPORTERS = {".onnx": export_onnx, ".pt2": export_package}
+
+
 def configure_parser(p) -> None:
     p.add_argument("--checkpoint", help="controller checkpoint (default: the shipped one)")
-    p.add_argument("--out", required=True, help="ONNX file to write (a .json with shapes and units goes beside it)")
+    p.add_argument("--out", required=True, help="file to write: .onnx (ONNX Runtime) or .pt2 (AOTInductor, "
+                   "torch only); a .json with shapes and units goes beside it")
 
 
 def run(args) -> int:
-    path = export_onnx(args.checkpoint, args.out)
+    suffix = Path(args.out).suffix
+    if suffix not in EXPORTERS:
+        raise ValueError(f"the export file must end in {' or '.join(EXPORTERS)}; got {args.out}")
+    path = EXPORTERS[suffix](args.checkpoint, args.out)
     print(f"wrote {path} and {path.with_suffix('.json')}")
     return 0

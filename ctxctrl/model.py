@@ -55,24 +55,32 @@ class KVCache:
     the episode kept until the backward pass: ``slots >= episode length``.
     """
 
-    def __init__(self, n_layer: int, batch: int, n_head: int, head_dim: int, slots: int, n_ctx: int,
-                 slopes: torch.Tensor, fixed_shape: bool = False):
-        check_int("slots", slots)
+    def __init__(self, keys: torch.Tensor, values: torch.Tensor, n_ctx: int, slopes: torch.Tensor,
+                 fixed_shape: bool = False, t: int = -1):
+        """A cache over existing buffers ``keys, values (L, B, H, S, hd)`` holding samples ``0 .. t`` (see
+        :meth:`empty` for a new one); ``slopes (H,)`` are the heads' ALiBi slopes."""
+        slots = keys.shape[3]
         if slots < n_ctx:
             raise ValueError(f"a KV cache needs at least n_ctx = {n_ctx} slots; got {slots}")
-        shape = (n_layer, batch, n_head, slots, head_dim)
-        self.keys = torch.zeros(shape, dtype=slopes.dtype, device=slopes.device)  # (L, B, H, S, hd)
-        self.values = torch.zeros_like(self.keys)
+        self.keys, self.values = keys, values  # (L, B, H, S, hd)
         self.key_grads = self.value_grads = None  # (L, B, H, S, hd), filled by the backward pass
-        self.backward_t = [None] * n_layer  # per layer, the sample whose backward ran last
-        self.slots, self.n_ctx, self.scale = slots, n_ctx, head_dim ** -0.5
-        self.t = -1  # the sample being processed
+        self.backward_t = [None] * keys.shape[0]  # per layer, the sample whose backward ran last
+        self.slots, self.n_ctx, self.scale = slots, n_ctx, keys.shape[-1] ** -0.5
+        self.t = t  # the sample being processed
         self.wrapped = False
-        self.slot_index = torch.arange(slots, device=slopes.device)  # (S,)
+        self.slot_index = torch.arange(slots, device=keys.device)  # (S,)
         self.slopes = slopes[:, None]  # (H, 1)
         self.slot = self.bias = None
         self.fixed_shape = fixed_shape  # attend over all slots every sample (same shapes: compilable)
         self.functional = False  # write out of place (set by DeployableStep for exporters)
+
+    @classmethod
+    def empty(cls, n_layer: int, batch: int, n_head: int, head_dim: int, slots: int, n_ctx: int,
+              slopes: torch.Tensor, fixed_shape: bool = False) -> "KVCache":
+        """Zero buffers of ``slots`` samples per layer, before the first sample."""
+        check_int("slots", slots)
+        keys = torch.zeros((n_layer, batch, n_head, slots, head_dim), dtype=slopes.dtype, device=slopes.device)
+        return cls(keys, torch.zeros_like(keys), n_ctx, slopes, fixed_shape)
 
     def advance(self, t: torch.Tensor | None = None) -> None:
         """Move to the next sample (or to sample ``t``, a 0-d int64 tensor, inside an exported graph): its
@@ -339,8 +347,12 @@ class ContextualTransformer(nn.Module):
     def new_cache(self, batch: int, slots: int | None = None, fixed_shape: bool = False) -> KVCache:
         """Empty KV cache for ``batch`` sequences (``slots`` default ``n_ctx``), filled by :meth:`step`."""
         c = self.config
-        return KVCache(c.n_layer, batch, c.n_head, c.n_embd // c.n_head, slots or c.n_ctx, c.n_ctx,
-                       self.h[0].attn.slopes.to(self.wte.weight.dtype), fixed_shape)
+        return KVCache.empty(c.n_layer, batch, c.n_head, c.n_embd // c.n_head, slots or c.n_ctx, c.n_ctx,
+                             self.slopes(), fixed_shape)
+
+    def slopes(self) -> torch.Tensor:
+        """The heads' ALiBi slopes ``(H,)`` in the model's dtype."""
+        return self.h[0].attn.slopes.to(self.wte.weight.dtype)
 
     def step(self, token: torch.Tensor, cache: KVCache) -> torch.Tensor:
         """One sample with the KV cache: ``(B, 3) -> (B, 2)``; writes the sample into ``cache`` (advanced by the caller)."""
@@ -449,8 +461,8 @@ class DeployableStep(nn.Module):
         self.model = model
 
     def forward(self, e, u_prev, u_init, keys, values, pid_sum, pid_prev, t):
-        cache = self.model.transformer.new_cache(1, fixed_shape=True)
-        cache.keys, cache.values, cache.functional = keys, values, True  # each step returns new buffers
+        cache = KVCache(keys, values, self.model.config.n_ctx, self.model.transformer.slopes(), fixed_shape=True)
+        cache.functional = True  # each step returns new buffers
         cache.advance(t)
         state = {"cache": cache, "pid": {"sum": pid_sum, "prev": pid_prev}, "u_init": u_init}
         u = self.model.step_advanced(e, u_prev, state)

@@ -137,25 +137,3 @@ def test_cuda_controller_runs_on_the_gpu_and_gives_the_cpu_controls(tmp_path):
     assert not a.diverged.any() and not b.diverged.any()  # NaN would compare equal below
     assert isinstance(b.u, np.ndarray)  # inputs and outputs stay numpy on the host
     np.testing.assert_allclose(b.u, a.u, rtol=1e-4, atol=1e-3)  # float32 on two devices: close, not bitwise
-
-
-def test_compiled_controller_equals_the_eager_one_past_the_context():
-    """compile=True: the same step on the fixed-shape ring buffer, compiled; equal over 3 x n_ctx samples."""
-    import numpy as np
-    import torch
-
-    from ctxctrl.controllers.contextual import ContextualController
-    from ctxctrl.model import ContextualControllerModel, ControllerConfig
-    from ctxctrl.plant import sample_plants
-    from ctxctrl.references import random_step_references
-    from ctxctrl.simulate import closed_loop
-
-    torch.manual_seed(0)
-    model = ContextualControllerModel(ControllerConfig(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=10))
-    for p in model.transformer.head.parameters():
-        torch.nn.init.normal_(p, std=0.3)
-    plants, r = sample_plants(2, 0.05, seed=1), random_step_references(2, 30, seed=2)
-    eager = closed_loop(ContextualController(model), plants, r)
-    compiled = closed_loop(ContextualController(model, compile=True), plants, r)
-    assert np.ptp(eager.u[..., 0]) > 1.0
-    np.testing.assert_allclose(compiled.u, eager.u, rtol=1e-5, atol=1e-4)

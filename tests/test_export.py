@@ -61,3 +61,29 @@ def test_export_refuses_a_wrong_suffix_and_a_missing_checkpoint(tmp_path, capsys
     assert ".onnx" in capsys.readouterr().err
     assert main(["export", "--checkpoint", str(tmp_path / "none.pt"), "--out", str(tmp_path / "c.onnx")]) == 2
     assert not (tmp_path / "c.onnx").exists()
+
+
+def test_pt2_package_runs_with_torch_alone_and_equals_the_controller(tmp_path):
+    """`ctxctrl export --out X.pt2`: the AOTInductor package, loaded by torch alone, equals load_controller()."""
+    torch.manual_seed(0)
+    model = ContextualControllerModel(ControllerConfig(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=10))
+    for p in model.transformer.head.parameters():
+        torch.nn.init.normal_(p, std=0.3)
+    save_model(model, tmp_path / "c.pt")
+    assert main(["export", "--checkpoint", str(tmp_path / "c.pt"), "--out", str(tmp_path / "c.pt2")]) == 0
+    meta = json.loads((tmp_path / "c.json").read_text())
+    assert meta["format"] == "ctxctrl-aoti-step" and meta["inputs"][0] == "e"
+    step = torch._inductor.aoti_load_package(str(tmp_path / "c.pt2"))
+    plants, r = sample_plants(1, 0.05, seed=3), random_step_references(1, 40, seed=4)[0]
+    ref = closed_loop(load_controller(tmp_path / "c.pt"), plants, r)
+    u0 = torch.tensor([[191.713, 215.888]])
+    state = [u0, torch.zeros(meta["buffer_shape"]), torch.zeros(meta["buffer_shape"]), torch.zeros(1, 1),
+             torch.full((1, 2), float("nan"))]
+    x, u_applied, us = torch.tensor([[25.0, 49.743]], dtype=torch.float64), u0.clone(), []
+    for k in range(40):
+        u, *state[1:] = step(torch.tensor([r[k] - float(x[0, 0])], dtype=torch.float32), u_applied, *state, torch.tensor(k))
+        u_applied = saturate(u)
+        us.append(u_applied[0].numpy())
+        x = torch_step(x, u_applied.double(), plants.torch())
+    np.testing.assert_allclose(np.array(us), ref.u[0], rtol=1e-5, atol=1e-3)
+    assert np.ptp(ref.u[0, :, 0]) > 1.0

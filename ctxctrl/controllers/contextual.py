@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..compiled import CompiledStep
 from ..files import atomic_torch_save
 from ..model import ContextualControllerModel, ControllerConfig
 from ..plant import saturate
@@ -100,9 +101,10 @@ class ContextualController(Controller):
     Inference runs incrementally with the KV cache; past ``n_ctx`` samples the attention window slides.
     The input fed back into the next token is the saturated one, as the plant received it.
 
-    ``compile=True`` runs the same step on the fixed-shape cache compiled by inductor (one graph for every
-    sample; the first step of each batch size compiles, 20-60 s on this CPU, cached on disk across
-    processes); if compiling fails the eager step is used and one line says why.
+    ``compile=True`` runs the same step compiled ahead of time by AOTInductor (:mod:`ctxctrl.compiled`;
+    about 9 × faster at batch 1): the first reset to a batch size compiles it, 15-30 s on this CPU, and
+    stores it on disk, so later processes load it in milliseconds. If compiling or running it fails (no
+    C++ compiler, an unsupported platform, a CUDA device) the eager step runs on and one line says why.
     """
 
     name = "contextual"
@@ -114,24 +116,35 @@ class ContextualController(Controller):
         self.meta = dict(meta or {})
         if name:
             self.name = name
-        self._compiled = torch.compile(self.model.step_advanced, fullgraph=True, dynamic=False) if compile else None
+        self.compile = compile and self.device.type == "cpu"
+        self._compiled_steps = {}  # batch size -> CompiledStep (None: unavailable, eager)
+        self._compiled = None
 
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
         super().reset(batch_size, u_prev=u_prev, plants=plants)
         u0 = torch.as_tensor(self.u_prev, dtype=torch.float32, device=self.device)
+        if self.compile and batch_size not in self._compiled_steps:
+            try:
+                self._compiled_steps[batch_size] = CompiledStep(self.model, batch_size)
+            except Exception as exc:  # no C++ compiler or an unsupported platform: eager is always right
+                self._eager_notice(exc)
+                self._compiled_steps[batch_size] = None
+        self._compiled = self._compiled_steps.get(batch_size)
         self._state = self.model.start(u0, fixed_shape=self._compiled is not None)
         self._u_applied = u0
 
+    @staticmethod
+    def _eager_notice(exc: Exception) -> None:
+        print(f"ctxctrl: compiled controller step unavailable ({type(exc).__name__}: {str(exc)[:120]}); "
+              "using eager", file=sys.stderr)
+
     def _model_step(self, e, u_prev):
         if self._compiled is not None:
-            self._state["cache"].advance()
             try:
                 return self._compiled(e, u_prev, self._state)
-            except Exception as exc:  # no C++ compiler or an unsupported platform: eager is always right
-                print(f"ctxctrl: compiled controller step unavailable ({type(exc).__name__}); using eager",
-                      file=sys.stderr)
-                self._compiled = None
-                return self.model.step_advanced(e, u_prev, self._state)
+            except Exception as exc:  # the state is untouched: the eager step continues the same episode
+                self._eager_notice(exc)
+                self._compiled = self._compiled_steps[self.batch_size] = None
         return self.model.step(e, u_prev, self._state)
 
     @torch.inference_mode()
@@ -161,7 +174,7 @@ def load_controller(path=None, name: str | None = None, device: str = "cpu",
     """A ready contextual controller from ``path`` (default: the shipped ``checkpoints/contextual/controller.pt``).
 
     ``device`` ("cpu", "cuda" or "cuda:N") is where the Transformer runs; inputs and outputs stay numpy.
-    ``compile``: the inductor-compiled fixed-shape step (see :class:`ContextualController`).
+    ``compile``: the step compiled ahead of time and cached on disk (see :class:`ContextualController`).
 
     Raises FileNotFoundError for a missing file and ValueError (naming the file) for anything that is not
     a valid checkpoint of this architecture; a file is never executed (``weights_only=True``).

@@ -1,0 +1,94 @@
+"""The contextual controller's step compiled ahead of time (``torch.export`` + AOTInductor), cached on disk.
+
+At batch 1 the eager step costs per-op overhead (about 200 small ops, a few µs each on this CPU); compiled
+ahead of time the whole step is one C++ function: about 9 × faster (``benchmarks/bench_train.py``).
+The compiled graph is :class:`~ctxctrl.model.DeployableStep` (the same ``step_advanced`` as training and
+the eager controller) for one batch size. Compiling takes 15-30 s and needs a C++ compiler; the package
+is stored under :func:`cache_dir` keyed by the weights, the architecture, the batch size and the torch
+version, so any later process loads it in milliseconds. ``ctxctrl export --out X.pt2`` writes the same
+package for use with torch alone (``torch._inductor.aoti_load_package``).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+from .model import ContextualControllerModel, DeployableStep
+
+__all__ = ["CompiledStep", "cache_dir", "compile_package", "example_inputs", "package_key", "CACHE_ENV"]
+
+CACHE_ENV = "CTXCTRL_CACHE"  #: environment variable naming the cache folder
+
+
+def cache_dir() -> Path:
+    """Folder of compiled packages: ``$CTXCTRL_CACHE``, else ``$XDG_CACHE_HOME/ctxctrl``, else ``~/.cache/ctxctrl``."""
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "ctxctrl"
+
+
+def package_key(model: ContextualControllerModel, batch: int) -> str:
+    """A digest of everything the compiled code depends on: weights, architecture, batch size, torch."""
+    h = hashlib.sha256(json.dumps([model.config.to_dict(), batch, torch.__version__], default=str).encode())
+    for name, tensor in sorted(model.state_dict().items()):
+        h.update(name.encode())
+        h.update(tensor.detach().to("cpu", torch.float32).contiguous().numpy().tobytes())
+    return h.hexdigest()[:24]
+
+
+def example_inputs(model: ContextualControllerModel, u_init: torch.Tensor) -> tuple:
+    """The inputs of :class:`DeployableStep` for sample 0 from ``u_{-1} = u_init (B, 2)``: zero error, empty
+    ring buffers, zero PID sum, NaN previous output (no derivative kick)."""
+    state = model.start(u_init, fixed_shape=True)
+    cache = state["cache"]
+    # every input its own tensor: torch.export would trace one tensor passed twice as one input
+    return (torch.zeros_like(u_init[:, 0]), u_init.clone(), u_init, cache.keys, cache.values, state["pid"]["sum"],
+            state["pid"]["prev"], torch.tensor(0))
+
+
+def compile_package(model: ContextualControllerModel, batch: int, path) -> Path:
+    """Export and AOT-compile the step of ``model`` at ``batch`` episodes into the package ``path`` (.pt2),
+    written atomically (a temporary file beside it, then a rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model = model.to("cpu", torch.float32).eval()
+    u_init = torch.tensor(model.config.u_nominal, dtype=torch.float32).expand(batch, 2).contiguous()
+    with torch.no_grad():
+        program = torch.export.export(DeployableStep(model), example_inputs(model, u_init))
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".pt2")
+    os.close(fd)
+    try:
+        torch._inductor.aoti_compile_and_package(program, package_path=tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+class CompiledStep:
+    """``model.step`` for one batch size, run by an AOTInductor package (compiled once, then loaded from
+    the cache). Takes and updates the same state as the eager step (``model.start(u, fixed_shape=True)``),
+    so a caller can switch between the two at any sample."""
+
+    def __init__(self, model: ContextualControllerModel, batch: int, folder=None):
+        self.batch = batch
+        self.path = Path(folder or cache_dir()) / f"step-{package_key(model, batch)}.pt2"
+        self.compiled_now = not self.path.is_file()  # False: loaded from the cache
+        if self.compiled_now:
+            compile_package(model, batch, self.path)
+        self._run = torch._inductor.aoti_load_package(str(self.path))
+
+    def __call__(self, e: torch.Tensor, u_prev: torch.Tensor, state: dict) -> torch.Tensor:
+        """One sample: ``e (B,) [%]``, applied ``u_{k-1} (B, 2)`` -> ``u_k (B, 2)``; advances ``state``."""
+        cache, pid = state["cache"], state["pid"]
+        t = cache.t + 1
+        u, cache.keys, cache.values, pid["sum"], pid["prev"] = self._run(
+            e, u_prev, state["u_init"], cache.keys, cache.values, pid["sum"], pid["prev"], torch.tensor(t))
+        cache.t = t
+        return u
