@@ -17,7 +17,7 @@ from .plant import nominal_plant, paper_initial_conditions, sample_plants, PAPER
 from .results import Trajectory
 from .simulate import open_loop
 
-__all__ = ["fig3", "fig3_figure", "table3", "PAPER_TABLE3", "DEFAULT_LOG", "configure_parser", "run"]
+__all__ = ["fig3", "fig3_figure", "table3", "table3_from_events", "PAPER_TABLE3", "DEFAULT_LOG", "configure_parser", "run"]
 
 DEFAULT_LOG = Path("checkpoints/contextual/log.jsonl")  #: the shipped controller's training log
 #: The paper's Table 3: stage -> (iterations, training time [h], validation M-RMSE; units not stated)
@@ -57,9 +57,8 @@ def fig3_figure(trajectory: Trajectory | None = None):
 def table3(log_path=DEFAULT_LOG):
     """Table 3 from a training log: one row per finished stage, with the paper's values alongside.
 
-    Reads the ``{"event": "stage_end", "stage", "iters", "wall_s", "val_m_rmse", ...}`` events of the JSONL
-    log with the trainer's own reader (:func:`ctxctrl.rundir.read_log`, which skips a line cut by a killed
-    writer); a stage that ended twice (a resumed run) keeps its last record.
+    Reads the JSONL log with the trainer's own reader (:func:`ctxctrl.rundir.read_log`, which skips a line
+    cut by a killed writer) and tabulates its events with :func:`table3_from_events`.
 
     Raises
     ------
@@ -68,16 +67,25 @@ def table3(log_path=DEFAULT_LOG):
     ValueError
         If it holds no ``stage_end`` event.
     """
-    import pandas as pd
-
-    from .rundir import STAGE_END, read_log
+    from .rundir import read_log
 
     path = Path(log_path)
     if not path.is_file():
         raise FileNotFoundError(f"training log {path} not found (train with `ctxctrl train` or pass --log)")
-    stages = {int(e["stage"]): e for e in read_log(path) if e.get("event") == STAGE_END}
+    return table3_from_events(read_log(path), source=str(path))
+
+
+def table3_from_events(events, source: str = "the log"):
+    """Table 3 from a run's log events: one row per ``{"event": "stage_end", "stage", "iters", "wall_s",
+    "val_m_rmse", ...}`` record (a stage that ended twice, in a resumed run, keeps its last record).
+    ValueError naming ``source`` if no stage has ended."""
+    import pandas as pd
+
+    from .rundir import STAGE_END
+
+    stages = {int(e["stage"]): e for e in events if e.get("event") == STAGE_END}
     if not stages:
-        raise ValueError(f"{path} holds no 'stage_end' event: no curriculum stage has finished yet")
+        raise ValueError(f"{source} holds no 'stage_end' event: no curriculum stage has finished yet")
     rows = []
     for stage in sorted(stages):
         e = stages[stage]

@@ -6,8 +6,8 @@ every browser tab; one training at a time on this machine.
 import streamlit as st
 
 from ctxctrl import runs
-from ctxctrl.reproduce import table3
-from ctxctrl.rundir import LOG_NAME, STAGE_END
+from ctxctrl.reproduce import table3_from_events
+from ctxctrl.rundir import STAGE_END
 from ctxctrl.train import STAGE_NAMES
 from pages import (csv_download, download_name, error, out_of_range, remember, runs_listing, share_runs_listing,
                    valid_choice)
@@ -112,7 +112,7 @@ def show_run(run: runs.Run) -> None:
     if any(e.get("event") == STAGE_END for e in run.events):
         st.markdown("finished stages (as the paper's Table 3)")
         try:
-            st.dataframe(table3(run.path / LOG_NAME), hide_index=True, key="train_table3", width="stretch")
+            st.dataframe(table3_from_events(run.events, run.name), hide_index=True, key="train_table3", width="stretch")
         except (ValueError, KeyError, TypeError, OSError) as exc:
             st.warning(f"Its finished stages cannot be tabulated: the log's {STAGE_END} records are malformed ({exc}).")
     with st.expander("process output"):
