@@ -38,7 +38,8 @@ from .controllers.contextual import CHECKPOINT_VERSION, load_model, read_checkpo
 from .files import atomic_torch_save
 from .model import ContextualControllerModel, ControllerConfig, compile_attention
 from .disturbances import random_feed_disturbances
-from .plant import nominal_plant, paper_initial_conditions, sample_initial_conditions, sample_plants
+from .plant import (INPUT_HIGH, INPUT_LOW, nominal_plant, paper_initial_conditions, sample_initial_conditions,
+                    sample_plants)
 from .references import REFERENCE_MODEL, random_step_references
 from .rundir import (CKPT_NAME, CONFIG_NAME, CONTROLLER_NAME, LOG_NAME, RUN_MARKERS, STAGE_END, STAGES_NAME,
                      JsonlLog, checkpoints_dir, read_log)
@@ -102,6 +103,8 @@ class TrainConfig:
     disturbance_max_change: float = 0.2  #: largest relative size of such a step (0.2 = ±20 %)
     disturbance_from_stage: int = 3  #: first curriculum stage with disturbances
     move_penalty: float = 0.0     #: weight of the mean squared input move (units of u_scale) in the loss
+    headroom_penalty: float = 0.0  #: weight of the mean squared input excursion beyond the headroom band (units of u_scale)
+    headroom: float = 0.25        #: share of each input's range kept free at both ends (0.25: P100, F200 in [100, 300])
 
     def __post_init__(self):
         if isinstance(self.model, dict):
@@ -141,6 +144,8 @@ class TrainConfig:
         for name in ("max_process_var", "max_measurement_var"):
             check_number(name, getattr(self, name), 0.0, MAX_NOISE_VAR)
         check_number("move_penalty", self.move_penalty, 0.0)
+        check_number("headroom_penalty", self.headroom_penalty, 0.0)
+        check_number("headroom (a share of the input range)", self.headroom, 0.0, 0.5, high_open=True)
         for name in ("noise_fraction", "disturbance_fraction"):
             check_number(f"{name} (a share of the episodes)", getattr(self, name), 0.0, 1.0)
         check_number("disturbance_max_change (a relative change)", self.disturbance_max_change, 0.0, 1.0,
@@ -331,14 +336,27 @@ def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="c
 
 
 def episode_loss(config: TrainConfig, y: torch.Tensor, u: torch.Tensor, ep: Episodes) -> torch.Tensor:
-    """Mean squared matching error [%²] plus ``move_penalty`` times the mean squared input move
-    (in units of ``u_scale``, the first move taken from ``u_{-1}``)."""
+    """Mean squared matching error [%²], plus ``move_penalty`` times the mean squared input move (the first
+    move taken from ``u_{-1}``), plus ``headroom_penalty`` times the mean squared excursion of the inputs
+    outside the band that keeps ``headroom`` of their range free at both ends; moves and excursions in units
+    of ``u_scale``."""
     loss = torch.mean((ep.y_d - y) ** 2)
+    scale = torch.as_tensor(config.model.u_scale, dtype=u.dtype, device=u.device)
     if config.move_penalty > 0:
-        scale = torch.as_tensor(config.model.u_scale, dtype=u.dtype, device=u.device)
         moves = torch.diff(torch.cat((ep.u_init[:, None], u), dim=1), dim=1) / scale
         loss = loss + config.move_penalty * torch.mean(moves ** 2)
+    if config.headroom_penalty > 0:
+        low, high = (torch.as_tensor(b, dtype=u.dtype, device=u.device) for b in headroom_band(config.headroom))
+        excursion = (torch.relu(u - high) + torch.relu(low - u)) / scale
+        loss = loss + config.headroom_penalty * torch.mean(excursion ** 2)
     return loss
+
+
+def headroom_band(headroom: float) -> tuple[np.ndarray, np.ndarray]:
+    """The inputs' band ``(low, high)`` [kPa, kg/min] that keeps a ``headroom`` share of their physical range
+    free at both ends (0.25: 100 to 300 for P100 and F200)."""
+    span = INPUT_HIGH - INPUT_LOW
+    return INPUT_LOW + headroom * span, INPUT_HIGH - headroom * span
 
 
 def learning_rate(config: TrainConfig, stage_iter: int) -> float:

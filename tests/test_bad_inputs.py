@@ -134,6 +134,8 @@ LIBRARY = [
     ("setting noise_from_stage=5", lambda t: train.load_config(None, ["noise_from_stage=5"]), ValueError, "[1, 4]"),
     ("setting disturbance_from_stage=0", lambda t: train.load_config(None, ["disturbance_from_stage=0"]), ValueError, "[1, 4]"),
     ("setting move_penalty=-1", lambda t: train.load_config(None, ["move_penalty=-1"]), ValueError, ">= 0.0"),
+    ("setting headroom_penalty=-1", lambda t: train.load_config(None, ["headroom_penalty=-1"]), ValueError, ">= 0.0"),
+    ("setting headroom=0.5 (no band left)", lambda t: train.load_config(None, ["headroom=0.5"]), ValueError, "headroom"),
     ("setting compile=1 (not a bool)", lambda t: train.load_config(None, ["compile=1"]), ValueError, "true or false"),
     ("setting lr=true", lambda t: train.load_config(None, ["lr=true"]), ValueError, "lr must be a finite number"),
     ("setting stages.1.tolerance a string", lambda t: train.load_config(None, ['stages.1.tolerance="x"']), ValueError, "tolerance"),

@@ -1,5 +1,6 @@
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -317,3 +318,28 @@ def test_compiled_rollout_equals_the_eager_one():
     torch.testing.assert_close(y_comp, y_eager, rtol=1e-5, atol=1e-5)
     for a, b in zip(g_comp, g_eager):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_episode_loss_adds_the_move_and_headroom_penalties_in_units_of_u_scale():
+    """The matching error alone by default; a move penalty on every input change (the first from u_{-1}); a
+    headroom penalty only where an input leaves the band that keeps 25 % of its range free (100-300)."""
+    from ctxctrl.train import Episodes, TrainConfig, episode_loss, headroom_band
+
+    n = 4
+    y_d, y = torch.zeros(1, n), torch.tensor([[0.0, 0.1, 0.2, 0.0]])
+    u = torch.tensor([[[200.0, 200.0], [250.0, 200.0], [250.0, 350.0], [90.0, 200.0]]])
+    ep = Episodes(theta=None, r=None, x0=None, u_init=torch.tensor([[200.0, 150.0]]), y_d=y_d)
+    mse = torch.mean(y ** 2)
+    assert torch.isclose(episode_loss(TrainConfig(), y, u, ep), mse)
+    moves = torch.tensor([[0.0, 50.0], [50.0, 0.0], [0.0, 150.0], [-160.0, -150.0]]) / 50.0
+    got = episode_loss(TrainConfig(move_penalty=0.5), y, u, ep)
+    assert torch.isclose(got, mse + 0.5 * torch.mean(moves ** 2))
+    low, high = headroom_band(0.25)
+    np.testing.assert_allclose(low, [100.0, 100.0])
+    np.testing.assert_allclose(high, [300.0, 300.0])
+    excursion = torch.zeros(n, 2)
+    excursion[2, 1], excursion[3, 0] = 50.0 / 50.0, 10.0 / 50.0  # F200 at 350 and P100 at 90
+    got = episode_loss(TrainConfig(headroom_penalty=3.0), y, u, ep)
+    assert torch.isclose(got, mse + 3.0 * torch.mean(excursion ** 2))
+    inside = torch.full_like(u, 200.0)
+    assert torch.isclose(episode_loss(TrainConfig(headroom_penalty=3.0), y, inside, ep), mse)  # no cost inside
