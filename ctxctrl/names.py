@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["KIND_LABELS", "REFERENCE_COLOR", "DESIRED_COLOR", "display_name", "kind_of", "color"]
+__all__ = ["KIND_LABELS", "REFERENCE_COLOR", "DESIRED_COLOR", "NMPC_ESTIMATORS", "NMPC_NAME_RE",
+           "NMPC_DISPLAY_SUFFIXES", "nmpc_display_name", "display_name", "kind_of", "color"]
 
 #: what a widget offering a kind of controller shows (the horizon is chosen beside it)
 KIND_LABELS = {"contextual": "contextual", "pid": "PID", "nmpc-oracle": "NMPC oracle", "nmpc-id": "NMPC id"}
@@ -20,18 +21,40 @@ DESIRED_COLOR = "#ff7f0e"    #: the reference model's output y_d = M r (dashed)
 _KIND_COLORS = {"contextual": ("#1f77b4",), "pid": ("#2ca02c",), "nmpc-oracle": ("#d62728", "#ff9896"),
                 "nmpc-id": ("#9467bd", "#c5b0d5")}
 _OTHER_COLORS = ("#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f")
-_REGISTRY_RE = re.compile(r"^nmpc-(oracle|id)-(\d+)(-ekf|-of)?$")
-_DISPLAY_RE = re.compile(r"^NMPC (oracle|id) N=(\d+)( EKF| offset-free)?$")
-_SUFFIXES = {"-ekf": " EKF", "-of": " offset-free", " EKF": " EKF", " offset-free": " offset-free"}
+
+#: The one definition of the NMPC names (registry, :class:`~ctxctrl.controllers.nmpc.NMPC` and display).
+#: Registry name suffix of an NMPC -> its ``state_estimate``.
+NMPC_ESTIMATORS = {"": "true", "-ekf": "ekf", "-of": "offset-free"}
+#: ``state_estimate`` of an NMPC -> the suffix of its display name.
+NMPC_DISPLAY_SUFFIXES = {"true": "", "ekf": " EKF", "offset-free": " offset-free"}
+#: Registry name ``nmpc-<oracle|id>-<N>[-ekf|-of]``: groups kind, horizon (a sign is matched so that a
+#: negative horizon gets a horizon error, not "unknown controller") and registry suffix.
+NMPC_NAME_RE = re.compile(r"^nmpc-(oracle|id)-(-?\d+)(" + "|".join(filter(None, NMPC_ESTIMATORS)) + ")?$")
+_DISPLAY_RE = re.compile(r"^NMPC (oracle|id) N=(\d+)(" + "|".join(filter(None, NMPC_DISPLAY_SUFFIXES.values())) + ")?$")
+#: registry or display suffix -> ``state_estimate``
+_ESTIMATE_OF_SUFFIX = {**NMPC_ESTIMATORS, **{v: k for k, v in NMPC_DISPLAY_SUFFIXES.items()}}
+
+
+def nmpc_display_name(kind: str, horizon: int, state_estimate: str = "true") -> str:
+    """Display name of an NMPC: ``kind`` ``"oracle"`` or ``"id"``, e.g. ``"NMPC id N=5 EKF"``.
+
+    Examples
+    --------
+    >>> nmpc_display_name("oracle", 10), nmpc_display_name("id", 5, "offset-free")
+    ('NMPC oracle N=10', 'NMPC id N=5 offset-free')
+    """
+    return f"NMPC {kind} N={horizon}{NMPC_DISPLAY_SUFFIXES[state_estimate]}"
 
 
 def _parse(name: str) -> tuple[str, int | None, str] | None:
-    """(kind, horizon, display suffix) of a registry or display name, None for a name of no known kind."""
+    """(kind, horizon, state estimate) of a registry or display name, None for a name of no known kind."""
     name = str(name)
     if name in ("contextual", "pid", "PID"):
-        return name.lower(), None, ""
-    m = _REGISTRY_RE.match(name) or _DISPLAY_RE.match(name)
-    return (f"nmpc-{m.group(1)}", int(m.group(2)), _SUFFIXES.get(m.group(3) or "", "")) if m else None
+        return name.lower(), None, "true"
+    m = NMPC_NAME_RE.match(name) or _DISPLAY_RE.match(name)
+    if m is None or m.group(2).startswith("-"):
+        return None
+    return f"nmpc-{m.group(1)}", int(m.group(2)), _ESTIMATE_OF_SUFFIX[m.group(3) or ""]
 
 
 def display_name(name: str, ekf: bool = False) -> str:
@@ -45,10 +68,10 @@ def display_name(name: str, ekf: bool = False) -> str:
     parsed = _parse(name)
     if parsed is None:
         return str(name)
-    kind, horizon, suffix = parsed
+    kind, horizon, estimate = parsed
     if horizon is None:
         return KIND_LABELS[kind]
-    return f"{KIND_LABELS[kind]} N={horizon}" + (suffix or (" EKF" if ekf else ""))
+    return nmpc_display_name(kind.removeprefix("nmpc-"), horizon, "ekf" if ekf and estimate == "true" else estimate)
 
 
 def kind_of(name: str) -> str | None:

@@ -11,10 +11,9 @@ result up. The dashboard and the CLI use the same functions (also re-exported by
 """
 from __future__ import annotations
 
-import re
-
 from .controllers.nmpc import NMPC
 from .controllers.pid import PID
+from .names import KIND_LABELS, NMPC_ESTIMATORS, NMPC_NAME_RE
 from .plant import PlantBatch
 from .settings import MAX_SIZE, check_int
 
@@ -26,12 +25,9 @@ __all__ = ["CONTROLLER_NAMES", "DEFAULT_CONTROLLERS", "CONTROLLER_KINDS", "NMPC_
 CONTROLLER_NAMES = ("contextual", "nmpc-oracle-5", "nmpc-oracle-10", "nmpc-id-5", "nmpc-id-10", "pid")
 DEFAULT_CONTROLLERS = CONTROLLER_NAMES
 #: The kinds :func:`parse_controller_name` returns.
-CONTROLLER_KINDS = ("contextual", "pid", "nmpc-oracle", "nmpc-id")
-#: Name suffix of an NMPC -> its ``state_estimate`` (:class:`~ctxctrl.controllers.nmpc.NMPC`).
-NMPC_ESTIMATORS = {"": "true", "-ekf": "ekf", "-of": "offset-free"}
+CONTROLLER_KINDS = tuple(KIND_LABELS)  # contextual, pid, nmpc-oracle, nmpc-id
 #: Smallest variance [%², kPa²] a filter is given: noise-free experiments still need a well-posed EKF.
 MIN_FILTER_VAR = 1e-3
-_NMPC_RE = re.compile(r"^nmpc-(oracle|id)-(-?\d+)(-ekf|-of)?$")
 
 
 def parse_controller_name(name: str) -> tuple[str, int | None]:
@@ -41,7 +37,7 @@ def parse_controller_name(name: str) -> tuple[str, int | None]:
         raise ValueError(f"a controller name must be a string; got {type(name).__name__} {name!r}")
     if name in ("contextual", "pid"):
         return name, None
-    m = _NMPC_RE.match(name)
+    m = NMPC_NAME_RE.match(name)
     if m:
         try:
             horizon = check_int("the NMPC horizon", int(m.group(2)), 1, MAX_SIZE["horizon"])
@@ -57,7 +53,7 @@ def nmpc_state_estimate(name: str) -> str | None:
     """Where the NMPC ``name`` takes its state from: ``"true"``, ``"ekf"`` or ``"offset-free"`` when the
     name says so (suffix ``-ekf`` / ``-of``), None for a plain NMPC name or another controller."""
     parse_controller_name(name)
-    m = _NMPC_RE.match(name)
+    m = NMPC_NAME_RE.match(name)
     return NMPC_ESTIMATORS[m.group(3)] if m and m.group(3) else None
 
 

@@ -44,6 +44,7 @@ from typing import Callable
 
 import numpy as np
 
+from ..names import NMPC_DISPLAY_SUFFIXES, nmpc_display_name
 from ..plant import INPUT_HIGH, INPUT_LOW, N_PARAMETERS, PAPER_X0, PlantBatch, casadi_step
 from ..references import REFERENCE_MODEL, ReferenceModel
 from .base import Controller
@@ -52,7 +53,7 @@ from ..settings import check_int
 __all__ = ["NMPC", "oracle_nmpc", "identified_nmpc", "STATE_ESTIMATES", "DEFAULT_MOVE_PENALTY",
            "DEFAULT_DISTURBANCE_VAR"]
 
-STATE_ESTIMATES = ("true", "ekf", "offset-free")  #: where the NMPC takes its initial state from
+STATE_ESTIMATES = tuple(NMPC_DISPLAY_SUFFIXES)  #: where the NMPC takes its initial state from: true, ekf, offset-free
 DEFAULT_DISTURBANCE_VAR = 1e-3  #: random-walk variance of the offset-free output disturbance [%² per sample]
 DEFAULT_MOVE_PENALTY = 1e-4  #: weight of the squared input moves [%² per (100 kPa)²], for well-posedness
 
@@ -206,8 +207,7 @@ class NMPC(Controller):
             self.preview = np.atleast_2d(arr)
         self.reference_model = reference_model
         kind = "oracle" if isinstance(constants, str) else "id"
-        suffix = {"true": "", "ekf": " EKF", "offset-free": " offset-free"}[state_estimate]
-        self.name = name or f"NMPC {kind} N={self.horizon}{suffix}"
+        self.name = name or nmpc_display_name(kind, self.horizon, state_estimate)
         self.solver, self.n_w = build_solver(self.horizon, self.move_penalty, self.max_iter, self.tol)
         n = self.horizon  # bounds of the scaled decision variables: the same for every solve
         self._lbw = np.concatenate([np.tile(INPUT_LOW / _U_SCALE, n), np.full(2 * n, -np.inf)])
