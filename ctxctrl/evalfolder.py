@@ -33,16 +33,17 @@ from pathlib import Path
 
 from .files import atomic_write_text, fsync_dir, ordinary_permissions
 
-__all__ = ["SECTION_PREFIX", "SUMMARY", "INDEX", "EvaluationFolderBusy", "StagedEvaluation", "writing",
-           "read_index", "section_files"]
+__all__ = ["SECTION_PREFIX", "FILE_SUFFIXES", "SUMMARY", "INDEX", "EvaluationFolderBusy", "StagedEvaluation",
+           "writing", "read_index", "section_files"]
 
 #: Section of ``ctxctrl evaluate`` -> prefix of its files.
 SECTION_PREFIX = {"paper": "paper_protocol", "noise-free": "noise_free", "robustness": "robustness",
                   "noise-sweep": "noise_sweep", "long-run": "long_run", "disturbances": "disturbances"}
 SUMMARY = "summary.md"  #: markdown of every section, in the order of the index
 INDEX = "index.json"    #: {"args": ..., "sections": {section: {kind: path, "wall_s": s, "markdown": text}}}
-_SUFFIXES = {"json": ".json", "summary_csv": "_summary.csv", "episodes_csv": "_episodes.csv",
-             "identification_csv": "_identification.csv", "html": ".html"}
+#: Kind of a result file -> its name after the prefix (the one table, also :mod:`ctxctrl.reports`' ``save``).
+FILE_SUFFIXES = {"json": ".json", "summary_csv": "_summary.csv", "episodes_csv": "_episodes.csv",
+                 "identification_csv": "_identification.csv", "html": ".html"}
 
 
 class EvaluationFolderBusy(OSError):
@@ -52,7 +53,7 @@ class EvaluationFolderBusy(OSError):
 def section_files(section: str) -> dict[str, str]:
     """File names a section may write, by kind (``"json"``, ``"summary_csv"``, ...)."""
     prefix = SECTION_PREFIX[section]
-    return {kind: prefix + suffix for kind, suffix in _SUFFIXES.items()}
+    return {kind: prefix + suffix for kind, suffix in FILE_SUFFIXES.items()}
 
 
 def read_index(folder) -> dict:
@@ -228,7 +229,7 @@ def writing(out, sections):
         drop = {SUMMARY, INDEX}
         for s in sections:
             drop |= set(section_files(s).values())
-            drop |= {Path(p).name for k, p in old["sections"].get(s, {}).items() if k in _SUFFIXES}
+            drop |= {Path(p).name for k, p in old["sections"].get(s, {}).items() if k in FILE_SUFFIXES}
         staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.staging-", dir=out.parent))
         ordinary_permissions(staging, folder=True)  # it becomes the output folder
         _copy_old(out, staging, drop)

@@ -9,6 +9,7 @@ evaluation folder is owned by :mod:`ctxctrl.evalfolder`.
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 import re
@@ -17,12 +18,26 @@ from pathlib import Path
 
 import numpy as np
 
+from .evalfolder import FILE_SUFFIXES
 from .files import atomic_write_frame, atomic_write_text
 from .plant import PlantBatch
 from .results import comparison_figure, metrics_frame
 
 __all__ = ["ComparisonResult", "RobustnessResult", "NoiseSweepResult", "LongRunResult", "DisturbanceResult",
            "markdown_table", "jsonable", "write_html"]
+
+
+def _built_once(method):
+    """A table of a (frozen, never changed) result, built on the first call per arguments and kept on the
+    instance; each call returns a copy, so a caller may change its table freely."""
+    @functools.wraps(method)
+    def cached(self, *args, **kwargs):
+        frames = self.__dict__.setdefault("_built_frames", {})
+        key = (method.__name__, args, tuple(sorted(kwargs.items())))
+        if key not in frames:
+            frames[key] = method(self, *args, **kwargs)
+        return frames[key].copy()
+    return cached
 
 
 def markdown_table(frame, floatfmt: str = "{:.4g}") -> str:
@@ -70,6 +85,7 @@ class ComparisonResult:
     identification: object = None         #: IdentificationResult of the nmpc-id controllers, if any
     notes: list = field(default_factory=list)  #: e.g. why the contextual controller was skipped
 
+    @_built_once
     def metrics_frame(self):
         """Per-episode metrics of every controller (M-RMSE, ε, infeasible solves, time per step)."""
         import pandas as pd
@@ -81,6 +97,7 @@ class ComparisonResult:
 
     to_frame = metrics_frame
 
+    @_built_once
     def summary_frame(self):
         """One row per controller: mean / median / std of M-RMSE and ε [%] over the episodes that did not
         diverge, the number that diverged (plant left its physical range), infeasible solves (total and
@@ -188,23 +205,12 @@ class ComparisonResult:
         return jsonable(out)
 
     def save(self, folder, prefix: str | None = None, html: bool = True) -> dict:
-        """Write ``<prefix>.json``, ``<prefix>_summary.csv``, ``<prefix>_episodes.csv`` and ``<prefix>.html``
-        (all figures, Plotly from its CDN) into ``folder``; returns the paths by kind."""
-        folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
+        """Write ``<prefix>.json``, ``<prefix>_summary.csv``, ``<prefix>_episodes.csv``,
+        ``<prefix>_identification.csv`` (identified NMPC only) and ``<prefix>.html`` (all figures, Plotly from
+        its CDN) into ``folder``; returns the paths by kind."""
         prefix = prefix or re.sub(r"[^a-z0-9]+", "_", self.title.lower()).strip("_")
-        paths = {"json": folder / f"{prefix}.json", "summary_csv": folder / f"{prefix}_summary.csv",
-                 "episodes_csv": folder / f"{prefix}_episodes.csv"}
-        atomic_write_text(paths["json"], json.dumps(self.to_dict(), indent=1, ensure_ascii=False))
-        atomic_write_frame(paths["summary_csv"], self.summary_frame())
-        atomic_write_frame(paths["episodes_csv"], self.metrics_frame())
-        if self.identification is not None:
-            paths["identification_csv"] = folder / f"{prefix}_identification.csv"
-            atomic_write_frame(paths["identification_csv"], self.identification.to_frame())
-        if html:
-            paths["html"] = folder / f"{prefix}.html"
-            write_html(paths["html"], self.title, self.markdown(), self.figures())
-        return paths
+        extra = {} if self.identification is None else {"identification_csv": self.identification.to_frame}
+        return _save_files(self, folder, prefix, html, self.figures, extra)
 
 
 def write_html(path, title: str, summary_md: str, figures: dict) -> None:
@@ -236,6 +242,7 @@ class _SweepResult:
     figure_title = "M-RMSE vs level"
     default_prefix = "sweep"
 
+    @_built_once
     def to_frame(self):
         """Per-episode metrics with a column for the level."""
         import pandas as pd
@@ -247,6 +254,7 @@ class _SweepResult:
             frames.append(f)
         return pd.concat(frames, ignore_index=True)
 
+    @_built_once
     def summary_frame(self, statistic: str = "median"):
         """Rows = levels, columns = controllers; values: ``"median"`` M-RMSE [%] over all
         episodes (a diverged one counts as inf), ``"mean"`` M-RMSE [%] over the episodes that did not
@@ -304,21 +312,26 @@ class _SweepResult:
         """Write ``<prefix>.json``, ``<prefix>_summary.csv`` (median table), ``<prefix>_episodes.csv`` and
         ``<prefix>.html`` into ``folder``; returns the paths by kind."""
         return _save_files(self, folder, prefix or self.default_prefix, html,
-                           {self.figure_title: self.figure()} if html else {})
+                           lambda: {self.figure_title: self.figure()})
 
 
-def _save_files(result, folder, prefix: str, html: bool, figures: dict) -> dict:
-    """The files every section result writes: JSON (``to_dict``), summary and episode CSVs, HTML page."""
+def _save_files(result, folder, prefix: str, html: bool, figures, extra_frames: dict | None = None) -> dict:
+    """The files every result writes into ``folder`` (names: ``prefix`` and :data:`FILE_SUFFIXES`): JSON
+    (``to_dict``), summary and episode CSVs, the CSV of each ``extra_frames`` kind (kind -> callable
+    returning its frame), and, when ``html``, the page of ``figures()`` (a callable returning name ->
+    figure); returns the paths by kind."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    paths = {"json": folder / f"{prefix}.json", "summary_csv": folder / f"{prefix}_summary.csv",
-             "episodes_csv": folder / f"{prefix}_episodes.csv"}
+    paths = {kind: folder / (prefix + FILE_SUFFIXES[kind]) for kind in ("json", "summary_csv", "episodes_csv")}
     atomic_write_text(paths["json"], json.dumps(result.to_dict(), indent=1, ensure_ascii=False))
     atomic_write_frame(paths["summary_csv"], result.summary_frame())
     atomic_write_frame(paths["episodes_csv"], result.to_frame())
+    for kind, frame in (extra_frames or {}).items():
+        paths[kind] = folder / (prefix + FILE_SUFFIXES[kind])
+        atomic_write_frame(paths[kind], frame())
     if html:
-        paths["html"] = folder / f"{prefix}.html"
-        write_html(paths["html"], result.title, result.markdown(), figures)
+        paths["html"] = folder / (prefix + FILE_SUFFIXES["html"])
+        write_html(paths["html"], result.title, result.markdown(), figures())
     return paths
 
 
@@ -385,6 +398,7 @@ class LongRunResult:
         size = int(self.settings["block_s"])
         return [(k, min(n, k + size)) for k in range(0, n, size)]
 
+    @_built_once
     def to_frame(self):
         """Per episode: M-RMSE per block [%], share of saturated samples [%], largest P100 / F200 after
         the warm-up, |Δu| between the two drift moments per input, diverged."""
@@ -393,12 +407,9 @@ class LongRunResult:
         warm, (ta, tb) = int(self.settings["warmup_s"]), (int(t) for t in self.settings["drift_s"])
         frames = []
         for name, t in self.comparison.trajectories.items():
-            n = t.time_s.shape[0]
-            err2 = (t.y_d - t.y_true) ** 2
             cols = {"controller": [name] * t.batch_size, "episode": np.arange(t.batch_size)}
-            for a, b in self._blocks(n):
-                m = np.sqrt(np.mean(err2[:, a:b], axis=1))
-                cols[f"M-RMSE {a}-{b} s [%]"] = np.where(t.diverged, np.inf, m)
+            for a, b in self._blocks(t.time_s.shape[0]):
+                cols[f"M-RMSE {a}-{b} s [%]"] = t.window_m_rmse(a, b)
             cols["saturated samples [%]"] = 100 * t.saturated.any(axis=2).mean(axis=1)
             cols["max P100 after warm-up [kPa]"] = np.nanmax(t.u[:, warm:, 0], axis=1)
             cols["max F200 after warm-up [kg/min]"] = np.nanmax(t.u[:, warm:, 1], axis=1)
@@ -409,14 +420,15 @@ class LongRunResult:
         return pd.concat(frames, ignore_index=True)
 
     def block_columns(self) -> list[str]:
+        """The per-block M-RMSE columns of :meth:`to_frame`, in time order."""
         return [c for c in self.to_frame().columns if c.startswith("M-RMSE ")]
 
+    @_built_once
     def summary_frame(self):
         """One row per controller: median M-RMSE per block [%], worst block / first block (median), mean
         share of saturated samples [%], largest P100 / F200 after the warm-up (over all episodes),
         median and max drift per input, diverged episodes."""
-        frame = self.to_frame()
-        blocks = [c for c in frame.columns if c.startswith("M-RMSE ")]
+        frame, blocks = self.to_frame(), self.block_columns()
         cols = {f"{c[:-4]} median [%]": (c, "median") for c in blocks}
         cols.update({"saturated samples mean [%]": ("saturated samples [%]", "mean"),
                      "max P100 after warm-up [kPa]": ("max P100 after warm-up [kPa]", "max"),
@@ -443,8 +455,7 @@ class LongRunResult:
         """Median M-RMSE per block vs time, one line per controller."""
         import plotly.graph_objects as go
 
-        frame = self.to_frame()
-        blocks = [c for c in frame.columns if c.startswith("M-RMSE ")]
+        frame, blocks = self.to_frame(), self.block_columns()
         fig = go.Figure()
         for name, g in frame.groupby("controller", sort=False):
             fig.add_scatter(x=[c[7:-4] for c in blocks], y=[g[c].median() for c in blocks], name=name,
@@ -474,8 +485,8 @@ class LongRunResult:
 
     def save(self, folder, prefix: str = "long_run", html: bool = True) -> dict:
         """JSON, summary and episode CSVs and an HTML page (block and input figures) into ``folder``."""
-        figures = {"M-RMSE per block": self.block_figure(), "inputs": self.input_figure()} if html else {}
-        return _save_files(self, folder, prefix, html, figures)
+        return _save_files(self, folder, prefix, html,
+                           lambda: {"M-RMSE per block": self.block_figure(), "inputs": self.input_figure()})
 
 
 @dataclass(frozen=True)
@@ -498,6 +509,7 @@ class DisturbanceResult:
 
     title = "disturbance rejection"
 
+    @_built_once
     def to_frame(self):
         """Per episode: the scenario, M-RMSE against the set-point after the disturbance [%], integrated
         absolute error [%·s], peak deviation [%], settling time to ±band [s] (inf: not settled at the
@@ -531,6 +543,7 @@ class DisturbanceResult:
             frames.append(f)
         return pd.concat(frames, ignore_index=True)
 
+    @_built_once
     def summary_frame(self):
         """One row per controller (disturbed episodes: steps and mixed): median M-RMSE after the
         disturbance, median and mean IAE, median peak, median settling time, median and max steady
@@ -553,6 +566,7 @@ class DisturbanceResult:
                         [float(hold.get(c, np.nan)) for c in rows["controller"]])
         return rows if len(rows) else pd.DataFrame()
 
+    @_built_once
     def hold_frame(self):
         """Offset per plant [%] at the end of the undisturbed hold: rows = plant, columns = controllers."""
         frame = self.to_frame()
@@ -592,7 +606,5 @@ class DisturbanceResult:
 
     def save(self, folder, prefix: str = "disturbances", html: bool = True) -> dict:
         """JSON, summary and episode CSVs and an HTML page (IAE boxes, a few responses) into ``folder``."""
-        figures = {}
-        if html:
-            figures = {"IAE": self.figure(), "responses": self.comparison.responses_figure()}
-        return _save_files(self, folder, prefix, html, figures)
+        return _save_files(self, folder, prefix, html,
+                           lambda: {"IAE": self.figure(), "responses": self.comparison.responses_figure()})

@@ -56,8 +56,13 @@ class Trajectory:
     @property
     def m_rmse(self) -> np.ndarray:
         """(B,) paper's matching RMSE ``sqrt(mean_k (y_d - y)^2)`` [%] on the true output; inf if diverged."""
+        return self.window_m_rmse()
+
+    def window_m_rmse(self, start: int = 0, stop: int | None = None) -> np.ndarray:
+        """(B,) matching RMSE [%] over the samples ``start`` to ``stop`` (exclusive; None: the end) on the
+        true output; inf for an episode that diverged (anywhere in the episode)."""
         self._require_reference()
-        out = np.sqrt(np.mean((self.y_d - self.y_true) ** 2, axis=1))
+        out = np.sqrt(np.mean((self.y_d[:, start:stop] - self.y_true[:, start:stop]) ** 2, axis=1))
         return np.where(self.diverged, np.inf, out)
 
     @property
