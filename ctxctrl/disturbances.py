@@ -16,7 +16,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from .plant import N_PARAMETERS, PARAMETER_NAMES, TS
-from .settings import check_int
+from .settings import check_int, check_number
 
 __all__ = ["FEED_DISTURBANCES", "ConstantChange", "DisturbanceSchedule", "constants_over_time",
            "random_feed_disturbances", "TABLE_COLUMNS", "schedule_from_table"]
@@ -42,13 +42,6 @@ class ConstantChange:
     ramp_s: float = 0.0
 
 
-def _number(row: int, label: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
-            or not math.isfinite(float(value)):
-        raise ValueError(f"disturbance row {row}: {label} must be a finite number; got {value!r}")
-    return float(value)
-
-
 class DisturbanceSchedule:
     """Validated rows of :class:`ConstantChange` (tuples or dicts with the same fields are accepted)."""
 
@@ -68,10 +61,9 @@ class DisturbanceSchedule:
                                  f"{', '.join(PARAMETER_NAMES)}")
             if c.kind not in KINDS:
                 raise ValueError(f"disturbance row {i}: kind must be one of {KINDS}; got {c.kind!r}")
-            t, change, ramp = (_number(i, k, v) for k, v in (("time_s", c.time_s), ("change", c.change),
-                                                               ("ramp_s", c.ramp_s)))
-            if t < 0 or ramp < 0:
-                raise ValueError(f"disturbance row {i}: time_s and ramp_s must be >= 0 s; got {t}, {ramp}")
+            t = check_number(f"disturbance row {i}: time_s [s]", c.time_s, 0)
+            change = check_number(f"disturbance row {i}: change", c.change)
+            ramp = check_number(f"disturbance row {i}: ramp_s [s]", c.ramp_s, 0)
             if c.kind == "relative" and change <= -1:
                 raise ValueError(f"disturbance row {i}: a relative change of {change:+.0%} drives {c.constant} "
                                  "to <= 0; allowed: > -100 %")

@@ -51,7 +51,7 @@ from .registry import (CONTROLLER_NAMES, DEFAULT_CONTROLLERS, contextual_status,
 from .reports import ComparisonResult, DisturbanceResult, LongRunResult, NoiseSweepResult, RobustnessResult
 from .results import Trajectory
 from .simulate import PAPER_NOISE, Noise, closed_loop
-from .settings import check_int
+from .settings import check_int, check_number
 
 __all__ = [
     "CONTROLLER_NAMES", "DEFAULT_CONTROLLERS", "ROBUSTNESS_LEVELS", "make_controller", "parse_controller_name",
@@ -389,23 +389,28 @@ def noise_free_comparison(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, n
                    settings={"perturbation": perturbation}, **options)
 
 
-def check_levels(levels) -> tuple[float, ...]:
-    """Perturbation levels of a robustness map as a tuple of floats; ValueError unless they are distinct
-    real fractions in [0, ``MAX_PERTURBATION``] (0.2 = ±20 %; a repeated level would merge table rows)."""
+def _check_sweep_levels(levels, what: str, meaning: str, high: float, show) -> tuple[float, ...]:
+    """The levels of a sweep as a tuple of floats; ValueError naming ``what`` unless they are a non-empty
+    sequence of distinct real numbers in [0, ``high``] (``meaning``: what one level is; ``show``: a level as
+    the message shows it; a repeated level would merge table rows)."""
     try:
         values = tuple(levels)
     except TypeError:
-        raise ValueError(f"levels must be a sequence of perturbation fractions; got {levels!r}") from None
-    ok = all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
-             and math.isfinite(v) and 0 <= v <= MAX_PERTURBATION for v in values)
-    if not values or not ok:
-        raise ValueError(f"levels must be perturbation fractions in [0, {MAX_PERTURBATION}] (0.2 = ±20 %); "
-                         f"got {levels!r}")
-    values = tuple(float(v) for v in values)
+        raise ValueError(f"{what} must be a sequence of {meaning}; got {levels!r}") from None
+    if not values:
+        raise ValueError(f"{what} must be a non-empty sequence of {meaning}; got {levels!r}")
+    values = tuple(check_number(f"each of the {what} ({meaning})", v, 0, high) for v in values)
     repeated = sorted({v for v in values if values.count(v) > 1})
     if repeated:
-        raise ValueError(f"levels must be distinct; {[f'{v * 100:g} %' for v in repeated]} given more than once")
+        raise ValueError(f"{what} must be distinct; {[show(v) for v in repeated]} given more than once")
     return values
+
+
+def check_levels(levels) -> tuple[float, ...]:
+    """Perturbation levels of a robustness map as a tuple of floats; ValueError unless they are distinct
+    real fractions in [0, ``MAX_PERTURBATION``] (0.2 = ±20 %)."""
+    return _check_sweep_levels(levels, "levels", "perturbation fractions, 0.2 = ±20 %", MAX_PERTURBATION,
+                               lambda v: f"{v * 100:g} %")
 
 
 def robustness_map(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, levels: Sequence[float] = ROBUSTNESS_LEVELS,
@@ -447,19 +452,8 @@ MAX_EPISODE_S = 86_400  #: longest long-run or disturbance episode [samples of 1
 def check_noise_levels(levels) -> tuple[float, ...]:
     """Noise levels of a sweep as a tuple of floats; ValueError unless they are distinct real multiples of
     the paper's variances in [0, ``MAX_NOISE_LEVEL``] (1.0 = the paper's noise)."""
-    try:
-        values = tuple(levels)
-    except TypeError:
-        raise ValueError(f"noise levels must be a sequence of multiples of the paper's variances; got {levels!r}") from None
-    bad = [v for v in values if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating))
-           or not math.isfinite(v) or not 0 <= v <= MAX_NOISE_LEVEL]
-    if not values or bad:
-        raise ValueError(f"noise levels must be multiples of the paper's variances in [0, {MAX_NOISE_LEVEL:g}] "
-                         f"(1 = process 0.1, measurement 0.1); got {bad or levels!r}")
-    values = tuple(float(v) for v in values)
-    if len(set(values)) < len(values):
-        raise ValueError(f"noise levels must be distinct; got {list(values)}")
-    return values
+    return _check_sweep_levels(levels, "noise levels", "multiples of the paper's variances, 1 = process 0.1, "
+                               "measurement 0.1", MAX_NOISE_LEVEL, lambda v: f"{v:g}")
 
 
 def noise_sweep(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, levels: Sequence[float] = NOISE_LEVELS,
@@ -585,8 +579,7 @@ def disturbance_rejection(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, n
     offset as the mean error over the last ``tail_s`` seconds (default 30 s, at most a third of the episode)."""
     rows, refs, schedules = disturbance_scenarios(n_plants, length=length, constants=constants, changes=changes,
                                                   seed=_sub_seed(seed, 2))
-    if not (isinstance(band_pct, (int, float)) and math.isfinite(band_pct) and band_pct > 0):
-        raise ValueError(f"band_pct (settling band) must be a number > 0 %; got {band_pct!r}")
+    band_pct = check_number("band_pct (settling band) [%]", band_pct, 0, low_open=True)
     tail_s = min(30, length // 3) if tail_s is None else check_int("tail_s (window of the steady offset) [s]", tail_s)
     if tail_s > length // 3:
         raise ValueError(f"tail_s must be at most a third of the episode ({length // 3} s); got {tail_s}")

@@ -30,7 +30,7 @@ import numpy as np
 from .plant import (NOMINAL, N_PARAMETERS, PARAMETER_NAMES, PARAMETERS, PlantBatch, casadi_step,
                     nominal_plant, paper_initial_conditions, torch_step)
 from .simulate import PAPER_NOISE, Noise, open_loop
-from .settings import check_int
+from .settings import check_int, check_number
 
 __all__ = ["IdentificationResult", "excitation_inputs", "identify", "BACKENDS", "PAPER_FRESH_RMSE"]
 
@@ -237,10 +237,8 @@ def identify(plants: PlantBatch, *, seed: int | None = 0, n_samples: int = 1000,
         raise TypeError(f"plants must be a PlantBatch; got {type(plants).__name__}")
     check_int("n_samples", n_samples, 2)
     check_int("max_steps", max_steps, 0)
-    if not (np.isfinite(tolerance) and tolerance >= 0):
-        raise ValueError(f"tolerance must be an MSE >= 0 [%²]; got {tolerance!r}")
-    if not (np.isfinite(learning_rate) and learning_rate > 0):
-        raise ValueError(f"learning_rate must be > 0; got {learning_rate!r}")
+    check_number("tolerance (an MSE) [%²]", tolerance, 0)
+    check_number("learning_rate", learning_rate, 0, low_open=True)
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}; got {backend!r}")
     noise = Noise() if noise is None else noise

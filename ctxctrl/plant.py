@@ -18,7 +18,7 @@ from typing import Mapping, Sequence
 import numpy as np
 import torch
 
-from .settings import check_int
+from .settings import check_int, check_number
 
 __all__ = [
     "Parameter", "PARAMETERS", "PARAMETER_NAMES", "NOMINAL", "TS", "STATE_NAMES", "INPUT_NAMES",
@@ -70,6 +70,7 @@ INPUT_NAMES = ("P100", "F200")
 INPUT_LOW = np.array([0.0, 0.0])      #: physical input range [kPa, kg/min]
 INPUT_HIGH = np.array([400.0, 400.0])
 MAX_PERTURBATION = 0.5  #: largest relative perturbation a sampler accepts (beyond it constants change sign)
+_FRACTION = "{} (a fraction, 0.05 = ±5 %)"  #: label of a perturbation setting in its error message
 
 
 def derivatives(x2, p2, p100, f200, th: Mapping[str, object]):
@@ -246,18 +247,12 @@ def sample_plants(n: int, perturbation: float = 0.05, seed: int | None = None,
     True
     """
     check_int("n (number of plants)", n)
-    if not np.isfinite(perturbation) or not 0.0 <= perturbation <= MAX_PERTURBATION:
-        raise ValueError(f"perturbation must be a fraction in [0, {MAX_PERTURBATION}] "
-                         f"(0.05 = ±5 %); got {perturbation!r}")
-    half = np.full(N_PARAMETERS, float(perturbation))
+    half = np.full(N_PARAMETERS, check_number(_FRACTION.format("perturbation"), perturbation, 0, MAX_PERTURBATION))
     for name, level in (levels or {}).items():
         if name not in PARAMETER_NAMES:
             raise ValueError(f"unknown constant {name!r} in levels; allowed: {', '.join(PARAMETER_NAMES)}")
-        if isinstance(level, bool) or not isinstance(level, (int, float, np.floating, np.integer)) \
-                or not np.isfinite(level) or not 0.0 <= level <= MAX_PERTURBATION:
-            raise ValueError(f"level of {name} must be a fraction in [0, {MAX_PERTURBATION}] "
-                             f"(0.05 = ±5 %); got {level!r}")
-        half[PARAMETER_NAMES.index(name)] = float(level)
+        half[PARAMETER_NAMES.index(name)] = check_number(_FRACTION.format(f"level of {name}"), level, 0,
+                                                         MAX_PERTURBATION)
     if levels:
         top = float(half.max())
         if top == 0.0:

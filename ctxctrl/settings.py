@@ -1,8 +1,8 @@
 """Settings dataclasses from plain dicts (config files, checkpoints), with errors that name what is wrong.
 
-One place for the ranges of the settings: :func:`check_int` (with the size bounds of :data:`MAX_SIZE`),
-:func:`check_number` and :func:`check_model_settings`, used by the training config parser and by the
-checkpoint loader before anything is allocated.
+One place for the ranges of the settings: :func:`check_int` and :func:`check_number` (each call site names
+its bounds, the size bounds from :data:`MAX_SIZE`) and :func:`check_model_settings`, used by the training
+config parser and by the checkpoint loader before anything is allocated.
 """
 from __future__ import annotations
 
@@ -34,10 +34,15 @@ MAX_NOISE_VAR = 100.0  #: largest noise variance [%², kPa²] a setting may ask 
 
 
 def check_int(name: str, value, low: int = 1, high: int | None = None) -> int:
-    """``value`` as an int if it is a whole number in ``[low, high]`` (bools refused), else a ValueError naming
-    ``name``; ``high`` defaults to the name's bound in :data:`MAX_SIZE` (none if it has none)."""
+    """``value`` as an int if it is a whole number in ``[low, high]`` (bools refused; ``high`` None: no upper
+    bound), else a ValueError naming ``name``.
+
+    A call site gives its bound as ``high`` (``MAX_SIZE["batch_size"]``, ...). Only where ``high`` is None and
+    ``name`` is exactly a key of :data:`MAX_SIZE` is that key's bound taken: kept for the calls in
+    ``model.py`` (``ControllerConfig``) and ``train.py`` (``TrainConfig``) that do not pass it yet.
+    """
     if high is None:
-        high = MAX_SIZE.get(name.removeprefix("--").replace("-", "_"))
+        high = MAX_SIZE.get(name)
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low \
             or (high is not None and value > high):
         allowed = f">= {low}" if high is None else f"in [{low}, {high}]"
@@ -58,22 +63,24 @@ def check_number(name: str, value, low: float | None = None, high: float | None 
             parts.append(("> " if low_open else ">= ") + str(low))
         if high is not None:
             parts.append(("< " if high_open else "<= ") + str(high))
-        raise ValueError(f"{name} must be a finite number {' and '.join(parts)}; got {value!r}")
+        bounds = " " + " and ".join(parts) if parts else ""
+        raise ValueError(f"{name} must be a finite number{bounds}; got {value!r}")
     return float(value)
 
 
 def check_model_settings(d, what: str = "model") -> None:
-    """Size settings of a model config dict within :data:`MAX_SIZE` and :data:`MAX_MODEL_PARAMETERS`, and a
-    finite ``e_scale`` > 0, checked before a model is built; ValueError naming the setting otherwise."""
+    """A model config dict checked before a model is built: the checks of
+    :class:`~ctxctrl.model.ControllerConfig` (known settings, sizes within :data:`MAX_SIZE`, ``n_embd`` a
+    multiple of ``n_head``), a finite ``e_scale`` > 0 and at most :data:`MAX_MODEL_PARAMETERS` weights
+    (roughly); ValueError naming the setting otherwise."""
+    from .model import ControllerConfig  # here: model.py imports this module
+
     if not isinstance(d, dict):
         raise ValueError(f"{what} must be a table of model settings; got {type(d).__name__}")
-    sizes = {}
-    for key in ("n_layer", "n_head", "n_embd", "d_mlp", "n_ctx"):
-        if key in d:
-            sizes[key] = check_int(f"model.{key}", d[key])
-    if "e_scale" in d:
+    if "e_scale" in d:  # ControllerConfig checks > 0 only, and fails on a non-number
         check_number("model.e_scale [%]", d["e_scale"], 0.0, low_open=True)
-    n_layer, n_embd, d_mlp = sizes.get("n_layer", 8), sizes.get("n_embd", 32), sizes.get("d_mlp", 128)
+    config = from_plain_dict(ControllerConfig, d, "model")  # builds no model: a dataclass of settings
+    n_layer, n_embd, d_mlp = config.n_layer, config.n_embd, config.d_mlp
     weights = n_layer * (4 * n_embd * n_embd + 2 * n_embd * d_mlp)
     if weights > MAX_MODEL_PARAMETERS:
         raise ValueError(f"{what}: n_layer={n_layer}, n_embd={n_embd}, d_mlp={d_mlp} make about {weights:.3g} "

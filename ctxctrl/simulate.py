@@ -11,7 +11,7 @@ from .disturbances import constants_over_time
 from .plant import TS, InitialConditions, PlantBatch, paper_initial_conditions, saturate, torch_step
 from .references import REFERENCE_MODEL, ReferenceModel, check_reference
 from .results import Trajectory
-from .settings import check_int
+from .settings import MAX_SIZE, check_int, check_number
 
 __all__ = ["Noise", "PAPER_NOISE", "closed_loop", "open_loop", "physical_ok", "loop_step", "constants_at"]
 
@@ -33,9 +33,7 @@ class Noise:
 
     def __post_init__(self):
         for name in ("process_var", "measurement_var"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float, np.floating)) or not np.isfinite(v) or v < 0:
-                raise ValueError(f"{name} must be a finite variance >= 0; got {v!r}")
+            check_number(f"{name} (a variance)", getattr(self, name), 0)
 
     @property
     def active(self) -> bool:
@@ -173,7 +171,7 @@ def closed_loop(controller, plants: PlantBatch, reference, initial: InitialCondi
         raise ValueError(f"reference has {ref.shape[0]} rows but there are {n_batch} episodes: give 1 or {n_batch}")
     ref = np.broadcast_to(ref, (n_batch, ref.shape[1]))
     plants, initial = _prepare(plants, n_batch, initial)
-    check_int("substeps", substeps)
+    check_int("substeps", substeps, 1, MAX_SIZE["substeps"])
     n = ref.shape[1]
     plant = _Plant(plants, initial, noise, seed, substeps, n, disturbances)
     xs, ys = np.empty((n_batch, n, 2)), np.empty((n_batch, n))

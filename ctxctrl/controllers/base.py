@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..plant import InitialConditions, paper_initial_conditions
-from ..settings import check_int
+from ..settings import MAX_SIZE, check_int
 
 __all__ = ["Controller", "ConstantInput"]
 
@@ -30,7 +30,7 @@ class Controller:
 
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
         """Start ``batch_size`` new episodes; ``u_prev (B, 2)`` defaults to the paper's nominal input."""
-        check_int("batch_size", batch_size)
+        check_int("batch_size", batch_size, 1, MAX_SIZE["batch_size"])
         if u_prev is None:
             u_prev = paper_initial_conditions(batch_size).u_prev
         u_prev = np.broadcast_to(np.asarray(u_prev, dtype=float), (batch_size, 2)).copy()

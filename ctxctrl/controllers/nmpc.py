@@ -48,7 +48,7 @@ from ..names import NMPC_DISPLAY_SUFFIXES, nmpc_display_name
 from ..plant import INPUT_HIGH, INPUT_LOW, N_PARAMETERS, PAPER_X0, PlantBatch, casadi_step
 from ..references import REFERENCE_MODEL, ReferenceModel
 from .base import Controller
-from ..settings import check_int
+from ..settings import MAX_SIZE, check_int, check_number
 
 __all__ = ["NMPC", "oracle_nmpc", "identified_nmpc", "STATE_ESTIMATES", "DEFAULT_MOVE_PENALTY",
            "DEFAULT_DISTURBANCE_VAR"]
@@ -72,7 +72,7 @@ def build_solver(horizon: int, move_penalty: float = DEFAULT_MOVE_PENALTY, max_i
     """
     import casadi as ca
 
-    horizon = check_int("horizon", horizon, 1)
+    horizon = check_int("horizon", horizon, 1, MAX_SIZE["horizon"])
     step = casadi_step()
     w = ca.SX.sym("w", 4 * horizon)
     p = ca.SX.sym("p", 2 + N_PARAMETERS + horizon + 3)
@@ -176,29 +176,22 @@ class NMPC(Controller):
                  disturbance_var: float = DEFAULT_DISTURBANCE_VAR, max_iter: int = 100,
                  tol: float = 1e-6, reference_model: ReferenceModel = REFERENCE_MODEL,
                  name: str | None = None):
-        self.horizon = check_int("horizon", horizon, 1)
+        self.horizon = check_int("horizon", horizon, 1, MAX_SIZE["horizon"])
         if not (isinstance(constants, str) and constants == "oracle") and not isinstance(constants, PlantBatch) \
                 and not callable(constants):
             raise ValueError(f"constants must be 'oracle', a PlantBatch or a callable "
                              f"plants -> PlantBatch; got {constants!r}")
         self.constants = constants
-        if not (isinstance(move_penalty, (int, float)) and np.isfinite(move_penalty) and move_penalty >= 0):
-            raise ValueError(f"move_penalty must be a finite number >= 0; got {move_penalty!r}")
-        self.move_penalty = float(move_penalty)
+        self.move_penalty = check_number("move_penalty", move_penalty, 0)
         if state_estimate not in STATE_ESTIMATES:
             raise ValueError(f"state_estimate must be one of {STATE_ESTIMATES}; got {state_estimate!r}")
         self.state_estimate = state_estimate
-        for label, v in (("process_var", process_var), ("measurement_var", measurement_var),
-                         ("disturbance_var", disturbance_var)):
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
-                    or not (np.isfinite(v) and v > 0):
-                raise ValueError(f"{label} must be a finite variance > 0; got {v!r}")
-        self.process_var, self.measurement_var = float(process_var), float(measurement_var)
-        self.disturbance_var = float(disturbance_var)
+        self.process_var, self.measurement_var, self.disturbance_var = (
+            check_number(f"{label} (a variance)", v, 0, low_open=True)
+            for label, v in (("process_var", process_var), ("measurement_var", measurement_var),
+                             ("disturbance_var", disturbance_var)))
         self.max_iter = check_int("max_iter", max_iter, 0)
-        if not (np.isfinite(tol) and tol > 0):
-            raise ValueError(f"tol must be > 0; got {tol!r}")
-        self.tol = float(tol)
+        self.tol = check_number("tol", tol, 0, low_open=True)
         self.preview = None
         if preview is not None:
             arr = np.asarray(preview, dtype=float)

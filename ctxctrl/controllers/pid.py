@@ -13,7 +13,7 @@ import numpy as np
 
 from ..plant import INPUT_HIGH, INPUT_LOW, PlantBatch, nominal_plant
 from .base import Controller
-from ..settings import check_int
+from ..settings import check_int, check_number
 
 __all__ = ["PID", "PIDTuning", "tune_pid", "NOMINAL_TUNED_GAINS"]
 
@@ -125,8 +125,7 @@ def tune_pid(plants: PlantBatch | None = None, *, n_references: int = 32, length
     from ..simulate import closed_loop
 
     check_int("max_evaluations", max_evaluations)
-    if not (np.isfinite(min_step) and min_step > 0):
-        raise ValueError(f"min_step must be > 0; got {min_step!r}")
+    check_number("min_step", min_step, 0, low_open=True)
     gains = np.asarray(start, dtype=float)
     steps = np.asarray(step, dtype=float)
     if gains.shape != (3,) or steps.shape != (3,) or np.any(gains < 0) or np.any(steps <= 0):
