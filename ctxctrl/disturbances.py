@@ -42,12 +42,25 @@ class ConstantChange:
     ramp_s: float = 0.0
 
 
-class DisturbanceSchedule:
-    """Validated rows of :class:`ConstantChange` (tuples or dicts with the same fields are accepted)."""
+def _held(theta: np.ndarray, length: int) -> np.ndarray:
+    """``(B, length, 19)``: the constants ``theta (B, 19)`` held over an episode (a new array)."""
+    return np.repeat(theta[:, None, :], length, axis=1)
 
-    def __init__(self, changes: Iterable = ()):
+
+class DisturbanceSchedule:
+    """Validated rows of :class:`ConstantChange` (tuples or dicts with the same fields are accepted).
+
+    ``numbers``: the row numbers the messages name (default 1, 2, ...), e.g. those of a table with empty
+    rows skipped.
+    """
+
+    def __init__(self, changes: Iterable = (), numbers: Sequence[int] | None = None):
+        changes = list(changes)
+        numbers = range(1, len(changes) + 1) if numbers is None else list(numbers)
+        if len(numbers) != len(changes):
+            raise ValueError(f"{len(numbers)} row numbers for {len(changes)} disturbance rows")
         rows = []
-        for i, c in enumerate(changes, 1):
+        for i, c in zip(numbers, changes):
             if isinstance(c, dict):
                 unknown = sorted(set(c) - set(ConstantChange.__dataclass_fields__))
                 if unknown:
@@ -71,7 +84,7 @@ class DisturbanceSchedule:
                 raise ValueError(f"disturbance row {i}: {c.constant} must stay > 0; got {change}")
             rows.append(ConstantChange(t, c.constant, change, c.kind, ramp))
         self.changes = tuple(sorted(rows, key=lambda r: r.time_s))
-        self._rows = {id(r): i for i, r in enumerate(rows, 1)}
+        self._rows = {id(r): i for i, r in zip(numbers, rows)}
 
     def __len__(self) -> int:
         return len(self.changes)
@@ -90,8 +103,7 @@ class DisturbanceSchedule:
     def apply(self, theta: np.ndarray, length: int) -> np.ndarray:
         """Constants over time ``(B, length, 19)`` of plants ``theta (B, 19)`` under this schedule."""
         self.check_length(length)
-        theta = np.asarray(theta, dtype=float)
-        out = np.repeat(theta[:, None, :], length, axis=1)
+        out = _held(np.asarray(theta, dtype=float), length)
         t = np.arange(length) * TS
         for c in self.changes:
             j = PARAMETER_NAMES.index(c.constant)
@@ -108,12 +120,19 @@ class DisturbanceSchedule:
 def constants_over_time(theta, length: int, disturbances=None) -> np.ndarray:
     """``(B, length, 19)`` constants of each sample: ``theta (B, 19)`` held, or changed by ``disturbances``.
 
-    ``disturbances`` is a :class:`DisturbanceSchedule` (or its rows), an array ``(B, length, 19)`` given
-    directly, or None.
+    ``disturbances`` is a :class:`DisturbanceSchedule` (or its rows) for every episode, a sequence of ``B``
+    schedules (one per episode), an array ``(B, length, 19)`` given directly, or None. The one check of
+    constants over time: the evaluation and the closed-loop runner both build theirs here.
     """
     theta = np.asarray(theta, dtype=float)
     if disturbances is None:
-        return np.repeat(theta[:, None, :], length, axis=1)
+        return _held(theta, length)
+    if isinstance(disturbances, (list, tuple)) and disturbances \
+            and all(isinstance(s, DisturbanceSchedule) for s in disturbances):
+        if len(disturbances) != theta.shape[0]:
+            raise ValueError(f"{len(disturbances)} disturbance schedules for {theta.shape[0]} episodes: give one "
+                             "per episode, or one schedule for all")
+        return np.concatenate([s.apply(theta[i:i + 1], length) for i, s in enumerate(disturbances)])
     if isinstance(disturbances, np.ndarray):
         if disturbances.shape != (theta.shape[0], length, N_PARAMETERS):
             raise ValueError(f"constants over time must have shape ({theta.shape[0]}, {length}, "
@@ -133,7 +152,7 @@ def random_feed_disturbances(theta: np.ndarray, length: int, rng: np.random.Gene
     in one of ``constants`` at a time uniform in ``[first_s, length)`` s. Returns ``(B, length, 19)``."""
     theta = np.asarray(theta, dtype=float)
     n = theta.shape[0]
-    out = np.repeat(theta[:, None, :], length, axis=1)
+    out = _held(theta, length)
     hit = rng.random(n) < share
     which = rng.integers(0, len(constants), n)
     when = rng.uniform(min(first_s, length - 1), length, n)
@@ -171,9 +190,6 @@ def schedule_from_table(rows: Iterable[dict], length: int) -> DisturbanceSchedul
         changes.append((i, ConstantChange(cells["time [s]"], str(cells["constant"]).strip(), cells["change"],
                                           "relative" if empty(cells["kind"]) else str(cells["kind"]).strip(),
                                           0.0 if empty(cells["ramp [s]"]) else cells["ramp [s]"])))
-    for i, c in changes:  # each row alone first, so the message carries the row number the user sees
-        try:
-            DisturbanceSchedule([c]).check_length(length)
-        except ValueError as exc:
-            raise ValueError(str(exc).replace("disturbance row 1", f"disturbance row {i}")) from None
-    return DisturbanceSchedule([c for _, c in changes])
+    schedule = DisturbanceSchedule([c for _, c in changes], numbers=[i for i, _ in changes])  # rows as shown
+    schedule.check_length(length)
+    return schedule

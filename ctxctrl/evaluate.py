@@ -276,10 +276,11 @@ def compare(controllers: Sequence[str], plants: PlantBatch, references, *, noise
         ``progress(fraction_done, message)``.
     settings : dict, optional
         Extra entries of the result's ``settings`` (what produced it).
-    disturbances : DisturbanceSchedule or array, optional
+    disturbances : DisturbanceSchedule, list of them, or array, optional
         Unmeasured changes of the plants' constants: a schedule (rows of time, constant, change) applied
-        to every episode, or the constants of every episode and sample ``(B, N, 19)``; never told to
-        the controllers.
+        to every episode, a list of one schedule per episode, or the constants of every episode and sample
+        ``(B, N, 19)`` (see :func:`~ctxctrl.disturbances.constants_over_time`); never told to the
+        controllers.
 
     Returns
     -------
@@ -586,10 +587,8 @@ def disturbance_rejection(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, n
     base = sample_plants(n_plants, perturbation, seed=_sub_seed(seed, 1))
     index = np.array([r["plant"] for r in rows])
     plants = PlantBatch(base.theta[index])
-    theta_t = np.concatenate([sch.apply(plants.theta[i:i + 1], length) for i, sch in enumerate(schedules)])
     res = compare(controllers, plants, refs, noise=noise, seed=seed, title="disturbance rejection",
-                  settings={"perturbation": perturbation}, disturbances=theta_t,
-                  **options)
+                  settings={"perturbation": perturbation}, disturbances=schedules, **options)
     settings = {"n_plants": n_plants, "length": length, "constants": list(constants), "changes": list(changes),
                 "perturbation": perturbation, "seed": seed, "band_pct": float(band_pct), "tail_s": tail_s,
                 "controllers": list(controllers)}

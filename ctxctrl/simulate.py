@@ -151,9 +151,10 @@ def closed_loop(controller, plants: PlantBatch, reference, initial: InitialCondi
         Seed of the noise.
     substeps : int
         RK4 sub-steps per 1 s sample of the plant.
-    disturbances : DisturbanceSchedule or array, optional
-        Changes of the plants' constants during the episode (rows of time, constant, change), or the
-        constants of every sample ``(B, N, 19)``; the controller is never told.
+    disturbances : DisturbanceSchedule, list of them, or array, optional
+        Changes of the plants' constants during the episode (rows of time, constant, change; or one
+        schedule per episode), or the constants of every sample ``(B, N, 19)``
+        (:func:`~ctxctrl.disturbances.constants_over_time`); the controller is never told.
 
     Returns
     -------
