@@ -29,7 +29,7 @@ from .files import atomic_write_text
 __all__ = ["CKPT_NAME", "CONTROLLER_NAME", "LOG_NAME", "CONFIG_NAME", "STAGES_NAME", "RUN_FILE", "OUTPUT_NAME",
            "LOCK_NAME", "LOCK_FD_ENV", "RUNS_DIR", "CHECKPOINTS_DIR", "checkpoints_dir", "STAGE_END", "EVENTS", "END_EVENTS", "RUN_MARKERS", "runs_dir", "read_log",
            "JsonlLog", "event_iter", "TrainingBusyError", "training_lock", "lock_path", "lock_held", "read_lock",
-           "write_lock", "try_flock", "busy_error"]
+           "write_lock", "try_flock", "busy_error", "exclusive_lock"]
 
 RUNS_DIR = "runs"                #: default runs folder, relative to the working directory (env CTXCTRL_RUNS)
 CHECKPOINTS_DIR = "checkpoints"  #: shipped checkpoints, relative to the project root (env CTXCTRL_CHECKPOINTS)
@@ -169,6 +169,30 @@ def lock_held(root=None) -> bool:
 
 
 @contextlib.contextmanager
+def exclusive_lock(root=None, lock_wait_s: float = 0.5):
+    """The open descriptor of the runs folder's training lock, held exclusively inside the block (closed
+    after it: the lock goes with it unless a child process inherited the descriptor). The one way in for
+    :func:`training_lock` and ``runs.launch``.
+
+    Raises TrainingBusyError when another process still holds the lock after ``lock_wait_s`` seconds, and
+    PermissionError when the runs folder or its lock file cannot be written.
+    """
+    base = runs_dir(root)
+    try:
+        base.mkdir(parents=True, exist_ok=True)
+        fd = os.open(lock_path(root), os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise PermissionError(f"cannot write the runs folder {base}: {exc.strerror}; "
+                              "choose a writable folder (CTXCTRL_RUNS)") from exc
+    try:
+        if not try_flock(fd, fcntl.LOCK_EX, lock_wait_s):
+            raise busy_error(root)
+        yield fd
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
 def training_lock(out, lock_wait_s: float = 0.5):
     """Hold the training lock of ``out``'s runs folder while a trainer runs in this process.
 
@@ -185,17 +209,10 @@ def training_lock(out, lock_wait_s: float = 0.5):
         except OSError:
             pass
     out = Path(out)
-    root = out.resolve().parent
-    root.mkdir(parents=True, exist_ok=True)
-    fd = os.open(lock_path(root), os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        if not try_flock(fd, fcntl.LOCK_EX, lock_wait_s):
-            raise busy_error(root)
+    with exclusive_lock(out.resolve().parent, lock_wait_s) as fd:
         write_lock(fd, {"pid": os.getpid(), "run": out.name,
-                         "started": datetime.now(timezone.utc).isoformat(timespec="seconds")})
+                        "started": datetime.now(timezone.utc).isoformat(timespec="seconds")})
         yield
-    finally:
-        os.close(fd)
 
 
 def busy_error(root=None, name: str | None = None, age_s: float | None = None) -> TrainingBusyError:

@@ -18,7 +18,6 @@ runs folder (no separators, no ``..``, no hidden names).
 """
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 import re
@@ -35,7 +34,7 @@ from .files import atomic_write_text
 from .settings import MAX_SIZE, check_int
 from .train import STAGE_NAMES, load_config  # the trainer's own config checks (train imports nothing of runs)
 from .rundir import (CHECKPOINTS_DIR, CONTROLLER_NAME, END_EVENTS, LOCK_FD_ENV, LOCK_NAME, LOG_NAME, OUTPUT_NAME, RUN_FILE, RUNS_DIR,
-                     STAGE_END, TrainingBusyError, busy_error, lock_held, lock_path, read_lock, try_flock, write_lock, read_log,
+                     STAGE_END, TrainingBusyError, busy_error, exclusive_lock, lock_held, read_lock, write_lock, read_log,
                      checkpoints_dir, runs_dir, training_lock)
 
 __all__ = [
@@ -236,16 +235,7 @@ def launch(name, *, root=None, command: Sequence[str] | None = None, lock_wait_s
     folder = run_path(name, root)
     argv = list(command) if command is not None else train_command(folder, **options)
     argv = [str(a).replace("{out}", str(folder)) for a in argv]
-    base = runs_dir(root)
-    try:
-        base.mkdir(parents=True, exist_ok=True)
-        fd = os.open(lock_path(root), os.O_RDWR | os.O_CREAT, 0o644)
-    except OSError as exc:
-        raise PermissionError(f"cannot write the runs folder {base}: {exc.strerror}; "
-                              "choose a writable folder (CTXCTRL_RUNS)") from exc
-    try:
-        if not try_flock(fd, fcntl.LOCK_EX, lock_wait_s):
-            raise busy_error(root)
+    with exclusive_lock(root, lock_wait_s) as fd:  # closed after: the child keeps its inherited copy
         for other in list_runs(root):  # one started from a shell that does not take the lock
             if other.external:
                 raise busy_error(name=other.name, age_s=other.log_age_s)
@@ -261,8 +251,6 @@ def launch(name, *, root=None, command: Sequence[str] | None = None, lock_wait_s
         _CHILDREN[proc.pid] = (proc, folder)
         _update_run_file(folder, pid=proc.pid)
         write_lock(fd, {"pid": proc.pid, "run": name, "started": started, "launcher_pid": os.getpid()})
-    finally:
-        os.close(fd)  # the child keeps its inherited copy, and with it the lock, until it exits
     return run_status(name, root)
 
 
