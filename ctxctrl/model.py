@@ -31,7 +31,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .settings import check_int, from_plain_dict
+from .settings import MAX_SIZE, check_int, from_plain_dict
 
 __all__ = ["ControllerConfig", "KVCache", "ContextualTransformer", "PIDLayer", "ContextualControllerModel",
            "DeployableStep", "compile_attention"]
@@ -293,7 +293,7 @@ class ControllerConfig:
 
     def __post_init__(self):
         for f in ("n_layer", "n_head", "n_embd", "d_mlp", "n_ctx"):
-            check_int(f"model.{f}", getattr(self, f))
+            check_int(f"model.{f}", getattr(self, f), 1, MAX_SIZE[f"model.{f}"])
         if self.n_embd % self.n_head:
             raise ValueError(f"model.n_embd ({self.n_embd}) must be a multiple of model.n_head ({self.n_head})")
         if not self.e_scale > 0:

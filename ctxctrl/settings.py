@@ -37,12 +37,8 @@ def check_int(name: str, value, low: int = 1, high: int | None = None) -> int:
     """``value`` as an int if it is a whole number in ``[low, high]`` (bools refused; ``high`` None: no upper
     bound), else a ValueError naming ``name``.
 
-    A call site gives its bound as ``high`` (``MAX_SIZE["batch_size"]``, ...). Only where ``high`` is None and
-    ``name`` is exactly a key of :data:`MAX_SIZE` is that key's bound taken: kept for the calls in
-    ``model.py`` (``ControllerConfig``) and ``train.py`` (``TrainConfig``) that do not pass it yet.
+    A call site gives its bound as ``high`` (``MAX_SIZE["batch_size"]``, ...).
     """
-    if high is None:
-        high = MAX_SIZE.get(name)
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low \
             or (high is not None and value > high):
         allowed = f">= {low}" if high is None else f"in [{low}, {high}]"

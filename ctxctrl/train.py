@@ -133,9 +133,9 @@ class TrainConfig:
             raise ValueError(f"run_stages must be increasing stages from {sorted(STAGE_NAMES)}; got {self.run_stages!r}")
         for name in ("batch_size", "episode_length", "val_size", "val_every", "checkpoint_every", "restart_iters",
                      "restart_mult", "substeps"):
-            check_int(name, getattr(self, name), 1)
+            check_int(name, getattr(self, name), 1, MAX_SIZE.get(name))
         for name in ("warmup_iters", "threads", "max_rollbacks", "seed", "val_seed"):
-            check_int(name, getattr(self, name), 0)
+            check_int(name, getattr(self, name), 0, MAX_SIZE.get(name))
         for name in ("lr", "grad_clip"):
             check_number(name, getattr(self, name), 0.0, low_open=True)
         check_number("min_lr_ratio", self.min_lr_ratio, 0.0, 1.0)
