@@ -4,8 +4,10 @@ Visits every page (saving screenshots into a temporary folder, or into $CTXCTRL_
 screenshots` points it at docs/screenshots), runs a closed-loop comparison, checks a Plotly chart rendered
 and the CSV download holds the trajectories, that names and colours agree between pages, that inputs and
 results survive navigation, that a run stopped before its first validation becomes selectable, that the
-monitor follows a new launch, and runs two browser sessions at the same time to check each gets its own
-results. Needs Debian's chromium and chromedriver (`make test` installs them).
+monitor follows a new launch, runs two browser sessions at the same time to check each gets its own
+results, and types a disturbance into the Closed loop page's data editor (a glide-data-grid canvas: real
+clicks and key presses) to check it reaches the run's CSV and that a bad row stops the run. Needs Debian's
+chromium and chromedriver (`make test` installs them).
 """
 import os
 import shutil
@@ -38,7 +40,8 @@ if not (os.path.exists(CHROMIUM) and os.path.exists(CHROMEDRIVER)):
                 "apt-get install -y chromium chromium-driver", allow_module_level=True)
 webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is not installed (pip install -e '.[test]')")
 from selenium.common.exceptions import (ElementNotInteractableException, NoSuchElementException,  # noqa: E402
-                                        StaleElementReferenceException)
+                                        StaleElementReferenceException, TimeoutException)
+from selenium.webdriver.common.action_chains import ActionChains  # noqa: E402
 from selenium.webdriver.common.by import By  # noqa: E402
 from selenium.webdriver.common.keys import Keys  # noqa: E402
 from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
@@ -432,3 +435,144 @@ def test_two_sessions_running_at_the_same_time_get_their_own_results(server, tmp
     assert "NMPC oracle N=3" in set(frames[11]["controller"]) and "NMPC oracle N=3" not in set(frames[22]["controller"])
     pid = [f[f["controller"] == "PID"]["X2 [%]"].to_numpy() for f in (frames[11], frames[22])]
     assert not np.allclose(*pid)
+
+
+# The disturbance editor (Closed loop page) is a glide-data-grid: cells are drawn on a canvas, with an
+# accessible <table> beside it (td id "glide-cell-<column from 1>-<row from 0>", its text the cell's value)
+# and, while a cell is edited, an overlay <input> in #portal (a text box, or a selectbox column's search).
+ROW_PX = 35  # [px] Streamlit's height of the editor's header and of each row
+FIRST_COLUMN_X = 100  # [px] from the grid's left edge: inside the first column, right of the row markers
+
+
+def disturbance_editor(driver):
+    return driver.find_element(By.XPATH, "//*[@data-testid='stExpander'][.//summary[contains(., 'Unmeasured "
+                                         "disturbances')]]//*[@data-testid='stDataFrame']")
+
+
+def grid_cell(editor, column, row):
+    return editor.find_element(By.CSS_SELECTOR, f'td[id="glide-cell-{column + 1}-{row}"]')
+
+
+def overlay_input(driver):
+    return driver.find_element(By.CSS_SELECTOR, "#portal input")
+
+
+def edit_cell(driver, column, row, text):
+    """Type ``text`` into a cell of the disturbance editor as a user does and wait for the rerun: click the
+    row's first cell, arrow to the column, Enter opens the cell's editor, type, Enter commits (in a
+    selectbox column Enter takes the first option matching the typed text); the cell then shows ``text``."""
+    def selected(d):  # the selected column of the row, or None
+        return next((c for c in range(5) if grid_cell(disturbance_editor(d), c, row).get_attribute("aria-selected")
+                     == "true"), None)
+
+    def select(d):  # tried again until the cell is selected: under load a click or a key can be lost
+        at = selected(d)
+        if at == column:
+            return True
+        if d.find_elements(By.CSS_SELECTOR, "#portal input"):  # an editor left open: close it
+            ActionChains(d).send_keys(Keys.ESCAPE).perform()
+            return False
+        if at is None:  # (a click on a selected cell would open its editor)
+            grid = disturbance_editor(d).find_element(By.CSS_SELECTOR, '[data-testid="stDataFrameResizable"]')
+            d.execute_script("arguments[0].scrollIntoView({block: 'center'});", grid)
+            ActionChains(d).move_to_element_with_offset(grid, FIRST_COLUMN_X - grid.rect["width"] / 2, ROW_PX *
+                                                        (row + 1.5) - grid.rect["height"] / 2).click().perform()
+            at = selected(d)
+            if at is None:
+                return False
+        ActionChains(d).send_keys(*[Keys.ARROW_RIGHT if column > at else Keys.ARROW_LEFT] * abs(column - at)).perform()
+        return selected(d) == column
+
+    def type_text(d):
+        if not d.find_elements(By.CSS_SELECTOR, "#portal input"):
+            ActionChains(d).send_keys(Keys.ENTER).perform()  # open the selected cell's editor
+        try:
+            box = WebDriverWait(d, 5).until(overlay_input)
+        except TimeoutException:
+            return False
+        box.send_keys(Keys.CONTROL, "a")
+        box.send_keys(str(text))  # replaces what the cell held
+        return box.get_attribute("value") == str(text)
+
+    wait(driver, select, timeout=60, what=f"the disturbance editor's cell ({column}, {row}) to be selected")
+    wait(driver, type_text, timeout=60, what=f"the cell's editor to take {text!r}")
+    overlay_input(driver).send_keys(Keys.ENTER)
+    want = str(text)
+    try:
+        wait(driver, lambda d: not d.find_elements(By.CSS_SELECTOR, "#portal input")
+             and grid_cell(disturbance_editor(d), column, row).get_attribute("textContent") == want,
+             timeout=30, what=f"the cell ({column}, {row}) to show {want!r}")
+    except TimeoutException:
+        raise AssertionError(f"the cell ({column}, {row}) shows "
+                             f"{grid_cell(disturbance_editor(driver), column, row).get_attribute('textContent')!r}, "
+                             f"not {want!r}") from None
+    time.sleep(0.5)  # the edit's rerun
+    wait(driver, idle, what="the rerun after the edit")
+
+
+def alerts(driver):
+    return [e.text for e in driver.find_elements(By.CSS_SELECTOR, '[data-testid="stAlert"]')]
+
+
+def run_button(driver):
+    return next(b for b in driver.find_elements(By.TAG_NAME, "button") if b.text.strip().endswith("Run comparison"))
+
+
+def refused(driver, *words):
+    """True when the page shows its disturbance error with all these words and the Run button is disabled."""
+    return any("Fix the disturbances" in a and all(w in a for w in words) for a in alerts(driver)) \
+        and not run_button(driver).is_enabled()
+
+
+def test_a_disturbance_typed_into_the_editor_reaches_the_csv_and_a_bad_row_stops_the_run(server, browser):
+    open_page(browser, server, "closed_loop")
+    click(browser, wait(browser, lambda d: d.find_element(By.XPATH, "//*[@data-testid='stExpander']//summary"
+                                                                    "[contains(., 'Unmeasured disturbances')]"),
+                        what="the disturbances' expander"))
+    editor = wait(browser, lambda d: disturbance_editor(d).is_displayed() and disturbance_editor(d),
+                  what="the disturbance editor")
+    assert not editor.find_elements(By.CSS_SELECTOR, "td")  # no rows yet
+    click(browser, editor.find_element(By.CSS_SELECTOR, 'button[aria-label="Add row"]'))
+    wait(browser, lambda d: len(disturbance_editor(d).find_elements(By.CSS_SELECTOR, "td")) == 5, what="the new row")
+    time.sleep(0.5)
+    wait(browser, idle, what="the rerun after adding the row")
+    for column, text in enumerate(["30", "F1", "0.2", "relative", "0"]):  # time, constant, change, kind, ramp
+        edit_cell(browser, column, 0, text)
+    wait(browser, lambda d: not any("Fix the disturbances" in a for a in alerts(d)) and run_button(d).is_enabled(),
+         what="a valid disturbance table")
+
+    # the default controllers (contextual and PID) on the nominal plant
+    click(browser, button(browser, "Run comparison"))
+    wait(browser, lambda d: any("3 · Results" in h.text and "1 disturbance(s)" in h.text
+                                for h in d.find_elements(By.CSS_SELECTOR, "h3")) and len(plotly_charts(d)) >= 2
+         and idle(d), what="the comparison's results with the disturbance")
+    assert_no_exception(browser)
+    frame = download_csv(browser, "All trajectories (CSV)")
+    assert "F1 [kg/min]" in frame.columns, list(frame.columns)  # the disturbed constant, over time
+    assert set(frame["controller"]) == {"PID", "contextual"}
+    from ctxctrl.plant import NOMINAL, PARAMETER_NAMES
+
+    nominal = NOMINAL[PARAMETER_NAMES.index("F1")]
+    assert nominal == pytest.approx(10.0)
+    for name, traj in frame.groupby("controller"):
+        t, f1 = traj["time [s]"].to_numpy(), traj["F1 [kg/min]"].to_numpy()
+        assert len(t) == 100
+        np.testing.assert_allclose(f1[t < 30], nominal, err_msg=name)  # the nominal F1 until 30 s ...
+        np.testing.assert_allclose(f1[t >= 30], 1.2 * nominal, err_msg=name)  # ... then +20 % (ramp 0: a step)
+
+    # a relative change of -150 % drives F1 to <= 0 (shown as ≤): the page names the row and nothing can run
+    edit_cell(browser, 2, 0, "-1.5")
+    wait(browser, lambda d: refused(d, "row 1", "drives F1 to"), what="the error for the bad change")
+    # a time beyond the 100 s episode (the change fixed again)
+    edit_cell(browser, 2, 0, "0.2")
+    edit_cell(browser, 0, 0, "500")
+    wait(browser, lambda d: refused(d, "row 1", "outside the episode"), what="the error for the bad time")
+    browser.execute_script("arguments[0].scrollIntoView({block: 'center'});", run_button(browser))
+    ActionChains(browser).move_to_element(run_button(browser)).click().perform()  # a disabled button does nothing
+    time.sleep(1.0)
+    wait(browser, idle, what="the page after the click")
+    # nothing ran: the results shown are still the first run's, marked stale against the bad table
+    assert any("stale" in a and "disturbances was" in a for a in alerts(browser)), alerts(browser)
+    assert any("3 · Results" in h.text and "1 disturbance(s)" in h.text
+               for h in browser.find_elements(By.CSS_SELECTOR, "h3"))
+    assert_no_exception(browser)
