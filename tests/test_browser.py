@@ -572,7 +572,9 @@ def test_a_disturbance_typed_into_the_editor_reaches_the_csv_and_a_bad_row_stops
     time.sleep(1.0)
     wait(browser, idle, what="the page after the click")
     # nothing ran: the results shown are still the first run's, marked stale against the bad table
-    assert any("stale" in a and "disturbances was" in a for a in alerts(browser)), alerts(browser)
+    stale_notes = [a for a in alerts(browser) if "stale" in a]
+    assert any("disturbances was" in a for a in stale_notes), stale_notes
+    assert not any("reference was" in a for a in stale_notes), stale_notes  # only the table changed
     assert any("3 · Results" in h.text and "1 disturbance(s)" in h.text
                for h in browser.find_elements(By.CSS_SELECTOR, "h3"))
     assert_no_exception(browser)

@@ -62,13 +62,13 @@ with st.expander("Unmeasured disturbances (changes of the plant's constants; the
                                    "kind": st.column_config.SelectboxColumn(options=["relative", "value"]),
                                    "change": st.column_config.NumberColumn(format="%.4g")})
     editor_result("cl_disturbances", dist_rows)
-disturbances = None
+disturbances, ready = None, reference is not None  # ready: the reference and the disturbances are valid
 if reference is not None:
     try:
         disturbances = schedule_from_table(dist_rows.to_dict(orient="records"), int(ss.cl_length))
     except (ValueError, TypeError) as exc:
         error("Fix the disturbances", exc)
-        reference = None  # nothing runs until the table is fixed
+        ready = False  # nothing runs until the table is fixed
 
 # ------------------------------------------------------------------------------------------ plants etc.
 st.subheader("2 · Plants, noise and controllers")
@@ -102,7 +102,7 @@ with st.form("cl_form"):
     c2.number_input("NMPC horizon N [samples] (1-30)", step=1, key="cl_horizon",
                     help="The paper uses 5 and 10; about 10-30 ms per solve at 10.")
     st.toggle("NMPC state from an EKF on the measured output (off: the true state, as in the paper)", key="cl_ekf")
-    run = st.form_submit_button("Run comparison", type="primary", disabled=reference is None)
+    run = st.form_submit_button("Run comparison", type="primary", disabled=not ready)
 
 
 def controller_names() -> list[str]:
