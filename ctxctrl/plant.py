@@ -242,8 +242,8 @@ def sample_plants(n: int, perturbation: float = 0.05, seed: int | None = None,
 
     Examples
     --------
-    >>> sample_plants(4, 0.0, seed=1, levels={"UA2": 0.2}).relative_deviation().std(0).argmax() \
-    ...     == PARAMETER_NAMES.index("UA2")
+    >>> deviation = sample_plants(4, 0.0, seed=1, levels={"UA2": 0.2}).relative_deviation()
+    >>> int(deviation.std(0).argmax()) == PARAMETER_NAMES.index("UA2")
     True
     """
     check_int("n (number of plants)", n)
