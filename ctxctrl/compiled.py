@@ -23,6 +23,9 @@ from .model import ContextualControllerModel, DeployableStep
 __all__ = ["CompiledStep", "cache_dir", "compile_package", "example_inputs", "package_key", "CACHE_ENV"]
 
 CACHE_ENV = "CTXCTRL_CACHE"  #: environment variable naming the cache folder
+#: inductor settings tried first: its C++ GEMM templates for the small matmuls instead of calls into ATen
+#: (measured at batch 1: 90 instead of 150 µs per step); on any failure the defaults are used
+FAST_SETTINGS = {"max_autotune": True, "max_autotune_gemm_backends": "CPP"}
 
 
 def cache_dir() -> Path:
@@ -63,7 +66,10 @@ def compile_package(model: ContextualControllerModel, batch: int, path) -> Path:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".pt2")
     os.close(fd)
     try:
-        torch._inductor.aoti_compile_and_package(program, package_path=tmp)
+        try:
+            torch._inductor.aoti_compile_and_package(program, package_path=tmp, inductor_configs=FAST_SETTINGS)
+        except Exception:  # a template that does not fit this CPU or shape: inductor's defaults
+            torch._inductor.aoti_compile_and_package(program, package_path=tmp)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

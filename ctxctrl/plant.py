@@ -12,6 +12,8 @@ State ``x = (X2 [%], P2 [kPa])``, input ``u = (P100 [kPa], F200 [kg/min])``, out
 """
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass
 from typing import Mapping, Sequence
 
@@ -130,9 +132,18 @@ def saturate(u):
     the closed-loop step applies it, controllers never do.
     """
     if isinstance(u, torch.Tensor):
-        return u.clip(torch.as_tensor(INPUT_LOW, dtype=u.dtype, device=u.device),
-                      torch.as_tensor(INPUT_HIGH, dtype=u.dtype, device=u.device))
+        if torch.compiler.is_compiling():  # traced once: constants of the graph, no cache needed
+            return u.clip(torch.as_tensor(INPUT_LOW, dtype=u.dtype, device=u.device),
+                          torch.as_tensor(INPUT_HIGH, dtype=u.dtype, device=u.device))
+        return u.clip(*_input_range(u.dtype, u.device))
     return np.clip(u, INPUT_LOW, INPUT_HIGH)
+
+
+@functools.lru_cache(maxsize=None)
+def _input_range(dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """:data:`INPUT_LOW`, :data:`INPUT_HIGH` as tensors, made once per dtype and device (a step at batch 1
+    would spend as long building them as clipping)."""
+    return torch.as_tensor(INPUT_LOW, dtype=dtype, device=device), torch.as_tensor(INPUT_HIGH, dtype=dtype, device=device)
 
 
 def _columns(theta: torch.Tensor) -> dict[str, torch.Tensor]:
