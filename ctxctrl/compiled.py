@@ -95,6 +95,6 @@ class CompiledStep:
         cache, pid = state["cache"], state["pid"]
         t = cache.t + 1
         u, cache.keys, cache.values, pid["sum"], pid["prev"] = self._run(
-            e, u_prev, state["u_init"], cache.keys, cache.values, pid["sum"], pid["prev"], torch.tensor(t))
+            e, u_prev, state["u_init"], cache.keys, cache.values, pid["sum"], pid["prev"], torch.scalar_tensor(t, dtype=torch.int64))
         cache.t = t
         return u

@@ -142,8 +142,11 @@ def saturate(u):
 @functools.lru_cache(maxsize=None)
 def _input_range(dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     """:data:`INPUT_LOW`, :data:`INPUT_HIGH` as tensors, made once per dtype and device (a step at batch 1
-    would spend as long building them as clipping)."""
-    return torch.as_tensor(INPUT_LOW, dtype=dtype, device=device), torch.as_tensor(INPUT_HIGH, dtype=dtype, device=device)
+    would spend as long building them as clipping). Normal tensors even when first asked for inside
+    ``torch.inference_mode`` (a deployed step), so that training can save them for its backward pass."""
+    with torch.inference_mode(False):
+        return (torch.as_tensor(INPUT_LOW, dtype=dtype, device=device),
+                torch.as_tensor(INPUT_HIGH, dtype=dtype, device=device))
 
 
 def _columns(theta: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -100,3 +100,17 @@ def test_casadi_function_is_named_and_symbolic():
     assert f.name() == "evaporator_step" and f.n_in() == 3
     out = f(ca.MX.sym("x", 2), ca.MX.sym("u", 2), ca.DM(NOMINAL))
     assert out.shape == (2, 1)
+
+
+def test_saturate_after_a_deployed_step_still_trains():
+    """The bounds saturate caches are normal tensors even when first built in inference mode."""
+    import torch
+
+    from ctxctrl.plant import _input_range, saturate
+
+    _input_range.cache_clear()
+    with torch.inference_mode():
+        saturate(torch.zeros(1, 2))
+    u = torch.full((1, 2), 500.0, requires_grad=True)
+    (saturate(u * 0.5) - 1.0).sum().backward()  # inside the range: gradient 0.5
+    assert u.grad.tolist() == [[0.5, 0.5]]

@@ -52,7 +52,7 @@ class Controller:
         y = np.asarray(y, dtype=float).reshape(-1)
         if r.shape != (self.batch_size,) or y.shape != (self.batch_size,):
             raise ValueError(f"{self.name}: r and y must have shape ({self.batch_size},); got {r.shape}, {y.shape}")
-        if not (np.all(np.isfinite(r)) and np.all(np.isfinite(y))):
+        if not (np.isfinite(r).all() and np.isfinite(y).all()):
             raise ValueError(f"{self.name}: r and y must be finite")
         return r, y
 

@@ -150,13 +150,17 @@ class ContextualController(Controller):
     @torch.inference_mode()
     def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
         r, y = self._check_step(r, y)
-        e = torch.as_tensor(r - y, dtype=torch.float32, device=self.device)
+        e = self._tensor(r - y)
         if u_prev is not None:  # the input the plant received (the runner saturates), fed into the token
-            self._u_applied = torch.as_tensor(np.asarray(u_prev, dtype=float).reshape(self.batch_size, 2),
-                                              dtype=torch.float32, device=self.device)
+            self._u_applied = self._tensor(np.reshape(u_prev, (self.batch_size, 2)))
         u = self._model_step(e, self._u_applied)
         self._u_applied = saturate(u)  # called by hand without u_prev: assume our input was applied
-        return u.double().cpu().numpy()
+        return u.cpu().numpy().astype(float)
+
+    def _tensor(self, a) -> torch.Tensor:
+        """numpy -> float32 tensor on the controller's device (from_numpy: a few µs less per step than
+        as_tensor, which counts at batch 1)."""
+        return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).to(self.device)
 
 
 def check_device(device) -> torch.device:
