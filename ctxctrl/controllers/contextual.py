@@ -102,7 +102,7 @@ class ContextualController(Controller):
     The input fed back into the next token is the saturated one, as the plant received it.
 
     ``compile=True`` runs the same step compiled ahead of time by AOTInductor (:mod:`ctxctrl.compiled`;
-    about 9 × faster at batch 1): the first reset to a batch size compiles it, 15-30 s on this CPU, and
+    about 6 × faster at batch 1): the first reset to a batch size compiles it, 15-30 s on this CPU, and
     stores it on disk, so later processes load it in milliseconds. If compiling or running it fails (no
     C++ compiler, an unsupported platform, a CUDA device) the eager step runs on and one line says why.
     """
