@@ -9,7 +9,7 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m pip install -q -c constraints.txt -e ".[test]"
 	touch $(STAMP)
 
-.PHONY: install app test browser bench screenshots controller
+.PHONY: install app test browser bench screenshots figures controller
 install: $(STAMP)
 
 app: $(STAMP)
@@ -30,6 +30,10 @@ bench: $(STAMP)
 # screenshots into a temporary folder and leaves the tree as it was).
 screenshots: $(STAMP) browser
 	CTXCTRL_SCREENSHOTS=$(CURDIR)/docs/screenshots $(PY) -m pytest -m browser tests/test_browser.py
+
+# The README's static figures (docs/figures/*.png), drawn from the committed code by headless Chromium.
+figures: $(STAMP) browser
+	$(PY) docs/figures/make.py
 
 # The shipped controller from scratch (checkpoints/contextual/README.md): the four-stage curriculum, then
 # stage 4 again with a penalty on input moves; about 1 h 45 min on this 2-core CPU (one thread each).

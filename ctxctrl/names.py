@@ -4,8 +4,8 @@ A controller has a registry name (``"contextual"``, ``"pid"``, ``"nmpc-oracle-10
 :func:`ctxctrl.evaluate.parse_controller_name`) and a display name, the one its trajectories carry and
 every table, legend and widget shows (``"contextual"``, ``"PID"``, ``"NMPC oracle N=10"``,
 ``"NMPC id N=5"``, with ``" EKF"`` or ``" offset-free"`` for the NMPC's state estimators, registry suffixes
-``-ekf`` and ``-of``). Each kind has its colour; the NMPC horizons 10 and 5 get a dark and a light shade
-of it, whatever the estimator.
+``-ekf`` and ``-of``). Each kind has its colour, and each NMPC state estimator its own variant of it (two
+NMPCs in one chart never share a colour); the NMPC horizons 10 and 5 get a dark and a light shade.
 """
 from __future__ import annotations
 
@@ -20,6 +20,9 @@ REFERENCE_COLOR = "#000000"  #: the step reference r (dotted)
 DESIRED_COLOR = "#ff7f0e"    #: the reference model's output y_d = M r (dashed)
 _KIND_COLORS = {"contextual": ("#1f77b4",), "pid": ("#2ca02c",), "nmpc-oracle": ("#d62728", "#ff9896"),
                 "nmpc-id": ("#9467bd", "#c5b0d5")}
+#: (kind, state estimate) -> shades of an NMPC fed by an estimator (horizon >= 10, < 10)
+_ESTIMATE_COLORS = {("nmpc-oracle", "ekf"): ("#a50f15", "#fc9272"), ("nmpc-oracle", "offset-free"): ("#e6550d", "#fdae6b"),
+                    ("nmpc-id", "ekf"): ("#54278f", "#bcbddc"), ("nmpc-id", "offset-free"): ("#8c6d31", "#e7cb94")}
 _OTHER_COLORS = ("#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f")
 
 #: The one definition of the NMPC names (registry, :class:`~ctxctrl.controllers.nmpc.NMPC` and display).
@@ -87,10 +90,12 @@ def color(name: str) -> str:
     --------
     >>> color("nmpc-oracle-10") == color("NMPC oracle N=10") != color("NMPC oracle N=5")
     True
+    >>> color("nmpc-id-10-of") == color("NMPC id N=10 offset-free") != color("NMPC id N=10")
+    True
     """
     parsed = _parse(name)
     if parsed is None:  # a name of no known kind: a stable colour from its characters
         return _OTHER_COLORS[sum(map(ord, str(name))) % len(_OTHER_COLORS)]
-    kind, horizon, _ = parsed
-    shades = _KIND_COLORS[kind]
+    kind, horizon, estimate = parsed
+    shades = _KIND_COLORS[kind] if estimate == "true" else _ESTIMATE_COLORS[(kind, estimate)]
     return shades[0] if horizon is None or horizon >= 10 or len(shades) == 1 else shades[1]
