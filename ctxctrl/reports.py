@@ -21,7 +21,7 @@ import numpy as np
 from .evalfolder import FILE_SUFFIXES
 from .files import atomic_write_frame, atomic_write_text
 from .plant import PlantBatch
-from .results import comparison_figure, metrics_frame
+from .results import comparison_figure, metrics_frame, style_figure
 
 __all__ = ["ComparisonResult", "RobustnessResult", "NoiseSweepResult", "LongRunResult", "DisturbanceResult",
            "markdown_table", "jsonable", "write_html"]
@@ -214,14 +214,15 @@ class ComparisonResult:
 
 
 def write_html(path, title: str, summary_md: str, figures: dict) -> None:
-    """One HTML page (atomically written): the title, the markdown summary and each Plotly figure."""
+    """One HTML page (atomically written): the title, the markdown summary and each Plotly figure, in the
+    project's colours (:func:`~ctxctrl.results.style_figure`, as on the dashboard)."""
     import html as html_lib
 
     parts = [f"<html><head><meta charset='utf-8'><title>{html_lib.escape(title)}</title></head><body>",
              f"<h1>{html_lib.escape(title)}</h1><pre>{html_lib.escape(summary_md)}</pre>"]
     for i, (name, fig) in enumerate(figures.items()):
         parts.append(f"<h2>{html_lib.escape(name)}</h2>")
-        parts.append(fig.to_html(full_html=False, include_plotlyjs="cdn" if i == 0 else False))
+        parts.append(style_figure(fig).to_html(full_html=False, include_plotlyjs="cdn" if i == 0 else False))
     parts.append("</body></html>")
     atomic_write_text(path, "\n".join(parts))
 
