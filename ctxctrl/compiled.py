@@ -11,6 +11,7 @@ package for use with torch alone (``torch._inductor.aoti_load_package``).
 """
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import os
@@ -60,7 +61,7 @@ def compile_package(model: ContextualControllerModel, batch: int, path) -> Path:
     written atomically (a temporary file beside it, then a rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    model = model.to("cpu", torch.float32).eval()
+    model = copy.deepcopy(model).to("cpu", torch.float32).eval()  # the caller's model stays as it was
     u_init = torch.tensor(model.config.u_nominal, dtype=torch.float32).expand(batch, 2).contiguous()
     with torch.no_grad():
         program = torch.export.export(DeployableStep(model), example_inputs(model, u_init))
