@@ -14,6 +14,7 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 import torch
@@ -21,7 +22,7 @@ import torch
 from ctxctrl.compiled import CACHE_ENV
 from ctxctrl.controllers.contextual import ContextualController
 from ctxctrl.controllers.nmpc import oracle_nmpc
-from ctxctrl.model import ContextualControllerModel, ControllerConfig, compile_attention
+from ctxctrl.model import ContextualControllerModel, ControllerConfig
 from ctxctrl.plant import nominal_plant
 from ctxctrl.references import step_reference
 from ctxctrl.simulate import closed_loop, loop_step
@@ -56,7 +57,6 @@ def time_training(config: ControllerConfig, batch: int, iters: int, compile: boo
         loss.backward()
         opt.step()
         times.append(time.perf_counter() - t0)
-    compile_attention(False)
     return batch / statistics.median(times[compile:])
 
 
@@ -168,9 +168,9 @@ def main(argv=None) -> None:
         print(f"contextual step, batch 1, {label}, eager: {ms:.3f} ms ({nmpc / ms:.1f}x faster than the NMPC; "
               f"target >= 10x, about <= 0.1 ms; the paper: 2.8 ms)")
     with tempfile.TemporaryDirectory() as cache:  # an empty package cache: the first load compiles
-        os.environ[CACHE_ENV] = cache
-        ms, first = time_inference(shipped, compile=True)
-        _, cached = time_inference(shipped, compile=True, steps=1, repeats=1)  # a new controller: from the cache
+        with mock.patch.dict(os.environ, {CACHE_ENV: cache}):
+            ms, first = time_inference(shipped, compile=True)
+            _, cached = time_inference(shipped, compile=True, steps=1, repeats=1)  # a new controller: from the cache
     print(f"contextual step, batch 1, shipped, compile=True (AOTInductor): {ms:.3f} ms ({nmpc / ms:.1f}x faster than "
           f"the NMPC; target >= 10x); first two steps incl. compiling {first:.1f} s, from the disk cache "
           f"{cached:.2f} s (target <= 30 s or cached)")

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .compiled import compile_package
+from .compiled import compile_package, example_inputs
 from .controllers.contextual import load_model
 from .files import atomic_write_bytes, atomic_write_text
 from .model import DeployableStep
@@ -61,11 +61,11 @@ def export_onnx(checkpoint, out) -> Path:
     out = _checked_path(out, ".onnx")
     model, meta = load_model(checkpoint)
     info = _export_info(checkpoint, model, meta, "ctxctrl-onnx-step")
-    first = {"e": np.zeros(1, np.float32), **initial_onnx_state(info, model.config.u_nominal)}  # the traced sample
-    example = tuple(torch.from_numpy(np.asarray(first[name])) for name in INPUT_NAMES)
+    model = model.float().eval()
+    example = example_inputs(model, torch.tensor([model.config.u_nominal]))  # the traced sample (batch 1)
     graph = io.BytesIO()
     with torch.no_grad():
-        torch.onnx.export(DeployableStep(model.float().eval()), example, graph, input_names=INPUT_NAMES,
+        torch.onnx.export(DeployableStep(model), example, graph, input_names=INPUT_NAMES,
                           output_names=OUTPUT_NAMES, dynamo=False)
     atomic_write_bytes(out, graph.getvalue())
     atomic_write_text(out.with_suffix(".json"), json.dumps(info, indent=2, default=str))

@@ -23,9 +23,11 @@ compiled and exported steps).
 """
 from __future__ import annotations
 
+import functools
 import math
 import sys
 from dataclasses import asdict, dataclass
+from typing import Callable, NamedTuple
 
 import torch
 import torch.nn as nn
@@ -34,7 +36,7 @@ import torch.nn.functional as F
 from .settings import MAX_SIZE, check_int, from_plain_dict
 
 __all__ = ["ControllerConfig", "KVCache", "ContextualTransformer", "PIDLayer", "ContextualControllerModel",
-           "DeployableStep", "compile_attention"]
+           "DeployableStep", "AttentionKernels", "EAGER_KERNELS", "compiled_kernels", "fallback_notice"]
 
 
 def alibi_slopes(n_head: int) -> torch.Tensor:
@@ -56,8 +58,8 @@ class KVCache:
     """
 
     def __init__(self, keys: torch.Tensor, values: torch.Tensor, n_ctx: int, slopes: torch.Tensor,
-                 fixed_shape: bool = False, t: int = -1):
-        """A cache over existing buffers ``keys, values (L, B, H, S, hd)`` holding samples ``0 .. t`` (see
+                 fixed_shape: bool = False, functional: bool = False):
+        """A cache over existing buffers ``keys, values (L, B, H, S, hd)``, before its next sample (see
         :meth:`empty` for a new one); ``slopes (H,)`` are the heads' ALiBi slopes."""
         slots = keys.shape[3]
         if slots < n_ctx:
@@ -66,13 +68,14 @@ class KVCache:
         self.key_grads = self.value_grads = None  # (L, B, H, S, hd), filled by the backward pass
         self.backward_t = [None] * keys.shape[0]  # per layer, the sample whose backward ran last
         self.slots, self.n_ctx, self.scale = slots, n_ctx, keys.shape[-1] ** -0.5
-        self.t = t  # the sample being processed
+        self.t = -1  # the sample being processed
         self.wrapped = False
         self.slot_index = torch.arange(slots, device=keys.device)  # (S,)
         self.slopes = slopes[:, None]  # (H, 1)
         self.slot = self.bias = None
         self.fixed_shape = fixed_shape  # attend over all slots every sample (same shapes: compilable)
-        self.functional = False  # write out of place (set by DeployableStep for exporters)
+        self.functional = functional  # write out of place (DeployableStep: exporters see a pure graph)
+        self.kernels = EAGER_KERNELS  # the attention kernels (a compiled rollout sets compiled_kernels())
 
     @classmethod
     def empty(cls, n_layer: int, batch: int, n_head: int, head_dim: int, slots: int, n_ctx: int,
@@ -107,7 +110,7 @@ class KVCache:
         else:
             self.write(layer, k, v)
         w = self.width
-        return KERNELS["attention"](q, self.keys[layer, :, :, :w], self.values[layer, :, :, :w], self.bias,
+        return self.kernels.forward(q, self.keys[layer, :, :, :w], self.values[layer, :, :, :w], self.bias,
                                     self.scale)[0]
 
     def write(self, layer: int, k: torch.Tensor, v: torch.Tensor) -> None:
@@ -142,8 +145,8 @@ class _CachedAttention(torch.autograd.Function):
     def forward(ctx, q, k, v, cache: KVCache, layer: int):
         w = cache.width
         cache.write(layer, k, v)
-        y, p = KERNELS["attention"](q, cache.keys[layer, :, :, :w], cache.values[layer, :, :, :w], cache.bias,
-                                    cache.scale)
+        y, p = cache.kernels.forward(q, cache.keys[layer, :, :, :w], cache.values[layer, :, :, :w], cache.bias,
+                                     cache.scale)
         ctx.save_for_backward(q, p)
         ctx.cache, ctx.layer, ctx.slot, ctx.t, ctx.width = cache, layer, cache.slot, cache.t, w
         return y
@@ -165,7 +168,7 @@ class _CachedAttention(torch.autograd.Function):
             cache.key_grads[layer].zero_()
             cache.value_grads[layer].zero_()
         cache.backward_t[layer] = ctx.t
-        dq = KERNELS["attention_backward"](q, p, dy, keys, values, key_grads, value_grads, cache.scale)
+        dq = cache.kernels.backward(q, p, dy, keys, values, key_grads, value_grads, cache.scale)
         return dq, key_grads.index_select(2, slot)[:, :, 0], value_grads.index_select(2, slot)[:, :, 0], None, None
 
 
@@ -179,20 +182,27 @@ def cached_attention_backward(q, p, dy, keys, values, key_grads, value_grads, sc
     return (ds[..., None] * keys).sum(2)
 
 
-#: The attention kernels the cache calls: eager by default; :func:`compile_attention` swaps in versions
-#: fused by inductor (the same functions, compiled), which read each cached key and value once per pass.
-KERNELS = {"attention": cached_attention, "attention_backward": cached_attention_backward}
+class AttentionKernels(NamedTuple):
+    """The attention kernels a :class:`KVCache` calls: :func:`cached_attention` and its backward, or the
+    same functions compiled (:func:`compiled_kernels`)."""
+
+    forward: Callable
+    backward: Callable
 
 
-def compile_attention(enabled: bool = True) -> bool:
-    """Use inductor-compiled attention kernels (``enabled``) or the eager ones; returns whether compiled.
+EAGER_KERNELS = AttentionKernels(cached_attention, cached_attention_backward)
 
-    Compiling needs a C++ compiler; on any failure the eager kernels stay and one line says why.
-    Compiled once per process for any window width (dynamic shapes); inductor caches the code on disk.
-    """
-    if not enabled:
-        KERNELS.update(attention=cached_attention, attention_backward=cached_attention_backward)
-        return False
+
+def fallback_notice(what: str, exc: Exception) -> None:
+    """The one line on stderr when a compiled path is unavailable and eager runs instead."""
+    print(f"ctxctrl: {what} unavailable ({type(exc).__name__}: {str(exc)[:120]}); using eager", file=sys.stderr)
+
+
+@functools.lru_cache(maxsize=None)
+def compiled_kernels() -> AttentionKernels | None:
+    """The attention kernels fused by inductor (they read each cached key and value once per pass), compiled
+    once per process for any window width (dynamic shapes; inductor caches the code on disk); None, with
+    one line on stderr, where compiling fails (no C++ compiler, an unsupported platform)."""
     try:
         fwd = torch.compile(cached_attention, dynamic=True)
         bwd = torch.compile(cached_attention_backward, dynamic=True)
@@ -200,12 +210,10 @@ def compile_attention(enabled: bool = True) -> bool:
         q, keys = torch.randn(b, h, hd), torch.randn(b, h, w, hd)
         _, p = fwd(q, keys, keys.clone(), torch.zeros(h, w), 0.5)
         bwd(q, p, q.clone(), keys, keys.clone(), torch.zeros_like(keys), torch.zeros_like(keys), 0.5)
-    except Exception as exc:  # no compiler, unsupported platform: eager is always correct
-        print(f"ctxctrl: compiled attention unavailable ({type(exc).__name__}: {str(exc)[:120]}); using eager",
-              file=sys.stderr)
-        return False
-    KERNELS.update(attention=fwd, attention_backward=bwd)
-    return True
+    except Exception as exc:  # eager is always correct
+        fallback_notice("compiled attention", exc)
+        return None
+    return AttentionKernels(fwd, bwd)
 
 
 class CausalSelfAttention(nn.Module):
@@ -461,8 +469,8 @@ class DeployableStep(nn.Module):
         self.model = model
 
     def forward(self, e, u_prev, u_init, keys, values, pid_sum, pid_prev, t):
-        cache = KVCache(keys, values, self.model.config.n_ctx, self.model.transformer.slopes(), fixed_shape=True)
-        cache.functional = True  # each step returns new buffers
+        cache = KVCache(keys, values, self.model.config.n_ctx, self.model.transformer.slopes(), fixed_shape=True,
+                        functional=True)  # each step returns new buffers
         cache.advance(t)
         state = {"cache": cache, "pid": {"sum": pid_sum, "prev": pid_prev}, "u_init": u_init}
         u = self.model.step_advanced(e, u_prev, state)

@@ -36,7 +36,7 @@ import torch.nn as nn
 
 from .controllers.contextual import CHECKPOINT_VERSION, load_model, read_checkpoint, save_model
 from .files import atomic_torch_save
-from .model import ContextualControllerModel, ControllerConfig, compile_attention
+from .model import EAGER_KERNELS, ContextualControllerModel, ControllerConfig, compiled_kernels
 from .disturbances import random_feed_disturbances
 from .plant import (INPUT_HIGH, INPUT_LOW, nominal_plant, paper_initial_conditions, sample_initial_conditions,
                     sample_plants)
@@ -263,9 +263,8 @@ class ClosedLoopRollout(nn.Module):
         self.model = model
         self.substeps = substeps
         # compile: the same loop step and attention kernels, fused by inductor (falls back to eager)
-        self.loop_step = loop_step
-        if compile and compile_attention(True):
-            self.loop_step = torch.compile(loop_step, dynamic=False)
+        self.kernels = (compiled_kernels() if compile else None) or EAGER_KERNELS
+        self.loop_step = loop_step if self.kernels is EAGER_KERNELS else torch.compile(loop_step, dynamic=False)
 
     def forward(self, theta, r, x0, u_init, w=None, v=None):
         """Optional noise: ``w (B, N, 2)`` added to the state after each sample, ``v (B, N)`` to the measured y.
@@ -274,6 +273,7 @@ class ClosedLoopRollout(nn.Module):
         """
         n = r.shape[1]
         state = self.model.start(u_init, slots=max(n, self.model.config.n_ctx))  # a slot per sample
+        state["cache"].kernels = self.kernels
         x, u_prev, ys, us = x0, u_init, [], []
         for k in range(n):
             y = x[:, 0]

@@ -309,12 +309,10 @@ def test_compiled_rollout_equals_the_eager_one():
         ((y - ep.y_d) ** 2).mean().backward()
         return y.detach(), [p.grad.clone() for p in model.parameters()]
 
-    try:
-        y_eager, g_eager = run(False)
-        y_comp, g_comp = run(True)
-    finally:
-        model_mod.compile_attention(False)
-    assert model_mod.KERNELS["attention"] is model_mod.cached_attention
+    y_eager, g_eager = run(False)
+    y_comp, g_comp = run(True)
+    assert train_mod.ClosedLoopRollout(model, compile=True).kernels is model_mod.compiled_kernels() is not None
+    assert model.start(ep.u_init)["cache"].kernels is model_mod.EAGER_KERNELS  # nothing global was switched
     torch.testing.assert_close(y_comp, y_eager, rtol=1e-5, atol=1e-5)
     for a, b in zip(g_comp, g_eager):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)

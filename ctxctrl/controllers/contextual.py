@@ -8,7 +8,6 @@ weights_only=True)`` so that a file can never execute code::
 """
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +15,7 @@ import torch
 
 from ..compiled import CompiledStep
 from ..files import atomic_torch_save
-from ..model import ContextualControllerModel, ControllerConfig
+from ..model import ContextualControllerModel, ControllerConfig, fallback_notice
 from ..plant import saturate
 from ..settings import check_model_settings
 from .base import Controller
@@ -104,7 +103,8 @@ class ContextualController(Controller):
     ``compile=True`` runs the same step compiled ahead of time by AOTInductor (:mod:`ctxctrl.compiled`;
     about 6 × faster at batch 1): the first reset to a batch size compiles it, 15-30 s on this CPU, and
     stores it on disk, so later processes load it in milliseconds. If compiling or running it fails (no
-    C++ compiler, an unsupported platform, a CUDA device) the eager step runs on and one line says why.
+    C++ compiler, an unsupported platform) the eager step runs on and one line says why; on a CUDA device
+    (the package is CPU code) the eager step runs from the start, with that line.
     """
 
     name = "contextual"
@@ -117,8 +117,9 @@ class ContextualController(Controller):
         if name:
             self.name = name
         self.compile = compile and self.device.type == "cpu"
+        if compile and not self.compile:
+            fallback_notice("compiled controller step", ValueError(f"CPU code, the controller runs on {self.device}"))
         self._compiled_steps = {}  # batch size -> CompiledStep (None: unavailable, eager)
-        self._compiled = None
 
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
         super().reset(batch_size, u_prev=u_prev, plants=plants)
@@ -127,24 +128,24 @@ class ContextualController(Controller):
             try:
                 self._compiled_steps[batch_size] = CompiledStep(self.model, batch_size)
             except Exception as exc:  # no C++ compiler or an unsupported platform: eager is always right
-                self._eager_notice(exc)
+                fallback_notice("compiled controller step", exc)
                 self._compiled_steps[batch_size] = None
-        self._compiled = self._compiled_steps.get(batch_size)
         self._state = self.model.start(u0, fixed_shape=self._compiled is not None)
         self._u_applied = u0
 
-    @staticmethod
-    def _eager_notice(exc: Exception) -> None:
-        print(f"ctxctrl: compiled controller step unavailable ({type(exc).__name__}: {str(exc)[:120]}); "
-              "using eager", file=sys.stderr)
+    @property
+    def _compiled(self) -> CompiledStep | None:
+        """The compiled step of this batch size, None where the eager step runs."""
+        return self._compiled_steps.get(getattr(self, "batch_size", None))
 
     def _model_step(self, e, u_prev):
-        if self._compiled is not None:
+        compiled = self._compiled
+        if compiled is not None:
             try:
-                return self._compiled(e, u_prev, self._state)
+                return compiled(e, u_prev, self._state)
             except Exception as exc:  # the state is untouched: the eager step continues the same episode
-                self._eager_notice(exc)
-                self._compiled = self._compiled_steps[self.batch_size] = None
+                fallback_notice("compiled controller step", exc)
+                self._compiled_steps[self.batch_size] = None
         return self.model.step(e, u_prev, self._state)
 
     @torch.inference_mode()
