@@ -36,7 +36,8 @@ figures: $(STAMP) browser
 	$(PY) docs/figures/make.py
 
 # The shipped controller from scratch (checkpoints/contextual/README.md): the four-stage curriculum, then
-# stage 4 again with a penalty on input moves; about 1 h 45 min on this 2-core CPU (one thread each).
+# stage 4 again with the bumpless proportional term and the headroom penalty; under 2 h on this 2-core CPU
+# (one thread each).
 controller: $(STAMP)
 	$(VENV)/bin/ctxctrl train --config checkpoints/contextual/config.toml --out runs/ship --quiet
 	$(VENV)/bin/ctxctrl train --config checkpoints/contextual/finetune.toml --init runs/ship/controller.pt \

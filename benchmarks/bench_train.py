@@ -115,9 +115,9 @@ def time_onnx(config: ControllerConfig, steps: int = 200) -> float:
     ts = []
     for k in range(steps):
         t0 = time.perf_counter()
-        u, keys, values, s, p = session.run(None, inputs)
+        u, keys, values, s, p, c = session.run(None, inputs)
         ts.append(time.perf_counter() - t0)
-        inputs.update(u_prev=u, keys=keys, values=values, pid_sum=s, pid_prev=p, t=np.array(k + 1, np.int64))
+        inputs.update(u_prev=u, keys=keys, values=values, pid_sum=s, pid_prev=p, pid_origin=c, t=np.array(k + 1, np.int64))
     return statistics.median(ts) * 1e3
 
 

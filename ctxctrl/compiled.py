@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-from .model import ContextualControllerModel, DeployableStep
+from .model import PID_STATE, ContextualControllerModel, DeployableStep
 
 __all__ = ["CompiledStep", "cache_dir", "compile_package", "example_inputs", "package_key", "CACHE_ENV"]
 
@@ -48,12 +48,12 @@ def package_key(model: ContextualControllerModel, batch: int) -> str:
 
 def example_inputs(model: ContextualControllerModel, u_init: torch.Tensor) -> tuple:
     """The inputs of :class:`DeployableStep` for sample 0 from ``u_{-1} = u_init (B, 2)``: zero error, empty
-    ring buffers, zero PID sum, NaN previous output (no derivative kick)."""
+    ring buffers, zero PID sum, NaN previous output and origin (set by the first sample)."""
     state = model.start(u_init, fixed_shape=True)
     cache = state["cache"]
     # every input its own tensor: torch.export would trace one tensor passed twice as one input
-    return (torch.zeros_like(u_init[:, 0]), u_init.clone(), u_init, cache.keys, cache.values, state["pid"]["sum"],
-            state["pid"]["prev"], torch.tensor(0))
+    return (torch.zeros_like(u_init[:, 0]), u_init.clone(), u_init, cache.keys, cache.values,
+            *(state["pid"][k] for k in PID_STATE), torch.tensor(0))
 
 
 def compile_package(model: ContextualControllerModel, batch: int, path) -> Path:
@@ -96,7 +96,9 @@ class CompiledStep:
         """One sample: ``e (B,) [%]``, applied ``u_{k-1} (B, 2)`` -> ``u_k (B, 2)``; advances ``state``."""
         cache, pid = state["cache"], state["pid"]
         t = cache.t + 1
-        u, cache.keys, cache.values, pid["sum"], pid["prev"] = self._run(
-            e, u_prev, state["u_init"], cache.keys, cache.values, pid["sum"], pid["prev"], torch.scalar_tensor(t, dtype=torch.int64))
+        u, cache.keys, cache.values, *pid_next = self._run(
+            e, u_prev, state["u_init"], cache.keys, cache.values, *(pid[k] for k in PID_STATE),
+            torch.scalar_tensor(t, dtype=torch.int64))
+        pid.update(zip(PID_STATE, pid_next))
         cache.t = t
         return u

@@ -22,8 +22,8 @@ from .model import DeployableStep
 
 __all__ = ["export_onnx", "export_package", "initial_onnx_state", "buffer_shape", "configure_parser", "run", "INPUT_NAMES", "OUTPUT_NAMES"]
 
-INPUT_NAMES = ["e", "u_prev", "u_init", "keys", "values", "pid_sum", "pid_prev", "t"]
-OUTPUT_NAMES = ["u", "keys_next", "values_next", "pid_sum_next", "pid_prev_next"]
+INPUT_NAMES = ["e", "u_prev", "u_init", "keys", "values", "pid_sum", "pid_prev", "pid_origin", "t"]
+OUTPUT_NAMES = ["u", "keys_next", "values_next", "pid_sum_next", "pid_prev_next", "pid_origin_next"]
 
 
 def buffer_shape(config) -> list:
@@ -38,7 +38,8 @@ def initial_onnx_state(meta: dict, u_init) -> dict:
     u_init = np.asarray(u_init, dtype=np.float32).reshape(1, 2)
     return {"u_prev": u_init.copy(), "u_init": u_init, "keys": np.zeros(shape, np.float32),
             "values": np.zeros(shape, np.float32), "pid_sum": np.zeros((1, 1), np.float32),
-            "pid_prev": np.full((1, 2), np.nan, np.float32), "t": np.array(0, np.int64)}
+            "pid_prev": np.full((1, 2), np.nan, np.float32), "pid_origin": np.full((1, 2), np.nan, np.float32),
+            "t": np.array(0, np.int64)}
 
 
 def _checked_path(out, suffix: str) -> Path:

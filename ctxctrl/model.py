@@ -6,10 +6,12 @@ At sample ``k`` the controller reads the token ``(e_k, u_{k-1})`` (tracking erro
 previous input [kPa, kg/min], normalised with fixed constants of :class:`ControllerConfig`), the Transformer
 turns the token history into an output sequence ``o_k`` (2 channels), and the PID layer gives
 
-    u_k = u_{-1} + u_scale * (Kp o_k + Ki sum_{j<=k} e_j / e_scale + Kd (o_k - o_{k-1}))
+    u_k = u_{-1} + u_scale * (Kp (o_k - c) + Ki sum_{j<=k} e_j / e_scale + Kd (o_k - o_{k-1})),
+    c = o_0 - e_0 / e_scale,
 
 with one learned gain of each kind per input channel; the integral acts on the error itself, so the loop is
-offset-free by construction (see :class:`PIDLayer`). The Transformer's head is initialised at zero and its
+offset-free by construction, and the proportional term is measured from the first sample's output, so a
+loop switched on at rest stays at rest: *bumpless* (see :class:`PIDLayer`). The Transformer's head is initialised at zero and its
 output carries a skip connection of the normalised error, so the untrained controller *is* the PI of the
 initial gains (a sane starting loop for closed-loop training) and training learns the correction.
 
@@ -36,7 +38,7 @@ import torch.nn.functional as F
 from .settings import MAX_SIZE, check_int, from_plain_dict
 
 __all__ = ["ControllerConfig", "KVCache", "ContextualTransformer", "PIDLayer", "ContextualControllerModel",
-           "DeployableStep", "AttentionKernels", "EAGER_KERNELS", "compiled_kernels", "fallback_notice"]
+           "DeployableStep", "PID_STATE", "AttentionKernels", "EAGER_KERNELS", "compiled_kernels", "fallback_notice"]
 
 
 def alibi_slopes(n_head: int) -> torch.Tensor:
@@ -298,12 +300,17 @@ class ControllerConfig:
     kp_init: tuple = (0.3, 0.0)  #: initial proportional gain per channel (0.3 -> 15 kPa per % on P100)
     ki_init: tuple = (0.1, 0.0)  #: initial integral gain per channel per sample (0.1 -> 5 kPa per %·s)
     kd_init: tuple = (0.0, 0.0)  #: initial derivative gain per channel
+    bumpless: bool = True       #: proportional term from the first output, o_k - (o_0 - e_0): switched on at
+    #: rest, the loop stays at rest (False: o_k itself, the controllers of checkpoint version 2, which
+    #: moved the inputs by up to 10 kPa and X2 by 0.45 % at switch-on with zero error)
 
     def __post_init__(self):
         for f in ("n_layer", "n_head", "n_embd", "d_mlp", "n_ctx"):
             check_int(f"model.{f}", getattr(self, f), 1, MAX_SIZE[f"model.{f}"])
         if self.n_embd % self.n_head:
             raise ValueError(f"model.n_embd ({self.n_embd}) must be a multiple of model.n_head ({self.n_head})")
+        if not isinstance(self.bumpless, bool):
+            raise ValueError(f"model.bumpless must be true or false; got {self.bumpless!r}")
         if not self.e_scale > 0:
             raise ValueError(f"model.e_scale must be > 0 %; got {self.e_scale!r}")
         for f in ("u_nominal", "u_scale", "kp_init", "ki_init", "kd_init"):
@@ -370,21 +377,31 @@ class ContextualTransformer(nn.Module):
         return self.head(self.ln_f(x)) + token[:, :1]  # (B, 2)
 
 
+#: the PID layer's state entries, in the order :class:`DeployableStep` takes and returns them
+PID_STATE = ("sum", "prev", "origin")
+
+
 class PIDLayer(nn.Module):
     """Learned PID on the Transformer's output, one (Kp, Ki, Kd) per input channel (6 parameters).
 
-    ``Δu_k = Kp o_k + Ki sum_{j<=k} ẽ_j + Kd (o_k - o_{k-1})`` in units of ``u_scale``: the proportional and
-    derivative terms act on the Transformer's output ``o``, the integral term on the normalised tracking
+    ``Δu_k = Kp (o_k - c) + Ki sum_{j<=k} ẽ_j + Kd (o_k - o_{k-1})`` in units of ``u_scale``: the proportional
+    and derivative terms act on the Transformer's output ``o``, the integral term on the normalised tracking
     error ``ẽ = e / e_scale`` itself. The integral of the *error* makes the loop offset-free by
     construction: a steady state (constant input and context, hence constant ``o``) forces ``Ki ẽ = 0``,
     i.e. zero tracking error, whatever the network has learned; and both inputs integrate the same
     error, so they cannot drift apart along the plant's two-input/one-output null direction. (The
-    paper's layer integrates ``o``; its steady offset is then whatever ``o`` settles to.) The untrained
-    controller (``o = ẽ``, see the Transformer's skip) is the same PI either way.
+    paper's layer integrates ``o``; its steady offset is then whatever ``o`` settles to.)
+
+    ``c = o_0 - ẽ_0`` (``bumpless``; else ``c = 0``) measures the proportional term from the first sample:
+    its move is ``(Kp + Ki) ẽ_0``, as a PI's. At rest (zero error, the input held) every token is the same,
+    so every output equals ``o_0`` (attention over identical keys and values returns the value, whatever
+    the ALiBi weights) and ``Δu = 0`` at every sample: switching the controller on does not move the plant.
+    The untrained controller (``o = ẽ``, see the Transformer's skip) is a PI either way.
     """
 
     def __init__(self, config: ControllerConfig):
         super().__init__()
+        self.bumpless = config.bumpless
         self.kp = nn.Parameter(torch.tensor(config.kp_init))
         self.ki = nn.Parameter(torch.tensor(config.ki_init))
         self.kd = nn.Parameter(torch.tensor(config.kd_init))
@@ -392,15 +409,21 @@ class PIDLayer(nn.Module):
     def forward(self, o: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
         """Whole sequence ``o (B, T, 2)``, ``ẽ (B, T, 1)`` -> ``Δu (B, T, 2)``; no derivative kick at k=0."""
         prev = torch.cat((o[:, :1], o[:, :-1]), dim=1)
-        return self.kp * o + self.ki * e.cumsum(dim=1) + self.kd * (o - prev)
+        p = o - (o[:, :1] - e[:, :1]) if self.bumpless else o
+        return self.kp * p + self.ki * e.cumsum(dim=1) + self.kd * (o - prev)
 
     def step(self, o: torch.Tensor, e: torch.Tensor, state: dict) -> torch.Tensor:
-        """One sample ``o (B, 2)``, ``ẽ (B, 1)`` -> ``Δu (B, 2)``; ``state`` holds the error sum ``(B, 1)`` and the
-        previous output ``(B, 2)`` (NaN before the first sample: no derivative kick)."""
+        """One sample ``o (B, 2)``, ``ẽ (B, 1)`` -> ``Δu (B, 2)``; ``state`` holds the error sum ``(B, 1)``, the
+        previous output ``(B, 2)`` and the proportional term's origin ``c (B, 2)`` (both NaN before the first
+        sample: no derivative kick, ``c`` then set)."""
         prev = torch.where(state["prev"].isnan(), o, state["prev"])
         state["sum"] = state["sum"] + e
         state["prev"] = o
-        return self.kp * o + self.ki * state["sum"] + self.kd * (o - prev)
+        p = o
+        if self.bumpless:
+            state["origin"] = torch.where(state["origin"].isnan(), o - e, state["origin"])
+            p = o - state["origin"]
+        return self.kp * p + self.ki * state["sum"] + self.kd * (o - prev)
 
 
 class ContextualControllerModel(nn.Module):
@@ -433,7 +456,8 @@ class ContextualControllerModel(nn.Module):
         ``slots``: KV-cache length, default ``n_ctx``; training needs one slot per sample of the episode.
         ``fixed_shape``: every step has the same shapes (compilable: ``ContextualController(compile=True)``).
         """
-        pid = {"sum": torch.zeros_like(u_init[:, :1]), "prev": torch.full_like(u_init, float("nan"))}
+        pid = {"sum": torch.zeros_like(u_init[:, :1]), "prev": torch.full_like(u_init, float("nan")),
+               "origin": torch.full_like(u_init, float("nan"))}
         return {"cache": self.transformer.new_cache(u_init.shape[0], slots, fixed_shape), "pid": pid,
                 "u_init": u_init}
 
@@ -458,9 +482,9 @@ class DeployableStep(nn.Module):
     """The controller's step as a pure function of tensors, for compilers and exporters (ONNX, inductor).
 
     ``forward(e (B,), u_prev (B, 2), u_init (B, 2), keys, values (L, B, H, n_ctx, hd), pid_sum (B, 1),
-    pid_prev (B, 2), t ())`` -> ``(u (B, 2), keys, values, pid_sum, pid_prev)``: sample ``t`` (0, 1, ...) with
-    the ring buffers and PID sums of the samples before it; the returned buffers feed sample ``t + 1``.
-    Start from zero buffers, ``pid_sum = 0`` and ``pid_prev = NaN``. It calls the same
+    pid_prev (B, 2), pid_origin (B, 2), t ())`` -> ``(u (B, 2), keys, values, pid_sum, pid_prev, pid_origin)``:
+    sample ``t`` (0, 1, ...) with the ring buffers and PID state of the samples before it; the returned
+    buffers feed sample ``t + 1``. Start from zero buffers, ``pid_sum = 0``, ``pid_prev = pid_origin = NaN``. It calls the same
     :meth:`ContextualControllerModel.step_advanced` as training and deployment (one implementation).
     """
 
@@ -468,10 +492,10 @@ class DeployableStep(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, e, u_prev, u_init, keys, values, pid_sum, pid_prev, t):
+    def forward(self, e, u_prev, u_init, keys, values, pid_sum, pid_prev, pid_origin, t):
         cache = KVCache(keys, values, self.model.config.n_ctx, self.model.transformer.slopes(), fixed_shape=True,
                         functional=True)  # each step returns new buffers
         cache.advance(t)
-        state = {"cache": cache, "pid": {"sum": pid_sum, "prev": pid_prev}, "u_init": u_init}
-        u = self.model.step_advanced(e, u_prev, state)
-        return u, cache.keys, cache.values, state["pid"]["sum"], state["pid"]["prev"]
+        pid = dict(zip(PID_STATE, (pid_sum, pid_prev, pid_origin)))
+        u = self.model.step_advanced(e, u_prev, {"cache": cache, "pid": pid, "u_init": u_init})
+        return (u, cache.keys, cache.values, *(pid[k] for k in PID_STATE))

@@ -27,14 +27,14 @@ import signal
 import sys
 import time
 import tomllib
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn as nn
 
-from .controllers.contextual import CHECKPOINT_VERSION, load_model, read_checkpoint, save_model
+from .controllers.contextual import CHECKPOINT_VERSION, load_model, read_versioned, save_model
 from .files import atomic_torch_save
 from .model import EAGER_KERNELS, ContextualControllerModel, ControllerConfig, compiled_kernels
 from .disturbances import random_feed_disturbances
@@ -456,16 +456,15 @@ class Trainer:
             self._resume(ckpt)
         elif init is not None:
             model, _ = load_model(init)
-            if model.config != config.model:
+            # the weights carry over; whether the proportional term is bumpless is this run's choice
+            if replace(model.config, bumpless=config.model.bumpless) != config.model:
                 raise ValueError(f"initial checkpoint {init} has a different architecture than this run's model config")
             self.model.load_state_dict(model.state_dict())
         self._val_cache = {}
 
     # ---- persistence
     def _resume(self, path: Path) -> None:
-        data = read_checkpoint(path)
-        if data.get("format") != "ctxctrl-train":
-            raise ValueError(f"{path} is not a training checkpoint (format {data.get('format')!r})")
+        data = read_versioned(path, ("ctxctrl-train",), "training")
         saved = TrainConfig.from_dict(data["config"])
         if saved.model != self.config.model:
             raise ValueError(f"{path} was trained with another model config; resume with the same settings "

@@ -450,6 +450,9 @@ def test_a_symlinked_or_malformed_run_folder_is_listed_with_its_problem_and_no_p
 def test_the_monitor_follows_a_new_launch(app):
     first = runs.launch("first", command=[sys.executable, "-c", SLOW_TRAINER, "{out}"])
     try:
+        deadline = time.monotonic() + 30  # its SIGTERM handler is in place once it logs (a loaded CPU is slow)
+        while runs.run_status("first").last_iteration is None and time.monotonic() < deadline:
+            time.sleep(0.1)
         app.switch_page("pages/views/training.py").run()
         assert app.selectbox(key="train_watch_select").value == "first"
         runs.stop("first")

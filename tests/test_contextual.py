@@ -74,6 +74,20 @@ def test_missing_truncated_corrupt_and_wrong_architecture_files(tmp_path, saved)
         load_controller(tmp_path / "other.pt")
 
 
+def test_version_2_files_run_as_trained_older_ones_are_refused(tmp_path, saved):
+    """Version 2 predates model.bumpless: it is read as the controller it was trained as (bumpless off)."""
+    path, _ = saved
+    assert load_controller(path).model.config.bumpless
+    data = torch.load(path, weights_only=True)
+    assert data["version"] == 3 and data["config"]["bumpless"] is True
+    del data["config"]["bumpless"]
+    torch.save({**data, "version": 2}, tmp_path / "v2.pt")
+    assert load_controller(tmp_path / "v2.pt").model.config.bumpless is False
+    torch.save({**data, "version": 1}, tmp_path / "v1.pt")
+    with pytest.raises(ValueError, match="version-1 checkpoint; this ctxctrl reads versions 2 and 3"):
+        load_controller(tmp_path / "v1.pt")
+
+
 class _Payload:
     def __init__(self, marker):
         self.marker = marker

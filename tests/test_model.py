@@ -22,9 +22,10 @@ def _incremental(m, e, u0):
     return torch.stack(out, 1)
 
 
+@pytest.mark.parametrize("bumpless", [True, False])
 @pytest.mark.parametrize("length", [5, 12, 40])  # below, at and past the context length
-def test_kv_cache_equals_full_recompute(length):
-    m = _model()
+def test_kv_cache_equals_full_recompute(length, bumpless):
+    m = _model(bumpless=bumpless)
     e = torch.randn(3, length, dtype=torch.float64)
     u0 = torch.tensor([[191.7, 215.9], [180.0, 200.0], [200.0, 230.0]], dtype=torch.float64)
     u_inc = _incremental(m, e, u0)
@@ -57,6 +58,26 @@ def test_untrained_controller_is_the_initial_pi():
     torch.testing.assert_close(u[..., 1], u0[:, 1:].expand(2, 10))
 
 
+def test_bumpless_controller_switched_on_at_rest_stays_at_rest_past_the_context():
+    """Zero error, the input held: every token the same, so the output never moves the plant."""
+    u0 = torch.tensor([[191.7, 215.9], [150.0, 260.0]], dtype=torch.float64)
+    e = torch.zeros(2, 40, dtype=torch.float64)  # 40 samples: past the 12-sample window
+    torch.testing.assert_close(_incremental(_model(), e, u0), u0[:, None].expand(2, 40, 2), rtol=0, atol=1e-9)
+    bumped = _incremental(_model(bumpless=False), e, u0)  # version-2 controllers moved at switch-on
+    assert (bumped - u0[:, None]).abs().max() > 1e-3
+
+
+def test_bumpless_first_move_is_the_pi_of_the_first_error():
+    m = _model()
+    u0 = torch.tensor([[191.7, 215.9]], dtype=torch.float64)
+    e = torch.tensor([[0.7, -0.2, 0.4]], dtype=torch.float64)
+    u = _incremental(m, e, u0)
+    with torch.no_grad():
+        first = u0 + m.u_scale * (m.pid.kp + m.pid.ki) * 0.7
+    torch.testing.assert_close(u[:, 0], first)
+    assert (u[:, 2] - u[:, 1]).abs().max() > 1e-6  # from then on the Transformer acts
+
+
 def test_paper_size_is_about_1e5_parameters():
     n = ContextualControllerModel(ControllerConfig()).num_parameters()
     assert 0.9e5 < n < 1.1e5
@@ -65,6 +86,7 @@ def test_paper_size_is_about_1e5_parameters():
 @pytest.mark.parametrize("kw, match", [
     (dict(n_layer=0), "n_layer"), (dict(n_embd=10, n_head=4), "multiple"), (dict(e_scale=0), "e_scale"),
     (dict(u_scale=(1.0,)), "u_scale"), (dict(kp_init=(float("nan"), 0)), "kp_init"),
+    (dict(bumpless="yes"), "bumpless"),
 ])
 def test_config_rejects_bad_values(kw, match):
     with pytest.raises(ValueError, match=match):

@@ -61,6 +61,21 @@ def test_resume_after_a_simulated_kill_continues_identically(tmp_path, monkeypat
     assert [s["stage"] for s in stages] == [1, 2, 3, 4]
 
 
+def test_init_carries_the_weights_over_and_the_run_chooses_bumpless(tmp_path):
+    """A fine-tune may switch the bumpless term on over weights trained without it; other settings must match."""
+    first = Trainer(tiny_config(run_stages=[1], model={**TINY_MODEL, "bumpless": False}), tmp_path / "a",
+                    progress=False)
+    first.train()
+    init = tmp_path / "a" / "controller.pt"
+    second = Trainer(tiny_config(run_stages=[2]), tmp_path / "b", init=str(init), progress=False)
+    assert second.model.config.bumpless
+    weights = load_controller(init).model.state_dict()
+    assert all(torch.equal(v, weights[k]) for k, v in second.model.state_dict().items())
+    with pytest.raises(ValueError, match="different architecture"):
+        Trainer(tiny_config(run_stages=[2], model={**TINY_MODEL, "d_mlp": 8}), tmp_path / "c", init=str(init),
+                progress=False)
+
+
 def test_checkpoints_round_trip_with_weights_only(tmp_path):
     cfg = tiny_config(run_stages=[1])
     Trainer(cfg, tmp_path, progress=False).train()

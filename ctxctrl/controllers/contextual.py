@@ -21,12 +21,14 @@ from ..settings import check_model_settings
 from .base import Controller
 
 __all__ = ["ContextualController", "load_controller", "load_model", "save_model",
-           "SHIPPED_CHECKPOINT", "read_checkpoint", "check_device"]
+           "SHIPPED_CHECKPOINT", "read_checkpoint", "read_versioned", "check_device"]
 
 CHECKPOINT_FORMAT = "ctxctrl-controller"
 #: 2: the PID layer integrates the tracking error (version 1 integrated the Transformer's output: the same
-#: weights mean another controller, so a version-1 file is refused rather than run wrongly)
-CHECKPOINT_VERSION = 2
+#: weights mean another controller, so a version-1 file is refused rather than run wrongly).
+#: 3: the config says whether the proportional term is bumpless (``model.bumpless``); a version-2 file is
+#: read as ``bumpless = false``, the controller it was trained as.
+CHECKPOINT_VERSION = 3
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "contextual" / "controller.pt"
 MAX_WEIGHT = 1e6  #: largest |weight| a loaded checkpoint may hold (trained ones stay far below)
 
@@ -44,6 +46,27 @@ def read_checkpoint(path) -> dict:
                          f"{type(exc).__name__}: {detail})") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path} is not a valid ctxctrl checkpoint: expected a dict, got {type(data).__name__}")
+    return data
+
+
+def read_versioned(path, formats=(CHECKPOINT_FORMAT, "ctxctrl-train"), what="ctxctrl controller") -> dict:
+    """:func:`read_checkpoint` of one of ``formats`` in a version this ctxctrl reads, brought to the current
+    version (a version-2 model config gets ``bumpless = false``); ValueError naming what is wrong."""
+    data = read_checkpoint(path)
+    if data.get("format") not in formats:
+        raise ValueError(f"{path} is not a {what} checkpoint (format {data.get('format')!r})")
+    version = data.get("version")
+    if version not in (2, CHECKPOINT_VERSION):
+        raise ValueError(f"{path} is a version-{version!r} checkpoint; this ctxctrl reads versions 2 and "
+                         f"{CHECKPOINT_VERSION} (since version 2 the PID layer integrates the tracking error, so "
+                         "older weights would run as a different controller): retrain it with `ctxctrl train`")
+    if version == 2:
+        config = data.get("config")
+        if data.get("format") == "ctxctrl-train" and isinstance(config, dict):
+            config = config.get("model")
+        if isinstance(config, dict):
+            config.setdefault("bumpless", False)
+        data["version"] = CHECKPOINT_VERSION
     return data
 
 
@@ -71,13 +94,7 @@ def _check_weights(path, weights: dict) -> None:
 def load_model(path=None) -> tuple[ContextualControllerModel, dict]:
     """Model and metadata from a deployable checkpoint, or from a training checkpoint (``ckpt.pt``)."""
     path = Path(path) if path is not None else SHIPPED_CHECKPOINT
-    data = read_checkpoint(path)
-    if data.get("format") not in (CHECKPOINT_FORMAT, "ctxctrl-train"):
-        raise ValueError(f"{path} is not a ctxctrl controller checkpoint (format {data.get('format')!r})")
-    if data.get("version") != CHECKPOINT_VERSION:
-        raise ValueError(f"{path} is a version-{data.get('version')!r} checkpoint; this ctxctrl reads version "
-                         f"{CHECKPOINT_VERSION} (since version 2 the PID layer integrates the tracking error, so "
-                         "older weights would run as a different controller): retrain it with `ctxctrl train`")
+    data = read_versioned(path)
     if data.get("format") == "ctxctrl-train":  # a training checkpoint carries the same model entries
         data = {"config": data.get("config", {}).get("model"), "model": data.get("model"), "meta": data.get("meta", {})}
     if not isinstance(data.get("config"), dict) or not isinstance(data.get("model"), dict):
