@@ -38,33 +38,40 @@ def cache_dir() -> Path:
 
 
 def package_key(model: ContextualControllerModel, batch: int) -> str:
-    """A digest of everything the compiled code depends on: weights, architecture, batch size, torch."""
+    """A digest of everything the compiled code depends on: weights, architecture, batch size, torch, and the
+    source of the step (``model.py``, this file: a package compiled by an older ctxctrl is never reused)."""
     h = hashlib.sha256(json.dumps([model.config.to_dict(), batch, torch.__version__], default=str).encode())
+    for source in (Path(__file__), Path(__file__).with_name("model.py")):
+        h.update(source.read_bytes())
     for name, tensor in sorted(model.state_dict().items()):
         h.update(name.encode())
         h.update(tensor.detach().to("cpu", torch.float32).contiguous().numpy().tobytes())
     return h.hexdigest()[:24]
 
 
-def example_inputs(model: ContextualControllerModel, u_init: torch.Tensor) -> tuple:
+def example_inputs(model: ContextualControllerModel, u_init: torch.Tensor, standalone: bool = False) -> tuple:
     """The inputs of :class:`DeployableStep` for sample 0 from ``u_{-1} = u_init (B, 2)``: zero error, empty
-    ring buffers, zero PID sum, NaN previous output and origin (set by the first sample)."""
-    state = model.start(u_init, fixed_shape=True)
+    ring buffers, zero PID sum, NaN previous output, and the PID origin (NaN when ``standalone``: the
+    graph computes it)."""
+    with torch.no_grad():
+        state = model.start(u_init, fixed_shape=True)
+    if standalone:
+        state["pid"]["origin"] = torch.full_like(u_init, float("nan"))
     cache = state["cache"]
     # every input its own tensor: torch.export would trace one tensor passed twice as one input
     return (torch.zeros_like(u_init[:, 0]), u_init.clone(), u_init, cache.keys, cache.values,
             *(state["pid"][k] for k in PID_STATE), torch.tensor(0))
 
 
-def compile_package(model: ContextualControllerModel, batch: int, path) -> Path:
+def compile_package(model: ContextualControllerModel, batch: int, path, standalone: bool = False) -> Path:
     """Export and AOT-compile the step of ``model`` at ``batch`` episodes into the package ``path`` (.pt2),
-    written atomically (a temporary file beside it, then a rename)."""
+    written atomically (a temporary file beside it, then a rename); ``standalone``: see :class:`DeployableStep`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     model = copy.deepcopy(model).to("cpu", torch.float32).eval()  # the caller's model stays as it was
     u_init = torch.tensor(model.config.u_nominal, dtype=torch.float32).expand(batch, 2).contiguous()
     with torch.no_grad():
-        program = torch.export.export(DeployableStep(model), example_inputs(model, u_init))
+        program = torch.export.export(DeployableStep(model, standalone), example_inputs(model, u_init, standalone))
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".pt2")
     os.close(fd)
     try:
@@ -90,7 +97,11 @@ class CompiledStep:
         self.compiled_now = not self.path.is_file()  # False: loaded from the cache
         if self.compiled_now:
             compile_package(model, batch, self.path)
-        self._run = torch._inductor.aoti_load_package(str(self.path))
+        package = torch._inductor.aoti_load_package(str(self.path))
+        loader = getattr(package, "loader", None)
+        # tensors in and out as flat lists: skips the package's per-call parsing and (un)flattening of its
+        # call spec (a third of a batch-1 step); the package's own call where that entry point is missing
+        self._run = package if not hasattr(loader, "boxed_run") else lambda *tensors: loader.boxed_run(list(tensors))
 
     def __call__(self, e: torch.Tensor, u_prev: torch.Tensor, state: dict) -> torch.Tensor:
         """One sample: ``e (B,) [%]``, applied ``u_{k-1} (B, 2)`` -> ``u_k (B, 2)``; advances ``state``."""

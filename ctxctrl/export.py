@@ -63,10 +63,10 @@ def export_onnx(checkpoint, out) -> Path:
     model, meta = load_model(checkpoint)
     info = _export_info(checkpoint, model, meta, "ctxctrl-onnx-step")
     model = model.float().eval()
-    example = example_inputs(model, torch.tensor([model.config.u_nominal]))  # the traced sample (batch 1)
+    example = example_inputs(model, torch.tensor([model.config.u_nominal]), standalone=True)  # the traced sample
     graph = io.BytesIO()
     with torch.no_grad():
-        torch.onnx.export(DeployableStep(model), example, graph, input_names=INPUT_NAMES,
+        torch.onnx.export(DeployableStep(model, standalone=True), example, graph, input_names=INPUT_NAMES,
                           output_names=OUTPUT_NAMES, dynamo=False)
     atomic_write_bytes(out, graph.getvalue())
     atomic_write_text(out.with_suffix(".json"), json.dumps(info, indent=2, default=str))
@@ -77,7 +77,7 @@ def export_package(checkpoint, out) -> Path:
     """Write ``out`` (.pt2, batch 1; load with ``torch._inductor.aoti_load_package``) and its ``.json``."""
     out = _checked_path(out, ".pt2")
     model, meta = load_model(checkpoint)
-    compile_package(model, 1, out)
+    compile_package(model, 1, out, standalone=True)
     atomic_write_text(out.with_suffix(".json"), json.dumps(_export_info(checkpoint, model, meta, "ctxctrl-aoti-step"),
                                                            indent=2, default=str))
     return out

@@ -6,14 +6,14 @@ At sample ``k`` the controller reads the token ``(e_k, u_{k-1})`` (tracking erro
 previous input [kPa, kg/min], normalised with fixed constants of :class:`ControllerConfig`), the Transformer
 turns the token history into an output sequence ``o_k`` (2 channels), and the PID layer gives
 
-    u_k = u_{-1} + u_scale * (Kp (o_k - c) + Ki sum_{j<=k} e_j / e_scale + Kd (o_k - o_{k-1})),
-    c = o_0 - e_0 / e_scale,
+    u_k = u_{-1} + u_scale * (Kp (o_k - c) + Ki sum_{j<=k} e_j / e_scale + Kd (o_k - o_{k-1}))
 
 with one learned gain of each kind per input channel; the integral acts on the error itself, so the loop is
-offset-free by construction, and the proportional term is measured from the first sample's output, so a
-loop switched on at rest stays at rest: *bumpless* (see :class:`PIDLayer`). The Transformer's head is initialised at zero and its
-output carries a skip connection of the normalised error, so the untrained controller *is* the PI of the
-initial gains (a sane starting loop for closed-loop training) and training learns the correction.
+offset-free by construction, and the proportional term is measured from ``c``, the Transformer's output at
+rest at the starting input, so a loop switched on at rest stays at rest: *bumpless* (see :class:`PIDLayer`).
+The Transformer's head is initialised at zero and its output carries a skip connection of the normalised
+error, so the untrained controller *is* the PI of the initial gains (a sane starting loop for closed-loop
+training) and training learns the correction.
 
 Positions are encoded by ALiBi (a per-head attention penalty linear in the distance between samples) over a
 window of the last ``n_ctx`` samples. Past ``n_ctx`` samples the window slides: the controller keeps
@@ -300,8 +300,8 @@ class ControllerConfig:
     kp_init: tuple = (0.3, 0.0)  #: initial proportional gain per channel (0.3 -> 15 kPa per % on P100)
     ki_init: tuple = (0.1, 0.0)  #: initial integral gain per channel per sample (0.1 -> 5 kPa per %·s)
     kd_init: tuple = (0.0, 0.0)  #: initial derivative gain per channel
-    bumpless: bool = True       #: proportional term from the first output, o_k - (o_0 - e_0): switched on at
-    #: rest, the loop stays at rest (False: o_k itself, the controllers of checkpoint version 2, which
+    bumpless: bool = True       #: proportional term from the output at rest, o_k - o_rest(u_{-1}): switched on
+    #: at rest, the loop stays at rest (False: o_k itself, the controllers of checkpoint version 2, which
     #: moved the inputs by up to 10 kPa and X2 by 0.45 % at switch-on with zero error)
 
     def __post_init__(self):
@@ -392,38 +392,32 @@ class PIDLayer(nn.Module):
     error, so they cannot drift apart along the plant's two-input/one-output null direction. (The
     paper's layer integrates ``o``; its steady offset is then whatever ``o`` settles to.)
 
-    ``c = o_0 - ẽ_0`` (``bumpless``; else ``c = 0``) measures the proportional term from the first sample:
-    its move is ``(Kp + Ki) ẽ_0``, as a PI's. At rest (zero error, the input held) every token is the same,
-    so every output equals ``o_0`` (attention over identical keys and values returns the value, whatever
-    the ALiBi weights) and ``Δu = 0`` at every sample: switching the controller on does not move the plant.
-    The untrained controller (``o = ẽ``, see the Transformer's skip) is a PI either way.
+    ``c`` (``bumpless``; else 0) is the Transformer's output for the resting token ``(0, u_{-1})``, given by
+    the caller per episode: at rest (zero error, the input held) every token is that token, so every output
+    is ``c`` (attention over identical keys and values returns the value, whatever the ALiBi weights) and
+    ``Δu = 0`` at every sample: switching the controller on does not move the plant. From any other start
+    the proportional term acts on how far the context is from rest. The untrained controller (``o = ẽ``,
+    see the Transformer's skip) is a PI either way.
     """
 
     def __init__(self, config: ControllerConfig):
         super().__init__()
-        self.bumpless = config.bumpless
         self.kp = nn.Parameter(torch.tensor(config.kp_init))
         self.ki = nn.Parameter(torch.tensor(config.ki_init))
         self.kd = nn.Parameter(torch.tensor(config.kd_init))
 
-    def forward(self, o: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
-        """Whole sequence ``o (B, T, 2)``, ``ẽ (B, T, 1)`` -> ``Δu (B, T, 2)``; no derivative kick at k=0."""
+    def forward(self, o: torch.Tensor, e: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:
+        """Whole sequence ``o (B, T, 2)``, ``ẽ (B, T, 1)``, ``c (B, 2)`` -> ``Δu (B, T, 2)``; no derivative kick at k=0."""
         prev = torch.cat((o[:, :1], o[:, :-1]), dim=1)
-        p = o - (o[:, :1] - e[:, :1]) if self.bumpless else o
-        return self.kp * p + self.ki * e.cumsum(dim=1) + self.kd * (o - prev)
+        return self.kp * (o - origin[:, None]) + self.ki * e.cumsum(dim=1) + self.kd * (o - prev)
 
     def step(self, o: torch.Tensor, e: torch.Tensor, state: dict) -> torch.Tensor:
         """One sample ``o (B, 2)``, ``ẽ (B, 1)`` -> ``Δu (B, 2)``; ``state`` holds the error sum ``(B, 1)``, the
-        previous output ``(B, 2)`` and the proportional term's origin ``c (B, 2)`` (both NaN before the first
-        sample: no derivative kick, ``c`` then set)."""
+        previous output ``(B, 2)`` (NaN before the first sample: no derivative kick) and ``c`` as ``origin (B, 2)``."""
         prev = torch.where(state["prev"].isnan(), o, state["prev"])
         state["sum"] = state["sum"] + e
         state["prev"] = o
-        p = o
-        if self.bumpless:
-            state["origin"] = torch.where(state["origin"].isnan(), o - e, state["origin"])
-            p = o - state["origin"]
-        return self.kp * p + self.ki * state["sum"] + self.kd * (o - prev)
+        return self.kp * (o - state["origin"]) + self.ki * state["sum"] + self.kd * (o - prev)
 
 
 class ContextualControllerModel(nn.Module):
@@ -444,11 +438,18 @@ class ContextualControllerModel(nn.Module):
         """Normalised tokens: ``e (...,) [%], u_prev (..., 2) -> (..., 3)``."""
         return torch.cat(((e / self.config.e_scale)[..., None], (u_prev - self.u_nominal) / self.u_scale), dim=-1)
 
+    def origin(self, u_init: torch.Tensor) -> torch.Tensor:
+        """The PID layer's ``c (B, 2)``: the Transformer's output for the resting token ``(0, u_{-1})`` (zero
+        when ``config.bumpless`` is off)."""
+        if not self.config.bumpless:
+            return torch.zeros_like(u_init)
+        return self.transformer(self.tokens(torch.zeros_like(u_init[:, :1]), u_init[:, None]))[:, 0]
+
     def forward(self, e: torch.Tensor, u_prev: torch.Tensor, u_init: torch.Tensor) -> torch.Tensor:
         """Teacher-forced: errors ``e (B, T)``, previous inputs ``u_prev (B, T, 2)``, ``u_{-1} (B, 2)`` -> ``u (B, T, 2)``."""
         tokens = self.tokens(e, u_prev)
         o = self.transformer(tokens)
-        return u_init[:, None] + self.u_scale * self.pid(o, tokens[..., :1])
+        return u_init[:, None] + self.u_scale * self.pid(o, tokens[..., :1], self.origin(u_init))
 
     def start(self, u_init: torch.Tensor, slots: int | None = None, fixed_shape: bool = False) -> dict:
         """Incremental state (KV cache, PID sums) for a batch starting from ``u_{-1} = u_init (B, 2)``.
@@ -457,7 +458,7 @@ class ContextualControllerModel(nn.Module):
         ``fixed_shape``: every step has the same shapes (compilable: ``ContextualController(compile=True)``).
         """
         pid = {"sum": torch.zeros_like(u_init[:, :1]), "prev": torch.full_like(u_init, float("nan")),
-               "origin": torch.full_like(u_init, float("nan"))}
+               "origin": self.origin(u_init)}
         return {"cache": self.transformer.new_cache(u_init.shape[0], slots, fixed_shape), "pid": pid,
                 "u_init": u_init}
 
@@ -484,15 +485,19 @@ class DeployableStep(nn.Module):
     ``forward(e (B,), u_prev (B, 2), u_init (B, 2), keys, values (L, B, H, n_ctx, hd), pid_sum (B, 1),
     pid_prev (B, 2), pid_origin (B, 2), t ())`` -> ``(u (B, 2), keys, values, pid_sum, pid_prev, pid_origin)``:
     sample ``t`` (0, 1, ...) with the ring buffers and PID state of the samples before it; the returned
-    buffers feed sample ``t + 1``. Start from zero buffers, ``pid_sum = 0``, ``pid_prev = pid_origin = NaN``. It calls the same
+    buffers feed sample ``t + 1``. Start from zero buffers, ``pid_sum = 0``, ``pid_prev = NaN`` and
+    ``pid_origin`` from :meth:`ContextualControllerModel.origin`, or, ``standalone``, NaN: the graph then
+    computes it (for users without ctxctrl; a one-token forward more per sample). It calls the same
     :meth:`ContextualControllerModel.step_advanced` as training and deployment (one implementation).
     """
 
-    def __init__(self, model: ContextualControllerModel):
+    def __init__(self, model: ContextualControllerModel, standalone: bool = False):
         super().__init__()
-        self.model = model
+        self.model, self.standalone = model, standalone
 
     def forward(self, e, u_prev, u_init, keys, values, pid_sum, pid_prev, pid_origin, t):
+        if self.standalone:
+            pid_origin = torch.where(pid_origin.isnan(), self.model.origin(u_init), pid_origin)
         cache = KVCache(keys, values, self.model.config.n_ctx, self.model.transformer.slopes(), fixed_shape=True,
                         functional=True)  # each step returns new buffers
         cache.advance(t)

@@ -504,13 +504,19 @@ class Trainer:
         return {"stage": stage, "iter": state["iter"], "val_m_rmse": val, "validated": val is not None,
                 "stages": copy.deepcopy(state["stages"])}
 
+    def _weights_iter(self, best: bool) -> int:
+        """The iteration the best (or the current) weights come from: after a stage, the model holds its best."""
+        state = self.state
+        return state.get("best_iter" if best else "weights_iter", state["iter"])
+
     def _save_controller(self) -> None:
         if not self.is_main:
             return
-        model = copy.deepcopy(self.model).cpu()
+        model, meta = copy.deepcopy(self.model).cpu(), self._meta()
         if self.best_weights is not None:
             model.load_state_dict(self.best_weights)
-        save_model(model, self.out / CONTROLLER_NAME, meta=self._meta())
+        meta["iter"] = self._weights_iter(best=self.best_weights is not None)  # the iteration the weights are from
+        save_model(model, self.out / CONTROLLER_NAME, meta=meta)
 
     # ---- validation
     def validate(self, stage: int) -> tuple[float, float]:
@@ -564,6 +570,7 @@ class Trainer:
                 state["rollbacks"] = 0
                 dt = time.perf_counter() - t0
                 state["iter"] += 1
+                state["weights_iter"] = state["iter"]
                 state["stage_iter"] += 1
                 state["stage_wall_s"] += dt
                 state["wall_s"] += dt
@@ -611,7 +618,7 @@ class Trainer:
         if self.is_main:
             self.log.write("val", stage=stage, iter=state["iter"], val_m_rmse=med, val_m_rmse_mean=mean)
         if state["best_val"] is None or med < state["best_val"]:
-            state["best_val"] = med
+            state["best_val"], state["best_iter"] = med, state["iter"]
             self.best_weights = {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()}
             self._save_controller()
         return med <= scfg.tolerance
@@ -629,6 +636,7 @@ class Trainer:
         self._save_controller()
         if self.best_weights is not None:  # the next stage starts from this stage's best controller
             self.model.load_state_dict(self.best_weights)
+            state["weights_iter"] = state["best_iter"]
         state.update(stage_index=state["stage_index"] + 1, stage_iter=0, stage_wall_s=0.0, best_val=None)
         self.best_weights = None
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=self.config.lr, weight_decay=self.config.weight_decay)

@@ -8,6 +8,7 @@ import torch
 from ctxctrl import closed_loop, random_step_references, sample_plants
 from ctxctrl.controllers.contextual import ContextualController, load_controller, save_model
 from ctxctrl.model import ContextualControllerModel, ControllerConfig
+from ctxctrl.plant import PAPER_X0, nominal_plant
 
 TINY = dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16)
 
@@ -72,6 +73,13 @@ def test_missing_truncated_corrupt_and_wrong_architecture_files(tmp_path, saved)
     torch.save({"format": "something-else"}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a ctxctrl controller"):
         load_controller(tmp_path / "other.pt")
+
+
+def test_the_shipped_controller_switched_on_at_rest_leaves_the_plant_there():
+    """Nominal plant at its steady state, the set-point held there for 150 s (past the context)."""
+    traj = closed_loop(load_controller(), nominal_plant(1), np.full((1, 150), PAPER_X0[0]))
+    assert np.abs(traj.u[0] - traj.u[0, 0]).max() < 1e-3  # kPa, kg/min (float32 rounding)
+    assert np.abs(traj.y_true[0] - PAPER_X0[0]).max() < 1e-4  # %
 
 
 def test_version_2_files_run_as_trained_older_ones_are_refused(tmp_path, saved):

@@ -67,15 +67,19 @@ def test_bumpless_controller_switched_on_at_rest_stays_at_rest_past_the_context(
     assert (bumped - u0[:, None]).abs().max() > 1e-3
 
 
-def test_bumpless_first_move_is_the_pi_of_the_first_error():
-    m = _model()
-    u0 = torch.tensor([[191.7, 215.9]], dtype=torch.float64)
-    e = torch.tensor([[0.7, -0.2, 0.4]], dtype=torch.float64)
-    u = _incremental(m, e, u0)
+def test_bumpless_shifts_the_proportional_term_by_the_output_at_rest_only():
+    """Same weights and inputs: the bumpless input differs by the constant -u_scale Kp c per episode, c the
+    Transformer's output for the resting token (0, u_{-1})."""
+    on, off = _model(), _model(bumpless=False)
+    off.load_state_dict(on.state_dict())
+    e = torch.randn(2, 20, dtype=torch.float64)
+    u0 = torch.tensor([[191.7, 215.9], [150.0, 260.0]], dtype=torch.float64)
+    u_prev = torch.cat([u0[:, None], u0[:, None] + torch.randn(2, 19, 2, dtype=torch.float64)], 1)
     with torch.no_grad():
-        first = u0 + m.u_scale * (m.pid.kp + m.pid.ki) * 0.7
-    torch.testing.assert_close(u[:, 0], first)
-    assert (u[:, 2] - u[:, 1]).abs().max() > 1e-6  # from then on the Transformer acts
+        rest = on.transformer(on.tokens(torch.zeros(2, 1, dtype=torch.float64), u0[:, None]))[:, 0]
+        shift = on(e, u_prev, u0) - off(e, u_prev, u0)
+        torch.testing.assert_close(shift, (-on.u_scale * on.pid.kp * rest)[:, None].expand(2, 20, 2))
+    assert rest.abs().min() > 1e-3  # a Transformer whose resting output matters
 
 
 def test_paper_size_is_about_1e5_parameters():

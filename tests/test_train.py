@@ -76,6 +76,16 @@ def test_init_carries_the_weights_over_and_the_run_chooses_bumpless(tmp_path):
                 progress=False)
 
 
+def test_the_controller_file_names_the_iteration_its_weights_are_from(tmp_path, monkeypatch):
+    scores = iter([0.3, 0.1, 0.2])  # validations at iterations 2, 4, 6: the best is at 4
+    monkeypatch.setattr(Trainer, "validate", lambda self, stage: (next(scores), 0.0))
+    cfg = tiny_config(run_stages=[2], val_every=2, stages=[dict(tolerance=0.0, max_iters=1)] + [
+        dict(tolerance=0.0, max_iters=6)] * 3)
+    Trainer(cfg, tmp_path, progress=False).train()
+    meta = load_controller(tmp_path / "controller.pt").meta
+    assert meta["iter"] == 4 and meta["val_m_rmse"] == 0.1
+
+
 def test_checkpoints_round_trip_with_weights_only(tmp_path):
     cfg = tiny_config(run_stages=[1])
     Trainer(cfg, tmp_path, progress=False).train()

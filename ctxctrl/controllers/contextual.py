@@ -147,7 +147,8 @@ class ContextualController(Controller):
             except Exception as exc:  # no C++ compiler or an unsupported platform: eager is always right
                 fallback_notice("compiled controller step", exc)
                 self._compiled_steps[batch_size] = None
-        self._state = self.model.start(u0, fixed_shape=self._compiled is not None)
+        with torch.no_grad():  # the PID origin is one forward of the model
+            self._state = self.model.start(u0, fixed_shape=self._compiled is not None)
         self._u_applied = u0
 
     @property
