@@ -79,6 +79,20 @@ def test_compiling_fails_the_eager_step_runs_with_a_notice(model, tmp_path, monk
     assert list(tmp_path.iterdir()) == []
 
 
+def test_large_batches_run_eager_without_compiling(model, monkeypatch):
+    """Past COMPILED_MAX_BATCH the compiled step would be slower than eager: nothing is compiled."""
+    from ctxctrl.controllers import contextual
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("compiled a batch that runs faster eager")
+
+    monkeypatch.setattr(compiled, "compile_package", refuse)
+    ctrl = ContextualController(model, compile=True)
+    plants = sample_plants(contextual.COMPILED_MAX_BATCH + 1, 0.05, seed=1)
+    traj = closed_loop(ctrl, plants, random_step_references(len(plants.theta), 5, seed=2))
+    assert ctrl._compiled is None and not traj.diverged.any()
+
+
 def test_a_failing_package_mid_episode_hands_over_to_the_eager_step(model, cache, capsys):
     """The compiled step leaves the state untouched when it fails: the eager step continues the episode."""
     plants, r = sample_plants(2, 0.05, seed=1), random_step_references(2, 25, seed=4)

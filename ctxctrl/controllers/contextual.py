@@ -31,6 +31,10 @@ CHECKPOINT_FORMAT = "ctxctrl-controller"
 CHECKPOINT_VERSION = 3
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "contextual" / "controller.pt"
 MAX_WEIGHT = 1e6  #: largest |weight| a loaded checkpoint may hold (trained ones stay far below)
+#: largest batch the compiled step runs (``compile=True``): it rewrites its ring buffers out of place every
+#: sample, which beyond a few dozen episodes costs more than it saves (measured on this CPU, shipped model:
+#: 0.34 vs 1.39 ms at 8 episodes, 1.16 vs 1.77 at 32, 6.3 vs 3.3 at 128, 99 vs 23 at 1000)
+COMPILED_MAX_BATCH = 32
 
 
 def read_checkpoint(path) -> dict:
@@ -118,8 +122,9 @@ class ContextualController(Controller):
     The input fed back into the next token is the saturated one, as the plant received it.
 
     ``compile=True`` runs the same step compiled ahead of time by AOTInductor (:mod:`ctxctrl.compiled`;
-    about 6 × faster at batch 1): the first reset to a batch size compiles it, 15-30 s on this CPU, and
-    stores it on disk, so later processes load it in milliseconds. If compiling or running it fails (no
+    about 7-10 × faster at batch 1, 4 × at 8, 1.5 × at 32): the first reset to a batch size compiles it,
+    15-30 s on this CPU, and stores it on disk, so later processes load it in milliseconds. Batches larger
+    than ``COMPILED_MAX_BATCH`` run eager, which is faster there. If compiling or running it fails (no
     C++ compiler, an unsupported platform) the eager step runs on and one line says why; on a CUDA device
     (the package is CPU code) the eager step runs from the start, with that line.
     """
@@ -141,6 +146,8 @@ class ContextualController(Controller):
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
         super().reset(batch_size, u_prev=u_prev, plants=plants)
         u0 = torch.as_tensor(self.u_prev, dtype=torch.float32, device=self.device)
+        if self.compile and batch_size > COMPILED_MAX_BATCH:
+            self._compiled_steps.setdefault(batch_size, None)  # eager is faster at this size
         if self.compile and batch_size not in self._compiled_steps:
             try:
                 self._compiled_steps[batch_size] = CompiledStep(self.model, batch_size)
