@@ -3,7 +3,8 @@
 Prints: closed-loop training episodes per second (forward + backward + optimiser step through 100-sample
 closed loops, KV-cached; eager and with ``compile=True``), the speed ratio of the KV-cached rollout over
 re-running the whole prefix at every sample (the authors' approach), and the controller's step against the
-oracle NMPC's at batch 1 (eager, compiled, the ONNX export) and per plant at 1000 plants in one batch.
+oracle NMPC's at batch 1 (eager, compiled, the ONNX export), the compiled step against the eager one at
+larger batches (where ``compile=True`` stops paying), and per plant at 1000 plants in one batch.
 """
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ from unittest import mock
 import numpy as np
 import torch
 
-from ctxctrl.compiled import CACHE_ENV
+from ctxctrl.compiled import CACHE_ENV, CompiledStep
 from ctxctrl.controllers.contextual import ContextualController
 from ctxctrl.controllers.nmpc import oracle_nmpc
 from ctxctrl.model import ContextualControllerModel, ControllerConfig
@@ -94,6 +95,30 @@ def time_inference(config: ControllerConfig, batch: int = 1, compile: bool = Fal
             ctrl.step(r, y)
             per_step.append(time.perf_counter() - t0)
     return statistics.median(per_step) * 1e3, first
+
+
+def time_batches(config: ControllerConfig, batches, steps: int = 20) -> dict:
+    """``{batch: (compiled, eager)}``, median ms per step of :class:`CompiledStep` and of the eager
+    ``model.step``, each on the state the controller gives it, timed once the window is full (after
+    ``n_ctx`` untimed samples: the eager step skips the empty slots before). The package cache is the
+    caller's; compiled here whatever the batch, past ``ContextualController``'s ``COMPILED_MAX_BATCH``."""
+    torch.manual_seed(0)
+    model = ContextualControllerModel(config).eval()
+    out = {}
+    for batch in batches:
+        e = torch.full((batch,), 0.1)
+        u = torch.tensor(config.u_nominal).expand(batch, 2).contiguous()
+        times = []
+        for step, fixed_shape in ((CompiledStep(model, batch), True), (model.step, False)):
+            with torch.inference_mode():
+                state, ts = model.start(u, fixed_shape=fixed_shape), []
+                for _ in range(config.n_ctx + steps):
+                    t0 = time.perf_counter()
+                    step(e, u, state)
+                    ts.append(time.perf_counter() - t0)
+            times.append(statistics.median(ts[config.n_ctx:]) * 1e3)
+        out[batch] = tuple(times)
+    return out
 
 
 def time_onnx(config: ControllerConfig, steps: int = 200) -> float:
@@ -171,13 +196,17 @@ def main(argv=None) -> None:
         with mock.patch.dict(os.environ, {CACHE_ENV: cache}):
             ms, first = time_inference(shipped, compile=True)
             _, cached = time_inference(shipped, compile=True, steps=1, repeats=1)  # a new controller: from the cache
-    print(f"contextual step, batch 1, shipped, compile=True (AOTInductor): {ms:.3f} ms ({nmpc / ms:.1f}x faster than "
-          f"the NMPC; target >= 10x); first two steps incl. compiling {first:.1f} s, from the disk cache "
-          f"{cached:.2f} s (target <= 30 s or cached)")
+            print(f"contextual step, batch 1, shipped, compile=True (AOTInductor): {ms:.3f} ms ({nmpc / ms:.1f}x faster "
+                  f"than the NMPC; target >= 10x); first two steps incl. compiling {first:.1f} s, from the disk cache "
+                  f"{cached:.2f} s (target <= 30 s or cached)")
+            batches = time_batches(shipped, (8, 32, 128, 1000))
+            for batch, (comp, eager) in batches.items():
+                print(f"model step, shipped, {batch} episodes, window full: compiled {comp:.2f} ms, eager "
+                      f"{eager:.2f} ms ({eager / comp:.2f}x)")
     ms = time_onnx(shipped)
     print(f"contextual step, batch 1, shipped, ONNX Runtime (ctxctrl export): {ms:.3f} ms ({nmpc / ms:.1f}x the NMPC)")
-    ms, _ = time_inference(shipped, batch=1000, steps=20)
-    print(f"contextual step, 1000 plants in one batch, shipped, eager: {ms:.2f} ms = {ms * 1e3 / 1000:.2f} us "
+    ms = min(batches[1000])  # the faster of the two steps
+    print(f"contextual step, 1000 plants in one batch, shipped, window full: {ms:.2f} ms = {ms * 1e3 / 1000:.2f} us "
           f"per plant-step (target <= 2 us)")
 
 

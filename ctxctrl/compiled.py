@@ -1,8 +1,8 @@
 """The contextual controller's step compiled ahead of time (``torch.export`` + AOTInductor), cached on disk.
 
 At batch 1 the eager step costs per-op overhead (about 200 small ops, a few µs each on this CPU); compiled
-ahead of time the whole step is one C++ function of about 0.1 ms, 0.19 ms through the controller's
-``step`` against 1.26 ms eager (``benchmarks/bench_train.py``).
+ahead of time the whole step is one C++ function, several times faster (``benchmarks/bench_train.py``
+prints both, and where the compiled step stops paying at larger batches).
 The compiled graph is :class:`~ctxctrl.model.DeployableStep` (the same ``step_advanced`` as training and
 the eager controller) for one batch size. Compiling takes 15-30 s and needs a C++ compiler; the package
 is stored under :func:`cache_dir` keyed by the weights, the architecture, the batch size and the torch

@@ -1,5 +1,5 @@
 """``ctxctrl export``: a trained contextual controller as a standalone ONNX file (no ctxctrl, no torch), or
-as an AOTInductor package (``.pt2``: torch alone, about 14 × faster than ONNX Runtime at batch 1, see :mod:`ctxctrl.compiled`).
+as an AOTInductor package (``.pt2``: torch alone, compiled ahead of time, see :mod:`ctxctrl.compiled`).
 
 The exported graph is :class:`~ctxctrl.model.DeployableStep`: one control step as a pure function of
 tensors (error, applied input, initial input, the KV ring buffers, the PID sums and the sample index).

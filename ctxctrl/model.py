@@ -301,8 +301,8 @@ class ControllerConfig:
     ki_init: tuple = (0.1, 0.0)  #: initial integral gain per channel per sample (0.1 -> 5 kPa per %·s)
     kd_init: tuple = (0.0, 0.0)  #: initial derivative gain per channel
     bumpless: bool = True       #: proportional term from the output at rest, o_k - o_rest(u_{-1}): switched on
-    #: at rest, the loop stays at rest (False: o_k itself, the controllers of checkpoint version 2, which
-    #: moved the inputs by up to 10 kPa and X2 by 0.45 % at switch-on with zero error)
+    #: at rest, the loop stays at rest (False: o_k itself, the controllers of checkpoint version 2; the
+    #: shipped one moved its inputs by up to 13 kPa / kg/min and X2 by 0.45 % at switch-on with zero error)
 
     def __post_init__(self):
         for f in ("n_layer", "n_head", "n_embd", "d_mlp", "n_ctx"):

@@ -495,28 +495,25 @@ class Trainer:
             "state": json.dumps(self.state), "meta": self._meta()})
         self.log.write("checkpoint", iter=self.state["iter"], path=str(self.out / CKPT_NAME))
 
-    def _meta(self) -> dict:
+    def _meta(self, best: bool = False) -> dict:
+        """Plain metadata of the current weights, or of the stage's ``best`` ones (``iter``: the iteration
+        they are from; after a stage the model holds that stage's best)."""
         state = self.state
         stage = self.config.run_stages[min(state["stage_index"], len(self.config.run_stages) - 1)]
         val = state["best_val"]
         if val is None and state["stages"] and state["stages"][-1]["stage"] == stage:  # after the stage ended
             val = state["stages"][-1]["val_m_rmse"]
-        return {"stage": stage, "iter": state["iter"], "val_m_rmse": val, "validated": val is not None,
+        weights_iter = state.get("best_iter" if best else "weights_iter", state["iter"])
+        return {"stage": stage, "iter": weights_iter, "val_m_rmse": val, "validated": val is not None,
                 "stages": copy.deepcopy(state["stages"])}
-
-    def _weights_iter(self, best: bool) -> int:
-        """The iteration the best (or the current) weights come from: after a stage, the model holds its best."""
-        state = self.state
-        return state.get("best_iter" if best else "weights_iter", state["iter"])
 
     def _save_controller(self) -> None:
         if not self.is_main:
             return
-        model, meta = copy.deepcopy(self.model).cpu(), self._meta()
+        model = copy.deepcopy(self.model).cpu()
         if self.best_weights is not None:
             model.load_state_dict(self.best_weights)
-        meta["iter"] = self._weights_iter(best=self.best_weights is not None)  # the iteration the weights are from
-        save_model(model, self.out / CONTROLLER_NAME, meta=meta)
+        save_model(model, self.out / CONTROLLER_NAME, meta=self._meta(best=self.best_weights is not None))
 
     # ---- validation
     def validate(self, stage: int) -> tuple[float, float]:

@@ -83,14 +83,12 @@ def test_large_batches_run_eager_without_compiling(model, monkeypatch):
     """Past COMPILED_MAX_BATCH the compiled step would be slower than eager: nothing is compiled."""
     from ctxctrl.controllers import contextual
 
-    def refuse(*args, **kwargs):
-        raise AssertionError("compiled a batch that runs faster eager")
-
-    monkeypatch.setattr(compiled, "compile_package", refuse)
+    built = []  # batch sizes a compiled step was made for (compiled or loaded from the cache)
+    monkeypatch.setattr(contextual, "CompiledStep", lambda model, batch: built.append(batch))
     ctrl = ContextualController(model, compile=True)
     plants = sample_plants(contextual.COMPILED_MAX_BATCH + 1, 0.05, seed=1)
     traj = closed_loop(ctrl, plants, random_step_references(len(plants.theta), 5, seed=2))
-    assert ctrl._compiled is None and not traj.diverged.any()
+    assert built == [] and ctrl._compiled is None and not traj.diverged.any()
 
 
 def test_a_failing_package_mid_episode_hands_over_to_the_eager_step(model, cache, capsys):

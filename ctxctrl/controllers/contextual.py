@@ -32,8 +32,8 @@ CHECKPOINT_VERSION = 3
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "contextual" / "controller.pt"
 MAX_WEIGHT = 1e6  #: largest |weight| a loaded checkpoint may hold (trained ones stay far below)
 #: largest batch the compiled step runs (``compile=True``): it rewrites its ring buffers out of place every
-#: sample, which beyond a few dozen episodes costs more than it saves (measured on this CPU, shipped model:
-#: 0.34 vs 1.39 ms at 8 episodes, 1.16 vs 1.77 at 32, 6.3 vs 3.3 at 128, 99 vs 23 at 1000)
+#: sample, which beyond a few dozen episodes costs more than it saves (``benchmarks/bench_train.py`` prints
+#: both steps at 8, 32, 128 and 1000 episodes; the README's Speed table has the figures)
 COMPILED_MAX_BATCH = 32
 
 
@@ -53,6 +53,15 @@ def read_checkpoint(path) -> dict:
     return data
 
 
+def _model_section(data: dict):
+    """Where a checkpoint keeps the model config: its ``config`` (a controller file) or ``config.model`` (a
+    training checkpoint); None where that is not a table."""
+    config = data.get("config")
+    if data.get("format") == "ctxctrl-train":
+        config = config.get("model") if isinstance(config, dict) else None
+    return config if isinstance(config, dict) else None
+
+
 def read_versioned(path, formats=(CHECKPOINT_FORMAT, "ctxctrl-train"), what="ctxctrl controller") -> dict:
     """:func:`read_checkpoint` of one of ``formats`` in a version this ctxctrl reads, brought to the current
     version (a version-2 model config gets ``bumpless = false``); ValueError naming what is wrong."""
@@ -64,13 +73,9 @@ def read_versioned(path, formats=(CHECKPOINT_FORMAT, "ctxctrl-train"), what="ctx
         raise ValueError(f"{path} is a version-{version!r} checkpoint; this ctxctrl reads versions 2 and "
                          f"{CHECKPOINT_VERSION} (since version 2 the PID layer integrates the tracking error, so "
                          "older weights would run as a different controller): retrain it with `ctxctrl train`")
-    if version == 2:
-        config = data.get("config")
-        if data.get("format") == "ctxctrl-train" and isinstance(config, dict):
-            config = config.get("model")
-        if isinstance(config, dict):
-            config.setdefault("bumpless", False)
-        data["version"] = CHECKPOINT_VERSION
+    if version == 2 and (config := _model_section(data)) is not None:
+        config.setdefault("bumpless", False)
+    data["version"] = CHECKPOINT_VERSION
     return data
 
 
@@ -100,7 +105,7 @@ def load_model(path=None) -> tuple[ContextualControllerModel, dict]:
     path = Path(path) if path is not None else SHIPPED_CHECKPOINT
     data = read_versioned(path)
     if data.get("format") == "ctxctrl-train":  # a training checkpoint carries the same model entries
-        data = {"config": data.get("config", {}).get("model"), "model": data.get("model"), "meta": data.get("meta", {})}
+        data = {"config": _model_section(data), "model": data.get("model"), "meta": data.get("meta", {})}
     if not isinstance(data.get("config"), dict) or not isinstance(data.get("model"), dict):
         raise ValueError(f"{path} is missing its model config or weights")
     _check_weights(path, data["model"])
@@ -122,7 +127,7 @@ class ContextualController(Controller):
     The input fed back into the next token is the saturated one, as the plant received it.
 
     ``compile=True`` runs the same step compiled ahead of time by AOTInductor (:mod:`ctxctrl.compiled`;
-    about 7-10 × faster at batch 1, 4 × at 8, 1.5 × at 32): the first reset to a batch size compiles it,
+    several times faster at small batches, see ``benchmarks/bench_train.py``): the first reset to a batch size compiles it,
     15-30 s on this CPU, and stores it on disk, so later processes load it in milliseconds. Batches larger
     than ``COMPILED_MAX_BATCH`` run eager, which is faster there. If compiling or running it fails (no
     C++ compiler, an unsupported platform) the eager step runs on and one line says why; on a CUDA device
@@ -146,17 +151,22 @@ class ContextualController(Controller):
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
         super().reset(batch_size, u_prev=u_prev, plants=plants)
         u0 = torch.as_tensor(self.u_prev, dtype=torch.float32, device=self.device)
-        if self.compile and batch_size > COMPILED_MAX_BATCH:
-            self._compiled_steps.setdefault(batch_size, None)  # eager is faster at this size
         if self.compile and batch_size not in self._compiled_steps:
-            try:
-                self._compiled_steps[batch_size] = CompiledStep(self.model, batch_size)
-            except Exception as exc:  # no C++ compiler or an unsupported platform: eager is always right
-                fallback_notice("compiled controller step", exc)
-                self._compiled_steps[batch_size] = None
+            self._compiled_steps[batch_size] = self._compile(batch_size)
         with torch.no_grad():  # the PID origin is one forward of the model
             self._state = self.model.start(u0, fixed_shape=self._compiled is not None)
         self._u_applied = u0
+
+    def _compile(self, batch_size: int) -> CompiledStep | None:
+        """The compiled step for ``batch_size``, or None: eager is faster past ``COMPILED_MAX_BATCH``, and
+        always right where compiling fails (no C++ compiler, an unsupported platform)."""
+        if batch_size > COMPILED_MAX_BATCH:
+            return None
+        try:
+            return CompiledStep(self.model, batch_size)
+        except Exception as exc:
+            fallback_notice("compiled controller step", exc)
+            return None
 
     @property
     def _compiled(self) -> CompiledStep | None:
