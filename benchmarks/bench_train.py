@@ -23,7 +23,7 @@ import torch
 from ctxctrl.compiled import CACHE_ENV, CompiledStep
 from ctxctrl.controllers.contextual import ContextualController
 from ctxctrl.controllers.nmpc import oracle_nmpc
-from ctxctrl.model import ContextualControllerModel, ControllerConfig
+from ctxctrl.model import EAGER_KERNELS, ContextualControllerModel, ControllerConfig, KVCache, compiled_kernels
 from ctxctrl.plant import nominal_plant
 from ctxctrl.references import step_reference
 from ctxctrl.simulate import closed_loop, loop_step
@@ -42,23 +42,41 @@ def recompute_rollout(model, theta, r, x0, u_init):
     return torch.stack(ys, 1)
 
 
-def time_training(config: ControllerConfig, batch: int, iters: int, compile: bool = False) -> float:
-    """Closed-loop training episodes/s (rollout, backward, AdamW step), median over ``iters`` iterations."""
+def time_training(config: ControllerConfig, batch: int, iters: int, compile: bool = False, length: int = 100,
+                  stage: int = 3) -> float:
+    """Closed-loop training episodes/s (rollout, backward, AdamW step) of ``length``-sample episodes of
+    curriculum ``stage``, median over ``iters`` iterations."""
     torch.manual_seed(0)
     model = ContextualControllerModel(config)
     rollout = ClosedLoopRollout(model, compile=compile)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    cfg = TrainConfig(model=config, batch_size=batch)
+    cfg = TrainConfig(model=config, batch_size=batch, episode_length=length)
     times = []
     for i in range(iters + compile):  # with compile, the first iteration compiles: not timed
         t0 = time.perf_counter()
-        ep = draw_episodes(cfg, 3, batch, [0, 3, i])
+        ep = draw_episodes(cfg, stage, batch, [0, stage, i])
         loss = torch.mean((rollout(ep.theta, ep.r, ep.x0, ep.u_init)[0] - ep.y_d) ** 2)
         opt.zero_grad()
         loss.backward()
         opt.step()
         times.append(time.perf_counter() - t0)
     return batch / statistics.median(times[compile:])
+
+
+def reading_every_written_slot():
+    """A patch of :meth:`KVCache.advance` that makes the eager attention read every slot written so far
+    (invisible ones masked by the bias), not just the window of the last ``n_ctx`` samples: the baseline of
+    the windowed read in episodes longer than the context."""
+    advance = KVCache.advance
+
+    def every_written_slot(cache, t=None):
+        advance(cache, t)
+        start = cache.window.start
+        if start:
+            masked = cache.bias.new_full((cache.bias.shape[0], start), float("-inf"))
+            cache.bias, cache.window = torch.cat((masked, cache.bias), 1), slice(0, cache.window.stop)
+
+    return mock.patch.object(KVCache, "advance", every_written_slot)
 
 
 def time_rollouts(config: ControllerConfig, batch: int) -> tuple[float, float]:
@@ -98,10 +116,11 @@ def time_inference(config: ControllerConfig, batch: int = 1, compile: bool = Fal
 
 
 def time_batches(config: ControllerConfig, batches, steps: int = 20) -> dict:
-    """``{batch: (compiled, eager)}``, median ms per step of :class:`CompiledStep` and of the eager
-    ``model.step``, each on the state the controller gives it, timed once the window is full (after
-    ``n_ctx`` untimed samples: the eager step skips the empty slots before). The package cache is the
-    caller's; compiled here whatever the batch, past ``ContextualController``'s ``COMPILED_MAX_BATCH``."""
+    """``{batch: (compiled, eager, fused)}``, median ms per step of :class:`CompiledStep`, of the eager
+    ``model.step`` and of the eager step with the fused attention kernels (what ``compile=True`` runs past
+    ``COMPILED_MAX_BATCH``), each on the state the controller gives it, timed once the window is full
+    (after ``n_ctx`` untimed samples: the eager step skips the empty slots before). The package cache is
+    the caller's; compiled here whatever the batch."""
     torch.manual_seed(0)
     model = ContextualControllerModel(config).eval()
     out = {}
@@ -109,9 +128,11 @@ def time_batches(config: ControllerConfig, batches, steps: int = 20) -> dict:
         e = torch.full((batch,), 0.1)
         u = torch.tensor(config.u_nominal).expand(batch, 2).contiguous()
         times = []
-        for step, fixed_shape in ((CompiledStep(model, batch), True), (model.step, False)):
+        for step, fixed_shape, kernels in ((CompiledStep(model, batch), True, EAGER_KERNELS),
+                                           (model.step, False, EAGER_KERNELS), (model.step, False, compiled_kernels())):
             with torch.inference_mode():
                 state, ts = model.start(u, fixed_shape=fixed_shape), []
+                state["cache"].kernels = kernels
                 for _ in range(config.n_ctx + steps):
                     t0 = time.perf_counter()
                     step(e, u, state)
@@ -186,6 +207,12 @@ def main(argv=None) -> None:
               f"full-prefix recompute {full:.2f} s -> {full / cached:.1f}x (target >= 10x)")
     eps_c = time_training(shipped, args.batch, args.iters, compile=True)
     print(f"training, shipped (4 layers), batch {args.batch}, compile=True: {eps_c:.1f} episodes/s")
+    long = dict(compile=True, length=400, stage=4)  # episodes of 4 x the context (the recipe's third step)
+    windowed = time_training(shipped, args.batch // 2, args.iters, **long)
+    with reading_every_written_slot():
+        every = time_training(shipped, args.batch // 2, args.iters, **long)
+    print(f"training, shipped, batch {args.batch // 2}, 400-s episodes, compile=True: {windowed:.1f} episodes/s "
+          f"reading the last n_ctx slots, {every:.1f} reading every slot written -> {windowed / every:.2f}x")
     nmpc = time_nmpc()
     print(f"NMPC oracle N_H=10, batch 1: {nmpc:.3f} ms per step (same run)")
     for label, cfg in (("shipped (4 layers)", shipped), ("paper (8 layers)", paper)):
@@ -200,12 +227,13 @@ def main(argv=None) -> None:
                   f"than the NMPC; target >= 10x); first two steps incl. compiling {first:.1f} s, from the disk cache "
                   f"{cached:.2f} s (target <= 30 s or cached)")
             batches = time_batches(shipped, (8, 32, 128, 1000))
-            for batch, (comp, eager) in batches.items():
+            for batch, (comp, eager, fused) in batches.items():
                 print(f"model step, shipped, {batch} episodes, window full: compiled {comp:.2f} ms, eager "
-                      f"{eager:.2f} ms ({eager / comp:.2f}x)")
+                      f"{eager:.2f} ms ({eager / comp:.2f}x), eager with fused attention {fused:.2f} ms "
+                      f"({eager / fused:.2f}x)")
     ms = time_onnx(shipped)
     print(f"contextual step, batch 1, shipped, ONNX Runtime (ctxctrl export): {ms:.3f} ms ({nmpc / ms:.1f}x the NMPC)")
-    ms = min(batches[1000])  # the faster of the two steps
+    ms = min(batches[1000])  # the fastest of the three steps
     print(f"contextual step, 1000 plants in one batch, shipped, window full: {ms:.2f} ms = {ms * 1e3 / 1000:.2f} us "
           f"per plant-step (target <= 2 us)")
 

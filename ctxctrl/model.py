@@ -97,9 +97,13 @@ class KVCache:
         visible = (age <= self.t) & (age < self.n_ctx)
         self.bias = torch.where(visible, -self.slopes * age, float("-inf"))  # (H, S)
         self.slot = torch.as_tensor(self.t % self.slots, device=self.slot_index.device).reshape(1)  # (1,)
-        # slots written so far: until the ring wraps, the eager attention can skip the empty ones
-        self.width = self.slots if self.fixed_shape else min(self.t + 1, self.slots)
-        self.bias = self.bias[:, :self.width]  # (H, W)
+        # the slots the eager attention reads: until the ring wraps, the visible ones are the contiguous
+        # last n_ctx samples (training keeps a slot per sample: a 400-s episode reads 100 slots, not 400)
+        if self.fixed_shape or self.wrapped:
+            self.window = slice(0, self.slots)
+        else:
+            self.window = slice(max(0, self.t + 1 - self.n_ctx), self.t + 1)
+        self.bias = self.bias[:, self.window]  # (H, W)
 
     def attend(self, layer: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """Store this sample's ``k, v (B, H, hd)`` in ``layer``'s slot, attend with ``q (B, H, hd)`` -> ``(B, H, hd)``."""
@@ -111,8 +115,8 @@ class KVCache:
             self.values = self.values.index_copy(0, at, self.values[layer].index_copy(2, self.slot, v[:, :, None])[None])
         else:
             self.write(layer, k, v)
-        w = self.width
-        return self.kernels.forward(q, self.keys[layer, :, :, :w], self.values[layer, :, :, :w], self.bias,
+        w = self.window
+        return self.kernels.forward(q, self.keys[layer, :, :, w], self.values[layer, :, :, w], self.bias,
                                     self.scale)[0]
 
     def write(self, layer: int, k: torch.Tensor, v: torch.Tensor) -> None:
@@ -124,8 +128,8 @@ class KVCache:
 def cached_attention(q, keys, values, bias, scale):
     """One query ``q (B, H, hd)`` against the cached ``keys, values (B, H, W, hd)`` with ALiBi ``bias (H, W)``.
 
-    ``W`` is the number of slots in use (all ``S`` once the ring has wrapped); ``bias`` is ``-inf`` where a
-    slot is not visible. Returns the output ``(B, H, hd)`` and the attention weights ``(B, H, W)``.
+    ``W`` is the number of slots read (the window of the last ``n_ctx`` samples until the ring wraps, all
+    ``S`` slots after); ``bias`` is ``-inf`` where a slot is not visible. Returns the output ``(B, H, hd)`` and the attention weights ``(B, H, W)``.
     """
     # one query against W slots of hd = C / H numbers: broadcast products beat batched matmuls on CPU
     scores = (keys * q[:, :, None]).sum(-1) * scale + bias  # (B, H, W)
@@ -145,12 +149,12 @@ class _CachedAttention(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, q, k, v, cache: KVCache, layer: int):
-        w = cache.width
+        w = cache.window
         cache.write(layer, k, v)
-        y, p = cache.kernels.forward(q, cache.keys[layer, :, :, :w], cache.values[layer, :, :, :w], cache.bias,
+        y, p = cache.kernels.forward(q, cache.keys[layer, :, :, w], cache.values[layer, :, :, w], cache.bias,
                                      cache.scale)
         ctx.save_for_backward(q, p)
-        ctx.cache, ctx.layer, ctx.slot, ctx.t, ctx.width = cache, layer, cache.slot, cache.t, w
+        ctx.cache, ctx.layer, ctx.slot, ctx.t, ctx.window = cache, layer, cache.slot, cache.t, w
         return y
 
     @staticmethod
@@ -162,16 +166,18 @@ class _CachedAttention(torch.autograd.Function):
                                "backward pass needs: start the state with slots >= the episode length")
         if cache.key_grads is None:
             cache.key_grads, cache.value_grads = torch.zeros_like(cache.keys), torch.zeros_like(cache.values)
-        w = ctx.width
-        keys, values = cache.keys[layer, :, :, :w], cache.values[layer, :, :, :w]  # (B, H, W, hd)
-        key_grads, value_grads = cache.key_grads[layer, :, :, :w], cache.value_grads[layer, :, :, :w]
+        w = ctx.window
+        keys, values = cache.keys[layer, :, :, w], cache.values[layer, :, :, w]  # (B, H, W, hd)
+        key_grads, value_grads = cache.key_grads[layer, :, :, w], cache.value_grads[layer, :, :, w]
         last = cache.backward_t[layer]
         if last is not None and ctx.t >= last:  # samples come in decreasing order: a new backward pass
             cache.key_grads[layer].zero_()
             cache.value_grads[layer].zero_()
         cache.backward_t[layer] = ctx.t
         dq = cache.kernels.backward(q, p, dy, keys, values, key_grads, value_grads, cache.scale)
-        return dq, key_grads.index_select(2, slot)[:, :, 0], value_grads.index_select(2, slot)[:, :, 0], None, None
+        own = (cache.key_grads[layer].index_select(2, slot)[:, :, 0],  # this sample's complete gradients
+               cache.value_grads[layer].index_select(2, slot)[:, :, 0])
+        return dq, *own, None, None
 
 
 def cached_attention_backward(q, p, dy, keys, values, key_grads, value_grads, scale):

@@ -6,7 +6,7 @@ import torch
 from ctxctrl import compiled
 from ctxctrl.controllers.contextual import ContextualController
 from ctxctrl.model import ContextualControllerModel, ControllerConfig
-from ctxctrl.plant import sample_plants
+from ctxctrl.plant import INPUT_HIGH, INPUT_LOW, sample_plants
 from ctxctrl.references import random_step_references
 from ctxctrl.simulate import closed_loop
 
@@ -79,16 +79,25 @@ def test_compiling_fails_the_eager_step_runs_with_a_notice(model, tmp_path, monk
     assert list(tmp_path.iterdir()) == []
 
 
-def test_large_batches_run_eager_without_compiling(model, monkeypatch):
-    """Past COMPILED_MAX_BATCH the compiled step would be slower than eager: nothing is compiled."""
+def test_large_batches_run_eager_with_fused_attention(model, monkeypatch):
+    """Past COMPILED_MAX_BATCH the compiled step would be slower: no package is built, the eager step runs
+    with the fused attention kernels, and the loop is the plain eager one's."""
+    from ctxctrl import model as model_mod
     from ctxctrl.controllers import contextual
 
     built = []  # batch sizes a compiled step was made for (compiled or loaded from the cache)
     monkeypatch.setattr(contextual, "CompiledStep", lambda model, batch: built.append(batch))
     ctrl = ContextualController(model, compile=True)
     plants = sample_plants(contextual.COMPILED_MAX_BATCH + 1, 0.05, seed=1)
-    traj = closed_loop(ctrl, plants, random_step_references(len(plants.theta), 5, seed=2))
-    assert built == [] and ctrl._compiled is None and not traj.diverged.any()
+    r = random_step_references(len(plants.theta), 30, seed=2)  # past the context: the window slides
+    eager = closed_loop(ContextualController(model), plants, r)
+    assert not closed_loop(ctrl, plants, r).diverged.any()
+    assert built == [] and ctrl._compiled is None
+    assert ctrl._state["cache"].kernels is model_mod.compiled_kernels() is not None
+    ctrl.reset(len(plants.theta))  # on the eager loop's measurements: the same inputs, sample by sample
+    for k in range(r.shape[1]):
+        u = ctrl.step(r[:, k], eager.y[:, k], u_prev=eager.u[:, k - 1] if k else None)
+        np.testing.assert_allclose(np.clip(u, INPUT_LOW, INPUT_HIGH), eager.u[:, k], rtol=1e-5, atol=1e-4)
 
 
 def test_a_failing_package_mid_episode_hands_over_to_the_eager_step(model, cache, capsys):

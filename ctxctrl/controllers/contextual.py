@@ -15,7 +15,7 @@ import torch
 
 from ..compiled import CompiledStep
 from ..files import atomic_torch_save
-from ..model import ContextualControllerModel, ControllerConfig, fallback_notice
+from ..model import EAGER_KERNELS, ContextualControllerModel, ControllerConfig, compiled_kernels, fallback_notice
 from ..plant import saturate
 from ..settings import check_model_settings
 from .base import Controller
@@ -129,7 +129,8 @@ class ContextualController(Controller):
     ``compile=True`` runs the same step compiled ahead of time by AOTInductor (:mod:`ctxctrl.compiled`;
     several times faster at small batches, see ``benchmarks/bench_train.py``): the first reset to a batch size compiles it,
     15-30 s on this CPU, and stores it on disk, so later processes load it in milliseconds. Batches larger
-    than ``COMPILED_MAX_BATCH`` run eager, which is faster there. If compiling or running it fails (no
+    than ``COMPILED_MAX_BATCH`` run the eager step with the attention kernels fused by inductor, which is
+    faster there (3 x the plain eager step at 1000 plants). If compiling or running it fails (no
     C++ compiler, an unsupported platform) the eager step runs on and one line says why; on a CUDA device
     (the package is CPU code) the eager step runs from the start, with that line.
     """
@@ -155,6 +156,8 @@ class ContextualController(Controller):
             self._compiled_steps[batch_size] = self._compile(batch_size)
         with torch.no_grad():  # the PID origin is one forward of the model
             self._state = self.model.start(u0, fixed_shape=self._compiled is not None)
+        if self.compile and self._compiled is None:  # a large batch: eager, with the fused attention kernels
+            self._state["cache"].kernels = compiled_kernels() or EAGER_KERNELS
         self._u_applied = u0
 
     def _compile(self, batch_size: int) -> CompiledStep | None:
