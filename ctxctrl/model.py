@@ -206,12 +206,22 @@ def fallback_notice(what: str, exc: Exception) -> None:
     print(f"ctxctrl: {what} unavailable ({type(exc).__name__}: {str(exc)[:120]}); using eager", file=sys.stderr)
 
 
+#: graphs dynamo may compile per attention kernel before it runs new patterns eager (its default: 8)
+KERNEL_RECOMPILE_LIMIT = 64
+
+
 @functools.lru_cache(maxsize=None)
 def compiled_kernels() -> AttentionKernels | None:
     """The attention kernels fused by inductor (they read each cached key and value once per pass), compiled
     once per process for any window width (dynamic shapes; inductor caches the code on disk); None, with
     one line on stderr, where compiling fails (no C++ compiler, an unsupported platform)."""
+    # Dynamic shapes still compile one graph per pattern of the window (batch or width 1, all slots or a
+    # slice of them, another slot count): a process that trains several stages and then serves several
+    # batch sizes needs more than dynamo's default of 8 per function, past which it runs them eager.
     try:
+        import torch._dynamo
+
+        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, KERNEL_RECOMPILE_LIMIT)
         fwd = torch.compile(cached_attention, dynamic=True)
         bwd = torch.compile(cached_attention_backward, dynamic=True)
         b, h, w, hd = 2, 2, 3, 4  # compile now, not in the middle of a rollout

@@ -160,3 +160,23 @@ def test_closed_loop_gradient_through_the_cache_is_exact():
     g_full = torch.autograd.grad(torch.stack(us, 1).pow(2).sum(), params)
     for a, b in zip(g_cache, g_full):
         torch.testing.assert_close(a, b, rtol=1e-7, atol=1e-9)
+
+
+def test_fused_attention_stays_compiled_across_many_window_patterns():
+    """Each pattern of the window (batch or width 1, all slots or a slice, another slot count) compiles a
+    graph of its own; more than dynamo's default 8 of them still run compiled, with eager's results."""
+    from torch._dynamo.utils import counters
+
+    from ctxctrl.model import cached_attention, compiled_kernels
+
+    kernels = compiled_kernels()
+    assert kernels is not None
+    torch.manual_seed(0)
+    before = sum(counters["unimplemented"].values())
+    for b, slots, lo, hi in [(1, 4, 0, 1), (1, 4, 0, 3), (1, 4, 0, 4), (1, 6, 2, 6), (3, 4, 0, 1), (3, 4, 0, 3),
+                             (3, 4, 0, 4), (3, 6, 2, 6), (3, 7, 0, 7), (5, 9, 3, 8)]:
+        buf = torch.randn(2, b, 2, slots, 4)
+        q, bias = torch.randn(b, 2, 4), torch.randn(2, slots)[:, lo:hi]
+        k, v = buf[0, :, :, lo:hi], buf[1, :, :, lo:hi]
+        torch.testing.assert_close(kernels.forward(q, k, v, bias, 0.5), cached_attention(q, k, v, bias, 0.5))
+    assert sum(counters["unimplemented"].values()) == before  # no pattern fell back for the recompile limit
