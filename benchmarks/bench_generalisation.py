@@ -57,7 +57,8 @@ def scenarios(n: int, length: int = 300) -> dict:
         "F1 +30 % at 100 s": dict(reference=steps, disturbances=DisturbanceSchedule([(100.0, "F1", 0.3)])),
         "X1 -30 % at 100 s, paper's noise": dict(reference=steps, noise=PAPER_NOISE,
                                                  disturbances=DisturbanceSchedule([(100.0, "X1", -0.3)])),
-        "initial X2 in 15-30 %": dict(reference=steps, initial=sample_initial_conditions(n, seed=4, x2_range=(15.0, 30.0))),
+        "initial X2 in 15-30 %": dict(reference=steps,
+                                      initial=sample_initial_conditions(n, seed=4, x2_range=(15.0, 30.0))),
     }
 
 

@@ -129,7 +129,8 @@ def cached_attention(q, keys, values, bias, scale):
     """One query ``q (B, H, hd)`` against the cached ``keys, values (B, H, W, hd)`` with ALiBi ``bias (H, W)``.
 
     ``W`` is the number of slots read (the window of the last ``n_ctx`` samples until the ring wraps, all
-    ``S`` slots after); ``bias`` is ``-inf`` where a slot is not visible. Returns the output ``(B, H, hd)`` and the attention weights ``(B, H, W)``.
+    ``S`` slots after); ``bias`` is ``-inf`` where a slot is not visible. Returns the output ``(B, H, hd)``
+    and the attention weights ``(B, H, W)``.
     """
     # one query against W slots of hd = C / H numbers: broadcast products beat batched matmuls on CPU
     scores = (keys * q[:, :, None]).sum(-1) * scale + bias  # (B, H, W)

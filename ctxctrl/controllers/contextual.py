@@ -130,9 +130,10 @@ class ContextualController(Controller):
     several times faster at small batches, see ``benchmarks/bench_train.py``): the first reset to a batch size compiles it,
     15-30 s on this CPU, and stores it on disk, so later processes load it in milliseconds. Batches larger
     than ``COMPILED_MAX_BATCH`` run the eager step with the attention kernels fused by inductor, which is
-    faster there (2.1 x the plain eager step at 1000 plants, 1.8 x at 128: ``benchmarks/bench_train.py``). If compiling or running it fails (no
-    C++ compiler, an unsupported platform) the eager step runs on and one line says why; on a CUDA device
-    (the package is CPU code) the eager step runs from the start, with that line.
+    faster there (2.1 x the plain eager step at 1000 plants, 1.8 x at 128: ``benchmarks/bench_train.py``).
+    If compiling or running it fails (no C++ compiler, an unsupported platform) the eager step runs on
+    and one line says why; on a CUDA device (the package is CPU code) the eager step runs from the start,
+    with that line.
     """
 
     name = "contextual"
