@@ -1,0 +1,50 @@
+"""Where the noise-free gap to the oracle NMPC lies: the first samples after switch-on, or the tracking.
+
+Every episode starts from the paper's initial condition (the nominal plant's steady state) on a plant whose
+constants differ by up to ±5 %, so each plant drifts from sample 0 on in its own direction. The oracle
+NMPC knows the constants and holds the plant from the first input; any controller that does not know them
+(the contextual controller, the PID) chooses its first input before the plant has shown anything, and
+meets the drift one sample later. The identified NMPC knows the constants identified from an open-loop
+experiment beforehand.
+
+Runs ``ctxctrl evaluate``'s noise-free section (same plants, references and seeds) and prints per
+controller the median M-RMSE [%] over the whole episode, from 5 s and from 10 s on, the median |y - y_d|
+at sample 1 [%], and the share of the squared error in the first 5 samples.
+"""
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from ctxctrl.evaluate import noise_free_comparison
+
+WINDOWS = (0, 5, 10)  #: first sample [s] of each M-RMSE column
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--plants", type=int, default=100, help="plants (ctxctrl evaluate: --noise-free-plants)")
+    p.add_argument("--seed", type=int, default=0, help="ctxctrl evaluate's base seed (the section uses seed + 1)")
+    p.add_argument("--controllers", default="contextual,nmpc-oracle-10,nmpc-id-10,pid")
+    p.add_argument("--workers", type=int, default=2, help="NMPC worker processes")
+    args = p.parse_args(argv)
+    res = noise_free_comparison(args.controllers.split(","), n_plants=args.plants, seed=args.seed + 1,
+                                workers=args.workers)
+    rows = {}
+    for name, t in res.trajectories.items():
+        se = (t.y_true - t.y_d) ** 2
+        rows[name] = [np.median(t.window_m_rmse(start)) for start in WINDOWS]
+        rows[name] += [np.median(np.abs(t.y_true[:, 1] - t.y_d[:, 1])), se[:, :5].sum() / se.sum()]
+    oracle = next((v for k, v in rows.items() if "oracle" in k.lower()), None)
+    print("| controller | " + " | ".join(f"M-RMSE from {s} s [%]" for s in WINDOWS)
+          + " | abs(y - y_d) at 1 s [%] | share of the squared error in 0-4 s |")
+    print("|---|" + "---|" * (len(WINDOWS) + 2))
+    for name, v in rows.items():
+        cells = [f"{x:.4f}" + (f" ({x / o:.2f} x oracle)" if oracle is not None else "")
+                 for x, o in zip(v[:len(WINDOWS)], oracle or v)]
+        print(f"| {name} | " + " | ".join(cells) + f" | {v[-2]:.3f} | {v[-1]:.0%} |")
+
+
+if __name__ == "__main__":
+    main()
