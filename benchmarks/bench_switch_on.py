@@ -7,9 +7,10 @@ NMPC knows the constants and holds the plant from the first input; any controlle
 meets the drift one sample later. The identified NMPC knows the constants identified from an open-loop
 experiment beforehand.
 
-Runs ``ctxctrl evaluate``'s noise-free section (same plants, references and seeds) and prints per
-controller the median M-RMSE [%] over the whole episode, from 5 s and from 10 s on, the median |y - y_d|
-at sample 1 [%], and the share of the squared error in the first 5 samples.
+Runs ``ctxctrl evaluate``'s noise-free section, or with ``--section paper`` its paper protocol (the
+paper's noise; same plants, references and seeds), and prints per controller the median M-RMSE [%] (of
+the true output) over the whole episode, from 5 s and from 10 s on, the median |y - y_d| at sample 1 [%],
+and the share of the squared error in the first 5 samples.
 """
 from __future__ import annotations
 
@@ -17,20 +18,28 @@ import argparse
 
 import numpy as np
 
-from ctxctrl.evaluate import noise_free_comparison
+from ctxctrl.evaluate import noise_free_comparison, paper_protocol
 
 WINDOWS = (0, 5, 10)  #: first sample [s] of each M-RMSE column
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--plants", type=int, default=100, help="plants (ctxctrl evaluate: --noise-free-plants)")
-    p.add_argument("--seed", type=int, default=0, help="ctxctrl evaluate's base seed (the section uses seed + 1)")
-    p.add_argument("--controllers", default="contextual,nmpc-oracle-10,nmpc-id-10,pid")
+    p.add_argument("--section", choices=("noise-free", "paper"), default="noise-free")
+    p.add_argument("--plants", type=int, default=None,
+                   help="plants (default as ctxctrl evaluate: 100 noise-free, 20 for the paper protocol)")
+    p.add_argument("--seed", type=int, default=0, help="ctxctrl evaluate's base seed (noise-free uses seed + 1)")
+    p.add_argument("--controllers", default=None, help="comma-separated names (default: contextual, the "
+                   "oracle and identified NMPC N_H = 10, with the EKF for the paper protocol, and the PID)")
     p.add_argument("--workers", type=int, default=2, help="NMPC worker processes")
     args = p.parse_args(argv)
-    res = noise_free_comparison(args.controllers.split(","), n_plants=args.plants, seed=args.seed + 1,
-                                workers=args.workers)
+    if args.section == "paper":
+        names = args.controllers or "contextual,nmpc-oracle-10-ekf,nmpc-id-10-ekf,pid"
+        res = paper_protocol(names.split(","), n_plants=args.plants or 20, seed=args.seed, workers=args.workers)
+    else:
+        names = args.controllers or "contextual,nmpc-oracle-10,nmpc-id-10,pid"
+        res = noise_free_comparison(names.split(","), n_plants=args.plants or 100, seed=args.seed + 1,
+                                    workers=args.workers)
     rows = {}
     for name, t in res.trajectories.items():
         se = (t.y_true - t.y_d) ** 2
