@@ -16,11 +16,8 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
-
 from ctxctrl.evaluate import noise_free_comparison, paper_protocol
-
-WINDOWS = (0, 5, 10)  #: first sample [s] of each M-RMSE column
+from ctxctrl.reports import markdown_table
 
 
 def main(argv=None) -> None:
@@ -40,20 +37,13 @@ def main(argv=None) -> None:
         names = args.controllers or "contextual,nmpc-oracle-10,nmpc-id-10,pid"
         res = noise_free_comparison(names.split(","), n_plants=args.plants or 100, seed=args.seed + 1,
                                     workers=args.workers)
-    rows = {}
-    for name, t in res.trajectories.items():
-        se = (t.y_true - t.y_d) ** 2
-        rows[name] = [np.median(t.window_m_rmse(start)) for start in WINDOWS]
-        rows[name] += [np.median(np.abs(t.y_true[:, 1] - t.y_d[:, 1])), se[:, :5].sum() / se.sum()]
-    oracle = next((v for k, v in rows.items() if "oracle" in k.lower()), None)
-    print("| controller | " + " | ".join(f"M-RMSE from {s} s [%]" for s in WINDOWS)
-          + " | abs(y - y_d) at 1 s [%] | share of the squared error in 0-4 s |")
-    print("|---|" + "---|" * (len(WINDOWS) + 2))
-    for name, v in rows.items():
-        cells = [f"{x:.4f}" + (f" ({x / o:.2f} x oracle)" if oracle is not None else "")
-                 for x, o in zip(v[:len(WINDOWS)], oracle or v)]
-        print(f"| {name} | " + " | ".join(cells) + f" | {v[-2]:.3f} | {v[-1]:.0%} |")
-
+    table = res.switch_on_frame()  # ctxctrl.reports.ComparisonResult.switch_on_frame
+    windows = [c for c in table.columns if c.startswith("M-RMSE from")]
+    oracle = table[table.controller.str.contains("oracle")]
+    for c in windows:  # the ratio to the (first) oracle NMPC beside each figure
+        ref = float(oracle[c].iloc[0]) if len(oracle) else None
+        table[c] = [f"{v:.4f}" + (f" ({v / ref:.2f} x oracle)" if ref else "") for v in table[c]]
+    print(markdown_table(table))
 
 if __name__ == "__main__":
     main()

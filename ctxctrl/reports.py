@@ -22,9 +22,15 @@ from .evalfolder import FILE_SUFFIXES
 from .files import atomic_write_frame, atomic_write_text
 from .plant import PlantBatch
 from .results import comparison_figure, metrics_frame, style_figure
+from .settings import check_int
 
 __all__ = ["ComparisonResult", "RobustnessResult", "NoiseSweepResult", "LongRunResult", "DisturbanceResult",
-           "markdown_table", "jsonable", "write_html"]
+           "markdown_table", "jsonable", "write_html", "SWITCH_ON_S", "SWITCH_ON_STARTS"]
+
+#: the first seconds of an episode that :meth:`ComparisonResult.switch_on_frame` counts as the switch-on
+SWITCH_ON_S = 5
+#: window starts [s] of its M-RMSE columns: the whole episode, after the switch-on, and later
+SWITCH_ON_STARTS = (0, 5, 10)
 
 
 def _built_once(method):
@@ -118,6 +124,41 @@ class ComparisonResult:
                          "infeasible solves": float(np.nansum(inf)) if np.any(np.isfinite(inf)) else np.nan,
                          "episodes with infeasible": int(np.sum(inf > 0)) if np.any(np.isfinite(inf)) else np.nan,
                          "time per step [ms]": t.step_time_ms})
+        return pd.DataFrame(rows)
+
+    @property
+    def length(self) -> int:
+        """Samples per episode (0 without trajectories)."""
+        return next((t.y.shape[1] for t in self.trajectories.values()), 0)
+
+    @_built_once
+    def switch_on_frame(self, starts=SWITCH_ON_STARTS):
+        """Where the matching error lies, one row per controller: the median M-RMSE [%] (true output) from
+        each of ``starts`` [s] to the end of the episode, the median ``abs(y - y_d)`` at 1 s [%] (the first
+        sample the controller's first input acts on) and the share of the squared error in the first 5 s.
+
+        A plant whose constants differ from the nominal ones drifts from the nominal steady state the
+        episodes start at; only a controller that knows the constants beforehand (an oracle or identified
+        NMPC) can hold it from the first input, so the whole-episode figure mixes switch-on and tracking."""
+        import pandas as pd
+
+        starts = [check_int("start of an M-RMSE window [s]", s, 0) for s in starts]
+        if self.length <= max(starts + [SWITCH_ON_S]):
+            raise ValueError(f"the episodes have {self.length} samples; every window start {starts} [s] and the "
+                             f"{SWITCH_ON_S}-s switch-on must lie inside them")
+        rows = []
+        for name, t in self.trajectories.items():
+            ok = ~t.diverged
+            err = t.y_true[ok] - t.y_d[ok]
+            row = {"controller": name}
+            for start in starts:
+                row[f"M-RMSE from {start} s median [%]"] = float(np.median(t.window_m_rmse(start)[ok])) \
+                    if ok.any() else np.nan
+            total = float(np.sum(err ** 2))
+            row["abs(y - y_d) at 1 s median [%]"] = float(np.median(np.abs(err[:, 1]))) if ok.any() else np.nan
+            row[f"squared error in the first {SWITCH_ON_S} s [share]"] = \
+                float(np.sum(err[:, :SWITCH_ON_S] ** 2)) / total if total > 0 else np.nan
+            rows.append(row)
         return pd.DataFrame(rows)
 
     def markdown(self) -> str:

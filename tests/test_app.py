@@ -179,6 +179,8 @@ def test_benchmark_runs_a_small_noise_free_comparison(app):
     assert len(app.get("plotly_chart")) >= 1 and len(app.get("download_button")) == 3
     summary = next(d.value for d in app.dataframe if "controller" in d.value.columns)
     assert list(summary["controller"]) == ["PID"] and list(summary["infeasible solves"]) == ["–"]
+    switch_on = next(d.value for d in app.dataframe if "M-RMSE from 5 s median [%]" in d.value.columns)
+    assert list(switch_on["controller"]) == ["PID"]  # the switch-on table, beside the summary
 
 
 def test_benchmark_robustness_map(app):

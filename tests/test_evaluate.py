@@ -147,3 +147,20 @@ def test_two_names_for_one_controller_run_once_with_a_note():
                   np.full(8, 24.0), workers=1, nmpc_options={"state_estimate": "ekf"})
     assert len(res.trajectories) == 2
     assert any("nmpc-oracle-2-ekf skipped" in n for n in res.notes)
+
+
+def test_switch_on_frame_separates_the_first_seconds_from_the_tracking():
+    """The oracle holds the drifting plant from its first input; the PID meets the drift a sample later."""
+    res = evaluate.compare(("pid", "nmpc-oracle-3"), sample_plants(3, seed=4), np.full(15, 23.0), workers=1)
+    table = res.switch_on_frame().set_index("controller")
+    assert list(table.columns) == ["M-RMSE from 0 s median [%]", "M-RMSE from 5 s median [%]",
+                                   "M-RMSE from 10 s median [%]", "abs(y - y_d) at 1 s median [%]",
+                                   "squared error in the first 5 s [share]"]
+    summary = res.summary_frame().set_index("controller")
+    np.testing.assert_allclose(table["M-RMSE from 0 s median [%]"], summary.loc[table.index, "M-RMSE median [%]"])
+    assert table.loc["NMPC oracle N=3", "abs(y - y_d) at 1 s median [%]"] < 0.01
+    assert table.loc["PID", "abs(y - y_d) at 1 s median [%]"] > 0.1
+    share = table["squared error in the first 5 s [share]"]
+    assert ((share > 0) & (share <= 1)).all()
+    with pytest.raises(ValueError, match="15 samples"):
+        res.switch_on_frame(starts=(0, 20))

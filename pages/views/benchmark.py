@@ -5,6 +5,7 @@ import streamlit as st
 
 from ctxctrl import evaluate
 from ctxctrl.names import display_name
+from ctxctrl.reports import SWITCH_ON_STARTS
 from pages import (checkpoint_input, checkpoint_path, csv_download, dash_for_missing, download_name, error,
                    notify_when_done, out_of_range, remember, results_state, seed, show_figure, solver_turn,
                    valid_choice)
@@ -116,6 +117,13 @@ elif isinstance(result, (evaluate.RobustnessResult, evaluate.NoiseSweepResult)):
 else:
     st.subheader(result.title)
     st.dataframe(dash_for_missing(result.summary_frame()), hide_index=True, key="bench_summary", width="stretch")
+    if result.trajectories and result.length > SWITCH_ON_STARTS[-1]:
+        with st.expander("switch-on or tracking: where the error lies"):
+            st.markdown("The episodes start at the nominal plant's steady state, from which a perturbed plant "
+                        "drifts at once; only an NMPC that knows the plant's constants (oracle, identified) "
+                        "can hold it from its first input. M-RMSE from a later start separates the tracking "
+                        "from that switch-on.")
+            st.dataframe(result.switch_on_frame(), hide_index=True, key="bench_switch_on", width="stretch")
     if result.trajectories:
         tab_box, tab_band, tab_resp = st.tabs(["boxplots (Fig. 4)", "mean ± std bands (Fig. 6)",
                                                "responses (Fig. 5)"])
