@@ -44,11 +44,10 @@ def scenarios(n: int, length: int = 300) -> dict:
     """``{name: closed_loop keyword arguments}`` of the out-of-distribution scenarios, seeded."""
     t = np.arange(length)
     steps = random_step_references(n, length, seed=3)
-    wide = {lo: random_step_references(n, length, levels=(lo, hi), seed=3) for lo, hi in ((15.0, 30.0), (12.0, 35.0))}
     return {
         "steps 20-25 % (the training range)": dict(reference=steps),
-        "steps 15-30 %": dict(reference=wide[15.0]),
-        "steps 12-35 %": dict(reference=wide[12.0]),
+        "steps 15-30 %": dict(reference=random_step_references(n, length, levels=(15.0, 30.0), seed=3)),
+        "steps 12-35 %": dict(reference=random_step_references(n, length, levels=(12.0, 35.0), seed=3)),
         "ramp 20 -> 25 % over 100 s": dict(reference=np.tile(np.clip(20 + (t - 50) * 0.05, 20, 25), (n, 1))),
         "sine 22.5 ± 2 %, period 120 s": dict(reference=np.tile(22.5 + 2 * np.sin(2 * np.pi * t / 120), (n, 1))),
         "steps every 5-10 s": dict(reference=random_step_references(n, length, durations=(5, 10), seed=3)),

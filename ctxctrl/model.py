@@ -89,21 +89,21 @@ class KVCache:
 
     def advance(self, t: torch.Tensor | None = None) -> None:
         """Move to the next sample (or to sample ``t``, a 0-d int64 tensor, inside an exported graph): its
-        slot ``(1,)`` and the ALiBi bias ``(H, W)`` of every slot's age."""
+        slot ``(1,)``, the window of slots the attention reads and their ALiBi bias ``(H, W)`` from their ages."""
         self.t = self.t + 1 if t is None else t
         self.wrapped = bool(self.t >= self.slots) if t is None else False  # reused slots: no backward any more
-        age = (self.t + self.slots - self.slot_index) % self.slots  # (S,) samples since written (operands >= 0:
-        # exporters' integer modulo may follow the sign of the dividend)
-        visible = (age <= self.t) & (age < self.n_ctx)
-        self.bias = torch.where(visible, -self.slopes * age, float("-inf"))  # (H, S)
-        self.slot = torch.as_tensor(self.t % self.slots, device=self.slot_index.device).reshape(1)  # (1,)
         # the slots the eager attention reads: until the ring wraps, the visible ones are the contiguous
         # last n_ctx samples (training keeps a slot per sample: a 400-s episode reads 100 slots, not 400)
         if self.fixed_shape or self.wrapped:
             self.window = slice(0, self.slots)
         else:
             self.window = slice(max(0, self.t + 1 - self.n_ctx), self.t + 1)
-        self.bias = self.bias[:, self.window]  # (H, W)
+        index = self.slot_index[self.window]  # (W,)
+        age = (self.t + self.slots - index) % self.slots  # (W,) samples since written (operands >= 0:
+        # exporters' integer modulo may follow the sign of the dividend)
+        visible = (age <= self.t) & (age < self.n_ctx)
+        self.bias = torch.where(visible, -self.slopes * age, float("-inf"))  # (H, W)
+        self.slot = torch.as_tensor(self.t % self.slots, device=self.slot_index.device).reshape(1)  # (1,)
 
     def attend(self, layer: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """Store this sample's ``k, v (B, H, hd)`` in ``layer``'s slot, attend with ``q (B, H, hd)`` -> ``(B, H, hd)``."""

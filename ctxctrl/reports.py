@@ -131,33 +131,38 @@ class ComparisonResult:
         """Samples per episode (0 without trajectories)."""
         return next((t.y.shape[1] for t in self.trajectories.values()), 0)
 
+    def fits_switch_on(self, starts=SWITCH_ON_STARTS) -> bool:
+        """Whether the episodes are long enough for :meth:`switch_on_frame` with these window ``starts`` [s]."""
+        return self.length > max((*starts, SWITCH_ON_S))
+
     @_built_once
     def switch_on_frame(self, starts=SWITCH_ON_STARTS):
         """Where the matching error lies, one row per controller: the median M-RMSE [%] (true output) from
         each of ``starts`` [s] to the end of the episode, the median ``abs(y - y_d)`` at 1 s [%] (the first
-        sample the controller's first input acts on) and the share of the squared error in the first 5 s.
+        sample the controller's first input acts on) and the share of the squared error in the first
+        ``SWITCH_ON_S`` s, over the episodes that did not diverge.
 
         A plant whose constants differ from the nominal ones drifts from the nominal steady state the
         episodes start at; only a controller that knows the constants beforehand (an oracle or identified
         NMPC) can hold it from the first input, so the whole-episode figure mixes switch-on and tracking."""
         import pandas as pd
 
-        starts = [check_int("start of an M-RMSE window [s]", s, 0) for s in starts]
-        if self.length <= max(starts + [SWITCH_ON_S]):
-            raise ValueError(f"the episodes have {self.length} samples; every window start {starts} [s] and the "
-                             f"{SWITCH_ON_S}-s switch-on must lie inside them")
+        starts = tuple(check_int("start of an M-RMSE window [s]", s, 0) for s in starts)
+        if not self.fits_switch_on(starts):
+            raise ValueError(f"the episodes have {self.length} samples; every window start {list(starts)} [s] and "
+                             f"the {SWITCH_ON_S}-s switch-on must lie inside them")
+        windows = [f"M-RMSE from {start} s median [%]" for start in starts]
+        first, share = "abs(y - y_d) at 1 s median [%]", f"squared error in the first {SWITCH_ON_S} s [share]"
         rows = []
         for name, t in self.trajectories.items():
             ok = ~t.diverged
-            err = t.y_true[ok] - t.y_d[ok]
-            row = {"controller": name}
-            for start in starts:
-                row[f"M-RMSE from {start} s median [%]"] = float(np.median(t.window_m_rmse(start)[ok])) \
-                    if ok.any() else np.nan
-            total = float(np.sum(err ** 2))
-            row["abs(y - y_d) at 1 s median [%]"] = float(np.median(np.abs(err[:, 1]))) if ok.any() else np.nan
-            row[f"squared error in the first {SWITCH_ON_S} s [share]"] = \
-                float(np.sum(err[:, :SWITCH_ON_S] ** 2)) / total if total > 0 else np.nan
+            row = dict.fromkeys(["controller", *windows, first, share], np.nan) | {"controller": name}
+            if ok.any():
+                err = t.y_true[ok] - t.y_d[ok]  # (episodes that did not diverge, N) [%]
+                total = float(np.sum(err ** 2))
+                row.update(zip(windows, (float(np.median(t.window_m_rmse(start)[ok])) for start in starts)))
+                row[first] = float(np.median(np.abs(err[:, 1])))
+                row[share] = float(np.sum(err[:, :SWITCH_ON_S] ** 2)) / total if total > 0 else np.nan
             rows.append(row)
         return pd.DataFrame(rows)
 

@@ -162,5 +162,6 @@ def test_switch_on_frame_separates_the_first_seconds_from_the_tracking():
     assert table.loc["PID", "abs(y - y_d) at 1 s median [%]"] > 0.1
     share = table["squared error in the first 5 s [share]"]
     assert ((share > 0) & (share <= 1)).all()
+    assert res.fits_switch_on() and not res.fits_switch_on((0, 20))
     with pytest.raises(ValueError, match="15 samples"):
         res.switch_on_frame(starts=(0, 20))

@@ -32,8 +32,9 @@ CHECKPOINT_VERSION = 3
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "contextual" / "controller.pt"
 MAX_WEIGHT = 1e6  #: largest |weight| a loaded checkpoint may hold (trained ones stay far below)
 #: largest batch the compiled step runs (``compile=True``): it rewrites its ring buffers out of place every
-#: sample, which beyond a few dozen episodes costs more than it saves (``benchmarks/bench_train.py`` prints
-#: both steps at 8, 32, 128 and 1000 episodes; the README's Speed table has the figures)
+#: sample, which beyond a few dozen episodes costs more than it saves; larger batches run the eager step with
+#: the fused attention kernels (``benchmarks/bench_train.py`` prints the three at 8, 32, 128 and 1000
+#: episodes; the README's Speed table has the figures)
 COMPILED_MAX_BATCH = 32
 
 

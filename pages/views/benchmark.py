@@ -5,7 +5,6 @@ import streamlit as st
 
 from ctxctrl import evaluate
 from ctxctrl.names import display_name
-from ctxctrl.reports import SWITCH_ON_STARTS
 from pages import (checkpoint_input, checkpoint_path, csv_download, dash_for_missing, download_name, error,
                    notify_when_done, out_of_range, remember, results_state, seed, show_figure, solver_turn,
                    valid_choice)
@@ -117,7 +116,7 @@ elif isinstance(result, (evaluate.RobustnessResult, evaluate.NoiseSweepResult)):
 else:
     st.subheader(result.title)
     st.dataframe(dash_for_missing(result.summary_frame()), hide_index=True, key="bench_summary", width="stretch")
-    if result.trajectories and result.length > SWITCH_ON_STARTS[-1]:
+    if result.fits_switch_on():
         with st.expander("switch-on or tracking: where the error lies"):
             st.markdown("The episodes start at the nominal plant's steady state, from which a perturbed plant "
                         "drifts at once; only an NMPC that knows the plant's constants (oracle, identified) "
