@@ -6,12 +6,12 @@ Groups:
 - references: :data:`REFERENCE_MODEL`, :func:`random_step_references`, :func:`step_reference`
 - simulation: :func:`closed_loop`, :func:`open_loop`, :class:`Noise`, :data:`PAPER_NOISE`
 - results: :class:`Trajectory`, :func:`metrics_frame`, :func:`comparison_figure`
-- controllers: :class:`Controller`, :class:`ConstantInput`, :class:`PID`, :class:`NMPC`,
+- controllers: :class:`Controller`, :class:`ConstantInput`, :class:`Handover`, :class:`PID`, :class:`NMPC`,
   :class:`ContextualController` and :func:`load_controller` (the shipped trained controller by default)
 - experiments (submodules): :mod:`ctxctrl.identify`, :mod:`ctxctrl.evaluate` (controllers by name in
   :mod:`ctxctrl.registry`, result objects in :mod:`ctxctrl.reports`), :mod:`ctxctrl.reproduce`
 """
-from .controllers import ConstantInput, Controller
+from .controllers import ConstantInput, Controller, Handover
 from .controllers.contextual import ContextualController, load_controller
 from .controllers.nmpc import NMPC
 from .controllers.pid import PID
@@ -29,5 +29,5 @@ __all__ = [
     "ReferenceModel", "REFERENCE_MODEL", "random_step_references", "step_reference",
     "Noise", "PAPER_NOISE", "closed_loop", "open_loop",
     "Trajectory", "metrics_frame", "comparison_figure",
-    "Controller", "ConstantInput", "PID", "NMPC", "ContextualController", "load_controller",
+    "Controller", "ConstantInput", "Handover", "PID", "NMPC", "ContextualController", "load_controller",
 ]

@@ -20,7 +20,7 @@ import numpy as np
 from ..plant import InitialConditions, paper_initial_conditions
 from ..settings import MAX_SIZE, check_int
 
-__all__ = ["Controller", "ConstantInput"]
+__all__ = ["Controller", "ConstantInput", "Handover"]
 
 
 class Controller:
@@ -65,3 +65,35 @@ class ConstantInput(Controller):
     def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
         self._check_step(r, y)
         return self.u_prev.copy()
+
+
+class Handover(Controller):
+    """``first`` for the first ``at`` samples, ``then`` from sample ``at`` on (a switch from one controller
+    to another at a fixed time, e.g. from a controller that does not know the plant to an oracle).
+
+    Both are reset with the same information; ``then`` is stepped at every sample with the input the plant
+    actually received, so it takes over with its state (estimate, integrator, context) up to date; ``first``
+    is not stepped after the handover.
+    """
+
+    def __init__(self, first: Controller, then: Controller, at: int = 1, name: str | None = None):
+        for label, c in (("first", first), ("then", then)):
+            if not (callable(getattr(c, "reset", None)) and callable(getattr(c, "step", None))):
+                raise ValueError(f"Handover: {label} must be a controller (reset and step); got {c!r}")
+        self.first, self.then = first, then
+        self.at = check_int("at (the sample the handover happens at)", at, 0, MAX_SIZE["episode_length"])
+        self.name = name or f"{first.name}, then {then.name} from {self.at} s"
+
+    def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
+        super().reset(batch_size, u_prev=u_prev, plants=plants)
+        for c in (self.first, self.then):
+            c.reset(batch_size, u_prev=self.u_prev, plants=plants)
+        self.k = 0
+
+    def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
+        r, y = self._check_step(r, y)
+        u = self.then.step(r, y, u_prev=u_prev, x=x)
+        if self.k < self.at:
+            u = self.first.step(r, y, u_prev=u_prev, x=x)
+        self.k += 1
+        return np.asarray(u, dtype=float)
