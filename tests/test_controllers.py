@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from ctxctrl import PID, ConstantInput, Handover, closed_loop, sample_plants, step_reference
+from ctxctrl import PID, ConstantInput, Controller, Handover, closed_loop, sample_plants, step_reference
 
 
 def test_handover_applies_the_first_controller_before_and_the_second_from_the_handover_sample():
@@ -15,6 +15,33 @@ def test_handover_applies_the_first_controller_before_and_the_second_from_the_ha
     assert not np.allclose(held.u[:, 4:], pid.u[:, 4:])   # ...on the error the held input left behind
     at_zero = closed_loop(Handover(ConstantInput(), PID(), at=0), plants, ref)
     np.testing.assert_allclose(at_zero.u, pid.u)  # handover at 0: the second controller all along
+
+
+class _Recorder(Controller):
+    """Asks for 500 kPa / kg/min (beyond the range) and records the applied inputs it is told."""
+
+    def reset(self, batch_size, *, u_prev=None, plants=None):
+        super().reset(batch_size, u_prev=u_prev, plants=plants)
+        self.told = []
+
+    def step(self, r, y, *, u_prev=None, x=None):
+        self._check_step(r, y)
+        self.told.append(np.array(u_prev))
+        return np.full((self.batch_size, 2), 500.0)
+
+
+def test_handover_called_by_hand_tells_both_controllers_the_last_input_saturated():
+    first, then = _Recorder(), _Recorder()
+    h = Handover(first, then, at=1)
+    h.reset(2, u_prev=[[150.0, 200.0], [160.0, 210.0]])
+    for _ in range(3):
+        h.step([22.0, 22.0], [25.0, 25.0])
+    np.testing.assert_array_equal(first.told[0], [[150.0, 200.0], [160.0, 210.0]])
+    assert len(first.told) == 1  # not stepped after the handover
+    np.testing.assert_array_equal(then.told[0], first.told[0])
+    np.testing.assert_array_equal(then.told[1], np.full((2, 2), 400.0))  # the first's 500, saturated
+    h.step([22.0, 22.0], [25.0, 25.0], u_prev=[[100.0, 100.0], [120.0, 130.0]])  # the runner's applied input wins
+    np.testing.assert_array_equal(then.told[-1], [[100.0, 100.0], [120.0, 130.0]])
 
 
 def test_handover_refuses_what_is_not_a_controller_and_a_negative_sample():

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..plant import InitialConditions, paper_initial_conditions
+from ..plant import InitialConditions, paper_initial_conditions, saturate
 from ..settings import MAX_SIZE, check_int
 
 __all__ = ["Controller", "ConstantInput", "Handover"]
@@ -72,8 +72,8 @@ class Handover(Controller):
     to another at a fixed time, e.g. from a controller that does not know the plant to an oracle).
 
     Both are reset with the same information; ``then`` is stepped at every sample with the input the plant
-    actually received, so it takes over with its state (estimate, integrator, context) up to date; ``first``
-    is not stepped after the handover.
+    actually received (called by hand without ``u_prev``: the last input, saturated), so it takes over with
+    its state (estimate, integrator, context) up to date; ``first`` is not stepped after the handover.
     """
 
     def __init__(self, first: Controller, then: Controller, at: int = 1, name: str | None = None):
@@ -89,11 +89,15 @@ class Handover(Controller):
         for c in (self.first, self.then):
             c.reset(batch_size, u_prev=self.u_prev, plants=plants)
         self.k = 0
+        self._u_applied = self.u_prev
 
     def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
         r, y = self._check_step(r, y)
-        u = self.then.step(r, y, u_prev=u_prev, x=x)
+        applied = self._u_applied if u_prev is None else np.reshape(np.asarray(u_prev, dtype=float), (-1, 2))
+        u = self.then.step(r, y, u_prev=applied, x=x)
         if self.k < self.at:
-            u = self.first.step(r, y, u_prev=u_prev, x=x)
+            u = self.first.step(r, y, u_prev=applied, x=x)
         self.k += 1
-        return np.asarray(u, dtype=float)
+        u = np.asarray(u, dtype=float)
+        self._u_applied = saturate(u)
+        return u
