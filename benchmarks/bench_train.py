@@ -128,11 +128,11 @@ def time_batches(config: ControllerConfig, batches, steps: int = 20) -> dict:
         e = torch.full((batch,), 0.1)
         u = torch.tensor(config.u_nominal).expand(batch, 2).contiguous()
         times = []
+        fused = compiled_kernels() or EAGER_KERNELS
         for step, fixed_shape, kernels in ((CompiledStep(model, batch), True, EAGER_KERNELS),
-                                           (model.step, False, EAGER_KERNELS), (model.step, False, compiled_kernels())):
+                                           (model.step, False, EAGER_KERNELS), (model.step, False, fused)):
             with torch.inference_mode():
-                state, ts = model.start(u, fixed_shape=fixed_shape), []
-                state["cache"].kernels = kernels
+                state, ts = model.start(u, fixed_shape=fixed_shape, kernels=kernels), []
                 for _ in range(config.n_ctx + steps):
                     t0 = time.perf_counter()
                     step(e, u, state)

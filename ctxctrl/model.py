@@ -77,7 +77,7 @@ class KVCache:
         self.slot = self.bias = None
         self.fixed_shape = fixed_shape  # attend over all slots every sample (same shapes: compilable)
         self.functional = functional  # write out of place (DeployableStep: exporters see a pure graph)
-        self.kernels = EAGER_KERNELS  # the attention kernels (a compiled rollout sets compiled_kernels())
+        self.kernels = EAGER_KERNELS  # the attention kernels (ContextualControllerModel.start may fuse them)
 
     @classmethod
     def empty(cls, n_layer: int, batch: int, n_head: int, head_dim: int, slots: int, n_ctx: int,
@@ -468,16 +468,19 @@ class ContextualControllerModel(nn.Module):
         o = self.transformer(tokens)
         return u_init[:, None] + self.u_scale * self.pid(o, tokens[..., :1], self.origin(u_init))
 
-    def start(self, u_init: torch.Tensor, slots: int | None = None, fixed_shape: bool = False) -> dict:
+    def start(self, u_init: torch.Tensor, slots: int | None = None, fixed_shape: bool = False,
+              kernels: AttentionKernels = EAGER_KERNELS) -> dict:
         """Incremental state (KV cache, PID sums) for a batch starting from ``u_{-1} = u_init (B, 2)``.
 
         ``slots``: KV-cache length, default ``n_ctx``; training needs one slot per sample of the episode.
         ``fixed_shape``: every step has the same shapes (compilable: ``ContextualController(compile=True)``).
+        ``kernels``: the attention kernels the cache calls (:func:`compiled_kernels` for the fused ones).
         """
         pid = {"sum": torch.zeros_like(u_init[:, :1]), "prev": torch.full_like(u_init, float("nan")),
                "origin": self.origin(u_init)}
-        return {"cache": self.transformer.new_cache(u_init.shape[0], slots, fixed_shape), "pid": pid,
-                "u_init": u_init}
+        cache = self.transformer.new_cache(u_init.shape[0], slots, fixed_shape)
+        cache.kernels = kernels
+        return {"cache": cache, "pid": pid, "u_init": u_init}
 
     def step(self, e: torch.Tensor, u_prev: torch.Tensor, state: dict) -> torch.Tensor:
         """One sample: ``e_k (B,) [%]`` and the applied ``u_{k-1} (B, 2)`` -> ``u_k (B, 2)`` [kPa, kg/min].

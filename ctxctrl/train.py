@@ -272,8 +272,8 @@ class ClosedLoopRollout(nn.Module):
         The controller sees ``y + v``; the returned output is the true one (the loss measures the plant).
         """
         n = r.shape[1]
-        state = self.model.start(u_init, slots=max(n, self.model.config.n_ctx))  # a slot per sample
-        state["cache"].kernels = self.kernels
+        slots = max(n, self.model.config.n_ctx)  # a slot per sample
+        state = self.model.start(u_init, slots=slots, kernels=self.kernels)
         x, u_prev, ys, us = x0, u_init, [], []
         for k in range(n):
             y = x[:, 0]

@@ -156,10 +156,10 @@ class ContextualController(Controller):
         u0 = torch.as_tensor(self.u_prev, dtype=torch.float32, device=self.device)
         if self.compile and batch_size not in self._compiled_steps:
             self._compiled_steps[batch_size] = self._compile(batch_size)
+        # eager where no package runs (a large batch, or compiling failed): with the fused attention kernels
+        kernels = (compiled_kernels() or EAGER_KERNELS) if self.compile and self._compiled is None else EAGER_KERNELS
         with torch.no_grad():  # the PID origin is one forward of the model
-            self._state = self.model.start(u0, fixed_shape=self._compiled is not None)
-        if self.compile and self._compiled is None:  # a large batch: eager, with the fused attention kernels
-            self._state["cache"].kernels = compiled_kernels() or EAGER_KERNELS
+            self._state = self.model.start(u0, fixed_shape=self._compiled is not None, kernels=kernels)
         self._u_applied = u0
 
     def _compile(self, batch_size: int) -> CompiledStep | None:
