@@ -12,42 +12,40 @@ paper's noise; same plants, references and seeds), and prints per controller the
 the true output) over the whole episode, from 5 s and from 10 s on, the median |y - y_d| at sample 1 [%],
 and the share of the squared error in the first 5 samples.
 
-With ``--handover`` (noise-free only) it also bounds what knowing the constants from the start is worth:
-the oracle NMPC N_H = 10 that takes over after the first 1, 2 or 5 inputs came from a controller that does
-not know the plant (the nominal-model NMPC N_H = 10, the best plant-agnostic model-based input, or the
-contextual controller), on the same episodes. No controller without the constants can do better than the
-best such row at its handover sample; the gap of the 1-s row to the oracle is what sample 0 costs.
+With ``--handover`` (noise-free only) it also prices the information the oracle has at sample 0: the
+oracle NMPC N_H = 10 taking over after the first 1, 2 or 5 inputs came from a controller that does not
+know the plant (the nominal-model NMPC N_H = 10 with the true state, the best plant-agnostic model-based
+input at hand, or the contextual controller), on the same episodes, in the same table. The 1-s rows are
+what a controller that knew every constant exactly after its first input would score.
 """
 from __future__ import annotations
 
 import argparse
 
-import numpy as np
-
 from ctxctrl import Handover, closed_loop, load_controller, nominal_plant
 from ctxctrl.controllers.nmpc import NMPC, oracle_nmpc
-from ctxctrl.evaluate import noise_free_comparison, paper_protocol
+from ctxctrl.evaluate import ComparisonResult, noise_free_comparison, paper_protocol
 from ctxctrl.reports import markdown_table
 
 HANDOVER_AT = (1, 2, 5)  #: samples the plant-agnostic controller runs before the oracle takes over
 
 
-def handover_rows(result, contextual_path=None, at=HANDOVER_AT) -> list[dict]:
-    """Median M-RMSE [%] of the oracle NMPC N_H = 10 taking over after ``at`` samples of a controller that
-    does not know the constants, on ``result``'s episodes (noise-free, the paper's initial condition)."""
+def handover_result(result, contextual_path=None, at=HANDOVER_AT) -> ComparisonResult:
+    """The oracle NMPC N_H = 10 taking over after ``at`` samples of a controller that does not know the
+    constants, on ``result``'s plants and references (noise-free, the paper's initial condition)."""
     reference = next(iter(result.trajectories.values())).r
-    firsts = {"nominal-model NMPC N=10": lambda: NMPC(10, constants=nominal_plant(), name="NMPC nominal N=10"),
-              "contextual": lambda: load_controller(contextual_path)}
-    rows = []
-    for label, make in firsts.items():
-        for k in at:
-            t = closed_loop(Handover(make(), oracle_nmpc(10), at=k), result.plants, reference)
-            ok = ~t.diverged
-            rows.append({"first inputs from": label, "oracle from [s]": k,
-                         "M-RMSE median [%]": float(np.median(t.m_rmse[ok])),
-                         "abs(y - y_d) at 1 s median [%]": float(np.median(np.abs(t.y_true[ok, 1] - t.y_d[ok, 1]))),
-                         "diverged": int(t.diverged.sum())})
-    return rows
+    oracle = oracle_nmpc(10)
+    firsts = (NMPC(10, constants=nominal_plant(), name="NMPC nominal N=10"), load_controller(contextual_path))
+    runs = [closed_loop(Handover(first, oracle, at=k), result.plants, reference) for first in firsts for k in at]
+    return ComparisonResult("handover to the oracle", {t.name: t for t in runs}, result.plants)
+
+
+def with_oracle_ratios(table, oracle_row):
+    """``table`` (a switch-on frame) with each M-RMSE column's ratio to ``oracle_row``'s beside its figures."""
+    for c in (c for c in table.columns if c.startswith("M-RMSE from")):
+        ref = float(oracle_row[c]) if oracle_row is not None else None
+        table[c] = [f"{v:.4f}" + (f" ({v / ref:.3f} x oracle)" if ref else "") for v in table[c]]
+    return table
 
 
 def main(argv=None) -> None:
@@ -74,21 +72,14 @@ def main(argv=None) -> None:
         res = noise_free_comparison(names.split(","), n_plants=args.plants or 100, seed=args.seed + 1,
                                     workers=args.workers, contextual_path=args.contextual)
     table = res.switch_on_frame()  # ctxctrl.reports.ComparisonResult.switch_on_frame
-    windows = [c for c in table.columns if c.startswith("M-RMSE from")]
-    oracle = table[table.controller.str.contains("oracle")]
-    for c in windows:  # the ratio to the (first) oracle NMPC beside each figure
-        ref = float(oracle[c].iloc[0]) if len(oracle) else None
-        table[c] = [f"{v:.4f}" + (f" ({v / ref:.2f} x oracle)" if ref else "") for v in table[c]]
-    print(markdown_table(table))
+    oracles = table[table.controller.str.contains("oracle")]
+    oracle_row = oracles.iloc[0] if len(oracles) else None  # the ratios are to the (first) oracle NMPC
+    print(markdown_table(with_oracle_ratios(table.copy(), oracle_row)))
     if args.handover:
-        import pandas as pd
-
-        ref = float(oracle["M-RMSE from 0 s median [%]"].iloc[0]) if len(oracle) else None
-        rows = pd.DataFrame(handover_rows(res, args.contextual))
-        if ref:
-            rows["x oracle"] = rows["M-RMSE median [%]"] / ref
         print("\nThe oracle NMPC N_H = 10 taking over after plant-agnostic inputs (same episodes):")
-        print(markdown_table(rows))
+        handover = handover_result(res, args.contextual).switch_on_frame()
+        print(markdown_table(with_oracle_ratios(handover, oracle_row)))
+
 
 if __name__ == "__main__":
     main()
