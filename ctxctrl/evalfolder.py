@@ -5,8 +5,13 @@ Layout: per section a prefix (:data:`SECTION_PREFIX`) and its files ``<prefix>.j
 and ``<prefix>.html``; :data:`SUMMARY` (markdown of every section) and :data:`INDEX` (arguments, files and
 markdown per section) describe the folder as a whole.
 
-Writing (:func:`writing`) never destroys what was there:
+Writing (:func:`writing`) never destroys what was there, and never touches what it did not write:
 
+0. ``--out`` must be new, empty, or a folder holding only this layout's files (:func:`check_out`, called
+   before any work and again under the lock just before the swap): a folder with anything else in it (a
+   project root, a home folder, ``.git``, any dot-entry, a sub-folder, a link) is refused, since the swap
+   replaces the folder as a whole; so is ``.``, an empty name, the working folder or one of its parents,
+   and anything in the shipped checkpoints folder;
 1. a lock file beside the folder (``.<name>.lock``, ``flock``) admits one writer at a time; a second one is
    refused at once with :class:`EvaluationFolderBusy`;
 2. the run is written into a fresh staging folder beside ``--out`` (``.<name>.staging-*``) that starts as a
@@ -31,10 +36,10 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from .files import atomic_write_text, fsync_dir, ordinary_permissions
+from .files import atomic_write_text, check_target, make_folder, fsync_dir, ordinary_permissions, read_json, read_text
 
 __all__ = ["SECTION_PREFIX", "FILE_SUFFIXES", "SUMMARY", "INDEX", "EvaluationFolderBusy", "StagedEvaluation",
-           "writing", "read_index", "section_files"]
+           "writing", "read_index", "section_files", "check_out", "own_files"]
 
 #: Section of ``ctxctrl evaluate`` -> prefix of its files.
 SECTION_PREFIX = {"paper": "paper_protocol", "noise-free": "noise_free", "robustness": "robustness",
@@ -60,8 +65,8 @@ def read_index(folder) -> dict:
     """The folder's index as ``{"args": dict, "sections": {name: dict}}``; empty parts when the index is
     missing, unreadable or malformed (a reader never fails on a bad index, it just knows less)."""
     try:
-        data = json.loads((Path(folder) / INDEX).read_text(encoding="utf-8"))
-    except (OSError, ValueError, UnicodeDecodeError):
+        data = read_json(Path(folder) / INDEX)
+    except (OSError, ValueError):  # missing, a FIFO or link, too large, too deep, not JSON
         return {"args": {}, "sections": {}}
     if not isinstance(data, dict):
         return {"args": {}, "sections": {}}
@@ -104,8 +109,8 @@ class StagedEvaluation:
 def _summary_sections(folder: Path) -> dict[str, str]:
     """Markdown per section from an old :data:`SUMMARY` (``## <section>`` headers); {} if unreadable."""
     try:
-        text = (folder / SUMMARY).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError):
+        text = read_text(folder / SUMMARY)
+    except (OSError, ValueError):
         return {}
     out = {}
     for chunk in ("\n" + text).split("\n## ")[1:]:
@@ -114,17 +119,55 @@ def _summary_sections(folder: Path) -> dict[str, str]:
     return out
 
 
-def _check_target(out: Path) -> None:
+def own_files(folder) -> set[str]:
+    """Names an evaluation folder of this layout may hold: :data:`SUMMARY`, :data:`INDEX`, every section's
+    file names and those its index records."""
+    names = {SUMMARY, INDEX} | {n for s in SECTION_PREFIX for n in section_files(s).values()}
+    for entry in read_index(folder)["sections"].values():
+        names |= {Path(str(p)).name for k, p in entry.items() if k in FILE_SUFFIXES}
+    return names
+
+
+def check_out(out) -> Path:
+    """``out`` as a Path if ``ctxctrl evaluate`` may write it, else ValueError saying why and what to do.
+
+    Allowed: a folder that does not exist yet, an empty one, or one holding only regular files of this
+    layout (:func:`own_files`). Refused: an empty name or ``.``; the working folder or one of its parents;
+    a symbolic link; a path through a file; a folder holding anything else (dot-entries such as ``.git``
+    included), since a run replaces the whole folder; anything in the shipped checkpoints folder.
+    """
+    if not isinstance(out, (str, os.PathLike)) or not str(out).strip() or Path(out).name in ("", ".", ".."):
+        raise ValueError(f"--out {str(out)!r} is not a folder name: give a new folder, e.g. results/evaluate")
+    out = Path(out)
     for parent in [out, *out.parents]:
         if parent.exists() and not parent.is_dir():
             raise ValueError(f"output folder {out}: {parent} exists and is not a folder; pick another --out")
     if out.is_symlink():
         raise ValueError(f"output folder {out} is a symbolic link; give the real folder as --out")
+    real, cwd = Path(os.path.realpath(out)), Path(os.getcwd()).resolve()
+    if real == cwd or real in cwd.parents or real == Path.home().resolve():
+        raise ValueError(f"--out {out} is the working folder, one of its parents or the home folder; an "
+                         "evaluation replaces its whole folder: give a new sub-folder, e.g. results/evaluate")
+    check_target(out, folder=True)  # never in the shipped checkpoints
+    if not out.is_dir():
+        return out
+    own = own_files(out)
+    try:
+        foreign = sorted(e.name for e in os.scandir(out)
+                         if e.name not in own or e.name.startswith(".") or not e.is_file(follow_symlinks=False))
+    except OSError as exc:
+        raise ValueError(f"output folder {out} cannot be read: {exc.strerror}") from None
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        raise ValueError(f"output folder {out} holds entries `ctxctrl evaluate` did not write ({shown}); a run "
+                         f"replaces the whole folder, so it writes only into a new or empty folder or one of "
+                         f"its own evaluations: pick another --out, e.g. {out / 'evaluate'}")
+    return out
 
 
 def _lock(out: Path):
     lock_path = out.parent / f".{out.name}.lock"
-    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, 0o644)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
@@ -153,12 +196,8 @@ def _recover(out: Path) -> None:
 def _copy_old(out: Path, staging: Path, drop: set[str]) -> None:
     if not out.is_dir():
         return
-    for item in out.iterdir():
-        if item.name in drop or item.name.startswith("."):
-            continue
-        if item.is_dir() and not item.is_symlink():
-            shutil.copytree(item, staging / item.name, symlinks=True)
-        else:
+    for item in out.iterdir():  # only this layout's regular files: check_out refused anything else
+        if item.name not in drop:
             shutil.copy2(item, staging / item.name, follow_symlinks=False)
 
 
@@ -215,11 +254,11 @@ def writing(out, sections):
     EvaluationFolderBusy
         Another writer holds the folder's lock.
     ValueError
-        ``out`` (or a parent) is a file, or ``out`` is a symbolic link.
+        ``out`` is refused by :func:`check_out` (a file on its path, a link, ``.``, a folder holding
+        entries this layout does not write, the shipped checkpoints).
     """
-    out = Path(out)
-    _check_target(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = check_out(out)
+    make_folder(out.parent)
     fd = _lock(out)
     staging = None
     try:
@@ -241,6 +280,7 @@ def writing(out, sections):
         staged = StagedEvaluation(staging, out, index)
         yield staged
         staged.write_summary()
+        check_out(out)  # again, just before the swap: nothing foreign appeared meanwhile
         _swap_in(staging, out)
         staging = None
     finally:

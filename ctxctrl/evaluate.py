@@ -51,7 +51,7 @@ from .registry import (CONTROLLER_NAMES, DEFAULT_CONTROLLERS, contextual_status,
 from .reports import ComparisonResult, DisturbanceResult, LongRunResult, NoiseSweepResult, RobustnessResult
 from .results import Trajectory
 from .simulate import PAPER_NOISE, Noise, closed_loop
-from .settings import check_int, check_number
+from .settings import MAX_SIZE, check_int, check_number
 
 __all__ = [
     "CONTROLLER_NAMES", "DEFAULT_CONTROLLERS", "ROBUSTNESS_LEVELS", "make_controller", "parse_controller_name",
@@ -707,6 +707,14 @@ def _check_args(args) -> dict:
             raise ValueError(f"--long-block ({block} s) must not exceed --long-length ({args.long_length} s)")
     if "disturbances" in sections:
         check_int("--disturbance-length [samples]", args.disturbance_length, MIN_DISTURBANCE_LENGTH, MAX_EPISODE_S)
+    lengths = {"long-run": ("--long-length", args.long_length), "disturbances": ("--disturbance-length",
+                                                                                args.disturbance_length)}
+    for section in sections:  # what one controller simulates, bounded before anything is allocated
+        (flag, n), (length_flag, length) = plants[section], lengths.get(section, ("--length", args.length))
+        if n * length > MAX_SIZE["evaluate.plant_samples"]:
+            raise ValueError(f"{flag} x {length_flag} = {n} x {length} = {n * length} plant-samples per controller; "
+                             f"at most {MAX_SIZE['evaluate.plant_samples']} (MAX_SIZE['evaluate.plant_samples']) "
+                             "are allowed: use fewer plants or shorter episodes")
     if args.workers is not None:
         check_int("--workers", args.workers)
     check_device(args.device)  # a bad --device is an error, not a skipped controller
@@ -718,6 +726,7 @@ def _check_args(args) -> dict:
         if ctrl is None and controllers == ["contextual"]:
             raise ValueError(f"no controller to run: {note}")
         contextual = note or None
+    evalfolder.check_out(args.out)  # a foreign, linked or shipped --out is refused before any work
     return {"sections": sections, "controllers": controllers, "per_section": per_section, "levels": levels,
             "noise_levels": noise_levels, "contextual_note": contextual}
 

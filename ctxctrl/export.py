@@ -5,22 +5,34 @@ The exported graph is :class:`~ctxctrl.model.DeployableStep`: one control step a
 tensors (error, applied input, initial input, the KV ring buffers, the PID sums and the sample index).
 A closed loop with it needs only numpy and onnxruntime: start from :func:`initial_onnx_state` and feed
 each step's returned buffers into the next (the README's example; ``tests/test_export.py``).
+
+The pair. An export is two files, ``<name>.onnx`` (or ``.pt2``) and ``<name>.json``; the ``.json`` records
+the SHA-256 of the graph it describes (``"sha256"``), so a pair from different exports (a kill between the
+two renames) is detected: :func:`check_export`, or by hand ``hashlib.sha256(open(path, "rb").read())
+.hexdigest() == meta["sha256"]``. Both files are written and flushed before either is renamed into place
+(:func:`ctxctrl.files.atomic_write_group`), so a failure while writing (disk full) changes neither. An
+existing file at either name is replaced only if it is itself a ctxctrl export (its ``.json`` says so):
+``--out results/evaluate/index.onnx`` is refused rather than replace that folder's ``index.json``.
 """
 from __future__ import annotations
 
+import hashlib
 import io
 import json
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from .compiled import compile_package, example_inputs
-from .controllers.contextual import load_model
-from .files import atomic_write_bytes, atomic_write_text
+from .checkpoint import load_model
+from .files import atomic_write_group, check_target, read_json
 from .model import DeployableStep
 
-__all__ = ["export_onnx", "export_package", "initial_onnx_state", "buffer_shape", "configure_parser", "run", "INPUT_NAMES", "OUTPUT_NAMES"]
+__all__ = ["export_onnx", "export_package", "initial_onnx_state", "buffer_shape", "configure_parser", "run",
+           "INPUT_NAMES", "OUTPUT_NAMES", "EXPORT_FORMATS", "check_export"]
 
 INPUT_NAMES = ["e", "u_prev", "u_init", "keys", "values", "pid_sum", "pid_prev", "pid_origin", "t"]
 OUTPUT_NAMES = ["u", "keys_next", "values_next", "pid_sum_next", "pid_prev_next", "pid_origin_next"]
@@ -42,11 +54,52 @@ def initial_onnx_state(meta: dict, u_init) -> dict:
             "t": np.array(0, np.int64)}
 
 
+EXPORT_FORMATS = ("ctxctrl-onnx-step", "ctxctrl-aoti-step")  #: the ``format`` of an export's ``.json``
+
+
+def _export_meta(path: Path):
+    """The ``.json`` beside an export as a dict if it is a ctxctrl export's, else None."""
+    try:
+        meta = read_json(path)
+    except (OSError, ValueError):
+        return None
+    return meta if isinstance(meta, dict) and meta.get("format") in EXPORT_FORMATS else None
+
+
 def _checked_path(out, suffix: str) -> Path:
+    """``out`` if the pair ``out`` + ``.json`` may be written: the right suffix, neither a link nor in the
+    shipped checkpoints, and any existing file at either name a previous ctxctrl export; else ValueError."""
     out = Path(out)
     if out.suffix != suffix:
         raise ValueError(f"the export file must end in {suffix}; got {out}")
+    described = out.with_suffix(".json")
+    for path in (out, described):
+        check_target(path)
+    if (out.exists() or described.exists()) and _export_meta(described) is None:
+        there = described if described.exists() else out
+        raise ValueError(f"{there} exists and is not part of a ctxctrl export (an export writes {out.name} and "
+                         f"{described.name} and would replace it); choose another --out or move it away")
     return out
+
+
+def check_export(path) -> dict:
+    """The ``.json`` meta of the export ``path`` (.onnx or .pt2), after checking it describes this very file
+    (its ``sha256``); ValueError naming both files when the pair does not belong together."""
+    path = Path(path)
+    meta = _export_meta(path.with_suffix(".json"))
+    if meta is None:
+        raise ValueError(f"{path.with_suffix('.json')} is missing or not a ctxctrl export's description")
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    if meta.get("sha256") != digest:
+        raise ValueError(f"{path} and {path.with_suffix('.json')} come from different exports (SHA-256 "
+                         f"mismatch); run `ctxctrl export --out {path}` again")
+    return meta
+
+
+def _write_pair(out: Path, graph: bytes, info: dict) -> None:
+    """The graph and its ``.json`` (with the graph's SHA-256) as one group (see the module's docstring)."""
+    info = dict(info, sha256=hashlib.sha256(graph).hexdigest())
+    atomic_write_group({out: graph, out.with_suffix(".json"): json.dumps(info, indent=2, default=str).encode()})
 
 
 def _export_info(checkpoint, model, meta, fmt: str) -> dict:
@@ -58,7 +111,8 @@ def _export_info(checkpoint, model, meta, fmt: str) -> dict:
 
 
 def export_onnx(checkpoint, out) -> Path:
-    """Write ``out`` (.onnx) and ``out`` with ``.json`` (shapes, names, units, source checkpoint), atomically."""
+    """Write ``out`` (.onnx) and ``out`` with ``.json`` (shapes, names, units, source checkpoint, the graph's
+    SHA-256) as one group; an existing file at either name that is not a ctxctrl export is refused."""
     out = _checked_path(out, ".onnx")
     model, meta = load_model(checkpoint)
     info = _export_info(checkpoint, model, meta, "ctxctrl-onnx-step")
@@ -68,8 +122,7 @@ def export_onnx(checkpoint, out) -> Path:
     with torch.no_grad():
         torch.onnx.export(DeployableStep(model, standalone=True), example, graph, input_names=INPUT_NAMES,
                           output_names=OUTPUT_NAMES, dynamo=False)
-    atomic_write_bytes(out, graph.getvalue())
-    atomic_write_text(out.with_suffix(".json"), json.dumps(info, indent=2, default=str))
+    _write_pair(out, graph.getvalue(), info)
     return out
 
 
@@ -77,9 +130,12 @@ def export_package(checkpoint, out) -> Path:
     """Write ``out`` (.pt2, batch 1; load with ``torch._inductor.aoti_load_package``) and its ``.json``."""
     out = _checked_path(out, ".pt2")
     model, meta = load_model(checkpoint)
-    compile_package(model, 1, out, standalone=True)
-    atomic_write_text(out.with_suffix(".json"), json.dumps(_export_info(checkpoint, model, meta, "ctxctrl-aoti-step"),
-                                                           indent=2, default=str))
+    work = Path(tempfile.mkdtemp(prefix="ctxctrl-export-"))  # compiled privately, then written as a pair
+    try:
+        package = compile_package(model, 1, work / out.name, standalone=True)
+        _write_pair(out, package.read_bytes(), _export_info(checkpoint, model, meta, "ctxctrl-aoti-step"))
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
     return out
 
 

@@ -83,17 +83,26 @@ def table3_from_events(events, source: str = "the log"):
 
     from .rundir import STAGE_END
 
-    stages = {int(e["stage"]): e for e in events if e.get("event") == STAGE_END}
+    def whole(v):
+        return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+    def number(v):  # the log reader has refused non-finite numbers already
+        return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else np.nan
+
+    # a record whose stage is not a curriculum stage number is not the trainer's: left out
+    stages = {e["stage"]: e for e in events if e.get("event") == STAGE_END and whole(e.get("stage"))
+              and 1 <= e["stage"] <= 64}
     if not stages:
         raise ValueError(f"{source} holds no 'stage_end' event: no curriculum stage has finished yet")
     rows = []
     for stage in sorted(stages):
         e = stages[stage]
         paper = PAPER_TABLE3.get(stage, (np.nan, np.nan, np.nan))
-        rows.append({"stage": stage, "name": e.get("name", ""), "iterations": int(e.get("iters", 0)),
-                     "training time [h]": float(e.get("wall_s", np.nan)) / 3600,
-                     "validation M-RMSE [%]": np.nan if e.get("val_m_rmse") is None else float(e["val_m_rmse"]),
-                     "end": e.get("reason", ""), "paper iterations": paper[0], "paper time [h]": paper[1],
+        rows.append({"stage": stage, "name": str(e.get("name", ""))[:200],
+                     "iterations": e["iters"] if whole(e.get("iters")) else 0,
+                     "training time [h]": number(e.get("wall_s")) / 3600,
+                     "validation M-RMSE [%]": number(e.get("val_m_rmse")),
+                     "end": str(e.get("reason", ""))[:40], "paper iterations": paper[0], "paper time [h]": paper[1],
                      "paper M-RMSE": paper[2]})
     return pd.DataFrame(rows)
 
@@ -108,28 +117,48 @@ def configure_parser(parser) -> None:
 
 
 def run(args) -> int:
-    """``ctxctrl reproduce``: write Fig. 3 (CSV + HTML) and Table 3 (CSV + printed) into ``--out``."""
+    """``ctxctrl reproduce``: write Fig. 3 (CSV + HTML) and Table 3 (CSV + printed) into ``--out``.
+
+    Every input is checked and every result computed before the first write (a missing ``--log`` changes
+    nothing); each file is then written atomically through :mod:`ctxctrl.files` (never through a link,
+    never into the shipped checkpoints).
+    """
+    from .files import atomic_write_frame, atomic_write_text, check_target, make_folder
     from .reports import markdown_table
+    from .settings import MAX_SIZE, check_int
 
     what = [w.strip() for w in args.what.split(",") if w.strip()]
     bad = [w for w in what if w not in WHAT]
     if bad or not what:
         raise ValueError(f"--what: unknown {bad or what}; allowed: {', '.join(WHAT)}")
+    if not str(args.out).strip():
+        raise ValueError("--out is empty: give an output folder, e.g. results/reproduce")
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    writes, notes = {}, []
     if "fig3" in what:
+        check_int("--plants", args.plants, 1, MAX_SIZE["evaluate.plant_samples"] // 100)
+        check_int("--seed", args.seed, 0)
         t = fig3(n_plants=args.plants, seed=args.seed)
-        t.to_csv(out / "fig3.csv")
-        fig3_figure(t).write_html(out / "fig3.html", include_plotlyjs="cdn")
         x2 = t.y_true[:, -1]
-        print(f"Fig. 3: {t.batch_size} plants, same input; X2 after {t.time_s[-1] + 1:g} s ranges "
-              f"{np.nanmin(x2):.2f} to {np.nanmax(x2):.2f} % -> {out / 'fig3.html'}")
+        writes[out / "fig3.csv"] = t.to_frame()
+        writes[out / "fig3.html"] = fig3_figure(t).to_html(include_plotlyjs="cdn")
+        notes.append(f"Fig. 3: {t.batch_size} plants, same input; X2 after {t.time_s[-1] + 1:g} s ranges "
+                     f"{np.nanmin(x2):.2f} to {np.nanmax(x2):.2f} % -> {out / 'fig3.html'}")
     if "table3" in what:
         log = Path(args.log) if args.log else DEFAULT_LOG
         if args.log is None and not log.is_file():
-            print(f"Table 3: skipped, no training log at {log} yet (pass --log)")
+            notes.append(f"Table 3: skipped, no training log at {log} yet (pass --log)")
         else:
-            table = table3(log)
-            table.to_csv(out / "table3.csv", index=False)
-            print("Table 3 (this run vs the paper):\n" + markdown_table(table))
+            table = table3(log)  # a missing or event-less log fails here, before anything is written
+            writes[out / "table3.csv"] = table
+            notes.append("Table 3 (this run vs the paper):\n" + markdown_table(table))
+    for path in writes:
+        check_target(path)
+    make_folder(out)
+    for path, content in writes.items():
+        if isinstance(content, str):
+            atomic_write_text(path, content)
+        else:
+            atomic_write_frame(path, content)
+    print("\n".join(notes))
     return 0

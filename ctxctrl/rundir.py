@@ -11,7 +11,14 @@ read it). Files of a run folder:
 - :data:`RUN_FILE` ``run.json`` and :data:`OUTPUT_NAME` ``output.log``, written by a dashboard launch.
 
 The training lock (:func:`training_lock`, ``<runs folder>/.training.lock``) admits one training at a time
-per runs folder. This module imports nothing else of ctxctrl, so it can be imported from anywhere.
+per runs folder; a descriptor inherited through :data:`LOCK_FD_ENV` is honoured only once it is verified to
+be that very lock file and to hold its ``flock``.
+
+Every file here is written through :mod:`ctxctrl.files` (never through a link, atomic or appended with
+``O_NOFOLLOW``) and read back defensively: only regular files (a FIFO named ``log.jsonl`` never hangs a
+reader), bounded in size, line length and JSON nesting, non-finite numbers refused
+(:func:`~ctxctrl.files.json_lines`). This module imports only :mod:`ctxctrl.files` and
+:mod:`ctxctrl.checkpoint` (no torch at import), so it can be imported from anywhere.
 """
 from __future__ import annotations
 
@@ -20,16 +27,18 @@ import errno
 import fcntl
 import json
 import os
+import stat
 import time
 from datetime import datetime, timezone
 from pathlib import Path
 
-from .files import atomic_write_text
+from .checkpoint import shipped_checkpoints_dir
+from .files import append_text, atomic_write_text, json_lines, make_folder, read_json
 
 __all__ = ["CKPT_NAME", "CONTROLLER_NAME", "LOG_NAME", "CONFIG_NAME", "STAGES_NAME", "RUN_FILE", "OUTPUT_NAME",
            "LOCK_NAME", "LOCK_FD_ENV", "RUNS_DIR", "CHECKPOINTS_DIR", "checkpoints_dir", "STAGE_END", "EVENTS", "END_EVENTS", "RUN_MARKERS", "runs_dir", "read_log",
            "JsonlLog", "event_iter", "TrainingBusyError", "training_lock", "lock_path", "lock_held", "read_lock",
-           "write_lock", "try_flock", "busy_error", "exclusive_lock"]
+           "write_lock", "try_flock", "busy_error", "exclusive_lock", "inherited_lock"]
 
 RUNS_DIR = "runs"                #: default runs folder, relative to the working directory (env CTXCTRL_RUNS)
 CHECKPOINTS_DIR = "checkpoints"  #: shipped checkpoints, relative to the project root (env CTXCTRL_CHECKPOINTS)
@@ -52,13 +61,14 @@ RUN_MARKERS = (CKPT_NAME, CONTROLLER_NAME, LOG_NAME, STAGES_NAME, CONFIG_NAME)
 
 
 def checkpoints_dir(root=None) -> Path:
-    """Folder of the shipped checkpoints: ``root``, else ``$CTXCTRL_CHECKPOINTS``, else the project's."""
+    """Folder the dashboard lists checkpoints from: ``root``, else ``$CTXCTRL_CHECKPOINTS``, else the shipped
+    one (:func:`~ctxctrl.checkpoint.shipped_checkpoints_dir`). Only for listing: what is never written is
+    the shipped folder itself, whatever this says (:mod:`ctxctrl.files`)."""
     if root is not None:
         return Path(root)
     if "CTXCTRL_CHECKPOINTS" in os.environ:
         return Path(os.environ["CTXCTRL_CHECKPOINTS"])
-    project = Path(__file__).resolve().parents[1] / CHECKPOINTS_DIR
-    return project if project.is_dir() else Path(CHECKPOINTS_DIR)
+    return shipped_checkpoints_dir()
 
 
 def runs_dir(root=None) -> Path:
@@ -77,20 +87,11 @@ def event_iter(event: dict, default=None):
 
 
 def read_log(path) -> list[dict]:
-    """Events of a JSONL training log; a cut or garbled line (a killed writer) is skipped, never fatal."""
-    path = Path(path)
-    if not path.exists():
-        return []
-    events = []
-    with open(path, "rb") as f:
-        for raw in f:
-            try:
-                event = json.loads(raw)
-            except (json.JSONDecodeError, UnicodeDecodeError):
-                continue
-            if isinstance(event, dict):
-                events.append(event)
-    return events
+    """Events of a JSONL training log; a cut, garbled, over-long, too deeply nested or non-finite line (a
+    killed writer, a foreign file) is skipped, never fatal, and so is an event whose ``"event"`` is not a
+    string. A missing log gives []; a log that is not a regular file (a FIFO, a link) or is larger than
+    ``MAX_SIZE["log_bytes"]`` raises :class:`~ctxctrl.files.BadFileError` (a ValueError) naming it."""
+    return [e for e in json_lines(path) if isinstance(e.get("event", ""), str)]
 
 
 class JsonlLog:
@@ -110,9 +111,8 @@ class JsonlLog:
         atomic_write_text(self.path, "".join(json.dumps(e) + "\n" for e in keep))
 
     def write(self, event: str, **data) -> None:
-        with open(self.path, "a") as f:
-            f.write(json.dumps({"event": event, "time": time.time(), **data}) + "\n")
-            f.flush()
+        """Append one event line (never through a link, see :func:`~ctxctrl.files.append_text`)."""
+        append_text(self.path, json.dumps({"event": event, "time": time.time(), **data}) + "\n")
 
 
 class TrainingBusyError(RuntimeError):
@@ -142,7 +142,7 @@ def try_flock(fd: int, mode: int, wait_s: float) -> bool:
 def read_lock(root=None) -> dict:
     """What the lock's holder wrote into it (``pid``, ``run``, ``started``); {} if unreadable."""
     try:
-        data = json.loads(lock_path(root).read_text())
+        data = read_json(lock_path(root))
         return data if isinstance(data, dict) else {}
     except (OSError, ValueError):
         return {}
@@ -156,7 +156,7 @@ def lock_held(root=None) -> bool:
     if not path.exists():
         return False
     try:
-        fd = os.open(path, os.O_RDONLY)
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
     except OSError:
         return False
     try:
@@ -179,11 +179,14 @@ def exclusive_lock(root=None, lock_wait_s: float = 0.5):
     """
     base = runs_dir(root)
     try:
-        base.mkdir(parents=True, exist_ok=True)
-        fd = os.open(lock_path(root), os.O_RDWR | os.O_CREAT, 0o644)
+        make_folder(base)
+        fd = os.open(lock_path(root), os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, 0o644)
     except OSError as exc:
         raise PermissionError(f"cannot write the runs folder {base}: {exc.strerror}; "
                               "choose a writable folder (CTXCTRL_RUNS)") from exc
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise PermissionError(f"the training lock {lock_path(root)} is not a regular file; remove it")
     try:
         if not try_flock(fd, fcntl.LOCK_EX, lock_wait_s):
             raise busy_error(root)
@@ -200,19 +203,42 @@ def training_lock(out, lock_wait_s: float = 0.5):
     :data:`LOCK_FD_ENV`) and this is a no-op; one started from a shell takes it here, so the dashboard
     refuses a second training meanwhile, and is itself refused (TrainingBusyError) while another runs.
     """
-    inherited = os.environ.get(LOCK_FD_ENV)
-    if inherited and inherited.isdigit():
-        try:
-            os.fstat(int(inherited))
-            yield
-            return
-        except OSError:
-            pass
     out = Path(out)
-    with exclusive_lock(out.resolve().parent, lock_wait_s) as fd:
+    root = out.resolve().parent
+    if inherited_lock(root, out.name):
+        yield
+        return
+    with exclusive_lock(root, lock_wait_s) as fd:
         write_lock(fd, {"pid": os.getpid(), "run": out.name,
                         "started": datetime.now(timezone.utc).isoformat(timespec="seconds")})
         yield
+
+
+def inherited_lock(root, run: str = "?") -> bool:
+    """True if this process holds the training lock of runs folder ``root`` through the descriptor named
+    by :data:`LOCK_FD_ENV`: it must be open on that very lock file (same device and inode, a regular file)
+    and hold its exclusive ``flock`` (taking it now if no one else holds it). A descriptor of another file,
+    of another folder's lock, or of a lock someone else holds does not count: the caller takes the lock
+    itself, and is refused while another training holds it."""
+    inherited = os.environ.get(LOCK_FD_ENV, "")
+    if not inherited.isdigit():
+        return False
+    fd = int(inherited)
+    try:
+        held, there = os.fstat(fd), os.lstat(lock_path(root))
+    except OSError:
+        return False
+    if not stat.S_ISREG(held.st_mode) or (held.st_dev, held.st_ino) != (there.st_dev, there.st_ino):
+        return False
+    try:
+        if not try_flock(fd, fcntl.LOCK_EX, 0.0):  # a no-op where this descriptor holds it already
+            return False
+    except OSError:
+        return False
+    if read_lock(root).get("pid") != os.getpid():
+        write_lock(fd, {"pid": os.getpid(), "run": run,
+                        "started": datetime.now(timezone.utc).isoformat(timespec="seconds")})
+    return True
 
 
 def busy_error(root=None, name: str | None = None, age_s: float | None = None) -> TrainingBusyError:

@@ -30,7 +30,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
-from .files import atomic_write_text
+from .files import atomic_write_text, read_json, read_tail
 from .settings import MAX_SIZE, check_int
 from .train import STAGE_NAMES, load_config  # the trainer's own config checks (train imports nothing of runs)
 from .rundir import (CHECKPOINTS_DIR, CONTROLLER_NAME, END_EVENTS, LOCK_FD_ENV, LOCK_NAME, LOG_NAME, OUTPUT_NAME, RUN_FILE, RUNS_DIR,
@@ -195,7 +195,9 @@ def _update_run_file(folder: Path, **changes) -> None:
     if not (folder / RUN_FILE).exists():
         return
     try:
-        data = json.loads((folder / RUN_FILE).read_text())
+        data = read_json(folder / RUN_FILE)
+        if not isinstance(data, dict):
+            return
         data.update(changes)
         _write_json_atomic(folder / RUN_FILE, data)
     except (OSError, ValueError):
@@ -382,8 +384,8 @@ class Run:
     def output_tail(self, lines: int = 20) -> str:
         """Last lines of the process's stdout/stderr."""
         try:
-            text = (self.path / OUTPUT_NAME).read_text(errors="replace")
-        except OSError:
+            text = read_tail(self.path / OUTPUT_NAME).decode("utf-8", errors="replace")
+        except (OSError, ValueError):
             return ""
         return "\n".join(text.replace("\r", "\n").strip().splitlines()[-lines:])
 
@@ -475,12 +477,14 @@ def _status(name, root, holder: str | None) -> Run:
     if not running:
         _reap(wait_s=0.5, folder_of=folder)  # a child that released the lock is exiting: get its exit code
     try:
-        info = json.loads((folder / RUN_FILE).read_text())
+        info = read_json(folder / RUN_FILE)
         info = info if isinstance(info, dict) else {}
-    except (OSError, ValueError):
+    except FileNotFoundError:
         info = {}
+    except (OSError, ValueError) as exc:  # a FIFO, a link, garbage: this run is listed with its problem
+        raise ValueError(f"{RUN_FILE}: {exc}") from None
     events = _events(folder / LOG_NAME)
-    returncode = info.get("returncode")
+    returncode = _whole(info.get("returncode"), None)
     try:
         age = time.time() - (folder / LOG_NAME).stat().st_mtime
     except OSError:
@@ -499,8 +503,17 @@ def _status(name, root, holder: str | None) -> Run:
             state, external = "running", True  # e.g. `ctxctrl train` from a shell, without the lock
         else:
             state = "interrupted"
-    return Run(name=name, path=folder, state=state, pid=pid, started=info.get("started"),
+    started = info.get("started") if isinstance(info.get("started"), str) else None
+    return Run(name=name, path=folder, state=state, pid=_whole(pid, 1), started=started,
                returncode=returncode, events=events, external=external, log_age_s=age)
+
+
+def _whole(value, low):
+    """``value`` if it is an int (not a bool) >= ``low`` (any int with ``low`` None), else None: a run file's
+    numbers are checked before they are shown or used."""
+    if isinstance(value, bool) or not isinstance(value, int) or (low is not None and value < low):
+        return None
+    return value
 
 
 _LOG_CACHE: dict = {}  # path -> ((mtime_ns, size), events): a page rerun re-reads only logs that changed

@@ -2,7 +2,9 @@
 
 One place for the ranges of the settings: :func:`check_int` and :func:`check_number` (each call site names
 its bounds, the size bounds from :data:`MAX_SIZE`) and :func:`check_model_settings`, used by the training
-config parser and by the checkpoint loader before anything is allocated.
+config parser and by the checkpoint loader before anything is allocated. :data:`MAX_SIZE` is also the one
+table of what ctxctrl reads and allocates at most (files, log lines, JSON nesting, checkpoints, rollouts);
+:func:`check_rollout_memory` holds a model's rollout against :data:`MAX_MEMORY_BYTES`.
 """
 from __future__ import annotations
 
@@ -12,7 +14,7 @@ from dataclasses import fields
 import numpy as np
 
 __all__ = ["from_plain_dict", "check_int", "check_number", "MAX_SIZE", "MAX_MODEL_PARAMETERS", "MAX_NOISE_VAR",
-           "check_model_settings"]
+           "MAX_MEMORY_BYTES", "check_model_settings", "rollout_memory_bytes", "check_rollout_memory"]
 
 #: Upper bounds of the size settings, one table for the config parser (files, ``--set``, the CLI flags) and
 #: the checkpoint loader, checked before anything is allocated.
@@ -28,8 +30,23 @@ MAX_SIZE = {
     "model.d_mlp": 16_384,
     "model.n_ctx": 10_000,       # attention window [samples]
     "horizon": 100,              # NMPC prediction horizon [samples]; one IPOPT variable block per sample
+    # what is read: a file, a line or a checkpoint beyond these is refused before it is read
+    "file_bytes": 16 * 2**20,    # a JSON file of a run or evaluation folder (run.json, index.json, the lock)
+    "log_bytes": 2**30,          # a training log (log.jsonl); 50 000 iterations take about 15 MB
+    "log_line_bytes": 2**20,     # one line of a log; longer lines are skipped as not the trainer's
+    "json_depth": 64,            # nesting of a JSON value (the trainer writes 4 levels)
+    "json_int_digits": 30,       # digits of an integer in JSON (an iteration, a seed)
+    "checkpoint_tensors": 20_000,  # tensors in a checkpoint file (a 64-layer training checkpoint holds ~4 200)
+    "checkpoint_bytes": 16 * 50_000_000 + 64 * 2**20,  # uncompressed bytes: weights, best weights and two
+    # AdamW moments of the largest model (MAX_MODEL_PARAMETERS float32 weights), plus 64 MiB of metadata
+    # what is simulated: plants x samples of one evaluation section and controller
+    "evaluate.plant_samples": 5_000_000,
 }
 MAX_MODEL_PARAMETERS = 50_000_000  #: a model config beyond this many weights (roughly) is refused
+#: Memory one rollout may ask for [bytes]: a controller's KV cache and attention over its batch (deployed),
+#: or the activations a training iteration keeps for back-propagation (batch x episode length); refused
+#: beyond it before anything is allocated, the settings that make it named.
+MAX_MEMORY_BYTES = 8 * 2**30
 MAX_NOISE_VAR = 100.0  #: largest noise variance [%², kPa²] a setting may ask for (1000 x the paper's test 0.1)
 
 
@@ -81,6 +98,37 @@ def check_model_settings(d, what: str = "model") -> None:
     if weights > MAX_MODEL_PARAMETERS:
         raise ValueError(f"{what}: n_layer={n_layer}, n_embd={n_embd}, d_mlp={d_mlp} make about {weights:.3g} "
                          f"weights; at most {MAX_MODEL_PARAMETERS:.3g} are allowed")
+
+
+def rollout_memory_bytes(config, batch: int, length: int | None = None, training: bool = False) -> int:
+    """Bytes a rollout of ``batch`` episodes of the model ``config`` (a
+    :class:`~ctxctrl.model.ControllerConfig`) asks for, roughly (float32).
+
+    Deployed (``training`` False): the KV cache, ``2 x n_layer x n_embd x n_ctx`` per episode, plus one
+    row of attention scores per head and layer. Training keeps a slot per sample of the ``length``-sample
+    episode and, for back-propagation, every sample's activations (residual stream, attention and MLP
+    hidden units) and attention weights over the window ``min(length, n_ctx)``.
+    """
+    c = config
+    window = c.n_ctx if length is None else min(int(length), c.n_ctx)
+    if not training:
+        per_episode = 2 * c.n_layer * c.n_embd * c.n_ctx + c.n_layer * c.n_head * c.n_ctx
+        return 4 * int(batch) * per_episode
+    per_sample = c.n_layer * (2 * c.n_embd + 12 * c.n_embd + 2 * c.d_mlp + 2 * c.n_head * window)
+    return 4 * int(batch) * int(length) * per_sample
+
+
+def check_rollout_memory(config, batch: int, length: int | None = None, training: bool = False,
+                         what: str = "rollout") -> None:
+    """ValueError naming the settings when :func:`rollout_memory_bytes` exceeds :data:`MAX_MEMORY_BYTES`."""
+    need = rollout_memory_bytes(config, batch, length, training)
+    if need > MAX_MEMORY_BYTES:
+        c = config
+        sizes = (f"n_layer={c.n_layer} x n_head={c.n_head} x n_embd={c.n_embd} x n_ctx={c.n_ctx} x "
+                 f"batch={batch}" + (f" x episode_length={length}" if training else ""))
+        raise ValueError(f"{what}: {sizes} would need about {need / 2**30:.3g} GiB; at most "
+                         f"{MAX_MEMORY_BYTES / 2**30:g} GiB (MAX_MEMORY_BYTES) are allowed; use fewer episodes"
+                         + (", shorter episodes" if training else "") + " or a smaller model")
 
 
 def from_plain_dict(cls, d, what: str):

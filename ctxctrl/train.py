@@ -34,16 +34,17 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from .controllers.contextual import CHECKPOINT_VERSION, load_model, read_versioned, save_model
-from .files import atomic_torch_save
+from .checkpoint import CHECKPOINT_VERSION, TRAIN_FORMAT, load_model, read_versioned, save_model
+from .files import atomic_torch_save, atomic_write_text, check_target, fsync_dir, make_folder
 from .model import EAGER_KERNELS, ContextualControllerModel, ControllerConfig, compiled_kernels
 from .disturbances import random_feed_disturbances
 from .plant import (INPUT_HIGH, INPUT_LOW, nominal_plant, paper_initial_conditions, sample_initial_conditions,
                     sample_plants)
 from .references import REFERENCE_MODEL, random_step_references
 from .rundir import (CKPT_NAME, CONFIG_NAME, CONTROLLER_NAME, LOG_NAME, RUN_MARKERS, STAGE_END, STAGES_NAME,
-                     JsonlLog, checkpoints_dir, read_log)
-from .settings import MAX_NOISE_VAR, MAX_SIZE, check_int, check_model_settings, check_number, from_plain_dict
+                     JsonlLog, read_log)
+from .settings import (MAX_NOISE_VAR, MAX_SIZE, check_int, check_model_settings, check_number, check_rollout_memory,
+                       from_plain_dict)
 from .simulate import constants_at, loop_step
 
 __all__ = ["StageConfig", "TrainConfig", "ClosedLoopRollout", "Trainer", "TrainingDiverged", "read_log", "check_run_folder",
@@ -156,6 +157,13 @@ class TrainConfig:
             raise ValueError(f"device must be 'cpu' or 'cuda'; got {self.device!r}")
         if not isinstance(self.compile, bool):
             raise ValueError(f"compile must be true or false; got {self.compile!r}")
+        for stage in self.run_stages:  # a training iteration's memory, bounded before anything is built
+            scfg = self.stages[stage - 1]
+            length = self.episode_length_of(stage)
+            check_rollout_memory(self.model, scfg.batch_size or self.batch_size, length, training=True,
+                                 what=f"stage {stage} training (batch_size x episode_length)")
+            check_rollout_memory(self.model, self.val_size, length, training=True,
+                                 what=f"stage {stage} validation (val_size x episode_length)")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -388,8 +396,8 @@ def check_run_folder(out, force: bool = False) -> None:
     A folder with a ``ckpt.pt`` is resumed. A new or empty folder is trained into. A folder holding other
     run files (``controller.pt``, ``log.jsonl``, ``stages.json``, ``config.json``) but no ``ckpt.pt`` (a
     shipped controller, a run whose checkpoint was deleted) is refused unless ``force``, which trains from
-    scratch and replaces them. The shipped ``checkpoints/`` folder (and anything inside it) is refused
-    always.
+    scratch, first moving them aside (:func:`set_aside`). The shipped checkpoints folder (and anything
+    inside it, by real path, whatever ``CTXCTRL_CHECKPOINTS`` says) and a link are refused always.
 
     Raises
     ------
@@ -397,11 +405,11 @@ def check_run_folder(out, force: bool = False) -> None:
         Naming the folder, what is in it and what to do instead.
     """
     out = Path(out)
-    shipped = checkpoints_dir().resolve()
-    target = out.resolve()
-    if target == shipped or shipped in target.parents:
-        raise ValueError(f"{out} is inside the shipped checkpoints folder {shipped}, which training never writes; "
-                         "train into runs/<name> and start from it with --init")
+    try:
+        check_target(out, folder=True)  # the shipped checkpoints (by real path, whatever the environment)
+    except ValueError as exc:
+        raise ValueError(f"{exc}; training never writes there: train into runs/<name> and start from it with "
+                         "--init") from None
     if not out.is_dir() or (out / CKPT_NAME).exists():
         return
     found = [name for name in RUN_MARKERS if name != CKPT_NAME and (out / name).exists()]
@@ -412,6 +420,51 @@ def check_run_folder(out, force: bool = False) -> None:
                          "and overwrite")
 
 
+#: Settings a resumed run may change without ``allow_changes`` (they do not change what is computed).
+RESUMABLE_CHANGES = ("threads",)
+
+
+def _flat(d, prefix: str = "") -> dict:
+    """A nested config dict as ``{"a.b": value}``; lists (the stages) indexed from 1 like ``--set``."""
+    items = d.items() if isinstance(d, dict) else ((str(i + 1), v) for i, v in enumerate(d))
+    out = {}
+    for k, v in items:
+        if isinstance(v, (dict, list)) and v and not all(isinstance(x, (int, float, str)) for x in v):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def changed_settings(saved: dict, new: dict) -> dict:
+    """``{dotted key: [saved value, new value]}`` for every setting where two config dicts differ."""
+    a, b = _flat(saved), _flat(new)
+    return {k: [a.get(k), b.get(k)] for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
+
+
+def set_aside(out: Path) -> Path | None:
+    """Move a folder's run files (:data:`RUN_MARKERS`) into ``out/replaced-<UTC time>/`` as one unit: they
+    are gathered in a hidden staging folder that is renamed once complete (a kill meanwhile leaves every
+    file in ``out`` or in that staging folder, none lost). Returns the new folder, None if nothing moved."""
+    found = [name for name in RUN_MARKERS if os.path.lexists(out / name)]
+    if not found:
+        return None
+    import tempfile
+
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    staging = Path(tempfile.mkdtemp(prefix=f".replaced-{stamp}-", dir=out))
+    for name in found:
+        os.rename(out / name, staging / name)
+    target = out / f"replaced-{stamp}"
+    n = 1
+    while os.path.lexists(target):
+        n += 1
+        target = out / f"replaced-{stamp}-{n}"
+    os.rename(staging, target)
+    fsync_dir(out)
+    return target
+
+
 class Trainer:
     """A training run in folder ``out``: curriculum, validation, checkpoints, exact resume, JSONL log.
 
@@ -420,8 +473,9 @@ class Trainer:
     """
 
     def __init__(self, config: TrainConfig, out, init: str | None = None, progress: bool = True,
-                 force: bool = False):
+                 force: bool = False, allow_changes: bool = False):
         self.config, self.out = config, Path(out)
+        self.allow_changes = allow_changes
         check_run_folder(self.out, force=force)
         self.rank, self.world = _dist_rank_world()
         self.device = torch.device("cuda", _local_rank()) if config.device == "cuda" else torch.device("cpu")
@@ -429,13 +483,17 @@ class Trainer:
             torch.set_num_threads(config.threads)
         self.is_main = self.rank == 0
         if self.is_main:
-            probe = self.out / ".write-test"
+            import tempfile
+
             try:
-                self.out.mkdir(parents=True, exist_ok=True)
-                probe.write_text("")
-                probe.unlink()
+                make_folder(self.out)
+                tempfile.TemporaryFile(dir=self.out).close()  # a fresh file (O_EXCL): never a link
             except OSError as exc:
                 raise PermissionError(f"output folder {self.out} is not writable: {exc}") from None
+            moved = set_aside(self.out) if force else None
+            if moved is not None:  # --force: a clean run, the old one kept whole beside it
+                print(f"ctxctrl train: --force: moved the previous run's files to {moved}; training from scratch",
+                      file=sys.stderr)
         self.log = JsonlLog(self.out / LOG_NAME)
         self.progress = progress and self.is_main
         torch.manual_seed(config.seed)
@@ -464,12 +522,19 @@ class Trainer:
 
     # ---- persistence
     def _resume(self, path: Path) -> None:
-        data = read_versioned(path, ("ctxctrl-train",), "training")
+        data = read_versioned(path, (TRAIN_FORMAT,), "training")
+        if not isinstance(data.get("config"), dict):
+            raise ValueError(f"{path} holds no training config; move it away or pass --force to start a new run")
         saved = TrainConfig.from_dict(data["config"])
         if saved.model != self.config.model:
             raise ValueError(f"{path} was trained with another model config; resume with the same settings "
                              "or choose a new output folder")
-        state = json.loads(data["state"])
+        from .files import parse_json
+
+        try:
+            state = parse_json(data.get("state") if isinstance(data.get("state"), str) else "null")
+        except ValueError:
+            state = None
         if not isinstance(state, dict) or not isinstance(state.get("iter"), int):
             raise ValueError(f"{path} holds no readable training state; move it away to start a new run")
         if saved.run_stages != self.config.run_stages:
@@ -478,19 +543,28 @@ class Trainer:
                              f"stages ended: {trained or 'none'}); resuming it with stages {self.config.run_stages} "
                              f"is not supported. Resume with --stages {','.join(map(str, saved.run_stages))}, or "
                              f"train the new stages into a new --out with --init {path.parent / CONTROLLER_NAME}")
+        changed = {k: v for k, v in changed_settings(saved.to_dict(), self.config.to_dict()).items()
+                   if k not in RESUMABLE_CHANGES}
+        if changed and not self.allow_changes:
+            shown = "; ".join(f"{k}: {v[0]!r} -> {v[1]!r}" for k, v in list(changed.items())[:8])
+            raise ValueError(f"{path} belongs to a run with other settings ({shown}); an exact resume needs the "
+                             f"run's own settings (its {CONFIG_NAME}). Resume with them, pass "
+                             "--resume-with-changes to go on with the new ones (recorded in the log), or train "
+                             "into a new --out")
         self.model.load_state_dict(data["model"])
         self.opt.load_state_dict(data["optimizer"])
         self.state = state
         self.best_weights = data.get("best_model")
         if self.is_main:
             self.log.truncate_after(self.state["iter"])
-            self.log.write("resume", iter=self.state["iter"], world_size=self.world)
+            self.log.write("resume", iter=self.state["iter"], world_size=self.world,
+                           **({"changed_settings": changed} if changed else {}))
 
     def _checkpoint(self) -> None:
         if not self.is_main:
             return
         atomic_torch_save(self.out / CKPT_NAME, {
-            "format": "ctxctrl-train", "version": CHECKPOINT_VERSION, "config": self.config.to_dict(),
+            "format": TRAIN_FORMAT, "version": CHECKPOINT_VERSION, "config": self.config.to_dict(),
             "model": self.model.state_dict(), "optimizer": self.opt.state_dict(), "best_model": self.best_weights,
             "state": json.dumps(self.state), "meta": self._meta()})
         self.log.write("checkpoint", iter=self.state["iter"], path=str(self.out / CKPT_NAME))
@@ -539,7 +613,7 @@ class Trainer:
         if self.is_main and not (self.out / CKPT_NAME).exists():
             self._checkpoint()  # first, so that a folder of this trainer's always holds a ckpt.pt (resumable)
         if self.is_main:
-            (self.out / CONFIG_NAME).write_text(json.dumps(cfg.to_dict(), indent=2))
+            atomic_write_text(self.out / CONFIG_NAME, json.dumps(cfg.to_dict(), indent=2))
             self.log.write("start", iter=state["iter"], config=cfg.to_dict(), world_size=self.world,
                            n_parameters=self.model.num_parameters())
         good = (copy.deepcopy(self.model.state_dict()), copy.deepcopy(self.opt.state_dict()))
@@ -629,7 +703,7 @@ class Trainer:
         state["stages"].append(record)
         if self.is_main:
             self.log.write(STAGE_END, iter=state["iter"], **record)
-            (self.out / STAGES_NAME).write_text(json.dumps(state["stages"], indent=2))
+            atomic_write_text(self.out / STAGES_NAME, json.dumps(state["stages"], indent=2))
         self._save_controller()
         if self.best_weights is not None:  # the next stage starts from this stage's best controller
             self.model.load_state_dict(self.best_weights)
@@ -691,7 +765,11 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                         "done). Holding run files but no ckpt.pt (e.g. a controller.pt): refused unless --force. "
                         "checkpoints/ is never written")
     p.add_argument("--force", action="store_true",
-                   help="train from scratch into a folder that holds run files but no ckpt.pt, replacing them")
+                   help="train from scratch into a folder that holds run files (with or without a ckpt.pt): "
+                        "they are first moved, as one unit, into <out>/replaced-<UTC time>/ (said on stderr)")
+    p.add_argument("--resume-with-changes", action="store_true",
+                   help="resume a run although settings differ from its own (the changes are recorded in the "
+                        "log's resume event); without it such a resume is refused, naming the settings")
     p.add_argument("--config", help="TOML or JSON file of training settings (see TrainConfig)")
     p.add_argument("--stages", help="comma-separated curriculum stages to train, e.g. 3 or 1,2,3,4")
     p.add_argument("--max-iters", type=int, help="iteration budget of every selected stage")
@@ -705,7 +783,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     overrides = list(args.set)
-    if args.stages:
+    if args.stages is not None:  # "" is refused by TrainConfig, not read as "all stages"
         overrides.append(f"run_stages={json.dumps(args.stages)}")  # TrainConfig parses and checks "1,2"
     if args.batch_size is not None:
         overrides.append(f"batch_size={args.batch_size}")
@@ -733,8 +811,10 @@ def run(args) -> int:
         # one training at a time per runs folder (rank 0 holds the lock for the whole distributed run)
         with training_lock(args.out) if rank == 0 else contextlib.nullcontext():
             trainer = Trainer(config, args.out, init=args.init, force=args.force,
+                              allow_changes=getattr(args, "resume_with_changes", False),
                               progress=not args.quiet and not os.environ.get("CTXCTRL_QUIET"))
-            signal.signal(signal.SIGTERM, trainer.request_stop)
+            for sig in (signal.SIGTERM, signal.SIGINT):  # Ctrl-C saves and stops like a stop request
+                signal.signal(sig, trainer.request_stop)
             state = trainer.train()
     except TrainingBusyError as exc:
         print(f"ctxctrl train: refused: {exc}", file=sys.stderr)

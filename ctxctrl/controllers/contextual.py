@@ -1,124 +1,30 @@
-"""The trained contextual controller behind the project's controller interface, and its checkpoint format.
+"""The trained contextual controller behind the project's controller interface.
 
-A deployable checkpoint is a plain dict of tensors and plain values, read with ``torch.load(...,
-weights_only=True)`` so that a file can never execute code::
-
-    {"format": "ctxctrl-controller", "version": 2, "config": {...ControllerConfig...},
-     "model": state_dict, "meta": {...plain values: stage, iteration, validation M-RMSE...}}
+Its checkpoint format (reading, checking, writing, the shipped location) is :mod:`ctxctrl.checkpoint`;
+the names re-exported here (``load_model``, ``save_model``, ``read_checkpoint``, ...) are that module's.
 """
 from __future__ import annotations
-
-from pathlib import Path
 
 import numpy as np
 import torch
 
+from ..checkpoint import (CHECKPOINT_FORMAT, CHECKPOINT_VERSION, load_model, read_checkpoint, read_versioned,
+                          save_model, shipped_checkpoint)
 from ..compiled import CompiledStep
-from ..files import atomic_torch_save
-from ..model import EAGER_KERNELS, ContextualControllerModel, ControllerConfig, compiled_kernels, fallback_notice
+from ..model import EAGER_KERNELS, ContextualControllerModel, compiled_kernels, fallback_notice
 from ..plant import saturate
-from ..settings import check_model_settings
+from ..settings import check_rollout_memory
 from .base import Controller
 
-__all__ = ["ContextualController", "load_controller", "load_model", "save_model",
-           "SHIPPED_CHECKPOINT", "read_checkpoint", "read_versioned", "check_device"]
+__all__ = ["ContextualController", "load_controller", "load_model", "save_model", "SHIPPED_CHECKPOINT",
+           "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "read_checkpoint", "read_versioned", "check_device"]
 
-CHECKPOINT_FORMAT = "ctxctrl-controller"
-#: 2: the PID layer integrates the tracking error (version 1 integrated the Transformer's output: the same
-#: weights mean another controller, so a version-1 file is refused rather than run wrongly).
-#: 3: the config says whether the proportional term is bumpless (``model.bumpless``); a version-2 file is
-#: read as ``bumpless = false``, the controller it was trained as.
-CHECKPOINT_VERSION = 3
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "contextual" / "controller.pt"
-MAX_WEIGHT = 1e6  #: largest |weight| a loaded checkpoint may hold (trained ones stay far below)
+SHIPPED_CHECKPOINT = shipped_checkpoint()  #: the shipped controller (see ctxctrl.checkpoint)
 #: largest batch the compiled step runs (``compile=True``): it rewrites its ring buffers out of place every
 #: sample, which beyond a few dozen episodes costs more than it saves; larger batches run the eager step with
 #: the fused attention kernels (``benchmarks/bench_train.py`` prints the three at 8, 32, 128 and 1000
 #: episodes; the README's Speed table has the figures)
 COMPILED_MAX_BATCH = 32
-
-
-def read_checkpoint(path) -> dict:
-    """Load a checkpoint file safely (``weights_only=True``); any failure is a ValueError naming the file."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist (or is not a file)")
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # truncated, corrupt, or carrying pickled code that weights_only refuses
-        detail = (str(exc).strip().splitlines() or ["empty or truncated file"])[0][:200]
-        raise ValueError(f"{path} is not a valid ctxctrl checkpoint (refused to load: "
-                         f"{type(exc).__name__}: {detail})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"{path} is not a valid ctxctrl checkpoint: expected a dict, got {type(data).__name__}")
-    return data
-
-
-def _model_section(data: dict):
-    """Where a checkpoint keeps the model config: its ``config`` (a controller file) or ``config.model`` (a
-    training checkpoint); None where that is not a table."""
-    config = data.get("config")
-    if data.get("format") == "ctxctrl-train":
-        config = config.get("model") if isinstance(config, dict) else None
-    return config if isinstance(config, dict) else None
-
-
-def read_versioned(path, formats=(CHECKPOINT_FORMAT, "ctxctrl-train"), what="ctxctrl controller") -> dict:
-    """:func:`read_checkpoint` of one of ``formats`` in a version this ctxctrl reads, brought to the current
-    version (a version-2 model config gets ``bumpless = false``); ValueError naming what is wrong."""
-    data = read_checkpoint(path)
-    if data.get("format") not in formats:
-        raise ValueError(f"{path} is not a {what} checkpoint (format {data.get('format')!r})")
-    version = data.get("version")
-    if version not in (2, CHECKPOINT_VERSION):
-        raise ValueError(f"{path} is a version-{version!r} checkpoint; this ctxctrl reads versions 2 and "
-                         f"{CHECKPOINT_VERSION} (since version 2 the PID layer integrates the tracking error, so "
-                         "older weights would run as a different controller): retrain it with `ctxctrl train`")
-    if version == 2 and (config := _model_section(data)) is not None:
-        config.setdefault("bumpless", False)
-    data["version"] = CHECKPOINT_VERSION
-    return data
-
-
-def save_model(model: ContextualControllerModel, path, meta: dict | None = None) -> None:
-    """Write a deployable checkpoint (weights, config as a dict, plain metadata) atomically."""
-    state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-    atomic_torch_save(path, {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
-                             "config": model.config.to_dict(), "model": state, "meta": dict(meta or {})})
-
-
-def _check_weights(path, weights: dict) -> None:
-    """Every entry a float32/float64 tensor with finite values (an int tensor would be cast silently, a NaN
-    or huge weight makes every episode diverge at k = 0); ValueError naming the file and the entry."""
-    for key, value in weights.items():
-        if not isinstance(value, torch.Tensor) or value.dtype not in (torch.float32, torch.float64):
-            kind = value.dtype if isinstance(value, torch.Tensor) else type(value).__name__
-            raise ValueError(f"{path}: weight {key!r} is {kind}; only float32 or float64 tensors are accepted")
-        if not bool(torch.isfinite(value).all()):
-            raise ValueError(f"{path}: weight {key!r} holds NaN or infinite values")
-        if value.numel() and float(value.abs().max()) > MAX_WEIGHT:
-            raise ValueError(f"{path}: weight {key!r} reaches {float(value.abs().max()):.3g}, beyond "
-                             f"{MAX_WEIGHT:g}; not a trained controller")
-
-
-def load_model(path=None) -> tuple[ContextualControllerModel, dict]:
-    """Model and metadata from a deployable checkpoint, or from a training checkpoint (``ckpt.pt``)."""
-    path = Path(path) if path is not None else SHIPPED_CHECKPOINT
-    data = read_versioned(path)
-    if data.get("format") == "ctxctrl-train":  # a training checkpoint carries the same model entries
-        data = {"config": _model_section(data), "model": data.get("model"), "meta": data.get("meta", {})}
-    if not isinstance(data.get("config"), dict) or not isinstance(data.get("model"), dict):
-        raise ValueError(f"{path} is missing its model config or weights")
-    _check_weights(path, data["model"])
-    try:
-        check_model_settings(data["config"], what=f"{path}: model config")  # sizes checked before building
-        model = ContextualControllerModel(ControllerConfig.from_dict(data["config"]))
-        model.load_state_dict(data["model"], strict=True)
-    except (RuntimeError, TypeError, ValueError) as exc:
-        raise ValueError(f"{path} does not match the contextual controller architecture: "
-                         f"{str(exc).splitlines()[0][:300]}") from None
-    model.eval()
-    return model, dict(data.get("meta") or {})
 
 
 class ContextualController(Controller):
@@ -152,6 +58,7 @@ class ContextualController(Controller):
         self._compiled_steps = {}  # batch size -> CompiledStep (None: unavailable, eager)
 
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
+        check_rollout_memory(self.model.config, batch_size, what="contextual controller")  # before allocating
         super().reset(batch_size, u_prev=u_prev, plants=plants)
         u0 = torch.as_tensor(self.u_prev, dtype=torch.float32, device=self.device)
         if self.compile and batch_size not in self._compiled_steps:
