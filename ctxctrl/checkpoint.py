@@ -61,7 +61,7 @@ def _open_regular(path: Path):
     """A binary file object of the regular file ``path`` (:func:`ctxctrl.files.open_regular`), its errors
     worded for a checkpoint."""
     try:
-        return os.fdopen(open_regular(path), "rb")
+        return os.fdopen(open_regular(path, follow=True), "rb")  # reading through a link is harmless
     except FileNotFoundError:
         raise FileNotFoundError(f"checkpoint {path} does not exist (or is not a file)") from None
     except OSError as exc:

@@ -245,11 +245,12 @@ def append_text(path, text: str) -> None:
 # --------------------------------------------------------------------------------------------- reading
 
 
-def open_regular(path) -> int:
+def open_regular(path, follow: bool = False) -> int:
     """A read-only descriptor of the regular file ``path`` (``O_NOFOLLOW | O_NONBLOCK``: never a link,
-    never waiting on a FIFO); BadFileError for anything else, FileNotFoundError for a missing file."""
+    never waiting on a FIFO); BadFileError for anything else, FileNotFoundError for a missing file.
+    ``follow``: a link to a regular file is read too (a checkpoint a user linked; never a run's file)."""
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC | (0 if follow else os.O_NOFOLLOW))
     except OSError as exc:
         if exc.errno == errno.ELOOP:
             raise BadFileError(f"{path} is a symbolic link; only regular files are read") from None
