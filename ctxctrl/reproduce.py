@@ -5,10 +5,11 @@
 - :func:`table3`: per curriculum stage, iterations, training time [h] and validation M-RMSE, read from the
   JSONL log the trainer writes (``stage_end`` events), next to the paper's values.
 
-CLI: ``ctxctrl reproduce [--what fig3,table3] [--out results/reproduce] [--log checkpoints/contextual/log.jsonl]``.
+CLI: ``ctxctrl reproduce [--what fig3,table3] [--out results/reproduce] [--log checkpoints/evaporator/log.jsonl]``.
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,7 @@ from .simulate import open_loop
 
 __all__ = ["fig3", "fig3_figure", "table3", "table3_from_events", "PAPER_TABLE3", "DEFAULT_LOG", "configure_parser", "run"]
 
-DEFAULT_LOG = Path("checkpoints/contextual/log.jsonl")  #: the shipped controller's training log
+DEFAULT_LOG = Path("checkpoints/evaporator/log.jsonl")  #: the shipped controller's training log
 #: The paper's Table 3: stage -> (iterations, training time [h], validation M-RMSE; units not stated)
 PAPER_TABLE3 = {1: (19780, 36.0, 7e-4), 2: (6279, 12.0, 1e-2), 3: (26405, 99.0, 2e-2)}
 WHAT = ("fig3", "table3")
@@ -70,7 +71,7 @@ def table3(log_path=DEFAULT_LOG):
     from .rundir import read_log
 
     path = Path(log_path)
-    if not path.is_file():
+    if not os.path.lexists(path):  # a FIFO or a link is refused by read_log, naming it
         raise FileNotFoundError(f"training log {path} not found (train with `ctxctrl train` or pass --log)")
     return table3_from_events(read_log(path), source=str(path))
 

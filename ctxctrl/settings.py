@@ -104,15 +104,17 @@ def rollout_memory_bytes(config, batch: int, length: int | None = None, training
     """Bytes a rollout of ``batch`` episodes of the model ``config`` (a
     :class:`~ctxctrl.model.ControllerConfig`) asks for, roughly (float32).
 
-    Deployed (``training`` False): the KV cache, ``2 x n_layer x n_embd x n_ctx`` per episode, plus one
-    row of attention scores per head and layer. Training keeps a slot per sample of the ``length``-sample
-    episode and, for back-propagation, every sample's activations (residual stream, attention and MLP
-    hidden units) and attention weights over the window ``min(length, n_ctx)``.
+    Without gradients (``training`` False): the KV cache, ``2 x n_layer x n_embd`` per slot, plus one row
+    of attention scores per head and layer; a deployed controller has ``n_ctx`` slots (``length`` None),
+    a validation rollout one per sample of its ``length``-sample episodes. Training keeps, for
+    back-propagation, every sample's activations (residual stream, attention and MLP hidden units) and
+    attention weights over the window ``min(length, n_ctx)``.
     """
     c = config
     window = c.n_ctx if length is None else min(int(length), c.n_ctx)
     if not training:
-        per_episode = 2 * c.n_layer * c.n_embd * c.n_ctx + c.n_layer * c.n_head * c.n_ctx
+        slots = c.n_ctx if length is None else max(int(length), c.n_ctx)
+        per_episode = 2 * c.n_layer * c.n_embd * slots + c.n_layer * c.n_head * c.n_ctx
         return 4 * int(batch) * per_episode
     per_sample = c.n_layer * (2 * c.n_embd + 12 * c.n_embd + 2 * c.d_mlp + 2 * c.n_head * window)
     return 4 * int(batch) * int(length) * per_sample

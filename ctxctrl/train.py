@@ -162,7 +162,7 @@ class TrainConfig:
             length = self.episode_length_of(stage)
             check_rollout_memory(self.model, scfg.batch_size or self.batch_size, length, training=True,
                                  what=f"stage {stage} training (batch_size x episode_length)")
-            check_rollout_memory(self.model, self.val_size, length, training=True,
+            check_rollout_memory(self.model, self.val_size, length, training=False,
                                  what=f"stage {stage} validation (val_size x episode_length)")
 
     def to_dict(self) -> dict:

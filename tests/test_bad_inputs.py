@@ -10,7 +10,8 @@ import pytest
 import torch
 
 import ctxctrl
-from ctxctrl import evaluate, runs, train
+from ctxctrl import evalfolder, evaluate, export, files, rundir, runs, settings, train
+from ctxctrl.checkpoint import shipped_checkpoints_dir
 from ctxctrl.cli import main as cli_main
 from ctxctrl.controllers.contextual import load_controller, save_model
 from ctxctrl.model import ContextualControllerModel, ControllerConfig
@@ -50,6 +51,14 @@ def _checkpoint_file(tmp, kind):
         path.write_bytes(pickle.dumps({"format": "ctxctrl-controller", "x": _Hostile()}, protocol=2))
     elif kind == "empty":
         path.write_bytes(b"")
+    elif kind == "fifo":
+        os.mkfifo(path)
+    elif kind.startswith("meta-"):  # issue 26: meta = 5, [1, 2, 3], meta.stages = 5, ...
+        data = torch.load(good, weights_only=True)
+        data["meta"] = {"meta-5": 5, "meta-list": [1, 2, 3], "meta-stages-5": {"stages": 5},
+                        "meta-plant-5": {"plant": 5}, "meta-signals-str": {"signals": "x"},
+                        "meta-deep": {"x": [[[[[[[[[[[1]]]]]]]]]]]}}[kind]
+        torch.save(data, path)
     elif kind in ("int64-weights", "nan-weights", "huge-weights", "huge-config", "inf-e_scale"):
         data = torch.load(good, weights_only=True)
         key = "transformer.wte.weight" if "transformer.wte.weight" in data["model"] else next(iter(data["model"]))
@@ -110,6 +119,27 @@ LIBRARY = [
     ("checkpoint with 1e30 weights", lambda t: load_controller(_checkpoint_file(t, "huge-weights")), ValueError, "beyond"),
     ("checkpoint config n_layer=1e7", lambda t: load_controller(_checkpoint_file(t, "huge-config")), ValueError, "[1, 64]"),
     ("checkpoint config e_scale=inf", lambda t: load_controller(_checkpoint_file(t, "inf-e_scale")), ValueError, "e_scale"),
+    ("checkpoint that is a FIFO (never waits)", lambda t: load_controller(_checkpoint_file(t, "fifo")), ValueError, "not a regular file"),
+    ("checkpoint meta = 5", lambda t: load_controller(_checkpoint_file(t, "meta-5")), ValueError, "meta must be a table"),
+    ("checkpoint meta = [1, 2, 3]", lambda t: load_controller(_checkpoint_file(t, "meta-list")), ValueError, "meta must be a table"),
+    ("checkpoint meta.stages = 5", lambda t: load_controller(_checkpoint_file(t, "meta-stages-5")), ValueError, "meta.stages must be a list"),
+    ("checkpoint meta.plant = 5", lambda t: load_controller(_checkpoint_file(t, "meta-plant-5")), ValueError, "meta.plant"),
+    ("checkpoint meta.signals a string", lambda t: load_controller(_checkpoint_file(t, "meta-signals-str")), ValueError, "meta.signals"),
+    ("checkpoint meta nested 11 deep", lambda t: load_controller(_checkpoint_file(t, "meta-deep")), ValueError, "meta.x"),
+    ("rollout 64 layers x 64 heads x 256 x 10000 x 10 episodes", lambda t: settings.check_rollout_memory(ControllerConfig(n_layer=64, n_head=64, n_embd=256, n_ctx=10_000), 10), ValueError, "MAX_MEMORY_BYTES"),
+    ("setting batch 16384 x episode_length 10000", lambda t: train.load_config(None, ["batch_size=16384", "episode_length=10000"]), ValueError, "batch_size x episode_length"),
+    ("setting run_stages empty", lambda t: train.load_config(None, ['run_stages=""']), ValueError, "run_stages"),
+    ("run log that is a FIFO (never waits)", lambda t: (os.mkfifo(t / "log.jsonl"), rundir.read_log(t / "log.jsonl")), ValueError, "not a regular file"),
+    ("run log that is a link", lambda t: ((t / "log.jsonl").symlink_to(t / "afile"), rundir.read_log(t / "log.jsonl")), ValueError, "symbolic link"),
+    ("JSON nested 100000 deep", lambda t: files.parse_json("[" * 100_000 + "]" * 100_000), ValueError, "nests deeper"),
+    ("JSON number 1e400", lambda t: files.parse_json('{"loss": 1e400}'), ValueError, "float range"),
+    ("JSON integer of 401 digits", lambda t: files.parse_json('{"iter": ' + "9" * 401 + "}"), ValueError, "digits"),
+    ("JSON NaN", lambda t: files.parse_json('{"loss": NaN}'), ValueError, "not a finite number"),
+    ("evaluation folder ''", lambda t: evalfolder.check_out(""), ValueError, "not a folder name"),
+    ("evaluation folder '.'", lambda t: evalfolder.check_out("."), ValueError, "not a folder name"),
+    ("evaluation folder holding a .git", lambda t: evalfolder.check_out(t / "project"), ValueError, ".git"),
+    ("export beside a foreign .json", lambda t: export.export_onnx(None, t / "list.onnx"), ValueError, "not part of a ctxctrl export"),
+    ("write through a link", lambda t: ((t / "link.txt").symlink_to(t / "afile"), files.atomic_write_text(t / "link.txt", "x")), ValueError, "symbolic link"),
     ("robustness levels repeated", lambda t: evaluate.check_levels([0.05, 0.05]), ValueError, "distinct"),
     ("sample_plants only= a bare string", lambda t: ctxctrl.sample_plants(2, only="abc"), ValueError, "list of constant names"),
     ("reference complex", lambda t: _closed(reference=np.full(20, 23.0 + 1j)), ValueError, "real numbers"),
@@ -141,7 +171,7 @@ LIBRARY = [
     ("setting stages.1.tolerance a string", lambda t: train.load_config(None, ['stages.1.tolerance="x"']), ValueError, "tolerance"),
     ("controller name not a string", lambda t: evaluate.parse_controller_name(5), ValueError, "string"),
     ("train into a folder with run files but no ckpt.pt", lambda t: train.check_run_folder(t / "shipped"), ValueError, "--force"),
-    ("train into the shipped checkpoints folder", lambda t: train.check_run_folder(runs.checkpoints_dir() / "contextual", force=True), ValueError, "never writes"),
+    ("train into the shipped checkpoints folder", lambda t: train.check_run_folder(shipped_checkpoints_dir() / "evaporator", force=True), ValueError, "never writes"),
     ("run name traversal", lambda t: runs.run_path("../../etc", root=t), ValueError, "not allowed"),
     ("run name absolute path", lambda t: runs.run_path("/tmp/x", root=t), ValueError, "not allowed"),
 ]
@@ -175,6 +205,19 @@ CLI = [
     ("evaluate: repeated levels", _cli(["evaluate", "--out", "{tmp}/e", "--sections", "robustness", "--levels", "5,5", "--controllers", "pid"]), SystemExit, "distinct"),
     ("evaluate: contextual checkpoint mistyped", _cli(["evaluate", "--out", "{tmp}/e", "--sections", "noise-free", "--controllers", "contextual", "--contextual", "{tmp}/controler.pt", "--noise-free-plants", "2"]), SystemExit, "controler.pt"),
     ("evaluate: zero length", _cli(["evaluate", "--out", "{tmp}/e", "--sections", "noise-free", "--controllers", "pid", "--length", "0"]), SystemExit, "--length"),
+    ("train: --stages ''", _cli(["train", "--out", "{tmp}/r", "--stages", ""]), SystemExit, "run_stages"),
+    ("train: batch 16384 x 10000-s episodes", _cli(["train", "--out", "{tmp}/r", "--batch-size", "16384", "--set", "episode_length=10000"]), SystemExit, "GiB"),
+    ("train: into the shipped folder, CTXCTRL_CHECKPOINTS elsewhere", _cli(["train", "--out", str(shipped_checkpoints_dir() / "evaporator"), "--force", "--max-iters", "1"]), SystemExit, "shipped checkpoints"),
+    ("evaluate: --length 1e8", _cli(["evaluate", "--out", "{tmp}/e", "--sections", "noise-free", "--controllers", "pid", "--length", "100000000"]), SystemExit, "plant-samples"),
+    ("evaluate: --paper-plants 1e9", _cli(["evaluate", "--out", "{tmp}/e", "--sections", "paper", "--controllers", "pid", "--paper-plants", "1000000000"]), SystemExit, "plant-samples"),
+    ("evaluate: --out .", _cli(["evaluate", "--out", ".", "--sections", "noise-free", "--controllers", "pid"]), SystemExit, "not a folder name"),
+    ("evaluate: --out ''", _cli(["evaluate", "--out", "", "--sections", "noise-free", "--controllers", "pid"]), SystemExit, "not a folder name"),
+    ("evaluate: --out the working folder", _cli(["evaluate", "--out", "{tmp}", "--sections", "noise-free", "--controllers", "pid"]), SystemExit, "working folder"),
+    ("evaluate: --out a project with .git", _cli(["evaluate", "--out", "{tmp}/project", "--sections", "noise-free", "--controllers", "pid"]), SystemExit, "did not write"),
+    ("reproduce: --log missing", _cli(["reproduce", "--out", "{tmp}/rep", "--log", "{tmp}/runs/missing/log.jsonl"]), SystemExit, "not found"),
+    ("reproduce: --log a FIFO", _cli(["reproduce", "--out", "{tmp}/rep", "--what", "table3", "--log", "{tmp}/fifo.jsonl"]), SystemExit, "not a regular file"),
+    ("export: --out beside a foreign index.json", _cli(["export", "--out", "{tmp}/list.onnx"]), SystemExit, "not part of a ctxctrl export"),
+    ("export: --out a link", _cli(["export", "--out", "{tmp}/linked.onnx"]), SystemExit, "symbolic link"),
     ("evaluate: unwritable output folder", _cli(["evaluate", "--out", "{tmp}/afile/e", "--sections", "noise-free", "--controllers", "pid", "--noise-free-plants", "1"]), SystemExit, "afile"),
 ]
 
@@ -189,6 +232,10 @@ def test_bad_input_gets_a_clear_error(tmp_path, capsys, monkeypatch, name, call,
         (tmp_path / file_name).write_text(text)
     (tmp_path / "shipped").mkdir()
     (tmp_path / "shipped" / "controller.pt").write_text("a shipped controller")
+    (tmp_path / "project" / ".git").mkdir(parents=True)
+    os.mkfifo(tmp_path / "fifo.jsonl")
+    (tmp_path / "linked.onnx").symlink_to(tmp_path / "afile")
+    monkeypatch.setenv("CTXCTRL_CHECKPOINTS", str(tmp_path / "elsewhere"))
     before = {p for p in tmp_path.rglob("*")}
     with pytest.raises(exc) as info:
         call(tmp_path)
@@ -197,15 +244,19 @@ def test_bad_input_gets_a_clear_error(tmp_path, capsys, monkeypatch, name, call,
     assert "Traceback" not in message
     assert not (tmp_path / "pwned-marker").exists()
     fixtures = {"good.pt", "empty.pt", "truncated.pt", "corrupt.pt", "wrong-architecture.pt", "hostile.pt",
-                "int64-weights.pt", "nan-weights.pt", "huge-weights.pt", "huge-config.pt", "inf-e_scale.pt"}
+                "int64-weights.pt", "nan-weights.pt", "huge-weights.pt", "huge-config.pt", "inf-e_scale.pt", "fifo.pt",
+                "meta-5.pt", "meta-list.pt", "meta-stages-5.pt", "meta-plant-5.pt", "meta-signals-str.pt",
+                "meta-deep.pt"}
     left = [p for p in set(tmp_path.rglob("*")) - before if p.is_file() and p.name not in fixtures]
     assert not [p for p in left if p.suffix in (".pt", ".tmp")], left  # no half-written checkpoint
     assert not (tmp_path / "e").exists()  # a refused evaluate never creates --out
+    assert not (tmp_path / "rep").exists()  # nor a refused reproduce
+    assert (tmp_path / "afile").read_text() == "a file where a folder is expected"  # never written through a link
     assert (tmp_path / "shipped" / "controller.pt").read_text() == "a shipped controller"
 
 
 def test_the_catalogue_is_large_enough():
-    assert len(LIBRARY) + len(CLI) >= 92
+    assert len(LIBRARY) + len(CLI) >= 126
 
 
 def test_log_lines_with_a_bad_iter_are_skipped_on_resume(tmp_path):
@@ -238,3 +289,44 @@ def test_resuming_a_finished_run_with_other_stages_is_refused_and_changes_nothin
     assert "stages [1] (finished" in err and "--stages 1" in err and "--init" in err, err
     assert "Traceback" not in err
     assert {p.name: p.read_bytes() for p in run.iterdir()} == before  # the finished run is untouched
+
+
+def test_a_resume_with_other_settings_is_refused_naming_them_unless_asked_for(tmp_path, capsys, monkeypatch):
+    """Issue 26: resuming with another seed/lr/perturbation was accepted while the log said "resumed exactly";
+    now it is refused naming the keys, files untouched, or accepted with --resume-with-changes and logged."""
+    monkeypatch.chdir(tmp_path)
+    config = tmp_path / "tiny.json"
+    config.write_text(json.dumps({"model": dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16), "batch_size": 2,
+                                  "episode_length": 10, "val_size": 2, "val_every": 1, "checkpoint_every": 1,
+                                  "threads": 1}))
+    run = tmp_path / "run"
+    args = ["train", "--out", str(run), "--config", str(config), "--max-iters", "1", "--stages", "1", "--quiet"]
+    assert cli_main(args) == 0
+    capsys.readouterr()
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
+    assert cli_main(args + ["--set", "seed=5", "--set", "lr=0.01"]) == 2
+    err = capsys.readouterr().err
+    assert "seed: 0 -> 5" in err and "lr: 0.001 -> 0.01" in err and "--resume-with-changes" in err, err
+    assert {p.name: p.read_bytes() for p in run.iterdir()} == before
+    assert cli_main(args + ["--set", "seed=5", "--resume-with-changes"]) == 0
+    resume = [e for e in rundir.read_log(run / "log.jsonl") if e["event"] == "resume"][-1]
+    assert resume["changed_settings"] == {"seed": [0, 5]}
+
+
+def test_force_starts_a_clean_run_and_keeps_the_old_one_aside(tmp_path, capsys):
+    """Issue 26: --force appended the new run after the old log (the dashboard showed the old settings)."""
+    config = tmp_path / "tiny.json"
+    config.write_text(json.dumps({"model": dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16), "batch_size": 2,
+                                  "episode_length": 10, "val_size": 2, "val_every": 1, "checkpoint_every": 1,
+                                  "threads": 1}))
+    run = tmp_path / "run"
+    args = ["train", "--out", str(run), "--config", str(config), "--max-iters", "1", "--stages", "1", "--quiet"]
+    assert cli_main(args) == 0
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    capsys.readouterr()
+    assert cli_main(args[:-3] + ["--stages", "2", "--quiet", "--force"]) == 0
+    assert "moved the previous run's files to" in capsys.readouterr().err
+    aside = next(run.glob("replaced-*"))
+    assert {p.name: p.read_bytes() for p in aside.iterdir()} == before
+    starts = [e for e in rundir.read_log(run / "log.jsonl") if e["event"] == "start"]
+    assert len(starts) == 1 and starts[0]["config"]["run_stages"] == [2]

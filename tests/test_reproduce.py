@@ -54,3 +54,29 @@ def test_cli_reproduce_writes_files(tmp_path, capsys):
     assert (tmp_path / "out" / "fig3.html").is_file() and (tmp_path / "out" / "table3.csv").is_file()
     assert cli.main(["reproduce", "--what", "fig9", "--out", str(tmp_path)]) == 2
     assert "fig9" in capsys.readouterr().err
+
+
+def test_a_missing_log_fails_before_anything_is_written(tmp_path, capsys):
+    """Issue 26, case 5: `--log runs/missing/log.jsonl` replaced fig3.csv / fig3.html before failing."""
+    from ctxctrl.cli import main
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "fig3.csv").write_text("committed\n")
+    (out / "fig3.html").write_text("<p>committed</p>")
+    code = main(["reproduce", "--out", str(out), "--log", str(tmp_path / "runs" / "missing" / "log.jsonl")])
+    assert code == 2 and "not found" in capsys.readouterr().err
+    assert (out / "fig3.csv").read_text() == "committed\n" and (out / "fig3.html").read_text() == "<p>committed</p>"
+    assert sorted(p.name for p in out.iterdir()) == ["fig3.csv", "fig3.html"]
+
+
+def test_table3_of_a_log_with_hostile_lines_gives_the_trainer_s_records_only(tmp_path):
+    from ctxctrl.reproduce import table3
+
+    log = tmp_path / "log.jsonl"
+    good = '{"event": "stage_end", "stage": 1, "name": "s", "iters": 5, "wall_s": 7.2, "val_m_rmse": 0.1}\n'
+    log.write_text("[" * 100_000 + "]" * 100_000 + "\n" + '{"event": "stage_end", "stage": 1e400}\n'
+                   + '{"event": "stage_end", "stage": "2"}\n' + '{"event": "stage_end", "stage": ' + "9" * 401 + "}\n"
+                   + good)
+    table = table3(log)
+    assert list(table["stage"]) == [1] and list(table["iterations"]) == [5]

@@ -223,7 +223,7 @@ def test_unwritable_runs_folder_is_a_clear_error(tmp_path):
 
 
 def test_list_checkpoints_lists_shipped_ones_first(tmp_path):
-    ship = tmp_path / "checkpoints" / "contextual"
+    ship = tmp_path / "checkpoints" / "evaporator"
     ship.mkdir(parents=True)
     (ship / "controller.pt").write_bytes(b"x")
     root = tmp_path / "runs"
@@ -326,3 +326,37 @@ def test_the_lock_probe_never_waits_while_a_training_holds_the_lock(tmp_path, mo
 def test_train_command_bounds_the_batch_size_like_the_cli():
     with pytest.raises(ValueError, match=r"batch size must be an integer in \[1, 16384\]"):
         runs.train_command("/tmp/x", batch_size=10 ** 9)
+
+
+@pytest.mark.parametrize("bad", ["fifo log", "fifo run.json", "linked log", "deep line", "huge numbers"])
+def test_a_bad_run_is_listed_with_its_problem_and_never_hangs_the_others(tmp_path, bad):
+    """Issue 26, cases 8-9: a FIFO named log.jsonl or run.json froze every page; a line nested 100 000 deep
+    raised RecursionError; 1e400 or a 401-digit iteration broke the Training page."""
+    good = tmp_path / "good"
+    good.mkdir()
+    (good / "log.jsonl").write_text('{"event": "start", "iter": 0}\n{"event": "iter", "iter": 1, "loss": 0.5}\n'
+                                    '{"event": "done", "iter": 1}\n')
+    folder = tmp_path / "bad"
+    folder.mkdir()
+    if bad == "fifo log":
+        os.mkfifo(folder / "log.jsonl")
+    elif bad == "fifo run.json":
+        os.mkfifo(folder / "run.json")
+    elif bad == "linked log":
+        (folder / "log.jsonl").symlink_to(good / "log.jsonl")
+    else:
+        lines = ("[" * 100_000 + "]" * 100_000 + "\n") if bad == "deep line" else (
+            '{"event": "iter", "iter": ' + "9" * 401 + ', "loss": 1}\n{"event": "iter", "iter": 2, "loss": 1e400}\n')
+        (folder / "log.jsonl").write_text('{"event": "start", "iter": 0}\n' + lines
+                                          + '{"event": "iter", "iter": 1, "loss": 0.25}\n')
+    t0 = time.monotonic()
+    listed = {r.name: r for r in runs.list_runs(tmp_path)}
+    assert time.monotonic() - t0 < 5
+    assert listed["good"].state == "done"
+    r = listed["bad"]
+    if bad in ("fifo log", "fifo run.json", "linked log"):
+        assert r.state == "unreadable" and ("regular file" in r.problem or "link" in r.problem), r.problem
+        assert "not a readable run" in r.message
+    else:  # the bad lines are skipped, the rest of the run reads
+        assert r.last_iteration == 1 and list(r.iterations()["loss"]) == [0.25]
+        r.figure()
