@@ -35,12 +35,12 @@ screenshots: $(STAMP) browser
 figures: $(STAMP) browser
 	$(PY) docs/figures/make.py
 
-# The shipped controller from scratch (checkpoints/contextual/README.md): the four-stage curriculum, stage 4
+# The shipped controller from scratch (checkpoints/evaporator/README.md): the four-stage curriculum, stage 4
 # again with the headroom penalty, then with the bumpless proportional term; under 2 h on this 2-core CPU
 # (one thread each).
 controller: $(STAMP)
-	$(VENV)/bin/ctxctrl train --config checkpoints/contextual/config.toml --out runs/ship --quiet
-	$(VENV)/bin/ctxctrl train --config checkpoints/contextual/finetune.toml --init runs/ship/controller.pt \
+	$(VENV)/bin/ctxctrl train --config checkpoints/evaporator/config.toml --out runs/ship --quiet
+	$(VENV)/bin/ctxctrl train --config checkpoints/evaporator/finetune.toml --init runs/ship/controller.pt \
 	  --out runs/ship-finetune --quiet
-	$(VENV)/bin/ctxctrl train --config checkpoints/contextual/bumpless.toml --init runs/ship-finetune/controller.pt \
+	$(VENV)/bin/ctxctrl train --config checkpoints/evaporator/bumpless.toml --init runs/ship-finetune/controller.pt \
 	  --out runs/ship-bumpless --quiet

@@ -24,6 +24,7 @@ import math
 import os
 from pathlib import Path
 
+from . import plants as _plants
 from .files import atomic_torch_save, open_regular
 from .settings import MAX_SIZE, check_model_settings, check_rollout_memory
 
@@ -47,14 +48,15 @@ def shipped_checkpoints_dir() -> Path:
     """The folder of the shipped checkpoints: ``ctxctrl/checkpoints`` inside an installed package, else the
     source checkout's ``checkpoints/`` (where neither exists, the installed location, for the message)."""
     for folder in (_PACKAGE / "checkpoints", _PACKAGE.parent / "checkpoints"):
-        if (folder / "contextual").is_dir():
+        if (folder / _plants.DEFAULT).is_dir():
             return folder
     return _PACKAGE / "checkpoints"
 
 
-def shipped_checkpoint() -> Path:
-    """The shipped contextual controller, ``<shipped_checkpoints_dir()>/contextual/controller.pt``."""
-    return shipped_checkpoints_dir() / "contextual" / "controller.pt"
+def shipped_checkpoint(plant=None) -> Path:
+    """The shipped contextual controller of a plant class (default the evaporator),
+    ``<shipped_checkpoints_dir()>/<class name>/controller.pt``."""
+    return shipped_checkpoints_dir() / _plants.get(plant).name / "controller.pt"
 
 
 def _open_regular(path: Path):
@@ -277,29 +279,33 @@ def _checked_entries(path: Path, cache: bool):
     return entries
 
 
-def load_model(path=None, cache: bool = True):
+def load_model(path=None, cache: bool = True, plant=None):
     """Model and checked metadata from a deployable checkpoint or a training checkpoint (``ckpt.pt``);
-    default: the shipped controller. Every call builds a fresh model (callers may move or train it); with
-    ``cache`` the file is read and checked once while it stays unchanged.
+    default: the shipped controller of ``plant`` (default the evaporator). Every call builds a fresh model
+    (callers may move or train it); with ``cache`` the file is read and checked once while it stays unchanged.
 
     Raises FileNotFoundError for a missing file (for the shipped one, where to get it) and ValueError
-    naming the file for anything that is not a valid checkpoint of this architecture.
+    naming the file for anything that is not a valid checkpoint of this architecture, or (``plant`` given) a
+    checkpoint of another plant class.
     """
     from .model import ContextualControllerModel, ControllerConfig
 
     if path is None:
-        path = shipped_checkpoint()
+        path = shipped_checkpoint(plant)
         if not path.is_file():
             raise FileNotFoundError(
                 f"the shipped controller {path} is missing: this installation carries no checkpoints. Install "
                 "ctxctrl from a wheel built from the project (they are package data), run from a checkout of "
-                "the repository (checkpoints/contextual/controller.pt), or pass a checkpoint path")
+                "the repository (checkpoints/evaporator/controller.pt), or pass a checkpoint path")
     path = Path(path)
     config, weights, meta = _checked_entries(path, cache)
     try:
         model_config = ControllerConfig.from_dict(dict(config))
     except ValueError as exc:
         raise ValueError(f"{path}: model config: {exc}") from None
+    if plant is not None and model_config.plant != _plants.get(plant).name:
+        raise ValueError(f"{path} is a controller of the {model_config.plant}, not of the {_plants.get(plant).name}: "
+                         f"pick a checkpoint trained with --plant {_plants.get(plant).name}")
     check_rollout_memory(model_config, 1, what=f"{path}: model config")  # before the model is built
     try:
         model = ContextualControllerModel(model_config)

@@ -50,7 +50,7 @@ def package_key(model: ContextualControllerModel, batch: int) -> str:
 
 
 def example_inputs(model: ContextualControllerModel, u_init: torch.Tensor, standalone: bool = False) -> tuple:
-    """The inputs of :class:`DeployableStep` for sample 0 from ``u_{-1} = u_init (B, 2)``: zero error, empty
+    """The inputs of :class:`DeployableStep` for sample 0 from ``u_{-1} = u_init (B, n_u)``: zero error, empty
     ring buffers, zero PID sum, NaN previous output, and the PID origin (NaN when ``standalone``: the
     graph computes it)."""
     with torch.no_grad():
@@ -69,7 +69,7 @@ def compile_package(model: ContextualControllerModel, batch: int, path, standalo
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     model = copy.deepcopy(model).to("cpu", torch.float32).eval()  # the caller's model stays as it was
-    u_init = torch.tensor(model.config.u_nominal, dtype=torch.float32).expand(batch, 2).contiguous()
+    u_init = torch.tensor(model.config.u_nominal, dtype=torch.float32).expand(batch, model.config.n_inputs).contiguous()
     with torch.no_grad():
         program = torch.export.export(DeployableStep(model, standalone), example_inputs(model, u_init, standalone))
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".pt2")
@@ -104,7 +104,7 @@ class CompiledStep:
         self._run = package if not hasattr(loader, "boxed_run") else lambda *tensors: loader.boxed_run(list(tensors))
 
     def __call__(self, e: torch.Tensor, u_prev: torch.Tensor, state: dict) -> torch.Tensor:
-        """One sample: ``e (B,) [%]``, applied ``u_{k-1} (B, 2)`` -> ``u_k (B, 2)``; advances ``state``."""
+        """One sample: ``e (B,)``, applied ``u_{k-1} (B, n_u)`` -> ``u_k (B, n_u)``; advances ``state``."""
         cache, pid = state["cache"], state["pid"]
         t = cache.t + 1
         u, cache.keys, cache.values, *pid_next = self._run(

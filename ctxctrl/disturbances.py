@@ -1,11 +1,10 @@
 """Unmeasured disturbances: schedules of changes in the plant's constants during an episode.
 
 A :class:`DisturbanceSchedule` is a list of rows (time [s], constant, change, kind, ramp [s]) that turns the
-constants of a batch of plants ``theta (B, 19)`` into constants over time ``(B, N, 19)``; the closed-loop
-runner and the training rollout both step the plant with ``theta[:, k]`` during sample ``k`` (one
-implementation, see :func:`constants_over_time`), and no controller is told. The classic unmeasured
-disturbances of the evaporator are the feed flow F1, its composition X1 and temperature T1, and the
-cooling-water inlet temperature T200 (:data:`FEED_DISTURBANCES`).
+constants of a batch of plants of one class ``theta (B, n_c)`` into constants over time ``(B, N, n_c)``; the
+closed-loop runner and the training rollout both step the plant with ``theta[:, k]`` during sample ``k`` (one
+implementation, see :func:`constants_over_time`), and no controller is told. Which constants act as a class's
+unmeasured disturbances is the class's (:attr:`~ctxctrl.plants.PlantClass.disturbances`).
 """
 from __future__ import annotations
 
@@ -15,14 +14,12 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from .plant import N_PARAMETERS, PARAMETER_NAMES, TS
+from . import plants as _plants
 from .settings import check_int, check_number
 
-__all__ = ["FEED_DISTURBANCES", "ConstantChange", "DisturbanceSchedule", "constants_over_time",
+__all__ = ["ConstantChange", "DisturbanceSchedule", "constants_over_time",
            "random_feed_disturbances", "TABLE_COLUMNS", "schedule_from_table"]
 
-#: The evaporator's classic unmeasured disturbances (Newell & Lee 1989).
-FEED_DISTURBANCES = ("F1", "X1", "T1", "T200")
 KINDS = ("relative", "value")
 
 
@@ -43,7 +40,7 @@ class ConstantChange:
 
 
 def _held(theta: np.ndarray, length: int) -> np.ndarray:
-    """``(B, length, 19)``: the constants ``theta (B, 19)`` held over an episode (a new array)."""
+    """``(B, length, n_c)``: the constants ``theta (B, n_c)`` held over an episode (a new array)."""
     return np.repeat(theta[:, None, :], length, axis=1)
 
 
@@ -51,10 +48,12 @@ class DisturbanceSchedule:
     """Validated rows of :class:`ConstantChange` (tuples or dicts with the same fields are accepted).
 
     ``numbers``: the row numbers the messages name (default 1, 2, ...), e.g. those of a table with empty
-    rows skipped.
+    rows skipped; ``plant``: the class whose constants the rows name (default the evaporator).
     """
 
-    def __init__(self, changes: Iterable = (), numbers: Sequence[int] | None = None):
+    def __init__(self, changes: Iterable = (), numbers: Sequence[int] | None = None, plant=None):
+        self.plant = _plants.get(plant)
+        allowed = self.plant.constant_names
         changes = list(changes)
         numbers = range(1, len(changes) + 1) if numbers is None else list(numbers)
         if len(numbers) != len(changes):
@@ -69,9 +68,9 @@ class DisturbanceSchedule:
                 c = ConstantChange(**c)
             elif not isinstance(c, ConstantChange):
                 c = ConstantChange(*c)
-            if c.constant not in PARAMETER_NAMES:
-                raise ValueError(f"disturbance row {i}: unknown constant {c.constant!r}; allowed: "
-                                 f"{', '.join(PARAMETER_NAMES)}")
+            if c.constant not in allowed:
+                raise ValueError(f"disturbance row {i}: unknown constant {c.constant!r} of the {self.plant.name}; "
+                                 f"allowed: {', '.join(allowed)}")
             if c.kind not in KINDS:
                 raise ValueError(f"disturbance row {i}: kind must be one of {KINDS}; got {c.kind!r}")
             t = check_number(f"disturbance row {i}: time_s [s]", c.time_s, 0)
@@ -96,34 +95,37 @@ class DisturbanceSchedule:
         """Every row must start inside an episode of ``length`` samples."""
         check_int("episode length", length)
         for c in self.changes:
-            if c.time_s >= length * TS:
+            ts = self.plant.ts
+            if c.time_s > (length - 1) * ts:
                 raise ValueError(f"disturbance row {self._rows[id(c)]}: time {c.time_s:g} s is outside the "
-                                 f"episode (0 to {(length - 1) * TS:g} s)")
+                                 f"episode (0 to {(length - 1) * ts:g} s)")
 
     def apply(self, theta: np.ndarray, length: int) -> np.ndarray:
-        """Constants over time ``(B, length, 19)`` of plants ``theta (B, 19)`` under this schedule."""
+        """Constants over time ``(B, length, n_c)`` of plants ``theta (B, n_c)`` under this schedule."""
         self.check_length(length)
         out = _held(np.asarray(theta, dtype=float), length)
-        t = np.arange(length) * TS
+        t = np.arange(length) * self.plant.ts
         for c in self.changes:
-            j = PARAMETER_NAMES.index(c.constant)
+            j = self.plant.constant_names.index(c.constant)
             k0 = int(np.searchsorted(t, c.time_s))  # first sample at or after the row's time
             before = out[:, k0, j].copy()  # (B,)
             target = before * (1 + c.change) if c.kind == "relative" else np.full_like(before, c.change)
             frac = (t >= c.time_s).astype(float) if c.ramp_s == 0 else np.clip((t - c.time_s) / c.ramp_s, 0, 1)
             out[:, :, j] += frac[None, :] * (target - before)[:, None]
-        if np.any(out <= 0):
-            raise ValueError("the disturbance schedule drives a constant to <= 0 on some plant")
+        if np.any(np.sign(out) != np.sign(self.plant.nominal)):
+            raise ValueError("the disturbance schedule drives a constant to zero or across its sign on some plant")
         return out
 
 
-def constants_over_time(theta, length: int, disturbances=None) -> np.ndarray:
-    """``(B, length, 19)`` constants of each sample: ``theta (B, 19)`` held, or changed by ``disturbances``.
+def constants_over_time(theta, length: int, disturbances=None, plant=None) -> np.ndarray:
+    """``(B, length, n_c)`` constants of each sample: ``theta (B, n_c)`` held, or changed by ``disturbances``.
 
     ``disturbances`` is a :class:`DisturbanceSchedule` (or its rows) for every episode, a sequence of ``B``
-    schedules (one per episode), an array ``(B, length, 19)`` given directly, or None. The one check of
-    constants over time: the evaluation and the closed-loop runner both build theirs here.
+    schedules (one per episode), an array ``(B, length, n_c)`` given directly, or None; ``plant`` the class
+    (default the evaporator). The one check of constants over time: the evaluation and the closed-loop
+    runner both build theirs here.
     """
+    plant = _plants.get(plant)
     theta = np.asarray(theta, dtype=float)
     if disturbances is None:
         return _held(theta, length)
@@ -134,32 +136,42 @@ def constants_over_time(theta, length: int, disturbances=None) -> np.ndarray:
                              "per episode, or one schedule for all")
         return np.concatenate([s.apply(theta[i:i + 1], length) for i, s in enumerate(disturbances)])
     if isinstance(disturbances, np.ndarray):
-        if disturbances.shape != (theta.shape[0], length, N_PARAMETERS):
+        if disturbances.shape != (theta.shape[0], length, plant.n_constants):
             raise ValueError(f"constants over time must have shape ({theta.shape[0]}, {length}, "
-                             f"{N_PARAMETERS}); got {disturbances.shape}")
-        if not np.all(np.isfinite(disturbances)) or np.any(disturbances <= 0):
-            raise ValueError("constants over time must be finite and > 0")
+                             f"{plant.n_constants}); got {disturbances.shape}")
+        if not np.all(np.isfinite(disturbances)) or np.any(np.sign(disturbances) != np.sign(plant.nominal)):
+            raise ValueError("constants over time must be finite and keep the sign of their nominal values")
         return disturbances.astype(float)
     if not isinstance(disturbances, DisturbanceSchedule):
-        disturbances = DisturbanceSchedule(disturbances)
+        disturbances = DisturbanceSchedule(disturbances, plant=plant)
+    if disturbances.plant is not plant:
+        raise ValueError(f"a disturbance schedule of the {disturbances.plant.name} cannot change plants of the {plant.name}")
     return disturbances.apply(theta, length)
 
 
 def random_feed_disturbances(theta: np.ndarray, length: int, rng: np.random.Generator, share: float,
-                             max_change: float = 0.2, constants: Sequence[str] = FEED_DISTURBANCES,
-                             first_s: float = 10.0) -> np.ndarray:
-    """Training draws: on a ``share`` of the episodes one step of ``U[-max_change, max_change]`` (relative)
-    in one of ``constants`` at a time uniform in ``[first_s, length)`` s. Returns ``(B, length, 19)``."""
+                             max_change: float | None = None, constants: Sequence[str] | None = None,
+                             first_samples: int = 10, plant=None) -> np.ndarray:
+    """Training draws: on a ``share`` of the episodes one step of ``U[-m, m]`` (relative) in one of
+    ``constants`` (default the class's disturbances) at a sample uniform in ``[first_samples, length)``;
+    ``m`` is ``max_change`` for every constant, or (None) each constant's largest step in the class
+    (:attr:`~ctxctrl.plants.PlantClass.disturbance_sizes`). Returns ``(B, length, n_c)``."""
+    plant = _plants.get(plant)
+    constants = plant.disturbances if constants is None else constants
+    if not constants:
+        raise ValueError(f"the {plant.name} names no disturbance constants: give constants=[...]")
     theta = np.asarray(theta, dtype=float)
     n = theta.shape[0]
     out = _held(theta, length)
     hit = rng.random(n) < share
     which = rng.integers(0, len(constants), n)
-    when = rng.uniform(min(first_s, length - 1), length, n)
-    change = rng.uniform(-max_change, max_change, n)
-    t = np.arange(length) * TS
+    when = rng.uniform(min(first_samples, length - 1), length, n)
+    change = rng.uniform(-1.0, 1.0, n)
+    t = np.arange(length)
     for b in np.flatnonzero(hit):
-        j = PARAMETER_NAMES.index(constants[which[b]])
+        name = constants[which[b]]
+        j = plant.constant_names.index(name)
+        change[b] *= plant.disturbance_sizes.get(name, 1.0) if max_change is None else max_change
         out[b, t >= when[b], j] *= 1 + change[b]
     return out
 
@@ -168,7 +180,7 @@ def random_feed_disturbances(theta: np.ndarray, length: int, rng: np.random.Gene
 TABLE_COLUMNS = ("time [s]", "constant", "change", "kind", "ramp [s]")
 
 
-def schedule_from_table(rows: Iterable[dict], length: int) -> DisturbanceSchedule:
+def schedule_from_table(rows: Iterable[dict], length: int, plant=None) -> DisturbanceSchedule:
     """A checked schedule for an episode of ``length`` samples from table rows (dicts keyed by
     :data:`TABLE_COLUMNS`; ``kind`` empty means ``"relative"``, ``ramp [s]`` empty means a step).
 
@@ -190,6 +202,6 @@ def schedule_from_table(rows: Iterable[dict], length: int) -> DisturbanceSchedul
         changes.append((i, ConstantChange(cells["time [s]"], str(cells["constant"]).strip(), cells["change"],
                                           "relative" if empty(cells["kind"]) else str(cells["kind"]).strip(),
                                           0.0 if empty(cells["ramp [s]"]) else cells["ramp [s]"])))
-    schedule = DisturbanceSchedule([c for _, c in changes], numbers=[i for i, _ in changes])  # rows as shown
+    schedule = DisturbanceSchedule([c for _, c in changes], numbers=[i for i, _ in changes], plant=plant)
     schedule.check_length(length)
     return schedule

@@ -1,19 +1,22 @@
-"""Grey-box identification of the 19 evaporator constants from open-loop data (paper footnotes 2-3).
+"""Grey-box identification of a plant class's constants from open-loop data (paper footnotes 2-3).
 
-Recipe (the paper's, as defaults): excite each plant from the paper's initial condition with both inputs
-as random steps uniform in [150, 250] (kPa, kg/min), each held a whole number of seconds uniform in
-[1, 10], for 1000 samples; then fit the constants ``theta = nominal * (1 + delta)`` by at most 100 gradient
-steps on the output mean squared error (output-error simulation of the whole record from the known
-initial state), starting from the nominal values, and stop a plant as soon as its MSE is below 1e-4 %².
-The optimiser is Adam on ``delta`` with a cosine-annealed step size (one SGDR cycle; the paper cites SGDR).
+Recipe (the paper's, as defaults): excite each plant from the class's initial condition with every input as
+random steps uniform in the class's excitation range (the evaporator's: [150, 250] kPa and kg/min), each held
+a whole number of samples uniform in [1, 10], for 1000 samples; then fit the constants
+``theta = nominal * (1 + delta)`` by at most 100 gradient steps on the output mean squared error (output-error
+simulation of the whole record from the known initial state), starting from the nominal values, and stop a
+plant as soon as its MSE is below 1e-4 (output unit²). The optimiser is Adam on ``delta`` with a
+cosine-annealed step size (one SGDR cycle; the paper cites SGDR); each constant's step is scaled by its
+perturbation level relative to the widest (the class's prior: a constant known to 0.2 % moves a tenth as far
+as one known to 2 %; all equal for the evaporator).
 
 Choices (see docs/baselines.md):
 
-- **Noise**: by default the data carry the paper's test noise (:data:`ctxctrl.simulate.PAPER_NOISE`,
-  process and measurement), because the identified NMPC is tested on noisy plants and the paper's
-  fresh-data RMSE of 0.7479 matches what open-loop process noise alone produces. With that noise the MSE
-  can never reach 1e-4, so all 100 steps run. ``noise=Noise()`` gives noise-free data.
-- **Gradients**: the same equations (:mod:`ctxctrl.plant`) through CasADi's reverse-mode AD by default
+- **Noise**: by default the data carry the class's test noise (:attr:`~ctxctrl.plants.PlantClass.noise`,
+  process and measurement), because the identified NMPC is tested on noisy plants (for the evaporator the
+  paper's fresh-data RMSE of 0.7479 matches what open-loop process noise alone produces). With that noise the
+  MSE can never reach 1e-4, so all 100 steps run. ``noise=Noise()`` gives noise-free data.
+- **Gradients**: the same equations (:mod:`ctxctrl.plants`) through CasADi's reverse-mode AD by default
   (``backend="casadi"``, about 1.5 ms per plant and step for 1000 samples), or through the differentiable
   torch simulator batched over all plants (``backend="torch"``, about 2.5 s per step whatever the batch,
   since 1000 sequential samples of tiny tensor ops are dominated by per-op overhead). Both give the same
@@ -27,36 +30,43 @@ from typing import Callable
 
 import numpy as np
 
-from .plant import (NOMINAL, N_PARAMETERS, PARAMETER_NAMES, PARAMETERS, PlantBatch, casadi_step,
-                    nominal_plant, paper_initial_conditions, torch_step)
-from .simulate import PAPER_NOISE, Noise, open_loop
+from . import plants as _plants
+from .plants import Noise, PlantBatch
+from .simulate import open_loop
 from .settings import check_int, check_number
 
-__all__ = ["IdentificationResult", "excitation_inputs", "identify", "BACKENDS", "PAPER_FRESH_RMSE"]
+__all__ = ["IdentificationResult", "excitation_inputs", "identify", "BACKENDS", "PUBLISHED_FRESH_RMSE"]
 
 BACKENDS = ("casadi", "torch")  #: how the gradient of the output MSE is computed
-PAPER_FRESH_RMSE = 0.7479  #: the paper's fresh-data output RMSE of its identified models [%]
+PUBLISHED_FRESH_RMSE = "identification fresh RMSE"  #: key of a class's published figure this is compared with
 
 
-def excitation_inputs(n_plants: int, n_samples: int = 1000, seed: int | None = None,
-                      input_range=(150.0, 250.0), hold_range=(1, 10)) -> np.ndarray:
-    """Random-step excitation ``(n_plants, n_samples, 2)`` [kPa, kg/min] (paper footnote 3).
+def excitation_inputs(n_plants: int, n_samples: int = 1000, seed: int | None = None, input_range=None,
+                      hold_range=(1, 10), plant=None) -> np.ndarray:
+    """Random-step excitation ``(n_plants, n_samples, n_u)`` of a plant class (paper footnote 3).
 
-    Each input of each plant independently holds a level uniform in ``input_range`` for a whole number
-    of samples uniform in ``hold_range`` [s], then draws the next.
+    Each input of each plant independently holds a level uniform in its range (``input_range``: one
+    ``(low, high)`` for every input or one per input; default the class's excitation ranges) for a whole
+    number of samples uniform in ``hold_range``, then draws the next.
     """
+    plant = _plants.get(plant)
     check_int("n_plants", n_plants, 1)
     check_int("n_samples", n_samples, 1)
-    lo, hi = input_range
-    if not (0.0 <= lo <= hi <= 400.0):
-        raise ValueError(f"input_range must be (low, high) inside [0, 400] with low <= high; got {input_range}")
+    ranges = np.array(plant.excitation if input_range is None else input_range, dtype=float).reshape(-1, 2)
+    ranges = np.broadcast_to(ranges, (plant.n_inputs, 2))
+    for j, (lo, hi) in enumerate(ranges):
+        s = plant.inputs[j]
+        if not (s.low <= lo <= hi <= s.high):
+            raise ValueError(f"input_range of {s.name} must be (low, high) inside [{s.low:g}, {s.high:g}] {s.unit} "
+                             f"with low <= high; got {(lo, hi)}")
     hlo, hhi = hold_range
     if not (1 <= hlo <= hhi) or int(hlo) != hlo or int(hhi) != hhi:
         raise ValueError(f"hold_range must be whole samples (low, high) with 1 <= low <= high; got {hold_range}")
     rng = np.random.default_rng(seed)
-    u = np.empty((n_plants, n_samples, 2))
+    u = np.empty((n_plants, n_samples, plant.n_inputs))
     for b in range(n_plants):
-        for j in range(2):
+        for j in range(plant.n_inputs):
+            lo, hi = ranges[j]
             k = 0
             while k < n_samples:
                 hold = int(rng.integers(int(hlo), int(hhi) + 1))
@@ -66,35 +76,37 @@ def excitation_inputs(n_plants: int, n_samples: int = 1000, seed: int | None = N
 
 
 @functools.lru_cache(maxsize=4)
-def _casadi_loss_grad(n_samples: int):
-    """CasADi ``(x0, U (2, N), theta, y (N)) -> (mse, d mse / d theta)`` of the output-error simulation."""
+def _casadi_loss_grad(plant, n_samples: int):
+    """CasADi ``(x0, U (n_u, N), theta, y (N)) -> (mse, d mse / d theta)`` of the output-error simulation."""
     import casadi as ca
 
-    step = casadi_step()
-    x0, u = ca.SX.sym("x0", 2), ca.SX.sym("U", 2, n_samples)
-    theta, y = ca.SX.sym("theta", N_PARAMETERS), ca.SX.sym("y", n_samples)
+    step = plant.casadi_step()
+    out = plant.output_index
+    x0, u = ca.SX.sym("x0", plant.n_states), ca.SX.sym("U", plant.n_inputs, n_samples)
+    theta, y = ca.SX.sym("theta", plant.n_constants), ca.SX.sym("y", n_samples)
     sim = step.mapaccum("simulate", n_samples - 1)
     xs = sim(x0, u[:, :n_samples - 1], ca.repmat(theta, 1, n_samples - 1))  # x_1 .. x_{N-1}
-    y_hat = ca.horzcat(x0[0], xs[0, :]).T
+    y_hat = ca.horzcat(x0[out], xs[out, :]).T
     mse = ca.sumsqr(y - y_hat) / n_samples
     return ca.Function("output_mse", [x0, u, theta, y], [mse, ca.gradient(mse, theta)]).expand()
 
 
-def _simulate_torch(x0, u, theta):
-    """(B, N) output X2 [%] of an output-error simulation (differentiable)."""
+def _simulate_torch(plant, x0, u, theta):
+    """(B, N) output of an output-error simulation (differentiable)."""
     import torch
 
-    x, ys = x0, [x0[:, 0]]
+    out = plant.output_index
+    x, ys = x0, [x0[:, out]]
     for k in range(u.shape[1] - 1):
-        x = torch_step(x, u[:, k], theta)
-        ys.append(x[:, 0])
+        x = plant.torch_step(x, u[:, k], theta)
+        ys.append(x[:, out])
     return torch.stack(ys, dim=1)
 
 
-def _loss_grad(backend: str, x0: np.ndarray, u: np.ndarray, y: np.ndarray, theta: np.ndarray):
-    """Per-plant output MSE ``(B,)`` [%²] and its gradient w.r.t. the constants ``(B, 19)``."""
+def _loss_grad(plant, backend: str, x0: np.ndarray, u: np.ndarray, y: np.ndarray, theta: np.ndarray):
+    """Per-plant output MSE ``(B,)`` and its gradient w.r.t. the constants ``(B, n_c)``."""
     if backend == "casadi":
-        f = _casadi_loss_grad(u.shape[1])
+        f = _casadi_loss_grad(plant, u.shape[1])
         loss, grad = np.empty(len(theta)), np.empty_like(theta)
         for b in range(len(theta)):
             mse, g = f(x0[b], u[b].T, theta[b], y[b])
@@ -103,7 +115,7 @@ def _loss_grad(backend: str, x0: np.ndarray, u: np.ndarray, y: np.ndarray, theta
     import torch
 
     th = torch.tensor(theta, requires_grad=True)
-    y_hat = _simulate_torch(torch.as_tensor(x0), torch.as_tensor(u), th)
+    y_hat = _simulate_torch(plant, torch.as_tensor(x0), torch.as_tensor(u), th)
     loss = ((torch.as_tensor(y) - y_hat) ** 2).mean(dim=1)
     loss.sum().backward()
     return loss.detach().numpy(), th.grad.numpy()
@@ -119,25 +131,25 @@ class IdentificationResult:
 
     true: PlantBatch            #: the plants experimented on (their true constants)
     identified: PlantBatch      #: the identified constants, one row per plant
-    loss_history: np.ndarray    #: (steps + 1, B) training output MSE [%²] before each step (NaN once stopped)
+    loss_history: np.ndarray    #: (steps + 1, B) training output MSE (output unit²) before each step (NaN once stopped)
     steps: np.ndarray           #: (B,) gradient steps taken per plant
-    train_mse: np.ndarray       #: (B,) final training output MSE [%²]
-    fresh_rmse: np.ndarray      #: (B,) output RMSE [%] on fresh data, measured as the data were (noise incl.)
-    fresh_rmse_noise_free: np.ndarray  #: (B,) RMSE [%] of the identified vs the true noise-free output
-    nominal_fresh_rmse: np.ndarray     #: (B,) the same noise-free RMSE [%] of the nominal model (no fit)
+    train_mse: np.ndarray       #: (B,) final training output MSE (output unit²)
+    fresh_rmse: np.ndarray      #: (B,) output RMSE on fresh data, measured as the data were (noise incl.)
+    fresh_rmse_noise_free: np.ndarray  #: (B,) RMSE of the identified vs the true noise-free output
+    nominal_fresh_rmse: np.ndarray     #: (B,) the same noise-free RMSE of the nominal model (no fit)
     fresh_time_s: np.ndarray = field(repr=False)  #: (N,) time [s] of the fresh record
-    fresh_y: np.ndarray = field(repr=False)       #: (B, N) measured fresh output [%]
-    fresh_y_hat: np.ndarray = field(repr=False)   #: (B, N) predicted fresh output [%]
+    fresh_y: np.ndarray = field(repr=False)       #: (B, N) measured fresh output
+    fresh_y_hat: np.ndarray = field(repr=False)   #: (B, N) predicted fresh output
     settings: dict = field(default_factory=dict)  #: the recipe that produced it
 
     @property
     def parameter_error(self) -> np.ndarray:
-        """(B, 19) relative error of each identified constant, ``identified / true - 1``."""
+        """(B, n_c) relative error of each identified constant, ``identified / true - 1``."""
         return self.identified.theta / self.true.theta - 1.0
 
     @property
     def pooled_fresh_rmse(self) -> float:
-        """Output RMSE [%] on the fresh data pooled over all plants (the paper's 0.7479 statistic)."""
+        """Output RMSE on the fresh data pooled over all plants (the paper's 0.7479 % statistic)."""
         return float(np.sqrt(np.mean(self.fresh_rmse ** 2)))
 
     def to_frame(self):
@@ -145,13 +157,14 @@ class IdentificationResult:
         import pandas as pd
 
         err = np.abs(self.parameter_error) * 100
+        u = self.true.plant.output.unit
         return pd.DataFrame({
             "plant": np.arange(len(self.steps)),
             "gradient steps": self.steps,
-            "train MSE [%²]": self.train_mse,
-            "fresh RMSE [%]": self.fresh_rmse,
-            "fresh RMSE noise-free [%]": self.fresh_rmse_noise_free,
-            "nominal model fresh RMSE noise-free [%]": self.nominal_fresh_rmse,
+            f"train MSE [{u}²]": self.train_mse,
+            f"fresh RMSE [{u}]": self.fresh_rmse,
+            f"fresh RMSE noise-free [{u}]": self.fresh_rmse_noise_free,
+            f"nominal model fresh RMSE noise-free [{u}]": self.nominal_fresh_rmse,
             "max |parameter error| [%]": err.max(axis=1),
             "mean |parameter error| [%]": err.mean(axis=1),
         })
@@ -161,20 +174,25 @@ class IdentificationResult:
         import pandas as pd
 
         return pd.DataFrame({
-            "constant": PARAMETER_NAMES,
-            "unit": [p.unit for p in PARAMETERS],
+            "constant": self.true.plant.constant_names,
+            "unit": [c.unit for c in self.true.plant.constants],
             "mean |true deviation from nominal| [%]": np.abs(self.true.relative_deviation()).mean(0) * 100,
             "mean |identification error| [%]": np.abs(self.parameter_error).mean(0) * 100,
         })
 
     def summary(self) -> dict:
         """Scalars for a report: pooled fresh RMSE (noisy and noise-free), steps, parameter errors."""
-        return {
+        u = self.true.plant.output.unit
+        out = {
             "plants": int(len(self.steps)),
-            "fresh RMSE pooled [%]": self.pooled_fresh_rmse,
-            "paper fresh RMSE [%]": PAPER_FRESH_RMSE,
-            "fresh RMSE noise-free pooled [%]": float(np.sqrt(np.mean(self.fresh_rmse_noise_free ** 2))),
-            "nominal model fresh RMSE noise-free pooled [%]": float(np.sqrt(np.mean(self.nominal_fresh_rmse ** 2))),
+            f"fresh RMSE pooled [{u}]": self.pooled_fresh_rmse,
+        }
+        if PUBLISHED_FRESH_RMSE in self.true.plant.published:
+            out[f"paper fresh RMSE [{u}]"] = self.true.plant.published[PUBLISHED_FRESH_RMSE]
+        return {
+            **out,
+            f"fresh RMSE noise-free pooled [{u}]": float(np.sqrt(np.mean(self.fresh_rmse_noise_free ** 2))),
+            f"nominal model fresh RMSE noise-free pooled [{u}]": float(np.sqrt(np.mean(self.nominal_fresh_rmse ** 2))),
             "mean gradient steps": float(np.mean(self.steps)),
             "mean |parameter error| [%]": float(np.mean(np.abs(self.parameter_error)) * 100),
             "mean |true deviation| [%]": float(np.mean(np.abs(self.true.relative_deviation())) * 100),
@@ -193,37 +211,40 @@ class IdentificationResult:
                             fill="toself", fillcolor=f"rgba({color},0.15)", line=dict(width=0),
                             name=f"{label} ± std", hoverinfo="skip")
             fig.add_scatter(x=t, y=mean, name=f"{label} mean", line=dict(color=f"rgb({color})"))
-        fig.update_layout(title=f"identification, fresh data: pooled RMSE {self.pooled_fresh_rmse:.4f} % "
-                                f"(paper {PAPER_FRESH_RMSE})",
-                          xaxis_title="time [s]", yaxis_title="X2 [%]")
+        cls = self.true.plant
+        paper = cls.published.get(PUBLISHED_FRESH_RMSE)
+        fig.update_layout(title=f"identification, fresh data: pooled RMSE {self.pooled_fresh_rmse:.4g} "
+                                f"{cls.output.unit}" + ("" if paper is None else f" (paper {paper})"),
+                          xaxis_title="time [s]", yaxis_title=cls.output.column)
         return fig
 
 
 def identify(plants: PlantBatch, *, seed: int | None = 0, n_samples: int = 1000, max_steps: int = 100,
-             tolerance: float = 1e-4, learning_rate: float = 0.02, noise: Noise = PAPER_NOISE,
-             input_range=(150.0, 250.0), hold_range=(1, 10), backend: str = "casadi",
+             tolerance: float = 1e-4, learning_rate: float = 0.02, noise: Noise | None = None,
+             input_range=None, hold_range=(1, 10), backend: str = "casadi",
              progress: Callable[[int, int], None] | None = None) -> IdentificationResult:
     """Identify the constants of each plant from its own open-loop experiment.
 
     Parameters
     ----------
     plants : PlantBatch
-        The plants to experiment on (their constants are used only to generate the data and to score).
+        The plants to experiment on (their constants are used only to generate the data and to score);
+        their class gives the model fitted.
     seed : int, optional
         Seeds the excitation, the noise and the fresh test record (``seed + 1``).
     n_samples : int
-        Length of the identification record [samples of 1 s], >= 2 (paper 1000).
+        Length of the identification record [samples], >= 2 (paper 1000).
     max_steps : int
         Largest number of gradient steps, >= 0 (paper 100).
     tolerance : float
-        Stop a plant once its output MSE is below this [%²] (paper 1e-4).
+        Stop a plant once its output MSE is below this (output unit²; paper 1e-4).
     learning_rate : float
-        Initial Adam step size on the relative deviations ``delta`` (0.02 = 2 % per step), > 0;
-        cosine-annealed to 0 over ``max_steps``.
-    noise : Noise
-        Noise of the identification and fresh records; default the paper's test noise.
+        Initial Adam step size on the relative deviations ``delta`` (0.02 = 2 % per step) of the constants with
+        the widest perturbation (the others in proportion), > 0; cosine-annealed to 0 over ``max_steps``.
+    noise : Noise, optional
+        Noise of the identification and fresh records; default the class's test noise (None).
     input_range, hold_range : tuple
-        Excitation levels [kPa, kg/min] and hold times [s].
+        Excitation levels (default the class's) and hold times [samples].
     backend : {"casadi", "torch"}
         How the gradient is computed (same equations, same result; CasADi is much faster here).
     progress : callable, optional
@@ -241,15 +262,20 @@ def identify(plants: PlantBatch, *, seed: int | None = 0, n_samples: int = 1000,
     check_number("learning_rate", learning_rate, 0, low_open=True)
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}; got {backend!r}")
-    noise = Noise() if noise is None else noise
+    cls = plants.plant
+    noise = cls.noise if noise is None else noise
+    nominal = cls.nominal
+    # each constant moves in proportion to its prior range (all equal: plain Adam on delta)
+    reach = cls.perturbation_levels / cls.perturbation_levels.max() if cls.perturbation_levels.max() > 0 \
+        else np.ones(cls.n_constants)
     n = len(plants)
-    initial = paper_initial_conditions(n)
+    initial = cls.initial_conditions(n)
     seeds = np.random.SeedSequence(seed).generate_state(4)
-    u = excitation_inputs(n, n_samples, seeds[0], input_range, hold_range)
+    u = excitation_inputs(n, n_samples, seeds[0], input_range, hold_range, plant=cls)
     y = open_loop(plants, u, initial=initial, noise=noise, seed=int(seeds[1])).y
     x0 = initial.x0
 
-    delta = np.zeros((n, N_PARAMETERS))
+    delta = np.zeros((n, cls.n_constants))
     m, v = np.zeros_like(delta), np.zeros_like(delta)
     beta1, beta2, eps = 0.9, 0.999, 1e-8
     active = np.ones(n, dtype=bool)
@@ -260,7 +286,7 @@ def identify(plants: PlantBatch, *, seed: int | None = 0, n_samples: int = 1000,
         idx = np.nonzero(active)[0]
         if len(idx) == 0:
             break
-        lo, g = _loss_grad(backend, x0[idx], u[idx], y[idx], NOMINAL * (1 + delta[idx]))
+        lo, g = _loss_grad(cls, backend, x0[idx], u[idx], y[idx], nominal * (1 + delta[idx]))
         loss[idx] = lo
         history[it, idx] = lo
         done = ~np.isfinite(lo) | (lo < tolerance)
@@ -270,24 +296,24 @@ def identify(plants: PlantBatch, *, seed: int | None = 0, n_samples: int = 1000,
         keep = idx[~done]
         if len(keep) == 0:
             break
-        grad = g[~done] * NOMINAL  # d mse / d delta
+        grad = g[~done] * nominal  # d mse / d delta
         lr = learning_rate * 0.5 * (1 + np.cos(np.pi * it / max_steps))
         t = it + 1
         m[keep] = beta1 * m[keep] + (1 - beta1) * grad
         v[keep] = beta2 * v[keep] + (1 - beta2) * grad ** 2
         m_hat, v_hat = m[keep] / (1 - beta1 ** t), v[keep] / (1 - beta2 ** t)
-        delta[keep] -= lr * m_hat / (np.sqrt(v_hat) + eps)
-        delta[keep] = np.maximum(delta[keep], -0.5)  # constants stay positive (PlantBatch requires it)
+        delta[keep] -= lr * reach * m_hat / (np.sqrt(v_hat) + eps)
+        delta[keep] = np.maximum(delta[keep], -0.5)  # constants keep their sign (PlantBatch requires it)
         steps[keep] += 1
         if progress is not None:
             progress(it + 1, max_steps)
-    identified = PlantBatch(NOMINAL * (1 + delta))
+    identified = PlantBatch(nominal * (1 + delta), cls)
 
-    u_fresh = excitation_inputs(n, n_samples, seeds[2], input_range, hold_range)
+    u_fresh = excitation_inputs(n, n_samples, seeds[2], input_range, hold_range, plant=cls)
     fresh = open_loop(plants, u_fresh, initial=initial, noise=noise, seed=int(seeds[3]))
     y_true = open_loop(plants, u_fresh, initial=initial).y
     y_hat = _predict(identified, u_fresh, initial)
-    y_nominal = _predict(nominal_plant(n), u_fresh, initial)
+    y_nominal = _predict(cls.nominal_plant(n), u_fresh, initial)
     rms = lambda a, b: np.sqrt(np.mean((a - b) ** 2, axis=1))  # noqa: E731
     return IdentificationResult(
         true=plants, identified=identified, loss_history=history[:it + 1], steps=steps, train_mse=loss,
@@ -296,5 +322,7 @@ def identify(plants: PlantBatch, *, seed: int | None = 0, n_samples: int = 1000,
         fresh_y_hat=y_hat,
         settings=dict(seed=seed, n_samples=n_samples, max_steps=max_steps, tolerance=tolerance,
                       learning_rate=learning_rate, process_var=noise.process_var,
-                      measurement_var=noise.measurement_var, input_range=list(input_range),
+                      measurement_var=noise.measurement_var,
+                      input_range=[list(r) for r in (cls.excitation if input_range is None else
+                                                     np.array(input_range, dtype=float).reshape(-1, 2).tolist())],
                       hold_range=list(hold_range), backend=backend))

@@ -2,9 +2,10 @@
 
 Read bottom-up, as nanoGPT: attention -> MLP -> block -> config -> Transformer -> PID layer -> controller.
 
-At sample ``k`` the controller reads the token ``(e_k, u_{k-1})`` (tracking error ``e_k = r_k - y_k`` [%] and
-previous input [kPa, kg/min], normalised with fixed constants of :class:`ControllerConfig`), the Transformer
-turns the token history into an output sequence ``o_k`` (2 channels), and the PID layer gives
+At sample ``k`` the controller reads the token ``(e_k, u_{k-1})`` (tracking error ``e_k = r_k - y_k`` and
+previous input of the plant class, normalised with fixed constants of :class:`ControllerConfig` taken from the
+class), the Transformer turns the token history into an output sequence ``o_k`` (one channel per input), and
+the PID layer gives
 
     u_k = u_{-1} + u_scale * (Kp (o_k - c) + Ki sum_{j<=k} e_j / e_scale + Kd (o_k - o_{k-1}))
 
@@ -35,6 +36,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from . import plants as _plants
 from .settings import MAX_SIZE, check_int, from_plain_dict
 
 __all__ = ["ControllerConfig", "KVCache", "ContextualTransformer", "PIDLayer", "ContextualControllerModel",
@@ -304,22 +306,27 @@ class Block(nn.Module):
 
 @dataclass
 class ControllerConfig:
-    """Architecture and fixed normalisation of the contextual controller (defaults: the paper's Table 2)."""
+    """Architecture and fixed normalisation of the contextual controller (defaults: the paper's Table 2).
+
+    The normalisation and the initial PI default to the plant class's
+    (:class:`~ctxctrl.plants.ControllerDefaults`); every per-input tuple has one entry per input of the class.
+    """
 
     n_layer: int = 8            #: Transformer blocks (paper: 8)
     n_head: int = 4             #: attention heads per block (paper: 4)
     n_embd: int = 32            #: width of the residual stream (paper: 32)
     d_mlp: int = 128            #: hidden width of each MLP (paper: 128)
     n_ctx: int = 100            #: attention window in samples (paper: context 100 = one episode)
-    e_scale: float = 1.0        #: tracking error [%] that maps to 1.0 in the token and in the PID skip
-    u_nominal: tuple = (191.713, 215.888)  #: input [kPa, kg/min] that maps to 0 in the token (nominal rest)
-    u_scale: tuple = (50.0, 50.0)          #: input change [kPa, kg/min] per unit of the PID layer's output
-    kp_init: tuple = (0.3, 0.0)  #: initial proportional gain per channel (0.3 -> 15 kPa per % on P100)
-    ki_init: tuple = (0.1, 0.0)  #: initial integral gain per channel per sample (0.1 -> 5 kPa per %·s)
-    kd_init: tuple = (0.0, 0.0)  #: initial derivative gain per channel
+    plant: str = _plants.DEFAULT  #: the plant class it controls: its signals size the token and the head
+    e_scale: float | None = None  #: tracking error [output unit] that maps to 1.0 in the token and the PID skip
+    u_nominal: tuple | None = None  #: input that maps to 0 in the token (default: the class's nominal rest)
+    u_scale: tuple | None = None    #: input change per unit of the PID layer's output, per input
+    kp_init: tuple | None = None  #: initial proportional gain per input (normalised units)
+    ki_init: tuple | None = None  #: initial integral gain per input and sample (normalised units)
+    kd_init: tuple | None = None  #: initial derivative gain per input (default 0)
     bumpless: bool = True       #: proportional term from the output at rest, o_k - o_rest(u_{-1}): switched on
-    #: at rest, the loop stays at rest (False: o_k itself, the controllers of checkpoint version 2; the
-    #: shipped one moved its inputs by up to 13 kPa / kg/min and X2 by 0.45 % at switch-on with zero error)
+    #: at rest, the loop stays at rest (False: o_k itself, the controllers of checkpoint version 2, which moved
+    #: the plant at switch-on with zero error)
 
     def __post_init__(self):
         for f in ("n_layer", "n_head", "n_embd", "d_mlp", "n_ctx"):
@@ -328,15 +335,33 @@ class ControllerConfig:
             raise ValueError(f"model.n_embd ({self.n_embd}) must be a multiple of model.n_head ({self.n_head})")
         if not isinstance(self.bumpless, bool):
             raise ValueError(f"model.bumpless must be true or false; got {self.bumpless!r}")
-        if not self.e_scale > 0:
-            raise ValueError(f"model.e_scale must be > 0 %; got {self.e_scale!r}")
-        for f in ("u_nominal", "u_scale", "kp_init", "ki_init", "kd_init"):
-            v = tuple(float(x) for x in getattr(self, f))
-            if len(v) != 2 or not all(math.isfinite(x) for x in v):
-                raise ValueError(f"model.{f} must be two finite numbers (P100, F200); got {getattr(self, f)!r}")
+        cls = _plants.get(self.plant)
+        defaults = cls.controller
+        if self.e_scale is None:
+            self.e_scale = defaults.e_scale
+        if not (isinstance(self.e_scale, (int, float)) and not isinstance(self.e_scale, bool) and self.e_scale > 0):
+            raise ValueError(f"model.e_scale must be > 0 {cls.output.unit}; got {self.e_scale!r}")
+        self.e_scale = float(self.e_scale)
+        fill = {"u_nominal": tuple(cls.u0), "u_scale": defaults.u_scale, "kp_init": defaults.kp_init,
+                "ki_init": defaults.ki_init, "kd_init": (0.0,) * cls.n_inputs}
+        for f, default in fill.items():
+            v = tuple(float(x) for x in (default if getattr(self, f) is None else getattr(self, f)))
+            if len(v) != cls.n_inputs or not all(math.isfinite(x) for x in v):
+                raise ValueError(f"model.{f} must be {cls.n_inputs} finite numbers ({', '.join(cls.input_names)}); "
+                                 f"got {getattr(self, f)!r}")
             setattr(self, f, v)
         if min(self.u_scale) <= 0:
             raise ValueError(f"model.u_scale must be positive; got {self.u_scale}")
+
+    @property
+    def plant_class(self):
+        """The :class:`~ctxctrl.plants.PlantClass` the controller is for."""
+        return _plants.get(self.plant)
+
+    @property
+    def n_inputs(self) -> int:
+        """Inputs of the class: the head's channels; the token is ``1 + n_inputs`` wide."""
+        return len(self.u_nominal)
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -347,15 +372,15 @@ class ControllerConfig:
 
 
 class ContextualTransformer(nn.Module):
-    """Decoder-only Transformer: tokens ``(B, T, 3)`` -> outputs ``(B, T, 2)`` (zero-initialised head)."""
+    """Decoder-only Transformer: tokens ``(B, T, 1 + n_u)`` -> outputs ``(B, T, n_u)`` (zero-initialised head)."""
 
     def __init__(self, config: ControllerConfig):
         super().__init__()
         self.config = config
-        self.wte = nn.Linear(3, config.n_embd)  # token embedding of (e, u_{k-1}) after normalisation
+        self.wte = nn.Linear(1 + config.n_inputs, config.n_embd)  # embedding of (e, u_{k-1}), normalised
         self.h = nn.ModuleList(Block(config) for _ in range(config.n_layer))
         self.ln_f = nn.LayerNorm(config.n_embd)
-        self.head = nn.Linear(config.n_embd, 2)
+        self.head = nn.Linear(config.n_embd, config.n_inputs)
         self.apply(self._init_weights)
         for name, p in self.named_parameters():  # GPT-2 scaled init of the residual projections
             if name.endswith("c_proj.weight"):
@@ -370,7 +395,7 @@ class ContextualTransformer(nn.Module):
             nn.init.zeros_(module.bias)
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        """Whole sequence (teacher forcing / recompute): ``(B, T, 3) -> (B, T, 2)``."""
+        """Whole sequence (teacher forcing / recompute): ``(B, T, 1 + n_u) -> (B, T, n_u)``."""
         x = self.wte(tokens)  # (B, T, C)
         for block in self.h:
             x = block(x)
@@ -387,11 +412,12 @@ class ContextualTransformer(nn.Module):
         return self.h[0].attn.slopes.to(self.wte.weight.dtype)
 
     def step(self, token: torch.Tensor, cache: KVCache) -> torch.Tensor:
-        """One sample with the KV cache: ``(B, 3) -> (B, 2)``; writes the sample into ``cache`` (advanced by the caller)."""
+        """One sample with the KV cache: ``(B, 1 + n_u) -> (B, n_u)``; writes the sample into ``cache`` (advanced
+        by the caller)."""
         x = self.wte(token)  # (B, C)
         for layer, block in enumerate(self.h):
             x = block.step(x, cache, layer)
-        return self.head(self.ln_f(x)) + token[:, :1]  # (B, 2)
+        return self.head(self.ln_f(x)) + token[:, :1]  # (B, n_u)
 
 
 #: the PID layer's state entries, in the order :class:`DeployableStep` takes and returns them
@@ -399,7 +425,7 @@ PID_STATE = ("sum", "prev", "origin")
 
 
 class PIDLayer(nn.Module):
-    """Learned PID on the Transformer's output, one (Kp, Ki, Kd) per input channel (6 parameters).
+    """Learned PID on the Transformer's output, one (Kp, Ki, Kd) per input channel (3 n_u parameters).
 
     ``Δu_k = Kp (o_k - c) + Ki sum_{j<=k} ẽ_j + Kd (o_k - o_{k-1})`` in units of ``u_scale``: the proportional
     and derivative terms act on the Transformer's output ``o``, the integral term on the normalised tracking
@@ -424,13 +450,13 @@ class PIDLayer(nn.Module):
         self.kd = nn.Parameter(torch.tensor(config.kd_init))
 
     def forward(self, o: torch.Tensor, e: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:
-        """Whole sequence ``o (B, T, 2)``, ``ẽ (B, T, 1)``, ``c (B, 2)`` -> ``Δu (B, T, 2)``; no derivative kick at k=0."""
+        """Whole sequence ``o (B, T, n_u)``, ``ẽ (B, T, 1)``, ``c (B, n_u)`` -> ``Δu (B, T, n_u)``; no derivative kick at k=0."""
         prev = torch.cat((o[:, :1], o[:, :-1]), dim=1)
         return self.kp * (o - origin[:, None]) + self.ki * e.cumsum(dim=1) + self.kd * (o - prev)
 
     def step(self, o: torch.Tensor, e: torch.Tensor, state: dict) -> torch.Tensor:
-        """One sample ``o (B, 2)``, ``ẽ (B, 1)`` -> ``Δu (B, 2)``; ``state`` holds the error sum ``(B, 1)``, the
-        previous output ``(B, 2)`` (NaN before the first sample: no derivative kick) and ``c`` as ``origin (B, 2)``."""
+        """One sample ``o (B, n_u)``, ``ẽ (B, 1)`` -> ``Δu (B, n_u)``; ``state`` holds the error sum ``(B, 1)``, the
+        previous output ``(B, n_u)`` (NaN before the first sample: no derivative kick) and ``c`` as ``origin (B, n_u)``."""
         prev = torch.where(state["prev"].isnan(), o, state["prev"])
         state["sum"] = state["sum"] + e
         state["prev"] = o
@@ -438,7 +464,7 @@ class PIDLayer(nn.Module):
 
 
 class ContextualControllerModel(nn.Module):
-    """Tokens from ``(e_k, u_{k-1})``, Transformer, PID layer -> ``u_k`` in physical units [kPa, kg/min]."""
+    """Tokens from ``(e_k, u_{k-1})``, Transformer, PID layer -> ``u_k`` in the class's input units."""
 
     def __init__(self, config: ControllerConfig):
         super().__init__()
@@ -452,25 +478,25 @@ class ContextualControllerModel(nn.Module):
         return sum(p.numel() for p in self.parameters())
 
     def tokens(self, e: torch.Tensor, u_prev: torch.Tensor) -> torch.Tensor:
-        """Normalised tokens: ``e (...,) [%], u_prev (..., 2) -> (..., 3)``."""
+        """Normalised tokens: ``e (...,)`` (output unit), ``u_prev (..., n_u) -> (..., 1 + n_u)``."""
         return torch.cat(((e / self.config.e_scale)[..., None], (u_prev - self.u_nominal) / self.u_scale), dim=-1)
 
     def origin(self, u_init: torch.Tensor) -> torch.Tensor:
-        """The PID layer's ``c (B, 2)``: the Transformer's output for the resting token ``(0, u_{-1})`` (zero
+        """The PID layer's ``c (B, n_u)``: the Transformer's output for the resting token ``(0, u_{-1})`` (zero
         when ``config.bumpless`` is off)."""
         if not self.config.bumpless:
             return torch.zeros_like(u_init)
         return self.transformer(self.tokens(torch.zeros_like(u_init[:, :1]), u_init[:, None]))[:, 0]
 
     def forward(self, e: torch.Tensor, u_prev: torch.Tensor, u_init: torch.Tensor) -> torch.Tensor:
-        """Teacher-forced: errors ``e (B, T)``, previous inputs ``u_prev (B, T, 2)``, ``u_{-1} (B, 2)`` -> ``u (B, T, 2)``."""
+        """Teacher-forced: errors ``e (B, T)``, previous inputs ``u_prev (B, T, n_u)``, ``u_{-1} (B, n_u)`` -> ``u (B, T, n_u)``."""
         tokens = self.tokens(e, u_prev)
         o = self.transformer(tokens)
         return u_init[:, None] + self.u_scale * self.pid(o, tokens[..., :1], self.origin(u_init))
 
     def start(self, u_init: torch.Tensor, slots: int | None = None, fixed_shape: bool = False,
               kernels: AttentionKernels = EAGER_KERNELS) -> dict:
-        """Incremental state (KV cache, PID sums) for a batch starting from ``u_{-1} = u_init (B, 2)``.
+        """Incremental state (KV cache, PID sums) for a batch starting from ``u_{-1} = u_init (B, n_u)``.
 
         ``slots``: KV-cache length, default ``n_ctx``; training needs one slot per sample of the episode.
         ``fixed_shape``: every step has the same shapes (compilable: ``ContextualController(compile=True)``).
@@ -483,7 +509,7 @@ class ContextualControllerModel(nn.Module):
         return {"cache": cache, "pid": pid, "u_init": u_init}
 
     def step(self, e: torch.Tensor, u_prev: torch.Tensor, state: dict) -> torch.Tensor:
-        """One sample: ``e_k (B,) [%]`` and the applied ``u_{k-1} (B, 2)`` -> ``u_k (B, 2)`` [kPa, kg/min].
+        """One sample: ``e_k (B,)`` and the applied ``u_{k-1} (B, n_u)`` -> ``u_k (B, n_u)`` (the class's input units).
 
         ``u_k`` is before saturation; the caller saturates it and passes the applied value back next sample.
         """
@@ -502,8 +528,8 @@ class ContextualControllerModel(nn.Module):
 class DeployableStep(nn.Module):
     """The controller's step as a pure function of tensors, for compilers and exporters (ONNX, inductor).
 
-    ``forward(e (B,), u_prev (B, 2), u_init (B, 2), keys, values (L, B, H, n_ctx, hd), pid_sum (B, 1),
-    pid_prev (B, 2), pid_origin (B, 2), t ())`` -> ``(u (B, 2), keys, values, pid_sum, pid_prev, pid_origin)``:
+    ``forward(e (B,), u_prev (B, n_u), u_init (B, n_u), keys, values (L, B, H, n_ctx, hd), pid_sum (B, 1),
+    pid_prev (B, n_u), pid_origin (B, n_u), t ())`` -> ``(u (B, n_u), keys, values, pid_sum, pid_prev, pid_origin)``:
     sample ``t`` (0, 1, ...) with the ring buffers and PID state of the samples before it; the returned
     buffers feed sample ``t + 1``. Start from zero buffers, ``pid_sum = 0``, ``pid_prev = NaN`` and
     ``pid_origin`` from :meth:`ContextualControllerModel.origin`, or, ``standalone``, NaN: the graph then

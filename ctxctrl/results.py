@@ -6,32 +6,43 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import names
+from . import plants as _plants
 
-__all__ = ["Trajectory", "metrics_frame", "comparison_figure", "style_figure"]
+__all__ = ["Trajectory", "metrics_frame", "comparison_figure", "style_figure", "metric_column"]
+
+
+def metric_column(metric: str, plant=None) -> str:
+    """Column name of an output metric with the class's output unit, e.g. ``"M-RMSE [%]"`` for the
+    evaporator, ``"M-RMSE [mol/L]"`` for the CSTR."""
+    return f"{metric} [{_plants.get(plant).output.unit}]"
 
 
 @dataclass(frozen=True)
 class Trajectory:
-    """Closed- or open-loop simulation of a batch of ``B`` episodes of ``N`` samples.
+    """Closed- or open-loop simulation of a batch of ``B`` episodes of ``N`` samples of one plant class.
 
     Samples are indexed ``k = 0 .. N-1`` (time ``k * Ts`` s): ``x[:, k]`` is the state at sample ``k`` and
-    ``u[:, k]`` the input applied from ``k`` to ``k + 1``. Samples after an episode diverged are NaN.
+    ``u[:, k]`` the input applied from ``k`` to ``k + 1``. Samples after an episode diverged are NaN. Signal
+    names, units and figure titles come from the class (``plant``), as python-control's responses take
+    theirs from the system.
     """
 
     name: str               #: controller (or experiment) name
     time_s: np.ndarray      #: (N,) time [s]
-    x: np.ndarray           #: (B, N, 2) true state [X2 %, P2 kPa]
-    y: np.ndarray           #: (B, N) measured output X2 [%] (true output plus measurement noise)
-    u: np.ndarray           #: (B, N, 2) applied input [P100 kPa, F200 kg/min], after saturation
-    saturated: np.ndarray   #: (B, N, 2) True where the runner clipped the controller's input
-    r: np.ndarray | None = None     #: (B, N) reference [%]; None for open loop
-    y_d: np.ndarray | None = None   #: (B, N) reference-model output [%]; None for open loop
+    x: np.ndarray           #: (B, N, n_x) true state, in the states' units
+    y: np.ndarray           #: (B, N) measured output (true output plus measurement noise)
+    u: np.ndarray           #: (B, N, n_u) applied input, after saturation
+    saturated: np.ndarray   #: (B, N, n_u) True where the runner clipped the controller's input
+    r: np.ndarray | None = None     #: (B, N) reference (output unit); None for open loop
+    y_d: np.ndarray | None = None   #: (B, N) reference-model output; None for open loop
     diverged_at: np.ndarray | None = None  #: (B,) first sample where the plant left its physical range, -1 if never
     step_time_s: np.ndarray | None = None  #: (N,) controller wall time per sample for the whole batch [s]
     episode_info: dict = field(default_factory=dict)  #: extra per-episode (B,) counts, e.g. infeasible solves
-    constants: np.ndarray | None = None  #: (B, N, 19) plant constants of each sample when disturbed, else None
+    constants: np.ndarray | None = None  #: (B, N, n_c) plant constants of each sample when disturbed, else None
+    plant: object = None  #: the PlantClass simulated (default: the evaporator)
 
     def __post_init__(self):
+        object.__setattr__(self, "plant", _plants.get(self.plant))
         if self.diverged_at is None:
             object.__setattr__(self, "diverged_at", np.full(self.x.shape[0], -1))
 
@@ -41,8 +52,8 @@ class Trajectory:
 
     @property
     def y_true(self) -> np.ndarray:
-        """(B, N) noise-free closed-loop output X2 [%]."""
-        return self.x[..., 0]
+        """(B, N) noise-free closed-loop output."""
+        return self.x[..., self.plant.output_index]
 
     @property
     def diverged(self) -> np.ndarray:
@@ -55,11 +66,12 @@ class Trajectory:
 
     @property
     def m_rmse(self) -> np.ndarray:
-        """(B,) paper's matching RMSE ``sqrt(mean_k (y_d - y)^2)`` [%] on the true output; inf if diverged."""
+        """(B,) paper's matching RMSE ``sqrt(mean_k (y_d - y)^2)`` (output unit) on the true output; inf if
+        diverged."""
         return self.window_m_rmse()
 
     def window_m_rmse(self, start: int = 0, stop: int | None = None) -> np.ndarray:
-        """(B,) matching RMSE [%] over the samples ``start`` to ``stop`` (exclusive; None: the end) on the
+        """(B,) matching RMSE (output unit) over the samples ``start`` to ``stop`` (exclusive; None: the end) on the
         true output; inf for an episode that diverged (anywhere in the episode)."""
         self._require_reference()
         out = np.sqrt(np.mean((self.y_d[:, start:stop] - self.y_true[:, start:stop]) ** 2, axis=1))
@@ -67,7 +79,7 @@ class Trajectory:
 
     @property
     def matching_error(self) -> np.ndarray:
-        """(B,) paper's matching error ``ε = ||y_d - y||_2`` over the episode [%]; inf if diverged."""
+        """(B,) paper's matching error ``ε = ||y_d - y||_2`` over the episode (output unit); inf if diverged."""
         self._require_reference()
         out = np.sqrt(np.sum((self.y_d - self.y_true) ** 2, axis=1))
         return np.where(self.diverged, np.inf, out)
@@ -84,29 +96,27 @@ class Trajectory:
         import pandas as pd
 
         b, n = self.y.shape
+        cls, unit = self.plant, self.plant.output.unit
         cols = {
             "controller": np.repeat(self.name, b * n),
             "episode": np.repeat(np.arange(b), n),
             "time [s]": np.tile(self.time_s, b),
         }
         if self.r is not None:
-            cols["r [%]"] = self.r.ravel()
-            cols["y_d [%]"] = self.y_d.ravel()
-        cols.update({
-            "y measured [%]": self.y.ravel(),
-            "X2 [%]": self.x[..., 0].ravel(),
-            "P2 [kPa]": self.x[..., 1].ravel(),
-            "P100 [kPa]": self.u[..., 0].ravel(),
-            "F200 [kg/min]": self.u[..., 1].ravel(),
-            "P100 saturated": self.saturated[..., 0].ravel(),
-            "F200 saturated": self.saturated[..., 1].ravel(),
-        })
+            cols[f"r [{unit}]"] = self.r.ravel()
+            cols[f"y_d [{unit}]"] = self.y_d.ravel()
+        cols[f"y measured [{unit}]"] = self.y.ravel()
+        for i, sig in enumerate(cls.states):
+            cols[sig.column] = self.x[..., i].ravel()
+        for j, sig in enumerate(cls.inputs):
+            cols[sig.column] = self.u[..., j].ravel()
+        for j, sig in enumerate(cls.inputs):
+            cols[f"{sig.name} saturated"] = self.saturated[..., j].ravel()
         if self.constants is not None:  # the disturbed constants (those that change in some episode)
-            from .plant import PARAMETERS
-
             changed = np.any(self.constants != self.constants[:, :1], axis=(0, 1))
             for j in np.flatnonzero(changed):
-                cols[f"{PARAMETERS[j].name} [{PARAMETERS[j].unit}]"] = self.constants[..., j].ravel()
+                c = cls.constants[j]
+                cols[f"{c.name} [{c.unit}]"] = self.constants[..., j].ravel()
         return pd.DataFrame(cols)
 
     def to_csv(self, path=None) -> str | None:
@@ -114,13 +124,13 @@ class Trajectory:
         return self.to_frame().to_csv(path, index=False)
 
     def metrics_frame(self):
-        """Per-episode metrics: M-RMSE and ε [%], saturated samples, divergence, time per step [ms]."""
+        """Per-episode metrics: M-RMSE and ε (output unit), saturated samples, divergence, time per step [ms]."""
         import pandas as pd
 
         cols = {"controller": [self.name] * self.batch_size, "episode": np.arange(self.batch_size)}
         if self.y_d is not None:
-            cols["M-RMSE [%]"] = self.m_rmse
-            cols["ε [%]"] = self.matching_error
+            cols[metric_column("M-RMSE", self.plant)] = self.m_rmse
+            cols[metric_column("ε", self.plant)] = self.matching_error
         cols["saturated samples"] = self.saturated.any(axis=2).sum(axis=1)
         cols["diverged"] = self.diverged
         for key, value in self.episode_info.items():
@@ -129,7 +139,7 @@ class Trajectory:
         return pd.DataFrame(cols)
 
     def figure(self, episodes=None, title: str | None = None):
-        """Plotly figure: output vs y_d vs r (top), P100 and F200 (below), for the chosen episodes."""
+        """Plotly figure: output vs y_d vs r (top), each input below, for the chosen episodes."""
         return comparison_figure([self], episodes=episodes, title=title or self.name)
 
 
@@ -153,9 +163,10 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
         raise ValueError("comparison_figure needs at least one trajectory")
     n_ep = trajectories[0].batch_size
     episodes = list(range(min(n_ep, max_episodes))) if episodes is None else list(np.atleast_1d(episodes))
-    fig = make_subplots(rows=3, cols=1, shared_xaxes=True, vertical_spacing=0.05,
-                        subplot_titles=("product composition X2 [%]", "steam pressure P100 [kPa]",
-                                        "cooling water flow F200 [kg/min]"))
+    cls = trajectories[0].plant
+    rows = 1 + cls.n_inputs
+    fig = make_subplots(rows=rows, cols=1, shared_xaxes=True, vertical_spacing=0.05,
+                        subplot_titles=tuple(s.title for s in (cls.output,) + cls.inputs))
     ref = next((t for t in trajectories if t.r is not None), None)
     for j, ep in enumerate(episodes):
         first = j == 0
@@ -169,12 +180,11 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
             label = t.name if len(trajectories) > 1 or len(episodes) == 1 else f"{t.name} #{ep}"
             kw = dict(legendgroup=t.name, line=dict(color=color), opacity=1.0 if len(episodes) == 1 else 0.7)
             fig.add_scatter(x=t.time_s, y=t.y_true[ep], name=label, showlegend=first, row=1, col=1, **kw)
-            fig.add_scatter(x=t.time_s, y=t.u[ep, :, 0], name=label, showlegend=False, row=2, col=1,
-                            line=dict(color=color, shape="hv"), legendgroup=t.name)
-            fig.add_scatter(x=t.time_s, y=t.u[ep, :, 1], name=label, showlegend=False, row=3, col=1,
-                            line=dict(color=color, shape="hv"), legendgroup=t.name)
-    fig.update_xaxes(title_text="time [s]", row=3, col=1)
-    fig.update_layout(title=title, height=720, margin=dict(l=60, r=20, t=60, b=40))
+            for j in range(cls.n_inputs):
+                fig.add_scatter(x=t.time_s, y=t.u[ep, :, j], name=label, showlegend=False, row=2 + j, col=1,
+                                line=dict(color=color, shape="hv"), legendgroup=t.name)
+    fig.update_xaxes(title_text="time [s]", row=rows, col=1)
+    fig.update_layout(title=title, height=240 * rows, margin=dict(l=60, r=20, t=60, b=40))
     return fig
 
 

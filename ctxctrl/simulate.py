@@ -1,78 +1,41 @@
-"""Closed-loop and open-loop runners: any controller, any batch of plants, returning a Trajectory."""
+"""Closed-loop and open-loop runners: any controller, any batch of plants of any class, returning a Trajectory."""
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from .disturbances import constants_over_time
-from .plant import TS, InitialConditions, PlantBatch, paper_initial_conditions, saturate, torch_step
-from .references import REFERENCE_MODEL, ReferenceModel, check_reference
+from .plants import InitialConditions, Noise, PlantBatch
 from .results import Trajectory
-from .settings import MAX_SIZE, check_int, check_number
+from .settings import MAX_SIZE, check_int
 
-__all__ = ["Noise", "PAPER_NOISE", "closed_loop", "open_loop", "physical_ok", "loop_step", "constants_at"]
-
-#: Physical range of the state; leaving it stops the episode: X2 in (0, 100] %, P2 in (0, 1000] kPa.
-STATE_LOW = np.array([0.0, 0.0])
-STATE_HIGH = np.array([100.0, 1000.0])
+__all__ = ["Noise", "closed_loop", "open_loop", "loop_step", "constants_at"]
 
 
-@dataclass(frozen=True)
-class Noise:
-    """Gaussian white noise of a simulation; off by default.
-
-    ``process_var`` is the variance added to each state component every sample (X2 in %², P2 in kPa²);
-    ``measurement_var`` the variance of the noise on the measured output y [%²].
-    """
-
-    process_var: float = 0.0
-    measurement_var: float = 0.0
-
-    def __post_init__(self):
-        for name in ("process_var", "measurement_var"):
-            check_number(f"{name} (a variance)", getattr(self, name), 0)
-
-    @property
-    def active(self) -> bool:
-        return self.process_var > 0 or self.measurement_var > 0
-
-
-#: The paper's test noise (Sec. 5.3): process N(0, 0.1 I), measurement N(0, 0.1).
-PAPER_NOISE = Noise(0.1, 0.1)
-
-
-def physical_ok(x: torch.Tensor) -> torch.Tensor:
-    """(B,) True where the state ``x (B, 2)`` is finite and inside its physical range."""
-    lo = torch.as_tensor(STATE_LOW, dtype=x.dtype)
-    hi = torch.as_tensor(STATE_HIGH, dtype=x.dtype)
-    return torch.isfinite(x).all(-1) & (x > lo).all(-1) & (x <= hi).all(-1)
-
-
-def loop_step(x: torch.Tensor, u: torch.Tensor, theta: torch.Tensor, w: torch.Tensor | None = None,
+def loop_step(plant, x: torch.Tensor, u: torch.Tensor, theta: torch.Tensor, w: torch.Tensor | None = None,
               substeps: int = 1):
-    """One sample of the closed loop, shared by the runner and the training rollout.
+    """One sample of the closed loop of a plant class, shared by the runner and the training rollout.
 
-    The commanded input ``u (B, 2)`` is saturated (:func:`~ctxctrl.plant.saturate`), each plant
-    ``theta (B, 19)`` advances one sample from ``x (B, 2)`` under the *applied* input, process noise
-    ``w (B, 2)`` (optional) is added, and an episode whose next state leaves the physical range (or is not
+    The commanded input ``u (B, n_u)`` is saturated (:meth:`~ctxctrl.plants.PlantClass.saturate`), each plant
+    ``theta (B, n_c)`` advances one sample from ``x (B, n_x)`` under the *applied* input, process noise
+    ``w (B, n_x)`` (optional) is added, and an episode whose next state leaves the physical range (or is not
     finite) keeps its state: it is frozen there. Differentiable (the training rollout back-propagates
-    through it). Returns ``(u_applied (B, 2), x_next (B, 2), ok (B,))``; the applied input is what the
+    through it). Returns ``(u_applied (B, n_u), x_next (B, n_x), ok (B,))``; the applied input is what the
     controller is told next sample.
     """
-    u = saturate(u)
-    x_next = torch_step(x, u, theta, TS, substeps)
+    u = plant.saturate(u)
+    x_next = plant.torch_step(x, u, theta, substeps)
     if w is not None:
         x_next = x_next + w
-    ok = physical_ok(x_next)
+    ok = plant.physical_ok(x_next)
     return u, torch.where(ok[:, None], x_next, x), ok
 
 
 def constants_at(theta: torch.Tensor, k: int) -> torch.Tensor:
-    """The plants' constants ``(B, 19)`` during sample ``k``: ``theta (B, 19)`` held, or row ``k`` of the
-    constants over time ``(B, N, 19)`` of a disturbed episode (:func:`~ctxctrl.disturbances.constants_over_time`)."""
+    """The plants' constants ``(B, n_c)`` during sample ``k``: ``theta (B, n_c)`` held, or row ``k`` of the
+    constants over time ``(B, N, n_c)`` of a disturbed episode (:func:`~ctxctrl.disturbances.constants_over_time`)."""
     return theta if theta.dim() == 2 else theta[:, k]
 
 
@@ -82,10 +45,12 @@ def _prepare(plants: PlantBatch, n_batch: int, initial: InitialConditions | None
     if len(plants) not in (1, n_batch):
         raise ValueError(f"{len(plants)} plants cannot serve {n_batch} episodes: give 1 or {n_batch}")
     if len(plants) == 1 and n_batch > 1:
-        plants = PlantBatch(np.repeat(plants.theta, n_batch, 0))
-    initial = paper_initial_conditions(n_batch) if initial is None else initial
+        plants = PlantBatch(np.repeat(plants.theta, n_batch, 0), plants.plant)
+    initial = plants.plant.initial_conditions(n_batch) if initial is None else initial
     if not isinstance(initial, InitialConditions):
         raise TypeError(f"initial must be InitialConditions; got {type(initial).__name__}")
+    if initial.plant is not plants.plant:
+        raise ValueError(f"initial conditions of the {initial.plant.name} cannot start plants of the {plants.plant.name}")
     return plants, initial.broadcast(n_batch)
 
 
@@ -94,28 +59,35 @@ class _Plant:
 
     def __init__(self, plants: PlantBatch, initial: InitialConditions, noise: Noise, seed, substeps: int,
                  length: int, disturbances=None):
-        # (B, 19), or (B, N, 19) only when disturbed (a long undisturbed run stays small)
+        self.plant = plants.plant
+        # (B, n_c), or (B, N, n_c) only when disturbed (a long undisturbed run stays small)
         self.theta = plants.torch() if disturbances is None else torch.as_tensor(
-            constants_over_time(plants.theta, length, disturbances))
+            constants_over_time(plants.theta, length, disturbances, self.plant))
         self.x = torch.as_tensor(initial.x0, dtype=torch.float64).clone()
         self.noise = noise or Noise()
+        self.process_sd = torch.as_tensor(self.noise.process_sd(self.plant.n_states))
         self.gen = torch.Generator().manual_seed(int(np.random.SeedSequence(seed).generate_state(1)[0]))
         self.substeps = substeps
         self.diverged_at = np.full(len(plants), -1)
 
+    def output(self) -> np.ndarray:
+        """(B,) the true output."""
+        return self.x[:, self.plant.output_index].numpy().copy()
+
     def measure(self) -> np.ndarray:
-        y = self.x[:, 0].clone()
+        y = self.x[:, self.plant.output_index].clone()
         if self.noise.measurement_var > 0:
             y += self.noise.measurement_var ** 0.5 * torch.randn(y.shape, generator=self.gen, dtype=y.dtype)
         return y.numpy()
 
     def advance(self, u: np.ndarray, k: int) -> np.ndarray:
-        """Apply the commanded ``u (B, 2)`` during sample ``k``; returns the applied (saturated) input."""
+        """Apply the commanded ``u (B, n_u)`` during sample ``k``; returns the applied (saturated) input."""
         w = None
-        if self.noise.process_var > 0:
-            w = self.noise.process_var ** 0.5 * torch.randn(self.x.shape, generator=self.gen, dtype=self.x.dtype)
+        if bool((self.process_sd > 0).any()):
+            w = self.process_sd * torch.randn(self.x.shape, generator=self.gen, dtype=self.x.dtype)
         live = torch.as_tensor(self.diverged_at < 0)
-        applied, x_next, ok = loop_step(self.x, torch.as_tensor(u), constants_at(self.theta, k), w, self.substeps)
+        applied, x_next, ok = loop_step(self.plant, self.x, torch.as_tensor(u), constants_at(self.theta, k), w,
+                                        self.substeps)
         newly = (~ok & live).numpy()
         self.diverged_at[newly] = k + 1
         self.x = torch.where(live[:, None], x_next, self.x)  # a stopped episode stays frozen, the rest go on
@@ -130,57 +102,62 @@ def _mask_diverged(diverged_at, *arrays):
 
 
 def closed_loop(controller, plants: PlantBatch, reference, initial: InitialConditions | None = None,
-                noise: Noise | None = None, seed: int | None = None,
-                reference_model: ReferenceModel = REFERENCE_MODEL, substeps: int = 1,
+                noise: Noise | None = None, seed: int | None = None, reference_model=None, substeps: int = 1,
                 name: str | None = None, disturbances=None) -> Trajectory:
-    """Run ``controller`` in closed loop on a batch of plants.
+    """Run ``controller`` in closed loop on a batch of plants of one class.
 
     Parameters
     ----------
     controller : Controller
-        Anything with ``reset(batch_size, u_prev=..., plants=...)`` and ``step(r, y, x=...) -> (B, 2)``.
+        Anything with ``reset(batch_size, u_prev=..., plants=...)`` and ``step(r, y, x=...) -> (B, n_u)``.
     plants : PlantBatch
-        ``B`` plants, or one plant shared by every episode.
+        ``B`` plants, or one plant shared by every episode; their class (``plants.plant``) sets the signals,
+        the input range, the sample time and the default reference model.
     reference : array_like
-        ``(N,)`` reference shared by every episode, or ``(B, N)`` [%].
+        ``(N,)`` reference shared by every episode, or ``(B, N)``, in the output's unit.
     initial : InitialConditions, optional
-        Initial states and ``u_{-1}``; default the paper's fixed condition.
+        Initial states and ``u_{-1}``; default the class's (the evaporator's: the paper's fixed condition).
     noise : Noise, optional
         Process and measurement noise; default none.
     seed : int, optional
         Seed of the noise.
+    reference_model : ReferenceModel, optional
+        M; default the class's.
     substeps : int
-        RK4 sub-steps per 1 s sample of the plant.
+        RK4 sub-steps per sample of the plant.
     disturbances : DisturbanceSchedule, list of them, or array, optional
         Changes of the plants' constants during the episode (rows of time, constant, change; or one
-        schedule per episode), or the constants of every sample ``(B, N, 19)``
+        schedule per episode), or the constants of every sample ``(B, N, n_c)``
         (:func:`~ctxctrl.disturbances.constants_over_time`); the controller is never told.
 
     Returns
     -------
     Trajectory
-        With ``r``, ``y_d`` (M started at ``1.25 y_0``), inputs after saturation to [0, 400] kPa and
-        [0, 400] kg/min, which samples were saturated, the controller's time per sample, and the
-        constants over time when disturbed.
+        With ``r``, ``y_d`` (M started at rest at ``y_0``), inputs after saturation to the class's input
+        range, which samples were saturated, the controller's time per sample, and the constants over time
+        when disturbed.
 
     Every sample the controller gets ``r_k``, the measured ``y_k`` and the input the plant actually
     received at ``k - 1`` (``u_prev``, after saturation); the loop's step is :func:`loop_step`.
     """
-    ref = check_reference(reference)
-    n_batch = max(ref.shape[0], len(plants) if isinstance(plants, PlantBatch) else 1)
+    if not isinstance(plants, PlantBatch):
+        raise TypeError(f"plants must be a PlantBatch (see sample_plants); got {type(plants).__name__}")
+    cls = plants.plant
+    ref = cls.check_reference(reference)
+    n_batch = max(ref.shape[0], len(plants))
     if ref.shape[0] not in (1, n_batch):
         raise ValueError(f"reference has {ref.shape[0]} rows but there are {n_batch} episodes: give 1 or {n_batch}")
     ref = np.broadcast_to(ref, (n_batch, ref.shape[1]))
     plants, initial = _prepare(plants, n_batch, initial)
     check_int("substeps", substeps, 1, MAX_SIZE["substeps"])
-    n = ref.shape[1]
+    n, nx, nu = ref.shape[1], cls.n_states, cls.n_inputs
     plant = _Plant(plants, initial, noise, seed, substeps, n, disturbances)
-    xs, ys = np.empty((n_batch, n, 2)), np.empty((n_batch, n))
-    us, sat = np.empty((n_batch, n, 2)), np.zeros((n_batch, n, 2), bool)
+    xs, ys = np.empty((n_batch, n, nx)), np.empty((n_batch, n))
+    us, sat = np.empty((n_batch, n, nu)), np.zeros((n_batch, n, nu), bool)
     times = np.empty(n)
     controller.reset(n_batch, u_prev=initial.u_prev, plants=plants)
     u_last = initial.u_prev.copy()
-    y_last = plant.x[:, 0].numpy().copy()
+    y_last = plant.output()
     for k in range(n):
         xs[:, k] = plant.x.numpy()
         y = plant.measure()
@@ -190,9 +167,9 @@ def closed_loop(controller, plants: PlantBatch, reference, initial: InitialCondi
         t0 = time.perf_counter()
         u = np.asarray(controller.step(ref[:, k], y, u_prev=u_last, x=plant.x.numpy().copy()), dtype=float)
         times[k] = time.perf_counter() - t0
-        if u.shape != (n_batch, 2):
+        if u.shape != (n_batch, nu):
             raise ValueError(f"controller {getattr(controller, 'name', controller)!r} returned shape {u.shape}; "
-                             f"expected ({n_batch}, 2)")
+                             f"expected ({n_batch}, {nu}) for the {cls.name}'s inputs {', '.join(cls.input_names)}")
         bad = ~np.all(np.isfinite(u), axis=1)
         if np.any(bad & live):
             plant.diverged_at[bad & live] = k
@@ -202,40 +179,45 @@ def closed_loop(controller, plants: PlantBatch, reference, initial: InitialCondi
         us[:, k] = applied
         u_last, y_last = applied, y
     _mask_diverged(plant.diverged_at, xs, ys, us)
-    y_d = reference_model.simulate(ref, initial.x0[:, 0])
+    y_d = (reference_model or cls.reference_model).simulate(ref, initial.x0[:, cls.output_index])
     info = dict(getattr(controller, "episode_info", lambda: {})())
     constants = None if disturbances is None else plant.theta.numpy()
     return Trajectory(name=name or getattr(controller, "name", type(controller).__name__),
-                      time_s=np.arange(n) * TS, x=xs, y=ys, u=us, saturated=sat, r=np.array(ref), y_d=y_d,
+                      time_s=np.arange(n) * cls.ts, x=xs, y=ys, u=us, saturated=sat, r=np.array(ref), y_d=y_d,
                       diverged_at=plant.diverged_at.copy(), step_time_s=times, episode_info=info,
-                      constants=constants)
+                      constants=constants, plant=cls)
 
 
 def open_loop(plants: PlantBatch, inputs, initial: InitialConditions | None = None,
               noise: Noise | None = None, seed: int | None = None, substeps: int = 1,
               name: str = "open loop") -> Trajectory:
-    """Apply given input sequences ``(N, 2)`` (shared) or ``(B, N, 2)`` [kPa, kg/min] to a batch of plants."""
+    """Apply given input sequences ``(N, n_u)`` (shared) or ``(B, N, n_u)`` to a batch of plants of one class."""
+    if not isinstance(plants, PlantBatch):
+        raise TypeError(f"plants must be a PlantBatch (see sample_plants); got {type(plants).__name__}")
+    cls = plants.plant
     u = np.asarray(inputs, dtype=float)
     if u.ndim == 2:
         u = u[None]
-    if u.ndim != 3 or u.shape[2] != 2 or u.shape[1] == 0:
-        raise ValueError(f"inputs must have shape (N, 2) or (B, N, 2) with N >= 1; got {np.shape(inputs)}")
+    if u.ndim != 3 or u.shape[2] != cls.n_inputs or u.shape[1] == 0:
+        raise ValueError(f"inputs must have shape (N, {cls.n_inputs}) or (B, N, {cls.n_inputs}) with N >= 1 for the "
+                         f"{cls.name}; got {np.shape(inputs)}")
     if not np.all(np.isfinite(u)):
         raise ValueError("inputs must be finite")
-    if np.any(saturate(u) != u):
-        raise ValueError("inputs must lie in the physical range: P100 in [0, 400] kPa, F200 in [0, 400] kg/min")
-    n_batch = max(u.shape[0], len(plants) if isinstance(plants, PlantBatch) else 1)
+    if np.any(cls.saturate(u) != u):
+        ranges = ", ".join(f"{s.name} in [{s.low:g}, {s.high:g}] {s.unit}" for s in cls.inputs)
+        raise ValueError(f"inputs must lie in their range: {ranges}")
+    n_batch = max(u.shape[0], len(plants))
     if u.shape[0] not in (1, n_batch):
         raise ValueError(f"inputs have {u.shape[0]} rows but there are {n_batch} plants: give 1 or {n_batch}")
     u = np.broadcast_to(u, (n_batch,) + u.shape[1:]).copy()
     plants, initial = _prepare(plants, n_batch, initial)
     n = u.shape[1]
     plant = _Plant(plants, initial, noise, seed, substeps, n)
-    xs, ys = np.empty((n_batch, n, 2)), np.empty((n_batch, n))
+    xs, ys = np.empty((n_batch, n, cls.n_states)), np.empty((n_batch, n))
     for k in range(n):
         xs[:, k] = plant.x.numpy()
         ys[:, k] = plant.measure()
         plant.advance(u[:, k], k)
     _mask_diverged(plant.diverged_at, xs, ys, u)
-    return Trajectory(name=name, time_s=np.arange(n) * TS, x=xs, y=ys, u=u,
-                      saturated=np.zeros_like(u, bool), diverged_at=plant.diverged_at.copy())
+    return Trajectory(name=name, time_s=np.arange(n) * cls.ts, x=xs, y=ys, u=u,
+                      saturated=np.zeros_like(u, bool), diverged_at=plant.diverged_at.copy(), plant=cls)

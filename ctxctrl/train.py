@@ -38,9 +38,8 @@ from .checkpoint import CHECKPOINT_VERSION, TRAIN_FORMAT, load_model, read_versi
 from .files import atomic_torch_save, atomic_write_text, check_target, fsync_dir, make_folder
 from .model import EAGER_KERNELS, ContextualControllerModel, ControllerConfig, compiled_kernels
 from .disturbances import random_feed_disturbances
-from .plant import (INPUT_HIGH, INPUT_LOW, nominal_plant, paper_initial_conditions, sample_initial_conditions,
-                    sample_plants)
-from .references import REFERENCE_MODEL, random_step_references
+from . import plants as _plants
+from .references import random_step_references
 from .rundir import (CKPT_NAME, CONFIG_NAME, CONTROLLER_NAME, LOG_NAME, RUN_MARKERS, STAGE_END, STAGES_NAME,
                      JsonlLog, read_log)
 from .settings import (MAX_NOISE_VAR, MAX_SIZE, check_int, check_model_settings, check_number, check_rollout_memory,
@@ -58,27 +57,30 @@ STAGE_NAMES = {1: "fixed plant, reference and initial condition", 2: "random pla
 class StageConfig:
     """One curriculum stage."""
 
-    tolerance: float          #: advance when the median validation M-RMSE [%] is at or below this
+    tolerance: float          #: advance when the median validation M-RMSE (output unit) is at or below this
     max_iters: int            #: iteration budget of the stage
     batch_size: int | None = None  #: episodes per iteration and rank (None: the run's batch_size)
     episode_length: int | None = None  #: samples per episode in this stage (None: the run's episode_length)
 
 
-def _default_stages() -> list:
-    return [StageConfig(0.05, 100, batch_size=1), StageConfig(0.08, 100),
-            StageConfig(0.12, 2000), StageConfig(0.13, 500)]
+def _default_stages(plant=None) -> list:
+    """The default curriculum; tolerances in units of the class's ``e_scale`` (the evaporator's: 1 %)."""
+    e = _plants.get(plant).controller.e_scale
+    return [StageConfig(0.05 * e, 100, batch_size=1), StageConfig(0.08 * e, 100),
+            StageConfig(0.12 * e, 2000), StageConfig(0.13 * e, 500)]
 
 
 @dataclass
 class TrainConfig:
     """Everything a training run depends on; saved in every checkpoint as a plain dict."""
 
-    model: ControllerConfig = field(default_factory=ControllerConfig)  #: architecture (paper's by default)
-    stages: list = field(default_factory=_default_stages)  #: the four curriculum stages, in order
+    plant: str = _plants.DEFAULT  #: the plant class trained on (``ctxctrl plants`` lists them)
+    model: ControllerConfig | None = None  #: architecture (paper's by default), normalised for the class
+    stages: list | None = None  #: the four curriculum stages, in order (None: the class's default curriculum)
     run_stages: list = field(default_factory=lambda: [1, 2, 3, 4])  #: which stages this run trains
     batch_size: int = 256         #: episodes (plants) per iteration and rank
     episode_length: int = 100     #: samples per closed-loop episode (paper N = 100, Ts = 1 s)
-    perturbation: float = 0.05    #: relative perturbation of the plant class (paper: ±5 %)
+    perturbation: float | None = None  #: one relative perturbation for every constant (None: the class's own)
     lr: float = 1e-3              #: peak AdamW step size
     min_lr_ratio: float = 0.1     #: cosine floor as a fraction of lr
     weight_decay: float = 0.0     #: AdamW decoupled weight decay
@@ -96,23 +98,32 @@ class TrainConfig:
     device: str = "cpu"           #: "cpu" or "cuda"
     compile: bool = False         #: fuse the attention kernels and the plant step with inductor (CPU: ~1.3-1.5 x)
     max_rollbacks: int = 5        #: consecutive non-finite steps tolerated (each halves the step size)
-    max_process_var: float = 0.0      #: process-noise variance drawn per episode in [0, this] (paper test: 0.1)
-    max_measurement_var: float = 0.0  #: measurement-noise variance [%²] drawn per episode in [0, this] (paper: 0.1)
+    max_process_var: float = 0.0      #: process-noise variance (every state) drawn per episode in [0, this]
+    max_measurement_var: float = 0.0  #: measurement-noise variance drawn per episode in [0, this]
+    max_noise_level: float = 0.0  #: or: noise drawn per episode as U[0, this] times the class's noise (per state)
     noise_fraction: float = 1.0   #: share of the episodes (training and validation) that get noise at all
     noise_from_stage: int = 3     #: first curriculum stage with noise (stages 1-2 learn the plant noise-free)
-    disturbance_fraction: float = 0.0   #: share of the episodes with one unmeasured step in F1, X1, T1 or T200
-    disturbance_max_change: float = 0.2  #: largest relative size of such a step (0.2 = ±20 %)
+    disturbance_fraction: float = 0.0   #: share of the episodes with one unmeasured step in a disturbance constant
+    disturbance_max_change: float | None = None  #: largest relative size of such a step (None: the class's sizes)
     disturbance_from_stage: int = 3  #: first curriculum stage with disturbances
     move_penalty: float = 0.0     #: weight of the mean squared input move (units of u_scale) in the loss
     headroom_penalty: float = 0.0  #: weight of the mean squared input excursion beyond the headroom band (units of u_scale)
-    headroom: float = 0.25        #: share of each input's range kept free at both ends (0.25: P100, F200 in [100, 300])
+    headroom: float = 0.25        #: share of each input's range kept free at both ends (0.25: the middle half)
 
     def __post_init__(self):
-        if isinstance(self.model, dict):
+        plant = _plants.get(self.plant)  # a known class, else a ValueError listing them
+        if self.model is None:
+            self.model = ControllerConfig(plant=plant.name)
+        elif isinstance(self.model, dict):
+            self.model = {"plant": plant.name, **self.model}
             check_model_settings(self.model)  # sizes bounded before anything is built
             self.model = ControllerConfig.from_dict(self.model)
         elif not isinstance(self.model, ControllerConfig):
             raise ValueError(f"model must be a table of model settings (e.g. model.n_layer=4); got {self.model!r}")
+        if self.model.plant != plant.name:
+            raise ValueError(f"model.plant ({self.model.plant!r}) must be the run's plant ({plant.name!r})")
+        if self.stages is None:
+            self.stages = _default_stages(plant)
         if not isinstance(self.stages, list):
             raise ValueError(f"stages must be a list of 4 stage tables; got {self.stages!r}")
         self.stages = [s if isinstance(s, StageConfig) else _stage_from_dict(s, i) for i, s in enumerate(self.stages)]
@@ -141,16 +152,22 @@ class TrainConfig:
             check_number(name, getattr(self, name), 0.0, low_open=True)
         check_number("min_lr_ratio", self.min_lr_ratio, 0.0, 1.0)
         check_number("weight_decay", self.weight_decay, 0.0)
-        check_number("perturbation (a fraction)", self.perturbation, 0.0, 0.5)
+        if self.perturbation is not None:
+            check_number("perturbation (a fraction)", self.perturbation, 0.0, _plants.MAX_PERTURBATION)
         for name in ("max_process_var", "max_measurement_var"):
             check_number(name, getattr(self, name), 0.0, MAX_NOISE_VAR)
+        check_number("max_noise_level (a multiple of the class's noise)", self.max_noise_level, 0.0, 100.0)
+        if self.max_noise_level > 0 and (self.max_process_var > 0 or self.max_measurement_var > 0):
+            raise ValueError("give the training noise either as max_noise_level (a multiple of the class's noise) or "
+                             "as max_process_var / max_measurement_var, not both")
         check_number("move_penalty", self.move_penalty, 0.0)
         check_number("headroom_penalty", self.headroom_penalty, 0.0)
         check_number("headroom (a share of the input range)", self.headroom, 0.0, 0.5, high_open=True)
         for name in ("noise_fraction", "disturbance_fraction"):
             check_number(f"{name} (a share of the episodes)", getattr(self, name), 0.0, 1.0)
-        check_number("disturbance_max_change (a relative change)", self.disturbance_max_change, 0.0, 1.0,
-                     high_open=True)
+        if self.disturbance_max_change is not None:
+            check_number("disturbance_max_change (a relative change)", self.disturbance_max_change, 0.0, 1.0,
+                         high_open=True)
         for name in ("noise_from_stage", "disturbance_from_stage"):
             check_int(f"{name} (a curriculum stage)", getattr(self, name), min(STAGE_NAMES), max(STAGE_NAMES))
         if self.device not in ("cpu", "cuda"):
@@ -206,8 +223,12 @@ def _set_dotted(d: dict, key: str, value) -> None:
 
 
 def load_config(path=None, overrides=()) -> TrainConfig:
-    """Config from a TOML or JSON file (optional) plus ``key=value`` overrides (dotted keys, JSON values)."""
+    """Config from a TOML or JSON file (optional) plus ``key=value`` overrides (dotted keys, JSON values).
+
+    The defaults are those of the config's plant class (``plant``, from the file or an override).
+    """
     d = TrainConfig().to_dict()
+    loaded = {}
     if path is not None:
         path = Path(path)
         if not path.is_file():
@@ -223,6 +244,12 @@ def load_config(path=None, overrides=()) -> TrainConfig:
         unknown = sorted(set(loaded) - set(d))
         if unknown:
             raise ValueError(f"unknown training setting(s) {unknown} in {path}; allowed: {sorted(d)}")
+    plant = loaded.get("plant", d["plant"])
+    for item in overrides:
+        if isinstance(item, str) and item.startswith("plant="):
+            plant = item.split("=", 1)[1].strip().strip('"')
+    d = TrainConfig(plant=_plants.get(plant).name).to_dict()  # the class's defaults (its model scales)
+    if path is not None:
         for k, v in loaded.items():
             if k == "model":
                 if not isinstance(v, dict):
@@ -257,10 +284,10 @@ class TrainingDiverged(RuntimeError):
 
 
 class ClosedLoopRollout(nn.Module):
-    """Algorithm 1 as a module: closed loop of the controller and a batch of evaporators, differentiable.
+    """Algorithm 1 as a module: closed loop of the controller and a batch of plants of its class, differentiable.
 
-    ``forward(theta, r (B, N), x0 (B, 2), u_init (B, 2)) -> (y (B, N), u (B, N, 2))``: closed-loop outputs
-    X2 [%] and applied inputs. ``theta`` is ``(B, 19)``, or ``(B, N, 19)`` constants of each sample (a
+    ``forward(theta, r (B, N), x0 (B, n_x), u_init (B, n_u)) -> (y (B, N), u (B, N, n_u))``: closed-loop
+    outputs and applied inputs. ``theta`` is ``(B, n_c)``, or ``(B, N, n_c)`` constants of each sample (a
     disturbed plant). Each sample is the deployed controller's step followed by
     :func:`~ctxctrl.simulate.loop_step`, exactly as in :func:`~ctxctrl.simulate.closed_loop`. A module so
     that ``DistributedDataParallel`` can wrap it.
@@ -269,13 +296,14 @@ class ClosedLoopRollout(nn.Module):
     def __init__(self, model: ContextualControllerModel, substeps: int = 1, compile: bool = False):
         super().__init__()
         self.model = model
+        self.plant = model.config.plant_class
         self.substeps = substeps
         # compile: the same loop step and attention kernels, fused by inductor (falls back to eager)
         self.kernels = (compiled_kernels() if compile else None) or EAGER_KERNELS
         self.loop_step = loop_step if self.kernels is EAGER_KERNELS else torch.compile(loop_step, dynamic=False)
 
     def forward(self, theta, r, x0, u_init, w=None, v=None):
-        """Optional noise: ``w (B, N, 2)`` added to the state after each sample, ``v (B, N)`` to the measured y.
+        """Optional noise: ``w (B, N, n_x)`` added to the state after each sample, ``v (B, N)`` to the measured y.
 
         The controller sees ``y + v``; the returned output is the true one (the loss measures the plant).
         """
@@ -283,11 +311,12 @@ class ClosedLoopRollout(nn.Module):
         slots = max(n, self.model.config.n_ctx)  # a slot per sample
         state = self.model.start(u_init, slots=slots, kernels=self.kernels)
         x, u_prev, ys, us = x0, u_init, [], []
+        out = self.plant.output_index
         for k in range(n):
-            y = x[:, 0]
+            y = x[:, out]
             ys.append(y)
             u = self.model.step(r[:, k] - (y if v is None else y + v[:, k]), u_prev, state)
-            u_prev, x, _ = self.loop_step(x, u, constants_at(theta, k), None if w is None else w[:, k],
+            u_prev, x, _ = self.loop_step(self.plant, x, u, constants_at(theta, k), None if w is None else w[:, k],
                                           self.substeps)
             us.append(u_prev)
         return torch.stack(ys, dim=1), torch.stack(us, dim=1)
@@ -297,13 +326,13 @@ class ClosedLoopRollout(nn.Module):
 class Episodes:
     """A batch of training or validation episodes as tensors."""
 
-    theta: torch.Tensor   # (B, 19), or (B, N, 19) constants of each sample when disturbed
-    r: torch.Tensor       # (B, N) [%]
-    x0: torch.Tensor      # (B, 2)
-    u_init: torch.Tensor  # (B, 2)
-    y_d: torch.Tensor     # (B, N) [%]
-    w: torch.Tensor | None = None  # (B, N, 2) process noise, or None
-    v: torch.Tensor | None = None  # (B, N) measurement noise [%], or None
+    theta: torch.Tensor   # (B, n_c), or (B, N, n_c) constants of each sample when disturbed
+    r: torch.Tensor       # (B, N) output unit
+    x0: torch.Tensor      # (B, n_x)
+    u_init: torch.Tensor  # (B, n_u)
+    y_d: torch.Tensor     # (B, N) output unit
+    w: torch.Tensor | None = None  # (B, N, n_x) process noise, or None
+    v: torch.Tensor | None = None  # (B, N) measurement noise, or None
 
 
 def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="cpu") -> Episodes:
@@ -311,34 +340,41 @@ def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="c
 
     From ``config.noise_from_stage`` on, a ``noise_fraction`` share of the episodes gets process and
     measurement noise whose variances are drawn per episode, independently, uniform in
-    ``[0, max_process_var]`` and ``[0, max_measurement_var]`` (the controller must read the noise level
-    from its context); from ``config.disturbance_from_stage`` on, a ``disturbance_fraction`` share gets one
-    unmeasured step in a feed constant (F1, X1, T1 or T200) of up to ``±disturbance_max_change``.
+    ``[0, max_process_var]`` and ``[0, max_measurement_var]``, or (``max_noise_level``) as ``U[0, max_noise_level]``
+    times the class's noise (the controller must read the noise level from its context); from
+    ``config.disturbance_from_stage`` on, a ``disturbance_fraction`` share gets one unmeasured step in one of the
+    class's disturbance constants of up to ``±disturbance_max_change``.
     """
+    plant = _plants.get(config.plant)
     length = config.episode_length_of(stage)
     ss = np.random.SeedSequence([config.seed, *seed_words])
     s_plant, s_ref, s_ic, s_noise, s_dist = (int(s.generate_state(1)[0]) for s in ss.spawn(5))
-    plants = nominal_plant(n) if stage == 1 else sample_plants(n, config.perturbation, seed=s_plant)
+    plants = plant.nominal_plant(n) if stage == 1 else plant.sample_plants(n, config.perturbation, seed=s_plant)
     if stage <= 2:  # the one fixed reference of stages 1-2
         fixed = np.random.SeedSequence([config.seed, 99])
-        r = np.repeat(random_step_references(1, length, seed=int(fixed.generate_state(1)[0])), n, 0)
+        r = np.repeat(random_step_references(1, length, seed=int(fixed.generate_state(1)[0]), plant=plant), n, 0)
     else:
-        r = random_step_references(n, length, seed=s_ref)
-    ic = sample_initial_conditions(n, seed=s_ic) if stage == 4 else paper_initial_conditions(n)
-    y_d = REFERENCE_MODEL.simulate(r, ic.x0[:, 0])
+        r = random_step_references(n, length, seed=s_ref, plant=plant)
+    ic = plant.sample_initial_conditions(n, seed=s_ic) if stage == 4 else plant.initial_conditions(n)
+    y_d = plant.reference_model.simulate(r, ic.x0[:, plant.output_index])
     t = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
     theta = plants.theta
     if stage >= config.disturbance_from_stage and config.disturbance_fraction > 0:
         theta = random_feed_disturbances(theta, length, np.random.default_rng(s_dist), config.disturbance_fraction,
-                                         config.disturbance_max_change)
+                                         config.disturbance_max_change, plant=plant)
     w = v = None
     noisy_stage = stage >= config.noise_from_stage and config.noise_fraction > 0
-    if noisy_stage and (config.max_process_var > 0 or config.max_measurement_var > 0):
+    if noisy_stage and (config.max_process_var > 0 or config.max_measurement_var > 0 or config.max_noise_level > 0):
         rng = np.random.default_rng(s_noise)
         noisy = rng.random(n) < config.noise_fraction
-        sd_w = np.sqrt(rng.uniform(0, config.max_process_var, n) * noisy)  # (n,) per-episode level
-        sd_v = np.sqrt(rng.uniform(0, config.max_measurement_var, n) * noisy)
-        w = t(rng.standard_normal((n, length, 2)) * sd_w[:, None, None])
+        if config.max_noise_level > 0:  # one level per episode, the class's noise shape
+            level = rng.uniform(0, config.max_noise_level, n) * noisy
+            sd_w = np.sqrt(level[:, None] * plant.noise.process_sd(plant.n_states)[None] ** 2)  # (n, n_x)
+            sd_v = np.sqrt(level * plant.noise.measurement_var)
+        else:
+            sd_w = np.sqrt(rng.uniform(0, config.max_process_var, n) * noisy)[:, None]  # (n, 1) per-episode level
+            sd_v = np.sqrt(rng.uniform(0, config.max_measurement_var, n) * noisy)
+        w = t(rng.standard_normal((n, length, plant.n_states)) * sd_w[:, None, :])
         v = t(rng.standard_normal((n, length)) * sd_v[:, None])
     return Episodes(t(theta), t(r), t(ic.x0), t(ic.u_prev), t(y_d), w, v)
 
@@ -354,17 +390,19 @@ def episode_loss(config: TrainConfig, y: torch.Tensor, u: torch.Tensor, ep: Epis
         moves = torch.diff(torch.cat((ep.u_init[:, None], u), dim=1), dim=1) / scale
         loss = loss + config.move_penalty * torch.mean(moves ** 2)
     if config.headroom_penalty > 0:
-        low, high = (torch.as_tensor(b, dtype=u.dtype, device=u.device) for b in headroom_band(config.headroom))
+        low, high = (torch.as_tensor(b, dtype=u.dtype, device=u.device)
+                     for b in headroom_band(config.headroom, config.plant))
         excursion = (torch.relu(u - high) + torch.relu(low - u)) / scale
         loss = loss + config.headroom_penalty * torch.mean(excursion ** 2)
     return loss
 
 
-def headroom_band(headroom: float) -> tuple[np.ndarray, np.ndarray]:
-    """The inputs' band ``(low, high)`` [kPa, kg/min] that keeps a ``headroom`` share of their physical range
-    free at both ends (0.25: 100 to 300 for P100 and F200)."""
-    span = INPUT_HIGH - INPUT_LOW
-    return INPUT_LOW + headroom * span, INPUT_HIGH - headroom * span
+def headroom_band(headroom: float, plant=None) -> tuple[np.ndarray, np.ndarray]:
+    """The inputs' band ``(low, high)`` that keeps a ``headroom`` share of their range free at both ends
+    (0.25: the middle half)."""
+    plant = _plants.get(plant)
+    span = plant.input_high - plant.input_low
+    return plant.input_low + headroom * span, plant.input_high - headroom * span
 
 
 def learning_rate(config: TrainConfig, stage_iter: int) -> float:
@@ -771,6 +809,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="resume a run although settings differ from its own (the changes are recorded in the "
                         "log's resume event); without it such a resume is refused, naming the settings")
     p.add_argument("--config", help="TOML or JSON file of training settings (see TrainConfig)")
+    p.add_argument("--plant", help="plant class to train on (`ctxctrl plants` lists them; default the config's, "
+                                   "else the evaporator)")
     p.add_argument("--stages", help="comma-separated curriculum stages to train, e.g. 3 or 1,2,3,4")
     p.add_argument("--max-iters", type=int, help="iteration budget of every selected stage")
     p.add_argument("--batch-size", type=int, help="episodes per iteration (and rank)")
@@ -783,6 +823,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     overrides = list(args.set)
+    if getattr(args, "plant", None):
+        overrides.append(f"plant={json.dumps(args.plant)}")
     if args.stages is not None:  # "" is refused by TrainConfig, not read as "all stages"
         overrides.append(f"run_stages={json.dumps(args.stages)}")  # TrainConfig parses and checks "1,2"
     if args.batch_size is not None:

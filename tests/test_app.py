@@ -368,7 +368,7 @@ def test_closed_loop_inputs_and_results_survive_navigation_and_carry_their_check
     button(app, "Run comparison").click().run()
     ok(app)
     inputs = app.session_state["cl_results"]["inputs"]
-    assert inputs["checkpoint"].startswith(str(runs.checkpoints_dir() / "contextual" / "controller.pt"))
+    assert inputs["checkpoint"].startswith(str(runs.checkpoints_dir() / "evaporator" / "controller.pt"))
     assert inputs["noise"] == "0.2, 0.1" and inputs["controllers"] == ["PID", "contextual"]
     assert any("made with" in c.value and "controller.pt" in c.value for c in app.caption)
     app.switch_page("pages/views/training.py").run()

@@ -45,7 +45,7 @@ def _tiny_controller(path: Path) -> Path:
 
 @pytest.fixture
 def victim(tmp_path):
-    """A folder of precious files a link may point at (stands in for checkpoints/contextual)."""
+    """A folder of precious files a link may point at (stands in for checkpoints/evaporator)."""
     folder = tmp_path / "precious"
     folder.mkdir()
     for name, text in (("config.toml", "lr = 1e-3\n"), ("stages.json", "[]\n"), ("log.jsonl", '{"event": "x"}\n')):
@@ -107,7 +107,7 @@ def test_reproduce_never_writes_through_a_linked_result(tmp_path, victim):
 
 def test_the_shipped_checkpoints_are_never_written_whatever_the_environment(tmp_path, monkeypatch, capsys):
     """Issue 26, case 2: CTXCTRL_CHECKPOINTS pointing elsewhere does not open checkpoints/ to training."""
-    shipped = shipped_checkpoints_dir() / "contextual"
+    shipped = shipped_checkpoints_dir() / "evaporator"
     before = _snapshot(shipped)
     monkeypatch.setenv("CTXCTRL_CHECKPOINTS", str(tmp_path / "elsewhere"))
     code = cli_main(["train", "--out", str(shipped), "--force", "--max-iters", "1", "--quiet"])

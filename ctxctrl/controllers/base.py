@@ -5,41 +5,62 @@ The closed-loop runner calls, for a batch of ``B`` episodes::
     controller.reset(B, u_prev=u_prev, plants=plants)   # once per batch
     u_k = controller.step(r_k, y_k, u_prev=u_applied, x=x_k)  # every sample
 
-``r_k`` and ``y_k`` are ``(B,)`` arrays in %, ``u_k`` a ``(B, 2)`` array ``[P100 kPa, F200 kg/min]``: the
-commanded input, which the runner saturates to the physical range before the plant gets it; ``u_prev``
+``r_k`` and ``y_k`` are ``(B,)`` arrays in the plant class's output unit, ``u_k`` a ``(B, n_u)`` array of its
+inputs: the commanded input, which the runner saturates to the inputs' range before the plant gets it; ``u_prev``
 is the input the plant actually received at ``k - 1`` (after saturation), so no controller re-clamps
 (called by hand without it, a controller takes its own last output, saturated, as applied).
 ``u_prev`` (the input before the first sample), ``plants`` (the true constants) and ``x`` (the true state)
 are information the runner offers; a controller uses only what it is entitled to. The contextual controller
 and the PID use ``u_prev`` only; the oracle NMPC uses all three, which is what makes it an oracle.
+
+A controller belongs to one plant class (``self.plant``, default the evaporator): :meth:`Controller.reset`
+refuses plants of another class with a clear error.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from ..plant import InitialConditions, paper_initial_conditions, saturate
+from .. import plants as _plants
+from ..plants import InitialConditions, PlantBatch
 from ..settings import MAX_SIZE, check_int
 
 __all__ = ["Controller", "ConstantInput", "Handover"]
 
 
 class Controller:
-    """Base class: stores the batch size and ``u_prev``; subclasses implement :meth:`step`."""
+    """Base class: stores the plant class, the batch size and ``u_prev``; subclasses implement :meth:`step`."""
 
     name: str = "controller"
+    plant = None  #: the PlantClass it controls (None: any class, that of the plants it is reset with)
+
+    @property
+    def plant_class(self):
+        """The class of the current episodes (before any reset: its own class, or the evaporator)."""
+        return getattr(self, "_episode_plant", None) or _plants.get(self.plant)
 
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
-        """Start ``batch_size`` new episodes; ``u_prev (B, 2)`` defaults to the paper's nominal input."""
+        """Start ``batch_size`` new episodes; ``u_prev (B, n_u)`` defaults to the class's nominal input."""
         check_int("batch_size", batch_size, 1, MAX_SIZE["batch_size"])
+        own = None if self.plant is None else _plants.get(self.plant)
+        if isinstance(plants, PlantBatch):
+            if own is not None and plants.plant is not own:
+                raise ValueError(f"{self.name} controls the {own.name}; it cannot run plants of the {plants.plant.name}")
+            own = plants.plant
+        self._episode_plant = own
+        cls = self.plant_class
         if u_prev is None:
-            u_prev = paper_initial_conditions(batch_size).u_prev
-        u_prev = np.broadcast_to(np.asarray(u_prev, dtype=float), (batch_size, 2)).copy()
-        InitialConditions(np.ones((batch_size, 2)), u_prev)  # validates range and finiteness
+            u_prev = cls.initial_conditions(batch_size).u_prev
+        u_prev = np.asarray(u_prev, dtype=float)
+        if u_prev.shape[-1:] != (cls.n_inputs,):
+            raise ValueError(f"{self.name}: u_prev must have {cls.n_inputs} columns ({', '.join(cls.input_names)}); "
+                             f"got shape {u_prev.shape}")
+        u_prev = np.broadcast_to(u_prev, (batch_size, cls.n_inputs)).copy()
+        InitialConditions(np.tile(cls.x0, (batch_size, 1)), u_prev, cls)  # validates range and finiteness
         self.batch_size = int(batch_size)
         self.u_prev = u_prev
 
     def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
-        """Next input ``(B, 2)`` [kPa, kg/min] from reference ``r (B,)`` and measured output ``y (B,)`` [%].
+        """Next input ``(B, n_u)`` from reference ``r (B,)`` and measured output ``y (B,)``.
 
         ``u_prev (B, 2)``: the input applied at the previous sample, after saturation (the runner passes it).
         """
@@ -93,11 +114,12 @@ class Handover(Controller):
 
     def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
         r, y = self._check_step(r, y)
-        applied = self._u_applied if u_prev is None else np.reshape(np.asarray(u_prev, dtype=float), (-1, 2))
+        applied = self._u_applied if u_prev is None else \
+            np.reshape(np.asarray(u_prev, dtype=float), (-1, self.plant_class.n_inputs))
         u = self.then.step(r, y, u_prev=applied, x=x)
         if self.k < self.at:
             u = self.first.step(r, y, u_prev=applied, x=x)
         self.k += 1
         u = np.asarray(u, dtype=float)
-        self._u_applied = saturate(u)
+        self._u_applied = self.plant_class.saturate(u)
         return u

@@ -12,7 +12,6 @@ from ..checkpoint import (CHECKPOINT_FORMAT, CHECKPOINT_VERSION, load_model, rea
                           save_model, shipped_checkpoint)
 from ..compiled import CompiledStep
 from ..model import EAGER_KERNELS, ContextualControllerModel, compiled_kernels, fallback_notice
-from ..plant import saturate
 from ..settings import check_rollout_memory
 from .base import Controller
 
@@ -49,6 +48,7 @@ class ContextualController(Controller):
                  device: str = "cpu", compile: bool = False):
         self.device = check_device(device)
         self.model = model.to(self.device).eval()
+        self.plant = model.config.plant_class  # the class it was trained for: reset refuses others
         self.meta = dict(meta or {})
         if name:
             self.name = name
@@ -100,9 +100,9 @@ class ContextualController(Controller):
         r, y = self._check_step(r, y)
         e = self._tensor(r - y)
         if u_prev is not None:  # the input the plant received (the runner saturates), fed into the token
-            self._u_applied = self._tensor(np.reshape(u_prev, (self.batch_size, 2)))
+            self._u_applied = self._tensor(np.reshape(u_prev, (self.batch_size, self.plant.n_inputs)))
         u = self._model_step(e, self._u_applied)
-        self._u_applied = saturate(u)  # called by hand without u_prev: assume our input was applied
+        self._u_applied = self.plant.saturate(u)  # called by hand without u_prev: assume our input was applied
         return u.cpu().numpy().astype(float)
 
     def _tensor(self, a) -> torch.Tensor:
@@ -122,8 +122,9 @@ def check_device(device) -> torch.device:
 
 
 def load_controller(path=None, name: str | None = None, device: str = "cpu",
-                    compile: bool = False) -> ContextualController:
-    """A ready contextual controller from ``path`` (default: the shipped ``checkpoints/contextual/controller.pt``).
+                    compile: bool = False, plant=None) -> ContextualController:
+    """A ready contextual controller from ``path`` (default: the shipped one of ``plant``, the evaporator's
+    ``checkpoints/evaporator/controller.pt`` by default; ``plant`` given: a checkpoint of another class is refused).
 
     ``device`` ("cpu", "cuda" or "cuda:N") is where the Transformer runs; inputs and outputs stay numpy.
     ``compile``: the step compiled ahead of time and cached on disk (see :class:`ContextualController`).
@@ -131,5 +132,5 @@ def load_controller(path=None, name: str | None = None, device: str = "cpu",
     Raises FileNotFoundError for a missing file and ValueError (naming the file) for anything that is not
     a valid checkpoint of this architecture; a file is never executed (``weights_only=True``).
     """
-    model, meta = load_model(path)
+    model, meta = load_model(path, plant=plant)
     return ContextualController(model, name=name, meta=meta, device=device, compile=compile)

@@ -2,25 +2,25 @@
 
 At every sample ``k`` the controller solves, for each episode of the batch (paper eq. OC_testing)::
 
-    min_{u_k..u_{k+N-1}}  1/N sum_{j=1..N} (y_d_{k+j} - X2_{k+j})^2  +  rho sum_{j=0..N-1} |(u_{k+j} - u_{k+j-1}) / 100|^2
-    s.t.  x_{k+j+1} = F(x_{k+j}, u_{k+j}; theta)        (ctxctrl.plant.casadi_step: one RK4 step per 1 s)
-          0 <= P100 <= 400 kPa,  0 <= F200 <= 400 kg/min
+    min_{u_k..u_{k+N-1}}  1/N sum_{j=1..N} (y_d_{k+j} - y_{k+j})^2  +  rho sum_{j=0..N-1} |(u_{k+j} - u_{k+j-1}) / s_u|^2
+    s.t.  x_{k+j+1} = F(x_{k+j}, u_{k+j}; theta)        (the class's casadi_step: one RK4 step per sample)
+          u_low <= u_{k+j} <= u_high                   (the class's input range)
 
-and applies ``u_k``. ``y_d`` over the horizon is predicted by propagating the reference model M
-(:data:`ctxctrl.references.REFERENCE_MODEL`) forward from its current state with the reference held at
-``r_k`` (the contextual controller has no preview either), or with the true future reference when a
-``preview`` is given. ``X2_{k+j}`` for ``j >= 1`` because ``u_k`` cannot change the current output.
+and applies ``u_k``; ``s_u`` are the inputs' scales (:attr:`~ctxctrl.plants.Signal.scale`). ``y_d`` over the
+horizon is predicted by propagating the class's reference model M forward from its current state with the
+reference held at ``r_k`` (the contextual controller has no preview either), or with the true future reference
+when a ``preview`` is given. ``y_{k+j}`` for ``j >= 1`` because ``u_k`` cannot change the current output.
 
 Choices (see docs/baselines.md):
 
-- **Move penalty** ``rho = 1e-4`` (in %² per (100 kPa)² / (100 kg/min)²): two inputs drive one output, so
-  without it the minimiser is not unique (a valley of equally good (P100, F200) pairs) and IPOPT wanders
-  along it. At 1e-4 the penalty is below 1e-3 of the tracking term for any move the plant needs
-  (tens of kPa); ``move_penalty=0`` gives the paper's pure cost.
+- **Move penalty** ``rho = 1e-4`` (output unit² per input scale²): with two inputs for one output (the
+  evaporator) the minimiser is not unique without it (a valley of equally good input pairs) and IPOPT
+  wanders along it. At 1e-4 the penalty is below 1e-3 of the tracking term for any move the plant needs;
+  ``move_penalty=0`` gives the paper's pure cost.
 - **Multiple shooting**: states ``x_{k+1..k+N}`` are decision variables tied by equality constraints;
-  variables are scaled (inputs / 100, X2 / 10, P2 / 50).
-- **One solver per horizon and options**, built once per process (``nlpsol`` of a parametric NLP with the
-  initial state, the 19 constants, the ``y_d`` targets and ``u_{k-1}`` as parameters; ``expand=True``) and
+  variables are scaled by the signals' scales.
+- **One solver per class, horizon and options**, built once per process (``nlpsol`` of a parametric NLP with the
+  initial state, the constants, the ``y_d`` targets and ``u_{k-1}`` as parameters; ``expand=True``) and
   reused across episodes and steps. Each episode keeps its own warm start: the previous primal and dual
   solution shifted by one sample.
 - **Failed solves**: when IPOPT does not report success (infeasible, iteration limit, NaN), the controller
@@ -30,9 +30,9 @@ Choices (see docs/baselines.md):
   ``state_estimate="ekf"``, an extended Kalman filter on the measured output with the controller's own
   model constants.
 - **Offset-free** (``state_estimate="offset-free"``): standard offset-free MPC (Muske & Badgwell 2002;
-  Pannocchia & Rawlings 2003). The EKF estimates the augmented state ``[X2, P2, d]`` with the measured
-  output ``y = X2 + d`` and an integrating output disturbance ``d`` (random walk of variance
-  ``disturbance_var`` [%²] per sample); the prediction uses ``y_pred = X2 + d`` with ``d`` held over the
+  Pannocchia & Rawlings 2003). The EKF estimates the augmented state ``[x, d]`` with the measured
+  output ``y = x_out + d`` and an integrating output disturbance ``d`` (random walk of variance
+  ``disturbance_var`` per sample); the prediction uses ``y_pred = x_out + d`` with ``d`` held over the
   horizon. A constant model error (wrong constants, an unmeasured step in a feed constant) ends up in
   ``d``, so the closed loop settles with zero offset in the output where a plain NMPC keeps one.
 """
@@ -45,8 +45,9 @@ from typing import Callable
 import numpy as np
 
 from ..names import NMPC_DISPLAY_SUFFIXES, nmpc_display_name
-from ..plant import INPUT_HIGH, INPUT_LOW, N_PARAMETERS, PAPER_X0, PlantBatch, casadi_step
-from ..references import REFERENCE_MODEL, ReferenceModel
+from .. import plants as _plants
+from ..plants import PlantBatch
+from ..reference_model import ReferenceModel
 from .base import Controller
 from ..settings import MAX_SIZE, check_int, check_number
 
@@ -54,41 +55,44 @@ __all__ = ["NMPC", "oracle_nmpc", "identified_nmpc", "STATE_ESTIMATES", "DEFAULT
            "DEFAULT_DISTURBANCE_VAR"]
 
 STATE_ESTIMATES = tuple(NMPC_DISPLAY_SUFFIXES)  #: where the NMPC takes its initial state from: true, ekf, offset-free
-DEFAULT_DISTURBANCE_VAR = 1e-3  #: random-walk variance of the offset-free output disturbance [%² per sample]
-DEFAULT_MOVE_PENALTY = 1e-4  #: weight of the squared input moves [%² per (100 kPa)²], for well-posedness
+DEFAULT_DISTURBANCE_VAR = 1e-3  #: random-walk variance of the offset-free output disturbance [output unit² per sample]
+DEFAULT_MOVE_PENALTY = 1e-4  #: weight of the squared scaled input moves [output unit²], for well-posedness
 
-_U_SCALE = np.array([100.0, 100.0])  # decision-variable scaling of the inputs [kPa, kg/min]
-_X_SCALE = np.array([10.0, 50.0])    # ... and of the states [%, kPa]
+
+def _scales(plant):
+    """Decision-variable scaling of the inputs and of the states: the signals' scales."""
+    return np.array([s.scale for s in plant.inputs]), np.array([s.scale for s in plant.states])
 
 
 @functools.lru_cache(maxsize=16)
-def build_solver(horizon: int, move_penalty: float = DEFAULT_MOVE_PENALTY, max_iter: int = 100,
+def build_solver(plant, horizon: int, move_penalty: float = DEFAULT_MOVE_PENALTY, max_iter: int = 100,
                  tol: float = 1e-6):
-    """The parametric NLP of one NMPC problem and its IPOPT solver, cached per process.
+    """The parametric NLP of one NMPC problem of a plant class and its IPOPT solver, cached per process.
 
-    Returns ``(solver, n_w)``: a CasADi ``nlpsol`` with parameters ``p = [x0 (2), theta (19), y_d (N),
-    u_prev (2), d (1)]`` and scaled decision variables ``w = [u_0 .. u_{N-1} (2N), x_1 .. x_N (2N)]``;
-    ``d`` [%] is the output disturbance of offset-free MPC (predicted output ``X2 + d``; 0 otherwise).
+    Returns ``(solver, n_w)``: a CasADi ``nlpsol`` with parameters ``p = [x0 (n_x), theta (n_c), y_d (N),
+    u_prev (n_u), d (1)]`` and scaled decision variables ``w = [u_0 .. u_{N-1} (n_u N), x_1 .. x_N (n_x N)]``;
+    ``d`` is the output disturbance of offset-free MPC (predicted output ``x_out + d``; 0 otherwise).
     """
     import casadi as ca
 
     horizon = check_int("horizon", horizon, 1, MAX_SIZE["horizon"])
-    step = casadi_step()
-    w = ca.SX.sym("w", 4 * horizon)
-    p = ca.SX.sym("p", 2 + N_PARAMETERS + horizon + 3)
-    x0, theta = p[0:2], p[2:2 + N_PARAMETERS]
-    y_d = p[2 + N_PARAMETERS:2 + N_PARAMETERS + horizon]
-    u_prev = p[2 + N_PARAMETERS + horizon:2 + N_PARAMETERS + horizon + 2]
+    nx, nu, nc, out = plant.n_states, plant.n_inputs, plant.n_constants, plant.output_index
+    step = plant.casadi_step()
+    w = ca.SX.sym("w", (nu + nx) * horizon)
+    p = ca.SX.sym("p", nx + nc + horizon + nu + 1)
+    x0, theta = p[0:nx], p[nx:nx + nc]
+    y_d = p[nx + nc:nx + nc + horizon]
+    u_prev = p[nx + nc + horizon:nx + nc + horizon + nu]
     d_out = p[-1]
-    us = ca.DM(_U_SCALE)
-    xs = ca.DM(_X_SCALE)
+    u_scale, x_scale = _scales(plant)
+    us, xs = ca.DM(u_scale), ca.DM(x_scale)
     cost, g = 0, []
     x, u_last = x0, u_prev
     for j in range(horizon):
-        u = w[2 * j:2 * j + 2] * us
-        x_next = w[2 * horizon + 2 * j:2 * horizon + 2 * j + 2] * xs
+        u = w[nu * j:nu * j + nu] * us
+        x_next = w[nu * horizon + nx * j:nu * horizon + nx * j + nx] * xs
         g.append((step(x, u, theta) - x_next) / xs)
-        cost += (y_d[j] - (x_next[0] + d_out)) ** 2 / horizon
+        cost += (y_d[j] - (x_next[out] + d_out)) ** 2 / horizon
         cost += move_penalty * ca.sumsqr((u - u_last) / us)
         x, u_last = x_next, u
     nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)}
@@ -97,74 +101,65 @@ def build_solver(horizon: int, move_penalty: float = DEFAULT_MOVE_PENALTY, max_i
                       "hessian_approximation": "exact", "mu_strategy": "adaptive",
                       "warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
                       "warm_start_mult_bound_push": 1e-6, "mu_init": 1e-3}}
-    solver = ca.nlpsol(f"nmpc_N{horizon}", "ipopt", nlp, opts)
-    return solver, 4 * horizon
+    solver = ca.nlpsol(f"nmpc_{plant.name}_N{horizon}", "ipopt", nlp, opts)
+    return solver, (nu + nx) * horizon
 
 
-@functools.lru_cache(maxsize=1)
-def _ekf_functions():
+@functools.lru_cache(maxsize=8)
+def _ekf_functions(plant):
     import casadi as ca
 
-    step = casadi_step()
-    x, u, theta = ca.SX.sym("x", 2), ca.SX.sym("u", 2), ca.SX.sym("theta", N_PARAMETERS)
+    step = plant.casadi_step()
+    x, u = ca.SX.sym("x", plant.n_states), ca.SX.sym("u", plant.n_inputs)
+    theta = ca.SX.sym("theta", plant.n_constants)
     x_next = step(x, u, theta)
     return ca.Function("ekf_predict", [x, u, theta], [x_next, ca.jacobian(x_next, x)])
 
 
-def _shift_w(v: np.ndarray, n: int) -> np.ndarray:
-    """Shift a vector laid out like ``w = [u_0 .. u_{N-1}, x_1 .. x_N]`` (pairs) by one sample, repeating
-    the last input and the last state."""
-    return np.concatenate([v[2:2 * n], v[2 * n - 2:2 * n], v[2 * n + 2:], v[-2:]])
-
-
-def predict_reference_output(model: ReferenceModel, state: float, r_future) -> np.ndarray:
-    """``y_d`` one to ``len(r_future)`` samples ahead of M's current ``state``, under the references
-    ``r_future = (r_k, r_{k+1}, ...)`` [%]: ``y_d_{k+j} = c x_{k+j} + d r_{k+j}`` for ``j = 1 .. N``.
-
-    ``r_future`` has ``N + 1`` entries (``r_k`` moves M's state to ``x_{k+1}``).
-    """
-    out = np.empty(len(r_future) - 1)
-    x = state
-    for j in range(1, len(r_future)):
-        x = model.a * x + model.b * r_future[j - 1]
-        out[j - 1] = model.c * x + model.d * r_future[j]
-    return out
+def _shift_w(v: np.ndarray, n: int, nu: int, nx: int) -> np.ndarray:
+    """Shift a vector laid out like ``w = [u_0 .. u_{N-1}, x_1 .. x_N]`` by one sample, repeating the last
+    input and the last state."""
+    m = nu * n
+    return np.concatenate([v[nu:m], v[m - nu:m], v[m + nx:], v[-nx:]])
 
 
 class NMPC(Controller):
-    """Receding-horizon NMPC of the evaporator (one IPOPT solve per episode per sample).
+    """Receding-horizon NMPC of a plant class (one IPOPT solve per episode per sample).
 
     Parameters
     ----------
     horizon : int
-        Prediction horizon ``N_H`` [samples of 1 s], from 1 to ``settings.MAX_SIZE["horizon"]`` (100; the paper uses 5 and 10).
+        Prediction horizon ``N_H`` [samples], from 1 to ``settings.MAX_SIZE["horizon"]`` (100; the paper uses 5 and 10).
     constants : "oracle", PlantBatch or callable
         Constants the controller predicts with. ``"oracle"``: each episode's true constants (the
-        ``plants`` the runner gives to :meth:`reset`). A :class:`~ctxctrl.plant.PlantBatch`: fixed
+        ``plants`` the runner gives to :meth:`reset`). A :class:`~ctxctrl.plants.PlantBatch`: fixed
         constants, one row per episode (or one row for all), e.g. identified ones. A callable
         ``plants -> PlantBatch`` is called at every :meth:`reset` with the true plants (e.g. an
         identification routine that experiments on them).
     preview : array_like, optional
-        The true future reference ``(N,)`` or ``(B, N)`` [%] of the episodes; when given, ``y_d`` over the
+        The true future reference ``(N,)`` or ``(B, N)`` of the episodes; when given, ``y_d`` over the
         horizon is predicted from it instead of from ``r_k`` held constant.
     move_penalty : float
-        Weight ``rho >= 0`` of the squared input moves (inputs in units of 100 kPa and 100 kg/min);
+        Weight ``rho >= 0`` of the squared input moves (inputs in units of their scales);
         default :data:`DEFAULT_MOVE_PENALTY`.
     state_estimate : {"true", "ekf", "offset-free"}
         Initial state of each solve: the true plant state passed by the runner, an EKF estimate from the
         measured output, or the EKF of offset-free MPC (state and an integrating output disturbance ``d``,
-        predicted output ``X2 + d``).
-    process_var, measurement_var : float
-        EKF noise variances (state [%², kPa²] per sample and output [%²]); default the paper's 0.1.
+        predicted output ``x_out + d``).
+    process_var, measurement_var : float or tuple, optional
+        EKF noise variances (per state and sample, one number or one per state; output); default the class's
+        noise (:attr:`~ctxctrl.plants.PlantClass.noise`).
     disturbance_var : float
-        Offset-free only: random-walk variance of ``d`` [%² per sample] (> 0); default
+        Offset-free only: random-walk variance of ``d`` [output unit² per sample] (> 0); default
         :data:`DEFAULT_DISTURBANCE_VAR`. Larger: faster offset removal, more measurement noise passed on.
     max_iter : int
         IPOPT iteration limit per solve (>= 0; 0 forces every solve to fail, for tests).
     tol : float
         IPOPT convergence tolerance (> 0).
-    reference_model : ReferenceModel
-        M, default the paper's.
+    reference_model : ReferenceModel, optional
+        M, default the class's.
+    plant : str or PlantClass, optional
+        The class (default: that of ``constants`` when a PlantBatch, else the evaporator).
     name : str, optional
         Default ``"NMPC oracle N=10"`` or ``"NMPC id N=10"``, with ``" EKF"`` appended when the state is
         estimated and ``" offset-free"`` for the offset-free variant.
@@ -172,39 +167,48 @@ class NMPC(Controller):
 
     def __init__(self, horizon: int = 10, constants="oracle", *, preview=None,
                  move_penalty: float = DEFAULT_MOVE_PENALTY, state_estimate: str = "true",
-                 process_var: float = 0.1, measurement_var: float = 0.1,
+                 process_var=None, measurement_var: float | None = None,
                  disturbance_var: float = DEFAULT_DISTURBANCE_VAR, max_iter: int = 100,
-                 tol: float = 1e-6, reference_model: ReferenceModel = REFERENCE_MODEL,
-                 name: str | None = None):
+                 tol: float = 1e-6, reference_model: ReferenceModel | None = None,
+                 name: str | None = None, plant=None):
         self.horizon = check_int("horizon", horizon, 1, MAX_SIZE["horizon"])
         if not (isinstance(constants, str) and constants == "oracle") and not isinstance(constants, PlantBatch) \
                 and not callable(constants):
             raise ValueError(f"constants must be 'oracle', a PlantBatch or a callable "
                              f"plants -> PlantBatch; got {constants!r}")
         self.constants = constants
+        self.plant = constants.plant if isinstance(constants, PlantBatch) and plant is None else _plants.get(plant)
+        cls = self.plant
+        if isinstance(constants, PlantBatch) and constants.plant is not cls:
+            raise ValueError(f"constants of the {constants.plant.name} cannot drive an NMPC of the {cls.name}")
         self.move_penalty = check_number("move_penalty", move_penalty, 0)
         if state_estimate not in STATE_ESTIMATES:
             raise ValueError(f"state_estimate must be one of {STATE_ESTIMATES}; got {state_estimate!r}")
         self.state_estimate = state_estimate
-        self.process_var, self.measurement_var, self.disturbance_var = (
+        pv = cls.noise.process_var if process_var is None else process_var
+        mv = cls.noise.measurement_var if measurement_var is None else measurement_var
+        self.process_var = np.broadcast_to(np.asarray(pv, dtype=float), (cls.n_states,)).copy()
+        for i, v in enumerate(self.process_var):
+            check_number(f"process_var[{cls.state_names[i]}] (a variance)", float(v), 0, low_open=True)
+        self.measurement_var, self.disturbance_var = (
             check_number(f"{label} (a variance)", v, 0, low_open=True)
-            for label, v in (("process_var", process_var), ("measurement_var", measurement_var),
-                             ("disturbance_var", disturbance_var)))
+            for label, v in (("measurement_var", mv), ("disturbance_var", disturbance_var)))
         self.max_iter = check_int("max_iter", max_iter, 0)
         self.tol = check_number("tol", tol, 0, low_open=True)
         self.preview = None
         if preview is not None:
             arr = np.asarray(preview, dtype=float)
             if arr.ndim not in (1, 2) or arr.shape[-1] == 0 or not np.all(np.isfinite(arr)):
-                raise ValueError(f"preview must be a finite (N,) or (B, N) reference [%]; got shape {arr.shape}")
+                raise ValueError(f"preview must be a finite (N,) or (B, N) reference; got shape {arr.shape}")
             self.preview = np.atleast_2d(arr)
-        self.reference_model = reference_model
+        self.reference_model = reference_model or cls.reference_model
         kind = "oracle" if isinstance(constants, str) else "id"
         self.name = name or nmpc_display_name(kind, self.horizon, state_estimate)
-        self.solver, self.n_w = build_solver(self.horizon, self.move_penalty, self.max_iter, self.tol)
+        self.solver, self.n_w = build_solver(cls, self.horizon, self.move_penalty, self.max_iter, self.tol)
         n = self.horizon  # bounds of the scaled decision variables: the same for every solve
-        self._lbw = np.concatenate([np.tile(INPUT_LOW / _U_SCALE, n), np.full(2 * n, -np.inf)])
-        self._ubw = np.concatenate([np.tile(INPUT_HIGH / _U_SCALE, n), np.full(2 * n, np.inf)])
+        self._u_scale, self._x_scale = _scales(cls)
+        self._lbw = np.concatenate([np.tile(cls.input_low / self._u_scale, n), np.full(cls.n_states * n, -np.inf)])
+        self._ubw = np.concatenate([np.tile(cls.input_high / self._u_scale, n), np.full(cls.n_states * n, np.inf)])
 
     # -- episode bookkeeping -------------------------------------------------------------------------
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
@@ -220,10 +224,13 @@ class NMPC(Controller):
             constants = self.constants(plants)
             if not isinstance(constants, PlantBatch):
                 raise ValueError(f"constants callable must return a PlantBatch; got {type(constants).__name__}")
+        if constants.plant is not self.plant:
+            raise ValueError(f"{self.name} predicts with the {self.plant.name}'s model; got constants of the "
+                             f"{constants.plant.name}")
         if len(constants) not in (1, b):
             raise ValueError(f"{self.name}: {len(constants)} rows of constants cannot serve {b} episodes; "
                              f"give 1 or {b}")
-        self.theta = np.broadcast_to(constants.theta, (b, N_PARAMETERS)).copy()
+        self.theta = np.broadcast_to(constants.theta, (b, self.plant.n_constants)).copy()
         if self.preview is not None and self.preview.shape[0] not in (1, b):
             raise ValueError(f"preview has {self.preview.shape[0]} rows; give 1 or {b}")
         self.k = 0
@@ -231,9 +238,9 @@ class NMPC(Controller):
         self.w = [None] * b          # warm start: scaled primal solution per episode
         self.lam_g = [None] * b
         self.lam_x = [None] * b
-        self.plan = [None] * b       # (N, 2) last accepted input plan [kPa, kg/min]
+        self.plan = [None] * b       # (N, n_u) last accepted input plan
         self.m_state = None          # reference-model state per episode
-        self.x_hat = None            # EKF estimate (B, 2) or (B, 3) offset-free, and its covariance
+        self.x_hat = None            # EKF estimate (B, n_x) or (B, n_x + 1) offset-free, and its covariance
         self.p_hat = None
         self.infeasible = np.zeros(b, dtype=int)
         self.solve_time = np.zeros(b)
@@ -247,39 +254,46 @@ class NMPC(Controller):
 
     # -- state and reference -------------------------------------------------------------------------
     def _current_state(self, y, x) -> tuple[np.ndarray, np.ndarray]:
-        """``(x0 (B, 2), d (B,))``: the initial state of each solve and the output disturbance [%]
+        """``(x0 (B, n_x), d (B,))``: the initial state of each solve and the output disturbance
         (zero unless offset-free)."""
-        b = self.batch_size
+        b, cls = self.batch_size, self.plant
+        nx, out = cls.n_states, cls.output_index
         if self.state_estimate == "true":
             if x is None:
-                raise ValueError(f"{self.name} uses the true state: the runner must pass x=(B, 2); "
+                raise ValueError(f"{self.name} uses the true state: the runner must pass x=(B, {nx}); "
                                  "or use state_estimate='ekf'")
-            return np.asarray(x, dtype=float).reshape(b, 2), np.zeros(b)
+            return np.asarray(x, dtype=float).reshape(b, nx), np.zeros(b)
         offset_free = self.state_estimate == "offset-free"
-        if self.x_hat is None:  # start at the measured output, the paper's P2, no disturbance
-            cols = [y, np.full(b, PAPER_X0[1])] + ([np.zeros(b)] if offset_free else [])
-            self.x_hat = np.column_stack(cols)
-            diag = [self.measurement_var, 1.0] + ([self.measurement_var] if offset_free else [])
+        if self.x_hat is None:  # start at the measured output, the class's x0 elsewhere, no disturbance
+            self.x_hat = np.tile(np.append(cls.x0, [0.0] if offset_free else []), (b, 1))
+            self.x_hat[:, out] = y
+            diag = np.ones(nx + (1 if offset_free else 0))  # 1 unit² on the unmeasured states
+            diag[nx:] = self.measurement_var
+            diag[out] = self.measurement_var
             self.p_hat = np.tile(np.diag(diag), (b, 1, 1))
-        # measurement update: y = H x_hat, H = [1, 0] (or [1, 0, 1] offset-free: y = X2 + d)
-        h = np.array([1.0, 0.0, 1.0] if offset_free else [1.0, 0.0])
+        # measurement update: y = H x_hat, H = e_out (or e_out + e_d offset-free: y = x_out + d)
+        h = np.zeros(nx + (1 if offset_free else 0))
+        h[out] = 1.0
+        if offset_free:
+            h[-1] = 1.0
         ph = self.p_hat @ h                                      # (B, n)
         s = ph @ h + self.measurement_var                        # (B,)
         gain = ph / s[:, None]                                   # (B, n)
         self.x_hat = self.x_hat + gain * (y - self.x_hat @ h)[:, None]
         self.p_hat = self.p_hat - gain[:, :, None] * ph[:, None, :]
-        d = self.x_hat[:, 2].copy() if offset_free else np.zeros(b)
-        return self.x_hat[:, :2].copy(), d
+        d = self.x_hat[:, nx].copy() if offset_free else np.zeros(b)
+        return self.x_hat[:, :nx].copy(), d
 
     def _ekf_predict(self, u) -> None:
-        f = _ekf_functions()
-        n = self.x_hat.shape[1]  # 2, or 3 with the output disturbance (a random walk: identity block)
-        q = np.diag([self.process_var, self.process_var] + [self.disturbance_var] * (n - 2))
+        f = _ekf_functions(self.plant)
+        nx = self.plant.n_states
+        n = self.x_hat.shape[1]  # n_x, or n_x + 1 with the output disturbance (a random walk: identity block)
+        q = np.diag(list(self.process_var) + [self.disturbance_var] * (n - nx))
         a = np.eye(n)
         for i in range(self.batch_size):
-            x_next, jac = f(self.x_hat[i, :2], u[i], self.theta[i])
-            a[:2, :2] = np.asarray(jac)
-            self.x_hat[i, :2] = np.asarray(x_next).ravel()
+            x_next, jac = f(self.x_hat[i, :nx], u[i], self.theta[i])
+            a[:nx, :nx] = np.asarray(jac)
+            self.x_hat[i, :nx] = np.asarray(x_next).ravel()
             self.p_hat[i] = a @ self.p_hat[i] @ a.T + q
 
     def _future_reference(self, i: int, r_k: float) -> np.ndarray:
@@ -294,14 +308,14 @@ class NMPC(Controller):
 
     # -- the control step ----------------------------------------------------------------------------
     def _solve_one(self, i: int, x0: np.ndarray, y_d: np.ndarray, d: float = 0.0) -> np.ndarray:
-        n = self.horizon
+        n, nu, nx = self.horizon, self.plant.n_inputs, self.plant.n_states
         if self.w[i] is None:
-            w0 = np.concatenate([np.tile(self.u_last[i] / _U_SCALE, n), np.tile(x0 / _X_SCALE, n)])
+            w0 = np.concatenate([np.tile(self.u_last[i] / self._u_scale, n), np.tile(x0 / self._x_scale, n)])
             kw = {}
         else:
-            w0 = _shift_w(self.w[i], n)
+            w0 = _shift_w(self.w[i], n, nu, nx)
             lg = self.lam_g[i]
-            kw = {"lam_g0": np.concatenate([lg[2:], lg[-2:]]), "lam_x0": _shift_w(self.lam_x[i], n)}
+            kw = {"lam_g0": np.concatenate([lg[nx:], lg[-nx:]]), "lam_x0": _shift_w(self.lam_x[i], n, nu, nx)}
         p = np.concatenate([x0, self.theta[i], y_d, self.u_last[i], [d]])
         t0 = time.perf_counter()
         ok = False
@@ -317,31 +331,31 @@ class NMPC(Controller):
             self.w[i] = w_opt
             self.lam_g[i] = np.asarray(sol["lam_g"]).ravel()
             self.lam_x[i] = np.asarray(sol["lam_x"]).ravel()
-            self.plan[i] = w_opt[:2 * n].reshape(n, 2) * _U_SCALE
+            self.plan[i] = w_opt[:nu * n].reshape(n, nu) * self._u_scale
             return self.plan[i][0].copy()  # inside the input bounds of the NLP
         self.infeasible[i] += 1
         if self.plan[i] is None:
             return self.u_last[i].copy()
         self.plan[i] = np.vstack([self.plan[i][1:], self.plan[i][-1:]])  # shift: its next input now
         if self.w[i] is not None:  # shift the warm start with it
-            self.w[i] = _shift_w(self.w[i], n)
-            self.lam_g[i] = np.concatenate([self.lam_g[i][2:], self.lam_g[i][-2:]])
-            self.lam_x[i] = _shift_w(self.lam_x[i], n)
+            self.w[i] = _shift_w(self.w[i], n, nu, nx)
+            self.lam_g[i] = np.concatenate([self.lam_g[i][nx:], self.lam_g[i][-nx:]])
+            self.lam_x[i] = _shift_w(self.lam_x[i], n, nu, nx)
         return self.plan[i][0].copy()
 
     def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
         r, y = self._check_step(r, y)
         if u_prev is not None:  # what the plant really got (the runner's saturation), not our own plan
-            self.u_last = np.asarray(u_prev, dtype=float).reshape(self.batch_size, 2).copy()
+            self.u_last = np.asarray(u_prev, dtype=float).reshape(self.batch_size, self.plant.n_inputs).copy()
         x0, d = self._current_state(y, x)
-        if self.m_state is None:  # M starts consistent with the initial output, as the runner's y_d does
-            self.m_state = self.reference_model.state_per_output * x0[:, 0]
-        u = np.empty((self.batch_size, 2))
-        for i in range(self.batch_size):
-            y_d = predict_reference_output(self.reference_model, self.m_state[i], self._future_reference(i, r[i]))
-            u[i] = self._solve_one(i, x0[i], y_d, d[i])
         m = self.reference_model
-        self.m_state = m.a * self.m_state + m.b * r
+        if self.m_state is None:  # M starts consistent with the initial output, as the runner's y_d does
+            self.m_state = m.initial_state(x0[:, self.plant.output_index])
+        u = np.empty((self.batch_size, self.plant.n_inputs))
+        for i in range(self.batch_size):
+            y_d = m.predict(self.m_state[i], self._future_reference(i, r[i]))
+            u[i] = self._solve_one(i, x0[i], y_d, d[i])
+        self.m_state = m.step(self.m_state, r)[1]
         if self.state_estimate != "true":
             self._ekf_predict(u)
         self.u_last = u.copy()

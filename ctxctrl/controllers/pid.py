@@ -1,8 +1,9 @@
 """Discrete PID with anti-windup, the practitioner's baseline, one gain set per input channel.
 
-The baseline of the evaluation is :meth:`PID.nominal_tuned`: a PID on the steam pressure P100 (the cooling
-water F200 held at its initial value), tuned ONCE on the nominal plant by :func:`tune_pid` and then used
-unchanged on every plant, as a practitioner would commission one loop on the design model.
+The baseline of the evaluation is :meth:`PID.nominal_tuned`: the class's PID (its pairing and gains in
+:attr:`~ctxctrl.plants.ControllerDefaults.pid_gains`: for the evaporator P100 on X2 with F200 held), tuned ONCE
+on the nominal plant by :func:`tune_pid` and then used unchanged on every plant, as a practitioner would
+commission one loop on the design model.
 """
 from __future__ import annotations
 
@@ -11,38 +12,44 @@ from typing import Callable
 
 import numpy as np
 
-from ..plant import INPUT_HIGH, INPUT_LOW, PlantBatch, nominal_plant
+from .. import plants as _plants
+from ..plants import PlantBatch
 from .base import Controller
 from ..settings import check_int, check_number
 
-__all__ = ["PID", "PIDTuning", "tune_pid", "NOMINAL_TUNED_GAINS"]
-
-#: Gains (kp, ki, kd) on P100 [kPa/%, kPa/(%·s), kPa·s/%] found by ``tune_pid()`` with its defaults
-#: (compass search on the nominal plant, 32 seeded random step references of 100 s, noise-free); the
-#: F200 channel has zero gains. Regenerate with ``python -c "from ctxctrl.controllers.pid import tune_pid;
-#: print(tune_pid())"``.
-NOMINAL_TUNED_GAINS = (13.75, 3.90625, 1.5625)  # mean M-RMSE 0.1189 % (start 15, 5, 0: 0.1343 %)
+__all__ = ["PID", "PIDTuning", "tune_pid"]
 
 
 class PID(Controller):
     """Positional discrete PID around ``u_prev``, per input channel, derivative on the measurement.
 
-    ``u_k = u_{-1} + Kp e_k + Ki sum_{j<=k} e_j Ts + Kd (y_{k-1} - y_k) / Ts`` with ``e = r - y`` [%], gains in
-    input units per % (kPa/% for P100, kg/min/% for F200). Anti-windup by integrator clamping: the integral
-    integrates up to the value that puts the input on its limit (0 or 400) and no further, so the output
-    reaches the limit at once and leaves it as soon as the error changes sign.
+    ``u_k = u_{-1} + Kp e_k + Ki sum_{j<=k} e_j Ts + Kd (y_{k-1} - y_k) / Ts`` with ``e = r - y`` in the
+    output's unit and ``Ts`` [s] the class's sample time; gains in input units per output unit (per second for
+    ``Ki``, times seconds for ``Kd``), one per input (a zero row holds that input); gains not given are the
+    class's nominal-tuned ones. Anti-windup by integrator
+    clamping: the integral integrates up to the value that puts the input on its limit and no further, so the
+    output reaches the limit at once and leaves it as soon as the error changes sign.
     """
 
     name = "PID"
 
-    def __init__(self, kp=(15.0, 0.0), ki=(5.0, 0.0), kd=(0.0, 0.0), ts: float = 1.0, name: str | None = None):
-        self.kp, self.ki, self.kd = (np.broadcast_to(np.asarray(g, dtype=float), (2,)).copy() for g in (kp, ki, kd))
-        for label, g in (("kp", self.kp), ("ki", self.ki), ("kd", self.kd)):
+    def __init__(self, kp=None, ki=None, kd=None, name: str | None = None, plant=None):
+        self.plant = _plants.get(plant)
+        n = self.plant.n_inputs
+        default = np.asarray(self.plant.controller.pid_gains, dtype=float).T  # (3, n_u): the class's tuned gains
+        gains = []
+        for label, g, d in (("kp", kp, default[0]), ("ki", ki, default[1]), ("kd", kd, default[2])):
+            g = d if g is None else g
+            g = np.asarray(g, dtype=float)
+            if g.ndim > 1 or g.size not in (1, n):
+                raise ValueError(f"PID gain {label} needs one value per input of the {self.plant.name} "
+                                 f"({', '.join(self.plant.input_names)}); got {g.tolist()}")
+            g = np.broadcast_to(g, (n,)).copy()
             if not np.all(np.isfinite(g)):
                 raise ValueError(f"PID gain {label} must be finite; got {g}")
-        if not ts > 0:
-            raise ValueError(f"ts must be > 0 s; got {ts}")
-        self.ts = float(ts)
+            gains.append(g)
+        self.kp, self.ki, self.kd = gains
+        self.ts = self.plant.ts
         if name:
             self.name = name
 
@@ -59,8 +66,9 @@ class PID(Controller):
         candidate = self.integral + e * self.ts
         base = self.u_prev + self.kp * e + self.kd * dy  # (B, 2) everything but the integral term
         lo, hi = np.full_like(e, -np.inf), np.full_like(e, np.inf)
-        for j in np.flatnonzero(self.ki != 0):  # integral values that keep channel j inside [0, 400]
-            a, b = (INPUT_LOW[j] - base[:, j]) / self.ki[j], (INPUT_HIGH[j] - base[:, j]) / self.ki[j]
+        low, high = self.plant.input_low, self.plant.input_high
+        for j in np.flatnonzero(self.ki != 0):  # integral values that keep channel j inside its range
+            a, b = (low[j] - base[:, j]) / self.ki[j], (high[j] - base[:, j]) / self.ki[j]
             lo[:, 0] = np.maximum(lo[:, 0], np.minimum(a, b))
             hi[:, 0] = np.minimum(hi[:, 0], np.maximum(a, b))
         # clamp at the saturation boundary, but never push an integral that is already out further out
@@ -70,50 +78,65 @@ class PID(Controller):
         return self.u_prev + self.kp * e + self.ki * self.integral + self.kd * dy
 
     @classmethod
-    def nominal_tuned(cls, name: str = "PID") -> "PID":
-        """The evaluation's PID baseline: :data:`NOMINAL_TUNED_GAINS` on P100, F200 held."""
-        kp, ki, kd = NOMINAL_TUNED_GAINS
-        return cls(kp=(kp, 0.0), ki=(ki, 0.0), kd=(kd, 0.0), name=name)
+    def nominal_tuned(cls, name: str = "PID", plant=None) -> "PID":
+        """The evaluation's PID baseline: the class's nominal-tuned gains
+        (:attr:`~ctxctrl.plants.ControllerDefaults.pid_gains`; zero rows hold their input)."""
+        plant = _plants.get(plant)
+        kp, ki, kd = np.asarray(plant.controller.pid_gains, dtype=float).T
+        return cls(kp=kp, ki=ki, kd=kd, name=name, plant=plant)
 
 
 @dataclass(frozen=True)
 class PIDTuning:
-    """Outcome of :func:`tune_pid`."""
+    """Outcome of :func:`tune_pid`: the gains of the paired input (the others held)."""
 
-    kp: float             #: proportional gain on P100 [kPa/%]
-    ki: float             #: integral gain on P100 [kPa/(%·s)]
-    kd: float             #: derivative gain on P100 [kPa·s/%]
-    m_rmse: float         #: mean M-RMSE [%] of the tuned PID on the tuning set
-    start_m_rmse: float   #: mean M-RMSE [%] of the starting gains on the same set
+    kp: float             #: proportional gain [input unit per output unit]
+    ki: float             #: integral gain [input unit per output unit and second]
+    kd: float             #: derivative gain [input unit times second per output unit]
+    m_rmse: float         #: mean M-RMSE (output unit) of the tuned PID on the tuning set
+    start_m_rmse: float   #: mean M-RMSE of the starting gains on the same set
     evaluations: int      #: closed-loop batch simulations spent
+    channel: int = 0      #: the input the PID drives
+    plant: object = None  #: the plant class tuned for
 
     def controller(self, name: str = "PID") -> PID:
-        """A :class:`PID` with these gains on P100 and F200 held."""
-        return PID(kp=(self.kp, 0.0), ki=(self.ki, 0.0), kd=(self.kd, 0.0), name=name)
+        """A :class:`PID` with these gains on the paired input, the others held."""
+        return _channel_pid((self.kp, self.ki, self.kd), self.channel, _plants.get(self.plant), name)
 
 
-def tune_pid(plants: PlantBatch | None = None, *, n_references: int = 32, length: int = 100, seed: int = 0,
-             start=(15.0, 5.0, 0.0), step=(8.0, 4.0, 4.0), min_step: float = 0.05, max_evaluations: int = 300,
+def _channel_pid(gains, channel: int, plant, name: str = "PID") -> PID:
+    n = plant.n_inputs
+    rows = np.zeros((3, n))
+    rows[:, channel] = gains
+    return PID(kp=rows[0], ki=rows[1], kd=rows[2], name=name, plant=plant)
+
+
+def tune_pid(plants: PlantBatch | None = None, *, plant=None, n_references: int = 32, length: int = 100,
+             seed: int = 0, start=None, step=None, min_step: float = 0.05, max_evaluations: int = 300,
              tune_kd: bool = True, progress: Callable[[int, float], None] | None = None) -> PIDTuning:
-    """Tune the P100 loop of a PID on the nominal plant by compass (pattern) search on mean M-RMSE.
+    """Tune the class's PID loop on the nominal plant by compass (pattern) search on mean M-RMSE.
 
-    The objective is the mean matching RMSE [%] over ``n_references`` seeded random step references
-    (paper distribution: levels U[20, 25] %, holds U[20, 50] s) on ``plants`` (default the nominal plant),
-    noise-free, from the paper's initial condition. Compass search: try ``±step`` on each gain in turn,
-    move to any improvement, halve the steps when none improves, stop when every step is below
-    ``min_step`` or after ``max_evaluations``. Gains stay >= 0. Derivative-free and deterministic, so the
-    tuning is reproducible (no scipy needed).
+    The loop is the class's pairing: the input with nonzero gains in its
+    :attr:`~ctxctrl.plants.ControllerDefaults.pid_gains` (the others held). The objective is the mean matching
+    RMSE over ``n_references`` seeded random step references of the class on ``plants`` (default the
+    nominal plant), noise-free, from the class's initial condition. Compass search: try ``±step`` on each
+    gain in turn, move to any improvement, halve the steps when none improves, stop when every step is
+    below ``min_step`` (relative to the start) or after ``max_evaluations``. Gains keep the sign of the
+    start (a plant whose gain is negative needs negative gains). Derivative-free and deterministic.
 
     Parameters
     ----------
     plants : PlantBatch, optional
-        Design plant(s); default :func:`~ctxctrl.plant.nominal_plant`.
+        Design plant(s); default the class's nominal plant.
+    plant : str or PlantClass, optional
+        The class (default that of ``plants``, else the evaporator).
     n_references, length, seed : int
-        Size of the tuning set, its length [samples of 1 s] and its seed.
-    start, step : tuple of 3 floats
-        Initial ``(kp, ki, kd)`` and initial search steps (same units as the gains).
+        Size of the tuning set, its length [samples] and its seed.
+    start, step : tuple of 3 floats, optional
+        Initial ``(kp, ki, kd)`` (default the class's gains) and initial search steps (default half of the
+        start's magnitudes, or 0.5 × kp for a zero gain).
     min_step : float
-        Stop when every step is below it (> 0).
+        Stop when every step is below ``min_step`` times its initial value (> 0).
     max_evaluations : int
         Budget of closed-loop batch simulations (>= 1).
     tune_kd : bool
@@ -124,40 +147,49 @@ def tune_pid(plants: PlantBatch | None = None, *, n_references: int = 32, length
     from ..references import random_step_references
     from ..simulate import closed_loop
 
+    cls = plants.plant if isinstance(plants, PlantBatch) else _plants.get(plant)
     check_int("max_evaluations", max_evaluations)
     check_number("min_step", min_step, 0, low_open=True)
-    gains = np.asarray(start, dtype=float)
+    table = np.asarray(cls.controller.pid_gains, dtype=float)  # (n_u, 3)
+    active = np.flatnonzero(np.any(table != 0, axis=1))
+    if len(active) != 1:
+        raise ValueError(f"tune_pid tunes one loop: the {cls.name}'s pid_gains must pair exactly one input")
+    channel = int(active[0])
+    gains = np.asarray(table[channel] if start is None else start, dtype=float)
+    sign = np.where(gains != 0, np.sign(gains), np.sign(table[channel, 0]) or 1.0)
+    if step is None:
+        step = np.where(gains != 0, 0.5 * np.abs(gains), 0.5 * abs(table[channel, 0]))
     steps = np.asarray(step, dtype=float)
-    if gains.shape != (3,) or steps.shape != (3,) or np.any(gains < 0) or np.any(steps <= 0):
-        raise ValueError("start must be 3 gains (kp, ki, kd) >= 0 and step 3 positive search steps")
-    plants = nominal_plant() if plants is None else plants
-    refs = random_step_references(n_references, length=length, seed=seed)
+    if gains.shape != (3,) or steps.shape != (3,) or np.any(steps <= 0):
+        raise ValueError("start must be 3 gains (kp, ki, kd) and step 3 positive search steps")
+    floor = min_step * steps
+    plants = cls.nominal_plant() if plants is None else plants
+    refs = random_step_references(n_references, length=length, seed=seed, plant=cls)
     evaluations = 0
 
     def cost(g) -> float:
         nonlocal evaluations
         evaluations += 1
-        pid = PID(kp=(g[0], 0.0), ki=(g[1], 0.0), kd=(g[2], 0.0))
-        value = float(np.mean(closed_loop(pid, plants, refs).m_rmse))
+        value = float(np.mean(closed_loop(_channel_pid(g, channel, cls), plants, refs).m_rmse))
         if progress is not None:
             progress(evaluations, value)
         return value if np.isfinite(value) else np.inf
 
     best = start_cost = cost(gains)
     axes = range(3) if tune_kd else range(2)
-    while evaluations < max_evaluations and np.any(steps[list(axes)] >= min_step):
+    while evaluations < max_evaluations and np.any(steps[list(axes)] >= floor[list(axes)]):
         improved = False
         for i in axes:
-            for sign in (1.0, -1.0):
+            for direction in (1.0, -1.0):
                 trial = gains.copy()
-                trial[i] = max(0.0, trial[i] + sign * steps[i])
+                trial[i] = sign[i] * max(0.0, sign[i] * trial[i] + direction * steps[i])  # never across zero
                 if trial[i] == gains[i] or evaluations >= max_evaluations:
                     continue
                 c = cost(trial)
-                if c < best - 1e-9:
+                if c < best - 1e-12:
                     best, gains, improved = c, trial, True
                     break
         if not improved:
             steps = steps / 2
     return PIDTuning(kp=float(gains[0]), ki=float(gains[1]), kd=float(gains[2]), m_rmse=best,
-                     start_m_rmse=start_cost, evaluations=evaluations)
+                     start_m_rmse=start_cost, evaluations=evaluations, channel=channel, plant=cls)
