@@ -2,7 +2,10 @@ import numpy as np
 import pytest
 import torch
 
-from ctxctrl.references import REFERENCE_MODEL, check_reference, random_step_references, step_reference
+from ctxctrl import plants
+from ctxctrl.references import check_reference, preview_figure, random_step_references, step_reference
+
+REFERENCE_MODEL = plants.get().reference_model  # the evaporator's: the paper's M
 
 
 def test_reference_model_is_the_papers_and_has_unit_dc_gain():
@@ -47,15 +50,15 @@ def test_step_reference_from_rows():
 
 @pytest.mark.parametrize("rows, match", [
     ([], "empty"), ([(5, 22)], "time 0"), ([(0, 22), (0, 23)], "increasing"), ([(0, 22), (50, 23), (40, 21)], "increasing"),
-    ([(0, 22), (120, 23)], "below the episode length"), ([(0, float("nan"))], "finite"), ([(0, 150)], "levels"),
-    ([(0, 22), (10.5, 23)], "whole seconds"),
+    ([(0, 22), (120, 23)], "below the episode.s end 100 s"), ([(0, float("nan"))], "finite"), ([(0, 150)], "levels"),
+    ([(0, 22), (10.5, 23)], "whole samples"),
 ])
 def test_step_reference_rejects_bad_rows(rows, match):
     with pytest.raises(ValueError, match=match):
         step_reference(rows, length=100)
 
 
-@pytest.mark.parametrize("bad, match", [([], "shape"), ([[np.inf, 1]], "finite"), ([-3.0], "levels"), (np.ones((2, 2, 2)), "shape")])
+@pytest.mark.parametrize("bad, match", [([], "shape"), ([[np.inf, 1]], "finite"), ([-3.0], r"lie in \[0, 100\] %"), (np.ones((2, 2, 2)), "shape")])
 def test_check_reference_rejects(bad, match):
     with pytest.raises(ValueError, match=match):
         check_reference(bad)
@@ -66,3 +69,47 @@ def test_random_references_reject_bad_ranges():
         random_step_references(2, levels=(30, 20))
     with pytest.raises(ValueError, match="durations"):
         random_step_references(2, durations=(0, 5))
+
+
+def test_default_class_is_the_evaporator():
+    assert plants.get() is plants.get("evaporator") and plants.DEFAULT == "evaporator"
+    np.testing.assert_array_equal(random_step_references(4, seed=2), random_step_references(4, seed=2, plant="evaporator"))
+
+
+@pytest.mark.parametrize("name", plants.names())
+def test_random_references_follow_each_class(name):
+    plant = plants.get(name)
+    r = random_step_references(40, length=120, seed=5, plant=name)
+    lo, hi = plant.setpoint_range
+    assert r.shape == (40, 120) and r.min() >= lo and r.max() <= hi
+    for row in r:
+        holds = np.diff(np.r_[0, np.flatnonzero(np.diff(row)) + 1])
+        assert np.all((holds >= plant.hold_range[0]) & (holds <= plant.hold_range[1]))
+    yd = plant.reference_model.simulate(np.full((1, 50), lo), lo)
+    np.testing.assert_allclose(yd, lo, rtol=1e-12)  # unit DC gain, starts at rest
+
+
+@pytest.mark.parametrize("name", plants.names())
+def test_step_reference_uses_the_class_sample_time_and_range(name):
+    plant = plants.get(name)
+    lo, hi = plant.setpoint_range
+    r = step_reference([(0, lo), (10 * plant.ts, hi)], length=30, plant=name)
+    assert r[9] == lo and r[10] == hi
+    if plant.ts > 1:
+        with pytest.raises(ValueError, match="whole samples"):
+            step_reference([(0, lo), (1.0, hi)], length=30, plant=name)
+    with pytest.raises(ValueError, match=f"lie in .*{plant.output.unit}"):
+        step_reference([(0, plant.output.high + 1)], length=30, plant=name)
+
+
+@pytest.mark.parametrize("name", plants.names())
+def test_preview_figure_plots_the_reference_and_the_desired_output(name):
+    plant = plants.get(name)
+    lo, hi = plant.setpoint_range
+    r = step_reference([(0, lo), (10 * plant.ts, hi)], length=40, plant=name)
+    fig = preview_figure(r, plant=name)
+    assert len(fig.data) == 2
+    np.testing.assert_array_equal(fig.data[0].y, r)
+    np.testing.assert_allclose(fig.data[1].y, plant.reference_model.simulate(r[None], plant.x0[plant.output_index])[0])
+    np.testing.assert_allclose(fig.data[0].x, np.arange(40) * plant.ts)
+    assert fig.layout.yaxis.title.text == plant.output.column

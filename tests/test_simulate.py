@@ -2,10 +2,14 @@ import numpy as np
 import pytest
 import torch
 
-from ctxctrl import (PAPER_NOISE, PID, ConstantInput, Noise, closed_loop, nominal_plant, open_loop,
-                     paper_initial_conditions, random_step_references, sample_plants)
+from ctxctrl import (PID, ConstantInput, InitialConditions, Noise, PlantBatch, closed_loop, initial_conditions,
+                     nominal_plant, open_loop, random_step_references, sample_plants)
 from ctxctrl.controllers import Controller
-from ctxctrl.plant import NOMINAL, PARAMETER_NAMES, InitialConditions, PlantBatch, torch_step
+from ctxctrl.plants import get
+
+EVAPORATOR = get("evaporator")
+PAPER_NOISE = EVAPORATOR.noise  # the paper's test noise, the evaporator's class noise
+NOMINAL, PARAMETER_NAMES = EVAPORATOR.nominal, EVAPORATOR.constant_names
 
 
 def test_constant_input_holds_the_nominal_plant_at_rest():
@@ -67,7 +71,7 @@ def _first_sample_out_of_range(theta, x0, u, n):
     """Index of the first sample whose state leaves (0, 100] % x (0, 1000] kPa, stepping the plant by hand."""
     x = torch.as_tensor(x0, dtype=torch.float64)[None]
     for k in range(1, n):
-        x = torch_step(x, torch.as_tensor(u, dtype=torch.float64)[None], torch.as_tensor(theta)[None])
+        x = EVAPORATOR.torch_step(x, torch.as_tensor(u, dtype=torch.float64)[None], torch.as_tensor(theta)[None])
         if not (0 < x[0, 0] <= 100 and 0 < x[0, 1] <= 1000):
             return k
     return None
@@ -78,7 +82,7 @@ def test_plant_leaving_its_range_is_stopped(runner):
     theta = np.repeat(NOMINAL[None], 3, 0)
     theta[1, PARAMETER_NAMES.index("X1")] *= 10  # a feed ten times too concentrated: X2 climbs past 100 %
     theta[2] = sample_plants(1, seed=4).theta[0]
-    ic, n = paper_initial_conditions(3), 60
+    ic, n = initial_conditions(3), 60
 
     def run(plants, initial):
         if runner == "closed loop":  # ConstantInput holds u_prev: the same inputs as the open loop below
@@ -123,7 +127,7 @@ def test_open_loop_matches_between_shared_and_batched_inputs():
     (dict(reference=np.full(10, np.nan)), "finite"),
     (dict(reference=np.full((3, 10), 22.0)), "rows|plants"),
     (dict(reference=[]), "shape"),
-    (dict(reference=np.full(10, 120.0)), "levels"),
+    (dict(reference=np.full(10, 120.0)), r"lie in \[0, 100\] % \(X2\)"),
     (dict(reference=np.full(10, 22.0), substeps=0), "substeps"),
 ])
 def test_closed_loop_rejects_bad_input(kwargs, match):
@@ -138,7 +142,7 @@ def test_noise_rejects_bad_variance(kwargs):
 
 
 def test_open_loop_rejects_bad_inputs():
-    with pytest.raises(ValueError, match="physical range"):
+    with pytest.raises(ValueError, match=r"inputs must lie in their range: P100 in \[0, 400\] kPa"):
         open_loop(nominal_plant(), np.full((5, 2), 500.0))
     with pytest.raises(ValueError, match="shape"):
         open_loop(nominal_plant(), np.ones((5, 3)))
