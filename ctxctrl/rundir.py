@@ -18,7 +18,7 @@ Every file here is written through :mod:`ctxctrl.files` (never through a link, a
 ``O_NOFOLLOW``) and read back defensively: only regular files (a FIFO named ``log.jsonl`` never hangs a
 reader), bounded in size, line length and JSON nesting, non-finite numbers refused
 (:func:`~ctxctrl.files.json_lines`). This module imports only :mod:`ctxctrl.files` and
-:mod:`ctxctrl.checkpoint` (no torch at import), so it can be imported from anywhere.
+:mod:`ctxctrl.checkpoint` of ctxctrl, so it can be imported from anywhere.
 """
 from __future__ import annotations
 
