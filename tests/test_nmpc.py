@@ -1,10 +1,13 @@
 import numpy as np
 import pytest
 
-from ctxctrl import PAPER_NOISE, closed_loop, nominal_plant, sample_plants, step_reference
+from ctxctrl import PlantBatch, closed_loop, nominal_plant, plants, sample_plants, step_reference
 from ctxctrl.controllers import nmpc as nmpc_module
-from ctxctrl.controllers.nmpc import NMPC, identified_nmpc, oracle_nmpc, predict_reference_output
-from ctxctrl.references import REFERENCE_MODEL
+from ctxctrl.controllers.nmpc import NMPC, identified_nmpc, oracle_nmpc
+from ctxctrl.plants.evaporator import EVAPORATOR
+
+PAPER_NOISE = EVAPORATOR.noise  # the paper's test noise
+REFERENCE_MODEL = EVAPORATOR.reference_model  # the paper's M
 
 
 def test_oracle_holds_a_constant_set_point_on_the_nominal_plant():
@@ -79,7 +82,7 @@ def test_reference_prediction_matches_the_reference_model():
     r = np.array([25.0, 22.0, 22.0, 22.0, 22.0])
     state = REFERENCE_MODEL.state_per_output * 25.0
     yd = REFERENCE_MODEL.simulate(r[None], [25.0])[0]
-    np.testing.assert_allclose(predict_reference_output(REFERENCE_MODEL, state, r), yd[1:])
+    np.testing.assert_allclose(REFERENCE_MODEL.predict(state, r), yd[1:])
 
 
 @pytest.mark.parametrize("kwargs, word", [
@@ -103,11 +106,9 @@ def test_oracle_needs_plants_and_true_state():
 
 def _wrong_model():
     """The nominal plant's constants with X1 +8 %, UA2 -10 %, F1 -5 %: a deliberately mismatched model."""
-    from ctxctrl.plant import PARAMETER_NAMES, PlantBatch
-
     theta = nominal_plant().theta.copy()
     for name, factor in (("X1", 1.08), ("UA2", 0.9), ("F1", 0.95)):
-        theta[:, PARAMETER_NAMES.index(name)] *= factor
+        theta[:, EVAPORATOR.constant_names.index(name)] *= factor
     return PlantBatch(theta)
 
 
@@ -132,3 +133,32 @@ def test_offset_free_estimates_the_output_disturbance():
 def test_bad_disturbance_var_is_refused(value):
     with pytest.raises(ValueError, match="disturbance_var"):
         NMPC(2, state_estimate="offset-free", disturbance_var=value)
+
+
+def test_noise_variances_default_to_the_class_noise():
+    ctrl = NMPC(2)
+    np.testing.assert_array_equal(ctrl.process_var, [0.1, 0.1])
+    assert ctrl.measurement_var == 0.1 and ctrl.reference_model is REFERENCE_MODEL
+    cstr = plants.get("cstr")
+    ctrl = NMPC(2, plant="cstr")
+    np.testing.assert_array_equal(ctrl.process_var, cstr.noise.process_var)
+    assert ctrl.measurement_var == cstr.noise.measurement_var and ctrl.reference_model is cstr.reference_model
+
+
+def test_constants_of_another_class_are_refused():
+    with pytest.raises(ValueError, match="constants of the cstr cannot drive an NMPC of the evaporator"):
+        NMPC(2, nominal_plant(plant="cstr"), plant="evaporator")
+    ctrl = NMPC(2)
+    with pytest.raises(ValueError, match="cstr"):
+        ctrl.reset(1, plants=nominal_plant(plant="cstr"))
+
+
+def test_oracle_tracks_a_cstr_step_inside_the_coolant_range():
+    cstr = plants.get("cstr")
+    lo, hi = cstr.setpoint_range
+    r = step_reference([(0, hi), (3 * cstr.ts, lo)], length=40, plant=cstr)
+    t = closed_loop(NMPC(5, plant=cstr), sample_plants(2, seed=1, plant=cstr), r)
+    assert t.name == "NMPC oracle N=5" and t.u.shape == (2, 40, 1)
+    assert t.episode_info["infeasible solves"].tolist() == [0, 0]
+    assert np.all(t.u >= cstr.input_low[0]) and np.all(t.u <= cstr.input_high[0])
+    assert np.abs(t.y_true[:, -5:] - lo).max() < 2e-3
