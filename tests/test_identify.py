@@ -1,9 +1,11 @@
 import numpy as np
 import pytest
 
-from ctxctrl import Noise, nominal_plant, sample_plants
-from ctxctrl.identify import _loss_grad, excitation_inputs, identify
-from ctxctrl.plant import NOMINAL
+from ctxctrl import Noise, nominal_plant, plants, sample_plants
+from ctxctrl.identify import PUBLISHED_FRESH_RMSE, _loss_grad, excitation_inputs, identify
+from ctxctrl.plants.evaporator import EVAPORATOR
+
+NOMINAL = EVAPORATOR.nominal
 
 
 def test_excitation_is_seeded_random_steps_in_range():
@@ -29,6 +31,7 @@ def test_fit_reduces_the_output_error_of_a_perturbed_plant():
     assert len(frame) == 2 and "fresh RMSE [%]" in frame
     assert res.parameter_frame().shape[0] == 19
     assert res.figure() is not None
+    assert res.summary()["paper fresh RMSE [%]"] == EVAPORATOR.published[PUBLISHED_FRESH_RMSE] == 0.7479
 
 
 def test_torch_and_casadi_gradients_agree():
@@ -39,8 +42,8 @@ def test_torch_and_casadi_gradients_agree():
     y = open_loop(plants, u).y
     x0 = np.tile([25.0, 49.743], (2, 1))
     theta = np.tile(NOMINAL, (2, 1))
-    lc, gc = _loss_grad("casadi", x0, u, y, theta)
-    lt, gt = _loss_grad("torch", x0, u, y, theta)
+    lc, gc = _loss_grad(EVAPORATOR, "casadi", x0, u, y, theta)
+    lt, gt = _loss_grad(EVAPORATOR, "torch", x0, u, y, theta)
     np.testing.assert_allclose(lc, lt, rtol=1e-8)
     np.testing.assert_allclose(gc, gt, rtol=1e-6, atol=1e-10)
 
@@ -52,3 +55,21 @@ def test_torch_and_casadi_gradients_agree():
 def test_bad_arguments_raise_value_error(kwargs, word):
     with pytest.raises(ValueError, match=word):
         identify(nominal_plant(), **kwargs)
+
+
+def test_excitation_follows_the_class_and_refuses_ranges_outside_the_inputs():
+    cstr = plants.get("cstr")
+    u = excitation_inputs(3, 50, seed=0, plant=cstr)
+    (lo, hi), = cstr.excitation
+    assert u.shape == (3, 50, 1) and u.min() >= lo and u.max() <= hi
+    with pytest.raises(ValueError, match=r"input_range of Tc must be \(low, high\) inside \[295, 302\] K"):
+        excitation_inputs(1, 10, input_range=(290.0, 300.0), plant=cstr)
+
+
+def test_cstr_identification_improves_on_the_nominal_model_and_has_no_paper_figure():
+    res = identify(sample_plants(2, seed=3, plant="cstr"), n_samples=60, max_steps=10, noise=Noise(), seed=0)
+    assert res.identified.plant is plants.get("cstr") and res.identified.theta.shape == (2, 10)
+    assert np.all(res.fresh_rmse_noise_free < res.nominal_fresh_rmse)
+    summary = res.summary()
+    assert "fresh RMSE pooled [mol/L]" in summary and not any(k.startswith("paper") for k in summary)
+    assert "paper" not in res.figure().layout.title.text
