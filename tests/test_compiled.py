@@ -6,7 +6,8 @@ import torch
 from ctxctrl import compiled
 from ctxctrl.controllers.contextual import ContextualController
 from ctxctrl.model import ContextualControllerModel, ControllerConfig
-from ctxctrl.plant import INPUT_HIGH, INPUT_LOW, sample_plants
+from ctxctrl.plants import sample_plants
+from ctxctrl.plants.evaporator import EVAPORATOR
 from ctxctrl.references import random_step_references
 from ctxctrl.simulate import closed_loop
 
@@ -97,7 +98,7 @@ def test_large_batches_run_eager_with_fused_attention(model, monkeypatch):
     ctrl.reset(len(plants.theta))  # on the eager loop's measurements: the same inputs, sample by sample
     for k in range(r.shape[1]):
         u = ctrl.step(r[:, k], eager.y[:, k], u_prev=eager.u[:, k - 1] if k else None)
-        np.testing.assert_allclose(np.clip(u, INPUT_LOW, INPUT_HIGH), eager.u[:, k], rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(np.clip(u, EVAPORATOR.input_low, EVAPORATOR.input_high), eager.u[:, k], rtol=1e-5, atol=1e-4)
 
 
 def test_a_failing_package_mid_episode_hands_over_to_the_eager_step(model, cache, capsys):

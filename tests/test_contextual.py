@@ -8,7 +8,10 @@ import torch
 from ctxctrl import closed_loop, random_step_references, sample_plants
 from ctxctrl.controllers.contextual import ContextualController, load_controller, save_model
 from ctxctrl.model import ContextualControllerModel, ControllerConfig
-from ctxctrl.plant import PAPER_X0, nominal_plant
+from ctxctrl.plants import nominal_plant
+from ctxctrl.plants.evaporator import EVAPORATOR
+
+PAPER_X0 = EVAPORATOR.x0  # the paper's operating point (footnote 4)
 
 TINY = dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16)
 
@@ -38,7 +41,7 @@ def test_controller_interface_in_closed_loop_matches_the_pi_it_starts_from(saved
     plants = sample_plants(3, seed=1)
     r = random_step_references(3, length=40, seed=2)
     t = closed_loop(load_controller(path), plants, r)
-    pi = closed_loop(PID(kp=(15.0, 0.0), ki=(5.0, 0.0)), plants, r)
+    pi = closed_loop(PID(kp=(15.0, 0.0), ki=(5.0, 0.0), kd=(0.0, 0.0)), plants, r)
     assert t.u.shape == (3, 40, 2)
     np.testing.assert_allclose(t.m_rmse, pi.m_rmse, rtol=1e-3)  # zero-initialised head: exactly the PI
 
@@ -159,3 +162,25 @@ def test_cuda_controller_runs_on_the_gpu_and_gives_the_cpu_controls(tmp_path):
     assert not a.diverged.any() and not b.diverged.any()  # NaN would compare equal below
     assert isinstance(b.u, np.ndarray)  # inputs and outputs stay numpy on the host
     np.testing.assert_allclose(b.u, a.u, rtol=1e-4, atol=1e-3)  # float32 on two devices: close, not bitwise
+
+
+def test_an_untrained_cstr_controller_is_the_pi_of_the_class_defaults():
+    from ctxctrl import PID, plants
+
+    cstr = plants.get("cstr")
+    torch.manual_seed(0)
+    ctrl = ContextualController(ContextualControllerModel(ControllerConfig(plant="cstr", **TINY)))
+    assert ctrl.plant is cstr and ctrl.model.config.n_inputs == 1
+    d = cstr.controller  # normalised gains: per e_scale of error, in u_scale of input; integral per sample
+    kp = d.kp_init[0] * d.u_scale[0] / d.e_scale
+    ki = d.ki_init[0] * d.u_scale[0] / d.e_scale / cstr.ts
+    pi = PID(kp=kp, ki=ki, kd=0.0, plant=cstr)
+    members = sample_plants(3, seed=1, plant=cstr)
+    r = random_step_references(3, length=40, seed=2, plant=cstr)
+    t, ref = closed_loop(ctrl, members, r), closed_loop(pi, members, r)
+    assert t.u.shape == (3, 40, 1) and np.ptp(t.u) > 0.1
+    inside = ~t.saturated.any(axis=(1, 2))  # (the PID's anti-windup differs from the plain sum on the limits)
+    assert inside.sum() >= 2
+    np.testing.assert_allclose(t.u[inside], ref.u[inside], rtol=1e-6, atol=1e-4)  # float32 model
+    with pytest.raises(ValueError, match="cannot run plants of the evaporator"):
+        ctrl.reset(1, plants=nominal_plant())

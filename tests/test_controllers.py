@@ -49,3 +49,24 @@ def test_handover_refuses_what_is_not_a_controller_and_a_negative_sample():
         Handover(PID(), "pid")
     with pytest.raises(ValueError, match="at"):
         Handover(PID(), PID(), at=-1)
+
+
+def test_a_controller_of_one_class_refuses_plants_of_another():
+    cstr = sample_plants(2, seed=0, plant="cstr")
+    with pytest.raises(ValueError, match="PID controls the evaporator; it cannot run plants of the cstr"):
+        PID().reset(2, plants=cstr)
+    with pytest.raises(ValueError, match="cannot run plants of the evaporator"):
+        closed_loop(PID(plant="cstr"), sample_plants(2, seed=0), step_reference([(0, 22.0)], length=5))
+
+
+def test_classless_controllers_follow_the_plants_class():
+    from ctxctrl import plants
+
+    cstr = plants.get("cstr")
+    ref = step_reference([(0, float(cstr.x0[0]))], length=20, plant=cstr)
+    held = closed_loop(ConstantInput(), plants.nominal_plant(plant=cstr), ref)
+    assert held.u.shape == (1, 20, 1) and np.all(held.u == cstr.u0[0])
+    assert np.abs(held.y_true - cstr.x0[0]).max() < 1e-9  # x0, u0 is a rest point of the nominal plant
+    hand = closed_loop(Handover(ConstantInput(), PID(plant=cstr), at=3), sample_plants(2, seed=1, plant=cstr),
+                       np.full(20, 0.87))
+    assert np.all(hand.u[:, :3] == cstr.u0[0]) and not np.allclose(hand.u[:, 3:], cstr.u0[0])

@@ -180,3 +180,30 @@ def test_fused_attention_stays_compiled_across_many_window_patterns():
         k, v = buf[0, :, :, lo:hi], buf[1, :, :, lo:hi]
         torch.testing.assert_close(kernels.forward(q, k, v, bias, 0.5), cached_attention(q, k, v, bias, 0.5))
     assert sum(counters["unimplemented"].values()) == before  # no pattern fell back for the recompile limit
+
+
+def test_config_takes_its_scales_and_sizes_from_the_plant_class():
+    from ctxctrl import plants
+
+    evap, cstr = plants.get("evaporator"), plants.get("cstr")
+    c = ControllerConfig(**TINY)
+    assert c.plant == "evaporator" and c.plant_class is evap and c.n_inputs == 2
+    assert c.u_nominal == tuple(evap.u0) and c.u_scale == evap.controller.u_scale
+    assert c.kp_init == evap.controller.kp_init and c.kd_init == (0.0, 0.0)
+    k = ControllerConfig(plant="cstr", **TINY)
+    assert k.plant_class is cstr and k.n_inputs == 1 and k.e_scale == cstr.controller.e_scale
+    assert k.u_nominal == tuple(cstr.u0) and k.ki_init == cstr.controller.ki_init
+    assert ControllerConfig.from_dict(k.to_dict()) == k
+    m = ContextualControllerModel(k)
+    assert m.transformer.wte.in_features == 2 and m.transformer.head.out_features == 1  # token 1 + n_u, n_u heads
+    assert m.pid.kp.shape == (1,)
+    u0 = torch.tensor([cstr.u0] * 2, dtype=torch.float32)
+    e = torch.full((2, 6), 0.01)
+    state, out = m.start(u0), []
+    for i in range(6):
+        out.append(m.step(e[:, i], u0, state))
+    assert torch.stack(out, 1).shape == (2, 6, 1)
+    with pytest.raises(ValueError, match=r"model.kp_init must be 1 finite numbers \(Tc\)"):
+        ControllerConfig(plant="cstr", kp_init=(0.3, 0.0))
+    with pytest.raises(ValueError, match="unknown plant class 'nope'"):
+        ControllerConfig(plant="nope")

@@ -26,7 +26,7 @@ def test_nominal_tuned_uses_the_documented_gains_on_p100_only():
 
 
 def test_anti_windup_keeps_the_integral_bounded_under_saturation():
-    pid = PID(kp=(0.0, 0.0), ki=(50.0, 0.0))
+    pid = PID(kp=(0.0, 0.0), ki=(50.0, 0.0), kd=(0.0, 0.0))
     pid.reset(1)
     for _ in range(50):
         u = pid.step([60.0], [25.0])  # unreachable set-point: the input saturates high
