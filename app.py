@@ -1,15 +1,15 @@
 """ctxctrl dashboard: ``streamlit run app.py`` (or ``make app``).
 
-The frame only: page navigation and the shared sidebar (controller checkpoint, seed). Pages live in
+The frame only: page navigation and the shared sidebar (plant class, controller checkpoint of that class, seed). Pages live in
 ``pages/views/`` (shared helpers in ``pages/__init__.py``) and only call the ``ctxctrl`` library; every value
-a user picks lives in ``st.session_state`` (per browser session, kept across pages by
-``pages.keep_widget_state``), models and solvers in ``st.cache_resource`` (shared, never mutated).
+a user picks lives in ``st.session_state`` (per browser session and plant class, kept across pages by
+``pages.keep_widget_state`` and across classes by ``pages.switch_plant``), models and solvers in ``st.cache_resource`` (shared, never mutated).
 """
 import streamlit as st
 
-from ctxctrl import runs
-from pages import (checkpoint_caption, checkpoint_meta, keep_widget_state, out_of_range, remember, share_runs_listing,
-                   valid_choice)
+from ctxctrl import plants, runs
+from pages import (checkpoint_caption, checkpoint_meta, keep_widget_state, out_of_range, plant, remember,
+                   share_runs_listing, switch_plant, valid_choice)
 
 st.set_page_config(page_title="ctxctrl", page_icon=":material/tune:", layout="wide")
 
@@ -29,27 +29,41 @@ keep_widget_state()  # before any widget: the pages' inputs survive a visit to t
 
 with st.sidebar:
     st.header("Shared settings")
+    remember(sidebar_plant=plants.DEFAULT)
+    st.selectbox("plant class", plants.names(), key="sidebar_plant", format_func=lambda n: plants.get(n).title,
+                 help="Every page's signals, units, ranges and defaults follow the class; each class keeps its own "
+                      "inputs and results while you look at another.")
+    switch_plant(st.session_state["sidebar_plant"])  # before any page widget: that class's inputs come back
+    cls = plant()
     listed = runs.list_runs()
     share_runs_listing(listed)  # the Training page uses this look at runs/ instead of its own
-    checkpoints = runs.list_checkpoints(listed=listed)
-    if checkpoints:
-        labels = [c.label for c in checkpoints]
+    offered, problems = [], {}
+    for c in runs.list_checkpoints(listed=listed):  # this class's controllers (and those that do not load)
+        try:
+            meta = checkpoint_meta(str(c.path))
+        except (FileNotFoundError, ValueError) as exc:
+            problems[c.label] = exc
+            offered.append(c)
+        else:
+            if meta["plant"] == cls.name:
+                offered.append(c)
+    st.session_state["checkpoint_path"] = None
+    if offered:
+        labels = [c.label for c in offered]
+        remember(sidebar_checkpoint=labels[0])
         valid_choice("sidebar_checkpoint", labels)
         choice = st.selectbox("contextual controller checkpoint", labels, key="sidebar_checkpoint",
-                              help="Shipped checkpoints, then those of finished or stopped training runs (runs/).")
-        path = str(checkpoints[labels.index(choice)].path)
-        try:
-            meta = checkpoint_meta(path)
-        except (FileNotFoundError, ValueError) as exc:
-            st.error(f"{exc}. Choose another checkpoint.")
-            st.session_state["checkpoint_path"] = None
+                              help=f"The {cls.name}'s controllers: shipped ones, then those of finished or stopped "
+                                   "training runs (runs/). A controller of another class is not offered.")
+        path = str(offered[labels.index(choice)].path)
+        if choice in problems:
+            st.error(f"{problems[choice]}. Choose another checkpoint.")
         else:
             st.session_state["checkpoint_path"] = path
-            st.caption(checkpoint_caption(meta))
+            st.caption(checkpoint_caption(checkpoint_meta(path), path))
     else:
-        st.session_state["checkpoint_path"] = None
-        st.info("No controller checkpoint yet: the shipped one is missing and no training run has finished. "
-                "Train one on the Training page.")
+        st.info(f"No contextual controller for the {cls.name} yet: no shipped one and no finished training run "
+                "of this class. The PID and the NMPCs work on every page; train one on the Training page.")
     remember(sidebar_seed=0)
     st.number_input("seed", step=1, key="sidebar_seed", help="Seeds every random draw of the pages (plants, "
                     "noise); a whole number in [0, 2147483647].")

@@ -16,10 +16,67 @@ import threading
 
 import streamlit as st
 
-from ctxctrl.evaluate import parse_controller_name
+from ctxctrl.registry import parse_controller_name
 from ctxctrl.results import style_figure
 
 _KEPT = "_kept_widget_keys"  # the widget keys whose values outlive a visit to another page
+_STORE = "_kept_values"        # {bucket: {key: value}}: the kept values, per plant class ("*": every class)
+_PLANT = "plant_name"          # the sidebar's plant class (its name), set by the frame
+SHARED = {"sidebar_seed", "sidebar_plant", "train_watch_select"}  # kept keys that are the same for every class
+#: Session values that are per plant class but no widget's (results, the editors' tables, a preset).
+PER_CLASS = ("sampled_plants", "cl_results", "bench_result", "cl_disturbance_rows")
+_EDITORS = "_editor_keys"  # the data editors' keys (their tables are per class too)
+
+
+def plant():
+    """The sidebar's plant class (:class:`ctxctrl.plants.PlantClass`; the default class when a page runs
+    on its own)."""
+    from ctxctrl import plants
+
+    name = st.session_state.get(_PLANT)
+    return plants.get(name if name in plants.names() else None)
+
+
+def _bucket(key: str) -> str:
+    return "*" if key in SHARED else plant().name
+
+
+def switch_plant(name: str) -> None:
+    """Make ``name`` the session's plant class: every per-class input, table and result of the previous class
+    is put aside and the new class's come back (or, the first time, the pages' defaults for it)."""
+    ss = st.session_state
+    old = ss.get(_PLANT)
+    if old == name:
+        return
+    store = ss.setdefault(_STORE, {})
+    editors = ss.get(_EDITORS, set())
+    scoped = [k for k in ss.get(_KEPT, ()) if k not in SHARED]
+    inner = [f"_{e}_{part}" for e in editors for part in ("base", "value")]
+    if old is not None:
+        mine = store.setdefault(old, {})
+        for key in scoped:
+            if key in ss:
+                mine[key] = ss[key]
+        for key in (*PER_CLASS, *inner):
+            if key in ss:
+                mine[key] = ss[key]
+            else:
+                mine.pop(key, None)
+    theirs = store.get(name, {})
+    for key in (*scoped, *PER_CLASS, *inner):
+        if key in theirs:
+            ss[key] = theirs[key]
+        elif key in ss:
+            del ss[key]
+    for key in editors:  # an editor starts again from its class's table (editor_data)
+        if key in ss:
+            del ss[key]
+    ss[_PLANT] = name
+
+
+def key(name: str) -> str:
+    """A widget key that is per plant class by its own name (a chart, a download button)."""
+    return f"{name}_{plant().name}"
 
 
 def seed() -> int:
@@ -41,29 +98,49 @@ def _contextual_model(path: str, mtime: float):
 
 
 def checkpoint_meta(path: str) -> dict:
-    """Metadata of a controller checkpoint (stage, iteration, validation M-RMSE …), loading it once per file
-    version into the shared cache; raises FileNotFoundError or ValueError (naming the file) if invalid."""
+    """Metadata of a controller checkpoint (stage, iteration, validation M-RMSE …, and ``plant``, the class
+    it was trained for), loading it once per file version into the shared cache; raises FileNotFoundError or
+    ValueError (naming the file) if invalid."""
+    from ctxctrl.dashboard import checkpoint_class
+
     if not path or not os.path.isfile(path):
         raise FileNotFoundError(f"checkpoint {path} does not exist; choose another one in the sidebar")
-    return dict(_contextual_model(path, os.path.getmtime(path))[1])
+    model, meta = _contextual_model(path, os.path.getmtime(path))
+    return {**meta, "plant": checkpoint_class(model, meta)}
 
 
-def checkpoint_caption(meta: dict) -> str:
-    """The sidebar's line under a checkpoint: stage, iteration and validation M-RMSE (or "not validated").
+@st.cache_data(max_entries=64, show_spinner=False)
+def _training_record(path: str, mtime: float) -> dict:
+    from ctxctrl.dashboard import training_record
 
-    A checkpoint saved at the end of a stage carries its validation in the stage record, not in
-    ``val_m_rmse``; that record is used then.
-    """
-    parts = [f"{k} {meta[k]}" for k in ("stage", "iter") if meta.get(k) is not None]
-    val = meta.get("val_m_rmse")
-    ends = [s for s in meta.get("stages") or () if isinstance(s, dict) and s.get("stage") == meta.get("stage")]
-    if val is None and ends and isinstance(ends[-1].get("val_m_rmse"), (int, float)):
-        val = ends[-1]["val_m_rmse"]
-    if isinstance(val, (int, float)):
-        parts.append(f"validation M-RMSE {val:.3g} %")
-    elif meta.get("validated") is False:
-        parts.append("not validated (stopped before its first validation)")
-    return " · ".join(parts) or "no training record in this checkpoint"
+    return training_record(path)
+
+
+@st.cache_data(max_entries=16, show_spinner=False)
+def _held_out(plant_name: str) -> str | None:
+    from ctxctrl.dashboard import held_out_figure
+
+    return held_out_figure(plant_name)
+
+
+def checkpoint_caption(meta: dict, path: str | None = None) -> str:
+    """The sidebar's line under a checkpoint (:func:`ctxctrl.dashboard.checkpoint_caption`): stage, iteration,
+    validation M-RMSE and on which validation set; with ``path``, the training date from the run's log and,
+    for a shipped checkpoint, the committed held-out figure."""
+    from ctxctrl.dashboard import checkpoint_caption as caption
+
+    record, held_out = {}, None
+    if path:
+        log = os.path.join(os.path.dirname(path), "log.jsonl")
+        record = _training_record(path, os.path.getmtime(log) if os.path.isfile(log) else 0.0)
+        from ctxctrl.checkpoint import shipped_checkpoint
+
+        try:
+            shipped = os.path.realpath(path) == os.path.realpath(shipped_checkpoint(meta.get("plant")))
+        except ValueError:
+            shipped = False
+        held_out = _held_out(meta.get("plant")) if shipped else None
+    return caption(meta, record, held_out)
 
 
 @st.cache_resource
@@ -92,31 +169,49 @@ def error(what: str, exc: BaseException) -> None:
     st.error(f"**{what}:** {exc}")
 
 
-def csv_download(label: str, frame, file_name: str, key: str) -> None:
-    """A download button for a DataFrame as CSV (no index)."""
-    st.download_button(label, frame.to_csv(index=False).encode(), file_name=file_name, mime="text/csv",
-                       key=key, icon=":material/download:")
+def csv_download(label: str, frame, file_name: str, key: str, scenario: dict | None = None) -> None:
+    """A download button for a DataFrame as CSV (no index); with ``scenario``, the CSV starts with it as
+    ``# key: value`` lines (:func:`ctxctrl.dashboard.csv_with_scenario`)."""
+    from ctxctrl.dashboard import csv_with_scenario
+
+    text = frame.to_csv(index=False) if scenario is None else csv_with_scenario(frame, scenario)
+    st.download_button(label, text.encode(), file_name=file_name, mime="text/csv", key=key,
+                       icon=":material/download:")
 
 
 def remember(**defaults) -> None:
     """Give these widget keys their defaults once, and keep their values while the user is on other pages.
 
-    Streamlit forgets a widget's value when a page without it runs; :func:`keep_widget_state` (called by
-    the frame before every page) re-assigns the registered keys so they survive. Widgets of these keys are
-    created without ``value``/``index``/``default``: their state is the value.
+    Streamlit forgets a widget's value when a script run does not draw it (another page, or a fragment's
+    own rerun, as the Training page's monitor does every few seconds); the values are therefore also kept
+    in a plain dict of the session (per plant class, see :func:`switch_plant`) that Streamlit never clears,
+    and put back from there. Widgets of these keys are created without ``value``/``index``/``default``:
+    their state is the value.
     """
-    kept = st.session_state.setdefault(_KEPT, set())
+    ss = st.session_state
+    kept = ss.setdefault(_KEPT, set())
+    store = ss.setdefault(_STORE, {})
     for key, value in defaults.items():
         kept.add(key)
-        if key not in st.session_state:
-            st.session_state[key] = value
+        mine = store.setdefault(_bucket(key), {})
+        if key in ss:
+            mine[key] = ss[key]
+        else:
+            ss[key] = mine.get(key, value)
+            mine[key] = ss[key]
 
 
 def keep_widget_state() -> None:
-    """Re-assign every key registered with :func:`remember` (the frame calls it before the page runs)."""
-    for key in st.session_state.get(_KEPT, ()):
-        if key in st.session_state:
-            st.session_state[key] = st.session_state[key]
+    """Put back every key registered with :func:`remember` (the frame calls it before the page runs): the
+    value Streamlit still holds, else the kept one."""
+    ss = st.session_state
+    store = ss.setdefault(_STORE, {})
+    for key in ss.get(_KEPT, ()):
+        mine = store.setdefault(_bucket(key), {})
+        if key in ss:
+            ss[key] = mine[key] = ss[key]
+        elif key in mine:
+            ss[key] = mine[key]
 
 
 def valid_choice(key: str, options, multi: bool = False) -> None:
@@ -138,6 +233,7 @@ def editor_data(key: str, default):
     forgotten (another page ran), the editor starts again from the table it last produced.
     """
     base_key, value_key = f"_{key}_base", f"_{key}_value"
+    st.session_state.setdefault(_EDITORS, set()).add(key)
     if key not in st.session_state or base_key not in st.session_state:
         st.session_state[base_key] = st.session_state.get(value_key, default)
     return st.session_state[base_key]
@@ -199,11 +295,15 @@ def checkpoint_input() -> str | None:
     return f"{path} ({stamp})"
 
 
-def download_name(page: str, *parts, ext: str = "csv") -> str:
-    """A download's file name from the page, what made it and today's date, e.g.
-    ``closed_loop_trajectories_PID_NMPC-oracle-N10_seed0_2026-12-14.csv``."""
-    words = [page, *map(str, parts), datetime.date.today().isoformat()]
-    return "_".join(re.sub(r"[^A-Za-z0-9.+-]+", "-", w).strip("-") for w in words if w) + f".{ext}"
+def download_name(page: str, *parts, scenario: dict | None = None, ext: str = "csv") -> str:
+    """A download's file name from the page, what made it, a short hash of its whole scenario and today's
+    date, e.g. ``closed_loop_trajectories_evaporator_nominal_noisy_pid+nmpc-oracle-10_seed0_3fa2c1d0_2026-12-14.csv``
+    (two runs that differ in anything get different names)."""
+    from ctxctrl.dashboard import scenario_hash
+
+    stamp = scenario_hash(scenario) if scenario is not None else ""
+    words = [page, *map(str, parts), stamp, datetime.date.today().isoformat()]
+    return "_".join(w for w in (re.sub(r"[^A-Za-z0-9.+-]+", "-", w).strip("-") for w in words) if w) + f".{ext}"
 
 
 def dash_for_missing(frame, columns=("infeasible solves", "episodes with infeasible")):
@@ -253,7 +353,7 @@ def previous_plants():
     return (entry["plants"], entry["label"]) if entry else None
 
 
-__all__ = ["seed", "checkpoint_path", "checkpoint_meta", "solver_lock", "error", "csv_download", "solver_turn",
+__all__ = ["plant", "switch_plant", "key", "SHARED", "PER_CLASS", "seed", "checkpoint_path", "checkpoint_meta", "solver_lock", "error", "csv_download", "solver_turn",
            "previous_plants", "checkpoint_caption", "remember", "keep_widget_state", "valid_choice", "editor_data", "editor_result",
            "out_of_range", "results_state", "checkpoint_input", "dash_for_missing", "download_name", "show_figure",
            "notify_when_done", "share_runs_listing", "runs_listing"]

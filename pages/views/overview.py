@@ -1,18 +1,41 @@
-"""Overview: what the dashboard does and where to start."""
+"""Overview: what the project is, its headline results for the sidebar's plant class, and where to start."""
 import streamlit as st
 
 import ctxctrl
+from ctxctrl.dashboard import committed_evaluation, metrics_help
+from pages import plant
 
-st.title("ctxctrl — one controller for a whole class of evaporators")
+cls = plant()
+st.title("ctxctrl — one controller for a whole class of plants")
 st.markdown(
-    "A Transformer **contextual controller**, trained once on simulated evaporators, regulates any evaporator "
-    "of the class zero-shot; this dashboard lets you sample such plants, run it against NMPC and PID "
-    "baselines, benchmark them and train new controllers.\n\n"
-    "**Start** on *Plants* to see how different the evaporators of the class are, then compare controllers "
-    "on your own step reference in *Closed loop*.")
+    "An implementation of *One controller to rule them all* (L4DC 2025): a Transformer **contextual "
+    "controller**, trained once on simulated members of a **plant class** (plants whose constants vary within "
+    "a range), controls any member of the class zero-shot: it infers the plant from the closed loop's own "
+    "history of errors and inputs, with no identification step. It is compared with an NMPC that knows each "
+    "plant's constants (the *oracle*), an NMPC on identified constants and a PID tuned on the nominal plant.\n\n"
+    f"**This class: {cls.title}.** Output {cls.output.title}, "
+    + ("inputs " if len(cls.inputs) > 1 else "input ") + ", ".join(s.title for s in cls.inputs)
+    + f", sample time {cls.ts:g} s, {len(cls.constants)} constants perturbed by up to ± "
+    f"{100 * max(cls.perturbation_levels):g} %, set-points {cls.setpoint_range[0]:g}-{cls.setpoint_range[1]:g} "
+    f"{cls.output.unit}. Change the class in the sidebar.")
 cols = st.columns(4)
-cols[0].page_link("pages/views/plants.py", label="Plants", icon=":material/factory:")
-cols[1].page_link("pages/views/closed_loop.py", label="Closed loop", icon=":material/sync:")
-cols[2].page_link("pages/views/benchmark.py", label="Benchmark", icon=":material/leaderboard:")
-cols[3].page_link("pages/views/training.py", label="Training", icon=":material/model_training:")
-st.caption(f"ctxctrl {ctxctrl.__version__} · the sidebar's checkpoint and seed apply to every page.")
+cols[0].page_link("pages/views/plants.py", label="Plants: how different members are", icon=":material/factory:")
+cols[1].page_link("pages/views/closed_loop.py", label="Closed loop: your own reference", icon=":material/sync:")
+cols[2].page_link("pages/views/benchmark.py", label="Benchmark: the paper's tests", icon=":material/leaderboard:")
+cols[3].page_link("pages/views/training.py", label="Training: train a controller", icon=":material/model_training:")
+
+st.subheader("Headline results")
+committed = committed_evaluation(cls)
+if committed is None:
+    st.info(f"No committed evaluation of the {cls.name} yet (`ctxctrl evaluate --plant {cls.name}` writes one); "
+            "run one on the Benchmark page.")
+else:
+    st.caption(f"Committed by `ctxctrl evaluate` in `{committed.where}/` (seed "
+               f"{committed.args.get('seed', '–')}); the Benchmark page shows every section and can rerun them.")
+    for section in ("noise-free", "paper"):
+        if section in committed.sections:
+            st.markdown(f"**{committed.title(section)}**")
+            st.markdown(committed.sections[section])
+with st.expander("What the metrics mean"):
+    st.markdown(metrics_help(cls))
+st.caption(f"ctxctrl {ctxctrl.__version__} · the sidebar's plant class, checkpoint and seed apply to every page.")

@@ -9,16 +9,27 @@ from ctxctrl import runs
 from ctxctrl.reproduce import table3_from_events
 from ctxctrl.rundir import STAGE_END
 from ctxctrl.train import STAGE_NAMES
-from pages import (csv_download, download_name, error, out_of_range, remember, runs_listing, share_runs_listing,
-                   valid_choice)
+from pages import (checkpoint_meta, csv_download, download_name, error, out_of_range, plant, remember, runs_listing,
+                   share_runs_listing, valid_choice)
 
 REFRESH_S = 2.0       #: how often the watcher re-reads the runs while one is training [s]
 IDLE_REFRESH_S = 10.0  #: how often it looks for a run launched elsewhere while none is training [s]
 ss = st.session_state
+cls = plant()
+
+
+def of_this_class(checkpoint) -> bool:
+    """Whether a listed checkpoint is a controller of the sidebar's class (one that does not load is not)."""
+    try:
+        return checkpoint_meta(str(checkpoint.path))["plant"] == cls.name
+    except (FileNotFoundError, ValueError):
+        return False
+
 
 st.title("Training")
-st.markdown("Train the contextual controller through a curriculum stage (paper Algorithm 2) as a background "
-            "process. A finished or stopped run's `controller.pt` appears in the sidebar's checkpoint list.")
+st.markdown(f"Train the contextual controller of the **{cls.name}** (the sidebar's class) through a curriculum "
+            "stage (paper Algorithm 2) as a background process. A finished or stopped run's `controller.pt` "
+            "appears in the sidebar's checkpoint list when that class is chosen.")
 if "_train_toast" in ss:  # a run the watcher saw end (the page was rerun to refresh the sidebar)
     st.toast(ss.pop("_train_toast"), icon=":material/check_circle:")
 
@@ -27,7 +38,7 @@ busy = next((r.name for r in listed if r.running), None)
 if busy:
     st.info(f"Training run **{busy}** is going on; a new launch is refused until it ends or is stopped.")
 
-checkpoints = runs.list_checkpoints(listed=listed)
+checkpoints = [c for c in runs.list_checkpoints(listed=listed) if of_this_class(c)]
 init_labels = ["fresh weights"] + [c.label for c in checkpoints]
 if ss.pop("_train_fresh_name", False):  # the last launch used the name: offer a new one
     ss["train_name"] = runs.default_run_name()
@@ -49,6 +60,8 @@ with st.form("train_form"):
 
 if launch:
     overrides = [line.strip() for line in ss.train_extra.splitlines() if line.strip()]
+    if not any(o.split("=", 1)[0].strip() == "plant" for o in overrides):
+        overrides.insert(0, f"plant={cls.name}")  # the sidebar's class
     init_path = None if ss.train_init == init_labels[0] else checkpoints[init_labels.index(ss.train_init) - 1].path
     bad = out_of_range([("the iterations", ss.train_iters, 1, 100_000), ("the batch size", ss.train_batch, 1, 4096)])
     try:
