@@ -551,7 +551,7 @@ def _newton_rest_point(plant: PlantClass, theta: np.ndarray, y: np.ndarray, free
         xs, k = [], 0
         for i in range(plant.n_states):
             if i in fixed:
-                xs.append(torch.as_tensor(fixed[i], dtype=torch.float64))
+                xs.append(torch.tensor(np.array(fixed[i], dtype=float)))  # a copy: fixed values may be read-only views
             else:
                 xs.append(zz[:, k])
                 k += 1
@@ -619,7 +619,7 @@ class PlantBatch:
         bad = np.sign(theta) != np.sign(plant.nominal)
         if np.any(bad):
             raise ValueError(f"every constant of the {plant.name} must keep the sign of its nominal value (and be "
-                             f"nonzero); got other values in rows {sorted(set(np.nonzero(bad)[0]))}")
+                             f"nonzero); got other values in rows {sorted({int(i) for i in np.nonzero(bad)[0]})}")
         theta.setflags(write=False)
         object.__setattr__(self, "theta", theta)
 
