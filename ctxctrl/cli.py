@@ -17,7 +17,10 @@ COMMANDS = {
     "train": ("ctxctrl.train", "train a contextual controller through the curriculum (resumable)"),
     "evaluate": ("ctxctrl.evaluate", "paper protocol, noise-free comparison and robustness map"),
     "reproduce": ("ctxctrl.reproduce", "regenerate the paper's Fig. 3 and Table 3"),
+    "plants": ("ctxctrl.plants.listing", "list the plant classes: signals, units, ranges and defaults"),
     "export": ("ctxctrl.export", "write a controller as a standalone ONNX step (runs with numpy + onnxruntime)"),
+    "serve": ("ctxctrl.serve", "run a controller against an OPC UA server (asyncua), safely; --config loop.toml"),
+    "plant-server": ("ctxctrl.plant_server", "an OPC UA server simulating one plant of a class, to try serve on"),
 }
 
 

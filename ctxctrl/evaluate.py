@@ -42,15 +42,15 @@ import numpy as np
 
 from . import evalfolder
 from .evalfolder import SECTION_PREFIX
-from .disturbances import FEED_DISTURBANCES, DisturbanceSchedule, constants_over_time
-from .plant import (MAX_PERTURBATION, N_PARAMETERS, InitialConditions, PlantBatch, paper_initial_conditions,
-                    sample_plants)
-from .references import check_reference, random_step_references
+from . import plants as _plants
+from .disturbances import DisturbanceSchedule, constants_over_time
+from .plants import MAX_PERTURBATION, InitialConditions, PlantBatch
+from .references import random_step_references
 from .registry import (CONTROLLER_NAMES, DEFAULT_CONTROLLERS, contextual_status, make_controller,
                        nmpc_state_estimate, parse_controller_name)
 from .reports import ComparisonResult, DisturbanceResult, LongRunResult, NoiseSweepResult, RobustnessResult
 from .results import Trajectory
-from .simulate import PAPER_NOISE, Noise, closed_loop
+from .simulate import Noise, closed_loop
 from .settings import MAX_SIZE, check_int, check_number
 
 __all__ = [
@@ -90,12 +90,13 @@ def _concat(trajectories: Sequence[Trajectory], name: str) -> Trajectory:
                                for t in trajectories]) for k in sorted(keys)}
     constants = None
     if any(t.constants is not None for t in trajectories):  # undisturbed parts: their constants held
+        nc = trajectories[0].plant.n_constants
         constants = np.concatenate([t.constants if t.constants is not None else
-                                    np.full(t.x.shape[:2] + (N_PARAMETERS,), np.nan) for t in trajectories])
+                                    np.full(t.x.shape[:2] + (nc,), np.nan) for t in trajectories])
     return Trajectory(name=name, time_s=trajectories[0].time_s, x=cat("x"), y=cat("y"), u=cat("u"),
                       saturated=cat("saturated"), r=cat("r"), y_d=cat("y_d"), diverged_at=cat("diverged_at"),
                       step_time_s=np.sum([t.step_time_s for t in trajectories], axis=0), episode_info=info,
-                      constants=constants)
+                      constants=constants, plant=trajectories[0].plant)
 
 
 def _run_episodes(make, plants: PlantBatch, refs: np.ndarray, initial: InitialConditions,
@@ -103,34 +104,36 @@ def _run_episodes(make, plants: PlantBatch, refs: np.ndarray, initial: InitialCo
     """Closed loop of a block of episodes: batched when noise-free, one episode per seed otherwise.
 
     ``make(index)`` returns the controller for the episodes ``index`` (an index array), so controllers
-    with per-episode constants (identified NMPC) get the right rows. ``constants`` ``(B, N, 19)`` are the
+    with per-episode constants (identified NMPC) get the right rows. ``constants`` ``(B, N, n_c)`` are the
     plants' constants over time when disturbed (see :mod:`ctxctrl.disturbances`).
     """
     if not noise.active:
         return closed_loop(make(np.arange(len(plants))), plants, refs, initial=initial, disturbances=constants)
     runs = [closed_loop(make(np.array([i])), plants[i], refs[i:i + 1],
-                        initial=InitialConditions(initial.x0[i:i + 1], initial.u_prev[i:i + 1]),
+                        initial=InitialConditions(initial.x0[i:i + 1], initial.u_prev[i:i + 1], plants.plant),
                         noise=noise, seed=int(seeds[i]),
                         disturbances=None if constants is None else constants[i:i + 1])
             for i in range(len(plants))]
     return _concat(runs, runs[0].name)
 
 
-def _nmpc_task(name, theta, refs, x0, u_prev, identified_theta, noise, seeds, constants, nmpc_options):
-    """Worker entry: one block of NMPC episodes (module-level so it pickles)."""
+def _nmpc_task(name, plant_name, theta, refs, x0, u_prev, identified_theta, noise, seeds, constants, nmpc_options):
+    """Worker entry: one block of NMPC episodes (module-level so it pickles; the plant class by its
+    registered name, as the forked worker has the same registry)."""
     import torch
 
     torch.set_num_threads(1)
-
+    plant = _plants.get(plant_name)
     options = dict(nmpc_options)
     preview = options.pop("preview", None)
 
     def make(index):
-        identified = None if identified_theta is None else PlantBatch(identified_theta[index])
+        identified = None if identified_theta is None else PlantBatch(identified_theta[index], plant)
         kw = dict(options, preview=refs[index]) if preview is True else dict(options, preview=preview)
-        return make_controller(name, identified=identified, noise=noise, **kw)  # the solver is cached
+        return make_controller(name, plant=plant, identified=identified, noise=noise, **kw)  # the solver is cached
 
-    return _run_episodes(make, PlantBatch(theta), refs, InitialConditions(x0, u_prev), noise, seeds, constants)
+    return _run_episodes(make, PlantBatch(theta, plant), refs, InitialConditions(x0, u_prev, plant), noise, seeds,
+                         constants)
 
 
 def _blocks(n: int, workers: int) -> list[np.ndarray]:
@@ -141,8 +144,8 @@ def _blocks(n: int, workers: int) -> list[np.ndarray]:
 
 @dataclass(frozen=True)
 class _Episodes:
-    """What every controller of one comparison runs on: ``B`` plants, ``(B, N)`` references [%], the
-    initial condition, the noise, one noise seed per episode and the constants over time ``(B, N, 19)``
+    """What every controller of one comparison runs on: ``B`` plants, ``(B, N)`` references, the
+    initial condition, the noise, one noise seed per episode and the constants over time ``(B, N, n_c)``
     when disturbed (else None)."""
 
     plants: PlantBatch
@@ -156,7 +159,7 @@ class _Episodes:
         return len(self.plants)
 
     def block(self, index: np.ndarray, identified_theta=None) -> tuple:
-        """The episodes ``index`` as picklable arguments of :func:`_nmpc_task` (after the name)."""
+        """The episodes ``index`` as picklable arguments of :func:`_nmpc_task` (after the names)."""
         return (self.plants.theta[index], self.refs[index], self.initial.x0[index], self.initial.u_prev[index],
                 None if identified_theta is None else identified_theta[index], self.noise,
                 [self.seeds[i] for i in index], None if self.constants is None else self.constants[index])
@@ -167,13 +170,14 @@ def _episodes(plants, references, noise, seed, initial, disturbances=None) -> _E
     if not isinstance(plants, PlantBatch):
         raise TypeError(f"plants must be a PlantBatch (see ctxctrl.sample_plants); got {type(plants).__name__}")
     noise = Noise() if noise is None else noise
-    refs = check_reference(references)
+    refs = plants.plant.check_reference(references)
     n = len(plants)
     if refs.shape[0] not in (1, n):
         raise ValueError(f"references have {refs.shape[0]} rows for {n} plants: give 1 or {n}")
     refs = np.broadcast_to(refs, (n, refs.shape[1])).copy()
-    initial = (paper_initial_conditions(n) if initial is None else initial).broadcast(n)
-    constants = None if disturbances is None else constants_over_time(plants.theta, refs.shape[1], disturbances)
+    initial = (plants.plant.initial_conditions(n) if initial is None else initial).broadcast(n)
+    constants = None if disturbances is None else constants_over_time(plants.theta, refs.shape[1], disturbances,
+                                                                      plants.plant)
     return _Episodes(plants, refs, initial, noise, [_sub_seed(seed, 7, i) for i in range(n)], constants)
 
 
@@ -205,15 +209,16 @@ def _run_local(names, episodes: _Episodes, contextual_path, contextual_device, n
     """PID and contextual controllers, batched in this process; a contextual controller that does not load
     is skipped with a note."""
     out = {}
+    plant = episodes.plants.plant
     for nm in names:
         if nm == "contextual":
-            ctrl, note = contextual_status(contextual_path, contextual_device)
+            ctrl, note = contextual_status(contextual_path, contextual_device, plant=plant)
             if ctrl is None:
                 notes.append(note)
                 progress.tick(note)
                 continue
         else:
-            ctrl = make_controller(nm)
+            ctrl = make_controller(nm, plant=plant)
         out[nm] = _run_episodes(lambda index, c=ctrl: c, episodes.plants, episodes.refs, episodes.initial,
                                 episodes.noise, episodes.seeds, episodes.constants)
         progress.tick(f"{nm}: {len(episodes)}/{len(episodes)} episodes")
@@ -299,7 +304,7 @@ def compare(controllers: Sequence[str], plants: PlantBatch, references, *, noise
     names = _drop_twins(names, nmpc_options.get("state_estimate", "true"), notes)
     oracle = [nm for nm in names if kinds[nm] == "nmpc-oracle"]
     identified = [nm for nm in names if kinds[nm] == "nmpc-id"]
-    local = [nm for nm in names if kinds[nm] in ("pid", "contextual")]
+    local = [nm for nm in names if kinds[nm] not in ("nmpc-oracle", "nmpc-id")]  # the rest run in this process
     blocks = _blocks(n, workers)
     progress = _Progress(progress, (len(oracle) + len(identified)) * len(blocks) + len(local) + bool(identified))
     pool = (ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context())
@@ -309,7 +314,8 @@ def compare(controllers: Sequence[str], plants: PlantBatch, references, *, noise
     def submit(nm, identified_theta=None):
         pending[nm] = []
         for index in blocks:
-            pending[nm].append(pool.submit(_nmpc_task, nm, *episodes.block(index, identified_theta), nmpc_options))
+            pending[nm].append(pool.submit(_nmpc_task, nm, plants.plant.name, *episodes.block(index, identified_theta),
+                                           nmpc_options))
             if isinstance(pool, _InProcess):
                 progress.tick(f"{nm}: {index[-1] + 1}/{n} episodes")
 
@@ -332,7 +338,8 @@ def compare(controllers: Sequence[str], plants: PlantBatch, references, *, noise
     finally:
         pool.shutdown(cancel_futures=True)
     info = dict(settings or {})
-    info.update(title=title, controllers=names, n_plants=n, length=int(episodes.refs.shape[1]), seed=seed,
+    info.update(title=title, plant=plants.plant.name, controllers=names, n_plants=n,
+                length=int(episodes.refs.shape[1]), seed=seed,
                 process_var=episodes.noise.process_var, measurement_var=episodes.noise.measurement_var,
                 workers=workers)
     return ComparisonResult(title=title, trajectories={runs[nm].name: runs[nm] for nm in names if nm in runs},
@@ -345,7 +352,8 @@ def _identify(episodes: _Episodes, seed, identification: dict | None, progress: 
 
     kwargs = {"noise": episodes.noise, "seed": _sub_seed(seed, 11), **(identification or {})}
     ident = identify(episodes.plants, **kwargs)
-    progress.tick(f"identified {len(episodes)} plants (fresh RMSE {ident.pooled_fresh_rmse:.3f} %)")
+    progress.tick(f"identified {len(episodes)} plants (fresh RMSE {ident.pooled_fresh_rmse:.4g} "
+                  f"{episodes.plants.plant.output.unit})")
     return ident
 
 
@@ -361,33 +369,44 @@ def _mp_context():
 # ------------------------------------------------------------------------------------------ experiments
 
 
-def paper_protocol(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, n_plants: int = 20, seed: int = 0,
-                   noise: Noise = PAPER_NOISE, reference=None, length: int = 100, **options) -> ComparisonResult:
-    """The paper's test (Sec. 5.3): ``n_plants`` fresh plants of the ±5 % class, the paper's process and
-    measurement noise, ONE random step reference shared by all episodes, paper initial condition.
+def _perturbation_setting(plant, perturbation):
+    """What a result's settings record of the plants' perturbation: one level, or the class's own."""
+    return f"the {plant.name}'s own levels" if perturbation is None else perturbation
 
-    ``reference`` overrides the drawn reference (``(length,)`` [%]). Other keyword arguments go to
+
+def paper_protocol(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, plant=None, n_plants: int = 20,
+                   seed: int = 0, noise: Noise | None = None, reference=None, length: int = 100,
+                   **options) -> ComparisonResult:
+    """The paper's test (Sec. 5.3) on a plant class: ``n_plants`` fresh plants of the class (its own
+    perturbation levels), the class's process and measurement noise (default), ONE random step reference
+    shared by all episodes, the class's initial condition.
+
+    ``reference`` overrides the drawn reference (``(length,)``). Other keyword arguments go to
     :func:`compare` (``workers``, ``progress``, ``contextual_path``, ``identification``, ``nmpc_options``).
     """
+    plant = _plants.get(plant)
     check_int("n_plants", n_plants)
     check_int("length", length)
-    plants = sample_plants(n_plants, 0.05, seed=_sub_seed(seed, 1))
-    ref = random_step_references(1, length=length, seed=_sub_seed(seed, 2))[0] if reference is None \
-        else check_reference(reference)[0]
-    return compare(controllers, plants, ref, noise=noise, seed=seed, title="paper protocol",
-                   settings={"perturbation": 0.05, "reference": "one random step reference, shared"}, **options)
+    plants = plant.sample_plants(n_plants, seed=_sub_seed(seed, 1))
+    ref = random_step_references(1, length=length, seed=_sub_seed(seed, 2), plant=plant)[0] if reference is None \
+        else plant.check_reference(reference)[0]
+    return compare(controllers, plants, ref, noise=plant.noise if noise is None else noise, seed=seed,
+                   title="paper protocol", settings={"perturbation": _perturbation_setting(plant, None),
+                                                     "reference": "one random step reference, shared"}, **options)
 
 
-def noise_free_comparison(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, n_plants: int = 100,
-                          seed: int = 1, perturbation: float = 0.05, length: int = 100,
+def noise_free_comparison(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, plant=None, n_plants: int = 100,
+                          seed: int = 1, perturbation: float | None = None, length: int = 100,
                           **options) -> ComparisonResult:
-    """Noise-free comparison on ``n_plants`` held-out plants, each with its own random step reference."""
+    """Noise-free comparison on ``n_plants`` held-out plants of a class, each with its own random step
+    reference (``perturbation``: one level for every constant; default the class's own levels)."""
+    plant = _plants.get(plant)
     check_int("n_plants", n_plants)
     check_int("length", length)
-    plants = sample_plants(n_plants, perturbation, seed=_sub_seed(seed, 1))
-    refs = random_step_references(n_plants, length=length, seed=_sub_seed(seed, 2))
+    plants = plant.sample_plants(n_plants, perturbation, seed=_sub_seed(seed, 1))
+    refs = random_step_references(n_plants, length=length, seed=_sub_seed(seed, 2), plant=plant)
     return compare(controllers, plants, refs, noise=Noise(), seed=seed, title="noise-free comparison",
-                   settings={"perturbation": perturbation}, **options)
+                   settings={"perturbation": _perturbation_setting(plant, perturbation)}, **options)
 
 
 def _check_sweep_levels(levels, what: str, meaning: str, high: float, show) -> tuple[float, ...]:
@@ -414,21 +433,32 @@ def check_levels(levels) -> tuple[float, ...]:
                                lambda v: f"{v * 100:g} %")
 
 
-def robustness_map(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, levels: Sequence[float] = ROBUSTNESS_LEVELS,
-                   n_plants: int = 50, seed: int = 2, length: int = 100, noise: Noise | None = None,
-                   progress: ProgressCallback | None = None, **options) -> RobustnessResult:
-    """M-RMSE of each controller vs the perturbation level of the 19 constants (noise-free by default).
+def robustness_map(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, plant=None,
+                   levels: Sequence[float] | None = None, n_plants: int = 50, seed: int = 2, length: int = 100,
+                   noise: Noise | None = None, progress: ProgressCallback | None = None,
+                   **options) -> RobustnessResult:
+    """M-RMSE of each controller vs the perturbation level of the class's constants (noise-free by default).
 
-    Each level draws ``n_plants`` plants ``nominal * (1 + U[-p, p])``; the references are the same at every
-    level (so only the plants change). Levels are distinct fractions in [0, ``MAX_PERTURBATION``] = [0, 0.5]
-    (0.2 = ±20 %).
+    A level ``p`` scales every constant's own perturbation level so that the widest is ``p``: for a class
+    with one level (the evaporator: every constant ±5 %) each level draws ``nominal * (1 + U[-p, p])``; for
+    a class with per-constant levels (the CSTR) their proportions are kept. Default levels:
+    :data:`ROBUSTNESS_LEVELS` × (the class's widest level / 0.05). The references are the same at every level
+    (so only the plants change). Levels are distinct fractions in [0, ``MAX_PERTURBATION``] (0.2 = ±20 %).
+    A plant class that redraws inadmissible members (:attr:`~ctxctrl.plants.PlantClass.admissible`) does so
+    at every level.
     """
+    plant = _plants.get(plant)
     check_int("n_plants", n_plants)
+    widest = float(plant.perturbation_levels.max())
+    if levels is None:
+        levels = tuple(min(MAX_PERTURBATION, round(v * widest / 0.05, 6)) for v in ROBUSTNESS_LEVELS)
     levels = check_levels(levels)
-    refs = random_step_references(n_plants, length=length, seed=_sub_seed(seed, 2))
+    refs = random_step_references(n_plants, length=length, seed=_sub_seed(seed, 2), plant=plant)
     results, notes = [], []
     for j, level in enumerate(levels):
-        plants = sample_plants(n_plants, level, seed=_sub_seed(seed, 1, j))
+        share = {c.name: level * lv / widest for c, lv in zip(plant.constants, plant.perturbation_levels)} \
+            if widest > 0 else {}
+        plants = plant.sample_plants(n_plants, 0.0, seed=_sub_seed(seed, 1, j), levels=share)
         sub = None if progress is None else (
             lambda f, msg, j=j, level=level: progress((j + f) / len(levels), f"±{level * 100:g} %: {msg}"))
         res = compare(controllers, plants, refs, noise=noise, seed=_sub_seed(seed, 3, j),
@@ -441,58 +471,65 @@ def robustness_map(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, levels: 
                                       "length": length, "controllers": list(controllers)}, notes=notes)
 
 
-#: Noise levels of the sweep, as multiples of the paper's variances (process 0.1, measurement 0.1).
+#: Noise levels of the sweep, as multiples of the class's noise variances (the evaporator's: the paper's 0.1).
 NOISE_LEVELS = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0)
-MAX_NOISE_LEVEL = 10.0  #: largest noise multiple accepted (10 × the paper's variances: 1.0 %² per sample)
-#: Steps of the disturbance-rejection section (relative changes of one feed constant).
-DISTURBANCE_CHANGES = (-0.2, -0.1, 0.1, 0.2)
+MAX_NOISE_LEVEL = 10.0  #: largest noise multiple accepted (10 × the class's variances)
+#: Steps of the disturbance-rejection section, as shares of each disturbance constant's largest step in the
+#: class (:attr:`~ctxctrl.plants.PlantClass.disturbance_sizes`; the evaporator's: ±10 and ±20 %).
+DISTURBANCE_CHANGES = (-1.0, -0.5, 0.5, 1.0)
 MIN_DISTURBANCE_LENGTH = 60  #: shortest disturbance episode [samples]: room for the loop to settle and react
-MAX_EPISODE_S = 86_400  #: longest long-run or disturbance episode [samples of 1 s]: one day
+MAX_EPISODE_S = 86_400  #: longest long-run or disturbance episode [samples]
 
 
 def check_noise_levels(levels) -> tuple[float, ...]:
     """Noise levels of a sweep as a tuple of floats; ValueError unless they are distinct real multiples of
-    the paper's variances in [0, ``MAX_NOISE_LEVEL``] (1.0 = the paper's noise)."""
-    return _check_sweep_levels(levels, "noise levels", "multiples of the paper's variances, 1 = process 0.1, "
-                               "measurement 0.1", MAX_NOISE_LEVEL, lambda v: f"{v:g}")
+    the class's noise variances in [0, ``MAX_NOISE_LEVEL``] (1.0 = the class's test noise)."""
+    return _check_sweep_levels(levels, "noise levels", "multiples of the class's noise variances (1 = its test "
+                               "noise; the evaporator's: process 0.1, measurement 0.1)", MAX_NOISE_LEVEL,
+                               lambda v: f"{v:g}")
 
 
-def noise_sweep(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, levels: Sequence[float] = NOISE_LEVELS,
-                n_plants: int = 20, seed: int = 3, length: int = 100, progress: ProgressCallback | None = None,
-                **options) -> NoiseSweepResult:
-    """M-RMSE of each controller vs the noise level: process and measurement variance both ``level ×``
-    the paper's 0.1, on the same ``n_plants`` ±5 % plants and per-plant references at every level (the
+def noise_sweep(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, plant=None,
+                levels: Sequence[float] = NOISE_LEVELS, n_plants: int = 20, seed: int = 3, length: int = 100,
+                progress: ProgressCallback | None = None, **options) -> NoiseSweepResult:
+    """M-RMSE of each controller vs the noise level: process and measurement variances ``level ×`` the
+    class's, on the same ``n_plants`` plants of the class and per-plant references at every level (the
     noise seeds are the same too, so only the noise's size changes). NMPCs with an estimator (``-ekf``,
     ``-of``) get each level's variances (:func:`ctxctrl.registry.filter_variances`)."""
+    plant = _plants.get(plant)
     check_int("n_plants", n_plants)
     check_int("length [samples]", length)
     levels = check_noise_levels(levels)
-    plants = sample_plants(n_plants, 0.05, seed=_sub_seed(seed, 1))
-    refs = random_step_references(n_plants, length=length, seed=_sub_seed(seed, 2))
+    plants = plant.sample_plants(n_plants, seed=_sub_seed(seed, 1))
+    refs = random_step_references(n_plants, length=length, seed=_sub_seed(seed, 2), plant=plant)
     results, notes = [], []
     for j, level in enumerate(levels):
-        noise = Noise(PAPER_NOISE.process_var * level, PAPER_NOISE.measurement_var * level)
+        noise = plant.noise.scaled(level)
         sub = None if progress is None else (
             lambda f, msg, j=j, level=level: progress((j + f) / len(levels), f"noise ×{level:g}: {msg}"))
         res = compare(controllers, plants, refs, noise=noise, seed=_sub_seed(seed, 3), progress=sub,
-                      title=f"noise ×{level:g}", settings={"noise level [× paper]": level, "perturbation": 0.05},
+                      title=f"noise ×{level:g}", settings={"noise level [× class]": level,
+                                                           "perturbation": _perturbation_setting(plant, None)},
                       **options)
         results.append(res)
         notes.extend(n for n in res.notes if n not in notes)
     return NoiseSweepResult(levels=levels, results=tuple(results),
-                            settings={"levels": list(levels), "n_plants": n_plants, "seed": seed, "length": length,
-                                      "paper variances": [PAPER_NOISE.process_var, PAPER_NOISE.measurement_var],
+                            settings={"plant": plant.name, "levels": list(levels), "n_plants": n_plants, "seed": seed,
+                                      "length": length, "class variances": [plant.noise.process_var,
+                                                                            plant.noise.measurement_var],
                                       "controllers": list(controllers)}, notes=notes)
 
 
 def long_run_references(n: int, *, length: int = 3600, step_s: int = 120, drift_start_s: int = 600,
-                        seed: int | None = None) -> tuple[np.ndarray, tuple[int, int]]:
-    """References of the long run: a new level uniform in [20, 25] % every ``step_s`` samples, with the
-    last hold at the same level as the hold that ends at ``drift_start_s``, so the inputs at the two
-    moments ``(drift_start_s - 1, length - 1)`` [s] (both at the end of a hold) serve the same set-point.
+                        seed: int | None = None, plant=None) -> tuple[np.ndarray, tuple[int, int]]:
+    """References of the long run: a new level uniform in the class's set-point range every ``step_s``
+    samples, with the last hold at the same level as the hold that ends at ``drift_start_s``, so the inputs
+    at the two moments ``(drift_start_s - 1, length - 1)`` [samples] (both at the end of a hold) serve the
+    same set-point. (``step_s``, ``drift_start_s`` and ``length`` count samples: seconds for the evaporator.)
 
-    Returns ``(refs (n, length) [%], (t_a, t_b) [s])``.
+    Returns ``(refs (n, length), (k_a, k_b) [samples])``.
     """
+    plant = _plants.get(plant)
     check_int("n", n)
     step_s = check_int("step_s (hold of each level) [s]", step_s)
     length = check_int("length [samples]", length, 2 * step_s, MAX_EPISODE_S)
@@ -501,96 +538,111 @@ def long_run_references(n: int, *, length: int = 3600, step_s: int = 120, drift_
         raise ValueError(f"drift_start_s must be a multiple of step_s = {step_s} s and at most length - step_s = "
                          f"{length - step_s} s (a later hold must follow it); got {drift_start_s}")
     holds = -(-length // step_s)
-    levels = np.random.default_rng(seed).uniform(20.0, 25.0, (n, holds))
+    levels = np.random.default_rng(seed).uniform(*plant.setpoint_range, (n, holds))
     levels[:, -1] = levels[:, drift_start_s // step_s - 1]
     refs = np.repeat(levels, step_s, axis=1)[:, :length]
     return refs, (drift_start_s - 1, length - 1)
 
 
-def long_run(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, n_plants: int = 50, length: int = 3600,
-             step_s: int = 120, block_s: int = 600, warmup_s: int = 60, drift_start_s: int = 600,
-             perturbation: float = 0.05, seed: int = 4, noise: Noise | None = None,
+def long_run(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, plant=None, n_plants: int = 50,
+             length: int = 3600, step_s: int = 120, block_s: int = 600, warmup_s: int = 60, drift_start_s: int = 600,
+             perturbation: float | None = None, seed: int = 4, noise: Noise | None = None,
              **options) -> LongRunResult:
-    """One long closed loop per plant (default one hour, a new random step every 2 min, 50 plants at ±5 %,
-    noise-free): M-RMSE per ``block_s`` block, saturated share, the largest inputs after ``warmup_s``, the
-    input drift between two moments at the same set-point (:func:`long_run_references`), divergences."""
+    """One long closed loop per plant (default 3600 samples, a new random step every 120, 50 plants of the
+    class, noise-free; the evaporator's: one hour, every 2 min): M-RMSE per ``block_s`` block, saturated
+    share, the largest inputs after ``warmup_s``, the input drift between two moments at the same set-point
+    (:func:`long_run_references`), divergences. Times count samples."""
+    plant = _plants.get(plant)
     check_int("n_plants", n_plants)
     block_s = check_int("block_s [s]", block_s)
     warmup_s = check_int("warmup_s [s]", warmup_s, 0)
     refs, moments = long_run_references(n_plants, length=length, step_s=step_s, drift_start_s=drift_start_s,
-                                        seed=_sub_seed(seed, 2))
+                                        seed=_sub_seed(seed, 2), plant=plant)
     if warmup_s >= length or block_s > length:
         raise ValueError(f"warmup_s ({warmup_s} s) and block_s ({block_s} s) must be shorter than the run "
                          f"({length} s)")
-    plants = sample_plants(n_plants, perturbation, seed=_sub_seed(seed, 1))
+    plants = plant.sample_plants(n_plants, perturbation, seed=_sub_seed(seed, 1))
     res = compare(controllers, plants, refs, noise=noise, seed=seed, title="long run",
-                  settings={"perturbation": perturbation}, **options)
-    settings = {"n_plants": n_plants, "length": length, "step_s": step_s, "block_s": block_s,
-                "warmup_s": warmup_s, "drift_s": list(moments), "perturbation": perturbation, "seed": seed,
+                  settings={"perturbation": _perturbation_setting(plant, perturbation)}, **options)
+    settings = {"plant": plant.name, "n_plants": n_plants, "length": length, "step_s": step_s, "block_s": block_s,
+                "warmup_s": warmup_s, "drift_s": list(moments),
+                "perturbation": _perturbation_setting(plant, perturbation), "seed": seed,
                 "controllers": list(controllers)}
     return LongRunResult(comparison=res, settings=settings, notes=list(res.notes))
 
 
-def disturbance_scenarios(n_plants: int, *, length: int = 600, constants: Sequence[str] = FEED_DISTURBANCES,
+def disturbance_scenarios(n_plants: int, *, plant=None, length: int = 600, constants: Sequence[str] | None = None,
                           changes: Sequence[float] = DISTURBANCE_CHANGES, seed: int | None = None):
-    """The seeded episodes of the disturbance-rejection section.
+    """The seeded episodes of the disturbance-rejection section of a plant class.
 
-    Per plant: one step of every ``change`` in every constant (at a time uniform in [1/3, 1/2] of the
-    episode, X2 held at a set-point uniform in [20, 25] %); one mixed case (a random one of those steps,
-    and a reference step of ±[1, 3] % 10-20 % of the episode later); one hold with no disturbance.
+    Per plant: one step of every ``change`` (a share of the constant's largest step in the class) in every
+    disturbance constant (default the class's), at a sample uniform in [1/3, 1/2] of the episode, the output
+    held at a set-point uniform in the class's range; one mixed case (a random one of those steps, and a
+    reference step of ±[0.2, 0.6] × the set-point range 10-20 % of the episode later); one hold with no
+    disturbance.
 
-    Returns ``(rows, refs (E, length) [%], schedules)``: a dict per episode (``plant``, ``scenario``,
-    ``constant``, ``change``, ``disturbance time [s]``, ``set-point [%]``), the references and one
+    Returns ``(rows, refs (E, length), schedules)``: a dict per episode (``plant``, ``scenario``, ``constant``,
+    ``change`` (the relative step), ``disturbance time [s]``, ``set-point``), the references and one
     :class:`~ctxctrl.disturbances.DisturbanceSchedule` per episode (empty for a hold).
     """
+    cls = _plants.get(plant)
     check_int("n_plants", n_plants)
     length = check_int("length [samples]", length, MIN_DISTURBANCE_LENGTH, MAX_EPISODE_S)
-    constants, changes = tuple(constants), tuple(changes)
+    constants, changes = tuple(cls.disturbances if constants is None else constants), tuple(changes)
     if not constants or not changes:
-        raise ValueError("constants and changes must not be empty")
-    DisturbanceSchedule([(0.0, c, ch) for c in constants for ch in changes])  # names the bad row, if any
+        raise ValueError(f"constants and changes must not be empty (the {cls.name} names no disturbance constants)")
+    size = {c: cls.disturbance_sizes.get(c, 1.0) for c in constants}
+    DisturbanceSchedule([(0.0, c, ch * size[c]) for c in constants for ch in changes], plant=cls)  # names a bad row
+    lo, hi = cls.setpoint_range
     rng = np.random.default_rng(seed)
     rows, refs, schedules = [], [], []
     for p in range(n_plants):
-        cases = [("step", c, ch) for c in constants for ch in changes]
+        cases = [("step", c, ch * size[c]) for c in constants for ch in changes]
         cases.append(("mixed",) + cases[int(rng.integers(len(cases)))][1:])
         cases.append(("hold", "", 0.0))
         for scenario, constant, change in cases:
-            level = float(rng.uniform(20.0, 25.0))
+            level = float(rng.uniform(lo, hi))
             ref = np.full(length, level)
             t_d = 0 if scenario == "hold" else int(rng.integers(length // 3, length // 2 + 1))
             if scenario == "mixed":
                 t_r = t_d + int(rng.integers(length // 10, length // 5 + 1))
-                ref[t_r:] = np.clip(level + rng.choice([-1, 1]) * rng.uniform(1.0, 3.0), 20.0, 25.0)
+                ref[t_r:] = np.clip(level + rng.choice([-1, 1]) * rng.uniform(0.2, 0.6) * (hi - lo), lo, hi)
             rows.append({"plant": p, "scenario": scenario, "constant": constant or "none", "change": change,
-                         "disturbance time [s]": t_d, "set-point [%]": level})
+                         "disturbance time [s]": t_d * cls.ts, f"set-point [{cls.output.unit}]": level})
             refs.append(ref)
-            schedules.append(DisturbanceSchedule([] if scenario == "hold" else [(float(t_d), constant, change)]))
+            schedules.append(DisturbanceSchedule([] if scenario == "hold" else [(t_d * cls.ts, constant, change)],
+                                                 plant=cls))
     return rows, np.array(refs), schedules
 
 
-def disturbance_rejection(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, n_plants: int = 5,
-                          length: int = 600, constants: Sequence[str] = FEED_DISTURBANCES,
-                          changes: Sequence[float] = DISTURBANCE_CHANGES, perturbation: float = 0.05,
-                          seed: int = 5, noise: Noise | None = None, band_pct: float = 0.1, tail_s: int | None = None,
-                          **options) -> DisturbanceResult:
-    """Disturbance rejection (see :func:`disturbance_scenarios`) on ``n_plants`` plants of the ±5 % class,
+def disturbance_rejection(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, plant=None, n_plants: int = 5,
+                          length: int = 600, constants: Sequence[str] | None = None,
+                          changes: Sequence[float] = DISTURBANCE_CHANGES, perturbation: float | None = None,
+                          seed: int = 5, noise: Noise | None = None, band_pct: float | None = None,
+                          tail_s: int | None = None, **options) -> DisturbanceResult:
+    """Disturbance rejection (see :func:`disturbance_scenarios`) on ``n_plants`` plants of a class,
     noise-free by default: every controller on the same episodes, metrics against the set-point after
-    the disturbance (:class:`~ctxctrl.reports.DisturbanceResult`): settling to ±``band_pct`` [%], the steady
-    offset as the mean error over the last ``tail_s`` seconds (default 30 s, at most a third of the episode)."""
-    rows, refs, schedules = disturbance_scenarios(n_plants, length=length, constants=constants, changes=changes,
-                                                  seed=_sub_seed(seed, 2))
-    band_pct = check_number("band_pct (settling band) [%]", band_pct, 0, low_open=True)
+    the disturbance (:class:`~ctxctrl.reports.DisturbanceResult`): settling to ±``band_pct`` (output unit;
+    default a tenth of the class's ``e_scale``: 0.1 % for the evaporator), the steady offset as the mean error
+    over the last ``tail_s`` samples (default 30, at most a third of the episode)."""
+    cls = _plants.get(plant)
+    rows, refs, schedules = disturbance_scenarios(n_plants, plant=cls, length=length, constants=constants,
+                                                  changes=changes, seed=_sub_seed(seed, 2))
+    band_pct = 0.1 * cls.controller.e_scale if band_pct is None else band_pct
+    band_pct = check_number(f"band_pct (settling band) [{cls.output.unit}]", band_pct, 0, low_open=True)
     tail_s = min(30, length // 3) if tail_s is None else check_int("tail_s (window of the steady offset) [s]", tail_s)
     if tail_s > length // 3:
         raise ValueError(f"tail_s must be at most a third of the episode ({length // 3} s); got {tail_s}")
-    base = sample_plants(n_plants, perturbation, seed=_sub_seed(seed, 1))
+    base = cls.sample_plants(n_plants, perturbation, seed=_sub_seed(seed, 1))
     index = np.array([r["plant"] for r in rows])
-    plants = PlantBatch(base.theta[index])
+    plants = PlantBatch(base.theta[index], cls)
     res = compare(controllers, plants, refs, noise=noise, seed=seed, title="disturbance rejection",
-                  settings={"perturbation": perturbation}, disturbances=schedules, **options)
-    settings = {"n_plants": n_plants, "length": length, "constants": list(constants), "changes": list(changes),
-                "perturbation": perturbation, "seed": seed, "band_pct": float(band_pct), "tail_s": tail_s,
+                  settings={"perturbation": _perturbation_setting(cls, perturbation)}, disturbances=schedules,
+                  **options)
+    settings = {"plant": cls.name, "n_plants": n_plants, "length": length,
+                "constants": list(cls.disturbances if constants is None else constants), "changes": list(changes),
+                "perturbation": _perturbation_setting(cls, perturbation), "seed": seed, "band_pct": float(band_pct),
+                "tail_s": tail_s,
                 "controllers": list(controllers)}
     return DisturbanceResult(comparison=res, scenarios=rows, settings=settings, notes=list(res.notes))
 
@@ -614,7 +666,10 @@ SECTION_CONTROLLERS = {
 
 def configure_parser(parser) -> None:
     """Arguments of ``ctxctrl evaluate``."""
-    parser.add_argument("--out", default="results/evaluate", help="output folder (JSON, CSV, HTML)")
+    parser.add_argument("--plant", default=None,
+                        help="plant class to evaluate (`ctxctrl plants` lists them; default the evaporator)")
+    parser.add_argument("--out", default=None,
+                        help="output folder (JSON, CSV, HTML); default results/evaluate/<plant class>")
     parser.add_argument("--sections", default=",".join(SECTIONS),
                         help=f"comma-separated subset of {', '.join(SECTIONS)}")
     parser.add_argument("--controllers", default=None,
@@ -625,22 +680,25 @@ def configure_parser(parser) -> None:
     parser.add_argument("--paper-plants", type=int, default=20, help="plants of the paper protocol")
     parser.add_argument("--noise-free-plants", type=int, default=100, help="plants of the noise-free comparison")
     parser.add_argument("--robustness-plants", type=int, default=50, help="plants per perturbation level")
-    parser.add_argument("--levels", default=",".join(f"{v * 100:g}" for v in ROBUSTNESS_LEVELS),
-                        help="perturbation levels of the robustness map [± %%], comma-separated")
+    parser.add_argument("--levels", default=None,
+                        help="perturbation levels of the robustness map [± %%, the widest constant's], comma-"
+                             "separated; default " + ",".join(f"{v * 100:g}" for v in ROBUSTNESS_LEVELS)
+                             + " scaled to the class's widest level (the evaporator's: as given)")
     parser.add_argument("--length", type=int, default=100,
-                        help="episode length [samples of 1 s] of paper, noise-free, robustness and noise-sweep")
+                        help="episode length [samples] of paper, noise-free, robustness and noise-sweep")
     parser.add_argument("--noise-levels", default=",".join(f"{v:g}" for v in NOISE_LEVELS),
-                        help="noise sweep: multiples of the paper's variances (0.1 / 0.1), comma-separated")
+                        help="noise sweep: multiples of the class's noise variances (the evaporator's: the "
+                             "paper's 0.1 / 0.1), comma-separated")
     parser.add_argument("--noise-plants", type=int, default=20, help="plants of the noise sweep")
     parser.add_argument("--long-plants", type=int, default=50, help="plants of the long run")
-    parser.add_argument("--long-length", type=int, default=3600, help="long run length [samples of 1 s]")
-    parser.add_argument("--long-step", type=int, default=120, help="long run: hold of each reference level [s]")
-    parser.add_argument("--long-block", type=int, default=600, help="long run: block of the M-RMSE table [s]")
+    parser.add_argument("--long-length", type=int, default=3600, help="long run length [samples]")
+    parser.add_argument("--long-step", type=int, default=120, help="long run: hold of each reference level [samples]")
+    parser.add_argument("--long-block", type=int, default=600, help="long run: block of the M-RMSE table [samples]")
     parser.add_argument("--drift-start", type=int, default=600,
-                        help="long run: first moment of the input drift [s] (a multiple of --long-step)")
+                        help="long run: first moment of the input drift [samples] (a multiple of --long-step)")
     parser.add_argument("--disturbance-plants", type=int, default=5, help="plants of the disturbance section")
     parser.add_argument("--disturbance-length", type=int, default=600,
-                        help=f"disturbance episode length [samples of 1 s], >= {MIN_DISTURBANCE_LENGTH}")
+                        help=f"disturbance episode length [samples], >= {MIN_DISTURBANCE_LENGTH}")
     parser.add_argument("--workers", type=int, default=None,
                         help=f"NMPC worker processes (default min(2, cpu count) = {default_workers()})")
     parser.add_argument("--contextual", default=None, help="checkpoint of the contextual controller")
@@ -662,6 +720,9 @@ def _check_args(args) -> dict:
     loads. Returns the parsed pieces; ValueError naming the argument otherwise."""
     from .controllers.contextual import check_device
 
+    plant = _plants.get(args.plant)
+    if args.out is None:
+        args.out = f"results/evaluate/{plant.name}"
     sections = _split(args.sections)
     bad = [s for s in sections if s not in SECTIONS]
     if bad or not sections:
@@ -675,10 +736,10 @@ def _check_args(args) -> dict:
     per_section = {s: list(chosen or SECTION_CONTROLLERS[s]) for s in sections}
     controllers = list(dict.fromkeys(n for s in sections for n in per_section[s]))
     try:
-        levels = [float(v) / 100 for v in _split(args.levels)]
+        levels = None if args.levels is None else [float(v) / 100 for v in _split(args.levels)]
     except ValueError:
         raise ValueError(f"--levels must be numbers in % separated by commas; got {args.levels!r}") from None
-    if "robustness" in sections:
+    if "robustness" in sections and levels is not None:
         try:
             check_levels(levels)
         except ValueError:
@@ -720,15 +781,15 @@ def _check_args(args) -> dict:
     check_device(args.device)  # a bad --device is an error, not a skipped controller
     contextual = None
     if "contextual" in controllers:
-        ctrl, note = contextual_status(args.contextual, args.device)
+        ctrl, note = contextual_status(args.contextual, args.device, plant=plant)
         if ctrl is None and args.contextual is not None:
             raise ValueError(f"--contextual {args.contextual}: {note.split(': ', 1)[-1]}; nothing was written")
         if ctrl is None and controllers == ["contextual"]:
             raise ValueError(f"no controller to run: {note}")
         contextual = note or None
     evalfolder.check_out(args.out)  # a foreign, linked or shipped --out is refused before any work
-    return {"sections": sections, "controllers": controllers, "per_section": per_section, "levels": levels,
-            "noise_levels": noise_levels, "contextual_note": contextual}
+    return {"plant": plant, "sections": sections, "controllers": controllers, "per_section": per_section,
+            "levels": levels, "noise_levels": noise_levels, "contextual_note": contextual}
 
 
 def _run_section(section: str, args, checked: dict, common: dict, progress, folder: Path):
@@ -761,10 +822,12 @@ def _section_text(res) -> str:
     text = res.markdown()
     if getattr(res, "identification", None) is not None:
         s = res.identification.summary()
-        text += (f"\n\nidentification ({s['plants']} plants): fresh-data RMSE {s['fresh RMSE pooled [%]']:.4f} % "
-                 f"(paper {s['paper fresh RMSE [%]']}), noise-free prediction RMSE "
-                 f"{s['fresh RMSE noise-free pooled [%]']:.4f} % (nominal model "
-                 f"{s['nominal model fresh RMSE noise-free pooled [%]']:.4f} %)")
+        u = res.unit
+        paper = s.get(f"paper fresh RMSE [{u}]")
+        text += (f"\n\nidentification ({s['plants']} plants): fresh-data RMSE {s[f'fresh RMSE pooled [{u}]']:.4g} {u}"
+                 + ("" if paper is None else f" (paper {paper})") + ", noise-free prediction RMSE "
+                 f"{s[f'fresh RMSE noise-free pooled [{u}]']:.4g} {u} (nominal model "
+                 f"{s[f'nominal model fresh RMSE noise-free pooled [{u}]']:.4g} {u})")
     return text
 
 
@@ -781,8 +844,8 @@ def run(args) -> int:
     checked = _check_args(args)
     if checked["contextual_note"]:
         print(f"note: {checked['contextual_note']}")
-    common = dict(workers=args.workers, contextual_path=args.contextual, contextual_device=args.device,
-                  length=args.length,
+    common = dict(plant=checked["plant"], workers=args.workers, contextual_path=args.contextual,
+                  contextual_device=args.device, length=args.length,
                   nmpc_options={"state_estimate": args.state_estimate, **({"preview": True} if args.preview else {})})
 
     def progress(fraction, message):

@@ -32,7 +32,7 @@ from .files import atomic_write_group, check_target, read_json
 from .model import DeployableStep
 
 __all__ = ["export_onnx", "export_package", "initial_onnx_state", "buffer_shape", "configure_parser", "run",
-           "INPUT_NAMES", "OUTPUT_NAMES", "EXPORT_FORMATS", "check_export"]
+           "INPUT_NAMES", "OUTPUT_NAMES", "EXPORT_FORMATS", "check_export", "onnx_session", "ONNX_OPSET"]
 
 INPUT_NAMES = ["e", "u_prev", "u_init", "keys", "values", "pid_sum", "pid_prev", "pid_origin", "t"]
 OUTPUT_NAMES = ["u", "keys_next", "values_next", "pid_sum_next", "pid_prev_next", "pid_origin_next"]
@@ -47,10 +47,11 @@ def initial_onnx_state(meta: dict, u_init) -> dict:
     """numpy inputs of the first sample (batch 1) for the exported step, from the export's ``.json`` meta
     (all but ``e``, the error of each sample)."""
     shape = meta["buffer_shape"]
-    u_init = np.asarray(u_init, dtype=np.float32).reshape(1, 2)
+    u_init = np.asarray(u_init, dtype=np.float32).reshape(1, -1)
+    n_u = u_init.shape[1]
     return {"u_prev": u_init.copy(), "u_init": u_init, "keys": np.zeros(shape, np.float32),
             "values": np.zeros(shape, np.float32), "pid_sum": np.zeros((1, 1), np.float32),
-            "pid_prev": np.full((1, 2), np.nan, np.float32), "pid_origin": np.full((1, 2), np.nan, np.float32),
+            "pid_prev": np.full((1, n_u), np.nan, np.float32), "pid_origin": np.full((1, n_u), np.nan, np.float32),
             "t": np.array(0, np.int64)}
 
 
@@ -104,10 +105,45 @@ def _write_pair(out: Path, graph: bytes, info: dict) -> None:
 
 def _export_info(checkpoint, model, meta, fmt: str) -> dict:
     c = model.config
-    return {"format": fmt, "checkpoint": str(checkpoint or "shipped"), "inputs": INPUT_NAMES,
-            "outputs": OUTPUT_NAMES, "buffer_shape": buffer_shape(c),
-            "units": {"e": "% (r - y)", "u": "[P100 kPa, F200 kg/min], before saturation to [0, 400]"},
+    cls = c.plant_class
+    inputs = ", ".join(f"{s.name} {s.unit}" for s in cls.inputs)
+    ranges = ", ".join(f"{s.name} in [{s.low:g}, {s.high:g}] {s.unit}" for s in cls.inputs)
+    return {"format": fmt, "checkpoint": str(checkpoint or "shipped"), "plant": cls.signal_layout(),
+            "inputs": INPUT_NAMES, "outputs": OUTPUT_NAMES, "buffer_shape": buffer_shape(c),
+            "units": {"e": f"{cls.output.unit} (r - y)", "u": f"[{inputs}], before saturation to {ranges}"},
             "config": c.to_dict(), "meta": meta}
+
+
+ONNX_OPSET = 17  #: the exported graph's opset
+
+
+def _lean_index_copy(g, data, dim, index, source):
+    """ONNX for ``data.index_copy(dim, index, source)`` with one index (the KV ring buffers' write): a
+    ``Where`` over a constant position grid instead of the default ``ScatterElements`` with an expanded
+    index tensor, which ONNX Runtime runs element by element over the whole buffer (40 % of a step)."""
+    from torch.onnx import symbolic_helper
+
+    dim = symbolic_helper._get_const(dim, "i", "dim")
+    sizes = symbolic_helper._get_tensor_sizes(data)
+    shape = [1] * len(sizes)
+    shape[dim] = sizes[dim]
+    positions = g.op("Constant", value_t=torch.arange(sizes[dim], dtype=torch.int64).reshape(shape))
+    return g.op("Where", g.op("Equal", positions, index), source, data)
+
+
+def onnx_session(path, threads: int = 1):
+    """An ONNX Runtime session for the exported step as it is meant to run: one intra-op thread (a batch-1
+    step is ~300 tiny kernels; more threads only add hand-offs, and on a busy machine spin-waits), sequential
+    execution and every graph optimisation (``ORT_ENABLE_ALL``). The README's standalone example uses the
+    same settings."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
 
 def export_onnx(checkpoint, out) -> Path:
@@ -119,9 +155,13 @@ def export_onnx(checkpoint, out) -> Path:
     model = model.float().eval()
     example = example_inputs(model, torch.tensor([model.config.u_nominal]), standalone=True)  # the traced sample
     graph = io.BytesIO()
-    with torch.no_grad():
-        torch.onnx.export(DeployableStep(model, standalone=True), example, graph, input_names=INPUT_NAMES,
-                          output_names=OUTPUT_NAMES, dynamo=False)
+    torch.onnx.register_custom_op_symbolic("aten::index_copy", _lean_index_copy, ONNX_OPSET)
+    try:
+        with torch.no_grad():
+            torch.onnx.export(DeployableStep(model, standalone=True), example, graph, input_names=INPUT_NAMES,
+                              output_names=OUTPUT_NAMES, dynamo=False, opset_version=ONNX_OPSET)
+    finally:
+        torch.onnx.unregister_custom_op_symbolic("aten::index_copy", ONNX_OPSET)
     _write_pair(out, graph.getvalue(), info)
     return out
 

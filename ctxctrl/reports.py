@@ -20,7 +20,8 @@ import numpy as np
 
 from .evalfolder import FILE_SUFFIXES
 from .files import atomic_write_frame, atomic_write_text
-from .plant import PlantBatch
+from .plants import PlantBatch
+from .results import metric_column
 from .results import comparison_figure, metrics_frame, style_figure
 from .settings import check_int
 
@@ -91,6 +92,16 @@ class ComparisonResult:
     identification: object = None         #: IdentificationResult of the nmpc-id controllers, if any
     notes: list = field(default_factory=list)  #: e.g. why the contextual controller was skipped
 
+    @property
+    def plant(self):
+        """The plant class of the episodes."""
+        return self.plants.plant
+
+    @property
+    def unit(self) -> str:
+        """The unit of the output and of the matching errors."""
+        return self.plants.plant.output.unit
+
     @_built_once
     def metrics_frame(self):
         """Per-episode metrics of every controller (M-RMSE, ε, infeasible solves, time per step)."""
@@ -105,12 +116,12 @@ class ComparisonResult:
 
     @_built_once
     def summary_frame(self):
-        """One row per controller: mean / median / std of M-RMSE and ε [%] over the episodes that did not
+        """One row per controller: mean / median / std of M-RMSE and ε (output unit) over the episodes that did not
         diverge, the number that diverged (plant left its physical range), infeasible solves (total and
         episodes with any), mean time per control step [ms]."""
         import pandas as pd
 
-        rows = []
+        rows, u = [], self.unit
         for name, t in self.trajectories.items():
             ok = ~t.diverged
             m, e = t.m_rmse[ok], t.matching_error[ok]
@@ -118,9 +129,9 @@ class ComparisonResult:
                 m = e = np.array([np.nan])
             inf = np.asarray(t.episode_info.get("infeasible solves", np.full(t.batch_size, np.nan)), float)
             rows.append({"controller": name, "episodes": t.batch_size,
-                         "M-RMSE mean [%]": float(np.mean(m)), "M-RMSE median [%]": float(np.median(m)),
-                         "M-RMSE std [%]": float(np.std(m)), "ε mean [%]": float(np.mean(e)),
-                         "ε median [%]": float(np.median(e)), "diverged": int(t.diverged.sum()),
+                         f"M-RMSE mean [{u}]": float(np.mean(m)), f"M-RMSE median [{u}]": float(np.median(m)),
+                         f"M-RMSE std [{u}]": float(np.std(m)), f"ε mean [{u}]": float(np.mean(e)),
+                         f"ε median [{u}]": float(np.median(e)), "diverged": int(t.diverged.sum()),
                          "infeasible solves": float(np.nansum(inf)) if np.any(np.isfinite(inf)) else np.nan,
                          "episodes with infeasible": int(np.sum(inf > 0)) if np.any(np.isfinite(inf)) else np.nan,
                          "time per step [ms]": t.step_time_ms})
@@ -153,7 +164,7 @@ class ComparisonResult:
                              f"the {SWITCH_ON_S}-s switch-on must lie inside them")
         windows = [f"M-RMSE from {start} s median [%]" for start in starts]
         first, share = "abs(y - y_d) at 1 s median [%]", f"squared error in the first {SWITCH_ON_S} s [share]"
-        rows = []
+        rows, u = [], self.unit
         for name, t in self.trajectories.items():
             ok = ~t.diverged
             row = dict.fromkeys(["controller", *windows, first, share], np.nan) | {"controller": name}
@@ -171,16 +182,18 @@ class ComparisonResult:
         text = markdown_table(self.summary_frame())
         return text + "".join(f"\n\n_{note}_" for note in self.notes)
 
-    def boxplot_figure(self, metric: str = "ε [%]"):
-        """Boxplots of a per-episode metric per controller (paper Fig. 4 uses ε)."""
+    def boxplot_figure(self, metric: str | None = None):
+        """Boxplots of a per-episode metric per controller (default ε, as the paper's Fig. 4)."""
         import plotly.graph_objects as go
 
+        metric = metric_column("ε", self.plant) if metric is None else metric
         frame = self.metrics_frame()
         if not self.trajectories:
             raise ValueError(f"{self.title}: no controller ran, nothing to plot"
                              + "".join(f"; {note}" for note in self.notes))
         if metric not in frame:
-            raise ValueError(f"metric must be one of 'ε [%]', 'M-RMSE [%]'; got {metric!r}")
+            raise ValueError(f"metric must be one of {metric_column('ε', self.plant)!r}, "
+                             f"{metric_column('M-RMSE', self.plant)!r}; got {metric!r}")
         fig = go.Figure()
         for name, group in frame.groupby("controller", sort=False):
             fig.add_box(y=group[metric].replace(np.inf, np.nan), name=name, boxpoints="all", jitter=0.3)
@@ -198,10 +211,10 @@ class ComparisonResult:
         for row, ep in enumerate(eps, start=1):
             sub = comparison_figure(list(self.trajectories.values()), episodes=[ep])
             for trace in sub.data:
-                if trace.yaxis in (None, "y"):  # the X2 panel of comparison_figure
+                if trace.yaxis in (None, "y"):  # the output panel of comparison_figure
                     trace.showlegend = row == 1
                     fig.add_trace(trace, row=row, col=1)
-            fig.update_yaxes(title_text="X2 [%]", row=row, col=1)
+            fig.update_yaxes(title_text=self.plant.output.column, row=row, col=1)
         fig.update_xaxes(title_text="time [s]", row=len(eps), col=1)
         fig.update_layout(title=f"{self.title}: responses", height=260 * len(eps) + 120)
         return fig
@@ -212,6 +225,7 @@ class ComparisonResult:
         from plotly.subplots import make_subplots
 
         names = list(self.trajectories)
+        y = self.plant.output.name
         fig = make_subplots(rows=len(names), cols=1, shared_xaxes=True, vertical_spacing=0.04,
                             subplot_titles=names)
         for row, name in enumerate(names, start=1):
@@ -221,14 +235,14 @@ class ComparisonResult:
             first = row == 1
             fig.add_scatter(x=np.concatenate([ts, ts[::-1]]), y=np.concatenate([mean + std, (mean - std)[::-1]]),
                             fill="toself", fillcolor="rgba(31,119,180,0.2)", line=dict(width=0),
-                            name="X2 ± std", legendgroup="band", showlegend=first, row=row, col=1)
-            fig.add_scatter(x=ts, y=mean, name="X2 mean", legendgroup="mean", showlegend=first,
+                            name=f"{y} ± std", legendgroup="band", showlegend=first, row=row, col=1)
+            fig.add_scatter(x=ts, y=mean, name=f"{y} mean", legendgroup="mean", showlegend=first,
                             line=dict(color="#1f77b4"), row=row, col=1)
             fig.add_scatter(x=ts, y=t.y_d.mean(0), name="y_d mean", legendgroup="yd", showlegend=first,
                             line=dict(color="gray", dash="dash"), row=row, col=1)
             fig.add_scatter(x=ts, y=t.r.mean(0), name="r mean", legendgroup="r", showlegend=first,
                             line=dict(color="black", dash="dot", shape="hv", width=1), row=row, col=1)
-            fig.update_yaxes(title_text="X2 [%]", row=row, col=1)
+            fig.update_yaxes(title_text=self.plant.output.column, row=row, col=1)
         fig.update_xaxes(title_text="time [s]", row=len(names), col=1)
         fig.update_layout(title=f"{self.title}: mean ± std over {len(self.plants)} episodes",
                           height=230 * len(names) + 120)
@@ -289,6 +303,11 @@ class _SweepResult:
     figure_title = "M-RMSE vs level"
     default_prefix = "sweep"
 
+    @property
+    def _metric(self) -> str:
+        """The M-RMSE column, with the class's output unit."""
+        return metric_column("M-RMSE", self.results[0].plant if self.results else None)
+
     @_built_once
     def to_frame(self):
         """Per-episode metrics with a column for the level."""
@@ -303,8 +322,8 @@ class _SweepResult:
 
     @_built_once
     def summary_frame(self, statistic: str = "median"):
-        """Rows = levels, columns = controllers; values: ``"median"`` M-RMSE [%] over all
-        episodes (a diverged one counts as inf), ``"mean"`` M-RMSE [%] over the episodes that did not
+        """Rows = levels, columns = controllers; values: ``"median"`` M-RMSE over all
+        episodes (a diverged one counts as inf), ``"mean"`` M-RMSE over the episodes that did not
         diverge, or ``"diverged"``, the number of episodes whose plant left its physical range."""
         if statistic not in ("mean", "median", "diverged"):
             raise ValueError(f"statistic must be 'mean', 'median' or 'diverged'; got {statistic!r}")
@@ -316,14 +335,14 @@ class _SweepResult:
             return table.reset_index()
         if statistic == "mean":  # over episodes that stayed physical; see the "diverged" table
             frame = frame[~frame["diverged"].astype(bool)]
-        table = frame.pivot_table(index=self.level_column, columns="controller", values="M-RMSE [%]",
+        table = frame.pivot_table(index=self.level_column, columns="controller", values=self._metric,
                                   aggfunc=statistic, sort=False)
         table.columns.name = None
         return table.reset_index()
 
     def markdown(self) -> str:
-        text = "M-RMSE median [%] (all episodes)\n\n" + markdown_table(self.summary_frame("median"))
-        text += "\n\nM-RMSE mean [%] (episodes that did not diverge)\n\n" + markdown_table(self.summary_frame("mean"))
+        text = f"{self._metric} median (all episodes)\n\n" + markdown_table(self.summary_frame("median"))
+        text += f"\n\n{self._metric} mean (episodes that did not diverge)\n\n" + markdown_table(self.summary_frame("mean"))
         text += "\n\ndiverged episodes (plant left its physical range)\n\n" + markdown_table(self.summary_frame("diverged"))
         return text + "".join(f"\n\n_{note}_" for note in self.notes)
 
@@ -337,14 +356,14 @@ class _SweepResult:
         frame = self.to_frame()
         fig = go.Figure()
         for name, g in frame.groupby("controller", sort=False):
-            stats = g.groupby(self.level_column)["M-RMSE [%]"]
+            stats = g.groupby(self.level_column)[self._metric]
             med, q1, q3 = stats.median(), stats.quantile(0.25), stats.quantile(0.75)
             fig.add_scatter(x=med.index, y=med.values, name=name, mode="lines+markers",
                             error_y=dict(type="data", symmetric=False, array=(q3 - med).values,
                                          arrayminus=(med - q1).values))
         self._decorate(fig)
         fig.update_layout(title=self.figure_title, xaxis_title=self.level_column,
-                          yaxis_title="M-RMSE [%] (median, IQR)", yaxis_type="log")
+                          yaxis_title=f"{self._metric} (median, IQR)", yaxis_type="log")
         return fig
 
     def to_dict(self) -> dict:
@@ -389,24 +408,25 @@ class RobustnessResult(_SweepResult):
     level_column = "perturbation [%]"
     level_scale = 100.0
     title = "robustness map"
-    figure_title = "robustness: M-RMSE vs perturbation of the 19 constants"
+    figure_title = "robustness: M-RMSE vs perturbation of the constants (the widest constant's level)"
     default_prefix = "robustness"
 
     def _decorate(self, fig) -> None:
-        fig.add_vline(x=5, line_dash="dot", annotation_text="training class ±5 %")
+        widest = float(self.results[0].plant.perturbation_levels.max()) * 100 if self.results else 0.0
+        fig.add_vline(x=widest, line_dash="dot", annotation_text=f"training class ±{widest:g} %")
 
 
 class NoiseSweepResult(_SweepResult):
     """Error of each controller vs the noise level (one comparison per level; ``levels`` are multiples of
-    the paper's variances, process 0.1 and measurement 0.1: 1.0 = the paper's noise)."""
+    the class's noise variances, 1.0 = its test noise: for the evaporator the paper's 0.1 / 0.1)."""
 
-    level_column = "noise [× paper variances]"
+    level_column = "noise [× class variances]"
     title = "noise-level sweep"
-    figure_title = "noise sweep: M-RMSE vs noise level (× the paper's variances 0.1 / 0.1)"
+    figure_title = "noise sweep: M-RMSE vs noise level (× the class's test noise variances)"
     default_prefix = "noise_sweep"
 
     def _decorate(self, fig) -> None:
-        fig.add_vline(x=1, line_dash="dot", annotation_text="paper's noise")
+        fig.add_vline(x=1, line_dash="dot", annotation_text="the class's test noise")
         fig.update_layout(yaxis_type="linear")
 
 
@@ -452,16 +472,17 @@ class LongRunResult:
         import pandas as pd
 
         warm, (ta, tb) = int(self.settings["warmup_s"]), (int(t) for t in self.settings["drift_s"])
+        cls = self.comparison.plant
         frames = []
         for name, t in self.comparison.trajectories.items():
             cols = {"controller": [name] * t.batch_size, "episode": np.arange(t.batch_size)}
             for a, b in self._blocks(t.time_s.shape[0]):
-                cols[f"M-RMSE {a}-{b} s [%]"] = t.window_m_rmse(a, b)
+                cols[f"M-RMSE {a}-{b} s [{cls.output.unit}]"] = t.window_m_rmse(a, b)
             cols["saturated samples [%]"] = 100 * t.saturated.any(axis=2).mean(axis=1)
-            cols["max P100 after warm-up [kPa]"] = np.nanmax(t.u[:, warm:, 0], axis=1)
-            cols["max F200 after warm-up [kg/min]"] = np.nanmax(t.u[:, warm:, 1], axis=1)
-            cols["P100 drift [kPa]"] = np.abs(t.u[:, tb, 0] - t.u[:, ta, 0])
-            cols["F200 drift [kg/min]"] = np.abs(t.u[:, tb, 1] - t.u[:, ta, 1])
+            for j, sig in enumerate(cls.inputs):
+                cols[f"max {sig.name} after warm-up [{sig.unit}]"] = np.nanmax(t.u[:, warm:, j], axis=1)
+            for j, sig in enumerate(cls.inputs):
+                cols[f"{sig.name} drift [{sig.unit}]"] = np.abs(t.u[:, tb, j] - t.u[:, ta, j])
             cols["diverged"] = t.diverged
             frames.append(pd.DataFrame(cols))
         return pd.concat(frames, ignore_index=True)
@@ -476,25 +497,29 @@ class LongRunResult:
         share of saturated samples [%], largest P100 / F200 after the warm-up (over all episodes),
         median and max drift per input, diverged episodes."""
         frame, blocks = self.to_frame(), self.block_columns()
-        cols = {f"{c[:-4]} median [%]": (c, "median") for c in blocks}
-        cols.update({"saturated samples mean [%]": ("saturated samples [%]", "mean"),
-                     "max P100 after warm-up [kPa]": ("max P100 after warm-up [kPa]", "max"),
-                     "max F200 after warm-up [kg/min]": ("max F200 after warm-up [kg/min]", "max"),
-                     "P100 drift median [kPa]": ("P100 drift [kPa]", "median"),
-                     "P100 drift max [kPa]": ("P100 drift [kPa]", "max"),
-                     "F200 drift median [kg/min]": ("F200 drift [kg/min]", "median"),
-                     "F200 drift max [kg/min]": ("F200 drift [kg/min]", "max"),
-                     "diverged": ("diverged", "sum")})
+        cls = self.comparison.plant
+        unit = f" [{cls.output.unit}]"
+        cols = {f"{c[:-len(unit)]} median{unit}": (c, "median") for c in blocks}
+        cols["saturated samples mean [%]"] = ("saturated samples [%]", "mean")
+        for sig in cls.inputs:
+            key = f"max {sig.name} after warm-up [{sig.unit}]"
+            cols[key] = (key, "max")
+        for sig in cls.inputs:
+            for stat in ("median", "max"):
+                cols[f"{sig.name} drift {stat} [{sig.unit}]"] = (f"{sig.name} drift [{sig.unit}]", stat)
+        cols["diverged"] = ("diverged", "sum")
         out = _summary_rows(frame, cols)
-        med = [f"{c[:-4]} median [%]" for c in blocks]
+        med = [f"{c[:-len(unit)]} median{unit}" for c in blocks]
         out.insert(2 + len(med), "worst / first block", out[med].max(axis=1) / out[med[0]])
         return out
 
     def markdown(self) -> str:
         s = self.settings
-        text = (f"{s.get('n_plants')} plants ±{s.get('perturbation', 0) * 100:g} %, {s.get('length')} s, a new step "
-                f"every {s.get('step_s')} s; drift between {s['drift_s'][0]} s and {s['drift_s'][1]} s "
-                f"(same set-point); largest input after {s['warmup_s']} s\n\n")
+        p = s.get("perturbation", 0)
+        p = f"±{p * 100:g} %" if isinstance(p, (int, float)) else p
+        text = (f"{s.get('n_plants')} plants ({p}), {s.get('length')} samples, a new step "
+                f"every {s.get('step_s')} samples; drift between samples {s['drift_s'][0]} and {s['drift_s'][1]} "
+                f"(same set-point); largest input after {s['warmup_s']} samples\n\n")
         text += markdown_table(self.summary_frame())
         return text + "".join(f"\n\n_{note}_" for note in self.notes)
 
@@ -505,24 +530,27 @@ class LongRunResult:
         frame, blocks = self.to_frame(), self.block_columns()
         fig = go.Figure()
         for name, g in frame.groupby("controller", sort=False):
-            fig.add_scatter(x=[c[7:-4] for c in blocks], y=[g[c].median() for c in blocks], name=name,
-                            mode="lines+markers")
+            fig.add_scatter(x=[c[7:c.rindex(" [")] for c in blocks], y=[g[c].median() for c in blocks],
+                            name=name, mode="lines+markers")
         fig.update_layout(title="long run: M-RMSE per block (median over plants)", xaxis_title="block",
-                          yaxis_title="M-RMSE [%]")
+                          yaxis_title=metric_column("M-RMSE", self.comparison.plant))
         return fig
 
     def input_figure(self):
         """Median and range over plants of both inputs vs time, per controller (shows drift)."""
         from plotly.subplots import make_subplots
 
-        fig = make_subplots(rows=2, cols=1, shared_xaxes=True, subplot_titles=("P100 [kPa]", "F200 [kg/min]"))
+        cls = self.comparison.plant
+        fig = make_subplots(rows=cls.n_inputs, cols=1, shared_xaxes=True,
+                            subplot_titles=tuple(sig.column for sig in cls.inputs))
         for i, (name, t) in enumerate(self.comparison.trajectories.items()):
-            for j in range(2):
+            for j in range(cls.n_inputs):
                 fig.add_scatter(x=t.time_s, y=np.nanmedian(t.u[:, :, j], axis=0), name=f"{name} median",
                                 legendgroup=name, showlegend=j == 0, row=j + 1, col=1)
                 fig.add_scatter(x=t.time_s, y=np.nanmax(t.u[:, :, j], axis=0), name=f"{name} max",
                                 legendgroup=name, showlegend=j == 0, line=dict(dash="dot"), row=j + 1, col=1)
-        fig.update_layout(title="long run: inputs over time (median and max over plants)", xaxis2_title="time [s]")
+        fig.update_layout(title="long run: inputs over time (median and max over plants)")
+        fig.update_xaxes(title_text="time [s]", row=cls.n_inputs, col=1)
         return fig
 
     def to_dict(self) -> dict:
@@ -561,6 +589,7 @@ class DisturbanceResult:
         """Per episode: the scenario, M-RMSE against the set-point after the disturbance [%], integrated
         absolute error [%·s], peak deviation [%], settling time to ±band [s] (inf: not settled at the
         end), steady offset at the end [%] (|mean error| over the last ``tail_s``), diverged."""
+        u = self.comparison.unit
         import pandas as pd
 
         band, tail = float(self.settings["band_pct"]), int(self.settings["tail_s"])
@@ -569,7 +598,7 @@ class DisturbanceResult:
         for name, t in self.comparison.trajectories.items():
             e = t.r - t.y_true  # (B, N) [%], NaN after a divergence
             n = e.shape[1]
-            k0 = scen["disturbance time [s]"].to_numpy().astype(int)
+            k0 = np.round(scen["disturbance time [s]"].to_numpy() / t.plant.ts).astype(int)
             after = np.arange(n)[None, :] >= k0[:, None]
             err = np.where(after, e, np.nan)
             outside = after & ~(np.abs(e) <= band)  # NaN counts as outside
@@ -579,13 +608,13 @@ class DisturbanceResult:
             f = scen.copy()
             f.insert(0, "controller", name)
             f.insert(1, "episode", np.arange(t.batch_size))
-            f["M-RMSE after disturbance [%]"] = np.sqrt(np.nanmean(err ** 2, axis=1))
-            f["IAE [%·s]"] = np.nansum(np.abs(err), axis=1)
-            f["peak deviation [%]"] = np.nanmax(np.abs(err), axis=1)
+            f[f"M-RMSE after disturbance [{u}]"] = np.sqrt(np.nanmean(err ** 2, axis=1))
+            f[f"IAE [{u}·s]"] = np.nansum(np.abs(err), axis=1)
+            f[f"peak deviation [{u}]"] = np.nanmax(np.abs(err), axis=1)
             f["settling time [s]"] = settle
-            f["steady offset [%]"] = np.abs(np.mean(e[:, n - tail:], axis=1))
+            f[f"steady offset [{u}]"] = np.abs(np.mean(e[:, n - tail:], axis=1))
             f["diverged"] = t.diverged
-            for col in ("M-RMSE after disturbance [%]", "IAE [%·s]", "peak deviation [%]", "steady offset [%]"):
+            for col in (f"M-RMSE after disturbance [{u}]", f"IAE [{u}·s]", f"peak deviation [{u}]", f"steady offset [{u}]"):
                 f[col] = np.where(t.diverged, np.inf, f[col])
             frames.append(f)
         return pd.concat(frames, ignore_index=True)
@@ -595,54 +624,61 @@ class DisturbanceResult:
         """One row per controller (disturbed episodes: steps and mixed): median M-RMSE after the
         disturbance, median and mean IAE, median peak, median settling time, median and max steady
         offset, and the largest offset of the undisturbed holds; diverged episodes."""
+        u = self.comparison.unit
         import pandas as pd
 
         frame = self.to_frame()
         dist = frame[frame["scenario"] != "hold"]
         rows = _summary_rows(dist, {
-            "M-RMSE after disturbance median [%]": ("M-RMSE after disturbance [%]", "median"),
-            "IAE median [%·s]": ("IAE [%·s]", "median"), "IAE mean [%·s]": ("IAE [%·s]", "mean"),
-            "peak deviation median [%]": ("peak deviation [%]", "median"),
+            f"M-RMSE after disturbance median [{u}]": (f"M-RMSE after disturbance [{u}]", "median"),
+            f"IAE median [{u}·s]": (f"IAE [{u}·s]", "median"), f"IAE mean [{u}·s]": (f"IAE [{u}·s]", "mean"),
+            f"peak deviation median [{u}]": (f"peak deviation [{u}]", "median"),
             "settling time median [s]": ("settling time [s]", "median"),
-            "steady offset median [%]": ("steady offset [%]", "median"),
-            "steady offset max [%]": ("steady offset [%]", "max"),
+            f"steady offset median [{u}]": (f"steady offset [{u}]", "median"),
+            f"steady offset max [{u}]": (f"steady offset [{u}]", "max"),
             "diverged": ("diverged", "sum")})
-        hold = frame[frame["scenario"] == "hold"].groupby("controller", sort=False)["steady offset [%]"].max()
+        hold = frame[frame["scenario"] == "hold"].groupby("controller", sort=False)[f"steady offset [{u}]"].max()
         if len(rows):
-            rows.insert(len(rows.columns) - 1, "hold offset max [%]",
+            rows.insert(len(rows.columns) - 1, f"hold offset max [{u}]",
                         [float(hold.get(c, np.nan)) for c in rows["controller"]])
         return rows if len(rows) else pd.DataFrame()
 
     @_built_once
     def hold_frame(self):
         """Offset per plant [%] at the end of the undisturbed hold: rows = plant, columns = controllers."""
+        u = self.comparison.unit
         frame = self.to_frame()
         hold = frame[frame["scenario"] == "hold"]
-        table = hold.pivot_table(index="plant", columns="controller", values="steady offset [%]", sort=False)
+        table = hold.pivot_table(index="plant", columns="controller", values=f"steady offset [{u}]", sort=False)
         table.columns.name = None
         return table.reset_index()
 
     def markdown(self) -> str:
-        s = self.settings
-        text = (f"{s.get('n_plants')} plants ±{s.get('perturbation', 0) * 100:g} %, {s.get('length')} s episodes; "
-                f"steps of {', '.join(f'{c * 100:+g} %' for c in s.get('changes', []))} in "
-                f"{', '.join(s.get('constants', []))}; settling band ±{s['band_pct']:g} %, offset over the last "
-                f"{s['tail_s']} s\n\n")
+        s, u = self.settings, self.comparison.unit
+        p = s.get("perturbation", 0)
+        p = f"±{p * 100:g} %" if isinstance(p, (int, float)) else p
+        steps = sorted({float(r["change"]) for r in self.scenarios if r.get("scenario") == "step"})
+        text = (f"{s.get('n_plants')} plants ({p}), {s.get('length')}-sample episodes; "
+                f"steps of {', '.join(f'{c * 100:+g} %' for c in steps)} in "
+                f"{', '.join(s.get('constants', []))}; settling band ±{s['band_pct']:g} {u}, offset over the last "
+                f"{s['tail_s']} samples\n\n")
         text += markdown_table(self.summary_frame())
-        text += f"\n\nundisturbed {s.get('length')}-s hold: steady offset per plant [%]\n\n" + markdown_table(self.hold_frame())
+        text += (f"\n\nundisturbed {s.get('length')}-sample hold: steady offset per plant [{u}]\n\n"
+                 + markdown_table(self.hold_frame()))
         return text + "".join(f"\n\n_{note}_" for note in self.notes)
 
     def figure(self):
         """IAE per controller and disturbed constant (boxes)."""
+        u = self.comparison.unit
         import plotly.graph_objects as go
 
         frame = self.to_frame()
         frame = frame[frame["scenario"] != "hold"]
         fig = go.Figure()
         for name, g in frame.groupby("controller", sort=False):
-            fig.add_box(x=g["constant"], y=g["IAE [%·s]"].replace(np.inf, np.nan), name=name)
+            fig.add_box(x=g["constant"], y=g[f"IAE [{u}·s]"].replace(np.inf, np.nan), name=name)
         fig.update_layout(boxmode="group", title="disturbance rejection: integrated absolute error",
-                          xaxis_title="disturbed constant", yaxis_title="IAE [%·s]")
+                          xaxis_title="disturbed constant", yaxis_title=f"IAE [{u}·s]")
         return fig
 
     def to_dict(self) -> dict:

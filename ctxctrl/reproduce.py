@@ -1,7 +1,7 @@
 """Reproduction commands for the paper's Fig. 3 (open-loop spread of the class) and Table 3 (training log).
 
-- :func:`fig3`: 20 random plants of the ±5 % class, all from the paper's initial condition and all driven
-  by the same constant input, the nominal steady-state input (191.713 kPa, 215.888 kg/min); X2 vs time.
+- :func:`fig3`: 20 random plants of a class (the paper's: the evaporator, ±5 %), all from the class's initial
+  condition and all driven by the same constant input, the nominal plant's steady-state input; output vs time.
 - :func:`table3`: per curriculum stage, iterations, training time [h] and validation M-RMSE, read from the
   JSONL log the trainer writes (``stage_end`` events), next to the paper's values.
 
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .plant import nominal_plant, paper_initial_conditions, sample_plants, PAPER_X0
+from . import plants as _plants
 from .results import Trajectory
 from .simulate import open_loop
 
@@ -26,32 +26,35 @@ PAPER_TABLE3 = {1: (19780, 36.0, 7e-4), 2: (6279, 12.0, 1e-2), 3: (26405, 99.0, 
 WHAT = ("fig3", "table3")
 
 
-def fig3(n_plants: int = 20, seed: int = 0, length: int = 100, perturbation: float = 0.05) -> Trajectory:
-    """Open-loop responses of ``n_plants`` random plants to the nominal steady-state input (paper Fig. 3).
+def fig3(n_plants: int = 20, seed: int = 0, length: int = 100, perturbation: float | None = None,
+         plant=None) -> Trajectory:
+    """Open-loop responses of ``n_plants`` random plants of a class to the nominal steady-state input
+    (paper Fig. 3; ``perturbation`` None: the class's own levels, the evaporator's ±5 %).
 
-    Every plant starts at the paper's initial condition (X2 = 25 %, P2 = 49.743 kPa) and receives the
-    input that holds the NOMINAL plant there, constant for ``length`` samples of 1 s.
+    Every plant starts at the class's initial condition (the evaporator's: X2 = 25 %, P2 = 49.743 kPa) and
+    receives the input that holds the NOMINAL plant there, constant for ``length`` samples.
     """
+    cls = _plants.get(plant)
     if isinstance(length, bool) or not isinstance(length, (int, np.integer)) or length < 1:
-        raise ValueError(f"length must be an integer >= 1 [samples of 1 s]; got {length!r}")
-    plants = sample_plants(n_plants, perturbation, seed=seed)
-    u = nominal_plant().steady_state_input(*PAPER_X0)  # (1, 2) [kPa, kg/min]
-    return open_loop(plants, np.repeat(u, length, 0), initial=paper_initial_conditions(n_plants),
+        raise ValueError(f"length must be an integer >= 1 [samples]; got {length!r}")
+    plants = cls.sample_plants(n_plants, perturbation, seed=seed)
+    u = cls.u0[None]  # (1, n_u): the input holding the nominal plant at x0
+    return open_loop(plants, np.repeat(u, length, 0), initial=cls.initial_conditions(n_plants),
                      name=f"{n_plants} plants, nominal steady-state input")
 
 
 def fig3_figure(trajectory: Trajectory | None = None):
-    """Plotly figure of :func:`fig3`: X2 [%] of every plant vs time [s]."""
+    """Plotly figure of :func:`fig3`: the output of every plant vs time [s]."""
     import plotly.graph_objects as go
 
     t = fig3() if trajectory is None else trajectory
     fig = go.Figure()
     for i in range(t.batch_size):
         fig.add_scatter(x=t.time_s, y=t.y_true[i], name=f"plant {i}", line=dict(width=1))
-    u = t.u[0, 0]
-    fig.update_layout(title=f"Fig. 3: {t.batch_size} plants of the class, same input "
-                            f"(P100 {u[0]:.3f} kPa, F200 {u[1]:.3f} kg/min)",
-                      xaxis_title="time [s]", yaxis_title="X2 [%]")
+    u, cls = t.u[0, 0], t.plant
+    held = ", ".join(f"{s.name} {v:.3f} {s.unit}" for s, v in zip(cls.inputs, u))
+    fig.update_layout(title=f"Fig. 3: {t.batch_size} plants of the class, same input ({held})",
+                      xaxis_title="time [s]", yaxis_title=cls.output.column)
     return fig
 
 

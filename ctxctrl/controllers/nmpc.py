@@ -2,18 +2,19 @@
 
 At every sample ``k`` the controller solves, for each episode of the batch (paper eq. OC_testing)::
 
-    min_{u_k..u_{k+N-1}}  1/N sum_{j=1..N} (y_d_{k+j} - y_{k+j})^2  +  rho sum_{j=0..N-1} |(u_{k+j} - u_{k+j-1}) / s_u|^2
+    min_{u_k..u_{k+N-1}}  1/N sum_{j=1..N} ((y_d_{k+j} - y_{k+j}) / s_e)^2  +  rho sum_{j=0..N-1} |(u_{k+j} - u_{k+j-1}) / s_u|^2
     s.t.  x_{k+j+1} = F(x_{k+j}, u_{k+j}; theta)        (the class's casadi_step: one RK4 step per sample)
           u_low <= u_{k+j} <= u_high                   (the class's input range)
 
-and applies ``u_k``; ``s_u`` are the inputs' scales (:attr:`~ctxctrl.plants.Signal.scale`). ``y_d`` over the
+and applies ``u_k``; ``s_e`` is the class's error scale (:attr:`~ctxctrl.plants.ControllerDefaults.e_scale`,
+1 % for the evaporator: the paper's cost) and ``s_u`` are the inputs' scales (:attr:`~ctxctrl.plants.Signal.scale`). ``y_d`` over the
 horizon is predicted by propagating the class's reference model M forward from its current state with the
 reference held at ``r_k`` (the contextual controller has no preview either), or with the true future reference
 when a ``preview`` is given. ``y_{k+j}`` for ``j >= 1`` because ``u_k`` cannot change the current output.
 
 Choices (see docs/baselines.md):
 
-- **Move penalty** ``rho = 1e-4`` (output unit² per input scale²): with two inputs for one output (the
+- **Move penalty** ``rho = 1e-4`` (per scaled input move², against scaled errors²): with two inputs for one output (the
   evaporator) the minimiser is not unique without it (a valley of equally good input pairs) and IPOPT
   wanders along it. At 1e-4 the penalty is below 1e-3 of the tracking term for any move the plant needs;
   ``move_penalty=0`` gives the paper's pure cost.
@@ -86,13 +87,14 @@ def build_solver(plant, horizon: int, move_penalty: float = DEFAULT_MOVE_PENALTY
     d_out = p[-1]
     u_scale, x_scale = _scales(plant)
     us, xs = ca.DM(u_scale), ca.DM(x_scale)
+    e_scale = plant.controller.e_scale  # the tracking term in units of the class's error scale
     cost, g = 0, []
     x, u_last = x0, u_prev
     for j in range(horizon):
         u = w[nu * j:nu * j + nu] * us
         x_next = w[nu * horizon + nx * j:nu * horizon + nx * j + nx] * xs
         g.append((step(x, u, theta) - x_next) / xs)
-        cost += (y_d[j] - (x_next[out] + d_out)) ** 2 / horizon
+        cost += ((y_d[j] - (x_next[out] + d_out)) / e_scale) ** 2 / horizon
         cost += move_penalty * ca.sumsqr((u - u_last) / us)
         x, u_last = x_next, u
     nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)}

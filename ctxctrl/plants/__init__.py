@@ -40,14 +40,53 @@ def register(plant: PlantClass, replace: bool = False) -> PlantClass:
 
 def get(plant: str | PlantClass | None = None) -> PlantClass:
     """The class called ``plant`` (a name, a class, or None for :data:`DEFAULT`); ValueError listing the
-    known names otherwise."""
+    known names otherwise.
+
+    ``plant`` may also be a user's file, ``"my_plant.py"`` or ``"my_plant.py:name"``: the file is run once (it
+    defines its class and calls :func:`register`) and the class it registered (or the one named) is returned,
+    so the command line takes a user's class with ``--plant my_plant.py`` (see docs/plants.md).
+    """
     if isinstance(plant, PlantClass):
         return plant
     if plant is None:
         plant = DEFAULT
+    if isinstance(plant, str) and plant not in _REGISTRY and (plant.endswith(".py") or ".py:" in plant):
+        return _from_file(plant)
     if not isinstance(plant, str) or plant not in _REGISTRY:
-        raise ValueError(f"unknown plant class {plant!r}; known: {', '.join(sorted(_REGISTRY))}")
+        raise ValueError(f"unknown plant class {plant!r}; known: {', '.join(sorted(_REGISTRY))} (or a file "
+                         "my_plant.py that registers one)")
     return _REGISTRY[plant]
+
+
+_LOADED_FILES: dict[str, tuple[str, ...]] = {}  #: resolved file -> names of the classes it registered
+
+
+def _from_file(spec: str) -> PlantClass:
+    """The class a user's file registers (``file.py`` or ``file.py:name``); the file runs once per process."""
+    import runpy
+    from pathlib import Path
+
+    path, _, name = spec.partition(".py:")
+    path = Path(path + ".py" if name else spec)
+    if not path.is_file():
+        raise ValueError(f"plant class file {path} does not exist")
+    key = str(path.resolve())
+    if key not in _LOADED_FILES:
+        before = dict(_REGISTRY)
+        try:
+            runpy.run_path(key, run_name=f"ctxctrl_user_plant_{len(_LOADED_FILES)}")
+        except Exception as exc:
+            raise ValueError(f"plant class file {path} failed: {type(exc).__name__}: {exc}") from None
+        _LOADED_FILES[key] = tuple(n for n in _REGISTRY if _REGISTRY[n] is not before.get(n))
+    found = _LOADED_FILES[key]
+    if name:
+        if name not in found:
+            raise ValueError(f"{path} registers {list(found) or 'no plant class'}, not {name!r}")
+        return _REGISTRY[name]
+    if len(found) != 1:
+        raise ValueError(f"{path} registers {list(found) or 'no plant class'}: call ctxctrl.plants.register(...) "
+                         "for one class, or name it as file.py:name")
+    return _REGISTRY[found[0]]
 
 
 def names() -> tuple[str, ...]:
