@@ -51,7 +51,7 @@ def button(at, label):
     return next(b for b in at.button if b.label == label)
 
 
-TITLES = dict(zip(PAGES, ["ctxctrl — one controller for a whole class of evaporators", "Plants", "Closed loop",
+TITLES = dict(zip(PAGES, ["ctxctrl — one controller for a whole class of plants", "Plants", "Closed loop",
                           "Benchmark", "Training"]))
 
 
@@ -61,11 +61,14 @@ def test_every_page_renders_through_the_app(app, page):
     ok(app)
     assert [t.value for t in app.title] == [TITLES[page]]
     assert app.number_input(key="sidebar_seed").value == 0
-    assert app.selectbox(key="sidebar_checkpoint").value == "shipped: contextual"
+    assert app.selectbox(key="sidebar_checkpoint").value == "shipped: evaporator"
+    assert app.selectbox(key="sidebar_plant").value == "evaporator"
     from pages import checkpoint_caption
 
-    caption = checkpoint_caption(ctxctrl.load_controller().meta)  # from the shipped checkpoint's own record
+    path = str(runs.checkpoints_dir() / "evaporator" / "controller.pt")
+    caption = checkpoint_caption({**ctxctrl.load_controller().meta, "plant": "evaporator"}, path)
     assert "validation M-RMSE" in caption and any(caption in c.value for c in app.caption)
+    assert "stage 4's validation set" in caption and "trained 20" in caption and "held-out" in caption
 
 
 @pytest.mark.parametrize("page", PAGES[1:])
@@ -121,8 +124,8 @@ def test_plants_page_samples_plants_and_keeps_them_for_the_closed_loop(app):
 
 def test_plants_page_with_zero_input_does_not_crash(app):
     app.switch_page("pages/views/plants.py").run()
-    app.number_input(key="plants_p100").set_value(0.0)
-    app.number_input(key="plants_f200").set_value(0.0)
+    app.number_input(key="plants_input_P100").set_value(0.0)
+    app.number_input(key="plants_input_F200").set_value(0.0)
     button(app, "Sample plants").click().run()
     ok(app)  # zero input is allowed: the plants drain, and the page says where they left their range
     assert app.session_state["sampled_plants"]["input"] == (0.0, 0.0)
@@ -154,7 +157,7 @@ def test_closed_loop_bad_reference_says_what_to_change(app):
     app.number_input(key="cl_length").set_value(10)  # the default steps at 20 s and 60 s no longer fit
     app.run()
     assert not app.exception
-    assert any("below the episode length 10 s" in e.value for e in app.error)
+    assert any("below the episode's end 10 s" in e.value for e in app.error)
 
 
 def test_closed_loop_needs_a_controller_and_previous_plants(app):
@@ -170,7 +173,7 @@ def test_closed_loop_needs_a_controller_and_previous_plants(app):
 
 def test_benchmark_runs_a_small_noise_free_comparison(app):
     app.switch_page("pages/views/benchmark.py").run()
-    app.radio(key="bench_experiment").set_value(app.radio(key="bench_experiment").options[1])
+    app.radio(key="bench_experiment").set_value(app.radio(key="bench_experiment").options[1]).run()
     app.multiselect(key="bench_controllers").set_value(["pid"])
     app.number_input(key="bench_n").set_value(2)
     button(app, "Run benchmark").click().run()
@@ -185,7 +188,7 @@ def test_benchmark_runs_a_small_noise_free_comparison(app):
 
 def test_benchmark_robustness_map(app):
     app.switch_page("pages/views/benchmark.py").run()
-    app.radio(key="bench_experiment").set_value(app.radio(key="bench_experiment").options[2])
+    app.radio(key="bench_experiment").set_value(app.radio(key="bench_experiment").options[2]).run()
     app.multiselect(key="bench_controllers").set_value(["pid"])
     app.multiselect(key="bench_levels").set_value([0, 20])
     app.number_input(key="bench_n").set_value(2)
@@ -409,7 +412,7 @@ def test_names_and_colours_match_across_pages(app):
     summary = next(d.value for d in app.dataframe if "controller" in d.value.columns)
     app.switch_page("pages/views/benchmark.py").run()
     assert app.multiselect(key="bench_controllers").format_func("nmpc-oracle-10") == "NMPC oracle N=10"
-    app.radio(key="bench_experiment").set_value(app.radio(key="bench_experiment").options[1])
+    app.radio(key="bench_experiment").set_value(app.radio(key="bench_experiment").options[1]).run()
     app.multiselect(key="bench_controllers").set_value(["pid", "nmpc-oracle-5"])
     app.number_input(key="bench_n").set_value(1)
     button(app, "Run benchmark").click().run()
@@ -494,3 +497,152 @@ def test_stop_before_the_first_validation_leaves_a_selectable_controller(app):
     assert any("never validated" in s.value and "selectable in the sidebar" in s.value for s in app.success)
     app.selectbox(key="sidebar_checkpoint").set_value("run: early (stopped, not validated)").run()
     assert any("not validated" in c.value for c in app.caption)
+
+
+# ---------------------------------------------------------------------------------------------- issue 22 item 7 / 27
+def test_every_page_renders_for_the_cstr_with_its_units_and_labels(app):
+    app.selectbox(key="sidebar_plant").set_value("cstr").run()
+    ok(app)
+    assert app.session_state["plant_name"] == "cstr"
+    for page in PAGES:
+        app.switch_page(page).run()
+        ok(app)
+        assert [t.value for t in app.title] == [TITLES[page]]
+    if "shipped: cstr" not in (app.selectbox(key="sidebar_checkpoint").options if any(
+            s.key == "sidebar_checkpoint" for s in app.selectbox) else ()):
+        assert any("No contextual controller for the cstr" in i.value for i in app.info)
+    app.switch_page("pages/views/plants.py").run()
+    labels = [n.label for n in app.number_input]
+    assert any(label.startswith("input Tc [K] (295-302)") for label in labels), labels
+    assert app.number_input(key="plants_input_Tc").value == pytest.approx(float(round(
+        ctxctrl.plants.get("cstr").u0[0], 3)))
+    assert app.slider(key="plants_level").value == 2.0  # the class's default level
+    app.switch_page("pages/views/closed_loop.py").run()
+    assert "level [mol/L]" in app.dataframe[0].value.columns if app.dataframe else True
+    assert any("mol/L" in n.label for n in app.number_input)
+    assert app.number_input(key="cl_length").value == 1500  # 100 samples of 15 s
+    layout = chart(app)["layout"]
+    assert layout["yaxis"]["title"]["text"] == "Ca [mol/L]"
+    app.multiselect(key="cl_controllers").set_value(["pid"])
+    button(app, "Run comparison").click().run()
+    ok(app)
+    result = app.session_state["cl_results"]["result"]
+    assert result.trajectories["PID"].plant.name == "cstr"
+    summary = next(d.value for d in app.dataframe if "controller" in d.value.columns)
+    assert any("mol/L" in c for c in summary.columns) and "saturated samples" in summary.columns
+    app.switch_page("pages/views/benchmark.py").run()
+    ok(app)
+    assert not any("F1" in o for o in app.radio(key="bench_experiment").options)  # the CSTR's disturbances
+    assert any("Ti, Caf" in o for o in app.radio(key="bench_experiment").options)
+
+
+def test_switching_class_and_back_restores_each_class_inputs_and_results(app):
+    app.switch_page("pages/views/closed_loop.py").run()
+    app.number_input(key="cl_length").set_value(70)
+    app.run()
+    app.multiselect(key="cl_controllers").set_value(["pid"])
+    button(app, "Run comparison").click().run()
+    sample_on_the_plants_page(app, 12.0, 3, 20)
+    app.selectbox(key="sidebar_plant").set_value("cstr").run()
+    ok(app)
+    assert app.slider(key="plants_level").value == 2.0 and "sampled_plants" not in app.session_state
+    app.slider(key="plants_level").set_value(3.0)
+    button(app, "Sample plants").click().run()  # a form: its values count once submitted
+    ok(app)
+    app.switch_page("pages/views/closed_loop.py").run()
+    assert app.number_input(key="cl_length").value == 1500 and "cl_results" not in app.session_state
+    app.selectbox(key="sidebar_plant").set_value("evaporator").run()
+    ok(app)
+    assert app.number_input(key="cl_length").value == 70
+    assert app.multiselect(key="cl_controllers").value == ["pid"]
+    assert app.session_state["cl_results"]["result"].trajectories["PID"].plant.name == "evaporator"
+    app.switch_page("pages/views/plants.py").run()
+    assert app.slider(key="plants_level").value == 12.0 and app.number_input(key="plants_n").value == 3
+    assert len(app.session_state["sampled_plants"]["plants"]) == 3
+    app.selectbox(key="sidebar_plant").set_value("cstr").run()
+    assert app.slider(key="plants_level").value == 3.0  # the CSTR's own edit came back too
+    assert app.session_state["sampled_plants"]["plants"].plant.name == "cstr"
+
+
+def drop_widget_state(at, keys) -> None:
+    """What Streamlit does at the end of a fragment's own rerun (the Training monitor's, every 2-10 s): it drops
+    the state of every widget that run did not draw, and with it the values the frame had put back."""
+    inner = at.session_state._state
+    inner = getattr(inner, "_state", inner)
+    inner._remove_stale_widgets(set())
+    for key in keys:
+        inner._new_session_state.pop(key, None)
+        inner._old_state.pop(key, None)
+    assert not any(key in at.session_state for key in keys)
+
+
+def test_inputs_survive_when_streamlit_drops_the_widgets_state(app):
+    """Issue 27 item 1: staying on Training past its refresh reset every other page's inputs."""
+    app.switch_page("pages/views/closed_loop.py").run()
+    app.number_input(key="cl_length").set_value(80)
+    app.radio(key="cl_plant_kind").set_value("sampled at a chosen perturbation")
+    app.run()
+    app.multiselect(key="cl_controllers").set_value(["pid"])
+    app.toggle(key="cl_noise").set_value(True)
+    button(app, "Run comparison").click().run()  # the form's values count once submitted
+    app.switch_page("pages/views/training.py").run()
+    drop_widget_state(app, ["cl_length", "cl_plant_kind", "cl_noise", "cl_controllers"])
+    app.run()
+    app.switch_page("pages/views/closed_loop.py").run()
+    ok(app)
+    assert app.number_input(key="cl_length").value == 80 and app.toggle(key="cl_noise").value is True
+    assert app.radio(key="cl_plant_kind").value == "sampled at a chosen perturbation"
+    assert app.multiselect(key="cl_controllers").value == ["pid"]
+    assert not any("stale" in w.value for w in app.warning)
+
+
+def values(array) -> list:
+    """A trace's x or y as numbers (Plotly writes numpy arrays as base64 typed arrays)."""
+    import base64
+
+    import numpy as np
+
+    if isinstance(array, dict) and "bdata" in array:
+        return np.frombuffer(base64.b64decode(array["bdata"]), dtype=array["dtype"]).tolist()
+    return list(array)
+
+
+def test_the_preview_draws_r_and_y_d(app):
+    """Issue 27 item 2: the preview had x = [0] against 100 values of y (an empty chart)."""
+    app.switch_page("pages/views/closed_loop.py").run()
+    data = chart(app)["data"]
+    assert [d["name"] for d in data] == ["r", "y_d (reference model)"]
+    for trace in data:
+        x, y = values(trace["x"]), values(trace["y"])
+        assert len(x) == len(y) == 100 and x[:2] == [0.0, 1.0] and y[0] == 25.0
+
+
+def test_overview_and_benchmark_show_the_committed_results_and_the_metrics(app):
+    ok(app)
+    assert any("Noise-free comparison" in m.value for m in app.markdown)
+    assert any("| contextual |" in m.value for m in app.markdown)
+    assert any("**M-RMSE**" in m.value for m in app.markdown)
+    app.switch_page("pages/views/benchmark.py").run()
+    ok(app)
+    assert any("committed evaluation" in s.value for s in app.subheader)
+    assert any("| PID |" in m.value for m in app.markdown) and len(app.tabs) >= 2
+
+
+def test_saturation_is_shown_and_downloads_carry_their_scenario(app):
+    from ctxctrl.dashboard import saturation_message
+
+    app.switch_page("pages/views/closed_loop.py").run()
+    app.multiselect(key="cl_controllers").set_value(["pid"])
+    button(app, "Run comparison").click().run()
+    ok(app)
+    entry = app.session_state["cl_results"]
+    trajs = list(entry["result"].trajectories.values())
+    message = saturation_message(trajs)
+    assert (message is None) == (not any(w.value.startswith("Inputs saturated") for w in app.warning))
+    summary = next(d.value for d in app.dataframe if "controller" in d.value.columns)
+    assert "saturated samples" in summary.columns
+    from pages import download_name
+
+    quiet = download_name("closed_loop_trajectories", "x", scenario=entry["inputs"])
+    noisy = download_name("closed_loop_trajectories", "x", scenario={**entry["inputs"], "noise": "0.1, 0.1"})
+    assert quiet != noisy

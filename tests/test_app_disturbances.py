@@ -47,7 +47,8 @@ def test_a_disturbance_reaches_the_plant_and_the_csv(page):
     traj = at.session_state["cl_results"]["result"].trajectories["PID"]
     f1 = traj.constants[0, :, 14]  # F1 is the 15th constant
     assert f1[29] == pytest.approx(10.0) and f1[30] == pytest.approx(12.0)
-    assert "1 disturbance(s)" in at.session_state["cl_results"]["label"]
+    assert "1 disturbance" in at.session_state["cl_results"]["label"]
+    assert at.session_state["cl_results"]["disturbance_times"] == [30.0]  # marked on the chart
     assert len(at.get("download_button")) == 2  # trajectories and metrics
     frame = traj.to_frame()
     assert "F1 [kg/min]" in frame.columns and frame["F1 [kg/min]"].iloc[-1] == pytest.approx(12.0)
@@ -75,7 +76,7 @@ def test_benchmark_runs_the_disturbance_section(tmp_path, monkeypatch):
     monkeypatch.chdir(ROOT)
     at = AppTest.from_file(str(ROOT / "pages/views/benchmark.py"), default_timeout=180).run()
     options = at.radio(key="bench_experiment").options
-    at.radio(key="bench_experiment").set_value(next(o for o in options if o.startswith("disturbance")))
+    at.radio(key="bench_experiment").set_value(next(o for o in options if o.startswith("disturbance"))).run()
     at.multiselect(key="bench_controllers").set_value(["pid"])
     at.number_input(key="bench_n").set_value(1)
     at.number_input(key="bench_dist_s").set_value(60)

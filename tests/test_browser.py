@@ -135,6 +135,33 @@ def idle(driver):
         driver.find_elements(By.CSS_SELECTOR, '[data-testid="stMain"] h1')
 
 
+def settled(quiet_s=0.75):
+    """A condition: the app is idle and has stayed idle for ``quiet_s`` (a rerun that starts a little after the
+    action that caused it is waited for, however slow the machine; no fixed sleep)."""
+    since = [None]
+
+    def check(driver):
+        if not idle(driver):
+            since[0] = None
+            return False
+        since[0] = since[0] or time.monotonic()
+        return time.monotonic() - since[0] >= quiet_s
+
+    return check
+
+
+def charts_drawn(driver, n=1):
+    """At least ``n`` Plotly charts whose every trace has as many x as y values and whose SVG is drawn."""
+    return driver.execute_script("""
+        const charts = document.querySelectorAll('.js-plotly-plot');
+        if (charts.length < arguments[0]) return false;
+        for (const c of charts) {
+            if (!c.data || !c.querySelector('.main-svg')) return false;
+            for (const t of c.data) if (t.y && t.x && t.x.length !== t.y.length) return false;
+        }
+        return true;""", n)
+
+
 def open_page(driver, url, page):
     path, text = PAGES[page]
     driver.get(f"{url}/{path}")
@@ -172,12 +199,10 @@ def type_into(driver, label, value, tag="input", commit=True):
     wait(driver, replace, what=f"{tag} {label!r} to take the text")
     if not commit and tag == "input":  # leave the field so the widget commits its value before a submit
         driver.find_element(By.CSS_SELECTOR, f'{tag}[aria-label="{label}"]').send_keys(Keys.TAB)
-        time.sleep(0.2)
+        wait(driver, settled(0.3), what=f"{label!r} to commit")
     if commit:
-        time.sleep(0.2)
         driver.find_element(By.CSS_SELECTOR, f'{tag}[aria-label="{label}"]').send_keys(Keys.ENTER)
-        time.sleep(0.5)
-        wait(driver, idle, what="the rerun")
+        wait(driver, settled(), what="the rerun")
 
 
 def set_number(driver, label, value):
@@ -188,8 +213,10 @@ def choose_radio(driver, text):
     label = wait(driver, lambda d: next((e for e in d.find_elements(By.CSS_SELECTOR, '[role="radiogroup"] label')
                                          if e.text.strip() == text), None), what=f"radio {text!r}")
     click(driver, label)
-    time.sleep(0.5)
-    wait(driver, idle, what="the rerun")
+    wait(driver, lambda d: next((e for e in d.find_elements(By.CSS_SELECTOR, '[role="radiogroup"] label')
+                                 if e.text.strip() == text)).find_element(By.TAG_NAME, "input").is_selected(),
+         what=f"radio {text!r} to be chosen")
+    wait(driver, settled(), what="the rerun")
 
 
 def plotly_charts(driver):
@@ -203,7 +230,8 @@ def shot(driver, name, scroll_to=None):
         target = driver.find_elements(By.XPATH, f"//*[contains(text(), {scroll_to!r})]")
         if target:
             driver.execute_script("arguments[0].scrollIntoView({block: 'start'});", target[0])
-    time.sleep(1.0)  # let Plotly finish drawing
+    if plotly_charts(driver):
+        wait(driver, charts_drawn, what="Plotly to finish drawing")
     driver.save_screenshot(str(SHOTS / f"{name}.png"))
 
 
@@ -214,7 +242,7 @@ def download_csv(driver, label, timeout=30):
     while time.monotonic() < deadline:
         new = [p for p in set(driver.download_dir.glob("*.csv")) - before if p.stat().st_size > 0]
         if new and not list(driver.download_dir.glob("*.crdownload")):
-            return pd.read_csv(new[0])
+            return pd.read_csv(new[0], comment="#")  # it starts with its scenario as "# key: value" lines
         time.sleep(0.25)
     raise AssertionError(f"no CSV downloaded for {label!r}")
 
@@ -226,11 +254,10 @@ def add_option(driver, label, option):
         d.execute_script("arguments[0].scrollIntoView({block: 'center'});", box)
         box.click()
         box.send_keys(option)
-        time.sleep(0.3)
+        WebDriverWait(d, 10).until(lambda dd: dd.find_elements(By.CSS_SELECTOR, '[role="option"]'))
         box.send_keys(Keys.ENTER)
-        time.sleep(0.3)
         box.send_keys(Keys.ESCAPE)
-        return True
+        return any(option in chip.text for chip in d.find_elements(By.CSS_SELECTOR, '[data-baseweb="tag"]'))
 
     wait(driver, pick, timeout=30, what=f"{option!r} to be picked")
 
@@ -273,8 +300,9 @@ def test_every_page_renders_and_a_comparison_downloads_its_trajectories(server, 
     shot(browser, "plants")
 
     open_page(browser, server, "closed_loop")
-    assert plotly_charts(browser)  # the y_d preview
+    wait(browser, charts_drawn, what="the r / y_d preview with its data")  # issue 27 items 2 and 9
     preview = traces(browser, 0)
+    assert browser.execute_script("return document.querySelector('.js-plotly-plot').data[0].x.length") == 100
     assert preview["r"] != preview["y_d (reference model)"]  # r and y_d in two colours
     click(browser, button(browser, "Run comparison"))
     wait(browser, lambda d: len(plotly_charts(d)) >= 2 and idle(d), what="the comparison")
@@ -337,8 +365,11 @@ def test_inputs_and_results_survive_navigation(server, browser):
     type_into(browser, "number of plants (1-100)", 3, commit=False)
     click(browser, button(browser, "Sample plants"))
     wait(browser, lambda d: plotly_charts(d) and idle(d), what="the open-loop chart")
-    for title in ("Closed loop", "Training", "Plants"):
-        nav(browser, title)
+    nav(browser, "Closed loop")
+    nav(browser, "Training")
+    time.sleep(12)  # deliberately past the monitor's 10-s refresh, which used to reset every other page's inputs
+    wait(browser, settled(), what="the Training page")
+    nav(browser, "Plants")
     box = browser.find_element(By.CSS_SELECTOR, 'input[aria-label="number of plants (1-100)"]')
     assert box.get_attribute("value") == "3"
     assert "3 plants at ± 5 %, seed 0" in browser.execute_script(
@@ -506,8 +537,7 @@ def edit_cell(driver, column, row, text):
         raise AssertionError(f"the cell ({column}, {row}) shows "
                              f"{grid_cell(disturbance_editor(driver), column, row).get_attribute('textContent')!r}, "
                              f"not {want!r}") from None
-    time.sleep(0.5)  # the edit's rerun
-    wait(driver, idle, what="the rerun after the edit")
+    wait(driver, settled(), what="the rerun after the edit")
 
 
 def alerts(driver):
@@ -534,8 +564,7 @@ def test_a_disturbance_typed_into_the_editor_reaches_the_csv_and_a_bad_row_stops
     assert not editor.find_elements(By.CSS_SELECTOR, "td")  # no rows yet
     click(browser, editor.find_element(By.CSS_SELECTOR, 'button[aria-label="Add row"]'))
     wait(browser, lambda d: len(disturbance_editor(d).find_elements(By.CSS_SELECTOR, "td")) == 5, what="the new row")
-    time.sleep(0.5)
-    wait(browser, idle, what="the rerun after adding the row")
+    wait(browser, settled(), what="the rerun after adding the row")
     for column, text in enumerate(["30", "F1", "0.2", "relative", "0"]):  # time, constant, change, kind, ramp
         edit_cell(browser, column, 0, text)
     wait(browser, lambda d: not any("Fix the disturbances" in a for a in alerts(d)) and run_button(d).is_enabled(),
@@ -543,16 +572,17 @@ def test_a_disturbance_typed_into_the_editor_reaches_the_csv_and_a_bad_row_stops
 
     # the default controllers (contextual and PID) on the nominal plant
     click(browser, button(browser, "Run comparison"))
-    wait(browser, lambda d: any("3 · Results" in h.text and "1 disturbance(s)" in h.text
+    wait(browser, lambda d: any("3 · Results" in h.text and "1 disturbance" in h.text
                                 for h in d.find_elements(By.CSS_SELECTOR, "h3")) and len(plotly_charts(d)) >= 2
          and idle(d), what="the comparison's results with the disturbance")
     assert_no_exception(browser)
     frame = download_csv(browser, "All trajectories (CSV)")
     assert "F1 [kg/min]" in frame.columns, list(frame.columns)  # the disturbed constant, over time
     assert set(frame["controller"]) == {"PID", "contextual"}
-    from ctxctrl.plant import NOMINAL, PARAMETER_NAMES
+    from ctxctrl import plants
 
-    nominal = NOMINAL[PARAMETER_NAMES.index("F1")]
+    evaporator = plants.get("evaporator")
+    nominal = evaporator.nominal[evaporator.constant_names.index("F1")]
     assert nominal == pytest.approx(10.0)
     for name, traj in frame.groupby("controller"):
         t, f1 = traj["time [s]"].to_numpy(), traj["F1 [kg/min]"].to_numpy()
@@ -569,12 +599,11 @@ def test_a_disturbance_typed_into_the_editor_reaches_the_csv_and_a_bad_row_stops
     wait(browser, lambda d: refused(d, "row 1", "outside the episode"), what="the error for the bad time")
     browser.execute_script("arguments[0].scrollIntoView({block: 'center'});", run_button(browser))
     ActionChains(browser).move_to_element(run_button(browser)).click().perform()  # a disabled button does nothing
-    time.sleep(1.0)
-    wait(browser, idle, what="the page after the click")
+    wait(browser, settled(), what="the page after the click")
     # nothing ran: the results shown are still the first run's, marked stale against the bad table
     stale_notes = [a for a in alerts(browser) if "stale" in a]
     assert any("disturbances was" in a for a in stale_notes), stale_notes
     assert not any("reference was" in a for a in stale_notes), stale_notes  # only the table changed
-    assert any("3 · Results" in h.text and "1 disturbance(s)" in h.text
+    assert any("3 · Results" in h.text and "1 disturbance" in h.text
                for h in browser.find_elements(By.CSS_SELECTOR, "h3"))
     assert_no_exception(browser)

@@ -27,7 +27,8 @@ FUNCTIONS = {PAPER: evaluate.paper_protocol, NOISE_FREE: evaluate.noise_free_com
              DISTURBANCES: evaluate.disturbance_rejection}
 EXTRA_NAMES = ("nmpc-oracle-10-ekf", "nmpc-id-10-ekf", "nmpc-oracle-10-of", "nmpc-id-10-of")
 OFFERED = list(evaluate.CONTROLLER_NAMES) + list(EXTRA_NAMES)
-LEVELS = sorted({round(m * p, 3) for m in (0, 0.5, 1, 2, 3, 4, 5, 6, 8, 10) if m * p <= 100 * MAX_PERTURBATION})
+LEVELS = sorted({int(v) if float(v).is_integer() else v  # [± %], multiples of the class's level
+                 for v in (round(m * p, 3) for m in (0, 0.5, 1, 2, 3, 4, 5, 6, 8, 10)) if v <= 100 * MAX_PERTURBATION})
 ts = cls.ts
 ss = st.session_state
 
