@@ -2,8 +2,10 @@
 
 1. the plant simulated another way: the same plants and references closed on one RK4 step per sample
    (ctxctrl's simulator, what the controller was trained on), on 20 RK4 sub-steps (the continuous plant to
-   about 1e-4 %) and on one forward-Euler step per sample (the authors' code). The integrator under
-   :func:`ctxctrl.plant.torch_step` is swapped for the run (``mock.patch``), so every controller sees the
+   about 1e-4 %) and on one forward-Euler step per sample (the authors' code). The evaporator's
+   :meth:`~ctxctrl.plants.PlantClass.torch_step` (the simulated plant, nothing else: the NMPC's CasADi
+   model and the identification keep the class's RK4) is swapped for one integrating the same equations
+   another way for the run (``mock.patch.object`` on the class object), so every controller sees the
    other plant through the one closed-loop runner;
 2. scenarios outside the training distribution (references beyond 20-25 %, ramps, sines, fast steps,
    noise up to 5 x the paper's, feed steps of 30 %, initial X2 in 15-30 %), 300 s each.
@@ -16,19 +18,20 @@ import argparse
 from unittest import mock
 
 import numpy as np
+import torch
 
-import ctxctrl.plant as plant
-from ctxctrl import closed_loop, random_step_references, sample_plants
+from ctxctrl import Noise, closed_loop, random_step_references, sample_plants
 from ctxctrl.disturbances import DisturbanceSchedule
-from ctxctrl.plant import sample_initial_conditions
+from ctxctrl.plants import rk4 as RK4
+from ctxctrl.plants import sample_initial_conditions
+from ctxctrl.plants.evaporator import EVAPORATOR
 from ctxctrl.registry import make_controller
-from ctxctrl.simulate import PAPER_NOISE, Noise
 
-RK4 = plant.rk4
+PAPER_NOISE = EVAPORATOR.noise
 
 
 def forward_euler(f, x, ts: float, substeps: int):
-    """One forward-Euler step over ``ts`` (``substeps`` ignored), in :func:`ctxctrl.plant.rk4`'s signature."""
+    """One forward-Euler step over ``ts`` (``substeps`` ignored), in :func:`ctxctrl.plants.rk4`'s signature."""
     return tuple(xi + ts * ki for xi, ki in zip(x, f(x)))
 
 
@@ -38,6 +41,18 @@ def rk4_fine(f, x, ts: float, substeps: int):
 
 
 INTEGRATORS = {"RK4, 1 step (trained on)": RK4, "RK4, 20 sub-steps": rk4_fine, "forward Euler, 1 step": forward_euler}
+
+
+def torch_step_with(integrator, plant=EVAPORATOR):
+    """``plant.torch_step`` with another integrator of the same equations (``plant.derivatives``); with
+    :func:`ctxctrl.plants.rk4` it is the class's own step."""
+    h = plant.ts / plant.equation_time_unit_s
+
+    def torch_step(x, u, theta, substeps=1):
+        th, us = plant.columns(theta), tuple(u.unbind(-1))
+        return torch.stack(integrator(lambda s: plant.derivatives(s, us, th), tuple(x.unbind(-1)), h, substeps), -1)
+
+    return torch_step
 
 
 def scenarios(n: int, length: int = 300) -> dict:
@@ -57,7 +72,7 @@ def scenarios(n: int, length: int = 300) -> dict:
         "X1 -30 % at 100 s, paper's noise": dict(reference=steps, noise=PAPER_NOISE,
                                                  disturbances=DisturbanceSchedule([(100.0, "X1", -0.3)])),
         "initial X2 in 15-30 %": dict(reference=steps,
-                                      initial=sample_initial_conditions(n, seed=4, x2_range=(15.0, 30.0))),
+                                      initial=sample_initial_conditions(n, seed=4, output_range=(15.0, 30.0))),
     }
 
 
@@ -77,7 +92,7 @@ def main(argv=None) -> None:
         for label, noise in (("none", None), ("paper", PAPER_NOISE)):
             cells = []
             for integrator in INTEGRATORS.values():
-                with mock.patch.object(plant, "rk4", integrator):
+                with mock.patch.object(EVAPORATOR, "torch_step", torch_step_with(integrator)):
                     cells.append(np.median(closed_loop(controller, plants, refs, noise=noise, seed=7).m_rmse))
             ratios = [f"{c:.4f} ({c / cells[0]:.2f} x)" for c in cells]
             print(f"| {name} | {label} | " + " | ".join(ratios) + " |")

@@ -24,7 +24,8 @@ from ctxctrl.compiled import CACHE_ENV, CompiledStep
 from ctxctrl.controllers.contextual import ContextualController
 from ctxctrl.controllers.nmpc import oracle_nmpc
 from ctxctrl.model import EAGER_KERNELS, ContextualControllerModel, ControllerConfig, KVCache, compiled_kernels
-from ctxctrl.plant import nominal_plant
+from ctxctrl.plants import nominal_plant
+from ctxctrl.plants.evaporator import EVAPORATOR
 from ctxctrl.references import step_reference
 from ctxctrl.simulate import closed_loop, loop_step
 from ctxctrl.train import ClosedLoopRollout, TrainConfig, draw_episodes
@@ -34,10 +35,10 @@ def recompute_rollout(model, theta, r, x0, u_init):
     """Closed loop that re-runs the Transformer over the whole prefix at every sample (no cache)."""
     x, e_hist, u_hist, ys = x0, [], [u_init], []
     for k in range(r.shape[1]):
-        y = x[:, 0]
+        y = x[:, EVAPORATOR.output_index]
         ys.append(y)
         e_hist.append(r[:, k] - y)
-        u, x, _ = loop_step(x, model(torch.stack(e_hist, 1), torch.stack(u_hist, 1), u_init)[:, -1], theta)
+        u, x, _ = loop_step(EVAPORATOR, x, model(torch.stack(e_hist, 1), torch.stack(u_hist, 1), u_init)[:, -1], theta)
         u_hist.append(u)
     return torch.stack(ys, 1)
 
@@ -126,7 +127,7 @@ def time_batches(config: ControllerConfig, batches, steps: int = 20) -> dict:
     out = {}
     for batch in batches:
         e = torch.full((batch,), 0.1)
-        u = torch.tensor(config.u_nominal).expand(batch, 2).contiguous()
+        u = torch.tensor(config.u_nominal).expand(batch, config.n_inputs).contiguous()
         times = []
         fused = compiled_kernels() or EAGER_KERNELS
         for step, fixed_shape, kernels in ((CompiledStep(model, batch), True, EAGER_KERNELS),

@@ -759,7 +759,9 @@ class Trainer:
         self.model.load_state_dict(good[0])
         self.opt.load_state_dict(good[1])
         if self.is_main:
-            self.log.write("rollback", iter=state["iter"], loss=loss, grad_norm=grad_norm, lr_scale=state["lr_scale"])
+            # NaN/inf as null: JSON has neither, and read_log skips a line that holds them
+            finite = {k: v if math.isfinite(v) else None for k, v in (("loss", loss), ("grad_norm", grad_norm))}
+            self.log.write("rollback", iter=state["iter"], lr_scale=state["lr_scale"], **finite)
         if state["rollbacks"] > self.config.max_rollbacks:
             msg = (f"training diverged: {state['rollbacks']} non-finite steps in a row at iteration {state['iter']} "
                    f"even after lowering the step size to {state['lr_scale']:.3g} x lr; the last checkpoint "

@@ -127,6 +127,8 @@ def test_non_finite_loss_rolls_back_and_never_reaches_a_checkpoint(tmp_path, mon
         Trainer(cfg, tmp_path, progress=False).train()
     events = [e["event"] for e in read_log(tmp_path / "log.jsonl")]
     assert events.count("rollback") == 3 and events[-1] == "error"
+    rollbacks = [e for e in read_log(tmp_path / "log.jsonl") if e["event"] == "rollback"]
+    assert [e["lr_scale"] for e in rollbacks] == [0.5, 0.25, 0.125] and all(e["loss"] is None for e in rollbacks)
     saved = read_checkpoint(tmp_path / "ckpt.pt")  # only the initial state, written before iteration 1
     assert json.loads(saved["state"])["iter"] == 0
     assert all(torch.isfinite(v).all() for v in saved["model"].values())
@@ -274,8 +276,9 @@ def test_disturbance_episodes_change_a_feed_constant_once():
     ep = train_mod.draw_episodes(cfg, 3, 8, [0, 3, 1])
     assert ep.theta.shape == (8, 30, 19)
     changed = (ep.theta != ep.theta[:, :1]).any(dim=1)  # (B, 19) constants that moved
-    from ctxctrl.plant import PARAMETER_NAMES
-    allowed = torch.tensor([n in ("F1", "X1", "T1", "T200") for n in PARAMETER_NAMES])
+    from ctxctrl.plants.evaporator import EVAPORATOR
+    assert EVAPORATOR.disturbances == ("F1", "X1", "T1", "T200")
+    allowed = torch.tensor([n in EVAPORATOR.disturbances for n in EVAPORATOR.constant_names])
     assert not changed[:, ~allowed].any() and (changed.sum(1) <= 1).all() and changed.any()
     assert train_mod.draw_episodes(cfg, 2, 8, [0, 2, 1]).theta.dim() == 2  # from disturbance_from_stage on
 
@@ -289,7 +292,7 @@ def test_training_rollout_equals_the_deployed_controller_in_the_runner():
     import numpy as np
 
     from ctxctrl.controllers.contextual import ContextualController
-    from ctxctrl.plant import InitialConditions, PlantBatch
+    from ctxctrl.plants import InitialConditions, PlantBatch
     from ctxctrl.simulate import closed_loop
 
     cfg = tiny_config(disturbance_fraction=1.0, max_process_var=0.1, max_measurement_var=0.1, episode_length=40)
