@@ -14,6 +14,7 @@ from ctxctrl.cli import main
     (["train", "--out", "{tmp}/r", "--config", "{tmp}/missing.toml"], "does not exist"),
     (["train", "--out", "{tmp}/r", "--set", "stage=2"], "unknown training setting"),
     (["train", "--out", "{tmp}/r", "--init", "{tmp}/nothing.pt", "--max-iters", "1"], "does not exist"),
+    (["train", "--out", "{tmp}/r", "--plant", "nope"], "unknown plant class 'nope'"),
 ])
 def test_train_command_errors_are_one_line_and_exit_2(tmp_path, capsys, argv, match):
     code = main([a.replace("{tmp}", str(tmp_path)) for a in argv])
@@ -31,5 +32,5 @@ def test_unwritable_output_folder(tmp_path, capsys):
 
 def test_help_lists_every_command():
     out = subprocess.run([sys.executable, "-m", "ctxctrl", "--help"], capture_output=True, text=True, check=True).stdout
-    for name in ("train", "evaluate", "reproduce"):
+    for name in ("train", "evaluate", "reproduce", "plants"):
         assert name in out
