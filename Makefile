@@ -35,12 +35,18 @@ screenshots: $(STAMP) browser
 figures: $(STAMP) browser
 	$(PY) docs/figures/make.py
 
-# The shipped controller from scratch (checkpoints/evaporator/README.md): the four-stage curriculum, stage 4
-# again with the headroom penalty, then with the bumpless proportional term; under 2 h on this 2-core CPU
-# (one thread each).
+# A shipped controller from scratch (checkpoints/<class>/README.md). PLANT=evaporator (default): the four-stage
+# curriculum, stage 4 again with the headroom penalty, then with the bumpless proportional term; under 2 h on this
+# 2-core CPU (one thread each). PLANT=cstr: the four-stage curriculum of checkpoints/cstr/config.toml (about an
+# hour on one core).
+PLANT ?= evaporator
 controller: $(STAMP)
+ifeq ($(PLANT),evaporator)
 	$(VENV)/bin/ctxctrl train --config checkpoints/evaporator/config.toml --out runs/ship --quiet
 	$(VENV)/bin/ctxctrl train --config checkpoints/evaporator/finetune.toml --init runs/ship/controller.pt \
 	  --out runs/ship-finetune --quiet
 	$(VENV)/bin/ctxctrl train --config checkpoints/evaporator/bumpless.toml --init runs/ship-finetune/controller.pt \
 	  --out runs/ship-bumpless --quiet
+else
+	$(VENV)/bin/ctxctrl train --config checkpoints/$(PLANT)/config.toml --out runs/$(PLANT)-ship --quiet
+endif

@@ -126,7 +126,9 @@ CSTR = PlantClass(
     disturbances={"Ti": 0.01, "Caf": 0.1},  # ±3.5 K of feed temperature, ±10 % of feed concentration
     excitation=((296.0, 301.0),),
     controller=ControllerDefaults(
-        e_scale=0.01, u_scale=(1.0,), kp_init=(-0.7,), ki_init=(-0.175,),
+        # the contextual controller starts as the tuned PID's PI part (per sample, normalised: Kp e_scale /
+        # u_scale and Ki Ts e_scale / u_scale); its derivative is left to training (no kick at reference steps)
+        e_scale=0.01, u_scale=(1.0,), kp_init=(-0.875,), ki_init=(-0.0878,),
         # compass search on the nominal plant (controllers.pid.tune_pid, 400 evaluations from (-70, -1.17, 0)):
         # mean M-RMSE 0.00089 mol/L on 32 random references (the starting PI: 0.00204)
         pid_gains=((-87.5, -0.585, -1977.5),)),
