@@ -156,8 +156,9 @@ def charts_drawn(driver, n=1):
         const charts = document.querySelectorAll('.js-plotly-plot');
         if (charts.length < arguments[0]) return false;
         for (const c of charts) {
-            if (!c.data || !c.querySelector('.main-svg')) return false;
-            for (const t of c.data) if (t.y && t.x && t.x.length !== t.y.length) return false;
+            // _fullData: the traces as Plotly drew them (x and y decoded from their base64 typed arrays)
+            if (!c._fullData || !c.querySelector('.main-svg')) return false;
+            for (const t of c._fullData) if (t.x && t.y && t.x.length !== t.y.length) return false;
         }
         return true;""", n)
 
@@ -302,7 +303,7 @@ def test_every_page_renders_and_a_comparison_downloads_its_trajectories(server, 
     open_page(browser, server, "closed_loop")
     wait(browser, charts_drawn, what="the r / y_d preview with its data")  # issue 27 items 2 and 9
     preview = traces(browser, 0)
-    assert browser.execute_script("return document.querySelector('.js-plotly-plot').data[0].x.length") == 100
+    assert browser.execute_script("return document.querySelector('.js-plotly-plot')._fullData[0].x.length") == 100
     assert preview["r"] != preview["y_d (reference model)"]  # r and y_d in two colours
     click(browser, button(browser, "Run comparison"))
     wait(browser, lambda d: len(plotly_charts(d)) >= 2 and idle(d), what="the comparison")
