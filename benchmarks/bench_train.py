@@ -23,7 +23,8 @@ import torch
 from ctxctrl.compiled import CACHE_ENV, CompiledStep
 from ctxctrl.controllers.contextual import ContextualController
 from ctxctrl.controllers.nmpc import oracle_nmpc
-from ctxctrl.model import EAGER_KERNELS, ContextualControllerModel, ControllerConfig, KVCache, compiled_kernels
+from ctxctrl.kv_cache import EAGER_KERNELS, KVCache, compiled_kernels
+from ctxctrl.model import ContextualControllerModel, ControllerConfig
 from ctxctrl.plants import nominal_plant
 from ctxctrl.plants.evaporator import EVAPORATOR
 from ctxctrl.references import step_reference

@@ -26,7 +26,8 @@ from pathlib import Path
 
 from . import plants as _plants
 from .files import atomic_torch_save, open_regular
-from .settings import MAX_SIZE, check_model_settings, check_rollout_memory
+from .model import ControllerConfig
+from .settings import MAX_SIZE, check_rollout_memory
 
 __all__ = ["CHECKPOINT_FORMAT", "TRAIN_FORMAT", "CHECKPOINT_VERSION", "MAX_WEIGHT", "DEFAULT_PLANT",
            "shipped_checkpoints_dir", "shipped_checkpoint", "read_checkpoint", "read_versioned", "check_meta",
@@ -270,7 +271,7 @@ def _checked_entries(path: Path, cache: bool):
     if not isinstance(data.get("config"), dict) or not isinstance(data.get("model"), dict):
         raise ValueError(f"{path} is missing its model config or weights")
     _check_weights(path, data["model"])
-    check_model_settings(data["config"], what=f"{path}: model config")  # sizes checked before building
+    ControllerConfig.from_checked_dict(data["config"], what=f"{path}: model config")  # sizes checked before building
     entries = (data["config"], data["model"], data["meta"])
     if key is not None:
         if len(_CACHE) >= 8:
@@ -288,7 +289,7 @@ def load_model(path=None, cache: bool = True, plant=None):
     naming the file for anything that is not a valid checkpoint of this architecture, or (``plant`` given) a
     checkpoint of another plant class.
     """
-    from .model import ContextualControllerModel, ControllerConfig
+    from .model import ContextualControllerModel
 
     if path is None:
         path = shipped_checkpoint(plant)

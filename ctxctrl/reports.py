@@ -162,9 +162,10 @@ class ComparisonResult:
         if not self.fits_switch_on(starts):
             raise ValueError(f"the episodes have {self.length} samples; every window start {list(starts)} [s] and "
                              f"the {SWITCH_ON_S}-s switch-on must lie inside them")
-        windows = [f"M-RMSE from {start} s median [%]" for start in starts]
-        first, share = "abs(y - y_d) at 1 s median [%]", f"squared error in the first {SWITCH_ON_S} s [share]"
-        rows, u = [], self.unit
+        u = self.unit
+        windows = [f"M-RMSE from {start} s median [{u}]" for start in starts]
+        first, share = f"abs(y - y_d) at 1 s median [{u}]", f"squared error in the first {SWITCH_ON_S} s [share]"
+        rows = []
         for name, t in self.trajectories.items():
             ok = ~t.diverged
             row = dict.fromkeys(["controller", *windows, first, share], np.nan) | {"controller": name}
@@ -377,8 +378,11 @@ class _SweepResult:
     def save(self, folder, prefix: str | None = None, html: bool = True) -> dict:
         """Write ``<prefix>.json``, ``<prefix>_summary.csv`` (median table), ``<prefix>_episodes.csv`` and
         ``<prefix>.html`` into ``folder``; returns the paths by kind."""
-        return _save_files(self, folder, prefix or self.default_prefix, html,
-                           lambda: {self.figure_title: self.figure()})
+        return _save_files(self, folder, prefix or self.default_prefix, html, self.figures)
+
+    def figures(self) -> dict:
+        """All figures by name: the error vs level."""
+        return {self.figure_title: self.figure()}
 
 
 def _save_files(result, folder, prefix: str, html: bool, figures, extra_frames: dict | None = None) -> dict:
@@ -560,8 +564,11 @@ class LongRunResult:
 
     def save(self, folder, prefix: str = "long_run", html: bool = True) -> dict:
         """JSON, summary and episode CSVs and an HTML page (block and input figures) into ``folder``."""
-        return _save_files(self, folder, prefix, html,
-                           lambda: {"M-RMSE per block": self.block_figure(), "inputs": self.input_figure()})
+        return _save_files(self, folder, prefix, html, self.figures)
+
+    def figures(self) -> dict:
+        """All figures by name: M-RMSE per block, inputs."""
+        return {"M-RMSE per block": self.block_figure(), "inputs": self.input_figure()}
 
 
 @dataclass(frozen=True)
@@ -689,5 +696,8 @@ class DisturbanceResult:
 
     def save(self, folder, prefix: str = "disturbances", html: bool = True) -> dict:
         """JSON, summary and episode CSVs and an HTML page (IAE boxes, a few responses) into ``folder``."""
-        return _save_files(self, folder, prefix, html,
-                           lambda: {"IAE": self.figure(), "responses": self.comparison.responses_figure()})
+        return _save_files(self, folder, prefix, html, self.figures)
+
+    def figures(self) -> dict:
+        """All figures by name: IAE boxes, a few responses."""
+        return {"IAE": self.figure(), "responses": self.comparison.responses_figure()}

@@ -1,8 +1,8 @@
 """Settings dataclasses from plain dicts (config files, checkpoints), with errors that name what is wrong.
 
 One place for the ranges of the settings: :func:`check_int` and :func:`check_number` (each call site names
-its bounds, the size bounds from :data:`MAX_SIZE`) and :func:`check_model_settings`, used by the training
-config parser and by the checkpoint loader before anything is allocated. :data:`MAX_SIZE` is also the one
+its bounds, the size bounds from :data:`MAX_SIZE`; a model config is checked by
+:meth:`ctxctrl.model.ControllerConfig.from_checked_dict`, before anything is allocated). :data:`MAX_SIZE` is also the one
 table of what ctxctrl reads and allocates at most (files, log lines, JSON nesting, checkpoints, rollouts);
 :func:`check_rollout_memory` holds a model's rollout against :data:`MAX_MEMORY_BYTES`.
 """
@@ -14,7 +14,7 @@ from dataclasses import fields
 import numpy as np
 
 __all__ = ["from_plain_dict", "check_int", "check_number", "MAX_SIZE", "MAX_MODEL_PARAMETERS", "MAX_NOISE_VAR",
-           "MAX_MEMORY_BYTES", "check_model_settings", "rollout_memory_bytes", "check_rollout_memory"]
+           "MAX_MEMORY_BYTES", "rollout_memory_bytes", "check_rollout_memory"]
 
 #: Upper bounds of the size settings, one table for the config parser (files, ``--set``, the CLI flags) and
 #: the checkpoint loader, checked before anything is allocated.
@@ -79,25 +79,6 @@ def check_number(name: str, value, low: float | None = None, high: float | None 
         bounds = " " + " and ".join(parts) if parts else ""
         raise ValueError(f"{name} must be a finite number{bounds}; got {value!r}")
     return float(value)
-
-
-def check_model_settings(d, what: str = "model") -> None:
-    """A model config dict checked before a model is built: the checks of
-    :class:`~ctxctrl.model.ControllerConfig` (known settings, sizes within :data:`MAX_SIZE`, ``n_embd`` a
-    multiple of ``n_head``), a finite ``e_scale`` > 0 and at most :data:`MAX_MODEL_PARAMETERS` weights
-    (roughly); ValueError naming the setting otherwise."""
-    from .model import ControllerConfig  # here: model.py imports this module
-
-    if not isinstance(d, dict):
-        raise ValueError(f"{what} must be a table of model settings; got {type(d).__name__}")
-    if "e_scale" in d:  # ControllerConfig checks > 0 only, and fails on a non-number
-        check_number("model.e_scale [%]", d["e_scale"], 0.0, low_open=True)
-    config = from_plain_dict(ControllerConfig, d, "model")  # builds no model: a dataclass of settings
-    n_layer, n_embd, d_mlp = config.n_layer, config.n_embd, config.d_mlp
-    weights = n_layer * (4 * n_embd * n_embd + 2 * n_embd * d_mlp)
-    if weights > MAX_MODEL_PARAMETERS:
-        raise ValueError(f"{what}: n_layer={n_layer}, n_embd={n_embd}, d_mlp={d_mlp} make about {weights:.3g} "
-                         f"weights; at most {MAX_MODEL_PARAMETERS:.3g} are allowed")
 
 
 def rollout_memory_bytes(config, batch: int, length: int | None = None, training: bool = False) -> int:

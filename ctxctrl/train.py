@@ -36,13 +36,14 @@ import torch.nn as nn
 
 from .checkpoint import CHECKPOINT_VERSION, TRAIN_FORMAT, load_model, read_versioned, save_model
 from .files import atomic_torch_save, atomic_write_text, check_target, fsync_dir, make_folder
-from .model import EAGER_KERNELS, ContextualControllerModel, ControllerConfig, compiled_kernels
+from .kv_cache import EAGER_KERNELS, compiled_kernels
+from .model import ContextualControllerModel, ControllerConfig
 from .disturbances import random_feed_disturbances
 from . import plants as _plants
 from .references import random_step_references
 from .rundir import (CKPT_NAME, CONFIG_NAME, CONTROLLER_NAME, LOG_NAME, RUN_MARKERS, STAGE_END, STAGES_NAME,
                      JsonlLog, read_log)
-from .settings import (MAX_NOISE_VAR, MAX_SIZE, check_int, check_model_settings, check_number, check_rollout_memory,
+from .settings import (MAX_NOISE_VAR, MAX_SIZE, check_int, check_number, check_rollout_memory,
                        from_plain_dict)
 from .simulate import constants_at, loop_step
 
@@ -115,9 +116,7 @@ class TrainConfig:
         if self.model is None:
             self.model = ControllerConfig(plant=plant.name)
         elif isinstance(self.model, dict):
-            self.model = {"plant": plant.name, **self.model}
-            check_model_settings(self.model)  # sizes bounded before anything is built
-            self.model = ControllerConfig.from_dict(self.model)
+            self.model = ControllerConfig.from_checked_dict({"plant": plant.name, **self.model})  # before building
         elif not isinstance(self.model, ControllerConfig):
             raise ValueError(f"model must be a table of model settings (e.g. model.n_layer=4); got {self.model!r}")
         if self.model.plant != plant.name:

@@ -167,7 +167,7 @@ def test_fused_attention_stays_compiled_across_many_window_patterns():
     graph of its own; more than dynamo's default 8 of them still run compiled, with eager's results."""
     from torch._dynamo.utils import counters
 
-    from ctxctrl.model import cached_attention, compiled_kernels
+    from ctxctrl.kv_cache import cached_attention, compiled_kernels
 
     kernels = compiled_kernels()
     assert kernels is not None

@@ -60,7 +60,7 @@ def tanks():
     assert NAME not in plants.names()
     plants.register(TWO_TANKS, replace=True)
     yield plants.get(NAME)
-    plants._REGISTRY.pop(NAME, None)  # no public unregister: a test must not leave its class behind
+    plants.unregister(NAME)  # a test must not leave its class behind
 
 
 def test_the_class_is_registered_by_name_and_rests_where_it_says(tanks):

@@ -11,7 +11,8 @@ import torch
 from ..checkpoint import (CHECKPOINT_FORMAT, CHECKPOINT_VERSION, load_model, read_checkpoint, read_versioned,
                           save_model, shipped_checkpoint)
 from ..compiled import CompiledStep
-from ..model import EAGER_KERNELS, ContextualControllerModel, compiled_kernels, fallback_notice
+from ..kv_cache import EAGER_KERNELS, compiled_kernels, fallback_notice
+from ..model import ContextualControllerModel
 from ..settings import check_rollout_memory
 from .base import Controller
 

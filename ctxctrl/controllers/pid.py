@@ -25,8 +25,8 @@ class PID(Controller):
 
     ``u_k = u_{-1} + Kp e_k + Ki sum_{j<=k} e_j Ts + Kd (y_{k-1} - y_k) / Ts`` with ``e = r - y`` in the
     output's unit and ``Ts`` [s] the class's sample time; gains in input units per output unit (per second for
-    ``Ki``, times seconds for ``Kd``), one per input (a zero row holds that input); gains not given are the
-    class's nominal-tuned ones. Anti-windup by integrator
+    ``Ki``, times seconds for ``Kd``), one per input (a zero row holds that input); ``PID()`` without gains is
+    the class's nominal-tuned PID, and gains left out of a call that gives some are zero. Anti-windup by integrator
     clamping: the integral integrates up to the value that puts the input on its limit and no further, so the
     output reaches the limit at once and leaves it as soon as the error changes sign.
     """
@@ -36,7 +36,9 @@ class PID(Controller):
     def __init__(self, kp=None, ki=None, kd=None, name: str | None = None, plant=None):
         self.plant = _plants.get(plant)
         n = self.plant.n_inputs
-        default = np.asarray(self.plant.controller.pid_gains, dtype=float).T  # (3, n_u): the class's tuned gains
+        # no gains at all: the class's tuned PID; some given: the others are zero (PID(kp=..., ki=...) is a PI)
+        default = np.asarray(self.plant.controller.pid_gains, dtype=float).T if kp is None and ki is None \
+            and kd is None else np.zeros((3, n))
         gains = []
         for label, g, d in (("kp", kp, default[0]), ("ki", ki, default[1]), ("kd", kd, default[2])):
             g = d if g is None else g

@@ -17,11 +17,12 @@ from .base import (MAX_PERTURBATION, Constant, ControllerDefaults, InitialCondit
                    Signal, rk4)
 
 __all__ = ["PlantClass", "Signal", "Constant", "Noise", "ControllerDefaults", "PlantBatch", "InitialConditions",
-           "rk4", "MAX_PERTURBATION", "register", "get", "names", "DEFAULT", "nominal_plant", "sample_plants",
+           "rk4", "MAX_PERTURBATION", "register", "unregister", "get", "names", "DEFAULT", "nominal_plant", "sample_plants",
            "initial_conditions", "sample_initial_conditions"]
 
 DEFAULT = "evaporator"  #: the class every call without one uses (the paper's)
 _REGISTRY: dict[str, PlantClass] = {}
+_BUILTIN: set[str] = set()  #: the classes that ship (never unregistered)
 
 
 def register(plant: PlantClass, replace: bool = False) -> PlantClass:
@@ -36,6 +37,15 @@ def register(plant: PlantClass, replace: bool = False) -> PlantClass:
                          "replace=True")
     _REGISTRY[plant.name] = plant
     return plant
+
+
+def unregister(name: str) -> None:
+    """Forget the class called ``name`` (a user's, e.g. at the end of a test); the built-in classes stay."""
+    if name in _BUILTIN:
+        raise ValueError(f"{name!r} is a built-in plant class and cannot be unregistered")
+    if name not in _REGISTRY:
+        raise ValueError(f"no plant class named {name!r} is registered; known: {', '.join(sorted(_REGISTRY))}")
+    del _REGISTRY[name]
 
 
 def get(plant: str | PlantClass | None = None) -> PlantClass:
@@ -127,8 +137,9 @@ def _register_builtin() -> None:
     from .cstr import CSTR
     from .evaporator import EVAPORATOR
 
-    register(EVAPORATOR)
-    register(CSTR)
+    for plant in (EVAPORATOR, CSTR):
+        register(plant)
+        _BUILTIN.add(plant.name)
 
 
 _register_builtin()
