@@ -15,7 +15,8 @@ from ctxctrl.checkpoint import shipped_checkpoints_dir
 from ctxctrl.cli import main as cli_main
 from ctxctrl.controllers.contextual import load_controller, save_model
 from ctxctrl.model import ContextualControllerModel, ControllerConfig
-from ctxctrl.plant import InitialConditions, PlantBatch
+from ctxctrl.plants import InitialConditions, PlantBatch
+from ctxctrl.plants.evaporator import EVAPORATOR
 
 P = ctxctrl.sample_plants(2, seed=0)
 R = np.full(20, 23.0)
@@ -84,14 +85,14 @@ LIBRARY = [
     ("reference empty", lambda t: _closed(reference=[]), ValueError, "shape"),
     ("reference 3-D", lambda t: _closed(reference=np.ones((2, 2, 2))), ValueError, "shape"),
     ("reference rows vs plants", lambda t: _closed(reference=np.full((3, 20), 23.0)), ValueError, "cannot serve"),
-    ("reference level above 100 %", lambda t: _closed(reference=np.full(20, 130.0)), ValueError, "[0.0, 100.0]"),
-    ("reference level negative", lambda t: _closed(reference=np.full(20, -1.0)), ValueError, "levels"),
+    ("reference level above 100 %", lambda t: _closed(reference=np.full(20, 130.0)), ValueError, "[0, 100] % (X2)"),
+    ("reference level negative", lambda t: _closed(reference=np.full(20, -1.0)), ValueError, "[0, 100] % (X2)"),
     ("step rows empty", lambda t: ctxctrl.step_reference([]), ValueError, "empty"),
     ("step rows unsorted", lambda t: ctxctrl.step_reference([(0, 22), (50, 23), (30, 21)]), ValueError, "increasing"),
     ("step rows overlapping", lambda t: ctxctrl.step_reference([(0, 22), (30, 23), (30, 21)]), ValueError, "duplicate"),
     ("step first time not 0", lambda t: ctxctrl.step_reference([(10, 22)]), ValueError, "time 0"),
-    ("step time past the episode", lambda t: ctxctrl.step_reference([(0, 22), (200, 23)]), ValueError, "below the episode length"),
-    ("step time fractional", lambda t: ctxctrl.step_reference([(0, 22), (10.5, 23)]), ValueError, "whole seconds"),
+    ("step time past the episode", lambda t: ctxctrl.step_reference([(0, 22), (200, 23)]), ValueError, "below the episode's end"),
+    ("step time fractional", lambda t: ctxctrl.step_reference([(0, 22), (10.5, 23)]), ValueError, "whole samples"),
     ("step level NaN", lambda t: ctxctrl.step_reference([(0, float("nan"))]), ValueError, "finite"),
     ("perturbation negative", lambda t: ctxctrl.sample_plants(3, -0.01), ValueError, ">= 0 and <= 0.5"),
     ("perturbation above 50 %", lambda t: ctxctrl.sample_plants(3, 0.8), ValueError, ">= 0 and <= 0.5"),
@@ -99,11 +100,11 @@ LIBRARY = [
     ("zero plants", lambda t: ctxctrl.sample_plants(0), ValueError, ">= 1"),
     ("unknown constant", lambda t: ctxctrl.sample_plants(3, only=["gama"]), ValueError, "allowed"),
     ("plant constants wrong shape", lambda t: PlantBatch(np.ones((2, 7))), ValueError, "shape"),
-    ("plant constant negative", lambda t: PlantBatch(-ctxctrl.NOMINAL), ValueError, "positive"),
+    ("plant constant negative", lambda t: PlantBatch(-EVAPORATOR.nominal), ValueError, "keep the sign"),
     ("initial input out of range", lambda t: InitialConditions([[25, 50]], [[500, 200]]), ValueError, "[0, 400]"),
     ("noise variance negative", lambda t: ctxctrl.Noise(process_var=-0.1), ValueError, ">= 0"),
     ("noise variance inf", lambda t: ctxctrl.Noise(measurement_var=float("inf")), ValueError, "finite"),
-    ("open-loop input out of range", lambda t: ctxctrl.open_loop(P, np.full((5, 2), 450.0)), ValueError, "physical range"),
+    ("open-loop input out of range", lambda t: ctxctrl.open_loop(P, np.full((5, 2), 450.0)), ValueError, "P100 in [0, 400] kPa"),
     ("RK4 sub-steps zero", lambda t: _closed(substeps=0), ValueError, "substeps"),
     ("NMPC horizon zero", lambda t: ctxctrl.NMPC(0), ValueError, "horizon"),
     ("NMPC horizon negative", lambda t: ctxctrl.NMPC(-5), ValueError, "horizon"),
