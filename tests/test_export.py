@@ -8,7 +8,8 @@ import torch
 from ctxctrl.cli import main
 from ctxctrl.controllers.contextual import load_controller, save_model
 from ctxctrl.model import ContextualControllerModel, ControllerConfig
-from ctxctrl.plant import sample_plants, saturate, torch_step
+from ctxctrl.plants import sample_plants
+from ctxctrl.plants.evaporator import EVAPORATOR
 from ctxctrl.references import random_step_references
 from ctxctrl.simulate import closed_loop
 
@@ -51,9 +52,9 @@ def test_exported_step_equals_the_controller_over_a_200_sample_closed_loop(tmp_p
     x = torch.tensor([[25.0, 49.743]], dtype=torch.float64)
     u_applied, us = np.array([191.713, 215.888]), []
     for k in range(200):
-        u_applied = saturate(ctrl.step(r[k] - float(x[0, 0]), u_applied))
+        u_applied = EVAPORATOR.saturate(ctrl.step(r[k] - float(x[0, 0]), u_applied))
         us.append(u_applied)
-        x = torch_step(x, torch.as_tensor(u_applied[None]), plants.torch())
+        x = EVAPORATOR.torch_step(x, torch.as_tensor(u_applied[None]), plants.torch())
     np.testing.assert_allclose(np.array(us), ref.u[0], rtol=1e-5, atol=1e-3)
     assert np.ptp(ref.u[0, :, 0]) > 1.0  # the loop moved: the comparison is not of two constants
 
@@ -84,8 +85,8 @@ def test_pt2_package_runs_with_torch_alone_and_equals_the_controller(tmp_path):
     x, u_applied, us = torch.tensor([[25.0, 49.743]], dtype=torch.float64), u0.clone(), []
     for k in range(40):
         u, *state[1:] = step(torch.tensor([r[k] - float(x[0, 0])], dtype=torch.float32), u_applied, *state, torch.tensor(k))
-        u_applied = saturate(u)
+        u_applied = EVAPORATOR.saturate(u)
         us.append(u_applied[0].numpy())
-        x = torch_step(x, u_applied.double(), plants.torch())
+        x = EVAPORATOR.torch_step(x, u_applied.double(), plants.torch())
     np.testing.assert_allclose(np.array(us), ref.u[0], rtol=1e-5, atol=1e-3)
     assert np.ptp(ref.u[0, :, 0]) > 1.0
