@@ -42,8 +42,9 @@ __all__ = ["SECTION_PREFIX", "FILE_SUFFIXES", "SUMMARY", "INDEX", "EvaluationFol
            "writing", "read_index", "section_files", "check_out", "own_files"]
 
 #: Section of ``ctxctrl evaluate`` -> prefix of its files.
-SECTION_PREFIX = {"paper": "paper_protocol", "noise-free": "noise_free", "robustness": "robustness",
-                  "noise-sweep": "noise_sweep", "long-run": "long_run", "disturbances": "disturbances"}
+SECTION_PREFIX = {"paper": "paper_protocol", "paper-sd": "paper_protocol_sd", "noise-free": "noise_free",
+                  "robustness": "robustness", "noise-sweep": "noise_sweep", "long-run": "long_run",
+                  "disturbances": "disturbances"}
 SUMMARY = "summary.md"  #: markdown of every section, in the order of the index
 INDEX = "index.json"    #: {"args": ..., "sections": {section: {kind: path, "wall_s": s, "markdown": text}}}
 #: Kind of a result file -> its name after the prefix (the one table, also :mod:`ctxctrl.reports`' ``save``).

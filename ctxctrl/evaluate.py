@@ -31,6 +31,7 @@ Fairness and reproducibility:
 """
 from __future__ import annotations
 
+import functools
 import math
 import os
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -40,21 +41,21 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from . import evalfolder
+from . import evalfolder, experiments
 from .evalfolder import SECTION_PREFIX
 from . import plants as _plants
 from .disturbances import DisturbanceSchedule, constants_over_time
 from .plants import MAX_PERTURBATION, InitialConditions, PlantBatch
 from .references import random_step_references
-from .registry import (CONTROLLER_NAMES, DEFAULT_CONTROLLERS, contextual_status, make_controller,
-                       nmpc_state_estimate, parse_controller_name)
+from . import registry
+from .registry import contextual_status, make_controller, nmpc_state_estimate, parse_controller_name
 from .reports import ComparisonResult, DisturbanceResult, LongRunResult, NoiseSweepResult, RobustnessResult
 from .results import Trajectory
 from .simulate import Noise, closed_loop
 from .settings import MAX_SIZE, check_int, check_number
 
 __all__ = [
-    "CONTROLLER_NAMES", "DEFAULT_CONTROLLERS", "ROBUSTNESS_LEVELS", "make_controller", "parse_controller_name",
+    "CONTROLLER_NAMES", "ROBUSTNESS_LEVELS", "make_controller", "parse_controller_name",
     "contextual_status", "default_workers", "compare", "paper_protocol", "noise_free_comparison",
     "robustness_map", "check_levels", "ComparisonResult", "RobustnessResult", "SECTIONS", "configure_parser",
     "run", "NOISE_LEVELS", "DISTURBANCE_CHANGES", "check_noise_levels", "noise_sweep", "long_run_references",
@@ -65,6 +66,14 @@ __all__ = [
 ROBUSTNESS_LEVELS = (0.0, 0.05, 0.10, 0.15, 0.20, 0.25)  #: perturbation levels of the map (0.05 = ±5 %)
 
 ProgressCallback = Callable[[float, str], None]  #: ``progress(fraction_done in [0, 1], message)``
+
+
+def __getattr__(attr):  # read from the controller registry when asked (a kind may register after this import)
+    if attr == "CONTROLLER_NAMES":  #: the standard controller set (registry.controller_names)
+        return registry.controller_names()
+    if attr == "SECTION_CONTROLLERS":  #: section -> its default controllers (registry.section_controllers)
+        return {section: registry.section_controllers(section) for section in SECTIONS}
+    raise AttributeError(f"module {__name__!r} has no attribute {attr!r}")
 
 
 def default_workers() -> int:
@@ -206,19 +215,19 @@ class _InProcess:
 
 
 def _run_local(names, episodes: _Episodes, contextual_path, contextual_device, notes, progress) -> dict:
-    """PID and contextual controllers, batched in this process; a contextual controller that does not load
-    is skipped with a note."""
+    """The controllers outside the NMPC pool (PID, contextual, fixed PIDs), batched in this process; a
+    contextual controller that does not load is skipped with a note."""
     out = {}
     plant = episodes.plants.plant
     for nm in names:
-        if nm == "contextual":
+        if parse_controller_name(nm)[0] == "contextual":
             ctrl, note = contextual_status(contextual_path, contextual_device, plant=plant)
             if ctrl is None:
                 notes.append(note)
                 progress.tick(note)
                 continue
         else:
-            ctrl = make_controller(nm, plant=plant)
+            ctrl = make_controller(nm, plant=plant, noise=episodes.noise)
         out[nm] = _run_episodes(lambda index, c=ctrl: c, episodes.plants, episodes.refs, episodes.initial,
                                 episodes.noise, episodes.seeds, episodes.constants)
         progress.tick(f"{nm}: {len(episodes)}/{len(episodes)} episodes")
@@ -294,17 +303,20 @@ def compare(controllers: Sequence[str], plants: PlantBatch, references, *, noise
     """
     names = list(dict.fromkeys(controllers))
     if not names:
-        raise ValueError("controllers is empty; allowed names: " + ", ".join(CONTROLLER_NAMES))
-    kinds = {name: parse_controller_name(name)[0] for name in names}
+        raise ValueError("controllers is empty; allowed names: " + registry.allowed_forms())
+    specs = {name: registry.kind(parse_controller_name(name)[0]) for name in names}  # an unknown name raises here
     workers = check_int("workers (NMPC worker processes)", default_workers() if workers is None else workers)
     episodes = _episodes(plants, references, noise, seed, initial, disturbances)
     n = len(episodes)
     nmpc_options = dict(nmpc_options or {})
     notes: list[str] = []
     names = _drop_twins(names, nmpc_options.get("state_estimate", "true"), notes)
-    oracle = [nm for nm in names if kinds[nm] == "nmpc-oracle"]
-    identified = [nm for nm in names if kinds[nm] == "nmpc-id"]
-    local = [nm for nm in names if kinds[nm] not in ("nmpc-oracle", "nmpc-id")]  # the rest run in this process
+    oracle = [nm for nm in names if specs[nm].pool and not specs[nm].needs_identified]
+    identified = [nm for nm in names if specs[nm].pool and specs[nm].needs_identified]
+    local = [nm for nm in names if not specs[nm].pool]  # the rest run in this process, batched
+    unplaced = [nm for nm in names if specs[nm].needs_identified and not specs[nm].pool]
+    if unplaced:  # the identification feeds the pool only: refuse rather than run without constants
+        raise ValueError(f"{unplaced}: a kind built from identified constants must run in the NMPC pool (pool=True)")
     blocks = _blocks(n, workers)
     progress = _Progress(progress, (len(oracle) + len(identified)) * len(blocks) + len(local) + bool(identified))
     pool = (ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context())
@@ -374,32 +386,48 @@ def _perturbation_setting(plant, perturbation):
     return f"the {plant.name}'s own levels" if perturbation is None else perturbation
 
 
-def paper_protocol(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, plant=None, n_plants: int = 20,
+NOISE_READINGS = ("variance", "sd")  #: how the paper protocol reads the class's noise figures
+
+
+def paper_protocol(controllers: Sequence[str] | None = None, *, plant=None, n_plants: int = 20,
                    seed: int = 0, noise: Noise | None = None, reference=None, length: int = 100,
-                   **options) -> ComparisonResult:
+                   noise_reading: str = "variance", **options) -> ComparisonResult:
     """The paper's test (Sec. 5.3) on a plant class: ``n_plants`` fresh plants of the class (its own
     perturbation levels), the class's process and measurement noise (default), ONE random step reference
     shared by all episodes, the class's initial condition.
 
+    ``noise_reading`` (when ``noise`` is None): ``"variance"`` takes the class's noise figures as variances (the
+    README's reading of the paper's N(0, 0.1)); ``"sd"`` as standard deviations (the authors' code: variance
+    0.01 for the evaporator), i.e. the class's variances squared.
+
     ``reference`` overrides the drawn reference (``(length,)``). Other keyword arguments go to
     :func:`compare` (``workers``, ``progress``, ``contextual_path``, ``identification``, ``nmpc_options``).
     """
+    controllers = registry.section_controllers("paper") if controllers is None else controllers
     plant = _plants.get(plant)
     check_int("n_plants", n_plants)
     check_int("length", length)
     plants = plant.sample_plants(n_plants, seed=_sub_seed(seed, 1))
     ref = random_step_references(1, length=length, seed=_sub_seed(seed, 2), plant=plant)[0] if reference is None \
         else plant.check_reference(reference)[0]
-    return compare(controllers, plants, ref, noise=plant.noise if noise is None else noise, seed=seed,
-                   title="paper protocol", settings={"perturbation": _perturbation_setting(plant, None),
-                                                     "reference": "one random step reference, shared"}, **options)
+    if noise_reading not in NOISE_READINGS:
+        raise ValueError(f"noise_reading must be one of {NOISE_READINGS}; got {noise_reading!r}")
+    if noise is None:
+        pv, mv = plant.noise.process_var, plant.noise.measurement_var
+        noise = plant.noise if noise_reading == "variance" else Noise(
+            tuple(v ** 2 for v in pv) if isinstance(pv, tuple) else pv ** 2, mv ** 2)
+    title = "paper protocol" + (" (noise figures read as standard deviations)" if noise_reading == "sd" else "")
+    return compare(controllers, plants, ref, noise=noise, seed=seed, title=title,
+                   settings={"perturbation": _perturbation_setting(plant, None), "noise reading": noise_reading,
+                             "reference": "one random step reference, shared"}, **options)
 
 
-def noise_free_comparison(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, plant=None, n_plants: int = 100,
+def noise_free_comparison(controllers: Sequence[str] | None = None, *, plant=None, n_plants: int = 100,
                           seed: int = 1, perturbation: float | None = None, length: int = 100,
                           **options) -> ComparisonResult:
     """Noise-free comparison on ``n_plants`` held-out plants of a class, each with its own random step
     reference (``perturbation``: one level for every constant; default the class's own levels)."""
+    controllers = registry.section_controllers("noise-free") if controllers is None else controllers
     plant = _plants.get(plant)
     check_int("n_plants", n_plants)
     check_int("length", length)
@@ -433,7 +461,7 @@ def check_levels(levels) -> tuple[float, ...]:
                                lambda v: f"{v * 100:g} %")
 
 
-def robustness_map(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, plant=None,
+def robustness_map(controllers: Sequence[str] | None = None, *, plant=None,
                    levels: Sequence[float] | None = None, n_plants: int = 50, seed: int = 2, length: int = 100,
                    noise: Noise | None = None, progress: ProgressCallback | None = None,
                    **options) -> RobustnessResult:
@@ -447,6 +475,7 @@ def robustness_map(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, plant=No
     A plant class that redraws inadmissible members (:attr:`~ctxctrl.plants.PlantClass.admissible`) does so
     at every level.
     """
+    controllers = registry.section_controllers("robustness") if controllers is None else controllers
     plant = _plants.get(plant)
     check_int("n_plants", n_plants)
     widest = float(plant.perturbation_levels.max())
@@ -489,13 +518,14 @@ def check_noise_levels(levels) -> tuple[float, ...]:
                                lambda v: f"{v:g}")
 
 
-def noise_sweep(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, plant=None,
+def noise_sweep(controllers: Sequence[str] | None = None, *, plant=None,
                 levels: Sequence[float] = NOISE_LEVELS, n_plants: int = 20, seed: int = 3, length: int = 100,
                 progress: ProgressCallback | None = None, **options) -> NoiseSweepResult:
     """M-RMSE of each controller vs the noise level: process and measurement variances ``level ×`` the
     class's, on the same ``n_plants`` plants of the class and per-plant references at every level (the
     noise seeds are the same too, so only the noise's size changes). NMPCs with an estimator (``-ekf``,
     ``-of``) get each level's variances (:func:`ctxctrl.registry.filter_variances`)."""
+    controllers = registry.section_controllers("noise-sweep") if controllers is None else controllers
     plant = _plants.get(plant)
     check_int("n_plants", n_plants)
     check_int("length [samples]", length)
@@ -544,7 +574,7 @@ def long_run_references(n: int, *, length: int = 3600, step_s: int = 120, drift_
     return refs, (drift_start_s - 1, length - 1)
 
 
-def long_run(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, plant=None, n_plants: int = 50,
+def long_run(controllers: Sequence[str] | None = None, *, plant=None, n_plants: int = 50,
              length: int = 3600, step_s: int = 120, block_s: int = 600, warmup_s: int = 60, drift_start_s: int = 600,
              perturbation: float | None = None, seed: int = 4, noise: Noise | None = None,
              **options) -> LongRunResult:
@@ -552,6 +582,7 @@ def long_run(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, plant=None, n_
     class, noise-free; the evaporator's: one hour, every 2 min): M-RMSE per ``block_s`` block, saturated
     share, the largest inputs after ``warmup_s``, the input drift between two moments at the same set-point
     (:func:`long_run_references`), divergences. Times count samples."""
+    controllers = registry.section_controllers("long-run") if controllers is None else controllers
     plant = _plants.get(plant)
     check_int("n_plants", n_plants)
     block_s = check_int("block_s [s]", block_s)
@@ -615,7 +646,7 @@ def disturbance_scenarios(n_plants: int, *, plant=None, length: int = 600, const
     return rows, np.array(refs), schedules
 
 
-def disturbance_rejection(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, plant=None, n_plants: int = 5,
+def disturbance_rejection(controllers: Sequence[str] | None = None, *, plant=None, n_plants: int = 5,
                           length: int = 600, constants: Sequence[str] | None = None,
                           changes: Sequence[float] = DISTURBANCE_CHANGES, perturbation: float | None = None,
                           seed: int = 5, noise: Noise | None = None, band_pct: float | None = None,
@@ -625,6 +656,7 @@ def disturbance_rejection(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, p
     the disturbance (:class:`~ctxctrl.reports.DisturbanceResult`): settling to ±``band_pct`` (output unit;
     default a tenth of the class's ``e_scale``: 0.1 % for the evaporator), the steady offset as the mean error
     over the last ``tail_s`` samples (default 30, at most a third of the episode)."""
+    controllers = registry.section_controllers("disturbances") if controllers is None else controllers
     cls = _plants.get(plant)
     rows, refs, schedules = disturbance_scenarios(n_plants, plant=cls, length=length, constants=constants,
                                                   changes=changes, seed=_sub_seed(seed, 2))
@@ -650,18 +682,10 @@ def disturbance_rejection(controllers: Sequence[str] = DEFAULT_CONTROLLERS, *, p
 # ------------------------------------------------------------------------------------------------- CLI
 
 SECTIONS = tuple(SECTION_PREFIX)  #: ("paper", "noise-free", "robustness", "noise-sweep", "long-run", "disturbances")
-_EKF_ROWS = ("nmpc-oracle-10-ekf", "nmpc-id-10-ekf")
-#: Controllers of each section when ``--controllers`` is not given: the paper protocol shows the NMPCs with
-#: the EKF beside the true-state rows; the noise sweep compares output-feedback controllers (plus the
-#: true-state oracle as a bound); the disturbance section adds the offset-free NMPCs.
-SECTION_CONTROLLERS = {
-    "paper": CONTROLLER_NAMES + _EKF_ROWS,
-    "noise-free": CONTROLLER_NAMES,
-    "robustness": CONTROLLER_NAMES,
-    "noise-sweep": ("contextual", "nmpc-oracle-10") + _EKF_ROWS + ("nmpc-id-10-of", "pid"),
-    "long-run": ("contextual", "nmpc-oracle-10", "nmpc-id-10", "nmpc-id-10-of", "pid"),
-    "disturbances": ("contextual", "nmpc-oracle-10", "nmpc-id-10", "nmpc-oracle-10-of", "nmpc-id-10-of", "pid"),
-}
+# Controllers of each section when ``--controllers`` is not given: SECTION_CONTROLLERS, what every registered
+# kind adds to it (ctxctrl.registry.section_controllers): the paper protocol shows the NMPCs with the EKF beside
+# the true-state rows; the noise sweep compares output-feedback controllers (plus the true-state oracle as a
+# bound); the disturbance section adds the offset-free NMPCs; every section the baselines.
 
 
 def configure_parser(parser) -> None:
@@ -670,12 +694,14 @@ def configure_parser(parser) -> None:
                         help="plant class to evaluate (`ctxctrl plants` lists them; default the evaporator)")
     parser.add_argument("--out", default=None,
                         help="output folder (JSON, CSV, HTML); default results/evaluate/<plant class>")
-    parser.add_argument("--sections", default=",".join(SECTIONS),
-                        help=f"comma-separated subset of {', '.join(SECTIONS)}")
+    parser.add_argument("--sections", default=None,
+                        help=f"comma-separated subset of {', '.join(SECTIONS)}; default every section that applies "
+                             "to the class (paper-sd: the paper protocol under the authors' noise reading, for a "
+                             "class with the authors' published figures)")
     parser.add_argument("--controllers", default=None,
-                        help="comma-separated names: contextual, pid, nmpc-oracle-<N>, nmpc-id-<N>, each NMPC "
-                             "optionally ending in -ekf (EKF on the measured output) or -of (offset-free); "
-                             "default: each section's own set (ctxctrl.evaluate.SECTION_CONTROLLERS)")
+                        help="comma-separated names: " + registry.allowed_forms().replace("%", "%%") + " (NMPC "
+                             "suffixes: -ekf, an EKF on the measured output; -of, offset-free); default: each "
+                             "section's own set (ctxctrl.evaluate.SECTION_CONTROLLERS)")
     parser.add_argument("--seed", type=int, default=0, help="base seed; each section derives its own")
     parser.add_argument("--paper-plants", type=int, default=20, help="plants of the paper protocol")
     parser.add_argument("--noise-free-plants", type=int, default=100, help="plants of the noise-free comparison")
@@ -723,17 +749,21 @@ def _check_args(args) -> dict:
     plant = _plants.get(args.plant)
     if args.out is None:
         args.out = f"results/evaluate/{plant.name}"
-    sections = _split(args.sections)
+    sections = [e.section for e in experiments.experiments() if e.applies(plant)] if args.sections is None \
+        else _split(args.sections)
     bad = [s for s in sections if s not in SECTIONS]
     if bad or not sections:
         raise ValueError(f"--sections: unknown {bad or sections}; allowed: {', '.join(SECTIONS)}")
     sections = list(dict.fromkeys(sections))
+    refused = [s for s in sections if not experiments.get(s).applies(plant)]
+    if refused:
+        raise ValueError(f"--sections: {refused} do not apply to the {plant.name}")
     chosen = None if args.controllers is None else list(dict.fromkeys(_split(args.controllers)))
     if chosen is not None and not chosen:
-        raise ValueError(f"--controllers is empty; allowed: contextual, pid, nmpc-oracle-<N>, nmpc-id-<N>")
+        raise ValueError(f"--controllers is empty; allowed: {registry.allowed_forms()}")
     for name in chosen or ():
         parse_controller_name(name)
-    per_section = {s: list(chosen or SECTION_CONTROLLERS[s]) for s in sections}
+    per_section = {s: list(chosen or registry.section_controllers(s)) for s in sections}
     controllers = list(dict.fromkeys(n for s in sections for n in per_section[s]))
     try:
         levels = None if args.levels is None else [float(v) / 100 for v in _split(args.levels)]
@@ -751,10 +781,8 @@ def _check_args(args) -> dict:
             noise_levels = check_noise_levels([float(v) for v in _split(args.noise_levels)])
         except ValueError as exc:
             raise ValueError(f"--noise-levels {args.noise_levels!r}: {exc}") from None
-    plants = {"paper": ("--paper-plants", args.paper_plants), "noise-free": ("--noise-free-plants", args.noise_free_plants),
-              "robustness": ("--robustness-plants", args.robustness_plants),
-              "noise-sweep": ("--noise-plants", args.noise_plants), "long-run": ("--long-plants", args.long_plants),
-              "disturbances": ("--disturbance-plants", args.disturbance_plants)}
+    arg = lambda name: (name, getattr(args, name.lstrip("-").replace("-", "_")))  # noqa: E731  ("--x-y" -> args.x_y)
+    plants = {s: arg(experiments.get(s).plants_flag) for s in sections}
     for section in sections:
         check_int(*plants[section])
     check_int("--length [samples]", args.length)
@@ -768,10 +796,8 @@ def _check_args(args) -> dict:
             raise ValueError(f"--long-block ({block} s) must not exceed --long-length ({args.long_length} s)")
     if "disturbances" in sections:
         check_int("--disturbance-length [samples]", args.disturbance_length, MIN_DISTURBANCE_LENGTH, MAX_EPISODE_S)
-    lengths = {"long-run": ("--long-length", args.long_length), "disturbances": ("--disturbance-length",
-                                                                                args.disturbance_length)}
     for section in sections:  # what one controller simulates, bounded before anything is allocated
-        (flag, n), (length_flag, length) = plants[section], lengths.get(section, ("--length", args.length))
+        (flag, n), (length_flag, length) = plants[section], arg(experiments.get(section).length_flag)
         if n * length > MAX_SIZE["evaluate.plant_samples"]:
             raise ValueError(f"{flag} x {length_flag} = {n} x {length} = {n * length} plant-samples per controller; "
                              f"at most {MAX_SIZE['evaluate.plant_samples']} (MAX_SIZE['evaluate.plant_samples']) "
@@ -793,33 +819,21 @@ def _check_args(args) -> dict:
 
 
 def _run_section(section: str, args, checked: dict, common: dict, progress, folder: Path):
-    """Run one section and save its files into ``folder``; returns ``(result, paths by kind)``."""
-    controllers = checked["per_section"][section]
-    prefix = SECTION_PREFIX[section]
-    if section == "paper":
-        res = paper_protocol(controllers, n_plants=args.paper_plants, seed=args.seed, progress=progress, **common)
-    elif section == "noise-free":
-        res = noise_free_comparison(controllers, n_plants=args.noise_free_plants, seed=args.seed + 1,
-                                    progress=progress, **common)
-    elif section == "robustness":
-        res = robustness_map(controllers, levels=checked["levels"], n_plants=args.robustness_plants,
-                             seed=args.seed + 2, progress=progress, **common)
-    elif section == "noise-sweep":
-        res = noise_sweep(controllers, levels=checked["noise_levels"], n_plants=args.noise_plants,
-                          seed=args.seed + 3, progress=progress, **common)
-    elif section == "long-run":
-        res = long_run(controllers, n_plants=args.long_plants, length=args.long_length, step_s=args.long_step,
-                       block_s=args.long_block, drift_start_s=args.drift_start, seed=args.seed + 4,
-                       progress=progress, **{k: v for k, v in common.items() if k != "length"})
-    else:
-        res = disturbance_rejection(controllers, n_plants=args.disturbance_plants, length=args.disturbance_length,
-                                    seed=args.seed + 5, progress=progress,
-                                    **{k: v for k, v in common.items() if k != "length"})
-    return res, res.save(folder, prefix, html=not args.no_html)
+    """Run one section (its registered runner) and save its files into ``folder``; returns ``(result, paths
+    by kind)``."""
+    experiment = experiments.get(section)
+    res = experiment.run(checked["per_section"][section], args, checked, common, progress)
+    return res, res.save(folder, experiment.prefix, html=not args.no_html)
 
 
 def _section_text(res) -> str:
     text = res.markdown()
+    best = experiments.best_non_oracle_line(res)
+    if best:
+        text += "\n\n" + best
+    anchor = _authors_anchor(res)
+    if anchor:
+        text += "\n\n" + anchor
     if getattr(res, "identification", None) is not None:
         s = res.identification.summary()
         u = res.unit
@@ -868,3 +882,104 @@ def run(args) -> int:
             printed.append(f"({wall:.0f} s; files: {', '.join(str(staged.final_path(p)) for p in paths.values())})")
     print("\n".join(printed) + f"\nwritten: {args.out}", flush=True)
     return 0
+
+
+def _authors_anchor(res) -> str:
+    """The authors' published figures beside this run's, for a paper protocol under their noise reading."""
+    pub = getattr(res, "plant", None) and res.plant.published
+    if not isinstance(res, ComparisonResult) or res.settings.get("noise reading") != "sd" \
+            or "authors contextual mean RMSE" not in (pub or {}):
+        return ""
+    summary = res.summary_frame().set_index("controller") if res.trajectories else None
+    u = res.unit
+    rows = [("contextual", "contextual"), ("oracle NMPC", "NMPC oracle N=5"), ("identified NMPC", "NMPC id N=5")]
+    ours = []
+    for key, name in rows:
+        ok = summary is not None and name in summary.index
+        ours.append(f"{summary.loc[name, f'M-RMSE mean [{u}]']:.4g} ({summary.loc[name, f'M-RMSE std [{u}]']:.4g})"
+                    if ok else "–")
+    theirs = [f"{pub[f'authors {k} mean RMSE']:.4g} ({pub[f'authors {k} std RMSE']:.4g})" for k, _ in rows]
+    return ("anchor: the authors' notebook (20 plants, noise standard deviation 0.1 = variance 0.01, their NMPCs "
+            "Adam over 5 samples without input bounds, forward Euler; quoted, not re-run), mean (std) RMSE to y_d "
+            f"[{u}]\n\n| | contextual | oracle NMPC (N=5) | identified NMPC (N=5) |\n|---|---|---|---|\n"
+            f"| authors (published) | {' | '.join(theirs)} |\n| this run, same noise reading | {' | '.join(ours)} |")
+
+
+# ------------------------------------------------------------------------------------------ the sections
+
+
+def _comparison_headline(res):
+    if not res.trajectories:
+        return []
+    col = f"M-RMSE median [{res.unit}]"
+    frame = res.summary_frame()
+    return [(col, dict(zip(frame["controller"], frame[col])))]
+
+
+def _sweep_headline(res):
+    table = res.summary_frame("median")
+    col = res.level_column
+    return [(f"{res._metric} median at {col} {row[col]:g}",
+             {c: float(row[c]) for c in table.columns if c != col}) for _, row in table.iterrows()]
+
+
+def _long_run_headline(res):
+    frame = res.summary_frame()
+    unit = f" [{res.comparison.unit}]"
+    last = [c for c in frame.columns if c.startswith("M-RMSE ") and c.endswith(f"median{unit}")][-1]
+    return [(last, dict(zip(frame["controller"], frame[last])))]
+
+
+def _disturbance_headline(res):
+    frame = res.summary_frame()
+    col = f"IAE median [{res.comparison.unit}·s]"
+    return [(col, dict(zip(frame["controller"], frame[col])))] if len(frame) else []
+
+
+def _no_length(common: dict) -> dict:
+    return {k: v for k, v in common.items() if k != "length"}
+
+
+_has_authors = lambda plant: "authors contextual mean RMSE" in plant.published  # noqa: E731
+for _experiment in (
+    experiments.Experiment(
+        "paper", "the paper's test: the class's noise (read as variances), one shared reference", paper_protocol,
+        ComparisonResult, lambda c, a, ch, common, progress: paper_protocol(
+            c, n_plants=a.paper_plants, seed=a.seed, progress=progress, **common),
+        ComparisonResult.figures, "--paper-plants", headline=_comparison_headline, order=0),
+    experiments.Experiment(
+        "paper-sd", "the paper's test under the authors' noise reading (standard deviations: variance 0.01)",
+        functools.partial(paper_protocol, noise_reading="sd"), ComparisonResult,
+        lambda c, a, ch, common, progress: paper_protocol(
+            c, n_plants=a.paper_plants, seed=a.seed, noise_reading="sd", progress=progress, **common),
+        ComparisonResult.figures, "--paper-plants", headline=_comparison_headline, applies=_has_authors, order=5),
+    experiments.Experiment(
+        "noise-free", "noise-free comparison, a reference per plant", noise_free_comparison, ComparisonResult,
+        lambda c, a, ch, common, progress: noise_free_comparison(
+            c, n_plants=a.noise_free_plants, seed=a.seed + 1, progress=progress, **common),
+        ComparisonResult.figures, "--noise-free-plants", headline=_comparison_headline, order=10),
+    experiments.Experiment(
+        "robustness", "error vs perturbation level", robustness_map, RobustnessResult,
+        lambda c, a, ch, common, progress: robustness_map(
+            c, levels=ch["levels"], n_plants=a.robustness_plants, seed=a.seed + 2, progress=progress, **common),
+        RobustnessResult.figures, "--robustness-plants", headline=_sweep_headline, order=20),
+    experiments.Experiment(
+        "noise-sweep", "error vs noise level", noise_sweep, NoiseSweepResult,
+        lambda c, a, ch, common, progress: noise_sweep(
+            c, levels=ch["noise_levels"], n_plants=a.noise_plants, seed=a.seed + 3, progress=progress, **common),
+        NoiseSweepResult.figures, "--noise-plants", headline=_sweep_headline, order=30),
+    experiments.Experiment(
+        "long-run", "long closed loops: blocks, drift, saturation", long_run, LongRunResult,
+        lambda c, a, ch, common, progress: long_run(
+            c, n_plants=a.long_plants, length=a.long_length, step_s=a.long_step, block_s=a.long_block,
+            drift_start_s=a.drift_start, seed=a.seed + 4, progress=progress, **_no_length(common)),
+        LongRunResult.figures, "--long-plants", "--long-length", headline=_long_run_headline, order=40),
+    experiments.Experiment(
+        "disturbances", "steps in the class's disturbance constants", disturbance_rejection, DisturbanceResult,
+        lambda c, a, ch, common, progress: disturbance_rejection(
+            c, n_plants=a.disturbance_plants, length=a.disturbance_length, seed=a.seed + 5, progress=progress,
+            **_no_length(common)),
+        DisturbanceResult.figures, "--disturbance-plants", "--disturbance-length", headline=_disturbance_headline,
+        applies=lambda plant: bool(plant.disturbances), order=50),
+):
+    experiments.register(_experiment)

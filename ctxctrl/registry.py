@@ -1,65 +1,198 @@
-"""The named controllers of the evaluation: names, parsing, building, and whether the contextual one loads.
+"""The controller registry: every kind of named controller registers itself once, and everyone reads it.
 
-Names: ``"contextual"``, ``"pid"``, ``"nmpc-oracle-<N>"`` and ``"nmpc-id-<N>"`` for any horizon ``N`` from 1 to
-``settings.MAX_SIZE["horizon"]`` (100 samples), each NMPC optionally with a suffix for where its state comes from
-(:data:`NMPC_ESTIMATORS`): none (the true plant state, the paper's oracle information), ``-ekf`` (an EKF on
-the measured output, what every other controller sees) or ``-of`` (offset-free MPC: the EKF also estimates
-an integrating output disturbance), e.g. ``"nmpc-id-10-ekf"``, ``"nmpc-oracle-10-of"``. The filters'
-variances are the noise of the experiment (:func:`filter_variances`). :func:`make_controller` builds one for a
-plant class; :func:`contextual_status` says whether the class's contextual controller's checkpoint loads (and
-why not), so an experiment can skip it with a note instead of making a result up. The dashboard and the CLI
-use the same functions (also re-exported by :mod:`ctxctrl.evaluate`).
+A kind (:class:`ControllerKind`) says how its names look (a regular expression with named groups), how a
+name is shown (its display name, the one trajectories, tables and legends carry, and the expression that
+reads a display name back), its colours, how it is built (``build(name, *, plant, identified,
+contextual_path, noise, **options)``), the default controller sets of the ``ctxctrl evaluate`` sections it
+joins (:func:`section_controllers`), whether it runs in the evaluation's NMPC process pool, whether it knows
+the true plant (an oracle: left out of the "best non-oracle" comparison) and whether it needs identified
+constants. :mod:`ctxctrl.names`, :mod:`ctxctrl.evaluate` and the dashboard's pages read it.
+
+The kinds are registered by the modules of :mod:`ctxctrl.controllers` (found and imported on the first look-up:
+:mod:`~ctxctrl.controllers.standard` holds ``contextual``, ``pid``, ``nmpc-oracle-<N>`` and ``nmpc-id-<N>``;
+the baselines :mod:`~ctxctrl.controllers.simc`, :mod:`~ctxctrl.controllers.fixed_pid` and
+:mod:`~ctxctrl.controllers.robust_nmpc` one module each), so a new kind is one new module there (or a call of
+:func:`register` from a user's own code). A name of no registered kind is an error naming the allowed forms.
+
+Also here: :func:`filter_variances` (an estimator's variances for an experiment's noise) and
+:func:`contextual_status` (whether the class's contextual controller loads, and why not).
 """
 from __future__ import annotations
 
+import importlib
+import pkgutil
+import re
+from dataclasses import dataclass, field
+from typing import Callable, Mapping
+
 import numpy as np
 
-from .controllers.nmpc import NMPC
-from .controllers.pid import PID
-from .names import KIND_LABELS, NMPC_ESTIMATORS, NMPC_NAME_RE
 from . import plants as _plants
 from .plants import PlantBatch
 from .settings import MAX_SIZE, check_int
 
-__all__ = ["CONTROLLER_NAMES", "DEFAULT_CONTROLLERS", "CONTROLLER_KINDS", "NMPC_ESTIMATORS", "MIN_FILTER_VAR",
-           "parse_controller_name", "nmpc_state_estimate", "filter_variances", "controller_kind",
-           "contextual_status", "make_controller"]
+__all__ = ["ControllerKind", "register", "kinds", "kind", "find", "parse_controller_name", "controller_names",
+           "section_controllers", "nmpc_state_estimate", "filter_variances", "contextual_status", "make_controller",
+           "is_oracle", "runs_in_pool", "allowed_forms", "MIN_FILTER_VAR", "CONTROLLER_NAMES"]
 
-#: The standard controller set of the evaluation (any ``nmpc-oracle-<N>`` / ``nmpc-id-<N>`` also works).
-CONTROLLER_NAMES = ("contextual", "nmpc-oracle-5", "nmpc-oracle-10", "nmpc-id-5", "nmpc-id-10", "pid")
-DEFAULT_CONTROLLERS = CONTROLLER_NAMES
-#: The kinds :func:`parse_controller_name` returns.
-CONTROLLER_KINDS = tuple(KIND_LABELS)  # contextual, pid, nmpc-oracle, nmpc-id
 #: Smallest variance a filter is given, as a share of the class's noise variances: noise-free experiments
 #: still need a well-posed EKF (the evaporator's: 1e-3 %², kPa²).
 MIN_FILTER_VAR = 1e-2
 
 
-def parse_controller_name(name: str) -> tuple[str, int | None]:
-    """``"nmpc-oracle-10" -> ("nmpc-oracle", 10)`` (also ``"nmpc-oracle-10-ekf"``), ``"pid" -> ("pid", None)``;
-    ValueError if unknown."""
+@dataclass(frozen=True)
+class ControllerKind:
+    """One kind of named controller, as it registers itself.
+
+    Groups of ``pattern`` and ``display_pattern`` become the name's parameters (strings, or None when an optional
+    group did not match); a group named ``horizon`` is checked as a horizon (1 to ``MAX_SIZE["horizon"]``).
+    """
+
+    kind: str                   #: its identifier, e.g. "pid", "nmpc-oracle"
+    label: str                  #: what a widget offering the kind shows, e.g. "PID"
+    pattern: str                #: full match of its registry names, e.g. r"nmpc-oracle-(?P<horizon>-?\d+)"
+    form: str                   #: the names as help text shows them, e.g. "nmpc-oracle-<N>[-ekf|-of]"
+    build: Callable             #: build(name, *, plant, identified, contextual_path, noise, **options) -> Controller
+    display: Callable           #: display(params: dict, ekf: bool) -> its display name
+    display_pattern: str        #: full match of its display names (same group names as ``pattern``)
+    color: Callable             #: color(params: dict) -> "#rrggbb"
+    defaults: Mapping = field(default_factory=dict)  #: section -> the names it adds to that section's default set
+    pool: bool = False          #: runs in the NMPC process pool (one solve per episode and sample)
+    oracle: bool | Callable = False  #: knows each plant's true constants or state (or oracle(params) says)
+    needs_identified: bool = False  #: built from identified constants (the evaluation identifies first)
+    example: Callable | None = None  #: example(horizon) -> a registry name (the closed-loop page's choice)
+    state_estimate: Callable | None = None  #: state_estimate(params) -> where its name says the state comes from
+    order: int = 100            #: position in listings (lower first)
+
+    def match(self, name: str) -> dict | None:
+        """Parameters of a registry name of this kind, None if it is not one."""
+        m = re.fullmatch(self.pattern, name)
+        return None if m is None else m.groupdict()
+
+    def match_display(self, name: str) -> dict | None:
+        """Parameters of a display name of this kind, None if it is not one."""
+        m = re.fullmatch(self.display_pattern, name)
+        return None if m is None else m.groupdict()
+
+
+_KINDS: dict[str, ControllerKind] = {}
+_DISCOVERED = False
+
+
+def register(spec: ControllerKind, *, replace: bool = False) -> ControllerKind:
+    """Add a kind (ValueError if its name is taken, unless ``replace``); returns it."""
+    if not isinstance(spec, ControllerKind):
+        raise ValueError(f"register takes a ControllerKind; got {type(spec).__name__}")
+    if spec.kind in _KINDS and not replace:
+        raise ValueError(f"controller kind {spec.kind!r} is registered already")
+    re.compile(spec.pattern), re.compile(spec.display_pattern)  # a bad expression fails here, not at a look-up
+    _KINDS[spec.kind] = spec
+    return spec
+
+
+def _discover() -> None:
+    """Import every module of :mod:`ctxctrl.controllers` once (each registers its kinds; the standard first)."""
+    global _DISCOVERED
+    if _DISCOVERED:
+        return
+    _DISCOVERED = True
+    package = importlib.import_module("ctxctrl.controllers")
+    names = sorted(m.name for m in pkgutil.iter_modules(package.__path__))
+    for module in ["standard"] + [n for n in names if n != "standard"]:
+        importlib.import_module(f"ctxctrl.controllers.{module}")
+
+
+def kinds() -> tuple[ControllerKind, ...]:
+    """Every registered kind, in listing order."""
+    _discover()
+    return tuple(sorted(_KINDS.values(), key=lambda k: k.order))
+
+
+def kind(name: str) -> ControllerKind:
+    """The kind called ``name`` (e.g. ``"pid"``); ValueError if none is."""
+    _discover()
+    if name not in _KINDS:
+        raise ValueError(f"unknown controller kind {name!r}; registered: {', '.join(k.kind for k in kinds())}")
+    return _KINDS[name]
+
+
+def allowed_forms() -> str:
+    """The registered names as help text shows them."""
+    return ", ".join(k.form for k in kinds())
+
+
+def find(name: str) -> tuple[ControllerKind, dict] | None:
+    """``(kind, parameters)`` of a registry or display name, None for a name of no registered kind."""
+    name = str(name)
+    for spec in kinds():
+        params = spec.match(name)
+        if params is None:
+            params = spec.match_display(name)
+        if params is not None:
+            return spec, params
+    return None
+
+
+def _resolve(name) -> tuple[ControllerKind, dict]:
+    """Kind and checked parameters of a registry name; ValueError naming the allowed forms otherwise."""
     if not isinstance(name, str):
         raise ValueError(f"a controller name must be a string; got {type(name).__name__} {name!r}")
-    if name in ("contextual", "pid"):
-        return name, None
-    m = NMPC_NAME_RE.match(name)
-    if m:
-        try:
-            horizon = check_int("the NMPC horizon", int(m.group(2)), 1, MAX_SIZE["horizon"])
-        except ValueError as exc:
-            raise ValueError(f"controller {name!r}: {exc} (samples)") from None
-        return f"nmpc-{m.group(1)}", horizon
-    raise ValueError(f"unknown controller {name!r}; allowed: contextual, pid, nmpc-oracle-<N>, nmpc-id-<N> "
-                     f"(N from 1 to {MAX_SIZE['horizon']} samples), optionally ending in -ekf or -of (offset-free), e.g. "
-                     f"{', '.join(CONTROLLER_NAMES)}, nmpc-id-10-ekf, nmpc-id-10-of")
+    for spec in kinds():
+        params = spec.match(name)
+        if params is None:
+            continue
+        if params.get("horizon") is not None:
+            try:
+                params["horizon"] = check_int("the horizon", int(params["horizon"]), 1, MAX_SIZE["horizon"])
+            except ValueError as exc:
+                raise ValueError(f"controller {name!r}: {exc} (samples)") from None
+        return spec, params
+    raise ValueError(f"unknown controller {name!r}; allowed: {allowed_forms()} (N, a horizon, from 1 to "
+                     f"{MAX_SIZE['horizon']} samples), e.g. {', '.join(controller_names())}")
+
+
+def parse_controller_name(name: str) -> tuple[str, int | None]:
+    """``"nmpc-oracle-10" -> ("nmpc-oracle", 10)`` (also ``"nmpc-oracle-10-ekf"``), ``"pid" -> ("pid", None)``;
+    ValueError if no registered kind has the name."""
+    spec, params = _resolve(name)
+    return spec.kind, params.get("horizon")
+
+
+def is_oracle(name: str) -> bool:
+    """Whether the controller (registry or display name) knows the true plant; False for unknown names."""
+    found = find(name)
+    if found is None:
+        return False
+    spec, params = found
+    return bool(spec.oracle(params) if callable(spec.oracle) else spec.oracle)
+
+
+def runs_in_pool(name: str) -> bool:
+    """Whether the evaluation runs the controller ``name`` in its NMPC process pool."""
+    return _resolve(name)[0].pool
 
 
 def nmpc_state_estimate(name: str) -> str | None:
-    """Where the NMPC ``name`` takes its state from: ``"true"``, ``"ekf"`` or ``"offset-free"`` when the
-    name says so (suffix ``-ekf`` / ``-of``), None for a plain NMPC name or another controller."""
-    parse_controller_name(name)
-    m = NMPC_NAME_RE.match(name)
-    return NMPC_ESTIMATORS[m.group(3)] if m and m.group(3) else None
+    """Where the controller ``name`` takes its state from when its name says so (``"true"``, ``"ekf"`` or
+    ``"offset-free"``: an NMPC name with or without ``-ekf`` / ``-of``), None when it does not."""
+    spec, params = _resolve(name)
+    return None if spec.state_estimate is None else spec.state_estimate(params)
+
+
+def controller_names() -> tuple[str, ...]:
+    """The standard set: every registered kind's names in the noise-free comparison's default set."""
+    return section_controllers("noise-free")
+
+
+def section_controllers(section: str) -> tuple[str, ...]:
+    """Default controllers of a ``ctxctrl evaluate`` section: what every kind adds to it, in listing order."""
+    return tuple(dict.fromkeys(n for spec in kinds() for n in spec.defaults.get(section, ())))
+
+
+def __getattr__(attr):  # CONTROLLER_NAMES reads the registry when asked (kinds may register late)
+    if attr == "CONTROLLER_NAMES":
+        return controller_names()
+    raise AttributeError(f"module {__name__!r} has no attribute {attr!r}")
 
 
 def filter_variances(noise, plant=None) -> dict:
@@ -76,11 +209,6 @@ def filter_variances(noise, plant=None) -> dict:
             "measurement_var": max(mv, floor_mv)}
 
 
-def controller_kind(name: str) -> str:
-    """The kind of a controller name (one of :data:`CONTROLLER_KINDS`); ValueError if the name is unknown."""
-    return parse_controller_name(name)[0]
-
-
 def contextual_status(path=None, device: str = "cpu", plant=None) -> tuple[object | None, str]:
     """``(controller, note)``: the loaded contextual controller of a plant class (on ``device``; ``path``
     None: the class's shipped one), or None and why not (also when the checkpoint is another class's)."""
@@ -95,51 +223,37 @@ def contextual_status(path=None, device: str = "cpu", plant=None) -> tuple[objec
 
 
 def make_controller(name: str, *, plant=None, identified: PlantBatch | None = None, contextual_path=None,
-                    noise=None, **nmpc_options):
-    """Build one standard controller by name.
+                    noise=None, **options):
+    """Build one controller by its registry name.
 
     Parameters
     ----------
     name : str
-        ``"contextual"``, ``"pid"`` (:meth:`PID.nominal_tuned`), ``"nmpc-oracle-<N>"`` or
-        ``"nmpc-id-<N>"`` (N = horizon, 1 to 100), optionally ending in ``-ekf`` or ``-of``.
+        A registered name (:func:`allowed_forms`): ``"contextual"``, ``"pid"``, ``"nmpc-oracle-<N>"``,
+        ``"nmpc-id-<N>"`` (N = horizon, 1 to 100; optionally ending in ``-ekf`` or ``-of``), ``"pi-simc"``,
+        ``"pid-fixed"``, ``"nmpc-robust-<N>"``, ...
     plant : str or PlantClass, optional
         The class controlled (default: that of ``identified``, else the evaporator).
     identified : PlantBatch, optional
-        Identified constants, one row per episode; required for ``nmpc-id-<N>``.
+        Identified constants, one row per episode; required by the kinds that need them (``nmpc-id-<N>``).
     contextual_path : path, optional
         Checkpoint of the contextual controller (None: the shipped one).
     noise : Noise, optional
-        The experiment's noise: an NMPC with an estimator gets its variances (:func:`filter_variances`)
+        The experiment's noise: controllers with an estimator take its variances (:func:`filter_variances`)
         unless ``process_var`` / ``measurement_var`` are given.
-    **nmpc_options
-        Passed to :class:`~ctxctrl.controllers.nmpc.NMPC` (e.g. ``state_estimate="ekf"``); a name's
-        ``-ekf`` / ``-of`` suffix overrides ``state_estimate``.
+    **options
+        Passed to the kind's builder (e.g. the NMPC's ``state_estimate``; a name's ``-ekf`` / ``-of`` suffix
+        overrides it).
 
     Raises
     ------
     ValueError
         Unknown name, bad horizon, missing identified constants, or an unavailable contextual controller.
     """
-    kind, horizon = parse_controller_name(name)
+    spec, _ = _resolve(name)
     cls = identified.plant if plant is None and isinstance(identified, PlantBatch) else _plants.get(plant)
-    if kind == "pid":
-        return PID.nominal_tuned(name="PID", plant=cls)
-    if kind == "contextual":
-        ctrl, note = contextual_status(contextual_path, plant=cls)
-        if ctrl is None:
-            raise ValueError(note)
-        return ctrl
-    options = dict(nmpc_options)
-    estimate = nmpc_state_estimate(name)
-    if estimate is not None:
-        options["state_estimate"] = estimate
-    if options.get("state_estimate", "true") != "true":
-        options = {**filter_variances(noise, cls), **options}
-    if kind == "nmpc-oracle":
-        return NMPC(horizon, "oracle", plant=cls, **options)
-    if identified is None:
+    if spec.needs_identified and identified is None:
         raise ValueError(f"controller {name!r} needs identified constants: pass identified=PlantBatch "
                          "(see ctxctrl.identify.identify)")
-    return NMPC(horizon, identified, plant=cls, **options)
-
+    return spec.build(name, plant=cls, identified=identified, contextual_path=contextual_path, noise=noise,
+                      **options)

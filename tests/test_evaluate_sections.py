@@ -22,9 +22,10 @@ def test_estimator_suffixes(name, estimate):
 
 def test_ekf_name_takes_the_experiments_noise_floored_when_noise_free():
     c = registry.make_controller("nmpc-oracle-2-ekf", noise=Noise(0.2, 0.3))
-    assert isinstance(c, NMPC) and c.state_estimate == "ekf" and (c.process_var, c.measurement_var) == (0.2, 0.3)
+    assert isinstance(c, NMPC) and c.state_estimate == "ekf" and np.allclose(c.process_var, [0.2, 0.2]) \
+        and c.measurement_var == 0.3  # one variance per state
     c = registry.make_controller("nmpc-oracle-2-of", noise=Noise())
-    assert c.state_estimate == "offset-free" and c.measurement_var == registry.MIN_FILTER_VAR
+    assert c.state_estimate == "offset-free" and c.measurement_var == registry.MIN_FILTER_VAR * c.plant.noise.measurement_var
     assert c.name == "NMPC oracle N=2 offset-free"
 
 
@@ -37,8 +38,8 @@ def test_bad_estimator_suffix_is_refused(name):
 def test_noise_sweep_tiny(tmp_path):
     res = evaluate.noise_sweep(["pid", "nmpc-oracle-2-ekf"], levels=(0, 1, 2), n_plants=2, length=20, workers=1)
     table = res.summary_frame()
-    assert table["noise [× paper variances]"].tolist() == [0, 1, 2]
-    assert set(table.columns) == {"noise [× paper variances]", "PID", "NMPC oracle N=2 EKF"}
+    assert table["noise [× class variances]"].tolist() == [0, 1, 2]
+    assert set(table.columns) == {"noise [× class variances]", "PID", "NMPC oracle N=2 EKF"}
     assert table["PID"].iloc[2] > table["PID"].iloc[0]  # more noise, larger error
     assert res.results[1].settings["process_var"] == pytest.approx(0.1)
     assert res.results[2].settings["measurement_var"] == pytest.approx(0.2)
@@ -87,9 +88,11 @@ def test_bad_long_run_durations(kwargs, word):
 
 def test_disturbance_scenarios_cover_steps_mixed_and_hold():
     rows, refs, schedules = evaluate.disturbance_scenarios(2, length=90, constants=("F1", "T200"),
-                                                           changes=(-0.1, 0.2), seed=0)
+                                                           changes=(-0.5, 1.0), seed=0)
     assert len(rows) == 2 * (4 + 2) and refs.shape == (12, 90)
     kinds = [r["scenario"] for r in rows]
+    # changes are shares of each constant's largest step (0.2 for both): -10 % and +20 %
+    assert sorted({r["change"] for r in rows if r["scenario"] == "step"}) == pytest.approx([-0.1, 0.2])
     assert kinds.count("step") == 8 and kinds.count("mixed") == 2 and kinds.count("hold") == 2
     for r, ref, sch in zip(rows, refs, schedules):
         if r["scenario"] == "hold":
@@ -101,7 +104,7 @@ def test_disturbance_scenarios_cover_steps_mixed_and_hold():
 
 def test_disturbance_rejection_tiny_offset_free_beats_plain_nmpc(tmp_path):
     res = evaluate.disturbance_rejection(["pid", "nmpc-oracle-2", "nmpc-oracle-2-of"], n_plants=1, length=150,
-                                         constants=("X1",), changes=(0.2,), workers=1)
+                                         constants=("X1",), changes=(1.0,), workers=1)  # +20 %
     frame = res.to_frame()
     step = frame[frame["scenario"] == "step"].set_index("controller")
     # the oracle knew the constants before the step; after it its model is wrong and it keeps an offset
@@ -120,7 +123,7 @@ def test_disturbance_rejection_tiny_offset_free_beats_plain_nmpc(tmp_path):
 
 
 @pytest.mark.parametrize("kwargs, word", [
-    ({"constants": ("F9",)}, "unknown constant"), ({"changes": (-1.0,)}, "<= 0"),
+    ({"constants": ("F9",)}, "unknown constant"), ({"changes": (-5.0,)}, "<= 0"),
     ({"changes": (float("nan"),)}, "finite"), ({"length": 30}, "length"), ({"band_pct": 0}, "band_pct")])
 def test_bad_disturbance_settings_name_the_problem(kwargs, word):
     with pytest.raises(ValueError, match=word):
@@ -148,5 +151,5 @@ def test_cli_disturbances_prints_the_table(tmp_path, capsys, monkeypatch):
     rc = cli.main(["evaluate", "--out", str(out), "--sections", "disturbances", "--controllers", "pid",
                    "--disturbance-plants", "1", "--disturbance-length", "60", "--workers", "1", "--no-html"])
     text = capsys.readouterr().out
-    assert rc == 0 and "IAE median [%·s]" in text and "undisturbed 60-s hold" in text
+    assert rc == 0 and "IAE median [%·s]" in text and "undisturbed 60-sample hold" in text
     assert (out / "disturbances.json").exists() and (out / "disturbances_episodes.csv").exists()

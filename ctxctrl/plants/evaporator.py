@@ -98,7 +98,12 @@ EVAPORATOR = PlantClass(
         # P100 paired with X2, F200 held: compass search on the nominal plant (controllers.pid.tune_pid from
         # (15, 5, 0) with steps (8, 4, 4) down to 0.05; 32 random references of 100 s): mean M-RMSE 0.1189 %
         pid_gains=((13.75, 3.90625, 1.5625), (0.0, 0.0, 0.0))),
-    published={"identification fresh RMSE": 0.7479},  # the paper's identified models on fresh data [%]
+    # the paper's identified models on fresh data [%]; the authors' notebook (20 plants, noise sd 0.1): mean (std)
+    # RMSE to y_d [%] of their contextual controller, oracle and identified NMPCs (Adam over 5 samples, no bounds)
+    published={"identification fresh RMSE": 0.7479,
+               "authors contextual mean RMSE": 0.2344, "authors contextual std RMSE": 0.0369,
+               "authors oracle NMPC mean RMSE": 0.4097, "authors oracle NMPC std RMSE": 0.5288,
+               "authors identified NMPC mean RMSE": 0.5071, "authors identified NMPC std RMSE": 0.3984},
     notes="Two inputs for one output: rest points form a family (P2 free); the PID pairs X2 with P100 "
           "and holds F200.",
 )

@@ -4,7 +4,7 @@ import json
 
 import streamlit as st
 
-from ctxctrl import evaluate
+from ctxctrl import evaluate, experiments
 from ctxctrl.dashboard import accepts, committed_evaluation, metrics_help, saturation_message
 from ctxctrl.names import display_name
 from ctxctrl.plants import DEFAULT, MAX_PERTURBATION
@@ -21,12 +21,11 @@ PAPER, NOISE_FREE, ROBUSTNESS = (f"paper protocol (± {p:g} % plants, the class'
 NOISE_SWEEP, LONG_RUN, DISTURBANCES = ("noise-level sweep (0-2 × the class's noise)",
                                        "long run (a new step every few minutes; drift and saturation)",
                                        f"disturbance rejection (steps in {', '.join(cls.disturbances) or 'none'})")
-EXPERIMENTS = [PAPER, NOISE_FREE, ROBUSTNESS, NOISE_SWEEP, LONG_RUN] + ([DISTURBANCES] if cls.disturbances else [])
-FUNCTIONS = {PAPER: evaluate.paper_protocol, NOISE_FREE: evaluate.noise_free_comparison,
-             ROBUSTNESS: evaluate.robustness_map, NOISE_SWEEP: evaluate.noise_sweep, LONG_RUN: evaluate.long_run,
-             DISTURBANCES: evaluate.disturbance_rejection}
-EXTRA_NAMES = ("nmpc-oracle-10-ekf", "nmpc-id-10-ekf", "nmpc-oracle-10-of", "nmpc-id-10-of")
-OFFERED = list(evaluate.CONTROLLER_NAMES) + list(EXTRA_NAMES)
+SECTION_OF = {PAPER: "paper", NOISE_FREE: "noise-free", ROBUSTNESS: "robustness", NOISE_SWEEP: "noise-sweep",
+              LONG_RUN: "long-run", DISTURBANCES: "disturbances"}  # the experiment registry's sections
+EXPERIMENTS = [label for label, s in SECTION_OF.items() if experiments.get(s).applies(cls)]
+FUNCTIONS = {label: experiments.get(s).function for label, s in SECTION_OF.items()}
+OFFERED = list(dict.fromkeys(n for s in evaluate.SECTIONS for n in evaluate.SECTION_CONTROLLERS[s]))
 LEVELS = sorted({int(v) if float(v).is_integer() else v  # [± %], multiples of the class's level
                  for v in (round(m * p, 3) for m in (0, 0.5, 1, 2, 3, 4, 5, 6, 8, 10)) if v <= 100 * MAX_PERTURBATION})
 ts = cls.ts
@@ -90,20 +89,10 @@ if go:
                        **({"plant": cls} if generic else {}))
         try:
             with solver_turn(controllers, bar):
-                if experiment == PAPER:
-                    result = evaluate.paper_protocol(controllers, **options)
-                elif experiment == NOISE_FREE:
-                    result = evaluate.noise_free_comparison(controllers, **options)
-                elif experiment == ROBUSTNESS:
-                    result = evaluate.robustness_map(controllers, levels=sorted(v / 100 for v in ss.bench_levels),
-                                                     **options)
-                elif experiment == NOISE_SWEEP:
-                    result = evaluate.noise_sweep(controllers, **options)
-                elif experiment == LONG_RUN:
-                    result = evaluate.long_run(controllers, length=int(round(ss.bench_long_s / ts)), **options)
-                else:
-                    result = evaluate.disturbance_rejection(controllers, length=int(round(ss.bench_dist_s / ts)),
-                                                            **options)
+                own = {ROBUSTNESS: {"levels": sorted(v / 100 for v in ss.bench_levels)},
+                       LONG_RUN: {"length": int(round(ss.bench_long_s / ts))},
+                       DISTURBANCES: {"length": int(round(ss.bench_dist_s / ts))}}.get(experiment, {})
+                result = FUNCTIONS[experiment](controllers, **own, **options)
             ss["bench_result"] = {"result": result, "inputs": inputs, "names": controllers}
             bar.progress(1.0, text="done")
             notify_when_done("Benchmark")
@@ -140,9 +129,7 @@ for note in result.notes:
 if isinstance(result, (evaluate.LongRunResult, evaluate.DisturbanceResult)):
     st.subheader(result.title)
     st.dataframe(result.summary_frame(), hide_index=True, key="bench_section_summary", width="stretch")
-    figures = ({"M-RMSE per block": result.block_figure(), "inputs": result.input_figure()}
-               if isinstance(result, evaluate.LongRunResult) else
-               {"IAE": result.figure(), "responses": result.comparison.responses_figure()})
+    figures = experiments.for_result(result).figures(result)
     for i, fig in enumerate(figures.values()):
         show_figure(fig, key=f"bench_section_fig{i}")
     if isinstance(result, evaluate.DisturbanceResult):

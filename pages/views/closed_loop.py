@@ -6,7 +6,8 @@ import streamlit as st
 from ctxctrl import evaluate
 from ctxctrl.dashboard import accepts, default_steps, metrics_help, saturation_frame, saturation_message
 from ctxctrl.disturbances import schedule_from_table
-from ctxctrl.names import KIND_LABELS, display_name
+from ctxctrl import registry
+from ctxctrl.names import display_name, kind_labels
 from ctxctrl.plants import MAX_PERTURBATION, Noise
 from ctxctrl.references import preview_figure, step_reference_from_rows
 from ctxctrl.results import comparison_figure
@@ -24,7 +25,7 @@ NO_DISTURBANCES = pd.DataFrame({"time [s]": pd.Series([], dtype=float), "constan
                                 "ramp [s]": pd.Series([], dtype=float)})
 MAX_SAMPLES = 3600  #: longest episode [samples]
 KINDS = ["nominal plant", "sampled at a chosen perturbation", "previously sampled (Plants page)"]
-CONTROLLER_KINDS = ["pid", "nmpc-oracle", "nmpc-id", "contextual"]  # KIND_LABELS shows them
+CONTROLLER_KINDS = [k.kind for k in registry.kinds() if k.example is not None]  # the registry's labels show them
 PER_STATE_NOISE = isinstance(cls.noise.process_var, tuple)  # one process variance per state (else one for all)
 PVAR_KEYS = [f"cl_pvar_{s.name}" for s in cls.states] if PER_STATE_NOISE else ["cl_pvar"]
 PVAR_DEFAULTS = list(cls.noise.process_var) if PER_STATE_NOISE else [cls.noise.process_var]
@@ -122,7 +123,7 @@ with st.form("cl_form"):
     cols[-1].number_input(f"measurement noise variance [{unit}²] (0-{100 * cls.noise.measurement_var:g})",
                           step=cls.noise.measurement_var / 2, format="%.3g", key="cl_mvar")
     c1, c2 = st.columns([3, 1])
-    c1.multiselect("controllers to compare", available, key="cl_controllers", format_func=KIND_LABELS.get)
+    c1.multiselect("controllers to compare", available, key="cl_controllers", format_func=kind_labels().get)
     c2.number_input("NMPC horizon N [samples] (1-30)", step=1, key="cl_horizon",
                     help="The paper uses 5 and 10; about 1.5-3 ms per solve at 10 (measured, evaporator).")
     st.toggle("NMPC state from an EKF on the measured output (off: the true state, as in the paper)", key="cl_ekf")
@@ -131,7 +132,7 @@ with st.form("cl_form"):
 
 def controller_names() -> list[str]:
     """The form's choice as names of :func:`ctxctrl.evaluate.make_controller`."""
-    return [f"{k}-{int(ss.cl_horizon)}" if k.startswith("nmpc") else k for k in ss.cl_controllers]
+    return [registry.kind(k).example(int(ss.cl_horizon)) for k in ss.cl_controllers]
 
 
 def chosen_plants():
