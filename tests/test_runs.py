@@ -229,7 +229,7 @@ def test_list_checkpoints_lists_shipped_ones_first(tmp_path):
     root = tmp_path / "runs"
     wait_until_finished(runs.launch("r1", root=root, command=fake(n=1)).name, root)
     labels = [c.label for c in runs.list_checkpoints(tmp_path / "checkpoints", root)]
-    assert labels == ["shipped: contextual", "run: r1 (done)"]
+    assert labels == ["shipped: evaporator", "run: r1 (done)"]  # named by its folder, checkpoints/<class>/
 
 
 def _external_run(root, name, age_s=0.0, with_checkpoint=True):
