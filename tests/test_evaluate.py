@@ -3,9 +3,10 @@ import json
 import numpy as np
 import pytest
 
-from ctxctrl import PAPER_NOISE, cli, evaluate, sample_plants
+from ctxctrl import cli, evaluate, sample_plants
 from ctxctrl.controllers.nmpc import NMPC
 from ctxctrl.controllers.pid import PID
+from ctxctrl.plants.evaporator import EVAPORATOR
 
 TINY_ID = {"n_samples": 60, "max_steps": 3}
 
@@ -39,7 +40,7 @@ def test_paper_protocol_tiny_end_to_end(tmp_path):
     assert set(res.trajectories) >= {"PID", "NMPC oracle N=3", "NMPC id N=3"}
     summary = res.summary_frame()
     assert summary.loc[summary.controller == "NMPC oracle N=3", "infeasible solves"].item() == 0
-    assert res.settings["process_var"] == PAPER_NOISE.process_var
+    assert res.settings["process_var"] == EVAPORATOR.noise.process_var
     assert calls and calls[-1] == pytest.approx(1.0)
     assert "contextual" in res.trajectories  # the shipped checkpoint loads
     assert not any("contextual" in n for n in res.notes)
@@ -69,7 +70,7 @@ def test_identified_nmpc_gets_its_own_rows_in_blocks_of_episodes(noisy, monkeypa
     monkeypatch.setattr(NMPC, "reset", spy)
     plants = sample_plants(5, seed=0)
     res = evaluate.compare(("nmpc-id-2",), plants, np.full(8, 24.0), workers=1,  # 1 worker: blocks of 2, 2, 1
-                           noise=PAPER_NOISE if noisy else None, identification=TINY_ID)
+                           noise=EVAPORATOR.noise if noisy else None, identification=TINY_ID)
     assert res.trajectories["NMPC id N=2"].batch_size == 5
     ident = res.identification
     np.testing.assert_array_equal(ident.true.theta, plants.theta)
@@ -141,7 +142,7 @@ def test_cli_evaluate_tiny(tmp_path, capsys):
 def test_two_names_for_one_controller_run_once_with_a_note():
     """Under state_estimate="ekf", nmpc-oracle-2 and nmpc-oracle-2-ekf are one controller: one row, a note."""
     from ctxctrl.evaluate import compare
-    from ctxctrl.plant import sample_plants
+    from ctxctrl.plants import sample_plants
 
     res = compare(["pid", "nmpc-oracle-2", "nmpc-oracle-2-ekf"], sample_plants(1, 0.05, seed=0),
                   np.full(8, 24.0), workers=1, nmpc_options={"state_estimate": "ekf"})
