@@ -480,8 +480,8 @@ class LongRunResult:
         frames = []
         for name, t in self.comparison.trajectories.items():
             cols = {"controller": [name] * t.batch_size, "episode": np.arange(t.batch_size)}
-            for a, b in self._blocks(t.time_s.shape[0]):
-                cols[f"M-RMSE {a}-{b} s [{cls.output.unit}]"] = t.window_m_rmse(a, b)
+            for a, b in self._blocks(t.time_s.shape[0]):  # blocks of samples, labelled in seconds
+                cols[f"M-RMSE {a * cls.ts:g}-{b * cls.ts:g} s [{cls.output.unit}]"] = t.window_m_rmse(a, b)
             cols["saturated samples [%]"] = 100 * t.saturated.any(axis=2).mean(axis=1)
             for j, sig in enumerate(cls.inputs):
                 cols[f"max {sig.name} after warm-up [{sig.unit}]"] = np.nanmax(t.u[:, warm:, j], axis=1)
@@ -616,9 +616,9 @@ class DisturbanceResult:
             f.insert(0, "controller", name)
             f.insert(1, "episode", np.arange(t.batch_size))
             f[f"M-RMSE after disturbance [{u}]"] = np.sqrt(np.nanmean(err ** 2, axis=1))
-            f[f"IAE [{u}·s]"] = np.nansum(np.abs(err), axis=1)
+            f[f"IAE [{u}·s]"] = np.nansum(np.abs(err), axis=1) * t.plant.ts  # per sample of ts seconds
             f[f"peak deviation [{u}]"] = np.nanmax(np.abs(err), axis=1)
-            f["settling time [s]"] = settle
+            f["settling time [s]"] = settle * t.plant.ts  # samples -> s
             f[f"steady offset [{u}]"] = np.abs(np.mean(e[:, n - tail:], axis=1))
             f["diverged"] = t.diverged
             for col in (f"M-RMSE after disturbance [{u}]", f"IAE [{u}·s]", f"peak deviation [{u}]", f"steady offset [{u}]"):

@@ -153,3 +153,101 @@ def test_cli_disturbances_prints_the_table(tmp_path, capsys, monkeypatch):
     text = capsys.readouterr().out
     assert rc == 0 and "IAE median [%·s]" in text and "undisturbed 60-sample hold" in text
     assert (out / "disturbances.json").exists() and (out / "disturbances_episodes.csv").exists()
+
+
+# ---- the same sections on the CSTR (one input, mol/L, 15-s samples): units from the class, times in seconds
+
+CSTR_TINY = dict(plant="cstr", n_plants=2, workers=1)
+
+
+def _cstr():
+    from ctxctrl.plants import get
+
+    return get("cstr")
+
+
+def _no_percent(columns):
+    return [c for c in columns if "[%" in c and "saturated" not in c]  # only the saturated share is a percentage
+
+
+def test_cstr_paper_protocol_tiny_in_mol_per_litre(tmp_path):
+    res = evaluate.paper_protocol(["pid", "nmpc-oracle-3"], length=20, **CSTR_TINY)
+    summary = res.summary_frame().set_index("controller")
+    assert res.unit == "mol/L" and res.settings["plant"] == "cstr"
+    assert res.settings["process_var"] == _cstr().noise.process_var  # the class's own noise, per state
+    assert {"M-RMSE median [mol/L]", "ε median [mol/L]"} <= set(summary.columns) and not _no_percent(summary.columns)
+    m_rmse = summary["M-RMSE median [mol/L]"]
+    assert np.all(np.isfinite(m_rmse)) and np.all(m_rmse < 0.04)  # below the set-point range's width: mol/L
+    assert (summary["diverged"] == 0).all() and summary.loc["NMPC oracle N=3", "infeasible solves"] == 0
+    paths = res.save(tmp_path)
+    assert "M-RMSE [mol/L]" in paths["episodes_csv"].read_text()
+
+
+def test_cstr_noise_free_tiny_in_mol_per_litre():
+    res = evaluate.noise_free_comparison(["pid", "nmpc-oracle-3"], length=20, **CSTR_TINY)
+    frame = res.metrics_frame()
+    assert {"M-RMSE [mol/L]", "ε [mol/L]"} <= set(frame.columns) and not _no_percent(frame.columns)
+    t = res.trajectories["PID"]
+    np.testing.assert_allclose(frame.loc[frame.controller == "PID", "M-RMSE [mol/L]"],
+                               np.sqrt(np.mean((t.y_d - t.y_true) ** 2, axis=1)))
+    assert np.array_equal(t.y, t.y_true)  # noise-free
+    assert np.all(np.diff(t.time_s) == _cstr().ts)
+
+
+def test_cstr_robustness_tiny_keeps_the_class_s_per_constant_levels():
+    cstr = _cstr()
+    widest = float(cstr.perturbation_levels.max())
+    res = evaluate.robustness_map(["pid"], levels=(0.0, widest), length=20, **CSTR_TINY)
+    table = res.summary_frame()
+    assert table["perturbation [%]"].tolist() == pytest.approx([0.0, 100 * widest])
+    assert np.isfinite(table["PID"]).all()
+    assert "M-RMSE [mol/L]" in res.results[1].metrics_frame().columns
+    np.testing.assert_array_equal(res.results[0].plants.theta, cstr.nominal_plant(2).theta)
+    deviation = np.abs(res.results[1].plants.relative_deviation())
+    assert np.all(deviation <= cstr.perturbation_levels + 1e-12) and deviation.max() > 0
+
+
+def test_cstr_noise_sweep_tiny_in_multiples_of_the_class_s_noise():
+    cstr = _cstr()
+    res = evaluate.noise_sweep(["pid"], levels=(0, 1, 2), length=20, **CSTR_TINY)
+    table = res.summary_frame()
+    assert table["noise [× class variances]"].tolist() == [0, 1, 2] and np.isfinite(table["PID"]).all()
+    assert res.results[1].settings["process_var"] == pytest.approx(cstr.noise.process_var)
+    assert res.results[2].settings["measurement_var"] == pytest.approx(2 * cstr.noise.measurement_var)
+    assert "M-RMSE [mol/L]" in res.results[1].metrics_frame().columns
+
+
+def test_cstr_long_run_tiny_labels_blocks_in_seconds_and_the_input_in_kelvin():
+    res = evaluate.long_run(["pid"], length=160, step_s=40, block_s=80, warmup_s=20, drift_start_s=80, **CSTR_TINY)
+    frame, t = res.to_frame(), res.comparison.trajectories["PID"]
+    # blocks of 80 samples of 15 s
+    assert [c for c in frame.columns if c.startswith("M-RMSE")] == ["M-RMSE 0-1200 s [mol/L]",
+                                                                     "M-RMSE 1200-2400 s [mol/L]"]
+    np.testing.assert_allclose(frame["M-RMSE 1200-2400 s [mol/L]"],
+                               np.sqrt(np.mean((t.y_d - t.y_true)[:, 80:] ** 2, axis=1)))
+    np.testing.assert_allclose(frame["Tc drift [K]"], np.abs(t.u[:, 159, 0] - t.u[:, 79, 0]))
+    np.testing.assert_allclose(frame["max Tc after warm-up [K]"], t.u[:, 20:, 0].max(axis=1))
+    assert not [c for c in frame.columns if "P100" in c or "F200" in c]
+    assert res.summary_frame().iloc[0]["diverged"] == 0
+
+
+def test_cstr_disturbances_tiny_steps_the_class_s_feed_and_integrates_over_seconds(tmp_path):
+    cstr = _cstr()
+    res = evaluate.disturbance_rejection(["pid"], length=60, **CSTR_TINY)
+    frame = res.to_frame()
+    steps = frame[frame["scenario"] == "step"]
+    expected = {(c, round(share * size, 9)) for c, size in cstr.disturbance_sizes.items()
+                for share in evaluate.DISTURBANCE_CHANGES}
+    assert {(c, round(ch, 9)) for c, ch in zip(steps["constant"], steps["change"])} == expected
+    assert {"IAE [mol/L·s]", "peak deviation [mol/L]", "steady offset [mol/L]", "set-point [mol/L]"} <= set(frame.columns)
+    assert not _no_percent(frame.columns)
+    t = res.comparison.trajectories["PID"]
+    e = t.r - t.y_true
+    k0 = (frame["disturbance time [s]"].to_numpy() / cstr.ts).astype(int)
+    assert np.all(frame["disturbance time [s]"] % cstr.ts == 0)  # a sample's time, in seconds
+    np.testing.assert_allclose(frame["IAE [mol/L·s]"], [cstr.ts * np.abs(e[i, k:]).sum() for i, k in enumerate(k0)])
+    settle = frame["settling time [s]"].to_numpy()
+    assert np.all(np.where(np.isinf(settle), 0.0, settle) % cstr.ts == 0)  # whole samples of 15 s (inf: unsettled)
+    summary = res.summary_frame()
+    assert "hold offset max [mol/L]" in summary.columns and summary.iloc[0]["diverged"] == 0
+    assert res.save(tmp_path, html=False)["json"].exists()
