@@ -34,3 +34,38 @@ def test_help_lists_every_command():
     out = subprocess.run([sys.executable, "-m", "ctxctrl", "--help"], capture_output=True, text=True, check=True).stdout
     for name in ("train", "evaluate", "reproduce", "plants"):
         assert name in out
+
+
+def test_plants_lists_both_classes_with_their_units(capsys):
+    assert main(["plants"]) == 0
+    out = capsys.readouterr().out
+    blocks = {b.split(":", 1)[0]: b for b in out.strip().split("\n\n")}
+    assert {"evaporator", "cstr"} <= set(blocks)
+    for block in blocks.values():
+        assert "states:" in block and "inputs:" in block and "sample time" in block
+    for text in ("X2 [%]", "P2 [kPa]", "P100 [kPa]", "F200 [kg/min]", "output:  X2 [%]", "sample time 1 s"):
+        assert text in blocks["evaporator"], text
+    for text in ("Ca [mol/L]", "T [K]", "Tc [K] [295, 302]", "output:  Ca [mol/L]", "sample time 15 s"):
+        assert text in blocks["cstr"], text
+    assert main(["plants", "cstr", "--constants"]) == 0
+    out = capsys.readouterr().out
+    assert "evaporator:" not in out and "EA_over_R" in out and "1/min" in out
+    assert main(["plants", "nope"]) == 2 and "unknown plant class 'nope'" in capsys.readouterr().err
+
+
+def test_evaluate_plant_cstr_tiny_writes_mol_per_litre_into_its_class_folder(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("CTXCTRL_QUIET", "1")
+    code = main(["evaluate", "--plant", "cstr", "--sections", "noise-free", "--controllers", "pid",
+                 "--noise-free-plants", "2", "--length", "20", "--workers", "1", "--no-html"])
+    assert code == 0, capsys.readouterr().err
+    text = capsys.readouterr().out
+    assert "M-RMSE median [mol/L]" in text and "[%]" not in text
+    out = tmp_path / "results" / "evaluate" / "cstr"  # the default --out: results/evaluate/<class>
+    assert (out / "noise_free_summary.csv").is_file() and (out / "index.json").is_file()
+    assert "M-RMSE [mol/L]" in (out / "noise_free_episodes.csv").read_text().splitlines()[0]
+    assert not (tmp_path / "results" / "evaluate" / "evaporator").exists()
+    # a section of the evaporator's authors only is refused for the CSTR, before anything is written
+    assert main(["evaluate", "--plant", "cstr", "--out", str(tmp_path / "sd"), "--sections", "paper-sd",
+                 "--controllers", "pid"]) == 2
+    assert "do not apply to the cstr" in capsys.readouterr().err and not (tmp_path / "sd").exists()
