@@ -161,7 +161,7 @@ def test_evaluate_refuses_the_working_folder_empty_names_and_home(tmp_path, monk
 
 
 def test_export_never_replaces_a_json_it_did_not_write(tmp_path, capsys):
-    """Issue 26, case 4: `export --out results/evaluate/index.onnx` replaced the evaluation's index.json."""
+    """Issue 26, case 4: `export --out results/evaluate/evaporator/index.onnx` replaced the evaluation's index.json."""
     ckpt = _tiny_controller(tmp_path / "c.pt")
     (tmp_path / "index.json").write_text('{"args": {}, "sections": {}}')
     before = _snapshot(tmp_path)
