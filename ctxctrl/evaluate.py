@@ -940,7 +940,7 @@ def _no_length(common: dict) -> dict:
     return {k: v for k, v in common.items() if k != "length"}
 
 
-_has_authors = lambda plant: "authors contextual mean RMSE" in plant.published  # noqa: E731
+_has_authors = lambda plant: "authors contextual mean RMSE" in _plants.get(plant).published  # noqa: E731
 for _experiment in (
     experiments.Experiment(
         "paper", "the paper's test: the class's noise (read as variances), one shared reference", paper_protocol,
@@ -980,6 +980,6 @@ for _experiment in (
             c, n_plants=a.disturbance_plants, length=a.disturbance_length, seed=a.seed + 5, progress=progress,
             **_no_length(common)),
         DisturbanceResult.figures, "--disturbance-plants", "--disturbance-length", headline=_disturbance_headline,
-        applies=lambda plant: bool(plant.disturbances), order=50),
+        applies=lambda plant: bool(_plants.get(plant).disturbances), order=50),
 ):
     experiments.register(_experiment)
