@@ -1,4 +1,5 @@
-"""Evaluation: the paper's protocol, a noise-free comparison and a robustness map, as result objects.
+"""Evaluation: the paper's protocol (and under the authors' noise reading), a noise-free comparison, a robustness
+map, a noise sweep, a long run and disturbance rejection, as result objects.
 
 This module holds the experiments and the ``ctxctrl evaluate`` command; the controller registry is
 :mod:`ctxctrl.registry`, the result objects are :mod:`ctxctrl.reports` (both re-exported here), and the
@@ -12,8 +13,11 @@ Library API (the dashboard and the CLI call the same functions)::
     evaluate.noise_free_comparison(...)   # many held-out plants and random references, no noise
     evaluate.robustness_map(...)          # error vs perturbation level of the plant class -> RobustnessResult
 
-Controllers are named (:mod:`ctxctrl.registry`: :data:`CONTROLLER_NAMES`, :func:`make_controller`):
-``"contextual"``, ``"pid"``, ``"nmpc-oracle-<N>"`` and ``"nmpc-id-<N>"`` for any horizon ``N`` from 1 to 100. The contextual controller is
+Controllers are named by the kinds registered in :mod:`ctxctrl.registry` (:func:`make_controller`;
+``registry.allowed_forms()``): ``"contextual"``, ``"pid"``, ``"nmpc-oracle-<N>"``, ``"nmpc-id-<N>"``, the
+baselines ``"pi-simc"``, ``"pid-fixed"``, ``"nmpc-robust-<N>"``, ... Each section is registered in
+:mod:`ctxctrl.experiments` (bottom of this module); ``ctxctrl evaluate`` and the Benchmark page dispatch
+through it, and each section's markdown ends with its "best non-oracle" line. The contextual controller is
 included when ``ctxctrl.load_controller`` exists and its checkpoint loads; otherwise it is skipped and
 the result's ``notes`` say why (no result is ever made up).
 
