@@ -450,7 +450,7 @@ def check_run_folder(out, force: bool = False) -> None:
     if not out.is_dir() or (out / CKPT_NAME).exists():
         return
     found = [name for name in RUN_MARKERS if name != CKPT_NAME and (out / name).exists()]
-    if found and not force:
+    if found and not force and not stopped_before_first_checkpoint(out):
         raise ValueError(f"{out} holds {', '.join(found)} but no {CKPT_NAME}: it is not a run this trainer can "
                          f"resume; training there would replace them. Pick a new --out, start from its "
                          f"controller with --init {out / CONTROLLER_NAME}, or pass --force to train from scratch "
@@ -479,6 +479,23 @@ def changed_settings(saved: dict, new: dict) -> dict:
     return {k: [a.get(k), b.get(k)] for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
 
 
+def stopped_before_first_checkpoint(out) -> bool:
+    """Whether ``out`` holds only the start of a run of this trainer that stopped before its first checkpoint
+    (killed during start-up or its first iterations): a ``config.json`` and a ``log.jsonl`` whose events
+    (if any line of it is whole) start with the run's start and include no checkpoint. Nothing of such a run is worth keeping: training there starts it again (its files
+    moved aside first)."""
+    out = Path(out)
+    present = {name for name in RUN_MARKERS if os.path.lexists(out / name)}
+    if not present or not present <= {CONFIG_NAME, LOG_NAME} or LOG_NAME not in present:
+        return False
+    try:
+        events = read_log(out / LOG_NAME)
+    except (OSError, ValueError):
+        return False
+    return (not events or events[0].get("event") == "start") and not any(
+        e.get("event") in ("checkpoint", STAGE_END, "done") for e in events)
+
+
 def set_aside(out: Path) -> Path | None:
     """Move a folder's run files (:data:`RUN_MARKERS`) into ``out/replaced-<UTC time>/`` as one unit: they
     are gathered in a hidden staging folder that is renamed once complete (a kill meanwhile leaves every
@@ -500,6 +517,54 @@ def set_aside(out: Path) -> Path | None:
     os.rename(staging, target)
     fsync_dir(out)
     return target
+
+
+@dataclass
+class TrainState:
+    """Where a run stands: saved in every ``ckpt.pt`` (as JSON) and read back for an exact resume."""
+
+    iter: int = 0                #: iterations done over all stages of the run
+    stage_index: int = 0         #: index into ``run_stages`` of the stage being trained
+    stage_iter: int = 0          #: iterations done in that stage
+    stage_wall_s: float = 0.0    #: training time of that stage [s]
+    wall_s: float = 0.0          #: training time of the run [s]
+    lr_scale: float = 1.0        #: step-size factor after rollbacks (each halves it)
+    rollbacks: int = 0           #: consecutive non-finite steps rolled back
+    stages: list = field(default_factory=list)  #: one record per finished stage (Table 3)
+    best_val: float | None = None  #: best validation M-RMSE of the stage (output unit)
+    best_iter: int | None = None   #: the iteration of those weights
+    weights_iter: int | None = None  #: the iteration of the weights in the model now
+    done: bool = False           #: every stage finished
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+    @classmethod
+    def from_plain(cls, d) -> "TrainState":
+        """A state from its JSON dict, every field type-checked; ValueError naming the field otherwise."""
+        if not isinstance(d, dict):
+            raise ValueError(f"a training state must be a table; got {type(d).__name__}")
+        unknown = sorted(set(d) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ValueError(f"unknown training-state field(s) {unknown}")
+        kinds = {"iter": int, "stage_index": int, "stage_iter": int, "rollbacks": int, "stage_wall_s": float,
+                 "wall_s": float, "lr_scale": float, "done": bool}
+        for name, kind in kinds.items():
+            if name in d:
+                v = d[name]
+                ok = isinstance(v, bool) if kind is bool else (
+                    isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                    and (kind is float or float(v).is_integer()) and v >= 0)
+                if not ok:
+                    raise ValueError(f"training-state field {name} must be a {kind.__name__} >= 0; got {v!r}")
+        for name in ("best_val", "best_iter", "weights_iter"):
+            v = d.get(name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)):
+                raise ValueError(f"training-state field {name} must be a number or null; got {v!r}")
+        if not isinstance(d.get("stages", []), list) or not all(isinstance(r, dict) for r in d.get("stages", [])):
+            raise ValueError("training-state field stages must be a list of stage records")
+        ints = {k: int(d[k]) for k in ("iter", "stage_index", "stage_iter", "rollbacks") if k in d}
+        return cls(**{**d, **ints})
 
 
 class Trainer:
@@ -527,10 +592,11 @@ class Trainer:
                 tempfile.TemporaryFile(dir=self.out).close()  # a fresh file (O_EXCL): never a link
             except OSError as exc:
                 raise PermissionError(f"output folder {self.out} is not writable: {exc}") from None
-            moved = set_aside(self.out) if force else None
-            if moved is not None:  # --force: a clean run, the old one kept whole beside it
-                print(f"ctxctrl train: --force: moved the previous run's files to {moved}; training from scratch",
-                      file=sys.stderr)
+            restart = not (self.out / CKPT_NAME).exists() and stopped_before_first_checkpoint(self.out)
+            moved = set_aside(self.out) if force or restart else None
+            if moved is not None:  # a clean run, the old one kept whole beside it
+                why = "--force" if force else "the previous run stopped before its first checkpoint"
+                print(f"ctxctrl train: {why}: moved its files to {moved}; training from scratch", file=sys.stderr)
         self.log = JsonlLog(self.out / LOG_NAME)
         self.progress = progress and self.is_main
         torch.manual_seed(config.seed)
@@ -542,8 +608,7 @@ class Trainer:
 
             self.net = DistributedDataParallel(self.rollout, device_ids=[self.device.index] if self.device.type == "cuda" else None)
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-        self.state = {"iter": 0, "stage_index": 0, "stage_iter": 0, "stage_wall_s": 0.0, "wall_s": 0.0,
-                      "lr_scale": 1.0, "rollbacks": 0, "stages": [], "best_val": None, "done": False}
+        self.state = TrainState()
         self.best_weights = None
         self._stop = False
         ckpt = self.out / CKPT_NAME
@@ -569,14 +634,14 @@ class Trainer:
         from .files import parse_json
 
         try:
-            state = parse_json(data.get("state") if isinstance(data.get("state"), str) else "null")
-        except ValueError:
-            state = None
-        if not isinstance(state, dict) or not isinstance(state.get("iter"), int):
-            raise ValueError(f"{path} holds no readable training state; move it away to start a new run")
+            state = TrainState.from_plain(parse_json(data.get("state") if isinstance(data.get("state"), str)
+                                                     else "null"))
+        except ValueError as exc:
+            raise ValueError(f"{path} holds no readable training state ({exc}); move it away to start a new "
+                             "run") from None
         if saved.run_stages != self.config.run_stages:
-            trained = [rec.get("stage") for rec in state.get("stages", []) if isinstance(rec, dict)]
-            raise ValueError(f"{path} belongs to a run of stages {saved.run_stages} ({'finished' if state.get('done') else 'at iteration ' + str(state['iter'])}; "
+            trained = [rec.get("stage") for rec in state.stages]
+            raise ValueError(f"{path} belongs to a run of stages {saved.run_stages} ({'finished' if state.done else 'at iteration ' + str(state.iter)}; "
                              f"stages ended: {trained or 'none'}); resuming it with stages {self.config.run_stages} "
                              f"is not supported. Resume with --stages {','.join(map(str, saved.run_stages))}, or "
                              f"train the new stages into a new --out with --init {path.parent / CONTROLLER_NAME}")
@@ -593,8 +658,8 @@ class Trainer:
         self.state = state
         self.best_weights = data.get("best_model")
         if self.is_main:
-            self.log.truncate_after(self.state["iter"])
-            self.log.write("resume", iter=self.state["iter"], world_size=self.world,
+            self.log.truncate_after(self.state.iter)
+            self.log.write("resume", iter=self.state.iter, world_size=self.world,
                            **({"changed_settings": changed} if changed else {}))
 
     def _checkpoint(self) -> None:
@@ -603,20 +668,21 @@ class Trainer:
         atomic_torch_save(self.out / CKPT_NAME, {
             "format": TRAIN_FORMAT, "version": CHECKPOINT_VERSION, "config": self.config.to_dict(),
             "model": self.model.state_dict(), "optimizer": self.opt.state_dict(), "best_model": self.best_weights,
-            "state": json.dumps(self.state), "meta": self._meta()})
-        self.log.write("checkpoint", iter=self.state["iter"], path=str(self.out / CKPT_NAME))
+            "state": self.state.to_json(), "meta": self._meta()})
+        self.log.write("checkpoint", iter=self.state.iter, path=str(self.out / CKPT_NAME))
 
     def _meta(self, best: bool = False) -> dict:
         """Plain metadata of the current weights, or of the stage's ``best`` ones (``iter``: the iteration
         they are from; after a stage the model holds that stage's best)."""
         state = self.state
-        stage = self.config.run_stages[min(state["stage_index"], len(self.config.run_stages) - 1)]
-        val = state["best_val"]
-        if val is None and state["stages"] and state["stages"][-1]["stage"] == stage:  # after the stage ended
-            val = state["stages"][-1]["val_m_rmse"]
-        weights_iter = state.get("best_iter" if best else "weights_iter", state["iter"])
+        stage = self.config.run_stages[min(state.stage_index, len(self.config.run_stages) - 1)]
+        val = state.best_val
+        if val is None and state.stages and state.stages[-1]["stage"] == stage:  # after the stage ended
+            val = state.stages[-1]["val_m_rmse"]
+        weights_iter = state.best_iter if best else state.weights_iter
+        weights_iter = state.iter if weights_iter is None else weights_iter
         return {"stage": stage, "iter": weights_iter, "val_m_rmse": val, "validated": val is not None,
-                "stages": copy.deepcopy(state["stages"])}
+                "stages": copy.deepcopy(state.stages)}
 
     def _save_controller(self) -> None:
         if not self.is_main:
@@ -651,18 +717,18 @@ class Trainer:
             self._checkpoint()  # first, so that a folder of this trainer's always holds a ckpt.pt (resumable)
         if self.is_main:
             atomic_write_text(self.out / CONFIG_NAME, json.dumps(cfg.to_dict(), indent=2))
-            self.log.write("start", iter=state["iter"], config=cfg.to_dict(), world_size=self.world,
+            self.log.write("start", iter=state.iter, config=cfg.to_dict(), world_size=self.world,
                            n_parameters=self.model.num_parameters())
         good = (copy.deepcopy(self.model.state_dict()), copy.deepcopy(self.opt.state_dict()))
-        while state["stage_index"] < len(cfg.run_stages) and not self._stop:
-            stage = cfg.run_stages[state["stage_index"]]
+        while state.stage_index < len(cfg.run_stages) and not self._stop:
+            stage = cfg.run_stages[state.stage_index]
             scfg = cfg.stages[stage - 1]
             batch = scfg.batch_size or cfg.batch_size
-            bar = _progress(self.progress, scfg.max_iters, state["stage_iter"], f"stage {stage}")
-            while state["stage_iter"] < scfg.max_iters and not self._stop:
+            bar = _progress(self.progress, scfg.max_iters, state.stage_iter, f"stage {stage}")
+            while state.stage_iter < scfg.max_iters and not self._stop:
                 t0 = time.perf_counter()
-                ep = draw_episodes(cfg, stage, batch, [self.rank, stage, state["stage_iter"]], self.device)
-                lr = learning_rate(cfg, state["stage_iter"]) * state["lr_scale"]
+                ep = draw_episodes(cfg, stage, batch, [self.rank, stage, state.stage_iter], self.device)
+                lr = learning_rate(cfg, state.stage_iter) * state.lr_scale
                 for g in self.opt.param_groups:
                     g["lr"] = lr
                 y, u = self.net(ep.theta, ep.r, ep.x0, ep.u_init, ep.w, ep.v)
@@ -675,24 +741,24 @@ class Trainer:
                     self._rollback(good, loss, grad_norm)
                     continue
                 self.opt.step()
-                state["rollbacks"] = 0
+                state.rollbacks = 0
                 dt = time.perf_counter() - t0
-                state["iter"] += 1
-                state["weights_iter"] = state["iter"]
-                state["stage_iter"] += 1
-                state["stage_wall_s"] += dt
-                state["wall_s"] += dt
+                state.iter += 1
+                state.weights_iter = state.iter
+                state.stage_iter += 1
+                state.stage_wall_s += dt
+                state.wall_s += dt
                 if self.is_main:
-                    self.log.write("iter", stage=stage, iter=state["iter"], stage_iter=state["stage_iter"], loss=loss,
+                    self.log.write("iter", stage=stage, iter=state.iter, stage_iter=state.stage_iter, loss=loss,
                                    lr=lr, grad_norm=grad_norm, episodes_per_s=batch * self.world / dt,
-                                   elapsed_s=state["wall_s"])
+                                   elapsed_s=state.wall_s)
                 if bar is not None:
                     bar.update(1)
-                    bar.set_postfix(loss=f"{loss:.4f}", val=_fmt(state["best_val"]))
+                    bar.set_postfix(loss=f"{loss:.4f}", val=_fmt(state.best_val))
                 reached = False
-                if state["stage_iter"] % cfg.val_every == 0 or state["stage_iter"] == scfg.max_iters:
+                if state.stage_iter % cfg.val_every == 0 or state.stage_iter == scfg.max_iters:
                     reached = self._validate_and_keep_best(stage, scfg)
-                if state["stage_iter"] % cfg.checkpoint_every == 0 or reached:
+                if state.stage_iter % cfg.checkpoint_every == 0 or reached:
                     good = (copy.deepcopy(self.model.state_dict()), copy.deepcopy(self.opt.state_dict()))
                     self._checkpoint()
                 if reached:
@@ -707,45 +773,45 @@ class Trainer:
             # controller.pt holds this stage's best validation or the last stage's end; stopped before either
             # (or with the file gone), it gets the current weights, their meta saying "validated": False
             controller, validated = self.out / CONTROLLER_NAME, True
-            if self.best_weights is None and not state["stages"] or not controller.exists():
+            if self.best_weights is None and not state.stages or not controller.exists():
                 self._save_controller()
                 validated = self._meta()["validated"]
             if self.is_main:
-                self.log.write("stopped", iter=state["iter"], controller=str(controller), validated=validated)
+                self.log.write("stopped", iter=state.iter, controller=str(controller), validated=validated)
         else:
-            state["done"] = True
+            state.done = True
             self._checkpoint()
             self._save_controller()
             if self.is_main:
-                self.log.write("done", iter=state["iter"], wall_s=state["wall_s"])
+                self.log.write("done", iter=state.iter, wall_s=state.wall_s)
         return state
 
     def _validate_and_keep_best(self, stage: int, scfg: StageConfig) -> bool:
         state = self.state
         med, mean = self.validate(stage)
         if self.is_main:
-            self.log.write("val", stage=stage, iter=state["iter"], val_m_rmse=med, val_m_rmse_mean=mean)
-        if state["best_val"] is None or med < state["best_val"]:
-            state["best_val"], state["best_iter"] = med, state["iter"]
+            self.log.write("val", stage=stage, iter=state.iter, val_m_rmse=med, val_m_rmse_mean=mean)
+        if state.best_val is None or med < state.best_val:
+            state.best_val, state.best_iter = med, state.iter
             self.best_weights = {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()}
             self._save_controller()
         return med <= scfg.tolerance
 
     def _end_stage(self, stage: int, scfg: StageConfig) -> None:
         state = self.state
-        val = state["best_val"]
-        record = {"stage": stage, "name": STAGE_NAMES[stage], "iters": state["stage_iter"],
-                  "wall_s": state["stage_wall_s"], "val_m_rmse": val,
+        val = state.best_val
+        record = {"stage": stage, "name": STAGE_NAMES[stage], "iters": state.stage_iter,
+                  "wall_s": state.stage_wall_s, "val_m_rmse": val,
                   "reason": "tolerance" if val is not None and val <= scfg.tolerance else "budget"}
-        state["stages"].append(record)
+        state.stages.append(record)
         if self.is_main:
-            self.log.write(STAGE_END, iter=state["iter"], **record)
-            atomic_write_text(self.out / STAGES_NAME, json.dumps(state["stages"], indent=2))
+            self.log.write(STAGE_END, iter=state.iter, **record)
+            atomic_write_text(self.out / STAGES_NAME, json.dumps(state.stages, indent=2))
         self._save_controller()
         if self.best_weights is not None:  # the next stage starts from this stage's best controller
             self.model.load_state_dict(self.best_weights)
-            state["weights_iter"] = state["best_iter"]
-        state.update(stage_index=state["stage_index"] + 1, stage_iter=0, stage_wall_s=0.0, best_val=None)
+            state.weights_iter = state.best_iter
+        state.stage_index, state.stage_iter, state.stage_wall_s, state.best_val = state.stage_index + 1, 0, 0.0, None
         self.best_weights = None
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=self.config.lr, weight_decay=self.config.weight_decay)
         self._checkpoint()
@@ -753,20 +819,20 @@ class Trainer:
     def _rollback(self, good, loss: float, grad_norm: float) -> None:
         """A non-finite loss or gradient: restore the last good state and halve the step size, or stop."""
         state = self.state
-        state["rollbacks"] += 1
-        state["lr_scale"] *= 0.5
+        state.rollbacks += 1
+        state.lr_scale *= 0.5
         self.model.load_state_dict(good[0])
         self.opt.load_state_dict(good[1])
         if self.is_main:
             # NaN/inf as null: JSON has neither, and read_log skips a line that holds them
             finite = {k: v if math.isfinite(v) else None for k, v in (("loss", loss), ("grad_norm", grad_norm))}
-            self.log.write("rollback", iter=state["iter"], lr_scale=state["lr_scale"], **finite)
-        if state["rollbacks"] > self.config.max_rollbacks:
-            msg = (f"training diverged: {state['rollbacks']} non-finite steps in a row at iteration {state['iter']} "
-                   f"even after lowering the step size to {state['lr_scale']:.3g} x lr; the last checkpoint "
+            self.log.write("rollback", iter=state.iter, lr_scale=state.lr_scale, **finite)
+        if state.rollbacks > self.config.max_rollbacks:
+            msg = (f"training diverged: {state.rollbacks} non-finite steps in a row at iteration {state.iter} "
+                   f"even after lowering the step size to {state.lr_scale:.3g} x lr; the last checkpoint "
                    f"{self.out / CKPT_NAME} (written before iteration 1 at the latest) is intact")
             if self.is_main:
-                self.log.write("error", iter=state["iter"], message=msg)
+                self.log.write("error", iter=state.iter, message=msg)
             raise TrainingDiverged(msg)
 
 
@@ -871,10 +937,10 @@ def run(args) -> int:
 
             dist.destroy_process_group()
     if trainer.is_main:
-        for rec in state["stages"]:
+        for rec in state.stages:
             print(f"stage {rec['stage']}: {rec['iters']} iterations, {rec['wall_s'] / 60:.1f} min, "
                   f"validation M-RMSE {_fmt(rec['val_m_rmse'])} % ({rec['reason']})")
         controller = Path(args.out) / CONTROLLER_NAME
-        print(f"{'stopped' if not state['done'] else 'done'} at iteration {state['iter']}; "
+        print(f"{'stopped' if not state.done else 'done'} at iteration {state.iter}; "
               + (f"controller: {controller}" if controller.is_file() else "no controller saved"))
     return 0

@@ -326,7 +326,7 @@ def test_force_starts_a_clean_run_and_keeps_the_old_one_aside(tmp_path, capsys):
     before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
     capsys.readouterr()
     assert cli_main(args[:-3] + ["--stages", "2", "--quiet", "--force"]) == 0
-    assert "moved the previous run's files to" in capsys.readouterr().err
+    assert "moved its files to" in capsys.readouterr().err
     aside = next(run.glob("replaced-*"))
     assert {p.name: p.read_bytes() for p in aside.iterdir()} == before
     starts = [e for e in rundir.read_log(run / "log.jsonl") if e["event"] == "start"]

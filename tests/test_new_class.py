@@ -130,7 +130,7 @@ def test_two_training_iterations(tanks, tmp_path):
         stages=[dict(tolerance=0.0, max_iters=1)] * 2 + [dict(tolerance=0.0, max_iters=2),
                                                         dict(tolerance=0.0, max_iters=1)]))
     state = Trainer(cfg, tmp_path, progress=False).train()
-    assert state["done"]
+    assert state.done
     iters = [e for e in read_log(tmp_path / "log.jsonl") if e["event"] == "iter"]
     assert len(iters) == 2 and all(np.isfinite(e["loss"]) for e in iters)
     ctrl = load_controller(tmp_path / "controller.pt", plant=NAME)

@@ -51,7 +51,7 @@ def test_resume_after_a_simulated_kill_continues_identically(tmp_path, monkeypat
         Trainer(cfg, tmp_path / "b", progress=False).train()
     monkeypatch.setattr(train_mod, "draw_episodes", real_draw)
     state = Trainer(cfg, tmp_path / "b", progress=False).train()
-    assert state["done"] and state["iter"] == 14
+    assert state.done and state.iter == 14
     a, b = _final_state(tmp_path / "a"), _final_state(tmp_path / "b")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     la = [(e["iter"], e["loss"]) for e in read_log(tmp_path / "a" / "log.jsonl") if e["event"] == "iter"]
@@ -103,7 +103,7 @@ def test_stage_advances_on_tolerance(tmp_path):
                                                  dict(tolerance=10.0, max_iters=50),
                                                  dict(tolerance=0.0, max_iters=1), dict(tolerance=0.0, max_iters=1)])
     state = Trainer(cfg, tmp_path, progress=False).train()
-    assert [(s["stage"], s["iters"], s["reason"]) for s in state["stages"]] == [(1, 3, "tolerance"), (2, 3, "tolerance")]
+    assert [(s["stage"], s["iters"], s["reason"]) for s in state.stages] == [(1, 3, "tolerance"), (2, 3, "tolerance")]
 
 
 def test_learning_rate_warmup_and_restarts():
@@ -195,6 +195,7 @@ def test_sigkill_at_random_moments_then_resume_equals_an_uninterrupted_run(tmp_p
         proc.wait()
         if (out / "ckpt.pt").exists():
             read_checkpoint(out / "ckpt.pt")  # never unreadable, whatever the moment of the kill
+        out.mkdir(exist_ok=True)  # a kill during start-up may come before the trainer made the folder
         with open(out / "log.jsonl", "a") as f:
             f.write('{"event": "iter", "it')  # a cut last line, as a kill mid-write leaves it
     assert kills >= 1
@@ -224,7 +225,7 @@ def test_sigterm_saves_a_checkpoint_and_stops_cleanly(tmp_path):
     assert log[-1]["event"] == "stopped" and "done" not in [e["event"] for e in log]
     stopped = log[-1]["iter"]
     state = json.loads(read_checkpoint(out / "ckpt.pt")["state"])
-    assert 1 <= stopped < 80 and state["iter"] == stopped and not state.get("done")
+    assert 1 <= stopped < 80 and state.iter == stopped and not state.done
     subprocess.run(_train_cmd(out), check=True, capture_output=True, timeout=300)  # the same command resumes
     log = read_log(out / "log.jsonl")
     resumes = [i for i, e in enumerate(log) if e["event"] == "resume"]
@@ -324,7 +325,7 @@ def test_training_rollout_equals_the_deployed_controller_in_the_runner():
 
 def test_compiled_rollout_equals_the_eager_one():
     """compile = true fuses the same loop step and attention kernels: same outputs and gradients."""
-    from ctxctrl import model as model_mod
+    from ctxctrl import kv_cache
 
     cfg = tiny_config(episode_length=20)
     torch.manual_seed(0)
@@ -339,8 +340,8 @@ def test_compiled_rollout_equals_the_eager_one():
 
     y_eager, g_eager = run(False)
     y_comp, g_comp = run(True)
-    assert train_mod.ClosedLoopRollout(model, compile=True).kernels is model_mod.compiled_kernels() is not None
-    assert model.start(ep.u_init)["cache"].kernels is model_mod.EAGER_KERNELS  # nothing global was switched
+    assert train_mod.ClosedLoopRollout(model, compile=True).kernels is kv_cache.compiled_kernels() is not None
+    assert model.start(ep.u_init)["cache"].kernels is kv_cache.EAGER_KERNELS  # nothing global was switched
     torch.testing.assert_close(y_comp, y_eager, rtol=1e-5, atol=1e-5)
     for a, b in zip(g_comp, g_eager):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
@@ -369,3 +370,21 @@ def test_episode_loss_adds_the_move_and_headroom_penalties_in_units_of_u_scale()
     assert torch.isclose(got, mse + 3.0 * torch.mean(excursion ** 2))
     inside = torch.full_like(u, 200.0)
     assert torch.isclose(episode_loss(TrainConfig(headroom_penalty=3.0), y, inside, ep), mse)  # no cost inside
+
+
+def test_a_run_killed_before_its_first_checkpoint_starts_again_and_keeps_its_files(tmp_path):
+    import json as _json
+
+    from ctxctrl.train import check_run_folder, stopped_before_first_checkpoint
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "config.json").write_text("{}")
+    (out / "log.jsonl").write_text(_json.dumps({"event": "start", "iter": 0}) + "\n" + '{"event": "iter", "it')
+    assert stopped_before_first_checkpoint(out)
+    check_run_folder(out)  # not refused: nothing of that run is worth keeping
+    with open(out / "log.jsonl", "a") as f:
+        f.write("\n" + _json.dumps({"event": "checkpoint", "iter": 3}) + "\n")
+    assert not stopped_before_first_checkpoint(out)
+    with pytest.raises(ValueError, match="no ckpt.pt"):
+        check_run_folder(out)  # a run that checkpointed and lost its ckpt.pt is not thrown away

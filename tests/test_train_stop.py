@@ -32,7 +32,7 @@ def test_stop_before_the_first_validation_saves_the_current_weights_marked_not_v
     trainer = Trainer(_config(val_every=25), tmp_path, progress=False)
     _stop_after(monkeypatch, trainer, 3)
     state = trainer.train()
-    assert state["iter"] == 3 and not state["done"]
+    assert state.iter == 3 and not state.done
     model, meta = load_model(tmp_path / "controller.pt")
     assert meta["validated"] is False and meta["val_m_rmse"] is None and meta["iter"] == 3
     for k, v in trainer.model.state_dict().items():  # the weights of the moment of the stop
