@@ -127,7 +127,7 @@ class ControllerConfig:
     u_scale: tuple | None = None    #: input change per unit of the PID layer's output, per input
     kp_init: tuple | None = None  #: initial proportional gain per input (normalised units)
     ki_init: tuple | None = None  #: initial integral gain per input and sample (normalised units)
-    kd_init: tuple | None = None  #: initial derivative gain per input (default 0)
+    kd_init: tuple | None = None  #: initial derivative gain per input (default the class's, else 0)
     bumpless: bool = True       #: proportional term from the output at rest, o_k - o_rest(u_{-1}): switched on
     #: at rest, the loop stays at rest (False: o_k itself, the controllers of checkpoint version 2, which moved
     #: the plant at switch-on with zero error)
@@ -147,7 +147,7 @@ class ControllerConfig:
             raise ValueError(f"model.e_scale must be > 0 {cls.output.unit}; got {self.e_scale!r}")
         self.e_scale = float(self.e_scale)
         fill = {"u_nominal": tuple(cls.u0), "u_scale": defaults.u_scale, "kp_init": defaults.kp_init,
-                "ki_init": defaults.ki_init, "kd_init": (0.0,) * cls.n_inputs}
+                "ki_init": defaults.ki_init, "kd_init": defaults.kd_init or (0.0,) * cls.n_inputs}
         for f, default in fill.items():
             v = tuple(float(x) for x in (default if getattr(self, f) is None else getattr(self, f)))
             if len(v) != cls.n_inputs or not all(math.isfinite(x) for x in v):

@@ -133,7 +133,7 @@ class TrainConfig:
             for name in ("batch_size", "episode_length"):  # same bounds as the run's own setting
                 if getattr(s, name) is not None:
                     check_int(f"stages[{i}].{name}", getattr(s, name), 1, MAX_SIZE[name])
-            check_number(f"stages[{i}].tolerance (an M-RMSE [%])", s.tolerance, 0.0)
+            check_number(f"stages[{i}].tolerance (an M-RMSE, output unit)", s.tolerance, 0.0)
         if isinstance(self.run_stages, (int, str)):  # "3" or "1,2" from the command line
             parts = [x.strip() for x in str(self.run_stages).split(",")]
             if not all(x.isdigit() for x in parts):
@@ -417,7 +417,7 @@ def learning_rate(config: TrainConfig, stage_iter: int) -> float:
 
 
 def m_rmse(y: torch.Tensor, y_d: torch.Tensor) -> torch.Tensor:
-    """(B,) matching RMSE [%]."""
+    """(B,) matching RMSE (output unit)."""
     return torch.sqrt(torch.mean((y_d - y) ** 2, dim=1))
 
 
@@ -694,7 +694,7 @@ class Trainer:
 
     # ---- validation
     def validate(self, stage: int) -> tuple[float, float]:
-        """Median and mean validation M-RMSE [%] on the stage's fixed, seeded validation set.
+        """Median and mean validation M-RMSE (output unit) on the stage's fixed, seeded validation set.
 
         The set has the training distribution, noise included when the run trains with noise.
         """
@@ -837,7 +837,7 @@ class Trainer:
 
 
 def _fmt(v):
-    return "-" if v is None else f"{v:.4f}"
+    return "-" if v is None else f"{v:.4g}"
 
 
 def _progress(enabled: bool, total: int, initial: int, desc: str):
@@ -939,7 +939,7 @@ def run(args) -> int:
     if trainer.is_main:
         for rec in state.stages:
             print(f"stage {rec['stage']}: {rec['iters']} iterations, {rec['wall_s'] / 60:.1f} min, "
-                  f"validation M-RMSE {_fmt(rec['val_m_rmse'])} % ({rec['reason']})")
+                  f"validation M-RMSE {_fmt(rec['val_m_rmse'])} {_plants.get(config.plant).output.unit} ({rec['reason']})")
         controller = Path(args.out) / CONTROLLER_NAME
         print(f"{'stopped' if not state.done else 'done'} at iteration {state.iter}; "
               + (f"controller: {controller}" if controller.is_file() else "no controller saved"))

@@ -139,6 +139,7 @@ class ControllerDefaults:
     kp_init: tuple           #: the contextual controller's initial proportional gain per input (normalised)
     ki_init: tuple           #: its initial integral gain per input and sample (normalised)
     pid_gains: tuple         #: the class's nominal-tuned PID, ``(kp, ki, kd)`` per input (zeros: input held)
+    kd_init: tuple | None = None  #: the contextual controller's initial derivative gain per input (None: zeros)
 
 
 def rk4(f, x, h: float, substeps: int):
@@ -267,7 +268,7 @@ class PlantClass:
         self.reference_model = reference_model
         self.noise = noise
         self.controller = controller
-        for f in ("u_scale", "kp_init", "ki_init", "pid_gains"):
+        for f in ("u_scale", "kp_init", "ki_init", "pid_gains") + (("kd_init",) if controller.kd_init else ()):
             if len(getattr(controller, f)) != len(self.inputs):
                 raise ValueError(f"plant class {name}: controller.{f} needs one entry per input ({len(self.inputs)})")
         disturbances = dict(disturbances or {})

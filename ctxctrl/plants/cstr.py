@@ -127,8 +127,9 @@ CSTR = PlantClass(
     excitation=((296.0, 301.0),),
     controller=ControllerDefaults(
         # the contextual controller starts as the tuned PID's PI part (per sample, normalised: Kp e_scale /
-        # u_scale and Ki Ts e_scale / u_scale); its derivative is left to training (no kick at reference steps)
-        e_scale=0.01, u_scale=(1.0,), kp_init=(-0.875,), ki_init=(-0.0878,),
+        # u_scale and Ki Ts e_scale / u_scale) with a derivative on its output (the error at the start): -1.0,
+        # the best of 0, -0.5, -1 on 32 noise-free episodes (M-RMSE median 0.00169 mol/L; without it 0.00203)
+        e_scale=0.01, u_scale=(1.0,), kp_init=(-0.875,), ki_init=(-0.0878,), kd_init=(-1.0,),
         # compass search on the nominal plant (controllers.pid.tune_pid, 400 evaluations from (-70, -1.17, 0)):
         # mean M-RMSE 0.00089 mol/L on 32 random references (the starting PI: 0.00204)
         pid_gains=((-87.5, -0.585, -1977.5),)),
