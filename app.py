@@ -19,6 +19,7 @@ PAGES = [
     st.Page("pages/views/closed_loop.py", title="Closed loop", icon=":material/sync:"),
     st.Page("pages/views/benchmark.py", title="Benchmark", icon=":material/leaderboard:"),
     st.Page("pages/views/training.py", title="Training", icon=":material/model_training:"),
+    st.Page("pages/views/live.py", title="Live", icon=":material/sensors:"),
 ]
 # The page scripts are in pages/views/, not at the top of pages/: Streamlit treats top-level .py files of a
 # pages/ folder next to the entry script as a legacy (v1) multipage app and would then run a page on its

@@ -15,7 +15,7 @@ from streamlit.testing.v1 import AppTest  # noqa: E402
 from ctxctrl import runs  # noqa: E402
 
 PAGES = ["pages/views/overview.py", "pages/views/plants.py", "pages/views/closed_loop.py", "pages/views/benchmark.py",
-         "pages/views/training.py"]
+         "pages/views/training.py", "pages/views/live.py"]
 # A training run that finishes in seconds: one tiny block, short episodes, 2 validation episodes.
 TINY = ["model.n_layer=1", "model.n_head=2", "model.n_embd=8", "model.d_mlp=16", "model.n_ctx=20",
         "episode_length=20", "val_size=2", "val_every=1", "checkpoint_every=1", "warmup_iters=0"]
@@ -52,7 +52,7 @@ def button(at, label):
 
 
 TITLES = dict(zip(PAGES, ["ctxctrl — one controller for a whole class of plants", "Plants", "Closed loop",
-                          "Benchmark", "Training"]))
+                          "Benchmark", "Training", "Live: a running serve loop"]))
 
 
 @pytest.mark.parametrize("page", PAGES)
@@ -646,3 +646,20 @@ def test_saturation_is_shown_and_downloads_carry_their_scenario(app):
     quiet = download_name("closed_loop_trajectories", "x", scenario=entry["inputs"])
     noisy = download_name("closed_loop_trajectories", "x", scenario={**entry["inputs"], "noise": "0.1, 0.1"})
     assert quiet != noisy
+
+
+def test_live_page_follows_a_serve_log(app, tmp_path):
+    log = tmp_path / "serve.jsonl"
+    lines = [{"event": "start", "time": 1.0, "controller": "pid", "endpoint": "opc.tcp://127.0.0.1:4840/", "plant": "cstr"}]
+    lines += [{"k": k, "time": 1.0 + 15 * k, "pv": 0.88, "sp": 0.87, "mv": [299.8], "mv_read": [299.8],
+               "mode": "auto" if k < 3 else "manual", "status": "auto", "step_time_s": 1e-4, "latency_s": 0.002}
+              for k in range(6)]
+    log.write_text("\n".join(json.dumps(r) for r in lines) + "\n")
+    app.switch_page("pages/views/live.py").run()
+    app.text_input(key="live_log").set_value(str(log)).run()
+    ok(app)
+    assert [m.value for m in app.metric][0] == "manual"
+    assert "mol/L" in json.dumps(chart(app))  # the class named by the log's start event
+    app.text_input(key="live_log").set_value(str(tmp_path / "missing.jsonl")).run()
+    ok(app)
+    assert any("no samples yet" in i.value for i in app.info)
