@@ -83,7 +83,7 @@ def test_compiling_fails_the_eager_step_runs_with_a_notice(model, tmp_path, monk
 def test_large_batches_run_eager_with_fused_attention(model, monkeypatch):
     """Past COMPILED_MAX_BATCH the compiled step would be slower: no package is built, the eager step runs
     with the fused attention kernels, and the loop is the plain eager one's."""
-    from ctxctrl import model as model_mod
+    from ctxctrl import kv_cache
     from ctxctrl.controllers import contextual
 
     built = []  # batch sizes a compiled step was made for (compiled or loaded from the cache)
@@ -94,7 +94,7 @@ def test_large_batches_run_eager_with_fused_attention(model, monkeypatch):
     eager = closed_loop(ContextualController(model), plants, r)
     assert not closed_loop(ctrl, plants, r).diverged.any()
     assert built == [] and ctrl._compiled is None
-    assert ctrl._state["cache"].kernels is model_mod.compiled_kernels() is not None
+    assert ctrl._state["cache"].kernels is kv_cache.compiled_kernels() is not None
     ctrl.reset(len(plants.theta))  # on the eager loop's measurements: the same inputs, sample by sample
     for k in range(r.shape[1]):
         u = ctrl.step(r[:, k], eager.y[:, k], u_prev=eager.u[:, k - 1] if k else None)

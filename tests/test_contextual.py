@@ -169,7 +169,9 @@ def test_an_untrained_cstr_controller_is_the_pi_of_the_class_defaults():
 
     cstr = plants.get("cstr")
     torch.manual_seed(0)
-    ctrl = ContextualController(ContextualControllerModel(ControllerConfig(plant="cstr", **TINY)))
+    assert cstr.controller.kd_init == (-1.0,)  # the class starts with a derivative on the output ...
+    ctrl = ContextualController(ContextualControllerModel(ControllerConfig(plant="cstr", kd_init=(0.0,), **TINY)))
+    # ... without it the untrained controller is the class's PI
     assert ctrl.plant is cstr and ctrl.model.config.n_inputs == 1
     d = cstr.controller  # normalised gains: per e_scale of error, in u_scale of input; integral per sample
     kp = d.kp_init[0] * d.u_scale[0] / d.e_scale

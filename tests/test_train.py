@@ -225,7 +225,7 @@ def test_sigterm_saves_a_checkpoint_and_stops_cleanly(tmp_path):
     assert log[-1]["event"] == "stopped" and "done" not in [e["event"] for e in log]
     stopped = log[-1]["iter"]
     state = json.loads(read_checkpoint(out / "ckpt.pt")["state"])
-    assert 1 <= stopped < 80 and state.iter == stopped and not state.done
+    assert 1 <= stopped < 80 and state["iter"] == stopped and not state.get("done")
     subprocess.run(_train_cmd(out), check=True, capture_output=True, timeout=300)  # the same command resumes
     log = read_log(out / "log.jsonl")
     resumes = [i for i, e in enumerate(log) if e["event"] == "resume"]
