@@ -1,15 +1,27 @@
 """ctxctrl dashboard: ``streamlit run app.py`` (or ``make app``).
 
-The frame only: page navigation and the shared sidebar (plant class, controller checkpoint of that class, seed). Pages live in
+The frame only: page navigation and the shared sidebar (plant class, controller checkpoint of that class, seed).
+Pages live in
 ``pages/views/`` (shared helpers in ``pages/__init__.py``) and only call the ``ctxctrl`` library; every value
 a user picks lives in ``st.session_state`` (per browser session and plant class, kept across pages by
-``pages.keep_widget_state`` and across classes by ``pages.switch_plant``), models and solvers in ``st.cache_resource`` (shared, never mutated).
+``pages.keep_widget_state`` and across classes by ``pages.switch_plant``), models and solvers in
+``st.cache_resource`` (shared, never mutated).
 """
+
 import streamlit as st
 
 from ctxctrl import plants, runs
-from pages import (checkpoint_caption, checkpoint_meta, keep_widget_state, out_of_range, plant, remember,
-                   share_runs_listing, switch_plant, valid_choice)
+from pages import (
+    checkpoint_caption,
+    checkpoint_meta,
+    keep_widget_state,
+    out_of_range,
+    plant,
+    remember,
+    share_runs_listing,
+    switch_plant,
+    valid_choice,
+)
 
 st.set_page_config(page_title="ctxctrl", page_icon=":material/tune:", layout="wide")
 
@@ -31,9 +43,14 @@ keep_widget_state()  # before any widget: the pages' inputs survive a visit to t
 with st.sidebar:
     st.header("Shared settings")
     remember(sidebar_plant=plants.DEFAULT)
-    st.selectbox("plant class", plants.names(), key="sidebar_plant", format_func=lambda n: plants.get(n).title,
-                 help="Every page's signals, units, ranges and defaults follow the class; each class keeps its own "
-                      "inputs and results while you look at another.")
+    st.selectbox(
+        "plant class",
+        plants.names(),
+        key="sidebar_plant",
+        format_func=lambda n: plants.get(n).title,
+        help="Every page's signals, units, ranges and defaults follow the class; each class keeps its own "
+        "inputs and results while you look at another.",
+    )
     switch_plant(st.session_state["sidebar_plant"])  # before any page widget: that class's inputs come back
     cls = plant()
     listed = runs.list_runs()
@@ -53,9 +70,13 @@ with st.sidebar:
         labels = [c.label for c in offered]
         remember(sidebar_checkpoint=labels[0])
         valid_choice("sidebar_checkpoint", labels)
-        choice = st.selectbox("contextual controller checkpoint", labels, key="sidebar_checkpoint",
-                              help=f"The {cls.name}'s controllers: shipped ones, then those of finished or stopped "
-                                   "training runs (runs/). A controller of another class is not offered.")
+        choice = st.selectbox(
+            "contextual controller checkpoint",
+            labels,
+            key="sidebar_checkpoint",
+            help=f"The {cls.name}'s controllers: shipped ones, then those of finished or stopped "
+            "training runs (runs/). A controller of another class is not offered.",
+        )
         path = str(offered[labels.index(choice)].path)
         if choice in problems:
             st.error(f"{problems[choice]}. Choose another checkpoint.")
@@ -63,11 +84,17 @@ with st.sidebar:
             st.session_state["checkpoint_path"] = path
             st.caption(checkpoint_caption(checkpoint_meta(path), path))
     else:
-        st.info(f"No contextual controller for the {cls.name} yet: no shipped one and no finished training run "
-                "of this class. The PID and the NMPCs work on every page; train one on the Training page.")
+        st.info(
+            f"No contextual controller for the {cls.name} yet: no shipped one and no finished training run "
+            "of this class. The PID and the NMPCs work on every page; train one on the Training page."
+        )
     remember(sidebar_seed=0)
-    st.number_input("seed", step=1, key="sidebar_seed", help="Seeds every random draw of the pages (plants, "
-                    "noise); a whole number in [0, 2147483647].")
+    st.number_input(
+        "seed",
+        step=1,
+        key="sidebar_seed",
+        help="Seeds every random draw of the pages (plants, noise); a whole number in [0, 2147483647].",
+    )
     bad_seed = out_of_range([("the seed", st.session_state["sidebar_seed"], 0, 2**31 - 1)])
     if bad_seed:
         st.error(bad_seed[0] + ". Pages wait until it is fixed.")

@@ -6,6 +6,7 @@ the server; the browser's drawing comes on top), median of ``REPEATS`` runs afte
 ``runs.list_runs`` on its own while the training holds the lock.
     python benchmarks/bench_dashboard.py
 """
+
 import json
 import os
 import statistics
@@ -19,8 +20,13 @@ sys.path.insert(0, str(ROOT))  # the pages import their shared helpers as `pages
 os.chdir(ROOT)
 
 REPEATS = 5
-PAGES = ["pages/views/overview.py", "pages/views/plants.py", "pages/views/closed_loop.py",
-         "pages/views/benchmark.py", "pages/views/training.py"]
+PAGES = [
+    "pages/views/overview.py",
+    "pages/views/plants.py",
+    "pages/views/closed_loop.py",
+    "pages/views/benchmark.py",
+    "pages/views/training.py",
+]
 # Stands in for a training process: holds the inherited lock and logs an iteration every 0.2 s.
 TRAINER = r"""
 import json, sys, time
@@ -40,11 +46,26 @@ def finished_run(base: Path, name: str, iters: int = 200) -> None:
 
     folder = base / name
     folder.mkdir()
-    lines = [{"event": "start", "time": time.time(), "config": {"run_stages": [2], "val_every": 25,
-                                                                 "stages": [{"max_iters": 1}, {"max_iters": iters}]}}]
+    lines = [
+        {
+            "event": "start",
+            "time": time.time(),
+            "config": {"run_stages": [2], "val_every": 25, "stages": [{"max_iters": 1}, {"max_iters": iters}]},
+        }
+    ]
     for i in range(1, iters + 1):
-        lines.append({"event": "iter", "stage": 2, "iter": i, "loss": 1 / i, "lr": 1e-3, "grad_norm": 1.0,
-                      "episodes_per_s": 20.0, "elapsed_s": 0.5 * i})
+        lines.append(
+            {
+                "event": "iter",
+                "stage": 2,
+                "iter": i,
+                "loss": 1 / i,
+                "lr": 1e-3,
+                "grad_norm": 1.0,
+                "episodes_per_s": 20.0,
+                "elapsed_s": 0.5 * i,
+            }
+        )
         if i % 25 == 0:
             lines.append({"event": "val", "stage": 2, "iter": i, "val_m_rmse": 1 / i, "val_m_rmse_mean": 2 / i})
     lines.append({"event": "done", "iter": iters, "wall_s": 0.5 * iters})
@@ -95,13 +116,15 @@ def main() -> None:
                 t = time.perf_counter()
                 at.switch_page(page).run()
                 switch.t.append(time.perf_counter() - t)
+
             switch.t = []
             for _ in range(REPEATS):
                 switch()
             print(f"page switch to {Path(page).stem:<16} {1000 * statistics.median(switch.t):7.1f} ms")
         at.switch_page(PAGES[-1]).run()
-        print(f"Training page rerun:            {1000 * median_time(at.run):7.1f} ms"
-              f"   (exceptions: {len(at.exception)})")
+        print(
+            f"Training page rerun:            {1000 * median_time(at.run):7.1f} ms   (exceptions: {len(at.exception)})"
+        )
     finally:
         runs.stop("in-progress", kill=True)
 

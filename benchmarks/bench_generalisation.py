@@ -12,6 +12,7 @@
 
 Prints median and worst M-RMSE [%], diverged episodes and the share of saturated samples per controller.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -69,10 +70,12 @@ def scenarios(n: int, length: int = 300) -> dict:
         "noise 3 x the paper's": dict(reference=steps, noise=Noise(0.3, 0.3)),
         "noise 5 x the paper's": dict(reference=steps, noise=Noise(0.5, 0.5)),
         "F1 +30 % at 100 s": dict(reference=steps, disturbances=DisturbanceSchedule([(100.0, "F1", 0.3)])),
-        "X1 -30 % at 100 s, paper's noise": dict(reference=steps, noise=PAPER_NOISE,
-                                                 disturbances=DisturbanceSchedule([(100.0, "X1", -0.3)])),
-        "initial X2 in 15-30 %": dict(reference=steps,
-                                      initial=sample_initial_conditions(n, seed=4, output_range=(15.0, 30.0))),
+        "X1 -30 % at 100 s, paper's noise": dict(
+            reference=steps, noise=PAPER_NOISE, disturbances=DisturbanceSchedule([(100.0, "X1", -0.3)])
+        ),
+        "initial X2 in 15-30 %": dict(
+            reference=steps, initial=sample_initial_conditions(n, seed=4, output_range=(15.0, 30.0))
+        ),
     }
 
 
@@ -103,8 +106,10 @@ def main(argv=None) -> None:
         cells = []
         for controller in controllers.values():
             tr = closed_loop(controller, plants, seed=9, **kwargs)
-            cells.append(f"{np.nanmedian(tr.m_rmse):.4f} / {np.nanmax(tr.m_rmse):.3f}, {int(tr.diverged.sum())}, "
-                         f"{tr.saturated.any(-1).mean():.1%}")
+            cells.append(
+                f"{np.nanmedian(tr.m_rmse):.4f} / {np.nanmax(tr.m_rmse):.3f}, {int(tr.diverged.sum())}, "
+                f"{tr.saturated.any(-1).mean():.1%}"
+            )
         print(f"| {label} | " + " | ".join(cells) + " |")
 
 

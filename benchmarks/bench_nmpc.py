@@ -6,6 +6,7 @@ otherwise the PID step time is the reference and the output says so.
 
 Usage: ``python benchmarks/bench_nmpc.py [CHECKPOINT]`` (default: the shipped contextual checkpoint).
 """
+
 import sys
 import time
 
@@ -20,8 +21,7 @@ from ctxctrl.evaluate import contextual_status
 
 def step_times_ms(controller, plants, refs) -> np.ndarray:
     """Per-step controller wall time [ms], one episode at a time."""
-    return np.concatenate([closed_loop(controller, plants[i], refs[i]).step_time_s * 1e3
-                           for i in range(len(plants))])
+    return np.concatenate([closed_loop(controller, plants[i], refs[i]).step_time_s * 1e3 for i in range(len(plants))])
 
 
 def main(n_plants: int = 8, length: int = 100, checkpoint=None) -> None:
@@ -42,9 +42,11 @@ def main(n_plants: int = 8, length: int = 100, checkpoint=None) -> None:
         build = time.perf_counter() - t0
         ms = step_times_ms(ctrl, plants, refs)
         med = float(np.median(ms))
-        print(f"NMPC oracle N_H={horizon:2d}: median step {med:6.2f} ms (p90 {np.percentile(ms, 90):6.2f} ms, "
-              f"build+first episode {build:.2f} s) = {med / ref_ms:7.1f} x {ref_label.split(' ')[0]}  "
-              f"(target <= 20 ms at N_H=10; paper 1-10 s)")
+        print(
+            f"NMPC oracle N_H={horizon:2d}: median step {med:6.2f} ms (p90 {np.percentile(ms, 90):6.2f} ms, "
+            f"build+first episode {build:.2f} s) = {med / ref_ms:7.1f} x {ref_label.split(' ')[0]}  "
+            f"(target <= 20 ms at N_H=10; paper 1-10 s)"
+        )
 
 
 if __name__ == "__main__":

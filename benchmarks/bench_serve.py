@@ -3,6 +3,7 @@ loop's latency over 1000 accelerated samples (read -> write, median and p99). Pr
 
     .venv/bin/python benchmarks/bench_serve.py [--samples 1000] [--controller pid|contextual]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,8 +32,14 @@ def todays_graph(path: Path) -> Path:
     example = example_inputs(model, torch.tensor([model.config.u_nominal]), standalone=True)
     graph = io.BytesIO()
     with torch.no_grad():
-        torch.onnx.export(DeployableStep(model, standalone=True), example, graph, input_names=INPUT_NAMES,
-                          output_names=OUTPUT_NAMES, dynamo=False)
+        torch.onnx.export(
+            DeployableStep(model, standalone=True),
+            example,
+            graph,
+            input_names=INPUT_NAMES,
+            output_names=OUTPUT_NAMES,
+            dynamo=False,
+        )
     path.write_bytes(graph.getvalue())
     return path
 
@@ -54,10 +61,12 @@ def onnx_speedup():
     lean = export_onnx(None, work / "controller.onnx")
     meta = json.loads((work / "controller.json").read_text())
     old = todays_graph(work / "today.onnx")
-    rows = [("today's graph, default session", ort.InferenceSession(str(old))),
-            ("today's graph, onnx_session settings", onnx_session(old)),
-            ("lean graph (Where writes), default session", ort.InferenceSession(str(lean))),
-            ("lean graph, onnx_session settings", onnx_session(lean))]
+    rows = [
+        ("today's graph, default session", ort.InferenceSession(str(old))),
+        ("today's graph, onnx_session settings", onnx_session(old)),
+        ("lean graph (Where writes), default session", ort.InferenceSession(str(lean))),
+        ("lean graph, onnx_session settings", onnx_session(lean)),
+    ]
     base = None
     print("ONNX step, batch 1, median of 500 samples:")
     for label, session in rows:
@@ -76,9 +85,15 @@ def loop_latency(samples: int, controller: str):
     ids = tag_ids("evaporator")
     ids.pop("fault")
     log = Path(tempfile.mkdtemp(prefix="bench-serve-")) / "loop.jsonl"
-    config = parse_config({"server": {"endpoint": f"opc.tcp://127.0.0.1:{port}/ctxctrl/"}, "tags": ids,
-                           "controller": {"name": controller, "compile": False}, "limits": {"rate_per_s": 5.0},
-                           "loop": {"period_s": 0.02, "log": str(log), "max_samples": samples}})
+    config = parse_config(
+        {
+            "server": {"endpoint": f"opc.tcp://127.0.0.1:{port}/ctxctrl/"},
+            "tags": ids,
+            "controller": {"name": controller, "compile": False},
+            "limits": {"rate_per_s": 5.0},
+            "loop": {"period_s": 0.02, "log": str(log), "max_samples": samples},
+        }
+    )
 
     async def main():
         server = PlantServer(port=port, speed=50.0, setpoints=[(0, 25.0), (300, 23.0), (600, 24.0)])
@@ -96,9 +111,11 @@ def loop_latency(samples: int, controller: str):
     recs = [r for r in json_lines(log) if "event" not in r]
     lat = np.array([r["latency_s"] for r in recs]) * 1e3
     step = np.array([r["step_time_s"] for r in recs if r["step_time_s"] is not None]) * 1e3
-    print(f"serve loop ({controller}), {len(recs)} samples at 20 ms (plant server 50 x real time): read -> write "
-          f"median {np.median(lat):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms; controller step median "
-          f"{np.median(step):.3f} ms; overruns {loop.overruns}")
+    print(
+        f"serve loop ({controller}), {len(recs)} samples at 20 ms (plant server 50 x real time): read -> write "
+        f"median {np.median(lat):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms; controller step median "
+        f"{np.median(step):.3f} ms; overruns {loop.overruns}"
+    )
 
 
 if __name__ == "__main__":

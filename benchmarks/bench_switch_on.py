@@ -18,6 +18,7 @@ know the plant (the nominal-model NMPC N_H = 10 with the true state, the best pl
 input at hand, or the contextual controller), on the same episodes, in the same table. The 1-s rows are
 what a controller that knew every constant exactly after its first input would score.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,26 +52,47 @@ def with_oracle_ratios(table, oracle_row):
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--section", choices=("noise-free", "paper"), default="noise-free")
-    p.add_argument("--plants", type=int, default=None,
-                   help="plants (default as ctxctrl evaluate: 100 noise-free, 20 for the paper protocol)")
+    p.add_argument(
+        "--plants",
+        type=int,
+        default=None,
+        help="plants (default as ctxctrl evaluate: 100 noise-free, 20 for the paper protocol)",
+    )
     p.add_argument("--seed", type=int, default=0, help="ctxctrl evaluate's base seed (noise-free uses seed + 1)")
-    p.add_argument("--controllers", default=None, help="comma-separated names (default: contextual, the "
-                   "oracle and identified NMPC N_H = 10, with the EKF for the paper protocol, and the PID)")
+    p.add_argument(
+        "--controllers",
+        default=None,
+        help="comma-separated names (default: contextual, the "
+        "oracle and identified NMPC N_H = 10, with the EKF for the paper protocol, and the PID)",
+    )
     p.add_argument("--workers", type=int, default=2, help="NMPC worker processes")
     p.add_argument("--contextual", default=None, help="contextual checkpoint (default: the shipped one)")
-    p.add_argument("--handover", action="store_true",
-                   help="also the oracle NMPC taking over after 1, 2, 5 plant-agnostic inputs (noise-free only)")
+    p.add_argument(
+        "--handover",
+        action="store_true",
+        help="also the oracle NMPC taking over after 1, 2, 5 plant-agnostic inputs (noise-free only)",
+    )
     args = p.parse_args(argv)
     if args.handover and args.section != "noise-free":
         p.error("--handover runs on the noise-free section only")
     if args.section == "paper":
         names = args.controllers or "contextual,nmpc-oracle-10-ekf,nmpc-id-10-ekf,pid"
-        res = paper_protocol(names.split(","), n_plants=args.plants or 20, seed=args.seed, workers=args.workers,
-                             contextual_path=args.contextual)
+        res = paper_protocol(
+            names.split(","),
+            n_plants=args.plants or 20,
+            seed=args.seed,
+            workers=args.workers,
+            contextual_path=args.contextual,
+        )
     else:
         names = args.controllers or "contextual,nmpc-oracle-10,nmpc-id-10,pid"
-        res = noise_free_comparison(names.split(","), n_plants=args.plants or 100, seed=args.seed + 1,
-                                    workers=args.workers, contextual_path=args.contextual)
+        res = noise_free_comparison(
+            names.split(","),
+            n_plants=args.plants or 100,
+            seed=args.seed + 1,
+            workers=args.workers,
+            contextual_path=args.contextual,
+        )
     table = res.switch_on_frame()  # ctxctrl.reports.ComparisonResult.switch_on_frame
     oracles = table[table.controller.str.contains("oracle")]
     oracle_row = oracles.iloc[0] if len(oracles) else None  # the ratios are to the (first) oracle NMPC

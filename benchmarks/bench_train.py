@@ -6,6 +6,7 @@ re-running the whole prefix at every sample (the authors' approach), and the con
 oracle NMPC's at batch 1 (eager, compiled, the ONNX export), the compiled step against the eager one at
 larger batches (where ``compile=True`` stops paying), and per plant at 1000 plants in one batch.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -44,8 +45,9 @@ def recompute_rollout(model, theta, r, x0, u_init):
     return torch.stack(ys, 1)
 
 
-def time_training(config: ControllerConfig, batch: int, iters: int, compile: bool = False, length: int = 100,
-                  stage: int = 3) -> float:
+def time_training(
+    config: ControllerConfig, batch: int, iters: int, compile: bool = False, length: int = 100, stage: int = 3
+) -> float:
     """Closed-loop training episodes/s (rollout, backward, AdamW step) of ``length``-sample episodes of
     curriculum ``stage``, median over ``iters`` iterations."""
     torch.manual_seed(0)
@@ -86,16 +88,19 @@ def time_rollouts(config: ControllerConfig, batch: int) -> tuple[float, float]:
     model = ContextualControllerModel(config)
     ep = draw_episodes(TrainConfig(model=config), 3, batch, [0, 3, 0])
     out = []
-    for fn in (lambda: ClosedLoopRollout(model)(ep.theta, ep.r, ep.x0, ep.u_init)[0],
-               lambda: recompute_rollout(model, ep.theta, ep.r, ep.x0, ep.u_init)):
+    for fn in (
+        lambda: ClosedLoopRollout(model)(ep.theta, ep.r, ep.x0, ep.u_init)[0],
+        lambda: recompute_rollout(model, ep.theta, ep.r, ep.x0, ep.u_init),
+    ):
         t0 = time.perf_counter()
         fn().square().mean().backward()
         out.append(time.perf_counter() - t0)
     return out[0], out[1]
 
 
-def time_inference(config: ControllerConfig, batch: int = 1, compile: bool = False, steps: int = 100,
-                   repeats: int = 3) -> tuple[float, float]:
+def time_inference(
+    config: ControllerConfig, batch: int = 1, compile: bool = False, steps: int = 100, repeats: int = 3
+) -> tuple[float, float]:
     """``ContextualController.step`` at ``batch`` episodes: (median ms per step, s until the first two steps
     are done, i.e. the compile time with ``compile``; the package cache is the caller's)."""
     torch.manual_seed(0)
@@ -131,15 +136,18 @@ def time_batches(config: ControllerConfig, batches, steps: int = 20) -> dict:
         u = torch.tensor(config.u_nominal).expand(batch, config.n_inputs).contiguous()
         times = []
         fused = compiled_kernels() or EAGER_KERNELS
-        for step, fixed_shape, kernels in ((CompiledStep(model, batch), True, EAGER_KERNELS),
-                                           (model.step, False, EAGER_KERNELS), (model.step, False, fused)):
+        for step, fixed_shape, kernels in (
+            (CompiledStep(model, batch), True, EAGER_KERNELS),
+            (model.step, False, EAGER_KERNELS),
+            (model.step, False, fused),
+        ):
             with torch.inference_mode():
                 state, ts = model.start(u, fixed_shape=fixed_shape, kernels=kernels), []
                 for _ in range(config.n_ctx + steps):
                     t0 = time.perf_counter()
                     step(e, u, state)
                     ts.append(time.perf_counter() - t0)
-            times.append(statistics.median(ts[config.n_ctx:]) * 1e3)
+            times.append(statistics.median(ts[config.n_ctx :]) * 1e3)
         out[batch] = tuple(times)
     return out
 
@@ -165,7 +173,9 @@ def time_onnx(config: ControllerConfig, steps: int = 200) -> float:
         t0 = time.perf_counter()
         u, keys, values, s, p, c = session.run(None, inputs)
         ts.append(time.perf_counter() - t0)
-        inputs.update(u_prev=u, keys=keys, values=values, pid_sum=s, pid_prev=p, pid_origin=c, t=np.array(k + 1, np.int64))
+        inputs.update(
+            u_prev=u, keys=keys, values=values, pid_sum=s, pid_prev=p, pid_origin=c, t=np.array(k + 1, np.int64)
+        )
     return statistics.median(ts) * 1e3
 
 
@@ -199,45 +209,59 @@ def main(argv=None) -> None:
     print(f"one trivial torch op: {time_trivial_op():.1f} us (per-op overhead floor of this machine)")
     for batch in sorted({32, args.batch}):
         eps = time_training(shipped, batch, args.iters)
-        print(f"training, shipped (4 layers), batch {batch}: {eps:.1f} closed-loop episodes/s "
-              f"(target >= 200/s; the paper: about 0.1/s)")
+        print(
+            f"training, shipped (4 layers), batch {batch}: {eps:.1f} closed-loop episodes/s "
+            f"(target >= 200/s; the paper: about 0.1/s)"
+        )
     eps = time_training(paper, args.batch, args.iters)
     print(f"training, paper (8 layers), batch {args.batch}: {eps:.1f} closed-loop episodes/s")
     for batch in (1, 32, args.batch):
         cached, full = time_rollouts(paper, batch)
-        print(f"rollout + backward, paper model, batch {batch}, 100 samples: KV cache {cached:.2f} s, "
-              f"full-prefix recompute {full:.2f} s -> {full / cached:.1f}x (target >= 10x)")
+        print(
+            f"rollout + backward, paper model, batch {batch}, 100 samples: KV cache {cached:.2f} s, "
+            f"full-prefix recompute {full:.2f} s -> {full / cached:.1f}x (target >= 10x)"
+        )
     eps_c = time_training(shipped, args.batch, args.iters, compile=True)
     print(f"training, shipped (4 layers), batch {args.batch}, compile=True: {eps_c:.1f} episodes/s")
     long = dict(compile=True, length=400, stage=4)  # episodes of 4 x the context (the recipe's third step)
     windowed = time_training(shipped, args.batch // 2, args.iters, **long)
     with reading_every_written_slot():
         every = time_training(shipped, args.batch // 2, args.iters, **long)
-    print(f"training, shipped, batch {args.batch // 2}, 400-s episodes, compile=True: {windowed:.1f} episodes/s "
-          f"reading the last n_ctx slots, {every:.1f} reading every slot written -> {windowed / every:.2f}x")
+    print(
+        f"training, shipped, batch {args.batch // 2}, 400-s episodes, compile=True: {windowed:.1f} episodes/s "
+        f"reading the last n_ctx slots, {every:.1f} reading every slot written -> {windowed / every:.2f}x"
+    )
     nmpc = time_nmpc()
     print(f"NMPC oracle N_H=10, batch 1: {nmpc:.3f} ms per step (same run)")
     for label, cfg in (("shipped (4 layers)", shipped), ("paper (8 layers)", paper)):
         ms, _ = time_inference(cfg)
-        print(f"contextual step, batch 1, {label}, eager: {ms:.3f} ms ({nmpc / ms:.1f}x faster than the NMPC; "
-              f"target >= 10x, about <= 0.1 ms; the paper: 2.8 ms)")
+        print(
+            f"contextual step, batch 1, {label}, eager: {ms:.3f} ms ({nmpc / ms:.1f}x faster than the NMPC; "
+            f"target >= 10x, about <= 0.1 ms; the paper: 2.8 ms)"
+        )
     with tempfile.TemporaryDirectory() as cache:  # an empty package cache: the first load compiles
         with mock.patch.dict(os.environ, {CACHE_ENV: cache}):
             ms, first = time_inference(shipped, compile=True)
             _, cached = time_inference(shipped, compile=True, steps=1, repeats=1)  # a new controller: from the cache
-            print(f"contextual step, batch 1, shipped, compile=True (AOTInductor): {ms:.3f} ms ({nmpc / ms:.1f}x faster "
-                  f"than the NMPC; target >= 10x); first two steps incl. compiling {first:.1f} s, from the disk cache "
-                  f"{cached:.2f} s (target <= 30 s or cached)")
+            print(
+                f"contextual step, batch 1, shipped, compile=True (AOTInductor): {ms:.3f} ms ({nmpc / ms:.1f}x faster "
+                f"than the NMPC; target >= 10x); first two steps incl. compiling {first:.1f} s, from the disk cache "
+                f"{cached:.2f} s (target <= 30 s or cached)"
+            )
             batches = time_batches(shipped, (8, 32, 128, 1000))
             for batch, (comp, eager, fused) in batches.items():
-                print(f"model step, shipped, {batch} episodes, window full: compiled {comp:.2f} ms, eager "
-                      f"{eager:.2f} ms ({eager / comp:.2f}x), eager with fused attention {fused:.2f} ms "
-                      f"({eager / fused:.2f}x)")
+                print(
+                    f"model step, shipped, {batch} episodes, window full: compiled {comp:.2f} ms, eager "
+                    f"{eager:.2f} ms ({eager / comp:.2f}x), eager with fused attention {fused:.2f} ms "
+                    f"({eager / fused:.2f}x)"
+                )
     ms = time_onnx(shipped)
     print(f"contextual step, batch 1, shipped, ONNX Runtime (ctxctrl export): {ms:.3f} ms ({nmpc / ms:.1f}x the NMPC)")
     ms = min(batches[1000])  # the fastest of the three steps
-    print(f"contextual step, 1000 plants in one batch, shipped, window full: {ms:.2f} ms = {ms * 1e3 / 1000:.2f} us "
-          f"per plant-step (target <= 2 us)")
+    print(
+        f"contextual step, 1000 plants in one batch, shipped, window full: {ms:.2f} ms = {ms * 1e3 / 1000:.2f} us "
+        f"per plant-step (target <= 2 us)"
+    )
 
 
 if __name__ == "__main__":

@@ -13,13 +13,22 @@ Groups:
 - experiments (submodules): :mod:`ctxctrl.identify`, :mod:`ctxctrl.evaluate` (controllers by name in
   :mod:`ctxctrl.registry`, result objects in :mod:`ctxctrl.reports`), :mod:`ctxctrl.reproduce`
 """
+
 from . import plants
 from .controllers import ConstantInput, Controller, Handover
 from .controllers.contextual import ContextualController, load_controller
 from .controllers.nmpc import NMPC
 from .controllers.pid import PID
-from .plants import (InitialConditions, Noise, PlantBatch, PlantClass, initial_conditions, nominal_plant,
-                     sample_initial_conditions, sample_plants)
+from .plants import (
+    InitialConditions,
+    Noise,
+    PlantBatch,
+    PlantClass,
+    initial_conditions,
+    nominal_plant,
+    sample_initial_conditions,
+    sample_plants,
+)
 from .plants import get as get_plant
 from .plants import register as register_plant
 from .reference_model import ReferenceModel
@@ -30,10 +39,30 @@ from .simulate import closed_loop, open_loop
 __version__ = "0.1.0"
 
 __all__ = [
-    "plants", "PlantClass", "get_plant", "register_plant", "PlantBatch", "nominal_plant", "sample_plants",
-    "InitialConditions", "initial_conditions", "sample_initial_conditions",
-    "ReferenceModel", "random_step_references", "step_reference",
-    "Noise", "closed_loop", "open_loop",
-    "Trajectory", "metrics_frame", "comparison_figure",
-    "Controller", "ConstantInput", "Handover", "PID", "NMPC", "ContextualController", "load_controller",
+    "plants",
+    "PlantClass",
+    "get_plant",
+    "register_plant",
+    "PlantBatch",
+    "nominal_plant",
+    "sample_plants",
+    "InitialConditions",
+    "initial_conditions",
+    "sample_initial_conditions",
+    "ReferenceModel",
+    "random_step_references",
+    "step_reference",
+    "Noise",
+    "closed_loop",
+    "open_loop",
+    "Trajectory",
+    "metrics_frame",
+    "comparison_figure",
+    "Controller",
+    "ConstantInput",
+    "Handover",
+    "PID",
+    "NMPC",
+    "ContextualController",
+    "load_controller",
 ]

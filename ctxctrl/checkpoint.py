@@ -18,6 +18,7 @@ The shipped checkpoints (:func:`shipped_checkpoints_dir`): the package's ``ctxct
 in an installed wheel, else the project's ``checkpoints/`` beside the package (a source checkout). That one
 rule also tells :mod:`ctxctrl.files` which folder is never written.
 """
+
 from __future__ import annotations
 
 import math
@@ -29,12 +30,25 @@ from .files import atomic_torch_save, open_regular
 from .model import ControllerConfig
 from .settings import MAX_SIZE, check_rollout_memory
 
-__all__ = ["CHECKPOINT_FORMAT", "TRAIN_FORMAT", "CHECKPOINT_VERSION", "MAX_WEIGHT", "DEFAULT_PLANT",
-           "shipped_checkpoints_dir", "shipped_checkpoint", "read_checkpoint", "read_versioned", "check_meta",
-           "checkpoint_plant", "save_model", "load_model", "model_section"]
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "TRAIN_FORMAT",
+    "CHECKPOINT_VERSION",
+    "MAX_WEIGHT",
+    "DEFAULT_PLANT",
+    "shipped_checkpoints_dir",
+    "shipped_checkpoint",
+    "read_checkpoint",
+    "read_versioned",
+    "check_meta",
+    "checkpoint_plant",
+    "save_model",
+    "load_model",
+    "model_section",
+]
 
 CHECKPOINT_FORMAT = "ctxctrl-controller"  #: a deployable controller (``controller.pt``)
-TRAIN_FORMAT = "ctxctrl-train"            #: a resumable training state (``ckpt.pt``)
+TRAIN_FORMAT = "ctxctrl-train"  #: a resumable training state (``ckpt.pt``)
 #: 2: the PID layer integrates the tracking error (version 1 integrated the Transformer's output: the same
 #: weights mean another controller, so a version-1 file is refused rather than run wrongly).
 #: 3: the config says whether the proportional term is bumpless (``model.bumpless``); a version-2 file is
@@ -86,11 +100,15 @@ def _check_archive(f, path: Path) -> None:
     total = sum(i.file_size for i in infos)
     tensors = sum(1 for i in infos if "/data/" in i.filename and i.filename.rsplit("/", 1)[-1].isdigit())
     if total > MAX_SIZE["checkpoint_bytes"]:
-        raise ValueError(f"{path} unpacks to {total} bytes; a checkpoint may hold at most "
-                         f"{MAX_SIZE['checkpoint_bytes']} (MAX_SIZE['checkpoint_bytes']); not a ctxctrl checkpoint")
+        raise ValueError(
+            f"{path} unpacks to {total} bytes; a checkpoint may hold at most "
+            f"{MAX_SIZE['checkpoint_bytes']} (MAX_SIZE['checkpoint_bytes']); not a ctxctrl checkpoint"
+        )
     if tensors > MAX_SIZE["checkpoint_tensors"]:
-        raise ValueError(f"{path} holds {tensors} tensors; a checkpoint may hold at most "
-                         f"{MAX_SIZE['checkpoint_tensors']} (MAX_SIZE['checkpoint_tensors'])")
+        raise ValueError(
+            f"{path} holds {tensors} tensors; a checkpoint may hold at most "
+            f"{MAX_SIZE['checkpoint_tensors']} (MAX_SIZE['checkpoint_tensors'])"
+        )
     f.seek(0)
 
 
@@ -106,8 +124,9 @@ def read_checkpoint(path) -> dict:
             data = torch.load(f, map_location="cpu", weights_only=True)
         except Exception as exc:  # truncated, corrupt, or carrying pickled code that weights_only refuses
             detail = (str(exc).strip().splitlines() or ["empty or truncated file"])[0][:200]
-            raise ValueError(f"{path} is not a valid ctxctrl checkpoint (refused to load: "
-                             f"{type(exc).__name__}: {detail})") from None
+            raise ValueError(
+                f"{path} is not a valid ctxctrl checkpoint (refused to load: {type(exc).__name__}: {detail})"
+            ) from None
     if not isinstance(data, dict):
         raise ValueError(f"{path} is not a valid ctxctrl checkpoint: expected a dict, got {type(data).__name__}")
     return data
@@ -131,9 +150,11 @@ def read_versioned(path, formats=(CHECKPOINT_FORMAT, TRAIN_FORMAT), what="ctxctr
         raise ValueError(f"{path} is not a {what} checkpoint (format {str(data.get('format'))[:60]!r})")
     version = data.get("version")
     if isinstance(version, bool) or version not in (2, CHECKPOINT_VERSION):
-        raise ValueError(f"{path} is a version-{str(version)[:20]} checkpoint; this ctxctrl reads versions 2 and "
-                         f"{CHECKPOINT_VERSION} (since version 2 the PID layer integrates the tracking error, so "
-                         "older weights would run as a different controller): retrain it with `ctxctrl train`")
+        raise ValueError(
+            f"{path} is a version-{str(version)[:20]} checkpoint; this ctxctrl reads versions 2 and "
+            f"{CHECKPOINT_VERSION} (since version 2 the PID layer integrates the tracking error, so "
+            "older weights would run as a different controller): retrain it with `ctxctrl train`"
+        )
     if version == 2 and (config := model_section(data)) is not None:
         config.setdefault("bumpless", False)
     data["version"] = CHECKPOINT_VERSION
@@ -149,7 +170,7 @@ def _finite(v) -> bool:
 
 
 def _count(v) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 10 ** 12
+    return isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 10**12
 
 
 def _optional_rmse(v) -> bool:
@@ -161,21 +182,33 @@ def _strings(v) -> bool:
 
 
 #: A stage record's fields (meta.stages[i], Table 3) -> their check.
-_STAGE_FIELDS = {"stage": lambda v: _count(v) and 1 <= v <= 64, "name": lambda v: isinstance(v, str),
-                 "iters": _count, "wall_s": lambda v: _finite(v) and v >= 0, "val_m_rmse": _optional_rmse,
-                 "reason": lambda v: isinstance(v, str)}
+_STAGE_FIELDS = {
+    "stage": lambda v: _count(v) and 1 <= v <= 64,
+    "name": lambda v: isinstance(v, str),
+    "iters": _count,
+    "wall_s": lambda v: _finite(v) and v >= 0,
+    "val_m_rmse": _optional_rmse,
+    "reason": lambda v: isinstance(v, str),
+}
 #: meta's known fields -> (check, what is allowed); other fields must be plain values (see _plain).
 _META_FIELDS = {
     "stage": (lambda v: v is None or (_count(v) and 1 <= v <= 64), "a curriculum stage number or null"),
     "iter": (lambda v: v is None or _count(v), "a whole number >= 0 or null"),
     "val_m_rmse": (_optional_rmse, "a finite M-RMSE >= 0 [%] or null"),
     "validated": (lambda v: isinstance(v, bool), "true or false"),
-    "stages": (lambda v: isinstance(v, list) and len(v) <= 64 and all(
-        isinstance(r, dict) and all(k not in r or ok(r[k]) for k, ok in _STAGE_FIELDS.items()) for r in v),
-        "a list of stage records (stage, name, iters, wall_s, val_m_rmse, reason)"),
+    "stages": (
+        lambda v: (
+            isinstance(v, list)
+            and len(v) <= 64
+            and all(isinstance(r, dict) and all(k not in r or ok(r[k]) for k, ok in _STAGE_FIELDS.items()) for r in v)
+        ),
+        "a list of stage records (stage, name, iters, wall_s, val_m_rmse, reason)",
+    ),
     "plant": (lambda v: isinstance(v, str) and 0 < len(v) <= 64, "the plant-class name, a string"),
-    "signals": (lambda v: isinstance(v, dict) and set(v) <= {"inputs", "output"} and all(_strings(x) for x in v.values()),
-                "a table with lists of signal names 'inputs' and 'output'"),
+    "signals": (
+        lambda v: isinstance(v, dict) and set(v) <= {"inputs", "output"} and all(_strings(x) for x in v.values()),
+        "a table with lists of signal names 'inputs' and 'output'",
+    ),
 }
 
 
@@ -206,8 +239,7 @@ def check_meta(meta, path="checkpoint") -> dict:
         if key in _META_FIELDS:
             ok, allowed = _META_FIELDS[key]
             if not ok(value):
-                raise ValueError(f"{path}: meta.{key} must be {allowed}; got {type(value).__name__} "
-                                 f"{str(value)[:60]}")
+                raise ValueError(f"{path}: meta.{key} must be {allowed}; got {type(value).__name__} {str(value)[:60]}")
         elif not _plain(value):
             raise ValueError(f"{path}: meta.{key[:40]} must be a small plain value (number, string, list, table)")
     return dict(meta)
@@ -228,9 +260,16 @@ def save_model(model, path, meta: dict | None = None) -> None:
     """Write a deployable checkpoint (weights, config as a dict, checked plain metadata) atomically, through
     the one write path (:mod:`ctxctrl.files`: never through a link, never into the shipped folder)."""
     state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-    atomic_torch_save(path, {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
-                             "config": model.config.to_dict(), "model": state,
-                             "meta": check_meta(dict(meta or {}), path)})
+    atomic_torch_save(
+        path,
+        {
+            "format": CHECKPOINT_FORMAT,
+            "version": CHECKPOINT_VERSION,
+            "config": model.config.to_dict(),
+            "model": state,
+            "meta": check_meta(dict(meta or {}), path),
+        },
+    )
 
 
 def _check_weights(path, weights: dict) -> None:
@@ -241,12 +280,16 @@ def _check_weights(path, weights: dict) -> None:
     for key, value in weights.items():
         if not isinstance(value, torch.Tensor) or value.dtype not in (torch.float32, torch.float64):
             kind = value.dtype if isinstance(value, torch.Tensor) else type(value).__name__
-            raise ValueError(f"{path}: weight {str(key)[:80]!r} is {kind}; only float32 or float64 tensors are accepted")
+            raise ValueError(
+                f"{path}: weight {str(key)[:80]!r} is {kind}; only float32 or float64 tensors are accepted"
+            )
         if not bool(torch.isfinite(value).all()):
             raise ValueError(f"{path}: weight {key!r} holds NaN or infinite values")
         if value.numel() and float(value.abs().max()) > MAX_WEIGHT:
-            raise ValueError(f"{path}: weight {key!r} reaches {float(value.abs().max()):.3g}, beyond "
-                             f"{MAX_WEIGHT:g}; not a trained controller")
+            raise ValueError(
+                f"{path}: weight {key!r} reaches {float(value.abs().max()):.3g}, beyond "
+                f"{MAX_WEIGHT:g}; not a trained controller"
+            )
 
 
 _CACHE: dict = {}  # real path -> ((inode, mtime_ns, size), (config dict, weights, meta)), checked
@@ -297,7 +340,8 @@ def load_model(path=None, cache: bool = True, plant=None):
             raise FileNotFoundError(
                 f"the shipped controller {path} is missing: this installation carries no checkpoints. Install "
                 "ctxctrl from a wheel built from the project (they are package data), run from a checkout of "
-                "the repository (checkpoints/evaporator/controller.pt), or pass a checkpoint path")
+                "the repository (checkpoints/evaporator/controller.pt), or pass a checkpoint path"
+            )
     path = Path(path)
     config, weights, meta = _checked_entries(path, cache)
     try:
@@ -305,14 +349,17 @@ def load_model(path=None, cache: bool = True, plant=None):
     except ValueError as exc:
         raise ValueError(f"{path}: model config: {exc}") from None
     if plant is not None and model_config.plant != _plants.get(plant).name:
-        raise ValueError(f"{path} is a controller of the {model_config.plant}, not of the {_plants.get(plant).name}: "
-                         f"pick a checkpoint trained with --plant {_plants.get(plant).name}")
+        raise ValueError(
+            f"{path} is a controller of the {model_config.plant}, not of the {_plants.get(plant).name}: "
+            f"pick a checkpoint trained with --plant {_plants.get(plant).name}"
+        )
     check_rollout_memory(model_config, 1, what=f"{path}: model config")  # before the model is built
     try:
         model = ContextualControllerModel(model_config)
         model.load_state_dict(weights, strict=True)
     except (RuntimeError, TypeError, ValueError) as exc:
-        raise ValueError(f"{path} does not match the contextual controller architecture: "
-                         f"{str(exc).splitlines()[0][:300]}") from None
+        raise ValueError(
+            f"{path} does not match the contextual controller architecture: {str(exc).splitlines()[0][:300]}"
+        ) from None
     model.eval()
     return model, dict(meta)

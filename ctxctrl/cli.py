@@ -4,6 +4,7 @@ A command module provides ``configure_parser(parser)`` and ``run(args) -> int``.
 (:class:`ValueError` and :class:`OSError` such as a missing file or an unwritable folder) print one line
 and exit 2.
 """
+
 from __future__ import annotations
 
 import argparse

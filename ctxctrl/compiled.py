@@ -9,6 +9,7 @@ is stored under :func:`cache_dir` keyed by the weights, the architecture, the ba
 version, so any later process loads it in milliseconds. ``ctxctrl export --out X.pt2`` writes the same
 package for use with torch alone (``torch._inductor.aoti_load_package``).
 """
+
 from __future__ import annotations
 
 import copy
@@ -59,8 +60,15 @@ def example_inputs(model: ContextualControllerModel, u_init: torch.Tensor, stand
         state["pid"]["origin"] = torch.full_like(u_init, float("nan"))
     cache = state["cache"]
     # every input its own tensor: torch.export would trace one tensor passed twice as one input
-    return (torch.zeros_like(u_init[:, 0]), u_init.clone(), u_init, cache.keys, cache.values,
-            *(state["pid"][k] for k in PID_STATE), torch.tensor(0))
+    return (
+        torch.zeros_like(u_init[:, 0]),
+        u_init.clone(),
+        u_init,
+        cache.keys,
+        cache.values,
+        *(state["pid"][k] for k in PID_STATE),
+        torch.tensor(0),
+    )
 
 
 def compile_package(model: ContextualControllerModel, batch: int, path, standalone: bool = False) -> Path:
@@ -108,8 +116,14 @@ class CompiledStep:
         cache, pid = state["cache"], state["pid"]
         t = cache.t + 1
         u, cache.keys, cache.values, *pid_next = self._run(
-            e, u_prev, state["u_init"], cache.keys, cache.values, *(pid[k] for k in PID_STATE),
-            torch.scalar_tensor(t, dtype=torch.int64))
+            e,
+            u_prev,
+            state["u_init"],
+            cache.keys,
+            cache.values,
+            *(pid[k] for k in PID_STATE),
+            torch.scalar_tensor(t, dtype=torch.int64),
+        )
         pid.update(zip(PID_STATE, pid_next))
         cache.t = t
         return u

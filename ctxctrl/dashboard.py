@@ -4,6 +4,7 @@ scenario stamps for downloads, per-class defaults of the pages' inputs.
 Plain functions of the library's objects (no Streamlit): the pages in ``pages/`` call them, the tests call them
 directly (``tests/test_dashboard.py``).
 """
+
 from __future__ import annotations
 
 import datetime
@@ -21,16 +22,36 @@ from . import plants as _plants
 from .checkpoint import checkpoint_plant
 from .files import json_lines
 
-__all__ = ["accepts", "CommittedEvaluation", "committed_evaluation", "evaluation_folder", "held_out_figure",
-           "metrics_help", "training_record", "checkpoint_caption", "saturation_frame", "saturation_message",
-           "scenario_hash", "csv_with_scenario", "default_steps", "checkpoint_class", "RESULTS_ROOT"]
+__all__ = [
+    "accepts",
+    "CommittedEvaluation",
+    "committed_evaluation",
+    "evaluation_folder",
+    "held_out_figure",
+    "metrics_help",
+    "training_record",
+    "checkpoint_caption",
+    "saturation_frame",
+    "saturation_message",
+    "scenario_hash",
+    "csv_with_scenario",
+    "default_steps",
+    "checkpoint_class",
+    "RESULTS_ROOT",
+]
 
-RESULTS_ROOT = Path(__file__).resolve().parent.parent / "results" / "evaluate"  #: ``ctxctrl evaluate``'s committed output
+RESULTS_ROOT = (
+    Path(__file__).resolve().parent.parent / "results" / "evaluate"
+)  #: ``ctxctrl evaluate``'s committed output
 #: Section of ``ctxctrl evaluate`` -> what a user reads as its heading.
-SECTION_TITLES = {"paper": "The paper's protocol (noisy, one shared reference)",
-                  "noise-free": "Noise-free comparison on held-out plants (a reference per plant)",
-                  "noise-sweep": "Noise sweep", "disturbances": "Unmeasured disturbances",
-                  "long-run": "One long run (a step every 2 min)", "robustness": "Robustness map"}
+SECTION_TITLES = {
+    "paper": "The paper's protocol (noisy, one shared reference)",
+    "noise-free": "Noise-free comparison on held-out plants (a reference per plant)",
+    "noise-sweep": "Noise sweep",
+    "disturbances": "Unmeasured disturbances",
+    "long-run": "One long run (a step every 2 min)",
+    "robustness": "Robustness map",
+}
 
 
 def accepts(function, name: str) -> bool:
@@ -47,9 +68,9 @@ def accepts(function, name: str) -> bool:
 class CommittedEvaluation:
     """The committed output of ``ctxctrl evaluate`` for one plant class."""
 
-    folder: Path     #: where it lies
-    args: dict       #: the command's arguments (seed, plants per section …)
-    sections: dict   #: section -> markdown of its tables (in the index's order)
+    folder: Path  #: where it lies
+    args: dict  #: the command's arguments (seed, plants per section …)
+    sections: dict  #: section -> markdown of its tables (in the index's order)
 
     @property
     def where(self) -> str:
@@ -101,30 +122,35 @@ def held_out_figure(plant=None, controller: str = "contextual", root=None) -> st
         return None
     episodes = int(rows["episodes"].iloc[0]) if "episodes" in rows else None
     value = float(rows[column].iloc[0])
-    return (f"{value:.3g} {plant.output.unit} median M-RMSE on "
-            + (f"{episodes} " if episodes else "") + f"held-out plants, noise-free")
+    return (
+        f"{value:.3g} {plant.output.unit} median M-RMSE on "
+        + (f"{episodes} " if episodes else "")
+        + "held-out plants, noise-free"
+    )
 
 
 def metrics_help(plant=None) -> str:
     """Markdown: what the dashboard's metrics mean, in the class's output unit."""
     plant = _plants.get(plant)
     y, unit = plant.output.name, plant.output.unit
-    return (f"- **M-RMSE** [{unit}]: the paper's matching RMSE, √(mean over the samples of (y_d − {y})²): how far "
-            f"the true output {y} stays from the reference model's y_d = M r (not from r itself). Lower is better.\n"
-            f"- **ε** [{unit}]: the paper's matching error ‖y_d − {y}‖₂ over the whole episode (M-RMSE × √samples).\n"
-            f"- **IAE** [{unit}·s]: integral of |y_d − {y}| over time; used for disturbance rejection.\n"
-            f"- **settling** [s]: time after a step or disturbance until {y} stays within a band around y_d.\n"
-            f"- **offset** [{unit}]: the error left at the end of a hold (a steady offset: the controller "
-            "does not remove it).\n"
-            "- **saturated samples**: samples where the controller asked for an input outside its range "
-            f"({', '.join(f'{s.name} {s.low:g}-{s.high:g} {s.unit}' for s in plant.inputs)}) and the plant got "
-            "the bound instead.\n"
-            "- **diverged**: episodes stopped because the plant left its physical range (their M-RMSE is inf).\n"
-            "- **NMPC oracle** knows every plant's true constants; **NMPC id** uses constants identified from "
-            "open-loop data first; **EKF / offset-free**: the NMPC's state estimator on the measured output.\n"
-            "- **training loss**: the trainer's mean squared matching error over a batch of simulated episodes "
-            "(normalised); **validation M-RMSE**: the median M-RMSE on a fixed, seeded validation set of the "
-            "stage being trained.")
+    return (
+        f"- **M-RMSE** [{unit}]: the paper's matching RMSE, √(mean over the samples of (y_d − {y})²): how far "
+        f"the true output {y} stays from the reference model's y_d = M r (not from r itself). Lower is better.\n"
+        f"- **ε** [{unit}]: the paper's matching error ‖y_d − {y}‖₂ over the whole episode (M-RMSE × √samples).\n"
+        f"- **IAE** [{unit}·s]: integral of |y_d − {y}| over time; used for disturbance rejection.\n"
+        f"- **settling** [s]: time after a step or disturbance until {y} stays within a band around y_d.\n"
+        f"- **offset** [{unit}]: the error left at the end of a hold (a steady offset: the controller "
+        "does not remove it).\n"
+        "- **saturated samples**: samples where the controller asked for an input outside its range "
+        f"({', '.join(f'{s.name} {s.low:g}-{s.high:g} {s.unit}' for s in plant.inputs)}) and the plant got "
+        "the bound instead.\n"
+        "- **diverged**: episodes stopped because the plant left its physical range (their M-RMSE is inf).\n"
+        "- **NMPC oracle** knows every plant's true constants; **NMPC id** uses constants identified from "
+        "open-loop data first; **EKF / offset-free**: the NMPC's state estimator on the measured output.\n"
+        "- **training loss**: the trainer's mean squared matching error over a batch of simulated episodes "
+        "(normalised); **validation M-RMSE**: the median M-RMSE on a fixed, seeded validation set of the "
+        "stage being trained."
+    )
 
 
 # ---------------------------------------------------------------------------------------------- checkpoints
@@ -190,9 +216,13 @@ def saturation_frame(trajectories) -> "pd.DataFrame":  # noqa: F821
     for t in trajectories:
         sat = np.asarray(t.saturated, bool)  # (B, N, n_u)
         any_input = sat.any(axis=2)
-        row = {"controller": t.name, "episodes": t.batch_size, "episodes saturated": int(any_input.any(axis=1).sum()),
-               "saturated samples": int(any_input.sum()),
-               "most in one episode": int(any_input.sum(axis=1).max()) if t.batch_size else 0}
+        row = {
+            "controller": t.name,
+            "episodes": t.batch_size,
+            "episodes saturated": int(any_input.any(axis=1).sum()),
+            "saturated samples": int(any_input.sum()),
+            "most in one episode": int(any_input.sum(axis=1).max()) if t.batch_size else 0,
+        }
         for j, sig in enumerate(t.plant.inputs):
             row[f"{sig.name} saturated samples"] = int(sat[..., j].sum())
         rows.append(row)
@@ -207,12 +237,19 @@ def saturation_message(trajectories) -> str | None:
         return None
     per = []
     for _, row in hit.iterrows():
-        inputs = [c.split(" saturated")[0] for c in frame.columns
-                  if c.endswith(" saturated samples") and c != "saturated samples" and row[c] > 0]
-        per.append(f"{row['controller']}: {row['saturated samples']} samples in {row['episodes saturated']} of "
-                   f"{row['episodes']} episodes ({', '.join(inputs)}; at most {row['most in one episode']} in one)")
-    return ("Inputs saturated (the controller asked for more than the actuator gives; the output may miss y_d "
-            "meanwhile): " + "; ".join(per) + ".")
+        inputs = [
+            c.split(" saturated")[0]
+            for c in frame.columns
+            if c.endswith(" saturated samples") and c != "saturated samples" and row[c] > 0
+        ]
+        per.append(
+            f"{row['controller']}: {row['saturated samples']} samples in {row['episodes saturated']} of "
+            f"{row['episodes']} episodes ({', '.join(inputs)}; at most {row['most in one episode']} in one)"
+        )
+    return (
+        "Inputs saturated (the controller asked for more than the actuator gives; the output may miss y_d "
+        "meanwhile): " + "; ".join(per) + "."
+    )
 
 
 # ---------------------------------------------------------------------------------------------- downloads

@@ -6,6 +6,7 @@ closed-loop runner and the training rollout both step the plant with ``theta[:, 
 implementation, see :func:`constants_over_time`), and no controller is told. Which constants act as a class's
 unmeasured disturbances is the class's (:attr:`~ctxctrl.plants.PlantClass.disturbances`).
 """
+
 from __future__ import annotations
 
 import math
@@ -17,8 +18,14 @@ import numpy as np
 from . import plants as _plants
 from .settings import check_int, check_number
 
-__all__ = ["ConstantChange", "DisturbanceSchedule", "constants_over_time",
-           "random_feed_disturbances", "TABLE_COLUMNS", "schedule_from_table"]
+__all__ = [
+    "ConstantChange",
+    "DisturbanceSchedule",
+    "constants_over_time",
+    "random_feed_disturbances",
+    "TABLE_COLUMNS",
+    "schedule_from_table",
+]
 
 KINDS = ("relative", "value")
 
@@ -63,22 +70,28 @@ class DisturbanceSchedule:
             if isinstance(c, dict):
                 unknown = sorted(set(c) - set(ConstantChange.__dataclass_fields__))
                 if unknown:
-                    raise ValueError(f"disturbance row {i}: unknown field(s) {unknown}; allowed: time_s, "
-                                     "constant, change, kind, ramp_s")
+                    raise ValueError(
+                        f"disturbance row {i}: unknown field(s) {unknown}; allowed: time_s, "
+                        "constant, change, kind, ramp_s"
+                    )
                 c = ConstantChange(**c)
             elif not isinstance(c, ConstantChange):
                 c = ConstantChange(*c)
             if c.constant not in allowed:
-                raise ValueError(f"disturbance row {i}: unknown constant {c.constant!r} of the {self.plant.name}; "
-                                 f"allowed: {', '.join(allowed)}")
+                raise ValueError(
+                    f"disturbance row {i}: unknown constant {c.constant!r} of the {self.plant.name}; "
+                    f"allowed: {', '.join(allowed)}"
+                )
             if c.kind not in KINDS:
                 raise ValueError(f"disturbance row {i}: kind must be one of {KINDS}; got {c.kind!r}")
             t = check_number(f"disturbance row {i}: time_s [s]", c.time_s, 0)
             change = check_number(f"disturbance row {i}: change", c.change)
             ramp = check_number(f"disturbance row {i}: ramp_s [s]", c.ramp_s, 0)
             if c.kind == "relative" and change <= -1:
-                raise ValueError(f"disturbance row {i}: a relative change of {change:+.0%} drives {c.constant} "
-                                 "to <= 0; allowed: > -100 %")
+                raise ValueError(
+                    f"disturbance row {i}: a relative change of {change:+.0%} drives {c.constant} "
+                    "to <= 0; allowed: > -100 %"
+                )
             if c.kind == "value" and change <= 0:
                 raise ValueError(f"disturbance row {i}: {c.constant} must stay > 0; got {change}")
             rows.append(ConstantChange(t, c.constant, change, c.kind, ramp))
@@ -97,8 +110,10 @@ class DisturbanceSchedule:
         for c in self.changes:
             ts = self.plant.ts
             if c.time_s > (length - 1) * ts:
-                raise ValueError(f"disturbance row {self._rows[id(c)]}: time {c.time_s:g} s is outside the "
-                                 f"episode (0 to {(length - 1) * ts:g} s)")
+                raise ValueError(
+                    f"disturbance row {self._rows[id(c)]}: time {c.time_s:g} s is outside the "
+                    f"episode (0 to {(length - 1) * ts:g} s)"
+                )
 
     def apply(self, theta: np.ndarray, length: int) -> np.ndarray:
         """Constants over time ``(B, length, n_c)`` of plants ``theta (B, n_c)`` under this schedule."""
@@ -129,29 +144,45 @@ def constants_over_time(theta, length: int, disturbances=None, plant=None) -> np
     theta = np.asarray(theta, dtype=float)
     if disturbances is None:
         return _held(theta, length)
-    if isinstance(disturbances, (list, tuple)) and disturbances \
-            and all(isinstance(s, DisturbanceSchedule) for s in disturbances):
+    if (
+        isinstance(disturbances, (list, tuple))
+        and disturbances
+        and all(isinstance(s, DisturbanceSchedule) for s in disturbances)
+    ):
         if len(disturbances) != theta.shape[0]:
-            raise ValueError(f"{len(disturbances)} disturbance schedules for {theta.shape[0]} episodes: give one "
-                             "per episode, or one schedule for all")
-        return np.concatenate([s.apply(theta[i:i + 1], length) for i, s in enumerate(disturbances)])
+            raise ValueError(
+                f"{len(disturbances)} disturbance schedules for {theta.shape[0]} episodes: give one "
+                "per episode, or one schedule for all"
+            )
+        return np.concatenate([s.apply(theta[i : i + 1], length) for i, s in enumerate(disturbances)])
     if isinstance(disturbances, np.ndarray):
         if disturbances.shape != (theta.shape[0], length, plant.n_constants):
-            raise ValueError(f"constants over time must have shape ({theta.shape[0]}, {length}, "
-                             f"{plant.n_constants}); got {disturbances.shape}")
+            raise ValueError(
+                f"constants over time must have shape ({theta.shape[0]}, {length}, "
+                f"{plant.n_constants}); got {disturbances.shape}"
+            )
         if not np.all(np.isfinite(disturbances)) or np.any(np.sign(disturbances) != np.sign(plant.nominal)):
             raise ValueError("constants over time must be finite and keep the sign of their nominal values")
         return disturbances.astype(float)
     if not isinstance(disturbances, DisturbanceSchedule):
         disturbances = DisturbanceSchedule(disturbances, plant=plant)
     if disturbances.plant is not plant:
-        raise ValueError(f"a disturbance schedule of the {disturbances.plant.name} cannot change plants of the {plant.name}")
+        raise ValueError(
+            f"a disturbance schedule of the {disturbances.plant.name} cannot change plants of the {plant.name}"
+        )
     return disturbances.apply(theta, length)
 
 
-def random_feed_disturbances(theta: np.ndarray, length: int, rng: np.random.Generator, share: float,
-                             max_change: float | None = None, constants: Sequence[str] | None = None,
-                             first_samples: int = 10, plant=None) -> np.ndarray:
+def random_feed_disturbances(
+    theta: np.ndarray,
+    length: int,
+    rng: np.random.Generator,
+    share: float,
+    max_change: float | None = None,
+    constants: Sequence[str] | None = None,
+    first_samples: int = 10,
+    plant=None,
+) -> np.ndarray:
     """Training draws: on a ``share`` of the episodes one step of ``U[-m, m]`` (relative) in one of
     ``constants`` (default the class's disturbances) at a sample uniform in ``[first_samples, length)``;
     ``m`` is ``max_change`` for every constant, or (None) each constant's largest step in the class
@@ -188,6 +219,7 @@ def schedule_from_table(rows: Iterable[dict], length: int, plant=None) -> Distur
     constant to <= 0, NaN or a time outside the episode is a ValueError naming the row (counted from 1,
     as shown).
     """
+
     def empty(v) -> bool:
         return v is None or (isinstance(v, str) and not v.strip()) or (isinstance(v, float) and math.isnan(v))
 
@@ -199,9 +231,18 @@ def schedule_from_table(rows: Iterable[dict], length: int, plant=None) -> Distur
         missing = [c for c in ("time [s]", "constant", "change") if empty(cells[c])]
         if missing:
             raise ValueError(f"disturbance row {i}: {', '.join(missing)} missing")
-        changes.append((i, ConstantChange(cells["time [s]"], str(cells["constant"]).strip(), cells["change"],
-                                          "relative" if empty(cells["kind"]) else str(cells["kind"]).strip(),
-                                          0.0 if empty(cells["ramp [s]"]) else cells["ramp [s]"])))
+        changes.append(
+            (
+                i,
+                ConstantChange(
+                    cells["time [s]"],
+                    str(cells["constant"]).strip(),
+                    cells["change"],
+                    "relative" if empty(cells["kind"]) else str(cells["kind"]).strip(),
+                    0.0 if empty(cells["ramp [s]"]) else cells["ramp [s]"],
+                ),
+            )
+        )
     schedule = DisturbanceSchedule([c for _, c in changes], numbers=[i for i, _ in changes], plant=plant)
     schedule.check_length(length)
     return schedule

@@ -22,6 +22,7 @@ Writing (:func:`writing`) never destroys what was there, and never touches what 
 
 A run that fails or is killed before the swap leaves ``--out`` byte for byte as it was.
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -38,18 +39,40 @@ from pathlib import Path
 
 from .files import atomic_write_text, check_target, make_folder, fsync_dir, ordinary_permissions, read_json, read_text
 
-__all__ = ["SECTION_PREFIX", "FILE_SUFFIXES", "SUMMARY", "INDEX", "EvaluationFolderBusy", "StagedEvaluation",
-           "writing", "read_index", "section_files", "check_out", "own_files"]
+__all__ = [
+    "SECTION_PREFIX",
+    "FILE_SUFFIXES",
+    "SUMMARY",
+    "INDEX",
+    "EvaluationFolderBusy",
+    "StagedEvaluation",
+    "writing",
+    "read_index",
+    "section_files",
+    "check_out",
+    "own_files",
+]
 
 #: Section of ``ctxctrl evaluate`` -> prefix of its files.
-SECTION_PREFIX = {"paper": "paper_protocol", "paper-sd": "paper_protocol_sd", "noise-free": "noise_free",
-                  "robustness": "robustness", "noise-sweep": "noise_sweep", "long-run": "long_run",
-                  "disturbances": "disturbances"}
+SECTION_PREFIX = {
+    "paper": "paper_protocol",
+    "paper-sd": "paper_protocol_sd",
+    "noise-free": "noise_free",
+    "robustness": "robustness",
+    "noise-sweep": "noise_sweep",
+    "long-run": "long_run",
+    "disturbances": "disturbances",
+}
 SUMMARY = "summary.md"  #: markdown of every section, in the order of the index
-INDEX = "index.json"    #: {"args": ..., "sections": {section: {kind: path, "wall_s": s, "markdown": text}}}
+INDEX = "index.json"  #: {"args": ..., "sections": {section: {kind: path, "wall_s": s, "markdown": text}}}
 #: Kind of a result file -> its name after the prefix (the one table, also :mod:`ctxctrl.reports`' ``save``).
-FILE_SUFFIXES = {"json": ".json", "summary_csv": "_summary.csv", "episodes_csv": "_episodes.csv",
-                 "identification_csv": "_identification.csv", "html": ".html"}
+FILE_SUFFIXES = {
+    "json": ".json",
+    "summary_csv": "_summary.csv",
+    "episodes_csv": "_episodes.csv",
+    "identification_csv": "_identification.csv",
+    "html": ".html",
+}
 
 
 class EvaluationFolderBusy(OSError):
@@ -80,9 +103,9 @@ def read_index(folder) -> dict:
 class StagedEvaluation:
     """A run being written: files go into ``path`` (the staging folder); ``out`` is where they will land."""
 
-    path: Path     #: staging folder (write here)
-    out: Path      #: the evaluation folder it replaces on success
-    index: dict    #: the index being built (starts as the old folder's, minus the rewritten sections)
+    path: Path  #: staging folder (write here)
+    out: Path  #: the evaluation folder it replaces on success
+    index: dict  #: the index being built (starts as the old folder's, minus the rewritten sections)
 
     def set_args(self, args: dict) -> None:
         """Record the command's arguments in the index."""
@@ -147,22 +170,29 @@ def check_out(out) -> Path:
         raise ValueError(f"output folder {out} is a symbolic link; give the real folder as --out")
     real, cwd = Path(os.path.realpath(out)), Path(os.getcwd()).resolve()
     if real == cwd or real in cwd.parents or real == Path.home().resolve():
-        raise ValueError(f"--out {out} is the working folder, one of its parents or the home folder; an "
-                         "evaluation replaces its whole folder: give a new sub-folder, e.g. results/evaluate")
+        raise ValueError(
+            f"--out {out} is the working folder, one of its parents or the home folder; an "
+            "evaluation replaces its whole folder: give a new sub-folder, e.g. results/evaluate"
+        )
     check_target(out, folder=True)  # never in the shipped checkpoints
     if not out.is_dir():
         return out
     own = own_files(out)
     try:
-        foreign = sorted(e.name for e in os.scandir(out)
-                         if e.name not in own or e.name.startswith(".") or not e.is_file(follow_symlinks=False))
+        foreign = sorted(
+            e.name
+            for e in os.scandir(out)
+            if e.name not in own or e.name.startswith(".") or not e.is_file(follow_symlinks=False)
+        )
     except OSError as exc:
         raise ValueError(f"output folder {out} cannot be read: {exc.strerror}") from None
     if foreign:
         shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
-        raise ValueError(f"output folder {out} holds entries `ctxctrl evaluate` did not write ({shown}); a run "
-                         f"replaces the whole folder, so it writes only into a new or empty folder or one of "
-                         f"its own evaluations: pick another --out, e.g. {out / 'evaluate'}")
+        raise ValueError(
+            f"output folder {out} holds entries `ctxctrl evaluate` did not write ({shown}); a run "
+            f"replaces the whole folder, so it writes only into a new or empty folder or one of "
+            f"its own evaluations: pick another --out, e.g. {out / 'evaluate'}"
+        )
     return out
 
 
@@ -173,8 +203,10 @@ def _lock(out: Path):
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         os.close(fd)
-        raise EvaluationFolderBusy(f"another `ctxctrl evaluate` is writing into {out} (lock {lock_path} is "
-                                   "held); wait for it to finish or pick another --out") from None
+        raise EvaluationFolderBusy(
+            f"another `ctxctrl evaluate` is writing into {out} (lock {lock_path} is "
+            "held); wait for it to finish or pick another --out"
+        ) from None
     return fd
 
 

@@ -33,6 +33,7 @@ Fairness and reproducibility:
   controller runs one episode at a time, so it is the latency of one control step; on noise-free runs
   the batched controllers (PID, contextual) share each call across the batch, so theirs is amortised.
 """
+
 from __future__ import annotations
 
 import functools
@@ -59,12 +60,34 @@ from .simulate import Noise, closed_loop
 from .settings import MAX_SIZE, check_int, check_number
 
 __all__ = [
-    "CONTROLLER_NAMES", "ROBUSTNESS_LEVELS", "make_controller", "parse_controller_name",
-    "contextual_status", "default_workers", "compare", "paper_protocol", "noise_free_comparison",
-    "robustness_map", "check_levels", "ComparisonResult", "RobustnessResult", "SECTIONS", "configure_parser",
-    "run", "NOISE_LEVELS", "DISTURBANCE_CHANGES", "check_noise_levels", "noise_sweep", "long_run_references",
-    "long_run", "disturbance_scenarios", "disturbance_rejection", "NoiseSweepResult", "LongRunResult",
-    "DisturbanceResult", "SECTION_CONTROLLERS",
+    "CONTROLLER_NAMES",
+    "ROBUSTNESS_LEVELS",
+    "make_controller",
+    "parse_controller_name",
+    "contextual_status",
+    "default_workers",
+    "compare",
+    "paper_protocol",
+    "noise_free_comparison",
+    "robustness_map",
+    "check_levels",
+    "ComparisonResult",
+    "RobustnessResult",
+    "SECTIONS",
+    "configure_parser",
+    "run",
+    "NOISE_LEVELS",
+    "DISTURBANCE_CHANGES",
+    "check_noise_levels",
+    "noise_sweep",
+    "long_run_references",
+    "long_run",
+    "disturbance_scenarios",
+    "disturbance_rejection",
+    "NoiseSweepResult",
+    "LongRunResult",
+    "DisturbanceResult",
+    "SECTION_CONTROLLERS",
 ]
 
 ROBUSTNESS_LEVELS = (0.0, 0.05, 0.10, 0.15, 0.20, 0.25)  #: perturbation levels of the map (0.05 = ±5 %)
@@ -99,21 +122,42 @@ def _concat(trajectories: Sequence[Trajectory], name: str) -> Trajectory:
         return Trajectory(**{**t.__dict__, "name": name})
     cat = lambda key: np.concatenate([getattr(t, key) for t in trajectories], axis=0)  # noqa: E731
     keys = set().union(*(t.episode_info.keys() for t in trajectories))
-    info = {k: np.concatenate([np.asarray(t.episode_info.get(k, np.full(t.batch_size, np.nan)))
-                               for t in trajectories]) for k in sorted(keys)}
+    info = {
+        k: np.concatenate([np.asarray(t.episode_info.get(k, np.full(t.batch_size, np.nan))) for t in trajectories])
+        for k in sorted(keys)
+    }
     constants = None
     if any(t.constants is not None for t in trajectories):  # undisturbed parts: their constants held
         nc = trajectories[0].plant.n_constants
-        constants = np.concatenate([t.constants if t.constants is not None else
-                                    np.full(t.x.shape[:2] + (nc,), np.nan) for t in trajectories])
-    return Trajectory(name=name, time_s=trajectories[0].time_s, x=cat("x"), y=cat("y"), u=cat("u"),
-                      saturated=cat("saturated"), r=cat("r"), y_d=cat("y_d"), diverged_at=cat("diverged_at"),
-                      step_time_s=np.sum([t.step_time_s for t in trajectories], axis=0), episode_info=info,
-                      constants=constants, plant=trajectories[0].plant)
+        constants = np.concatenate(
+            [t.constants if t.constants is not None else np.full(t.x.shape[:2] + (nc,), np.nan) for t in trajectories]
+        )
+    return Trajectory(
+        name=name,
+        time_s=trajectories[0].time_s,
+        x=cat("x"),
+        y=cat("y"),
+        u=cat("u"),
+        saturated=cat("saturated"),
+        r=cat("r"),
+        y_d=cat("y_d"),
+        diverged_at=cat("diverged_at"),
+        step_time_s=np.sum([t.step_time_s for t in trajectories], axis=0),
+        episode_info=info,
+        constants=constants,
+        plant=trajectories[0].plant,
+    )
 
 
-def _run_episodes(make, plants: PlantBatch, refs: np.ndarray, initial: InitialConditions,
-                  noise: Noise, seeds, constants: np.ndarray | None = None) -> Trajectory:
+def _run_episodes(
+    make,
+    plants: PlantBatch,
+    refs: np.ndarray,
+    initial: InitialConditions,
+    noise: Noise,
+    seeds,
+    constants: np.ndarray | None = None,
+) -> Trajectory:
     """Closed loop of a block of episodes: batched when noise-free, one episode per seed otherwise.
 
     ``make(index)`` returns the controller for the episodes ``index`` (an index array), so controllers
@@ -122,11 +166,18 @@ def _run_episodes(make, plants: PlantBatch, refs: np.ndarray, initial: InitialCo
     """
     if not noise.active:
         return closed_loop(make(np.arange(len(plants))), plants, refs, initial=initial, disturbances=constants)
-    runs = [closed_loop(make(np.array([i])), plants[i], refs[i:i + 1],
-                        initial=InitialConditions(initial.x0[i:i + 1], initial.u_prev[i:i + 1], plants.plant),
-                        noise=noise, seed=int(seeds[i]),
-                        disturbances=None if constants is None else constants[i:i + 1])
-            for i in range(len(plants))]
+    runs = [
+        closed_loop(
+            make(np.array([i])),
+            plants[i],
+            refs[i : i + 1],
+            initial=InitialConditions(initial.x0[i : i + 1], initial.u_prev[i : i + 1], plants.plant),
+            noise=noise,
+            seed=int(seeds[i]),
+            disturbances=None if constants is None else constants[i : i + 1],
+        )
+        for i in range(len(plants))
+    ]
     return _concat(runs, runs[0].name)
 
 
@@ -145,14 +196,14 @@ def _nmpc_task(name, plant_name, theta, refs, x0, u_prev, identified_theta, nois
         kw = dict(options, preview=refs[index]) if preview is True else dict(options, preview=preview)
         return make_controller(name, plant=plant, identified=identified, noise=noise, **kw)  # the solver is cached
 
-    return _run_episodes(make, PlantBatch(theta, plant), refs, InitialConditions(x0, u_prev, plant), noise, seeds,
-                         constants)
+    return _run_episodes(
+        make, PlantBatch(theta, plant), refs, InitialConditions(x0, u_prev, plant), noise, seeds, constants
+    )
 
 
 def _blocks(n: int, workers: int) -> list[np.ndarray]:
     size = max(1, math.ceil(n / (4 * workers)))
     return [np.arange(i, min(n, i + size)) for i in range(0, n, size)]
-
 
 
 @dataclass(frozen=True)
@@ -173,9 +224,16 @@ class _Episodes:
 
     def block(self, index: np.ndarray, identified_theta=None) -> tuple:
         """The episodes ``index`` as picklable arguments of :func:`_nmpc_task` (after the names)."""
-        return (self.plants.theta[index], self.refs[index], self.initial.x0[index], self.initial.u_prev[index],
-                None if identified_theta is None else identified_theta[index], self.noise,
-                [self.seeds[i] for i in index], None if self.constants is None else self.constants[index])
+        return (
+            self.plants.theta[index],
+            self.refs[index],
+            self.initial.x0[index],
+            self.initial.u_prev[index],
+            None if identified_theta is None else identified_theta[index],
+            self.noise,
+            [self.seeds[i] for i in index],
+            None if self.constants is None else self.constants[index],
+        )
 
 
 def _episodes(plants, references, noise, seed, initial, disturbances=None) -> _Episodes:
@@ -189,8 +247,9 @@ def _episodes(plants, references, noise, seed, initial, disturbances=None) -> _E
         raise ValueError(f"references have {refs.shape[0]} rows for {n} plants: give 1 or {n}")
     refs = np.broadcast_to(refs, (n, refs.shape[1])).copy()
     initial = (plants.plant.initial_conditions(n) if initial is None else initial).broadcast(n)
-    constants = None if disturbances is None else constants_over_time(plants.theta, refs.shape[1], disturbances,
-                                                                      plants.plant)
+    constants = (
+        None if disturbances is None else constants_over_time(plants.theta, refs.shape[1], disturbances, plants.plant)
+    )
     return _Episodes(plants, refs, initial, noise, [_sub_seed(seed, 7, i) for i in range(n)], constants)
 
 
@@ -232,8 +291,15 @@ def _run_local(names, episodes: _Episodes, contextual_path, contextual_device, n
                 continue
         else:
             ctrl = make_controller(nm, plant=plant, noise=episodes.noise)
-        out[nm] = _run_episodes(lambda index, c=ctrl: c, episodes.plants, episodes.refs, episodes.initial,
-                                episodes.noise, episodes.seeds, episodes.constants)
+        out[nm] = _run_episodes(
+            lambda index, c=ctrl: c,
+            episodes.plants,
+            episodes.refs,
+            episodes.initial,
+            episodes.noise,
+            episodes.seeds,
+            episodes.constants,
+        )
         progress.tick(f"{nm}: {len(episodes)}/{len(episodes)} episodes")
     return out
 
@@ -254,12 +320,24 @@ def _drop_twins(names: Sequence[str], state_estimate: str, notes: list) -> list:
     return kept
 
 
-def compare(controllers: Sequence[str], plants: PlantBatch, references, *, noise: Noise | None = None,
-            seed: int | None = 0, initial: InitialConditions | None = None, title: str = "comparison",
-            workers: int | None = None, contextual_path=None, contextual_device: str = "cpu",
-            identification: dict | None = None, nmpc_options: dict | None = None,
-            progress: ProgressCallback | None = None, settings: dict | None = None,
-            disturbances=None) -> ComparisonResult:
+def compare(
+    controllers: Sequence[str],
+    plants: PlantBatch,
+    references,
+    *,
+    noise: Noise | None = None,
+    seed: int | None = 0,
+    initial: InitialConditions | None = None,
+    title: str = "comparison",
+    workers: int | None = None,
+    contextual_path=None,
+    contextual_device: str = "cpu",
+    identification: dict | None = None,
+    nmpc_options: dict | None = None,
+    progress: ProgressCallback | None = None,
+    settings: dict | None = None,
+    disturbances=None,
+) -> ComparisonResult:
     """Run named controllers on the same plants, references and noise; the core of every experiment.
 
     Parameters
@@ -323,15 +401,19 @@ def compare(controllers: Sequence[str], plants: PlantBatch, references, *, noise
         raise ValueError(f"{unplaced}: a kind built from identified constants must run in the NMPC pool (pool=True)")
     blocks = _blocks(n, workers)
     progress = _Progress(progress, (len(oracle) + len(identified)) * len(blocks) + len(local) + bool(identified))
-    pool = (ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context())
-            if workers > 1 and (oracle or identified) else _InProcess())
+    pool = (
+        ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context())
+        if workers > 1 and (oracle or identified)
+        else _InProcess()
+    )
     pending: dict[str, list[Future]] = {}
 
     def submit(nm, identified_theta=None):
         pending[nm] = []
         for index in blocks:
-            pending[nm].append(pool.submit(_nmpc_task, nm, plants.plant.name, *episodes.block(index, identified_theta),
-                                           nmpc_options))
+            pending[nm].append(
+                pool.submit(_nmpc_task, nm, plants.plant.name, *episodes.block(index, identified_theta), nmpc_options)
+            )
             if isinstance(pool, _InProcess):
                 progress.tick(f"{nm}: {index[-1] + 1}/{n} episodes")
 
@@ -354,12 +436,25 @@ def compare(controllers: Sequence[str], plants: PlantBatch, references, *, noise
     finally:
         pool.shutdown(cancel_futures=True)
     info = dict(settings or {})
-    info.update(title=title, plant=plants.plant.name, controllers=names, n_plants=n,
-                length=int(episodes.refs.shape[1]), seed=seed,
-                process_var=episodes.noise.process_var, measurement_var=episodes.noise.measurement_var,
-                workers=workers)
-    return ComparisonResult(title=title, trajectories={runs[nm].name: runs[nm] for nm in names if nm in runs},
-                            plants=plants, settings=info, identification=ident, notes=notes)
+    info.update(
+        title=title,
+        plant=plants.plant.name,
+        controllers=names,
+        n_plants=n,
+        length=int(episodes.refs.shape[1]),
+        seed=seed,
+        process_var=episodes.noise.process_var,
+        measurement_var=episodes.noise.measurement_var,
+        workers=workers,
+    )
+    return ComparisonResult(
+        title=title,
+        trajectories={runs[nm].name: runs[nm] for nm in names if nm in runs},
+        plants=plants,
+        settings=info,
+        identification=ident,
+        notes=notes,
+    )
 
 
 def _identify(episodes: _Episodes, seed, identification: dict | None, progress: _Progress):
@@ -368,8 +463,10 @@ def _identify(episodes: _Episodes, seed, identification: dict | None, progress: 
 
     kwargs = {"noise": episodes.noise, "seed": _sub_seed(seed, 11), **(identification or {})}
     ident = identify(episodes.plants, **kwargs)
-    progress.tick(f"identified {len(episodes)} plants (fresh RMSE {ident.pooled_fresh_rmse:.4g} "
-                  f"{episodes.plants.plant.output.unit})")
+    progress.tick(
+        f"identified {len(episodes)} plants (fresh RMSE {ident.pooled_fresh_rmse:.4g} "
+        f"{episodes.plants.plant.output.unit})"
+    )
     return ident
 
 
@@ -393,9 +490,18 @@ def _perturbation_setting(plant, perturbation):
 NOISE_READINGS = ("variance", "sd")  #: how the paper protocol reads the class's noise figures
 
 
-def paper_protocol(controllers: Sequence[str] | None = None, *, plant=None, n_plants: int = 20,
-                   seed: int = 0, noise: Noise | None = None, reference=None, length: int = 100,
-                   noise_reading: str = "variance", **options) -> ComparisonResult:
+def paper_protocol(
+    controllers: Sequence[str] | None = None,
+    *,
+    plant=None,
+    n_plants: int = 20,
+    seed: int = 0,
+    noise: Noise | None = None,
+    reference=None,
+    length: int = 100,
+    noise_reading: str = "variance",
+    **options,
+) -> ComparisonResult:
     """The paper's test (Sec. 5.3) on a plant class: ``n_plants`` fresh plants of the class (its own
     perturbation levels), the class's process and measurement noise (default), ONE random step reference
     shared by all episodes, the class's initial condition.
@@ -412,23 +518,47 @@ def paper_protocol(controllers: Sequence[str] | None = None, *, plant=None, n_pl
     check_int("n_plants", n_plants)
     check_int("length", length)
     plants = plant.sample_plants(n_plants, seed=_sub_seed(seed, 1))
-    ref = random_step_references(1, length=length, seed=_sub_seed(seed, 2), plant=plant)[0] if reference is None \
+    ref = (
+        random_step_references(1, length=length, seed=_sub_seed(seed, 2), plant=plant)[0]
+        if reference is None
         else plant.check_reference(reference)[0]
+    )
     if noise_reading not in NOISE_READINGS:
         raise ValueError(f"noise_reading must be one of {NOISE_READINGS}; got {noise_reading!r}")
     if noise is None:
         pv, mv = plant.noise.process_var, plant.noise.measurement_var
-        noise = plant.noise if noise_reading == "variance" else Noise(
-            tuple(v ** 2 for v in pv) if isinstance(pv, tuple) else pv ** 2, mv ** 2)
+        noise = (
+            plant.noise
+            if noise_reading == "variance"
+            else Noise(tuple(v**2 for v in pv) if isinstance(pv, tuple) else pv**2, mv**2)
+        )
     title = "paper protocol" + (" (noise figures read as standard deviations)" if noise_reading == "sd" else "")
-    return compare(controllers, plants, ref, noise=noise, seed=seed, title=title,
-                   settings={"perturbation": _perturbation_setting(plant, None), "noise reading": noise_reading,
-                             "reference": "one random step reference, shared"}, **options)
+    return compare(
+        controllers,
+        plants,
+        ref,
+        noise=noise,
+        seed=seed,
+        title=title,
+        settings={
+            "perturbation": _perturbation_setting(plant, None),
+            "noise reading": noise_reading,
+            "reference": "one random step reference, shared",
+        },
+        **options,
+    )
 
 
-def noise_free_comparison(controllers: Sequence[str] | None = None, *, plant=None, n_plants: int = 100,
-                          seed: int = 1, perturbation: float | None = None, length: int = 100,
-                          **options) -> ComparisonResult:
+def noise_free_comparison(
+    controllers: Sequence[str] | None = None,
+    *,
+    plant=None,
+    n_plants: int = 100,
+    seed: int = 1,
+    perturbation: float | None = None,
+    length: int = 100,
+    **options,
+) -> ComparisonResult:
     """Noise-free comparison on ``n_plants`` held-out plants of a class, each with its own random step
     reference (``perturbation``: one level for every constant; default the class's own levels)."""
     controllers = registry.section_controllers("noise-free") if controllers is None else controllers
@@ -437,8 +567,16 @@ def noise_free_comparison(controllers: Sequence[str] | None = None, *, plant=Non
     check_int("length", length)
     plants = plant.sample_plants(n_plants, perturbation, seed=_sub_seed(seed, 1))
     refs = random_step_references(n_plants, length=length, seed=_sub_seed(seed, 2), plant=plant)
-    return compare(controllers, plants, refs, noise=Noise(), seed=seed, title="noise-free comparison",
-                   settings={"perturbation": _perturbation_setting(plant, perturbation)}, **options)
+    return compare(
+        controllers,
+        plants,
+        refs,
+        noise=Noise(),
+        seed=seed,
+        title="noise-free comparison",
+        settings={"perturbation": _perturbation_setting(plant, perturbation)},
+        **options,
+    )
 
 
 def _check_sweep_levels(levels, what: str, meaning: str, high: float, show) -> tuple[float, ...]:
@@ -461,14 +599,23 @@ def _check_sweep_levels(levels, what: str, meaning: str, high: float, show) -> t
 def check_levels(levels) -> tuple[float, ...]:
     """Perturbation levels of a robustness map as a tuple of floats; ValueError unless they are distinct
     real fractions in [0, ``MAX_PERTURBATION``] (0.2 = ±20 %)."""
-    return _check_sweep_levels(levels, "levels", "perturbation fractions, 0.2 = ±20 %", MAX_PERTURBATION,
-                               lambda v: f"{v * 100:g} %")
+    return _check_sweep_levels(
+        levels, "levels", "perturbation fractions, 0.2 = ±20 %", MAX_PERTURBATION, lambda v: f"{v * 100:g} %"
+    )
 
 
-def robustness_map(controllers: Sequence[str] | None = None, *, plant=None,
-                   levels: Sequence[float] | None = None, n_plants: int = 50, seed: int = 2, length: int = 100,
-                   noise: Noise | None = None, progress: ProgressCallback | None = None,
-                   **options) -> RobustnessResult:
+def robustness_map(
+    controllers: Sequence[str] | None = None,
+    *,
+    plant=None,
+    levels: Sequence[float] | None = None,
+    n_plants: int = 50,
+    seed: int = 2,
+    length: int = 100,
+    noise: Noise | None = None,
+    progress: ProgressCallback | None = None,
+    **options,
+) -> RobustnessResult:
     """M-RMSE of each controller vs the perturbation level of the class's constants (noise-free by default).
 
     A level ``p`` scales every constant's own perturbation level so that the widest is ``p``: for a class
@@ -489,19 +636,42 @@ def robustness_map(controllers: Sequence[str] | None = None, *, plant=None,
     refs = random_step_references(n_plants, length=length, seed=_sub_seed(seed, 2), plant=plant)
     results, notes = [], []
     for j, level in enumerate(levels):
-        share = {c.name: level * lv / widest for c, lv in zip(plant.constants, plant.perturbation_levels)} \
-            if widest > 0 else {}
+        share = (
+            {c.name: level * lv / widest for c, lv in zip(plant.constants, plant.perturbation_levels)}
+            if widest > 0
+            else {}
+        )
         plants = plant.sample_plants(n_plants, 0.0, seed=_sub_seed(seed, 1, j), levels=share)
-        sub = None if progress is None else (
-            lambda f, msg, j=j, level=level: progress((j + f) / len(levels), f"±{level * 100:g} %: {msg}"))
-        res = compare(controllers, plants, refs, noise=noise, seed=_sub_seed(seed, 3, j),
-                      title=f"robustness ±{level * 100:g} %", progress=sub,
-                      settings={"perturbation": level}, **options)
+        sub = (
+            None
+            if progress is None
+            else (lambda f, msg, j=j, level=level: progress((j + f) / len(levels), f"±{level * 100:g} %: {msg}"))
+        )
+        res = compare(
+            controllers,
+            plants,
+            refs,
+            noise=noise,
+            seed=_sub_seed(seed, 3, j),
+            title=f"robustness ±{level * 100:g} %",
+            progress=sub,
+            settings={"perturbation": level},
+            **options,
+        )
         results.append(res)
         notes.extend(n for n in res.notes if n not in notes)
-    return RobustnessResult(levels=levels, results=tuple(results),
-                            settings={"levels": list(levels), "n_plants": n_plants, "seed": seed,
-                                      "length": length, "controllers": list(controllers)}, notes=notes)
+    return RobustnessResult(
+        levels=levels,
+        results=tuple(results),
+        settings={
+            "levels": list(levels),
+            "n_plants": n_plants,
+            "seed": seed,
+            "length": length,
+            "controllers": list(controllers),
+        },
+        notes=notes,
+    )
 
 
 #: Noise levels of the sweep, as multiples of the class's noise variances (the evaporator's: the paper's 0.1).
@@ -517,14 +687,26 @@ MAX_EPISODE_S = 86_400  #: longest long-run or disturbance episode [samples]
 def check_noise_levels(levels) -> tuple[float, ...]:
     """Noise levels of a sweep as a tuple of floats; ValueError unless they are distinct real multiples of
     the class's noise variances in [0, ``MAX_NOISE_LEVEL``] (1.0 = the class's test noise)."""
-    return _check_sweep_levels(levels, "noise levels", "multiples of the class's noise variances (1 = its test "
-                               "noise; the evaporator's: process 0.1, measurement 0.1)", MAX_NOISE_LEVEL,
-                               lambda v: f"{v:g}")
+    return _check_sweep_levels(
+        levels,
+        "noise levels",
+        "multiples of the class's noise variances (1 = its test noise; the evaporator's: process 0.1, measurement 0.1)",
+        MAX_NOISE_LEVEL,
+        lambda v: f"{v:g}",
+    )
 
 
-def noise_sweep(controllers: Sequence[str] | None = None, *, plant=None,
-                levels: Sequence[float] = NOISE_LEVELS, n_plants: int = 20, seed: int = 3, length: int = 100,
-                progress: ProgressCallback | None = None, **options) -> NoiseSweepResult:
+def noise_sweep(
+    controllers: Sequence[str] | None = None,
+    *,
+    plant=None,
+    levels: Sequence[float] = NOISE_LEVELS,
+    n_plants: int = 20,
+    seed: int = 3,
+    length: int = 100,
+    progress: ProgressCallback | None = None,
+    **options,
+) -> NoiseSweepResult:
     """M-RMSE of each controller vs the noise level: process and measurement variances ``level ×`` the
     class's, on the same ``n_plants`` plants of the class and per-plant references at every level (the
     noise seeds are the same too, so only the noise's size changes). NMPCs with an estimator (``-ekf``,
@@ -539,23 +721,43 @@ def noise_sweep(controllers: Sequence[str] | None = None, *, plant=None,
     results, notes = [], []
     for j, level in enumerate(levels):
         noise = plant.noise.scaled(level)
-        sub = None if progress is None else (
-            lambda f, msg, j=j, level=level: progress((j + f) / len(levels), f"noise ×{level:g}: {msg}"))
-        res = compare(controllers, plants, refs, noise=noise, seed=_sub_seed(seed, 3), progress=sub,
-                      title=f"noise ×{level:g}", settings={"noise level [× class]": level,
-                                                           "perturbation": _perturbation_setting(plant, None)},
-                      **options)
+        sub = (
+            None
+            if progress is None
+            else (lambda f, msg, j=j, level=level: progress((j + f) / len(levels), f"noise ×{level:g}: {msg}"))
+        )
+        res = compare(
+            controllers,
+            plants,
+            refs,
+            noise=noise,
+            seed=_sub_seed(seed, 3),
+            progress=sub,
+            title=f"noise ×{level:g}",
+            settings={"noise level [× class]": level, "perturbation": _perturbation_setting(plant, None)},
+            **options,
+        )
         results.append(res)
         notes.extend(n for n in res.notes if n not in notes)
-    return NoiseSweepResult(levels=levels, results=tuple(results),
-                            settings={"plant": plant.name, "levels": list(levels), "n_plants": n_plants, "seed": seed,
-                                      "length": length, "class variances": [plant.noise.process_var,
-                                                                            plant.noise.measurement_var],
-                                      "controllers": list(controllers)}, notes=notes)
+    return NoiseSweepResult(
+        levels=levels,
+        results=tuple(results),
+        settings={
+            "plant": plant.name,
+            "levels": list(levels),
+            "n_plants": n_plants,
+            "seed": seed,
+            "length": length,
+            "class variances": [plant.noise.process_var, plant.noise.measurement_var],
+            "controllers": list(controllers),
+        },
+        notes=notes,
+    )
 
 
-def long_run_references(n: int, *, length: int = 3600, step_s: int = 120, drift_start_s: int = 600,
-                        seed: int | None = None, plant=None) -> tuple[np.ndarray, tuple[int, int]]:
+def long_run_references(
+    n: int, *, length: int = 3600, step_s: int = 120, drift_start_s: int = 600, seed: int | None = None, plant=None
+) -> tuple[np.ndarray, tuple[int, int]]:
     """References of the long run: a new level uniform in the class's set-point range every ``step_s``
     samples, with the last hold at the same level as the hold that ends at ``drift_start_s``, so the inputs
     at the two moments ``(drift_start_s - 1, length - 1)`` [samples] (both at the end of a hold) serve the
@@ -569,8 +771,10 @@ def long_run_references(n: int, *, length: int = 3600, step_s: int = 120, drift_
     length = check_int("length [samples]", length, 2 * step_s, MAX_EPISODE_S)
     drift_start_s = check_int("drift_start_s [s]", drift_start_s, step_s)
     if drift_start_s % step_s or drift_start_s > length - step_s:
-        raise ValueError(f"drift_start_s must be a multiple of step_s = {step_s} s and at most length - step_s = "
-                         f"{length - step_s} s (a later hold must follow it); got {drift_start_s}")
+        raise ValueError(
+            f"drift_start_s must be a multiple of step_s = {step_s} s and at most length - step_s = "
+            f"{length - step_s} s (a later hold must follow it); got {drift_start_s}"
+        )
     holds = -(-length // step_s)
     levels = np.random.default_rng(seed).uniform(*plant.setpoint_range, (n, holds))
     levels[:, -1] = levels[:, drift_start_s // step_s - 1]
@@ -578,10 +782,21 @@ def long_run_references(n: int, *, length: int = 3600, step_s: int = 120, drift_
     return refs, (drift_start_s - 1, length - 1)
 
 
-def long_run(controllers: Sequence[str] | None = None, *, plant=None, n_plants: int = 50,
-             length: int = 3600, step_s: int = 120, block_s: int = 600, warmup_s: int = 60, drift_start_s: int = 600,
-             perturbation: float | None = None, seed: int = 4, noise: Noise | None = None,
-             **options) -> LongRunResult:
+def long_run(
+    controllers: Sequence[str] | None = None,
+    *,
+    plant=None,
+    n_plants: int = 50,
+    length: int = 3600,
+    step_s: int = 120,
+    block_s: int = 600,
+    warmup_s: int = 60,
+    drift_start_s: int = 600,
+    perturbation: float | None = None,
+    seed: int = 4,
+    noise: Noise | None = None,
+    **options,
+) -> LongRunResult:
     """One long closed loop per plant (default 3600 samples, a new random step every 120, 50 plants of the
     class, noise-free; the evaporator's: one hour, every 2 min): M-RMSE per ``block_s`` block, saturated
     share, the largest inputs after ``warmup_s``, the input drift between two moments at the same set-point
@@ -591,23 +806,46 @@ def long_run(controllers: Sequence[str] | None = None, *, plant=None, n_plants: 
     check_int("n_plants", n_plants)
     block_s = check_int("block_s [s]", block_s)
     warmup_s = check_int("warmup_s [s]", warmup_s, 0)
-    refs, moments = long_run_references(n_plants, length=length, step_s=step_s, drift_start_s=drift_start_s,
-                                        seed=_sub_seed(seed, 2), plant=plant)
+    refs, moments = long_run_references(
+        n_plants, length=length, step_s=step_s, drift_start_s=drift_start_s, seed=_sub_seed(seed, 2), plant=plant
+    )
     if warmup_s >= length or block_s > length:
-        raise ValueError(f"warmup_s ({warmup_s} s) and block_s ({block_s} s) must be shorter than the run "
-                         f"({length} s)")
+        raise ValueError(f"warmup_s ({warmup_s} s) and block_s ({block_s} s) must be shorter than the run ({length} s)")
     plants = plant.sample_plants(n_plants, perturbation, seed=_sub_seed(seed, 1))
-    res = compare(controllers, plants, refs, noise=noise, seed=seed, title="long run",
-                  settings={"perturbation": _perturbation_setting(plant, perturbation)}, **options)
-    settings = {"plant": plant.name, "n_plants": n_plants, "length": length, "step_s": step_s, "block_s": block_s,
-                "warmup_s": warmup_s, "drift_s": list(moments),
-                "perturbation": _perturbation_setting(plant, perturbation), "seed": seed,
-                "controllers": list(controllers)}
+    res = compare(
+        controllers,
+        plants,
+        refs,
+        noise=noise,
+        seed=seed,
+        title="long run",
+        settings={"perturbation": _perturbation_setting(plant, perturbation)},
+        **options,
+    )
+    settings = {
+        "plant": plant.name,
+        "n_plants": n_plants,
+        "length": length,
+        "step_s": step_s,
+        "block_s": block_s,
+        "warmup_s": warmup_s,
+        "drift_s": list(moments),
+        "perturbation": _perturbation_setting(plant, perturbation),
+        "seed": seed,
+        "controllers": list(controllers),
+    }
     return LongRunResult(comparison=res, settings=settings, notes=list(res.notes))
 
 
-def disturbance_scenarios(n_plants: int, *, plant=None, length: int = 600, constants: Sequence[str] | None = None,
-                          changes: Sequence[float] = DISTURBANCE_CHANGES, seed: int | None = None):
+def disturbance_scenarios(
+    n_plants: int,
+    *,
+    plant=None,
+    length: int = 600,
+    constants: Sequence[str] | None = None,
+    changes: Sequence[float] = DISTURBANCE_CHANGES,
+    seed: int | None = None,
+):
     """The seeded episodes of the disturbance-rejection section of a plant class.
 
     Per plant: one step of every ``change`` (a share of the constant's largest step in the class) in every
@@ -642,19 +880,38 @@ def disturbance_scenarios(n_plants: int, *, plant=None, length: int = 600, const
             if scenario == "mixed":
                 t_r = t_d + int(rng.integers(length // 10, length // 5 + 1))
                 ref[t_r:] = np.clip(level + rng.choice([-1, 1]) * rng.uniform(0.2, 0.6) * (hi - lo), lo, hi)
-            rows.append({"plant": p, "scenario": scenario, "constant": constant or "none", "change": change,
-                         "disturbance time [s]": t_d * cls.ts, f"set-point [{cls.output.unit}]": level})
+            rows.append(
+                {
+                    "plant": p,
+                    "scenario": scenario,
+                    "constant": constant or "none",
+                    "change": change,
+                    "disturbance time [s]": t_d * cls.ts,
+                    f"set-point [{cls.output.unit}]": level,
+                }
+            )
             refs.append(ref)
-            schedules.append(DisturbanceSchedule([] if scenario == "hold" else [(t_d * cls.ts, constant, change)],
-                                                 plant=cls))
+            schedules.append(
+                DisturbanceSchedule([] if scenario == "hold" else [(t_d * cls.ts, constant, change)], plant=cls)
+            )
     return rows, np.array(refs), schedules
 
 
-def disturbance_rejection(controllers: Sequence[str] | None = None, *, plant=None, n_plants: int = 5,
-                          length: int = 600, constants: Sequence[str] | None = None,
-                          changes: Sequence[float] = DISTURBANCE_CHANGES, perturbation: float | None = None,
-                          seed: int = 5, noise: Noise | None = None, band_pct: float | None = None,
-                          tail_s: int | None = None, **options) -> DisturbanceResult:
+def disturbance_rejection(
+    controllers: Sequence[str] | None = None,
+    *,
+    plant=None,
+    n_plants: int = 5,
+    length: int = 600,
+    constants: Sequence[str] | None = None,
+    changes: Sequence[float] = DISTURBANCE_CHANGES,
+    perturbation: float | None = None,
+    seed: int = 5,
+    noise: Noise | None = None,
+    band_pct: float | None = None,
+    tail_s: int | None = None,
+    **options,
+) -> DisturbanceResult:
     """Disturbance rejection (see :func:`disturbance_scenarios`) on ``n_plants`` plants of a class,
     noise-free by default: every controller on the same episodes, metrics against the set-point after
     the disturbance (:class:`~ctxctrl.reports.DisturbanceResult`): settling to ±``band_pct`` (output unit;
@@ -662,8 +919,9 @@ def disturbance_rejection(controllers: Sequence[str] | None = None, *, plant=Non
     over the last ``tail_s`` samples (default 30, at most a third of the episode)."""
     controllers = registry.section_controllers("disturbances") if controllers is None else controllers
     cls = _plants.get(plant)
-    rows, refs, schedules = disturbance_scenarios(n_plants, plant=cls, length=length, constants=constants,
-                                                  changes=changes, seed=_sub_seed(seed, 2))
+    rows, refs, schedules = disturbance_scenarios(
+        n_plants, plant=cls, length=length, constants=constants, changes=changes, seed=_sub_seed(seed, 2)
+    )
     band_pct = 0.1 * cls.controller.e_scale if band_pct is None else band_pct
     band_pct = check_number(f"band_pct (settling band) [{cls.output.unit}]", band_pct, 0, low_open=True)
     tail_s = min(30, length // 3) if tail_s is None else check_int("tail_s (window of the steady offset) [s]", tail_s)
@@ -672,14 +930,29 @@ def disturbance_rejection(controllers: Sequence[str] | None = None, *, plant=Non
     base = cls.sample_plants(n_plants, perturbation, seed=_sub_seed(seed, 1))
     index = np.array([r["plant"] for r in rows])
     plants = PlantBatch(base.theta[index], cls)
-    res = compare(controllers, plants, refs, noise=noise, seed=seed, title="disturbance rejection",
-                  settings={"perturbation": _perturbation_setting(cls, perturbation)}, disturbances=schedules,
-                  **options)
-    settings = {"plant": cls.name, "n_plants": n_plants, "length": length,
-                "constants": list(cls.disturbances if constants is None else constants), "changes": list(changes),
-                "perturbation": _perturbation_setting(cls, perturbation), "seed": seed, "band_pct": float(band_pct),
-                "tail_s": tail_s,
-                "controllers": list(controllers)}
+    res = compare(
+        controllers,
+        plants,
+        refs,
+        noise=noise,
+        seed=seed,
+        title="disturbance rejection",
+        settings={"perturbation": _perturbation_setting(cls, perturbation)},
+        disturbances=schedules,
+        **options,
+    )
+    settings = {
+        "plant": cls.name,
+        "n_plants": n_plants,
+        "length": length,
+        "constants": list(cls.disturbances if constants is None else constants),
+        "changes": list(changes),
+        "perturbation": _perturbation_setting(cls, perturbation),
+        "seed": seed,
+        "band_pct": float(band_pct),
+        "tail_s": tail_s,
+        "controllers": list(controllers),
+    }
     return DisturbanceResult(comparison=res, scenarios=rows, settings=settings, notes=list(res.notes))
 
 
@@ -694,49 +967,87 @@ SECTIONS = tuple(SECTION_PREFIX)  #: ("paper", "noise-free", "robustness", "nois
 
 def configure_parser(parser) -> None:
     """Arguments of ``ctxctrl evaluate``."""
-    parser.add_argument("--plant", default=None,
-                        help="plant class to evaluate (`ctxctrl plants` lists them; default the evaporator)")
-    parser.add_argument("--out", default=None,
-                        help="output folder (JSON, CSV, HTML); default results/evaluate/<plant class>")
-    parser.add_argument("--sections", default=None,
-                        help=f"comma-separated subset of {', '.join(SECTIONS)}; default every section that applies "
-                             "to the class (paper-sd: the paper protocol under the authors' noise reading, for a "
-                             "class with the authors' published figures)")
-    parser.add_argument("--controllers", default=None,
-                        help="comma-separated names: " + registry.allowed_forms().replace("%", "%%") + " (NMPC "
-                             "suffixes: -ekf, an EKF on the measured output; -of, offset-free); default: each "
-                             "section's own set (ctxctrl.evaluate.SECTION_CONTROLLERS)")
+    parser.add_argument(
+        "--plant", default=None, help="plant class to evaluate (`ctxctrl plants` lists them; default the evaporator)"
+    )
+    parser.add_argument(
+        "--out", default=None, help="output folder (JSON, CSV, HTML); default results/evaluate/<plant class>"
+    )
+    parser.add_argument(
+        "--sections",
+        default=None,
+        help=f"comma-separated subset of {', '.join(SECTIONS)}; default every section that applies "
+        "to the class (paper-sd: the paper protocol under the authors' noise reading, for a "
+        "class with the authors' published figures)",
+    )
+    parser.add_argument(
+        "--controllers",
+        default=None,
+        help="comma-separated names: " + registry.allowed_forms().replace("%", "%%") + " (NMPC "
+        "suffixes: -ekf, an EKF on the measured output; -of, offset-free); default: each "
+        "section's own set (ctxctrl.evaluate.SECTION_CONTROLLERS)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="base seed; each section derives its own")
     parser.add_argument("--paper-plants", type=int, default=20, help="plants of the paper protocol")
     parser.add_argument("--noise-free-plants", type=int, default=100, help="plants of the noise-free comparison")
     parser.add_argument("--robustness-plants", type=int, default=50, help="plants per perturbation level")
-    parser.add_argument("--levels", default=None,
-                        help="perturbation levels of the robustness map [± %%, the widest constant's], comma-"
-                             "separated; default " + ",".join(f"{v * 100:g}" for v in ROBUSTNESS_LEVELS)
-                             + " scaled to the class's widest level (the evaporator's: as given)")
-    parser.add_argument("--length", type=int, default=100,
-                        help="episode length [samples] of paper, noise-free, robustness and noise-sweep")
-    parser.add_argument("--noise-levels", default=",".join(f"{v:g}" for v in NOISE_LEVELS),
-                        help="noise sweep: multiples of the class's noise variances (the evaporator's: the "
-                             "paper's 0.1 / 0.1), comma-separated")
+    parser.add_argument(
+        "--levels",
+        default=None,
+        help="perturbation levels of the robustness map [± %%, the widest constant's], comma-"
+        "separated; default "
+        + ",".join(f"{v * 100:g}" for v in ROBUSTNESS_LEVELS)
+        + " scaled to the class's widest level (the evaporator's: as given)",
+    )
+    parser.add_argument(
+        "--length",
+        type=int,
+        default=100,
+        help="episode length [samples] of paper, noise-free, robustness and noise-sweep",
+    )
+    parser.add_argument(
+        "--noise-levels",
+        default=",".join(f"{v:g}" for v in NOISE_LEVELS),
+        help="noise sweep: multiples of the class's noise variances (the evaporator's: the "
+        "paper's 0.1 / 0.1), comma-separated",
+    )
     parser.add_argument("--noise-plants", type=int, default=20, help="plants of the noise sweep")
     parser.add_argument("--long-plants", type=int, default=50, help="plants of the long run")
     parser.add_argument("--long-length", type=int, default=3600, help="long run length [samples]")
     parser.add_argument("--long-step", type=int, default=120, help="long run: hold of each reference level [samples]")
     parser.add_argument("--long-block", type=int, default=600, help="long run: block of the M-RMSE table [samples]")
-    parser.add_argument("--drift-start", type=int, default=600,
-                        help="long run: first moment of the input drift [samples] (a multiple of --long-step)")
+    parser.add_argument(
+        "--drift-start",
+        type=int,
+        default=600,
+        help="long run: first moment of the input drift [samples] (a multiple of --long-step)",
+    )
     parser.add_argument("--disturbance-plants", type=int, default=5, help="plants of the disturbance section")
-    parser.add_argument("--disturbance-length", type=int, default=600,
-                        help=f"disturbance episode length [samples], >= {MIN_DISTURBANCE_LENGTH}")
-    parser.add_argument("--workers", type=int, default=None,
-                        help=f"NMPC worker processes (default min(2, cpu count) = {default_workers()})")
+    parser.add_argument(
+        "--disturbance-length",
+        type=int,
+        default=600,
+        help=f"disturbance episode length [samples], >= {MIN_DISTURBANCE_LENGTH}",
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help=f"NMPC worker processes (default min(2, cpu count) = {default_workers()})",
+    )
     parser.add_argument("--contextual", default=None, help="checkpoint of the contextual controller")
     parser.add_argument("--device", default="cpu", help="where the contextual controller runs: cpu, cuda or cuda:N")
-    parser.add_argument("--state-estimate", default="true", choices=("true", "ekf"),
-                        help="NMPC initial state: the true plant state (paper) or an EKF on the measurement")
-    parser.add_argument("--preview", action="store_true",
-                        help="NMPC sees the true future reference (default: reference held over the horizon)")
+    parser.add_argument(
+        "--state-estimate",
+        default="true",
+        choices=("true", "ekf"),
+        help="NMPC initial state: the true plant state (paper) or an EKF on the measurement",
+    )
+    parser.add_argument(
+        "--preview",
+        action="store_true",
+        help="NMPC sees the true future reference (default: reference held over the horizon)",
+    )
     parser.add_argument("--no-html", action="store_true", help="skip the HTML figures")
 
 
@@ -753,8 +1064,11 @@ def _check_args(args) -> dict:
     plant = _plants.get(args.plant)
     if args.out is None:
         args.out = f"results/evaluate/{plant.name}"
-    sections = [e.section for e in experiments.experiments() if e.applies(plant)] if args.sections is None \
+    sections = (
+        [e.section for e in experiments.experiments() if e.applies(plant)]
+        if args.sections is None
         else _split(args.sections)
+    )
     bad = [s for s in sections if s not in SECTIONS]
     if bad or not sections:
         raise ValueError(f"--sections: unknown {bad or sections}; allowed: {', '.join(SECTIONS)}")
@@ -777,8 +1091,10 @@ def _check_args(args) -> dict:
         try:
             check_levels(levels)
         except ValueError:
-            raise ValueError(f"--levels must be distinct perturbation levels in [0, {MAX_PERTURBATION * 100:g}] %, "
-                             f"comma-separated; got {args.levels!r}") from None
+            raise ValueError(
+                f"--levels must be distinct perturbation levels in [0, {MAX_PERTURBATION * 100:g}] %, "
+                f"comma-separated; got {args.levels!r}"
+            ) from None
     noise_levels = None
     if "noise-sweep" in sections:
         try:
@@ -803,9 +1119,11 @@ def _check_args(args) -> dict:
     for section in sections:  # what one controller simulates, bounded before anything is allocated
         (flag, n), (length_flag, length) = plants[section], arg(experiments.get(section).length_flag)
         if n * length > MAX_SIZE["evaluate.plant_samples"]:
-            raise ValueError(f"{flag} x {length_flag} = {n} x {length} = {n * length} plant-samples per controller; "
-                             f"at most {MAX_SIZE['evaluate.plant_samples']} (MAX_SIZE['evaluate.plant_samples']) "
-                             "are allowed: use fewer plants or shorter episodes")
+            raise ValueError(
+                f"{flag} x {length_flag} = {n} x {length} = {n * length} plant-samples per controller; "
+                f"at most {MAX_SIZE['evaluate.plant_samples']} (MAX_SIZE['evaluate.plant_samples']) "
+                "are allowed: use fewer plants or shorter episodes"
+            )
     if args.workers is not None:
         check_int("--workers", args.workers)
     check_device(args.device)  # a bad --device is an error, not a skipped controller
@@ -818,8 +1136,15 @@ def _check_args(args) -> dict:
             raise ValueError(f"no controller to run: {note}")
         contextual = note or None
     evalfolder.check_out(args.out)  # a foreign, linked or shipped --out is refused before any work
-    return {"plant": plant, "sections": sections, "controllers": controllers, "per_section": per_section,
-            "levels": levels, "noise_levels": noise_levels, "contextual_note": contextual}
+    return {
+        "plant": plant,
+        "sections": sections,
+        "controllers": controllers,
+        "per_section": per_section,
+        "levels": levels,
+        "noise_levels": noise_levels,
+        "contextual_note": contextual,
+    }
 
 
 def _run_section(section: str, args, checked: dict, common: dict, progress, folder: Path):
@@ -842,10 +1167,13 @@ def _section_text(res) -> str:
         s = res.identification.summary()
         u = res.unit
         paper = s.get(f"paper fresh RMSE [{u}]")
-        text += (f"\n\nidentification ({s['plants']} plants): fresh-data RMSE {s[f'fresh RMSE pooled [{u}]']:.4g} {u}"
-                 + ("" if paper is None else f" (paper {paper})") + ", noise-free prediction RMSE "
-                 f"{s[f'fresh RMSE noise-free pooled [{u}]']:.4g} {u} (nominal model "
-                 f"{s[f'nominal model fresh RMSE noise-free pooled [{u}]']:.4g} {u})")
+        text += (
+            f"\n\nidentification ({s['plants']} plants): fresh-data RMSE {s[f'fresh RMSE pooled [{u}]']:.4g} {u}"
+            + ("" if paper is None else f" (paper {paper})")
+            + ", noise-free prediction RMSE "
+            f"{s[f'fresh RMSE noise-free pooled [{u}]']:.4g} {u} (nominal model "
+            f"{s[f'nominal model fresh RMSE noise-free pooled [{u}]']:.4g} {u})"
+        )
     return text
 
 
@@ -862,9 +1190,14 @@ def run(args) -> int:
     checked = _check_args(args)
     if checked["contextual_note"]:
         print(f"note: {checked['contextual_note']}")
-    common = dict(plant=checked["plant"], workers=args.workers, contextual_path=args.contextual,
-                  contextual_device=args.device, length=args.length,
-                  nmpc_options={"state_estimate": args.state_estimate, **({"preview": True} if args.preview else {})})
+    common = dict(
+        plant=checked["plant"],
+        workers=args.workers,
+        contextual_path=args.contextual,
+        contextual_device=args.device,
+        length=args.length,
+        nmpc_options={"state_estimate": args.state_estimate, **({"preview": True} if args.preview else {})},
+    )
 
     def progress(fraction, message):
         if not os.environ.get("CTXCTRL_QUIET"):
@@ -891,8 +1224,11 @@ def run(args) -> int:
 def _authors_anchor(res) -> str:
     """The authors' published figures beside this run's, for a paper protocol under their noise reading."""
     pub = getattr(res, "plant", None) and res.plant.published
-    if not isinstance(res, ComparisonResult) or res.settings.get("noise reading") != "sd" \
-            or "authors contextual mean RMSE" not in (pub or {}):
+    if (
+        not isinstance(res, ComparisonResult)
+        or res.settings.get("noise reading") != "sd"
+        or "authors contextual mean RMSE" not in (pub or {})
+    ):
         return ""
     summary = res.summary_frame().set_index("controller") if res.trajectories else None
     u = res.unit
@@ -900,13 +1236,18 @@ def _authors_anchor(res) -> str:
     ours = []
     for key, name in rows:
         ok = summary is not None and name in summary.index
-        ours.append(f"{summary.loc[name, f'M-RMSE mean [{u}]']:.4g} ({summary.loc[name, f'M-RMSE std [{u}]']:.4g})"
-                    if ok else "–")
+        ours.append(
+            f"{summary.loc[name, f'M-RMSE mean [{u}]']:.4g} ({summary.loc[name, f'M-RMSE std [{u}]']:.4g})"
+            if ok
+            else "–"
+        )
     theirs = [f"{pub[f'authors {k} mean RMSE']:.4g} ({pub[f'authors {k} std RMSE']:.4g})" for k, _ in rows]
-    return ("anchor: the authors' notebook (20 plants, noise standard deviation 0.1 = variance 0.01, their NMPCs "
-            "Adam over 5 samples without input bounds, forward Euler; quoted, not re-run), mean (std) RMSE to y_d "
-            f"[{u}]\n\n| | contextual | oracle NMPC (N=5) | identified NMPC (N=5) |\n|---|---|---|---|\n"
-            f"| authors (published) | {' | '.join(theirs)} |\n| this run, same noise reading | {' | '.join(ours)} |")
+    return (
+        "anchor: the authors' notebook (20 plants, noise standard deviation 0.1 = variance 0.01, their NMPCs "
+        "Adam over 5 samples without input bounds, forward Euler; quoted, not re-run), mean (std) RMSE to y_d "
+        f"[{u}]\n\n| | contextual | oracle NMPC (N=5) | identified NMPC (N=5) |\n|---|---|---|---|\n"
+        f"| authors (published) | {' | '.join(theirs)} |\n| this run, same noise reading | {' | '.join(ours)} |"
+    )
 
 
 # ------------------------------------------------------------------------------------------ the sections
@@ -923,8 +1264,10 @@ def _comparison_headline(res):
 def _sweep_headline(res):
     table = res.summary_frame("median")
     col = res.level_column
-    return [(f"{res._metric} median at {col} {row[col]:g}",
-             {c: float(row[c]) for c in table.columns if c != col}) for _, row in table.iterrows()]
+    return [
+        (f"{res._metric} median at {col} {row[col]:g}", {c: float(row[c]) for c in table.columns if c != col})
+        for _, row in table.iterrows()
+    ]
 
 
 def _long_run_headline(res):
@@ -947,43 +1290,112 @@ def _no_length(common: dict) -> dict:
 _has_authors = lambda plant: "authors contextual mean RMSE" in _plants.get(plant).published  # noqa: E731
 for _experiment in (
     experiments.Experiment(
-        "paper", "the paper's test: the class's noise (read as variances), one shared reference", paper_protocol,
-        ComparisonResult, lambda c, a, ch, common, progress: paper_protocol(
-            c, n_plants=a.paper_plants, seed=a.seed, progress=progress, **common),
-        ComparisonResult.figures, "--paper-plants", headline=_comparison_headline, order=0),
-    experiments.Experiment(
-        "paper-sd", "the paper's test under the authors' noise reading (standard deviations: variance 0.01)",
-        functools.partial(paper_protocol, noise_reading="sd"), ComparisonResult,
+        "paper",
+        "the paper's test: the class's noise (read as variances), one shared reference",
+        paper_protocol,
+        ComparisonResult,
         lambda c, a, ch, common, progress: paper_protocol(
-            c, n_plants=a.paper_plants, seed=a.seed, noise_reading="sd", progress=progress, **common),
-        ComparisonResult.figures, "--paper-plants", headline=_comparison_headline, applies=_has_authors, order=5),
+            c, n_plants=a.paper_plants, seed=a.seed, progress=progress, **common
+        ),
+        ComparisonResult.figures,
+        "--paper-plants",
+        headline=_comparison_headline,
+        order=0,
+    ),
     experiments.Experiment(
-        "noise-free", "noise-free comparison, a reference per plant", noise_free_comparison, ComparisonResult,
+        "paper-sd",
+        "the paper's test under the authors' noise reading (standard deviations: variance 0.01)",
+        functools.partial(paper_protocol, noise_reading="sd"),
+        ComparisonResult,
+        lambda c, a, ch, common, progress: paper_protocol(
+            c, n_plants=a.paper_plants, seed=a.seed, noise_reading="sd", progress=progress, **common
+        ),
+        ComparisonResult.figures,
+        "--paper-plants",
+        headline=_comparison_headline,
+        applies=_has_authors,
+        order=5,
+    ),
+    experiments.Experiment(
+        "noise-free",
+        "noise-free comparison, a reference per plant",
+        noise_free_comparison,
+        ComparisonResult,
         lambda c, a, ch, common, progress: noise_free_comparison(
-            c, n_plants=a.noise_free_plants, seed=a.seed + 1, progress=progress, **common),
-        ComparisonResult.figures, "--noise-free-plants", headline=_comparison_headline, order=10),
+            c, n_plants=a.noise_free_plants, seed=a.seed + 1, progress=progress, **common
+        ),
+        ComparisonResult.figures,
+        "--noise-free-plants",
+        headline=_comparison_headline,
+        order=10,
+    ),
     experiments.Experiment(
-        "robustness", "error vs perturbation level", robustness_map, RobustnessResult,
+        "robustness",
+        "error vs perturbation level",
+        robustness_map,
+        RobustnessResult,
         lambda c, a, ch, common, progress: robustness_map(
-            c, levels=ch["levels"], n_plants=a.robustness_plants, seed=a.seed + 2, progress=progress, **common),
-        RobustnessResult.figures, "--robustness-plants", headline=_sweep_headline, order=20),
+            c, levels=ch["levels"], n_plants=a.robustness_plants, seed=a.seed + 2, progress=progress, **common
+        ),
+        RobustnessResult.figures,
+        "--robustness-plants",
+        headline=_sweep_headline,
+        order=20,
+    ),
     experiments.Experiment(
-        "noise-sweep", "error vs noise level", noise_sweep, NoiseSweepResult,
+        "noise-sweep",
+        "error vs noise level",
+        noise_sweep,
+        NoiseSweepResult,
         lambda c, a, ch, common, progress: noise_sweep(
-            c, levels=ch["noise_levels"], n_plants=a.noise_plants, seed=a.seed + 3, progress=progress, **common),
-        NoiseSweepResult.figures, "--noise-plants", headline=_sweep_headline, order=30),
+            c, levels=ch["noise_levels"], n_plants=a.noise_plants, seed=a.seed + 3, progress=progress, **common
+        ),
+        NoiseSweepResult.figures,
+        "--noise-plants",
+        headline=_sweep_headline,
+        order=30,
+    ),
     experiments.Experiment(
-        "long-run", "long closed loops: blocks, drift, saturation", long_run, LongRunResult,
+        "long-run",
+        "long closed loops: blocks, drift, saturation",
+        long_run,
+        LongRunResult,
         lambda c, a, ch, common, progress: long_run(
-            c, n_plants=a.long_plants, length=a.long_length, step_s=a.long_step, block_s=a.long_block,
-            drift_start_s=a.drift_start, seed=a.seed + 4, progress=progress, **_no_length(common)),
-        LongRunResult.figures, "--long-plants", "--long-length", headline=_long_run_headline, order=40),
+            c,
+            n_plants=a.long_plants,
+            length=a.long_length,
+            step_s=a.long_step,
+            block_s=a.long_block,
+            drift_start_s=a.drift_start,
+            seed=a.seed + 4,
+            progress=progress,
+            **_no_length(common),
+        ),
+        LongRunResult.figures,
+        "--long-plants",
+        "--long-length",
+        headline=_long_run_headline,
+        order=40,
+    ),
     experiments.Experiment(
-        "disturbances", "steps in the class's disturbance constants", disturbance_rejection, DisturbanceResult,
+        "disturbances",
+        "steps in the class's disturbance constants",
+        disturbance_rejection,
+        DisturbanceResult,
         lambda c, a, ch, common, progress: disturbance_rejection(
-            c, n_plants=a.disturbance_plants, length=a.disturbance_length, seed=a.seed + 5, progress=progress,
-            **_no_length(common)),
-        DisturbanceResult.figures, "--disturbance-plants", "--disturbance-length", headline=_disturbance_headline,
-        applies=lambda plant: bool(_plants.get(plant).disturbances), order=50),
+            c,
+            n_plants=a.disturbance_plants,
+            length=a.disturbance_length,
+            seed=a.seed + 5,
+            progress=progress,
+            **_no_length(common),
+        ),
+        DisturbanceResult.figures,
+        "--disturbance-plants",
+        "--disturbance-length",
+        headline=_disturbance_headline,
+        applies=lambda plant: bool(_plants.get(plant).disturbances),
+        order=50,
+    ),
 ):
     experiments.register(_experiment)

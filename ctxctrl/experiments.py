@@ -7,6 +7,7 @@ SECTION_PREFIX`, the module that owns that layout). ``ctxctrl evaluate`` and the
 dispatch through :func:`get`. The sections are registered by :mod:`ctxctrl.evaluate` (imported on the first
 look-up), a new one with one more :func:`register` call beside its function.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -25,17 +26,17 @@ __all__ = ["Experiment", "register", "get", "experiments", "for_result", "best_n
 class Experiment:
     """One section of ``ctxctrl evaluate``."""
 
-    section: str             #: its key, e.g. "paper" (``--sections``)
-    title: str               #: what it is, one line
-    function: Callable       #: the library function ``function(controllers, **options) -> result``
-    result_type: type        #: what it returns
-    run: Callable            #: ``run(controllers, args, checked, common, progress)``: the CLI's call of it
-    figures: Callable        #: ``figures(result) -> {name: figure}``
-    plants_flag: str         #: the CLI flag counting its plants, e.g. "--paper-plants"
+    section: str  #: its key, e.g. "paper" (``--sections``)
+    title: str  #: what it is, one line
+    function: Callable  #: the library function ``function(controllers, **options) -> result``
+    result_type: type  #: what it returns
+    run: Callable  #: ``run(controllers, args, checked, common, progress)``: the CLI's call of it
+    figures: Callable  #: ``figures(result) -> {name: figure}``
+    plants_flag: str  #: the CLI flag counting its plants, e.g. "--paper-plants"
     length_flag: str = "--length"  #: the CLI flag of its episode length [samples]
     headline: Callable | None = None  #: ``headline(result) -> [(label, {controller: value})]``, lower is better
     applies: Callable = lambda plant: True  #: ``applies(plant class) -> bool``: whether it runs for the class
-    order: int = 100         #: position in listings
+    order: int = 100  #: position in listings
 
     @property
     def prefix(self) -> str:
@@ -96,7 +97,10 @@ def best_non_oracle_line(result) -> str:
             text += f"; contextual {fair['contextual']:.4g} = {fair['contextual'] / fair[best]:.3g} × {best}"
         elif best == "contextual" and len(fair) > 1:
             second = min((c for c in fair if c != best), key=fair.get)
-            text += f"; next {second} {fair[second]:.4g} (contextual = {fair[best] / fair[second]:.3g} × it)" \
-                if fair[second] > 0 else ""
+            text += (
+                f"; next {second} {fair[second]:.4g} (contextual = {fair[best] / fair[second]:.3g} × it)"
+                if fair[second] > 0
+                else ""
+            )
         lines.append(text)
     return "\n\n".join(lines)

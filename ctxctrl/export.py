@@ -14,6 +14,7 @@ two renames) is detected: :func:`check_export`, or by hand ``hashlib.sha256(open
 existing file at either name is replaced only if it is itself a ctxctrl export (its ``.json`` says so):
 ``--out results/evaluate/index.onnx`` is refused rather than replace that folder's ``index.json``.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -31,8 +32,20 @@ from .checkpoint import load_model
 from .files import atomic_write_group, check_target, read_json
 from .model import DeployableStep
 
-__all__ = ["export_onnx", "export_package", "initial_onnx_state", "buffer_shape", "configure_parser", "run",
-           "INPUT_NAMES", "OUTPUT_NAMES", "EXPORT_FORMATS", "check_export", "onnx_session", "ONNX_OPSET"]
+__all__ = [
+    "export_onnx",
+    "export_package",
+    "initial_onnx_state",
+    "buffer_shape",
+    "configure_parser",
+    "run",
+    "INPUT_NAMES",
+    "OUTPUT_NAMES",
+    "EXPORT_FORMATS",
+    "check_export",
+    "onnx_session",
+    "ONNX_OPSET",
+]
 
 INPUT_NAMES = ["e", "u_prev", "u_init", "keys", "values", "pid_sum", "pid_prev", "pid_origin", "t"]
 OUTPUT_NAMES = ["u", "keys_next", "values_next", "pid_sum_next", "pid_prev_next", "pid_origin_next"]
@@ -49,10 +62,16 @@ def initial_onnx_state(meta: dict, u_init) -> dict:
     shape = meta["buffer_shape"]
     u_init = np.asarray(u_init, dtype=np.float32).reshape(1, -1)
     n_u = u_init.shape[1]
-    return {"u_prev": u_init.copy(), "u_init": u_init, "keys": np.zeros(shape, np.float32),
-            "values": np.zeros(shape, np.float32), "pid_sum": np.zeros((1, 1), np.float32),
-            "pid_prev": np.full((1, n_u), np.nan, np.float32), "pid_origin": np.full((1, n_u), np.nan, np.float32),
-            "t": np.array(0, np.int64)}
+    return {
+        "u_prev": u_init.copy(),
+        "u_init": u_init,
+        "keys": np.zeros(shape, np.float32),
+        "values": np.zeros(shape, np.float32),
+        "pid_sum": np.zeros((1, 1), np.float32),
+        "pid_prev": np.full((1, n_u), np.nan, np.float32),
+        "pid_origin": np.full((1, n_u), np.nan, np.float32),
+        "t": np.array(0, np.int64),
+    }
 
 
 EXPORT_FORMATS = ("ctxctrl-onnx-step", "ctxctrl-aoti-step")  #: the ``format`` of an export's ``.json``
@@ -78,8 +97,10 @@ def _checked_path(out, suffix: str) -> Path:
         check_target(path)
     if (out.exists() or described.exists()) and _export_meta(described) is None:
         there = described if described.exists() else out
-        raise ValueError(f"{there} exists and is not part of a ctxctrl export (an export writes {out.name} and "
-                         f"{described.name} and would replace it); choose another --out or move it away")
+        raise ValueError(
+            f"{there} exists and is not part of a ctxctrl export (an export writes {out.name} and "
+            f"{described.name} and would replace it); choose another --out or move it away"
+        )
     return out
 
 
@@ -92,8 +113,10 @@ def check_export(path) -> dict:
         raise ValueError(f"{path.with_suffix('.json')} is missing or not a ctxctrl export's description")
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
     if meta.get("sha256") != digest:
-        raise ValueError(f"{path} and {path.with_suffix('.json')} come from different exports (SHA-256 "
-                         f"mismatch); run `ctxctrl export --out {path}` again")
+        raise ValueError(
+            f"{path} and {path.with_suffix('.json')} come from different exports (SHA-256 "
+            f"mismatch); run `ctxctrl export --out {path}` again"
+        )
     return meta
 
 
@@ -108,10 +131,17 @@ def _export_info(checkpoint, model, meta, fmt: str) -> dict:
     cls = c.plant_class
     inputs = ", ".join(f"{s.name} {s.unit}" for s in cls.inputs)
     ranges = ", ".join(f"{s.name} in [{s.low:g}, {s.high:g}] {s.unit}" for s in cls.inputs)
-    return {"format": fmt, "checkpoint": str(checkpoint or "shipped"), "plant": cls.signal_layout(),
-            "inputs": INPUT_NAMES, "outputs": OUTPUT_NAMES, "buffer_shape": buffer_shape(c),
-            "units": {"e": f"{cls.output.unit} (r - y)", "u": f"[{inputs}], before saturation to {ranges}"},
-            "config": c.to_dict(), "meta": meta}
+    return {
+        "format": fmt,
+        "checkpoint": str(checkpoint or "shipped"),
+        "plant": cls.signal_layout(),
+        "inputs": INPUT_NAMES,
+        "outputs": OUTPUT_NAMES,
+        "buffer_shape": buffer_shape(c),
+        "units": {"e": f"{cls.output.unit} (r - y)", "u": f"[{inputs}], before saturation to {ranges}"},
+        "config": c.to_dict(),
+        "meta": meta,
+    }
 
 
 ONNX_OPSET = 17  #: the exported graph's opset
@@ -158,8 +188,15 @@ def export_onnx(checkpoint, out) -> Path:
     torch.onnx.register_custom_op_symbolic("aten::index_copy", _lean_index_copy, ONNX_OPSET)
     try:
         with torch.no_grad():
-            torch.onnx.export(DeployableStep(model, standalone=True), example, graph, input_names=INPUT_NAMES,
-                              output_names=OUTPUT_NAMES, dynamo=False, opset_version=ONNX_OPSET)
+            torch.onnx.export(
+                DeployableStep(model, standalone=True),
+                example,
+                graph,
+                input_names=INPUT_NAMES,
+                output_names=OUTPUT_NAMES,
+                dynamo=False,
+                opset_version=ONNX_OPSET,
+            )
     finally:
         torch.onnx.unregister_custom_op_symbolic("aten::index_copy", ONNX_OPSET)
     _write_pair(out, graph.getvalue(), info)
@@ -184,8 +221,12 @@ EXPORTERS = {".onnx": export_onnx, ".pt2": export_package}
 
 def configure_parser(p) -> None:
     p.add_argument("--checkpoint", help="controller checkpoint (default: the shipped one)")
-    p.add_argument("--out", required=True, help="file to write: .onnx (ONNX Runtime) or .pt2 (AOTInductor, "
-                   "torch only); a .json with shapes and units goes beside it")
+    p.add_argument(
+        "--out",
+        required=True,
+        help="file to write: .onnx (ONNX Runtime) or .pt2 (AOTInductor, "
+        "torch only); a .json with shapes and units goes beside it",
+    )
 
 
 def run(args) -> int:

@@ -24,6 +24,7 @@ bytes; :func:`parse_json` refuses nesting deeper than ``MAX_SIZE["json_depth"]``
 sees it (no RecursionError), non-finite numbers (``1e400``, ``NaN``) and integers of more than
 ``MAX_SIZE["json_int_digits"]`` digits.
 """
+
 from __future__ import annotations
 
 import errno
@@ -37,10 +38,28 @@ from pathlib import Path
 
 from .settings import MAX_SIZE
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_frame", "atomic_torch_save",
-           "atomic_write_group", "append_text", "check_target", "make_folder", "fsync_dir",
-           "ordinary_permissions", "UnsafeWriteError", "WRITE_SHIPPED_ENV", "read_regular", "read_text",
-           "read_json", "read_tail", "parse_json", "json_lines", "BadFileError", "open_regular"]
+__all__ = [
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "atomic_write_frame",
+    "atomic_torch_save",
+    "atomic_write_group",
+    "append_text",
+    "check_target",
+    "make_folder",
+    "fsync_dir",
+    "ordinary_permissions",
+    "UnsafeWriteError",
+    "WRITE_SHIPPED_ENV",
+    "read_regular",
+    "read_text",
+    "read_json",
+    "read_tail",
+    "parse_json",
+    "json_lines",
+    "BadFileError",
+    "open_regular",
+]
 
 #: Environment variable that lets a write into the shipped checkpoints folder through (value ``1``).
 WRITE_SHIPPED_ENV = "CTXCTRL_WRITE_SHIPPED"
@@ -85,9 +104,11 @@ def _refuse_shipped(path: Path) -> None:
     shipped = Path(os.path.realpath(shipped_checkpoints_dir()))
     real = Path(os.path.realpath(path))
     if real == shipped or shipped in real.parents:
-        raise UnsafeWriteError(f"{path} is inside the shipped checkpoints folder {shipped}, which ctxctrl never "
-                               f"writes; write into runs/<name> or another folder (a maintainer replacing a "
-                               f"shipped controller sets {WRITE_SHIPPED_ENV}=1)")
+        raise UnsafeWriteError(
+            f"{path} is inside the shipped checkpoints folder {shipped}, which ctxctrl never "
+            f"writes; write into runs/<name> or another folder (a maintainer replacing a "
+            f"shipped controller sets {WRITE_SHIPPED_ENV}=1)"
+        )
 
 
 def check_target(path, folder: bool = False) -> Path:
@@ -105,11 +126,14 @@ def check_target(path, folder: bool = False) -> Path:
     except FileNotFoundError:
         st = None
     if st is not None and stat.S_ISLNK(st.st_mode):
-        raise UnsafeWriteError(f"{path} is a symbolic link; ctxctrl never writes through a link (it could point "
-                               "at a shipped or foreign file): remove the link or choose another path")
+        raise UnsafeWriteError(
+            f"{path} is a symbolic link; ctxctrl never writes through a link (it could point "
+            "at a shipped or foreign file): remove the link or choose another path"
+        )
     if st is not None and not (stat.S_ISDIR(st.st_mode) if folder else stat.S_ISREG(st.st_mode)):
-        raise UnsafeWriteError(f"{path} exists and is not a {'folder' if folder else 'regular file'}; "
-                               "choose another path")
+        raise UnsafeWriteError(
+            f"{path} exists and is not a {'folder' if folder else 'regular file'}; choose another path"
+        )
     _refuse_shipped(path)
     return path
 
@@ -237,7 +261,7 @@ def append_text(path, text: str) -> None:
             raise UnsafeWriteError(f"{path} is not a regular file; ctxctrl appends only to regular files")
         data = text.encode("utf-8")
         while data:
-            data = data[os.write(fd, data):]
+            data = data[os.write(fd, data) :]
     finally:
         os.close(fd)
 
@@ -257,8 +281,7 @@ def open_regular(path, follow: bool = False) -> int:
         raise
     if not stat.S_ISREG(os.fstat(fd).st_mode):
         os.close(fd)
-        raise BadFileError(f"{path} is not a regular file (a FIFO, a device or a folder); only regular "
-                           "files are read")
+        raise BadFileError(f"{path} is not a regular file (a FIFO, a device or a folder); only regular files are read")
     return fd
 
 

@@ -22,6 +22,7 @@ Choices (see docs/baselines.md):
   since 1000 sequential samples of tiny tensor ops are dominated by per-op overhead). Both give the same
   gradient; the optimiser loop is shared.
 """
+
 from __future__ import annotations
 
 import functools
@@ -41,8 +42,9 @@ BACKENDS = ("casadi", "torch")  #: how the gradient of the output MSE is compute
 PUBLISHED_FRESH_RMSE = "identification fresh RMSE"  #: key of a class's published figure this is compared with
 
 
-def excitation_inputs(n_plants: int, n_samples: int = 1000, seed: int | None = None, input_range=None,
-                      hold_range=(1, 10), plant=None) -> np.ndarray:
+def excitation_inputs(
+    n_plants: int, n_samples: int = 1000, seed: int | None = None, input_range=None, hold_range=(1, 10), plant=None
+) -> np.ndarray:
     """Random-step excitation ``(n_plants, n_samples, n_u)`` of a plant class (paper footnote 3).
 
     Each input of each plant independently holds a level uniform in its range (``input_range``: one
@@ -57,8 +59,10 @@ def excitation_inputs(n_plants: int, n_samples: int = 1000, seed: int | None = N
     for j, (lo, hi) in enumerate(ranges):
         s = plant.inputs[j]
         if not (s.low <= lo <= hi <= s.high):
-            raise ValueError(f"input_range of {s.name} must be (low, high) inside [{s.low:g}, {s.high:g}] {s.unit} "
-                             f"with low <= high; got {(lo, hi)}")
+            raise ValueError(
+                f"input_range of {s.name} must be (low, high) inside [{s.low:g}, {s.high:g}] {s.unit} "
+                f"with low <= high; got {(lo, hi)}"
+            )
     hlo, hhi = hold_range
     if not (1 <= hlo <= hhi) or int(hlo) != hlo or int(hhi) != hhi:
         raise ValueError(f"hold_range must be whole samples (low, high) with 1 <= low <= high; got {hold_range}")
@@ -70,7 +74,7 @@ def excitation_inputs(n_plants: int, n_samples: int = 1000, seed: int | None = N
             k = 0
             while k < n_samples:
                 hold = int(rng.integers(int(hlo), int(hhi) + 1))
-                u[b, k:k + hold, j] = rng.uniform(lo, hi)
+                u[b, k : k + hold, j] = rng.uniform(lo, hi)
                 k += hold
     return u
 
@@ -85,7 +89,7 @@ def _casadi_loss_grad(plant, n_samples: int):
     x0, u = ca.SX.sym("x0", plant.n_states), ca.SX.sym("U", plant.n_inputs, n_samples)
     theta, y = ca.SX.sym("theta", plant.n_constants), ca.SX.sym("y", n_samples)
     sim = step.mapaccum("simulate", n_samples - 1)
-    xs = sim(x0, u[:, :n_samples - 1], ca.repmat(theta, 1, n_samples - 1))  # x_1 .. x_{N-1}
+    xs = sim(x0, u[:, : n_samples - 1], ca.repmat(theta, 1, n_samples - 1))  # x_1 .. x_{N-1}
     y_hat = ca.horzcat(x0[out], xs[out, :]).T
     mse = ca.sumsqr(y - y_hat) / n_samples
     return ca.Function("output_mse", [x0, u, theta, y], [mse, ca.gradient(mse, theta)]).expand()
@@ -129,17 +133,17 @@ def _predict(identified: PlantBatch, u: np.ndarray, initial) -> np.ndarray:
 class IdentificationResult:
     """Constants identified for a batch of plants, with the fit history and fresh-data errors."""
 
-    true: PlantBatch            #: the plants experimented on (their true constants)
-    identified: PlantBatch      #: the identified constants, one row per plant
-    loss_history: np.ndarray    #: (steps + 1, B) training output MSE (output unit²) before each step (NaN once stopped)
-    steps: np.ndarray           #: (B,) gradient steps taken per plant
-    train_mse: np.ndarray       #: (B,) final training output MSE (output unit²)
-    fresh_rmse: np.ndarray      #: (B,) output RMSE on fresh data, measured as the data were (noise incl.)
+    true: PlantBatch  #: the plants experimented on (their true constants)
+    identified: PlantBatch  #: the identified constants, one row per plant
+    loss_history: np.ndarray  #: (steps + 1, B) training output MSE (output unit²) before each step (NaN once stopped)
+    steps: np.ndarray  #: (B,) gradient steps taken per plant
+    train_mse: np.ndarray  #: (B,) final training output MSE (output unit²)
+    fresh_rmse: np.ndarray  #: (B,) output RMSE on fresh data, measured as the data were (noise incl.)
     fresh_rmse_noise_free: np.ndarray  #: (B,) RMSE of the identified vs the true noise-free output
-    nominal_fresh_rmse: np.ndarray     #: (B,) the same noise-free RMSE of the nominal model (no fit)
+    nominal_fresh_rmse: np.ndarray  #: (B,) the same noise-free RMSE of the nominal model (no fit)
     fresh_time_s: np.ndarray = field(repr=False)  #: (N,) time [s] of the fresh record
-    fresh_y: np.ndarray = field(repr=False)       #: (B, N) measured fresh output
-    fresh_y_hat: np.ndarray = field(repr=False)   #: (B, N) predicted fresh output
+    fresh_y: np.ndarray = field(repr=False)  #: (B, N) measured fresh output
+    fresh_y_hat: np.ndarray = field(repr=False)  #: (B, N) predicted fresh output
     settings: dict = field(default_factory=dict)  #: the recipe that produced it
 
     @property
@@ -150,7 +154,7 @@ class IdentificationResult:
     @property
     def pooled_fresh_rmse(self) -> float:
         """Output RMSE on the fresh data pooled over all plants (the paper's 0.7479 % statistic)."""
-        return float(np.sqrt(np.mean(self.fresh_rmse ** 2)))
+        return float(np.sqrt(np.mean(self.fresh_rmse**2)))
 
     def to_frame(self):
         """One row per plant: steps, training MSE, fresh RMSEs, largest and mean |parameter error| [%]."""
@@ -158,27 +162,31 @@ class IdentificationResult:
 
         err = np.abs(self.parameter_error) * 100
         u = self.true.plant.output.unit
-        return pd.DataFrame({
-            "plant": np.arange(len(self.steps)),
-            "gradient steps": self.steps,
-            f"train MSE [{u}²]": self.train_mse,
-            f"fresh RMSE [{u}]": self.fresh_rmse,
-            f"fresh RMSE noise-free [{u}]": self.fresh_rmse_noise_free,
-            f"nominal model fresh RMSE noise-free [{u}]": self.nominal_fresh_rmse,
-            "max |parameter error| [%]": err.max(axis=1),
-            "mean |parameter error| [%]": err.mean(axis=1),
-        })
+        return pd.DataFrame(
+            {
+                "plant": np.arange(len(self.steps)),
+                "gradient steps": self.steps,
+                f"train MSE [{u}²]": self.train_mse,
+                f"fresh RMSE [{u}]": self.fresh_rmse,
+                f"fresh RMSE noise-free [{u}]": self.fresh_rmse_noise_free,
+                f"nominal model fresh RMSE noise-free [{u}]": self.nominal_fresh_rmse,
+                "max |parameter error| [%]": err.max(axis=1),
+                "mean |parameter error| [%]": err.mean(axis=1),
+            }
+        )
 
     def parameter_frame(self):
         """One row per constant: true perturbation and error after identification, mean over plants [%]."""
         import pandas as pd
 
-        return pd.DataFrame({
-            "constant": self.true.plant.constant_names,
-            "unit": [c.unit for c in self.true.plant.constants],
-            "mean |true deviation from nominal| [%]": np.abs(self.true.relative_deviation()).mean(0) * 100,
-            "mean |identification error| [%]": np.abs(self.parameter_error).mean(0) * 100,
-        })
+        return pd.DataFrame(
+            {
+                "constant": self.true.plant.constant_names,
+                "unit": [c.unit for c in self.true.plant.constants],
+                "mean |true deviation from nominal| [%]": np.abs(self.true.relative_deviation()).mean(0) * 100,
+                "mean |identification error| [%]": np.abs(self.parameter_error).mean(0) * 100,
+            }
+        )
 
     def summary(self) -> dict:
         """Scalars for a report: pooled fresh RMSE (noisy and noise-free), steps, parameter errors."""
@@ -191,8 +199,8 @@ class IdentificationResult:
             out[f"paper fresh RMSE [{u}]"] = self.true.plant.published[PUBLISHED_FRESH_RMSE]
         return {
             **out,
-            f"fresh RMSE noise-free pooled [{u}]": float(np.sqrt(np.mean(self.fresh_rmse_noise_free ** 2))),
-            f"nominal model fresh RMSE noise-free pooled [{u}]": float(np.sqrt(np.mean(self.nominal_fresh_rmse ** 2))),
+            f"fresh RMSE noise-free pooled [{u}]": float(np.sqrt(np.mean(self.fresh_rmse_noise_free**2))),
+            f"nominal model fresh RMSE noise-free pooled [{u}]": float(np.sqrt(np.mean(self.nominal_fresh_rmse**2))),
             "mean gradient steps": float(np.mean(self.steps)),
             "mean |parameter error| [%]": float(np.mean(np.abs(self.parameter_error)) * 100),
             "mean |true deviation| [%]": float(np.mean(np.abs(self.true.relative_deviation())) * 100),
@@ -205,24 +213,46 @@ class IdentificationResult:
 
         fig = go.Figure()
         t = self.fresh_time_s
-        for label, data, color in (("observed y", self.fresh_y, "0,0,0"), ("predicted ŷ", self.fresh_y_hat, "214,39,40")):
+        for label, data, color in (
+            ("observed y", self.fresh_y, "0,0,0"),
+            ("predicted ŷ", self.fresh_y_hat, "214,39,40"),
+        ):
             mean, std = data.mean(0), data.std(0)
-            fig.add_scatter(x=np.concatenate([t, t[::-1]]), y=np.concatenate([mean + std, (mean - std)[::-1]]),
-                            fill="toself", fillcolor=f"rgba({color},0.15)", line=dict(width=0),
-                            name=f"{label} ± std", hoverinfo="skip")
+            fig.add_scatter(
+                x=np.concatenate([t, t[::-1]]),
+                y=np.concatenate([mean + std, (mean - std)[::-1]]),
+                fill="toself",
+                fillcolor=f"rgba({color},0.15)",
+                line=dict(width=0),
+                name=f"{label} ± std",
+                hoverinfo="skip",
+            )
             fig.add_scatter(x=t, y=mean, name=f"{label} mean", line=dict(color=f"rgb({color})"))
         cls = self.true.plant
         paper = cls.published.get(PUBLISHED_FRESH_RMSE)
-        fig.update_layout(title=f"identification, fresh data: pooled RMSE {self.pooled_fresh_rmse:.4g} "
-                                f"{cls.output.unit}" + ("" if paper is None else f" (paper {paper})"),
-                          xaxis_title="time [s]", yaxis_title=cls.output.column)
+        fig.update_layout(
+            title=f"identification, fresh data: pooled RMSE {self.pooled_fresh_rmse:.4g} "
+            f"{cls.output.unit}" + ("" if paper is None else f" (paper {paper})"),
+            xaxis_title="time [s]",
+            yaxis_title=cls.output.column,
+        )
         return fig
 
 
-def identify(plants: PlantBatch, *, seed: int | None = 0, n_samples: int = 1000, max_steps: int = 100,
-             tolerance: float = 1e-4, learning_rate: float = 0.02, noise: Noise | None = None,
-             input_range=None, hold_range=(1, 10), backend: str = "casadi",
-             progress: Callable[[int, int], None] | None = None) -> IdentificationResult:
+def identify(
+    plants: PlantBatch,
+    *,
+    seed: int | None = 0,
+    n_samples: int = 1000,
+    max_steps: int = 100,
+    tolerance: float = 1e-4,
+    learning_rate: float = 0.02,
+    noise: Noise | None = None,
+    input_range=None,
+    hold_range=(1, 10),
+    backend: str = "casadi",
+    progress: Callable[[int, int], None] | None = None,
+) -> IdentificationResult:
     """Identify the constants of each plant from its own open-loop experiment.
 
     Parameters
@@ -266,8 +296,11 @@ def identify(plants: PlantBatch, *, seed: int | None = 0, n_samples: int = 1000,
     noise = cls.noise if noise is None else noise
     nominal = cls.nominal
     # each constant moves in proportion to its prior range (all equal: plain Adam on delta)
-    reach = cls.perturbation_levels / cls.perturbation_levels.max() if cls.perturbation_levels.max() > 0 \
+    reach = (
+        cls.perturbation_levels / cls.perturbation_levels.max()
+        if cls.perturbation_levels.max() > 0
         else np.ones(cls.n_constants)
+    )
     n = len(plants)
     initial = cls.initial_conditions(n)
     seeds = np.random.SeedSequence(seed).generate_state(4)
@@ -300,8 +333,8 @@ def identify(plants: PlantBatch, *, seed: int | None = 0, n_samples: int = 1000,
         lr = learning_rate * 0.5 * (1 + np.cos(np.pi * it / max_steps))
         t = it + 1
         m[keep] = beta1 * m[keep] + (1 - beta1) * grad
-        v[keep] = beta2 * v[keep] + (1 - beta2) * grad ** 2
-        m_hat, v_hat = m[keep] / (1 - beta1 ** t), v[keep] / (1 - beta2 ** t)
+        v[keep] = beta2 * v[keep] + (1 - beta2) * grad**2
+        m_hat, v_hat = m[keep] / (1 - beta1**t), v[keep] / (1 - beta2**t)
         delta[keep] -= lr * reach * m_hat / (np.sqrt(v_hat) + eps)
         delta[keep] = np.maximum(delta[keep], -0.5)  # constants keep their sign (PlantBatch requires it)
         steps[keep] += 1
@@ -316,13 +349,34 @@ def identify(plants: PlantBatch, *, seed: int | None = 0, n_samples: int = 1000,
     y_nominal = _predict(cls.nominal_plant(n), u_fresh, initial)
     rms = lambda a, b: np.sqrt(np.mean((a - b) ** 2, axis=1))  # noqa: E731
     return IdentificationResult(
-        true=plants, identified=identified, loss_history=history[:it + 1], steps=steps, train_mse=loss,
-        fresh_rmse=rms(fresh.y, y_hat), fresh_rmse_noise_free=rms(y_true, y_hat),
-        nominal_fresh_rmse=rms(y_true, y_nominal), fresh_time_s=fresh.time_s, fresh_y=fresh.y,
+        true=plants,
+        identified=identified,
+        loss_history=history[: it + 1],
+        steps=steps,
+        train_mse=loss,
+        fresh_rmse=rms(fresh.y, y_hat),
+        fresh_rmse_noise_free=rms(y_true, y_hat),
+        nominal_fresh_rmse=rms(y_true, y_nominal),
+        fresh_time_s=fresh.time_s,
+        fresh_y=fresh.y,
         fresh_y_hat=y_hat,
-        settings=dict(seed=seed, n_samples=n_samples, max_steps=max_steps, tolerance=tolerance,
-                      learning_rate=learning_rate, process_var=noise.process_var,
-                      measurement_var=noise.measurement_var,
-                      input_range=[list(r) for r in (cls.excitation if input_range is None else
-                                                     np.array(input_range, dtype=float).reshape(-1, 2).tolist())],
-                      hold_range=list(hold_range), backend=backend))
+        settings=dict(
+            seed=seed,
+            n_samples=n_samples,
+            max_steps=max_steps,
+            tolerance=tolerance,
+            learning_rate=learning_rate,
+            process_var=noise.process_var,
+            measurement_var=noise.measurement_var,
+            input_range=[
+                list(r)
+                for r in (
+                    cls.excitation
+                    if input_range is None
+                    else np.array(input_range, dtype=float).reshape(-1, 2).tolist()
+                )
+            ],
+            hold_range=list(hold_range),
+            backend=backend,
+        ),
+    )

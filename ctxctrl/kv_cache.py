@@ -6,6 +6,7 @@ exportable); :func:`cached_attention` and its hand-written backward (:class:`_Ca
 back-propagate through the buffers without copying them. :func:`compiled_kernels` fuses the two kernels with
 inductor. :mod:`ctxctrl.model` builds the Transformer on top of this module.
 """
+
 from __future__ import annotations
 
 import functools
@@ -16,8 +17,17 @@ import torch
 
 from .settings import check_int
 
-__all__ = ["alibi_slopes", "KVCache", "cached_attention", "cached_attention_backward", "AttentionKernels",
-           "EAGER_KERNELS", "compiled_kernels", "fallback_notice", "KERNEL_RECOMPILE_LIMIT"]
+__all__ = [
+    "alibi_slopes",
+    "KVCache",
+    "cached_attention",
+    "cached_attention_backward",
+    "AttentionKernels",
+    "EAGER_KERNELS",
+    "compiled_kernels",
+    "fallback_notice",
+    "KERNEL_RECOMPILE_LIMIT",
+]
 
 
 def alibi_slopes(n_head: int) -> torch.Tensor:
@@ -38,8 +48,15 @@ class KVCache:
     the episode kept until the backward pass: ``slots >= episode length``.
     """
 
-    def __init__(self, keys: torch.Tensor, values: torch.Tensor, n_ctx: int, slopes: torch.Tensor,
-                 fixed_shape: bool = False, functional: bool = False):
+    def __init__(
+        self,
+        keys: torch.Tensor,
+        values: torch.Tensor,
+        n_ctx: int,
+        slopes: torch.Tensor,
+        fixed_shape: bool = False,
+        functional: bool = False,
+    ):
         """A cache over existing buffers ``keys, values (L, B, H, S, hd)``, before its next sample (see
         :meth:`empty` for a new one); ``slopes (H,)`` are the heads' ALiBi slopes."""
         slots = keys.shape[3]
@@ -59,8 +76,17 @@ class KVCache:
         self.kernels = EAGER_KERNELS  # the attention kernels (ContextualControllerModel.start may fuse them)
 
     @classmethod
-    def empty(cls, n_layer: int, batch: int, n_head: int, head_dim: int, slots: int, n_ctx: int,
-              slopes: torch.Tensor, fixed_shape: bool = False) -> "KVCache":
+    def empty(
+        cls,
+        n_layer: int,
+        batch: int,
+        n_head: int,
+        head_dim: int,
+        slots: int,
+        n_ctx: int,
+        slopes: torch.Tensor,
+        fixed_shape: bool = False,
+    ) -> "KVCache":
         """Zero buffers of ``slots`` samples per layer, before the first sample."""
         check_int("slots", slots)
         keys = torch.zeros((n_layer, batch, n_head, slots, head_dim), dtype=slopes.dtype, device=slopes.device)
@@ -85,18 +111,20 @@ class KVCache:
         self.slot = torch.as_tensor(self.t % self.slots, device=self.slot_index.device).reshape(1)  # (1,)
 
     def attend(self, layer: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        """Store this sample's ``k, v (B, H, hd)`` in ``layer``'s slot, attend with ``q (B, H, hd)`` -> ``(B, H, hd)``."""
+        """Store this sample's ``k, v (B, H, hd)`` in ``layer``'s slot, attend with ``q (B, H, hd)`` ->
+        ``(B, H, hd)``."""
         if torch.is_grad_enabled() and (q.requires_grad or k.requires_grad or v.requires_grad):
             return _CachedAttention.apply(q, k, v, self, layer)
         if self.functional:  # a functional write: exporters see a pure graph (no in-place write into a view)
             at = torch.full((1,), layer, dtype=torch.long, device=self.keys.device)
             self.keys = self.keys.index_copy(0, at, self.keys[layer].index_copy(2, self.slot, k[:, :, None])[None])
-            self.values = self.values.index_copy(0, at, self.values[layer].index_copy(2, self.slot, v[:, :, None])[None])
+            self.values = self.values.index_copy(
+                0, at, self.values[layer].index_copy(2, self.slot, v[:, :, None])[None]
+            )
         else:
             self.write(layer, k, v)
         w = self.window
-        return self.kernels.forward(q, self.keys[layer, :, :, w], self.values[layer, :, :, w], self.bias,
-                                    self.scale)[0]
+        return self.kernels.forward(q, self.keys[layer, :, :, w], self.values[layer, :, :, w], self.bias, self.scale)[0]
 
     def write(self, layer: int, k: torch.Tensor, v: torch.Tensor) -> None:
         """``k, v (B, H, hd)`` into ``layer``'s slot of this sample, in place."""
@@ -131,8 +159,9 @@ class _CachedAttention(torch.autograd.Function):
     def forward(ctx, q, k, v, cache: KVCache, layer: int):
         w = cache.window
         cache.write(layer, k, v)
-        y, p = cache.kernels.forward(q, cache.keys[layer, :, :, w], cache.values[layer, :, :, w], cache.bias,
-                                     cache.scale)
+        y, p = cache.kernels.forward(
+            q, cache.keys[layer, :, :, w], cache.values[layer, :, :, w], cache.bias, cache.scale
+        )
         ctx.save_for_backward(q, p)
         ctx.cache, ctx.layer, ctx.slot, ctx.t, ctx.window = cache, layer, cache.slot, cache.t, w
         return y
@@ -142,8 +171,10 @@ class _CachedAttention(torch.autograd.Function):
         q, p = ctx.saved_tensors
         cache, layer, slot = ctx.cache, ctx.layer, ctx.slot
         if cache.wrapped:
-            raise RuntimeError(f"the KV cache of {cache.slots} slots wrapped around, overwriting samples this "
-                               "backward pass needs: start the state with slots >= the episode length")
+            raise RuntimeError(
+                f"the KV cache of {cache.slots} slots wrapped around, overwriting samples this "
+                "backward pass needs: start the state with slots >= the episode length"
+            )
         if cache.key_grads is None:
             cache.key_grads, cache.value_grads = torch.zeros_like(cache.keys), torch.zeros_like(cache.values)
         w = ctx.window
@@ -155,8 +186,10 @@ class _CachedAttention(torch.autograd.Function):
             cache.value_grads[layer].zero_()
         cache.backward_t[layer] = ctx.t
         dq = cache.kernels.backward(q, p, dy, keys, values, key_grads, value_grads, cache.scale)
-        own = (cache.key_grads[layer].index_select(2, slot)[:, :, 0],  # this sample's complete gradients
-               cache.value_grads[layer].index_select(2, slot)[:, :, 0])
+        own = (
+            cache.key_grads[layer].index_select(2, slot)[:, :, 0],  # this sample's complete gradients
+            cache.value_grads[layer].index_select(2, slot)[:, :, 0],
+        )
         return dq, *own, None, None
 
 

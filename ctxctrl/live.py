@@ -4,6 +4,7 @@
 size and line length, garbled or cut lines skipped) and keeps the last ``max_samples`` samples;
 :func:`serve_figure` draws PV and SP, the MVs, and marks manual samples, holds and fallbacks.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -31,11 +32,19 @@ def read_serve_log(path, max_samples: int = 5000) -> tuple[pd.DataFrame, list[di
             continue
         mv = rec.get("mv") if isinstance(rec.get("mv"), list) else None
         read = rec.get("mv_read") if isinstance(rec.get("mv_read"), list) else []
-        row = {"k": _number(rec.get("k")), "time": _number(rec.get("time")), "PV": _number(rec.get("pv")),
-               "SP": _number(rec.get("sp")), "mode": str(rec.get("mode", ""))[:20],
-               "status": str(rec.get("status", ""))[:200], "fallback": rec.get("fallback") is True,
-               "held": mv is None, "step_time_s": _number(rec.get("step_time_s")),
-               "latency_s": _number(rec.get("latency_s")), "overrun": _number(rec.get("overrun", 0))}
+        row = {
+            "k": _number(rec.get("k")),
+            "time": _number(rec.get("time")),
+            "PV": _number(rec.get("pv")),
+            "SP": _number(rec.get("sp")),
+            "mode": str(rec.get("mode", ""))[:20],
+            "status": str(rec.get("status", ""))[:200],
+            "fallback": rec.get("fallback") is True,
+            "held": mv is None,
+            "step_time_s": _number(rec.get("step_time_s")),
+            "latency_s": _number(rec.get("latency_s")),
+            "overrun": _number(rec.get("overrun", 0)),
+        }
         for i, v in enumerate(read[:8]):
             row[f"MV {i} read"] = _number(v)
             row[f"MV {i}"] = _number(mv[i]) if mv and i < len(mv) else np.nan
@@ -65,13 +74,28 @@ def serve_figure(frame: pd.DataFrame, plant=None):
     for i, s in enumerate(cls.inputs):
         if f"MV {i} read" in frame:
             fig.add_trace(go.Scatter(x=x, y=frame[f"MV {i}"], name=f"{s.name} written [{s.unit}]", mode="lines"), 2, 1)
-            fig.add_trace(go.Scatter(x=x, y=frame[f"MV {i} read"], name=f"{s.name} read", mode="lines",
-                                     line=dict(dash="dot")), 2, 1)
-    for flag, colour, label in ((frame["mode"] == "manual", "grey", "manual"), (frame["fallback"], "red", "fallback"),
-                                (frame["held"] & (frame["mode"] != "manual") & ~frame["fallback"], "orange", "hold")):
+            fig.add_trace(
+                go.Scatter(x=x, y=frame[f"MV {i} read"], name=f"{s.name} read", mode="lines", line=dict(dash="dot")),
+                2,
+                1,
+            )
+    for flag, colour, label in (
+        (frame["mode"] == "manual", "grey", "manual"),
+        (frame["fallback"], "red", "fallback"),
+        (frame["held"] & (frame["mode"] != "manual") & ~frame["fallback"], "orange", "hold"),
+    ):
         marked = frame[flag.astype(bool)]
         if len(marked):
-            fig.add_trace(go.Scatter(x=marked["time"], y=marked["PV"], name=label, mode="markers",
-                                     marker=dict(color=colour, size=6, symbol="x")), 1, 1)
+            fig.add_trace(
+                go.Scatter(
+                    x=marked["time"],
+                    y=marked["PV"],
+                    name=label,
+                    mode="markers",
+                    marker=dict(color=colour, size=6, symbol="x"),
+                ),
+                1,
+                1,
+            )
     fig.update_layout(height=520, legend=dict(orientation="h"))
     return fig

@@ -19,11 +19,13 @@ training) and training learns the correction.
 Positions are encoded by ALiBi (a per-head attention penalty linear in the distance between samples) over a
 window of the last ``n_ctx`` samples. Past ``n_ctx`` samples the window slides: the controller keeps
 working indefinitely, each layer attending to its most recent ``n_ctx`` positions (so the output depends on
-at most the last ``n_layer * (n_ctx - 1) + 1`` tokens), exactly as a full recompute with the same window. Two computation paths give the same numbers:
+at most the last ``n_layer * (n_ctx - 1) + 1`` tokens), exactly as a full recompute with the same window. Two
+computation paths give the same numbers:
 :meth:`ContextualTransformer.forward` over a whole sequence (teacher forcing, tests) and
 :meth:`ContextualTransformer.step` with the fixed-shape :class:`KVCache` (closed-loop rollouts, deployment,
 compiled and exported steps).
 """
+
 from __future__ import annotations
 
 import math
@@ -37,8 +39,14 @@ from . import plants as _plants
 from .kv_cache import EAGER_KERNELS, AttentionKernels, KVCache, alibi_slopes
 from .settings import MAX_MODEL_PARAMETERS, MAX_SIZE, check_int, check_number, from_plain_dict
 
-__all__ = ["ControllerConfig", "ContextualTransformer", "PIDLayer", "ContextualControllerModel", "DeployableStep",
-           "PID_STATE"]
+__all__ = [
+    "ControllerConfig",
+    "ContextualTransformer",
+    "PIDLayer",
+    "ContextualControllerModel",
+    "DeployableStep",
+    "PID_STATE",
+]
 
 
 class CausalSelfAttention(nn.Module):
@@ -116,19 +124,19 @@ class ControllerConfig:
     (:class:`~ctxctrl.plants.ControllerDefaults`); every per-input tuple has one entry per input of the class.
     """
 
-    n_layer: int = 8            #: Transformer blocks (paper: 8)
-    n_head: int = 4             #: attention heads per block (paper: 4)
-    n_embd: int = 32            #: width of the residual stream (paper: 32)
-    d_mlp: int = 128            #: hidden width of each MLP (paper: 128)
-    n_ctx: int = 100            #: attention window in samples (paper: context 100 = one episode)
+    n_layer: int = 8  #: Transformer blocks (paper: 8)
+    n_head: int = 4  #: attention heads per block (paper: 4)
+    n_embd: int = 32  #: width of the residual stream (paper: 32)
+    d_mlp: int = 128  #: hidden width of each MLP (paper: 128)
+    n_ctx: int = 100  #: attention window in samples (paper: context 100 = one episode)
     plant: str = _plants.DEFAULT  #: the plant class it controls: its signals size the token and the head
     e_scale: float | None = None  #: tracking error [output unit] that maps to 1.0 in the token and the PID skip
     u_nominal: tuple | None = None  #: input that maps to 0 in the token (default: the class's nominal rest)
-    u_scale: tuple | None = None    #: input change per unit of the PID layer's output, per input
+    u_scale: tuple | None = None  #: input change per unit of the PID layer's output, per input
     kp_init: tuple | None = None  #: initial proportional gain per input (normalised units)
     ki_init: tuple | None = None  #: initial integral gain per input and sample (normalised units)
     kd_init: tuple | None = None  #: initial derivative gain per input (default the class's, else 0)
-    bumpless: bool = True       #: proportional term from the output at rest, o_k - o_rest(u_{-1}): switched on
+    bumpless: bool = True  #: proportional term from the output at rest, o_k - o_rest(u_{-1}): switched on
     #: at rest, the loop stays at rest (False: o_k itself, the controllers of checkpoint version 2, which moved
     #: the plant at switch-on with zero error)
 
@@ -146,13 +154,20 @@ class ControllerConfig:
         if not (isinstance(self.e_scale, (int, float)) and not isinstance(self.e_scale, bool) and self.e_scale > 0):
             raise ValueError(f"model.e_scale must be > 0 {cls.output.unit}; got {self.e_scale!r}")
         self.e_scale = float(self.e_scale)
-        fill = {"u_nominal": tuple(cls.u0), "u_scale": defaults.u_scale, "kp_init": defaults.kp_init,
-                "ki_init": defaults.ki_init, "kd_init": defaults.kd_init or (0.0,) * cls.n_inputs}
+        fill = {
+            "u_nominal": tuple(cls.u0),
+            "u_scale": defaults.u_scale,
+            "kp_init": defaults.kp_init,
+            "ki_init": defaults.ki_init,
+            "kd_init": defaults.kd_init or (0.0,) * cls.n_inputs,
+        }
         for f, default in fill.items():
             v = tuple(float(x) for x in (default if getattr(self, f) is None else getattr(self, f)))
             if len(v) != cls.n_inputs or not all(math.isfinite(x) for x in v):
-                raise ValueError(f"model.{f} must be {cls.n_inputs} finite numbers ({', '.join(cls.input_names)}); "
-                                 f"got {getattr(self, f)!r}")
+                raise ValueError(
+                    f"model.{f} must be {cls.n_inputs} finite numbers ({', '.join(cls.input_names)}); "
+                    f"got {getattr(self, f)!r}"
+                )
             setattr(self, f, v)
         if min(self.u_scale) <= 0:
             raise ValueError(f"model.u_scale must be positive; got {self.u_scale}")
@@ -188,8 +203,10 @@ class ControllerConfig:
         n_layer, n_embd, d_mlp = config.n_layer, config.n_embd, config.d_mlp
         weights = n_layer * (4 * n_embd * n_embd + 2 * n_embd * d_mlp)
         if weights > MAX_MODEL_PARAMETERS:
-            raise ValueError(f"{what}: n_layer={n_layer}, n_embd={n_embd}, d_mlp={d_mlp} make about {weights:.3g} "
-                             f"weights; at most {MAX_MODEL_PARAMETERS:.3g} are allowed")
+            raise ValueError(
+                f"{what}: n_layer={n_layer}, n_embd={n_embd}, d_mlp={d_mlp} make about {weights:.3g} "
+                f"weights; at most {MAX_MODEL_PARAMETERS:.3g} are allowed"
+            )
         return config
 
 
@@ -226,8 +243,9 @@ class ContextualTransformer(nn.Module):
     def new_cache(self, batch: int, slots: int | None = None, fixed_shape: bool = False) -> KVCache:
         """Empty KV cache for ``batch`` sequences (``slots`` default ``n_ctx``), filled by :meth:`step`."""
         c = self.config
-        return KVCache.empty(c.n_layer, batch, c.n_head, c.n_embd // c.n_head, slots or c.n_ctx, c.n_ctx,
-                             self.slopes(), fixed_shape)
+        return KVCache.empty(
+            c.n_layer, batch, c.n_head, c.n_embd // c.n_head, slots or c.n_ctx, c.n_ctx, self.slopes(), fixed_shape
+        )
 
     def slopes(self) -> torch.Tensor:
         """The heads' ALiBi slopes ``(H,)`` in the model's dtype."""
@@ -272,13 +290,15 @@ class PIDLayer(nn.Module):
         self.kd = nn.Parameter(torch.tensor(config.kd_init))
 
     def forward(self, o: torch.Tensor, e: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:
-        """Whole sequence ``o (B, T, n_u)``, ``ẽ (B, T, 1)``, ``c (B, n_u)`` -> ``Δu (B, T, n_u)``; no derivative kick at k=0."""
+        """Whole sequence ``o (B, T, n_u)``, ``ẽ (B, T, 1)``, ``c (B, n_u)`` -> ``Δu (B, T, n_u)``; no derivative
+        kick at k=0."""
         prev = torch.cat((o[:, :1], o[:, :-1]), dim=1)
         return self.kp * (o - origin[:, None]) + self.ki * e.cumsum(dim=1) + self.kd * (o - prev)
 
     def step(self, o: torch.Tensor, e: torch.Tensor, state: dict) -> torch.Tensor:
         """One sample ``o (B, n_u)``, ``ẽ (B, 1)`` -> ``Δu (B, n_u)``; ``state`` holds the error sum ``(B, 1)``, the
-        previous output ``(B, n_u)`` (NaN before the first sample: no derivative kick) and ``c`` as ``origin (B, n_u)``."""
+        previous output ``(B, n_u)`` (NaN before the first sample: no derivative kick) and ``c`` as
+        ``origin (B, n_u)``."""
         prev = torch.where(state["prev"].isnan(), o, state["prev"])
         state["sum"] = state["sum"] + e
         state["prev"] = o
@@ -311,21 +331,31 @@ class ContextualControllerModel(nn.Module):
         return self.transformer(self.tokens(torch.zeros_like(u_init[:, :1]), u_init[:, None]))[:, 0]
 
     def forward(self, e: torch.Tensor, u_prev: torch.Tensor, u_init: torch.Tensor) -> torch.Tensor:
-        """Teacher-forced: errors ``e (B, T)``, previous inputs ``u_prev (B, T, n_u)``, ``u_{-1} (B, n_u)`` -> ``u (B, T, n_u)``."""
+        """Teacher-forced: errors ``e (B, T)``, previous inputs ``u_prev (B, T, n_u)``, ``u_{-1} (B, n_u)`` ->
+        ``u (B, T, n_u)``."""
         tokens = self.tokens(e, u_prev)
         o = self.transformer(tokens)
         return u_init[:, None] + self.u_scale * self.pid(o, tokens[..., :1], self.origin(u_init))
 
-    def start(self, u_init: torch.Tensor, slots: int | None = None, fixed_shape: bool = False,
-              kernels: AttentionKernels = EAGER_KERNELS) -> dict:
+    def start(
+        self,
+        u_init: torch.Tensor,
+        slots: int | None = None,
+        fixed_shape: bool = False,
+        kernels: AttentionKernels = EAGER_KERNELS,
+    ) -> dict:
         """Incremental state (KV cache, PID sums) for a batch starting from ``u_{-1} = u_init (B, n_u)``.
 
         ``slots``: KV-cache length, default ``n_ctx``; training needs one slot per sample of the episode.
         ``fixed_shape``: every step has the same shapes (compilable: ``ContextualController(compile=True)``).
-        ``kernels``: the attention kernels the cache calls (:func:`~ctxctrl.kv_cache.compiled_kernels` for the fused ones).
+        ``kernels``: the attention kernels the cache calls (:func:`~ctxctrl.kv_cache.compiled_kernels` for the fused
+        ones).
         """
-        pid = {"sum": torch.zeros_like(u_init[:, :1]), "prev": torch.full_like(u_init, float("nan")),
-               "origin": self.origin(u_init)}
+        pid = {
+            "sum": torch.zeros_like(u_init[:, :1]),
+            "prev": torch.full_like(u_init, float("nan")),
+            "origin": self.origin(u_init),
+        }
         cache = self.transformer.new_cache(u_init.shape[0], slots, fixed_shape)
         cache.kernels = kernels
         return {"cache": cache, "pid": pid, "u_init": u_init}
@@ -366,8 +396,9 @@ class DeployableStep(nn.Module):
     def forward(self, e, u_prev, u_init, keys, values, pid_sum, pid_prev, pid_origin, t):
         if self.standalone:
             pid_origin = torch.where(pid_origin.isnan(), self.model.origin(u_init), pid_origin)
-        cache = KVCache(keys, values, self.model.config.n_ctx, self.model.transformer.slopes(), fixed_shape=True,
-                        functional=True)  # each step returns new buffers
+        cache = KVCache(
+            keys, values, self.model.config.n_ctx, self.model.transformer.slopes(), fixed_shape=True, functional=True
+        )  # each step returns new buffers
         cache.advance(t)
         pid = dict(zip(PID_STATE, (pid_sum, pid_prev, pid_origin)))
         u = self.model.step_advanced(e, u_prev, {"cache": cache, "pid": pid, "u_init": u_init})

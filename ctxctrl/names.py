@@ -7,15 +7,26 @@ every table, legend and widget shows (``"contextual"``, ``"PID"``, ``"NMPC oracl
 colours; this module asks the registry, for registry and display names alike. It also holds the NMPC's
 estimator suffixes (the NMPC and its kinds share them) and the colours of the reference and of y_d.
 """
+
 from __future__ import annotations
 
 from . import registry
 
-__all__ = ["REFERENCE_COLOR", "DESIRED_COLOR", "OTHER_COLORS", "NMPC_ESTIMATORS", "NMPC_DISPLAY_SUFFIXES",
-           "nmpc_display_name", "kind_labels", "display_name", "kind_of", "color"]
+__all__ = [
+    "REFERENCE_COLOR",
+    "DESIRED_COLOR",
+    "OTHER_COLORS",
+    "NMPC_ESTIMATORS",
+    "NMPC_DISPLAY_SUFFIXES",
+    "nmpc_display_name",
+    "kind_labels",
+    "display_name",
+    "kind_of",
+    "color",
+]
 
 REFERENCE_COLOR = "#000000"  #: the step reference r (dotted)
-DESIRED_COLOR = "#ff7f0e"    #: the reference model's output y_d = M r (dashed)
+DESIRED_COLOR = "#ff7f0e"  #: the reference model's output y_d = M r (dashed)
 OTHER_COLORS = ("#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f")  #: names of no registered kind
 
 #: Registry name suffix of an NMPC -> its ``state_estimate``.

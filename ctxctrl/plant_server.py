@@ -11,6 +11,7 @@ applies the MVs as they are through :func:`ctxctrl.simulate.loop_step` (saturati
 noise, the physical range) and publishes the new PV (plus measurement noise). Its plant is one member of
 the class: nominal, or sampled with ``--perturbation`` and ``--seed``; noise ``--noise`` × the class's.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -35,10 +36,15 @@ def tag_ids(plant, ns: int = 2) -> dict:
     """Node ids of the server's tags: ``pv``, ``sp``, ``mvs`` (list), ``mode``, ``status``, ``heartbeat``,
     ``fault`` (the ``[tags]`` of a ``loop.toml``, ``fault`` aside)."""
     plant = _plants.get(plant)
-    return {"pv": f"ns={ns};s=Loop.PV", "sp": f"ns={ns};s=Loop.SP",
-            "mvs": [f"ns={ns};s=Loop.MV.{name}" for name in plant.input_names],
-            "mode": f"ns={ns};s=Loop.Mode", "status": f"ns={ns};s=Loop.Status",
-            "heartbeat": f"ns={ns};s=Loop.Heartbeat", "fault": f"ns={ns};s=Sim.Fault"}
+    return {
+        "pv": f"ns={ns};s=Loop.PV",
+        "sp": f"ns={ns};s=Loop.SP",
+        "mvs": [f"ns={ns};s=Loop.MV.{name}" for name in plant.input_names],
+        "mode": f"ns={ns};s=Loop.Mode",
+        "status": f"ns={ns};s=Loop.Status",
+        "heartbeat": f"ns={ns};s=Loop.Heartbeat",
+        "fault": f"ns={ns};s=Sim.Fault",
+    }
 
 
 class PlantServer:
@@ -49,17 +55,27 @@ class PlantServer:
     at start; default the class's output at ``x0``).
     """
 
-    def __init__(self, plant="evaporator", *, seed=None, perturbation: float = 0.0, noise: float = 0.0,
-                 speed: float = 1.0, port: int = 4840, host: str = "127.0.0.1", lockstep: bool = False,
-                 setpoints=None, theta=None):
+    def __init__(
+        self,
+        plant="evaporator",
+        *,
+        seed=None,
+        perturbation: float = 0.0,
+        noise: float = 0.0,
+        speed: float = 1.0,
+        port: int = 4840,
+        host: str = "127.0.0.1",
+        lockstep: bool = False,
+        setpoints=None,
+        theta=None,
+    ):
         self.plant = _plants.get(plant)
         self.speed = check_number("speed", speed, 0, low_open=True)
         check_number("noise", noise, 0)
         self.port = check_int("port", port, 1, 65535)
         self.host, self.lockstep = host, lockstep
         if theta is None:
-            batch = (self.plant.nominal_plant(1) if not perturbation
-                     else self.plant.sample_plants(1, perturbation, seed))
+            batch = self.plant.nominal_plant(1) if not perturbation else self.plant.sample_plants(1, perturbation, seed)
             theta = batch.theta
         self.theta = torch.tensor(np.asarray(theta, dtype=float).reshape(1, -1))
         self.noise = self.plant.noise.scaled(noise)
@@ -106,7 +122,7 @@ class PlantServer:
     def _measure(self) -> float:
         y = float(self.x[0, self.plant.output_index])
         if self.noise.measurement_var > 0:
-            y += self.noise.measurement_var ** 0.5 * float(self.rng.standard_normal())
+            y += self.noise.measurement_var**0.5 * float(self.rng.standard_normal())
         return y
 
     async def _publish(self, y: float) -> None:
@@ -117,8 +133,12 @@ class PlantServer:
         status = ua.StatusCode(ua.StatusCodes.BadSensorFailure if fault == 2 else ua.StatusCodes.Good)
         now = datetime.now(timezone.utc)
         value = float("nan") if fault == 3 else y
-        await self.server.write_attribute_value(self.n_pv.nodeid, ua.DataValue(
-            ua.Variant(value, ua.VariantType.Double), StatusCode=status, SourceTimestamp=now, ServerTimestamp=now))
+        await self.server.write_attribute_value(
+            self.n_pv.nodeid,
+            ua.DataValue(
+                ua.Variant(value, ua.VariantType.Double), StatusCode=status, SourceTimestamp=now, ServerTimestamp=now
+            ),
+        )
 
     async def step(self) -> None:
         """One sample: the MVs as they are now act on the plant for ``ts``; then the new PV (and SP)."""
@@ -184,22 +204,35 @@ def configure_parser(p) -> None:
     p.add_argument("--speed", type=float, default=1.0, help="N x faster than real time (default 1)")
     p.add_argument("--port", type=int, default=4840, help="TCP port on 127.0.0.1 (default 4840)")
     p.add_argument("--setpoints", default="", help="SP steps as time:value pairs [s of plant time], e.g. 0:25,30:21")
-    p.add_argument("--lockstep", action="store_true", help="advance one sample per heartbeat of the client "
-                   "(timing-free trials and tests) instead of the clock")
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="advance one sample per heartbeat of the client (timing-free trials and tests) instead of the clock",
+    )
 
 
 def run(args) -> int:
-    server = PlantServer(args.plant, seed=args.seed, perturbation=args.perturbation, noise=args.noise,
-                         speed=args.speed, port=args.port, lockstep=args.lockstep,
-                         setpoints=_setpoints(args.setpoints) or None)
+    server = PlantServer(
+        args.plant,
+        seed=args.seed,
+        perturbation=args.perturbation,
+        noise=args.noise,
+        speed=args.speed,
+        port=args.port,
+        lockstep=args.lockstep,
+        setpoints=_setpoints(args.setpoints) or None,
+    )
 
     async def main():
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, server.stop_event.set)
         async with server:
-            print(f"ctxctrl plant-server: {server.plant.name} on {server.endpoint} "
-                  f"({'lockstep' if server.lockstep else f'{server.speed:g} x real time'})", flush=True)
+            print(
+                f"ctxctrl plant-server: {server.plant.name} on {server.endpoint} "
+                f"({'lockstep' if server.lockstep else f'{server.speed:g} x real time'})",
+                flush=True,
+            )
             await server.run()
 
     asyncio.run(main())

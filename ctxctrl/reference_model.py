@@ -9,6 +9,7 @@ state for a constant reference equal to the initial output, so ``y_d`` starts at
 instead of jumping. With direct feed-through (``d > 0``) ``y_d`` moves at once by ``d Δr`` at every reference
 step, and no controller of a plant without feed-through can follow in that sample.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

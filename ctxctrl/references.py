@@ -4,6 +4,7 @@ Levels are in the class's output unit, times in seconds (whole samples of the cl
 reference model M the closed loop must match is the class's (:attr:`ctxctrl.plants.PlantClass.reference_model`,
 a :class:`~ctxctrl.reference_model.ReferenceModel`).
 """
+
 from __future__ import annotations
 
 from typing import Iterable, Sequence
@@ -14,8 +15,14 @@ from . import plants as _plants
 from .reference_model import ReferenceModel
 from .settings import check_int
 
-__all__ = ["ReferenceModel", "random_step_references", "step_reference", "step_reference_from_rows",
-           "preview_figure", "check_reference"]
+__all__ = [
+    "ReferenceModel",
+    "random_step_references",
+    "step_reference",
+    "step_reference_from_rows",
+    "preview_figure",
+    "check_reference",
+]
 
 
 def check_reference(r, name: str = "reference", plant=None) -> np.ndarray:
@@ -24,9 +31,14 @@ def check_reference(r, name: str = "reference", plant=None) -> np.ndarray:
     return _plants.get(plant).check_reference(r, name)
 
 
-def random_step_references(n: int, length: int = 100, levels: Sequence[float] | None = None,
-                           durations: Sequence[float] | None = None, seed: int | None = None,
-                           plant=None) -> np.ndarray:
+def random_step_references(
+    n: int,
+    length: int = 100,
+    levels: Sequence[float] | None = None,
+    durations: Sequence[float] | None = None,
+    seed: int | None = None,
+    plant=None,
+) -> np.ndarray:
     """Random piecewise-constant references as in the paper: ``(n, length)`` in the output's unit.
 
     Each episode holds a level drawn uniformly in ``levels`` (default the class's set-point range) for a
@@ -40,8 +52,9 @@ def random_step_references(n: int, length: int = 100, levels: Sequence[float] | 
     dlo, dhi = plant.hold_range if durations is None else durations
     out = plant.output
     if not (out.low <= lo <= hi <= out.high):
-        raise ValueError(f"levels must be (low, high) inside [{out.low:g}, {out.high:g}] {out.unit} with "
-                         f"low <= high; got {(lo, hi)}")
+        raise ValueError(
+            f"levels must be (low, high) inside [{out.low:g}, {out.high:g}] {out.unit} with low <= high; got {(lo, hi)}"
+        )
     if not (1 <= dlo <= dhi) or int(dlo) != dlo or int(dhi) != dhi:
         raise ValueError(f"durations must be whole samples (low, high) with 1 <= low <= high; got {(dlo, dhi)}")
     rng = np.random.default_rng(seed)
@@ -50,7 +63,7 @@ def random_step_references(n: int, length: int = 100, levels: Sequence[float] | 
         k = 0
         while k < length:
             hold = int(rng.integers(int(dlo), int(dhi) + 1))
-            refs[i, k:k + hold] = rng.uniform(lo, hi)
+            refs[i, k : k + hold] = rng.uniform(lo, hi)
             k += hold
     return refs
 
@@ -77,14 +90,16 @@ def step_reference(steps: Iterable[tuple[float, float]], length: int = 100, plan
     if np.any(np.abs(samples - np.round(samples)) > 1e-9):
         raise ValueError(f"step times must be whole samples: multiples of the sample time {ts:g} s")
     if np.any(np.diff(times) <= 0):
-        raise ValueError(f"step times must be strictly increasing (no duplicate or unsorted rows); got {times.tolist()}")
+        raise ValueError(
+            f"step times must be strictly increasing (no duplicate or unsorted rows); got {times.tolist()}"
+        )
     if samples[-1] >= length:
         raise ValueError(f"step times must be below the episode's end {length * ts:g} s; got {times[-1]:g} s")
     plant.check_reference(lv, "step levels")
     out = np.empty(length)
     bounds = list(np.round(samples).astype(int)) + [length]
     for k, level in enumerate(lv):
-        out[bounds[k]:bounds[k + 1]] = level
+        out[bounds[k] : bounds[k + 1]] = level
     return out
 
 
@@ -94,6 +109,7 @@ def step_reference_from_rows(rows: Iterable[tuple[object, object]], length: int 
     Rows with both cells empty (None or NaN) are skipped; a row with one empty cell is refused, counted from
     the top (1 = the first row) as the user sees it in a table without row numbers.
     """
+
     def empty(v):
         return v is None or (isinstance(v, float) and np.isnan(v))
 
@@ -108,8 +124,10 @@ def step_reference_from_rows(rows: Iterable[tuple[object, object]], length: int 
     if partial:
         ords = [_ordinal(i) for i in partial]
         which = ords[0] if len(ords) == 1 else ", ".join(ords[:-1]) + " and " + ords[-1]
-        raise ValueError(f"the {which} row{'s' if len(partial) > 1 else ''} from the top "
-                         f"need{'' if len(partial) > 1 else 's'} both a time [s] and a level [{unit}]")
+        raise ValueError(
+            f"the {which} row{'s' if len(partial) > 1 else ''} from the top "
+            f"need{'' if len(partial) > 1 else 's'} both a time [s] and a level [{unit}]"
+        )
     try:
         rows = [(float(t), float(v)) for t, v in filled]
     except (TypeError, ValueError):
@@ -136,6 +154,11 @@ def preview_figure(r, y0: float | None = None, plant=None):
     fig = make_subplots(rows=1, cols=1)
     fig.add_scatter(x=t, y=r, name="r", line=dict(color=REFERENCE_COLOR, dash="dot", shape="hv"))
     fig.add_scatter(x=t, y=y_d, name="y_d (reference model)", line=dict(color=DESIRED_COLOR, dash="dash"))
-    fig.update_layout(height=260, margin=dict(l=50, r=10, t=30, b=30), title="preview: r and y_d",
-                      xaxis_title="time [s]", yaxis_title=plant.output.column)
+    fig.update_layout(
+        height=260,
+        margin=dict(l=50, r=10, t=30, b=30),
+        title="preview: r and y_d",
+        xaxis_title="time [s]",
+        yaxis_title=plant.output.column,
+    )
     return fig

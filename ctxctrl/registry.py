@@ -17,6 +17,7 @@ the baselines :mod:`~ctxctrl.controllers.simc`, :mod:`~ctxctrl.controllers.fixed
 Also here: :func:`filter_variances` (an estimator's variances for an experiment's noise) and
 :func:`contextual_status` (whether the class's contextual controller loads, and why not).
 """
+
 from __future__ import annotations
 
 import importlib
@@ -31,9 +32,25 @@ from . import plants as _plants
 from .plants import PlantBatch
 from .settings import MAX_SIZE, check_int
 
-__all__ = ["ControllerKind", "register", "kinds", "kind", "find", "parse_controller_name", "controller_names",
-           "section_controllers", "nmpc_state_estimate", "filter_variances", "contextual_status", "make_controller",
-           "is_oracle", "runs_in_pool", "allowed_forms", "MIN_FILTER_VAR", "CONTROLLER_NAMES"]
+__all__ = [
+    "ControllerKind",
+    "register",
+    "kinds",
+    "kind",
+    "find",
+    "parse_controller_name",
+    "controller_names",
+    "section_controllers",
+    "nmpc_state_estimate",
+    "filter_variances",
+    "contextual_status",
+    "make_controller",
+    "is_oracle",
+    "runs_in_pool",
+    "allowed_forms",
+    "MIN_FILTER_VAR",
+    "CONTROLLER_NAMES",
+]
 
 #: Smallest variance a filter is given, as a share of the class's noise variances: noise-free experiments
 #: still need a well-posed EKF (the evaporator's: 1e-3 %², kPa²).
@@ -48,21 +65,21 @@ class ControllerKind:
     group did not match); a group named ``horizon`` is checked as a horizon (1 to ``MAX_SIZE["horizon"]``).
     """
 
-    kind: str                   #: its identifier, e.g. "pid", "nmpc-oracle"
-    label: str                  #: what a widget offering the kind shows, e.g. "PID"
-    pattern: str                #: full match of its registry names, e.g. r"nmpc-oracle-(?P<horizon>-?\d+)"
-    form: str                   #: the names as help text shows them, e.g. "nmpc-oracle-<N>[-ekf|-of]"
-    build: Callable             #: build(name, *, plant, identified, contextual_path, noise, **options) -> Controller
-    display: Callable           #: display(params: dict, ekf: bool) -> its display name
-    display_pattern: str        #: full match of its display names (same group names as ``pattern``)
-    color: Callable             #: color(params: dict) -> "#rrggbb"
+    kind: str  #: its identifier, e.g. "pid", "nmpc-oracle"
+    label: str  #: what a widget offering the kind shows, e.g. "PID"
+    pattern: str  #: full match of its registry names, e.g. r"nmpc-oracle-(?P<horizon>-?\d+)"
+    form: str  #: the names as help text shows them, e.g. "nmpc-oracle-<N>[-ekf|-of]"
+    build: Callable  #: build(name, *, plant, identified, contextual_path, noise, **options) -> Controller
+    display: Callable  #: display(params: dict, ekf: bool) -> its display name
+    display_pattern: str  #: full match of its display names (same group names as ``pattern``)
+    color: Callable  #: color(params: dict) -> "#rrggbb"
     defaults: Mapping = field(default_factory=dict)  #: section -> the names it adds to that section's default set
-    pool: bool = False          #: runs in the NMPC process pool (one solve per episode and sample)
+    pool: bool = False  #: runs in the NMPC process pool (one solve per episode and sample)
     oracle: bool | Callable = False  #: knows each plant's true constants or state (or oracle(params) says)
     needs_identified: bool = False  #: built from identified constants (the evaluation identifies first)
     example: Callable | None = None  #: example(horizon) -> a registry name (the closed-loop page's choice)
     state_estimate: Callable | None = None  #: state_estimate(params) -> where its name says the state comes from
-    order: int = 100            #: position in listings (lower first)
+    order: int = 100  #: position in listings (lower first)
 
     def match(self, name: str) -> dict | None:
         """Parameters of a registry name of this kind, None if it is not one."""
@@ -147,8 +164,10 @@ def _resolve(name) -> tuple[ControllerKind, dict]:
             except ValueError as exc:
                 raise ValueError(f"controller {name!r}: {exc} (samples)") from None
         return spec, params
-    raise ValueError(f"unknown controller {name!r}; allowed: {allowed_forms()} (N, a horizon, from 1 to "
-                     f"{MAX_SIZE['horizon']} samples), e.g. {', '.join(controller_names())}")
+    raise ValueError(
+        f"unknown controller {name!r}; allowed: {allowed_forms()} (N, a horizon, from 1 to "
+        f"{MAX_SIZE['horizon']} samples), e.g. {', '.join(controller_names())}"
+    )
 
 
 def parse_controller_name(name: str) -> tuple[str, int | None]:
@@ -205,8 +224,10 @@ def filter_variances(noise, plant=None) -> dict:
     pv = np.zeros(cls.n_states) if noise is None else noise.process_sd(cls.n_states) ** 2
     mv = 0.0 if noise is None else float(noise.measurement_var)
     pv = np.maximum(pv, floor_pv)
-    return {"process_var": float(pv[0]) if np.all(pv == pv[0]) else tuple(float(v) for v in pv),
-            "measurement_var": max(mv, floor_mv)}
+    return {
+        "process_var": float(pv[0]) if np.all(pv == pv[0]) else tuple(float(v) for v in pv),
+        "measurement_var": max(mv, floor_mv),
+    }
 
 
 def contextual_status(path=None, device: str = "cpu", plant=None) -> tuple[object | None, str]:
@@ -222,8 +243,9 @@ def contextual_status(path=None, device: str = "cpu", plant=None) -> tuple[objec
     return ctrl, ""
 
 
-def make_controller(name: str, *, plant=None, identified: PlantBatch | None = None, contextual_path=None,
-                    noise=None, **options):
+def make_controller(
+    name: str, *, plant=None, identified: PlantBatch | None = None, contextual_path=None, noise=None, **options
+):
     """Build one controller by its registry name.
 
     Parameters
@@ -253,7 +275,8 @@ def make_controller(name: str, *, plant=None, identified: PlantBatch | None = No
     spec, _ = _resolve(name)
     cls = identified.plant if plant is None and isinstance(identified, PlantBatch) else _plants.get(plant)
     if spec.needs_identified and identified is None:
-        raise ValueError(f"controller {name!r} needs identified constants: pass identified=PlantBatch "
-                         "(see ctxctrl.identify.identify)")
-    return spec.build(name, plant=cls, identified=identified, contextual_path=contextual_path, noise=noise,
-                      **options)
+        raise ValueError(
+            f"controller {name!r} needs identified constants: pass identified=PlantBatch "
+            "(see ctxctrl.identify.identify)"
+        )
+    return spec.build(name, plant=cls, identified=identified, contextual_path=contextual_path, noise=noise, **options)

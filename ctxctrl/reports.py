@@ -7,6 +7,7 @@ They live beside :class:`~ctxctrl.results.Trajectory` and, like it, know their t
 commands use them too). Every file is written atomically (:mod:`ctxctrl.files`); the layout of a whole
 evaluation folder is owned by :mod:`ctxctrl.evalfolder`.
 """
+
 from __future__ import annotations
 
 import functools
@@ -25,8 +26,18 @@ from .results import metric_column
 from .results import comparison_figure, metrics_frame, style_figure
 from .settings import check_int
 
-__all__ = ["ComparisonResult", "RobustnessResult", "NoiseSweepResult", "LongRunResult", "DisturbanceResult",
-           "markdown_table", "jsonable", "write_html", "SWITCH_ON_S", "SWITCH_ON_STARTS"]
+__all__ = [
+    "ComparisonResult",
+    "RobustnessResult",
+    "NoiseSweepResult",
+    "LongRunResult",
+    "DisturbanceResult",
+    "markdown_table",
+    "jsonable",
+    "write_html",
+    "SWITCH_ON_S",
+    "SWITCH_ON_STARTS",
+]
 
 #: the first seconds of an episode that :meth:`ComparisonResult.switch_on_frame` counts as the switch-on
 SWITCH_ON_S = 5
@@ -37,6 +48,7 @@ SWITCH_ON_STARTS = (0, 5, 10)
 def _built_once(method):
     """A table of a (frozen, never changed) result, built on the first call per arguments and kept on the
     instance; each call returns a copy, so a caller may change its table freely."""
+
     @functools.wraps(method)
     def cached(self, *args, **kwargs):
         frames = self.__dict__.setdefault("_built_frames", {})
@@ -44,6 +56,7 @@ def _built_once(method):
         if key not in frames:
             frames[key] = method(self, *args, **kwargs)
         return frames[key].copy()
+
     return cached
 
 
@@ -85,11 +98,11 @@ def jsonable(obj):
 class ComparisonResult:
     """Controllers run on the same episodes: trajectories, metrics, the paper's figures, files."""
 
-    title: str                            #: experiment name
-    trajectories: dict                    #: controller display name -> Trajectory (same episodes)
-    plants: PlantBatch                    #: the plants of the episodes
+    title: str  #: experiment name
+    trajectories: dict  #: controller display name -> Trajectory (same episodes)
+    plants: PlantBatch  #: the plants of the episodes
     settings: dict = field(default_factory=dict)  #: what produced it (seeds, sizes, noise)
-    identification: object = None         #: IdentificationResult of the nmpc-id controllers, if any
+    identification: object = None  #: IdentificationResult of the nmpc-id controllers, if any
     notes: list = field(default_factory=list)  #: e.g. why the contextual controller was skipped
 
     @property
@@ -128,13 +141,21 @@ class ComparisonResult:
             if not np.any(ok):
                 m = e = np.array([np.nan])
             inf = np.asarray(t.episode_info.get("infeasible solves", np.full(t.batch_size, np.nan)), float)
-            rows.append({"controller": name, "episodes": t.batch_size,
-                         f"M-RMSE mean [{u}]": float(np.mean(m)), f"M-RMSE median [{u}]": float(np.median(m)),
-                         f"M-RMSE std [{u}]": float(np.std(m)), f"ε mean [{u}]": float(np.mean(e)),
-                         f"ε median [{u}]": float(np.median(e)), "diverged": int(t.diverged.sum()),
-                         "infeasible solves": float(np.nansum(inf)) if np.any(np.isfinite(inf)) else np.nan,
-                         "episodes with infeasible": int(np.sum(inf > 0)) if np.any(np.isfinite(inf)) else np.nan,
-                         "time per step [ms]": t.step_time_ms})
+            rows.append(
+                {
+                    "controller": name,
+                    "episodes": t.batch_size,
+                    f"M-RMSE mean [{u}]": float(np.mean(m)),
+                    f"M-RMSE median [{u}]": float(np.median(m)),
+                    f"M-RMSE std [{u}]": float(np.std(m)),
+                    f"ε mean [{u}]": float(np.mean(e)),
+                    f"ε median [{u}]": float(np.median(e)),
+                    "diverged": int(t.diverged.sum()),
+                    "infeasible solves": float(np.nansum(inf)) if np.any(np.isfinite(inf)) else np.nan,
+                    "episodes with infeasible": int(np.sum(inf > 0)) if np.any(np.isfinite(inf)) else np.nan,
+                    "time per step [ms]": t.step_time_ms,
+                }
+            )
         return pd.DataFrame(rows)
 
     @property
@@ -160,8 +181,10 @@ class ComparisonResult:
 
         starts = tuple(check_int("start of an M-RMSE window [s]", s, 0) for s in starts)
         if not self.fits_switch_on(starts):
-            raise ValueError(f"the episodes have {self.length} samples; every window start {list(starts)} [s] and "
-                             f"the {SWITCH_ON_S}-s switch-on must lie inside them")
+            raise ValueError(
+                f"the episodes have {self.length} samples; every window start {list(starts)} [s] and "
+                f"the {SWITCH_ON_S}-s switch-on must lie inside them"
+            )
         u = self.unit
         windows = [f"M-RMSE from {start} s median [{u}]" for start in starts]
         first, share = f"abs(y - y_d) at 1 s median [{u}]", f"squared error in the first {SWITCH_ON_S} s [share]"
@@ -171,7 +194,7 @@ class ComparisonResult:
             row = dict.fromkeys(["controller", *windows, first, share], np.nan) | {"controller": name}
             if ok.any():
                 err = t.y_true[ok] - t.y_d[ok]  # (episodes that did not diverge, N) [%]
-                total = float(np.sum(err ** 2))
+                total = float(np.sum(err**2))
                 row.update(zip(windows, (float(np.median(t.window_m_rmse(start)[ok])) for start in starts)))
                 row[first] = float(np.median(np.abs(err[:, 1])))
                 row[share] = float(np.sum(err[:, :SWITCH_ON_S] ** 2)) / total if total > 0 else np.nan
@@ -190,11 +213,14 @@ class ComparisonResult:
         metric = metric_column("ε", self.plant) if metric is None else metric
         frame = self.metrics_frame()
         if not self.trajectories:
-            raise ValueError(f"{self.title}: no controller ran, nothing to plot"
-                             + "".join(f"; {note}" for note in self.notes))
+            raise ValueError(
+                f"{self.title}: no controller ran, nothing to plot" + "".join(f"; {note}" for note in self.notes)
+            )
         if metric not in frame:
-            raise ValueError(f"metric must be one of {metric_column('ε', self.plant)!r}, "
-                             f"{metric_column('M-RMSE', self.plant)!r}; got {metric!r}")
+            raise ValueError(
+                f"metric must be one of {metric_column('ε', self.plant)!r}, "
+                f"{metric_column('M-RMSE', self.plant)!r}; got {metric!r}"
+            )
         fig = go.Figure()
         for name, group in frame.groupby("controller", sort=False):
             fig.add_box(y=group[metric].replace(np.inf, np.nan), name=name, boxpoints="all", jitter=0.3)
@@ -207,8 +233,13 @@ class ComparisonResult:
         from plotly.subplots import make_subplots
 
         eps = [e for e in np.atleast_1d(episodes) if e < len(self.plants)]
-        fig = make_subplots(rows=len(eps), cols=1, shared_xaxes=True, vertical_spacing=0.04,
-                            subplot_titles=[f"episode {e}" for e in eps])
+        fig = make_subplots(
+            rows=len(eps),
+            cols=1,
+            shared_xaxes=True,
+            vertical_spacing=0.04,
+            subplot_titles=[f"episode {e}" for e in eps],
+        )
         for row, ep in enumerate(eps, start=1):
             sub = comparison_figure(list(self.trajectories.values()), episodes=[ep])
             for trace in sub.data:
@@ -227,26 +258,59 @@ class ComparisonResult:
 
         names = list(self.trajectories)
         y = self.plant.output.name
-        fig = make_subplots(rows=len(names), cols=1, shared_xaxes=True, vertical_spacing=0.04,
-                            subplot_titles=names)
+        fig = make_subplots(rows=len(names), cols=1, shared_xaxes=True, vertical_spacing=0.04, subplot_titles=names)
         for row, name in enumerate(names, start=1):
             t = self.trajectories[name]
             ts = t.time_s
             mean, std = np.nanmean(t.y_true, 0), np.nanstd(t.y_true, 0)
             first = row == 1
-            fig.add_scatter(x=np.concatenate([ts, ts[::-1]]), y=np.concatenate([mean + std, (mean - std)[::-1]]),
-                            fill="toself", fillcolor="rgba(31,119,180,0.2)", line=dict(width=0),
-                            name=f"{y} ± std", legendgroup="band", showlegend=first, row=row, col=1)
-            fig.add_scatter(x=ts, y=mean, name=f"{y} mean", legendgroup="mean", showlegend=first,
-                            line=dict(color="#1f77b4"), row=row, col=1)
-            fig.add_scatter(x=ts, y=t.y_d.mean(0), name="y_d mean", legendgroup="yd", showlegend=first,
-                            line=dict(color="gray", dash="dash"), row=row, col=1)
-            fig.add_scatter(x=ts, y=t.r.mean(0), name="r mean", legendgroup="r", showlegend=first,
-                            line=dict(color="black", dash="dot", shape="hv", width=1), row=row, col=1)
+            fig.add_scatter(
+                x=np.concatenate([ts, ts[::-1]]),
+                y=np.concatenate([mean + std, (mean - std)[::-1]]),
+                fill="toself",
+                fillcolor="rgba(31,119,180,0.2)",
+                line=dict(width=0),
+                name=f"{y} ± std",
+                legendgroup="band",
+                showlegend=first,
+                row=row,
+                col=1,
+            )
+            fig.add_scatter(
+                x=ts,
+                y=mean,
+                name=f"{y} mean",
+                legendgroup="mean",
+                showlegend=first,
+                line=dict(color="#1f77b4"),
+                row=row,
+                col=1,
+            )
+            fig.add_scatter(
+                x=ts,
+                y=t.y_d.mean(0),
+                name="y_d mean",
+                legendgroup="yd",
+                showlegend=first,
+                line=dict(color="gray", dash="dash"),
+                row=row,
+                col=1,
+            )
+            fig.add_scatter(
+                x=ts,
+                y=t.r.mean(0),
+                name="r mean",
+                legendgroup="r",
+                showlegend=first,
+                line=dict(color="black", dash="dot", shape="hv", width=1),
+                row=row,
+                col=1,
+            )
             fig.update_yaxes(title_text=self.plant.output.column, row=row, col=1)
         fig.update_xaxes(title_text="time [s]", row=len(names), col=1)
-        fig.update_layout(title=f"{self.title}: mean ± std over {len(self.plants)} episodes",
-                          height=230 * len(names) + 120)
+        fig.update_layout(
+            title=f"{self.title}: mean ± std over {len(self.plants)} episodes", height=230 * len(names) + 120
+        )
         return fig
 
     def figures(self) -> dict:
@@ -258,9 +322,13 @@ class ComparisonResult:
 
     def to_dict(self) -> dict:
         """JSON-ready: settings, notes, summary rows, per-episode metrics, identification summary."""
-        out = {"title": self.title, "settings": self.settings, "notes": list(self.notes),
-               "summary": self.summary_frame().to_dict(orient="records"),
-               "episodes": self.metrics_frame().to_dict(orient="records")}
+        out = {
+            "title": self.title,
+            "settings": self.settings,
+            "notes": list(self.notes),
+            "summary": self.summary_frame().to_dict(orient="records"),
+            "episodes": self.metrics_frame().to_dict(orient="records"),
+        }
         if self.identification is not None:
             out["identification"] = self.identification.summary()
         return jsonable(out)
@@ -279,8 +347,10 @@ def write_html(path, title: str, summary_md: str, figures: dict) -> None:
     project's colours (:func:`~ctxctrl.results.style_figure`, as on the dashboard)."""
     import html as html_lib
 
-    parts = [f"<html><head><meta charset='utf-8'><title>{html_lib.escape(title)}</title></head><body>",
-             f"<h1>{html_lib.escape(title)}</h1><pre>{html_lib.escape(summary_md)}</pre>"]
+    parts = [
+        f"<html><head><meta charset='utf-8'><title>{html_lib.escape(title)}</title></head><body>",
+        f"<h1>{html_lib.escape(title)}</h1><pre>{html_lib.escape(summary_md)}</pre>",
+    ]
     for i, (name, fig) in enumerate(figures.items()):
         parts.append(f"<h2>{html_lib.escape(name)}</h2>")
         parts.append(style_figure(fig).to_html(full_html=False, include_plotlyjs="cdn" if i == 0 else False))
@@ -293,13 +363,13 @@ class _SweepResult:
     """One comparison per level of a swept setting (shared by :class:`RobustnessResult` and
     :class:`NoiseSweepResult`): tables with one row per level, a curve per controller, files."""
 
-    levels: tuple           #: the swept values, in the order run
-    results: tuple          #: ComparisonResult per level, same order
+    levels: tuple  #: the swept values, in the order run
+    results: tuple  #: ComparisonResult per level, same order
     settings: dict = field(default_factory=dict)
     notes: list = field(default_factory=list)
 
     level_column = "level"  #: column of the level in the tables (with its unit)
-    level_scale = 1.0       #: level -> value in that column
+    level_scale = 1.0  #: level -> value in that column
     title = "sweep"
     figure_title = "M-RMSE vs level"
     default_prefix = "sweep"
@@ -330,21 +400,27 @@ class _SweepResult:
             raise ValueError(f"statistic must be 'mean', 'median' or 'diverged'; got {statistic!r}")
         frame = self.to_frame()
         if statistic == "diverged":
-            table = frame.pivot_table(index=self.level_column, columns="controller", values="diverged",
-                                      aggfunc="sum", sort=False)
+            table = frame.pivot_table(
+                index=self.level_column, columns="controller", values="diverged", aggfunc="sum", sort=False
+            )
             table.columns.name = None
             return table.reset_index()
         if statistic == "mean":  # over episodes that stayed physical; see the "diverged" table
             frame = frame[~frame["diverged"].astype(bool)]
-        table = frame.pivot_table(index=self.level_column, columns="controller", values=self._metric,
-                                  aggfunc=statistic, sort=False)
+        table = frame.pivot_table(
+            index=self.level_column, columns="controller", values=self._metric, aggfunc=statistic, sort=False
+        )
         table.columns.name = None
         return table.reset_index()
 
     def markdown(self) -> str:
         text = f"{self._metric} median (all episodes)\n\n" + markdown_table(self.summary_frame("median"))
-        text += f"\n\n{self._metric} mean (episodes that did not diverge)\n\n" + markdown_table(self.summary_frame("mean"))
-        text += "\n\ndiverged episodes (plant left its physical range)\n\n" + markdown_table(self.summary_frame("diverged"))
+        text += f"\n\n{self._metric} mean (episodes that did not diverge)\n\n" + markdown_table(
+            self.summary_frame("mean")
+        )
+        text += "\n\ndiverged episodes (plant left its physical range)\n\n" + markdown_table(
+            self.summary_frame("diverged")
+        )
         return text + "".join(f"\n\n_{note}_" for note in self.notes)
 
     def _decorate(self, fig) -> None:
@@ -359,21 +435,34 @@ class _SweepResult:
         for name, g in frame.groupby("controller", sort=False):
             stats = g.groupby(self.level_column)[self._metric]
             med, q1, q3 = stats.median(), stats.quantile(0.25), stats.quantile(0.75)
-            fig.add_scatter(x=med.index, y=med.values, name=name, mode="lines+markers",
-                            error_y=dict(type="data", symmetric=False, array=(q3 - med).values,
-                                         arrayminus=(med - q1).values))
+            fig.add_scatter(
+                x=med.index,
+                y=med.values,
+                name=name,
+                mode="lines+markers",
+                error_y=dict(type="data", symmetric=False, array=(q3 - med).values, arrayminus=(med - q1).values),
+            )
         self._decorate(fig)
-        fig.update_layout(title=self.figure_title, xaxis_title=self.level_column,
-                          yaxis_title=f"{self._metric} (median, IQR)", yaxis_type="log")
+        fig.update_layout(
+            title=self.figure_title,
+            xaxis_title=self.level_column,
+            yaxis_title=f"{self._metric} (median, IQR)",
+            yaxis_type="log",
+        )
         return fig
 
     def to_dict(self) -> dict:
-        return jsonable({"settings": self.settings, "notes": list(self.notes),
-                          "levels": list(self.levels),
-                          "summary_median": self.summary_frame("median").to_dict(orient="records"),
-                          "summary_mean": self.summary_frame("mean").to_dict(orient="records"),
-                          "diverged": self.summary_frame("diverged").to_dict(orient="records"),
-                          "per_level": [r.summary_frame().to_dict(orient="records") for r in self.results]})
+        return jsonable(
+            {
+                "settings": self.settings,
+                "notes": list(self.notes),
+                "levels": list(self.levels),
+                "summary_median": self.summary_frame("median").to_dict(orient="records"),
+                "summary_mean": self.summary_frame("mean").to_dict(orient="records"),
+                "diverged": self.summary_frame("diverged").to_dict(orient="records"),
+                "per_level": [r.summary_frame().to_dict(orient="records") for r in self.results],
+            }
+        )
 
     def save(self, folder, prefix: str | None = None, html: bool = True) -> dict:
         """Write ``<prefix>.json``, ``<prefix>_summary.csv`` (median table), ``<prefix>_episodes.csv`` and
@@ -503,7 +592,7 @@ class LongRunResult:
         frame, blocks = self.to_frame(), self.block_columns()
         cls = self.comparison.plant
         unit = f" [{cls.output.unit}]"
-        cols = {f"{c[:-len(unit)]} median{unit}": (c, "median") for c in blocks}
+        cols = {f"{c[: -len(unit)]} median{unit}": (c, "median") for c in blocks}
         cols["saturated samples mean [%]"] = ("saturated samples [%]", "mean")
         for sig in cls.inputs:
             key = f"max {sig.name} after warm-up [{sig.unit}]"
@@ -513,7 +602,7 @@ class LongRunResult:
                 cols[f"{sig.name} drift {stat} [{sig.unit}]"] = (f"{sig.name} drift [{sig.unit}]", stat)
         cols["diverged"] = ("diverged", "sum")
         out = _summary_rows(frame, cols)
-        med = [f"{c[:-len(unit)]} median{unit}" for c in blocks]
+        med = [f"{c[: -len(unit)]} median{unit}" for c in blocks]
         out.insert(2 + len(med), "worst / first block", out[med].max(axis=1) / out[med[0]])
         return out
 
@@ -521,9 +610,11 @@ class LongRunResult:
         s = self.settings
         p = s.get("perturbation", 0)
         p = f"±{p * 100:g} %" if isinstance(p, (int, float)) else p
-        text = (f"{s.get('n_plants')} plants ({p}), {s.get('length')} samples, a new step "
-                f"every {s.get('step_s')} samples; drift between samples {s['drift_s'][0]} and {s['drift_s'][1]} "
-                f"(same set-point); largest input after {s['warmup_s']} samples\n\n")
+        text = (
+            f"{s.get('n_plants')} plants ({p}), {s.get('length')} samples, a new step "
+            f"every {s.get('step_s')} samples; drift between samples {s['drift_s'][0]} and {s['drift_s'][1]} "
+            f"(same set-point); largest input after {s['warmup_s']} samples\n\n"
+        )
         text += markdown_table(self.summary_frame())
         return text + "".join(f"\n\n_{note}_" for note in self.notes)
 
@@ -534,10 +625,17 @@ class LongRunResult:
         frame, blocks = self.to_frame(), self.block_columns()
         fig = go.Figure()
         for name, g in frame.groupby("controller", sort=False):
-            fig.add_scatter(x=[c[7:c.rindex(" [")] for c in blocks], y=[g[c].median() for c in blocks],
-                            name=name, mode="lines+markers")
-        fig.update_layout(title="long run: M-RMSE per block (median over plants)", xaxis_title="block",
-                          yaxis_title=metric_column("M-RMSE", self.comparison.plant))
+            fig.add_scatter(
+                x=[c[7 : c.rindex(" [")] for c in blocks],
+                y=[g[c].median() for c in blocks],
+                name=name,
+                mode="lines+markers",
+            )
+        fig.update_layout(
+            title="long run: M-RMSE per block (median over plants)",
+            xaxis_title="block",
+            yaxis_title=metric_column("M-RMSE", self.comparison.plant),
+        )
         return fig
 
     def input_figure(self):
@@ -545,22 +643,44 @@ class LongRunResult:
         from plotly.subplots import make_subplots
 
         cls = self.comparison.plant
-        fig = make_subplots(rows=cls.n_inputs, cols=1, shared_xaxes=True,
-                            subplot_titles=tuple(sig.column for sig in cls.inputs))
+        fig = make_subplots(
+            rows=cls.n_inputs, cols=1, shared_xaxes=True, subplot_titles=tuple(sig.column for sig in cls.inputs)
+        )
         for i, (name, t) in enumerate(self.comparison.trajectories.items()):
             for j in range(cls.n_inputs):
-                fig.add_scatter(x=t.time_s, y=np.nanmedian(t.u[:, :, j], axis=0), name=f"{name} median",
-                                legendgroup=name, showlegend=j == 0, row=j + 1, col=1)
-                fig.add_scatter(x=t.time_s, y=np.nanmax(t.u[:, :, j], axis=0), name=f"{name} max",
-                                legendgroup=name, showlegend=j == 0, line=dict(dash="dot"), row=j + 1, col=1)
+                fig.add_scatter(
+                    x=t.time_s,
+                    y=np.nanmedian(t.u[:, :, j], axis=0),
+                    name=f"{name} median",
+                    legendgroup=name,
+                    showlegend=j == 0,
+                    row=j + 1,
+                    col=1,
+                )
+                fig.add_scatter(
+                    x=t.time_s,
+                    y=np.nanmax(t.u[:, :, j], axis=0),
+                    name=f"{name} max",
+                    legendgroup=name,
+                    showlegend=j == 0,
+                    line=dict(dash="dot"),
+                    row=j + 1,
+                    col=1,
+                )
         fig.update_layout(title="long run: inputs over time (median and max over plants)")
         fig.update_xaxes(title_text="time [s]", row=cls.n_inputs, col=1)
         return fig
 
     def to_dict(self) -> dict:
-        return jsonable({"title": self.title, "settings": self.settings, "notes": list(self.notes),
-                         "summary": self.summary_frame().to_dict(orient="records"),
-                         "episodes": self.to_frame().to_dict(orient="records")})
+        return jsonable(
+            {
+                "title": self.title,
+                "settings": self.settings,
+                "notes": list(self.notes),
+                "summary": self.summary_frame().to_dict(orient="records"),
+                "episodes": self.to_frame().to_dict(orient="records"),
+            }
+        )
 
     def save(self, folder, prefix: str = "long_run", html: bool = True) -> dict:
         """JSON, summary and episode CSVs and an HTML page (block and input figures) into ``folder``."""
@@ -615,13 +735,18 @@ class DisturbanceResult:
             f = scen.copy()
             f.insert(0, "controller", name)
             f.insert(1, "episode", np.arange(t.batch_size))
-            f[f"M-RMSE after disturbance [{u}]"] = np.sqrt(np.nanmean(err ** 2, axis=1))
+            f[f"M-RMSE after disturbance [{u}]"] = np.sqrt(np.nanmean(err**2, axis=1))
             f[f"IAE [{u}·s]"] = np.nansum(np.abs(err), axis=1) * t.plant.ts  # per sample of ts seconds
             f[f"peak deviation [{u}]"] = np.nanmax(np.abs(err), axis=1)
             f["settling time [s]"] = settle * t.plant.ts  # samples -> s
-            f[f"steady offset [{u}]"] = np.abs(np.mean(e[:, n - tail:], axis=1))
+            f[f"steady offset [{u}]"] = np.abs(np.mean(e[:, n - tail :], axis=1))
             f["diverged"] = t.diverged
-            for col in (f"M-RMSE after disturbance [{u}]", f"IAE [{u}·s]", f"peak deviation [{u}]", f"steady offset [{u}]"):
+            for col in (
+                f"M-RMSE after disturbance [{u}]",
+                f"IAE [{u}·s]",
+                f"peak deviation [{u}]",
+                f"steady offset [{u}]",
+            ):
                 f[col] = np.where(t.diverged, np.inf, f[col])
             frames.append(f)
         return pd.concat(frames, ignore_index=True)
@@ -636,18 +761,26 @@ class DisturbanceResult:
 
         frame = self.to_frame()
         dist = frame[frame["scenario"] != "hold"]
-        rows = _summary_rows(dist, {
-            f"M-RMSE after disturbance median [{u}]": (f"M-RMSE after disturbance [{u}]", "median"),
-            f"IAE median [{u}·s]": (f"IAE [{u}·s]", "median"), f"IAE mean [{u}·s]": (f"IAE [{u}·s]", "mean"),
-            f"peak deviation median [{u}]": (f"peak deviation [{u}]", "median"),
-            "settling time median [s]": ("settling time [s]", "median"),
-            f"steady offset median [{u}]": (f"steady offset [{u}]", "median"),
-            f"steady offset max [{u}]": (f"steady offset [{u}]", "max"),
-            "diverged": ("diverged", "sum")})
+        rows = _summary_rows(
+            dist,
+            {
+                f"M-RMSE after disturbance median [{u}]": (f"M-RMSE after disturbance [{u}]", "median"),
+                f"IAE median [{u}·s]": (f"IAE [{u}·s]", "median"),
+                f"IAE mean [{u}·s]": (f"IAE [{u}·s]", "mean"),
+                f"peak deviation median [{u}]": (f"peak deviation [{u}]", "median"),
+                "settling time median [s]": ("settling time [s]", "median"),
+                f"steady offset median [{u}]": (f"steady offset [{u}]", "median"),
+                f"steady offset max [{u}]": (f"steady offset [{u}]", "max"),
+                "diverged": ("diverged", "sum"),
+            },
+        )
         hold = frame[frame["scenario"] == "hold"].groupby("controller", sort=False)[f"steady offset [{u}]"].max()
         if len(rows):
-            rows.insert(len(rows.columns) - 1, f"hold offset max [{u}]",
-                        [float(hold.get(c, np.nan)) for c in rows["controller"]])
+            rows.insert(
+                len(rows.columns) - 1,
+                f"hold offset max [{u}]",
+                [float(hold.get(c, np.nan)) for c in rows["controller"]],
+            )
         return rows if len(rows) else pd.DataFrame()
 
     @_built_once
@@ -665,13 +798,16 @@ class DisturbanceResult:
         p = s.get("perturbation", 0)
         p = f"±{p * 100:g} %" if isinstance(p, (int, float)) else p
         steps = sorted({float(r["change"]) for r in self.scenarios if r.get("scenario") == "step"})
-        text = (f"{s.get('n_plants')} plants ({p}), {s.get('length')}-sample episodes; "
-                f"steps of {', '.join(f'{c * 100:+g} %' for c in steps)} in "
-                f"{', '.join(s.get('constants', []))}; settling band ±{s['band_pct']:g} {u}, offset over the last "
-                f"{s['tail_s']} samples\n\n")
+        text = (
+            f"{s.get('n_plants')} plants ({p}), {s.get('length')}-sample episodes; "
+            f"steps of {', '.join(f'{c * 100:+g} %' for c in steps)} in "
+            f"{', '.join(s.get('constants', []))}; settling band ±{s['band_pct']:g} {u}, offset over the last "
+            f"{s['tail_s']} samples\n\n"
+        )
         text += markdown_table(self.summary_frame())
-        text += (f"\n\nundisturbed {s.get('length')}-sample hold: steady offset per plant [{u}]\n\n"
-                 + markdown_table(self.hold_frame()))
+        text += f"\n\nundisturbed {s.get('length')}-sample hold: steady offset per plant [{u}]\n\n" + markdown_table(
+            self.hold_frame()
+        )
         return text + "".join(f"\n\n_{note}_" for note in self.notes)
 
     def figure(self):
@@ -684,15 +820,25 @@ class DisturbanceResult:
         fig = go.Figure()
         for name, g in frame.groupby("controller", sort=False):
             fig.add_box(x=g["constant"], y=g[f"IAE [{u}·s]"].replace(np.inf, np.nan), name=name)
-        fig.update_layout(boxmode="group", title="disturbance rejection: integrated absolute error",
-                          xaxis_title="disturbed constant", yaxis_title=f"IAE [{u}·s]")
+        fig.update_layout(
+            boxmode="group",
+            title="disturbance rejection: integrated absolute error",
+            xaxis_title="disturbed constant",
+            yaxis_title=f"IAE [{u}·s]",
+        )
         return fig
 
     def to_dict(self) -> dict:
-        return jsonable({"title": self.title, "settings": self.settings, "notes": list(self.notes),
-                         "summary": self.summary_frame().to_dict(orient="records"),
-                         "hold": self.hold_frame().to_dict(orient="records"),
-                         "episodes": self.to_frame().to_dict(orient="records")})
+        return jsonable(
+            {
+                "title": self.title,
+                "settings": self.settings,
+                "notes": list(self.notes),
+                "summary": self.summary_frame().to_dict(orient="records"),
+                "hold": self.hold_frame().to_dict(orient="records"),
+                "episodes": self.to_frame().to_dict(orient="records"),
+            }
+        )
 
     def save(self, folder, prefix: str = "disturbances", html: bool = True) -> dict:
         """JSON, summary and episode CSVs and an HTML page (IAE boxes, a few responses) into ``folder``."""

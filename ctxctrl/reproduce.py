@@ -7,6 +7,7 @@
 
 CLI: ``ctxctrl reproduce [--what fig3,table3] [--out results/reproduce] [--log checkpoints/evaporator/log.jsonl]``.
 """
+
 from __future__ import annotations
 
 import os
@@ -18,7 +19,16 @@ from . import plants as _plants
 from .results import Trajectory
 from .simulate import open_loop
 
-__all__ = ["fig3", "fig3_figure", "table3", "table3_from_events", "PAPER_TABLE3", "DEFAULT_LOG", "configure_parser", "run"]
+__all__ = [
+    "fig3",
+    "fig3_figure",
+    "table3",
+    "table3_from_events",
+    "PAPER_TABLE3",
+    "DEFAULT_LOG",
+    "configure_parser",
+    "run",
+]
 
 DEFAULT_LOG = Path("checkpoints/evaporator/log.jsonl")  #: the shipped controller's training log
 #: The paper's Table 3: stage -> (iterations, training time [h], validation M-RMSE; units not stated)
@@ -26,8 +36,9 @@ PAPER_TABLE3 = {1: (19780, 36.0, 7e-4), 2: (6279, 12.0, 1e-2), 3: (26405, 99.0, 
 WHAT = ("fig3", "table3")
 
 
-def fig3(n_plants: int = 20, seed: int = 0, length: int = 100, perturbation: float | None = None,
-         plant=None) -> Trajectory:
+def fig3(
+    n_plants: int = 20, seed: int = 0, length: int = 100, perturbation: float | None = None, plant=None
+) -> Trajectory:
     """Open-loop responses of ``n_plants`` random plants of a class to the nominal steady-state input
     (paper Fig. 3; ``perturbation`` None: the class's own levels, the evaporator's ±5 %).
 
@@ -39,8 +50,12 @@ def fig3(n_plants: int = 20, seed: int = 0, length: int = 100, perturbation: flo
         raise ValueError(f"length must be an integer >= 1 [samples]; got {length!r}")
     plants = cls.sample_plants(n_plants, perturbation, seed=seed)
     u = cls.u0[None]  # (1, n_u): the input holding the nominal plant at x0
-    return open_loop(plants, np.repeat(u, length, 0), initial=cls.initial_conditions(n_plants),
-                     name=f"{n_plants} plants, nominal steady-state input")
+    return open_loop(
+        plants,
+        np.repeat(u, length, 0),
+        initial=cls.initial_conditions(n_plants),
+        name=f"{n_plants} plants, nominal steady-state input",
+    )
 
 
 def fig3_figure(trajectory: Trajectory | None = None):
@@ -53,8 +68,11 @@ def fig3_figure(trajectory: Trajectory | None = None):
         fig.add_scatter(x=t.time_s, y=t.y_true[i], name=f"plant {i}", line=dict(width=1))
     u, cls = t.u[0, 0], t.plant
     held = ", ".join(f"{s.name} {v:.3f} {s.unit}" for s, v in zip(cls.inputs, u))
-    fig.update_layout(title=f"Fig. 3: {t.batch_size} plants of the class, same input ({held})",
-                      xaxis_title="time [s]", yaxis_title=cls.output.column)
+    fig.update_layout(
+        title=f"Fig. 3: {t.batch_size} plants of the class, same input ({held})",
+        xaxis_title="time [s]",
+        yaxis_title=cls.output.column,
+    )
     return fig
 
 
@@ -94,20 +112,28 @@ def table3_from_events(events, source: str = "the log"):
         return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else np.nan
 
     # a record whose stage is not a curriculum stage number is not the trainer's: left out
-    stages = {e["stage"]: e for e in events if e.get("event") == STAGE_END and whole(e.get("stage"))
-              and 1 <= e["stage"] <= 64}
+    stages = {
+        e["stage"]: e for e in events if e.get("event") == STAGE_END and whole(e.get("stage")) and 1 <= e["stage"] <= 64
+    }
     if not stages:
         raise ValueError(f"{source} holds no 'stage_end' event: no curriculum stage has finished yet")
     rows = []
     for stage in sorted(stages):
         e = stages[stage]
         paper = PAPER_TABLE3.get(stage, (np.nan, np.nan, np.nan))
-        rows.append({"stage": stage, "name": str(e.get("name", ""))[:200],
-                     "iterations": e["iters"] if whole(e.get("iters")) else 0,
-                     "training time [h]": number(e.get("wall_s")) / 3600,
-                     "validation M-RMSE [%]": number(e.get("val_m_rmse")),
-                     "end": str(e.get("reason", ""))[:40], "paper iterations": paper[0], "paper time [h]": paper[1],
-                     "paper M-RMSE": paper[2]})
+        rows.append(
+            {
+                "stage": stage,
+                "name": str(e.get("name", ""))[:200],
+                "iterations": e["iters"] if whole(e.get("iters")) else 0,
+                "training time [h]": number(e.get("wall_s")) / 3600,
+                "validation M-RMSE [%]": number(e.get("val_m_rmse")),
+                "end": str(e.get("reason", ""))[:40],
+                "paper iterations": paper[0],
+                "paper time [h]": paper[1],
+                "paper M-RMSE": paper[2],
+            }
+        )
     return pd.DataFrame(rows)
 
 
@@ -146,8 +172,10 @@ def run(args) -> int:
         x2 = t.y_true[:, -1]
         writes[out / "fig3.csv"] = t.to_frame()
         writes[out / "fig3.html"] = fig3_figure(t).to_html(include_plotlyjs="cdn")
-        notes.append(f"Fig. 3: {t.batch_size} plants, same input; X2 after {t.time_s[-1] + 1:g} s ranges "
-                     f"{np.nanmin(x2):.2f} to {np.nanmax(x2):.2f} % -> {out / 'fig3.html'}")
+        notes.append(
+            f"Fig. 3: {t.batch_size} plants, same input; X2 after {t.time_s[-1] + 1:g} s ranges "
+            f"{np.nanmin(x2):.2f} to {np.nanmax(x2):.2f} % -> {out / 'fig3.html'}"
+        )
     if "table3" in what:
         log = Path(args.log) if args.log else DEFAULT_LOG
         if args.log is None and not log.is_file():

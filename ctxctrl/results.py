@@ -1,4 +1,5 @@
 """Result objects: a :class:`Trajectory` knows its metrics, its tidy table, its CSV and its figure."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -27,14 +28,14 @@ class Trajectory:
     theirs from the system.
     """
 
-    name: str               #: controller (or experiment) name
-    time_s: np.ndarray      #: (N,) time [s]
-    x: np.ndarray           #: (B, N, n_x) true state, in the states' units
-    y: np.ndarray           #: (B, N) measured output (true output plus measurement noise)
-    u: np.ndarray           #: (B, N, n_u) applied input, after saturation
-    saturated: np.ndarray   #: (B, N, n_u) True where the runner clipped the controller's input
-    r: np.ndarray | None = None     #: (B, N) reference (output unit); None for open loop
-    y_d: np.ndarray | None = None   #: (B, N) reference-model output; None for open loop
+    name: str  #: controller (or experiment) name
+    time_s: np.ndarray  #: (N,) time [s]
+    x: np.ndarray  #: (B, N, n_x) true state, in the states' units
+    y: np.ndarray  #: (B, N) measured output (true output plus measurement noise)
+    u: np.ndarray  #: (B, N, n_u) applied input, after saturation
+    saturated: np.ndarray  #: (B, N, n_u) True where the runner clipped the controller's input
+    r: np.ndarray | None = None  #: (B, N) reference (output unit); None for open loop
+    y_d: np.ndarray | None = None  #: (B, N) reference-model output; None for open loop
     diverged_at: np.ndarray | None = None  #: (B,) first sample where the plant left its physical range, -1 if never
     step_time_s: np.ndarray | None = None  #: (N,) controller wall time per sample for the whole batch [s]
     episode_info: dict = field(default_factory=dict)  #: extra per-episode (B,) counts, e.g. infeasible solves
@@ -165,24 +166,53 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
     episodes = list(range(min(n_ep, max_episodes))) if episodes is None else list(np.atleast_1d(episodes))
     cls = trajectories[0].plant
     rows = 1 + cls.n_inputs
-    fig = make_subplots(rows=rows, cols=1, shared_xaxes=True, vertical_spacing=0.05,
-                        subplot_titles=tuple(s.title for s in (cls.output,) + cls.inputs))
+    fig = make_subplots(
+        rows=rows,
+        cols=1,
+        shared_xaxes=True,
+        vertical_spacing=0.05,
+        subplot_titles=tuple(s.title for s in (cls.output,) + cls.inputs),
+    )
     ref = next((t for t in trajectories if t.r is not None), None)
     for j, ep in enumerate(episodes):
         first = j == 0
         if ref is not None:
-            fig.add_scatter(x=ref.time_s, y=ref.r[ep], name="r", legendgroup="r", showlegend=first,
-                            line=dict(color=names.REFERENCE_COLOR, dash="dot", shape="hv", width=1), row=1, col=1)
-            fig.add_scatter(x=ref.time_s, y=ref.y_d[ep], name="y_d (reference model)", legendgroup="yd",
-                            showlegend=first, line=dict(color=names.DESIRED_COLOR, dash="dash"), row=1, col=1)
+            fig.add_scatter(
+                x=ref.time_s,
+                y=ref.r[ep],
+                name="r",
+                legendgroup="r",
+                showlegend=first,
+                line=dict(color=names.REFERENCE_COLOR, dash="dot", shape="hv", width=1),
+                row=1,
+                col=1,
+            )
+            fig.add_scatter(
+                x=ref.time_s,
+                y=ref.y_d[ep],
+                name="y_d (reference model)",
+                legendgroup="yd",
+                showlegend=first,
+                line=dict(color=names.DESIRED_COLOR, dash="dash"),
+                row=1,
+                col=1,
+            )
         for t in trajectories:
             color = names.color(t.name)
             label = t.name if len(trajectories) > 1 or len(episodes) == 1 else f"{t.name} #{ep}"
             kw = dict(legendgroup=t.name, line=dict(color=color), opacity=1.0 if len(episodes) == 1 else 0.7)
             fig.add_scatter(x=t.time_s, y=t.y_true[ep], name=label, showlegend=first, row=1, col=1, **kw)
             for j in range(cls.n_inputs):
-                fig.add_scatter(x=t.time_s, y=t.u[ep, :, j], name=label, showlegend=False, row=2 + j, col=1,
-                                line=dict(color=color, shape="hv"), legendgroup=t.name)
+                fig.add_scatter(
+                    x=t.time_s,
+                    y=t.u[ep, :, j],
+                    name=label,
+                    showlegend=False,
+                    row=2 + j,
+                    col=1,
+                    line=dict(color=color, shape="hv"),
+                    legendgroup=t.name,
+                )
     fig.update_xaxes(title_text="time [s]", row=rows, col=1)
     fig.update_layout(title=title, height=240 * rows, margin=dict(l=60, r=20, t=60, b=40))
     return fig
@@ -213,13 +243,19 @@ def style_figure(fig):
                 trace.update(marker_color=color)
     for axis in [a for a in fig.layout if a.startswith("yaxis")]:
         if fig.layout[axis].type == "log":
-            ref = "y" + axis[len("yaxis"):]
-            values = np.concatenate([np.ravel(np.asarray(t.y, dtype=float)) for t in fig.data
-                                     if t.y is not None and (getattr(t, "yaxis", None) or "y") == ref] or [[]])
+            ref = "y" + axis[len("yaxis") :]
+            values = np.concatenate(
+                [
+                    np.ravel(np.asarray(t.y, dtype=float))
+                    for t in fig.data
+                    if t.y is not None and (getattr(t, "yaxis", None) or "y") == ref
+                ]
+                or [[]]
+            )
             values = values[np.isfinite(values) & (values > 0)]
             if values.size:
                 lo, hi = np.floor(np.log10(values.min())), np.ceil(np.log10(values.max()))
-                ticks = [m * 10.0 ** e for e in np.arange(lo, hi + 1) for m in (1, 2, 5)]
+                ticks = [m * 10.0**e for e in np.arange(lo, hi + 1) for m in (1, 2, 5)]
                 ticks = [v for v in ticks if values.min() / 2.5 <= v <= values.max() * 2.5]
                 fig.layout[axis].update(tickmode="array", tickvals=ticks, ticktext=[f"{v:g}" for v in ticks])
     return fig

@@ -20,6 +20,7 @@ reader), bounded in size, line length and JSON nesting, non-finite numbers refus
 (:func:`~ctxctrl.files.json_lines`). This module imports only :mod:`ctxctrl.files` and
 :mod:`ctxctrl.checkpoint` of ctxctrl, so it can be imported from anywhere.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -35,21 +36,49 @@ from pathlib import Path
 from .checkpoint import shipped_checkpoints_dir
 from .files import append_text, atomic_write_text, json_lines, make_folder, read_json
 
-__all__ = ["CKPT_NAME", "CONTROLLER_NAME", "LOG_NAME", "CONFIG_NAME", "STAGES_NAME", "RUN_FILE", "OUTPUT_NAME",
-           "LOCK_NAME", "LOCK_FD_ENV", "RUNS_DIR", "CHECKPOINTS_DIR", "checkpoints_dir", "STAGE_END", "EVENTS", "END_EVENTS", "RUN_MARKERS", "runs_dir", "read_log",
-           "JsonlLog", "event_iter", "TrainingBusyError", "training_lock", "lock_path", "lock_held", "read_lock",
-           "write_lock", "try_flock", "busy_error", "exclusive_lock", "inherited_lock"]
+__all__ = [
+    "CKPT_NAME",
+    "CONTROLLER_NAME",
+    "LOG_NAME",
+    "CONFIG_NAME",
+    "STAGES_NAME",
+    "RUN_FILE",
+    "OUTPUT_NAME",
+    "LOCK_NAME",
+    "LOCK_FD_ENV",
+    "RUNS_DIR",
+    "CHECKPOINTS_DIR",
+    "checkpoints_dir",
+    "STAGE_END",
+    "EVENTS",
+    "END_EVENTS",
+    "RUN_MARKERS",
+    "runs_dir",
+    "read_log",
+    "JsonlLog",
+    "event_iter",
+    "TrainingBusyError",
+    "training_lock",
+    "lock_path",
+    "lock_held",
+    "read_lock",
+    "write_lock",
+    "try_flock",
+    "busy_error",
+    "exclusive_lock",
+    "inherited_lock",
+]
 
-RUNS_DIR = "runs"                #: default runs folder, relative to the working directory (env CTXCTRL_RUNS)
+RUNS_DIR = "runs"  #: default runs folder, relative to the working directory (env CTXCTRL_RUNS)
 CHECKPOINTS_DIR = "checkpoints"  #: shipped checkpoints, relative to the project root (env CTXCTRL_CHECKPOINTS)
-CKPT_NAME = "ckpt.pt"            #: full training state, resumable
+CKPT_NAME = "ckpt.pt"  #: full training state, resumable
 CONTROLLER_NAME = "controller.pt"  #: deployable controller weights
-LOG_NAME = "log.jsonl"           #: the training log, one JSON event a line
-CONFIG_NAME = "config.json"      #: the run's training config
-STAGES_NAME = "stages.json"      #: one record per finished curriculum stage (Table 3)
-RUN_FILE = "run.json"            #: the launch (command, start time, exit code), written by ctxctrl.runs
-OUTPUT_NAME = "output.log"       #: stdout and stderr of a launched trainer
-LOCK_NAME = ".training.lock"     #: lock file inside the runs folder
+LOG_NAME = "log.jsonl"  #: the training log, one JSON event a line
+CONFIG_NAME = "config.json"  #: the run's training config
+STAGES_NAME = "stages.json"  #: one record per finished curriculum stage (Table 3)
+RUN_FILE = "run.json"  #: the launch (command, start time, exit code), written by ctxctrl.runs
+OUTPUT_NAME = "output.log"  #: stdout and stderr of a launched trainer
+LOCK_NAME = ".training.lock"  #: lock file inside the runs folder
 LOCK_FD_ENV = "CTXCTRL_TRAINING_LOCK_FD"  #: set for a launched trainer: the inherited fd holding the lock
 #: Event names of the log: "start", "resume", "iter", "val", "checkpoint", "stage_end", "rollback", and the
 #: ends of a run, :data:`END_EVENTS`.
@@ -74,7 +103,6 @@ def checkpoints_dir(root=None) -> Path:
 def runs_dir(root=None) -> Path:
     """The runs folder: ``root``, else ``$CTXCTRL_RUNS``, else ``./runs``."""
     return Path(root if root is not None else os.environ.get("CTXCTRL_RUNS", RUNS_DIR))
-
 
 
 def event_iter(event: dict, default=None):
@@ -106,8 +134,11 @@ class JsonlLog:
         An earlier run's end ("stopped", "done", "error") is dropped too: the run goes on, and says so again
         when it ends.
         """
-        keep = [e for e in read_log(self.path)  # a line without a valid "iter" is not this writer's: dropped
-                if event_iter(e, iteration + 1) <= iteration and e.get("event") not in END_EVENTS]
+        keep = [
+            e
+            for e in read_log(self.path)  # a line without a valid "iter" is not this writer's: dropped
+            if event_iter(e, iteration + 1) <= iteration and e.get("event") not in END_EVENTS
+        ]
         atomic_write_text(self.path, "".join(json.dumps(e) + "\n" for e in keep))
 
     def write(self, event: str, **data) -> None:
@@ -182,8 +213,9 @@ def exclusive_lock(root=None, lock_wait_s: float = 0.5):
         make_folder(base)
         fd = os.open(lock_path(root), os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, 0o644)
     except OSError as exc:
-        raise PermissionError(f"cannot write the runs folder {base}: {exc.strerror}; "
-                              "choose a writable folder (CTXCTRL_RUNS)") from exc
+        raise PermissionError(
+            f"cannot write the runs folder {base}: {exc.strerror}; choose a writable folder (CTXCTRL_RUNS)"
+        ) from exc
     if not stat.S_ISREG(os.fstat(fd).st_mode):
         os.close(fd)
         raise PermissionError(f"the training lock {lock_path(root)} is not a regular file; remove it")
@@ -209,8 +241,10 @@ def training_lock(out, lock_wait_s: float = 0.5):
         yield
         return
     with exclusive_lock(root, lock_wait_s) as fd:
-        write_lock(fd, {"pid": os.getpid(), "run": out.name,
-                        "started": datetime.now(timezone.utc).isoformat(timespec="seconds")})
+        write_lock(
+            fd,
+            {"pid": os.getpid(), "run": out.name, "started": datetime.now(timezone.utc).isoformat(timespec="seconds")},
+        )
         yield
 
 
@@ -236,8 +270,9 @@ def inherited_lock(root, run: str = "?") -> bool:
     except OSError:
         return False
     if read_lock(root).get("pid") != os.getpid():
-        write_lock(fd, {"pid": os.getpid(), "run": run,
-                        "started": datetime.now(timezone.utc).isoformat(timespec="seconds")})
+        write_lock(
+            fd, {"pid": os.getpid(), "run": run, "started": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+        )
     return True
 
 
@@ -246,11 +281,13 @@ def busy_error(root=None, name: str | None = None, age_s: float | None = None) -
     if name is not None:
         return TrainingBusyError(
             f"run {name!r} is training outside the dashboard (its log was written {age_s:.0f} s ago); only one "
-            "training at a time — wait for it to finish or stop it where it was started")
+            "training at a time — wait for it to finish or stop it where it was started"
+        )
     owner = read_lock(root)
     return TrainingBusyError(
         f"a training run is already going on: {owner.get('run', '?')!r} (PID {owner.get('pid', '?')}, "
-        f"started {owner.get('started', '?')}); only one training at a time — stop it or wait for it to finish")
+        f"started {owner.get('started', '?')}); only one training at a time — stop it or wait for it to finish"
+    )
 
 
 def write_lock(fd: int, data: dict) -> None:

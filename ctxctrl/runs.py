@@ -16,6 +16,7 @@ win: exactly one ``flock`` succeeds. A trainer started from a shell takes the sa
 Processes start from an argument list (never a shell) in their own session; run names are confined to the
 runs folder (no separators, no ``..``, no hidden names).
 """
+
 from __future__ import annotations
 
 import json
@@ -33,15 +34,54 @@ from typing import Iterable, Mapping, Sequence
 from .files import atomic_write_text, read_json, read_tail
 from .settings import MAX_SIZE, check_int
 from .train import STAGE_NAMES, load_config  # the trainer's own config checks (train imports nothing of runs)
-from .rundir import (CHECKPOINTS_DIR, CONTROLLER_NAME, END_EVENTS, LOCK_FD_ENV, LOCK_NAME, LOG_NAME, OUTPUT_NAME, RUN_FILE, RUNS_DIR,
-                     STAGE_END, TrainingBusyError, busy_error, exclusive_lock, lock_held, read_lock, write_lock, read_log,
-                     checkpoints_dir, runs_dir, training_lock)
+from .rundir import (
+    CHECKPOINTS_DIR,
+    CONTROLLER_NAME,
+    END_EVENTS,
+    LOCK_FD_ENV,
+    LOCK_NAME,
+    LOG_NAME,
+    OUTPUT_NAME,
+    RUN_FILE,
+    RUNS_DIR,
+    STAGE_END,
+    TrainingBusyError,
+    busy_error,
+    exclusive_lock,
+    lock_held,
+    read_lock,
+    write_lock,
+    read_log,
+    checkpoints_dir,
+    runs_dir,
+    training_lock,
+)
 
 __all__ = [
-    "RUNS_DIR", "CHECKPOINTS_DIR", "LOCK_NAME", "TrainingBusyError", "Run", "Checkpoint",
-    "runs_dir", "checkpoints_dir", "validate_run_name", "run_path", "default_run_name", "train_command",
-    "launch", "run_status", "list_runs", "current_run", "active_run", "stop", "read_log", "list_checkpoints",
-    "training_lock", "LOCK_FD_ENV", "ACTIVE_WINDOW_S", "Progress",
+    "RUNS_DIR",
+    "CHECKPOINTS_DIR",
+    "LOCK_NAME",
+    "TrainingBusyError",
+    "Run",
+    "Checkpoint",
+    "runs_dir",
+    "checkpoints_dir",
+    "validate_run_name",
+    "run_path",
+    "default_run_name",
+    "train_command",
+    "launch",
+    "run_status",
+    "list_runs",
+    "current_run",
+    "active_run",
+    "stop",
+    "read_log",
+    "list_checkpoints",
+    "training_lock",
+    "LOCK_FD_ENV",
+    "ACTIVE_WINDOW_S",
+    "Progress",
 ]
 
 _NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
@@ -58,8 +98,10 @@ def validate_run_name(name) -> str:
     without ``..``; so a run folder is always a direct child of the runs folder.
     """
     if not isinstance(name, str) or not _NAME_RE.fullmatch(name) or ".." in name:
-        raise ValueError(f"run name {name!r} is not allowed: use 1-64 letters, digits, '_', '-' or '.', "
-                         "starting with a letter or digit, without '..' or '/'")
+        raise ValueError(
+            f"run name {name!r} is not allowed: use 1-64 letters, digits, '_', '-' or '.', "
+            "starting with a letter or digit, without '..' or '/'"
+        )
     return name
 
 
@@ -77,8 +119,16 @@ def default_run_name() -> str:
     return datetime.now().strftime("run-%Y%m%d-%H%M%S")
 
 
-def train_command(out, *, stages=None, max_iters=None, batch_size=None, init=None, config=None,
-                  overrides: Mapping[str, object] | Iterable[str] | None = None) -> list[str]:
+def train_command(
+    out,
+    *,
+    stages=None,
+    max_iters=None,
+    batch_size=None,
+    init=None,
+    config=None,
+    overrides: Mapping[str, object] | Iterable[str] | None = None,
+) -> list[str]:
     """Argument list of ``python -m ctxctrl train`` for a run writing to ``out``.
 
     Parameters
@@ -112,8 +162,11 @@ def train_command(out, *, stages=None, max_iters=None, batch_size=None, init=Non
     if stages is not None:
         chosen = list(stages) if isinstance(stages, (list, tuple)) else [stages]
         chosen = [int(s) if isinstance(s, str) and s.strip().isdigit() else s for s in chosen]
-        if not chosen or any(isinstance(s, bool) or not isinstance(s, int) or s not in STAGE_NAMES for s in chosen) \
-                or chosen != sorted(set(chosen)):
+        if (
+            not chosen
+            or any(isinstance(s, bool) or not isinstance(s, int) or s not in STAGE_NAMES for s in chosen)
+            or chosen != sorted(set(chosen))
+        ):
             raise ValueError(f"stages must be increasing curriculum stages from {sorted(STAGE_NAMES)}; got {stages!r}")
         argv += ["--stages", ",".join(map(str, chosen))]
     if max_iters is not None:
@@ -124,8 +177,11 @@ def train_command(out, *, stages=None, max_iters=None, batch_size=None, init=Non
         if not Path(init).is_file():
             raise ValueError(f"initial checkpoint {init} does not exist; choose one of the listed checkpoints")
         argv += ["--init", str(init)]
-    items = overrides.items() if isinstance(overrides, Mapping) else (
-        tuple(s.split("=", 1)) if isinstance(s, str) and "=" in s else (s, None) for s in overrides or ())
+    items = (
+        overrides.items()
+        if isinstance(overrides, Mapping)
+        else (tuple(s.split("=", 1)) if isinstance(s, str) and "=" in s else (s, None) for s in overrides or ())
+    )
     settings = []
     for key, value in items:
         if not isinstance(key, str) or not _KEY_RE.fullmatch(key) or value is None:
@@ -204,8 +260,15 @@ def _update_run_file(folder: Path, **changes) -> None:
         pass
 
 
-def launch(name, *, root=None, command: Sequence[str] | None = None, lock_wait_s: float = 0.5,
-           env: Mapping[str, str] | None = None, **options) -> "Run":
+def launch(
+    name,
+    *,
+    root=None,
+    command: Sequence[str] | None = None,
+    lock_wait_s: float = 0.5,
+    env: Mapping[str, str] | None = None,
+    **options,
+) -> "Run":
     """Start a training run in the background and return its status.
 
     Parameters
@@ -244,12 +307,29 @@ def launch(name, *, root=None, command: Sequence[str] | None = None, lock_wait_s
         folder.mkdir(exist_ok=True)
         now = datetime.now(timezone.utc)
         started = now.isoformat(timespec="seconds")
-        _write_json_atomic(folder / RUN_FILE, {"name": name, "argv": argv, "started": started,
-                                               "started_unix": now.timestamp(), "pid": None, "returncode": None})
+        _write_json_atomic(
+            folder / RUN_FILE,
+            {
+                "name": name,
+                "argv": argv,
+                "started": started,
+                "started_unix": now.timestamp(),
+                "pid": None,
+                "returncode": None,
+            },
+        )
         child_env = dict(os.environ, PYTHONUNBUFFERED="1", **{LOCK_FD_ENV: str(fd)}, **(env or {}))
         with open(folder / OUTPUT_NAME, "ab") as out:
-            proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
-                                    env=child_env, start_new_session=True, pass_fds=(fd,), close_fds=True)
+            proc = subprocess.Popen(
+                argv,
+                stdin=subprocess.DEVNULL,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                env=child_env,
+                start_new_session=True,
+                pass_fds=(fd,),
+                close_fds=True,
+            )
         _CHILDREN[proc.pid] = (proc, folder)
         _update_run_file(folder, pid=proc.pid)
         write_lock(fd, {"pid": proc.pid, "run": name, "started": started, "launcher_pid": os.getpid()})
@@ -283,14 +363,14 @@ class Run:
 
     name: str
     path: Path
-    state: str                   #: "running", "done", "stopped", "failed", "interrupted" or "unreadable"
-    pid: int | None = None       #: process id while running
-    started: str | None = None   #: ISO time of the launch
+    state: str  #: "running", "done", "stopped", "failed", "interrupted" or "unreadable"
+    pid: int | None = None  #: process id while running
+    started: str | None = None  #: ISO time of the launch
     returncode: int | None = None
     events: tuple = field(default=(), repr=False)  #: the log's events
-    external: bool = False       #: training, but started outside the dashboard (no PID known, no stop here)
+    external: bool = False  #: training, but started outside the dashboard (no PID known, no stop here)
     log_age_s: float | None = None  #: seconds since the log was last written
-    problem: str | None = None   #: why an "unreadable" folder cannot be a run (a symlink, a bad name …)
+    problem: str | None = None  #: why an "unreadable" folder cannot be a run (a symlink, a bad name …)
 
     @property
     def running(self) -> bool:
@@ -334,8 +414,7 @@ class Run:
         if planned is not None and per_iter is not None and self.running:
             eta = max(0, planned - done) * per_iter
         val_every = cfg.get("val_every") if isinstance(cfg.get("val_every"), int) else None
-        return Progress(done, planned, per_iter, speed if isinstance(speed, (int, float)) else None, eta,
-                        val_every)
+        return Progress(done, planned, per_iter, speed if isinstance(speed, (int, float)) else None, eta, val_every)
 
     @property
     def config(self) -> dict:
@@ -359,12 +438,16 @@ class Run:
             at = f" at iteration {last}" if last is not None else " before its first iteration"
             if self.checkpoint is None:
                 return f"stopped{at}; it left no controller.pt"
-            what = ("its best validated weights" if self.validated
-                    else f"the weights of iteration {last or 0}, never validated")
+            what = (
+                "its best validated weights"
+                if self.validated
+                else f"the weights of iteration {last or 0}, never validated"
+            )
             return f"stopped{at}; controller.pt holds {what} and is selectable in the sidebar"
         if self.external:
-            return (f"running outside the dashboard (log written {self.log_age_s:.0f} s ago); "
-                    "stop it where it was started")
+            return (
+                f"running outside the dashboard (log written {self.log_age_s:.0f} s ago); stop it where it was started"
+            )
         last = self.last_iteration
         return f"{self.state}" + (f", iteration {last}" if last is not None else "")
 
@@ -392,20 +475,35 @@ class Run:
     def _frame(self, kind: str, columns: dict):
         import pandas as pd
 
-        rows = [{label: e.get(key) for key, label in columns.items()}
-                for e in self.events if e.get("event") == kind]
+        rows = [{label: e.get(key) for key, label in columns.items()} for e in self.events if e.get("event") == kind]
         return pd.DataFrame(rows, columns=list(columns.values())).apply(pd.to_numeric, errors="coerce")
 
     def iterations(self):
         """Training curve: one row per "iter" event."""
-        return self._frame("iter", {"iter": "iteration", "stage": "stage", "loss": "loss", "lr": "lr",
-                                    "grad_norm": "grad norm", "episodes_per_s": "episodes/s",
-                                    "elapsed_s": "elapsed [s]"})
+        return self._frame(
+            "iter",
+            {
+                "iter": "iteration",
+                "stage": "stage",
+                "loss": "loss",
+                "lr": "lr",
+                "grad_norm": "grad norm",
+                "episodes_per_s": "episodes/s",
+                "elapsed_s": "elapsed [s]",
+            },
+        )
 
     def validations(self):
         """Validation curve: one row per "val" event (M-RMSE in %)."""
-        return self._frame("val", {"iter": "iteration", "stage": "stage", "val_m_rmse": "median M-RMSE [%]",
-                                   "val_m_rmse_mean": "mean M-RMSE [%]"})
+        return self._frame(
+            "val",
+            {
+                "iter": "iteration",
+                "stage": "stage",
+                "val_m_rmse": "median M-RMSE [%]",
+                "val_m_rmse_mean": "mean M-RMSE [%]",
+            },
+        )
 
     def figure(self):
         """Plotly figure: training loss (log scale) and validation M-RMSE [%] against iteration.
@@ -416,18 +514,39 @@ class Run:
 
         it, val = self.iterations(), self.validations()
         progress = self.progress()
-        fig = make_subplots(rows=2, cols=1, shared_xaxes=True, vertical_spacing=0.08,
-                            subplot_titles=("training loss", "validation M-RMSE [%]"))
+        fig = make_subplots(
+            rows=2,
+            cols=1,
+            shared_xaxes=True,
+            vertical_spacing=0.08,
+            subplot_titles=("training loss", "validation M-RMSE [%]"),
+        )
         fig.add_scatter(x=it["iteration"], y=it["loss"], name="loss", mode="lines", row=1, col=1)
-        fig.add_scatter(x=val["iteration"], y=val["median M-RMSE [%]"], name="median M-RMSE [%]",
-                        mode="lines+markers", row=2, col=1)
-        fig.add_scatter(x=val["iteration"], y=val["mean M-RMSE [%]"], name="mean M-RMSE [%]",
-                        mode="lines+markers", line=dict(dash="dot"), row=2, col=1)
+        fig.add_scatter(
+            x=val["iteration"], y=val["median M-RMSE [%]"], name="median M-RMSE [%]", mode="lines+markers", row=2, col=1
+        )
+        fig.add_scatter(
+            x=val["iteration"],
+            y=val["mean M-RMSE [%]"],
+            name="mean M-RMSE [%]",
+            mode="lines+markers",
+            line=dict(dash="dot"),
+            row=2,
+            col=1,
+        )
         fig.update_yaxes(type="log", row=1, col=1)
         if val.empty:
             when = f"at iteration {progress.val_every}" if progress.val_every else "later"
-            fig.add_annotation(text=f"no validation yet: the first comes {when}", showarrow=False,
-                               xref="x2 domain", yref="y2 domain", x=0.5, y=0.5, row=2, col=1)
+            fig.add_annotation(
+                text=f"no validation yet: the first comes {when}",
+                showarrow=False,
+                xref="x2 domain",
+                yref="y2 domain",
+                x=0.5,
+                y=0.5,
+                row=2,
+                col=1,
+            )
             fig.update_yaxes(showticklabels=False, showgrid=False, zeroline=False, row=2, col=1)
         if progress.planned:
             fig.update_xaxes(range=[0, max(progress.planned, progress.iteration) + 0.5])
@@ -440,12 +559,12 @@ class Run:
 class Progress:
     """How far a run is, from its log: for "iteration 7 of 200, 0.8 s each, 20 episodes/s, 2.6 min left"."""
 
-    iteration: int                 #: iterations done (0 before the first)
-    planned: int | None            #: iterations planned over the run's stages (a stage may end earlier)
+    iteration: int  #: iterations done (0 before the first)
+    planned: int | None  #: iterations planned over the run's stages (a stage may end earlier)
     seconds_per_iteration: float | None  #: median of the recent ones, the slow first iteration left out
-    episodes_per_s: float | None   #: of the last iteration
-    eta_s: float | None            #: time left at that pace while running, else None
-    val_every: int | None          #: validation period [iterations]
+    episodes_per_s: float | None  #: of the last iteration
+    eta_s: float | None  #: time left at that pace while running, else None
+    val_every: int | None  #: validation period [iterations]
 
     def describe(self) -> str:
         """One line, e.g. ``"iteration 7 of 200 · 0.81 s per iteration · 19.8 episodes/s · about 2.6 min left"``."""
@@ -455,8 +574,9 @@ class Progress:
         if self.episodes_per_s is not None:
             parts.append(f"{self.episodes_per_s:.3g} episodes/s")
         if self.eta_s is not None:
-            parts.append(f"about {self.eta_s / 60:.1f} min left" if self.eta_s >= 90 else
-                         f"about {self.eta_s:.0f} s left")
+            parts.append(
+                f"about {self.eta_s / 60:.1f} min left" if self.eta_s >= 90 else f"about {self.eta_s:.0f} s left"
+            )
         return " · ".join(parts)
 
 
@@ -468,8 +588,9 @@ def run_status(name, root=None) -> Run:
 def _status(name, root, holder: str | None) -> Run:
     """:func:`run_status` with the lock's holder already known (one lock probe for a whole listing)."""
     if (runs_dir(root) / validate_run_name(name)).is_symlink():
-        raise ValueError(f"{runs_dir(root) / name} is a symbolic link; a run folder must be a real folder "
-                         f"inside {runs_dir(root)}")
+        raise ValueError(
+            f"{runs_dir(root) / name} is a symbolic link; a run folder must be a real folder inside {runs_dir(root)}"
+        )
     folder = run_path(name, root)
     if not folder.is_dir():
         raise ValueError(f"there is no run named {name!r} in {runs_dir(root)}")
@@ -504,8 +625,17 @@ def _status(name, root, holder: str | None) -> Run:
         else:
             state = "interrupted"
     started = info.get("started") if isinstance(info.get("started"), str) else None
-    return Run(name=name, path=folder, state=state, pid=_whole(pid, 1), started=started,
-               returncode=returncode, events=events, external=external, log_age_s=age)
+    return Run(
+        name=name,
+        path=folder,
+        state=state,
+        pid=_whole(pid, 1),
+        started=started,
+        returncode=returncode,
+        events=events,
+        external=external,
+        log_age_s=age,
+    )
 
 
 def _whole(value, low):
@@ -592,9 +722,9 @@ def list_runs(root=None) -> list[Run]:
 class Checkpoint:
     """A selectable controller checkpoint."""
 
-    label: str    #: what a user sees, e.g. "shipped: contextual" or "run: run-2025... (done)"
-    path: Path    #: the ``controller.pt`` file
-    source: str   #: "shipped" or "run"
+    label: str  #: what a user sees, e.g. "shipped: contextual" or "run: run-2025... (done)"
+    path: Path  #: the ``controller.pt`` file
+    source: str  #: "shipped" or "run"
 
 
 def list_checkpoints(checkpoints_root=None, runs_root=None, listed: Sequence[Run] | None = None) -> list[Checkpoint]:

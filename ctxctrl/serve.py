@@ -30,6 +30,7 @@ step in a background thread; when it is ready the next sample runs it on the sam
 compiled step take and update the same fixed-shape state, :class:`ctxctrl.compiled.CompiledStep`): no stall
 at start. Where compiling fails the eager step runs on.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -51,8 +52,20 @@ import numpy as np
 from . import plants as _plants
 from .files import append_text, check_target, make_folder
 
-__all__ = ["LoopConfig", "load_config", "parse_config", "limit_move", "ServeLoop", "LoopLock", "serve",
-           "configure_parser", "run", "LOCAL_HOSTS", "SECURITY_MODES", "FALLBACKS"]
+__all__ = [
+    "LoopConfig",
+    "load_config",
+    "parse_config",
+    "limit_move",
+    "ServeLoop",
+    "LoopLock",
+    "serve",
+    "configure_parser",
+    "run",
+    "LOCAL_HOSTS",
+    "SECURITY_MODES",
+    "FALLBACKS",
+]
 
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")  #: hosts where security mode None is allowed
 SECURITY_MODES = ("None", "Sign", "SignAndEncrypt")  #: OPC UA message security modes (policy Basic256Sha256)
@@ -82,33 +95,33 @@ class Scale:
 class LoopConfig:
     """A validated ``loop.toml`` (see :func:`parse_config` and the README's "Running against a plant")."""
 
-    endpoint: str                      #: opc.tcp://host:port/path
-    plant: object                      #: the PlantClass controlled
-    pv: str                            #: node id of the measured output
-    sp: str                            #: node id of the set-point
-    mvs: tuple                         #: node ids of the inputs, in the class's input order
-    mode: str | None = None            #: node id of the auto (true / nonzero) / manual tag; None: always auto
-    status: str | None = None          #: node id of a String status tag written every sample
-    heartbeat: str | None = None       #: node id of an integer heartbeat tag incremented every sample
+    endpoint: str  #: opc.tcp://host:port/path
+    plant: object  #: the PlantClass controlled
+    pv: str  #: node id of the measured output
+    sp: str  #: node id of the set-point
+    mvs: tuple  #: node ids of the inputs, in the class's input order
+    mode: str | None = None  #: node id of the auto (true / nonzero) / manual tag; None: always auto
+    status: str | None = None  #: node id of a String status tag written every sample
+    heartbeat: str | None = None  #: node id of an integer heartbeat tag incremented every sample
     pv_scale: Scale = Scale()
     sp_scale: Scale = Scale()
     mv_scales: tuple = ()
-    controller: str = "pid"            #: a registry name
-    checkpoint: str | None = None      #: contextual controller's checkpoint (None: the class's shipped one)
-    compile: bool = True               #: contextual: compile the step in the background, then hand over
+    controller: str = "pid"  #: a registry name
+    checkpoint: str | None = None  #: contextual controller's checkpoint (None: the class's shipped one)
+    compile: bool = True  #: contextual: compile the step in the background, then hand over
     constants: dict = field(default_factory=dict)  #: nmpc-id-*: identified constants (others nominal)
-    low: np.ndarray = None             #: input range enforced (the class's, or tighter)
+    low: np.ndarray = None  #: input range enforced (the class's, or tighter)
     high: np.ndarray = None
-    rate_per_s: np.ndarray = None      #: largest change of each input per second of plant time
-    period_s: float = 1.0              #: wall seconds per sample (the class's ts; less for accelerated trials)
-    stale_after_s: float = 3.0         #: a PV whose source timestamp has not moved this long is stale [s wall]
-    fallback_after: int = 5            #: bad samples in a row before the fallback
-    fallback: str = "hold"             #: "hold" or "pid"
-    timeout_s: float = 4.0             #: request timeout [s]
-    reconnect_initial_s: float = 0.5   #: first pause before a reconnect [s], doubled up to reconnect_max_s
+    rate_per_s: np.ndarray = None  #: largest change of each input per second of plant time
+    period_s: float = 1.0  #: wall seconds per sample (the class's ts; less for accelerated trials)
+    stale_after_s: float = 3.0  #: a PV whose source timestamp has not moved this long is stale [s wall]
+    fallback_after: int = 5  #: bad samples in a row before the fallback
+    fallback: str = "hold"  #: "hold" or "pid"
+    timeout_s: float = 4.0  #: request timeout [s]
+    reconnect_initial_s: float = 0.5  #: first pause before a reconnect [s], doubled up to reconnect_max_s
     reconnect_max_s: float = 10.0
-    log: Path = Path("serve.jsonl")    #: JSONL log, appended per sample; the lock file is <log>.lock
-    max_samples: int = 0               #: stop after this many samples (0: run until SIGTERM/SIGINT)
+    log: Path = Path("serve.jsonl")  #: JSONL log, appended per sample; the lock file is <log>.lock
+    max_samples: int = 0  #: stop after this many samples (0: run until SIGTERM/SIGINT)
     security_mode: str = "None"
     certificate: str | None = None
     private_key: str | None = None
@@ -124,15 +137,31 @@ class LoopConfig:
 
 _KEYS = {
     "server": {"endpoint", "timeout_s"},
-    "security": {"mode", "policy", "certificate", "private_key", "server_certificate", "username", "password",
-                 "password_env"},
+    "security": {
+        "mode",
+        "policy",
+        "certificate",
+        "private_key",
+        "server_certificate",
+        "username",
+        "password",
+        "password_env",
+    },
     "plant": {"class"},
     "tags": {"pv", "sp", "mvs", "mode", "status", "heartbeat"},
     "scaling": {"pv", "sp", "mvs"},
     "controller": {"name", "checkpoint", "compile", "constants"},
     "limits": {"low", "high", "rate_per_s"},
-    "loop": {"period_s", "stale_after_s", "fallback_after", "fallback", "reconnect_initial_s", "reconnect_max_s",
-             "log", "max_samples"},
+    "loop": {
+        "period_s",
+        "stale_after_s",
+        "fallback_after",
+        "fallback",
+        "reconnect_initial_s",
+        "reconnect_max_s",
+        "log",
+        "max_samples",
+    },
 }
 
 
@@ -202,8 +231,11 @@ def _vector(key: str, value, n: int, default) -> np.ndarray:
         return np.array(default, dtype=float)
     if isinstance(value, (int, float)) and not isinstance(value, bool):
         value = [value] * n
-    if not isinstance(value, list) or len(value) != n or any(
-            isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in value):
+    if (
+        not isinstance(value, list)
+        or len(value) != n
+        or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in value)
+    ):
         raise _bad(key, f"must be a number or a list of {n} finite numbers; got {value!r}")
     return np.array(value, dtype=float)
 
@@ -239,11 +271,15 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
     sp = _node_id("tags.sp", tags.get("sp"))
     mvs = tags.get("mvs")
     if not isinstance(mvs, list) or len(mvs) != n:
-        raise _bad("tags.mvs", f"must list {n} node ids, one per input of the {plant.name} "
-                               f"({', '.join(plant.input_names)}); got {mvs!r}")
+        raise _bad(
+            "tags.mvs",
+            f"must list {n} node ids, one per input of the {plant.name} ({', '.join(plant.input_names)}); got {mvs!r}",
+        )
     mvs = tuple(_node_id(f"tags.mvs[{i}]", v) for i, v in enumerate(mvs))
-    optional = {k: (None if tags.get(k) is None else _node_id(f"tags.{k}", tags.get(k)))
-                for k in ("mode", "status", "heartbeat")}
+    optional = {
+        k: (None if tags.get(k) is None else _node_id(f"tags.{k}", tags.get(k)))
+        for k in ("mode", "status", "heartbeat")
+    }
     all_ids = [pv, sp, *mvs, *(v for v in optional.values() if v)]
     if len(set(all_ids)) != len(all_ids):
         raise _bad("tags", "two tags name the same node")
@@ -253,8 +289,9 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
     mv_list = scaling.get("mvs")
     if mv_list is not None and (not isinstance(mv_list, list) or len(mv_list) != n):
         raise _bad("scaling.mvs", f"must list {n} tables (gain, offset, unit), one per input")
-    mv_scales = tuple(_scale(f"scaling.mvs[{i}]", None if mv_list is None else mv_list[i], s)
-                      for i, s in enumerate(plant.inputs))
+    mv_scales = tuple(
+        _scale(f"scaling.mvs[{i}]", None if mv_list is None else mv_list[i], s) for i, s in enumerate(plant.inputs)
+    )
 
     name = _get(table, "controller", "name", str, "pid")
     from .registry import parse_controller_name
@@ -264,8 +301,11 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
     except ValueError as exc:
         raise _bad("controller.name", str(exc)) from None
     if kind == "nmpc-oracle":
-        raise _bad("controller.name", "an oracle NMPC needs the plant's true constants and state, which a real "
-                                      f"plant does not give; allowed here: {', '.join(CONTROLLERS)}")
+        raise _bad(
+            "controller.name",
+            "an oracle NMPC needs the plant's true constants and state, which a real "
+            f"plant does not give; allowed here: {', '.join(CONTROLLERS)}",
+        )
     checkpoint = _get(table, "controller", "checkpoint", str)
     if checkpoint is not None:
         checkpoint = str((base / checkpoint) if not Path(checkpoint).is_absolute() else checkpoint)
@@ -282,9 +322,11 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
     low = _vector("limits.low", table.get("limits", {}).get("low"), n, plant.input_low)
     high = _vector("limits.high", table.get("limits", {}).get("high"), n, plant.input_high)
     if np.any(low < plant.input_low) or np.any(high > plant.input_high) or np.any(low >= high):
-        raise _bad("limits.low" if np.any(low < plant.input_low) or np.any(low >= high) else "limits.high",
-                   f"must lie within the {plant.name}'s input range [{plant.input_low.tolist()}, "
-                   f"{plant.input_high.tolist()}] with low < high; got {low.tolist()}, {high.tolist()}")
+        raise _bad(
+            "limits.low" if np.any(low < plant.input_low) or np.any(low >= high) else "limits.high",
+            f"must lie within the {plant.name}'s input range [{plant.input_low.tolist()}, "
+            f"{plant.input_high.tolist()}] with low < high; got {low.tolist()}, {high.tolist()}",
+        )
     rate = _get(table, "limits", "rate_per_s", object, required=True)
     rate = _vector("limits.rate_per_s", rate, n, None)
     if np.any(rate <= 0):
@@ -329,8 +371,11 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
         files[k] = v
     if mode == "None":
         if url.hostname not in LOCAL_HOSTS:
-            raise _bad("security.mode", f"None (no signing, no encryption) is allowed only on localhost; the "
-                                        f"endpoint's host is {url.hostname}: use Sign or SignAndEncrypt")
+            raise _bad(
+                "security.mode",
+                f"None (no signing, no encryption) is allowed only on localhost; the "
+                f"endpoint's host is {url.hostname}: use Sign or SignAndEncrypt",
+            )
     else:
         for k in ("certificate", "private_key"):
             if files[k] is None:
@@ -346,13 +391,37 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
             raise _bad("security.password_env", f"the environment variable {password_env} is not set")
     if password is not None and username is None:
         raise _bad("security.username", "is required with a password")
-    return LoopConfig(endpoint=endpoint, plant=plant, pv=pv, sp=sp, mvs=mvs, **optional, pv_scale=pv_scale,
-                      sp_scale=sp_scale, mv_scales=mv_scales, controller=name, checkpoint=checkpoint,
-                      compile=compile_, constants=dict(constants), low=low, high=high, rate_per_s=rate,
-                      period_s=period, stale_after_s=stale, fallback_after=fallback_after, fallback=fallback,
-                      timeout_s=timeout, reconnect_initial_s=r0, reconnect_max_s=r1, log=log,
-                      max_samples=max_samples, security_mode=mode, **files, username=username,
-                      password=password)
+    return LoopConfig(
+        endpoint=endpoint,
+        plant=plant,
+        pv=pv,
+        sp=sp,
+        mvs=mvs,
+        **optional,
+        pv_scale=pv_scale,
+        sp_scale=sp_scale,
+        mv_scales=mv_scales,
+        controller=name,
+        checkpoint=checkpoint,
+        compile=compile_,
+        constants=dict(constants),
+        low=low,
+        high=high,
+        rate_per_s=rate,
+        period_s=period,
+        stale_after_s=stale,
+        fallback_after=fallback_after,
+        fallback=fallback,
+        timeout_s=timeout,
+        reconnect_initial_s=r0,
+        reconnect_max_s=r1,
+        log=log,
+        max_samples=max_samples,
+        security_mode=mode,
+        **files,
+        username=username,
+        password=password,
+    )
 
 
 def load_config(path) -> LoopConfig:
@@ -451,8 +520,9 @@ class LoopLock:
         except BlockingIOError:
             other = os.pread(fd, 64, 0).decode(errors="replace").strip()
             os.close(fd)
-            raise ValueError(f"another ctxctrl serve runs this loop (lock {self.path} held by pid {other or '?'}); "
-                             "stop it first") from None
+            raise ValueError(
+                f"another ctxctrl serve runs this loop (lock {self.path} held by pid {other or '?'}); stop it first"
+            ) from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, str(os.getpid()).encode(), 0)
         self.fd = fd
@@ -572,7 +642,7 @@ class ServeLoop:
         dvs = await asyncio.wait_for(self.client.read_attributes(self.read_nodes), c.timeout_s)
         n = c.plant.n_inputs
         mv_now = []
-        for i, dv in enumerate(dvs[2:2 + n]):
+        for i, dv in enumerate(dvs[2 : 2 + n]):
             try:
                 mv_now.append(self._value(dv, f"MV {c.plant.input_names[i]}", c.mv_scales[i]))
             except _Bad:
@@ -612,8 +682,9 @@ class ServeLoop:
                     ctrl = active or self.controller
                     t0 = time.perf_counter()
                     try:
-                        u = np.asarray(ctrl.step(np.array([sp]), np.array([pv]), u_prev=mv_now[None]),
-                                       dtype=float).reshape(-1)
+                        u = np.asarray(
+                            ctrl.step(np.array([sp]), np.array([pv]), u_prev=mv_now[None]), dtype=float
+                        ).reshape(-1)
                         if u.shape != (n,) or not np.all(np.isfinite(u)):
                             raise ValueError(f"non-finite or misshaped input {u.tolist()}")
                     except Exception as exc:  # a controller failure is a bad sample, never a bad write
@@ -654,8 +725,14 @@ class ServeLoop:
         t_write = time.perf_counter()
         if write is not None:
             self.writes += 1
-        rec.update(mv=None if write is None else write.tolist(), status=status, fallback=self.in_fallback,
-                   step_time_s=step_time, latency_s=t_write - t_read, late_s=max(0.0, t_read - t_due))
+        rec.update(
+            mv=None if write is None else write.tolist(),
+            status=status,
+            fallback=self.in_fallback,
+            step_time_s=step_time,
+            latency_s=t_write - t_read,
+            late_s=max(0.0, t_read - t_due),
+        )
         return rec
 
     def _log(self, rec: dict) -> None:
@@ -669,11 +746,19 @@ class ServeLoop:
         c = self.config
         self.restart = True
         backoff = c.reconnect_initial_s
-        self._event("start", controller=c.controller, endpoint=c.endpoint, plant=c.plant.name,
-                    period_s=c.period_s, pid=os.getpid())
+        self._event(
+            "start",
+            controller=c.controller,
+            endpoint=c.endpoint,
+            plant=c.plant.name,
+            period_s=c.period_s,
+            pid=os.getpid(),
+        )
         if c.security_mode == "None":
-            self._note("security-none", f"security mode None on {c.endpoint}: no signing, no encryption "
-                                        "(allowed on localhost only)")
+            self._note(
+                "security-none",
+                f"security mode None on {c.endpoint}: no signing, no encryption (allowed on localhost only)",
+            )
         k = 0
         connected = False
         while not self.stop_event.is_set() and (not c.max_samples or k < c.max_samples):
@@ -757,8 +842,12 @@ async def serve(config: LoopConfig, controller=None, stop: asyncio.Event | None 
 
 
 def configure_parser(p) -> None:
-    p.add_argument("--config", required=True, help="the loop's TOML file (endpoint, tags, limits, controller, "
-                   "security; see the README's 'Running against a plant')")
+    p.add_argument(
+        "--config",
+        required=True,
+        help="the loop's TOML file (endpoint, tags, limits, controller, "
+        "security; see the README's 'Running against a plant')",
+    )
 
 
 def run(args) -> int:
@@ -770,8 +859,10 @@ def run(args) -> int:
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, stop.set)  # finish no write, leave the MVs as they are
         done = await serve(config, stop=stop)
-        print(f"ctxctrl serve: {done.samples} samples, {done.overruns} overruns, {done.reconnects} reconnects; "
-              f"log {config.log}")
+        print(
+            f"ctxctrl serve: {done.samples} samples, {done.overruns} overruns, {done.reconnects} reconnects; "
+            f"log {config.log}"
+        )
 
     asyncio.run(main())
     return 0

@@ -2,10 +2,12 @@
 
 One place for the ranges of the settings: :func:`check_int` and :func:`check_number` (each call site names
 its bounds, the size bounds from :data:`MAX_SIZE`; a model config is checked by
-:meth:`ctxctrl.model.ControllerConfig.from_checked_dict`, before anything is allocated). :data:`MAX_SIZE` is also the one
+:meth:`ctxctrl.model.ControllerConfig.from_checked_dict`, before anything is allocated). :data:`MAX_SIZE` is also
+the one
 table of what ctxctrl reads and allocates at most (files, log lines, JSON nesting, checkpoints, rollouts);
 :func:`check_rollout_memory` holds a model's rollout against :data:`MAX_MEMORY_BYTES`.
 """
+
 from __future__ import annotations
 
 import math
@@ -13,29 +15,38 @@ from dataclasses import fields
 
 import numpy as np
 
-__all__ = ["from_plain_dict", "check_int", "check_number", "MAX_SIZE", "MAX_MODEL_PARAMETERS", "MAX_NOISE_VAR",
-           "MAX_MEMORY_BYTES", "rollout_memory_bytes", "check_rollout_memory"]
+__all__ = [
+    "from_plain_dict",
+    "check_int",
+    "check_number",
+    "MAX_SIZE",
+    "MAX_MODEL_PARAMETERS",
+    "MAX_NOISE_VAR",
+    "MAX_MEMORY_BYTES",
+    "rollout_memory_bytes",
+    "check_rollout_memory",
+]
 
 #: Upper bounds of the size settings, one table for the config parser (files, ``--set``, the CLI flags) and
 #: the checkpoint loader, checked before anything is allocated.
 MAX_SIZE = {
-    "batch_size": 16_384,        # episodes per iteration and rank
-    "val_size": 16_384,          # validation episodes
-    "episode_length": 10_000,    # samples of 1 s
-    "substeps": 100,             # RK4 sub-steps per sample
+    "batch_size": 16_384,  # episodes per iteration and rank
+    "val_size": 16_384,  # validation episodes
+    "episode_length": 10_000,  # samples of 1 s
+    "substeps": 100,  # RK4 sub-steps per sample
     "threads": 1024,
     "model.n_layer": 64,
     "model.n_head": 64,
     "model.n_embd": 4096,
     "model.d_mlp": 16_384,
-    "model.n_ctx": 10_000,       # attention window [samples]
-    "horizon": 100,              # NMPC prediction horizon [samples]; one IPOPT variable block per sample
+    "model.n_ctx": 10_000,  # attention window [samples]
+    "horizon": 100,  # NMPC prediction horizon [samples]; one IPOPT variable block per sample
     # what is read: a file, a line or a checkpoint beyond these is refused before it is read
-    "file_bytes": 16 * 2**20,    # a JSON file of a run or evaluation folder (run.json, index.json, the lock)
-    "log_bytes": 2**30,          # a training log (log.jsonl); 50 000 iterations take about 15 MB
-    "log_line_bytes": 2**20,     # one line of a log; longer lines are skipped as not the trainer's
-    "json_depth": 64,            # nesting of a JSON value (the trainer writes 4 levels)
-    "json_int_digits": 30,       # digits of an integer in JSON (an iteration, a seed)
+    "file_bytes": 16 * 2**20,  # a JSON file of a run or evaluation folder (run.json, index.json, the lock)
+    "log_bytes": 2**30,  # a training log (log.jsonl); 50 000 iterations take about 15 MB
+    "log_line_bytes": 2**20,  # one line of a log; longer lines are skipped as not the trainer's
+    "json_depth": 64,  # nesting of a JSON value (the trainer writes 4 levels)
+    "json_int_digits": 30,  # digits of an integer in JSON (an iteration, a seed)
     "checkpoint_tensors": 20_000,  # tensors in a checkpoint file (a 64-layer training checkpoint holds ~4 200)
     "checkpoint_bytes": 16 * 50_000_000 + 64 * 2**20,  # uncompressed bytes: weights, best weights and two
     # AdamW moments of the largest model (MAX_MODEL_PARAMETERS float32 weights), plus 64 MiB of metadata
@@ -56,20 +67,34 @@ def check_int(name: str, value, low: int = 1, high: int | None = None) -> int:
 
     A call site gives its bound as ``high`` (``MAX_SIZE["batch_size"]``, ...).
     """
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low \
-            or (high is not None and value > high):
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, np.integer))
+        or value < low
+        or (high is not None and value > high)
+    ):
         allowed = f">= {low}" if high is None else f"in [{low}, {high}]"
         raise ValueError(f"{name} must be an integer {allowed}; got {value!r}")
     return int(value)
 
 
-def check_number(name: str, value, low: float | None = None, high: float | None = None,
-                 low_open: bool = False, high_open: bool = False) -> float:
+def check_number(
+    name: str,
+    value,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+    high_open: bool = False,
+) -> float:
     """``value`` as a float if it is a finite real number (bools and complex refused) within the bounds
     (``low_open`` / ``high_open``: the bound itself is excluded)."""
     real = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
-    ok = real and math.isfinite(value) and (low is None or (value > low if low_open else value >= low)) \
+    ok = (
+        real
+        and math.isfinite(value)
+        and (low is None or (value > low if low_open else value >= low))
         and (high is None or (value < high if high_open else value <= high))
+    )
     if not ok:
         parts = []
         if low is not None:
@@ -101,17 +126,22 @@ def rollout_memory_bytes(config, batch: int, length: int | None = None, training
     return 4 * int(batch) * int(length) * per_sample
 
 
-def check_rollout_memory(config, batch: int, length: int | None = None, training: bool = False,
-                         what: str = "rollout") -> None:
+def check_rollout_memory(
+    config, batch: int, length: int | None = None, training: bool = False, what: str = "rollout"
+) -> None:
     """ValueError naming the settings when :func:`rollout_memory_bytes` exceeds :data:`MAX_MEMORY_BYTES`."""
     need = rollout_memory_bytes(config, batch, length, training)
     if need > MAX_MEMORY_BYTES:
         c = config
-        sizes = (f"n_layer={c.n_layer} x n_head={c.n_head} x n_embd={c.n_embd} x n_ctx={c.n_ctx} x "
-                 f"batch={batch}" + (f" x episode_length={length}" if training else ""))
-        raise ValueError(f"{what}: {sizes} would need about {need / 2**30:.3g} GiB; at most "
-                         f"{MAX_MEMORY_BYTES / 2**30:g} GiB (MAX_MEMORY_BYTES) are allowed; use fewer episodes"
-                         + (", shorter episodes" if training else "") + " or a smaller model")
+        sizes = f"n_layer={c.n_layer} x n_head={c.n_head} x n_embd={c.n_embd} x n_ctx={c.n_ctx} x batch={batch}" + (
+            f" x episode_length={length}" if training else ""
+        )
+        raise ValueError(
+            f"{what}: {sizes} would need about {need / 2**30:.3g} GiB; at most "
+            f"{MAX_MEMORY_BYTES / 2**30:g} GiB (MAX_MEMORY_BYTES) are allowed; use fewer episodes"
+            + (", shorter episodes" if training else "")
+            + " or a smaller model"
+        )
 
 
 def from_plain_dict(cls, d, what: str):

@@ -1,4 +1,5 @@
 """Closed-loop and open-loop runners: any controller, any batch of plants of any class, returning a Trajectory."""
+
 from __future__ import annotations
 
 import time
@@ -14,8 +15,9 @@ from .settings import MAX_SIZE, check_int
 __all__ = ["Noise", "closed_loop", "open_loop", "loop_step", "constants_at"]
 
 
-def loop_step(plant, x: torch.Tensor, u: torch.Tensor, theta: torch.Tensor, w: torch.Tensor | None = None,
-              substeps: int = 1):
+def loop_step(
+    plant, x: torch.Tensor, u: torch.Tensor, theta: torch.Tensor, w: torch.Tensor | None = None, substeps: int = 1
+):
     """One sample of the closed loop of a plant class, shared by the runner and the training rollout.
 
     The commanded input ``u (B, n_u)`` is saturated (:meth:`~ctxctrl.plants.PlantClass.saturate`), each plant
@@ -50,19 +52,32 @@ def _prepare(plants: PlantBatch, n_batch: int, initial: InitialConditions | None
     if not isinstance(initial, InitialConditions):
         raise TypeError(f"initial must be InitialConditions; got {type(initial).__name__}")
     if initial.plant is not plants.plant:
-        raise ValueError(f"initial conditions of the {initial.plant.name} cannot start plants of the {plants.plant.name}")
+        raise ValueError(
+            f"initial conditions of the {initial.plant.name} cannot start plants of the {plants.plant.name}"
+        )
     return plants, initial.broadcast(n_batch)
 
 
 class _Plant:
     """Steps a batch of plants (float64, no grad) with noise and stops episodes that leave their range."""
 
-    def __init__(self, plants: PlantBatch, initial: InitialConditions, noise: Noise, seed, substeps: int,
-                 length: int, disturbances=None):
+    def __init__(
+        self,
+        plants: PlantBatch,
+        initial: InitialConditions,
+        noise: Noise,
+        seed,
+        substeps: int,
+        length: int,
+        disturbances=None,
+    ):
         self.plant = plants.plant
         # (B, n_c), or (B, N, n_c) only when disturbed (a long undisturbed run stays small)
-        self.theta = plants.torch() if disturbances is None else torch.as_tensor(
-            constants_over_time(plants.theta, length, disturbances, self.plant))
+        self.theta = (
+            plants.torch()
+            if disturbances is None
+            else torch.as_tensor(constants_over_time(plants.theta, length, disturbances, self.plant))
+        )
         self.x = torch.as_tensor(initial.x0, dtype=torch.float64).clone()
         self.noise = noise or Noise()
         self.process_sd = torch.as_tensor(self.noise.process_sd(self.plant.n_states))
@@ -77,7 +92,7 @@ class _Plant:
     def measure(self) -> np.ndarray:
         y = self.x[:, self.plant.output_index].clone()
         if self.noise.measurement_var > 0:
-            y += self.noise.measurement_var ** 0.5 * torch.randn(y.shape, generator=self.gen, dtype=y.dtype)
+            y += self.noise.measurement_var**0.5 * torch.randn(y.shape, generator=self.gen, dtype=y.dtype)
         return y.numpy()
 
     def advance(self, u: np.ndarray, k: int) -> np.ndarray:
@@ -86,8 +101,9 @@ class _Plant:
         if bool((self.process_sd > 0).any()):
             w = self.process_sd * torch.randn(self.x.shape, generator=self.gen, dtype=self.x.dtype)
         live = torch.as_tensor(self.diverged_at < 0)
-        applied, x_next, ok = loop_step(self.plant, self.x, torch.as_tensor(u), constants_at(self.theta, k), w,
-                                        self.substeps)
+        applied, x_next, ok = loop_step(
+            self.plant, self.x, torch.as_tensor(u), constants_at(self.theta, k), w, self.substeps
+        )
         newly = (~ok & live).numpy()
         self.diverged_at[newly] = k + 1
         self.x = torch.where(live[:, None], x_next, self.x)  # a stopped episode stays frozen, the rest go on
@@ -101,9 +117,18 @@ def _mask_diverged(diverged_at, *arrays):
                 a[b, k:] = np.nan
 
 
-def closed_loop(controller, plants: PlantBatch, reference, initial: InitialConditions | None = None,
-                noise: Noise | None = None, seed: int | None = None, reference_model=None, substeps: int = 1,
-                name: str | None = None, disturbances=None) -> Trajectory:
+def closed_loop(
+    controller,
+    plants: PlantBatch,
+    reference,
+    initial: InitialConditions | None = None,
+    noise: Noise | None = None,
+    seed: int | None = None,
+    reference_model=None,
+    substeps: int = 1,
+    name: str | None = None,
+    disturbances=None,
+) -> Trajectory:
     """Run ``controller`` in closed loop on a batch of plants of one class.
 
     Parameters
@@ -168,8 +193,10 @@ def closed_loop(controller, plants: PlantBatch, reference, initial: InitialCondi
         u = np.asarray(controller.step(ref[:, k], y, u_prev=u_last, x=plant.x.numpy().copy()), dtype=float)
         times[k] = time.perf_counter() - t0
         if u.shape != (n_batch, nu):
-            raise ValueError(f"controller {getattr(controller, 'name', controller)!r} returned shape {u.shape}; "
-                             f"expected ({n_batch}, {nu}) for the {cls.name}'s inputs {', '.join(cls.input_names)}")
+            raise ValueError(
+                f"controller {getattr(controller, 'name', controller)!r} returned shape {u.shape}; "
+                f"expected ({n_batch}, {nu}) for the {cls.name}'s inputs {', '.join(cls.input_names)}"
+            )
         bad = ~np.all(np.isfinite(u), axis=1)
         if np.any(bad & live):
             plant.diverged_at[bad & live] = k
@@ -182,15 +209,32 @@ def closed_loop(controller, plants: PlantBatch, reference, initial: InitialCondi
     y_d = (reference_model or cls.reference_model).simulate(ref, initial.x0[:, cls.output_index])
     info = dict(getattr(controller, "episode_info", lambda: {})())
     constants = None if disturbances is None else plant.theta.numpy()
-    return Trajectory(name=name or getattr(controller, "name", type(controller).__name__),
-                      time_s=np.arange(n) * cls.ts, x=xs, y=ys, u=us, saturated=sat, r=np.array(ref), y_d=y_d,
-                      diverged_at=plant.diverged_at.copy(), step_time_s=times, episode_info=info,
-                      constants=constants, plant=cls)
+    return Trajectory(
+        name=name or getattr(controller, "name", type(controller).__name__),
+        time_s=np.arange(n) * cls.ts,
+        x=xs,
+        y=ys,
+        u=us,
+        saturated=sat,
+        r=np.array(ref),
+        y_d=y_d,
+        diverged_at=plant.diverged_at.copy(),
+        step_time_s=times,
+        episode_info=info,
+        constants=constants,
+        plant=cls,
+    )
 
 
-def open_loop(plants: PlantBatch, inputs, initial: InitialConditions | None = None,
-              noise: Noise | None = None, seed: int | None = None, substeps: int = 1,
-              name: str = "open loop") -> Trajectory:
+def open_loop(
+    plants: PlantBatch,
+    inputs,
+    initial: InitialConditions | None = None,
+    noise: Noise | None = None,
+    seed: int | None = None,
+    substeps: int = 1,
+    name: str = "open loop",
+) -> Trajectory:
     """Apply given input sequences ``(N, n_u)`` (shared) or ``(B, N, n_u)`` to a batch of plants of one class."""
     if not isinstance(plants, PlantBatch):
         raise TypeError(f"plants must be a PlantBatch (see sample_plants); got {type(plants).__name__}")
@@ -199,8 +243,10 @@ def open_loop(plants: PlantBatch, inputs, initial: InitialConditions | None = No
     if u.ndim == 2:
         u = u[None]
     if u.ndim != 3 or u.shape[2] != cls.n_inputs or u.shape[1] == 0:
-        raise ValueError(f"inputs must have shape (N, {cls.n_inputs}) or (B, N, {cls.n_inputs}) with N >= 1 for the "
-                         f"{cls.name}; got {np.shape(inputs)}")
+        raise ValueError(
+            f"inputs must have shape (N, {cls.n_inputs}) or (B, N, {cls.n_inputs}) with N >= 1 for the "
+            f"{cls.name}; got {np.shape(inputs)}"
+        )
     if not np.all(np.isfinite(u)):
         raise ValueError("inputs must be finite")
     if np.any(cls.saturate(u) != u):
@@ -219,5 +265,13 @@ def open_loop(plants: PlantBatch, inputs, initial: InitialConditions | None = No
         ys[:, k] = plant.measure()
         plant.advance(u[:, k], k)
     _mask_diverged(plant.diverged_at, xs, ys, u)
-    return Trajectory(name=name, time_s=np.arange(n) * cls.ts, x=xs, y=ys, u=u,
-                      saturated=np.zeros_like(u, bool), diverged_at=plant.diverged_at.copy(), plant=cls)
+    return Trajectory(
+        name=name,
+        time_s=np.arange(n) * cls.ts,
+        x=xs,
+        y=ys,
+        u=u,
+        saturated=np.zeros_like(u, bool),
+        diverged_at=plant.diverged_at.copy(),
+        plant=cls,
+    )

@@ -15,6 +15,7 @@ Every batch is a pure function of ``(seed, rank, stage, stage_iter)``, so a run 
 continues *exactly* as the uninterrupted run would (given the same thread count), and every rank of a
 distributed run (``torchrun``) draws its own plants. Rank 0 alone writes the log and checkpoints.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,25 +42,48 @@ from .model import ContextualControllerModel, ControllerConfig
 from .disturbances import random_feed_disturbances
 from . import plants as _plants
 from .references import random_step_references
-from .rundir import (CKPT_NAME, CONFIG_NAME, CONTROLLER_NAME, LOG_NAME, RUN_MARKERS, STAGE_END, STAGES_NAME,
-                     JsonlLog, read_log)
-from .settings import (MAX_NOISE_VAR, MAX_SIZE, check_int, check_number, check_rollout_memory,
-                       from_plain_dict)
+from .rundir import (
+    CKPT_NAME,
+    CONFIG_NAME,
+    CONTROLLER_NAME,
+    LOG_NAME,
+    RUN_MARKERS,
+    STAGE_END,
+    STAGES_NAME,
+    JsonlLog,
+    read_log,
+)
+from .settings import MAX_NOISE_VAR, MAX_SIZE, check_int, check_number, check_rollout_memory, from_plain_dict
 from .simulate import constants_at, loop_step
 
-__all__ = ["StageConfig", "TrainConfig", "ClosedLoopRollout", "Trainer", "TrainingDiverged", "read_log", "check_run_folder",
-           "load_config", "configure_parser", "run", "STAGE_NAMES"]
+__all__ = [
+    "StageConfig",
+    "TrainConfig",
+    "ClosedLoopRollout",
+    "Trainer",
+    "TrainingDiverged",
+    "read_log",
+    "check_run_folder",
+    "load_config",
+    "configure_parser",
+    "run",
+    "STAGE_NAMES",
+]
 
-STAGE_NAMES = {1: "fixed plant, reference and initial condition", 2: "random plants",
-               3: "random plants and references", 4: "random plants, references and initial conditions"}
+STAGE_NAMES = {
+    1: "fixed plant, reference and initial condition",
+    2: "random plants",
+    3: "random plants and references",
+    4: "random plants, references and initial conditions",
+}
 
 
 @dataclass
 class StageConfig:
     """One curriculum stage."""
 
-    tolerance: float          #: advance when the median validation M-RMSE (output unit) is at or below this
-    max_iters: int            #: iteration budget of the stage
+    tolerance: float  #: advance when the median validation M-RMSE (output unit) is at or below this
+    max_iters: int  #: iteration budget of the stage
     batch_size: int | None = None  #: episodes per iteration and rank (None: the run's batch_size)
     episode_length: int | None = None  #: samples per episode in this stage (None: the run's episode_length)
 
@@ -67,8 +91,12 @@ class StageConfig:
 def _default_stages(plant=None) -> list:
     """The default curriculum; tolerances in units of the class's ``e_scale`` (the evaporator's: 1 %)."""
     e = _plants.get(plant).controller.e_scale
-    return [StageConfig(0.05 * e, 100, batch_size=1), StageConfig(0.08 * e, 100),
-            StageConfig(0.12 * e, 2000), StageConfig(0.13 * e, 500)]
+    return [
+        StageConfig(0.05 * e, 100, batch_size=1),
+        StageConfig(0.08 * e, 100),
+        StageConfig(0.12 * e, 2000),
+        StageConfig(0.13 * e, 500),
+    ]
 
 
 @dataclass
@@ -79,37 +107,39 @@ class TrainConfig:
     model: ControllerConfig | None = None  #: architecture (paper's by default), normalised for the class
     stages: list | None = None  #: the four curriculum stages, in order (None: the class's default curriculum)
     run_stages: list = field(default_factory=lambda: [1, 2, 3, 4])  #: which stages this run trains
-    batch_size: int = 256         #: episodes (plants) per iteration and rank
-    episode_length: int = 100     #: samples per closed-loop episode (paper N = 100, Ts = 1 s)
+    batch_size: int = 256  #: episodes (plants) per iteration and rank
+    episode_length: int = 100  #: samples per closed-loop episode (paper N = 100, Ts = 1 s)
     perturbation: float | None = None  #: one relative perturbation for every constant (None: the class's own)
-    lr: float = 1e-3              #: peak AdamW step size
-    min_lr_ratio: float = 0.1     #: cosine floor as a fraction of lr
-    weight_decay: float = 0.0     #: AdamW decoupled weight decay
-    warmup_iters: int = 20        #: linear warm-up at the start of every stage
-    restart_iters: int = 400      #: first cosine period (SGDR T_0), iterations
-    restart_mult: int = 2         #: period multiplier after each warm restart (SGDR T_mult)
-    grad_clip: float = 1.0        #: max global gradient norm
-    val_size: int = 128           #: validation episodes (fixed, seeded)
-    val_every: int = 25           #: iterations between validations (and checks of the tolerance)
-    checkpoint_every: int = 25    #: iterations between checkpoints
-    seed: int = 0                 #: seeds model init, training batches and the fixed stage-1 episode
-    val_seed: int = 1_000_003     #: seeds the validation set (disjoint from training draws)
-    substeps: int = 1             #: RK4 sub-steps per sample of the simulator
-    threads: int = 0              #: torch CPU threads (0: leave torch's default)
-    device: str = "cpu"           #: "cpu" or "cuda"
-    compile: bool = False         #: fuse the attention kernels and the plant step with inductor (CPU: ~1.3-1.5 x)
-    max_rollbacks: int = 5        #: consecutive non-finite steps tolerated (each halves the step size)
-    max_process_var: float = 0.0      #: process-noise variance (every state) drawn per episode in [0, this]
+    lr: float = 1e-3  #: peak AdamW step size
+    min_lr_ratio: float = 0.1  #: cosine floor as a fraction of lr
+    weight_decay: float = 0.0  #: AdamW decoupled weight decay
+    warmup_iters: int = 20  #: linear warm-up at the start of every stage
+    restart_iters: int = 400  #: first cosine period (SGDR T_0), iterations
+    restart_mult: int = 2  #: period multiplier after each warm restart (SGDR T_mult)
+    grad_clip: float = 1.0  #: max global gradient norm
+    val_size: int = 128  #: validation episodes (fixed, seeded)
+    val_every: int = 25  #: iterations between validations (and checks of the tolerance)
+    checkpoint_every: int = 25  #: iterations between checkpoints
+    seed: int = 0  #: seeds model init, training batches and the fixed stage-1 episode
+    val_seed: int = 1_000_003  #: seeds the validation set (disjoint from training draws)
+    substeps: int = 1  #: RK4 sub-steps per sample of the simulator
+    threads: int = 0  #: torch CPU threads (0: leave torch's default)
+    device: str = "cpu"  #: "cpu" or "cuda"
+    compile: bool = False  #: fuse the attention kernels and the plant step with inductor (CPU: ~1.3-1.5 x)
+    max_rollbacks: int = 5  #: consecutive non-finite steps tolerated (each halves the step size)
+    max_process_var: float = 0.0  #: process-noise variance (every state) drawn per episode in [0, this]
     max_measurement_var: float = 0.0  #: measurement-noise variance drawn per episode in [0, this]
     max_noise_level: float = 0.0  #: or: noise drawn per episode as U[0, this] times the class's noise (per state)
-    noise_fraction: float = 1.0   #: share of the episodes (training and validation) that get noise at all
-    noise_from_stage: int = 3     #: first curriculum stage with noise (stages 1-2 learn the plant noise-free)
-    disturbance_fraction: float = 0.0   #: share of the episodes with one unmeasured step in a disturbance constant
+    noise_fraction: float = 1.0  #: share of the episodes (training and validation) that get noise at all
+    noise_from_stage: int = 3  #: first curriculum stage with noise (stages 1-2 learn the plant noise-free)
+    disturbance_fraction: float = 0.0  #: share of the episodes with one unmeasured step in a disturbance constant
     disturbance_max_change: float | None = None  #: largest relative size of such a step (None: the class's sizes)
     disturbance_from_stage: int = 3  #: first curriculum stage with disturbances
-    move_penalty: float = 0.0     #: weight of the mean squared input move (units of u_scale) in the loss
-    headroom_penalty: float = 0.0  #: weight of the mean squared input excursion beyond the headroom band (units of u_scale)
-    headroom: float = 0.25        #: share of each input's range kept free at both ends (0.25: the middle half)
+    move_penalty: float = 0.0  #: weight of the mean squared input move (units of u_scale) in the loss
+    headroom_penalty: float = (
+        0.0  #: weight of the mean squared input excursion beyond the headroom band (units of u_scale)
+    )
+    headroom: float = 0.25  #: share of each input's range kept free at both ends (0.25: the middle half)
 
     def __post_init__(self):
         plant = _plants.get(self.plant)  # a known class, else a ValueError listing them
@@ -139,11 +169,24 @@ class TrainConfig:
             if not all(x.isdigit() for x in parts):
                 raise ValueError(f"run_stages must be comma-separated stage numbers 1-4; got {self.run_stages!r}")
             self.run_stages = [int(x) for x in parts]
-        if not self.run_stages or any(s not in STAGE_NAMES for s in self.run_stages) \
-                or list(self.run_stages) != sorted(set(self.run_stages)):
-            raise ValueError(f"run_stages must be increasing stages from {sorted(STAGE_NAMES)}; got {self.run_stages!r}")
-        for name in ("batch_size", "episode_length", "val_size", "val_every", "checkpoint_every", "restart_iters",
-                     "restart_mult", "substeps"):
+        if (
+            not self.run_stages
+            or any(s not in STAGE_NAMES for s in self.run_stages)
+            or list(self.run_stages) != sorted(set(self.run_stages))
+        ):
+            raise ValueError(
+                f"run_stages must be increasing stages from {sorted(STAGE_NAMES)}; got {self.run_stages!r}"
+            )
+        for name in (
+            "batch_size",
+            "episode_length",
+            "val_size",
+            "val_every",
+            "checkpoint_every",
+            "restart_iters",
+            "restart_mult",
+            "substeps",
+        ):
             check_int(name, getattr(self, name), 1, MAX_SIZE.get(name))
         for name in ("warmup_iters", "threads", "max_rollbacks", "seed", "val_seed"):
             check_int(name, getattr(self, name), 0, MAX_SIZE.get(name))
@@ -157,16 +200,19 @@ class TrainConfig:
             check_number(name, getattr(self, name), 0.0, MAX_NOISE_VAR)
         check_number("max_noise_level (a multiple of the class's noise)", self.max_noise_level, 0.0, 100.0)
         if self.max_noise_level > 0 and (self.max_process_var > 0 or self.max_measurement_var > 0):
-            raise ValueError("give the training noise either as max_noise_level (a multiple of the class's noise) or "
-                             "as max_process_var / max_measurement_var, not both")
+            raise ValueError(
+                "give the training noise either as max_noise_level (a multiple of the class's noise) or "
+                "as max_process_var / max_measurement_var, not both"
+            )
         check_number("move_penalty", self.move_penalty, 0.0)
         check_number("headroom_penalty", self.headroom_penalty, 0.0)
         check_number("headroom (a share of the input range)", self.headroom, 0.0, 0.5, high_open=True)
         for name in ("noise_fraction", "disturbance_fraction"):
             check_number(f"{name} (a share of the episodes)", getattr(self, name), 0.0, 1.0)
         if self.disturbance_max_change is not None:
-            check_number("disturbance_max_change (a relative change)", self.disturbance_max_change, 0.0, 1.0,
-                         high_open=True)
+            check_number(
+                "disturbance_max_change (a relative change)", self.disturbance_max_change, 0.0, 1.0, high_open=True
+            )
         for name in ("noise_from_stage", "disturbance_from_stage"):
             check_int(f"{name} (a curriculum stage)", getattr(self, name), min(STAGE_NAMES), max(STAGE_NAMES))
         if self.device not in ("cpu", "cuda"):
@@ -176,10 +222,20 @@ class TrainConfig:
         for stage in self.run_stages:  # a training iteration's memory, bounded before anything is built
             scfg = self.stages[stage - 1]
             length = self.episode_length_of(stage)
-            check_rollout_memory(self.model, scfg.batch_size or self.batch_size, length, training=True,
-                                 what=f"stage {stage} training (batch_size x episode_length)")
-            check_rollout_memory(self.model, self.val_size, length, training=False,
-                                 what=f"stage {stage} validation (val_size x episode_length)")
+            check_rollout_memory(
+                self.model,
+                scfg.batch_size or self.batch_size,
+                length,
+                training=True,
+                what=f"stage {stage} training (batch_size x episode_length)",
+            )
+            check_rollout_memory(
+                self.model,
+                self.val_size,
+                length,
+                training=False,
+                what=f"stage {stage} validation (val_size x episode_length)",
+            )
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -209,8 +265,9 @@ def _set_dotted(d: dict, key: str, value) -> None:
         p = parts[-1] if last else p
         if isinstance(node, list):
             if not p.isdigit() or not 1 <= int(p) <= len(node):
-                raise ValueError(f"setting {key!r}: {'.'.join(where)} is indexed by a stage number from 1 to "
-                                 f"{len(node)}; got {p!r}")
+                raise ValueError(
+                    f"setting {key!r}: {'.'.join(where)} is indexed by a stage number from 1 to {len(node)}; got {p!r}"
+                )
             p = int(p) - 1
         elif not isinstance(node, dict):
             raise ValueError(f"setting {key!r}: {'.'.join(where)} is a single value, it has no {p!r}")
@@ -238,8 +295,10 @@ def load_config(path=None, overrides=()) -> TrainConfig:
         except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
             raise ValueError(f"config file {path} is not valid {path.suffix[1:].upper() or 'JSON'}: {exc}") from None
         if not isinstance(loaded, dict):
-            raise ValueError(f"config file {path} must hold a table of training settings (a JSON object); "
-                             f"got {type(loaded).__name__}")
+            raise ValueError(
+                f"config file {path} must hold a table of training settings (a JSON object); "
+                f"got {type(loaded).__name__}"
+            )
         unknown = sorted(set(loaded) - set(d))
         if unknown:
             raise ValueError(f"unknown training setting(s) {unknown} in {path}; allowed: {sorted(d)}")
@@ -315,8 +374,9 @@ class ClosedLoopRollout(nn.Module):
             y = x[:, out]
             ys.append(y)
             u = self.model.step(r[:, k] - (y if v is None else y + v[:, k]), u_prev, state)
-            u_prev, x, _ = self.loop_step(self.plant, x, u, constants_at(theta, k), None if w is None else w[:, k],
-                                          self.substeps)
+            u_prev, x, _ = self.loop_step(
+                self.plant, x, u, constants_at(theta, k), None if w is None else w[:, k], self.substeps
+            )
             us.append(u_prev)
         return torch.stack(ys, dim=1), torch.stack(us, dim=1)
 
@@ -325,11 +385,11 @@ class ClosedLoopRollout(nn.Module):
 class Episodes:
     """A batch of training or validation episodes as tensors."""
 
-    theta: torch.Tensor   # (B, n_c), or (B, N, n_c) constants of each sample when disturbed
-    r: torch.Tensor       # (B, N) output unit
-    x0: torch.Tensor      # (B, n_x)
+    theta: torch.Tensor  # (B, n_c), or (B, N, n_c) constants of each sample when disturbed
+    r: torch.Tensor  # (B, N) output unit
+    x0: torch.Tensor  # (B, n_x)
     u_init: torch.Tensor  # (B, n_u)
-    y_d: torch.Tensor     # (B, N) output unit
+    y_d: torch.Tensor  # (B, N) output unit
     w: torch.Tensor | None = None  # (B, N, n_x) process noise, or None
     v: torch.Tensor | None = None  # (B, N) measurement noise, or None
 
@@ -359,8 +419,14 @@ def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="c
     t = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
     theta = plants.theta
     if stage >= config.disturbance_from_stage and config.disturbance_fraction > 0:
-        theta = random_feed_disturbances(theta, length, np.random.default_rng(s_dist), config.disturbance_fraction,
-                                         config.disturbance_max_change, plant=plant)
+        theta = random_feed_disturbances(
+            theta,
+            length,
+            np.random.default_rng(s_dist),
+            config.disturbance_fraction,
+            config.disturbance_max_change,
+            plant=plant,
+        )
     w = v = None
     noisy_stage = stage >= config.noise_from_stage and config.noise_fraction > 0
     if noisy_stage and (config.max_process_var > 0 or config.max_measurement_var > 0 or config.max_noise_level > 0):
@@ -387,12 +453,13 @@ def episode_loss(config: TrainConfig, y: torch.Tensor, u: torch.Tensor, ep: Epis
     scale = torch.as_tensor(config.model.u_scale, dtype=u.dtype, device=u.device)
     if config.move_penalty > 0:
         moves = torch.diff(torch.cat((ep.u_init[:, None], u), dim=1), dim=1) / scale
-        loss = loss + config.move_penalty * torch.mean(moves ** 2)
+        loss = loss + config.move_penalty * torch.mean(moves**2)
     if config.headroom_penalty > 0:
-        low, high = (torch.as_tensor(b, dtype=u.dtype, device=u.device)
-                     for b in headroom_band(config.headroom, config.plant))
+        low, high = (
+            torch.as_tensor(b, dtype=u.dtype, device=u.device) for b in headroom_band(config.headroom, config.plant)
+        )
         excursion = (torch.relu(u - high) + torch.relu(low - u)) / scale
-        loss = loss + config.headroom_penalty * torch.mean(excursion ** 2)
+        loss = loss + config.headroom_penalty * torch.mean(excursion**2)
     return loss
 
 
@@ -445,16 +512,19 @@ def check_run_folder(out, force: bool = False) -> None:
     try:
         check_target(out, folder=True)  # the shipped checkpoints (by real path, whatever the environment)
     except ValueError as exc:
-        raise ValueError(f"{exc}; training never writes there: train into runs/<name> and start from it with "
-                         "--init") from None
+        raise ValueError(
+            f"{exc}; training never writes there: train into runs/<name> and start from it with --init"
+        ) from None
     if not out.is_dir() or (out / CKPT_NAME).exists():
         return
     found = [name for name in RUN_MARKERS if name != CKPT_NAME and (out / name).exists()]
     if found and not force and not stopped_before_first_checkpoint(out):
-        raise ValueError(f"{out} holds {', '.join(found)} but no {CKPT_NAME}: it is not a run this trainer can "
-                         f"resume; training there would replace them. Pick a new --out, start from its "
-                         f"controller with --init {out / CONTROLLER_NAME}, or pass --force to train from scratch "
-                         "and overwrite")
+        raise ValueError(
+            f"{out} holds {', '.join(found)} but no {CKPT_NAME}: it is not a run this trainer can "
+            f"resume; training there would replace them. Pick a new --out, start from its "
+            f"controller with --init {out / CONTROLLER_NAME}, or pass --force to train from scratch "
+            "and overwrite"
+        )
 
 
 #: Settings a resumed run may change without ``allow_changes`` (they do not change what is computed).
@@ -482,8 +552,8 @@ def changed_settings(saved: dict, new: dict) -> dict:
 def stopped_before_first_checkpoint(out) -> bool:
     """Whether ``out`` holds only the start of a run of this trainer that stopped before its first checkpoint
     (killed during start-up or its first iterations): a ``config.json`` and a ``log.jsonl`` whose events
-    (if any line of it is whole) start with the run's start and include no checkpoint. Nothing of such a run is worth keeping: training there starts it again (its files
-    moved aside first)."""
+    (if any line of it is whole) start with the run's start and include no checkpoint. Nothing of such a run is
+    worth keeping: training there starts it again (its files moved aside first)."""
     out = Path(out)
     present = {name for name in RUN_MARKERS if os.path.lexists(out / name)}
     if not present or not present <= {CONFIG_NAME, LOG_NAME} or LOG_NAME not in present:
@@ -493,7 +563,8 @@ def stopped_before_first_checkpoint(out) -> bool:
     except (OSError, ValueError):
         return False
     return (not events or events[0].get("event") == "start") and not any(
-        e.get("event") in ("checkpoint", STAGE_END, "done") for e in events)
+        e.get("event") in ("checkpoint", STAGE_END, "done") for e in events
+    )
 
 
 def set_aside(out: Path) -> Path | None:
@@ -523,18 +594,18 @@ def set_aside(out: Path) -> Path | None:
 class TrainState:
     """Where a run stands: saved in every ``ckpt.pt`` (as JSON) and read back for an exact resume."""
 
-    iter: int = 0                #: iterations done over all stages of the run
-    stage_index: int = 0         #: index into ``run_stages`` of the stage being trained
-    stage_iter: int = 0          #: iterations done in that stage
-    stage_wall_s: float = 0.0    #: training time of that stage [s]
-    wall_s: float = 0.0          #: training time of the run [s]
-    lr_scale: float = 1.0        #: step-size factor after rollbacks (each halves it)
-    rollbacks: int = 0           #: consecutive non-finite steps rolled back
+    iter: int = 0  #: iterations done over all stages of the run
+    stage_index: int = 0  #: index into ``run_stages`` of the stage being trained
+    stage_iter: int = 0  #: iterations done in that stage
+    stage_wall_s: float = 0.0  #: training time of that stage [s]
+    wall_s: float = 0.0  #: training time of the run [s]
+    lr_scale: float = 1.0  #: step-size factor after rollbacks (each halves it)
+    rollbacks: int = 0  #: consecutive non-finite steps rolled back
     stages: list = field(default_factory=list)  #: one record per finished stage (Table 3)
     best_val: float | None = None  #: best validation M-RMSE of the stage (output unit)
-    best_iter: int | None = None   #: the iteration of those weights
+    best_iter: int | None = None  #: the iteration of those weights
     weights_iter: int | None = None  #: the iteration of the weights in the model now
-    done: bool = False           #: every stage finished
+    done: bool = False  #: every stage finished
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -547,14 +618,30 @@ class TrainState:
         unknown = sorted(set(d) - set(cls.__dataclass_fields__))
         if unknown:
             raise ValueError(f"unknown training-state field(s) {unknown}")
-        kinds = {"iter": int, "stage_index": int, "stage_iter": int, "rollbacks": int, "stage_wall_s": float,
-                 "wall_s": float, "lr_scale": float, "done": bool}
+        kinds = {
+            "iter": int,
+            "stage_index": int,
+            "stage_iter": int,
+            "rollbacks": int,
+            "stage_wall_s": float,
+            "wall_s": float,
+            "lr_scale": float,
+            "done": bool,
+        }
         for name, kind in kinds.items():
             if name in d:
                 v = d[name]
-                ok = isinstance(v, bool) if kind is bool else (
-                    isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-                    and (kind is float or float(v).is_integer()) and v >= 0)
+                ok = (
+                    isinstance(v, bool)
+                    if kind is bool
+                    else (
+                        isinstance(v, (int, float))
+                        and not isinstance(v, bool)
+                        and math.isfinite(v)
+                        and (kind is float or float(v).is_integer())
+                        and v >= 0
+                    )
+                )
                 if not ok:
                     raise ValueError(f"training-state field {name} must be a {kind.__name__} >= 0; got {v!r}")
         for name in ("best_val", "best_iter", "weights_iter"):
@@ -574,8 +661,15 @@ class Trainer:
     the best validation in the latest stage), ``log.jsonl``, ``config.json``, ``stages.json`` (Table 3).
     """
 
-    def __init__(self, config: TrainConfig, out, init: str | None = None, progress: bool = True,
-                 force: bool = False, allow_changes: bool = False):
+    def __init__(
+        self,
+        config: TrainConfig,
+        out,
+        init: str | None = None,
+        progress: bool = True,
+        force: bool = False,
+        allow_changes: bool = False,
+    ):
         self.config, self.out = config, Path(out)
         self.allow_changes = allow_changes
         check_run_folder(self.out, force=force)
@@ -606,7 +700,9 @@ class Trainer:
         if self.world > 1:
             from torch.nn.parallel import DistributedDataParallel
 
-            self.net = DistributedDataParallel(self.rollout, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+            self.net = DistributedDataParallel(
+                self.rollout, device_ids=[self.device.index] if self.device.type == "cuda" else None
+            )
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
         self.state = TrainState()
         self.best_weights = None
@@ -629,46 +725,71 @@ class Trainer:
             raise ValueError(f"{path} holds no training config; move it away or pass --force to start a new run")
         saved = TrainConfig.from_dict(data["config"])
         if saved.model != self.config.model:
-            raise ValueError(f"{path} was trained with another model config; resume with the same settings "
-                             "or choose a new output folder")
+            raise ValueError(
+                f"{path} was trained with another model config; resume with the same settings "
+                "or choose a new output folder"
+            )
         from .files import parse_json
 
         try:
-            state = TrainState.from_plain(parse_json(data.get("state") if isinstance(data.get("state"), str)
-                                                     else "null"))
+            state = TrainState.from_plain(
+                parse_json(data.get("state") if isinstance(data.get("state"), str) else "null")
+            )
         except ValueError as exc:
-            raise ValueError(f"{path} holds no readable training state ({exc}); move it away to start a new "
-                             "run") from None
+            raise ValueError(
+                f"{path} holds no readable training state ({exc}); move it away to start a new run"
+            ) from None
         if saved.run_stages != self.config.run_stages:
             trained = [rec.get("stage") for rec in state.stages]
-            raise ValueError(f"{path} belongs to a run of stages {saved.run_stages} ({'finished' if state.done else 'at iteration ' + str(state.iter)}; "
-                             f"stages ended: {trained or 'none'}); resuming it with stages {self.config.run_stages} "
-                             f"is not supported. Resume with --stages {','.join(map(str, saved.run_stages))}, or "
-                             f"train the new stages into a new --out with --init {path.parent / CONTROLLER_NAME}")
-        changed = {k: v for k, v in changed_settings(saved.to_dict(), self.config.to_dict()).items()
-                   if k not in RESUMABLE_CHANGES}
+            raise ValueError(
+                f"{path} belongs to a run of stages {saved.run_stages} "
+                f"({'finished' if state.done else 'at iteration ' + str(state.iter)}; "
+                f"stages ended: {trained or 'none'}); resuming it with stages {self.config.run_stages} "
+                f"is not supported. Resume with --stages {','.join(map(str, saved.run_stages))}, or "
+                f"train the new stages into a new --out with --init {path.parent / CONTROLLER_NAME}"
+            )
+        changed = {
+            k: v
+            for k, v in changed_settings(saved.to_dict(), self.config.to_dict()).items()
+            if k not in RESUMABLE_CHANGES
+        }
         if changed and not self.allow_changes:
             shown = "; ".join(f"{k}: {v[0]!r} -> {v[1]!r}" for k, v in list(changed.items())[:8])
-            raise ValueError(f"{path} belongs to a run with other settings ({shown}); an exact resume needs the "
-                             f"run's own settings (its {CONFIG_NAME}). Resume with them, pass "
-                             "--resume-with-changes to go on with the new ones (recorded in the log), or train "
-                             "into a new --out")
+            raise ValueError(
+                f"{path} belongs to a run with other settings ({shown}); an exact resume needs the "
+                f"run's own settings (its {CONFIG_NAME}). Resume with them, pass "
+                "--resume-with-changes to go on with the new ones (recorded in the log), or train "
+                "into a new --out"
+            )
         self.model.load_state_dict(data["model"])
         self.opt.load_state_dict(data["optimizer"])
         self.state = state
         self.best_weights = data.get("best_model")
         if self.is_main:
             self.log.truncate_after(self.state.iter)
-            self.log.write("resume", iter=self.state.iter, world_size=self.world,
-                           **({"changed_settings": changed} if changed else {}))
+            self.log.write(
+                "resume",
+                iter=self.state.iter,
+                world_size=self.world,
+                **({"changed_settings": changed} if changed else {}),
+            )
 
     def _checkpoint(self) -> None:
         if not self.is_main:
             return
-        atomic_torch_save(self.out / CKPT_NAME, {
-            "format": TRAIN_FORMAT, "version": CHECKPOINT_VERSION, "config": self.config.to_dict(),
-            "model": self.model.state_dict(), "optimizer": self.opt.state_dict(), "best_model": self.best_weights,
-            "state": self.state.to_json(), "meta": self._meta()})
+        atomic_torch_save(
+            self.out / CKPT_NAME,
+            {
+                "format": TRAIN_FORMAT,
+                "version": CHECKPOINT_VERSION,
+                "config": self.config.to_dict(),
+                "model": self.model.state_dict(),
+                "optimizer": self.opt.state_dict(),
+                "best_model": self.best_weights,
+                "state": self.state.to_json(),
+                "meta": self._meta(),
+            },
+        )
         self.log.write("checkpoint", iter=self.state.iter, path=str(self.out / CKPT_NAME))
 
     def _meta(self, best: bool = False) -> dict:
@@ -681,8 +802,13 @@ class Trainer:
             val = state.stages[-1]["val_m_rmse"]
         weights_iter = state.best_iter if best else state.weights_iter
         weights_iter = state.iter if weights_iter is None else weights_iter
-        return {"stage": stage, "iter": weights_iter, "val_m_rmse": val, "validated": val is not None,
-                "stages": copy.deepcopy(state.stages)}
+        return {
+            "stage": stage,
+            "iter": weights_iter,
+            "val_m_rmse": val,
+            "validated": val is not None,
+            "stages": copy.deepcopy(state.stages),
+        }
 
     def _save_controller(self) -> None:
         if not self.is_main:
@@ -717,8 +843,13 @@ class Trainer:
             self._checkpoint()  # first, so that a folder of this trainer's always holds a ckpt.pt (resumable)
         if self.is_main:
             atomic_write_text(self.out / CONFIG_NAME, json.dumps(cfg.to_dict(), indent=2))
-            self.log.write("start", iter=state.iter, config=cfg.to_dict(), world_size=self.world,
-                           n_parameters=self.model.num_parameters())
+            self.log.write(
+                "start",
+                iter=state.iter,
+                config=cfg.to_dict(),
+                world_size=self.world,
+                n_parameters=self.model.num_parameters(),
+            )
         good = (copy.deepcopy(self.model.state_dict()), copy.deepcopy(self.opt.state_dict()))
         while state.stage_index < len(cfg.run_stages) and not self._stop:
             stage = cfg.run_stages[state.stage_index]
@@ -749,9 +880,17 @@ class Trainer:
                 state.stage_wall_s += dt
                 state.wall_s += dt
                 if self.is_main:
-                    self.log.write("iter", stage=stage, iter=state.iter, stage_iter=state.stage_iter, loss=loss,
-                                   lr=lr, grad_norm=grad_norm, episodes_per_s=batch * self.world / dt,
-                                   elapsed_s=state.wall_s)
+                    self.log.write(
+                        "iter",
+                        stage=stage,
+                        iter=state.iter,
+                        stage_iter=state.stage_iter,
+                        loss=loss,
+                        lr=lr,
+                        grad_norm=grad_norm,
+                        episodes_per_s=batch * self.world / dt,
+                        elapsed_s=state.wall_s,
+                    )
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix(loss=f"{loss:.4f}", val=_fmt(state.best_val))
@@ -800,9 +939,14 @@ class Trainer:
     def _end_stage(self, stage: int, scfg: StageConfig) -> None:
         state = self.state
         val = state.best_val
-        record = {"stage": stage, "name": STAGE_NAMES[stage], "iters": state.stage_iter,
-                  "wall_s": state.stage_wall_s, "val_m_rmse": val,
-                  "reason": "tolerance" if val is not None and val <= scfg.tolerance else "budget"}
+        record = {
+            "stage": stage,
+            "name": STAGE_NAMES[stage],
+            "iters": state.stage_iter,
+            "wall_s": state.stage_wall_s,
+            "val_m_rmse": val,
+            "reason": "tolerance" if val is not None and val <= scfg.tolerance else "budget",
+        }
         state.stages.append(record)
         if self.is_main:
             self.log.write(STAGE_END, iter=state.iter, **record)
@@ -828,9 +972,11 @@ class Trainer:
             finite = {k: v if math.isfinite(v) else None for k, v in (("loss", loss), ("grad_norm", grad_norm))}
             self.log.write("rollback", iter=state.iter, lr_scale=state.lr_scale, **finite)
         if state.rollbacks > self.config.max_rollbacks:
-            msg = (f"training diverged: {state.rollbacks} non-finite steps in a row at iteration {state.iter} "
-                   f"even after lowering the step size to {state.lr_scale:.3g} x lr; the last checkpoint "
-                   f"{self.out / CKPT_NAME} (written before iteration 1 at the latest) is intact")
+            msg = (
+                f"training diverged: {state.rollbacks} non-finite steps in a row at iteration {state.iter} "
+                f"even after lowering the step size to {state.lr_scale:.3g} x lr; the last checkpoint "
+                f"{self.out / CKPT_NAME} (written before iteration 1 at the latest) is intact"
+            )
             if self.is_main:
                 self.log.write("error", iter=state.iter, message=msg)
             raise TrainingDiverged(msg)
@@ -864,27 +1010,43 @@ def _local_rank() -> int:
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", required=True,
-                   help="run folder. New or empty: a run starts there. Holding a ckpt.pt: that run is resumed "
-                        "exactly where it stopped, with the same settings and --stages (a finished run reports "
-                        "done). Holding run files but no ckpt.pt (e.g. a controller.pt): refused unless --force. "
-                        "checkpoints/ is never written")
-    p.add_argument("--force", action="store_true",
-                   help="train from scratch into a folder that holds run files (with or without a ckpt.pt): "
-                        "they are first moved, as one unit, into <out>/replaced-<UTC time>/ (said on stderr)")
-    p.add_argument("--resume-with-changes", action="store_true",
-                   help="resume a run although settings differ from its own (the changes are recorded in the "
-                        "log's resume event); without it such a resume is refused, naming the settings")
+    p.add_argument(
+        "--out",
+        required=True,
+        help="run folder. New or empty: a run starts there. Holding a ckpt.pt: that run is resumed "
+        "exactly where it stopped, with the same settings and --stages (a finished run reports "
+        "done). Holding run files but no ckpt.pt (e.g. a controller.pt): refused unless --force. "
+        "checkpoints/ is never written",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="train from scratch into a folder that holds run files (with or without a ckpt.pt): "
+        "they are first moved, as one unit, into <out>/replaced-<UTC time>/ (said on stderr)",
+    )
+    p.add_argument(
+        "--resume-with-changes",
+        action="store_true",
+        help="resume a run although settings differ from its own (the changes are recorded in the "
+        "log's resume event); without it such a resume is refused, naming the settings",
+    )
     p.add_argument("--config", help="TOML or JSON file of training settings (see TrainConfig)")
-    p.add_argument("--plant", help="plant class to train on (`ctxctrl plants` lists them; default the config's, "
-                                   "else the evaporator)")
+    p.add_argument(
+        "--plant",
+        help="plant class to train on (`ctxctrl plants` lists them; default the config's, else the evaporator)",
+    )
     p.add_argument("--stages", help="comma-separated curriculum stages to train, e.g. 3 or 1,2,3,4")
     p.add_argument("--max-iters", type=int, help="iteration budget of every selected stage")
     p.add_argument("--batch-size", type=int, help="episodes per iteration (and rank)")
     p.add_argument("--init", help="start from this controller or training checkpoint's weights")
     p.add_argument("--device", choices=["cpu", "cuda"], help="where to train (default: config's, cpu)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a setting, e.g. model.n_layer=4 or stages.3.tolerance=0.1 (repeatable)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a setting, e.g. model.n_layer=4 or stages.3.tolerance=0.1 (repeatable)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -919,9 +1081,14 @@ def run(args) -> int:
     try:
         # one training at a time per runs folder (rank 0 holds the lock for the whole distributed run)
         with training_lock(args.out) if rank == 0 else contextlib.nullcontext():
-            trainer = Trainer(config, args.out, init=args.init, force=args.force,
-                              allow_changes=getattr(args, "resume_with_changes", False),
-                              progress=not args.quiet and not os.environ.get("CTXCTRL_QUIET"))
+            trainer = Trainer(
+                config,
+                args.out,
+                init=args.init,
+                force=args.force,
+                allow_changes=getattr(args, "resume_with_changes", False),
+                progress=not args.quiet and not os.environ.get("CTXCTRL_QUIET"),
+            )
             for sig in (signal.SIGTERM, signal.SIGINT):  # Ctrl-C saves and stops like a stop request
                 signal.signal(sig, trainer.request_stop)
             state = trainer.train()
@@ -938,9 +1105,13 @@ def run(args) -> int:
             dist.destroy_process_group()
     if trainer.is_main:
         for rec in state.stages:
-            print(f"stage {rec['stage']}: {rec['iters']} iterations, {rec['wall_s'] / 60:.1f} min, "
-                  f"validation M-RMSE {_fmt(rec['val_m_rmse'])} {_plants.get(config.plant).output.unit} ({rec['reason']})")
+            print(
+                f"stage {rec['stage']}: {rec['iters']} iterations, {rec['wall_s'] / 60:.1f} min, "
+                f"validation M-RMSE {_fmt(rec['val_m_rmse'])} {_plants.get(config.plant).output.unit} ({rec['reason']})"
+            )
         controller = Path(args.out) / CONTROLLER_NAME
-        print(f"{'stopped' if not state.done else 'done'} at iteration {state.iter}; "
-              + (f"controller: {controller}" if controller.is_file() else "no controller saved"))
+        print(
+            f"{'stopped' if not state.done else 'done'} at iteration {state.iter}; "
+            + (f"controller: {controller}" if controller.is_file() else "no controller saved")
+        )
     return 0

@@ -2,9 +2,11 @@
 the sidebar's choices, cached models, the solver lock, error and CSV helpers.
 
 The page scripts sit one folder down because Streamlit runs top-level ``pages/*.py`` files as a legacy
-multipage app, without the frame; this ``__init__.py`` is skipped by that discovery. Everything cached with ``st.cache_resource`` is
+multipage app, without the frame; this ``__init__.py`` is skipped by that discovery. Everything cached with
+``st.cache_resource`` is
 shared by all browser sessions and never mutated; every controller a page runs is a fresh object.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -20,8 +22,8 @@ from ctxctrl.registry import parse_controller_name
 from ctxctrl.results import style_figure
 
 _KEPT = "_kept_widget_keys"  # the widget keys whose values outlive a visit to another page
-_STORE = "_kept_values"        # {bucket: {key: value}}: the kept values, per plant class ("*": every class)
-_PLANT = "plant_name"          # the sidebar's plant class (its name), set by the frame
+_STORE = "_kept_values"  # {bucket: {key: value}}: the kept values, per plant class ("*": every class)
+_PLANT = "plant_name"  # the sidebar's plant class (its name), set by the frame
 SHARED = {"sidebar_seed", "sidebar_plant", "train_watch_select"}  # kept keys that are the same for every class
 #: Session values that are per plant class but no widget's (results, the editors' tables, a preset).
 PER_CLASS = ("sampled_plants", "cl_results", "bench_result", "cl_disturbance_rows")
@@ -175,8 +177,7 @@ def csv_download(label: str, frame, file_name: str, key: str, scenario: dict | N
     from ctxctrl.dashboard import csv_with_scenario
 
     text = frame.to_csv(index=False) if scenario is None else csv_with_scenario(frame, scenario)
-    st.download_button(label, text.encode(), file_name=file_name, mime="text/csv", key=key,
-                       icon=":material/download:")
+    st.download_button(label, text.encode(), file_name=file_name, mime="text/csv", key=key, icon=":material/download:")
 
 
 def remember(**defaults) -> None:
@@ -252,10 +253,11 @@ def out_of_range(checks) -> list[str]:
     """
     bad = []
     for label, value, low, high in checks:
-        if value is None or not isinstance(value, (int, float)) or not math.isfinite(value) \
-                or not low <= value <= high:
-            bad.append(f"{label} must lie in [{_number(low)}, {_number(high)}]; got "
-                       + (_number(value) if isinstance(value, (int, float)) else "nothing"))
+        if value is None or not isinstance(value, (int, float)) or not math.isfinite(value) or not low <= value <= high:
+            bad.append(
+                f"{label} must lie in [{_number(low)}, {_number(high)}]; got "
+                + (_number(value) if isinstance(value, (int, float)) else "nothing")
+            )
     return bad
 
 
@@ -270,8 +272,12 @@ def results_state(entry: dict | None, inputs: dict) -> None:
     made = entry.get("inputs", {})
     changed = [k for k in inputs if made.get(k) != inputs[k]]
     if changed:
-        st.warning("These results are stale: " + ", ".join(f"{k} was {_show(made.get(k))}" for k in changed)
-                   + " when they were made. Run again to update them.", icon=":material/history:")
+        st.warning(
+            "These results are stale: "
+            + ", ".join(f"{k} was {_show(made.get(k))}" for k in changed)
+            + " when they were made. Run again to update them.",
+            icon=":material/history:",
+        )
     st.caption("made with " + " · ".join(f"{k} {_show(v)}" for k, v in made.items()))
 
 
@@ -353,7 +359,33 @@ def previous_plants():
     return (entry["plants"], entry["label"]) if entry else None
 
 
-__all__ = ["plant", "switch_plant", "key", "SHARED", "PER_CLASS", "seed", "checkpoint_path", "checkpoint_meta", "solver_lock", "error", "csv_download", "solver_turn",
-           "previous_plants", "checkpoint_caption", "remember", "keep_widget_state", "valid_choice", "editor_data", "editor_result",
-           "out_of_range", "results_state", "checkpoint_input", "dash_for_missing", "download_name", "show_figure",
-           "notify_when_done", "share_runs_listing", "runs_listing"]
+__all__ = [
+    "plant",
+    "switch_plant",
+    "key",
+    "SHARED",
+    "PER_CLASS",
+    "seed",
+    "checkpoint_path",
+    "checkpoint_meta",
+    "solver_lock",
+    "error",
+    "csv_download",
+    "solver_turn",
+    "previous_plants",
+    "checkpoint_caption",
+    "remember",
+    "keep_widget_state",
+    "valid_choice",
+    "editor_data",
+    "editor_result",
+    "out_of_range",
+    "results_state",
+    "checkpoint_input",
+    "dash_for_missing",
+    "download_name",
+    "show_figure",
+    "notify_when_done",
+    "share_runs_listing",
+    "runs_listing",
+]

@@ -1,4 +1,5 @@
 """The dashboard under Streamlit's AppTest: every page renders, a comparison runs, a training launch finishes."""
+
 import json
 import sys
 import time
@@ -14,11 +15,27 @@ from streamlit.testing.v1 import AppTest  # noqa: E402
 
 from ctxctrl import runs  # noqa: E402
 
-PAGES = ["pages/views/overview.py", "pages/views/plants.py", "pages/views/closed_loop.py", "pages/views/benchmark.py",
-         "pages/views/training.py", "pages/views/live.py"]
+PAGES = [
+    "pages/views/overview.py",
+    "pages/views/plants.py",
+    "pages/views/closed_loop.py",
+    "pages/views/benchmark.py",
+    "pages/views/training.py",
+    "pages/views/live.py",
+]
 # A training run that finishes in seconds: one tiny block, short episodes, 2 validation episodes.
-TINY = ["model.n_layer=1", "model.n_head=2", "model.n_embd=8", "model.d_mlp=16", "model.n_ctx=20",
-        "episode_length=20", "val_size=2", "val_every=1", "checkpoint_every=1", "warmup_iters=0"]
+TINY = [
+    "model.n_layer=1",
+    "model.n_head=2",
+    "model.n_embd=8",
+    "model.d_mlp=16",
+    "model.n_ctx=20",
+    "episode_length=20",
+    "val_size=2",
+    "val_every=1",
+    "checkpoint_every=1",
+    "warmup_iters=0",
+]
 
 
 @pytest.fixture
@@ -51,8 +68,19 @@ def button(at, label):
     return next(b for b in at.button if b.label == label)
 
 
-TITLES = dict(zip(PAGES, ["ctxctrl — one controller for a whole class of plants", "Plants", "Closed loop",
-                          "Benchmark", "Training", "Live: a running serve loop"]))
+TITLES = dict(
+    zip(
+        PAGES,
+        [
+            "ctxctrl — one controller for a whole class of plants",
+            "Plants",
+            "Closed loop",
+            "Benchmark",
+            "Training",
+            "Live: a running serve loop",
+        ],
+    )
+)
 
 
 @pytest.mark.parametrize("page", PAGES)
@@ -291,8 +319,12 @@ def test_training_page_shows_a_run_started_outside_the_dashboard(app, tmp_path):
 
     folder = tmp_path / "runs" / "shell"
     folder.mkdir(parents=True)
-    (folder / "log.jsonl").write_text(json.dumps({"event": "start", "time": time.time(), "config": {}}) + "\n"
-                                      + json.dumps({"event": "iter", "iter": 7, "stage": 3, "loss": 0.2}) + "\n")
+    (folder / "log.jsonl").write_text(
+        json.dumps({"event": "start", "time": time.time(), "config": {}})
+        + "\n"
+        + json.dumps({"event": "iter", "iter": 7, "stage": 3, "loss": 0.2})
+        + "\n"
+    )
     app.switch_page("pages/views/training.py").run()
     ok(app)
     assert any("shell" in i.value and "going on" in i.value for i in app.info)
@@ -422,8 +454,12 @@ def test_names_and_colours_match_across_pages(app):
     assert [b["name"] for b in boxes] == ["PID", "NMPC oracle N=5"]
     colour = {t["name"]: t["line"]["color"] for t in closed if t.get("showlegend", True) and "line" in t}
     assert colour["PID"] == names.color("pid") == boxes[0]["marker"]["color"]
-    assert colour["NMPC oracle N=3"] == names.color("nmpc-oracle-3") == names.color("nmpc-oracle-5") \
+    assert (
+        colour["NMPC oracle N=3"]
+        == names.color("nmpc-oracle-3")
+        == names.color("nmpc-oracle-5")
         == boxes[1]["marker"]["color"]
+    )
     assert colour["r"] != colour["y_d (reference model)"]
 
 
@@ -433,8 +469,9 @@ def test_a_symlinked_or_malformed_run_folder_is_listed_with_its_problem_and_no_p
     (tmp_path / "elsewhere").mkdir()
     (base / "link").symlink_to(tmp_path / "elsewhere")
     (base / "bad").mkdir()
-    (base / "bad" / "log.jsonl").write_text('{"event": "stage_end", "iter": "7"}\n{"event": "done", "iter": null}\n'
-                                            "not json\n")
+    (base / "bad" / "log.jsonl").write_text(
+        '{"event": "stage_end", "iter": "7"}\n{"event": "done", "iter": null}\nnot json\n'
+    )
     (base / "bad" / "run.json").write_text("[1, 2]")
     monkeypatch.setenv("CTXCTRL_RUNS", str(base))
     monkeypatch.chdir(ROOT)
@@ -444,6 +481,7 @@ def test_a_symlinked_or_malformed_run_folder_is_listed_with_its_problem_and_no_p
         at.switch_page(page).run()
         assert not at.exception, (page, [e.value for e in at.exception])
         assert [t.value for t in at.title] == [TITLES[page]]
+    at.switch_page("pages/views/training.py").run()
     labels = at.selectbox(key="train_watch_select").options
     assert "link (unreadable)" in labels and "bad (done)" in labels
     at.selectbox(key="train_watch_select").set_value("link").run()
@@ -453,7 +491,7 @@ def test_a_symlinked_or_malformed_run_folder_is_listed_with_its_problem_and_no_p
 
 
 def test_the_monitor_follows_a_new_launch(app):
-    first = runs.launch("first", command=[sys.executable, "-c", SLOW_TRAINER, "{out}"])
+    runs.launch("first", command=[sys.executable, "-c", SLOW_TRAINER, "{out}"])
     try:
         deadline = time.monotonic() + 30  # its SIGTERM handler is in place once it logs (a loaded CPU is slow)
         while runs.run_status("first").last_iteration is None and time.monotonic() < deadline:
@@ -476,8 +514,9 @@ def test_the_monitor_follows_a_new_launch(app):
 
 @pytest.mark.slow
 def test_stop_before_the_first_validation_leaves_a_selectable_controller(app):
-    launch_on_the_training_page(app, "early", 2, 10_000, [t for t in TINY if not t.startswith("val_every")]
-                                + ["val_every=1000"])
+    launch_on_the_training_page(
+        app, "early", 2, 10_000, [t for t in TINY if not t.startswith("val_every")] + ["val_every=1000"]
+    )
     try:
         deadline = time.monotonic() + 180
         while runs.run_status("early").last_iteration is None and time.monotonic() < deadline:
@@ -508,14 +547,18 @@ def test_every_page_renders_for_the_cstr_with_its_units_and_labels(app):
         app.switch_page(page).run()
         ok(app)
         assert [t.value for t in app.title] == [TITLES[page]]
-    if "shipped: cstr" not in (app.selectbox(key="sidebar_checkpoint").options if any(
-            s.key == "sidebar_checkpoint" for s in app.selectbox) else ()):
+    if "shipped: cstr" not in (
+        app.selectbox(key="sidebar_checkpoint").options
+        if any(s.key == "sidebar_checkpoint" for s in app.selectbox)
+        else ()
+    ):
         assert any("No contextual controller for the cstr" in i.value for i in app.info)
     app.switch_page("pages/views/plants.py").run()
     labels = [n.label for n in app.number_input]
     assert any(label.startswith("input Tc [K] (295-302)") for label in labels), labels
-    assert app.number_input(key="plants_input_Tc").value == pytest.approx(float(round(
-        ctxctrl.plants.get("cstr").u0[0], 3)))
+    assert app.number_input(key="plants_input_Tc").value == pytest.approx(
+        float(round(ctxctrl.plants.get("cstr").u0[0], 3))
+    )
     assert app.slider(key="plants_level").value == 2.0  # the class's default level
     app.switch_page("pages/views/closed_loop.py").run()
     assert "level [mol/L]" in app.dataframe[0].value.columns if app.dataframe else True
@@ -650,10 +693,24 @@ def test_saturation_is_shown_and_downloads_carry_their_scenario(app):
 
 def test_live_page_follows_a_serve_log(app, tmp_path):
     log = tmp_path / "serve.jsonl"
-    lines = [{"event": "start", "time": 1.0, "controller": "pid", "endpoint": "opc.tcp://127.0.0.1:4840/", "plant": "cstr"}]
-    lines += [{"k": k, "time": 1.0 + 15 * k, "pv": 0.88, "sp": 0.87, "mv": [299.8], "mv_read": [299.8],
-               "mode": "auto" if k < 3 else "manual", "status": "auto", "step_time_s": 1e-4, "latency_s": 0.002}
-              for k in range(6)]
+    lines = [
+        {"event": "start", "time": 1.0, "controller": "pid", "endpoint": "opc.tcp://127.0.0.1:4840/", "plant": "cstr"}
+    ]
+    lines += [
+        {
+            "k": k,
+            "time": 1.0 + 15 * k,
+            "pv": 0.88,
+            "sp": 0.87,
+            "mv": [299.8],
+            "mv_read": [299.8],
+            "mode": "auto" if k < 3 else "manual",
+            "status": "auto",
+            "step_time_s": 1e-4,
+            "latency_s": 0.002,
+        }
+        for k in range(6)
+    ]
     log.write_text("\n".join(json.dumps(r) for r in lines) + "\n")
     app.switch_page("pages/views/live.py").run()
     app.text_input(key="live_log").set_value(str(log)).run()

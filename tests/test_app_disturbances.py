@@ -3,6 +3,7 @@
 AppTest cannot type into a data editor, so the tests give the editor its starting rows through the
 session key the page reads (``cl_disturbance_rows``); the validation and the run are the page's own.
 """
+
 import sys
 from io import StringIO
 from pathlib import Path
@@ -55,12 +56,15 @@ def test_a_disturbance_reaches_the_plant_and_the_csv(page):
     pd.read_csv(StringIO(traj.to_csv()))  # the CSV the button offers carries the column
 
 
-@pytest.mark.parametrize("bad, words", [
-    ((10.0, "F9", 0.1, "relative", 0.0), ["row 1", "unknown constant"]),
-    ((10.0, "X1", -1.5, "relative", 0.0), ["row 1", "<= 0"]),
-    ((500.0, "T1", 0.1, "relative", 0.0), ["row 1", "outside the episode"]),
-    ((10.0, "T200", float("nan"), "relative", 0.0), ["row 1", "change missing"]),
-])
+@pytest.mark.parametrize(
+    "bad, words",
+    [
+        ((10.0, "F9", 0.1, "relative", 0.0), ["row 1", "unknown constant"]),
+        ((10.0, "X1", -1.5, "relative", 0.0), ["row 1", "<= 0"]),
+        ((500.0, "T1", 0.1, "relative", 0.0), ["row 1", "outside the episode"]),
+        ((10.0, "T200", float("nan"), "relative", 0.0), ["row 1", "change missing"]),
+    ],
+)
 def test_a_bad_row_is_named_and_nothing_runs(page, bad, words):
     page.session_state["cl_disturbance_rows"] = rows(bad)
     at = run_pid(page)

@@ -1,6 +1,7 @@
 """The bad-input catalogue (issue "Reliability"): every row is a distinct bad input to the library, the CLI
 or the dashboard's run launcher; each must raise a clear error naming what was wrong and what is allowed,
 and leave no file behind. The README's Reliability section quotes the number of rows."""
+
 import json
 import os
 import pickle
@@ -56,9 +57,14 @@ def _checkpoint_file(tmp, kind):
         os.mkfifo(path)
     elif kind.startswith("meta-"):  # issue 26: meta = 5, [1, 2, 3], meta.stages = 5, ...
         data = torch.load(good, weights_only=True)
-        data["meta"] = {"meta-5": 5, "meta-list": [1, 2, 3], "meta-stages-5": {"stages": 5},
-                        "meta-plant-5": {"plant": 5}, "meta-signals-str": {"signals": "x"},
-                        "meta-deep": {"x": [[[[[[[[[[[1]]]]]]]]]]]}}[kind]
+        data["meta"] = {
+            "meta-5": 5,
+            "meta-list": [1, 2, 3],
+            "meta-stages-5": {"stages": 5},
+            "meta-plant-5": {"plant": 5},
+            "meta-signals-str": {"signals": "x"},
+            "meta-deep": {"x": [[[[[[[[[[[1]]]]]]]]]]]},
+        }[kind]
         torch.save(data, path)
     elif kind in ("int64-weights", "nan-weights", "huge-weights", "huge-config", "inf-e_scale"):
         data = torch.load(good, weights_only=True)
@@ -70,12 +76,11 @@ def _checkpoint_file(tmp, kind):
         elif kind == "huge-weights":
             data["model"][key] = data["model"][key] + 1e30
         elif kind == "huge-config":
-            data["config"]["n_layer"] = 10 ** 7
+            data["config"]["n_layer"] = 10**7
         else:
             data["config"]["e_scale"] = float("inf")
         torch.save(data, path)
     return path
-
 
 
 # (id, call, expected exception, words the message must contain)
@@ -91,7 +96,12 @@ LIBRARY = [
     ("step rows unsorted", lambda t: ctxctrl.step_reference([(0, 22), (50, 23), (30, 21)]), ValueError, "increasing"),
     ("step rows overlapping", lambda t: ctxctrl.step_reference([(0, 22), (30, 23), (30, 21)]), ValueError, "duplicate"),
     ("step first time not 0", lambda t: ctxctrl.step_reference([(10, 22)]), ValueError, "time 0"),
-    ("step time past the episode", lambda t: ctxctrl.step_reference([(0, 22), (200, 23)]), ValueError, "below the episode's end"),
+    (
+        "step time past the episode",
+        lambda t: ctxctrl.step_reference([(0, 22), (200, 23)]),
+        ValueError,
+        "below the episode's end",
+    ),
     ("step time fractional", lambda t: ctxctrl.step_reference([(0, 22), (10.5, 23)]), ValueError, "whole samples"),
     ("step level NaN", lambda t: ctxctrl.step_reference([(0, float("nan"))]), ValueError, "finite"),
     ("perturbation negative", lambda t: ctxctrl.sample_plants(3, -0.01), ValueError, ">= 0 and <= 0.5"),
@@ -104,34 +114,129 @@ LIBRARY = [
     ("initial input out of range", lambda t: InitialConditions([[25, 50]], [[500, 200]]), ValueError, "[0, 400]"),
     ("noise variance negative", lambda t: ctxctrl.Noise(process_var=-0.1), ValueError, ">= 0"),
     ("noise variance inf", lambda t: ctxctrl.Noise(measurement_var=float("inf")), ValueError, "finite"),
-    ("open-loop input out of range", lambda t: ctxctrl.open_loop(P, np.full((5, 2), 450.0)), ValueError, "P100 in [0, 400] kPa"),
+    (
+        "open-loop input out of range",
+        lambda t: ctxctrl.open_loop(P, np.full((5, 2), 450.0)),
+        ValueError,
+        "P100 in [0, 400] kPa",
+    ),
     ("RK4 sub-steps zero", lambda t: _closed(substeps=0), ValueError, "substeps"),
     ("NMPC horizon zero", lambda t: ctxctrl.NMPC(0), ValueError, "horizon"),
     ("NMPC horizon negative", lambda t: ctxctrl.NMPC(-5), ValueError, "horizon"),
     ("unknown controller name", lambda t: evaluate.parse_controller_name("lqr"), ValueError, "allowed"),
-    ("checkpoint missing", lambda t: load_controller(_checkpoint_file(t, "missing")), FileNotFoundError, "does not exist"),
+    (
+        "checkpoint missing",
+        lambda t: load_controller(_checkpoint_file(t, "missing")),
+        FileNotFoundError,
+        "does not exist",
+    ),
     ("checkpoint empty", lambda t: load_controller(_checkpoint_file(t, "empty")), ValueError, "empty.pt"),
     ("checkpoint truncated", lambda t: load_controller(_checkpoint_file(t, "truncated")), ValueError, "truncated.pt"),
     ("checkpoint corrupt", lambda t: load_controller(_checkpoint_file(t, "corrupt")), ValueError, "corrupt.pt"),
-    ("checkpoint wrong architecture", lambda t: load_controller(_checkpoint_file(t, "wrong-architecture")), ValueError, "architecture"),
-    ("checkpoint carrying a pickle payload", lambda t: load_controller(_checkpoint_file(t, "hostile")), ValueError, "hostile.pt"),
-    ("checkpoint with int64 weights", lambda t: load_controller(_checkpoint_file(t, "int64-weights")), ValueError, "float32 or float64"),
+    (
+        "checkpoint wrong architecture",
+        lambda t: load_controller(_checkpoint_file(t, "wrong-architecture")),
+        ValueError,
+        "architecture",
+    ),
+    (
+        "checkpoint carrying a pickle payload",
+        lambda t: load_controller(_checkpoint_file(t, "hostile")),
+        ValueError,
+        "hostile.pt",
+    ),
+    (
+        "checkpoint with int64 weights",
+        lambda t: load_controller(_checkpoint_file(t, "int64-weights")),
+        ValueError,
+        "float32 or float64",
+    ),
     ("checkpoint with NaN weights", lambda t: load_controller(_checkpoint_file(t, "nan-weights")), ValueError, "NaN"),
-    ("checkpoint with 1e30 weights", lambda t: load_controller(_checkpoint_file(t, "huge-weights")), ValueError, "beyond"),
-    ("checkpoint config n_layer=1e7", lambda t: load_controller(_checkpoint_file(t, "huge-config")), ValueError, "[1, 64]"),
-    ("checkpoint config e_scale=inf", lambda t: load_controller(_checkpoint_file(t, "inf-e_scale")), ValueError, "e_scale"),
-    ("checkpoint that is a FIFO (never waits)", lambda t: load_controller(_checkpoint_file(t, "fifo")), ValueError, "not a regular file"),
-    ("checkpoint meta = 5", lambda t: load_controller(_checkpoint_file(t, "meta-5")), ValueError, "meta must be a table"),
-    ("checkpoint meta = [1, 2, 3]", lambda t: load_controller(_checkpoint_file(t, "meta-list")), ValueError, "meta must be a table"),
-    ("checkpoint meta.stages = 5", lambda t: load_controller(_checkpoint_file(t, "meta-stages-5")), ValueError, "meta.stages must be a list"),
-    ("checkpoint meta.plant = 5", lambda t: load_controller(_checkpoint_file(t, "meta-plant-5")), ValueError, "meta.plant"),
-    ("checkpoint meta.signals a string", lambda t: load_controller(_checkpoint_file(t, "meta-signals-str")), ValueError, "meta.signals"),
-    ("checkpoint meta nested 11 deep", lambda t: load_controller(_checkpoint_file(t, "meta-deep")), ValueError, "meta.x"),
-    ("rollout 64 layers x 64 heads x 256 x 10000 x 10 episodes", lambda t: settings.check_rollout_memory(ControllerConfig(n_layer=64, n_head=64, n_embd=256, n_ctx=10_000), 10), ValueError, "MAX_MEMORY_BYTES"),
-    ("setting batch 16384 x episode_length 10000", lambda t: train.load_config(None, ["batch_size=16384", "episode_length=10000"]), ValueError, "batch_size x episode_length"),
+    (
+        "checkpoint with 1e30 weights",
+        lambda t: load_controller(_checkpoint_file(t, "huge-weights")),
+        ValueError,
+        "beyond",
+    ),
+    (
+        "checkpoint config n_layer=1e7",
+        lambda t: load_controller(_checkpoint_file(t, "huge-config")),
+        ValueError,
+        "[1, 64]",
+    ),
+    (
+        "checkpoint config e_scale=inf",
+        lambda t: load_controller(_checkpoint_file(t, "inf-e_scale")),
+        ValueError,
+        "e_scale",
+    ),
+    (
+        "checkpoint that is a FIFO (never waits)",
+        lambda t: load_controller(_checkpoint_file(t, "fifo")),
+        ValueError,
+        "not a regular file",
+    ),
+    (
+        "checkpoint meta = 5",
+        lambda t: load_controller(_checkpoint_file(t, "meta-5")),
+        ValueError,
+        "meta must be a table",
+    ),
+    (
+        "checkpoint meta = [1, 2, 3]",
+        lambda t: load_controller(_checkpoint_file(t, "meta-list")),
+        ValueError,
+        "meta must be a table",
+    ),
+    (
+        "checkpoint meta.stages = 5",
+        lambda t: load_controller(_checkpoint_file(t, "meta-stages-5")),
+        ValueError,
+        "meta.stages must be a list",
+    ),
+    (
+        "checkpoint meta.plant = 5",
+        lambda t: load_controller(_checkpoint_file(t, "meta-plant-5")),
+        ValueError,
+        "meta.plant",
+    ),
+    (
+        "checkpoint meta.signals a string",
+        lambda t: load_controller(_checkpoint_file(t, "meta-signals-str")),
+        ValueError,
+        "meta.signals",
+    ),
+    (
+        "checkpoint meta nested 11 deep",
+        lambda t: load_controller(_checkpoint_file(t, "meta-deep")),
+        ValueError,
+        "meta.x",
+    ),
+    (
+        "rollout 64 layers x 64 heads x 256 x 10000 x 10 episodes",
+        lambda t: settings.check_rollout_memory(ControllerConfig(n_layer=64, n_head=64, n_embd=256, n_ctx=10_000), 10),
+        ValueError,
+        "MAX_MEMORY_BYTES",
+    ),
+    (
+        "setting batch 16384 x episode_length 10000",
+        lambda t: train.load_config(None, ["batch_size=16384", "episode_length=10000"]),
+        ValueError,
+        "batch_size x episode_length",
+    ),
     ("setting run_stages empty", lambda t: train.load_config(None, ['run_stages=""']), ValueError, "run_stages"),
-    ("run log that is a FIFO (never waits)", lambda t: (os.mkfifo(t / "log.jsonl"), rundir.read_log(t / "log.jsonl")), ValueError, "not a regular file"),
-    ("run log that is a link", lambda t: ((t / "log.jsonl").symlink_to(t / "afile"), rundir.read_log(t / "log.jsonl")), ValueError, "symbolic link"),
+    (
+        "run log that is a FIFO (never waits)",
+        lambda t: (os.mkfifo(t / "log.jsonl"), rundir.read_log(t / "log.jsonl")),
+        ValueError,
+        "not a regular file",
+    ),
+    (
+        "run log that is a link",
+        lambda t: ((t / "log.jsonl").symlink_to(t / "afile"), rundir.read_log(t / "log.jsonl")),
+        ValueError,
+        "symbolic link",
+    ),
     ("JSON nested 100000 deep", lambda t: files.parse_json("[" * 100_000 + "]" * 100_000), ValueError, "nests deeper"),
     ("JSON number 1e400", lambda t: files.parse_json('{"loss": 1e400}'), ValueError, "float range"),
     ("JSON integer of 401 digits", lambda t: files.parse_json('{"iter": ' + "9" * 401 + "}"), ValueError, "digits"),
@@ -139,40 +244,125 @@ LIBRARY = [
     ("evaluation folder ''", lambda t: evalfolder.check_out(""), ValueError, "not a folder name"),
     ("evaluation folder '.'", lambda t: evalfolder.check_out("."), ValueError, "not a folder name"),
     ("evaluation folder holding a .git", lambda t: evalfolder.check_out(t / "project"), ValueError, ".git"),
-    ("export beside a foreign .json", lambda t: export.export_onnx(None, t / "list.onnx"), ValueError, "not part of a ctxctrl export"),
-    ("write through a link", lambda t: ((t / "link.txt").symlink_to(t / "afile"), files.atomic_write_text(t / "link.txt", "x")), ValueError, "symbolic link"),
+    (
+        "export beside a foreign .json",
+        lambda t: export.export_onnx(None, t / "list.onnx"),
+        ValueError,
+        "not part of a ctxctrl export",
+    ),
+    (
+        "write through a link",
+        lambda t: ((t / "link.txt").symlink_to(t / "afile"), files.atomic_write_text(t / "link.txt", "x")),
+        ValueError,
+        "symbolic link",
+    ),
     ("robustness levels repeated", lambda t: evaluate.check_levels([0.05, 0.05]), ValueError, "distinct"),
-    ("sample_plants only= a bare string", lambda t: ctxctrl.sample_plants(2, only="abc"), ValueError, "list of constant names"),
+    (
+        "sample_plants only= a bare string",
+        lambda t: ctxctrl.sample_plants(2, only="abc"),
+        ValueError,
+        "list of constant names",
+    ),
     ("reference complex", lambda t: _closed(reference=np.full(20, 23.0 + 1j)), ValueError, "real numbers"),
     ("reference bool", lambda t: _closed(reference=np.ones(20, bool)), ValueError, "real numbers"),
-    ("setting stages.0 (no stage 0)", lambda t: train.load_config(None, ["stages.0.max_iters=7"]), ValueError, "from 1 to 4"),
+    (
+        "setting stages.0 (no stage 0)",
+        lambda t: train.load_config(None, ["stages.0.max_iters=7"]),
+        ValueError,
+        "from 1 to 4",
+    ),
     ("setting stages.5", lambda t: train.load_config(None, ["stages.5.max_iters=3"]), ValueError, "from 1 to 4"),
     ("setting into a number (lr.foo)", lambda t: train.load_config(None, ["lr.foo=1"]), ValueError, "single value"),
     ("setting model=5", lambda t: train.load_config(None, ["model=5"]), ValueError, "is a table"),
     ("setting model.n_layer=1e6", lambda t: train.load_config(None, ["model.n_layer=1000000"]), ValueError, "[1, 64]"),
-    ("setting episode_length=1e8", lambda t: train.load_config(None, ["episode_length=100000000"]), ValueError, "[1, 10000]"),
+    (
+        "setting episode_length=1e8",
+        lambda t: train.load_config(None, ["episode_length=100000000"]),
+        ValueError,
+        "[1, 10000]",
+    ),
     ("setting model.e_scale=inf", lambda t: train.load_config(None, ["model.e_scale=1e999"]), ValueError, "finite"),
-    ("unknown model setting", lambda t: train.load_config(None, ["model.n_layers=4"]), ValueError, "unknown model setting"),
-    ("NMPC horizon without an upper bound", lambda t: evaluate.parse_controller_name("nmpc-oracle-99999999"), ValueError, "[1, 100]"),
+    (
+        "unknown model setting",
+        lambda t: train.load_config(None, ["model.n_layers=4"]),
+        ValueError,
+        "unknown model setting",
+    ),
+    (
+        "NMPC horizon without an upper bound",
+        lambda t: evaluate.parse_controller_name("nmpc-oracle-99999999"),
+        ValueError,
+        "[1, 100]",
+    ),
     ("NMPC object horizon 101", lambda t: ctxctrl.NMPC(101), ValueError, "[1, 100]"),
-    ("setting stages.2.episode_length=1e8", lambda t: train.load_config(None, ["stages.2.episode_length=100000000"]), ValueError, "[1, 10000]"),
-    ("setting stages.3.batch_size=1e9", lambda t: train.load_config(None, ["stages.3.batch_size=1000000000"]), ValueError, "[1, 16384]"),
+    (
+        "setting stages.2.episode_length=1e8",
+        lambda t: train.load_config(None, ["stages.2.episode_length=100000000"]),
+        ValueError,
+        "[1, 10000]",
+    ),
+    (
+        "setting stages.3.batch_size=1e9",
+        lambda t: train.load_config(None, ["stages.3.batch_size=1000000000"]),
+        ValueError,
+        "[1, 16384]",
+    ),
     ("setting max_process_var=1e9", lambda t: train.load_config(None, ["max_process_var=1e9"]), ValueError, "<= 100.0"),
-    ("setting max_measurement_var=true", lambda t: train.load_config(None, ["max_measurement_var=true"]), ValueError, "finite number"),
+    (
+        "setting max_measurement_var=true",
+        lambda t: train.load_config(None, ["max_measurement_var=true"]),
+        ValueError,
+        "finite number",
+    ),
     ("setting noise_fraction=1.5", lambda t: train.load_config(None, ["noise_fraction=1.5"]), ValueError, "<= 1.0"),
-    ("setting disturbance_fraction=-0.1", lambda t: train.load_config(None, ["disturbance_fraction=-0.1"]), ValueError, ">= 0.0"),
-    ("setting disturbance_max_change=1", lambda t: train.load_config(None, ["disturbance_max_change=1"]), ValueError, "< 1.0"),
+    (
+        "setting disturbance_fraction=-0.1",
+        lambda t: train.load_config(None, ["disturbance_fraction=-0.1"]),
+        ValueError,
+        ">= 0.0",
+    ),
+    (
+        "setting disturbance_max_change=1",
+        lambda t: train.load_config(None, ["disturbance_max_change=1"]),
+        ValueError,
+        "< 1.0",
+    ),
     ("setting noise_from_stage=5", lambda t: train.load_config(None, ["noise_from_stage=5"]), ValueError, "[1, 4]"),
-    ("setting disturbance_from_stage=0", lambda t: train.load_config(None, ["disturbance_from_stage=0"]), ValueError, "[1, 4]"),
+    (
+        "setting disturbance_from_stage=0",
+        lambda t: train.load_config(None, ["disturbance_from_stage=0"]),
+        ValueError,
+        "[1, 4]",
+    ),
     ("setting move_penalty=-1", lambda t: train.load_config(None, ["move_penalty=-1"]), ValueError, ">= 0.0"),
     ("setting headroom_penalty=-1", lambda t: train.load_config(None, ["headroom_penalty=-1"]), ValueError, ">= 0.0"),
-    ("setting headroom=0.5 (no band left)", lambda t: train.load_config(None, ["headroom=0.5"]), ValueError, "headroom"),
+    (
+        "setting headroom=0.5 (no band left)",
+        lambda t: train.load_config(None, ["headroom=0.5"]),
+        ValueError,
+        "headroom",
+    ),
     ("setting compile=1 (not a bool)", lambda t: train.load_config(None, ["compile=1"]), ValueError, "true or false"),
     ("setting lr=true", lambda t: train.load_config(None, ["lr=true"]), ValueError, "lr must be a finite number"),
-    ("setting stages.1.tolerance a string", lambda t: train.load_config(None, ['stages.1.tolerance="x"']), ValueError, "tolerance"),
+    (
+        "setting stages.1.tolerance a string",
+        lambda t: train.load_config(None, ['stages.1.tolerance="x"']),
+        ValueError,
+        "tolerance",
+    ),
     ("controller name not a string", lambda t: evaluate.parse_controller_name(5), ValueError, "string"),
-    ("train into a folder with run files but no ckpt.pt", lambda t: train.check_run_folder(t / "shipped"), ValueError, "--force"),
-    ("train into the shipped checkpoints folder", lambda t: train.check_run_folder(shipped_checkpoints_dir() / "evaporator", force=True), ValueError, "never writes"),
+    (
+        "train into a folder with run files but no ckpt.pt",
+        lambda t: train.check_run_folder(t / "shipped"),
+        ValueError,
+        "--force",
+    ),
+    (
+        "train into the shipped checkpoints folder",
+        lambda t: train.check_run_folder(shipped_checkpoints_dir() / "evaporator", force=True),
+        ValueError,
+        "never writes",
+    ),
     ("run name traversal", lambda t: runs.run_path("../../etc", root=t), ValueError, "not allowed"),
     ("run name absolute path", lambda t: runs.run_path("/tmp/x", root=t), ValueError, "not allowed"),
 ]
@@ -183,6 +373,7 @@ def _cli(argv):
         code = cli_main([a.replace("{tmp}", str(t)) for a in argv])
         if code != 0:
             raise SystemExit(code)
+
     return call
 
 
@@ -190,36 +381,226 @@ CLI = [
     ("train: zero iterations", _cli(["train", "--out", "{tmp}/r", "--max-iters", "0"]), SystemExit, "--max-iters"),
     ("train: negative batch", _cli(["train", "--out", "{tmp}/r", "--batch-size", "-2"]), SystemExit, "batch_size"),
     ("train: unknown stage", _cli(["train", "--out", "{tmp}/r", "--stages", "5"]), SystemExit, "run_stages"),
-    ("train: horizon-like junk setting", _cli(["train", "--out", "{tmp}/r", "--set", "horizon=3"]), SystemExit, "unknown training setting"),
-    ("train: wrong type in a setting", _cli(["train", "--out", "{tmp}/r", "--set", "batch_size=\"big\""]), SystemExit, "batch_size"),
-    ("train: config with unknown keys", _cli(["train", "--out", "{tmp}/r", "--config", "{tmp}/unknown.toml"]), SystemExit, "unknown training setting"),
-    ("train: config with a wrong type", _cli(["train", "--out", "{tmp}/r", "--config", "{tmp}/wrongtype.toml"]), SystemExit, "lr"),
-    ("train: unwritable output folder", _cli(["train", "--out", "{tmp}/afile/r", "--max-iters", "1"]), SystemExit, "afile"),
-    ("evaluate: unknown controller", _cli(["evaluate", "--out", "{tmp}/e", "--controllers", "lqr"]), SystemExit, "unknown controller"),
-    ("evaluate: unknown device", _cli(["evaluate", "--out", "{tmp}/e", "--device", "tpu", "--controllers", "pid"]), SystemExit, "device must be"),
-    ("evaluate: zero plants", _cli(["evaluate", "--out", "{tmp}/e", "--noise-free-plants", "0", "--sections", "noise-free"]), SystemExit, "plants"),
-    ("train: JSON config that is a list", _cli(["train", "--out", "{tmp}/r", "--config", "{tmp}/list.json"]), SystemExit, "table of training settings"),
-    ("train: JSON config that is null", _cli(["train", "--out", "{tmp}/r", "--config", "{tmp}/null.json"]), SystemExit, "table of training settings"),
-    ("train: JSON config that is a number", _cli(["train", "--out", "{tmp}/r", "--config", "{tmp}/number.json"]), SystemExit, "table of training settings"),
-    ("train: batch size 1e9", _cli(["train", "--out", "{tmp}/r", "--batch-size", "1000000000"]), SystemExit, "[1, 16384]"),
-    ("train: into a run folder it did not create", _cli(["train", "--out", "{tmp}/shipped", "--max-iters", "1"]), SystemExit, "--force"),
-    ("evaluate: repeated levels", _cli(["evaluate", "--out", "{tmp}/e", "--sections", "robustness", "--levels", "5,5", "--controllers", "pid"]), SystemExit, "distinct"),
-    ("evaluate: contextual checkpoint mistyped", _cli(["evaluate", "--out", "{tmp}/e", "--sections", "noise-free", "--controllers", "contextual", "--contextual", "{tmp}/controler.pt", "--noise-free-plants", "2"]), SystemExit, "controler.pt"),
-    ("evaluate: zero length", _cli(["evaluate", "--out", "{tmp}/e", "--sections", "noise-free", "--controllers", "pid", "--length", "0"]), SystemExit, "--length"),
+    (
+        "train: horizon-like junk setting",
+        _cli(["train", "--out", "{tmp}/r", "--set", "horizon=3"]),
+        SystemExit,
+        "unknown training setting",
+    ),
+    (
+        "train: wrong type in a setting",
+        _cli(["train", "--out", "{tmp}/r", "--set", "batch_size=\"big\""]),
+        SystemExit,
+        "batch_size",
+    ),
+    (
+        "train: config with unknown keys",
+        _cli(["train", "--out", "{tmp}/r", "--config", "{tmp}/unknown.toml"]),
+        SystemExit,
+        "unknown training setting",
+    ),
+    (
+        "train: config with a wrong type",
+        _cli(["train", "--out", "{tmp}/r", "--config", "{tmp}/wrongtype.toml"]),
+        SystemExit,
+        "lr",
+    ),
+    (
+        "train: unwritable output folder",
+        _cli(["train", "--out", "{tmp}/afile/r", "--max-iters", "1"]),
+        SystemExit,
+        "afile",
+    ),
+    (
+        "evaluate: unknown controller",
+        _cli(["evaluate", "--out", "{tmp}/e", "--controllers", "lqr"]),
+        SystemExit,
+        "unknown controller",
+    ),
+    (
+        "evaluate: unknown device",
+        _cli(["evaluate", "--out", "{tmp}/e", "--device", "tpu", "--controllers", "pid"]),
+        SystemExit,
+        "device must be",
+    ),
+    (
+        "evaluate: zero plants",
+        _cli(["evaluate", "--out", "{tmp}/e", "--noise-free-plants", "0", "--sections", "noise-free"]),
+        SystemExit,
+        "plants",
+    ),
+    (
+        "train: JSON config that is a list",
+        _cli(["train", "--out", "{tmp}/r", "--config", "{tmp}/list.json"]),
+        SystemExit,
+        "table of training settings",
+    ),
+    (
+        "train: JSON config that is null",
+        _cli(["train", "--out", "{tmp}/r", "--config", "{tmp}/null.json"]),
+        SystemExit,
+        "table of training settings",
+    ),
+    (
+        "train: JSON config that is a number",
+        _cli(["train", "--out", "{tmp}/r", "--config", "{tmp}/number.json"]),
+        SystemExit,
+        "table of training settings",
+    ),
+    (
+        "train: batch size 1e9",
+        _cli(["train", "--out", "{tmp}/r", "--batch-size", "1000000000"]),
+        SystemExit,
+        "[1, 16384]",
+    ),
+    (
+        "train: into a run folder it did not create",
+        _cli(["train", "--out", "{tmp}/shipped", "--max-iters", "1"]),
+        SystemExit,
+        "--force",
+    ),
+    (
+        "evaluate: repeated levels",
+        _cli(["evaluate", "--out", "{tmp}/e", "--sections", "robustness", "--levels", "5,5", "--controllers", "pid"]),
+        SystemExit,
+        "distinct",
+    ),
+    (
+        "evaluate: contextual checkpoint mistyped",
+        _cli(
+            [
+                "evaluate",
+                "--out",
+                "{tmp}/e",
+                "--sections",
+                "noise-free",
+                "--controllers",
+                "contextual",
+                "--contextual",
+                "{tmp}/controler.pt",
+                "--noise-free-plants",
+                "2",
+            ]
+        ),
+        SystemExit,
+        "controler.pt",
+    ),
+    (
+        "evaluate: zero length",
+        _cli(["evaluate", "--out", "{tmp}/e", "--sections", "noise-free", "--controllers", "pid", "--length", "0"]),
+        SystemExit,
+        "--length",
+    ),
     ("train: --stages ''", _cli(["train", "--out", "{tmp}/r", "--stages", ""]), SystemExit, "run_stages"),
-    ("train: batch 16384 x 10000-s episodes", _cli(["train", "--out", "{tmp}/r", "--batch-size", "16384", "--set", "episode_length=10000"]), SystemExit, "GiB"),
-    ("train: into the shipped folder, CTXCTRL_CHECKPOINTS elsewhere", _cli(["train", "--out", str(shipped_checkpoints_dir() / "evaporator"), "--force", "--max-iters", "1"]), SystemExit, "shipped checkpoints"),
-    ("evaluate: --length 1e8", _cli(["evaluate", "--out", "{tmp}/e", "--sections", "noise-free", "--controllers", "pid", "--length", "100000000"]), SystemExit, "plant-samples"),
-    ("evaluate: --paper-plants 1e9", _cli(["evaluate", "--out", "{tmp}/e", "--sections", "paper", "--controllers", "pid", "--paper-plants", "1000000000"]), SystemExit, "plant-samples"),
-    ("evaluate: --out .", _cli(["evaluate", "--out", ".", "--sections", "noise-free", "--controllers", "pid"]), SystemExit, "not a folder name"),
-    ("evaluate: --out ''", _cli(["evaluate", "--out", "", "--sections", "noise-free", "--controllers", "pid"]), SystemExit, "not a folder name"),
-    ("evaluate: --out the working folder", _cli(["evaluate", "--out", "{tmp}", "--sections", "noise-free", "--controllers", "pid"]), SystemExit, "working folder"),
-    ("evaluate: --out a project with .git", _cli(["evaluate", "--out", "{tmp}/project", "--sections", "noise-free", "--controllers", "pid"]), SystemExit, "did not write"),
-    ("reproduce: --log missing", _cli(["reproduce", "--out", "{tmp}/rep", "--log", "{tmp}/runs/missing/log.jsonl"]), SystemExit, "not found"),
-    ("reproduce: --log a FIFO", _cli(["reproduce", "--out", "{tmp}/rep", "--what", "table3", "--log", "{tmp}/fifo.jsonl"]), SystemExit, "not a regular file"),
-    ("export: --out beside a foreign index.json", _cli(["export", "--out", "{tmp}/list.onnx"]), SystemExit, "not part of a ctxctrl export"),
+    (
+        "train: batch 16384 x 10000-s episodes",
+        _cli(["train", "--out", "{tmp}/r", "--batch-size", "16384", "--set", "episode_length=10000"]),
+        SystemExit,
+        "GiB",
+    ),
+    (
+        "train: into the shipped folder, CTXCTRL_CHECKPOINTS elsewhere",
+        _cli(["train", "--out", str(shipped_checkpoints_dir() / "evaporator"), "--force", "--max-iters", "1"]),
+        SystemExit,
+        "shipped checkpoints",
+    ),
+    (
+        "evaluate: --length 1e8",
+        _cli(
+            [
+                "evaluate",
+                "--out",
+                "{tmp}/e",
+                "--sections",
+                "noise-free",
+                "--controllers",
+                "pid",
+                "--length",
+                "100000000",
+            ]
+        ),
+        SystemExit,
+        "plant-samples",
+    ),
+    (
+        "evaluate: --paper-plants 1e9",
+        _cli(
+            [
+                "evaluate",
+                "--out",
+                "{tmp}/e",
+                "--sections",
+                "paper",
+                "--controllers",
+                "pid",
+                "--paper-plants",
+                "1000000000",
+            ]
+        ),
+        SystemExit,
+        "plant-samples",
+    ),
+    (
+        "evaluate: --out .",
+        _cli(["evaluate", "--out", ".", "--sections", "noise-free", "--controllers", "pid"]),
+        SystemExit,
+        "not a folder name",
+    ),
+    (
+        "evaluate: --out ''",
+        _cli(["evaluate", "--out", "", "--sections", "noise-free", "--controllers", "pid"]),
+        SystemExit,
+        "not a folder name",
+    ),
+    (
+        "evaluate: --out the working folder",
+        _cli(["evaluate", "--out", "{tmp}", "--sections", "noise-free", "--controllers", "pid"]),
+        SystemExit,
+        "working folder",
+    ),
+    (
+        "evaluate: --out a project with .git",
+        _cli(["evaluate", "--out", "{tmp}/project", "--sections", "noise-free", "--controllers", "pid"]),
+        SystemExit,
+        "did not write",
+    ),
+    (
+        "reproduce: --log missing",
+        _cli(["reproduce", "--out", "{tmp}/rep", "--log", "{tmp}/runs/missing/log.jsonl"]),
+        SystemExit,
+        "not found",
+    ),
+    (
+        "reproduce: --log a FIFO",
+        _cli(["reproduce", "--out", "{tmp}/rep", "--what", "table3", "--log", "{tmp}/fifo.jsonl"]),
+        SystemExit,
+        "not a regular file",
+    ),
+    (
+        "export: --out beside a foreign index.json",
+        _cli(["export", "--out", "{tmp}/list.onnx"]),
+        SystemExit,
+        "not part of a ctxctrl export",
+    ),
     ("export: --out a link", _cli(["export", "--out", "{tmp}/linked.onnx"]), SystemExit, "symbolic link"),
-    ("evaluate: unwritable output folder", _cli(["evaluate", "--out", "{tmp}/afile/e", "--sections", "noise-free", "--controllers", "pid", "--noise-free-plants", "1"]), SystemExit, "afile"),
+    (
+        "evaluate: unwritable output folder",
+        _cli(
+            [
+                "evaluate",
+                "--out",
+                "{tmp}/afile/e",
+                "--sections",
+                "noise-free",
+                "--controllers",
+                "pid",
+                "--noise-free-plants",
+                "1",
+            ]
+        ),
+        SystemExit,
+        "afile",
+    ),
 ]
 
 
@@ -244,10 +625,26 @@ def test_bad_input_gets_a_clear_error(tmp_path, capsys, monkeypatch, name, call,
     assert words in message, message
     assert "Traceback" not in message
     assert not (tmp_path / "pwned-marker").exists()
-    fixtures = {"good.pt", "empty.pt", "truncated.pt", "corrupt.pt", "wrong-architecture.pt", "hostile.pt",
-                "int64-weights.pt", "nan-weights.pt", "huge-weights.pt", "huge-config.pt", "inf-e_scale.pt", "fifo.pt",
-                "meta-5.pt", "meta-list.pt", "meta-stages-5.pt", "meta-plant-5.pt", "meta-signals-str.pt",
-                "meta-deep.pt"}
+    fixtures = {
+        "good.pt",
+        "empty.pt",
+        "truncated.pt",
+        "corrupt.pt",
+        "wrong-architecture.pt",
+        "hostile.pt",
+        "int64-weights.pt",
+        "nan-weights.pt",
+        "huge-weights.pt",
+        "huge-config.pt",
+        "inf-e_scale.pt",
+        "fifo.pt",
+        "meta-5.pt",
+        "meta-list.pt",
+        "meta-stages-5.pt",
+        "meta-plant-5.pt",
+        "meta-signals-str.pt",
+        "meta-deep.pt",
+    }
     left = [p for p in set(tmp_path.rglob("*")) - before if p.is_file() and p.name not in fixtures]
     assert not [p for p in left if p.suffix in (".pt", ".tmp")], left  # no half-written checkpoint
     assert not (tmp_path / "e").exists()  # a refused evaluate never creates --out
@@ -264,8 +661,10 @@ def test_log_lines_with_a_bad_iter_are_skipped_on_resume(tmp_path):
     from ctxctrl.rundir import JsonlLog, read_log
 
     log = tmp_path / "log.jsonl"
-    log.write_text('{"event": "iter", "iter": 1}\n{"event": "iter", "iter": "7"}\n{"event": "iter", "iter": null}\n'
-                   '{"event": "iter", "iter": 3}\n{"event": "done", "iter": 2}\n')
+    log.write_text(
+        '{"event": "iter", "iter": 1}\n{"event": "iter", "iter": "7"}\n{"event": "iter", "iter": null}\n'
+        '{"event": "iter", "iter": 3}\n{"event": "done", "iter": 2}\n'
+    )
     JsonlLog(log).truncate_after(2)
     assert read_log(log) == [{"event": "iter", "iter": 1}]
 
@@ -275,9 +674,19 @@ def test_resuming_a_finished_run_with_other_stages_is_refused_and_changes_nothin
     ``controller.pt`` said stage 1; now it is refused, naming how to resume or start the new stages."""
     monkeypatch.chdir(tmp_path)
     config = tmp_path / "tiny.json"
-    config.write_text(json.dumps({"model": dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16), "batch_size": 2,
-                                  "episode_length": 10, "val_size": 2, "val_every": 1, "checkpoint_every": 1,
-                                  "threads": 1}))
+    config.write_text(
+        json.dumps(
+            {
+                "model": dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16),
+                "batch_size": 2,
+                "episode_length": 10,
+                "val_size": 2,
+                "val_every": 1,
+                "checkpoint_every": 1,
+                "threads": 1,
+            }
+        )
+    )
     run = tmp_path / "run"
     args = ["train", "--out", str(run), "--config", str(config), "--max-iters", "1", "--quiet"]
     assert cli_main(args + ["--stages", "1"]) == 0
@@ -297,9 +706,19 @@ def test_a_resume_with_other_settings_is_refused_naming_them_unless_asked_for(tm
     now it is refused naming the keys, files untouched, or accepted with --resume-with-changes and logged."""
     monkeypatch.chdir(tmp_path)
     config = tmp_path / "tiny.json"
-    config.write_text(json.dumps({"model": dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16), "batch_size": 2,
-                                  "episode_length": 10, "val_size": 2, "val_every": 1, "checkpoint_every": 1,
-                                  "threads": 1}))
+    config.write_text(
+        json.dumps(
+            {
+                "model": dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16),
+                "batch_size": 2,
+                "episode_length": 10,
+                "val_size": 2,
+                "val_every": 1,
+                "checkpoint_every": 1,
+                "threads": 1,
+            }
+        )
+    )
     run = tmp_path / "run"
     args = ["train", "--out", str(run), "--config", str(config), "--max-iters", "1", "--stages", "1", "--quiet"]
     assert cli_main(args) == 0
@@ -317,9 +736,19 @@ def test_a_resume_with_other_settings_is_refused_naming_them_unless_asked_for(tm
 def test_force_starts_a_clean_run_and_keeps_the_old_one_aside(tmp_path, capsys):
     """Issue 26: --force appended the new run after the old log (the dashboard showed the old settings)."""
     config = tmp_path / "tiny.json"
-    config.write_text(json.dumps({"model": dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16), "batch_size": 2,
-                                  "episode_length": 10, "val_size": 2, "val_every": 1, "checkpoint_every": 1,
-                                  "threads": 1}))
+    config.write_text(
+        json.dumps(
+            {
+                "model": dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16),
+                "batch_size": 2,
+                "episode_length": 10,
+                "val_size": 2,
+                "val_every": 1,
+                "checkpoint_every": 1,
+                "threads": 1,
+            }
+        )
+    )
     run = tmp_path / "run"
     args = ["train", "--out", str(run), "--config", str(config), "--max-iters", "1", "--stages", "1", "--quiet"]
     assert cli_main(args) == 0

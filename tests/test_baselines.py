@@ -1,5 +1,6 @@
 """The baselines of issue 24: SIMC PI from a step test, the best fixed PID for the class, the robust
 multi-stage NMPC, and the project's NMPC pinned against do-mpc's nominal MPC on the same problem."""
+
 import json
 
 import numpy as np
@@ -16,6 +17,7 @@ EVAP, CSTR = plants.get("evaporator"), plants.get("cstr")
 
 
 # ------------------------------------------------------------------------------------------------- SIMC
+
 
 def test_fopdt_fit_recovers_a_first_order_plus_dead_time_response():
     t = np.arange(0, 400.0)
@@ -53,6 +55,7 @@ def test_simc_on_the_cstr_has_negative_gains_and_tracks():
 
 # ------------------------------------------------------------------------------------------ fixed PID
 
+
 @pytest.mark.parametrize("cls", [EVAP, CSTR], ids=lambda c: c.name)
 def test_committed_fixed_pid_gains_load_and_say_what_they_were_tuned_on(cls):
     data = fixed_pid.load_gains(cls)
@@ -63,12 +66,17 @@ def test_committed_fixed_pid_gains_load_and_say_what_they_were_tuned_on(cls):
 
 
 def test_tune_fixed_pid_tiny_reports_its_set_and_time_and_round_trips(tmp_path):
-    tuning = fixed_pid.tune_fixed_pid(EVAP, n_plants=2, length=20, n_disturbance_plants=1, disturbance_length=60,
-                                      max_evaluations=4)
+    tuning = fixed_pid.tune_fixed_pid(
+        EVAP, n_plants=2, length=20, n_disturbance_plants=1, disturbance_length=60, max_evaluations=4
+    )
     assert tuning.evaluations >= 4 and tuning.seconds >= 0 and tuning.channel == 0
     assert tuning.tuned_on["tracking plants"] == 2 and tuning.tuned_on["disturbance episodes"] == 17
-    assert set(tuning.terms) == {"tracking M-RMSE noise-free", "tracking M-RMSE noisy", "disturbance IAE noise-free",
-                                 "disturbance IAE noisy"}
+    assert set(tuning.terms) == {
+        "tracking M-RMSE noise-free",
+        "tracking M-RMSE noisy",
+        "disturbance IAE noise-free",
+        "disturbance IAE noisy",
+    }
     path = fixed_pid.save_gains(tuning, tmp_path / "fixed_pid.json")
     ctrl = fixed_pid.fixed_pid(EVAP, path)
     assert ctrl.kp[0] == pytest.approx(tuning.kp) and ctrl.kp[1] == 0
@@ -87,6 +95,7 @@ def test_tuning_plants_are_not_the_evaluations():
 
 
 # -------------------------------------------------------------------------------------------- robust NMPC
+
 
 def test_scenarios_are_the_nominal_and_opposite_corners_of_the_most_sensitive_constants():
     sc = robust_nmpc.scenarios(EVAP)
@@ -111,6 +120,7 @@ def test_robust_nmpc_runs_with_an_ekf_and_one_shared_first_input():
 
 # -------------------------------------------------------------- cross-check: the project's NMPC vs do-mpc
 
+
 def _do_mpc_first_input(cls, horizon: int, r: float, x0, u_prev, move_penalty: float):
     """do-mpc's nominal MPC of the same problem: the class's step as a discrete model, the same cost (tracking
     of the next state's output against the reference model's prediction, the move penalty on scaled inputs)."""
@@ -130,8 +140,9 @@ def _do_mpc_first_input(cls, horizon: int, r: float, x0, u_prev, move_penalty: f
     mpc.settings.supress_ipopt_output()
     u_scale, x_scale = _scales(cls)
     mpc.scaling["_u", "u"], mpc.scaling["_x", "x"] = u_scale, x_scale
-    mpc.set_objective(lterm=((y_d - step(x, u, theta)[cls.output_index]) / cls.controller.e_scale) ** 2 / horizon,
-                      mterm=ca.DM(0))
+    mpc.set_objective(
+        lterm=((y_d - step(x, u, theta)[cls.output_index]) / cls.controller.e_scale) ** 2 / horizon, mterm=ca.DM(0)
+    )
     mpc.set_rterm(u=move_penalty)  # do-mpc penalises the scaled moves, as the project's NMPC does
     mpc.bounds["lower", "_u", "u"], mpc.bounds["upper", "_u", "u"] = cls.input_low, cls.input_high
     m = cls.reference_model

@@ -9,6 +9,7 @@ results, and types a disturbance into the Closed loop page's data editor (a glid
 clicks and key presses) to check it reaches the run's CSV and that a bad row stops the run. Needs Debian's
 chromium and chromedriver (`make test` installs them).
 """
+
 import os
 import shutil
 import socket
@@ -27,20 +28,42 @@ pytestmark = pytest.mark.browser
 
 ROOT = Path(__file__).resolve().parents[1]
 SHOTS = Path(os.environ.get("CTXCTRL_SCREENSHOTS") or tempfile.mkdtemp(prefix="ctxctrl-screenshots-"))
-CHROMIUM, CHROMEDRIVER = shutil.which("chromium") or "/usr/bin/chromium", shutil.which("chromedriver") or "/usr/bin/chromedriver"
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-         "--disable-component-update", "--disable-sync", "--disable-dev-shm-usage", "--window-size=1400,1800"]
+CHROMIUM, CHROMEDRIVER = (
+    shutil.which("chromium") or "/usr/bin/chromium",
+    shutil.which("chromedriver") or "/usr/bin/chromedriver",
+)
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--disable-dev-shm-usage",
+    "--window-size=1400,1800",
+]
 # The page a session opens on, and what it shows when it is ready.
-PAGES = {"overview": ("", "one controller for a whole class"), "plants": ("plants", "Plants"),
-         "closed_loop": ("closed_loop", "Closed loop"), "benchmark": ("benchmark", "Benchmark"),
-         "training": ("training", "Training")}
+PAGES = {
+    "overview": ("", "one controller for a whole class"),
+    "plants": ("plants", "Plants"),
+    "closed_loop": ("closed_loop", "Closed loop"),
+    "benchmark": ("benchmark", "Benchmark"),
+    "training": ("training", "Training"),
+}
 
 if not (os.path.exists(CHROMIUM) and os.path.exists(CHROMEDRIVER)):
-    pytest.skip(f"the browser test needs Debian's chromium and chromedriver ({CHROMIUM}, {CHROMEDRIVER} absent): "
-                "apt-get install -y chromium chromium-driver", allow_module_level=True)
+    pytest.skip(
+        f"the browser test needs Debian's chromium and chromedriver ({CHROMIUM}, {CHROMEDRIVER} absent): "
+        "apt-get install -y chromium chromium-driver",
+        allow_module_level=True,
+    )
 webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is not installed (pip install -e '.[test]')")
-from selenium.common.exceptions import (ElementNotInteractableException, NoSuchElementException,  # noqa: E402
-                                        StaleElementReferenceException, TimeoutException)
+from selenium.common.exceptions import (  # noqa: E402
+    ElementNotInteractableException,
+    NoSuchElementException,
+    StaleElementReferenceException,
+    TimeoutException,
+)
 from selenium.webdriver.common.action_chains import ActionChains  # noqa: E402
 from selenium.webdriver.common.by import By  # noqa: E402
 from selenium.webdriver.common.keys import Keys  # noqa: E402
@@ -66,11 +89,31 @@ def server(tmp_path_factory):
     SERVER_RUNS["dir"] = runs
     log = open(tmp_path_factory.mktemp("log") / "streamlit.log", "w")
     env = dict(os.environ, CTXCTRL_RUNS=str(runs), CTXCTRL_QUIET="1")
-    proc = subprocess.Popen([sys.executable, "-m", "streamlit", "run", "app.py", "--server.headless", "true",
-                             "--server.port", str(port), "--server.address", "127.0.0.1",
-                             "--server.fileWatcherType", "none", "--browser.gatherUsageStats", "false",
-                             "--client.toolbarMode", "viewer"],
-                            cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "streamlit",
+            "run",
+            "app.py",
+            "--server.headless",
+            "true",
+            "--server.port",
+            str(port),
+            "--server.address",
+            "127.0.0.1",
+            "--server.fileWatcherType",
+            "none",
+            "--browser.gatherUsageStats",
+            "false",
+            "--client.toolbarMode",
+            "viewer",
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 60
     while True:
@@ -105,9 +148,14 @@ def make_driver(download_dir: Path):
     options.binary_location = CHROMIUM
     for flag in FLAGS:
         options.add_argument(flag)
-    options.add_experimental_option("prefs", {"download.default_directory": str(download_dir),
-                                              "download.prompt_for_download": False,
-                                              "safebrowsing.enabled": False})
+    options.add_experimental_option(
+        "prefs",
+        {
+            "download.default_directory": str(download_dir),
+            "download.prompt_for_download": False,
+            "safebrowsing.enabled": False,
+        },
+    )
     driver = webdriver.Chrome(service=webdriver.ChromeService(executable_path=CHROMEDRIVER), options=options)
     driver.execute_cdp_cmd("Page.setDownloadBehavior", {"behavior": "allow", "downloadPath": str(download_dir)})
     return driver
@@ -122,17 +170,20 @@ def browser(tmp_path):
 
 
 def wait(driver, condition, timeout=TIMEOUT, what="the page"):
-    return WebDriverWait(driver, timeout, poll_frequency=0.25,
-                         ignored_exceptions=(NoSuchElementException, StaleElementReferenceException,
-                                             ElementNotInteractableException)).until(
-        lambda d: condition(d), message=f"timed out waiting for {what}")
+    return WebDriverWait(
+        driver,
+        timeout,
+        poll_frequency=0.25,
+        ignored_exceptions=(NoSuchElementException, StaleElementReferenceException, ElementNotInteractableException),
+    ).until(lambda d: condition(d), message=f"timed out waiting for {what}")
 
 
 def idle(driver):
     """True once the app is not running a script (no 'Running…' status widget) and has rendered."""
     running = driver.find_elements(By.CSS_SELECTOR, '[data-testid="stStatusWidget"] *')
-    return not any("Running" in (e.text or "") for e in running) and \
-        driver.find_elements(By.CSS_SELECTOR, '[data-testid="stMain"] h1')
+    return not any("Running" in (e.text or "") for e in running) and driver.find_elements(
+        By.CSS_SELECTOR, '[data-testid="stMain"] h1'
+    )
 
 
 def settled(quiet_s=0.75):
@@ -152,7 +203,8 @@ def settled(quiet_s=0.75):
 
 def charts_drawn(driver, n=1):
     """At least ``n`` Plotly charts whose every trace has as many x as y values and whose SVG is drawn."""
-    return driver.execute_script("""
+    return driver.execute_script(
+        """
         const charts = document.querySelectorAll('.js-plotly-plot');
         if (charts.length < arguments[0]) return false;
         for (const c of charts) {
@@ -160,7 +212,9 @@ def charts_drawn(driver, n=1):
             if (!c._fullData || !c.querySelector('.main-svg')) return false;
             for (const t of c._fullData) if (t.x && t.y && t.x.length !== t.y.length) return false;
         }
-        return true;""", n)
+        return true;""",
+        n,
+    )
 
 
 def open_page(driver, url, page):
@@ -177,9 +231,14 @@ def assert_no_exception(driver):
 
 
 def button(driver, label):
-    return wait(driver, lambda d: next((b for b in d.find_elements(By.TAG_NAME, "button")
-                                        if b.text.strip().endswith(label) and b.is_enabled()), None),
-                what=f"button {label!r}")
+    return wait(
+        driver,
+        lambda d: next(
+            (b for b in d.find_elements(By.TAG_NAME, "button") if b.text.strip().endswith(label) and b.is_enabled()),
+            None,
+        ),
+        what=f"button {label!r}",
+    )
 
 
 def click(driver, element):
@@ -189,6 +248,7 @@ def click(driver, element):
 
 def type_into(driver, label, value, tag="input", commit=True):
     """Replace the text of the input (or textarea) with this aria-label; ``commit`` presses Enter and waits."""
+
     def replace(d):  # found afresh on every try: a rerun may replace or grey the element meanwhile
         box = d.find_element(By.CSS_SELECTOR, f'{tag}[aria-label="{label}"]')
         d.execute_script("arguments[0].scrollIntoView({block: 'center'});", box)
@@ -211,12 +271,23 @@ def set_number(driver, label, value):
 
 
 def choose_radio(driver, text):
-    label = wait(driver, lambda d: next((e for e in d.find_elements(By.CSS_SELECTOR, '[role="radiogroup"] label')
-                                         if e.text.strip() == text), None), what=f"radio {text!r}")
+    label = wait(
+        driver,
+        lambda d: next(
+            (e for e in d.find_elements(By.CSS_SELECTOR, '[role="radiogroup"] label') if e.text.strip() == text), None
+        ),
+        what=f"radio {text!r}",
+    )
     click(driver, label)
-    wait(driver, lambda d: next((e for e in d.find_elements(By.CSS_SELECTOR, '[role="radiogroup"] label')
-                                 if e.text.strip() == text)).find_element(By.TAG_NAME, "input").is_selected(),
-         what=f"radio {text!r} to be chosen")
+    wait(
+        driver,
+        lambda d: (
+            next((e for e in d.find_elements(By.CSS_SELECTOR, '[role="radiogroup"] label') if e.text.strip() == text))
+            .find_element(By.TAG_NAME, "input")
+            .is_selected()
+        ),
+        what=f"radio {text!r} to be chosen",
+    )
     wait(driver, settled(), what="the rerun")
 
 
@@ -250,17 +321,25 @@ def download_csv(driver, label, timeout=30):
 
 def add_option(driver, label, option):
     """Pick ``option`` in the multiselect with this aria-label (type it, then Enter)."""
+
+    def picked(d):
+        return any(option in chip.text for chip in d.find_elements(By.CSS_SELECTOR, '[data-baseweb="tag"]'))
+
     def pick(d):  # found afresh on every try, as in type_into
+        if picked(d):  # an earlier try's pick that the page showed only after that try looked
+            return True
         box = d.find_element(By.CSS_SELECTOR, f'input[aria-label^="{label}"]')
         d.execute_script("arguments[0].scrollIntoView({block: 'center'});", box)
         box.click()
+        box.send_keys(Keys.CONTROL, "a")  # a try that timed out left its text in the box: start from empty
+        box.send_keys(Keys.BACKSPACE)
         box.send_keys(option)
-        WebDriverWait(d, 10).until(lambda dd: dd.find_elements(By.CSS_SELECTOR, '[role="option"]'))
+        WebDriverWait(d, 20).until(lambda dd: dd.find_elements(By.CSS_SELECTOR, '[role="option"]'))
         box.send_keys(Keys.ENTER)
         box.send_keys(Keys.ESCAPE)
-        return any(option in chip.text for chip in d.find_elements(By.CSS_SELECTOR, '[data-baseweb="tag"]'))
+        return picked(d)
 
-    wait(driver, pick, timeout=30, what=f"{option!r} to be picked")
+    wait(driver, pick, timeout=90, what=f"{option!r} to be picked")
 
 
 def run_comparison(driver, url, seed, nmpc_horizon=None):
@@ -273,8 +352,13 @@ def run_comparison(driver, url, seed, nmpc_horizon=None):
         add_option(driver, "controllers to compare", "NMPC oracle")
         type_into(driver, "NMPC horizon N [samples] (1-30)", nmpc_horizon, commit=False)
     click(driver, button(driver, "Run comparison"))
-    wait(driver, lambda d: len(plotly_charts(d)) >= 2 and d.find_elements(By.XPATH, "//*[contains(text(), '3 · Results')]")
-         and idle(d), what="the comparison's results")
+    wait(
+        driver,
+        lambda d: (
+            len(plotly_charts(d)) >= 2 and d.find_elements(By.XPATH, "//*[contains(text(), '3 · Results')]") and idle(d)
+        ),
+        what="the comparison's results",
+    )
     assert_no_exception(driver)
     return download_csv(driver, "All trajectories (CSV)")
 
@@ -290,8 +374,11 @@ def expected_pid_frame(seed):
 def test_every_page_renders_and_a_comparison_downloads_its_trajectories(server, browser):
     for page in ("overview",):
         open_page(browser, server, page)
-        wait(browser, lambda d: d.find_elements(By.CSS_SELECTOR, '[data-testid="stSidebar"] input[aria-label="seed"]'),
-             what="the shared sidebar")
+        wait(
+            browser,
+            lambda d: d.find_elements(By.CSS_SELECTOR, '[data-testid="stSidebar"] input[aria-label="seed"]'),
+            what="the shared sidebar",
+        )
         shot(browser, page)
 
     open_page(browser, server, "plants")
@@ -311,8 +398,9 @@ def test_every_page_renders_and_a_comparison_downloads_its_trajectories(server, 
     closed_loop_colours = traces(browser, 1)
     shot(browser, "closed_loop", scroll_to="2 · Plants")
     frame = download_csv(browser, "All trajectories (CSV)")
-    assert {"controller", "episode", "time [s]", "r [%]", "y_d [%]", "X2 [%]", "P100 [kPa]",
-            "F200 [kg/min]"} <= set(frame.columns)
+    assert {"controller", "episode", "time [s]", "r [%]", "y_d [%]", "X2 [%]", "P100 [kPa]", "F200 [kg/min]"} <= set(
+        frame.columns
+    )
     assert "PID" in set(frame["controller"]) and len(frame) == 100 * frame["controller"].nunique()
     assert frame["X2 [%]"].notna().all()
 
@@ -330,31 +418,47 @@ def test_every_page_renders_and_a_comparison_downloads_its_trajectories(server, 
 
 def traces(driver, index):
     """Name -> colour of the traces of the index-th Plotly chart on the page, as the browser drew them."""
-    return driver.execute_script("""
+    return driver.execute_script(
+        """
         const out = {};
         for (const t of document.querySelectorAll('.js-plotly-plot')[arguments[0]].data) {
             const c = (t.line && t.line.color) || (t.marker && t.marker.color);
             if (t.name && c && !(t.name in out)) out[t.name] = c;
         }
-        return out;""", index)
+        return out;""",
+        index,
+    )
 
 
 def selectbox_text(driver, label):
     """What the selectbox with this label shows (its text, or its input's value)."""
-    return driver.execute_script("""
+    return driver.execute_script(
+        """
         for (const box of document.querySelectorAll('[data-testid="stSelectbox"]')) {
             const l = box.querySelector('label');
             if (!l || l.innerText.trim() !== arguments[0]) continue;
             const input = box.querySelector('input');
             return box.innerText + ' ' + (input ? input.value : '');
         }
-        return '';""", label)
+        return '';""",
+        label,
+    )
 
 
 def nav(driver, title):
     """Go to a page through the sidebar's menu (the same session, unlike a new URL)."""
-    link = wait(driver, lambda d: next((a for a in d.find_elements(By.CSS_SELECTOR, '[data-testid="stSidebarNav"] a')
-                                        if a.text.strip().endswith(title)), None), what=f"the menu entry {title!r}")
+    link = wait(
+        driver,
+        lambda d: next(
+            (
+                a
+                for a in d.find_elements(By.CSS_SELECTOR, '[data-testid="stSidebarNav"] a')
+                if a.text.strip().endswith(title)
+            ),
+            None,
+        ),
+        what=f"the menu entry {title!r}",
+    )
     click(driver, link)
     wait(driver, lambda d: any(title in h.text for h in d.find_elements(By.CSS_SELECTOR, "h1")), what=title)
     wait(driver, idle, what=f"{title} to finish rendering")
@@ -374,7 +478,8 @@ def test_inputs_and_results_survive_navigation(server, browser):
     box = browser.find_element(By.CSS_SELECTOR, 'input[aria-label="number of plants (1-100)"]')
     assert box.get_attribute("value") == "3"
     assert "3 plants at ± 5 %, seed 0" in browser.execute_script(
-        "return document.querySelector('.js-plotly-plot').layout.title.text")  # the results stayed too
+        "return document.querySelector('.js-plotly-plot').layout.title.text"
+    )  # the results stayed too
     stale = [e.text for e in browser.find_elements(By.CSS_SELECTOR, '[data-testid="stAlert"]') if "stale" in e.text]
     assert not stale, stale
 
@@ -382,22 +487,41 @@ def test_inputs_and_results_survive_navigation(server, browser):
 def test_a_run_stopped_before_its_first_validation_is_selectable_and_the_monitor_follows_a_new_launch(server, browser):
     from ctxctrl import runs
 
-    launch_training(browser, server, "early-stop", 10000,
-                    [t for t in TINY_TRAINING if not t.startswith("val_every")] + ["val_every=5000"])
-    wait(browser, lambda d: any(v.endswith(" of 10000") for v in metric_values(d)), timeout=180,
-         what="the first iteration, shown with the planned total")
+    launch_training(
+        browser,
+        server,
+        "early-stop",
+        10000,
+        [t for t in TINY_TRAINING if not t.startswith("val_every")] + ["val_every=5000"],
+    )
+    wait(
+        browser,
+        lambda d: any(v.endswith(" of 10000") for v in metric_values(d)),
+        timeout=180,
+        what="the first iteration, shown with the planned total",
+    )
     click(browser, button(browser, "Stop (save and exit)"))
     wait(browser, lambda d: "stopped" in metric_values(d), timeout=120, what="the run to stop")
-    wait(browser, lambda d: d.find_elements(By.XPATH, "//p[contains(., 'never validated') and "
-                                                      "contains(., 'selectable in the sidebar')]"), what="what was saved")
+    wait(
+        browser,
+        lambda d: d.find_elements(
+            By.XPATH, "//p[contains(., 'never validated') and contains(., 'selectable in the sidebar')]"
+        ),
+        what="what was saved",
+    )
     labels = [c.label for c in runs.list_checkpoints(runs_root=SERVER_RUNS["dir"])]
     assert "run: early-stop (stopped, not validated)" in labels
     # a launch elsewhere (another tab, a script): the monitor switches to it by itself, no click
-    other = runs.launch("elsewhere", root=SERVER_RUNS["dir"],
-                        command=[sys.executable, "-c", "import time; time.sleep(60)"])
+    other = runs.launch(
+        "elsewhere", root=SERVER_RUNS["dir"], command=[sys.executable, "-c", "import time; time.sleep(60)"]
+    )
     try:
-        wait(browser, lambda d: "elsewhere (running)" in selectbox_text(d, "run"), timeout=60,
-             what="the monitor to follow the new run")
+        wait(
+            browser,
+            lambda d: "elsewhere (running)" in selectbox_text(d, "run"),
+            timeout=60,
+            what="the monitor to follow the new run",
+        )
     finally:
         runs.stop(other.name, root=SERVER_RUNS["dir"], kill=True)
 
@@ -412,8 +536,13 @@ def launch_training(driver, url, name, iters, settings):
     type_into(driver, "run name (a folder under runs/; an existing run resumes)", name, commit=False)
     type_into(driver, "iterations (1-100000)", iters, commit=False)
     type_into(driver, "batch size [episodes] (1-4096)", 2, commit=False)
-    type_into(driver, "more settings, one key=value a line (e.g. model.n_layer=4, val_size=32)",
-              "\n".join(settings), tag="textarea", commit=False)
+    type_into(
+        driver,
+        "more settings, one key=value a line (e.g. model.n_layer=4, val_size=32)",
+        "\n".join(settings),
+        tag="textarea",
+        commit=False,
+    )
     click(driver, button(driver, "Launch training"))
     wait(driver, lambda d: d.find_elements(By.XPATH, "//*[contains(text(), 'Launched run')]"), what="the launch")
 
@@ -477,8 +606,11 @@ FIRST_COLUMN_X = 100  # [px] from the grid's left edge: inside the first column,
 
 
 def disturbance_editor(driver):
-    return driver.find_element(By.XPATH, "//*[@data-testid='stExpander'][.//summary[contains(., 'Unmeasured "
-                                         "disturbances')]]//*[@data-testid='stDataFrame']")
+    return driver.find_element(
+        By.XPATH,
+        "//*[@data-testid='stExpander'][.//summary[contains(., 'Unmeasured "
+        "disturbances')]]//*[@data-testid='stDataFrame']",
+    )
 
 
 def grid_cell(editor, column, row):
@@ -493,9 +625,12 @@ def edit_cell(driver, column, row, text):
     """Type ``text`` into a cell of the disturbance editor as a user does and wait for the rerun: click the
     row's first cell, arrow to the column, Enter opens the cell's editor, type, Enter commits (in a
     selectbox column Enter takes the first option matching the typed text); the cell then shows ``text``."""
+
     def selected(d):  # the selected column of the row, or None
-        return next((c for c in range(5) if grid_cell(disturbance_editor(d), c, row).get_attribute("aria-selected")
-                     == "true"), None)
+        return next(
+            (c for c in range(5) if grid_cell(disturbance_editor(d), c, row).get_attribute("aria-selected") == "true"),
+            None,
+        )
 
     def select(d):  # tried again until the cell is selected: under load a click or a key can be lost
         at = selected(d)
@@ -507,8 +642,9 @@ def edit_cell(driver, column, row, text):
         if at is None:  # (a click on a selected cell would open its editor)
             grid = disturbance_editor(d).find_element(By.CSS_SELECTOR, '[data-testid="stDataFrameResizable"]')
             d.execute_script("arguments[0].scrollIntoView({block: 'center'});", grid)
-            ActionChains(d).move_to_element_with_offset(grid, FIRST_COLUMN_X - grid.rect["width"] / 2, ROW_PX *
-                                                        (row + 1.5) - grid.rect["height"] / 2).click().perform()
+            ActionChains(d).move_to_element_with_offset(
+                grid, FIRST_COLUMN_X - grid.rect["width"] / 2, ROW_PX * (row + 1.5) - grid.rect["height"] / 2
+            ).click().perform()
             at = selected(d)
             if at is None:
                 return False
@@ -531,13 +667,21 @@ def edit_cell(driver, column, row, text):
     overlay_input(driver).send_keys(Keys.ENTER)
     want = str(text)
     try:
-        wait(driver, lambda d: not d.find_elements(By.CSS_SELECTOR, "#portal input")
-             and grid_cell(disturbance_editor(d), column, row).get_attribute("textContent") == want,
-             timeout=30, what=f"the cell ({column}, {row}) to show {want!r}")
+        wait(
+            driver,
+            lambda d: (
+                not d.find_elements(By.CSS_SELECTOR, "#portal input")
+                and grid_cell(disturbance_editor(d), column, row).get_attribute("textContent") == want
+            ),
+            timeout=30,
+            what=f"the cell ({column}, {row}) to show {want!r}",
+        )
     except TimeoutException:
-        raise AssertionError(f"the cell ({column}, {row}) shows "
-                             f"{grid_cell(disturbance_editor(driver), column, row).get_attribute('textContent')!r}, "
-                             f"not {want!r}") from None
+        raise AssertionError(
+            f"the cell ({column}, {row}) shows "
+            f"{grid_cell(disturbance_editor(driver), column, row).get_attribute('textContent')!r}, "
+            f"not {want!r}"
+        ) from None
     wait(driver, settled(), what="the rerun after the edit")
 
 
@@ -551,31 +695,50 @@ def run_button(driver):
 
 def refused(driver, *words):
     """True when the page shows its disturbance error with all these words and the Run button is disabled."""
-    return any("Fix the disturbances" in a and all(w in a for w in words) for a in alerts(driver)) \
+    return (
+        any("Fix the disturbances" in a and all(w in a for w in words) for a in alerts(driver))
         and not run_button(driver).is_enabled()
+    )
 
 
 def test_a_disturbance_typed_into_the_editor_reaches_the_csv_and_a_bad_row_stops_the_run(server, browser):
     open_page(browser, server, "closed_loop")
-    click(browser, wait(browser, lambda d: d.find_element(By.XPATH, "//*[@data-testid='stExpander']//summary"
-                                                                    "[contains(., 'Unmeasured disturbances')]"),
-                        what="the disturbances' expander"))
-    editor = wait(browser, lambda d: disturbance_editor(d).is_displayed() and disturbance_editor(d),
-                  what="the disturbance editor")
+    click(
+        browser,
+        wait(
+            browser,
+            lambda d: d.find_element(
+                By.XPATH, "//*[@data-testid='stExpander']//summary[contains(., 'Unmeasured disturbances')]"
+            ),
+            what="the disturbances' expander",
+        ),
+    )
+    editor = wait(
+        browser, lambda d: disturbance_editor(d).is_displayed() and disturbance_editor(d), what="the disturbance editor"
+    )
     assert not editor.find_elements(By.CSS_SELECTOR, "td")  # no rows yet
     click(browser, editor.find_element(By.CSS_SELECTOR, 'button[aria-label="Add row"]'))
     wait(browser, lambda d: len(disturbance_editor(d).find_elements(By.CSS_SELECTOR, "td")) == 5, what="the new row")
     wait(browser, settled(), what="the rerun after adding the row")
     for column, text in enumerate(["30", "F1", "0.2", "relative", "0"]):  # time, constant, change, kind, ramp
         edit_cell(browser, column, 0, text)
-    wait(browser, lambda d: not any("Fix the disturbances" in a for a in alerts(d)) and run_button(d).is_enabled(),
-         what="a valid disturbance table")
+    wait(
+        browser,
+        lambda d: not any("Fix the disturbances" in a for a in alerts(d)) and run_button(d).is_enabled(),
+        what="a valid disturbance table",
+    )
 
     # the default controllers (contextual and PID) on the nominal plant
     click(browser, button(browser, "Run comparison"))
-    wait(browser, lambda d: any("3 · Results" in h.text and "1 disturbance" in h.text
-                                for h in d.find_elements(By.CSS_SELECTOR, "h3")) and len(plotly_charts(d)) >= 2
-         and idle(d), what="the comparison's results with the disturbance")
+    wait(
+        browser,
+        lambda d: (
+            any("3 · Results" in h.text and "1 disturbance" in h.text for h in d.find_elements(By.CSS_SELECTOR, "h3"))
+            and len(plotly_charts(d)) >= 2
+            and idle(d)
+        ),
+        what="the comparison's results with the disturbance",
+    )
     assert_no_exception(browser)
     frame = download_csv(browser, "All trajectories (CSV)")
     assert "F1 [kg/min]" in frame.columns, list(frame.columns)  # the disturbed constant, over time
@@ -605,6 +768,7 @@ def test_a_disturbance_typed_into_the_editor_reaches_the_csv_and_a_bad_row_stops
     stale_notes = [a for a in alerts(browser) if "stale" in a]
     assert any("disturbances was" in a for a in stale_notes), stale_notes
     assert not any("reference was" in a for a in stale_notes), stale_notes  # only the table changed
-    assert any("3 · Results" in h.text and "1 disturbance" in h.text
-               for h in browser.find_elements(By.CSS_SELECTOR, "h3"))
+    assert any(
+        "3 · Results" in h.text and "1 disturbance" in h.text for h in browser.find_elements(By.CSS_SELECTOR, "h3")
+    )
     assert_no_exception(browser)

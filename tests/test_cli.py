@@ -6,16 +6,19 @@ import pytest
 from ctxctrl.cli import main
 
 
-@pytest.mark.parametrize("argv, match", [
-    (["train", "--out", "{tmp}/r", "--max-iters", "0"], "--max-iters must be an integer >= 1"),
-    (["train", "--out", "{tmp}/r", "--stages", "7"], "run_stages"),
-    (["train", "--out", "{tmp}/r", "--stages", "3,1"], "run_stages"),
-    (["train", "--out", "{tmp}/r", "--batch-size", "-4"], "batch_size"),
-    (["train", "--out", "{tmp}/r", "--config", "{tmp}/missing.toml"], "does not exist"),
-    (["train", "--out", "{tmp}/r", "--set", "stage=2"], "unknown training setting"),
-    (["train", "--out", "{tmp}/r", "--init", "{tmp}/nothing.pt", "--max-iters", "1"], "does not exist"),
-    (["train", "--out", "{tmp}/r", "--plant", "nope"], "unknown plant class 'nope'"),
-])
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["train", "--out", "{tmp}/r", "--max-iters", "0"], "--max-iters must be an integer >= 1"),
+        (["train", "--out", "{tmp}/r", "--stages", "7"], "run_stages"),
+        (["train", "--out", "{tmp}/r", "--stages", "3,1"], "run_stages"),
+        (["train", "--out", "{tmp}/r", "--batch-size", "-4"], "batch_size"),
+        (["train", "--out", "{tmp}/r", "--config", "{tmp}/missing.toml"], "does not exist"),
+        (["train", "--out", "{tmp}/r", "--set", "stage=2"], "unknown training setting"),
+        (["train", "--out", "{tmp}/r", "--init", "{tmp}/nothing.pt", "--max-iters", "1"], "does not exist"),
+        (["train", "--out", "{tmp}/r", "--plant", "nope"], "unknown plant class 'nope'"),
+    ],
+)
 def test_train_command_errors_are_one_line_and_exit_2(tmp_path, capsys, argv, match):
     code = main([a.replace("{tmp}", str(tmp_path)) for a in argv])
     err = capsys.readouterr().err
@@ -56,8 +59,24 @@ def test_plants_lists_both_classes_with_their_units(capsys):
 def test_evaluate_plant_cstr_tiny_writes_mol_per_litre_into_its_class_folder(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("CTXCTRL_QUIET", "1")
-    code = main(["evaluate", "--plant", "cstr", "--sections", "noise-free", "--controllers", "pid",
-                 "--noise-free-plants", "2", "--length", "20", "--workers", "1", "--no-html"])
+    code = main(
+        [
+            "evaluate",
+            "--plant",
+            "cstr",
+            "--sections",
+            "noise-free",
+            "--controllers",
+            "pid",
+            "--noise-free-plants",
+            "2",
+            "--length",
+            "20",
+            "--workers",
+            "1",
+            "--no-html",
+        ]
+    )
     assert code == 0, capsys.readouterr().err
     text = capsys.readouterr().out
     assert "M-RMSE median [mol/L]" in text and "[%]" not in text
@@ -66,6 +85,20 @@ def test_evaluate_plant_cstr_tiny_writes_mol_per_litre_into_its_class_folder(tmp
     assert "M-RMSE [mol/L]" in (out / "noise_free_episodes.csv").read_text().splitlines()[0]
     assert not (tmp_path / "results" / "evaluate" / "evaporator").exists()
     # a section of the evaporator's authors only is refused for the CSTR, before anything is written
-    assert main(["evaluate", "--plant", "cstr", "--out", str(tmp_path / "sd"), "--sections", "paper-sd",
-                 "--controllers", "pid"]) == 2
+    assert (
+        main(
+            [
+                "evaluate",
+                "--plant",
+                "cstr",
+                "--out",
+                str(tmp_path / "sd"),
+                "--sections",
+                "paper-sd",
+                "--controllers",
+                "pid",
+            ]
+        )
+        == 2
+    )
     assert "do not apply to the cstr" in capsys.readouterr().err and not (tmp_path / "sd").exists()

@@ -4,6 +4,7 @@ Each check re-runs the first episodes of a committed section with the seeds the 
 and references of the first ``n`` episodes of an ``N``-episode draw are the first ``n`` of it) and compares the
 per-episode M-RMSE with ``results/evaluate/evaporator/*_episodes.csv``.
 """
+
 from __future__ import annotations
 
 import csv
@@ -28,18 +29,19 @@ def _seed() -> int:
     return int(json.loads((FOLDER / "index.json").read_text())["args"]["seed"])
 
 
-@pytest.mark.parametrize("name, display", [("pid", "PID"), ("contextual", "contextual"),
-                                           ("nmpc-oracle-10", "NMPC oracle N=10")])
+@pytest.mark.parametrize(
+    "name, display", [("pid", "PID"), ("contextual", "contextual"), ("nmpc-oracle-10", "NMPC oracle N=10")]
+)
 def test_noise_free_section_reproduces(name, display):
     n = 3
     res = evaluate.noise_free_comparison([name], n_plants=n, seed=_seed() + 1, workers=1)
-    np.testing.assert_allclose(res.trajectories[display].m_rmse, _committed("noise_free", display, n),
-                               rtol=1e-6)
+    np.testing.assert_allclose(res.trajectories[display].m_rmse, _committed("noise_free", display, n), rtol=1e-6)
 
 
 def test_paper_protocol_reproduces_with_noise():
     n = 2
     res = evaluate.paper_protocol(["pid", "contextual"], n_plants=n, seed=_seed(), workers=1)
     for display in ("PID", "contextual"):
-        np.testing.assert_allclose(res.trajectories[display].m_rmse, _committed("paper_protocol", display, n),
-                                   rtol=1e-6)
+        np.testing.assert_allclose(
+            res.trajectories[display].m_rmse, _committed("paper_protocol", display, n), rtol=1e-6
+        )

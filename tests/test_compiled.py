@@ -1,4 +1,5 @@
 """The ahead-of-time compiled controller step: equal to the eager one, cached on disk, eager on failure."""
+
 import numpy as np
 import pytest
 import torch
@@ -75,7 +76,9 @@ def test_compiling_fails_the_eager_step_runs_with_a_notice(model, tmp_path, monk
     ctrl = ContextualController(model, compile=True)
     traj = closed_loop(ctrl, plants, r)
     assert ctrl._compiled is None
-    assert "compiled controller step unavailable (RuntimeError: no C++ compiler); using eager" in capsys.readouterr().err
+    assert (
+        "compiled controller step unavailable (RuntimeError: no C++ compiler); using eager" in capsys.readouterr().err
+    )
     np.testing.assert_allclose(traj.u, closed_loop(ContextualController(model), plants, r).u, rtol=1e-6)
     assert list(tmp_path.iterdir()) == []
 
@@ -98,7 +101,9 @@ def test_large_batches_run_eager_with_fused_attention(model, monkeypatch):
     ctrl.reset(len(plants.theta))  # on the eager loop's measurements: the same inputs, sample by sample
     for k in range(r.shape[1]):
         u = ctrl.step(r[:, k], eager.y[:, k], u_prev=eager.u[:, k - 1] if k else None)
-        np.testing.assert_allclose(np.clip(u, EVAPORATOR.input_low, EVAPORATOR.input_high), eager.u[:, k], rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(
+            np.clip(u, EVAPORATOR.input_low, EVAPORATOR.input_high), eager.u[:, k], rtol=1e-5, atol=1e-4
+        )
 
 
 def test_a_failing_package_mid_episode_hands_over_to_the_eager_step(model, cache, capsys):

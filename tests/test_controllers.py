@@ -1,4 +1,5 @@
 """The shared controller interface's compositions (ctxctrl/controllers/base.py)."""
+
 import numpy as np
 import pytest
 
@@ -12,7 +13,7 @@ def test_handover_applies_the_first_controller_before_and_the_second_from_the_ha
     held = closed_loop(Handover(ConstantInput(), PID(), at=4), plants, ref)
     np.testing.assert_array_equal(held.u[:, :4], np.broadcast_to(held.u[:, :1], held.u[:, :4].shape))
     assert not np.allclose(held.u[:, 4:], held.u[:, :1])  # the PID acts from sample 4 on...
-    assert not np.allclose(held.u[:, 4:], pid.u[:, 4:])   # ...on the error the held input left behind
+    assert not np.allclose(held.u[:, 4:], pid.u[:, 4:])  # ...on the error the held input left behind
     at_zero = closed_loop(Handover(ConstantInput(), PID(), at=0), plants, ref)
     np.testing.assert_allclose(at_zero.u, pid.u)  # handover at 0: the second controller all along
 
@@ -67,6 +68,7 @@ def test_classless_controllers_follow_the_plants_class():
     held = closed_loop(ConstantInput(), plants.nominal_plant(plant=cstr), ref)
     assert held.u.shape == (1, 20, 1) and np.all(held.u == cstr.u0[0])
     assert np.abs(held.y_true - cstr.x0[0]).max() < 1e-9  # x0, u0 is a rest point of the nominal plant
-    hand = closed_loop(Handover(ConstantInput(), PID(plant=cstr), at=3), sample_plants(2, seed=1, plant=cstr),
-                       np.full(20, 0.87))
+    hand = closed_loop(
+        Handover(ConstantInput(), PID(plant=cstr), at=3), sample_plants(2, seed=1, plant=cstr), np.full(20, 0.87)
+    )
     assert np.all(hand.u[:, :3] == cstr.u0[0]) and not np.allclose(hand.u[:, 3:], cstr.u0[0])

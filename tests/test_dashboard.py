@@ -1,4 +1,5 @@
 """ctxctrl.dashboard: what the pages show beside the experiments, tested without Streamlit."""
+
 import io
 import json
 
@@ -13,14 +14,21 @@ from ctxctrl.results import Trajectory
 def trajectory(name, saturated, plant="evaporator"):
     cls = plants.get(plant)
     b, n = saturated.shape[:2]
-    return Trajectory(name, np.arange(n) * cls.ts, np.zeros((b, n, cls.n_states)), np.zeros((b, n)),
-                      np.zeros((b, n, cls.n_inputs)), saturated, plant=cls)
+    return Trajectory(
+        name,
+        np.arange(n) * cls.ts,
+        np.zeros((b, n, cls.n_states)),
+        np.zeros((b, n)),
+        np.zeros((b, n, cls.n_inputs)),
+        saturated,
+        plant=cls,
+    )
 
 
 def test_saturation_counts_per_controller_and_input():
     sat = np.zeros((2, 10, 2), bool)
     sat[0, 3:7, 0] = True  # P100 for 4 samples in episode 0
-    sat[1, 5, 1] = True    # F200 once in episode 1
+    sat[1, 5, 1] = True  # F200 once in episode 1
     frame = dashboard.saturation_frame([trajectory("PID", sat), trajectory("NMPC", np.zeros((2, 10, 2), bool))])
     row = frame.iloc[0]
     assert (row["saturated samples"], row["episodes saturated"], row["most in one episode"]) == (5, 2, 4)
@@ -67,30 +75,40 @@ def test_metrics_help_speaks_the_class_units():
 def test_committed_evaluation_and_held_out_figure(tmp_path):
     folder = tmp_path / "evaporator"
     folder.mkdir()
-    (folder / "index.json").write_text(json.dumps({"args": {"seed": 0}, "sections": {
-        "noise-free": {"markdown": "| controller |\n|---|\n| PID |"}, "bad": [1]}}))
-    pd.DataFrame({"controller": ["contextual", "PID"], "episodes": [100, 100],
-                  "M-RMSE median [%]": [0.16, 0.2]}).to_csv(folder / "noise_free_summary.csv", index=False)
+    (folder / "index.json").write_text(
+        json.dumps(
+            {
+                "args": {"seed": 0},
+                "sections": {"noise-free": {"markdown": "| controller |\n|---|\n| PID |"}, "bad": [1]},
+            }
+        )
+    )
+    pd.DataFrame(
+        {"controller": ["contextual", "PID"], "episodes": [100, 100], "M-RMSE median [%]": [0.16, 0.2]}
+    ).to_csv(folder / "noise_free_summary.csv", index=False)
     found = dashboard.committed_evaluation("evaporator", root=tmp_path)
     assert list(found.sections) == ["noise-free"] and found.args == {"seed": 0}
-    assert dashboard.held_out_figure("evaporator", root=tmp_path) == \
-        "0.16 % median M-RMSE on 100 held-out plants, noise-free"
+    assert (
+        dashboard.held_out_figure("evaporator", root=tmp_path)
+        == "0.16 % median M-RMSE on 100 held-out plants, noise-free"
+    )
     assert dashboard.committed_evaluation("cstr", root=tmp_path) is None
     assert dashboard.held_out_figure("cstr", root=tmp_path) is None
 
 
 def test_the_checkpoint_caption_names_its_validation_set_date_and_held_out_figure(tmp_path):
     meta = {"stage": 4, "iter": 50, "val_m_rmse": 0.30413, "plant": "evaporator"}
-    (tmp_path / "log.jsonl").write_text(json.dumps({"event": "start", "time": 1797287140.0, "config": {"val_size": 128}})
-                                        + "\nnot json\n")
+    (tmp_path / "log.jsonl").write_text(
+        json.dumps({"event": "start", "time": 1797287140.0, "config": {"val_size": 128}}) + "\nnot json\n"
+    )
     record = dashboard.training_record(tmp_path / "controller.pt")
     assert record["val_size"] == 128 and record["date"].startswith("2026-12")
     caption = dashboard.checkpoint_caption(meta, record, "0.16 % median M-RMSE on 100 held-out plants")
     assert "validation M-RMSE 0.304 % on stage 4's validation set" in caption and "128 episodes" in caption
     assert "trained 2026-12" in caption and caption.endswith("held-out: 0.16 % median M-RMSE on 100 held-out plants")
-    assert dashboard.checkpoint_caption({"stage": 2, "iter": 3, "validated": False}).endswith("not validated "
-                                                                                                  "(stopped before its "
-                                                                                                  "first validation)")
+    assert dashboard.checkpoint_caption({"stage": 2, "iter": 3, "validated": False}).endswith(
+        "not validated (stopped before its first validation)"
+    )
     assert "mol/L" in dashboard.checkpoint_caption({**meta, "plant": "cstr"})
     assert dashboard.training_record(tmp_path / "missing" / "controller.pt") == {}
 

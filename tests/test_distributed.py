@@ -1,4 +1,5 @@
 """A tiny training under torchrun with 2 CPU processes (gloo): it finishes, the loss falls, the checkpoint loads."""
+
 import os
 import subprocess
 import sys
@@ -8,16 +9,53 @@ import pytest
 from ctxctrl.controllers.contextual import load_controller
 from ctxctrl.train import read_log
 
-TINY = ["--set", "model.n_layer=1", "--set", "model.n_embd=8", "--set", "model.n_head=2", "--set", "model.d_mlp=16",
-        "--set", "episode_length=30", "--set", "val_size=4", "--set", "val_every=5", "--set", "checkpoint_every=5",
-        "--set", "threads=1", "--set", "lr=0.003", "--set", "warmup_iters=2"]
+TINY = [
+    "--set",
+    "model.n_layer=1",
+    "--set",
+    "model.n_embd=8",
+    "--set",
+    "model.n_head=2",
+    "--set",
+    "model.d_mlp=16",
+    "--set",
+    "episode_length=30",
+    "--set",
+    "val_size=4",
+    "--set",
+    "val_every=5",
+    "--set",
+    "checkpoint_every=5",
+    "--set",
+    "threads=1",
+    "--set",
+    "lr=0.003",
+    "--set",
+    "warmup_iters=2",
+]
 
 
 @pytest.mark.slow
 def test_torchrun_two_processes(tmp_path):
     out = tmp_path / "ddp"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--standalone",
-           "-m", "ctxctrl", "train", "--out", str(out), "--quiet", "--stages", "1", "--max-iters", "20", *TINY]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node=2",
+        "--standalone",
+        "-m",
+        "ctxctrl",
+        "train",
+        "--out",
+        str(out),
+        "--quiet",
+        "--stages",
+        "1",
+        "--max-iters",
+        "20",
+        *TINY,
+    ]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
     assert proc.returncode == 0, proc.stderr[-2000:]

@@ -1,5 +1,6 @@
 """Fault tests of the evaluation folder (issue 13): a killed, failing, out-of-space or concurrent
 ``ctxctrl evaluate`` never leaves ``--out`` mixing two runs, and the previous files survive byte for byte."""
+
 import errno
 import json
 import os
@@ -16,8 +17,19 @@ import pytest
 from ctxctrl import cli, evalfolder, files
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["--sections", "noise-free", "--controllers", "pid", "--noise-free-plants", "2", "--length", "10",
-        "--no-html", "--workers", "1"]
+TINY = [
+    "--sections",
+    "noise-free",
+    "--controllers",
+    "pid",
+    "--noise-free-plants",
+    "2",
+    "--length",
+    "10",
+    "--no-html",
+    "--workers",
+    "1",
+]
 
 
 def _evaluate(out, seed, extra=()):
@@ -50,8 +62,27 @@ def evaluated(tmp_path):
 
 def test_a_subset_of_sections_keeps_the_other_sections_files(tmp_path):
     out = tmp_path / "ev"
-    assert cli.main(["evaluate", "--out", str(out), "--seed", "0", "--sections", "paper", "--controllers", "pid",
-                     "--paper-plants", "1", "--length", "5", "--no-html"]) == 0
+    assert (
+        cli.main(
+            [
+                "evaluate",
+                "--out",
+                str(out),
+                "--seed",
+                "0",
+                "--sections",
+                "paper",
+                "--controllers",
+                "pid",
+                "--paper-plants",
+                "1",
+                "--length",
+                "5",
+                "--no-html",
+            ]
+        )
+        == 0
+    )
     paper = _snapshot(out)
     assert _evaluate(out, 3) == 0
     after = _snapshot(out)
@@ -64,8 +95,22 @@ def test_a_subset_of_sections_keeps_the_other_sections_files(tmp_path):
 
 def test_a_bad_contextual_checkpoint_is_refused_before_the_folder_is_touched(evaluated, capsys):
     out, before = evaluated
-    rc = cli.main(["evaluate", "--out", str(out), "--sections", "noise-free", "--controllers", "contextual",
-                   "--contextual", str(out / "controler.pt"), "--noise-free-plants", "2", "--no-html"])
+    rc = cli.main(
+        [
+            "evaluate",
+            "--out",
+            str(out),
+            "--sections",
+            "noise-free",
+            "--controllers",
+            "contextual",
+            "--contextual",
+            str(out / "controler.pt"),
+            "--noise-free-plants",
+            "2",
+            "--no-html",
+        ]
+    )
     assert rc == 2
     assert "controler.pt" in capsys.readouterr().err
     assert _snapshot(out) == before
@@ -129,8 +174,25 @@ def test_disk_full_on_a_real_small_file_system(tmp_path, capsys):
         out = mnt / "ev"
         assert _evaluate(out, 0) == 0
         before = _snapshot(out)
-        rc = cli.main(["evaluate", "--out", str(out), "--seed", "1", "--sections", "noise-free", "--controllers",
-                       "pid", "--noise-free-plants", "60", "--length", "40", "--workers", "1"])  # too big to fit
+        rc = cli.main(
+            [
+                "evaluate",
+                "--out",
+                str(out),
+                "--seed",
+                "1",
+                "--sections",
+                "noise-free",
+                "--controllers",
+                "pid",
+                "--noise-free-plants",
+                "60",
+                "--length",
+                "40",
+                "--workers",
+                "1",
+            ]
+        )  # too big to fit
         assert rc == 2
         assert "No space left" in capsys.readouterr().err
         assert _snapshot(out) == before
@@ -149,9 +211,17 @@ def test_a_second_writer_is_refused_while_the_first_holds_the_folder(evaluated, 
 def test_two_concurrent_evaluate_processes_never_mix(evaluated):
     out, _ = evaluated
     env = dict(os.environ, PYTHONPATH=str(ROOT), CTXCTRL_QUIET="1")
-    procs = [subprocess.Popen([sys.executable, "-m", "ctxctrl", "evaluate", "--out", str(out), "--seed", str(s),
-                               *TINY], env=env, cwd=out.parent, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                              text=True) for s in (11, 12)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "ctxctrl", "evaluate", "--out", str(out), "--seed", str(s), *TINY],
+            env=env,
+            cwd=out.parent,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for s in (11, 12)
+    ]
     results = [(p.wait(), p.stderr.read()) for p in procs]
     for rc, err in results:
         assert rc == 0 or (rc == 2 and "another `ctxctrl evaluate`" in err), err

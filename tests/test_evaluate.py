@@ -11,15 +11,23 @@ from ctxctrl.plants.evaporator import EVAPORATOR
 TINY_ID = {"n_samples": 60, "max_steps": 3}
 
 
-@pytest.mark.parametrize("name, kind, horizon", [
-    ("pid", "pid", None), ("contextual", "contextual", None), ("nmpc-oracle-10", "nmpc-oracle", 10),
-    ("nmpc-id-3", "nmpc-id", 3)])
+@pytest.mark.parametrize(
+    "name, kind, horizon",
+    [
+        ("pid", "pid", None),
+        ("contextual", "contextual", None),
+        ("nmpc-oracle-10", "nmpc-oracle", 10),
+        ("nmpc-id-3", "nmpc-id", 3),
+    ],
+)
 def test_parse_controller_name(name, kind, horizon):
     assert evaluate.parse_controller_name(name) == (kind, horizon)
 
 
-@pytest.mark.parametrize("name, word", [("lqr", "allowed"), ("nmpc-oracle-0", "horizon"),
-                                        ("nmpc-id--2", "horizon"), ("nmpc-oracle-x", "allowed")])
+@pytest.mark.parametrize(
+    "name, word",
+    [("lqr", "allowed"), ("nmpc-oracle-0", "horizon"), ("nmpc-id--2", "horizon"), ("nmpc-oracle-x", "allowed")],
+)
 def test_bad_controller_names_raise(name, word):
     with pytest.raises(ValueError, match=word):
         evaluate.make_controller(name)
@@ -35,8 +43,14 @@ def test_make_controller_builds_the_standard_set():
 
 def test_paper_protocol_tiny_end_to_end(tmp_path):
     calls = []
-    res = evaluate.paper_protocol(("pid", "nmpc-oracle-3", "nmpc-id-3", "contextual"), n_plants=2, length=15,
-                                  workers=1, identification=TINY_ID, progress=lambda f, m: calls.append(f))
+    res = evaluate.paper_protocol(
+        ("pid", "nmpc-oracle-3", "nmpc-id-3", "contextual"),
+        n_plants=2,
+        length=15,
+        workers=1,
+        identification=TINY_ID,
+        progress=lambda f, m: calls.append(f),
+    )
     assert set(res.trajectories) >= {"PID", "NMPC oracle N=3", "NMPC id N=3"}
     summary = res.summary_frame()
     assert summary.loc[summary.controller == "NMPC oracle N=3", "infeasible solves"].item() == 0
@@ -52,8 +66,13 @@ def test_paper_protocol_tiny_end_to_end(tmp_path):
 
 
 def test_a_contextual_checkpoint_that_does_not_load_is_skipped_with_a_note(tmp_path):
-    res = evaluate.compare(("pid", "contextual"), sample_plants(2, seed=0), np.full(8, 24.0), workers=1,
-                           contextual_path=tmp_path / "missing.pt")
+    res = evaluate.compare(
+        ("pid", "contextual"),
+        sample_plants(2, seed=0),
+        np.full(8, 24.0),
+        workers=1,
+        contextual_path=tmp_path / "missing.pt",
+    )
     assert set(res.trajectories) == {"PID"}
     assert any("contextual" in n and "missing.pt" in n for n in res.notes)
 
@@ -69,8 +88,14 @@ def test_identified_nmpc_gets_its_own_rows_in_blocks_of_episodes(noisy, monkeypa
 
     monkeypatch.setattr(NMPC, "reset", spy)
     plants = sample_plants(5, seed=0)
-    res = evaluate.compare(("nmpc-id-2",), plants, np.full(8, 24.0), workers=1,  # 1 worker: blocks of 2, 2, 1
-                           noise=EVAPORATOR.noise if noisy else None, identification=TINY_ID)
+    res = evaluate.compare(
+        ("nmpc-id-2",),
+        plants,
+        np.full(8, 24.0),
+        workers=1,  # 1 worker: blocks of 2, 2, 1
+        noise=EVAPORATOR.noise if noisy else None,
+        identification=TINY_ID,
+    )
     assert res.trajectories["NMPC id N=2"].batch_size == 5
     ident = res.identification
     np.testing.assert_array_equal(ident.true.theta, plants.theta)
@@ -82,8 +107,7 @@ def test_identified_nmpc_gets_its_own_rows_in_blocks_of_episodes(noisy, monkeypa
 
 
 def test_preview_option_gives_each_episode_its_own_future_reference():
-    plants, refs = sample_plants(3, seed=0), np.array([[25.0] * 5 + [21.0] * 10, [25.0] * 8 + [23.0] * 7,
-                                                       [25.0] * 15])
+    plants, refs = sample_plants(3, seed=0), np.array([[25.0] * 5 + [21.0] * 10, [25.0] * 8 + [23.0] * 7, [25.0] * 15])
     plain = evaluate.compare(("nmpc-oracle-3",), plants, refs, workers=1)
     ahead = evaluate.compare(("nmpc-oracle-3",), plants, refs, workers=1, nmpc_options={"preview": True})
     a, b = plain.trajectories["NMPC oracle N=3"].m_rmse, ahead.trajectories["NMPC oracle N=3"].m_rmse
@@ -109,8 +133,9 @@ def test_robustness_map_tiny(tmp_path):
         evaluate.robustness_map(("pid",), levels=(0.7,))
 
 
-@pytest.mark.parametrize("kwargs, word", [({"n_plants": 0}, "n_plants"), ({"workers": 0}, "workers"),
-                                          ({"controllers": ()}, "controllers")])
+@pytest.mark.parametrize(
+    "kwargs, word", [({"n_plants": 0}, "n_plants"), ({"workers": 0}, "workers"), ({"controllers": ()}, "controllers")]
+)
 def test_bad_experiment_settings_raise(kwargs, word):
     kwargs = {"controllers": ("pid",), **kwargs}
     with pytest.raises(ValueError, match=word):
@@ -124,16 +149,54 @@ def test_compare_checks_reference_rows():
 
 def test_cli_evaluate_tiny(tmp_path, capsys):
     out = tmp_path / "ev"
-    rc = cli.main(["evaluate", "--out", str(out), "--sections", "paper,noise-free,robustness",
-                   "--controllers", "pid,nmpc-oracle-2", "--paper-plants", "2", "--noise-free-plants", "2",
-                   "--robustness-plants", "2", "--levels", "0,20", "--length", "10", "--workers", "1"])
+    rc = cli.main(
+        [
+            "evaluate",
+            "--out",
+            str(out),
+            "--sections",
+            "paper,noise-free,robustness",
+            "--controllers",
+            "pid,nmpc-oracle-2",
+            "--paper-plants",
+            "2",
+            "--noise-free-plants",
+            "2",
+            "--robustness-plants",
+            "2",
+            "--levels",
+            "0,20",
+            "--length",
+            "10",
+            "--workers",
+            "1",
+        ]
+    )
     assert rc == 0
     text = capsys.readouterr().out
     assert "PID" in text and "NMPC oracle N=2" in text
     for name in ("paper_protocol.json", "noise_free_summary.csv", "robustness.html", "summary.md"):
         assert (out / name).is_file()
-    rc = cli.main(["evaluate", "--out", str(out), "--sections", "paper", "--controllers", "nmpc-oracle-2",
-                   "--paper-plants", "1", "--length", "5", "--workers", "1", "--state-estimate", "ekf", "--no-html"])
+    rc = cli.main(
+        [
+            "evaluate",
+            "--out",
+            str(out),
+            "--sections",
+            "paper",
+            "--controllers",
+            "nmpc-oracle-2",
+            "--paper-plants",
+            "1",
+            "--length",
+            "5",
+            "--workers",
+            "1",
+            "--state-estimate",
+            "ekf",
+            "--no-html",
+        ]
+    )
     assert rc == 0
     assert cli.main(["evaluate", "--out", str(out), "--controllers", "pid,mpc"]) == 2
     assert "allowed" in capsys.readouterr().err
@@ -144,8 +207,13 @@ def test_two_names_for_one_controller_run_once_with_a_note():
     from ctxctrl.evaluate import compare
     from ctxctrl.plants import sample_plants
 
-    res = compare(["pid", "nmpc-oracle-2", "nmpc-oracle-2-ekf"], sample_plants(1, 0.05, seed=0),
-                  np.full(8, 24.0), workers=1, nmpc_options={"state_estimate": "ekf"})
+    res = compare(
+        ["pid", "nmpc-oracle-2", "nmpc-oracle-2-ekf"],
+        sample_plants(1, 0.05, seed=0),
+        np.full(8, 24.0),
+        workers=1,
+        nmpc_options={"state_estimate": "ekf"},
+    )
     assert len(res.trajectories) == 2
     assert any("nmpc-oracle-2-ekf skipped" in n for n in res.notes)
 
@@ -154,9 +222,13 @@ def test_switch_on_frame_separates_the_first_seconds_from_the_tracking():
     """The oracle holds the drifting plant from its first input; the PID meets the drift a sample later."""
     res = evaluate.compare(("pid", "nmpc-oracle-3"), sample_plants(3, seed=4), np.full(15, 23.0), workers=1)
     table = res.switch_on_frame().set_index("controller")
-    assert list(table.columns) == ["M-RMSE from 0 s median [%]", "M-RMSE from 5 s median [%]",
-                                   "M-RMSE from 10 s median [%]", "abs(y - y_d) at 1 s median [%]",
-                                   "squared error in the first 5 s [share]"]
+    assert list(table.columns) == [
+        "M-RMSE from 0 s median [%]",
+        "M-RMSE from 5 s median [%]",
+        "M-RMSE from 10 s median [%]",
+        "abs(y - y_d) at 1 s median [%]",
+        "squared error in the first 5 s [share]",
+    ]
     summary = res.summary_frame().set_index("controller")
     np.testing.assert_allclose(table["M-RMSE from 0 s median [%]"], summary.loc[table.index, "M-RMSE median [%]"])
     assert table.loc["NMPC oracle N=3", "abs(y - y_d) at 1 s median [%]"] < 0.01

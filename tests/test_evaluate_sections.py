@@ -3,6 +3,7 @@
 Everything is tiny (1-2 plants, short episodes, NMPC horizon 2): the point is that each number means what
 its column says, not the size of the experiment.
 """
+
 import json
 
 import numpy as np
@@ -13,8 +14,10 @@ from ctxctrl.controllers.nmpc import NMPC
 from ctxctrl.simulate import Noise
 
 
-@pytest.mark.parametrize("name, estimate", [("nmpc-oracle-10-ekf", "ekf"), ("nmpc-id-3-of", "offset-free"),
-                                            ("nmpc-oracle-10", None), ("pid", None)])
+@pytest.mark.parametrize(
+    "name, estimate",
+    [("nmpc-oracle-10-ekf", "ekf"), ("nmpc-id-3-of", "offset-free"), ("nmpc-oracle-10", None), ("pid", None)],
+)
 def test_estimator_suffixes(name, estimate):
     assert registry.nmpc_state_estimate(name) == estimate
     assert registry.parse_controller_name(name)[1] in (None, 3, 10)
@@ -22,10 +25,17 @@ def test_estimator_suffixes(name, estimate):
 
 def test_ekf_name_takes_the_experiments_noise_floored_when_noise_free():
     c = registry.make_controller("nmpc-oracle-2-ekf", noise=Noise(0.2, 0.3))
-    assert isinstance(c, NMPC) and c.state_estimate == "ekf" and np.allclose(c.process_var, [0.2, 0.2]) \
-        and c.measurement_var == 0.3  # one variance per state
+    assert (
+        isinstance(c, NMPC)
+        and c.state_estimate == "ekf"
+        and np.allclose(c.process_var, [0.2, 0.2])
+        and c.measurement_var == 0.3
+    )  # one variance per state
     c = registry.make_controller("nmpc-oracle-2-of", noise=Noise())
-    assert c.state_estimate == "offset-free" and c.measurement_var == registry.MIN_FILTER_VAR * c.plant.noise.measurement_var
+    assert (
+        c.state_estimate == "offset-free"
+        and c.measurement_var == registry.MIN_FILTER_VAR * c.plant.noise.measurement_var
+    )
     assert c.name == "NMPC oracle N=2 offset-free"
 
 
@@ -48,8 +58,16 @@ def test_noise_sweep_tiny(tmp_path):
     assert paths["html"].exists() and paths["episodes_csv"].exists()
 
 
-@pytest.mark.parametrize("levels, word", [((0, -0.5), "noise levels"), ((0, 11), "noise levels"),
-                                          ((1, float("nan")), "noise levels"), ((1, 1), "distinct"), ((), "noise")])
+@pytest.mark.parametrize(
+    "levels, word",
+    [
+        ((0, -0.5), "noise levels"),
+        ((0, 11), "noise levels"),
+        ((1, float("nan")), "noise levels"),
+        ((1, 1), "distinct"),
+        ((), "noise"),
+    ],
+)
 def test_bad_noise_levels(levels, word):
     with pytest.raises(ValueError, match=word):
         evaluate.check_noise_levels(levels)
@@ -64,8 +82,9 @@ def test_long_run_references_hold_the_same_set_point_at_both_drift_moments():
 
 
 def test_long_run_tiny(tmp_path):
-    res = evaluate.long_run(["pid"], n_plants=2, length=160, step_s=40, block_s=80, warmup_s=20,
-                            drift_start_s=80, workers=1)
+    res = evaluate.long_run(
+        ["pid"], n_plants=2, length=160, step_s=40, block_s=80, warmup_s=20, drift_start_s=80, workers=1
+    )
     frame, t = res.to_frame(), res.comparison.trajectories["PID"]
     assert [c for c in frame.columns if c.startswith("M-RMSE")] == ["M-RMSE 0-80 s [%]", "M-RMSE 80-160 s [%]"]
     np.testing.assert_allclose(frame["M-RMSE 0-80 s [%]"], np.sqrt(np.mean((t.y_d - t.y_true)[:, :80] ** 2, axis=1)))
@@ -77,9 +96,16 @@ def test_long_run_tiny(tmp_path):
     assert paths["html"].exists() and json.loads(paths["json"].read_text())["settings"]["drift_s"] == [79, 159]
 
 
-@pytest.mark.parametrize("kwargs, word", [
-    ({"length": 50, "step_s": 40}, "length"), ({"drift_start_s": 70}, "multiple"),
-    ({"drift_start_s": 160}, "drift_start_s"), ({"length": 10 ** 6}, "length"), ({"step_s": 0}, "step_s")])
+@pytest.mark.parametrize(
+    "kwargs, word",
+    [
+        ({"length": 50, "step_s": 40}, "length"),
+        ({"drift_start_s": 70}, "multiple"),
+        ({"drift_start_s": 160}, "drift_start_s"),
+        ({"length": 10**6}, "length"),
+        ({"step_s": 0}, "step_s"),
+    ],
+)
 def test_bad_long_run_durations(kwargs, word):
     base = {"length": 160, "step_s": 40, "drift_start_s": 80}
     with pytest.raises(ValueError, match=word):
@@ -87,8 +113,9 @@ def test_bad_long_run_durations(kwargs, word):
 
 
 def test_disturbance_scenarios_cover_steps_mixed_and_hold():
-    rows, refs, schedules = evaluate.disturbance_scenarios(2, length=90, constants=("F1", "T200"),
-                                                           changes=(-0.5, 1.0), seed=0)
+    rows, refs, schedules = evaluate.disturbance_scenarios(
+        2, length=90, constants=("F1", "T200"), changes=(-0.5, 1.0), seed=0
+    )
     assert len(rows) == 2 * (4 + 2) and refs.shape == (12, 90)
     kinds = [r["scenario"] for r in rows]
     # changes are shares of each constant's largest step (0.2 for both): -10 % and +20 %
@@ -103,13 +130,22 @@ def test_disturbance_scenarios_cover_steps_mixed_and_hold():
 
 
 def test_disturbance_rejection_tiny_offset_free_beats_plain_nmpc(tmp_path):
-    res = evaluate.disturbance_rejection(["pid", "nmpc-oracle-2", "nmpc-oracle-2-of"], n_plants=1, length=150,
-                                         constants=("X1",), changes=(1.0,), workers=1)  # +20 %
+    res = evaluate.disturbance_rejection(
+        ["pid", "nmpc-oracle-2", "nmpc-oracle-2-of"],
+        n_plants=1,
+        length=150,
+        constants=("X1",),
+        changes=(1.0,),
+        workers=1,
+    )  # +20 %
     frame = res.to_frame()
     step = frame[frame["scenario"] == "step"].set_index("controller")
     # the oracle knew the constants before the step; after it its model is wrong and it keeps an offset
     assert step.loc["NMPC oracle N=2", "steady offset [%]"] > 0.1
-    assert step.loc["NMPC oracle N=2 offset-free", "steady offset [%]"] < 0.5 * step.loc["NMPC oracle N=2", "steady offset [%]"]
+    assert (
+        step.loc["NMPC oracle N=2 offset-free", "steady offset [%]"]
+        < 0.5 * step.loc["NMPC oracle N=2", "steady offset [%]"]
+    )
     t = res.comparison.trajectories["PID"]
     assert "X1 [kg/kg]" in t.to_frame().columns or any(c.startswith("X1 [") for c in t.to_frame().columns)
     e = t.r[0] - t.y_true[0]
@@ -122,23 +158,33 @@ def test_disturbance_rejection_tiny_offset_free_beats_plain_nmpc(tmp_path):
     assert json.loads(paths["json"].read_text())["hold"][0]["plant"] == 0 and paths["html"].exists()
 
 
-@pytest.mark.parametrize("kwargs, word", [
-    ({"constants": ("F9",)}, "unknown constant"), ({"changes": (-5.0,)}, "<= 0"),
-    ({"changes": (float("nan"),)}, "finite"), ({"length": 30}, "length"), ({"band_pct": 0}, "band_pct")])
+@pytest.mark.parametrize(
+    "kwargs, word",
+    [
+        ({"constants": ("F9",)}, "unknown constant"),
+        ({"changes": (-5.0,)}, "<= 0"),
+        ({"changes": (float("nan"),)}, "finite"),
+        ({"length": 30}, "length"),
+        ({"band_pct": 0}, "band_pct"),
+    ],
+)
 def test_bad_disturbance_settings_name_the_problem(kwargs, word):
     with pytest.raises(ValueError, match=word):
         evaluate.disturbance_rejection(["pid"], n_plants=1, **{"length": 60, **kwargs})
 
 
-@pytest.mark.parametrize("argv, word", [
-    (["--sections", "noise-sweep", "--noise-levels", "0,-1"], "--noise-levels"),
-    (["--sections", "noise-sweep", "--noise-levels", "0,x"], "--noise-levels"),
-    (["--sections", "long-run", "--long-length", "0"], "--long-length"),
-    (["--sections", "long-run", "--long-length", "100000"], "--long-length"),
-    (["--sections", "long-run", "--drift-start", "650"], "drift_start_s"),
-    (["--sections", "disturbances", "--disturbance-length", "10"], "--disturbance-length"),
-    (["--sections", "disturbances", "--controllers", "pid,nmpc-id-2-xx"], "unknown controller"),
-])
+@pytest.mark.parametrize(
+    "argv, word",
+    [
+        (["--sections", "noise-sweep", "--noise-levels", "0,-1"], "--noise-levels"),
+        (["--sections", "noise-sweep", "--noise-levels", "0,x"], "--noise-levels"),
+        (["--sections", "long-run", "--long-length", "0"], "--long-length"),
+        (["--sections", "long-run", "--long-length", "100000"], "--long-length"),
+        (["--sections", "long-run", "--drift-start", "650"], "drift_start_s"),
+        (["--sections", "disturbances", "--disturbance-length", "10"], "--disturbance-length"),
+        (["--sections", "disturbances", "--controllers", "pid,nmpc-id-2-xx"], "unknown controller"),
+    ],
+)
 def test_cli_bad_section_options_touch_nothing(tmp_path, capsys, argv, word):
     out = tmp_path / "out"
     assert cli.main(["evaluate", "--out", str(out), *argv]) == 2
@@ -148,8 +194,24 @@ def test_cli_bad_section_options_touch_nothing(tmp_path, capsys, argv, word):
 def test_cli_disturbances_prints_the_table(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("CTXCTRL_QUIET", "1")
     out = tmp_path / "out"
-    rc = cli.main(["evaluate", "--out", str(out), "--sections", "disturbances", "--controllers", "pid",
-                   "--disturbance-plants", "1", "--disturbance-length", "60", "--workers", "1", "--no-html"])
+    rc = cli.main(
+        [
+            "evaluate",
+            "--out",
+            str(out),
+            "--sections",
+            "disturbances",
+            "--controllers",
+            "pid",
+            "--disturbance-plants",
+            "1",
+            "--disturbance-length",
+            "60",
+            "--workers",
+            "1",
+            "--no-html",
+        ]
+    )
     text = capsys.readouterr().out
     assert rc == 0 and "IAE median [%·s]" in text and "undisturbed 60-sample hold" in text
     assert (out / "disturbances.json").exists() and (out / "disturbances_episodes.csv").exists()
@@ -188,8 +250,9 @@ def test_cstr_noise_free_tiny_in_mol_per_litre():
     frame = res.metrics_frame()
     assert {"M-RMSE [mol/L]", "ε [mol/L]"} <= set(frame.columns) and not _no_percent(frame.columns)
     t = res.trajectories["PID"]
-    np.testing.assert_allclose(frame.loc[frame.controller == "PID", "M-RMSE [mol/L]"],
-                               np.sqrt(np.mean((t.y_d - t.y_true) ** 2, axis=1)))
+    np.testing.assert_allclose(
+        frame.loc[frame.controller == "PID", "M-RMSE [mol/L]"], np.sqrt(np.mean((t.y_d - t.y_true) ** 2, axis=1))
+    )
     assert np.array_equal(t.y, t.y_true)  # noise-free
     assert np.all(np.diff(t.time_s) == _cstr().ts)
 
@@ -221,10 +284,13 @@ def test_cstr_long_run_tiny_labels_blocks_in_seconds_and_the_input_in_kelvin():
     res = evaluate.long_run(["pid"], length=160, step_s=40, block_s=80, warmup_s=20, drift_start_s=80, **CSTR_TINY)
     frame, t = res.to_frame(), res.comparison.trajectories["PID"]
     # blocks of 80 samples of 15 s
-    assert [c for c in frame.columns if c.startswith("M-RMSE")] == ["M-RMSE 0-1200 s [mol/L]",
-                                                                     "M-RMSE 1200-2400 s [mol/L]"]
-    np.testing.assert_allclose(frame["M-RMSE 1200-2400 s [mol/L]"],
-                               np.sqrt(np.mean((t.y_d - t.y_true)[:, 80:] ** 2, axis=1)))
+    assert [c for c in frame.columns if c.startswith("M-RMSE")] == [
+        "M-RMSE 0-1200 s [mol/L]",
+        "M-RMSE 1200-2400 s [mol/L]",
+    ]
+    np.testing.assert_allclose(
+        frame["M-RMSE 1200-2400 s [mol/L]"], np.sqrt(np.mean((t.y_d - t.y_true)[:, 80:] ** 2, axis=1))
+    )
     np.testing.assert_allclose(frame["Tc drift [K]"], np.abs(t.u[:, 159, 0] - t.u[:, 79, 0]))
     np.testing.assert_allclose(frame["max Tc after warm-up [K]"], t.u[:, 20:, 0].max(axis=1))
     assert not [c for c in frame.columns if "P100" in c or "F200" in c]
@@ -236,10 +302,15 @@ def test_cstr_disturbances_tiny_steps_the_class_s_feed_and_integrates_over_secon
     res = evaluate.disturbance_rejection(["pid"], length=60, **CSTR_TINY)
     frame = res.to_frame()
     steps = frame[frame["scenario"] == "step"]
-    expected = {(c, round(share * size, 9)) for c, size in cstr.disturbance_sizes.items()
-                for share in evaluate.DISTURBANCE_CHANGES}
+    expected = {
+        (c, round(share * size, 9))
+        for c, size in cstr.disturbance_sizes.items()
+        for share in evaluate.DISTURBANCE_CHANGES
+    }
     assert {(c, round(ch, 9)) for c, ch in zip(steps["constant"], steps["change"])} == expected
-    assert {"IAE [mol/L·s]", "peak deviation [mol/L]", "steady offset [mol/L]", "set-point [mol/L]"} <= set(frame.columns)
+    assert {"IAE [mol/L·s]", "peak deviation [mol/L]", "steady offset [mol/L]", "set-point [mol/L]"} <= set(
+        frame.columns
+    )
     assert not _no_percent(frame.columns)
     t = res.comparison.trajectories["PID"]
     e = t.r - t.y_true

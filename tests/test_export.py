@@ -1,4 +1,5 @@
 """`ctxctrl export`: the ONNX step, run by onnxruntime alone, equals load_controller() in a closed loop."""
+
 import json
 
 import numpy as np
@@ -23,17 +24,24 @@ class OnnxController:
         self.session = ort.InferenceSession(str(path))
         shape = meta["buffer_shape"]
         u = np.asarray(u_init, np.float32).reshape(1, 2)
-        self.inputs = {"u_prev": u, "u_init": u, "keys": np.zeros(shape, np.float32),
-                       "values": np.zeros(shape, np.float32), "pid_sum": np.zeros((1, 1), np.float32),
-                       "pid_prev": np.full((1, 2), np.nan, np.float32),
-                       "pid_origin": np.full((1, 2), np.nan, np.float32), "t": np.array(0, np.int64)}
+        self.inputs = {
+            "u_prev": u,
+            "u_init": u,
+            "keys": np.zeros(shape, np.float32),
+            "values": np.zeros(shape, np.float32),
+            "pid_sum": np.zeros((1, 1), np.float32),
+            "pid_prev": np.full((1, 2), np.nan, np.float32),
+            "pid_origin": np.full((1, 2), np.nan, np.float32),
+            "t": np.array(0, np.int64),
+        }
 
     def step(self, e, u_applied):
         self.inputs["e"] = np.array([e], np.float32)
         self.inputs["u_prev"] = np.asarray(u_applied, np.float32).reshape(1, 2)
         u, k, v, s, p, c = self.session.run(None, self.inputs)
-        self.inputs.update(keys=k, values=v, pid_sum=s, pid_prev=p, pid_origin=c,
-                           t=np.array(self.inputs["t"] + 1, np.int64))
+        self.inputs.update(
+            keys=k, values=v, pid_sum=s, pid_prev=p, pid_origin=c, t=np.array(self.inputs["t"] + 1, np.int64)
+        )
         return u[0].astype(float)
 
 
@@ -80,11 +88,19 @@ def test_pt2_package_runs_with_torch_alone_and_equals_the_controller(tmp_path):
     plants, r = sample_plants(1, 0.05, seed=3), random_step_references(1, 40, seed=4)[0]
     ref = closed_loop(load_controller(tmp_path / "c.pt"), plants, r)
     u0 = torch.tensor([[191.713, 215.888]])
-    state = [u0, torch.zeros(meta["buffer_shape"]), torch.zeros(meta["buffer_shape"]), torch.zeros(1, 1),
-             torch.full((1, 2), float("nan")), torch.full((1, 2), float("nan"))]
+    state = [
+        u0,
+        torch.zeros(meta["buffer_shape"]),
+        torch.zeros(meta["buffer_shape"]),
+        torch.zeros(1, 1),
+        torch.full((1, 2), float("nan")),
+        torch.full((1, 2), float("nan")),
+    ]
     x, u_applied, us = torch.tensor([[25.0, 49.743]], dtype=torch.float64), u0.clone(), []
     for k in range(40):
-        u, *state[1:] = step(torch.tensor([r[k] - float(x[0, 0])], dtype=torch.float32), u_applied, *state, torch.tensor(k))
+        u, *state[1:] = step(
+            torch.tensor([r[k] - float(x[0, 0])], dtype=torch.float32), u_applied, *state, torch.tensor(k)
+        )
         u_applied = EVAPORATOR.saturate(u)
         us.append(u_applied[0].numpy())
         x = EVAPORATOR.torch_step(x, u_applied.double(), plants.torch())

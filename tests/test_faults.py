@@ -1,6 +1,7 @@
 """Fault tests of issue 26, one group per kind of data loss: symbolic links, foreign folders, a kill
 between writes, a full disk, signals and racing writers. Each asserts that the files there before survive
 byte for byte (and, where a write is meant to happen, that it did)."""
+
 import errno
 import json
 import os
@@ -19,8 +20,15 @@ from ctxctrl.cli import main as cli_main
 from ctxctrl.model import ContextualControllerModel, ControllerConfig
 
 TINY = dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16)
-TINY_RUN = {"model": TINY, "batch_size": 2, "episode_length": 10, "val_size": 2, "val_every": 1,
-            "checkpoint_every": 1, "threads": 1}
+TINY_RUN = {
+    "model": TINY,
+    "batch_size": 2,
+    "episode_length": 10,
+    "val_size": 2,
+    "val_every": 1,
+    "checkpoint_every": 1,
+    "threads": 1,
+}
 
 
 def _snapshot(folder: Path) -> dict:
@@ -56,13 +64,17 @@ def victim(tmp_path):
 # ------------------------------------------------------------------------------------------ symlinks
 
 
-@pytest.mark.parametrize("write", [
-    lambda p: files.atomic_write_text(p, "new"),
-    lambda p: files.atomic_write_bytes(p, b"new"),
-    lambda p: files.append_text(p, "new\n"),
-    lambda p: files.atomic_write_group({p: b"new"}),
-    lambda p: rundir.JsonlLog(p).write("iter", iter=1),
-], ids=["text", "bytes", "append", "group", "log"])
+@pytest.mark.parametrize(
+    "write",
+    [
+        lambda p: files.atomic_write_text(p, "new"),
+        lambda p: files.atomic_write_bytes(p, b"new"),
+        lambda p: files.append_text(p, "new\n"),
+        lambda p: files.atomic_write_group({p: b"new"}),
+        lambda p: rundir.JsonlLog(p).write("iter", iter=1),
+    ],
+    ids=["text", "bytes", "append", "group", "log"],
+)
 def test_no_write_follows_a_link(tmp_path, victim, write):
     before = _snapshot(victim)
     link = tmp_path / "run" / "log.jsonl"
@@ -138,8 +150,21 @@ def test_evaluate_refuses_a_folder_holding_foreign_entries_before_any_work(tmp_p
         (out / content).write_text("SECRET=1\n")
     before = _snapshot(out)
     monkeypatch.chdir(tmp_path)
-    code = cli_main(["evaluate", "--out", str(out), "--sections", "noise-free", "--controllers", "pid",
-                     "--noise-free-plants", "1", "--length", "5"])
+    code = cli_main(
+        [
+            "evaluate",
+            "--out",
+            str(out),
+            "--sections",
+            "noise-free",
+            "--controllers",
+            "pid",
+            "--noise-free-plants",
+            "1",
+            "--length",
+            "5",
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 2 and "did not write" in err and content in err, err
     assert _snapshot(out) == before
@@ -154,8 +179,21 @@ def test_evaluate_refuses_the_working_folder_empty_names_and_home(tmp_path, monk
     (tmp_path / "keep.txt").write_text("kept")
     out = str(tmp_path / "home") if out == "HOME" else out
     before = _snapshot(tmp_path)
-    code = cli_main(["evaluate", "--out", out, "--sections", "noise-free", "--controllers", "pid",
-                     "--noise-free-plants", "1", "--length", "5"])
+    code = cli_main(
+        [
+            "evaluate",
+            "--out",
+            out,
+            "--sections",
+            "noise-free",
+            "--controllers",
+            "pid",
+            "--noise-free-plants",
+            "1",
+            "--length",
+            "5",
+        ]
+    )
     assert code == 2, capsys.readouterr()
     assert _snapshot(tmp_path) == before
 
@@ -286,9 +324,26 @@ def test_sigint_saves_like_sigterm(tmp_path):
     config = tmp_path / "tiny.json"
     config.write_text(json.dumps({**TINY_RUN, "val_every": 1000, "checkpoint_every": 1000}))
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "ctxctrl", "train", "--out", str(out), "--config", str(config),
-                             "--stages", "2", "--max-iters", "100000", "--quiet"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, env=dict(os.environ, CTXCTRL_QUIET="1"))
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "ctxctrl",
+            "train",
+            "--out",
+            str(out),
+            "--config",
+            str(config),
+            "--stages",
+            "2",
+            "--max-iters",
+            "100000",
+            "--quiet",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=dict(os.environ, CTXCTRL_QUIET="1"),
+    )
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
         if sum(e.get("event") == "iter" for e in rundir.read_log(out / "log.jsonl")) >= 3:

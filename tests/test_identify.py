@@ -48,10 +48,16 @@ def test_torch_and_casadi_gradients_agree():
     np.testing.assert_allclose(gc, gt, rtol=1e-6, atol=1e-10)
 
 
-@pytest.mark.parametrize("kwargs, word", [
-    ({"n_samples": 1}, "n_samples"), ({"max_steps": -1}, "max_steps"), ({"learning_rate": 0.0}, "learning_rate"),
-    ({"backend": "jax"}, "backend"), ({"tolerance": -1.0}, "tolerance"),
-])
+@pytest.mark.parametrize(
+    "kwargs, word",
+    [
+        ({"n_samples": 1}, "n_samples"),
+        ({"max_steps": -1}, "max_steps"),
+        ({"learning_rate": 0.0}, "learning_rate"),
+        ({"backend": "jax"}, "backend"),
+        ({"tolerance": -1.0}, "tolerance"),
+    ],
+)
 def test_bad_arguments_raise_value_error(kwargs, word):
     with pytest.raises(ValueError, match=word):
         identify(nominal_plant(), **kwargs)
@@ -60,7 +66,7 @@ def test_bad_arguments_raise_value_error(kwargs, word):
 def test_excitation_follows_the_class_and_refuses_ranges_outside_the_inputs():
     cstr = plants.get("cstr")
     u = excitation_inputs(3, 50, seed=0, plant=cstr)
-    (lo, hi), = cstr.excitation
+    ((lo, hi),) = cstr.excitation
     assert u.shape == (3, 50, 1) and u.min() >= lo and u.max() <= hi
     with pytest.raises(ValueError, match=r"input_range of Tc must be \(low, high\) inside \[295, 302\] K"):
         excitation_inputs(1, 10, input_range=(290.0, 300.0), plant=cstr)

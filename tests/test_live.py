@@ -1,4 +1,5 @@
 """ctxctrl.live: a serve log read defensively into a frame and a figure."""
+
 import json
 import os
 
@@ -12,10 +13,21 @@ def write_log(path):
     rows = [{"event": "start", "time": 1.0}]
     for k in range(10):
         mode = "manual" if 3 <= k < 5 else "auto"
-        rows.append({"k": k, "time": 1.0 + k, "pv": 25.0 - 0.1 * k, "sp": 24.0, "mode": mode,
-                     "mv_read": [190.0 + k, 215.0], "mv": None if mode == "manual" or k == 7 else [191.0 + k, 215.0],
-                     "status": "fallback hold: PV stale" if k == 7 else mode, "fallback": k == 7,
-                     "step_time_s": 1e-4, "latency_s": 2e-3})
+        rows.append(
+            {
+                "k": k,
+                "time": 1.0 + k,
+                "pv": 25.0 - 0.1 * k,
+                "sp": 24.0,
+                "mode": mode,
+                "mv_read": [190.0 + k, 215.0],
+                "mv": None if mode == "manual" or k == 7 else [191.0 + k, 215.0],
+                "status": "fallback hold: PV stale" if k == 7 else mode,
+                "fallback": k == 7,
+                "step_time_s": 1e-4,
+                "latency_s": 2e-3,
+            }
+        )
     text = "\n".join(json.dumps(r) for r in rows) + "\n" + '{"k": 11, "pv": 1e400}\n' + "x" * 100 + "\n{cut"
     path.write_text(text)
 

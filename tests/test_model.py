@@ -42,7 +42,7 @@ def test_past_the_context_only_the_last_window_matters():
     o1 = m.transformer(m.tokens(e, u0[:, None].expand(1, 40, 2)))
     o2 = m.transformer(m.tokens(e2, u0[:, None].expand(1, 40, 2)))
     reach = 2 * (12 - 1)  # each of the 2 layers looks n_ctx - 1 samples back
-    assert torch.allclose(o1[:, 5 + reach:], o2[:, 5 + reach:])
+    assert torch.allclose(o1[:, 5 + reach :], o2[:, 5 + reach :])
     assert not torch.allclose(o1[:, 4 + reach], o2[:, 4 + reach])
     assert not torch.allclose(o1[:, :5], o2[:, :5])
 
@@ -87,11 +87,17 @@ def test_paper_size_is_about_1e5_parameters():
     assert 0.9e5 < n < 1.1e5
 
 
-@pytest.mark.parametrize("kw, match", [
-    (dict(n_layer=0), "n_layer"), (dict(n_embd=10, n_head=4), "multiple"), (dict(e_scale=0), "e_scale"),
-    (dict(u_scale=(1.0,)), "u_scale"), (dict(kp_init=(float("nan"), 0)), "kp_init"),
-    (dict(bumpless="yes"), "bumpless"),
-])
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(n_layer=0), "n_layer"),
+        (dict(n_embd=10, n_head=4), "multiple"),
+        (dict(e_scale=0), "e_scale"),
+        (dict(u_scale=(1.0,)), "u_scale"),
+        (dict(kp_init=(float("nan"), 0)), "kp_init"),
+        (dict(bumpless="yes"), "bumpless"),
+    ],
+)
 def test_config_rejects_bad_values(kw, match):
     with pytest.raises(ValueError, match=match):
         ControllerConfig(**kw)
@@ -173,8 +179,18 @@ def test_fused_attention_stays_compiled_across_many_window_patterns():
     assert kernels is not None
     torch.manual_seed(0)
     before = sum(counters["unimplemented"].values())
-    for b, slots, lo, hi in [(1, 4, 0, 1), (1, 4, 0, 3), (1, 4, 0, 4), (1, 6, 2, 6), (3, 4, 0, 1), (3, 4, 0, 3),
-                             (3, 4, 0, 4), (3, 6, 2, 6), (3, 7, 0, 7), (5, 9, 3, 8)]:
+    for b, slots, lo, hi in [
+        (1, 4, 0, 1),
+        (1, 4, 0, 3),
+        (1, 4, 0, 4),
+        (1, 6, 2, 6),
+        (3, 4, 0, 1),
+        (3, 4, 0, 3),
+        (3, 4, 0, 4),
+        (3, 6, 2, 6),
+        (3, 7, 0, 7),
+        (5, 9, 3, 8),
+    ]:
         buf = torch.randn(2, b, 2, slots, 4)
         q, bias = torch.randn(b, 2, 4), torch.randn(2, slots)[:, lo:hi]
         k, v = buf[0, :, :, lo:hi], buf[1, :, :, lo:hi]

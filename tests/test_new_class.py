@@ -6,6 +6,7 @@ The class is built at import (building registers nothing); the ``tanks`` fixture
 module and removes it again afterwards, so other test files never see it. A test of another layer with the
 class takes ``tanks`` and ``NAME`` like the tests below.
 """
+
 import numpy as np
 import pytest
 import torch
@@ -27,19 +28,25 @@ def derivatives(x, u, th):
     """Two tanks in cascade, Torricelli outflows: ``A dh/dt = inflow - a sqrt(h)`` (plain arithmetic)."""
     h1, h2 = x
     (q,) = u
-    out1 = th["a1"] * h1 ** 0.5
-    return (q - out1) / th["A1"], (out1 - th["a2"] * h2 ** 0.5) / th["A2"]
+    out1 = th["a1"] * h1**0.5
+    return (q - out1) / th["A1"], (out1 - th["a2"] * h2**0.5) / th["A2"]
 
 
 TWO_TANKS = PlantClass(
-    NAME, "two tanks in cascade (a test's own class)",
-    states=(Signal("h1", "m", 0.0, 5.0, "upper tank level", scale=0.5),
-            Signal("h2", "m", 0.0, 5.0, "lower tank level", scale=0.5)),
+    NAME,
+    "two tanks in cascade (a test's own class)",
+    states=(
+        Signal("h1", "m", 0.0, 5.0, "upper tank level", scale=0.5),
+        Signal("h2", "m", 0.0, 5.0, "lower tank level", scale=0.5),
+    ),
     inputs=(Signal("q", "m3/s", 0.0, 1.0, "inflow", scale=0.1),),
     output="h2",
-    constants=(Constant("A1", 1.0, "m2", "upper tank area"), Constant("A2", 1.0, "m2", "lower tank area"),
-               Constant("a1", 0.5, "m2.5/s", "upper outflow coefficient"),
-               Constant("a2", 0.4, "m2.5/s", "lower outflow coefficient")),
+    constants=(
+        Constant("A1", 1.0, "m2", "upper tank area"),
+        Constant("A2", 1.0, "m2", "lower tank area"),
+        Constant("a1", 0.5, "m2.5/s", "upper outflow coefficient"),
+        Constant("a2", 0.4, "m2.5/s", "lower outflow coefficient"),
+    ),
     derivatives=derivatives,  # no closed-form rest point: Newton's method finds u0 and the rest points
     ts=1.0,
     x0=(0.64, 1.0),  # at rest with q = 0.4: h1 = (q / a1)^2, h2 = (q / a2)^2
@@ -49,8 +56,9 @@ TWO_TANKS = PlantClass(
     perturbation=0.1,
     noise=Noise(1e-6, 1e-6),
     disturbances={"a2": 0.1},
-    controller=ControllerDefaults(e_scale=0.1, u_scale=(0.1,), kp_init=(0.5,), ki_init=(0.05,),
-                                  pid_gains=((0.5, 0.05, 0.0),)),
+    controller=ControllerDefaults(
+        e_scale=0.1, u_scale=(0.1,), kp_init=(0.5,), ki_init=(0.05,), pid_gains=((0.5, 0.05, 0.0),)
+    ),
 )
 
 
@@ -67,11 +75,14 @@ def test_the_class_is_registered_by_name_and_rests_where_it_says(tanks):
     assert tanks is TWO_TANKS and NAME in plants.names()
     np.testing.assert_allclose(tanks.u0, [0.4], rtol=1e-9)  # found by Newton from the equations alone
     x, u = tanks.operating_point(tanks.nominal_plant(), 1.2)
-    np.testing.assert_allclose(u[0], [0.4 * 1.2 ** 0.5], rtol=1e-9)
-    np.testing.assert_allclose(x[0], [(0.4 * 1.2 ** 0.5 / 0.5) ** 2, 1.2], rtol=1e-9)
+    np.testing.assert_allclose(u[0], [0.4 * 1.2**0.5], rtol=1e-9)
+    np.testing.assert_allclose(x[0], [(0.4 * 1.2**0.5 / 0.5) ** 2, 1.2], rtol=1e-9)
     f = tanks.casadi_step()
-    x1 = tanks.torch_step(torch.tensor([[0.7, 0.9]], dtype=torch.float64), torch.tensor([[0.3]], dtype=torch.float64),
-                          tanks.nominal_plant().torch())
+    x1 = tanks.torch_step(
+        torch.tensor([[0.7, 0.9]], dtype=torch.float64),
+        torch.tensor([[0.3]], dtype=torch.float64),
+        tanks.nominal_plant().torch(),
+    )
     np.testing.assert_allclose(np.array(f([0.7, 0.9], [0.3], tanks.nominal)).ravel(), x1[0].numpy(), rtol=1e-9)
 
 
@@ -104,8 +115,12 @@ def test_closed_loop_with_an_untrained_contextual_controller_is_the_class_pi(tan
     r = random_step_references(2, length=40, seed=6, plant=NAME)
     t = closed_loop(ctrl, members, r)
     d = tanks.controller
-    pi = PID(kp=d.kp_init[0] * d.u_scale[0] / d.e_scale, ki=d.ki_init[0] * d.u_scale[0] / d.e_scale / tanks.ts,
-             kd=0.0, plant=NAME)
+    pi = PID(
+        kp=d.kp_init[0] * d.u_scale[0] / d.e_scale,
+        ki=d.ki_init[0] * d.u_scale[0] / d.e_scale / tanks.ts,
+        kd=0.0,
+        plant=NAME,
+    )
     ref = closed_loop(pi, members, r)
     assert not t.saturated.any() and np.ptp(t.u) > 0.01
     np.testing.assert_allclose(t.u, ref.u, rtol=1e-5, atol=1e-6)
@@ -124,11 +139,23 @@ def test_oracle_nmpc_n3_on_two_plants(tanks):
 
 
 def test_two_training_iterations(tanks, tmp_path):
-    cfg = TrainConfig.from_dict(dict(
-        plant=NAME, model=TINY_MODEL, run_stages=[3], batch_size=4, episode_length=20, val_size=4, val_every=2,
-        checkpoint_every=2, warmup_iters=1, restart_iters=5, threads=1,
-        stages=[dict(tolerance=0.0, max_iters=1)] * 2 + [dict(tolerance=0.0, max_iters=2),
-                                                        dict(tolerance=0.0, max_iters=1)]))
+    cfg = TrainConfig.from_dict(
+        dict(
+            plant=NAME,
+            model=TINY_MODEL,
+            run_stages=[3],
+            batch_size=4,
+            episode_length=20,
+            val_size=4,
+            val_every=2,
+            checkpoint_every=2,
+            warmup_iters=1,
+            restart_iters=5,
+            threads=1,
+            stages=[dict(tolerance=0.0, max_iters=1)] * 2
+            + [dict(tolerance=0.0, max_iters=2), dict(tolerance=0.0, max_iters=1)],
+        )
+    )
     state = Trainer(cfg, tmp_path, progress=False).train()
     assert state.done
     iters = [e for e in read_log(tmp_path / "log.jsonl") if e["event"] == "iter"]

@@ -85,11 +85,18 @@ def test_reference_prediction_matches_the_reference_model():
     np.testing.assert_allclose(REFERENCE_MODEL.predict(state, r), yd[1:])
 
 
-@pytest.mark.parametrize("kwargs, word", [
-    ({"horizon": 0}, "horizon"), ({"horizon": -3}, "horizon"), ({"horizon": 2.5}, "horizon"),
-    ({"constants": "truth"}, "constants"), ({"state_estimate": "kalman"}, "state_estimate"),
-    ({"move_penalty": -1.0}, "move_penalty"), ({"max_iter": -1}, "max_iter"),
-])
+@pytest.mark.parametrize(
+    "kwargs, word",
+    [
+        ({"horizon": 0}, "horizon"),
+        ({"horizon": -3}, "horizon"),
+        ({"horizon": 2.5}, "horizon"),
+        ({"constants": "truth"}, "constants"),
+        ({"state_estimate": "kalman"}, "state_estimate"),
+        ({"move_penalty": -1.0}, "move_penalty"),
+        ({"max_iter": -1}, "max_iter"),
+    ],
+)
 def test_bad_arguments_raise_value_error_naming_them(kwargs, word):
     with pytest.raises(ValueError, match=word):
         NMPC(**kwargs)
@@ -118,9 +125,9 @@ def test_offset_free_removes_the_offset_a_wrong_model_leaves():
     plain = closed_loop(NMPC(2, _wrong_model()), nominal_plant(), r)
     free = closed_loop(NMPC(2, _wrong_model(), state_estimate="offset-free", **filt), nominal_plant(), r)
     assert free.name == "NMPC id N=2 offset-free"
-    assert abs(plain.y_true[0, -1] - 23.0) > 0.1                 # the plain NMPC keeps a steady offset
-    assert np.ptp(plain.y_true[0, -20:]) < 1e-3                   # ... and it is steady
-    assert np.abs(free.y_true[0, -10:] - 23.0).max() <= 0.02      # the offset-free one removes it
+    assert abs(plain.y_true[0, -1] - 23.0) > 0.1  # the plain NMPC keeps a steady offset
+    assert np.ptp(plain.y_true[0, -20:]) < 1e-3  # ... and it is steady
+    assert np.abs(free.y_true[0, -10:] - 23.0).max() <= 0.02  # the offset-free one removes it
 
 
 def test_offset_free_estimates_the_output_disturbance():

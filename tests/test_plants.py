@@ -1,5 +1,6 @@
 """Plant classes (ctxctrl/plants): every registered class's equations, rest points and samplers, the
 evaporator's paper numbers, the CSTR's admissible members, the batch and registry checks."""
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -127,11 +128,23 @@ def test_plant_batch_refuses_a_wrong_width_or_sign_with_a_clear_message(name):
 # ---- the registry -----------------------------------------------------------------------------------------
 def test_register_refuses_a_duplicate_name_and_get_lists_the_known_names():
     copy = plants.PlantClass(
-        "evaporator", "a second evaporator", states=EVAPORATOR.states, inputs=EVAPORATOR.inputs, output="X2",
-        constants=EVAPORATOR.constants, derivatives=derivatives, ts=1.0, x0=EVAPORATOR.x0,
-        setpoint_range=EVAPORATOR.setpoint_range, hold_range=EVAPORATOR.hold_range,
-        reference_model=EVAPORATOR.reference_model, controller=EVAPORATOR.controller,
-        perturbation=0.05, noise=EVAPORATOR.noise, free_states={"P2": (45.0, 55.0)})
+        "evaporator",
+        "a second evaporator",
+        states=EVAPORATOR.states,
+        inputs=EVAPORATOR.inputs,
+        output="X2",
+        constants=EVAPORATOR.constants,
+        derivatives=derivatives,
+        ts=1.0,
+        x0=EVAPORATOR.x0,
+        setpoint_range=EVAPORATOR.setpoint_range,
+        hold_range=EVAPORATOR.hold_range,
+        reference_model=EVAPORATOR.reference_model,
+        controller=EVAPORATOR.controller,
+        perturbation=0.05,
+        noise=EVAPORATOR.noise,
+        free_states={"P2": (45.0, 55.0)},
+    )
     with pytest.raises(ValueError, match="a plant class named 'evaporator' is already registered"):
         plants.register(copy)
     assert plants.get("evaporator") is EVAPORATOR
@@ -145,11 +158,23 @@ def test_register_refuses_a_duplicate_name_and_get_lists_the_known_names():
 def test_the_newton_solver_finds_the_evaporators_rest_point_without_its_closed_form():
     """Newton's default (a class without ``operating_point``) from the same equations: the same u0."""
     newton = plants.PlantClass(
-        "evaporator_newton", "the evaporator without its closed form", states=EVAPORATOR.states,
-        inputs=EVAPORATOR.inputs, output="X2", constants=EVAPORATOR.constants, derivatives=derivatives, ts=1.0,
-        x0=EVAPORATOR.x0, setpoint_range=EVAPORATOR.setpoint_range, hold_range=EVAPORATOR.hold_range,
-        reference_model=EVAPORATOR.reference_model, controller=EVAPORATOR.controller, perturbation=0.05,
-        noise=EVAPORATOR.noise, free_states={"P2": (45.0, 55.0)})
+        "evaporator_newton",
+        "the evaporator without its closed form",
+        states=EVAPORATOR.states,
+        inputs=EVAPORATOR.inputs,
+        output="X2",
+        constants=EVAPORATOR.constants,
+        derivatives=derivatives,
+        ts=1.0,
+        x0=EVAPORATOR.x0,
+        setpoint_range=EVAPORATOR.setpoint_range,
+        hold_range=EVAPORATOR.hold_range,
+        reference_model=EVAPORATOR.reference_model,
+        controller=EVAPORATOR.controller,
+        perturbation=0.05,
+        noise=EVAPORATOR.noise,
+        free_states={"P2": (45.0, 55.0)},
+    )
     np.testing.assert_allclose(newton.u0, EVAPORATOR.u0, rtol=1e-9)
     assert "evaporator_newton" not in plants.names()  # built, not registered
 
@@ -207,12 +232,20 @@ def test_evaporator_sampler_is_bounded_and_optionally_partial():
     assert dev[:, i].max() > 0.18 and dev[:, i].max() <= 0.2 and np.delete(dev, i, axis=1).max() == 0
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(n=0), "n"), (dict(n=2.5), "n"), (dict(n=3, perturbation=-0.1), "perturbation"),
-    (dict(n=3, perturbation=0.9), "perturbation"), (dict(n=3, perturbation=float("nan")), "perturbation"),
-    (dict(n=3, only=["nope"]), "unknown constant 'nope'"), (dict(n=3, only="UA2"), "list of constant names"),
-    (dict(n=3, levels={"nope": 0.1}), "unknown constant 'nope'"), (dict(n=3, levels={"UA2": 0.8}), "level of UA2"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(n=0), "n"),
+        (dict(n=2.5), "n"),
+        (dict(n=3, perturbation=-0.1), "perturbation"),
+        (dict(n=3, perturbation=0.9), "perturbation"),
+        (dict(n=3, perturbation=float("nan")), "perturbation"),
+        (dict(n=3, only=["nope"]), "unknown constant 'nope'"),
+        (dict(n=3, only="UA2"), "list of constant names"),
+        (dict(n=3, levels={"nope": 0.1}), "unknown constant 'nope'"),
+        (dict(n=3, levels={"UA2": 0.8}), "level of UA2"),
+    ],
+)
 def test_sampler_rejects_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         sample_plants(**kwargs)
@@ -269,18 +302,32 @@ def test_a_drawn_inadmissible_cstr_is_redrawn():
     assert 0 < keep.sum() < n  # some of the first draw are refused
     got = sample_plants(n, seed=seed, plant="cstr")
     assert len(got) == n and admissible(got).all()
-    np.testing.assert_array_equal(got.theta[:keep.sum()], raw.theta[keep])
+    np.testing.assert_array_equal(got.theta[: keep.sum()], raw.theta[keep])
     for row in raw.theta[~keep]:
         assert not (got.theta == row).all(1).any()
 
 
 def test_a_class_whose_members_are_never_admissible_says_so():
     never = plants.PlantClass(
-        "cstr_never", "no admissible member", states=CSTR.states, inputs=CSTR.inputs, output="Ca",
-        constants=CSTR.constants, derivatives=CSTR.derivatives, operating_point=CSTR._operating_point,
-        admissible=lambda p: np.zeros(len(p), bool), ts=CSTR.ts, equation_time_unit_s=60.0, x0=CSTR.x0,
-        setpoint_range=CSTR.setpoint_range, hold_range=CSTR.hold_range, reference_model=CSTR.reference_model,
-        controller=CSTR.controller, perturbation=CSTR.perturbation, noise=CSTR.noise)
+        "cstr_never",
+        "no admissible member",
+        states=CSTR.states,
+        inputs=CSTR.inputs,
+        output="Ca",
+        constants=CSTR.constants,
+        derivatives=CSTR.derivatives,
+        operating_point=CSTR._operating_point,
+        admissible=lambda p: np.zeros(len(p), bool),
+        ts=CSTR.ts,
+        equation_time_unit_s=60.0,
+        x0=CSTR.x0,
+        setpoint_range=CSTR.setpoint_range,
+        hold_range=CSTR.hold_range,
+        reference_model=CSTR.reference_model,
+        controller=CSTR.controller,
+        perturbation=CSTR.perturbation,
+        noise=CSTR.noise,
+    )
     with pytest.raises(ValueError, match="fewer than 2 of 100 drawn plants are admissible"):
         never.sample_plants(2, seed=0)
     assert len(never.sample_plants(2, 0.0)) == 2  # the nominal plant is not drawn

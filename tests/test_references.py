@@ -48,17 +48,28 @@ def test_step_reference_from_rows():
     assert r.shape == (100,) and r[29] == 25 and r[30] == 21.5 and r[99] == 23
 
 
-@pytest.mark.parametrize("rows, match", [
-    ([], "empty"), ([(5, 22)], "time 0"), ([(0, 22), (0, 23)], "increasing"), ([(0, 22), (50, 23), (40, 21)], "increasing"),
-    ([(0, 22), (120, 23)], "below the episode.s end 100 s"), ([(0, float("nan"))], "finite"), ([(0, 150)], "levels"),
-    ([(0, 22), (10.5, 23)], "whole samples"),
-])
+@pytest.mark.parametrize(
+    "rows, match",
+    [
+        ([], "empty"),
+        ([(5, 22)], "time 0"),
+        ([(0, 22), (0, 23)], "increasing"),
+        ([(0, 22), (50, 23), (40, 21)], "increasing"),
+        ([(0, 22), (120, 23)], "below the episode.s end 100 s"),
+        ([(0, float("nan"))], "finite"),
+        ([(0, 150)], "levels"),
+        ([(0, 22), (10.5, 23)], "whole samples"),
+    ],
+)
 def test_step_reference_rejects_bad_rows(rows, match):
     with pytest.raises(ValueError, match=match):
         step_reference(rows, length=100)
 
 
-@pytest.mark.parametrize("bad, match", [([], "shape"), ([[np.inf, 1]], "finite"), ([-3.0], r"lie in \[0, 100\] %"), (np.ones((2, 2, 2)), "shape")])
+@pytest.mark.parametrize(
+    "bad, match",
+    [([], "shape"), ([[np.inf, 1]], "finite"), ([-3.0], r"lie in \[0, 100\] %"), (np.ones((2, 2, 2)), "shape")],
+)
 def test_check_reference_rejects(bad, match):
     with pytest.raises(ValueError, match=match):
         check_reference(bad)
@@ -73,7 +84,9 @@ def test_random_references_reject_bad_ranges():
 
 def test_default_class_is_the_evaporator():
     assert plants.get() is plants.get("evaporator") and plants.DEFAULT == "evaporator"
-    np.testing.assert_array_equal(random_step_references(4, seed=2), random_step_references(4, seed=2, plant="evaporator"))
+    np.testing.assert_array_equal(
+        random_step_references(4, seed=2), random_step_references(4, seed=2, plant="evaporator")
+    )
 
 
 @pytest.mark.parametrize("name", plants.names())

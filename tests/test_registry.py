@@ -1,5 +1,6 @@
 """The controller and experiment registries: one registration per kind and section, read by names, evaluate,
 the CLI and the pages; an unknown name is an error; a new kind is one registration."""
+
 import numpy as np
 import pytest
 
@@ -65,10 +66,20 @@ def test_oracles_are_marked():
 @pytest.fixture
 def hold_kind():
     """A kind registered in the test: the input held (one registration, nothing else edited)."""
-    spec = registry.register(ControllerKind(
-        "hold", "hold", "hold", "hold", lambda name, *, plant, **_: _Hold(plant),
-        display=lambda p, ekf: "hold", display_pattern="hold", color=lambda p: "#000001",
-        defaults={"noise-free": ("hold",)}, example=lambda horizon: "hold"))
+    spec = registry.register(
+        ControllerKind(
+            "hold",
+            "hold",
+            "hold",
+            "hold",
+            lambda name, *, plant, **_: _Hold(plant),
+            display=lambda p, ekf: "hold",
+            display_pattern="hold",
+            color=lambda p: "#000001",
+            defaults={"noise-free": ("hold",)},
+            example=lambda horizon: "hold",
+        )
+    )
     yield spec
     registry._KINDS.pop("hold")
 
@@ -113,7 +124,8 @@ def test_paper_protocol_under_the_authors_noise_reading_shows_their_figures():
     assert "| authors (published) | 0.2344 (0.0369) | 0.4097 (0.5288) | 0.5071 (0.3984) |" in text
     assert "best non-oracle" in text
     assert "authors (published)" not in evaluate._section_text(
-        evaluate.paper_protocol(["pid"], n_plants=2, length=10, workers=1))
+        evaluate.paper_protocol(["pid"], n_plants=2, length=10, workers=1)
+    )
     with pytest.raises(ValueError, match="noise_reading"):
         evaluate.paper_protocol(["pid"], n_plants=1, length=5, noise_reading="std")
 

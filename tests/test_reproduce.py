@@ -21,11 +21,21 @@ def _log(path, lines):
 
 
 def test_table3_from_a_training_log(tmp_path):
-    log = _log(tmp_path / "log.jsonl", [
-        {"event": "start"},
-        {"event": "stage_end", "stage": 1, "iters": 120, "wall_s": 3600.0, "val_m_rmse": 0.05, "reason": "tolerance"},
-        {"event": "stage_end", "stage": 2, "iters": 80, "wall_s": 1800.0, "val_m_rmse": 0.1, "reason": "budget"},
-    ])
+    log = _log(
+        tmp_path / "log.jsonl",
+        [
+            {"event": "start"},
+            {
+                "event": "stage_end",
+                "stage": 1,
+                "iters": 120,
+                "wall_s": 3600.0,
+                "val_m_rmse": 0.05,
+                "reason": "tolerance",
+            },
+            {"event": "stage_end", "stage": 2, "iters": 80, "wall_s": 1800.0, "val_m_rmse": 0.1, "reason": "budget"},
+        ],
+    )
     table = table3(log)
     assert table["iterations"].tolist() == [120, 80]
     np.testing.assert_allclose(table["training time [h]"], [1.0, 0.5])
@@ -33,8 +43,10 @@ def test_table3_from_a_training_log(tmp_path):
 
 
 def test_table3_tolerates_a_cut_last_line(tmp_path):
-    log = _log(tmp_path / "log.jsonl", [{"event": "stage_end", "stage": 1, "iters": 3, "wall_s": 36.0,
-                                         "val_m_rmse": 0.2, "reason": "budget"}])
+    log = _log(
+        tmp_path / "log.jsonl",
+        [{"event": "stage_end", "stage": 1, "iters": 3, "wall_s": 36.0, "val_m_rmse": 0.2, "reason": "budget"}],
+    )
     with open(log, "a") as f:
         f.write('{"event": "iter", "it')  # a run killed mid-write
     assert table3(log)["iterations"].tolist() == [3]
@@ -48,8 +60,10 @@ def test_table3_errors(tmp_path):
 
 
 def test_cli_reproduce_writes_files(tmp_path, capsys):
-    log = _log(tmp_path / "log.jsonl", [{"event": "stage_end", "stage": 1, "iters": 3, "wall_s": 36.0,
-                                         "val_m_rmse": 0.2, "reason": "budget"}])
+    log = _log(
+        tmp_path / "log.jsonl",
+        [{"event": "stage_end", "stage": 1, "iters": 3, "wall_s": 36.0, "val_m_rmse": 0.2, "reason": "budget"}],
+    )
     assert cli.main(["reproduce", "--out", str(tmp_path / "out"), "--log", str(log), "--plants", "3"]) == 0
     assert (tmp_path / "out" / "fig3.html").is_file() and (tmp_path / "out" / "table3.csv").is_file()
     assert cli.main(["reproduce", "--what", "fig9", "--out", str(tmp_path)]) == 2
@@ -75,8 +89,16 @@ def test_table3_of_a_log_with_hostile_lines_gives_the_trainer_s_records_only(tmp
 
     log = tmp_path / "log.jsonl"
     good = '{"event": "stage_end", "stage": 1, "name": "s", "iters": 5, "wall_s": 7.2, "val_m_rmse": 0.1}\n'
-    log.write_text("[" * 100_000 + "]" * 100_000 + "\n" + '{"event": "stage_end", "stage": 1e400}\n'
-                   + '{"event": "stage_end", "stage": "2"}\n' + '{"event": "stage_end", "stage": ' + "9" * 401 + "}\n"
-                   + good)
+    log.write_text(
+        "[" * 100_000
+        + "]" * 100_000
+        + "\n"
+        + '{"event": "stage_end", "stage": 1e400}\n'
+        + '{"event": "stage_end", "stage": "2"}\n'
+        + '{"event": "stage_end", "stage": '
+        + "9" * 401
+        + "}\n"
+        + good
+    )
     table = table3(log)
     assert list(table["stage"]) == [1] and list(table["iterations"]) == [5]

@@ -1,4 +1,5 @@
 """Background training runs (ctxctrl.runs) driven by a tiny fake trainer that writes the real log format."""
+
 import json
 import os
 import signal
@@ -153,8 +154,9 @@ def test_failed_runs_say_why(tmp_path, mode, text):
     assert run.state == "failed" and text in run.message
 
 
-@pytest.mark.parametrize("name", ["", "../escape", "a/b", "/abs", ".hidden", "..", "a..b", "x" * 65, "bad name",
-                                  "semi;colon", None, 3])
+@pytest.mark.parametrize(
+    "name", ["", "../escape", "a/b", "/abs", ".hidden", "..", "a..b", "x" * 65, "bad name", "semi;colon", None, 3]
+)
 def test_run_names_are_confined_to_the_runs_folder(tmp_path, name):
     with pytest.raises(ValueError, match="run name"):
         runs.launch(name, root=tmp_path, command=fake())
@@ -179,11 +181,29 @@ def test_train_command_is_an_argument_list_with_validated_options(tmp_path):
 
     init = tmp_path / "controller.pt"
     save_model(ContextualControllerModel(ControllerConfig(n_layer=3, n_head=2, n_embd=8, d_mlp=16)), init)
-    argv = runs.train_command(tmp_path / "r", stages=2, max_iters=3, batch_size=4, init=init,
-                              overrides={"model.n_head": 2, "val_size": "8"})
+    argv = runs.train_command(
+        tmp_path / "r", stages=2, max_iters=3, batch_size=4, init=init, overrides={"model.n_head": 2, "val_size": "8"}
+    )
     assert argv[:4] == [sys.executable, "-m", "ctxctrl", "train"]
-    assert argv[4:16] == ["--out", str(tmp_path / "r"), "--stages", "2", "--max-iters", "3", "--batch-size", "4",
-                          "--init", str(init), "--set", "model.n_head=2", "--set", "val_size=8"][:12]
+    assert (
+        argv[4:16]
+        == [
+            "--out",
+            str(tmp_path / "r"),
+            "--stages",
+            "2",
+            "--max-iters",
+            "3",
+            "--batch-size",
+            "4",
+            "--init",
+            str(init),
+            "--set",
+            "model.n_head=2",
+            "--set",
+            "val_size=8",
+        ][:12]
+    )
     sets = [argv[i + 1] for i, a in enumerate(argv) if a == "--set"]
     assert "model.n_layer=3" in sets and "model.n_embd=8" in sets  # the initial checkpoint's architecture
     assert sets.count("model.n_head=2") == 1  # what the user set wins
@@ -195,21 +215,24 @@ def test_train_command_is_an_argument_list_with_validated_options(tmp_path):
     assert runs.train_command("o", stages=[1, 2, 3])[-2:] == ["--stages", "1,2,3"]
 
 
-@pytest.mark.parametrize("kwargs, text", [
-    (dict(max_iters=0), "iterations must be an integer >= 1"),
-    (dict(batch_size=-1), r"batch size must be an integer in \[1, 16384\]"),
-    (dict(stages=1.5), "stages must be increasing curriculum stages"),
-    (dict(stages=5), "stages must be increasing curriculum stages"),
-    (dict(stages=[3, 2]), "stages must be increasing curriculum stages"),
-    (dict(init="/no/such/controller.pt"), "initial checkpoint .* does not exist"),
-    (dict(config="/no/such.toml"), "config file .* does not exist"),
-    (dict(overrides=["novalue"]), "key=value"),
-    (dict(overrides={"bad key": 1}), "key=value"),
-    (dict(overrides={"k": "a\nb"}), "line break"),
-    (dict(overrides=["no_such_setting=1"]), "unknown training setting"),
-    (dict(overrides=["model.n_layer=0"]), r"model.n_layer must be an integer in \[1, 64\]"),
-    (dict(overrides=["batch_size=many"]), "batch_size"),
-])
+@pytest.mark.parametrize(
+    "kwargs, text",
+    [
+        (dict(max_iters=0), "iterations must be an integer >= 1"),
+        (dict(batch_size=-1), r"batch size must be an integer in \[1, 16384\]"),
+        (dict(stages=1.5), "stages must be increasing curriculum stages"),
+        (dict(stages=5), "stages must be increasing curriculum stages"),
+        (dict(stages=[3, 2]), "stages must be increasing curriculum stages"),
+        (dict(init="/no/such/controller.pt"), "initial checkpoint .* does not exist"),
+        (dict(config="/no/such.toml"), "config file .* does not exist"),
+        (dict(overrides=["novalue"]), "key=value"),
+        (dict(overrides={"bad key": 1}), "key=value"),
+        (dict(overrides={"k": "a\nb"}), "line break"),
+        (dict(overrides=["no_such_setting=1"]), "unknown training setting"),
+        (dict(overrides=["model.n_layer=0"]), r"model.n_layer must be an integer in \[1, 64\]"),
+        (dict(overrides=["batch_size=many"]), "batch_size"),
+    ],
+)
 def test_train_command_rejects_bad_options(kwargs, text):
     with pytest.raises(ValueError, match=text):
         runs.train_command("out", **kwargs)
@@ -237,8 +260,12 @@ def _external_run(root, name, age_s=0.0, with_checkpoint=True):
     folder = root / name
     folder.mkdir(parents=True)
     log = folder / "log.jsonl"
-    log.write_text(json.dumps({"event": "start", "time": time.time() - age_s, "config": {}}) + "\n"
-                   + json.dumps({"event": "iter", "iter": 1, "loss": 0.5}) + "\n")
+    log.write_text(
+        json.dumps({"event": "start", "time": time.time() - age_s, "config": {}})
+        + "\n"
+        + json.dumps({"event": "iter", "iter": 1, "loss": 0.5})
+        + "\n"
+    )
     if with_checkpoint:
         (folder / "controller.pt").write_bytes(b"x")
     os.utime(log, (time.time() - age_s, time.time() - age_s))
@@ -286,8 +313,10 @@ def test_training_lock_lets_a_shell_trainer_and_the_dashboard_exclude_each_other
 
 def test_a_launched_trainer_inherits_the_lock_and_training_lock_is_then_a_no_op(tmp_path):
     root = tmp_path / "runs"
-    code = ("import os, sys\nfrom ctxctrl import runs\nwith runs.training_lock(sys.argv[1]):\n"
-            "    print('inherited', os.environ.get(runs.LOCK_FD_ENV) is not None, runs.current_run(sys.argv[2]))\n")
+    code = (
+        "import os, sys\nfrom ctxctrl import runs\nwith runs.training_lock(sys.argv[1]):\n"
+        "    print('inherited', os.environ.get(runs.LOCK_FD_ENV) is not None, runs.current_run(sys.argv[2]))\n"
+    )
     run = runs.launch("child", root=root, command=[sys.executable, "-c", code, "{out}", str(root)])
     run = wait_until_finished(run.name, root)
     assert "inherited True child" in run.output_tail(), run.output_tail()
@@ -312,6 +341,7 @@ def test_the_lock_probe_never_waits_while_a_training_holds_the_lock(tmp_path, mo
 
     assert not rundir.lock_held(tmp_path)  # no lock file
     with runs.training_lock(tmp_path / "cli"):
+
         def no_waiting(seconds):
             raise AssertionError(f"lock_held slept {seconds} s")
 
@@ -325,7 +355,7 @@ def test_the_lock_probe_never_waits_while_a_training_holds_the_lock(tmp_path, mo
 
 def test_train_command_bounds_the_batch_size_like_the_cli():
     with pytest.raises(ValueError, match=r"batch size must be an integer in \[1, 16384\]"):
-        runs.train_command("/tmp/x", batch_size=10 ** 9)
+        runs.train_command("/tmp/x", batch_size=10**9)
 
 
 @pytest.mark.parametrize("bad", ["fifo log", "fifo run.json", "linked log", "deep line", "huge numbers"])
@@ -334,8 +364,9 @@ def test_a_bad_run_is_listed_with_its_problem_and_never_hangs_the_others(tmp_pat
     raised RecursionError; 1e400 or a 401-digit iteration broke the Training page."""
     good = tmp_path / "good"
     good.mkdir()
-    (good / "log.jsonl").write_text('{"event": "start", "iter": 0}\n{"event": "iter", "iter": 1, "loss": 0.5}\n'
-                                    '{"event": "done", "iter": 1}\n')
+    (good / "log.jsonl").write_text(
+        '{"event": "start", "iter": 0}\n{"event": "iter", "iter": 1, "loss": 0.5}\n{"event": "done", "iter": 1}\n'
+    )
     folder = tmp_path / "bad"
     folder.mkdir()
     if bad == "fifo log":
@@ -345,10 +376,16 @@ def test_a_bad_run_is_listed_with_its_problem_and_never_hangs_the_others(tmp_pat
     elif bad == "linked log":
         (folder / "log.jsonl").symlink_to(good / "log.jsonl")
     else:
-        lines = ("[" * 100_000 + "]" * 100_000 + "\n") if bad == "deep line" else (
-            '{"event": "iter", "iter": ' + "9" * 401 + ', "loss": 1}\n{"event": "iter", "iter": 2, "loss": 1e400}\n')
-        (folder / "log.jsonl").write_text('{"event": "start", "iter": 0}\n' + lines
-                                          + '{"event": "iter", "iter": 1, "loss": 0.25}\n')
+        lines = (
+            ("[" * 100_000 + "]" * 100_000 + "\n")
+            if bad == "deep line"
+            else (
+                '{"event": "iter", "iter": ' + "9" * 401 + ', "loss": 1}\n{"event": "iter", "iter": 2, "loss": 1e400}\n'
+            )
+        )
+        (folder / "log.jsonl").write_text(
+            '{"event": "start", "iter": 0}\n' + lines + '{"event": "iter", "iter": 1, "loss": 0.25}\n'
+        )
     t0 = time.monotonic()
     listed = {r.name: r for r in runs.list_runs(tmp_path)}
     assert time.monotonic() - t0 < 5

@@ -1,4 +1,5 @@
 """ctxctrl serve against ctxctrl plant-server on localhost (a free port, accelerated, lockstep samples)."""
+
 from __future__ import annotations
 
 import asyncio
@@ -10,7 +11,6 @@ import socket
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -37,11 +37,21 @@ def free_port() -> int:
 def table(port, log, **sections) -> dict:
     ids = tag_ids(EVAP)
     ids.pop("fault")
-    t = {"server": {"endpoint": f"opc.tcp://127.0.0.1:{port}/ctxctrl/", "timeout_s": 2.0},
-         "plant": {"class": "evaporator"}, "tags": ids, "controller": {"name": "pid"},
-         "limits": {"rate_per_s": 1e6},
-         "loop": {"period_s": PERIOD, "log": str(log), "fallback_after": 4, "stale_after_s": 4 * PERIOD,
-                  "reconnect_initial_s": 0.05, "reconnect_max_s": 0.2}}
+    t = {
+        "server": {"endpoint": f"opc.tcp://127.0.0.1:{port}/ctxctrl/", "timeout_s": 2.0},
+        "plant": {"class": "evaporator"},
+        "tags": ids,
+        "controller": {"name": "pid"},
+        "limits": {"rate_per_s": 1e6},
+        "loop": {
+            "period_s": PERIOD,
+            "log": str(log),
+            "fallback_after": 4,
+            "stale_after_s": 4 * PERIOD,
+            "reconnect_initial_s": 0.05,
+            "reconnect_max_s": 0.2,
+        },
+    }
     for name, values in sections.items():
         t.setdefault(name, {}).update(values)
     return t
@@ -130,7 +140,7 @@ def test_server_killed_then_back_resumes_bumpless(tmp_path):
         await wait_for_sample(loop, 20)
         server.stop_event.set()
         await sim
-        await server.stop()                  # the plant's server dies
+        await server.stop()  # the plant's server dies
         await asyncio.sleep(0.4)
         again = PlantServer(port=port, lockstep=True, setpoints=[(0, 24.0)])
         await again.start()
@@ -147,7 +157,7 @@ def test_server_killed_then_back_resumes_bumpless(tmp_path):
     rows = json_lines(config.log)
     events = [r.get("event") for r in rows]
     assert "disconnected" in events and events.count("connected") >= 2
-    after = [r for r in rows[events.index("disconnected"):] if "event" not in r]
+    after = [r for r in rows[events.index("disconnected") :] if "event" not in r]
     first = after[0]
     assert first["mv_read"] == pytest.approx([203.0, 210.0], abs=1e-4)  # read, not remembered
     assert np.all(np.abs(np.array(first["mv"]) - [203.0, 210.0]) <= config.max_step + 1e-9)  # bumpless
@@ -215,8 +225,9 @@ class Wild:
 
 def test_nothing_writes_outside_range_or_faster_than_rate(tmp_path):
     port = free_port()
-    config = parse_config(table(port, tmp_path / "wild.jsonl", limits={"rate_per_s": [3.0, 7.0],
-                                                                      "low": [150.0, 100.0]}))
+    config = parse_config(
+        table(port, tmp_path / "wild.jsonl", limits={"rate_per_s": [3.0, 7.0], "low": [150.0, 100.0]})
+    )
     asyncio.run(run_loop(config, PlantServer(port=port, lockstep=True), 30, controller=Wild()))
     recs = samples_of(config.log)
     nan = [r for r in recs if r["k"] % 3 == 2]  # every third answer holds a NaN: held, not written
@@ -315,17 +326,31 @@ def test_commands_end_to_end(tmp_path):
     cfg = tmp_path / "loop.toml"
     cfg.write_text("\n".join(lines) + "\n")
     env = dict(os.environ, PYTHONWARNINGS="ignore")
-    server = subprocess.Popen([sys.executable, "-m", "ctxctrl", "plant-server", "--port", str(port), "--speed",
-                               "20"], stdout=subprocess.PIPE, text=True, env=env)
+    server = subprocess.Popen(
+        [sys.executable, "-m", "ctxctrl", "plant-server", "--port", str(port), "--speed", "20"],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     try:
         assert "ctxctrl plant-server" in server.stdout.readline()
-        first = subprocess.Popen([sys.executable, "-m", "ctxctrl", "serve", "--config", str(cfg)], env=env,
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        first = subprocess.Popen(
+            [sys.executable, "-m", "ctxctrl", "serve", "--config", str(cfg)],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         deadline = time.time() + 30
         while len(samples_of(t["loop"]["log"])) < 10 and time.time() < deadline:
             time.sleep(0.1)
-        second = subprocess.run([sys.executable, "-m", "ctxctrl", "serve", "--config", str(cfg)], env=env,
-                                capture_output=True, text=True, timeout=60)
+        second = subprocess.run(
+            [sys.executable, "-m", "ctxctrl", "serve", "--config", str(cfg)],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert second.returncode == 2 and "another ctxctrl serve runs this loop" in second.stderr
         first.send_signal(signal.SIGTERM)
         out, err = first.communicate(timeout=30)

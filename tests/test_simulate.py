@@ -2,8 +2,19 @@ import numpy as np
 import pytest
 import torch
 
-from ctxctrl import (PID, ConstantInput, InitialConditions, Noise, PlantBatch, closed_loop, initial_conditions,
-                     nominal_plant, open_loop, random_step_references, sample_plants)
+from ctxctrl import (
+    PID,
+    ConstantInput,
+    InitialConditions,
+    Noise,
+    PlantBatch,
+    closed_loop,
+    initial_conditions,
+    nominal_plant,
+    open_loop,
+    random_step_references,
+    sample_plants,
+)
 from ctxctrl.controllers import Controller
 from ctxctrl.plants import get
 
@@ -123,13 +134,16 @@ def test_open_loop_matches_between_shared_and_batched_inputs():
         a.m_rmse
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(reference=np.full(10, np.nan)), "finite"),
-    (dict(reference=np.full((3, 10), 22.0)), "rows|plants"),
-    (dict(reference=[]), "shape"),
-    (dict(reference=np.full(10, 120.0)), r"lie in \[0, 100\] % \(X2\)"),
-    (dict(reference=np.full(10, 22.0), substeps=0), "substeps"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(reference=np.full(10, np.nan)), "finite"),
+        (dict(reference=np.full((3, 10), 22.0)), "rows|plants"),
+        (dict(reference=[]), "shape"),
+        (dict(reference=np.full(10, 120.0)), r"lie in \[0, 100\] % \(X2\)"),
+        (dict(reference=np.full(10, 22.0), substeps=0), "substeps"),
+    ],
+)
 def test_closed_loop_rejects_bad_input(kwargs, match):
     with pytest.raises(ValueError, match=match):
         closed_loop(PID(), sample_plants(2, seed=0), **kwargs)

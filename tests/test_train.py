@@ -12,17 +12,33 @@ TINY_MODEL = dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16)
 
 
 def tiny_config(**kw):
-    base = dict(model=TINY_MODEL, batch_size=4, episode_length=30, val_size=4, val_every=3, checkpoint_every=2,
-                warmup_iters=2, restart_iters=5, threads=1,
-                stages=[dict(tolerance=0.0, max_iters=6, batch_size=1), dict(tolerance=0.0, max_iters=3),
-                        dict(tolerance=0.0, max_iters=3), dict(tolerance=0.0, max_iters=2)])
+    base = dict(
+        model=TINY_MODEL,
+        batch_size=4,
+        episode_length=30,
+        val_size=4,
+        val_every=3,
+        checkpoint_every=2,
+        warmup_iters=2,
+        restart_iters=5,
+        threads=1,
+        stages=[
+            dict(tolerance=0.0, max_iters=6, batch_size=1),
+            dict(tolerance=0.0, max_iters=3),
+            dict(tolerance=0.0, max_iters=3),
+            dict(tolerance=0.0, max_iters=2),
+        ],
+    )
     base.update(kw)
     return TrainConfig.from_dict(base)
 
 
 def test_loss_decreases_on_stage_one(tmp_path):
-    cfg = tiny_config(run_stages=[1], lr=3e-3, stages=[dict(tolerance=0.0, max_iters=25, batch_size=1)] + [
-        dict(tolerance=0.0, max_iters=1)] * 3)
+    cfg = tiny_config(
+        run_stages=[1],
+        lr=3e-3,
+        stages=[dict(tolerance=0.0, max_iters=25, batch_size=1)] + [dict(tolerance=0.0, max_iters=1)] * 3,
+    )
     Trainer(cfg, tmp_path, progress=False).train()
     losses = [e["loss"] for e in read_log(tmp_path / "log.jsonl") if e["event"] == "iter"]
     assert len(losses) == 25
@@ -63,8 +79,9 @@ def test_resume_after_a_simulated_kill_continues_identically(tmp_path, monkeypat
 
 def test_init_carries_the_weights_over_and_the_run_chooses_bumpless(tmp_path):
     """A fine-tune may switch the bumpless term on over weights trained without it; other settings must match."""
-    first = Trainer(tiny_config(run_stages=[1], model={**TINY_MODEL, "bumpless": False}), tmp_path / "a",
-                    progress=False)
+    first = Trainer(
+        tiny_config(run_stages=[1], model={**TINY_MODEL, "bumpless": False}), tmp_path / "a", progress=False
+    )
     first.train()
     init = tmp_path / "a" / "controller.pt"
     second = Trainer(tiny_config(run_stages=[2]), tmp_path / "b", init=str(init), progress=False)
@@ -72,15 +89,20 @@ def test_init_carries_the_weights_over_and_the_run_chooses_bumpless(tmp_path):
     weights = load_controller(init).model.state_dict()
     assert all(torch.equal(v, weights[k]) for k, v in second.model.state_dict().items())
     with pytest.raises(ValueError, match="different architecture"):
-        Trainer(tiny_config(run_stages=[2], model={**TINY_MODEL, "d_mlp": 8}), tmp_path / "c", init=str(init),
-                progress=False)
+        Trainer(
+            tiny_config(run_stages=[2], model={**TINY_MODEL, "d_mlp": 8}),
+            tmp_path / "c",
+            init=str(init),
+            progress=False,
+        )
 
 
 def test_the_controller_file_names_the_iteration_its_weights_are_from(tmp_path, monkeypatch):
     scores = iter([0.3, 0.1, 0.2])  # validations at iterations 2, 4, 6: the best is at 4
     monkeypatch.setattr(Trainer, "validate", lambda self, stage: (next(scores), 0.0))
-    cfg = tiny_config(run_stages=[2], val_every=2, stages=[dict(tolerance=0.0, max_iters=1)] + [
-        dict(tolerance=0.0, max_iters=6)] * 3)
+    cfg = tiny_config(
+        run_stages=[2], val_every=2, stages=[dict(tolerance=0.0, max_iters=1)] + [dict(tolerance=0.0, max_iters=6)] * 3
+    )
     Trainer(cfg, tmp_path, progress=False).train()
     meta = load_controller(tmp_path / "controller.pt").meta
     assert meta["iter"] == 4 and meta["val_m_rmse"] == 0.1
@@ -99,9 +121,15 @@ def test_checkpoints_round_trip_with_weights_only(tmp_path):
 
 
 def test_stage_advances_on_tolerance(tmp_path):
-    cfg = tiny_config(run_stages=[1, 2], stages=[dict(tolerance=10.0, max_iters=50, batch_size=1),
-                                                 dict(tolerance=10.0, max_iters=50),
-                                                 dict(tolerance=0.0, max_iters=1), dict(tolerance=0.0, max_iters=1)])
+    cfg = tiny_config(
+        run_stages=[1, 2],
+        stages=[
+            dict(tolerance=10.0, max_iters=50, batch_size=1),
+            dict(tolerance=10.0, max_iters=50),
+            dict(tolerance=0.0, max_iters=1),
+            dict(tolerance=0.0, max_iters=1),
+        ],
+    )
     state = Trainer(cfg, tmp_path, progress=False).train()
     assert [(s["stage"], s["iters"], s["reason"]) for s in state.stages] == [(1, 3, "tolerance"), (2, 3, "tolerance")]
 
@@ -134,11 +162,19 @@ def test_non_finite_loss_rolls_back_and_never_reaches_a_checkpoint(tmp_path, mon
     assert all(torch.isfinite(v).all() for v in saved["model"].values())
 
 
-@pytest.mark.parametrize("overrides, match", [
-    (["nope=1"], "unknown training setting"), (["batch_size=0"], "batch_size"), (["lr=-1"], "lr"),
-    (["run_stages=[5]"], "run_stages"), (["model.n_layers=2"], "unknown model setting"),
-    (["stages.2.max_iters=-3"], "max_iters"), (["batch_size"], "key=value"), (["device=\"tpu\""], "device"),
-])
+@pytest.mark.parametrize(
+    "overrides, match",
+    [
+        (["nope=1"], "unknown training setting"),
+        (["batch_size=0"], "batch_size"),
+        (["lr=-1"], "lr"),
+        (["run_stages=[5]"], "run_stages"),
+        (["model.n_layers=2"], "unknown model setting"),
+        (["stages.2.max_iters=-3"], "max_iters"),
+        (["batch_size"], "key=value"),
+        (["device=\"tpu\""], "device"),
+    ],
+)
 def test_bad_config_is_refused_with_a_clear_message(overrides, match):
     with pytest.raises(ValueError, match=match):
         load_config(None, overrides)
@@ -163,10 +199,35 @@ def test_read_log_tolerates_a_cut_last_line(tmp_path):
     assert read_log(p) == [{"event": "iter", "iter": 1}]
 
 
-KILL_ARGS = ["--quiet", "--max-iters", "40", "--stages", "1,2", "--batch-size", "4",
-             "--set", "model.n_layer=1", "--set", "model.n_embd=8", "--set", "model.n_head=2", "--set", "model.d_mlp=16",
-             "--set", "episode_length=30", "--set", "val_size=4", "--set", "val_every=4", "--set", "checkpoint_every=1",
-             "--set", "threads=1", "--set", "stages.1.batch_size=1"]
+KILL_ARGS = [
+    "--quiet",
+    "--max-iters",
+    "40",
+    "--stages",
+    "1,2",
+    "--batch-size",
+    "4",
+    "--set",
+    "model.n_layer=1",
+    "--set",
+    "model.n_embd=8",
+    "--set",
+    "model.n_head=2",
+    "--set",
+    "model.d_mlp=16",
+    "--set",
+    "episode_length=30",
+    "--set",
+    "val_size=4",
+    "--set",
+    "val_every=4",
+    "--set",
+    "checkpoint_every=1",
+    "--set",
+    "threads=1",
+    "--set",
+    "stages.1.batch_size=1",
+]
 
 
 def _train_cmd(out):
@@ -230,7 +291,7 @@ def test_sigterm_saves_a_checkpoint_and_stops_cleanly(tmp_path):
     log = read_log(out / "log.jsonl")
     resumes = [i for i, e in enumerate(log) if e["event"] == "resume"]
     assert len(resumes) == 1 and log[resumes[0]]["iter"] == stopped
-    assert next(e["iter"] for e in log[resumes[0]:] if e["event"] == "iter") == stopped + 1
+    assert next(e["iter"] for e in log[resumes[0] :] if e["event"] == "iter") == stopped + 1
     assert log[-1]["event"] == "done" and json.loads(read_checkpoint(out / "ckpt.pt")["state"])["iter"] == 80
 
 
@@ -252,7 +313,7 @@ def test_training_noise_levels_are_drawn_per_episode_seeded_and_start_at_their_s
     sd = a.v.std(dim=1)  # per-episode measurement-noise level
     quiet = sd == 0
     assert 15 < int(quiet.sum()) < 49  # about half the episodes are noise-free
-    assert float(sd.max()) < 0.15 ** 0.5 * 1.4 and float(sd[~quiet].std()) > 0.03  # levels differ
+    assert float(sd.max()) < 0.15**0.5 * 1.4 and float(sd[~quiet].std()) > 0.03  # levels differ
     assert train_mod.draw_episodes(cfg, 2, 4, [0, 2, 7]).v is None  # noise from noise_from_stage (3) on
     assert train_mod.draw_episodes(tiny_config(), 3, 4, [0, 3, 7]).v is None
     torch.testing.assert_close(train_mod.draw_episodes(tiny_config(), 3, 64, [0, 3, 7]).r, a.r)
@@ -278,18 +339,19 @@ def test_disturbance_episodes_change_a_feed_constant_once():
     assert ep.theta.shape == (8, 30, 19)
     changed = (ep.theta != ep.theta[:, :1]).any(dim=1)  # (B, 19) constants that moved
     from ctxctrl.plants.evaporator import EVAPORATOR
+
     assert EVAPORATOR.disturbances == ("F1", "X1", "T1", "T200")
     allowed = torch.tensor([n in EVAPORATOR.disturbances for n in EVAPORATOR.constant_names])
     assert not changed[:, ~allowed].any() and (changed.sum(1) <= 1).all() and changed.any()
     assert train_mod.draw_episodes(cfg, 2, 8, [0, 2, 1]).theta.dim() == 2  # from disturbance_from_stage on
-
 
     with pytest.raises(ValueError, match="noise_fraction"):
         tiny_config(noise_fraction=2.0)
 
 
 def test_training_rollout_equals_the_deployed_controller_in_the_runner():
-    """One closed-loop step: the training rollout and closed_loop(ContextualController) agree (noise, disturbance, saturation)."""
+    """One closed-loop step: the training rollout and closed_loop(ContextualController) agree (noise, disturbance,
+    saturation)."""
     import numpy as np
 
     from ctxctrl.controllers.contextual import ContextualController
@@ -311,9 +373,13 @@ def test_training_rollout_equals_the_deployed_controller_in_the_runner():
             return super().step(r, y + ep.v[:, k].double().numpy(), u_prev=u_prev, x=x)
 
     theta = ep.theta.double().numpy()
-    traj = closed_loop(Replay(model), PlantBatch(theta[:, 0]), ep.r.double().numpy(),
-                       initial=InitialConditions(ep.x0.double().numpy(), ep.u_init.double().numpy()),
-                       disturbances=theta)
+    traj = closed_loop(
+        Replay(model),
+        PlantBatch(theta[:, 0]),
+        ep.r.double().numpy(),
+        initial=InitialConditions(ep.x0.double().numpy(), ep.u_init.double().numpy()),
+        disturbances=theta,
+    )
     # the process noise enters as a state offset each sample: compare with it removed from the rollout
     with torch.no_grad():
         y0, u0 = train_mod.ClosedLoopRollout(model)(ep.theta, ep.r, ep.x0, ep.u_init, None, ep.v)
@@ -356,18 +422,18 @@ def test_episode_loss_adds_the_move_and_headroom_penalties_in_units_of_u_scale()
     y_d, y = torch.zeros(1, n), torch.tensor([[0.0, 0.1, 0.2, 0.0]])
     u = torch.tensor([[[200.0, 200.0], [250.0, 200.0], [250.0, 350.0], [90.0, 200.0]]])
     ep = Episodes(theta=None, r=None, x0=None, u_init=torch.tensor([[200.0, 150.0]]), y_d=y_d)
-    mse = torch.mean(y ** 2)
+    mse = torch.mean(y**2)
     assert torch.isclose(episode_loss(TrainConfig(), y, u, ep), mse)
     moves = torch.tensor([[0.0, 50.0], [50.0, 0.0], [0.0, 150.0], [-160.0, -150.0]]) / 50.0
     got = episode_loss(TrainConfig(move_penalty=0.5), y, u, ep)
-    assert torch.isclose(got, mse + 0.5 * torch.mean(moves ** 2))
+    assert torch.isclose(got, mse + 0.5 * torch.mean(moves**2))
     low, high = headroom_band(0.25)
     np.testing.assert_allclose(low, [100.0, 100.0])
     np.testing.assert_allclose(high, [300.0, 300.0])
     excursion = torch.zeros(n, 2)
     excursion[2, 1], excursion[3, 0] = 50.0 / 50.0, 10.0 / 50.0  # F200 at 350 and P100 at 90
     got = episode_loss(TrainConfig(headroom_penalty=3.0), y, u, ep)
-    assert torch.isclose(got, mse + 3.0 * torch.mean(excursion ** 2))
+    assert torch.isclose(got, mse + 3.0 * torch.mean(excursion**2))
     inside = torch.full_like(u, 200.0)
     assert torch.isclose(episode_loss(TrainConfig(headroom_penalty=3.0), y, inside, ep), mse)  # no cost inside
 

@@ -1,4 +1,5 @@
 """Stop (SIGTERM) at any moment leaves a selectable controller.pt, marked "not validated" when it never was."""
+
 import torch
 
 from ctxctrl import train as train_mod
@@ -9,9 +10,20 @@ TINY_MODEL = dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16)
 
 
 def _config(val_every):
-    return TrainConfig.from_dict(dict(
-        model=TINY_MODEL, batch_size=2, episode_length=20, val_size=2, val_every=val_every, checkpoint_every=50,
-        warmup_iters=0, threads=1, run_stages=[2], stages=[dict(tolerance=0.0, max_iters=10)] * 4))
+    return TrainConfig.from_dict(
+        dict(
+            model=TINY_MODEL,
+            batch_size=2,
+            episode_length=20,
+            val_size=2,
+            val_every=val_every,
+            checkpoint_every=50,
+            warmup_iters=0,
+            threads=1,
+            run_stages=[2],
+            stages=[dict(tolerance=0.0, max_iters=10)] * 4,
+        )
+    )
 
 
 def _stop_after(monkeypatch, trainer, n_draws):

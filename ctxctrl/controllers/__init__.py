@@ -1,4 +1,5 @@
 """Controllers behind one interface (:class:`Controller`): constant input, PID, NMPC, contextual."""
+
 from .base import ConstantInput, Controller, Handover
 from .nmpc import NMPC
 from .pid import PID

@@ -16,6 +16,7 @@ and the PID use ``u_prev`` only; the oracle NMPC uses all three, which is what m
 A controller belongs to one plant class (``self.plant``, default the evaporator): :meth:`Controller.reset`
 refuses plants of another class with a clear error.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -44,7 +45,9 @@ class Controller:
         own = None if self.plant is None else _plants.get(self.plant)
         if isinstance(plants, PlantBatch):
             if own is not None and plants.plant is not own:
-                raise ValueError(f"{self.name} controls the {own.name}; it cannot run plants of the {plants.plant.name}")
+                raise ValueError(
+                    f"{self.name} controls the {own.name}; it cannot run plants of the {plants.plant.name}"
+                )
             own = plants.plant
         self._episode_plant = own
         cls = self.plant_class
@@ -52,8 +55,10 @@ class Controller:
             u_prev = cls.initial_conditions(batch_size).u_prev
         u_prev = np.asarray(u_prev, dtype=float)
         if u_prev.shape[-1:] != (cls.n_inputs,):
-            raise ValueError(f"{self.name}: u_prev must have {cls.n_inputs} columns ({', '.join(cls.input_names)}); "
-                             f"got shape {u_prev.shape}")
+            raise ValueError(
+                f"{self.name}: u_prev must have {cls.n_inputs} columns ({', '.join(cls.input_names)}); "
+                f"got shape {u_prev.shape}"
+            )
         u_prev = np.broadcast_to(u_prev, (batch_size, cls.n_inputs)).copy()
         InitialConditions(np.tile(cls.x0, (batch_size, 1)), u_prev, cls)  # validates range and finiteness
         self.batch_size = int(batch_size)
@@ -114,8 +119,11 @@ class Handover(Controller):
 
     def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
         r, y = self._check_step(r, y)
-        applied = self._u_applied if u_prev is None else \
-            np.reshape(np.asarray(u_prev, dtype=float), (-1, self.plant_class.n_inputs))
+        applied = (
+            self._u_applied
+            if u_prev is None
+            else np.reshape(np.asarray(u_prev, dtype=float), (-1, self.plant_class.n_inputs))
+        )
         u = self.then.step(r, y, u_prev=applied, x=x)
         if self.k < self.at:
             u = self.first.step(r, y, u_prev=applied, x=x)

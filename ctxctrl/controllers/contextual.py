@@ -3,21 +3,39 @@
 Its checkpoint format (reading, checking, writing, the shipped location) is :mod:`ctxctrl.checkpoint`;
 the names re-exported here (``load_model``, ``save_model``, ``read_checkpoint``, ...) are that module's.
 """
+
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from ..checkpoint import (CHECKPOINT_FORMAT, CHECKPOINT_VERSION, load_model, read_checkpoint, read_versioned,
-                          save_model, shipped_checkpoint)
+from ..checkpoint import (
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
+    load_model,
+    read_checkpoint,
+    read_versioned,
+    save_model,
+    shipped_checkpoint,
+)
 from ..compiled import CompiledStep
 from ..kv_cache import EAGER_KERNELS, compiled_kernels, fallback_notice
 from ..model import ContextualControllerModel
 from ..settings import check_rollout_memory
 from .base import Controller
 
-__all__ = ["ContextualController", "load_controller", "load_model", "save_model", "SHIPPED_CHECKPOINT",
-           "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "read_checkpoint", "read_versioned", "check_device"]
+__all__ = [
+    "ContextualController",
+    "load_controller",
+    "load_model",
+    "save_model",
+    "SHIPPED_CHECKPOINT",
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_VERSION",
+    "read_checkpoint",
+    "read_versioned",
+    "check_device",
+]
 
 SHIPPED_CHECKPOINT = shipped_checkpoint()  #: the shipped controller (see ctxctrl.checkpoint)
 #: largest batch the compiled step runs (``compile=True``): it rewrites its ring buffers out of place every
@@ -34,7 +52,8 @@ class ContextualController(Controller):
     The input fed back into the next token is the saturated one, as the plant received it.
 
     ``compile=True`` runs the same step compiled ahead of time by AOTInductor (:mod:`ctxctrl.compiled`;
-    several times faster at small batches, see ``benchmarks/bench_train.py``): the first reset to a batch size compiles it,
+    several times faster at small batches, see ``benchmarks/bench_train.py``): the first reset to a batch size
+    compiles it,
     15-30 s on this CPU, and stores it on disk, so later processes load it in milliseconds. Batches larger
     than ``COMPILED_MAX_BATCH`` run the eager step with the attention kernels fused by inductor, which is
     faster there (2.1 x the plain eager step at 1000 plants, 1.8 x at 128: ``benchmarks/bench_train.py``).
@@ -45,8 +64,14 @@ class ContextualController(Controller):
 
     name = "contextual"
 
-    def __init__(self, model: ContextualControllerModel, name: str | None = None, meta: dict | None = None,
-                 device: str = "cpu", compile: bool = False):
+    def __init__(
+        self,
+        model: ContextualControllerModel,
+        name: str | None = None,
+        meta: dict | None = None,
+        device: str = "cpu",
+        compile: bool = False,
+    ):
         self.device = check_device(device)
         self.model = model.to(self.device).eval()
         self.plant = model.config.plant_class  # the class it was trained for: reset refuses others
@@ -122,8 +147,9 @@ def check_device(device) -> torch.device:
     return device
 
 
-def load_controller(path=None, name: str | None = None, device: str = "cpu",
-                    compile: bool = False, plant=None) -> ContextualController:
+def load_controller(
+    path=None, name: str | None = None, device: str = "cpu", compile: bool = False, plant=None
+) -> ContextualController:
     """A ready contextual controller from ``path`` (default: the shipped one of ``plant``, the evaporator's
     ``checkpoints/evaporator/controller.pt`` by default; ``plant`` given: a checkpoint of another class is refused).
 

@@ -17,6 +17,7 @@ noise-free and under the class's noise, feed-disturbance mean IAE noise-free and
 diverged episode makes a trial infinitely bad. Search: Nelder-Mead on the logarithms of the gains' magnitudes
 (signs kept from the start; the class's pairing, the other inputs held).
 """
+
 from __future__ import annotations
 
 import json
@@ -31,11 +32,10 @@ from ..files import atomic_write_text, read_json
 from ..registry import ControllerKind, register
 from .pid import PID, _channel_pid
 
-__all__ = ["TUNING_SEED", "FixedPIDTuning", "tune_fixed_pid", "gains_path", "save_gains", "load_gains",
-           "fixed_pid"]
+__all__ = ["TUNING_SEED", "FixedPIDTuning", "tune_fixed_pid", "gains_path", "save_gains", "load_gains", "fixed_pid"]
 
 TUNING_SEED = 24_000_024  #: root of the tuning set's seeds (issue 24), never one of the evaluation's
-FILE = "fixed_pid.json"   #: the gains' file in the class's checkpoint folder
+FILE = "fixed_pid.json"  #: the gains' file in the class's checkpoint folder
 FORMAT = "ctxctrl-fixed-pid"
 
 
@@ -43,17 +43,17 @@ FORMAT = "ctxctrl-fixed-pid"
 class FixedPIDTuning:
     """Outcome of :func:`tune_fixed_pid`: the gains and what they were tuned on."""
 
-    plant: str             #: the class
-    channel: int           #: the input the PID drives (the others held)
-    kp: float              #: [input unit per output unit]
-    ki: float              #: [input unit per output unit and second]
-    kd: float              #: [input unit times second per output unit]
-    objective: float       #: mixed objective at the tuned gains (1 = the nominal-tuned PID)
-    terms: dict            #: each term's ratio to the start at the tuned gains
-    start: tuple           #: the starting (kp, ki, kd): the class's nominal-tuned PID
+    plant: str  #: the class
+    channel: int  #: the input the PID drives (the others held)
+    kp: float  #: [input unit per output unit]
+    ki: float  #: [input unit per output unit and second]
+    kd: float  #: [input unit times second per output unit]
+    objective: float  #: mixed objective at the tuned gains (1 = the nominal-tuned PID)
+    terms: dict  #: each term's ratio to the start at the tuned gains
+    start: tuple  #: the starting (kp, ki, kd): the class's nominal-tuned PID
     tuned_on: dict = field(default_factory=dict)  #: sizes, seeds, noise of the tuning set
-    evaluations: int = 0   #: objective evaluations spent
-    seconds: float = 0.0   #: wall time of the tuning [s]
+    evaluations: int = 0  #: objective evaluations spent
+    seconds: float = 0.0  #: wall time of the tuning [s]
 
     def to_json(self) -> str:
         return json.dumps({"format": FORMAT, **asdict(self)}, indent=1)
@@ -77,13 +77,18 @@ def _tuning_set(cls, n_plants: int, length: int, n_disturbance_plants: int, dist
     tracking = (plants, random_step_references(n_plants, length=length, seed=_seed(2), plant=cls))
     disturbed = None
     if cls.disturbances and n_disturbance_plants:
-        rows, refs, schedules = disturbance_scenarios(n_disturbance_plants, plant=cls, length=disturbance_length,
-                                                      seed=_seed(3))
+        rows, refs, schedules = disturbance_scenarios(
+            n_disturbance_plants, plant=cls, length=disturbance_length, seed=_seed(3)
+        )
         keep = [i for i, r in enumerate(rows) if r["scenario"] != "hold"]
         base = PlantBatch(plants.theta[[rows[i]["plant"] for i in keep]], cls)
         starts = np.array([int(round(rows[i]["disturbance time [s]"] / cls.ts)) for i in keep])
-        disturbed = (base, refs[keep], constants_over_time(base.theta, disturbance_length,
-                                                           [schedules[i] for i in keep], cls), starts)
+        disturbed = (
+            base,
+            refs[keep],
+            constants_over_time(base.theta, disturbance_length, [schedules[i] for i in keep], cls),
+            starts,
+        )
     return tracking, disturbed
 
 
@@ -104,9 +109,17 @@ def _costs(ctrl, cls, tracking, disturbed, noise) -> dict:
     return out
 
 
-def tune_fixed_pid(plant=None, *, n_plants: int = 16, length: int = 100, n_disturbance_plants: int = 2,
-                   disturbance_length: int = 300, max_evaluations: int = 120, tune_kd: bool = True,
-                   progress=None) -> FixedPIDTuning:
+def tune_fixed_pid(
+    plant=None,
+    *,
+    n_plants: int = 16,
+    length: int = 100,
+    n_disturbance_plants: int = 2,
+    disturbance_length: int = 300,
+    max_evaluations: int = 120,
+    tune_kd: bool = True,
+    progress=None,
+) -> FixedPIDTuning:
     """Tune the class's fixed PID on its tuning set (see the module docstring); nothing is written.
 
     Parameters
@@ -156,24 +169,44 @@ def tune_fixed_pid(plant=None, *, n_plants: int = 16, length: int = 100, n_distu
         return value if np.isfinite(value) else 1e9
 
     z0 = np.log(np.abs(start))
-    res = minimize(objective, z0, method="Nelder-Mead",
-                   options={"maxfev": int(max_evaluations), "xatol": 0.02, "fatol": 1e-4,
-                            "initial_simplex": np.vstack([z0] + [z0 + 0.5 * np.eye(3)[i] for i in range(3)])})
+    res = minimize(
+        objective,
+        z0,
+        method="Nelder-Mead",
+        options={
+            "maxfev": int(max_evaluations),
+            "xatol": 0.02,
+            "fatol": 1e-4,
+            "initial_simplex": np.vstack([z0] + [z0 + 0.5 * np.eye(3)[i] for i in range(3)]),
+        },
+    )
     gains = gains_of(res.x)
     costs = _costs(_pid(cls, channel, gains), cls, tracking, disturbed, noise)
     terms = {k: costs[k] / base[k] for k in base}
     pv = noise.process_var
     return FixedPIDTuning(
-        plant=cls.name, channel=channel, kp=float(gains[0]), ki=float(gains[1]), kd=float(gains[2]),
-        objective=float(np.mean(list(terms.values()))), terms=terms, start=tuple(float(g) for g in table[channel]),
-        tuned_on={"tracking plants": n_plants, "reference length [samples]": length,
-                  "disturbance plants": n_disturbance_plants if disturbed is not None else 0,
-                  "disturbance episodes": 0 if disturbed is None else len(disturbed[0]),
-                  "disturbance length [samples]": disturbance_length, "seed root": TUNING_SEED,
-                  "noise (process var, measurement var)": [list(pv) if isinstance(pv, tuple) else pv,
-                                                           noise.measurement_var],
-                  "start objective terms": base, "search": "Nelder-Mead on log |gains|"},
-        evaluations=evaluations, seconds=round(time.perf_counter() - t0, 1))
+        plant=cls.name,
+        channel=channel,
+        kp=float(gains[0]),
+        ki=float(gains[1]),
+        kd=float(gains[2]),
+        objective=float(np.mean(list(terms.values()))),
+        terms=terms,
+        start=tuple(float(g) for g in table[channel]),
+        tuned_on={
+            "tracking plants": n_plants,
+            "reference length [samples]": length,
+            "disturbance plants": n_disturbance_plants if disturbed is not None else 0,
+            "disturbance episodes": 0 if disturbed is None else len(disturbed[0]),
+            "disturbance length [samples]": disturbance_length,
+            "seed root": TUNING_SEED,
+            "noise (process var, measurement var)": [list(pv) if isinstance(pv, tuple) else pv, noise.measurement_var],
+            "start objective terms": base,
+            "search": "Nelder-Mead on log |gains|",
+        },
+        evaluations=evaluations,
+        seconds=round(time.perf_counter() - t0, 1),
+    )
 
 
 def gains_path(plant=None) -> Path:
@@ -195,8 +228,10 @@ def load_gains(plant=None, path=None) -> dict:
     try:
         data = read_json(path)
     except (FileNotFoundError, OSError, ValueError) as exc:
-        raise ValueError(f"no fixed PID gains for the {cls.name} ({path}: {exc}); tune them with "
-                         "ctxctrl.controllers.fixed_pid.tune_fixed_pid and save_gains") from None
+        raise ValueError(
+            f"no fixed PID gains for the {cls.name} ({path}: {exc}); tune them with "
+            "ctxctrl.controllers.fixed_pid.tune_fixed_pid and save_gains"
+        ) from None
     if not isinstance(data, dict) or data.get("format") != FORMAT or data.get("plant") != cls.name:
         raise ValueError(f"{path} holds no fixed PID gains of the {cls.name}")
     for key in ("kp", "ki", "kd"):
@@ -215,7 +250,18 @@ def fixed_pid(plant=None, path=None) -> PID:
 
 
 _ALL = ("paper", "paper-sd", "noise-free", "robustness", "noise-sweep", "long-run", "disturbances")
-FIXED_PID_KIND = register(ControllerKind(
-    "pid-fixed", "PID fixed (class)", "pid-fixed", "pid-fixed", lambda name, *, plant, **_: fixed_pid(plant),
-    display=lambda p, ekf: "PID fixed", display_pattern="PID fixed", color=lambda p: "#74c476",
-    defaults={s: ("pid-fixed",) for s in _ALL}, example=lambda horizon: "pid-fixed", order=12))
+FIXED_PID_KIND = register(
+    ControllerKind(
+        "pid-fixed",
+        "PID fixed (class)",
+        "pid-fixed",
+        "pid-fixed",
+        lambda name, *, plant, **_: fixed_pid(plant),
+        display=lambda p, ekf: "PID fixed",
+        display_pattern="PID fixed",
+        color=lambda p: "#74c476",
+        defaults={s: ("pid-fixed",) for s in _ALL},
+        example=lambda horizon: "pid-fixed",
+        order=12,
+    )
+)

@@ -2,12 +2,14 @@
 
 At every sample ``k`` the controller solves, for each episode of the batch (paper eq. OC_testing)::
 
-    min_{u_k..u_{k+N-1}}  1/N sum_{j=1..N} ((y_d_{k+j} - y_{k+j}) / s_e)^2  +  rho sum_{j=0..N-1} |(u_{k+j} - u_{k+j-1}) / s_u|^2
+    min_{u_k..u_{k+N-1}}  1/N sum_{j=1..N} ((y_d_{k+j} - y_{k+j}) / s_e)^2  +  rho sum_{j=0..N-1} |(u_{k+j} -
+    u_{k+j-1}) / s_u|^2
     s.t.  x_{k+j+1} = F(x_{k+j}, u_{k+j}; theta)        (the class's casadi_step: one RK4 step per sample)
           u_low <= u_{k+j} <= u_high                   (the class's input range)
 
 and applies ``u_k``; ``s_e`` is the class's error scale (:attr:`~ctxctrl.plants.ControllerDefaults.e_scale`,
-1 % for the evaporator: the paper's cost) and ``s_u`` are the inputs' scales (:attr:`~ctxctrl.plants.Signal.scale`). ``y_d`` over the
+1 % for the evaporator: the paper's cost) and ``s_u`` are the inputs' scales (:attr:`~ctxctrl.plants.Signal.scale`).
+``y_d`` over the
 horizon is predicted by propagating the class's reference model M forward from its current state with the
 reference held at ``r_k`` (the contextual controller has no preview either), or with the true future reference
 when a ``preview`` is given. ``y_{k+j}`` for ``j >= 1`` because ``u_k`` cannot change the current output.
@@ -37,6 +39,7 @@ Choices (see docs/baselines.md):
   horizon. A constant model error (wrong constants, an unmeasured step in a feed constant) ends up in
   ``d``, so the closed loop settles with zero offset in the output where a plain NMPC keeps one.
 """
+
 from __future__ import annotations
 
 import functools
@@ -52,8 +55,14 @@ from ..reference_model import ReferenceModel
 from .base import Controller
 from ..settings import MAX_SIZE, check_int, check_number
 
-__all__ = ["NMPC", "oracle_nmpc", "identified_nmpc", "STATE_ESTIMATES", "DEFAULT_MOVE_PENALTY",
-           "DEFAULT_DISTURBANCE_VAR"]
+__all__ = [
+    "NMPC",
+    "oracle_nmpc",
+    "identified_nmpc",
+    "STATE_ESTIMATES",
+    "DEFAULT_MOVE_PENALTY",
+    "DEFAULT_DISTURBANCE_VAR",
+]
 
 STATE_ESTIMATES = tuple(NMPC_DISPLAY_SUFFIXES)  #: where the NMPC takes its initial state from: true, ekf, offset-free
 DEFAULT_DISTURBANCE_VAR = 1e-3  #: random-walk variance of the offset-free output disturbance [output unit² per sample]
@@ -66,8 +75,9 @@ def _scales(plant):
 
 
 @functools.lru_cache(maxsize=16)
-def build_solver(plant, horizon: int, move_penalty: float = DEFAULT_MOVE_PENALTY, max_iter: int = 100,
-                 tol: float = 1e-6):
+def build_solver(
+    plant, horizon: int, move_penalty: float = DEFAULT_MOVE_PENALTY, max_iter: int = 100, tol: float = 1e-6
+):
     """The parametric NLP of one NMPC problem of a plant class and its IPOPT solver, cached per process.
 
     Returns ``(solver, n_w)``: a CasADi ``nlpsol`` with parameters ``p = [x0 (n_x), theta (n_c), y_d (N),
@@ -81,9 +91,9 @@ def build_solver(plant, horizon: int, move_penalty: float = DEFAULT_MOVE_PENALTY
     step = plant.casadi_step()
     w = ca.SX.sym("w", (nu + nx) * horizon)
     p = ca.SX.sym("p", nx + nc + horizon + nu + 1)
-    x0, theta = p[0:nx], p[nx:nx + nc]
-    y_d = p[nx + nc:nx + nc + horizon]
-    u_prev = p[nx + nc + horizon:nx + nc + horizon + nu]
+    x0, theta = p[0:nx], p[nx : nx + nc]
+    y_d = p[nx + nc : nx + nc + horizon]
+    u_prev = p[nx + nc + horizon : nx + nc + horizon + nu]
     d_out = p[-1]
     u_scale, x_scale = _scales(plant)
     us, xs = ca.DM(u_scale), ca.DM(x_scale)
@@ -91,18 +101,29 @@ def build_solver(plant, horizon: int, move_penalty: float = DEFAULT_MOVE_PENALTY
     cost, g = 0, []
     x, u_last = x0, u_prev
     for j in range(horizon):
-        u = w[nu * j:nu * j + nu] * us
-        x_next = w[nu * horizon + nx * j:nu * horizon + nx * j + nx] * xs
+        u = w[nu * j : nu * j + nu] * us
+        x_next = w[nu * horizon + nx * j : nu * horizon + nx * j + nx] * xs
         g.append((step(x, u, theta) - x_next) / xs)
         cost += ((y_d[j] - (x_next[out] + d_out)) / e_scale) ** 2 / horizon
         cost += move_penalty * ca.sumsqr((u - u_last) / us)
         x, u_last = x_next, u
     nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)}
-    opts = {"expand": True, "print_time": False,
-            "ipopt": {"print_level": 0, "sb": "yes", "max_iter": int(max_iter), "tol": tol,
-                      "hessian_approximation": "exact", "mu_strategy": "adaptive",
-                      "warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
-                      "warm_start_mult_bound_push": 1e-6, "mu_init": 1e-3}}
+    opts = {
+        "expand": True,
+        "print_time": False,
+        "ipopt": {
+            "print_level": 0,
+            "sb": "yes",
+            "max_iter": int(max_iter),
+            "tol": tol,
+            "hessian_approximation": "exact",
+            "mu_strategy": "adaptive",
+            "warm_start_init_point": "yes",
+            "warm_start_bound_push": 1e-6,
+            "warm_start_mult_bound_push": 1e-6,
+            "mu_init": 1e-3,
+        },
+    }
     solver = ca.nlpsol(f"nmpc_{plant.name}_N{horizon}", "ipopt", nlp, opts)
     return solver, (nu + nx) * horizon
 
@@ -122,7 +143,7 @@ def _shift_w(v: np.ndarray, n: int, nu: int, nx: int) -> np.ndarray:
     """Shift a vector laid out like ``w = [u_0 .. u_{N-1}, x_1 .. x_N]`` by one sample, repeating the last
     input and the last state."""
     m = nu * n
-    return np.concatenate([v[nu:m], v[m - nu:m], v[m + nx:], v[-nx:]])
+    return np.concatenate([v[nu:m], v[m - nu : m], v[m + nx :], v[-nx:]])
 
 
 class NMPC(Controller):
@@ -167,17 +188,32 @@ class NMPC(Controller):
         estimated and ``" offset-free"`` for the offset-free variant.
     """
 
-    def __init__(self, horizon: int = 10, constants="oracle", *, preview=None,
-                 move_penalty: float = DEFAULT_MOVE_PENALTY, state_estimate: str = "true",
-                 process_var=None, measurement_var: float | None = None,
-                 disturbance_var: float = DEFAULT_DISTURBANCE_VAR, max_iter: int = 100,
-                 tol: float = 1e-6, reference_model: ReferenceModel | None = None,
-                 name: str | None = None, plant=None):
+    def __init__(
+        self,
+        horizon: int = 10,
+        constants="oracle",
+        *,
+        preview=None,
+        move_penalty: float = DEFAULT_MOVE_PENALTY,
+        state_estimate: str = "true",
+        process_var=None,
+        measurement_var: float | None = None,
+        disturbance_var: float = DEFAULT_DISTURBANCE_VAR,
+        max_iter: int = 100,
+        tol: float = 1e-6,
+        reference_model: ReferenceModel | None = None,
+        name: str | None = None,
+        plant=None,
+    ):
         self.horizon = check_int("horizon", horizon, 1, MAX_SIZE["horizon"])
-        if not (isinstance(constants, str) and constants == "oracle") and not isinstance(constants, PlantBatch) \
-                and not callable(constants):
-            raise ValueError(f"constants must be 'oracle', a PlantBatch or a callable "
-                             f"plants -> PlantBatch; got {constants!r}")
+        if (
+            not (isinstance(constants, str) and constants == "oracle")
+            and not isinstance(constants, PlantBatch)
+            and not callable(constants)
+        ):
+            raise ValueError(
+                f"constants must be 'oracle', a PlantBatch or a callable plants -> PlantBatch; got {constants!r}"
+            )
         self.constants = constants
         self.plant = constants.plant if isinstance(constants, PlantBatch) and plant is None else _plants.get(plant)
         cls = self.plant
@@ -194,7 +230,8 @@ class NMPC(Controller):
             check_number(f"process_var[{cls.state_names[i]}] (a variance)", float(v), 0, low_open=True)
         self.measurement_var, self.disturbance_var = (
             check_number(f"{label} (a variance)", v, 0, low_open=True)
-            for label, v in (("measurement_var", mv), ("disturbance_var", disturbance_var)))
+            for label, v in (("measurement_var", mv), ("disturbance_var", disturbance_var))
+        )
         self.max_iter = check_int("max_iter", max_iter, 0)
         self.tol = check_number("tol", tol, 0, low_open=True)
         self.preview = None
@@ -227,22 +264,24 @@ class NMPC(Controller):
             if not isinstance(constants, PlantBatch):
                 raise ValueError(f"constants callable must return a PlantBatch; got {type(constants).__name__}")
         if constants.plant is not self.plant:
-            raise ValueError(f"{self.name} predicts with the {self.plant.name}'s model; got constants of the "
-                             f"{constants.plant.name}")
+            raise ValueError(
+                f"{self.name} predicts with the {self.plant.name}'s model; got constants of the {constants.plant.name}"
+            )
         if len(constants) not in (1, b):
-            raise ValueError(f"{self.name}: {len(constants)} rows of constants cannot serve {b} episodes; "
-                             f"give 1 or {b}")
+            raise ValueError(
+                f"{self.name}: {len(constants)} rows of constants cannot serve {b} episodes; give 1 or {b}"
+            )
         self.theta = np.broadcast_to(constants.theta, (b, self.plant.n_constants)).copy()
         if self.preview is not None and self.preview.shape[0] not in (1, b):
             raise ValueError(f"preview has {self.preview.shape[0]} rows; give 1 or {b}")
         self.k = 0
         self.u_last = self.u_prev.copy()
-        self.w = [None] * b          # warm start: scaled primal solution per episode
+        self.w = [None] * b  # warm start: scaled primal solution per episode
         self.lam_g = [None] * b
         self.lam_x = [None] * b
-        self.plan = [None] * b       # (N, n_u) last accepted input plan
-        self.m_state = None          # reference-model state per episode
-        self.x_hat = None            # EKF estimate (B, n_x) or (B, n_x + 1) offset-free, and its covariance
+        self.plan = [None] * b  # (N, n_u) last accepted input plan
+        self.m_state = None  # reference-model state per episode
+        self.x_hat = None  # EKF estimate (B, n_x) or (B, n_x + 1) offset-free, and its covariance
         self.p_hat = None
         self.infeasible = np.zeros(b, dtype=int)
         self.solve_time = np.zeros(b)
@@ -251,8 +290,10 @@ class NMPC(Controller):
         """Per-episode ``"infeasible solves"`` (count) and ``"NMPC solve time [ms]"`` (mean per sample)."""
         if not hasattr(self, "infeasible"):
             return {}
-        return {"infeasible solves": self.infeasible.copy(),
-                "NMPC solve time [ms]": self.solve_time / max(self.k, 1) * 1e3}
+        return {
+            "infeasible solves": self.infeasible.copy(),
+            "NMPC solve time [ms]": self.solve_time / max(self.k, 1) * 1e3,
+        }
 
     # -- state and reference -------------------------------------------------------------------------
     def _current_state(self, y, x) -> tuple[np.ndarray, np.ndarray]:
@@ -262,8 +303,9 @@ class NMPC(Controller):
         nx, out = cls.n_states, cls.output_index
         if self.state_estimate == "true":
             if x is None:
-                raise ValueError(f"{self.name} uses the true state: the runner must pass x=(B, {nx}); "
-                                 "or use state_estimate='ekf'")
+                raise ValueError(
+                    f"{self.name} uses the true state: the runner must pass x=(B, {nx}); or use state_estimate='ekf'"
+                )
             return np.asarray(x, dtype=float).reshape(b, nx), np.zeros(b)
         offset_free = self.state_estimate == "offset-free"
         if self.x_hat is None:  # start at the measured output, the class's x0 elsewhere, no disturbance
@@ -278,9 +320,9 @@ class NMPC(Controller):
         h[out] = 1.0
         if offset_free:
             h[-1] = 1.0
-        ph = self.p_hat @ h                                      # (B, n)
-        s = ph @ h + self.measurement_var                        # (B,)
-        gain = ph / s[:, None]                                   # (B, n)
+        ph = self.p_hat @ h  # (B, n)
+        s = ph @ h + self.measurement_var  # (B,)
+        gain = ph / s[:, None]  # (B, n)
         self.x_hat = self.x_hat + gain * (y - self.x_hat @ h)[:, None]
         self.p_hat = self.p_hat - gain[:, :, None] * ph[:, None, :]
         d = self.x_hat[:, nx].copy() if offset_free else np.zeros(b)
@@ -333,7 +375,7 @@ class NMPC(Controller):
             self.w[i] = w_opt
             self.lam_g[i] = np.asarray(sol["lam_g"]).ravel()
             self.lam_x[i] = np.asarray(sol["lam_x"]).ravel()
-            self.plan[i] = w_opt[:nu * n].reshape(n, nu) * self._u_scale
+            self.plan[i] = w_opt[: nu * n].reshape(n, nu) * self._u_scale
             return self.plan[i][0].copy()  # inside the input bounds of the NLP
         self.infeasible[i] += 1
         if self.plan[i] is None:

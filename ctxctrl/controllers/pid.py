@@ -5,6 +5,7 @@ The baseline of the evaluation is :meth:`PID.nominal_tuned`: the class's PID (it
 on the nominal plant by :func:`tune_pid` and then used unchanged on every plant, as a practitioner would
 commission one loop on the design model.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -37,15 +38,20 @@ class PID(Controller):
         self.plant = _plants.get(plant)
         n = self.plant.n_inputs
         # no gains at all: the class's tuned PID; some given: the others are zero (PID(kp=..., ki=...) is a PI)
-        default = np.asarray(self.plant.controller.pid_gains, dtype=float).T if kp is None and ki is None \
-            and kd is None else np.zeros((3, n))
+        default = (
+            np.asarray(self.plant.controller.pid_gains, dtype=float).T
+            if kp is None and ki is None and kd is None
+            else np.zeros((3, n))
+        )
         gains = []
         for label, g, d in (("kp", kp, default[0]), ("ki", ki, default[1]), ("kd", kd, default[2])):
             g = d if g is None else g
             g = np.asarray(g, dtype=float)
             if g.ndim > 1 or g.size not in (1, n):
-                raise ValueError(f"PID gain {label} needs one value per input of the {self.plant.name} "
-                                 f"({', '.join(self.plant.input_names)}); got {g.tolist()}")
+                raise ValueError(
+                    f"PID gain {label} needs one value per input of the {self.plant.name} "
+                    f"({', '.join(self.plant.input_names)}); got {g.tolist()}"
+                )
             g = np.broadcast_to(g, (n,)).copy()
             if not np.all(np.isfinite(g)):
                 raise ValueError(f"PID gain {label} must be finite; got {g}")
@@ -92,13 +98,13 @@ class PID(Controller):
 class PIDTuning:
     """Outcome of :func:`tune_pid`: the gains of the paired input (the others held)."""
 
-    kp: float             #: proportional gain [input unit per output unit]
-    ki: float             #: integral gain [input unit per output unit and second]
-    kd: float             #: derivative gain [input unit times second per output unit]
-    m_rmse: float         #: mean M-RMSE (output unit) of the tuned PID on the tuning set
-    start_m_rmse: float   #: mean M-RMSE of the starting gains on the same set
-    evaluations: int      #: closed-loop batch simulations spent
-    channel: int = 0      #: the input the PID drives
+    kp: float  #: proportional gain [input unit per output unit]
+    ki: float  #: integral gain [input unit per output unit and second]
+    kd: float  #: derivative gain [input unit times second per output unit]
+    m_rmse: float  #: mean M-RMSE (output unit) of the tuned PID on the tuning set
+    start_m_rmse: float  #: mean M-RMSE of the starting gains on the same set
+    evaluations: int  #: closed-loop batch simulations spent
+    channel: int = 0  #: the input the PID drives
     plant: object = None  #: the plant class tuned for
 
     def controller(self, name: str = "PID") -> PID:
@@ -113,9 +119,20 @@ def _channel_pid(gains, channel: int, plant, name: str = "PID") -> PID:
     return PID(kp=rows[0], ki=rows[1], kd=rows[2], name=name, plant=plant)
 
 
-def tune_pid(plants: PlantBatch | None = None, *, plant=None, n_references: int = 32, length: int = 100,
-             seed: int = 0, start=None, step=None, min_step: float = 0.05, max_evaluations: int = 300,
-             tune_kd: bool = True, progress: Callable[[int, float], None] | None = None) -> PIDTuning:
+def tune_pid(
+    plants: PlantBatch | None = None,
+    *,
+    plant=None,
+    n_references: int = 32,
+    length: int = 100,
+    seed: int = 0,
+    start=None,
+    step=None,
+    min_step: float = 0.05,
+    max_evaluations: int = 300,
+    tune_kd: bool = True,
+    progress: Callable[[int, float], None] | None = None,
+) -> PIDTuning:
     """Tune the class's PID loop on the nominal plant by compass (pattern) search on mean M-RMSE.
 
     The loop is the class's pairing: the input with nonzero gains in its
@@ -193,5 +210,13 @@ def tune_pid(plants: PlantBatch | None = None, *, plant=None, n_references: int 
                     break
         if not improved:
             steps = steps / 2
-    return PIDTuning(kp=float(gains[0]), ki=float(gains[1]), kd=float(gains[2]), m_rmse=best,
-                     start_m_rmse=start_cost, evaluations=evaluations, channel=channel, plant=cls)
+    return PIDTuning(
+        kp=float(gains[0]),
+        ki=float(gains[1]),
+        kd=float(gains[2]),
+        m_rmse=best,
+        start_m_rmse=start_cost,
+        evaluations=evaluations,
+        channel=channel,
+        plant=cls,
+    )

@@ -18,6 +18,7 @@ state, time-varying-parameter callback and warm start, so a batch of episodes wo
 episode and the project's EKF, failure fallback and reference prediction would be written a second time; the
 project's own NMPC is pinned against do-mpc's nominal MPC instead (tests/test_baselines.py).
 """
+
 from __future__ import annotations
 
 import functools
@@ -66,7 +67,11 @@ def scenarios(plant=None, n_sensitive: int = 2, corners: str = "opposite") -> Pl
     up[np.arange(len(top)), top] *= 1 + cls.perturbation_levels[top]
     _, u_up = cls.operating_point(PlantBatch(up, cls), np.full(len(top), y[0]))
     direction = np.where(np.asarray(u_up)[:, 0] >= np.asarray(u_nom)[0, 0], 1.0, -1.0)
-    signs = [direction, -direction] if corners == "opposite" else [np.array(s) for s in product((1., -1.), repeat=len(top))]
+    signs = (
+        [direction, -direction]
+        if corners == "opposite"
+        else [np.array(s) for s in product((1.0, -1.0), repeat=len(top))]
+    )
     rows = [cls.nominal.copy()]
     for s in signs:
         th = cls.nominal.copy()
@@ -76,8 +81,14 @@ def scenarios(plant=None, n_sensitive: int = 2, corners: str = "opposite") -> Pl
 
 
 @functools.lru_cache(maxsize=16)
-def build_tree_solver(plant, horizon: int, n_scenarios: int, move_penalty: float = DEFAULT_MOVE_PENALTY,
-                      max_iter: int = 100, tol: float = 1e-6):
+def build_tree_solver(
+    plant,
+    horizon: int,
+    n_scenarios: int,
+    move_penalty: float = DEFAULT_MOVE_PENALTY,
+    max_iter: int = 100,
+    tol: float = 1e-6,
+):
     """The scenario-tree NLP (robust horizon 1) and its IPOPT solver, cached per process.
 
     Parameters ``p = [x0 (n_x), theta_1..theta_S (n_c S), y_d (N), u_prev (n_u)]``; scaled variables
@@ -93,28 +104,41 @@ def build_tree_solver(plant, horizon: int, n_scenarios: int, move_penalty: float
     w = ca.SX.sym("w", n_w)
     p = ca.SX.sym("p", nx + nc * n_scenarios + horizon + nu)
     x0 = p[0:nx]
-    y_d = p[nx + nc * n_scenarios:nx + nc * n_scenarios + horizon]
+    y_d = p[nx + nc * n_scenarios : nx + nc * n_scenarios + horizon]
     u_prev = p[-nu:]
     u_scale, x_scale = _scales(plant)
     us, xs = ca.DM(u_scale), ca.DM(x_scale)
     e_scale = plant.controller.e_scale
     cost, g = 0, []
     for s in range(n_scenarios):
-        theta = p[nx + nc * s:nx + nc * (s + 1)]
+        theta = p[nx + nc * s : nx + nc * (s + 1)]
         base = nu + s * per
         x, u_last = x0, u_prev
         for j in range(horizon):
-            u = (w[0:nu] if j == 0 else w[base + nu * (j - 1):base + nu * j]) * us
-            x_next = w[base + nu * (horizon - 1) + nx * j:base + nu * (horizon - 1) + nx * (j + 1)] * xs
+            u = (w[0:nu] if j == 0 else w[base + nu * (j - 1) : base + nu * j]) * us
+            x_next = w[base + nu * (horizon - 1) + nx * j : base + nu * (horizon - 1) + nx * (j + 1)] * xs
             g.append((step(x, u, theta) - x_next) / xs)
             cost += ((y_d[j] - x_next[out]) / e_scale) ** 2 / (horizon * n_scenarios)
             cost += move_penalty * ca.sumsqr((u - u_last) / us) / n_scenarios
             x, u_last = x_next, u
-    opts = {"expand": True, "print_time": False,
-            "ipopt": {"print_level": 0, "sb": "yes", "max_iter": int(max_iter), "tol": tol,
-                      "hessian_approximation": "exact", "mu_strategy": "adaptive"}}
-    solver = ca.nlpsol(f"robust_nmpc_{plant.name}_N{horizon}_S{n_scenarios}", "ipopt",
-                       {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)}, opts)
+    opts = {
+        "expand": True,
+        "print_time": False,
+        "ipopt": {
+            "print_level": 0,
+            "sb": "yes",
+            "max_iter": int(max_iter),
+            "tol": tol,
+            "hessian_approximation": "exact",
+            "mu_strategy": "adaptive",
+        },
+    }
+    solver = ca.nlpsol(
+        f"robust_nmpc_{plant.name}_N{horizon}_S{n_scenarios}",
+        "ipopt",
+        {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)},
+        opts,
+    )
     return solver, n_w
 
 
@@ -134,15 +158,30 @@ class RobustNMPC(NMPC):
         ``measurement_var``, ``preview``, ``max_iter``, ``tol``, ``name``); the state is always the EKF's.
     """
 
-    def __init__(self, horizon: int = 10, *, n_sensitive: int = 2, corners: str = "opposite", plant=None,
-                 name: str | None = None, **kwargs):
+    def __init__(
+        self,
+        horizon: int = 10,
+        *,
+        n_sensitive: int = 2,
+        corners: str = "opposite",
+        plant=None,
+        name: str | None = None,
+        **kwargs,
+    ):
         cls = _plants.get(plant)
         kwargs.pop("state_estimate", None)
-        super().__init__(horizon, cls.nominal_plant(), state_estimate="ekf", plant=cls,
-                         name=name or f"NMPC robust N={horizon}", **kwargs)
+        super().__init__(
+            horizon,
+            cls.nominal_plant(),
+            state_estimate="ekf",
+            plant=cls,
+            name=name or f"NMPC robust N={horizon}",
+            **kwargs,
+        )
         self.scenarios = scenarios(cls, n_sensitive, corners)
-        self.tree, self.n_w = build_tree_solver(cls, self.horizon, len(self.scenarios), self.move_penalty,
-                                                self.max_iter, self.tol)
+        self.tree, self.n_w = build_tree_solver(
+            cls, self.horizon, len(self.scenarios), self.move_penalty, self.max_iter, self.tol
+        )
         n, s = self.horizon, len(self.scenarios)
         nx = cls.n_states
         u_lo, u_hi = cls.input_low / self._u_scale, cls.input_high / self._u_scale
@@ -156,18 +195,18 @@ class RobustNMPC(NMPC):
         and states move up one, repeating the last."""
         nu, nx, n = self.plant.n_inputs, self.plant.n_states, self.horizon
         per = nu * (n - 1) + nx * n
-        blocks = [w[nu + s * per:nu + (s + 1) * per] for s in range(len(self.scenarios))]
+        blocks = [w[nu + s * per : nu + (s + 1) * per] for s in range(len(self.scenarios))]
         u0 = blocks[0][:nu] if n > 1 else w[:nu]
         out = [u0]
         for b in blocks:
-            u, x = b[:nu * (n - 1)], b[nu * (n - 1):]
+            u, x = b[: nu * (n - 1)], b[nu * (n - 1) :]
             if n > 1:
                 u = np.concatenate([u[nu:], u[-nu:]])
             out.append(np.concatenate([u, x[nx:], x[-nx:]]))
         return np.concatenate(out)
 
     def _solve_one(self, i: int, x0: np.ndarray, y_d: np.ndarray, d: float = 0.0) -> np.ndarray:
-        n, nu, nx = self.horizon, self.plant.n_inputs, self.plant.n_states
+        n, nu = self.horizon, self.plant.n_inputs
         if self.w[i] is None:
             block = np.concatenate([np.tile(self.u_last[i] / self._u_scale, n - 1), np.tile(x0 / self._x_scale, n)])
             w0 = np.concatenate([self.u_last[i] / self._u_scale] + [block] * len(self.scenarios))
@@ -198,9 +237,19 @@ def _build(name, *, plant, noise=None, identified=None, contextual_path=None, **
 
 
 _ALL = ("paper", "paper-sd", "noise-free", "robustness", "noise-sweep", "long-run", "disturbances")
-ROBUST_KIND = register(ControllerKind(
-    "nmpc-robust", "NMPC robust", r"nmpc-robust-(?P<horizon>-?\d+)", "nmpc-robust-<N>", _build,
-    display=lambda p, ekf: f"NMPC robust N={int(p['horizon'])}", display_pattern=r"NMPC robust N=(?P<horizon>\d+)",
-    color=lambda p: "#e7298a" if int(p["horizon"]) >= 10 else "#f4a6c9",
-    defaults={s: ("nmpc-robust-10",) for s in _ALL}, pool=True, example=lambda horizon: f"nmpc-robust-{horizon}",
-    order=25))
+ROBUST_KIND = register(
+    ControllerKind(
+        "nmpc-robust",
+        "NMPC robust",
+        r"nmpc-robust-(?P<horizon>-?\d+)",
+        "nmpc-robust-<N>",
+        _build,
+        display=lambda p, ekf: f"NMPC robust N={int(p['horizon'])}",
+        display_pattern=r"NMPC robust N=(?P<horizon>\d+)",
+        color=lambda p: "#e7298a" if int(p["horizon"]) >= 10 else "#f4a6c9",
+        defaults={s: ("nmpc-robust-10",) for s in _ALL},
+        pool=True,
+        example=lambda horizon: f"nmpc-robust-{horizon}",
+        order=25,
+    )
+)

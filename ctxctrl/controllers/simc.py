@@ -18,6 +18,7 @@ What a control engineer commissioning one loop by a standard rule does:
 
 :func:`simc_tuning` returns every fit and the chosen loop; the controller is a :class:`~ctxctrl.controllers.pid.PID`.
 """
+
 from __future__ import annotations
 
 import functools
@@ -32,7 +33,7 @@ from .pid import PID, _channel_pid
 
 __all__ = ["FOPDT", "SIMCTuning", "step_test", "fit_fopdt", "simc_pi", "simc_tuning", "simc_controller"]
 
-STEP_SHARE = 0.1        #: step size of the test, as a share of the input's scale
+STEP_SHARE = 0.1  #: step size of the test, as a share of the input's scale
 MAX_TEST_SAMPLES = 4000  #: longest step test [samples]
 
 
@@ -40,12 +41,12 @@ MAX_TEST_SAMPLES = 4000  #: longest step test [samples]
 class FOPDT:
     """A first-order-plus-dead-time fit of one input's step response."""
 
-    input: str           #: the input stepped
-    gain: float          #: K [output unit per input unit]
+    input: str  #: the input stepped
+    gain: float  #: K [output unit per input unit]
     time_constant: float  #: τ [s]
-    dead_time: float     #: θ [s]
-    step: float          #: the size of the test step [input unit]
-    settled: bool        #: whether the response had settled by the end of the test
+    dead_time: float  #: θ [s]
+    step: float  #: the size of the test step [input unit]
+    settled: bool  #: whether the response had settled by the end of the test
 
     def scaled_gain(self, plant) -> float:
         """``|K| × scale``: output change per typical move of the input."""
@@ -56,11 +57,11 @@ class FOPDT:
 class SIMCTuning:
     """What :func:`simc_tuning` found: every input's fit, the chosen one and its PI gains."""
 
-    fits: tuple          #: FOPDT per input, in the class's input order
-    channel: int         #: the input the PI drives (the others held)
-    kp: float            #: Kc [input unit per output unit]
-    ki: float            #: Kc / τI [input unit per output unit and second]
-    tau_c: float         #: the closed-loop time constant chosen [s]
+    fits: tuple  #: FOPDT per input, in the class's input order
+    channel: int  #: the input the PI drives (the others held)
+    kp: float  #: Kc [input unit per output unit]
+    ki: float  #: Kc / τI [input unit per output unit and second]
+    tau_c: float  #: the closed-loop time constant chosen [s]
     plant: object = None  #: the class
 
 
@@ -93,7 +94,7 @@ def step_test(plant, channel: int, samples: int | None = None) -> tuple[np.ndarr
 
 def _settled(y: np.ndarray) -> bool:
     total = abs(y[-1] - y[0])
-    tail = y[-max(2, len(y) // 10):]
+    tail = y[-max(2, len(y) // 10) :]
     return total > 0 and float(np.ptp(tail)) < 1e-3 * total
 
 
@@ -114,8 +115,14 @@ def fit_fopdt(t, y, step: float, input_name: str = "u") -> FOPDT:
     frac = (y - y[0]) / change
     t28, t63 = _crossing(t, frac, 0.283), _crossing(t, frac, 0.632)
     tau = max(1.5 * (t63 - t28), 1e-9)
-    return FOPDT(input=input_name, gain=float(change / step), time_constant=float(tau),
-                 dead_time=float(max(0.0, t63 - tau)), step=float(step), settled=bool(_settled(y)))
+    return FOPDT(
+        input=input_name,
+        gain=float(change / step),
+        time_constant=float(tau),
+        dead_time=float(max(0.0, t63 - tau)),
+        step=float(step),
+        settled=bool(_settled(y)),
+    )
 
 
 def simc_pi(fit: FOPDT, ts: float, tau_c: float | None = None) -> tuple[float, float, float]:
@@ -148,7 +155,18 @@ def simc_controller(plant=None, name: str = "PI SIMC") -> PID:
 
 
 _ALL = ("paper", "paper-sd", "noise-free", "robustness", "noise-sweep", "long-run", "disturbances")
-SIMC_KIND = register(ControllerKind(
-    "pi-simc", "PI SIMC", "pi-simc", "pi-simc", lambda name, *, plant, **_: simc_controller(plant),
-    display=lambda p, ekf: "PI SIMC", display_pattern="PI SIMC", color=lambda p: "#006d2c",
-    defaults={s: ("pi-simc",) for s in _ALL}, example=lambda horizon: "pi-simc", order=11))
+SIMC_KIND = register(
+    ControllerKind(
+        "pi-simc",
+        "PI SIMC",
+        "pi-simc",
+        "pi-simc",
+        lambda name, *, plant, **_: simc_controller(plant),
+        display=lambda p, ekf: "PI SIMC",
+        display_pattern="PI SIMC",
+        color=lambda p: "#006d2c",
+        defaults={s: ("pi-simc",) for s in _ALL},
+        example=lambda horizon: "pi-simc",
+        order=11,
+    )
+)

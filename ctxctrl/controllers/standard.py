@@ -7,6 +7,7 @@ controller sees) or ``-of`` (offset-free MPC: the EKF also estimates an integrat
 Each kind has its colour, each NMPC state estimator its own variant of it (two NMPCs in one chart never share a
 colour); horizons of 10 and more get the dark shade, shorter ones the light.
 """
+
 from __future__ import annotations
 
 from ..names import NMPC_DISPLAY_SUFFIXES, NMPC_ESTIMATORS, nmpc_display_name
@@ -29,17 +30,37 @@ def _build_contextual(name, *, plant, contextual_path=None, **_):
     return ctrl
 
 
-CONTEXTUAL = register(ControllerKind(
-    "contextual", "contextual", "contextual", "contextual", _build_contextual,
-    display=lambda p, ekf: "contextual", display_pattern="contextual", color=lambda p: "#1f77b4",
-    defaults={s: ("contextual",) for s in _SECTIONS},
-    example=lambda horizon: "contextual", order=0))
+CONTEXTUAL = register(
+    ControllerKind(
+        "contextual",
+        "contextual",
+        "contextual",
+        "contextual",
+        _build_contextual,
+        display=lambda p, ekf: "contextual",
+        display_pattern="contextual",
+        color=lambda p: "#1f77b4",
+        defaults={s: ("contextual",) for s in _SECTIONS},
+        example=lambda horizon: "contextual",
+        order=0,
+    )
+)
 
-PID_KIND = register(ControllerKind(
-    "pid", "PID", "pid", "pid", lambda name, *, plant, **_: PID.nominal_tuned(name="PID", plant=plant),
-    display=lambda p, ekf: "PID", display_pattern="PID", color=lambda p: "#2ca02c",
-    defaults={s: ("pid",) for s in _SECTIONS},
-    example=lambda horizon: "pid", order=10))
+PID_KIND = register(
+    ControllerKind(
+        "pid",
+        "PID",
+        "pid",
+        "pid",
+        lambda name, *, plant, **_: PID.nominal_tuned(name="PID", plant=plant),
+        display=lambda p, ekf: "PID",
+        display_pattern="PID",
+        color=lambda p: "#2ca02c",
+        defaults={s: ("pid",) for s in _SECTIONS},
+        example=lambda horizon: "pid",
+        order=10,
+    )
+)
 
 
 def _estimate(params) -> str | None:
@@ -50,6 +71,7 @@ def _estimate(params) -> str | None:
 def _nmpc_kind(which: str, colors: dict, defaults: dict, order: int, oracle: bool) -> ControllerKind:
     """An NMPC kind: ``oracle`` (the true constants) or identified constants; either is an oracle when it
     takes the true state (no estimator suffix)."""
+
     def build(name, *, plant, identified=None, noise=None, contextual_path=None, **options):
         params = spec.match(name)
         estimate = _estimate(params)
@@ -68,26 +90,52 @@ def _nmpc_kind(which: str, colors: dict, defaults: dict, order: int, oracle: boo
         return shades[0] if int(params["horizon"]) >= 10 else shades[1]
 
     spec = ControllerKind(
-        f"nmpc-{which}", f"NMPC {which}", rf"nmpc-{which}-(?P<horizon>-?\d+){_SUFFIX}",
-        f"nmpc-{which}-<N>[-ekf|-of]", build, display=display,
-        display_pattern=rf"NMPC {which} N=(?P<horizon>\d+){_DISPLAY_SUFFIX}", color=color, defaults=defaults,
-        pool=True, oracle=True if oracle else (lambda params: (_estimate(params) or "true") == "true"),
-        needs_identified=not oracle, example=lambda horizon: f"nmpc-{which}-{horizon}",
-        state_estimate=_estimate, order=order)
+        f"nmpc-{which}",
+        f"NMPC {which}",
+        rf"nmpc-{which}-(?P<horizon>-?\d+){_SUFFIX}",
+        f"nmpc-{which}-<N>[-ekf|-of]",
+        build,
+        display=display,
+        display_pattern=rf"NMPC {which} N=(?P<horizon>\d+){_DISPLAY_SUFFIX}",
+        color=color,
+        defaults=defaults,
+        pool=True,
+        oracle=True if oracle else (lambda params: (_estimate(params) or "true") == "true"),
+        needs_identified=not oracle,
+        example=lambda horizon: f"nmpc-{which}-{horizon}",
+        state_estimate=_estimate,
+        order=order,
+    )
     return register(spec)
 
 
 NMPC_ORACLE = _nmpc_kind(
-    "oracle", {"true": ("#d62728", "#ff9896"), "ekf": ("#a50f15", "#fc9272"), "offset-free": ("#e6550d", "#fdae6b")},
-    {"paper": ("nmpc-oracle-5", "nmpc-oracle-10", "nmpc-oracle-10-ekf"),
-     "paper-sd": ("nmpc-oracle-5", "nmpc-oracle-10", "nmpc-oracle-10-ekf"),
-     "noise-free": ("nmpc-oracle-5", "nmpc-oracle-10"), "robustness": ("nmpc-oracle-5", "nmpc-oracle-10"),
-     "noise-sweep": ("nmpc-oracle-10", "nmpc-oracle-10-ekf"), "long-run": ("nmpc-oracle-10",),
-     "disturbances": ("nmpc-oracle-10", "nmpc-oracle-10-of")}, order=20, oracle=True)
+    "oracle",
+    {"true": ("#d62728", "#ff9896"), "ekf": ("#a50f15", "#fc9272"), "offset-free": ("#e6550d", "#fdae6b")},
+    {
+        "paper": ("nmpc-oracle-5", "nmpc-oracle-10", "nmpc-oracle-10-ekf"),
+        "paper-sd": ("nmpc-oracle-5", "nmpc-oracle-10", "nmpc-oracle-10-ekf"),
+        "noise-free": ("nmpc-oracle-5", "nmpc-oracle-10"),
+        "robustness": ("nmpc-oracle-5", "nmpc-oracle-10"),
+        "noise-sweep": ("nmpc-oracle-10", "nmpc-oracle-10-ekf"),
+        "long-run": ("nmpc-oracle-10",),
+        "disturbances": ("nmpc-oracle-10", "nmpc-oracle-10-of"),
+    },
+    order=20,
+    oracle=True,
+)
 NMPC_ID = _nmpc_kind(
-    "id", {"true": ("#9467bd", "#c5b0d5"), "ekf": ("#54278f", "#bcbddc"), "offset-free": ("#8c6d31", "#e7cb94")},
-    {"paper": ("nmpc-id-5", "nmpc-id-10", "nmpc-id-10-ekf"), "paper-sd": ("nmpc-id-5", "nmpc-id-10", "nmpc-id-10-ekf"),
-     "noise-free": ("nmpc-id-5", "nmpc-id-10"),
-     "robustness": ("nmpc-id-5", "nmpc-id-10"), "noise-sweep": ("nmpc-id-10-ekf", "nmpc-id-10-of"),
-     "long-run": ("nmpc-id-10", "nmpc-id-10-of"), "disturbances": ("nmpc-id-10", "nmpc-id-10-of")},
-    order=30, oracle=False)
+    "id",
+    {"true": ("#9467bd", "#c5b0d5"), "ekf": ("#54278f", "#bcbddc"), "offset-free": ("#8c6d31", "#e7cb94")},
+    {
+        "paper": ("nmpc-id-5", "nmpc-id-10", "nmpc-id-10-ekf"),
+        "paper-sd": ("nmpc-id-5", "nmpc-id-10", "nmpc-id-10-ekf"),
+        "noise-free": ("nmpc-id-5", "nmpc-id-10"),
+        "robustness": ("nmpc-id-5", "nmpc-id-10"),
+        "noise-sweep": ("nmpc-id-10-ekf", "nmpc-id-10-of"),
+        "long-run": ("nmpc-id-10", "nmpc-id-10-of"),
+        "disturbances": ("nmpc-id-10", "nmpc-id-10-of"),
+    },
+    order=30,
+    oracle=False,
+)

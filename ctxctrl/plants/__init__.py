@@ -11,14 +11,41 @@ Examples
 >>> "cstr" in plants.names()
 True
 """
+
 from __future__ import annotations
 
-from .base import (MAX_PERTURBATION, Constant, ControllerDefaults, InitialConditions, Noise, PlantBatch, PlantClass,
-                   Signal, rk4)
+from .base import (
+    MAX_PERTURBATION,
+    Constant,
+    ControllerDefaults,
+    InitialConditions,
+    Noise,
+    PlantBatch,
+    PlantClass,
+    Signal,
+    rk4,
+)
 
-__all__ = ["PlantClass", "Signal", "Constant", "Noise", "ControllerDefaults", "PlantBatch", "InitialConditions",
-           "rk4", "MAX_PERTURBATION", "register", "unregister", "get", "names", "DEFAULT", "nominal_plant", "sample_plants",
-           "initial_conditions", "sample_initial_conditions"]
+__all__ = [
+    "PlantClass",
+    "Signal",
+    "Constant",
+    "Noise",
+    "ControllerDefaults",
+    "PlantBatch",
+    "InitialConditions",
+    "rk4",
+    "MAX_PERTURBATION",
+    "register",
+    "unregister",
+    "get",
+    "names",
+    "DEFAULT",
+    "nominal_plant",
+    "sample_plants",
+    "initial_conditions",
+    "sample_initial_conditions",
+]
 
 DEFAULT = "evaporator"  #: the class every call without one uses (the paper's)
 _REGISTRY: dict[str, PlantClass] = {}
@@ -33,8 +60,9 @@ def register(plant: PlantClass, replace: bool = False) -> PlantClass:
     if not isinstance(plant, PlantClass):
         raise TypeError(f"register takes a PlantClass; got {type(plant).__name__}")
     if plant.name in _REGISTRY and _REGISTRY[plant.name] is not plant and not replace:
-        raise ValueError(f"a plant class named {plant.name!r} is already registered; pick another name or pass "
-                         "replace=True")
+        raise ValueError(
+            f"a plant class named {plant.name!r} is already registered; pick another name or pass replace=True"
+        )
     _REGISTRY[plant.name] = plant
     return plant
 
@@ -63,8 +91,10 @@ def get(plant: str | PlantClass | None = None) -> PlantClass:
     if isinstance(plant, str) and plant not in _REGISTRY and (plant.endswith(".py") or ".py:" in plant):
         return _from_file(plant)
     if not isinstance(plant, str) or plant not in _REGISTRY:
-        raise ValueError(f"unknown plant class {plant!r}; known: {', '.join(sorted(_REGISTRY))} (or a file "
-                         "my_plant.py that registers one)")
+        raise ValueError(
+            f"unknown plant class {plant!r}; known: {', '.join(sorted(_REGISTRY))} (or a file "
+            "my_plant.py that registers one)"
+        )
     return _REGISTRY[plant]
 
 
@@ -94,8 +124,10 @@ def _from_file(spec: str) -> PlantClass:
             raise ValueError(f"{path} registers {list(found) or 'no plant class'}, not {name!r}")
         return _REGISTRY[name]
     if len(found) != 1:
-        raise ValueError(f"{path} registers {list(found) or 'no plant class'}: call ctxctrl.plants.register(...) "
-                         "for one class, or name it as file.py:name")
+        raise ValueError(
+            f"{path} registers {list(found) or 'no plant class'}: call ctxctrl.plants.register(...) "
+            "for one class, or name it as file.py:name"
+        )
     return _REGISTRY[found[0]]
 
 
@@ -109,8 +141,15 @@ def nominal_plant(n: int = 1, plant: str | PlantClass | None = None) -> PlantBat
     return get(plant).nominal_plant(n)
 
 
-def sample_plants(n: int, perturbation: float | None = None, seed: int | None = None, *, only=None, levels=None,
-                  plant: str | PlantClass | None = None) -> PlantBatch:
+def sample_plants(
+    n: int,
+    perturbation: float | None = None,
+    seed: int | None = None,
+    *,
+    only=None,
+    levels=None,
+    plant: str | PlantClass | None = None,
+) -> PlantBatch:
     """``n`` random members of a class (default the evaporator); see :meth:`PlantClass.sample_plants`.
 
     Examples
@@ -127,8 +166,9 @@ def initial_conditions(n: int = 1, plant: str | PlantClass | None = None) -> Ini
     return get(plant).initial_conditions(n)
 
 
-def sample_initial_conditions(n: int, seed: int | None = None, *, plant: str | PlantClass | None = None,
-                              **ranges) -> InitialConditions:
+def sample_initial_conditions(
+    n: int, seed: int | None = None, *, plant: str | PlantClass | None = None, **ranges
+) -> InitialConditions:
     """Random consistent initial conditions of a class; see :meth:`PlantClass.sample_initial_conditions`."""
     return get(plant).sample_initial_conditions(n, seed, **ranges)
 

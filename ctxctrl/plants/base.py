@@ -12,6 +12,7 @@ row of constants per plant, the class attached); initial states and previous inp
 Times are seconds everywhere in ctxctrl. A class whose equations are written per minute says so with
 ``equation_time_unit_s = 60``; the integrator converts.
 """
+
 from __future__ import annotations
 
 import functools
@@ -24,8 +25,17 @@ import torch
 from ..reference_model import ReferenceModel
 from ..settings import check_int, check_number
 
-__all__ = ["Signal", "Constant", "Noise", "ControllerDefaults", "PlantClass", "PlantBatch", "InitialConditions",
-           "rk4", "MAX_PERTURBATION"]
+__all__ = [
+    "Signal",
+    "Constant",
+    "Noise",
+    "ControllerDefaults",
+    "PlantClass",
+    "PlantBatch",
+    "InitialConditions",
+    "rk4",
+    "MAX_PERTURBATION",
+]
 
 MAX_REDRAWS = 50  #: batches a sampler draws before it gives up finding enough admissible plants
 MAX_PERTURBATION = 0.5  #: largest relative perturbation a sampler accepts (beyond it constants may change sign)
@@ -41,11 +51,11 @@ class Signal:
     of a change of the signal (same unit): the NMPC scales its decision variables by it.
     """
 
-    name: str    #: identifier (columns, CasADi symbols, OPC UA tags)
-    unit: str    #: physical unit, e.g. "%" or "kPa"
-    low: float   #: physical lower bound
+    name: str  #: identifier (columns, CasADi symbols, OPC UA tags)
+    unit: str  #: physical unit, e.g. "%" or "kPa"
+    low: float  #: physical lower bound
     high: float  #: physical upper bound
-    label: str   #: what it is, e.g. "product composition"
+    label: str  #: what it is, e.g. "product composition"
     scale: float = 1.0  #: typical size of a change [unit]
 
     def __post_init__(self):
@@ -68,10 +78,10 @@ class Signal:
 class Constant:
     """One constant of a plant class's model."""
 
-    name: str      #: identifier (tables, CSVs, CasADi symbols, disturbance rows)
+    name: str  #: identifier (tables, CSVs, CasADi symbols, disturbance rows)
     nominal: float  #: value of the nominal plant (nonzero: members are ``nominal * (1 + δ)``)
-    unit: str      #: physical unit
-    meaning: str   #: what it stands for
+    unit: str  #: physical unit
+    meaning: str  #: what it stands for
     perturbation: float | None = None  #: its own default half-width δ (a fraction); None: the class's level
 
     def __post_init__(self):
@@ -79,8 +89,9 @@ class Constant:
         if self.nominal == 0:
             raise ValueError(f"constant {self.name}: nominal must be nonzero (members are nominal * (1 + δ))")
         if self.perturbation is not None:
-            check_number(_FRACTION.format(f"constant {self.name}: perturbation"), self.perturbation, 0,
-                         MAX_PERTURBATION)
+            check_number(
+                _FRACTION.format(f"constant {self.name}: perturbation"), self.perturbation, 0, MAX_PERTURBATION
+            )
 
 
 @dataclass(frozen=True)
@@ -134,11 +145,11 @@ class ControllerDefaults:
     for the integral, times seconds for the derivative).
     """
 
-    e_scale: float           #: tracking error [output unit] that maps to 1.0 in the token
-    u_scale: tuple           #: input change [input units] per unit of the PID layer's output
-    kp_init: tuple           #: the contextual controller's initial proportional gain per input (normalised)
-    ki_init: tuple           #: its initial integral gain per input and sample (normalised)
-    pid_gains: tuple         #: the class's nominal-tuned PID, ``(kp, ki, kd)`` per input (zeros: input held)
+    e_scale: float  #: tracking error [output unit] that maps to 1.0 in the token
+    u_scale: tuple  #: input change [input units] per unit of the PID layer's output
+    kp_init: tuple  #: the contextual controller's initial proportional gain per input (normalised)
+    ki_init: tuple  #: its initial integral gain per input and sample (normalised)
+    pid_gains: tuple  #: the class's nominal-tuned PID, ``(kp, ki, kd)`` per input (zeros: input held)
     kd_init: tuple | None = None  #: the contextual controller's initial derivative gain per input (None: zeros)
 
 
@@ -215,14 +226,33 @@ class PlantClass:
         Where the class comes from and the choices made (shown by ``ctxctrl plants``).
     """
 
-    def __init__(self, name: str, title: str, *, states: Sequence[Signal], inputs: Sequence[Signal], output: str,
-                 constants: Sequence[Constant], derivatives: Callable, ts: float, x0: Sequence[float],
-                 setpoint_range: tuple, hold_range: tuple, reference_model: ReferenceModel,
-                 controller: ControllerDefaults, perturbation: float, noise: Noise,
-                 disturbances: Mapping[str, float] | None = None, operating_point: Callable | None = None,
-                 free_states: Mapping[str, tuple] | None = None, excitation: Sequence[tuple] | None = None,
-                 admissible: Callable | None = None, equation_time_unit_s: float = 1.0,
-                 published: Mapping[str, float] | None = None, notes: str = ""):
+    def __init__(
+        self,
+        name: str,
+        title: str,
+        *,
+        states: Sequence[Signal],
+        inputs: Sequence[Signal],
+        output: str,
+        constants: Sequence[Constant],
+        derivatives: Callable,
+        ts: float,
+        x0: Sequence[float],
+        setpoint_range: tuple,
+        hold_range: tuple,
+        reference_model: ReferenceModel,
+        controller: ControllerDefaults,
+        perturbation: float,
+        noise: Noise,
+        disturbances: Mapping[str, float] | None = None,
+        operating_point: Callable | None = None,
+        free_states: Mapping[str, tuple] | None = None,
+        excitation: Sequence[tuple] | None = None,
+        admissible: Callable | None = None,
+        equation_time_unit_s: float = 1.0,
+        published: Mapping[str, float] | None = None,
+        notes: str = "",
+    ):
         if not (isinstance(name, str) and name.isidentifier() and name == name.lower()):
             raise ValueError(f"a plant class name must be a lowercase identifier, e.g. 'cstr'; got {name!r}")
         self.name, self.title, self.notes = name, title, notes
@@ -243,8 +273,9 @@ class PlantClass:
         self.output = self.states[self.output_index]
         self.derivatives = derivatives
         self.ts = check_number(f"plant class {name}: ts [s]", ts, 0, low_open=True)
-        self.equation_time_unit_s = check_number(f"plant class {name}: equation_time_unit_s", equation_time_unit_s,
-                                                 0, low_open=True)
+        self.equation_time_unit_s = check_number(
+            f"plant class {name}: equation_time_unit_s", equation_time_unit_s, 0, low_open=True
+        )
         self.nominal = np.array([c.nominal for c in self.constants], dtype=float)
         self.nominal.setflags(write=False)
         self.state_low = np.array([s.low for s in self.states])
@@ -253,18 +284,24 @@ class PlantClass:
         self.input_high = np.array([s.high for s in self.inputs])
         for a in (self.state_low, self.state_high, self.input_low, self.input_high):
             a.setflags(write=False)
-        self.perturbation = check_number(_FRACTION.format(f"plant class {name}: perturbation"), perturbation, 0,
-                                         MAX_PERTURBATION)
-        self.perturbation_levels = np.array([self.perturbation if c.perturbation is None else c.perturbation
-                                             for c in self.constants])
+        self.perturbation = check_number(
+            _FRACTION.format(f"plant class {name}: perturbation"), perturbation, 0, MAX_PERTURBATION
+        )
+        self.perturbation_levels = np.array(
+            [self.perturbation if c.perturbation is None else c.perturbation for c in self.constants]
+        )
         self.perturbation_levels.setflags(write=False)
         lo, hi = (float(v) for v in setpoint_range)
         if not (self.output.low <= lo <= hi <= self.output.high):
-            raise ValueError(f"plant class {name}: setpoint_range {setpoint_range} must lie inside the output's "
-                             f"range [{self.output.low}, {self.output.high}] {self.output.unit}")
+            raise ValueError(
+                f"plant class {name}: setpoint_range {setpoint_range} must lie inside the output's "
+                f"range [{self.output.low}, {self.output.high}] {self.output.unit}"
+            )
         self.setpoint_range = (lo, hi)
-        self.hold_range = (check_int(f"plant class {name}: hold_range[0]", hold_range[0]),
-                           check_int(f"plant class {name}: hold_range[1]", hold_range[1], hold_range[0]))
+        self.hold_range = (
+            check_int(f"plant class {name}: hold_range[0]", hold_range[0]),
+            check_int(f"plant class {name}: hold_range[1]", hold_range[1], hold_range[0]),
+        )
         self.reference_model = reference_model
         self.noise = noise
         self.controller = controller
@@ -278,7 +315,7 @@ class PlantClass:
         for k, v in disturbances.items():
             check_number(f"plant class {name}: largest relative step of disturbance {k}", v, 0, 0.9, low_open=True)
         self.disturbances = tuple(disturbances)  #: names of the disturbance constants
-        self.disturbance_sizes = disturbances    #: name -> largest relative step
+        self.disturbance_sizes = disturbances  #: name -> largest relative step
         self.free_states = dict(free_states or {})
         unknown = sorted(set(self.free_states) - set(self.state_names) | ({output} & set(self.free_states)))
         if unknown:
@@ -293,8 +330,11 @@ class PlantClass:
             raise ValueError(f"plant class {name}: x0 needs one value per state {self.state_names}")
         self.x0 = x0
         self.x0.setflags(write=False)
-        self.u0 = self.operating_point(self.nominal_plant(), float(x0[self.output_index]),
-                                       **{k: float(x0[self.state_names.index(k)]) for k in self.free_states})[1][0]
+        self.u0 = self.operating_point(
+            self.nominal_plant(),
+            float(x0[self.output_index]),
+            **{k: float(x0[self.state_names.index(k)]) for k in self.free_states},
+        )[1][0]
         self.u0.setflags(write=False)
         if not (np.all(self.u0 >= self.input_low) and np.all(self.u0 <= self.input_high)):
             raise ValueError(f"plant class {name}: the input {self.u0} holding x0 lies outside the inputs' range")
@@ -323,14 +363,20 @@ class PlantClass:
 
     def signal_layout(self) -> dict:
         """Plain description of the signals (stored in checkpoints, shown by ``ctxctrl plants``)."""
-        return {"plant": self.name, "states": list(self.state_names), "inputs": list(self.input_names),
-                "output": self.output.name, "units": {s.name: s.unit for s in self.states + self.inputs}}
+        return {
+            "plant": self.name,
+            "states": list(self.state_names),
+            "inputs": list(self.input_names),
+            "output": self.output.name,
+            "units": {s.name: s.unit for s in self.states + self.inputs},
+        }
 
     # ---- the equations, for torch and CasADi
     def columns(self, theta) -> dict:
         """``{constant name: theta[..., i]}`` for tensors, arrays and CasADi vectors."""
-        return {name: theta[..., i] if not _is_casadi(theta) else theta[i]
-                for i, name in enumerate(self.constant_names)}
+        return {
+            name: theta[..., i] if not _is_casadi(theta) else theta[i] for i, name in enumerate(self.constant_names)
+        }
 
     def torch_step(self, x: torch.Tensor, u: torch.Tensor, theta: torch.Tensor, substeps: int = 1) -> torch.Tensor:
         """One sample of a batch of plants: ``x (B, n_x), u (B, n_u), theta (B, n_c) -> x_next (B, n_x)``.
@@ -352,16 +398,22 @@ class PlantClass:
         x, u = ca.SX.sym("x", self.n_states), ca.SX.sym("u", self.n_inputs)
         theta = ca.SX.sym("theta", self.n_constants)
         th = {name: theta[i] for i, name in enumerate(self.constant_names)}
-        out = rk4(lambda s: self.derivatives(s, tuple(u[j] for j in range(self.n_inputs)), th),
-                  tuple(x[i] for i in range(self.n_states)), self.ts / self.equation_time_unit_s, substeps)
+        out = rk4(
+            lambda s: self.derivatives(s, tuple(u[j] for j in range(self.n_inputs)), th),
+            tuple(x[i] for i in range(self.n_states)),
+            self.ts / self.equation_time_unit_s,
+            substeps,
+        )
         return ca.Function(f"{self.name}_step", [x, u, theta], [ca.vertcat(*out)], ["x", "u", "theta"], ["x_next"])
 
     def saturate(self, u):
         """Inputs ``u (..., n_u)`` clipped to the actuators' range (numpy or torch, differentiable inside it)."""
         if isinstance(u, torch.Tensor):
             if torch.compiler.is_compiling():  # traced once: constants of the graph
-                return u.clip(torch.tensor(self.input_low, dtype=u.dtype, device=u.device),
-                              torch.tensor(self.input_high, dtype=u.dtype, device=u.device))
+                return u.clip(
+                    torch.tensor(self.input_low, dtype=u.dtype, device=u.device),
+                    torch.tensor(self.input_high, dtype=u.dtype, device=u.device),
+                )
             return u.clip(*self._input_range(u.dtype, u.device))
         return np.clip(u, self.input_low, self.input_high)
 
@@ -370,8 +422,10 @@ class PlantClass:
         """The input range as tensors, made once per dtype and device (at batch 1 building them would cost as
         much as clipping); normal tensors even when first asked for inside ``torch.inference_mode``."""
         with torch.inference_mode(False):
-            return (torch.tensor(self.input_low, dtype=dtype, device=device),
-                    torch.tensor(self.input_high, dtype=dtype, device=device))
+            return (
+                torch.tensor(self.input_low, dtype=dtype, device=device),
+                torch.tensor(self.input_high, dtype=dtype, device=device),
+            )
 
     def physical_ok(self, x: torch.Tensor) -> torch.Tensor:
         """(B,) True where the state ``x (B, n_x)`` is finite and inside ``(low, high]`` of every state."""
@@ -384,8 +438,14 @@ class PlantClass:
         """``n`` copies of the nominal plant."""
         return PlantBatch(np.tile(self.nominal, (check_int("n (number of plants)", n), 1)), self)
 
-    def sample_plants(self, n: int, perturbation: float | None = None, seed: int | None = None,
-                      only: Sequence[str] | None = None, levels: Mapping[str, float] | None = None) -> "PlantBatch":
+    def sample_plants(
+        self,
+        n: int,
+        perturbation: float | None = None,
+        seed: int | None = None,
+        only: Sequence[str] | None = None,
+        levels: Mapping[str, float] | None = None,
+    ) -> "PlantBatch":
         """Draw ``n`` plants of the class: each constant ``nominal * (1 + U[-p, p])``, independently.
 
         Parameters
@@ -407,15 +467,19 @@ class PlantClass:
         if perturbation is None:
             half = self.perturbation_levels.copy()
         else:
-            half = np.full(self.n_constants, check_number(_FRACTION.format("perturbation"), perturbation, 0,
-                                                          MAX_PERTURBATION))
+            half = np.full(
+                self.n_constants, check_number(_FRACTION.format("perturbation"), perturbation, 0, MAX_PERTURBATION)
+            )
         for name, level in (levels or {}).items():
             self.constant(name)
-            half[self.constant_names.index(name)] = check_number(_FRACTION.format(f"level of {name}"), level, 0,
-                                                                 MAX_PERTURBATION)
+            half[self.constant_names.index(name)] = check_number(
+                _FRACTION.format(f"level of {name}"), level, 0, MAX_PERTURBATION
+            )
         if isinstance(only, str):
-            raise ValueError(f"only must be a list of constant names, e.g. [{only!r}]; got the string {only!r}; "
-                             f"allowed names: {', '.join(self.constant_names)}")
+            raise ValueError(
+                f"only must be a list of constant names, e.g. [{only!r}]; got the string {only!r}; "
+                f"allowed names: {', '.join(self.constant_names)}"
+            )
         if only is not None:
             for name in only:
                 self.constant(name)
@@ -435,9 +499,11 @@ class PlantClass:
             kept = np.vstack([kept, drawn.theta[np.asarray(self.admissible(drawn), dtype=bool)]])
             if len(kept) >= n:
                 return PlantBatch(kept[:n], self)
-        raise ValueError(f"{self.name}: fewer than {n} of {MAX_REDRAWS * n} drawn plants are admissible (controllable "
-                         "over the set-point range inside the inputs' bounds) at these perturbation levels; use "
-                         "smaller levels")
+        raise ValueError(
+            f"{self.name}: fewer than {n} of {MAX_REDRAWS * n} drawn plants are admissible (controllable "
+            "over the set-point range inside the inputs' bounds) at these perturbation levels; use "
+            "smaller levels"
+        )
 
     # ---- rest points and initial conditions
     def operating_point(self, plants: "PlantBatch", y, **free) -> tuple[np.ndarray, np.ndarray]:
@@ -449,12 +515,16 @@ class PlantClass:
         """
         unknown = sorted(set(free) - set(self.free_states))
         if unknown:
-            raise ValueError(f"{self.name}: {unknown} are not free states of a rest point; allowed: "
-                             f"{sorted(self.free_states) or 'none'}")
+            raise ValueError(
+                f"{self.name}: {unknown} are not free states of a rest point; allowed: "
+                f"{sorted(self.free_states) or 'none'}"
+            )
         theta = plants.theta if isinstance(plants, PlantBatch) else np.atleast_2d(plants)
         b = theta.shape[0]
-        values = {k: np.broadcast_to(np.asarray(free.get(k, self.x0[self.state_names.index(k)]), float), (b,))
-                  for k in self.free_states}
+        values = {
+            k: np.broadcast_to(np.asarray(free.get(k, self.x0[self.state_names.index(k)]), float), (b,))
+            for k in self.free_states
+        }
         y = np.broadcast_to(np.asarray(y, dtype=float), (b,))
         if self._operating_point is not None:
             th = {name: theta[:, i] for i, name in enumerate(self.constant_names)}
@@ -470,8 +540,9 @@ class PlantClass:
         check_int("n", n)
         return InitialConditions(np.tile(self.x0, (n, 1)), np.tile(self.u0, (n, 1)), self)
 
-    def sample_initial_conditions(self, n: int, seed: int | None = None, output_range=None,
-                                  **free_ranges) -> "InitialConditions":
+    def sample_initial_conditions(
+        self, n: int, seed: int | None = None, output_range=None, **free_ranges
+    ) -> "InitialConditions":
         """Random *consistent* initial conditions (curriculum stage 4): rest points of the nominal plant.
 
         The output is drawn uniformly in ``output_range`` (default the set-point range), each free state in
@@ -483,7 +554,9 @@ class PlantClass:
         ranges = {self.output.name: tuple(output_range or self.setpoint_range)}
         for k, rng_ in {**self.free_states, **free_ranges}.items():
             if k not in self.free_states:
-                raise ValueError(f"{self.name}: {k!r} is not a free state; allowed: {sorted(self.free_states) or 'none'}")
+                raise ValueError(
+                    f"{self.name}: {k!r} is not a free state; allowed: {sorted(self.free_states) or 'none'}"
+                )
             ranges[k] = tuple(rng_)
         for k, (lo, hi) in ranges.items():
             if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
@@ -498,13 +571,18 @@ class PlantClass:
                     x, u = self.operating_point(nominal, draw.pop(self.output.name), **draw)
                 except ValueError:
                     continue
-            ok = np.all((u > self.input_low) & (u < self.input_high), axis=1) & np.all(np.isfinite(x), axis=1) \
+            ok = (
+                np.all((u > self.input_low) & (u < self.input_high), axis=1)
+                & np.all(np.isfinite(x), axis=1)
                 & np.all((x > self.state_low) & (x <= self.state_high), axis=1)
+            )
             x_all, u_all = np.vstack([x_all, x[ok]]), np.vstack([u_all, u[ok]])
             if len(x_all) >= n:
                 return InitialConditions(x_all[:n], u_all[:n], self)
-        raise ValueError(f"{self.name}: no consistent initial condition in {ranges} has its holding input inside "
-                         "the actuators' range")
+        raise ValueError(
+            f"{self.name}: no consistent initial condition in {ranges} has its holding input inside "
+            "the actuators' range"
+        )
 
     # ---- references
     def check_reference(self, r, name: str = "reference") -> np.ndarray:
@@ -513,7 +591,9 @@ class PlantClass:
         out = self.output
         raw = np.asarray(r)
         if raw.dtype.kind not in "iuf":  # bool, complex, strings, objects: not levels
-            raise ValueError(f"{name} must hold real numbers (levels of {out.name} in {out.unit}); got dtype {raw.dtype}")
+            raise ValueError(
+                f"{name} must hold real numbers (levels of {out.name} in {out.unit}); got dtype {raw.dtype}"
+            )
         arr = raw.astype(float)
         if arr.ndim == 1:
             arr = arr[None]
@@ -522,8 +602,10 @@ class PlantClass:
         if not np.all(np.isfinite(arr)):
             raise ValueError(f"{name} must be finite; it holds NaN or inf")
         if np.any(arr < out.low) or np.any(arr > out.high):
-            raise ValueError(f"{name} must lie in [{out.low:g}, {out.high:g}] {out.unit} ({out.name}); got "
-                             f"{arr.min():.4g} to {arr.max():.4g}")
+            raise ValueError(
+                f"{name} must lie in [{out.low:g}, {out.high:g}] {out.unit} ({out.name}); got "
+                f"{arr.min():.4g} to {arr.max():.4g}"
+            )
         return arr
 
     def desired_output(self, r, y0):
@@ -542,10 +624,17 @@ def _newton_rest_point(plant: PlantClass, theta: np.ndarray, y: np.ndarray, free
     unknown_x = [i for i in range(plant.n_states) if i not in fixed]
     b = theta.shape[0]
     th = {name: torch.tensor(theta[:, i], dtype=torch.float64) for i, name in enumerate(plant.constant_names)}
-    z = torch.tensor(np.hstack([np.tile(plant.x0[unknown_x], (b, 1)),
-                                np.tile(getattr(plant, "u0", (plant.input_low + plant.input_high) / 2), (b, 1))]))
-    scale = torch.tensor([plant.states[i].scale for i in unknown_x] + [s.scale for s in plant.inputs],
-                         dtype=torch.float64)
+    z = torch.tensor(
+        np.hstack(
+            [
+                np.tile(plant.x0[unknown_x], (b, 1)),
+                np.tile(getattr(plant, "u0", (plant.input_low + plant.input_high) / 2), (b, 1)),
+            ]
+        )
+    )
+    scale = torch.tensor(
+        [plant.states[i].scale for i in unknown_x] + [s.scale for s in plant.inputs], dtype=torch.float64
+    )
 
     def residual(zb):  # zb (B, n_unknown) scaled
         zz = zb * scale
@@ -569,14 +658,16 @@ def _newton_rest_point(plant: PlantClass, theta: np.ndarray, y: np.ndarray, free
         zb = zb + (torch.linalg.pinv(jac) @ -res[..., None])[..., 0]  # least norm where underdetermined
     res = residual(zb)
     if not bool(torch.isfinite(res).all()) or float(res.abs().max()) > 1e-6:
-        raise ValueError(f"{plant.name}: no rest point found for output {y.min():.4g}..{y.max():.4g} "
-                         f"{plant.output.unit} (Newton's method did not converge)")
+        raise ValueError(
+            f"{plant.name}: no rest point found for output {y.min():.4g}..{y.max():.4g} "
+            f"{plant.output.unit} (Newton's method did not converge)"
+        )
     zz = (zb * scale).numpy()
     x = np.empty((b, plant.n_states))
     for i, v in fixed.items():
         x[:, i] = v
-    x[:, unknown_x] = zz[:, :len(unknown_x)]
-    return x, zz[:, len(unknown_x):]
+    x[:, unknown_x] = zz[:, : len(unknown_x)]
+    return x, zz[:, len(unknown_x) :]
 
 
 def _batched_jacobian(f, z: torch.Tensor) -> torch.Tensor:
@@ -615,12 +706,16 @@ class PlantBatch:
             theta = theta[None]
         nc = plant.n_constants
         if theta.ndim != 2 or theta.shape[1] != nc or theta.shape[0] == 0:
-            raise ValueError(f"theta must have shape (B, {nc}) with B >= 1 for the {plant.name}; got {np.shape(self.theta)}")
+            raise ValueError(
+                f"theta must have shape (B, {nc}) with B >= 1 for the {plant.name}; got {np.shape(self.theta)}"
+            )
         _check_finite("theta", theta)
         bad = np.sign(theta) != np.sign(plant.nominal)
         if np.any(bad):
-            raise ValueError(f"every constant of the {plant.name} must keep the sign of its nominal value (and be "
-                             f"nonzero); got other values in rows {sorted({int(i) for i in np.nonzero(bad)[0]})}")
+            raise ValueError(
+                f"every constant of the {plant.name} must keep the sign of its nominal value (and be "
+                f"nonzero); got other values in rows {sorted({int(i) for i in np.nonzero(bad)[0]})}"
+            )
         theta.setflags(write=False)
         object.__setattr__(self, "theta", theta)
 
@@ -655,7 +750,7 @@ class PlantBatch:
 class InitialConditions:
     """Initial states and previous inputs of a batch of episodes of one plant class."""
 
-    x0: np.ndarray      #: (B, n_x) initial state, in the states' units
+    x0: np.ndarray  #: (B, n_x) initial state, in the states' units
     u_prev: np.ndarray  #: (B, n_u) input before the first sample, u_{-1}
     plant: PlantClass = field(default=None)  #: the class (default: the evaporator)
 
@@ -665,8 +760,10 @@ class InitialConditions:
         x0 = np.atleast_2d(np.asarray(self.x0, dtype=float))
         u_prev = np.atleast_2d(np.asarray(self.u_prev, dtype=float))
         if x0.shape[1:] != (plant.n_states,) or u_prev.shape != (x0.shape[0], plant.n_inputs):
-            raise ValueError(f"x0 and u_prev must have shapes (B, {plant.n_states}) and (B, {plant.n_inputs}) for "
-                             f"the {plant.name}; got {x0.shape} and {u_prev.shape}")
+            raise ValueError(
+                f"x0 and u_prev must have shapes (B, {plant.n_states}) and (B, {plant.n_inputs}) for "
+                f"the {plant.name}; got {x0.shape} and {u_prev.shape}"
+            )
         _check_finite("x0", x0)
         _check_finite("u_prev", u_prev)
         if np.any(x0 <= plant.state_low) or np.any(x0 > plant.state_high):

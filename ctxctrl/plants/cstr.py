@@ -24,6 +24,7 @@ Choices (docs/plants.md gives the measurements behind them):
   with Tc at least 0.25 K inside [295, 302]; about one draw in five is redrawn
   (:func:`admissible`). Held-out plants come from the same sampler.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -55,8 +56,11 @@ def derivatives(x, u, th):
     k = th["k0"] * _exp(-th["EA_over_R"] / t)
     ra = k * ca
     dca = th["q"] / th["V"] * (th["Caf"] - ca) - ra
-    dt = (th["q"] / th["V"] * (th["Ti"] - t) + (-th["deltaHr"]) * ra / (th["rho"] * th["C"])
-          + th["UA"] * (tc - t) / (th["rho"] * th["C"] * th["V"]))
+    dt = (
+        th["q"] / th["V"] * (th["Ti"] - t)
+        + (-th["deltaHr"]) * ra / (th["rho"] * th["C"])
+        + th["UA"] * (tc - t) / (th["rho"] * th["C"] * th["V"])
+    )
     return dca, dt
 
 
@@ -73,15 +77,16 @@ def operating_point(th, ca, free):
     ra = th["q"] / th["V"] * (th["Caf"] - ca)
     with np.errstate(all="ignore"):
         t = -th["EA_over_R"] / np.log(ra / ca / th["k0"])
-    tc = t - th["rho"] * th["C"] * th["V"] / th["UA"] * (th["q"] / th["V"] * (th["Ti"] - t)
-                                                         + (-th["deltaHr"]) * ra / (th["rho"] * th["C"]))
+    tc = t - th["rho"] * th["C"] * th["V"] / th["UA"] * (
+        th["q"] / th["V"] * (th["Ti"] - t) + (-th["deltaHr"]) * ra / (th["rho"] * th["C"])
+    )
     return (ca, t), (tc,)
 
 
 def _stable(th, ca, t):
     """(B,) True where the rest point ``(ca, t)`` is open-loop stable (trace < 0, determinant > 0)."""
     k = th["k0"] * np.exp(-th["EA_over_R"] / t)
-    dk = k * th["EA_over_R"] / t ** 2
+    dk = k * th["EA_over_R"] / t**2
     rc = th["rho"] * th["C"]
     j11, j12 = -th["q"] / th["V"] - k, -dk * ca
     j21 = (-th["deltaHr"]) * k / rc
@@ -106,9 +111,12 @@ _NOMINAL = {c.name: c.nominal for c in CONSTANTS}
 X0 = np.array(operating_point(_NOMINAL, 0.88, {})[0], dtype=float)  #: rest at Ca = 0.88 mol/L (mid-range)
 
 CSTR = PlantClass(
-    "cstr", "continuously stirred tank reactor of PC-Gym (Bloor et al. 2025)",
-    states=(Signal("Ca", "mol/L", 0.0, 1.5, "concentration of A", scale=0.05),
-            Signal("T", "K", 250.0, 600.0, "reactor temperature", scale=5.0)),
+    "cstr",
+    "continuously stirred tank reactor of PC-Gym (Bloor et al. 2025)",
+    states=(
+        Signal("Ca", "mol/L", 0.0, 1.5, "concentration of A", scale=0.05),
+        Signal("T", "K", 250.0, 600.0, "reactor temperature", scale=5.0),
+    ),
     inputs=(Signal("Tc", "K", 295.0, 302.0, "coolant temperature", scale=2.0),),
     output="Ca",
     constants=CONSTANTS,
@@ -129,10 +137,15 @@ CSTR = PlantClass(
         # the contextual controller starts as the tuned PID's PI part (per sample, normalised: Kp e_scale /
         # u_scale and Ki Ts e_scale / u_scale) with a derivative on its output (the error at the start): -1.0,
         # the best of 0, -0.5, -1 on 32 noise-free episodes (M-RMSE median 0.00169 mol/L; without it 0.00203)
-        e_scale=0.01, u_scale=(1.0,), kp_init=(-0.875,), ki_init=(-0.0878,), kd_init=(-1.0,),
+        e_scale=0.01,
+        u_scale=(1.0,),
+        kp_init=(-0.875,),
+        ki_init=(-0.0878,),
+        kd_init=(-1.0,),
         # compass search on the nominal plant (controllers.pid.tune_pid, 400 evaluations from (-70, -1.17, 0)):
         # mean M-RMSE 0.00089 mol/L on 32 random references (the starting PI: 0.00204)
-        pid_gains=((-87.5, -0.585, -1977.5),)),
+        pid_gains=((-87.5, -0.585, -1977.5),),
+    ),
     notes="One input: raising the coolant temperature Tc lowers Ca (negative gain). Members that cannot hold "
-          "the set-point range inside Tc's bounds are redrawn.",
+    "the set-point range inside Tc's bounds are redrawn.",
 )

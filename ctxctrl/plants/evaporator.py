@@ -6,6 +6,7 @@ constants, each perturbed uniformly by up to ±5 % (the paper's class). Three ty
 and the pressure balance ``C dP2/dt = F4 - F5``. The equations are integrated with time in seconds at
 Ts = 1 s, as the paper does (its flows are per minute: the paper's time scale, kept for its figures).
 """
+
 from __future__ import annotations
 
 from ..reference_model import ReferenceModel
@@ -74,11 +75,16 @@ def operating_point(th, x2, free):
 
 
 EVAPORATOR = PlantClass(
-    "evaporator", "evaporation process (Newell & Lee 1989), the paper's benchmark",
-    states=(Signal("X2", "%", 0.0, 100.0, "product composition", scale=10.0),
-            Signal("P2", "kPa", 0.0, 1000.0, "operating pressure", scale=50.0)),
-    inputs=(Signal("P100", "kPa", 0.0, 400.0, "steam pressure", scale=100.0),
-            Signal("F200", "kg/min", 0.0, 400.0, "cooling water flow", scale=100.0)),
+    "evaporator",
+    "evaporation process (Newell & Lee 1989), the paper's benchmark",
+    states=(
+        Signal("X2", "%", 0.0, 100.0, "product composition", scale=10.0),
+        Signal("P2", "kPa", 0.0, 1000.0, "operating pressure", scale=50.0),
+    ),
+    inputs=(
+        Signal("P100", "kPa", 0.0, 400.0, "steam pressure", scale=100.0),
+        Signal("F200", "kg/min", 0.0, 400.0, "cooling water flow", scale=100.0),
+    ),
     output="X2",
     constants=CONSTANTS,
     derivatives=derivatives,
@@ -94,16 +100,24 @@ EVAPORATOR = PlantClass(
     disturbances={"F1": 0.2, "X1": 0.2, "T1": 0.2, "T200": 0.2},  # the classic feed disturbances, ±20 %
     excitation=((150.0, 250.0), (150.0, 250.0)),  # paper footnote 3
     controller=ControllerDefaults(
-        e_scale=1.0, u_scale=(50.0, 50.0), kp_init=(0.3, 0.0), ki_init=(0.1, 0.0),
+        e_scale=1.0,
+        u_scale=(50.0, 50.0),
+        kp_init=(0.3, 0.0),
+        ki_init=(0.1, 0.0),
         # P100 paired with X2, F200 held: compass search on the nominal plant (controllers.pid.tune_pid from
         # (15, 5, 0) with steps (8, 4, 4) down to 0.05; 32 random references of 100 s): mean M-RMSE 0.1189 %
-        pid_gains=((13.75, 3.90625, 1.5625), (0.0, 0.0, 0.0))),
+        pid_gains=((13.75, 3.90625, 1.5625), (0.0, 0.0, 0.0)),
+    ),
     # the paper's identified models on fresh data [%]; the authors' notebook (20 plants, noise sd 0.1): mean (std)
     # RMSE to y_d [%] of their contextual controller, oracle and identified NMPCs (Adam over 5 samples, no bounds)
-    published={"identification fresh RMSE": 0.7479,
-               "authors contextual mean RMSE": 0.2344, "authors contextual std RMSE": 0.0369,
-               "authors oracle NMPC mean RMSE": 0.4097, "authors oracle NMPC std RMSE": 0.5288,
-               "authors identified NMPC mean RMSE": 0.5071, "authors identified NMPC std RMSE": 0.3984},
-    notes="Two inputs for one output: rest points form a family (P2 free); the PID pairs X2 with P100 "
-          "and holds F200.",
+    published={
+        "identification fresh RMSE": 0.7479,
+        "authors contextual mean RMSE": 0.2344,
+        "authors contextual std RMSE": 0.0369,
+        "authors oracle NMPC mean RMSE": 0.4097,
+        "authors oracle NMPC std RMSE": 0.5288,
+        "authors identified NMPC mean RMSE": 0.5071,
+        "authors identified NMPC std RMSE": 0.3984,
+    },
+    notes="Two inputs for one output: rest points form a family (P2 free); the PID pairs X2 with P100 and holds F200.",
 )

@@ -1,4 +1,5 @@
 """``ctxctrl plants``: the registered plant classes with their signals, constants and defaults."""
+
 from __future__ import annotations
 
 from . import get, names
@@ -11,22 +12,28 @@ def describe(plant, constants: bool = False) -> str:
     disturbances and, with ``constants``, the constants table."""
     c = get(plant)
     sig = lambda s, brackets: f"{s.name} [{s.unit}] {brackets[0]}{s.low:g}, {s.high:g}{brackets[1]} ({s.label})"  # noqa: E731
-    lines = [f"{c.name}: {c.title}",
-             "  states:  " + "; ".join(sig(s, "(]") for s in c.states),
-             "  inputs:  " + "; ".join(sig(s, "[]") for s in c.inputs),
-             f"  output:  {c.output.name} [{c.output.unit}]",
-             f"  sample time {c.ts:g} s; start x0 = {', '.join(f'{v:.6g}' for v in c.x0)} held by u0 = "
-             f"{', '.join(f'{v:.6g}' for v in c.u0)}",
-             f"  set-points {c.setpoint_range[0]:g}-{c.setpoint_range[1]:g} {c.output.unit}, held "
-             f"{c.hold_range[0]}-{c.hold_range[1]} samples; reference model x+ = {c.reference_model.a:.4f} x + "
-             f"{c.reference_model.b:.4f} r, y_d = {c.reference_model.c:.4f} x + {c.reference_model.d:.4f} r",
-             f"  perturbation: ±{c.perturbation * 100:g} % by default"
-             + ("" if len(set(c.perturbation_levels)) == 1 else
-                " (per constant: " + ", ".join(f"{k.name} ±{v * 100:g} %" for k, v in
-                                               zip(c.constants, c.perturbation_levels)) + ")")
-             + ("; inadmissible members redrawn" if c.admissible is not None else ""),
-             f"  test noise: process variance {c.noise.process_var}, measurement variance {c.noise.measurement_var}",
-             "  disturbances: " + (", ".join(f"{k} ±{v * 100:g} %" for k, v in c.disturbance_sizes.items()) or "none")]
+    lines = [
+        f"{c.name}: {c.title}",
+        "  states:  " + "; ".join(sig(s, "(]") for s in c.states),
+        "  inputs:  " + "; ".join(sig(s, "[]") for s in c.inputs),
+        f"  output:  {c.output.name} [{c.output.unit}]",
+        f"  sample time {c.ts:g} s; start x0 = {', '.join(f'{v:.6g}' for v in c.x0)} held by u0 = "
+        f"{', '.join(f'{v:.6g}' for v in c.u0)}",
+        f"  set-points {c.setpoint_range[0]:g}-{c.setpoint_range[1]:g} {c.output.unit}, held "
+        f"{c.hold_range[0]}-{c.hold_range[1]} samples; reference model x+ = {c.reference_model.a:.4f} x + "
+        f"{c.reference_model.b:.4f} r, y_d = {c.reference_model.c:.4f} x + {c.reference_model.d:.4f} r",
+        f"  perturbation: ±{c.perturbation * 100:g} % by default"
+        + (
+            ""
+            if len(set(c.perturbation_levels)) == 1
+            else " (per constant: "
+            + ", ".join(f"{k.name} ±{v * 100:g} %" for k, v in zip(c.constants, c.perturbation_levels))
+            + ")"
+        )
+        + ("; inadmissible members redrawn" if c.admissible is not None else ""),
+        f"  test noise: process variance {c.noise.process_var}, measurement variance {c.noise.measurement_var}",
+        "  disturbances: " + (", ".join(f"{k} ±{v * 100:g} %" for k, v in c.disturbance_sizes.items()) or "none"),
+    ]
     if c.notes:
         lines.append(f"  notes: {c.notes}")
     if constants:

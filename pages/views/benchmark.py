@@ -1,5 +1,6 @@
 """Benchmark: the paper's test protocol, a noise-free comparison, the robustness map and the other sections of
 ``ctxctrl evaluate``, for the sidebar's plant class; it opens on the committed evaluation."""
+
 import json
 
 import streamlit as st
@@ -9,37 +10,74 @@ from ctxctrl.dashboard import accepts, committed_evaluation, metrics_help, satur
 from ctxctrl.names import display_name
 from ctxctrl.plants import DEFAULT, MAX_PERTURBATION
 from ctxctrl.results import metric_column
-from pages import (checkpoint_input, checkpoint_path, csv_download, dash_for_missing, download_name, error,
-                   notify_when_done, out_of_range, plant, remember, results_state, seed, show_figure, solver_turn,
-                   valid_choice)
+from pages import (
+    checkpoint_input,
+    checkpoint_path,
+    csv_download,
+    dash_for_missing,
+    download_name,
+    error,
+    notify_when_done,
+    out_of_range,
+    plant,
+    remember,
+    results_state,
+    seed,
+    show_figure,
+    solver_turn,
+    valid_choice,
+)
 
 cls = plant()
 p = 100 * cls.perturbation  # the class's perturbation level [± %]
-PAPER, NOISE_FREE, ROBUSTNESS = (f"paper protocol (± {p:g} % plants, the class's noise, one shared reference)",
-                                 "noise-free comparison (a reference per plant)",
-                                 "robustness map (error vs perturbation level)")
-NOISE_SWEEP, LONG_RUN, DISTURBANCES = ("noise-level sweep (0-2 × the class's noise)",
-                                       "long run (a new step every few minutes; drift and saturation)",
-                                       f"disturbance rejection (steps in {', '.join(cls.disturbances) or 'none'})")
-SECTION_OF = {PAPER: "paper", NOISE_FREE: "noise-free", ROBUSTNESS: "robustness", NOISE_SWEEP: "noise-sweep",
-              LONG_RUN: "long-run", DISTURBANCES: "disturbances"}  # the experiment registry's sections
+PAPER, NOISE_FREE, ROBUSTNESS = (
+    f"paper protocol (± {p:g} % plants, the class's noise, one shared reference)",
+    "noise-free comparison (a reference per plant)",
+    "robustness map (error vs perturbation level)",
+)
+NOISE_SWEEP, LONG_RUN, DISTURBANCES = (
+    "noise-level sweep (0-2 × the class's noise)",
+    "long run (a new step every few minutes; drift and saturation)",
+    f"disturbance rejection (steps in {', '.join(cls.disturbances) or 'none'})",
+)
+SECTION_OF = {
+    PAPER: "paper",
+    NOISE_FREE: "noise-free",
+    ROBUSTNESS: "robustness",
+    NOISE_SWEEP: "noise-sweep",
+    LONG_RUN: "long-run",
+    DISTURBANCES: "disturbances",
+}  # the experiment registry's sections
 EXPERIMENTS = [label for label, s in SECTION_OF.items() if experiments.get(s).applies(cls)]
 FUNCTIONS = {label: experiments.get(s).function for label, s in SECTION_OF.items()}
 OFFERED = list(dict.fromkeys(n for s in evaluate.SECTIONS for n in evaluate.SECTION_CONTROLLERS[s]))
-LEVELS = sorted({int(v) if float(v).is_integer() else v  # [± %], multiples of the class's level
-                 for v in (round(m * p, 3) for m in (0, 0.5, 1, 2, 3, 4, 5, 6, 8, 10)) if v <= 100 * MAX_PERTURBATION})
+LEVELS = sorted(
+    {
+        int(v) if float(v).is_integer() else v  # [± %], multiples of the class's level
+        for v in (round(m * p, 3) for m in (0, 0.5, 1, 2, 3, 4, 5, 6, 8, 10))
+        if v <= 100 * MAX_PERTURBATION
+    }
+)
 ts = cls.ts
 ss = st.session_state
 
 st.title("Benchmark")
-st.markdown(f"The paper's test (Sec. 5.3) on the {cls.name}: fresh plants of the ± {p:g} % class, process and "
-            "measurement noise, one random step reference; or the same without noise, or across wider plant "
-            "classes. NMPC runs one solve per plant and sample, so large runs take minutes.")
+st.markdown(
+    f"The paper's test (Sec. 5.3) on the {cls.name}: fresh plants of the ± {p:g} % class, process and "
+    "measurement noise, one random step reference; or the same without noise, or across wider plant "
+    "classes. NMPC runs one solve per plant and sample, so large runs take minutes."
+)
 if not checkpoint_path():
     st.caption(f"No contextual controller of the {cls.name} is selected (sidebar): the PID and the NMPCs run.")
-remember(bench_experiment=PAPER, bench_controllers=["contextual", "pid"] if checkpoint_path() else ["pid"],
-         bench_n=8, bench_levels=[v for v in LEVELS if v in (0, p, 2 * p, 4 * p)], bench_metric="ε",
-         bench_long_s=int(3600 * ts), bench_dist_s=int(600 * ts))
+remember(
+    bench_experiment=PAPER,
+    bench_controllers=["contextual", "pid"] if checkpoint_path() else ["pid"],
+    bench_n=8,
+    bench_levels=[v for v in LEVELS if v in (0, p, 2 * p, 4 * p)],
+    bench_metric="ε",
+    bench_long_s=int(3600 * ts),
+    bench_dist_s=int(600 * ts),
+)
 valid_choice("bench_experiment", EXPERIMENTS)
 valid_choice("bench_controllers", [c for c in OFFERED if c != "contextual" or checkpoint_path()], multi=True)
 valid_choice("bench_levels", LEVELS, multi=True)
@@ -49,13 +87,18 @@ st.radio("experiment", EXPERIMENTS, key="bench_experiment")  # outside the form:
 experiment = ss.bench_experiment
 generic = accepts(FUNCTIONS[experiment], "plant")
 if not generic and cls.name != DEFAULT:
-    st.warning(f"This experiment is not plant-generic yet: it runs the {DEFAULT} only. Choose the {DEFAULT} in the "
-               "sidebar to run it.")
+    st.warning(
+        f"This experiment is not plant-generic yet: it runs the {DEFAULT} only. Choose the {DEFAULT} in the "
+        "sidebar to run it."
+    )
 with st.form("bench_form"):
     c1, c2 = st.columns([3, 1])
-    c1.multiselect("controllers (N: the NMPC horizon; EKF / offset-free: its state estimator)",
-                   [c for c in OFFERED if c != "contextual" or checkpoint_path()], key="bench_controllers",
-                   format_func=display_name)
+    c1.multiselect(
+        "controllers (N: the NMPC horizon; EKF / offset-free: its state estimator)",
+        [c for c in OFFERED if c != "contextual" or checkpoint_path()],
+        key="bench_controllers",
+        format_func=display_name,
+    )
     c2.number_input("plants (episodes, 1-200)", step=1, key="bench_n")
     if experiment == ROBUSTNESS:
         st.multiselect("perturbation levels [± %]", LEVELS, key="bench_levels")
@@ -65,16 +108,26 @@ with st.form("bench_form"):
         st.number_input(f"episode length [s] ({60 * ts:g}-{1200 * ts:g})", step=int(30 * ts), key="bench_dist_s")
     go = st.form_submit_button("Run benchmark", type="primary", disabled=not generic and cls.name != DEFAULT)
 
-inputs = {"plant class": cls.name, "experiment": experiment.split(" (")[0],
-          "controllers": [display_name(c) for c in ss.bench_controllers], "plants": ss.bench_n, "seed": seed(),
-          "levels [± %]": sorted(ss.bench_levels) if experiment == ROBUSTNESS else "–",
-          "length [s]": {LONG_RUN: ss.bench_long_s, DISTURBANCES: ss.bench_dist_s}.get(experiment, "–"),
-          "checkpoint": checkpoint_input() if "contextual" in ss.bench_controllers else "–"}
+inputs = {
+    "plant class": cls.name,
+    "experiment": experiment.split(" (")[0],
+    "controllers": [display_name(c) for c in ss.bench_controllers],
+    "plants": ss.bench_n,
+    "seed": seed(),
+    "levels [± %]": sorted(ss.bench_levels) if experiment == ROBUSTNESS else "–",
+    "length [s]": {LONG_RUN: ss.bench_long_s, DISTURBANCES: ss.bench_dist_s}.get(experiment, "–"),
+    "checkpoint": checkpoint_input() if "contextual" in ss.bench_controllers else "–",
+}
 if go:
-    bad = out_of_range([("the number of plants", ss.bench_n, 1, 200)]
-                       + ([("the long run's length [s]", ss.bench_long_s, 240 * ts, 3600 * ts)] if experiment == LONG_RUN else [])
-                       + ([("the disturbance episodes' length [s]", ss.bench_dist_s, 60 * ts, 1200 * ts)]
-                          if experiment == DISTURBANCES else []))
+    bad = out_of_range(
+        [("the number of plants", ss.bench_n, 1, 200)]
+        + ([("the long run's length [s]", ss.bench_long_s, 240 * ts, 3600 * ts)] if experiment == LONG_RUN else [])
+        + (
+            [("the disturbance episodes' length [s]", ss.bench_dist_s, 60 * ts, 1200 * ts)]
+            if experiment == DISTURBANCES
+            else []
+        )
+    )
     if not ss.bench_controllers:
         st.error("Choose at least one controller.")
     elif bad:
@@ -84,14 +137,21 @@ if go:
     else:
         bar = st.progress(0.0, text="starting…")
         controllers = list(ss.bench_controllers)
-        options = dict(seed=seed(), n_plants=int(ss.bench_n), workers=1, contextual_path=checkpoint_path(),
-                       progress=lambda f, msg: bar.progress(min(1.0, max(0.0, f)), text=msg),
-                       **({"plant": cls} if generic else {}))
+        options = dict(
+            seed=seed(),
+            n_plants=int(ss.bench_n),
+            workers=1,
+            contextual_path=checkpoint_path(),
+            progress=lambda f, msg: bar.progress(min(1.0, max(0.0, f)), text=msg),
+            **({"plant": cls} if generic else {}),
+        )
         try:
             with solver_turn(controllers, bar):
-                own = {ROBUSTNESS: {"levels": sorted(v / 100 for v in ss.bench_levels)},
-                       LONG_RUN: {"length": int(round(ss.bench_long_s / ts))},
-                       DISTURBANCES: {"length": int(round(ss.bench_dist_s / ts))}}.get(experiment, {})
+                own = {
+                    ROBUSTNESS: {"levels": sorted(v / 100 for v in ss.bench_levels)},
+                    LONG_RUN: {"length": int(round(ss.bench_long_s / ts))},
+                    DISTURBANCES: {"length": int(round(ss.bench_dist_s / ts))},
+                }.get(experiment, {})
                 result = FUNCTIONS[experiment](controllers, **own, **options)
             ss["bench_result"] = {"result": result, "inputs": inputs, "names": controllers}
             bar.progress(1.0, text="done")
@@ -106,9 +166,11 @@ if entry is None:
         st.info(f"No committed evaluation of the {cls.name} yet: choose an experiment and press **Run benchmark**.")
         st.stop()
     st.subheader("The committed evaluation")
-    st.caption(f"`ctxctrl evaluate` wrote these tables to `{committed.where}/` (seed "
-               f"{committed.args.get('seed', '–')}); choose an experiment above and press **Run benchmark** to run "
-               "your own. The README lists the targets and where they are missed.")
+    st.caption(
+        f"`ctxctrl evaluate` wrote these tables to `{committed.where}/` (seed "
+        f"{committed.args.get('seed', '–')}); choose an experiment above and press **Run benchmark** to run "
+        "your own. The README lists the targets and where they are missed."
+    )
     tabs = st.tabs([committed.title(k).split(" (")[0] for k in committed.sections])
     for tab, (section, markdown) in zip(tabs, committed.sections.items()):
         with tab:
@@ -119,8 +181,13 @@ if entry is None:
 result = entry["result"]
 made = entry["inputs"]
 scenario = {**made, "controller names": entry["names"]}
-parts = (made.get("plant class", DEFAULT), made["experiment"].replace(" ", "-"), f"{made['plants']}plants",
-         "+".join(entry["names"]), f"seed{made['seed']}")
+parts = (
+    made.get("plant class", DEFAULT),
+    made["experiment"].replace(" ", "-"),
+    f"{made['plants']}plants",
+    "+".join(entry["names"]),
+    f"seed{made['seed']}",
+)
 results_state(entry, inputs)
 with st.popover("What the metrics mean", icon=":material/help:"):
     st.markdown(metrics_help(cls))
@@ -135,15 +202,25 @@ if isinstance(result, (evaluate.LongRunResult, evaluate.DisturbanceResult)):
     if isinstance(result, evaluate.DisturbanceResult):
         st.markdown("undisturbed hold: steady offset per plant [%]")
         st.dataframe(result.hold_frame(), hide_index=True, key="bench_hold", width="stretch")
-    csv_download("Per-episode metrics (CSV)", result.to_frame(), download_name("benchmark_section_episodes", *parts, scenario=scenario),
-                 key="bench_section_csv", scenario=scenario)
+    csv_download(
+        "Per-episode metrics (CSV)",
+        result.to_frame(),
+        download_name("benchmark_section_episodes", *parts, scenario=scenario),
+        key="bench_section_csv",
+        scenario=scenario,
+    )
 elif isinstance(result, (evaluate.RobustnessResult, evaluate.NoiseSweepResult)):
     st.subheader(result.title)
     show_figure(result.figure(), key="bench_robustness")
     st.markdown(f"median M-RMSE [{cls.output.unit}] per level (as plotted; a diverged episode counts as inf)")
     st.dataframe(result.summary_frame("median"), hide_index=True, key="bench_rob_table", width="stretch")
-    csv_download("Per-episode metrics (CSV)", result.to_frame(), download_name("benchmark_robustness_episodes", *parts, scenario=scenario),
-                 key="bench_rob_csv", scenario=scenario)
+    csv_download(
+        "Per-episode metrics (CSV)",
+        result.to_frame(),
+        download_name("benchmark_robustness_episodes", *parts, scenario=scenario),
+        key="bench_rob_csv",
+        scenario=scenario,
+    )
 else:
     st.subheader(result.title)
     saturated = saturation_message(list(result.trajectories.values()))
@@ -152,17 +229,23 @@ else:
     st.dataframe(dash_for_missing(result.summary_frame()), hide_index=True, key="bench_summary", width="stretch")
     if result.fits_switch_on():
         with st.expander("switch-on or tracking: where the error lies"):
-            st.markdown("The episodes start at the nominal plant's steady state, from which a perturbed plant "
-                        "drifts at once; only an NMPC that knows the plant's constants (oracle, identified) "
-                        "can hold it from its first input. M-RMSE from a later start separates the tracking "
-                        "from that switch-on.")
+            st.markdown(
+                "The episodes start at the nominal plant's steady state, from which a perturbed plant "
+                "drifts at once; only an NMPC that knows the plant's constants (oracle, identified) "
+                "can hold it from its first input. M-RMSE from a later start separates the tracking "
+                "from that switch-on."
+            )
             st.dataframe(result.switch_on_frame(), hide_index=True, key="bench_switch_on", width="stretch")
     if result.trajectories:
-        tab_box, tab_band, tab_resp = st.tabs(["boxplots (Fig. 4)", "mean ± std bands (Fig. 6)",
-                                               "responses (Fig. 5)"])
+        tab_box, tab_band, tab_resp = st.tabs(["boxplots (Fig. 4)", "mean ± std bands (Fig. 6)", "responses (Fig. 5)"])
         with tab_box:
-            metric = st.radio("metric", ["ε", "M-RMSE"], horizontal=True, key="bench_metric",
-                              format_func=lambda m: metric_column(m, cls))
+            metric = st.radio(
+                "metric",
+                ["ε", "M-RMSE"],
+                horizontal=True,
+                key="bench_metric",
+                format_func=lambda m: metric_column(m, cls),
+            )
             show_figure(result.boxplot_figure(metric_column(metric, cls)), key="bench_box")
         with tab_band:
             show_figure(result.band_figure(), key="bench_band")
@@ -173,12 +256,26 @@ else:
             st.plotly_chart(result.identification.figure(), key="bench_ident")
     c1, c2 = st.columns(2)
     with c1:
-        csv_download("Per-episode metrics (CSV)", result.metrics_frame(), download_name("benchmark_episodes", *parts, scenario=scenario),
-                     key="bench_csv", scenario=scenario)
+        csv_download(
+            "Per-episode metrics (CSV)",
+            result.metrics_frame(),
+            download_name("benchmark_episodes", *parts, scenario=scenario),
+            key="bench_csv",
+            scenario=scenario,
+        )
     with c2:
-        csv_download("Summary (CSV)", result.summary_frame(), download_name("benchmark_summary", *parts, scenario=scenario),
-                     key="bench_sum_csv", scenario=scenario)
-st.download_button("All results (JSON)", json.dumps({"scenario": scenario, **result.to_dict()}, indent=1,
-                                                  ensure_ascii=False, default=str),
-                   file_name=download_name("benchmark", *parts, scenario=scenario, ext="json"), mime="application/json", key="bench_json",
-                   icon=":material/download:")
+        csv_download(
+            "Summary (CSV)",
+            result.summary_frame(),
+            download_name("benchmark_summary", *parts, scenario=scenario),
+            key="bench_sum_csv",
+            scenario=scenario,
+        )
+st.download_button(
+    "All results (JSON)",
+    json.dumps({"scenario": scenario, **result.to_dict()}, indent=1, ensure_ascii=False, default=str),
+    file_name=download_name("benchmark", *parts, scenario=scenario, ext="json"),
+    mime="application/json",
+    key="bench_json",
+    icon=":material/download:",
+)

@@ -1,4 +1,5 @@
 """Closed loop: edit a step reference, pick plants and noise, run controllers side by side (the sidebar's class)."""
+
 import numpy as np
 import pandas as pd
 import streamlit as st
@@ -11,18 +12,41 @@ from ctxctrl.names import display_name, kind_labels
 from ctxctrl.plants import MAX_PERTURBATION, Noise
 from ctxctrl.references import preview_figure, step_reference_from_rows
 from ctxctrl.results import comparison_figure
-from pages import (checkpoint_input, checkpoint_path, csv_download, dash_for_missing, download_name, editor_data,
-                   editor_result, error, notify_when_done, out_of_range, plant, previous_plants, remember,
-                   results_state, seed, show_figure, solver_turn, valid_choice)
+from pages import (
+    checkpoint_input,
+    checkpoint_path,
+    csv_download,
+    dash_for_missing,
+    download_name,
+    editor_data,
+    editor_result,
+    error,
+    notify_when_done,
+    out_of_range,
+    plant,
+    previous_plants,
+    remember,
+    results_state,
+    seed,
+    show_figure,
+    solver_turn,
+    valid_choice,
+)
 
 cls = plant()
 ts, unit, y_name = cls.ts, cls.output.unit, cls.output.name
 TS_STEP = int(ts) if float(ts).is_integer() else ts  #: the length's step [s]
 LEVEL = f"level [{unit}]"
 DEFAULT_STEPS = pd.DataFrame(default_steps(cls), columns=["time [s]", LEVEL])
-NO_DISTURBANCES = pd.DataFrame({"time [s]": pd.Series([], dtype=float), "constant": pd.Series([], dtype=str),
-                                "change": pd.Series([], dtype=float), "kind": pd.Series([], dtype=str),
-                                "ramp [s]": pd.Series([], dtype=float)})
+NO_DISTURBANCES = pd.DataFrame(
+    {
+        "time [s]": pd.Series([], dtype=float),
+        "constant": pd.Series([], dtype=str),
+        "change": pd.Series([], dtype=float),
+        "kind": pd.Series([], dtype=str),
+        "ramp [s]": pd.Series([], dtype=float),
+    }
+)
 MAX_SAMPLES = 3600  #: longest episode [samples]
 KINDS = ["nominal plant", "sampled at a chosen perturbation", "previously sampled (Plants page)"]
 CONTROLLER_KINDS = [k.kind for k in registry.kinds() if k.example is not None]  # the registry's labels show them
@@ -32,26 +56,47 @@ PVAR_DEFAULTS = list(cls.noise.process_var) if PER_STATE_NOISE else [cls.noise.p
 ss = st.session_state
 
 st.title("Closed loop")
-st.markdown(f"Give a step reference r; every controller must make {cls.output.title} follow the reference "
-            f"model's output y_d = M r. The controllers run on the same plants of the class ({cls.title}) with "
-            "the same noise.")
-remember(cl_length=100 * TS_STEP, cl_plant_kind=KINDS[0], cl_level=100 * cls.perturbation, cl_n=4, cl_pick="all",
-         cl_noise=False, cl_mvar=cls.noise.measurement_var, cl_controllers=["contextual", "pid"], cl_horizon=10,
-         cl_ekf=False, **dict(zip(PVAR_KEYS, PVAR_DEFAULTS)))
+st.markdown(
+    f"Give a step reference r; every controller must make {cls.output.title} follow the reference "
+    f"model's output y_d = M r. The controllers run on the same plants of the class ({cls.title}) with "
+    "the same noise."
+)
+remember(
+    cl_length=100 * TS_STEP,
+    cl_plant_kind=KINDS[0],
+    cl_level=100 * cls.perturbation,
+    cl_n=4,
+    cl_pick="all",
+    cl_noise=False,
+    cl_mvar=cls.noise.measurement_var,
+    cl_controllers=["contextual", "pid"],
+    cl_horizon=10,
+    cl_ekf=False,
+    **dict(zip(PVAR_KEYS, PVAR_DEFAULTS)),
+)
 
 # ------------------------------------------------------------------------------------------ reference
 st.subheader("1 · Step reference")
 c_ed, c_prev = st.columns([1, 2])
 with c_ed:
-    st.number_input(f"episode length [s] ({2 * ts:g}-{MAX_SAMPLES * ts:g}, a multiple of {ts:g} s)", step=TS_STEP,
-                    key="cl_length")
-    steps = st.data_editor(editor_data("cl_steps", DEFAULT_STEPS), num_rows="dynamic", key="cl_steps",
-                           hide_index=True,
-                           column_config={"time [s]": st.column_config.NumberColumn(step=TS_STEP, format="%g"),
-                                          LEVEL: st.column_config.NumberColumn(format="%.4g")})
+    st.number_input(
+        f"episode length [s] ({2 * ts:g}-{MAX_SAMPLES * ts:g}, a multiple of {ts:g} s)", step=TS_STEP, key="cl_length"
+    )
+    steps = st.data_editor(
+        editor_data("cl_steps", DEFAULT_STEPS),
+        num_rows="dynamic",
+        key="cl_steps",
+        hide_index=True,
+        column_config={
+            "time [s]": st.column_config.NumberColumn(step=TS_STEP, format="%g"),
+            LEVEL: st.column_config.NumberColumn(format="%.4g"),
+        },
+    )
     editor_result("cl_steps", steps)
-    st.caption(f"Times in seconds, multiples of the sample time {ts:g} s; levels in {unit} (the class's set-points: "
-               f"{cls.setpoint_range[0]:g}-{cls.setpoint_range[1]:g}).")
+    st.caption(
+        f"Times in seconds, multiples of the sample time {ts:g} s; levels in {unit} (the class's set-points: "
+        f"{cls.setpoint_range[0]:g}-{cls.setpoint_range[1]:g})."
+    )
 
 reference = n_samples = None
 with c_prev:
@@ -71,16 +116,23 @@ with c_prev:
 
 DISTURBANCE_CONSTANTS = list(cls.disturbances) + [c for c in cls.constant_names if c not in cls.disturbances]
 with st.expander("Unmeasured disturbances (changes of the plant's constants; the controllers are not told)"):
-    st.caption(f"Rows of time [s], constant (the class's disturbances first: {', '.join(cls.disturbances) or 'none'}), "
-               "change (kind relative: 0.1 = +10 %; kind value: the new value in the constant's unit) and ramp [s] "
-               f"(0: a step); times are multiples of {ts:g} s.")
+    st.caption(
+        f"Rows of time [s], constant (the class's disturbances first: {', '.join(cls.disturbances) or 'none'}), "
+        "change (kind relative: 0.1 = +10 %; kind value: the new value in the constant's unit) and ramp [s] "
+        f"(0: a step); times are multiples of {ts:g} s."
+    )
     # the table starts from "cl_disturbance_rows" when a session set one (a preset), else empty
-    dist_rows = st.data_editor(editor_data("cl_disturbances", ss.get("cl_disturbance_rows", NO_DISTURBANCES)),
-                               num_rows="dynamic", key="cl_disturbances", hide_index=True,
-                               column_config={
-                                   "constant": st.column_config.SelectboxColumn(options=DISTURBANCE_CONSTANTS),
-                                   "kind": st.column_config.SelectboxColumn(options=["relative", "value"]),
-                                   "change": st.column_config.NumberColumn(format="%.4g")})
+    dist_rows = st.data_editor(
+        editor_data("cl_disturbances", ss.get("cl_disturbance_rows", NO_DISTURBANCES)),
+        num_rows="dynamic",
+        key="cl_disturbances",
+        hide_index=True,
+        column_config={
+            "constant": st.column_config.SelectboxColumn(options=DISTURBANCE_CONSTANTS),
+            "kind": st.column_config.SelectboxColumn(options=["relative", "value"]),
+            "change": st.column_config.NumberColumn(format="%.4g"),
+        },
+    )
     editor_result("cl_disturbances", dist_rows)
 disturbances, ready = None, reference is not None  # ready: the reference and the disturbances are valid
 if reference is not None:
@@ -103,9 +155,15 @@ if not checkpoint:
 with st.form("cl_form"):
     if kind == KINDS[1]:
         c1, c2 = st.columns(2)
-        c1.slider("perturbation level [± %]", 0.0, 100 * MAX_PERTURBATION, step=0.5 if cls.perturbation >= 0.01 else 0.1,
-                  key="cl_level", help=f"The class's default is ± {100 * cls.perturbation:g} %; constants with a "
-                                       "level of their own (see Plants) are scaled alike.")
+        c1.slider(
+            "perturbation level [± %]",
+            0.0,
+            100 * MAX_PERTURBATION,
+            step=0.5 if cls.perturbation >= 0.01 else 0.1,
+            key="cl_level",
+            help=f"The class's default is ± {100 * cls.perturbation:g} %; constants with a "
+            "level of their own (see Plants) are scaled alike.",
+        )
         c2.number_input("number of plants (1-32)", step=1, key="cl_n")
     elif kind == KINDS[2]:
         if previous is None:
@@ -115,17 +173,31 @@ with st.form("cl_form"):
             valid_choice("cl_pick", options)
             st.selectbox(f"which of the {previous[1]}", options, key="cl_pick")
     cols = st.columns(2 + len(PVAR_KEYS))
-    cols[0].toggle("noise", key="cl_noise", help="The class's test noise (the defaults): process noise on the state "
-                   "every sample, measurement noise on the measured output.")
+    cols[0].toggle(
+        "noise",
+        key="cl_noise",
+        help="The class's test noise (the defaults): process noise on the state "
+        "every sample, measurement noise on the measured output.",
+    )
     for col, k, default, sig in zip(cols[1:], PVAR_KEYS, PVAR_DEFAULTS, cls.states):
-        what = f"{sig.name} [{sig.unit}²]" if PER_STATE_NOISE else "[" + ", ".join(f"{s.unit}²" for s in cls.states) + "]"
+        what = (
+            f"{sig.name} [{sig.unit}²]" if PER_STATE_NOISE else "[" + ", ".join(f"{s.unit}²" for s in cls.states) + "]"
+        )
         col.number_input(f"process noise variance {what} (0-{100 * default:g})", step=default / 2, format="%.3g", key=k)
-    cols[-1].number_input(f"measurement noise variance [{unit}²] (0-{100 * cls.noise.measurement_var:g})",
-                          step=cls.noise.measurement_var / 2, format="%.3g", key="cl_mvar")
+    cols[-1].number_input(
+        f"measurement noise variance [{unit}²] (0-{100 * cls.noise.measurement_var:g})",
+        step=cls.noise.measurement_var / 2,
+        format="%.3g",
+        key="cl_mvar",
+    )
     c1, c2 = st.columns([3, 1])
     c1.multiselect("controllers to compare", available, key="cl_controllers", format_func=kind_labels().get)
-    c2.number_input("NMPC horizon N [samples] (1-30)", step=1, key="cl_horizon",
-                    help="The paper uses 5 and 10; about 1.5-3 ms per solve at 10 (measured, evaporator).")
+    c2.number_input(
+        "NMPC horizon N [samples] (1-30)",
+        step=1,
+        key="cl_horizon",
+        help="The paper uses 5 and 10; about 1.5-3 ms per solve at 10 (measured, evaporator).",
+    )
     st.toggle("NMPC state from an EKF on the measured output (off: the true state, as in the paper)", key="cl_ekf")
     run = st.form_submit_button("Run comparison", type="primary", disabled=not ready)
 
@@ -141,12 +213,17 @@ def chosen_plants():
         return cls.nominal_plant(), "nominal plant"
     if kind == KINDS[1]:
         scale = ss.cl_level / (100 * cls.perturbation) if cls.perturbation else 0.0
-        levels = {c: min(MAX_PERTURBATION, float(v) * scale) for c, v in zip(cls.constant_names, cls.perturbation_levels)}
-        return (cls.sample_plants(int(ss.cl_n), ss.cl_level / 100, seed=seed(), levels=levels),
-                f"{int(ss.cl_n)} plants at ± {ss.cl_level:g} %, seed {seed()}")
+        levels = {
+            c: min(MAX_PERTURBATION, float(v) * scale) for c, v in zip(cls.constant_names, cls.perturbation_levels)
+        }
+        return (
+            cls.sample_plants(int(ss.cl_n), ss.cl_level / 100, seed=seed(), levels=levels),
+            f"{int(ss.cl_n)} plants at ± {ss.cl_level:g} %, seed {seed()}",
+        )
     if previous is None:
-        raise ValueError("there are no previously sampled plants: sample some on the Plants page, "
-                         "or choose another kind of plants")
+        raise ValueError(
+            "there are no previously sampled plants: sample some on the Plants page, or choose another kind of plants"
+        )
     if ss.cl_pick == "all":
         return previous
     return previous[0][int(ss.cl_pick.split()[1])], f"{ss.cl_pick} of the {previous[1]}"
@@ -164,24 +241,38 @@ def noise_label() -> str:
 
 def current_inputs() -> dict:
     """What the results below depend on, as the form holds it now."""
-    plants = {KINDS[0]: "nominal", KINDS[1]: f"{ss.cl_n} at ± {ss.cl_level:g} %",
-              KINDS[2]: f"{ss.cl_pick} of the {previous[1]}" if previous else "none sampled"}[kind]
+    plants = {
+        KINDS[0]: "nominal",
+        KINDS[1]: f"{ss.cl_n} at ± {ss.cl_level:g} %",
+        KINDS[2]: f"{ss.cl_pick} of the {previous[1]}" if previous else "none sampled",
+    }[kind]
     uses_nmpc = any(k.startswith("nmpc") for k in ss.cl_controllers)
-    return {"plant class": cls.name,
-            "reference": None if reference is None else tuple(map(tuple, steps.dropna(how="all").values.tolist())),
-            "length [s]": ss.cl_length, "plants": plants, "seed": seed(), "noise": noise_label(),
-            "disturbances": tuple(map(tuple, dist_rows.dropna(how="all").values.tolist())) or "none",
-            "controllers": [display_name(n, ekf=ss.cl_ekf) for n in controller_names()],
-            "NMPC state": ("EKF" if ss.cl_ekf else "true") if uses_nmpc else "–",
-            "checkpoint": checkpoint_input() if "contextual" in ss.cl_controllers else "–"}
+    return {
+        "plant class": cls.name,
+        "reference": None if reference is None else tuple(map(tuple, steps.dropna(how="all").values.tolist())),
+        "length [s]": ss.cl_length,
+        "plants": plants,
+        "seed": seed(),
+        "noise": noise_label(),
+        "disturbances": tuple(map(tuple, dist_rows.dropna(how="all").values.tolist())) or "none",
+        "controllers": [display_name(n, ekf=ss.cl_ekf) for n in controller_names()],
+        "NMPC state": ("EKF" if ss.cl_ekf else "true") if uses_nmpc else "–",
+        "checkpoint": checkpoint_input() if "contextual" in ss.cl_controllers else "–",
+    }
 
 
 if run:
-    bad = out_of_range([(f"the process noise variance{' of ' + k.split('_')[-1] if PER_STATE_NOISE else ''}",
-                         ss[k], 0, 100 * d) for k, d in zip(PVAR_KEYS, PVAR_DEFAULTS)]
-                       + [("the measurement noise variance", ss.cl_mvar, 0, 100 * cls.noise.measurement_var),
-                        ("the NMPC horizon", ss.cl_horizon, 1, 30)]
-                       + ([("the number of plants", ss.cl_n, 1, 32)] if kind == KINDS[1] else []))
+    bad = out_of_range(
+        [
+            (f"the process noise variance{' of ' + k.split('_')[-1] if PER_STATE_NOISE else ''}", ss[k], 0, 100 * d)
+            for k, d in zip(PVAR_KEYS, PVAR_DEFAULTS)
+        ]
+        + [
+            ("the measurement noise variance", ss.cl_mvar, 0, 100 * cls.noise.measurement_var),
+            ("the NMPC horizon", ss.cl_horizon, 1, 30),
+        ]
+        + ([("the number of plants", ss.cl_n, 1, 32)] if kind == KINDS[1] else [])
+    )
     if not ss.cl_controllers:
         st.error("Choose at least one controller to compare.")
     elif bad:
@@ -196,20 +287,37 @@ if run:
             with solver_turn(names, bar):
                 # workers=1: NMPC solves in this process (never fork the server); the lock serialises IPOPT
                 by_class = {"plant": cls} if accepts(evaluate.compare, "plant") else {}
-                result = evaluate.compare(names, plants, reference, noise=noise, seed=seed(), workers=1, **by_class,
-                                          contextual_path=checkpoint, title="closed loop",
-                                          disturbances=disturbances if len(disturbances) else None,
-                                          nmpc_options={"state_estimate": "ekf" if ss.cl_ekf else "true"},
-                                          progress=lambda f, msg: bar.progress(min(1.0, f), text=msg))
+                result = evaluate.compare(
+                    names,
+                    plants,
+                    reference,
+                    noise=noise,
+                    seed=seed(),
+                    workers=1,
+                    **by_class,
+                    contextual_path=checkpoint,
+                    title="closed loop",
+                    disturbances=disturbances if len(disturbances) else None,
+                    nmpc_options={"state_estimate": "ekf" if ss.cl_ekf else "true"},
+                    progress=lambda f, msg: bar.progress(min(1.0, f), text=msg),
+                )
             bar.progress(1.0, text="done")
             n_dist = len(disturbances)
-            ss["cl_results"] = {"result": result, "inputs": inputs, "names": names,
-                                "label": label + (", noisy" if ss.cl_noise else ", noise-free")
-                                + (f", {n_dist} disturbance{'s' if n_dist > 1 else ''}" if n_dist else ""),
-                                "plants_word": {KINDS[0]: "nominal", KINDS[1]: f"{int(ss.cl_n)}plants-pm{ss.cl_level:g}pct",
-                                                KINDS[2]: "sampled-" + str(ss.cl_pick)}[kind],
-                                "n_disturbances": n_dist,
-                                "disturbance_times": sorted({float(c.time_s) for c in disturbances.changes})}
+            ss["cl_results"] = {
+                "result": result,
+                "inputs": inputs,
+                "names": names,
+                "label": label
+                + (", noisy" if ss.cl_noise else ", noise-free")
+                + (f", {n_dist} disturbance{'s' if n_dist > 1 else ''}" if n_dist else ""),
+                "plants_word": {
+                    KINDS[0]: "nominal",
+                    KINDS[1]: f"{int(ss.cl_n)}plants-pm{ss.cl_level:g}pct",
+                    KINDS[2]: "sampled-" + str(ss.cl_pick),
+                }[kind],
+                "n_disturbances": n_dist,
+                "disturbance_times": sorted({float(c.time_s) for c in disturbances.changes}),
+            }
             notify_when_done("Closed-loop comparison")
         except (ValueError, FileNotFoundError) as exc:
             error("Cannot run this comparison", exc)
@@ -230,8 +338,7 @@ if entry:
     if n_ep > 1:
         remember(cl_episodes=list(range(min(n_ep, 4))))
         valid_choice("cl_episodes", range(n_ep), multi=True)
-        episodes = st.multiselect("episodes (plants) to plot", list(range(n_ep)), max_selections=8,
-                                  key="cl_episodes")
+        episodes = st.multiselect("episodes (plants) to plot", list(range(n_ep)), max_selections=8, key="cl_episodes")
         if not episodes:
             st.info("No episode chosen: showing episode 0. Choose the episodes (plants) to plot above.")
             episodes = [0]
@@ -240,21 +347,32 @@ if entry:
         fig.add_vline(x=t_s, line=dict(color="#7f7f7f", dash="dashdot", width=1))
     show_figure(fig, key="cl_chart")
     if entry.get("disturbance_times"):
-        st.caption("Dash-dotted grey lines: the disturbances' start times ("
-                   + ", ".join(f"{t:g} s" for t in entry["disturbance_times"]) + ").")
+        st.caption(
+            "Dash-dotted grey lines: the disturbances' start times ("
+            + ", ".join(f"{t:g} s" for t in entry["disturbance_times"])
+            + ")."
+        )
     saturated = saturation_message(trajs)
     if saturated:
         st.warning(saturated, icon=":material/warning:")
     summary = result.summary_frame()
     sat = saturation_frame(trajs)[["controller", "saturated samples", "episodes saturated"]]
     summary = summary.merge(sat, on="controller", how="left")
-    st.dataframe(dash_for_missing(summary), hide_index=True, key="cl_summary", width="stretch",
-                 column_config={"episodes with infeasible": st.column_config.Column("episodes w/ infeasible"),
-                                **{c: st.column_config.NumberColumn(format="%.4g")
-                                   for c in summary.columns if c.endswith("]")}})
-    st.caption("time per step: the controller's wall time per sample and episode; noise-free, the PID and the "
-               "contextual controller run all episodes in one call, so theirs is shared among them. "
-               "Infeasible solves: – for controllers that solve no optimisation (PID, contextual).")
+    st.dataframe(
+        dash_for_missing(summary),
+        hide_index=True,
+        key="cl_summary",
+        width="stretch",
+        column_config={
+            "episodes with infeasible": st.column_config.Column("episodes w/ infeasible"),
+            **{c: st.column_config.NumberColumn(format="%.4g") for c in summary.columns if c.endswith("]")},
+        },
+    )
+    st.caption(
+        "time per step: the controller's wall time per sample and episode; noise-free, the PID and the "
+        "contextual controller run all episodes in one call, so theirs is shared among them. "
+        "Infeasible solves: – for controllers that solve no optimisation (PID, contextual)."
+    )
     with st.popover("What the metrics mean", icon=":material/help:"):
         st.markdown(metrics_help(cls))
     if summary["diverged"].sum():
@@ -268,16 +386,32 @@ if entry:
     made = entry.get("inputs", {})
     scenario = {**made, "controller names": entry.get("names", [])}
     noise_word = "noise-free" if made.get("noise", "off") == "off" else "noisy"
-    parts = (cls.name, entry.get("plants_word", "plants"), noise_word,
-             f"{entry.get('n_disturbances', 0)}dist" if entry.get("n_disturbances") else "",
-             "+".join(entry.get("names", [])), f"seed{made.get('seed', '')}")
+    parts = (
+        cls.name,
+        entry.get("plants_word", "plants"),
+        noise_word,
+        f"{entry.get('n_disturbances', 0)}dist" if entry.get("n_disturbances") else "",
+        "+".join(entry.get("names", [])),
+        f"seed{made.get('seed', '')}",
+    )
     c1, c2 = st.columns(2)
     with c1:
-        csv_download("All trajectories (CSV)", pd.concat([t.to_frame() for t in trajs], ignore_index=True),
-                     download_name("closed_loop_trajectories", *parts, scenario=scenario), key="cl_csv",
-                     scenario=scenario)
+        csv_download(
+            "All trajectories (CSV)",
+            pd.concat([t.to_frame() for t in trajs], ignore_index=True),
+            download_name("closed_loop_trajectories", *parts, scenario=scenario),
+            key="cl_csv",
+            scenario=scenario,
+        )
     with c2:
-        csv_download("Metrics (CSV)", metrics, download_name("closed_loop_metrics", *parts, scenario=scenario),
-                     key="cl_metrics_csv", scenario=scenario)
-    st.caption("Each CSV starts with its scenario (plant class, reference, plants, noise, disturbances, controllers, "
-               "checkpoint, seed) as `# key: value` lines; `pandas.read_csv(path, comment=\"#\")` reads the table.")
+        csv_download(
+            "Metrics (CSV)",
+            metrics,
+            download_name("closed_loop_metrics", *parts, scenario=scenario),
+            key="cl_metrics_csv",
+            scenario=scenario,
+        )
+    st.caption(
+        "Each CSV starts with its scenario (plant class, reference, plants, noise, disturbances, controllers, "
+        "checkpoint, seed) as `# key: value` lines; `pandas.read_csv(path, comment=\"#\")` reads the table."
+    )

@@ -3,6 +3,7 @@
 The page only reads the log file the loop appends to (``[loop] log`` of its config); a fragment re-reads it
 every few seconds on the main thread. Nothing here talks to the OPC UA server.
 """
+
 import streamlit as st
 
 from ctxctrl import plants
@@ -11,13 +12,21 @@ from ctxctrl.live import read_serve_log, serve_figure
 from pages import remember
 
 st.title("Live: a running serve loop")
-st.markdown("Start a loop with `ctxctrl serve --config loop.toml` (and, to try it on one machine, a simulated "
-            "plant with `ctxctrl plant-server`; see the README's *Running against a plant*), then give its log "
-            "file here. The chart follows the loop: manual samples grey, holds orange, fallbacks red.")
+st.markdown(
+    "Start a loop with `ctxctrl serve --config loop.toml` (and, to try it on one machine, a simulated "
+    "plant with `ctxctrl plant-server`; see the README's *Running against a plant*), then give its log "
+    "file here. The chart follows the loop: manual samples grey, holds orange, fallbacks red."
+)
 remember(live_log="serve.jsonl", live_window=600)
 st.text_input("serve log (JSONL)", key="live_log", help="The `[loop] log` file of the loop's config.")
-st.number_input("samples shown", min_value=10, max_value=5000, step=10, key="live_window",
-                help="The latest samples of the log, at most 5000.")
+st.number_input(
+    "samples shown",
+    min_value=10,
+    max_value=5000,
+    step=10,
+    key="live_window",
+    help="The latest samples of the log, at most 5000.",
+)
 
 
 @st.fragment(run_every=2.0)
@@ -39,8 +48,10 @@ def follow(path: str, window: int) -> None:
     cols[1].metric(f"PV [{cls.output.unit}]", f"{last['PV']:.4g}", f"SP {last['SP']:.4g}", delta_color="off")
     cols[2].metric("samples / overruns", f"{len(frame)} / {int(frame['overrun'].fillna(0).sum())}")
     cols[3].metric("latency (median)", f"{1e3 * frame['latency_s'].median():.1f} ms")
-    st.caption(f"status: {last['status']} · controller {start.get('controller', '?')} on the {cls.name} · "
-               f"endpoint {start.get('endpoint', '?')}")
+    st.caption(
+        f"status: {last['status']} · controller {start.get('controller', '?')} on the {cls.name} · "
+        f"endpoint {start.get('endpoint', '?')}"
+    )
     st.plotly_chart(serve_figure(frame, cls), use_container_width=True)
     if events:
         st.dataframe([{k: str(v)[:120] for k, v in e.items()} for e in events[-20:]], hide_index=True)

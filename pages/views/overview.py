@@ -1,4 +1,5 @@
 """Overview: what the project is, its headline results for the sidebar's plant class, and where to start."""
+
 import streamlit as st
 
 import ctxctrl
@@ -14,10 +15,12 @@ st.markdown(
     "history of errors and inputs, with no identification step. It is compared with an NMPC that knows each "
     "plant's constants (the *oracle*), an NMPC on identified constants and a PID tuned on the nominal plant.\n\n"
     f"**This class: {cls.title}.** Output {cls.output.title}, "
-    + ("inputs " if len(cls.inputs) > 1 else "input ") + ", ".join(s.title for s in cls.inputs)
+    + ("inputs " if len(cls.inputs) > 1 else "input ")
+    + ", ".join(s.title for s in cls.inputs)
     + f", sample time {cls.ts:g} s, {len(cls.constants)} constants perturbed by up to ± "
     f"{100 * max(cls.perturbation_levels):g} %, set-points {cls.setpoint_range[0]:g}-{cls.setpoint_range[1]:g} "
-    f"{cls.output.unit}. Change the class in the sidebar.")
+    f"{cls.output.unit}. Change the class in the sidebar."
+)
 cols = st.columns(4)
 cols[0].page_link("pages/views/plants.py", label="Plants: how different members are", icon=":material/factory:")
 cols[1].page_link("pages/views/closed_loop.py", label="Closed loop: your own reference", icon=":material/sync:")
@@ -27,11 +30,15 @@ cols[3].page_link("pages/views/training.py", label="Training: train a controller
 st.subheader("Headline results")
 committed = committed_evaluation(cls)
 if committed is None:
-    st.info(f"No committed evaluation of the {cls.name} yet (`ctxctrl evaluate --plant {cls.name}` writes one); "
-            "run one on the Benchmark page.")
+    st.info(
+        f"No committed evaluation of the {cls.name} yet (`ctxctrl evaluate --plant {cls.name}` writes one); "
+        "run one on the Benchmark page."
+    )
 else:
-    st.caption(f"Committed by `ctxctrl evaluate` in `{committed.where}/` (seed "
-               f"{committed.args.get('seed', '–')}); the Benchmark page shows every section and can rerun them.")
+    st.caption(
+        f"Committed by `ctxctrl evaluate` in `{committed.where}/` (seed "
+        f"{committed.args.get('seed', '–')}); the Benchmark page shows every section and can rerun them."
+    )
     for section in ("noise-free", "paper"):
         if section in committed.sections:
             st.markdown(f"**{committed.title(section)}**")

@@ -3,16 +3,27 @@
 All state is on disk (``runs/<name>/``, :mod:`ctxctrl.runs`): the curves survive a page reload and show in
 every browser tab; one training at a time on this machine.
 """
+
 import streamlit as st
 
 from ctxctrl import runs
 from ctxctrl.reproduce import table3_from_events
 from ctxctrl.rundir import STAGE_END
 from ctxctrl.train import STAGE_NAMES
-from pages import (checkpoint_meta, csv_download, download_name, error, out_of_range, plant, remember, runs_listing,
-                   share_runs_listing, valid_choice)
+from pages import (
+    checkpoint_meta,
+    csv_download,
+    download_name,
+    error,
+    out_of_range,
+    plant,
+    remember,
+    runs_listing,
+    share_runs_listing,
+    valid_choice,
+)
 
-REFRESH_S = 2.0       #: how often the watcher re-reads the runs while one is training [s]
+REFRESH_S = 2.0  #: how often the watcher re-reads the runs while one is training [s]
 IDLE_REFRESH_S = 10.0  #: how often it looks for a run launched elsewhere while none is training [s]
 ss = st.session_state
 cls = plant()
@@ -27,9 +38,11 @@ def of_this_class(checkpoint) -> bool:
 
 
 st.title("Training")
-st.markdown(f"Train the contextual controller of the **{cls.name}** (the sidebar's class) through a curriculum "
-            "stage (paper Algorithm 2) as a background process. A finished or stopped run's `controller.pt` "
-            "appears in the sidebar's checkpoint list when that class is chosen.")
+st.markdown(
+    f"Train the contextual controller of the **{cls.name}** (the sidebar's class) through a curriculum "
+    "stage (paper Algorithm 2) as a background process. A finished or stopped run's `controller.pt` "
+    "appears in the sidebar's checkpoint list when that class is chosen."
+)
 if "_train_toast" in ss:  # a run the watcher saw end (the page was rerun to refresh the sidebar)
     st.toast(ss.pop("_train_toast"), icon=":material/check_circle:")
 
@@ -42,20 +55,28 @@ checkpoints = [c for c in runs.list_checkpoints(listed=listed) if of_this_class(
 init_labels = ["fresh weights"] + [c.label for c in checkpoints]
 if ss.pop("_train_fresh_name", False):  # the last launch used the name: offer a new one
     ss["train_name"] = runs.default_run_name()
-remember(train_name=runs.default_run_name(), train_stage=2, train_iters=50, train_batch=16,
-         train_init=init_labels[min(1, len(checkpoints))], train_extra="")
+remember(
+    train_name=runs.default_run_name(),
+    train_stage=2,
+    train_iters=50,
+    train_batch=16,
+    train_init=init_labels[min(1, len(checkpoints))],
+    train_extra="",
+)
 valid_choice("train_init", init_labels)
 with st.form("train_form"):
     c1, c2 = st.columns(2)
     c1.text_input("run name (a folder under runs/; an existing run resumes)", key="train_name", max_chars=64)
-    c2.selectbox("curriculum stage", list(STAGE_NAMES), key="train_stage",
-                 format_func=lambda s: f"{s}: {STAGE_NAMES[s]}")
+    c2.selectbox(
+        "curriculum stage", list(STAGE_NAMES), key="train_stage", format_func=lambda s: f"{s}: {STAGE_NAMES[s]}"
+    )
     c1, c2, c3 = st.columns(3)
     c1.number_input("iterations (1-100000)", step=1, key="train_iters")
     c2.number_input("batch size [episodes] (1-4096)", step=1, key="train_batch")
     c3.selectbox("initial checkpoint", init_labels, key="train_init")
-    st.text_area("more settings, one key=value a line (e.g. model.n_layer=4, val_size=32)", key="train_extra",
-                 height=80)
+    st.text_area(
+        "more settings, one key=value a line (e.g. model.n_layer=4, val_size=32)", key="train_extra", height=80
+    )
     launch = st.form_submit_button("Launch training", type="primary")
 
 if launch:
@@ -67,8 +88,14 @@ if launch:
     try:
         if bad:
             raise ValueError("; ".join(bad))
-        run = runs.launch(ss.train_name.strip(), stages=int(ss.train_stage), max_iters=int(ss.train_iters),
-                          batch_size=int(ss.train_batch), init=init_path, overrides=overrides)
+        run = runs.launch(
+            ss.train_name.strip(),
+            stages=int(ss.train_stage),
+            max_iters=int(ss.train_iters),
+            batch_size=int(ss.train_batch),
+            init=init_path,
+            overrides=overrides,
+        )
     except runs.TrainingBusyError as exc:
         st.error(f"**Not launched:** {exc}")
     except (ValueError, PermissionError) as exc:
@@ -86,23 +113,31 @@ if launch:
 def show_run(run: runs.Run) -> None:
     """The run's state, progress, curves, stop buttons and output."""
     if run.state == "unreadable":
-        st.error(f"**{run.name} cannot be read:** {run.problem}. The other runs are not affected; "
-                 "remove or fix this folder.")
+        st.error(
+            f"**{run.name} cannot be read:** {run.problem}. The other runs are not affected; remove or fix this folder."
+        )
         return
     it, val = run.iterations(), run.validations()
     progress = run.progress()
     c = st.columns(4)
     c[0].metric("state", run.state)
-    c[1].metric("iteration", "–" if run.last_iteration is None else
-                f"{run.last_iteration}" + (f" of {progress.planned}" if progress.planned else ""))
+    c[1].metric(
+        "iteration",
+        "–"
+        if run.last_iteration is None
+        else f"{run.last_iteration}" + (f" of {progress.planned}" if progress.planned else ""),
+    )
     c[2].metric("last loss", "–" if it.empty else f"{it['loss'].iloc[-1]:.4g}")
     c[3].metric("last validation M-RMSE [%]", "–" if val.empty else f"{val['median M-RMSE [%]'].iloc[-1]:.4g}")
     if run.running and not run.external:
         st.caption(progress.describe())
         if run.last_iteration is None:
-            st.info("Waiting for the first iteration. It is the slowest by far (34-43 s were measured on a 2-core "
-                    "machine with the defaults): the process imports its libraries, builds the model and draws "
-                    "the first episodes before anything is logged.", icon=":material/hourglass_top:")
+            st.info(
+                "Waiting for the first iteration. It is the slowest by far (34-43 s were measured on a 2-core "
+                "machine with the defaults): the process imports its libraries, builds the model and draws "
+                "the first episodes before anything is logged.",
+                icon=":material/hourglass_top:",
+            )
     if run.state in ("failed", "interrupted"):
         st.warning(run.message)
     if run.external:
@@ -112,8 +147,12 @@ def show_run(run: runs.Run) -> None:
         if b1.button("Stop (save and exit)", key="train_stop", icon=":material/stop:", width="stretch"):
             runs.stop(run.name)
             st.toast(f"Asked {run.name} to stop; it saves its controller first.")
-        if b2.button("Kill now", key="train_kill", width="stretch",
-                     help="SIGKILL: loses the iterations since the last checkpoint; saves no controller"):
+        if b2.button(
+            "Kill now",
+            key="train_kill",
+            width="stretch",
+            help="SIGKILL: loses the iterations since the last checkpoint; saves no controller",
+        ):
             runs.stop(run.name, kill=True)
     elif run.state == "stopped":
         (st.success if run.checkpoint is not None else st.warning)(run.message[0].upper() + run.message[1:] + ".")
@@ -152,7 +191,8 @@ def watch() -> None:
     was, seen[name] = seen.get(name), run.state
     if was == "running" and not run.running:  # it ended: say so, refresh the sidebar's checkpoint list
         ss["_train_toast"] = f"Training run {name} {run.state}" + (
-            f": {run.checkpoint.name} is selectable in the sidebar" if run.checkpoint is not None else "")
+            f": {run.checkpoint.name} is selectable in the sidebar" if run.checkpoint is not None else ""
+        )
         st.rerun(scope="app")
     show_run(run)
 
