@@ -217,11 +217,30 @@ def charts_drawn(driver, n=1):
     )
 
 
+def dismiss_page_not_found(driver):
+    """Close Streamlit's "Page not found" dialog, which a browser's first deep link into a fresh session shows
+    over the right page (the navigation's pages are known only once the app has run once); True when none is
+    left."""
+    dialogs = [
+        e
+        for e in driver.find_elements(By.CSS_SELECTOR, '[data-testid="stDialog"]')
+        if "Page not found" in (e.text or "")
+    ]
+    for dialog in dialogs:
+        close = dialog.find_elements(By.CSS_SELECTOR, 'button[aria-label="Close"]')
+        if close:
+            close[0].click()
+        else:
+            ActionChains(driver).send_keys(Keys.ESCAPE).perform()
+    return not dialogs
+
+
 def open_page(driver, url, page):
     path, text = PAGES[page]
     driver.get(f"{url}/{path}")
     wait(driver, lambda d: any(text in h.text for h in d.find_elements(By.CSS_SELECTOR, "h1")), what=page)
     wait(driver, idle, what=f"{page} to finish rendering")
+    wait(driver, dismiss_page_not_found, what="the 'Page not found' dialog to close")
     assert_no_exception(driver)
 
 
@@ -323,7 +342,8 @@ def add_option(driver, label, option):
     """Pick ``option`` in the multiselect with this aria-label (type it, then Enter)."""
 
     def picked(d):
-        return any(option in chip.text for chip in d.find_elements(By.CSS_SELECTOR, '[data-baseweb="tag"]'))
+        # a chip: baseweb tags, or (newer Streamlit) spans with data-tag
+        return any(option in chip.text for chip in d.find_elements(By.CSS_SELECTOR, '[data-baseweb="tag"], [data-tag]'))
 
     def pick(d):  # found afresh on every try, as in type_into
         if picked(d):  # an earlier try's pick that the page showed only after that try looked
@@ -331,8 +351,9 @@ def add_option(driver, label, option):
         box = d.find_element(By.CSS_SELECTOR, f'input[aria-label^="{label}"]')
         d.execute_script("arguments[0].scrollIntoView({block: 'center'});", box)
         box.click()
-        box.send_keys(Keys.CONTROL, "a")  # a try that timed out left its text in the box: start from empty
-        box.send_keys(Keys.BACKSPACE)
+        if box.get_attribute("value"):  # a try that timed out left its text in the box: start from empty
+            box.send_keys(Keys.CONTROL, "a")  # (never Backspace on an empty box: it removes the last chip)
+            box.send_keys(Keys.DELETE)
         box.send_keys(option)
         WebDriverWait(d, 20).until(lambda dd: dd.find_elements(By.CSS_SELECTOR, '[role="option"]'))
         box.send_keys(Keys.ENTER)
