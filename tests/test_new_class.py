@@ -1,11 +1,13 @@
 """A new class is one file: a two-tank plant defined here, registered from here, and run through sampling,
-the closed loop with a PID and with a contextual controller, the oracle NMPC and two training iterations,
-touching no file of ctxctrl.
+the closed loop with a PID and with a contextual controller, the oracle NMPC, two training iterations, a short
+evaluation and every dashboard page (AppTest), touching no file of ctxctrl.
 
 The class is built at import (building registers nothing); the ``tanks`` fixture registers it for this
 module and removes it again afterwards, so other test files never see it. A test of another layer with the
 class takes ``tanks`` and ``NAME`` like the tests below.
 """
+
+import json
 
 import numpy as np
 import pytest
@@ -166,3 +168,36 @@ def test_two_training_iterations(tanks, tmp_path):
     assert np.all(np.isfinite(t.u)) and not t.diverged.any()
     with pytest.raises(ValueError, match=NAME):
         load_controller(tmp_path / "controller.pt", plant="evaporator")
+
+
+def test_a_short_evaluation_runs_on_the_class(tanks):
+    from ctxctrl import evaluate
+
+    res = evaluate.noise_free_comparison(["pid", "nmpc-oracle-3"], plant=tanks, n_plants=2, length=20, workers=1)
+    frame = res.summary_frame()
+    assert list(frame["controller"]) == ["PID", "NMPC oracle N=3"]
+    assert "M-RMSE median [m]" in frame.columns and np.all(np.isfinite(frame["M-RMSE median [m]"]))
+    sweep = evaluate.noise_sweep(["pid"], plant=tanks, levels=(0.0, 1.0), n_plants=2, length=20, workers=1)
+    assert sweep.summary_frame("median").shape == (2, 2)
+
+
+def test_the_dashboard_pages_render_with_the_class(tanks, tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from streamlit.testing.v1 import AppTest
+
+    root = Path(__file__).resolve().parents[1]
+    monkeypatch.setenv("CTXCTRL_RUNS", str(tmp_path / "runs"))
+    monkeypatch.chdir(root)
+    at = AppTest.from_file(str(root / "app.py"), default_timeout=120).run()
+    assert NAME in at.selectbox(key="sidebar_plant").options or any(
+        tanks.title in o for o in at.selectbox(key="sidebar_plant").options
+    )
+    at.selectbox(key="sidebar_plant").set_value(NAME).run()
+    for page in ("overview", "plants", "closed_loop", "benchmark", "training", "live"):
+        at.switch_page(f"pages/views/{page}.py").run()
+        assert not at.exception, (page, [e.value for e in at.exception])
+    at.switch_page("pages/views/closed_loop.py").run()
+    labels = [n.label for n in at.number_input]
+    assert any("[m²]" in label for label in labels), labels  # the noise variances in the class's units
+    assert json.loads(at.get("plotly_chart")[0].proto.spec)["layout"]["yaxis"]["title"]["text"] == "h2 [m]"
