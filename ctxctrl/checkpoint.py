@@ -55,7 +55,7 @@ TRAIN_FORMAT = "ctxctrl-train"  #: a resumable training state (``ckpt.pt``)
 #: read as ``bumpless = false``, the controller it was trained as.
 CHECKPOINT_VERSION = 3
 MAX_WEIGHT = 1e6  #: largest |weight| a loaded checkpoint may hold (trained ones stay far below)
-DEFAULT_PLANT = "evaporator"  #: the plant class of a checkpoint whose meta names none (every file before it did)
+DEFAULT_PLANT = _plants.DEFAULT  #: the plant class of a checkpoint whose meta names none (every file before it did)
 _PACKAGE = Path(__file__).resolve().parent
 
 

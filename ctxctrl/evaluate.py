@@ -690,7 +690,7 @@ def check_noise_levels(levels) -> tuple[float, ...]:
     return _check_sweep_levels(
         levels,
         "noise levels",
-        "multiples of the class's noise variances (1 = its test noise; the evaporator's: process 0.1, measurement 0.1)",
+        "multiples of the class's noise variances (1 = its test noise, `ctxctrl plants` shows it)",
         MAX_NOISE_LEVEL,
         lambda v: f"{v:g}",
     )
@@ -968,7 +968,9 @@ SECTIONS = tuple(SECTION_PREFIX)  #: ("paper", "noise-free", "robustness", "nois
 def configure_parser(parser) -> None:
     """Arguments of ``ctxctrl evaluate``."""
     parser.add_argument(
-        "--plant", default=None, help="plant class to evaluate (`ctxctrl plants` lists them; default the evaporator)"
+        "--plant",
+        default=None,
+        help=f"plant class to evaluate (`ctxctrl plants` lists them; default {_plants.DEFAULT})",
     )
     parser.add_argument(
         "--out", default=None, help="output folder (JSON, CSV, HTML); default results/evaluate/<plant class>"
@@ -997,7 +999,7 @@ def configure_parser(parser) -> None:
         help="perturbation levels of the robustness map [± %%, the widest constant's], comma-"
         "separated; default "
         + ",".join(f"{v * 100:g}" for v in ROBUSTNESS_LEVELS)
-        + " scaled to the class's widest level (the evaporator's: as given)",
+        + " scaled to the class's widest level over 5 %%",
     )
     parser.add_argument(
         "--length",
@@ -1008,8 +1010,7 @@ def configure_parser(parser) -> None:
     parser.add_argument(
         "--noise-levels",
         default=",".join(f"{v:g}" for v in NOISE_LEVELS),
-        help="noise sweep: multiples of the class's noise variances (the evaporator's: the "
-        "paper's 0.1 / 0.1), comma-separated",
+        help="noise sweep: multiples of the class's noise variances (`ctxctrl plants` shows them), comma-separated",
     )
     parser.add_argument("--noise-plants", type=int, default=20, help="plants of the noise sweep")
     parser.add_argument("--long-plants", type=int, default=50, help="plants of the long run")

@@ -57,7 +57,7 @@ class PlantServer:
 
     def __init__(
         self,
-        plant="evaporator",
+        plant=None,
         *,
         seed=None,
         perturbation: float = 0.0,
@@ -197,7 +197,7 @@ def _setpoints(text: str):
 
 
 def configure_parser(p) -> None:
-    p.add_argument("--plant", default="evaporator", help="plant class (default evaporator)")
+    p.add_argument("--plant", default=_plants.DEFAULT, help=f"plant class (default {_plants.DEFAULT})")
     p.add_argument("--seed", type=int, default=None, help="seed of the sampled plant and of the noise")
     p.add_argument("--perturbation", type=float, default=0.0, help="constants drawn within ± this share (0: nominal)")
     p.add_argument("--noise", type=float, default=0.0, help="noise as a multiple of the class's (0: none)")

@@ -262,7 +262,7 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
     except ValueError:
         raise _bad("server.endpoint", f"has a bad port: {endpoint!r}") from None
     try:
-        plant = _plants.get(_get(table, "plant", "class", str, "evaporator"))
+        plant = _plants.get(_get(table, "plant", "class", str, _plants.DEFAULT))
     except ValueError as exc:
         raise _bad("plant.class", str(exc)) from None
     n = plant.n_inputs
