@@ -560,7 +560,7 @@ class LongRunResult:
 
     @_built_once
     def to_frame(self):
-        """Per episode: M-RMSE per block [%], share of saturated samples [%], largest P100 / F200 after
+        """Per episode: M-RMSE per block (output unit), share of saturated samples [%], largest input after
         the warm-up, |Δu| between the two drift moments per input, diverged."""
         import pandas as pd
 
@@ -587,7 +587,7 @@ class LongRunResult:
     @_built_once
     def summary_frame(self):
         """One row per controller: median M-RMSE per block [%], worst block / first block (median), mean
-        share of saturated samples [%], largest P100 / F200 after the warm-up (over all episodes),
+        share of saturated samples [%], largest input after the warm-up (over all episodes),
         median and max drift per input, diverged episodes."""
         frame, blocks = self.to_frame(), self.block_columns()
         cls = self.comparison.plant
@@ -694,7 +694,7 @@ class LongRunResult:
 @dataclass(frozen=True)
 class DisturbanceResult:
     """Disturbance rejection: every controller on the same seeded scenarios (a step in one feed constant
-    while X2 is held at a set-point, a mixed case with a reference step too, and a hold with no
+    while the output is held at a set-point, a mixed case with a reference step too, and a hold with no
     disturbance).
 
     ``scenarios`` has one row per episode: ``scenario`` ("step", "mixed" or "hold"), ``constant``,

@@ -169,12 +169,12 @@ def run(args) -> int:
         check_int("--plants", args.plants, 1, MAX_SIZE["evaluate.plant_samples"] // 100)
         check_int("--seed", args.seed, 0)
         t = fig3(n_plants=args.plants, seed=args.seed)
-        x2 = t.y_true[:, -1]
+        y_end = t.y_true[:, -1]
         writes[out / "fig3.csv"] = t.to_frame()
         writes[out / "fig3.html"] = fig3_figure(t).to_html(include_plotlyjs="cdn")
         notes.append(
-            f"Fig. 3: {t.batch_size} plants, same input; X2 after {t.time_s[-1] + 1:g} s ranges "
-            f"{np.nanmin(x2):.2f} to {np.nanmax(x2):.2f} % -> {out / 'fig3.html'}"
+            f"Fig. 3: {t.batch_size} plants, same input; {t.plant.output.name} after {t.time_s[-1] + t.plant.ts:g} s "
+            f"ranges {np.nanmin(y_end):.4g} to {np.nanmax(y_end):.4g} {t.plant.output.unit} -> {out / 'fig3.html'}"
         )
     if "table3" in what:
         log = Path(args.log) if args.log else DEFAULT_LOG

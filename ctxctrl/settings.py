@@ -58,7 +58,7 @@ MAX_MODEL_PARAMETERS = 50_000_000  #: a model config beyond this many weights (r
 #: or the activations a training iteration keeps for back-propagation (batch x episode length); refused
 #: beyond it before anything is allocated, the settings that make it named.
 MAX_MEMORY_BYTES = 8 * 2**30
-MAX_NOISE_VAR = 100.0  #: largest noise variance [%², kPa²] a setting may ask for (1000 x the paper's test 0.1)
+MAX_NOISE_VAR = 100.0  #: largest noise variance (state or output unit²) a training setting may ask for
 
 
 def check_int(name: str, value, low: int = 1, high: int | None = None) -> int:

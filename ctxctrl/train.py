@@ -1,6 +1,6 @@
 """Closed-loop training of the contextual controller with curriculum learning (paper Algorithms 1 and 2).
 
-Each iteration simulates a batch of closed loops (controller + differentiable evaporator, one RK4 step per
+Each iteration simulates a batch of closed loops (controller + differentiable plants of its class, one RK4 step per
 sample, KV-cached Transformer), compares the output with the reference model's ``y_d`` and back-propagates
 the mean squared matching error through the whole loop. The curriculum's stages:
 
