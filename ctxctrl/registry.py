@@ -41,6 +41,7 @@ __all__ = [
     "parse_controller_name",
     "controller_names",
     "section_controllers",
+    "EVERY_SECTION",
     "nmpc_state_estimate",
     "filter_variances",
     "contextual_status",
@@ -73,7 +74,7 @@ class ControllerKind:
     display: Callable  #: display(params: dict, ekf: bool) -> its display name
     display_pattern: str  #: full match of its display names (same group names as ``pattern``)
     color: Callable  #: color(params: dict) -> "#rrggbb"
-    defaults: Mapping = field(default_factory=dict)  #: section -> the names it adds to that section's default set
+    defaults: Mapping = field(default_factory=dict)  #: section (or EVERY_SECTION) -> names it adds to its default set
     pool: bool = False  #: runs in the NMPC process pool (one solve per episode and sample)
     oracle: bool | Callable = False  #: knows each plant's true constants or state (or oracle(params) says)
     needs_identified: bool = False  #: built from identified constants (the evaluation identifies first)
@@ -92,6 +93,7 @@ class ControllerKind:
         return None if m is None else m.groupdict()
 
 
+EVERY_SECTION = "*"  #: a ``defaults`` key: the names a kind adds to every section that does not list its own
 _KINDS: dict[str, ControllerKind] = {}
 _DISCOVERED = False
 
@@ -205,7 +207,9 @@ def controller_names() -> tuple[str, ...]:
 
 def section_controllers(section: str) -> tuple[str, ...]:
     """Default controllers of a ``ctxctrl evaluate`` section: what every kind adds to it, in listing order."""
-    return tuple(dict.fromkeys(n for spec in kinds() for n in spec.defaults.get(section, ())))
+    return tuple(
+        dict.fromkeys(n for spec in kinds() for n in spec.defaults.get(section, spec.defaults.get(EVERY_SECTION, ())))
+    )
 
 
 def __getattr__(attr):  # CONTROLLER_NAMES reads the registry when asked (kinds may register late)

@@ -29,7 +29,7 @@ import numpy as np
 
 from .. import plants as _plants
 from ..files import atomic_write_text, read_json
-from ..registry import ControllerKind, register
+from ..registry import EVERY_SECTION, ControllerKind, register
 from .pid import PID, _channel_pid
 
 __all__ = ["TUNING_SEED", "FixedPIDTuning", "tune_fixed_pid", "gains_path", "save_gains", "load_gains", "fixed_pid"]
@@ -249,7 +249,6 @@ def fixed_pid(plant=None, path=None) -> PID:
     return _pid(cls, g["channel"], (g["kp"], g["ki"], g["kd"]))
 
 
-_ALL = ("paper", "paper-sd", "noise-free", "robustness", "noise-sweep", "long-run", "disturbances")
 FIXED_PID_KIND = register(
     ControllerKind(
         "pid-fixed",
@@ -260,7 +259,7 @@ FIXED_PID_KIND = register(
         display=lambda p, ekf: "PID fixed",
         display_pattern="PID fixed",
         color=lambda p: "#74c476",
-        defaults={s: ("pid-fixed",) for s in _ALL},
+        defaults={EVERY_SECTION: ("pid-fixed",)},
         example=lambda horizon: "pid-fixed",
         order=12,
     )

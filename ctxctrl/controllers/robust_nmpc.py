@@ -29,7 +29,7 @@ import numpy as np
 
 from .. import plants as _plants
 from ..plants import PlantBatch
-from ..registry import ControllerKind, filter_variances, register
+from ..registry import EVERY_SECTION, ControllerKind, filter_variances, register
 from ..settings import MAX_SIZE, check_int
 from .nmpc import DEFAULT_MOVE_PENALTY, NMPC, _scales
 
@@ -236,7 +236,6 @@ def _build(name, *, plant, noise=None, identified=None, contextual_path=None, **
     return RobustNMPC(horizon, plant=plant, **{**filter_variances(noise, plant), **options})
 
 
-_ALL = ("paper", "paper-sd", "noise-free", "robustness", "noise-sweep", "long-run", "disturbances")
 ROBUST_KIND = register(
     ControllerKind(
         "nmpc-robust",
@@ -247,7 +246,7 @@ ROBUST_KIND = register(
         display=lambda p, ekf: f"NMPC robust N={int(p['horizon'])}",
         display_pattern=r"NMPC robust N=(?P<horizon>\d+)",
         color=lambda p: "#e7298a" if int(p["horizon"]) >= 10 else "#f4a6c9",
-        defaults={s: ("nmpc-robust-10",) for s in _ALL},
+        defaults={EVERY_SECTION: ("nmpc-robust-10",)},
         pool=True,
         example=lambda horizon: f"nmpc-robust-{horizon}",
         order=25,

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from .. import plants as _plants
-from ..registry import ControllerKind, register
+from ..registry import EVERY_SECTION, ControllerKind, register
 from .pid import PID, _channel_pid
 
 __all__ = ["FOPDT", "SIMCTuning", "step_test", "fit_fopdt", "simc_pi", "simc_tuning", "simc_controller"]
@@ -154,7 +154,6 @@ def simc_controller(plant=None, name: str = "PI SIMC") -> PID:
     return _channel_pid((tuning.kp, tuning.ki, 0.0), tuning.channel, tuning.plant, name)
 
 
-_ALL = ("paper", "paper-sd", "noise-free", "robustness", "noise-sweep", "long-run", "disturbances")
 SIMC_KIND = register(
     ControllerKind(
         "pi-simc",
@@ -165,7 +164,7 @@ SIMC_KIND = register(
         display=lambda p, ekf: "PI SIMC",
         display_pattern="PI SIMC",
         color=lambda p: "#006d2c",
-        defaults={s: ("pi-simc",) for s in _ALL},
+        defaults={EVERY_SECTION: ("pi-simc",)},
         example=lambda horizon: "pi-simc",
         order=11,
     )

@@ -11,7 +11,7 @@ colour); horizons of 10 and more get the dark shade, shorter ones the light.
 from __future__ import annotations
 
 from ..names import NMPC_DISPLAY_SUFFIXES, NMPC_ESTIMATORS, nmpc_display_name
-from ..registry import ControllerKind, contextual_status, filter_variances, register
+from ..registry import EVERY_SECTION, ControllerKind, contextual_status, filter_variances, register
 from .nmpc import NMPC
 from .pid import PID
 
@@ -19,7 +19,6 @@ __all__ = ["CONTEXTUAL", "PID_KIND", "NMPC_ORACLE", "NMPC_ID"]
 
 _SUFFIX = "(?P<estimator>" + "|".join(filter(None, NMPC_ESTIMATORS)) + ")?"
 _DISPLAY_SUFFIX = "(?P<estimator>" + "|".join(filter(None, NMPC_DISPLAY_SUFFIXES.values())) + ")?"
-_SECTIONS = ("paper", "paper-sd", "noise-free", "robustness", "noise-sweep", "long-run", "disturbances")
 _ESTIMATE_OF_SUFFIX = {**NMPC_ESTIMATORS, **{v: k for k, v in NMPC_DISPLAY_SUFFIXES.items()}}
 
 
@@ -40,7 +39,7 @@ CONTEXTUAL = register(
         display=lambda p, ekf: "contextual",
         display_pattern="contextual",
         color=lambda p: "#1f77b4",
-        defaults={s: ("contextual",) for s in _SECTIONS},
+        defaults={EVERY_SECTION: ("contextual",)},
         example=lambda horizon: "contextual",
         order=0,
     )
@@ -56,7 +55,7 @@ PID_KIND = register(
         display=lambda p, ekf: "PID",
         display_pattern="PID",
         color=lambda p: "#2ca02c",
-        defaults={s: ("pid",) for s in _SECTIONS},
+        defaults={EVERY_SECTION: ("pid",)},
         example=lambda horizon: "pid",
         order=10,
     )
