@@ -69,7 +69,7 @@ def shipped_checkpoints_dir() -> Path:
 
 
 def shipped_checkpoint(plant=None) -> Path:
-    """The shipped contextual controller of a plant class (default the evaporator),
+    """The shipped contextual controller of a plant class (default the class `plants.DEFAULT`),
     ``<shipped_checkpoints_dir()>/<class name>/controller.pt``."""
     return shipped_checkpoints_dir() / _plants.get(plant).name / "controller.pt"
 
@@ -325,7 +325,7 @@ def _checked_entries(path: Path, cache: bool):
 
 def load_model(path=None, cache: bool = True, plant=None):
     """Model and checked metadata from a deployable checkpoint or a training checkpoint (``ckpt.pt``);
-    default: the shipped controller of ``plant`` (default the evaporator). Every call builds a fresh model
+    default: the shipped controller of ``plant`` (default the class `plants.DEFAULT`). Every call builds a fresh model
     (callers may move or train it); with ``cache`` the file is read and checked once while it stays unchanged.
 
     Raises FileNotFoundError for a missing file (for the shipped one, where to get it) and ValueError
@@ -340,7 +340,7 @@ def load_model(path=None, cache: bool = True, plant=None):
             raise FileNotFoundError(
                 f"the shipped controller {path} is missing: this installation carries no checkpoints. Install "
                 "ctxctrl from a wheel built from the project (they are package data), run from a checkout of "
-                "the repository (checkpoints/evaporator/controller.pt), or pass a checkpoint path"
+                f"the repository (checkpoints/{_plants.get(plant).name}/controller.pt), or pass a checkpoint path"
             )
     path = Path(path)
     config, weights, meta = _checked_entries(path, cache)

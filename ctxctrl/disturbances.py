@@ -55,7 +55,7 @@ class DisturbanceSchedule:
     """Validated rows of :class:`ConstantChange` (tuples or dicts with the same fields are accepted).
 
     ``numbers``: the row numbers the messages name (default 1, 2, ...), e.g. those of a table with empty
-    rows skipped; ``plant``: the class whose constants the rows name (default the evaporator).
+    rows skipped; ``plant``: the class whose constants the rows name (default the class `plants.DEFAULT`).
     """
 
     def __init__(self, changes: Iterable = (), numbers: Sequence[int] | None = None, plant=None):
@@ -137,7 +137,7 @@ def constants_over_time(theta, length: int, disturbances=None, plant=None) -> np
 
     ``disturbances`` is a :class:`DisturbanceSchedule` (or its rows) for every episode, a sequence of ``B``
     schedules (one per episode), an array ``(B, length, n_c)`` given directly, or None; ``plant`` the class
-    (default the evaporator). The one check of constants over time: the evaluation and the closed-loop
+    (default the class `plants.DEFAULT`). The one check of constants over time: the evaluation and the closed-loop
     runner both build theirs here.
     """
     plant = _plants.get(plant)

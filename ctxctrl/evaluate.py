@@ -508,7 +508,7 @@ def paper_protocol(
 
     ``noise_reading`` (when ``noise`` is None): ``"variance"`` takes the class's noise figures as variances (the
     README's reading of the paper's N(0, 0.1)); ``"sd"`` as standard deviations (the authors' code: variance
-    0.01 for the evaporator), i.e. the class's variances squared.
+    0.01 for `plants.DEFAULT`), i.e. the class's variances squared.
 
     ``reference`` overrides the drawn reference (``(length,)``). Other keyword arguments go to
     :func:`compare` (``workers``, ``progress``, ``contextual_path``, ``identification``, ``nmpc_options``).
@@ -915,7 +915,7 @@ def disturbance_rejection(
     """Disturbance rejection (see :func:`disturbance_scenarios`) on ``n_plants`` plants of a class,
     noise-free by default: every controller on the same episodes, metrics against the set-point after
     the disturbance (:class:`~ctxctrl.reports.DisturbanceResult`): settling to ±``band_pct`` (output unit;
-    default a tenth of the class's ``e_scale``: 0.1 % for the evaporator), the steady offset as the mean error
+    default a tenth of the class's ``e_scale``: 0.1 % for `plants.DEFAULT`), the steady offset as the mean error
     over the last ``tail_s`` samples (default 30, at most a third of the episode)."""
     controllers = registry.section_controllers("disturbances") if controllers is None else controllers
     cls = _plants.get(plant)

@@ -8,7 +8,7 @@ simulation of the whole record from the known initial state), starting from the 
 plant as soon as its MSE is below 1e-4 (output unit²). The optimiser is Adam on ``delta`` with a
 cosine-annealed step size (one SGDR cycle; the paper cites SGDR); each constant's step is scaled by its
 perturbation level relative to the widest (the class's prior: a constant known to 0.2 % moves a tenth as far
-as one known to 2 %; all equal for the evaporator).
+as one known to 2 %; all equal for `plants.DEFAULT`).
 
 Choices (see docs/baselines.md):
 

@@ -26,7 +26,7 @@ __all__ = [
 
 
 def check_reference(r, name: str = "reference", plant=None) -> np.ndarray:
-    """Validate references of a plant class (default the evaporator); returns ``(B, N)``
+    """Validate references of a plant class (default the class `plants.DEFAULT`); returns ``(B, N)``
     (see :meth:`~ctxctrl.plants.PlantClass.check_reference`)."""
     return _plants.get(plant).check_reference(r, name)
 

@@ -259,7 +259,7 @@ def make_controller(
         ``"nmpc-id-<N>"`` (N = horizon, 1 to 100; optionally ending in ``-ekf`` or ``-of``), ``"pi-simc"``,
         ``"pid-fixed"``, ``"nmpc-robust-<N>"``, ...
     plant : str or PlantClass, optional
-        The class controlled (default: that of ``identified``, else the evaporator).
+        The class controlled (default: that of ``identified``, else `plants.DEFAULT`).
     identified : PlantBatch, optional
         Identified constants, one row per episode; required by the kinds that need them (``nmpc-id-<N>``).
     contextual_path : path, optional

@@ -30,7 +30,7 @@ __all__ = [
     "run",
 ]
 
-DEFAULT_LOG = Path("checkpoints/evaporator/log.jsonl")  #: the shipped controller's training log
+DEFAULT_LOG = Path("checkpoints", _plants.DEFAULT, "log.jsonl")  #: the shipped (default class's) training log
 #: The paper's Table 3: stage -> (iterations, training time [h], validation M-RMSE; units not stated)
 PAPER_TABLE3 = {1: (19780, 36.0, 7e-4), 2: (6279, 12.0, 1e-2), 3: (26405, 99.0, 2e-2)}
 WHAT = ("fig3", "table3")

@@ -40,7 +40,7 @@ class Trajectory:
     step_time_s: np.ndarray | None = None  #: (N,) controller wall time per sample for the whole batch [s]
     episode_info: dict = field(default_factory=dict)  #: extra per-episode (B,) counts, e.g. infeasible solves
     constants: np.ndarray | None = None  #: (B, N, n_c) plant constants of each sample when disturbed, else None
-    plant: object = None  #: the PlantClass simulated (default: the evaporator)
+    plant: object = None  #: the PlantClass simulated (default: `plants.DEFAULT`)
 
     def __post_init__(self):
         object.__setattr__(self, "plant", _plants.get(self.plant))

@@ -1033,7 +1033,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="TOML or JSON file of training settings (see TrainConfig)")
     p.add_argument(
         "--plant",
-        help="plant class to train on (`ctxctrl plants` lists them; default the config's, else the evaporator)",
+        help="plant class to train on (`ctxctrl plants` lists them; default the config's, else `plants.DEFAULT`)",
     )
     p.add_argument("--stages", help="comma-separated curriculum stages to train, e.g. 3 or 1,2,3,4")
     p.add_argument("--max-iters", type=int, help="iteration budget of every selected stage")

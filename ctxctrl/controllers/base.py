@@ -13,7 +13,7 @@ is the input the plant actually received at ``k - 1`` (after saturation), so no 
 are information the runner offers; a controller uses only what it is entitled to. The contextual controller
 and the PID use ``u_prev`` only; the oracle NMPC uses all three, which is what makes it an oracle.
 
-A controller belongs to one plant class (``self.plant``, default the evaporator): :meth:`Controller.reset`
+A controller belongs to one plant class (``self.plant``, default `plants.DEFAULT`): :meth:`Controller.reset`
 refuses plants of another class with a clear error.
 """
 
@@ -36,7 +36,7 @@ class Controller:
 
     @property
     def plant_class(self):
-        """The class of the current episodes (before any reset: its own class, or the evaporator)."""
+        """The class of the current episodes (before any reset: its own class, or `plants.DEFAULT`)."""
         return getattr(self, "_episode_plant", None) or _plants.get(self.plant)
 
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:

@@ -125,7 +125,7 @@ def tune_fixed_pid(
     Parameters
     ----------
     plant : str or PlantClass, optional
-        The class (default the evaporator).
+        The class (default the class `plants.DEFAULT`).
     n_plants, length : int
         Tracking set: plants, one random step reference each, of ``length`` samples.
     n_disturbance_plants, disturbance_length : int

@@ -182,7 +182,7 @@ class NMPC(Controller):
     reference_model : ReferenceModel, optional
         M, default the class's.
     plant : str or PlantClass, optional
-        The class (default: that of ``constants`` when a PlantBatch, else the evaporator).
+        The class (default: that of ``constants`` when a PlantBatch, else `plants.DEFAULT`).
     name : str, optional
         Default ``"NMPC oracle N=10"`` or ``"NMPC id N=10"``, with ``" EKF"`` appended when the state is
         estimated and ``" offset-free"`` for the offset-free variant.

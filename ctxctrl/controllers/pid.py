@@ -148,7 +148,7 @@ def tune_pid(
     plants : PlantBatch, optional
         Design plant(s); default the class's nominal plant.
     plant : str or PlantClass, optional
-        The class (default that of ``plants``, else the evaporator).
+        The class (default that of ``plants``, else `plants.DEFAULT`).
     n_references, length, seed : int
         Size of the tuning set, its length [samples] and its seed.
     start, step : tuple of 3 floats, optional
