@@ -561,7 +561,7 @@ def test_every_page_renders_for_the_cstr_with_its_units_and_labels(app):
     )
     assert app.slider(key="plants_level").value == 2.0  # the class's default level
     app.switch_page("pages/views/closed_loop.py").run()
-    assert "level [mol/L]" in app.dataframe[0].value.columns if app.dataframe else True
+    assert any("level [mol/L]" in d.value.columns for d in app.dataframe)  # the step table in the class's unit
     assert any("mol/L" in n.label for n in app.number_input)
     assert app.number_input(key="cl_length").value == 1500  # 100 samples of 15 s
     layout = chart(app)["layout"]
