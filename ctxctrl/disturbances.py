@@ -182,9 +182,11 @@ def random_feed_disturbances(
     constants: Sequence[str] | None = None,
     first_samples: int = 10,
     plant=None,
+    last_sample: int | None = None,
 ) -> np.ndarray:
     """Training draws: on a ``share`` of the episodes one step of ``U[-m, m]`` (relative) in one of
-    ``constants`` (default the class's disturbances) at a sample uniform in ``[first_samples, length)``;
+    ``constants`` (default the class's disturbances) at a sample uniform in ``[first_samples, last_sample)``
+    (default ``length``);
     ``m`` is ``max_change`` for every constant, or (None) each constant's largest step in the class
     (:attr:`~ctxctrl.plants.PlantClass.disturbance_sizes`). Returns ``(B, length, n_c)``."""
     plant = _plants.get(plant)
@@ -196,7 +198,8 @@ def random_feed_disturbances(
     out = _held(theta, length)
     hit = rng.random(n) < share
     which = rng.integers(0, len(constants), n)
-    when = rng.uniform(min(first_samples, length - 1), length, n)
+    end = length if last_sample is None else min(last_sample, length)
+    when = rng.uniform(min(first_samples, end - 1), end, n)
     change = rng.uniform(-1.0, 1.0, n)
     t = np.arange(length)
     for b in np.flatnonzero(hit):

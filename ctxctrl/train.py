@@ -135,6 +135,12 @@ class TrainConfig:
     disturbance_fraction: float = 0.0  #: share of the episodes with one unmeasured step in a disturbance constant
     disturbance_max_change: float | None = None  #: largest relative size of such a step (None: the class's sizes)
     disturbance_from_stage: int = 3  #: first curriculum stage with disturbances
+    regulation_fraction: float = 0.0  #: share of the episodes (from disturbance_from_stage on) that hold one
+    #: set-point and take one disturbance step in their first third: the loss sees the whole recovery (the
+    #: random-step references of the others change the set-point every few tens of samples, so a slow tail
+    #: after a disturbance is rarely in the loss)
+    abs_error_weight: float = 0.0  #: weight of the mean absolute matching error (output unit) beside the
+    #: mean squared one: an IAE-like term that keeps weight on small, slow errors (the tails)
     move_penalty: float = 0.0  #: weight of the mean squared input move (units of u_scale) in the loss
     headroom_penalty: float = (
         0.0  #: weight of the mean squared input excursion beyond the headroom band (units of u_scale)
@@ -207,7 +213,8 @@ class TrainConfig:
         check_number("move_penalty", self.move_penalty, 0.0)
         check_number("headroom_penalty", self.headroom_penalty, 0.0)
         check_number("headroom (a share of the input range)", self.headroom, 0.0, 0.5, high_open=True)
-        for name in ("noise_fraction", "disturbance_fraction"):
+        check_number("abs_error_weight", self.abs_error_weight, 0.0)
+        for name in ("noise_fraction", "disturbance_fraction", "regulation_fraction"):
             check_number(f"{name} (a share of the episodes)", getattr(self, name), 0.0, 1.0)
         if self.disturbance_max_change is not None:
             check_number(
@@ -402,7 +409,8 @@ def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="c
     ``[0, max_process_var]`` and ``[0, max_measurement_var]``, or (``max_noise_level``) as ``U[0, max_noise_level]``
     times the class's noise (the controller must read the noise level from its context); from
     ``config.disturbance_from_stage`` on, a ``disturbance_fraction`` share gets one unmeasured step in one of the
-    class's disturbance constants of up to ``±disturbance_max_change``.
+    class's disturbance constants of up to ``±disturbance_max_change``, and a ``regulation_fraction`` share holds
+    one set-point (the first level of its reference) and takes one such step in its first third.
     """
     plant = _plants.get(config.plant)
     length = config.episode_length_of(stage)
@@ -427,6 +435,9 @@ def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="c
             config.disturbance_max_change,
             plant=plant,
         )
+    if stage >= config.disturbance_from_stage and config.regulation_fraction > 0:
+        r, theta = _regulation_episodes(config, plant, r, theta, ss.spawn(1)[0])
+        y_d = plant.reference_model.simulate(r, ic.x0[:, plant.output_index])
     w = v = None
     noisy_stage = stage >= config.noise_from_stage and config.noise_fraction > 0
     if noisy_stage and (config.max_process_var > 0 or config.max_measurement_var > 0 or config.max_noise_level > 0):
@@ -444,12 +455,38 @@ def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="c
     return Episodes(t(theta), t(r), t(ic.x0), t(ic.u_prev), t(y_d), w, v)
 
 
+def _regulation_episodes(config: TrainConfig, plant, r: np.ndarray, theta: np.ndarray, seed) -> tuple:
+    """``(r, theta)`` with a ``regulation_fraction`` share of the episodes holding their first set-point and
+    taking one disturbance step at a sample in ``[10, length / 3]`` (their constants ``(B, N, n_c)``)."""
+    rng = np.random.default_rng(seed)
+    n, length = r.shape
+    held = rng.random(n) < config.regulation_fraction
+    r = r.copy()
+    r[held] = r[held, :1]
+    theta = np.asarray(theta, dtype=float)
+    if theta.ndim == 2:
+        theta = np.repeat(theta[:, None], length, axis=1)
+    if held.any():
+        theta[held] = random_feed_disturbances(
+            theta[held, 0],
+            length,
+            rng,
+            1.0,
+            config.disturbance_max_change,
+            last_sample=max(11, length // 3),
+            plant=plant,
+        )
+    return r, theta
+
+
 def episode_loss(config: TrainConfig, y: torch.Tensor, u: torch.Tensor, ep: Episodes) -> torch.Tensor:
-    """Mean squared matching error [%²], plus ``move_penalty`` times the mean squared input move (the first
-    move taken from ``u_{-1}``), plus ``headroom_penalty`` times the mean squared excursion of the inputs
-    outside the band that keeps ``headroom`` of their range free at both ends; moves and excursions in units
-    of ``u_scale``."""
+    """Mean squared matching error [output unit²], plus ``abs_error_weight`` times the mean absolute one,
+    plus ``move_penalty`` times the mean squared input move (the first move taken from ``u_{-1}``), plus
+    ``headroom_penalty`` times the mean squared excursion of the inputs outside the band that keeps
+    ``headroom`` of their range free at both ends; moves and excursions in units of ``u_scale``."""
     loss = torch.mean((ep.y_d - y) ** 2)
+    if config.abs_error_weight > 0:
+        loss = loss + config.abs_error_weight * torch.mean(torch.abs(ep.y_d - y))
     scale = torch.as_tensor(config.model.u_scale, dtype=u.dtype, device=u.device)
     if config.move_penalty > 0:
         moves = torch.diff(torch.cat((ep.u_init[:, None], u), dim=1), dim=1) / scale
@@ -693,6 +730,8 @@ class Trainer:
                 print(f"ctxctrl train: {why}: moved its files to {moved}; training from scratch", file=sys.stderr)
         self.log = JsonlLog(self.out / LOG_NAME)
         self.progress = progress and self.is_main
+        initial = None if init is None else self._initial_model(init)
+        config = self.config
         torch.manual_seed(config.seed)
         self.model = ContextualControllerModel(config.model).to(self.device)
         self.rollout = ClosedLoopRollout(self.model, config.substeps, config.compile).to(self.device)
@@ -710,13 +749,30 @@ class Trainer:
         ckpt = self.out / CKPT_NAME
         if ckpt.exists():
             self._resume(ckpt)
-        elif init is not None:
-            model, _ = load_model(init)
-            # the weights carry over; whether the proportional term is bumpless is this run's choice
-            if replace(model.config, bumpless=config.model.bumpless) != config.model:
-                raise ValueError(f"initial checkpoint {init} has a different architecture than this run's model config")
-            self.model.load_state_dict(model.state_dict())
+        elif initial is not None:
+            self.model.load_state_dict(initial.state_dict())
         self._val_cache = {}
+
+    #: the model settings that shape the weights: an ``--init`` checkpoint must match them
+    ARCHITECTURE = ("plant", "n_layer", "n_head", "n_embd", "d_mlp", "n_ctx")
+
+    def _initial_model(self, init) -> ContextualControllerModel:
+        """The ``--init`` checkpoint's model. Its architecture must be this run's; its fixed normalisation
+        (``e_scale``, ``u_nominal``, ``u_scale``, the initial gains) is taken over with the weights, since the
+        weights mean nothing without it; whether the proportional term is bumpless stays this run's choice."""
+        model, _ = load_model(init)
+        ours = self.config.model
+        differ = [
+            f"{f} {getattr(model.config, f)!r} (run: {getattr(ours, f)!r})"
+            for f in self.ARCHITECTURE
+            if getattr(model.config, f) != getattr(ours, f)
+        ]
+        if differ:
+            raise ValueError(
+                f"initial checkpoint {init} has another architecture than this run's model config: " + "; ".join(differ)
+            )
+        self.config.model = replace(model.config, bumpless=ours.bumpless)
+        return model
 
     # ---- persistence
     def _resume(self, path: Path) -> None:

@@ -78,7 +78,8 @@ def test_resume_after_a_simulated_kill_continues_identically(tmp_path, monkeypat
 
 
 def test_init_carries_the_weights_over_and_the_run_chooses_bumpless(tmp_path):
-    """A fine-tune may switch the bumpless term on over weights trained without it; other settings must match."""
+    """A fine-tune may switch the bumpless term on over weights trained without it and takes the weights'
+    normalisation over with them; the architecture must match, and the error names what differs."""
     first = Trainer(
         tiny_config(run_stages=[1], model={**TINY_MODEL, "bumpless": False}), tmp_path / "a", progress=False
     )
@@ -88,7 +89,10 @@ def test_init_carries_the_weights_over_and_the_run_chooses_bumpless(tmp_path):
     assert second.model.config.bumpless
     weights = load_controller(init).model.state_dict()
     assert all(torch.equal(v, weights[k]) for k, v in second.model.state_dict().items())
-    with pytest.raises(ValueError, match="different architecture"):
+    shifted = tiny_config(run_stages=[2], model={**TINY_MODEL, "u_nominal": [190.0, 215.0]})
+    third = Trainer(shifted, tmp_path / "d", init=str(init), progress=False)
+    assert third.model.config.u_nominal == load_controller(init).model.config.u_nominal != (190.0, 215.0)
+    with pytest.raises(ValueError, match=r"another architecture.*d_mlp 16 \(run: 8\)"):
         Trainer(
             tiny_config(run_stages=[2], model={**TINY_MODEL, "d_mlp": 8}),
             tmp_path / "c",
@@ -347,6 +351,42 @@ def test_disturbance_episodes_change_a_feed_constant_once():
 
     with pytest.raises(ValueError, match="noise_fraction"):
         tiny_config(noise_fraction=2.0)
+
+
+def test_regulation_episodes_hold_one_set_point_and_take_one_early_step():
+    """A regulation share holds its first set-point (y_d follows it) and takes one disturbance step in its first
+    third; the other episodes and the draws without regulation are untouched."""
+    cfg = tiny_config(regulation_fraction=0.5, episode_length=60)
+    plain = train_mod.draw_episodes(tiny_config(episode_length=60), 3, 16, [0, 3, 1])
+    ep = train_mod.draw_episodes(cfg, 3, 16, [0, 3, 1])
+    held = (ep.r == ep.r[:, :1]).all(dim=1)
+    assert 0 < held.sum() < 16 and torch.equal(ep.r[~held], plain.r[~held]) and torch.equal(ep.r[:, 0], plain.r[:, 0])
+    moved = (ep.theta != ep.theta[:, :1]).any(dim=2)  # (B, N) samples after a step
+    assert moved[held].any(dim=1).all() and not moved[~held].any()
+    first = moved[held].float().argmax(dim=1)
+    assert (first >= 10).all() and (first <= 20).all()
+    expected = plant_reference(ep.r, ep.x0)
+    assert torch.allclose(ep.y_d, expected, atol=1e-4)
+    assert train_mod.draw_episodes(cfg, 2, 16, [0, 2, 1]).theta.dim() == 2  # from disturbance_from_stage on
+
+
+def plant_reference(r, x0):
+    from ctxctrl.plants.evaporator import EVAPORATOR
+
+    y_d = EVAPORATOR.reference_model.simulate(r.numpy(), x0[:, EVAPORATOR.output_index].numpy())
+    return torch.tensor(y_d, dtype=torch.float32)
+
+
+def test_episode_loss_can_add_an_absolute_error_term():
+    from ctxctrl.train import Episodes, TrainConfig, episode_loss
+
+    y_d, y = torch.zeros(1, 4), torch.tensor([[0.0, 0.1, -0.2, 0.0]])
+    ep = Episodes(theta=None, r=None, x0=None, u_init=torch.zeros(1, 2), y_d=y_d)
+    u = torch.full((1, 4, 2), 200.0)
+    got = episode_loss(TrainConfig(abs_error_weight=2.0), y, u, ep)
+    assert torch.isclose(got, torch.mean(y**2) + 2.0 * torch.mean(y.abs()))
+    with pytest.raises(ValueError, match="abs_error_weight"):
+        TrainConfig(abs_error_weight=-1.0)
 
 
 def test_training_rollout_equals_the_deployed_controller_in_the_runner():
