@@ -10,7 +10,7 @@ a user picks lives in ``st.session_state`` (per browser session and plant class,
 
 import streamlit as st
 
-from ctxctrl import plants, runs
+from ctxctrl import plants, training_jobs
 from pages import (
     checkpoint_caption,
     checkpoint_meta,
@@ -53,10 +53,10 @@ with st.sidebar:
     )
     switch_plant(st.session_state["sidebar_plant"])  # before any page widget: that class's inputs come back
     cls = plant()
-    listed = runs.list_runs()
+    listed = training_jobs.list_runs()
     share_runs_listing(listed)  # the Training page uses this look at runs/ instead of its own
     offered, problems = [], {}
-    for c in runs.list_checkpoints(listed=listed):  # this class's controllers (and those that do not load)
+    for c in training_jobs.list_checkpoints(listed=listed):  # this class's controllers (and those that do not load)
         try:
             meta = checkpoint_meta(str(c.path))
         except (FileNotFoundError, ValueError) as exc:

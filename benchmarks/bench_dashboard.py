@@ -89,18 +89,18 @@ def main() -> None:
     os.environ["CTXCTRL_RUNS"] = str(base)
     from streamlit.testing.v1 import AppTest
 
-    from ctxctrl import runs
+    from ctxctrl import training_jobs
 
     for i in range(10):
         finished_run(base, f"finished-{i}")
-    live = runs.launch("in-progress", command=[sys.executable, "-c", TRAINER, "{out}"])
+    live = training_jobs.launch("in-progress", command=[sys.executable, "-c", TRAINER, "{out}"])
     try:
-        while runs.run_status("in-progress").last_iteration is None:
+        while training_jobs.run_status("in-progress").last_iteration is None:
             time.sleep(0.1)
-        assert runs.current_run() == "in-progress"
+        assert training_jobs.current_run() == "in-progress"
         print(f"runs folder: 10 finished runs (200 iterations each) and {live.name!r} training (holds the lock)")
-        print(f"runs.list_runs():               {1000 * median_time(runs.list_runs):7.1f} ms")
-        print(f"runs.list_checkpoints():        {1000 * median_time(runs.list_checkpoints):7.1f} ms")
+        print(f"runs.list_runs():               {1000 * median_time(training_jobs.list_runs):7.1f} ms")
+        print(f"runs.list_checkpoints():        {1000 * median_time(training_jobs.list_checkpoints):7.1f} ms")
 
         at = AppTest.from_file(str(ROOT / "app.py"), default_timeout=120)
         t0 = time.perf_counter()
@@ -126,7 +126,7 @@ def main() -> None:
             f"Training page rerun:            {1000 * median_time(at.run):7.1f} ms   (exceptions: {len(at.exception)})"
         )
     finally:
-        runs.stop("in-progress", kill=True)
+        training_jobs.stop("in-progress", kill=True)
 
 
 if __name__ == "__main__":

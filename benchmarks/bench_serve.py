@@ -106,7 +106,7 @@ def loop_latency(samples: int, controller: str):
         return loop
 
     loop = asyncio.run(main())
-    from ctxctrl.files import json_lines
+    from ctxctrl.safe_io import json_lines
 
     recs = [r for r in json_lines(log) if "event" not in r]
     lat = np.array([r["latency_s"] for r in recs]) * 1e3

@@ -11,7 +11,7 @@ Groups:
 - controllers: :class:`Controller`, :class:`ConstantInput`, :class:`Handover`, :class:`PID`, :class:`NMPC`,
   :class:`ContextualController` and :func:`load_controller` (the shipped trained controller by default)
 - experiments (submodules): :mod:`ctxctrl.identify`, :mod:`ctxctrl.evaluate` (controllers by name in
-  :mod:`ctxctrl.registry`, result objects in :mod:`ctxctrl.reports`), :mod:`ctxctrl.reproduce`
+  :mod:`ctxctrl.registry`, result objects in :mod:`ctxctrl.experiment_results`), :mod:`ctxctrl.reproduce`
 """
 
 from . import plants
@@ -33,7 +33,7 @@ from .plants import get as get_plant
 from .plants import register as register_plant
 from .reference_model import ReferenceModel
 from .references import random_step_references, step_reference
-from .results import Trajectory, comparison_figure, metrics_frame
+from .trajectory import Trajectory, comparison_figure, metrics_frame
 from .simulate import closed_loop, open_loop
 
 __version__ = "0.1.0"

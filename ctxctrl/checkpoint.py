@@ -11,12 +11,12 @@ so that a file can never execute code. Two formats share it::
 Before ``torch.load`` a file must be a regular file (no link, FIFO or device) holding a torch zip archive
 whose uncompressed size and tensor count are within ``MAX_SIZE["checkpoint_bytes"]`` and
 ``MAX_SIZE["checkpoint_tensors"]``; before a model is built its settings, parameter count and deployed
-rollout memory are checked (:mod:`ctxctrl.settings`); ``meta`` is checked field by field
+rollout memory are checked (:mod:`ctxctrl.validation`); ``meta`` is checked field by field
 (:func:`check_meta`). Every refusal is a ValueError naming the file and what is wrong.
 
 The shipped checkpoints (:func:`shipped_checkpoints_dir`): the package's ``ctxctrl/checkpoints`` folder
 in an installed wheel, else the project's ``checkpoints/`` beside the package (a source checkout). That one
-rule also tells :mod:`ctxctrl.files` which folder is never written.
+rule also tells :mod:`ctxctrl.safe_io` which folder is never written.
 """
 
 from __future__ import annotations
@@ -26,9 +26,9 @@ import os
 from pathlib import Path
 
 from . import plants as _plants
-from .files import atomic_torch_save, open_regular
+from .safe_io import atomic_torch_save, open_regular
 from .model import ControllerConfig
-from .settings import MAX_SIZE, check_rollout_memory
+from .validation import MAX_SIZE, check_rollout_memory
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -75,7 +75,7 @@ def shipped_checkpoint(plant=None) -> Path:
 
 
 def _open_regular(path: Path):
-    """A binary file object of the regular file ``path`` (:func:`ctxctrl.files.open_regular`), its errors
+    """A binary file object of the regular file ``path`` (:func:`ctxctrl.safe_io.open_regular`), its errors
     worded for a checkpoint."""
     try:
         return os.fdopen(open_regular(path, follow=True), "rb")  # reading through a link is harmless
@@ -258,7 +258,7 @@ def checkpoint_plant(data) -> str:
 
 def save_model(model, path, meta: dict | None = None) -> None:
     """Write a deployable checkpoint (weights, config as a dict, checked plain metadata) atomically, through
-    the one write path (:mod:`ctxctrl.files`: never through a link, never into the shipped folder)."""
+    the one write path (:mod:`ctxctrl.safe_io`: never through a link, never into the shipped folder)."""
     state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
     atomic_torch_save(
         path,

@@ -17,16 +17,16 @@ from pathlib import Path
 
 import numpy as np
 
-from . import evalfolder
+from . import evaluation_folder
 from . import plants as _plants
 from .checkpoint import checkpoint_plant
-from .files import json_lines
+from .safe_io import json_lines
 
 __all__ = [
     "accepts",
     "CommittedEvaluation",
     "committed_evaluation",
-    "evaluation_folder",
+    "committed_folder",
     "held_out_figure",
     "metrics_help",
     "training_record",
@@ -84,21 +84,21 @@ class CommittedEvaluation:
         return SECTION_TITLES.get(section, section)
 
 
-def evaluation_folder(plant=None, root=None) -> Path:
+def committed_folder(plant=None, root=None) -> Path:
     """``results/evaluate/<class>/``; the default class's results also lie at ``results/evaluate/`` itself
     (where they were written before there were classes)."""
     plant = _plants.get(plant)
     root = Path(RESULTS_ROOT if root is None else root)
     own = root / plant.name
-    if (own / evalfolder.INDEX).is_file() or plant.name != _plants.DEFAULT:
+    if (own / evaluation_folder.INDEX).is_file() or plant.name != _plants.DEFAULT:
         return own
     return root
 
 
 def committed_evaluation(plant=None, root=None) -> CommittedEvaluation | None:
     """The committed evaluation of a class, or None when there is none (or its index cannot be read)."""
-    folder = evaluation_folder(plant, root)
-    index = evalfolder.read_index(folder)
+    folder = committed_folder(plant, root)
+    index = evaluation_folder.read_index(folder)
     sections = {k: v["markdown"] for k, v in index["sections"].items() if isinstance(v.get("markdown"), str)}
     if not sections:
         return None
@@ -111,7 +111,7 @@ def held_out_figure(plant=None, controller: str = "contextual", root=None) -> st
     import pandas as pd
 
     plant = _plants.get(plant)
-    path = evaluation_folder(plant, root) / evalfolder.section_files("noise-free")["summary_csv"]
+    path = committed_folder(plant, root) / evaluation_folder.section_files("noise-free")["summary_csv"]
     try:
         frame = pd.read_csv(path)
     except (OSError, ValueError):

@@ -16,7 +16,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from . import plants as _plants
-from .settings import check_int, check_number
+from .validation import check_int, check_number
 
 __all__ = [
     "ConstantChange",

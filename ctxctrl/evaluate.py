@@ -2,8 +2,8 @@
 map, a noise sweep, a long run and disturbance rejection, as result objects.
 
 This module holds the experiments and the ``ctxctrl evaluate`` command; the controller registry is
-:mod:`ctxctrl.registry`, the result objects are :mod:`ctxctrl.reports` (both re-exported here), and the
-output folder's layout is :mod:`ctxctrl.evalfolder`.
+:mod:`ctxctrl.registry`, the result objects are :mod:`ctxctrl.experiment_results` (both re-exported here), and the
+output folder's layout is :mod:`ctxctrl.evaluation_folder`.
 
 Library API (the dashboard and the CLI call the same functions)::
 
@@ -46,18 +46,18 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from . import evalfolder, experiments
-from .evalfolder import SECTION_PREFIX
+from . import evaluation_folder, experiments
+from .evaluation_folder import SECTION_PREFIX
 from . import plants as _plants
 from .disturbances import DisturbanceSchedule, constants_over_time
 from .plants import MAX_PERTURBATION, InitialConditions, PlantBatch
 from .references import random_step_references
 from . import registry
 from .registry import contextual_status, make_controller, nmpc_state_estimate, parse_controller_name
-from .reports import ComparisonResult, DisturbanceResult, LongRunResult, NoiseSweepResult, RobustnessResult
-from .results import Trajectory
+from .experiment_results import ComparisonResult, DisturbanceResult, LongRunResult, NoiseSweepResult, RobustnessResult
+from .trajectory import Trajectory
 from .simulate import Noise, closed_loop
-from .settings import MAX_SIZE, check_int, check_number
+from .validation import MAX_SIZE, check_int, check_number
 
 __all__ = [
     "CONTROLLER_NAMES",
@@ -914,7 +914,7 @@ def disturbance_rejection(
 ) -> DisturbanceResult:
     """Disturbance rejection (see :func:`disturbance_scenarios`) on ``n_plants`` plants of a class,
     noise-free by default: every controller on the same episodes, metrics against the set-point after
-    the disturbance (:class:`~ctxctrl.reports.DisturbanceResult`): settling to ±``band_pct`` (output unit;
+    the disturbance (:class:`~ctxctrl.experiment_results.DisturbanceResult`): settling to ±``band_pct`` (output unit;
     default a tenth of the class's ``e_scale``: 0.1 % for `plants.DEFAULT`), the steady offset as the mean error
     over the last ``tail_s`` samples (default 30, at most a third of the episode)."""
     controllers = registry.section_controllers("disturbances") if controllers is None else controllers
@@ -1136,7 +1136,7 @@ def _check_args(args) -> dict:
         if ctrl is None and controllers == ["contextual"]:
             raise ValueError(f"no controller to run: {note}")
         contextual = note or None
-    evalfolder.check_out(args.out)  # a foreign, linked or shipped --out is refused before any work
+    evaluation_folder.check_out(args.out)  # a foreign, linked or shipped --out is refused before any work
     return {
         "plant": plant,
         "sections": sections,
@@ -1182,7 +1182,7 @@ def run(args) -> int:
     """``ctxctrl evaluate``: check every argument, run the chosen sections, swap the files into ``--out``.
 
     Nothing in ``--out`` changes until every section has run and every file is written (see
-    :mod:`ctxctrl.evalfolder`); sections not chosen keep their files; a second concurrent run into the same
+    :mod:`ctxctrl.evaluation_folder`); sections not chosen keep their files; a second concurrent run into the same
     ``--out`` is refused.
     """
     import sys
@@ -1205,7 +1205,7 @@ def run(args) -> int:
             print(f"\r  [{fraction * 100:5.1f} %] {message[:90]:<90}", end="", file=sys.stderr, flush=True)
 
     printed = []
-    with evalfolder.writing(args.out, checked["sections"]) as staged:
+    with evaluation_folder.writing(args.out, checked["sections"]) as staged:
         staged.set_args({k: v for k, v in vars(args).items() if not k.startswith("_")})
         for section in checked["sections"]:
             t0 = time.perf_counter()

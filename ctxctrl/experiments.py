@@ -2,7 +2,7 @@
 
 An :class:`Experiment` holds the section's library function, how the CLI runs it from its arguments, its
 result type, its figures, the CLI flag that counts its plants, which classes it applies to and the headline
-metric of its "best non-oracle" line; its file prefix is the evaluation folder's (:data:`ctxctrl.evalfolder.
+metric of its "best non-oracle" line; its file prefix is the evaluation folder's (:data:`ctxctrl.evaluation_folder.
 SECTION_PREFIX`, the module that owns that layout). ``ctxctrl evaluate`` and the dashboard's Benchmark page
 dispatch through :func:`get`. The sections are registered by :mod:`ctxctrl.evaluate` (imported on the first
 look-up), a new one with one more :func:`register` call beside its function.
@@ -16,7 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-from .evalfolder import SECTION_PREFIX
+from .evaluation_folder import SECTION_PREFIX
 from .registry import is_oracle
 
 __all__ = ["Experiment", "register", "get", "experiments", "for_result", "best_non_oracle_line"]
@@ -52,7 +52,9 @@ def register(experiment: Experiment) -> Experiment:
     if experiment.section in _EXPERIMENTS:
         raise ValueError(f"experiment {experiment.section!r} is registered already")
     if experiment.section not in SECTION_PREFIX:
-        raise ValueError(f"experiment {experiment.section!r} has no file prefix in ctxctrl.evalfolder.SECTION_PREFIX")
+        raise ValueError(
+            f"experiment {experiment.section!r} has no file prefix in ctxctrl.evaluation_folder.SECTION_PREFIX"
+        )
     _EXPERIMENTS[experiment.section] = experiment
     return experiment
 

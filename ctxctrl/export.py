@@ -10,7 +10,7 @@ The pair. An export is two files, ``<name>.onnx`` (or ``.pt2``) and ``<name>.jso
 the SHA-256 of the graph it describes (``"sha256"``), so a pair from different exports (a kill between the
 two renames) is detected: :func:`check_export`, or by hand ``hashlib.sha256(open(path, "rb").read())
 .hexdigest() == meta["sha256"]``. Both files are written and flushed before either is renamed into place
-(:func:`ctxctrl.files.atomic_write_group`), so a failure while writing (disk full) changes neither. An
+(:func:`ctxctrl.safe_io.atomic_write_group`), so a failure while writing (disk full) changes neither. An
 existing file at either name is replaced only if it is itself a ctxctrl export (its ``.json`` says so):
 ``--out results/evaluate/index.onnx`` is refused rather than replace that folder's ``index.json``.
 """
@@ -29,7 +29,7 @@ import torch
 
 from .compiled import compile_package, example_inputs
 from .checkpoint import load_model
-from .files import atomic_write_group, check_target, read_json
+from .safe_io import atomic_write_group, check_target, read_json
 from .model import DeployableStep
 
 __all__ = [

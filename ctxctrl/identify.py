@@ -34,7 +34,7 @@ import numpy as np
 from . import plants as _plants
 from .plants import Noise, PlantBatch
 from .simulate import open_loop
-from .settings import check_int, check_number
+from .validation import check_int, check_number
 
 __all__ = ["IdentificationResult", "excitation_inputs", "identify", "BACKENDS", "PUBLISHED_FRESH_RMSE"]
 

@@ -15,7 +15,7 @@ from typing import Callable, NamedTuple
 
 import torch
 
-from .settings import check_int
+from .validation import check_int
 
 __all__ = [
     "alibi_slopes",

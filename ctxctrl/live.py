@@ -1,6 +1,6 @@
 """A ``ctxctrl serve`` log (JSONL) as a table and a Plotly figure, for a Live page (no Streamlit here).
 
-:func:`read_serve_log` reads defensively (:func:`ctxctrl.files.json_lines`: regular files only, bounded
+:func:`read_serve_log` reads defensively (:func:`ctxctrl.safe_io.json_lines`: regular files only, bounded
 size and line length, garbled or cut lines skipped) and keeps the last ``max_samples`` samples;
 :func:`serve_figure` draws PV and SP, the MVs, and marks manual samples, holds and fallbacks.
 """
@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from .files import json_lines
+from .safe_io import json_lines
 
 __all__ = ["read_serve_log", "serve_figure", "LIVE_COLUMNS"]
 

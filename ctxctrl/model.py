@@ -37,7 +37,7 @@ import torch.nn.functional as F
 
 from . import plants as _plants
 from .kv_cache import EAGER_KERNELS, AttentionKernels, KVCache, alibi_slopes
-from .settings import MAX_MODEL_PARAMETERS, MAX_SIZE, check_int, check_number, from_plain_dict
+from .validation import MAX_MODEL_PARAMETERS, MAX_SIZE, check_int, check_number, from_plain_dict
 
 __all__ = [
     "ControllerConfig",
@@ -192,8 +192,8 @@ class ControllerConfig:
     @classmethod
     def from_checked_dict(cls, d, what: str = "model") -> "ControllerConfig":
         """A config from a plain dict (a config file, a checkpoint) checked before any model is built: known
-        settings, sizes within :data:`~ctxctrl.settings.MAX_SIZE`, ``n_embd`` a multiple of ``n_head``, a finite
-        ``e_scale`` > 0 and at most :data:`~ctxctrl.settings.MAX_MODEL_PARAMETERS` weights (roughly);
+        settings, sizes within :data:`~ctxctrl.validation.MAX_SIZE`, ``n_embd`` a multiple of ``n_head``, a finite
+        ``e_scale`` > 0 and at most :data:`~ctxctrl.validation.MAX_MODEL_PARAMETERS` weights (roughly);
         ValueError naming the setting otherwise."""
         if not isinstance(d, dict):
             raise ValueError(f"{what} must be a table of model settings; got {type(d).__name__}")

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from . import plants as _plants
-from .settings import check_int, check_number
+from .validation import check_int, check_number
 from .simulate import loop_step
 
 __all__ = ["PlantServer", "tag_ids", "NAMESPACE", "FAULTS", "configure_parser", "run"]

@@ -13,7 +13,7 @@ import numpy as np
 
 from . import plants as _plants
 from .reference_model import ReferenceModel
-from .settings import check_int
+from .validation import check_int
 
 __all__ = [
     "ReferenceModel",
@@ -141,10 +141,10 @@ def _ordinal(i: int) -> str:
 
 def preview_figure(r, y0: float | None = None, plant=None):
     """Plotly figure of a reference ``r (N,)`` and the reference model's ``y_d = M r`` from the output
-    ``y0`` (default: the class's initial output), in the colours of :mod:`ctxctrl.names`."""
+    ``y0`` (default: the class's initial output), in the colours of :mod:`ctxctrl.display_names`."""
     from plotly.subplots import make_subplots
 
-    from .names import DESIRED_COLOR, REFERENCE_COLOR
+    from .display_names import DESIRED_COLOR, REFERENCE_COLOR
 
     plant = _plants.get(plant)
     r = plant.check_reference(r)[0]  # (N,)

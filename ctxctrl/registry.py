@@ -6,7 +6,7 @@ reads a display name back), its colours, how it is built (``build(name, *, plant
 contextual_path, noise, **options)``), the default controller sets of the ``ctxctrl evaluate`` sections it
 joins (:func:`section_controllers`), whether it runs in the evaluation's NMPC process pool, whether it knows
 the true plant (an oracle: left out of the "best non-oracle" comparison) and whether it needs identified
-constants. :mod:`ctxctrl.names`, :mod:`ctxctrl.evaluate` and the dashboard's pages read it.
+constants. :mod:`ctxctrl.display_names`, :mod:`ctxctrl.evaluate` and the dashboard's pages read it.
 
 The kinds are registered by the modules of :mod:`ctxctrl.controllers` (found and imported on the first look-up:
 :mod:`~ctxctrl.controllers.standard` holds ``contextual``, ``pid``, ``nmpc-oracle-<N>`` and ``nmpc-id-<N>``;
@@ -30,7 +30,7 @@ import numpy as np
 
 from . import plants as _plants
 from .plants import PlantBatch
-from .settings import MAX_SIZE, check_int
+from .validation import MAX_SIZE, check_int
 
 __all__ = [
     "ControllerKind",

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from . import plants as _plants
-from .results import Trajectory
+from .trajectory import Trajectory
 from .simulate import open_loop
 
 __all__ = [
@@ -79,7 +79,7 @@ def fig3_figure(trajectory: Trajectory | None = None):
 def table3(log_path=DEFAULT_LOG):
     """Table 3 from a training log: one row per finished stage, with the paper's values alongside.
 
-    Reads the JSONL log with the trainer's own reader (:func:`ctxctrl.rundir.read_log`, which skips a line
+    Reads the JSONL log with the trainer's own reader (:func:`ctxctrl.run_folder.read_log`, which skips a line
     cut by a killed writer) and tabulates its events with :func:`table3_from_events`.
 
     Raises
@@ -89,7 +89,7 @@ def table3(log_path=DEFAULT_LOG):
     ValueError
         If it holds no ``stage_end`` event.
     """
-    from .rundir import read_log
+    from .run_folder import read_log
 
     path = Path(log_path)
     if not os.path.lexists(path):  # a FIFO or a link is refused by read_log, naming it
@@ -103,7 +103,7 @@ def table3_from_events(events, source: str = "the log"):
     ValueError naming ``source`` if no stage has ended."""
     import pandas as pd
 
-    from .rundir import STAGE_END
+    from .run_folder import STAGE_END
 
     def whole(v):
         return isinstance(v, int) and not isinstance(v, bool) and v >= 0
@@ -150,12 +150,12 @@ def run(args) -> int:
     """``ctxctrl reproduce``: write Fig. 3 (CSV + HTML) and Table 3 (CSV + printed) into ``--out``.
 
     Every input is checked and every result computed before the first write (a missing ``--log`` changes
-    nothing); each file is then written atomically through :mod:`ctxctrl.files` (never through a link,
+    nothing); each file is then written atomically through :mod:`ctxctrl.safe_io` (never through a link,
     never into the shipped checkpoints).
     """
-    from .files import atomic_write_frame, atomic_write_text, check_target, make_folder
-    from .reports import markdown_table
-    from .settings import MAX_SIZE, check_int
+    from .safe_io import atomic_write_frame, atomic_write_text, check_target, make_folder
+    from .experiment_results import markdown_table
+    from .validation import MAX_SIZE, check_int
 
     what = [w.strip() for w in args.what.split(",") if w.strip()]
     bad = [w for w in what if w not in WHAT]

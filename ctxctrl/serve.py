@@ -21,7 +21,7 @@ Safety rules, in the order they are checked every sample:
   (never two writes in one sample period);
 - SIGTERM / SIGINT: the loop finishes no write, disconnects and leaves the MVs as they were.
 
-Every sample is one JSON line appended to the log (flushed per line, :func:`ctxctrl.files.append_text`):
+Every sample is one JSON line appended to the log (flushed per line, :func:`ctxctrl.safe_io.append_text`):
 time, PV, SP, MVs read and written, mode, status, step time, overruns. A lock file beside the log
 (``<log>.lock``, ``flock``) refuses a second ``serve`` on the same loop.
 
@@ -50,7 +50,7 @@ from urllib.parse import urlparse
 import numpy as np
 
 from . import plants as _plants
-from .files import append_text, check_target, make_folder
+from .safe_io import append_text, check_target, make_folder
 
 __all__ = [
     "LoopConfig",
@@ -426,7 +426,7 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
 
 def load_config(path) -> LoopConfig:
     """:func:`parse_config` of the TOML file ``path`` (relative paths inside it are relative to its folder)."""
-    from .files import read_text
+    from .safe_io import read_text
 
     path = Path(path)
     try:

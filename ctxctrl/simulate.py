@@ -9,8 +9,8 @@ import torch
 
 from .disturbances import constants_over_time
 from .plants import InitialConditions, Noise, PlantBatch
-from .results import Trajectory
-from .settings import MAX_SIZE, check_int
+from .trajectory import Trajectory
+from .validation import MAX_SIZE, check_int
 
 __all__ = ["Noise", "closed_loop", "open_loop", "loop_step", "constants_at"]
 

@@ -36,13 +36,13 @@ import torch
 import torch.nn as nn
 
 from .checkpoint import CHECKPOINT_VERSION, TRAIN_FORMAT, load_model, read_versioned, save_model
-from .files import atomic_torch_save, atomic_write_text, check_target, fsync_dir, make_folder
+from .safe_io import atomic_torch_save, atomic_write_text, check_target, fsync_dir, make_folder
 from .kv_cache import EAGER_KERNELS, compiled_kernels
 from .model import ContextualControllerModel, ControllerConfig
 from .disturbances import random_feed_disturbances
 from . import plants as _plants
 from .references import random_step_references
-from .rundir import (
+from .run_folder import (
     CKPT_NAME,
     CONFIG_NAME,
     CONTROLLER_NAME,
@@ -53,7 +53,7 @@ from .rundir import (
     JsonlLog,
     read_log,
 )
-from .settings import MAX_NOISE_VAR, MAX_SIZE, check_int, check_number, check_rollout_memory, from_plain_dict
+from .validation import MAX_NOISE_VAR, MAX_SIZE, check_int, check_number, check_rollout_memory, from_plain_dict
 from .simulate import constants_at, loop_step
 
 __all__ = [
@@ -785,7 +785,7 @@ class Trainer:
                 f"{path} was trained with another model config; resume with the same settings "
                 "or choose a new output folder"
             )
-        from .files import parse_json
+        from .safe_io import parse_json
 
         try:
             state = TrainState.from_plain(
@@ -1130,7 +1130,7 @@ def run(args) -> int:
         if not torch.cuda.is_available():
             raise ValueError("device 'cuda' requested but no CUDA device is available; use --device cpu")
         torch.cuda.set_device(_local_rank())
-    from .rundir import TrainingBusyError, training_lock
+    from .run_folder import TrainingBusyError, training_lock
 
     rank, _ = _dist_rank_world()
     check_run_folder(args.out, force=args.force)  # before the lock file appears beside it

@@ -19,7 +19,7 @@ import threading
 import streamlit as st
 
 from ctxctrl.registry import parse_controller_name
-from ctxctrl.results import style_figure
+from ctxctrl.trajectory import style_figure
 
 _KEPT = "_kept_widget_keys"  # the widget keys whose values outlive a visit to another page
 _STORE = "_kept_values"  # {bucket: {key: value}}: the kept values, per plant class ("*": every class)
@@ -323,7 +323,7 @@ def dash_for_missing(frame, columns=("infeasible solves", "episodes with infeasi
 
 
 def show_figure(fig, key: str) -> None:
-    """``st.plotly_chart`` of a library figure in the project's colours (:func:`ctxctrl.results.style_figure`)."""
+    """``st.plotly_chart`` of a library figure in the project's colours (:func:`ctxctrl.trajectory.style_figure`)."""
     st.plotly_chart(style_figure(fig), key=key)
 
 
@@ -336,21 +336,21 @@ _LISTING = "_runs_listing"  # (runs, consumers yet to use them): the frame's loo
 
 
 def share_runs_listing(listed, consumers=("form", "watch")) -> None:
-    """The frame's :func:`ctxctrl.runs.list_runs` of this script run, offered once to each consumer."""
+    """The frame's :func:`ctxctrl.training_jobs.list_runs` of this script run, offered once to each consumer."""
     st.session_state[_LISTING] = (listed, set(consumers))
 
 
 def runs_listing(consumer: str):
     """The runs as the frame listed them in this script run, the first time ``consumer`` asks; else a fresh
-    :func:`ctxctrl.runs.list_runs` (a fragment's own rerun, a page run without the frame). One look at the
+    :func:`ctxctrl.training_jobs.list_runs` (a fragment's own rerun, a page run without the frame). One look at the
     runs folder per page run: each look probes the training lock."""
-    from ctxctrl import runs
+    from ctxctrl import training_jobs
 
     listed, consumers = st.session_state.get(_LISTING, (None, set()))
     if listed is not None and consumer in consumers:
         consumers.discard(consumer)
         return listed
-    return runs.list_runs()
+    return training_jobs.list_runs()
 
 
 def previous_plants():

@@ -13,7 +13,7 @@ sys.path.insert(0, str(ROOT))  # the pages import their shared helpers as `pages
 
 from streamlit.testing.v1 import AppTest  # noqa: E402
 
-from ctxctrl import runs  # noqa: E402
+from ctxctrl import training_jobs  # noqa: E402
 
 PAGES = [
     "pages/views/overview.py",
@@ -93,7 +93,7 @@ def test_every_page_renders_through_the_app(app, page):
     assert app.selectbox(key="sidebar_plant").value == "evaporator"
     from pages import checkpoint_caption
 
-    path = str(runs.checkpoints_dir() / "evaporator" / "controller.pt")
+    path = str(training_jobs.checkpoints_dir() / "evaporator" / "controller.pt")
     caption = checkpoint_caption({**ctxctrl.load_controller().meta, "plant": "evaporator"}, path)
     assert "validation M-RMSE" in caption and any(caption in c.value for c in app.caption)
     assert "stage 4's validation set" in caption and "trained 20" in caption and "held-out" in caption
@@ -231,7 +231,7 @@ def test_benchmark_robustness_map(app):
 def _wait_for_run(at, name, timeout=180):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        run = runs.run_status(name)
+        run = training_jobs.run_status(name)
         if not run.running:
             return run
         time.sleep(1.0)
@@ -255,7 +255,7 @@ def test_training_launch_finishes_and_its_checkpoint_reaches_the_sidebar(app):
 
 
 def test_second_training_launch_is_refused_with_a_clear_message(app, tmp_path):
-    blocker = runs.launch("blocker", command=[sys.executable, "-c", "import time; time.sleep(60)"])
+    blocker = training_jobs.launch("blocker", command=[sys.executable, "-c", "import time; time.sleep(60)"])
     try:
         app.switch_page("pages/views/training.py").run()
         assert any("blocker" in i.value for i in app.info)
@@ -265,7 +265,7 @@ def test_second_training_launch_is_refused_with_a_clear_message(app, tmp_path):
         assert any("already going on" in e.value and "blocker" in e.value for e in app.error)
         assert not (tmp_path / "runs" / "second").exists()
     finally:
-        runs.stop(blocker.name, kill=True)
+        training_jobs.stop(blocker.name, kill=True)
 
 
 @pytest.mark.parametrize("name, extra, text", [("../escape", "", "run name"), ("ok", "no-equals-sign", "key=value")])
@@ -294,10 +294,10 @@ for i in range(1, 10_000):
 
 
 def test_stop_button_ends_a_running_training(app):
-    runs.launch("slow", command=[sys.executable, "-c", SLOW_TRAINER, "{out}"])
+    training_jobs.launch("slow", command=[sys.executable, "-c", SLOW_TRAINER, "{out}"])
     try:
         deadline = time.monotonic() + 30
-        while runs.run_status("slow").last_iteration is None and time.monotonic() < deadline:
+        while training_jobs.run_status("slow").last_iteration is None and time.monotonic() < deadline:
             time.sleep(0.1)
         app.switch_page("pages/views/training.py").run()
         ok(app)
@@ -311,7 +311,7 @@ def test_stop_button_ends_a_running_training(app):
         app.run()
         assert any(m.value == "stopped" for m in app.metric)
     finally:
-        runs.stop("slow", kill=True)
+        training_jobs.stop("slow", kill=True)
 
 
 def test_training_page_shows_a_run_started_outside_the_dashboard(app, tmp_path):
@@ -403,7 +403,7 @@ def test_closed_loop_inputs_and_results_survive_navigation_and_carry_their_check
     button(app, "Run comparison").click().run()
     ok(app)
     inputs = app.session_state["cl_results"]["inputs"]
-    assert inputs["checkpoint"].startswith(str(runs.checkpoints_dir() / "evaporator" / "controller.pt"))
+    assert inputs["checkpoint"].startswith(str(training_jobs.checkpoints_dir() / "evaporator" / "controller.pt"))
     assert inputs["noise"] == "0.2, 0.1" and inputs["controllers"] == ["PID", "contextual"]
     assert any("made with" in c.value and "controller.pt" in c.value for c in app.caption)
     app.switch_page("pages/views/training.py").run()
@@ -431,7 +431,7 @@ def test_out_of_range_numbers_are_blocked_with_a_message(app):
 
 
 def test_names_and_colours_match_across_pages(app):
-    from ctxctrl import names
+    from ctxctrl import display_names
 
     app.switch_page("pages/views/closed_loop.py").run()
     app.number_input(key="cl_length").set_value(70)
@@ -453,11 +453,11 @@ def test_names_and_colours_match_across_pages(app):
     assert list(summary["controller"]) == ["PID", "NMPC oracle N=3"]
     assert [b["name"] for b in boxes] == ["PID", "NMPC oracle N=5"]
     colour = {t["name"]: t["line"]["color"] for t in closed if t.get("showlegend", True) and "line" in t}
-    assert colour["PID"] == names.color("pid") == boxes[0]["marker"]["color"]
+    assert colour["PID"] == display_names.color("pid") == boxes[0]["marker"]["color"]
     assert (
         colour["NMPC oracle N=3"]
-        == names.color("nmpc-oracle-3")
-        == names.color("nmpc-oracle-5")
+        == display_names.color("nmpc-oracle-3")
+        == display_names.color("nmpc-oracle-5")
         == boxes[1]["marker"]["color"]
     )
     assert colour["r"] != colour["y_d (reference model)"]
@@ -491,25 +491,25 @@ def test_a_symlinked_or_malformed_run_folder_is_listed_with_its_problem_and_no_p
 
 
 def test_the_monitor_follows_a_new_launch(app):
-    runs.launch("first", command=[sys.executable, "-c", SLOW_TRAINER, "{out}"])
+    training_jobs.launch("first", command=[sys.executable, "-c", SLOW_TRAINER, "{out}"])
     try:
         deadline = time.monotonic() + 30  # its SIGTERM handler is in place once it logs (a loaded CPU is slow)
-        while runs.run_status("first").last_iteration is None and time.monotonic() < deadline:
+        while training_jobs.run_status("first").last_iteration is None and time.monotonic() < deadline:
             time.sleep(0.1)
         app.switch_page("pages/views/training.py").run()
         assert app.selectbox(key="train_watch_select").value == "first"
-        runs.stop("first")
+        training_jobs.stop("first")
         _wait_for_run(app, "first", timeout=30)
         app.run()
         assert app.selectbox(key="train_watch_select").value == "first"
         assert "first (stopped)" in app.selectbox(key="train_watch_select").options  # the label is fresh
-        runs.launch("second", command=[sys.executable, "-c", SLOW_TRAINER, "{out}"])  # e.g. from another tab
+        training_jobs.launch("second", command=[sys.executable, "-c", SLOW_TRAINER, "{out}"])  # e.g. from another tab
         app.run()
         assert app.selectbox(key="train_watch_select").value == "second"
         assert any(m.label == "state" and m.value == "running" for m in app.metric)
     finally:
         for name in ("first", "second"):
-            runs.stop(name, kill=True)
+            training_jobs.stop(name, kill=True)
 
 
 @pytest.mark.slow
@@ -519,14 +519,14 @@ def test_stop_before_the_first_validation_leaves_a_selectable_controller(app):
     )
     try:
         deadline = time.monotonic() + 180
-        while runs.run_status("early").last_iteration is None and time.monotonic() < deadline:
+        while training_jobs.run_status("early").last_iteration is None and time.monotonic() < deadline:
             time.sleep(0.5)
         app.run()
         assert app.selectbox(key="train_watch_select").value == "early"
         button(app, "Stop (save and exit)").click().run()
         run = _wait_for_run(app, "early", timeout=60)
     finally:
-        runs.stop("early", kill=True)
+        training_jobs.stop("early", kill=True)
     assert run.state == "stopped" and run.checkpoint is not None, run.output_tail()
     assert "no controller saved" not in run.output_tail() and "controller: " in run.output_tail()
     app.run()

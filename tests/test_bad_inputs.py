@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import ctxctrl
-from ctxctrl import evalfolder, evaluate, export, files, rundir, runs, settings, train
+from ctxctrl import evaluation_folder, evaluate, export, safe_io, run_folder, training_jobs, validation, train
 from ctxctrl.checkpoint import shipped_checkpoints_dir
 from ctxctrl.cli import main as cli_main
 from ctxctrl.controllers.contextual import load_controller, save_model
@@ -214,7 +214,9 @@ LIBRARY = [
     ),
     (
         "rollout 64 layers x 64 heads x 256 x 10000 x 10 episodes",
-        lambda t: settings.check_rollout_memory(ControllerConfig(n_layer=64, n_head=64, n_embd=256, n_ctx=10_000), 10),
+        lambda t: validation.check_rollout_memory(
+            ControllerConfig(n_layer=64, n_head=64, n_embd=256, n_ctx=10_000), 10
+        ),
         ValueError,
         "MAX_MEMORY_BYTES",
     ),
@@ -227,23 +229,28 @@ LIBRARY = [
     ("setting run_stages empty", lambda t: train.load_config(None, ['run_stages=""']), ValueError, "run_stages"),
     (
         "run log that is a FIFO (never waits)",
-        lambda t: (os.mkfifo(t / "log.jsonl"), rundir.read_log(t / "log.jsonl")),
+        lambda t: (os.mkfifo(t / "log.jsonl"), run_folder.read_log(t / "log.jsonl")),
         ValueError,
         "not a regular file",
     ),
     (
         "run log that is a link",
-        lambda t: ((t / "log.jsonl").symlink_to(t / "afile"), rundir.read_log(t / "log.jsonl")),
+        lambda t: ((t / "log.jsonl").symlink_to(t / "afile"), run_folder.read_log(t / "log.jsonl")),
         ValueError,
         "symbolic link",
     ),
-    ("JSON nested 100000 deep", lambda t: files.parse_json("[" * 100_000 + "]" * 100_000), ValueError, "nests deeper"),
-    ("JSON number 1e400", lambda t: files.parse_json('{"loss": 1e400}'), ValueError, "float range"),
-    ("JSON integer of 401 digits", lambda t: files.parse_json('{"iter": ' + "9" * 401 + "}"), ValueError, "digits"),
-    ("JSON NaN", lambda t: files.parse_json('{"loss": NaN}'), ValueError, "not a finite number"),
-    ("evaluation folder ''", lambda t: evalfolder.check_out(""), ValueError, "not a folder name"),
-    ("evaluation folder '.'", lambda t: evalfolder.check_out("."), ValueError, "not a folder name"),
-    ("evaluation folder holding a .git", lambda t: evalfolder.check_out(t / "project"), ValueError, ".git"),
+    (
+        "JSON nested 100000 deep",
+        lambda t: safe_io.parse_json("[" * 100_000 + "]" * 100_000),
+        ValueError,
+        "nests deeper",
+    ),
+    ("JSON number 1e400", lambda t: safe_io.parse_json('{"loss": 1e400}'), ValueError, "float range"),
+    ("JSON integer of 401 digits", lambda t: safe_io.parse_json('{"iter": ' + "9" * 401 + "}"), ValueError, "digits"),
+    ("JSON NaN", lambda t: safe_io.parse_json('{"loss": NaN}'), ValueError, "not a finite number"),
+    ("evaluation folder ''", lambda t: evaluation_folder.check_out(""), ValueError, "not a folder name"),
+    ("evaluation folder '.'", lambda t: evaluation_folder.check_out("."), ValueError, "not a folder name"),
+    ("evaluation folder holding a .git", lambda t: evaluation_folder.check_out(t / "project"), ValueError, ".git"),
     (
         "export beside a foreign .json",
         lambda t: export.export_onnx(None, t / "list.onnx"),
@@ -252,7 +259,7 @@ LIBRARY = [
     ),
     (
         "write through a link",
-        lambda t: ((t / "link.txt").symlink_to(t / "afile"), files.atomic_write_text(t / "link.txt", "x")),
+        lambda t: ((t / "link.txt").symlink_to(t / "afile"), safe_io.atomic_write_text(t / "link.txt", "x")),
         ValueError,
         "symbolic link",
     ),
@@ -363,8 +370,8 @@ LIBRARY = [
         ValueError,
         "never writes",
     ),
-    ("run name traversal", lambda t: runs.run_path("../../etc", root=t), ValueError, "not allowed"),
-    ("run name absolute path", lambda t: runs.run_path("/tmp/x", root=t), ValueError, "not allowed"),
+    ("run name traversal", lambda t: training_jobs.run_path("../../etc", root=t), ValueError, "not allowed"),
+    ("run name absolute path", lambda t: training_jobs.run_path("/tmp/x", root=t), ValueError, "not allowed"),
 ]
 
 
@@ -658,7 +665,7 @@ def test_the_catalogue_is_large_enough():
 
 
 def test_log_lines_with_a_bad_iter_are_skipped_on_resume(tmp_path):
-    from ctxctrl.rundir import JsonlLog, read_log
+    from ctxctrl.run_folder import JsonlLog, read_log
 
     log = tmp_path / "log.jsonl"
     log.write_text(
@@ -729,7 +736,7 @@ def test_a_resume_with_other_settings_is_refused_naming_them_unless_asked_for(tm
     assert "seed: 0 -> 5" in err and "lr: 0.001 -> 0.01" in err and "--resume-with-changes" in err, err
     assert {p.name: p.read_bytes() for p in run.iterdir()} == before
     assert cli_main(args + ["--set", "seed=5", "--resume-with-changes"]) == 0
-    resume = [e for e in rundir.read_log(run / "log.jsonl") if e["event"] == "resume"][-1]
+    resume = [e for e in run_folder.read_log(run / "log.jsonl") if e["event"] == "resume"][-1]
     assert resume["changed_settings"] == {"seed": [0, 5]}
 
 
@@ -758,5 +765,5 @@ def test_force_starts_a_clean_run_and_keeps_the_old_one_aside(tmp_path, capsys):
     assert "moved its files to" in capsys.readouterr().err
     aside = next(run.glob("replaced-*"))
     assert {p.name: p.read_bytes() for p in aside.iterdir()} == before
-    starts = [e for e in rundir.read_log(run / "log.jsonl") if e["event"] == "start"]
+    starts = [e for e in run_folder.read_log(run / "log.jsonl") if e["event"] == "start"]
     assert len(starts) == 1 and starts[0]["config"]["run_stages"] == [2]

@@ -506,7 +506,7 @@ def test_inputs_and_results_survive_navigation(server, browser):
 
 
 def test_a_run_stopped_before_its_first_validation_is_selectable_and_the_monitor_follows_a_new_launch(server, browser):
-    from ctxctrl import runs
+    from ctxctrl import training_jobs
 
     launch_training(
         browser,
@@ -530,10 +530,10 @@ def test_a_run_stopped_before_its_first_validation_is_selectable_and_the_monitor
         ),
         what="what was saved",
     )
-    labels = [c.label for c in runs.list_checkpoints(runs_root=SERVER_RUNS["dir"])]
+    labels = [c.label for c in training_jobs.list_checkpoints(runs_root=SERVER_RUNS["dir"])]
     assert "run: early-stop (stopped, not validated)" in labels
     # a launch elsewhere (another tab, a script): the monitor switches to it by itself, no click
-    other = runs.launch(
+    other = training_jobs.launch(
         "elsewhere", root=SERVER_RUNS["dir"], command=[sys.executable, "-c", "import time; time.sleep(60)"]
     )
     try:
@@ -544,7 +544,7 @@ def test_a_run_stopped_before_its_first_validation_is_selectable_and_the_monitor
             what="the monitor to follow the new run",
         )
     finally:
-        runs.stop(other.name, root=SERVER_RUNS["dir"], kill=True)
+        training_jobs.stop(other.name, root=SERVER_RUNS["dir"], kill=True)
 
 
 def metric_values(driver):
@@ -578,9 +578,9 @@ def test_training_runs_in_the_background_and_its_curves_update_live(server, brow
     browser.refresh()  # the state is on disk: a reload shows the same run and its checkpoint in the sidebar
     wait(browser, lambda d: "done" in metric_values(d) and plotly_charts(d), what="the run after a reload")
     assert browser.find_elements(By.XPATH, "//p[contains(., 'is selectable in the sidebar')]")
-    from ctxctrl import runs  # the list the sidebar shows
+    from ctxctrl import training_jobs  # the list the sidebar shows
 
-    assert "run: browser-run (done)" in [c.label for c in runs.list_checkpoints(runs_root=SERVER_RUNS["dir"])]
+    assert "run: browser-run (done)" in [c.label for c in training_jobs.list_checkpoints(runs_root=SERVER_RUNS["dir"])]
     shot(browser, "training")
 
 

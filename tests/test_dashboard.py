@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 
 from ctxctrl import dashboard, plants
-from ctxctrl.results import Trajectory
+from ctxctrl.trajectory import Trajectory
 
 
 def trajectory(name, saturated, plant="evaporator"):

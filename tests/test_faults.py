@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from ctxctrl import files, rundir, train
+from ctxctrl import safe_io, run_folder, train
 from ctxctrl.checkpoint import save_model, shipped_checkpoints_dir
 from ctxctrl.cli import main as cli_main
 from ctxctrl.model import ContextualControllerModel, ControllerConfig
@@ -67,11 +67,11 @@ def victim(tmp_path):
 @pytest.mark.parametrize(
     "write",
     [
-        lambda p: files.atomic_write_text(p, "new"),
-        lambda p: files.atomic_write_bytes(p, b"new"),
-        lambda p: files.append_text(p, "new\n"),
-        lambda p: files.atomic_write_group({p: b"new"}),
-        lambda p: rundir.JsonlLog(p).write("iter", iter=1),
+        lambda p: safe_io.atomic_write_text(p, "new"),
+        lambda p: safe_io.atomic_write_bytes(p, b"new"),
+        lambda p: safe_io.append_text(p, "new\n"),
+        lambda p: safe_io.atomic_write_group({p: b"new"}),
+        lambda p: run_folder.JsonlLog(p).write("iter", iter=1),
     ],
     ids=["text", "bytes", "append", "group", "log"],
 )
@@ -80,7 +80,7 @@ def test_no_write_follows_a_link(tmp_path, victim, write):
     link = tmp_path / "run" / "log.jsonl"
     link.parent.mkdir()
     link.symlink_to(victim / "log.jsonl")
-    with pytest.raises(files.UnsafeWriteError, match="symbolic link"):
+    with pytest.raises(safe_io.UnsafeWriteError, match="symbolic link"):
         write(link)
     assert _snapshot(victim) == before
     assert link.is_symlink()
@@ -126,8 +126,8 @@ def test_the_shipped_checkpoints_are_never_written_whatever_the_environment(tmp_
     assert code == 2 and "shipped checkpoints" in capsys.readouterr().err
     probe = shipped / "fault-test-probe.txt"
     try:
-        with pytest.raises(files.UnsafeWriteError, match=files.WRITE_SHIPPED_ENV):
-            files.atomic_write_text(probe, "x")
+        with pytest.raises(safe_io.UnsafeWriteError, match=safe_io.WRITE_SHIPPED_ENV):
+            safe_io.atomic_write_text(probe, "x")
     finally:
         if probe.exists():
             probe.unlink()
@@ -299,7 +299,7 @@ def test_a_group_on_a_full_disk_changes_none_of_its_files(tmp_path, monkeypatch,
     before = _snapshot(tmp_path)
     _disk_full(monkeypatch, after)
     with pytest.raises(OSError):
-        files.atomic_write_group({a: b"new graph", b: b"new meta"})
+        safe_io.atomic_write_group({a: b"new graph", b: b"new meta"})
     assert _snapshot(tmp_path) == before
 
 
@@ -312,7 +312,7 @@ def test_a_checkpoint_and_a_log_on_a_full_disk_stay_as_they_were(tmp_path, monke
     with pytest.raises(OSError):
         save_model(ContextualControllerModel(ControllerConfig(**TINY)), ckpt, meta={"stage": 2})
     with pytest.raises(OSError):
-        rundir.JsonlLog(log).truncate_after(1)
+        run_folder.JsonlLog(log).truncate_after(1)
     assert _snapshot(tmp_path) == before
 
 
@@ -346,13 +346,13 @@ def test_sigint_saves_like_sigterm(tmp_path):
     )
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
-        if sum(e.get("event") == "iter" for e in rundir.read_log(out / "log.jsonl")) >= 3:
+        if sum(e.get("event") == "iter" for e in run_folder.read_log(out / "log.jsonl")) >= 3:
             break
         time.sleep(0.2)
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 0, stderr.decode()
-    log = rundir.read_log(out / "log.jsonl")
+    log = run_folder.read_log(out / "log.jsonl")
     stopped = [e for e in log if e["event"] == "stopped"]
     last = max(e["iter"] for e in log if e["event"] == "iter")
     assert len(stopped) == 1 and stopped[0]["iter"] == last >= 3
@@ -367,16 +367,16 @@ def test_an_inherited_descriptor_counts_only_when_it_holds_that_very_lock(tmp_pa
     """Issue 26, case 7: any open descriptor in CTXCTRL_TRAINING_LOCK_FD skipped the lock."""
     other = tmp_path / "unrelated.txt"
     other.write_text("x")
-    with rundir.exclusive_lock(tmp_path) as held:
-        for fd in (os.open(other, os.O_RDONLY), os.open(rundir.lock_path(tmp_path), os.O_RDONLY)):
-            monkeypatch.setenv(rundir.LOCK_FD_ENV, str(fd))
-            with pytest.raises(rundir.TrainingBusyError):  # another file, or the lock file not holding it
-                with rundir.training_lock(tmp_path / "run", lock_wait_s=0.0):
+    with run_folder.exclusive_lock(tmp_path) as held:
+        for fd in (os.open(other, os.O_RDONLY), os.open(run_folder.lock_path(tmp_path), os.O_RDONLY)):
+            monkeypatch.setenv(run_folder.LOCK_FD_ENV, str(fd))
+            with pytest.raises(run_folder.TrainingBusyError):  # another file, or the lock file not holding it
+                with run_folder.training_lock(tmp_path / "run", lock_wait_s=0.0):
                     pass
             os.close(fd)
-        monkeypatch.setenv(rundir.LOCK_FD_ENV, str(held))  # the descriptor that holds it: accepted
-        with rundir.training_lock(tmp_path / "run", lock_wait_s=0.0):
-            assert rundir.lock_held(tmp_path)
+        monkeypatch.setenv(run_folder.LOCK_FD_ENV, str(held))  # the descriptor that holds it: accepted
+        with run_folder.training_lock(tmp_path / "run", lock_wait_s=0.0):
+            assert run_folder.lock_held(tmp_path)
 
 
 def test_a_second_trainer_with_a_forged_descriptor_is_refused_and_changes_nothing(tmp_path, capsys, monkeypatch):
@@ -386,8 +386,8 @@ def test_a_second_trainer_with_a_forged_descriptor_is_refused_and_changes_nothin
     args = ["train", "--out", str(run), "--config", str(config), "--max-iters", "1", "--stages", "1", "--quiet"]
     assert cli_main(args) == 0
     before = _snapshot(run)
-    with rundir.exclusive_lock(tmp_path):  # the first trainer, still training
-        monkeypatch.setenv(rundir.LOCK_FD_ENV, "0")
+    with run_folder.exclusive_lock(tmp_path):  # the first trainer, still training
+        monkeypatch.setenv(run_folder.LOCK_FD_ENV, "0")
         assert cli_main(args) == 3
     assert "already going on" in capsys.readouterr().err
     assert _snapshot(run) == before

@@ -5,7 +5,7 @@ import os
 
 import pytest
 
-from ctxctrl.files import BadFileError
+from ctxctrl.safe_io import BadFileError
 from ctxctrl.live import read_serve_log, serve_figure
 
 

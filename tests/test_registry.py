@@ -4,9 +4,9 @@ the CLI and the pages; an unknown name is an error; a new kind is one registrati
 import numpy as np
 import pytest
 
-from ctxctrl import evaluate, experiments, names, registry
+from ctxctrl import evaluate, experiments, display_names, registry
 from ctxctrl.controllers.base import ConstantInput
-from ctxctrl.evalfolder import SECTION_PREFIX
+from ctxctrl.evaluation_folder import SECTION_PREFIX
 from ctxctrl.plants.evaporator import EVAPORATOR
 from ctxctrl.registry import ControllerKind
 
@@ -17,18 +17,18 @@ BASELINES = ("pi-simc", "pid-fixed", "nmpc-robust-10")
 def test_every_kind_parses_shows_and_colours_its_names(spec):
     name = spec.example(5)
     assert registry.parse_controller_name(name)[0] == spec.kind
-    shown = names.display_name(name)
-    assert names.kind_of(shown) == names.kind_of(name) == spec.kind  # the display name reads back
-    assert names.color(shown) == names.color(name)
-    assert names.display_name(shown) == shown  # a display name stays as it is
-    assert spec.label == names.kind_labels()[spec.kind]
+    shown = display_names.display_name(name)
+    assert display_names.kind_of(shown) == display_names.kind_of(name) == spec.kind  # the display name reads back
+    assert display_names.color(shown) == display_names.color(name)
+    assert display_names.display_name(shown) == shown  # a display name stays as it is
+    assert spec.label == display_names.kind_labels()[spec.kind]
 
 
 def test_kinds_are_unique_and_colours_distinct_per_default_row():
     kinds = [k.kind for k in registry.kinds()]
     assert len(kinds) == len(set(kinds)) >= 7
     rows = registry.section_controllers("paper")
-    assert len({names.color(n) for n in rows}) == len(rows)
+    assert len({display_names.color(n) for n in rows}) == len(rows)
 
 
 def test_unknown_names_are_errors_never_dropped():
@@ -38,13 +38,13 @@ def test_unknown_names_are_errors_never_dropped():
         registry.make_controller("nmpc-robust-0")
     with pytest.raises(ValueError, match="unknown controller 'lqr'"):
         evaluate.compare(["pid", "lqr"], EVAPORATOR.nominal_plant(), np.full(5, 25.0), workers=1)
-    assert names.kind_of("LQR") is None and names.display_name("LQR") == "LQR"
+    assert display_names.kind_of("LQR") is None and display_names.display_name("LQR") == "LQR"
 
 
 def test_dead_names_are_gone():
     for attr in ("controller_kind", "CONTROLLER_KINDS", "DEFAULT_CONTROLLERS"):
         assert not hasattr(registry, attr)
-    assert not hasattr(names, "_parse") and not hasattr(names, "KIND_LABELS")
+    assert not hasattr(display_names, "_parse") and not hasattr(display_names, "KIND_LABELS")
     assert not hasattr(evaluate, "DEFAULT_CONTROLLERS")
 
 
@@ -92,8 +92,8 @@ class _Hold(ConstantInput):
 
 
 def test_a_new_kind_is_one_registration(hold_kind):
-    assert "hold" in evaluate.SECTION_CONTROLLERS["noise-free"] and "hold" in names.kind_labels()
-    assert names.color("hold") == "#000001"
+    assert "hold" in evaluate.SECTION_CONTROLLERS["noise-free"] and "hold" in display_names.kind_labels()
+    assert display_names.color("hold") == "#000001"
     res = evaluate.noise_free_comparison(["hold", "pid"], n_plants=2, length=10, workers=1)
     assert set(res.trajectories) == {"hold", "PID"}
     assert np.all(res.trajectories["hold"].u == EVAPORATOR.u0)

@@ -19,7 +19,7 @@ pytest.importorskip("asyncua")
 
 import ctxctrl
 from ctxctrl import plants
-from ctxctrl.files import json_lines
+from ctxctrl.safe_io import json_lines
 from ctxctrl.plant_server import PlantServer, tag_ids
 from ctxctrl.serve import LoopLock, ServeLoop, limit_move, parse_config
 from ctxctrl.simulate import closed_loop

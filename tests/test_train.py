@@ -300,10 +300,10 @@ def test_sigterm_saves_a_checkpoint_and_stops_cleanly(tmp_path):
 
 
 def test_a_second_training_in_the_same_runs_folder_is_refused(tmp_path, capsys):
-    from ctxctrl import runs
+    from ctxctrl import training_jobs
     from ctxctrl.cli import main
 
-    with runs.training_lock(tmp_path / "first"):
+    with training_jobs.training_lock(tmp_path / "first"):
         code = main(["train", "--out", str(tmp_path / "second"), "--max-iters", "1", "--quiet"])
     assert code == 3 and "already going on" in capsys.readouterr().err
     assert not (tmp_path / "second" / "ckpt.pt").exists()

@@ -21,7 +21,7 @@ from ..checkpoint import (
 from ..compiled import CompiledStep
 from ..kv_cache import EAGER_KERNELS, compiled_kernels, fallback_notice
 from ..model import ContextualControllerModel
-from ..settings import check_rollout_memory
+from ..validation import check_rollout_memory
 from .base import Controller
 
 __all__ = [

@@ -3,7 +3,7 @@
 The fairest linear competitor of "one controller for a class": gains chosen by optimisation over a sample of
 plants of the class (never the evaluation's), then held fixed for every plant. :func:`tune_fixed_pid` tunes
 them and says on what and how long it took; the gains are stored per class in
-``checkpoints/<class>/fixed_pid.json`` (:func:`save_gains`, through :func:`ctxctrl.files.atomic_write_text`;
+``checkpoints/<class>/fixed_pid.json`` (:func:`save_gains`, through :func:`ctxctrl.safe_io.atomic_write_text`;
 the shipped folder takes writes only with ``CTXCTRL_WRITE_SHIPPED=1``), so building the controller only reads
 them.
 
@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import plants as _plants
-from ..files import atomic_write_text, read_json
+from ..safe_io import atomic_write_text, read_json
 from ..registry import EVERY_SECTION, ControllerKind, register
 from .pid import PID, _channel_pid
 

@@ -16,7 +16,7 @@ import numpy as np
 from .. import plants as _plants
 from ..plants import PlantBatch
 from .base import Controller
-from ..settings import check_int, check_number
+from ..validation import check_int, check_number
 
 __all__ = ["PID", "PIDTuning", "tune_pid"]
 

@@ -1,6 +1,6 @@
 """The paper's controller kinds in the registry: ``contextual``, ``pid``, ``nmpc-oracle-<N>``, ``nmpc-id-<N>``.
 
-Each NMPC name may end in a state estimator suffix (:data:`~ctxctrl.names.NMPC_ESTIMATORS`): none (the
+Each NMPC name may end in a state estimator suffix (:data:`~ctxctrl.display_names.NMPC_ESTIMATORS`): none (the
 true plant state, the paper's oracle information), ``-ekf`` (an EKF on the measured output, what every other
 controller sees) or ``-of`` (offset-free MPC: the EKF also estimates an integrating output disturbance), e.g.
 ``"nmpc-id-10-ekf"``; the filters' variances are the experiment's noise (:func:`~ctxctrl.registry.filter_variances`).
@@ -10,7 +10,7 @@ colour); horizons of 10 and more get the dark shade, shorter ones the light.
 
 from __future__ import annotations
 
-from ..names import NMPC_DISPLAY_SUFFIXES, NMPC_ESTIMATORS, nmpc_display_name
+from ..display_names import NMPC_DISPLAY_SUFFIXES, NMPC_ESTIMATORS, nmpc_display_name
 from ..registry import EVERY_SECTION, ControllerKind, contextual_status, filter_variances, register
 from .nmpc import NMPC
 from .pid import PID

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from ..reference_model import ReferenceModel
-from ..settings import check_int, check_number
+from ..validation import check_int, check_number
 
 __all__ = [
     "Signal",

@@ -15,7 +15,7 @@ import numpy as np
 
 from ctxctrl import evaluate, sample_plants
 from ctxctrl.disturbances import DisturbanceSchedule
-from ctxctrl.results import comparison_figure, style_figure
+from ctxctrl.trajectory import comparison_figure, style_figure
 
 HERE = Path(__file__).resolve().parent
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",

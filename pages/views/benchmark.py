@@ -7,9 +7,9 @@ import streamlit as st
 
 from ctxctrl import evaluate, experiments
 from ctxctrl.dashboard import accepts, committed_evaluation, metrics_help, saturation_message
-from ctxctrl.names import display_name
+from ctxctrl.display_names import display_name
 from ctxctrl.plants import DEFAULT, MAX_PERTURBATION
-from ctxctrl.results import metric_column
+from ctxctrl.trajectory import metric_column
 from pages import (
     checkpoint_input,
     checkpoint_path,

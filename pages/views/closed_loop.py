@@ -8,10 +8,10 @@ from ctxctrl import evaluate
 from ctxctrl.dashboard import accepts, default_steps, metrics_help, saturation_frame, saturation_message
 from ctxctrl.disturbances import schedule_from_table
 from ctxctrl import registry
-from ctxctrl.names import display_name, kind_labels
+from ctxctrl.display_names import display_name, kind_labels
 from ctxctrl.plants import MAX_PERTURBATION, Noise
 from ctxctrl.references import preview_figure, step_reference_from_rows
-from ctxctrl.results import comparison_figure
+from ctxctrl.trajectory import comparison_figure
 from pages import (
     checkpoint_input,
     checkpoint_path,

@@ -7,7 +7,7 @@ every few seconds on the main thread. Nothing here talks to the OPC UA server.
 import streamlit as st
 
 from ctxctrl import plants
-from ctxctrl.files import BadFileError
+from ctxctrl.safe_io import BadFileError
 from ctxctrl.live import read_serve_log, serve_figure
 from pages import remember
 

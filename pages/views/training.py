@@ -1,14 +1,14 @@
 """Training: launch a short curriculum stage in the background and watch it live; stop it; reuse its checkpoint.
 
-All state is on disk (``runs/<name>/``, :mod:`ctxctrl.runs`): the curves survive a page reload and show in
+All state is on disk (``runs/<name>/``, :mod:`ctxctrl.training_jobs`): the curves survive a page reload and show in
 every browser tab; one training at a time on this machine.
 """
 
 import streamlit as st
 
-from ctxctrl import runs
+from ctxctrl import training_jobs
 from ctxctrl.reproduce import table3_from_events
-from ctxctrl.rundir import STAGE_END
+from ctxctrl.run_folder import STAGE_END
 from ctxctrl.train import STAGE_NAMES
 from pages import (
     checkpoint_meta,
@@ -51,12 +51,12 @@ busy = next((r.name for r in listed if r.running), None)
 if busy:
     st.info(f"Training run **{busy}** is going on; a new launch is refused until it ends or is stopped.")
 
-checkpoints = [c for c in runs.list_checkpoints(listed=listed) if of_this_class(c)]
+checkpoints = [c for c in training_jobs.list_checkpoints(listed=listed) if of_this_class(c)]
 init_labels = ["fresh weights"] + [c.label for c in checkpoints]
 if ss.pop("_train_fresh_name", False):  # the last launch used the name: offer a new one
-    ss["train_name"] = runs.default_run_name()
+    ss["train_name"] = training_jobs.default_run_name()
 remember(
-    train_name=runs.default_run_name(),
+    train_name=training_jobs.default_run_name(),
     train_stage=2,
     train_iters=50,
     train_batch=16,
@@ -88,7 +88,7 @@ if launch:
     try:
         if bad:
             raise ValueError("; ".join(bad))
-        run = runs.launch(
+        run = training_jobs.launch(
             ss.train_name.strip(),
             stages=int(ss.train_stage),
             max_iters=int(ss.train_iters),
@@ -96,7 +96,7 @@ if launch:
             init=init_path,
             overrides=overrides,
         )
-    except runs.TrainingBusyError as exc:
+    except training_jobs.TrainingBusyError as exc:
         st.error(f"**Not launched:** {exc}")
     except (ValueError, PermissionError) as exc:
         error("Not launched", exc)
@@ -104,13 +104,13 @@ if launch:
         ss["train_watch_select"] = run.name  # the monitor follows the new run
         ss["_train_followed"] = run.name
         ss["_train_fresh_name"] = True
-        share_runs_listing(runs.list_runs(), ["watch"])  # the watcher below sees the new run
+        share_runs_listing(training_jobs.list_runs(), ["watch"])  # the watcher below sees the new run
         busy = run.name
         st.success(f"Launched run **{run.name}** (PID {run.pid}).")
 
 
 # ------------------------------------------------------------------------------------------ watch
-def show_run(run: runs.Run) -> None:
+def show_run(run: training_jobs.Run) -> None:
     """The run's state, progress, curves, stop buttons and output."""
     if run.state == "unreadable":
         st.error(
@@ -145,7 +145,7 @@ def show_run(run: runs.Run) -> None:
     elif run.running:
         b1, b2, _ = st.columns([2, 2, 3])
         if b1.button("Stop (save and exit)", key="train_stop", icon=":material/stop:", width="stretch"):
-            runs.stop(run.name)
+            training_jobs.stop(run.name)
             st.toast(f"Asked {run.name} to stop; it saves its controller first.")
         if b2.button(
             "Kill now",
@@ -153,7 +153,7 @@ def show_run(run: runs.Run) -> None:
             width="stretch",
             help="SIGKILL: loses the iterations since the last checkpoint; saves no controller",
         ):
-            runs.stop(run.name, kill=True)
+            training_jobs.stop(run.name, kill=True)
     elif run.state == "stopped":
         (st.success if run.checkpoint is not None else st.warning)(run.message[0].upper() + run.message[1:] + ".")
     elif run.checkpoint is not None:

@@ -31,10 +31,10 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
-from .files import atomic_write_text, read_json, read_tail
-from .settings import MAX_SIZE, check_int
+from .safe_io import atomic_write_text, read_json, read_tail
+from .validation import MAX_SIZE, check_int
 from .train import STAGE_NAMES, load_config  # the trainer's own config checks (train imports nothing of runs)
-from .rundir import (
+from .run_folder import (
     CHECKPOINTS_DIR,
     CONTROLLER_NAME,
     END_EVENTS,

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from ctxctrl import cli, evalfolder, files
+from ctxctrl import cli, evaluation_folder, safe_io
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [
@@ -42,7 +42,7 @@ def _snapshot(folder: Path) -> dict:
 
 def _consistent(folder: Path, seeds) -> int:
     """The seed of the complete run ``folder`` holds; fails if its files come from different runs."""
-    index = json.loads((folder / evalfolder.INDEX).read_text())
+    index = json.loads((folder / evaluation_folder.INDEX).read_text())
     seed = index["args"]["seed"]
     assert seed in seeds
     data = json.loads((folder / "noise_free.json").read_text())
@@ -87,9 +87,9 @@ def test_a_subset_of_sections_keeps_the_other_sections_files(tmp_path):
     assert _evaluate(out, 3) == 0
     after = _snapshot(out)
     assert all(after[name] == paper[name] for name in paper if name.startswith("paper_protocol"))
-    index = evalfolder.read_index(out)
+    index = evaluation_folder.read_index(out)
     assert set(index["sections"]) == {"paper", "noise-free"}
-    summary = (out / evalfolder.SUMMARY).read_text()
+    summary = (out / evaluation_folder.SUMMARY).read_text()
     assert "## paper" in summary and "## noise-free" in summary
 
 
@@ -149,7 +149,7 @@ def test_sigkill_at_random_moments_leaves_the_old_run_or_the_whole_new_one(evalu
 @pytest.mark.parametrize("fail_at", range(5))
 def test_disk_full_at_any_write_leaves_the_previous_files_intact(evaluated, monkeypatch, capsys, fail_at):
     out, before = evaluated
-    real = files._atomic_write
+    real = safe_io._atomic_write
     calls = []
 
     def full(path, write):
@@ -158,7 +158,7 @@ def test_disk_full_at_any_write_leaves_the_previous_files_intact(evaluated, monk
             raise OSError(errno.ENOSPC, "No space left on device", str(path))
         return real(path, write)
 
-    monkeypatch.setattr(files, "_atomic_write", full)
+    monkeypatch.setattr(safe_io, "_atomic_write", full)
     assert _evaluate(out, 5) == 2
     assert "No space left" in capsys.readouterr().err
     assert _snapshot(out) == before
@@ -202,7 +202,7 @@ def test_disk_full_on_a_real_small_file_system(tmp_path, capsys):
 
 def test_a_second_writer_is_refused_while_the_first_holds_the_folder(evaluated, capsys):
     out, before = evaluated
-    with evalfolder.writing(out, []):  # rewrites no section: the folder comes back as it was
+    with evaluation_folder.writing(out, []):  # rewrites no section: the folder comes back as it was
         assert _evaluate(out, 5) == 2
     assert "another `ctxctrl evaluate` is writing into" in capsys.readouterr().err
     assert _snapshot(out) == before
@@ -232,7 +232,7 @@ def test_two_concurrent_evaluate_processes_never_mix(evaluated):
 
 def test_a_kill_between_the_fallback_renames_is_repaired_by_the_next_writer(evaluated, monkeypatch):
     out, before = evaluated
-    monkeypatch.setattr(evalfolder, "_exchange", lambda a, b: False)  # a file system without RENAME_EXCHANGE
+    monkeypatch.setattr(evaluation_folder, "_exchange", lambda a, b: False)  # a file system without RENAME_EXCHANGE
     real_rename = os.rename
     calls = []
 
@@ -242,13 +242,13 @@ def test_a_kill_between_the_fallback_renames_is_repaired_by_the_next_writer(eval
             raise KeyboardInterrupt("killed between the two renames")
         return real_rename(src, dst)
 
-    monkeypatch.setattr(evalfolder.os, "rename", killed_after_first)
-    monkeypatch.setattr(evalfolder.shutil, "rmtree", lambda *a, **k: None)  # a killed process cleans nothing
+    monkeypatch.setattr(evaluation_folder.os, "rename", killed_after_first)
+    monkeypatch.setattr(evaluation_folder.shutil, "rmtree", lambda *a, **k: None)  # a killed process cleans nothing
     with pytest.raises(KeyboardInterrupt):
-        with evalfolder.writing(out, ["noise-free"]) as staged:
+        with evaluation_folder.writing(out, ["noise-free"]) as staged:
             (staged.path / "noise_free.json").write_text("{}")
     assert not out.exists()
     monkeypatch.undo()
-    with evalfolder.writing(out, []):  # the next writer restores the backup first
+    with evaluation_folder.writing(out, []):  # the next writer restores the backup first
         assert _snapshot(out) == before
     assert _snapshot(out) == before

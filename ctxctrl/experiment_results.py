@@ -1,11 +1,11 @@
 """Result objects of the experiments: :class:`ComparisonResult`, the sweeps (:class:`RobustnessResult`,
 :class:`NoiseSweepResult`), :class:`LongRunResult` and :class:`DisturbanceResult`.
 
-They live beside :class:`~ctxctrl.results.Trajectory` and, like it, know their tables (``summary_frame``,
+They live beside :class:`~ctxctrl.trajectory.Trajectory` and, like it, know their tables (``summary_frame``,
 ``metrics_frame``), their markdown, their JSON (``to_dict``), their figures and their files (``save``).
 :func:`markdown_table`, :func:`jsonable` and :func:`write_html` are the shared helpers (the reproduction
-commands use them too). Every file is written atomically (:mod:`ctxctrl.files`); the layout of a whole
-evaluation folder is owned by :mod:`ctxctrl.evalfolder`.
+commands use them too). Every file is written atomically (:mod:`ctxctrl.safe_io`); the layout of a whole
+evaluation folder is owned by :mod:`ctxctrl.evaluation_folder`.
 """
 
 from __future__ import annotations
@@ -19,12 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .evalfolder import FILE_SUFFIXES
-from .files import atomic_write_frame, atomic_write_text
+from .evaluation_folder import FILE_SUFFIXES
+from .safe_io import atomic_write_frame, atomic_write_text
 from .plants import PlantBatch
-from .results import metric_column
-from .results import comparison_figure, metrics_frame, style_figure
-from .settings import check_int
+from .trajectory import metric_column
+from .trajectory import comparison_figure, metrics_frame, style_figure
+from .validation import check_int
 
 __all__ = [
     "ComparisonResult",
@@ -344,7 +344,7 @@ class ComparisonResult:
 
 def write_html(path, title: str, summary_md: str, figures: dict) -> None:
     """One HTML page (atomically written): the title, the markdown summary and each Plotly figure, in the
-    project's colours (:func:`~ctxctrl.results.style_figure`, as on the dashboard)."""
+    project's colours (:func:`~ctxctrl.trajectory.style_figure`, as on the dashboard)."""
     import html as html_lib
 
     parts = [

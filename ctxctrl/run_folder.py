@@ -1,7 +1,7 @@
 """The run folder: its file names, its event names, the JSONL log (writer and defensive reader), the lock.
 
 One owner for the layout of a training run folder, imported by :mod:`ctxctrl.train` (which writes it),
-:mod:`ctxctrl.runs` (which launches and lists runs), :mod:`ctxctrl.reproduce` and the dashboard (which
+:mod:`ctxctrl.training_jobs` (which launches and lists runs), :mod:`ctxctrl.reproduce` and the dashboard (which
 read it). Files of a run folder:
 
 - :data:`CKPT_NAME` ``ckpt.pt``: the full training state (resumable), atomic;
@@ -14,10 +14,10 @@ The training lock (:func:`training_lock`, ``<runs folder>/.training.lock``) admi
 per runs folder; a descriptor inherited through :data:`LOCK_FD_ENV` is honoured only once it is verified to
 be that very lock file and to hold its ``flock``.
 
-Every file here is written through :mod:`ctxctrl.files` (never through a link, atomic or appended with
+Every file here is written through :mod:`ctxctrl.safe_io` (never through a link, atomic or appended with
 ``O_NOFOLLOW``) and read back defensively: only regular files (a FIFO named ``log.jsonl`` never hangs a
 reader), bounded in size, line length and JSON nesting, non-finite numbers refused
-(:func:`~ctxctrl.files.json_lines`). This module imports only :mod:`ctxctrl.files` and
+(:func:`~ctxctrl.safe_io.json_lines`). This module imports only :mod:`ctxctrl.safe_io` and
 :mod:`ctxctrl.checkpoint` of ctxctrl, so it can be imported from anywhere.
 """
 
@@ -34,7 +34,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from .checkpoint import shipped_checkpoints_dir
-from .files import append_text, atomic_write_text, json_lines, make_folder, read_json
+from .safe_io import append_text, atomic_write_text, json_lines, make_folder, read_json
 
 __all__ = [
     "CKPT_NAME",
@@ -76,7 +76,7 @@ CONTROLLER_NAME = "controller.pt"  #: deployable controller weights
 LOG_NAME = "log.jsonl"  #: the training log, one JSON event a line
 CONFIG_NAME = "config.json"  #: the run's training config
 STAGES_NAME = "stages.json"  #: one record per finished curriculum stage (Table 3)
-RUN_FILE = "run.json"  #: the launch (command, start time, exit code), written by ctxctrl.runs
+RUN_FILE = "run.json"  #: the launch (command, start time, exit code), written by ctxctrl.training_jobs
 OUTPUT_NAME = "output.log"  #: stdout and stderr of a launched trainer
 LOCK_NAME = ".training.lock"  #: lock file inside the runs folder
 LOCK_FD_ENV = "CTXCTRL_TRAINING_LOCK_FD"  #: set for a launched trainer: the inherited fd holding the lock
@@ -92,7 +92,7 @@ RUN_MARKERS = (CKPT_NAME, CONTROLLER_NAME, LOG_NAME, STAGES_NAME, CONFIG_NAME)
 def checkpoints_dir(root=None) -> Path:
     """Folder the dashboard lists checkpoints from: ``root``, else ``$CTXCTRL_CHECKPOINTS``, else the shipped
     one (:func:`~ctxctrl.checkpoint.shipped_checkpoints_dir`). Only for listing: what is never written is
-    the shipped folder itself, whatever this says (:mod:`ctxctrl.files`)."""
+    the shipped folder itself, whatever this says (:mod:`ctxctrl.safe_io`)."""
     if root is not None:
         return Path(root)
     if "CTXCTRL_CHECKPOINTS" in os.environ:
@@ -118,7 +118,7 @@ def read_log(path) -> list[dict]:
     """Events of a JSONL training log; a cut, garbled, over-long, too deeply nested or non-finite line (a
     killed writer, a foreign file) is skipped, never fatal, and so is an event whose ``"event"`` is not a
     string. A missing log gives []; a log that is not a regular file (a FIFO, a link) or is larger than
-    ``MAX_SIZE["log_bytes"]`` raises :class:`~ctxctrl.files.BadFileError` (a ValueError) naming it."""
+    ``MAX_SIZE["log_bytes"]`` raises :class:`~ctxctrl.safe_io.BadFileError` (a ValueError) naming it."""
     return [e for e in json_lines(path) if isinstance(e.get("event", ""), str)]
 
 
@@ -142,7 +142,7 @@ class JsonlLog:
         atomic_write_text(self.path, "".join(json.dumps(e) + "\n" for e in keep))
 
     def write(self, event: str, **data) -> None:
-        """Append one event line (never through a link, see :func:`~ctxctrl.files.append_text`)."""
+        """Append one event line (never through a link, see :func:`~ctxctrl.safe_io.append_text`)."""
         append_text(self.path, json.dumps({"event": event, "time": time.time(), **data}) + "\n")
 
 

@@ -16,7 +16,7 @@ this module, which
   temporary file before the first rename, so a failure while writing (disk full, a refused target) changes
   none of them; callers that need to detect a kill between the renames record a content hash (the
   export's ``.json`` holds its ``.onnx``'s SHA-256). A whole folder lands as one unit through a staging
-  folder and one rename (:mod:`ctxctrl.evalfolder`).
+  folder and one rename (:mod:`ctxctrl.evaluation_folder`).
 
 Reading. :func:`read_regular` opens with ``O_NOFOLLOW | O_NONBLOCK`` and reads only a regular file (a FIFO,
 a device or a link named like a log never hangs or redirects a reader), at most a bounded number of
@@ -36,7 +36,7 @@ import stat
 import tempfile
 from pathlib import Path
 
-from .settings import MAX_SIZE
+from .validation import MAX_SIZE
 
 __all__ = [
     "atomic_write_bytes",

@@ -1,4 +1,4 @@
-"""Background training runs (ctxctrl.runs) driven by a tiny fake trainer that writes the real log format."""
+"""Background training runs (ctxctrl.training_jobs) driven by a tiny fake trainer that writes the real log format."""
 
 import json
 import os
@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from ctxctrl import runs
+from ctxctrl import training_jobs
 
 # A stand-in for `python -m ctxctrl train`: writes the documented JSONL events, sleeps between iterations,
 # saves a checkpoint on SIGTERM and logs "stopped", or fails when asked to.
@@ -47,7 +47,7 @@ def fake(n=4, pause=0.01, mode="ok"):
 def wait_until_finished(name, root, timeout=20.0):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        run = runs.run_status(name, root)
+        run = training_jobs.run_status(name, root)
         if not run.running:
             return run
         time.sleep(0.05)
@@ -57,7 +57,7 @@ def wait_until_finished(name, root, timeout=20.0):
 def wait_for_iteration(name, root, timeout=20.0):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if runs.run_status(name, root).last_iteration:
+        if training_jobs.run_status(name, root).last_iteration:
             return
         time.sleep(0.05)
     raise AssertionError(f"run {name} logged no iteration in {timeout} s")
@@ -65,7 +65,7 @@ def wait_for_iteration(name, root, timeout=20.0):
 
 def test_launch_runs_to_done_and_its_checkpoint_becomes_selectable(tmp_path):
     root = tmp_path / "runs"
-    run = runs.launch("tiny", root=root, command=fake())
+    run = training_jobs.launch("tiny", root=root, command=fake())
     assert run.state in ("running", "done")
     run = wait_until_finished("tiny", root)
     assert run.state == "done", run.message
@@ -74,34 +74,34 @@ def test_launch_runs_to_done_and_its_checkpoint_becomes_selectable(tmp_path):
     assert list(run.validations()["median M-RMSE [%]"]) == pytest.approx([0.25, 0.125])
     assert run.config == {"batch_size": 2, "fake": True}
     assert run.figure().data  # a Plotly figure with traces
-    ckpts = runs.list_checkpoints(checkpoints_root=tmp_path / "none", runs_root=root)
+    ckpts = training_jobs.list_checkpoints(checkpoints_root=tmp_path / "none", runs_root=root)
     assert [c.path for c in ckpts] == [root / "tiny" / "controller.pt"]
     assert ckpts[0].source == "run" and "tiny" in ckpts[0].label
-    assert runs.current_run(root) is None
+    assert training_jobs.current_run(root) is None
 
 
 def test_running_run_offers_no_checkpoint_yet_and_stop_saves_and_ends_it(tmp_path):
     root = tmp_path / "runs"
-    runs.launch("long", root=root, command=fake(n=500, pause=0.05))
+    training_jobs.launch("long", root=root, command=fake(n=500, pause=0.05))
     wait_for_iteration("long", root)
-    run = runs.run_status("long", root)
-    assert run.running and run.pid and runs.current_run(root) == "long"
-    assert run.checkpoint is None and runs.list_checkpoints(tmp_path / "none", root) == []
-    assert runs.stop("long", root)
+    run = training_jobs.run_status("long", root)
+    assert run.running and run.pid and training_jobs.current_run(root) == "long"
+    assert run.checkpoint is None and training_jobs.list_checkpoints(tmp_path / "none", root) == []
+    assert training_jobs.stop("long", root)
     run = wait_until_finished("long", root)
     assert run.state == "stopped"
-    assert not runs.stop("long", root)  # nothing to stop any more
+    assert not training_jobs.stop("long", root)  # nothing to stop any more
 
 
 def test_second_launch_is_refused_while_one_runs(tmp_path):
     root = tmp_path / "runs"
-    runs.launch("first", root=root, command=fake(n=500, pause=0.05))
-    with pytest.raises(runs.TrainingBusyError, match="first.*only one training at a time"):
-        runs.launch("second", root=root, command=fake())
+    training_jobs.launch("first", root=root, command=fake(n=500, pause=0.05))
+    with pytest.raises(training_jobs.TrainingBusyError, match="first.*only one training at a time"):
+        training_jobs.launch("second", root=root, command=fake())
     assert not (root / "second").exists()
-    runs.stop("first", root, kill=True)
+    training_jobs.stop("first", root, kill=True)
     wait_until_finished("first", root)
-    assert wait_until_finished(runs.launch("second", root=root, command=fake()).name, root).state == "done"
+    assert wait_until_finished(training_jobs.launch("second", root=root, command=fake()).name, root).state == "done"
 
 
 def test_two_simultaneous_launches_never_both_start(tmp_path):
@@ -112,9 +112,9 @@ def test_two_simultaneous_launches_never_both_start(tmp_path):
     def go(name):
         barrier.wait()
         try:
-            runs.launch(name, root=root, command=fake(n=500, pause=0.05), lock_wait_s=0.2)
+            training_jobs.launch(name, root=root, command=fake(n=500, pause=0.05), lock_wait_s=0.2)
             outcome[name] = "started"
-        except runs.TrainingBusyError:
+        except training_jobs.TrainingBusyError:
             outcome[name] = "refused"
 
     threads = [threading.Thread(target=go, args=(f"race{i}",)) for i in range(4)]
@@ -124,32 +124,32 @@ def test_two_simultaneous_launches_never_both_start(tmp_path):
         t.join()
     started = [n for n, o in outcome.items() if o == "started"]
     assert len(started) == 1 and len(outcome) == 4, outcome
-    runs.stop(started[0], root, kill=True)
+    training_jobs.stop(started[0], root, kill=True)
     wait_until_finished(started[0], root)
 
 
 def test_stale_lock_of_a_dead_process_does_not_block(tmp_path):
     root = tmp_path / "runs"
     root.mkdir()
-    (root / runs.LOCK_NAME).write_text(json.dumps({"pid": 999999, "run": "ghost", "started": "yesterday"}))
-    assert runs.current_run(root) is None
-    assert wait_until_finished(runs.launch("after", root=root, command=fake()).name, root).state == "done"
+    (root / training_jobs.LOCK_NAME).write_text(json.dumps({"pid": 999999, "run": "ghost", "started": "yesterday"}))
+    assert training_jobs.current_run(root) is None
+    assert wait_until_finished(training_jobs.launch("after", root=root, command=fake()).name, root).state == "done"
 
 
 def test_killed_run_releases_the_lock_and_reads_as_interrupted(tmp_path):
     root = tmp_path / "runs"
-    run = runs.launch("victim", root=root, command=fake(n=500, pause=0.05))
+    run = training_jobs.launch("victim", root=root, command=fake(n=500, pause=0.05))
     wait_for_iteration("victim", root)
     os.kill(run.pid, signal.SIGKILL)
     run = wait_until_finished("victim", root)
     assert run.state == "interrupted" and "resume" in run.message
-    assert runs.current_run(root) is None
+    assert training_jobs.current_run(root) is None
 
 
 @pytest.mark.parametrize("mode, text", [("fail", "loss became NaN"), ("crash", "exit code 3")])
 def test_failed_runs_say_why(tmp_path, mode, text):
     root = tmp_path / "runs"
-    runs.launch("bad", root=root, command=fake(mode=mode))
+    training_jobs.launch("bad", root=root, command=fake(mode=mode))
     run = wait_until_finished("bad", root)
     assert run.state == "failed" and text in run.message
 
@@ -159,20 +159,20 @@ def test_failed_runs_say_why(tmp_path, mode, text):
 )
 def test_run_names_are_confined_to_the_runs_folder(tmp_path, name):
     with pytest.raises(ValueError, match="run name"):
-        runs.launch(name, root=tmp_path, command=fake())
+        training_jobs.launch(name, root=tmp_path, command=fake())
     assert not any(p.is_dir() for p in tmp_path.iterdir())
 
 
 def test_run_status_of_unknown_run_is_a_clear_error(tmp_path):
     with pytest.raises(ValueError, match="no run named 'nope'"):
-        runs.run_status("nope", tmp_path)
+        training_jobs.run_status("nope", tmp_path)
 
 
 def test_read_log_tolerates_a_cut_last_line_and_garbage(tmp_path):
     path = tmp_path / "log.jsonl"
     path.write_text('{"event": "start"}\nnot json\n[1, 2]\n{"event": "iter", "iter": 1}\n{"event": "it')
-    assert [e["event"] for e in runs.read_log(path)] == ["start", "iter"]
-    assert runs.read_log(tmp_path / "missing.jsonl") == []
+    assert [e["event"] for e in training_jobs.read_log(path)] == ["start", "iter"]
+    assert training_jobs.read_log(tmp_path / "missing.jsonl") == []
 
 
 def test_train_command_is_an_argument_list_with_validated_options(tmp_path):
@@ -181,7 +181,7 @@ def test_train_command_is_an_argument_list_with_validated_options(tmp_path):
 
     init = tmp_path / "controller.pt"
     save_model(ContextualControllerModel(ControllerConfig(n_layer=3, n_head=2, n_embd=8, d_mlp=16)), init)
-    argv = runs.train_command(
+    argv = training_jobs.train_command(
         tmp_path / "r", stages=2, max_iters=3, batch_size=4, init=init, overrides={"model.n_head": 2, "val_size": "8"}
     )
     assert argv[:4] == [sys.executable, "-m", "ctxctrl", "train"]
@@ -210,9 +210,9 @@ def test_train_command_is_an_argument_list_with_validated_options(tmp_path):
     with pytest.raises(ValueError, match="initial checkpoint"):
         bad = tmp_path / "bad.pt"
         bad.write_bytes(b"not a checkpoint")
-        runs.train_command("o", init=bad)
-    assert runs.train_command("o", overrides=["seed=1"])[-2:] == ["--set", "seed=1"]
-    assert runs.train_command("o", stages=[1, 2, 3])[-2:] == ["--stages", "1,2,3"]
+        training_jobs.train_command("o", init=bad)
+    assert training_jobs.train_command("o", overrides=["seed=1"])[-2:] == ["--set", "seed=1"]
+    assert training_jobs.train_command("o", stages=[1, 2, 3])[-2:] == ["--stages", "1,2,3"]
 
 
 @pytest.mark.parametrize(
@@ -235,14 +235,14 @@ def test_train_command_is_an_argument_list_with_validated_options(tmp_path):
 )
 def test_train_command_rejects_bad_options(kwargs, text):
     with pytest.raises(ValueError, match=text):
-        runs.train_command("out", **kwargs)
+        training_jobs.train_command("out", **kwargs)
 
 
 def test_unwritable_runs_folder_is_a_clear_error(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
     with pytest.raises(PermissionError, match="cannot write the runs folder"):
-        runs.launch("x", root=blocker / "runs", command=fake())
+        training_jobs.launch("x", root=blocker / "runs", command=fake())
 
 
 def test_list_checkpoints_lists_shipped_ones_first(tmp_path):
@@ -250,8 +250,8 @@ def test_list_checkpoints_lists_shipped_ones_first(tmp_path):
     ship.mkdir(parents=True)
     (ship / "controller.pt").write_bytes(b"x")
     root = tmp_path / "runs"
-    wait_until_finished(runs.launch("r1", root=root, command=fake(n=1)).name, root)
-    labels = [c.label for c in runs.list_checkpoints(tmp_path / "checkpoints", root)]
+    wait_until_finished(training_jobs.launch("r1", root=root, command=fake(n=1)).name, root)
+    labels = [c.label for c in training_jobs.list_checkpoints(tmp_path / "checkpoints", root)]
     assert labels == ["shipped: evaporator", "run: r1 (done)"]  # named by its folder, checkpoints/<class>/
 
 
@@ -275,87 +275,87 @@ def _external_run(root, name, age_s=0.0, with_checkpoint=True):
 def test_run_training_outside_the_dashboard_counts_as_running_and_blocks_a_launch(tmp_path):
     root = tmp_path / "runs"
     _external_run(root, "shell")
-    run = runs.run_status("shell", root)
+    run = training_jobs.run_status("shell", root)
     assert run.running and run.external and run.checkpoint is None and "outside the dashboard" in run.message
-    assert runs.list_checkpoints(tmp_path / "none", root) == []  # its weights are still being written
-    with pytest.raises(runs.TrainingBusyError, match="'shell' is training outside the dashboard"):
-        runs.launch("mine", root=root, command=fake())
-    assert not runs.stop("shell", root)  # no PID known: stop it where it was started
+    assert training_jobs.list_checkpoints(tmp_path / "none", root) == []  # its weights are still being written
+    with pytest.raises(training_jobs.TrainingBusyError, match="'shell' is training outside the dashboard"):
+        training_jobs.launch("mine", root=root, command=fake())
+    assert not training_jobs.stop("shell", root)  # no PID known: stop it where it was started
 
 
 def test_an_old_unfinished_external_run_reads_as_interrupted(tmp_path):
     root = tmp_path / "runs"
-    _external_run(root, "old", age_s=10 * runs.ACTIVE_WINDOW_S)
-    run = runs.run_status("old", root)
+    _external_run(root, "old", age_s=10 * training_jobs.ACTIVE_WINDOW_S)
+    run = training_jobs.run_status("old", root)
     assert run.state == "interrupted" and not run.external and run.checkpoint is not None
-    assert wait_until_finished(runs.launch("new", root=root, command=fake()).name, root).state == "done"
+    assert wait_until_finished(training_jobs.launch("new", root=root, command=fake()).name, root).state == "done"
 
 
 def test_training_lock_lets_a_shell_trainer_and_the_dashboard_exclude_each_other(tmp_path):
     root = tmp_path / "runs"
-    with runs.training_lock(root / "cli"):
-        assert runs.current_run(root) == "cli"
-        with pytest.raises(runs.TrainingBusyError, match="'cli'"):
-            runs.launch("dash", root=root, command=fake())
-        with pytest.raises(runs.TrainingBusyError):
-            with runs.training_lock(root / "cli2"):
+    with training_jobs.training_lock(root / "cli"):
+        assert training_jobs.current_run(root) == "cli"
+        with pytest.raises(training_jobs.TrainingBusyError, match="'cli'"):
+            training_jobs.launch("dash", root=root, command=fake())
+        with pytest.raises(training_jobs.TrainingBusyError):
+            with training_jobs.training_lock(root / "cli2"):
                 pass
-    assert runs.current_run(root) is None
-    runs.launch("dash", root=root, command=fake(n=500, pause=0.05))
+    assert training_jobs.current_run(root) is None
+    training_jobs.launch("dash", root=root, command=fake(n=500, pause=0.05))
     try:
-        with pytest.raises(runs.TrainingBusyError, match="'dash'"):
-            with runs.training_lock(root / "cli"):
+        with pytest.raises(training_jobs.TrainingBusyError, match="'dash'"):
+            with training_jobs.training_lock(root / "cli"):
                 pass
     finally:
-        runs.stop("dash", root, kill=True)
+        training_jobs.stop("dash", root, kill=True)
         wait_until_finished("dash", root)
 
 
 def test_a_launched_trainer_inherits_the_lock_and_training_lock_is_then_a_no_op(tmp_path):
     root = tmp_path / "runs"
     code = (
-        "import os, sys\nfrom ctxctrl import runs\nwith runs.training_lock(sys.argv[1]):\n"
-        "    print('inherited', os.environ.get(runs.LOCK_FD_ENV) is not None, runs.current_run(sys.argv[2]))\n"
+        "import os, sys\nfrom ctxctrl import training_jobs\nwith training_jobs.training_lock(sys.argv[1]):\n"
+        "    print('inherited', os.environ.get(training_jobs.LOCK_FD_ENV) is not None, training_jobs.current_run(sys.argv[2]))\n"
     )
-    run = runs.launch("child", root=root, command=[sys.executable, "-c", code, "{out}", str(root)])
+    run = training_jobs.launch("child", root=root, command=[sys.executable, "-c", code, "{out}", str(root)])
     run = wait_until_finished(run.name, root)
     assert "inherited True child" in run.output_tail(), run.output_tail()
 
 
 def test_a_run_that_went_on_after_a_stop_is_not_stopped(tmp_path):
     root = tmp_path / "runs"
-    folder = _external_run(root, "resumed", age_s=10 * runs.ACTIVE_WINDOW_S)
+    folder = _external_run(root, "resumed", age_s=10 * training_jobs.ACTIVE_WINDOW_S)
     with open(folder / "log.jsonl", "a") as f:
         f.write(json.dumps({"event": "stopped", "iter": 1}) + "\n")
         f.write(json.dumps({"event": "iter", "iter": 2, "loss": 0.4}) + "\n")
     os.utime(folder / "log.jsonl", (time.time() - 600, time.time() - 600))
-    assert runs.run_status("resumed", root).state == "interrupted"
+    assert training_jobs.run_status("resumed", root).state == "interrupted"
     with open(folder / "log.jsonl", "a") as f:
         f.write(json.dumps({"event": "done", "iter": 2}) + "\n" + json.dumps({"event": "checkpoint", "iter": 2}) + "\n")
-    assert runs.run_status("resumed", root).state == "done"
+    assert training_jobs.run_status("resumed", root).state == "done"
 
 
 def test_the_lock_probe_never_waits_while_a_training_holds_the_lock(tmp_path, monkeypatch):
     """Issue 14: ``list_runs`` probes the lock once per run; each probe used to retry for 50 ms."""
-    from ctxctrl import rundir
+    from ctxctrl import run_folder
 
-    assert not rundir.lock_held(tmp_path)  # no lock file
-    with runs.training_lock(tmp_path / "cli"):
+    assert not run_folder.lock_held(tmp_path)  # no lock file
+    with training_jobs.training_lock(tmp_path / "cli"):
 
         def no_waiting(seconds):
             raise AssertionError(f"lock_held slept {seconds} s")
 
-        monkeypatch.setattr(rundir.time, "sleep", no_waiting)
-        assert rundir.lock_held(tmp_path)
+        monkeypatch.setattr(run_folder.time, "sleep", no_waiting)
+        assert run_folder.lock_held(tmp_path)
         monkeypatch.undo()
-    assert not rundir.lock_held(tmp_path)  # released: the probe gets its shared lock
-    with runs.training_lock(tmp_path / "cli"):  # and the training lock is taken again after the probes
-        assert rundir.lock_held(tmp_path)
+    assert not run_folder.lock_held(tmp_path)  # released: the probe gets its shared lock
+    with training_jobs.training_lock(tmp_path / "cli"):  # and the training lock is taken again after the probes
+        assert run_folder.lock_held(tmp_path)
 
 
 def test_train_command_bounds_the_batch_size_like_the_cli():
     with pytest.raises(ValueError, match=r"batch size must be an integer in \[1, 16384\]"):
-        runs.train_command("/tmp/x", batch_size=10**9)
+        training_jobs.train_command("/tmp/x", batch_size=10**9)
 
 
 @pytest.mark.parametrize("bad", ["fifo log", "fifo run.json", "linked log", "deep line", "huge numbers"])
@@ -387,7 +387,7 @@ def test_a_bad_run_is_listed_with_its_problem_and_never_hangs_the_others(tmp_pat
             '{"event": "start", "iter": 0}\n' + lines + '{"event": "iter", "iter": 1, "loss": 0.25}\n'
         )
     t0 = time.monotonic()
-    listed = {r.name: r for r in runs.list_runs(tmp_path)}
+    listed = {r.name: r for r in training_jobs.list_runs(tmp_path)}
     assert time.monotonic() - t0 < 5
     assert listed["good"].state == "done"
     r = listed["bad"]

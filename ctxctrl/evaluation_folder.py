@@ -37,7 +37,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from .files import atomic_write_text, check_target, make_folder, fsync_dir, ordinary_permissions, read_json, read_text
+from .safe_io import atomic_write_text, check_target, make_folder, fsync_dir, ordinary_permissions, read_json, read_text
 
 __all__ = [
     "SECTION_PREFIX",
@@ -65,7 +65,7 @@ SECTION_PREFIX = {
 }
 SUMMARY = "summary.md"  #: markdown of every section, in the order of the index
 INDEX = "index.json"  #: {"args": ..., "sections": {section: {kind: path, "wall_s": s, "markdown": text}}}
-#: Kind of a result file -> its name after the prefix (the one table, also :mod:`ctxctrl.reports`' ``save``).
+#: Kind of a result file -> its name after the prefix (the one table, also :mod:`ctxctrl.experiment_results`' ``save``).
 FILE_SUFFIXES = {
     "json": ".json",
     "summary_csv": "_summary.csv",

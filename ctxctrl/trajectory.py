@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import names
+from . import display_names
 from . import plants as _plants
 
 __all__ = ["Trajectory", "metrics_frame", "comparison_figure", "style_figure", "metric_column"]
@@ -183,7 +183,7 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
                 name="r",
                 legendgroup="r",
                 showlegend=first,
-                line=dict(color=names.REFERENCE_COLOR, dash="dot", shape="hv", width=1),
+                line=dict(color=display_names.REFERENCE_COLOR, dash="dot", shape="hv", width=1),
                 row=1,
                 col=1,
             )
@@ -193,12 +193,12 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
                 name="y_d (reference model)",
                 legendgroup="yd",
                 showlegend=first,
-                line=dict(color=names.DESIRED_COLOR, dash="dash"),
+                line=dict(color=display_names.DESIRED_COLOR, dash="dash"),
                 row=1,
                 col=1,
             )
         for t in trajectories:
-            color = names.color(t.name)
+            color = display_names.color(t.name)
             label = t.name if len(trajectories) > 1 or len(episodes) == 1 else f"{t.name} #{ep}"
             kw = dict(legendgroup=t.name, line=dict(color=color), opacity=1.0 if len(episodes) == 1 else 0.7)
             fig.add_scatter(x=t.time_s, y=t.y_true[ep], name=label, showlegend=first, row=1, col=1, **kw)
@@ -221,18 +221,18 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
 def style_figure(fig):
     """Give a Plotly figure the project's colours and readable log axes, in place; returns it.
 
-    Traces named after a controller (registry or display name, :mod:`ctxctrl.names`) get its colour, ``r``
+    Traces named after a controller (registry or display name, :mod:`ctxctrl.display_names`) get its colour, ``r``
     and ``y_d`` traces theirs; a log-scale y axis is labelled 1-2-5 with the full values (0.2, 0.5, 1, 2 …
     rather than Plotly's bare digits 2 … 9 between decades).
     """
     for trace in fig.data:
         name = str(trace.name or "")
         if name.startswith("r") and (name == "r" or name.startswith("r ")):
-            color = names.REFERENCE_COLOR
+            color = display_names.REFERENCE_COLOR
         elif name.startswith("y_d"):
-            color = names.DESIRED_COLOR
-        elif names.kind_of(name) is not None:
-            color = names.color(name)
+            color = display_names.DESIRED_COLOR
+        elif display_names.kind_of(name) is not None:
+            color = display_names.color(name)
         else:
             continue
         if trace.type == "box":
