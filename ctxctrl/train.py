@@ -119,6 +119,8 @@ class TrainConfig:
     grad_clip: float = 1.0  #: max global gradient norm
     val_size: int = 128  #: validation episodes (fixed, seeded)
     val_every: int = 25  #: iterations between validations (and checks of the tolerance)
+    validate_start: bool = False  #: also validate the weights a stage starts from, so that its best may be
+    #: them (a fine-tune never hands back weights worse than it started with); off: the shipped recipes
     checkpoint_every: int = 25  #: iterations between checkpoints
     seed: int = 0  #: seeds model init, training batches and the fixed stage-1 episode
     val_seed: int = 1_000_003  #: seeds the validation set (disjoint from training draws)
@@ -224,8 +226,9 @@ class TrainConfig:
             check_int(f"{name} (a curriculum stage)", getattr(self, name), min(STAGE_NAMES), max(STAGE_NAMES))
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device must be 'cpu' or 'cuda'; got {self.device!r}")
-        if not isinstance(self.compile, bool):
-            raise ValueError(f"compile must be true or false; got {self.compile!r}")
+        for name in ("compile", "validate_start"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false; got {getattr(self, name)!r}")
         for stage in self.run_stages:  # a training iteration's memory, bounded before anything is built
             scfg = self.stages[stage - 1]
             length = self.episode_length_of(stage)
@@ -911,6 +914,10 @@ class Trainer:
             stage = cfg.run_stages[state.stage_index]
             scfg = cfg.stages[stage - 1]
             batch = scfg.batch_size or cfg.batch_size
+            if cfg.validate_start and state.stage_iter == 0 and state.best_val is None:
+                if self._validate_and_keep_best(stage, scfg):  # the start meets the stage's tolerance already
+                    self._end_stage(stage, scfg)
+                    continue
             bar = _progress(self.progress, scfg.max_iters, state.stage_iter, f"stage {stage}")
             while state.stage_iter < scfg.max_iters and not self._stop:
                 t0 = time.perf_counter()

@@ -101,6 +101,27 @@ def test_init_carries_the_weights_over_and_the_run_chooses_bumpless(tmp_path):
         )
 
 
+def test_validate_start_lets_a_stage_hand_back_the_weights_it_started_from(tmp_path):
+    """With validate_start the stage's start is validated too: a fine-tune whose steps only make it worse (a
+    huge step size) hands back its initial weights; a start that meets the tolerance ends the stage at once."""
+    first = Trainer(tiny_config(run_stages=[1]), tmp_path / "a", progress=False)
+    first.train()
+    init = str(tmp_path / "a" / "controller.pt")
+    start = load_controller(init).model.state_dict()
+    worse = tiny_config(run_stages=[3], validate_start=True, lr=50.0, grad_clip=100.0, warmup_iters=0)
+    Trainer(worse, tmp_path / "b", init=init, progress=False).train()
+    vals = [e for e in read_log(tmp_path / "b" / "log.jsonl") if e["event"] == "val"]
+    assert vals[0]["iter"] == 0 and len(vals) == 2  # the start, then the stage's end (3 iterations)
+    assert vals[1]["val_m_rmse"] > vals[0]["val_m_rmse"]  # the steps made it worse
+    got = load_controller(tmp_path / "b" / "controller.pt").model.state_dict()
+    assert all(torch.equal(got[k], start[k]) for k in start)
+    met = tiny_config(run_stages=[3], validate_start=True, stages=[dict(tolerance=1e9, max_iters=3)] * 4)
+    state = Trainer(met, tmp_path / "c", init=init, progress=False).train()
+    assert state.done and state.stages[0]["iters"] == 0 and state.stages[0]["reason"] == "tolerance"
+    with pytest.raises(ValueError, match="validate_start must be true or false"):
+        tiny_config(validate_start="yes")
+
+
 def test_the_controller_file_names_the_iteration_its_weights_are_from(tmp_path, monkeypatch):
     scores = iter([0.3, 0.1, 0.2])  # validations at iterations 2, 4, 6: the best is at 4
     monkeypatch.setattr(Trainer, "validate", lambda self, stage: (next(scores), 0.0))
