@@ -30,13 +30,18 @@ def test_unwritable_output_folder(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
     code = main(["train", "--out", str(blocker / "run"), "--max-iters", "1"])
-    assert code == 2 and "file" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert code == 2  # one line: the command, what went wrong and where
+    assert err.startswith("ctxctrl train: error: ") and err.count("\n") == 1
+    assert "Not a directory" in err and str(blocker / "run") in err
 
 
 def test_help_lists_every_command():
     out = subprocess.run([sys.executable, "-m", "ctxctrl", "--help"], capture_output=True, text=True, check=True).stdout
-    for name in ("train", "evaluate", "reproduce", "plants"):
-        assert name in out
+    expected = ("train", "evaluate", "reproduce", "plants", "export", "serve", "plant-server")
+    assert "{" + ",".join(expected) + "}" in out  # the usage line names each command once, no other
+    listed = [line.split()[0] for line in out.splitlines() if line.startswith("    ") and not line.startswith("     ")]
+    assert listed == list(expected)  # each with its own help line
 
 
 def test_plants_lists_both_classes_with_their_units(capsys):

@@ -30,7 +30,23 @@ def test_fit_reduces_the_output_error_of_a_perturbed_plant():
     frame = res.to_frame()
     assert len(frame) == 2 and "fresh RMSE [%]" in frame
     assert res.parameter_frame().shape[0] == 19
-    assert res.figure() is not None
+    fig = res.figure()  # the fresh record, observed vs predicted: mean lines over ± std bands of the plants
+    assert [tr.name for tr in fig.data] == [
+        "observed y ± std",
+        "observed y mean",
+        "predicted ŷ ± std",
+        "predicted ŷ mean",
+    ]
+    for band, mean, data in ((fig.data[0], fig.data[1], res.fresh_y), (fig.data[2], fig.data[3], res.fresh_y_hat)):
+        np.testing.assert_array_equal(mean.x, res.fresh_time_s)
+        np.testing.assert_allclose(mean.y, data.mean(0))
+        upper = np.asarray(band.y)[: len(res.fresh_time_s)]
+        np.testing.assert_allclose(upper, data.mean(0) + data.std(0))
+    assert (
+        f"pooled RMSE {res.pooled_fresh_rmse:.4g} %" in fig.layout.title.text
+        and "(paper 0.7479)" in fig.layout.title.text
+    )
+    assert fig.layout.yaxis.title.text == "X2 [%]" and fig.layout.xaxis.title.text == "time [s]"
     assert res.summary()["paper fresh RMSE [%]"] == EVAPORATOR.published[PUBLISHED_FRESH_RMSE] == 0.7479
 
 

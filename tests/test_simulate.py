@@ -119,7 +119,24 @@ def test_trajectory_frame_csv_and_figure(tmp_path):
     t.to_csv(path)
     assert path.read_text().splitlines()[0].startswith("controller,episode,time [s]")
     fig = t.figure()
-    assert len(fig.data) > 0
+    # per episode: r and y_d, the output, then each input on its own row, all from the trajectory's arrays
+    assert [tr.name for tr in fig.data] == ["r", "y_d (reference model)", "PID #0", "PID #0", "PID #0"] + [
+        "r",
+        "y_d (reference model)",
+        "PID #1",
+        "PID #1",
+        "PID #1",
+    ]
+    for ep in (0, 1):
+        r, y_d, y, u0, u1 = fig.data[5 * ep : 5 * ep + 5]
+        np.testing.assert_array_equal(r.y, t.r[ep])
+        np.testing.assert_array_equal(y_d.y, t.y_d[ep])
+        np.testing.assert_array_equal(y.y, t.y_true[ep])
+        np.testing.assert_array_equal(u0.y, t.u[ep, :, 0])
+        np.testing.assert_array_equal(u1.y, t.u[ep, :, 1])
+        assert (y.yaxis, u0.yaxis, u1.yaxis) == ("y", "y2", "y3")
+    assert [a.text for a in fig.layout.annotations] == [s.title for s in (t.plant.output,) + t.plant.inputs]
+    assert fig.layout.title.text == "PID" and fig.layout.xaxis3.title.text == "time [s]"
     m = t.metrics_frame()
     assert list(m["episode"]) == [0, 1] and "M-RMSE [%]" in m
 
