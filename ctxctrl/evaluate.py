@@ -55,6 +55,7 @@ from .references import random_step_references
 from . import registry
 from .registry import contextual_status, make_controller, nmpc_state_estimate, parse_controller_name
 from .experiment_results import ComparisonResult, DisturbanceResult, LongRunResult, NoiseSweepResult, RobustnessResult
+from .display_names import display_name
 from .trajectory import Trajectory
 from .simulate import Noise, closed_loop
 from .validation import MAX_SIZE, check_int, check_number
@@ -283,8 +284,9 @@ def _run_local(names, episodes: _Episodes, contextual_path, contextual_device, n
     out = {}
     plant = episodes.plants.plant
     for nm in names:
-        if parse_controller_name(nm)[0] == "contextual":
-            ctrl, note = contextual_status(contextual_path, contextual_device, plant=plant)
+        if parse_controller_name(nm)[0] == "contextual":  # "contextual@<path>": its own checkpoint
+            path = registry.contextual_checkpoint(nm, contextual_path)
+            ctrl, note = contextual_status(path, contextual_device, plant=plant, name=display_name(nm))
             if ctrl is None:
                 notes.append(note)
                 progress.tick(note)
@@ -312,6 +314,8 @@ def _drop_twins(names: Sequence[str], state_estimate: str, notes: list) -> list:
     for name in names:
         kind, horizon = parse_controller_name(name)
         key = (kind, horizon, (nmpc_state_estimate(name) or state_estimate) if horizon else None)
+        if kind == "contextual":  # each checkpoint its own controller
+            key += (registry.contextual_checkpoint(name),)
         if key in seen:
             notes.append(f"{name} skipped: the same controller as {seen[key]} here (NMPC state {key[2]!r})")
             continue
@@ -359,7 +363,7 @@ def compare(
     workers : int, optional
         Size of the NMPC process pool, >= 1 (default :func:`default_workers`).
     contextual_path : path, optional
-        Checkpoint of the contextual controller.
+        Checkpoint of ``"contextual"``; ``"contextual@<path>"`` names its own (several compare side by side).
     contextual_device : str
         Where the contextual controller runs: ``"cpu"`` (default), ``"cuda"`` or ``"cuda:N"``.
     identification : dict, optional
@@ -393,6 +397,13 @@ def compare(
     nmpc_options = dict(nmpc_options or {})
     notes: list[str] = []
     names = _drop_twins(names, nmpc_options.get("state_estimate", "true"), notes)
+    shown = [display_name(nm) for nm in names]
+    twins = sorted({s for s in shown if shown.count(s) > 1})
+    if twins:  # one row per display name: two checkpoints shown alike would silently replace each other
+        raise ValueError(
+            f"controllers {', '.join(nm for nm in names if display_name(nm) in twins)} would all be shown as "
+            f"{', '.join(map(repr, twins))}: give checkpoints whose last two folders differ"
+        )
     oracle = [nm for nm in names if specs[nm].pool and not specs[nm].needs_identified]
     identified = [nm for nm in names if specs[nm].pool and specs[nm].needs_identified]
     local = [nm for nm in names if not specs[nm].pool]  # the rest run in this process, batched

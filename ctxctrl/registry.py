@@ -14,8 +14,10 @@ the baselines :mod:`~ctxctrl.controllers.simc`, :mod:`~ctxctrl.controllers.fixed
 :mod:`~ctxctrl.controllers.robust_nmpc` one module each), so a new kind is one new module there (or a call of
 :func:`register` from a user's own code). A name of no registered kind is an error naming the allowed forms.
 
-Also here: :func:`filter_variances` (an estimator's variances for an experiment's noise) and
-:func:`contextual_status` (whether the class's contextual controller loads, and why not).
+Also here: :func:`filter_variances` (an estimator's variances for an experiment's noise),
+:func:`contextual_status` (whether the class's contextual controller loads, and why not) and the names of the
+contextual controllers of given checkpoint files (:func:`contextual_name`: ``"contextual@runs/a/controller.pt"``,
+shown as ``"contextual (runs/a)"``), so one comparison can hold several.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import importlib
 import pkgutil
 import re
 from dataclasses import dataclass, field
+from pathlib import PurePath
 from typing import Callable, Mapping
 
 import numpy as np
@@ -45,6 +48,9 @@ __all__ = [
     "nmpc_state_estimate",
     "filter_variances",
     "contextual_status",
+    "contextual_name",
+    "contextual_checkpoint",
+    "checkpoint_label",
     "make_controller",
     "is_oracle",
     "runs_in_pool",
@@ -54,7 +60,7 @@ __all__ = [
 ]
 
 #: Smallest variance a filter is given, as a share of the class's noise variances: noise-free experiments
-#: still need a well-posed EKF (the evaporator's: 1e-3 %², kPa²).
+#: still need a well-posed EKF (:attr:`~ctxctrl.plants.PlantClass.noise` for the class's variances).
 MIN_FILTER_VAR = 1e-2
 
 
@@ -234,16 +240,51 @@ def filter_variances(noise, plant=None) -> dict:
     }
 
 
-def contextual_status(path=None, device: str = "cpu", plant=None) -> tuple[object | None, str]:
+CHECKPOINT_MARK = "@"  #: ``"contextual@<path>"``: the contextual controller of the checkpoint file <path>
+_CHECKPOINT_FILE = "controller.pt"  #: a checkpoint's usual file name (its folder names it)
+
+
+def contextual_name(path=None) -> str:
+    """The registry name of the contextual controller of the checkpoint file ``path``:
+    ``"contextual@runs/a/controller.pt"``; ``path`` None: ``"contextual"`` (the experiment's ``contextual_path``,
+    else the class's shipped controller). Its display name is ``"contextual (runs/a)"``
+    (:func:`checkpoint_label`)."""
+    if path is None:
+        return "contextual"
+    path = str(path)
+    if not path or "\n" in path:
+        raise ValueError(f"a checkpoint path must be a non-empty file path on one line; got {path!r}")
+    return f"contextual{CHECKPOINT_MARK}{path}"
+
+
+def contextual_checkpoint(name: str, default=None):
+    """The checkpoint file a contextual controller's registry name names (``"contextual@<path>"`` -> ``<path>``),
+    else ``default`` (plain ``"contextual"``)."""
+    params = _resolve(name)[1]
+    return params.get("path") or default
+
+
+def checkpoint_label(path) -> str:
+    """How a checkpoint file is shown in its controller's display name: the last two folders of a
+    ``controller.pt`` (``runs/a/controller.pt`` -> ``runs/a``, wherever the runs folder lies), else the folder
+    and the file name (``/tmp/x/best.pt`` -> ``x/best.pt``)."""
+    p = PurePath(str(path))
+    parts = p.parent.parts[-2:] if p.name == _CHECKPOINT_FILE else (*p.parent.parts[-1:], p.name)
+    return "/".join(q for q in parts if q != p.anchor) or str(path)
+
+
+def contextual_status(path=None, device: str = "cpu", plant=None, name: str | None = None) -> tuple[object | None, str]:
     """``(controller, note)``: the loaded contextual controller of a plant class (on ``device``; ``path``
-    None: the class's shipped one), or None and why not (also when the checkpoint is another class's)."""
+    None: the class's shipped one; ``name``: its display name, default ``"contextual"``), or None and why not
+    (also when the checkpoint is another class's)."""
     from .controllers.contextual import load_controller
 
     cls = _plants.get(plant)
     try:
-        ctrl = load_controller(path, device=device, plant=cls)
+        ctrl = load_controller(path, name=name, device=device, plant=cls)
     except (FileNotFoundError, ValueError, OSError, RuntimeError, KeyError) as exc:
-        return None, f"contextual controller skipped: no checkpoint loaded ({type(exc).__name__}: {exc})"
+        who = name or "contextual controller"
+        return None, f"{who} skipped: no checkpoint loaded ({type(exc).__name__}: {exc})"
     return ctrl, ""
 
 
@@ -255,15 +296,15 @@ def make_controller(
     Parameters
     ----------
     name : str
-        A registered name (:func:`allowed_forms`): ``"contextual"``, ``"pid"``, ``"nmpc-oracle-<N>"``,
-        ``"nmpc-id-<N>"`` (N = horizon, 1 to 100; optionally ending in ``-ekf`` or ``-of``), ``"pi-simc"``,
-        ``"pid-fixed"``, ``"nmpc-robust-<N>"``, ...
+        A registered name (:func:`allowed_forms`): ``"contextual"``, ``"contextual@<checkpoint path>"``, ``"pid"``,
+        ``"nmpc-oracle-<N>"``, ``"nmpc-id-<N>"`` (N = horizon, 1 to 100; optionally ending in ``-ekf`` or ``-of``),
+        ``"pi-simc"``, ``"pid-fixed"``, ``"nmpc-robust-<N>"``, ...
     plant : str or PlantClass, optional
         The class controlled (default: that of ``identified``, else `plants.DEFAULT`).
     identified : PlantBatch, optional
         Identified constants, one row per episode; required by the kinds that need them (``nmpc-id-<N>``).
     contextual_path : path, optional
-        Checkpoint of the contextual controller (None: the shipped one).
+        Checkpoint of ``"contextual"`` (None: the shipped one); ``"contextual@<path>"`` names its own.
     noise : Noise, optional
         The experiment's noise: controllers with an estimator take its variances (:func:`filter_variances`)
         unless ``process_var`` / ``measurement_var`` are given.

@@ -238,3 +238,36 @@ def test_switch_on_frame_separates_the_first_seconds_from_the_tracking():
     assert res.fits_switch_on() and not res.fits_switch_on((0, 20))
     with pytest.raises(ValueError, match="15 samples"):
         res.switch_on_frame(starts=(0, 20))
+
+
+def tiny_checkpoint(path, kp_scale=1.0):
+    """A small untrained controller (a PI from its zero-initialised head) with its proportional gains scaled."""
+    from ctxctrl.controllers.contextual import save_model
+    from ctxctrl.model import ContextualControllerModel, ControllerConfig
+
+    base = ControllerConfig(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=20)
+    config = ControllerConfig(
+        n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=20, kp_init=tuple(kp_scale * k for k in base.kp_init)
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_model(ContextualControllerModel(config), path, meta={"stage": 1, "iter": 1})
+    return path
+
+
+def test_two_contextual_checkpoints_compare_side_by_side_and_a_bad_one_is_a_note(tmp_path):
+    from ctxctrl import registry
+
+    a = tiny_checkpoint(tmp_path / "runs" / "a" / "controller.pt")
+    b = tiny_checkpoint(tmp_path / "runs" / "b" / "controller.pt", kp_scale=3.0)
+    names = [registry.contextual_name(a), registry.contextual_name(b), registry.contextual_name(tmp_path / "gone.pt")]
+    res = evaluate.compare([*names, "pid"], sample_plants(2, seed=0), np.full(20, 24.0), workers=1)
+    assert list(res.trajectories) == ["contextual (runs/a)", "contextual (runs/b)", "PID"]
+    frame = res.summary_frame().set_index("controller")
+    assert frame.loc["contextual (runs/a)", "M-RMSE mean [%]"] != frame.loc["contextual (runs/b)", "M-RMSE mean [%]"]
+    assert len(res.notes) == 1 and "gone.pt) skipped: no checkpoint loaded (FileNotFoundError" in res.notes[0]
+    both = evaluate.compare(["contextual", names[1]], sample_plants(2, seed=0), np.full(20, 24.0), contextual_path=a)
+    assert list(both.trajectories) == ["contextual", "contextual (runs/b)"]
+    np.testing.assert_array_equal(both.trajectories["contextual"].u, res.trajectories["contextual (runs/a)"].u)
+    twin = tiny_checkpoint(tmp_path / "other" / "runs" / "a" / "controller.pt")
+    with pytest.raises(ValueError, match=r"would all be shown as 'contextual \(runs/a\)'.*last two folders"):
+        evaluate.compare([names[0], registry.contextual_name(twin)], sample_plants(1), np.full(20, 24.0))

@@ -135,3 +135,30 @@ def test_cli_refuses_a_section_that_does_not_apply(tmp_path, capsys):
 
     assert cli.main(["evaluate", "--plant", "cstr", "--sections", "paper-sd", "--out", str(tmp_path / "o")]) == 2
     assert "do not apply to the cstr" in capsys.readouterr().err and not (tmp_path / "o").exists()
+
+
+def test_contextual_names_of_checkpoint_files_show_their_folder_and_build_their_own_controller(tmp_path):
+    from test_evaluate import tiny_checkpoint
+
+    a = registry.contextual_name("runs/walk1/controller.pt")
+    b = registry.contextual_name("/srv/ctxctrl/checkpoints/evaporator/controller.pt")
+    assert (a, registry.contextual_name(None)) == ("contextual@runs/walk1/controller.pt", "contextual")
+    assert [display_names.display_name(n) for n in (a, b)] == [
+        "contextual (runs/walk1)",
+        "contextual (checkpoints/evaporator)",
+    ]
+    assert display_names.display_name("contextual@/tmp/x/best.pt") == "contextual (x/best.pt)"
+    for name in (a, b):
+        shown = display_names.display_name(name)
+        assert display_names.kind_of(shown) == display_names.kind_of(name) == "contextual"
+        assert display_names.color(shown) == display_names.color(name) != display_names.color("contextual")
+    assert display_names.color(a) != display_names.color(b)
+    assert registry.contextual_checkpoint(a) == "runs/walk1/controller.pt"
+    assert registry.contextual_checkpoint("contextual", "x.pt") == "x.pt"
+    path = tiny_checkpoint(tmp_path / "runs" / "mine" / "controller.pt")
+    ctrl = registry.make_controller(registry.contextual_name(path), contextual_path="ignored.pt")
+    assert ctrl.name == "contextual (runs/mine)" and ctrl.meta["iter"] == 1
+    with pytest.raises(ValueError, match=r"contextual \(.*missing.pt\) skipped: no checkpoint loaded"):
+        registry.make_controller(registry.contextual_name(tmp_path / "missing.pt"))
+    with pytest.raises(ValueError, match="non-empty file path on one line"):
+        registry.contextual_name("")

@@ -1,5 +1,9 @@
 """The paper's controller kinds in the registry: ``contextual``, ``pid``, ``nmpc-oracle-<N>``, ``nmpc-id-<N>``.
 
+``contextual`` is the experiment's checkpoint (``contextual_path``, else the class's shipped one);
+``contextual@<path>`` the controller of that checkpoint file, shown as ``contextual (<its last two folders>)``
+(:func:`~ctxctrl.registry.checkpoint_label`) in its own colour, so one comparison can hold several checkpoints.
+
 Each NMPC name may end in a state estimator suffix (:data:`~ctxctrl.display_names.NMPC_ESTIMATORS`): none (the
 true plant state, the paper's oracle information), ``-ekf`` (an EKF on the measured output, what every other
 controller sees) or ``-of`` (offset-free MPC: the EKF also estimates an integrating output disturbance), e.g.
@@ -10,8 +14,19 @@ colour); horizons of 10 and more get the dark shade, shorter ones the light.
 
 from __future__ import annotations
 
+import zlib
+
 from ..display_names import NMPC_DISPLAY_SUFFIXES, NMPC_ESTIMATORS, nmpc_display_name
-from ..registry import EVERY_SECTION, ControllerKind, contextual_status, filter_variances, register
+from ..registry import (
+    CHECKPOINT_MARK,
+    EVERY_SECTION,
+    ControllerKind,
+    checkpoint_label,
+    contextual_checkpoint,
+    contextual_status,
+    filter_variances,
+    register,
+)
 from .nmpc import NMPC
 from .pid import PID
 
@@ -22,8 +37,33 @@ _DISPLAY_SUFFIX = "(?P<estimator>" + "|".join(filter(None, NMPC_DISPLAY_SUFFIXES
 _ESTIMATE_OF_SUFFIX = {**NMPC_ESTIMATORS, **{v: k for k, v in NMPC_DISPLAY_SUFFIXES.items()}}
 
 
+#: Colours of the contextual controllers of named checkpoints (``"contextual@<path>"``), blues and teals, one per
+#: checkpoint from its label (the same checkpoint has the same colour on every page and in every file).
+CHECKPOINT_COLORS = ("#08519c", "#6baed6", "#00868b", "#41b6c4", "#253494", "#9ecae1", "#005a5a", "#4a6fe3")
+
+
+def _checkpoint_shown(params) -> str | None:
+    """The label of a contextual name's checkpoint (registry form: from its path; display form: as written)."""
+    return checkpoint_label(params["path"]) if params.get("path") else params.get("label")
+
+
+def _contextual_display(params, ekf) -> str:
+    label = _checkpoint_shown(params)
+    return "contextual" if label is None else f"contextual ({label})"
+
+
+def _contextual_color(params) -> str:
+    label = _checkpoint_shown(params)
+    if label is None:
+        return "#1f77b4"
+    return CHECKPOINT_COLORS[zlib.crc32(label.encode()) % len(CHECKPOINT_COLORS)]
+
+
 def _build_contextual(name, *, plant, contextual_path=None, **_):
-    ctrl, note = contextual_status(contextual_path, plant=plant)
+    params = CONTEXTUAL.match(name)
+    ctrl, note = contextual_status(
+        contextual_checkpoint(name, contextual_path), plant=plant, name=_contextual_display(params, False)
+    )
     if ctrl is None:
         raise ValueError(note)
     return ctrl
@@ -33,12 +73,12 @@ CONTEXTUAL = register(
     ControllerKind(
         "contextual",
         "contextual",
-        "contextual",
-        "contextual",
+        rf"contextual(?:{CHECKPOINT_MARK}(?P<path>.+))?",
+        f"contextual[{CHECKPOINT_MARK}<checkpoint path>]",
         _build_contextual,
-        display=lambda p, ekf: "contextual",
-        display_pattern="contextual",
-        color=lambda p: "#1f77b4",
+        display=_contextual_display,
+        display_pattern=r"contextual(?: \((?P<label>.+)\))?",
+        color=_contextual_color,
         defaults={EVERY_SECTION: ("contextual",)},
         example=lambda horizon: "contextual",
         order=0,
