@@ -1,10 +1,10 @@
 """The contextual controller's step compiled ahead of time (``torch.export`` + AOTInductor), cached on disk.
 
-At batch 1 the eager step costs per-op overhead (about 200 small ops, a few µs each on this CPU); compiled
-ahead of time the whole step is one C++ function, several times faster (``benchmarks/bench_train.py``
-prints both, and where the compiled step stops paying at larger batches).
+At batch 1 the eager step costs per-op overhead (about 200 small ops); compiled ahead of time the whole step
+is one C++ function (``benchmarks/bench_train.py`` times both, and where the compiled step stops paying at
+larger batches).
 The compiled graph is :class:`~ctxctrl.model.DeployableStep` (the same ``step_advanced`` as training and
-the eager controller) for one batch size. Compiling takes 15-30 s and needs a C++ compiler; the package
+the eager controller) for one batch size. Compiling takes a while and needs a C++ compiler; the package
 is stored under :func:`cache_dir` keyed by the weights, the architecture, the batch size and the torch
 version, so any later process loads it in milliseconds. ``ctxctrl export --out X.pt2`` writes the same
 package for use with torch alone (``torch._inductor.aoti_load_package``).
@@ -27,7 +27,7 @@ __all__ = ["CompiledStep", "cache_dir", "compile_package", "example_inputs", "pa
 
 CACHE_ENV = "CTXCTRL_CACHE"  #: environment variable naming the cache folder
 #: inductor settings tried first: its C++ GEMM templates for the small matmuls instead of calls into ATen
-#: (measured at batch 1: 90 instead of 150 µs per step); on any failure the defaults are used
+#: (faster at batch 1: ``benchmarks/bench_train.py``); on any failure the defaults are used
 FAST_SETTINGS = {"max_autotune": True, "max_autotune_gemm_backends": "CPP"}
 
 

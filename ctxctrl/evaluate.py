@@ -630,8 +630,8 @@ def robustness_map(
     """M-RMSE of each controller vs the perturbation level of the class's constants (noise-free by default).
 
     A level ``p`` scales every constant's own perturbation level so that the widest is ``p``: for a class
-    with one level (the evaporator: every constant ±5 %) each level draws ``nominal * (1 + U[-p, p])``; for
-    a class with per-constant levels (the CSTR) their proportions are kept. Default levels:
+    with one level (:attr:`~ctxctrl.plants.PlantClass.perturbation` for every constant) each level draws
+    ``nominal * (1 + U[-p, p])``; for a class with per-constant levels their proportions are kept. Default levels:
     :data:`ROBUSTNESS_LEVELS` × (the class's widest level / 0.05). The references are the same at every level
     (so only the plants change). Levels are distinct fractions in [0, ``MAX_PERTURBATION``] (0.2 = ±20 %).
     A plant class that redraws inadmissible members (:attr:`~ctxctrl.plants.PlantClass.admissible`) does so
@@ -685,11 +685,12 @@ def robustness_map(
     )
 
 
-#: Noise levels of the sweep, as multiples of the class's noise variances (the evaporator's: the paper's 0.1).
+#: Noise levels of the sweep, as multiples of the class's noise variances
+#: (:attr:`~ctxctrl.plants.PlantClass.noise`).
 NOISE_LEVELS = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0)
 MAX_NOISE_LEVEL = 10.0  #: largest noise multiple accepted (10 × the class's variances)
 #: Steps of the disturbance-rejection section, as shares of each disturbance constant's largest step in the
-#: class (:attr:`~ctxctrl.plants.PlantClass.disturbance_sizes`; the evaporator's: ±10 and ±20 %).
+#: class (:attr:`~ctxctrl.plants.PlantClass.disturbance_sizes`).
 DISTURBANCE_CHANGES = (-1.0, -0.5, 0.5, 1.0)
 MIN_DISTURBANCE_LENGTH = 60  #: shortest disturbance episode [samples]: room for the loop to settle and react
 MAX_EPISODE_S = 86_400  #: longest long-run or disturbance episode [samples]
@@ -772,7 +773,8 @@ def long_run_references(
     """References of the long run: a new level uniform in the class's set-point range every ``step_s``
     samples, with the last hold at the same level as the hold that ends at ``drift_start_s``, so the inputs
     at the two moments ``(drift_start_s - 1, length - 1)`` [samples] (both at the end of a hold) serve the
-    same set-point. (``step_s``, ``drift_start_s`` and ``length`` count samples: seconds for the evaporator.)
+    same set-point. (``step_s``, ``drift_start_s`` and ``length`` count samples of
+    :attr:`~ctxctrl.plants.PlantClass.ts`.)
 
     Returns ``(refs (n, length), (k_a, k_b) [samples])``.
     """
@@ -809,9 +811,9 @@ def long_run(
     **options,
 ) -> LongRunResult:
     """One long closed loop per plant (default 3600 samples, a new random step every 120, 50 plants of the
-    class, noise-free; the evaporator's: one hour, every 2 min): M-RMSE per ``block_s`` block, saturated
-    share, the largest inputs after ``warmup_s``, the input drift between two moments at the same set-point
-    (:func:`long_run_references`), divergences. Times count samples."""
+    class, noise-free): M-RMSE per ``block_s`` block, saturated share, the largest inputs after ``warmup_s``,
+    the input drift between two moments at the same set-point (:func:`long_run_references`), divergences.
+    Times count samples."""
     controllers = registry.section_controllers("long-run") if controllers is None else controllers
     plant = _plants.get(plant)
     check_int("n_plants", n_plants)

@@ -511,7 +511,7 @@ class RobustnessResult(_SweepResult):
 
 class NoiseSweepResult(_SweepResult):
     """Error of each controller vs the noise level (one comparison per level; ``levels`` are multiples of
-    the class's noise variances, 1.0 = its test noise: for the evaporator the paper's 0.1 / 0.1)."""
+    the class's noise variances, 1.0 = its test noise, :attr:`~ctxctrl.plants.PlantClass.noise`)."""
 
     level_column = "noise [× class variances]"
     title = "noise-level sweep"
@@ -540,7 +540,7 @@ def _summary_rows(frame, columns: dict):
 
 @dataclass(frozen=True)
 class LongRunResult:
-    """Long closed-loop runs (one hour, a new step every 2 min): tracking per block, saturation, how large
+    """Long closed-loop runs (a new step every ``step_s`` samples): tracking per block, saturation, how large
     the inputs get and how far they drift between two moments at the same set-point.
 
     ``comparison`` holds the trajectories; ``settings`` has ``block_s`` (length of a block [s]),

@@ -1,7 +1,7 @@
 """Grey-box identification of a plant class's constants from open-loop data (paper footnotes 2-3).
 
 Recipe (the paper's, as defaults): excite each plant from the class's initial condition with every input as
-random steps uniform in the class's excitation range (the evaporator's: [150, 250] kPa and kg/min), each held
+random steps uniform in the class's excitation range (:attr:`~ctxctrl.plants.PlantClass.excitation`), each held
 a whole number of samples uniform in [1, 10], for 1000 samples; then fit the constants
 ``theta = nominal * (1 + delta)`` by at most 100 gradient steps on the output mean squared error (output-error
 simulation of the whole record from the known initial state), starting from the nominal values, and stop a
@@ -17,10 +17,9 @@ Choices (see docs/baselines.md):
   paper's fresh-data RMSE of 0.7479 matches what open-loop process noise alone produces). With that noise the
   MSE can never reach 1e-4, so all 100 steps run. ``noise=Noise()`` gives noise-free data.
 - **Gradients**: the same equations (:mod:`ctxctrl.plants`) through CasADi's reverse-mode AD by default
-  (``backend="casadi"``, about 1.5 ms per plant and step for 1000 samples), or through the differentiable
-  torch simulator batched over all plants (``backend="torch"``, about 2.5 s per step whatever the batch,
-  since 1000 sequential samples of tiny tensor ops are dominated by per-op overhead). Both give the same
-  gradient; the optimiser loop is shared.
+  (``backend="casadi"``), or through the differentiable torch simulator batched over all plants
+  (``backend="torch"``, slower: 1000 sequential samples of tiny tensor ops are dominated by per-op overhead).
+  Both give the same gradient; the optimiser loop is shared.
 """
 
 from __future__ import annotations

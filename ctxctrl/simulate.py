@@ -141,7 +141,7 @@ def closed_loop(
     reference : array_like
         ``(N,)`` reference shared by every episode, or ``(B, N)``, in the output's unit.
     initial : InitialConditions, optional
-        Initial states and ``u_{-1}``; default the class's (the evaporator's: the paper's fixed condition).
+        Initial states and ``u_{-1}``; default the class's (:func:`~ctxctrl.plants.initial_conditions`).
     noise : Noise, optional
         Process and measurement noise; default none.
     seed : int, optional

@@ -89,7 +89,7 @@ class StageConfig:
 
 
 def _default_stages(plant=None) -> list:
-    """The default curriculum; tolerances in units of the class's ``e_scale`` (the evaporator's: 1 %)."""
+    """The default curriculum; tolerances in units of the class's :attr:`~ctxctrl.plants.ControllerDefaults.e_scale`."""
     e = _plants.get(plant).controller.e_scale
     return [
         StageConfig(0.05 * e, 100, batch_size=1),

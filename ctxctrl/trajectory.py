@@ -13,8 +13,8 @@ __all__ = ["Trajectory", "metrics_frame", "comparison_figure", "style_figure", "
 
 
 def metric_column(metric: str, plant=None) -> str:
-    """Column name of an output metric with the class's output unit, e.g. ``"M-RMSE [%]"`` for the
-    evaporator, ``"M-RMSE [mol/L]"`` for the CSTR."""
+    """Column name of an output metric with the class's output unit, e.g. ``"M-RMSE [mol/L]"`` for an output
+    in mol/L (:attr:`~ctxctrl.plants.PlantClass.output`'s unit)."""
     return f"{metric} [{_plants.get(plant).output.unit}]"
 
 

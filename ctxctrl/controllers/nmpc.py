@@ -7,8 +7,8 @@ At every sample ``k`` the controller solves, for each episode of the batch (pape
     s.t.  x_{k+j+1} = F(x_{k+j}, u_{k+j}; theta)        (the class's casadi_step: one RK4 step per sample)
           u_low <= u_{k+j} <= u_high                   (the class's input range)
 
-and applies ``u_k``; ``s_e`` is the class's error scale (:attr:`~ctxctrl.plants.ControllerDefaults.e_scale`,
-1 % for the evaporator: the paper's cost) and ``s_u`` are the inputs' scales (:attr:`~ctxctrl.plants.Signal.scale`).
+and applies ``u_k``; ``s_e`` is the class's error scale (:attr:`~ctxctrl.plants.ControllerDefaults.e_scale`;
+one output unit gives the paper's cost) and ``s_u`` are the inputs' scales (:attr:`~ctxctrl.plants.Signal.scale`).
 ``y_d`` over the
 horizon is predicted by propagating the class's reference model M forward from its current state with the
 reference held at ``r_k`` (the contextual controller has no preview either), or with the true future reference
@@ -16,10 +16,10 @@ when a ``preview`` is given. ``y_{k+j}`` for ``j >= 1`` because ``u_k`` cannot c
 
 Choices (see docs/baselines.md):
 
-- **Move penalty** ``rho = 1e-4`` (per scaled input move², against scaled errors²): with two inputs for one output (the
-  evaporator) the minimiser is not unique without it (a valley of equally good input pairs) and IPOPT
-  wanders along it. At 1e-4 the penalty is below 1e-3 of the tracking term for any move the plant needs;
-  ``move_penalty=0`` gives the paper's pure cost.
+- **Move penalty** ``rho = 1e-4`` (per scaled input move², against scaled errors²): with more inputs than the
+  one output (a class with :attr:`~ctxctrl.plants.PlantClass.free_states`) the minimiser is not unique without
+  it (a valley of equally good input pairs) and IPOPT wanders along it. At 1e-4 the penalty is below 1e-3 of
+  the tracking term for any move the plant needs; ``move_penalty=0`` gives the paper's pure cost.
 - **Multiple shooting**: states ``x_{k+1..k+N}`` are decision variables tied by equality constraints;
   variables are scaled by the signals' scales.
 - **One solver per class, horizon and options**, built once per process (``nlpsol`` of a parametric NLP with the

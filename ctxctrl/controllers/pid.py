@@ -1,7 +1,7 @@
 """Discrete PID with anti-windup, the practitioner's baseline, one gain set per input channel.
 
 The baseline of the evaluation is :meth:`PID.nominal_tuned`: the class's PID (its pairing and gains in
-:attr:`~ctxctrl.plants.ControllerDefaults.pid_gains`: for the evaporator P100 on X2 with F200 held), tuned ONCE
+:attr:`~ctxctrl.plants.ControllerDefaults.pid_gains`: one input on the output, the others held), tuned ONCE
 on the nominal plant by :func:`tune_pid` and then used unchanged on every plant, as a practitioner would
 commission one loop on the design model.
 """

@@ -14,7 +14,7 @@ What a control engineer commissioning one loop by a standard rule does:
    derivative: a first-order fit does not call for one.
 4. **Pairing** (a class with several inputs): the input with the largest scaled gain ``|K| × scale`` (output
    change per typical move), provided its fit settled; the others are held at their previous value (the
-   evaporator: X2 on P100, F200 held).
+   chosen pairing: :attr:`SIMCTuning.channel`).
 
 :func:`simc_tuning` returns every fit and the chosen loop; the controller is a :class:`~ctxctrl.controllers.pid.PID`.
 """
