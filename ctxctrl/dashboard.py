@@ -1,5 +1,7 @@
 """What the dashboard shows beside the experiments: committed results, checkpoint records, saturation counts,
-scenario stamps for downloads, per-class defaults of the pages' inputs.
+scenario stamps for downloads, per-class defaults of the pages' inputs, and the Closed loop scenario as URL
+query parameters and as a JSON file (:func:`scenario_to_params`, :func:`scenario_from_params`,
+:func:`scenario_to_json`, :func:`scenario_from_json`: one check per field, an error naming it).
 
 Plain functions of the library's objects (no Streamlit): the pages in ``pages/`` call them, the tests call them
 directly (``tests/test_dashboard.py``).
@@ -38,6 +40,14 @@ __all__ = [
     "default_steps",
     "checkpoint_class",
     "RESULTS_ROOT",
+    "CLOSED_LOOP_LIMITS",
+    "PLANT_KINDS",
+    "SCENARIO_FIELDS",
+    "ScenarioReading",
+    "scenario_to_params",
+    "scenario_from_params",
+    "scenario_to_json",
+    "scenario_from_json",
 ]
 
 RESULTS_ROOT = (
@@ -283,3 +293,254 @@ def default_steps(plant=None) -> list[tuple[float, float]]:
     levels = (hi, lo + 0.2 * (hi - lo), lo + 0.7 * (hi - lo))
     digits = max(0, 2 - int(math.floor(math.log10(max(hi - lo, 1e-12)))))
     return [(k * plant.ts, round(v, digits)) for k, v in zip((0, 20, 60), levels)]
+
+
+# ---------------------------------------------------------------------------------------------- closed-loop scenario
+#: The Closed loop page's size limits (the page's labels and checks and the scenario's validation read them).
+CLOSED_LOOP_LIMITS = {
+    "samples": (2, 3600),  # episode length [samples]
+    "n": (1, 32),  # sampled plants
+    "horizon": (1, 30),  # NMPC horizon [samples]
+    "noise": 100.0,  # a noise variance may be at most this many times the class's
+    "rows": 100,  # rows of the step or the disturbance table
+}
+PLANT_KINDS = ("nominal", "sampled", "previous")  #: the page's plants: nominal, sampled here, from the Plants page
+SCENARIO_VERSION = 1  #: the ``"ctxctrl closed-loop scenario"`` entry of a scenario file
+_MAX_SEED = 2**31 - 1
+
+
+#: scenario field -> what it is (the URL parameter and the JSON key are the field's name)
+SCENARIO_FIELDS = {
+    "plant": "the plant class",
+    "seed": "the seed",
+    "checkpoint": "the sidebar's checkpoint, a file path",
+    "length": "the episode length [s]",
+    "steps": "the step reference, rows of time [s] and level",
+    "disturbances": "the disturbances, rows of time [s], constant, change, kind, ramp [s]",
+    "plants": "the plants",
+    "level": "the perturbation level [± %]",
+    "n": "the number of plants",
+    "pick": "which previously sampled plant",
+    "noise": "noise on or off",
+    "pvar": "the process noise variances",
+    "mvar": "the measurement noise variance",
+    "controllers": "the controllers",
+    "checkpoints": "the other checkpoints compared, file paths",
+    "horizon": "the NMPC horizon [samples]",
+    "ekf": "the NMPC state from an EKF",
+}
+
+
+@dataclass(frozen=True)
+class ScenarioReading:
+    """What a URL's query parameters or a scenario file said: the fields that are valid (``values``, typed as
+    :func:`scenario_to_json` writes them) and one message per field that is not (``errors``: the field, what
+    is allowed, what was given). A page applies ``values`` and shows ``errors``; its other inputs stay."""
+
+    values: dict
+    errors: tuple = ()
+
+
+def _number(field, value, low=None, high=None, whole=False):
+    given = value
+    if isinstance(value, str):
+        try:
+            value = float(value.strip())
+        except ValueError:
+            value = value.strip()
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    ok = ok and (not whole or float(value).is_integer())
+    ok = ok and (low is None or value >= low) and (high is None or value <= high)
+    if not ok:
+        kind = "a whole number" if whole else "a number"
+        where = f" in [{low:g}, {high:g}]" if low is not None and high is not None else ""
+        raise ValueError(f"{field}: must be {kind}{where}; got {given!r}")
+    return int(value) if whole else float(value)
+
+
+def _flag(field, value) -> bool:
+    words = {"1": True, "true": True, "on": True, "0": False, "false": False, "off": False}
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, str) and value.strip().lower() in words:
+        return words[value.strip().lower()]
+    raise ValueError(f"{field}: must be on or off (1/0, true/false); got {value!r}")
+
+
+def _rows(field, value, width: int) -> list:
+    """A table as a list of rows: JSON lists, or the URL's ``a:b,c:d`` text."""
+    if isinstance(value, str):
+        value = [row.split(":") for row in value.split(",")] if value.strip() else []
+    if not isinstance(value, (list, tuple)) or not all(isinstance(r, (list, tuple)) for r in value):
+        raise ValueError(f"{field}: must be a list of rows of {width} cells; got {value!r}")
+    if len(value) > CLOSED_LOOP_LIMITS["rows"]:
+        raise ValueError(f"{field}: at most {CLOSED_LOOP_LIMITS['rows']} rows; got {len(value)}")
+    bad = [i for i, r in enumerate(value, 1) if len(r) != width]
+    if bad:
+        raise ValueError(f"{field}: row {bad[0]} has {len(value[bad[0] - 1])} cells; each row needs {width}")
+    return [list(r) for r in value]
+
+
+def _names(field, value) -> list[str]:
+    if isinstance(value, str):
+        value = [v for v in value.split(",") if v.strip()]
+    if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+        raise ValueError(f"{field}: must be a list of names; got {value!r}")
+    return [v.strip() for v in value]
+
+
+def _check_field(name: str, value, cls, length_s: float | None):
+    """One scenario field, checked and typed for the class ``cls`` (``length_s``: the episode length the
+    tables are checked against); ValueError naming the field and what is allowed."""
+    from .disturbances import TABLE_COLUMNS, schedule_from_table
+    from .plants import MAX_PERTURBATION
+    from .references import step_reference_from_rows
+
+    field = f"{name} ({SCENARIO_FIELDS[name]})"
+    lim = CLOSED_LOOP_LIMITS
+    n_samples = int(round((length_s or lim["samples"][1] * cls.ts) / cls.ts))
+    if name == "plant":
+        if value not in _plants.names():
+            raise ValueError(f"{field}: must be one of {', '.join(_plants.names())}; got {value!r}")
+        return value
+    if name == "seed":
+        return _number(field, value, 0, _MAX_SEED, whole=True)
+    if name == "length":
+        low, high = lim["samples"][0] * cls.ts, lim["samples"][1] * cls.ts
+        length = _number(field, value, low, high)
+        if abs(length / cls.ts - round(length / cls.ts)) > 1e-9:
+            raise ValueError(f"{field}: must be a multiple of the sample time {cls.ts:g} s; got {length:g}")
+        return length
+    if name == "steps":
+        rows = [[_number(field, c) for c in r] for r in _rows(field, value, 2)]
+        try:
+            step_reference_from_rows(rows, n_samples, plant=cls)
+        except ValueError as exc:
+            raise ValueError(f"{field}: {exc}") from None
+        return rows
+    if name == "disturbances":
+        rows = _rows(field, value, len(TABLE_COLUMNS))
+        rows = [
+            [_number(field, t), str(c), _number(field, d), str(k), _number(field, ramp)] for t, c, d, k, ramp in rows
+        ]
+        try:
+            schedule_from_table([dict(zip(TABLE_COLUMNS, r)) for r in rows], n_samples, plant=cls)
+        except ValueError as exc:
+            raise ValueError(f"{field}: {exc}") from None
+        return rows
+    if name == "plants":
+        if value not in PLANT_KINDS:
+            raise ValueError(f"{field}: must be one of {', '.join(PLANT_KINDS)}; got {value!r}")
+        return value
+    if name == "level":
+        return _number(field, value, 0.0, 100 * MAX_PERTURBATION)
+    if name == "n":
+        return _number(field, value, *lim["n"], whole=True)
+    if name == "pick":
+        if value == "all":
+            return value
+        return (
+            f"plant {_number(f'{field} (all, or a plant number)', str(value).removeprefix('plant '), 0, 10**6, True)}"
+        )
+    if name in ("noise", "ekf"):
+        return _flag(field, value)
+    if name == "pvar":
+        defaults = np.atleast_1d(cls.noise.process_var)
+        values = value.split(",") if isinstance(value, str) else np.atleast_1d(value).tolist()
+        if len(values) != len(defaults):
+            per = " (one per state: " + ", ".join(s.name for s in cls.states) + ")" if len(defaults) > 1 else ""
+            raise ValueError(
+                f"{field}: needs {len(defaults)} number{'s' if len(defaults) > 1 else ''}{per}; got {value!r}"
+            )
+        return [_number(field, v, 0.0, lim["noise"] * float(d)) for v, d in zip(values, defaults)]
+    if name == "mvar":
+        return _number(field, value, 0.0, lim["noise"] * cls.noise.measurement_var)
+    if name == "controllers":
+        from . import registry
+
+        offered = [k.kind for k in registry.kinds() if k.example is not None]
+        names = _names(field, value)
+        unknown = [v for v in names if v not in offered]
+        if unknown:
+            raise ValueError(f"{field}: each must be one of {', '.join(offered)}; got {', '.join(unknown)}")
+        return names
+    if name == "checkpoints":
+        return _names(field, value)
+    if name == "checkpoint":
+        if not isinstance(value, str) or not value.strip():
+            raise ValueError(f"{field}: must be a file path; got {value!r}")
+        return value.strip()
+    if name == "horizon":
+        return _number(field, value, *lim["horizon"], whole=True)
+    raise KeyError(name)
+
+
+def _read_scenario(given: dict, plant=None) -> ScenarioReading:
+    """Check each field of ``given`` (typed or text); fields that are not scenario fields are errors too."""
+    values, errors = {}, []
+    unknown = sorted(set(given) - set(SCENARIO_FIELDS))
+    if unknown:
+        errors.append(
+            f"unknown field{'s' if len(unknown) > 1 else ''} {', '.join(unknown)}: "
+            f"allowed are {', '.join(SCENARIO_FIELDS)}"
+        )
+    cls = _plants.get(plant)
+    order = ["plant", "length"] + [f for f in SCENARIO_FIELDS if f not in ("plant", "length")]
+    for name in order:
+        if name not in given:
+            continue
+        try:
+            values[name] = _check_field(name, given[name], cls, values.get("length"))
+        except ValueError as exc:
+            errors.append(str(exc))
+            continue
+        if name == "plant":
+            cls = _plants.get(values["plant"])
+    return ScenarioReading(values, tuple(errors))
+
+
+def _text(value) -> str:
+    if isinstance(value, bool):
+        return "1" if value else "0"
+    if isinstance(value, float):
+        return str(int(value)) if value.is_integer() else repr(value)
+    if isinstance(value, (list, tuple)):
+        return ",".join(":".join(map(_text, v)) if isinstance(v, (list, tuple)) else _text(v) for v in value)
+    return str(value)
+
+
+def scenario_to_params(scenario: dict) -> dict[str, str]:
+    """A closed-loop scenario (fields of :data:`SCENARIO_FIELDS`) as URL query parameters, one per field:
+    numbers as written, on/off as 1/0, lists comma-separated, table rows ``time:level,...`` (a disturbance row
+    ``time:constant:change:kind:ramp``). None values are left out."""
+    return {k: _text(v) for k, v in scenario.items() if v is not None and k in SCENARIO_FIELDS}
+
+
+def scenario_from_params(params, plant=None) -> ScenarioReading:
+    """The scenario the URL's query parameters give (:func:`scenario_to_params`'s form), checked field by field
+    for the class the parameters name (``plant``, else the given one); a parameter that is not a scenario field
+    is an error too."""
+    return _read_scenario({k: (v[-1] if isinstance(v, list) and v else v) for k, v in dict(params).items()}, plant)
+
+
+def scenario_to_json(scenario: dict) -> str:
+    """A scenario file: ``{"ctxctrl closed-loop scenario": 1, <field>: <value>, ...}`` (JSON, one field a line)."""
+    body = {k: v for k, v in scenario.items() if v is not None and k in SCENARIO_FIELDS}
+    return json.dumps({"ctxctrl closed-loop scenario": SCENARIO_VERSION, **body}, indent=1, ensure_ascii=False) + "\n"
+
+
+def scenario_from_json(text, plant=None) -> ScenarioReading:
+    """The scenario of a file :func:`scenario_to_json` wrote (bytes or text), checked field by field; a file that
+    is not JSON, not an object or not a scenario file is one error and no values."""
+    if isinstance(text, bytes):
+        if len(text) > 2**20:
+            return ScenarioReading({}, (f"a scenario file is at most 1 MiB; this one has {len(text)} bytes",))
+        text = text.decode("utf-8", errors="replace")
+    try:
+        data = json.loads(text)
+    except ValueError as exc:
+        return ScenarioReading({}, (f"the scenario file is not JSON ({exc})",))
+    key = "ctxctrl closed-loop scenario"
+    if not isinstance(data, dict) or data.get(key) != SCENARIO_VERSION:
+        return ScenarioReading({}, (f'not a scenario file: it must be a JSON object with "{key}": {SCENARIO_VERSION}',))
+    return _read_scenario({k: v for k, v in data.items() if k != key}, plant)

@@ -121,3 +121,75 @@ def test_accepts():
         pass
 
     assert dashboard.accepts(f, "plant") and dashboard.accepts(g, "plant") and not dashboard.accepts(f, "seed")
+
+
+SCENARIO = {
+    "plant": "evaporator",
+    "seed": 3,
+    "checkpoint": "checkpoints/evaporator/controller.pt",
+    "length": 80.0,
+    "steps": [[0.0, 25.0], [20.0, 21.5]],
+    "disturbances": [[30.0, "F1", 0.2, "relative", 0.0]],
+    "plants": "sampled",
+    "level": 7.5,
+    "n": 3,
+    "pick": "all",
+    "noise": True,
+    "pvar": [0.2],
+    "mvar": 0.1,
+    "controllers": ["contextual", "pid"],
+    "checkpoints": ["runs/a/controller.pt"],
+    "horizon": 5,
+    "ekf": False,
+}
+
+
+def test_a_scenario_survives_the_url_and_a_file():
+    params = dashboard.scenario_to_params(SCENARIO)
+    assert all(isinstance(v, str) for v in params.values())
+    assert params["steps"] == "0:25,20:21.5" and params["noise"] == "1" and params["controllers"] == "contextual,pid"
+    assert dashboard.scenario_from_params(params) == dashboard.ScenarioReading(SCENARIO)
+    assert dashboard.scenario_from_json(dashboard.scenario_to_json(SCENARIO)) == dashboard.ScenarioReading(SCENARIO)
+    cstr = {"plant": "cstr", "pvar": [0.0, 0.5], "length": 150.0, "steps": [[0.0, 0.87]]}
+    assert dashboard.scenario_from_params(dashboard.scenario_to_params(cstr)).values == cstr
+
+
+@pytest.mark.parametrize(
+    "params, text",
+    [
+        ({"n": "500"}, "n (the number of plants): must be a whole number in [1, 32]; got '500'"),
+        ({"steps": "0:25,20:150"}, "steps (the step reference, rows of time [s] and level): step levels must lie in"),
+        (
+            {"steps": "0:25,20"},
+            "steps (the step reference, rows of time [s] and level): row 2 has 1 cells; each row needs 2",
+        ),
+        ({"length": "1"}, "length (the episode length [s]): must be a number in [2, 3600]; got '1'"),
+        ({"length": "70.5"}, "must be a multiple of the sample time 1 s; got 70.5"),
+        ({"noise": "maybe"}, "noise (noise on or off): must be on or off (1/0, true/false); got 'maybe'"),
+        ({"controllers": "pid,lqr"}, "controllers (the controllers): each must be one of contextual, pid"),
+        ({"plants": "many"}, "plants (the plants): must be one of nominal, sampled, previous; got 'many'"),
+        ({"plant": "boiler"}, "plant (the plant class): must be one of cstr, evaporator; got 'boiler'"),
+        ({"disturbances": "30:UA9:0.2:relative:0"}, "disturbances (the disturbances, rows of time"),
+        ({"pvar": "1,2"}, "pvar (the process noise variances): needs 1 number; got '1,2'"),
+        ({"plant": "cstr", "pvar": "1"}, "needs 2 numbers (one per state: Ca, T)"),
+        ({"mvar": "-1"}, "mvar (the measurement noise variance): must be a number in [0, 10]; got '-1'"),
+        ({"horizon": "x"}, "horizon (the NMPC horizon [samples]): must be a whole number in [1, 30]; got 'x'"),
+        ({"bogus": "1"}, "unknown field bogus: allowed are plant, seed"),
+    ],
+)
+def test_a_bad_scenario_field_names_itself_and_what_is_allowed_and_the_others_stay(params, text):
+    reading = dashboard.scenario_from_params({**params, "seed": "4", "ekf": "on"})
+    assert len(reading.errors) == 1 and text in reading.errors[0], reading.errors
+    assert reading.values["seed"] == 4 and reading.values["ekf"] is True  # the good fields are kept
+    assert reading.errors[0].split(" ")[0] not in reading.values  # the bad field is not
+
+
+def test_a_bad_scenario_file_is_one_clear_error():
+    assert "not JSON" in dashboard.scenario_from_json(b"{nope").errors[0]
+    assert (
+        'must be a JSON object with "ctxctrl closed-loop scenario": 1' in dashboard.scenario_from_json("[1]").errors[0]
+    )
+    text = json.dumps({"ctxctrl closed-loop scenario": 1, "n": 0, "seed": 2})
+    assert dashboard.scenario_from_json(text) == dashboard.ScenarioReading(
+        {"seed": 2}, ("n (the number of plants): must be a whole number in [1, 32]; got 0",)
+    )
