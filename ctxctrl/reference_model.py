@@ -26,6 +26,19 @@ class ReferenceModel:
 
     Build it with :meth:`tustin`; the paper prints its M's coefficients rounded to four digits (0.4286,
     0.7143, 0.5669, 0.2914), whose DC gain is 1.000075 instead of 1; :meth:`tustin` keeps the exact values.
+
+    Parameters
+    ----------
+    a, b, c, d : float
+        The state-space coefficients (dimensionless: the state is in the output's unit, scaled by
+        :attr:`state_per_output`).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> m = ReferenceModel.tustin(0.4, 1.0, 1.0)  # (0.4 s + 1) / (s + 1) at Ts = 1 s
+    >>> np.round(m.simulate(np.ones((1, 3)), np.zeros(1)), 4).tolist()
+    [[0.6, 0.8667, 0.9556]]
     """
 
     a: float

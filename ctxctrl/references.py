@@ -39,11 +39,44 @@ def random_step_references(
     seed: int | None = None,
     plant=None,
 ) -> np.ndarray:
-    """Random piecewise-constant references as in the paper: ``(n, length)`` in the output's unit.
+    """Draw random piecewise-constant references as in the paper.
 
-    Each episode holds a level drawn uniformly in ``levels`` (default the class's set-point range) for a
-    whole number of samples drawn uniformly in ``durations`` (default the class's hold range, in samples),
-    then draws the next, until ``length`` samples are filled.
+    Each episode holds a level drawn uniformly in ``levels`` for a whole number of samples drawn uniformly in
+    ``durations``, then draws the next, until ``length`` samples are filled.
+
+    Parameters
+    ----------
+    n : int
+        Number of episodes, >= 1.
+    length : int
+        Samples per episode, >= 1.
+    levels : (float, float), optional
+        Range of the levels [output unit], inside the output's physical range; default the class's
+        :attr:`~ctxctrl.plants.PlantClass.setpoint_range`.
+    durations : (int, int), optional
+        Range of the hold times [samples], whole numbers ``1 <= low <= high``; default the class's
+        :attr:`~ctxctrl.plants.PlantClass.hold_range`.
+    seed : int, optional
+        Seed of a private generator.
+    plant : str or PlantClass, optional
+        The class (:func:`ctxctrl.plants.get`); default :data:`ctxctrl.plants.DEFAULT`.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(n, length)`` references [output unit].
+
+    Raises
+    ------
+    ValueError
+        For ``n`` or ``length`` below 1, levels outside the output's range, or durations that are not whole
+        samples ``1 <= low <= high``.
+
+    Examples
+    --------
+    >>> r = random_step_references(2, 50, levels=(0.8, 0.9), durations=(10, 10), seed=0, plant="cstr")
+    >>> r.shape, bool(((r >= 0.8) & (r <= 0.9)).all()), len(set(r[0]))
+    ((2, 50), True, 5)
     """
     plant = _plants.get(plant)
     check_int("n", n)
@@ -69,10 +102,34 @@ def random_step_references(
 
 
 def step_reference(steps: Iterable[tuple[float, float]], length: int = 100, plant=None) -> np.ndarray:
-    """A step reference ``(length,)`` (output unit) from ``(time [s], level)`` rows.
+    """Build a step reference from ``(time [s], level)`` rows; each level holds until the next row's time.
 
-    The first row must start at time 0; times must be strictly increasing whole samples (multiples of the
-    class's sample time) inside the episode of ``length`` samples. Each level holds until the next row's time.
+    Parameters
+    ----------
+    steps : iterable of (float, float)
+        Rows of time [s] and level [output unit]. The first row starts at time 0; times are strictly increasing
+        whole samples (multiples of the class's :attr:`~ctxctrl.plants.PlantClass.ts`) below
+        ``length * ts``; levels inside the output's range.
+    length : int
+        Samples of the episode, >= 1.
+    plant : str or PlantClass, optional
+        The class (:func:`ctxctrl.plants.get`); default :data:`ctxctrl.plants.DEFAULT`.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(length,)`` reference [output unit].
+
+    Raises
+    ------
+    ValueError
+        For no rows, a first time other than 0, times that are not whole samples, not increasing or past the
+        episode's end, or a level the class's output cannot take (each message says which).
+
+    Examples
+    --------
+    >>> step_reference([(0, 0.85), (30, 0.9)], length=4, plant="cstr").tolist()  # Ts = 15 s
+    [0.85, 0.85, 0.9, 0.9]
     """
     plant = _plants.get(plant)
     check_int("length", length)

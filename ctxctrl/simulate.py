@@ -131,6 +131,9 @@ def closed_loop(
 ) -> Trajectory:
     """Run ``controller`` in closed loop on a batch of plants of one class.
 
+    Every sample the controller gets ``r_k``, the measured ``y_k`` and the input the plant actually
+    received at ``k - 1`` (``u_prev``, after saturation); the loop's step is :func:`loop_step`.
+
     Parameters
     ----------
     controller : Controller
@@ -149,7 +152,9 @@ def closed_loop(
     reference_model : ReferenceModel, optional
         M; default the class's.
     substeps : int
-        RK4 sub-steps per sample of the plant.
+        RK4 sub-steps per sample of the plant, in ``[1, MAX_SIZE["substeps"]]``.
+    name : str, optional
+        Name of the trajectory; default the controller's ``name`` (else its type's name).
     disturbances : DisturbanceSchedule, list of them, or array, optional
         Changes of the plants' constants during the episode (rows of time, constant, change; or one
         schedule per episode), or the constants of every sample ``(B, N, n_c)``
@@ -159,11 +164,24 @@ def closed_loop(
     -------
     Trajectory
         With ``r``, ``y_d`` (M started at rest at ``y_0``), inputs after saturation to the class's input
-        range, which samples were saturated, the controller's time per sample, and the constants over time
-        when disturbed.
+        range, which samples were saturated, the controller's time per sample [s], and the constants over
+        time when disturbed.
 
-    Every sample the controller gets ``r_k``, the measured ``y_k`` and the input the plant actually
-    received at ``k - 1`` (``u_prev``, after saturation); the loop's step is :func:`loop_step`.
+    Raises
+    ------
+    TypeError
+        If ``plants`` is not a :class:`~ctxctrl.plants.PlantBatch`.
+    ValueError
+        For a reference outside the output's range or with a row count other than 1 or ``B``, initial
+        conditions of another batch size, ``substeps`` out of range, or a controller step of a shape other than
+        ``(B, n_u)``.
+
+    Examples
+    --------
+    >>> from ctxctrl import PID, nominal_plant
+    >>> t = closed_loop(PID(plant="cstr"), nominal_plant(2, plant="cstr"), [0.85] * 10)
+    >>> t.u.shape, float(t.time_s[-1])  # 2 episodes, 10 samples, one input; Ts = 15 s
+    ((2, 10, 1), 135.0)
     """
     if not isinstance(plants, PlantBatch):
         raise TypeError(f"plants must be a PlantBatch (see sample_plants); got {type(plants).__name__}")
@@ -235,7 +253,46 @@ def open_loop(
     substeps: int = 1,
     name: str = "open loop",
 ) -> Trajectory:
-    """Apply given input sequences ``(N, n_u)`` (shared) or ``(B, N, n_u)`` to a batch of plants of one class."""
+    """Apply given input sequences to a batch of plants of one class.
+
+    Parameters
+    ----------
+    plants : PlantBatch
+        ``B`` plants, or one plant shared by every sequence.
+    inputs : array_like
+        ``(N, n_u)`` inputs shared by every plant, or ``(B, N, n_u)``, in the inputs' units and range.
+    initial : InitialConditions, optional
+        Initial states (and ``u_{-1}``); default the class's (:func:`~ctxctrl.plants.initial_conditions`).
+    noise : Noise, optional
+        Process and measurement noise; default none.
+    seed : int, optional
+        Seed of the noise.
+    substeps : int
+        RK4 sub-steps per sample of the plant.
+    name : str
+        Name of the trajectory.
+
+    Returns
+    -------
+    Trajectory
+        The states, measured output and inputs; no reference, nothing saturated.
+
+    Raises
+    ------
+    TypeError
+        If ``plants`` is not a :class:`~ctxctrl.plants.PlantBatch`.
+    ValueError
+        For inputs of a wrong shape, not finite or outside their range (the message names the ranges), or
+        with a row count other than 1 or ``B``.
+
+    Examples
+    --------
+    >>> from ctxctrl import initial_conditions, nominal_plant
+    >>> cstr = nominal_plant(plant="cstr")
+    >>> t = open_loop(cstr, initial_conditions(plant="cstr").u_prev.repeat(5, 0))  # held at rest
+    >>> bool(abs(t.y - t.y[0, 0]).max() < 1e-9)
+    True
+    """
     if not isinstance(plants, PlantBatch):
         raise TypeError(f"plants must be a PlantBatch (see sample_plants); got {type(plants).__name__}")
     cls = plants.plant

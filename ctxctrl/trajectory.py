@@ -26,21 +26,57 @@ class Trajectory:
     ``u[:, k]`` the input applied from ``k`` to ``k + 1``. Samples after an episode diverged are NaN. Signal
     names, units and figure titles come from the class (``plant``), as python-control's responses take
     theirs from the system.
+
+    Parameters
+    ----------
+    name : str
+        Controller (or experiment) name.
+    time_s : numpy.ndarray
+        ``(N,)`` time [s].
+    x : numpy.ndarray
+        ``(B, N, n_x)`` true state, in the states' units.
+    y : numpy.ndarray
+        ``(B, N)`` measured output (true output plus measurement noise) [output unit].
+    u : numpy.ndarray
+        ``(B, N, n_u)`` applied input, after saturation, in the inputs' units.
+    saturated : numpy.ndarray
+        ``(B, N, n_u)`` bool, True where the runner clipped the controller's input.
+    r : numpy.ndarray, optional
+        ``(B, N)`` reference [output unit]; None for open loop.
+    y_d : numpy.ndarray, optional
+        ``(B, N)`` reference-model output [output unit]; None for open loop.
+    diverged_at : numpy.ndarray, optional
+        ``(B,)`` first sample where the plant left its physical range, -1 if never (the default).
+    step_time_s : numpy.ndarray, optional
+        ``(N,)`` controller wall time per sample for the whole batch [s].
+    episode_info : dict
+        Extra per-episode ``(B,)`` counts, e.g. infeasible solves.
+    constants : numpy.ndarray, optional
+        ``(B, N, n_c)`` plant constants of each sample when disturbed, else None.
+    plant : PlantClass or str, optional
+        The class simulated (default :data:`ctxctrl.plants.DEFAULT`).
+
+    Examples
+    --------
+    >>> from ctxctrl import PID, closed_loop, nominal_plant
+    >>> t = closed_loop(PID(plant="cstr"), nominal_plant(plant="cstr"), [0.85] * 20)
+    >>> list(t.to_frame().columns[:4])
+    ['controller', 'episode', 'time [s]', 'r [mol/L]']
     """
 
-    name: str  #: controller (or experiment) name
-    time_s: np.ndarray  #: (N,) time [s]
-    x: np.ndarray  #: (B, N, n_x) true state, in the states' units
-    y: np.ndarray  #: (B, N) measured output (true output plus measurement noise)
-    u: np.ndarray  #: (B, N, n_u) applied input, after saturation
-    saturated: np.ndarray  #: (B, N, n_u) True where the runner clipped the controller's input
-    r: np.ndarray | None = None  #: (B, N) reference (output unit); None for open loop
-    y_d: np.ndarray | None = None  #: (B, N) reference-model output; None for open loop
-    diverged_at: np.ndarray | None = None  #: (B,) first sample where the plant left its physical range, -1 if never
-    step_time_s: np.ndarray | None = None  #: (N,) controller wall time per sample for the whole batch [s]
-    episode_info: dict = field(default_factory=dict)  #: extra per-episode (B,) counts, e.g. infeasible solves
-    constants: np.ndarray | None = None  #: (B, N, n_c) plant constants of each sample when disturbed, else None
-    plant: object = None  #: the PlantClass simulated (default: `plants.DEFAULT`)
+    name: str
+    time_s: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    saturated: np.ndarray
+    r: np.ndarray | None = None
+    y_d: np.ndarray | None = None
+    diverged_at: np.ndarray | None = None
+    step_time_s: np.ndarray | None = None
+    episode_info: dict = field(default_factory=dict)
+    constants: np.ndarray | None = None
+    plant: object = None
 
     def __post_init__(self):
         object.__setattr__(self, "plant", _plants.get(self.plant))
@@ -145,17 +181,50 @@ class Trajectory:
 
 
 def metrics_frame(trajectories) -> "pd.DataFrame":  # noqa: F821
-    """Concatenated per-episode metrics of several trajectories."""
+    """Concatenate the per-episode metrics of several trajectories.
+
+    Parameters
+    ----------
+    trajectories : iterable of Trajectory
+        At least one; each gives :meth:`Trajectory.metrics_frame`.
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per trajectory and episode (columns ``controller``, ``episode``, the metrics with their
+        units).
+    """
     import pandas as pd
 
     return pd.concat([t.metrics_frame() for t in trajectories], ignore_index=True)
 
 
 def comparison_figure(trajectories, episodes=None, title: str | None = None, max_episodes: int = 8):
-    """One figure overlaying several trajectories (e.g. controllers on the same plants).
+    """Overlay several trajectories in one figure (e.g. controllers on the same plants).
 
-    ``episodes`` selects episode indices (default: the first ``max_episodes``). The reference and y_d are
-    drawn once, from the first closed-loop trajectory.
+    The output is on top (with ``r`` and ``y_d`` drawn once, from the first closed-loop trajectory), each
+    input on its own row below; titles and units come from the class.
+
+    Parameters
+    ----------
+    trajectories : iterable of Trajectory
+        At least one, of the same class and batch.
+    episodes : int or sequence of int, optional
+        Episode indices to draw; default the first ``max_episodes``.
+    title : str, optional
+        Figure title.
+    max_episodes : int
+        How many episodes the default draws.
+
+    Returns
+    -------
+    plotly.graph_objects.Figure
+        ``1 + n_u`` rows sharing the time axis [s].
+
+    Raises
+    ------
+    ValueError
+        If ``trajectories`` is empty.
     """
     from plotly.subplots import make_subplots
 

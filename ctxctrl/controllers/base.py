@@ -29,7 +29,16 @@ __all__ = ["Controller", "ConstantInput", "Handover"]
 
 
 class Controller:
-    """Base class: stores the plant class, the batch size and ``u_prev``; subclasses implement :meth:`step`."""
+    """Base class of every controller: one ``reset`` / ``step`` interface for the closed loop.
+
+    It stores the plant class, the batch size and ``u_prev``; a subclass implements :meth:`step` (and extends
+    :meth:`reset` when it keeps state). Set ``plant`` (a class or its name) for a controller made for one
+    class; None runs any class, that of the plants it is reset with.
+
+    See Also
+    --------
+    ctxctrl.closed_loop : Runs a controller on a batch of plants.
+    """
 
     name: str = "controller"
     plant = None  #: the PlantClass it controls (None: any class, that of the plants it is reset with)
@@ -40,7 +49,24 @@ class Controller:
         return getattr(self, "_episode_plant", None) or _plants.get(self.plant)
 
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
-        """Start ``batch_size`` new episodes; ``u_prev (B, n_u)`` defaults to the class's nominal input."""
+        """Start ``batch_size`` new episodes.
+
+        Parameters
+        ----------
+        batch_size : int
+            Number of episodes ``B``, in ``[1, MAX_SIZE["batch_size"]]``.
+        u_prev : array_like, optional
+            ``(B, n_u)`` (or ``(n_u,)``) input before the first sample, in the inputs' units and range;
+            default the class's nominal input (:meth:`PlantClass.initial_conditions`).
+        plants : PlantBatch, optional
+            The plants the episodes run on (an oracle reads their constants); their class is the episodes'.
+
+        Raises
+        ------
+        ValueError
+            For a batch size out of range, plants of another class than the controller's own, or ``u_prev`` of
+            a wrong width, not finite or outside the inputs' range.
+        """
         check_int("batch_size", batch_size, 1, MAX_SIZE["batch_size"])
         own = None if self.plant is None else _plants.get(self.plant)
         if isinstance(plants, PlantBatch):
@@ -65,9 +91,23 @@ class Controller:
         self.u_prev = u_prev
 
     def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
-        """Next input ``(B, n_u)`` from reference ``r (B,)`` and measured output ``y (B,)``.
+        """Compute the next input from the reference and the measured output.
 
-        ``u_prev (B, 2)``: the input applied at the previous sample, after saturation (the runner passes it).
+        Parameters
+        ----------
+        r : array_like
+            ``(B,)`` reference at this sample [output unit].
+        y : array_like
+            ``(B,)`` measured output [output unit].
+        u_prev : array_like, optional
+            ``(B, n_u)`` input applied at the previous sample, after saturation (the runner passes it).
+        x : array_like, optional
+            ``(B, n_x)`` true state (the runner passes it; only an oracle reads it).
+
+        Returns
+        -------
+        numpy.ndarray
+            ``(B, n_u)`` input, in the inputs' units (the runner saturates it to their range).
         """
         raise NotImplementedError
 
@@ -84,7 +124,16 @@ class Controller:
 
 
 class ConstantInput(Controller):
-    """Holds the input at ``u_prev`` (open loop at the operating point): the do-nothing baseline."""
+    """Hold the input at ``u_prev`` (open loop at the operating point): the do-nothing baseline.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> c = ConstantInput()
+    >>> c.reset(2, u_prev=[[200.0, 200.0], [210.0, 190.0]])
+    >>> c.step(np.zeros(2), np.zeros(2)).tolist()
+    [[200.0, 200.0], [210.0, 190.0]]
+    """
 
     name = "constant input"
 
@@ -94,12 +143,29 @@ class ConstantInput(Controller):
 
 
 class Handover(Controller):
-    """``first`` for the first ``at`` samples, ``then`` from sample ``at`` on (a switch from one controller
-    to another at a fixed time, e.g. from a controller that does not know the plant to an oracle).
+    """Switch from one controller to another at a fixed sample.
 
-    Both are reset with the same information; ``then`` is stepped at every sample with the input the plant
-    actually received (called by hand without ``u_prev``: the last input, saturated), so it takes over with
-    its state (estimate, integrator, context) up to date; ``first`` is not stepped after the handover.
+    ``first`` runs the first ``at`` samples, ``then`` from sample ``at`` on (e.g. from a controller that does
+    not know the plant to an oracle). Both are reset with the same information; ``then`` is stepped at every
+    sample with the input the plant actually received (called by hand without ``u_prev``: the last input,
+    saturated), so it takes over with its state (estimate, integrator, context) up to date; ``first`` is not
+    stepped after the handover.
+
+    Parameters
+    ----------
+    first : Controller
+        The controller of samples ``0 .. at - 1``.
+    then : Controller
+        The controller from sample ``at`` on.
+    at : int
+        The sample of the handover [samples], in ``[0, MAX_SIZE["episode_length"]]``.
+    name : str, optional
+        Default ``"<first>, then <then> from <at> s"``.
+
+    Raises
+    ------
+    ValueError
+        If ``first`` or ``then`` has no ``reset`` and ``step``, or ``at`` is out of range.
     """
 
     def __init__(self, first: Controller, then: Controller, at: int = 1, name: str | None = None):

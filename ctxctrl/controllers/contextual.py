@@ -51,15 +51,33 @@ class ContextualController(Controller):
     Inference runs incrementally with the KV cache; past ``n_ctx`` samples the attention window slides.
     The input fed back into the next token is the saturated one, as the plant received it.
 
-    ``compile=True`` runs the same step compiled ahead of time by AOTInductor (:mod:`ctxctrl.compiled`;
-    several times faster at small batches, see ``benchmarks/bench_train.py``): the first reset to a batch size
-    compiles it,
-    15-30 s on this CPU, and stores it on disk, so later processes load it in milliseconds. Batches larger
-    than ``COMPILED_MAX_BATCH`` run the eager step with the attention kernels fused by inductor, which is
-    faster there (2.1 x the plain eager step at 1000 plants, 1.8 x at 128: ``benchmarks/bench_train.py``).
-    If compiling or running it fails (no C++ compiler, an unsupported platform) the eager step runs on
-    and one line says why; on a CUDA device (the package is CPU code) the eager step runs from the start,
-    with that line.
+    Parameters
+    ----------
+    model : ContextualControllerModel
+        The trained model; its class (``model.config.plant_class``) is the only one :meth:`reset` accepts.
+    name : str, optional
+        Display name; default ``"contextual"``.
+    meta : dict, optional
+        The checkpoint's metadata (kept as ``meta``).
+    device : str
+        Where the Transformer runs: ``"cpu"``, ``"cuda"`` or ``"cuda:N"``; inputs and outputs stay numpy.
+    compile : bool
+        Run the same step compiled ahead of time by AOTInductor (:mod:`ctxctrl.compiled`): the first reset to
+        a batch size compiles it and stores it on disk, so later processes load it. Batches larger than
+        ``COMPILED_MAX_BATCH`` run the eager step with the attention kernels fused by inductor, which is
+        faster there (``benchmarks/bench_train.py`` times the three). If compiling or running it fails (no
+        C++ compiler, an unsupported platform) the eager step runs on and one line says why; on a CUDA device
+        (the package is CPU code) the eager step runs from the start, with that line.
+
+    Raises
+    ------
+    ValueError
+        For an unknown or unavailable device; at :meth:`reset`, a batch whose rollout would not fit in memory
+        or plants of another class.
+
+    See Also
+    --------
+    load_controller : A ready controller from a checkpoint file.
     """
 
     name = "contextual"
@@ -150,14 +168,40 @@ def check_device(device) -> torch.device:
 def load_controller(
     path=None, name: str | None = None, device: str = "cpu", compile: bool = False, plant=None
 ) -> ContextualController:
-    """A ready contextual controller from ``path`` (default: the shipped one of ``plant``, the evaporator's
-    ``checkpoints/evaporator/controller.pt`` by default; ``plant`` given: a checkpoint of another class is refused).
+    """Load a ready contextual controller from a checkpoint file; a file is never executed (``weights_only``).
 
-    ``device`` ("cpu", "cuda" or "cuda:N") is where the Transformer runs; inputs and outputs stay numpy.
-    ``compile``: the step compiled ahead of time and cached on disk (see :class:`ContextualController`).
+    Parameters
+    ----------
+    path : str or path-like, optional
+        The checkpoint; default the shipped one of ``plant`` (``checkpoints/<class>/controller.pt``, see
+        :mod:`ctxctrl.checkpoint`).
+    name : str, optional
+        Display name; default ``"contextual"``.
+    device : str
+        Where the Transformer runs: ``"cpu"``, ``"cuda"`` or ``"cuda:N"``; inputs and outputs stay numpy.
+    compile : bool
+        The step compiled ahead of time and cached on disk (see :class:`ContextualController`).
+    plant : str or PlantClass, optional
+        The class: whose shipped checkpoint is the default, and the only class a given checkpoint may be of;
+        default :data:`ctxctrl.plants.DEFAULT` for the shipped one, any class for a given file.
 
-    Raises FileNotFoundError for a missing file and ValueError (naming the file) for anything that is not
-    a valid checkpoint of this architecture; a file is never executed (``weights_only=True``).
+    Returns
+    -------
+    ContextualController
+        The controller, its checkpoint's metadata in ``meta``.
+
+    Raises
+    ------
+    FileNotFoundError
+        For a missing file.
+    ValueError
+        Naming the file, for anything that is not a valid checkpoint of this architecture, or a checkpoint of
+        another class than ``plant``.
+
+    Examples
+    --------
+    >>> load_controller(plant="cstr").plant.name
+    'cstr'
     """
     model, meta = load_model(path, plant=plant)
     return ContextualController(model, name=name, meta=meta, device=device, compile=compile)

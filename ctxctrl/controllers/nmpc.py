@@ -152,7 +152,8 @@ class NMPC(Controller):
     Parameters
     ----------
     horizon : int
-        Prediction horizon ``N_H`` [samples], from 1 to ``settings.MAX_SIZE["horizon"]`` (100; the paper uses 5 and 10).
+        Prediction horizon ``N_H`` [samples], from 1 to ``validation.MAX_SIZE["horizon"]`` (the paper uses 5
+        and 10).
     constants : "oracle", PlantBatch or callable
         Constants the controller predicts with. ``"oracle"``: each episode's true constants (the
         ``plants`` the runner gives to :meth:`reset`). A :class:`~ctxctrl.plants.PlantBatch`: fixed
@@ -181,11 +182,23 @@ class NMPC(Controller):
         IPOPT convergence tolerance (> 0).
     reference_model : ReferenceModel, optional
         M, default the class's.
-    plant : str or PlantClass, optional
-        The class (default: that of ``constants`` when a PlantBatch, else `plants.DEFAULT`).
     name : str, optional
         Default ``"NMPC oracle N=10"`` or ``"NMPC id N=10"``, with ``" EKF"`` appended when the state is
         estimated and ``" offset-free"`` for the offset-free variant.
+    plant : str or PlantClass, optional
+        The class (default: that of ``constants`` when a PlantBatch, else :data:`ctxctrl.plants.DEFAULT`).
+
+    Raises
+    ------
+    ValueError
+        For a horizon, penalty, variance, iteration limit or tolerance out of range, ``constants`` that are
+        none of the three forms or of another class, an unknown ``state_estimate``, or a preview that is not a
+        finite ``(N,)`` or ``(B, N)`` reference; at :meth:`reset`, an oracle without the true plants.
+
+    Examples
+    --------
+    >>> NMPC(5, state_estimate="ekf", plant="cstr").name
+    'NMPC oracle N=5 EKF'
     """
 
     def __init__(

@@ -25,11 +25,32 @@ class PID(Controller):
     """Positional discrete PID around ``u_prev``, per input channel, derivative on the measurement.
 
     ``u_k = u_{-1} + Kp e_k + Ki sum_{j<=k} e_j Ts + Kd (y_{k-1} - y_k) / Ts`` with ``e = r - y`` in the
-    output's unit and ``Ts`` [s] the class's sample time; gains in input units per output unit (per second for
-    ``Ki``, times seconds for ``Kd``), one per input (a zero row holds that input); ``PID()`` without gains is
-    the class's nominal-tuned PID, and gains left out of a call that gives some are zero. Anti-windup by integrator
-    clamping: the integral integrates up to the value that puts the input on its limit and no further, so the
-    output reaches the limit at once and leaves it as soon as the error changes sign.
+    output's unit and ``Ts`` [s] the class's sample time. Anti-windup by integrator clamping: the integral
+    integrates up to the value that puts the input on its limit and no further, so the output reaches the
+    limit at once and leaves it as soon as the error changes sign.
+
+    Parameters
+    ----------
+    kp, ki, kd : float or sequence of float, optional
+        Gains, one per input (or one for all; a zero for every gain of an input holds it): ``kp`` [input unit
+        per output unit], ``ki`` [input unit per output unit and second], ``kd`` [input unit × s per output
+        unit]. None for all three: the class's nominal-tuned PID
+        (:attr:`~ctxctrl.plants.ControllerDefaults.pid_gains`); some given: those left out are zero.
+    name : str, optional
+        Display name; default ``"PID"``.
+    plant : str or PlantClass, optional
+        The class (:func:`ctxctrl.plants.get`); default :data:`ctxctrl.plants.DEFAULT`.
+
+    Raises
+    ------
+    ValueError
+        For a gain that is not finite or not one value (or one per input).
+
+    Examples
+    --------
+    >>> pi = PID(kp=[1.0, 0.0], ki=[0.1, 0.0])  # a PI on the first input, the second held
+    >>> pi.kd.tolist()
+    [0.0, 0.0]
     """
 
     name = "PID"
@@ -87,8 +108,20 @@ class PID(Controller):
 
     @classmethod
     def nominal_tuned(cls, name: str = "PID", plant=None) -> "PID":
-        """The evaluation's PID baseline: the class's nominal-tuned gains
-        (:attr:`~ctxctrl.plants.ControllerDefaults.pid_gains`; zero rows hold their input)."""
+        """Make the evaluation's PID baseline: the class's nominal-tuned gains.
+
+        Parameters
+        ----------
+        name : str
+            Display name.
+        plant : str or PlantClass, optional
+            The class; default :data:`ctxctrl.plants.DEFAULT`.
+
+        Returns
+        -------
+        PID
+            With :attr:`~ctxctrl.plants.ControllerDefaults.pid_gains` (zero rows hold their input).
+        """
         plant = _plants.get(plant)
         kp, ki, kd = np.asarray(plant.controller.pid_gains, dtype=float).T
         return cls(kp=kp, ki=ki, kd=kd, name=name, plant=plant)

@@ -53,9 +53,27 @@ _BUILTIN: set[str] = set()  #: the classes that ship (never unregistered)
 
 
 def register(plant: PlantClass, replace: bool = False) -> PlantClass:
-    """Make ``plant`` known by its name (``get``, ``--plant``, checkpoints); returns it.
+    """Make ``plant`` known by its name (:func:`get`, ``--plant``, checkpoints).
 
-    A second class of the same name is refused unless ``replace`` (a user re-running their file).
+    Parameters
+    ----------
+    plant : PlantClass
+        The class; its :attr:`PlantClass.name` is the key.
+    replace : bool
+        Replace a different class registered under the same name (a user re-running their file); without it
+        that is refused.
+
+    Returns
+    -------
+    PlantClass
+        ``plant`` itself, so a module can write ``MINE = register(PlantClass(...))``.
+
+    Raises
+    ------
+    TypeError
+        If ``plant`` is not a :class:`PlantClass`.
+    ValueError
+        If another class of that name is registered and ``replace`` is false.
     """
     if not isinstance(plant, PlantClass):
         raise TypeError(f"register takes a PlantClass; got {type(plant).__name__}")
@@ -77,12 +95,31 @@ def unregister(name: str) -> None:
 
 
 def get(plant: str | PlantClass | None = None) -> PlantClass:
-    """The class called ``plant`` (a name, a class, or None for :data:`DEFAULT`); ValueError listing the
-    known names otherwise.
+    """Look up a plant class by name, or load it from a user's file.
 
-    ``plant`` may also be a user's file, ``"my_plant.py"`` or ``"my_plant.py:name"``: the file is run once (it
-    defines its class and calls :func:`register`) and the class it registered (or the one named) is returned,
-    so the command line takes a user's class with ``--plant my_plant.py`` (see docs/plants.md).
+    Parameters
+    ----------
+    plant : str, PlantClass or None
+        A registered name (:func:`names`), a class (returned as it is), None for :data:`DEFAULT`, or a user's
+        file ``"my_plant.py"`` / ``"my_plant.py:name"``: the file is run once per process (it defines its
+        class and calls :func:`register`) and the class it registered (or the one named) is returned, so the
+        command line takes a user's class with ``--plant my_plant.py`` (see docs/plants.md).
+
+    Returns
+    -------
+    PlantClass
+        The class.
+
+    Raises
+    ------
+    ValueError
+        For an unknown name (the message lists the known ones), a missing or failing file, or a file that
+        registers no class, several without a ``:name``, or not the one named.
+
+    Examples
+    --------
+    >>> get("cstr").output.unit
+    'mol/L'
     """
     if isinstance(plant, PlantClass):
         return plant
@@ -137,7 +174,30 @@ def names() -> tuple[str, ...]:
 
 
 def nominal_plant(n: int = 1, plant: str | PlantClass | None = None) -> PlantBatch:
-    """``n`` copies of the nominal plant of a class (default the evaporator)."""
+    """Make ``n`` copies of the nominal plant of a class.
+
+    Parameters
+    ----------
+    n : int
+        Number of plants, >= 1.
+    plant : str, PlantClass or None
+        The class (:func:`get`); default :data:`DEFAULT`.
+
+    Returns
+    -------
+    PlantBatch
+        ``n`` rows of :attr:`PlantClass.nominal`.
+
+    Raises
+    ------
+    ValueError
+        If ``n`` is not an integer >= 1 or ``plant`` is unknown.
+
+    Examples
+    --------
+    >>> nominal_plant(3, plant="cstr").theta.shape == (3, get("cstr").n_constants)
+    True
+    """
     return get(plant).nominal_plant(n)
 
 
@@ -150,7 +210,38 @@ def sample_plants(
     levels=None,
     plant: str | PlantClass | None = None,
 ) -> PlantBatch:
-    """``n`` random members of a class (default the evaporator); see :meth:`PlantClass.sample_plants`.
+    """Draw ``n`` random members of a class: each constant ``nominal * (1 + U[-p, p])``, independently.
+
+    Parameters
+    ----------
+    n : int
+        Number of plants, >= 1.
+    perturbation : float, optional
+        One half-width ``p`` for every constant, a fraction in ``[0, MAX_PERTURBATION]`` (0.05 = ±5 %); ``0``
+        gives the nominal plant. Default: the class's own levels (:attr:`PlantClass.perturbation_levels`).
+    seed : int, optional
+        Seed of a private generator: the same seed gives the same plants.
+    only : sequence of str, optional
+        Perturb only these constants (names of :attr:`PlantClass.constant_names`); the others stay nominal.
+    levels : mapping of str to float, optional
+        Per-constant half-widths (fractions) replacing the others for those constants.
+    plant : str, PlantClass or None
+        The class (:func:`get`); default :data:`DEFAULT`.
+
+    Returns
+    -------
+    PlantBatch
+        ``n`` plants; members the class does not admit (:attr:`PlantClass.admissible`) are redrawn.
+
+    Raises
+    ------
+    ValueError
+        For a level outside ``[0, MAX_PERTURBATION]``, an unknown constant name, ``only`` given as one string,
+        or an unknown class.
+
+    See Also
+    --------
+    PlantClass.sample_plants : The same draw as a method of the class.
 
     Examples
     --------
@@ -162,14 +253,60 @@ def sample_plants(
 
 
 def initial_conditions(n: int = 1, plant: str | PlantClass | None = None) -> InitialConditions:
-    """The class's default start for ``n`` episodes (the evaporator's: the paper's fixed condition)."""
+    """Make the class's default start for ``n`` episodes: :attr:`PlantClass.x0` with the nominal input holding it.
+
+    Parameters
+    ----------
+    n : int
+        Number of episodes, >= 1.
+    plant : str, PlantClass or None
+        The class (:func:`get`); default :data:`DEFAULT`.
+
+    Returns
+    -------
+    InitialConditions
+        ``n`` copies of the class's initial state and of its holding input :attr:`PlantClass.u0`.
+
+    Raises
+    ------
+    ValueError
+        If ``n`` is not an integer >= 1 or ``plant`` is unknown.
+    """
     return get(plant).initial_conditions(n)
 
 
 def sample_initial_conditions(
     n: int, seed: int | None = None, *, plant: str | PlantClass | None = None, **ranges
 ) -> InitialConditions:
-    """Random consistent initial conditions of a class; see :meth:`PlantClass.sample_initial_conditions`."""
+    """Draw random *consistent* initial conditions of a class: rest points of its nominal plant.
+
+    Parameters
+    ----------
+    n : int
+        Number of episodes, >= 1.
+    seed : int, optional
+        Seed of a private generator.
+    plant : str, PlantClass or None
+        The class (:func:`get`); default :data:`DEFAULT`.
+    **ranges
+        ``output_range=(low, high)`` (output unit; default :attr:`PlantClass.setpoint_range`) and, per free
+        state of :attr:`PlantClass.free_states`, its ``(low, high)`` range (that state's unit).
+
+    Returns
+    -------
+    InitialConditions
+        States at rest with ``u_{-1}`` the nominal input that holds them, inside the inputs' range.
+
+    Raises
+    ------
+    ValueError
+        For a range that is not ``(low, high)`` with ``low <= high``, a name that is not a free state, or no
+        rest point with its holding input inside the inputs' range in 100 draws.
+
+    See Also
+    --------
+    PlantClass.sample_initial_conditions : The same draw as a method of the class.
+    """
     return get(plant).sample_initial_conditions(n, seed, **ranges)
 
 

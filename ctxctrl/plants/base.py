@@ -98,9 +98,25 @@ class Constant:
 class Noise:
     """Gaussian white noise of a simulation; off by default.
 
-    ``process_var`` is the variance added to the state every sample: one number for every state, or one per
-    state (in each state's unit squared); ``measurement_var`` the variance of the noise on the measured
-    output (its unit squared).
+    Parameters
+    ----------
+    process_var : float or tuple of float
+        Variance added to the state every sample, >= 0: one number for every state, or one per state (each
+        in its state's unit squared).
+    measurement_var : float
+        Variance of the noise on the measured output, >= 0 [output unit²].
+
+    Raises
+    ------
+    ValueError
+        For a negative or non-finite variance, or an empty tuple.
+
+    Examples
+    --------
+    >>> Noise(process_var=(0.1, 0.2), measurement_var=0.1).process_sd(2).round(3).tolist()
+    [0.316, 0.447]
+    >>> Noise().active
+    False
     """
 
     process_var: float | tuple = 0.0
@@ -224,6 +240,21 @@ class PlantClass:
         RMSE), by name.
     notes : str
         Where the class comes from and the choices made (shown by ``ctxctrl plants``).
+
+    Raises
+    ------
+    ValueError
+        For a table that does not fit together: a name that is not a lowercase identifier, duplicate or
+        missing signals, an output that is not a state, per-input entries of another length, disturbances or
+        free states that are not constants or states of the class, or an ``x0`` held by an input outside the
+        inputs' range (each message names the class and what is allowed).
+
+    Examples
+    --------
+    >>> from ctxctrl.plants import get
+    >>> cstr = get("cstr")
+    >>> cstr.output.column, cstr.input_names, cstr.ts
+    ('Ca [mol/L]', ('Tc',), 15.0)
     """
 
     def __init__(
@@ -691,10 +722,33 @@ def _default_class():
 
 @dataclass(frozen=True)
 class PlantBatch:
-    """A batch of plants of one class, one row of its constants (order :attr:`PlantClass.constant_names`) each."""
+    """A batch of plants of one class, one row of its constants each.
+
+    Parameters
+    ----------
+    theta : array_like
+        ``(B, n_c)`` constants (or one plant's ``(n_c,)``), in the units and order of the class's table
+        (:attr:`PlantClass.constant_names`); each keeps the sign of its nominal value.
+    plant : PlantClass, optional
+        The class; default :data:`ctxctrl.plants.DEFAULT`.
+
+    Raises
+    ------
+    TypeError
+        If ``plant`` is not a :class:`PlantClass`.
+    ValueError
+        For a wrong shape, a non-finite constant, or one whose sign differs from its nominal value's.
+
+    Examples
+    --------
+    >>> from ctxctrl.plants import get
+    >>> cstr = get("cstr")
+    >>> len(PlantBatch(cstr.nominal, cstr))
+    1
+    """
 
     theta: np.ndarray  #: (B, n_c) constants in the units of the class's table
-    plant: PlantClass = field(default=None)  #: the class (default: the evaporator)
+    plant: PlantClass = field(default=None)  #: the class (default: :data:`ctxctrl.plants.DEFAULT`)
 
     def __post_init__(self):
         plant = self.plant if self.plant is not None else _default_class()
@@ -748,11 +802,27 @@ class PlantBatch:
 
 @dataclass(frozen=True)
 class InitialConditions:
-    """Initial states and previous inputs of a batch of episodes of one plant class."""
+    """Initial states and previous inputs of a batch of episodes of one plant class.
+
+    Parameters
+    ----------
+    x0 : array_like
+        ``(B, n_x)`` initial states, in the states' units, inside their physical range.
+    u_prev : array_like
+        ``(B, n_u)`` inputs before the first sample, ``u_{-1}``, in the inputs' units and range.
+    plant : PlantClass, optional
+        The class; default :data:`ctxctrl.plants.DEFAULT`.
+
+    Raises
+    ------
+    ValueError
+        For wrong shapes, non-finite values, or a state or input outside its range (the message names the
+        ranges).
+    """
 
     x0: np.ndarray  #: (B, n_x) initial state, in the states' units
     u_prev: np.ndarray  #: (B, n_u) input before the first sample, u_{-1}
-    plant: PlantClass = field(default=None)  #: the class (default: the evaporator)
+    plant: PlantClass = field(default=None)  #: the class (default: :data:`ctxctrl.plants.DEFAULT`)
 
     def __post_init__(self):
         plant = self.plant if self.plant is not None else _default_class()
