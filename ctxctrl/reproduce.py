@@ -40,9 +40,9 @@ def fig3(
     n_plants: int = 20, seed: int = 0, length: int = 100, perturbation: float | None = None, plant=None
 ) -> Trajectory:
     """Open-loop responses of ``n_plants`` random plants of a class to the nominal steady-state input
-    (paper Fig. 3; ``perturbation`` None: the class's own levels, the evaporator's ±5 %).
+    (paper Fig. 3; ``perturbation`` None: the class's own levels, :attr:`~ctxctrl.plants.PlantClass.perturbation`).
 
-    Every plant starts at the class's initial condition (the evaporator's: X2 = 25 %, P2 = 49.743 kPa) and
+    Every plant starts at the class's initial condition (:attr:`~ctxctrl.plants.PlantClass.x0`) and
     receives the input that holds the NOMINAL plant there, constant for ``length`` samples.
     """
     cls = _plants.get(plant)
