@@ -954,9 +954,9 @@ class Trainer:
                         episodes_per_s=batch * self.world / dt,
                         elapsed_s=state.wall_s,
                     )
-                if bar is not None:
+                if bar is not None:  # one line per iteration: the figures first, then the step that shows them
+                    bar.set_postfix(loss=f"{loss:.4f}", val=_fmt(state.best_val), refresh=False)
                     bar.update(1)
-                    bar.set_postfix(loss=f"{loss:.4f}", val=_fmt(state.best_val))
                 reached = False
                 if state.stage_iter % cfg.val_every == 0 or state.stage_iter == scfg.max_iters:
                     reached = self._validate_and_keep_best(stage, scfg)
@@ -1050,11 +1050,35 @@ def _fmt(v):
 
 
 def _progress(enabled: bool, total: int, initial: int, desc: str):
+    """The stage's progress display on stderr, or None: a tqdm bar redrawn in place on a terminal, else (a
+    launched trainer's ``output.log``, a pipe) :class:`_ProgressLines`, one plain line per iteration."""
     if not enabled:
         return None
+    if not sys.stderr.isatty():
+        return _ProgressLines(total, initial, desc)
     from tqdm import tqdm
 
     return tqdm(total=total, initial=initial, desc=desc, unit="it", dynamic_ncols=True, file=sys.stderr)
+
+
+class _ProgressLines:
+    """tqdm's ``update`` / ``set_postfix`` / ``close`` as one line per iteration, e.g. ``"stage 2: iteration 24
+    of 200 · loss 0.0123 · val 0.236"``: a file gets each line once (tqdm writes every redraw, carriage returns
+    and all, and redraws on ``set_postfix``, ``update`` and ``close``)."""
+
+    def __init__(self, total: int, initial: int, desc: str):
+        self.total, self.n, self.desc, self.postfix = total, initial, desc, {}
+
+    def set_postfix(self, refresh: bool = True, **values) -> None:
+        self.postfix = values
+
+    def update(self, n: int = 1) -> None:
+        self.n += n
+        figures = "".join(f" · {k} {v}" for k, v in self.postfix.items())
+        print(f"{self.desc}: iteration {self.n} of {self.total}{figures}", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        pass
 
 
 def _dist_rank_world() -> tuple[int, int]:

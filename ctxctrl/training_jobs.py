@@ -52,6 +52,7 @@ from .run_folder import (
     read_lock,
     write_lock,
     read_log,
+    event_iter,
     checkpoints_dir,
     runs_dir,
     training_lock,
@@ -82,6 +83,8 @@ __all__ = [
     "LOCK_FD_ENV",
     "ACTIVE_WINDOW_S",
     "Progress",
+    "PACE_WINDOW",
+    "progress_of",
 ]
 
 _NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
@@ -391,30 +394,8 @@ class Run:
         return any(e.get("event") in ("val", STAGE_END) for e in self.events)
 
     def progress(self) -> "Progress":
-        """Iterations done and planned, speed and time left, from the log (see :class:`Progress`)."""
-        cfg = self.config
-        planned = None
-        stages, chosen = cfg.get("stages"), cfg.get("run_stages")
-        if isinstance(stages, list) and isinstance(chosen, list):
-            try:
-                planned = sum(int(stages[int(s) - 1]["max_iters"]) for s in chosen)
-            except (KeyError, IndexError, TypeError, ValueError):
-                planned = None
-        iters = [e for e in self.events if e.get("event") == "iter" and isinstance(e.get("iter"), int)]
-        elapsed = [float(e["elapsed_s"]) for e in iters[-11:] if isinstance(e.get("elapsed_s"), (int, float))]
-        per_iter = None
-        if len(elapsed) >= 3:  # the first iteration of a process is slow (set-up): use the later ones
-            steps = sorted(b - a for a, b in zip(elapsed[1:-1], elapsed[2:]))
-            per_iter = steps[len(steps) // 2] if steps else None
-        if per_iter is None and len(elapsed) >= 2:
-            per_iter = elapsed[-1] - elapsed[-2]
-        done = iters[-1]["iter"] if iters else 0
-        speed = iters[-1].get("episodes_per_s") if iters else None
-        eta = None
-        if planned is not None and per_iter is not None and self.running:
-            eta = max(0, planned - done) * per_iter
-        val_every = cfg.get("val_every") if isinstance(cfg.get("val_every"), int) else None
-        return Progress(done, planned, per_iter, speed if isinstance(speed, (int, float)) else None, eta, val_every)
+        """Where the run is, from its log: one :class:`Progress` (see :func:`progress_of`)."""
+        return progress_of(self.events, running=self.running)
 
     @property
     def config(self) -> dict:
@@ -506,7 +487,7 @@ class Run:
         )
 
     def figure(self):
-        """Plotly figure: training loss (log scale) and validation M-RMSE [%] against iteration.
+        """Plotly figure: training loss (log scale) and validation M-RMSE (the class's output unit) against iteration.
 
         Before the first validation the lower panel says when it comes instead of drawing empty axes.
         """
@@ -519,7 +500,7 @@ class Run:
             cols=1,
             shared_xaxes=True,
             vertical_spacing=0.08,
-            subplot_titles=("training loss", "validation M-RMSE [%]"),
+            subplot_titles=("training loss", f"validation M-RMSE [{progress.unit or 'output unit'}]"),
         )
         fig.add_scatter(x=it["iteration"], y=it["loss"], name="loss", mode="lines", row=1, col=1)
         fig.add_scatter(
@@ -555,22 +536,64 @@ class Run:
         return fig
 
 
+PACE_WINDOW = 20  #: iterations the pace (and so the time left) is averaged over, rounded up to whole validation periods
+
+
 @dataclass(frozen=True)
 class Progress:
-    """How far a run is, from its log: for "iteration 7 of 200, 0.8 s each, 20 episodes/s, 2.6 min left"."""
+    """Where a run is, every figure from its log's latest "iter" event and the pace of the iterations before it:
+    for the Training page's metrics, its progress bar and their caption, which therefore always agree.
 
-    iteration: int  #: iterations done (0 before the first)
-    planned: int | None  #: iterations planned over the run's stages (a stage may end earlier)
-    seconds_per_iteration: float | None  #: median of the recent ones, the slow first iteration left out
-    episodes_per_s: float | None  #: of the last iteration
-    eta_s: float | None  #: time left at that pace while running, else None
-    val_every: int | None  #: validation period [iterations]
+    The pace is the wall-clock time of the last :data:`PACE_WINDOW` iterations (rounded up to whole validation
+    periods, so the window always holds as many validations as it moves) divided by their number: validations
+    and checkpoints count, as they take the run's time too; a process's set-up (the gap between a "start" or
+    "resume" event and its first iteration) does not.
+    """
+
+    iteration: int  #: iterations done over the run's stages (0 before the first), the latest "iter" event's
+    planned: int | None  #: iterations planned over the run's stages (a stage may end earlier, at its tolerance)
+    stage: int | None = None  #: curriculum stage of that iteration
+    stage_iteration: int | None = None  #: iterations done in that stage
+    stage_planned: int | None = None  #: that stage's iteration budget
+    loss: float | None = None  #: training loss of that iteration
+    validation: float | None = None  #: median validation M-RMSE of the latest "val" event up to it (output unit)
+    validation_iteration: int | None = None  #: the iteration that validation was of
+    unit: str = ""  #: the run's class's output unit (of :attr:`validation`), "" when the log does not name the class
+    seconds_per_iteration: float | None = None  #: mean wall-clock time per iteration over the window [s]
+    window: int = 0  #: iterations the pace was taken over
+    episodes_per_s: float | None = None  #: of that iteration
+    eta_s: float | None = None  #: time left at that pace while running, else None [s]
+    val_every: int | None = None  #: validation period [iterations]
+
+    @property
+    def fraction(self) -> float:
+        """Share of the planned iterations done, in [0, 1] (0 when nothing is planned)."""
+        return min(1.0, self.iteration / self.planned) if self.planned else 0.0
+
+    @property
+    def count(self) -> str:
+        """``"24 of 200"`` (``"24"`` when nothing is planned): the iteration as the metric and the bar show it."""
+        return f"{self.iteration}" + (f" of {self.planned}" if self.planned else "")
 
     def describe(self) -> str:
-        """One line, e.g. ``"iteration 7 of 200 · 0.81 s per iteration · 19.8 episodes/s · about 2.6 min left"``."""
-        parts = [f"iteration {self.iteration}" + (f" of {self.planned}" if self.planned else "")]
+        """One line, e.g. ``"iteration 24 of 200 · loss 0.0123 · validation M-RMSE 0.236 % at iteration 20 ·
+        1.9 s per iteration (last 20) · 10.5 episodes/s · about 5.1 min left"``; a run of several stages also
+        names the stage's own count (``"stage 2: 24 of 200"``)."""
+        parts = [f"iteration {self.count}"]
+        if self.stage is not None and self.stage_iteration is not None and self.stage_iteration != self.iteration:
+            parts.append(
+                f"stage {self.stage}: {self.stage_iteration}"
+                + (f" of {self.stage_planned}" if self.stage_planned else "")
+            )
+        if self.loss is not None:
+            parts.append(f"loss {self.loss:.4g}")
+        if self.validation is not None:
+            parts.append(
+                f"validation M-RMSE {self.validation:.4g}{' ' + self.unit if self.unit else ''}"
+                f" at iteration {self.validation_iteration}"
+            )
         if self.seconds_per_iteration is not None:
-            parts.append(f"{self.seconds_per_iteration:.2g} s per iteration")
+            parts.append(f"{self.seconds_per_iteration:.2g} s per iteration (last {self.window})")
         if self.episodes_per_s is not None:
             parts.append(f"{self.episodes_per_s:.3g} episodes/s")
         if self.eta_s is not None:
@@ -578,6 +601,102 @@ class Progress:
                 f"about {self.eta_s / 60:.1f} min left" if self.eta_s >= 90 else f"about {self.eta_s:.0f} s left"
             )
         return " · ".join(parts)
+
+
+def _number(value) -> float | None:
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
+
+
+def _pace(events, val_every: int | None) -> tuple[float | None, int]:
+    """Mean seconds per iteration over the last window of iterations (see :class:`Progress`), and the window.
+
+    The clock is the events' wall-clock ``"time"``; a log whose iterations lack it (a foreign trainer) uses their
+    ``"elapsed_s"`` (training time only) instead. Intervals across a "start" or "resume" event are left out.
+    """
+    window = PACE_WINDOW if not val_every else -(-PACE_WINDOW // val_every) * val_every
+    iters = [e for e in events if e.get("event") == "iter"]
+    clock = "time" if iters and all(_number(e.get("time")) is not None for e in iters) else "elapsed_s"
+    steps, last = [], None  # (iterations, seconds) between consecutive iterations of one process
+    for e in events:
+        if e.get("event") in ("start", "resume"):
+            last = None
+        elif e.get("event") == "iter":
+            it, t = event_iter(e), _number(e.get(clock))
+            if it is None or t is None:
+                continue
+            if last is not None and it > last[0] and t >= last[1]:
+                steps.append((it - last[0], t - last[1]))
+            last = (it, t)
+    done = seconds = 0.0
+    for n, dt in reversed(steps):
+        if done >= window:
+            break
+        done, seconds = done + n, seconds + dt
+    return (seconds / done, int(done)) if done else (None, 0)
+
+
+def progress_of(events, running: bool = True) -> Progress:
+    """The :class:`Progress` of a run from its log's events (as :func:`read_log` returns them).
+
+    ``running``: whether the run is going on (only then is a time left given).
+    """
+    start = next((e for e in reversed(events) if e.get("event") == "start"), {})
+    cfg = start.get("config") if isinstance(start.get("config"), dict) else {}
+    stages, chosen = cfg.get("stages"), cfg.get("run_stages")
+
+    def budget(stage) -> int | None:
+        try:
+            return int(stages[int(stage) - 1]["max_iters"])
+        except (KeyError, IndexError, TypeError, ValueError):
+            return None
+
+    planned = None
+    if isinstance(stages, list) and isinstance(chosen, list):
+        budgets = [budget(s) for s in chosen]
+        planned = sum(budgets) if budgets and None not in budgets else None
+    val_every = cfg.get("val_every") if isinstance(cfg.get("val_every"), int) and cfg["val_every"] > 0 else None
+    last = next((e for e in reversed(events) if e.get("event") == "iter" and event_iter(e) is not None), None)
+    if last is None:
+        return Progress(0, planned, val_every=val_every, unit=_unit(cfg))
+    iteration = event_iter(last)
+    val = next(
+        (
+            e
+            for e in reversed(events)
+            if e.get("event") == "val"
+            and event_iter(e, iteration + 1) <= iteration
+            and _number(e.get("val_m_rmse")) is not None
+        ),
+        None,
+    )
+    pace, window = _pace(events, val_every)
+    stage = last.get("stage") if isinstance(last.get("stage"), int) else None
+    eta = max(0, planned - iteration) * pace if running and planned is not None and pace is not None else None
+    return Progress(
+        iteration=iteration,
+        planned=planned,
+        stage=stage,
+        stage_iteration=event_iter({"iter": last.get("stage_iter")}),
+        stage_planned=budget(stage) if stage is not None else None,
+        loss=_number(last.get("loss")),
+        validation=None if val is None else _number(val["val_m_rmse"]),
+        validation_iteration=None if val is None else event_iter(val),
+        unit=_unit(cfg),
+        seconds_per_iteration=pace,
+        window=window,
+        episodes_per_s=_number(last.get("episodes_per_s")),
+        eta_s=eta,
+        val_every=val_every,
+    )
+
+
+def _unit(cfg: dict) -> str:
+    """The output unit of the registered class a run's config names ("" for none: a log never makes this process
+    run a user's plant file)."""
+    from . import plants
+
+    name = cfg.get("plant")
+    return plants.get(name).output.unit if isinstance(name, str) and name in plants.names() else ""
 
 
 def run_status(name, root=None) -> Run:

@@ -303,7 +303,7 @@ def test_stop_button_ends_a_running_training(app):
         ok(app)
         assert any(m.value == "running" for m in app.metric)
         assert any(m.label == "iteration" and m.value.endswith(" of 10000") for m in app.metric)
-        assert any("s per iteration" in c.value and "min left" in c.value for c in app.caption)
+        assert any("s per iteration" in b.proto.text and "min left" in b.proto.text for b in app.get("progress"))
         button(app, "Stop (save and exit)").click().run()
         ok(app)
         run = _wait_for_run(app, "slow", timeout=30)
@@ -720,3 +720,39 @@ def test_live_page_follows_a_serve_log(app, tmp_path):
     app.text_input(key="live_log").set_value(str(tmp_path / "missing.jsonl")).run()
     ok(app)
     assert any("no samples yet" in i.value for i in app.info)
+
+
+REPLAY_TRAINER = r"""
+import json, sys, time
+events = json.load(open(sys.argv[2]))
+with open(sys.argv[1] + "/log.jsonl", "a") as log:
+    log.write("".join(json.dumps(e) + "\n" for e in events))
+time.sleep(120)
+"""
+
+
+def test_training_progress_metric_bar_and_text_show_one_iteration(app, tmp_path):
+    """Issue 27 item 8: the page said "22 of 200" beside "iteration 24 of 200", and a time left that jumped.
+    Its metrics, its bar and the bar's text are now one source (training_jobs.progress_of) of one event."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_training_jobs import paced_log
+
+    events = tmp_path / "events.json"
+    events.write_text(json.dumps(paced_log()))
+    training_jobs.launch("paced", command=[sys.executable, "-c", REPLAY_TRAINER, "{out}", str(events)])
+    try:
+        deadline = time.monotonic() + 30
+        while training_jobs.run_status("paced").last_iteration != 40 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        app.switch_page("pages/views/training.py").run()
+        ok(app)
+        metrics = {m.label: m.value for m in app.metric}
+        assert metrics["state"] == "running" and metrics["iteration"] == "40 of 100"
+        assert metrics["last loss"] == f"{1 / 40:.4g}" and metrics["last validation M-RMSE [mol/L]"] == "0.4"
+        (bar,) = app.get("progress")
+        assert bar.proto.value == 40  # percent
+        assert bar.proto.text.startswith("iteration 40 of 100 · stage 2: 10 of 70 · ")
+        assert "about 1.9 min left" in bar.proto.text
+        assert not [c for c in app.caption if "per iteration" in c.value]  # no second, disagreeing line
+    finally:
+        training_jobs.stop("paced", kill=True)

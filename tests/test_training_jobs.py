@@ -315,7 +315,8 @@ def test_a_launched_trainer_inherits_the_lock_and_training_lock_is_then_a_no_op(
     root = tmp_path / "runs"
     code = (
         "import os, sys\nfrom ctxctrl import training_jobs\nwith training_jobs.training_lock(sys.argv[1]):\n"
-        "    print('inherited', os.environ.get(training_jobs.LOCK_FD_ENV) is not None, training_jobs.current_run(sys.argv[2]))\n"
+        "    print('inherited', os.environ.get(training_jobs.LOCK_FD_ENV) is not None,"
+        " training_jobs.current_run(sys.argv[2]))\n"
     )
     run = training_jobs.launch("child", root=root, command=[sys.executable, "-c", code, "{out}", str(root)])
     run = wait_until_finished(run.name, root)
@@ -397,3 +398,109 @@ def test_a_bad_run_is_listed_with_its_problem_and_never_hangs_the_others(tmp_pat
     else:  # the bad lines are skipped, the rest of the run reads
         assert r.last_iteration == 1 and list(r.iterations()["loss"]) == [0.25]
         r.figure()
+
+
+def paced_log(val_every=10, validation_s=9.0, set_up_s=30.0):
+    """A log with known times: a first process that did iterations 1-15 at 3 s each, then a resumed one that
+    took ``set_up_s`` before its first iteration, then 1 s per iteration plus ``validation_s`` after every
+    ``val_every``-th, up to iteration 40 of 100 (iteration 10 of 70 of stage 2; stage 1 had 30)."""
+    cfg = {
+        "plant": "cstr",
+        "run_stages": [1, 2],
+        "stages": [{"max_iters": 30}, {"max_iters": 70}, {"max_iters": 1}, {"max_iters": 1}],
+        "val_every": val_every,
+    }
+    events, t = [{"event": "start", "time": 0.0, "config": cfg}], 0.0
+    for i in range(1, 16):
+        t += 3.0
+        events.append({"event": "iter", "iter": i, "stage": 1, "stage_iter": i, "loss": 1.0, "time": t})
+    events += [{"event": "resume", "iter": 15, "time": t + 100}, {"event": "start", "time": t + 101, "config": cfg}]
+    t += 101 + set_up_s
+    for i in range(16, 41):
+        stage, stage_iter = (1, i) if i <= 30 else (2, i - 30)
+        events.append(
+            {"event": "iter", "iter": i, "stage": stage, "stage_iter": stage_iter, "loss": 1.0 / i, "time": t}
+        )
+        events[-1]["elapsed_s"] = float(i)  # training time only: 1 s an iteration, validations left out
+        if i % val_every == 0:
+            events.append({"event": "val", "iter": i, "stage": stage, "val_m_rmse": 0.01 * i, "time": t + 0.5})
+            t += validation_s
+        t += 1.0
+    return events
+
+
+def test_progress_takes_the_pace_over_a_window_of_whole_validation_periods():
+    """Issue 27 item 8: "about 4.7 min left" -> "13.2" -> "3.3" within a minute. The time left is now the
+    iterations left times the wall-clock pace of the last 20 iterations (two validation periods: each holds
+    one 9-s validation), never a median of the training time alone nor a gap across a restart."""
+    p = training_jobs.progress_of(paced_log(), running=True)
+    assert (p.iteration, p.planned, p.window) == (40, 100, 20)
+    # iterations 21-40: 20 x 1 s plus the validations after iterations 20 and 30
+    assert p.seconds_per_iteration == pytest.approx((20 * 1.0 + 2 * 9.0) / 20)
+    assert p.eta_s == pytest.approx(60 * 1.9)
+    # as the window slides it always holds two validations: the pace does not jump from iteration to iteration
+    events = paced_log()
+    ends = [k + 1 for k, e in enumerate(events) if e["event"] == "iter" and e["iter"] >= 36]
+    paces = [training_jobs.progress_of(events[:end]).seconds_per_iteration for end in ends]
+    assert paces == pytest.approx([1.9] * len(ends))
+    # a window of 20 rounded up to whole periods of 25: the resumed process's 24 iterations (one validation)
+    # and the first process's last; the restart's set-up is left out
+    p25 = training_jobs.progress_of(paced_log(val_every=25), running=True)
+    assert p25.window == 25
+    assert p25.seconds_per_iteration == pytest.approx((24 * 1.0 + 9.0 + 1 * 3.0) / 25)
+    assert training_jobs.progress_of(paced_log(), running=False).eta_s is None
+
+
+def test_progress_text_bar_and_metrics_come_from_the_same_event():
+    """Issue 27 item 8: "22 of 200" beside "iteration 24 of 200". Text, bar and figures are of one event."""
+    events = paced_log()
+    p = training_jobs.progress_of(events)
+    assert p.count == "40 of 100" and p.fraction == pytest.approx(0.4)
+    text = p.describe()
+    assert text.startswith("iteration 40 of 100 · stage 2: 10 of 70 · ")
+    assert f"loss {1 / 40:.4g}" in text and p.loss == pytest.approx(1 / 40)
+    assert "validation M-RMSE 0.4 mol/L at iteration 40" in text  # the run's class's unit, the val of that event
+    assert "1.9 s per iteration (last 20)" in text and "about 1.9 min left" in text
+    # before the validation of iteration 40 is logged, the figure shown is that of iteration 30, said so
+    assert events[-1]["event"] == "val"
+    before = training_jobs.progress_of(events[:-1])
+    assert before.iteration == 40 and before.validation_iteration == 30
+    assert "validation M-RMSE 0.3 mol/L at iteration 30" in before.describe()
+
+
+def test_the_run_page_source_is_that_progress(tmp_path):
+    folder = tmp_path / "paced"
+    folder.mkdir()
+    (folder / "log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in paced_log()))
+    run = training_jobs.run_status("paced", tmp_path)
+    assert run.progress() == training_jobs.progress_of(run.events, running=run.running)
+    assert run.progress().iteration == run.last_iteration == 40
+
+
+def test_a_launched_trainer_writes_each_progress_line_once(tmp_path):
+    """Issue 27 item 8: every tqdm line was printed twice in the process output (a redraw for the step and one
+    for its figures, then one more on close, all in one carriage-returned line). Launched, the trainer writes
+    one plain line per iteration, with the figures of that iteration."""
+    tiny = {
+        "model.n_layer": 1,
+        "model.n_head": 2,
+        "model.n_embd": 8,
+        "model.d_mlp": 16,
+        "model.n_ctx": 16,
+        "episode_length": 20,
+        "val_size": 2,
+        "val_every": 2,
+        "checkpoint_every": 2,
+        "warmup_iters": 0,
+        "threads": 1,
+    }
+    env = {"CTXCTRL_QUIET": ""}  # the tests' conftest turns the progress display off
+    training_jobs.launch("lines", root=tmp_path, stages=1, max_iters=3, batch_size=1, overrides=tiny, env=env)
+    run = wait_until_finished("lines", tmp_path, timeout=240)
+    assert run.state == "done", run.output_tail()
+    text = (tmp_path / "lines" / "output.log").read_text()
+    assert "\r" not in text
+    lines = [line for line in text.splitlines() if line.startswith("stage 1: iteration")]
+    assert [line.split(" · ")[0] for line in lines] == [f"stage 1: iteration {i} of 3" for i in (1, 2, 3)], text
+    losses = [e["loss"] for e in run.events if e["event"] == "iter"]
+    assert [line.split(" · ")[1] for line in lines] == [f"loss {v:.4f}" for v in losses]  # each its own figures

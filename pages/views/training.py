@@ -117,25 +117,25 @@ def show_run(run: training_jobs.Run) -> None:
             f"**{run.name} cannot be read:** {run.problem}. The other runs are not affected; remove or fix this folder."
         )
         return
-    it, val = run.iterations(), run.validations()
-    progress = run.progress()
+    progress = run.progress()  # the one source of the metrics, the bar and its text: the log's latest iteration
+    unit = f" [{progress.unit}]" if progress.unit else ""
     c = st.columns(4)
     c[0].metric("state", run.state)
-    c[1].metric(
-        "iteration",
-        "–"
-        if run.last_iteration is None
-        else f"{run.last_iteration}" + (f" of {progress.planned}" if progress.planned else ""),
+    c[1].metric("iteration", progress.count if progress.iteration else "–")
+    c[2].metric("last loss", "–" if progress.loss is None else f"{progress.loss:.4g}")
+    c[3].metric(
+        f"last validation M-RMSE{unit}",
+        "–" if progress.validation is None else f"{progress.validation:.4g}",
+        help=None
+        if progress.validation is None
+        else f"median over the validation set, iteration {progress.validation_iteration}",
     )
-    c[2].metric("last loss", "–" if it.empty else f"{it['loss'].iloc[-1]:.4g}")
-    c[3].metric("last validation M-RMSE [%]", "–" if val.empty else f"{val['median M-RMSE [%]'].iloc[-1]:.4g}")
     if run.running and not run.external:
-        st.caption(progress.describe())
-        if run.last_iteration is None:
+        st.progress(progress.fraction, text=progress.describe())
+        if not progress.iteration:
             st.info(
-                "Waiting for the first iteration. It is the slowest by far (34-43 s were measured on a 2-core "
-                "machine with the defaults): the process imports its libraries, builds the model and draws "
-                "the first episodes before anything is logged.",
+                "Waiting for the first iteration. It is the slowest by far: the process imports its libraries, "
+                "builds the model and draws the first episodes before anything is logged.",
                 icon=":material/hourglass_top:",
             )
     if run.state in ("failed", "interrupted"):
@@ -158,9 +158,11 @@ def show_run(run: training_jobs.Run) -> None:
         (st.success if run.checkpoint is not None else st.warning)(run.message[0].upper() + run.message[1:] + ".")
     elif run.checkpoint is not None:
         st.success(f"Its controller `{run.checkpoint}` is selectable in the sidebar.")
-    if not it.empty or not val.empty:
+    if any(e.get("event") in ("iter", "val") for e in run.events):
         st.plotly_chart(run.figure(), key="train_chart")
-        csv_download("Training curve (CSV)", it, download_name("training_curve", run.name), key="train_csv")
+        csv_download(
+            "Training curve (CSV)", run.iterations(), download_name("training_curve", run.name), key="train_csv"
+        )
     if any(e.get("event") == STAGE_END for e in run.events):
         st.markdown("finished stages (as the paper's Table 3)")
         try:
