@@ -16,6 +16,8 @@ __all__ = [
     "REFERENCE_COLOR",
     "DESIRED_COLOR",
     "OTHER_COLORS",
+    "PREDICTED_COLOR",
+    "translucent",
     "NMPC_ESTIMATORS",
     "NMPC_DISPLAY_SUFFIXES",
     "nmpc_display_name",
@@ -25,9 +27,12 @@ __all__ = [
     "color",
 ]
 
-REFERENCE_COLOR = "#000000"  #: the step reference r (dotted)
-DESIRED_COLOR = "#ff7f0e"  #: the reference model's output y_d = M r (dashed)
-OTHER_COLORS = ("#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f")  #: names of no registered kind
+# The signals' colours are apart from every controller's (tests/test_display_names.py holds them there): a
+# neutral grey for y_d, as the paper's Fig. 6 draws it, and a cyan no controller kind uses for a model's ŷ.
+REFERENCE_COLOR = "#000000"  #: the step reference r (dotted) and an observed output
+DESIRED_COLOR = "#7f7f7f"  #: the reference model's output y_d = M r (dashed)
+PREDICTED_COLOR = "#17becf"  #: an identified model's predicted output ŷ
+OTHER_COLORS = ("#8c564b", "#e377c2", "#bcbd22")  #: names of no registered kind
 
 #: Registry name suffix of an NMPC -> its ``state_estimate``.
 NMPC_ESTIMATORS = {"": "true", "-ekf": "ekf", "-of": "offset-free"}
@@ -89,3 +94,15 @@ def color(name: str) -> str:
         return OTHER_COLORS[sum(map(ord, str(name))) % len(OTHER_COLORS)]
     spec, params = found
     return spec.color(params)
+
+
+def translucent(color: str, alpha: float) -> str:
+    """``"#rrggbb"`` as a Plotly ``"rgba(r,g,b,alpha)"`` (a band drawn in a line's own colour).
+
+    Examples
+    --------
+    >>> translucent("#1f77b4", 0.2)
+    'rgba(31,119,180,0.2)'
+    """
+    r, g, b = (int(color[i : i + 2], 16) for i in (1, 3, 5))
+    return f"rgba({r},{g},{b},{alpha:g})"

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import display_names
 from .evaluation_folder import FILE_SUFFIXES
 from .safe_io import atomic_write_frame, atomic_write_text
 from .plants import PlantBatch
@@ -92,6 +93,13 @@ def jsonable(obj):
     if isinstance(obj, (np.bool_,)):
         return bool(obj)
     return obj
+
+
+def _result_dict(result, **frames) -> dict:
+    """A result as JSON: its title, settings and notes, then each of ``frames`` (name -> DataFrame) as rows."""
+    out = {"title": result.title, "settings": result.settings, "notes": list(result.notes)}
+    out.update({key: frame.to_dict(orient="records") for key, frame in frames.items()})
+    return jsonable(out)
 
 
 @dataclass(frozen=True)
@@ -264,25 +272,24 @@ class ComparisonResult:
             ts = t.time_s
             mean, std = np.nanmean(t.y_true, 0), np.nanstd(t.y_true, 0)
             first = row == 1
+            color = display_names.color(name)  # each panel in its controller's colour, as every other figure
             fig.add_scatter(
                 x=np.concatenate([ts, ts[::-1]]),
                 y=np.concatenate([mean + std, (mean - std)[::-1]]),
                 fill="toself",
-                fillcolor="rgba(31,119,180,0.2)",
+                fillcolor=display_names.translucent(color, 0.2),
                 line=dict(width=0),
-                name=f"{y} ± std",
-                legendgroup="band",
-                showlegend=first,
+                name=f"{name}: {y} ± std",
+                legendgroup=f"{name} band",
                 row=row,
                 col=1,
             )
             fig.add_scatter(
                 x=ts,
                 y=mean,
-                name=f"{y} mean",
-                legendgroup="mean",
-                showlegend=first,
-                line=dict(color="#1f77b4"),
+                name=f"{name}: {y} mean",
+                legendgroup=f"{name} mean",
+                line=dict(color=color),
                 row=row,
                 col=1,
             )
@@ -292,7 +299,7 @@ class ComparisonResult:
                 name="y_d mean",
                 legendgroup="yd",
                 showlegend=first,
-                line=dict(color="gray", dash="dash"),
+                line=dict(color=display_names.DESIRED_COLOR, dash="dash"),
                 row=row,
                 col=1,
             )
@@ -302,7 +309,7 @@ class ComparisonResult:
                 name="r mean",
                 legendgroup="r",
                 showlegend=first,
-                line=dict(color="black", dash="dot", shape="hv", width=1),
+                line=dict(color=display_names.REFERENCE_COLOR, dash="dot", shape="hv", width=1),
                 row=row,
                 col=1,
             )
@@ -322,16 +329,10 @@ class ComparisonResult:
 
     def to_dict(self) -> dict:
         """JSON-ready: settings, notes, summary rows, per-episode metrics, identification summary."""
-        out = {
-            "title": self.title,
-            "settings": self.settings,
-            "notes": list(self.notes),
-            "summary": self.summary_frame().to_dict(orient="records"),
-            "episodes": self.metrics_frame().to_dict(orient="records"),
-        }
+        out = _result_dict(self, summary=self.summary_frame(), episodes=self.metrics_frame())
         if self.identification is not None:
-            out["identification"] = self.identification.summary()
-        return jsonable(out)
+            out["identification"] = jsonable(self.identification.summary())
+        return out
 
     def save(self, folder, prefix: str | None = None, html: bool = True) -> dict:
         """Write ``<prefix>.json``, ``<prefix>_summary.csv``, ``<prefix>_episodes.csv``,
@@ -672,15 +673,7 @@ class LongRunResult:
         return fig
 
     def to_dict(self) -> dict:
-        return jsonable(
-            {
-                "title": self.title,
-                "settings": self.settings,
-                "notes": list(self.notes),
-                "summary": self.summary_frame().to_dict(orient="records"),
-                "episodes": self.to_frame().to_dict(orient="records"),
-            }
-        )
+        return _result_dict(self, summary=self.summary_frame(), episodes=self.to_frame())
 
     def save(self, folder, prefix: str = "long_run", html: bool = True) -> dict:
         """JSON, summary and episode CSVs and an HTML page (block and input figures) into ``folder``."""
@@ -829,16 +822,7 @@ class DisturbanceResult:
         return fig
 
     def to_dict(self) -> dict:
-        return jsonable(
-            {
-                "title": self.title,
-                "settings": self.settings,
-                "notes": list(self.notes),
-                "summary": self.summary_frame().to_dict(orient="records"),
-                "hold": self.hold_frame().to_dict(orient="records"),
-                "episodes": self.to_frame().to_dict(orient="records"),
-            }
-        )
+        return _result_dict(self, summary=self.summary_frame(), hold=self.hold_frame(), episodes=self.to_frame())
 
     def save(self, folder, prefix: str = "disturbances", html: bool = True) -> dict:
         """JSON, summary and episode CSVs and an HTML page (IAE boxes, a few responses) into ``folder``."""

@@ -210,23 +210,25 @@ class IdentificationResult:
         mean (lines) and ± one standard deviation (bands) over the plants."""
         import plotly.graph_objects as go
 
+        from .display_names import PREDICTED_COLOR, REFERENCE_COLOR, translucent
+
         fig = go.Figure()
         t = self.fresh_time_s
         for label, data, color in (
-            ("observed y", self.fresh_y, "0,0,0"),
-            ("predicted ŷ", self.fresh_y_hat, "214,39,40"),
+            ("observed y", self.fresh_y, REFERENCE_COLOR),
+            ("predicted ŷ", self.fresh_y_hat, PREDICTED_COLOR),  # no controller's colour: ŷ is a model's, not a loop's
         ):
             mean, std = data.mean(0), data.std(0)
             fig.add_scatter(
                 x=np.concatenate([t, t[::-1]]),
                 y=np.concatenate([mean + std, (mean - std)[::-1]]),
                 fill="toself",
-                fillcolor=f"rgba({color},0.15)",
+                fillcolor=translucent(color, 0.15),
                 line=dict(width=0),
                 name=f"{label} ± std",
                 hoverinfo="skip",
             )
-            fig.add_scatter(x=t, y=mean, name=f"{label} mean", line=dict(color=f"rgb({color})"))
+            fig.add_scatter(x=t, y=mean, name=f"{label} mean", line=dict(color=color))
         cls = self.true.plant
         paper = cls.published.get(PUBLISHED_FRESH_RMSE)
         fig.update_layout(

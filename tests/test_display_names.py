@@ -1,0 +1,81 @@
+"""Colours (ctxctrl.display_names): every controller's apart from the signals' (r, y_d, ŷ), and the figures use them."""
+
+import numpy as np
+import pytest
+
+import ctxctrl
+from ctxctrl import display_names, registry
+from ctxctrl.experiment_results import ComparisonResult
+from ctxctrl.identify import identify
+from ctxctrl.plants import Noise
+
+APART = 25.0  #: least CIE76 colour difference between a signal and a controller (about 2 is "just noticeable")
+
+
+def lab(color: str) -> np.ndarray:
+    """CIELAB (D65) of an sRGB ``"#rrggbb"``."""
+    c = np.array([int(color[i : i + 2], 16) for i in (1, 3, 5)]) / 255
+    c = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    xyz = np.array([[0.4124, 0.3576, 0.1805], [0.2126, 0.7152, 0.0722], [0.0193, 0.1192, 0.9505]]) @ c
+    f = xyz / np.array([0.95047, 1.0, 1.08883])
+    f = np.where(f > 0.008856, np.cbrt(f), 7.787 * f + 16 / 116)
+    return np.array([116 * f[1] - 16, 500 * (f[0] - f[1]), 200 * (f[1] - f[2])])
+
+
+def difference(a: str, b: str) -> float:
+    return float(np.linalg.norm(lab(a) - lab(b)))
+
+
+def controller_names() -> list[str]:
+    """Every registered kind's names: short and long horizons, every estimator suffix its form offers."""
+    names = set()
+    for spec in registry.kinds():
+        for horizon in (5, 10):
+            base = spec.example(horizon)
+            names.add(base)
+            names.update(base + suffix for suffix in display_names.NMPC_ESTIMATORS if suffix and suffix in spec.form)
+    return sorted(names)
+
+
+SIGNALS = {
+    "y_d": display_names.DESIRED_COLOR,
+    "ŷ": display_names.PREDICTED_COLOR,
+    "r": display_names.REFERENCE_COLOR,
+}
+
+
+@pytest.mark.parametrize("signal", SIGNALS)
+def test_no_controller_is_drawn_in_a_colour_close_to_a_signals(signal):
+    """Issue 27 item 10: the offset-free oracle NMPC's orange was close to y_d's orange (ΔE 18), the
+    identification plot's ŷ the oracle NMPC's red (ΔE 0)."""
+    names = controller_names()
+    assert "nmpc-oracle-10-of" in names and "nmpc-id-5-ekf" in names and "pi-simc" in names
+    colors = {n: display_names.color(n) for n in names} | {f"other {c}": c for c in display_names.OTHER_COLORS}
+    close = {n: round(difference(SIGNALS[signal], c), 1) for n, c in colors.items()}
+    assert min(close.values()) >= APART, sorted(close.items(), key=lambda kv: kv[1])[:3]
+
+
+def _two_controllers():
+    plants = ctxctrl.sample_plants(2, seed=0)
+    r = ctxctrl.step_reference([(0, 25.0), (10, 24.0)], length=30)
+    traj = ctxctrl.closed_loop(ctxctrl.PID.nominal_tuned(), plants, r)
+    return ComparisonResult("bands", {"contextual": traj, "PID": traj}, plants)
+
+
+def test_fig6_bands_draw_each_controller_in_its_own_colour():
+    """Issue 27 item 10: every panel's mean and band were the contextual controller's blue."""
+    fig = _two_controllers().band_figure()
+    for name in ("contextual", "PID"):
+        mean = next(t for t in fig.data if t.name == f"{name}: X2 mean")
+        band = next(t for t in fig.data if t.name == f"{name}: X2 ± std")
+        assert mean.line.color == display_names.color(name)
+        assert band.fillcolor == display_names.translucent(display_names.color(name), 0.2)
+    assert {t.line.color for t in fig.data if t.name == "y_d mean"} == {display_names.DESIRED_COLOR}
+
+
+def test_the_identification_plot_draws_the_prediction_in_no_controllers_colour():
+    res = identify(ctxctrl.sample_plants(2, seed=4), n_samples=60, max_steps=2, noise=Noise(), seed=0)
+    fig = res.figure()
+    mean = next(t for t in fig.data if t.name == "predicted ŷ mean")
+    assert mean.line.color == display_names.PREDICTED_COLOR
+    assert mean.line.color not in {display_names.color(n) for n in controller_names()}
