@@ -7,6 +7,7 @@ import numpy as np
 import pandas as pd
 import streamlit as st
 
+from ctxctrl.dashboard import CLOSED_LOOP_LIMITS
 from ctxctrl.plants import MAX_PERTURBATION
 from ctxctrl.reproduce import fig3_figure
 from ctxctrl.simulate import open_loop
@@ -26,6 +27,7 @@ from pages import (
 
 MAX_LEVEL = 100 * MAX_PERTURBATION  # [± %]
 MAX_SAMPLES = 2000  #: longest open-loop response [samples]
+PLANTS_RANGE = CLOSED_LOOP_LIMITS["n"]  #: the Closed loop page's: it runs these plants ("previously sampled")
 ss = st.session_state
 cls = plant()
 ts = cls.ts
@@ -84,7 +86,7 @@ with st.form("plants_form"):
         help="Half-width of the uniform perturbation of every constant without its own "
         f"level; the class's default is ± {100 * cls.perturbation:g} %.",
     )
-    c2.number_input("number of plants (1-100)", step=1, key="plants_n")
+    c2.number_input(f"number of plants ({PLANTS_RANGE[0]}-{PLANTS_RANGE[1]})", step=1, key="plants_n")
     c3.number_input("seed (empty: the sidebar's)", step=1, value=None, key="plants_seed")
     cols = st.columns(len(cls.inputs) + 1)
     for col, sig in zip(cols, cls.inputs):
@@ -125,7 +127,7 @@ inputs = {
 if submitted:
     duration = ss.plants_duration
     bad = out_of_range(
-        [("the number of plants", ss.plants_n, 1, 100)]
+        [("the number of plants", ss.plants_n, *PLANTS_RANGE)]
         + [(s.column, v, s.low, s.high) for s, v in zip(cls.inputs, held)]
         + [("the duration [s]", duration, 2 * ts, MAX_SAMPLES * ts), ("the seed", used_seed, 0, 2**31 - 1)]
         + [(f"the level of {k} [± %]", v, 0, MAX_LEVEL) for k, v in overrides.items()]
