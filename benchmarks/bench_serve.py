@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import io
 import json
 import socket
 import tempfile
@@ -17,30 +16,15 @@ from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
-import torch
 
 from ctxctrl.checkpoint import load_model
-from ctxctrl.compiled import example_inputs
-from ctxctrl.export import INPUT_NAMES, OUTPUT_NAMES, export_onnx, initial_onnx_state, onnx_session
-from ctxctrl.model import DeployableStep
+from ctxctrl.export import export_onnx, initial_onnx_state, onnx_graph, onnx_session
 
 
 def todays_graph(path: Path) -> Path:
     """The graph as `ctxctrl export` wrote it before issue 25 (ScatterElements ring-buffer writes)."""
     model, _ = load_model(None)
-    model = model.float().eval()
-    example = example_inputs(model, torch.tensor([model.config.u_nominal]), standalone=True)
-    graph = io.BytesIO()
-    with torch.no_grad():
-        torch.onnx.export(
-            DeployableStep(model, standalone=True),
-            example,
-            graph,
-            input_names=INPUT_NAMES,
-            output_names=OUTPUT_NAMES,
-            dynamo=False,
-        )
-    path.write_bytes(graph.getvalue())
+    path.write_bytes(onnx_graph(model, lean=False))
     return path
 
 

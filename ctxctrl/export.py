@@ -35,6 +35,7 @@ from .model import DeployableStep
 __all__ = [
     "export_onnx",
     "export_package",
+    "onnx_graph",
     "initial_onnx_state",
     "buffer_shape",
     "configure_parser",
@@ -150,7 +151,8 @@ ONNX_OPSET = 17  #: the exported graph's opset
 def _lean_index_copy(g, data, dim, index, source):
     """ONNX for ``data.index_copy(dim, index, source)`` with one index (the KV ring buffers' write): a
     ``Where`` over a constant position grid instead of the default ``ScatterElements`` with an expanded
-    index tensor, which ONNX Runtime runs element by element over the whole buffer (40 % of a step)."""
+    index tensor, which ONNX Runtime runs element by element over the whole buffer (``benchmarks/bench_serve.py``
+    times both graphs)."""
     from torch.onnx import symbolic_helper
 
     dim = symbolic_helper._get_const(dim, "i", "dim")
@@ -176,16 +178,19 @@ def onnx_session(path, threads: int = 1):
     return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
 
-def export_onnx(checkpoint, out) -> Path:
-    """Write ``out`` (.onnx) and ``out`` with ``.json`` (shapes, names, units, source checkpoint, the graph's
-    SHA-256) as one group; an existing file at either name that is not a ctxctrl export is refused."""
-    out = _checked_path(out, ".onnx")
-    model, meta = load_model(checkpoint)
-    info = _export_info(checkpoint, model, meta, "ctxctrl-onnx-step")
+def onnx_graph(model, lean: bool = True) -> bytes:
+    """The model's standalone step (:class:`~ctxctrl.model.DeployableStep`, float32) traced to ONNX bytes.
+
+    ``lean``: the KV ring-buffer writes as ``Where`` (:func:`_lean_index_copy`) at :data:`ONNX_OPSET`, the
+    graph ``ctxctrl export`` writes; False: as torch writes them (``ScatterElements``, torch's default
+    opset), the graph before issue 25 that ``benchmarks/bench_serve.py`` times against it. Casts ``model``
+    to float32 in place.
+    """
     model = model.float().eval()
     example = example_inputs(model, torch.tensor([model.config.u_nominal]), standalone=True)  # the traced sample
     graph = io.BytesIO()
-    torch.onnx.register_custom_op_symbolic("aten::index_copy", _lean_index_copy, ONNX_OPSET)
+    if lean:
+        torch.onnx.register_custom_op_symbolic("aten::index_copy", _lean_index_copy, ONNX_OPSET)
     try:
         with torch.no_grad():
             torch.onnx.export(
@@ -195,11 +200,21 @@ def export_onnx(checkpoint, out) -> Path:
                 input_names=INPUT_NAMES,
                 output_names=OUTPUT_NAMES,
                 dynamo=False,
-                opset_version=ONNX_OPSET,
+                opset_version=ONNX_OPSET if lean else None,
             )
     finally:
-        torch.onnx.unregister_custom_op_symbolic("aten::index_copy", ONNX_OPSET)
-    _write_pair(out, graph.getvalue(), info)
+        if lean:
+            torch.onnx.unregister_custom_op_symbolic("aten::index_copy", ONNX_OPSET)
+    return graph.getvalue()
+
+
+def export_onnx(checkpoint, out) -> Path:
+    """Write ``out`` (.onnx) and ``out`` with ``.json`` (shapes, names, units, source checkpoint, the graph's
+    SHA-256) as one group; an existing file at either name that is not a ctxctrl export is refused."""
+    out = _checked_path(out, ".onnx")
+    model, meta = load_model(checkpoint)
+    info = _export_info(checkpoint, model, meta, "ctxctrl-onnx-step")
+    _write_pair(out, onnx_graph(model), info)
     return out
 
 

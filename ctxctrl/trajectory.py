@@ -245,26 +245,15 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
     ref = next((t for t in trajectories if t.r is not None), None)
     for j, ep in enumerate(episodes):
         first = j == 0
+        targets = []  # the reference and M's output, drawn once, from the first closed-loop trajectory
         if ref is not None:
+            targets = [
+                (ref.r, "r", "r", dict(color=display_names.REFERENCE_COLOR, dash="dot", shape="hv", width=1)),
+                (ref.y_d, "y_d (reference model)", "yd", dict(color=display_names.DESIRED_COLOR, dash="dash")),
+            ]
+        for data, label, group, line in targets:
             fig.add_scatter(
-                x=ref.time_s,
-                y=ref.r[ep],
-                name="r",
-                legendgroup="r",
-                showlegend=first,
-                line=dict(color=display_names.REFERENCE_COLOR, dash="dot", shape="hv", width=1),
-                row=1,
-                col=1,
-            )
-            fig.add_scatter(
-                x=ref.time_s,
-                y=ref.y_d[ep],
-                name="y_d (reference model)",
-                legendgroup="yd",
-                showlegend=first,
-                line=dict(color=display_names.DESIRED_COLOR, dash="dash"),
-                row=1,
-                col=1,
+                x=ref.time_s, y=data[ep], name=label, legendgroup=group, showlegend=first, line=line, row=1, col=1
             )
         for t in trajectories:
             color = display_names.color(t.name)

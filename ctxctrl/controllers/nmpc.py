@@ -74,6 +74,27 @@ def _scales(plant):
     return np.array([s.scale for s in plant.inputs]), np.array([s.scale for s in plant.states])
 
 
+def ipopt_options(max_iter: int, tol: float, warm_start: bool) -> dict:
+    """CasADi ``nlpsol`` options of the project's IPOPT solves: quiet, exact Hessian, adaptive barrier.
+
+    ``warm_start``: start from the previous (shifted) primal and dual solution, with a small barrier
+    parameter and bound pushes so the warm start is not pushed away from the bounds it sits on.
+    """
+    ipopt = {
+        "print_level": 0,
+        "sb": "yes",
+        "max_iter": int(max_iter),
+        "tol": tol,
+        "hessian_approximation": "exact",
+        "mu_strategy": "adaptive",
+    }
+    if warm_start:
+        ipopt.update(
+            warm_start_init_point="yes", warm_start_bound_push=1e-6, warm_start_mult_bound_push=1e-6, mu_init=1e-3
+        )
+    return {"expand": True, "print_time": False, "ipopt": ipopt}
+
+
 @functools.lru_cache(maxsize=16)
 def build_solver(
     plant, horizon: int, move_penalty: float = DEFAULT_MOVE_PENALTY, max_iter: int = 100, tol: float = 1e-6
@@ -108,23 +129,7 @@ def build_solver(
         cost += move_penalty * ca.sumsqr((u - u_last) / us)
         x, u_last = x_next, u
     nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)}
-    opts = {
-        "expand": True,
-        "print_time": False,
-        "ipopt": {
-            "print_level": 0,
-            "sb": "yes",
-            "max_iter": int(max_iter),
-            "tol": tol,
-            "hessian_approximation": "exact",
-            "mu_strategy": "adaptive",
-            "warm_start_init_point": "yes",
-            "warm_start_bound_push": 1e-6,
-            "warm_start_mult_bound_push": 1e-6,
-            "mu_init": 1e-3,
-        },
-    }
-    solver = ca.nlpsol(f"nmpc_{plant.name}_N{horizon}", "ipopt", nlp, opts)
+    solver = ca.nlpsol(f"nmpc_{plant.name}_N{horizon}", "ipopt", nlp, ipopt_options(max_iter, tol, warm_start=True))
     return solver, (nu + nx) * horizon
 
 

@@ -31,7 +31,7 @@ from .. import plants as _plants
 from ..plants import PlantBatch
 from ..registry import EVERY_SECTION, ControllerKind, filter_variances, register
 from ..validation import MAX_SIZE, check_int
-from .nmpc import DEFAULT_MOVE_PENALTY, NMPC, _scales
+from .nmpc import DEFAULT_MOVE_PENALTY, NMPC, _scales, ipopt_options
 
 __all__ = ["RobustNMPC", "scenarios", "build_tree_solver", "sensitivities"]
 
@@ -121,23 +121,11 @@ def build_tree_solver(
             cost += ((y_d[j] - x_next[out]) / e_scale) ** 2 / (horizon * n_scenarios)
             cost += move_penalty * ca.sumsqr((u - u_last) / us) / n_scenarios
             x, u_last = x_next, u
-    opts = {
-        "expand": True,
-        "print_time": False,
-        "ipopt": {
-            "print_level": 0,
-            "sb": "yes",
-            "max_iter": int(max_iter),
-            "tol": tol,
-            "hessian_approximation": "exact",
-            "mu_strategy": "adaptive",
-        },
-    }
     solver = ca.nlpsol(
         f"robust_nmpc_{plant.name}_N{horizon}_S{n_scenarios}",
         "ipopt",
         {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)},
-        opts,
+        ipopt_options(max_iter, tol, warm_start=False),
     )
     return solver, n_w
 
