@@ -13,11 +13,14 @@ import streamlit as st
 from ctxctrl import plants, training_jobs
 from pages import (
     checkpoint_caption,
+    checkpoint_label_of,
     checkpoint_meta,
     keep_widget_state,
     out_of_range,
+    pending_scenario,
     plant,
     remember,
+    share_checkpoints,
     share_runs_listing,
     switch_plant,
     valid_choice,
@@ -40,6 +43,11 @@ PAGES = [
 navigation = st.navigation(PAGES)
 keep_widget_state()  # before any widget: the pages' inputs survive a visit to the other pages
 
+scenario = pending_scenario(navigation.url_path)  # a shared link or a loaded file: its class, seed, checkpoint
+given = scenario.values if scenario else {}
+for field, widget in (("plant", "sidebar_plant"), ("seed", "sidebar_seed")):
+    if field in given:
+        st.session_state[widget] = given[field]
 with st.sidebar:
     st.header("Shared settings")
     remember(sidebar_plant=plants.DEFAULT)
@@ -66,8 +74,17 @@ with st.sidebar:
             if meta["plant"] == cls.name:
                 offered.append(c)
     st.session_state["checkpoint_path"] = None
+    share_checkpoints({c.label: str(c.path) for c in offered})
     if offered:
         labels = [c.label for c in offered]
+        if "checkpoint" in given:
+            wanted = checkpoint_label_of(given["checkpoint"], {c.label: c.path for c in offered})
+            if wanted is None:
+                st.error(
+                    f"The scenario's checkpoint {given['checkpoint']} is not one of the {cls.name}'s; kept this one."
+                )
+            else:
+                st.session_state["sidebar_checkpoint"] = wanted
         remember(sidebar_checkpoint=labels[0])
         valid_choice("sidebar_checkpoint", labels)
         choice = st.selectbox(

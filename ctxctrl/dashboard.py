@@ -41,6 +41,8 @@ __all__ = [
     "checkpoint_class",
     "RESULTS_ROOT",
     "CLOSED_LOOP_LIMITS",
+    "EPISODE_DASHES",
+    "episode_styles",
     "PLANT_KINDS",
     "SCENARIO_FIELDS",
     "ScenarioReading",
@@ -381,6 +383,36 @@ def _rows(field, value, width: int) -> list:
     return [list(r) for r in value]
 
 
+def _blank(value) -> bool:
+    """An empty cell of a table (the library's tables read it as the column's default)."""
+    return (
+        value is None or (isinstance(value, float) and math.isnan(value)) or str(value).strip() in ("", "nan", "None")
+    )
+
+
+EPISODE_DASHES = ("solid", "dash", "dot", "dashdot", "longdash", "longdashdot", "5px 2px", "1px 4px")
+
+
+def episode_styles(fig, trajectories, episodes) -> None:
+    """Tell the episodes of :func:`ctxctrl.trajectory.comparison_figure` apart, in place: each episode's lines
+    get their own dash style (:data:`EPISODE_DASHES`; a controller keeps its colour) and the legend one grey
+    entry per episode naming it. Nothing changes for one episode."""
+    episodes = list(episodes)
+    if len(episodes) < 2 or not trajectories:
+        return
+    per_episode = 1 + trajectories[0].plant.n_inputs  # comparison_figure: the output, then each input
+    names = {t.name for t in trajectories}
+    seen: dict = {}
+    for trace in fig.data:
+        if trace.legendgroup in names:
+            j = seen.get(trace.legendgroup, 0) // per_episode
+            seen[trace.legendgroup] = seen.get(trace.legendgroup, 0) + 1
+            trace.update(line_dash=EPISODE_DASHES[j % len(EPISODE_DASHES)])
+    for j, ep in enumerate(episodes):
+        dash = EPISODE_DASHES[j % len(EPISODE_DASHES)]
+        fig.add_scatter(x=[None], y=[None], mode="lines", name=f"episode {ep}", line=dict(color="#7f7f7f", dash=dash))
+
+
 def _names(field, value) -> list[str]:
     if isinstance(value, str):
         value = [v for v in value.split(",") if v.strip()]
@@ -421,8 +453,10 @@ def _check_field(name: str, value, cls, length_s: float | None):
     if name == "disturbances":
         rows = _rows(field, value, len(TABLE_COLUMNS))
         rows = [
-            [_number(field, t), str(c), _number(field, d), str(k), _number(field, ramp)] for t, c, d, k, ramp in rows
+            [_number(field, t), str(c), _number(field, d), "relative" if _blank(k) else str(k), 0.0 if _blank(r) else r]
+            for t, c, d, k, r in rows
         ]
+        rows = [[*r[:4], _number(field, r[4], 0.0)] for r in rows]
         try:
             schedule_from_table([dict(zip(TABLE_COLUMNS, r)) for r in rows], n_samples, plant=cls)
         except ValueError as exc:

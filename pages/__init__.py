@@ -236,13 +236,94 @@ def editor_data(key: str, default):
     base_key, value_key = f"_{key}_base", f"_{key}_value"
     st.session_state.setdefault(_EDITORS, set()).add(key)
     if key not in st.session_state or base_key not in st.session_state:
-        st.session_state[base_key] = st.session_state.get(value_key, default)
+        # a plain 0, 1, … index: rows a user added carry another, which an editor cannot hide (it warns)
+        st.session_state[base_key] = st.session_state.get(value_key, default).reset_index(drop=True)
     return st.session_state[base_key]
 
 
 def editor_result(key: str, frame) -> None:
     """Record what ``st.data_editor(key=key)`` returned, for :func:`editor_data`."""
     st.session_state[f"_{key}_value"] = frame
+
+
+def set_editor(key: str, frame) -> None:
+    """Make ``frame`` the table of ``st.data_editor(key=key)`` from the next time it is drawn (a loaded
+    scenario); call it before the editor is drawn."""
+    ss = st.session_state
+    ss[f"_{key}_value"] = frame
+    for k in (key, f"_{key}_base"):
+        ss.pop(k, None)
+
+
+_CHECKPOINTS = "_class_checkpoints"  # {label: path} of the sidebar's class, every one offered (also unloadable)
+_URL_SEEN = "_url_seen"  # the query parameters last applied or written: each link is applied once
+_SCENARIO = "_pending_scenario"  # (page's url path, ScenarioReading) to apply before the page's widgets
+_PAGE = "_url_page"  # the url path of the page this script run draws
+
+
+def share_checkpoints(offered: dict) -> None:
+    """The frame: the class's checkpoints as the sidebar offers them (``{label: path}``), for the pages."""
+    st.session_state[_CHECKPOINTS] = dict(offered)
+
+
+def class_checkpoints() -> dict:
+    """``{label: path}``: the sidebar class's checkpoints (shipped, then runs), as the sidebar lists them."""
+    return dict(st.session_state.get(_CHECKPOINTS, {}))
+
+
+def portable_path(path) -> str:
+    """A checkpoint path as a link or a scenario file records it: relative to the working folder when inside it
+    (``checkpoints/evaporator/controller.pt``), else as it is."""
+    path = str(path)
+    try:
+        rel = os.path.relpath(path)
+    except ValueError:
+        return path
+    return rel if not rel.startswith("..") and not os.path.isabs(rel) else path
+
+
+def checkpoint_label_of(path, offered: dict) -> str | None:
+    """The label of ``offered`` (``{label: path}``) whose file is ``path`` (relative or not), None if none is."""
+    want = os.path.realpath(str(path))
+    return next((label for label, p in offered.items() if os.path.realpath(str(p)) == want), None)
+
+
+def pending_scenario(page: str):
+    """The frame, before any widget: the scenario a new query string gives (a reload, a shared link), or that a
+    page's file upload left for this run; None when there is none. ``page``: the url path of the page it is
+    for (a scenario for another page is dropped)."""
+    from ctxctrl.dashboard import scenario_from_params
+
+    ss = st.session_state
+    ss[_PAGE] = page
+    query = st.query_params.to_dict()
+    if query and query != ss.get(_URL_SEEN):
+        ss[_URL_SEEN] = query
+        ss[_SCENARIO] = (page, scenario_from_params(query, plant().name))
+    held = ss.get(_SCENARIO)
+    if held is not None and held[0] != page:
+        ss.pop(_SCENARIO)
+        return None
+    return held[1] if held else None
+
+
+def hold_scenario(reading) -> None:
+    """Keep a scenario read from a file (in a widget's callback) for the frame and this page's next run."""
+    st.session_state[_SCENARIO] = (st.session_state.get(_PAGE), reading)
+
+
+def take_scenario():
+    """The page, before its widgets: the pending scenario (:func:`pending_scenario`), once."""
+    held = st.session_state.pop(_SCENARIO, None)
+    return held[1] if held else None
+
+
+def write_url(params: dict) -> None:
+    """Put a page's scenario into the URL's query parameters (a reload or a shared link restores it)."""
+    params = {k: str(v) for k, v in params.items()}
+    if st.query_params.to_dict() != params:
+        st.query_params.from_dict(params)
+    st.session_state[_URL_SEEN] = params
 
 
 def out_of_range(checks) -> list[str]:
@@ -274,11 +355,17 @@ def results_state(entry: dict | None, inputs: dict) -> None:
     if changed:
         st.warning(
             "These results are stale: "
-            + ", ".join(f"{k} was {_show(made.get(k))}" for k in changed)
+            + ", ".join(_was(k, made.get(k)) for k in changed)
             + " when they were made. Run again to update them.",
             icon=":material/history:",
         )
     st.caption("made with " + " · ".join(f"{k} {_show(v)}" for k, v in made.items()))
+
+
+def _was(key: str, value) -> str:
+    """``"length [s] was 80"``; ``"there were no disturbances"`` for an empty list."""
+    shown = _show(value)
+    return f"there were no {key}" if shown == "none" else f"{key} was {shown}"
 
 
 def _show(value) -> str:
@@ -289,9 +376,9 @@ def _show(value) -> str:
     return "–" if value is None else str(value)
 
 
-def checkpoint_input() -> str | None:
-    """The sidebar's checkpoint as results record it: the file with its modification time."""
-    path = checkpoint_path()
+def checkpoint_input(path=None) -> str | None:
+    """A checkpoint (default the sidebar's) as results record it: the file with its modification time."""
+    path = checkpoint_path() if path is None else str(path)
     if not path:
         return None
     try:
@@ -379,6 +466,15 @@ __all__ = [
     "valid_choice",
     "editor_data",
     "editor_result",
+    "set_editor",
+    "share_checkpoints",
+    "class_checkpoints",
+    "portable_path",
+    "checkpoint_label_of",
+    "pending_scenario",
+    "hold_scenario",
+    "take_scenario",
+    "write_url",
     "out_of_range",
     "results_state",
     "checkpoint_input",

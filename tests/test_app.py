@@ -177,7 +177,7 @@ def test_closed_loop_compares_pid_and_both_nmpcs_side_by_side(app):
     summary = next(d.value for d in app.dataframe if "controller" in d.value.columns)
     assert {"M-RMSE mean [%]", "ε mean [%]", "time per step [ms]", "infeasible solves"} <= set(summary.columns)
     assert len(app.get("plotly_chart")) == 2  # preview and comparison
-    assert len(app.get("download_button")) == 2
+    assert len(app.get("download_button")) == 3  # the scenario (JSON) and the two CSVs
 
 
 def test_closed_loop_bad_reference_says_what_to_change(app):
@@ -759,6 +759,120 @@ def test_training_progress_metric_bar_and_text_show_one_iteration(app, tmp_path)
 
 
 # ---------------------------------------------------------------------------------------------- issue 27 (part A)
+def two_runs_app(tmp_path, monkeypatch, query=None):
+    """The app with two small finished runs of different gains (and one that does not load) and no shipped
+    controller; ``query``: the URL's query parameters it opens with."""
+    from test_evaluate import tiny_checkpoint
+
+    for name, gain in (("low", 1.0), ("high", 3.0)):
+        tiny_checkpoint(tmp_path / "runs" / name / "controller.pt", kp_scale=gain)
+        (tmp_path / "runs" / name / "log.jsonl").write_text(json.dumps({"event": "done", "iter": 1}) + "\n")
+    (tmp_path / "runs" / "broken").mkdir(exist_ok=True)
+    (tmp_path / "runs" / "broken" / "controller.pt").write_bytes(b"not a checkpoint")
+    (tmp_path / "runs" / "broken" / "log.jsonl").write_text(json.dumps({"event": "done", "iter": 1}) + "\n")
+    monkeypatch.setenv("CTXCTRL_RUNS", str(tmp_path / "runs"))
+    monkeypatch.setenv("CTXCTRL_CHECKPOINTS", str(tmp_path / "no-shipped"))
+    monkeypatch.chdir(ROOT)
+    at = AppTest.from_file(str(ROOT / "app.py"), default_timeout=120)
+    if query is not None:  # a link to the Closed loop page with these parameters
+        at.query_params.update(query)
+        at.switch_page("pages/views/closed_loop.py")
+    return at.run()
+
+
+def test_two_checkpoints_compare_side_by_side_on_the_closed_loop_and_a_broken_one_is_a_note(tmp_path, monkeypatch):
+    at = two_runs_app(tmp_path, monkeypatch)
+    at.selectbox(key="sidebar_checkpoint").set_value("run: low (done)").run()
+    at.switch_page("pages/views/closed_loop.py").run()
+    ok(at)
+    assert at.multiselect(key="cl_checkpoints").options == ["run: broken (done)", "run: high (done)"]
+    at.number_input(key="cl_length").set_value(70)
+    at.multiselect(key="cl_checkpoints").set_value(["run: high (done)", "run: broken (done)"])
+    button(at, "Run comparison").click().run()
+    assert not at.exception
+    result = at.session_state["cl_results"]["result"]
+    assert list(result.trajectories) == ["contextual", "PID", "contextual (runs/high)"]
+    summary = next(d.value for d in at.dataframe if "controller" in d.value.columns).set_index("controller")
+    assert summary.loc["contextual", "M-RMSE mean [%]"] != summary.loc["contextual (runs/high)", "M-RMSE mean [%]"]
+    assert any("contextual (runs/broken) skipped" in w.value and "not a valid" in w.value for w in at.warning)
+    legend = {t["name"]: t["line"]["color"] for t in chart(at, 1)["data"] if t.get("showlegend", True)}
+    assert legend["contextual"] != legend["contextual (runs/high)"]
+    inputs = at.session_state["cl_results"]["inputs"]
+    assert inputs["controllers"] == ["contextual", "PID", "contextual (runs/high)", "contextual (runs/broken)"]
+
+
+def test_the_closed_loop_scenario_lives_in_the_url_and_a_bad_field_is_named(tmp_path, monkeypatch):
+    query = {
+        "length": "40",
+        "steps": "0:25,10:22",
+        "disturbances": "20:F1:0.1:relative:0",
+        "plants": "sampled",
+        "n": "500",  # out of range: refused, named; the rest applies
+        "noise": "1",
+        "controllers": "pid,contextual",
+        "checkpoints": str(tmp_path / "runs" / "high" / "controller.pt"),
+        "checkpoint": str(tmp_path / "runs" / "low" / "controller.pt"),
+        "seed": "7",
+    }
+    at = two_runs_app(tmp_path, monkeypatch, query)
+    assert not at.exception
+    assert any("n (the number of plants): must be a whole number in [1, 32]; got '500'" in e.value for e in at.error)
+    assert at.number_input(key="cl_length").value == 40 and at.toggle(key="cl_noise").value is True
+    assert at.radio(key="cl_plant_kind").value.startswith("sampled") and at.number_input(key="cl_n").value == 4
+    assert at.multiselect(key="cl_controllers").value == ["pid", "contextual"]
+    assert at.multiselect(key="cl_checkpoints").value == ["run: high (done)"]
+    assert at.selectbox(key="sidebar_checkpoint").value == "run: low (done)"
+    assert at.number_input(key="sidebar_seed").value == 7
+    steps = next(d.value for d in at.dataframe if "time [s]" in d.value.columns and "level [%]" in d.value.columns)
+    assert steps.values.tolist() == [[0.0, 25.0], [10.0, 22.0]]
+    assert at.query_params["length"] == "40" and at.query_params["n"] == "4"  # the page writes what it holds
+    at.number_input(key="cl_length").set_value(50).run()
+    assert at.query_params["length"] == "50" and not at.error
+    for page in PAGES:  # the inputs survive the other pages and the URL comes back
+        at.switch_page(page).run()
+    at.switch_page("pages/views/closed_loop.py").run()
+    assert at.number_input(key="cl_length").value == 50 and at.query_params["steps"] == "0:25,10:22"
+    shared = dict(at.query_params)
+    again = two_runs_app(tmp_path, monkeypatch, shared)  # a shared link: a fresh session, the same inputs
+    ok(again)
+    assert again.number_input(key="cl_length").value == 50 and dict(again.query_params) == shared
+
+
+def test_closed_loop_item_10_details(app, monkeypatch):
+    from streamlit.elements.widgets import data_editor
+
+    warned = []
+    monkeypatch.setattr(data_editor._LOGGER, "warning", lambda msg, *a: warned.append(msg))
+    app.switch_page("pages/views/closed_loop.py").run()
+    assert "ms" not in app.number_input(key="cl_horizon").help  # no speed figures in the UI
+    app.radio(key="cl_plant_kind").set_value(app.radio(key="cl_plant_kind").options[1]).run()
+    app.number_input(key="cl_n").set_value(2)
+    app.number_input(key="cl_length").set_value(70)
+    app.multiselect(key="cl_controllers").set_value(["pid", "contextual"])
+    button(app, "Run comparison").click().run()
+    ok(app)
+    data = chart(app, 1)["data"]
+    dashes = {(t["name"], t["line"].get("dash")) for t in data if t.get("legendgroup") == "PID"}
+    assert {d for _, d in dashes} == {"solid", "dash"}  # each episode its own line style
+    assert {"episode 0", "episode 1"} <= {t["name"] for t in data}
+    assert chart_title(app, 1) == "episodes 0, 1 of 2"
+    app.multiselect(key="cl_episodes").set_value([]).run()
+    assert chart_title(app, 1) == "episode 0 of 2" and any("No episode chosen" in i.value for i in app.info)
+    app.session_state["_cl_steps_value"] = app.session_state["_cl_steps_value"].set_axis([0, 2, 5])  # rows added
+    app.switch_page("pages/views/training.py").run()
+    app.switch_page("pages/views/closed_loop.py").run()
+    assert not [w for w in warned if "hide_index" in w]
+    app.session_state["_cl_disturbances_value"] = app.session_state["_cl_disturbances_value"].iloc[:0]
+    from ctxctrl.disturbances import TABLE_COLUMNS
+    import pandas as pd
+
+    set_rows = pd.DataFrame([[20.0, "F1", 0.1, "relative", 0.0]], columns=list(TABLE_COLUMNS))
+    app.session_state["_cl_disturbances_value"] = set_rows
+    app.switch_page("pages/views/training.py").run()
+    app.switch_page("pages/views/closed_loop.py").run()
+    assert any("stale" in w.value and "there were no disturbances" in w.value for w in app.warning)
+
+
 def test_the_plants_page_takes_its_plant_limit_from_the_library(app):
     """Issue 27 item 10: the number of plants was limited to 1-100 on Plants, 1-32 on Closed loop (which runs
     the Plants page's plants as "previously sampled") and 1-200 on Benchmark. Plants now states and checks

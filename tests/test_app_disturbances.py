@@ -50,7 +50,7 @@ def test_a_disturbance_reaches_the_plant_and_the_csv(page):
     assert f1[29] == pytest.approx(10.0) and f1[30] == pytest.approx(12.0)
     assert "1 disturbance" in at.session_state["cl_results"]["label"]
     assert at.session_state["cl_results"]["disturbance_times"] == [30.0]  # marked on the chart
-    assert len(at.get("download_button")) == 2  # trajectories and metrics
+    assert len(at.get("download_button")) == 3  # the scenario (JSON), trajectories and metrics
     frame = traj.to_frame()
     assert "F1 [kg/min]" in frame.columns and frame["F1 [kg/min]"].iloc[-1] == pytest.approx(12.0)
     pd.read_csv(StringIO(traj.to_csv()))  # the CSV the button offers carries the column

@@ -5,8 +5,20 @@ import pandas as pd
 import streamlit as st
 
 from ctxctrl import evaluate
-from ctxctrl.dashboard import accepts, default_steps, metrics_help, saturation_frame, saturation_message
-from ctxctrl.disturbances import schedule_from_table
+from ctxctrl.dashboard import (
+    CLOSED_LOOP_LIMITS,
+    PLANT_KINDS,
+    accepts,
+    default_steps,
+    episode_styles,
+    metrics_help,
+    saturation_frame,
+    saturation_message,
+    scenario_from_json,
+    scenario_to_json,
+    scenario_to_params,
+)
+from ctxctrl.disturbances import TABLE_COLUMNS, schedule_from_table
 from ctxctrl import registry
 from ctxctrl.display_names import display_name, kind_labels
 from ctxctrl.plants import MAX_PERTURBATION, Noise
@@ -14,23 +26,30 @@ from ctxctrl.references import preview_figure, step_reference_from_rows
 from ctxctrl.trajectory import comparison_figure
 from pages import (
     checkpoint_input,
+    checkpoint_label_of,
     checkpoint_path,
+    class_checkpoints,
     csv_download,
     dash_for_missing,
     download_name,
     editor_data,
     editor_result,
     error,
+    hold_scenario,
     notify_when_done,
     out_of_range,
     plant,
+    portable_path,
     previous_plants,
     remember,
     results_state,
     seed,
+    set_editor,
     show_figure,
     solver_turn,
+    take_scenario,
     valid_choice,
+    write_url,
 )
 
 cls = plant()
@@ -47,13 +66,64 @@ NO_DISTURBANCES = pd.DataFrame(
         "ramp [s]": pd.Series([], dtype=float),
     }
 )
-MAX_SAMPLES = 3600  #: longest episode [samples]
+MAX_SAMPLES = CLOSED_LOOP_LIMITS["samples"][1]  #: longest episode [samples]
+MAX_PLANTS, MAX_HORIZON = CLOSED_LOOP_LIMITS["n"][1], CLOSED_LOOP_LIMITS["horizon"][1]
 KINDS = ["nominal plant", "sampled at a chosen perturbation", "previously sampled (Plants page)"]
 CONTROLLER_KINDS = [k.kind for k in registry.kinds() if k.example is not None]  # the registry's labels show them
 PER_STATE_NOISE = isinstance(cls.noise.process_var, tuple)  # one process variance per state (else one for all)
 PVAR_KEYS = [f"cl_pvar_{s.name}" for s in cls.states] if PER_STATE_NOISE else ["cl_pvar"]
 PVAR_DEFAULTS = list(cls.noise.process_var) if PER_STATE_NOISE else [cls.noise.process_var]
 ss = st.session_state
+CHECKPOINTS = class_checkpoints()  # {label: path}: the class's checkpoints, as the sidebar offers them
+
+
+def apply_scenario(reading) -> list[str]:
+    """Put a scenario's valid fields into the page's inputs (before its widgets); returns what was refused."""
+    v, errors = reading.values, list(reading.errors)
+    whole = type(TS_STEP)
+    for field, key, kind_ in (
+        ("length", "cl_length", whole),
+        ("level", "cl_level", float),
+        ("n", "cl_n", int),
+        ("pick", "cl_pick", str),
+        ("noise", "cl_noise", bool),
+        ("mvar", "cl_mvar", float),
+        ("controllers", "cl_controllers", list),
+        ("horizon", "cl_horizon", int),
+        ("ekf", "cl_ekf", bool),
+    ):
+        if field in v:
+            ss[key] = kind_(v[field])
+    if "plants" in v:
+        ss["cl_plant_kind"] = KINDS[PLANT_KINDS.index(v["plants"])]
+    for key, value in zip(PVAR_KEYS, v.get("pvar", ())):
+        ss[key] = float(value)
+    if "steps" in v:
+        set_editor("cl_steps", pd.DataFrame(v["steps"], columns=DEFAULT_STEPS.columns))
+    if "disturbances" in v:
+        set_editor("cl_disturbances", pd.DataFrame(v["disturbances"], columns=list(TABLE_COLUMNS)))
+    if "checkpoints" in v:
+        labels = {p: checkpoint_label_of(p, CHECKPOINTS) for p in v["checkpoints"]}
+        unknown = [p for p, label in labels.items() if label is None]
+        if unknown:
+            errors.append(
+                f"checkpoints (the other checkpoints compared): {', '.join(unknown)} "
+                f"{'is not a checkpoint' if len(unknown) == 1 else 'are not checkpoints'} of the {cls.name} here; "
+                f"allowed: {', '.join(portable_path(p) for p in CHECKPOINTS.values()) or 'none'}"
+            )
+        ss["cl_checkpoints"] = [label for label in labels.values() if label]
+    return errors
+
+
+def load_scenario_file() -> None:
+    """The uploader's callback: the file's scenario is applied on the next run (class and seed by the frame)."""
+    upload = ss.get("cl_scenario_file")
+    if upload is not None:
+        hold_scenario(scenario_from_json(upload.getvalue(), plant=cls.name))
+
+
+scenario = take_scenario()
+refused = apply_scenario(scenario) if scenario else []
 
 st.title("Closed loop")
 st.markdown(
@@ -70,10 +140,14 @@ remember(
     cl_noise=False,
     cl_mvar=cls.noise.measurement_var,
     cl_controllers=["contextual", "pid"],
+    cl_checkpoints=[],
     cl_horizon=10,
     cl_ekf=False,
     **dict(zip(PVAR_KEYS, PVAR_DEFAULTS)),
 )
+
+if refused:
+    st.error("**Not all of the scenario was applied** (the other inputs are as they were): " + "; ".join(refused) + ".")
 
 # ------------------------------------------------------------------------------------------ reference
 st.subheader("1 · Step reference")
@@ -149,6 +223,9 @@ kind = st.radio("plants", KINDS, horizontal=True, key="cl_plant_kind")
 checkpoint = checkpoint_path()
 available = [k for k in CONTROLLER_KINDS if k != "contextual" or checkpoint]
 valid_choice("cl_controllers", available, multi=True)
+sidebar_label = checkpoint_label_of(checkpoint, CHECKPOINTS) if checkpoint else None
+OTHER_CHECKPOINTS = [label for label in CHECKPOINTS if label != sidebar_label]
+valid_choice("cl_checkpoints", OTHER_CHECKPOINTS, multi=True)
 if not checkpoint:
     st.caption(f"The contextual controller needs a checkpoint of the {cls.name} (sidebar); none is available yet.")
 
@@ -164,7 +241,7 @@ with st.form("cl_form"):
             help=f"The class's default is ± {100 * cls.perturbation:g} %; constants with a "
             "level of their own (see Plants) are scaled alike.",
         )
-        c2.number_input("number of plants (1-32)", step=1, key="cl_n")
+        c2.number_input(f"number of plants (1-{MAX_PLANTS})", step=1, key="cl_n")
     elif kind == KINDS[2]:
         if previous is None:
             st.warning("No plants sampled in this session yet: sample some on the Plants page first.")
@@ -193,18 +270,28 @@ with st.form("cl_form"):
     c1, c2 = st.columns([3, 1])
     c1.multiselect("controllers to compare", available, key="cl_controllers", format_func=kind_labels().get)
     c2.number_input(
-        "NMPC horizon N [samples] (1-30)",
+        f"NMPC horizon N [samples] (1-{MAX_HORIZON})",
         step=1,
         key="cl_horizon",
-        help="The paper uses 5 and 10; about 1.5-3 ms per solve at 10 (measured, evaporator).",
+        help="The paper uses 5 and 10; a longer horizon looks further ahead and takes longer per solve.",
     )
+    if OTHER_CHECKPOINTS:
+        st.multiselect(
+            "other checkpoints to compare (each one more contextual controller)",
+            OTHER_CHECKPOINTS,
+            key="cl_checkpoints",
+            help="Beside 'contextual' (the sidebar's checkpoint): each is shown as contextual (its folder), in "
+            "its own colour, in the chart, the tables and the CSVs.",
+        )
     st.toggle("NMPC state from an EKF on the measured output (off: the true state, as in the paper)", key="cl_ekf")
     run = st.form_submit_button("Run comparison", type="primary", disabled=not ready)
 
 
 def controller_names() -> list[str]:
     """The form's choice as names of :func:`ctxctrl.evaluate.make_controller`."""
-    return [registry.kind(k).example(int(ss.cl_horizon)) for k in ss.cl_controllers]
+    return [registry.kind(k).example(int(ss.cl_horizon)) for k in ss.cl_controllers] + [
+        registry.contextual_name(CHECKPOINTS[label]) for label in ss.cl_checkpoints if label in CHECKPOINTS
+    ]
 
 
 def chosen_plants():
@@ -258,7 +345,46 @@ def current_inputs() -> dict:
         "controllers": [display_name(n, ekf=ss.cl_ekf) for n in controller_names()],
         "NMPC state": ("EKF" if ss.cl_ekf else "true") if uses_nmpc else "–",
         "checkpoint": checkpoint_input() if "contextual" in ss.cl_controllers else "–",
+        "other checkpoints": [checkpoint_input(CHECKPOINTS[label]) for label in ss.cl_checkpoints] or "none",
     }
+
+
+def current_scenario() -> dict:
+    """The page's inputs as a scenario (:mod:`ctxctrl.dashboard`): the URL and the scenario file hold it."""
+    return {
+        "plant": cls.name,
+        "seed": seed(),
+        "checkpoint": portable_path(checkpoint) if checkpoint else None,
+        "length": ss.cl_length,
+        "steps": steps.dropna(how="all").values.tolist(),
+        "disturbances": dist_rows.dropna(how="all").values.tolist(),
+        "plants": PLANT_KINDS[KINDS.index(kind)],
+        "level": ss.cl_level,
+        "n": ss.cl_n,
+        "pick": ss.cl_pick,
+        "noise": ss.cl_noise,
+        "pvar": [ss[k] for k in PVAR_KEYS],
+        "mvar": ss.cl_mvar,
+        "controllers": list(ss.cl_controllers),
+        "checkpoints": [portable_path(CHECKPOINTS[label]) for label in ss.cl_checkpoints],
+        "horizon": ss.cl_horizon,
+        "ekf": ss.cl_ekf,
+    }
+
+
+write_url(scenario_to_params(current_scenario()))  # a reload or a shared link restores these inputs
+c1, c2 = st.columns(2)
+c1.download_button(
+    "Save this scenario (JSON)",
+    scenario_to_json(current_scenario()),
+    file_name=download_name("closed_loop_scenario", cls.name, ext="json"),
+    mime="application/json",
+    key="cl_scenario_json",
+    icon=":material/download:",
+    help="The page's inputs (reference, disturbances, plants, noise, controllers, checkpoints, seed); the "
+    "address bar's link holds the same.",
+)
+c2.file_uploader("Load a scenario (JSON)", type=["json"], key="cl_scenario_file", on_change=load_scenario_file)
 
 
 if run:
@@ -269,11 +395,11 @@ if run:
         ]
         + [
             ("the measurement noise variance", ss.cl_mvar, 0, 100 * cls.noise.measurement_var),
-            ("the NMPC horizon", ss.cl_horizon, 1, 30),
+            ("the NMPC horizon", ss.cl_horizon, *CLOSED_LOOP_LIMITS["horizon"]),
         ]
-        + ([("the number of plants", ss.cl_n, 1, 32)] if kind == KINDS[1] else [])
+        + ([("the number of plants", ss.cl_n, *CLOSED_LOOP_LIMITS["n"])] if kind == KINDS[1] else [])
     )
-    if not ss.cl_controllers:
+    if not controller_names():
         st.error("Choose at least one controller to compare.")
     elif bad:
         st.error("**Not run:** " + "; ".join(bad) + ".")
@@ -342,10 +468,16 @@ if entry:
         if not episodes:
             st.info("No episode chosen: showing episode 0. Choose the episodes (plants) to plot above.")
             episodes = [0]
-    fig = comparison_figure(trajs, episodes=episodes)
+    shown = ", ".join(map(str, episodes))
+    fig = comparison_figure(
+        trajs, episodes=episodes, title=f"episode{'s' if len(episodes) > 1 else ''} {shown} of {n_ep}"
+    )
+    episode_styles(fig, trajs, episodes)
     for t_s in entry.get("disturbance_times", ()):  # the moments the plant's constants change
         fig.add_vline(x=t_s, line=dict(color="#7f7f7f", dash="dashdot", width=1))
     show_figure(fig, key="cl_chart")
+    if len(episodes) > 1:
+        st.caption("Line styles tell the episodes (plants) apart: solid, dashed, dotted … in the legend's order.")
     if entry.get("disturbance_times"):
         st.caption(
             "Dash-dotted grey lines: the disturbances' start times ("
