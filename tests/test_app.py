@@ -892,3 +892,19 @@ def test_the_plants_page_takes_its_plant_limit_from_the_library(app):
     button(app, "Sample plants").click().run()
     ok(app)
     assert any(w.value.startswith("Plants 0, 1 left the physical range") for w in app.warning), app.warning
+
+
+def test_two_checkpoints_compare_on_the_benchmark(tmp_path, monkeypatch):
+    at = two_runs_app(tmp_path, monkeypatch)
+    at.selectbox(key="sidebar_checkpoint").set_value("run: low (done)").run()
+    at.switch_page("pages/views/benchmark.py").run()
+    ok(at)
+    at.radio(key="bench_experiment").set_value(at.radio(key="bench_experiment").options[1]).run()
+    at.multiselect(key="bench_controllers").set_value(["contextual"])
+    at.multiselect(key="bench_checkpoints").set_value(["run: high (done)"])
+    at.number_input(key="bench_n").set_value(1)
+    button(at, "Run benchmark").click().run()
+    ok(at)
+    summary = next(d.value for d in at.dataframe if "controller" in d.value.columns)
+    assert list(summary["controller"]) == ["contextual", "contextual (runs/high)"]
+    assert summary["M-RMSE mean [%]"].nunique() == 2

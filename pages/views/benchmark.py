@@ -5,14 +5,16 @@ import json
 
 import streamlit as st
 
-from ctxctrl import evaluate, experiments
+from ctxctrl import evaluate, experiments, registry
 from ctxctrl.dashboard import accepts, committed_evaluation, metrics_help, saturation_message
 from ctxctrl.display_names import display_name
 from ctxctrl.plants import DEFAULT, MAX_PERTURBATION
 from ctxctrl.trajectory import metric_column
 from pages import (
     checkpoint_input,
+    checkpoint_label_of,
     checkpoint_path,
+    class_checkpoints,
     csv_download,
     dash_for_missing,
     download_name,
@@ -77,7 +79,12 @@ remember(
     bench_metric="ε",
     bench_long_s=int(3600 * ts),
     bench_dist_s=int(600 * ts),
+    bench_checkpoints=[],
 )
+CHECKPOINTS = class_checkpoints()  # {label: path}, as the sidebar offers them
+sidebar_label = checkpoint_label_of(checkpoint_path(), CHECKPOINTS) if checkpoint_path() else None
+OTHER_CHECKPOINTS = [label for label in CHECKPOINTS if label != sidebar_label]
+valid_choice("bench_checkpoints", OTHER_CHECKPOINTS, multi=True)
 valid_choice("bench_experiment", EXPERIMENTS)
 valid_choice("bench_controllers", [c for c in OFFERED if c != "contextual" or checkpoint_path()], multi=True)
 valid_choice("bench_levels", LEVELS, multi=True)
@@ -100,6 +107,13 @@ with st.form("bench_form"):
         format_func=display_name,
     )
     c2.number_input("plants (episodes, 1-200)", step=1, key="bench_n")
+    if OTHER_CHECKPOINTS:
+        st.multiselect(
+            "other checkpoints to compare (each one more contextual controller)",
+            OTHER_CHECKPOINTS,
+            key="bench_checkpoints",
+            help="Beside 'contextual' (the sidebar's checkpoint): each is shown as contextual (its folder).",
+        )
     if experiment == ROBUSTNESS:
         st.multiselect("perturbation levels [± %]", LEVELS, key="bench_levels")
     elif experiment == LONG_RUN:
@@ -108,10 +122,11 @@ with st.form("bench_form"):
         st.number_input(f"episode length [s] ({60 * ts:g}-{1200 * ts:g})", step=int(30 * ts), key="bench_dist_s")
     go = st.form_submit_button("Run benchmark", type="primary", disabled=not generic and cls.name != DEFAULT)
 
+chosen = list(ss.bench_controllers) + [registry.contextual_name(CHECKPOINTS[label]) for label in ss.bench_checkpoints]
 inputs = {
     "plant class": cls.name,
     "experiment": experiment.split(" (")[0],
-    "controllers": [display_name(c) for c in ss.bench_controllers],
+    "controllers": [display_name(c) for c in chosen],
     "plants": ss.bench_n,
     "seed": seed(),
     "levels [± %]": sorted(ss.bench_levels) if experiment == ROBUSTNESS else "–",
@@ -128,7 +143,7 @@ if go:
             else []
         )
     )
-    if not ss.bench_controllers:
+    if not chosen:
         st.error("Choose at least one controller.")
     elif bad:
         st.error("**Not run:** " + "; ".join(bad) + ".")
@@ -136,7 +151,7 @@ if go:
         st.error("Choose at least one perturbation level for the robustness map.")
     else:
         bar = st.progress(0.0, text="starting…")
-        controllers = list(ss.bench_controllers)
+        controllers = chosen
         options = dict(
             seed=seed(),
             n_plants=int(ss.bench_n),
@@ -185,7 +200,7 @@ parts = (
     made.get("plant class", DEFAULT),
     made["experiment"].replace(" ", "-"),
     f"{made['plants']}plants",
-    "+".join(entry["names"]),
+    "+".join(display_name(n).replace(" ", "-") if "@" in n else n for n in entry["names"]),
     f"seed{made['seed']}",
 )
 results_state(entry, inputs)
