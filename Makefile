@@ -28,10 +28,12 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_simulate.py
 	$(PY) benchmarks/bench_dashboard.py
 
-# The README's dashboard screenshots (docs/screenshots/), taken by the browser test (`make test` writes its
-# screenshots into a temporary folder and leaves the tree as it was).
+# The README's dashboard screenshots (docs/screenshots/*.png), retaken by the two browser tests that take them
+# (every page with a comparison and a benchmark, and a training run's live curves); `make test` writes its
+# screenshots into a temporary folder and leaves the tree as it was.
+SHOT_TESTS := every_page_renders_and_a_comparison or training_runs_in_the_background
 screenshots: $(STAMP) browser
-	CTXCTRL_SCREENSHOTS=$(CURDIR)/docs/screenshots $(PY) -m pytest -m browser tests/test_browser.py
+	CTXCTRL_SCREENSHOTS=$(CURDIR)/docs/screenshots $(PY) -m pytest -q -m browser tests/test_browser.py -k "$(SHOT_TESTS)"
 
 # The README's static figures (docs/figures/*.png), drawn from the committed code by headless Chromium.
 figures: $(STAMP) browser
