@@ -78,6 +78,10 @@ STAGE_NAMES = {
 }
 
 
+#: the PID layer's gains, by their parameter names
+GAINS = ("kp", "ki", "kd")
+
+
 @dataclass
 class StageConfig:
     """One curriculum stage."""
@@ -113,6 +117,10 @@ class TrainConfig:
     lr: float = 1e-3  #: peak AdamW step size
     min_lr_ratio: float = 0.1  #: cosine floor as a fraction of lr
     weight_decay: float = 0.0  #: AdamW decoupled weight decay
+    gain_lr_scale: float = 1.0  #: step size of the PID layer's gains as a multiple of lr: Adam moves every
+    #: parameter by about lr a step, which is large for a network weight and small for a gain of 0.1
+    init_gains: list = field(default_factory=list)  #: with --init: the PID gains ("kp", "ki", "kd") set from this
+    #: run's model.<gain>_init instead of taken from the checkpoint (a fine-tune from another starting gain)
     warmup_iters: int = 20  #: linear warm-up at the start of every stage
     restart_iters: int = 400  #: first cosine period (SGDR T_0), iterations
     restart_mult: int = 2  #: period multiplier after each warm restart (SGDR T_mult)
@@ -202,6 +210,9 @@ class TrainConfig:
             check_number(name, getattr(self, name), 0.0, low_open=True)
         check_number("min_lr_ratio", self.min_lr_ratio, 0.0, 1.0)
         check_number("weight_decay", self.weight_decay, 0.0)
+        check_number("gain_lr_scale", self.gain_lr_scale, 0.0, 1000.0, low_open=True)
+        if not isinstance(self.init_gains, list) or any(g not in GAINS for g in self.init_gains):
+            raise ValueError(f"init_gains must be a list of {', '.join(GAINS)}; got {self.init_gains!r}")
         if self.perturbation is not None:
             check_number("perturbation (a fraction)", self.perturbation, 0.0, _plants.MAX_PERTURBATION)
         for name in ("max_process_var", "max_measurement_var"):
@@ -745,7 +756,7 @@ class Trainer:
             self.net = DistributedDataParallel(
                 self.rollout, device_ids=[self.device.index] if self.device.type == "cuda" else None
             )
-        self.opt = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+        self.opt = self._optimizer()
         self.state = TrainState()
         self.best_weights = None
         self._stop = False
@@ -756,13 +767,28 @@ class Trainer:
             self.model.load_state_dict(initial.state_dict())
         self._val_cache = {}
 
+    def _optimizer(self) -> torch.optim.AdamW:
+        """AdamW over the network (step size lr) and the PID layer's gains (lr times ``gain_lr_scale``; one
+        parameter group when that is 1, as runs before the setting existed, so their checkpoints resume)."""
+        cfg = self.config
+        if cfg.gain_lr_scale == 1.0:
+            return torch.optim.AdamW(
+                [{"params": list(self.model.parameters()), "lr_mult": 1.0}], lr=cfg.lr, weight_decay=cfg.weight_decay
+            )
+        gains = list(self.model.pid.parameters())
+        ids = {id(p) for p in gains}
+        network = [p for p in self.model.parameters() if id(p) not in ids]
+        groups = [{"params": network, "lr_mult": 1.0}, {"params": gains, "lr_mult": cfg.gain_lr_scale}]
+        return torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+
     #: the model settings that shape the weights: an ``--init`` checkpoint must match them
     ARCHITECTURE = ("plant", "n_layer", "n_head", "n_embd", "d_mlp", "n_ctx")
 
     def _initial_model(self, init) -> ContextualControllerModel:
         """The ``--init`` checkpoint's model. Its architecture must be this run's; its fixed normalisation
         (``e_scale``, ``u_nominal``, ``u_scale``, the initial gains) is taken over with the weights, since the
-        weights mean nothing without it; whether the proportional term is bumpless stays this run's choice."""
+        weights mean nothing without it; whether the proportional term is bumpless stays this run's choice, and the
+        gains named in ``init_gains`` are set from this run's ``model.<gain>_init``."""
         model, _ = load_model(init)
         ours = self.config.model
         differ = [
@@ -774,7 +800,11 @@ class Trainer:
             raise ValueError(
                 f"initial checkpoint {init} has another architecture than this run's model config: " + "; ".join(differ)
             )
-        self.config.model = replace(model.config, bumpless=ours.bumpless)
+        gains = {f"{g}_init": getattr(ours, f"{g}_init") for g in self.config.init_gains}
+        self.config.model = replace(model.config, bumpless=ours.bumpless, **gains)
+        with torch.no_grad():
+            for g in self.config.init_gains:  # the other weights stay the checkpoint's
+                getattr(model.pid, g).copy_(torch.tensor(getattr(ours, f"{g}_init")))
         return model
 
     # ---- persistence
@@ -924,7 +954,7 @@ class Trainer:
                 ep = draw_episodes(cfg, stage, batch, [self.rank, stage, state.stage_iter], self.device)
                 lr = learning_rate(cfg, state.stage_iter) * state.lr_scale
                 for g in self.opt.param_groups:
-                    g["lr"] = lr
+                    g["lr"] = lr * g.get("lr_mult", 1.0)  # a checkpoint from before gain_lr_scale has none
                 y, u = self.net(ep.theta, ep.r, ep.x0, ep.u_init, ep.w, ep.v)
                 loss = episode_loss(cfg, y, u, ep)
                 self.opt.zero_grad(set_to_none=True)
@@ -1020,7 +1050,7 @@ class Trainer:
             state.weights_iter = state.best_iter
         state.stage_index, state.stage_iter, state.stage_wall_s, state.best_val = state.stage_index + 1, 0, 0.0, None
         self.best_weights = None
-        self.opt = torch.optim.AdamW(self.model.parameters(), lr=self.config.lr, weight_decay=self.config.weight_decay)
+        self.opt = self._optimizer()
         self._checkpoint()
 
     def _rollback(self, good, loss: float, grad_norm: float) -> None:

@@ -122,6 +122,31 @@ def test_validate_start_lets_a_stage_hand_back_the_weights_it_started_from(tmp_p
         tiny_config(validate_start="yes")
 
 
+def test_init_gains_restart_a_fine_tune_from_other_gains_and_gain_lr_scale_moves_them_faster(tmp_path):
+    """init_gains sets the named PID gains from the run's model config (the other weights stay the checkpoint's);
+    gain_lr_scale gives the gains their own step size (one group, as before, when it is 1)."""
+    Trainer(tiny_config(run_stages=[1]), tmp_path / "a", progress=False).train()
+    init = str(tmp_path / "a" / "controller.pt")
+    start = load_controller(init).model.state_dict()
+    model = {**TINY_MODEL, "ki_init": [0.3, 0.2]}
+    runs = {}
+    for scale in (1.0, 20.0):
+        cfg = tiny_config(run_stages=[2], init_gains=["ki"], gain_lr_scale=scale, model=model, lr=1e-3)
+        t = Trainer(cfg, tmp_path / f"b{scale}", init=init, progress=False)
+        assert t.model.pid.ki.tolist() == pytest.approx([0.3, 0.2]) and t.config.model.ki_init == (0.3, 0.2)
+        assert torch.equal(t.model.pid.kp, start["pid.kp"]) and torch.equal(
+            t.model.transformer.wte.weight, start["transformer.wte.weight"]
+        )
+        assert len(t.opt.param_groups) == (1 if scale == 1.0 else 2)
+        t.train()
+        runs[scale] = (t.model.pid.ki.detach() - torch.tensor([0.3, 0.2])).abs().max().item()
+    assert runs[20.0] > 5 * runs[1.0]  # Adam moves a parameter by about its step size per iteration
+    with pytest.raises(ValueError, match="init_gains must be a list of kp, ki, kd"):
+        tiny_config(init_gains=["kq"])
+    with pytest.raises(ValueError, match="gain_lr_scale"):
+        tiny_config(gain_lr_scale=0.0)
+
+
 def test_the_controller_file_names_the_iteration_its_weights_are_from(tmp_path, monkeypatch):
     scores = iter([0.3, 0.1, 0.2])  # validations at iterations 2, 4, 6: the best is at 4
     monkeypatch.setattr(Trainer, "validate", lambda self, stage: (next(scores), 0.0))
