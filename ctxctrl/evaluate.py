@@ -255,15 +255,20 @@ def _episodes(plants, references, noise, seed, initial, disturbances=None) -> _E
 
 
 class _Progress:
-    """Counts finished work items and reports ``progress(done / total, message)``."""
+    """Counts finished work items and reports ``progress(done / total, message)`` (``ekf``: the NMPCs' state comes
+    from an EKF, so their names are shown with its suffix)."""
 
-    def __init__(self, report: ProgressCallback | None, total: int):
+    def __init__(self, report: ProgressCallback | None, total: int, ekf: bool = False):
         self.report = report or (lambda fraction, message: None)
-        self.total, self.done = max(total, 1), 0
+        self.total, self.done, self.ekf = max(total, 1), 0, ekf
 
     def tick(self, message: str) -> None:
         self.done += 1
         self.report(self.done / self.total, message)
+
+    def episodes(self, name: str, done: int, total: int) -> None:
+        """Tick with ``"<display name>: <done>/<total> episodes"`` (a user reads display names, not registry ones)."""
+        self.tick(f"{display_name(name, self.ekf)}: {done}/{total} episode{'s' if total != 1 else ''}")
 
 
 class _InProcess:
@@ -302,7 +307,7 @@ def _run_local(names, episodes: _Episodes, contextual_path, contextual_device, n
             episodes.seeds,
             episodes.constants,
         )
-        progress.tick(f"{nm}: {len(episodes)}/{len(episodes)} episodes")
+        progress.episodes(nm, len(episodes), len(episodes))
     return out
 
 
@@ -411,7 +416,11 @@ def compare(
     if unplaced:  # the identification feeds the pool only: refuse rather than run without constants
         raise ValueError(f"{unplaced}: a kind built from identified constants must run in the NMPC pool (pool=True)")
     blocks = _blocks(n, workers)
-    progress = _Progress(progress, (len(oracle) + len(identified)) * len(blocks) + len(local) + bool(identified))
+    progress = _Progress(
+        progress,
+        (len(oracle) + len(identified)) * len(blocks) + len(local) + bool(identified),
+        ekf=nmpc_options.get("state_estimate") == "ekf",
+    )
     pool = (
         ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context())
         if workers > 1 and (oracle or identified)
@@ -426,7 +435,7 @@ def compare(
                 pool.submit(_nmpc_task, nm, plants.plant.name, *episodes.block(index, identified_theta), nmpc_options)
             )
             if isinstance(pool, _InProcess):
-                progress.tick(f"{nm}: {index[-1] + 1}/{n} episodes")
+                progress.episodes(nm, index[-1] + 1, n)
 
     ident = None
     try:
@@ -442,7 +451,7 @@ def compare(
             for fut in futures:
                 parts.append(fut.result())
                 if not isinstance(pool, _InProcess):
-                    progress.tick(f"{nm}: {sum(t.batch_size for t in parts)}/{n} episodes")
+                    progress.episodes(nm, sum(t.batch_size for t in parts), n)
             runs[nm] = _concat(parts, parts[0].name)
     finally:
         pool.shutdown(cancel_futures=True)
@@ -475,8 +484,8 @@ def _identify(episodes: _Episodes, seed, identification: dict | None, progress: 
     kwargs = {"noise": episodes.noise, "seed": _sub_seed(seed, 11), **(identification or {})}
     ident = identify(episodes.plants, **kwargs)
     progress.tick(
-        f"identified {len(episodes)} plants (fresh RMSE {ident.pooled_fresh_rmse:.4g} "
-        f"{episodes.plants.plant.output.unit})"
+        f"identified {len(episodes)} plant{'s' if len(episodes) != 1 else ''} for the NMPC id (fresh RMSE "
+        f"{ident.pooled_fresh_rmse:.4g} {episodes.plants.plant.output.unit})"
     )
     return ident
 

@@ -271,3 +271,27 @@ def test_two_contextual_checkpoints_compare_side_by_side_and_a_bad_one_is_a_note
     twin = tiny_checkpoint(tmp_path / "other" / "runs" / "a" / "controller.pt")
     with pytest.raises(ValueError, match=r"would all be shown as 'contextual \(runs/a\)'.*last two folders"):
         evaluate.compare([names[0], registry.contextual_name(twin)], sample_plants(1), np.full(20, 24.0))
+
+
+def test_progress_names_each_controller_as_the_pages_show_it(tmp_path):
+    """Issue 27 item 10: the progress text said "nmpc-oracle-10: 5/5 episodes", "nmpc-id-10-of"; it now says
+    what every table and legend says (ctxctrl.display_names.display_name), EKF suffix and checkpoint included."""
+    from ctxctrl import registry
+
+    a = registry.contextual_name(tiny_checkpoint(tmp_path / "runs" / "a" / "controller.pt"))
+    messages = []
+    evaluate.compare(
+        ["pid", "nmpc-oracle-2", "nmpc-id-2-of", a],
+        sample_plants(1, seed=0),
+        np.full(6, 24.0),
+        workers=1,
+        identification=TINY_ID,
+        nmpc_options={"state_estimate": "ekf"},
+        progress=lambda f, m: messages.append(m),
+    )
+    assert {"PID: 1/1 episode", "NMPC oracle N=2 EKF: 1/1 episode", "NMPC id N=2 offset-free: 1/1 episode"} <= set(
+        messages
+    ), messages
+    assert "contextual (runs/a): 1/1 episode" in messages
+    assert any(m.startswith("identified 1 plant for the NMPC id (fresh RMSE ") for m in messages), messages
+    assert not any(word in m for m in messages for word in ("nmpc-", "pid:", "contextual@"))
