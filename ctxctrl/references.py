@@ -131,10 +131,16 @@ def step_reference(steps: Iterable[tuple[float, float]], length: int = 100, plan
     >>> step_reference([(0, 0.85), (30, 0.9)], length=4, plant="cstr").tolist()  # Ts = 15 s
     [0.85, 0.85, 0.9, 0.9]
     """
+    return _step_reference([tuple(row) for row in steps], length, plant)
+
+
+def _step_reference(rows: list, length: int, plant, numbers: Sequence[int] | None = None) -> np.ndarray:
+    """:func:`step_reference` of ``rows``; ``numbers``: each row's number as the user counts them from the top
+    (default 1, 2, …), for the messages that name a row."""
     plant = _plants.get(plant)
     check_int("length", length)
     ts, unit = plant.ts, plant.output.unit
-    rows = [tuple(row) for row in steps]
+    numbers = list(range(1, len(rows) + 1)) if numbers is None else list(numbers)
     if not rows:
         raise ValueError(f"steps is empty: give at least one (time [s], level [{unit}]) row starting at time 0")
     times = np.array([row[0] for row in rows], dtype=float)
@@ -152,7 +158,15 @@ def step_reference(steps: Iterable[tuple[float, float]], length: int = 100, plan
         )
     if samples[-1] >= length:
         raise ValueError(f"step times must be below the episode's end {length * ts:g} s; got {times[-1]:g} s")
-    plant.check_reference(lv, "step levels")
+    out_of_range = [i for i, v in enumerate(lv) if not plant.output.low <= v <= plant.output.high]
+    if out_of_range:
+        many = len(out_of_range) > 1
+        where = ", ".join(f"{lv[i]:g} {unit} at {times[i]:g} s" for i in out_of_range)
+        raise ValueError(
+            f"the level{'s' if many else ''} of the {_which_rows([numbers[i] for i in out_of_range])} from the top "
+            f"({where}) {'are' if many else 'is'} outside what {plant.output.name} can take: each level must lie "
+            f"in [{plant.output.low:g}, {plant.output.high:g}] {unit}"
+        )
     out = np.empty(length)
     bounds = list(np.round(samples).astype(int)) + [length]
     for k, level in enumerate(lv):
@@ -171,29 +185,34 @@ def step_reference_from_rows(rows: Iterable[tuple[object, object]], length: int 
         return v is None or (isinstance(v, float) and np.isnan(v))
 
     unit = _plants.get(plant).output.unit
-    filled, partial = [], []
+    filled, numbers, partial = [], [], []
     for i, (time, level) in enumerate(rows, start=1):
         if empty(time) and empty(level):
             continue
         if empty(time) or empty(level):
             partial.append(i)
         filled.append((time, level))
+        numbers.append(i)
     if partial:
-        ords = [_ordinal(i) for i in partial]
-        which = ords[0] if len(ords) == 1 else ", ".join(ords[:-1]) + " and " + ords[-1]
         raise ValueError(
-            f"the {which} row{'s' if len(partial) > 1 else ''} from the top "
+            f"the {_which_rows(partial)} from the top "
             f"need{'' if len(partial) > 1 else 's'} both a time [s] and a level [{unit}]"
         )
     try:
         rows = [(float(t), float(v)) for t, v in filled]
     except (TypeError, ValueError):
         raise ValueError("step times and levels must be numbers") from None
-    return step_reference(rows, length=length, plant=plant)
+    return _step_reference(rows, length, plant, numbers)
 
 
 def _ordinal(i: int) -> str:
     return f"{i}{'th' if 10 <= i % 100 <= 20 else {1: 'st', 2: 'nd', 3: 'rd'}.get(i % 10, 'th')}"
+
+
+def _which_rows(numbers: Sequence[int]) -> str:
+    """``[2]`` -> ``"2nd row"``, ``[2, 4, 5]`` -> ``"2nd, 4th and 5th rows"`` (rows counted from 1 at the top)."""
+    ords = [_ordinal(i) for i in numbers]
+    return f"{ords[0]} row" if len(ords) == 1 else ", ".join(ords[:-1]) + " and " + ords[-1] + " rows"
 
 
 def preview_figure(r, y0: float | None = None, plant=None):

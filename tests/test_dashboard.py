@@ -158,7 +158,11 @@ def test_a_scenario_survives_the_url_and_a_file():
     "params, text",
     [
         ({"n": "500"}, "n (the number of plants): must be a whole number in [1, 32]; got '500'"),
-        ({"steps": "0:25,20:150"}, "steps (the step reference, rows of time [s] and level): step levels must lie in"),
+        (
+            {"steps": "0:25,20:150"},
+            "steps (the step reference, rows of time [s] and level): the level of the 2nd row from the top "
+            "(150 % at 20 s) is outside what X2 can take: each level must lie in [0, 100] %",
+        ),
         (
             {"steps": "0:25,20"},
             "steps (the step reference, rows of time [s] and level): row 2 has 1 cells; each row needs 2",

@@ -3,7 +3,13 @@ import pytest
 import torch
 
 from ctxctrl import plants
-from ctxctrl.references import check_reference, preview_figure, random_step_references, step_reference
+from ctxctrl.references import (
+    check_reference,
+    preview_figure,
+    random_step_references,
+    step_reference,
+    step_reference_from_rows,
+)
 
 REFERENCE_MODEL = plants.get().reference_model  # the evaporator's: the paper's M
 
@@ -57,13 +63,28 @@ def test_step_reference_from_rows():
         ([(0, 22), (50, 23), (40, 21)], "increasing"),
         ([(0, 22), (120, 23)], "below the episode.s end 100 s"),
         ([(0, float("nan"))], "finite"),
-        ([(0, 150)], "levels"),
+        ([(0, 150)], "outside what X2 can take"),
         ([(0, 22), (10.5, 23)], "whole samples"),
     ],
 )
 def test_step_reference_rejects_bad_rows(rows, match):
     with pytest.raises(ValueError, match=match):
         step_reference(rows, length=100)
+
+
+def test_a_level_out_of_range_names_its_rows_and_the_range():
+    """Issue 27 item 10: "step levels levels must lie in [0.0, 100.0] % (X2); got 22 to 150" named no row."""
+    with pytest.raises(ValueError) as one:
+        step_reference_from_rows([(0, 22), (2, 150)])
+    assert str(one.value) == (
+        "the level of the 2nd row from the top (150 % at 2 s) is outside what X2 can take: "
+        "each level must lie in [0, 100] %"
+    )
+    with pytest.raises(ValueError) as two:  # an empty row still counts: the rows as the user sees them
+        step_reference_from_rows([(0, 150), (None, None), (2, 22), (4, -1)])
+    assert "levels of the 1st and 4th rows from the top (150 % at 0 s, -1 % at 4 s) are outside" in str(two.value)
+    with pytest.raises(ValueError, match=r"the 2nd row from the top \(2.5 mol/L at 30 s\).*\[0, 1.5\] mol/L"):
+        step_reference([(0, 0.9), (30, 2.5)], length=4, plant="cstr")
 
 
 @pytest.mark.parametrize(
