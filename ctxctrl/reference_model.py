@@ -48,9 +48,28 @@ class ReferenceModel:
 
     @classmethod
     def tustin(cls, tau_num: float, tau_den: float, ts: float) -> "ReferenceModel":
-        """Tustin discretisation of ``(tau_num s + 1) / (tau_den s + 1)`` (times in s) at sampling ``ts`` [s].
+        """Tustin discretisation of ``(tau_num s + 1) / (tau_den s + 1)`` at the sample time ``ts``.
 
         The state realisation is the paper's: ``b = 2 tau_den / (2 tau_den + ts)``.
+
+        Parameters
+        ----------
+        tau_num : float
+            Time constant of the numerator [s], >= 0.
+        tau_den : float
+            Time constant of the denominator [s], > 0.
+        ts : float
+            Sample time [s], > 0.
+
+        Returns
+        -------
+        ReferenceModel
+            The exact (unrounded) coefficients.
+
+        Raises
+        ------
+        ValueError
+            For a negative ``tau_num``, or a ``tau_den`` or ``ts`` that is not positive.
         """
         if not (tau_num >= 0 and tau_den > 0 and ts > 0):
             raise ValueError("need tau_num >= 0 s, tau_den > 0 s and ts > 0 s")
@@ -68,17 +87,54 @@ class ReferenceModel:
         return self.b / (1.0 - self.a) / dc_gain
 
     def initial_state(self, y0):
-        """M's state at rest at the output ``y0`` (any array or tensor)."""
+        """M's state at rest at the output ``y0``: ``state_per_output * y0``.
+
+        Parameters
+        ----------
+        y0 : float, numpy.ndarray or torch.Tensor
+            Output level(s) [output unit].
+
+        Returns
+        -------
+        float, numpy.ndarray or torch.Tensor
+            The state, of the type and shape of ``y0``.
+        """
         return self.state_per_output * y0
 
     def step(self, x, r):
-        """The recursion: ``(y_d, x_next)`` for state ``x`` and reference ``r`` (arrays, tensors or floats)."""
+        """One sample of the recursion: ``y_d = c x + d r``, ``x_next = a x + b r``.
+
+        Parameters
+        ----------
+        x : float, numpy.ndarray or torch.Tensor
+            M's state at this sample (:meth:`initial_state` at the start).
+        r : float, numpy.ndarray or torch.Tensor
+            Reference at this sample [output unit], of the shape of ``x``.
+
+        Returns
+        -------
+        y_d : float, numpy.ndarray or torch.Tensor
+            Desired output at this sample [output unit].
+        x_next : float, numpy.ndarray or torch.Tensor
+            M's state at the next sample.
+        """
         return self.c * x + self.d * r, self.a * x + self.b * r
 
     def simulate(self, r, y0):
-        """Desired output ``y_d (B, N)`` for references ``r (B, N)`` starting consistent with ``y0 (B,)``.
+        """Desired output of whole episodes: the recursion from M at rest at ``y0``.
 
-        Accepts numpy arrays (returns numpy) or torch tensors (returns torch, differentiable).
+        Parameters
+        ----------
+        r : array_like or torch.Tensor
+            ``(B, N)`` references [output unit].
+        y0 : float, array_like or torch.Tensor
+            ``(B,)`` initial outputs (or one for all) [output unit].
+
+        Returns
+        -------
+        numpy.ndarray or torch.Tensor
+            ``(B, N)`` desired output ``y_d`` [output unit]: numpy for an array ``r``, a tensor (differentiable)
+            for a tensor.
         """
         is_numpy = not isinstance(r, torch.Tensor)
         rt = torch.tensor(np.asarray(r, dtype=float)) if is_numpy else r
@@ -91,9 +147,21 @@ class ReferenceModel:
         return yd.numpy() if is_numpy else yd
 
     def invert(self, y_d, y0):
-        """Virtual reference ``r (B, N)`` under which M would output ``y_d (B, N)`` (VRFT's ``M^{-1}``).
+        """Virtual reference under which M would output ``y_d`` (VRFT's ``M^{-1}``; needs ``d != 0``).
 
         Starts M at the same state as :meth:`simulate` does, so ``simulate(invert(y, y0), y0) == y``.
+
+        Parameters
+        ----------
+        y_d : array_like or torch.Tensor
+            ``(B, N)`` desired output [output unit].
+        y0 : float, array_like or torch.Tensor
+            ``(B,)`` initial outputs (or one for all) [output unit].
+
+        Returns
+        -------
+        numpy.ndarray or torch.Tensor
+            ``(B, N)`` references [output unit], of the type of ``y_d``.
         """
         is_numpy = not isinstance(y_d, torch.Tensor)
         yt = torch.tensor(np.asarray(y_d, dtype=float)) if is_numpy else y_d
@@ -107,9 +175,22 @@ class ReferenceModel:
         return r.numpy() if is_numpy else r
 
     def predict(self, state: float, r_future) -> np.ndarray:
-        """``y_d`` one to ``len(r_future) - 1`` samples ahead of the current ``state`` under the references
-        ``r_future = (r_k, r_{k+1}, ...)``: ``y_d_{k+j} = c x_{k+j} + d r_{k+j}`` for ``j = 1 .. N``
-        (``r_k`` moves the state to ``x_{k+1}``)."""
+        """M's output one to ``N = len(r_future) - 1`` samples ahead of its current state.
+
+        ``y_d_{k+j} = c x_{k+j} + d r_{k+j}`` for ``j = 1 .. N`` (``r_k`` moves the state to ``x_{k+1}``).
+
+        Parameters
+        ----------
+        state : float
+            M's state ``x_k`` of one episode.
+        r_future : array_like
+            ``(N + 1,)`` references ``r_k, r_{k+1} .. r_{k+N}`` [output unit].
+
+        Returns
+        -------
+        numpy.ndarray
+            ``(N,)`` desired outputs ``y_d_{k+1} .. y_d_{k+N}`` [output unit].
+        """
         out = np.empty(len(r_future) - 1)
         x = state
         for j in range(1, len(r_future)):

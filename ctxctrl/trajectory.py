@@ -85,6 +85,7 @@ class Trajectory:
 
     @property
     def batch_size(self) -> int:
+        """Number of episodes ``B``."""
         return self.x.shape[0]
 
     @property
@@ -103,13 +104,32 @@ class Trajectory:
 
     @property
     def m_rmse(self) -> np.ndarray:
-        """(B,) paper's matching RMSE ``sqrt(mean_k (y_d - y)^2)`` (output unit) on the true output; inf if
-        diverged."""
+        """(B,) paper's matching RMSE ``sqrt(mean_k (y_d - y)^2)`` [output unit], on the true output.
+
+        Over the whole episode (:meth:`window_m_rmse` with the defaults); inf for an episode that diverged.
+        """
         return self.window_m_rmse()
 
     def window_m_rmse(self, start: int = 0, stop: int | None = None) -> np.ndarray:
-        """(B,) matching RMSE (output unit) over the samples ``start`` to ``stop`` (exclusive; None: the end) on the
-        true output; inf for an episode that diverged (anywhere in the episode)."""
+        """Matching RMSE of each episode over a window of its samples, on the true output.
+
+        Parameters
+        ----------
+        start : int
+            First sample of the window.
+        stop : int, optional
+            The sample after the window's last (exclusive); None: the episode's end.
+
+        Returns
+        -------
+        numpy.ndarray
+            ``(B,)`` RMSE of ``y_d - y`` [output unit]; inf for an episode that diverged (anywhere in it).
+
+        Raises
+        ------
+        ValueError
+            For an open-loop trajectory (no ``y_d``).
+        """
         self._require_reference()
         out = np.sqrt(np.mean((self.y_d[:, start:stop] - self.y_true[:, start:stop]) ** 2, axis=1))
         return np.where(self.diverged, np.inf, out)
@@ -129,7 +149,15 @@ class Trajectory:
         return float(np.mean(self.step_time_s) * 1e3 / self.batch_size)
 
     def to_frame(self):
-        """Tidy table: one row per (episode, sample), units in the column names."""
+        """Tidy table: one row per (episode, sample), units in the column names.
+
+        Returns
+        -------
+        pandas.DataFrame
+            Columns ``controller``, ``episode``, ``time [s]``, ``r`` and ``y_d`` (closed loop), ``y measured``,
+            each state and input ``name [unit]``, ``<input> saturated``, and the constants that change in some
+            episode (a disturbed run).
+        """
         import pandas as pd
 
         b, n = self.y.shape
@@ -157,11 +185,30 @@ class Trajectory:
         return pd.DataFrame(cols)
 
     def to_csv(self, path=None) -> str | None:
-        """Write :meth:`to_frame` as CSV to ``path``, or return it as a string when ``path`` is None."""
+        """Write :meth:`to_frame` as CSV (no index column).
+
+        Parameters
+        ----------
+        path : str or path-like, optional
+            The file; None: return the text instead.
+
+        Returns
+        -------
+        str or None
+            The CSV text when ``path`` is None, else None.
+        """
         return self.to_frame().to_csv(path, index=False)
 
     def metrics_frame(self):
-        """Per-episode metrics: M-RMSE and ε (output unit), saturated samples, divergence, time per step [ms]."""
+        """Per-episode metrics as a table.
+
+        Returns
+        -------
+        pandas.DataFrame
+            One row per episode: ``controller``, ``episode``, ``M-RMSE`` and ``ε`` [output unit] (closed loop),
+            ``saturated samples`` (samples with an input clipped), ``diverged``, the :attr:`episode_info`
+            counts and ``time per step [ms]`` (:attr:`step_time_ms`).
+        """
         import pandas as pd
 
         cols = {"controller": [self.name] * self.batch_size, "episode": np.arange(self.batch_size)}
@@ -176,7 +223,20 @@ class Trajectory:
         return pd.DataFrame(cols)
 
     def figure(self, episodes=None, title: str | None = None):
-        """Plotly figure: output vs y_d vs r (top), each input below, for the chosen episodes."""
+        """Plotly figure of the chosen episodes: the output with ``y_d`` and ``r`` on top, each input below.
+
+        Parameters
+        ----------
+        episodes : int or sequence of int, optional
+            Episode indices; default the first eight (:func:`comparison_figure`).
+        title : str, optional
+            Figure title; default :attr:`name`.
+
+        Returns
+        -------
+        plotly.graph_objects.Figure
+            ``1 + n_u`` rows sharing the time axis [s].
+        """
         return comparison_figure([self], episodes=episodes, title=title or self.name)
 
 

@@ -135,17 +135,50 @@ class Noise:
 
     @property
     def active(self) -> bool:
+        """Whether any variance is positive (False: a noise-free simulation)."""
         return bool(np.any(np.asarray(self.process_var) > 0)) or self.measurement_var > 0
 
     def process_sd(self, n_states: int) -> np.ndarray:
-        """``(n_states,)`` standard deviations of the process noise."""
+        """Standard deviations of the process noise, one per state.
+
+        Parameters
+        ----------
+        n_states : int
+            Number of states of the plant class.
+
+        Returns
+        -------
+        numpy.ndarray
+            ``(n_states,)`` standard deviations, each in its state's unit.
+
+        Raises
+        ------
+        ValueError
+            If ``process_var`` holds one variance per state of another number of states.
+        """
         pv = np.asarray(self.process_var, dtype=float)
         if pv.ndim and pv.shape != (n_states,):
             raise ValueError(f"process_var has {pv.size} variances for a plant of {n_states} states")
         return np.sqrt(np.broadcast_to(pv, (n_states,)))
 
     def scaled(self, factor: float) -> "Noise":
-        """Both variances times ``factor`` (>= 0)."""
+        """Both variances times ``factor``.
+
+        Parameters
+        ----------
+        factor : float
+            Multiplier of both variances, >= 0 (the standard deviations scale by its square root).
+
+        Returns
+        -------
+        Noise
+            A new noise, ``process_var * factor`` and ``measurement_var * factor``.
+
+        Raises
+        ------
+        ValueError
+            For a negative or non-finite ``factor``.
+        """
         check_number("noise factor", factor, 0)
         pv = self.process_var
         pv = tuple(v * factor for v in pv) if isinstance(pv, tuple) else pv * factor
@@ -373,27 +406,53 @@ class PlantClass:
     # ---- sizes and names
     @property
     def n_states(self) -> int:
+        """Number of states ``n_x``."""
         return len(self.states)
 
     @property
     def n_inputs(self) -> int:
+        """Number of inputs ``n_u``."""
         return len(self.inputs)
 
     @property
     def n_constants(self) -> int:
+        """Number of constants ``n_c`` (the width of a row of :attr:`PlantBatch.theta`)."""
         return len(self.constants)
 
     def __repr__(self) -> str:
         return f"PlantClass({self.name!r}: {', '.join(self.state_names)} <- {', '.join(self.input_names)})"
 
     def constant(self, name: str) -> Constant:
-        """The constant called ``name``; ValueError listing the allowed names otherwise."""
+        """The constant called ``name``.
+
+        Parameters
+        ----------
+        name : str
+            One of :attr:`constant_names`.
+
+        Returns
+        -------
+        Constant
+            Its row of the constants table.
+
+        Raises
+        ------
+        ValueError
+            For an unknown name (the message lists the allowed ones).
+        """
         if name not in self.constant_names:
             raise ValueError(f"unknown constant {name!r} of the {self.name}; allowed: {', '.join(self.constant_names)}")
         return self.constants[self.constant_names.index(name)]
 
     def signal_layout(self) -> dict:
-        """Plain description of the signals (stored in checkpoints, shown by ``ctxctrl plants``)."""
+        """Plain description of the signals (stored in checkpoints, shown by ``ctxctrl plants``).
+
+        Returns
+        -------
+        dict
+            ``"plant"`` (the class's name), ``"states"`` and ``"inputs"`` (lists of names), ``"output"`` (its
+            name) and ``"units"`` (name -> unit of every state and input).
+        """
         return {
             "plant": self.name,
             "states": list(self.state_names),
@@ -404,16 +463,42 @@ class PlantClass:
 
     # ---- the equations, for torch and CasADi
     def columns(self, theta) -> dict:
-        """``{constant name: theta[..., i]}`` for tensors, arrays and CasADi vectors."""
+        """The constants of ``theta`` by name, as :attr:`derivatives` takes them.
+
+        Parameters
+        ----------
+        theta : torch.Tensor, numpy.ndarray or CasADi vector
+            ``(..., n_c)`` constants (a CasADi vector: ``(n_c,)``), in the order of :attr:`constant_names`.
+
+        Returns
+        -------
+        dict
+            ``{constant name: theta[..., i]}`` (a CasADi vector: ``theta[i]``).
+        """
         return {
             name: theta[..., i] if not _is_casadi(theta) else theta[i] for i, name in enumerate(self.constant_names)
         }
 
     def torch_step(self, x: torch.Tensor, u: torch.Tensor, theta: torch.Tensor, substeps: int = 1) -> torch.Tensor:
-        """One sample of a batch of plants: ``x (B, n_x), u (B, n_u), theta (B, n_c) -> x_next (B, n_x)``.
+        """One sample of a batch of plants, ``x_k -> x_{k+1}``: RK4 with the input held over the sample.
 
-        Differentiable; any float dtype; the input is held over the sample (zero-order hold), RK4 in
-        ``substeps`` equal steps.
+        Differentiable; any float dtype; the same step as :meth:`casadi_step`.
+
+        Parameters
+        ----------
+        x : torch.Tensor
+            ``(B, n_x)`` states at sample ``k``, in the states' units.
+        u : torch.Tensor
+            ``(B, n_u)`` inputs, held from ``k`` to ``k + 1`` (zero-order hold), in the inputs' units.
+        theta : torch.Tensor
+            ``(B, n_c)`` constants (:meth:`PlantBatch.torch`).
+        substeps : int
+            Equal RK4 steps per sample time :attr:`ts`.
+
+        Returns
+        -------
+        torch.Tensor
+            ``(B, n_x)`` states at sample ``k + 1``.
         """
         th = self.columns(theta)
         us = tuple(u[..., j] for j in range(self.n_inputs))
@@ -423,7 +508,18 @@ class PlantClass:
 
     @functools.lru_cache(maxsize=8)
     def casadi_step(self, substeps: int = 1):
-        """CasADi ``Function('<name>_step', [x, u, theta], [x_next])`` of the same step as :meth:`torch_step`."""
+        """The step of :meth:`torch_step` as a CasADi function, built once per ``substeps`` (cached).
+
+        Parameters
+        ----------
+        substeps : int
+            Equal RK4 steps per sample time :attr:`ts`.
+
+        Returns
+        -------
+        casadi.Function
+            ``<name>_step(x (n_x), u (n_u), theta (n_c)) -> x_next (n_x)``.
+        """
         import casadi as ca
 
         x, u = ca.SX.sym("x", self.n_states), ca.SX.sym("u", self.n_inputs)
@@ -438,7 +534,18 @@ class PlantClass:
         return ca.Function(f"{self.name}_step", [x, u, theta], [ca.vertcat(*out)], ["x", "u", "theta"], ["x_next"])
 
     def saturate(self, u):
-        """Inputs ``u (..., n_u)`` clipped to the actuators' range (numpy or torch, differentiable inside it)."""
+        """Clip inputs to the actuators' range, ``[low, high]`` of each input.
+
+        Parameters
+        ----------
+        u : numpy.ndarray or torch.Tensor
+            ``(..., n_u)`` inputs, in the inputs' units.
+
+        Returns
+        -------
+        numpy.ndarray or torch.Tensor
+            The clipped inputs, of the type of ``u`` (a tensor stays differentiable inside the range).
+        """
         if isinstance(u, torch.Tensor):
             if torch.compiler.is_compiling():  # traced once: constants of the graph
                 return u.clip(
@@ -459,14 +566,36 @@ class PlantClass:
             )
 
     def physical_ok(self, x: torch.Tensor) -> torch.Tensor:
-        """(B,) True where the state ``x (B, n_x)`` is finite and inside ``(low, high]`` of every state."""
+        """Which states are finite and inside every state's physical range ``(low, high]``.
+
+        Parameters
+        ----------
+        x : torch.Tensor
+            ``(B, n_x)`` states, in the states' units.
+
+        Returns
+        -------
+        torch.Tensor
+            ``(B,)`` bool, True where every state is finite and inside its range.
+        """
         lo = torch.tensor(self.state_low, dtype=x.dtype, device=x.device)
         hi = torch.tensor(self.state_high, dtype=x.dtype, device=x.device)
         return torch.isfinite(x).all(-1) & (x > lo).all(-1) & (x <= hi).all(-1)
 
     # ---- members of the class
     def nominal_plant(self, n: int = 1) -> "PlantBatch":
-        """``n`` copies of the nominal plant."""
+        """``n`` copies of the nominal plant.
+
+        Parameters
+        ----------
+        n : int
+            Number of plants, >= 1.
+
+        Returns
+        -------
+        PlantBatch
+            ``n`` rows of :attr:`nominal`.
+        """
         return PlantBatch(np.tile(self.nominal, (check_int("n (number of plants)", n), 1)), self)
 
     def sample_plants(
@@ -493,6 +622,18 @@ class PlantClass:
         levels : mapping of str to float, optional
             Per-constant half-widths replacing the others for those constants, e.g. ``{"UA2": 0.2}`` with
             ``perturbation=0``.
+
+        Returns
+        -------
+        PlantBatch
+            ``n`` plants (only admissible ones where the class has :attr:`admissible`).
+
+        Raises
+        ------
+        ValueError
+            For a half-width outside ``[0, MAX_PERTURBATION]``, an unknown constant in ``only`` or ``levels``,
+            ``only`` given as one string, or when fewer than ``n`` of ``MAX_REDRAWS * n`` drawn plants are
+            admissible.
         """
         check_int("n (number of plants)", n)
         if perturbation is None:
@@ -538,11 +679,31 @@ class PlantClass:
 
     # ---- rest points and initial conditions
     def operating_point(self, plants: "PlantBatch", y, **free) -> tuple[np.ndarray, np.ndarray]:
-        """``(x (B, n_x), u (B, n_u))``: the state and input holding each plant's output at ``y`` at rest.
+        """The state and input holding each plant's output at ``y`` at rest.
 
-        ``free`` gives the states a rest point leaves free (:attr:`free_states`), default their value in
-        :attr:`x0`. Closed form where the class gives one, else Newton's method on the equations; a
-        ValueError where no rest point is found.
+        Closed form where the class gives one (its ``operating_point``), else Newton's method on the equations.
+
+        Parameters
+        ----------
+        plants : PlantBatch or array_like
+            The plants (or their ``(B, n_c)`` constants).
+        y : float or array_like
+            Output level, one for all or ``(B,)`` [output unit].
+        **free
+            Values of the states a rest point leaves free (:attr:`free_states`), one for all or ``(B,)`` each,
+            in their units; default their value in :attr:`x0`.
+
+        Returns
+        -------
+        x : numpy.ndarray
+            ``(B, n_x)`` rest states, in the states' units.
+        u : numpy.ndarray
+            ``(B, n_u)`` inputs holding them, in the inputs' units.
+
+        Raises
+        ------
+        ValueError
+            For a keyword that is not a free state, or where Newton's method finds no rest point.
         """
         unknown = sorted(set(free) - set(self.free_states))
         if unknown:
@@ -567,7 +728,18 @@ class PlantClass:
         return x, u
 
     def initial_conditions(self, n: int = 1) -> "InitialConditions":
-        """The class's default start for ``n`` episodes: :attr:`x0` with the nominal input holding it."""
+        """The class's default start of ``n`` episodes: :attr:`x0`, with the nominal input holding it.
+
+        Parameters
+        ----------
+        n : int
+            Number of episodes, >= 1.
+
+        Returns
+        -------
+        InitialConditions
+            ``n`` equal rows: :attr:`x0` and, as ``u_{-1}``, :attr:`u0`.
+        """
         check_int("n", n)
         return InitialConditions(np.tile(self.x0, (n, 1)), np.tile(self.u0, (n, 1)), self)
 
@@ -580,6 +752,28 @@ class PlantClass:
         its range (default :attr:`free_states`), and ``u_{-1}`` is the nominal input that holds the point,
         so a controller starting there starts at rest. Points whose input leaves the actuators' range (or
         whose state leaves its physical range) are redrawn.
+
+        Parameters
+        ----------
+        n : int
+            Number of episodes, >= 1.
+        seed : int, optional
+            Seed of a private generator: the same seed gives the same conditions.
+        output_range : (float, float), optional
+            Range of the output [output unit]; default :attr:`setpoint_range`.
+        **free_ranges
+            ``(low, high)`` range of a free state (:attr:`free_states`), in its unit; default the class's.
+
+        Returns
+        -------
+        InitialConditions
+            ``n`` rest points, each with the input that holds it as ``u_{-1}``.
+
+        Raises
+        ------
+        ValueError
+            For a keyword that is not a free state, a range that is not finite with ``low <= high``, or when
+            100 draws of ``n`` points give fewer than ``n`` inside the ranges.
         """
         check_int("n", n)
         ranges = {self.output.name: tuple(output_range or self.setpoint_range)}
@@ -617,8 +811,26 @@ class PlantClass:
 
     # ---- references
     def check_reference(self, r, name: str = "reference") -> np.ndarray:
-        """Validate references: shape (N,) or (B, N), N >= 1, finite, inside the output's physical range;
-        returns (B, N)."""
+        """Check references against the output's physical range, as a ``(B, N)`` array.
+
+        Parameters
+        ----------
+        r : array_like
+            ``(N,)`` or ``(B, N)`` levels of the output, ``N >= 1`` [output unit].
+        name : str
+            What ``r`` is called in the error messages.
+
+        Returns
+        -------
+        numpy.ndarray
+            ``(B, N)`` float array (``(1, N)`` for one reference).
+
+        Raises
+        ------
+        ValueError
+            For values that are not real numbers, another shape, NaN or inf, or a level outside the output's
+            range ``[low, high]``.
+        """
         out = self.output
         raw = np.asarray(r)
         if raw.dtype.kind not in "iuf":  # bool, complex, strings, objects: not levels
@@ -640,7 +852,20 @@ class PlantClass:
         return arr
 
     def desired_output(self, r, y0):
-        """``y_d (B, N)`` of the class's reference model for references ``r (B, N)`` from outputs ``y0 (B,)``."""
+        """The desired output ``y_d`` of the class's reference model (:meth:`ReferenceModel.simulate`).
+
+        Parameters
+        ----------
+        r : numpy.ndarray or torch.Tensor
+            ``(B, N)`` references [output unit].
+        y0 : array_like or torch.Tensor
+            ``(B,)`` initial outputs [output unit]: M starts at rest there.
+
+        Returns
+        -------
+        numpy.ndarray or torch.Tensor
+            ``(B, N)`` desired output [output unit], of the type of ``r``.
+        """
         return self.reference_model.simulate(r, y0)
 
 
@@ -780,19 +1005,57 @@ class PlantBatch:
         return PlantBatch(self.theta[np.atleast_1d(np.arange(len(self))[index])], self.plant)
 
     def torch(self, dtype=torch.float64, device=None) -> torch.Tensor:
-        """Constants as a ``(B, n_c)`` tensor."""
+        """The constants as a tensor.
+
+        Parameters
+        ----------
+        dtype : torch.dtype
+            Its dtype.
+        device : torch.device or str, optional
+            Its device; default torch's default device.
+
+        Returns
+        -------
+        torch.Tensor
+            ``(B, n_c)`` copy of :attr:`theta`.
+        """
         return torch.tensor(self.theta, dtype=dtype, device=device)
 
     def relative_deviation(self) -> np.ndarray:
-        """``(B, n_c)`` relative deviation of each constant from its nominal value."""
+        """The relative deviation of each constant from its nominal value.
+
+        Returns
+        -------
+        numpy.ndarray
+            ``(B, n_c)`` ``theta / nominal - 1`` (0.05: 5 % above nominal).
+        """
         return self.theta / self.plant.nominal - 1.0
 
     def steady_state_input(self, y, **free) -> np.ndarray:
-        """``(B, n_u)`` inputs holding each plant's output at ``y`` at rest (see :meth:`PlantClass.operating_point`)."""
+        """The inputs holding each plant's output at ``y`` at rest (:meth:`PlantClass.operating_point`).
+
+        Parameters
+        ----------
+        y : float or array_like
+            Output level, one for all or ``(B,)`` [output unit].
+        **free
+            Values of the class's free states (:attr:`PlantClass.free_states`), in their units.
+
+        Returns
+        -------
+        numpy.ndarray
+            ``(B, n_u)`` inputs, in the inputs' units.
+        """
         return self.plant.operating_point(self, y, **free)[1]
 
     def to_frame(self):
-        """Table of constants, one row per plant, columns ``name [unit]``."""
+        """The constants as a table.
+
+        Returns
+        -------
+        pandas.DataFrame
+            One row per plant (index ``plant``), one column ``name [unit]`` per constant.
+        """
         import pandas as pd
 
         frame = pd.DataFrame(self.theta, columns=[f"{c.name} [{c.unit}]" for c in self.plant.constants])
@@ -849,7 +1112,23 @@ class InitialConditions:
         return self.x0.shape[0]
 
     def broadcast(self, n: int) -> "InitialConditions":
-        """The same conditions for ``n`` episodes (from one row), or ``self`` if it already has ``n``."""
+        """The same conditions for ``n`` episodes.
+
+        Parameters
+        ----------
+        n : int
+            Number of episodes.
+
+        Returns
+        -------
+        InitialConditions
+            ``self`` if it has ``n`` rows, else its one row repeated ``n`` times.
+
+        Raises
+        ------
+        ValueError
+            If it has neither one row nor ``n``.
+        """
         if len(self) == n:
             return self
         if len(self) != 1:
