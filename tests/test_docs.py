@@ -1,6 +1,8 @@
 """The public API (``ctxctrl.__all__``) carries numpydoc docstrings that name every parameter.
 
-``numpydoc.validate`` reads each docstring against its signature; a parameter added without its line in the
+``numpydoc.validate`` reads each docstring against its signature: every public callable, and every public
+method and property of the public classes (no leading underscore, defined in ctxctrl: a class's own or its
+ctxctrl base class's, each checked once where it is defined). A parameter added without its line in the
 Parameters section (or documented but gone, or out of order) fails here, as python-control's tests check
 that public arguments are documented.
 """
@@ -8,10 +10,10 @@ that public arguments are documented.
 import inspect
 
 import pytest
+from numpydoc.docscrape import get_doc_object
 from numpydoc.validate import validate
 
 import ctxctrl
-from ctxctrl.controllers import Controller
 
 #: numpydoc's checks every public callable must pass: a docstring with a one-line summary ending in a
 #: period; known sections in order; Parameters naming each parameter of the signature, in order, each with a
@@ -36,16 +38,34 @@ REQUIRED = {
 }
 
 PUBLIC = [name for name in ctxctrl.__all__ if not inspect.ismodule(getattr(ctxctrl, name))]
-#: the interface every controller implements, documented once on the base class
-INTERFACE = [Controller.reset, Controller.step]
 
 
-def _path(obj) -> str:
-    return f"{obj.__module__}.{obj.__qualname__}"
+def _members() -> dict[str, object]:
+    """``{"Class.name": function or property}``: the public methods and properties of the public classes.
+
+    Each is taken where it is defined (a base class's method once, on the base class), as the plain function
+    (a classmethod's or a cached method's), so that numpydoc checks its signature and its Returns; a property
+    as the property (a summary, no Parameters or Returns).
+    """
+    members = {}
+    for cls in (getattr(ctxctrl, n) for n in PUBLIC if inspect.isclass(getattr(ctxctrl, n))):
+        for klass in cls.__mro__:
+            for name, member in vars(klass).items():
+                if isinstance(member, (classmethod, staticmethod)):
+                    member = member.__func__
+                if name.startswith("_") or not (isinstance(member, property) or callable(member)):
+                    continue
+                code = inspect.unwrap(member.fget if isinstance(member, property) else member)
+                if getattr(code, "__module__", "").startswith("ctxctrl."):
+                    members[f"{klass.__qualname__}.{name}"] = member if isinstance(member, property) else code
+    return members
+
+
+MEMBERS = _members()
 
 
 def _problems(obj) -> list[str]:
-    return [f"{code} {msg}" for code, msg in validate(_path(obj))["errors"] if code in REQUIRED]
+    return [f"{code} {msg}" for code, msg in validate(get_doc_object(obj))["errors"] if code in REQUIRED]
 
 
 @pytest.mark.parametrize("name", PUBLIC)
@@ -53,14 +73,23 @@ def test_public_callable_has_numpydoc_sections_its_signature_needs(name):
     assert _problems(getattr(ctxctrl, name)) == []
 
 
-@pytest.mark.parametrize("method", INTERFACE, ids=lambda m: m.__qualname__)
-def test_controller_interface_is_documented(method):
-    assert _problems(method) == []
+def test_the_public_classes_methods_are_collected():
+    assert {"PlantClass.casadi_step", "ReferenceModel.tustin", "Trajectory.m_rmse", "Controller.step"} <= set(MEMBERS)
+    assert "PID.step" in MEMBERS and "PID.plant_class" not in MEMBERS  # inherited: checked on Controller
+    assert not [name for name in MEMBERS if name.split(".")[-1].startswith("_")]
+
+
+@pytest.mark.parametrize("name", MEMBERS)
+def test_public_method_has_numpydoc_sections_its_signature_needs(name):
+    assert _problems(MEMBERS[name]) == []
 
 
 def _raises_itself(obj) -> bool:
-    """Whether the callable's own code (a class: its ``__init__`` / ``__post_init__``) has a raise statement."""
-    if inspect.isclass(obj):  # a dataclass's generated __init__ has no source: its checks are __post_init__'s
+    """Whether the callable's own code (a class: its ``__init__`` / ``__post_init__``) has a raise statement
+    (an interface's ``raise NotImplementedError`` aside)."""
+    if isinstance(obj, property):
+        parts = [obj.fget]
+    elif inspect.isclass(obj):  # a dataclass's generated __init__ has no source: its checks are __post_init__'s
         parts = [vars(obj)[m] for m in ("__init__", "__post_init__") if m in vars(obj)]
     else:
         parts = [obj]
@@ -70,12 +99,17 @@ def _raises_itself(obj) -> bool:
             sources.append(inspect.getsource(part))
         except OSError:
             pass
-    return any("raise " in source for source in sources)
+    return any("raise " in source.replace("raise NotImplementedError", "") for source in sources)
 
 
 @pytest.mark.parametrize("name", [n for n in PUBLIC if _raises_itself(getattr(ctxctrl, n))])
 def test_public_callable_that_raises_has_a_raises_section(name):
     assert "\nRaises\n------\n" in inspect.cleandoc(getattr(ctxctrl, name).__doc__)
+
+
+@pytest.mark.parametrize("name", [n for n in MEMBERS if _raises_itself(MEMBERS[n])])
+def test_public_method_that_raises_has_a_raises_section(name):
+    assert "\nRaises\n------\n" in inspect.cleandoc(MEMBERS[name].__doc__ or "")
 
 
 def test_the_check_catches_an_undocumented_parameter():
@@ -90,9 +124,4 @@ def test_the_check_catches_an_undocumented_parameter():
             Seed.
         """
 
-    run.__module__, run.__qualname__ = __name__, "run"
-    globals()["run"] = run
-    try:
-        assert _problems(run) == ["PR01 Parameters {'speed_up'} not documented"]
-    finally:
-        del globals()["run"]
+    assert _problems(run) == ["PR01 Parameters {'speed_up'} not documented"]

@@ -108,6 +108,15 @@ class Controller:
         -------
         numpy.ndarray
             ``(B, n_u)`` input, in the inputs' units (the runner saturates it to their range).
+
+        Raises
+        ------
+        NotImplementedError
+            On the base class: every controller implements it.
+        RuntimeError
+            In every controller of ctxctrl, when called before :meth:`reset`.
+        ValueError
+            In every controller of ctxctrl, for ``r`` or ``y`` that is not a finite ``(B,)`` array.
         """
         raise NotImplementedError
 
@@ -138,6 +147,24 @@ class ConstantInput(Controller):
     name = "constant input"
 
     def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
+        """Hold each episode's input at its ``u_prev`` of :meth:`reset`.
+
+        Parameters
+        ----------
+        r : array_like
+            ``(B,)`` reference at this sample [output unit].
+        y : array_like
+            ``(B,)`` measured output [output unit].
+        u_prev : array_like, optional
+            Ignored: the input stays at the one before the first sample.
+        x : array_like, optional
+            Ignored.
+
+        Returns
+        -------
+        numpy.ndarray
+            ``(B, n_u)`` copy of the input before the first sample, in the inputs' units.
+        """
         self._check_step(r, y)
         return self.u_prev.copy()
 
@@ -177,6 +204,18 @@ class Handover(Controller):
         self.name = name or f"{first.name}, then {then.name} from {self.at} s"
 
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
+        """Start ``batch_size`` episodes of both controllers, each reset with the same information.
+
+        Parameters
+        ----------
+        batch_size : int
+            Number of episodes ``B``, in ``[1, MAX_SIZE["batch_size"]]``.
+        u_prev : array_like, optional
+            ``(B, n_u)`` (or ``(n_u,)``) input before the first sample, in the inputs' units and range; default
+            the class's nominal input.
+        plants : PlantBatch, optional
+            The plants the episodes run on, passed to both controllers.
+        """
         super().reset(batch_size, u_prev=u_prev, plants=plants)
         for c in (self.first, self.then):
             c.reset(batch_size, u_prev=self.u_prev, plants=plants)
@@ -184,6 +223,25 @@ class Handover(Controller):
         self._u_applied = self.u_prev
 
     def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
+        """The input of ``first`` before sample ``at``, that of ``then`` from ``at`` on (``then`` steps every sample).
+
+        Parameters
+        ----------
+        r : array_like
+            ``(B,)`` reference at this sample [output unit].
+        y : array_like
+            ``(B,)`` measured output [output unit].
+        u_prev : array_like, optional
+            ``(B, n_u)`` input applied at the previous sample, after saturation, passed to both controllers;
+            default the last output, saturated.
+        x : array_like, optional
+            ``(B, n_x)`` true state, passed to both controllers.
+
+        Returns
+        -------
+        numpy.ndarray
+            ``(B, n_u)`` input, in the inputs' units.
+        """
         r, y = self._check_step(r, y)
         applied = (
             self._u_applied

@@ -102,6 +102,25 @@ class ContextualController(Controller):
         self._compiled_steps = {}  # batch size -> CompiledStep (None: unavailable, eager)
 
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
+        """Start ``batch_size`` episodes: an empty context, the PID layer's origin at ``u_prev``.
+
+        With ``compile=True`` the first reset to a batch size compiles (or loads) its step.
+
+        Parameters
+        ----------
+        batch_size : int
+            Number of episodes ``B``, in ``[1, MAX_SIZE["batch_size"]]``.
+        u_prev : array_like, optional
+            ``(B, n_u)`` (or ``(n_u,)``) input before the first sample, in the inputs' units and range; default
+            the class's nominal input.
+        plants : PlantBatch, optional
+            Only their class is checked (the controller does not read the constants).
+
+        Raises
+        ------
+        ValueError
+            As :meth:`Controller.reset`; also for a batch whose rollout would not fit in memory.
+        """
         check_rollout_memory(self.model.config, batch_size, what="contextual controller")  # before allocating
         super().reset(batch_size, u_prev=u_prev, plants=plants)
         u0 = torch.as_tensor(self.u_prev, dtype=torch.float32, device=self.device)
@@ -141,6 +160,25 @@ class ContextualController(Controller):
 
     @torch.inference_mode()
     def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
+        """The model's next input from the tracking error ``r - y`` and the applied input: one incremental step.
+
+        Parameters
+        ----------
+        r : array_like
+            ``(B,)`` reference at this sample [output unit].
+        y : array_like
+            ``(B,)`` measured output [output unit].
+        u_prev : array_like, optional
+            ``(B, n_u)`` input the plant received at the previous sample, fed into the next token; default the
+            last output, saturated.
+        x : array_like, optional
+            Ignored (not the controller's information).
+
+        Returns
+        -------
+        numpy.ndarray
+            ``(B, n_u)`` input, in the inputs' units.
+        """
         r, y = self._check_step(r, y)
         e = self._tensor(r - y)
         if u_prev is not None:  # the input the plant received (the runner saturates), fed into the token
@@ -150,8 +188,8 @@ class ContextualController(Controller):
         return u.cpu().numpy().astype(float)
 
     def _tensor(self, a) -> torch.Tensor:
-        """numpy -> float32 tensor on the controller's device (from_numpy: a few µs less per step than
-        as_tensor, which counts at batch 1)."""
+        """numpy -> float32 tensor on the controller's device (from_numpy: less overhead than as_tensor, which
+        counts at batch 1)."""
         return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).to(self.device)
 
 

@@ -269,6 +269,25 @@ class NMPC(Controller):
 
     # -- episode bookkeeping -------------------------------------------------------------------------
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
+        """Start ``batch_size`` episodes: the constants to predict with; warm starts, estimates and counts cleared.
+
+        Parameters
+        ----------
+        batch_size : int
+            Number of episodes ``B``, in ``[1, MAX_SIZE["batch_size"]]``.
+        u_prev : array_like, optional
+            ``(B, n_u)`` (or ``(n_u,)``) input before the first sample, in the inputs' units and range; default
+            the class's nominal input.
+        plants : PlantBatch, optional
+            The true plants: an oracle's constants (required then), the argument of a ``constants`` callable.
+
+        Raises
+        ------
+        ValueError
+            As :meth:`Controller.reset`; also for an oracle without ``plants``, a ``constants`` callable that
+            returns no PlantBatch, constants of another class or of neither 1 nor ``B`` rows, or a preview of
+            neither 1 nor ``B`` rows.
+        """
         super().reset(batch_size, u_prev=u_prev, plants=plants)
         b = self.batch_size
         if isinstance(self.constants, str):
@@ -305,7 +324,15 @@ class NMPC(Controller):
         self.solve_time = np.zeros(b)
 
     def episode_info(self) -> dict:
-        """Per-episode ``"infeasible solves"`` (count) and ``"NMPC solve time [ms]"`` (mean per sample)."""
+        """Per-episode counts of the current episodes (the runner puts them in :attr:`Trajectory.episode_info`).
+
+        Returns
+        -------
+        dict
+            ``"infeasible solves"``: ``(B,)`` failed solves (each applied the previous plan's next input, or
+            held ``u_{k-1}``); ``"NMPC solve time [ms]"``: ``(B,)`` mean solve time per sample [ms]. Empty
+            before :meth:`reset`.
+        """
         if not hasattr(self, "infeasible"):
             return {}
         return {
@@ -406,6 +433,26 @@ class NMPC(Controller):
         return self.plan[i][0].copy()
 
     def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
+        """Solve each episode's NMPC problem from its current state and apply the plan's first input.
+
+        Parameters
+        ----------
+        r : array_like
+            ``(B,)`` reference at this sample [output unit], held over the horizon unless a ``preview`` was given.
+        y : array_like
+            ``(B,)`` measured output [output unit]: the EKF's measurement (with the true state, only checked).
+        u_prev : array_like, optional
+            ``(B, n_u)`` input the plant received at the previous sample, the start of the input moves;
+            default the last output.
+        x : array_like, optional
+            ``(B, n_x)`` true state, required with ``state_estimate="true"``.
+
+        Returns
+        -------
+        numpy.ndarray
+            ``(B, n_u)`` input inside the inputs' range, in their units (after a failed solve: the previous
+            plan's next input, or ``u_{k-1}``).
+        """
         r, y = self._check_step(r, y)
         if u_prev is not None:  # what the plant really got (the runner's saturation), not our own plan
             self.u_last = np.asarray(u_prev, dtype=float).reshape(self.batch_size, self.plant.n_inputs).copy()

@@ -83,11 +83,42 @@ class PID(Controller):
             self.name = name
 
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
+        """Start ``batch_size`` episodes around ``u_prev``: integrals at zero, no derivative term at sample 0.
+
+        Parameters
+        ----------
+        batch_size : int
+            Number of episodes ``B``, in ``[1, MAX_SIZE["batch_size"]]``.
+        u_prev : array_like, optional
+            ``(B, n_u)`` (or ``(n_u,)``) input before the first sample, in the inputs' units and range; default
+            the class's nominal input.
+        plants : PlantBatch, optional
+            Only their class is checked (the PID does not read the constants).
+        """
         super().reset(batch_size, u_prev=u_prev, plants=plants)
         self.integral = np.zeros((batch_size, 1))
         self.y_last = None
 
     def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
+        """The PID law of the class docstring for ``e = r - y``, its integral clamped at the inputs' range.
+
+        Parameters
+        ----------
+        r : array_like
+            ``(B,)`` reference at this sample [output unit].
+        y : array_like
+            ``(B,)`` measured output [output unit].
+        u_prev : array_like, optional
+            Ignored: the law is positional around the ``u_prev`` of :meth:`reset`, and the clamping keeps the
+            integral from winding up.
+        x : array_like, optional
+            Ignored.
+
+        Returns
+        -------
+        numpy.ndarray
+            ``(B, n_u)`` input, in the inputs' units.
+        """
         r, y = self._check_step(r, y)
         e = (r - y)[:, None]
         dy = np.zeros_like(e) if self.y_last is None else (self.y_last - y)[:, None] / self.ts
