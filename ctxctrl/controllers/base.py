@@ -187,7 +187,7 @@ class Handover(Controller):
     at : int
         The sample of the handover [samples], in ``[0, MAX_SIZE["episode_length"]]``.
     name : str, optional
-        Default ``"<first>, then <then> from <at> s"``.
+        Default ``"<first>, then <then> from sample <at>"`` (a count: its time is ``at`` times the class's ``ts``).
 
     Raises
     ------
@@ -201,7 +201,7 @@ class Handover(Controller):
                 raise ValueError(f"Handover: {label} must be a controller (reset and step); got {c!r}")
         self.first, self.then = first, then
         self.at = check_int("at (the sample the handover happens at)", at, 0, MAX_SIZE["episode_length"])
-        self.name = name or f"{first.name}, then {then.name} from {self.at} s"
+        self.name = name or f"{first.name}, then {then.name} from sample {self.at}"
 
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
         """Start ``batch_size`` episodes of both controllers, each reset with the same information.
