@@ -1,7 +1,8 @@
 """What the dashboard shows beside the experiments: committed results, checkpoint records, saturation counts,
-scenario stamps for downloads, per-class defaults of the pages' inputs, and the Closed loop scenario as URL
-query parameters and as a JSON file (:func:`scenario_to_params`, :func:`scenario_from_params`,
-:func:`scenario_to_json`, :func:`scenario_from_json`: one check per field, an error naming it).
+scenario stamps for downloads, per-class defaults and limits of the pages' inputs, and a page's scenario (the
+Closed loop's, the Benchmark's: :data:`SCENARIO_FORMS`) as URL query parameters and as a JSON file
+(:func:`scenario_to_params`, :func:`scenario_from_params`, :func:`scenario_to_json`, :func:`scenario_from_json`:
+one check per field, an error naming it).
 
 Plain functions of the library's objects (no Streamlit): the pages in ``pages/`` call them, the tests call them
 directly (``tests/test_dashboard.py``).
@@ -19,9 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import evaluation_folder
+from . import evaluate, evaluation_folder
 from . import plants as _plants
 from .checkpoint import checkpoint_plant
+from .display_names import EPISODE_COLOR
 from .safe_io import json_lines
 
 __all__ = [
@@ -41,10 +43,17 @@ __all__ = [
     "checkpoint_class",
     "RESULTS_ROOT",
     "CLOSED_LOOP_LIMITS",
+    "BENCHMARK_LIMITS",
+    "BENCHMARK_SECTIONS",
+    "benchmark_experiments",
+    "benchmark_controllers",
+    "robustness_levels",
     "EPISODE_DASHES",
     "episode_styles",
     "PLANT_KINDS",
     "SCENARIO_FIELDS",
+    "BENCHMARK_FIELDS",
+    "SCENARIO_FORMS",
     "ScenarioReading",
     "scenario_to_params",
     "scenario_from_params",
@@ -306,8 +315,49 @@ CLOSED_LOOP_LIMITS = {
     "noise": 100.0,  # a noise variance may be at most this many times the class's
     "rows": 100,  # rows of the step or the disturbance table
 }
+
+
+def _default(function, name: str):
+    return inspect.signature(function).parameters[name].default
+
+
+#: The Benchmark page's size limits. The lower ones are what :mod:`ctxctrl.evaluate` itself enforces with the
+#: arguments the page leaves at their defaults (a long run holds a step past its drift start; a disturbance
+#: episode room to settle and react); the upper ones keep a dashboard run to minutes.
+BENCHMARK_LIMITS = {
+    "n": (1, 200),  # plants (episodes) of a run: more than the Closed loop's, which plots every one
+    "long_samples": (_default(evaluate.long_run, "drift_start_s") + _default(evaluate.long_run, "step_s"), 3600),
+    "disturbance_samples": (evaluate.MIN_DISTURBANCE_LENGTH, 1200),  # a disturbance episode [samples]
+}
+#: The ``ctxctrl evaluate`` sections the Benchmark page runs (those of them that apply to a class).
+BENCHMARK_SECTIONS = ("paper", "noise-free", "robustness", "noise-sweep", "long-run", "disturbances")
+
+
+def benchmark_experiments(plant=None) -> list[str]:
+    """The sections of :data:`BENCHMARK_SECTIONS` that apply to a class (each experiment's ``applies``)."""
+    from . import experiments
+
+    cls = _plants.get(plant)
+    return [s for s in BENCHMARK_SECTIONS if experiments.get(s).applies(cls)]
+
+
+def benchmark_controllers() -> list[str]:
+    """The registry names the Benchmark page offers: every evaluate section's default controllers, in order."""
+    return list(dict.fromkeys(n for s in evaluate.SECTIONS for n in evaluate.SECTION_CONTROLLERS[s]))
+
+
+def robustness_levels(plant=None) -> list[float]:
+    """The perturbation levels [± %] the Benchmark page offers for the robustness map: 0 to 10 times the class's
+    level, up to :data:`ctxctrl.plants.MAX_PERTURBATION` (whole numbers as ints)."""
+    from .plants import MAX_PERTURBATION
+
+    p = 100 * _plants.get(plant).perturbation
+    levels = (round(m * p, 3) for m in (0, 0.5, 1, 2, 3, 4, 5, 6, 8, 10))
+    return sorted({int(v) if float(v).is_integer() else v for v in levels if v <= 100 * MAX_PERTURBATION})
+
+
 PLANT_KINDS = ("nominal", "sampled", "previous")  #: the page's plants: nominal, sampled here, from the Plants page
-SCENARIO_VERSION = 1  #: the ``"ctxctrl closed-loop scenario"`` entry of a scenario file
+SCENARIO_VERSION = 1  #: the ``"ctxctrl <page> scenario"`` entry of a scenario file
 _MAX_SEED = 2**31 - 1
 
 
@@ -331,6 +381,28 @@ SCENARIO_FIELDS = {
     "horizon": "the NMPC horizon [samples]",
     "ekf": "the NMPC state from an EKF",
 }
+#: The Benchmark page's scenario fields (as :data:`SCENARIO_FIELDS`); an experiment's own fields are written only
+#: for it (``levels`` for the robustness map, ``long_length`` for the long run, ``disturbance_length``).
+BENCHMARK_FIELDS = {
+    "plant": SCENARIO_FIELDS["plant"],
+    "seed": SCENARIO_FIELDS["seed"],
+    "checkpoint": SCENARIO_FIELDS["checkpoint"],
+    "experiment": "the experiment, an evaluate section",
+    "n": "the number of plants",
+    "levels": "the robustness map's perturbation levels [± %]",
+    "long_length": "the long run's length [s]",
+    "disturbance_length": "the disturbance episodes' length [s]",
+    "controllers": "the controllers",
+    "checkpoints": SCENARIO_FIELDS["checkpoints"],
+}
+#: Page (its URL path) -> its scenario's fields; one reader and writer serves them all.
+SCENARIO_FORMS = {"closed_loop": SCENARIO_FIELDS, "benchmark": BENCHMARK_FIELDS}
+_FORM_TITLES = {"closed_loop": "Closed loop", "benchmark": "Benchmark"}
+
+
+def _file_key(page: str) -> str:
+    """A scenario file's marker entry: ``"ctxctrl closed-loop scenario"``, ``"ctxctrl benchmark scenario"``."""
+    return f"ctxctrl {page.replace('_', '-')} scenario"
 
 
 @dataclass(frozen=True)
@@ -395,8 +467,9 @@ EPISODE_DASHES = ("solid", "dash", "dot", "dashdot", "longdash", "longdashdot", 
 
 def episode_styles(fig, trajectories, episodes) -> None:
     """Tell the episodes of :func:`ctxctrl.trajectory.comparison_figure` apart, in place: each episode's lines
-    get their own dash style (:data:`EPISODE_DASHES`; a controller keeps its colour) and the legend one grey
-    entry per episode naming it. Nothing changes for one episode."""
+    get their own dash style (:data:`EPISODE_DASHES`; a controller keeps its colour) and the legend one entry
+    per episode naming it, in :data:`~ctxctrl.display_names.EPISODE_COLOR` (no signal's or controller's).
+    Nothing changes for one episode."""
     episodes = list(episodes)
     if len(episodes) < 2 or not trajectories:
         return
@@ -410,7 +483,9 @@ def episode_styles(fig, trajectories, episodes) -> None:
             trace.update(line_dash=EPISODE_DASHES[j % len(EPISODE_DASHES)])
     for j, ep in enumerate(episodes):
         dash = EPISODE_DASHES[j % len(EPISODE_DASHES)]
-        fig.add_scatter(x=[None], y=[None], mode="lines", name=f"episode {ep}", line=dict(color="#7f7f7f", dash=dash))
+        fig.add_scatter(
+            x=[None], y=[None], mode="lines", name=f"episode {ep}", line=dict(color=EPISODE_COLOR, dash=dash)
+        )
 
 
 def _names(field, value) -> list[str]:
@@ -421,14 +496,57 @@ def _names(field, value) -> list[str]:
     return [v.strip() for v in value]
 
 
-def _check_field(name: str, value, cls, length_s: float | None):
-    """One scenario field, checked and typed for the class ``cls`` (``length_s``: the episode length the
-    tables are checked against); ValueError naming the field and what is allowed."""
+def _seconds(field, value, samples: tuple[int, int], ts: float) -> float:
+    """A length [s] of ``samples`` = (low, high) samples of ``ts`` s, a whole number of samples."""
+    length = _number(field, value, samples[0] * ts, samples[1] * ts)
+    if abs(length / ts - round(length / ts)) > 1e-9:
+        raise ValueError(f"{field}: must be a multiple of the sample time {ts:g} s; got {length:g}")
+    return length
+
+
+def _benchmark_field(field: str, name: str, value, cls):
+    """A Benchmark field :func:`_check_field` does not share with the Closed loop's."""
+    lim = BENCHMARK_LIMITS
+    if name == "experiment":
+        offered = benchmark_experiments(cls)
+        if value not in offered:
+            raise ValueError(f"{field}: must be one of {', '.join(offered)} for the {cls.name}; got {value!r}")
+        return value
+    if name == "n":
+        return _number(field, value, *lim["n"], whole=True)
+    if name == "levels":
+        offered = robustness_levels(cls)
+        levels = [_number(field, v) for v in (value.split(",") if isinstance(value, str) else value)]
+        bad = [v for v in levels if v not in offered]
+        if bad or not levels:
+            raise ValueError(
+                f"{field}: each must be one of {', '.join(map(_text, offered))}; got {_text(bad) if bad else 'none'}"
+            )
+        return [int(v) if float(v).is_integer() else v for v in levels]
+    if name == "long_length":
+        return _seconds(field, value, lim["long_samples"], cls.ts)
+    if name == "disturbance_length":
+        return _seconds(field, value, lim["disturbance_samples"], cls.ts)
+    if name == "controllers":
+        offered = benchmark_controllers()
+        names = _names(field, value)
+        unknown = [v for v in names if v not in offered]
+        if unknown:
+            raise ValueError(f"{field}: each must be one of {', '.join(offered)}; got {', '.join(unknown)}")
+        return names
+    raise KeyError(name)
+
+
+def _check_field(name: str, value, cls, length_s: float | None, page: str = "closed_loop"):
+    """One scenario field of ``page``'s form, checked and typed for the class ``cls`` (``length_s``: the episode
+    length the tables are checked against); ValueError naming the field and what is allowed."""
     from .disturbances import TABLE_COLUMNS, schedule_from_table
     from .plants import MAX_PERTURBATION
     from .references import step_reference_from_rows
 
-    field = f"{name} ({SCENARIO_FIELDS[name]})"
+    field = f"{name} ({SCENARIO_FORMS[page][name]})"
+    if page == "benchmark" and name not in ("plant", "seed", "checkpoint", "checkpoints"):
+        return _benchmark_field(field, name, value, cls)
     lim = CLOSED_LOOP_LIMITS
     n_samples = int(round((length_s or lim["samples"][1] * cls.ts) / cls.ts))
     if name == "plant":
@@ -438,11 +556,7 @@ def _check_field(name: str, value, cls, length_s: float | None):
     if name == "seed":
         return _number(field, value, 0, _MAX_SEED, whole=True)
     if name == "length":
-        low, high = lim["samples"][0] * cls.ts, lim["samples"][1] * cls.ts
-        length = _number(field, value, low, high)
-        if abs(length / cls.ts - round(length / cls.ts)) > 1e-9:
-            raise ValueError(f"{field}: must be a multiple of the sample time {cls.ts:g} s; got {length:g}")
-        return length
+        return _seconds(field, value, lim["samples"], cls.ts)
     if name == "steps":
         rows = [[_number(field, c) for c in r] for r in _rows(field, value, 2)]
         try:
@@ -509,22 +623,29 @@ def _check_field(name: str, value, cls, length_s: float | None):
     raise KeyError(name)
 
 
-def _read_scenario(given: dict, plant=None) -> ScenarioReading:
-    """Check each field of ``given`` (typed or text); fields that are not scenario fields are errors too."""
+def _form(page: str) -> dict:
+    if page not in SCENARIO_FORMS:
+        raise ValueError(f"no scenario form for the page {page!r}; pages with one: {', '.join(SCENARIO_FORMS)}")
+    return SCENARIO_FORMS[page]
+
+
+def _read_scenario(given: dict, plant=None, page: str = "closed_loop") -> ScenarioReading:
+    """Check each field of ``given`` (typed or text) against ``page``'s form; fields that are not its fields are
+    errors too."""
+    fields = _form(page)
     values, errors = {}, []
-    unknown = sorted(set(given) - set(SCENARIO_FIELDS))
+    unknown = sorted(set(given) - set(fields))
     if unknown:
         errors.append(
-            f"unknown field{'s' if len(unknown) > 1 else ''} {', '.join(unknown)}: "
-            f"allowed are {', '.join(SCENARIO_FIELDS)}"
+            f"unknown field{'s' if len(unknown) > 1 else ''} {', '.join(unknown)}: allowed are {', '.join(fields)}"
         )
     cls = _plants.get(plant)
-    order = ["plant", "length"] + [f for f in SCENARIO_FIELDS if f not in ("plant", "length")]
+    order = ["plant", "length"] + [f for f in fields if f not in ("plant", "length")]
     for name in order:
-        if name not in given:
+        if name not in given or name not in fields:
             continue
         try:
-            values[name] = _check_field(name, given[name], cls, values.get("length"))
+            values[name] = _check_field(name, given[name], cls, values.get("length"), page)
         except ValueError as exc:
             errors.append(str(exc))
             continue
@@ -543,29 +664,34 @@ def _text(value) -> str:
     return str(value)
 
 
-def scenario_to_params(scenario: dict) -> dict[str, str]:
-    """A closed-loop scenario (fields of :data:`SCENARIO_FIELDS`) as URL query parameters, one per field:
-    numbers as written, on/off as 1/0, lists comma-separated, table rows ``time:level,...`` (a disturbance row
-    ``time:constant:change:kind:ramp``). None values are left out."""
-    return {k: _text(v) for k, v in scenario.items() if v is not None and k in SCENARIO_FIELDS}
+def scenario_to_params(scenario: dict, page: str = "closed_loop") -> dict[str, str]:
+    """A page's scenario (fields of its :data:`SCENARIO_FORMS` entry, :data:`SCENARIO_FIELDS` for the Closed
+    loop) as URL query parameters, one per field: numbers as written, on/off as 1/0, lists comma-separated,
+    table rows ``time:level,...`` (a disturbance row ``time:constant:change:kind:ramp``). None values are left
+    out."""
+    fields = _form(page)
+    return {k: _text(v) for k, v in scenario.items() if v is not None and k in fields}
 
 
-def scenario_from_params(params, plant=None) -> ScenarioReading:
+def scenario_from_params(params, plant=None, page: str = "closed_loop") -> ScenarioReading:
     """The scenario the URL's query parameters give (:func:`scenario_to_params`'s form), checked field by field
-    for the class the parameters name (``plant``, else the given one); a parameter that is not a scenario field
-    is an error too."""
-    return _read_scenario({k: (v[-1] if isinstance(v, list) and v else v) for k, v in dict(params).items()}, plant)
+    for the class the parameters name (``plant``, else the given one); a parameter that is not one of the page's
+    fields is an error too."""
+    given = {k: (v[-1] if isinstance(v, list) and v else v) for k, v in dict(params).items()}
+    return _read_scenario(given, plant, page)
 
 
-def scenario_to_json(scenario: dict) -> str:
-    """A scenario file: ``{"ctxctrl closed-loop scenario": 1, <field>: <value>, ...}`` (JSON, one field a line)."""
-    body = {k: v for k, v in scenario.items() if v is not None and k in SCENARIO_FIELDS}
-    return json.dumps({"ctxctrl closed-loop scenario": SCENARIO_VERSION, **body}, indent=1, ensure_ascii=False) + "\n"
+def scenario_to_json(scenario: dict, page: str = "closed_loop") -> str:
+    """A scenario file: ``{"ctxctrl closed-loop scenario": 1, <field>: <value>, ...}`` (JSON, one field a line;
+    ``"ctxctrl benchmark scenario"`` for the Benchmark page's)."""
+    fields = _form(page)
+    body = {k: v for k, v in scenario.items() if v is not None and k in fields}
+    return json.dumps({_file_key(page): SCENARIO_VERSION, **body}, indent=1, ensure_ascii=False) + "\n"
 
 
-def scenario_from_json(text, plant=None) -> ScenarioReading:
-    """The scenario of a file :func:`scenario_to_json` wrote (bytes or text), checked field by field; a file that
-    is not JSON, not an object or not a scenario file is one error and no values."""
+def scenario_from_json(text, plant=None, page: str = "closed_loop") -> ScenarioReading:
+    """The scenario of a file :func:`scenario_to_json` wrote for ``page`` (bytes or text), checked field by field;
+    a file that is not JSON, not an object or not that page's scenario file is one error and no values."""
     if isinstance(text, bytes):
         if len(text) > 2**20:
             return ScenarioReading({}, (f"a scenario file is at most 1 MiB; this one has {len(text)} bytes",))
@@ -574,7 +700,12 @@ def scenario_from_json(text, plant=None) -> ScenarioReading:
         data = json.loads(text)
     except ValueError as exc:
         return ScenarioReading({}, (f"the scenario file is not JSON ({exc})",))
-    key = "ctxctrl closed-loop scenario"
+    _form(page)
+    key = _file_key(page)
     if not isinstance(data, dict) or data.get(key) != SCENARIO_VERSION:
-        return ScenarioReading({}, (f'not a scenario file: it must be a JSON object with "{key}": {SCENARIO_VERSION}',))
-    return _read_scenario({k: v for k, v in data.items() if k != key}, plant)
+        other = [p for p in SCENARIO_FORMS if isinstance(data, dict) and _file_key(p) in data and p != page]
+        where = f" (this is a {_FORM_TITLES[other[0]]} scenario: load it on that page)" if other else ""
+        return ScenarioReading(
+            {}, (f'not a scenario file: it must be a JSON object with "{key}": {SCENARIO_VERSION}{where}',)
+        )
+    return _read_scenario({k: v for k, v in data.items() if k != key}, plant, page)

@@ -17,6 +17,7 @@ __all__ = [
     "DESIRED_COLOR",
     "OTHER_COLORS",
     "PREDICTED_COLOR",
+    "EPISODE_COLOR",
     "translucent",
     "NMPC_ESTIMATORS",
     "NMPC_DISPLAY_SUFFIXES",
@@ -25,6 +26,7 @@ __all__ = [
     "display_name",
     "kind_of",
     "color",
+    "comparison_colors",
 ]
 
 # The signals' colours are apart from every controller's (tests/test_display_names.py holds them there): a
@@ -32,6 +34,7 @@ __all__ = [
 REFERENCE_COLOR = "#000000"  #: the step reference r (dotted) and an observed output
 DESIRED_COLOR = "#7f7f7f"  #: the reference model's output y_d = M r (dashed)
 PREDICTED_COLOR = "#17becf"  #: an identified model's predicted output ŷ
+EPISODE_COLOR = "#404050"  #: the legend entries that name an episode by its dash style (a dark neutral)
 OTHER_COLORS = ("#8c564b", "#e377c2", "#bcbd22")  #: names of no registered kind
 
 #: Registry name suffix of an NMPC -> its ``state_estimate``.
@@ -106,3 +109,27 @@ def translucent(color: str, alpha: float) -> str:
     """
     r, g, b = (int(color[i : i + 2], 16) for i in (1, 3, 5))
     return f"rgba({r},{g},{b},{alpha:g})"
+
+
+def comparison_colors(names) -> dict[str, str]:
+    """The colour of each controller of one comparison (registry or display names, in its order): each its
+    :func:`color`, except the contextual controllers of named checkpoints, which take the checkpoint colours in
+    turn (two checkpoints of one comparison are told apart; :func:`color` picks one from the label alone).
+
+    Examples
+    --------
+    >>> c = comparison_colors(["contextual", "contextual (runs/a)", "contextual (runs/b)", "PID"])
+    >>> c["contextual"] == color("contextual"), c["contextual (runs/a)"] != c["contextual (runs/b)"]
+    (True, True)
+    """
+    from .controllers.standard import CHECKPOINT_COLORS
+
+    out, checkpoints = {}, 0
+    for name in dict.fromkeys(map(str, names)):
+        found = registry.find(name)
+        if found is not None and found[0].kind == "contextual" and (found[1].get("path") or found[1].get("label")):
+            out[name] = CHECKPOINT_COLORS[checkpoints % len(CHECKPOINT_COLORS)]
+            checkpoints += 1
+        else:
+            out[name] = color(name)
+    return out

@@ -267,12 +267,13 @@ class ComparisonResult:
         names = list(self.trajectories)
         y = self.plant.output.name
         fig = make_subplots(rows=len(names), cols=1, shared_xaxes=True, vertical_spacing=0.04, subplot_titles=names)
+        colors = display_names.comparison_colors(names)  # each panel in its controller's, as every other figure
         for row, name in enumerate(names, start=1):
             t = self.trajectories[name]
             ts = t.time_s
             mean, std = np.nanmean(t.y_true, 0), np.nanstd(t.y_true, 0)
             first = row == 1
-            color = display_names.color(name)  # each panel in its controller's colour, as every other figure
+            color = colors[name]
             fig.add_scatter(
                 x=np.concatenate([ts, ts[::-1]]),
                 y=np.concatenate([mean + std, (mean - std)[::-1]]),

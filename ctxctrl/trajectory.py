@@ -303,6 +303,7 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
         subplot_titles=tuple(s.title for s in (cls.output,) + cls.inputs),
     )
     ref = next((t for t in trajectories if t.r is not None), None)
+    colors = display_names.comparison_colors(t.name for t in trajectories)  # two checkpoints told apart
     for j, ep in enumerate(episodes):
         first = j == 0
         targets = []  # the reference and M's output, drawn once, from the first closed-loop trajectory
@@ -316,7 +317,7 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
                 x=ref.time_s, y=data[ep], name=label, legendgroup=group, showlegend=first, line=line, row=1, col=1
             )
         for t in trajectories:
-            color = display_names.color(t.name)
+            color = colors[t.name]
             label = t.name if len(trajectories) > 1 or len(episodes) == 1 else f"{t.name} #{ep}"
             kw = dict(legendgroup=t.name, line=dict(color=color), opacity=1.0 if len(episodes) == 1 else 0.7)
             fig.add_scatter(x=t.time_s, y=t.y_true[ep], name=label, showlegend=first, row=1, col=1, **kw)
@@ -343,14 +344,15 @@ def style_figure(fig):
     and ``y_d`` traces theirs; a log-scale y axis is labelled 1-2-5 with the full values (0.2, 0.5, 1, 2 …
     rather than Plotly's bare digits 2 … 9 between decades).
     """
-    for trace in fig.data:
-        name = str(trace.name or "")
+    named = [str(t.name or "") for t in fig.data]
+    colors = display_names.comparison_colors(n for n in named if display_names.kind_of(n) is not None)
+    for trace, name in zip(fig.data, named):
         if name.startswith("r") and (name == "r" or name.startswith("r ")):
             color = display_names.REFERENCE_COLOR
         elif name.startswith("y_d"):
             color = display_names.DESIRED_COLOR
-        elif display_names.kind_of(name) is not None:
-            color = display_names.color(name)
+        elif name in colors:
+            color = colors[name]
         else:
             continue
         if trace.type == "box":

@@ -289,17 +289,18 @@ def checkpoint_label_of(path, offered: dict) -> str | None:
 
 
 def pending_scenario(page: str):
-    """The frame, before any widget: the scenario a new query string gives (a reload, a shared link), or that a
-    page's file upload left for this run; None when there is none. ``page``: the url path of the page it is
+    """The frame, before any widget: the scenario a new query string gives (a reload, a shared link), read
+    with the page's own form (:data:`ctxctrl.dashboard.SCENARIO_FORMS`; a page without one reads none), or that
+    a page's file upload left for this run; None when there is none. ``page``: the url path of the page it is
     for (a scenario for another page is dropped)."""
-    from ctxctrl.dashboard import scenario_from_params
+    from ctxctrl.dashboard import SCENARIO_FORMS, scenario_from_params
 
     ss = st.session_state
     ss[_PAGE] = page
     query = st.query_params.to_dict()
-    if query and query != ss.get(_URL_SEEN):
+    if query and query != ss.get(_URL_SEEN) and page in SCENARIO_FORMS:
         ss[_URL_SEEN] = query
-        ss[_SCENARIO] = (page, scenario_from_params(query, plant().name))
+        ss[_SCENARIO] = (page, scenario_from_params(query, plant().name, page))
     held = ss.get(_SCENARIO)
     if held is not None and held[0] != page:
         ss.pop(_SCENARIO)
@@ -324,6 +325,74 @@ def write_url(params: dict) -> None:
     if st.query_params.to_dict() != params:
         st.query_params.from_dict(params)
     st.session_state[_URL_SEEN] = params
+
+
+def apply_scenario(reading, keys: dict, offered: dict, checkpoints_key: str) -> list[str]:
+    """A page, before its widgets: put a scenario's valid fields into its inputs; returns what was refused.
+
+    ``keys``: field -> (session key, type) of the fields that are one input each; ``checkpoints`` (file
+    paths) become the labels of ``offered`` (``{label: path}``) in ``checkpoints_key``, a path that is not one
+    of them refused. The page sets its other fields itself from ``reading.values``.
+    """
+    ss, values, errors = st.session_state, reading.values, list(reading.errors)
+    for field, (key, kind) in keys.items():
+        if field in values:
+            ss[key] = kind(values[field])
+    if "checkpoints" in values:
+        labels = {p: checkpoint_label_of(p, offered) for p in values["checkpoints"]}
+        unknown = [p for p, label in labels.items() if label is None]
+        if unknown:
+            errors.append(
+                f"checkpoints (the other checkpoints compared): {', '.join(unknown)} "
+                f"{'is not a checkpoint' if len(unknown) == 1 else 'are not checkpoints'} of the {plant().name} "
+                f"here; allowed: {', '.join(portable_path(p) for p in offered.values()) or 'none'}"
+            )
+        ss[checkpoints_key] = [label for label in labels.values() if label]
+    return errors
+
+
+def scenario_refused(refused: list[str]) -> None:
+    """Say which fields of a link's or a file's scenario were not applied (each message names its field)."""
+    if refused:
+        st.error(
+            "**Not all of the scenario was applied** (the other inputs are as they were): " + "; ".join(refused) + "."
+        )
+
+
+def _load_scenario_file(page: str, key: str) -> None:
+    """A scenario uploader's callback: the file's scenario is applied on the next run (class and seed by the
+    frame)."""
+    from ctxctrl.dashboard import scenario_from_json
+
+    upload = st.session_state.get(key)
+    if upload is not None:
+        hold_scenario(scenario_from_json(upload.getvalue(), plant=plant().name, page=page))
+
+
+def scenario_controls(page: str, scenario: dict, prefix: str, help: str) -> None:
+    """A page's scenario (fields of :data:`ctxctrl.dashboard.SCENARIO_FORMS` ``[page]``) into the URL, a button
+    that saves it as a JSON file and an uploader that loads one (widget keys ``<prefix>_scenario_json`` and
+    ``<prefix>_scenario_file``)."""
+    from ctxctrl.dashboard import scenario_to_json, scenario_to_params
+
+    write_url(scenario_to_params(scenario, page))  # a reload or a shared link restores these inputs
+    c1, c2 = st.columns(2)
+    c1.download_button(
+        "Save this scenario (JSON)",
+        scenario_to_json(scenario, page),
+        file_name=download_name(f"{page}_scenario", plant().name, ext="json"),
+        mime="application/json",
+        key=f"{prefix}_scenario_json",
+        icon=":material/download:",
+        help=help,
+    )
+    c2.file_uploader(
+        "Load a scenario (JSON)",
+        type=["json"],
+        key=f"{prefix}_scenario_file",
+        on_change=_load_scenario_file,
+        args=(page, f"{prefix}_scenario_file"),
+    )
 
 
 def out_of_range(checks) -> list[str]:

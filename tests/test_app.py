@@ -207,7 +207,7 @@ def test_benchmark_runs_a_small_noise_free_comparison(app):
     button(app, "Run benchmark").click().run()
     ok(app)
     assert app.session_state["bench_result"]["result"].trajectories["PID"].batch_size == 2
-    assert len(app.get("plotly_chart")) >= 1 and len(app.get("download_button")) == 3
+    assert len(app.get("plotly_chart")) >= 1 and len(app.get("download_button")) == 4  # the form's, the results'
     summary = next(d.value for d in app.dataframe if "controller" in d.value.columns)
     assert list(summary["controller"]) == ["PID"] and list(summary["infeasible solves"]) == ["–"]
     switch_on = next(d.value for d in app.dataframe if "M-RMSE from 5 s median [%]" in d.value.columns)
@@ -759,9 +759,9 @@ def test_training_progress_metric_bar_and_text_show_one_iteration(app, tmp_path)
 
 
 # ---------------------------------------------------------------------------------------------- issue 27 (part A)
-def two_runs_app(tmp_path, monkeypatch, query=None):
+def two_runs_app(tmp_path, monkeypatch, query=None, page="pages/views/closed_loop.py"):
     """The app with two small finished runs of different gains (and one that does not load) and no shipped
-    controller; ``query``: the URL's query parameters it opens with."""
+    controller; ``query``: the URL's query parameters it opens ``page`` with."""
     from test_evaluate import tiny_checkpoint
 
     for name, gain in (("low", 1.0), ("high", 3.0)):
@@ -774,9 +774,9 @@ def two_runs_app(tmp_path, monkeypatch, query=None):
     monkeypatch.setenv("CTXCTRL_CHECKPOINTS", str(tmp_path / "no-shipped"))
     monkeypatch.chdir(ROOT)
     at = AppTest.from_file(str(ROOT / "app.py"), default_timeout=120)
-    if query is not None:  # a link to the Closed loop page with these parameters
+    if query is not None:  # a link to the page with these parameters
         at.query_params.update(query)
-        at.switch_page("pages/views/closed_loop.py")
+        at.switch_page(page)
     return at.run()
 
 
@@ -908,3 +908,60 @@ def test_two_checkpoints_compare_on_the_benchmark(tmp_path, monkeypatch):
     summary = next(d.value for d in at.dataframe if "controller" in d.value.columns)
     assert list(summary["controller"]) == ["contextual", "contextual (runs/high)"]
     assert summary["M-RMSE mean [%]"].nunique() == 2
+
+
+def test_the_benchmark_form_lives_in_the_url_and_a_file_and_a_bad_field_is_named(tmp_path, monkeypatch):
+    """Issue 27: the Benchmark page's form (experiment and its fields, plants, seed, controllers, checkpoints) in
+    the URL and in a JSON file, read by the same code as the Closed loop's scenario."""
+    from ctxctrl.dashboard import scenario_from_json
+
+    bench = "pages/views/benchmark.py"
+    query = {
+        "experiment": "long-run",
+        "long_length": "900",
+        "n": "500",  # out of range: refused, named; the rest applies
+        "controllers": "pid,nmpc-oracle-10",
+        "checkpoints": str(tmp_path / "runs" / "high" / "controller.pt"),
+        "checkpoint": str(tmp_path / "runs" / "low" / "controller.pt"),
+        "seed": "7",
+    }
+    at = two_runs_app(tmp_path, monkeypatch, query, page=bench)
+    assert not at.exception
+    assert any("n (the number of plants): must be a whole number in [1, 200]; got '500'" in e.value for e in at.error)
+    assert at.radio(key="bench_experiment").value.startswith("long run")
+    assert at.number_input(key="bench_long_s").value == 900 and at.number_input(key="bench_n").value == 8
+    assert at.multiselect(key="bench_controllers").value == ["pid", "nmpc-oracle-10"]
+    assert at.multiselect(key="bench_checkpoints").value == ["run: high (done)"]
+    assert at.selectbox(key="sidebar_checkpoint").value == "run: low (done)"
+    assert at.number_input(key="sidebar_seed").value == 7
+    assert at.query_params["long_length"] == "900" and at.query_params["n"] == "8"  # the page writes what it holds
+    assert "levels" not in at.query_params  # another experiment's field
+    assert any(b.proto.label == "Save this scenario (JSON)" for b in at.get("download_button"))
+    shared = dict(at.query_params)
+    again = two_runs_app(tmp_path, monkeypatch, shared, page=bench)  # a shared link: a fresh session, the same form
+    ok(again)
+    assert again.number_input(key="bench_long_s").value == 900 and dict(again.query_params) == shared
+    from ctxctrl.dashboard import scenario_from_params, scenario_to_json
+
+    text = scenario_to_json(scenario_from_params(shared, page="benchmark").values, "benchmark")
+    assert scenario_from_json(text, page="benchmark").values["long_length"] == 900
+
+
+def test_the_benchmark_takes_its_limits_from_the_library(app):
+    """Issue 27 item 10: Benchmark allowed 1-200 plants and long runs of 240-3600 s of its own (a run of less than
+    720 s was refused by ctxctrl.evaluate.long_run only after the press); both now come from
+    ctxctrl.dashboard.BENCHMARK_LIMITS, drawn from what the library enforces."""
+    from ctxctrl.dashboard import BENCHMARK_LIMITS
+
+    app.switch_page("pages/views/benchmark.py").run()
+    low, high = BENCHMARK_LIMITS["n"]
+    assert app.number_input(key="bench_n").label == f"plants (episodes, {low}-{high})"
+    app.radio(key="bench_experiment").set_value(
+        next(o for o in app.radio(key="bench_experiment").options if o.startswith("long run"))
+    ).run()
+    low, high = BENCHMARK_LIMITS["long_samples"]
+    assert app.number_input(key="bench_long_s").label == f"length [s] ({low}-{high})"
+    app.number_input(key="bench_long_s").set_value(300)
+    button(app, "Run benchmark").click().run()
+    assert not app.exception
+    assert any(f"the long run's length [s] must lie in [{low}, {high}]; got 300" in e.value for e in app.error)

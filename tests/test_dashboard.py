@@ -197,3 +197,63 @@ def test_a_bad_scenario_file_is_one_clear_error():
     assert dashboard.scenario_from_json(text) == dashboard.ScenarioReading(
         {"seed": 2}, ("n (the number of plants): must be a whole number in [1, 32]; got 0",)
     )
+
+
+BENCHMARK = {
+    "plant": "evaporator",
+    "seed": 5,
+    "checkpoint": "checkpoints/evaporator/controller.pt",
+    "experiment": "robustness",
+    "n": 150,
+    "levels": [0, 5, 10],
+    "controllers": ["contextual", "nmpc-oracle-10-ekf"],
+    "checkpoints": ["runs/a/controller.pt"],
+}
+
+
+def test_a_benchmark_scenario_survives_the_url_and_a_file_with_the_closed_loops_code():
+    params = dashboard.scenario_to_params(BENCHMARK, "benchmark")
+    assert params["levels"] == "0,5,10" and params["controllers"] == "contextual,nmpc-oracle-10-ekf"
+    assert dashboard.scenario_from_params(params, page="benchmark") == dashboard.ScenarioReading(BENCHMARK)
+    text = dashboard.scenario_to_json(BENCHMARK, "benchmark")
+    assert json.loads(text)["ctxctrl benchmark scenario"] == 1
+    assert dashboard.scenario_from_json(text, page="benchmark") == dashboard.ScenarioReading(BENCHMARK)
+    long = {"plant": "cstr", "experiment": "long-run", "long_length": 720 * 15.0, "disturbance_length": 900.0}
+    assert (
+        dashboard.scenario_from_params(dashboard.scenario_to_params(long, "benchmark"), page="benchmark").values == long
+    )
+    # a file of one page is refused by the other, saying where it belongs
+    refused = dashboard.scenario_from_json(text).errors
+    assert refused and "this is a Benchmark scenario: load it on that page" in refused[0]
+
+
+@pytest.mark.parametrize(
+    "params, text",
+    [
+        ({"n": "201"}, "n (the number of plants): must be a whole number in [1, 200]; got '201'"),
+        ({"experiment": "paper-sd"}, "experiment (the experiment, an evaluate section): must be one of paper, "),
+        ({"levels": "5,7"}, "levels (the robustness map's perturbation levels [± %]): each must be one of 0, 2.5, 5"),
+        ({"long_length": "300"}, "long_length (the long run's length [s]): must be a number in [720, 3600]; got '300'"),
+        ({"disturbance_length": "59"}, "must be a number in [60, 1200]; got '59'"),
+        ({"controllers": "pid,lqr"}, "controllers (the controllers): each must be one of contextual, pid, pi-simc"),
+        ({"horizon": "5"}, "unknown field horizon: allowed are plant, seed, checkpoint, experiment"),
+    ],
+)
+def test_a_bad_benchmark_field_names_itself_and_the_others_stay(params, text):
+    reading = dashboard.scenario_from_params({**params, "seed": "4", "experiment": "paper", **params}, page="benchmark")
+    assert len(reading.errors) == 1 and text in reading.errors[0], reading.errors
+    assert reading.values["seed"] == 4
+
+
+def test_the_benchmark_limits_are_what_the_library_enforces():
+    """Issue 27 item 10: the Benchmark page allowed long runs of 240-719 samples that evaluate.long_run refuses."""
+    from ctxctrl import evaluate
+
+    low, high = dashboard.BENCHMARK_LIMITS["long_samples"]
+    evaluate.long_run_references(1, length=low)
+    with pytest.raises(ValueError, match="drift_start_s"):
+        evaluate.long_run_references(1, length=low - 1)
+    low, high = dashboard.BENCHMARK_LIMITS["disturbance_samples"]
+    with pytest.raises(ValueError, match="length"):
+        evaluate.disturbance_rejection(["pid"], n_plants=1, length=low - 1)
+    assert dashboard.robustness_levels("evaporator")[:4] == [0, 2.5, 5, 10]

@@ -1,5 +1,7 @@
 """Colours (ctxctrl.display_names): every controller's apart from the signals' (r, y_d, ŷ), and the figures use them."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -8,6 +10,7 @@ from ctxctrl import display_names, registry
 from ctxctrl.experiment_results import ComparisonResult
 from ctxctrl.identify import identify
 from ctxctrl.plants import Noise
+from ctxctrl.trajectory import style_figure
 
 APART = 25.0  #: least CIE76 colour difference between a signal and a controller (about 2 is "just noticeable")
 
@@ -79,3 +82,48 @@ def test_the_identification_plot_draws_the_prediction_in_no_controllers_colour()
     mean = next(t for t in fig.data if t.name == "predicted ŷ mean")
     assert mean.line.color == display_names.PREDICTED_COLOR
     assert mean.line.color not in {display_names.color(n) for n in controller_names()}
+
+
+def test_two_checkpoints_of_one_comparison_never_share_a_colour():
+    """Issue 27: a checkpoint's colour came from its label alone, so two chosen checkpoints shared one about 1
+    time in 8 ("runs/a" and "runs/r4" do); one comparison now gives its checkpoints the colours in turn."""
+    a, b = "contextual (runs/a)", "contextual (runs/r4)"
+    assert display_names.color(a) == display_names.color(b)  # the pair the label alone cannot tell apart
+    plants = ctxctrl.sample_plants(2, seed=0)
+    r = ctxctrl.step_reference([(0, 25.0), (10, 24.0)], length=20)
+    traj = ctxctrl.closed_loop(ctxctrl.PID.nominal_tuned(), plants, r)
+    named = {n: dataclasses.replace(traj, name=n) for n in ("contextual", a, b, "PID")}
+    result = ComparisonResult("checkpoints", named, plants)
+    colors = display_names.comparison_colors(named)
+    assert len(set(colors.values())) == 4 and colors["contextual"] == display_names.color("contextual")
+    assert colors["PID"] == display_names.color("PID")
+    figures = {
+        "responses": ctxctrl.comparison_figure(list(named.values())),
+        "bands": result.band_figure(),
+        "boxes": style_figure(result.boxplot_figure("M-RMSE [%]")),  # the pages style every figure they show
+    }
+    for what, fig in figures.items():
+        drawn = {}
+        for t in fig.data:
+            line = t.line.color if t.type != "box" else t.marker.color
+            name = str(t.name).split(": ")[0]
+            if name in (a, b) and line:
+                drawn.setdefault(name, set()).add(line)
+        assert drawn[a] == {colors[a]} and drawn[b] == {colors[b]}, (what, drawn)
+
+
+def test_the_episode_legend_colour_is_apart_from_every_signal_and_controller():
+    """Issue 27: episode_styles drew its 'episode j' legend entries in #7f7f7f, y_d's grey."""
+    from ctxctrl.controllers.standard import CHECKPOINT_COLORS
+
+    colors = [display_names.color(n) for n in controller_names()] + list(CHECKPOINT_COLORS)
+    colors += [*display_names.OTHER_COLORS, *SIGNALS.values()]
+    assert min(difference(display_names.EPISODE_COLOR, c) for c in colors) >= APART
+    from ctxctrl.dashboard import episode_styles
+
+    plants = ctxctrl.sample_plants(2, seed=0)
+    traj = ctxctrl.closed_loop(ctxctrl.PID.nominal_tuned(), plants, ctxctrl.step_reference([(0, 25.0)], length=10))
+    fig = ctxctrl.comparison_figure([traj], episodes=[0, 1])
+    episode_styles(fig, [traj], [0, 1])
+    legend = [t.line.color for t in fig.data if str(t.name).startswith("episode ")]
+    assert legend == [display_names.EPISODE_COLOR] * 2

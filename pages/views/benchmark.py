@@ -6,11 +6,21 @@ import json
 import streamlit as st
 
 from ctxctrl import evaluate, experiments, registry
-from ctxctrl.dashboard import accepts, committed_evaluation, metrics_help, saturation_message
+from ctxctrl.dashboard import (
+    BENCHMARK_LIMITS,
+    accepts,
+    benchmark_controllers,
+    benchmark_experiments,
+    committed_evaluation,
+    metrics_help,
+    robustness_levels,
+    saturation_message,
+)
 from ctxctrl.display_names import display_name
-from ctxctrl.plants import DEFAULT, MAX_PERTURBATION
+from ctxctrl.plants import DEFAULT
 from ctxctrl.trajectory import metric_column
 from pages import (
+    apply_scenario,
     checkpoint_input,
     checkpoint_label_of,
     checkpoint_path,
@@ -22,11 +32,15 @@ from pages import (
     notify_when_done,
     out_of_range,
     plant,
+    portable_path,
     remember,
     results_state,
+    scenario_controls,
+    scenario_refused,
     seed,
     show_figure,
     solver_turn,
+    take_scenario,
     valid_choice,
 )
 
@@ -50,18 +64,32 @@ SECTION_OF = {
     LONG_RUN: "long-run",
     DISTURBANCES: "disturbances",
 }  # the experiment registry's sections
-EXPERIMENTS = [label for label, s in SECTION_OF.items() if experiments.get(s).applies(cls)]
+LABEL_OF = {s: label for label, s in SECTION_OF.items()}
+EXPERIMENTS = [LABEL_OF[s] for s in benchmark_experiments(cls)]
 FUNCTIONS = {label: experiments.get(s).function for label, s in SECTION_OF.items()}
-OFFERED = list(dict.fromkeys(n for s in evaluate.SECTIONS for n in evaluate.SECTION_CONTROLLERS[s]))
-LEVELS = sorted(
-    {
-        int(v) if float(v).is_integer() else v  # [± %], multiples of the class's level
-        for v in (round(m * p, 3) for m in (0, 0.5, 1, 2, 3, 4, 5, 6, 8, 10))
-        if v <= 100 * MAX_PERTURBATION
-    }
-)
+OFFERED = benchmark_controllers()
+LEVELS = robustness_levels(cls)  # [± %], multiples of the class's level
 ts = cls.ts
+SECONDS = int if float(ts).is_integer() else float  # the lengths' type [s]
+N_RANGE = BENCHMARK_LIMITS["n"]  # plants of a run
+LONG_RANGE = tuple(SECONDS(k * ts) for k in BENCHMARK_LIMITS["long_samples"])  # the long run's length [s]
+DIST_RANGE = tuple(SECONDS(k * ts) for k in BENCHMARK_LIMITS["disturbance_samples"])  # disturbance episodes [s]
 ss = st.session_state
+CHECKPOINTS = class_checkpoints()  # {label: path}, as the sidebar offers them
+
+scenario = take_scenario()  # a shared link or a loaded file, before the widgets
+refused = []
+if scenario:
+    keys = dict(
+        n=("bench_n", int),
+        levels=("bench_levels", list),
+        long_length=("bench_long_s", SECONDS),
+        disturbance_length=("bench_dist_s", SECONDS),
+        controllers=("bench_controllers", list),
+    )
+    refused = apply_scenario(scenario, keys, CHECKPOINTS, "bench_checkpoints")
+    if "experiment" in scenario.values:
+        ss["bench_experiment"] = LABEL_OF[scenario.values["experiment"]]
 
 st.title("Benchmark")
 st.markdown(
@@ -77,11 +105,11 @@ remember(
     bench_n=8,
     bench_levels=[v for v in LEVELS if v in (0, p, 2 * p, 4 * p)],
     bench_metric="ε",
-    bench_long_s=int(3600 * ts),
-    bench_dist_s=int(600 * ts),
+    bench_long_s=LONG_RANGE[1],
+    bench_dist_s=SECONDS(600 * ts),
     bench_checkpoints=[],
 )
-CHECKPOINTS = class_checkpoints()  # {label: path}, as the sidebar offers them
+scenario_refused(refused)
 sidebar_label = checkpoint_label_of(checkpoint_path(), CHECKPOINTS) if checkpoint_path() else None
 OTHER_CHECKPOINTS = [label for label in CHECKPOINTS if label != sidebar_label]
 valid_choice("bench_checkpoints", OTHER_CHECKPOINTS, multi=True)
@@ -106,7 +134,7 @@ with st.form("bench_form"):
         key="bench_controllers",
         format_func=display_name,
     )
-    c2.number_input("plants (episodes, 1-200)", step=1, key="bench_n")
+    c2.number_input(f"plants (episodes, {N_RANGE[0]}-{N_RANGE[1]})", step=1, key="bench_n")
     if OTHER_CHECKPOINTS:
         st.multiselect(
             "other checkpoints to compare (each one more contextual controller)",
@@ -117,9 +145,11 @@ with st.form("bench_form"):
     if experiment == ROBUSTNESS:
         st.multiselect("perturbation levels [± %]", LEVELS, key="bench_levels")
     elif experiment == LONG_RUN:
-        st.number_input(f"length [s] ({240 * ts:g}-{3600 * ts:g})", step=int(120 * ts), key="bench_long_s")
+        st.number_input(f"length [s] ({LONG_RANGE[0]:g}-{LONG_RANGE[1]:g})", step=SECONDS(120 * ts), key="bench_long_s")
     elif experiment == DISTURBANCES:
-        st.number_input(f"episode length [s] ({60 * ts:g}-{1200 * ts:g})", step=int(30 * ts), key="bench_dist_s")
+        st.number_input(
+            f"episode length [s] ({DIST_RANGE[0]:g}-{DIST_RANGE[1]:g})", step=SECONDS(30 * ts), key="bench_dist_s"
+        )
     go = st.form_submit_button("Run benchmark", type="primary", disabled=not generic and cls.name != DEFAULT)
 
 chosen = list(ss.bench_controllers) + [registry.contextual_name(CHECKPOINTS[label]) for label in ss.bench_checkpoints]
@@ -133,12 +163,30 @@ inputs = {
     "length [s]": {LONG_RUN: ss.bench_long_s, DISTURBANCES: ss.bench_dist_s}.get(experiment, "–"),
     "checkpoint": checkpoint_input() if "contextual" in ss.bench_controllers else "–",
 }
+scenario_controls(
+    "benchmark",
+    {
+        "plant": cls.name,
+        "seed": seed(),
+        "checkpoint": portable_path(checkpoint_path()) if checkpoint_path() else None,
+        "experiment": SECTION_OF[experiment],
+        "n": ss.bench_n,
+        "levels": list(ss.bench_levels) if experiment == ROBUSTNESS else None,
+        "long_length": ss.bench_long_s if experiment == LONG_RUN else None,
+        "disturbance_length": ss.bench_dist_s if experiment == DISTURBANCES else None,
+        "controllers": list(ss.bench_controllers),
+        "checkpoints": [portable_path(CHECKPOINTS[label]) for label in ss.bench_checkpoints],
+    },
+    "bench",
+    "The form's inputs (experiment and its fields, plants, controllers, checkpoints, seed); the address bar's "
+    "link holds the same.",
+)
 if go:
     bad = out_of_range(
-        [("the number of plants", ss.bench_n, 1, 200)]
-        + ([("the long run's length [s]", ss.bench_long_s, 240 * ts, 3600 * ts)] if experiment == LONG_RUN else [])
+        [("the number of plants", ss.bench_n, *N_RANGE)]
+        + ([("the long run's length [s]", ss.bench_long_s, *LONG_RANGE)] if experiment == LONG_RUN else [])
         + (
-            [("the disturbance episodes' length [s]", ss.bench_dist_s, 60 * ts, 1200 * ts)]
+            [("the disturbance episodes' length [s]", ss.bench_dist_s, *DIST_RANGE)]
             if experiment == DISTURBANCES
             else []
         )

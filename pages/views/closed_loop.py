@@ -14,9 +14,6 @@ from ctxctrl.dashboard import (
     metrics_help,
     saturation_frame,
     saturation_message,
-    scenario_from_json,
-    scenario_to_json,
-    scenario_to_params,
 )
 from ctxctrl.disturbances import TABLE_COLUMNS, schedule_from_table
 from ctxctrl import registry
@@ -29,13 +26,13 @@ from pages import (
     checkpoint_label_of,
     checkpoint_path,
     class_checkpoints,
+    apply_scenario,
     csv_download,
     dash_for_missing,
     download_name,
     editor_data,
     editor_result,
     error,
-    hold_scenario,
     notify_when_done,
     out_of_range,
     plant,
@@ -47,9 +44,10 @@ from pages import (
     set_editor,
     show_figure,
     solver_turn,
+    scenario_controls,
+    scenario_refused,
     take_scenario,
     valid_choice,
-    write_url,
 )
 
 cls = plant()
@@ -77,23 +75,22 @@ ss = st.session_state
 CHECKPOINTS = class_checkpoints()  # {label: path}: the class's checkpoints, as the sidebar offers them
 
 
-def apply_scenario(reading) -> list[str]:
+def apply_page_scenario(reading) -> list[str]:
     """Put a scenario's valid fields into the page's inputs (before its widgets); returns what was refused."""
-    v, errors = reading.values, list(reading.errors)
     whole = type(TS_STEP)
-    for field, key, kind_ in (
-        ("length", "cl_length", whole),
-        ("level", "cl_level", float),
-        ("n", "cl_n", int),
-        ("pick", "cl_pick", str),
-        ("noise", "cl_noise", bool),
-        ("mvar", "cl_mvar", float),
-        ("controllers", "cl_controllers", list),
-        ("horizon", "cl_horizon", int),
-        ("ekf", "cl_ekf", bool),
-    ):
-        if field in v:
-            ss[key] = kind_(v[field])
+    keys = dict(
+        length=("cl_length", whole),
+        level=("cl_level", float),
+        n=("cl_n", int),
+        pick=("cl_pick", str),
+        noise=("cl_noise", bool),
+        mvar=("cl_mvar", float),
+        controllers=("cl_controllers", list),
+        horizon=("cl_horizon", int),
+        ekf=("cl_ekf", bool),
+    )
+    errors = apply_scenario(reading, keys, CHECKPOINTS, "cl_checkpoints")
+    v = reading.values
     if "plants" in v:
         ss["cl_plant_kind"] = KINDS[PLANT_KINDS.index(v["plants"])]
     for key, value in zip(PVAR_KEYS, v.get("pvar", ())):
@@ -102,28 +99,11 @@ def apply_scenario(reading) -> list[str]:
         set_editor("cl_steps", pd.DataFrame(v["steps"], columns=DEFAULT_STEPS.columns))
     if "disturbances" in v:
         set_editor("cl_disturbances", pd.DataFrame(v["disturbances"], columns=list(TABLE_COLUMNS)))
-    if "checkpoints" in v:
-        labels = {p: checkpoint_label_of(p, CHECKPOINTS) for p in v["checkpoints"]}
-        unknown = [p for p, label in labels.items() if label is None]
-        if unknown:
-            errors.append(
-                f"checkpoints (the other checkpoints compared): {', '.join(unknown)} "
-                f"{'is not a checkpoint' if len(unknown) == 1 else 'are not checkpoints'} of the {cls.name} here; "
-                f"allowed: {', '.join(portable_path(p) for p in CHECKPOINTS.values()) or 'none'}"
-            )
-        ss["cl_checkpoints"] = [label for label in labels.values() if label]
     return errors
 
 
-def load_scenario_file() -> None:
-    """The uploader's callback: the file's scenario is applied on the next run (class and seed by the frame)."""
-    upload = ss.get("cl_scenario_file")
-    if upload is not None:
-        hold_scenario(scenario_from_json(upload.getvalue(), plant=cls.name))
-
-
 scenario = take_scenario()
-refused = apply_scenario(scenario) if scenario else []
+refused = apply_page_scenario(scenario) if scenario else []
 
 st.title("Closed loop")
 st.markdown(
@@ -146,8 +126,7 @@ remember(
     **dict(zip(PVAR_KEYS, PVAR_DEFAULTS)),
 )
 
-if refused:
-    st.error("**Not all of the scenario was applied** (the other inputs are as they were): " + "; ".join(refused) + ".")
+scenario_refused(refused)
 
 # ------------------------------------------------------------------------------------------ reference
 st.subheader("1 · Step reference")
@@ -372,19 +351,13 @@ def current_scenario() -> dict:
     }
 
 
-write_url(scenario_to_params(current_scenario()))  # a reload or a shared link restores these inputs
-c1, c2 = st.columns(2)
-c1.download_button(
-    "Save this scenario (JSON)",
-    scenario_to_json(current_scenario()),
-    file_name=download_name("closed_loop_scenario", cls.name, ext="json"),
-    mime="application/json",
-    key="cl_scenario_json",
-    icon=":material/download:",
-    help="The page's inputs (reference, disturbances, plants, noise, controllers, checkpoints, seed); the "
-    "address bar's link holds the same.",
+scenario_controls(
+    "closed_loop",
+    current_scenario(),
+    "cl",
+    "The page's inputs (reference, disturbances, plants, noise, controllers, checkpoints, seed); the address "
+    "bar's link holds the same.",
 )
-c2.file_uploader("Load a scenario (JSON)", type=["json"], key="cl_scenario_file", on_change=load_scenario_file)
 
 
 if run:
