@@ -856,6 +856,8 @@ def test_closed_loop_item_10_details(app, monkeypatch):
     assert {d for _, d in dashes} == {"solid", "dash"}  # each episode its own line style
     assert {"episode 0", "episode 1"} <= {t["name"] for t in data}
     assert chart_title(app, 1) == "episodes 0, 1 of 2"
+    made = next(c.value for c in app.caption if c.value.startswith("made with "))
+    assert made.count("seed") == 1 and "plants 2 at ± 5 % · seed 0 ·" in made, made  # was "…, seed 0 · seed 0"
     app.multiselect(key="cl_episodes").set_value([]).run()
     assert chart_title(app, 1) == "episode 0 of 2" and any("No episode chosen" in i.value for i in app.info)
     app.session_state["_cl_steps_value"] = app.session_state["_cl_steps_value"].set_axis([0, 2, 5])  # rows added
