@@ -3,7 +3,7 @@ Training page render <= 0.3 s). Prints figures, asserts nothing.
 
 Times are of the server's script runs under Streamlit's AppTest (what a page switch or a rerun waits for on
 the server; the browser's drawing comes on top), median of ``REPEATS`` runs after a first load, plus
-``runs.list_runs`` on its own while the training holds the lock.
+``training_jobs.list_runs`` on its own while the training holds the lock.
     python benchmarks/bench_dashboard.py
 """
 
@@ -99,7 +99,7 @@ def main() -> None:
             time.sleep(0.1)
         assert training_jobs.current_run() == "in-progress"
         print(f"runs folder: 10 finished runs (200 iterations each) and {live.name!r} training (holds the lock)")
-        print(f"runs.list_runs():               {1000 * median_time(training_jobs.list_runs):7.1f} ms")
+        print(f"training_jobs.list_runs():      {1000 * median_time(training_jobs.list_runs):7.1f} ms")
         print(f"runs.list_checkpoints():        {1000 * median_time(training_jobs.list_checkpoints):7.1f} ms")
 
         at = AppTest.from_file(str(ROOT / "app.py"), default_timeout=120)

@@ -203,7 +203,7 @@ def lock_held(root=None) -> bool:
 def exclusive_lock(root=None, lock_wait_s: float = 0.5):
     """The open descriptor of the runs folder's training lock, held exclusively inside the block (closed
     after it: the lock goes with it unless a child process inherited the descriptor). The one way in for
-    :func:`training_lock` and ``runs.launch``.
+    :func:`training_lock` and :func:`ctxctrl.training_jobs.launch`.
 
     Raises TrainingBusyError when another process still holds the lock after ``lock_wait_s`` seconds, and
     PermissionError when the runs folder or its lock file cannot be written.
