@@ -208,7 +208,7 @@ def _blocks(n: int, workers: int) -> list[np.ndarray]:
 
 
 @dataclass(frozen=True)
-class _Episodes:
+class _SectionEpisodes:
     """What every controller of one comparison runs on: ``B`` plants, ``(B, N)`` references, the
     initial condition, the noise, one noise seed per episode and the constants over time ``(B, N, n_c)``
     when disturbed (else None)."""
@@ -237,7 +237,7 @@ class _Episodes:
         )
 
 
-def _episodes(plants, references, noise, seed, initial, disturbances=None) -> _Episodes:
+def _episodes(plants, references, noise, seed, initial, disturbances=None) -> _SectionEpisodes:
     """Check the inputs of :func:`compare` and broadcast them to one row per episode."""
     if not isinstance(plants, PlantBatch):
         raise TypeError(f"plants must be a PlantBatch (see ctxctrl.sample_plants); got {type(plants).__name__}")
@@ -251,10 +251,10 @@ def _episodes(plants, references, noise, seed, initial, disturbances=None) -> _E
     constants = (
         None if disturbances is None else constants_over_time(plants.theta, refs.shape[1], disturbances, plants.plant)
     )
-    return _Episodes(plants, refs, initial, noise, [_sub_seed(seed, 7, i) for i in range(n)], constants)
+    return _SectionEpisodes(plants, refs, initial, noise, [_sub_seed(seed, 7, i) for i in range(n)], constants)
 
 
-class _Progress:
+class _ComparisonProgress:
     """Counts finished work items and reports ``progress(done / total, message)`` (``ekf``: the NMPCs' state comes
     from an EKF, so their names are shown with its suffix)."""
 
@@ -283,7 +283,7 @@ class _InProcess:
         pass
 
 
-def _run_local(names, episodes: _Episodes, contextual_path, contextual_device, notes, progress) -> dict:
+def _run_local(names, episodes: _SectionEpisodes, contextual_path, contextual_device, notes, progress) -> dict:
     """The controllers outside the NMPC pool (PID, contextual, fixed PIDs), batched in this process; a
     contextual controller that does not load is skipped with a note."""
     out = {}
@@ -416,7 +416,7 @@ def compare(
     if unplaced:  # the identification feeds the pool only: refuse rather than run without constants
         raise ValueError(f"{unplaced}: a kind built from identified constants must run in the NMPC pool (pool=True)")
     blocks = _blocks(n, workers)
-    progress = _Progress(
+    progress = _ComparisonProgress(
         progress,
         (len(oracle) + len(identified)) * len(blocks) + len(local) + bool(identified),
         ekf=nmpc_options.get("state_estimate") == "ekf",
@@ -477,7 +477,7 @@ def compare(
     )
 
 
-def _identify(episodes: _Episodes, seed, identification: dict | None, progress: _Progress):
+def _identify(episodes: _SectionEpisodes, seed, identification: dict | None, progress: _ComparisonProgress):
     """Grey-box identification of every episode's plant, with the experiment's noise (nmpc-id controllers)."""
     from .identify import identify
 
