@@ -487,8 +487,11 @@ def nav(driver, title):
 
 
 def test_inputs_and_results_survive_navigation(server, browser):
+    from ctxctrl.dashboard import CLOSED_LOOP_LIMITS
+
+    label = "number of plants ({}-{})".format(*CLOSED_LOOP_LIMITS["n"])  # the Plants page's limit is the library's
     open_page(browser, server, "plants")
-    type_into(browser, "number of plants (1-100)", 3, commit=False)
+    type_into(browser, label, 3, commit=False)
     click(browser, button(browser, "Sample plants"))
     wait(browser, lambda d: plotly_charts(d) and idle(d), what="the open-loop chart")
     nav(browser, "Closed loop")
@@ -496,7 +499,7 @@ def test_inputs_and_results_survive_navigation(server, browser):
     time.sleep(12)  # deliberately past the monitor's 10-s refresh, which used to reset every other page's inputs
     wait(browser, settled(), what="the Training page")
     nav(browser, "Plants")
-    box = browser.find_element(By.CSS_SELECTOR, 'input[aria-label="number of plants (1-100)"]')
+    box = browser.find_element(By.CSS_SELECTOR, f'input[aria-label="{label}"]')
     assert box.get_attribute("value") == "3"
     assert "3 plants at ± 5 %, seed 0" in browser.execute_script(
         "return document.querySelector('.js-plotly-plot').layout.title.text"
