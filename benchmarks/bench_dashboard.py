@@ -100,7 +100,7 @@ def main() -> None:
         assert training_jobs.current_run() == "in-progress"
         print(f"runs folder: 10 finished runs (200 iterations each) and {live.name!r} training (holds the lock)")
         print(f"training_jobs.list_runs():      {1000 * median_time(training_jobs.list_runs):7.1f} ms")
-        print(f"runs.list_checkpoints():        {1000 * median_time(training_jobs.list_checkpoints):7.1f} ms")
+        print(f"training_jobs.list_checkpoints():{1000 * median_time(training_jobs.list_checkpoints):7.1f} ms")
 
         at = AppTest.from_file(str(ROOT / "app.py"), default_timeout=120)
         t0 = time.perf_counter()

@@ -91,7 +91,12 @@ def checkpoint_path() -> str | None:
     return st.session_state.get("checkpoint_path")
 
 
-@st.cache_resource(show_spinner="Loading the contextual controller…", max_entries=8)
+#: models kept loaded: the sidebar reads every listed checkpoint's class on each script run, so fewer entries than
+#: checkpoints would reload them all every run (each model is a few hundred kB)
+MODEL_CACHE_ENTRIES = 128
+
+
+@st.cache_resource(show_spinner="Loading the contextual controller…", max_entries=MODEL_CACHE_ENTRIES)
 def _contextual_model(path: str, mtime: float):
     """(model, meta) of a checkpoint file; keyed on its modification time so a rewritten file reloads."""
     from ctxctrl.controllers import contextual

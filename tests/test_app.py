@@ -967,3 +967,32 @@ def test_the_benchmark_takes_its_limits_from_the_library(app):
     button(app, "Run benchmark").click().run()
     assert not app.exception
     assert any(f"the long run's length [s] must lie in [{low}, {high}]; got 300" in e.value for e in app.error)
+
+
+def test_a_rerun_loads_no_checkpoint_again_however_many_are_listed(tmp_path, monkeypatch):
+    """The sidebar reads the class of every listed checkpoint on each script run; with more checkpoints than the
+    model cache held (8 then) every rerun reloaded them all (the Training page's 2-s refresh took 0.9 s with 11)."""
+    import json
+
+    from ctxctrl.controllers import contextual
+    from ctxctrl.model import ContextualControllerModel, ControllerConfig
+
+    config = ControllerConfig(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16)
+    for i in range(12):
+        folder = tmp_path / "runs" / f"run-{i:02d}"
+        folder.mkdir(parents=True)
+        contextual.save_model(ContextualControllerModel(config), folder / "controller.pt", meta={"stage": 1, "iter": i})
+        (folder / "log.jsonl").write_text(json.dumps({"event": "done", "iter": i}) + "\n")
+    monkeypatch.setenv("CTXCTRL_RUNS", str(tmp_path / "runs"))
+    monkeypatch.setenv("CTXCTRL_CHECKPOINTS", str(tmp_path / "no-shipped"))
+    loads = []
+    real = contextual.load_model
+    monkeypatch.setattr(contextual, "load_model", lambda path, *a, **k: loads.append(path) or real(path, *a, **k))
+    at = AppTest.from_file(str(ROOT / "app.py"), default_timeout=120).run()
+    ok(at)
+    assert len(set(loads)) == 12
+    loads.clear()
+    at.run()
+    at.switch_page("pages/views/training.py").run()
+    ok(at)
+    assert loads == []
