@@ -294,26 +294,21 @@ class ComparisonResult:
                 row=row,
                 col=1,
             )
-            fig.add_scatter(
-                x=ts,
-                y=t.y_d.mean(0),
-                name="y_d mean",
-                legendgroup="yd",
-                showlegend=first,
-                line=dict(color=display_names.DESIRED_COLOR, dash="dash"),
-                row=row,
-                col=1,
+            signals = (
+                (t.y_d, "y_d", "yd", dict(color=display_names.DESIRED_COLOR, dash="dash")),
+                (t.r, "r", "r", dict(color=display_names.REFERENCE_COLOR, dash="dot", shape="hv", width=1)),
             )
-            fig.add_scatter(
-                x=ts,
-                y=t.r.mean(0),
-                name="r mean",
-                legendgroup="r",
-                showlegend=first,
-                line=dict(color=display_names.REFERENCE_COLOR, dash="dot", shape="hv", width=1),
-                row=row,
-                col=1,
-            )
+            for values, label, group, line in signals:
+                fig.add_scatter(
+                    x=ts,
+                    y=values.mean(0),
+                    name=f"{label} mean",
+                    legendgroup=group,
+                    showlegend=first,
+                    line=line,
+                    row=row,
+                    col=1,
+                )
             fig.update_yaxes(title_text=self.plant.output.column, row=row, col=1)
         fig.update_xaxes(title_text="time [s]", row=len(names), col=1)
         fig.update_layout(
