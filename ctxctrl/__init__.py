@@ -3,8 +3,8 @@
 Groups:
 
 - plant classes: :mod:`ctxctrl.plants` (:class:`PlantClass`, :func:`get_plant`, :func:`register_plant`; the
-  evaporator of the paper and a CSTR ship), :func:`sample_plants`, :func:`nominal_plant`, :class:`PlantBatch`,
-  :func:`initial_conditions`, :func:`sample_initial_conditions`
+  classes that ship are listed by ``ctxctrl plants``), :func:`sample_plants`, :func:`nominal_plant`,
+  :class:`PlantBatch`, :func:`initial_conditions`, :func:`sample_initial_conditions`
 - references: :class:`ReferenceModel`, :func:`random_step_references`, :func:`step_reference`
 - simulation: :func:`closed_loop`, :func:`open_loop`, :class:`Noise`
 - results: :class:`Trajectory`, :func:`metrics_frame`, :func:`comparison_figure`

@@ -95,7 +95,7 @@ class CommittedEvaluation:
 
     @property
     def where(self) -> str:
-        """The folder as a user finds it, e.g. ``results/evaluate/evaporator``."""
+        """The folder as a user finds it, ``results/evaluate/<class>``."""
         try:
             return self.folder.resolve().relative_to(RESULTS_ROOT.parent.parent).as_posix()
         except ValueError:

@@ -13,8 +13,8 @@ as one known to 2 %; all equal for `plants.DEFAULT`).
 Choices (see docs/baselines.md):
 
 - **Noise**: by default the data carry the class's test noise (:attr:`~ctxctrl.plants.PlantClass.noise`,
-  process and measurement), because the identified NMPC is tested on noisy plants (for the evaporator the
-  paper's fresh-data RMSE of 0.7479 matches what open-loop process noise alone produces). With that noise the
+  process and measurement), because the identified NMPC is tested on noisy plants (for the paper's class
+  the paper's fresh-data RMSE of 0.7479 matches what open-loop process noise alone produces). With that noise the
   MSE can never reach 1e-4, so all 100 steps run. ``noise=Noise()`` gives noise-free data.
 - **Gradients**: the same equations (:mod:`ctxctrl.plants`) through CasADi's reverse-mode AD by default
   (``backend="casadi"``), or through the differentiable torch simulator batched over all plants

@@ -1,4 +1,4 @@
-"""``ctxctrl plant-server --plant evaporator``: an OPC UA server (asyncua) simulating one plant of a class.
+"""``ctxctrl plant-server --plant <class>``: an OPC UA server (asyncua) simulating one plant of a class.
 
 It exposes the tags ``ctxctrl serve`` expects (:func:`tag_ids`; namespace ``urn:ctxctrl:plant-server``):
 ``Loop.PV`` (Double, the measured output with a source timestamp per sample), ``Loop.SP`` (Double),

@@ -1,11 +1,11 @@
 """Reproduction commands for the paper's Fig. 3 (open-loop spread of the class) and Table 3 (training log).
 
-- :func:`fig3`: 20 random plants of a class (the paper's: the evaporator, ±5 %), all from the class's initial
+- :func:`fig3`: 20 random plants of a class (the paper's class at its perturbation level), all from the class's initial
   condition and all driven by the same constant input, the nominal plant's steady-state input; output vs time.
 - :func:`table3`: per curriculum stage, iterations, training time [h] and validation M-RMSE, read from the
   JSONL log the trainer writes (``stage_end`` events), next to the paper's values.
 
-CLI: ``ctxctrl reproduce [--what fig3,table3] [--out results/reproduce] [--log checkpoints/evaporator/log.jsonl]``.
+CLI: ``ctxctrl reproduce [--what fig3,table3] [--out results/reproduce] [--log checkpoints/<class>/log.jsonl]``.
 """
 
 from __future__ import annotations
