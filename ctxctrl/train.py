@@ -437,7 +437,6 @@ def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="c
     else:
         r = random_step_references(n, length, seed=s_ref, plant=plant)
     ic = plant.sample_initial_conditions(n, seed=s_ic) if stage == 4 else plant.initial_conditions(n)
-    y_d = plant.reference_model.simulate(r, ic.x0[:, plant.output_index])
     t = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
     theta = plants.theta
     if stage >= config.disturbance_from_stage and config.disturbance_fraction > 0:
@@ -451,7 +450,7 @@ def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="c
         )
     if stage >= config.disturbance_from_stage and config.regulation_fraction > 0:
         r, theta = _regulation_episodes(config, plant, r, theta, ss.spawn(1)[0])
-        y_d = plant.reference_model.simulate(r, ic.x0[:, plant.output_index])
+    y_d = plant.reference_model.simulate(r, ic.x0[:, plant.output_index])  # of the final references
     w = v = None
     noisy_stage = stage >= config.noise_from_stage and config.noise_fraction > 0
     if noisy_stage and (config.max_process_var > 0 or config.max_measurement_var > 0 or config.max_noise_level > 0):
