@@ -329,8 +329,9 @@ BENCHMARK_LIMITS = {
     "long_samples": (_default(evaluate.long_run, "drift_start_s") + _default(evaluate.long_run, "step_s"), 3600),
     "disturbance_samples": (evaluate.MIN_DISTURBANCE_LENGTH, 1200),  # a disturbance episode [samples]
 }
-#: The ``ctxctrl evaluate`` sections the Benchmark page runs (those of them that apply to a class).
-BENCHMARK_SECTIONS = ("paper", "noise-free", "robustness", "noise-sweep", "long-run", "disturbances")
+#: The ``ctxctrl evaluate`` sections the Benchmark page runs (those of them that apply to a class): every section
+#: but ``paper-sd``, the paper protocol under the authors' noise reading (the command line's).
+BENCHMARK_SECTIONS = tuple(s for s in evaluate.SECTIONS if s != "paper-sd")
 
 
 def benchmark_experiments(plant=None) -> list[str]:
