@@ -7,14 +7,15 @@ previous input of the plant class, normalised with fixed constants of :class:`Co
 class), the Transformer turns the token history into an output sequence ``o_k`` (one channel per input), and
 the PID layer gives
 
-    u_k = u_{-1} + u_scale * (Kp (o_k - c) + Ki sum_{j<=k} e_j / e_scale + Kd (o_k - o_{k-1}))
+    u_k = u_{-1} + u_scale * (Kp (o_k - c) + Ki sum_{j<=k} m_j e_j / e_scale + Kd (o_k - o_{k-1}))
 
-with one learned gain of each kind per input channel; the integral acts on the error itself, so the loop is
-offset-free by construction, and the proportional term is measured from ``c``, the Transformer's output at
-rest at the starting input, so a loop switched on at rest stays at rest: *bumpless* (see :class:`PIDLayer`).
-The Transformer's head is initialised at zero and its output carries a skip connection of the normalised
-error, so the untrained controller *is* the PI of the initial gains (a sane starting loop for closed-loop
-training) and training learns the correction.
+with one learned gain of each kind per input channel; the integral acts on the error itself, so the loop is offset-free
+by construction (``m_j = 1``, or, with ``ki_schedule`` R > 1, a factor in ``[1/R, R]`` that the Transformer sets per
+sample from one more output channel: gain scheduling of the integral action), and the proportional term is measured
+from ``c``, the Transformer's output at rest at the starting input, so a loop switched on at rest stays at rest:
+*bumpless* (see :class:`PIDLayer`). The Transformer's head is initialised at zero and its output carries a skip
+connection of the normalised error, so the untrained controller *is* the PI of the initial gains (a sane starting loop
+for closed-loop training) and training learns the correction.
 
 Positions are encoded by ALiBi (a per-head attention penalty linear in the distance between samples) over a
 window of the last ``n_ctx`` samples. Past ``n_ctx`` samples the window slides: the controller keeps
@@ -29,7 +30,7 @@ compiled and exported steps).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import torch
 import torch.nn as nn
@@ -46,7 +47,11 @@ __all__ = [
     "ContextualControllerModel",
     "DeployableStep",
     "PID_STATE",
+    "add_gain_schedule",
 ]
+
+
+MAX_KI_SCHEDULE = 10.0  #: widest range of a scheduled integral gain (the factor within [1/10, 10])
 
 
 class CausalSelfAttention(nn.Module):
@@ -139,6 +144,9 @@ class ControllerConfig:
     bumpless: bool = True  #: proportional term from the output at rest, o_k - o_rest(u_{-1}): switched on
     #: at rest, the loop stays at rest (False: o_k itself, the controllers of checkpoint version 2, which moved
     #: the plant at switch-on with zero error)
+    ki_schedule: float = 1.0  #: range R of the scheduled integral gain: one more head channel g_k scales each
+    #: sample's integral increment by R**tanh(g_k) in [1/R, R] (high for a sustained error after a feed step,
+    #: low for noise; both inputs alike, so they still integrate one error). 1: fixed learned gains
 
     def __post_init__(self):
         for f in ("n_layer", "n_head", "n_embd", "d_mlp", "n_ctx"):
@@ -147,6 +155,9 @@ class ControllerConfig:
             raise ValueError(f"model.n_embd ({self.n_embd}) must be a multiple of model.n_head ({self.n_head})")
         if not isinstance(self.bumpless, bool):
             raise ValueError(f"model.bumpless must be true or false; got {self.bumpless!r}")
+        self.ki_schedule = check_number(
+            "model.ki_schedule (range of the scheduled integral gain; 1: fixed)", self.ki_schedule, 1.0, MAX_KI_SCHEDULE
+        )
         cls = _plants.get(self.plant)
         defaults = cls.controller
         if self.e_scale is None:
@@ -179,8 +190,14 @@ class ControllerConfig:
 
     @property
     def n_inputs(self) -> int:
-        """Inputs of the class: the head's channels; the token is ``1 + n_inputs`` wide."""
+        """Inputs of the class: the head's channels (one more with a scheduled integral gain); the token is
+        ``1 + n_inputs`` wide."""
         return len(self.u_nominal)
+
+    @property
+    def scheduled(self) -> bool:
+        """Whether the Transformer schedules the integral gain (``ki_schedule`` > 1)."""
+        return self.ki_schedule > 1.0
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -211,7 +228,9 @@ class ControllerConfig:
 
 
 class ContextualTransformer(nn.Module):
-    """Decoder-only Transformer: tokens ``(B, T, 1 + n_u)`` -> outputs ``(B, T, n_u)`` (zero-initialised head)."""
+    """Decoder-only Transformer: tokens ``(B, T, 1 + n_u)`` -> outputs ``(B, T, n_u + s)`` (zero-initialised head):
+    ``o`` on the first ``n_u`` channels, and with a scheduled integral gain (``s = 1``) the schedule ``g`` from a head
+    of its own (zero-initialised too, so that it can have its own step size in training) last."""
 
     def __init__(self, config: ControllerConfig):
         super().__init__()
@@ -220,12 +239,15 @@ class ContextualTransformer(nn.Module):
         self.h = nn.ModuleList(Block(config) for _ in range(config.n_layer))
         self.ln_f = nn.LayerNorm(config.n_embd)
         self.head = nn.Linear(config.n_embd, config.n_inputs)
+        self.schedule = nn.Linear(config.n_embd, 1) if config.scheduled else None
         self.apply(self._init_weights)
         for name, p in self.named_parameters():  # GPT-2 scaled init of the residual projections
             if name.endswith("c_proj.weight"):
                 nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * config.n_layer))
-        nn.init.zeros_(self.head.weight)
-        nn.init.zeros_(self.head.bias)
+        for head in (self.head, self.schedule):
+            if head is not None:
+                nn.init.zeros_(head.weight)
+                nn.init.zeros_(head.bias)
 
     @staticmethod
     def _init_weights(module: nn.Module) -> None:
@@ -238,7 +260,14 @@ class ContextualTransformer(nn.Module):
         x = self.wte(tokens)  # (B, T, C)
         for block in self.h:
             x = block(x)
-        return self.head(self.ln_f(x)) + tokens[..., :1]  # skip: normalised error on both channels
+        return self._out(x, tokens[..., :1])
+
+    def _out(self, x: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+        """Head with the skip of the normalised error ``e (..., 1)`` on the ``o`` channels: ``(..., C) ->
+        (..., n_u + s)``."""
+        x = self.ln_f(x)
+        o = self.head(x) + e
+        return o if self.schedule is None else torch.cat((o, self.schedule(x)), dim=-1)
 
     def new_cache(self, batch: int, slots: int | None = None, fixed_shape: bool = False) -> KVCache:
         """Empty KV cache for ``batch`` sequences (``slots`` default ``n_ctx``), filled by :meth:`step`."""
@@ -257,7 +286,7 @@ class ContextualTransformer(nn.Module):
         x = self.wte(token)  # (B, C)
         for layer, block in enumerate(self.h):
             x = block.step(x, cache, layer)
-        return self.head(self.ln_f(x)) + token[:, :1]  # (B, n_u)
+        return self._out(x, token[:, :1])  # (B, n_u + s)
 
 
 #: the PID layer's state entries, in the order :class:`DeployableStep` takes and returns them
@@ -267,13 +296,15 @@ PID_STATE = ("sum", "prev", "origin")
 class PIDLayer(nn.Module):
     """Learned PID on the Transformer's output, one (Kp, Ki, Kd) per input channel (3 n_u parameters).
 
-    ``Δu_k = Kp (o_k - c) + Ki sum_{j<=k} ẽ_j + Kd (o_k - o_{k-1})`` in units of ``u_scale``: the proportional
-    and derivative terms act on the Transformer's output ``o``, the integral term on the normalised tracking
-    error ``ẽ = e / e_scale`` itself. The integral of the *error* makes the loop offset-free by
-    construction: a steady state (constant input and context, hence constant ``o``) forces ``Ki ẽ = 0``,
-    i.e. zero tracking error, whatever the network has learned; and both inputs integrate the same
-    error, so they cannot drift apart along the plant's two-input/one-output null direction. (The
-    paper's layer integrates ``o``; its steady offset is then whatever ``o`` settles to.)
+    ``Δu_k = Kp (o_k - c) + Ki sum_{j<=k} m_j ẽ_j + Kd (o_k - o_{k-1})`` in units of ``u_scale``: the proportional and
+    derivative terms act on the Transformer's output ``o``, the integral term on the normalised tracking error ``ẽ = e
+    / e_scale`` itself, each sample's increment scaled by ``m_j = R**tanh(g_j)`` from the Transformer's schedule
+    channel ``g`` (``config.ki_schedule`` R; ``m = 1`` without one). Scheduling the increment, not the sum, keeps the
+    input continuous when the factor moves (velocity form). The integral of the *error* makes the loop offset-free by
+    construction: a steady state (constant input and context, hence constant ``o``) forces ``Ki ẽ = 0``, i.e. zero
+    tracking error, whatever the network has learned (``m > 0``); and both inputs integrate the same error, so they
+    cannot drift apart along the plant's two-input/one-output null direction. (The paper's layer integrates ``o``; its
+    steady offset is then whatever ``o`` settles to.)
 
     ``c`` (``bumpless``; else 0) is the Transformer's output for the resting token ``(0, u_{-1})``, given by
     the caller per episode: at rest (zero error, the input held) every token is that token, so every output
@@ -288,17 +319,28 @@ class PIDLayer(nn.Module):
         self.kp = nn.Parameter(torch.tensor(config.kp_init))
         self.ki = nn.Parameter(torch.tensor(config.ki_init))
         self.kd = nn.Parameter(torch.tensor(config.kd_init))
+        self.n_inputs, self.log_range = config.n_inputs, math.log(config.ki_schedule)
 
-    def forward(self, o: torch.Tensor, e: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:
-        """Whole sequence ``o (B, T, n_u)``, ``ẽ (B, T, 1)``, ``c (B, n_u)`` -> ``Δu (B, T, n_u)``; no derivative
-        kick at k=0."""
+    def _split(self, out: torch.Tensor, e: torch.Tensor) -> tuple:
+        """The Transformer's ``out (..., n_u + s)`` and ``ẽ (..., 1)`` -> ``o (..., n_u)`` and the scheduled
+        increment ``m ẽ (..., 1)``."""
+        o = out[..., : self.n_inputs]
+        if out.shape[-1] == self.n_inputs:
+            return o, e
+        return o, torch.exp(self.log_range * torch.tanh(out[..., self.n_inputs :])) * e
+
+    def forward(self, out: torch.Tensor, e: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:
+        """Whole sequence ``out (B, T, n_u + s)``, ``ẽ (B, T, 1)``, ``c (B, n_u)`` -> ``Δu (B, T, n_u)``; no
+        derivative kick at k=0."""
+        o, e = self._split(out, e)
         prev = torch.cat((o[:, :1], o[:, :-1]), dim=1)
         return self.kp * (o - origin[:, None]) + self.ki * e.cumsum(dim=1) + self.kd * (o - prev)
 
-    def step(self, o: torch.Tensor, e: torch.Tensor, state: dict) -> torch.Tensor:
-        """One sample ``o (B, n_u)``, ``ẽ (B, 1)`` -> ``Δu (B, n_u)``; ``state`` holds the error sum ``(B, 1)``, the
-        previous output ``(B, n_u)`` (NaN before the first sample: no derivative kick) and ``c`` as
-        ``origin (B, n_u)``."""
+    def step(self, out: torch.Tensor, e: torch.Tensor, state: dict) -> torch.Tensor:
+        """One sample ``out (B, n_u + s)``, ``ẽ (B, 1)`` -> ``Δu (B, n_u)``; ``state`` holds the (scheduled) error
+        sum ``(B, 1)``, the previous output ``(B, n_u)`` (NaN before the first sample: no derivative kick) and
+        ``c`` as ``origin (B, n_u)``."""
+        o, e = self._split(out, e)
         prev = torch.where(state["prev"].isnan(), o, state["prev"])
         state["sum"] = state["sum"] + e
         state["prev"] = o
@@ -328,7 +370,8 @@ class ContextualControllerModel(nn.Module):
         when ``config.bumpless`` is off)."""
         if not self.config.bumpless:
             return torch.zeros_like(u_init)
-        return self.transformer(self.tokens(torch.zeros_like(u_init[:, :1]), u_init[:, None]))[:, 0]
+        rest = self.transformer(self.tokens(torch.zeros_like(u_init[:, :1]), u_init[:, None]))  # (B, 1, n_u + s)
+        return rest[:, 0, : self.config.n_inputs]
 
     def forward(self, e: torch.Tensor, u_prev: torch.Tensor, u_init: torch.Tensor) -> torch.Tensor:
         """Teacher-forced: errors ``e (B, T)``, previous inputs ``u_prev (B, T, n_u)``, ``u_{-1} (B, n_u)`` ->
@@ -375,6 +418,20 @@ class ContextualControllerModel(nn.Module):
         token = self.tokens(e, u_prev)
         o = self.transformer.step(token, state["cache"])
         return state["u_init"] + self.u_scale * self.pid.step(o, token[:, :1], state["pid"])
+
+
+def add_gain_schedule(model: ContextualControllerModel, ki_schedule: float) -> ContextualControllerModel:
+    """A copy of the unscheduled ``model`` whose integral gain the Transformer schedules within ``[1/R, R]``, R =
+    ``ki_schedule``: the schedule head starts at zero, so the factor is 1 at every sample and the copy controls
+    exactly as ``model`` does until it is trained (a fine-tune's start). ValueError for a ``model`` that
+    schedules already."""
+    if model.config.scheduled:
+        raise ValueError(f"the model schedules its integral gain already (ki_schedule {model.config.ki_schedule:g})")
+    like = next(model.parameters())
+    scheduled = ContextualControllerModel(replace(model.config, ki_schedule=ki_schedule)).to(like)  # dtype, device
+    missing, unexpected = scheduled.load_state_dict(model.state_dict(), strict=False)
+    assert not unexpected and all(k.startswith("transformer.schedule.") for k in missing), (missing, unexpected)
+    return scheduled
 
 
 class DeployableStep(nn.Module):

@@ -38,7 +38,7 @@ import torch.nn as nn
 from .checkpoint import CHECKPOINT_VERSION, TRAIN_FORMAT, load_model, read_versioned, save_model
 from .safe_io import atomic_torch_save, atomic_write_text, check_target, fsync_dir, make_folder
 from .kv_cache import EAGER_KERNELS, compiled_kernels
-from .model import ContextualControllerModel, ControllerConfig
+from .model import ContextualControllerModel, ControllerConfig, add_gain_schedule
 from .disturbances import random_feed_disturbances
 from . import plants as _plants
 from .references import random_step_references
@@ -119,6 +119,8 @@ class TrainConfig:
     weight_decay: float = 0.0  #: AdamW decoupled weight decay
     gain_lr_scale: float = 1.0  #: step size of the PID layer's gains as a multiple of lr: Adam moves every
     #: parameter by about lr a step, which is large for a network weight and small for a gain of 0.1
+    schedule_lr_scale: float = 1.0  #: step size of the integral gain's schedule head (model.ki_schedule) as a
+    #: multiple of lr: its weights start at zero in a fine-tune and must move far in few iterations
     init_gains: list = field(default_factory=list)  #: with --init: the PID gains ("kp", "ki", "kd") set from this
     #: run's model.<gain>_init instead of taken from the checkpoint (a fine-tune from another starting gain)
     warmup_iters: int = 20  #: linear warm-up at the start of every stage
@@ -149,6 +151,10 @@ class TrainConfig:
     #: set-point and take one disturbance step in their first third: the loss sees the whole recovery (the
     #: random-step references of the others change the set-point every few tens of samples, so a slow tail
     #: after a disturbance is rarely in the loss)
+    regulation_noise: bool = True  #: whether regulation episodes get noise as the others do (False: noise-free, so
+    #: their loss is the feed step's recovery alone, not the noise the integral action passes on)
+    regulation_weight: float = 1.0  #: weight of a regulation episode's loss against a tracking episode's (1: every
+    #: episode alike); a feed step's tail is small beside a reference step's transient, so at 1 the loss hardly sees it
     abs_error_weight: float = 0.0  #: weight of the mean absolute matching error (output unit) beside the
     #: mean squared one: an IAE-like term that keeps weight on small, slow errors (the tails)
     move_penalty: float = 0.0  #: weight of the mean squared input move (units of u_scale) in the loss
@@ -211,6 +217,7 @@ class TrainConfig:
         check_number("min_lr_ratio", self.min_lr_ratio, 0.0, 1.0)
         check_number("weight_decay", self.weight_decay, 0.0)
         check_number("gain_lr_scale", self.gain_lr_scale, 0.0, 1000.0, low_open=True)
+        check_number("schedule_lr_scale", self.schedule_lr_scale, 0.0, 1000.0, low_open=True)
         if not isinstance(self.init_gains, list) or any(g not in GAINS for g in self.init_gains):
             raise ValueError(f"init_gains must be a list of {', '.join(GAINS)}; got {self.init_gains!r}")
         if self.perturbation is not None:
@@ -227,6 +234,7 @@ class TrainConfig:
         check_number("headroom_penalty", self.headroom_penalty, 0.0)
         check_number("headroom (a share of the input range)", self.headroom, 0.0, 0.5, high_open=True)
         check_number("abs_error_weight", self.abs_error_weight, 0.0)
+        check_number("regulation_weight (against a tracking episode's 1)", self.regulation_weight, 0.0, low_open=True)
         for name in ("noise_fraction", "disturbance_fraction", "regulation_fraction"):
             check_number(f"{name} (a share of the episodes)", getattr(self, name), 0.0, 1.0)
         if self.disturbance_max_change is not None:
@@ -237,7 +245,7 @@ class TrainConfig:
             check_int(f"{name} (a curriculum stage)", getattr(self, name), min(STAGE_NAMES), max(STAGE_NAMES))
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device must be 'cpu' or 'cuda'; got {self.device!r}")
-        for name in ("compile", "validate_start"):
+        for name in ("compile", "validate_start", "regulation_noise"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false; got {getattr(self, name)!r}")
         for stage in self.run_stages:  # a training iteration's memory, bounded before anything is built
@@ -413,6 +421,7 @@ class Episodes:
     y_d: torch.Tensor  # (B, N) output unit
     w: torch.Tensor | None = None  # (B, N, n_x) process noise, or None
     v: torch.Tensor | None = None  # (B, N) measurement noise, or None
+    weight: torch.Tensor | None = None  # (B,) loss weight of each episode, or None (all alike)
 
 
 def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="cpu") -> Episodes:
@@ -448,14 +457,19 @@ def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="c
             config.disturbance_max_change,
             plant=plant,
         )
+    weight, held = None, np.zeros(n, dtype=bool)
     if stage >= config.disturbance_from_stage and config.regulation_fraction > 0:
-        r, theta = _regulation_episodes(config, plant, r, theta, ss.spawn(1)[0])
+        r, theta, held = _regulation_episodes(config, plant, r, theta, ss.spawn(1)[0])
+        if config.regulation_weight != 1.0:
+            weight = t(np.where(held, config.regulation_weight, 1.0))
     y_d = plant.reference_model.simulate(r, ic.x0[:, plant.output_index])  # of the final references
     w = v = None
     noisy_stage = stage >= config.noise_from_stage and config.noise_fraction > 0
     if noisy_stage and (config.max_process_var > 0 or config.max_measurement_var > 0 or config.max_noise_level > 0):
         rng = np.random.default_rng(s_noise)
         noisy = rng.random(n) < config.noise_fraction
+        if not config.regulation_noise:
+            noisy &= ~held
         if config.max_noise_level > 0:  # one level per episode, the class's noise shape
             level = rng.uniform(0, config.max_noise_level, n) * noisy
             sd_w = np.sqrt(level[:, None] * plant.noise.process_sd(plant.n_states)[None] ** 2)  # (n, n_x)
@@ -465,12 +479,12 @@ def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="c
             sd_v = np.sqrt(rng.uniform(0, config.max_measurement_var, n) * noisy)
         w = t(rng.standard_normal((n, length, plant.n_states)) * sd_w[:, None, :])
         v = t(rng.standard_normal((n, length)) * sd_v[:, None])
-    return Episodes(t(theta), t(r), t(ic.x0), t(ic.u_prev), t(y_d), w, v)
+    return Episodes(t(theta), t(r), t(ic.x0), t(ic.u_prev), t(y_d), w, v, weight)
 
 
 def _regulation_episodes(config: TrainConfig, plant, r: np.ndarray, theta: np.ndarray, seed) -> tuple:
-    """``(r, theta)`` with a ``regulation_fraction`` share of the episodes holding their first set-point and
-    taking one disturbance step at a sample in ``[10, length / 3]`` (their constants ``(B, N, n_c)``)."""
+    """``(r, theta, held)`` with a ``regulation_fraction`` share of the episodes (``held (B,)``) holding their first
+    set-point and taking one disturbance step at a sample in ``[10, length / 3]`` (their constants ``(B, N, n_c)``)."""
     rng = np.random.default_rng(seed)
     n, length = r.shape
     held = rng.random(n) < config.regulation_fraction
@@ -489,17 +503,22 @@ def _regulation_episodes(config: TrainConfig, plant, r: np.ndarray, theta: np.nd
             last_sample=max(11, length // 3),
             plant=plant,
         )
-    return r, theta
+    return r, theta, held
 
 
 def episode_loss(config: TrainConfig, y: torch.Tensor, u: torch.Tensor, ep: Episodes) -> torch.Tensor:
-    """Mean squared matching error [output unit²], plus ``abs_error_weight`` times the mean absolute one,
-    plus ``move_penalty`` times the mean squared input move (the first move taken from ``u_{-1}``), plus
-    ``headroom_penalty`` times the mean squared excursion of the inputs outside the band that keeps
-    ``headroom`` of their range free at both ends; moves and excursions in units of ``u_scale``."""
-    loss = torch.mean((ep.y_d - y) ** 2)
+    """Mean squared matching error [output unit²], plus ``abs_error_weight`` times the mean absolute one (both means
+    over the episodes weighted by ``ep.weight`` when given), plus ``move_penalty`` times the mean squared input move
+    (the first move taken from ``u_{-1}``), plus ``headroom_penalty`` times the mean squared excursion of the inputs
+    outside the band that keeps ``headroom`` of their range free at both ends; moves and excursions in units of
+    ``u_scale``."""
+
+    def mean(x):  # (B, N) -> (), each episode weighted by ep.weight
+        return torch.mean(x) if ep.weight is None else torch.sum(x.mean(dim=1) * ep.weight) / torch.sum(ep.weight)
+
+    loss = mean((ep.y_d - y) ** 2)
     if config.abs_error_weight > 0:
-        loss = loss + config.abs_error_weight * torch.mean(torch.abs(ep.y_d - y))
+        loss = loss + config.abs_error_weight * mean(torch.abs(ep.y_d - y))
     scale = torch.as_tensor(config.model.u_scale, dtype=u.dtype, device=u.device)
     if config.move_penalty > 0:
         moves = torch.diff(torch.cat((ep.u_init[:, None], u), dim=1), dim=1) / scale
@@ -767,17 +786,18 @@ class Trainer:
         self._val_cache = {}
 
     def _optimizer(self) -> torch.optim.AdamW:
-        """AdamW over the network (step size lr) and the PID layer's gains (lr times ``gain_lr_scale``; one
-        parameter group when that is 1, as runs before the setting existed, so their checkpoints resume)."""
+        """AdamW over the network (step size lr), the PID layer's gains (lr times ``gain_lr_scale``) and the integral
+        gain's schedule head (lr times ``schedule_lr_scale``); one parameter group when both are 1 or absent, as
+        runs before the settings existed, so their checkpoints resume."""
         cfg = self.config
-        if cfg.gain_lr_scale == 1.0:
-            return torch.optim.AdamW(
-                [{"params": list(self.model.parameters()), "lr_mult": 1.0}], lr=cfg.lr, weight_decay=cfg.weight_decay
-            )
-        gains = list(self.model.pid.parameters())
-        ids = {id(p) for p in gains}
+        schedule = self.model.transformer.schedule
+        scaled = [(list(self.model.pid.parameters()), cfg.gain_lr_scale)]
+        if schedule is not None:
+            scaled.append((list(schedule.parameters()), cfg.schedule_lr_scale))
+        scaled = [(params, mult) for params, mult in scaled if mult != 1.0]
+        ids = {id(p) for params, _ in scaled for p in params}
         network = [p for p in self.model.parameters() if id(p) not in ids]
-        groups = [{"params": network, "lr_mult": 1.0}, {"params": gains, "lr_mult": cfg.gain_lr_scale}]
+        groups = [{"params": network, "lr_mult": 1.0}] + [{"params": ps, "lr_mult": m} for ps, m in scaled]
         return torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
 
     #: the model settings that shape the weights: an ``--init`` checkpoint must match them
@@ -799,6 +819,14 @@ class Trainer:
             raise ValueError(
                 f"initial checkpoint {init} has another architecture than this run's model config: " + "; ".join(differ)
             )
+        if model.config.ki_schedule != ours.ki_schedule:
+            if model.config.scheduled:
+                raise ValueError(
+                    f"initial checkpoint {init} schedules its integral gain (ki_schedule "
+                    f"{model.config.ki_schedule:g}); this run's model.ki_schedule must be the same, "
+                    f"not {ours.ki_schedule:g}"
+                )
+            model = add_gain_schedule(model, ours.ki_schedule)  # a zero schedule: the checkpoint's loop, to train
         gains = {f"{g}_init": getattr(ours, f"{g}_init") for g in self.config.init_gains}
         self.config.model = replace(model.config, bumpless=ours.bumpless, **gains)
         with torch.no_grad():

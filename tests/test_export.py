@@ -45,9 +45,11 @@ class OnnxController:
         return u[0].astype(float)
 
 
-def test_exported_step_equals_the_controller_over_a_200_sample_closed_loop(tmp_path):
+@pytest.mark.parametrize("ki_schedule", [1.0, 3.0])  # fixed gains, and the integral gain scheduled
+def test_exported_step_equals_the_controller_over_a_200_sample_closed_loop(tmp_path, ki_schedule):
     torch.manual_seed(0)
-    model = ContextualControllerModel(ControllerConfig(n_layer=2, n_head=2, n_embd=8, d_mlp=16, n_ctx=30))
+    config = ControllerConfig(n_layer=2, n_head=2, n_embd=8, d_mlp=16, n_ctx=30, ki_schedule=ki_schedule)
+    model = ContextualControllerModel(config)
     for p in model.transformer.head.parameters():  # a Transformer that matters
         torch.nn.init.normal_(p, std=0.3)
     save_model(model, tmp_path / "c.pt")

@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from ctxctrl.model import ContextualControllerModel, ControllerConfig
+from ctxctrl.model import ContextualControllerModel, ControllerConfig, add_gain_schedule
 
 TINY = dict(n_layer=2, n_head=2, n_embd=8, d_mlp=16, n_ctx=12)
 
@@ -9,7 +9,8 @@ TINY = dict(n_layer=2, n_head=2, n_embd=8, d_mlp=16, n_ctx=12)
 def _model(seed=0, **kw):
     torch.manual_seed(seed)
     m = ContextualControllerModel(ControllerConfig(**{**TINY, **kw})).double()
-    for p in m.transformer.head.parameters():  # leave the PI start so the Transformer matters
+    heads = (m.transformer.head, m.transformer.schedule or torch.nn.Identity())
+    for p in (p for head in heads for p in head.parameters()):  # leave the PI start so the Transformer matters
         torch.nn.init.normal_(p, std=0.3)
     return m
 
@@ -22,10 +23,10 @@ def _incremental(m, e, u0):
     return torch.stack(out, 1)
 
 
-@pytest.mark.parametrize("bumpless", [True, False])
+@pytest.mark.parametrize("bumpless, ki_schedule", [(True, 1.0), (False, 1.0), (True, 3.0)])
 @pytest.mark.parametrize("length", [5, 12, 40])  # below, at and past the context length
-def test_kv_cache_equals_full_recompute(length, bumpless):
-    m = _model(bumpless=bumpless)
+def test_kv_cache_equals_full_recompute(length, bumpless, ki_schedule):
+    m = _model(bumpless=bumpless, ki_schedule=ki_schedule)
     e = torch.randn(3, length, dtype=torch.float64)
     u0 = torch.tensor([[191.7, 215.9], [180.0, 200.0], [200.0, 230.0]], dtype=torch.float64)
     u_inc = _incremental(m, e, u0)
@@ -58,11 +59,13 @@ def test_untrained_controller_is_the_initial_pi():
     torch.testing.assert_close(u[..., 1], u0[:, 1:].expand(2, 10))
 
 
-def test_bumpless_controller_switched_on_at_rest_stays_at_rest_past_the_context():
+@pytest.mark.parametrize("ki_schedule", [1.0, 3.0])
+def test_bumpless_controller_switched_on_at_rest_stays_at_rest_past_the_context(ki_schedule):
     """Zero error, the input held: every token the same, so the output never moves the plant."""
     u0 = torch.tensor([[191.7, 215.9], [150.0, 260.0]], dtype=torch.float64)
     e = torch.zeros(2, 40, dtype=torch.float64)  # 40 samples: past the 12-sample window
-    torch.testing.assert_close(_incremental(_model(), e, u0), u0[:, None].expand(2, 40, 2), rtol=0, atol=1e-9)
+    at_rest = _incremental(_model(ki_schedule=ki_schedule), e, u0)
+    torch.testing.assert_close(at_rest, u0[:, None].expand(2, 40, 2), rtol=0, atol=1e-9)
     bumped = _incremental(_model(bumpless=False), e, u0)  # version-2 controllers moved at switch-on
     assert (bumped - u0[:, None]).abs().max() > 1e-3
 
@@ -96,6 +99,8 @@ def test_paper_size_is_about_1e5_parameters():
         (dict(u_scale=(1.0,)), "u_scale"),
         (dict(kp_init=(float("nan"), 0)), "kp_init"),
         (dict(bumpless="yes"), "bumpless"),
+        (dict(ki_schedule=0.5), "ki_schedule"),
+        (dict(ki_schedule=100.0), "ki_schedule"),
     ],
 )
 def test_config_rejects_bad_values(kw, match):
@@ -223,3 +228,44 @@ def test_config_takes_its_scales_and_sizes_from_the_plant_class():
         ControllerConfig(plant="cstr", kp_init=(0.3, 0.0))
     with pytest.raises(ValueError, match="unknown plant class 'nope'"):
         ControllerConfig(plant="nope")
+
+
+def test_a_zero_schedule_controls_exactly_as_the_unscheduled_model():
+    """add_gain_schedule: the schedule channel starts at zero, so the factor is 1 at every sample."""
+    m = _model()
+    scheduled = add_gain_schedule(m, 4.0)
+    assert scheduled.config.ki_schedule == 4.0 and scheduled.transformer.schedule.out_features == 1
+    e = torch.randn(2, 30, dtype=torch.float64)
+    u0 = torch.tensor([[191.7, 215.9], [150.0, 260.0]], dtype=torch.float64)
+    torch.testing.assert_close(_incremental(scheduled, e, u0), _incremental(m, e, u0), rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="schedules its integral gain already"):
+        add_gain_schedule(scheduled, 2.0)
+
+
+@pytest.mark.parametrize("g, factor", [(50.0, 4.0), (-50.0, 0.25)])
+def test_the_schedule_scales_each_integral_increment_within_its_range(g, factor):
+    """A saturated schedule channel: the integral term is Ki R^±1 sum(ẽ), the rest of the layer unchanged."""
+    m = add_gain_schedule(_model(), 4.0)
+    with torch.no_grad():
+        m.transformer.schedule.bias.fill_(g)
+    base = _model()
+    e = torch.randn(2, 20, dtype=torch.float64)
+    u0 = torch.tensor([[191.7, 215.9], [150.0, 260.0]], dtype=torch.float64)
+    u_prev = u0[:, None] + torch.randn(2, 20, 2, dtype=torch.float64)  # the same tokens for both
+    extra = m.u_scale * m.pid.ki * (factor - 1.0) * e.cumsum(1)[..., None]  # (B, T, n_u)
+    with torch.no_grad():
+        torch.testing.assert_close(m(e, u_prev, u0), base(e, u_prev, u0) + extra)
+
+
+def test_a_scheduled_loop_is_still_offset_free():
+    """Whatever the schedule, a steady state forces Ki m ẽ = 0 with m > 0: the integral state stops moving only
+    at zero error (a constant error keeps it, and the input, moving)."""
+    m = add_gain_schedule(_model(), 4.0)
+    with torch.no_grad():
+        m.transformer.schedule.bias.fill_(-50.0)  # the smallest factor, 1/4
+    e = torch.full((1, 30), 0.2, dtype=torch.float64)
+    u0 = torch.tensor([[191.7, 215.9]], dtype=torch.float64)
+    with torch.no_grad():  # every token (0.2, u0): a constant output o, so only the integral moves the input
+        u = m(e, u0[:, None].expand(1, 30, 2), u0)
+    ramp = torch.diff(u[0, :, 0])
+    torch.testing.assert_close(ramp, torch.full_like(ramp, float(50.0 * m.pid.ki[0] * 0.25 * 0.2)))

@@ -416,6 +416,61 @@ def test_regulation_episodes_hold_one_set_point_and_take_one_early_step():
     assert train_mod.draw_episodes(cfg, 2, 16, [0, 2, 1]).theta.dim() == 2  # from disturbance_from_stage on
 
 
+def test_regulation_weight_weighs_each_regulation_episode_against_a_tracking_one():
+    """regulation_weight: the held episodes carry it as their loss weight (the others 1), the loss is the
+    weighted mean over episodes, and at 1 the draw carries no weight at all (the plain mean)."""
+    from ctxctrl.train import Episodes, episode_loss
+
+    cfg = tiny_config(regulation_fraction=0.5, regulation_weight=4.0, episode_length=60)
+    ep = train_mod.draw_episodes(cfg, 3, 16, [0, 3, 1])
+    held = (ep.r == ep.r[:, :1]).all(dim=1)
+    assert 0 < held.sum() < 16 and torch.equal(ep.weight, torch.where(held, 4.0, 1.0))
+    assert train_mod.draw_episodes(tiny_config(regulation_fraction=0.5), 3, 16, [0, 3, 1]).weight is None
+    y, y_d = torch.tensor([[0.2, 0.2], [0.1, -0.1]]), torch.zeros(2, 2)
+    two = Episodes(theta=None, r=None, x0=None, u_init=torch.zeros(2, 2), y_d=y_d, weight=torch.tensor([3.0, 1.0]))
+    got = episode_loss(cfg.__class__(abs_error_weight=1.0), y, torch.full((2, 2, 2), 200.0), two)
+    assert torch.isclose(got, torch.tensor((3 * 0.04 + 0.01) / 4 + (3 * 0.2 + 0.1) / 4))
+    with pytest.raises(ValueError, match="regulation_weight"):
+        tiny_config(regulation_weight=0.0)
+
+
+def test_regulation_episodes_can_be_noise_free_and_the_others_keep_their_noise():
+    noisy = dict(regulation_fraction=0.5, episode_length=60, max_process_var=0.1, max_measurement_var=0.1)
+    ep = train_mod.draw_episodes(tiny_config(**noisy), 3, 16, [0, 3, 1])
+    quiet = train_mod.draw_episodes(tiny_config(**noisy, regulation_noise=False), 3, 16, [0, 3, 1])
+    held = (quiet.r == quiet.r[:, :1]).all(dim=1)
+    assert (ep.v[held] != 0).any() and not quiet.v[held].any() and not quiet.w[held].any()
+    assert torch.equal(quiet.v[~held], ep.v[~held]) and torch.equal(quiet.w[~held], ep.w[~held])
+    with pytest.raises(ValueError, match="regulation_noise must be true or false"):
+        tiny_config(regulation_noise="no")
+
+
+def test_init_into_a_scheduled_run_adds_a_zero_schedule_and_keeps_the_loop(tmp_path):
+    """A run with model.ki_schedule > 1 takes an unscheduled checkpoint: the schedule channel starts at zero (the
+    checkpoint's loop exactly); the other way round is refused, naming both settings."""
+    Trainer(tiny_config(run_stages=[1]), tmp_path / "a", progress=False).train()
+    init = str(tmp_path / "a" / "controller.pt")
+    start = load_controller(init).model.state_dict()
+    run = tiny_config(run_stages=[2], model={**TINY_MODEL, "ki_schedule": 3.0})
+    second = Trainer(run, tmp_path / "b", init=init, progress=False)
+    assert second.model.config.ki_schedule == 3.0
+    got = second.model.state_dict()
+    assert all(torch.equal(got[k], v) for k, v in start.items())
+    assert not got["transformer.schedule.weight"].any() and got["transformer.schedule.bias"] == 0
+    assert len(second.opt.param_groups) == 1  # schedule_lr_scale 1: the head is a network weight like any
+    fast = Trainer(tiny_config(run_stages=[2], schedule_lr_scale=40.0, model=run.model.to_dict()), tmp_path / "e")
+    schedule = {id(p) for p in fast.model.transformer.schedule.parameters()}
+    assert [({id(p) for p in g["params"]} == schedule, g["lr_mult"]) for g in fast.opt.param_groups] == [
+        (False, 1.0),
+        (True, 40.0),
+    ]
+    second.train()
+    scheduled = str(tmp_path / "b" / "controller.pt")
+    assert load_controller(scheduled).model.config.ki_schedule == 3.0  # saved and loaded with its channel
+    with pytest.raises(ValueError, match=r"schedules its integral gain \(ki_schedule 3\).*not 1"):
+        Trainer(tiny_config(run_stages=[2]), tmp_path / "c", init=scheduled, progress=False)
+
+
 def plant_reference(r, x0):
     from ctxctrl.plants.evaporator import EVAPORATOR
 
