@@ -40,8 +40,8 @@ figures: $(STAMP) browser
 	$(PY) docs/figures/make.py
 
 # A shipped controller from scratch (checkpoints/<class>/README.md). PLANT=evaporator (default): the four-stage
-# curriculum, stage 4 again with the headroom penalty, then with the bumpless proportional term; under 2 h on this
-# 2-core CPU (one thread each). PLANT=cstr: the four-stage curriculum of checkpoints/cstr/config.toml (about an
+# curriculum, stage 4 again with the headroom penalty, then with the bumpless proportional term, then with the
+# scheduled integral gain; about 2.7 h on this 2-core CPU (one thread each). PLANT=cstr: the four-stage curriculum of checkpoints/cstr/config.toml (about an
 # hour on one core).
 PLANT ?= evaporator
 controller: $(STAMP)
@@ -51,6 +51,8 @@ ifeq ($(PLANT),evaporator)
 	  --out runs/ship-finetune --quiet
 	$(VENV)/bin/ctxctrl train --config checkpoints/evaporator/bumpless.toml --init runs/ship-finetune/controller.pt \
 	  --out runs/ship-bumpless --quiet
+	$(VENV)/bin/ctxctrl train --config checkpoints/evaporator/schedule.toml --init runs/ship-bumpless/controller.pt \
+	  --out runs/ship-schedule --quiet
 else
 	$(VENV)/bin/ctxctrl train --config checkpoints/$(PLANT)/config.toml --out runs/$(PLANT)-ship --quiet
 endif

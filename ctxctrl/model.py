@@ -321,13 +321,18 @@ class PIDLayer(nn.Module):
         self.kd = nn.Parameter(torch.tensor(config.kd_init))
         self.n_inputs, self.log_range = config.n_inputs, math.log(config.ki_schedule)
 
+    def factor(self, out: torch.Tensor) -> torch.Tensor:
+        """The schedule's factor ``m (..., 1)`` in ``[1/R, R]`` from the Transformer's ``out (..., n_u + s)``; ones
+        without a schedule."""
+        if out.shape[-1] == self.n_inputs:
+            return torch.ones_like(out[..., :1])
+        return torch.exp(self.log_range * torch.tanh(out[..., self.n_inputs :]))
+
     def _split(self, out: torch.Tensor, e: torch.Tensor) -> tuple:
         """The Transformer's ``out (..., n_u + s)`` and ``ẽ (..., 1)`` -> ``o (..., n_u)`` and the scheduled
         increment ``m ẽ (..., 1)``."""
         o = out[..., : self.n_inputs]
-        if out.shape[-1] == self.n_inputs:
-            return o, e
-        return o, torch.exp(self.log_range * torch.tanh(out[..., self.n_inputs :])) * e
+        return (o, e) if out.shape[-1] == self.n_inputs else (o, self.factor(out) * e)
 
     def forward(self, out: torch.Tensor, e: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:
         """Whole sequence ``out (B, T, n_u + s)``, ``ẽ (B, T, 1)``, ``c (B, n_u)`` -> ``Δu (B, T, n_u)``; no

@@ -151,6 +151,8 @@ class TrainConfig:
     #: set-point and take one disturbance step in their first third: the loss sees the whole recovery (the
     #: random-step references of the others change the set-point every few tens of samples, so a slow tail
     #: after a disturbance is rarely in the loss)
+    keep_best: bool = True  #: a stage hands back its best validated weights (False: its last validated ones, for a
+    #: fine-tune whose validation median does not see what it trains for, such as the tail of a feed step)
     regulation_noise: bool = True  #: whether regulation episodes get noise as the others do (False: noise-free, so
     #: their loss is the feed step's recovery alone, not the noise the integral action passes on)
     regulation_weight: float = 1.0  #: weight of a regulation episode's loss against a tracking episode's (1: every
@@ -245,7 +247,7 @@ class TrainConfig:
             check_int(f"{name} (a curriculum stage)", getattr(self, name), min(STAGE_NAMES), max(STAGE_NAMES))
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device must be 'cpu' or 'cuda'; got {self.device!r}")
-        for name in ("compile", "validate_start", "regulation_noise"):
+        for name in ("compile", "validate_start", "regulation_noise", "keep_best"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false; got {getattr(self, name)!r}")
         for stage in self.run_stages:  # a training iteration's memory, bounded before anything is built
@@ -1050,7 +1052,7 @@ class Trainer:
         med, mean = self.validate(stage)
         if self.is_main:
             self.log.write("val", stage=stage, iter=state.iter, val_m_rmse=med, val_m_rmse_mean=mean)
-        if state.best_val is None or med < state.best_val:
+        if state.best_val is None or med < state.best_val or not self.config.keep_best:
             state.best_val, state.best_iter = med, state.iter
             self.best_weights = {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()}
             self._save_controller()

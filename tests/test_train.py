@@ -108,13 +108,18 @@ def test_validate_start_lets_a_stage_hand_back_the_weights_it_started_from(tmp_p
     first.train()
     init = str(tmp_path / "a" / "controller.pt")
     start = load_controller(init).model.state_dict()
-    worse = tiny_config(run_stages=[3], validate_start=True, lr=50.0, grad_clip=100.0, warmup_iters=0)
-    Trainer(worse, tmp_path / "b", init=init, progress=False).train()
+    worse = dict(run_stages=[3], validate_start=True, lr=50.0, grad_clip=100.0, warmup_iters=0)
+    Trainer(tiny_config(**worse), tmp_path / "b", init=init, progress=False).train()
     vals = [e for e in read_log(tmp_path / "b" / "log.jsonl") if e["event"] == "val"]
     assert vals[0]["iter"] == 0 and len(vals) == 2  # the start, then the stage's end (3 iterations)
     assert vals[1]["val_m_rmse"] > vals[0]["val_m_rmse"]  # the steps made it worse
     got = load_controller(tmp_path / "b" / "controller.pt").model.state_dict()
     assert all(torch.equal(got[k], start[k]) for k in start)
+    last = dict(worse, keep_best=False)  # keep_best off: the stage hands back its last weights, worse or not
+    Trainer(tiny_config(**last), tmp_path / "e", init=init, progress=False).train()
+    got = load_controller(tmp_path / "e" / "controller.pt").model.state_dict()
+    final = read_checkpoint(tmp_path / "e" / "ckpt.pt")["model"]
+    assert all(torch.equal(got[k], final[k]) for k in final) and not all(torch.equal(got[k], start[k]) for k in start)
     met = tiny_config(run_stages=[3], validate_start=True, stages=[dict(tolerance=1e9, max_iters=3)] * 4)
     state = Trainer(met, tmp_path / "c", init=init, progress=False).train()
     assert state.done and state.stages[0]["iters"] == 0 and state.stages[0]["reason"] == "tolerance"
