@@ -6,8 +6,8 @@
 Each regime runs the checkpoint's closed loop on seeded plants of its class (the training rollout, which equals
 the deployed controller), then reads the factor from one teacher-forced forward over the recorded tokens (the
 same numbers as the step-by-step loop). Prints, per regime, the factor's mean and 5/95 % percentiles, and for
-the disturbance episodes the mean before and after the step with the IAE after it; an unscheduled checkpoint
-prints factors of 1. A measurement, not a test: no assertion.
+the disturbance episodes the mean before and after the step (the IAE of such steps: ``ctxctrl evaluate --sections
+disturbances``); an unscheduled checkpoint prints factors of 1. A measurement, not a test: no assertion.
 """
 
 from __future__ import annotations
@@ -53,12 +53,7 @@ def main(argv=None) -> None:
 
     plants = cls.sample_plants(args.plants, 0.05, seed=11)
     rows, refs, schedules = disturbance_scenarios(args.plants, plant=cls, length=args.length, seed=5)
-    theta = np.stack(
-        [
-            constants_over_time(plants.theta[r["plant"] : r["plant"] + 1], args.length, s, cls)[0]
-            for r, s in zip(rows, schedules)
-        ]
-    )
+    theta = constants_over_time(plants.theta[[r["plant"] for r in rows]], args.length, schedules, cls)
     ic = cls.initial_conditions(len(rows))
     with torch.no_grad():
         y, u = rollout(t(theta), t(refs), t(ic.x0), t(ic.u_prev))
@@ -68,11 +63,9 @@ def main(argv=None) -> None:
         if row["scenario"] != "step":
             continue
         k = int(row["disturbance time [s]"] / cls.ts)
-        iae = float((t(refs)[i, k:] - y[i, k:]).abs().sum() * cls.ts)
-        print(
-            f"  {row['constant']:>5} {row['change']:+.2f}: factor before {float(m[i, 100:k].mean()):.2f}, "
-            f"after {float(m[i, k : k + 100].mean()):.2f}; IAE after {iae:.3f} {cls.output.unit}·s"
-        )
+        before, after = float(m[i, 100:k].mean()), float(m[i, k : k + 100].mean())
+        case = f"plant {row['plant']} {row['constant']:>5} {row['change']:+.2f}"
+        print(f"  {case}: factor before {before:.2f}, after {after:.2f}")
     print(f"  all held episodes: {_spread(m[:, 100:])}")
 
     refs = random_step_references(args.plants, args.length, seed=3, plant=cls)

@@ -190,8 +190,7 @@ class ControllerConfig:
 
     @property
     def n_inputs(self) -> int:
-        """Inputs of the class: the head's channels (one more with a scheduled integral gain); the token is
-        ``1 + n_inputs`` wide."""
+        """Inputs of the class: the head's channels; the token is ``1 + n_inputs`` wide."""
         return len(self.u_nominal)
 
     @property
@@ -319,20 +318,21 @@ class PIDLayer(nn.Module):
         self.kp = nn.Parameter(torch.tensor(config.kp_init))
         self.ki = nn.Parameter(torch.tensor(config.ki_init))
         self.kd = nn.Parameter(torch.tensor(config.kd_init))
-        self.n_inputs, self.log_range = config.n_inputs, math.log(config.ki_schedule)
+        self.n_inputs = config.n_inputs
+        self.log_range = math.log(config.ki_schedule) if config.scheduled else None  # ln R; None: fixed gains
 
     def factor(self, out: torch.Tensor) -> torch.Tensor:
         """The schedule's factor ``m (..., 1)`` in ``[1/R, R]`` from the Transformer's ``out (..., n_u + s)``; ones
         without a schedule."""
-        if out.shape[-1] == self.n_inputs:
+        if self.log_range is None:
             return torch.ones_like(out[..., :1])
         return torch.exp(self.log_range * torch.tanh(out[..., self.n_inputs :]))
 
     def _split(self, out: torch.Tensor, e: torch.Tensor) -> tuple:
         """The Transformer's ``out (..., n_u + s)`` and ``ẽ (..., 1)`` -> ``o (..., n_u)`` and the scheduled
-        increment ``m ẽ (..., 1)``."""
+        increment ``m ẽ (..., 1)`` (without a schedule ``ẽ`` itself: no multiply by ones in the fixed-gain graph)."""
         o = out[..., : self.n_inputs]
-        return (o, e) if out.shape[-1] == self.n_inputs else (o, self.factor(out) * e)
+        return (o, e) if self.log_range is None else (o, self.factor(out) * e)
 
     def forward(self, out: torch.Tensor, e: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:
         """Whole sequence ``out (B, T, n_u + s)``, ``ẽ (B, T, 1)``, ``c (B, n_u)`` -> ``Δu (B, T, n_u)``; no

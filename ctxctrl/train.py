@@ -808,8 +808,10 @@ class Trainer:
     def _initial_model(self, init) -> ContextualControllerModel:
         """The ``--init`` checkpoint's model. Its architecture must be this run's; its fixed normalisation
         (``e_scale``, ``u_nominal``, ``u_scale``, the initial gains) is taken over with the weights, since the
-        weights mean nothing without it; whether the proportional term is bumpless stays this run's choice, and the
-        gains named in ``init_gains`` are set from this run's ``model.<gain>_init``."""
+        weights mean nothing without it; whether the proportional term is bumpless stays this run's choice, the
+        gains named in ``init_gains`` are set from this run's ``model.<gain>_init``, and a run with
+        ``model.ki_schedule`` > 1 adds a zero schedule head to an unscheduled checkpoint
+        (:func:`~ctxctrl.model.add_gain_schedule`: its loop exactly, until trained)."""
         model, _ = load_model(init)
         ours = self.config.model
         differ = [

@@ -9,7 +9,7 @@ TINY = dict(n_layer=2, n_head=2, n_embd=8, d_mlp=16, n_ctx=12)
 def _model(seed=0, **kw):
     torch.manual_seed(seed)
     m = ContextualControllerModel(ControllerConfig(**{**TINY, **kw})).double()
-    heads = (m.transformer.head, m.transformer.schedule or torch.nn.Identity())
+    heads = [h for h in (m.transformer.head, m.transformer.schedule) if h is not None]
     for p in (p for head in heads for p in head.parameters()):  # leave the PI start so the Transformer matters
         torch.nn.init.normal_(p, std=0.3)
     return m

@@ -117,9 +117,10 @@ def test_validate_start_lets_a_stage_hand_back_the_weights_it_started_from(tmp_p
     assert all(torch.equal(got[k], start[k]) for k in start)
     last = dict(worse, keep_best=False)  # keep_best off: the stage hands back its last weights, worse or not
     Trainer(tiny_config(**last), tmp_path / "e", init=init, progress=False).train()
-    got = load_controller(tmp_path / "e" / "controller.pt").model.state_dict()
-    final = read_checkpoint(tmp_path / "e" / "ckpt.pt")["model"]
-    assert all(torch.equal(got[k], final[k]) for k in final) and not all(torch.equal(got[k], start[k]) for k in start)
+    handed = read_checkpoint(tmp_path / "e" / "controller.pt")
+    last_val = [e for e in read_log(tmp_path / "e" / "log.jsonl") if e["event"] == "val"][-1]
+    assert handed["meta"]["iter"] == last_val["iter"] == 3  # the last validation's weights, not the start's
+    assert not all(torch.equal(handed["model"][k], start[k]) for k in start)
     met = tiny_config(run_stages=[3], validate_start=True, stages=[dict(tolerance=1e9, max_iters=3)] * 4)
     state = Trainer(met, tmp_path / "c", init=init, progress=False).train()
     assert state.done and state.stages[0]["iters"] == 0 and state.stages[0]["reason"] == "tolerance"
@@ -433,7 +434,7 @@ def test_regulation_weight_weighs_each_regulation_episode_against_a_tracking_one
     assert train_mod.draw_episodes(tiny_config(regulation_fraction=0.5), 3, 16, [0, 3, 1]).weight is None
     y, y_d = torch.tensor([[0.2, 0.2], [0.1, -0.1]]), torch.zeros(2, 2)
     two = Episodes(theta=None, r=None, x0=None, u_init=torch.zeros(2, 2), y_d=y_d, weight=torch.tensor([3.0, 1.0]))
-    got = episode_loss(cfg.__class__(abs_error_weight=1.0), y, torch.full((2, 2, 2), 200.0), two)
+    got = episode_loss(TrainConfig(abs_error_weight=1.0), y, torch.full((2, 2, 2), 200.0), two)
     assert torch.isclose(got, torch.tensor((3 * 0.04 + 0.01) / 4 + (3 * 0.2 + 0.1) / 4))
     with pytest.raises(ValueError, match="regulation_weight"):
         tiny_config(regulation_weight=0.0)
@@ -463,7 +464,8 @@ def test_init_into_a_scheduled_run_adds_a_zero_schedule_and_keeps_the_loop(tmp_p
     assert all(torch.equal(got[k], v) for k, v in start.items())
     assert not got["transformer.schedule.weight"].any() and got["transformer.schedule.bias"] == 0
     assert len(second.opt.param_groups) == 1  # schedule_lr_scale 1: the head is a network weight like any
-    fast = Trainer(tiny_config(run_stages=[2], schedule_lr_scale=40.0, model=run.model.to_dict()), tmp_path / "e")
+    fast_run = tiny_config(run_stages=[2], schedule_lr_scale=40.0, model=run.model.to_dict())
+    fast = Trainer(fast_run, tmp_path / "e", progress=False)
     schedule = {id(p) for p in fast.model.transformer.schedule.parameters()}
     assert [({id(p) for p in g["params"]} == schedule, g["lr_mult"]) for g in fast.opt.param_groups] == [
         (False, 1.0),
