@@ -6,8 +6,9 @@
 Each regime runs the checkpoint's closed loop on seeded plants of its class (the training rollout, which equals
 the deployed controller), then reads the factor from one teacher-forced forward over the recorded tokens (the
 same numbers as the step-by-step loop). Prints, per regime, the factor's mean and 5/95 % percentiles, and for
-the disturbance episodes the mean before and after the step (the IAE of such steps: ``ctxctrl evaluate --sections
-disturbances``); an unscheduled checkpoint prints factors of 1. A measurement, not a test: no assertion.
+the disturbance episodes its mean over the 100 samples before the step (fewer if it comes earlier) and after it
+(the IAE of such steps: ``ctxctrl evaluate --sections disturbances``); an unscheduled checkpoint prints factors
+of 1. A measurement, not a test: no assertion.
 """
 
 from __future__ import annotations
@@ -63,7 +64,7 @@ def main(argv=None) -> None:
         if row["scenario"] != "step":
             continue
         k = int(row["disturbance time [s]"] / cls.ts)
-        before, after = float(m[i, 100:k].mean()), float(m[i, k : k + 100].mean())
+        before, after = float(m[i, max(0, k - 100) : k].mean()), float(m[i, k : k + 100].mean())
         case = f"plant {row['plant']} {row['constant']:>5} {row['change']:+.2f}"
         print(f"  {case}: factor before {before:.2f}, after {after:.2f}")
     print(f"  all held episodes: {_spread(m[:, 100:])}")

@@ -158,7 +158,8 @@ class TrainConfig:
     regulation_weight: float = 1.0  #: weight of a regulation episode's loss against a tracking episode's (1: every
     #: episode alike); a feed step's tail is small beside a reference step's transient, so at 1 the loss hardly sees it
     abs_error_weight: float = 0.0  #: weight of the mean absolute matching error (output unit) beside the
-    #: mean squared one: an IAE-like term that keeps weight on small, slow errors (the tails)
+    #: mean squared one (output unit²): an IAE-like term that keeps weight on small, slow errors (the tails). The
+    #: balance depends on the output's scale: w on a class with model.e_scale s weighs as w / s does at s = 1
     move_penalty: float = 0.0  #: weight of the mean squared input move (units of u_scale) in the loss
     headroom_penalty: float = (
         0.0  #: weight of the mean squared input excursion beyond the headroom band (units of u_scale)
