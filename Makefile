@@ -41,8 +41,8 @@ figures: $(STAMP) browser
 
 # A shipped controller from scratch (checkpoints/<class>/README.md). PLANT=evaporator (default): the four-stage
 # curriculum, stage 4 again with the headroom penalty, then with the bumpless proportional term, then with the
-# scheduled integral gain; about 2.7 h on this 2-core CPU (one thread each). PLANT=cstr: the four-stage curriculum of checkpoints/cstr/config.toml (about an
-# hour on one core).
+# scheduled integral gain; about 2.7 h on this 2-core CPU (one thread each). PLANT=cstr: stages 1-3 of the
+# curriculum, checkpoints/cstr/config.toml (about 6 minutes on one thread).
 PLANT ?= evaporator
 controller: $(STAMP)
 ifeq ($(PLANT),evaporator)
