@@ -169,7 +169,7 @@ def test_an_untrained_cstr_controller_is_the_pi_of_the_class_defaults():
 
     cstr = plants.get("cstr")
     torch.manual_seed(0)
-    assert cstr.controller.kd_init == (-1.0,)  # the class starts with a derivative on the output ...
+    assert cstr.controller.kd_init == (-3.7,)  # the class starts with a derivative on the output ...
     ctrl = ContextualController(ContextualControllerModel(ControllerConfig(plant="cstr", kd_init=(0.0,), **TINY)))
     # ... without it the untrained controller is the class's PI
     assert ctrl.plant is cstr and ctrl.model.config.n_inputs == 1

@@ -134,14 +134,17 @@ CSTR = PlantClass(
     disturbances={"Ti": 0.01, "Caf": 0.1},  # ±3.5 K of feed temperature, ±10 % of feed concentration
     excitation=((296.0, 301.0),),
     controller=ControllerDefaults(
-        # the contextual controller starts as the tuned PID's PI part (per sample, normalised: Kp e_scale /
-        # u_scale and Ki Ts e_scale / u_scale) with a derivative on its output (the error at the start): -1.0,
-        # the best of 0, -0.5, -1 on 32 noise-free episodes (M-RMSE median 0.00169 mol/L; without it 0.00203)
+        # the contextual controller starts as the class's best fixed PID (checkpoints/cstr/fixed_pid.json: kp
+        # -145.4 K per mol/L, ki -0.948 K per mol/L and s, kd -5610 K s per mol/L), per sample and normalised (Kp
+        # e_scale / u_scale, Ki Ts e_scale / u_scale, Kd e_scale / (Ts u_scale)), its derivative on the output
+        # (the error at the start). On 48 seeded episodes: median M-RMSE 0.00299 mol/L noise-free, 0.00361 under
+        # the class's noise; the nominal PID's gains with a derivative of -1.0 (the first round's start) 0.00404
+        # and 0.00447. The shipped controller starts here (checkpoints/cstr/README.md)
         e_scale=0.01,
         u_scale=(1.0,),
-        kp_init=(-0.875,),
-        ki_init=(-0.0878,),
-        kd_init=(-1.0,),
+        kp_init=(-1.454,),
+        ki_init=(-0.1422,),
+        kd_init=(-3.7,),
         # compass search on the nominal plant (controllers.pid.tune_pid, 400 evaluations from (-70, -1.17, 0)):
         # mean M-RMSE 0.00089 mol/L on 32 random references (the starting PI: 0.00204)
         pid_gains=((-87.5, -0.585, -1977.5),),
