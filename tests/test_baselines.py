@@ -65,6 +65,14 @@ def test_committed_fixed_pid_gains_load_and_say_what_they_were_tuned_on(cls):
     assert ctrl.name == "PID fixed" and ctrl.kp[data["channel"]] == data["kp"]
 
 
+def test_the_cstr_contextual_controller_starts_as_the_committed_fixed_pid():
+    data, d = fixed_pid.load_gains(CSTR), CSTR.controller  # physical gains; the layer's per-sample, normalised
+    per_unit = d.e_scale / d.u_scale[0]
+    np.testing.assert_allclose(d.kp_init[0], data["kp"] * per_unit, rtol=1e-3)
+    np.testing.assert_allclose(d.ki_init[0], data["ki"] * CSTR.ts * per_unit, rtol=1e-3)
+    np.testing.assert_allclose(d.kd_init[0], data["kd"] / CSTR.ts * per_unit, rtol=0.02)  # rounded to -3.7
+
+
 def test_tune_fixed_pid_tiny_reports_its_set_and_time_and_round_trips(tmp_path):
     tuning = fixed_pid.tune_fixed_pid(
         EVAP, n_plants=2, length=20, n_disturbance_plants=1, disturbance_length=60, max_evaluations=4

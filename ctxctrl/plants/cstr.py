@@ -137,9 +137,9 @@ CSTR = PlantClass(
         # the contextual controller starts as the class's best fixed PID (checkpoints/cstr/fixed_pid.json: kp
         # -145.4 K per mol/L, ki -0.948 K per mol/L and s, kd -5610 K s per mol/L), per sample and normalised (Kp
         # e_scale / u_scale, Ki Ts e_scale / u_scale, Kd e_scale / (Ts u_scale)), its derivative on the output
-        # (the error at the start). On 48 seeded episodes: median M-RMSE 0.00299 mol/L noise-free, 0.00361 under
-        # the class's noise; the nominal PID's gains with a derivative of -1.0 (the first round's start) 0.00404
-        # and 0.00447. The shipped controller starts here (checkpoints/cstr/README.md)
+        # (the error at the start). benchmarks/probe_start.py, 48 seeded episodes: median M-RMSE 0.00156 mol/L
+        # noise-free, 0.00228 under the class's noise (a derivative of -5: 0.00140 and 0.00234); the nominal PID's
+        # gains with -1.0 (the first round's start) 0.00192 and 0.00242. The shipped controller starts here
         e_scale=0.01,
         u_scale=(1.0,),
         kp_init=(-1.454,),
