@@ -1158,7 +1158,7 @@ def _check_args(args) -> dict:
         if ctrl is None and controllers == ["contextual"]:
             raise ValueError(f"no controller to run: {note}")
         contextual = note or None
-    evaluation_folder.check_out(args.out)  # a foreign, linked or shipped --out is refused before any work
+    evaluation_folder.check_out(args.out, plant.name)  # a foreign, linked, shipped or other class's --out: refused
     return {
         "plant": plant,
         "sections": sections,
@@ -1227,7 +1227,7 @@ def run(args) -> int:
             print(f"\r  [{fraction * 100:5.1f} %] {message[:90]:<90}", end="", file=sys.stderr, flush=True)
 
     printed = []
-    with evaluation_folder.writing(args.out, checked["sections"]) as staged:
+    with evaluation_folder.writing(args.out, checked["sections"], checked["plant"].name) as staged:
         staged.set_args({k: v for k, v in vars(args).items() if not k.startswith("_")})
         for section in checked["sections"]:
             t0 = time.perf_counter()

@@ -11,7 +11,9 @@ Writing (:func:`writing`) never destroys what was there, and never touches what 
    before any work and again under the lock just before the swap): a folder with anything else in it (a
    project root, a home folder, ``.git``, any dot-entry, a sub-folder, a link) is refused, since the swap
    replaces the folder as a whole; so is ``.``, an empty name, the working folder or one of its parents,
-   and anything in the shipped checkpoints folder;
+   and anything in the shipped checkpoints folder. A folder belongs to one plant class (:func:`folder_plants`:
+   the index's ``"plant"``, else the class its section files record): a run of another class is refused, its
+   sections would replace that class's or mix units in :data:`SUMMARY`;
 1. a lock file beside the folder (``.<name>.lock``, ``flock``) admits one writer at a time; a second one is
    refused at once with :class:`EvaluationFolderBusy`;
 2. the run is written into a fresh staging folder beside ``--out`` (``.<name>.staging-*``) that starts as a
@@ -51,6 +53,7 @@ __all__ = [
     "section_files",
     "check_out",
     "own_files",
+    "folder_plants",
 ]
 
 #: Section of ``ctxctrl evaluate`` -> prefix of its files.
@@ -64,7 +67,8 @@ SECTION_PREFIX = {
     "disturbances": "disturbances",
 }
 SUMMARY = "summary.md"  #: markdown of every section, in the order of the index
-INDEX = "index.json"  #: {"args": ..., "sections": {section: {kind: path, "wall_s": s, "markdown": text}}}
+#: {"plant": class name, "args": ..., "sections": {section: {kind: path, "wall_s": s, "markdown": text}}}
+INDEX = "index.json"
 #: Kind of a result file -> its name after the prefix (the one table, also :mod:`ctxctrl.experiment_results`' ``save``).
 FILE_SUFFIXES = {
     "json": ".json",
@@ -86,17 +90,41 @@ def section_files(section: str) -> dict[str, str]:
 
 
 def read_index(folder) -> dict:
-    """The folder's index as ``{"args": dict, "sections": {name: dict}}``; empty parts when the index is
-    missing, unreadable or malformed (a reader never fails on a bad index, it just knows less)."""
+    """The folder's index as ``{"plant": str or None, "args": dict, "sections": {name: dict}}``; empty parts
+    when the index is missing, unreadable or malformed (a reader never fails on a bad index, it just knows
+    less). ``"plant"`` is None in an index written before it was recorded (see :func:`folder_plants`)."""
     try:
         data = read_json(Path(folder) / INDEX)
     except (OSError, ValueError):  # missing, a FIFO or link, too large, too deep, not JSON
-        return {"args": {}, "sections": {}}
+        data = None
     if not isinstance(data, dict):
-        return {"args": {}, "sections": {}}
+        return {"plant": None, "args": {}, "sections": {}}
+    plant = data.get("plant") if isinstance(data.get("plant"), str) else None
     args = data.get("args") if isinstance(data.get("args"), dict) else {}
     sections = data.get("sections") if isinstance(data.get("sections"), dict) else {}
-    return {"args": args, "sections": {k: v for k, v in sections.items() if isinstance(v, dict)}}
+    return {"plant": plant, "args": args, "sections": {k: v for k, v in sections.items() if isinstance(v, dict)}}
+
+
+def folder_plants(folder) -> set[str]:
+    """The plant classes whose results an evaluation folder holds: the index's ``"plant"`` where it records
+    one, else (a folder written before the index recorded it) the ``"plant"`` each section's ``.json``
+    records in its settings. Empty for a missing or empty folder, or one that records no class."""
+    folder = Path(folder)
+    index = read_index(folder)
+    if index["plant"] is not None:
+        return {index["plant"]}
+    found = set()
+    names = {Path(str(e.get("json", ""))).name for e in index["sections"].values()}
+    names |= {section_files(s)["json"] for s in SECTION_PREFIX}
+    for name in sorted(n for n in names if n):
+        try:
+            data = read_json(folder / name)
+        except (OSError, ValueError):  # missing, a link, too large, not JSON: it records nothing
+            continue
+        settings = data.get("settings") if isinstance(data, dict) else None
+        if isinstance(settings, dict) and isinstance(settings.get("plant"), str):
+            found.add(settings["plant"])
+    return found
 
 
 @dataclass
@@ -152,13 +180,15 @@ def own_files(folder) -> set[str]:
     return names
 
 
-def check_out(out) -> Path:
+def check_out(out, plant: str | None = None) -> Path:
     """``out`` as a Path if ``ctxctrl evaluate`` may write it, else ValueError saying why and what to do.
 
     Allowed: a folder that does not exist yet, an empty one, or one holding only regular files of this
-    layout (:func:`own_files`). Refused: an empty name or ``.``; the working folder or one of its parents;
-    a symbolic link; a path through a file; a folder holding anything else (dot-entries such as ``.git``
-    included), since a run replaces the whole folder; anything in the shipped checkpoints folder.
+    layout (:func:`own_files`) of the same plant class. Refused: an empty name or ``.``; the working folder
+    or one of its parents; a symbolic link; a path through a file; a folder holding anything else
+    (dot-entries such as ``.git`` included), since a run replaces the whole folder; anything in the shipped
+    checkpoints folder; with ``plant`` (the run's class name), a folder holding results of another class
+    (:func:`folder_plants`).
     """
     if not isinstance(out, (str, os.PathLike)) or not str(out).strip() or Path(out).name in ("", ".", ".."):
         raise ValueError(f"--out {str(out)!r} is not a folder name: give a new folder, e.g. results/evaluate")
@@ -193,6 +223,15 @@ def check_out(out) -> Path:
             f"replaces the whole folder, so it writes only into a new or empty folder or one of "
             f"its own evaluations: pick another --out, e.g. {out / 'evaluate'}"
         )
+    if plant is not None:
+        held = folder_plants(out)
+        if held and held != {plant}:
+            raise ValueError(
+                f"output folder {out} holds an evaluation of the {' and '.join(sorted(held))} class, this run "
+                f"is of the {plant} class: its sections would replace that class's results or sit beside them "
+                f"in one {SUMMARY} (other units). Pick another --out, e.g. {out.parent / plant}, or evaluate "
+                f"the {' or '.join(sorted(held))} class into {out}; nothing was written"
+            )
     return out
 
 
@@ -271,7 +310,7 @@ def _swap_in(staging: Path, out: Path) -> None:
 
 
 @contextmanager
-def writing(out, sections):
+def writing(out, sections, plant: str | None = None):
     """Write one evaluation run into ``out`` safely; yields a :class:`StagedEvaluation`.
 
     Parameters
@@ -281,6 +320,9 @@ def writing(out, sections):
     sections : iterable of str
         Sections this run rewrites (keys of :data:`SECTION_PREFIX`); their old files are not carried over,
         every other section's files are.
+    plant : str, optional
+        The run's plant class name: a folder holding another class's results is refused
+        (:func:`check_out`), and the index records it.
 
     Raises
     ------
@@ -288,9 +330,9 @@ def writing(out, sections):
         Another writer holds the folder's lock.
     ValueError
         ``out`` is refused by :func:`check_out` (a file on its path, a link, ``.``, a folder holding
-        entries this layout does not write, the shipped checkpoints).
+        entries this layout does not write or another class's results, the shipped checkpoints).
     """
-    out = check_out(out)
+    out = check_out(out, plant)
     make_folder(out.parent)
     fd = _lock(out)
     staging = None
@@ -309,11 +351,12 @@ def writing(out, sections):
         old_text = _summary_sections(out)
         for k, v in kept.items():
             v.setdefault("markdown", old_text.get(k, "(no summary recorded)"))
-        index = {"args": old["args"], "sections": kept}
+        held = folder_plants(out) if plant is None else {plant}
+        index = {"plant": next(iter(held)) if len(held) == 1 else None, "args": old["args"], "sections": kept}
         staged = StagedEvaluation(staging, out, index)
         yield staged
         staged.write_summary()
-        check_out(out)  # again, just before the swap: nothing foreign appeared meanwhile
+        check_out(out, plant)  # again, just before the swap: nothing foreign appeared meanwhile
         _swap_in(staging, out)
         staging = None
     finally:

@@ -252,3 +252,38 @@ def test_a_kill_between_the_fallback_renames_is_repaired_by_the_next_writer(eval
     with evaluation_folder.writing(out, []):  # the next writer restores the backup first
         assert _snapshot(out) == before
     assert _snapshot(out) == before
+
+
+def test_a_folder_of_one_class_refuses_another_class_run_before_any_write(evaluated, capsys):
+    """Issue 34: `evaluate --plant cstr --out <an evaporator folder>` exited 0 and replaced its section."""
+    out, before = evaluated
+    assert evaluation_folder.read_index(out)["plant"] == "evaporator"
+    parent = sorted(os.listdir(out.parent))
+    assert _evaluate(out, 1, ["--plant", "cstr"]) == 2
+    err = capsys.readouterr().err
+    assert "evaporator" in err and "cstr" in err and "another --out" in err, err
+    assert _snapshot(out) == before
+    assert sorted(os.listdir(out.parent)) == parent  # no lock, staging folder or backup left either
+
+
+def test_a_folder_written_before_the_index_recorded_its_class_is_known_by_its_sections(evaluated, capsys):
+    out, _ = evaluated
+    index = json.loads((out / evaluation_folder.INDEX).read_text())
+    del index["plant"]  # as the committed folders of earlier versions
+    (out / evaluation_folder.INDEX).write_text(json.dumps(index))
+    assert evaluation_folder.folder_plants(out) == {"evaporator"}  # from noise_free.json's settings
+    before = _snapshot(out)
+    with pytest.raises(ValueError, match="evaporator class, this run is of the cstr class"):
+        evaluation_folder.check_out(out, "cstr")
+    with pytest.raises(ValueError, match="cstr"):
+        with evaluation_folder.writing(out, ["noise-free"], plant="cstr"):
+            pytest.fail("the body must not run")
+    assert _snapshot(out) == before
+    evaluation_folder.check_out(out, "evaporator")  # its own class is welcome
+    assert _evaluate(out, 2) == 0
+    assert evaluation_folder.read_index(out)["plant"] == "evaporator"  # recorded from now on
+
+
+def test_the_committed_folders_know_their_class():
+    for name, plant in (("cstr", "cstr"), ("evaporator", "evaporator"), ("evaporator-baselines", "evaporator")):
+        assert evaluation_folder.folder_plants(ROOT / "results" / "evaluate" / name) == {plant}
