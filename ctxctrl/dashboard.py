@@ -24,7 +24,7 @@ from . import evaluate, evaluation_folder
 from . import plants as _plants
 from .checkpoint import checkpoint_plant
 from .display_names import EPISODE_COLOR
-from .safe_io import json_lines
+from .safe_io import json_lines, parse_json
 
 __all__ = [
     "accepts",
@@ -698,9 +698,9 @@ def scenario_from_json(text, plant=None, page: str = "closed_loop") -> ScenarioR
             return ScenarioReading({}, (f"a scenario file is at most 1 MiB; this one has {len(text)} bytes",))
         text = text.decode("utf-8", errors="replace")
     try:
-        data = json.loads(text)
+        data = parse_json(text, "the scenario file")  # bounded nesting: a file nested 50 000 deep is refused
     except ValueError as exc:
-        return ScenarioReading({}, (f"the scenario file is not JSON ({exc})",))
+        return ScenarioReading({}, (str(exc),))
     _form(page)
     key = _file_key(page)
     if not isinstance(data, dict) or data.get(key) != SCENARIO_VERSION:

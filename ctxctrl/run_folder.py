@@ -34,7 +34,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from .checkpoint import shipped_checkpoints_dir
-from .safe_io import append_text, atomic_write_text, json_lines, make_folder, read_json
+from .safe_io import append_text, atomic_write_text, check_target, json_lines, make_folder, read_json
 
 __all__ = [
     "CKPT_NAME",
@@ -67,6 +67,7 @@ __all__ = [
     "busy_error",
     "exclusive_lock",
     "inherited_lock",
+    "check_run_files",
 ]
 
 RUNS_DIR = "runs"  #: default runs folder, relative to the working directory (env CTXCTRL_RUNS)
@@ -103,6 +104,25 @@ def checkpoints_dir(root=None) -> Path:
 def runs_dir(root=None) -> Path:
     """The runs folder: ``root``, else ``$CTXCTRL_RUNS``, else ``./runs``."""
     return Path(root if root is not None else os.environ.get("CTXCTRL_RUNS", RUNS_DIR))
+
+
+def check_run_files(out) -> None:
+    """Refuse, before the first write, a run folder whose files a resumed training could not replace: each of
+    :data:`RUN_MARKERS` present in ``out`` must be a regular file (not a link, a FIFO or a folder; see
+    :func:`~ctxctrl.safe_io.check_target`). A resume rewrites the log first and the config, checkpoint and
+    controller after it, so a linked ``config.json`` found only at its own write would leave the log
+    rewritten. ValueError naming the file and what to do."""
+    out = Path(out)
+    for name in RUN_MARKERS:
+        if os.path.lexists(out / name):
+            try:
+                check_target(out / name)
+            except ValueError as exc:
+                raise ValueError(
+                    f"{exc}; nothing was written: a run's files are written in place on resume, so "
+                    f"replace {out / name} with a regular file, or pass --force to train from scratch (the "
+                    f"run's files, links as links, are first moved into {out}/replaced-<time>/)"
+                ) from None
 
 
 def event_iter(event: dict, default=None):

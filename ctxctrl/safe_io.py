@@ -22,7 +22,10 @@ Reading. :func:`read_regular` opens with ``O_NOFOLLOW | O_NONBLOCK`` and reads o
 a device or a link named like a log never hangs or redirects a reader), at most a bounded number of
 bytes; :func:`parse_json` refuses nesting deeper than ``MAX_SIZE["json_depth"]`` before ``json.loads``
 sees it (no RecursionError), non-finite numbers (``1e400``, ``NaN``) and integers of more than
-``MAX_SIZE["json_int_digits"]`` digits.
+``MAX_SIZE["json_int_digits"]`` digits. A user's config file (TOML or JSON: ``train --config``, ``serve
+--config``) is read by :func:`read_config` (or :func:`parse_toml` for text): bounded to
+``MAX_SIZE["config_bytes"]``, UTF-8 text (a binary file is named as one), nested at most
+``MAX_SIZE["json_depth"]`` levels (dotted keys and tables included), every error a ValueError naming the file.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import os
 import re
 import stat
 import tempfile
+import tomllib
 from pathlib import Path
 
 from .validation import MAX_SIZE
@@ -56,6 +60,9 @@ __all__ = [
     "read_json",
     "read_tail",
     "parse_json",
+    "parse_toml",
+    "read_config",
+    "check_depth",
     "json_lines",
     "BadFileError",
     "open_regular",
@@ -363,12 +370,85 @@ def parse_json(text, what: str = "JSON"):
     digits."""
     if isinstance(text, (bytes, bytearray)):
         text = bytes(text).decode("utf-8", errors="replace")
-    if _too_deep(text, MAX_SIZE["json_depth"]):
-        raise ValueError(f"{what} nests deeper than {MAX_SIZE['json_depth']} levels")
+    depth = MAX_SIZE["json_depth"]
+    if _too_deep(text, depth):
+        raise ValueError(f"{what} nests deeper than {depth} levels; at most {depth} are read")
     try:
         return json.loads(text, parse_float=_parse_float, parse_int=_parse_int, parse_constant=_refuse_constant)
     except (ValueError, RecursionError) as exc:  # JSONDecodeError is a ValueError
         raise ValueError(f"{what} is not valid JSON: {str(exc)[:200]}") from None
+
+
+def check_depth(value, what: str, max_depth: int | None = None):
+    """``value`` (parsed JSON or TOML: dicts, lists, scalars) if it nests at most ``max_depth`` levels
+    (default ``MAX_SIZE["json_depth"]``), else a ValueError naming ``what``; a walk with its own stack, so a
+    value nested 100 000 deep (from dotted TOML keys, say) is measured without a RecursionError."""
+    max_depth = MAX_SIZE["json_depth"] if max_depth is None else max_depth
+    stack = [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, (dict, list)):
+            if depth > max_depth:
+                raise ValueError(
+                    f"{what} nests deeper than {max_depth} levels (tables or lists); at most {max_depth} are read"
+                )
+            stack.extend((v, depth + 1) for v in (item.values() if isinstance(item, dict) else item))
+    return value
+
+
+def _decoded(data: bytes, what: str) -> str:
+    """``data`` as UTF-8 text, or a ValueError saying ``what`` is a binary file (where, and what is read)."""
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(
+            f"{what} is not a text file (byte {exc.start} is not UTF-8); a TOML or JSON file of UTF-8 text is read"
+        ) from None
+    if "\x00" in text:
+        raise ValueError(f"{what} is not a text file (it holds NUL bytes); a TOML or JSON file of UTF-8 text is read")
+    return text
+
+
+def parse_toml(text, what: str = "TOML") -> dict:
+    """``tomllib.loads(text)`` that refuses, with a ValueError naming ``what``: undecodable (binary) bytes,
+    invalid TOML (tomllib's reason and line), a value nested deeper than ``MAX_SIZE["json_depth"]`` (an inline
+    table or array nested 5000 deep exhausts tomllib's recursion: refused, never a RecursionError) and
+    non-finite numbers (``inf``, ``nan``: no setting of ctxctrl takes them)."""
+    if isinstance(text, (bytes, bytearray)):
+        text = _decoded(bytes(text), what)
+    try:
+        table = tomllib.loads(text, parse_float=_parse_float)
+    except RecursionError:
+        raise ValueError(
+            f"{what} nests deeper than {MAX_SIZE['json_depth']} levels (tables or lists); at most "
+            f"{MAX_SIZE['json_depth']} are read"
+        ) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{what} is not valid TOML: {str(exc)[:200]}") from None
+    except ValueError as exc:  # _parse_float: inf, nan
+        raise ValueError(f"{what}: {exc}; a setting takes a finite number") from None
+    return check_depth(table, what)
+
+
+def read_config(path, what: str = "config file", formats=(".toml", ".json")) -> dict:
+    """A user's config file as a dict: TOML (``.toml``) or JSON (any other suffix, when ``.json`` is in
+    ``formats``), read as :func:`read_regular` reads (at most ``MAX_SIZE["config_bytes"]``, a regular file)
+    and parsed by :func:`parse_toml` or :func:`parse_json`; every refusal a ValueError (FileNotFoundError for
+    a missing file) naming ``what`` and ``path``. A file holding anything but a table is refused too."""
+    path = Path(path)
+    named = f"{what} {path}"
+    try:
+        data = read_regular(path, MAX_SIZE["config_bytes"])
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{named} does not exist") from None
+    except BadFileError as exc:
+        raise ValueError(f"{what}: {exc}") from None
+    toml = path.suffix == ".toml" or ".json" not in formats
+    text = _decoded(data, named)
+    loaded = parse_toml(text, named) if toml else parse_json(text, named)
+    if not isinstance(loaded, dict):
+        raise ValueError(f"{named} must hold a table of settings (a JSON object); got {type(loaded).__name__}")
+    return loaded
 
 
 def read_json(path, limit: int | None = None):

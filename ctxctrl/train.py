@@ -27,7 +27,6 @@ import os
 import signal
 import sys
 import time
-import tomllib
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -36,7 +35,7 @@ import torch
 import torch.nn as nn
 
 from .checkpoint import CHECKPOINT_VERSION, TRAIN_FORMAT, load_model, read_versioned, save_model
-from .safe_io import atomic_torch_save, atomic_write_text, check_target, fsync_dir, make_folder
+from .safe_io import atomic_torch_save, atomic_write_text, check_target, fsync_dir, make_folder, read_config
 from .kv_cache import EAGER_KERNELS, compiled_kernels
 from .model import ContextualControllerModel, ControllerConfig, add_gain_schedule
 from .disturbances import random_feed_disturbances
@@ -51,6 +50,7 @@ from .run_folder import (
     STAGE_END,
     STAGES_NAME,
     JsonlLog,
+    check_run_files,
     read_log,
 )
 from .validation import MAX_NOISE_VAR, MAX_SIZE, check_int, check_number, check_rollout_memory, from_plain_dict
@@ -319,18 +319,7 @@ def load_config(path=None, overrides=()) -> TrainConfig:
     loaded = {}
     if path is not None:
         path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"config file {path} does not exist")
-        text = path.read_text()
-        try:
-            loaded = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
-        except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
-            raise ValueError(f"config file {path} is not valid {path.suffix[1:].upper() or 'JSON'}: {exc}") from None
-        if not isinstance(loaded, dict):
-            raise ValueError(
-                f"config file {path} must hold a table of training settings (a JSON object); "
-                f"got {type(loaded).__name__}"
-            )
+        loaded = read_config(path, "--config")  # bounded in size and nesting, a binary file named as one
         unknown = sorted(set(loaded) - set(d))
         if unknown:
             raise ValueError(f"unknown training setting(s) {unknown} in {path}; allowed: {sorted(d)}")
@@ -574,6 +563,8 @@ def check_run_folder(out, force: bool = False) -> None:
     shipped controller, a run whose checkpoint was deleted) is refused unless ``force``, which trains from
     scratch, first moving them aside (:func:`set_aside`). The shipped checkpoints folder (and anything
     inside it, by real path, whatever ``CTXCTRL_CHECKPOINTS`` says) and a link are refused always.
+    A run to resume whose files are links or not regular files is refused before anything is written
+    (:func:`~ctxctrl.run_folder.check_run_files`).
 
     Raises
     ------
@@ -587,7 +578,11 @@ def check_run_folder(out, force: bool = False) -> None:
         raise ValueError(
             f"{exc}; training never writes there: train into runs/<name> and start from it with --init"
         ) from None
-    if not out.is_dir() or (out / CKPT_NAME).exists():
+    if not out.is_dir():
+        return
+    if (out / CKPT_NAME).exists():
+        if not force:  # a resume rewrites the log, config and checkpoint in place: each checked before the first
+            check_run_files(out)
         return
     found = [name for name in RUN_MARKERS if name != CKPT_NAME and (out / name).exists()]
     if found and not force and not stopped_before_first_checkpoint(out):

@@ -43,6 +43,7 @@ MAX_SIZE = {
     "horizon": 100,  # NMPC prediction horizon [samples]; one IPOPT variable block per sample
     # what is read: a file, a line or a checkpoint beyond these is refused before it is read
     "file_bytes": 16 * 2**20,  # a JSON file of a run or evaluation folder (run.json, index.json, the lock)
+    "config_bytes": 2**20,  # a user's TOML or JSON config (train --config, serve --config) or scenario file
     "log_bytes": 2**30,  # a training log (log.jsonl); 50 000 iterations take about 15 MB
     "log_line_bytes": 2**20,  # one line of a log; longer lines are skipped as not the trainer's
     "json_depth": 64,  # nesting of a JSON value (the trainer writes 4 levels)

@@ -391,3 +391,25 @@ def test_a_second_trainer_with_a_forged_descriptor_is_refused_and_changes_nothin
         assert cli_main(args) == 3
     assert "already going on" in capsys.readouterr().err
     assert _snapshot(run) == before
+
+
+@pytest.mark.parametrize("name", ["config.json", "stages.json", "controller.pt", "ckpt.pt"])
+def test_a_finished_run_with_a_linked_file_is_refused_before_its_log_is_rewritten(tmp_path, victim, capsys, name):
+    """Issue 34: `train --out done` on a finished run whose config.json is a link was refused only after
+    log.jsonl had been rewritten (its `done` replaced by `resume`)."""
+    config = tmp_path / "tiny.json"
+    config.write_text(json.dumps(TINY_RUN))
+    run = tmp_path / "done"
+    args = ["train", "--out", str(run), "--config", str(config), "--max-iters", "1", "--stages", "1", "--quiet"]
+    assert cli_main(args) == 0
+    (victim / name).write_bytes((run / name).read_bytes())
+    (run / name).unlink()
+    (run / name).symlink_to(victim / name)
+    before, precious = _snapshot(run), _snapshot(victim)
+    capsys.readouterr()
+    assert cli_main(args) == 2
+    err = capsys.readouterr().err
+    assert f"{run / name} is a symbolic link" in err and "nothing was written" in err and "--force" in err, err
+    assert _snapshot(run) == before  # log.jsonl still ends in "done"
+    assert _snapshot(victim) == precious
+    assert [e["event"] for e in run_folder.read_log(run / "log.jsonl")][-1] == "done"
