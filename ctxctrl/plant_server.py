@@ -10,6 +10,14 @@ Every sample (``ts / speed`` wall seconds, or, ``lockstep``, whenever the client
 applies the MVs as they are through :func:`ctxctrl.simulate.loop_step` (saturation, the plant's step, process
 noise, the physical range) and publishes the new PV (plus measurement noise). Its plant is one member of
 the class: nominal, or sampled with ``--perturbation`` and ``--seed``; noise ``--noise`` × the class's.
+
+Until a client first writes an MV the plant **holds its initial state** (``x0``, the class's steady state)
+and its clock: the PV is re-published every sample with a fresh timestamp, the set-point schedule has not
+started. A plant that a controller has held at rest does not drift off before ``serve`` connects, as a
+sampled member (``--perturbation``) would under the class's nominal inputs; the trial starts where the
+loop starts. ``--start-open-loop`` (``wait_for_mv=False``) runs the plant from the start instead.
+Set-points and their times are checked (:func:`check_setpoints`): finite, times >= 0 and distinct, values
+inside the output's physical range.
 """
 
 from __future__ import annotations
@@ -26,7 +34,7 @@ from . import plants as _plants
 from .validation import check_int, check_number
 from .simulate import loop_step
 
-__all__ = ["PlantServer", "tag_ids", "NAMESPACE", "FAULTS", "configure_parser", "run"]
+__all__ = ["PlantServer", "tag_ids", "check_setpoints", "NAMESPACE", "FAULTS", "configure_parser", "run"]
 
 NAMESPACE = "urn:ctxctrl:plant-server"
 FAULTS = {0: "none", 1: "PV frozen", 2: "PV bad quality", 3: "PV NaN"}
@@ -47,12 +55,33 @@ def tag_ids(plant, ns: int = 2) -> dict:
     }
 
 
+def check_setpoints(rows, plant, name: str = "setpoints") -> list:
+    """``rows`` (``[(time [s of plant time], SP), ...]``) sorted by time, if every time is a finite number >= 0
+    (no two alike) and every SP a finite number inside the output's physical range; else a ValueError naming
+    ``name``, the value and what is allowed."""
+    plant = _plants.get(plant)
+    out, y = [], plant.output
+    for row in rows:
+        if not isinstance(row, (tuple, list)) or len(row) != 2:
+            raise ValueError(f"{name} takes (time, value) pairs; got {row!r}")
+        t, v = row
+        t = check_number(f"{name}: a set-point's time [s of plant time]", t, 0.0)
+        v = check_number(f"{name}: the {y.name} set-point at {t:g} s [{y.unit}]", v, y.low, y.high)
+        out.append((t, v))
+    out.sort()
+    for (t0, _), (t1, _) in zip(out, out[1:]):
+        if t0 == t1:
+            raise ValueError(f"{name} gives two set-points at {t0:g} s; allowed: one per time")
+    return out
+
+
 class PlantServer:
     """One simulated plant behind an asyncua server on ``opc.tcp://host:port/ctxctrl/``.
 
     ``await start()``, then ``await run()`` (until ``stop_event`` or ``samples``), ``await stop()``.
     ``setpoints``: ``[(time [s of plant time], SP), ...]`` applied when their sample comes (the first one
-    at start; default the class's output at ``x0``).
+    at start; default the class's output at ``x0``; :func:`check_setpoints`). ``wait_for_mv``: hold the
+    initial state and the plant's clock until a client first writes an MV (the module's docstring).
     """
 
     def __init__(
@@ -68,6 +97,7 @@ class PlantServer:
         lockstep: bool = False,
         setpoints=None,
         theta=None,
+        wait_for_mv: bool = True,
     ):
         self.plant = _plants.get(plant)
         self.speed = check_number("speed", speed, 0, low_open=True)
@@ -82,7 +112,9 @@ class PlantServer:
         self.rng = np.random.default_rng(seed)
         self.x = torch.as_tensor(self.plant.x0, dtype=torch.float64).reshape(1, -1).clone()
         y0 = float(self.plant.x0[self.plant.output_index])
-        self.setpoints = sorted(setpoints or [(0.0, y0)])
+        self.setpoints = check_setpoints(setpoints or [(0.0, y0)], self.plant)
+        self.wait_for_mv = bool(wait_for_mv)
+        self.engaged = not self.wait_for_mv  #: a client has written an MV (the plant runs)
         self.k = 0
         self.endpoint = f"opc.tcp://{host}:{self.port}/ctxctrl/"
         self.stop_event = asyncio.Event()
@@ -116,6 +148,15 @@ class PlantServer:
         for node in (self.n_sp, *self.n_mvs, self.n_mode, self.n_status, self.n_heartbeat, self.n_fault):
             await node.set_writable()
         self.server = server
+        mv_ids = {n.nodeid for n in self.n_mvs}
+
+        def on_write(event, _dispatcher):
+            if any(w.NodeId in mv_ids for w in event.request_params.NodesToWrite):
+                self.engaged = True
+
+        from asyncua.common.callback import CallbackType
+
+        server.subscribe_server_callback(CallbackType.PostWrite, on_write)
         await self._publish(y0)
         await server.start()
 
@@ -141,7 +182,11 @@ class PlantServer:
         )
 
     async def step(self) -> None:
-        """One sample: the MVs as they are now act on the plant for ``ts``; then the new PV (and SP)."""
+        """One sample: the MVs as they are now act on the plant for ``ts``; then the new PV (and SP). Before a
+        client's first MV write (``wait_for_mv``) the plant holds: the same state, the PV re-published."""
+        if not self.engaged:
+            await self._publish(self._measure())
+            return
         u = torch.tensor([[float(await n.read_value()) for n in self.n_mvs]], dtype=torch.float64)
         w = None
         sd = self.noise.process_sd(self.plant.n_states)
@@ -185,7 +230,7 @@ class PlantServer:
         await self.stop()
 
 
-def _setpoints(text: str):
+def _setpoints(text: str, plant=None):
     rows = []
     for item in filter(None, (s.strip() for s in text.split(","))):
         try:
@@ -193,7 +238,7 @@ def _setpoints(text: str):
         except ValueError:
             raise ValueError(f"--setpoints takes time:value pairs such as 0:25,30:21; got {item!r}") from None
         rows.append((t, v))
-    return rows
+    return check_setpoints(rows, plant, "--setpoints") if rows else rows
 
 
 def configure_parser(p) -> None:
@@ -209,6 +254,11 @@ def configure_parser(p) -> None:
         action="store_true",
         help="advance one sample per heartbeat of the client (timing-free trials and tests) instead of the clock",
     )
+    p.add_argument(
+        "--start-open-loop",
+        action="store_true",
+        help="run the plant from the start under its initial inputs (default: hold x0 until a client writes an MV)",
+    )
 
 
 def run(args) -> int:
@@ -220,7 +270,8 @@ def run(args) -> int:
         speed=args.speed,
         port=args.port,
         lockstep=args.lockstep,
-        setpoints=_setpoints(args.setpoints) or None,
+        setpoints=_setpoints(args.setpoints, args.plant) or None,
+        wait_for_mv=not args.start_open_loop,
     )
 
     async def main():
