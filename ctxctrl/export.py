@@ -2,17 +2,27 @@
 as an AOTInductor package (``.pt2``: torch alone, compiled ahead of time, see :mod:`ctxctrl.compiled`).
 
 The exported graph is :class:`~ctxctrl.model.DeployableStep`: one control step as a pure function of
-tensors (error, applied input, initial input, the KV ring buffers, the PID sums and the sample index).
-A closed loop with it needs only numpy and onnxruntime: start from :func:`initial_onnx_state` and feed
-each step's returned buffers into the next (the README's example; ``tests/test_export.py``).
+tensors (error, applied input, initial input, the KV ring buffers, the PID sums and the sample index; the
+names and their order in :data:`INPUT_NAMES` / :func:`input_names`, the one place that lists them). A
+negative sample index ``t`` is taken as 0 inside the graph (it made the step return NaN). A closed loop
+with it needs only numpy and onnxruntime: start from :func:`initial_onnx_state` and feed each step's
+returned buffers into the next (the README's example; ``tests/test_export.py``).
 
-The pair. An export is two files, ``<name>.onnx`` (or ``.pt2``) and ``<name>.json``; the ``.json`` records
-the SHA-256 of the graph it describes (``"sha256"``), so a pair from different exports (a kill between the
-two renames) is detected: :func:`check_export`, or by hand ``hashlib.sha256(open(path, "rb").read())
-.hexdigest() == meta["sha256"]``. Both files are written and flushed before either is renamed into place
+One thing. An ``.onnx`` export carries its description inside: the ONNX model's ``metadata_props`` entry
+:data:`METADATA_KEY` holds the JSON the ``.json`` beside it holds too (format, plant class, input and
+output names, buffer shape, units, source checkpoint, model config) and ``"sha256"``, the SHA-256 over the
+graph's bytes and that description (:func:`content_hash`): a byte-patched graph, an edited description
+(``buffer_shape``, ``plant``, ``units``) or a ``.json`` from another export (a kill between the two
+renames) is refused by :func:`check_export` and :func:`load_onnx` (the loader the README uses: a session
+plus the checked description). The ``.json`` beside is a copy for people and tools; the ``.onnx`` alone is
+complete. A ``.pt2`` package cannot hold metadata: its ``.json`` holds the hash over the package and itself.
+Both files are written and flushed before either is renamed into place
 (:func:`ctxctrl.safe_io.atomic_write_group`), so a failure while writing (disk full) changes neither. An
-existing file at either name is replaced only if it is itself a ctxctrl export (its ``.json`` says so):
+existing file at either name is replaced only if it is itself a ctxctrl export:
 ``--out results/evaluate/index.onnx`` is refused rather than replace that folder's ``index.json``.
+
+torch, the checkpoint reader and the model are imported only by the functions that export, so the checking
+functions (:func:`check_export`, :func:`load_onnx`) need numpy and onnxruntime only.
 """
 
 from __future__ import annotations
@@ -20,17 +30,15 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import os
 import shutil
 import tempfile
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from .compiled import compile_package, example_inputs
-from .checkpoint import load_model
-from .safe_io import atomic_write_group, check_target, read_json
-from .model import DeployableStep
+from .safe_io import BadFileError, atomic_write_group, check_target, parse_json, read_json, read_regular
+from .validation import MAX_SIZE
 
 __all__ = [
     "export_onnx",
@@ -44,12 +52,26 @@ __all__ = [
     "OUTPUT_NAMES",
     "EXPORT_FORMATS",
     "check_export",
+    "load_onnx",
+    "content_hash",
+    "input_names",
+    "METADATA_KEY",
     "onnx_session",
     "ONNX_OPSET",
 ]
 
+#: The exported step's inputs in the graph's order (:class:`~ctxctrl.model.DeployableStep`'s arguments), and
+#: its outputs; :func:`input_names` adds the inputs a model config asks for beyond them.
 INPUT_NAMES = ["e", "u_prev", "u_init", "keys", "values", "pid_sum", "pid_prev", "pid_origin", "t"]
 OUTPUT_NAMES = ["u", "keys_next", "values_next", "pid_sum_next", "pid_prev_next", "pid_origin_next"]
+T_INPUT = INPUT_NAMES.index("t")  #: position of the sample index, clamped to >= 0 in the graph
+METADATA_KEY = "ctxctrl"  #: the ONNX ``metadata_props`` entry holding an export's description (JSON)
+
+
+def input_names(config) -> list:
+    """The exported step's input names for a model config: :data:`INPUT_NAMES`, then ``"observed"`` (the
+    measured signals of ``config.observe``, shape ``(1, n)``) when the token carries any."""
+    return INPUT_NAMES + (["observed"] if getattr(config, "observe", ()) else [])
 
 
 def buffer_shape(config) -> list:
@@ -87,6 +109,14 @@ def _export_meta(path: Path):
     return meta if isinstance(meta, dict) and meta.get("format") in EXPORT_FORMATS else None
 
 
+def _embedded_export(path: Path) -> bool:
+    """Whether ``path`` is an ``.onnx`` holding a ctxctrl description (a previous export to replace)."""
+    try:
+        return _split_embedded(read_regular(path, MAX_SIZE["checkpoint_bytes"])) is not None
+    except (OSError, ValueError):
+        return False
+
+
 def _checked_path(out, suffix: str) -> Path:
     """``out`` if the pair ``out`` + ``.json`` may be written: the right suffix, neither a link nor in the
     shipped checkpoints, and any existing file at either name a previous ctxctrl export; else ValueError."""
@@ -96,7 +126,8 @@ def _checked_path(out, suffix: str) -> Path:
     described = out.with_suffix(".json")
     for path in (out, described):
         check_target(path)
-    if (out.exists() or described.exists()) and _export_meta(described) is None:
+    ours = _export_meta(described) is not None or (out.suffix == ".onnx" and _embedded_export(out))
+    if (out.exists() or described.exists()) and not ours:
         there = described if described.exists() else out
         raise ValueError(
             f"{there} exists and is not part of a ctxctrl export (an export writes {out.name} and "
@@ -105,26 +136,153 @@ def _checked_path(out, suffix: str) -> Path:
     return out
 
 
-def check_export(path) -> dict:
-    """The ``.json`` meta of the export ``path`` (.onnx or .pt2), after checking it describes this very file
-    (its ``sha256``); ValueError naming both files when the pair does not belong together."""
-    path = Path(path)
-    meta = _export_meta(path.with_suffix(".json"))
-    if meta is None:
-        raise ValueError(f"{path.with_suffix('.json')} is missing or not a ctxctrl export's description")
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()
-    if meta.get("sha256") != digest:
+def content_hash(graph: bytes, info: dict) -> str:
+    """SHA-256 over an export's graph bytes and its description ``info`` (without ``"sha256"``; as canonical
+    JSON: sorted keys, no spaces), so that neither can change without the other's record failing."""
+    described = {k: v for k, v in info.items() if k != "sha256"}
+    text = json.dumps(described, sort_keys=True, separators=(",", ":"), ensure_ascii=False, default=str)
+    return hashlib.sha256(graph + text.encode("utf-8")).hexdigest()
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte, n = n & 0x7F, n >> 7
+        out.append(byte | (0x80 if n else 0))
+        if not n:
+            return bytes(out)
+
+
+def _metadata_bytes(value: str) -> bytes:
+    """A ``ModelProto`` holding only the ``metadata_props`` entry :data:`METADATA_KEY` = ``value``, serialised:
+    appended to a serialised model, protobuf merges it in (a repeated field: one more entry)."""
+    key, val = METADATA_KEY.encode(), value.encode("utf-8")
+    entry = b"\x0a" + _varint(len(key)) + key + b"\x12" + _varint(len(val)) + val  # StringStringEntryProto
+    return b"\x72" + _varint(len(entry)) + entry  # field 14 (metadata_props), length-delimited
+
+
+def _split_embedded(data: bytes):
+    """``(graph bytes, description text)`` of an ``.onnx`` export written by :func:`_write_pair`, or None if
+    the file does not end in the entry :func:`_metadata_bytes` writes."""
+    marker = b"\x0a" + _varint(len(METADATA_KEY)) + METADATA_KEY.encode() + b"\x12"
+    at = data.rfind(marker)
+    if at < 0:
+        return None
+    pos, length, shift = at + len(marker), 0, 0
+    while pos < len(data) and shift < 64:
+        byte = data[pos]
+        length |= (byte & 0x7F) << shift
+        pos, shift = pos + 1, shift + 7
+        if not byte & 0x80:
+            break
+    try:
+        value = data[pos : pos + length].decode("utf-8")
+    except UnicodeDecodeError:
+        return None
+    tail = _metadata_bytes(value)
+    if pos + length != len(data) or not data.endswith(tail):
+        return None
+    return data[: -len(tail)], value
+
+
+def _read_graph(path: Path) -> bytes:
+    """The bytes of an export's graph file (a regular file, no link; at most ``MAX_SIZE["checkpoint_bytes"]``)."""
+    try:
+        return read_regular(path, MAX_SIZE["checkpoint_bytes"])
+    except FileNotFoundError:
+        raise FileNotFoundError(f"export {path} does not exist; write it with `ctxctrl export --out {path}`") from None
+    except BadFileError as exc:
+        raise ValueError(f"export {path}: {exc}") from None
+
+
+def _check_described(path: Path, graph: bytes, meta, where: str) -> dict:
+    """``meta`` if it is a ctxctrl export's description whose ``sha256`` is :func:`content_hash` of ``graph``
+    and itself; else ValueError naming ``path`` and what to do."""
+    again = f"run `ctxctrl export --out {path}` again"
+    if not isinstance(meta, dict) or meta.get("format") not in EXPORT_FORMATS:
+        raise ValueError(f"{where} is not a ctxctrl export's description; {again}")
+    if meta.get("sha256") != content_hash(graph, meta):
         raise ValueError(
-            f"{path} and {path.with_suffix('.json')} come from different exports (SHA-256 "
-            f"mismatch); run `ctxctrl export --out {path}` again"
+            f"{path}: its graph or its description ({where}) was changed after the export (SHA-256 mismatch "
+            f"over both); an edited or byte-patched export is never run: {again}"
         )
     return meta
 
 
+def check_export(path) -> dict:
+    """The description of the export ``path`` (.onnx or .pt2) after checking that it is one thing.
+
+    An ``.onnx``: the description inside it (:data:`METADATA_KEY`) must match the SHA-256 over the graph and
+    itself (:func:`content_hash`), and a ``.json`` beside it, if there is one, must be that very description.
+    A ``.pt2``: its ``.json`` must hold the SHA-256 over the package and itself.
+
+    Raises
+    ------
+    ValueError
+        Naming the file and what is wrong: no ctxctrl description, a changed graph or description (a
+        byte-patched ``.onnx``, an edited ``buffer_shape``, ``plant`` or ``units``), a ``.json`` from another
+        export (a kill between the two renames), a link or a FIFO.
+    FileNotFoundError
+        The export (or a ``.pt2``'s ``.json``) is missing.
+    """
+    path = Path(path)
+    described = path.with_suffix(".json")
+    data = _read_graph(path)
+    if path.suffix == ".onnx":
+        split = _split_embedded(data)
+        if split is None:
+            raise ValueError(
+                f"{path} holds no ctxctrl description (metadata {METADATA_KEY!r}): not a ctxctrl export, or one "
+                f"written before exports carried it; run `ctxctrl export --out {path}` again"
+            )
+        graph, text = split
+        meta = _check_described(path, graph, parse_json(text, f"the description inside {path}"), f"inside {path}")
+        if os.path.lexists(described):
+            beside = _export_meta(described)
+            if beside != meta:
+                raise ValueError(
+                    f"{described} is not the description inside {path} (edited, or from another export: "
+                    f"different exports); the .onnx is complete alone: run `ctxctrl export --out {path}` again "
+                    "to write both, or delete the .json"
+                )
+        return meta
+    if not os.path.lexists(described):
+        raise FileNotFoundError(f"{described} (the description of {path}) is missing; export again")
+    return _check_described(path, data, _export_meta(described), str(described))
+
+
+def load_onnx(path, threads: int = 1):
+    """An ONNX Runtime session for the export ``path`` and its checked description: ``(session, meta)``.
+
+    The file is read once, checked as :func:`check_export` checks it, and the session built from those very
+    bytes (:func:`onnx_session`'s settings); the session's input and output names must be the description's.
+    Needs numpy and onnxruntime, not torch.
+
+    Examples
+    --------
+    >>> step, meta = load_onnx("controller.onnx")  # doctest: +SKIP
+    >>> state = initial_onnx_state(meta, [191.713, 215.888])  # doctest: +SKIP
+    """
+    path = Path(path)
+    if path.suffix != ".onnx":
+        raise ValueError(f"load_onnx reads an .onnx export; got {path}")
+    meta = check_export(path)
+    session = onnx_session(_read_graph(path), threads)
+    names = ([i.name for i in session.get_inputs()], [o.name for o in session.get_outputs()])
+    if names != (meta.get("inputs"), meta.get("outputs")):
+        raise ValueError(f"{path}: the graph's inputs and outputs {names} are not those its description names")
+    return session, meta
+
+
 def _write_pair(out: Path, graph: bytes, info: dict) -> None:
-    """The graph and its ``.json`` (with the graph's SHA-256) as one group (see the module's docstring)."""
-    info = dict(info, sha256=hashlib.sha256(graph).hexdigest())
-    atomic_write_group({out: graph, out.with_suffix(".json"): json.dumps(info, indent=2, default=str).encode()})
+    """The graph and its ``.json`` as one group (see the module's docstring): the description, with
+    :func:`content_hash` as ``"sha256"``, inside an ``.onnx`` and in the ``.json``."""
+    info = json.loads(json.dumps(info, default=str))  # as it is read back
+    info["sha256"] = content_hash(graph, info)
+    text = json.dumps(info, indent=2)
+    if out.suffix == ".onnx":
+        graph = graph + _metadata_bytes(json.dumps(info, separators=(",", ":")))
+    atomic_write_group({out: graph, out.with_suffix(".json"): text.encode()})
 
 
 def _export_info(checkpoint, model, meta, fmt: str) -> dict:
@@ -136,10 +294,15 @@ def _export_info(checkpoint, model, meta, fmt: str) -> dict:
         "format": fmt,
         "checkpoint": str(checkpoint or "shipped"),
         "plant": cls.signal_layout(),
-        "inputs": INPUT_NAMES,
+        "inputs": input_names(c),
         "outputs": OUTPUT_NAMES,
         "buffer_shape": buffer_shape(c),
-        "units": {"e": f"{cls.output.unit} (r - y)", "u": f"[{inputs}], before saturation to {ranges}"},
+        "units": {
+            "e": f"{cls.output.unit} (r - y)",
+            "u": f"[{inputs}], before saturation to {ranges}",
+            "t": "samples since the start, an integer"
+            + ("; a negative t is taken as 0" if fmt == "ctxctrl-onnx-step" else " >= 0"),
+        },
         "config": c.to_dict(),
         "meta": meta,
     }
@@ -153,6 +316,7 @@ def _lean_index_copy(g, data, dim, index, source):
     ``Where`` over a constant position grid instead of the default ``ScatterElements`` with an expanded
     index tensor, which ONNX Runtime runs element by element over the whole buffer (``benchmarks/bench_serve.py``
     times both graphs)."""
+    import torch
     from torch.onnx import symbolic_helper
 
     dim = symbolic_helper._get_const(dim, "i", "dim")
@@ -167,7 +331,8 @@ def onnx_session(path, threads: int = 1):
     """An ONNX Runtime session for the exported step as it is meant to run: one intra-op thread (a batch-1
     step is ~300 tiny kernels; more threads only add hand-offs, and on a busy machine spin-waits), sequential
     execution and every graph optimisation (``ORT_ENABLE_ALL``). The README's standalone example uses the
-    same settings."""
+    same settings. ``path``: the file, or its bytes (:func:`load_onnx` builds the session from the bytes
+    it checked)."""
     import onnxruntime as ort
 
     options = ort.SessionOptions()
@@ -175,7 +340,28 @@ def onnx_session(path, threads: int = 1):
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    model = bytes(path) if isinstance(path, (bytes, bytearray)) else str(path)
+    return ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
+
+
+def _clamped_step(model):
+    """:class:`~ctxctrl.model.DeployableStep` (standalone) with the sample index ``t`` clamped to >= 0 first:
+    a negative ``t`` (a caller's off-by-one, a reset counter) is the first sample, not a NaN output."""
+    import torch
+
+    from .model import DeployableStep
+
+    class ClampedStep(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.step = DeployableStep(model, standalone=True)
+
+        def forward(self, *inputs):
+            inputs = list(inputs)
+            inputs[T_INPUT] = torch.clamp(inputs[T_INPUT], min=0)
+            return self.step(*inputs)
+
+    return ClampedStep()
 
 
 def onnx_graph(model, lean: bool = True) -> bytes:
@@ -186,6 +372,10 @@ def onnx_graph(model, lean: bool = True) -> bytes:
     opset), the graph before issue 25 that ``benchmarks/bench_serve.py`` times against it. Casts ``model``
     to float32 in place.
     """
+    import torch
+
+    from .compiled import example_inputs
+
     model = model.float().eval()
     example = example_inputs(model, torch.tensor([model.config.u_nominal]), standalone=True)  # the traced sample
     graph = io.BytesIO()
@@ -194,10 +384,10 @@ def onnx_graph(model, lean: bool = True) -> bytes:
     try:
         with torch.no_grad():
             torch.onnx.export(
-                DeployableStep(model, standalone=True),
+                _clamped_step(model),
                 example,
                 graph,
-                input_names=INPUT_NAMES,
+                input_names=input_names(model.config),
                 output_names=OUTPUT_NAMES,
                 dynamo=False,
                 opset_version=ONNX_OPSET if lean else None,
@@ -209,8 +399,11 @@ def onnx_graph(model, lean: bool = True) -> bytes:
 
 
 def export_onnx(checkpoint, out) -> Path:
-    """Write ``out`` (.onnx) and ``out`` with ``.json`` (shapes, names, units, source checkpoint, the graph's
-    SHA-256) as one group; an existing file at either name that is not a ctxctrl export is refused."""
+    """Write ``out`` (.onnx, its description inside) and ``out`` with ``.json`` (the same description: shapes,
+    names, units, source checkpoint, the SHA-256 over graph and description) as one group; an existing file at
+    either name that is not a ctxctrl export is refused."""
+    from .checkpoint import load_model
+
     out = _checked_path(out, ".onnx")
     model, meta = load_model(checkpoint)
     info = _export_info(checkpoint, model, meta, "ctxctrl-onnx-step")
@@ -220,6 +413,9 @@ def export_onnx(checkpoint, out) -> Path:
 
 def export_package(checkpoint, out) -> Path:
     """Write ``out`` (.pt2, batch 1; load with ``torch._inductor.aoti_load_package``) and its ``.json``."""
+    from .checkpoint import load_model
+    from .compiled import compile_package
+
     out = _checked_path(out, ".pt2")
     model, meta = load_model(checkpoint)
     work = Path(tempfile.mkdtemp(prefix="ctxctrl-export-"))  # compiled privately, then written as a pair

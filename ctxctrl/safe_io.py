@@ -14,9 +14,9 @@ this module, which
   full, SIGKILL) leaves the target as it was and at most a ``.<name>.tmp-*`` file beside it;
 - writes a group of files that belong together (:func:`atomic_write_group`) by writing and flushing every
   temporary file before the first rename, so a failure while writing (disk full, a refused target) changes
-  none of them; callers that need to detect a kill between the renames record a content hash (the
-  export's ``.json`` holds its ``.onnx``'s SHA-256). A whole folder lands as one unit through a staging
-  folder and one rename (:mod:`ctxctrl.evaluation_folder`).
+  none of them; callers that need to detect a kill between the renames record a content hash (an
+  export's description holds the SHA-256 over its graph and itself, :func:`ctxctrl.export.content_hash`).
+  A whole folder lands as one unit through a staging folder and one rename (:mod:`ctxctrl.evaluation_folder`).
 
 Reading. :func:`read_regular` opens with ``O_NOFOLLOW | O_NONBLOCK`` and reads only a regular file (a FIFO,
 a device or a link named like a log never hangs or redirects a reader), at most a bounded number of
