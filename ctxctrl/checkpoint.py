@@ -112,6 +112,21 @@ def _check_archive(f, path: Path) -> None:
     f.seek(0)
 
 
+def _load_refusal(exc: Exception) -> str:
+    """Why ``torch.load(weights_only=True)`` refused a file, in whole sentences: a pickled object beyond
+    tensors and plain values (torch's own text advises ``weights_only=False``, which would run it) is named
+    by the global it asks for; any other failure by its first line."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    wanted = next((line for line in lines if "GLOBAL" in line or "Unsupported" in line), None)
+    if type(exc).__name__ == "UnpicklingError" or wanted:
+        named = f" ({wanted.rstrip('.')})" if wanted else ""
+        return (
+            f"it holds pickled objects beyond tensors and plain values{named}, which ctxctrl never loads, since "
+            "loading them could run code; use a checkpoint written by ctxctrl (ctxctrl train, save_model)"
+        )
+    return f"refused to load: {type(exc).__name__}: {lines[0] if lines else 'empty or truncated file'}"
+
+
 def read_checkpoint(path) -> dict:
     """Load a checkpoint file safely (a regular file, a bounded torch archive, ``weights_only=True``); any
     failure is a ValueError naming the file (FileNotFoundError for a missing one)."""
@@ -123,10 +138,7 @@ def read_checkpoint(path) -> dict:
         try:
             data = torch.load(f, map_location="cpu", weights_only=True)
         except Exception as exc:  # truncated, corrupt, or carrying pickled code that weights_only refuses
-            detail = (str(exc).strip().splitlines() or ["empty or truncated file"])[0][:200]
-            raise ValueError(
-                f"{path} is not a valid ctxctrl checkpoint (refused to load: {type(exc).__name__}: {detail})"
-            ) from None
+            raise ValueError(f"{path} is not a valid ctxctrl checkpoint ({_load_refusal(exc)})") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path} is not a valid ctxctrl checkpoint: expected a dict, got {type(data).__name__}")
     return data

@@ -58,7 +58,7 @@ from .experiment_results import ComparisonResult, DisturbanceResult, LongRunResu
 from .display_names import display_name
 from .trajectory import Trajectory
 from .simulate import Noise, closed_loop
-from .validation import MAX_SIZE, check_int, check_number
+from .validation import MAX_SIZE, check_int, check_number, check_seed
 
 __all__ = [
     "CONTROLLER_NAMES",
@@ -110,7 +110,8 @@ def default_workers() -> int:
 
 
 def _sub_seed(seed, *keys) -> int:
-    return int(np.random.SeedSequence([0 if seed is None else int(seed), *keys]).generate_state(1)[0])
+    seed = 0 if seed is None else check_seed("seed", seed)  # numpy's "expected non-negative integer" names nothing
+    return int(np.random.SeedSequence([seed, *keys]).generate_state(1)[0])
 
 
 # ------------------------------------------------------------------------------------------- running
@@ -1128,12 +1129,19 @@ def _check_args(args) -> dict:
     plants = {s: arg(experiments.get(s).plants_flag) for s in sections}
     for section in sections:
         check_int(*plants[section])
+    check_seed("--seed", args.seed)
     check_int("--length [samples]", args.length)
     if "long-run" in sections:  # the same checks the experiment makes, before --out is touched
         check_int("--long-length [samples]", args.long_length, 1, MAX_EPISODE_S)
         check_int("--long-step [s]", args.long_step)
         check_int("--drift-start [s]", args.drift_start)
-        long_run_references(1, length=args.long_length, step_s=args.long_step, drift_start_s=args.drift_start)
+        try:
+            long_run_references(1, length=args.long_length, step_s=args.long_step, drift_start_s=args.drift_start)
+        except ValueError as exc:  # the library names length, step_s, drift_start_s: say which flags they are
+            raise ValueError(
+                f"--long-length {args.long_length} s, --long-step {args.long_step} s and --drift-start "
+                f"{args.drift_start} s (length, step_s, drift_start_s) do not fit together: {exc}"
+            ) from None
         block = check_int("--long-block [s]", args.long_block)
         if block > args.long_length:
             raise ValueError(f"--long-block ({block} s) must not exceed --long-length ({args.long_length} s)")
@@ -1148,7 +1156,7 @@ def _check_args(args) -> dict:
                 "are allowed: use fewer plants or shorter episodes"
             )
     if args.workers is not None:
-        check_int("--workers", args.workers)
+        check_int("--workers", args.workers, 1, MAX_SIZE["workers"])
     check_device(args.device)  # a bad --device is an error, not a skipped controller
     contextual = None
     if "contextual" in controllers:

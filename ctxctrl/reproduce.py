@@ -155,7 +155,7 @@ def run(args) -> int:
     """
     from .safe_io import atomic_write_frame, atomic_write_text, check_target, make_folder
     from .experiment_results import markdown_table
-    from .validation import MAX_SIZE, check_int
+    from .validation import MAX_SIZE, check_int, check_seed
 
     what = [w.strip() for w in args.what.split(",") if w.strip()]
     bad = [w for w in what if w not in WHAT]
@@ -167,7 +167,7 @@ def run(args) -> int:
     writes, notes = {}, []
     if "fig3" in what:
         check_int("--plants", args.plants, 1, MAX_SIZE["evaluate.plant_samples"] // 100)
-        check_int("--seed", args.seed, 0)
+        check_seed("--seed", args.seed)
         t = fig3(n_plants=args.plants, seed=args.seed)
         y_end = t.y_true[:, -1]
         writes[out / "fig3.csv"] = t.to_frame()

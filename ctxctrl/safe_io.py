@@ -430,11 +430,12 @@ def parse_toml(text, what: str = "TOML") -> dict:
     return check_depth(table, what)
 
 
-def read_config(path, what: str = "config file", formats=(".toml", ".json")) -> dict:
+def read_config(path, what: str = "config file", formats=(".toml", ".json"), holds: str = "settings") -> dict:
     """A user's config file as a dict: TOML (``.toml``) or JSON (any other suffix, when ``.json`` is in
     ``formats``), read as :func:`read_regular` reads (at most ``MAX_SIZE["config_bytes"]``, a regular file)
     and parsed by :func:`parse_toml` or :func:`parse_json`; every refusal a ValueError (FileNotFoundError for
-    a missing file) naming ``what`` and ``path``. A file holding anything but a table is refused too."""
+    a missing file) naming ``what`` and ``path``. A file holding anything but a table (of ``holds``, e.g.
+    "training settings") is refused too."""
     path = Path(path)
     named = f"{what} {path}"
     try:
@@ -447,7 +448,7 @@ def read_config(path, what: str = "config file", formats=(".toml", ".json")) -> 
     text = _decoded(data, named)
     loaded = parse_toml(text, named) if toml else parse_json(text, named)
     if not isinstance(loaded, dict):
-        raise ValueError(f"{named} must hold a table of settings (a JSON object); got {type(loaded).__name__}")
+        raise ValueError(f"{named} must hold a table of {holds} (a JSON object); got {type(loaded).__name__}")
     return loaded
 
 

@@ -53,7 +53,15 @@ from .run_folder import (
     check_run_files,
     read_log,
 )
-from .validation import MAX_NOISE_VAR, MAX_SIZE, check_int, check_number, check_rollout_memory, from_plain_dict
+from .validation import (
+    MAX_NOISE_VAR,
+    MAX_SIZE,
+    check_int,
+    check_number,
+    check_rollout_memory,
+    check_seed,
+    from_plain_dict,
+)
 from .simulate import constants_at, loop_step
 
 __all__ = [
@@ -319,7 +327,7 @@ def load_config(path=None, overrides=()) -> TrainConfig:
     loaded = {}
     if path is not None:
         path = Path(path)
-        loaded = read_config(path, "--config")  # bounded in size and nesting, a binary file named as one
+        loaded = read_config(path, "--config", holds="training settings")  # bounded: size, nesting, text
         unknown = sorted(set(loaded) - set(d))
         if unknown:
             raise ValueError(f"unknown training setting(s) {unknown} in {path}; allowed: {sorted(d)}")
@@ -352,6 +360,8 @@ def load_config(path=None, overrides=()) -> TrainConfig:
         if top == "model" and key.count(".") == 1 and key.split(".")[1] not in d["model"]:
             raise ValueError(f"unknown model setting {key!r}; allowed: {sorted('model.' + k for k in d['model'])}")
         _set_dotted(d, key, value)
+    for name in ("seed", "val_seed"):  # its range, before torch ("Overflow when unpacking long long") sees it
+        check_seed(name, d.get(name))
     return TrainConfig.from_dict(d)
 
 

@@ -19,6 +19,8 @@ __all__ = [
     "from_plain_dict",
     "check_int",
     "check_number",
+    "check_seed",
+    "MAX_SEED",
     "MAX_SIZE",
     "MAX_MODEL_PARAMETERS",
     "MAX_NOISE_VAR",
@@ -35,6 +37,7 @@ MAX_SIZE = {
     "episode_length": 10_000,  # samples of 1 s
     "substeps": 100,  # RK4 sub-steps per sample
     "threads": 1024,
+    "workers": 256,  # worker processes of an evaluation (`evaluate --workers`)
     "model.n_layer": 64,
     "model.n_head": 64,
     "model.n_embd": 4096,
@@ -54,6 +57,7 @@ MAX_SIZE = {
     # what is simulated: plants x samples of one evaluation section and controller
     "evaluate.plant_samples": 5_000_000,
 }
+MAX_SEED = 2**32 - 1  #: largest seed a setting or flag takes (torch, numpy and every derived seed accept it)
 MAX_MODEL_PARAMETERS = 50_000_000  #: a model config beyond this many weights (roughly) is refused
 #: Memory one rollout may ask for [bytes]: a controller's KV cache and attention over its batch (deployed),
 #: or the activations a training iteration keeps for back-propagation (batch x episode length); refused
@@ -107,6 +111,14 @@ def check_number(
     return float(value)
 
 
+def check_seed(name: str, value) -> int:
+    """``value`` as an int if it is a whole number in ``[0, MAX_SEED]`` (bools refused), else a ValueError
+    naming ``name`` (a flag such as ``--seed``, a setting such as ``val_seed``) and the range: the one check
+    of a seed, before numpy (``expected non-negative integer``) or torch (``Overflow when unpacking long
+    long``) sees it."""
+    return check_int(name, value, 0, MAX_SEED)
+
+
 def rollout_memory_bytes(config, batch: int, length: int | None = None, training: bool = False) -> int:
     """Bytes a rollout of ``batch`` episodes of the model ``config`` (a
     :class:`~ctxctrl.model.ControllerConfig`) asks for, roughly (float32).
@@ -145,15 +157,58 @@ def check_rollout_memory(
         )
 
 
+#: What a settings field of each annotated kind takes, in a user's words (:func:`from_plain_dict`).
+_KIND_WORDS = {"tuple": "a list", "list": "a list", "bool": "true or false", "int": "an integer", "float": "a number"}
+
+
+def _kind(annotation) -> str | None:
+    """The first kind of :data:`_KIND_WORDS` a field's annotation names (``"tuple | None"`` -> ``"tuple"``)."""
+    text = str(annotation)
+    return next((k for k in _KIND_WORDS if k in text.replace("|", " ").split()), None)
+
+
+def _setting(what: str, name: str) -> str:
+    """How a user spells a setting: ``model.u_nominal``, ``stages[1].tolerance``; a top-level training setting
+    (``what`` "training") by its name alone, as ``--set`` and a config file take it."""
+    return name if what == "training" else f"{what}.{name}"
+
+
 def from_plain_dict(cls, d, what: str):
-    """``cls(**d)`` for a settings dataclass, refusing non-dicts, unknown keys and wrong arguments."""
+    """``cls(**d)`` for a settings dataclass, refusing non-dicts, unknown keys and wrong arguments.
+
+    A value of the wrong kind for its field (a number where the field takes a list, ``[model] u_nominal = 5``;
+    a table where it takes a number or a list) is refused naming the setting, its value and what it takes,
+    before the dataclass sees it; an error the dataclass raises without naming a setting (a string where
+    numbers go) is traced to the setting whose value alone raises it.
+    """
     if not isinstance(d, dict):
         raise ValueError(f"{what} settings must be a table (key = value); got {type(d).__name__}")
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(d) - known)
+    known = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(d) - set(known))
     if unknown:
         raise ValueError(f"unknown {what} setting(s) {unknown}; allowed: {sorted(known)}")
+    for name, value in d.items():  # a per-input tuple given one number: the dataclass would iterate it
+        if _kind(known[name].type) == "tuple" and isinstance(value, (int, float, dict)):
+            raise ValueError(
+                f"{_setting(what, name)} must be a list (one entry each, e.g. [1.0, 2.0]); got {value!r} "
+                f"({type(value).__name__})"
+            )
     try:
         return cls(**d)
-    except TypeError as exc:
-        raise ValueError(f"bad {what} settings: {exc}") from None
+    except (TypeError, ValueError) as exc:
+        if isinstance(exc, ValueError) and any(name in str(exc) for name in known):
+            raise  # the dataclass's own message, naming the setting
+        raise ValueError(_culprit(cls, d, what, exc)) from None
+
+
+def _culprit(cls, d: dict, what: str, exc: Exception) -> str:
+    """The message for ``exc`` raised by ``cls(**d)`` without naming a setting: the first setting whose value
+    alone (the others at their defaults) raises too, named with its value and kind."""
+    for name, value in d.items():
+        try:
+            cls(**{name: value})
+        except (TypeError, ValueError):
+            kind = _kind(next(f.type for f in fields(cls) if f.name == name))
+            takes = f" must be {_KIND_WORDS[kind]}" if kind else " is refused"
+            return f"{_setting(what, name)}{takes}; got {value!r} ({exc})"
+    return f"bad {what} settings: {exc}"

@@ -83,6 +83,37 @@ def _checkpoint_file(tmp, kind):
     return path
 
 
+def _scenario(data: bytes):
+    """The dashboard's scenario reader (the upload callback's), its errors raised as the page shows them."""
+    from ctxctrl.dashboard import scenario_from_json
+
+    errors = scenario_from_json(data).errors
+    if errors:
+        raise ValueError("; ".join(errors))
+
+
+def _torch_hostile(tmp):
+    """A torch archive (passes the zip check) whose pickle asks for os.system."""
+    path = tmp / "hostile-torch.pt"
+    torch.save({"format": "ctxctrl-controller", "x": _Hostile()}, path)
+    return path
+
+
+def _edited_export(tmp, patch: bool = False):
+    """An ONNX export of a tiny controller whose .json says another buffer shape, or whose graph has a byte
+    flipped (``patch``)."""
+    out = export.export_onnx(_checkpoint_file(tmp, "good"), tmp / "x.onnx")
+    if patch:
+        data = bytearray(out.read_bytes())
+        data[len(data) // 2] ^= 0x01
+        out.write_bytes(bytes(data))
+    else:
+        meta = json.loads(out.with_suffix(".json").read_text())
+        meta["buffer_shape"][3] += 1
+        out.with_suffix(".json").write_text(json.dumps(meta))
+    return out
+
+
 # (id, call, expected exception, words the message must contain)
 LIBRARY = [
     ("reference NaN", lambda t: _closed(reference=np.full(20, np.nan)), ValueError, "finite"),
@@ -372,6 +403,48 @@ LIBRARY = [
     ),
     ("run name traversal", lambda t: training_jobs.run_path("../../etc", root=t), ValueError, "not allowed"),
     ("run name absolute path", lambda t: training_jobs.run_path("/tmp/x", root=t), ValueError, "not allowed"),
+    # issue 34: bounded readers, folders of a class, an export that is one thing, messages that name the setting
+    ("train config TOML nested 5000 deep", lambda t: train.load_config(t / "deep.toml"), ValueError, "nests deeper"),
+    ("train config dotted key 5000 deep", lambda t: train.load_config(t / "dotted.toml"), ValueError, "nests deeper"),
+    ("train config JSON nested 5000 deep", lambda t: train.load_config(t / "deep.json"), ValueError, "nests deeper"),
+    ("train config binary", lambda t: train.load_config(t / "binary.toml"), ValueError, "binary.toml is not a text"),
+    ("train config over 1 MiB", lambda t: train.load_config(t / "big.toml"), ValueError, "at most 1048576"),
+    ("config TOML inf", lambda t: safe_io.parse_toml("lr = inf", "x.toml"), ValueError, "x.toml: number inf"),
+    ("scenario nested 50 000 deep", lambda t: _scenario(b"[" * 50_000 + b"]" * 50_000), ValueError, "nests deeper"),
+    ("scenario number 1e999", lambda t: _scenario(b'{"a": 1e999}'), ValueError, "1e999"),
+    ("[model] u_nominal = 5", lambda t: train.load_config(t / "u5.toml"), ValueError, "model.u_nominal must be a list"),
+    ("[model] u_nominal = 'ab'", lambda t: train.load_config(None, ['model.u_nominal="ab"']), ValueError, "u_nominal"),
+    ("[model] kp_init = {}", lambda t: train.load_config(None, ["model.kp_init={}"]), ValueError, "model.kp_init"),
+    ("seed 1e20", lambda t: train.load_config(None, ["seed=100000000000000000000"]), ValueError, "[0, 4294967295]"),
+    ("val_seed -1", lambda t: train.load_config(None, ["val_seed=-1"]), ValueError, "val_seed must be an integer"),
+    (
+        "library seed -1",
+        lambda t: evaluate.noise_free_comparison(["pid"], n_plants=1, length=5, seed=-1),
+        ValueError,
+        "seed must be an integer in [0",
+    ),
+    (
+        "checkpoint with a torch-pickled object",
+        lambda t: load_controller(_torch_hostile(t)),
+        ValueError,
+        "never loads, since loading them could run code; use a checkpoint written by ctxctrl",
+    ),
+    (
+        "evaluation folder of another class",
+        lambda t: evaluation_folder.check_out(t / "evap", "cstr"),
+        ValueError,
+        "evaporator class, this run is of the cstr class",
+    ),
+    ("resume with a linked config.json", lambda t: run_folder.check_run_files(t / "linked-run"), ValueError, "link"),
+    (
+        "export with an edited .json",
+        lambda t: export.check_export(_edited_export(t)),
+        ValueError,
+        "not the description",
+    ),
+    ("export byte-patched", lambda t: export.load_onnx(_edited_export(t, patch=True)), ValueError, "SHA-256"),
+    ("export without a description", lambda t: export.check_export(t / "afile.onnx"), ValueError, "no ctxctrl descr"),
+    ("load_onnx of a .json", lambda t: export.load_onnx(t / "list.json"), ValueError, "reads an .onnx"),
 ]
 
 
@@ -608,6 +681,54 @@ CLI = [
         SystemExit,
         "afile",
     ),
+    # issue 34
+    (
+        "train: seed beyond the range",
+        _cli(["train", "--out", "{tmp}/r", "--set", "seed=99999999999999999999"]),
+        SystemExit,
+        "seed must be an integer in [0, 4294967295]",
+    ),
+    (
+        "train: [model] u_nominal = 5",
+        _cli(["train", "--out", "{tmp}/r", "--config", "{tmp}/u5.toml"]),
+        SystemExit,
+        "model.u_nominal must be a list",
+    ),
+    ("train: binary config", _cli(["train", "--out", "{tmp}/r", "--config", "{tmp}/binary.toml"]), SystemExit, "text"),
+    ("train: config 5000 deep", _cli(["train", "--out", "{tmp}/r", "--config", "{tmp}/deep.toml"]), SystemExit, "deep"),
+    ("train: config a folder", _cli(["train", "--out", "{tmp}/r", "--config", "{tmp}/project"]), SystemExit, "folder"),
+    (
+        "evaluate: --seed -2",
+        _cli(["evaluate", "--out", "{tmp}/e", "--seed", "-2", "--sections", "paper", "--controllers", "pid"]),
+        SystemExit,
+        "--seed must be an integer in [0, 4294967295]; got -2",
+    ),
+    (
+        "evaluate: --workers 100000",
+        _cli(["evaluate", "--out", "{tmp}/e", "--workers", "100000", "--sections", "noise-free"]),
+        SystemExit,
+        "--workers must be an integer in [1, 256]",
+    ),
+    (
+        "evaluate: --drift-start beyond the run",
+        _cli(["evaluate", "--out", "{tmp}/e", "--drift-start", "99999999999", "--sections", "long-run"]),
+        SystemExit,
+        "--drift-start 99999999999 s",
+    ),
+    (
+        "evaluate: --out of another class",
+        _cli(
+            ["evaluate", "--plant", "cstr", "--out", "{tmp}/evap", "--sections", "noise-free", "--controllers", "pid"]
+        ),
+        SystemExit,
+        "evaporator class, this run is of the cstr class",
+    ),
+    (
+        "reproduce: --seed beyond the range",
+        _cli(["reproduce", "--out", "{tmp}/rep", "--seed", "99999999999999999999999"]),
+        SystemExit,
+        "--seed must be an integer in [0, 4294967295]",
+    ),
 ]
 
 
@@ -623,6 +744,17 @@ def test_bad_input_gets_a_clear_error(tmp_path, capsys, monkeypatch, name, call,
     (tmp_path / "shipped" / "controller.pt").write_text("a shipped controller")
     (tmp_path / "project" / ".git").mkdir(parents=True)
     os.mkfifo(tmp_path / "fifo.jsonl")
+    (tmp_path / "deep.toml").write_text("x = " + "[" * 5000 + "]" * 5000 + "\n")
+    (tmp_path / "dotted.toml").write_text(".".join(["a"] * 5000) + " = 1\n")
+    (tmp_path / "deep.json").write_text("[" * 5000 + "]" * 5000)
+    (tmp_path / "binary.toml").write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR")
+    (tmp_path / "big.toml").write_text("# padding\n" * 110_000)
+    (tmp_path / "u5.toml").write_text("[model]\nu_nominal = 5\n")
+    (tmp_path / "afile.onnx").write_bytes(b"\x08\x07")
+    (tmp_path / "evap").mkdir()
+    (tmp_path / "evap" / "index.json").write_text('{"plant": "evaporator", "args": {}, "sections": {}}')
+    (tmp_path / "linked-run").mkdir()
+    (tmp_path / "linked-run" / "config.json").symlink_to(tmp_path / "afile")
     (tmp_path / "linked.onnx").symlink_to(tmp_path / "afile")
     monkeypatch.setenv("CTXCTRL_CHECKPOINTS", str(tmp_path / "elsewhere"))
     before = {p for p in tmp_path.rglob("*")}
@@ -651,6 +783,7 @@ def test_bad_input_gets_a_clear_error(tmp_path, capsys, monkeypatch, name, call,
         "meta-plant-5.pt",
         "meta-signals-str.pt",
         "meta-deep.pt",
+        "hostile-torch.pt",
     }
     left = [p for p in set(tmp_path.rglob("*")) - before if p.is_file() and p.name not in fixtures]
     assert not [p for p in left if p.suffix in (".pt", ".tmp")], left  # no half-written checkpoint
