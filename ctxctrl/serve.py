@@ -906,15 +906,21 @@ class ServeLoop:
             if isinstance(level, int) and not level & ua.AccessLevel.CurrentWrite.mask:
                 key, node_id, _ = self.tags[i]
                 raise ConfigurationError(f"{key} = {node_id!r}: the server does not let this client write it")
-        self.nodes, self.types = nodes, types
-        self.n_read = len(self.tags) - sum(role in ("status", "heartbeat") for *_, role in self.tags)
-        self.guard.bind([t for t, (_, _, role) in zip(types, self.tags) if role == "mv"])
-        self.heartbeat = 0
+        heartbeat = 0
         if self.config.heartbeat:
             value = (await asyncio.wait_for(nodes[-1].read_data_value(), self.config.timeout_s)).Value
             value = value.Value if value is not None else None
             if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
-                self.heartbeat = int(value)
+                heartbeat = int(value)
+        self._bind(client, nodes, types, heartbeat)
+
+    def _bind(self, client, nodes, types, heartbeat: int = 0) -> None:
+        """Run the samples on ``client``'s ``nodes`` (one per :attr:`tags`) of data types ``types`` (names of
+        ``ua.VariantType``, checked by :meth:`_check_tags`), the heartbeat counting on from ``heartbeat``."""
+        self.client, self.nodes, self.types = client, list(nodes), list(types)
+        self.n_read = len(self.tags) - sum(role in ("status", "heartbeat") for *_, role in self.tags)
+        self.guard.bind([t for t, (_, _, role) in zip(self.types, self.tags) if role == "mv"])
+        self.heartbeat = heartbeat
         self._pv_stamp = self._pv_stamp_seen = None
 
     async def _disconnect(self):
