@@ -61,6 +61,7 @@ __all__ = [
     "read_tail",
     "parse_json",
     "parse_toml",
+    "parse_value",
     "read_config",
     "check_depth",
     "json_lines",
@@ -349,7 +350,7 @@ def _too_deep(text: str, max_depth: int) -> bool:
 def _parse_float(text: str) -> float:
     value = float(text)
     if not math.isfinite(value):
-        raise ValueError(f"number {text[:20]} is out of the float range")
+        raise ValueError(f"number {text[:20]} is not a finite number (beyond the float range)")
     return value
 
 
@@ -376,7 +377,7 @@ def parse_json(text, what: str = "JSON"):
     try:
         return json.loads(text, parse_float=_parse_float, parse_int=_parse_int, parse_constant=_refuse_constant)
     except (ValueError, RecursionError) as exc:  # JSONDecodeError is a ValueError
-        raise ValueError(f"{what} is not valid JSON: {str(exc)[:200]}") from None
+        raise ValueError(f"{what} is not JSON: {exc}") from None
 
 
 def check_depth(value, what: str, max_depth: int | None = None):
@@ -450,6 +451,21 @@ def read_config(path, what: str = "config file", formats=(".toml", ".json"), hol
     if not isinstance(loaded, dict):
         raise ValueError(f"{named} must hold a table of {holds} (a JSON object); got {type(loaded).__name__}")
     return loaded
+
+
+def parse_value(text: str, what: str = "value"):
+    """A value given on a command line (``--set key=value``): JSON if it is JSON, else the text itself (a class
+    name, ``1,2``), with :func:`parse_json`'s bounds (nesting, ``1e400``, ``NaN``, over-long integers) refused
+    with a ValueError naming ``what``, never a RecursionError."""
+    depth = MAX_SIZE["json_depth"]
+    if _too_deep(text, depth):
+        raise ValueError(f"{what} nests deeper than {depth} levels; at most {depth} are read")
+    try:
+        return json.loads(text, parse_float=_parse_float, parse_int=_parse_int, parse_constant=_refuse_constant)
+    except json.JSONDecodeError:
+        return text
+    except (ValueError, RecursionError) as exc:
+        raise ValueError(f"{what}: {exc}") from None
 
 
 def read_json(path, limit: int | None = None):

@@ -35,7 +35,15 @@ import torch
 import torch.nn as nn
 
 from .checkpoint import CHECKPOINT_VERSION, TRAIN_FORMAT, load_model, read_versioned, save_model
-from .safe_io import atomic_torch_save, atomic_write_text, check_target, fsync_dir, make_folder, read_config
+from .safe_io import (
+    atomic_torch_save,
+    atomic_write_text,
+    check_target,
+    fsync_dir,
+    make_folder,
+    parse_value,
+    read_config,
+)
 from .kv_cache import EAGER_KERNELS, compiled_kernels
 from .model import ContextualControllerModel, ControllerConfig, add_gain_schedule
 from .disturbances import random_feed_disturbances
@@ -348,10 +356,7 @@ def load_config(path=None, overrides=()) -> TrainConfig:
         if "=" not in item:
             raise ValueError(f"override {item!r} must look like key=value (e.g. model.n_layer=4)")
         key, raw = item.split("=", 1)
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
+        value = parse_value(raw, f"setting {key!r}")  # JSON, else the text; bounded (never a RecursionError)
         top = key.split(".")[0]
         if top not in d:
             raise ValueError(f"unknown training setting {key!r}; allowed: {sorted(d)}")

@@ -794,7 +794,7 @@ def test_bad_input_gets_a_clear_error(tmp_path, capsys, monkeypatch, name, call,
 
 
 def test_the_catalogue_is_large_enough():
-    assert len(LIBRARY) + len(CLI) >= 126
+    assert len(LIBRARY) + len(CLI) >= 159
 
 
 def test_log_lines_with_a_bad_iter_are_skipped_on_resume(tmp_path):
@@ -900,3 +900,16 @@ def test_force_starts_a_clean_run_and_keeps_the_old_one_aside(tmp_path, capsys):
     assert {p.name: p.read_bytes() for p in aside.iterdir()} == before
     starts = [e for e in run_folder.read_log(run / "log.jsonl") if e["event"] == "start"]
     assert len(starts) == 1 and starts[0]["config"]["run_stages"] == [2]
+
+
+@pytest.mark.parametrize(
+    "value, words",
+    [("[" * 100_000 + "]" * 100_000, "nests deeper than 64"), ("1e400", "1e400"), ("NaN", "not a finite number")],
+    ids=["nested 100 000 deep", "1e400", "NaN"],
+)
+def test_a_set_value_beyond_the_json_bounds_is_refused_naming_the_setting(value, words):
+    """`--set model.u_nominal=[[[[...` raised RecursionError out of json.loads."""
+    with pytest.raises(ValueError, match="setting 'model.u_nominal'") as info:
+        train.load_config(None, [f"model.u_nominal={value}"])
+    assert words in str(info.value)
+    assert train.load_config(None, ["plant=cstr"]).plant == "cstr"  # text that is not JSON stays text
