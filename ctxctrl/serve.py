@@ -786,6 +786,8 @@ TAG_TYPES = {
     "heartbeat": NUMERIC_TYPES,
 }
 _WRITTEN = ("mv", "status", "heartbeat")  # the roles serve writes
+_ROLE_NAMES = {"pv": "the PV", "sp": "the SP", "mv": "an MV", "mode": "the mode tag", "status": "the status tag"}
+_ROLE_NAMES["heartbeat"] = "the heartbeat tag"
 
 
 def _plain(value):
@@ -894,7 +896,8 @@ class ServeLoop:
                 raise ConfigurationError(f"{key} = {node_id!r}: its data type is not one serve knows ({exc})") from None
             if vt not in TAG_TYPES[role]:
                 raise ConfigurationError(
-                    f"{key} = {node_id!r} has data type {vt}; a {role} tag must be {' or '.join(TAG_TYPES[role])}"
+                    f"{key} = {node_id!r} has data type {vt}; allowed for {_ROLE_NAMES[role]}: "
+                    + ", ".join(TAG_TYPES[role])
                 )
             types.append(vt)
         written = [i for i, (_, _, role) in enumerate(self.tags) if role in _WRITTEN]

@@ -666,7 +666,12 @@ def test_mv_outside_range_or_nan_is_handled_without_reconnecting(tmp_path):
 
 
 CONFIG_ERRORS = [  # (tag, node key on the server, what the error says)
-    ("status", "status_double", r"tags\.status = 'ns=2;s=Hostile\.status_double' has data type Double; a status tag"),
+    (
+        "status",
+        "status_double",
+        r"tags\.status = 'ns=2;s=Hostile\.status_double' has data type Double; allowed fo"
+        r"r the status tag: String",
+    ),
     ("heartbeat", "hb_string", r"tags\.heartbeat = .* has data type String"),
     ("mvs[1]", "mv_bool", r"tags\.mvs\[1\] = .* has data type Boolean"),
     ("mvs[1]", "nowhere", r"tags\.mvs\[1\] = 'ns=2;s=Hostile\.nowhere': the server answers BadNodeIdUnknown"),
@@ -767,7 +772,7 @@ def test_cli_configuration_error_exits_2_naming_the_tag(tmp_path, capsys):
     with server.in_thread():
         rc = main(["serve", "--config", str(cfg)])
     err = capsys.readouterr().err
-    assert rc == 2 and "tags.status = 'ns=2;s=Hostile.status' has data type Double" in err, err
+    assert rc == 2 and "tags.status = 'ns=2;s=Hostile.status' has data type Double; allowed" in err, err
 
 
 BAD_SCALING = [
