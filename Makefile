@@ -1,4 +1,5 @@
-# Two entry points, both doing all set-up on a fresh machine: `make app` and `make test`.
+# Two entry points, both doing all set-up on a fresh machine: `make app` and `make test`; `make check` is the
+# fast lane for daily work (lint and every test not marked slow or browser, under 5 minutes on 2 cores).
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
@@ -9,11 +10,18 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m pip install -q -c constraints.txt -e ".[test]"
 	touch $(STAMP)
 
-.PHONY: install app test browser bench screenshots figures controller
+.PHONY: install app check test browser bench screenshots figures controller
 install: $(STAMP)
 
+# `make app PLANT=my_plant.py`: the dashboard offers that file's class too (CTXCTRL_PLANTS, a list of class files
+# separated by ':', is what every ctxctrl process reads: ctxctrl.plants.ENV_FILES).
 app: $(STAMP)
-	$(VENV)/bin/streamlit run app.py
+	$(if $(filter %.py,$(PLANT)),CTXCTRL_PLANTS="$(abspath $(PLANT))") $(VENV)/bin/streamlit run app.py
+
+check: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(PY) -m pytest -q -m "not slow and not browser"
 
 test: $(STAMP) browser
 	$(VENV)/bin/ruff check .

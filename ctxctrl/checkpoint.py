@@ -42,6 +42,7 @@ __all__ = [
     "read_versioned",
     "check_meta",
     "checkpoint_plant",
+    "class_meta",
     "save_model",
     "load_model",
     "model_section",
@@ -221,6 +222,14 @@ _META_FIELDS = {
         lambda v: isinstance(v, dict) and set(v) <= {"inputs", "output"} and all(_strings(x) for x in v.values()),
         "a table with lists of signal names 'inputs' and 'output'",
     ),
+    "plant_source": (
+        lambda v: isinstance(v, str) and 0 < len(v) <= 4096 and "\n" not in v,
+        "where the plant class comes from (its name, or '<file>.py:<name>'), one line",
+    ),
+    "plant_fingerprint": (
+        lambda v: isinstance(v, dict) and len(v) <= 16 and all(isinstance(x, str) and len(x) <= 64 for x in v.values()),
+        "a table of short hashes (signals, constants, equations)",
+    ),
 }
 
 
@@ -265,13 +274,53 @@ def checkpoint_plant(data) -> str:
     return plant if isinstance(plant, str) and plant else DEFAULT_PLANT
 
 
+def class_meta(plant) -> dict:
+    """What a checkpoint records of its plant class: ``plant`` (the name), ``plant_source`` (how another
+    process finds the class: :func:`ctxctrl.plants.source`) and ``plant_fingerprint``
+    (:func:`ctxctrl.plants.fingerprint`: a warning on loading when the class has changed since).
+
+    Examples
+    --------
+    >>> sorted(class_meta("cstr"))
+    ['plant', 'plant_fingerprint', 'plant_source']
+    """
+    cls = _plants.get(plant)
+    return {"plant": cls.name, "plant_source": _plants.source(cls), "plant_fingerprint": _plants.fingerprint(cls)}
+
+
+def _checkpoint_class(name, meta: dict, path):
+    """The plant class a checkpoint's model config names, known to this process (a built-in class, an
+    installed package's, or a user's file already loaded or named in ``CTXCTRL_PLANTS``); a ValueError saying
+    what to pass where it is not (a checkpoint never runs a file by itself: loading one executes no code).
+    Warns when the class changed since the checkpoint was written (its ``plant_fingerprint``)."""
+    try:
+        cls = _plants.get(name)
+    except ValueError:
+        source = meta.get("plant_source")
+        file = source.rpartition(":")[0] if isinstance(source, str) and ".py:" in source else None
+        how = (
+            f"it is defined in {file}: pass --plant {file} (Python: ctxctrl.plants.get({file!r}); the "
+            f"dashboard: {_plants.ENV_FILES}={file})"
+            if file
+            else f"pass --plant with the file that defines it, or install the package that provides it "
+            f"(entry-point group {_plants.ENTRY_POINT_GROUP!r})"
+        )
+        raise ValueError(
+            f"{path} is a controller of the plant class {name!r}, which this process does not know; {how}"
+        ) from None
+    _plants.warn_if_changed(cls, meta.get("plant_fingerprint"), f"checkpoint {path}")
+    return cls
+
+
 # ------------------------------------------------------------------------------------------------ model
 
 
 def save_model(model, path, meta: dict | None = None) -> None:
-    """Write a deployable checkpoint (weights, config as a dict, checked plain metadata) atomically, through
-    the one write path (:mod:`ctxctrl.safe_io`: never through a link, never into the shipped folder)."""
+    """Write a deployable checkpoint (weights, config as a dict, checked plain metadata with the class's
+    :func:`class_meta`) atomically, through the one write path (:mod:`ctxctrl.safe_io`: never through a link,
+    never into the shipped folder)."""
     state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+    meta = {**class_meta(model.config.plant_class), **dict(meta or {})}
     atomic_torch_save(
         path,
         {
@@ -279,7 +328,7 @@ def save_model(model, path, meta: dict | None = None) -> None:
             "version": CHECKPOINT_VERSION,
             "config": model.config.to_dict(),
             "model": state,
-            "meta": check_meta(dict(meta or {}), path),
+            "meta": check_meta(meta, path),
         },
     )
 
@@ -307,9 +356,22 @@ def _check_weights(path, weights: dict) -> None:
 _CACHE: dict = {}  # real path -> ((inode, mtime_ns, size), (config dict, weights, meta)), checked
 
 
-def _checked_entries(path: Path, cache: bool):
-    """Config dict, weights and meta of a controller or training checkpoint, all checked; from the cache
-    when the file (real path, inode, modification time, size) is unchanged since it was last read."""
+def _check_class(config: dict, path, plant) -> None:
+    """With ``plant`` (the class the caller runs), refuse a checkpoint of another class, by name, before its
+    class is looked up: the one message of every path (``--contextual``, ``contextual@<path>``, serve, export,
+    the dashboard)."""
+    name = config.get("plant", DEFAULT_PLANT)
+    if plant is not None and name != _plants.get(plant).name:
+        raise ValueError(
+            f"{path} is a controller of the {str(name)[:64]}, not of the {_plants.get(plant).name}: "
+            f"pick a checkpoint trained with --plant {_plants.get(plant).name}"
+        )
+
+
+def _checked_entries(path: Path, cache: bool, plant=None):
+    """Config dict, weights and meta of a controller or training checkpoint, all checked (with ``plant``, of
+    that class: :func:`_check_class`); from the cache when the file (real path, inode, modification time, size)
+    is unchanged since it was last read."""
     key = stamp = None
     if cache:
         try:
@@ -319,6 +381,7 @@ def _checked_entries(path: Path, cache: bool):
             pass
         hit = _CACHE.get(key)
         if hit is not None and hit[0] == stamp:
+            _check_class(hit[1][0], path, plant)
             return hit[1]
     data = read_versioned(path)
     if data.get("format") == TRAIN_FORMAT:  # a training checkpoint carries the same model entries
@@ -326,6 +389,8 @@ def _checked_entries(path: Path, cache: bool):
     if not isinstance(data.get("config"), dict) or not isinstance(data.get("model"), dict):
         raise ValueError(f"{path} is missing its model config or weights")
     _check_weights(path, data["model"])
+    _check_class(data["config"], path, plant)
+    _checkpoint_class(data["config"].get("plant", DEFAULT_PLANT), data["meta"], path)  # known, unchanged
     ControllerConfig.from_checked_dict(data["config"], what=f"{path}: model config")  # sizes checked before building
     entries = (data["config"], data["model"], data["meta"])
     if key is not None:
@@ -341,13 +406,20 @@ def load_model(path=None, cache: bool = True, plant=None):
     (callers may move or train it); with ``cache`` the file is read and checked once while it stays unchanged.
 
     Raises FileNotFoundError for a missing file (for the shipped one, where to get it) and ValueError
-    naming the file for anything that is not a valid checkpoint of this architecture, or (``plant`` given) a
-    checkpoint of another plant class.
+    naming the file for anything that is not a valid checkpoint of this architecture, (``plant`` given) a
+    checkpoint of another plant class, or one of a class this process does not know (the message says what to
+    pass: its file, recorded in the checkpoint's ``plant_source``). Warns when the class changed since the
+    checkpoint was written (``plant_fingerprint``; files written before it carry none and load silently).
     """
     from .model import ContextualControllerModel
 
     if path is None:
         path = shipped_checkpoint(plant)
+        if not path.is_file() and not _plants.is_builtin(_plants.get(plant)):
+            raise FileNotFoundError(
+                f"the {_plants.get(plant).name} class ships no controller: train one (ctxctrl train --plant ...) "
+                "and pass its checkpoint file (runs/<name>/controller.pt)"
+            )
         if not path.is_file():
             raise FileNotFoundError(
                 f"the shipped controller {path} is missing: this installation carries no checkpoints. Install "
@@ -355,16 +427,11 @@ def load_model(path=None, cache: bool = True, plant=None):
                 f"the repository (checkpoints/{_plants.get(plant).name}/controller.pt), or pass a checkpoint path"
             )
     path = Path(path)
-    config, weights, meta = _checked_entries(path, cache)
+    config, weights, meta = _checked_entries(path, cache, plant)
     try:
         model_config = ControllerConfig.from_dict(dict(config))
     except ValueError as exc:
         raise ValueError(f"{path}: model config: {exc}") from None
-    if plant is not None and model_config.plant != _plants.get(plant).name:
-        raise ValueError(
-            f"{path} is a controller of the {model_config.plant}, not of the {_plants.get(plant).name}: "
-            f"pick a checkpoint trained with --plant {_plants.get(plant).name}"
-        )
     check_rollout_memory(model_config, 1, what=f"{path}: model config")  # before the model is built
     try:
         model = ContextualControllerModel(model_config)

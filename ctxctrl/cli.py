@@ -11,7 +11,7 @@ import argparse
 import importlib
 import sys
 
-__all__ = ["main", "COMMANDS"]
+__all__ = ["main", "COMMANDS", "PLANT_AT_THE_EDGE", "resolve_plant"]
 
 #: command -> (module, one-line help)
 COMMANDS = {
@@ -25,6 +25,11 @@ COMMANDS = {
 }
 
 
+#: commands whose module takes a checkpoint but no class: the command line adds ``--plant`` and resolves it here
+#: (:func:`resolve_plant`): the class (a user's file is imported) and the checkpoint checked to be of it
+PLANT_AT_THE_EDGE = ("export",)
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The parser; only ``command``'s module is imported (all of them when None, e.g. for ``--help``)."""
     parser = argparse.ArgumentParser(prog="ctxctrl", description=__doc__.splitlines()[0])
@@ -34,7 +39,29 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         p.set_defaults(_module=module)
         if command in (None, name):
             importlib.import_module(module).configure_parser(p)
+            if name in PLANT_AT_THE_EDGE and "--plant" not in p._option_string_actions:
+                p.add_argument(
+                    "--plant",
+                    help="plant class of the checkpoint (`ctxctrl plants` lists them; a file my_plant.py also "
+                    "works): without --checkpoint, that class's shipped controller; with it, checked to be one "
+                    "of that class",
+                )
     return parser
+
+
+def resolve_plant(args) -> None:
+    """Turn ``--plant`` of a :data:`PLANT_AT_THE_EDGE` command into its class once (a user's file imported,
+    so the checkpoint's class is known below) and check ``--checkpoint`` against it: the shipped controller of
+    the class where none is given, else a checkpoint of that class (the message of every path otherwise)."""
+    if args.command not in PLANT_AT_THE_EDGE or getattr(args, "plant", None) is None:
+        return
+    from . import plants
+    from .checkpoint import load_model, shipped_checkpoint
+
+    cls = plants.get(args.plant)
+    load_model(args.checkpoint, plant=cls)  # FileNotFoundError / ValueError saying what to pass
+    if args.checkpoint is None:
+        args.checkpoint = str(shipped_checkpoint(cls))
 
 
 def main(argv=None) -> int:
@@ -42,6 +69,7 @@ def main(argv=None) -> int:
     command = argv[0] if argv and argv[0] in COMMANDS else None
     args = build_parser(command).parse_args(argv)
     try:
+        resolve_plant(args)
         return int(importlib.import_module(args._module).run(args) or 0)
     except (ValueError, OSError) as exc:
         print(f"ctxctrl {args.command}: error: {exc}", file=sys.stderr)

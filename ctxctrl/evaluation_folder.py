@@ -67,6 +67,7 @@ SECTION_PREFIX = {
     "disturbances": "disturbances",
 }
 SUMMARY = "summary.md"  #: markdown of every section, in the order of the index
+FIXED_PID = "fixed_pid.json"  #: the fixed PID gains a class without committed ones was tuned to (pid-fixed)
 #: {"plant": class name, "args": ..., "sections": {section: {kind: path, "wall_s": s, "markdown": text}}}
 INDEX = "index.json"
 #: Kind of a result file -> its name after the prefix (the one table, also :mod:`ctxctrl.experiment_results`' ``save``).
@@ -172,9 +173,9 @@ def _summary_sections(folder: Path) -> dict[str, str]:
 
 
 def own_files(folder) -> set[str]:
-    """Names an evaluation folder of this layout may hold: :data:`SUMMARY`, :data:`INDEX`, every section's
-    file names and those its index records."""
-    names = {SUMMARY, INDEX} | {n for s in SECTION_PREFIX for n in section_files(s).values()}
+    """Names an evaluation folder of this layout may hold: :data:`SUMMARY`, :data:`INDEX`, :data:`FIXED_PID`,
+    every section's file names and those its index records."""
+    names = {SUMMARY, INDEX, FIXED_PID} | {n for s in SECTION_PREFIX for n in section_files(s).values()}
     for entry in read_index(folder)["sections"].values():
         names |= {Path(str(p)).name for k, p in entry.items() if k in FILE_SUFFIXES}
     return names

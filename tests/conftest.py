@@ -1,4 +1,8 @@
+"""Fixtures shared by the test files: the tiny model and training settings, a tiny checkpoint, a user's class
+file written outside the repository, and a snapshot of a folder (for the tests that a write lost nothing)."""
+
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -7,7 +11,138 @@ import torch
 os.environ.setdefault("CTXCTRL_QUIET", "1")
 torch.set_num_threads(1)
 
+#: The smallest contextual model the tests build (sizes only: the class fills the scales and the initial PI).
+TINY_MODEL = dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16)
+
+#: Training settings that run stage 3 for two iterations, a few seconds on one core (``stages`` lists all four
+#: curriculum stages: TrainConfig takes them by position).
+TINY_TRAINING = dict(
+    model=TINY_MODEL,
+    run_stages=[3],
+    batch_size=4,
+    episode_length=20,
+    val_size=4,
+    val_every=2,
+    checkpoint_every=2,
+    warmup_iters=1,
+    restart_iters=5,
+    threads=1,
+    stages=[dict(tolerance=0.0, max_iters=1)] * 2
+    + [dict(tolerance=0.0, max_iters=2), dict(tolerance=0.0, max_iters=1)],
+)
+
+#: A user's own class in one file, as docs/plants.md writes one: two tanks in cascade (the class of
+#: tests/test_new_class.py), registered as ``twotank`` from its own file.
+TWO_TANK_FILE = '''"""Two tanks in cascade: a user's own plant class, in its own file."""
+
+from ctxctrl.plants import Constant, ControllerDefaults, Noise, PlantClass, Signal, register
+from ctxctrl.reference_model import ReferenceModel
+
+TORRICELLI = 0.5  # outflow ~ level ** TORRICELLI
+
+
+def derivatives(x, u, th):
+    h1, h2 = x
+    (q,) = u
+    out1 = th["a1"] * h1**TORRICELLI
+    return (q - out1) / th["A1"], (out1 - th["a2"] * h2**TORRICELLI) / th["A2"]
+
+
+TWO_TANKS = register(
+    PlantClass(
+        "twotank",
+        "two tanks in cascade (a user's file)",
+        states=(
+            Signal("h1", "m", 0.0, 5.0, "upper tank level", scale=0.5),
+            Signal("h2", "m", 0.0, 5.0, "lower tank level", scale=0.5),
+        ),
+        inputs=(Signal("q", "m3/s", 0.0, 1.0, "inflow", scale=0.1),),
+        output="h2",
+        constants=(
+            Constant("A1", 1.0, "m2", "upper tank area"),
+            Constant("A2", 1.0, "m2", "lower tank area"),
+            Constant("a1", 0.5, "m2.5/s", "upper outflow coefficient"),
+            Constant("a2", 0.4, "m2.5/s", "lower outflow coefficient"),
+        ),
+        derivatives=derivatives,
+        ts=1.0,
+        x0=(0.64, 1.0),
+        setpoint_range=(0.8, 1.2),
+        hold_range=(10, 30),
+        reference_model=ReferenceModel.tustin(0.0, 5.0, 1.0),
+        perturbation=0.1,
+        noise=Noise(1e-6, 1e-6),
+        disturbances={"a2": 0.1},
+        controller=ControllerDefaults(
+            e_scale=0.1, u_scale=(0.1,), kp_init=(0.5,), ki_init=(0.05,), pid_gains=((0.5, 0.05, 0.0),)
+        ),
+    )
+)
+'''
+
 
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+@pytest.fixture
+def tiny_model() -> dict:
+    """:data:`TINY_MODEL`, a fresh copy."""
+    return dict(TINY_MODEL)
+
+
+@pytest.fixture
+def tiny_training() -> dict:
+    """:data:`TINY_TRAINING`, a fresh copy (a table for ``TrainConfig.from_dict`` with ``plant`` added)."""
+    return {**TINY_TRAINING, "model": dict(TINY_MODEL), "stages": [dict(s) for s in TINY_TRAINING["stages"]]}
+
+
+@pytest.fixture
+def tiny_checkpoint(tmp_path):
+    """``write(path=None, plant="evaporator", meta=None) -> path``: an untrained tiny controller saved as a
+    deployable checkpoint (default ``tmp_path / "tiny" / "controller.pt"``)."""
+    from ctxctrl.checkpoint import save_model
+    from ctxctrl.model import ContextualControllerModel, ControllerConfig
+
+    def write(path=None, plant="evaporator", meta=None):
+        path = Path(tmp_path / "tiny" / "controller.pt" if path is None else path)
+        torch.manual_seed(0)
+        save_model(ContextualControllerModel(ControllerConfig(plant=plant, **TINY_MODEL)), path, meta=meta)
+        return path
+
+    return write
+
+
+@pytest.fixture
+def two_tank_file(tmp_path_factory, monkeypatch) -> Path:
+    """:data:`TWO_TANK_FILE` written into a fresh temporary folder outside the repository; the test runs with
+    no ``CTXCTRL_PLANTS`` of its own (restored afterwards) and the class is forgotten again at the end."""
+    from ctxctrl import plants
+
+    path = tmp_path_factory.mktemp("user") / "twotank.py"
+    path.write_text(TWO_TANK_FILE)
+    monkeypatch.setenv(plants.ENV_FILES, "")  # (setenv, not delenv: the value the import adds is undone too)
+    yield path
+    if "twotank" in plants._REGISTRY:
+        plants.unregister("twotank")
+
+
+def snapshot(folder: Path) -> dict:
+    """Every entry below ``folder``: links as their target text, files as bytes, folders as ``"folder"``."""
+    out = {}
+    for p in sorted(Path(folder).rglob("*")):
+        rel = str(p.relative_to(folder))
+        if p.is_symlink():
+            out[rel] = ("link", os.readlink(p))
+        elif p.is_file():
+            out[rel] = p.read_bytes()
+        else:
+            out[rel] = "folder"
+    return out
+
+
+@pytest.fixture(name="snapshot")
+def snapshot_fixture():
+    """:func:`snapshot`: compare a folder before and after, byte for byte."""
+    return snapshot

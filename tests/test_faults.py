@@ -14,12 +14,12 @@ from pathlib import Path
 import pytest
 import torch
 
+from conftest import TINY_MODEL as TINY, snapshot as _snapshot
 from ctxctrl import safe_io, run_folder, train
 from ctxctrl.checkpoint import save_model, shipped_checkpoints_dir
 from ctxctrl.cli import main as cli_main
 from ctxctrl.model import ContextualControllerModel, ControllerConfig
 
-TINY = dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16)
 TINY_RUN = {
     "model": TINY,
     "batch_size": 2,
@@ -29,20 +29,6 @@ TINY_RUN = {
     "checkpoint_every": 1,
     "threads": 1,
 }
-
-
-def _snapshot(folder: Path) -> dict:
-    """Every entry below ``folder`` (links as their target text, files as bytes)."""
-    out = {}
-    for p in sorted(folder.rglob("*")):
-        rel = str(p.relative_to(folder))
-        if p.is_symlink():
-            out[rel] = ("link", os.readlink(p))
-        elif p.is_file():
-            out[rel] = p.read_bytes()
-        else:
-            out[rel] = "folder"
-    return out
 
 
 def _tiny_controller(path: Path) -> Path:

@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import TINY_MODEL
+
 from ctxctrl import PID, closed_loop, plants
 from ctxctrl.controllers.contextual import ContextualController, load_controller
 from ctxctrl.controllers.nmpc import NMPC
@@ -23,7 +25,6 @@ from ctxctrl.references import random_step_references, step_reference
 from ctxctrl.train import TrainConfig, Trainer, read_log
 
 NAME = "twotank_test"
-TINY_MODEL = dict(n_layer=1, n_embd=8, n_head=2, d_mlp=16, n_ctx=16)
 
 
 def derivatives(x, u, th):
@@ -140,24 +141,8 @@ def test_oracle_nmpc_n3_on_two_plants(tanks):
     assert np.all(np.abs(t.y_true[:, -1] - 1.1) < np.abs(t.y_true[:, 0] - 1.1))  # on its way to the set-point
 
 
-def test_two_training_iterations(tanks, tmp_path):
-    cfg = TrainConfig.from_dict(
-        dict(
-            plant=NAME,
-            model=TINY_MODEL,
-            run_stages=[3],
-            batch_size=4,
-            episode_length=20,
-            val_size=4,
-            val_every=2,
-            checkpoint_every=2,
-            warmup_iters=1,
-            restart_iters=5,
-            threads=1,
-            stages=[dict(tolerance=0.0, max_iters=1)] * 2
-            + [dict(tolerance=0.0, max_iters=2), dict(tolerance=0.0, max_iters=1)],
-        )
-    )
+def test_two_training_iterations(tanks, tmp_path, tiny_training):
+    cfg = TrainConfig.from_dict(dict(plant=NAME, **tiny_training))
     state = Trainer(cfg, tmp_path, progress=False).train()
     assert state.done
     iters = [e for e in read_log(tmp_path / "log.jsonl") if e["event"] == "iter"]

@@ -145,8 +145,10 @@ def test_register_refuses_a_duplicate_name_and_get_lists_the_known_names():
         noise=EVAPORATOR.noise,
         free_states={"P2": (45.0, 55.0)},
     )
-    with pytest.raises(ValueError, match="a plant class named 'evaporator' is already registered"):
+    with pytest.raises(ValueError, match="'evaporator' is a built-in plant class and cannot be replaced"):
         plants.register(copy)
+    with pytest.raises(ValueError, match="built-in plant class and cannot be replaced"):
+        plants.register(copy, replace=True)  # not even on purpose: a user's file cannot replace a built-in
     assert plants.get("evaporator") is EVAPORATOR
     assert plants.register(EVAPORATOR) is EVAPORATOR  # the same object again is no duplicate
     with pytest.raises(TypeError, match="PlantClass"):

@@ -2,10 +2,12 @@
 
 The fairest linear competitor of "one controller for a class": gains chosen by optimisation over a sample of
 plants of the class (never the evaluation's), then held fixed for every plant. :func:`tune_fixed_pid` tunes
-them and says on what and how long it took; the gains are stored per class in
+them and says on what and how long it took; the gains of a shipped class are stored in
 ``checkpoints/<class>/fixed_pid.json`` (:func:`save_gains`, through :func:`ctxctrl.safe_io.atomic_write_text`;
 the shipped folder takes writes only with ``CTXCTRL_WRITE_SHIPPED=1``), so building the controller only reads
-them.
+them. A class without committed gains (a user's) is tuned on demand, once per process and class version
+(:func:`on_demand_gains`, a smaller budget: :data:`ON_DEMAND`), and ``ctxctrl evaluate`` writes those gains
+into its output folder (:func:`provide_gains`): never a file inside the package.
 
 The tuning set (seeded, :data:`TUNING_SEED`): ``n_plants`` members of the class drawn from
 ``SeedSequence([TUNING_SEED, 1])`` (the evaluation's plants come from ``SeedSequence([seed, ...])`` with its
@@ -32,11 +34,27 @@ from ..safe_io import atomic_write_text, read_json
 from ..registry import EVERY_SECTION, ControllerKind, register
 from .pid import PID, _channel_pid
 
-__all__ = ["TUNING_SEED", "FixedPIDTuning", "tune_fixed_pid", "gains_path", "save_gains", "load_gains", "fixed_pid"]
+__all__ = [
+    "TUNING_SEED",
+    "ON_DEMAND",
+    "FixedPIDTuning",
+    "tune_fixed_pid",
+    "gains_path",
+    "save_gains",
+    "load_gains",
+    "on_demand_gains",
+    "provide_gains",
+    "fixed_pid",
+]
 
 TUNING_SEED = 24_000_024  #: root of the tuning set's seeds (issue 24), never one of the evaluation's
 FILE = "fixed_pid.json"  #: the gains' file in the class's checkpoint folder
 FORMAT = "ctxctrl-fixed-pid"
+#: The budget of a tuning on demand (a class without committed gains): 16 objective evaluations (the committed
+#: tunings spend 120) on half their plants and shorter disturbance episodes, about 20 s on one core for a
+#: small class: a coarse fixed PID, so that an evaluation of a new class does not wait minutes (tune_fixed_pid
+#: with its defaults and save_gains make a committed one).
+ON_DEMAND = {"n_plants": 8, "n_disturbance_plants": 1, "disturbance_length": 200, "max_evaluations": 16}
 
 
 @dataclass(frozen=True)
@@ -54,6 +72,7 @@ class FixedPIDTuning:
     tuned_on: dict = field(default_factory=dict)  #: sizes, seeds, noise of the tuning set
     evaluations: int = 0  #: objective evaluations spent
     seconds: float = 0.0  #: wall time of the tuning [s]
+    fingerprint: dict = field(default_factory=dict)  #: the class's :func:`ctxctrl.plants.fingerprint` when tuned
 
     def to_json(self) -> str:
         return json.dumps({"format": FORMAT, **asdict(self)}, indent=1)
@@ -206,6 +225,7 @@ def tune_fixed_pid(
         },
         evaluations=evaluations,
         seconds=round(time.perf_counter() - t0, 1),
+        fingerprint=_plants.fingerprint(cls),
     )
 
 
@@ -222,7 +242,8 @@ def save_gains(tuning: FixedPIDTuning, path=None) -> Path:
 
 
 def load_gains(plant=None, path=None) -> dict:
-    """The stored gains of a class (ValueError naming the file and how to make it, if absent or not ours)."""
+    """The stored gains of a class (ValueError naming the file and how to make it, if absent or not ours); a
+    warning when the class changed since they were tuned (:func:`ctxctrl.plants.warn_if_changed`)."""
     cls = _plants.get(plant)
     path = gains_path(cls) if path is None else Path(path)
     try:
@@ -239,13 +260,54 @@ def load_gains(plant=None, path=None) -> dict:
             raise ValueError(f"{path}: {key} must be a finite number")
     if not isinstance(data.get("channel"), int) or not 0 <= data["channel"] < cls.n_inputs:
         raise ValueError(f"{path}: channel must be an input index of the {cls.name}")
+    _plants.warn_if_changed(cls, data.get("fingerprint"), f"the fixed PID gains {path}")
     return data
 
 
-def fixed_pid(plant=None, path=None) -> PID:
-    """The class's fixed PID from its stored gains."""
+_ON_DEMAND: dict = {}  #: (class name, fingerprint) -> gains tuned or read in this process
+
+
+def _key(cls) -> tuple:
+    return cls.name, tuple(sorted(_plants.fingerprint(cls).items()))
+
+
+def on_demand_gains(plant) -> dict:
+    """The fixed PID gains of a class without committed ones: those :func:`provide_gains` read or tuned in
+    this process, else tuned now with :data:`ON_DEMAND` (once per process and class version)."""
     cls = _plants.get(plant)
-    g = load_gains(cls, path)
+    key = _key(cls)
+    if key not in _ON_DEMAND:
+        _ON_DEMAND[key] = json.loads(tune_fixed_pid(cls, **ON_DEMAND).to_json())
+    return _ON_DEMAND[key]
+
+
+def provide_gains(plant, folder) -> Path | None:
+    """For an evaluation written into ``folder``: None for a class with committed gains; else the gains in
+    ``folder/fixed_pid.json`` (those of an earlier run there, when they are this version of the class's, or
+    tuned on demand now) written there, and known to :func:`fixed_pid` in this process; returns that file."""
+    cls = _plants.get(plant)
+    if gains_path(cls).is_file():
+        return None
+    path = Path(folder) / FILE
+    if path.is_file():
+        try:
+            data = load_gains(cls, path)
+        except ValueError:
+            data = None
+        if data is not None and not _plants.fingerprint_changes(cls, data.get("fingerprint")):
+            _ON_DEMAND[_key(cls)] = data
+    atomic_write_text(path, json.dumps(on_demand_gains(cls), indent=1) + "\n")
+    return path
+
+
+def fixed_pid(plant=None, path=None) -> PID:
+    """The class's fixed PID: from ``path``, else its committed gains (:func:`gains_path`), else tuned on
+    demand (:func:`on_demand_gains`)."""
+    cls = _plants.get(plant)
+    if path is None and not gains_path(cls).is_file():
+        g = on_demand_gains(cls)
+    else:
+        g = load_gains(cls, path)
     return _pid(cls, g["channel"], (g["kp"], g["ki"], g["kd"]))
 
 

@@ -14,6 +14,9 @@ True
 
 from __future__ import annotations
 
+import copyreg
+import sys
+
 from .base import (
     MAX_PERTURBATION,
     Constant,
@@ -41,6 +44,14 @@ __all__ = [
     "get",
     "names",
     "DEFAULT",
+    "ENTRY_POINT_GROUP",
+    "ENV_FILES",
+    "source",
+    "is_builtin",
+    "module_name",
+    "fingerprint",
+    "fingerprint_changes",
+    "warn_if_changed",
     "nominal_plant",
     "sample_plants",
     "initial_conditions",
@@ -48,8 +59,11 @@ __all__ = [
 ]
 
 DEFAULT = "evaporator"  #: the class every call without one uses (the paper's)
+ENTRY_POINT_GROUP = "ctxctrl.plants"  #: the entry-point group an installed package names its classes in
+ENV_FILES = "CTXCTRL_PLANTS"  #: user files known to every ctxctrl process (os.pathsep-separated)
 _REGISTRY: dict[str, PlantClass] = {}
-_BUILTIN: set[str] = set()  #: the classes that ship (never unregistered)
+_BUILTIN: set[str] = set()  #: the classes that ship (never unregistered, never replaced)
+_SOURCES: dict[str, str] = {}  #: class name -> how another process loads it (a file spec or an entry point)
 
 
 def register(plant: PlantClass, replace: bool = False) -> PlantClass:
@@ -61,7 +75,7 @@ def register(plant: PlantClass, replace: bool = False) -> PlantClass:
         The class; its :attr:`PlantClass.name` is the key.
     replace : bool
         Replace a different class registered under the same name (a user re-running their file); without it
-        that is refused.
+        that is refused. A built-in class (``evaporator``, ``cstr``) is never replaced.
 
     Returns
     -------
@@ -73,11 +87,18 @@ def register(plant: PlantClass, replace: bool = False) -> PlantClass:
     TypeError
         If ``plant`` is not a :class:`PlantClass`.
     ValueError
-        If another class of that name is registered and ``replace`` is false.
+        If another class of that name is registered and ``replace`` is false, or the name is a built-in
+        class's.
     """
     if not isinstance(plant, PlantClass):
         raise TypeError(f"register takes a PlantClass; got {type(plant).__name__}")
-    if plant.name in _REGISTRY and _REGISTRY[plant.name] is not plant and not replace:
+    known = _REGISTRY.get(plant.name)
+    if known is not None and known is not plant and plant.name in _BUILTIN:
+        raise ValueError(
+            f"{plant.name!r} is a built-in plant class and cannot be replaced (not even with replace=True): "
+            "give your class another name"
+        )
+    if known is not None and known is not plant and not replace:
         raise ValueError(
             f"a plant class named {plant.name!r} is already registered; pick another name or pass replace=True"
         )
@@ -86,12 +107,18 @@ def register(plant: PlantClass, replace: bool = False) -> PlantClass:
 
 
 def unregister(name: str) -> None:
-    """Forget the class called ``name`` (a user's, e.g. at the end of a test); the built-in classes stay."""
+    """Forget the class called ``name`` (a user's, e.g. at the end of a test) and the file it came from (a
+    later :func:`get` of the file imports it again); the built-in classes stay."""
     if name in _BUILTIN:
         raise ValueError(f"{name!r} is a built-in plant class and cannot be unregistered")
     if name not in _REGISTRY:
         raise ValueError(f"no plant class named {name!r} is registered; known: {', '.join(sorted(_REGISTRY))}")
     del _REGISTRY[name]
+    _SOURCES.pop(name, None)
+    for file, found in list(_LOADED_FILES.items()):
+        if name in found:
+            del _LOADED_FILES[file]
+            sys.modules.pop(module_name(file), None)
 
 
 def get(plant: str | PlantClass | None = None) -> PlantClass:
@@ -100,10 +127,13 @@ def get(plant: str | PlantClass | None = None) -> PlantClass:
     Parameters
     ----------
     plant : str, PlantClass or None
-        A registered name (:func:`names`), a class (returned as it is), None for :data:`DEFAULT`, or a user's
-        file ``"my_plant.py"`` / ``"my_plant.py:name"``: the file is run once per process (it defines its
-        class and calls :func:`register`) and the class it registered (or the one named) is returned, so the
-        command line takes a user's class with ``--plant my_plant.py`` (see docs/plants.md).
+        A registered name (:func:`names`), a class (returned as it is), None for :data:`DEFAULT`, the name of
+        an installed package's class (entry-point group :data:`ENTRY_POINT_GROUP`), or a user's file
+        ``"my_plant.py"`` / ``"my_plant.py:name"``: the file is imported once per process as a module of a
+        stable name (:func:`module_name`; worker processes and pickling find it again) and the class it
+        registered (or the one named) is returned, so the command line takes a user's class with
+        ``--plant my_plant.py`` (see docs/plants.md). The files listed in the environment variable
+        :data:`ENV_FILES` are known by name too.
 
     Returns
     -------
@@ -127,20 +157,96 @@ def get(plant: str | PlantClass | None = None) -> PlantClass:
         plant = DEFAULT
     if isinstance(plant, str) and plant not in _REGISTRY and (plant.endswith(".py") or ".py:" in plant):
         return _from_file(plant)
+    if isinstance(plant, str) and plant not in _REGISTRY:
+        _discover()
     if not isinstance(plant, str) or plant not in _REGISTRY:
         raise ValueError(
-            f"unknown plant class {plant!r}; known: {', '.join(sorted(_REGISTRY))} (or a file "
+            f"unknown plant class {str(plant)[:100]!r}; known: {', '.join(names())} (or a file "
             "my_plant.py that registers one)"
         )
     return _REGISTRY[plant]
 
 
+def is_builtin(plant: str | PlantClass) -> bool:
+    """Whether the class (a name or the class) is one that ships with ctxctrl."""
+    name = plant.name if isinstance(plant, PlantClass) else plant
+    return name in _BUILTIN and (not isinstance(plant, PlantClass) or _REGISTRY.get(name) is plant)
+
+
+def source(plant: str | PlantClass) -> str:
+    """How a process that has not loaded the class finds it: its name for a built-in class or an installed
+    package's (:data:`ENTRY_POINT_GROUP`), ``"<resolved file>.py:<name>"`` for a user's file.
+
+    Examples
+    --------
+    >>> source("cstr")
+    'cstr'
+    """
+    cls = get(plant)
+    return _SOURCES.get(cls.name, cls.name)
+
+
 _LOADED_FILES: dict[str, tuple[str, ...]] = {}  #: resolved file -> names of the classes it registered
+_MODULE_PREFIX = "ctxctrl_user_plant_"
+
+
+def module_name(path) -> str:
+    """The stable module name of a user's class file: derived from its resolved path, so every process
+    (a worker, an unpickler, ``torch.compile``'s guards) names the same file the same way."""
+    import hashlib
+    import re
+    from pathlib import Path
+
+    real = Path(path).resolve()
+    stem = re.sub(r"\W", "_", real.stem)[:40]
+    return f"{_MODULE_PREFIX}{stem}_{hashlib.sha256(str(real).encode()).hexdigest()[:12]}"
+
+
+def _import_file(path) -> None:
+    """Import the user's file ``path`` as the module :func:`module_name` (in ``sys.modules``, so that its
+    functions pickle by reference and a worker re-imports them), and name it in :data:`ENV_FILES` so that
+    child processes find it too."""
+    import importlib.util
+    import os
+    import sys
+
+    name = module_name(path)
+    if name in sys.modules:
+        return
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[name]
+        raise
+    files = [f for f in os.environ.get(ENV_FILES, "").split(os.pathsep) if f]
+    if str(path) not in files:
+        os.environ[ENV_FILES] = os.pathsep.join(files + [str(path)])
+
+
+class _UserFileFinder:
+    """Finds the module of a user's class file by its stable name (an unpickler in a worker process asking
+    for a function of ``ctxctrl_user_plant_<stem>_<hash>``): the files named in :data:`ENV_FILES`."""
+
+    @staticmethod
+    def find_spec(fullname, path=None, target=None):
+        import importlib.util
+        import os
+
+        if not fullname.startswith(_MODULE_PREFIX):
+            return None
+        for entry in os.environ.get(ENV_FILES, "").split(os.pathsep):
+            f = entry.partition(".py:")[0] + ".py" if ".py:" in entry else entry
+            if f.endswith(".py") and os.path.isfile(f) and module_name(f) == fullname:
+                return importlib.util.spec_from_file_location(fullname, os.path.realpath(f))
+        return None
 
 
 def _from_file(spec: str) -> PlantClass:
-    """The class a user's file registers (``file.py`` or ``file.py:name``); the file runs once per process."""
-    import runpy
+    """The class a user's file registers (``file.py`` or ``file.py:name``); the file is imported once per
+    process (:func:`_import_file`)."""
     from pathlib import Path
 
     path, _, name = spec.partition(".py:")
@@ -151,10 +257,12 @@ def _from_file(spec: str) -> PlantClass:
     if key not in _LOADED_FILES:
         before = dict(_REGISTRY)
         try:
-            runpy.run_path(key, run_name=f"ctxctrl_user_plant_{len(_LOADED_FILES)}")
+            _import_file(key)
         except Exception as exc:
             raise ValueError(f"plant class file {path} failed: {type(exc).__name__}: {exc}") from None
-        _LOADED_FILES[key] = tuple(n for n in _REGISTRY if _REGISTRY[n] is not before.get(n))
+        _LOADED_FILES[key] = found = tuple(n for n in _REGISTRY if _REGISTRY[n] is not before.get(n))
+        for n in found:
+            _SOURCES[n] = f"{key}:{n}"
     found = _LOADED_FILES[key]
     if name:
         if name not in found:
@@ -168,9 +276,138 @@ def _from_file(spec: str) -> PlantClass:
     return _REGISTRY[found[0]]
 
 
+_DISCOVERED: set[str] = set()  #: entry points and files of ENV_FILES already loaded in this process
+
+
+def _discover() -> None:
+    """Load what this process has not yet: the files of :data:`ENV_FILES` (a failing one is an error naming
+    the variable) and the classes installed packages name in :data:`ENTRY_POINT_GROUP` (a failing one is a
+    warning: another package's bug does not stop ctxctrl)."""
+    import os
+    import warnings
+    from importlib.metadata import entry_points
+
+    for f in os.environ.get(ENV_FILES, "").split(os.pathsep):
+        if f and f not in _DISCOVERED:
+            try:
+                _from_file(f)
+            except ValueError as exc:
+                raise ValueError(f"{ENV_FILES}: {exc}") from None
+            _DISCOVERED.add(f)
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        key = f"entry point {ep.name} = {ep.value}"
+        if key in _DISCOVERED:
+            continue
+        _DISCOVERED.add(key)
+        before = dict(_REGISTRY)
+        try:
+            loaded = ep.load()
+            if isinstance(loaded, PlantClass):
+                register(loaded)
+        except Exception as exc:
+            warnings.warn(f"plant class entry point {ep.name!r} ({ep.value}) failed: {type(exc).__name__}: {exc}")
+            continue
+        for n in _REGISTRY:
+            if _REGISTRY[n] is not before.get(n):
+                _SOURCES.setdefault(n, n)  # a name the entry points find again
+
+
 def names() -> tuple[str, ...]:
-    """Names of the registered classes, sorted."""
+    """Names of the known classes, sorted: the registered ones, the installed packages' and those of the
+    files named in :data:`ENV_FILES`."""
+    _discover()
     return tuple(sorted(_REGISTRY))
+
+
+def _digest(value) -> str:
+    import hashlib
+
+    return hashlib.sha256(repr(value).encode()).hexdigest()[:16]
+
+
+def _code_text(fn) -> str:
+    """What a function of a class computes: its source (dedented), else its bytecode and constants; plus the
+    numbers it reads from its module (a constant such as ``R = 8.314`` beside the equations)."""
+    import inspect
+    import textwrap
+
+    if fn is None:
+        return "none"
+    code = getattr(fn, "__code__", None)
+    try:
+        text = textwrap.dedent(inspect.getsource(fn))
+    except (OSError, TypeError):
+        text = repr((code.co_code, code.co_consts, code.co_names)) if code is not None else type(fn).__qualname__
+    module_globals = getattr(fn, "__globals__", {})
+    numbers = {
+        n: module_globals[n]
+        for n in (code.co_names if code is not None else ())
+        if isinstance(module_globals.get(n), (int, float, complex)) and not isinstance(module_globals.get(n), bool)
+    }
+    return text + repr(sorted(numbers.items()))
+
+
+def fingerprint(plant: str | PlantClass) -> dict:
+    """What a checkpoint or a result was made with: a short hash of the class's signals (names, units,
+    ranges, the output, the sample time), of its constants table (names, nominal values, units, perturbation
+    levels) and of its equations (the source of ``derivatives``, ``operating_point`` and ``admissible``).
+
+    Examples
+    --------
+    >>> sorted(fingerprint("cstr"))
+    ['constants', 'equations', 'signals']
+    >>> fingerprint("cstr") == fingerprint(get("cstr"))
+    True
+    """
+    cls = get(plant)
+    signal = lambda s: (s.name, s.unit, float(s.low), float(s.high))  # noqa: E731
+    return {
+        "signals": _digest(
+            (tuple(map(signal, cls.states)), tuple(map(signal, cls.inputs)), cls.output.name, float(cls.ts))
+        ),
+        "constants": _digest(
+            tuple((k.name, float(k.nominal), k.unit) for k in cls.constants)
+            + tuple(float(v) for v in cls.perturbation_levels)
+        ),
+        "equations": _digest(
+            tuple(_code_text(getattr(cls, f, None)) for f in ("derivatives", "_operating_point", "admissible"))
+            + (float(cls.equation_time_unit_s),)
+        ),
+    }
+
+
+def fingerprint_changes(plant: str | PlantClass, stored) -> list[str]:
+    """The parts of :func:`fingerprint` (``"signals"``, ``"constants"``, ``"equations"``) in which the class
+    differs from a ``stored`` fingerprint; [] when it matches or when nothing was stored (files written before
+    fingerprints: they cannot tell)."""
+    if not isinstance(stored, dict) or not stored:
+        return []
+    now = fingerprint(plant)
+    return [part for part in now if part in stored and stored[part] != now[part]]
+
+
+def warn_if_changed(plant: str | PlantClass, stored, what: str) -> list[str]:
+    """Warn (:class:`UserWarning`) naming the class, ``what`` (e.g. a checkpoint's path) and the parts that
+    differ, when the class is no longer the one ``stored`` describes; returns those parts."""
+    import warnings
+
+    changed = fingerprint_changes(plant, stored)
+    if changed:
+        warnings.warn(
+            f"{what} was made with another version of the plant class {get(plant).name!r}: its "
+            f"{', '.join(changed)} changed since (fingerprint {stored}); its results may no longer hold",
+            stacklevel=2,
+        )
+    return changed
+
+
+def _reduce(plant: PlantClass):
+    """Pickle a registered class by reference (its :func:`source`), so a worker process gets the very class
+    its registry holds (a user's file is imported there, not unpickled function by function); an unregistered
+    one by value."""
+    if _REGISTRY.get(plant.name) is plant:
+        return get, (source(plant),)
+    return plant.__reduce_ex__(4)
 
 
 def nominal_plant(n: int = 1, plant: str | PlantClass | None = None) -> PlantBatch:
@@ -320,3 +557,5 @@ def _register_builtin() -> None:
 
 
 _register_builtin()
+copyreg.pickle(PlantClass, _reduce)
+sys.meta_path.append(_UserFileFinder())

@@ -44,10 +44,17 @@ def describe(plant, constants: bool = False) -> str:
 
 def configure_parser(p) -> None:
     p.add_argument("names", nargs="*", help="classes to describe (default all; a file my_plant.py also works)")
+    p.add_argument(
+        "--plant",
+        action="append",
+        default=[],
+        help="a class to describe, as every other command takes it (a name or a file my_plant.py; repeatable)",
+    )
     p.add_argument("--constants", action="store_true", help="also list each class's constants table")
 
 
 def run(args) -> int:
-    for i, name in enumerate(args.names or names()):
+    chosen = list(dict.fromkeys([*args.names, *args.plant]))
+    for i, name in enumerate(chosen or names()):
         print(("\n" if i else "") + describe(name, constants=args.constants))
     return 0
