@@ -1159,6 +1159,11 @@ def _check_args(args) -> dict:
         check_int("--workers", args.workers, 1, MAX_SIZE["workers"])
     check_device(args.device)  # a bad --device is an error, not a skipped controller
     contextual = None
+    for name in controllers:  # "contextual@<path>": refused as --contextual is, before anything is written
+        path = registry.contextual_checkpoint(name) if parse_controller_name(name)[0] == "contextual" else None
+        ctrl, note = (None, "") if path is None else contextual_status(path, args.device, plant=plant)
+        if path is not None and ctrl is None:
+            raise ValueError(f"--controllers {name}: {note.split(': ', 1)[-1]}; nothing was written")
     if "contextual" in controllers:
         ctrl, note = contextual_status(args.contextual, args.device, plant=plant)
         if ctrl is None and args.contextual is not None:
@@ -1237,6 +1242,11 @@ def run(args) -> int:
     printed = []
     with evaluation_folder.writing(args.out, checked["sections"], checked["plant"].name) as staged:
         staged.set_args({k: v for k, v in vars(args).items() if not k.startswith("_")})
+        staged.index["plant_fingerprint"] = _plants.fingerprint(checked["plant"])  # what the results were made with
+        if "pid-fixed" in checked["controllers"]:  # a class without committed gains: tuned into --out
+            from .controllers import fixed_pid
+
+            fixed_pid.provide_gains(checked["plant"], staged.path)
         for section in checked["sections"]:
             t0 = time.perf_counter()
             print(f"== {section} ==", flush=True)
