@@ -724,6 +724,12 @@ CLI = [
         "evaporator class, this run is of the cstr class",
     ),
     (
+        "evaluate: --device cuda:x",
+        _cli(["evaluate", "--out", "{tmp}/e", "--device", "cuda:x", "--sections", "noise-free"]),
+        SystemExit,
+        "device must be 'cpu', 'cuda' or 'cuda:N' (N a GPU index from 0); got 'cuda:x'",
+    ),
+    (
         "reproduce: --seed beyond the range",
         _cli(["reproduce", "--out", "{tmp}/rep", "--seed", "99999999999999999999999"]),
         SystemExit,
@@ -794,7 +800,7 @@ def test_bad_input_gets_a_clear_error(tmp_path, capsys, monkeypatch, name, call,
 
 
 def test_the_catalogue_is_large_enough():
-    assert len(LIBRARY) + len(CLI) >= 159
+    assert len(LIBRARY) + len(CLI) >= 160
 
 
 def test_log_lines_with_a_bad_iter_are_skipped_on_resume(tmp_path):
@@ -913,3 +919,14 @@ def test_a_set_value_beyond_the_json_bounds_is_refused_naming_the_setting(value,
         train.load_config(None, [f"model.u_nominal={value}"])
     assert words in str(info.value)
     assert train.load_config(None, ["plant=cstr"]).plant == "cstr"  # text that is not JSON stays text
+
+
+def test_a_gpu_index_beyond_the_machine_is_refused_naming_the_range(monkeypatch):
+    """`--device cuda:99` on a machine with one GPU (torch's 'invalid device ordinal' comes only at first use)."""
+    from ctxctrl.controllers.contextual import check_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    with pytest.raises(ValueError, match="'cuda:99': this machine has 1 GPU\\(s\\); use cuda:0 to cuda:0"):
+        check_device("cuda:99")
+    assert check_device("cuda:0") == torch.device("cuda:0")

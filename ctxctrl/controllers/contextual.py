@@ -195,11 +195,18 @@ class ContextualController(Controller):
 
 def check_device(device) -> torch.device:
     """``"cpu"``, ``"cuda"`` or ``"cuda:N"`` as a torch device; ValueError if unknown or not available."""
+    allowed = "'cpu', 'cuda' or 'cuda:N' (N a GPU index from 0)"
     if not (isinstance(device, (str, torch.device)) and str(device).split(":")[0] in ("cpu", "cuda")):
-        raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N'; got {device!r}")
-    device = torch.device(device)
+        raise ValueError(f"device must be {allowed}; got {device!r}")
+    try:
+        device = torch.device(device)
+    except RuntimeError:  # "cuda:x", "cuda:-1": torch's own words named no setting
+        raise ValueError(f"device must be {allowed}; got {device!r}") from None
     if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device 'cuda' requested but no CUDA device is available; use 'cpu'")
+        raise ValueError(f"device {str(device)!r} requested but no CUDA device is available; use 'cpu'")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        n = torch.cuda.device_count()
+        raise ValueError(f"device {str(device)!r}: this machine has {n} GPU(s); use cuda:0 to cuda:{n - 1}")
     return device
 
 
