@@ -56,8 +56,16 @@ def example_inputs(model: ContextualControllerModel, u_init: torch.Tensor, stand
     graph computes it)."""
     with torch.no_grad():
         state = model.start(u_init, fixed_shape=True)
+    obs = (
+        (torch.tensor(model.config.obs_nominal).expand(u_init.shape[0], -1).contiguous(),)
+        if model.config.observe
+        else ()
+    )
     if standalone:
         state["pid"]["origin"] = torch.full_like(u_init, float("nan"))
+    elif state["pid"]["origin"] is None:  # observed signals: an origin at their nominal values, for tracing
+        with torch.no_grad():
+            state["pid"]["origin"] = model.origin(u_init, *obs)
     cache = state["cache"]
     # every input its own tensor: torch.export would trace one tensor passed twice as one input
     return (
@@ -68,6 +76,7 @@ def example_inputs(model: ContextualControllerModel, u_init: torch.Tensor, stand
         cache.values,
         *(state["pid"][k] for k in PID_STATE),
         torch.tensor(0),
+        *obs,
     )
 
 
@@ -101,6 +110,7 @@ class CompiledStep:
 
     def __init__(self, model: ContextualControllerModel, batch: int, folder=None):
         self.batch = batch
+        self.origin = model.origin  # the PID origin of a controller with observed signals, at its first sample
         self.path = Path(folder or cache_dir()) / f"step-{package_key(model, batch)}.pt2"
         self.compiled_now = not self.path.is_file()  # False: loaded from the cache
         if self.compiled_now:
@@ -111,9 +121,12 @@ class CompiledStep:
         # call spec (a third of a batch-1 step); the package's own call where that entry point is missing
         self._run = package if not hasattr(loader, "boxed_run") else lambda *tensors: loader.boxed_run(list(tensors))
 
-    def __call__(self, e: torch.Tensor, u_prev: torch.Tensor, state: dict) -> torch.Tensor:
-        """One sample: ``e (B,)``, applied ``u_{k-1} (B, n_u)`` -> ``u_k (B, n_u)``; advances ``state``."""
+    def __call__(self, e: torch.Tensor, u_prev: torch.Tensor, state: dict, obs: torch.Tensor | None = None):
+        """One sample: ``e (B,)``, applied ``u_{k-1} (B, n_u)``, observed signals ``obs (B, n_obs)`` (a controller
+        with ``config.observe``) -> ``u_k (B, n_u)``; advances ``state``."""
         cache, pid = state["cache"], state["pid"]
+        if pid["origin"] is None:  # observed signals: the first sample's are the rest's (as the eager step)
+            pid["origin"] = self.origin(state["u_init"], obs)
         t = cache.t + 1
         u, cache.keys, cache.values, *pid_next = self._run(
             e,
@@ -123,6 +136,7 @@ class CompiledStep:
             cache.values,
             *(pid[k] for k in PID_STATE),
             torch.scalar_tensor(t, dtype=torch.int64),
+            *(() if obs is None else (obs,)),
         )
         pid.update(zip(PID_STATE, pid_next))
         cache.t = t

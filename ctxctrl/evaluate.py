@@ -1196,6 +1196,9 @@ def _section_text(res) -> str:
     best = experiments.best_non_oracle_line(res)
     if best:
         text += "\n\n" + best
+    learning = res.in_context_text() if isinstance(res, ComparisonResult) else ""
+    if learning:
+        text += "\n\n" + learning
     anchor = _authors_anchor(res)
     if anchor:
         text += "\n\n" + anchor

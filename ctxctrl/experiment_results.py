@@ -44,6 +44,16 @@ __all__ = [
 SWITCH_ON_S = 5
 #: window starts [s] of its M-RMSE columns: the whole episode, after the switch-on, and later
 SWITCH_ON_STARTS = (0, 5, 10)
+FIXED_PID = "PID fixed"  #: the display name of the class's best fixed PID: the learning measures' baseline
+ORACLES = ("NMPC oracle N=10", "NMPC oracle N=5")  #: the oracle of the gap closed, the first one present
+LEARNING_STEPS = 4  #: the learning curve's last row pools this reference step and the later ones
+
+
+def hold_numbers(r: np.ndarray) -> np.ndarray:
+    """``(B, N)`` the number of the set-point hold each sample of the references ``r (B, N)`` is in: 1 for the
+    first level of an episode, 2 after its first step, and so on."""
+    r = np.asarray(r, dtype=float)
+    return 1 + np.concatenate([np.zeros((r.shape[0], 1), int), np.cumsum(np.diff(r, axis=1) != 0, axis=1)], axis=1)
 
 
 def _built_once(method):
@@ -209,6 +219,89 @@ class ComparisonResult:
             rows.append(row)
         return pd.DataFrame(rows)
 
+    @_built_once
+    def learning_curve_frame(self, baseline: str = FIXED_PID, max_step: int = LEARNING_STEPS):
+        """Whether the controllers learn in context: one row per controller and reference step of an episode (its
+        1st, 2nd, ... hold of the set-point, the last row pooling ``max_step`` and later), the median over the
+        episodes of the M-RMSE on that hold's samples, and the same for the 2nd and later holds pooled (``2+``).
+        ``× baseline`` is that median over ``baseline``'s on the same holds (a display name; NaN without it): a
+        controller that learns its plant from the context gets better, relative to a fixed controller, from the
+        1st step to the later ones. Only episodes that did not diverge, in any of the controllers, count."""
+        import pandas as pd
+
+        u = self.unit
+        col, ratio = f"M-RMSE median [{u}]", f"× {baseline}"
+        if not self.trajectories:
+            return pd.DataFrame(columns=["controller", "step", "holds", col, ratio])
+        first = next(iter(self.trajectories.values()))
+        ok = ~np.any([t.diverged for t in self.trajectories.values()], axis=0)  # (B,) the same episodes for all
+        hold = hold_numbers(first.r)  # (B, N) 1, 2, ... per sample
+        groups = {str(k): (hold == k) for k in range(1, max_step)}
+        groups[f"{max_step}+"] = hold >= max_step
+        groups["2+"] = hold >= 2
+        medians = {}
+        for name, t in self.trajectories.items():
+            sq = (t.y_true - t.y_d) ** 2  # (B, N)
+            for step, mask in groups.items():
+                has = ok & mask.any(axis=1)
+                per_episode = np.sqrt(np.sum(sq * mask, axis=1)[has] / mask.sum(axis=1)[has])
+                medians[name, step] = (float(np.median(per_episode)) if has.any() else np.nan, int(has.sum()))
+        rows = []
+        for (name, step), (value, n) in medians.items():
+            base = medians.get((baseline, step), (np.nan, 0))[0]
+            rows.append(
+                {"controller": name, "step": step, "holds": n, col: value, ratio: value / base if base else np.nan}
+            )
+        return pd.DataFrame(rows)
+
+    @_built_once
+    def gap_frame(self, baseline: str = FIXED_PID, oracle: str | None = None):
+        """The share of the gap from the best fixed controller to the oracle that each controller closes, on the
+        median M-RMSE: ``(baseline - controller) / (baseline - oracle)`` (1: as good as the oracle, 0: no better than
+        ``baseline``, negative: worse), beside ``controller / baseline``. ``oracle`` defaults to the oracle NMPC of the
+        longest horizon present; NaN columns where either is missing. The oracle's M-RMSE is not zero: the reference
+        model's feed-through puts the same unavoidable error into every controller's (docs/contextual.md)."""
+        import pandas as pd
+
+        u = self.unit
+        col = f"M-RMSE median [{u}]"
+        frame = self.summary_frame()
+        if frame.empty:
+            return pd.DataFrame(columns=["controller", col, f"× {baseline}", "gap closed [share]"])
+        median = dict(zip(frame["controller"], frame[col]))
+        oracle = oracle or next((o for o in ORACLES if o in median), None)
+        base, best = median.get(baseline, np.nan), median.get(oracle, np.nan)
+        gap = base - best
+        rows = [
+            {
+                "controller": name,
+                col: value,
+                f"× {baseline}": value / base if base else np.nan,
+                "gap closed [share]": (base - value) / gap if gap and np.isfinite(gap) and gap > 0 else np.nan,
+            }
+            for name, value in median.items()
+        ]
+        return pd.DataFrame(rows)
+
+    def in_context_text(self) -> str:
+        """The gap closed and the learning curve as markdown (empty without the best fixed PID among the
+        controllers: nothing to measure against)."""
+        if FIXED_PID not in self.trajectories:
+            return ""
+        gap = self.gap_frame()
+        curve = self.learning_curve_frame()
+        col = f"M-RMSE median [{self.unit}]"
+        ratio = f"× {FIXED_PID}"
+        wide = curve.pivot(index="controller", columns="step", values=ratio).reindex(list(self.trajectories))
+        wide = wide[[c for c in curve["step"].unique()]]
+        wide.columns = [f"step {c} {ratio}" for c in wide.columns]
+        shown = gap.set_index("controller")[[col, ratio, "gap closed [share]"]].join(wide).reset_index()
+        return (
+            f"in-context learning: the share of the {FIXED_PID} → oracle gap closed (median M-RMSE), and each "
+            f"controller's median M-RMSE on the 1st, 2nd, ... reference step of an episode over {FIXED_PID}'s on "
+            "the same steps (2+: every step after the first)\n\n" + markdown_table(shown, "{:.3g}")
+        )
+
     def markdown(self) -> str:
         """Summary table as markdown, with the notes below it."""
         text = markdown_table(self.summary_frame())
@@ -324,8 +417,15 @@ class ComparisonResult:
         return figs
 
     def to_dict(self) -> dict:
-        """JSON-ready: settings, notes, summary rows, per-episode metrics, identification summary."""
-        out = _result_dict(self, summary=self.summary_frame(), episodes=self.metrics_frame())
+        """JSON-ready: settings, notes, summary rows, per-episode metrics, the gap closed and the learning curve
+        (:meth:`gap_frame`, :meth:`learning_curve_frame`), identification summary."""
+        out = _result_dict(
+            self,
+            summary=self.summary_frame(),
+            episodes=self.metrics_frame(),
+            gap=self.gap_frame(),
+            learning_curve=self.learning_curve_frame(),
+        )
         if self.identification is not None:
             out["identification"] = jsonable(self.identification.summary())
         return out

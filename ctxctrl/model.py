@@ -48,9 +48,12 @@ __all__ = [
     "DeployableStep",
     "PID_STATE",
     "add_gain_schedule",
+    "add_observed",
+    "OBSERVABLE",
 ]
 
 
+OBSERVABLE = ("y",)  #: the signals a token may carry beside the error and the inputs (ControllerConfig.observe)
 MAX_KI_SCHEDULE = 10.0  #: widest range of a scheduled integral gain (the factor within [1/10, 10])
 
 
@@ -144,6 +147,11 @@ class ControllerConfig:
     bumpless: bool = True  #: proportional term from the output at rest, o_k - o_rest(u_{-1}): switched on
     #: at rest, the loop stays at rest (False: o_k itself, the controllers of checkpoint version 2, which moved
     #: the plant at switch-on with zero error)
+    observe: tuple = ()  #: measured signals the token carries beside (e, u_{k-1}), each as (value - nominal) / scale:
+    #: "y", the measured output: where on a nonlinear class's operating curve the loop is (the error alone is
+    #: translation-invariant in y). (): the paper's token
+    obs_nominal: tuple | None = None  #: value of each observed signal that maps to 0 (default: the class's x0)
+    obs_scale: tuple | None = None  #: change of each observed signal that maps to 1 (default: e_scale for "y")
     ki_schedule: float = 1.0  #: range R of the scheduled integral gain: one more head channel g_k scales each
     #: sample's integral increment by R**tanh(g_k) in [1/R, R] (high for a sustained error after a feed step,
     #: low for noise; both inputs alike, so they still integrate one error). 1: fixed learned gains
@@ -182,6 +190,30 @@ class ControllerConfig:
             setattr(self, f, v)
         if min(self.u_scale) <= 0:
             raise ValueError(f"model.u_scale must be positive; got {self.u_scale}")
+        self._check_observe(cls)
+
+    def _check_observe(self, cls) -> None:
+        """Check ``observe`` against the class and fill ``obs_nominal`` / ``obs_scale`` from it."""
+        if isinstance(self.observe, str):
+            self.observe = (self.observe,)
+        allowed = OBSERVABLE
+        if not isinstance(self.observe, (list, tuple)) or any(o not in allowed for o in self.observe):
+            raise ValueError(f"model.observe must list signals from {list(allowed)}; got {self.observe!r}")
+        if len(set(self.observe)) != len(self.observe):
+            raise ValueError(f"model.observe lists a signal twice: {list(self.observe)}")
+        self.observe = tuple(self.observe)
+        fill = {
+            "obs_nominal": tuple(float(cls.x0[cls.output_index]) for _ in self.observe),
+            "obs_scale": tuple(self.e_scale for _ in self.observe),
+        }
+        for f, default in fill.items():  # unset or empty (the defaults of a config without observed signals)
+            given = getattr(self, f)
+            v = tuple(float(x) for x in (default if given is None or len(given) == 0 else given))
+            if len(v) != len(self.observe) or not all(math.isfinite(x) for x in v):
+                raise ValueError(f"model.{f} must be {len(self.observe)} finite numbers ({self.observe}); got {v!r}")
+            setattr(self, f, v)
+        if min(self.obs_scale, default=1.0) <= 0:
+            raise ValueError(f"model.obs_scale must be positive; got {self.obs_scale}")
 
     @property
     def plant_class(self):
@@ -192,6 +224,11 @@ class ControllerConfig:
     def n_inputs(self) -> int:
         """Inputs of the class: the head's channels; the token is ``1 + n_inputs`` wide."""
         return len(self.u_nominal)
+
+    @property
+    def token_width(self) -> int:
+        """Channels of a token: the error, the inputs, the observed signals."""
+        return 1 + self.n_inputs + len(self.observe)
 
     @property
     def scheduled(self) -> bool:
@@ -227,14 +264,14 @@ class ControllerConfig:
 
 
 class ContextualTransformer(nn.Module):
-    """Decoder-only Transformer: tokens ``(B, T, 1 + n_u)`` -> outputs ``(B, T, n_u + s)`` (zero-initialised head):
+    """Decoder-only Transformer: tokens ``(B, T, token_width)`` -> outputs ``(B, T, n_u + s)`` (zero-initialised head):
     ``o`` on the first ``n_u`` channels, and with a scheduled integral gain (``s = 1``) the schedule ``g`` from a head
     of its own (zero-initialised too, so that it can have its own step size in training) last."""
 
     def __init__(self, config: ControllerConfig):
         super().__init__()
         self.config = config
-        self.wte = nn.Linear(1 + config.n_inputs, config.n_embd)  # embedding of (e, u_{k-1}), normalised
+        self.wte = nn.Linear(config.token_width, config.n_embd)  # embedding of (e, u_{k-1}, obs), normalised
         self.h = nn.ModuleList(Block(config) for _ in range(config.n_layer))
         self.ln_f = nn.LayerNorm(config.n_embd)
         self.head = nn.Linear(config.n_embd, config.n_inputs)
@@ -255,7 +292,7 @@ class ContextualTransformer(nn.Module):
             nn.init.zeros_(module.bias)
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        """Whole sequence (teacher forcing / recompute): ``(B, T, 1 + n_u) -> (B, T, n_u)``."""
+        """Whole sequence (teacher forcing / recompute): ``(B, T, token_width) -> (B, T, n_u + s)``."""
         x = self.wte(tokens)  # (B, T, C)
         for block in self.h:
             x = block(x)
@@ -280,8 +317,8 @@ class ContextualTransformer(nn.Module):
         return self.h[0].attn.slopes.to(self.wte.weight.dtype)
 
     def step(self, token: torch.Tensor, cache: KVCache) -> torch.Tensor:
-        """One sample with the KV cache: ``(B, 1 + n_u) -> (B, n_u)``; writes the sample into ``cache`` (advanced
-        by the caller)."""
+        """One sample with the KV cache: ``(B, token_width) -> (B, n_u + s)``; writes the sample into ``cache``
+        (advanced by the caller)."""
         x = self.wte(token)  # (B, C)
         for layer, block in enumerate(self.h):
             x = block.step(x, cache, layer)
@@ -362,28 +399,40 @@ class ContextualControllerModel(nn.Module):
         self.pid = PIDLayer(config)
         self.register_buffer("u_nominal", torch.tensor(config.u_nominal), persistent=False)
         self.register_buffer("u_scale", torch.tensor(config.u_scale), persistent=False)
+        self.register_buffer("obs_nominal", torch.tensor(config.obs_nominal), persistent=False)
+        self.register_buffer("obs_scale", torch.tensor(config.obs_scale), persistent=False)
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
-    def tokens(self, e: torch.Tensor, u_prev: torch.Tensor) -> torch.Tensor:
-        """Normalised tokens: ``e (...,)`` (output unit), ``u_prev (..., n_u) -> (..., 1 + n_u)``."""
-        return torch.cat(((e / self.config.e_scale)[..., None], (u_prev - self.u_nominal) / self.u_scale), dim=-1)
+    def tokens(self, e: torch.Tensor, u_prev: torch.Tensor, obs: torch.Tensor | None = None) -> torch.Tensor:
+        """Normalised tokens: ``e (...,)`` (output unit), ``u_prev (..., n_u)`` and the observed signals ``obs (...,
+        n_obs)`` (``config.observe``; None when it is empty) -> ``(..., token_width)``."""
+        parts = [(e / self.config.e_scale)[..., None], (u_prev - self.u_nominal) / self.u_scale]
+        if self.config.observe:
+            if obs is None:
+                raise ValueError(f"this controller's token carries {list(self.config.observe)}: pass obs")
+            parts.append((obs - self.obs_nominal) / self.obs_scale)
+        return torch.cat(parts, dim=-1)
 
-    def origin(self, u_init: torch.Tensor) -> torch.Tensor:
-        """The PID layer's ``c (B, n_u)``: the Transformer's output for the resting token ``(0, u_{-1})`` (zero
-        when ``config.bumpless`` is off)."""
+    def origin(self, u_init: torch.Tensor, obs: torch.Tensor | None = None) -> torch.Tensor:
+        """The PID layer's ``c (B, n_u)``: the Transformer's output for the resting token ``(0, u_{-1}, obs)``, the
+        observed signals ``obs (B, n_obs)`` as at rest (zero when ``config.bumpless`` is off)."""
         if not self.config.bumpless:
             return torch.zeros_like(u_init)
-        rest = self.transformer(self.tokens(torch.zeros_like(u_init[:, :1]), u_init[:, None]))  # (B, 1, n_u + s)
+        obs = None if obs is None else obs[:, None]
+        rest = self.transformer(self.tokens(torch.zeros_like(u_init[:, :1]), u_init[:, None], obs))  # (B, 1, n_u + s)
         return rest[:, 0, : self.config.n_inputs]
 
-    def forward(self, e: torch.Tensor, u_prev: torch.Tensor, u_init: torch.Tensor) -> torch.Tensor:
-        """Teacher-forced: errors ``e (B, T)``, previous inputs ``u_prev (B, T, n_u)``, ``u_{-1} (B, n_u)`` ->
-        ``u (B, T, n_u)``."""
-        tokens = self.tokens(e, u_prev)
+    def forward(
+        self, e: torch.Tensor, u_prev: torch.Tensor, u_init: torch.Tensor, obs: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Teacher-forced: errors ``e (B, T)``, previous inputs ``u_prev (B, T, n_u)``, ``u_{-1} (B, n_u)``, observed
+        signals ``obs (B, T, n_obs)`` (rest at the first sample's) -> ``u (B, T, n_u)``."""
+        tokens = self.tokens(e, u_prev, obs)
         o = self.transformer(tokens)
-        return u_init[:, None] + self.u_scale * self.pid(o, tokens[..., :1], self.origin(u_init))
+        origin = self.origin(u_init, None if obs is None else obs[:, 0])
+        return u_init[:, None] + self.u_scale * self.pid(o, tokens[..., :1], origin)
 
     def start(
         self,
@@ -397,30 +446,36 @@ class ContextualControllerModel(nn.Module):
         ``slots``: KV-cache length, default ``n_ctx``; training needs one slot per sample of the episode.
         ``fixed_shape``: every step has the same shapes (compilable: ``ContextualController(compile=True)``).
         ``kernels``: the attention kernels the cache calls (:func:`~ctxctrl.kv_cache.compiled_kernels` for the fused
-        ones).
+        ones). With observed signals (``config.observe``) the PID origin is None until the first sample, whose
+        observation is the rest it is measured from.
         """
         pid = {
             "sum": torch.zeros_like(u_init[:, :1]),
             "prev": torch.full_like(u_init, float("nan")),
-            "origin": self.origin(u_init),
+            "origin": None if self.config.observe else self.origin(u_init),
         }
         cache = self.transformer.new_cache(u_init.shape[0], slots, fixed_shape)
         cache.kernels = kernels
         return {"cache": cache, "pid": pid, "u_init": u_init}
 
-    def step(self, e: torch.Tensor, u_prev: torch.Tensor, state: dict) -> torch.Tensor:
-        """One sample: ``e_k (B,)`` and the applied ``u_{k-1} (B, n_u)`` -> ``u_k (B, n_u)`` (the class's input units).
+    def step(self, e: torch.Tensor, u_prev: torch.Tensor, state: dict, obs: torch.Tensor | None = None) -> torch.Tensor:
+        """One sample: ``e_k (B,)``, the applied ``u_{k-1} (B, n_u)`` and the observed signals ``obs (B, n_obs)``
+        (``config.observe``) -> ``u_k (B, n_u)`` (the class's input units).
 
         ``u_k`` is before saturation; the caller saturates it and passes the applied value back next sample.
         """
         state["cache"].advance()
-        return self.step_advanced(e, u_prev, state)
+        return self.step_advanced(e, u_prev, state, obs)
 
-    def step_advanced(self, e: torch.Tensor, u_prev: torch.Tensor, state: dict) -> torch.Tensor:
+    def step_advanced(
+        self, e: torch.Tensor, u_prev: torch.Tensor, state: dict, obs: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """:meth:`step` once the cache has moved to the new sample: tensors in, tensors out, no Python
-        bookkeeping of its own, so that it can be compiled once for every sample
+        bookkeeping of its own past the first sample, so that it can be compiled once for every sample
         (``ContextualController(compile=True)``, :class:`DeployableStep`)."""
-        token = self.tokens(e, u_prev)
+        if state["pid"]["origin"] is None:  # observed signals: the first sample's are the rest's
+            state["pid"]["origin"] = self.origin(state["u_init"], obs)
+        token = self.tokens(e, u_prev, obs)
         o = self.transformer.step(token, state["cache"])
         return state["u_init"] + self.u_scale * self.pid.step(o, token[:, :1], state["pid"])
 
@@ -439,11 +494,31 @@ def add_gain_schedule(model: ContextualControllerModel, ki_schedule: float) -> C
     return scheduled
 
 
+def add_observed(model: ContextualControllerModel, observe: tuple) -> ContextualControllerModel:
+    """A copy of ``model`` (a paper token, ``config.observe`` empty) whose token also carries the signals ``observe``
+    (:data:`OBSERVABLE`): their embedding columns start at zero, so the copy controls exactly as ``model`` does until
+    it is trained (a fine-tune's start). ValueError for a ``model`` that observes signals already."""
+    if model.config.observe:
+        raise ValueError(f"the model observes {list(model.config.observe)} already")
+    like = next(model.parameters())
+    config = replace(model.config, observe=tuple(observe), obs_nominal=None, obs_scale=None)
+    config._check_observe(config.plant_class)
+    observed = ContextualControllerModel(config).to(like)  # dtype, device
+    state = model.state_dict()
+    width = model.config.token_width
+    weight = torch.zeros_like(observed.transformer.wte.weight)
+    weight[:, :width] = state["transformer.wte.weight"]
+    state["transformer.wte.weight"] = weight  # (n_embd, token_width): the new columns zero
+    observed.load_state_dict(state)
+    return observed
+
+
 class DeployableStep(nn.Module):
     """The controller's step as a pure function of tensors, for compilers and exporters (ONNX, inductor).
 
     ``forward(e (B,), u_prev (B, n_u), u_init (B, n_u), keys, values (L, B, H, n_ctx, hd), pid_sum (B, 1),
-    pid_prev (B, n_u), pid_origin (B, n_u), t ())`` -> ``(u (B, n_u), keys, values, pid_sum, pid_prev, pid_origin)``:
+    pid_prev (B, n_u), pid_origin (B, n_u), t (), [obs (B, n_obs)])`` -> ``(u (B, n_u), keys, values, pid_sum, pid_prev,
+    pid_origin)``, ``obs`` only for a controller with observed signals (``config.observe``):
     sample ``t`` (0, 1, ...) with the ring buffers and PID state of the samples before it; the returned
     buffers feed sample ``t + 1``. Start from zero buffers, ``pid_sum = 0``, ``pid_prev = NaN`` and
     ``pid_origin`` from :meth:`ContextualControllerModel.origin`, or, ``standalone``, NaN: the graph then
@@ -455,13 +530,14 @@ class DeployableStep(nn.Module):
         super().__init__()
         self.model, self.standalone = model, standalone
 
-    def forward(self, e, u_prev, u_init, keys, values, pid_sum, pid_prev, pid_origin, t):
+    def forward(self, e, u_prev, u_init, keys, values, pid_sum, pid_prev, pid_origin, t, *obs):
+        obs = obs[0] if obs else None
         if self.standalone:
-            pid_origin = torch.where(pid_origin.isnan(), self.model.origin(u_init), pid_origin)
+            pid_origin = torch.where(pid_origin.isnan(), self.model.origin(u_init, obs), pid_origin)
         cache = KVCache(
             keys, values, self.model.config.n_ctx, self.model.transformer.slopes(), fixed_shape=True, functional=True
         )  # each step returns new buffers
         cache.advance(t)
         pid = dict(zip(PID_STATE, (pid_sum, pid_prev, pid_origin)))
-        u = self.model.step_advanced(e, u_prev, {"cache": cache, "pid": pid, "u_init": u_init})
+        u = self.model.step_advanced(e, u_prev, {"cache": cache, "pid": pid, "u_init": u_init}, obs)
         return (u, cache.keys, cache.values, *(pid[k] for k in PID_STATE))

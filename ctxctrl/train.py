@@ -45,7 +45,7 @@ from .safe_io import (
     read_config,
 )
 from .kv_cache import EAGER_KERNELS, compiled_kernels
-from .model import ContextualControllerModel, ControllerConfig, add_gain_schedule
+from .model import ContextualControllerModel, ControllerConfig, add_gain_schedule, add_observed
 from .disturbances import random_feed_disturbances
 from . import plants as _plants
 from .references import random_step_references
@@ -96,6 +96,11 @@ STAGE_NAMES = {
 
 #: the PID layer's gains, by their parameter names
 GAINS = ("kp", "ki", "kd")
+#: how a wall-clock budget is shared by the stages 1-4 by default: the fixed plant and the fixed reference are quick
+#: to learn; the random references (stage 3) and initial conditions (stage 4) are the task
+BUDGET_SHARES = (0.05, 0.15, 0.5, 0.3)
+MAX_BUDGET_S = 7 * 86_400.0  #: the longest budget a run takes [s]
+BUDGET_MAX_ITERS = 1_000_000  #: the iteration cap of a stage that a wall-clock budget ends
 
 
 @dataclass
@@ -104,6 +109,11 @@ class StageConfig:
 
     tolerance: float  #: advance when the median validation M-RMSE (output unit) is at or below this
     max_iters: int  #: iteration budget of the stage
+    tolerance_ratio: float | None = None  #: or advance when it is at or below this share of the stage's first
+    #: validation (the weights it starts from; needs validate_start): a tolerance relative to the start, the same on
+    #: every class (None: only the absolute one)
+    max_wall_s: float | None = None  #: wall-clock budget of the stage [s], validation included (None: none;
+    #: TrainConfig.budget_s sets it)
     batch_size: int | None = None  #: episodes per iteration and rank (None: the run's batch_size)
     episode_length: int | None = None  #: samples per episode in this stage (None: the run's episode_length)
 
@@ -173,14 +183,20 @@ class TrainConfig:
     #: their loss is the feed step's recovery alone, not the noise the integral action passes on)
     regulation_weight: float = 1.0  #: weight of a regulation episode's loss against a tracking episode's (1: every
     #: episode alike); a feed step's tail is small beside a reference step's transient, so at 1 the loss hardly sees it
-    abs_error_weight: float = 0.0  #: weight of the mean absolute matching error (output unit) beside the
-    #: mean squared one (output unit²): an IAE-like term that keeps weight on small, slow errors (the tails). The
-    #: balance depends on the output's scale: w on a class with model.e_scale s weighs as w / s does at s = 1
+    abs_error_weight: float = 0.0  #: weight of the mean absolute matching error beside the mean squared one (both
+    #: in units of model.e_scale, so a weight means the same on every class): an IAE-like term that keeps weight on
+    #: small, slow errors (the tails)
     move_penalty: float = 0.0  #: weight of the mean squared input move (units of u_scale) in the loss
     headroom_penalty: float = (
         0.0  #: weight of the mean squared input excursion beyond the headroom band (units of u_scale)
     )
     headroom: float = 0.25  #: share of each input's range kept free at both ends (0.25: the middle half)
+    patience: int = 0  #: validations in a row without a new best before a stage ends (0: never): on a plateau the
+    #: rest of a stage's budget is better spent on the next one
+    budget_s: float = 0.0  #: wall-clock budget of the whole run [s] (0: none, the stages' max_iters rule): the
+    #: stages share it by stage_shares, each ending when its share is spent, its tolerance met or its patience out
+    stage_shares: list = field(default_factory=lambda: list(BUDGET_SHARES))  #: share of budget_s of each of the 4
+    #: stages (those of run_stages share the budget in these proportions)
 
     def __post_init__(self):
         plant = _plants.get(self.plant)  # a known class, else a ValueError listing them
@@ -205,6 +221,10 @@ class TrainConfig:
                 if getattr(s, name) is not None:
                     check_int(f"stages[{i}].{name}", getattr(s, name), 1, MAX_SIZE[name])
             check_number(f"stages[{i}].tolerance (an M-RMSE, output unit)", s.tolerance, 0.0)
+            if s.tolerance_ratio is not None:
+                check_number(f"stages[{i}].tolerance_ratio (a share of the first validation)", s.tolerance_ratio, 0, 1)
+            if s.max_wall_s is not None:
+                check_number(f"stages[{i}].max_wall_s (seconds)", s.max_wall_s, 0.0, MAX_BUDGET_S, low_open=True)
         if isinstance(self.run_stages, (int, str)):  # "3" or "1,2" from the command line
             parts = [x.strip() for x in str(self.run_stages).split(",")]
             if not all(x.isdigit() for x in parts):
@@ -229,7 +249,7 @@ class TrainConfig:
             "substeps",
         ):
             check_int(name, getattr(self, name), 1, MAX_SIZE.get(name))
-        for name in ("warmup_iters", "threads", "max_rollbacks", "seed", "val_seed"):
+        for name in ("warmup_iters", "threads", "max_rollbacks", "seed", "val_seed", "patience"):
             check_int(name, getattr(self, name), 0, MAX_SIZE.get(name))
         for name in ("lr", "grad_clip"):
             check_number(name, getattr(self, name), 0.0, low_open=True)
@@ -252,6 +272,7 @@ class TrainConfig:
         check_number("move_penalty", self.move_penalty, 0.0)
         check_number("headroom_penalty", self.headroom_penalty, 0.0)
         check_number("headroom (a share of the input range)", self.headroom, 0.0, 0.5, high_open=True)
+        self._share_budget()
         check_number("abs_error_weight", self.abs_error_weight, 0.0)
         check_number("regulation_weight (against a tracking episode's 1)", self.regulation_weight, 0.0, low_open=True)
         for name in ("noise_fraction", "disturbance_fraction", "regulation_fraction"):
@@ -284,6 +305,27 @@ class TrainConfig:
                 training=False,
                 what=f"stage {stage} validation (val_size x episode_length)",
             )
+
+    def _share_budget(self) -> None:
+        """Check ``budget_s`` and ``stage_shares``; with a budget, give each stage of ``run_stages`` its share as
+        ``max_wall_s`` (unless it has its own) and lift its ``max_iters``: the clock ends it."""
+        check_number("budget_s (seconds; 0: no budget)", self.budget_s, 0.0, MAX_BUDGET_S)
+        shares = self.stage_shares
+        if not (isinstance(shares, (list, tuple)) and len(shares) == 4):
+            raise ValueError(f"stage_shares must be 4 shares of the budget, one per stage; got {shares!r}")
+        for i, share in enumerate(shares, 1):
+            check_number(f"stage_shares[{i}] (a share of the budget)", share, 0.0)
+        self.stage_shares = [float(x) for x in shares]
+        if self.budget_s <= 0:
+            return
+        total = sum(self.stage_shares[s - 1] for s in self.run_stages)
+        if total <= 0:
+            raise ValueError(f"stage_shares gives the stages {self.run_stages} no share of the budget: {shares}")
+        for stage in self.run_stages:
+            scfg = self.stages[stage - 1]
+            if scfg.max_wall_s is None:
+                scfg.max_wall_s = self.budget_s * self.stage_shares[stage - 1] / total
+                scfg.max_iters = BUDGET_MAX_ITERS if stage > 1 else scfg.max_iters
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -405,11 +447,12 @@ class ClosedLoopRollout(nn.Module):
         slots = max(n, self.model.config.n_ctx)  # a slot per sample
         state = self.model.start(u_init, slots=slots, kernels=self.kernels)
         x, u_prev, ys, us = x0, u_init, [], []
-        out = self.plant.output_index
+        out, observe = self.plant.output_index, bool(self.model.config.observe)
         for k in range(n):
             y = x[:, out]
             ys.append(y)
-            u = self.model.step(r[:, k] - (y if v is None else y + v[:, k]), u_prev, state)
+            y_meas = y if v is None else y + v[:, k]
+            u = self.model.step(r[:, k] - y_meas, u_prev, state, y_meas[:, None] if observe else None)
             u_prev, x, _ = self.loop_step(
                 self.plant, x, u, constants_at(theta, k), None if w is None else w[:, k], self.substeps
             )
@@ -514,18 +557,20 @@ def _regulation_episodes(config: TrainConfig, plant, r: np.ndarray, theta: np.nd
 
 
 def episode_loss(config: TrainConfig, y: torch.Tensor, u: torch.Tensor, ep: Episodes) -> torch.Tensor:
-    """Mean squared matching error [output unit²], plus ``abs_error_weight`` times the mean absolute one (both means
-    over the episodes weighted by ``ep.weight`` when given), plus ``move_penalty`` times the mean squared input move
-    (the first move taken from ``u_{-1}``), plus ``headroom_penalty`` times the mean squared excursion of the inputs
-    outside the band that keeps ``headroom`` of their range free at both ends; moves and excursions in units of
-    ``u_scale``."""
+    """Mean squared matching error in units of the class's ``e_scale`` (so that every weight below means the same on
+    every class, and Adam's gradients are of order one whatever the output's unit), plus ``abs_error_weight`` times the
+    mean absolute one (both means over the episodes weighted by ``ep.weight`` when given), plus ``move_penalty`` times
+    the mean squared input move (the first move taken from ``u_{-1}``), plus ``headroom_penalty`` times the mean
+    squared excursion of the inputs outside the band that keeps ``headroom`` of their range free at both ends; moves
+    and excursions in units of ``u_scale``."""
 
     def mean(x):  # (B, N) -> (), each episode weighted by ep.weight
         return torch.mean(x) if ep.weight is None else torch.sum(x.mean(dim=1) * ep.weight) / torch.sum(ep.weight)
 
-    loss = mean((ep.y_d - y) ** 2)
+    error = (ep.y_d - y) / config.model.e_scale  # (B, N) in units of e_scale: one weight means one thing per class
+    loss = mean(error**2)
     if config.abs_error_weight > 0:
-        loss = loss + config.abs_error_weight * mean(torch.abs(ep.y_d - y))
+        loss = loss + config.abs_error_weight * mean(torch.abs(error))
     scale = torch.as_tensor(config.model.u_scale, dtype=u.dtype, device=u.device)
     if config.move_penalty > 0:
         moves = torch.diff(torch.cat((ep.u_init[:, None], u), dim=1), dim=1) / scale
@@ -687,6 +732,8 @@ class TrainState:
     best_val: float | None = None  #: best validation M-RMSE of the stage (output unit)
     best_iter: int | None = None  #: the iteration of those weights
     weights_iter: int | None = None  #: the iteration of the weights in the model now
+    first_val: float | None = None  #: the stage's first validation M-RMSE (output unit): what tolerance_ratio is of
+    stale_vals: int = 0  #: validations in a row without a new best (patience)
     done: bool = False  #: every stage finished
 
     def to_json(self) -> str:
@@ -705,6 +752,7 @@ class TrainState:
             "stage_index": int,
             "stage_iter": int,
             "rollbacks": int,
+            "stale_vals": int,
             "stage_wall_s": float,
             "wall_s": float,
             "lr_scale": float,
@@ -726,13 +774,13 @@ class TrainState:
                 )
                 if not ok:
                     raise ValueError(f"training-state field {name} must be a {kind.__name__} >= 0; got {v!r}")
-        for name in ("best_val", "best_iter", "weights_iter"):
+        for name in ("best_val", "best_iter", "weights_iter", "first_val"):
             v = d.get(name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)):
                 raise ValueError(f"training-state field {name} must be a number or null; got {v!r}")
         if not isinstance(d.get("stages", []), list) or not all(isinstance(r, dict) for r in d.get("stages", [])):
             raise ValueError("training-state field stages must be a list of stage records")
-        ints = {k: int(d[k]) for k in ("iter", "stage_index", "stage_iter", "rollbacks") if k in d}
+        ints = {k: int(d[k]) for k in ("iter", "stage_index", "stage_iter", "rollbacks", "stale_vals") if k in d}
         return cls(**{**d, **ints})
 
 
@@ -822,7 +870,9 @@ class Trainer:
         weights mean nothing without it; whether the proportional term is bumpless stays this run's choice, the
         gains named in ``init_gains`` are set from this run's ``model.<gain>_init``, and a run with
         ``model.ki_schedule`` > 1 adds a zero schedule head to an unscheduled checkpoint
-        (:func:`~ctxctrl.model.add_gain_schedule`: its loop exactly, until trained)."""
+        (:func:`~ctxctrl.model.add_gain_schedule`: its loop exactly, until trained), and one with ``model.observe``
+        zero embedding columns for the observed signals to a checkpoint of the paper's token
+        (:func:`~ctxctrl.model.add_observed`)."""
         model, _ = load_model(init)
         ours = self.config.model
         differ = [
@@ -842,6 +892,13 @@ class Trainer:
                     f"not {ours.ki_schedule:g}"
                 )
             model = add_gain_schedule(model, ours.ki_schedule)  # a zero schedule: the checkpoint's loop, to train
+        if model.config.observe != ours.observe:
+            if model.config.observe:
+                raise ValueError(
+                    f"initial checkpoint {init} observes {list(model.config.observe)}; this run's model.observe "
+                    f"must be the same, not {list(ours.observe)}"
+                )
+            model = add_observed(model, ours.observe)  # zero embedding columns: the checkpoint's loop, to train
         gains = {f"{g}_init": getattr(ours, f"{g}_init") for g in self.config.init_gains}
         self.config.model = replace(model.config, bumpless=ours.bumpless, **gains)
         with torch.no_grad():
@@ -1027,10 +1084,17 @@ class Trainer:
                         elapsed_s=state.wall_s,
                     )
                 if bar is not None:  # one line per iteration: the figures first, then the step that shows them
-                    bar.set_postfix(loss=f"{loss:.4f}", val=_fmt(state.best_val), refresh=False)
+                    left = {} if not cfg.budget_s else {"left": f"{max(cfg.budget_s - state.wall_s, 0) / 60:.1f} min"}
+                    bar.set_postfix(
+                        loss=f"{loss:.4f}", val=_fmt(state.best_val), s_per_iter=f"{dt:.2f}", **left, refresh=False
+                    )
                     bar.update(1)
                 reached = False
-                if state.stage_iter % cfg.val_every == 0 or state.stage_iter == scfg.max_iters:
+                if (
+                    state.stage_iter % cfg.val_every == 0
+                    or state.stage_iter == scfg.max_iters
+                    or self._out_of_time(scfg)  # a budgeted stage ends on a validation
+                ):
                     reached = self._validate_and_keep_best(stage, scfg)
                 if state.stage_iter % cfg.checkpoint_every == 0 or reached:
                     good = (copy.deepcopy(self.model.state_dict()), copy.deepcopy(self.opt.state_dict()))
@@ -1061,15 +1125,50 @@ class Trainer:
         return state
 
     def _validate_and_keep_best(self, stage: int, scfg: StageConfig) -> bool:
+        """Validate, keep the best weights, and say whether the stage ends now (see :meth:`_stage_reason`); the
+        validation's time counts in the stage's wall-clock time."""
         state = self.state
+        t0 = time.perf_counter()
         med, mean = self.validate(stage)
+        dt = time.perf_counter() - t0
+        state.stage_wall_s += dt
+        state.wall_s += dt
         if self.is_main:
             self.log.write("val", stage=stage, iter=state.iter, val_m_rmse=med, val_m_rmse_mean=mean)
-        if state.best_val is None or med < state.best_val or not self.config.keep_best:
+        if state.first_val is None:
+            state.first_val = med
+        improved = state.best_val is None or med < state.best_val
+        state.stale_vals = 0 if improved else state.stale_vals + 1
+        if improved or not self.config.keep_best:
             state.best_val, state.best_iter = med, state.iter
             self.best_weights = {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()}
             self._save_controller()
-        return med <= scfg.tolerance
+        return self._stage_reason(scfg, med) is not None
+
+    def _stage_reason(self, scfg: StageConfig, med: float | None = None) -> str | None:
+        """Why the stage ends now (``med``: the validation just made), None while it goes on."""
+        state, cfg = self.state, self.config
+        if med is not None and med <= scfg.tolerance:
+            return "tolerance"
+        if med is not None and scfg.tolerance_ratio is not None and med <= scfg.tolerance_ratio * state.first_val:
+            return "tolerance ratio"
+        if med is not None and cfg.patience and state.stale_vals >= cfg.patience:
+            return "patience"
+        if self._out_of_time(scfg):
+            return "wall-clock budget"
+        return None
+
+    def _out_of_time(self, scfg: StageConfig) -> bool:
+        """Whether the stage has spent its wall-clock budget: rank 0's clock decides for every rank (each rank
+        measures its own time; a stage that ended on one rank only would leave the others waiting)."""
+        if scfg.max_wall_s is None:
+            return False
+        spent = torch.tensor(float(self.state.stage_wall_s >= scfg.max_wall_s))
+        if self.world > 1:
+            import torch.distributed as dist
+
+            dist.broadcast(spent, src=0)
+        return bool(spent)
 
     def _end_stage(self, stage: int, scfg: StageConfig) -> None:
         state = self.state
@@ -1080,7 +1179,7 @@ class Trainer:
             "iters": state.stage_iter,
             "wall_s": state.stage_wall_s,
             "val_m_rmse": val,
-            "reason": "tolerance" if val is not None and val <= scfg.tolerance else "budget",
+            "reason": self._stage_reason(scfg, val) or "budget",
         }
         state.stages.append(record)
         if self.is_main:
@@ -1091,6 +1190,7 @@ class Trainer:
             self.model.load_state_dict(self.best_weights)
             state.weights_iter = state.best_iter
         state.stage_index, state.stage_iter, state.stage_wall_s, state.best_val = state.stage_index + 1, 0, 0.0, None
+        state.first_val, state.stale_vals = None, 0
         self.best_weights = None
         self.opt = self._optimizer()
         self._checkpoint()

@@ -269,3 +269,63 @@ def test_a_scheduled_loop_is_still_offset_free():
         u = m(e, u0[:, None].expand(1, 30, 2), u0)
     ramp = torch.diff(u[0, :, 0])
     torch.testing.assert_close(ramp, torch.full_like(ramp, float(50.0 * m.pid.ki[0] * 0.25 * 0.2)))
+
+
+def _incremental_observed(m, e, y, u0):
+    state, u_prev, out = m.start(u0), u0, []
+    for k in range(e.shape[1]):
+        u_prev = m.step(e[:, k], u_prev, state, y[:, k, None])
+        out.append(u_prev)
+    return torch.stack(out, 1)
+
+
+@pytest.mark.parametrize("length", [5, 40])  # below and past the context length
+def test_observed_output_kv_cache_equals_full_recompute(length):
+    m = _model(observe=("y",))
+    with torch.no_grad():
+        torch.nn.init.normal_(m.transformer.wte.weight, std=0.3)  # the observed column matters
+    e = torch.randn(3, length, dtype=torch.float64)
+    y = 25.0 + torch.randn(3, length, dtype=torch.float64)
+    u0 = torch.tensor([[191.7, 215.9], [180.0, 200.0], [200.0, 230.0]], dtype=torch.float64)
+    u_inc = _incremental_observed(m, e, y, u0)
+    u_prev = torch.cat([u0[:, None], u_inc[:, :-1]], 1)
+    torch.testing.assert_close(u_inc, m(e, u_prev, u0, y[..., None]), rtol=0, atol=1e-5)
+    y2 = y.clone()
+    y2[:, 1:] += 1.0  # the same errors at another operating point: another input
+    assert not torch.allclose(_incremental_observed(m, e, y2, u0)[:, 1:], u_inc[:, 1:])
+
+
+def test_observed_output_token_and_its_normalisation():
+    m = _model(observe=("y",))
+    assert m.config.token_width == 4 and m.config.obs_nominal == (25.0,) and m.config.obs_scale == (1.0,)
+    tok = m.float().tokens(torch.tensor([0.5]), torch.tensor([[191.713, 215.888]]), torch.tensor([[23.0]]))
+    torch.testing.assert_close(tok[0, [0, 3]], torch.tensor([0.5, -2.0]))
+    with pytest.raises(ValueError, match="pass obs"):
+        m.tokens(torch.tensor([0.5]), torch.tensor([[191.7, 215.9]]))
+    for bad in (("T",), ("y", "y")):
+        with pytest.raises(ValueError, match="model.observe"):
+            ControllerConfig(**TINY, observe=bad)
+
+
+def test_observed_output_at_rest_stays_at_rest():
+    m = _model(observe=("y",))
+    with torch.no_grad():
+        torch.nn.init.normal_(m.transformer.wte.weight, std=0.3)
+    u0 = torch.tensor([[191.7, 215.9]], dtype=torch.float64)
+    e = torch.zeros(1, 30, dtype=torch.float64)
+    y = torch.full((1, 30), 22.0, dtype=torch.float64)  # at rest away from the nominal output
+    torch.testing.assert_close(_incremental_observed(m, e, y, u0), u0[:, None].expand(1, 30, 2))
+
+
+def test_add_observed_keeps_the_loop_exactly():
+    from ctxctrl.model import add_observed
+
+    m = _model()
+    obs = add_observed(m, ("y",))
+    e = torch.randn(2, 20, dtype=torch.float64)
+    y = 25.0 + torch.randn(2, 20, dtype=torch.float64)
+    u0 = torch.tensor([[191.7, 215.9]] * 2, dtype=torch.float64)
+    torch.testing.assert_close(_incremental_observed(obs, e, y, u0), _incremental(m, e, u0))
+    assert obs.transformer.wte.weight.shape[1] == m.transformer.wte.weight.shape[1] + 1
+    with pytest.raises(ValueError, match="observes"):
+        add_observed(obs, ("y",))

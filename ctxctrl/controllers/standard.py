@@ -27,10 +27,11 @@ from ..registry import (
     filter_variances,
     register,
 )
+from .base import Handover
 from .nmpc import NMPC
 from .pid import PID
 
-__all__ = ["CONTEXTUAL", "PID_KIND", "NMPC_ORACLE", "NMPC_ID"]
+__all__ = ["CONTEXTUAL", "PID_KIND", "NMPC_ORACLE", "NMPC_ID", "NMPC_HANDOVER"]
 
 _SUFFIX = "(?P<estimator>" + "|".join(filter(None, NMPC_ESTIMATORS)) + ")?"
 _DISPLAY_SUFFIX = "(?P<estimator>" + "|".join(filter(None, NMPC_DISPLAY_SUFFIXES.values())) + ")?"
@@ -177,4 +178,34 @@ NMPC_ID = _nmpc_kind(
     },
     order=30,
     oracle=False,
+)
+
+
+def _build_handover(name, *, plant, identified=None, noise=None, contextual_path=None, **options):
+    """The nominal model's NMPC for ``at`` samples, then the oracle (both horizon 10, the true state)."""
+    at = int(NMPC_HANDOVER.match(name)["at"])
+    nominal = NMPC(10, lambda plants: plants.plant.nominal_plant(len(plants)), plant=plant, **options)
+    return Handover(nominal, NMPC(10, "oracle", plant=plant, **options), at=at, name=f"NMPC handover k={at}")
+
+
+#: The physical bound of learning a plant in context (issue #32): an NMPC that knows only the class's nominal
+#: constants for its first ``at`` samples and each plant's true constants from then on — what knowing the plant
+#: after ``at`` samples is worth. It is an oracle from sample ``at`` on; a controller that learns its plant from
+#: the context can at best approach it.
+NMPC_HANDOVER = register(
+    ControllerKind(
+        "nmpc-handover",
+        "NMPC handover",
+        r"nmpc-handover-(?P<at>\d+)",
+        "nmpc-handover-<k>",
+        _build_handover,
+        display=lambda p, ekf: f"NMPC handover k={int(p['at'])}",
+        display_pattern=r"NMPC handover k=(?P<at>\d+)",
+        color=lambda p: "#ff7f0e" if int(p["at"]) <= 1 else "#ffbb78",
+        defaults={"noise-free": ("nmpc-handover-1", "nmpc-handover-5")},
+        pool=True,
+        oracle=True,
+        example=lambda horizon: "nmpc-handover-1",
+        order=25,
+    )
 )
