@@ -148,15 +148,15 @@ class ContextualController(Controller):
         """The compiled step of this batch size, None where the eager step runs."""
         return self._compiled_steps.get(getattr(self, "batch_size", None))
 
-    def _model_step(self, e, u_prev):
+    def _model_step(self, e, u_prev, obs):
         compiled = self._compiled
         if compiled is not None:
             try:
-                return compiled(e, u_prev, self._state)
+                return compiled(e, u_prev, self._state, obs)
             except Exception as exc:  # the state is untouched: the eager step continues the same episode
                 fallback_notice("compiled controller step", exc)
                 self._compiled_steps[self.batch_size] = None
-        return self.model.step(e, u_prev, self._state)
+        return self.model.step(e, u_prev, self._state, obs)
 
     @torch.inference_mode()
     def step(self, r, y, *, u_prev=None, x=None) -> np.ndarray:
@@ -183,7 +183,8 @@ class ContextualController(Controller):
         e = self._tensor(r - y)
         if u_prev is not None:  # the input the plant received (the runner saturates), fed into the token
             self._u_applied = self._tensor(np.reshape(u_prev, (self.batch_size, self.plant.n_inputs)))
-        u = self._model_step(e, self._u_applied)
+        obs = self._tensor(y[:, None]) if self.model.config.observe else None  # the measured output, as observed
+        u = self._model_step(e, self._u_applied, obs)
         self._u_applied = self.plant.saturate(u)  # called by hand without u_prev: assume our input was applied
         return u.cpu().numpy().astype(float)
 
