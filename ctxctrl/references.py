@@ -13,7 +13,7 @@ import numpy as np
 
 from . import plants as _plants
 from .reference_model import ReferenceModel
-from .validation import check_int
+from .validation import MAX_SIZE, check_int, random_generator
 
 __all__ = [
     "ReferenceModel",
@@ -81,6 +81,11 @@ def random_step_references(
     plant = _plants.get(plant)
     check_int("n", n)
     check_int("length", length)
+    if n * length > MAX_SIZE["reference_samples"]:
+        raise ValueError(
+            f"n x length = {n} x {length} reference samples; at most {MAX_SIZE['reference_samples']} "
+            "(MAX_SIZE['reference_samples']) are drawn at once"
+        )
     lo, hi = plant.setpoint_range if levels is None else levels
     dlo, dhi = plant.hold_range if durations is None else durations
     out = plant.output
@@ -90,7 +95,7 @@ def random_step_references(
         )
     if not (1 <= dlo <= dhi) or int(dlo) != dlo or int(dhi) != dhi:
         raise ValueError(f"durations must be whole samples (low, high) with 1 <= low <= high; got {(dlo, dhi)}")
-    rng = np.random.default_rng(seed)
+    rng = random_generator(seed)
     refs = np.empty((n, length))
     for i in range(n):
         k = 0

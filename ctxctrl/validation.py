@@ -20,6 +20,7 @@ __all__ = [
     "check_int",
     "check_number",
     "check_seed",
+    "random_generator",
     "MAX_SEED",
     "MAX_SIZE",
     "MAX_MODEL_PARAMETERS",
@@ -56,6 +57,7 @@ MAX_SIZE = {
     # AdamW moments of the largest model (MAX_MODEL_PARAMETERS float32 weights), plus 64 MiB of metadata
     # what is simulated: plants x samples of one evaluation section and controller
     "evaluate.plant_samples": 5_000_000,
+    "reference_samples": 16_384 * 10_000,  # n x length of one set of references (the largest training batch)
 }
 MAX_SEED = 2**32 - 1  #: largest seed a setting or flag takes (torch, numpy and every derived seed accept it)
 MAX_MODEL_PARAMETERS = 50_000_000  #: a model config beyond this many weights (roughly) is refused
@@ -117,6 +119,14 @@ def check_seed(name: str, value) -> int:
     of a seed, before numpy (``expected non-negative integer``) or torch (``Overflow when unpacking long
     long``) sees it."""
     return check_int(name, value, 0, MAX_SEED)
+
+
+def random_generator(seed, name: str = "seed") -> np.random.Generator:
+    """``np.random.default_rng(seed)`` with an integer ``seed`` checked by :func:`check_seed` first (None, a
+    ``SeedSequence`` or a ``Generator`` go to numpy as they are): the library's way from a seed to numbers."""
+    if isinstance(seed, (bool, int, float, np.integer, np.floating, str)):
+        seed = check_seed(name, seed)
+    return np.random.default_rng(seed)
 
 
 def rollout_memory_bytes(config, batch: int, length: int | None = None, training: bool = False) -> int:

@@ -445,6 +445,13 @@ LIBRARY = [
     ("export byte-patched", lambda t: export.load_onnx(_edited_export(t, patch=True)), ValueError, "SHA-256"),
     ("export without a description", lambda t: export.check_export(t / "afile.onnx"), ValueError, "no ctxctrl descr"),
     ("load_onnx of a .json", lambda t: export.load_onnx(t / "list.json"), ValueError, "reads an .onnx"),
+    ("references seed -1", lambda t: ctxctrl.random_step_references(1, 10, seed=-1), ValueError, "seed must be"),
+    (
+        "references of 1e12 samples",
+        lambda t: ctxctrl.random_step_references(1, 10**12),
+        ValueError,
+        "MAX_SIZE['reference_samples']",
+    ),
 ]
 
 
@@ -800,7 +807,7 @@ def test_bad_input_gets_a_clear_error(tmp_path, capsys, monkeypatch, name, call,
 
 
 def test_the_catalogue_is_large_enough():
-    assert len(LIBRARY) + len(CLI) >= 160
+    assert len(LIBRARY) + len(CLI) >= 162
 
 
 def test_log_lines_with_a_bad_iter_are_skipped_on_resume(tmp_path):
