@@ -566,8 +566,10 @@ class ControllerPolicy:
 
     @classmethod
     def for_env(cls, controller, env: PlantEnv, name: str | None = None) -> "ControllerPolicy":
-        """The policy of a controller on a :class:`PlantEnv`: indices, scaling, the true plant and ``u_{-1}``
-        taken from the environment.
+        """The policy of a controller on a :class:`PlantEnv`, its layout taken from the environment.
+
+        The indices of ``y``, ``r`` and the states, the action scaling, the true plant and ``u_{-1}`` of each
+        episode are the environment's.
 
         Parameters
         ----------

@@ -1,5 +1,8 @@
 """ctxctrl.gym: the plant classes as Gymnasium environments, and ctxctrl's controllers as their policies."""
 
+import re
+from pathlib import Path
+
 import gymnasium
 import numpy as np
 import pytest
@@ -205,3 +208,18 @@ def test_bad_actions_and_options_are_refused():
         env.reset(options={"plants": ctxctrl.nominal_plant(plant="evaporator")})
     with pytest.raises(ValueError, match="reference"):
         env.reset(options={"reference": [0.88] * 3})
+
+
+@pytest.mark.slow
+def test_the_docs_rl_example_runs(capsys):
+    """docs/gym.md's Stable-Baselines3 block, at a budget of 1 000 steps."""
+    pytest.importorskip("stable_baselines3")
+    text = (Path(__file__).resolve().parents[1] / "docs" / "gym.md").read_text()
+    code = re.search(r"<!-- rl-example -->\n```python\n(.*?)```", text, re.S).group(1)
+    code, n = re.subn(r"TIMESTEPS = 20_000", "TIMESTEPS = 1_000", code)
+    assert n == 1
+    exec(compile(code, "docs/gym.md", "exec"), {"__name__": "docs_gym"})
+    printed = capsys.readouterr().out
+    scores = dict(re.findall(r"^(PPO|contextual|PID fixed)\s+([0-9.]+) mol/L$", printed, re.M))
+    assert set(scores) == {"PPO", "contextual", "PID fixed"}
+    assert float(scores["contextual"]) < float(scores["PPO"])  # 10 episodes of PPO learn next to nothing
