@@ -223,3 +223,62 @@ def test_the_docs_rl_example_runs(capsys):
     scores = dict(re.findall(r"^(PPO|contextual|PID fixed)\s+([0-9.]+) mol/L$", printed, re.M))
     assert set(scores) == {"PPO", "contextual", "PID fixed"}
     assert float(scores["contextual"]) < float(scores["PPO"])  # 10 episodes of PPO learn next to nothing
+
+
+def _overflowing_tank():
+    """A test's own class: a tank of 2 m whose largest inflow fills it past its rim in a few samples."""
+    from ctxctrl.plants import Constant, ControllerDefaults, Noise, PlantClass, Signal
+
+    return PlantClass(
+        "gym_tank_test",
+        "one tank with a Torricelli outflow (a test's own class)",
+        states=(Signal("h", "m", 0.0, 2.0, "level", scale=0.2),),
+        inputs=(Signal("q", "m3/s", 0.0, 1.0, "inflow", scale=0.1),),
+        output="h",
+        constants=(Constant("A", 0.5, "m2", "area"), Constant("a", 0.5, "m2.5/s", "outflow coefficient")),
+        derivatives=lambda x, u, th: ((u[0] - th["a"] * x[0] ** 0.5) / th["A"],),
+        ts=1.0,
+        x0=(1.0,),
+        setpoint_range=(0.8, 1.2),
+        hold_range=(5, 10),
+        reference_model=ctxctrl.ReferenceModel.tustin(0.0, 5.0, 1.0),
+        perturbation=0.05,
+        noise=Noise(0.0, 1e-6),
+        controller=ControllerDefaults(
+            e_scale=0.1, u_scale=(0.1,), kp_init=(1.0,), ki_init=(0.1,), pid_gains=((1, 0.1, 0),)
+        ),
+    )
+
+
+def test_a_users_class_registers_and_an_episode_that_overflows_ends_charged_for_the_rest():
+    tank = ctxctrl.register_plant(_overflowing_tank())
+    try:
+        name = register_env(tank)
+        assert name == "ctxctrl/gym_tank_test-v0"
+        env = gymnasium.make(name, episode_length=50, noise=None).unwrapped
+        assert env.plant is tank
+        env.reset(seed=0)
+        for k in range(1, 51):
+            _, reward, terminated, truncated, info = env.step([1.0])  # the largest inflow
+            if terminated:
+                break
+        assert terminated and not truncated and info["diverged"] and k < 10
+        assert info["x"][0] <= 2.0  # frozen inside its range
+        assert reward == pytest.approx(-(info["matching_error"] ** 2) * (50 - k + 1))
+        with pytest.raises(RuntimeError, match="ended"):
+            env.step([0.0])
+    finally:
+        ctxctrl.plants.unregister(tank.name)
+        gymnasium.registry.pop("ctxctrl/gym_tank_test-v0", None)
+
+
+def test_a_reward_of_ones_own_and_random_starts():
+    env = make_env("cstr", episode_length=5, initial="random", reward=lambda info: -abs(info["matching_error"]))
+    _, info = env.reset(seed=3)
+    assert env.initial.x0[0, 0] != ctxctrl.get_plant("cstr").x0[0]  # a drawn rest point
+    _, reward, *_, info = env.step([0.0])
+    assert reward == -abs(info["matching_error"])
+
+
+def test_the_module_path_id_imports_ctxctrl_gym_itself():
+    assert gymnasium.make("ctxctrl.gym:ctxctrl/cstr-v0").spec.id == "ctxctrl/cstr-v0"
