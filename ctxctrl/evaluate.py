@@ -1245,6 +1245,7 @@ def run(args) -> int:
     printed = []
     with evaluation_folder.writing(args.out, checked["sections"], checked["plant"].name) as staged:
         staged.set_args({k: v for k, v in vars(args).items() if not k.startswith("_")})
+        _plants.warn_if_changed(checked["plant"], staged.index.get("plant_fingerprint"), f"the results in {args.out}")
         staged.index["plant_fingerprint"] = _plants.fingerprint(checked["plant"])  # what the results were made with
         if "pid-fixed" in checked["controllers"]:  # a class without committed gains: tuned into --out
             from .controllers import fixed_pid
