@@ -91,19 +91,22 @@ def section_files(section: str) -> dict[str, str]:
 
 
 def read_index(folder) -> dict:
-    """The folder's index as ``{"plant": str or None, "args": dict, "sections": {name: dict}}``; empty parts
-    when the index is missing, unreadable or malformed (a reader never fails on a bad index, it just knows
-    less). ``"plant"`` is None in an index written before it was recorded (see :func:`folder_plants`)."""
+    """The folder's index as ``{"plant": str or None, "plant_fingerprint": dict or None, "args": dict,
+    "sections": {name: dict}}``; empty parts when the index is missing, unreadable or malformed (a reader never
+    fails on a bad index, it just knows less). ``"plant"`` is None in an index written before it was recorded
+    (see :func:`folder_plants`), ``"plant_fingerprint"`` (:func:`ctxctrl.plants.fingerprint`) likewise."""
     try:
         data = read_json(Path(folder) / INDEX)
     except (OSError, ValueError):  # missing, a FIFO or link, too large, too deep, not JSON
         data = None
     if not isinstance(data, dict):
-        return {"plant": None, "args": {}, "sections": {}}
+        return {"plant": None, "plant_fingerprint": None, "args": {}, "sections": {}}
     plant = data.get("plant") if isinstance(data.get("plant"), str) else None
+    fingerprint = data.get("plant_fingerprint") if isinstance(data.get("plant_fingerprint"), dict) else None
     args = data.get("args") if isinstance(data.get("args"), dict) else {}
     sections = data.get("sections") if isinstance(data.get("sections"), dict) else {}
-    return {"plant": plant, "args": args, "sections": {k: v for k, v in sections.items() if isinstance(v, dict)}}
+    sections = {k: v for k, v in sections.items() if isinstance(v, dict)}
+    return {"plant": plant, "plant_fingerprint": fingerprint, "args": args, "sections": sections}
 
 
 def folder_plants(folder) -> set[str]:
@@ -354,6 +357,7 @@ def writing(out, sections, plant: str | None = None):
             v.setdefault("markdown", old_text.get(k, "(no summary recorded)"))
         held = folder_plants(out) if plant is None else {plant}
         index = {"plant": next(iter(held)) if len(held) == 1 else None, "args": old["args"], "sections": kept}
+        index["plant_fingerprint"] = old["plant_fingerprint"]  # the caller compares it with the class now
         staged = StagedEvaluation(staging, out, index)
         yield staged
         staged.write_summary()

@@ -4,10 +4,12 @@
 method and property of the public classes (no leading underscore, defined in ctxctrl: a class's own or its
 ctxctrl base class's, each checked once where it is defined). A parameter added without its line in the
 Parameters section (or documented but gone, or out of order) fails here, as python-control's tests check
-that public arguments are documented.
+that public arguments are documented. Every repository path the README and docs/ cite exists.
 """
 
 import inspect
+import re
+from pathlib import Path
 
 import pytest
 from numpydoc.docscrape import get_doc_object
@@ -125,3 +127,37 @@ def test_the_check_catches_an_undocumented_parameter():
         """
 
     assert _problems(run) == ["PR01 Parameters {'speed_up'} not documented"]
+
+
+# ------------------------------------------------------------------------------------------ cited paths
+
+ROOT = Path(__file__).resolve().parents[1]
+#: the documents a newcomer reads: the README and every page of docs/
+DOCUMENTS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+#: a repository path as the documents cite one: under a folder of the repository, or a file at its root
+CITED = re.compile(
+    r"(?<![\w./-])((?:ctxctrl|tests|docs|checkpoints|results|benchmarks|pages)/[\w./-]*[\w/]"
+    r"|(?:app\.py|Makefile|pyproject\.toml|setup\.py|constraints\.txt))(?![\w<*{-])"
+)
+
+
+def cited_paths(text: str) -> set[str]:
+    """Repository paths a document cites (placeholders such as ``<class>`` or ``*`` left out; a test id's
+    ``::name`` and a line's ``:12`` cut off)."""
+    out = set()
+    for m in CITED.finditer(text):
+        path = m.group(1).rstrip("./")
+        if path and not re.search(r"[<>*{}]", text[m.start() : m.end() + 1]) and not re.search(r"-v\d+$", path):
+            out.add(path)  # (a name ending in -v0 is a Gymnasium id such as ctxctrl/cstr-v0, not a path)
+    return out
+
+
+def test_the_path_finder_finds_what_a_document_cites():
+    text = "see `tests/test_docs.py::test_x`, [a](docs/plants.md), checkpoints/<class>/README.md, ctxctrl/cstr-v0."
+    assert cited_paths(text) == {"tests/test_docs.py", "docs/plants.md"}
+
+
+@pytest.mark.parametrize("document", DOCUMENTS, ids=lambda p: p.name)
+def test_every_repository_path_a_document_cites_exists(document):
+    missing = sorted(p for p in cited_paths(document.read_text()) if not (ROOT / p).exists())
+    assert missing == [], f"{document.relative_to(ROOT)} cites paths that do not exist: {missing}"

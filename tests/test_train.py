@@ -303,9 +303,20 @@ def test_sigkill_at_random_moments_then_resume_equals_an_uninterrupted_run(tmp_p
     rng = random.Random(0)
     out = tmp_path / "killed"
     kills = 0
+
+    def saved_iter() -> int:  # the iteration of the last checkpoint (0: none yet)
+        try:
+            return json.loads(read_checkpoint(out / "ckpt.pt")["state"])["iter"]
+        except (FileNotFoundError, ValueError):
+            return 0
+
     for _ in range(3):
+        before = saved_iter()
         proc = subprocess.Popen(_train_cmd(out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        time.sleep(rng.uniform(2.5, 6.0))  # import and start-up take ~2 s, then a few iterations
+        deadline = time.time() + 120
+        while proc.poll() is None and saved_iter() <= before and time.time() < deadline:
+            time.sleep(0.1)  # each process gets at least one checkpoint further: the next one has to resume
+        time.sleep(rng.uniform(0.0, 1.0))  # then a random moment: mid-iteration, mid-write or between
         if proc.poll() is None:
             proc.send_signal(signal.SIGKILL)
             kills += 1
@@ -317,6 +328,8 @@ def test_sigkill_at_random_moments_then_resume_equals_an_uninterrupted_run(tmp_p
             f.write('{"event": "iter", "it')  # a cut last line, as a kill mid-write leaves it
     assert kills >= 1
     subprocess.run(_train_cmd(out), check=True, capture_output=True, timeout=300)
+    resumed = [e["iter"] for e in read_log(out / "log.jsonl") if e["event"] == "resume"]
+    assert len(resumed) >= kills and min(resumed) >= 1  # every restart resumed from a checkpoint, none from scratch
     a, b = _final_state(tmp_path / "ref"), _final_state(out)
     assert all(torch.equal(a[k], b[k]) for k in a)
     la = [(e["iter"], e["loss"]) for e in read_log(tmp_path / "ref" / "log.jsonl") if e["event"] == "iter"]

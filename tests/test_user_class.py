@@ -108,6 +108,24 @@ def test_the_fingerprint_changes_with_each_part_and_a_changed_class_warns_on_loa
         plants.unregister("twotank")
 
 
+def test_an_evaluation_folder_records_the_fingerprint_and_warns_when_the_class_changed(two_tank_file, tmp_path):
+    out = tmp_path / "eval"
+    args = ["--sections", "noise-free", "--controllers", "pid", "--noise-free-plants", "2", "--length", "20"]
+    args += ["--workers", "1", "--out", str(out), "--no-html"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert main(["evaluate", "--plant", str(two_tank_file), *args]) == 0
+    index = json.loads((out / "index.json").read_text())
+    assert index["plant_fingerprint"] == plants.fingerprint("twotank")
+    plants.unregister("twotank")
+    edited = tmp_path / "v2" / "twotank.py"
+    edited.parent.mkdir()
+    edited.write_text(TWO_TANK_FILE.replace('Constant("A2", 1.0,', 'Constant("A2", 1.5,'))
+    with pytest.warns(UserWarning, match=r"the results in .*eval .*plant class 'twotank': its constants changed"):
+        assert main(["evaluate", "--plant", str(edited), *args]) == 0
+    assert json.loads((out / "index.json").read_text())["plant_fingerprint"] == plants.fingerprint("twotank")
+
+
 def test_a_checkpoint_without_a_fingerprint_loads_silently():
     assert "plant_fingerprint" not in read_versioned(shipped_checkpoint("cstr"))["meta"]  # shipped before it
     with warnings.catch_warnings():
