@@ -226,8 +226,17 @@ def schedule_from_table(rows: Iterable[dict], length: int, plant=None) -> Distur
     def empty(v) -> bool:
         return v is None or (isinstance(v, str) and not v.strip()) or (isinstance(v, float) and math.isnan(v))
 
+    if isinstance(rows, (str, bytes, dict)) or not isinstance(rows, Iterable):
+        raise ValueError(
+            f"disturbance rows must be a list of rows (tables keyed by {list(TABLE_COLUMNS)}); "
+            f"got {type(rows).__name__}"
+        )
     changes = []
     for i, row in enumerate(rows, 1):
+        if not isinstance(row, dict):
+            raise ValueError(
+                f"disturbance row {i} must be a table keyed by {list(TABLE_COLUMNS)}; got {type(row).__name__}"
+            )
         cells = {c: row.get(c) for c in TABLE_COLUMNS}
         if all(empty(v) for v in cells.values()):
             continue

@@ -15,6 +15,7 @@ from ctxctrl import evaluation_folder, evaluate, export, safe_io, run_folder, tr
 from ctxctrl.checkpoint import shipped_checkpoints_dir
 from ctxctrl.cli import main as cli_main
 from ctxctrl.controllers.contextual import load_controller, save_model
+from ctxctrl.disturbances import schedule_from_table
 from ctxctrl.model import ContextualControllerModel, ControllerConfig
 from ctxctrl.plants import InitialConditions, PlantBatch
 from ctxctrl.plants.evaporator import EVAPORATOR
@@ -445,6 +446,8 @@ LIBRARY = [
     ("export byte-patched", lambda t: export.load_onnx(_edited_export(t, patch=True)), ValueError, "SHA-256"),
     ("export without a description", lambda t: export.check_export(t / "afile.onnx"), ValueError, "no ctxctrl descr"),
     ("load_onnx of a .json", lambda t: export.load_onnx(t / "list.json"), ValueError, "reads an .onnx"),
+    ("disturbance rows None", lambda t: schedule_from_table(None, 100), ValueError, "must be a list of rows"),
+    ("disturbance row a number", lambda t: schedule_from_table([5], 100), ValueError, "row 1 must be a table"),
     ("references seed -1", lambda t: ctxctrl.random_step_references(1, 10, seed=-1), ValueError, "seed must be"),
     (
         "references of 1e12 samples",
@@ -807,7 +810,7 @@ def test_bad_input_gets_a_clear_error(tmp_path, capsys, monkeypatch, name, call,
 
 
 def test_the_catalogue_is_large_enough():
-    assert len(LIBRARY) + len(CLI) >= 162
+    assert len(LIBRARY) + len(CLI) >= 164
 
 
 def test_log_lines_with_a_bad_iter_are_skipped_on_resume(tmp_path):
