@@ -133,18 +133,20 @@ class HostileServer:
                 pass
             self._task = None
         if self.server is not None:
-            for key, node in self.nodes.items():  # what the clients left, for a restart
-                if key != "pv":
-                    self.values[key] = (await node.read_data_value()).Value.Value
             await self.server.stop()
             self.server = None
 
     async def restart(self, pause: float = 0.2, values: dict | None = None) -> None:
-        """Stop (every client loses its connection), wait ``pause`` s, start again with ``values`` changed."""
-        await self.stop()
+        """Stop the server's network side (every client loses its connection), wait ``pause`` s, put ``values``
+        into their tags (as an operator meanwhile) and start again: the same address space, as a PLC whose OPC
+        UA stack restarts (and a fraction of a second instead of a new server's seconds)."""
+        self._task.cancel()
+        await self.server.stop()
         await asyncio.sleep(pause)
-        self.values.update(values or {})
-        await self.start()
+        for key, value in (values or {}).items():
+            await self.set(key, value)
+        await self.server.start()
+        self._task = asyncio.create_task(self._publisher())
 
     async def __aenter__(self):
         await self.start()

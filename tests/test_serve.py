@@ -405,7 +405,7 @@ def check_write(value, vt, scale, read_eng, low, high, step):
     return eng
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=300, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     scales=st.lists(SCALES, min_size=2, max_size=2),
     types=st.lists(NODE_TYPES, min_size=2, max_size=2),
@@ -492,7 +492,7 @@ def dv(value, vt=None, good=True, stamp=None):
     return ua.DataValue(ua.Variant(value, ua.VariantType[vt]), StatusCode=status, SourceTimestamp=stamp)
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=60, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     scale=SCALES,
     types=st.lists(NODE_TYPES, min_size=2, max_size=2),
