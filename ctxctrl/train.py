@@ -913,9 +913,13 @@ class Trainer:
             raise ValueError(f"{path} holds no training config; move it away or pass --force to start a new run")
         saved = TrainConfig.from_dict(data["config"])
         if saved.model != self.config.model:
+            differ = changed_settings(saved.model.to_dict(), self.config.model.to_dict())
+            first = sorted(differ.items(), key=lambda kv: kv[0] != "plant")[:6]  # the class first
+            shown = "; ".join(f"model.{k}: {v[0]!r} (run) vs {v[1]!r} (now)" for k, v in first)
             raise ValueError(
-                f"{path} was trained with another model config; resume with the same settings "
-                "or choose a new output folder"
+                f"{path} was trained with another model config ({shown}); resume with the run's own "
+                f"settings (its {CONFIG_NAME}{', --plant ' + saved.plant if saved.plant != self.config.plant else ''}) "
+                "or choose a new --out"
             )
         from .safe_io import parse_json
 

@@ -940,3 +940,19 @@ def test_a_gpu_index_beyond_the_machine_is_refused_naming_the_range(monkeypatch)
     with pytest.raises(ValueError, match="'cuda:99': this machine has 1 GPU\\(s\\); use cuda:0 to cuda:0"):
         check_device("cuda:99")
     assert check_device("cuda:0") == torch.device("cuda:0")
+
+
+def test_resuming_a_run_of_another_class_names_the_class_and_what_to_pass(tmp_path, capsys):
+    """A resume with another model config said only 'another model config'."""
+    config = tmp_path / "tiny.json"
+    tiny = {"n_layer": 1, "n_head": 2, "n_embd": 8, "d_mlp": 16, "n_ctx": 16}
+    config.write_text(json.dumps({"model": tiny, "batch_size": 2, "episode_length": 10, "val_size": 2, "threads": 1}))
+    args = ["train", "--out", str(tmp_path / "run"), "--config", str(config), "--max-iters", "1", "--stages", "1"]
+    assert cli_main(args + ["--quiet"]) == 0
+    before = {p.name: p.read_bytes() for p in (tmp_path / "run").iterdir() if p.is_file()}
+    capsys.readouterr()
+    assert cli_main(args + ["--quiet", "--plant", "cstr"]) == 2
+    err = capsys.readouterr().err
+    assert "another model config (model.plant: 'evaporator' (run) vs 'cstr' (now)" in err, err
+    assert "--plant evaporator" in err
+    assert {p.name: p.read_bytes() for p in (tmp_path / "run").iterdir() if p.is_file()} == before
