@@ -287,6 +287,7 @@ BAD = [
     ("loop.reconnect_initial_s", {"loop": {"reconnect_initial_s": 0}}),
     ("loop.reconnect_max_s", {"loop": {"reconnect_max_s": 0.01}}),
     ("loop.max_samples", {"loop": {"max_samples": -1}}),
+    ("loop.config_error_tries", {"loop": {"config_error_tries": 0}}),
     ("security.mode", {"server": {"endpoint": "opc.tcp://plant.example:4840/"}}),
     ("security.mode", {"security": {"mode": "Encrypt"}}),
     ("security.policy", {"security": {"policy": "Basic128Rsa15"}}),
@@ -625,6 +626,7 @@ def test_hostile_pvs_are_bad_held_then_fallback(tmp_path):
     assert len(server.mv_writes(0)) == len(written)  # what the server received: exactly the approved writes
     frame, events = read_serve_log(config.log)
     assert len(frame) == 50 and frame["held"].sum() == len(recs) - len(written)
+    assert "period_s 0.03 s differs from the evaporator's ts 1 s" in events[0]["note"]  # said at start
 
 
 def test_mv_outside_range_or_nan_is_handled_without_reconnecting(tmp_path):
