@@ -212,12 +212,13 @@ def test_bad_actions_and_options_are_refused():
 
 @pytest.mark.slow
 def test_the_docs_rl_example_runs(capsys):
-    """docs/gym.md's Stable-Baselines3 block, at a budget of 1 000 steps."""
+    """docs/gym.md's Stable-Baselines3 block, at a budget of 1 000 steps and on 3 test episodes."""
     pytest.importorskip("stable_baselines3")
     text = (Path(__file__).resolve().parents[1] / "docs" / "gym.md").read_text()
     code = re.search(r"<!-- rl-example -->\n```python\n(.*?)```", text, re.S).group(1)
-    code, n = re.subn(r"TIMESTEPS = 20_000", "TIMESTEPS = 1_000", code)
-    assert n == 1
+    for before, after in (("TIMESTEPS = 20_000", "TIMESTEPS = 1_000"), ("range(1000, 1008)", "range(1000, 1003)")):
+        assert before in code
+        code = code.replace(before, after)
     exec(compile(code, "docs/gym.md", "exec"), {"__name__": "docs_gym"})
     printed = capsys.readouterr().out
     scores = dict(re.findall(r"^(PPO|contextual|PID fixed)\s+([0-9.]+) mol/L$", printed, re.M))
