@@ -101,6 +101,33 @@ GAINS = ("kp", "ki", "kd")
 BUDGET_SHARES = (0.05, 0.15, 0.5, 0.3)
 MAX_BUDGET_S = 7 * 86_400.0  #: the longest budget a run takes [s]
 BUDGET_MAX_ITERS = 1_000_000  #: the iteration cap of a stage that a wall-clock budget ends
+#: The settings of ``ctxctrl train --budget`` over the class's defaults (a config file and --set still win): a recipe
+#: for any class in a CPU-hour, not the paper's GPU days. 4 blocks (half the cost of the paper's 8 per iteration); the
+#: measured output in the token (where on a nonlinear class's curve the loop is); 48 episodes a rank (two ranks on two
+#: cores: 96); lr 3e-4 on the loss in units of e_scale; the start validated and every stage handing back its best
+#: weights, ending after 5 validations without a new best; from stage 3 on, the class's noise drawn per episode up to
+#: 1 x on half the episodes and an unmeasured step in a disturbance constant on a quarter, so that one controller
+#: serves every regime; the rollout compiled (falls back to eager where it cannot be).
+BUDGET_RECIPE = {
+    "model": {"n_layer": 4, "n_head": 4, "n_embd": 32, "d_mlp": 128, "n_ctx": 100, "observe": ["y"]},
+    "batch_size": 48,
+    "lr": 3e-4,
+    "warmup_iters": 10,
+    "restart_iters": 300,
+    "val_size": 64,
+    "val_every": 20,
+    "checkpoint_every": 20,
+    "validate_start": True,
+    "keep_best": True,
+    "patience": 5,
+    "threads": 1,
+    "compile": True,
+    "max_noise_level": 1.0,
+    "noise_fraction": 0.5,
+    "noise_from_stage": 3,
+    "disturbance_fraction": 0.25,
+    "disturbance_from_stage": 3,
+}
 
 
 @dataclass
@@ -368,10 +395,11 @@ def _set_dotted(d: dict, key: str, value) -> None:
             where.append(str(parts[len(where)]))
 
 
-def load_config(path=None, overrides=()) -> TrainConfig:
+def load_config(path=None, overrides=(), budget_s: float | None = None) -> TrainConfig:
     """Config from a TOML or JSON file (optional) plus ``key=value`` overrides (dotted keys, JSON values).
 
-    The defaults are those of the config's plant class (``plant``, from the file or an override).
+    The defaults are those of the config's plant class (``plant``, from the file or an override); with a wall-clock
+    budget ``budget_s`` [s], :data:`BUDGET_RECIPE` over them (the file and the overrides still win).
     """
     d = TrainConfig().to_dict()
     loaded = {}
@@ -386,6 +414,10 @@ def load_config(path=None, overrides=()) -> TrainConfig:
         if isinstance(item, str) and item.startswith("plant="):
             plant = item.split("=", 1)[1].strip().strip('"')
     d = TrainConfig(plant=_plants.get(plant).name).to_dict()  # the class's defaults (its model scales)
+    if budget_s is not None:
+        recipe = copy.deepcopy(BUDGET_RECIPE)
+        d["model"].update(recipe.pop("model"))
+        d.update(recipe, budget_s=budget_s)
     if path is not None:
         for k, v in loaded.items():
             if k == "model":
@@ -1310,10 +1342,61 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="override a setting, e.g. model.n_layer=4 or stages.3.tolerance=0.1 (repeatable)",
     )
+    p.add_argument(
+        "--budget",
+        help="wall-clock budget of the run, e.g. 60min, 1.5h, 900s (a bare number: minutes): the stages share it "
+        "(stage_shares), each ending when its share is spent, its tolerance met or 5 validations bring no new best; "
+        "the budget recipe's settings (train.BUDGET_RECIPE) under the config's and --set's",
+    )
+    p.add_argument(
+        "--ranks",
+        type=int,
+        help="training processes (torchrun ranks, one thread each; default 1, with --budget one per core up to 2)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def parse_budget(text) -> float:
+    """Seconds of a budget written as ``60min``, ``1.5h``, ``900s`` or a bare number of minutes; ValueError naming
+    ``--budget`` and the forms allowed otherwise."""
+    units = {"s": 1.0, "sec": 1.0, "m": 60.0, "min": 60.0, "h": 3600.0, "": 60.0}
+    raw = str(text).strip().lower()
+    number = raw.rstrip("abcdefghijklmnopqrstuvwxyz").strip()
+    unit = raw[len(number) :].strip() if number else raw
+    try:
+        value = float(number)
+    except ValueError:
+        value = math.nan
+    if unit not in units or not math.isfinite(value) or value <= 0:
+        raise ValueError(f"--budget must be a positive duration such as 60min, 1.5h or 900s; got {text!r}")
+    return check_number("--budget (seconds)", value * units[unit], 0.0, MAX_BUDGET_S, low_open=True)
+
+
+def _relaunch_ranks(ranks: int) -> int | None:
+    """Run this ``ctxctrl train`` command again under torchrun with ``ranks`` processes, and its exit status; None
+    where it cannot be (already a rank, one rank asked, or not run from the command line)."""
+    import subprocess
+
+    argv = sys.argv[1:]
+    if ranks <= 1 or "WORLD_SIZE" in os.environ or "train" not in argv:
+        return None
+    argv = argv[argv.index("train") :]
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={ranks}"]
+    command += ["-m", "ctxctrl", *argv]
+    print(f"ctxctrl train: {ranks} ranks (torchrun), one thread each", file=sys.stderr, flush=True)
+    return subprocess.run(command, env={**os.environ, "OMP_NUM_THREADS": "1"}).returncode
+
+
 def run(args) -> int:
+    budget_s = None if getattr(args, "budget", None) is None else parse_budget(args.budget)
+    ranks = getattr(args, "ranks", None)
+    if ranks is not None:
+        check_int("--ranks (training processes)", ranks, 1, MAX_SIZE["workers"])
+    elif budget_s is not None:
+        ranks = min(2, os.cpu_count() or 1)
+    code = _relaunch_ranks(ranks or 1)
+    if code is not None:
+        return code
     overrides = list(args.set)
     if getattr(args, "plant", None):
         overrides.append(f"plant={json.dumps(args.plant)}")
@@ -1323,7 +1406,10 @@ def run(args) -> int:
         overrides.append(f"batch_size={args.batch_size}")
     if args.device:
         overrides.append(f"device={json.dumps(args.device)}")
-    config = load_config(args.config, overrides)
+    config = load_config(args.config, overrides, budget_s=budget_s)
+    if budget_s is not None and os.environ.get("RANK", "0") == "0":  # rank 0 alone (before the process group)
+        plan = ", ".join(f"stage {s} up to {config.stages[s - 1].max_wall_s / 60:.1f} min" for s in config.run_stages)
+        print(f"ctxctrl train: budget {budget_s / 60:.1f} min: {plan}", file=sys.stderr, flush=True)
     if args.max_iters is not None:
         check_int("--max-iters", args.max_iters, 1)
         for s in config.run_stages:

@@ -1,0 +1,82 @@
+"""The recipe that is the class's (issue #32): the loss in units of e_scale, stages ended by a relative tolerance,
+by patience or by a share of a wall-clock budget, and ``ctxctrl train --budget``."""
+
+import copy
+import json
+
+import pytest
+import torch
+
+from ctxctrl import train
+from ctxctrl.train import BUDGET_RECIPE, TrainConfig, Trainer, episode_loss, load_config, parse_budget
+
+
+def _config(tiny_training, **kw):
+    return TrainConfig.from_dict({**copy.deepcopy(tiny_training), **kw})
+
+
+@pytest.mark.parametrize("plant", ["evaporator", "cstr"])
+def test_the_loss_is_in_units_of_e_scale(tiny_training, plant):
+    config = _config(tiny_training, plant=plant, abs_error_weight=0.5)
+    ep = train.draw_episodes(config, 3, 2, [0], "cpu")
+    y = ep.y_d + 3.0 * config.model.e_scale  # three error scales off at every sample
+    u = ep.u_init[:, None].expand(2, ep.r.shape[1], -1)
+    assert float(episode_loss(config, y, u, ep)) == pytest.approx(9.0 + 0.5 * 3.0, rel=1e-5)
+
+
+@pytest.mark.parametrize(
+    "text, seconds", [("60min", 3600.0), ("1.5h", 5400.0), ("900s", 900.0), ("45", 2700.0), (" 2 m ", 120.0)]
+)
+def test_budget_forms(text, seconds):
+    assert parse_budget(text) == pytest.approx(seconds)
+
+
+@pytest.mark.parametrize("text", ["", "abc", "-5min", "0", "nan", "5 weeks", "1e99h"])
+def test_bad_budgets_are_refused_naming_the_option(text):
+    with pytest.raises(ValueError, match="--budget"):
+        parse_budget(text)
+
+
+def test_a_budget_is_shared_by_the_stages_run():
+    config = load_config(None, ["run_stages=[3,4]"], budget_s=600.0)
+    for key, value in BUDGET_RECIPE.items():
+        if key != "model":
+            assert getattr(config, key) == value, key
+    assert config.model.observe == ("y",) and config.model.n_layer == 4
+    shares = [config.stages[s - 1].max_wall_s for s in (3, 4)]
+    assert shares == pytest.approx([600.0 * 0.5 / 0.8, 600.0 * 0.3 / 0.8])
+    assert config.stages[2].max_iters == train.BUDGET_MAX_ITERS  # the clock ends it, not the iterations
+    explicit = load_config(None, ["run_stages=[3]", "lr=1e-3", "model.observe=[]"], budget_s=60.0)
+    assert explicit.lr == 1e-3 and explicit.model.observe == ()  # --set wins over the recipe
+    with pytest.raises(ValueError, match="stage_shares"):
+        load_config(None, ["stage_shares=[1,1,0,0]", "run_stages=[3,4]"], budget_s=60.0)
+
+
+def test_a_stage_ends_on_its_wall_clock_share(tiny_training, tmp_path):
+    config = _config(tiny_training, budget_s=1e-3, val_every=50)  # every iteration is past the share
+    state = Trainer(config, tmp_path / "run", progress=False).train()
+    (record,) = state.stages
+    assert record["iters"] == 1 and record["reason"] == "wall-clock budget" and record["val_m_rmse"] is not None
+
+
+def test_patience_and_the_relative_tolerance_end_a_stage(tiny_training, tmp_path):
+    stages = copy.deepcopy(tiny_training["stages"])
+    stages[2] = dict(tolerance=0.0, max_iters=40)
+    config = _config(tiny_training, stages=stages, lr=1e-12, patience=2, val_every=1, validate_start=True)
+    state = Trainer(config, tmp_path / "patient", progress=False).train()  # lr ~0: no validation improves
+    assert state.stages[0]["reason"] == "patience" and state.stages[0]["iters"] == 2
+    stages[2] = dict(tolerance=0.0, max_iters=40, tolerance_ratio=1.0)  # met by the start itself
+    config = _config(tiny_training, stages=stages, validate_start=True)
+    state = Trainer(config, tmp_path / "ratio", progress=False).train()
+    assert state.stages[0]["reason"] == "tolerance ratio" and state.stages[0]["iters"] == 0
+
+
+def test_an_observing_fine_tune_starts_from_the_checkpoint_loop(tiny_training, tiny_checkpoint, tmp_path):
+    init = tiny_checkpoint()
+    config = _config(tiny_training, model={**tiny_training["model"], "observe": ["y"]}, validate_start=True)
+    trainer = Trainer(config, tmp_path / "run", init=str(init), progress=False)
+    assert trainer.model.config.observe == ("y",)
+    assert torch.count_nonzero(trainer.model.transformer.wte.weight[:, -1]) == 0  # the new column starts at zero
+    state = trainer.train()
+    log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert state.done and any(r["event"] == "val" for r in log)
