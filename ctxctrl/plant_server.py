@@ -56,9 +56,28 @@ def tag_ids(plant, ns: int = 2) -> dict:
 
 
 def check_setpoints(rows, plant, name: str = "setpoints") -> list:
-    """``rows`` (``[(time [s of plant time], SP), ...]``) sorted by time, if every time is a finite number >= 0
-    (no two alike) and every SP a finite number inside the output's physical range; else a ValueError naming
-    ``name``, the value and what is allowed."""
+    """The set-point schedule ``rows`` sorted by time, checked.
+
+    Parameters
+    ----------
+    rows : sequence of (float, float)
+        ``[(time [s of plant time], SP [output unit]), ...]``.
+    plant : PlantClass or str
+        The class whose output the set-points are for.
+    name : str
+        The option or argument named in a refusal (``--setpoints`` for the CLI).
+
+    Returns
+    -------
+    list of (float, float)
+        The rows sorted by time.
+
+    Raises
+    ------
+    ValueError
+        A time not a finite number >= 0, two set-points at one time, or an SP not a finite number inside the
+        output's physical range; the message names ``name``, the value and what is allowed.
+    """
     plant = _plants.get(plant)
     out, y = [], plant.output
     for row in rows:

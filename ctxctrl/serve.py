@@ -614,8 +614,27 @@ class MVGuard:
         return self.rate * dt
 
     def approve(self, u, mv_read, now: float) -> Approved:
-        """The write for the request ``u`` with the MVs read as ``mv_read`` (both ``(n_u,)``, input units) at
-        ``now``; :class:`GuardRefused` (nothing to write) where no safe value exists."""
+        """The write for the request ``u`` with the MVs as read now.
+
+        Parameters
+        ----------
+        u : array_like
+            ``(n_u,)`` the controller's request [input units] (ignored for an MV read outside its range).
+        mv_read : array_like
+            ``(n_u,)`` the MVs as read this sample [input units], the reference of the rate limit.
+        now : float
+            The caller's monotonic clock [s]; the approval becomes the last write.
+
+        Returns
+        -------
+        Approved
+            The values to write (typed, one per MV) and what the plant receives.
+
+        Raises
+        ------
+        GuardRefused
+            Nothing to write: an MV read not finite, a non-finite request, or no safe value of a node's type.
+        """
         u = np.asarray(u, dtype=float).reshape(-1)
         ref = np.asarray(mv_read, dtype=float).reshape(-1)
         n = len(self.low)
