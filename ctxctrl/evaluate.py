@@ -1122,7 +1122,14 @@ def _check_args(args) -> dict:
     noise_levels = None
     if "noise-sweep" in sections:
         try:
-            noise_levels = check_noise_levels([float(v) for v in _split(args.noise_levels)])
+            given = [float(v) for v in _split(args.noise_levels)]
+        except ValueError:
+            raise ValueError(
+                f"--noise-levels must be numbers separated by commas (multiples of the class's noise variances, "
+                f"1 = its test noise, e.g. 0,0.5,1,2); got {args.noise_levels!r}"
+            ) from None
+        try:
+            noise_levels = check_noise_levels(given)
         except ValueError as exc:
             raise ValueError(f"--noise-levels {args.noise_levels!r}: {exc}") from None
     arg = lambda name: (name, getattr(args, name.lstrip("-").replace("-", "_")))  # noqa: E731  ("--x-y" -> args.x_y)

@@ -740,6 +740,12 @@ CLI = [
         "device must be 'cpu', 'cuda' or 'cuda:N' (N a GPU index from 0); got 'cuda:x'",
     ),
     (
+        "evaluate: --noise-levels abc",
+        _cli(["evaluate", "--out", "{tmp}/e", "--noise-levels", "abc", "--sections", "noise-sweep"]),
+        SystemExit,
+        "--noise-levels must be numbers separated by commas",
+    ),
+    (
         "reproduce: --seed beyond the range",
         _cli(["reproduce", "--out", "{tmp}/rep", "--seed", "99999999999999999999999"]),
         SystemExit,
@@ -810,7 +816,7 @@ def test_bad_input_gets_a_clear_error(tmp_path, capsys, monkeypatch, name, call,
 
 
 def test_the_catalogue_is_large_enough():
-    assert len(LIBRARY) + len(CLI) >= 164
+    assert len(LIBRARY) + len(CLI) >= 165
 
 
 def test_log_lines_with_a_bad_iter_are_skipped_on_resume(tmp_path):
