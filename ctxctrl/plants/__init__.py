@@ -402,10 +402,11 @@ def warn_if_changed(plant: str | PlantClass, stored, what: str) -> list[str]:
 
 
 def _reduce(plant: PlantClass):
-    """Pickle a registered class by reference (its :func:`source`), so a worker process gets the very class
-    its registry holds (a user's file is imported there, not unpickled function by function); an unregistered
-    one by value."""
-    if _REGISTRY.get(plant.name) is plant:
+    """Pickle a class that another process can find by reference (:func:`source`: a built-in class, an
+    installed package's, a user's file), so a worker process gets the very class its own registry holds (the
+    file imported there, not unpickled function by function); any other class (unregistered, or registered
+    from a module of the caller's) by value, as before."""
+    if _REGISTRY.get(plant.name) is plant and (plant.name in _BUILTIN or plant.name in _SOURCES):
         return get, (source(plant),)
     return plant.__reduce_ex__(4)
 
