@@ -919,6 +919,9 @@ class ServeLoop:
                     + ", ".join(TAG_TYPES[role])
                 )
             types.append(vt)
+        for j, (key, node_id, role) in enumerate(self.tags):
+            if role == "mv":
+                self._check_raw_fits(key, node_id, int(key[len("tags.mvs[") : -1]), types[j])
         written = [i for i, (_, _, role) in enumerate(self.tags) if role in _WRITTEN]
         levels = await asyncio.wait_for(
             client.read_attributes([nodes[i] for i in written], ua.AttributeIds.UserAccessLevel), self.config.timeout_s
@@ -935,6 +938,22 @@ class ServeLoop:
             if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
                 heartbeat = int(value)
         self._bind(client, nodes, types, heartbeat)
+
+    def _check_raw_fits(self, key: str, node_id: str, i: int, vt: str) -> None:
+        """MV ``i``'s raw range (its ``[low, high]`` through its scaling) must fit its node's type ``vt``."""
+        c = self.config
+        raw = sorted(c.mv_scales[i].to_raw(v) for v in (c.low[i], c.high[i]))
+        if vt in INT_RANGES:
+            lo, hi = INT_RANGES[vt]
+        else:
+            lo, hi = (-3.4e38, 3.4e38) if vt == "Float" else (-math.inf, math.inf)
+        if not lo <= raw[0] <= raw[1] <= hi:
+            sig = c.plant.inputs[i]
+            raise ConfigurationError(
+                f"{key} = {node_id!r} has data type {vt} ({lo:g} to {hi:g}), but scaling.mvs[{i}] maps {sig.name}'s "
+                f"range [{c.low[i]:g}, {c.high[i]:g}] {sig.unit} to raw [{raw[0]:g}, {raw[1]:g}]; allowed: a scaling "
+                "whose raw range fits the node's type"
+            )
 
     def _bind(self, client, nodes, types, heartbeat: int = 0) -> None:
         """Run the samples on ``client``'s ``nodes`` (one per :attr:`tags`) of data types ``types`` (names of

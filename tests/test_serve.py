@@ -680,13 +680,21 @@ CONFIG_ERRORS = [  # (tag, node key on the server, what the error says)
     ("pv", "nowhere", r"tags\.pv = .*BadNodeIdUnknown \(no such node"),
     ("mvs[0]", "mv_read_only", r"tags\.mvs\[0\] = .* does not let this client write it"),
     ("mode", "mode_string", r"tags\.mode = .* has data type String"),
+    (
+        "mvs[0]",
+        "mv_int16",
+        r"tags\.mvs\[0\] = .* has data type Int16 \(-32768 to 32767\), but scaling\.mvs\[0\] maps P100's"
+        r" range \[0, 400\] kPa to raw \[0, 400000\]",
+    ),
 ]
 
 
 def test_configuration_errors_name_the_tag_and_stop(tmp_path):
     """A Status tag of type Double, a heartbeat of type String, a Boolean MV, unknown node ids, an MV the
-    client may not write, a String mode: each named at connect; serve stops after config_error_tries."""
+    client may not write, a String mode, an Int16 MV whose scaling needs 400000 counts: each named at connect;
+    serve stops after config_error_tries."""
     extra = {"status_double": "Double", "hb_string": "String", "mv_bool": "Boolean", "mv_read_only": "Double"}
+    extra["mv_int16"] = "Int16"
     server = HostileServer(extra=extra | {"mode_string": "String"}, read_only={"mv_read_only"})
     fast = {"reconnect_initial_s": 0.02, "reconnect_max_s": 0.05}
 
@@ -695,6 +703,8 @@ def test_configuration_errors_name_the_tag_and_stop(tmp_path):
             for i, (tag, key, match) in enumerate(CONFIG_ERRORS):
                 t = table(server.port, tmp_path / f"cfg{i}.jsonl", loop=fast)
                 t["server"]["endpoint"], t["tags"] = server.endpoint, server.tags()
+                if key == "mv_int16":  # 1 raw count = 0.001 kPa: 400 kPa is 400000 counts
+                    t["scaling"] = {"mvs": [{"gain": 0.001}, {}]}
                 if tag.startswith("mvs"):
                     t["tags"]["mvs"][int(tag[4])] = server.node_id(key)
                 else:
