@@ -10,7 +10,7 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m pip install -q -c constraints.txt -e ".[test]"
 	touch $(STAMP)
 
-.PHONY: install app check test browser bench screenshots figures controller
+.PHONY: install app check test browser bench screenshots figures results-doc controller
 install: $(STAMP)
 
 # `make app PLANT=my_plant.py`: the dashboard offers that file's class too (CTXCTRL_PLANTS, a list of class files
@@ -46,6 +46,11 @@ screenshots: $(STAMP) browser
 # The README's static figures (docs/figures/*.png), drawn from the committed code by headless Chromium.
 figures: $(STAMP) browser
 	$(PY) docs/figures/make.py
+
+# docs/results.md and the README's results table, from the committed results/evaluate/*/ (tests/test_docs.py
+# regenerates both and compares: run it after re-running an evaluation).
+results-doc: $(STAMP)
+	$(PY) docs/make_results.py
 
 # A shipped controller from scratch (checkpoints/<class>/README.md). PLANT=evaporator (default): the four-stage
 # curriculum, stage 4 again with the headroom penalty, then with the bumpless proportional term, then with the

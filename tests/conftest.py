@@ -81,6 +81,67 @@ TWO_TANKS = register(
 '''
 
 
+#: Tests left out of the fast lane (`make check`: ``-m "not slow and not browser"``) beside those marked in their
+#: own files: each compiles with inductor or AOTInductor, or runs real training or evaluation processes to their
+#: end (tens of seconds each on these 2 cores). `make test` (CI) runs them all. File -> test names (every case of
+#: a parametrised one); tests/test_cli.py checks that each still exists. ``CTXCTRL_TEST_TIMES=<file>`` records
+#: every test's wall and CPU seconds (its own and its children's), to measure the lane on a busy machine.
+SLOW_TESTS = {
+    "test_compiled.py": (
+        "test_compiled_controller_equals_the_eager_one_past_the_context",
+        "test_a_second_controller_loads_the_package_without_compiling",
+        "test_compiling_fails_the_eager_step_runs_with_a_notice",
+        "test_large_batches_run_eager_with_fused_attention",
+        "test_a_failing_package_mid_episode_hands_over_to_the_eager_step",
+    ),
+    "test_export.py": (
+        "test_pt2_package_runs_with_torch_alone_and_equals_the_controller",
+        "test_a_package_json_is_hashed_with_its_package",
+    ),
+    "test_train.py": ("test_compiled_rollout_equals_the_eager_one",),
+    "test_app.py": (
+        "test_training_launch_finishes_and_its_checkpoint_reaches_the_sidebar",
+        "test_second_training_launch_is_refused_with_a_clear_message",
+        "test_stop_button_ends_a_running_training",
+        "test_the_monitor_follows_a_new_launch",
+        "test_training_progress_metric_bar_and_text_show_one_iteration",
+    ),
+    "test_evaluation_folder.py": (
+        "test_sigkill_at_random_moments_leaves_the_old_run_or_the_whole_new_one",
+        "test_disk_full_on_a_real_small_file_system",
+        "test_two_concurrent_evaluate_processes_never_mix",
+    ),
+    "test_faults.py": ("test_sigint_saves_like_sigterm",),
+    "test_new_class.py": ("test_the_dashboard_pages_render_with_the_class",),
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if getattr(item, "originalname", item.name) in SLOW_TESTS.get(item.path.name, ()):
+            item.add_marker(pytest.mark.slow)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_call(item):
+    record = os.environ.get("CTXCTRL_TEST_TIMES")
+    if not record:
+        yield
+        return
+    import json
+    import resource
+    import time
+
+    def cpu():
+        own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+    wall, used = time.perf_counter(), cpu()
+    yield
+    with open(record, "a") as f:
+        f.write(json.dumps({"test": item.nodeid, "wall_s": time.perf_counter() - wall, "cpu_s": cpu() - used}) + "\n")
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)

@@ -107,3 +107,16 @@ def test_evaluate_plant_cstr_tiny_writes_mol_per_litre_into_its_class_folder(tmp
         == 2
     )
     assert "do not apply to the cstr" in capsys.readouterr().err and not (tmp_path / "sd").exists()
+
+
+def test_the_fast_lane_leaves_out_only_tests_that_exist():
+    """conftest.SLOW_TESTS names tests by file and name: a renamed or removed test must leave the list too."""
+    import ast
+    from pathlib import Path
+
+    from conftest import SLOW_TESTS
+
+    for file, names in SLOW_TESTS.items():
+        tree = ast.parse((Path(__file__).parent / file).read_text())
+        defined = {n.name for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))}
+        assert set(names) <= defined, (file, sorted(set(names) - defined))
