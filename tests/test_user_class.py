@@ -146,10 +146,14 @@ def test_another_class_checkpoint_is_refused_the_same_way_on_every_path(tmp_path
         assert main(args + extra) == 2
         assert words in capsys.readouterr().err
         assert not out.exists() and not Path(f"{out}.onnx").exists()  # refused before anything is written
-    from ctxctrl.registry import contextual_status
+    from ctxctrl.registry import contextual_status, make_controller
 
-    ctrl, note = contextual_status(cstr, plant="evaporator")  # serve, the dashboard's comparisons
+    ctrl, note = contextual_status(cstr, plant="evaporator")  # the dashboard's comparisons
     assert ctrl is None and words in note
+    with pytest.raises(ValueError, match=words.split(":")[0]):  # serve's controller.checkpoint
+        make_controller("contextual", plant="evaporator", contextual_path=cstr)
+    with pytest.raises(ValueError, match=words.split(":")[0]):  # Python: load_controller(path, plant=...)
+        load_model(cstr, plant="evaporator")
 
 
 def test_plants_takes_the_class_as_every_command_does(capsys):

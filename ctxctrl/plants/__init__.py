@@ -161,8 +161,9 @@ def get(plant: str | PlantClass | None = None) -> PlantClass:
         _discover()
     if not isinstance(plant, str) or plant not in _REGISTRY:
         raise ValueError(
-            f"unknown plant class {str(plant)[:100]!r}; known: {', '.join(names())} (or a file "
-            "my_plant.py that registers one)"
+            f"unknown plant class {str(plant)[:100]!r}; known: {', '.join(names())} (a class of your own: pass "
+            f"its file, --plant my_plant.py, or list the file in {ENV_FILES}; an installed package's: its "
+            f"entry point in the group {ENTRY_POINT_GROUP!r})"
         )
     return _REGISTRY[plant]
 
