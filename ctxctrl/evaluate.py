@@ -322,6 +322,8 @@ def _drop_twins(names: Sequence[str], state_estimate: str, notes: list) -> list:
         key = (kind, horizon, (nmpc_state_estimate(name) or state_estimate) if horizon else None)
         if kind == "contextual":  # each checkpoint its own controller
             key += (registry.contextual_checkpoint(name),)
+        elif not horizon:  # a kind without a horizon: its name's parameters (nmpc-handover-<k>) make it
+            key += (name,)
         if key in seen:
             notes.append(f"{name} skipped: the same controller as {seen[key]} here (NMPC state {key[2]!r})")
             continue
