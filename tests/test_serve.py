@@ -1,4 +1,6 @@
-"""ctxctrl serve against ctxctrl plant-server on localhost (a free port, accelerated, lockstep samples)."""
+"""ctxctrl serve against ctxctrl plant-server on localhost (a free port, accelerated, lockstep samples), against a
+hostile OPC UA server (``tests/opcua_hostile.py``) and a fake one (property tests of the MV guard and of the
+whole sample, ``hypothesis``); the config check; plant-server's set-point checks and held start."""
 
 from __future__ import annotations
 
