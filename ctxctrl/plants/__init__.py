@@ -278,12 +278,13 @@ def _from_file(spec: str) -> PlantClass:
 
 
 _DISCOVERED: set[str] = set()  #: entry points and files of ENV_FILES already loaded in this process
+_ENTRY_POINTS_READ: list = []  #: not empty once the entry points have been read
 
 
 def _discover() -> None:
     """Load what this process has not yet: the files of :data:`ENV_FILES` (a failing one is an error naming
-    the variable) and the classes installed packages name in :data:`ENTRY_POINT_GROUP` (a failing one is a
-    warning: another package's bug does not stop ctxctrl)."""
+    the variable) and, once per process, the classes installed packages name in :data:`ENTRY_POINT_GROUP` (a
+    failing one is a warning: another package's bug does not stop ctxctrl)."""
     import os
     import warnings
     from importlib.metadata import entry_points
@@ -295,6 +296,9 @@ def _discover() -> None:
             except ValueError as exc:
                 raise ValueError(f"{ENV_FILES}: {exc}") from None
             _DISCOVERED.add(f)
+    if _ENTRY_POINTS_READ:
+        return
+    _ENTRY_POINTS_READ.append(True)  # the installed packages are scanned once per process (50 ms each time)
     for ep in entry_points(group=ENTRY_POINT_GROUP):
         key = f"entry point {ep.name} = {ep.value}"
         if key in _DISCOVERED:
