@@ -139,8 +139,8 @@ class StageConfig:
     tolerance_ratio: float | None = None  #: or advance when it is at or below this share of the stage's first
     #: validation (the weights it starts from; needs validate_start): a tolerance relative to the start, the same on
     #: every class (None: only the absolute one)
-    max_wall_s: float | None = None  #: wall-clock budget of the stage [s], validation included (None: none;
-    #: TrainConfig.budget_s sets it)
+    max_wall_s: float | None = None  #: wall-clock budget of the stage [s], validation included (None: none; a run's
+    #: TrainConfig.budget_s sets deadlines of its own)
     batch_size: int | None = None  #: episodes per iteration and rank (None: the run's batch_size)
     episode_length: int | None = None  #: samples per episode in this stage (None: the run's episode_length)
 
@@ -221,7 +221,9 @@ class TrainConfig:
     patience: int = 0  #: validations in a row without a new best before a stage ends (0: never): on a plateau the
     #: rest of a stage's budget is better spent on the next one
     budget_s: float = 0.0  #: wall-clock budget of the whole run [s] (0: none, the stages' max_iters rule): the
-    #: stages share it by stage_shares, each ending when its share is spent, its tolerance met or its patience out
+    #: stages share it by stage_shares, each ending at its deadline (the run's time reaching the shares of the stages
+    #: up to it, so a stage that ends early leaves its time to the next and one that overruns takes it from them),
+    #: its tolerance met or its patience out
     stage_shares: list = field(default_factory=lambda: list(BUDGET_SHARES))  #: share of budget_s of each of the 4
     #: stages (those of run_stages share the budget in these proportions)
 
@@ -334,8 +336,8 @@ class TrainConfig:
             )
 
     def _share_budget(self) -> None:
-        """Check ``budget_s`` and ``stage_shares``; with a budget, give each stage of ``run_stages`` its share as
-        ``max_wall_s`` (unless it has its own) and lift its ``max_iters``: the clock ends it."""
+        """Check ``budget_s`` and ``stage_shares``; with a budget, lift the ``max_iters`` of the stages of
+        ``run_stages`` from stage 2 on: the clock ends them (:meth:`deadline_s`)."""
         check_number("budget_s (seconds; 0: no budget)", self.budget_s, 0.0, MAX_BUDGET_S)
         shares = self.stage_shares
         if not (isinstance(shares, (list, tuple)) and len(shares) == 4):
@@ -348,11 +350,18 @@ class TrainConfig:
         total = sum(self.stage_shares[s - 1] for s in self.run_stages)
         if total <= 0:
             raise ValueError(f"stage_shares gives the stages {self.run_stages} no share of the budget: {shares}")
-        for stage in self.run_stages:
-            scfg = self.stages[stage - 1]
-            if scfg.max_wall_s is None:
-                scfg.max_wall_s = self.budget_s * self.stage_shares[stage - 1] / total
-                scfg.max_iters = BUDGET_MAX_ITERS if stage > 1 else scfg.max_iters
+        for stage in self.run_stages:  # stage 1's one plant and reference keep their iteration cap
+            if stage > 1:
+                self.stages[stage - 1].max_iters = BUDGET_MAX_ITERS
+
+    def deadline_s(self, stage: int) -> float | None:
+        """The run's training time [s] by which ``stage`` ends under ``budget_s``: the budget's share of the stages
+        of ``run_stages`` up to and including it (None without a budget)."""
+        if self.budget_s <= 0:
+            return None
+        shares = [self.stage_shares[s - 1] for s in self.run_stages]
+        upto = sum(shares[: self.run_stages.index(stage) + 1])
+        return self.budget_s * upto / sum(shares)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -1195,11 +1204,17 @@ class Trainer:
         return None
 
     def _out_of_time(self, scfg: StageConfig) -> bool:
-        """Whether the stage has spent its wall-clock budget: rank 0's clock decides for every rank (each rank
-        measures its own time; a stage that ended on one rank only would leave the others waiting)."""
-        if scfg.max_wall_s is None:
+        """Whether the stage has spent its wall-clock time (its own ``max_wall_s``, or the run's deadline for it
+        under ``budget_s``): rank 0's clock decides for every rank (each rank measures its own time; a stage that
+        ended on one rank only would leave the others waiting)."""
+        state, cfg = self.state, self.config
+        deadline = cfg.deadline_s(cfg.run_stages[state.stage_index])
+        if scfg.max_wall_s is None and deadline is None:
             return False
-        spent = torch.tensor(float(self.state.stage_wall_s >= scfg.max_wall_s))
+        spent = (scfg.max_wall_s is not None and state.stage_wall_s >= scfg.max_wall_s) or (
+            deadline is not None and state.wall_s >= deadline
+        )
+        spent = torch.tensor(float(spent))
         if self.world > 1:
             import torch.distributed as dist
 
@@ -1408,7 +1423,7 @@ def run(args) -> int:
         overrides.append(f"device={json.dumps(args.device)}")
     config = load_config(args.config, overrides, budget_s=budget_s)
     if budget_s is not None and os.environ.get("RANK", "0") == "0":  # rank 0 alone (before the process group)
-        plan = ", ".join(f"stage {s} up to {config.stages[s - 1].max_wall_s / 60:.1f} min" for s in config.run_stages)
+        plan = ", ".join(f"stage {s} ends by {config.deadline_s(s) / 60:.1f} min" for s in config.run_stages)
         print(f"ctxctrl train: budget {budget_s / 60:.1f} min: {plan}", file=sys.stderr, flush=True)
     if args.max_iters is not None:
         check_int("--max-iters", args.max_iters, 1)

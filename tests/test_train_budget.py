@@ -43,8 +43,7 @@ def test_a_budget_is_shared_by_the_stages_run():
         if key != "model":
             assert getattr(config, key) == value, key
     assert config.model.observe == ("y",) and config.model.n_layer == 4
-    shares = [config.stages[s - 1].max_wall_s for s in (3, 4)]
-    assert shares == pytest.approx([600.0 * 0.5 / 0.8, 600.0 * 0.3 / 0.8])
+    assert [config.deadline_s(s) for s in (3, 4)] == pytest.approx([600.0 * 0.5 / 0.8, 600.0])
     assert config.stages[2].max_iters == train.BUDGET_MAX_ITERS  # the clock ends it, not the iterations
     explicit = load_config(None, ["run_stages=[3]", "lr=1e-3", "model.observe=[]"], budget_s=60.0)
     assert explicit.lr == 1e-3 and explicit.model.observe == ()  # --set wins over the recipe
