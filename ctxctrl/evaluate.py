@@ -1109,6 +1109,16 @@ def _check_args(args) -> dict:
         parse_controller_name(name)
     per_section = {s: list(chosen or registry.section_controllers(s)) for s in sections}
     controllers = list(dict.fromkeys(n for s in sections for n in per_section[s]))
+    if args.contextual is not None and "contextual" not in controllers:  # given, then silently unused
+        raise ValueError(
+            f"--contextual {args.contextual} is given but no chosen controller is the contextual one "
+            f"(--controllers {','.join(controllers)}): add contextual to --controllers or drop --contextual"
+        )
+    if args.levels is not None and "robustness" not in sections:
+        raise ValueError(
+            f"--levels {args.levels} is given but --sections {','.join(sections)} has no robustness section, "
+            "the one that uses it: add robustness to --sections or drop --levels"
+        )
     try:
         levels = None if args.levels is None else [float(v) / 100 for v in _split(args.levels)]
     except ValueError:

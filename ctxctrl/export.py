@@ -22,8 +22,8 @@ existing file at either name is replaced only if it is itself a ctxctrl export:
 ``--out results/evaluate/index.onnx`` is refused rather than replace that folder's ``index.json``.
 
 torch, the checkpoint reader and the model are imported only by the functions that export, so the checking
-functions (:func:`check_export`, :func:`load_onnx`) need numpy and onnxruntime only.
-"""
+functions (:func:`check_export`, :func:`load_onnx`) use numpy and onnxruntime only (``import ctxctrl`` itself still
+loads torch: a machine without torch reads the description by hand, as the README shows)."""
 
 from __future__ import annotations
 
@@ -256,7 +256,7 @@ def load_onnx(path, threads: int = 1):
 
     The file is read once, checked as :func:`check_export` checks it, and the session built from those very
     bytes (:func:`onnx_session`'s settings); the session's input and output names must be the description's.
-    Needs numpy and onnxruntime, not torch.
+    Uses numpy and onnxruntime only, not torch.
 
     Examples
     --------

@@ -746,6 +746,18 @@ CLI = [
         "--noise-levels must be numbers separated by commas",
     ),
     (
+        "evaluate: --contextual unused",
+        _cli(["evaluate", "--out", "{tmp}/e", "--contextual", "{tmp}/good.pt", "--controllers", "pid"]),
+        SystemExit,
+        "good.pt is given but no chosen controller is the contextual one (--controllers pid)",
+    ),
+    (
+        "evaluate: --levels unused",
+        _cli(["evaluate", "--out", "{tmp}/e", "--levels", "0,10", "--sections", "noise-free"]),
+        SystemExit,
+        "--levels 0,10 is given but --sections noise-free has no robustness section",
+    ),
+    (
         "reproduce: --seed beyond the range",
         _cli(["reproduce", "--out", "{tmp}/rep", "--seed", "99999999999999999999999"]),
         SystemExit,
@@ -816,7 +828,7 @@ def test_bad_input_gets_a_clear_error(tmp_path, capsys, monkeypatch, name, call,
 
 
 def test_the_catalogue_is_large_enough():
-    assert len(LIBRARY) + len(CLI) >= 165
+    assert len(LIBRARY) + len(CLI) >= 167
 
 
 def test_log_lines_with_a_bad_iter_are_skipped_on_resume(tmp_path):
