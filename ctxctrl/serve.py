@@ -707,10 +707,10 @@ class _BackgroundCompiled:
         self.thread = threading.Thread(target=build, name="ctxctrl-compile", daemon=True)
         self.thread.start()
 
-    def __call__(self, e, u_prev, state):
+    def __call__(self, e, u_prev, state, obs=None):
         if self.compiled is not None:
-            return self.compiled(e, u_prev, state)
-        return self.model.step(e, u_prev, state)
+            return self.compiled(e, u_prev, state, obs)
+        return self.model.step(e, u_prev, state, obs)
 
 
 def build_controller(config: LoopConfig):
