@@ -12,6 +12,7 @@ import streamlit as st
 
 from ctxctrl import plants, training_jobs
 from pages import (
+    PERSIST,
     checkpoint_caption,
     checkpoint_label_of,
     checkpoint_meta,
@@ -55,6 +56,7 @@ with st.sidebar:
         "plant class",
         plants.names(),
         key="sidebar_plant",
+        persist_state=PERSIST,
         format_func=lambda n: plants.get(n).title,
         help="Every page's signals, units, ranges and defaults follow the class; each class keeps its own "
         "inputs and results while you look at another.",
@@ -91,6 +93,7 @@ with st.sidebar:
             "contextual controller checkpoint",
             labels,
             key="sidebar_checkpoint",
+            persist_state=PERSIST,
             help=f"The {cls.name}'s controllers: shipped ones, then those of finished or stopped "
             "training runs (runs/). A controller of another class is not offered.",
         )
@@ -110,6 +113,7 @@ with st.sidebar:
         "seed",
         step=1,
         key="sidebar_seed",
+        persist_state=PERSIST,
         help="Seeds every random draw of the pages (plants, noise); a whole number in [0, 2147483647].",
     )
     bad_seed = out_of_range([("the seed", st.session_state["sidebar_seed"], 0, 2**31 - 1)])

@@ -30,6 +30,7 @@ __all__ = [
     "accepts",
     "CommittedEvaluation",
     "committed_evaluation",
+    "perturbation_text",
     "committed_folder",
     "held_out_figure",
     "metrics_help",
@@ -150,6 +151,28 @@ def held_out_figure(plant=None, controller: str = "contextual", root=None) -> st
     )
 
 
+def perturbation_text(plant=None) -> str:
+    """How far the class's constants are perturbed, from the class object: ``± 2 % (k0 ± 5 %, EA_over_R and Ti
+    ± 0.2 %)`` where some constants have a level of their own, else ``± 5 %``."""
+    plant = _plants.get(plant)
+    levels = dict(zip(plant.constant_names, (float(v) for v in plant.perturbation_levels)))
+    common = float(plant.perturbation)
+    own: dict[float, list[str]] = {}
+    for name, level in levels.items():
+        if not math.isclose(level, common):
+            own.setdefault(level, []).append(name)
+    text = f"± {100 * common:g} %"
+    if own:
+        text += (
+            " ("
+            + ", ".join(
+                f"{' and '.join(names)} ± {100 * level:g} %" for level, names in sorted(own.items(), reverse=True)
+            )
+            + ")"
+        )
+    return text
+
+
 def metrics_help(plant=None) -> str:
     """Markdown: what the dashboard's metrics mean, in the class's output unit."""
     plant = _plants.get(plant)
@@ -166,8 +189,16 @@ def metrics_help(plant=None) -> str:
         f"({', '.join(f'{s.name} {s.low:g}-{s.high:g} {s.unit}' for s in plant.inputs)}) and the plant got "
         "the bound instead.\n"
         "- **diverged**: episodes stopped because the plant left its physical range (their M-RMSE is inf).\n"
-        "- **NMPC oracle** knows every plant's true constants; **NMPC id** uses constants identified from "
-        "open-loop data first; **EKF / offset-free**: the NMPC's state estimator on the measured output.\n"
+        "- **The floor.** The reference model M passes each step of r through in the step's own sample, which no "
+        f"plant can follow (an input acts on {y} one sample later at the earliest): every controller's M-RMSE holds "
+        "that same unavoidable error. This is why the **NMPC oracle**'s M-RMSE is the same on every plant and "
+        "horizon: it is the floor itself (plus the oracle's own error). Read each score as its excess over the "
+        "oracle's, and the share of the PID-to-oracle gap a controller closes as the measure of what it learned "
+        "in context.\n"
+        "- **NMPC oracle** knows every plant's true constants as they were at the start: not the unmeasured "
+        "disturbances (changes of the constants during the episode, Closed loop's table), nor the noise; **NMPC id** "
+        "uses constants identified from open-loop data first; **EKF / offset-free**: the NMPC's state estimator "
+        "on the measured output.\n"
         "- **training loss**: the trainer's mean squared matching error over a batch of simulated episodes "
         "(normalised); **validation M-RMSE**: the median M-RMSE on a fixed, seeded validation set of the "
         "stage being trained."
@@ -283,8 +314,16 @@ def scenario_hash(scenario: dict) -> str:
 def csv_with_scenario(frame, scenario: dict) -> str:
     """CSV text that starts with its scenario as ``# key: value`` lines (``pandas.read_csv(comment="#")``
     reads the table back)."""
-    head = "".join(f"# {k}: {_flat(v)}\n" for k, v in scenario.items())
+    head = "".join(_header_lines(k, v) for k, v in scenario.items())
     return head + f"# scenario hash: {scenario_hash(scenario)}\n" + frame.to_csv(index=False)
+
+
+def _header_lines(key: str, value) -> str:
+    """``# key: value``, or for a table (a list of rows: the reference's steps, the disturbances) ``# key:`` and
+    one ``#   cell, cell, …`` line per row."""
+    if isinstance(value, (list, tuple)) and value and all(isinstance(r, (list, tuple)) for r in value):
+        return f"# {key}:\n" + "".join(f"#   {', '.join(_flat(c) for c in row)}\n" for row in value)
+    return f"# {key}: {_flat(value)}\n"
 
 
 def _flat(value) -> str:

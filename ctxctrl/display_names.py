@@ -27,6 +27,7 @@ __all__ = [
     "kind_of",
     "color",
     "comparison_colors",
+    "DISTINCT_COLORS",
 ]
 
 # The signals' colours are apart from every controller's (tests/test_display_names.py holds them there): a
@@ -132,4 +133,32 @@ def comparison_colors(names) -> dict[str, str]:
             checkpoints += 1
         else:
             out[name] = color(name)
+    return _distinct(out)
+
+
+#: colours a comparison falls back on when two of its controllers' own colours are too alike (Plotly's qualitative
+#: palette: no two of these are close)
+DISTINCT_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#bcbd22", "#17becf")
+MIN_COLOR_DISTANCE = 90.0  #: the least RGB distance (0-441) between two controllers' colours in one chart
+
+
+def _rgb_distance(a: str, b: str) -> float:
+    def rgb(c: str) -> list[int]:
+        return [int(c[i : i + 2], 16) for i in (1, 3, 5)]
+
+    return sum((x - y) ** 2 for x, y in zip(rgb(a), rgb(b))) ** 0.5
+
+
+def _distinct(colors: dict[str, str]) -> dict[str, str]:
+    """``colors`` in order, each one too close to an earlier one (three greens of PID, fixed PID and SIMC, say)
+    replaced by the first of :data:`DISTINCT_COLORS` far from all taken and from the signals' colours."""
+    taken, out = [REFERENCE_COLOR, DESIRED_COLOR, PREDICTED_COLOR], {}
+    for name, c in colors.items():
+        if not (isinstance(c, str) and len(c) == 7 and c.startswith("#")):
+            out[name] = c
+            continue
+        if any(_rgb_distance(c, t) < MIN_COLOR_DISTANCE for t in taken[3:]):
+            c = next((p for p in DISTINCT_COLORS if all(_rgb_distance(p, t) >= MIN_COLOR_DISTANCE for t in taken)), c)
+        taken.append(c)
+        out[name] = c
     return out

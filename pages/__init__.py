@@ -28,6 +28,9 @@ SHARED = {"sidebar_seed", "sidebar_plant", "train_watch_select"}  # kept keys th
 #: Session values that are per plant class but no widget's (results, the editors' tables, a preset).
 PER_CLASS = ("sampled_plants", "cl_results", "bench_result", "cl_disturbance_rows")
 _EDITORS = "_editor_keys"  # the data editors' keys (their tables are per class too)
+#: ``persist_state`` of every widget whose key is given to :func:`remember`: Streamlit then keeps the value while the
+#: widget is not drawn (another page, a fragment's rerun), see :func:`remember`
+PERSIST = "session"
 
 
 def plant():
@@ -189,10 +192,13 @@ def remember(**defaults) -> None:
     """Give these widget keys their defaults once, and keep their values while the user is on other pages.
 
     Streamlit forgets a widget's value when a script run does not draw it (another page, or a fragment's
-    own rerun, as the Training page's monitor does every few seconds); the values are therefore also kept
-    in a plain dict of the session (per plant class, see :func:`switch_plant`) that Streamlit never clears,
-    and put back from there. Widgets of these keys are created without ``value``/``index``/``default``:
-    their state is the value.
+    own rerun, as the Training page's monitor does every few seconds); worse, the first value set here before
+    the widget existed stays in Streamlit's state under the bare key and comes back once a fragment's rerun has
+    dropped the widget's own entry (issue 35: Closed loop's level and plants were reset after 10 s on
+    Training). Widgets of these keys are therefore created with ``persist_state=PERSIST`` (Streamlit copies
+    the value onto the key when the widget stops being drawn) and without ``value``/``index``/``default``:
+    their state is the value. The values are also kept per plant class (:func:`switch_plant`) in a plain dict
+    of the session that Streamlit never clears.
     """
     ss = st.session_state
     kept = ss.setdefault(_KEPT, set())
@@ -451,15 +457,15 @@ def _show(value) -> str:
 
 
 def checkpoint_input(path=None) -> str | None:
-    """A checkpoint (default the sidebar's) as results record it: the file with its modification time."""
+    """A checkpoint (default the sidebar's) as results and CSV headers record it: its portable path
+    (:func:`portable_path`) and the date its training log ends, e.g. ``checkpoints/cstr/controller.pt (trained
+    2026-12-14)``; never the machine's absolute path or the file's modification time."""
     path = checkpoint_path() if path is None else str(path)
     if not path:
         return None
-    try:
-        stamp = datetime.datetime.fromtimestamp(os.path.getmtime(path)).strftime("%Y-%m-%d %H:%M:%S")
-    except OSError:
-        return path
-    return f"{path} ({stamp})"
+    log = os.path.join(os.path.dirname(path), "log.jsonl")
+    date = _training_record(path, os.path.getmtime(log) if os.path.isfile(log) else 0.0).get("date")
+    return portable_path(path) + (f" (trained {date})" if date else "")
 
 
 def download_name(page: str, *parts, scenario: dict | None = None, ext: str = "csv") -> str:
@@ -521,6 +527,7 @@ def previous_plants():
 
 
 __all__ = [
+    "PERSIST",
     "plant",
     "switch_plant",
     "key",

@@ -1,6 +1,7 @@
 """The dashboard under Streamlit's AppTest: every page renders, a comparison runs, a training launch finishes."""
 
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -403,8 +404,11 @@ def test_closed_loop_inputs_and_results_survive_navigation_and_carry_their_check
     button(app, "Run comparison").click().run()
     ok(app)
     inputs = app.session_state["cl_results"]["inputs"]
-    assert inputs["checkpoint"].startswith(str(training_jobs.checkpoints_dir() / "evaporator" / "controller.pt"))
-    assert inputs["noise"] == "0.2, 0.1" and inputs["controllers"] == ["PID", "contextual"]
+    # the portable path and the training date (issue 35), never the machine's path or the file's mtime
+    assert inputs["checkpoint"].startswith("checkpoints/evaporator/controller.pt (trained 20"), inputs["checkpoint"]
+    assert str(ROOT) not in json.dumps(inputs, default=str)
+    assert inputs["noise"] == "process (every state) 0.2, measurement X2 0.1 %²", inputs["noise"]
+    assert inputs["controllers"] == ["PID", "contextual"]
     assert any("made with" in c.value and "controller.pt" in c.value for c in app.caption)
     app.switch_page("pages/views/training.py").run()
     app.switch_page("pages/views/closed_loop.py").run()
@@ -691,15 +695,22 @@ def test_saturation_is_shown_and_downloads_carry_their_scenario(app):
     assert quiet != noisy
 
 
-def test_live_page_follows_a_serve_log(app, tmp_path):
-    log = tmp_path / "serve.jsonl"
+def test_live_page_follows_a_serve_log_and_shows_a_stopped_loop_as_stopped(app, tmp_path, monkeypatch):
+    monkeypatch.setenv("CTXCTRL_LIVE_LOGS", str(tmp_path))  # the folder the page reads logs from
+    log, now = tmp_path / "serve.jsonl", time.time()
     lines = [
-        {"event": "start", "time": 1.0, "controller": "pid", "endpoint": "opc.tcp://127.0.0.1:4840/", "plant": "cstr"}
+        {
+            "event": "start",
+            "time": now - 6,
+            "controller": "pid",
+            "endpoint": "opc.tcp://127.0.0.1:4840/",
+            "plant": "cstr",
+        }
     ]
     lines += [
         {
             "k": k,
-            "time": 1.0 + 15 * k,
+            "time": now - 5 + k,
             "pv": 0.88,
             "sp": 0.87,
             "mv": [299.8],
@@ -708,18 +719,37 @@ def test_live_page_follows_a_serve_log(app, tmp_path):
             "status": "auto",
             "step_time_s": 1e-4,
             "latency_s": 0.002,
+            "overrun": 1 if k % 2 else 0,
+            "overruns": (k + 1) // 2,
         }
         for k in range(6)
     ]
     log.write_text("\n".join(json.dumps(r) for r in lines) + "\n")
     app.switch_page("pages/views/live.py").run()
-    app.text_input(key="live_log").set_value(str(log)).run()
+    app.text_input(key="live_log").set_value("serve.jsonl").run()
     ok(app)
     assert [m.value for m in app.metric][0] == "manual"
+    assert any("manual" in m.value and "badge" in m.value for m in app.markdown)
+    assert "3 / 3" in [m.value for m in app.metric]  # overruns: shown / whole run
+    assert any("overran" in w.value or "ended after the next was due" in w.value for w in app.warning)
     assert "mol/L" in json.dumps(chart(app))  # the class named by the log's start event
-    app.text_input(key="live_log").set_value(str(tmp_path / "missing.jsonl")).run()
+    with open(log, "a") as f:
+        f.write(json.dumps({"event": "stop", "time": now, "samples": 6, "overruns": 3, "reconnects": 0}) + "\n")
+    app.run()
     ok(app)
-    assert any("no samples yet" in i.value for i in app.info)
+    assert any("stopped" in m.value and "badge" in m.value for m in app.markdown)
+    assert [m.value for m in app.metric][0] == "–"  # no mode for a stopped loop
+    app.text_input(key="live_log").set_value("missing.jsonl").run()
+    ok(app)
+    assert any("no such file" in i.value for i in app.info)
+    (tmp_path / "notes.txt").write_text("root:x:0:0:root:/root:/bin/bash\n")
+    app.text_input(key="live_log").set_value("notes.txt").run()
+    assert any("is not a serve log" in e.value for e in app.error)
+    app.text_input(key="live_log").set_value("/etc/passwd").run()
+    assert any("outside the folder serve logs are read from" in e.value for e in app.error)
+    app.text_input(key="live_log").set_value("serve.jsonl").run()
+    app.number_input(key="live_window").set_value(9000).run()
+    assert any("samples shown must lie in [10, 5000]; got 9000" in e.value for e in app.error)
 
 
 REPLAY_TRAINER = r"""
@@ -996,3 +1026,67 @@ def test_a_rerun_loads_no_checkpoint_again_however_many_are_listed(tmp_path, mon
     at.switch_page("pages/views/training.py").run()
     ok(at)
     assert loads == []
+
+
+def _listening_addresses(port: int) -> set[str]:
+    """The local IPv4 addresses with a socket listening on ``port`` (from /proc/net/tcp)."""
+    import socket
+    import struct
+
+    found = set()
+    with open("/proc/net/tcp") as f:
+        for line in f.readlines()[1:]:
+            local, state = line.split()[1], line.split()[3]
+            address, at = local.split(":")
+            if state == "0A" and int(at, 16) == port:
+                found.add(socket.inet_ntoa(struct.pack("<I", int(address, 16))))
+    return found
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="reads the listening sockets from /proc/net/tcp")
+def test_make_app_listens_on_localhost_only_unless_asked(tmp_path):
+    """Issue 35: `streamlit run app.py` with the project's .streamlit/config.toml (as `make app` runs it) listens on
+    127.0.0.1 only: not on 0.0.0.0, and a connection to this machine's network address is refused."""
+    import socket
+    import subprocess
+    import urllib.request
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("STREAMLIT_")}
+    env.update(CTXCTRL_RUNS=str(tmp_path / "runs"), CTXCTRL_QUIET="1")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "streamlit", "run", "app.py", "--server.headless", "true", "--server.port", str(port)],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                if urllib.request.urlopen(f"http://127.0.0.1:{port}/_stcore/health", timeout=2).read() == b"ok":
+                    break
+            except OSError:
+                pass
+            assert proc.poll() is None and time.monotonic() < deadline, "streamlit did not start"
+            time.sleep(0.5)
+        assert _listening_addresses(port) == {"127.0.0.1"}
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:  # this machine's address on its network
+            try:
+                probe.connect(("192.0.2.255", 9))
+                outside = probe.getsockname()[0]
+            except OSError:
+                outside = None
+        if outside and not outside.startswith("127."):
+            with pytest.raises(OSError):
+                socket.create_connection((outside, port), timeout=2).close()
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()

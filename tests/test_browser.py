@@ -796,3 +796,66 @@ def test_a_disturbance_typed_into_the_editor_reaches_the_csv_and_a_bad_row_stops
         "3 · Results" in h.text and "1 disturbance" in h.text for h in browser.find_elements(By.CSS_SELECTOR, "h3")
     )
     assert_no_exception(browser)
+
+
+def slider_value(driver, label):
+    """The value of the slider with this label (its range input's)."""
+    return driver.find_element(By.CSS_SELECTOR, f'input[type="range"][aria-label="{label}"]').get_attribute("value")
+
+
+def move_slider(driver, label, presses):
+    """Press the right arrow ``presses`` times on the slider with this label (one step each)."""
+    thumb = wait(
+        driver, lambda d: d.find_element(By.CSS_SELECTOR, f'input[type="range"][aria-label="{label}"]'), what=label
+    )
+    before = float(slider_value(driver, label))
+    driver.execute_script("arguments[0].scrollIntoView({block: 'center'}); arguments[0].focus();", thumb)
+    thumb.send_keys(*[Keys.ARROW_RIGHT] * presses)
+    wait(driver, lambda d: float(slider_value(d, label)) > before, what=f"slider {label!r} to move")
+    wait(driver, settled(), what="the rerun after the slider")
+
+
+def test_closed_loop_inputs_survive_a_long_visit_to_training_and_a_class_switch(server, browser):
+    """Issue 35 item 1: the Closed loop form's perturbation level and number of plants, and the Plants page's
+    number of plants, survive 25 s on Training (past its 10-s idle refresh, a fragment rerun) and a switch to
+    another class and back."""
+    from ctxctrl import plants
+    from ctxctrl.dashboard import CLOSED_LOOP_LIMITS
+
+    level, n_plants = "perturbation level [± %]", "number of plants ({}-{})".format(*CLOSED_LOOP_LIMITS["n"])
+    open_page(browser, server, "plants")
+    type_into(browser, n_plants, 5)
+    nav(browser, "Closed loop")
+    choose_radio(browser, "sampled at a chosen perturbation")
+    move_slider(browser, level, 4)
+    chosen = slider_value(browser, level)
+    type_into(browser, n_plants, 3, commit=False)
+    click(browser, button(browser, "Run comparison"))
+    wait(browser, lambda d: len(plotly_charts(d)) >= 2 and idle(d), timeout=3 * TIMEOUT, what="the comparison")
+    assert_no_exception(browser)
+    nav(browser, "Training")
+    time.sleep(25)  # longer than any of the Training page's refreshes (its idle monitor reruns every 10 s)
+    wait(browser, settled(), what="the Training page")
+    other = next(p.title for p in map(plants.get, plants.names()) if p.name != plants.DEFAULT)
+    for title in (other, plants.get(plants.DEFAULT).title):  # another class and back
+
+        def pick(d, title=title):  # a real click opens the list (a script's click does not); tried until it does
+            box = d.find_element(By.CSS_SELECTOR, '[data-testid="stSidebar"] [data-testid="stSelectbox"] input')
+            d.execute_script("arguments[0].scrollIntoView({block: 'center'});", box)
+            box.click()
+            option = next((o for o in d.find_elements(By.CSS_SELECTOR, '[role="option"]') if o.text == title), None)
+            if option is not None:
+                option.click()
+            return option is not None
+
+        wait(browser, pick, what=f"the class {title!r} to be picked")
+        wait(browser, lambda d: title in selectbox_text(d, "plant class"), what=f"the class {title!r} chosen")
+        wait(browser, settled(), what="the class switch")
+    nav(browser, "Closed loop")
+    assert slider_value(browser, level) == chosen
+    box = browser.find_element(By.CSS_SELECTOR, f'input[aria-label="{n_plants}"]')
+    assert box.get_attribute("value") == "3"
+    stale = [a for a in alerts(browser) if "stale" in a]
+    assert not stale, stale
+    nav(browser, "Plants")
+    assert browser.find_element(By.CSS_SELECTOR, f'input[aria-label="{n_plants}"]').get_attribute("value") == "5"

@@ -51,6 +51,9 @@ def test_a_csv_carries_its_scenario_and_reads_back():
     assert text.startswith("# plant class: cstr\n# noise: off\n# controllers: PID; contextual\n# seed: 3\n")
     assert f"# scenario hash: {dashboard.scenario_hash(scenario)}" in text
     assert pd.read_csv(io.StringIO(text), comment="#").equals(frame)
+    table = dashboard.csv_with_scenario(frame, {"reference": ((0, 25.0), (20, 21.0)), "disturbances": "none"})
+    assert table.startswith("# reference:\n#   0, 25.0\n#   20, 21.0\n# disturbances: none\n")  # a row a line
+    assert pd.read_csv(io.StringIO(table), comment="#").equals(frame)
     assert dashboard.scenario_hash(scenario) != dashboard.scenario_hash({**scenario, "noise": "0.1, 0.1"})
     assert dashboard.scenario_hash(scenario) == dashboard.scenario_hash(dict(reversed(list(scenario.items()))))
 
@@ -257,3 +260,9 @@ def test_the_benchmark_limits_are_what_the_library_enforces():
     with pytest.raises(ValueError, match="length"):
         evaluate.disturbance_rejection(["pid"], n_plants=1, length=low - 1)
     assert dashboard.robustness_levels("evaporator")[:4] == [0, 2.5, 5, 10]
+
+
+def test_the_perturbation_text_comes_from_the_class():
+    """Issue 35: the CSTR Overview said "± 5 %" (its k0's level) where the class is ± 2 %."""
+    assert dashboard.perturbation_text("cstr") == "± 2 % (k0 ± 5 %, EA_over_R and Ti ± 0.2 %)"
+    assert dashboard.perturbation_text("evaporator") == "± 5 %"

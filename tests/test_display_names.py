@@ -127,3 +127,18 @@ def test_the_episode_legend_colour_is_apart_from_every_signal_and_controller():
     episode_styles(fig, [traj], [0, 1])
     legend = [t.line.color for t in fig.data if str(t.name).startswith("episode ")]
     assert legend == [display_names.EPISODE_COLOR] * 2
+
+
+def test_a_comparison_never_draws_two_controllers_in_alike_colours():
+    """Issue 35: PID, fixed PID and SIMC were all greens; in one comparison each controller's colour stays apart
+    from the earlier ones' (and from r, y_d and ŷ) whenever the palette allows."""
+    from ctxctrl.display_names import DISTINCT_COLORS, _rgb_distance, comparison_colors
+
+    names = ["contextual", "PID", "PI SIMC", "NMPC oracle N=10", "NMPC id N=10"]
+    colors = list(comparison_colors(names).values())
+    assert all(_rgb_distance(a, b) >= 90 for i, a in enumerate(colors) for b in colors[:i]), colors
+    assert comparison_colors(["contextual", "PID"]) == {n: display_names.color(n) for n in ("contextual", "PID")}
+    assert (
+        _rgb_distance(display_names.color("PID"), display_names.color("PI SIMC")) < 90
+        and comparison_colors(names)["PI SIMC"] in DISTINCT_COLORS
+    )

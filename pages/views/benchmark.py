@@ -20,6 +20,7 @@ from ctxctrl.display_names import display_name
 from ctxctrl.plants import DEFAULT
 from ctxctrl.trajectory import metric_column
 from pages import (
+    PERSIST,
     apply_scenario,
     checkpoint_input,
     checkpoint_label_of,
@@ -118,7 +119,9 @@ valid_choice("bench_controllers", [c for c in OFFERED if c != "contextual" or ch
 valid_choice("bench_levels", LEVELS, multi=True)
 valid_choice("bench_metric", ["ε", "M-RMSE"])
 
-st.radio("experiment", EXPERIMENTS, key="bench_experiment")  # outside the form: its fields follow it
+st.radio(
+    "experiment", EXPERIMENTS, key="bench_experiment", persist_state=PERSIST
+)  # outside the form: its fields follow it
 experiment = ss.bench_experiment
 generic = accepts(FUNCTIONS[experiment], "plant")
 if not generic and cls.name != DEFAULT:
@@ -132,23 +135,33 @@ with st.form("bench_form"):
         "controllers (N: the NMPC horizon; EKF / offset-free: its state estimator)",
         [c for c in OFFERED if c != "contextual" or checkpoint_path()],
         key="bench_controllers",
+        persist_state=PERSIST,
         format_func=display_name,
     )
-    c2.number_input(f"plants (episodes, {N_RANGE[0]}-{N_RANGE[1]})", step=1, key="bench_n")
+    c2.number_input(f"plants (episodes, {N_RANGE[0]}-{N_RANGE[1]})", step=1, key="bench_n", persist_state=PERSIST)
     if OTHER_CHECKPOINTS:
         st.multiselect(
             "other checkpoints to compare (each one more contextual controller)",
             OTHER_CHECKPOINTS,
             key="bench_checkpoints",
+            persist_state=PERSIST,
             help="Beside 'contextual' (the sidebar's checkpoint): each is shown as contextual (its folder).",
         )
     if experiment == ROBUSTNESS:
-        st.multiselect("perturbation levels [± %]", LEVELS, key="bench_levels")
+        st.multiselect("perturbation levels [± %]", LEVELS, key="bench_levels", persist_state=PERSIST)
     elif experiment == LONG_RUN:
-        st.number_input(f"length [s] ({LONG_RANGE[0]:g}-{LONG_RANGE[1]:g})", step=SECONDS(120 * ts), key="bench_long_s")
+        st.number_input(
+            f"length [s] ({LONG_RANGE[0]:g}-{LONG_RANGE[1]:g})",
+            step=SECONDS(120 * ts),
+            key="bench_long_s",
+            persist_state=PERSIST,
+        )
     elif experiment == DISTURBANCES:
         st.number_input(
-            f"episode length [s] ({DIST_RANGE[0]:g}-{DIST_RANGE[1]:g})", step=SECONDS(30 * ts), key="bench_dist_s"
+            f"episode length [s] ({DIST_RANGE[0]:g}-{DIST_RANGE[1]:g})",
+            step=SECONDS(30 * ts),
+            key="bench_dist_s",
+            persist_state=PERSIST,
         )
     go = st.form_submit_button("Run benchmark", type="primary", disabled=not generic and cls.name != DEFAULT)
 
@@ -307,6 +320,7 @@ else:
                 ["ε", "M-RMSE"],
                 horizontal=True,
                 key="bench_metric",
+                persist_state=PERSIST,
                 format_func=lambda m: metric_column(m, cls),
             )
             show_figure(result.boxplot_figure(metric_column(metric, cls)), key="bench_box")

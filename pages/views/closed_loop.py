@@ -1,6 +1,5 @@
 """Closed loop: edit a step reference, pick plants and noise, run controllers side by side (the sidebar's class)."""
 
-import numpy as np
 import pandas as pd
 import streamlit as st
 
@@ -22,6 +21,7 @@ from ctxctrl.plants import MAX_PERTURBATION, Noise
 from ctxctrl.references import preview_figure, step_reference_from_rows
 from ctxctrl.trajectory import comparison_figure
 from pages import (
+    PERSIST,
     checkpoint_input,
     checkpoint_label_of,
     checkpoint_path,
@@ -133,7 +133,10 @@ st.subheader("1 · Step reference")
 c_ed, c_prev = st.columns([1, 2])
 with c_ed:
     st.number_input(
-        f"episode length [s] ({2 * ts:g}-{MAX_SAMPLES * ts:g}, a multiple of {ts:g} s)", step=TS_STEP, key="cl_length"
+        f"episode length [s] ({2 * ts:g}-{MAX_SAMPLES * ts:g}, a multiple of {ts:g} s)",
+        step=TS_STEP,
+        key="cl_length",
+        persist_state=PERSIST,
     )
     steps = st.data_editor(
         editor_data("cl_steps", DEFAULT_STEPS),
@@ -166,6 +169,16 @@ with c_prev:
             error("Fix the step reference", exc)
         else:
             show_figure(preview_figure(reference, plant=cls), key="cl_preview")
+            low, high = cls.setpoint_range
+            outside = [f"{v:g}" for v in steps[LEVEL].dropna() if not low <= v <= high]
+            if outside:
+                st.warning(
+                    f"Level{'s' if len(outside) > 1 else ''} {', '.join(outside)} {unit} "
+                    f"{'lie' if len(outside) > 1 else 'lies'} outside the class's set-point range {low:g}-{high:g} "
+                    f"{unit} (inside the physical range, so it runs): the controllers were trained and tuned for "
+                    "that range only.",
+                    icon=":material/warning:",
+                )
 
 DISTURBANCE_CONSTANTS = list(cls.disturbances) + [c for c in cls.constant_names if c not in cls.disturbances]
 with st.expander("Unmeasured disturbances (changes of the plant's constants; the controllers are not told)"):
@@ -198,7 +211,7 @@ if reference is not None:
 # ------------------------------------------------------------------------------------------ plants etc.
 st.subheader("2 · Plants, noise and controllers")
 previous = previous_plants()
-kind = st.radio("plants", KINDS, horizontal=True, key="cl_plant_kind")
+kind = st.radio("plants", KINDS, horizontal=True, key="cl_plant_kind", persist_state=PERSIST)
 checkpoint = checkpoint_path()
 available = [k for k in CONTROLLER_KINDS if k != "contextual" or checkpoint]
 valid_choice("cl_controllers", available, multi=True)
@@ -217,21 +230,23 @@ with st.form("cl_form"):
             100 * MAX_PERTURBATION,
             step=0.5 if cls.perturbation >= 0.01 else 0.1,
             key="cl_level",
+            persist_state=PERSIST,
             help=f"The class's default is ± {100 * cls.perturbation:g} %; constants with a "
             "level of their own (see Plants) are scaled alike.",
         )
-        c2.number_input(f"number of plants (1-{MAX_PLANTS})", step=1, key="cl_n")
+        c2.number_input(f"number of plants (1-{MAX_PLANTS})", step=1, key="cl_n", persist_state=PERSIST)
     elif kind == KINDS[2]:
         if previous is None:
             st.warning("No plants sampled in this session yet: sample some on the Plants page first.")
         else:
             options = ["all"] + [f"plant {i}" for i in range(len(previous[0]))]
             valid_choice("cl_pick", options)
-            st.selectbox(f"which of the {previous[1]}", options, key="cl_pick")
+            st.selectbox(f"which of the {previous[1]}", options, key="cl_pick", persist_state=PERSIST)
     cols = st.columns(2 + len(PVAR_KEYS))
     cols[0].toggle(
         "noise",
         key="cl_noise",
+        persist_state=PERSIST,
         help="The class's test noise (the defaults): process noise on the state "
         "every sample, measurement noise on the measured output.",
     )
@@ -239,19 +254,29 @@ with st.form("cl_form"):
         what = (
             f"{sig.name} [{sig.unit}²]" if PER_STATE_NOISE else "[" + ", ".join(f"{s.unit}²" for s in cls.states) + "]"
         )
-        col.number_input(f"process noise variance {what} (0-{100 * default:g})", step=default / 2, format="%.3g", key=k)
+        col.number_input(
+            f"process noise variance {what} (0-{100 * default:g})",
+            step=default / 2,
+            format="%.3g",
+            key=k,
+            persist_state=PERSIST,
+        )
     cols[-1].number_input(
         f"measurement noise variance [{unit}²] (0-{100 * cls.noise.measurement_var:g})",
         step=cls.noise.measurement_var / 2,
         format="%.3g",
         key="cl_mvar",
+        persist_state=PERSIST,
     )
     c1, c2 = st.columns([3, 1])
-    c1.multiselect("controllers to compare", available, key="cl_controllers", format_func=kind_labels().get)
+    c1.multiselect(
+        "controllers to compare", available, key="cl_controllers", persist_state=PERSIST, format_func=kind_labels().get
+    )
     c2.number_input(
         f"NMPC horizon N [samples] (1-{MAX_HORIZON})",
         step=1,
         key="cl_horizon",
+        persist_state=PERSIST,
         help="The paper uses 5 and 10; a longer horizon looks further ahead and takes longer per solve.",
     )
     if OTHER_CHECKPOINTS:
@@ -259,10 +284,15 @@ with st.form("cl_form"):
             "other checkpoints to compare (each one more contextual controller)",
             OTHER_CHECKPOINTS,
             key="cl_checkpoints",
+            persist_state=PERSIST,
             help="Beside 'contextual' (the sidebar's checkpoint): each is shown as contextual (its folder), in "
             "its own colour, in the chart, the tables and the CSVs.",
         )
-    st.toggle("NMPC state from an EKF on the measured output (off: the true state, as in the paper)", key="cl_ekf")
+    st.toggle(
+        "NMPC state from an EKF on the measured output (off: the true state, as in the paper)",
+        key="cl_ekf",
+        persist_state=PERSIST,
+    )
     run = st.form_submit_button("Run comparison", type="primary", disabled=not ready)
 
 
@@ -302,7 +332,14 @@ def process_var():
 
 
 def noise_label() -> str:
-    return ", ".join(f"{v:g}" for v in [*np.atleast_1d(process_var()), ss.cl_mvar]) if ss.cl_noise else "off"
+    """The noise as results and CSV headers name it: each variance with its signal and unit."""
+    if not ss.cl_noise:
+        return "off"
+    if PER_STATE_NOISE:
+        process = [f"process {s.name} {v:g} {s.unit}²" for s, v in zip(cls.states, process_var())]
+    else:
+        process = [f"process (every state) {process_var():g}"]
+    return ", ".join([*process, f"measurement {y_name} {ss.cl_mvar:g} {unit}²"])
 
 
 def current_inputs() -> dict:
@@ -437,7 +474,9 @@ if entry:
     if n_ep > 1:
         remember(cl_episodes=list(range(min(n_ep, 4))))
         valid_choice("cl_episodes", range(n_ep), multi=True)
-        episodes = st.multiselect("episodes (plants) to plot", list(range(n_ep)), max_selections=8, key="cl_episodes")
+        episodes = st.multiselect(
+            "episodes (plants) to plot", list(range(n_ep)), max_selections=8, key="cl_episodes", persist_state=PERSIST
+        )
         if not episodes:
             st.info("No episode chosen: showing episode 0. Choose the episodes (plants) to plot above.")
             episodes = [0]

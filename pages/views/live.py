@@ -1,60 +1,117 @@
-"""Live: watch a running ``ctxctrl serve`` loop from its log (PV, SP, MVs, mode, holds and fallbacks).
+"""Live: watch a running ``ctxctrl serve`` loop from its log (its state, PV, SP, MVs, holds and fallbacks).
 
-The page only reads the log file the loop appends to (``[loop] log`` of its config); a fragment re-reads it
-every few seconds on the main thread. Nothing here talks to the OPC UA server.
+The page only reads the log file the loop appends to (``[loop] log`` of its config), and only inside the folder
+:func:`ctxctrl.live.log_folder` names; a fragment re-reads what was appended every few seconds on the main thread
+(:class:`ctxctrl.live.ServeLogTail`, bounded whatever the log's size). Nothing here talks to the OPC UA server.
 """
 
 import streamlit as st
 
 from ctxctrl import plants
+from ctxctrl.live import LOG_FOLDER_ENV, MAX_WINDOW, ServeLogTail, log_folder, loop_state, resolve_log, serve_figure
 from ctxctrl.safe_io import BadFileError
-from ctxctrl.live import read_serve_log, serve_figure
-from pages import remember
+from pages import PERSIST, out_of_range, remember, show_figure
+
+REFRESH_S = 2.0  #: how often the page re-reads the log [s]
+WINDOW = (10, MAX_WINDOW)  #: the samples a chart may show
+OVERRUN_WARN = 0.05  #: warn when more than this share of the shown samples overran their period
+BADGE = {"green": "green", "orange": "orange", "red": "red", "grey": "gray"}
 
 st.title("Live: a running serve loop")
 st.markdown(
     "Start a loop with `ctxctrl serve --config loop.toml` (and, to try it on one machine, a simulated "
     "plant with `ctxctrl plant-server`; see the README's *Running against a plant*), then give its log "
-    "file here. The chart follows the loop: manual samples grey, holds orange, fallbacks red."
+    "file here. The chart follows the loop: manual samples grey, holds orange, fallbacks red; dotted lines are "
+    "the inputs' bounds."
 )
 remember(live_log="serve.jsonl", live_window=600)
-st.text_input("serve log (JSONL)", key="live_log", help="The `[loop] log` file of the loop's config.")
+folder = log_folder()
+st.text_input(
+    "serve log (JSONL)",
+    key="live_log",
+    persist_state=PERSIST,
+    help=f"The `[loop] log` file of the loop's config, relative to {folder} (the folder this dashboard reads serve "
+    f"logs from; `{LOG_FOLDER_ENV}=<folder> make app` names another).",
+)
 st.number_input(
-    "samples shown",
-    min_value=10,
-    max_value=5000,
+    f"samples shown ({WINDOW[0]}-{WINDOW[1]})",
     step=10,
     key="live_window",
-    help="The latest samples of the log, at most 5000.",
+    persist_state=PERSIST,
+    help=f"The latest samples of the log, {WINDOW[0]} to {WINDOW[1]}; the totals count the whole run.",
 )
+bad = out_of_range([("the samples shown", st.session_state["live_window"], *WINDOW)])
+if bad:
+    st.error(f"**Fix the samples shown:** {bad[0]}.")
+    st.stop()
 
 
-@st.fragment(run_every=2.0)
-def follow(path: str, window: int) -> None:
+def tail_of(path: str, window: int) -> ServeLogTail:
+    """This session's tail of ``path`` (kept between refreshes: each reads only what was appended)."""
+    tail = st.session_state.get("_live_tail")
+    if tail is None or tail.path != path or tail.max_samples != window:
+        tail = st.session_state["_live_tail"] = ServeLogTail(path, max_samples=window)
+    return tail
+
+
+@st.fragment(run_every=REFRESH_S)
+def follow(name: str, window: int) -> None:
     try:
-        frame, events = read_serve_log(path, max_samples=int(window))
+        path = resolve_log(name, folder)
+        tail = tail_of(path, window)
+        frame, events = tail.refresh()
     except (BadFileError, OSError, ValueError) as exc:
-        st.error(f"{path}: {exc}")
+        st.error(f"**{name}:** {exc}")
         return
-    start = next((e for e in reversed(events) if e.get("event") == "start"), {})
-    name = start.get("plant")
-    cls = plants.get(name) if isinstance(name, str) and name in plants.names() else plants.get(None)
+    if not tail.exists:
+        st.info(f"{name}: no such file in {folder} yet; this view looks again every {REFRESH_S:g} s.")
+        return
+    if not tail.is_serve_log:
+        st.error(f"{name} is not a serve log: none of its lines is a `ctxctrl serve` sample or event.")
+        return
+    start = tail.start
+    cls_name = start.get("plant")
+    cls = plants.get(cls_name) if isinstance(cls_name, str) and cls_name in plants.names() else plants.get(None)
+    state = loop_state(tail)
+    st.markdown(f"### :{BADGE[state.colour]}-badge[{state.state}] {state.detail}")
     if not len(frame):
-        st.info(f"{path}: no samples yet (the file is missing or empty); this view refreshes every 2 s.")
+        st.info(f"{name}: no samples yet; this view refreshes every {REFRESH_S:g} s.")
         return
     last = frame.iloc[-1]
-    cols = st.columns(4)
-    cols[0].metric("mode", str(last["mode"]) or "–")
-    cols[1].metric(f"PV [{cls.output.unit}]", f"{last['PV']:.4g}", f"SP {last['SP']:.4g}", delta_color="off")
-    cols[2].metric("samples / overruns", f"{len(frame)} / {int(frame['overrun'].fillna(0).sum())}")
-    cols[3].metric("latency (median)", f"{1e3 * frame['latency_s'].median():.1f} ms")
+    n, total = len(frame), int(last["k"]) + 1 if last["k"] == last["k"] else len(frame)
+    overruns_shown = int((frame["overrun"].fillna(0) > 0).sum())
+    overruns_total = int(last["overruns"]) if last["overruns"] == last["overruns"] else overruns_shown
+    holds, fallbacks = int(frame["held"].sum()), int(frame["fallback"].sum())
+    cols = st.columns(5)
+    cols[0].metric("mode", (str(last["mode"]) or "–") if state.running else "–", help="of the last sample")
+    cols[1].metric(
+        f"{'PV' if state.running else 'last PV'} [{cls.output.unit}]",
+        f"{last['PV']:.4g}",
+        f"SP {last['SP']:.4g}",
+        delta_color="off",
+    )
+    cols[2].metric("samples shown / run", f"{n} / {total}")
+    cols[3].metric("overruns shown / run", f"{overruns_shown} / {overruns_total}")
+    cols[4].metric("holds / fallbacks shown", f"{holds} / {fallbacks}")
+    if overruns_shown > OVERRUN_WARN * n:
+        st.warning(
+            f"{overruns_shown} of the {n} samples shown ({100 * overruns_shown / n:.0f} %) ended after the next was "
+            "due (overruns: the loop skipped samples). Lengthen `loop.period_s` or make the step cheaper.",
+            icon=":material/timer_off:",
+        )
+    if holds and state.running:
+        st.warning(
+            f"{holds} of the {n} samples shown held the MVs (nothing written): see the status column of the events "
+            "and the loop's hold rules in the README.",
+            icon=":material/pause_circle:",
+        )
     st.caption(
         f"status: {last['status']} · controller {start.get('controller', '?')} on the {cls.name} · "
-        f"endpoint {start.get('endpoint', '?')}"
+        f"endpoint {start.get('endpoint', '?')} · latency (median) {1e3 * frame['latency_s'].median():.1f} ms"
     )
-    st.plotly_chart(serve_figure(frame, cls), use_container_width=True)
+    show_figure(serve_figure(frame, cls), key="live_chart")
     if events:
         st.dataframe([{k: str(v)[:120] for k, v in e.items()} for e in events[-20:]], hide_index=True)
 
 
-follow(st.session_state["live_log"], st.session_state["live_window"])
+follow(st.session_state["live_log"], int(st.session_state["live_window"]))

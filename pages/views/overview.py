@@ -3,7 +3,7 @@
 import streamlit as st
 
 import ctxctrl
-from ctxctrl.dashboard import committed_evaluation, metrics_help
+from ctxctrl.dashboard import committed_evaluation, metrics_help, perturbation_text
 from pages import plant
 
 cls = plant()
@@ -17,15 +17,18 @@ st.markdown(
     f"**This class: {cls.title}.** Output {cls.output.title}, "
     + ("inputs " if len(cls.inputs) > 1 else "input ")
     + ", ".join(s.title for s in cls.inputs)
-    + f", sample time {cls.ts:g} s, {len(cls.constants)} constants perturbed by up to ± "
-    f"{100 * max(cls.perturbation_levels):g} %, set-points {cls.setpoint_range[0]:g}-{cls.setpoint_range[1]:g} "
-    f"{cls.output.unit}. Change the class in the sidebar."
+    + f", sample time {cls.ts:g} s, {len(cls.constants)} constants perturbed by {perturbation_text(cls)}, "
+    f"set-points {cls.setpoint_range[0]:g}-{cls.setpoint_range[1]:g} {cls.output.unit}. Change the class in the "
+    "sidebar.\n\n"
+    "**Start here:** look at how different the class's plants are (Plants), then give a reference of your own and "
+    "compare the controllers on it (Closed loop)."
 )
-cols = st.columns(4)
+cols = st.columns(5)
 cols[0].page_link("pages/views/plants.py", label="Plants: how different members are", icon=":material/factory:")
 cols[1].page_link("pages/views/closed_loop.py", label="Closed loop: your own reference", icon=":material/sync:")
 cols[2].page_link("pages/views/benchmark.py", label="Benchmark: the paper's tests", icon=":material/leaderboard:")
 cols[3].page_link("pages/views/training.py", label="Training: train a controller", icon=":material/model_training:")
+cols[4].page_link("pages/views/live.py", label="Live: watch a serve loop", icon=":material/sensors:")
 
 st.subheader("Headline results")
 committed = committed_evaluation(cls)

@@ -12,6 +12,7 @@ from ctxctrl.plants import MAX_PERTURBATION
 from ctxctrl.reproduce import fig3_figure
 from ctxctrl.simulate import open_loop
 from pages import (
+    PERSIST,
     csv_download,
     download_name,
     editor_data,
@@ -83,11 +84,14 @@ with st.form("plants_form"):
         MAX_LEVEL,
         step=0.5 if cls.perturbation >= 0.01 else 0.1,
         key="plants_level",
+        persist_state=PERSIST,
         help="Half-width of the uniform perturbation of every constant without its own "
         f"level; the class's default is ± {100 * cls.perturbation:g} %.",
     )
-    c2.number_input(f"number of plants ({PLANTS_RANGE[0]}-{PLANTS_RANGE[1]})", step=1, key="plants_n")
-    c3.number_input("seed (empty: the sidebar's)", step=1, value=None, key="plants_seed")
+    c2.number_input(
+        f"number of plants ({PLANTS_RANGE[0]}-{PLANTS_RANGE[1]})", step=1, key="plants_n", persist_state=PERSIST
+    )
+    c3.number_input("seed (empty: the sidebar's)", step=1, value=None, key="plants_seed", persist_state=PERSIST)
     cols = st.columns(len(cls.inputs) + 1)
     for col, sig in zip(cols, cls.inputs):
         col.number_input(
@@ -98,7 +102,10 @@ with st.form("plants_form"):
             help=f"{sig.label}; default: the input holding the nominal plant at its start",
         )
     cols[-1].number_input(
-        f"duration [s] ({2 * ts:g}-{MAX_SAMPLES * ts:g}, a multiple of {ts:g} s)", step=ts, key="plants_duration"
+        f"duration [s] ({2 * ts:g}-{MAX_SAMPLES * ts:g}, a multiple of {ts:g} s)",
+        step=ts,
+        key="plants_duration",
+        persist_state=PERSIST,
     )
     with st.expander("Per-constant override (empty: the level above)"):
         edited = st.data_editor(
@@ -175,7 +182,7 @@ else:
             + " left the physical range (their curves stop there)."
         )
     st.subheader("Constants of the sampled plants")
-    show_dev = st.toggle("show deviation from nominal [%]", key="plants_show_dev")
+    show_dev = st.toggle("show deviation from nominal [%]", key="plants_show_dev", persist_state=PERSIST)
     frame = plants.to_frame().reset_index()
     if show_dev:
         dev = pd.DataFrame(plants.relative_deviation() * 100, columns=[f"{n} [%]" for n in cls.constant_names])

@@ -11,6 +11,7 @@ from ctxctrl.reproduce import table3_from_events
 from ctxctrl.run_folder import STAGE_END
 from ctxctrl.train import STAGE_NAMES
 from pages import (
+    PERSIST,
     checkpoint_meta,
     csv_download,
     download_name,
@@ -66,16 +67,28 @@ remember(
 valid_choice("train_init", init_labels)
 with st.form("train_form"):
     c1, c2 = st.columns(2)
-    c1.text_input("run name (a folder under runs/; an existing run resumes)", key="train_name", max_chars=64)
+    c1.text_input(
+        "run name (a folder under runs/; an existing run resumes)",
+        key="train_name",
+        persist_state=PERSIST,
+        max_chars=64,
+    )
     c2.selectbox(
-        "curriculum stage", list(STAGE_NAMES), key="train_stage", format_func=lambda s: f"{s}: {STAGE_NAMES[s]}"
+        "curriculum stage",
+        list(STAGE_NAMES),
+        key="train_stage",
+        persist_state=PERSIST,
+        format_func=lambda s: f"{s}: {STAGE_NAMES[s]}",
     )
     c1, c2, c3 = st.columns(3)
-    c1.number_input("iterations (1-100000)", step=1, key="train_iters")
-    c2.number_input("batch size [episodes] (1-4096)", step=1, key="train_batch")
-    c3.selectbox("initial checkpoint", init_labels, key="train_init")
+    c1.number_input("iterations (1-100000)", step=1, key="train_iters", persist_state=PERSIST)
+    c2.number_input("batch size [episodes] (1-4096)", step=1, key="train_batch", persist_state=PERSIST)
+    c3.selectbox("initial checkpoint", init_labels, key="train_init", persist_state=PERSIST)
     st.text_area(
-        "more settings, one key=value a line (e.g. model.n_layer=4, val_size=32)", key="train_extra", height=80
+        "more settings, one key=value a line (e.g. model.n_layer=4, val_size=32)",
+        key="train_extra",
+        persist_state=PERSIST,
+        height=80,
     )
     launch = st.form_submit_button("Launch training", type="primary")
 
@@ -187,7 +200,9 @@ def watch() -> None:
         ss["train_watch_select"] = ss["_train_followed"] = now_busy
     if ss.get("train_watch_select") not in by_name:
         ss["train_watch_select"] = now_busy or all_runs[0].name
-    name = st.selectbox("run", list(by_name), key="train_watch_select", format_func=lambda n: by_name[n].label)
+    name = st.selectbox(
+        "run", list(by_name), key="train_watch_select", persist_state=PERSIST, format_func=lambda n: by_name[n].label
+    )
     run = by_name[name]
     seen = ss.setdefault("_train_seen_state", {})
     was, seen[name] = seen.get(name), run.state
