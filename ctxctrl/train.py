@@ -404,11 +404,38 @@ def _set_dotted(d: dict, key: str, value) -> None:
             where.append(str(parts[len(where)]))
 
 
+def _override_keys(overrides, prefix: str) -> list:
+    """The keys of ``key=value`` overrides that start with ``prefix``."""
+    return [item.split("=", 1)[0] for item in overrides if isinstance(item, str) and item.startswith(prefix)]
+
+
+def fixed_pid_start(plant, model: dict) -> dict:
+    """``kp_init``, ``ki_init``, ``kd_init`` that start the contextual controller as the class's best fixed PID
+    (:func:`~ctxctrl.controllers.fixed_pid.fixed_pid`: its committed gains, else tuned now with a small budget), in
+    the layer's units with the model's ``e_scale`` and ``u_scale`` (``kp e_scale / u_scale``, ``ki ts e_scale /
+    u_scale``, ``kd e_scale / (ts u_scale)``; the other inputs start at zero): a start that tracks every member of
+    the class as well as one fixed controller can, which training then improves (on the CSTR this start, untrained,
+    beat the previous trained controller)."""
+    from .controllers.fixed_pid import fixed_pid
+
+    pid = fixed_pid(plant)
+    e_scale = float(model.get("e_scale") or plant.controller.e_scale)
+    u_scale = [float(x) for x in (model.get("u_scale") or plant.controller.u_scale)]
+    ts = plant.ts
+    scale = [e_scale / s for s in u_scale]
+    return {
+        "kp_init": [float(k) * c for k, c in zip(pid.kp, scale)],
+        "ki_init": [float(k) * ts * c for k, c in zip(pid.ki, scale)],
+        "kd_init": [float(k) / ts * c for k, c in zip(pid.kd, scale)],
+    }
+
+
 def load_config(path=None, overrides=(), budget_s: float | None = None) -> TrainConfig:
     """Config from a TOML or JSON file (optional) plus ``key=value`` overrides (dotted keys, JSON values).
 
     The defaults are those of the config's plant class (``plant``, from the file or an override); with a wall-clock
-    budget ``budget_s`` [s], :data:`BUDGET_RECIPE` over them (the file and the overrides still win).
+    budget ``budget_s`` [s], :data:`BUDGET_RECIPE` over them, and the PID layer started as the class's best fixed
+    PID (:func:`fixed_pid_start`) unless a gain is given (the file and the overrides still win).
     """
     d = TrainConfig().to_dict()
     loaded = {}
@@ -427,6 +454,9 @@ def load_config(path=None, overrides=(), budget_s: float | None = None) -> Train
         recipe = copy.deepcopy(BUDGET_RECIPE)
         d["model"].update(recipe.pop("model"))
         d.update(recipe, budget_s=budget_s)
+        given = {**loaded.get("model", {}), **{k.split(".", 1)[1]: 1 for k in _override_keys(overrides, "model.")}}
+        if not any(f"{g}_init" in given for g in GAINS):  # the start: the class's best fixed PID
+            d["model"].update(fixed_pid_start(_plants.get(plant), d["model"]))
     if path is not None:
         for k, v in loaded.items():
             if k == "model":

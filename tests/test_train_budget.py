@@ -79,3 +79,13 @@ def test_an_observing_fine_tune_starts_from_the_checkpoint_loop(tiny_training, t
     state = trainer.train()
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert state.done and any(r["event"] == "val" for r in log)
+
+
+def test_a_budget_run_starts_as_the_class_best_fixed_pid():
+    config = load_config(None, ["plant=cstr"], budget_s=60.0)  # the CSTR's hand-converted defaults are this start
+    cstr = config.model.plant_class.controller
+    for got, want in ((config.model.kp_init, cstr.kp_init), (config.model.ki_init, cstr.ki_init)):
+        assert got == pytest.approx(want, rel=1e-3)
+    assert config.model.kd_init == pytest.approx(cstr.kd_init, rel=0.02)
+    mine = load_config(None, ["plant=cstr", "model.kp_init=[-1.0]"], budget_s=60.0)
+    assert mine.model.kp_init == (-1.0,) and mine.model.ki_init == cstr.ki_init  # a gain given: the class's start
