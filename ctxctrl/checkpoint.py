@@ -26,7 +26,7 @@ import os
 from pathlib import Path
 
 from . import plants as _plants
-from .safe_io import atomic_torch_save, open_regular
+from .safe_io import atomic_torch_save, check_depth, open_regular
 from .model import ControllerConfig
 from .validation import MAX_SIZE, check_rollout_memory
 
@@ -254,6 +254,7 @@ def check_meta(meta, path="checkpoint") -> dict:
         return {}
     if not isinstance(meta, dict):
         raise ValueError(f"{path}: meta must be a table of plain values; got {type(meta).__name__}")
+    check_depth(meta, f"{path}: meta")  # nested 20 000 deep: refused before any field is checked or shown
     for key, value in meta.items():
         if not isinstance(key, str):
             raise ValueError(f"{path}: meta keys must be strings; got {type(key).__name__}")

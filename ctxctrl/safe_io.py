@@ -40,7 +40,7 @@ import tempfile
 import tomllib
 from pathlib import Path
 
-from .validation import MAX_SIZE
+from .validation import MAX_SIZE, check_depth
 
 __all__ = [
     "atomic_write_bytes",
@@ -378,23 +378,6 @@ def parse_json(text, what: str = "JSON"):
         return json.loads(text, parse_float=_parse_float, parse_int=_parse_int, parse_constant=_refuse_constant)
     except (ValueError, RecursionError) as exc:  # JSONDecodeError is a ValueError
         raise ValueError(f"{what} is not JSON: {exc}") from None
-
-
-def check_depth(value, what: str, max_depth: int | None = None):
-    """``value`` (parsed JSON or TOML: dicts, lists, scalars) if it nests at most ``max_depth`` levels
-    (default ``MAX_SIZE["json_depth"]``), else a ValueError naming ``what``; a walk with its own stack, so a
-    value nested 100 000 deep (from dotted TOML keys, say) is measured without a RecursionError."""
-    max_depth = MAX_SIZE["json_depth"] if max_depth is None else max_depth
-    stack = [(value, 1)]
-    while stack:
-        item, depth = stack.pop()
-        if isinstance(item, (dict, list)):
-            if depth > max_depth:
-                raise ValueError(
-                    f"{what} nests deeper than {max_depth} levels (tables or lists); at most {max_depth} are read"
-                )
-            stack.extend((v, depth + 1) for v in (item.values() if isinstance(item, dict) else item))
-    return value
 
 
 def _decoded(data: bytes, what: str) -> str:

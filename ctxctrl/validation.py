@@ -11,6 +11,7 @@ table of what ctxctrl reads and allocates at most (files, log lines, JSON nestin
 from __future__ import annotations
 
 import math
+import reprlib
 from dataclasses import fields
 
 import numpy as np
@@ -20,6 +21,8 @@ __all__ = [
     "check_int",
     "check_number",
     "check_seed",
+    "check_depth",
+    "shown",
     "random_generator",
     "MAX_SEED",
     "MAX_SIZE",
@@ -68,6 +71,33 @@ MAX_MEMORY_BYTES = 8 * 2**30
 MAX_NOISE_VAR = 100.0  #: largest noise variance (state or output unit²) a training setting may ask for
 
 
+_SHOWN = reprlib.Repr()
+_SHOWN.maxlevel, _SHOWN.maxlist, _SHOWN.maxdict, _SHOWN.maxstring, _SHOWN.maxother = 3, 6, 6, 60, 60
+
+
+def shown(value) -> str:
+    """``repr(value)`` for a message, bounded in length and depth (a list nested 100 000 deep or a string of
+    a million characters is shown by its start, never a RecursionError)."""
+    return _SHOWN.repr(value)
+
+
+def check_depth(value, what: str, max_depth: int | None = None):
+    """``value`` (parsed JSON or TOML, a checkpoint's plain metadata: dicts, lists, scalars) if it nests at most
+    ``max_depth`` levels (default ``MAX_SIZE["json_depth"]``), else a ValueError naming ``what``; a walk with its
+    own stack, so a value nested 100 000 deep (from dotted TOML keys, say) is measured without a RecursionError."""
+    max_depth = MAX_SIZE["json_depth"] if max_depth is None else max_depth
+    stack = [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, (dict, list, tuple)):
+            if depth > max_depth:
+                raise ValueError(
+                    f"{what} nests deeper than {max_depth} levels (tables or lists); at most {max_depth} are read"
+                )
+            stack.extend((v, depth + 1) for v in (item.values() if isinstance(item, dict) else item))
+    return value
+
+
 def check_int(name: str, value, low: int = 1, high: int | None = None) -> int:
     """``value`` as an int if it is a whole number in ``[low, high]`` (bools refused; ``high`` None: no upper
     bound), else a ValueError naming ``name``.
@@ -81,7 +111,7 @@ def check_int(name: str, value, low: int = 1, high: int | None = None) -> int:
         or (high is not None and value > high)
     ):
         allowed = f">= {low}" if high is None else f"in [{low}, {high}]"
-        raise ValueError(f"{name} must be an integer {allowed}; got {value!r}")
+        raise ValueError(f"{name} must be an integer {allowed}; got {shown(value)}")
     return int(value)
 
 
@@ -109,7 +139,7 @@ def check_number(
         if high is not None:
             parts.append(("< " if high_open else "<= ") + str(high))
         bounds = " " + " and ".join(parts) if parts else ""
-        raise ValueError(f"{name} must be a finite number{bounds}; got {value!r}")
+        raise ValueError(f"{name} must be a finite number{bounds}; got {shown(value)}")
     return float(value)
 
 
@@ -193,6 +223,7 @@ def from_plain_dict(cls, d, what: str):
     """
     if not isinstance(d, dict):
         raise ValueError(f"{what} settings must be a table (key = value); got {type(d).__name__}")
+    check_depth(d, f"{what} settings")  # a checkpoint's config nested 20 000 deep: refused before any repr
     known = {f.name: f for f in fields(cls)}
     unknown = sorted(set(d) - set(known))
     if unknown:
@@ -200,7 +231,7 @@ def from_plain_dict(cls, d, what: str):
     for name, value in d.items():  # a per-input tuple given one number: the dataclass would iterate it
         if _kind(known[name].type) == "tuple" and isinstance(value, (int, float, dict)):
             raise ValueError(
-                f"{_setting(what, name)} must be a list (one entry each, e.g. [1.0, 2.0]); got {value!r} "
+                f"{_setting(what, name)} must be a list (one entry each, e.g. [1.0, 2.0]); got {shown(value)} "
                 f"({type(value).__name__})"
             )
     try:
@@ -220,5 +251,5 @@ def _culprit(cls, d: dict, what: str, exc: Exception) -> str:
         except (TypeError, ValueError):
             kind = _kind(next(f.type for f in fields(cls) if f.name == name))
             takes = f" must be {_KIND_WORDS[kind]}" if kind else " is refused"
-            return f"{_setting(what, name)}{takes}; got {value!r} ({exc})"
+            return f"{_setting(what, name)}{takes}; got {shown(value)} ({exc})"
     return f"bad {what} settings: {exc}"

@@ -93,6 +93,28 @@ def _scenario(data: bytes):
         raise ValueError("; ".join(errors))
 
 
+def _very_deep_checkpoint(tmp, where: str):
+    """A good checkpoint whose ``meta`` (or its config's ``u_nominal``) is a list nested 20 000 deep."""
+    import sys
+
+    data = torch.load(_checkpoint_file(tmp, "good"), weights_only=True)
+    deep = []
+    for _ in range(20_000):
+        deep = [deep]
+    if where == "meta":
+        data["meta"] = {"stages": deep}
+    else:
+        data["config"]["u_nominal"] = deep
+    path = tmp / f"deep-{where}.pt"
+    limit = sys.getrecursionlimit()
+    sys.setrecursionlimit(100_000)  # torch.save pickles recursively
+    try:
+        torch.save(data, path)
+    finally:
+        sys.setrecursionlimit(limit)
+    return path
+
+
 def _torch_hostile(tmp):
     """A torch archive (passes the zip check) whose pickle asks for os.system."""
     path = tmp / "hostile-torch.pt"
@@ -448,6 +470,18 @@ LIBRARY = [
     ("load_onnx of a .json", lambda t: export.load_onnx(t / "list.json"), ValueError, "reads an .onnx"),
     ("disturbance rows None", lambda t: schedule_from_table(None, 100), ValueError, "must be a list of rows"),
     ("disturbance row a number", lambda t: schedule_from_table([5], 100), ValueError, "row 1 must be a table"),
+    (
+        "checkpoint meta nested 20 000 deep",
+        lambda t: load_controller(_very_deep_checkpoint(t, "meta")),
+        ValueError,
+        "meta nests deeper than 64",
+    ),
+    (
+        "checkpoint config nested 20 000 deep",
+        lambda t: load_controller(_very_deep_checkpoint(t, "config")),
+        ValueError,
+        "settings nests deeper than 64",
+    ),
     ("references seed -1", lambda t: ctxctrl.random_step_references(1, 10, seed=-1), ValueError, "seed must be"),
     (
         "references of 1e12 samples",
@@ -818,6 +852,8 @@ def test_bad_input_gets_a_clear_error(tmp_path, capsys, monkeypatch, name, call,
         "meta-signals-str.pt",
         "meta-deep.pt",
         "hostile-torch.pt",
+        "deep-meta.pt",
+        "deep-config.pt",
     }
     left = [p for p in set(tmp_path.rglob("*")) - before if p.is_file() and p.name not in fixtures]
     assert not [p for p in left if p.suffix in (".pt", ".tmp")], left  # no half-written checkpoint
@@ -828,7 +864,7 @@ def test_bad_input_gets_a_clear_error(tmp_path, capsys, monkeypatch, name, call,
 
 
 def test_the_catalogue_is_large_enough():
-    assert len(LIBRARY) + len(CLI) >= 167
+    assert len(LIBRARY) + len(CLI) >= 169
 
 
 def test_log_lines_with_a_bad_iter_are_skipped_on_resume(tmp_path):
