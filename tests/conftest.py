@@ -82,10 +82,12 @@ TWO_TANKS = register(
 
 
 #: Tests left out of the fast lane (`make check`: ``-m "not slow and not browser"``) beside those marked in their
-#: own files: each compiles with inductor or AOTInductor, or runs real training or evaluation processes to their
-#: end (tens of seconds each on these 2 cores). `make test` (CI) runs them all. File -> test names (every case of
-#: a parametrised one); tests/test_cli.py checks that each still exists. ``CTXCTRL_TEST_TIMES=<file>`` records
-#: every test's wall and CPU seconds (its own and its children's), to measure the lane on a busy machine.
+#: own files: each compiles with inductor or AOTInductor, runs real training, evaluation or OPC UA processes, or
+#: took 5 CPU-seconds or more (15 s or more of wall time) in the lane measured on 2026-12-21 with
+#: ``CTXCTRL_TEST_TIMES`` (966 tests, 262 CPU-seconds in all; these took about a third of the lane's time).
+#: `make test` (CI) runs them all. File -> test names (every case of a parametrised one); tests/test_cli.py checks
+#: that each still exists. ``CTXCTRL_TEST_TIMES=<file>`` records every test's wall and CPU seconds (its own and
+#: its waited-for children's): CPU seconds measure a lane on a busy machine.
 SLOW_TESTS = {
     "test_compiled.py": (
         "test_compiled_controller_equals_the_eager_one_past_the_context",
@@ -98,13 +100,35 @@ SLOW_TESTS = {
         "test_pt2_package_runs_with_torch_alone_and_equals_the_controller",
         "test_a_package_json_is_hashed_with_its_package",
     ),
-    "test_train.py": ("test_compiled_rollout_equals_the_eager_one",),
+    "test_train.py": (
+        "test_compiled_rollout_equals_the_eager_one",
+        "test_resume_after_a_simulated_kill_continues_identically",
+        "test_loss_decreases_on_stage_one",
+        "test_validate_start_lets_a_stage_hand_back_the_weights_it_started_from",
+    ),
+    "test_model.py": ("test_fused_attention_stays_compiled_across_many_window_patterns",),
+    "test_training_jobs.py": (
+        "test_a_launched_trainer_writes_each_progress_line_once",
+        "test_a_launched_trainer_inherits_the_lock_and_training_lock_is_then_a_no_op",
+    ),
+    "test_serve.py": (
+        "test_server_killed_then_back_resumes_bumpless",
+        "test_pid_loop_equals_closed_loop",
+        "test_node_deleted_mid_run_stops_naming_it",
+        "test_cli_configuration_error_exits_2_naming_the_tag",
+        "test_plant_server_holds_its_steady_state_until_a_first_mv_write",
+        "test_bad_pv_holds_then_falls_back",
+        "test_contextual_loop_equals_closed_loop",
+    ),
+    "test_evaluate_sections.py": ("test_disturbance_rejection_tiny_offset_free_beats_plain_nmpc",),
     "test_app.py": (
         "test_training_launch_finishes_and_its_checkpoint_reaches_the_sidebar",
         "test_second_training_launch_is_refused_with_a_clear_message",
         "test_stop_button_ends_a_running_training",
         "test_the_monitor_follows_a_new_launch",
         "test_training_progress_metric_bar_and_text_show_one_iteration",
+        "test_closed_loop_compares_pid_and_both_nmpcs_side_by_side",
+        "test_two_checkpoints_compare_side_by_side_on_the_closed_loop_and_a_broken_one_is_a_note",
     ),
     "test_evaluation_folder.py": (
         "test_sigkill_at_random_moments_leaves_the_old_run_or_the_whole_new_one",

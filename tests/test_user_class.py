@@ -162,6 +162,7 @@ def test_plants_takes_the_class_as_every_command_does(capsys):
     assert out.startswith("cstr: ") and "evaporator:" not in out
 
 
+@pytest.mark.slow  # two fresh processes: about 7 CPU-seconds
 def test_an_installed_package_class_is_found_by_its_entry_point_in_a_fresh_process(tmp_path):
     site = tmp_path / "site"
     (site / "tankpkg").mkdir(parents=True)
