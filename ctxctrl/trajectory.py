@@ -263,7 +263,8 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
     """Overlay several trajectories in one figure (e.g. controllers on the same plants).
 
     The output is on top (with ``r`` and ``y_d`` drawn once, from the first closed-loop trajectory), each
-    input on its own row below; titles and units come from the class.
+    input on its own row below with its range as dotted lines and saturated samples (the controller asked beyond
+    a bound) marked ×; titles and units come from the class.
 
     Parameters
     ----------
@@ -304,6 +305,7 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
     )
     ref = next((t for t in trajectories if t.r is not None), None)
     colors = display_names.comparison_colors(t.name for t in trajectories)  # two checkpoints told apart
+    marked = False  # a "saturated" legend entry is shown
     for j, ep in enumerate(episodes):
         first = j == 0
         targets = []  # the reference and M's output, drawn once, from the first closed-loop trajectory
@@ -332,6 +334,23 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
                     line=dict(color=color, shape="hv"),
                     legendgroup=t.name,
                 )
+                hit = np.asarray(t.saturated[ep, :, j], bool)
+                if hit.any():  # the samples where the controller asked beyond the bound and got the bound
+                    fig.add_scatter(
+                        x=np.asarray(t.time_s)[hit],
+                        y=t.u[ep, hit, j],
+                        name="saturated",
+                        mode="markers",
+                        marker=dict(color=color, symbol="x-thin-open", size=7),
+                        showlegend=not marked,
+                        legendgroup="saturated",
+                        row=2 + j,
+                        col=1,
+                    )
+                    marked = True
+    for j, s in enumerate(cls.inputs):  # the actuator's range on its panel
+        for bound in (s.low, s.high):
+            fig.add_hline(y=bound, line=dict(color=display_names.DESIRED_COLOR, dash="dot", width=1), row=2 + j, col=1)
     fig.update_xaxes(title_text="time [s]", row=rows, col=1)
     fig.update_layout(title=title, height=240 * rows, margin=dict(l=60, r=20, t=60, b=40))
     return fig

@@ -215,13 +215,17 @@ def remember(**defaults) -> None:
 
 def keep_widget_state() -> None:
     """Put back every key registered with :func:`remember` (the frame calls it before the page runs): the
-    value Streamlit still holds, else the kept one."""
+    value Streamlit still holds is kept (and recorded), else the kept one is put back.
+
+    A value Streamlit holds is never written back: a widget whose value is set through ``st.session_state`` is
+    redrawn with it, which threw away a form's unsubmitted edits whenever an input outside the form changed
+    (issue 35)."""
     ss = st.session_state
     store = ss.setdefault(_STORE, {})
     for key in ss.get(_KEPT, ()):
         mine = store.setdefault(_bucket(key), {})
         if key in ss:
-            ss[key] = mine[key] = ss[key]
+            mine[key] = ss[key]
         elif key in mine:
             ss[key] = mine[key]
 

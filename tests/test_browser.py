@@ -859,3 +859,23 @@ def test_closed_loop_inputs_survive_a_long_visit_to_training_and_a_class_switch(
     assert not stale, stale
     nav(browser, "Plants")
     assert browser.find_element(By.CSS_SELECTOR, f'input[aria-label="{n_plants}"]').get_attribute("value") == "5"
+
+
+def test_unsubmitted_form_edits_survive_a_change_outside_the_form(server, browser):
+    """Issue 35: changing the episode length (outside the Closed loop form) threw away the form's unsubmitted
+    number of plants."""
+    from ctxctrl.dashboard import CLOSED_LOOP_LIMITS
+
+    n_plants = "number of plants ({}-{})".format(*CLOSED_LOOP_LIMITS["n"])
+    open_page(browser, server, "closed_loop")
+    choose_radio(browser, "sampled at a chosen perturbation")
+    type_into(browser, n_plants, 6, commit=False)
+    length = next(
+        e.get_attribute("aria-label")
+        for e in browser.find_elements(By.CSS_SELECTOR, "input[aria-label]")
+        if e.get_attribute("aria-label").startswith("episode length [s]")
+    )
+    set_number(browser, length, 80)
+    wait(browser, settled(), what="the rerun after the length")
+    assert browser.find_element(By.CSS_SELECTOR, f'input[aria-label="{length}"]').get_attribute("value") == "80"
+    assert browser.find_element(By.CSS_SELECTOR, f'input[aria-label="{n_plants}"]').get_attribute("value") == "6"

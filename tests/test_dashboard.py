@@ -266,3 +266,18 @@ def test_the_perturbation_text_comes_from_the_class():
     """Issue 35: the CSTR Overview said "± 5 %" (its k0's level) where the class is ± 2 %."""
     assert dashboard.perturbation_text("cstr") == "± 2 % (k0 ± 5 %, EA_over_R and Ti ± 0.2 %)"
     assert dashboard.perturbation_text("evaporator") == "± 5 %"
+
+
+def test_comparison_charts_draw_the_actuator_range_and_mark_saturated_samples():
+    """Issue 35: each input panel shows its bounds; the samples where an input was clipped are marked."""
+    from ctxctrl.trajectory import comparison_figure
+
+    sat = np.zeros((1, 10, 2), bool)
+    sat[0, 3:5, 1] = True
+    fig = comparison_figure([trajectory("PID", sat)])
+    marks = [d for d in fig.data if d.name == "saturated"]
+    assert len(marks) == 1 and list(marks[0].x) == [3.0, 4.0] and marks[0].yaxis == "y3"  # the second input's panel
+    cls = plants.get("evaporator")
+    bounds = sorted((shape.y0, shape.yref) for shape in fig.layout.shapes)
+    assert bounds == sorted((b, f"y{2 + j}") for j, s in enumerate(cls.inputs) for b in (s.low, s.high))
+    assert not [d for d in comparison_figure([trajectory("PID", sat & False)]).data if d.name == "saturated"]

@@ -265,6 +265,16 @@ parts = (
     f"seed{made['seed']}",
 )
 results_state(entry, inputs)
+committed = committed_evaluation(cls)
+section = next((s for label, s in SECTION_OF.items() if label.split(" (")[0] == made["experiment"]), None)
+if committed is not None and section in committed.sections:  # the committed run of the same section, beside it
+    with st.expander(
+        f"Beside your run: the committed {committed.title(section)} (`{committed.where}/`, seed "
+        f"{committed.args.get('seed', '–')})",
+        expanded=True,
+        icon=":material/compare:",
+    ):
+        st.markdown(committed.sections[section])
 with st.popover("What the metrics mean", icon=":material/help:"):
     st.markdown(metrics_help(cls))
 for note in result.notes:
