@@ -58,7 +58,6 @@ import os
 import signal
 import threading
 import time
-import tomllib
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -481,13 +480,10 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
 
 def load_config(path) -> LoopConfig:
     """:func:`parse_config` of the TOML file ``path`` (relative paths inside it are relative to its folder)."""
-    from .safe_io import read_text
+    from .safe_io import read_config
 
     path = Path(path)
-    try:
-        table = tomllib.loads(read_text(path, limit=1 << 20))
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path} is not valid TOML: {exc}") from None
+    table = read_config(path, "serve --config", formats=(".toml",), holds="loop settings")  # bounded: no recursion
     return parse_config(table, base=path.parent)
 
 
