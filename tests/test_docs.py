@@ -161,3 +161,41 @@ def test_the_path_finder_finds_what_a_document_cites():
 def test_every_repository_path_a_document_cites_exists(document):
     missing = sorted(p for p in cited_paths(document.read_text()) if not (ROOT / p).exists())
     assert missing == [], f"{document.relative_to(ROOT)} cites paths that do not exist: {missing}"
+
+
+# ------------------------------------------------------------------------------------------ generated results
+
+
+def _make_results():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_results", ROOT / "docs" / "make_results.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_docs_results_is_what_the_committed_result_files_hold():
+    """docs/results.md is regenerated from results/evaluate/*/*_summary.csv and compared: a number re-run or
+    edited without ``make results-doc`` fails here."""
+    assert (ROOT / "docs" / "results.md").read_text() == _make_results().results_page()
+
+
+def test_the_readme_results_table_is_what_the_committed_result_files_hold():
+    make_results = _make_results()
+    readme = (ROOT / "README.md").read_text()
+    assert make_results.readme_with_table(readme) == readme
+    assert "| **contextual (shipped)** | **0." in readme  # the table is there, with the shipped controller's row
+
+
+def test_the_results_generator_prints_four_significant_digits():
+    number = _make_results().number
+    assert [number(v) for v in ("0.50095", "0.12001", "20", "0.00037346", "nan", "", "PID")] == [
+        "0.5010",
+        "0.1200",
+        "20",
+        "0.0003735",
+        "nan",
+        "–",
+        "PID",
+    ]
