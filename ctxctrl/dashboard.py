@@ -31,6 +31,7 @@ __all__ = [
     "CommittedEvaluation",
     "committed_evaluation",
     "perturbation_text",
+    "squared",
     "committed_folder",
     "held_out_figure",
     "metrics_help",
@@ -149,6 +150,17 @@ def held_out_figure(plant=None, controller: str = "contextual", root=None) -> st
         + (f"{episodes} " if episodes else "")
         + "held-out plants, noise-free"
     )
+
+
+def squared(unit: str) -> str:
+    """A unit squared, bracketed where it is a compound: ``%²``, ``K²``, ``(mol/L)²`` (not ``mol/L²``).
+
+    Examples
+    --------
+    >>> squared("%"), squared("mol/L")
+    ('%²', '(mol/L)²')
+    """
+    return f"({unit})²" if any(c in unit for c in "/· *") else f"{unit}²"
 
 
 def perturbation_text(plant=None) -> str:

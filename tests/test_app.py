@@ -827,7 +827,8 @@ def test_two_checkpoints_compare_side_by_side_on_the_closed_loop_and_a_broken_on
     summary = next(d.value for d in at.dataframe if "controller" in d.value.columns).set_index("controller")
     assert summary.loc["contextual", "M-RMSE mean [%]"] != summary.loc["contextual (runs/high)", "M-RMSE mean [%]"]
     assert any("contextual (runs/broken) skipped" in w.value and "not a valid" in w.value for w in at.warning)
-    legend = {t["name"]: t["line"]["color"] for t in chart(at, 1)["data"] if t.get("showlegend", True)}
+    lines = [t for t in chart(at, 1)["data"] if t.get("mode") != "markers"]  # not the saturated samples' marks
+    legend = {t["name"]: t["line"]["color"] for t in lines if t.get("showlegend", True)}
     assert legend["contextual"] != legend["contextual (runs/high)"]
     inputs = at.session_state["cl_results"]["inputs"]
     assert inputs["controllers"] == ["contextual", "PID", "contextual (runs/high)", "contextual (runs/broken)"]

@@ -13,6 +13,7 @@ from ctxctrl.dashboard import (
     metrics_help,
     saturation_frame,
     saturation_message,
+    squared,
 )
 from ctxctrl.disturbances import TABLE_COLUMNS, schedule_from_table
 from ctxctrl import registry
@@ -252,7 +253,9 @@ with st.form("cl_form"):
     )
     for col, k, default, sig in zip(cols[1:], PVAR_KEYS, PVAR_DEFAULTS, cls.states):
         what = (
-            f"{sig.name} [{sig.unit}²]" if PER_STATE_NOISE else "[" + ", ".join(f"{s.unit}²" for s in cls.states) + "]"
+            f"{sig.name} [{squared(sig.unit)}]"
+            if PER_STATE_NOISE
+            else "[" + ", ".join(squared(s.unit) for s in cls.states) + "]"
         )
         col.number_input(
             f"process noise variance {what} (0-{100 * default:g})",
@@ -262,7 +265,7 @@ with st.form("cl_form"):
             persist_state=PERSIST,
         )
     cols[-1].number_input(
-        f"measurement noise variance [{unit}²] (0-{100 * cls.noise.measurement_var:g})",
+        f"measurement noise variance [{squared(unit)}] (0-{100 * cls.noise.measurement_var:g})",
         step=cls.noise.measurement_var / 2,
         format="%.3g",
         key="cl_mvar",
@@ -336,10 +339,10 @@ def noise_label() -> str:
     if not ss.cl_noise:
         return "off"
     if PER_STATE_NOISE:
-        process = [f"process {s.name} {v:g} {s.unit}²" for s, v in zip(cls.states, process_var())]
+        process = [f"process {s.name} {v:g} {squared(s.unit)}" for s, v in zip(cls.states, process_var())]
     else:
         process = [f"process (every state) {process_var():g}"]
-    return ", ".join([*process, f"measurement {y_name} {ss.cl_mvar:g} {unit}²"])
+    return ", ".join([*process, f"measurement {y_name} {ss.cl_mvar:g} {squared(unit)}"])
 
 
 def current_inputs() -> dict:
