@@ -199,3 +199,14 @@ def test_the_results_generator_prints_four_significant_digits():
         "–",
         "PID",
     ]
+
+
+def test_the_readme_quick_starts_run_as_printed(tmp_path, monkeypatch):
+    """The README's first two Python blocks (the evaporator's and the CSTR's quick start), run as printed."""
+    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
+    assert "import ctxctrl" in blocks[0] and 'get_plant("cstr")' in blocks[1]
+    monkeypatch.chdir(tmp_path)
+    scope = {}
+    exec(compile(blocks[0] + blocks[1], "README.md", "exec"), scope)
+    assert (tmp_path / "contextual.csv").is_file() and (tmp_path / "compare.html").is_file()
+    assert scope["traj"].u.shape[0] == 5 and scope["reactors"].plant.name == "cstr"
