@@ -4,8 +4,9 @@ The frame only: page navigation and the shared sidebar (plant class, controller 
 Pages live in
 ``pages/views/`` (shared helpers in ``pages/__init__.py``) and only call the ``ctxctrl`` library; every value
 a user picks lives in ``st.session_state`` (per browser session and plant class, kept across pages by
-``pages.keep_widget_state`` and across classes by ``pages.switch_plant``), models and solvers in
-``st.cache_resource`` (shared, never mutated).
+Streamlit's ``persist_state="session"`` on every remembered widget, ``pages.PERSIST``, and across classes by
+``pages.switch_plant``), models and solvers in ``st.cache_resource`` (shared, never mutated). It listens on
+localhost only (``.streamlit/config.toml``); the README says how to open it to a network.
 """
 
 import streamlit as st
