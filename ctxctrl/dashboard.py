@@ -27,7 +27,6 @@ from .display_names import EPISODE_COLOR
 from .safe_io import json_lines, parse_json
 
 __all__ = [
-    "accepts",
     "CommittedEvaluation",
     "committed_evaluation",
     "perturbation_text",
@@ -75,15 +74,6 @@ SECTION_TITLES = {
     "long-run": "One long run (a step every 2 min)",
     "robustness": "Robustness map",
 }
-
-
-def accepts(function, name: str) -> bool:
-    """Whether ``function`` takes the keyword argument ``name`` (or any keyword)."""
-    try:
-        params = inspect.signature(function).parameters
-    except (TypeError, ValueError):
-        return False
-    return name in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
 
 
 # ---------------------------------------------------------------------------------------------- committed results

@@ -116,16 +116,6 @@ def test_the_checkpoint_caption_names_its_validation_set_date_and_held_out_figur
     assert dashboard.training_record(tmp_path / "missing" / "controller.pt") == {}
 
 
-def test_accepts():
-    def f(a, *, plant=None):
-        pass
-
-    def g(a, **kw):
-        pass
-
-    assert dashboard.accepts(f, "plant") and dashboard.accepts(g, "plant") and not dashboard.accepts(f, "seed")
-
-
 SCENARIO = {
     "plant": "evaporator",
     "seed": 3,

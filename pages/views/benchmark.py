@@ -8,7 +8,6 @@ import streamlit as st
 from ctxctrl import evaluate, experiments, registry
 from ctxctrl.dashboard import (
     BENCHMARK_LIMITS,
-    accepts,
     benchmark_controllers,
     benchmark_experiments,
     committed_evaluation,
@@ -123,12 +122,6 @@ st.radio(
     "experiment", EXPERIMENTS, key="bench_experiment", persist_state=PERSIST
 )  # outside the form: its fields follow it
 experiment = ss.bench_experiment
-generic = accepts(FUNCTIONS[experiment], "plant")
-if not generic and cls.name != DEFAULT:
-    st.warning(
-        f"This experiment is not plant-generic yet: it runs the {DEFAULT} only. Choose the {DEFAULT} in the "
-        "sidebar to run it."
-    )
 with st.form("bench_form"):
     c1, c2 = st.columns([3, 1])
     c1.multiselect(
@@ -163,7 +156,7 @@ with st.form("bench_form"):
             key="bench_dist_s",
             persist_state=PERSIST,
         )
-    go = st.form_submit_button("Run benchmark", type="primary", disabled=not generic and cls.name != DEFAULT)
+    go = st.form_submit_button("Run benchmark", type="primary")
 
 chosen = list(ss.bench_controllers) + [registry.contextual_name(CHECKPOINTS[label]) for label in ss.bench_checkpoints]
 inputs = {
@@ -219,7 +212,7 @@ if go:
             workers=1,
             contextual_path=checkpoint_path(),
             progress=lambda f, msg: bar.progress(min(1.0, max(0.0, f)), text=msg),
-            **({"plant": cls} if generic else {}),
+            plant=cls,
         )
         try:
             with solver_turn(controllers, bar):

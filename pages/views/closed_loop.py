@@ -7,7 +7,6 @@ from ctxctrl import evaluate
 from ctxctrl.dashboard import (
     CLOSED_LOOP_LIMITS,
     PLANT_KINDS,
-    accepts,
     default_steps,
     episode_styles,
     metrics_help,
@@ -425,7 +424,6 @@ if run:
             bar = st.progress(0.0, text="starting…")
             with solver_turn(names, bar):
                 # workers=1: NMPC solves in this process (never fork the server); the lock serialises IPOPT
-                by_class = {"plant": cls} if accepts(evaluate.compare, "plant") else {}
                 result = evaluate.compare(
                     names,
                     plants,
@@ -433,7 +431,6 @@ if run:
                     noise=noise,
                     seed=seed(),
                     workers=1,
-                    **by_class,
                     contextual_path=checkpoint,
                     title="closed loop",
                     disturbances=disturbances if len(disturbances) else None,
