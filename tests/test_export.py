@@ -37,8 +37,10 @@ class OnnxController:
             "t": np.array(0, np.int64),
         }
 
-    def step(self, e, u_applied):
+    def step(self, e, u_applied, y=None):
         self.inputs["e"] = np.array([e], np.float32)
+        if y is not None:  # a controller whose token observes the measured output (model.observe)
+            self.inputs["observed"] = np.array([[y]], np.float32)
         self.inputs["u_prev"] = np.asarray(u_applied, np.float32).reshape(1, 2)
         u, k, v, s, p, c = self.session.run(None, self.inputs)
         self.inputs.update(
@@ -47,13 +49,19 @@ class OnnxController:
         return u[0].astype(float)
 
 
-@pytest.mark.parametrize("ki_schedule", [1.0, 3.0])  # fixed gains, and the integral gain scheduled
-def test_exported_step_equals_the_controller_over_a_200_sample_closed_loop(tmp_path, ki_schedule):
+@pytest.mark.parametrize(  # fixed gains, the integral gain scheduled, the measured output in the token
+    "ki_schedule, observe", [(1.0, ()), (3.0, ()), (1.0, ("y",))]
+)
+def test_exported_step_equals_the_controller_over_a_200_sample_closed_loop(tmp_path, ki_schedule, observe):
     torch.manual_seed(0)
-    config = ControllerConfig(n_layer=2, n_head=2, n_embd=8, d_mlp=16, n_ctx=30, ki_schedule=ki_schedule)
+    config = ControllerConfig(
+        n_layer=2, n_head=2, n_embd=8, d_mlp=16, n_ctx=30, ki_schedule=ki_schedule, observe=observe
+    )
     model = ContextualControllerModel(config)
     for p in model.transformer.head.parameters():  # a Transformer that matters
         torch.nn.init.normal_(p, std=0.3)
+    if observe:  # and the observed output with it
+        torch.nn.init.normal_(model.transformer.wte.weight[:, -1:], std=0.03)
     save_model(model, tmp_path / "c.pt")
     assert main(["export", "--checkpoint", str(tmp_path / "c.pt"), "--out", str(tmp_path / "c.onnx")]) == 0
     meta = json.loads((tmp_path / "c.json").read_text())
@@ -64,11 +72,14 @@ def test_exported_step_equals_the_controller_over_a_200_sample_closed_loop(tmp_p
     x = torch.tensor([[25.0, 49.743]], dtype=torch.float64)
     u_applied, us = np.array([191.713, 215.888]), []
     for k in range(200):
-        u_applied = EVAPORATOR.saturate(ctrl.step(r[k] - float(x[0, 0]), u_applied))
+        y = float(x[0, 0])
+        u_applied = EVAPORATOR.saturate(ctrl.step(r[k] - y, u_applied, y if observe else None))
         us.append(u_applied)
         x = EVAPORATOR.torch_step(x, torch.as_tensor(u_applied[None]), plants.torch())
-    np.testing.assert_allclose(np.array(us), ref.u[0], rtol=1e-5, atol=1e-3)
+    # float32 in both; the observed output's larger token entries carry rounding a little further (2e-5 at worst)
+    np.testing.assert_allclose(np.array(us), ref.u[0], rtol=3e-5 if observe else 1e-5, atol=1e-3)
     assert np.ptp(ref.u[0, :, 0]) > 1.0  # the loop moved: the comparison is not of two constants
+    assert ("observed" in [i.name for i in ctrl.session.get_inputs()]) == bool(observe)
 
 
 def test_export_refuses_a_wrong_suffix_and_a_missing_checkpoint(tmp_path, capsys):
