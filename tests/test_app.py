@@ -671,6 +671,12 @@ def test_overview_and_benchmark_show_the_committed_results_and_the_metrics(app):
     assert any("Noise-free comparison" in m.value for m in app.markdown)
     assert any("| contextual |" in m.value for m in app.markdown)
     assert any("**M-RMSE**" in m.value for m in app.markdown)
+    assert any("**The floor.**" in m.value for m in app.markdown)  # why the oracle is the same on every plant
+    assert any("beside the NMPC oracle's" in c.value for c in app.caption)
+    app.selectbox(key="sidebar_plant").set_value("cstr").run()
+    ok(app)
+    assert any("perturbed by ± 2 % (k0 ± 5 %" in m.value for m in app.markdown)  # the class's, not its k0's
+    app.selectbox(key="sidebar_plant").set_value("evaporator").run()
     app.switch_page("pages/views/benchmark.py").run()
     ok(app)
     assert any("committed evaluation" in s.value for s in app.subheader)

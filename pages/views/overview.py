@@ -46,6 +46,12 @@ else:
         if section in committed.sections:
             st.markdown(f"**{committed.title(section)}**")
             st.markdown(committed.sections[section])
+    st.caption(
+        "Read each M-RMSE beside the NMPC oracle's: the reference model feeds each step of r through in its own "
+        "sample, which no plant can follow, so that error is in every controller's score and the oracle's is "
+        "about the floor itself (the same on every plant and horizon). The measure of what a controller learned "
+        "is the share of the PID-to-oracle gap it closes; see *What the metrics mean*."
+    )
 with st.expander("What the metrics mean"):
     st.markdown(metrics_help(cls))
 st.caption(f"ctxctrl {ctxctrl.__version__} · the sidebar's plant class, checkpoint and seed apply to every page.")
