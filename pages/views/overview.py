@@ -13,7 +13,9 @@ st.markdown(
     "controller**, trained once on simulated members of a **plant class** (plants whose constants vary within "
     "a range), controls any member of the class zero-shot: it infers the plant from the closed loop's own "
     "history of errors and inputs, with no identification step. It is compared with an NMPC that knows each "
-    "plant's constants (the *oracle*), an NMPC on identified constants and a PID tuned on the nominal plant.\n\n"
+    "plant's constants as they are at the start (the *oracle*: it is not told of an unmeasured disturbance that "
+    "changes them later, nor of the noise), an NMPC on identified constants and a PID tuned on the nominal "
+    "plant.\n\n"
     f"**This class: {cls.title}.** Output {cls.output.title}, "
     + ("inputs " if len(cls.inputs) > 1 else "input ")
     + ", ".join(s.title for s in cls.inputs)
