@@ -55,7 +55,9 @@ results-doc: $(STAMP)
 # A shipped controller from scratch (checkpoints/<class>/README.md). PLANT=evaporator (default): the four-stage
 # curriculum, stage 4 again with the headroom penalty, then with the bumpless proportional term, then with the
 # scheduled integral gain; about 2.7 h on this 2-core CPU (one thread each). PLANT=cstr: stages 1-3 of the
-# curriculum, checkpoints/cstr/config.toml (about 6 minutes on one thread).
+# curriculum, checkpoints/cstr/config.toml (about 6 minutes on one thread), then stage 3 again with the measured
+# output in the token on 200-sample episodes, checkpoints/cstr/observe.toml (about 15 minutes on a quiet core).
+# Any other class (a file or an installed one): its config.toml; or `ctxctrl train --plant X --budget 60min`.
 PLANT ?= evaporator
 controller: $(STAMP)
 ifeq ($(PLANT),evaporator)
@@ -66,6 +68,10 @@ ifeq ($(PLANT),evaporator)
 	  --out runs/ship-bumpless --quiet
 	$(VENV)/bin/ctxctrl train --config checkpoints/evaporator/schedule.toml --init runs/ship-bumpless/controller.pt \
 	  --out runs/ship-schedule --quiet
+else ifeq ($(PLANT),cstr)
+	$(VENV)/bin/ctxctrl train --config checkpoints/cstr/config.toml --out runs/cstr-ship --quiet
+	$(VENV)/bin/ctxctrl train --config checkpoints/cstr/observe.toml --init runs/cstr-ship/controller.pt \
+	  --out runs/cstr-observe --quiet
 else
 	$(VENV)/bin/ctxctrl train --config checkpoints/$(PLANT)/config.toml --out runs/$(PLANT)-ship --quiet
 endif
