@@ -28,7 +28,12 @@ def saved(tmp_path):
 def test_save_load_round_trip(saved):
     path, model = saved
     ctrl = load_controller(path)
-    assert isinstance(ctrl, ContextualController) and ctrl.meta == {"stage": 3}
+    assert isinstance(ctrl, ContextualController) and ctrl.meta["stage"] == 3  # the caller's meta, kept
+    assert ctrl.meta["plant"] == "evaporator" and set(ctrl.meta["plant_fingerprint"]) == {
+        "constants",
+        "equations",
+        "signals",
+    }
     for k, v in model.state_dict().items():
         assert torch.equal(ctrl.model.state_dict()[k], v)
     assert not any(p.name.endswith(".tmp") for p in path.parent.iterdir())
@@ -136,7 +141,10 @@ def test_cuda_is_refused_without_a_cuda_device_and_accepted_with_one(monkeypatch
     with pytest.raises(ValueError, match="no CUDA device"):
         check_device("cuda:0")
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
     assert check_device("cuda:1") == torch.device("cuda", 1)
+    with pytest.raises(ValueError, match="2 GPU"):
+        check_device("cuda:2")
     assert check_device("cpu") == torch.device("cpu")
 
 
