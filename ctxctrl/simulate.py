@@ -10,7 +10,7 @@ import torch
 from .disturbances import constants_over_time
 from .plants import InitialConditions, Noise, PlantBatch
 from .trajectory import Trajectory
-from .validation import MAX_SIZE, check_int
+from .validation import MAX_SIZE, check_int, check_seed
 
 __all__ = ["Noise", "closed_loop", "open_loop", "loop_step", "constants_at"]
 
@@ -81,6 +81,8 @@ class _Plant:
         self.x = torch.as_tensor(initial.x0, dtype=torch.float64).clone()
         self.noise = noise or Noise()
         self.process_sd = torch.as_tensor(self.noise.process_sd(self.plant.n_states))
+        if seed is not None and not isinstance(seed, np.random.SeedSequence):
+            seed = check_seed("seed (of the noise)", seed)  # numpy's words named no setting
         self.gen = torch.Generator().manual_seed(int(np.random.SeedSequence(seed).generate_state(1)[0]))
         self.substeps = substeps
         self.diverged_at = np.full(len(plants), -1)

@@ -1456,7 +1456,7 @@ def run(args) -> int:
         plan = ", ".join(f"stage {s} ends by {config.deadline_s(s) / 60:.1f} min" for s in config.run_stages)
         print(f"ctxctrl train: budget {budget_s / 60:.1f} min: {plan}", file=sys.stderr, flush=True)
     if args.max_iters is not None:
-        check_int("--max-iters", args.max_iters, 1)
+        check_int("--max-iters", args.max_iters, 1, BUDGET_MAX_ITERS)
         for s in config.run_stages:
             config.stages[s - 1].max_iters = args.max_iters
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1

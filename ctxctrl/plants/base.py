@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from ..reference_model import ReferenceModel
-from ..validation import check_int, check_number
+from ..validation import check_int, check_number, random_generator
 
 __all__ = [
     "Signal",
@@ -661,7 +661,7 @@ class PlantClass:
             return self.nominal_plant(n)
         # one uniform draw at the widest level, rescaled per constant: the draw of a single level is
         # exactly that of sample_plants(n, level, seed), whatever the others
-        rng = np.random.default_rng(seed)
+        rng = random_generator(seed)  # a bad seed named, not numpy's words
         kept = np.empty((0, self.n_constants))
         for _ in range(MAX_REDRAWS):
             delta = rng.uniform(-top, top, size=(n, self.n_constants)) * (half / top)
@@ -786,7 +786,7 @@ class PlantClass:
         for k, (lo, hi) in ranges.items():
             if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
                 raise ValueError(f"range of {k} must be (low, high) with low <= high; got {(lo, hi)}")
-        rng = np.random.default_rng(seed)
+        rng = random_generator(seed)  # a bad seed named, not numpy's words
         nominal = self.nominal_plant(n)
         x_all, u_all = np.empty((0, self.n_states)), np.empty((0, self.n_inputs))
         for _ in range(100):
