@@ -127,10 +127,12 @@ def test_an_evaluation_folder_records_the_fingerprint_and_warns_when_the_class_c
 
 
 def test_a_checkpoint_without_a_fingerprint_loads_silently():
-    assert "plant_fingerprint" not in read_versioned(shipped_checkpoint("cstr"))["meta"]  # shipped before it
+    assert "plant_fingerprint" not in read_versioned(shipped_checkpoint("evaporator"))["meta"]  # shipped before it
+    assert "plant_fingerprint" in read_versioned(shipped_checkpoint("cstr"))["meta"]  # shipped with one, matching
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        assert load_model(plant="cstr")[0].config.plant == "cstr"
+        for name in ("evaporator", "cstr"):
+            assert load_model(plant=name)[0].config.plant == name
 
 
 def test_another_class_checkpoint_is_refused_the_same_way_on_every_path(tmp_path, capsys):
