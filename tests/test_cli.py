@@ -9,7 +9,7 @@ from ctxctrl.cli import main
 @pytest.mark.parametrize(
     "argv, match",
     [
-        (["train", "--out", "{tmp}/r", "--max-iters", "0"], "--max-iters must be an integer >= 1"),
+        (["train", "--out", "{tmp}/r", "--max-iters", "0"], "--max-iters must be an integer in [1, 1000000]"),
         (["train", "--out", "{tmp}/r", "--stages", "7"], "run_stages"),
         (["train", "--out", "{tmp}/r", "--stages", "3,1"], "run_stages"),
         (["train", "--out", "{tmp}/r", "--batch-size", "-4"], "batch_size"),
