@@ -146,9 +146,9 @@ class PlantEnv(gymnasium.Env):
 
     Examples
     --------
-    >>> env = PlantEnv("evaporator", episode_length=3, observe=("y", "r", "x"), noise=None)
+    >>> env = PlantEnv("cstr", episode_length=3, observe=("y", "r", "x"), noise=None)
     >>> env.observation_names
-    ('y', 'r', 'x:X2', 'x:P2')
+    ('y', 'r', 'x:Ca', 'x:T')
     >>> obs, info = env.reset(seed=1)
     >>> bool(np.isclose(obs[0], info["y"])), obs[2:].tolist() == info["x"].astype("float32").tolist()
     (True, True)

@@ -575,7 +575,7 @@ class MVGuard:
     [205.0, 100.0]
     >>> g.approve([500.0, 100.0], [205.0, 100.0], now=10.5).eng.tolist()  # half a second later
     [207.5, 100.0]
-    >>> g.approve([0.0, 0.0], [1000.0, 100.0], now=11.5).eng.tolist()  # P100 read at 1000: brought inside
+    >>> g.approve([0.0, 0.0], [1000.0, 100.0], now=11.5).eng.tolist()  # the first MV read at 1000: brought inside
     [400.0, 95.0]
     """
 
