@@ -63,9 +63,9 @@ def example_inputs(model: ContextualControllerModel, u_init: torch.Tensor, stand
     )
     if standalone:
         state["pid"]["origin"] = torch.full_like(u_init, float("nan"))
-    elif state["pid"]["origin"] is None:  # observed signals: an origin at their nominal values, for tracing
+    else:  # observed signals: an origin at their nominal values, for tracing
         with torch.no_grad():
-            state["pid"]["origin"] = model.origin(u_init, *obs)
+            model.settle_origin(state, obs[0] if obs else None)
     cache = state["cache"]
     # every input its own tensor: torch.export would trace one tensor passed twice as one input
     return (
@@ -110,7 +110,7 @@ class CompiledStep:
 
     def __init__(self, model: ContextualControllerModel, batch: int, folder=None):
         self.batch = batch
-        self.origin = model.origin  # the PID origin of a controller with observed signals, at its first sample
+        self.settle_origin = model.settle_origin  # the PID origin of a controller with observed signals
         self.path = Path(folder or cache_dir()) / f"step-{package_key(model, batch)}.pt2"
         self.compiled_now = not self.path.is_file()  # False: loaded from the cache
         if self.compiled_now:
@@ -125,8 +125,7 @@ class CompiledStep:
         """One sample: ``e (B,)``, applied ``u_{k-1} (B, n_u)``, observed signals ``obs (B, n_obs)`` (a controller
         with ``config.observe``) -> ``u_k (B, n_u)``; advances ``state``."""
         cache, pid = state["cache"], state["pid"]
-        if pid["origin"] is None:  # observed signals: the first sample's are the rest's (as the eager step)
-            pid["origin"] = self.origin(state["u_init"], obs)
+        self.settle_origin(state, obs)  # observed signals: the first sample's are the rest's (as the eager step)
         t = cache.t + 1
         u, cache.keys, cache.values, *pid_next = self._run(
             e,

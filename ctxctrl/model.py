@@ -196,9 +196,8 @@ class ControllerConfig:
         """Check ``observe`` against the class and fill ``obs_nominal`` / ``obs_scale`` from it."""
         if isinstance(self.observe, str):
             self.observe = (self.observe,)
-        allowed = OBSERVABLE
-        if not isinstance(self.observe, (list, tuple)) or any(o not in allowed for o in self.observe):
-            raise ValueError(f"model.observe must list signals from {list(allowed)}; got {self.observe!r}")
+        if not isinstance(self.observe, (list, tuple)) or any(o not in OBSERVABLE for o in self.observe):
+            raise ValueError(f"model.observe must list signals from {list(OBSERVABLE)}; got {self.observe!r}")
         if len(set(self.observe)) != len(self.observe):
             raise ValueError(f"model.observe lists a signal twice: {list(self.observe)}")
         self.observe = tuple(self.observe)
@@ -458,6 +457,13 @@ class ContextualControllerModel(nn.Module):
         cache.kernels = kernels
         return {"cache": cache, "pid": pid, "u_init": u_init}
 
+    def settle_origin(self, state: dict, obs: torch.Tensor | None) -> None:
+        """Give ``state`` its PID origin at the first sample of a controller with observed signals: the observation
+        ``obs (B, n_obs)`` of that sample is the rest the origin is measured from (:meth:`start` leaves it None). The
+        one place the eager, compiled and traced steps set it."""
+        if state["pid"]["origin"] is None:
+            state["pid"]["origin"] = self.origin(state["u_init"], obs)
+
     def step(self, e: torch.Tensor, u_prev: torch.Tensor, state: dict, obs: torch.Tensor | None = None) -> torch.Tensor:
         """One sample: ``e_k (B,)``, the applied ``u_{k-1} (B, n_u)`` and the observed signals ``obs (B, n_obs)``
         (``config.observe``) -> ``u_k (B, n_u)`` (the class's input units).
@@ -473,8 +479,7 @@ class ContextualControllerModel(nn.Module):
         """:meth:`step` once the cache has moved to the new sample: tensors in, tensors out, no Python
         bookkeeping of its own past the first sample, so that it can be compiled once for every sample
         (``ContextualController(compile=True)``, :class:`DeployableStep`)."""
-        if state["pid"]["origin"] is None:  # observed signals: the first sample's are the rest's
-            state["pid"]["origin"] = self.origin(state["u_init"], obs)
+        self.settle_origin(state, obs)
         token = self.tokens(e, u_prev, obs)
         o = self.transformer.step(token, state["cache"])
         return state["u_init"] + self.u_scale * self.pid.step(o, token[:, :1], state["pid"])

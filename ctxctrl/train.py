@@ -454,8 +454,8 @@ def load_config(path=None, overrides=(), budget_s: float | None = None) -> Train
         recipe = copy.deepcopy(BUDGET_RECIPE)
         d["model"].update(recipe.pop("model"))
         d.update(recipe, budget_s=budget_s)
-        given = {**loaded.get("model", {}), **{k.split(".", 1)[1]: 1 for k in _override_keys(overrides, "model.")}}
-        if not any(f"{g}_init" in given for g in GAINS):  # the start: the class's best fixed PID
+        given = set(loaded.get("model", {})) | {k.split(".", 1)[1] for k in _override_keys(overrides, "model.")}
+        if not given & {f"{g}_init" for g in GAINS}:  # the start: the class's best fixed PID
             d["model"].update(fixed_pid_start(_plants.get(plant), d["model"]))
     if path is not None:
         for k, v in loaded.items():
