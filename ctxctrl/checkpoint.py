@@ -69,10 +69,10 @@ def shipped_checkpoints_dir() -> Path:
     return _PACKAGE / "checkpoints"
 
 
-def shipped_checkpoint(plant=None) -> Path:
-    """The shipped contextual controller of a plant class (default the class `plants.DEFAULT`),
+def shipped_checkpoint(plant) -> Path:
+    """The shipped contextual controller of the PlantClass ``plant`` (required; no default class),
     ``<shipped_checkpoints_dir()>/<class name>/controller.pt``."""
-    return shipped_checkpoints_dir() / _plants.get(plant).name / "controller.pt"
+    return shipped_checkpoints_dir() / _plants.require(plant, "shipped_checkpoint").name / "controller.pt"
 
 
 def _open_regular(path: Path):
@@ -282,10 +282,10 @@ def class_meta(plant) -> dict:
 
     Examples
     --------
-    >>> sorted(class_meta("cstr"))
+    >>> sorted(class_meta(_plants.get("cstr")))
     ['plant', 'plant_fingerprint', 'plant_source']
     """
-    cls = _plants.get(plant)
+    cls = _plants.require(plant, "class_meta")
     return {"plant": cls.name, "plant_source": _plants.source(cls), "plant_fingerprint": _plants.fingerprint(cls)}
 
 
@@ -295,7 +295,7 @@ def _checkpoint_class(name, meta: dict, path):
     what to pass where it is not (a checkpoint never runs a file by itself: loading one executes no code).
     Warns when the class changed since the checkpoint was written (its ``plant_fingerprint``)."""
     try:
-        cls = _plants.get(name)
+        cls = _plants.get(name)  # justified: a checkpoint carries its class by name (its format); resolved here
     except ValueError:
         source = meta.get("plant_source")
         file = source.rpartition(":")[0] if isinstance(source, str) and ".py:" in source else None
@@ -358,20 +358,23 @@ _CACHE: dict = {}  # real path -> ((inode, mtime_ns, size), (config dict, weight
 
 
 def _check_class(config: dict, path, plant) -> None:
-    """With ``plant`` (the class the caller runs), refuse a checkpoint of another class, by name, before its
+    """With ``plant`` (the PlantClass the caller runs; None: any class), refuse a checkpoint of another class, by name, before its
     class is looked up: the one message of every path (``--contextual``, ``contextual@<path>``, serve, export,
     the dashboard)."""
     name = config.get("plant", DEFAULT_PLANT)
-    if plant is not None and name != _plants.get(plant).name:
+    if plant is None:
+        return
+    plant = _plants.require(plant, "a checkpoint's expected class")
+    if name != plant.name:
         raise ValueError(
-            f"{path} is a controller of the {str(name)[:64]}, not of the {_plants.get(plant).name}: "
-            f"pick a checkpoint trained with --plant {_plants.get(plant).name}"
+            f"{path} is a controller of the {str(name)[:64]}, not of the {plant.name}: "
+            f"pick a checkpoint trained with --plant {plant.name}"
         )
 
 
-def _checked_entries(path: Path, cache: bool, plant=None):
-    """Config dict, weights and meta of a controller or training checkpoint, all checked (with ``plant``, of
-    that class: :func:`_check_class`); from the cache when the file (real path, inode, modification time, size)
+def _checked_entries(path: Path, cache: bool, plant):
+    """Config dict, weights and meta of a controller or training checkpoint, all checked (with ``plant`` a
+    PlantClass, of that class: :func:`_check_class`; None: any class); from the cache when the file (real path, inode, modification time, size)
     is unchanged since it was last read."""
     key = stamp = None
     if cache:
@@ -403,7 +406,8 @@ def _checked_entries(path: Path, cache: bool, plant=None):
 
 def load_model(path=None, cache: bool = True, plant=None):
     """Model and checked metadata from a deployable checkpoint or a training checkpoint (``ckpt.pt``);
-    default: the shipped controller of ``plant`` (default the class `plants.DEFAULT`). Every call builds a fresh model
+    without ``path``, the shipped controller of ``plant`` (a PlantClass; one of the two is required: there is no
+    default class; with ``path`` alone the class is the checkpoint's). Every call builds a fresh model
     (callers may move or train it); with ``cache`` the file is read and checked once while it stays unchanged.
 
     Raises FileNotFoundError for a missing file (for the shipped one, where to get it) and ValueError
@@ -414,18 +418,25 @@ def load_model(path=None, cache: bool = True, plant=None):
     """
     from .model import ContextualControllerModel
 
+    if path is None and plant is None:
+        raise TypeError(
+            "load_model needs a checkpoint path or the plant class whose shipped controller to load "
+            f"(plant=<a PlantClass>; known: {', '.join(_plants.names())})"
+        )
+    if plant is not None:
+        plant = _plants.require(plant, "load_model")
     if path is None:
         path = shipped_checkpoint(plant)
-        if not path.is_file() and not _plants.is_builtin(_plants.get(plant)):
+        if not path.is_file() and not _plants.is_builtin(plant):
             raise FileNotFoundError(
-                f"the {_plants.get(plant).name} class ships no controller: train one (ctxctrl train --plant ...) "
+                f"the {plant.name} class ships no controller: train one (ctxctrl train --plant ...) "
                 "and pass its checkpoint file (runs/<name>/controller.pt)"
             )
         if not path.is_file():
             raise FileNotFoundError(
                 f"the shipped controller {path} is missing: this installation carries no checkpoints. Install "
                 "ctxctrl from a wheel built from the project (they are package data), run from a checkout of "
-                f"the repository (checkpoints/{_plants.get(plant).name}/controller.pt), or pass a checkpoint path"
+                f"the repository (checkpoints/{plant.name}/controller.pt), or pass a checkpoint path"
             )
     path = Path(path)
     config, weights, meta = _checked_entries(path, cache, plant)

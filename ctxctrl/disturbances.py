@@ -55,11 +55,11 @@ class DisturbanceSchedule:
     """Validated rows of :class:`ConstantChange` (tuples or dicts with the same fields are accepted).
 
     ``numbers``: the row numbers the messages name (default 1, 2, ...), e.g. those of a table with empty
-    rows skipped; ``plant``: the class whose constants the rows name (default the class `plants.DEFAULT`).
+    rows skipped; ``plant``: the :class:`~ctxctrl.plants.PlantClass` whose constants the rows name (required).
     """
 
-    def __init__(self, changes: Iterable = (), numbers: Sequence[int] | None = None, plant=None):
-        self.plant = _plants.get(plant)
+    def __init__(self, changes: Iterable = (), numbers: Sequence[int] | None = None, *, plant):
+        self.plant = _plants.require(plant, "DisturbanceSchedule")
         allowed = self.plant.constant_names
         changes = list(changes)
         numbers = range(1, len(changes) + 1) if numbers is None else list(numbers)
@@ -132,15 +132,15 @@ class DisturbanceSchedule:
         return out
 
 
-def constants_over_time(theta, length: int, disturbances=None, plant=None) -> np.ndarray:
+def constants_over_time(theta, length: int, disturbances, plant) -> np.ndarray:
     """``(B, length, n_c)`` constants of each sample: ``theta (B, n_c)`` held, or changed by ``disturbances``.
 
     ``disturbances`` is a :class:`DisturbanceSchedule` (or its rows) for every episode, a sequence of ``B``
-    schedules (one per episode), an array ``(B, length, n_c)`` given directly, or None; ``plant`` the class
-    (default the class `plants.DEFAULT`). The one check of constants over time: the evaluation and the closed-loop
+    schedules (one per episode), an array ``(B, length, n_c)`` given directly, or None; ``plant`` the
+    :class:`~ctxctrl.plants.PlantClass` (required). The one check of constants over time: the evaluation and the closed-loop
     runner both build theirs here.
     """
-    plant = _plants.get(plant)
+    plant = _plants.require(plant, "constants_over_time")
     theta = np.asarray(theta, dtype=float)
     if disturbances is None:
         return _held(theta, length)
@@ -181,7 +181,8 @@ def random_feed_disturbances(
     max_change: float | None = None,
     constants: Sequence[str] | None = None,
     first_samples: int = 10,
-    plant=None,
+    *,
+    plant,
     last_sample: int | None = None,
 ) -> np.ndarray:
     """Training draws: on a ``share`` of the episodes one step of ``U[-m, m]`` (relative) in one of
@@ -189,7 +190,7 @@ def random_feed_disturbances(
     (default ``length``);
     ``m`` is ``max_change`` for every constant, or (None) each constant's largest step in the class
     (:attr:`~ctxctrl.plants.PlantClass.disturbance_sizes`). Returns ``(B, length, n_c)``."""
-    plant = _plants.get(plant)
+    plant = _plants.require(plant, "random_feed_disturbances")
     constants = plant.disturbances if constants is None else constants
     if not constants:
         raise ValueError(f"the {plant.name} names no disturbance constants: give constants=[...]")
@@ -214,7 +215,7 @@ def random_feed_disturbances(
 TABLE_COLUMNS = ("time [s]", "constant", "change", "kind", "ramp [s]")
 
 
-def schedule_from_table(rows: Iterable[dict], length: int, plant=None) -> DisturbanceSchedule:
+def schedule_from_table(rows: Iterable[dict], length: int, *, plant) -> DisturbanceSchedule:
     """A checked schedule for an episode of ``length`` samples from table rows (dicts keyed by
     :data:`TABLE_COLUMNS`; ``kind`` empty means ``"relative"``, ``ramp [s]`` empty means a step).
 

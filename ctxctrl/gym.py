@@ -41,7 +41,7 @@ from . import plants as _plants
 from .disturbances import constants_over_time, random_feed_disturbances
 from .plants import InitialConditions, Noise, PlantBatch
 from .references import random_step_references
-from .simulate import _Plant
+from .simulate import PlantStepper
 from .validation import MAX_SIZE, check_int, check_number
 
 __all__ = [
@@ -73,7 +73,7 @@ def env_id(plant) -> str:
     str
         Its id, e.g. ``"ctxctrl/cstr-v0"``.
     """
-    return f"ctxctrl/{_plants.get(plant).name}-v0"
+    return f"ctxctrl/{_plants.get(plant).name}-v0"  # the gym API is an edge: a user's name or class
 
 
 class PlantEnv(gymnasium.Env):
@@ -158,7 +158,7 @@ class PlantEnv(gymnasium.Env):
 
     def __init__(
         self,
-        plant="cstr",
+        plant,
         *,
         episode_length: int = 100,
         perturbation: float | None = None,
@@ -172,7 +172,7 @@ class PlantEnv(gymnasium.Env):
         substeps: int = 1,
         dtype=np.float32,
     ):
-        self.plant = cls = _plants.get(plant)
+        self.plant = cls = _plants.get(plant)  # an edge: gymnasium.make passes the class by name
         self.episode_length = check_int("episode_length", episode_length, 1, MAX_SIZE["episode_length"])
         self.perturbation = perturbation
         cls.sample_plants(1, perturbation, seed=0)  # checks the level now rather than at the first reset
@@ -327,7 +327,7 @@ class PlantEnv(gymnasium.Env):
         self.plants, self.reference, self.initial = plants, reference, initial
         self.noise_seed = int(seeds[4])
         self.constants = constants  #: (1, N, n_c) constants over time, or None when held
-        self._sim = _Plant(plants, initial, self.noise, self.noise_seed, self.substeps, n, constants)
+        self._sim = PlantStepper(plants, initial, self.noise, self.noise_seed, self.substeps, n, constants)
         self.desired_output = cls.desired_output(reference[None], initial.x0[:, cls.output_index])[0]
         self.k = 0
         self._u_last = initial.u_prev[0].copy()
@@ -457,7 +457,7 @@ def register_env(plant) -> str:
     str
         Its id, for ``gymnasium.make(id, **settings)``.
     """
-    cls = _plants.get(plant)
+    cls = _plants.get(plant)  # the gym API is an edge: a user's name or class
     name = env_id(cls)
     if name not in gymnasium.registry:
         gymnasium.register(name, entry_point=PlantEnv, kwargs={"plant": cls.name})
@@ -479,7 +479,8 @@ class ControllerPolicy:
     y_index, r_index : int
         Positions of the measured output and of the reference in the observation.
     plant : str or PlantClass, optional
-        The class (default the controller's own ``plant``, else :data:`ctxctrl.plants.DEFAULT`).
+        The class (default the controller's own ``plant``; required for a controller of any class: no default
+        class).
     state_index : sequence of int, optional
         Positions of the states (in the class's state order): passed as ``x`` (an oracle NMPC needs them).
     plants : PlantBatch or callable, optional
@@ -535,7 +536,7 @@ class ControllerPolicy:
         name: str | None = None,
     ):
         self.controller = controller
-        self.plant = cls = _plants.get(plant if plant is not None else getattr(controller, "plant", None))
+        self.plant = cls = _policy_class(plant, controller, "ControllerPolicy")
         self.y_index, self.r_index = int(y_index), int(r_index)
         self.state_index = None if state_index is None else [int(i) for i in state_index]
         if self.state_index is not None and len(self.state_index) != cls.n_states:
@@ -678,6 +679,18 @@ class ControllerPolicy:
         return self(observation), None
 
 
+def _policy_class(plant, controller, what: str):
+    """The class a policy runs: ``plant`` (a class, or a name resolved here: the gym API is an edge), else the
+    controller's own; a TypeError when neither names one (no default class)."""
+    plant = plant if plant is not None else getattr(controller, "plant", None)
+    if plant is None:
+        raise TypeError(
+            f"{what}: the controller runs any plant class; name it with plant=<a PlantClass or one of "
+            f"{', '.join(_plants.names())}>"
+        )
+    return _plants.get(plant)
+
+
 def pcgym_policy(controller, env_params: dict, *, plant=None, plants=None, u_prev=None, name=None) -> ControllerPolicy:
     """A ctxctrl controller as a policy of a PC-Gym environment, from its ``env_params`` dict.
 
@@ -694,7 +707,7 @@ def pcgym_policy(controller, env_params: dict, *, plant=None, plants=None, u_pre
     env_params : dict
         The PC-Gym environment's parameters (``N``, ``tsim``, ``SP``, ``o_space``, ``a_space``, ...).
     plant : str or PlantClass, optional
-        The class (default the controller's).
+        The class (default the controller's; required for a controller of any class).
     plants : PlantBatch or callable, optional
         The true plant, for an oracle (see :class:`ControllerPolicy`).
     u_prev : array_like or callable, optional
@@ -713,7 +726,7 @@ def pcgym_policy(controller, env_params: dict, *, plant=None, plants=None, u_pre
         If the set-points are not the class's output alone, the observation is narrower than the states and
         set-point, or the sample times differ.
     """
-    cls = _plants.get(plant if plant is not None else getattr(controller, "plant", None))
+    cls = _policy_class(plant, controller, "pcgym_policy")
     sp = list(env_params["SP"])
     if sp != [cls.output.name]:
         raise ValueError(f"the PC-Gym set-points {sp} must be the {cls.name}'s output [{cls.output.name!r}] alone")

@@ -42,15 +42,16 @@ PUBLISHED_FRESH_RMSE = "identification fresh RMSE"  #: key of a class's publishe
 
 
 def excitation_inputs(
-    n_plants: int, n_samples: int = 1000, seed: int | None = None, input_range=None, hold_range=(1, 10), plant=None
+    n_plants: int, n_samples: int = 1000, seed: int | None = None, input_range=None, hold_range=(1, 10), *, plant
 ) -> np.ndarray:
-    """Random-step excitation ``(n_plants, n_samples, n_u)`` of a plant class (paper footnote 3).
+    """Random-step excitation ``(n_plants, n_samples, n_u)`` of the PlantClass ``plant`` (required; paper
+    footnote 3).
 
     Each input of each plant independently holds a level uniform in its range (``input_range``: one
     ``(low, high)`` for every input or one per input; default the class's excitation ranges) for a whole
     number of samples uniform in ``hold_range``, then draws the next.
     """
-    plant = _plants.get(plant)
+    plant = _plants.require(plant, "excitation_inputs")
     check_int("n_plants", n_plants, 1)
     check_int("n_samples", n_samples, 1)
     ranges = np.array(plant.excitation if input_range is None else input_range, dtype=float).reshape(-1, 2)

@@ -427,8 +427,8 @@ def loop_state(tail: ServeLogTail, now: float | None = None) -> LoopState:
     return LoopState("running", status, "green")
 
 
-def serve_figure(frame: pd.DataFrame, plant=None, min_span: float | None = None):
-    """PV and SP (top), the MVs as written (bottom; read values dotted where nothing was written), with manual
+def serve_figure(frame: pd.DataFrame, plant, min_span: float | None = None):
+    """PV and SP (top) of a loop of the PlantClass ``plant``, the MVs as written (bottom; read values dotted where nothing was written), with manual
     samples shaded grey and fallbacks red; the inputs' bounds as dotted lines. ``min_span``: the PV axis spans at
     least this much (default 1 % of the class's set-point range), so a steady PV is not magnified into noise."""
     import plotly.graph_objects as go
@@ -436,7 +436,7 @@ def serve_figure(frame: pd.DataFrame, plant=None, min_span: float | None = None)
 
     from . import plants as _plants
 
-    cls = _plants.get(plant)
+    cls = _plants.require(plant, "serve_figure")
     y = f"{cls.output.name} [{cls.output.unit}]"
     fig = make_subplots(rows=2, cols=1, shared_xaxes=True, vertical_spacing=0.08, subplot_titles=(y, "inputs"))
     if not len(frame):

@@ -42,8 +42,8 @@ FAULTS = {0: "none", 1: "PV frozen", 2: "PV bad quality", 3: "PV NaN"}
 
 def tag_ids(plant, ns: int = 2) -> dict:
     """Node ids of the server's tags: ``pv``, ``sp``, ``mvs`` (list), ``mode``, ``status``, ``heartbeat``,
-    ``fault`` (the ``[tags]`` of a ``loop.toml``, ``fault`` aside)."""
-    plant = _plants.get(plant)
+    ``fault`` (the ``[tags]`` of a ``loop.toml``, ``fault`` aside) for the PlantClass ``plant``."""
+    plant = _plants.require(plant, "tag_ids")
     return {
         "pv": f"ns={ns};s=Loop.PV",
         "sp": f"ns={ns};s=Loop.SP",
@@ -62,7 +62,7 @@ def check_setpoints(rows, plant, name: str = "setpoints") -> list:
     ----------
     rows : sequence of (float, float)
         ``[(time [s of plant time], SP [output unit]), ...]``.
-    plant : PlantClass or str
+    plant : PlantClass
         The class whose output the set-points are for.
     name : str
         The option or argument named in a refusal (``--setpoints`` for the CLI).
@@ -78,7 +78,7 @@ def check_setpoints(rows, plant, name: str = "setpoints") -> list:
         A time not a finite number >= 0, two set-points at one time, or an SP not a finite number inside the
         output's physical range; the message names ``name``, the value and what is allowed.
     """
-    plant = _plants.get(plant)
+    plant = _plants.require(plant, "check_setpoints")
     out, y = [], plant.output
     for row in rows:
         if not isinstance(row, (tuple, list)) or len(row) != 2:
@@ -105,7 +105,7 @@ class PlantServer:
 
     def __init__(
         self,
-        plant=None,
+        plant,
         *,
         seed=None,
         perturbation: float = 0.0,
@@ -118,7 +118,7 @@ class PlantServer:
         theta=None,
         wait_for_mv: bool = True,
     ):
-        self.plant = _plants.get(plant)
+        self.plant = _plants.require(plant, "PlantServer")
         self.speed = check_number("speed", speed, 0, low_open=True)
         check_number("noise", noise, 0)
         self.port = check_int("port", port, 1, 65535)
@@ -249,7 +249,7 @@ class PlantServer:
         await self.stop()
 
 
-def _setpoints(text: str, plant=None):
+def _setpoints(text: str, plant):
     rows = []
     for item in filter(None, (s.strip() for s in text.split(","))):
         try:
@@ -281,15 +281,16 @@ def configure_parser(p) -> None:
 
 
 def run(args) -> int:
+    cls = _plants.get(args.plant)  # the edge: --plant turned into the class once
     server = PlantServer(
-        args.plant,
+        cls,
         seed=args.seed,
         perturbation=args.perturbation,
         noise=args.noise,
         speed=args.speed,
         port=args.port,
         lockstep=args.lockstep,
-        setpoints=_setpoints(args.setpoints, args.plant) or None,
+        setpoints=_setpoints(args.setpoints, cls) or None,
         wait_for_mv=not args.start_open_loop,
     )
 

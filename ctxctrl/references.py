@@ -25,10 +25,10 @@ __all__ = [
 ]
 
 
-def check_reference(r, name: str = "reference", plant=None) -> np.ndarray:
-    """Validate references of a plant class (default the class `plants.DEFAULT`); returns ``(B, N)``
+def check_reference(r, plant, name: str = "reference") -> np.ndarray:
+    """Validate references of the :class:`~ctxctrl.plants.PlantClass` ``plant``; returns ``(B, N)``
     (see :meth:`~ctxctrl.plants.PlantClass.check_reference`)."""
-    return _plants.get(plant).check_reference(r, name)
+    return _plants.require(plant, "check_reference").check_reference(r, name)
 
 
 def random_step_references(
@@ -37,7 +37,8 @@ def random_step_references(
     levels: Sequence[float] | None = None,
     durations: Sequence[float] | None = None,
     seed: int | None = None,
-    plant=None,
+    *,
+    plant,
 ) -> np.ndarray:
     """Draw random piecewise-constant references as in the paper.
 
@@ -58,8 +59,9 @@ def random_step_references(
         :attr:`~ctxctrl.plants.PlantClass.hold_range`.
     seed : int, optional
         Seed of a private generator.
-    plant : str or PlantClass, optional
-        The class (:func:`ctxctrl.plants.get`); default :data:`ctxctrl.plants.DEFAULT`.
+    plant : str or PlantClass
+        The class, required (keyword): an object or a name or file for :func:`ctxctrl.plants.get` (the public
+        API, a user's edge; no default class).
 
     Returns
     -------
@@ -106,7 +108,7 @@ def random_step_references(
     return refs
 
 
-def step_reference(steps: Iterable[tuple[float, float]], length: int = 100, plant=None) -> np.ndarray:
+def step_reference(steps: Iterable[tuple[float, float]], length: int = 100, *, plant) -> np.ndarray:
     """Build a step reference from ``(time [s], level)`` rows; each level holds until the next row's time.
 
     Parameters
@@ -117,8 +119,9 @@ def step_reference(steps: Iterable[tuple[float, float]], length: int = 100, plan
         ``length * ts``; levels inside the output's range.
     length : int
         Samples of the episode, >= 1.
-    plant : str or PlantClass, optional
-        The class (:func:`ctxctrl.plants.get`); default :data:`ctxctrl.plants.DEFAULT`.
+    plant : str or PlantClass
+        The class, required (keyword): an object or a name or file for :func:`ctxctrl.plants.get` (the public
+        API, a user's edge; no default class).
 
     Returns
     -------
@@ -136,7 +139,7 @@ def step_reference(steps: Iterable[tuple[float, float]], length: int = 100, plan
     >>> step_reference([(0, 0.85), (30, 0.9)], length=4, plant="cstr").tolist()  # Ts = 15 s
     [0.85, 0.85, 0.9, 0.9]
     """
-    return _step_reference([tuple(row) for row in steps], length, plant)
+    return _step_reference([tuple(row) for row in steps], length, _plants.get(plant))  # the public API's edge
 
 
 def _step_reference(rows: list, length: int, plant, numbers: Sequence[int] | None = None) -> np.ndarray:
@@ -179,7 +182,7 @@ def _step_reference(rows: list, length: int, plant, numbers: Sequence[int] | Non
     return out
 
 
-def step_reference_from_rows(rows: Iterable[tuple[object, object]], length: int = 100, plant=None) -> np.ndarray:
+def step_reference_from_rows(rows: Iterable[tuple[object, object]], length: int = 100, *, plant) -> np.ndarray:
     """:func:`step_reference` from the rows of a table a user edits, where cells may be empty.
 
     Rows with both cells empty (None or NaN) are skipped; a row with one empty cell is refused, counted from
@@ -189,7 +192,7 @@ def step_reference_from_rows(rows: Iterable[tuple[object, object]], length: int 
     def empty(v):
         return v is None or (isinstance(v, float) and np.isnan(v))
 
-    unit = _plants.get(plant).output.unit
+    unit = _plants.require(plant, "step_reference_from_rows").output.unit
     filled, numbers, partial = [], [], []
     for i, (time, level) in enumerate(rows, start=1):
         if empty(time) and empty(level):
@@ -220,14 +223,14 @@ def _which_rows(numbers: Sequence[int]) -> str:
     return f"{ords[0]} row" if len(ords) == 1 else ", ".join(ords[:-1]) + " and " + ords[-1] + " rows"
 
 
-def preview_figure(r, y0: float | None = None, plant=None):
+def preview_figure(r, y0: float | None = None, *, plant):
     """Plotly figure of a reference ``r (N,)`` and the reference model's ``y_d = M r`` from the output
     ``y0`` (default: the class's initial output), in the colours of :mod:`ctxctrl.display_names`."""
     from plotly.subplots import make_subplots
 
     from .display_names import DESIRED_COLOR, REFERENCE_COLOR
 
-    plant = _plants.get(plant)
+    plant = _plants.require(plant, "preview_figure")
     r = plant.check_reference(r)[0]  # (N,)
     y0 = plant.x0[plant.output_index] if y0 is None else y0
     y_d = plant.reference_model.simulate(r[None], [y0])[0]

@@ -224,11 +224,11 @@ def __getattr__(attr):  # CONTROLLER_NAMES reads the registry when asked (kinds 
     raise AttributeError(f"module {__name__!r} has no attribute {attr!r}")
 
 
-def filter_variances(noise, plant=None) -> dict:
+def filter_variances(noise, plant) -> dict:
     """EKF variances for an experiment's noise: ``{"process_var": ..., "measurement_var": ...}``, each the
-    experiment's own variance (per state), floored at :data:`MIN_FILTER_VAR` times the class's
+    experiment's own variance (per state), floored at :data:`MIN_FILTER_VAR` times the PlantClass ``plant``'s
     (``noise`` None counts as noise-free)."""
-    cls = _plants.get(plant)
+    cls = _plants.require(plant, "filter_variances")
     floor_pv = MIN_FILTER_VAR * cls.noise.process_sd(cls.n_states) ** 2
     floor_mv = MIN_FILTER_VAR * cls.noise.measurement_var
     pv = np.zeros(cls.n_states) if noise is None else noise.process_sd(cls.n_states) ** 2
@@ -273,13 +273,13 @@ def checkpoint_label(path) -> str:
     return "/".join(q for q in parts if q != p.anchor) or str(path)
 
 
-def contextual_status(path=None, device: str = "cpu", plant=None, name: str | None = None) -> tuple[object | None, str]:
-    """``(controller, note)``: the loaded contextual controller of a plant class (on ``device``; ``path``
+def contextual_status(path, device: str = "cpu", *, plant, name: str | None = None) -> tuple[object | None, str]:
+    """``(controller, note)``: the loaded contextual controller of the PlantClass ``plant`` (on ``device``; ``path``
     None: the class's shipped one; ``name``: its display name, default ``"contextual"``), or None and why not
     (also when the checkpoint is another class's)."""
     from .controllers.contextual import load_controller
 
-    cls = _plants.get(plant)
+    cls = _plants.require(plant, "contextual_status")
     try:
         ctrl = load_controller(path, name=name, device=device, plant=cls)
     except (FileNotFoundError, ValueError, OSError, RuntimeError, KeyError) as exc:
@@ -299,8 +299,8 @@ def make_controller(
         A registered name (:func:`allowed_forms`): ``"contextual"``, ``"contextual@<checkpoint path>"``, ``"pid"``,
         ``"nmpc-oracle-<N>"``, ``"nmpc-id-<N>"`` (N = horizon, 1 to 100; optionally ending in ``-ekf`` or ``-of``),
         ``"pi-simc"``, ``"pid-fixed"``, ``"nmpc-robust-<N>"``, ...
-    plant : str or PlantClass, optional
-        The class controlled (default: that of ``identified``, else `plants.DEFAULT`).
+    plant : PlantClass, optional
+        The class controlled; required unless ``identified`` is given (then its class). No default class.
     identified : PlantBatch, optional
         Identified constants, one row per episode; required by the kinds that need them (``nmpc-id-<N>``).
     contextual_path : path, optional
@@ -318,7 +318,10 @@ def make_controller(
         Unknown name, bad horizon, missing identified constants, or an unavailable contextual controller.
     """
     spec, _ = _resolve(name)
-    cls = identified.plant if plant is None and isinstance(identified, PlantBatch) else _plants.get(plant)
+    if plant is None and isinstance(identified, PlantBatch):
+        cls = identified.plant
+    else:
+        cls = _plants.require(plant, f"make_controller({name!r}) without identified constants")
     if spec.needs_identified and identified is None:
         raise ValueError(
             f"controller {name!r} needs identified constants: pass identified=PlantBatch "

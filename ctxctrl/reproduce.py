@@ -37,15 +37,15 @@ WHAT = ("fig3", "table3")
 
 
 def fig3(
-    n_plants: int = 20, seed: int = 0, length: int = 100, perturbation: float | None = None, plant=None
+    n_plants: int = 20, seed: int = 0, length: int = 100, perturbation: float | None = None, *, plant
 ) -> Trajectory:
-    """Open-loop responses of ``n_plants`` random plants of a class to the nominal steady-state input
+    """Open-loop responses of ``n_plants`` random plants of the PlantClass ``plant`` (required) to the nominal steady-state input
     (paper Fig. 3; ``perturbation`` None: the class's own levels, :attr:`~ctxctrl.plants.PlantClass.perturbation`).
 
     Every plant starts at the class's initial condition (:attr:`~ctxctrl.plants.PlantClass.x0`) and
     receives the input that holds the NOMINAL plant there, constant for ``length`` samples.
     """
-    cls = _plants.get(plant)
+    cls = _plants.require(plant, "fig3")
     if isinstance(length, bool) or not isinstance(length, (int, np.integer)) or length < 1:
         raise ValueError(f"length must be an integer >= 1 [samples]; got {length!r}")
     plants = cls.sample_plants(n_plants, perturbation, seed=seed)
@@ -58,11 +58,11 @@ def fig3(
     )
 
 
-def fig3_figure(trajectory: Trajectory | None = None):
-    """Plotly figure of :func:`fig3`: the output of every plant vs time [s]."""
+def fig3_figure(trajectory: Trajectory):
+    """Plotly figure of :func:`fig3` (its trajectory): the output of every plant vs time [s]."""
     import plotly.graph_objects as go
 
-    t = fig3() if trajectory is None else trajectory
+    t = trajectory
     fig = go.Figure()
     for i in range(t.batch_size):
         fig.add_scatter(x=t.time_s, y=t.y_true[i], name=f"plant {i}", line=dict(width=1))
@@ -168,7 +168,8 @@ def run(args) -> int:
     if "fig3" in what:
         check_int("--plants", args.plants, 1, MAX_SIZE["evaluate.plant_samples"] // 100)
         check_seed("--seed", args.seed)
-        t = fig3(n_plants=args.plants, seed=args.seed)
+        # the edge: Fig. 3 and Table 3 are the paper's, of its class (the command has no --plant)
+        t = fig3(n_plants=args.plants, seed=args.seed, plant=_plants.get(_plants.DEFAULT))
         y_end = t.y_true[:, -1]
         writes[out / "fig3.csv"] = t.to_frame()
         writes[out / "fig3.html"] = fig3_figure(t).to_html(include_plotlyjs="cdn")

@@ -12,7 +12,7 @@ from .plants import InitialConditions, Noise, PlantBatch
 from .trajectory import Trajectory
 from .validation import MAX_SIZE, check_int, check_seed
 
-__all__ = ["Noise", "closed_loop", "open_loop", "loop_step", "constants_at"]
+__all__ = ["Noise", "closed_loop", "open_loop", "loop_step", "constants_at", "PlantStepper"]
 
 
 def loop_step(
@@ -58,8 +58,14 @@ def _prepare(plants: PlantBatch, n_batch: int, initial: InitialConditions | None
     return plants, initial.broadcast(n_batch)
 
 
-class _Plant:
-    """Steps a batch of plants (float64, no grad) with noise and stops episodes that leave their range."""
+class PlantStepper:
+    """Steps a batch of plants (float64, no grad) with noise and stops episodes that leave their range: the
+    plant side of :func:`closed_loop` and :func:`open_loop`, public so that a loop driven from outside (the
+    gym environment) steps the same way.
+
+    ``disturbances``: None (constants held), or anything :func:`~ctxctrl.disturbances.constants_over_time`
+    takes; the class is ``plants.plant``.
+    """
 
     def __init__(
         self,
@@ -196,7 +202,7 @@ def closed_loop(
     plants, initial = _prepare(plants, n_batch, initial)
     check_int("substeps", substeps, 1, MAX_SIZE["substeps"])
     n, nx, nu = ref.shape[1], cls.n_states, cls.n_inputs
-    plant = _Plant(plants, initial, noise, seed, substeps, n, disturbances)
+    plant = PlantStepper(plants, initial, noise, seed, substeps, n, disturbances)
     xs, ys = np.empty((n_batch, n, nx)), np.empty((n_batch, n))
     us, sat = np.empty((n_batch, n, nu)), np.zeros((n_batch, n, nu), bool)
     times = np.empty(n)
@@ -317,7 +323,7 @@ def open_loop(
     u = np.broadcast_to(u, (n_batch,) + u.shape[1:]).copy()
     plants, initial = _prepare(plants, n_batch, initial)
     n = u.shape[1]
-    plant = _Plant(plants, initial, noise, seed, substeps, n)
+    plant = PlantStepper(plants, initial, noise, seed, substeps, n)
     xs, ys = np.empty((n_batch, n, cls.n_states)), np.empty((n_batch, n))
     for k in range(n):
         xs[:, k] = plant.x.numpy()

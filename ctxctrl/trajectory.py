@@ -12,10 +12,11 @@ from . import plants as _plants
 __all__ = ["Trajectory", "metrics_frame", "comparison_figure", "style_figure", "metric_column"]
 
 
-def metric_column(metric: str, plant=None) -> str:
+def metric_column(metric: str, plant) -> str:
     """Column name of an output metric with the class's output unit, e.g. ``"M-RMSE [mol/L]"`` for an output
-    in mol/L (:attr:`~ctxctrl.plants.PlantClass.output`'s unit)."""
-    return f"{metric} [{_plants.get(plant).output.unit}]"
+    in mol/L (:attr:`~ctxctrl.plants.PlantClass.output`'s unit of the :class:`~ctxctrl.plants.PlantClass`
+    ``plant``)."""
+    return f"{metric} [{_plants.require(plant, 'metric_column').output.unit}]"
 
 
 @dataclass(frozen=True)
@@ -53,8 +54,8 @@ class Trajectory:
         Extra per-episode ``(B,)`` counts, e.g. infeasible solves.
     constants : numpy.ndarray, optional
         ``(B, N, n_c)`` plant constants of each sample when disturbed, else None.
-    plant : PlantClass or str, optional
-        The class simulated (default :data:`ctxctrl.plants.DEFAULT`).
+    plant : PlantClass
+        The class simulated (required, keyword; no default class).
 
     Examples
     --------
@@ -76,10 +77,10 @@ class Trajectory:
     step_time_s: np.ndarray | None = None
     episode_info: dict = field(default_factory=dict)
     constants: np.ndarray | None = None
-    plant: object = None
+    plant: object = field(kw_only=True)  #: the PlantClass, required (a run knows its class)
 
     def __post_init__(self):
-        object.__setattr__(self, "plant", _plants.get(self.plant))
+        _plants.require(self.plant, "Trajectory(plant=...)")
         if self.diverged_at is None:
             object.__setattr__(self, "diverged_at", np.full(self.x.shape[0], -1))
 

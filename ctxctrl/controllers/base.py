@@ -32,8 +32,8 @@ class Controller:
     """Base class of every controller: one ``reset`` / ``step`` interface for the closed loop.
 
     It stores the plant class, the batch size and ``u_prev``; a subclass implements :meth:`step` (and extends
-    :meth:`reset` when it keeps state). Set ``plant`` (a class or its name) for a controller made for one
-    class; None runs any class, that of the plants it is reset with.
+    :meth:`reset` when it keeps state). Set ``plant`` (a :class:`~ctxctrl.plants.PlantClass`) for a controller
+    made for one class; None runs any class, that of the plants it is reset with.
 
     See Also
     --------
@@ -45,8 +45,15 @@ class Controller:
 
     @property
     def plant_class(self):
-        """The class of the current episodes (before any reset: its own class, or `plants.DEFAULT`)."""
-        return getattr(self, "_episode_plant", None) or _plants.get(self.plant)
+        """The class of the current episodes (before any reset: its own class; a controller of any class has
+        none before it is reset with plants, and says so)."""
+        cls = getattr(self, "_episode_plant", None) or self.plant
+        if cls is None:
+            raise ValueError(
+                f"{self.name} runs any plant class and has none yet: reset it with plants=<a PlantBatch> (or "
+                "give the controller its class) first"
+            )
+        return _plants.require(cls, f"{type(self).__name__}.plant")
 
     def reset(self, batch_size: int, *, u_prev=None, plants=None) -> None:
         """Start ``batch_size`` new episodes.
@@ -68,7 +75,7 @@ class Controller:
             a wrong width, not finite or outside the inputs' range.
         """
         check_int("batch_size", batch_size, 1, MAX_SIZE["batch_size"])
-        own = None if self.plant is None else _plants.get(self.plant)
+        own = None if self.plant is None else _plants.require(self.plant, f"{type(self).__name__}.plant")
         if isinstance(plants, PlantBatch):
             if own is not None and plants.plant is not own:
                 raise ValueError(

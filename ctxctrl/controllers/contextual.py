@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from .. import plants as _plants
 from ..checkpoint import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
@@ -29,15 +30,14 @@ __all__ = [
     "load_controller",
     "load_model",
     "save_model",
-    "SHIPPED_CHECKPOINT",
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_VERSION",
     "read_checkpoint",
     "read_versioned",
+    "shipped_checkpoint",
     "check_device",
 ]
 
-SHIPPED_CHECKPOINT = shipped_checkpoint()  #: the shipped controller (see ctxctrl.checkpoint)
 #: largest batch the compiled step runs (``compile=True``): it rewrites its ring buffers out of place every
 #: sample, which beyond a few dozen episodes costs more than it saves; larger batches run the eager step with
 #: the fused attention kernels (``benchmarks/bench_train.py`` prints the three at 8, 32, 128 and 1000
@@ -212,15 +212,15 @@ def check_device(device) -> torch.device:
 
 
 def load_controller(
-    path=None, name: str | None = None, device: str = "cpu", compile: bool = False, plant=None
+    path=None, name: str | None = None, device: str = "cpu", compile: bool = False, *, plant=None
 ) -> ContextualController:
     """Load a ready contextual controller from a checkpoint file; a file is never executed (``weights_only``).
 
     Parameters
     ----------
     path : str or path-like, optional
-        The checkpoint; default the shipped one of ``plant`` (``checkpoints/<class>/controller.pt``, see
-        :mod:`ctxctrl.checkpoint`).
+        The checkpoint (it carries its class); without it, the shipped one of ``plant``
+        (``checkpoints/<class>/controller.pt``, see :mod:`ctxctrl.checkpoint`).
     name : str, optional
         Display name; default ``"contextual"``.
     device : str
@@ -228,8 +228,9 @@ def load_controller(
     compile : bool
         The step compiled ahead of time and cached on disk (see :class:`ContextualController`).
     plant : str or PlantClass, optional
-        The class: whose shipped checkpoint is the default, and the only class a given checkpoint may be of;
-        default :data:`ctxctrl.plants.DEFAULT` for the shipped one, any class for a given file.
+        The class (an object, or a name or file for :func:`ctxctrl.plants.get`): whose shipped checkpoint to
+        load, and the only class a given checkpoint may be of. One of ``path`` and ``plant`` is required (a
+        TypeError naming the classes otherwise): there is no default class.
 
     Returns
     -------
@@ -249,5 +250,11 @@ def load_controller(
     >>> load_controller(plant="cstr").plant.name
     'cstr'
     """
-    model, meta = load_model(path, plant=plant)
+    if path is None and plant is None:
+        raise TypeError(
+            "load_controller needs a checkpoint path or the plant class whose shipped controller to load: "
+            f"plant=<one of {', '.join(_plants.names())}, or a PlantClass>"
+        )
+    # the public API: a user's name or file resolved here (a given checkpoint alone carries its class)
+    model, meta = load_model(path, plant=None if plant is None else _plants.get(plant))
     return ContextualController(model, name=name, meta=meta, device=device, compile=compile)

@@ -129,7 +129,7 @@ def _costs(ctrl, cls, tracking, disturbed, noise) -> dict:
 
 
 def tune_fixed_pid(
-    plant=None,
+    plant,
     *,
     n_plants: int = 16,
     length: int = 100,
@@ -143,8 +143,8 @@ def tune_fixed_pid(
 
     Parameters
     ----------
-    plant : str or PlantClass, optional
-        The class (default the class `plants.DEFAULT`).
+    plant : PlantClass
+        The class (required; no default class).
     n_plants, length : int
         Tracking set: plants, one random step reference each, of ``length`` samples.
     n_disturbance_plants, disturbance_length : int
@@ -159,7 +159,7 @@ def tune_fixed_pid(
     """
     from scipy.optimize import minimize
 
-    cls = _plants.get(plant)
+    cls = _plants.require(plant, "tune_fixed_pid")
     t0 = time.perf_counter()
     table = np.asarray(cls.controller.pid_gains, dtype=float)
     channel = int(np.flatnonzero(np.any(table != 0, axis=1))[0])
@@ -229,22 +229,24 @@ def tune_fixed_pid(
     )
 
 
-def gains_path(plant=None) -> Path:
-    """``<shipped checkpoints>/<class>/fixed_pid.json``."""
+def gains_path(plant) -> Path:
+    """``<shipped checkpoints>/<class>/fixed_pid.json`` of the PlantClass ``plant``."""
     from ..checkpoint import shipped_checkpoints_dir
 
-    return shipped_checkpoints_dir() / _plants.get(plant).name / FILE
+    return shipped_checkpoints_dir() / _plants.require(plant, "gains_path").name / FILE
 
 
 def save_gains(tuning: FixedPIDTuning, path=None) -> Path:
     """Write a tuning's JSON atomically (default :func:`gains_path` of its class)."""
-    return atomic_write_text(gains_path(tuning.plant) if path is None else path, tuning.to_json() + "\n")
+    if path is None:  # the tuning record names its class (as its JSON file does): resolved once, here
+        path = gains_path(_plants.get(tuning.plant))
+    return atomic_write_text(path, tuning.to_json() + "\n")
 
 
-def load_gains(plant=None, path=None) -> dict:
-    """The stored gains of a class (ValueError naming the file and how to make it, if absent or not ours); a
-    warning when the class changed since they were tuned (:func:`ctxctrl.plants.warn_if_changed`)."""
-    cls = _plants.get(plant)
+def load_gains(plant, path=None) -> dict:
+    """The stored gains of the PlantClass ``plant`` (ValueError naming the file and how to make it, if absent or
+    not ours); a warning when the class changed since they were tuned (:func:`ctxctrl.plants.warn_if_changed`)."""
+    cls = _plants.require(plant, "load_gains")
     path = gains_path(cls) if path is None else Path(path)
     try:
         data = read_json(path)
@@ -274,7 +276,7 @@ def _key(cls) -> tuple:
 def on_demand_gains(plant) -> dict:
     """The fixed PID gains of a class without committed ones: those :func:`provide_gains` read or tuned in
     this process, else tuned now with :data:`ON_DEMAND` (once per process and class version)."""
-    cls = _plants.get(plant)
+    cls = _plants.require(plant, "on_demand_gains")
     key = _key(cls)
     if key not in _ON_DEMAND:
         _ON_DEMAND[key] = json.loads(tune_fixed_pid(cls, **ON_DEMAND).to_json())
@@ -285,7 +287,7 @@ def provide_gains(plant, folder) -> Path | None:
     """For an evaluation written into ``folder``: None for a class with committed gains; else the gains in
     ``folder/fixed_pid.json`` (those of an earlier run there, when they are this version of the class's, or
     tuned on demand now) written there, and known to :func:`fixed_pid` in this process; returns that file."""
-    cls = _plants.get(plant)
+    cls = _plants.require(plant, "provide_gains")
     if gains_path(cls).is_file():
         return None
     path = Path(folder) / FILE
@@ -300,10 +302,10 @@ def provide_gains(plant, folder) -> Path | None:
     return path
 
 
-def fixed_pid(plant=None, path=None) -> PID:
-    """The class's fixed PID: from ``path``, else its committed gains (:func:`gains_path`), else tuned on
-    demand (:func:`on_demand_gains`)."""
-    cls = _plants.get(plant)
+def fixed_pid(plant, path=None) -> PID:
+    """The fixed PID of the PlantClass ``plant``: from ``path``, else its committed gains (:func:`gains_path`),
+    else tuned on demand (:func:`on_demand_gains`)."""
+    cls = _plants.require(plant, "fixed_pid")
     if path is None and not gains_path(cls).is_file():
         g = on_demand_gains(cls)
     else:

@@ -191,7 +191,8 @@ class NMPC(Controller):
         Default ``"NMPC oracle N=10"`` or ``"NMPC id N=10"``, with ``" EKF"`` appended when the state is
         estimated and ``" offset-free"`` for the offset-free variant.
     plant : str or PlantClass, optional
-        The class (default: that of ``constants`` when a PlantBatch, else :data:`ctxctrl.plants.DEFAULT`).
+        The class: an object, or a name or file for :func:`ctxctrl.plants.get` (the public API, a user's edge).
+        Required unless ``constants`` is a PlantBatch (then its class); there is no default class.
 
     Raises
     ------
@@ -233,7 +234,13 @@ class NMPC(Controller):
                 f"constants must be 'oracle', a PlantBatch or a callable plants -> PlantBatch; got {constants!r}"
             )
         self.constants = constants
-        self.plant = constants.plant if isinstance(constants, PlantBatch) and plant is None else _plants.get(plant)
+        if plant is None and not isinstance(constants, PlantBatch):
+            raise TypeError(
+                f"NMPC needs its plant class: plant=<a PlantClass or one of {', '.join(_plants.names())}> "
+                "(or constants=<a PlantBatch>, whose class it takes)"
+            )
+        # the public API: a user's name or file resolved here
+        self.plant = constants.plant if plant is None else _plants.get(plant)
         cls = self.plant
         if isinstance(constants, PlantBatch) and constants.plant is not cls:
             raise ValueError(f"constants of the {constants.plant.name} cannot drive an NMPC of the {cls.name}")

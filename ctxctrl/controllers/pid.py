@@ -8,7 +8,7 @@ commission one loop on the design model.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
@@ -38,8 +38,9 @@ class PID(Controller):
         (:attr:`~ctxctrl.plants.ControllerDefaults.pid_gains`); some given: those left out are zero.
     name : str, optional
         Display name; default ``"PID"``.
-    plant : str or PlantClass, optional
-        The class (:func:`ctxctrl.plants.get`); default :data:`ctxctrl.plants.DEFAULT`.
+    plant : str or PlantClass
+        The class, required (keyword): the gains' widths and defaults are the class's. An object, or a name or
+        file for :func:`ctxctrl.plants.get` (the public API, a user's edge; no default class).
 
     Raises
     ------
@@ -48,15 +49,15 @@ class PID(Controller):
 
     Examples
     --------
-    >>> pi = PID(kp=[1.0, 0.0], ki=[0.1, 0.0])  # a PI on the first input, the second held
+    >>> pi = PID(kp=[1.0, 0.0], ki=[0.1, 0.0], plant="evaporator")  # a PI on P100, F200 held
     >>> pi.kd.tolist()
     [0.0, 0.0]
     """
 
     name = "PID"
 
-    def __init__(self, kp=None, ki=None, kd=None, name: str | None = None, plant=None):
-        self.plant = _plants.get(plant)
+    def __init__(self, kp=None, ki=None, kd=None, name: str | None = None, *, plant):
+        self.plant = _plants.get(plant)  # the public API: a user's name or file resolved here
         n = self.plant.n_inputs
         # no gains at all: the class's tuned PID; some given: the others are zero (PID(kp=..., ki=...) is a PI)
         default = (
@@ -138,22 +139,22 @@ class PID(Controller):
         return self.u_prev + self.kp * e + self.ki * self.integral + self.kd * dy
 
     @classmethod
-    def nominal_tuned(cls, name: str = "PID", plant=None) -> "PID":
+    def nominal_tuned(cls, name: str = "PID", *, plant) -> "PID":
         """Make the evaluation's PID baseline: the class's nominal-tuned gains.
 
         Parameters
         ----------
         name : str
             Display name.
-        plant : str or PlantClass, optional
-            The class; default :data:`ctxctrl.plants.DEFAULT`.
+        plant : str or PlantClass
+            The class, required (keyword): an object or a name (the public API; no default class).
 
         Returns
         -------
         PID
             With :attr:`~ctxctrl.plants.ControllerDefaults.pid_gains` (zero rows hold their input).
         """
-        plant = _plants.get(plant)
+        plant = _plants.get(plant)  # the public API: a user's name or file resolved here
         kp, ki, kd = np.asarray(plant.controller.pid_gains, dtype=float).T
         return cls(kp=kp, ki=ki, kd=kd, name=name, plant=plant)
 
@@ -169,11 +170,11 @@ class PIDTuning:
     start_m_rmse: float  #: mean M-RMSE of the starting gains on the same set
     evaluations: int  #: closed-loop batch simulations spent
     channel: int = 0  #: the input the PID drives
-    plant: object = None  #: the plant class tuned for
+    plant: object = field(kw_only=True)  #: the PlantClass tuned for (required)
 
     def controller(self, name: str = "PID") -> PID:
         """A :class:`PID` with these gains on the paired input, the others held."""
-        return _channel_pid((self.kp, self.ki, self.kd), self.channel, _plants.get(self.plant), name)
+        return _channel_pid((self.kp, self.ki, self.kd), self.channel, self.plant, name)
 
 
 def _channel_pid(gains, channel: int, plant, name: str = "PID") -> PID:
@@ -186,7 +187,7 @@ def _channel_pid(gains, channel: int, plant, name: str = "PID") -> PID:
 def tune_pid(
     plants: PlantBatch | None = None,
     *,
-    plant=None,
+    plant: _plants.PlantClass | None = None,
     n_references: int = 32,
     length: int = 100,
     seed: int = 0,
@@ -211,8 +212,8 @@ def tune_pid(
     ----------
     plants : PlantBatch, optional
         Design plant(s); default the class's nominal plant.
-    plant : str or PlantClass, optional
-        The class (default that of ``plants``, else `plants.DEFAULT`).
+    plant : PlantClass, optional
+        The class; needed only without ``plants`` (else that of ``plants``; no default class).
     n_references, length, seed : int
         Size of the tuning set, its length [samples] and its seed.
     start, step : tuple of 3 floats, optional
@@ -230,7 +231,7 @@ def tune_pid(
     from ..references import random_step_references
     from ..simulate import closed_loop
 
-    cls = plants.plant if isinstance(plants, PlantBatch) else _plants.get(plant)
+    cls = plants.plant if isinstance(plants, PlantBatch) else _plants.require(plant, "tune_pid without plants")
     check_int("max_evaluations", max_evaluations)
     check_number("min_step", min_step, 0, low_open=True)
     table = np.asarray(cls.controller.pid_gains, dtype=float)  # (n_u, 3)

@@ -36,10 +36,10 @@ from .nmpc import DEFAULT_MOVE_PENALTY, NMPC, _scales, ipopt_options
 __all__ = ["RobustNMPC", "scenarios", "build_tree_solver", "sensitivities"]
 
 
-def sensitivities(plant=None) -> np.ndarray:
-    """Per constant: the move of the rest input holding the middle of the set-point range when that constant
+def sensitivities(plant) -> np.ndarray:
+    """Per constant of the PlantClass ``plant``: the move of the rest input holding the middle of the set-point range when that constant
     alone is at ``nominal × (1 + level)``, as the norm over inputs in units of their scales."""
-    cls = _plants.get(plant)
+    cls = _plants.require(plant, "sensitivities")
     y = np.array([float(np.mean(cls.setpoint_range))])
     _, u_nom = cls.operating_point(cls.nominal_plant(), y)
     theta = np.tile(cls.nominal, (cls.n_constants, 1)) * (1 + np.diag(cls.perturbation_levels))
@@ -50,11 +50,11 @@ def sensitivities(plant=None) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=8)
-def scenarios(plant=None, n_sensitive: int = 2, corners: str = "opposite") -> PlantBatch:
-    """The scenarios' constants: the nominal plant first, then corners of the ``n_sensitive`` most sensitive
+def scenarios(plant, n_sensitive: int = 2, corners: str = "opposite") -> PlantBatch:
+    """The scenarios' constants of the PlantClass ``plant``: the nominal plant first, then corners of the ``n_sensitive`` most sensitive
     constants' box (``"opposite"``: the two corners that move the rest input most in either direction,
     ``"all"``: all ``2^n``)."""
-    cls = _plants.get(plant)
+    cls = _plants.require(plant, "scenarios")
     n_sensitive = check_int("n_sensitive", n_sensitive, 1, cls.n_constants)
     if corners not in ("opposite", "all"):
         raise ValueError(f"corners must be 'opposite' or 'all'; got {corners!r}")
@@ -152,11 +152,11 @@ class RobustNMPC(NMPC):
         *,
         n_sensitive: int = 2,
         corners: str = "opposite",
-        plant=None,
+        plant,
         name: str | None = None,
         **kwargs,
     ):
-        cls = _plants.get(plant)
+        cls = _plants.get(plant)  # the public API as NMPC's: a user's name or file resolved here
         kwargs.pop("state_estimate", None)
         super().__init__(
             horizon,

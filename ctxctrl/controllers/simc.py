@@ -71,7 +71,7 @@ def step_test(plant, channel: int, samples: int | None = None) -> tuple[np.ndarr
     Returns ``(t [s] (N + 1,), y (N + 1,), step)``: the output at ``t = k Ts`` after the step applied at 0.
     The test runs until the output has changed by less than 0.1 % of its total change over the last
     tenth of the test (at most :data:`MAX_TEST_SAMPLES`)."""
-    cls = _plants.get(plant)
+    cls = _plants.require(plant, "step_test")
     sig = cls.inputs[channel]
     step = STEP_SHARE * sig.scale
     if cls.u0[channel] + step > sig.high:
@@ -135,9 +135,10 @@ def simc_pi(fit: FOPDT, ts: float, tau_c: float | None = None) -> tuple[float, f
 
 
 @functools.lru_cache(maxsize=8)
-def simc_tuning(plant=None) -> SIMCTuning:
-    """Step-test every input of the class's nominal plant, fit each, pair the largest settled scaled gain."""
-    cls = _plants.get(plant)
+def simc_tuning(plant) -> SIMCTuning:
+    """Step-test every input of the nominal plant of the class ``plant`` (a PlantClass), fit each, pair the
+    largest settled scaled gain."""
+    cls = _plants.require(plant, "simc_tuning")
     fits = []
     for j, sig in enumerate(cls.inputs):
         t, y, step = step_test(cls, j)
@@ -148,9 +149,9 @@ def simc_tuning(plant=None) -> SIMCTuning:
     return SIMCTuning(fits=tuple(fits), channel=channel, kp=kp, ki=ki, tau_c=tau_c, plant=cls)
 
 
-def simc_controller(plant=None, name: str = "PI SIMC") -> PID:
-    """The SIMC PI of the class on its paired input, the other inputs held."""
-    tuning = simc_tuning(_plants.get(plant))
+def simc_controller(plant, name: str = "PI SIMC") -> PID:
+    """The SIMC PI of the class ``plant`` (a PlantClass) on its paired input, the other inputs held."""
+    tuning = simc_tuning(plant)
     return _channel_pid((tuning.kp, tuning.ki, 0.0), tuning.channel, tuning.plant, name)
 
 

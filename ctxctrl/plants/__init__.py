@@ -42,6 +42,7 @@ __all__ = [
     "register",
     "unregister",
     "get",
+    "require",
     "names",
     "DEFAULT",
     "ENTRY_POINT_GROUP",
@@ -317,6 +318,36 @@ def _discover() -> None:
                 _SOURCES.setdefault(n, n)  # a name the entry points find again
 
 
+def require(plant, what: str) -> PlantClass:
+    """Return ``plant`` if it is a :class:`PlantClass`; below the edge a class travels as the object, never as a
+    name or None (no lookup here, no default class).
+
+    Parameters
+    ----------
+    plant : PlantClass
+        The class the caller got from :func:`get` (the command line, the dashboard, a config) or from an object
+        it already holds (a :class:`PlantBatch`, a Trajectory, a checkpoint).
+    what : str
+        What needs it, for the message (e.g. ``"check_reference"``).
+
+    Raises
+    ------
+    TypeError
+        If ``plant`` is None, a name or anything else; the message names the known classes and the lookup.
+
+    Examples
+    --------
+    >>> require(get("cstr"), "an example").name
+    'cstr'
+    """
+    if isinstance(plant, PlantClass):
+        return plant
+    raise TypeError(
+        f"{what} takes the plant class as a PlantClass object, got {str(plant)[:100]!r}: turn a name or file into "
+        f"one with ctxctrl.plants.get(...) (known: {', '.join(names())})"
+    )
+
+
 def names() -> tuple[str, ...]:
     """Names of the known classes, sorted: the registered ones, the installed packages' and those of the
     files named in :data:`ENV_FILES`."""
@@ -416,15 +447,16 @@ def _reduce(plant: PlantClass):
     return plant.__reduce_ex__(4)
 
 
-def nominal_plant(n: int = 1, plant: str | PlantClass | None = None) -> PlantBatch:
+def nominal_plant(n: int = 1, *, plant: str | PlantClass) -> PlantBatch:
     """Make ``n`` copies of the nominal plant of a class.
 
     Parameters
     ----------
     n : int
         Number of plants, >= 1.
-    plant : str, PlantClass or None
-        The class (:func:`get`); default :data:`DEFAULT`.
+    plant : str or PlantClass
+        The class, required (keyword): an object or a name or file for :func:`get` (this function is the public
+        API, a user's edge; there is no default class).
 
     Returns
     -------
@@ -441,7 +473,7 @@ def nominal_plant(n: int = 1, plant: str | PlantClass | None = None) -> PlantBat
     >>> nominal_plant(3, plant="cstr").theta.shape == (3, get("cstr").n_constants)
     True
     """
-    return get(plant).nominal_plant(n)
+    return get(plant).nominal_plant(n)  # the public API: a user's name or file resolved here
 
 
 def sample_plants(
@@ -451,7 +483,7 @@ def sample_plants(
     *,
     only=None,
     levels=None,
-    plant: str | PlantClass | None = None,
+    plant: str | PlantClass,
 ) -> PlantBatch:
     """Draw ``n`` random members of a class: each constant ``nominal * (1 + U[-p, p])``, independently.
 
@@ -468,8 +500,9 @@ def sample_plants(
         Perturb only these constants (names of :attr:`PlantClass.constant_names`); the others stay nominal.
     levels : mapping of str to float, optional
         Per-constant half-widths (fractions) replacing the others for those constants.
-    plant : str, PlantClass or None
-        The class (:func:`get`); default :data:`DEFAULT`.
+    plant : str or PlantClass
+        The class, required (keyword): an object or a name or file for :func:`get` (this function is the public
+        API, a user's edge; there is no default class).
 
     Returns
     -------
@@ -488,22 +521,23 @@ def sample_plants(
 
     Examples
     --------
-    >>> deviation = sample_plants(4, 0.0, seed=1, levels={"UA2": 0.2}).relative_deviation()
+    >>> deviation = sample_plants(4, 0.0, seed=1, levels={"UA2": 0.2}, plant="evaporator").relative_deviation()
     >>> int(deviation.std(0).argmax()) == get("evaporator").constant_names.index("UA2")
     True
     """
-    return get(plant).sample_plants(n, perturbation, seed, only=only, levels=levels)
+    return get(plant).sample_plants(n, perturbation, seed, only=only, levels=levels)  # the public API: a user's name or file resolved here
 
 
-def initial_conditions(n: int = 1, plant: str | PlantClass | None = None) -> InitialConditions:
+def initial_conditions(n: int = 1, *, plant: str | PlantClass) -> InitialConditions:
     """Make the class's default start for ``n`` episodes: :attr:`PlantClass.x0` with the nominal input holding it.
 
     Parameters
     ----------
     n : int
         Number of episodes, >= 1.
-    plant : str, PlantClass or None
-        The class (:func:`get`); default :data:`DEFAULT`.
+    plant : str or PlantClass
+        The class, required (keyword): an object or a name or file for :func:`get` (this function is the public
+        API, a user's edge; there is no default class).
 
     Returns
     -------
@@ -515,11 +549,11 @@ def initial_conditions(n: int = 1, plant: str | PlantClass | None = None) -> Ini
     ValueError
         If ``n`` is not an integer >= 1 or ``plant`` is unknown.
     """
-    return get(plant).initial_conditions(n)
+    return get(plant).initial_conditions(n)  # the public API: a user's name or file resolved here
 
 
 def sample_initial_conditions(
-    n: int, seed: int | None = None, *, plant: str | PlantClass | None = None, **ranges
+    n: int, seed: int | None = None, *, plant: str | PlantClass, **ranges
 ) -> InitialConditions:
     """Draw random *consistent* initial conditions of a class: rest points of its nominal plant.
 
@@ -529,8 +563,9 @@ def sample_initial_conditions(
         Number of episodes, >= 1.
     seed : int, optional
         Seed of a private generator.
-    plant : str, PlantClass or None
-        The class (:func:`get`); default :data:`DEFAULT`.
+    plant : str or PlantClass
+        The class, required (keyword): an object or a name or file for :func:`get` (this function is the public
+        API, a user's edge; there is no default class).
     **ranges
         ``output_range=(low, high)`` (output unit; default :attr:`PlantClass.setpoint_range`) and, per free
         state of :attr:`PlantClass.free_states`, its ``(low, high)`` range (that state's unit).
@@ -550,7 +585,7 @@ def sample_initial_conditions(
     --------
     PlantClass.sample_initial_conditions : The same draw as a method of the class.
     """
-    return get(plant).sample_initial_conditions(n, seed, **ranges)
+    return get(plant).sample_initial_conditions(n, seed, **ranges)  # the public API: a user's name or file resolved here
 
 
 def _register_builtin() -> None:
