@@ -183,13 +183,12 @@ def _run_episodes(
     return _concat(runs, runs[0].name)
 
 
-def _nmpc_task(name, plant_name, theta, refs, x0, u_prev, identified_theta, noise, seeds, constants, nmpc_options):
-    """Worker entry: one block of NMPC episodes (module-level so it pickles; the plant class by its
-    registered name, as the forked worker has the same registry)."""
+def _nmpc_task(name, plant, theta, refs, x0, u_prev, identified_theta, noise, seeds, constants, nmpc_options):
+    """Worker entry: one block of NMPC episodes of the PlantClass ``plant`` (module-level so it pickles; a class
+    pickles as the way to find it again, :func:`ctxctrl.plants.source`, so a worker gets the same object)."""
     import torch
 
     torch.set_num_threads(1)
-    plant = _plants.get(plant_name)
     options = dict(nmpc_options)
     preview = options.pop("preview", None)
 
@@ -435,7 +434,7 @@ def compare(
         pending[nm] = []
         for index in blocks:
             pending[nm].append(
-                pool.submit(_nmpc_task, nm, plants.plant.name, *episodes.block(index, identified_theta), nmpc_options)
+                pool.submit(_nmpc_task, nm, plants.plant, *episodes.block(index, identified_theta), nmpc_options)
             )
             if isinstance(pool, _InProcess):
                 progress.episodes(nm, index[-1] + 1, n)
@@ -516,7 +515,7 @@ NOISE_READINGS = ("variance", "sd")  #: how the paper protocol reads the class's
 def paper_protocol(
     controllers: Sequence[str] | None = None,
     *,
-    plant=None,
+    plant,
     n_plants: int = 20,
     seed: int = 0,
     noise: Noise | None = None,
@@ -537,7 +536,7 @@ def paper_protocol(
     :func:`compare` (``workers``, ``progress``, ``contextual_path``, ``identification``, ``nmpc_options``).
     """
     controllers = registry.section_controllers("paper") if controllers is None else controllers
-    plant = _plants.get(plant)
+    plant = _plants.require(plant, "paper_protocol")
     check_int("n_plants", n_plants)
     check_int("length", length)
     plants = plant.sample_plants(n_plants, seed=_sub_seed(seed, 1))
@@ -575,7 +574,7 @@ def paper_protocol(
 def noise_free_comparison(
     controllers: Sequence[str] | None = None,
     *,
-    plant=None,
+    plant,
     n_plants: int = 100,
     seed: int = 1,
     perturbation: float | None = None,
@@ -585,7 +584,7 @@ def noise_free_comparison(
     """Noise-free comparison on ``n_plants`` held-out plants of a class, each with its own random step
     reference (``perturbation``: one level for every constant; default the class's own levels)."""
     controllers = registry.section_controllers("noise-free") if controllers is None else controllers
-    plant = _plants.get(plant)
+    plant = _plants.require(plant, "noise_free_comparison")
     check_int("n_plants", n_plants)
     check_int("length", length)
     plants = plant.sample_plants(n_plants, perturbation, seed=_sub_seed(seed, 1))
@@ -630,7 +629,7 @@ def check_levels(levels) -> tuple[float, ...]:
 def robustness_map(
     controllers: Sequence[str] | None = None,
     *,
-    plant=None,
+    plant,
     levels: Sequence[float] | None = None,
     n_plants: int = 50,
     seed: int = 2,
@@ -650,7 +649,7 @@ def robustness_map(
     at every level.
     """
     controllers = registry.section_controllers("robustness") if controllers is None else controllers
-    plant = _plants.get(plant)
+    plant = _plants.require(plant, "robustness_map")
     check_int("n_plants", n_plants)
     widest = float(plant.perturbation_levels.max())
     if levels is None:
@@ -723,7 +722,7 @@ def check_noise_levels(levels) -> tuple[float, ...]:
 def noise_sweep(
     controllers: Sequence[str] | None = None,
     *,
-    plant=None,
+    plant,
     levels: Sequence[float] = NOISE_LEVELS,
     n_plants: int = 20,
     seed: int = 3,
@@ -736,7 +735,7 @@ def noise_sweep(
     noise seeds are the same too, so only the noise's size changes). NMPCs with an estimator (``-ekf``,
     ``-of``) get each level's variances (:func:`ctxctrl.registry.filter_variances`)."""
     controllers = registry.section_controllers("noise-sweep") if controllers is None else controllers
-    plant = _plants.get(plant)
+    plant = _plants.require(plant, "noise_sweep")
     check_int("n_plants", n_plants)
     check_int("length [samples]", length)
     levels = check_noise_levels(levels)
@@ -780,7 +779,7 @@ def noise_sweep(
 
 
 def long_run_references(
-    n: int, *, length: int = 3600, step_s: int = 120, drift_start_s: int = 600, seed: int | None = None, plant=None
+    n: int, *, length: int = 3600, step_s: int = 120, drift_start_s: int = 600, seed: int | None = None, plant
 ) -> tuple[np.ndarray, tuple[int, int]]:
     """References of the long run: a new level uniform in the class's set-point range every ``step_s``
     samples, with the last hold at the same level as the hold that ends at ``drift_start_s``, so the inputs
@@ -790,7 +789,7 @@ def long_run_references(
 
     Returns ``(refs (n, length), (k_a, k_b) [samples])``.
     """
-    plant = _plants.get(plant)
+    plant = _plants.require(plant, "long_run_references")
     check_int("n", n)
     step_s = check_int("step_s (hold of each level) [s]", step_s)
     length = check_int("length [samples]", length, 2 * step_s, MAX_EPISODE_S)
@@ -810,7 +809,7 @@ def long_run_references(
 def long_run(
     controllers: Sequence[str] | None = None,
     *,
-    plant=None,
+    plant,
     n_plants: int = 50,
     length: int = 3600,
     step_s: int = 120,
@@ -827,7 +826,7 @@ def long_run(
     the input drift between two moments at the same set-point (:func:`long_run_references`), divergences.
     Times count samples."""
     controllers = registry.section_controllers("long-run") if controllers is None else controllers
-    plant = _plants.get(plant)
+    plant = _plants.require(plant, "long_run")
     check_int("n_plants", n_plants)
     block_s = check_int("block_s [s]", block_s)
     warmup_s = check_int("warmup_s [s]", warmup_s, 0)
@@ -865,7 +864,7 @@ def long_run(
 def disturbance_scenarios(
     n_plants: int,
     *,
-    plant=None,
+    plant,
     length: int = 600,
     constants: Sequence[str] | None = None,
     changes: Sequence[float] = DISTURBANCE_CHANGES,
@@ -883,7 +882,7 @@ def disturbance_scenarios(
     ``change`` (the relative step), ``disturbance time [s]``, ``set-point``), the references and one
     :class:`~ctxctrl.disturbances.DisturbanceSchedule` per episode (empty for a hold).
     """
-    cls = _plants.get(plant)
+    cls = _plants.require(plant, "disturbance_scenarios")
     check_int("n_plants", n_plants)
     length = check_int("length [samples]", length, MIN_DISTURBANCE_LENGTH, MAX_EPISODE_S)
     constants, changes = tuple(cls.disturbances if constants is None else constants), tuple(changes)
@@ -925,7 +924,7 @@ def disturbance_scenarios(
 def disturbance_rejection(
     controllers: Sequence[str] | None = None,
     *,
-    plant=None,
+    plant,
     n_plants: int = 5,
     length: int = 600,
     constants: Sequence[str] | None = None,
@@ -943,7 +942,7 @@ def disturbance_rejection(
     default a tenth of the class's ``e_scale``: 0.1 % for `plants.DEFAULT`), the steady offset as the mean error
     over the last ``tail_s`` samples (default 30, at most a third of the episode)."""
     controllers = registry.section_controllers("disturbances") if controllers is None else controllers
-    cls = _plants.get(plant)
+    cls = _plants.require(plant, "disturbance_rejection")
     rows, refs, schedules = disturbance_scenarios(
         n_plants, plant=cls, length=length, constants=constants, changes=changes, seed=_sub_seed(seed, 2)
     )
@@ -1155,7 +1154,9 @@ def _check_args(args) -> dict:
         check_int("--long-step [s]", args.long_step)
         check_int("--drift-start [s]", args.drift_start)
         try:
-            long_run_references(1, length=args.long_length, step_s=args.long_step, drift_start_s=args.drift_start)
+            long_run_references(
+                1, length=args.long_length, step_s=args.long_step, drift_start_s=args.drift_start, plant=plant
+            )
         except ValueError as exc:  # the library names length, step_s, drift_start_s: say which flags they are
             raise ValueError(
                 f"--long-length {args.long_length} s, --long-step {args.long_step} s and --drift-start "
@@ -1351,7 +1352,7 @@ def _no_length(common: dict) -> dict:
     return {k: v for k, v in common.items() if k != "length"}
 
 
-_has_authors = lambda plant: "authors contextual mean RMSE" in _plants.get(plant).published  # noqa: E731
+_has_authors = lambda plant: "authors contextual mean RMSE" in _plants.require(plant, "an experiment's applies").published  # noqa: E731
 for _experiment in (
     experiments.Experiment(
         "paper",
@@ -1458,7 +1459,7 @@ for _experiment in (
         "--disturbance-plants",
         "--disturbance-length",
         headline=_disturbance_headline,
-        applies=lambda plant: bool(_plants.get(plant).disturbances),
+        applies=lambda plant: bool(_plants.require(plant, "an experiment's applies").disturbances),
         order=50,
     ),
 ):

@@ -145,9 +145,10 @@ class StageConfig:
     episode_length: int | None = None  #: samples per episode in this stage (None: the run's episode_length)
 
 
-def _default_stages(plant=None) -> list:
-    """The default curriculum; tolerances in units of the class's :attr:`~ctxctrl.plants.ControllerDefaults.e_scale`."""
-    e = _plants.get(plant).controller.e_scale
+def _default_stages(plant) -> list:
+    """The default curriculum of the PlantClass ``plant``; tolerances in units of its
+    :attr:`~ctxctrl.plants.ControllerDefaults.e_scale`."""
+    e = _plants.require(plant, "the default curriculum").controller.e_scale
     return [
         StageConfig(0.05 * e, 100, batch_size=1),
         StageConfig(0.08 * e, 100),
@@ -162,7 +163,8 @@ class TrainConfig:
 
     plant: str = _plants.DEFAULT  #: the plant class trained on (``ctxctrl plants`` lists them)
     model: ControllerConfig | None = None  #: architecture (paper's by default), normalised for the class
-    stages: list | None = None  #: the four curriculum stages, in order (None: the class's default curriculum)
+    stages: list | None = None  #: the curriculum stages, in order: up to four tables, the stages not listed the class's
+    #: default ones (None: the class's default curriculum)
     run_stages: list = field(default_factory=lambda: [1, 2, 3, 4])  #: which stages this run trains
     batch_size: int = 256  #: episodes (plants) per iteration and rank
     episode_length: int = 100  #: samples per closed-loop episode (paper N = 100, Ts = 1 s)
@@ -228,7 +230,9 @@ class TrainConfig:
     #: stages (those of run_stages share the budget in these proportions)
 
     def __post_init__(self):
+        # justified: a training config names its class (the text of a file or of --set); resolved once, here
         plant = _plants.get(self.plant)  # a known class, else a ValueError listing them
+        self._plant_class = plant
         if self.model is None:
             self.model = ControllerConfig(plant=plant.name)
         elif isinstance(self.model, dict):
@@ -240,10 +244,12 @@ class TrainConfig:
         if self.stages is None:
             self.stages = _default_stages(plant)
         if not isinstance(self.stages, list):
-            raise ValueError(f"stages must be a list of 4 stage tables; got {self.stages!r}")
+            raise ValueError(f"stages must be a list of at most 4 stage tables; got {self.stages!r}")
+        if len(self.stages) > 4:
+            raise ValueError(f"stages must list at most the 4 curriculum stages; got {len(self.stages)}")
         self.stages = [s if isinstance(s, StageConfig) else _stage_from_dict(s, i) for i, s in enumerate(self.stages)]
-        if len(self.stages) != 4:
-            raise ValueError(f"stages must list exactly 4 curriculum stages; got {len(self.stages)}")
+        # tables for the first stages only (a config that runs stages 1-3 lists 3): the rest are the class's own
+        self.stages += _default_stages(plant)[len(self.stages) :]
         for i, s in enumerate(self.stages, 1):
             check_int(f"stages[{i}].max_iters", s.max_iters, 0)
             for name in ("batch_size", "episode_length"):  # same bounds as the run's own setting
@@ -363,6 +369,11 @@ class TrainConfig:
         upto = sum(shares[: self.run_stages.index(stage) + 1])
         return self.budget_s * upto / sum(shares)
 
+    @property
+    def plant_class(self):
+        """The :class:`~ctxctrl.plants.PlantClass` trained on (``plant`` resolved when the config was made)."""
+        return self._plant_class
+
     def to_dict(self) -> dict:
         d = asdict(self)
         d["model"] = self.model.to_dict()
@@ -430,10 +441,12 @@ def fixed_pid_start(plant, model: dict) -> dict:
     }
 
 
-def load_config(path=None, overrides=(), budget_s: float | None = None) -> TrainConfig:
+def load_config(path=None, overrides=(), budget_s: float | None = None, *, plant=None) -> TrainConfig:
     """Config from a TOML or JSON file (optional) plus ``key=value`` overrides (dotted keys, JSON values).
 
-    The defaults are those of the config's plant class (``plant``, from the file or an override); with a wall-clock
+    The defaults are those of the config's plant class: ``plant`` (a PlantClass: ``--plant`` resolved by the
+    caller, winning over the file), else the file's or an override's ``plant`` (a name or file, resolved here: the
+    config parsing is the edge), else the config format's default, :data:`ctxctrl.plants.DEFAULT`; with a wall-clock
     budget ``budget_s`` [s], :data:`BUDGET_RECIPE` over them, and the PID layer started as the class's best fixed
     PID (:func:`fixed_pid_start`) unless a gain is given (the file and the overrides still win).
     """
@@ -445,18 +458,23 @@ def load_config(path=None, overrides=(), budget_s: float | None = None) -> Train
         unknown = sorted(set(loaded) - set(d))
         if unknown:
             raise ValueError(f"unknown training setting(s) {unknown} in {path}; allowed: {sorted(d)}")
-    plant = loaded.get("plant", d["plant"])
-    for item in overrides:
-        if isinstance(item, str) and item.startswith("plant="):
-            plant = item.split("=", 1)[1].strip().strip('"')
-    d = TrainConfig(plant=_plants.get(plant).name).to_dict()  # the class's defaults (its model scales)
+    given = plant is not None
+    if not given:  # the file's or an override's name: the config parsing is the edge, resolved once here
+        name = loaded.get("plant", d["plant"])
+        for item in overrides:
+            if isinstance(item, str) and item.startswith("plant="):
+                name = item.split("=", 1)[1].strip().strip('"')
+        plant = _plants.get(name)
+    else:
+        plant = _plants.require(plant, "load_config(plant=...)")
+    d = TrainConfig(plant=plant.name).to_dict()  # the class's defaults (its model scales)
     if budget_s is not None:
         recipe = copy.deepcopy(BUDGET_RECIPE)
         d["model"].update(recipe.pop("model"))
         d.update(recipe, budget_s=budget_s)
-        given = set(loaded.get("model", {})) | {k.split(".", 1)[1] for k in _override_keys(overrides, "model.")}
-        if not given & {f"{g}_init" for g in GAINS}:  # the start: the class's best fixed PID
-            d["model"].update(fixed_pid_start(_plants.get(plant), d["model"]))
+        gains = set(loaded.get("model", {})) | {k.split(".", 1)[1] for k in _override_keys(overrides, "model.")}
+        if not gains & {f"{g}_init" for g in GAINS}:  # the start: the class's best fixed PID
+            d["model"].update(fixed_pid_start(plant, d["model"]))
     if path is not None:
         for k, v in loaded.items():
             if k == "model":
@@ -478,6 +496,8 @@ def load_config(path=None, overrides=(), budget_s: float | None = None) -> Train
         if top == "model" and key.count(".") == 1 and key.split(".")[1] not in d["model"]:
             raise ValueError(f"unknown model setting {key!r}; allowed: {sorted('model.' + k for k in d['model'])}")
         _set_dotted(d, key, value)
+    if given:  # the class the caller resolved (--plant) wins over the file's and the overrides'
+        d["plant"] = plant.name
     for name in ("seed", "val_seed"):  # its range, before torch ("Overflow when unpacking long long") sees it
         check_seed(name, d.get(name))
     return TrainConfig.from_dict(d)
@@ -556,7 +576,7 @@ def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="c
     class's disturbance constants of up to ``±disturbance_max_change``, and a ``regulation_fraction`` share holds
     one set-point (the first level of its reference) and takes one such step in its first third.
     """
-    plant = _plants.get(config.plant)
+    plant = config.plant_class
     length = config.episode_length_of(stage)
     ss = np.random.SeedSequence([config.seed, *seed_words])
     s_plant, s_ref, s_ic, s_noise, s_dist = (int(s.generate_state(1)[0]) for s in ss.spawn(5))
@@ -648,17 +668,17 @@ def episode_loss(config: TrainConfig, y: torch.Tensor, u: torch.Tensor, ep: Epis
         loss = loss + config.move_penalty * torch.mean(moves**2)
     if config.headroom_penalty > 0:
         low, high = (
-            torch.as_tensor(b, dtype=u.dtype, device=u.device) for b in headroom_band(config.headroom, config.plant)
+            torch.as_tensor(b, dtype=u.dtype, device=u.device) for b in headroom_band(config.headroom, config.plant_class)
         )
         excursion = (torch.relu(u - high) + torch.relu(low - u)) / scale
         loss = loss + config.headroom_penalty * torch.mean(excursion**2)
     return loss
 
 
-def headroom_band(headroom: float, plant=None) -> tuple[np.ndarray, np.ndarray]:
-    """The inputs' band ``(low, high)`` that keeps a ``headroom`` share of their range free at both ends
-    (0.25: the middle half)."""
-    plant = _plants.get(plant)
+def headroom_band(headroom: float, plant) -> tuple[np.ndarray, np.ndarray]:
+    """The inputs' band ``(low, high)`` of the PlantClass ``plant`` that keeps a ``headroom`` share of their range
+    free at both ends (0.25: the middle half)."""
+    plant = _plants.require(plant, "headroom_band")
     span = plant.input_high - plant.input_low
     return plant.input_low + headroom * span, plant.input_high - headroom * span
 
@@ -1443,15 +1463,14 @@ def run(args) -> int:
     if code is not None:
         return code
     overrides = list(args.set)
-    if getattr(args, "plant", None):
-        overrides.append(f"plant={json.dumps(args.plant)}")
+    plant = _plants.get(args.plant) if getattr(args, "plant", None) else None  # the edge: --plant, once
     if args.stages is not None:  # "" is refused by TrainConfig, not read as "all stages"
         overrides.append(f"run_stages={json.dumps(args.stages)}")  # TrainConfig parses and checks "1,2"
     if args.batch_size is not None:
         overrides.append(f"batch_size={args.batch_size}")
     if args.device:
         overrides.append(f"device={json.dumps(args.device)}")
-    config = load_config(args.config, overrides, budget_s=budget_s)
+    config = load_config(args.config, overrides, budget_s=budget_s, plant=plant)
     if budget_s is not None and os.environ.get("RANK", "0") == "0":  # rank 0 alone (before the process group)
         plan = ", ".join(f"stage {s} ends by {config.deadline_s(s) / 60:.1f} min" for s in config.run_stages)
         print(f"ctxctrl train: budget {budget_s / 60:.1f} min: {plan}", file=sys.stderr, flush=True)
@@ -1501,7 +1520,7 @@ def run(args) -> int:
         for rec in state.stages:
             print(
                 f"stage {rec['stage']}: {rec['iters']} iterations, {rec['wall_s'] / 60:.1f} min, "
-                f"validation M-RMSE {_fmt(rec['val_m_rmse'])} {_plants.get(config.plant).output.unit} ({rec['reason']})"
+                f"validation M-RMSE {_fmt(rec['val_m_rmse'])} {config.plant_class.output.unit} ({rec['reason']})"
             )
         controller = Path(args.out) / CONTROLLER_NAME
         print(
