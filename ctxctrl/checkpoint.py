@@ -358,9 +358,9 @@ _CACHE: dict = {}  # real path -> ((inode, mtime_ns, size), (config dict, weight
 
 
 def _check_class(config: dict, path, plant) -> None:
-    """With ``plant`` (the PlantClass the caller runs; None: any class), refuse a checkpoint of another class, by name, before its
-    class is looked up: the one message of every path (``--contextual``, ``contextual@<path>``, serve, export,
-    the dashboard)."""
+    """With ``plant`` (the PlantClass the caller runs; None: any class), refuse a checkpoint of another class, by
+    name, before its class is looked up: the one message of every path (``--contextual``, ``contextual@<path>``,
+    serve, export, the dashboard)."""
     name = config.get("plant", DEFAULT_PLANT)
     if plant is None:
         return
@@ -374,8 +374,8 @@ def _check_class(config: dict, path, plant) -> None:
 
 def _checked_entries(path: Path, cache: bool, plant):
     """Config dict, weights and meta of a controller or training checkpoint, all checked (with ``plant`` a
-    PlantClass, of that class: :func:`_check_class`; None: any class); from the cache when the file (real path, inode, modification time, size)
-    is unchanged since it was last read."""
+    PlantClass, of that class: :func:`_check_class`; None: any class); from the cache when the file (real path,
+    inode, modification time, size) is unchanged since it was last read."""
     key = stamp = None
     if cache:
         try:

@@ -97,7 +97,7 @@ class CommittedEvaluation:
         return SECTION_TITLES.get(section, section)
 
 
-def committed_folder(plant=None, root=None) -> Path:
+def committed_folder(plant, root=None) -> Path:
     """``results/evaluate/<class>/``; the default class's results also lie at ``results/evaluate/`` itself
     (where they were written before there were classes)."""
     plant = _plants.get(plant)
@@ -108,7 +108,7 @@ def committed_folder(plant=None, root=None) -> Path:
     return root
 
 
-def committed_evaluation(plant=None, root=None) -> CommittedEvaluation | None:
+def committed_evaluation(plant, root=None) -> CommittedEvaluation | None:
     """The committed evaluation of a class, or None when there is none (or its index cannot be read)."""
     folder = committed_folder(plant, root)
     index = evaluation_folder.read_index(folder)
@@ -118,7 +118,7 @@ def committed_evaluation(plant=None, root=None) -> CommittedEvaluation | None:
     return CommittedEvaluation(folder, index["args"], sections)
 
 
-def held_out_figure(plant=None, controller: str = "contextual", root=None) -> str | None:
+def held_out_figure(plant, controller: str = "contextual", root=None) -> str | None:
     """The committed noise-free held-out median M-RMSE of ``controller``, e.g. ``"0.16 % median M-RMSE on 100
     held-out plants, noise-free"``, or None when none is committed."""
     import pandas as pd
@@ -153,7 +153,7 @@ def squared(unit: str) -> str:
     return f"({unit})²" if any(c in unit for c in "/· *") else f"{unit}²"
 
 
-def perturbation_text(plant=None) -> str:
+def perturbation_text(plant) -> str:
     """How far the class's constants are perturbed, from the class object: ``± 2 % (k0 ± 5 %, EA_over_R and Ti
     ± 0.2 %)`` where some constants have a level of their own, else ``± 5 %``."""
     plant = _plants.get(plant)
@@ -175,7 +175,7 @@ def perturbation_text(plant=None) -> str:
     return text
 
 
-def metrics_help(plant=None) -> str:
+def metrics_help(plant) -> str:
     """Markdown: what the dashboard's metrics mean, in the class's output unit."""
     plant = _plants.get(plant)
     y, unit = plant.output.name, plant.output.unit
@@ -337,7 +337,7 @@ def _flat(value) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- page defaults
-def default_steps(plant=None) -> list[tuple[float, float]]:
+def default_steps(plant) -> list[tuple[float, float]]:
     """The Closed loop page's first step reference for a class: three levels inside its set-point range at
     0, 20 and 60 samples (times in seconds, multiples of the sample time)."""
     plant = _plants.get(plant)
@@ -375,7 +375,7 @@ BENCHMARK_LIMITS = {
 BENCHMARK_SECTIONS = tuple(s for s in evaluate.SECTIONS if s != "paper-sd")
 
 
-def benchmark_experiments(plant=None) -> list[str]:
+def benchmark_experiments(plant) -> list[str]:
     """The sections of :data:`BENCHMARK_SECTIONS` that apply to a class (each experiment's ``applies``)."""
     from . import experiments
 
@@ -388,7 +388,7 @@ def benchmark_controllers() -> list[str]:
     return list(dict.fromkeys(n for s in evaluate.SECTIONS for n in evaluate.SECTION_CONTROLLERS[s]))
 
 
-def robustness_levels(plant=None) -> list[float]:
+def robustness_levels(plant) -> list[float]:
     """The perturbation levels [± %] the Benchmark page offers for the robustness map: 0 to 10 times the class's
     level, up to :data:`ctxctrl.plants.MAX_PERTURBATION` (whole numbers as ints)."""
     from .plants import MAX_PERTURBATION

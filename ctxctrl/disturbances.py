@@ -137,8 +137,8 @@ def constants_over_time(theta, length: int, disturbances, plant) -> np.ndarray:
 
     ``disturbances`` is a :class:`DisturbanceSchedule` (or its rows) for every episode, a sequence of ``B``
     schedules (one per episode), an array ``(B, length, n_c)`` given directly, or None; ``plant`` the
-    :class:`~ctxctrl.plants.PlantClass` (required). The one check of constants over time: the evaluation and the closed-loop
-    runner both build theirs here.
+    :class:`~ctxctrl.plants.PlantClass` (required). The one check of constants over time: the evaluation and the
+    closed-loop runner both build theirs here.
     """
     plant = _plants.require(plant, "constants_over_time")
     theta = np.asarray(theta, dtype=float)

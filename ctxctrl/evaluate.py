@@ -7,8 +7,9 @@ output folder's layout is :mod:`ctxctrl.evaluation_folder`.
 
 Library API (the dashboard and the CLI call the same functions)::
 
-    from ctxctrl import evaluate
-    res = evaluate.paper_protocol(controllers=("pid", "nmpc-oracle-10"), seed=0, progress=cb)
+    from ctxctrl import evaluate, plants
+    evap = plants.get("evaporator")  # the class, resolved once (every function below takes the object)
+    res = evaluate.paper_protocol(controllers=("pid", "nmpc-oracle-10"), plant=evap, seed=0, progress=cb)
     res.summary_frame(); res.boxplot_figure(); res.responses_figure(); res.band_figure(); res.save("out/")
     evaluate.noise_free_comparison(...)   # many held-out plants and random references, no noise
     evaluate.robustness_map(...)          # error vs perturbation level of the plant class -> RobustnessResult
@@ -1352,7 +1353,9 @@ def _no_length(common: dict) -> dict:
     return {k: v for k, v in common.items() if k != "length"}
 
 
-_has_authors = lambda plant: "authors contextual mean RMSE" in _plants.require(plant, "an experiment's applies").published  # noqa: E731
+_has_authors = lambda plant: (
+    "authors contextual mean RMSE" in _plants.require(plant, "an experiment's applies").published
+)  # noqa: E731
 for _experiment in (
     experiments.Experiment(
         "paper",

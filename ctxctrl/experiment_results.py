@@ -473,8 +473,8 @@ class _SweepResult:
 
     @property
     def _metric(self) -> str:
-        """The M-RMSE column, with the class's output unit."""
-        return metric_column("M-RMSE", self.results[0].plant if self.results else None)
+        """The M-RMSE column, with the class's output unit (a sweep without results has no class: no unit)."""
+        return metric_column("M-RMSE", self.results[0].plant) if self.results else "M-RMSE"
 
     @_built_once
     def to_frame(self):

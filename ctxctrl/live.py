@@ -428,9 +428,10 @@ def loop_state(tail: ServeLogTail, now: float | None = None) -> LoopState:
 
 
 def serve_figure(frame: pd.DataFrame, plant, min_span: float | None = None):
-    """PV and SP (top) of a loop of the PlantClass ``plant``, the MVs as written (bottom; read values dotted where nothing was written), with manual
-    samples shaded grey and fallbacks red; the inputs' bounds as dotted lines. ``min_span``: the PV axis spans at
-    least this much (default 1 % of the class's set-point range), so a steady PV is not magnified into noise."""
+    """PV and SP (top) of a loop of the PlantClass ``plant``, the MVs as written (bottom; read values dotted where
+    nothing was written), with manual samples shaded grey and fallbacks red; the inputs' bounds as dotted lines.
+    ``min_span``: the PV axis spans at least this much (default 1 % of the class's set-point range), so a steady PV
+    is not magnified into noise."""
     import plotly.graph_objects as go
     from plotly.subplots import make_subplots
 

@@ -39,8 +39,9 @@ WHAT = ("fig3", "table3")
 def fig3(
     n_plants: int = 20, seed: int = 0, length: int = 100, perturbation: float | None = None, *, plant
 ) -> Trajectory:
-    """Open-loop responses of ``n_plants`` random plants of the PlantClass ``plant`` (required) to the nominal steady-state input
-    (paper Fig. 3; ``perturbation`` None: the class's own levels, :attr:`~ctxctrl.plants.PlantClass.perturbation`).
+    """Open-loop responses of ``n_plants`` random plants of the PlantClass ``plant`` (required) to the nominal
+    steady-state input (paper Fig. 3; ``perturbation`` None: the class's own levels,
+    :attr:`~ctxctrl.plants.PlantClass.perturbation`).
 
     Every plant starts at the class's initial condition (:attr:`~ctxctrl.plants.PlantClass.x0`) and
     receives the input that holds the NOMINAL plant there, constant for ``length`` samples.

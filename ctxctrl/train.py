@@ -668,7 +668,8 @@ def episode_loss(config: TrainConfig, y: torch.Tensor, u: torch.Tensor, ep: Epis
         loss = loss + config.move_penalty * torch.mean(moves**2)
     if config.headroom_penalty > 0:
         low, high = (
-            torch.as_tensor(b, dtype=u.dtype, device=u.device) for b in headroom_band(config.headroom, config.plant_class)
+            torch.as_tensor(b, dtype=u.dtype, device=u.device)
+            for b in headroom_band(config.headroom, config.plant_class)
         )
         excursion = (torch.relu(u - high) + torch.relu(low - u)) / scale
         loss = loss + config.headroom_penalty * torch.mean(excursion**2)

@@ -143,10 +143,11 @@ def checkpoint_caption(meta: dict, path: str | None = None) -> str:
     if path:
         log = os.path.join(os.path.dirname(path), "log.jsonl")
         record = _training_record(path, os.path.getmtime(log) if os.path.isfile(log) else 0.0)
+        from ctxctrl import plants
         from ctxctrl.checkpoint import shipped_checkpoint
 
-        try:
-            shipped = os.path.realpath(path) == os.path.realpath(shipped_checkpoint(meta.get("plant")))
+        try:  # the edge: the checkpoint's class name (none: the format's default class) resolved here
+            shipped = os.path.realpath(path) == os.path.realpath(shipped_checkpoint(plants.get(meta.get("plant"))))
         except ValueError:
             shipped = False
         held_out = _held_out(meta.get("plant")) if shipped else None

@@ -37,8 +37,8 @@ __all__ = ["RobustNMPC", "scenarios", "build_tree_solver", "sensitivities"]
 
 
 def sensitivities(plant) -> np.ndarray:
-    """Per constant of the PlantClass ``plant``: the move of the rest input holding the middle of the set-point range when that constant
-    alone is at ``nominal × (1 + level)``, as the norm over inputs in units of their scales."""
+    """Per constant of the PlantClass ``plant``: the move of the rest input holding the middle of the set-point
+    range when that constant alone is at ``nominal × (1 + level)``, as the norm over inputs in units of their scales."""
     cls = _plants.require(plant, "sensitivities")
     y = np.array([float(np.mean(cls.setpoint_range))])
     _, u_nom = cls.operating_point(cls.nominal_plant(), y)
@@ -51,9 +51,9 @@ def sensitivities(plant) -> np.ndarray:
 
 @functools.lru_cache(maxsize=8)
 def scenarios(plant, n_sensitive: int = 2, corners: str = "opposite") -> PlantBatch:
-    """The scenarios' constants of the PlantClass ``plant``: the nominal plant first, then corners of the ``n_sensitive`` most sensitive
-    constants' box (``"opposite"``: the two corners that move the rest input most in either direction,
-    ``"all"``: all ``2^n``)."""
+    """The scenarios' constants of the PlantClass ``plant``: the nominal plant first, then corners of the
+    ``n_sensitive`` most sensitive constants' box (``"opposite"``: the two corners that move the rest input most in
+    either direction, ``"all"``: all ``2^n``)."""
     cls = _plants.require(plant, "scenarios")
     n_sensitive = check_int("n_sensitive", n_sensitive, 1, cls.n_constants)
     if corners not in ("opposite", "all"):

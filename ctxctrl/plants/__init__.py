@@ -525,7 +525,9 @@ def sample_plants(
     >>> int(deviation.std(0).argmax()) == get("evaporator").constant_names.index("UA2")
     True
     """
-    return get(plant).sample_plants(n, perturbation, seed, only=only, levels=levels)  # the public API: a user's name or file resolved here
+    return get(plant).sample_plants(
+        n, perturbation, seed, only=only, levels=levels
+    )  # the public API: a user's name or file resolved here
 
 
 def initial_conditions(n: int = 1, *, plant: str | PlantClass) -> InitialConditions:
@@ -585,7 +587,9 @@ def sample_initial_conditions(
     --------
     PlantClass.sample_initial_conditions : The same draw as a method of the class.
     """
-    return get(plant).sample_initial_conditions(n, seed, **ranges)  # the public API: a user's name or file resolved here
+    return get(plant).sample_initial_conditions(
+        n, seed, **ranges
+    )  # the public API: a user's name or file resolved here
 
 
 def _register_builtin() -> None:
