@@ -15,6 +15,7 @@ sys.path.insert(0, str(ROOT))  # the pages import their shared helpers as `pages
 from streamlit.testing.v1 import AppTest  # noqa: E402
 
 from ctxctrl import training_jobs  # noqa: E402
+from ctxctrl.plants.evaporator import EVAPORATOR  # noqa: E402
 
 PAGES = [
     "pages/views/overview.py",
@@ -95,7 +96,7 @@ def test_every_page_renders_through_the_app(app, page):
     from pages import checkpoint_caption
 
     path = str(training_jobs.checkpoints_dir() / "evaporator" / "controller.pt")
-    caption = checkpoint_caption({**ctxctrl.load_controller().meta, "plant": "evaporator"}, path)
+    caption = checkpoint_caption({**ctxctrl.load_controller(plant=EVAPORATOR).meta, "plant": "evaporator"}, path)
     assert "validation M-RMSE" in caption and any(caption in c.value for c in app.caption)
     assert "stage 4's validation set" in caption and "trained 20" in caption and "held-out" in caption
 

@@ -20,12 +20,12 @@ from ctxctrl.model import ContextualControllerModel, ControllerConfig
 from ctxctrl.plants import InitialConditions, PlantBatch
 from ctxctrl.plants.evaporator import EVAPORATOR
 
-P = ctxctrl.sample_plants(2, seed=0)
+P = ctxctrl.sample_plants(2, seed=0, plant=EVAPORATOR)
 R = np.full(20, 23.0)
 
 
 def _closed(**kw):
-    args = dict(controller=ctxctrl.PID(), plants=P, reference=R)
+    args = dict(controller=ctxctrl.PID(plant=EVAPORATOR), plants=P, reference=R)
     args.update(kw)
     return ctxctrl.closed_loop(**args)
 
@@ -146,23 +146,53 @@ LIBRARY = [
     ("reference rows vs plants", lambda t: _closed(reference=np.full((3, 20), 23.0)), ValueError, "cannot serve"),
     ("reference level above 100 %", lambda t: _closed(reference=np.full(20, 130.0)), ValueError, "[0, 100] % (X2)"),
     ("reference level negative", lambda t: _closed(reference=np.full(20, -1.0)), ValueError, "[0, 100] % (X2)"),
-    ("step rows empty", lambda t: ctxctrl.step_reference([]), ValueError, "empty"),
-    ("step rows unsorted", lambda t: ctxctrl.step_reference([(0, 22), (50, 23), (30, 21)]), ValueError, "increasing"),
-    ("step rows overlapping", lambda t: ctxctrl.step_reference([(0, 22), (30, 23), (30, 21)]), ValueError, "duplicate"),
-    ("step first time not 0", lambda t: ctxctrl.step_reference([(10, 22)]), ValueError, "time 0"),
+    ("step rows empty", lambda t: ctxctrl.step_reference([], plant=EVAPORATOR), ValueError, "empty"),
+    (
+        "step rows unsorted",
+        lambda t: ctxctrl.step_reference([(0, 22), (50, 23), (30, 21)], plant=EVAPORATOR),
+        ValueError,
+        "increasing",
+    ),
+    (
+        "step rows overlapping",
+        lambda t: ctxctrl.step_reference([(0, 22), (30, 23), (30, 21)], plant=EVAPORATOR),
+        ValueError,
+        "duplicate",
+    ),
+    ("step first time not 0", lambda t: ctxctrl.step_reference([(10, 22)], plant=EVAPORATOR), ValueError, "time 0"),
     (
         "step time past the episode",
-        lambda t: ctxctrl.step_reference([(0, 22), (200, 23)]),
+        lambda t: ctxctrl.step_reference([(0, 22), (200, 23)], plant=EVAPORATOR),
         ValueError,
         "below the episode's end",
     ),
-    ("step time fractional", lambda t: ctxctrl.step_reference([(0, 22), (10.5, 23)]), ValueError, "whole samples"),
-    ("step level NaN", lambda t: ctxctrl.step_reference([(0, float("nan"))]), ValueError, "finite"),
-    ("perturbation negative", lambda t: ctxctrl.sample_plants(3, -0.01), ValueError, ">= 0 and <= 0.5"),
-    ("perturbation above 50 %", lambda t: ctxctrl.sample_plants(3, 0.8), ValueError, ">= 0 and <= 0.5"),
-    ("perturbation NaN", lambda t: ctxctrl.sample_plants(3, float("nan")), ValueError, "perturbation"),
-    ("zero plants", lambda t: ctxctrl.sample_plants(0), ValueError, ">= 1"),
-    ("unknown constant", lambda t: ctxctrl.sample_plants(3, only=["gama"]), ValueError, "allowed"),
+    (
+        "step time fractional",
+        lambda t: ctxctrl.step_reference([(0, 22), (10.5, 23)], plant=EVAPORATOR),
+        ValueError,
+        "whole samples",
+    ),
+    ("step level NaN", lambda t: ctxctrl.step_reference([(0, float("nan"))], plant=EVAPORATOR), ValueError, "finite"),
+    (
+        "perturbation negative",
+        lambda t: ctxctrl.sample_plants(3, -0.01, plant=EVAPORATOR),
+        ValueError,
+        ">= 0 and <= 0.5",
+    ),
+    (
+        "perturbation above 50 %",
+        lambda t: ctxctrl.sample_plants(3, 0.8, plant=EVAPORATOR),
+        ValueError,
+        ">= 0 and <= 0.5",
+    ),
+    (
+        "perturbation NaN",
+        lambda t: ctxctrl.sample_plants(3, float("nan"), plant=EVAPORATOR),
+        ValueError,
+        "perturbation",
+    ),
+    ("zero plants", lambda t: ctxctrl.sample_plants(0, plant=EVAPORATOR), ValueError, ">= 1"),
+    ("unknown constant", lambda t: ctxctrl.sample_plants(3, only=["gama"], plant=EVAPORATOR), ValueError, "allowed"),
     ("plant constants wrong shape", lambda t: PlantBatch(np.ones((2, 7))), ValueError, "shape"),
     ("plant constant negative", lambda t: PlantBatch(-EVAPORATOR.nominal), ValueError, "keep the sign"),
     ("initial input out of range", lambda t: InitialConditions([[25, 50]], [[500, 200]]), ValueError, "[0, 400]"),
@@ -320,7 +350,7 @@ LIBRARY = [
     ("robustness levels repeated", lambda t: evaluate.check_levels([0.05, 0.05]), ValueError, "distinct"),
     (
         "sample_plants only= a bare string",
-        lambda t: ctxctrl.sample_plants(2, only="abc"),
+        lambda t: ctxctrl.sample_plants(2, only="abc", plant=EVAPORATOR),
         ValueError,
         "list of constant names",
     ),
@@ -442,7 +472,7 @@ LIBRARY = [
     ("val_seed -1", lambda t: train.load_config(None, ["val_seed=-1"]), ValueError, "val_seed must be an integer"),
     (
         "library seed -1",
-        lambda t: evaluate.noise_free_comparison(["pid"], n_plants=1, length=5, seed=-1),
+        lambda t: evaluate.noise_free_comparison(["pid"], n_plants=1, length=5, seed=-1, plant=EVAPORATOR),
         ValueError,
         "seed must be an integer in [0",
     ),
@@ -468,8 +498,18 @@ LIBRARY = [
     ("export byte-patched", lambda t: export.load_onnx(_edited_export(t, patch=True)), ValueError, "SHA-256"),
     ("export without a description", lambda t: export.check_export(t / "afile.onnx"), ValueError, "no ctxctrl descr"),
     ("load_onnx of a .json", lambda t: export.load_onnx(t / "list.json"), ValueError, "reads an .onnx"),
-    ("disturbance rows None", lambda t: schedule_from_table(None, 100), ValueError, "must be a list of rows"),
-    ("disturbance row a number", lambda t: schedule_from_table([5], 100), ValueError, "row 1 must be a table"),
+    (
+        "disturbance rows None",
+        lambda t: schedule_from_table(None, 100, plant=EVAPORATOR),
+        ValueError,
+        "must be a list of rows",
+    ),
+    (
+        "disturbance row a number",
+        lambda t: schedule_from_table([5], 100, plant=EVAPORATOR),
+        ValueError,
+        "row 1 must be a table",
+    ),
     (
         "checkpoint meta nested 20 000 deep",
         lambda t: load_controller(_very_deep_checkpoint(t, "meta")),
@@ -482,10 +522,15 @@ LIBRARY = [
         ValueError,
         "settings nests deeper than 64",
     ),
-    ("references seed -1", lambda t: ctxctrl.random_step_references(1, 10, seed=-1), ValueError, "seed must be"),
+    (
+        "references seed -1",
+        lambda t: ctxctrl.random_step_references(1, 10, seed=-1, plant=EVAPORATOR),
+        ValueError,
+        "seed must be",
+    ),
     (
         "references of 1e12 samples",
-        lambda t: ctxctrl.random_step_references(1, 10**12),
+        lambda t: ctxctrl.random_step_references(1, 10**12, plant=EVAPORATOR),
         ValueError,
         "MAX_SIZE['reference_samples']",
     ),

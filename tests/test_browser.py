@@ -68,6 +68,7 @@ from selenium.webdriver.common.action_chains import ActionChains  # noqa: E402
 from selenium.webdriver.common.by import By  # noqa: E402
 from selenium.webdriver.common.keys import Keys  # noqa: E402
 from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
+from ctxctrl.plants.evaporator import EVAPORATOR  # noqa: E402
 
 SERVER_RUNS = {}  # the test server's runs folder
 TIMEOUT = 120  # [s] for a page or a run to show up on a shared 2-core machine
@@ -387,8 +388,8 @@ def run_comparison(driver, url, seed, nmpc_horizon=None):
 def expected_pid_frame(seed):
     from ctxctrl import evaluate, sample_plants, step_reference
 
-    ref = step_reference([(0, 25.0), (20, 21.0), (60, 23.5)], length=100)
-    result = evaluate.compare(["pid"], sample_plants(4, 0.05, seed=seed), ref, seed=seed, workers=1)
+    ref = step_reference([(0, 25.0), (20, 21.0), (60, 23.5)], length=100, plant=EVAPORATOR)
+    result = evaluate.compare(["pid"], sample_plants(4, 0.05, seed=seed, plant=EVAPORATOR), ref, seed=seed, workers=1)
     return result.trajectories["PID"].to_frame()
 
 

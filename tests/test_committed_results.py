@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from ctxctrl import evaluate
+from ctxctrl.plants.evaporator import EVAPORATOR
 
 FOLDER = Path(__file__).resolve().parents[1] / "results" / "evaluate" / "evaporator"
 
@@ -34,13 +35,13 @@ def _seed() -> int:
 )
 def test_noise_free_section_reproduces(name, display):
     n = 3
-    res = evaluate.noise_free_comparison([name], n_plants=n, seed=_seed() + 1, workers=1)
+    res = evaluate.noise_free_comparison([name], n_plants=n, seed=_seed() + 1, workers=1, plant=EVAPORATOR)
     np.testing.assert_allclose(res.trajectories[display].m_rmse, _committed("noise_free", display, n), rtol=1e-6)
 
 
 def test_paper_protocol_reproduces_with_noise():
     n = 2
-    res = evaluate.paper_protocol(["pid", "contextual"], n_plants=n, seed=_seed(), workers=1)
+    res = evaluate.paper_protocol(["pid", "contextual"], n_plants=n, seed=_seed(), workers=1, plant=EVAPORATOR)
     for display in ("PID", "contextual"):
         np.testing.assert_allclose(
             res.trajectories[display].m_rmse, _committed("paper_protocol", display, n), rtol=1e-6

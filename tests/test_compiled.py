@@ -32,7 +32,10 @@ def cache(tmp_path_factory):
 
 def test_compiled_controller_equals_the_eager_one_past_the_context(model, cache):
     """compile=True: the same step, compiled ahead of time; equal over 3 x n_ctx samples (the ring wraps)."""
-    plants, r = sample_plants(2, 0.05, seed=1), random_step_references(2, 30, seed=2)
+    plants, r = (
+        sample_plants(2, 0.05, seed=1, plant=EVAPORATOR),
+        random_step_references(2, 30, seed=2, plant=EVAPORATOR),
+    )
     eager = closed_loop(ContextualController(model), plants, r)
     ctrl = ContextualController(model, compile=True)
     fast = closed_loop(ctrl, plants, r)
@@ -43,7 +46,10 @@ def test_compiled_controller_equals_the_eager_one_past_the_context(model, cache)
 
 
 def test_a_second_controller_loads_the_package_without_compiling(model, cache, monkeypatch):
-    plants, r = sample_plants(2, 0.05, seed=1), random_step_references(2, 12, seed=3)
+    plants, r = (
+        sample_plants(2, 0.05, seed=1, plant=EVAPORATOR),
+        random_step_references(2, 12, seed=3, plant=EVAPORATOR),
+    )
     closed_loop(ContextualController(model, compile=True), plants, r)  # compiled (or cached by the test above)
 
     def refuse(*args, **kwargs):
@@ -72,7 +78,10 @@ def test_compiling_fails_the_eager_step_runs_with_a_notice(model, tmp_path, monk
         raise RuntimeError("no C++ compiler")
 
     monkeypatch.setattr(compiled, "compile_package", broken)
-    plants, r = sample_plants(2, 0.05, seed=1), random_step_references(2, 12, seed=3)
+    plants, r = (
+        sample_plants(2, 0.05, seed=1, plant=EVAPORATOR),
+        random_step_references(2, 12, seed=3, plant=EVAPORATOR),
+    )
     ctrl = ContextualController(model, compile=True)
     traj = closed_loop(ctrl, plants, r)
     assert ctrl._compiled is None
@@ -92,8 +101,8 @@ def test_large_batches_run_eager_with_fused_attention(model, monkeypatch):
     built = []  # batch sizes a compiled step was made for (compiled or loaded from the cache)
     monkeypatch.setattr(contextual, "CompiledStep", lambda model, batch: built.append(batch))
     ctrl = ContextualController(model, compile=True)
-    plants = sample_plants(contextual.COMPILED_MAX_BATCH + 1, 0.05, seed=1)
-    r = random_step_references(len(plants.theta), 30, seed=2)  # past the context: the window slides
+    plants = sample_plants(contextual.COMPILED_MAX_BATCH + 1, 0.05, seed=1, plant=EVAPORATOR)
+    r = random_step_references(len(plants.theta), 30, seed=2, plant=EVAPORATOR)  # past the context: the window slides
     eager = closed_loop(ContextualController(model), plants, r)
     assert not closed_loop(ctrl, plants, r).diverged.any()
     assert built == [] and ctrl._compiled is None
@@ -108,7 +117,10 @@ def test_large_batches_run_eager_with_fused_attention(model, monkeypatch):
 
 def test_a_failing_package_mid_episode_hands_over_to_the_eager_step(model, cache, capsys):
     """The compiled step leaves the state untouched when it fails: the eager step continues the episode."""
-    plants, r = sample_plants(2, 0.05, seed=1), random_step_references(2, 25, seed=4)
+    plants, r = (
+        sample_plants(2, 0.05, seed=1, plant=EVAPORATOR),
+        random_step_references(2, 25, seed=4, plant=EVAPORATOR),
+    )
     ctrl = ContextualController(model, compile=True)
     ctrl.reset(2)
     run = ctrl._compiled._run

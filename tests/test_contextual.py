@@ -43,10 +43,10 @@ def test_controller_interface_in_closed_loop_matches_the_pi_it_starts_from(saved
     from ctxctrl import PID
 
     path, _ = saved
-    plants = sample_plants(3, seed=1)
-    r = random_step_references(3, length=40, seed=2)
+    plants = sample_plants(3, seed=1, plant=EVAPORATOR)
+    r = random_step_references(3, length=40, seed=2, plant=EVAPORATOR)
     t = closed_loop(load_controller(path), plants, r)
-    pi = closed_loop(PID(kp=(15.0, 0.0), ki=(5.0, 0.0), kd=(0.0, 0.0)), plants, r)
+    pi = closed_loop(PID(kp=(15.0, 0.0), ki=(5.0, 0.0), kd=(0.0, 0.0), plant=EVAPORATOR), plants, r)
     assert t.u.shape == (3, 40, 2)
     np.testing.assert_allclose(t.m_rmse, pi.m_rmse, rtol=1e-3)  # zero-initialised head: exactly the PI
 
@@ -85,7 +85,9 @@ def test_missing_truncated_corrupt_and_wrong_architecture_files(tmp_path, saved)
 
 def test_the_shipped_controller_switched_on_at_rest_leaves_the_plant_there():
     """Nominal plant at its steady state, the set-point held there for 150 s (past the context)."""
-    traj = closed_loop(load_controller(), nominal_plant(1), np.full((1, 150), PAPER_X0[0]))
+    traj = closed_loop(
+        load_controller(plant=EVAPORATOR), nominal_plant(1, plant=EVAPORATOR), np.full((1, 150), PAPER_X0[0])
+    )
     assert np.abs(traj.u[0] - traj.u[0, 0]).max() < 1e-3  # kPa, kg/min (float32 rounding)
     assert np.abs(traj.y_true[0] - PAPER_X0[0]).max() < 1e-4  # %
 
@@ -165,7 +167,10 @@ def test_cuda_controller_runs_on_the_gpu_and_gives_the_cpu_controls(tmp_path):
     path = _random_network(tmp_path)
     cpu, gpu = load_controller(path, device="cpu"), load_controller(path, device="cuda")
     assert all(p.device.type == "cuda" for p in gpu.model.parameters())
-    plants, r = sample_plants(3, seed=1), random_step_references(3, length=40, seed=2)
+    plants, r = (
+        sample_plants(3, seed=1, plant=EVAPORATOR),
+        random_step_references(3, length=40, seed=2, plant=EVAPORATOR),
+    )
     a, b = closed_loop(cpu, plants, r), closed_loop(gpu, plants, r)
     assert not a.diverged.any() and not b.diverged.any()  # NaN would compare equal below
     assert isinstance(b.u, np.ndarray)  # inputs and outputs stay numpy on the host
@@ -193,4 +198,4 @@ def test_an_untrained_cstr_controller_is_the_pi_of_the_class_defaults():
     assert inside.sum() >= 2
     np.testing.assert_allclose(t.u[inside], ref.u[inside], rtol=1e-6, atol=1e-4)  # float32 model
     with pytest.raises(ValueError, match="cannot run plants of the evaporator"):
-        ctrl.reset(1, plants=nominal_plant())
+        ctrl.reset(1, plants=nominal_plant(plant=EVAPORATOR))

@@ -4,17 +4,18 @@ import numpy as np
 import pytest
 
 from ctxctrl import PID, ConstantInput, Controller, Handover, closed_loop, sample_plants, step_reference
+from ctxctrl.plants.evaporator import EVAPORATOR
 
 
 def test_handover_applies_the_first_controller_before_and_the_second_from_the_handover_sample():
-    plants = sample_plants(3, seed=0)
-    ref = step_reference([(0, 22.0)], length=12)
-    pid = closed_loop(PID(), plants, ref)
-    held = closed_loop(Handover(ConstantInput(), PID(), at=4), plants, ref)
+    plants = sample_plants(3, seed=0, plant=EVAPORATOR)
+    ref = step_reference([(0, 22.0)], length=12, plant=EVAPORATOR)
+    pid = closed_loop(PID(plant=EVAPORATOR), plants, ref)
+    held = closed_loop(Handover(ConstantInput(), PID(plant=EVAPORATOR), at=4), plants, ref)
     np.testing.assert_array_equal(held.u[:, :4], np.broadcast_to(held.u[:, :1], held.u[:, :4].shape))
     assert not np.allclose(held.u[:, 4:], held.u[:, :1])  # the PID acts from sample 4 on...
     assert not np.allclose(held.u[:, 4:], pid.u[:, 4:])  # ...on the error the held input left behind
-    at_zero = closed_loop(Handover(ConstantInput(), PID(), at=0), plants, ref)
+    at_zero = closed_loop(Handover(ConstantInput(), PID(plant=EVAPORATOR), at=0), plants, ref)
     np.testing.assert_allclose(at_zero.u, pid.u)  # handover at 0: the second controller all along
 
 
@@ -47,17 +48,21 @@ def test_handover_called_by_hand_tells_both_controllers_the_last_input_saturated
 
 def test_handover_refuses_what_is_not_a_controller_and_a_negative_sample():
     with pytest.raises(ValueError, match="then must be a controller"):
-        Handover(PID(), "pid")
+        Handover(PID(plant=EVAPORATOR), "pid")
     with pytest.raises(ValueError, match="at"):
-        Handover(PID(), PID(), at=-1)
+        Handover(PID(plant=EVAPORATOR), PID(plant=EVAPORATOR), at=-1)
 
 
 def test_a_controller_of_one_class_refuses_plants_of_another():
     cstr = sample_plants(2, seed=0, plant="cstr")
     with pytest.raises(ValueError, match="PID controls the evaporator; it cannot run plants of the cstr"):
-        PID().reset(2, plants=cstr)
+        PID(plant=EVAPORATOR).reset(2, plants=cstr)
     with pytest.raises(ValueError, match="cannot run plants of the evaporator"):
-        closed_loop(PID(plant="cstr"), sample_plants(2, seed=0), step_reference([(0, 22.0)], length=5))
+        closed_loop(
+            PID(plant="cstr"),
+            sample_plants(2, seed=0, plant=EVAPORATOR),
+            step_reference([(0, 22.0)], length=5, plant=EVAPORATOR),
+        )
 
 
 def test_classless_controllers_follow_the_plants_class():

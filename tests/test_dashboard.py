@@ -9,6 +9,7 @@ import pytest
 
 from ctxctrl import dashboard, plants
 from ctxctrl.trajectory import Trajectory
+from ctxctrl.plants.evaporator import EVAPORATOR
 
 
 def trajectory(name, saturated, plant="evaporator"):
@@ -243,12 +244,12 @@ def test_the_benchmark_limits_are_what_the_library_enforces():
     from ctxctrl import evaluate
 
     low, high = dashboard.BENCHMARK_LIMITS["long_samples"]
-    evaluate.long_run_references(1, length=low)
+    evaluate.long_run_references(1, length=low, plant=EVAPORATOR)
     with pytest.raises(ValueError, match="drift_start_s"):
-        evaluate.long_run_references(1, length=low - 1)
+        evaluate.long_run_references(1, length=low - 1, plant=EVAPORATOR)
     low, high = dashboard.BENCHMARK_LIMITS["disturbance_samples"]
     with pytest.raises(ValueError, match="length"):
-        evaluate.disturbance_rejection(["pid"], n_plants=1, length=low - 1)
+        evaluate.disturbance_rejection(["pid"], n_plants=1, length=low - 1, plant=EVAPORATOR)
     assert dashboard.robustness_levels("evaporator")[:4] == [0, 2.5, 5, 10]
 
 

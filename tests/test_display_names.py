@@ -11,6 +11,7 @@ from ctxctrl.experiment_results import ComparisonResult
 from ctxctrl.identify import identify
 from ctxctrl.plants import Noise
 from ctxctrl.trajectory import style_figure
+from ctxctrl.plants.evaporator import EVAPORATOR
 
 APART = 25.0  #: least CIE76 colour difference between a signal and a controller (about 2 is "just noticeable")
 
@@ -59,9 +60,9 @@ def test_no_controller_is_drawn_in_a_colour_close_to_a_signals(signal):
 
 
 def _two_controllers():
-    plants = ctxctrl.sample_plants(2, seed=0)
-    r = ctxctrl.step_reference([(0, 25.0), (10, 24.0)], length=30)
-    traj = ctxctrl.closed_loop(ctxctrl.PID.nominal_tuned(), plants, r)
+    plants = ctxctrl.sample_plants(2, seed=0, plant=EVAPORATOR)
+    r = ctxctrl.step_reference([(0, 25.0), (10, 24.0)], length=30, plant=EVAPORATOR)
+    traj = ctxctrl.closed_loop(ctxctrl.PID.nominal_tuned(plant=EVAPORATOR), plants, r)
     return ComparisonResult("bands", {"contextual": traj, "PID": traj}, plants)
 
 
@@ -77,7 +78,7 @@ def test_fig6_bands_draw_each_controller_in_its_own_colour():
 
 
 def test_the_identification_plot_draws_the_prediction_in_no_controllers_colour():
-    res = identify(ctxctrl.sample_plants(2, seed=4), n_samples=60, max_steps=2, noise=Noise(), seed=0)
+    res = identify(ctxctrl.sample_plants(2, seed=4, plant=EVAPORATOR), n_samples=60, max_steps=2, noise=Noise(), seed=0)
     fig = res.figure()
     mean = next(t for t in fig.data if t.name == "predicted ŷ mean")
     assert mean.line.color == display_names.PREDICTED_COLOR
@@ -89,9 +90,9 @@ def test_two_checkpoints_of_one_comparison_never_share_a_colour():
     time in 8 ("runs/a" and "runs/r4" do); one comparison now gives its checkpoints the colours in turn."""
     a, b = "contextual (runs/a)", "contextual (runs/r4)"
     assert display_names.color(a) == display_names.color(b)  # the pair the label alone cannot tell apart
-    plants = ctxctrl.sample_plants(2, seed=0)
-    r = ctxctrl.step_reference([(0, 25.0), (10, 24.0)], length=20)
-    traj = ctxctrl.closed_loop(ctxctrl.PID.nominal_tuned(), plants, r)
+    plants = ctxctrl.sample_plants(2, seed=0, plant=EVAPORATOR)
+    r = ctxctrl.step_reference([(0, 25.0), (10, 24.0)], length=20, plant=EVAPORATOR)
+    traj = ctxctrl.closed_loop(ctxctrl.PID.nominal_tuned(plant=EVAPORATOR), plants, r)
     named = {n: dataclasses.replace(traj, name=n) for n in ("contextual", a, b, "PID")}
     result = ComparisonResult("checkpoints", named, plants)
     colors = display_names.comparison_colors(named)
@@ -121,8 +122,12 @@ def test_the_episode_legend_colour_is_apart_from_every_signal_and_controller():
     assert min(difference(display_names.EPISODE_COLOR, c) for c in colors) >= APART
     from ctxctrl.dashboard import episode_styles
 
-    plants = ctxctrl.sample_plants(2, seed=0)
-    traj = ctxctrl.closed_loop(ctxctrl.PID.nominal_tuned(), plants, ctxctrl.step_reference([(0, 25.0)], length=10))
+    plants = ctxctrl.sample_plants(2, seed=0, plant=EVAPORATOR)
+    traj = ctxctrl.closed_loop(
+        ctxctrl.PID.nominal_tuned(plant=EVAPORATOR),
+        plants,
+        ctxctrl.step_reference([(0, 25.0)], length=10, plant=EVAPORATOR),
+    )
     fig = ctxctrl.comparison_figure([traj], episodes=[0, 1])
     episode_styles(fig, [traj], [0, 1])
     legend = [t.line.color for t in fig.data if str(t.name).startswith("episode ")]

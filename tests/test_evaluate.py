@@ -30,15 +30,15 @@ def test_parse_controller_name(name, kind, horizon):
 )
 def test_bad_controller_names_raise(name, word):
     with pytest.raises(ValueError, match=word):
-        evaluate.make_controller(name)
+        evaluate.make_controller(name, plant=EVAPORATOR)
 
 
 def test_make_controller_builds_the_standard_set():
-    assert isinstance(evaluate.make_controller("pid"), PID)
-    c = evaluate.make_controller("nmpc-oracle-5")
+    assert isinstance(evaluate.make_controller("pid", plant=EVAPORATOR), PID)
+    c = evaluate.make_controller("nmpc-oracle-5", plant=EVAPORATOR)
     assert isinstance(c, NMPC) and c.horizon == 5
     with pytest.raises(ValueError, match="identified"):
-        evaluate.make_controller("nmpc-id-5")
+        evaluate.make_controller("nmpc-id-5", plant=EVAPORATOR)
 
 
 def test_paper_protocol_tiny_end_to_end(tmp_path):
@@ -50,6 +50,7 @@ def test_paper_protocol_tiny_end_to_end(tmp_path):
         workers=1,
         identification=TINY_ID,
         progress=lambda f, m: calls.append(f),
+        plant=EVAPORATOR,
     )
     assert set(res.trajectories) >= {"PID", "NMPC oracle N=3", "NMPC id N=3"}
     summary = res.summary_frame()
@@ -68,7 +69,7 @@ def test_paper_protocol_tiny_end_to_end(tmp_path):
 def test_a_contextual_checkpoint_that_does_not_load_is_skipped_with_a_note(tmp_path):
     res = evaluate.compare(
         ("pid", "contextual"),
-        sample_plants(2, seed=0),
+        sample_plants(2, seed=0, plant=EVAPORATOR),
         np.full(8, 24.0),
         workers=1,
         contextual_path=tmp_path / "missing.pt",
@@ -87,7 +88,7 @@ def test_identified_nmpc_gets_its_own_rows_in_blocks_of_episodes(noisy, monkeypa
         used.extend(zip(kw["plants"].theta.copy(), self.theta.copy()))
 
     monkeypatch.setattr(NMPC, "reset", spy)
-    plants = sample_plants(5, seed=0)
+    plants = sample_plants(5, seed=0, plant=EVAPORATOR)
     res = evaluate.compare(
         ("nmpc-id-2",),
         plants,
@@ -107,7 +108,10 @@ def test_identified_nmpc_gets_its_own_rows_in_blocks_of_episodes(noisy, monkeypa
 
 
 def test_preview_option_gives_each_episode_its_own_future_reference():
-    plants, refs = sample_plants(3, seed=0), np.array([[25.0] * 5 + [21.0] * 10, [25.0] * 8 + [23.0] * 7, [25.0] * 15])
+    plants, refs = (
+        sample_plants(3, seed=0, plant=EVAPORATOR),
+        np.array([[25.0] * 5 + [21.0] * 10, [25.0] * 8 + [23.0] * 7, [25.0] * 15]),
+    )
     plain = evaluate.compare(("nmpc-oracle-3",), plants, refs, workers=1)
     ahead = evaluate.compare(("nmpc-oracle-3",), plants, refs, workers=1, nmpc_options={"preview": True})
     a, b = plain.trajectories["NMPC oracle N=3"].m_rmse, ahead.trajectories["NMPC oracle N=3"].m_rmse
@@ -115,8 +119,8 @@ def test_preview_option_gives_each_episode_its_own_future_reference():
 
 
 def test_noise_is_the_same_for_every_controller_and_batching():
-    a = evaluate.paper_protocol(("pid",), n_plants=3, length=10, workers=1, seed=4)
-    b = evaluate.paper_protocol(("pid", "nmpc-oracle-2"), n_plants=3, length=10, workers=2, seed=4)
+    a = evaluate.paper_protocol(("pid",), n_plants=3, length=10, workers=1, seed=4, plant=EVAPORATOR)
+    b = evaluate.paper_protocol(("pid", "nmpc-oracle-2"), n_plants=3, length=10, workers=2, seed=4, plant=EVAPORATOR)
     np.testing.assert_array_equal(a.trajectories["PID"].y, b.trajectories["PID"].y)
     noise_pid = b.trajectories["PID"].y - b.trajectories["PID"].y_true
     noise_nmpc = b.trajectories["NMPC oracle N=2"].y - b.trajectories["NMPC oracle N=2"].y_true
@@ -124,13 +128,15 @@ def test_noise_is_the_same_for_every_controller_and_batching():
 
 
 def test_robustness_map_tiny(tmp_path):
-    res = evaluate.robustness_map(("pid", "nmpc-oracle-2"), levels=(0.0, 0.2), n_plants=2, length=12, workers=1)
+    res = evaluate.robustness_map(
+        ("pid", "nmpc-oracle-2"), levels=(0.0, 0.2), n_plants=2, length=12, workers=1, plant=EVAPORATOR
+    )
     table = res.summary_frame()
     assert table["perturbation [%]"].tolist() == [0.0, 20.0]
     assert res.summary_frame("diverged").shape == (2, 3)
     assert res.save(tmp_path)["html"].is_file()
     with pytest.raises(ValueError, match="levels"):
-        evaluate.robustness_map(("pid",), levels=(0.7,))
+        evaluate.robustness_map(("pid",), levels=(0.7,), plant=EVAPORATOR)
 
 
 @pytest.mark.parametrize(
@@ -144,7 +150,7 @@ def test_bad_experiment_settings_raise(kwargs, word):
 
 def test_compare_checks_reference_rows():
     with pytest.raises(ValueError, match="references"):
-        evaluate.compare(("pid",), sample_plants(3, seed=0), np.full((2, 5), 24.0))
+        evaluate.compare(("pid",), sample_plants(3, seed=0, plant=EVAPORATOR), np.full((2, 5), 24.0))
 
 
 def test_cli_evaluate_tiny(tmp_path, capsys):
@@ -209,7 +215,7 @@ def test_two_names_for_one_controller_run_once_with_a_note():
 
     res = compare(
         ["pid", "nmpc-oracle-2", "nmpc-oracle-2-ekf"],
-        sample_plants(1, 0.05, seed=0),
+        sample_plants(1, 0.05, seed=0, plant=EVAPORATOR),
         np.full(8, 24.0),
         workers=1,
         nmpc_options={"state_estimate": "ekf"},
@@ -220,7 +226,9 @@ def test_two_names_for_one_controller_run_once_with_a_note():
 
 def test_switch_on_frame_separates_the_first_seconds_from_the_tracking():
     """The oracle holds the drifting plant from its first input; the PID meets the drift a sample later."""
-    res = evaluate.compare(("pid", "nmpc-oracle-3"), sample_plants(3, seed=4), np.full(15, 23.0), workers=1)
+    res = evaluate.compare(
+        ("pid", "nmpc-oracle-3"), sample_plants(3, seed=4, plant=EVAPORATOR), np.full(15, 23.0), workers=1
+    )
     table = res.switch_on_frame().set_index("controller")
     assert list(table.columns) == [
         "M-RMSE from 0 s median [%]",
@@ -260,17 +268,21 @@ def test_two_contextual_checkpoints_compare_side_by_side_and_a_bad_one_is_a_note
     a = tiny_checkpoint(tmp_path / "runs" / "a" / "controller.pt")
     b = tiny_checkpoint(tmp_path / "runs" / "b" / "controller.pt", kp_scale=3.0)
     names = [registry.contextual_name(a), registry.contextual_name(b), registry.contextual_name(tmp_path / "gone.pt")]
-    res = evaluate.compare([*names, "pid"], sample_plants(2, seed=0), np.full(20, 24.0), workers=1)
+    res = evaluate.compare([*names, "pid"], sample_plants(2, seed=0, plant=EVAPORATOR), np.full(20, 24.0), workers=1)
     assert list(res.trajectories) == ["contextual (runs/a)", "contextual (runs/b)", "PID"]
     frame = res.summary_frame().set_index("controller")
     assert frame.loc["contextual (runs/a)", "M-RMSE mean [%]"] != frame.loc["contextual (runs/b)", "M-RMSE mean [%]"]
     assert len(res.notes) == 1 and "gone.pt) skipped: no checkpoint loaded (FileNotFoundError" in res.notes[0]
-    both = evaluate.compare(["contextual", names[1]], sample_plants(2, seed=0), np.full(20, 24.0), contextual_path=a)
+    both = evaluate.compare(
+        ["contextual", names[1]], sample_plants(2, seed=0, plant=EVAPORATOR), np.full(20, 24.0), contextual_path=a
+    )
     assert list(both.trajectories) == ["contextual", "contextual (runs/b)"]
     np.testing.assert_array_equal(both.trajectories["contextual"].u, res.trajectories["contextual (runs/a)"].u)
     twin = tiny_checkpoint(tmp_path / "other" / "runs" / "a" / "controller.pt")
     with pytest.raises(ValueError, match=r"would all be shown as 'contextual \(runs/a\)'.*last two folders"):
-        evaluate.compare([names[0], registry.contextual_name(twin)], sample_plants(1), np.full(20, 24.0))
+        evaluate.compare(
+            [names[0], registry.contextual_name(twin)], sample_plants(1, plant=EVAPORATOR), np.full(20, 24.0)
+        )
 
 
 def test_progress_names_each_controller_as_the_pages_show_it(tmp_path):
@@ -282,7 +294,7 @@ def test_progress_names_each_controller_as_the_pages_show_it(tmp_path):
     messages = []
     evaluate.compare(
         ["pid", "nmpc-oracle-2", "nmpc-id-2-of", a],
-        sample_plants(1, seed=0),
+        sample_plants(1, seed=0, plant=EVAPORATOR),
         np.full(6, 24.0),
         workers=1,
         identification=TINY_ID,

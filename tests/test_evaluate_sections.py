@@ -12,6 +12,7 @@ import pytest
 from ctxctrl import cli, evaluate, registry
 from ctxctrl.controllers.nmpc import NMPC
 from ctxctrl.simulate import Noise
+from ctxctrl.plants.evaporator import EVAPORATOR
 
 
 @pytest.mark.parametrize(
@@ -24,14 +25,14 @@ def test_estimator_suffixes(name, estimate):
 
 
 def test_ekf_name_takes_the_experiments_noise_floored_when_noise_free():
-    c = registry.make_controller("nmpc-oracle-2-ekf", noise=Noise(0.2, 0.3))
+    c = registry.make_controller("nmpc-oracle-2-ekf", noise=Noise(0.2, 0.3), plant=EVAPORATOR)
     assert (
         isinstance(c, NMPC)
         and c.state_estimate == "ekf"
         and np.allclose(c.process_var, [0.2, 0.2])
         and c.measurement_var == 0.3
     )  # one variance per state
-    c = registry.make_controller("nmpc-oracle-2-of", noise=Noise())
+    c = registry.make_controller("nmpc-oracle-2-of", noise=Noise(), plant=EVAPORATOR)
     assert (
         c.state_estimate == "offset-free"
         and c.measurement_var == registry.MIN_FILTER_VAR * c.plant.noise.measurement_var
@@ -46,7 +47,9 @@ def test_bad_estimator_suffix_is_refused(name):
 
 
 def test_noise_sweep_tiny(tmp_path):
-    res = evaluate.noise_sweep(["pid", "nmpc-oracle-2-ekf"], levels=(0, 1, 2), n_plants=2, length=20, workers=1)
+    res = evaluate.noise_sweep(
+        ["pid", "nmpc-oracle-2-ekf"], levels=(0, 1, 2), n_plants=2, length=20, workers=1, plant=EVAPORATOR
+    )
     table = res.summary_frame()
     assert table["noise [× class variances]"].tolist() == [0, 1, 2]
     assert set(table.columns) == {"noise [× class variances]", "PID", "NMPC oracle N=2 EKF"}
@@ -74,7 +77,9 @@ def test_bad_noise_levels(levels, word):
 
 
 def test_long_run_references_hold_the_same_set_point_at_both_drift_moments():
-    refs, (ta, tb) = evaluate.long_run_references(5, length=3600, step_s=120, drift_start_s=600, seed=0)
+    refs, (ta, tb) = evaluate.long_run_references(
+        5, length=3600, step_s=120, drift_start_s=600, seed=0, plant=EVAPORATOR
+    )
     assert refs.shape == (5, 3600) and (ta, tb) == (599, 3599)
     np.testing.assert_array_equal(refs[:, ta], refs[:, tb])
     assert np.all((refs >= 20) & (refs <= 25))
@@ -83,7 +88,15 @@ def test_long_run_references_hold_the_same_set_point_at_both_drift_moments():
 
 def test_long_run_tiny(tmp_path):
     res = evaluate.long_run(
-        ["pid"], n_plants=2, length=160, step_s=40, block_s=80, warmup_s=20, drift_start_s=80, workers=1
+        ["pid"],
+        n_plants=2,
+        length=160,
+        step_s=40,
+        block_s=80,
+        warmup_s=20,
+        drift_start_s=80,
+        workers=1,
+        plant=EVAPORATOR,
     )
     frame, t = res.to_frame(), res.comparison.trajectories["PID"]
     assert [c for c in frame.columns if c.startswith("M-RMSE")] == ["M-RMSE 0-80 s [%]", "M-RMSE 80-160 s [%]"]
@@ -114,7 +127,7 @@ def test_bad_long_run_durations(kwargs, word):
 
 def test_disturbance_scenarios_cover_steps_mixed_and_hold():
     rows, refs, schedules = evaluate.disturbance_scenarios(
-        2, length=90, constants=("F1", "T200"), changes=(-0.5, 1.0), seed=0
+        2, length=90, constants=("F1", "T200"), changes=(-0.5, 1.0), seed=0, plant=EVAPORATOR
     )
     assert len(rows) == 2 * (4 + 2) and refs.shape == (12, 90)
     kinds = [r["scenario"] for r in rows]
@@ -137,6 +150,7 @@ def test_disturbance_rejection_tiny_offset_free_beats_plain_nmpc(tmp_path):
         constants=("X1",),
         changes=(1.0,),
         workers=1,
+        plant=EVAPORATOR,
     )  # +20 %
     frame = res.to_frame()
     step = frame[frame["scenario"] == "step"].set_index("controller")

@@ -65,8 +65,8 @@ def test_exported_step_equals_the_controller_over_a_200_sample_closed_loop(tmp_p
     save_model(model, tmp_path / "c.pt")
     assert main(["export", "--checkpoint", str(tmp_path / "c.pt"), "--out", str(tmp_path / "c.onnx")]) == 0
     meta = json.loads((tmp_path / "c.json").read_text())
-    plants = sample_plants(1, 0.05, seed=3)
-    r = random_step_references(1, 200, seed=4)[0]
+    plants = sample_plants(1, 0.05, seed=3, plant=EVAPORATOR)
+    r = random_step_references(1, 200, seed=4, plant=EVAPORATOR)[0]
     ref = closed_loop(load_controller(tmp_path / "c.pt"), plants, r)
     ctrl = OnnxController(tmp_path / "c.onnx", meta, [191.713, 215.888])
     x = torch.tensor([[25.0, 49.743]], dtype=torch.float64)
@@ -106,7 +106,10 @@ def test_pt2_package_runs_with_torch_alone_and_equals_the_controller(tmp_path):
     meta = json.loads((tmp_path / "c.json").read_text())
     assert meta["format"] == "ctxctrl-aoti-step" and meta["inputs"][0] == "e"
     step = torch._inductor.aoti_load_package(str(tmp_path / "c.pt2"))
-    plants, r = sample_plants(1, 0.05, seed=3), random_step_references(1, 40, seed=4)[0]
+    plants, r = (
+        sample_plants(1, 0.05, seed=3, plant=EVAPORATOR),
+        random_step_references(1, 40, seed=4, plant=EVAPORATOR)[0],
+    )
     ref = closed_loop(load_controller(tmp_path / "c.pt"), plants, r)
     u0 = torch.tensor([[191.713, 215.888]])
     state = [

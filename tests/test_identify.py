@@ -9,22 +9,22 @@ NOMINAL = EVAPORATOR.nominal
 
 
 def test_excitation_is_seeded_random_steps_in_range():
-    u = excitation_inputs(2, 200, seed=0)
+    u = excitation_inputs(2, 200, seed=0, plant=EVAPORATOR)
     assert u.shape == (2, 200, 2) and u.min() >= 150 and u.max() <= 250
-    np.testing.assert_array_equal(u, excitation_inputs(2, 200, seed=0))
+    np.testing.assert_array_equal(u, excitation_inputs(2, 200, seed=0, plant=EVAPORATOR))
     changes = np.flatnonzero(np.diff(u[0, :, 0]) != 0)
     assert np.diff(changes).max() <= 10
 
 
 def test_recovers_the_nominal_constants_from_noise_free_data():
-    res = identify(nominal_plant(2), n_samples=200, max_steps=20, noise=Noise(), seed=0)
+    res = identify(nominal_plant(2, plant=EVAPORATOR), n_samples=200, max_steps=20, noise=Noise(), seed=0)
     np.testing.assert_allclose(res.identified.theta, np.tile(NOMINAL, (2, 1)), rtol=1e-9)
     assert res.steps.tolist() == [0, 0]  # output MSE already below 1e-4 at the start: stops at once
     assert res.fresh_rmse.max() < 1e-6
 
 
 def test_fit_reduces_the_output_error_of_a_perturbed_plant():
-    res = identify(sample_plants(2, seed=4), n_samples=200, max_steps=30, noise=Noise(), seed=0)
+    res = identify(sample_plants(2, seed=4, plant=EVAPORATOR), n_samples=200, max_steps=30, noise=Noise(), seed=0)
     assert np.all(res.loss_history[-1] < 0.5 * res.loss_history[0])
     assert np.all(res.fresh_rmse_noise_free < res.nominal_fresh_rmse)
     frame = res.to_frame()
@@ -51,8 +51,8 @@ def test_fit_reduces_the_output_error_of_a_perturbed_plant():
 
 
 def test_torch_and_casadi_gradients_agree():
-    plants = sample_plants(2, seed=2)
-    u = excitation_inputs(2, 30, seed=1)
+    plants = sample_plants(2, seed=2, plant=EVAPORATOR)
+    u = excitation_inputs(2, 30, seed=1, plant=EVAPORATOR)
     from ctxctrl import open_loop
 
     y = open_loop(plants, u).y
@@ -76,7 +76,7 @@ def test_torch_and_casadi_gradients_agree():
 )
 def test_bad_arguments_raise_value_error(kwargs, word):
     with pytest.raises(ValueError, match=word):
-        identify(nominal_plant(), **kwargs)
+        identify(nominal_plant(plant=EVAPORATOR), **kwargs)
 
 
 def test_excitation_follows_the_class_and_refuses_ranges_outside_the_inputs():

@@ -9,6 +9,7 @@ import pytest
 
 from ctxctrl.live import BLOCK_BYTES, START_SEARCH_BYTES, ServeLogTail, loop_state, read_serve_log, serve_figure
 from ctxctrl.safe_io import BadFileError
+from ctxctrl.plants.evaporator import EVAPORATOR
 
 
 def write_log(path):
@@ -40,7 +41,7 @@ def test_reads_samples_events_and_figure(tmp_path):
     frame, events = read_serve_log(log)
     assert len(frame) == 10 and events[0]["event"] == "start"
     assert frame["held"].sum() == 3 and frame["fallback"].sum() == 1 and (frame["mode"] == "manual").sum() == 2
-    fig = serve_figure(frame)
+    fig = serve_figure(frame, plant=EVAPORATOR)
     names = {t.name for t in fig.data}
     assert {"PV", "SP", "manual", "fallback", "P100 written [kPa]"} <= names
     assert len(read_serve_log(log, max_samples=4)[0]) == 4
@@ -48,7 +49,7 @@ def test_reads_samples_events_and_figure(tmp_path):
 
 def test_missing_empty_and_unsafe(tmp_path):
     frame, events = read_serve_log(tmp_path / "none.jsonl")
-    assert frame.empty and events == [] and len(serve_figure(frame).data) == 0
+    assert frame.empty and events == [] and len(serve_figure(frame, plant=EVAPORATOR).data) == 0
     os.mkfifo(tmp_path / "fifo.jsonl")
     with pytest.raises(BadFileError):
         read_serve_log(tmp_path / "fifo.jsonl")

@@ -11,7 +11,7 @@ REFERENCE_MODEL = EVAPORATOR.reference_model  # the paper's M
 
 
 def test_oracle_holds_a_constant_set_point_on_the_nominal_plant():
-    t = closed_loop(oracle_nmpc(5), nominal_plant(), np.full(30, 25.0))
+    t = closed_loop(oracle_nmpc(5, plant=EVAPORATOR), nominal_plant(plant=EVAPORATOR), np.full(30, 25.0))
     assert np.abs(t.y_true - 25.0).max() < 1e-3
     assert t.episode_info["infeasible solves"].tolist() == [0]
     assert t.name == "NMPC oracle N=5"
@@ -19,30 +19,30 @@ def test_oracle_holds_a_constant_set_point_on_the_nominal_plant():
 
 @pytest.mark.parametrize("horizon", [5, 10])
 def test_tracks_a_step(horizon):
-    r = step_reference([(0, 25.0), (10, 22.0)], length=40)
-    t = closed_loop(NMPC(horizon), sample_plants(2, seed=3), r)
+    r = step_reference([(0, 25.0), (10, 22.0)], length=40, plant=EVAPORATOR)
+    t = closed_loop(NMPC(horizon), sample_plants(2, seed=3, plant=EVAPORATOR), r)
     assert np.abs(t.y_true[:, -5:] - 22.0).max() < 0.01
     assert np.all(t.m_rmse < 0.3)  # the feed-through floor of M is about 0.29 * 3 / sqrt(40)
     assert np.all(t.u >= 0) and np.all(t.u <= 400)
 
 
 def test_identified_variant_uses_given_constants_and_ekf_runs_on_noise():
-    plants = sample_plants(2, seed=1)
-    ctrl = identified_nmpc(5, nominal_plant(), state_estimate="ekf")
+    plants = sample_plants(2, seed=1, plant=EVAPORATOR)
+    ctrl = identified_nmpc(5, nominal_plant(plant=EVAPORATOR), state_estimate="ekf")
     t = closed_loop(ctrl, plants, np.full(25, 23.0), noise=PAPER_NOISE, seed=0)
     assert ctrl.name == "NMPC id N=5 EKF" and not t.diverged.any()
     assert np.all(np.abs(t.y_true[:, -5:] - 23.0) < 1.5)
 
 
 def test_forced_solver_failure_is_recorded_and_survived():
-    t = closed_loop(NMPC(5, max_iter=0), nominal_plant(2), np.full(10, 24.0))
+    t = closed_loop(NMPC(5, max_iter=0), nominal_plant(2, plant=EVAPORATOR), np.full(10, 24.0))
     assert t.episode_info["infeasible solves"].tolist() == [10, 10]
     assert np.all(np.isfinite(t.u)) and not t.diverged.any()
 
 
 def test_failure_falls_back_to_the_shifted_previous_plan(monkeypatch):
     ctrl = NMPC(5)
-    ctrl.reset(1, plants=nominal_plant())
+    ctrl.reset(1, plants=nominal_plant(plant=EVAPORATOR))
     x = np.array([[25.0, 49.743]])
     ctrl.step([23.0], [25.0], x=x)
     plan = ctrl.plan[0].copy()
@@ -72,9 +72,9 @@ def test_solver_is_built_once_per_horizon():
 
 
 def test_preview_of_the_future_reference_helps_at_steps():
-    r = step_reference([(0, 25.0), (15, 21.0)], length=40)
-    plain = closed_loop(NMPC(5), nominal_plant(), r).m_rmse[0]
-    preview = closed_loop(NMPC(5, preview=r), nominal_plant(), r).m_rmse[0]
+    r = step_reference([(0, 25.0), (15, 21.0)], length=40, plant=EVAPORATOR)
+    plain = closed_loop(NMPC(5), nominal_plant(plant=EVAPORATOR), r).m_rmse[0]
+    preview = closed_loop(NMPC(5, preview=r), nominal_plant(plant=EVAPORATOR), r).m_rmse[0]
     assert preview < plain
 
 
@@ -106,14 +106,14 @@ def test_oracle_needs_plants_and_true_state():
     ctrl = NMPC(5)
     with pytest.raises(ValueError, match="plants"):
         ctrl.reset(1)
-    ctrl.reset(1, plants=nominal_plant())
+    ctrl.reset(1, plants=nominal_plant(plant=EVAPORATOR))
     with pytest.raises(ValueError, match="true state"):
         ctrl.step([25.0], [25.0])
 
 
 def _wrong_model():
     """The nominal plant's constants with X1 +8 %, UA2 -10 %, F1 -5 %: a deliberately mismatched model."""
-    theta = nominal_plant().theta.copy()
+    theta = nominal_plant(plant=EVAPORATOR).theta.copy()
     for name, factor in (("X1", 1.08), ("UA2", 0.9), ("F1", 0.95)):
         theta[:, EVAPORATOR.constant_names.index(name)] *= factor
     return PlantBatch(theta)
@@ -122,8 +122,10 @@ def _wrong_model():
 def test_offset_free_removes_the_offset_a_wrong_model_leaves():
     r = np.full(90, 23.0)
     filt = dict(process_var=1e-3, measurement_var=1e-3)
-    plain = closed_loop(NMPC(2, _wrong_model()), nominal_plant(), r)
-    free = closed_loop(NMPC(2, _wrong_model(), state_estimate="offset-free", **filt), nominal_plant(), r)
+    plain = closed_loop(NMPC(2, _wrong_model()), nominal_plant(plant=EVAPORATOR), r)
+    free = closed_loop(
+        NMPC(2, _wrong_model(), state_estimate="offset-free", **filt), nominal_plant(plant=EVAPORATOR), r
+    )
     assert free.name == "NMPC id N=2 offset-free"
     assert abs(plain.y_true[0, -1] - 23.0) > 0.1  # the plain NMPC keeps a steady offset
     assert np.ptp(plain.y_true[0, -20:]) < 1e-3  # ... and it is steady
@@ -132,7 +134,7 @@ def test_offset_free_removes_the_offset_a_wrong_model_leaves():
 
 def test_offset_free_estimates_the_output_disturbance():
     ctrl = NMPC(2, _wrong_model(), state_estimate="offset-free", process_var=1e-3, measurement_var=1e-3)
-    closed_loop(ctrl, nominal_plant(), np.full(60, 23.0))
+    closed_loop(ctrl, nominal_plant(plant=EVAPORATOR), np.full(60, 23.0))
     assert ctrl.x_hat.shape == (1, 3) and abs(ctrl.x_hat[0, 2]) > 0.05  # the model error went into d
 
 

@@ -195,7 +195,7 @@ def test_nominal_steady_state_of_the_paper():
     """Footnote 4: X2 = 25 %, P2 = 49.743 kPa held by P100 = 191.713 kPa, F200 = 215.888 kg/min (gamma 90)."""
     dx2, dp2 = derivatives((25.0, 49.743), (191.713, 215.888), TH)
     assert abs(dx2) < 2e-5 and abs(dp2) < 2e-5
-    u = nominal_plant().steady_state_input(25.0, P2=49.743)[0]
+    u = nominal_plant(plant=EVAPORATOR).steady_state_input(25.0, P2=49.743)[0]
     np.testing.assert_allclose(u, [191.713, 215.888], atol=1e-2)
     np.testing.assert_allclose(EVAPORATOR.x0, [25.0, 49.743])
     np.testing.assert_allclose(EVAPORATOR.u0, [191.713, 215.888], atol=1e-2)
@@ -207,7 +207,7 @@ def test_gamma_55_would_not_be_a_steady_state():
 
 
 def test_torch_step_float32_and_gradient():
-    theta = torch.tensor(sample_plants(4, seed=0).theta, dtype=torch.float32)
+    theta = torch.tensor(sample_plants(4, seed=0, plant=EVAPORATOR).theta, dtype=torch.float32)
     x = torch.tensor([[25.0, 49.743]] * 4)
     u = torch.tensor([[191.7, 215.9]] * 4, requires_grad=True)
     x1 = EVAPORATOR.torch_step(x, u, theta)
@@ -217,18 +217,20 @@ def test_torch_step_float32_and_gradient():
 
 
 def test_zero_cooling_flow_is_finite():
-    x1 = EVAPORATOR.torch_step(torch.tensor([[25.0, 49.743]]), torch.tensor([[191.7, 0.0]]), nominal_plant().torch())
+    x1 = EVAPORATOR.torch_step(
+        torch.tensor([[25.0, 49.743]]), torch.tensor([[191.7, 0.0]]), nominal_plant(plant=EVAPORATOR).torch()
+    )
     assert torch.isfinite(x1).all()
 
 
 def test_evaporator_sampler_is_bounded_and_optionally_partial():
-    a = sample_plants(100, 0.05, seed=7)
+    a = sample_plants(100, 0.05, seed=7, plant=EVAPORATOR)
     dev = a.relative_deviation()
     assert np.abs(dev).max() <= 0.05 + 1e-12 and np.abs(dev).max() > 0.04
-    only = sample_plants(20, 0.1, seed=2, only=["UA2", "h"])
+    only = sample_plants(20, 0.1, seed=2, only=["UA2", "h"], plant=EVAPORATOR)
     moved = np.abs(only.relative_deviation()) > 0
     assert set(np.array(PARAMETER_NAMES)[moved.any(0)]) == {"UA2", "h"}
-    wide = sample_plants(200, 0.0, seed=1, levels={"UA2": 0.2})
+    wide = sample_plants(200, 0.0, seed=1, levels={"UA2": 0.2}, plant=EVAPORATOR)
     dev = np.abs(wide.relative_deviation())
     i = PARAMETER_NAMES.index("UA2")
     assert dev[:, i].max() > 0.18 and dev[:, i].max() <= 0.2 and np.delete(dev, i, axis=1).max() == 0
@@ -250,13 +252,13 @@ def test_evaporator_sampler_is_bounded_and_optionally_partial():
 )
 def test_sampler_rejects_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
-        sample_plants(**kwargs)
+        sample_plants(**kwargs, plant=EVAPORATOR)
 
 
 def test_initial_conditions_paper_and_sampled_are_consistent():
-    ic = plants.initial_conditions(3)
+    ic = plants.initial_conditions(3, plant=EVAPORATOR)
     np.testing.assert_allclose(ic.x0, [[25.0, 49.743]] * 3)
-    s = plants.sample_initial_conditions(30, seed=4, P2=(48.0, 52.0))
+    s = plants.sample_initial_conditions(30, seed=4, P2=(48.0, 52.0), plant=EVAPORATOR)
     assert (s.x0[:, 1] >= 48).all() and (s.x0[:, 1] <= 52).all()
     dx2, dp2 = derivatives((s.x0[:, 0], s.x0[:, 1]), (s.u_prev[:, 0], s.u_prev[:, 1]), TH)
     assert np.abs(dx2).max() < 1e-9 and np.abs(dp2).max() < 1e-9

@@ -10,6 +10,7 @@ from ctxctrl.references import (
     step_reference,
     step_reference_from_rows,
 )
+from ctxctrl.plants.evaporator import EVAPORATOR
 
 REFERENCE_MODEL = plants.get().reference_model  # the evaporator's: the paper's M
 
@@ -31,7 +32,7 @@ def test_reference_model_step_response_and_feedthrough():
 
 
 def test_reference_model_torch_numpy_and_inverse_agree():
-    r = random_step_references(3, seed=1)
+    r = random_step_references(3, seed=1, plant=EVAPORATOR)
     yd = REFERENCE_MODEL.simulate(r, 25.0)
     yt = REFERENCE_MODEL.simulate(torch.tensor(r), 25.0).numpy()
     np.testing.assert_allclose(yd, yt)
@@ -39,10 +40,10 @@ def test_reference_model_torch_numpy_and_inverse_agree():
 
 
 def test_random_references_follow_the_paper():
-    r = random_step_references(200, seed=3)
+    r = random_step_references(200, seed=3, plant=EVAPORATOR)
     assert r.shape == (200, 100)
     assert r.min() >= 20 and r.max() <= 25
-    np.testing.assert_array_equal(r, random_step_references(200, seed=3))
+    np.testing.assert_array_equal(r, random_step_references(200, seed=3, plant=EVAPORATOR))
     for row in r[:50]:
         change = np.flatnonzero(np.diff(row)) + 1
         holds = np.diff(np.r_[0, change])
@@ -50,7 +51,7 @@ def test_random_references_follow_the_paper():
 
 
 def test_step_reference_from_rows():
-    r = step_reference([(0, 25), (30, 21.5), (60, 23)], length=100)
+    r = step_reference([(0, 25), (30, 21.5), (60, 23)], length=100, plant=EVAPORATOR)
     assert r.shape == (100,) and r[29] == 25 and r[30] == 21.5 and r[99] == 23
 
 
@@ -69,19 +70,19 @@ def test_step_reference_from_rows():
 )
 def test_step_reference_rejects_bad_rows(rows, match):
     with pytest.raises(ValueError, match=match):
-        step_reference(rows, length=100)
+        step_reference(rows, length=100, plant=EVAPORATOR)
 
 
 def test_a_level_out_of_range_names_its_rows_and_the_range():
     """Issue 27 item 10: "step levels levels must lie in [0.0, 100.0] % (X2); got 22 to 150" named no row."""
     with pytest.raises(ValueError) as one:
-        step_reference_from_rows([(0, 22), (2, 150)])
+        step_reference_from_rows([(0, 22), (2, 150)], plant=EVAPORATOR)
     assert str(one.value) == (
         "the level of the 2nd row from the top (150 % at 2 s) is outside what X2 can take: "
         "each level must lie in [0, 100] %"
     )
     with pytest.raises(ValueError) as two:  # an empty row still counts: the rows as the user sees them
-        step_reference_from_rows([(0, 150), (None, None), (2, 22), (4, -1)])
+        step_reference_from_rows([(0, 150), (None, None), (2, 22), (4, -1)], plant=EVAPORATOR)
     assert "levels of the 1st and 4th rows from the top (150 % at 0 s, -1 % at 4 s) are outside" in str(two.value)
     with pytest.raises(ValueError, match=r"the 2nd row from the top \(2.5 mol/L at 30 s\).*\[0, 1.5\] mol/L"):
         step_reference([(0, 0.9), (30, 2.5)], length=4, plant="cstr")
@@ -93,20 +94,20 @@ def test_a_level_out_of_range_names_its_rows_and_the_range():
 )
 def test_check_reference_rejects(bad, match):
     with pytest.raises(ValueError, match=match):
-        check_reference(bad)
+        check_reference(bad, plant=EVAPORATOR)
 
 
 def test_random_references_reject_bad_ranges():
     with pytest.raises(ValueError, match="levels"):
-        random_step_references(2, levels=(30, 20))
+        random_step_references(2, levels=(30, 20), plant=EVAPORATOR)
     with pytest.raises(ValueError, match="durations"):
-        random_step_references(2, durations=(0, 5))
+        random_step_references(2, durations=(0, 5), plant=EVAPORATOR)
 
 
 def test_default_class_is_the_evaporator():
     assert plants.get() is plants.get("evaporator") and plants.DEFAULT == "evaporator"
     np.testing.assert_array_equal(
-        random_step_references(4, seed=2), random_step_references(4, seed=2, plant="evaporator")
+        random_step_references(4, seed=2, plant=EVAPORATOR), random_step_references(4, seed=2, plant="evaporator")
     )
 
 
@@ -141,7 +142,7 @@ def test_preview_figure_plots_the_reference_and_the_desired_output(name):
     plant = plants.get(name)
     lo, hi = plant.setpoint_range
     r = step_reference([(0, lo), (10 * plant.ts, hi)], length=40, plant=name)
-    fig = preview_figure(r, plant=name)
+    fig = preview_figure(r, plant=plants.get(name))
     assert len(fig.data) == 2
     np.testing.assert_array_equal(fig.data[0].y, r)
     np.testing.assert_allclose(fig.data[1].y, plant.reference_model.simulate(r[None], plant.x0[plant.output_index])[0])

@@ -35,7 +35,7 @@ def test_unknown_names_are_errors_never_dropped():
     with pytest.raises(ValueError, match="allowed: .*pi-simc.*nmpc-robust-<N>"):
         registry.parse_controller_name("lqr")
     with pytest.raises(ValueError, match="horizon"):
-        registry.make_controller("nmpc-robust-0")
+        registry.make_controller("nmpc-robust-0", plant=EVAPORATOR)
     with pytest.raises(ValueError, match="unknown controller 'lqr'"):
         evaluate.compare(["pid", "lqr"], EVAPORATOR.nominal_plant(), np.full(5, 25.0), workers=1)
     assert display_names.kind_of("LQR") is None and display_names.display_name("LQR") == "LQR"
@@ -94,7 +94,7 @@ class _Hold(ConstantInput):
 def test_a_new_kind_is_one_registration(hold_kind):
     assert "hold" in evaluate.SECTION_CONTROLLERS["noise-free"] and "hold" in display_names.kind_labels()
     assert display_names.color("hold") == "#000001"
-    res = evaluate.noise_free_comparison(["hold", "pid"], n_plants=2, length=10, workers=1)
+    res = evaluate.noise_free_comparison(["hold", "pid"], n_plants=2, length=10, workers=1, plant=EVAPORATOR)
     assert set(res.trajectories) == {"hold", "PID"}
     assert np.all(res.trajectories["hold"].u == EVAPORATOR.u0)
     with pytest.raises(ValueError, match="registered already"):
@@ -111,23 +111,25 @@ def test_every_section_is_an_experiment_with_its_prefix_and_figures():
 
 
 def test_comparison_markdown_has_the_best_non_oracle_line():
-    res = evaluate.noise_free_comparison(["pid", "pi-simc", "nmpc-oracle-2"], n_plants=2, length=12, workers=1)
+    res = evaluate.noise_free_comparison(
+        ["pid", "pi-simc", "nmpc-oracle-2"], n_plants=2, length=12, workers=1, plant=EVAPORATOR
+    )
     assert experiments.for_result(res).section == "paper"
     line = experiments.best_non_oracle_line(res)
     assert line.startswith("best non-oracle (M-RMSE median [%]): ") and "NMPC oracle" not in line
 
 
 def test_paper_protocol_under_the_authors_noise_reading_shows_their_figures():
-    res = evaluate.paper_protocol(["pid"], n_plants=2, length=10, workers=1, noise_reading="sd")
+    res = evaluate.paper_protocol(["pid"], n_plants=2, length=10, workers=1, noise_reading="sd", plant=EVAPORATOR)
     assert (res.settings["process_var"], res.settings["measurement_var"]) == pytest.approx((0.01, 0.01))
     text = evaluate._section_text(res)
     assert "| authors (published) | 0.2344 (0.0369) | 0.4097 (0.5288) | 0.5071 (0.3984) |" in text
     assert "best non-oracle" in text
     assert "authors (published)" not in evaluate._section_text(
-        evaluate.paper_protocol(["pid"], n_plants=2, length=10, workers=1)
+        evaluate.paper_protocol(["pid"], n_plants=2, length=10, workers=1, plant=EVAPORATOR)
     )
     with pytest.raises(ValueError, match="noise_reading"):
-        evaluate.paper_protocol(["pid"], n_plants=1, length=5, noise_reading="std")
+        evaluate.paper_protocol(["pid"], n_plants=1, length=5, noise_reading="std", plant=EVAPORATOR)
 
 
 def test_cli_refuses_a_section_that_does_not_apply(tmp_path, capsys):
@@ -156,9 +158,9 @@ def test_contextual_names_of_checkpoint_files_show_their_folder_and_build_their_
     assert registry.contextual_checkpoint(a) == "runs/walk1/controller.pt"
     assert registry.contextual_checkpoint("contextual", "x.pt") == "x.pt"
     path = tiny_checkpoint(tmp_path / "runs" / "mine" / "controller.pt")
-    ctrl = registry.make_controller(registry.contextual_name(path), contextual_path="ignored.pt")
+    ctrl = registry.make_controller(registry.contextual_name(path), contextual_path="ignored.pt", plant=EVAPORATOR)
     assert ctrl.name == "contextual (runs/mine)" and ctrl.meta["iter"] == 1
     with pytest.raises(ValueError, match=r"contextual \(.*missing.pt\) skipped: no checkpoint loaded"):
-        registry.make_controller(registry.contextual_name(tmp_path / "missing.pt"))
+        registry.make_controller(registry.contextual_name(tmp_path / "missing.pt"), plant=EVAPORATOR)
     with pytest.raises(ValueError, match="non-empty file path on one line"):
         registry.contextual_name("")

@@ -5,10 +5,11 @@ import pytest
 
 from ctxctrl import cli
 from ctxctrl.reproduce import fig3, fig3_figure, table3
+from ctxctrl.plants.evaporator import EVAPORATOR
 
 
 def test_fig3_same_input_spreads_the_class():
-    t = fig3(n_plants=5, length=40)
+    t = fig3(n_plants=5, length=40, plant=EVAPORATOR)
     assert t.x.shape == (5, 40, 2)
     np.testing.assert_allclose(t.u[:, 0], [[191.713, 215.888]] * 5, atol=1e-2)
     assert np.ptp(t.y_true[:, -1]) > 0.5

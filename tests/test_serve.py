@@ -121,12 +121,14 @@ def test_pid_loop_equals_closed_loop(tmp_path):
     port, n = free_port(), 300
     config = parse_config(table(port, tmp_path / "loop.jsonl"))
     plant = EVAP.sample_plants(1, 0.05, seed=3)
-    server = PlantServer(port=port, lockstep=True, theta=plant.theta, setpoints=[(0, 25.0), (100, 22.0), (200, 24.0)])
+    server = PlantServer(
+        port=port, lockstep=True, theta=plant.theta, setpoints=[(0, 25.0), (100, 22.0), (200, 24.0)], plant=EVAP
+    )
     asyncio.run(run_loop(config, server, n))
     recs = samples_of(config.log)
     assert len(recs) == n and all(r["status"] == "auto" for r in recs)
     r = np.where(np.arange(n) < 100, 25.0, np.where(np.arange(n) < 200, 22.0, 24.0))
-    ref = closed_loop(ctxctrl.PID.nominal_tuned(), plant, r)
+    ref = closed_loop(ctxctrl.PID.nominal_tuned(plant=EVAP), plant, r)
     np.testing.assert_allclose([x["pv"] for x in recs], ref.y[0], rtol=0, atol=1e-6)
     np.testing.assert_allclose([x["mv"] for x in recs], ref.u[0], rtol=0, atol=1e-4)
 
@@ -136,10 +138,10 @@ def test_contextual_loop_equals_closed_loop(tmp_path):
     port, n = free_port(), 60
     config = parse_config(table(port, tmp_path / "ctx.jsonl", controller={"name": "contextual", "compile": False}))
     plant = EVAP.sample_plants(1, 0.05, seed=4)
-    server = PlantServer(port=port, lockstep=True, theta=plant.theta, setpoints=[(0, 25.0), (20, 23.0)])
+    server = PlantServer(port=port, lockstep=True, theta=plant.theta, setpoints=[(0, 25.0), (20, 23.0)], plant=EVAP)
     asyncio.run(run_loop(config, server, n))
     recs = samples_of(config.log)
-    ref = closed_loop(ctxctrl.load_controller(), plant, np.where(np.arange(n) < 20, 25.0, 23.0))
+    ref = closed_loop(ctxctrl.load_controller(plant=EVAP), plant, np.where(np.arange(n) < 20, 25.0, 23.0))
     np.testing.assert_allclose([x["mv"] for x in recs], ref.u[0], rtol=1e-4)
     np.testing.assert_allclose([x["pv"] for x in recs], ref.y[0], rtol=1e-5)
 
@@ -153,7 +155,7 @@ def test_server_killed_then_back_resumes_bumpless(tmp_path):
 
     async def main():
         loop = ServeLoop(type(config)(**{**config.__dict__, "max_samples": 60}))
-        server = PlantServer(port=port, lockstep=True, setpoints=[(0, 24.0)])
+        server = PlantServer(port=port, lockstep=True, setpoints=[(0, 24.0)], plant=EVAP)
         await server.start()
         sim = asyncio.create_task(server.run())
         client = asyncio.create_task(loop.run())
@@ -162,7 +164,7 @@ def test_server_killed_then_back_resumes_bumpless(tmp_path):
         await sim
         await server.stop()  # the plant's server dies
         await asyncio.sleep(0.4)
-        again = PlantServer(port=port, lockstep=True, setpoints=[(0, 24.0)])
+        again = PlantServer(port=port, lockstep=True, setpoints=[(0, 24.0)], plant=EVAP)
         await again.start()
         for node, u in zip(again.n_mvs, (203.0, 210.0)):  # the MVs as the operator left them meanwhile
             vt = await node.read_data_type_as_variant_type()
@@ -195,7 +197,7 @@ def test_bad_pv_holds_then_falls_back(tmp_path, fault, why):
         await wait_for_sample(loop, 25)
         await server.n_fault.write_value(0, await server.n_fault.read_data_type_as_variant_type())
 
-    asyncio.run(run_loop(config, PlantServer(port=port, lockstep=True), 40, during=during))
+    asyncio.run(run_loop(config, PlantServer(port=port, lockstep=True, plant=EVAP), 40, during=during))
     recs = samples_of(config.log)
     bad = [r for r in recs if why in r["status"]]
     assert bad and all(r["mv"] is None for r in bad)  # held: nothing written
@@ -219,7 +221,7 @@ def test_manual_tracks_operator_then_auto_is_bumpless(tmp_path):
         await wait_for_sample(loop, 25)
         await server.n_mode.write_value(ua.DataValue(ua.Variant(True, ua.VariantType.Boolean)))
 
-    server = PlantServer(port=port, lockstep=True, setpoints=[(0, 23.0)])
+    server = PlantServer(port=port, lockstep=True, setpoints=[(0, 23.0)], plant=EVAP)
     asyncio.run(run_loop(config, server, 40, during=during))
     recs = samples_of(config.log)
     manual = [r for r in recs if r["mode"] == "manual"]
@@ -248,7 +250,7 @@ def test_nothing_writes_outside_range_or_faster_than_rate(tmp_path):
     config = parse_config(
         table(port, tmp_path / "wild.jsonl", limits={"rate_per_s": [3.0, 7.0], "low": [150.0, 100.0]})
     )
-    asyncio.run(run_loop(config, PlantServer(port=port, lockstep=True), 30, controller=Wild()))
+    asyncio.run(run_loop(config, PlantServer(port=port, lockstep=True, plant=EVAP), 30, controller=Wild()))
     recs = samples_of(config.log)
     nan = [r for r in recs if r["k"] % 3 == 2]  # every third answer holds a NaN: held, not written
     assert all(r["mv"] is None and "controller error" in r["status"] for r in nan)
@@ -836,7 +838,7 @@ def test_plant_server_holds_its_steady_state_until_a_first_mv_write():
     plant = EVAP.sample_plants(1, 0.05, seed=1)  # a member not at rest under the class's u0
 
     async def main():
-        server = PlantServer(port=port, speed=100, theta=plant.theta, setpoints=[(0, 25.0), (5, 22.0)])
+        server = PlantServer(port=port, speed=100, theta=plant.theta, setpoints=[(0, 25.0), (5, 22.0)], plant=EVAP)
         async with server:
             sim = asyncio.create_task(server.run())
             await asyncio.sleep(0.3)  # 30 samples' time

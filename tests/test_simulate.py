@@ -24,15 +24,15 @@ NOMINAL, PARAMETER_NAMES = EVAPORATOR.nominal, EVAPORATOR.constant_names
 
 
 def test_constant_input_holds_the_nominal_plant_at_rest():
-    t = closed_loop(ConstantInput(), nominal_plant(), np.full(50, 25.0))
+    t = closed_loop(ConstantInput(), nominal_plant(plant=EVAPORATOR), np.full(50, 25.0))
     assert np.abs(t.y_true - 25.0).max() < 1e-3
     assert t.m_rmse[0] < 1e-3
 
 
 def test_closed_loop_shapes_and_metrics():
-    plants = sample_plants(5, seed=0)
-    r = random_step_references(5, length=60, seed=1)
-    t = closed_loop(PID(), plants, r)
+    plants = sample_plants(5, seed=0, plant=EVAPORATOR)
+    r = random_step_references(5, length=60, seed=1, plant=EVAPORATOR)
+    t = closed_loop(PID(plant=EVAPORATOR), plants, r)
     assert t.x.shape == (5, 60, 2) and t.u.shape == (5, 60, 2) and t.y_d.shape == (5, 60)
     np.testing.assert_allclose(t.matching_error, t.m_rmse * np.sqrt(60))
     assert np.all(t.m_rmse < 1.0)
@@ -40,10 +40,10 @@ def test_closed_loop_shapes_and_metrics():
 
 
 def test_noise_is_seeded_and_off_by_default():
-    p = sample_plants(3, seed=0)
-    a = closed_loop(PID(), p, np.full(30, 23.0), noise=PAPER_NOISE, seed=5)
-    b = closed_loop(PID(), p, np.full(30, 23.0), noise=PAPER_NOISE, seed=5)
-    c = closed_loop(PID(), p, np.full(30, 23.0))
+    p = sample_plants(3, seed=0, plant=EVAPORATOR)
+    a = closed_loop(PID(plant=EVAPORATOR), p, np.full(30, 23.0), noise=PAPER_NOISE, seed=5)
+    b = closed_loop(PID(plant=EVAPORATOR), p, np.full(30, 23.0), noise=PAPER_NOISE, seed=5)
+    c = closed_loop(PID(plant=EVAPORATOR), p, np.full(30, 23.0))
     np.testing.assert_array_equal(a.y, b.y)
     np.testing.assert_array_equal(c.y, c.y_true)
     assert np.std(a.y - a.y_true) > 0.1
@@ -57,7 +57,7 @@ class _Wild(Controller):
 
 
 def test_runner_saturates_and_records():
-    t = closed_loop(_Wild(), nominal_plant(), np.full(5, 25.0))
+    t = closed_loop(_Wild(), nominal_plant(plant=EVAPORATOR), np.full(5, 25.0))
     assert np.all(t.u[..., 0] == 400) and np.all(t.u[..., 1] == 0)
     assert t.saturated.all()
 
@@ -72,7 +72,7 @@ class _Poison(Controller):
 
 
 def test_a_bad_episode_does_not_poison_the_batch():
-    t = closed_loop(_Poison(), nominal_plant(3), np.full(10, 25.0))
+    t = closed_loop(_Poison(), nominal_plant(3, plant=EVAPORATOR), np.full(10, 25.0))
     assert t.diverged.tolist() == [True, False, False]
     assert np.isinf(t.m_rmse[0]) and np.all(np.isfinite(t.m_rmse[1:]))
     assert np.isnan(t.x[0, 1:]).all()
@@ -92,8 +92,8 @@ def _first_sample_out_of_range(theta, x0, u, n):
 def test_plant_leaving_its_range_is_stopped(runner):
     theta = np.repeat(NOMINAL[None], 3, 0)
     theta[1, PARAMETER_NAMES.index("X1")] *= 10  # a feed ten times too concentrated: X2 climbs past 100 %
-    theta[2] = sample_plants(1, seed=4).theta[0]
-    ic, n = initial_conditions(3), 60
+    theta[2] = sample_plants(1, seed=4, plant=EVAPORATOR).theta[0]
+    ic, n = initial_conditions(3, plant=EVAPORATOR), 60
 
     def run(plants, initial):
         if runner == "closed loop":  # ConstantInput holds u_prev: the same inputs as the open loop below
@@ -112,7 +112,7 @@ def test_plant_leaving_its_range_is_stopped(runner):
 
 
 def test_trajectory_frame_csv_and_figure(tmp_path):
-    t = closed_loop(PID(), sample_plants(2, seed=0), np.full(20, 24.0))
+    t = closed_loop(PID(plant=EVAPORATOR), sample_plants(2, seed=0, plant=EVAPORATOR), np.full(20, 24.0))
     frame = t.to_frame()
     assert len(frame) == 40 and {"time [s]", "X2 [%]", "P100 [kPa]", "F200 [kg/min]", "y_d [%]"} <= set(frame)
     path = tmp_path / "t.csv"
@@ -142,7 +142,7 @@ def test_trajectory_frame_csv_and_figure(tmp_path):
 
 
 def test_open_loop_matches_between_shared_and_batched_inputs():
-    plants = sample_plants(4, seed=2)
+    plants = sample_plants(4, seed=2, plant=EVAPORATOR)
     u = np.tile([200.0, 210.0], (30, 1))
     a = open_loop(plants, u)
     b = open_loop(plants, np.broadcast_to(u, (4, 30, 2)))
@@ -163,7 +163,7 @@ def test_open_loop_matches_between_shared_and_batched_inputs():
 )
 def test_closed_loop_rejects_bad_input(kwargs, match):
     with pytest.raises(ValueError, match=match):
-        closed_loop(PID(), sample_plants(2, seed=0), **kwargs)
+        closed_loop(PID(plant=EVAPORATOR), sample_plants(2, seed=0, plant=EVAPORATOR), **kwargs)
 
 
 @pytest.mark.parametrize("kwargs", [dict(process_var=-1.0), dict(measurement_var=float("inf"))])
@@ -174,6 +174,6 @@ def test_noise_rejects_bad_variance(kwargs):
 
 def test_open_loop_rejects_bad_inputs():
     with pytest.raises(ValueError, match=r"inputs must lie in their range: P100 in \[0, 400\] kPa"):
-        open_loop(nominal_plant(), np.full((5, 2), 500.0))
+        open_loop(nominal_plant(plant=EVAPORATOR), np.full((5, 2), 500.0))
     with pytest.raises(ValueError, match="shape"):
-        open_loop(nominal_plant(), np.ones((5, 3)))
+        open_loop(nominal_plant(plant=EVAPORATOR), np.ones((5, 3)))

@@ -6,6 +6,7 @@ import torch
 
 from ctxctrl import train as train_mod
 from ctxctrl.controllers.contextual import load_controller, read_checkpoint
+from ctxctrl.plants.evaporator import EVAPORATOR
 from ctxctrl.train import TrainConfig, Trainer, learning_rate, load_config, read_log
 
 TINY_MODEL = dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16)
@@ -588,7 +589,7 @@ def test_episode_loss_adds_the_move_and_headroom_penalties_in_units_of_u_scale()
     moves = torch.tensor([[0.0, 50.0], [50.0, 0.0], [0.0, 150.0], [-160.0, -150.0]]) / 50.0
     got = episode_loss(TrainConfig(move_penalty=0.5), y, u, ep)
     assert torch.isclose(got, mse + 0.5 * torch.mean(moves**2))
-    low, high = headroom_band(0.25)
+    low, high = headroom_band(0.25, plant=EVAPORATOR)
     np.testing.assert_allclose(low, [100.0, 100.0])
     np.testing.assert_allclose(high, [300.0, 300.0])
     excursion = torch.zeros(n, 2)
