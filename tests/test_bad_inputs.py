@@ -205,8 +205,8 @@ LIBRARY = [
         "P100 in [0, 400] kPa",
     ),
     ("RK4 sub-steps zero", lambda t: _closed(substeps=0), ValueError, "substeps"),
-    ("NMPC horizon zero", lambda t: ctxctrl.NMPC(0), ValueError, "horizon"),
-    ("NMPC horizon negative", lambda t: ctxctrl.NMPC(-5), ValueError, "horizon"),
+    ("NMPC horizon zero", lambda t: ctxctrl.NMPC(0, plant=EVAPORATOR), ValueError, "horizon"),
+    ("NMPC horizon negative", lambda t: ctxctrl.NMPC(-5, plant=EVAPORATOR), ValueError, "horizon"),
     ("unknown controller name", lambda t: evaluate.parse_controller_name("lqr"), ValueError, "allowed"),
     (
         "checkpoint missing",
@@ -385,7 +385,7 @@ LIBRARY = [
         ValueError,
         "[1, 100]",
     ),
-    ("NMPC object horizon 101", lambda t: ctxctrl.NMPC(101), ValueError, "[1, 100]"),
+    ("NMPC object horizon 101", lambda t: ctxctrl.NMPC(101, plant=EVAPORATOR), ValueError, "[1, 100]"),
     (
         "setting stages.2.episode_length=1e8",
         lambda t: train.load_config(None, ["stages.2.episode_length=100000000"]),

@@ -35,7 +35,7 @@ class _Recorder(Controller):
 def test_handover_called_by_hand_tells_both_controllers_the_last_input_saturated():
     first, then = _Recorder(), _Recorder()
     h = Handover(first, then, at=1)
-    h.reset(2, u_prev=[[150.0, 200.0], [160.0, 210.0]])
+    h.reset(2, u_prev=[[150.0, 200.0], [160.0, 210.0]], plants=EVAPORATOR.nominal_plant(2))
     for _ in range(3):
         h.step([22.0, 22.0], [25.0, 25.0])
     np.testing.assert_array_equal(first.told[0], [[150.0, 200.0], [160.0, 210.0]])

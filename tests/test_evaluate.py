@@ -145,7 +145,7 @@ def test_robustness_map_tiny(tmp_path):
 def test_bad_experiment_settings_raise(kwargs, word):
     kwargs = {"controllers": ("pid",), **kwargs}
     with pytest.raises(ValueError, match=word):
-        evaluate.paper_protocol(kwargs.pop("controllers"), length=5, **kwargs)
+        evaluate.paper_protocol(kwargs.pop("controllers"), length=5, plant=EVAPORATOR, **kwargs)
 
 
 def test_compare_checks_reference_rows():

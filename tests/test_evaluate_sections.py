@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from ctxctrl import cli, evaluate, registry
+from ctxctrl import cli, evaluate, get_plant, registry
 from ctxctrl.controllers.nmpc import NMPC
 from ctxctrl.simulate import Noise
 from ctxctrl.plants.evaporator import EVAPORATOR
@@ -122,7 +122,7 @@ def test_long_run_tiny(tmp_path):
 def test_bad_long_run_durations(kwargs, word):
     base = {"length": 160, "step_s": 40, "drift_start_s": 80}
     with pytest.raises(ValueError, match=word):
-        evaluate.long_run_references(1, **{**base, **kwargs})
+        evaluate.long_run_references(1, plant=EVAPORATOR, **{**base, **kwargs})
 
 
 def test_disturbance_scenarios_cover_steps_mixed_and_hold():
@@ -184,7 +184,7 @@ def test_disturbance_rejection_tiny_offset_free_beats_plain_nmpc(tmp_path):
 )
 def test_bad_disturbance_settings_name_the_problem(kwargs, word):
     with pytest.raises(ValueError, match=word):
-        evaluate.disturbance_rejection(["pid"], n_plants=1, **{"length": 60, **kwargs})
+        evaluate.disturbance_rejection(["pid"], n_plants=1, plant=EVAPORATOR, **{"length": 60, **kwargs})
 
 
 @pytest.mark.parametrize(
@@ -233,7 +233,7 @@ def test_cli_disturbances_prints_the_table(tmp_path, capsys, monkeypatch):
 
 # ---- the same sections on the CSTR (one input, mol/L, 15-s samples): units from the class, times in seconds
 
-CSTR_TINY = dict(plant="cstr", n_plants=2, workers=1)
+CSTR_TINY = dict(plant=get_plant("cstr"), n_plants=2, workers=1)
 
 
 def _cstr():

@@ -20,7 +20,7 @@ def test_oracle_holds_a_constant_set_point_on_the_nominal_plant():
 @pytest.mark.parametrize("horizon", [5, 10])
 def test_tracks_a_step(horizon):
     r = step_reference([(0, 25.0), (10, 22.0)], length=40, plant=EVAPORATOR)
-    t = closed_loop(NMPC(horizon), sample_plants(2, seed=3, plant=EVAPORATOR), r)
+    t = closed_loop(NMPC(horizon, plant=EVAPORATOR), sample_plants(2, seed=3, plant=EVAPORATOR), r)
     assert np.abs(t.y_true[:, -5:] - 22.0).max() < 0.01
     assert np.all(t.m_rmse < 0.3)  # the feed-through floor of M is about 0.29 * 3 / sqrt(40)
     assert np.all(t.u >= 0) and np.all(t.u <= 400)
@@ -35,13 +35,13 @@ def test_identified_variant_uses_given_constants_and_ekf_runs_on_noise():
 
 
 def test_forced_solver_failure_is_recorded_and_survived():
-    t = closed_loop(NMPC(5, max_iter=0), nominal_plant(2, plant=EVAPORATOR), np.full(10, 24.0))
+    t = closed_loop(NMPC(5, max_iter=0, plant=EVAPORATOR), nominal_plant(2, plant=EVAPORATOR), np.full(10, 24.0))
     assert t.episode_info["infeasible solves"].tolist() == [10, 10]
     assert np.all(np.isfinite(t.u)) and not t.diverged.any()
 
 
 def test_failure_falls_back_to_the_shifted_previous_plan(monkeypatch):
-    ctrl = NMPC(5)
+    ctrl = NMPC(5, plant=EVAPORATOR)
     ctrl.reset(1, plants=nominal_plant(plant=EVAPORATOR))
     x = np.array([[25.0, 49.743]])
     ctrl.step([23.0], [25.0], x=x)
@@ -64,17 +64,17 @@ def test_failure_falls_back_to_the_shifted_previous_plan(monkeypatch):
 def test_solver_is_built_once_per_horizon():
     tol = 1.2345e-6  # options no other test uses, so the first NMPC below must build its own solver
     before = nmpc_module.build_solver.cache_info()
-    first, second = NMPC(3, tol=tol), NMPC(3, tol=tol)
+    first, second = NMPC(3, tol=tol, plant=EVAPORATOR), NMPC(3, tol=tol, plant=EVAPORATOR)
     after = nmpc_module.build_solver.cache_info()
     assert first.solver is second.solver
     assert (after.misses - before.misses, after.hits - before.hits) == (1, 1)  # built once, then reused
-    assert NMPC(4, tol=tol).solver is not first.solver  # another horizon is another problem
+    assert NMPC(4, tol=tol, plant=EVAPORATOR).solver is not first.solver  # another horizon is another problem
 
 
 def test_preview_of_the_future_reference_helps_at_steps():
     r = step_reference([(0, 25.0), (15, 21.0)], length=40, plant=EVAPORATOR)
-    plain = closed_loop(NMPC(5), nominal_plant(plant=EVAPORATOR), r).m_rmse[0]
-    preview = closed_loop(NMPC(5, preview=r), nominal_plant(plant=EVAPORATOR), r).m_rmse[0]
+    plain = closed_loop(NMPC(5, plant=EVAPORATOR), nominal_plant(plant=EVAPORATOR), r).m_rmse[0]
+    preview = closed_loop(NMPC(5, preview=r, plant=EVAPORATOR), nominal_plant(plant=EVAPORATOR), r).m_rmse[0]
     assert preview < plain
 
 
@@ -99,11 +99,11 @@ def test_reference_prediction_matches_the_reference_model():
 )
 def test_bad_arguments_raise_value_error_naming_them(kwargs, word):
     with pytest.raises(ValueError, match=word):
-        NMPC(**kwargs)
+        NMPC(**kwargs, plant=EVAPORATOR)
 
 
 def test_oracle_needs_plants_and_true_state():
-    ctrl = NMPC(5)
+    ctrl = NMPC(5, plant=EVAPORATOR)
     with pytest.raises(ValueError, match="plants"):
         ctrl.reset(1)
     ctrl.reset(1, plants=nominal_plant(plant=EVAPORATOR))
@@ -141,11 +141,11 @@ def test_offset_free_estimates_the_output_disturbance():
 @pytest.mark.parametrize("value", [0.0, -1.0, float("nan"), True])
 def test_bad_disturbance_var_is_refused(value):
     with pytest.raises(ValueError, match="disturbance_var"):
-        NMPC(2, state_estimate="offset-free", disturbance_var=value)
+        NMPC(2, state_estimate="offset-free", disturbance_var=value, plant=EVAPORATOR)
 
 
 def test_noise_variances_default_to_the_class_noise():
-    ctrl = NMPC(2)
+    ctrl = NMPC(2, plant=EVAPORATOR)
     np.testing.assert_array_equal(ctrl.process_var, [0.1, 0.1])
     assert ctrl.measurement_var == 0.1 and ctrl.reference_model is REFERENCE_MODEL
     cstr = plants.get("cstr")
@@ -157,7 +157,7 @@ def test_noise_variances_default_to_the_class_noise():
 def test_constants_of_another_class_are_refused():
     with pytest.raises(ValueError, match="constants of the cstr cannot drive an NMPC of the evaporator"):
         NMPC(2, nominal_plant(plant="cstr"), plant="evaporator")
-    ctrl = NMPC(2)
+    ctrl = NMPC(2, plant=EVAPORATOR)
     with pytest.raises(ValueError, match="cstr"):
         ctrl.reset(1, plants=nominal_plant(plant="cstr"))
 

@@ -4,7 +4,7 @@ the CLI and the pages; an unknown name is an error; a new kind is one registrati
 import numpy as np
 import pytest
 
-from ctxctrl import evaluate, experiments, display_names, registry
+from ctxctrl import display_names, evaluate, experiments, plants, registry
 from ctxctrl.controllers.base import ConstantInput
 from ctxctrl.evaluation_folder import SECTION_PREFIX
 from ctxctrl.plants.evaporator import EVAPORATOR
@@ -105,7 +105,9 @@ def test_every_section_is_an_experiment_with_its_prefix_and_figures():
     assert [e.section for e in experiments.experiments()] == list(evaluate.SECTIONS) == list(SECTION_PREFIX)
     for e in experiments.experiments():
         assert e.prefix == SECTION_PREFIX[e.section] and callable(e.run) and callable(e.function)
-    assert experiments.get("paper-sd").applies(EVAPORATOR) and not experiments.get("paper-sd").applies("cstr")
+    assert experiments.get("paper-sd").applies(EVAPORATOR) and not experiments.get("paper-sd").applies(
+        plants.get("cstr")
+    )
     with pytest.raises(ValueError, match="unknown section"):
         experiments.get("nope")
 
