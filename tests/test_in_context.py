@@ -69,7 +69,7 @@ def test_the_learning_curve_and_the_gap_closed():
 @pytest.mark.slow
 def test_the_handover_runs_the_nominal_nmpc_then_the_oracle():
     res = evaluate.noise_free_comparison(
-        ["nmpc-oracle-10", "nmpc-handover-5"], plant="cstr", n_plants=2, length=30, workers=1
+        ["nmpc-oracle-10", "nmpc-handover-5"], plant=plants.get("cstr"), n_plants=2, length=30, workers=1
     )
     handover, oracle = res.trajectories["NMPC handover k=5"], res.trajectories["NMPC oracle N=10"]
     assert np.median(oracle.m_rmse) < np.median(handover.m_rmse)  # the nominal model costs something

@@ -127,16 +127,16 @@ def test_an_evaluation_folder_records_the_fingerprint_and_warns_when_the_class_c
 
 
 def test_a_checkpoint_without_a_fingerprint_loads_silently():
-    assert "plant_fingerprint" not in read_versioned(shipped_checkpoint("evaporator"))["meta"]  # shipped before it
-    assert "plant_fingerprint" in read_versioned(shipped_checkpoint("cstr"))["meta"]  # shipped with one, matching
+    assert "plant_fingerprint" not in read_versioned(shipped_checkpoint(plants.get("evaporator")))["meta"]  # shipped before it
+    assert "plant_fingerprint" in read_versioned(shipped_checkpoint(plants.get("cstr")))["meta"]  # shipped with one, matching
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         for name in ("evaporator", "cstr"):
-            assert load_model(plant=name)[0].config.plant == name
+            assert load_model(plant=plants.get(name))[0].config.plant == name
 
 
 def test_another_class_checkpoint_is_refused_the_same_way_on_every_path(tmp_path, capsys):
-    cstr = str(shipped_checkpoint("cstr"))
+    cstr = str(shipped_checkpoint(plants.get("cstr")))
     words = "is a controller of the cstr, not of the evaporator: pick a checkpoint trained with --plant evaporator"
     for args in (
         ["evaluate", "--plant", "evaporator", "--contextual", cstr],
@@ -150,12 +150,12 @@ def test_another_class_checkpoint_is_refused_the_same_way_on_every_path(tmp_path
         assert not out.exists() and not Path(f"{out}.onnx").exists()  # refused before anything is written
     from ctxctrl.registry import contextual_status, make_controller
 
-    ctrl, note = contextual_status(cstr, plant="evaporator")  # the dashboard's comparisons
+    ctrl, note = contextual_status(cstr, plant=plants.get("evaporator"))  # the dashboard's comparisons
     assert ctrl is None and words in note
     with pytest.raises(ValueError, match=words.split(":")[0]):  # serve's controller.checkpoint
-        make_controller("contextual", plant="evaporator", contextual_path=cstr)
+        make_controller("contextual", plant=plants.get("evaporator"), contextual_path=cstr)
     with pytest.raises(ValueError, match=words.split(":")[0]):  # Python: load_controller(path, plant=...)
-        load_model(cstr, plant="evaporator")
+        load_model(cstr, plant=plants.get("evaporator"))
 
 
 def test_plants_takes_the_class_as_every_command_does(capsys):
