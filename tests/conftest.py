@@ -1,6 +1,8 @@
-"""Fixtures shared by the test files: the tiny model and training settings, a tiny checkpoint, a user's class
-file written outside the repository, and a snapshot of a folder (for the tests that a write lost nothing)."""
+"""Fixtures shared by the test files: the tiny model and training settings (and a factory of tiny training
+configs), a tiny checkpoint, a user's class file written outside the repository, and a snapshot of a folder (for
+the tests that a write lost nothing)."""
 
+import copy
 import os
 from pathlib import Path
 
@@ -29,6 +31,26 @@ TINY_TRAINING = dict(
     threads=1,
     stages=[dict(tolerance=0.0, max_iters=1)] * 2
     + [dict(tolerance=0.0, max_iters=2), dict(tolerance=0.0, max_iters=1)],
+)
+
+#: Training settings of a whole (tiny) curriculum, the four stages a few iterations each on 30-sample episodes:
+#: the base of :func:`tiny_config` (tests/test_train.py runs one or several stages of it).
+TINY_CURRICULUM = dict(
+    model=TINY_MODEL,
+    batch_size=4,
+    episode_length=30,
+    val_size=4,
+    val_every=3,
+    checkpoint_every=2,
+    warmup_iters=2,
+    restart_iters=5,
+    threads=1,
+    stages=[
+        dict(tolerance=0.0, max_iters=6, batch_size=1),
+        dict(tolerance=0.0, max_iters=3),
+        dict(tolerance=0.0, max_iters=3),
+        dict(tolerance=0.0, max_iters=2),
+    ],
 )
 
 #: A user's own class in one file, as docs/plants.md writes one: two tanks in cascade (the class of
@@ -181,6 +203,17 @@ def tiny_model() -> dict:
 def tiny_training() -> dict:
     """:data:`TINY_TRAINING`, a fresh copy (a table for ``TrainConfig.from_dict`` with ``plant`` added)."""
     return {**TINY_TRAINING, "model": dict(TINY_MODEL), "stages": [dict(s) for s in TINY_TRAINING["stages"]]}
+
+
+@pytest.fixture
+def tiny_config():
+    """``make(**settings) -> TrainConfig``: :data:`TINY_CURRICULUM` (a fresh copy) with ``settings`` over it."""
+    from ctxctrl.train import TrainConfig
+
+    def make(**settings):
+        return TrainConfig.from_dict({**copy.deepcopy(TINY_CURRICULUM), **settings})
+
+    return make
 
 
 @pytest.fixture

@@ -1,5 +1,5 @@
 """Issue 26, case 11: a wheel built from the project carries the shipped checkpoints, so an installed
-``ctxctrl.load_controller()`` works outside the source tree."""
+``ctxctrl.load_controller(plant="evaporator")`` works outside the source tree."""
 
 import shutil
 import subprocess
@@ -64,7 +64,7 @@ def test_an_installed_wheel_loads_the_shipped_controller(tmp_path):
     probe = (
         "import ctxctrl, ctxctrl.checkpoint as c; "
         "assert str(c.shipped_checkpoints_dir()).startswith(%r), c.shipped_checkpoints_dir(); "
-        "ctrl = ctxctrl.load_controller(); print(ctxctrl.__file__, ctrl.meta['stage'])"
+        "ctrl = ctxctrl.load_controller(plant='evaporator'); print(ctxctrl.__file__, ctrl.meta['stage'])"
     ) % str(site)
     out = subprocess.run([str(python), "-c", probe], cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+import ctxctrl
 from ctxctrl import plants
 from ctxctrl.plants import PlantBatch, nominal_plant, sample_plants
 from ctxctrl.plants.base import _newton_rest_point
@@ -346,3 +347,69 @@ def test_cstr_is_stable_with_a_negative_gain_over_its_set_point_range():
     for _ in range(200):  # 50 min open loop: settles at the rest point of u0
         x = CSTR.torch_step(x, u, nominal_plant(plant="cstr").torch())
     np.testing.assert_allclose(x[0].numpy(), CSTR.x0, rtol=1e-6)
+
+
+def _below_the_edge():
+    """Functions below the edge, each called with everything but its class (``plant``)."""
+    from ctxctrl import checkpoint, references, registry, trajectory
+    from ctxctrl.controllers import fixed_pid, simc
+    from ctxctrl.disturbances import DisturbanceSchedule, constants_over_time
+    from ctxctrl.evaluate import long_run_references
+
+    r = np.full((1, 5), 25.0)
+    return {
+        "check_reference": lambda plant: references.check_reference(r, plant),
+        "metric_column": lambda plant: trajectory.metric_column("M-RMSE", plant),
+        "constants_over_time": lambda plant: constants_over_time(EVAPORATOR.nominal[None], 3, None, plant),
+        "DisturbanceSchedule": lambda plant: DisturbanceSchedule([], plant=plant),
+        "shipped_checkpoint": lambda plant: checkpoint.shipped_checkpoint(plant),
+        "fixed_pid": lambda plant: fixed_pid.fixed_pid(plant),
+        "simc_controller": lambda plant: simc.simc_controller(plant),
+        "filter_variances": lambda plant: registry.filter_variances(None, plant),
+        "make_controller": lambda plant: registry.make_controller("pid", plant=plant),
+        "long_run_references": lambda plant: long_run_references(1, plant=plant),
+    }
+
+
+@pytest.mark.parametrize("name", sorted(_below_the_edge()))
+def test_below_the_edge_a_call_without_its_class_is_a_type_error_not_the_evaporator(name):
+    call = _below_the_edge()[name]
+    for missing in (None, "evaporator"):  # no class, or a name that should have been resolved at the edge
+        with pytest.raises(TypeError, match="PlantClass object.*plants.get.*known: cstr, evaporator"):
+            call(missing)
+    call(EVAPORATOR)  # the object works
+
+
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda: plants.nominal_plant(2),
+        lambda: plants.sample_plants(2, seed=0),
+        lambda: ctxctrl.random_step_references(2, 10),
+        lambda: ctxctrl.step_reference([(0, 25.0)], length=4),
+        lambda: ctxctrl.PID(),
+        lambda: ctxctrl.PID.nominal_tuned(),
+    ],
+)
+def test_the_public_api_needs_its_class_named(call):
+    with pytest.raises(TypeError, match="plant"):
+        call()
+
+
+def test_load_controller_and_nmpc_without_a_class_name_the_choices():
+    with pytest.raises(TypeError, match="plant=<one of cstr, evaporator, or a PlantClass>"):
+        ctxctrl.load_controller()
+    with pytest.raises(TypeError, match="NMPC needs its plant class: plant=<a PlantClass or one of cstr, evaporator>"):
+        ctxctrl.NMPC(5)
+    assert ctxctrl.NMPC(5, EVAPORATOR.nominal_plant()).plant is EVAPORATOR  # the constants carry the class
+    assert ctxctrl.load_controller(plant="cstr").plant.name == "cstr"  # a name at the public API
+
+
+def test_a_controller_of_any_class_has_none_before_it_is_reset_with_plants():
+    from ctxctrl.controllers import ConstantInput
+
+    held = ConstantInput()
+    with pytest.raises(ValueError, match="runs any plant class and has none yet"):
+        held.plant_class
+    held.reset(1, plants=EVAPORATOR.nominal_plant())
+    assert held.plant_class is EVAPORATOR

@@ -9,32 +9,8 @@ from ctxctrl.controllers.contextual import load_controller, read_checkpoint
 from ctxctrl.plants.evaporator import EVAPORATOR
 from ctxctrl.train import TrainConfig, Trainer, learning_rate, load_config, read_log
 
-TINY_MODEL = dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16)
 
-
-def tiny_config(**kw):
-    base = dict(
-        model=TINY_MODEL,
-        batch_size=4,
-        episode_length=30,
-        val_size=4,
-        val_every=3,
-        checkpoint_every=2,
-        warmup_iters=2,
-        restart_iters=5,
-        threads=1,
-        stages=[
-            dict(tolerance=0.0, max_iters=6, batch_size=1),
-            dict(tolerance=0.0, max_iters=3),
-            dict(tolerance=0.0, max_iters=3),
-            dict(tolerance=0.0, max_iters=2),
-        ],
-    )
-    base.update(kw)
-    return TrainConfig.from_dict(base)
-
-
-def test_loss_decreases_on_stage_one(tmp_path):
+def test_loss_decreases_on_stage_one(tmp_path, tiny_config):
     cfg = tiny_config(
         run_stages=[1],
         lr=3e-3,
@@ -50,7 +26,7 @@ def _final_state(out):
     return read_checkpoint(out / "ckpt.pt")["model"]
 
 
-def test_resume_after_a_simulated_kill_continues_identically(tmp_path, monkeypatch):
+def test_resume_after_a_simulated_kill_continues_identically(tmp_path, monkeypatch, tiny_config):
     cfg = tiny_config()
     Trainer(cfg, tmp_path / "a", progress=False).train()
 
@@ -78,11 +54,11 @@ def test_resume_after_a_simulated_kill_continues_identically(tmp_path, monkeypat
     assert [s["stage"] for s in stages] == [1, 2, 3, 4]
 
 
-def test_init_carries_the_weights_over_and_the_run_chooses_bumpless(tmp_path):
+def test_init_carries_the_weights_over_and_the_run_chooses_bumpless(tmp_path, tiny_config, tiny_model):
     """A fine-tune may switch the bumpless term on over weights trained without it and takes the weights'
     normalisation over with them; the architecture must match, and the error names what differs."""
     first = Trainer(
-        tiny_config(run_stages=[1], model={**TINY_MODEL, "bumpless": False}), tmp_path / "a", progress=False
+        tiny_config(run_stages=[1], model={**tiny_model, "bumpless": False}), tmp_path / "a", progress=False
     )
     first.train()
     init = tmp_path / "a" / "controller.pt"
@@ -90,19 +66,19 @@ def test_init_carries_the_weights_over_and_the_run_chooses_bumpless(tmp_path):
     assert second.model.config.bumpless
     weights = load_controller(init).model.state_dict()
     assert all(torch.equal(v, weights[k]) for k, v in second.model.state_dict().items())
-    shifted = tiny_config(run_stages=[2], model={**TINY_MODEL, "u_nominal": [190.0, 215.0]})
+    shifted = tiny_config(run_stages=[2], model={**tiny_model, "u_nominal": [190.0, 215.0]})
     third = Trainer(shifted, tmp_path / "d", init=str(init), progress=False)
     assert third.model.config.u_nominal == load_controller(init).model.config.u_nominal != (190.0, 215.0)
     with pytest.raises(ValueError, match=r"another architecture.*d_mlp 16 \(run: 8\)"):
         Trainer(
-            tiny_config(run_stages=[2], model={**TINY_MODEL, "d_mlp": 8}),
+            tiny_config(run_stages=[2], model={**tiny_model, "d_mlp": 8}),
             tmp_path / "c",
             init=str(init),
             progress=False,
         )
 
 
-def test_validate_start_lets_a_stage_hand_back_the_weights_it_started_from(tmp_path):
+def test_validate_start_lets_a_stage_hand_back_the_weights_it_started_from(tmp_path, tiny_config):
     """With validate_start the stage's start is validated too: a fine-tune whose steps only make it worse (a
     huge step size) hands back its initial weights; a start that meets the tolerance ends the stage at once."""
     first = Trainer(tiny_config(run_stages=[1]), tmp_path / "a", progress=False)
@@ -129,13 +105,15 @@ def test_validate_start_lets_a_stage_hand_back_the_weights_it_started_from(tmp_p
         tiny_config(validate_start="yes")
 
 
-def test_init_gains_restart_a_fine_tune_from_other_gains_and_gain_lr_scale_moves_them_faster(tmp_path):
+def test_init_gains_restart_a_fine_tune_from_other_gains_and_gain_lr_scale_moves_them_faster(
+    tmp_path, tiny_config, tiny_model
+):
     """init_gains sets the named PID gains from the run's model config (the other weights stay the checkpoint's);
     gain_lr_scale gives the gains their own step size (one group, as before, when it is 1)."""
     Trainer(tiny_config(run_stages=[1]), tmp_path / "a", progress=False).train()
     init = str(tmp_path / "a" / "controller.pt")
     start = load_controller(init).model.state_dict()
-    model = {**TINY_MODEL, "ki_init": [0.3, 0.2]}
+    model = {**tiny_model, "ki_init": [0.3, 0.2]}
     runs = {}
     for scale in (1.0, 20.0):
         cfg = tiny_config(run_stages=[2], init_gains=["ki"], gain_lr_scale=scale, model=model, lr=1e-3)
@@ -154,7 +132,7 @@ def test_init_gains_restart_a_fine_tune_from_other_gains_and_gain_lr_scale_moves
         tiny_config(gain_lr_scale=0.0)
 
 
-def test_the_controller_file_names_the_iteration_its_weights_are_from(tmp_path, monkeypatch):
+def test_the_controller_file_names_the_iteration_its_weights_are_from(tmp_path, monkeypatch, tiny_config):
     scores = iter([0.3, 0.1, 0.2])  # validations at iterations 2, 4, 6: the best is at 4
     monkeypatch.setattr(Trainer, "validate", lambda self, stage: (next(scores), 0.0))
     cfg = tiny_config(
@@ -165,7 +143,7 @@ def test_the_controller_file_names_the_iteration_its_weights_are_from(tmp_path, 
     assert meta["iter"] == 4 and meta["val_m_rmse"] == 0.1
 
 
-def test_checkpoints_round_trip_with_weights_only(tmp_path):
+def test_checkpoints_round_trip_with_weights_only(tmp_path, tiny_config):
     cfg = tiny_config(run_stages=[1])
     Trainer(cfg, tmp_path, progress=False).train()
     data = torch.load(tmp_path / "ckpt.pt", weights_only=True)
@@ -177,7 +155,7 @@ def test_checkpoints_round_trip_with_weights_only(tmp_path):
     assert ctrl_from_ckpt.model.config == ctrl.model.config
 
 
-def test_stage_advances_on_tolerance(tmp_path):
+def test_stage_advances_on_tolerance(tmp_path, tiny_config):
     cfg = tiny_config(
         run_stages=[1, 2],
         stages=[
@@ -191,7 +169,7 @@ def test_stage_advances_on_tolerance(tmp_path):
     assert [(s["stage"], s["iters"], s["reason"]) for s in state.stages] == [(1, 3, "tolerance"), (2, 3, "tolerance")]
 
 
-def test_learning_rate_warmup_and_restarts():
+def test_learning_rate_warmup_and_restarts(tiny_config):
     cfg = tiny_config(lr=1.0, min_lr_ratio=0.0, warmup_iters=2, restart_iters=4, restart_mult=2)
     lrs = [learning_rate(cfg, i) for i in range(14)]
     assert lrs[0] == 0.5 and lrs[1] == 1.0 and lrs[2] == 1.0
@@ -199,7 +177,7 @@ def test_learning_rate_warmup_and_restarts():
     assert min(lrs[2:6]) < 0.2
 
 
-def test_non_finite_loss_rolls_back_and_never_reaches_a_checkpoint(tmp_path, monkeypatch):
+def test_non_finite_loss_rolls_back_and_never_reaches_a_checkpoint(tmp_path, monkeypatch, tiny_config):
     cfg = tiny_config(run_stages=[1], max_rollbacks=2)
     real = train_mod.ClosedLoopRollout.forward
 
@@ -375,7 +353,7 @@ def test_a_second_training_in_the_same_runs_folder_is_refused(tmp_path, capsys):
     assert not (tmp_path / "second" / "ckpt.pt").exists()
 
 
-def test_training_noise_levels_are_drawn_per_episode_seeded_and_start_at_their_stage():
+def test_training_noise_levels_are_drawn_per_episode_seeded_and_start_at_their_stage(tiny_config):
     cfg = tiny_config(max_process_var=0.15, max_measurement_var=0.15, noise_fraction=0.5, batch_size=64)
     a = train_mod.draw_episodes(cfg, 3, 64, [0, 3, 7])
     b = train_mod.draw_episodes(cfg, 3, 64, [0, 3, 7])
@@ -394,7 +372,7 @@ def test_training_noise_levels_are_drawn_per_episode_seeded_and_start_at_their_s
     assert torch.equal(clean[quiet], noisy[quiet]) and not torch.equal(clean[~quiet], noisy[~quiet])
 
 
-def test_two_seeds_draw_different_batches_in_every_stage_one_seed_the_same():
+def test_two_seeds_draw_different_batches_in_every_stage_one_seed_the_same(tiny_config):
     for stage in (1, 2, 3, 4):
         a = train_mod.draw_episodes(tiny_config(seed=1, disturbance_fraction=1.0), stage, 4, [0, stage, 5])
         b = train_mod.draw_episodes(tiny_config(seed=1, disturbance_fraction=1.0), stage, 4, [0, stage, 5])
@@ -403,7 +381,7 @@ def test_two_seeds_draw_different_batches_in_every_stage_one_seed_the_same():
         assert not all(torch.equal(getattr(a, f), getattr(c, f)) for f in ("theta", "r", "x0")), stage
 
 
-def test_disturbance_episodes_change_a_feed_constant_once():
+def test_disturbance_episodes_change_a_feed_constant_once(tiny_config):
     cfg = tiny_config(disturbance_fraction=1.0, disturbance_max_change=0.2)
     ep = train_mod.draw_episodes(cfg, 3, 8, [0, 3, 1])
     assert ep.theta.shape == (8, 30, 19)
@@ -419,7 +397,7 @@ def test_disturbance_episodes_change_a_feed_constant_once():
         tiny_config(noise_fraction=2.0)
 
 
-def test_regulation_episodes_hold_one_set_point_and_take_one_early_step():
+def test_regulation_episodes_hold_one_set_point_and_take_one_early_step(tiny_config):
     """A regulation share holds its first set-point (y_d follows it) and takes one disturbance step in its first
     third; the other episodes and the draws without regulation are untouched."""
     cfg = tiny_config(regulation_fraction=0.5, episode_length=60)
@@ -436,7 +414,7 @@ def test_regulation_episodes_hold_one_set_point_and_take_one_early_step():
     assert train_mod.draw_episodes(cfg, 2, 16, [0, 2, 1]).theta.dim() == 2  # from disturbance_from_stage on
 
 
-def test_regulation_weight_weighs_each_regulation_episode_against_a_tracking_one():
+def test_regulation_weight_weighs_each_regulation_episode_against_a_tracking_one(tiny_config):
     """regulation_weight: the held episodes carry it as their loss weight (the others 1), the loss is the
     weighted mean over episodes, and at 1 the draw carries no weight at all (the plain mean)."""
     from ctxctrl.train import Episodes, episode_loss
@@ -454,7 +432,7 @@ def test_regulation_weight_weighs_each_regulation_episode_against_a_tracking_one
         tiny_config(regulation_weight=0.0)
 
 
-def test_regulation_episodes_can_be_noise_free_and_the_others_keep_their_noise():
+def test_regulation_episodes_can_be_noise_free_and_the_others_keep_their_noise(tiny_config):
     noisy = dict(regulation_fraction=0.5, episode_length=60, max_process_var=0.1, max_measurement_var=0.1)
     ep = train_mod.draw_episodes(tiny_config(**noisy), 3, 16, [0, 3, 1])
     quiet = train_mod.draw_episodes(tiny_config(**noisy, regulation_noise=False), 3, 16, [0, 3, 1])
@@ -465,13 +443,13 @@ def test_regulation_episodes_can_be_noise_free_and_the_others_keep_their_noise()
         tiny_config(regulation_noise="no")
 
 
-def test_init_into_a_scheduled_run_adds_a_zero_schedule_and_keeps_the_loop(tmp_path):
+def test_init_into_a_scheduled_run_adds_a_zero_schedule_and_keeps_the_loop(tmp_path, tiny_config, tiny_model):
     """A run with model.ki_schedule > 1 takes an unscheduled checkpoint: the schedule channel starts at zero (the
     checkpoint's loop exactly); the other way round is refused, naming both settings."""
     Trainer(tiny_config(run_stages=[1]), tmp_path / "a", progress=False).train()
     init = str(tmp_path / "a" / "controller.pt")
     start = load_controller(init).model.state_dict()
-    run = tiny_config(run_stages=[2], model={**TINY_MODEL, "ki_schedule": 3.0})
+    run = tiny_config(run_stages=[2], model={**tiny_model, "ki_schedule": 3.0})
     second = Trainer(run, tmp_path / "b", init=init, progress=False)
     assert second.model.config.ki_schedule == 3.0
     got = second.model.state_dict()
@@ -511,7 +489,7 @@ def test_episode_loss_can_add_an_absolute_error_term():
         TrainConfig(abs_error_weight=-1.0)
 
 
-def test_training_rollout_equals_the_deployed_controller_in_the_runner():
+def test_training_rollout_equals_the_deployed_controller_in_the_runner(tiny_config):
     """One closed-loop step: the training rollout and closed_loop(ContextualController) agree (noise, disturbance,
     saturation)."""
     import numpy as np
@@ -551,7 +529,7 @@ def test_training_rollout_equals_the_deployed_controller_in_the_runner():
     assert not torch.allclose(y, y0)  # the process noise was there in the first rollout
 
 
-def test_compiled_rollout_equals_the_eager_one():
+def test_compiled_rollout_equals_the_eager_one(tiny_config):
     """compile = true fuses the same loop step and attention kernels: same outputs and gradients."""
     from ctxctrl import kv_cache
 
@@ -616,3 +594,36 @@ def test_a_run_killed_before_its_first_checkpoint_starts_again_and_keeps_its_fil
     assert not stopped_before_first_checkpoint(out)
     with pytest.raises(ValueError, match="no ckpt.pt"):
         check_run_folder(out)  # a run that checkpointed and lost its ckpt.pt is not thrown away
+
+
+def test_a_config_listing_three_stages_runs_three(tmp_path):
+    """A config that runs stages 1-3 lists 3 [[stages]] tables; the 4th is the class's default (it failed with
+    'stages must list exactly 4 curriculum stages')."""
+    path = tmp_path / "three.toml"
+    tables = "".join("[[stages]]\ntolerance = 0.0\nmax_iters = 1\n" for _ in range(3))
+    path.write_text(
+        "run_stages = [1, 2, 3]\nbatch_size = 2\nepisode_length = 20\nval_size = 2\nval_every = 1\nthreads = 1\n"
+        "[model]\nn_layer = 1\nn_head = 2\nn_embd = 8\nd_mlp = 16\nn_ctx = 16\n" + tables
+    )
+    config = load_config(path)
+    assert config.run_stages == [1, 2, 3] and [s.max_iters for s in config.stages[:3]] == [1, 1, 1]
+    assert config.stages[3] == train_mod._default_stages(EVAPORATOR)[3]  # the curriculum's own stage 4
+    state = Trainer(config, tmp_path / "run", progress=False).train()
+    assert [r["stage"] for r in state.stages] == [1, 2, 3] and state.done
+
+
+def test_a_config_listing_more_than_four_stages_is_refused(tiny_config):
+    with pytest.raises(ValueError, match="at most the 4 curriculum stages; got 5"):
+        tiny_config(stages=[dict(tolerance=0.0, max_iters=1)] * 5)
+
+
+def test_train_plant_is_resolved_once_and_wins_over_the_config(tmp_path):
+    from ctxctrl.plants import get
+
+    path = tmp_path / "c.toml"
+    path.write_text('plant = "evaporator"\n')
+    cstr = get("cstr")
+    config = load_config(path, ["batch_size=2"], plant=cstr)
+    assert config.plant == "cstr" and config.plant_class is cstr and config.model.plant == "cstr"
+    with pytest.raises(TypeError, match="PlantClass object"):
+        load_config(path, plant="cstr")  # below the edge a class travels as the object

@@ -127,8 +127,12 @@ def test_an_evaluation_folder_records_the_fingerprint_and_warns_when_the_class_c
 
 
 def test_a_checkpoint_without_a_fingerprint_loads_silently():
-    assert "plant_fingerprint" not in read_versioned(shipped_checkpoint(plants.get("evaporator")))["meta"]  # shipped before it
-    assert "plant_fingerprint" in read_versioned(shipped_checkpoint(plants.get("cstr")))["meta"]  # shipped with one, matching
+    assert (
+        "plant_fingerprint" not in read_versioned(shipped_checkpoint(plants.get("evaporator")))["meta"]
+    )  # shipped before it
+    assert (
+        "plant_fingerprint" in read_versioned(shipped_checkpoint(plants.get("cstr")))["meta"]
+    )  # shipped with one, matching
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         for name in ("evaporator", "cstr"):

@@ -145,8 +145,9 @@ class ConstantInput(Controller):
     Examples
     --------
     >>> import numpy as np
-    >>> c = ConstantInput()
-    >>> c.reset(2, u_prev=[[200.0, 200.0], [210.0, 190.0]])
+    >>> from ctxctrl import nominal_plant
+    >>> c = ConstantInput()  # any class: that of the plants it is reset with
+    >>> c.reset(2, u_prev=[[200.0, 200.0], [210.0, 190.0]], plants=nominal_plant(2, plant="evaporator"))
     >>> c.step(np.zeros(2), np.zeros(2)).tolist()
     [[200.0, 200.0], [210.0, 190.0]]
     """
