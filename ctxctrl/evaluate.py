@@ -54,7 +54,7 @@ from .disturbances import DisturbanceSchedule, constants_over_time
 from .plants import MAX_PERTURBATION, InitialConditions, PlantBatch
 from .references import random_step_references
 from . import registry
-from .registry import contextual_status, make_controller, nmpc_state_estimate, parse_controller_name
+from .registry import contextual_status, make_controller, parse_controller_name
 from .experiment_results import ComparisonResult, DisturbanceResult, LongRunResult, NoiseSweepResult, RobustnessResult
 from .display_names import display_name
 from .trajectory import Trajectory
@@ -284,14 +284,15 @@ class _InProcess:
         pass
 
 
-def _run_local(names, episodes: _SectionEpisodes, contextual_path, contextual_device, notes, progress) -> dict:
-    """The controllers outside the NMPC pool (PID, contextual, fixed PIDs), batched in this process; a
-    contextual controller that does not load is skipped with a note."""
+def _run_local(specs, episodes: _SectionEpisodes, contextual_path, contextual_device, notes, progress) -> dict:
+    """The controllers outside the NMPC pool (PID, contextual, fixed PIDs; :class:`~ctxctrl.registry.ControllerSpec`
+    objects), batched in this process; a contextual controller that does not load is skipped with a note."""
     out = {}
     plant = episodes.plants.plant
-    for nm in names:
-        if parse_controller_name(nm)[0] == "contextual":  # "contextual@<path>": its own checkpoint
-            path = registry.contextual_checkpoint(nm, contextual_path)
+    for spec in specs:
+        nm = spec.name
+        if spec.kind.kind == "contextual":  # "contextual@<path>": its own checkpoint, parsed once
+            path = spec.checkpoint or contextual_path
             ctrl, note = contextual_status(path, contextual_device, plant=plant, name=display_name(nm))
             if ctrl is None:
                 notes.append(note)
@@ -312,23 +313,24 @@ def _run_local(names, episodes: _SectionEpisodes, contextual_path, contextual_de
     return out
 
 
-def _drop_twins(names: Sequence[str], state_estimate: str, notes: list) -> list:
-    """``names`` without those that would run the same controller as an earlier one (e.g. ``nmpc-oracle-10``
+def _drop_twins(specs: Sequence[registry.ControllerSpec], state_estimate: str, notes: list) -> list:
+    """``specs`` without those that would run the same controller as an earlier one (e.g. ``nmpc-oracle-10``
     under ``state_estimate="ekf"`` and ``nmpc-oracle-10-ekf``: one result row, one would silently replace the
-    other); each dropped name gets a note."""
+    other); each dropped one gets a note."""
     seen, kept = {}, []
-    for name in names:
-        kind, horizon = parse_controller_name(name)
-        key = (kind, horizon, (nmpc_state_estimate(name) or state_estimate) if horizon else None)
+    for spec in specs:
+        name, kind, horizon = spec.name, spec.kind.kind, spec.horizon
+        estimate = spec.kind.state_estimate(spec.params) if spec.kind.state_estimate else None
+        key = (kind, horizon, (estimate or state_estimate) if horizon else None)
         if kind == "contextual":  # each checkpoint its own controller
-            key += (registry.contextual_checkpoint(name),)
+            key += (spec.checkpoint,)
         elif not horizon:  # a kind without a horizon: its name's parameters (nmpc-handover-<k>) make it
             key += (name,)
         if key in seen:
             notes.append(f"{name} skipped: the same controller as {seen[key]} here (NMPC state {key[2]!r})")
             continue
         seen[key] = name
-        kept.append(name)
+        kept.append(spec)
     return kept
 
 
@@ -354,8 +356,9 @@ def compare(
 
     Parameters
     ----------
-    controllers : sequence of str
-        Names (see :func:`make_controller`); duplicates are ignored.
+    controllers : sequence of str or ControllerSpec
+        Names (see :func:`make_controller`), or the names parsed once (:func:`ctxctrl.registry.parse`);
+        duplicates are ignored.
     plants : PlantBatch
         ``B`` plants (one episode each).
     references : array_like
@@ -395,16 +398,17 @@ def compare(
     ComparisonResult
         One Trajectory per controller that ran, in the order asked; ``notes`` say which were skipped and why.
     """
-    names = list(dict.fromkeys(controllers))
-    if not names:
+    parsed = list({s.name: s for s in map(registry.parse, controllers)}.values())  # an unknown name raises here
+    if not parsed:
         raise ValueError("controllers is empty; allowed names: " + registry.allowed_forms())
-    specs = {name: registry.kind(parse_controller_name(name)[0]) for name in names}  # an unknown name raises here
     workers = check_int("workers (NMPC worker processes)", default_workers() if workers is None else workers)
     episodes = _episodes(plants, references, noise, seed, initial, disturbances)
     n = len(episodes)
     nmpc_options = dict(nmpc_options or {})
     notes: list[str] = []
-    names = _drop_twins(names, nmpc_options.get("state_estimate", "true"), notes)
+    parsed = _drop_twins(parsed, nmpc_options.get("state_estimate", "true"), notes)
+    names = [s.name for s in parsed]
+    specs = {s.name: s.kind for s in parsed}
     shown = [display_name(nm) for nm in names]
     twins = sorted({s for s in shown if shown.count(s) > 1})
     if twins:  # one row per display name: two checkpoints shown alike would silently replace each other
@@ -414,7 +418,7 @@ def compare(
         )
     oracle = [nm for nm in names if specs[nm].pool and not specs[nm].needs_identified]
     identified = [nm for nm in names if specs[nm].pool and specs[nm].needs_identified]
-    local = [nm for nm in names if not specs[nm].pool]  # the rest run in this process, batched
+    local = [s for s in parsed if not s.kind.pool]  # the rest run in this process, batched
     unplaced = [nm for nm in names if specs[nm].needs_identified and not specs[nm].pool]
     if unplaced:  # the identification feeds the pool only: refuse rather than run without constants
         raise ValueError(f"{unplaced}: a kind built from identified constants must run in the NMPC pool (pool=True)")
@@ -1181,7 +1185,7 @@ def _check_args(args) -> dict:
     check_device(args.device)  # a bad --device is an error, not a skipped controller
     contextual = None
     for name in controllers:  # "contextual@<path>": refused as --contextual is, before anything is written
-        path = registry.contextual_checkpoint(name) if parse_controller_name(name)[0] == "contextual" else None
+        path = registry.parse(name).checkpoint  # the command line's name read once, here at the edge
         ctrl, note = (None, "") if path is None else contextual_status(path, args.device, plant=plant)
         if path is not None and ctrl is None:
             raise ValueError(f"--controllers {name}: {note.split(': ', 1)[-1]}; nothing was written")

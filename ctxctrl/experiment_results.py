@@ -44,8 +44,10 @@ __all__ = [
 SWITCH_ON_S = 5
 #: window starts [s] of its M-RMSE columns: the whole episode, after the switch-on, and later
 SWITCH_ON_STARTS = (0, 5, 10)
-FIXED_PID = "PID fixed"  #: the display name of the class's best fixed PID: the learning measures' baseline
-ORACLES = ("NMPC oracle N=10", "NMPC oracle N=5")  #: the oracle of the gap closed, the first one present
+#: the registry name (its kind's id) of the class's best fixed PID: the learning measures' baseline; a result's
+#: trajectories carry display names, which :func:`~ctxctrl.display_names.display_name` derives from it in one place
+FIXED_PID = "pid-fixed"
+ORACLES = ("nmpc-oracle-10", "nmpc-oracle-5")  #: registry names of the oracle of the gap closed, the first present
 LEARNING_STEPS = 4  #: the learning curve's last row pools this reference step and the later ones
 
 
@@ -224,12 +226,14 @@ class ComparisonResult:
         """Whether the controllers learn in context: one row per controller and reference step of an episode (its
         1st, 2nd, ... hold of the set-point, the last row pooling ``max_step`` and later), the median over the
         episodes of the M-RMSE on that hold's samples, and the same for the 2nd and later holds pooled (``2+``).
-        ``× baseline`` is that median over ``baseline``'s on the same holds (a display name; NaN without it): a
+        ``× baseline`` is that median over ``baseline``'s on the same holds (a registry name, or a display name;
+        NaN without it): a
         controller that learns its plant from the context gets better, relative to a fixed controller, from the
         1st step to the later ones. Only episodes that did not diverge, in any of the controllers, count."""
         import pandas as pd
 
         u = self.unit
+        baseline = display_names.display_name(baseline)  # what the trajectories are keyed by
         col, ratio = f"M-RMSE median [{u}]", f"× {baseline}"
         if not self.trajectories:
             return pd.DataFrame(columns=["controller", "step", "holds", col, ratio])
@@ -265,11 +269,13 @@ class ComparisonResult:
 
         u = self.unit
         col = f"M-RMSE median [{u}]"
+        baseline = display_names.display_name(baseline)  # registry names (or display names) -> the rows' names
         frame = self.summary_frame()
         if frame.empty:
             return pd.DataFrame(columns=["controller", col, f"× {baseline}", "gap closed [share]"])
         median = dict(zip(frame["controller"], frame[col]))
-        oracle = oracle or next((o for o in ORACLES if o in median), None)
+        shown = [display_names.display_name(o) for o in ((oracle,) if oracle else ORACLES)]
+        oracle = next((o for o in shown if o in median), None)
         base, best = median.get(baseline, np.nan), median.get(oracle, np.nan)
         gap = base - best
         rows = [
@@ -286,19 +292,20 @@ class ComparisonResult:
     def in_context_text(self) -> str:
         """The gap closed and the learning curve as markdown (empty without the best fixed PID among the
         controllers: nothing to measure against)."""
-        if FIXED_PID not in self.trajectories:
+        fixed = display_names.display_name(FIXED_PID)
+        if fixed not in self.trajectories:
             return ""
         gap = self.gap_frame()
         curve = self.learning_curve_frame()
         col = f"M-RMSE median [{self.unit}]"
-        ratio = f"× {FIXED_PID}"
+        ratio = f"× {fixed}"
         wide = curve.pivot(index="controller", columns="step", values=ratio).reindex(list(self.trajectories))
         wide = wide[[c for c in curve["step"].unique()]]
         wide.columns = [f"step {c} {ratio}" for c in wide.columns]
         shown = gap.set_index("controller")[[col, ratio, "gap closed [share]"]].join(wide).reset_index()
         return (
-            f"in-context learning: the share of the {FIXED_PID} → oracle gap closed (median M-RMSE), and each "
-            f"controller's median M-RMSE on the 1st, 2nd, ... reference step of an episode over {FIXED_PID}'s on "
+            f"in-context learning: the share of the {fixed} → oracle gap closed (median M-RMSE), and each "
+            f"controller's median M-RMSE on the 1st, 2nd, ... reference step of an episode over {fixed}'s on "
             "the same steps (2+: every step after the first)\n\n" + markdown_table(shown, "{:.3g}")
         )
 

@@ -42,6 +42,8 @@ __all__ = [
     "kind",
     "find",
     "parse_controller_name",
+    "ControllerSpec",
+    "parse",
     "controller_names",
     "section_controllers",
     "EVERY_SECTION",
@@ -176,6 +178,36 @@ def _resolve(name) -> tuple[ControllerKind, dict]:
         f"unknown controller {name!r}; allowed: {allowed_forms()} (N, a horizon, from 1 to "
         f"{MAX_SIZE['horizon']} samples), e.g. {', '.join(controller_names())}"
     )
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """A controller name parsed once (:func:`parse`): what travels instead of the name, so no one reads a
+    checkpoint path or a horizon back out of the text again."""
+
+    name: str  #: the registry name as given, e.g. ``"contextual@runs/a/controller.pt"``, ``"nmpc-oracle-10-ekf"``
+    kind: ControllerKind  #: its kind
+    params: Mapping  #: the name's checked parameters (``horizon`` an int)
+
+    @property
+    def checkpoint(self):
+        """The checkpoint file a contextual controller's name gives (``contextual@<path>``), else None."""
+        return self.params.get("path")
+
+    @property
+    def horizon(self) -> int | None:
+        """The horizon a name gives [samples] (``nmpc-oracle-10``), else None."""
+        return self.params.get("horizon")
+
+
+def parse(name) -> ControllerSpec:
+    """``name`` (a registry name, or a :class:`ControllerSpec` returned as it is) parsed once; ValueError naming the
+    allowed forms for a name of no registered kind (the command line's ``--controllers contextual@<path>`` is read
+    here, at the edge)."""
+    if isinstance(name, ControllerSpec):
+        return name
+    spec, params = _resolve(name)
+    return ControllerSpec(name, spec, params)
 
 
 def parse_controller_name(name: str) -> tuple[str, int | None]:

@@ -166,3 +166,22 @@ def test_contextual_names_of_checkpoint_files_show_their_folder_and_build_their_
         registry.make_controller(registry.contextual_name(tmp_path / "missing.pt"), plant=EVAPORATOR)
     with pytest.raises(ValueError, match="non-empty file path on one line"):
         registry.contextual_name("")
+
+
+def test_a_controller_name_is_parsed_once_into_a_spec_that_carries_its_checkpoint(tmp_path):
+    path = str(tmp_path / "a" / "controller.pt")
+    spec = registry.parse(registry.contextual_name(path))
+    assert (spec.kind.kind, spec.checkpoint, spec.horizon) == ("contextual", path, None)
+    assert registry.parse(spec) is spec  # an object travels as it is
+    nmpc = registry.parse("nmpc-oracle-10-ekf")
+    assert (nmpc.kind.kind, nmpc.horizon, nmpc.checkpoint) == ("nmpc-oracle", 10, None)
+    with pytest.raises(ValueError, match="unknown controller 'nope'"):
+        registry.parse("nope")
+
+
+def test_the_in_context_baseline_and_oracles_are_registry_names():
+    from ctxctrl.experiment_results import FIXED_PID, ORACLES
+
+    assert registry.kind(FIXED_PID).kind == "pid-fixed"
+    assert [registry.parse(o).kind.kind for o in ORACLES] == ["nmpc-oracle", "nmpc-oracle"]
+    assert display_names.display_name(FIXED_PID) == "PID fixed"  # what committed results call it, unchanged
