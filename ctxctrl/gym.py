@@ -688,7 +688,7 @@ def _policy_class(plant, controller, what: str):
             f"{what}: the controller runs any plant class; name it with plant=<a PlantClass or one of "
             f"{', '.join(_plants.names())}>"
         )
-    return _plants.get(plant)
+    return _plants.get(plant)  # the gym API is an edge: a user's name or class
 
 
 def pcgym_policy(controller, env_params: dict, *, plant=None, plants=None, u_prev=None, name=None) -> ControllerPolicy:

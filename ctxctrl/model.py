@@ -166,7 +166,7 @@ class ControllerConfig:
         self.ki_schedule = check_number(
             "model.ki_schedule (range of the scheduled integral gain; 1: fixed)", self.ki_schedule, 1.0, MAX_KI_SCHEDULE
         )
-        cls = _plants.get(self.plant)
+        cls = _plants.get(self.plant)  # justified: a model config names its class (the checkpoint format's text)
         defaults = cls.controller
         if self.e_scale is None:
             self.e_scale = defaults.e_scale
@@ -217,7 +217,7 @@ class ControllerConfig:
     @property
     def plant_class(self):
         """The :class:`~ctxctrl.plants.PlantClass` the controller is for."""
-        return _plants.get(self.plant)
+        return _plants.get(self.plant)  # justified: the config's (and its checkpoint's) class name, resolved
 
     @property
     def n_inputs(self) -> int:

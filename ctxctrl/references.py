@@ -80,7 +80,7 @@ def random_step_references(
     >>> r.shape, bool(((r >= 0.8) & (r <= 0.9)).all()), len(set(r[0]))
     ((2, 50), True, 5)
     """
-    plant = _plants.get(plant)
+    plant = _plants.get(plant)  # the public API: a user's name or file resolved here
     check_int("n", n)
     check_int("length", length)
     if n * length > MAX_SIZE["reference_samples"]:
@@ -145,7 +145,7 @@ def step_reference(steps: Iterable[tuple[float, float]], length: int = 100, *, p
 def _step_reference(rows: list, length: int, plant, numbers: Sequence[int] | None = None) -> np.ndarray:
     """:func:`step_reference` of ``rows``; ``numbers``: each row's number as the user counts them from the top
     (default 1, 2, …), for the messages that name a row."""
-    plant = _plants.get(plant)
+    plant = _plants.require(plant, "step_reference")
     check_int("length", length)
     ts, unit = plant.ts, plant.output.unit
     numbers = list(range(1, len(rows) + 1)) if numbers is None else list(numbers)

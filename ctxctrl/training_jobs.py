@@ -696,6 +696,7 @@ def _unit(cfg: dict) -> str:
     from . import plants
 
     name = cfg.get("plant")
+    # justified: a run folder's config names its class (text on disk); a registered one is resolved for its unit
     return plants.get(name).output.unit if isinstance(name, str) and name in plants.names() else ""
 
 
