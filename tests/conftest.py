@@ -36,15 +36,10 @@ TINY_TRAINING = dict(
 #: Training settings of a whole (tiny) curriculum, the four stages a few iterations each on 30-sample episodes:
 #: the base of :func:`tiny_config` (tests/test_train.py runs one or several stages of it).
 TINY_CURRICULUM = dict(
-    model=TINY_MODEL,
-    batch_size=4,
+    {k: v for k, v in TINY_TRAINING.items() if k != "run_stages"},  # every stage runs
     episode_length=30,
-    val_size=4,
     val_every=3,
-    checkpoint_every=2,
     warmup_iters=2,
-    restart_iters=5,
-    threads=1,
     stages=[
         dict(tolerance=0.0, max_iters=6, batch_size=1),
         dict(tolerance=0.0, max_iters=3),
