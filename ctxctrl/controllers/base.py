@@ -45,8 +45,13 @@ class Controller:
 
     @property
     def plant_class(self):
-        """The class of the current episodes (before any reset: its own class; a controller of any class has
-        none before it is reset with plants, and says so)."""
+        """The plant class of the current episodes (before any reset: the controller's own).
+
+        Raises
+        ------
+        ValueError
+            For a controller of any class (``plant`` None) not yet reset with plants: it has no class yet.
+        """
         cls = getattr(self, "_episode_plant", None) or self.plant
         if cls is None:
             raise ValueError(
