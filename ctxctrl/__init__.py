@@ -1,5 +1,8 @@
 """ctxctrl: one learned (contextual) controller for a whole class of plants.
 
+Every call names its plant class (``plant=``: a :class:`PlantClass`, or at this public API a registered name
+or a file); there is no default class. Below the public API the class travels as the object.
+
 Groups:
 
 - plant classes: :mod:`ctxctrl.plants` (:class:`PlantClass`, :func:`get_plant`, :func:`register_plant`; the
@@ -9,7 +12,7 @@ Groups:
 - simulation: :func:`closed_loop`, :func:`open_loop`, :class:`Noise`
 - results: :class:`Trajectory`, :func:`metrics_frame`, :func:`comparison_figure`
 - controllers: :class:`Controller`, :class:`ConstantInput`, :class:`Handover`, :class:`PID`, :class:`NMPC`,
-  :class:`ContextualController` and :func:`load_controller` (the shipped trained controller by default)
+  :class:`ContextualController` and :func:`load_controller` (a checkpoint, or a class's shipped one: ``plant=``)
 - experiments (submodules): :mod:`ctxctrl.identify`, :mod:`ctxctrl.evaluate` (controllers by name in
   :mod:`ctxctrl.registry`, result objects in :mod:`ctxctrl.experiment_results`), :mod:`ctxctrl.reproduce`
 """

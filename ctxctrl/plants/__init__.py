@@ -59,7 +59,9 @@ __all__ = [
     "sample_initial_conditions",
 ]
 
-DEFAULT = "evaporator"  #: the class every call without one uses (the paper's)
+#: the paper's class: what the edge reads where a user names none (``--plant``'s default, ``get(None)``, a config,
+#: a loop.toml, a scenario or an old checkpoint without a class); no function below the edge falls back to it
+DEFAULT = "evaporator"
 ENTRY_POINT_GROUP = "ctxctrl.plants"  #: the entry-point group an installed package names its classes in
 ENV_FILES = "CTXCTRL_PLANTS"  #: user files known to every ctxctrl process (os.pathsep-separated)
 _REGISTRY: dict[str, PlantClass] = {}
