@@ -14,9 +14,10 @@ whose uncompressed size and tensor count are within ``MAX_SIZE["checkpoint_bytes
 rollout memory are checked (:mod:`ctxctrl.validation`); ``meta`` is checked field by field
 (:func:`check_meta`). Every refusal is a ValueError naming the file and what is wrong.
 
-The shipped checkpoints (:func:`shipped_checkpoints_dir`): the package's ``ctxctrl/checkpoints`` folder
-in an installed wheel, else the project's ``checkpoints/`` beside the package (a source checkout). That one
-rule also tells :mod:`ctxctrl.safe_io` which folder is never written.
+The shipped checkpoints (:func:`~ctxctrl.paths.shipped_checkpoints_dir`, re-exported here): the package's
+``ctxctrl/checkpoints`` folder in an installed wheel, else the project's ``checkpoints/`` beside the package (a
+source checkout). That one rule (in :mod:`ctxctrl.paths`) also tells :mod:`ctxctrl.safe_io` which folder is never
+written.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from pathlib import Path
 from . import plants as _plants
 from .safe_io import atomic_torch_save, check_depth, open_regular
 from .model import ControllerConfig
+from .paths import shipped_checkpoints_dir
 from .validation import MAX_SIZE, check_rollout_memory
 
 __all__ = [
@@ -57,16 +59,6 @@ TRAIN_FORMAT = "ctxctrl-train"  #: a resumable training state (``ckpt.pt``)
 CHECKPOINT_VERSION = 3
 MAX_WEIGHT = 1e6  #: largest |weight| a loaded checkpoint may hold (trained ones stay far below)
 DEFAULT_PLANT = _plants.DEFAULT  #: the plant class of a checkpoint whose meta names none (every file before it did)
-_PACKAGE = Path(__file__).resolve().parent
-
-
-def shipped_checkpoints_dir() -> Path:
-    """The folder of the shipped checkpoints: ``ctxctrl/checkpoints`` inside an installed package, else the
-    source checkout's ``checkpoints/`` (where neither exists, the installed location, for the message)."""
-    for folder in (_PACKAGE / "checkpoints", _PACKAGE.parent / "checkpoints"):
-        if (folder / _plants.DEFAULT).is_dir():
-            return folder
-    return _PACKAGE / "checkpoints"
 
 
 def shipped_checkpoint(plant) -> Path:

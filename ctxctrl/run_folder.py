@@ -33,7 +33,7 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
-from .checkpoint import shipped_checkpoints_dir
+from .paths import shipped_checkpoints_dir
 from .safe_io import append_text, atomic_write_text, check_target, json_lines, make_folder, read_json
 
 __all__ = [
@@ -92,7 +92,7 @@ RUN_MARKERS = (CKPT_NAME, CONTROLLER_NAME, LOG_NAME, STAGES_NAME, CONFIG_NAME)
 
 def checkpoints_dir(root=None) -> Path:
     """Folder the dashboard lists checkpoints from: ``root``, else ``$CTXCTRL_CHECKPOINTS``, else the shipped
-    one (:func:`~ctxctrl.checkpoint.shipped_checkpoints_dir`). Only for listing: what is never written is
+    one (:func:`~ctxctrl.paths.shipped_checkpoints_dir`). Only for listing: what is never written is
     the shipped folder itself, whatever this says (:mod:`ctxctrl.safe_io`)."""
     if root is not None:
         return Path(root)

@@ -5,7 +5,7 @@ this module, which
 
 - never follows a symbolic link: a target that is a link is refused (:func:`check_target`), appends open
   with ``O_NOFOLLOW``, and the folders it creates are checked to be real folders, not links;
-- never writes into the shipped checkpoints folder (:func:`~ctxctrl.checkpoint.shipped_checkpoints_dir`,
+- never writes into the shipped checkpoints folder (:func:`~ctxctrl.paths.shipped_checkpoints_dir`,
   compared by real path, whatever ``CTXCTRL_CHECKPOINTS`` says), unless ``CTXCTRL_WRITE_SHIPPED=1`` is
   set (:data:`WRITE_SHIPPED_ENV`: the one documented opt-in, for a maintainer replacing a shipped
   controller);
@@ -40,6 +40,7 @@ import tempfile
 import tomllib
 from pathlib import Path
 
+from .paths import shipped_checkpoints_dir
 from .validation import MAX_SIZE, check_depth
 
 __all__ = [
@@ -107,8 +108,6 @@ def _refuse_shipped(path: Path) -> None:
     """UnsafeWriteError if ``path``'s real location is the shipped checkpoints folder or inside it."""
     if os.environ.get(WRITE_SHIPPED_ENV) == "1":
         return
-    from .checkpoint import shipped_checkpoints_dir  # here: checkpoint.py writes through this module
-
     shipped = Path(os.path.realpath(shipped_checkpoints_dir()))
     real = Path(os.path.realpath(path))
     if real == shipped or shipped in real.parents:

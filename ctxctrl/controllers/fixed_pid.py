@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import plants as _plants
+from ..paths import shipped_checkpoints_dir
 from ..safe_io import atomic_write_text, read_json
 from ..registry import EVERY_SECTION, ControllerKind, register
 from .pid import PID, _channel_pid
@@ -231,8 +232,6 @@ def tune_fixed_pid(
 
 def gains_path(plant) -> Path:
     """``<shipped checkpoints>/<class>/fixed_pid.json`` of the PlantClass ``plant``."""
-    from ..checkpoint import shipped_checkpoints_dir
-
     return shipped_checkpoints_dir() / _plants.require(plant, "gains_path").name / FILE
 
 
