@@ -50,7 +50,13 @@ import numpy as np
 from . import evaluation_folder, experiments
 from .evaluation_folder import SECTION_PREFIX
 from . import plants as _plants
-from .disturbances import DisturbanceSchedule, constants_over_time
+from .disturbances import (
+    DISTURBANCE_CHANGES,
+    MAX_EPISODE_S,
+    MIN_DISTURBANCE_LENGTH,
+    constants_over_time,
+    disturbance_scenarios,
+)
 from .plants import MAX_PERTURBATION, InitialConditions, PlantBatch
 from .references import random_step_references
 from . import registry
@@ -705,11 +711,6 @@ def robustness_map(
 #: (:attr:`~ctxctrl.plants.PlantClass.noise`).
 NOISE_LEVELS = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0)
 MAX_NOISE_LEVEL = 10.0  #: largest noise multiple accepted (10 × the class's variances)
-#: Steps of the disturbance-rejection section, as shares of each disturbance constant's largest step in the
-#: class (:attr:`~ctxctrl.plants.PlantClass.disturbance_sizes`).
-DISTURBANCE_CHANGES = (-1.0, -0.5, 0.5, 1.0)
-MIN_DISTURBANCE_LENGTH = 60  #: shortest disturbance episode [samples]: room for the loop to settle and react
-MAX_EPISODE_S = 86_400  #: longest long-run or disturbance episode [samples]
 
 
 def check_noise_levels(levels) -> tuple[float, ...]:
@@ -864,66 +865,6 @@ def long_run(
         "controllers": list(controllers),
     }
     return LongRunResult(comparison=res, settings=settings, notes=list(res.notes))
-
-
-def disturbance_scenarios(
-    n_plants: int,
-    *,
-    plant,
-    length: int = 600,
-    constants: Sequence[str] | None = None,
-    changes: Sequence[float] = DISTURBANCE_CHANGES,
-    seed: int | None = None,
-):
-    """The seeded episodes of the disturbance-rejection section of a plant class.
-
-    Per plant: one step of every ``change`` (a share of the constant's largest step in the class) in every
-    disturbance constant (default the class's), at a sample uniform in [1/3, 1/2] of the episode, the output
-    held at a set-point uniform in the class's range; one mixed case (a random one of those steps, and a
-    reference step of ±[0.2, 0.6] × the set-point range 10-20 % of the episode later); one hold with no
-    disturbance.
-
-    Returns ``(rows, refs (E, length), schedules)``: a dict per episode (``plant``, ``scenario``, ``constant``,
-    ``change`` (the relative step), ``disturbance time [s]``, ``set-point``), the references and one
-    :class:`~ctxctrl.disturbances.DisturbanceSchedule` per episode (empty for a hold).
-    """
-    cls = _plants.require(plant, "disturbance_scenarios")
-    check_int("n_plants", n_plants)
-    length = check_int("length [samples]", length, MIN_DISTURBANCE_LENGTH, MAX_EPISODE_S)
-    constants, changes = tuple(cls.disturbances if constants is None else constants), tuple(changes)
-    if not constants or not changes:
-        raise ValueError(f"constants and changes must not be empty (the {cls.name} names no disturbance constants)")
-    size = {c: cls.disturbance_sizes.get(c, 1.0) for c in constants}
-    DisturbanceSchedule([(0.0, c, ch * size[c]) for c in constants for ch in changes], plant=cls)  # names a bad row
-    lo, hi = cls.setpoint_range
-    rng = np.random.default_rng(seed)
-    rows, refs, schedules = [], [], []
-    for p in range(n_plants):
-        cases = [("step", c, ch * size[c]) for c in constants for ch in changes]
-        cases.append(("mixed",) + cases[int(rng.integers(len(cases)))][1:])
-        cases.append(("hold", "", 0.0))
-        for scenario, constant, change in cases:
-            level = float(rng.uniform(lo, hi))
-            ref = np.full(length, level)
-            t_d = 0 if scenario == "hold" else int(rng.integers(length // 3, length // 2 + 1))
-            if scenario == "mixed":
-                t_r = t_d + int(rng.integers(length // 10, length // 5 + 1))
-                ref[t_r:] = np.clip(level + rng.choice([-1, 1]) * rng.uniform(0.2, 0.6) * (hi - lo), lo, hi)
-            rows.append(
-                {
-                    "plant": p,
-                    "scenario": scenario,
-                    "constant": constant or "none",
-                    "change": change,
-                    "disturbance time [s]": t_d * cls.ts,
-                    f"set-point [{cls.output.unit}]": level,
-                }
-            )
-            refs.append(ref)
-            schedules.append(
-                DisturbanceSchedule([] if scenario == "hold" else [(t_d * cls.ts, constant, change)], plant=cls)
-            )
-    return rows, np.array(refs), schedules
 
 
 def disturbance_rejection(

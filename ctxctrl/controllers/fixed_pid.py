@@ -12,7 +12,7 @@ into its output folder (:func:`provide_gains`): never a file inside the package.
 The tuning set (seeded, :data:`TUNING_SEED`): ``n_plants`` members of the class drawn from
 ``SeedSequence([TUNING_SEED, 1])`` (the evaluation's plants come from ``SeedSequence([seed, ...])`` with its
 ``--seed`` + 0..5, small numbers: the sets never share a seed), ``n_references`` random step references, and the
-disturbance section's scenarios (:func:`ctxctrl.evaluate.disturbance_scenarios`: a step in each of the class's
+disturbance section's scenarios (:func:`ctxctrl.disturbances.disturbance_scenarios`: a step in each of the class's
 disturbance constants, a mixed case and a hold) on ``n_disturbance_plants`` of them. The objective is the mean
 of four ratios to the class's nominal-tuned PID (:meth:`PID.nominal_tuned`, the start): tracking mean M-RMSE
 noise-free and under the class's noise, feed-disturbance mean IAE noise-free and under the class's noise; a
@@ -30,9 +30,13 @@ from pathlib import Path
 import numpy as np
 
 from .. import plants as _plants
+from ..disturbances import constants_over_time, disturbance_scenarios
 from ..paths import shipped_checkpoints_dir
+from ..plants import PlantBatch
+from ..references import random_step_references
 from ..safe_io import atomic_write_text, read_json
 from ..registry import EVERY_SECTION, ControllerKind, register
+from ..simulate import closed_loop
 from .pid import PID, _channel_pid
 
 __all__ = [
@@ -88,11 +92,6 @@ def _pid(cls, channel: int, gains) -> PID:
 
 
 def _tuning_set(cls, n_plants: int, length: int, n_disturbance_plants: int, disturbance_length: int):
-    from ..disturbances import constants_over_time
-    from ..evaluate import disturbance_scenarios
-    from ..plants import PlantBatch
-    from ..references import random_step_references
-
     plants = cls.sample_plants(n_plants, seed=_seed(1))
     tracking = (plants, random_step_references(n_plants, length=length, seed=_seed(2), plant=cls))
     disturbed = None
@@ -114,8 +113,6 @@ def _tuning_set(cls, n_plants: int, length: int, n_disturbance_plants: int, dist
 
 def _costs(ctrl, cls, tracking, disturbed, noise) -> dict:
     """Mean M-RMSE of the tracking set and mean IAE after each disturbance, noise-free and noisy."""
-    from ..simulate import closed_loop
-
     out = {}
     for label, nz in (("noise-free", None), ("noisy", noise)):
         t = closed_loop(ctrl, tracking[0], tracking[1], noise=nz, seed=_seed(4))
