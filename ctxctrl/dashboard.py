@@ -23,7 +23,7 @@ import numpy as np
 from . import evaluate, evaluation_folder
 from . import plants as _plants
 from .checkpoint import checkpoint_plant
-from .display_names import EPISODE_COLOR
+from .style import EPISODE_COLOR
 from .safe_io import json_lines, parse_json
 
 __all__ = [
@@ -510,7 +510,7 @@ EPISODE_DASHES = ("solid", "dash", "dot", "dashdot", "longdash", "longdashdot", 
 def episode_styles(fig, trajectories, episodes) -> None:
     """Tell the episodes of :func:`ctxctrl.trajectory.comparison_figure` apart, in place: each episode's lines
     get their own dash style (:data:`EPISODE_DASHES`; a controller keeps its colour) and the legend one entry
-    per episode naming it, in :data:`~ctxctrl.display_names.EPISODE_COLOR` (no signal's or controller's).
+    per episode naming it, in :data:`~ctxctrl.style.EPISODE_COLOR` (no signal's or controller's).
     Nothing changes for one episode."""
     episodes = list(episodes)
     if len(episodes) < 2 or not trajectories:

@@ -4,13 +4,25 @@ A controller has a registry name (``"contextual"``, ``"pid"``, ``"nmpc-oracle-10
 :func:`ctxctrl.registry.parse_controller_name`) and a display name, the one its trajectories carry and
 every table, legend and widget shows (``"contextual"``, ``"PID"``, ``"NMPC oracle N=10"``,
 ``"NMPC id N=5 EKF"``, ``"PI SIMC"``). Each kind registers how its names are shown and read back and its
-colours; this module asks the registry, for registry and display names alike. It also holds the NMPC's
-estimator suffixes (the NMPC and its kinds share them) and the colours of the reference and of y_d.
+colours; this module asks the registry, for registry and display names alike, and registers the kinds' colours
+with :mod:`ctxctrl.style` (which holds the signals' colours, re-exported here), so the figures below the
+controllers colour them. It also holds the NMPC's estimator suffixes (the NMPC and its kinds share them) and the
+colours of the contextual controllers of named checkpoints.
 """
 
 from __future__ import annotations
 
-from . import registry
+from . import registry, style
+from .style import (
+    DESIRED_COLOR,
+    DISTINCT_COLORS,
+    EPISODE_COLOR,
+    OTHER_COLORS,
+    PREDICTED_COLOR,
+    REFERENCE_COLOR,
+    other_color,
+    translucent,
+)
 
 __all__ = [
     "REFERENCE_COLOR",
@@ -28,15 +40,12 @@ __all__ = [
     "color",
     "comparison_colors",
     "DISTINCT_COLORS",
+    "CHECKPOINT_COLORS",
 ]
 
-# The signals' colours are apart from every controller's (tests/test_display_names.py holds them there): a
-# neutral grey for y_d, as the paper's Fig. 6 draws it, and a cyan no controller kind uses for a model's ŷ.
-REFERENCE_COLOR = "#000000"  #: the step reference r (dotted) and an observed output
-DESIRED_COLOR = "#7f7f7f"  #: the reference model's output y_d = M r (dashed)
-PREDICTED_COLOR = "#17becf"  #: an identified model's predicted output ŷ
-EPISODE_COLOR = "#404050"  #: the legend entries that name an episode by its dash style (a dark neutral)
-OTHER_COLORS = ("#8c564b", "#e377c2", "#bcbd22")  #: names of no registered kind
+#: Colours of the contextual controllers of named checkpoints (``"contextual@<path>"``), blues and teals, one per
+#: checkpoint from its label (the same checkpoint has the same colour on every page and in every file).
+CHECKPOINT_COLORS = ("#08519c", "#6baed6", "#00868b", "#41b6c4", "#253494", "#9ecae1", "#005a5a", "#4a6fe3")
 
 #: Registry name suffix of an NMPC -> its ``state_estimate``.
 NMPC_ESTIMATORS = {"": "true", "-ekf": "ekf", "-of": "offset-free"}
@@ -95,27 +104,35 @@ def color(name: str) -> str:
     """
     found = registry.find(name)
     if found is None:  # a name of no registered kind: a stable colour from its characters
-        return OTHER_COLORS[sum(map(ord, str(name))) % len(OTHER_COLORS)]
+        return other_color(name)
     spec, params = found
     return spec.color(params)
 
 
-def translucent(color: str, alpha: float) -> str:
-    """``"#rrggbb"`` as a Plotly ``"rgba(r,g,b,alpha)"`` (a band drawn in a line's own colour).
+def _kind_colors(names: list[str]) -> dict[str, str]:
+    """The colour of each controller among ``names`` (distinct, in order; the others left out): each its
+    :func:`color`, except the contextual controllers of named checkpoints, which take the checkpoint colours in
+    turn (two checkpoints of one comparison are told apart; :func:`color` picks one from the label alone)."""
+    out, checkpoints = {}, 0
+    for name in names:
+        found = registry.find(name)
+        if found is None:
+            continue
+        if found[0].kind == "contextual" and (found[1].get("path") or found[1].get("label")):
+            out[name] = CHECKPOINT_COLORS[checkpoints % len(CHECKPOINT_COLORS)]
+            checkpoints += 1
+        else:
+            out[name] = color(name)
+    return out
 
-    Examples
-    --------
-    >>> translucent("#1f77b4", 0.2)
-    'rgba(31,119,180,0.2)'
-    """
-    r, g, b = (int(color[i : i + 2], 16) for i in (1, 3, 5))
-    return f"rgba({r},{g},{b},{alpha:g})"
+
+style.register_controller_colors(_kind_colors)
 
 
 def comparison_colors(names) -> dict[str, str]:
-    """The colour of each controller of one comparison (registry or display names, in its order): each its
+    """The colour of each controller of one comparison (:func:`ctxctrl.style.comparison_colors`): each its
     :func:`color`, except the contextual controllers of named checkpoints, which take the checkpoint colours in
-    turn (two checkpoints of one comparison are told apart; :func:`color` picks one from the label alone).
+    turn; two too alike are told apart.
 
     Examples
     --------
@@ -123,42 +140,4 @@ def comparison_colors(names) -> dict[str, str]:
     >>> c["contextual"] == color("contextual"), c["contextual (runs/a)"] != c["contextual (runs/b)"]
     (True, True)
     """
-    from .controllers.standard import CHECKPOINT_COLORS
-
-    out, checkpoints = {}, 0
-    for name in dict.fromkeys(map(str, names)):
-        found = registry.find(name)
-        if found is not None and found[0].kind == "contextual" and (found[1].get("path") or found[1].get("label")):
-            out[name] = CHECKPOINT_COLORS[checkpoints % len(CHECKPOINT_COLORS)]
-            checkpoints += 1
-        else:
-            out[name] = color(name)
-    return _distinct(out)
-
-
-#: colours a comparison falls back on when two of its controllers' own colours are too alike (Plotly's qualitative
-#: palette: no two of these are close)
-DISTINCT_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#bcbd22", "#17becf")
-MIN_COLOR_DISTANCE = 90.0  #: the least RGB distance (0-441) between two controllers' colours in one chart
-
-
-def _rgb_distance(a: str, b: str) -> float:
-    def rgb(c: str) -> list[int]:
-        return [int(c[i : i + 2], 16) for i in (1, 3, 5)]
-
-    return sum((x - y) ** 2 for x, y in zip(rgb(a), rgb(b))) ** 0.5
-
-
-def _distinct(colors: dict[str, str]) -> dict[str, str]:
-    """``colors`` in order, each one too close to an earlier one (three greens of PID, fixed PID and SIMC, say)
-    replaced by the first of :data:`DISTINCT_COLORS` far from all taken and from the signals' colours."""
-    taken, out = [REFERENCE_COLOR, DESIRED_COLOR, PREDICTED_COLOR], {}
-    for name, c in colors.items():
-        if not (isinstance(c, str) and len(c) == 7 and c.startswith("#")):
-            out[name] = c
-            continue
-        if any(_rgb_distance(c, t) < MIN_COLOR_DISTANCE for t in taken[3:]):
-            c = next((p for p in DISTINCT_COLORS if all(_rgb_distance(p, t) >= MIN_COLOR_DISTANCE for t in taken)), c)
-        taken.append(c)
-        out[name] = c
-    return out
+    return style.comparison_colors(names)

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import display_names
+from . import style
 from .evaluation_folder import FILE_SUFFIXES
 from .safe_io import atomic_write_frame, atomic_write_text
 from .plants import PlantBatch
@@ -367,7 +367,7 @@ class ComparisonResult:
         names = list(self.trajectories)
         y = self.plant.output.name
         fig = make_subplots(rows=len(names), cols=1, shared_xaxes=True, vertical_spacing=0.04, subplot_titles=names)
-        colors = display_names.comparison_colors(names)  # each panel in its controller's, as every other figure
+        colors = style.comparison_colors(names)  # each panel in its controller's, as every other figure
         for row, name in enumerate(names, start=1):
             t = self.trajectories[name]
             ts = t.time_s
@@ -378,7 +378,7 @@ class ComparisonResult:
                 x=np.concatenate([ts, ts[::-1]]),
                 y=np.concatenate([mean + std, (mean - std)[::-1]]),
                 fill="toself",
-                fillcolor=display_names.translucent(color, 0.2),
+                fillcolor=style.translucent(color, 0.2),
                 line=dict(width=0),
                 name=f"{name}: {y} ± std",
                 legendgroup=f"{name} band",
@@ -395,8 +395,8 @@ class ComparisonResult:
                 col=1,
             )
             signals = (
-                (t.y_d, "y_d", "yd", dict(color=display_names.DESIRED_COLOR, dash="dash")),
-                (t.r, "r", "r", dict(color=display_names.REFERENCE_COLOR, dash="dot", shape="hv", width=1)),
+                (t.y_d, "y_d", "yd", dict(color=style.DESIRED_COLOR, dash="dash")),
+                (t.r, "r", "r", dict(color=style.REFERENCE_COLOR, dash="dot", shape="hv", width=1)),
             )
             for values, label, group, line in signals:
                 fig.add_scatter(

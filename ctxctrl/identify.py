@@ -33,6 +33,7 @@ import numpy as np
 from . import plants as _plants
 from .plants import Noise, PlantBatch
 from .simulate import open_loop
+from .style import PREDICTED_COLOR, REFERENCE_COLOR, translucent
 from .validation import check_int, check_number
 
 __all__ = ["IdentificationResult", "excitation_inputs", "identify", "BACKENDS", "PUBLISHED_FRESH_RMSE"]
@@ -210,8 +211,6 @@ class IdentificationResult:
         """Plotly figure like the paper's identification figure: fresh observed vs predicted output,
         mean (lines) and ± one standard deviation (bands) over the plants."""
         import plotly.graph_objects as go
-
-        from .display_names import PREDICTED_COLOR, REFERENCE_COLOR, translucent
 
         fig = go.Figure()
         t = self.fresh_time_s

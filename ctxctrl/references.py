@@ -13,6 +13,7 @@ import numpy as np
 
 from . import plants as _plants
 from .reference_model import ReferenceModel
+from .style import DESIRED_COLOR, REFERENCE_COLOR
 from .validation import MAX_SIZE, check_int, random_generator
 
 __all__ = [
@@ -225,10 +226,8 @@ def _which_rows(numbers: Sequence[int]) -> str:
 
 def preview_figure(r, y0: float | None = None, *, plant):
     """Plotly figure of a reference ``r (N,)`` and the reference model's ``y_d = M r`` from the output
-    ``y0`` (default: the class's initial output), in the colours of :mod:`ctxctrl.display_names`."""
+    ``y0`` (default: the class's initial output), in the colours of :mod:`ctxctrl.style`."""
     from plotly.subplots import make_subplots
-
-    from .display_names import DESIRED_COLOR, REFERENCE_COLOR
 
     plant = _plants.require(plant, "preview_figure")
     r = plant.check_reference(r)[0]  # (N,)

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import display_names
+from . import style
 from . import plants as _plants
 
 __all__ = ["Trajectory", "metrics_frame", "comparison_figure", "style_figure", "metric_column"]
@@ -305,15 +305,15 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
         subplot_titles=tuple(s.title for s in (cls.output,) + cls.inputs),
     )
     ref = next((t for t in trajectories if t.r is not None), None)
-    colors = display_names.comparison_colors(t.name for t in trajectories)  # two checkpoints told apart
+    colors = style.comparison_colors(t.name for t in trajectories)  # two checkpoints told apart
     marked = False  # a "saturated" legend entry is shown
     for j, ep in enumerate(episodes):
         first = j == 0
         targets = []  # the reference and M's output, drawn once, from the first closed-loop trajectory
         if ref is not None:
             targets = [
-                (ref.r, "r", "r", dict(color=display_names.REFERENCE_COLOR, dash="dot", shape="hv", width=1)),
-                (ref.y_d, "y_d (reference model)", "yd", dict(color=display_names.DESIRED_COLOR, dash="dash")),
+                (ref.r, "r", "r", dict(color=style.REFERENCE_COLOR, dash="dot", shape="hv", width=1)),
+                (ref.y_d, "y_d (reference model)", "yd", dict(color=style.DESIRED_COLOR, dash="dash")),
             ]
         for data, label, group, line in targets:
             fig.add_scatter(
@@ -351,7 +351,7 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
                     marked = True
     for j, s in enumerate(cls.inputs):  # the actuator's range on its panel
         for bound in (s.low, s.high):
-            fig.add_hline(y=bound, line=dict(color=display_names.DESIRED_COLOR, dash="dot", width=1), row=2 + j, col=1)
+            fig.add_hline(y=bound, line=dict(color=style.DESIRED_COLOR, dash="dot", width=1), row=2 + j, col=1)
     fig.update_xaxes(title_text="time [s]", row=rows, col=1)
     fig.update_layout(title=title, height=240 * rows, margin=dict(l=60, r=20, t=60, b=40))
     return fig
@@ -360,17 +360,17 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
 def style_figure(fig):
     """Give a Plotly figure the project's colours and readable log axes, in place; returns it.
 
-    Traces named after a controller (registry or display name, :mod:`ctxctrl.display_names`) get its colour, ``r``
+    Traces named after a controller (registry or display name, :mod:`ctxctrl.style`) get its colour, ``r``
     and ``y_d`` traces theirs; a log-scale y axis is labelled 1-2-5 with the full values (0.2, 0.5, 1, 2 …
     rather than Plotly's bare digits 2 … 9 between decades).
     """
     named = [str(t.name or "") for t in fig.data]
-    colors = display_names.comparison_colors(n for n in named if display_names.kind_of(n) is not None)
+    colors = style.controller_colors(named)
     for trace, name in zip(fig.data, named):
         if name.startswith("r") and (name == "r" or name.startswith("r ")):
-            color = display_names.REFERENCE_COLOR
+            color = style.REFERENCE_COLOR
         elif name.startswith("y_d"):
-            color = display_names.DESIRED_COLOR
+            color = style.DESIRED_COLOR
         elif name in colors:
             color = colors[name]
         else:

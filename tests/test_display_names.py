@@ -115,7 +115,7 @@ def test_two_checkpoints_of_one_comparison_never_share_a_colour():
 
 def test_the_episode_legend_colour_is_apart_from_every_signal_and_controller():
     """Issue 27: episode_styles drew its 'episode j' legend entries in #7f7f7f, y_d's grey."""
-    from ctxctrl.controllers.standard import CHECKPOINT_COLORS
+    from ctxctrl.display_names import CHECKPOINT_COLORS
 
     colors = [display_names.color(n) for n in controller_names()] + list(CHECKPOINT_COLORS)
     colors += [*display_names.OTHER_COLORS, *SIGNALS.values()]
@@ -137,7 +137,8 @@ def test_the_episode_legend_colour_is_apart_from_every_signal_and_controller():
 def test_a_comparison_never_draws_two_controllers_in_alike_colours():
     """Issue 35: PID, fixed PID and SIMC were all greens; in one comparison each controller's colour stays apart
     from the earlier ones' (and from r, y_d and ŷ) whenever the palette allows."""
-    from ctxctrl.display_names import DISTINCT_COLORS, _rgb_distance, comparison_colors
+    from ctxctrl.display_names import DISTINCT_COLORS, comparison_colors
+    from ctxctrl.style import _rgb_distance
 
     names = ["contextual", "PID", "PI SIMC", "NMPC oracle N=10", "NMPC id N=10"]
     colors = list(comparison_colors(names).values())

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import zlib
 
-from ..display_names import NMPC_DISPLAY_SUFFIXES, NMPC_ESTIMATORS, nmpc_display_name
+from ..display_names import CHECKPOINT_COLORS, NMPC_DISPLAY_SUFFIXES, NMPC_ESTIMATORS, nmpc_display_name
 from ..registry import (
     CHECKPOINT_MARK,
     EVERY_SECTION,
@@ -36,11 +36,6 @@ __all__ = ["CONTEXTUAL", "PID_KIND", "NMPC_ORACLE", "NMPC_ID", "NMPC_HANDOVER"]
 _SUFFIX = "(?P<estimator>" + "|".join(filter(None, NMPC_ESTIMATORS)) + ")?"
 _DISPLAY_SUFFIX = "(?P<estimator>" + "|".join(filter(None, NMPC_DISPLAY_SUFFIXES.values())) + ")?"
 _ESTIMATE_OF_SUFFIX = {**NMPC_ESTIMATORS, **{v: k for k, v in NMPC_DISPLAY_SUFFIXES.items()}}
-
-
-#: Colours of the contextual controllers of named checkpoints (``"contextual@<path>"``), blues and teals, one per
-#: checkpoint from its label (the same checkpoint has the same colour on every page and in every file).
-CHECKPOINT_COLORS = ("#08519c", "#6baed6", "#00868b", "#41b6c4", "#253494", "#9ecae1", "#005a5a", "#4a6fe3")
 
 
 def _checkpoint_shown(params) -> str | None:
