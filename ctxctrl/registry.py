@@ -8,11 +8,12 @@ joins (:func:`section_controllers`), whether it runs in the evaluation's NMPC pr
 the true plant (an oracle: left out of the "best non-oracle" comparison) and whether it needs identified
 constants. :mod:`ctxctrl.display_names`, :mod:`ctxctrl.evaluate` and the dashboard's pages read it.
 
-The kinds are registered by the modules of :mod:`ctxctrl.controllers` (found and imported on the first look-up:
-:mod:`~ctxctrl.controllers.standard` holds ``contextual``, ``pid``, ``nmpc-oracle-<N>`` and ``nmpc-id-<N>``;
-the baselines :mod:`~ctxctrl.controllers.simc`, :mod:`~ctxctrl.controllers.fixed_pid` and
-:mod:`~ctxctrl.controllers.robust_nmpc` one module each), so a new kind is one new module there (or a call of
-:func:`register` from a user's own code). A name of no registered kind is an error naming the allowed forms.
+The kinds are registered by the modules of :mod:`ctxctrl.controllers`, which its ``__init__`` imports (so
+they are registered once anything of the package is: :mod:`~ctxctrl.controllers.standard` holds ``contextual``,
+``pid``, ``nmpc-oracle-<N>`` and ``nmpc-id-<N>``; the baselines :mod:`~ctxctrl.controllers.simc`,
+:mod:`~ctxctrl.controllers.fixed_pid` and :mod:`~ctxctrl.controllers.robust_nmpc` one module each), so a new kind
+is one new module there and its line in that ``__init__`` (or a call of :func:`register` from a user's own code).
+A name of no registered kind is an error naming the allowed forms.
 
 Also here: :func:`filter_variances` (an estimator's variances for an experiment's noise),
 :func:`contextual_status` (whether the class's contextual controller loads, and why not) and the names of the
@@ -22,8 +23,6 @@ shown as ``"contextual (runs/a)"``), so one comparison can hold several.
 
 from __future__ import annotations
 
-import importlib
-import pkgutil
 import re
 from dataclasses import dataclass, field
 from pathlib import PurePath
@@ -32,6 +31,7 @@ from typing import Callable, Mapping
 import numpy as np
 
 from . import plants as _plants
+from .controllers.contextual import load_controller
 from .plants import PlantBatch
 from .validation import MAX_SIZE, check_int
 
@@ -103,7 +103,6 @@ class ControllerKind:
 
 EVERY_SECTION = "*"  #: a ``defaults`` key: the names a kind adds to every section that does not list its own
 _KINDS: dict[str, ControllerKind] = {}
-_DISCOVERED = False
 
 
 def register(spec: ControllerKind, *, replace: bool = False) -> ControllerKind:
@@ -117,27 +116,13 @@ def register(spec: ControllerKind, *, replace: bool = False) -> ControllerKind:
     return spec
 
 
-def _discover() -> None:
-    """Import every module of :mod:`ctxctrl.controllers` once (each registers its kinds; the standard first)."""
-    global _DISCOVERED
-    if _DISCOVERED:
-        return
-    _DISCOVERED = True
-    package = importlib.import_module("ctxctrl.controllers")
-    names = sorted(m.name for m in pkgutil.iter_modules(package.__path__))
-    for module in ["standard"] + [n for n in names if n != "standard"]:
-        importlib.import_module(f"ctxctrl.controllers.{module}")
-
-
 def kinds() -> tuple[ControllerKind, ...]:
     """Every registered kind, in listing order."""
-    _discover()
     return tuple(sorted(_KINDS.values(), key=lambda k: k.order))
 
 
 def kind(name: str) -> ControllerKind:
     """The kind called ``name`` (e.g. ``"pid"``); ValueError if none is."""
-    _discover()
     if name not in _KINDS:
         raise ValueError(f"unknown controller kind {name!r}; registered: {', '.join(k.kind for k in kinds())}")
     return _KINDS[name]
@@ -309,8 +294,6 @@ def contextual_status(path, device: str = "cpu", *, plant, name: str | None = No
     """``(controller, note)``: the loaded contextual controller of the PlantClass ``plant`` (on ``device``; ``path``
     None: the class's shipped one; ``name``: its display name, default ``"contextual"``), or None and why not
     (also when the checkpoint is another class's)."""
-    from .controllers.contextual import load_controller
-
     cls = _plants.require(plant, "contextual_status")
     try:
         ctrl = load_controller(path, name=name, device=device, plant=cls)

@@ -15,6 +15,8 @@ import numpy as np
 
 from .. import plants as _plants
 from ..plants import PlantBatch
+from ..references import random_step_references
+from ..simulate import closed_loop
 from .base import Controller
 from ..validation import check_int, check_number
 
@@ -228,9 +230,6 @@ def tune_pid(
     progress : callable, optional
         ``progress(evaluations, best_m_rmse)`` after each evaluation.
     """
-    from ..references import random_step_references
-    from ..simulate import closed_loop
-
     cls = plants.plant if isinstance(plants, PlantBatch) else _plants.require(plant, "tune_pid without plants")
     check_int("max_evaluations", max_evaluations)
     check_number("min_step", min_step, 0, low_open=True)
