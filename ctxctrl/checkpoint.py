@@ -31,6 +31,7 @@ from .safe_io import atomic_torch_save, check_depth, open_regular
 from .model import ControllerConfig
 from .paths import shipped_checkpoints_dir
 from .validation import MAX_SIZE, check_rollout_memory
+from .model import ContextualControllerModel
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -408,7 +409,6 @@ def load_model(path=None, cache: bool = True, plant=None):
     pass: its file, recorded in the checkpoint's ``plant_source``). Warns when the class changed since the
     checkpoint was written (``plant_fingerprint``; files written before it carry none and load silently).
     """
-    from .model import ContextualControllerModel
 
     if path is None and plant is None:
         raise TypeError(

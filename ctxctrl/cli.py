@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from . import plants
+from .checkpoint import load_model, shipped_checkpoint
 
 __all__ = ["main", "COMMANDS", "PLANT_AT_THE_EDGE", "resolve_plant"]
 
@@ -55,8 +57,6 @@ def resolve_plant(args) -> None:
     the class where none is given, else a checkpoint of that class (the message of every path otherwise)."""
     if args.command not in PLANT_AT_THE_EDGE or getattr(args, "plant", None) is None:
         return
-    from . import plants
-    from .checkpoint import load_model, shipped_checkpoint
 
     cls = plants.get(args.plant)
     load_model(args.checkpoint, plant=cls)  # FileNotFoundError / ValueError saying what to pass

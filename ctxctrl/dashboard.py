@@ -25,6 +25,11 @@ from . import plants as _plants
 from .checkpoint import checkpoint_plant
 from .style import EPISODE_COLOR
 from .safe_io import json_lines, parse_json
+from .train import STAGE_NAMES
+from . import experiments, registry
+from .plants import MAX_PERTURBATION
+from .disturbances import TABLE_COLUMNS, schedule_from_table
+from .references import step_reference_from_rows
 
 __all__ = [
     "CommittedEvaluation",
@@ -235,7 +240,6 @@ def checkpoint_caption(meta: dict, record: dict | None = None, held_out: str | N
     A checkpoint saved at the end of a stage carries its validation in the stage record, not in
     ``val_m_rmse``; that record is used then.
     """
-    from .train import STAGE_NAMES
 
     record = record or {}
     plant = _plants.get(checkpoint_plant(meta)) if checkpoint_plant(meta) in _plants.names() else None
@@ -377,7 +381,6 @@ BENCHMARK_SECTIONS = tuple(s for s in evaluate.SECTIONS if s != "paper-sd")
 
 def benchmark_experiments(plant) -> list[str]:
     """The sections of :data:`BENCHMARK_SECTIONS` that apply to a class (each experiment's ``applies``)."""
-    from . import experiments
 
     cls = _plants.get(plant)
     return [s for s in BENCHMARK_SECTIONS if experiments.get(s).applies(cls)]
@@ -391,7 +394,6 @@ def benchmark_controllers() -> list[str]:
 def robustness_levels(plant) -> list[float]:
     """The perturbation levels [± %] the Benchmark page offers for the robustness map: 0 to 10 times the class's
     level, up to :data:`ctxctrl.plants.MAX_PERTURBATION` (whole numbers as ints)."""
-    from .plants import MAX_PERTURBATION
 
     p = 100 * _plants.get(plant).perturbation
     levels = (round(m * p, 3) for m in (0, 0.5, 1, 2, 3, 4, 5, 6, 8, 10))
@@ -582,9 +584,6 @@ def _benchmark_field(field: str, name: str, value, cls):
 def _check_field(name: str, value, cls, length_s: float | None, page: str = "closed_loop"):
     """One scenario field of ``page``'s form, checked and typed for the class ``cls`` (``length_s``: the episode
     length the tables are checked against); ValueError naming the field and what is allowed."""
-    from .disturbances import TABLE_COLUMNS, schedule_from_table
-    from .plants import MAX_PERTURBATION
-    from .references import step_reference_from_rows
 
     field = f"{name} ({SCENARIO_FORMS[page][name]})"
     if page == "benchmark" and name not in ("plant", "seed", "checkpoint", "checkpoints"):
@@ -646,8 +645,6 @@ def _check_field(name: str, value, cls, length_s: float | None, page: str = "clo
     if name == "mvar":
         return _number(field, value, 0.0, lim["noise"] * cls.noise.measurement_var)
     if name == "controllers":
-        from . import registry
-
         offered = [k.kind for k in registry.kinds() if k.example is not None]
         names = _names(field, value)
         unknown = [v for v in names if v not in offered]

@@ -66,6 +66,9 @@ from .display_names import display_name
 from .trajectory import Trajectory
 from .simulate import Noise, closed_loop
 from .validation import MAX_SIZE, check_int, check_number, check_seed
+from .identify import identify
+from .controllers.contextual import check_device
+from .controllers import fixed_pid
 
 __all__ = [
     "CONTROLLER_NAMES",
@@ -492,7 +495,6 @@ def compare(
 
 def _identify(episodes: _SectionEpisodes, seed, identification: dict | None, progress: _ComparisonProgress):
     """Grey-box identification of every episode's plant, with the experiment's noise (nmpc-id controllers)."""
-    from .identify import identify
 
     kwargs = {"noise": episodes.noise, "seed": _sub_seed(seed, 11), **(identification or {})}
     ident = identify(episodes.plants, **kwargs)
@@ -1030,7 +1032,6 @@ def _check_args(args) -> dict:
     """Everything ``ctxctrl evaluate`` needs, checked before ``--out`` is touched: sections, controller
     names, numbers in range, the device, and that a contextual checkpoint given with ``--contextual``
     loads. Returns the parsed pieces; ValueError naming the argument otherwise."""
-    from .controllers.contextual import check_device
 
     plant = _plants.get(args.plant)
     if args.out is None:
@@ -1214,8 +1215,6 @@ def run(args) -> int:
         _plants.warn_if_changed(checked["plant"], staged.index.get("plant_fingerprint"), f"the results in {args.out}")
         staged.index["plant_fingerprint"] = _plants.fingerprint(checked["plant"])  # what the results were made with
         if "pid-fixed" in checked["controllers"]:  # a class without committed gains: tuned into --out
-            from .controllers import fixed_pid
-
             fixed_pid.provide_gains(checked["plant"], staged.path)
         for section in checked["sections"]:
             t0 = time.perf_counter()

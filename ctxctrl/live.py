@@ -25,6 +25,7 @@ import pandas as pd
 
 from .safe_io import open_regular, parse_json
 from .validation import MAX_SIZE
+from . import plants as _plants
 
 __all__ = [
     "ServeLogTail",
@@ -434,8 +435,6 @@ def serve_figure(frame: pd.DataFrame, plant, min_span: float | None = None):
     is not magnified into noise."""
     import plotly.graph_objects as go
     from plotly.subplots import make_subplots
-
-    from . import plants as _plants
 
     cls = _plants.require(plant, "serve_figure")
     y = f"{cls.output.name} [{cls.output.unit}]"

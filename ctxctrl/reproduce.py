@@ -18,6 +18,10 @@ import numpy as np
 from . import plants as _plants
 from .trajectory import Trajectory
 from .simulate import open_loop
+from .run_folder import STAGE_END, read_log
+from .safe_io import atomic_write_frame, atomic_write_text, check_target, make_folder
+from .experiment_results import markdown_table
+from .validation import MAX_SIZE, check_int, check_seed
 
 __all__ = [
     "fig3",
@@ -90,7 +94,6 @@ def table3(log_path=DEFAULT_LOG):
     ValueError
         If it holds no ``stage_end`` event.
     """
-    from .run_folder import read_log
 
     path = Path(log_path)
     if not os.path.lexists(path):  # a FIFO or a link is refused by read_log, naming it
@@ -103,8 +106,6 @@ def table3_from_events(events, source: str = "the log"):
     "val_m_rmse", ...}`` record (a stage that ended twice, in a resumed run, keeps its last record).
     ValueError naming ``source`` if no stage has ended."""
     import pandas as pd
-
-    from .run_folder import STAGE_END
 
     def whole(v):
         return isinstance(v, int) and not isinstance(v, bool) and v >= 0
@@ -154,9 +155,6 @@ def run(args) -> int:
     nothing); each file is then written atomically through :mod:`ctxctrl.safe_io` (never through a link,
     never into the shipped checkpoints).
     """
-    from .safe_io import atomic_write_frame, atomic_write_text, check_target, make_folder
-    from .experiment_results import markdown_table
-    from .validation import MAX_SIZE, check_int, check_seed
 
     what = [w.strip() for w in args.what.split(",") if w.strip()]
     bad = [w for w in what if w not in WHAT]

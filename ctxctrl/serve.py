@@ -67,6 +67,10 @@ import numpy as np
 
 from . import plants as _plants
 from .safe_io import append_text, check_target, make_folder
+from .registry import make_controller, parse_controller_name
+from .safe_io import read_config
+from .compiled import CompiledStep
+from .controllers.pid import PID
 
 __all__ = [
     "LoopConfig",
@@ -340,7 +344,6 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
     )
 
     name = _get(table, "controller", "name", str, "pid")
-    from .registry import parse_controller_name
 
     try:
         kind, _ = parse_controller_name(name)
@@ -480,7 +483,6 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
 
 def load_config(path) -> LoopConfig:
     """:func:`parse_config` of the TOML file ``path`` (relative paths inside it are relative to its folder)."""
-    from .safe_io import read_config
 
     path = Path(path)
     table = read_config(path, "serve --config", formats=(".toml",), holds="loop settings")  # bounded: no recursion
@@ -690,7 +692,6 @@ class _BackgroundCompiled:
     step on the same fixed-shape state until the compiled one is ready, then the compiled one."""
 
     def __init__(self, model, batch: int):
-        from .compiled import CompiledStep
 
         self.model, self.compiled, self.error = model, None, None
 
@@ -712,7 +713,6 @@ class _BackgroundCompiled:
 def build_controller(config: LoopConfig):
     """``(controller, background)``: the configured controller (batch 1) and, for the contextual one with
     ``compile``, the background compilation it hands over to (else None)."""
-    from .registry import make_controller
 
     cls = config.plant
     background = None
@@ -1130,8 +1130,6 @@ class ServeLoop:
             if self.bad_in_row >= c.fallback_after and not self.in_fallback:
                 self.in_fallback = True
                 if c.fallback == "pid":
-                    from .controllers.pid import PID
-
                     self.fallback_pid = PID.nominal_tuned(plant=c.plant)
                     self.fallback_pid.reset(1, u_prev=mv_now[None])
             return None, (("fallback " + c.fallback + ": " if self.in_fallback else "hold: ") + problem)[:200]

@@ -71,6 +71,9 @@ from .validation import (
     from_plain_dict,
 )
 from .simulate import constants_at, loop_step
+from .controllers.fixed_pid import fixed_pid
+from .run_folder import TrainingBusyError, training_lock
+from .safe_io import parse_json
 
 __all__ = [
     "StageConfig",
@@ -427,7 +430,6 @@ def fixed_pid_start(plant, model: dict) -> dict:
     u_scale``, ``kd e_scale / (ts u_scale)``; the other inputs start at zero): a start that tracks every member of
     the class as well as one fixed controller can, which training then improves (on the CSTR this start, untrained,
     beat the previous trained controller)."""
-    from .controllers.fixed_pid import fixed_pid
 
     pid = fixed_pid(plant)
     e_scale = float(model.get("e_scale") or plant.controller.e_scale)
@@ -1013,7 +1015,6 @@ class Trainer:
                 f"settings (its {CONFIG_NAME}{', --plant ' + saved.plant if saved.plant != self.config.plant else ''}) "
                 "or choose a new --out"
             )
-        from .safe_io import parse_json
 
         try:
             state = TrainState.from_plain(
@@ -1488,7 +1489,6 @@ def run(args) -> int:
         if not torch.cuda.is_available():
             raise ValueError("device 'cuda' requested but no CUDA device is available; use --device cpu")
         torch.cuda.set_device(_local_rank())
-    from .run_folder import TrainingBusyError, training_lock
 
     rank, _ = _dist_rank_world()
     check_run_folder(args.out, force=args.force)  # before the lock file appears beside it

@@ -57,6 +57,8 @@ from .run_folder import (
     runs_dir,
     training_lock,
 )
+from .controllers.contextual import load_model
+from . import plants
 
 __all__ = [
     "RUNS_DIR",
@@ -195,8 +197,6 @@ def train_command(
         settings.append(f"{key}={text}")
         argv += ["--set", f"{key}={text}"]
     if init is not None:  # fine-tuning keeps the initial checkpoint's architecture, unless a setting says otherwise
-        from .controllers.contextual import load_model
-
         try:
             arch = load_model(init)[0].config.to_dict()
         except (FileNotFoundError, ValueError) as exc:
@@ -693,7 +693,6 @@ def progress_of(events, running: bool = True) -> Progress:
 def _unit(cfg: dict) -> str:
     """The output unit of the registered class a run's config names ("" for none: a log never makes this process
     run a user's plant file)."""
-    from . import plants
 
     name = cfg.get("plant")
     # justified: a run folder's config names its class (text on disk); a registered one is resolved for its unit
