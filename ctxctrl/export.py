@@ -21,9 +21,8 @@ Both files are written and flushed before either is renamed into place
 existing file at either name is replaced only if it is itself a ctxctrl export:
 ``--out results/evaluate/index.onnx`` is refused rather than replace that folder's ``index.json``.
 
-torch, the checkpoint reader and the model are imported only by the functions that export, so the checking
-functions (:func:`check_export`, :func:`load_onnx`) use numpy and onnxruntime only (``import ctxctrl`` itself still
-loads torch: a machine without torch reads the description by hand, as the README shows)."""
+The checking functions (:func:`check_export`, :func:`load_onnx`) use numpy and onnxruntime only (``import ctxctrl``
+itself loads torch: a machine without torch reads the description by hand, as the README shows)."""
 
 from __future__ import annotations
 
@@ -39,6 +38,9 @@ import numpy as np
 
 from .safe_io import BadFileError, atomic_write_group, check_target, parse_json, read_json, read_regular
 from .validation import MAX_SIZE
+from .model import DeployableStep
+from .compiled import compile_package, example_inputs
+from .checkpoint import load_model
 
 __all__ = [
     "export_onnx",
@@ -349,8 +351,6 @@ def _clamped_step(model):
     a negative ``t`` (a caller's off-by-one, a reset counter) is the first sample, not a NaN output."""
     import torch
 
-    from .model import DeployableStep
-
     class ClampedStep(torch.nn.Module):
         def __init__(self):
             super().__init__()
@@ -373,8 +373,6 @@ def onnx_graph(model, lean: bool = True) -> bytes:
     to float32 in place.
     """
     import torch
-
-    from .compiled import example_inputs
 
     model = model.float().eval()
     example = example_inputs(model, torch.tensor([model.config.u_nominal]), standalone=True)  # the traced sample
@@ -402,7 +400,6 @@ def export_onnx(checkpoint, out) -> Path:
     """Write ``out`` (.onnx, its description inside) and ``out`` with ``.json`` (the same description: shapes,
     names, units, source checkpoint, the SHA-256 over graph and description) as one group; an existing file at
     either name that is not a ctxctrl export is refused."""
-    from .checkpoint import load_model
 
     out = _checked_path(out, ".onnx")
     model, meta = load_model(checkpoint)
@@ -413,8 +410,6 @@ def export_onnx(checkpoint, out) -> Path:
 
 def export_package(checkpoint, out) -> Path:
     """Write ``out`` (.pt2, batch 1; load with ``torch._inductor.aoti_load_package``) and its ``.json``."""
-    from .checkpoint import load_model
-    from .compiled import compile_package
 
     out = _checked_path(out, ".pt2")
     model, meta = load_model(checkpoint)

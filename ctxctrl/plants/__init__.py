@@ -28,6 +28,8 @@ from .base import (
     Signal,
     rk4,
 )
+from .cstr import CSTR as _CSTR  # the built-in classes (registered below)
+from .evaporator import EVAPORATOR as _EVAPORATOR
 
 __all__ = [
     "PlantClass",
@@ -595,10 +597,7 @@ def sample_initial_conditions(
 
 
 def _register_builtin() -> None:
-    from .cstr import CSTR
-    from .evaporator import EVAPORATOR
-
-    for plant in (EVAPORATOR, CSTR):
+    for plant in (_EVAPORATOR, _CSTR):
         register(plant)
         _BUILTIN.add(plant.name)
 
