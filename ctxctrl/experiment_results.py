@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import style
+from . import display_names, style
 from .evaluation_folder import FILE_SUFFIXES
 from .safe_io import atomic_write_frame, atomic_write_text
 from .plants import PlantBatch
