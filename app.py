@@ -11,7 +11,8 @@ localhost only (``.streamlit/config.toml``); the README says how to open it to a
 
 import streamlit as st
 
-from ctxctrl import plants, training_jobs
+from ctxctrl import plants
+from ctxctrl.training import jobs as training_jobs
 from pages import (
     PERSIST,
     checkpoint_caption,

@@ -42,7 +42,7 @@ for i in range(1, 100000):
 def finished_run(base: Path, name: str, iters: int = 200) -> None:
     """A finished run folder: a log of ``iters`` iterations, validations every 25, and a controller.pt."""
     from ctxctrl.controllers.contextual import save_model
-    from ctxctrl.model import ContextualControllerModel, ControllerConfig
+    from ctxctrl.model.transformer import ContextualControllerModel, ControllerConfig
 
     folder = base / name
     folder.mkdir()
@@ -89,7 +89,7 @@ def main() -> None:
     os.environ["CTXCTRL_RUNS"] = str(base)
     from streamlit.testing.v1 import AppTest
 
-    from ctxctrl import training_jobs
+    from ctxctrl.training import jobs as training_jobs
 
     for i in range(10):
         finished_run(base, f"finished-{i}")

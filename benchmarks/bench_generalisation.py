@@ -22,11 +22,11 @@ import numpy as np
 import torch
 
 from ctxctrl import Noise, closed_loop, random_step_references, sample_plants
-from ctxctrl.disturbances import DisturbanceSchedule
+from ctxctrl.sim.disturbances import DisturbanceSchedule
 from ctxctrl.plants import rk4 as RK4
 from ctxctrl.plants import sample_initial_conditions
 from ctxctrl.plants.evaporator import EVAPORATOR
-from ctxctrl.registry import make_controller
+from ctxctrl.controllers.registry import make_controller
 
 PAPER_NOISE = EVAPORATOR.noise
 

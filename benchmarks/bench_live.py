@@ -2,7 +2,7 @@
 
 Issue 34 item 4's target: the last N samples of a 1 GB log in < 1 s and < 100 MB, and a refresh that reads only
 what was appended. Writes a log of ``--gb`` gigabytes (samples as ``ctxctrl serve`` logs them, one start event
-at its head) into a temporary folder, then times :class:`ctxctrl.live.ServeLogTail`::
+at its head) into a temporary folder, then times :class:`ctxctrl.apps.live.ServeLogTail`::
 
     .venv/bin/python benchmarks/bench_live.py            # 1 GB, the last 600 and 5000 samples
     .venv/bin/python benchmarks/bench_live.py --gb 0.1
@@ -18,7 +18,7 @@ import tempfile
 import time
 import tracemalloc
 
-from ctxctrl.live import ServeLogTail, loop_state
+from ctxctrl.apps.live import ServeLogTail, loop_state
 
 
 def sample(k: int) -> str:

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from ctxctrl.checkpoint import load_model
-from ctxctrl.export import export_onnx, initial_onnx_state, onnx_graph, onnx_session
+from ctxctrl.model.checkpoint import load_model
+from ctxctrl.apps.export import export_onnx, initial_onnx_state, onnx_graph, onnx_session
 
 
 def todays_graph(path: Path) -> Path:
@@ -60,8 +60,8 @@ def onnx_speedup():
 
 
 def loop_latency(samples: int, controller: str):
-    from ctxctrl.plant_server import PlantServer, tag_ids
-    from ctxctrl.serve import ServeLoop, parse_config
+    from ctxctrl.apps.plant_server import PlantServer, tag_ids
+    from ctxctrl.apps.serve import ServeLoop, parse_config
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -90,7 +90,7 @@ def loop_latency(samples: int, controller: str):
         return loop
 
     loop = asyncio.run(main())
-    from ctxctrl.safe_io import json_lines
+    from ctxctrl.core.safe_io import json_lines
 
     recs = [r for r in json_lines(log) if "event" not in r]
     lat = np.array([r["latency_s"] for r in recs]) * 1e3

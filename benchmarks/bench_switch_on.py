@@ -25,8 +25,8 @@ import argparse
 
 from ctxctrl import Handover, closed_loop, load_controller, nominal_plant
 from ctxctrl.controllers.nmpc import NMPC, oracle_nmpc
-from ctxctrl.evaluate import ComparisonResult, noise_free_comparison, paper_protocol
-from ctxctrl.experiment_results import markdown_table
+from ctxctrl.evaluation.evaluate import ComparisonResult, noise_free_comparison, paper_protocol
+from ctxctrl.evaluation.results import markdown_table
 
 HANDOVER_AT = (1, 2, 5)  #: samples the plant-agnostic controller runs before the oracle takes over
 
@@ -93,7 +93,7 @@ def main(argv=None) -> None:
             workers=args.workers,
             contextual_path=args.contextual,
         )
-    table = res.switch_on_frame()  # ctxctrl.experiment_results.ComparisonResult.switch_on_frame
+    table = res.switch_on_frame()  # ctxctrl.evaluation.results.ComparisonResult.switch_on_frame
     oracles = table[table.controller.str.contains("oracle")]
     oracle_row = oracles.iloc[0] if len(oracles) else None  # the ratios are to the (first) oracle NMPC
     print(markdown_table(with_oracle_ratios(table.copy(), oracle_row)))

@@ -21,16 +21,16 @@ from unittest import mock
 import numpy as np
 import torch
 
-from ctxctrl.compiled import CACHE_ENV, CompiledStep
+from ctxctrl.model.compiled import CACHE_ENV, CompiledStep
 from ctxctrl.controllers.contextual import ContextualController
 from ctxctrl.controllers.nmpc import oracle_nmpc
-from ctxctrl.kv_cache import EAGER_KERNELS, KVCache, compiled_kernels
-from ctxctrl.model import ContextualControllerModel, ControllerConfig
+from ctxctrl.model.kv_cache import EAGER_KERNELS, KVCache, compiled_kernels
+from ctxctrl.model.transformer import ContextualControllerModel, ControllerConfig
 from ctxctrl.plants import nominal_plant
 from ctxctrl.plants.evaporator import EVAPORATOR
-from ctxctrl.references import step_reference
-from ctxctrl.simulate import closed_loop, loop_step
-from ctxctrl.train import ClosedLoopRollout, TrainConfig, draw_episodes
+from ctxctrl.sim.references import step_reference
+from ctxctrl.sim.simulate import closed_loop, loop_step
+from ctxctrl.training.train import ClosedLoopRollout, TrainConfig, draw_episodes
 
 
 def recompute_rollout(model, theta, r, x0, u_init):
@@ -157,7 +157,7 @@ def time_onnx(config: ControllerConfig, steps: int = 200) -> float:
     import onnxruntime as ort
 
     from ctxctrl.controllers.contextual import save_model
-    from ctxctrl.export import export_onnx, initial_onnx_state
+    from ctxctrl.apps.export import export_onnx, initial_onnx_state
 
     torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:

@@ -3,7 +3,7 @@
     pip install -e ".[pcgym]"
     python benchmarks/pcgym_example.py            # writes results/pcgym/
 
-Four policies (:func:`ctxctrl.gym.pcgym_policy`): the shipped contextual controller of the CSTR class, the
+Four policies (:func:`ctxctrl.apps.gym.pcgym_policy`): the shipped contextual controller of the CSTR class, the
 class's fixed PID (``checkpoints/cstr/fixed_pid.json``) and two oracle NMPCs (the true constants and the state
 PC-Gym observes): ctxctrl's own, which tracks the class's reference model ``y_d = M r`` as the other two are
 trained and tuned to, and one with the objective of PC-Gym's oracle (the squared set-point error, the future
@@ -40,7 +40,7 @@ import torch
 import ctxctrl
 from ctxctrl import ReferenceModel
 from ctxctrl.controllers.fixed_pid import fixed_pid
-from ctxctrl.gym import pcgym_policy
+from ctxctrl.apps.gym import pcgym_policy
 
 CLASS = ctxctrl.get_plant("cstr")
 #: PC-Gym's quick-start episode (100 samples over 25 min, Ca's set-point in steps), its levels inside the class's

@@ -18,11 +18,11 @@ import argparse
 import numpy as np
 import torch
 
-from ctxctrl.checkpoint import load_model
-from ctxctrl.disturbances import constants_over_time
-from ctxctrl.evaluate import disturbance_scenarios
-from ctxctrl.references import random_step_references
-from ctxctrl.train import ClosedLoopRollout
+from ctxctrl.model.checkpoint import load_model
+from ctxctrl.sim.disturbances import constants_over_time
+from ctxctrl.evaluation.evaluate import disturbance_scenarios
+from ctxctrl.sim.references import random_step_references
+from ctxctrl.training.train import ClosedLoopRollout
 
 
 def _factor(model, r, y, u, u_init, v=None):

@@ -20,7 +20,7 @@ import torch
 
 import ctxctrl
 from ctxctrl.controllers.contextual import ContextualController
-from ctxctrl.model import ContextualControllerModel, ControllerConfig
+from ctxctrl.model.transformer import ContextualControllerModel, ControllerConfig
 
 #: the shipped controllers' size: the start's behaviour does not depend on it (the skip), its cost does
 ARCHITECTURE = dict(n_layer=4, n_head=4, n_embd=32, d_mlp=128, n_ctx=100)

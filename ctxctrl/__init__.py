@@ -13,8 +13,8 @@ Groups:
 - results: :class:`Trajectory`, :func:`metrics_frame`, :func:`comparison_figure`
 - controllers: :class:`Controller`, :class:`ConstantInput`, :class:`Handover`, :class:`PID`, :class:`NMPC`,
   :class:`ContextualController` and :func:`load_controller` (a checkpoint, or a class's shipped one: ``plant=``)
-- experiments (submodules): :mod:`ctxctrl.identify`, :mod:`ctxctrl.evaluate` (controllers by name in
-  :mod:`ctxctrl.registry`, result objects in :mod:`ctxctrl.experiment_results`), :mod:`ctxctrl.reproduce`
+- experiments (submodules): :mod:`ctxctrl.controllers.identify`, :mod:`ctxctrl.evaluation.evaluate` (controllers by name in
+  :mod:`ctxctrl.controllers.registry`, result objects in :mod:`ctxctrl.evaluation.results`), :mod:`ctxctrl.evaluation.reproduce`
 """
 
 from . import plants
@@ -34,10 +34,10 @@ from .plants import (
 )
 from .plants import get as get_plant
 from .plants import register as register_plant
-from .reference_model import ReferenceModel
-from .references import random_step_references, step_reference
-from .trajectory import Trajectory, comparison_figure, metrics_frame
-from .simulate import closed_loop, open_loop
+from .plants.reference_model import ReferenceModel
+from .sim.references import random_step_references, step_reference
+from .sim.trajectory import Trajectory, comparison_figure, metrics_frame
+from .sim.simulate import closed_loop, open_loop
 
 __version__ = "0.1.0"
 

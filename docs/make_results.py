@@ -15,7 +15,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results" / "evaluate"
-#: section -> (file prefix, title), in the order ``ctxctrl evaluate`` runs them (ctxctrl.evaluation_folder)
+#: section -> (file prefix, title), in the order ``ctxctrl evaluate`` runs them (ctxctrl.evaluation.folder)
 SECTIONS = {
     "paper": ("paper_protocol", "the paper's protocol: fresh plants under the class's test noise"),
     "paper-sd": ("paper_protocol_sd", "the paper's protocol under the authors' noise reading (sd 0.1)"),

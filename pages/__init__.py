@@ -18,8 +18,8 @@ import threading
 
 import streamlit as st
 
-from ctxctrl.registry import parse_controller_name
-from ctxctrl.trajectory import style_figure
+from ctxctrl.controllers.registry import parse_controller_name
+from ctxctrl.sim.trajectory import style_figure
 
 _KEPT = "_kept_widget_keys"  # the widget keys whose values outlive a visit to another page
 _STORE = "_kept_values"  # {bucket: {key: value}}: the kept values, per plant class ("*": every class)
@@ -111,7 +111,7 @@ def checkpoint_meta(path: str) -> dict:
     """Metadata of a controller checkpoint (stage, iteration, validation M-RMSE …, and ``plant``, the class
     it was trained for), loading it once per file version into the shared cache; raises FileNotFoundError or
     ValueError (naming the file) if invalid."""
-    from ctxctrl.dashboard import checkpoint_class
+    from ctxctrl.apps.dashboard import checkpoint_class
 
     if not path or not os.path.isfile(path):
         raise FileNotFoundError(f"checkpoint {path} does not exist; choose another one in the sidebar")
@@ -121,30 +121,30 @@ def checkpoint_meta(path: str) -> dict:
 
 @st.cache_data(max_entries=64, show_spinner=False)
 def _training_record(path: str, mtime: float) -> dict:
-    from ctxctrl.dashboard import training_record
+    from ctxctrl.apps.dashboard import training_record
 
     return training_record(path)
 
 
 @st.cache_data(max_entries=16, show_spinner=False)
 def _held_out(plant_name: str) -> str | None:
-    from ctxctrl.dashboard import held_out_figure
+    from ctxctrl.apps.dashboard import held_out_figure
 
     return held_out_figure(plant_name)
 
 
 def checkpoint_caption(meta: dict, path: str | None = None) -> str:
-    """The sidebar's line under a checkpoint (:func:`ctxctrl.dashboard.checkpoint_caption`): stage, iteration,
+    """The sidebar's line under a checkpoint (:func:`ctxctrl.apps.dashboard.checkpoint_caption`): stage, iteration,
     validation M-RMSE and on which validation set; with ``path``, the training date from the run's log and,
     for a shipped checkpoint, the committed held-out figure."""
-    from ctxctrl.dashboard import checkpoint_caption as caption
+    from ctxctrl.apps.dashboard import checkpoint_caption as caption
 
     record, held_out = {}, None
     if path:
         log = os.path.join(os.path.dirname(path), "log.jsonl")
         record = _training_record(path, os.path.getmtime(log) if os.path.isfile(log) else 0.0)
         from ctxctrl import plants
-        from ctxctrl.checkpoint import shipped_checkpoint
+        from ctxctrl.model.checkpoint import shipped_checkpoint
 
         try:  # the edge: the checkpoint's class name (none: the format's default class) resolved here
             shipped = os.path.realpath(path) == os.path.realpath(shipped_checkpoint(plants.get(meta.get("plant"))))
@@ -182,8 +182,8 @@ def error(what: str, exc: BaseException) -> None:
 
 def csv_download(label: str, frame, file_name: str, key: str, scenario: dict | None = None) -> None:
     """A download button for a DataFrame as CSV (no index); with ``scenario``, the CSV starts with it as
-    ``# key: value`` lines (:func:`ctxctrl.dashboard.csv_with_scenario`)."""
-    from ctxctrl.dashboard import csv_with_scenario
+    ``# key: value`` lines (:func:`ctxctrl.apps.dashboard.csv_with_scenario`)."""
+    from ctxctrl.apps.dashboard import csv_with_scenario
 
     text = frame.to_csv(index=False) if scenario is None else csv_with_scenario(frame, scenario)
     st.download_button(label, text.encode(), file_name=file_name, mime="text/csv", key=key, icon=":material/download:")
@@ -306,10 +306,10 @@ def checkpoint_label_of(path, offered: dict) -> str | None:
 
 def pending_scenario(page: str):
     """The frame, before any widget: the scenario a new query string gives (a reload, a shared link), read
-    with the page's own form (:data:`ctxctrl.dashboard.SCENARIO_FORMS`; a page without one reads none), or that
+    with the page's own form (:data:`ctxctrl.apps.dashboard.SCENARIO_FORMS`; a page without one reads none), or that
     a page's file upload left for this run; None when there is none. ``page``: the url path of the page it is
     for (a scenario for another page is dropped)."""
-    from ctxctrl.dashboard import SCENARIO_FORMS, scenario_from_params
+    from ctxctrl.apps.dashboard import SCENARIO_FORMS, scenario_from_params
 
     ss = st.session_state
     ss[_PAGE] = page
@@ -378,7 +378,7 @@ def scenario_refused(refused: list[str]) -> None:
 def _load_scenario_file(page: str, key: str) -> None:
     """A scenario uploader's callback: the file's scenario is applied on the next run (class and seed by the
     frame)."""
-    from ctxctrl.dashboard import scenario_from_json
+    from ctxctrl.apps.dashboard import scenario_from_json
 
     upload = st.session_state.get(key)
     if upload is not None:
@@ -386,10 +386,10 @@ def _load_scenario_file(page: str, key: str) -> None:
 
 
 def scenario_controls(page: str, scenario: dict, prefix: str, help: str) -> None:
-    """A page's scenario (fields of :data:`ctxctrl.dashboard.SCENARIO_FORMS` ``[page]``) into the URL, a button
+    """A page's scenario (fields of :data:`ctxctrl.apps.dashboard.SCENARIO_FORMS` ``[page]``) into the URL, a button
     that saves it as a JSON file and an uploader that loads one (widget keys ``<prefix>_scenario_json`` and
     ``<prefix>_scenario_file``)."""
-    from ctxctrl.dashboard import scenario_to_json, scenario_to_params
+    from ctxctrl.apps.dashboard import scenario_to_json, scenario_to_params
 
     write_url(scenario_to_params(scenario, page))  # a reload or a shared link restores these inputs
     c1, c2 = st.columns(2)
@@ -477,7 +477,7 @@ def download_name(page: str, *parts, scenario: dict | None = None, ext: str = "c
     """A download's file name from the page, what made it, a short hash of its whole scenario and today's
     date, e.g. ``closed_loop_trajectories_evaporator_nominal_noisy_pid+nmpc-oracle-10_seed0_3fa2c1d0_2026-12-14.csv``
     (two runs that differ in anything get different names)."""
-    from ctxctrl.dashboard import scenario_hash
+    from ctxctrl.apps.dashboard import scenario_hash
 
     stamp = scenario_hash(scenario) if scenario is not None else ""
     words = [page, *map(str, parts), stamp, datetime.date.today().isoformat()]
@@ -495,7 +495,7 @@ def dash_for_missing(frame, columns=("infeasible solves", "episodes with infeasi
 
 
 def show_figure(fig, key: str) -> None:
-    """``st.plotly_chart`` of a library figure in the project's colours (:func:`ctxctrl.trajectory.style_figure`)."""
+    """``st.plotly_chart`` of a library figure in the project's colours (:func:`ctxctrl.sim.trajectory.style_figure`)."""
     st.plotly_chart(style_figure(fig), key=key)
 
 
@@ -508,15 +508,15 @@ _LISTING = "_runs_listing"  # (runs, consumers yet to use them): the frame's loo
 
 
 def share_runs_listing(listed, consumers=("form", "watch")) -> None:
-    """The frame's :func:`ctxctrl.training_jobs.list_runs` of this script run, offered once to each consumer."""
+    """The frame's :func:`ctxctrl.training.jobs.list_runs` of this script run, offered once to each consumer."""
     st.session_state[_LISTING] = (listed, set(consumers))
 
 
 def runs_listing(consumer: str):
     """The runs as the frame listed them in this script run, the first time ``consumer`` asks; else a fresh
-    :func:`ctxctrl.training_jobs.list_runs` (a fragment's own rerun, a page run without the frame). One look at the
+    :func:`ctxctrl.training.jobs.list_runs` (a fragment's own rerun, a page run without the frame). One look at the
     runs folder per page run: each look probes the training lock."""
-    from ctxctrl import training_jobs
+    from ctxctrl.training import jobs as training_jobs
 
     listed, consumers = st.session_state.get(_LISTING, (None, set()))
     if listed is not None and consumer in consumers:

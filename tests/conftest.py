@@ -53,7 +53,7 @@ TINY_CURRICULUM = dict(
 TWO_TANK_FILE = '''"""Two tanks in cascade: a user's own plant class, in its own file."""
 
 from ctxctrl.plants import Constant, ControllerDefaults, Noise, PlantClass, Signal, register
-from ctxctrl.reference_model import ReferenceModel
+from ctxctrl.plants.reference_model import ReferenceModel
 
 TORRICELLI = 0.5  # outflow ~ level ** TORRICELLI
 
@@ -203,7 +203,7 @@ def tiny_training() -> dict:
 @pytest.fixture
 def tiny_config():
     """``make(**settings) -> TrainConfig``: :data:`TINY_CURRICULUM` (a fresh copy) with ``settings`` over it."""
-    from ctxctrl.train import TrainConfig
+    from ctxctrl.training.train import TrainConfig
 
     def make(**settings):
         return TrainConfig.from_dict({**copy.deepcopy(TINY_CURRICULUM), **settings})
@@ -215,8 +215,8 @@ def tiny_config():
 def tiny_checkpoint(tmp_path):
     """``write(path=None, plant="evaporator", meta=None) -> path``: an untrained tiny controller saved as a
     deployable checkpoint (default ``tmp_path / "tiny" / "controller.pt"``)."""
-    from ctxctrl.checkpoint import save_model
-    from ctxctrl.model import ContextualControllerModel, ControllerConfig
+    from ctxctrl.model.checkpoint import save_model
+    from ctxctrl.model.transformer import ContextualControllerModel, ControllerConfig
 
     def write(path=None, plant="evaporator", meta=None):
         path = Path(tmp_path / "tiny" / "controller.pt" if path is None else path)

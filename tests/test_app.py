@@ -14,7 +14,7 @@ sys.path.insert(0, str(ROOT))  # the pages import their shared helpers as `pages
 
 from streamlit.testing.v1 import AppTest  # noqa: E402
 
-from ctxctrl import training_jobs  # noqa: E402
+from ctxctrl.training import jobs as training_jobs  # noqa: E402
 from ctxctrl.plants.evaporator import EVAPORATOR  # noqa: E402
 
 PAGES = [
@@ -358,7 +358,7 @@ def test_closed_loop_runs_the_contextual_controller_of_the_sidebar_checkpoint(tm
     import json
 
     from ctxctrl.controllers.contextual import save_model
-    from ctxctrl.model import ContextualControllerModel, ControllerConfig
+    from ctxctrl.model.transformer import ContextualControllerModel, ControllerConfig
 
     folder = tmp_path / "runs" / "small"
     folder.mkdir(parents=True)
@@ -438,7 +438,7 @@ def test_out_of_range_numbers_are_blocked_with_a_message(app):
 
 
 def test_names_and_colours_match_across_pages(app):
-    from ctxctrl import display_names
+    from ctxctrl.controllers import names as display_names
 
     app.switch_page("pages/views/closed_loop.py").run()
     app.number_input(key="cl_length").set_value(70)
@@ -685,7 +685,7 @@ def test_overview_and_benchmark_show_the_committed_results_and_the_metrics(app):
 
 
 def test_saturation_is_shown_and_downloads_carry_their_scenario(app):
-    from ctxctrl.dashboard import saturation_message
+    from ctxctrl.apps.dashboard import saturation_message
 
     app.switch_page("pages/views/closed_loop.py").run()
     app.multiselect(key="cl_controllers").set_value(["pid"])
@@ -905,7 +905,7 @@ def test_closed_loop_item_10_details(app, monkeypatch):
     app.switch_page("pages/views/closed_loop.py").run()
     assert not [w for w in warned if "hide_index" in w]
     app.session_state["_cl_disturbances_value"] = app.session_state["_cl_disturbances_value"].iloc[:0]
-    from ctxctrl.disturbances import TABLE_COLUMNS
+    from ctxctrl.sim.disturbances import TABLE_COLUMNS
     import pandas as pd
 
     set_rows = pd.DataFrame([[20.0, "F1", 0.1, "relative", 0.0]], columns=list(TABLE_COLUMNS))
@@ -918,9 +918,9 @@ def test_closed_loop_item_10_details(app, monkeypatch):
 def test_the_plants_page_takes_its_plant_limit_from_the_library(app):
     """Issue 27 item 10: the number of plants was limited to 1-100 on Plants, 1-32 on Closed loop (which runs
     the Plants page's plants as "previously sampled") and 1-200 on Benchmark. Plants now states and checks
-    the library's limit (ctxctrl.dashboard.CLOSED_LOOP_LIMITS); and plants that leave their range are listed
+    the library's limit (ctxctrl.apps.dashboard.CLOSED_LOOP_LIMITS); and plants that leave their range are listed
     as words, not a Python list."""
-    from ctxctrl.dashboard import CLOSED_LOOP_LIMITS
+    from ctxctrl.apps.dashboard import CLOSED_LOOP_LIMITS
 
     low, high = CLOSED_LOOP_LIMITS["n"]
     app.switch_page("pages/views/plants.py").run()
@@ -955,7 +955,7 @@ def test_two_checkpoints_compare_on_the_benchmark(tmp_path, monkeypatch):
 def test_the_benchmark_form_lives_in_the_url_and_a_file_and_a_bad_field_is_named(tmp_path, monkeypatch):
     """Issue 27: the Benchmark page's form (experiment and its fields, plants, seed, controllers, checkpoints) in
     the URL and in a JSON file, read by the same code as the Closed loop's scenario."""
-    from ctxctrl.dashboard import scenario_from_json
+    from ctxctrl.apps.dashboard import scenario_from_json
 
     bench = "pages/views/benchmark.py"
     query = {
@@ -983,7 +983,7 @@ def test_the_benchmark_form_lives_in_the_url_and_a_file_and_a_bad_field_is_named
     again = two_runs_app(tmp_path, monkeypatch, shared, page=bench)  # a shared link: a fresh session, the same form
     ok(again)
     assert again.number_input(key="bench_long_s").value == 900 and dict(again.query_params) == shared
-    from ctxctrl.dashboard import scenario_from_params, scenario_to_json
+    from ctxctrl.apps.dashboard import scenario_from_params, scenario_to_json
 
     text = scenario_to_json(scenario_from_params(shared, page="benchmark").values, "benchmark")
     assert scenario_from_json(text, page="benchmark").values["long_length"] == 900
@@ -991,9 +991,9 @@ def test_the_benchmark_form_lives_in_the_url_and_a_file_and_a_bad_field_is_named
 
 def test_the_benchmark_takes_its_limits_from_the_library(app):
     """Issue 27 item 10: Benchmark allowed 1-200 plants and long runs of 240-3600 s of its own (a run of less than
-    720 s was refused by ctxctrl.evaluate.long_run only after the press); both now come from
-    ctxctrl.dashboard.BENCHMARK_LIMITS, drawn from what the library enforces."""
-    from ctxctrl.dashboard import BENCHMARK_LIMITS
+    720 s was refused by ctxctrl.evaluation.evaluate.long_run only after the press); both now come from
+    ctxctrl.apps.dashboard.BENCHMARK_LIMITS, drawn from what the library enforces."""
+    from ctxctrl.apps.dashboard import BENCHMARK_LIMITS
 
     app.switch_page("pages/views/benchmark.py").run()
     low, high = BENCHMARK_LIMITS["n"]
@@ -1015,7 +1015,7 @@ def test_a_rerun_loads_no_checkpoint_again_however_many_are_listed(tmp_path, mon
     import json
 
     from ctxctrl.controllers import contextual
-    from ctxctrl.model import ContextualControllerModel, ControllerConfig
+    from ctxctrl.model.transformer import ContextualControllerModel, ControllerConfig
 
     config = ControllerConfig(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16)
     for i in range(12):

@@ -11,12 +11,19 @@ import pytest
 import torch
 
 import ctxctrl
-from ctxctrl import evaluation_folder, evaluate, export, safe_io, run_folder, training_jobs, validation, train
-from ctxctrl.checkpoint import shipped_checkpoints_dir
-from ctxctrl.cli import main as cli_main
+from ctxctrl.evaluation import folder as evaluation_folder
+from ctxctrl.evaluation import evaluate
+from ctxctrl.apps import export
+from ctxctrl.core import safe_io
+from ctxctrl.training import run_folder
+from ctxctrl.training import jobs as training_jobs
+from ctxctrl.core import validation
+from ctxctrl.training import train
+from ctxctrl.model.checkpoint import shipped_checkpoints_dir
+from ctxctrl.apps.cli import main as cli_main
 from ctxctrl.controllers.contextual import load_controller, save_model
-from ctxctrl.disturbances import schedule_from_table
-from ctxctrl.model import ContextualControllerModel, ControllerConfig
+from ctxctrl.sim.disturbances import schedule_from_table
+from ctxctrl.model.transformer import ContextualControllerModel, ControllerConfig
 from ctxctrl.plants import InitialConditions, PlantBatch
 from ctxctrl.plants.evaporator import EVAPORATOR
 
@@ -86,7 +93,7 @@ def _checkpoint_file(tmp, kind):
 
 def _scenario(data: bytes):
     """The dashboard's scenario reader (the upload callback's), its errors raised as the page shows them."""
-    from ctxctrl.dashboard import scenario_from_json
+    from ctxctrl.apps.dashboard import scenario_from_json
 
     errors = scenario_from_json(data).errors
     if errors:
@@ -913,7 +920,7 @@ def test_the_catalogue_is_large_enough():
 
 
 def test_log_lines_with_a_bad_iter_are_skipped_on_resume(tmp_path):
-    from ctxctrl.run_folder import JsonlLog, read_log
+    from ctxctrl.training.run_folder import JsonlLog, read_log
 
     log = tmp_path / "log.jsonl"
     log.write_text(

@@ -6,12 +6,14 @@ import json
 import numpy as np
 import pytest
 
-from ctxctrl import evaluate, plants, registry
+from ctxctrl import plants
+from ctxctrl.evaluation import evaluate
+from ctxctrl.controllers import registry
 from ctxctrl.controllers import fixed_pid, robust_nmpc, simc
 from ctxctrl.controllers.nmpc import NMPC, _scales
 from ctxctrl.controllers.pid import PID
-from ctxctrl.references import random_step_references
-from ctxctrl.simulate import closed_loop
+from ctxctrl.sim.references import random_step_references
+from ctxctrl.sim.simulate import closed_loop
 
 EVAP, CSTR = plants.get("evaporator"), plants.get("cstr")
 

@@ -386,7 +386,8 @@ def run_comparison(driver, url, seed, nmpc_horizon=None):
 
 
 def expected_pid_frame(seed):
-    from ctxctrl import evaluate, sample_plants, step_reference
+    from ctxctrl import sample_plants, step_reference
+    from ctxctrl.evaluation import evaluate
 
     ref = step_reference([(0, 25.0), (20, 21.0), (60, 23.5)], length=100, plant=EVAPORATOR)
     result = evaluate.compare(["pid"], sample_plants(4, 0.05, seed=seed, plant=EVAPORATOR), ref, seed=seed, workers=1)
@@ -488,7 +489,7 @@ def nav(driver, title):
 
 
 def test_inputs_and_results_survive_navigation(server, browser):
-    from ctxctrl.dashboard import CLOSED_LOOP_LIMITS
+    from ctxctrl.apps.dashboard import CLOSED_LOOP_LIMITS
 
     label = "number of plants ({}-{})".format(*CLOSED_LOOP_LIMITS["n"])  # the Plants page's limit is the library's
     open_page(browser, server, "plants")
@@ -510,7 +511,7 @@ def test_inputs_and_results_survive_navigation(server, browser):
 
 
 def test_a_run_stopped_before_its_first_validation_is_selectable_and_the_monitor_follows_a_new_launch(server, browser):
-    from ctxctrl import training_jobs
+    from ctxctrl.training import jobs as training_jobs
 
     launch_training(
         browser,
@@ -582,7 +583,7 @@ def test_training_runs_in_the_background_and_its_curves_update_live(server, brow
     browser.refresh()  # the state is on disk: a reload shows the same run and its checkpoint in the sidebar
     wait(browser, lambda d: "done" in metric_values(d) and plotly_charts(d), what="the run after a reload")
     assert browser.find_elements(By.XPATH, "//p[contains(., 'is selectable in the sidebar')]")
-    from ctxctrl import training_jobs  # the list the sidebar shows
+    from ctxctrl.training import jobs as training_jobs  # the list the sidebar shows
 
     assert "run: browser-run (done)" in [c.label for c in training_jobs.list_checkpoints(runs_root=SERVER_RUNS["dir"])]
     shot(browser, "training")
@@ -821,7 +822,7 @@ def test_closed_loop_inputs_survive_a_long_visit_to_training_and_a_class_switch(
     number of plants, survive 25 s on Training (past its 10-s idle refresh, a fragment rerun) and a switch to
     another class and back."""
     from ctxctrl import plants
-    from ctxctrl.dashboard import CLOSED_LOOP_LIMITS
+    from ctxctrl.apps.dashboard import CLOSED_LOOP_LIMITS
 
     level, n_plants = "perturbation level [± %]", "number of plants ({}-{})".format(*CLOSED_LOOP_LIMITS["n"])
     open_page(browser, server, "plants")
@@ -865,7 +866,7 @@ def test_closed_loop_inputs_survive_a_long_visit_to_training_and_a_class_switch(
 def test_unsubmitted_form_edits_survive_a_change_outside_the_form(server, browser):
     """Issue 35: changing the episode length (outside the Closed loop form) threw away the form's unsubmitted
     number of plants."""
-    from ctxctrl.dashboard import CLOSED_LOOP_LIMITS
+    from ctxctrl.apps.dashboard import CLOSED_LOOP_LIMITS
 
     n_plants = "number of plants ({}-{})".format(*CLOSED_LOOP_LIMITS["n"])
     open_page(browser, server, "closed_loop")

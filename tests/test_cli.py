@@ -3,7 +3,7 @@ import sys
 
 import pytest
 
-from ctxctrl.cli import main
+from ctxctrl.apps.cli import main
 
 
 @pytest.mark.parametrize(

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ctxctrl import evaluate
+from ctxctrl.evaluation import evaluate
 from ctxctrl.plants.evaporator import EVAPORATOR
 
 FOLDER = Path(__file__).resolve().parents[1] / "results" / "evaluate" / "evaporator"

@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 import torch
 
-from ctxctrl import compiled
+from ctxctrl.model import compiled
 from ctxctrl.controllers.contextual import ContextualController
-from ctxctrl.model import ContextualControllerModel, ControllerConfig
+from ctxctrl.model.transformer import ContextualControllerModel, ControllerConfig
 from ctxctrl.plants import sample_plants
 from ctxctrl.plants.evaporator import EVAPORATOR
-from ctxctrl.references import random_step_references
-from ctxctrl.simulate import closed_loop
+from ctxctrl.sim.references import random_step_references
+from ctxctrl.sim.simulate import closed_loop
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +95,7 @@ def test_compiling_fails_the_eager_step_runs_with_a_notice(model, tmp_path, monk
 def test_large_batches_run_eager_with_fused_attention(model, monkeypatch):
     """Past COMPILED_MAX_BATCH the compiled step would be slower: no package is built, the eager step runs
     with the fused attention kernels, and the loop is the plain eager one's."""
-    from ctxctrl import kv_cache
+    from ctxctrl.model import kv_cache
     from ctxctrl.controllers import contextual
 
     built = []  # batch sizes a compiled step was made for (compiled or loaded from the cache)

@@ -7,7 +7,7 @@ import torch
 
 from ctxctrl import closed_loop, random_step_references, sample_plants
 from ctxctrl.controllers.contextual import ContextualController, load_controller, save_model
-from ctxctrl.model import ContextualControllerModel, ControllerConfig
+from ctxctrl.model.transformer import ContextualControllerModel, ControllerConfig
 from ctxctrl.plants import nominal_plant
 from ctxctrl.plants.evaporator import EVAPORATOR
 

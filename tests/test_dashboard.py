@@ -1,4 +1,4 @@
-"""ctxctrl.dashboard: what the pages show beside the experiments, tested without Streamlit."""
+"""ctxctrl.apps.dashboard: what the pages show beside the experiments, tested without Streamlit."""
 
 import io
 import json
@@ -7,8 +7,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ctxctrl import dashboard, plants
-from ctxctrl.trajectory import Trajectory
+from ctxctrl import plants
+from ctxctrl.apps import dashboard
+from ctxctrl.sim.trajectory import Trajectory
 from ctxctrl.plants.evaporator import EVAPORATOR
 
 
@@ -66,7 +67,7 @@ def test_default_steps_are_whole_samples_inside_the_set_point_range(name):
     lo, hi = cls.setpoint_range
     assert [t for t, _ in steps] == [0.0, 20 * cls.ts, 60 * cls.ts]
     assert all(lo <= v <= hi for _, v in steps)
-    from ctxctrl.references import step_reference
+    from ctxctrl.sim.references import step_reference
 
     assert step_reference(steps, 100, plant=cls).shape == (100,)
 
@@ -241,7 +242,7 @@ def test_a_bad_benchmark_field_names_itself_and_the_others_stay(params, text):
 
 def test_the_benchmark_limits_are_what_the_library_enforces():
     """Issue 27 item 10: the Benchmark page allowed long runs of 240-719 samples that evaluate.long_run refuses."""
-    from ctxctrl import evaluate
+    from ctxctrl.evaluation import evaluate
 
     low, high = dashboard.BENCHMARK_LIMITS["long_samples"]
     evaluate.long_run_references(1, length=low, plant=EVAPORATOR)
@@ -261,7 +262,7 @@ def test_the_perturbation_text_comes_from_the_class():
 
 def test_comparison_charts_draw_the_actuator_range_and_mark_saturated_samples():
     """Issue 35: each input panel shows its bounds; the samples where an input was clipped are marked."""
-    from ctxctrl.trajectory import comparison_figure
+    from ctxctrl.sim.trajectory import comparison_figure
 
     sat = np.zeros((1, 10, 2), bool)
     sat[0, 3:5, 1] = True

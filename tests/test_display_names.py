@@ -1,4 +1,4 @@
-"""Colours (ctxctrl.display_names): every controller's apart from the signals' (r, y_d, ŷ), and the figures use them."""
+"""Colours (ctxctrl.controllers.names): every controller's apart from the signals' (r, y_d, ŷ), and the figures use them."""
 
 import dataclasses
 
@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 
 import ctxctrl
-from ctxctrl import display_names, registry
-from ctxctrl.experiment_results import ComparisonResult
-from ctxctrl.identify import identify
+from ctxctrl.controllers import names as display_names
+from ctxctrl.controllers import registry
+from ctxctrl.evaluation.results import ComparisonResult
+from ctxctrl.controllers.identify import identify
 from ctxctrl.plants import Noise
-from ctxctrl.trajectory import style_figure
+from ctxctrl.sim.trajectory import style_figure
 from ctxctrl.plants.evaporator import EVAPORATOR
 
 APART = 25.0  #: least CIE76 colour difference between a signal and a controller (about 2 is "just noticeable")
@@ -115,12 +116,12 @@ def test_two_checkpoints_of_one_comparison_never_share_a_colour():
 
 def test_the_episode_legend_colour_is_apart_from_every_signal_and_controller():
     """Issue 27: episode_styles drew its 'episode j' legend entries in #7f7f7f, y_d's grey."""
-    from ctxctrl.display_names import CHECKPOINT_COLORS
+    from ctxctrl.controllers.names import CHECKPOINT_COLORS
 
     colors = [display_names.color(n) for n in controller_names()] + list(CHECKPOINT_COLORS)
     colors += [*display_names.OTHER_COLORS, *SIGNALS.values()]
     assert min(difference(display_names.EPISODE_COLOR, c) for c in colors) >= APART
-    from ctxctrl.dashboard import episode_styles
+    from ctxctrl.apps.dashboard import episode_styles
 
     plants = ctxctrl.sample_plants(2, seed=0, plant=EVAPORATOR)
     traj = ctxctrl.closed_loop(
@@ -137,8 +138,8 @@ def test_the_episode_legend_colour_is_apart_from_every_signal_and_controller():
 def test_a_comparison_never_draws_two_controllers_in_alike_colours():
     """Issue 35: PID, fixed PID and SIMC were all greens; in one comparison each controller's colour stays apart
     from the earlier ones' (and from r, y_d and ŷ) whenever the palette allows."""
-    from ctxctrl.display_names import DISTINCT_COLORS, comparison_colors
-    from ctxctrl.style import _rgb_distance
+    from ctxctrl.controllers.names import DISTINCT_COLORS, comparison_colors
+    from ctxctrl.sim.style import _rgb_distance
 
     names = ["contextual", "PID", "PI SIMC", "NMPC oracle N=10", "NMPC id N=10"]
     colors = list(comparison_colors(names).values())

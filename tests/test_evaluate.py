@@ -3,7 +3,9 @@ import json
 import numpy as np
 import pytest
 
-from ctxctrl import cli, evaluate, sample_plants
+from ctxctrl import sample_plants
+from ctxctrl.apps import cli
+from ctxctrl.evaluation import evaluate
 from ctxctrl.controllers.nmpc import NMPC
 from ctxctrl.controllers.pid import PID
 from ctxctrl.plants.evaporator import EVAPORATOR
@@ -210,7 +212,7 @@ def test_cli_evaluate_tiny(tmp_path, capsys):
 
 def test_two_names_for_one_controller_run_once_with_a_note():
     """Under state_estimate="ekf", nmpc-oracle-2 and nmpc-oracle-2-ekf are one controller: one row, a note."""
-    from ctxctrl.evaluate import compare
+    from ctxctrl.evaluation.evaluate import compare
     from ctxctrl.plants import sample_plants
 
     res = compare(
@@ -251,7 +253,7 @@ def test_switch_on_frame_separates_the_first_seconds_from_the_tracking():
 def tiny_checkpoint(path, kp_scale=1.0):
     """A small untrained controller (a PI from its zero-initialised head) with its proportional gains scaled."""
     from ctxctrl.controllers.contextual import save_model
-    from ctxctrl.model import ContextualControllerModel, ControllerConfig
+    from ctxctrl.model.transformer import ContextualControllerModel, ControllerConfig
 
     base = ControllerConfig(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=20)
     config = ControllerConfig(
@@ -263,7 +265,7 @@ def tiny_checkpoint(path, kp_scale=1.0):
 
 
 def test_two_contextual_checkpoints_compare_side_by_side_and_a_bad_one_is_a_note(tmp_path):
-    from ctxctrl import registry
+    from ctxctrl.controllers import registry
 
     a = tiny_checkpoint(tmp_path / "runs" / "a" / "controller.pt")
     b = tiny_checkpoint(tmp_path / "runs" / "b" / "controller.pt", kp_scale=3.0)
@@ -287,8 +289,8 @@ def test_two_contextual_checkpoints_compare_side_by_side_and_a_bad_one_is_a_note
 
 def test_progress_names_each_controller_as_the_pages_show_it(tmp_path):
     """Issue 27 item 10: the progress text said "nmpc-oracle-10: 5/5 episodes", "nmpc-id-10-of"; it now says
-    what every table and legend says (ctxctrl.display_names.display_name), EKF suffix and checkpoint included."""
-    from ctxctrl import registry
+    what every table and legend says (ctxctrl.controllers.names.display_name), EKF suffix and checkpoint included."""
+    from ctxctrl.controllers import registry
 
     a = registry.contextual_name(tiny_checkpoint(tmp_path / "runs" / "a" / "controller.pt"))
     messages = []

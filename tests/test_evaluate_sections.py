@@ -9,9 +9,12 @@ import json
 import numpy as np
 import pytest
 
-from ctxctrl import cli, evaluate, get_plant, registry
+from ctxctrl import get_plant
+from ctxctrl.apps import cli
+from ctxctrl.evaluation import evaluate
+from ctxctrl.controllers import registry
 from ctxctrl.controllers.nmpc import NMPC
-from ctxctrl.simulate import Noise
+from ctxctrl.sim.simulate import Noise
 from ctxctrl.plants.evaporator import EVAPORATOR
 
 

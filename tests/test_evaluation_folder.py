@@ -14,7 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from ctxctrl import cli, evaluation_folder, safe_io
+from ctxctrl.apps import cli
+from ctxctrl.evaluation import folder as evaluation_folder
+from ctxctrl.core import safe_io
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [

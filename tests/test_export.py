@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 import torch
 
-from ctxctrl import export
-from ctxctrl.cli import main
+from ctxctrl.apps import export
+from ctxctrl.apps.cli import main
 from ctxctrl.controllers.contextual import load_controller, save_model
-from ctxctrl.model import ContextualControllerModel, ControllerConfig
+from ctxctrl.model.transformer import ContextualControllerModel, ControllerConfig
 from ctxctrl.plants import sample_plants
 from ctxctrl.plants.evaporator import EVAPORATOR
-from ctxctrl.references import random_step_references
-from ctxctrl.simulate import closed_loop
+from ctxctrl.sim.references import random_step_references
+from ctxctrl.sim.simulate import closed_loop
 
 ort = pytest.importorskip("onnxruntime")
 
@@ -226,7 +226,7 @@ def test_a_package_json_is_hashed_with_its_package(tmp_path):
 def test_the_readme_onnx_example_runs_checked(exported, tmp_path, monkeypatch):
     """The README's ONNX loop, as printed, on an export named as there; it refuses a patched one."""
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    start = readme.index("```python\nimport numpy as np\nfrom ctxctrl.export import")
+    start = readme.index("```python\nimport numpy as np\nfrom ctxctrl.apps.export import")
     code = readme[start + len("```python\n") : readme.index("```\n", start + 10)]
     assert "load_onnx(" in code
     folder = tmp_path / "user"

@@ -15,10 +15,12 @@ import pytest
 import torch
 
 from conftest import TINY_MODEL as TINY, snapshot as _snapshot
-from ctxctrl import safe_io, run_folder, train
-from ctxctrl.checkpoint import save_model, shipped_checkpoints_dir
-from ctxctrl.cli import main as cli_main
-from ctxctrl.model import ContextualControllerModel, ControllerConfig
+from ctxctrl.core import safe_io
+from ctxctrl.training import run_folder
+from ctxctrl.training import train
+from ctxctrl.model.checkpoint import save_model, shipped_checkpoints_dir
+from ctxctrl.apps.cli import main as cli_main
+from ctxctrl.model.transformer import ContextualControllerModel, ControllerConfig
 
 TINY_RUN = {
     "model": TINY,
@@ -199,7 +201,7 @@ def test_export_never_replaces_a_json_it_did_not_write(tmp_path, capsys):
 
 def test_export_pair_from_different_runs_is_detected(tmp_path, monkeypatch):
     """A kill between the pair's two renames: the .json's SHA-256 tells the .onnx is not its own."""
-    from ctxctrl import export
+    from ctxctrl.apps import export
 
     out = tmp_path / "controller.onnx"
     export.export_onnx(_tiny_controller(tmp_path / "a.pt"), out)

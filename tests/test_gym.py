@@ -1,4 +1,4 @@
-"""ctxctrl.gym: the plant classes as Gymnasium environments, and ctxctrl's controllers as their policies."""
+"""ctxctrl.apps.gym: the plant classes as Gymnasium environments, and ctxctrl's controllers as their policies."""
 
 import re
 from pathlib import Path
@@ -9,7 +9,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import ctxctrl
-from ctxctrl.gym import OBSERVABLES, ControllerPolicy, PlantEnv, env_id, make_env, register_env
+from ctxctrl.apps.gym import OBSERVABLES, ControllerPolicy, PlantEnv, env_id, make_env, register_env
 
 CLASSES = ("cstr", "evaporator")
 
@@ -282,4 +282,4 @@ def test_a_reward_of_ones_own_and_random_starts():
 
 
 def test_the_module_path_id_imports_ctxctrl_gym_itself():
-    assert gymnasium.make("ctxctrl.gym:ctxctrl/cstr-v0").spec.id == "ctxctrl/cstr-v0"
+    assert gymnasium.make("ctxctrl.apps.gym:ctxctrl/cstr-v0").spec.id == "ctxctrl/cstr-v0"

@@ -13,7 +13,7 @@ pcgym = pytest.importorskip("pcgym")
 import casadi as ca  # noqa: E402  (after the skip: pcgym brings it anyway)
 
 import ctxctrl  # noqa: E402
-from ctxctrl.gym import pcgym_policy  # noqa: E402
+from ctxctrl.apps.gym import pcgym_policy  # noqa: E402
 
 CSTR = ctxctrl.get_plant("cstr")
 pytestmark = [

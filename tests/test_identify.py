@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from ctxctrl import Noise, nominal_plant, plants, sample_plants
-from ctxctrl.identify import PUBLISHED_FRESH_RMSE, _loss_grad, excitation_inputs, identify
+from ctxctrl.controllers.identify import PUBLISHED_FRESH_RMSE, _loss_grad, excitation_inputs, identify
 from ctxctrl.plants.evaporator import EVAPORATOR
 
 NOMINAL = EVAPORATOR.nominal

@@ -4,11 +4,12 @@ curve over an episode's reference steps, and the NMPC handover bound."""
 import numpy as np
 import pytest
 
-from ctxctrl import closed_loop, evaluate, plants
+from ctxctrl import closed_loop, plants
+from ctxctrl.evaluation import evaluate
 from ctxctrl.controllers.nmpc import NMPC
-from ctxctrl.experiment_results import ComparisonResult, hold_numbers
-from ctxctrl.references import step_reference
-from ctxctrl.trajectory import Trajectory
+from ctxctrl.evaluation.results import ComparisonResult, hold_numbers
+from ctxctrl.sim.references import step_reference
+from ctxctrl.sim.trajectory import Trajectory
 
 
 def test_hold_numbers_count_the_set_point_holds():

@@ -1,4 +1,4 @@
-"""ctxctrl.live: a serve log read defensively into a frame and a figure."""
+"""ctxctrl.apps.live: a serve log read defensively into a frame and a figure."""
 
 import json
 import os
@@ -7,8 +7,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ctxctrl.live import BLOCK_BYTES, START_SEARCH_BYTES, ServeLogTail, loop_state, read_serve_log, serve_figure
-from ctxctrl.safe_io import BadFileError
+from ctxctrl.apps.live import BLOCK_BYTES, START_SEARCH_BYTES, ServeLogTail, loop_state, read_serve_log, serve_figure
+from ctxctrl.core.safe_io import BadFileError
 from ctxctrl.plants.evaporator import EVAPORATOR
 
 
@@ -72,7 +72,7 @@ def test_a_large_log_is_read_from_its_end_in_bounded_memory_and_then_only_what_w
     the appended bytes; a line cut mid-write waits for its end. (Times: benchmarks/bench_live.py.)"""
     import tracemalloc
 
-    from ctxctrl import live
+    from ctxctrl.apps import live
 
     log = tmp_path / "serve.jsonl"
     block = "".join(sample(k) for k in range(1000))

@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from ctxctrl.model import ContextualControllerModel, ControllerConfig, add_gain_schedule
+from ctxctrl.model.transformer import ContextualControllerModel, ControllerConfig, add_gain_schedule
 
 TINY = dict(n_layer=2, n_head=2, n_embd=8, d_mlp=16, n_ctx=12)
 
@@ -178,7 +178,7 @@ def test_fused_attention_stays_compiled_across_many_window_patterns():
     graph of its own; more than dynamo's default 8 of them still run compiled, with eager's results."""
     from torch._dynamo.utils import counters
 
-    from ctxctrl.kv_cache import cached_attention, compiled_kernels
+    from ctxctrl.model.kv_cache import cached_attention, compiled_kernels
 
     kernels = compiled_kernels()
     assert kernels is not None
@@ -318,7 +318,7 @@ def test_observed_output_at_rest_stays_at_rest():
 
 
 def test_add_observed_keeps_the_loop_exactly():
-    from ctxctrl.model import add_observed
+    from ctxctrl.model.transformer import add_observed
 
     m = _model()
     obs = add_observed(m, ("y",))

@@ -18,11 +18,11 @@ from conftest import TINY_MODEL
 from ctxctrl import PID, closed_loop, plants
 from ctxctrl.controllers.contextual import ContextualController, load_controller
 from ctxctrl.controllers.nmpc import NMPC
-from ctxctrl.model import ContextualControllerModel, ControllerConfig
+from ctxctrl.model.transformer import ContextualControllerModel, ControllerConfig
 from ctxctrl.plants import Constant, ControllerDefaults, Noise, PlantClass, Signal
-from ctxctrl.reference_model import ReferenceModel
-from ctxctrl.references import random_step_references, step_reference
-from ctxctrl.train import TrainConfig, Trainer, read_log
+from ctxctrl.plants.reference_model import ReferenceModel
+from ctxctrl.sim.references import random_step_references, step_reference
+from ctxctrl.training.train import TrainConfig, Trainer, read_log
 
 NAME = "twotank_test"
 
@@ -156,7 +156,7 @@ def test_two_training_iterations(tanks, tmp_path, tiny_training):
 
 
 def test_a_short_evaluation_runs_on_the_class(tanks):
-    from ctxctrl import evaluate
+    from ctxctrl.evaluation import evaluate
 
     res = evaluate.noise_free_comparison(["pid", "nmpc-oracle-3"], plant=tanks, n_plants=2, length=20, workers=1)
     frame = res.summary_frame()

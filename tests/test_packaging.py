@@ -62,7 +62,7 @@ def test_an_installed_wheel_loads_the_shipped_controller(tmp_path):
         timeout=300,
     )
     probe = (
-        "import ctxctrl, ctxctrl.checkpoint as c; "
+        "import ctxctrl, ctxctrl.model.checkpoint as c; "
         "assert str(c.shipped_checkpoints_dir()).startswith(%r), c.shipped_checkpoints_dir(); "
         "ctrl = ctxctrl.load_controller(plant='evaporator'); print(ctxctrl.__file__, ctrl.meta['stage'])"
     ) % str(site)

@@ -4,7 +4,7 @@ import pytest
 from ctxctrl import PID, closed_loop, nominal_plant, plants, sample_plants, step_reference
 from ctxctrl.controllers.pid import tune_pid
 from ctxctrl.plants.evaporator import EVAPORATOR
-from ctxctrl.references import random_step_references
+from ctxctrl.sim.references import random_step_references
 
 NOMINAL_TUNED_GAINS = EVAPORATOR.controller.pid_gains[0]  # (kp, ki, kd) of the P100 loop
 PAPER_START, PAPER_STEP = (15.0, 5.0, 0.0), (8.0, 4.0, 4.0)  # the search that found them (plants/evaporator.py)

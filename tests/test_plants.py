@@ -351,10 +351,13 @@ def test_cstr_is_stable_with_a_negative_gain_over_its_set_point_range():
 
 def _below_the_edge():
     """Functions below the edge, each called with everything but its class (``plant``)."""
-    from ctxctrl import checkpoint, references, registry, trajectory
+    from ctxctrl.model import checkpoint
+    from ctxctrl.sim import references
+    from ctxctrl.controllers import registry
+    from ctxctrl.sim import trajectory
     from ctxctrl.controllers import fixed_pid, simc
-    from ctxctrl.disturbances import DisturbanceSchedule, constants_over_time
-    from ctxctrl.evaluate import long_run_references
+    from ctxctrl.sim.disturbances import DisturbanceSchedule, constants_over_time
+    from ctxctrl.evaluation.evaluate import long_run_references
 
     r = np.full((1, 5), 25.0)
     return {

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from ctxctrl import plants
-from ctxctrl.references import (
+from ctxctrl.sim.references import (
     check_reference,
     preview_figure,
     random_step_references,

@@ -4,11 +4,15 @@ the CLI and the pages; an unknown name is an error; a new kind is one registrati
 import numpy as np
 import pytest
 
-from ctxctrl import display_names, evaluate, experiments, plants, registry
+from ctxctrl import plants
+from ctxctrl.controllers import names as display_names
+from ctxctrl.evaluation import evaluate
+from ctxctrl.evaluation import experiments
+from ctxctrl.controllers import registry
 from ctxctrl.controllers.base import ConstantInput
-from ctxctrl.evaluation_folder import SECTION_PREFIX
+from ctxctrl.evaluation.folder import SECTION_PREFIX
 from ctxctrl.plants.evaporator import EVAPORATOR
-from ctxctrl.registry import ControllerKind
+from ctxctrl.controllers.registry import ControllerKind
 
 BASELINES = ("pi-simc", "pid-fixed", "nmpc-robust-10")
 
@@ -135,7 +139,7 @@ def test_paper_protocol_under_the_authors_noise_reading_shows_their_figures():
 
 
 def test_cli_refuses_a_section_that_does_not_apply(tmp_path, capsys):
-    from ctxctrl import cli
+    from ctxctrl.apps import cli
 
     assert cli.main(["evaluate", "--plant", "cstr", "--sections", "paper-sd", "--out", str(tmp_path / "o")]) == 2
     assert "do not apply to the cstr" in capsys.readouterr().err and not (tmp_path / "o").exists()
@@ -180,7 +184,7 @@ def test_a_controller_name_is_parsed_once_into_a_spec_that_carries_its_checkpoin
 
 
 def test_the_in_context_baseline_and_oracles_are_registry_names():
-    from ctxctrl.experiment_results import FIXED_PID, ORACLES
+    from ctxctrl.evaluation.results import FIXED_PID, ORACLES
 
     assert registry.kind(FIXED_PID).kind == "pid-fixed"
     assert [registry.parse(o).kind.kind for o in ORACLES] == ["nmpc-oracle", "nmpc-oracle"]

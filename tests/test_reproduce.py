@@ -3,8 +3,8 @@ import json
 import numpy as np
 import pytest
 
-from ctxctrl import cli
-from ctxctrl.reproduce import fig3, fig3_figure, table3
+from ctxctrl.apps import cli
+from ctxctrl.evaluation.reproduce import fig3, fig3_figure, table3
 from ctxctrl.plants.evaporator import EVAPORATOR
 
 
@@ -73,7 +73,7 @@ def test_cli_reproduce_writes_files(tmp_path, capsys):
 
 def test_a_missing_log_fails_before_anything_is_written(tmp_path, capsys):
     """Issue 26, case 5: `--log runs/missing/log.jsonl` replaced fig3.csv / fig3.html before failing."""
-    from ctxctrl.cli import main
+    from ctxctrl.apps.cli import main
 
     out = tmp_path / "out"
     out.mkdir()
@@ -86,7 +86,7 @@ def test_a_missing_log_fails_before_anything_is_written(tmp_path, capsys):
 
 
 def test_table3_of_a_log_with_hostile_lines_gives_the_trainer_s_records_only(tmp_path):
-    from ctxctrl.reproduce import table3
+    from ctxctrl.evaluation.reproduce import table3
 
     log = tmp_path / "log.jsonl"
     good = '{"event": "stage_end", "stage": 1, "name": "s", "iters": 5, "wall_s": 7.2, "val_m_rmse": 0.1}\n'

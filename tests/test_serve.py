@@ -27,10 +27,10 @@ from hypothesis import strategies as st  # noqa: E402
 
 import ctxctrl
 from ctxctrl import plants
-from ctxctrl.safe_io import json_lines
-from ctxctrl.plant_server import PlantServer, tag_ids
-from ctxctrl.live import read_serve_log
-from ctxctrl.serve import (
+from ctxctrl.core.safe_io import json_lines
+from ctxctrl.apps.plant_server import PlantServer, tag_ids
+from ctxctrl.apps.live import read_serve_log
+from ctxctrl.apps.serve import (
     INT_RANGES,
     ConfigurationError,
     GuardRefused,
@@ -40,7 +40,7 @@ from ctxctrl.serve import (
     ServeLoop,
     parse_config,
 )
-from ctxctrl.simulate import closed_loop
+from ctxctrl.sim.simulate import closed_loop
 
 from opcua_hostile import HostileServer  # noqa: E402
 
@@ -774,7 +774,7 @@ def test_lost_connection_retried_and_rate_limit_in_wall_time(tmp_path):
 
 
 def test_cli_configuration_error_exits_2_naming_the_tag(tmp_path, capsys):
-    from ctxctrl.cli import main
+    from ctxctrl.apps.cli import main
 
     server = HostileServer(types={"status": "Double"})
     t = table(server.port, tmp_path / "cli.jsonl", loop={"reconnect_initial_s": 0.02, "reconnect_max_s": 0.05})
@@ -827,7 +827,7 @@ def test_config_refuses_scaling_without_a_finite_raw_range(scaling, match):
     ],
 )
 def test_plant_server_refuses_bad_setpoints(capsys, args, match):
-    from ctxctrl.cli import main
+    from ctxctrl.apps.cli import main
 
     assert main(["plant-server", *args]) == 2
     assert re.search(match, capsys.readouterr().err)

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from ctxctrl import train as train_mod
+from ctxctrl.training import train as train_mod
 from ctxctrl.controllers.contextual import load_controller, read_checkpoint
 from ctxctrl.plants.evaporator import EVAPORATOR
-from ctxctrl.train import TrainConfig, Trainer, learning_rate, load_config, read_log
+from ctxctrl.training.train import TrainConfig, Trainer, learning_rate, load_config, read_log
 
 
 def test_loss_decreases_on_stage_one(tmp_path, tiny_config):
@@ -344,8 +344,8 @@ def test_sigterm_saves_a_checkpoint_and_stops_cleanly(tmp_path):
 
 
 def test_a_second_training_in_the_same_runs_folder_is_refused(tmp_path, capsys):
-    from ctxctrl import training_jobs
-    from ctxctrl.cli import main
+    from ctxctrl.training import jobs as training_jobs
+    from ctxctrl.apps.cli import main
 
     with training_jobs.training_lock(tmp_path / "first"):
         code = main(["train", "--out", str(tmp_path / "second"), "--max-iters", "1", "--quiet"])
@@ -417,7 +417,7 @@ def test_regulation_episodes_hold_one_set_point_and_take_one_early_step(tiny_con
 def test_regulation_weight_weighs_each_regulation_episode_against_a_tracking_one(tiny_config):
     """regulation_weight: the held episodes carry it as their loss weight (the others 1), the loss is the
     weighted mean over episodes, and at 1 the draw carries no weight at all (the plain mean)."""
-    from ctxctrl.train import Episodes, episode_loss
+    from ctxctrl.training.train import Episodes, episode_loss
 
     cfg = tiny_config(regulation_fraction=0.5, regulation_weight=4.0, episode_length=60)
     ep = train_mod.draw_episodes(cfg, 3, 16, [0, 3, 1])
@@ -478,7 +478,7 @@ def plant_reference(r, x0):
 
 
 def test_episode_loss_can_add_an_absolute_error_term():
-    from ctxctrl.train import Episodes, TrainConfig, episode_loss
+    from ctxctrl.training.train import Episodes, TrainConfig, episode_loss
 
     y_d, y = torch.zeros(1, 4), torch.tensor([[0.0, 0.1, -0.2, 0.0]])
     ep = Episodes(theta=None, r=None, x0=None, u_init=torch.zeros(1, 2), y_d=y_d)
@@ -496,7 +496,7 @@ def test_training_rollout_equals_the_deployed_controller_in_the_runner(tiny_conf
 
     from ctxctrl.controllers.contextual import ContextualController
     from ctxctrl.plants import InitialConditions, PlantBatch
-    from ctxctrl.simulate import closed_loop
+    from ctxctrl.sim.simulate import closed_loop
 
     cfg = tiny_config(disturbance_fraction=1.0, max_process_var=0.1, max_measurement_var=0.1, episode_length=40)
     torch.manual_seed(0)
@@ -531,7 +531,7 @@ def test_training_rollout_equals_the_deployed_controller_in_the_runner(tiny_conf
 
 def test_compiled_rollout_equals_the_eager_one(tiny_config):
     """compile = true fuses the same loop step and attention kernels: same outputs and gradients."""
-    from ctxctrl import kv_cache
+    from ctxctrl.model import kv_cache
 
     cfg = tiny_config(episode_length=20)
     torch.manual_seed(0)
@@ -556,7 +556,7 @@ def test_compiled_rollout_equals_the_eager_one(tiny_config):
 def test_episode_loss_adds_the_move_and_headroom_penalties_in_units_of_u_scale():
     """The matching error alone by default; a move penalty on every input change (the first from u_{-1}); a
     headroom penalty only where an input leaves the band that keeps 25 % of its range free (100-300)."""
-    from ctxctrl.train import Episodes, TrainConfig, episode_loss, headroom_band
+    from ctxctrl.training.train import Episodes, TrainConfig, episode_loss, headroom_band
 
     n = 4
     y_d, y = torch.zeros(1, n), torch.tensor([[0.0, 0.1, 0.2, 0.0]])
@@ -581,7 +581,7 @@ def test_episode_loss_adds_the_move_and_headroom_penalties_in_units_of_u_scale()
 def test_a_run_killed_before_its_first_checkpoint_starts_again_and_keeps_its_files(tmp_path):
     import json as _json
 
-    from ctxctrl.train import check_run_folder, stopped_before_first_checkpoint
+    from ctxctrl.training.train import check_run_folder, stopped_before_first_checkpoint
 
     out = tmp_path / "run"
     out.mkdir()

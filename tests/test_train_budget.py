@@ -7,8 +7,8 @@ import json
 import pytest
 import torch
 
-from ctxctrl import train
-from ctxctrl.train import BUDGET_RECIPE, TrainConfig, Trainer, episode_loss, load_config, parse_budget
+from ctxctrl.training import train
+from ctxctrl.training.train import BUDGET_RECIPE, TrainConfig, Trainer, episode_loss, load_config, parse_budget
 
 
 def _config(tiny_training, **kw):

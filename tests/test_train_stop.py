@@ -2,9 +2,9 @@
 
 import torch
 
-from ctxctrl import train as train_mod
+from ctxctrl.training import train as train_mod
 from ctxctrl.controllers.contextual import load_model
-from ctxctrl.train import TrainConfig, Trainer, read_log
+from ctxctrl.training.train import TrainConfig, Trainer, read_log
 
 TINY_MODEL = dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16)
 

@@ -1,4 +1,4 @@
-"""Background training runs (ctxctrl.training_jobs) driven by a tiny fake trainer that writes the real log format."""
+"""Background training runs (ctxctrl.training.jobs) driven by a tiny fake trainer that writes the real log format."""
 
 import json
 import os
@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from ctxctrl import training_jobs
+from ctxctrl.training import jobs as training_jobs
 
 # A stand-in for `python -m ctxctrl train`: writes the documented JSONL events, sleeps between iterations,
 # saves a checkpoint on SIGTERM and logs "stopped", or fails when asked to.
@@ -177,7 +177,7 @@ def test_read_log_tolerates_a_cut_last_line_and_garbage(tmp_path):
 
 def test_train_command_is_an_argument_list_with_validated_options(tmp_path):
     from ctxctrl.controllers.contextual import save_model
-    from ctxctrl.model import ContextualControllerModel, ControllerConfig
+    from ctxctrl.model.transformer import ContextualControllerModel, ControllerConfig
 
     init = tmp_path / "controller.pt"
     save_model(ContextualControllerModel(ControllerConfig(n_layer=3, n_head=2, n_embd=8, d_mlp=16)), init)
@@ -314,7 +314,7 @@ def test_training_lock_lets_a_shell_trainer_and_the_dashboard_exclude_each_other
 def test_a_launched_trainer_inherits_the_lock_and_training_lock_is_then_a_no_op(tmp_path):
     root = tmp_path / "runs"
     code = (
-        "import os, sys\nfrom ctxctrl import training_jobs\nwith training_jobs.training_lock(sys.argv[1]):\n"
+        "import os, sys\nfrom ctxctrl.training import jobs as training_jobs\nwith training_jobs.training_lock(sys.argv[1]):\n"
         "    print('inherited', os.environ.get(training_jobs.LOCK_FD_ENV) is not None,"
         " training_jobs.current_run(sys.argv[2]))\n"
     )
@@ -338,7 +338,7 @@ def test_a_run_that_went_on_after_a_stop_is_not_stopped(tmp_path):
 
 def test_the_lock_probe_never_waits_while_a_training_holds_the_lock(tmp_path, monkeypatch):
     """Issue 14: ``list_runs`` probes the lock once per run; each probe used to retry for 50 ms."""
-    from ctxctrl import run_folder
+    from ctxctrl.training import run_folder
 
     assert not run_folder.lock_held(tmp_path)  # no lock file
     with training_jobs.training_lock(tmp_path / "cli"):

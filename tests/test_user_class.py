@@ -18,8 +18,8 @@ import pytest
 
 from conftest import TWO_TANK_FILE
 from ctxctrl import plants
-from ctxctrl.checkpoint import class_meta, load_model, read_versioned, shipped_checkpoint
-from ctxctrl.cli import main
+from ctxctrl.model.checkpoint import class_meta, load_model, read_versioned, shipped_checkpoint
+from ctxctrl.apps.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -152,7 +152,7 @@ def test_another_class_checkpoint_is_refused_the_same_way_on_every_path(tmp_path
         assert main(args + extra) == 2
         assert words in capsys.readouterr().err
         assert not out.exists() and not Path(f"{out}.onnx").exists()  # refused before anything is written
-    from ctxctrl.registry import contextual_status, make_controller
+    from ctxctrl.controllers.registry import contextual_status, make_controller
 
     ctrl, note = contextual_status(cstr, plant=plants.get("evaporator"))  # the dashboard's comparisons
     assert ctrl is None and words in note

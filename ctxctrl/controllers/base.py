@@ -23,7 +23,7 @@ import numpy as np
 
 from .. import plants as _plants
 from ..plants import InitialConditions, PlantBatch
-from ..validation import MAX_SIZE, check_int
+from ..core.validation import MAX_SIZE, check_int
 
 __all__ = ["Controller", "ConstantInput", "Handover"]
 

@@ -1,6 +1,6 @@
 """The trained contextual controller behind the project's controller interface.
 
-Its checkpoint format (reading, checking, writing, the shipped location) is :mod:`ctxctrl.checkpoint`;
+Its checkpoint format (reading, checking, writing, the shipped location) is :mod:`ctxctrl.model.checkpoint`;
 the names re-exported here (``load_model``, ``save_model``, ``read_checkpoint``, ...) are that module's.
 """
 
@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from .. import plants as _plants
-from ..checkpoint import (
+from ..model.checkpoint import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
     load_model,
@@ -19,10 +19,10 @@ from ..checkpoint import (
     save_model,
     shipped_checkpoint,
 )
-from ..compiled import CompiledStep
-from ..kv_cache import EAGER_KERNELS, compiled_kernels, fallback_notice
-from ..model import ContextualControllerModel
-from ..validation import check_rollout_memory
+from ..model.compiled import CompiledStep
+from ..model.kv_cache import EAGER_KERNELS, compiled_kernels, fallback_notice
+from ..model.transformer import ContextualControllerModel
+from ..core.validation import check_rollout_memory
 from .base import Controller
 
 __all__ = [
@@ -62,7 +62,7 @@ class ContextualController(Controller):
     device : str
         Where the Transformer runs: ``"cpu"``, ``"cuda"`` or ``"cuda:N"``; inputs and outputs stay numpy.
     compile : bool
-        Run the same step compiled ahead of time by AOTInductor (:mod:`ctxctrl.compiled`): the first reset to
+        Run the same step compiled ahead of time by AOTInductor (:mod:`ctxctrl.model.compiled`): the first reset to
         a batch size compiles it and stores it on disk, so later processes load it. Batches larger than
         ``COMPILED_MAX_BATCH`` run the eager step with the attention kernels fused by inductor, which is
         faster there (``benchmarks/bench_train.py`` times the three). If compiling or running it fails (no
@@ -220,7 +220,7 @@ def load_controller(
     ----------
     path : str or path-like, optional
         The checkpoint (it carries its class); without it, the shipped one of ``plant``
-        (``checkpoints/<class>/controller.pt``, see :mod:`ctxctrl.checkpoint`).
+        (``checkpoints/<class>/controller.pt``, see :mod:`ctxctrl.model.checkpoint`).
     name : str, optional
         Display name; default ``"contextual"``.
     device : str

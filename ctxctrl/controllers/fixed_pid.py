@@ -3,7 +3,7 @@
 The fairest linear competitor of "one controller for a class": gains chosen by optimisation over a sample of
 plants of the class (never the evaluation's), then held fixed for every plant. :func:`tune_fixed_pid` tunes
 them and says on what and how long it took; the gains of a shipped class are stored in
-``checkpoints/<class>/fixed_pid.json`` (:func:`save_gains`, through :func:`ctxctrl.safe_io.atomic_write_text`;
+``checkpoints/<class>/fixed_pid.json`` (:func:`save_gains`, through :func:`ctxctrl.core.safe_io.atomic_write_text`;
 the shipped folder takes writes only with ``CTXCTRL_WRITE_SHIPPED=1``), so building the controller only reads
 them. A class without committed gains (a user's) is tuned on demand, once per process and class version
 (:func:`on_demand_gains`, a smaller budget: :data:`ON_DEMAND`), and ``ctxctrl evaluate`` writes those gains
@@ -12,7 +12,7 @@ into its output folder (:func:`provide_gains`): never a file inside the package.
 The tuning set (seeded, :data:`TUNING_SEED`): ``n_plants`` members of the class drawn from
 ``SeedSequence([TUNING_SEED, 1])`` (the evaluation's plants come from ``SeedSequence([seed, ...])`` with its
 ``--seed`` + 0..5, small numbers: the sets never share a seed), ``n_references`` random step references, and the
-disturbance section's scenarios (:func:`ctxctrl.disturbances.disturbance_scenarios`: a step in each of the class's
+disturbance section's scenarios (:func:`ctxctrl.sim.disturbances.disturbance_scenarios`: a step in each of the class's
 disturbance constants, a mixed case and a hold) on ``n_disturbance_plants`` of them. The objective is the mean
 of four ratios to the class's nominal-tuned PID (:meth:`PID.nominal_tuned`, the start): tracking mean M-RMSE
 noise-free and under the class's noise, feed-disturbance mean IAE noise-free and under the class's noise; a
@@ -30,13 +30,13 @@ from pathlib import Path
 import numpy as np
 
 from .. import plants as _plants
-from ..disturbances import constants_over_time, disturbance_scenarios
-from ..paths import shipped_checkpoints_dir
+from ..sim.disturbances import constants_over_time, disturbance_scenarios
+from ..core.paths import shipped_checkpoints_dir
 from ..plants import PlantBatch
-from ..references import random_step_references
-from ..safe_io import atomic_write_text, read_json
-from ..registry import EVERY_SECTION, ControllerKind, register
-from ..simulate import closed_loop
+from ..sim.references import random_step_references
+from ..core.safe_io import atomic_write_text, read_json
+from .registry import EVERY_SECTION, ControllerKind, register
+from ..sim.simulate import closed_loop
 from .pid import PID, _channel_pid
 
 __all__ = [

@@ -48,12 +48,12 @@ from typing import Callable
 
 import numpy as np
 
-from ..display_names import NMPC_DISPLAY_SUFFIXES, nmpc_display_name
+from .names import NMPC_DISPLAY_SUFFIXES, nmpc_display_name
 from .. import plants as _plants
 from ..plants import PlantBatch
-from ..reference_model import ReferenceModel
+from ..plants.reference_model import ReferenceModel
 from .base import Controller
-from ..validation import MAX_SIZE, check_int, check_number
+from ..core.validation import MAX_SIZE, check_int, check_number
 
 __all__ = [
     "NMPC",

@@ -15,10 +15,10 @@ import numpy as np
 
 from .. import plants as _plants
 from ..plants import PlantBatch
-from ..references import random_step_references
-from ..simulate import closed_loop
+from ..sim.references import random_step_references
+from ..sim.simulate import closed_loop
 from .base import Controller
-from ..validation import check_int, check_number
+from ..core.validation import check_int, check_number
 
 __all__ = ["PID", "PIDTuning", "tune_pid"]
 

@@ -29,8 +29,8 @@ import numpy as np
 
 from .. import plants as _plants
 from ..plants import PlantBatch
-from ..registry import EVERY_SECTION, ControllerKind, filter_variances, register
-from ..validation import MAX_SIZE, check_int
+from .registry import EVERY_SECTION, ControllerKind, filter_variances, register
+from ..core.validation import MAX_SIZE, check_int
 from .nmpc import DEFAULT_MOVE_PENALTY, NMPC, _scales, ipopt_options
 
 __all__ = ["RobustNMPC", "scenarios", "build_tree_solver", "sensitivities"]

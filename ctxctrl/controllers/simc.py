@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from .. import plants as _plants
-from ..registry import EVERY_SECTION, ControllerKind, register
+from .registry import EVERY_SECTION, ControllerKind, register
 from .pid import PID, _channel_pid
 
 __all__ = ["FOPDT", "SIMCTuning", "step_test", "fit_fopdt", "simc_pi", "simc_tuning", "simc_controller"]

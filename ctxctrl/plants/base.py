@@ -22,8 +22,8 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 import torch
 
-from ..reference_model import ReferenceModel
-from ..validation import check_int, check_number, random_generator
+from .reference_model import ReferenceModel
+from ..core.validation import check_int, check_number, random_generator
 
 __all__ = [
     "Signal",

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..reference_model import ReferenceModel
+from .reference_model import ReferenceModel
 from .base import Constant, ControllerDefaults, Noise, PlantClass, Signal
 
 __all__ = ["CSTR", "derivatives", "operating_point", "admissible"]

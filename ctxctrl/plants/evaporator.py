@@ -9,7 +9,7 @@ Ts = 1 s, as the paper does (its flows are per minute: the paper's time scale, k
 
 from __future__ import annotations
 
-from ..reference_model import ReferenceModel
+from .reference_model import ReferenceModel
 from .base import Constant, ControllerDefaults, Noise, PlantClass, Signal
 
 __all__ = ["EVAPORATOR", "derivatives", "operating_point"]

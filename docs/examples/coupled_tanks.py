@@ -14,7 +14,7 @@ docs/examples/coupled_tanks.py --contextual runs/tanks/controller.pt``.
 """
 
 from ctxctrl.plants import Constant, ControllerDefaults, Noise, PlantClass, Signal, register
-from ctxctrl.reference_model import ReferenceModel
+from ctxctrl.plants.reference_model import ReferenceModel
 
 
 def derivatives(x, u, th):

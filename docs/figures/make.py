@@ -5,6 +5,7 @@ unmeasured, under the shipped contextual controller, the PID, the plain identifi
 offset-free one. The Plotly figure is drawn by headless Chromium (Debian's ``chromium`` and
 ``chromedriver``, as for the browser tests) and saved as a PNG.
 """
+
 import shutil
 import sys
 import tempfile
@@ -13,21 +14,36 @@ from pathlib import Path
 
 import numpy as np
 
-from ctxctrl import evaluate, sample_plants
-from ctxctrl.disturbances import DisturbanceSchedule
-from ctxctrl.trajectory import comparison_figure, style_figure
+from ctxctrl import sample_plants
+from ctxctrl.evaluation import evaluate
+from ctxctrl.sim.disturbances import DisturbanceSchedule
+from ctxctrl.sim.trajectory import comparison_figure, style_figure
 
 HERE = Path(__file__).resolve().parent
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-         "--disable-component-update", "--disable-sync", "--disable-dev-shm-usage", "--window-size=1100,1200"]
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--disable-dev-shm-usage",
+    "--window-size=1100,1200",
+]
 
 
 def disturbance_figure():
     plants = sample_plants(1, 0.05, seed=11)
     reference = np.full(300, 25.0)
-    result = evaluate.compare(["contextual", "pid", "nmpc-id-10", "nmpc-id-10-of"], plants, reference, seed=0,
-                              workers=1, disturbances=DisturbanceSchedule([(100.0, "F1", 0.2)]),
-                              title="feed step")
+    result = evaluate.compare(
+        ["contextual", "pid", "nmpc-id-10", "nmpc-id-10-of"],
+        plants,
+        reference,
+        seed=0,
+        workers=1,
+        disturbances=DisturbanceSchedule([(100.0, "F1", 0.2)]),
+        title="feed step",
+    )
     fig = style_figure(comparison_figure(list(result.trajectories.values())))
     fig.update_layout(title="F1 +20 % at 100 s (unmeasured), X2 held at 25 %", width=1050, height=900)
     return fig, result
@@ -45,8 +61,12 @@ def render_png(fig, out: Path) -> None:
     try:
         with tempfile.TemporaryDirectory() as tmp:
             page = Path(tmp) / "figure.html"
-            fig.write_html(page, include_plotlyjs=True, full_html=True,  # plotly.js inline: no network
-                           config={"displayModeBar": False})
+            fig.write_html(
+                page,
+                include_plotlyjs=True,
+                full_html=True,  # plotly.js inline: no network
+                config={"displayModeBar": False},
+            )
             driver.get(page.as_uri())
             for _ in range(60):
                 if driver.execute_script("return document.querySelector('.main-svg') !== null"):

@@ -5,8 +5,10 @@ import json
 
 import streamlit as st
 
-from ctxctrl import evaluate, experiments, registry
-from ctxctrl.dashboard import (
+from ctxctrl.evaluation import evaluate
+from ctxctrl.evaluation import experiments
+from ctxctrl.controllers import registry
+from ctxctrl.apps.dashboard import (
     BENCHMARK_LIMITS,
     benchmark_controllers,
     benchmark_experiments,
@@ -15,9 +17,9 @@ from ctxctrl.dashboard import (
     robustness_levels,
     saturation_message,
 )
-from ctxctrl.display_names import display_name
+from ctxctrl.controllers.names import display_name
 from ctxctrl.plants import DEFAULT
-from ctxctrl.trajectory import metric_column
+from ctxctrl.sim.trajectory import metric_column
 from pages import (
     PERSIST,
     apply_scenario,

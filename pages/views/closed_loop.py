@@ -3,8 +3,8 @@
 import pandas as pd
 import streamlit as st
 
-from ctxctrl import evaluate
-from ctxctrl.dashboard import (
+from ctxctrl.evaluation import evaluate
+from ctxctrl.apps.dashboard import (
     CLOSED_LOOP_LIMITS,
     PLANT_KINDS,
     default_steps,
@@ -14,12 +14,12 @@ from ctxctrl.dashboard import (
     saturation_message,
     squared,
 )
-from ctxctrl.disturbances import TABLE_COLUMNS, schedule_from_table
-from ctxctrl import registry
-from ctxctrl.display_names import display_name, kind_labels
+from ctxctrl.sim.disturbances import TABLE_COLUMNS, schedule_from_table
+from ctxctrl.controllers import registry
+from ctxctrl.controllers.names import display_name, kind_labels
 from ctxctrl.plants import MAX_PERTURBATION, Noise
-from ctxctrl.references import preview_figure, step_reference_from_rows
-from ctxctrl.trajectory import comparison_figure
+from ctxctrl.sim.references import preview_figure, step_reference_from_rows
+from ctxctrl.sim.trajectory import comparison_figure
 from pages import (
     PERSIST,
     checkpoint_input,
@@ -299,7 +299,7 @@ with st.form("cl_form"):
 
 
 def controller_names() -> list[str]:
-    """The form's choice as names of :func:`ctxctrl.evaluate.make_controller`."""
+    """The form's choice as names of :func:`ctxctrl.evaluation.evaluate.make_controller`."""
     return [registry.kind(k).example(int(ss.cl_horizon)) for k in ss.cl_controllers] + [
         registry.contextual_name(CHECKPOINTS[label]) for label in ss.cl_checkpoints if label in CHECKPOINTS
     ]
@@ -368,7 +368,7 @@ def current_inputs() -> dict:
 
 
 def current_scenario() -> dict:
-    """The page's inputs as a scenario (:mod:`ctxctrl.dashboard`): the URL and the scenario file hold it."""
+    """The page's inputs as a scenario (:mod:`ctxctrl.apps.dashboard`): the URL and the scenario file hold it."""
     return {
         "plant": cls.name,
         "seed": seed(),

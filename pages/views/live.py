@@ -1,15 +1,23 @@
 """Live: watch a running ``ctxctrl serve`` loop from its log (its state, PV, SP, MVs, holds and fallbacks).
 
 The page only reads the log file the loop appends to (``[loop] log`` of its config), and only inside the folder
-:func:`ctxctrl.live.log_folder` names; a fragment re-reads what was appended every few seconds on the main thread
-(:class:`ctxctrl.live.ServeLogTail`, bounded whatever the log's size). Nothing here talks to the OPC UA server.
+:func:`ctxctrl.apps.live.log_folder` names; a fragment re-reads what was appended every few seconds on the main thread
+(:class:`ctxctrl.apps.live.ServeLogTail`, bounded whatever the log's size). Nothing here talks to the OPC UA server.
 """
 
 import streamlit as st
 
 from ctxctrl import plants
-from ctxctrl.live import LOG_FOLDER_ENV, MAX_WINDOW, ServeLogTail, log_folder, loop_state, resolve_log, serve_figure
-from ctxctrl.safe_io import BadFileError
+from ctxctrl.apps.live import (
+    LOG_FOLDER_ENV,
+    MAX_WINDOW,
+    ServeLogTail,
+    log_folder,
+    loop_state,
+    resolve_log,
+    serve_figure,
+)
+from ctxctrl.core.safe_io import BadFileError
 from pages import PERSIST, out_of_range, remember, show_figure
 
 REFRESH_S = 2.0  #: how often the page re-reads the log [s]

@@ -3,7 +3,7 @@
 import streamlit as st
 
 import ctxctrl
-from ctxctrl.dashboard import committed_evaluation, metrics_help, perturbation_text
+from ctxctrl.apps.dashboard import committed_evaluation, metrics_help, perturbation_text
 from pages import plant
 
 cls = plant()

@@ -7,10 +7,10 @@ import numpy as np
 import pandas as pd
 import streamlit as st
 
-from ctxctrl.dashboard import CLOSED_LOOP_LIMITS
+from ctxctrl.apps.dashboard import CLOSED_LOOP_LIMITS
 from ctxctrl.plants import MAX_PERTURBATION
-from ctxctrl.reproduce import fig3_figure
-from ctxctrl.simulate import open_loop
+from ctxctrl.evaluation.reproduce import fig3_figure
+from ctxctrl.sim.simulate import open_loop
 from pages import (
     PERSIST,
     csv_download,

@@ -1,15 +1,15 @@
 """Training: launch a short curriculum stage in the background and watch it live; stop it; reuse its checkpoint.
 
-All state is on disk (``runs/<name>/``, :mod:`ctxctrl.training_jobs`): the curves survive a page reload and show in
+All state is on disk (``runs/<name>/``, :mod:`ctxctrl.training.jobs`): the curves survive a page reload and show in
 every browser tab; one training at a time on this machine.
 """
 
 import streamlit as st
 
-from ctxctrl import training_jobs
-from ctxctrl.reproduce import table3_from_events
-from ctxctrl.run_folder import STAGE_END
-from ctxctrl.train import STAGE_NAMES
+from ctxctrl.training import jobs as training_jobs
+from ctxctrl.evaluation.reproduce import table3_from_events
+from ctxctrl.training.run_folder import STAGE_END
+from ctxctrl.training.train import STAGE_NAMES
 from pages import (
     PERSIST,
     checkpoint_meta,
