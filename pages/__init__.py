@@ -495,7 +495,8 @@ def dash_for_missing(frame, columns=("infeasible solves", "episodes with infeasi
 
 
 def show_figure(fig, key: str) -> None:
-    """``st.plotly_chart`` of a library figure in the project's colours (:func:`ctxctrl.sim.trajectory.style_figure`)."""
+    """``st.plotly_chart`` of a library figure in the project's colours
+    (:func:`ctxctrl.sim.trajectory.style_figure`)."""
     st.plotly_chart(style_figure(fig), key=key)
 
 

@@ -1,4 +1,5 @@
-"""Colours (ctxctrl.controllers.names): every controller's apart from the signals' (r, y_d, ŷ), and the figures use them."""
+"""Colours (ctxctrl.controllers.names, ctxctrl.sim.style): every controller's apart from the signals' (r, y_d, ŷ),
+and the figures use them."""
 
 import dataclasses
 

@@ -314,7 +314,8 @@ def test_training_lock_lets_a_shell_trainer_and_the_dashboard_exclude_each_other
 def test_a_launched_trainer_inherits_the_lock_and_training_lock_is_then_a_no_op(tmp_path):
     root = tmp_path / "runs"
     code = (
-        "import os, sys\nfrom ctxctrl.training import jobs as training_jobs\nwith training_jobs.training_lock(sys.argv[1]):\n"
+        "import os, sys\nfrom ctxctrl.training import jobs as training_jobs\n"
+        "with training_jobs.training_lock(sys.argv[1]):\n"
         "    print('inherited', os.environ.get(training_jobs.LOCK_FD_ENV) is not None,"
         " training_jobs.current_run(sys.argv[2]))\n"
     )

@@ -347,8 +347,8 @@ def onnx_session(path, threads: int = 1):
 
 
 def _clamped_step(model):
-    """:class:`~ctxctrl.model.transformer.DeployableStep` (standalone) with the sample index ``t`` clamped to >= 0 first:
-    a negative ``t`` (a caller's off-by-one, a reset counter) is the first sample, not a NaN output."""
+    """:class:`~ctxctrl.model.transformer.DeployableStep` (standalone) with the sample index ``t`` clamped to >= 0
+    first: a negative ``t`` (a caller's off-by-one, a reset counter) is the first sample, not a NaN output."""
     import torch
 
     class ClampedStep(torch.nn.Module):

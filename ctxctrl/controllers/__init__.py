@@ -1,7 +1,7 @@
 """Controllers behind one interface (:class:`Controller`): constant input, PID, NMPC, contextual.
 
-Importing the package registers every controller kind (:mod:`ctxctrl.controllers.registry`): its kind modules are imported
-here, the standard kinds first; a new kind module gets its line here.
+Importing the package registers every controller kind (:mod:`ctxctrl.controllers.registry`): its kind modules are
+imported here, the standard kinds first; a new kind module gets its line here.
 """
 
 from .base import ConstantInput, Controller, Handover

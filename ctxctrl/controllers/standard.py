@@ -2,12 +2,14 @@
 
 ``contextual`` is the experiment's checkpoint (``contextual_path``, else the class's shipped one);
 ``contextual@<path>`` the controller of that checkpoint file, shown as ``contextual (<its last two folders>)``
-(:func:`~ctxctrl.controllers.registry.checkpoint_label`) in its own colour, so one comparison can hold several checkpoints.
+(:func:`~ctxctrl.controllers.registry.checkpoint_label`) in its own colour, so one comparison can hold several
+checkpoints.
 
 Each NMPC name may end in a state estimator suffix (:data:`~ctxctrl.controllers.names.NMPC_ESTIMATORS`): none (the
 true plant state, the paper's oracle information), ``-ekf`` (an EKF on the measured output, what every other
 controller sees) or ``-of`` (offset-free MPC: the EKF also estimates an integrating output disturbance), e.g.
-``"nmpc-id-10-ekf"``; the filters' variances are the experiment's noise (:func:`~ctxctrl.controllers.registry.filter_variances`).
+``"nmpc-id-10-ekf"``; the filters' variances are the experiment's noise
+(:func:`~ctxctrl.controllers.registry.filter_variances`).
 Each kind has its colour, each NMPC state estimator its own variant of it (two NMPCs in one chart never share a
 colour); horizons of 10 and more get the dark shade, shorter ones the light.
 """

@@ -2,8 +2,8 @@
 
 One place for the ranges of the settings: :func:`check_int` and :func:`check_number` (each call site names
 its bounds, the size bounds from :data:`MAX_SIZE`; a model config is checked by
-:meth:`ctxctrl.model.transformer.ControllerConfig.from_checked_dict`, before anything is allocated). :data:`MAX_SIZE` is also
-the one
+:meth:`ctxctrl.model.transformer.ControllerConfig.from_checked_dict`, before anything is allocated). :data:`MAX_SIZE`
+is also the one
 table of what ctxctrl reads and allocates at most (files, log lines, JSON nesting, checkpoints, rollouts);
 :func:`check_rollout_memory` holds a model's rollout against :data:`MAX_MEMORY_BYTES`.
 """

@@ -2,8 +2,8 @@
 map, a noise sweep, a long run and disturbance rejection, as result objects.
 
 This module holds the experiments and the ``ctxctrl evaluate`` command; the controller registry is
-:mod:`ctxctrl.controllers.registry`, the result objects are :mod:`ctxctrl.evaluation.results` (both re-exported here), and the
-output folder's layout is :mod:`ctxctrl.evaluation.folder`.
+:mod:`ctxctrl.controllers.registry`, the result objects are :mod:`ctxctrl.evaluation.results` (both re-exported
+here), and the output folder's layout is :mod:`ctxctrl.evaluation.folder`.
 
 Library API (the dashboard and the CLI call the same functions)::
 
@@ -934,8 +934,8 @@ def disturbance_rejection(
 
 SECTIONS = tuple(SECTION_PREFIX)  #: ("paper", "noise-free", "robustness", "noise-sweep", "long-run", "disturbances")
 # Controllers of each section when ``--controllers`` is not given: SECTION_CONTROLLERS, what every registered
-# kind adds to it (ctxctrl.controllers.registry.section_controllers): the paper protocol shows the NMPCs with the EKF beside
-# the true-state rows; the noise sweep compares output-feedback controllers (plus the true-state oracle as a
+# kind adds to it (ctxctrl.controllers.registry.section_controllers): the paper protocol shows the NMPCs with the EKF
+# beside the true-state rows; the noise sweep compares output-feedback controllers (plus the true-state oracle as a
 # bound); the disturbance section adds the offset-free NMPCs; every section the baselines.
 
 

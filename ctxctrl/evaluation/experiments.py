@@ -4,13 +4,13 @@ An :class:`Experiment` holds the section's library function, how the CLI runs it
 result type, its figures, the CLI flag that counts its plants, which classes it applies to and the headline
 metric of its "best non-oracle" line; its file prefix is the evaluation folder's (:data:`ctxctrl.evaluation.folder.
 SECTION_PREFIX`, the module that owns that layout). ``ctxctrl evaluate`` and the dashboard's Benchmark page
-dispatch through :func:`get`. The sections are registered by :mod:`ctxctrl.evaluation.evaluate` (imported on the first
-look-up), a new one with one more :func:`register` call beside its function.
+dispatch through :func:`get`. The sections are registered by :mod:`ctxctrl.evaluation.evaluate`, which the
+package's ``__init__`` imports (so they are registered once anything of :mod:`ctxctrl.evaluation` is imported), a new
+one with one more :func:`register` call beside its function.
 """
 
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass
 from typing import Callable
 
@@ -61,7 +61,6 @@ def register(experiment: Experiment) -> Experiment:
 
 def experiments() -> tuple[Experiment, ...]:
     """Every registered section, in listing order."""
-    importlib.import_module("ctxctrl.evaluation.evaluate")  # registers the sections
     return tuple(sorted(_EXPERIMENTS.values(), key=lambda e: e.order))
 
 

@@ -16,8 +16,8 @@ rollout memory are checked (:mod:`ctxctrl.core.validation`); ``meta`` is checked
 
 The shipped checkpoints (:func:`~ctxctrl.core.paths.shipped_checkpoints_dir`, re-exported here): the package's
 ``ctxctrl/checkpoints`` folder in an installed wheel, else the project's ``checkpoints/`` beside the package (a
-source checkout). That one rule (in :mod:`ctxctrl.core.paths`) also tells :mod:`ctxctrl.core.safe_io` which folder is never
-written.
+source checkout). That one rule (in :mod:`ctxctrl.core.paths`) also tells :mod:`ctxctrl.core.safe_io` which folder
+is never written.
 """
 
 from __future__ import annotations

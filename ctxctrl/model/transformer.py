@@ -444,8 +444,8 @@ class ContextualControllerModel(nn.Module):
 
         ``slots``: KV-cache length, default ``n_ctx``; training needs one slot per sample of the episode.
         ``fixed_shape``: every step has the same shapes (compilable: ``ContextualController(compile=True)``).
-        ``kernels``: the attention kernels the cache calls (:func:`~ctxctrl.model.kv_cache.compiled_kernels` for the fused
-        ones). With observed signals (``config.observe``) the PID origin is None until the first sample, whose
+        ``kernels``: the attention kernels the cache calls (:func:`~ctxctrl.model.kv_cache.compiled_kernels` for the
+        fused ones). With observed signals (``config.observe``) the PID origin is None until the first sample, whose
         observation is the rest it is measured from.
         """
         pid = {

@@ -37,7 +37,8 @@ def loop_step(
 
 def constants_at(theta: torch.Tensor, k: int) -> torch.Tensor:
     """The plants' constants ``(B, n_c)`` during sample ``k``: ``theta (B, n_c)`` held, or row ``k`` of the
-    constants over time ``(B, N, n_c)`` of a disturbed episode (:func:`~ctxctrl.sim.disturbances.constants_over_time`)."""
+    constants over time ``(B, N, n_c)`` of a disturbed episode
+    (:func:`~ctxctrl.sim.disturbances.constants_over_time`)."""
     return theta if theta.dim() == 2 else theta[:, k]
 
 

@@ -1,8 +1,8 @@
 """The run folder: its file names, its event names, the JSONL log (writer and defensive reader), the lock.
 
 One owner for the layout of a training run folder, imported by :mod:`ctxctrl.training.train` (which writes it),
-:mod:`ctxctrl.training.jobs` (which launches and lists runs), :mod:`ctxctrl.evaluation.reproduce` and the dashboard (which
-read it). Files of a run folder:
+:mod:`ctxctrl.training.jobs` (which launches and lists runs), :mod:`ctxctrl.evaluation.reproduce` and the dashboard
+(which read it). Files of a run folder:
 
 - :data:`CKPT_NAME` ``ckpt.pt``: the full training state (resumable), atomic;
 - :data:`CONTROLLER_NAME` ``controller.pt``: deployable weights of the best validation;

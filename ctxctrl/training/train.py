@@ -964,8 +964,8 @@ class Trainer:
         weights mean nothing without it; whether the proportional term is bumpless stays this run's choice, the
         gains named in ``init_gains`` are set from this run's ``model.<gain>_init``, and a run with
         ``model.ki_schedule`` > 1 adds a zero schedule head to an unscheduled checkpoint
-        (:func:`~ctxctrl.model.transformer.add_gain_schedule`: its loop exactly, until trained), and one with ``model.observe``
-        zero embedding columns for the observed signals to a checkpoint of the paper's token
+        (:func:`~ctxctrl.model.transformer.add_gain_schedule`: its loop exactly, until trained), and one with
+        ``model.observe`` zero embedding columns for the observed signals to a checkpoint of the paper's token
         (:func:`~ctxctrl.model.transformer.add_observed`)."""
         model, _ = load_model(init)
         ours = self.config.model
