@@ -69,9 +69,8 @@ __all__ = [
     "scenario_from_json",
 ]
 
-RESULTS_ROOT = (
-    Path(__file__).resolve().parent.parent / "results" / "evaluate"
-)  #: ``ctxctrl evaluate``'s committed output
+#: ``ctxctrl evaluate``'s committed output (``results/evaluate`` of the source checkout: ctxctrl/apps/ -> the root)
+RESULTS_ROOT = Path(__file__).resolve().parents[2] / "results" / "evaluate"
 #: Section of ``ctxctrl evaluate`` -> what a user reads as its heading.
 SECTION_TITLES = {
     "paper": "The paper's protocol (noisy, one shared reference)",

@@ -40,9 +40,9 @@ def cache_dir() -> Path:
 
 def package_key(model: ContextualControllerModel, batch: int) -> str:
     """A digest of everything the compiled code depends on: weights, architecture, batch size, torch, and the
-    source of the step (``model.py``, this file: a package compiled by an older ctxctrl is never reused)."""
+    source of the step (``transformer.py``, this file: a package compiled by an older ctxctrl is never reused)."""
     h = hashlib.sha256(json.dumps([model.config.to_dict(), batch, torch.__version__], default=str).encode())
-    for source in (Path(__file__), Path(__file__).with_name("model.py")):
+    for source in (Path(__file__), Path(__file__).with_name("transformer.py")):
         h.update(source.read_bytes())
     for name, tensor in sorted(model.state_dict().items()):
         h.update(name.encode())
