@@ -296,8 +296,9 @@ class _InProcess:
 
 
 def _run_local(specs, episodes: _SectionEpisodes, contextual_path, contextual_device, notes, progress) -> dict:
-    """The controllers outside the NMPC pool (PID, contextual, fixed PIDs; :class:`~ctxctrl.controllers.registry.ControllerSpec`
-    objects), batched in this process; a contextual controller that does not load is skipped with a note."""
+    """The controllers outside the NMPC pool (PID, contextual, fixed PIDs;
+    :class:`~ctxctrl.controllers.registry.ControllerSpec` objects), batched in this process; a contextual controller
+    that does not load is skipped with a note."""
     out = {}
     plant = episodes.plants.plant
     for spec in specs:
