@@ -9,6 +9,12 @@ appended since. It reads defensively: regular files only (never a link or a FIFO
 ``"inf"`` as ``serve`` logs non-finite values) read as NaN or ±inf. :func:`loop_state` says in words whether the
 loop is running, stopped, disconnected, holding, in fallback or silent; :func:`serve_figure` draws PV and SP,
 the MVs, and marks manual samples, holds and fallbacks. :func:`read_serve_log` is the one-shot form.
+
+Operator requests (manual/auto, a set-point) are the one thing a page may send a loop, and only through
+:func:`send_request`: it needs an :func:`operator` (an authenticated user: a page without authentication
+configured has none and shows no control) and a loop that reads requests (``[loop] requests = true``, announced
+in its ``start`` event); it writes the request file beside the log (:func:`ctxctrl.serve.write_request`), and
+the loop applies it within its own rules and logs who asked (:func:`request_outcome` reads what it did).
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ import numpy as np
 import pandas as pd
 
 from .safe_io import open_regular, parse_json
+from .serve import OperatorRequest, read_request, write_request
 from .validation import MAX_SIZE
 
 __all__ = [
@@ -39,6 +46,10 @@ __all__ = [
     "LOG_FOLDER_ENV",
     "log_folder",
     "resolve_log",
+    "operator",
+    "accepts_requests",
+    "send_request",
+    "request_outcome",
 ]
 
 #: columns of a tail's frame (plus one ``MV <i>`` / ``MV <i> read`` per input)
@@ -509,3 +520,61 @@ def resolve_log(name: str, folder: str | None = None) -> str:
             f"dashboard with {LOG_FOLDER_ENV}=<its folder>"
         )
     return os.path.join(folder, os.path.relpath(path, folder))
+
+
+def operator(user, auth_configured: bool) -> str | None:
+    """Who may send a loop requests: the logged-in user's e-mail (else name, else OIDC subject) when
+    authentication is configured and ``user`` (``st.user.to_dict()``, a mapping) is logged in; else None (a page
+    then shows no control). Without ``auth_configured`` nobody is an operator, whatever ``user`` says.
+
+    Examples
+    --------
+    >>> operator({"is_logged_in": True, "email": "ana@plant.example"}, True), operator({"is_logged_in": True}, False)
+    ('ana@plant.example', None)
+    """
+    if not auth_configured or not user or user.get("is_logged_in") is not True:
+        return None
+    for key in ("email", "name", "sub"):
+        value = user.get(key)
+        if isinstance(value, str) and value.strip():
+            return value.strip()[:100]
+    return None
+
+
+def accepts_requests(start: dict) -> bool:
+    """Whether the loop of this ``start`` event reads operator requests (its config has ``[loop] requests =
+    true``)."""
+    return bool(start) and start.get("requests") is True
+
+
+def send_request(log, user: str | None, start: dict, mode: str = "auto", setpoint=None, plant=None) -> OperatorRequest:
+    """Ask the loop logging to ``log`` (a path inside :func:`log_folder`) for ``mode`` and ``setpoint`` on behalf
+    of the operator ``user`` (:func:`operator`). PermissionError without an operator, ValueError when the loop
+    (``start``, its start event) does not read requests or a value is outside what a request allows (the
+    set-point inside the class's set-point range). Nothing is written to the plant here: the loop reads the
+    request at its next sample and applies it within its own limits."""
+    if user is None:
+        raise PermissionError("requests need a logged-in operator: configure authentication (docs/dashboard.md)")
+    if not accepts_requests(start):
+        raise ValueError("this loop does not read requests: start it with `requests = true` in its [loop] section")
+    return write_request(log, user, mode, setpoint, plant)
+
+
+def request_outcome(log, events: list[dict], plant=None) -> tuple[OperatorRequest | None, str]:
+    """The request waiting beside ``log`` and what the loop did with it, from its latest events: ``"applied"``,
+    ``"set-point written"``, ``"refused: <why>"``, ``"waiting"`` (not read yet) or ``"none"``."""
+    try:
+        req = read_request(log, plant)
+    except (OSError, ValueError) as exc:
+        return None, f"refused: {exc}"
+    if req is None:
+        return None, "none"
+    outcome = "waiting"
+    for e in events:
+        if e.get("id") == req.id and e.get("event") == "request":
+            outcome = "applied"
+        elif e.get("id") == req.id and e.get("event") == "request refused":
+            outcome = f"refused: {str(e.get('error', ''))[:200]}"
+        elif e.get("id") == req.id and e.get("event") == "set-point written":
+            outcome = "set-point written"
+    return req, outcome

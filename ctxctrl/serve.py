@@ -84,6 +84,12 @@ __all__ = [
     "LOCAL_HOSTS",
     "SECURITY_MODES",
     "FALLBACKS",
+    "OperatorRequest",
+    "REQUEST_MODES",
+    "request_path",
+    "parse_request",
+    "write_request",
+    "read_request",
 ]
 
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")  #: hosts where security mode None is allowed
@@ -144,6 +150,7 @@ class LoopConfig:
     log: Path = Path("serve.jsonl")  #: JSONL log, appended per sample; the lock file is <log>.lock
     max_samples: int = 0  #: stop after this many samples (0: run until SIGTERM/SIGINT)
     config_error_tries: int = 3  #: connects in a row that find a tag misconfigured before serve stops (exit 2)
+    requests: bool = False  #: read operator requests (manual/auto, a set-point) from ``<log>.request.json``
     security_mode: str = "None"
     certificate: str | None = None
     private_key: str | None = None
@@ -185,6 +192,7 @@ _KEYS = {
         "log",
         "max_samples",
         "config_error_tries",
+        "requests",
     },
 }
 
@@ -400,6 +408,7 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
     config_error_tries = _get(table, "loop", "config_error_tries", int, 3)
     if not 1 <= config_error_tries <= 100:
         raise _bad("loop.config_error_tries", f"must be an integer in [1, 100]; got {config_error_tries}")
+    requests = _get(table, "loop", "requests", bool, False)
     log = Path(_get(table, "loop", "log", str, "serve.jsonl"))
     log = log if log.is_absolute() else base / log
     try:
@@ -471,6 +480,7 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
         log=log,
         max_samples=max_samples,
         config_error_tries=config_error_tries,
+        requests=requests,
         security_mode=mode,
         **files,
         username=username,
@@ -763,6 +773,99 @@ class LoopLock:
             self.fd = None
 
 
+# ------------------------------------------------------------------------------------------------ operator requests
+
+REQUEST_MODES = ("auto", "manual")  #: modes an operator may request
+REQUEST_SUFFIX = ".request.json"  #: the request file is the log's path with this appended
+REQUEST_BYTES = 4096  #: the largest request file read [bytes]
+MAX_USER_CHARS = 100  #: the longest user name a request carries
+
+
+@dataclass(frozen=True)
+class OperatorRequest:
+    """What an authenticated operator asked of a loop with ``[loop] requests = true`` (the Live page writes it,
+    the loop reads it every sample and applies it within its own rules; the page never writes to the plant).
+
+    ``mode`` ``"manual"``: the loop writes no MV, as with its mode tag false (the mode tag's manual always wins;
+    requesting ``"auto"`` gives the loop back to the tag). ``setpoint``: a new SP in the class output's units,
+    inside the class's set-point range, which the loop writes once to the SP tag (then reads back as every SP).
+    ``user``: who asked (the serve log names them); ``at``: when [unix s]; ``id``: tells two requests apart."""
+
+    user: str
+    mode: str = "auto"
+    setpoint: float | None = None
+    at: float = 0.0
+    id: str = ""
+
+    def as_dict(self) -> dict:
+        return {"user": self.user, "mode": self.mode, "setpoint": self.setpoint, "at": self.at, "id": self.id}
+
+
+def request_path(log) -> Path:
+    """The request file of the loop logging to ``log``: ``<log>.request.json``, beside the log."""
+    return Path(str(log) + REQUEST_SUFFIX)
+
+
+def parse_request(value, plant=None) -> OperatorRequest:
+    """An :class:`OperatorRequest` from its JSON object; ValueError naming the first bad field and what is allowed
+    (``setpoint`` inside the ``plant`` class's set-point range)."""
+    cls = _plants.get(plant)
+    if not isinstance(value, dict):
+        raise ValueError(f"a request must be a JSON object with user, mode, setpoint, at, id; got {_short(value)}")
+    unknown = sorted(set(value) - {"user", "mode", "setpoint", "at", "id"})
+    if unknown:
+        raise ValueError(f"request field {unknown[0]!r} unknown; allowed: user, mode, setpoint, at, id")
+    user = value.get("user")
+    if not isinstance(user, str) or not user.strip() or len(user) > MAX_USER_CHARS:
+        raise ValueError(f"request user must name who asks (1 to {MAX_USER_CHARS} characters); got {_short(user)}")
+    mode = value.get("mode", "auto")
+    if mode not in REQUEST_MODES:
+        raise ValueError(f"request mode must be one of {', '.join(REQUEST_MODES)}; got {_short(mode)}")
+    sp = value.get("setpoint")
+    if sp is not None:
+        lo, hi = cls.setpoint_range
+        if isinstance(sp, bool) or not isinstance(sp, (int, float)) or not math.isfinite(sp) or not lo <= sp <= hi:
+            raise ValueError(
+                f"request setpoint must be a number in the {cls.name}'s set-point range [{lo:g}, {hi:g}] "
+                f"{cls.output.unit}, or null; got {_short(sp)}"
+            )
+        sp = float(sp)
+    at = value.get("at", 0.0)
+    if isinstance(at, bool) or not isinstance(at, (int, float)) or not math.isfinite(at):
+        raise ValueError(f"request at must be the unix time [s] it was made; got {_short(at)}")
+    rid = value.get("id", "")
+    if not isinstance(rid, str) or len(rid) > 64:
+        raise ValueError(f"request id must be a string of at most 64 characters; got {_short(rid)}")
+    return OperatorRequest(user.strip(), mode, sp, float(at), rid)
+
+
+def write_request(log, user: str, mode: str = "auto", setpoint: float | None = None, plant=None, now=None):
+    """Ask the loop logging to ``log`` for ``mode`` and ``setpoint`` (None: leave the SP as it is) on behalf of
+    ``user``: checked by :func:`parse_request`, written atomically to :func:`request_path` (it replaces an earlier
+    request). Returns the :class:`OperatorRequest`. The loop applies it at its next sample, if its config has
+    ``[loop] requests = true``."""
+    from .safe_io import atomic_write_text
+
+    now = time.time() if now is None else float(now)
+    req = parse_request(
+        {"user": user, "mode": mode, "setpoint": setpoint, "at": now, "id": f"{now:.6f}-{os.getpid()}"}, plant
+    )
+    atomic_write_text(request_path(log), json.dumps(req.as_dict()) + "\n")
+    return req
+
+
+def read_request(log, plant=None) -> OperatorRequest | None:
+    """The request waiting beside ``log`` (None when there is none); ValueError (BadFileError for a link, a FIFO
+    or a file over :data:`REQUEST_BYTES`) for one that cannot be used, naming why."""
+    from .safe_io import parse_json, read_regular
+
+    try:
+        data = read_regular(request_path(log), REQUEST_BYTES)
+    except FileNotFoundError:
+        return None
+    return parse_request(parse_json(data, "the request file"), plant)
+
+
 # ------------------------------------------------------------------------------------------------ loop
 
 
@@ -868,6 +971,10 @@ class ServeLoop:
         self._pv_stamp = None
         self._pv_stamp_seen = None
         self._announced = set()
+        self.request: OperatorRequest | None = None  #: the operator request in force ([loop] requests)
+        self._request_key = None  # (inode, size, mtime) of the request file when last read
+        self._sp_request: float | None = None  # a requested SP [output units] still to be written
+        self.started_at = time.time()  # requests made before the loop started are refused
 
     # ---- connection
     async def _connect(self):
@@ -918,15 +1025,16 @@ class ServeLoop:
         for j, (key, node_id, role) in enumerate(self.tags):
             if role == "mv":
                 self._check_raw_fits(key, node_id, int(key[len("tags.mvs[") : -1]), types[j])
-        written = [i for i, (_, _, role) in enumerate(self.tags) if role in _WRITTEN]
+        written = [i for i, (_, _, role) in enumerate(self.tags) if role in _WRITTEN or self._writes_sp(role)]
         levels = await asyncio.wait_for(
             client.read_attributes([nodes[i] for i in written], ua.AttributeIds.UserAccessLevel), self.config.timeout_s
         )
         for i, dv in zip(written, levels):
             level = dv.Value.Value if dv.Value is not None and dv.StatusCode.is_good() else None
             if isinstance(level, int) and not level & ua.AccessLevel.CurrentWrite.mask:
-                key, node_id, _ = self.tags[i]
-                raise ConfigurationError(f"{key} = {node_id!r}: the server does not let this client write it")
+                key, node_id, role = self.tags[i]
+                why = " (loop.requests = true writes the SP an operator asks for)" if self._writes_sp(role) else ""
+                raise ConfigurationError(f"{key} = {node_id!r}: the server does not let this client write it{why}")
         heartbeat = 0
         if self.config.heartbeat:
             value = (await asyncio.wait_for(nodes[-1].read_data_value(), self.config.timeout_s)).Value
@@ -934,6 +1042,9 @@ class ServeLoop:
             if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
                 heartbeat = int(value)
         self._bind(client, nodes, types, heartbeat)
+
+    def _writes_sp(self, role: str) -> bool:
+        return role == "sp" and self.config.requests
 
     def _check_raw_fits(self, key: str, node_id: str, i: int, vt: str) -> None:
         """MV ``i``'s raw range (its ``[low, high]`` through its scaling) must fit its node's type ``vt``."""
@@ -1025,8 +1136,45 @@ class ServeLoop:
         if self.fallback_pid is not None:
             self.fallback_pid.reset(1, u_prev=u[None])
 
+    def _poll_request(self) -> None:
+        """Read the operator's request file when it changed (``[loop] requests``): log what was asked and by whom,
+        or why it is refused (the request in force stays). Never raises."""
+        path = request_path(self.config.log)
+        try:
+            st = os.stat(path, follow_symlinks=False)
+            key = (st.st_ino, st.st_size, st.st_mtime_ns)
+        except FileNotFoundError:
+            key = None
+        except OSError as exc:
+            key = ("error", str(exc))
+        if key == self._request_key:
+            return
+        self._request_key = key
+        try:
+            req = None if key is None else read_request(self.config.log, self.config.plant)
+        except (OSError, ValueError) as exc:
+            self._event("request refused", error=str(exc)[:300])
+            return
+        if req is None:
+            if self.request is not None:
+                self._event("request withdrawn", user=self.request.user)
+            self.request, self._sp_request = None, None
+            return
+        if req.at < self.started_at:
+            self._event(
+                "request refused",
+                user=req.user,
+                id=req.id,
+                error="made before this loop started; ask again",
+            )
+            return
+        self.request, self._sp_request = req, req.setpoint
+        self._event("request", user=req.user, mode=req.mode, setpoint=req.setpoint, id=req.id)
+
     async def _sample(self, k: int, t_due: float) -> dict:
         c = self.config
+        if c.requests:
+            self._poll_request()
         t_read = time.perf_counter()
         dvs = await asyncio.wait_for(self.client.read_attributes(self.nodes[: self.n_read]), c.timeout_s)
         for (key, node_id, _), dv in zip(self.tags, dvs):
@@ -1067,6 +1215,11 @@ class ServeLoop:
                 auto = self._mode(dvs[2 + n])
             except _Bad as exc:
                 mode_problem = str(exc)
+        asked = self.request.user if self.request is not None and self.request.mode == "manual" else None
+        if auto and asked and not mode_problem:  # an operator's manual (the mode tag's own manual wins)
+            auto = False
+        else:
+            asked = None
         rec.update(mode="bad" if mode_problem else "auto" if auto else "manual", mv_read=mv_now)
         pv = sp = problem = None
         try:
@@ -1081,7 +1234,8 @@ class ServeLoop:
             return None, f"hold: {mode_problem}"
         if not auto:
             self.in_fallback, self.bad_in_row, self.restart = False, 0, True  # leaving manual resets the fallback
-            return None, "manual" + (f": {self._outside_text(mv_now, outside)}" if np.any(outside) else "")
+            why = f"manual (requested by {asked})" if asked else "manual"
+            return None, why + (f": {self._outside_text(mv_now, outside)}" if np.any(outside) else "")
         if mv_problem:  # no position known: nothing can be moved bumplessly from it
             self.restart = True
             return None, f"hold: {mv_problem}"
@@ -1158,6 +1312,9 @@ class ServeLoop:
         from asyncua import ua
 
         picks = [] if approved is None else list(zip(self._mv_index, approved.raw))
+        sp = self._sp_to_write()
+        if sp is not None:
+            picks.append((1, sp))  # tags[1] is the SP
         for i, (_, _, role) in enumerate(self.tags):
             if role == "status":
                 picks.append((i, status[:200]))
@@ -1176,6 +1333,33 @@ class ServeLoop:
                 if result.name in CONFIG_STATUS:
                     raise ConfigurationError(f"{key} = {node_id!r}: the server refuses the write ({result.name})")
                 raise ua.UaStatusCodeError(result.value)
+        if sp is not None:
+            req, self._sp_request = self.request, None
+            self._event(
+                "set-point written",
+                user=req.user if req else "?",
+                setpoint=req.setpoint if req else None,
+                id=req.id if req else "",
+            )
+
+    def _sp_to_write(self):
+        """The raw value of a requested SP still to be written (its node's type), or None; a value the node cannot
+        hold is refused (logged) and dropped."""
+        if self._sp_request is None:
+            return None
+        c = self.config
+        raw = _typed(c.sp_scale.to_raw(self._sp_request), self.types[1])
+        if raw is None or not math.isclose(c.sp_scale.to_eng(raw), self._sp_request, rel_tol=1e-6, abs_tol=1e-9):
+            self._event(
+                "request refused",
+                user=self.request.user if self.request else "?",
+                id=self.request.id if self.request else "",
+                error=f"set-point {self._sp_request:g} {c.plant.output.unit} cannot be held by the SP node "
+                f"({self.types[1]} through scaling.sp)",
+            )
+            self._sp_request = None
+            return None
+        return raw
 
     def _heartbeat_value(self, vt: str):
         """The heartbeat as its node's type holds it, counting round within the type's range."""
@@ -1194,6 +1378,7 @@ class ServeLoop:
         Raises :class:`ConfigurationError` after ``config_error_tries`` configuration errors in a row."""
         c = self.config
         self.restart = True
+        self.started_at = time.time()
         backoff = c.reconnect_initial_s
         note = None
         if abs(c.period_s - c.plant.ts) > 1e-9 * c.plant.ts:
@@ -1210,6 +1395,7 @@ class ServeLoop:
             plant=c.plant.name,
             period_s=c.period_s,
             pid=os.getpid(),
+            **({"requests": True} if c.requests else {}),
             **({"note": note} if note else {}),
         )
         if c.security_mode == "None":

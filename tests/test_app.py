@@ -760,6 +760,59 @@ def test_live_page_follows_a_serve_log_and_shows_a_stopped_loop_as_stopped(app, 
     assert any("samples shown must lie in [10, 5000]; got 9000" in e.value for e in app.error)
 
 
+def test_live_requests_exist_only_for_a_logged_in_operator_and_reach_the_loop_as_a_request_file(tmp_path, monkeypatch):
+    """Issue 35 items 2 and 5: without a login configured no request control is drawn; with one, a logged-in
+    operator of a loop that reads requests sends manual/auto and a set-point as a file beside the log (checked
+    against the class's set-point range), named after them; the page writes nothing else."""
+    from ctxctrl.serve import read_request, request_path
+
+    monkeypatch.setenv("CTXCTRL_LIVE_LOGS", str(tmp_path))
+    monkeypatch.chdir(ROOT)
+    log, now = tmp_path / "serve.jsonl", time.time()
+    start = {"event": "start", "time": now - 2, "controller": "pid", "plant": "evaporator", "requests": True}
+    sample = {"k": 0, "time": now - 1, "pv": 24.0, "sp": 23.0, "mv": [190.0, 215.0], "mv_read": [190.0, 215.0]}
+    log.write_text(json.dumps(start) + "\n" + json.dumps({**sample, "mode": "auto", "status": "auto"}) + "\n")
+
+    def live(**login):
+        at = AppTest.from_file(str(ROOT / "pages/views/live.py"), default_timeout=60)
+        for k, v in login.items():
+            setattr(at, k, v)
+        at.run()
+        return at
+
+    plain = live(user={"is_logged_in": True, "email": "ana@plant.example"})  # a user, but no login configured
+    ok(plain)
+    assert not plain.radio and not [b for b in plain.button if "Send" in b.label]
+    assert any("no login configured" in c.value for c in plain.caption)
+    assert not request_path(log).exists()
+
+    auth = {"auth": {"redirect_uri": "http://localhost:8501/oauth2callback", "cookie_secret": "x" * 32}}
+    out = live(secrets=auth, user={"is_logged_in": False})
+    ok(out)
+    assert not out.radio and any("Log in" in b.label for b in out.button)
+
+    at = live(secrets=auth, user={"is_logged_in": True, "email": "ana@plant.example"})
+    ok(at)
+    assert any("logged in as ana@plant.example" in c.value for c in at.caption)
+    at.radio(key="live_req_mode").set_value("manual")
+    at.checkbox(key="live_req_change").check()
+    at.number_input(key="live_req_sp").set_value(30.0)
+    next(b for b in at.button if b.label == "Send to the loop").click().run()
+    assert any("set-point [%] must lie in [20, 25]; got 30" in e.value for e in at.error)
+    assert not request_path(log).exists()
+    at.number_input(key="live_req_sp").set_value(22.5)
+    next(b for b in at.button if b.label == "Send to the loop").click().run()
+    ok(at)
+    req = read_request(log, "evaporator")
+    assert (req.user, req.mode, req.setpoint) == ("ana@plant.example", "manual", 22.5)
+    assert any("by ana@plant.example: waiting" in c.value for c in at.caption)
+
+    start.pop("requests")  # a loop that does not read requests: the operator is told, nothing is offered
+    log.write_text(json.dumps(start) + "\n" + json.dumps({**sample, "mode": "auto", "status": "auto"}) + "\n")
+    closed = live(secrets=auth, user={"is_logged_in": True, "email": "ana@plant.example"})
+    assert not closed.radio and any("does not read requests" in i.value for i in closed.info)
+
+
 REPLAY_TRAINER = r"""
 import json, sys, time
 events = json.load(open(sys.argv[2]))

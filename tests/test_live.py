@@ -164,3 +164,32 @@ def test_a_steady_pv_gets_a_minimum_axis_span():
     fig = serve_figure(frame, plants.get("evaporator"))
     low, high = fig.layout.yaxis.range
     assert high - low == pytest.approx(0.05)  # 1 % of the evaporator's 20-25 % set-point range
+
+
+def test_only_a_logged_in_user_of_a_configured_login_is_an_operator_and_only_they_send_requests(tmp_path):
+    """Issue 35 item 5: the gate below the Live page: no login configured, nobody; a logged-out user, nobody; a
+    request reaches the file beside the log only for an operator and a loop that reads requests."""
+    from ctxctrl.live import accepts_requests, operator, request_outcome, send_request
+    from ctxctrl.serve import read_request, request_path
+
+    ana = {"is_logged_in": True, "email": "ana@plant.example", "name": "Ana"}
+    assert operator(ana, auth_configured=False) is None
+    assert operator({**ana, "is_logged_in": False}, True) is None and operator(None, True) is None
+    assert operator(ana, True) == "ana@plant.example" and operator({"is_logged_in": True, "name": "Bo"}, True) == "Bo"
+    log = tmp_path / "serve.jsonl"
+    start = {"event": "start", "plant": "evaporator", "requests": True}
+    with pytest.raises(PermissionError, match="logged-in operator"):
+        send_request(log, operator(ana, False), start, "manual")
+    with pytest.raises(ValueError, match=r"requests = true"):
+        send_request(log, "ana", {"event": "start"}, "manual")
+    assert not accepts_requests({}) and not request_path(log).exists()
+    with pytest.raises(ValueError, match=r"set-point range \[20, 25\]"):
+        send_request(log, "ana", start, "auto", 30.0, "evaporator")
+    req = send_request(log, "ana", start, "auto", 21.5, "evaporator")
+    assert read_request(log, "evaporator") == req
+    assert request_outcome(log, [], "evaporator") == (req, "waiting")
+    assert request_outcome(log, [{"event": "request", "id": req.id}], "evaporator")[1] == "applied"
+    written = [{"event": "request", "id": req.id}, {"event": "set-point written", "id": req.id}]
+    assert request_outcome(log, written, "evaporator")[1] == "set-point written"
+    refused = [{"event": "request refused", "id": req.id, "error": "made before this loop started"}]
+    assert request_outcome(log, refused, "evaporator")[1] == "refused: made before this loop started"

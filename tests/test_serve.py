@@ -39,6 +39,9 @@ from ctxctrl.serve import (
     Scale,
     ServeLoop,
     parse_config,
+    parse_request,
+    request_path,
+    write_request,
 )
 from ctxctrl.simulate import closed_loop
 
@@ -228,6 +231,79 @@ def test_manual_tracks_operator_then_auto_is_bumpless(tmp_path):
     assert first_auto["mv_read"][0] == pytest.approx(180.0)
     assert abs(first_auto["mv"][0] - 180.0) <= config.max_step[0] + 1e-9
     check_limits(recs, config)
+
+
+def test_operator_requests_switch_to_manual_and_write_a_setpoint_naming_the_user(tmp_path):
+    """Issue 35 items 2 and 5: the Live page writes a request, the loop (not the page) applies it: an operator's
+    manual writes no MV, back to auto is bumpless, a requested SP is written once to the SP tag and then read
+    back; the log names who asked; a bad or an old request is refused with why; a loop without
+    ``requests = true`` ignores the file."""
+    port = free_port()
+    log = tmp_path / "req.jsonl"
+    config = parse_config(table(port, log, loop={"requests": True}, limits={"rate_per_s": 1.0}))
+    write_request(log, "yesterday@plant", "manual", now=1.0)  # left from before: refused, never applied
+
+    async def during(loop, server):
+        await wait_for_sample(loop, 5)
+        write_request(log, "ana@plant", "manual")
+        await wait_for_sample(loop, 12)
+        request_path(log).write_text('{"user": "ana@plant", "mode": "auto", "setpoint": 99.0}')
+        await wait_for_sample(loop, 15)
+        write_request(log, "bo@plant", "auto", 22.0)
+
+    server = PlantServer(port=port, lockstep=True, setpoints=[(0, 23.0)])
+    asyncio.run(run_loop(config, server, 40, during=during))
+    recs = json_lines(log)
+    start = next(r for r in recs if r.get("event") == "start")
+    assert start["requests"] is True
+    events = [r for r in recs if "event" in r]
+    refused = [e for e in events if e["event"] == "request refused"]
+    assert refused[0]["user"] == "yesterday@plant" and "before this loop started" in refused[0]["error"]
+    assert "set-point range [20, 25]" in refused[1]["error"] and "99" in refused[1]["error"]
+    asked = [e for e in events if e["event"] == "request"]
+    assert [(e["user"], e["mode"], e["setpoint"]) for e in asked] == [
+        ("ana@plant", "manual", None),
+        ("bo@plant", "auto", 22.0),
+    ]
+    written = [e for e in events if e["event"] == "set-point written"]
+    assert len(written) == 1 and written[0]["user"] == "bo@plant" and written[0]["id"] == asked[1]["id"]
+    samples = [r for r in recs if "event" not in r]
+    manual = [r for r in samples if r["mode"] == "manual"]
+    assert manual and all(r["mv"] is None and r["status"] == "manual (requested by ana@plant)" for r in manual)
+    assert all(r["mode"] == "auto" for r in samples if r["k"] < 5)
+    after = [r for r in samples if r["k"] > manual[-1]["k"]]
+    assert (
+        after
+        and after[0]["mv"] is not None
+        and abs(after[0]["mv"][0] - after[0]["mv_read"][0]) <= config.max_step[0] + 1e-9
+    )
+    assert samples[-1]["sp"] == pytest.approx(22.0) and samples[-1]["mode"] == "auto"
+    check_limits(samples, config)
+
+    port = free_port()  # the same file beside a loop that does not read requests: nothing changes
+    off = parse_config(table(port, tmp_path / "off.jsonl"))
+    write_request(off.log, "ana@plant", "manual", 22.0)
+    asyncio.run(run_loop(off, PlantServer(port=port, lockstep=True, setpoints=[(0, 23.0)]), 8))
+    recs = json_lines(off.log)
+    assert "requests" not in recs[0] and not [
+        r for r in recs if str(r.get("event", "")).startswith(("request", "set-"))
+    ]
+    assert all(r["mode"] == "auto" and r["sp"] == pytest.approx(23.0) for r in recs if "event" not in r)
+
+
+def test_a_request_is_checked_before_it_is_written():
+    with pytest.raises(ValueError, match=r"mode must be one of auto, manual"):
+        parse_request({"user": "ana", "mode": "off"})
+    with pytest.raises(ValueError, match=r"set-point range \[20, 25\] %"):
+        parse_request({"user": "ana", "setpoint": 26.0}, EVAP)
+    with pytest.raises(ValueError, match="user must name who asks"):
+        parse_request({"user": " ", "mode": "auto"})
+    with pytest.raises(ValueError, match="'valve' unknown"):
+        parse_request({"user": "ana", "valve": 1})
+    assert parse_request({"user": "ana", "setpoint": 21}, EVAP).setpoint == 21.0
+    assert parse_config(table(4840, "x.jsonl")).requests is False
+    with pytest.raises(ValueError, match="loop.requests"):
+        parse_config(table(4840, "x.jsonl", loop={"requests": "yes"}))
 
 
 class Wild:

@@ -1,14 +1,29 @@
 """Live: watch a running ``ctxctrl serve`` loop from its log (its state, PV, SP, MVs, holds and fallbacks).
 
-The page only reads the log file the loop appends to (``[loop] log`` of its config), and only inside the folder
+The page reads the log file the loop appends to (``[loop] log`` of its config), and only inside the folder
 :func:`ctxctrl.live.log_folder` names; a fragment re-reads what was appended every few seconds on the main thread
 (:class:`ctxctrl.live.ServeLogTail`, bounded whatever the log's size). Nothing here talks to the OPC UA server.
+Where Streamlit's login is configured (an ``[auth]`` section in ``.streamlit/secrets.toml``) a logged-in operator
+may also send the loop a request (manual/auto, a set-point; :func:`ctxctrl.live.send_request`), which the loop
+applies within its own limits; without a login no such control is drawn.
 """
 
 import streamlit as st
 
 from ctxctrl import plants
-from ctxctrl.live import LOG_FOLDER_ENV, MAX_WINDOW, ServeLogTail, log_folder, loop_state, resolve_log, serve_figure
+from ctxctrl.live import (
+    LOG_FOLDER_ENV,
+    MAX_WINDOW,
+    ServeLogTail,
+    log_folder,
+    loop_state,
+    operator,
+    request_outcome,
+    resolve_log,
+    send_request,
+    serve_figure,
+)
+from ctxctrl.serve import REQUEST_MODES
 from ctxctrl.safe_io import BadFileError
 from pages import PERSIST, out_of_range, remember, show_figure
 
@@ -54,6 +69,79 @@ def tail_of(path: str, window: int) -> ServeLogTail:
     return tail
 
 
+def loop_class(start: dict):
+    """The plant class the loop's start event names (the default class for an older log)."""
+    name = start.get("plant")
+    return plants.get(name) if isinstance(name, str) and name in plants.names() else plants.get(None)
+
+
+def login_configured() -> bool:
+    """Whether Streamlit's OIDC login is configured (an ``[auth]`` section in ``.streamlit/secrets.toml``)."""
+    try:
+        return bool(st.secrets.load_if_toml_exists() and "auth" in st.secrets)
+    except Exception:  # an unreadable secrets file: no login, so no control
+        return False
+
+
+@st.fragment
+def requests_panel(name: str) -> None:
+    """Manual/auto and a set-point for a logged-in operator of a loop that reads requests; nothing otherwise."""
+    auth = login_configured()
+    who = operator(st.user.to_dict() if auth else None, auth)
+    if not auth:
+        st.caption(
+            "Manual/auto and set-point requests are offered to a logged-in operator only, and this dashboard has no "
+            "login configured (docs/dashboard.md, *Operator requests*)."
+        )
+        return
+    if who is None:
+        st.button("Log in to send the loop requests", on_click=st.login, icon=":material/login:")
+        return
+    tail = st.session_state.get("_live_tail")
+    try:
+        path = resolve_log(name, folder)
+    except ValueError:
+        return
+    if tail is None or tail.path != path or not tail.start:
+        return
+    start, cls = tail.start, loop_class(tail.start)
+    st.subheader("Requests to the loop")
+    cols = st.columns([4, 1])
+    cols[0].caption(f"logged in as {who}; the serve log names you in every request")
+    cols[1].button("Log out", on_click=st.logout, key="live_logout")
+    if start.get("requests") is not True:
+        st.info("This loop does not read requests: start it with `requests = true` in its `[loop]` section.")
+        return
+    lo, hi = cls.setpoint_range
+    unit = cls.output.unit
+    with st.form("live_request"):
+        mode = st.radio("mode", REQUEST_MODES, horizontal=True, key="live_req_mode", help="manual: no MV written")
+        change = st.checkbox("change the set-point", key="live_req_change")
+        st.number_input(
+            f"set-point [{unit}] ({lo:g}-{hi:g})",
+            value=None,
+            key="live_req_sp",
+            help=f"The {cls.name}'s set-point range; the loop writes it once to its SP tag.",
+        )
+        sent = st.form_submit_button("Send to the loop", icon=":material/send:")
+    if sent:
+        sp = st.session_state["live_req_sp"] if change else None
+        bad = out_of_range([(f"the set-point [{unit}]", sp, lo, hi)]) if change else []
+        if bad:
+            st.error(f"**Not sent:** {bad[0]}.")
+        else:
+            try:
+                send_request(path, who, start, mode, sp, cls)
+            except (PermissionError, ValueError, OSError) as exc:
+                st.error(f"**Not sent:** {exc}")
+            else:
+                st.success("Sent: the loop applies it at its next sample (see the events).")
+    req, outcome = request_outcome(path, tail.events, cls)
+    if req is not None:
+        sp_text = "SP unchanged" if req.setpoint is None else f"SP {req.setpoint:g} {unit}"
+        st.caption(f"last request: {req.mode}, {sp_text}, by {req.user}: {outcome}")
+
+
 @st.fragment(run_every=REFRESH_S)
 def follow(name: str, window: int) -> None:
     try:
@@ -70,8 +158,7 @@ def follow(name: str, window: int) -> None:
         st.error(f"{name} is not a serve log: none of its lines is a `ctxctrl serve` sample or event.")
         return
     start = tail.start
-    cls_name = start.get("plant")
-    cls = plants.get(cls_name) if isinstance(cls_name, str) and cls_name in plants.names() else plants.get(None)
+    cls = loop_class(start)
     state = loop_state(tail)
     st.markdown(f"### :{BADGE[state.colour]}-badge[{state.state}] {state.detail}")
     if not len(frame):
@@ -115,3 +202,4 @@ def follow(name: str, window: int) -> None:
 
 
 follow(st.session_state["live_log"], int(st.session_state["live_window"]))
+requests_panel(st.session_state["live_log"])
