@@ -15,6 +15,7 @@ from . import registry
 __all__ = [
     "REFERENCE_COLOR",
     "DESIRED_COLOR",
+    "BOUND_COLOR",
     "OTHER_COLORS",
     "PREDICTED_COLOR",
     "EPISODE_COLOR",
@@ -30,10 +31,12 @@ __all__ = [
     "DISTINCT_COLORS",
 ]
 
-# The signals' colours are apart from every controller's (tests/test_display_names.py holds them there): a
-# neutral grey for y_d, as the paper's Fig. 6 draws it, and a cyan no controller kind uses for a model's ŷ.
+# The signals' colours are apart from every controller's and from each other (tests/test_display_names.py holds
+# them there): black for r, a magenta for y_d (a grey y_d looked black beside r in the reference preview, both
+# thin and broken), a cyan no controller kind uses for a model's ŷ, and a light grey for an actuator's bounds.
 REFERENCE_COLOR = "#000000"  #: the step reference r (dotted) and an observed output
-DESIRED_COLOR = "#7f7f7f"  #: the reference model's output y_d = M r (dashed)
+DESIRED_COLOR = "#dd00dd"  #: the reference model's output y_d = M r (dashed)
+BOUND_COLOR = "#9a9a9a"  #: an input's bounds (thin dotted lines on its panel)
 PREDICTED_COLOR = "#17becf"  #: an identified model's predicted output ŷ
 EPISODE_COLOR = "#404050"  #: the legend entries that name an episode by its dash style (a dark neutral)
 OTHER_COLORS = ("#8c564b", "#e377c2", "#bcbd22")  #: names of no registered kind

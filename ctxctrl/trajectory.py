@@ -350,7 +350,7 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
                     marked = True
     for j, s in enumerate(cls.inputs):  # the actuator's range on its panel
         for bound in (s.low, s.high):
-            fig.add_hline(y=bound, line=dict(color=display_names.DESIRED_COLOR, dash="dot", width=1), row=2 + j, col=1)
+            fig.add_hline(y=bound, line=dict(color=display_names.BOUND_COLOR, dash="dot", width=1), row=2 + j, col=1)
     fig.update_xaxes(title_text="time [s]", row=rows, col=1)
     fig.update_layout(title=title, height=240 * rows, margin=dict(l=60, r=20, t=60, b=40))
     return fig

@@ -10,6 +10,7 @@ from ctxctrl import display_names, registry
 from ctxctrl.experiment_results import ComparisonResult
 from ctxctrl.identify import identify
 from ctxctrl.plants import Noise
+from ctxctrl.references import preview_figure
 from ctxctrl.trajectory import style_figure
 
 APART = 25.0  #: least CIE76 colour difference between a signal and a controller (about 2 is "just noticeable")
@@ -56,6 +57,17 @@ def test_no_controller_is_drawn_in_a_colour_close_to_a_signals(signal):
     colors = {n: display_names.color(n) for n in names} | {f"other {c}": c for c in display_names.OTHER_COLORS}
     close = {n: round(difference(SIGNALS[signal], c), 1) for n, c in colors.items()}
     assert min(close.values()) >= APART, sorted(close.items(), key=lambda kv: kv[1])[:3]
+
+
+def test_the_signals_are_apart_from_each_other_and_the_preview_draws_them_so():
+    """Issue 35: r (black) and y_d (grey then) both looked black in the reference preview."""
+    pairs = [(a, b) for a in SIGNALS for b in SIGNALS if a < b]
+    close = {(a, b): round(difference(SIGNALS[a], SIGNALS[b]), 1) for a, b in pairs}
+    assert min(close.values()) >= APART, close
+    assert difference(display_names.DESIRED_COLOR, display_names.EPISODE_COLOR) >= APART
+    fig = preview_figure(ctxctrl.step_reference([(0, 25.0), (10, 22.0)], length=30))
+    drawn = {t.name: t.line.color for t in fig.data}
+    assert drawn["r"] == display_names.REFERENCE_COLOR and drawn["y_d (reference model)"] == display_names.DESIRED_COLOR
 
 
 def _two_controllers():
