@@ -58,12 +58,12 @@ with st.sidebar:
         plants.names(),
         key="sidebar_plant",
         persist_state=PERSIST,
-        format_func=lambda n: plants.get(n).title,
         help="Every page's signals, units, ranges and defaults follow the class; each class keeps its own "
         "inputs and results while you look at another.",
-    )
+    )  # the class's name (as --plant takes it): its title is longer than the sidebar is wide, so it comes below
     switch_plant(st.session_state["sidebar_plant"])  # before any page widget: that class's inputs come back
     cls = plant()
+    st.caption(cls.title)
     listed = training_jobs.list_runs()
     share_runs_listing(listed)  # the Training page uses this look at runs/ instead of its own
     offered, problems = [], {}

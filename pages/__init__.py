@@ -418,7 +418,9 @@ def out_of_range(checks) -> list[str]:
     """
     bad = []
     for label, value, low, high in checks:
-        if value is None or not isinstance(value, (int, float)) or not math.isfinite(value) or not low <= value <= high:
+        if value is None:
+            bad.append(f"{label} is empty; give a value in [{_number(low)}, {_number(high)}]")
+        elif not isinstance(value, (int, float)) or not math.isfinite(value) or not low <= value <= high:
             bad.append(
                 f"{label} must lie in [{_number(low)}, {_number(high)}]; got "
                 + (_number(value) if isinstance(value, (int, float)) else "nothing")
@@ -491,6 +493,20 @@ def dash_for_missing(frame, columns=("infeasible solves", "episodes with infeasi
         if c in out:
             out[c] = [("–" if v != v else f"{v:.0f}") for v in out[c]]
     return out
+
+
+def show_summary(frame, key: str) -> None:
+    """A comparison's summary (one row per controller) as two tables that fit the page's width (as one, its last
+    columns were cut off): the errors (episodes, M-RMSE and ε), then what went wrong and what it cost
+    (divergences, infeasible solves, saturation, time per step). Counts that do not apply show as "–"."""
+    shown = dash_for_missing(frame)
+    errors = [c for c in shown.columns if c == "episodes" or c.startswith(("M-RMSE", "ε"))]
+    rest = [c for c in shown.columns if c not in errors and c != "controller"]
+    numbers = {c: st.column_config.NumberColumn(format="%.4g") for c in shown.columns if c.endswith("]")}
+    numbers["episodes with infeasible"] = st.column_config.Column("episodes w/ infeasible")
+    for part, k in ((errors, key), (rest, f"{key}_more")):
+        if part:
+            st.dataframe(shown[["controller", *part]], hide_index=True, key=k, width="stretch", column_config=numbers)
 
 
 def show_figure(fig, key: str) -> None:

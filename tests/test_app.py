@@ -50,6 +50,12 @@ def app(tmp_path, monkeypatch):
     return at
 
 
+def summary_of(at):
+    """A page's comparison summary, its two tables (errors; what went wrong and what it cost) joined again."""
+    first, more = [d.value for d in at.dataframe if "controller" in d.value.columns][:2]
+    return first.merge(more, on="controller")
+
+
 def ok(at):
     """No exception and no st.error on the page."""
     assert not at.exception, [e.value for e in at.exception]
@@ -175,7 +181,7 @@ def test_closed_loop_compares_pid_and_both_nmpcs_side_by_side(app):
     assert list(result.trajectories) == ["PID", "NMPC oracle N=3 EKF", "NMPC id N=3 EKF"]
     assert result.identification is not None
     assert all(t.y.shape == (1, 70) for t in result.trajectories.values())
-    summary = next(d.value for d in app.dataframe if "controller" in d.value.columns)
+    summary = summary_of(app)
     assert {"M-RMSE mean [%]", "ε mean [%]", "time per step [ms]", "infeasible solves"} <= set(summary.columns)
     assert len(app.get("plotly_chart")) == 2  # preview and comparison
     assert len(app.get("download_button")) == 3  # the scenario (JSON) and the two CSVs
@@ -187,6 +193,21 @@ def test_closed_loop_bad_reference_says_what_to_change(app):
     app.run()
     assert not app.exception
     assert any("below the episode's end 10 s" in e.value for e in app.error)
+
+
+def test_an_emptied_episode_length_says_it_is_empty_and_what_is_allowed_and_lengths_show_as_whole_seconds(app):
+    """Issue 35 cosmetics: an empty episode length said "got 0"; lengths showed as "200.00"."""
+    app.switch_page("pages/views/closed_loop.py").run()
+    assert app.number_input(key="cl_length").proto.format == "%g"
+    app.number_input(key="cl_length").set_value(None).run()
+    assert not app.exception
+    assert any("the episode length [s] is empty; give a value in [2, " in e.value for e in app.error), app.error
+    assert not any("got 0" in e.value for e in app.error)
+    app.switch_page("pages/views/benchmark.py").run()
+    for experiment in app.radio(key="bench_experiment").options:
+        app.radio(key="bench_experiment").set_value(experiment).run()
+        assert all(n.proto.format == "%g" for n in app.number_input if "[s]" in n.label), experiment
+    assert any(n.key == "bench_dist_s" for n in app.number_input)  # the last experiment has a length
 
 
 def test_closed_loop_needs_a_controller_and_previous_plants(app):
@@ -209,7 +230,7 @@ def test_benchmark_runs_a_small_noise_free_comparison(app):
     ok(app)
     assert app.session_state["bench_result"]["result"].trajectories["PID"].batch_size == 2
     assert len(app.get("plotly_chart")) >= 1 and len(app.get("download_button")) == 4  # the form's, the results'
-    summary = next(d.value for d in app.dataframe if "controller" in d.value.columns)
+    summary = summary_of(app)
     assert list(summary["controller"]) == ["PID"] and list(summary["infeasible solves"]) == ["–"]
     switch_on = next(d.value for d in app.dataframe if "M-RMSE from 5 s median [%]" in d.value.columns)
     assert list(switch_on["controller"]) == ["PID"]  # the switch-on table, beside the summary
@@ -447,7 +468,7 @@ def test_names_and_colours_match_across_pages(app):
     button(app, "Run comparison").click().run()
     ok(app)
     closed = chart(app, 1)["data"]
-    summary = next(d.value for d in app.dataframe if "controller" in d.value.columns)
+    summary = summary_of(app)
     app.switch_page("pages/views/benchmark.py").run()
     assert app.multiselect(key="bench_controllers").format_func("nmpc-oracle-10") == "NMPC oracle N=10"
     app.radio(key="bench_experiment").set_value(app.radio(key="bench_experiment").options[1]).run()
@@ -577,7 +598,7 @@ def test_every_page_renders_for_the_cstr_with_its_units_and_labels(app):
     ok(app)
     result = app.session_state["cl_results"]["result"]
     assert result.trajectories["PID"].plant.name == "cstr"
-    summary = next(d.value for d in app.dataframe if "controller" in d.value.columns)
+    summary = summary_of(app)
     assert any("mol/L" in c for c in summary.columns) and "saturated samples" in summary.columns
     app.switch_page("pages/views/benchmark.py").run()
     ok(app)
@@ -694,7 +715,7 @@ def test_saturation_is_shown_and_downloads_carry_their_scenario(app):
     trajs = list(entry["result"].trajectories.values())
     message = saturation_message(trajs)
     assert (message is None) == (not any(w.value.startswith("Inputs saturated") for w in app.warning))
-    summary = next(d.value for d in app.dataframe if "controller" in d.value.columns)
+    summary = summary_of(app)
     assert "saturated samples" in summary.columns
     from pages import download_name
 
@@ -883,7 +904,7 @@ def test_two_checkpoints_compare_side_by_side_on_the_closed_loop_and_a_broken_on
     assert not at.exception
     result = at.session_state["cl_results"]["result"]
     assert list(result.trajectories) == ["contextual", "PID", "contextual (runs/high)"]
-    summary = next(d.value for d in at.dataframe if "controller" in d.value.columns).set_index("controller")
+    summary = summary_of(at).set_index("controller")
     assert summary.loc["contextual", "M-RMSE mean [%]"] != summary.loc["contextual (runs/high)", "M-RMSE mean [%]"]
     assert any("contextual (runs/broken) skipped" in w.value and "not a valid" in w.value for w in at.warning)
     lines = [t for t in chart(at, 1)["data"] if t.get("mode") != "markers"]  # not the saturated samples' marks
@@ -999,7 +1020,7 @@ def test_two_checkpoints_compare_on_the_benchmark(tmp_path, monkeypatch):
     at.number_input(key="bench_n").set_value(1)
     button(at, "Run benchmark").click().run()
     ok(at)
-    summary = next(d.value for d in at.dataframe if "controller" in d.value.columns)
+    summary = summary_of(at)
     assert list(summary["controller"]) == ["contextual", "contextual (runs/high)"]
     assert summary["M-RMSE mean [%]"].nunique() == 2
 

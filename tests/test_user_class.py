@@ -250,8 +250,9 @@ def test_a_class_in_a_file_outside_the_repository_through_every_entry_point(tmp_
         from streamlit.testing.v1 import AppTest
         at = AppTest.from_file({str(ROOT / "app.py")!r}, default_timeout=120).run()
         assert not at.exception, [e.value for e in at.exception]
-        assert "two tanks in cascade (a user's file)" in at.selectbox(key="sidebar_plant").options  # its title
+        assert "twotank" in at.selectbox(key="sidebar_plant").options  # its name, as --plant takes it
         at.selectbox(key="sidebar_plant").set_value("twotank").run()
+        assert "two tanks in cascade (a user's file)" in [c.value for c in at.sidebar.caption]  # its title below
         at.switch_page("pages/views/plants.py").run()
         assert not at.exception, [e.value for e in at.exception]
         print("dashboard")

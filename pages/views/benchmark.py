@@ -26,7 +26,6 @@ from pages import (
     checkpoint_path,
     class_checkpoints,
     csv_download,
-    dash_for_missing,
     download_name,
     error,
     notify_when_done,
@@ -39,6 +38,7 @@ from pages import (
     scenario_refused,
     seed,
     show_figure,
+    show_summary,
     solver_turn,
     take_scenario,
     valid_choice,
@@ -145,14 +145,18 @@ with st.form("bench_form"):
     elif experiment == LONG_RUN:
         st.number_input(
             f"length [s] ({LONG_RANGE[0]:g}-{LONG_RANGE[1]:g})",
+            value=None,
             step=SECONDS(120 * ts),
+            format="%g",
             key="bench_long_s",
             persist_state=PERSIST,
         )
     elif experiment == DISTURBANCES:
         st.number_input(
             f"episode length [s] ({DIST_RANGE[0]:g}-{DIST_RANGE[1]:g})",
+            value=None,
             step=SECONDS(30 * ts),
+            format="%g",
             key="bench_dist_s",
             persist_state=PERSIST,
         )
@@ -305,7 +309,7 @@ else:
     saturated = saturation_message(list(result.trajectories.values()))
     if saturated:
         st.warning(saturated, icon=":material/warning:")
-    st.dataframe(dash_for_missing(result.summary_frame()), hide_index=True, key="bench_summary", width="stretch")
+    show_summary(result.summary_frame(), key="bench_summary")
     if result.fits_switch_on():
         with st.expander("switch-on or tracking: where the error lies"):
             st.markdown(

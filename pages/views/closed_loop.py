@@ -43,6 +43,7 @@ from pages import (
     seed,
     set_editor,
     show_figure,
+    show_summary,
     solver_turn,
     scenario_controls,
     scenario_refused,
@@ -134,7 +135,9 @@ c_ed, c_prev = st.columns([1, 2])
 with c_ed:
     st.number_input(
         f"episode length [s] ({2 * ts:g}-{MAX_SAMPLES * ts:g}, a multiple of {ts:g} s)",
+        value=None,  # an emptied box is empty (None, refused as such), not 0
         step=TS_STEP,
+        format="%g",  # 200, not 200.00
         key="cl_length",
         persist_state=PERSIST,
     )
@@ -502,16 +505,7 @@ if entry:
     summary = result.summary_frame()
     sat = saturation_frame(trajs)[["controller", "saturated samples", "episodes saturated"]]
     summary = summary.merge(sat, on="controller", how="left")
-    st.dataframe(
-        dash_for_missing(summary),
-        hide_index=True,
-        key="cl_summary",
-        width="stretch",
-        column_config={
-            "episodes with infeasible": st.column_config.Column("episodes w/ infeasible"),
-            **{c: st.column_config.NumberColumn(format="%.4g") for c in summary.columns if c.endswith("]")},
-        },
-    )
+    show_summary(summary, key="cl_summary")
     st.caption(
         "time per step: the controller's wall time per sample and episode; noise-free, the PID and the "
         "contextual controller run all episodes in one call, so theirs is shared among them. "
