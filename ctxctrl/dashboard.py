@@ -60,6 +60,7 @@ __all__ = [
     "scenario_from_params",
     "scenario_to_json",
     "scenario_from_json",
+    "floor_frame",
 ]
 
 RESULTS_ROOT = (
@@ -140,6 +141,45 @@ def held_out_figure(plant=None, controller: str = "contextual", root=None) -> st
         + (f"{episodes} " if episodes else "")
         + "held-out plants, noise-free"
     )
+
+
+def floor_frame(plant=None, section: str = "noise-free", root=None):
+    """Each controller's committed M-RMSE median beside the NMPC oracle's (about the reference model's
+    feed-through floor, which is in every score): the excess over it and the share of the PID-to-oracle gap
+    closed (empty for the oracle and the PID themselves); None when the section is not committed. The oracle is
+    the best true-state ``NMPC oracle`` row; the PID is the ``PID`` row (nominal-tuned)."""
+    import pandas as pd
+
+    plant = _plants.get(plant)
+    path = committed_folder(plant, root) / evaluation_folder.section_files(section)["summary_csv"]
+    try:
+        frame = pd.read_csv(path, comment="#")
+    except (OSError, ValueError):
+        return None
+    column = next((c for c in frame.columns if c.startswith("M-RMSE median")), None)
+    if column is None or "controller" not in frame:
+        return None
+    names = frame["controller"].astype(str)
+    oracle = frame[names.str.match(r"NMPC oracle N=\d+$")]
+    if oracle.empty:
+        return None
+    floor = float(oracle[column].min())
+    pid = frame.loc[names == "PID", column]
+    pid = float(pid.iloc[0]) if len(pid) else math.nan
+    unit = plant.output.unit
+    rows = []
+    for name, value in zip(names, frame[column].astype(float)):
+        own = name.startswith("NMPC oracle") or name == "PID" or not pid > floor
+        rows.append(
+            {
+                "controller": name,
+                f"M-RMSE median [{unit}]": value,
+                f"the oracle's [{unit}]": floor,
+                f"above the oracle's [{unit}]": value - floor,
+                "PID-to-oracle gap closed [%]": math.nan if own else 100 * (pid - value) / (pid - floor),
+            }
+        )
+    return pd.DataFrame(rows)
 
 
 def squared(unit: str) -> str:

@@ -271,3 +271,29 @@ def test_comparison_charts_draw_the_actuator_range_and_mark_saturated_samples():
     bounds = sorted((shape.y0, shape.yref) for shape in fig.layout.shapes)
     assert bounds == sorted((b, f"y{2 + j}") for j, s in enumerate(cls.inputs) for b in (s.low, s.high))
     assert not [d for d in comparison_figure([trajectory("PID", sat & False)]).data if d.name == "saturated"]
+
+
+def test_the_floor_frame_puts_each_controllers_score_beside_the_oracles(tmp_path):
+    """Issue 35 item 3: the Overview's numbers: the excess over the oracle's M-RMSE (about the feed-through floor)
+    and the share of the PID-to-oracle gap closed, from the committed summary; None where nothing is committed."""
+    from ctxctrl.dashboard import floor_frame
+
+    folder = tmp_path / "cstr"
+    folder.mkdir()
+    (folder / "noise_free_summary.csv").write_text(
+        "# made by a test\ncontroller,episodes,M-RMSE median [mol/L]\n"
+        "contextual,4,0.003\nNMPC oracle N=5,4,0.0021\nNMPC oracle N=10,4,0.002\nPID,4,0.004\nNMPC id N=5,4,0.005\n"
+    )
+    frame = floor_frame("cstr", "noise-free", root=tmp_path).set_index("controller")
+    assert list(frame.columns) == [
+        "M-RMSE median [mol/L]",
+        "the oracle's [mol/L]",
+        "above the oracle's [mol/L]",
+        "PID-to-oracle gap closed [%]",
+    ]
+    assert (frame["the oracle's [mol/L]"] == 0.002).all()
+    assert frame.loc["contextual", "above the oracle's [mol/L]"] == pytest.approx(0.001)
+    assert frame.loc["contextual", "PID-to-oracle gap closed [%]"] == pytest.approx(50.0)
+    assert frame.loc["NMPC id N=5", "PID-to-oracle gap closed [%]"] == pytest.approx(-50.0)  # worse than the PID
+    assert np.isnan(frame.loc["PID", "PID-to-oracle gap closed [%]"])
+    assert floor_frame("cstr", "paper", root=tmp_path) is None

@@ -3,7 +3,7 @@
 import streamlit as st
 
 import ctxctrl
-from ctxctrl.dashboard import committed_evaluation, metrics_help, perturbation_text
+from ctxctrl.dashboard import committed_evaluation, floor_frame, metrics_help, perturbation_text
 from pages import plant
 
 cls = plant()
@@ -48,6 +48,18 @@ else:
         if section in committed.sections:
             st.markdown(f"**{committed.title(section)}**")
             st.markdown(committed.sections[section])
+            floor = floor_frame(cls, section)
+            if floor is not None:
+                st.caption(
+                    "Each controller's M-RMSE median beside the NMPC oracle's, about the feed-through floor (below): "
+                    "what is above it, and the share of the PID-to-oracle gap closed (negative: worse than the PID)."
+                )
+                st.dataframe(
+                    floor,
+                    hide_index=True,
+                    key=f"overview_floor_{section}",
+                    column_config={c: st.column_config.NumberColumn(format="%.3g") for c in floor.columns[1:]},
+                )
     st.caption(
         "Read each M-RMSE beside the NMPC oracle's: the reference model feeds each step of r through in its own "
         "sample, which no plant can follow, so that error is in every controller's score and the oracle's is "
