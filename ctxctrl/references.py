@@ -222,10 +222,11 @@ def _which_rows(numbers: Sequence[int]) -> str:
 
 def preview_figure(r, y0: float | None = None, plant=None):
     """Plotly figure of a reference ``r (N,)`` and the reference model's ``y_d = M r`` from the output
-    ``y0`` (default: the class's initial output), in the colours of :mod:`ctxctrl.display_names`."""
+    ``y0`` (default: the class's initial output), in the colours of :mod:`ctxctrl.display_names`, the class's
+    set-point range shaded."""
     from plotly.subplots import make_subplots
 
-    from .display_names import DESIRED_COLOR, REFERENCE_COLOR
+    from .display_names import BOUND_COLOR, DESIRED_COLOR, REFERENCE_COLOR
 
     plant = _plants.get(plant)
     r = plant.check_reference(r)[0]  # (N,)
@@ -233,6 +234,8 @@ def preview_figure(r, y0: float | None = None, plant=None):
     y_d = plant.reference_model.simulate(r[None], [y0])[0]
     t = np.arange(len(r)) * plant.ts
     fig = make_subplots(rows=1, cols=1)
+    lo, hi = plant.setpoint_range  # the class's set-points, shaded
+    fig.add_hrect(y0=lo, y1=hi, fillcolor=BOUND_COLOR, opacity=0.12, line_width=0, layer="below")
     fig.add_scatter(x=t, y=r, name="r", line=dict(color=REFERENCE_COLOR, dash="dot", shape="hv"))
     fig.add_scatter(x=t, y=y_d, name="y_d (reference model)", line=dict(color=DESIRED_COLOR, dash="dash"))
     fig.update_layout(

@@ -304,6 +304,10 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
         subplot_titles=tuple(s.title for s in (cls.output,) + cls.inputs),
     )
     ref = next((t for t in trajectories if t.r is not None), None)
+    lo, hi = cls.setpoint_range  # the class's set-points, shaded behind the output
+    fig.add_hrect(
+        y0=lo, y1=hi, fillcolor=display_names.BOUND_COLOR, opacity=0.12, line_width=0, layer="below", row=1, col=1
+    )
     colors = display_names.comparison_colors(t.name for t in trajectories)  # two checkpoints told apart
     marked = False  # a "saturated" legend entry is shown
     for j, ep in enumerate(episodes):

@@ -297,3 +297,16 @@ def test_the_floor_frame_puts_each_controllers_score_beside_the_oracles(tmp_path
     assert frame.loc["NMPC id N=5", "PID-to-oracle gap closed [%]"] == pytest.approx(-50.0)  # worse than the PID
     assert np.isnan(frame.loc["PID", "PID-to-oracle gap closed [%]"])
     assert floor_frame("cstr", "paper", root=tmp_path) is None
+
+
+def test_the_output_panels_shade_the_class_set_point_range():
+    """Issue 35 item 3: the comparison chart and the reference preview shade the class's set-points."""
+    import ctxctrl
+    from ctxctrl.references import preview_figure
+
+    cls = plants.get("evaporator")
+    r = ctxctrl.step_reference([(0, 25.0), (10, 22.0)], length=30)
+    traj = ctxctrl.closed_loop(ctxctrl.PID.nominal_tuned(), ctxctrl.sample_plants(1, seed=0), r)
+    for fig in (ctxctrl.comparison_figure([traj]), preview_figure(r)):
+        rects = [s for s in fig.layout.shapes if s.type == "rect"]
+        assert [(s.y0, s.y1, s.yref) for s in rects] == [(*cls.setpoint_range, "y")]
