@@ -169,13 +169,14 @@ def floor_frame(plant=None, section: str = "noise-free", root=None):
     unit = plant.output.unit
     rows = []
     for name, value in zip(names, frame[column].astype(float)):
+        excess = value - floor if abs(value - floor) > 1e-6 * abs(floor) else 0.0  # not 4.7e-9 for the N=10 oracle
         own = name.startswith("NMPC oracle") or name == "PID" or not pid > floor
         rows.append(
             {
                 "controller": name,
                 f"M-RMSE median [{unit}]": value,
                 f"the oracle's [{unit}]": floor,
-                f"above the oracle's [{unit}]": value - floor,
+                f"above the oracle's [{unit}]": excess,
                 "PID-to-oracle gap closed [%]": math.nan if own else 100 * (pid - value) / (pid - floor),
             }
         )

@@ -6,6 +6,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import ctxctrl
 
@@ -695,9 +696,12 @@ def test_overview_and_benchmark_show_the_committed_results_and_the_metrics(app):
     assert any("**The floor.**" in m.value for m in app.markdown)  # why the oracle is the same on every plant
     assert any("beside the NMPC oracle's" in c.value for c in app.caption)
     floor = next(d.value for d in app.dataframe if "above the oracle's [%]" in d.value.columns).set_index("controller")
-    oracle = floor.loc["NMPC oracle N=10", "M-RMSE median [%]"]  # issue 35 item 3: the numbers side by side
-    assert floor.loc["NMPC oracle N=10", "above the oracle's [%]"] == pytest.approx(0, abs=1e-6)
-    assert floor.loc["PID", "above the oracle's [%]"] == pytest.approx(floor.loc["PID", "M-RMSE median [%]"] - oracle)
+    floor = floor.replace("–", "nan").astype(float)  # issue 35 item 3: the numbers side by side, 3 digits
+    oracle = floor.loc["NMPC oracle N=10", "M-RMSE median [%]"]
+    assert floor.loc["NMPC oracle N=10", "above the oracle's [%]"] == 0 and np.isnan(floor.loc["PID"].iloc[-1])
+    assert floor.loc["PID", "above the oracle's [%]"] == pytest.approx(
+        floor.loc["PID", "M-RMSE median [%]"] - oracle, rel=0.02
+    )
     assert 0 < floor.loc["contextual", "PID-to-oracle gap closed [%]"] < 100
     app.selectbox(key="sidebar_plant").set_value("cstr").run()
     ok(app)

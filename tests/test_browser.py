@@ -70,7 +70,7 @@ from selenium.webdriver.common.keys import Keys  # noqa: E402
 from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
 
 SERVER_RUNS = {}  # the test server's runs folder
-TIMEOUT = 120  # [s] for a page or a run to show up on a shared 2-core machine
+TIMEOUT = float(os.environ.get("CTXCTRL_BROWSER_TIMEOUT", 120))  # [s] for a page or a run to show up (2 shared cores)
 # Training settings that finish in seconds whatever the initial checkpoint (the architecture stays the paper's).
 TINY_TRAINING = ["episode_length=20", "val_size=2", "val_every=1", "checkpoint_every=1", "warmup_iters=0"]
 

@@ -25,12 +25,15 @@ st.markdown(
     "**Start here:** look at how different the class's plants are (Plants), then give a reference of your own and "
     "compare the controllers on it (Closed loop)."
 )
-cols = st.columns(5)
-cols[0].page_link("pages/views/plants.py", label="Plants: how different members are", icon=":material/factory:")
-cols[1].page_link("pages/views/closed_loop.py", label="Closed loop: your own reference", icon=":material/sync:")
-cols[2].page_link("pages/views/benchmark.py", label="Benchmark: the paper's tests", icon=":material/leaderboard:")
-cols[3].page_link("pages/views/training.py", label="Training: train a controller", icon=":material/model_training:")
-cols[4].page_link("pages/views/live.py", label="Live: watch a serve loop", icon=":material/sensors:")
+LINKS = [  # (page, label, what it is for, icon): short labels, so that five fit one row uncut
+    ("plants", "Plants", "how different the class's members are", "factory"),
+    ("closed_loop", "Closed loop", "your own reference, controllers side by side", "sync"),
+    ("benchmark", "Benchmark", "the paper's tests", "leaderboard"),
+    ("training", "Training", "train a controller", "model_training"),
+    ("live", "Live", "watch a serve loop", "sensors"),
+]
+for col, (page, label, what, icon) in zip(st.columns(len(LINKS)), LINKS):
+    col.page_link(f"pages/views/{page}.py", label=label, help=what, icon=f":material/{icon}:")
 
 st.subheader("Headline results")
 committed = committed_evaluation(cls)
@@ -54,12 +57,10 @@ else:
                     "Each controller's M-RMSE median beside the NMPC oracle's, about the feed-through floor (below): "
                     "what is above it, and the share of the PID-to-oracle gap closed (negative: worse than the PID)."
                 )
-                st.dataframe(
-                    floor,
-                    hide_index=True,
-                    key=f"overview_floor_{section}",
-                    column_config={c: st.column_config.NumberColumn(format="%.3g") for c in floor.columns[1:]},
-                )
+                shown = floor.copy()
+                for c in floor.columns[1:]:  # three significant digits; "–" where a share does not apply
+                    shown[c] = ["–" if v != v else f"{v:.3g}" for v in floor[c]]
+                st.dataframe(shown, hide_index=True, key=f"overview_floor_{section}")
     st.caption(
         "Read each M-RMSE beside the NMPC oracle's: the reference model feeds each step of r through in its own "
         "sample, which no plant can follow, so that error is in every controller's score and the oracle's is "
