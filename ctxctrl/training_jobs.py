@@ -531,6 +531,8 @@ class Run:
             fig.update_yaxes(showticklabels=False, showgrid=False, zeroline=False, row=2, col=1)
         if progress.planned:
             fig.update_xaxes(range=[0, max(progress.planned, progress.iteration) + 0.5])
+        if max(progress.planned or 0, progress.iteration or 0, len(it)) <= 12:
+            fig.update_xaxes(dtick=1)  # whole iterations (a 3-iteration run's axis read 0.5, 1.5, 2.5)
         fig.update_xaxes(title_text="iteration", row=2, col=1)
         fig.update_layout(height=520, margin=dict(l=60, r=20, t=40, b=40), title=f"run {self.name}")
         return fig

@@ -74,6 +74,7 @@ def test_launch_runs_to_done_and_its_checkpoint_becomes_selectable(tmp_path):
     assert list(run.validations()["median M-RMSE [%]"]) == pytest.approx([0.25, 0.125])
     assert run.config == {"batch_size": 2, "fake": True}
     assert run.figure().data  # a Plotly figure with traces
+    assert run.figure().layout.xaxis.dtick == 1  # 4 iterations: whole numbers on the axis, not 0.5, 1.5 ...
     ckpts = training_jobs.list_checkpoints(checkpoints_root=tmp_path / "none", runs_root=root)
     assert [c.path for c in ckpts] == [root / "tiny" / "controller.pt"]
     assert ckpts[0].source == "run" and "tiny" in ckpts[0].label

@@ -18,6 +18,7 @@ from pages import (
     error,
     out_of_range,
     plant,
+    portable_path,
     remember,
     runs_listing,
     share_runs_listing,
@@ -170,7 +171,7 @@ def show_run(run: training_jobs.Run) -> None:
     elif run.state == "stopped":
         (st.success if run.checkpoint is not None else st.warning)(run.message[0].upper() + run.message[1:] + ".")
     elif run.checkpoint is not None:
-        st.success(f"Its controller `{run.checkpoint}` is selectable in the sidebar.")
+        st.success(f"Its controller `{portable_path(run.checkpoint)}` is selectable in the sidebar.")
     if any(e.get("event") in ("iter", "val") for e in run.events):
         st.plotly_chart(run.figure(), key="train_chart")
         csv_download(
