@@ -459,6 +459,8 @@ def _show(value) -> str:
         return ", ".join(map(str, value)) or "none"
     if isinstance(value, dict):
         return ", ".join(f"{k} {v}" for k, v in value.items()) or "none"
+    if isinstance(value, float):
+        return f"{value:g}"  # 100, not 100.0
     return "–" if value is None else str(value)
 
 

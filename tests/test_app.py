@@ -204,6 +204,11 @@ def test_an_emptied_episode_length_says_it_is_empty_and_what_is_allowed_and_leng
     assert not app.exception
     assert any("the episode length [s] is empty; give a value in [2, " in e.value for e in app.error), app.error
     assert not any("got 0" in e.value for e in app.error)
+    app.switch_page("pages/views/plants.py").run()
+    assert (
+        app.number_input(key="plants_duration").proto.format == "%g"
+        and app.slider(key="plants_level").proto.format == "%g"
+    )
     app.switch_page("pages/views/benchmark.py").run()
     for experiment in app.radio(key="bench_experiment").options:
         app.radio(key="bench_experiment").set_value(experiment).run()

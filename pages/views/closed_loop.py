@@ -232,6 +232,7 @@ with st.form("cl_form"):
             0.0,
             100 * MAX_PERTURBATION,
             step=0.5 if cls.perturbation >= 0.01 else 0.1,
+            format="%g",
             key="cl_level",
             persist_state=PERSIST,
             help=f"The class's default is ± {100 * cls.perturbation:g} %; constants with a "

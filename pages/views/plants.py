@@ -83,6 +83,7 @@ with st.form("plants_form"):
         0.0,
         MAX_LEVEL,
         step=0.5 if cls.perturbation >= 0.01 else 0.1,
+        format="%g",  # 5, not 5.00
         key="plants_level",
         persist_state=PERSIST,
         help="Half-width of the uniform perturbation of every constant without its own "
@@ -103,7 +104,9 @@ with st.form("plants_form"):
         )
     cols[-1].number_input(
         f"duration [s] ({2 * ts:g}-{MAX_SAMPLES * ts:g}, a multiple of {ts:g} s)",
+        value=None,  # an emptied box is empty, not 0
         step=ts,
+        format="%g",  # 100, not 100.00
         key="plants_duration",
         persist_state=PERSIST,
     )
