@@ -240,7 +240,9 @@ def test_benchmark_runs_a_small_noise_free_comparison(app):
     assert list(summary["controller"]) == ["PID"] and list(summary["infeasible solves"]) == ["–"]
     switch_on = next(d.value for d in app.dataframe if "M-RMSE from 5 s median [%]" in d.value.columns)
     assert list(switch_on["controller"]) == ["PID"]  # the switch-on table, beside the summary
-    beside = [e for e in app.expander if "Beside your run: the committed" in e.label]  # issue 35: side by side
+    beside = [
+        e for e in app.expander if "Beside your run: the committed results of noise-free comparison" in e.label
+    ]  # issue 35: side by side
     assert len(beside) == 1 and beside[0].markdown, [e.label for e in app.expander]
 
 

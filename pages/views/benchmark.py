@@ -266,8 +266,8 @@ committed = committed_evaluation(cls)
 section = next((s for label, s in SECTION_OF.items() if label.split(" (")[0] == made["experiment"]), None)
 if committed is not None and section in committed.sections:  # the committed run of the same section, beside it
     with st.expander(
-        f"Beside your run: the committed {committed.title(section)} (`{committed.where}/`, seed "
-        f"{committed.args.get('seed', '–')})",
+        f"Beside your run: the committed results of {committed.title(section)[0].lower()}"
+        f"{committed.title(section)[1:]}, `{committed.where}/`, seed {committed.args.get('seed', '–')}",
         expanded=True,
         icon=":material/compare:",
     ):
