@@ -268,7 +268,7 @@ def test_comparison_charts_draw_the_actuator_range_and_mark_saturated_samples():
     marks = [d for d in fig.data if d.name == "saturated"]
     assert len(marks) == 1 and list(marks[0].x) == [3.0, 4.0] and marks[0].yaxis == "y3"  # the second input's panel
     cls = plants.get("evaporator")
-    bounds = sorted((shape.y0, shape.yref) for shape in fig.layout.shapes)
+    bounds = sorted((shape.y0, shape.yref) for shape in fig.layout.shapes if shape.type == "line")  # not the SP band
     assert bounds == sorted((b, f"y{2 + j}") for j, s in enumerate(cls.inputs) for b in (s.low, s.high))
     assert not [d for d in comparison_figure([trajectory("PID", sat & False)]).data if d.name == "saturated"]
 
