@@ -6,6 +6,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import ctxctrl
 
@@ -49,6 +50,12 @@ def app(tmp_path, monkeypatch):
     at.run()
     assert not at.exception
     return at
+
+
+def summary_of(at):
+    """A page's comparison summary, its two tables (errors; what went wrong and what it cost) joined again."""
+    first, more = [d.value for d in at.dataframe if "controller" in d.value.columns][:2]
+    return first.merge(more, on="controller")
 
 
 def ok(at):
@@ -176,7 +183,7 @@ def test_closed_loop_compares_pid_and_both_nmpcs_side_by_side(app):
     assert list(result.trajectories) == ["PID", "NMPC oracle N=3 EKF", "NMPC id N=3 EKF"]
     assert result.identification is not None
     assert all(t.y.shape == (1, 70) for t in result.trajectories.values())
-    summary = next(d.value for d in app.dataframe if "controller" in d.value.columns)
+    summary = summary_of(app)
     assert {"M-RMSE mean [%]", "ε mean [%]", "time per step [ms]", "infeasible solves"} <= set(summary.columns)
     assert len(app.get("plotly_chart")) == 2  # preview and comparison
     assert len(app.get("download_button")) == 3  # the scenario (JSON) and the two CSVs
@@ -188,6 +195,26 @@ def test_closed_loop_bad_reference_says_what_to_change(app):
     app.run()
     assert not app.exception
     assert any("below the episode's end 10 s" in e.value for e in app.error)
+
+
+def test_an_emptied_episode_length_says_it_is_empty_and_what_is_allowed_and_lengths_show_as_whole_seconds(app):
+    """Issue 35 cosmetics: an empty episode length said "got 0"; lengths showed as "200.00"."""
+    app.switch_page("pages/views/closed_loop.py").run()
+    assert app.number_input(key="cl_length").proto.format == "%g"
+    app.number_input(key="cl_length").set_value(None).run()
+    assert not app.exception
+    assert any("the episode length [s] is empty; give a value in [2, " in e.value for e in app.error), app.error
+    assert not any("got 0" in e.value for e in app.error)
+    app.switch_page("pages/views/plants.py").run()
+    assert (
+        app.number_input(key="plants_duration").proto.format == "%g"
+        and app.slider(key="plants_level").proto.format == "%g"
+    )
+    app.switch_page("pages/views/benchmark.py").run()
+    for experiment in app.radio(key="bench_experiment").options:
+        app.radio(key="bench_experiment").set_value(experiment).run()
+        assert all(n.proto.format == "%g" for n in app.number_input if "[s]" in n.label), experiment
+    assert any(n.key == "bench_dist_s" for n in app.number_input)  # the last experiment has a length
 
 
 def test_closed_loop_needs_a_controller_and_previous_plants(app):
@@ -210,11 +237,13 @@ def test_benchmark_runs_a_small_noise_free_comparison(app):
     ok(app)
     assert app.session_state["bench_result"]["result"].trajectories["PID"].batch_size == 2
     assert len(app.get("plotly_chart")) >= 1 and len(app.get("download_button")) == 4  # the form's, the results'
-    summary = next(d.value for d in app.dataframe if "controller" in d.value.columns)
+    summary = summary_of(app)
     assert list(summary["controller"]) == ["PID"] and list(summary["infeasible solves"]) == ["–"]
     switch_on = next(d.value for d in app.dataframe if "M-RMSE from 5 s median [%]" in d.value.columns)
     assert list(switch_on["controller"]) == ["PID"]  # the switch-on table, beside the summary
-    beside = [e for e in app.expander if "Beside your run: the committed" in e.label]  # issue 35: side by side
+    beside = [
+        e for e in app.expander if "Beside your run: the committed results of noise-free comparison" in e.label
+    ]  # issue 35: side by side
     assert len(beside) == 1 and beside[0].markdown, [e.label for e in app.expander]
 
 
@@ -448,7 +477,7 @@ def test_names_and_colours_match_across_pages(app):
     button(app, "Run comparison").click().run()
     ok(app)
     closed = chart(app, 1)["data"]
-    summary = next(d.value for d in app.dataframe if "controller" in d.value.columns)
+    summary = summary_of(app)
     app.switch_page("pages/views/benchmark.py").run()
     assert app.multiselect(key="bench_controllers").format_func("nmpc-oracle-10") == "NMPC oracle N=10"
     app.radio(key="bench_experiment").set_value(app.radio(key="bench_experiment").options[1]).run()
@@ -578,7 +607,7 @@ def test_every_page_renders_for_the_cstr_with_its_units_and_labels(app):
     ok(app)
     result = app.session_state["cl_results"]["result"]
     assert result.trajectories["PID"].plant.name == "cstr"
-    summary = next(d.value for d in app.dataframe if "controller" in d.value.columns)
+    summary = summary_of(app)
     assert any("mol/L" in c for c in summary.columns) and "saturated samples" in summary.columns
     app.switch_page("pages/views/benchmark.py").run()
     ok(app)
@@ -674,6 +703,14 @@ def test_overview_and_benchmark_show_the_committed_results_and_the_metrics(app):
     assert any("**M-RMSE**" in m.value for m in app.markdown)
     assert any("**The floor.**" in m.value for m in app.markdown)  # why the oracle is the same on every plant
     assert any("beside the NMPC oracle's" in c.value for c in app.caption)
+    floor = next(d.value for d in app.dataframe if "above the oracle's [%]" in d.value.columns).set_index("controller")
+    floor = floor.replace("–", "nan").astype(float)  # issue 35 item 3: the numbers side by side, 3 digits
+    oracle = floor.loc["NMPC oracle N=10", "M-RMSE median [%]"]
+    assert floor.loc["NMPC oracle N=10", "above the oracle's [%]"] == 0 and np.isnan(floor.loc["PID"].iloc[-1])
+    assert floor.loc["PID", "above the oracle's [%]"] == pytest.approx(
+        floor.loc["PID", "M-RMSE median [%]"] - oracle, rel=0.02
+    )
+    assert 0 < floor.loc["contextual", "PID-to-oracle gap closed [%]"] < 100
     app.selectbox(key="sidebar_plant").set_value("cstr").run()
     ok(app)
     assert any("perturbed by ± 2 % (k0 ± 5 %" in m.value for m in app.markdown)  # the class's, not its k0's
@@ -695,7 +732,7 @@ def test_saturation_is_shown_and_downloads_carry_their_scenario(app):
     trajs = list(entry["result"].trajectories.values())
     message = saturation_message(trajs)
     assert (message is None) == (not any(w.value.startswith("Inputs saturated") for w in app.warning))
-    summary = next(d.value for d in app.dataframe if "controller" in d.value.columns)
+    summary = summary_of(app)
     assert "saturated samples" in summary.columns
     from pages import download_name
 
@@ -759,6 +796,59 @@ def test_live_page_follows_a_serve_log_and_shows_a_stopped_loop_as_stopped(app, 
     app.text_input(key="live_log").set_value("serve.jsonl").run()
     app.number_input(key="live_window").set_value(9000).run()
     assert any("samples shown must lie in [10, 5000]; got 9000" in e.value for e in app.error)
+
+
+def test_live_requests_exist_only_for_a_logged_in_operator_and_reach_the_loop_as_a_request_file(tmp_path, monkeypatch):
+    """Issue 35 items 2 and 5: without a login configured no request control is drawn; with one, a logged-in
+    operator of a loop that reads requests sends manual/auto and a set-point as a file beside the log (checked
+    against the class's set-point range), named after them; the page writes nothing else."""
+    from ctxctrl.apps.serve import read_request, request_path
+
+    monkeypatch.setenv("CTXCTRL_LIVE_LOGS", str(tmp_path))
+    monkeypatch.chdir(ROOT)
+    log, now = tmp_path / "serve.jsonl", time.time()
+    start = {"event": "start", "time": now - 2, "controller": "pid", "plant": "evaporator", "requests": True}
+    sample = {"k": 0, "time": now - 1, "pv": 24.0, "sp": 23.0, "mv": [190.0, 215.0], "mv_read": [190.0, 215.0]}
+    log.write_text(json.dumps(start) + "\n" + json.dumps({**sample, "mode": "auto", "status": "auto"}) + "\n")
+
+    def live(**login):
+        at = AppTest.from_file(str(ROOT / "pages/views/live.py"), default_timeout=60)
+        for k, v in login.items():
+            setattr(at, k, v)
+        at.run()
+        return at
+
+    plain = live(user={"is_logged_in": True, "email": "ana@plant.example"})  # a user, but no login configured
+    ok(plain)
+    assert not plain.radio and not [b for b in plain.button if "Send" in b.label]
+    assert any("no login configured" in c.value for c in plain.caption)
+    assert not request_path(log).exists()
+
+    auth = {"auth": {"redirect_uri": "http://localhost:8501/oauth2callback", "cookie_secret": "x" * 32}}
+    out = live(secrets=auth, user={"is_logged_in": False})
+    ok(out)
+    assert not out.radio and any("Log in" in b.label for b in out.button)
+
+    at = live(secrets=auth, user={"is_logged_in": True, "email": "ana@plant.example"})
+    ok(at)
+    assert any("logged in as ana@plant.example" in c.value for c in at.caption)
+    at.radio(key="live_req_mode").set_value("manual")
+    at.checkbox(key="live_req_change").check()
+    at.number_input(key="live_req_sp").set_value(30.0)
+    next(b for b in at.button if b.label == "Send to the loop").click().run()
+    assert any("set-point [%] must lie in [20, 25]; got 30" in e.value for e in at.error)
+    assert not request_path(log).exists()
+    at.number_input(key="live_req_sp").set_value(22.5)
+    next(b for b in at.button if b.label == "Send to the loop").click().run()
+    ok(at)
+    req = read_request(log, plant=EVAPORATOR)
+    assert (req.user, req.mode, req.setpoint) == ("ana@plant.example", "manual", 22.5)
+    assert any("by ana@plant.example: waiting" in c.value for c in at.caption)
+
+    start.pop("requests")  # a loop that does not read requests: the operator is told, nothing is offered
+    log.write_text(json.dumps(start) + "\n" + json.dumps({**sample, "mode": "auto", "status": "auto"}) + "\n")
+    closed = live(secrets=auth, user={"is_logged_in": True, "email": "ana@plant.example"})
+    assert not closed.radio and any("does not read requests" in i.value for i in closed.info)
 
 
 REPLAY_TRAINER = r"""
@@ -831,7 +921,7 @@ def test_two_checkpoints_compare_side_by_side_on_the_closed_loop_and_a_broken_on
     assert not at.exception
     result = at.session_state["cl_results"]["result"]
     assert list(result.trajectories) == ["contextual", "PID", "contextual (runs/high)"]
-    summary = next(d.value for d in at.dataframe if "controller" in d.value.columns).set_index("controller")
+    summary = summary_of(at).set_index("controller")
     assert summary.loc["contextual", "M-RMSE mean [%]"] != summary.loc["contextual (runs/high)", "M-RMSE mean [%]"]
     assert any("contextual (runs/broken) skipped" in w.value and "not a valid" in w.value for w in at.warning)
     lines = [t for t in chart(at, 1)["data"] if t.get("mode") != "markers"]  # not the saturated samples' marks
@@ -947,7 +1037,7 @@ def test_two_checkpoints_compare_on_the_benchmark(tmp_path, monkeypatch):
     at.number_input(key="bench_n").set_value(1)
     button(at, "Run benchmark").click().run()
     ok(at)
-    summary = next(d.value for d in at.dataframe if "controller" in d.value.columns)
+    summary = summary_of(at)
     assert list(summary["controller"]) == ["contextual", "contextual (runs/high)"]
     assert summary["M-RMSE mean [%]"].nunique() == 2
 

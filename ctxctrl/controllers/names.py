@@ -15,6 +15,7 @@ from __future__ import annotations
 from . import registry
 from ..sim import style
 from ..sim.style import (
+    BOUND_COLOR,
     DESIRED_COLOR,
     DISTINCT_COLORS,
     EPISODE_COLOR,
@@ -28,6 +29,7 @@ from ..sim.style import (
 __all__ = [
     "REFERENCE_COLOR",
     "DESIRED_COLOR",
+    "BOUND_COLOR",
     "OTHER_COLORS",
     "PREDICTED_COLOR",
     "EPISODE_COLOR",

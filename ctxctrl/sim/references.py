@@ -13,7 +13,7 @@ import numpy as np
 
 from .. import plants as _plants
 from ..plants.reference_model import ReferenceModel
-from .style import DESIRED_COLOR, REFERENCE_COLOR
+from .style import BOUND_COLOR, DESIRED_COLOR, REFERENCE_COLOR
 from ..core.validation import MAX_SIZE, check_int, random_generator
 
 __all__ = [
@@ -226,7 +226,8 @@ def _which_rows(numbers: Sequence[int]) -> str:
 
 def preview_figure(r, y0: float | None = None, *, plant):
     """Plotly figure of a reference ``r (N,)`` and the reference model's ``y_d = M r`` from the output
-    ``y0`` (default: the class's initial output), in the colours of :mod:`ctxctrl.sim.style`."""
+    ``y0`` (default: the class's initial output), in the colours of :mod:`ctxctrl.sim.style`, the class's
+    set-point range shaded."""
     from plotly.subplots import make_subplots
 
     plant = _plants.require(plant, "preview_figure")
@@ -235,6 +236,8 @@ def preview_figure(r, y0: float | None = None, *, plant):
     y_d = plant.reference_model.simulate(r[None], [y0])[0]
     t = np.arange(len(r)) * plant.ts
     fig = make_subplots(rows=1, cols=1)
+    lo, hi = plant.setpoint_range  # the class's set-points, shaded
+    fig.add_hrect(y0=lo, y1=hi, fillcolor=BOUND_COLOR, opacity=0.12, line_width=0, layer="below")
     fig.add_scatter(x=t, y=r, name="r", line=dict(color=REFERENCE_COLOR, dash="dot", shape="hv"))
     fig.add_scatter(x=t, y=y_d, name="y_d (reference model)", line=dict(color=DESIRED_COLOR, dash="dash"))
     fig.update_layout(

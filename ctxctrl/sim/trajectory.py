@@ -305,6 +305,8 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
         subplot_titles=tuple(s.title for s in (cls.output,) + cls.inputs),
     )
     ref = next((t for t in trajectories if t.r is not None), None)
+    lo, hi = cls.setpoint_range  # the class's set-points, shaded behind the output
+    fig.add_hrect(y0=lo, y1=hi, fillcolor=style.BOUND_COLOR, opacity=0.12, line_width=0, layer="below", row=1, col=1)
     colors = style.comparison_colors(t.name for t in trajectories)  # two checkpoints told apart
     marked = False  # a "saturated" legend entry is shown
     for j, ep in enumerate(episodes):
@@ -351,7 +353,7 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
                     marked = True
     for j, s in enumerate(cls.inputs):  # the actuator's range on its panel
         for bound in (s.low, s.high):
-            fig.add_hline(y=bound, line=dict(color=style.DESIRED_COLOR, dash="dot", width=1), row=2 + j, col=1)
+            fig.add_hline(y=bound, line=dict(color=style.BOUND_COLOR, dash="dot", width=1), row=2 + j, col=1)
     fig.update_xaxes(title_text="time [s]", row=rows, col=1)
     fig.update_layout(title=title, height=240 * rows, margin=dict(l=60, r=20, t=60, b=40))
     return fig

@@ -28,7 +28,6 @@ from pages import (
     checkpoint_path,
     class_checkpoints,
     csv_download,
-    dash_for_missing,
     download_name,
     error,
     notify_when_done,
@@ -41,6 +40,7 @@ from pages import (
     scenario_refused,
     seed,
     show_figure,
+    show_summary,
     solver_turn,
     take_scenario,
     valid_choice,
@@ -147,14 +147,18 @@ with st.form("bench_form"):
     elif experiment == LONG_RUN:
         st.number_input(
             f"length [s] ({LONG_RANGE[0]:g}-{LONG_RANGE[1]:g})",
+            value=None,
             step=SECONDS(120 * ts),
+            format="%g",
             key="bench_long_s",
             persist_state=PERSIST,
         )
     elif experiment == DISTURBANCES:
         st.number_input(
             f"episode length [s] ({DIST_RANGE[0]:g}-{DIST_RANGE[1]:g})",
+            value=None,
             step=SECONDS(30 * ts),
+            format="%g",
             key="bench_dist_s",
             persist_state=PERSIST,
         )
@@ -264,8 +268,8 @@ committed = committed_evaluation(cls)
 section = next((s for label, s in SECTION_OF.items() if label.split(" (")[0] == made["experiment"]), None)
 if committed is not None and section in committed.sections:  # the committed run of the same section, beside it
     with st.expander(
-        f"Beside your run: the committed {committed.title(section)} (`{committed.where}/`, seed "
-        f"{committed.args.get('seed', '–')})",
+        f"Beside your run: the committed results of {committed.title(section)[0].lower()}"
+        f"{committed.title(section)[1:]}, `{committed.where}/`, seed {committed.args.get('seed', '–')}",
         expanded=True,
         icon=":material/compare:",
     ):
@@ -307,7 +311,7 @@ else:
     saturated = saturation_message(list(result.trajectories.values()))
     if saturated:
         st.warning(saturated, icon=":material/warning:")
-    st.dataframe(dash_for_missing(result.summary_frame()), hide_index=True, key="bench_summary", width="stretch")
+    show_summary(result.summary_frame(), key="bench_summary")
     if result.fits_switch_on():
         with st.expander("switch-on or tracking: where the error lies"):
             st.markdown(
