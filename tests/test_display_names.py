@@ -68,7 +68,7 @@ def test_the_signals_are_apart_from_each_other_and_the_preview_draws_them_so():
     close = {(a, b): round(difference(SIGNALS[a], SIGNALS[b]), 1) for a, b in pairs}
     assert min(close.values()) >= APART, close
     assert difference(display_names.DESIRED_COLOR, display_names.EPISODE_COLOR) >= APART
-    fig = preview_figure(ctxctrl.step_reference([(0, 25.0), (10, 22.0)], length=30))
+    fig = preview_figure(ctxctrl.step_reference([(0, 25.0), (10, 22.0)], length=30, plant=EVAPORATOR), plant=EVAPORATOR)
     drawn = {t.name: t.line.color for t in fig.data}
     assert drawn["r"] == display_names.REFERENCE_COLOR and drawn["y_d (reference model)"] == display_names.DESIRED_COLOR
 

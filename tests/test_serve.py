@@ -253,7 +253,7 @@ def test_operator_requests_switch_to_manual_and_write_a_setpoint_naming_the_user
         await wait_for_sample(loop, 15)
         write_request(log, "bo@plant", "auto", 22.0, plant=EVAP)
 
-    server = PlantServer(port=port, lockstep=True, setpoints=[(0, 23.0)])
+    server = PlantServer(port=port, lockstep=True, setpoints=[(0, 23.0)], plant=EVAP)
     asyncio.run(run_loop(config, server, 40, during=during))
     recs = json_lines(log)
     start = next(r for r in recs if r.get("event") == "start")
@@ -285,7 +285,7 @@ def test_operator_requests_switch_to_manual_and_write_a_setpoint_naming_the_user
     port = free_port()  # the same file beside a loop that does not read requests: nothing changes
     off = parse_config(table(port, tmp_path / "off.jsonl"))
     write_request(off.log, "ana@plant", "manual", 22.0, plant=EVAP)
-    asyncio.run(run_loop(off, PlantServer(port=port, lockstep=True, setpoints=[(0, 23.0)]), 8))
+    asyncio.run(run_loop(off, PlantServer(port=port, lockstep=True, setpoints=[(0, 23.0)], plant=EVAP), 8))
     recs = json_lines(off.log)
     assert "requests" not in recs[0] and not [
         r for r in recs if str(r.get("event", "")).startswith(("request", "set-"))
