@@ -307,8 +307,8 @@ def test_the_output_panels_shade_the_class_set_point_range():
     from ctxctrl.sim.references import preview_figure
 
     cls = plants.get("evaporator")
-    r = ctxctrl.step_reference([(0, 25.0), (10, 22.0)], length=30)
-    traj = ctxctrl.closed_loop(ctxctrl.PID.nominal_tuned(), ctxctrl.sample_plants(1, seed=0), r)
-    for fig in (ctxctrl.comparison_figure([traj]), preview_figure(r)):
+    r = ctxctrl.step_reference([(0, 25.0), (10, 22.0)], length=30, plant=cls)
+    traj = ctxctrl.closed_loop(ctxctrl.PID.nominal_tuned(plant=cls), ctxctrl.sample_plants(1, seed=0, plant=cls), r)
+    for fig in (ctxctrl.comparison_figure([traj]), preview_figure(r, plant=cls)):
         rects = [s for s in fig.layout.shapes if s.type == "rect"]
         assert [(s.y0, s.y1, s.yref) for s in rects] == [(*cls.setpoint_range, "y")]
