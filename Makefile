@@ -56,7 +56,8 @@ results-doc: $(STAMP)
 # curriculum, stage 4 again with the headroom penalty, then with the bumpless proportional term, then with the
 # scheduled integral gain; about 2.7 h on this 2-core CPU (one thread each). PLANT=cstr: stages 1-3 of the
 # curriculum, checkpoints/cstr/config.toml (about 6 minutes on one thread), then stage 3 again with the measured
-# output in the token on 200-sample episodes, checkpoints/cstr/observe.toml (about 15 minutes on a quiet core).
+# output in the token on 200-sample episodes, checkpoints/cstr/observe.toml (about 15 minutes on a quiet core), then
+# the same for 300 more iterations on fresh batches (about 70 minutes on a shared machine, 30 on a quiet core).
 # Any other class (a file or an installed one): its config.toml; or `ctxctrl train --plant X --budget 60min`.
 PLANT ?= evaporator
 controller: $(STAMP)
@@ -72,6 +73,8 @@ else ifeq ($(PLANT),cstr)
 	$(VENV)/bin/ctxctrl train --config checkpoints/cstr/config.toml --out runs/cstr-ship --quiet
 	$(VENV)/bin/ctxctrl train --config checkpoints/cstr/observe.toml --init runs/cstr-ship/controller.pt \
 	  --out runs/cstr-observe --quiet
+	$(VENV)/bin/ctxctrl train --config checkpoints/cstr/observe.toml --init runs/cstr-observe/controller.pt \
+	  --out runs/cstr-continue --set seed=6 --set stages.3.max_iters=300 --quiet
 else
 	$(VENV)/bin/ctxctrl train --config checkpoints/$(PLANT)/config.toml --out runs/$(PLANT)-ship --quiet
 endif
