@@ -298,9 +298,8 @@ def _vector(key: str, value, n: int, default) -> np.ndarray:
     return np.array(value, dtype=float)
 
 
-def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
-    """A :class:`LoopConfig` from a parsed TOML table; ValueError naming the first bad key. Nothing connects."""
-    base = Path(base or ".")
+def _check_sections(table: dict) -> None:
+    """ValueError for a config that is not a table, or holds an unknown section or key."""
     if not isinstance(table, dict):
         raise ValueError("the config must be a TOML table")
     for section, value in table.items():
@@ -311,6 +310,10 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
         for name in value:
             if name not in _KEYS[section]:
                 raise _bad(f"{section}.{name}", f"unknown key; allowed: {', '.join(sorted(_KEYS[section]))}")
+
+
+def _parse_endpoint(table: dict):
+    """``(endpoint, parsed url)`` of ``server.endpoint``: an ``opc.tcp://host:port[/path]`` address."""
     endpoint = _get(table, "server", "endpoint", str, required=True)
     url = urlparse(endpoint)
     if url.scheme != "opc.tcp" or not url.hostname:
@@ -319,10 +322,11 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
         url.port
     except ValueError:
         raise _bad("server.endpoint", f"has a bad port: {endpoint!r}") from None
-    try:
-        plant = _plants.get(_get(table, "plant", "class", str, _plants.DEFAULT))
-    except ValueError as exc:
-        raise _bad("plant.class", str(exc)) from None
+    return endpoint, url
+
+
+def _parse_tags(table: dict, plant) -> dict:
+    """The ``[tags]`` table: the :class:`LoopConfig` node-id fields (``pv``, ``sp``, ``mvs``, optional ones)."""
     n = plant.n_inputs
     tags = table.get("tags", {})
     pv = _node_id("tags.pv", tags.get("pv"))
@@ -341,6 +345,12 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
     all_ids = [pv, sp, *mvs, *(v for v in optional.values() if v)]
     if len(set(all_ids)) != len(all_ids):
         raise _bad("tags", "two tags name the same node")
+    return dict(pv=pv, sp=sp, mvs=mvs, **optional)
+
+
+def _parse_scaling(table: dict, plant) -> dict:
+    """The ``[scaling]`` table: the :class:`LoopConfig` fields ``pv_scale``, ``sp_scale``, ``mv_scales``."""
+    n = plant.n_inputs
     scaling = table.get("scaling", {})
     pv_scale = _scale("scaling.pv", scaling.get("pv"), plant.output)
     sp_scale = _scale("scaling.sp", scaling.get("sp"), plant.output)
@@ -350,7 +360,11 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
     mv_scales = tuple(
         _scale(f"scaling.mvs[{i}]", None if mv_list is None else mv_list[i], s) for i, s in enumerate(plant.inputs)
     )
+    return dict(pv_scale=pv_scale, sp_scale=sp_scale, mv_scales=mv_scales)
 
+
+def _parse_controller(table: dict, plant, base: Path) -> dict:
+    """The ``[controller]`` table: the fields ``controller``, ``checkpoint``, ``compile``, ``constants``."""
     name = _get(table, "controller", "name", str, "pid")
 
     try:
@@ -375,7 +389,12 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise _bad(f"controller.constants.{k}", f"must be a finite number; got {v!r}")
     compile_ = _get(table, "controller", "compile", bool, True)
+    return dict(controller=name, checkpoint=checkpoint, compile=compile_, constants=dict(constants))
 
+
+def _parse_limits(table: dict, plant, scales: dict) -> dict:
+    """The ``[limits]`` table: ``low``, ``high``, ``rate_per_s``; checks that ``scales`` resolve the ranges."""
+    n = plant.n_inputs
     low = _vector("limits.low", table.get("limits", {}).get("low"), n, plant.input_low)
     high = _vector("limits.high", table.get("limits", {}).get("high"), n, plant.input_high)
     if np.any(low < plant.input_low) or np.any(high > plant.input_high) or np.any(low >= high):
@@ -384,15 +403,19 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
             f"must lie within the {plant.name}'s input range [{plant.input_low.tolist()}, "
             f"{plant.input_high.tolist()}] with low < high; got {low.tolist()}, {high.tolist()}",
         )
-    _check_raw_range("scaling.pv", pv_scale, plant.output, plant.output.low, plant.output.high)
-    _check_raw_range("scaling.sp", sp_scale, plant.output, plant.output.low, plant.output.high)
-    for i, (scale, s) in enumerate(zip(mv_scales, plant.inputs)):
+    _check_raw_range("scaling.pv", scales["pv_scale"], plant.output, plant.output.low, plant.output.high)
+    _check_raw_range("scaling.sp", scales["sp_scale"], plant.output, plant.output.low, plant.output.high)
+    for i, (scale, s) in enumerate(zip(scales["mv_scales"], plant.inputs)):
         _check_raw_range(f"scaling.mvs[{i}]", scale, s, low[i], high[i])
     rate = _get(table, "limits", "rate_per_s", object, required=True)
     rate = _vector("limits.rate_per_s", rate, n, None)
     if np.any(rate <= 0):
         raise _bad("limits.rate_per_s", f"must be > 0 (input units per second); got {rate.tolist()}")
+    return dict(low=low, high=high, rate_per_s=rate)
 
+
+def _parse_loop(table: dict, plant, base: Path) -> dict:
+    """The ``[loop]`` table: period, staleness, fallback, reconnection, sample cap, requests and log fields."""
     period = _positive("loop.period_s", _get(table, "loop", "period_s", float, plant.ts))
     stale = _positive("loop.stale_after_s", _get(table, "loop", "stale_after_s", float, 3 * period))
     fallback_after = _get(table, "loop", "fallback_after", int, 5)
@@ -418,8 +441,22 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
         check_target(log)
     except ValueError as exc:
         raise _bad("loop.log", str(exc)) from None
-    timeout = _positive("server.timeout_s", _get(table, "server", "timeout_s", float, 4.0))
+    return dict(
+        period_s=period,
+        stale_after_s=stale,
+        fallback_after=fallback_after,
+        fallback=fallback,
+        reconnect_initial_s=r0,
+        reconnect_max_s=r1,
+        max_samples=max_samples,
+        config_error_tries=config_error_tries,
+        requests=requests,
+        log=log,
+    )
 
+
+def _parse_security(table: dict, hostname: str, base: Path) -> dict:
+    """The ``[security]`` table: mode, certificate files and credentials (mode None only on localhost)."""
     mode = _get(table, "security", "mode", str, "None")
     if mode not in SECURITY_MODES:
         raise _bad("security.mode", f"must be one of {', '.join(SECURITY_MODES)}; got {mode!r}")
@@ -435,11 +472,11 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
                 raise _bad(f"security.{k}", f"{v} is not a file")
         files[k] = v
     if mode == "None":
-        if url.hostname not in LOCAL_HOSTS:
+        if hostname not in LOCAL_HOSTS:
             raise _bad(
                 "security.mode",
                 f"None (no signing, no encryption) is allowed only on localhost; the "
-                f"endpoint's host is {url.hostname}: use Sign or SignAndEncrypt",
+                f"endpoint's host is {hostname}: use Sign or SignAndEncrypt",
             )
     else:
         for k in ("certificate", "private_key"):
@@ -456,38 +493,38 @@ def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
             raise _bad("security.password_env", f"the environment variable {password_env} is not set")
     if password is not None and username is None:
         raise _bad("security.username", "is required with a password")
+    return dict(security_mode=mode, **files, username=username, password=password)
+
+
+def parse_config(table: dict, base: Path | None = None) -> LoopConfig:
+    """A :class:`LoopConfig` from a parsed TOML table; ValueError naming the first bad key. Nothing connects.
+
+    Each table is read by its own ``_parse_*`` helper, in the order that decides which bad key is named first.
+    """
+    base = Path(base or ".")
+    _check_sections(table)
+    endpoint, url = _parse_endpoint(table)
+    try:
+        plant = _plants.get(_get(table, "plant", "class", str, _plants.DEFAULT))
+    except ValueError as exc:
+        raise _bad("plant.class", str(exc)) from None
+    tags = _parse_tags(table, plant)
+    scales = _parse_scaling(table, plant)
+    controller = _parse_controller(table, plant, base)
+    limits = _parse_limits(table, plant, scales)
+    loop = _parse_loop(table, plant, base)
+    timeout = _positive("server.timeout_s", _get(table, "server", "timeout_s", float, 4.0))
+    security = _parse_security(table, url.hostname, base)
     return LoopConfig(
         endpoint=endpoint,
         plant=plant,
-        pv=pv,
-        sp=sp,
-        mvs=mvs,
-        **optional,
-        pv_scale=pv_scale,
-        sp_scale=sp_scale,
-        mv_scales=mv_scales,
-        controller=name,
-        checkpoint=checkpoint,
-        compile=compile_,
-        constants=dict(constants),
-        low=low,
-        high=high,
-        rate_per_s=rate,
-        period_s=period,
-        stale_after_s=stale,
-        fallback_after=fallback_after,
-        fallback=fallback,
+        **tags,
+        **scales,
+        **controller,
+        **limits,
+        **loop,
         timeout_s=timeout,
-        reconnect_initial_s=r0,
-        reconnect_max_s=r1,
-        log=log,
-        max_samples=max_samples,
-        config_error_tries=config_error_tries,
-        requests=requests,
-        security_mode=mode,
-        **files,
-        username=username,
-        password=password,
+        **security,
     )
 
 
@@ -1198,25 +1235,7 @@ class ServeLoop:
         """``(approved, status)`` for one sample's read ``dvs``: the controller's (or the fallback's) step
         through the guard, or None (nothing written to the MVs) and why. Fills ``rec``; no I/O."""
         c = self.config
-        n = c.plant.n_inputs
-        mv_now, mv_problem = np.full(n, np.nan), None
-        for i, dv in enumerate(dvs[2 : 2 + n]):
-            try:
-                mv_now[i] = self._value(dv, f"MV {c.plant.input_names[i]}", c.mv_scales[i])
-            except _Bad as exc:
-                mv_problem = mv_problem or str(exc)
-        auto, mode_problem = True, None
-        if c.mode:
-            try:
-                auto = self._mode(dvs[2 + n])
-            except _Bad as exc:
-                mode_problem = str(exc)
-        asked = self.request.user if self.request is not None and self.request.mode == "manual" else None
-        if auto and asked and not mode_problem:  # an operator's manual (the mode tag's own manual wins)
-            auto = False
-        else:
-            asked = None
-        rec.update(mode="bad" if mode_problem else "auto" if auto else "manual", mv_read=mv_now)
+        mv_now, mv_problem, auto, mode_problem, asked = self._read_mode_and_mvs(dvs, rec)
         pv = sp = problem = None
         try:
             pv = self._value(dvs[0], "PV", c.pv_scale, check_stale=True, signal=c.plant.output)
@@ -1253,21 +1272,7 @@ class ServeLoop:
             except Exception as exc:
                 problem = problem or f"controller reset error: {type(exc).__name__}: {exc}"
         if problem is None:
-            active = self.fallback_pid if self.in_fallback and self.fallback_pid is not None else None
-            if self.in_fallback and active is None:
-                problem = "fallback hold"
-            else:
-                t0 = time.perf_counter()
-                try:
-                    u = np.asarray(
-                        (active or self.controller).step(np.array([sp]), np.array([pv]), u_prev=mv_now[None]),
-                        dtype=float,
-                    ).reshape(-1)
-                    if u.shape != (n,) or not np.all(np.isfinite(u)):
-                        raise ValueError(f"non-finite or misshaped input {u.tolist()}")
-                except Exception as exc:  # a controller failure is a bad sample, never a bad write
-                    problem, u = f"controller error: {type(exc).__name__}: {exc}", None
-                rec["step_time_s"] = time.perf_counter() - t0
+            u, problem = self._step(sp, pv, mv_now, rec)
         approved = None
         if u is not None:
             try:
@@ -1275,20 +1280,72 @@ class ServeLoop:
             except GuardRefused as exc:
                 problem = f"guard: {exc}"
         if approved is None:
-            if not self.in_fallback:
-                self.bad_in_row += 1
-            if self.bad_in_row >= c.fallback_after and not self.in_fallback:
-                self.in_fallback = True
-                if c.fallback == "pid":
-                    self.fallback_pid = PID.nominal_tuned(plant=c.plant)
-                    self.fallback_pid.reset(1, u_prev=mv_now[None])
-            return None, (("fallback " + c.fallback + ": " if self.in_fallback else "hold: ") + problem)[:200]
+            return None, self._bad_sample(problem, mv_now)
         if not self.in_fallback:
             self.bad_in_row = 0
         status = "fallback pid" if self.in_fallback else "auto"
         if self.background is not None and self.background.compiled is not None:
             status += " (compiled)"
         return approved, status
+
+    def _read_mode_and_mvs(self, dvs, rec: dict):
+        """``(MVs read, MV problem, auto, mode problem, operator who asked for manual)`` of one sample's read
+        ``dvs``; an operator's manual request applies only while the mode tag (if any) reads auto. Fills ``rec``."""
+        c = self.config
+        n = c.plant.n_inputs
+        mv_now, mv_problem = np.full(n, np.nan), None
+        for i, dv in enumerate(dvs[2 : 2 + n]):
+            try:
+                mv_now[i] = self._value(dv, f"MV {c.plant.input_names[i]}", c.mv_scales[i])
+            except _Bad as exc:
+                mv_problem = mv_problem or str(exc)
+        auto, mode_problem = True, None
+        if c.mode:
+            try:
+                auto = self._mode(dvs[2 + n])
+            except _Bad as exc:
+                mode_problem = str(exc)
+        asked = self.request.user if self.request is not None and self.request.mode == "manual" else None
+        if auto and asked and not mode_problem:  # an operator's manual (the mode tag's own manual wins)
+            auto = False
+        else:
+            asked = None
+        rec.update(mode="bad" if mode_problem else "auto" if auto else "manual", mv_read=mv_now)
+        return mv_now, mv_problem, auto, mode_problem, asked
+
+    def _step(self, sp, pv, mv_now, rec: dict):
+        """``(input, None)`` from the controller's step (the fallback PID's in fallback), or ``(None, why)``; a
+        controller failure is a bad sample, never a bad write. Puts the step's time [s] in ``rec``."""
+        n = self.config.plant.n_inputs
+        u, problem = None, None
+        active = self.fallback_pid if self.in_fallback and self.fallback_pid is not None else None
+        if self.in_fallback and active is None:
+            return None, "fallback hold"
+        t0 = time.perf_counter()
+        try:
+            u = np.asarray(
+                (active or self.controller).step(np.array([sp]), np.array([pv]), u_prev=mv_now[None]),
+                dtype=float,
+            ).reshape(-1)
+            if u.shape != (n,) or not np.all(np.isfinite(u)):
+                raise ValueError(f"non-finite or misshaped input {u.tolist()}")
+        except Exception as exc:  # a controller failure is a bad sample, never a bad write
+            problem, u = f"controller error: {type(exc).__name__}: {exc}", None
+        rec["step_time_s"] = time.perf_counter() - t0
+        return u, problem
+
+    def _bad_sample(self, problem: str, mv_now) -> str:
+        """Count a sample with nothing to write; after ``fallback_after`` in a row enter the fallback (a PID
+        started bumplessly from ``mv_now``, or hold). Returns the sample's status."""
+        c = self.config
+        if not self.in_fallback:
+            self.bad_in_row += 1
+        if self.bad_in_row >= c.fallback_after and not self.in_fallback:
+            self.in_fallback = True
+            if c.fallback == "pid":
+                self.fallback_pid = PID.nominal_tuned(plant=c.plant)
+                self.fallback_pid.reset(1, u_prev=mv_now[None])
+        return (("fallback " + c.fallback + ": " if self.in_fallback else "hold: ") + problem)[:200]
 
     def _outside_text(self, mv, outside, written=None) -> str:
         c = self.config
@@ -1367,13 +1424,9 @@ class ServeLoop:
     def _event(self, event: str, **extra) -> None:
         self._log({"event": event, "time": time.time(), **extra})
 
-    async def run(self) -> int:
-        """Run until ``stop_event`` is set or ``max_samples`` samples are done; returns the samples run.
-        Raises :class:`ConfigurationError` after ``config_error_tries`` configuration errors in a row."""
+    def _announce_start(self) -> None:
+        """Log the start event, with notes on a period other than the class's ts and on security mode None."""
         c = self.config
-        self.restart = True
-        self.started_at = time.time()
-        backoff = c.reconnect_initial_s
         note = None
         if abs(c.period_s - c.plant.ts) > 1e-9 * c.plant.ts:
             note = (
@@ -1397,6 +1450,15 @@ class ServeLoop:
                 "security-none",
                 f"security mode None on {c.endpoint}: no signing, no encryption (allowed on localhost only)",
             )
+
+    async def run(self) -> int:
+        """Run until ``stop_event`` is set or ``max_samples`` samples are done; returns the samples run.
+        Raises :class:`ConfigurationError` after ``config_error_tries`` configuration errors in a row."""
+        c = self.config
+        self.restart = True
+        self.started_at = time.time()
+        backoff = c.reconnect_initial_s
+        self._announce_start()
         k = 0
         config_errors = 0
         connected = False
