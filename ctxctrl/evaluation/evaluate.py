@@ -346,6 +346,92 @@ def _drop_twins(specs: Sequence[registry.ControllerSpec], state_estimate: str, n
     return kept
 
 
+def _kept_controllers(parsed: list, state_estimate: str, notes: list[str]) -> list:
+    """``parsed`` without its twins (noted in ``notes``); ValueError for two shown alike or one it cannot place."""
+    parsed = _drop_twins(parsed, state_estimate, notes)
+    names = [s.name for s in parsed]
+    specs = {s.name: s.kind for s in parsed}
+    shown = [display_name(nm) for nm in names]
+    twins = sorted({s for s in shown if shown.count(s) > 1})
+    if twins:  # one row per display name: two checkpoints shown alike would silently replace each other
+        raise ValueError(
+            f"controllers {', '.join(nm for nm in names if display_name(nm) in twins)} would all be shown as "
+            f"{', '.join(map(repr, twins))}: give checkpoints whose last two folders differ"
+        )
+    unplaced = [nm for nm in names if specs[nm].needs_identified and not specs[nm].pool]
+    if unplaced:  # the identification feeds the pool only: refuse rather than run without constants
+        raise ValueError(f"{unplaced}: a kind built from identified constants must run in the NMPC pool (pool=True)")
+    return parsed
+
+
+def _run_controllers(
+    parsed: list,
+    plants: PlantBatch,
+    episodes: _SectionEpisodes,
+    workers: int,
+    seed,
+    identification: dict | None,
+    nmpc_options: dict,
+    contextual_path,
+    contextual_device: str,
+    notes: list[str],
+    progress: ProgressCallback | None,
+):
+    """``({name: Trajectory}, identification or None)``: every controller of ``parsed`` run on ``episodes``.
+
+    The NMPC kinds run in a pool of ``workers`` processes (one task per block of episodes), the oracle ones
+    submitted first so that they run while the identification of the ``nmpc-id-*`` ones runs here; the rest
+    run batched in this process meanwhile.
+    """
+    names = [s.name for s in parsed]
+    specs = {s.name: s.kind for s in parsed}
+    n = len(episodes)
+    oracle = [nm for nm in names if specs[nm].pool and not specs[nm].needs_identified]
+    identified = [nm for nm in names if specs[nm].pool and specs[nm].needs_identified]
+    local = [s for s in parsed if not s.kind.pool]  # the rest run in this process, batched
+    blocks = _blocks(n, workers)
+    progress = _ComparisonProgress(
+        progress,
+        (len(oracle) + len(identified)) * len(blocks) + len(local) + bool(identified),
+        ekf=nmpc_options.get("state_estimate") == "ekf",
+    )
+    pool = (
+        ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context())
+        if workers > 1 and (oracle or identified)
+        else _InProcess()
+    )
+    pending: dict[str, list[Future]] = {}
+
+    def submit(nm, identified_theta=None):
+        pending[nm] = []
+        for index in blocks:
+            pending[nm].append(
+                pool.submit(_nmpc_task, nm, plants.plant, *episodes.block(index, identified_theta), nmpc_options)
+            )
+            if isinstance(pool, _InProcess):
+                progress.episodes(nm, index[-1] + 1, n)
+
+    ident = None
+    try:
+        for nm in oracle:  # the pool starts on these while the identification runs here
+            submit(nm)
+        if identified:
+            ident = _identify(episodes, seed, identification, progress)
+            for nm in identified:
+                submit(nm, ident.identified.theta)
+        runs = _run_local(local, episodes, contextual_path, contextual_device, notes, progress)
+        for nm, futures in pending.items():
+            parts = []
+            for fut in futures:
+                parts.append(fut.result())
+                if not isinstance(pool, _InProcess):
+                    progress.episodes(nm, sum(t.batch_size for t in parts), n)
+            runs[nm] = _concat(parts, parts[0].name)
+    finally:
+        pool.shutdown(cancel_futures=True)
+    return runs, ident
+
+
 def compare(
     controllers: Sequence[str],
     plants: PlantBatch,
@@ -409,6 +495,12 @@ def compare(
     -------
     ComparisonResult
         One Trajectory per controller that ran, in the order asked; ``notes`` say which were skipped and why.
+
+    Notes
+    -----
+    Long because the numpydoc docstring documents all sixteen parameters; the body is three phases, each a
+    helper: check the controllers (:func:`_kept_controllers`), run them (:func:`_run_controllers`), and
+    record the settings.
     """
     parsed = list({s.name: s for s in map(registry.parse, controllers)}.values())  # an unknown name raises here
     if not parsed:
@@ -418,62 +510,21 @@ def compare(
     n = len(episodes)
     nmpc_options = dict(nmpc_options or {})
     notes: list[str] = []
-    parsed = _drop_twins(parsed, nmpc_options.get("state_estimate", "true"), notes)
+    parsed = _kept_controllers(parsed, nmpc_options.get("state_estimate", "true"), notes)
     names = [s.name for s in parsed]
-    specs = {s.name: s.kind for s in parsed}
-    shown = [display_name(nm) for nm in names]
-    twins = sorted({s for s in shown if shown.count(s) > 1})
-    if twins:  # one row per display name: two checkpoints shown alike would silently replace each other
-        raise ValueError(
-            f"controllers {', '.join(nm for nm in names if display_name(nm) in twins)} would all be shown as "
-            f"{', '.join(map(repr, twins))}: give checkpoints whose last two folders differ"
-        )
-    oracle = [nm for nm in names if specs[nm].pool and not specs[nm].needs_identified]
-    identified = [nm for nm in names if specs[nm].pool and specs[nm].needs_identified]
-    local = [s for s in parsed if not s.kind.pool]  # the rest run in this process, batched
-    unplaced = [nm for nm in names if specs[nm].needs_identified and not specs[nm].pool]
-    if unplaced:  # the identification feeds the pool only: refuse rather than run without constants
-        raise ValueError(f"{unplaced}: a kind built from identified constants must run in the NMPC pool (pool=True)")
-    blocks = _blocks(n, workers)
-    progress = _ComparisonProgress(
+    runs, ident = _run_controllers(
+        parsed,
+        plants,
+        episodes,
+        workers,
+        seed,
+        identification,
+        nmpc_options,
+        contextual_path,
+        contextual_device,
+        notes,
         progress,
-        (len(oracle) + len(identified)) * len(blocks) + len(local) + bool(identified),
-        ekf=nmpc_options.get("state_estimate") == "ekf",
     )
-    pool = (
-        ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context())
-        if workers > 1 and (oracle or identified)
-        else _InProcess()
-    )
-    pending: dict[str, list[Future]] = {}
-
-    def submit(nm, identified_theta=None):
-        pending[nm] = []
-        for index in blocks:
-            pending[nm].append(
-                pool.submit(_nmpc_task, nm, plants.plant, *episodes.block(index, identified_theta), nmpc_options)
-            )
-            if isinstance(pool, _InProcess):
-                progress.episodes(nm, index[-1] + 1, n)
-
-    ident = None
-    try:
-        for nm in oracle:  # the pool starts on these while the identification runs here
-            submit(nm)
-        if identified:
-            ident = _identify(episodes, seed, identification, progress)
-            for nm in identified:
-                submit(nm, ident.identified.theta)
-        runs = _run_local(local, episodes, contextual_path, contextual_device, notes, progress)
-        for nm, futures in pending.items():
-            parts = []
-            for fut in futures:
-                parts.append(fut.result())
-                if not isinstance(pool, _InProcess):
-                    progress.episodes(nm, sum(t.batch_size for t in parts), n)
-            runs[nm] = _concat(parts, parts[0].name)
-    finally:
-        pool.shutdown(cancel_futures=True)
     info = dict(settings or {})
     info.update(
         title=title,
@@ -941,7 +992,11 @@ SECTIONS = tuple(SECTION_PREFIX)  #: ("paper", "noise-free", "robustness", "nois
 
 
 def configure_parser(parser) -> None:
-    """Arguments of ``ctxctrl evaluate``."""
+    """Arguments of ``ctxctrl evaluate``.
+
+    Long because it is one ``add_argument`` call per flag, each with its help text, best read in the order
+    ``--help`` shows them.
+    """
     parser.add_argument(
         "--plant",
         default=None,
@@ -1031,14 +1086,8 @@ def _split(text: str) -> list[str]:
     return [s.strip() for s in str(text).split(",") if s.strip()]
 
 
-def _check_args(args) -> dict:
-    """Everything ``ctxctrl evaluate`` needs, checked before ``--out`` is touched: sections, controller
-    names, numbers in range, the device, and that a contextual checkpoint given with ``--contextual``
-    loads. Returns the parsed pieces; ValueError naming the argument otherwise."""
-
-    plant = _plants.get(args.plant)
-    if args.out is None:
-        args.out = f"results/evaluate/{plant.name}"
+def _checked_sections(args, plant) -> list[str]:
+    """``--sections`` (default every section that applies to ``plant``), once each; ValueError for a bad one."""
     sections = (
         [e.section for e in experiments.experiments() if e.applies(plant)]
         if args.sections is None
@@ -1051,6 +1100,11 @@ def _check_args(args) -> dict:
     refused = [s for s in sections if not experiments.get(s).applies(plant)]
     if refused:
         raise ValueError(f"--sections: {refused} do not apply to the {plant.name}")
+    return sections
+
+
+def _checked_controllers(args, sections: list[str]):
+    """``(controllers by section, all controllers once)`` from ``--controllers`` (default each section's own)."""
     chosen = None if args.controllers is None else list(dict.fromkeys(_split(args.controllers)))
     if chosen is not None and not chosen:
         raise ValueError(f"--controllers is empty; allowed: {registry.allowed_forms()}")
@@ -1063,6 +1117,11 @@ def _check_args(args) -> dict:
             f"--contextual {args.contextual} is given but no chosen controller is the contextual one "
             f"(--controllers {','.join(controllers)}): add contextual to --controllers or drop --contextual"
         )
+    return per_section, controllers
+
+
+def _checked_levels(args, sections: list[str]):
+    """``(perturbation levels as fractions or None, noise multiples or None)`` from ``--levels``/``--noise-levels``."""
     if args.levels is not None and "robustness" not in sections:
         raise ValueError(
             f"--levels {args.levels} is given but --sections {','.join(sections)} has no robustness section, "
@@ -1093,6 +1152,12 @@ def _check_args(args) -> dict:
             noise_levels = check_noise_levels(given)
         except ValueError as exc:
             raise ValueError(f"--noise-levels {args.noise_levels!r}: {exc}") from None
+    return levels, noise_levels
+
+
+def _check_sizes(args, sections: list[str], plant) -> None:
+    """ValueError for a bad plant count, seed, length, long-run or disturbance setting, worker count, or a
+    section that would simulate more plant-samples per controller than ``MAX_SIZE`` allows."""
     arg = lambda name: (name, getattr(args, name.lstrip("-").replace("-", "_")))  # noqa: E731  ("--x-y" -> args.x_y)
     plants = {s: arg(experiments.get(s).plants_flag) for s in sections}
     for section in sections:
@@ -1127,8 +1192,11 @@ def _check_args(args) -> dict:
             )
     if args.workers is not None:
         check_int("--workers", args.workers, 1, MAX_SIZE["workers"])
-    check_device(args.device)  # a bad --device is an error, not a skipped controller
-    contextual = None
+
+
+def _contextual_note(args, controllers: list[str], plant) -> str | None:
+    """The contextual controller's note (None when it loads or is not chosen); ValueError for a checkpoint
+    given with ``--contextual`` or ``contextual@<path>`` that does not load."""
     for name in controllers:  # "contextual@<path>": refused as --contextual is, before anything is written
         path = registry.parse(name).checkpoint  # the command line's name read once, here at the edge
         ctrl, note = (None, "") if path is None else contextual_status(path, args.device, plant=plant)
@@ -1140,7 +1208,24 @@ def _check_args(args) -> dict:
             raise ValueError(f"--contextual {args.contextual}: {note.split(': ', 1)[-1]}; nothing was written")
         if ctrl is None and controllers == ["contextual"]:
             raise ValueError(f"no controller to run: {note}")
-        contextual = note or None
+        return note or None
+    return None
+
+
+def _check_args(args) -> dict:
+    """Everything ``ctxctrl evaluate`` needs, checked before ``--out`` is touched: sections, controller
+    names, numbers in range, the device, and that a contextual checkpoint given with ``--contextual``
+    loads. Returns the parsed pieces; ValueError naming the argument otherwise."""
+
+    plant = _plants.get(args.plant)
+    if args.out is None:
+        args.out = f"results/evaluate/{plant.name}"
+    sections = _checked_sections(args, plant)
+    per_section, controllers = _checked_controllers(args, sections)
+    levels, noise_levels = _checked_levels(args, sections)
+    _check_sizes(args, sections, plant)
+    check_device(args.device)  # a bad --device is an error, not a skipped controller
+    contextual = _contextual_note(args, controllers, plant)
     evaluation_folder.check_out(args.out, plant.name)  # a foreign, linked, shipped or other class's --out: refused
     return {
         "plant": plant,
