@@ -240,6 +240,75 @@ class IdentificationResult:
         return fig
 
 
+def _fit(cls, backend: str, x0, u, y, max_steps: int, tolerance: float, learning_rate: float, progress):
+    """``(delta, loss history, steps, final MSE)``: Adam on each plant's relative deviations from the nominal.
+
+    A plant stops once its output MSE is below ``tolerance`` (or is not finite); the history has one row per
+    step taken, NaN for a plant that had stopped.
+    """
+    nominal = cls.nominal
+    n = len(x0)
+    # each constant moves in proportion to its prior range (all equal: plain Adam on delta)
+    reach = (
+        cls.perturbation_levels / cls.perturbation_levels.max()
+        if cls.perturbation_levels.max() > 0
+        else np.ones(cls.n_constants)
+    )
+    delta = np.zeros((n, cls.n_constants))
+    m, v = np.zeros_like(delta), np.zeros_like(delta)
+    beta1, beta2, eps = 0.9, 0.999, 1e-8
+    active = np.ones(n, dtype=bool)
+    steps = np.zeros(n, dtype=int)
+    history = np.full((max_steps + 1, n), np.nan)
+    loss = np.full(n, np.nan)
+    for it in range(max_steps + 1):
+        idx = np.nonzero(active)[0]
+        if len(idx) == 0:
+            break
+        lo, g = _loss_grad(cls, backend, x0[idx], u[idx], y[idx], nominal * (1 + delta[idx]))
+        loss[idx] = lo
+        history[it, idx] = lo
+        done = ~np.isfinite(lo) | (lo < tolerance)
+        active[idx[done]] = False
+        if it == max_steps:
+            break
+        keep = idx[~done]
+        if len(keep) == 0:
+            break
+        grad = g[~done] * nominal  # d mse / d delta
+        lr = learning_rate * 0.5 * (1 + np.cos(np.pi * it / max_steps))
+        t = it + 1
+        m[keep] = beta1 * m[keep] + (1 - beta1) * grad
+        v[keep] = beta2 * v[keep] + (1 - beta2) * grad**2
+        m_hat, v_hat = m[keep] / (1 - beta1**t), v[keep] / (1 - beta2**t)
+        delta[keep] -= lr * reach * m_hat / (np.sqrt(v_hat) + eps)
+        delta[keep] = np.maximum(delta[keep], -0.5)  # constants keep their sign (PlantBatch requires it)
+        steps[keep] += 1
+        if progress is not None:
+            progress(it + 1, max_steps)
+    return delta, history[: it + 1], steps, loss
+
+
+def _score_fresh(plants, identified, initial, noise, seeds, n_samples: int, input_range, hold_range) -> dict:
+    """The fresh-record fields of :class:`IdentificationResult`: a new excitation, scored noisy and noise-free."""
+    cls = plants.plant
+    n = len(plants)
+    u_fresh = excitation_inputs(n, n_samples, seeds[0], input_range, hold_range, plant=cls)
+    fresh = open_loop(plants, u_fresh, initial=initial, noise=noise, seed=int(seeds[1]))
+    y_true = open_loop(plants, u_fresh, initial=initial).y
+    y_hat = _predict(identified, u_fresh, initial)
+    y_nominal = _predict(cls.nominal_plant(n), u_fresh, initial)
+    rms = lambda a, b: np.sqrt(np.mean((a - b) ** 2, axis=1))  # noqa: E731
+    return dict(
+        fresh_rmse=rms(fresh.y, y_hat),
+        fresh_rmse_noise_free=rms(y_true, y_hat),
+        nominal_fresh_rmse=rms(y_true, y_nominal),
+        fresh_time_s=fresh.time_s,
+        fresh_y=fresh.y,
+        fresh_y_hat=y_hat,
+    )
+
+
 def identify(
     plants: PlantBatch,
     *,
@@ -255,6 +324,9 @@ def identify(
     progress: Callable[[int, int], None] | None = None,
 ) -> IdentificationResult:
     """Identify the constants of each plant from its own open-loop experiment.
+
+    Long because the numpydoc docstring documents eleven parameters; the fit (:func:`_fit`) and the fresh record's
+    scores (:func:`_score_fresh`) are helpers.
 
     Parameters
     ----------
@@ -296,12 +368,6 @@ def identify(
     cls = plants.plant
     noise = cls.noise if noise is None else noise
     nominal = cls.nominal
-    # each constant moves in proportion to its prior range (all equal: plain Adam on delta)
-    reach = (
-        cls.perturbation_levels / cls.perturbation_levels.max()
-        if cls.perturbation_levels.max() > 0
-        else np.ones(cls.n_constants)
-    )
     n = len(plants)
     initial = cls.initial_conditions(n)
     seeds = np.random.SeedSequence(seed).generate_state(4)
@@ -309,58 +375,17 @@ def identify(
     y = open_loop(plants, u, initial=initial, noise=noise, seed=int(seeds[1])).y
     x0 = initial.x0
 
-    delta = np.zeros((n, cls.n_constants))
-    m, v = np.zeros_like(delta), np.zeros_like(delta)
-    beta1, beta2, eps = 0.9, 0.999, 1e-8
-    active = np.ones(n, dtype=bool)
-    steps = np.zeros(n, dtype=int)
-    history = np.full((max_steps + 1, n), np.nan)
-    loss = np.full(n, np.nan)
-    for it in range(max_steps + 1):
-        idx = np.nonzero(active)[0]
-        if len(idx) == 0:
-            break
-        lo, g = _loss_grad(cls, backend, x0[idx], u[idx], y[idx], nominal * (1 + delta[idx]))
-        loss[idx] = lo
-        history[it, idx] = lo
-        done = ~np.isfinite(lo) | (lo < tolerance)
-        active[idx[done]] = False
-        if it == max_steps:
-            break
-        keep = idx[~done]
-        if len(keep) == 0:
-            break
-        grad = g[~done] * nominal  # d mse / d delta
-        lr = learning_rate * 0.5 * (1 + np.cos(np.pi * it / max_steps))
-        t = it + 1
-        m[keep] = beta1 * m[keep] + (1 - beta1) * grad
-        v[keep] = beta2 * v[keep] + (1 - beta2) * grad**2
-        m_hat, v_hat = m[keep] / (1 - beta1**t), v[keep] / (1 - beta2**t)
-        delta[keep] -= lr * reach * m_hat / (np.sqrt(v_hat) + eps)
-        delta[keep] = np.maximum(delta[keep], -0.5)  # constants keep their sign (PlantBatch requires it)
-        steps[keep] += 1
-        if progress is not None:
-            progress(it + 1, max_steps)
+    delta, history, steps, loss = _fit(cls, backend, x0, u, y, max_steps, tolerance, learning_rate, progress)
     identified = PlantBatch(nominal * (1 + delta), cls)
 
-    u_fresh = excitation_inputs(n, n_samples, seeds[2], input_range, hold_range, plant=cls)
-    fresh = open_loop(plants, u_fresh, initial=initial, noise=noise, seed=int(seeds[3]))
-    y_true = open_loop(plants, u_fresh, initial=initial).y
-    y_hat = _predict(identified, u_fresh, initial)
-    y_nominal = _predict(cls.nominal_plant(n), u_fresh, initial)
-    rms = lambda a, b: np.sqrt(np.mean((a - b) ** 2, axis=1))  # noqa: E731
+    scores = _score_fresh(plants, identified, initial, noise, seeds[2:], n_samples, input_range, hold_range)
     return IdentificationResult(
         true=plants,
         identified=identified,
-        loss_history=history[: it + 1],
+        loss_history=history,
         steps=steps,
         train_mse=loss,
-        fresh_rmse=rms(fresh.y, y_hat),
-        fresh_rmse_noise_free=rms(y_true, y_hat),
-        nominal_fresh_rmse=rms(y_true, y_nominal),
-        fresh_time_s=fresh.time_s,
-        fresh_y=fresh.y,
-        fresh_y_hat=y_hat,
+        **scores,
         settings=dict(
             seed=seed,
             n_samples=n_samples,
