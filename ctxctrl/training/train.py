@@ -244,6 +244,21 @@ class TrainConfig:
             raise ValueError(f"model must be a table of model settings (e.g. model.n_layer=4); got {self.model!r}")
         if self.model.plant != plant.name:
             raise ValueError(f"model.plant ({self.model.plant!r}) must be the run's plant ({plant.name!r})")
+        self._check_stages(plant)
+        self._check_run_stages()
+        self._check_optimiser()
+        self._check_episodes()
+        self._share_budget()
+        self._check_episode_mix()
+        if self.device not in ("cpu", "cuda"):
+            raise ValueError(f"device must be 'cpu' or 'cuda'; got {self.device!r}")
+        for name in ("compile", "validate_start", "regulation_noise", "keep_best"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false; got {getattr(self, name)!r}")
+        self._check_memory()
+
+    def _check_stages(self, plant) -> None:
+        """Fill ``stages`` to the 4 curriculum stages (the class's own after those given) and check each."""
         if self.stages is None:
             self.stages = _default_stages(plant)
         if not isinstance(self.stages, list):
@@ -263,6 +278,9 @@ class TrainConfig:
                 check_number(f"stages[{i}].tolerance_ratio (a share of the first validation)", s.tolerance_ratio, 0, 1)
             if s.max_wall_s is not None:
                 check_number(f"stages[{i}].max_wall_s (seconds)", s.max_wall_s, 0.0, MAX_BUDGET_S, low_open=True)
+
+    def _check_run_stages(self) -> None:
+        """Read ``run_stages`` (a list, or ``"1,2"`` from the command line) and check it is increasing."""
         if isinstance(self.run_stages, (int, str)):  # "3" or "1,2" from the command line
             parts = [x.strip() for x in str(self.run_stages).split(",")]
             if not all(x.isdigit() for x in parts):
@@ -276,6 +294,9 @@ class TrainConfig:
             raise ValueError(
                 f"run_stages must be increasing stages from {sorted(STAGE_NAMES)}; got {self.run_stages!r}"
             )
+
+    def _check_optimiser(self) -> None:
+        """Check the sizes, counts, seeds, learning rates and initial gains of the run."""
         for name in (
             "batch_size",
             "episode_length",
@@ -297,6 +318,9 @@ class TrainConfig:
         check_number("schedule_lr_scale", self.schedule_lr_scale, 0.0, 1000.0, low_open=True)
         if not isinstance(self.init_gains, list) or any(g not in GAINS for g in self.init_gains):
             raise ValueError(f"init_gains must be a list of {', '.join(GAINS)}; got {self.init_gains!r}")
+
+    def _check_episodes(self) -> None:
+        """Check the training episodes' perturbation, noise, move and headroom penalties and headroom."""
         if self.perturbation is not None:
             check_number("perturbation (a fraction)", self.perturbation, 0.0, _plants.MAX_PERTURBATION)
         for name in ("max_process_var", "max_measurement_var"):
@@ -310,7 +334,9 @@ class TrainConfig:
         check_number("move_penalty", self.move_penalty, 0.0)
         check_number("headroom_penalty", self.headroom_penalty, 0.0)
         check_number("headroom (a share of the input range)", self.headroom, 0.0, 0.5, high_open=True)
-        self._share_budget()
+
+    def _check_episode_mix(self) -> None:
+        """Check the loss weights, the shares of noisy, disturbed and regulation episodes and their stages."""
         check_number("abs_error_weight", self.abs_error_weight, 0.0)
         check_number("regulation_weight (against a tracking episode's 1)", self.regulation_weight, 0.0, low_open=True)
         for name in ("noise_fraction", "disturbance_fraction", "regulation_fraction"):
@@ -321,12 +347,10 @@ class TrainConfig:
             )
         for name in ("noise_from_stage", "disturbance_from_stage"):
             check_int(f"{name} (a curriculum stage)", getattr(self, name), min(STAGE_NAMES), max(STAGE_NAMES))
-        if self.device not in ("cpu", "cuda"):
-            raise ValueError(f"device must be 'cpu' or 'cuda'; got {self.device!r}")
-        for name in ("compile", "validate_start", "regulation_noise", "keep_best"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be true or false; got {getattr(self, name)!r}")
-        for stage in self.run_stages:  # a training iteration's memory, bounded before anything is built
+
+    def _check_memory(self) -> None:
+        """Bound a training iteration's memory (and a validation's) of every stage to run, before anything is built."""
+        for stage in self.run_stages:
             scfg = self.stages[stage - 1]
             length = self.episode_length_of(stage)
             check_rollout_memory(
@@ -1123,18 +1147,10 @@ class Trainer:
         self._stop = True
 
     def train(self) -> dict:
+        """Run the stages of ``run_stages`` from the current state (a resumed run where it stopped) until they
+        end or :meth:`request_stop`; returns the state, checkpointed, with the controller saved."""
         cfg, state = self.config, self.state
-        if self.is_main and not (self.out / CKPT_NAME).exists():
-            self._checkpoint()  # first, so that a folder of this trainer's always holds a ckpt.pt (resumable)
-        if self.is_main:
-            atomic_write_text(self.out / CONFIG_NAME, json.dumps(cfg.to_dict(), indent=2))
-            self.log.write(
-                "start",
-                iter=state.iter,
-                config=cfg.to_dict(),
-                world_size=self.world,
-                n_parameters=self.model.num_parameters(),
-            )
+        self._start_run()
         good = (copy.deepcopy(self.model.state_dict()), copy.deepcopy(self.opt.state_dict()))
         while state.stage_index < len(cfg.run_stages) and not self._stop:
             stage = cfg.run_stages[state.stage_index]
@@ -1146,46 +1162,11 @@ class Trainer:
                     continue
             bar = _progress(self.progress, scfg.max_iters, state.stage_iter, f"stage {stage}")
             while state.stage_iter < scfg.max_iters and not self._stop:
-                t0 = time.perf_counter()
-                ep = draw_episodes(cfg, stage, batch, [self.rank, stage, state.stage_iter], self.device)
-                lr = learning_rate(cfg, state.stage_iter) * state.lr_scale
-                for g in self.opt.param_groups:
-                    g["lr"] = lr * g.get("lr_mult", 1.0)  # a checkpoint from before gain_lr_scale has none
-                y, u = self.net(ep.theta, ep.r, ep.x0, ep.u_init, ep.w, ep.v)
-                loss = episode_loss(cfg, y, u, ep)
-                self.opt.zero_grad(set_to_none=True)
-                loss.backward()
-                grad_norm = float(torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip))
-                loss = float(loss.detach())
-                if not (math.isfinite(loss) and math.isfinite(grad_norm)):
-                    self._rollback(good, loss, grad_norm)
+                step = self._train_step(stage, batch, good)
+                if step is None:  # not finite: rolled back to the last good weights
                     continue
-                self.opt.step()
-                state.rollbacks = 0
-                dt = time.perf_counter() - t0
-                state.iter += 1
-                state.weights_iter = state.iter
-                state.stage_iter += 1
-                state.stage_wall_s += dt
-                state.wall_s += dt
-                if self.is_main:
-                    self.log.write(
-                        "iter",
-                        stage=stage,
-                        iter=state.iter,
-                        stage_iter=state.stage_iter,
-                        loss=loss,
-                        lr=lr,
-                        grad_norm=grad_norm,
-                        episodes_per_s=batch * self.world / dt,
-                        elapsed_s=state.wall_s,
-                    )
-                if bar is not None:  # one line per iteration: the figures first, then the step that shows them
-                    left = {} if not cfg.budget_s else {"left": f"{max(cfg.budget_s - state.wall_s, 0) / 60:.1f} min"}
-                    bar.set_postfix(
-                        loss=f"{loss:.4f}", val=_fmt(state.best_val), s_per_iter=f"{dt:.2f}", **left, refresh=False
-                    )
-                    bar.update(1)
+                loss, lr, grad_norm, dt = step
+                self._report_iteration(bar, stage, batch, loss, lr, grad_norm, dt)
                 reached = False
                 if (
                     state.stage_iter % cfg.val_every == 0
@@ -1203,6 +1184,76 @@ class Trainer:
             if self._stop:
                 break
             self._end_stage(stage, scfg)
+        self._finish_run()
+        return state
+
+    def _start_run(self) -> None:
+        """Write the first checkpoint (so the folder is resumable), the config and the start event."""
+        cfg, state = self.config, self.state
+        if self.is_main and not (self.out / CKPT_NAME).exists():
+            self._checkpoint()  # first, so that a folder of this trainer's always holds a ckpt.pt (resumable)
+        if self.is_main:
+            atomic_write_text(self.out / CONFIG_NAME, json.dumps(cfg.to_dict(), indent=2))
+            self.log.write(
+                "start",
+                iter=state.iter,
+                config=cfg.to_dict(),
+                world_size=self.world,
+                n_parameters=self.model.num_parameters(),
+            )
+
+    def _train_step(self, stage: int, batch: int, good: tuple):
+        """One optimiser step on fresh episodes: ``(loss, lr, grad norm, wall time [s])``, or None when the loss
+        or gradient was not finite (rolled back to ``good``, the last good weights and optimiser state)."""
+        cfg, state = self.config, self.state
+        t0 = time.perf_counter()
+        ep = draw_episodes(cfg, stage, batch, [self.rank, stage, state.stage_iter], self.device)
+        lr = learning_rate(cfg, state.stage_iter) * state.lr_scale
+        for g in self.opt.param_groups:
+            g["lr"] = lr * g.get("lr_mult", 1.0)  # a checkpoint from before gain_lr_scale has none
+        y, u = self.net(ep.theta, ep.r, ep.x0, ep.u_init, ep.w, ep.v)
+        loss = episode_loss(cfg, y, u, ep)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip))
+        loss = float(loss.detach())
+        if not (math.isfinite(loss) and math.isfinite(grad_norm)):
+            self._rollback(good, loss, grad_norm)
+            return None
+        self.opt.step()
+        state.rollbacks = 0
+        dt = time.perf_counter() - t0
+        state.iter += 1
+        state.weights_iter = state.iter
+        state.stage_iter += 1
+        state.stage_wall_s += dt
+        state.wall_s += dt
+        return loss, lr, grad_norm, dt
+
+    def _report_iteration(self, bar, stage: int, batch: int, loss: float, lr: float, grad_norm: float, dt: float):
+        """Log one iteration (main rank) and advance the progress bar, if any."""
+        cfg, state = self.config, self.state
+        if self.is_main:
+            self.log.write(
+                "iter",
+                stage=stage,
+                iter=state.iter,
+                stage_iter=state.stage_iter,
+                loss=loss,
+                lr=lr,
+                grad_norm=grad_norm,
+                episodes_per_s=batch * self.world / dt,
+                elapsed_s=state.wall_s,
+            )
+        if bar is not None:  # one line per iteration: the figures first, then the step that shows them
+            left = {} if not cfg.budget_s else {"left": f"{max(cfg.budget_s - state.wall_s, 0) / 60:.1f} min"}
+            bar.set_postfix(loss=f"{loss:.4f}", val=_fmt(state.best_val), s_per_iter=f"{dt:.2f}", **left, refresh=False)
+            bar.update(1)
+
+    def _finish_run(self) -> None:
+        """Checkpoint at the end; stopped, make sure controller.pt exists (and say whether it was validated),
+        done, save the controller; log either."""
+        state = self.state
         if self._stop:
             self._checkpoint()
             # controller.pt holds this stage's best validation or the last stage's end; stopped before either
@@ -1219,7 +1270,6 @@ class Trainer:
             self._save_controller()
             if self.is_main:
                 self.log.write("done", iter=state.iter, wall_s=state.wall_s)
-        return state
 
     def _validate_and_keep_best(self, stage: int, scfg: StageConfig) -> bool:
         """Validate, keep the best weights, and say whether the stage ends now (see :meth:`_stage_reason`); the
