@@ -321,6 +321,23 @@ class PlantClass:
             raise ValueError(f"a plant class name must be a lowercase identifier, e.g. 'cstr'; got {name!r}")
         self.name, self.title, self.notes = name, title, notes
         self.published = dict(published or {})
+        self._set_signals(states, inputs, constants, output)
+        self.derivatives = derivatives
+        self._set_ranges(ts, equation_time_unit_s, perturbation, setpoint_range, hold_range)
+        self.reference_model = reference_model
+        self.noise = noise
+        self.controller = controller
+        for f in ("u_scale", "kp_init", "ki_init", "pid_gains") + (("kd_init",) if controller.kd_init else ()):
+            if len(getattr(controller, f)) != len(self.inputs):
+                raise ValueError(f"plant class {name}: controller.{f} needs one entry per input ({len(self.inputs)})")
+        self._set_disturbances(disturbances, free_states, output)
+        self._operating_point = operating_point
+        self.admissible = admissible
+        self._set_excitation_and_x0(excitation, x0)
+
+    def _set_signals(self, states, inputs, constants, output: str) -> None:
+        """The states, inputs and constants (none missing, no duplicate names) and the output among the states."""
+        name = self.name
         self.states, self.inputs, self.constants = tuple(states), tuple(inputs), tuple(constants)
         for what, items in (("states", self.states), ("inputs", self.inputs), ("constants", self.constants)):
             if not items:
@@ -335,7 +352,10 @@ class PlantClass:
             raise ValueError(f"plant class {name}: output {output!r} must be one of its states {self.state_names}")
         self.output_index = self.state_names.index(output)
         self.output = self.states[self.output_index]
-        self.derivatives = derivatives
+
+    def _set_ranges(self, ts, equation_time_unit_s, perturbation, setpoint_range, hold_range) -> None:
+        """The sample time, the nominal constants, the signals' ranges, the perturbations and the references'."""
+        name = self.name
         self.ts = check_number(f"plant class {name}: ts [s]", ts, 0, low_open=True)
         self.equation_time_unit_s = check_number(
             f"plant class {name}: equation_time_unit_s", equation_time_unit_s, 0, low_open=True
@@ -366,12 +386,10 @@ class PlantClass:
             check_int(f"plant class {name}: hold_range[0]", hold_range[0]),
             check_int(f"plant class {name}: hold_range[1]", hold_range[1], hold_range[0]),
         )
-        self.reference_model = reference_model
-        self.noise = noise
-        self.controller = controller
-        for f in ("u_scale", "kp_init", "ki_init", "pid_gains") + (("kd_init",) if controller.kd_init else ()):
-            if len(getattr(controller, f)) != len(self.inputs):
-                raise ValueError(f"plant class {name}: controller.{f} needs one entry per input ({len(self.inputs)})")
+
+    def _set_disturbances(self, disturbances, free_states, output: str) -> None:
+        """The disturbance constants (with their largest relative steps) and the free states (not the output)."""
+        name = self.name
         disturbances = dict(disturbances or {})
         unknown = sorted(set(disturbances) - set(self.constant_names))
         if unknown:
@@ -384,8 +402,10 @@ class PlantClass:
         unknown = sorted(set(self.free_states) - set(self.state_names) | ({output} & set(self.free_states)))
         if unknown:
             raise ValueError(f"plant class {name}: free_states {unknown} must be states other than the output")
-        self._operating_point = operating_point
-        self.admissible = admissible
+
+    def _set_excitation_and_x0(self, excitation, x0) -> None:
+        """The excitation ranges, ``x0`` and the input ``u0`` that holds it (inside the inputs' range)."""
+        name = self.name
         self.excitation = tuple(tuple(map(float, e)) for e in (excitation or zip(self.input_low, self.input_high)))
         if len(self.excitation) != len(self.inputs):
             raise ValueError(f"plant class {name}: excitation needs one (low, high) range per input")
