@@ -139,6 +139,9 @@ def tune_fixed_pid(
 ) -> FixedPIDTuning:
     """Tune the class's fixed PID on its tuning set (see the module docstring); nothing is written.
 
+    Long because the search is one Nelder-Mead run whose objective closure shares the start's costs and the best so
+    far with the result it builds; split, that state would travel through arguments.
+
     Parameters
     ----------
     plant : PlantClass

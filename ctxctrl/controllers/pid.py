@@ -210,6 +210,8 @@ def tune_pid(
     below ``min_step`` (relative to the start) or after ``max_evaluations``. Gains keep the sign of the
     start (a plant whose gain is negative needs negative gains). Derivative-free and deterministic.
 
+    Long because the numpydoc docstring is most of it and the compass search reads best as one loop.
+
     Parameters
     ----------
     plants : PlantBatch, optional

@@ -143,6 +143,9 @@ def closed_loop(
     Every sample the controller gets ``r_k``, the measured ``y_k`` and the input the plant actually
     received at ``k - 1`` (``u_prev``, after saturation); the loop's step is :func:`loop_step`.
 
+    Long because the numpydoc docstring (with Raises and an example) is half of it and the per-sample loop, the one
+    place the closed loop is written, reads best whole.
+
     Parameters
     ----------
     controller : Controller
@@ -263,6 +266,8 @@ def open_loop(
     name: str = "open loop",
 ) -> Trajectory:
     """Apply given input sequences to a batch of plants of one class.
+
+    Long because the numpydoc docstring is half of it; the body is one straight-line simulation.
 
     Parameters
     ----------

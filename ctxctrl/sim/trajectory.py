@@ -267,6 +267,9 @@ def comparison_figure(trajectories, episodes=None, title: str | None = None, max
     input on its own row below with its range as dotted lines and saturated samples (the controller asked beyond
     a bound) marked ×; titles and units come from the class.
 
+    Long because the numpydoc docstring is a third of it and the drawing loop reads best whole: per episode the
+    targets, then each trajectory's output, inputs and saturated samples.
+
     Parameters
     ----------
     trajectories : iterable of Trajectory

@@ -136,6 +136,9 @@ def train_command(
 ) -> list[str]:
     """Argument list of ``python -m ctxctrl train`` for a run writing to ``out``.
 
+    Long because the numpydoc docstring documents every flag; the body maps each argument to its flag in one
+    straight line.
+
     Parameters
     ----------
     out : path
