@@ -200,9 +200,14 @@ LIBRARY = [
     ),
     ("zero plants", lambda t: ctxctrl.sample_plants(0, plant=EVAPORATOR), ValueError, ">= 1"),
     ("unknown constant", lambda t: ctxctrl.sample_plants(3, only=["gama"], plant=EVAPORATOR), ValueError, "allowed"),
-    ("plant constants wrong shape", lambda t: PlantBatch(np.ones((2, 7))), ValueError, "shape"),
-    ("plant constant negative", lambda t: PlantBatch(-EVAPORATOR.nominal), ValueError, "keep the sign"),
-    ("initial input out of range", lambda t: InitialConditions([[25, 50]], [[500, 200]]), ValueError, "[0, 400]"),
+    ("plant constants wrong shape", lambda t: PlantBatch(np.ones((2, 7)), EVAPORATOR), ValueError, "shape"),
+    ("plant constant negative", lambda t: PlantBatch(-EVAPORATOR.nominal, EVAPORATOR), ValueError, "keep the sign"),
+    (
+        "initial input out of range",
+        lambda t: InitialConditions([[25, 50]], [[500, 200]], EVAPORATOR),
+        ValueError,
+        "[0, 400]",
+    ),
     ("noise variance negative", lambda t: ctxctrl.Noise(process_var=-0.1), ValueError, ">= 0"),
     ("noise variance inf", lambda t: ctxctrl.Noise(measurement_var=float("inf")), ValueError, "finite"),
     (

@@ -116,7 +116,7 @@ def _wrong_model():
     theta = nominal_plant(plant=EVAPORATOR).theta.copy()
     for name, factor in (("X1", 1.08), ("UA2", 0.9), ("F1", 0.95)):
         theta[:, EVAPORATOR.constant_names.index(name)] *= factor
-    return PlantBatch(theta)
+    return PlantBatch(theta, EVAPORATOR)
 
 
 def test_offset_free_removes_the_offset_a_wrong_model_leaves():

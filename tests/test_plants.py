@@ -8,7 +8,7 @@ import torch
 
 import ctxctrl
 from ctxctrl import plants
-from ctxctrl.plants import PlantBatch, nominal_plant, sample_plants
+from ctxctrl.plants import InitialConditions, PlantBatch, nominal_plant, sample_plants
 from ctxctrl.plants.base import _newton_rest_point
 from ctxctrl.plants.cstr import CSTR, admissible
 from ctxctrl.plants.evaporator import EVAPORATOR, derivatives
@@ -124,6 +124,21 @@ def test_plant_batch_refuses_a_wrong_width_or_sign_with_a_clear_message(name):
     with pytest.raises(ValueError, match="finite"):
         PlantBatch(np.full((1, n), np.nan), plant)
     assert PlantBatch(np.tile(plant.nominal, (2, 1)), plant).plant is plant
+
+
+@pytest.mark.parametrize(
+    "build",
+    [
+        lambda plant: PlantBatch(plant.nominal),
+        lambda plant: PlantBatch(plant.nominal, plant.name),
+        lambda plant: InitialConditions(plant.x0, plant.u0),
+        lambda plant: InitialConditions(plant.x0, plant.u0, None),
+    ],
+    ids=["batch without a class", "batch with a name", "conditions without a class", "conditions with None"],
+)
+def test_a_batch_or_initial_conditions_without_a_class_object_is_refused_naming_the_lookup(build):
+    with pytest.raises(TypeError, match=r"PlantClass object.*ctxctrl\.plants\.get.*known: .*cstr.*evaporator"):
+        build(plants.get("cstr"))
 
 
 # ---- the registry -----------------------------------------------------------------------------------------

@@ -100,13 +100,13 @@ def test_plant_leaving_its_range_is_stopped(runner):
             return closed_loop(ConstantInput(), plants, np.full(n, 25.0), initial=initial)
         return open_loop(plants, np.tile(initial.u_prev[0], (n, 1)), initial=initial)
 
-    t = run(PlantBatch(theta), ic)
+    t = run(PlantBatch(theta, EVAPORATOR), ic)
     stop = _first_sample_out_of_range(theta[1], ic.x0[1], ic.u_prev[1], n)
     assert stop is not None and 5 < stop < n - 5  # the bad plant really leaves its range, mid-episode
     assert t.diverged_at.tolist() == [-1, stop, -1] and t.diverged.tolist() == [False, True, False]
     assert np.isfinite(t.x[1, :stop]).all() and np.isfinite(t.y[1, :stop]).all()
     assert np.isnan(t.x[1, stop:]).all() and np.isnan(t.y[1, stop:]).all() and np.isnan(t.u[1, stop:]).all()
-    rest = run(PlantBatch(theta[[0, 2]]), InitialConditions(ic.x0[[0, 2]], ic.u_prev[[0, 2]]))
+    rest = run(PlantBatch(theta[[0, 2]], EVAPORATOR), InitialConditions(ic.x0[[0, 2]], ic.u_prev[[0, 2]], EVAPORATOR))
     np.testing.assert_array_equal(t.x[[0, 2]], rest.x)  # the other episodes ran on, unchanged
     np.testing.assert_array_equal(t.u[[0, 2]], rest.u)
 

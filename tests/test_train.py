@@ -515,9 +515,9 @@ def test_training_rollout_equals_the_deployed_controller_in_the_runner(tiny_conf
     theta = ep.theta.double().numpy()
     traj = closed_loop(
         Replay(model),
-        PlantBatch(theta[:, 0]),
+        PlantBatch(theta[:, 0], EVAPORATOR),
         ep.r.double().numpy(),
-        initial=InitialConditions(ep.x0.double().numpy(), ep.u_init.double().numpy()),
+        initial=InitialConditions(ep.x0.double().numpy(), ep.u_init.double().numpy(), EVAPORATOR),
         disturbances=theta,
     )
     # the process noise enters as a state offset each sample: compare with it removed from the rollout

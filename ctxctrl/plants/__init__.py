@@ -26,8 +26,10 @@ from .base import (
     PlantBatch,
     PlantClass,
     Signal,
+    require,
     rk4,
 )
+from . import base as _base
 from .cstr import CSTR as _CSTR  # the built-in classes (registered below)
 from .evaporator import EVAPORATOR as _EVAPORATOR
 
@@ -322,41 +324,14 @@ def _discover() -> None:
                 _SOURCES.setdefault(n, n)  # a name the entry points find again
 
 
-def require(plant, what: str) -> PlantClass:
-    """Return ``plant`` if it is a :class:`PlantClass`; below the edge a class travels as the object, never as a
-    name or None (no lookup here, no default class).
-
-    Parameters
-    ----------
-    plant : PlantClass
-        The class the caller got from :func:`get` (the command line, the dashboard, a config) or from an object
-        it already holds (a :class:`PlantBatch`, a Trajectory, a checkpoint).
-    what : str
-        What needs it, for the message (e.g. ``"check_reference"``).
-
-    Raises
-    ------
-    TypeError
-        If ``plant`` is None, a name or anything else; the message names the known classes and the lookup.
-
-    Examples
-    --------
-    >>> require(get("cstr"), "an example").name
-    'cstr'
-    """
-    if isinstance(plant, PlantClass):
-        return plant
-    raise TypeError(
-        f"{what} takes the plant class as a PlantClass object, got {str(plant)[:100]!r}: turn a name or file into "
-        f"one with ctxctrl.plants.get(...) (known: {', '.join(names())})"
-    )
-
-
 def names() -> tuple[str, ...]:
     """Names of the known classes, sorted: the registered ones, the installed packages' and those of the
     files named in :data:`ENV_FILES`."""
     _discover()
     return tuple(sorted(_REGISTRY))
+
+
+_base.class_names = names  # base (below this registry) lists the known classes in require's message with it
 
 
 def _digest(value) -> str:

@@ -939,10 +939,49 @@ def _check_finite(name: str, value: np.ndarray) -> None:
         raise ValueError(f"{name} must be finite; got NaN or inf in {value!r}")
 
 
-def _default_class():
-    from . import get
+def _no_class_names() -> tuple[str, ...]:
+    return ()
 
-    return get(None)
+
+#: the names of the known classes, for :func:`require`'s message: :mod:`ctxctrl.plants` (the registry, which sits
+#: above this module and imports it) sets it to its ``names``
+class_names: Callable[[], tuple[str, ...]] = _no_class_names
+
+
+def require(plant, what: str) -> PlantClass:
+    """Return ``plant`` if it is a :class:`PlantClass`; below the edge a class travels as the object, never as a
+    name or None (no lookup here, no default class).
+
+    Parameters
+    ----------
+    plant : PlantClass
+        The class the caller got from :func:`get` (the command line, the dashboard, a config) or from an object
+        it already holds (a :class:`PlantBatch`, a Trajectory, a checkpoint).
+    what : str
+        What needs it, for the message (e.g. ``"check_reference"``).
+
+    Raises
+    ------
+    TypeError
+        If ``plant`` is None, a name or anything else; the message names the known classes and the lookup.
+
+    Examples
+    --------
+    >>> from ctxctrl.plants import get
+    >>> require(get("cstr"), "an example").name
+    'cstr'
+    """
+    if isinstance(plant, PlantClass):
+        return plant
+    raise TypeError(
+        f"{what} takes the plant class as a PlantClass object, got {str(plant)[:100]!r}: turn a name or file into "
+        f"one with ctxctrl.plants.get(...) (known: {', '.join(class_names())})"
+    )
+
+
+#: stands for a missing ``plant`` argument (required: no class is meant by default), so that the message says what
+#: to pass rather than Python's bare "missing argument"
+_REQUIRED = "<no class given>"
 
 
 @dataclass(frozen=True)
@@ -954,13 +993,13 @@ class PlantBatch:
     theta : array_like
         ``(B, n_c)`` constants (or one plant's ``(n_c,)``), in the units and order of the class's table
         (:attr:`PlantClass.constant_names`); each keeps the sign of its nominal value.
-    plant : PlantClass, optional
-        The class; default :data:`ctxctrl.plants.DEFAULT`.
+    plant : PlantClass
+        The class, required (``ctxctrl.plants.get(name)`` turns a name or file into one).
 
     Raises
     ------
     TypeError
-        If ``plant`` is not a :class:`PlantClass`.
+        If ``plant`` is missing or not a :class:`PlantClass` (a name, None).
     ValueError
         For a wrong shape, a non-finite constant, or one whose sign differs from its nominal value's.
 
@@ -973,13 +1012,10 @@ class PlantBatch:
     """
 
     theta: np.ndarray  #: (B, n_c) constants in the units of the class's table
-    plant: PlantClass = field(default=None)  #: the class (default: :data:`ctxctrl.plants.DEFAULT`)
+    plant: PlantClass = field(default=_REQUIRED)  #: the class (required)
 
     def __post_init__(self):
-        plant = self.plant if self.plant is not None else _default_class()
-        if not isinstance(plant, PlantClass):
-            raise TypeError(f"plant must be a PlantClass; got {type(plant).__name__}")
-        object.__setattr__(self, "plant", plant)
+        plant = require(self.plant, "PlantBatch(theta, plant)")
         theta = np.array(self.theta, dtype=float)
         if theta.ndim == 1:
             theta = theta[None]
@@ -1073,11 +1109,13 @@ class InitialConditions:
         ``(B, n_x)`` initial states, in the states' units, inside their physical range.
     u_prev : array_like
         ``(B, n_u)`` inputs before the first sample, ``u_{-1}``, in the inputs' units and range.
-    plant : PlantClass, optional
-        The class; default :data:`ctxctrl.plants.DEFAULT`.
+    plant : PlantClass
+        The class, required (``ctxctrl.plants.get(name)`` turns a name or file into one).
 
     Raises
     ------
+    TypeError
+        If ``plant`` is missing or not a :class:`PlantClass` (a name, None).
     ValueError
         For wrong shapes, non-finite values, or a state or input outside its range (the message names the
         ranges).
@@ -1085,11 +1123,10 @@ class InitialConditions:
 
     x0: np.ndarray  #: (B, n_x) initial state, in the states' units
     u_prev: np.ndarray  #: (B, n_u) input before the first sample, u_{-1}
-    plant: PlantClass = field(default=None)  #: the class (default: :data:`ctxctrl.plants.DEFAULT`)
+    plant: PlantClass = field(default=_REQUIRED)  #: the class (required)
 
     def __post_init__(self):
-        plant = self.plant if self.plant is not None else _default_class()
-        object.__setattr__(self, "plant", plant)
+        plant = require(self.plant, "InitialConditions(x0, u_prev, plant)")
         x0 = np.atleast_2d(np.asarray(self.x0, dtype=float))
         u_prev = np.atleast_2d(np.asarray(self.u_prev, dtype=float))
         if x0.shape[1:] != (plant.n_states,) or u_prev.shape != (x0.shape[0], plant.n_inputs):
