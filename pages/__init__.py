@@ -316,7 +316,7 @@ def pending_scenario(page: str):
     query = st.query_params.to_dict()
     if query and query != ss.get(_URL_SEEN) and page in SCENARIO_FORMS:
         ss[_URL_SEEN] = query
-        ss[_SCENARIO] = (page, scenario_from_params(query, plant().name, page))
+        ss[_SCENARIO] = (page, scenario_from_params(query, plant(), page))
     held = ss.get(_SCENARIO)
     if held is not None and held[0] != page:
         ss.pop(_SCENARIO)
@@ -382,7 +382,7 @@ def _load_scenario_file(page: str, key: str) -> None:
 
     upload = st.session_state.get(key)
     if upload is not None:
-        hold_scenario(scenario_from_json(upload.getvalue(), plant=plant().name, page=page))
+        hold_scenario(scenario_from_json(upload.getvalue(), plant(), page))
 
 
 def scenario_controls(page: str, scenario: dict, prefix: str, help: str) -> None:

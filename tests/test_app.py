@@ -968,6 +968,14 @@ def test_the_closed_loop_scenario_lives_in_the_url_and_a_bad_field_is_named(tmp_
     assert again.number_input(key="cl_length").value == 50 and dict(again.query_params) == shared
 
 
+def test_a_link_naming_another_class_switches_the_sidebar_to_it_and_its_fields_are_that_classs(tmp_path, monkeypatch):
+    """Issue 33 item 1: the page reads a link for its own class; a link that names another switches to it."""
+    at = two_runs_app(tmp_path, monkeypatch, {"plant": "cstr", "length": "150", "pvar": "0,0.05"})
+    assert not at.exception and not [e.value for e in at.error if "scenario" in e.value]  # all of it applied
+    assert at.selectbox(key="sidebar_plant").value == "cstr" and at.number_input(key="cl_length").value == 150
+    assert at.number_input(key="cl_pvar_T").value == 0.05  # the CSTR's two states (the evaporator has one)
+
+
 def test_closed_loop_item_10_details(app, monkeypatch):
     from streamlit.elements.widgets import data_editor
 
@@ -1075,8 +1083,8 @@ def test_the_benchmark_form_lives_in_the_url_and_a_file_and_a_bad_field_is_named
     assert again.number_input(key="bench_long_s").value == 900 and dict(again.query_params) == shared
     from ctxctrl.apps.dashboard import scenario_from_params, scenario_to_json
 
-    text = scenario_to_json(scenario_from_params(shared, page="benchmark").values, "benchmark")
-    assert scenario_from_json(text, page="benchmark").values["long_length"] == 900
+    text = scenario_to_json(scenario_from_params(shared, EVAPORATOR, "benchmark").values, "benchmark")
+    assert scenario_from_json(text, EVAPORATOR, "benchmark").values["long_length"] == 900
 
 
 def test_the_benchmark_takes_its_limits_from_the_library(app):

@@ -143,10 +143,28 @@ def test_a_scenario_survives_the_url_and_a_file():
     params = dashboard.scenario_to_params(SCENARIO)
     assert all(isinstance(v, str) for v in params.values())
     assert params["steps"] == "0:25,20:21.5" and params["noise"] == "1" and params["controllers"] == "contextual,pid"
-    assert dashboard.scenario_from_params(params) == dashboard.ScenarioReading(SCENARIO)
-    assert dashboard.scenario_from_json(dashboard.scenario_to_json(SCENARIO)) == dashboard.ScenarioReading(SCENARIO)
+    assert dashboard.scenario_from_params(params, EVAPORATOR) == dashboard.ScenarioReading(SCENARIO)
+    assert dashboard.scenario_from_json(dashboard.scenario_to_json(SCENARIO), EVAPORATOR) == dashboard.ScenarioReading(
+        SCENARIO
+    )
     cstr = {"plant": "cstr", "pvar": [0.0, 0.5], "length": 150.0, "steps": [[0.0, 0.87]]}
-    assert dashboard.scenario_from_params(dashboard.scenario_to_params(cstr)).values == cstr
+    assert dashboard.scenario_from_params(dashboard.scenario_to_params(cstr), EVAPORATOR).values == cstr
+
+
+def test_a_scenario_is_read_for_the_class_it_names_else_for_the_pages_and_a_page_names_its_class():
+    cstr = plants.get("cstr")
+    two = {"pvar": "0,0.5"}  # the CSTR has two states, the evaporator one
+    assert dashboard.scenario_from_params(two, cstr).values == {"pvar": [0.0, 0.5]}  # the page's class
+    assert "needs 1 number" in dashboard.scenario_from_params(two, EVAPORATOR).errors[0]
+    named = dashboard.scenario_from_params({"plant": "cstr", **two}, EVAPORATOR)  # the frame switches to it
+    assert named == dashboard.ScenarioReading({"plant": "cstr", "pvar": [0.0, 0.5]})
+    text = dashboard.scenario_to_json({"plant": "cstr", "pvar": [0.0, 0.5]})
+    assert dashboard.scenario_from_json(text, EVAPORATOR).values["plant"] == "cstr"
+    for read in (dashboard.scenario_from_params, dashboard.scenario_from_json):  # a name is not the class
+        with pytest.raises(TypeError, match=r"PlantClass object.*ctxctrl\.plants\.get"):
+            read({} if read is dashboard.scenario_from_params else text, "evaporator")
+    with pytest.raises(TypeError, match="floor_frame takes the plant class"):
+        dashboard.floor_frame(None)
 
 
 @pytest.mark.parametrize(
@@ -177,19 +195,20 @@ def test_a_scenario_survives_the_url_and_a_file():
     ],
 )
 def test_a_bad_scenario_field_names_itself_and_what_is_allowed_and_the_others_stay(params, text):
-    reading = dashboard.scenario_from_params({**params, "seed": "4", "ekf": "on"})
+    reading = dashboard.scenario_from_params({**params, "seed": "4", "ekf": "on"}, EVAPORATOR)
     assert len(reading.errors) == 1 and text in reading.errors[0], reading.errors
     assert reading.values["seed"] == 4 and reading.values["ekf"] is True  # the good fields are kept
     assert reading.errors[0].split(" ")[0] not in reading.values  # the bad field is not
 
 
 def test_a_bad_scenario_file_is_one_clear_error():
-    assert "not JSON" in dashboard.scenario_from_json(b"{nope").errors[0]
+    assert "not JSON" in dashboard.scenario_from_json(b"{nope", EVAPORATOR).errors[0]
     assert (
-        'must be a JSON object with "ctxctrl closed-loop scenario": 1' in dashboard.scenario_from_json("[1]").errors[0]
+        'must be a JSON object with "ctxctrl closed-loop scenario": 1'
+        in dashboard.scenario_from_json("[1]", EVAPORATOR).errors[0]
     )
     text = json.dumps({"ctxctrl closed-loop scenario": 1, "n": 0, "seed": 2})
-    assert dashboard.scenario_from_json(text) == dashboard.ScenarioReading(
+    assert dashboard.scenario_from_json(text, EVAPORATOR) == dashboard.ScenarioReading(
         {"seed": 2}, ("n (the number of plants): must be a whole number in [1, 32]; got 0",)
     )
 
@@ -209,16 +228,17 @@ BENCHMARK = {
 def test_a_benchmark_scenario_survives_the_url_and_a_file_with_the_closed_loops_code():
     params = dashboard.scenario_to_params(BENCHMARK, "benchmark")
     assert params["levels"] == "0,5,10" and params["controllers"] == "contextual,nmpc-oracle-10-ekf"
-    assert dashboard.scenario_from_params(params, page="benchmark") == dashboard.ScenarioReading(BENCHMARK)
+    assert dashboard.scenario_from_params(params, EVAPORATOR, "benchmark") == dashboard.ScenarioReading(BENCHMARK)
     text = dashboard.scenario_to_json(BENCHMARK, "benchmark")
     assert json.loads(text)["ctxctrl benchmark scenario"] == 1
-    assert dashboard.scenario_from_json(text, page="benchmark") == dashboard.ScenarioReading(BENCHMARK)
+    assert dashboard.scenario_from_json(text, EVAPORATOR, "benchmark") == dashboard.ScenarioReading(BENCHMARK)
     long = {"plant": "cstr", "experiment": "long-run", "long_length": 720 * 15.0, "disturbance_length": 900.0}
     assert (
-        dashboard.scenario_from_params(dashboard.scenario_to_params(long, "benchmark"), page="benchmark").values == long
+        dashboard.scenario_from_params(dashboard.scenario_to_params(long, "benchmark"), EVAPORATOR, "benchmark").values
+        == long
     )
     # a file of one page is refused by the other, saying where it belongs
-    refused = dashboard.scenario_from_json(text).errors
+    refused = dashboard.scenario_from_json(text, EVAPORATOR).errors
     assert refused and "this is a Benchmark scenario: load it on that page" in refused[0]
 
 
@@ -235,7 +255,9 @@ def test_a_benchmark_scenario_survives_the_url_and_a_file_with_the_closed_loops_
     ],
 )
 def test_a_bad_benchmark_field_names_itself_and_the_others_stay(params, text):
-    reading = dashboard.scenario_from_params({**params, "seed": "4", "experiment": "paper", **params}, page="benchmark")
+    reading = dashboard.scenario_from_params(
+        {**params, "seed": "4", "experiment": "paper", **params}, EVAPORATOR, "benchmark"
+    )
     assert len(reading.errors) == 1 and text in reading.errors[0], reading.errors
     assert reading.values["seed"] == 4
 
@@ -286,7 +308,7 @@ def test_the_floor_frame_puts_each_controllers_score_beside_the_oracles(tmp_path
         "# made by a test\ncontroller,episodes,M-RMSE median [mol/L]\n"
         "contextual,4,0.003\nNMPC oracle N=5,4,0.0021\nNMPC oracle N=10,4,0.002\nPID,4,0.004\nNMPC id N=5,4,0.005\n"
     )
-    frame = floor_frame("cstr", "noise-free", root=tmp_path).set_index("controller")
+    frame = floor_frame(plants.get("cstr"), "noise-free", root=tmp_path).set_index("controller")
     assert list(frame.columns) == [
         "M-RMSE median [mol/L]",
         "the oracle's [mol/L]",
@@ -298,7 +320,7 @@ def test_the_floor_frame_puts_each_controllers_score_beside_the_oracles(tmp_path
     assert frame.loc["contextual", "PID-to-oracle gap closed [%]"] == pytest.approx(50.0)
     assert frame.loc["NMPC id N=5", "PID-to-oracle gap closed [%]"] == pytest.approx(-50.0)  # worse than the PID
     assert np.isnan(frame.loc["PID", "PID-to-oracle gap closed [%]"])
-    assert floor_frame("cstr", "paper", root=tmp_path) is None
+    assert floor_frame(plants.get("cstr"), "paper", root=tmp_path) is None
 
 
 def test_the_output_panels_shade_the_class_set_point_range():

@@ -149,14 +149,15 @@ def held_out_figure(plant, controller: str = "contextual", root=None) -> str | N
     )
 
 
-def floor_frame(plant=None, section: str = "noise-free", root=None):
+def floor_frame(plant, section: str = "noise-free", root=None):
     """Each controller's committed M-RMSE median beside the NMPC oracle's (about the reference model's
     feed-through floor, which is in every score): the excess over it and the share of the PID-to-oracle gap
     closed (empty for the oracle and the PID themselves); None when the section is not committed. The oracle is
-    the best true-state ``NMPC oracle`` row; the PID is the ``PID`` row (nominal-tuned)."""
+    the best true-state ``NMPC oracle`` row; the PID is the ``PID`` row (nominal-tuned). ``plant``: the page's
+    class (a :class:`ctxctrl.plants.PlantClass`, required)."""
     import pandas as pd
 
-    plant = _plants.get(plant)
+    plant = _plants.require(plant, "floor_frame")
     path = committed_folder(plant, root) / evaluation_folder.section_files(section)["summary_csv"]
     try:
         frame = pd.read_csv(path, comment="#")
@@ -710,9 +711,10 @@ def _form(page: str) -> dict:
     return SCENARIO_FORMS[page]
 
 
-def _read_scenario(given: dict, plant=None, page: str = "closed_loop") -> ScenarioReading:
+def _read_scenario(given: dict, plant, page: str = "closed_loop") -> ScenarioReading:
     """Check each field of ``given`` (typed or text) against ``page``'s form; fields that are not its fields are
-    errors too."""
+    errors too. ``plant``: the page's class (a :class:`ctxctrl.plants.PlantClass`, required); a scenario that
+    names another class (its ``plant`` field) is checked for that one, and the frame switches the page to it."""
     fields = _form(page)
     values, errors = {}, []
     unknown = sorted(set(given) - set(fields))
@@ -720,7 +722,7 @@ def _read_scenario(given: dict, plant=None, page: str = "closed_loop") -> Scenar
         errors.append(
             f"unknown field{'s' if len(unknown) > 1 else ''} {', '.join(unknown)}: allowed are {', '.join(fields)}"
         )
-    cls = _plants.get(plant)
+    cls = _plants.require(plant, "reading a scenario")
     order = ["plant", "length"] + [f for f in fields if f not in ("plant", "length")]
     for name in order:
         if name not in given or name not in fields:
@@ -754,10 +756,11 @@ def scenario_to_params(scenario: dict, page: str = "closed_loop") -> dict[str, s
     return {k: _text(v) for k, v in scenario.items() if v is not None and k in fields}
 
 
-def scenario_from_params(params, plant=None, page: str = "closed_loop") -> ScenarioReading:
+def scenario_from_params(params, plant, page: str = "closed_loop") -> ScenarioReading:
     """The scenario the URL's query parameters give (:func:`scenario_to_params`'s form), checked field by field
-    for the class the parameters name (``plant``, else the given one); a parameter that is not one of the page's
-    fields is an error too."""
+    for the class the parameters name (their ``plant``: the frame then switches the page to that class), else for
+    ``plant``, the page's class (a :class:`ctxctrl.plants.PlantClass`, required); a parameter that is not one of
+    the page's fields is an error too."""
     given = {k: (v[-1] if isinstance(v, list) and v else v) for k, v in dict(params).items()}
     return _read_scenario(given, plant, page)
 
@@ -770,9 +773,11 @@ def scenario_to_json(scenario: dict, page: str = "closed_loop") -> str:
     return json.dumps({_file_key(page): SCENARIO_VERSION, **body}, indent=1, ensure_ascii=False) + "\n"
 
 
-def scenario_from_json(text, plant=None, page: str = "closed_loop") -> ScenarioReading:
-    """The scenario of a file :func:`scenario_to_json` wrote for ``page`` (bytes or text), checked field by field;
-    a file that is not JSON, not an object or not that page's scenario file is one error and no values."""
+def scenario_from_json(text, plant, page: str = "closed_loop") -> ScenarioReading:
+    """The scenario of a file :func:`scenario_to_json` wrote for ``page`` (bytes or text), checked field by field
+    for the class the file names (its ``plant``: the frame then switches the page to that class), else for
+    ``plant``, the page's class (a :class:`ctxctrl.plants.PlantClass`, required); a file that is not JSON, not an
+    object or not that page's scenario file is one error and no values."""
     if isinstance(text, bytes):
         if len(text) > 2**20:
             return ScenarioReading({}, (f"a scenario file is at most 1 MiB; this one has {len(text)} bytes",))
