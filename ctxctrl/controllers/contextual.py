@@ -256,5 +256,6 @@ def load_controller(
             f"plant=<one of {', '.join(_plants.names())}, or a PlantClass>"
         )
     # the public API: a user's name or file resolved here (a given checkpoint alone carries its class)
-    model, meta = load_model(path, plant=None if plant is None else _plants.get(plant))
+    cls = _plants.get(plant) if plant is not None else None  # None: the given checkpoint's own class
+    model, meta = load_model(path, plant=cls)
     return ContextualController(model, name=name, meta=meta, device=device, compile=compile)

@@ -200,7 +200,7 @@ def check_out(out, plant: str | None = None) -> Path:
     or one of its parents; a symbolic link; a path through a file; a folder holding anything else
     (dot-entries such as ``.git`` included), since a run replaces the whole folder; anything in the shipped
     checkpoints folder; with ``plant`` (the run's class name), a folder holding results of another class
-    (:func:`folder_plants`).
+    (:func:`folder_plants`). Without ``plant`` (None) the folder's class is not checked: no class is assumed.
     """
     if not isinstance(out, (str, os.PathLike)) or not str(out).strip() or Path(out).name in ("", ".", ".."):
         raise ValueError(f"--out {str(out)!r} is not a folder name: give a new folder, e.g. results/evaluate")
@@ -334,7 +334,8 @@ def writing(out, sections, plant: str | None = None):
         every other section's files are.
     plant : str, optional
         The run's plant class name: a folder holding another class's results is refused
-        (:func:`check_out`), and the index records it.
+        (:func:`check_out`), and the index records it. None: not checked; the index keeps the class the folder holds
+        (no class is assumed).
 
     Raises
     ------
