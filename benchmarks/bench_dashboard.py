@@ -70,7 +70,9 @@ def finished_run(base: Path, name: str, iters: int = 200) -> None:
             lines.append({"event": "val", "stage": 2, "iter": i, "val_m_rmse": 1 / i, "val_m_rmse_mean": 2 / i})
     lines.append({"event": "done", "iter": iters, "wall_s": 0.5 * iters})
     (folder / "log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in lines))
-    model = ContextualControllerModel(ControllerConfig(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=20))
+    model = ContextualControllerModel(
+        ControllerConfig(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=20, plant="evaporator")
+    )
     save_model(model, folder / "controller.pt", meta={"stage": 2, "iter": iters, "val_m_rmse": 1 / iters})
 
 

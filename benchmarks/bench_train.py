@@ -54,7 +54,7 @@ def time_training(
     model = ContextualControllerModel(config)
     rollout = ClosedLoopRollout(model, compile=compile)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    cfg = TrainConfig(model=config, batch_size=batch, episode_length=length)
+    cfg = TrainConfig(config.plant, model=config, batch_size=batch, episode_length=length)
     times = []
     for i in range(iters + compile):  # with compile, the first iteration compiles: not timed
         t0 = time.perf_counter()
@@ -86,7 +86,7 @@ def reading_every_written_slot():
 def time_rollouts(config: ControllerConfig, batch: int) -> tuple[float, float]:
     torch.manual_seed(0)
     model = ContextualControllerModel(config)
-    ep = draw_episodes(TrainConfig(model=config), 3, batch, [0, 3, 0])
+    ep = draw_episodes(TrainConfig(config.plant, model=config), 3, batch, [0, 3, 0])
     out = []
     for fn in (
         lambda: ClosedLoopRollout(model)(ep.theta, ep.r, ep.x0, ep.u_init)[0],
@@ -204,8 +204,8 @@ def main(argv=None) -> None:
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    shipped = ControllerConfig(n_layer=4)
-    paper = ControllerConfig()
+    shipped = ControllerConfig(n_layer=4, plant=EVAPORATOR)
+    paper = ControllerConfig(plant=EVAPORATOR)
     print(f"one trivial torch op: {time_trivial_op():.1f} us (per-op overhead floor of this machine)")
     for batch in sorted({32, args.batch}):
         eps = time_training(shipped, batch, args.iters)

@@ -202,11 +202,12 @@ def tiny_training() -> dict:
 
 @pytest.fixture
 def tiny_config():
-    """``make(**settings) -> TrainConfig``: :data:`TINY_CURRICULUM` (a fresh copy) with ``settings`` over it."""
+    """``make(**settings) -> TrainConfig``: :data:`TINY_CURRICULUM` (a fresh copy) for the evaporator, with
+    ``settings`` over it (``plant="cstr"`` for another class)."""
     from ctxctrl.training.train import TrainConfig
 
     def make(**settings):
-        return TrainConfig.from_dict({**copy.deepcopy(TINY_CURRICULUM), **settings})
+        return TrainConfig.from_dict({"plant": "evaporator", **copy.deepcopy(TINY_CURRICULUM), **settings})
 
     return make
 

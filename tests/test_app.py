@@ -391,7 +391,7 @@ def test_closed_loop_runs_the_contextual_controller_of_the_sidebar_checkpoint(tm
 
     folder = tmp_path / "runs" / "small"
     folder.mkdir(parents=True)
-    config = ControllerConfig(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=100)
+    config = ControllerConfig(plant="evaporator", n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=100)
     save_model(ContextualControllerModel(config), folder / "controller.pt", meta={"stage": 1, "iter": 5})
     (folder / "log.jsonl").write_text(json.dumps({"event": "done", "iter": 5}) + "\n")
     monkeypatch.setenv("CTXCTRL_RUNS", str(tmp_path / "runs"))
@@ -1115,7 +1115,7 @@ def test_a_rerun_loads_no_checkpoint_again_however_many_are_listed(tmp_path, mon
     from ctxctrl.controllers import contextual
     from ctxctrl.model.transformer import ContextualControllerModel, ControllerConfig
 
-    config = ControllerConfig(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16)
+    config = ControllerConfig(plant="evaporator", n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16)
     for i in range(12):
         folder = tmp_path / "runs" / f"run-{i:02d}"
         folder.mkdir(parents=True)

@@ -48,7 +48,9 @@ def _checkpoint_file(tmp, kind):
         return path
     torch.manual_seed(0)
     good = tmp / "good.pt"
-    save_model(ContextualControllerModel(ControllerConfig(n_layer=1, n_head=2, n_embd=8, d_mlp=16)), good)
+    save_model(
+        ContextualControllerModel(ControllerConfig(plant="evaporator", n_layer=1, n_head=2, n_embd=8, d_mlp=16)), good
+    )
     if kind == "truncated":
         path.write_bytes(good.read_bytes()[:300])
     elif kind == "corrupt":
@@ -311,7 +313,7 @@ LIBRARY = [
     (
         "rollout 64 layers x 64 heads x 256 x 10000 x 10 episodes",
         lambda t: validation.check_rollout_memory(
-            ControllerConfig(n_layer=64, n_head=64, n_embd=256, n_ctx=10_000), 10
+            ControllerConfig(plant="evaporator", n_layer=64, n_head=64, n_embd=256, n_ctx=10_000), 10
         ),
         ValueError,
         "MAX_MEMORY_BYTES",

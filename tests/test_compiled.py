@@ -16,7 +16,9 @@ from ctxctrl.sim.simulate import closed_loop
 @pytest.fixture(scope="module")
 def model():
     torch.manual_seed(0)
-    m = ContextualControllerModel(ControllerConfig(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=10))
+    m = ContextualControllerModel(
+        ControllerConfig(plant="evaporator", n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=10)
+    )
     for p in m.transformer.head.parameters():  # a controller whose Transformer matters
         torch.nn.init.normal_(p, std=0.3)
     return m

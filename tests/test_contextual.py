@@ -19,7 +19,7 @@ TINY = dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16)
 @pytest.fixture
 def saved(tmp_path):
     torch.manual_seed(0)
-    model = ContextualControllerModel(ControllerConfig(**TINY))
+    model = ContextualControllerModel(ControllerConfig(plant="evaporator", **TINY))
     path = tmp_path / "controller.pt"
     save_model(model, path, meta={"stage": 3})
     return path, model
@@ -153,7 +153,7 @@ def test_cuda_is_refused_without_a_cuda_device_and_accepted_with_one(monkeypatch
 def _random_network(tmp_path):
     """A saved controller whose Transformer really contributes (random weights, not the zero-initialised PI)."""
     torch.manual_seed(1)
-    model = ContextualControllerModel(ControllerConfig(**TINY))
+    model = ContextualControllerModel(ControllerConfig(plant="evaporator", **TINY))
     with torch.no_grad():
         for p in model.parameters():
             p.normal_(0.0, 0.3)

@@ -255,9 +255,15 @@ def tiny_checkpoint(path, kp_scale=1.0):
     from ctxctrl.controllers.contextual import save_model
     from ctxctrl.model.transformer import ContextualControllerModel, ControllerConfig
 
-    base = ControllerConfig(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=20)
+    base = ControllerConfig(plant="evaporator", n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=20)
     config = ControllerConfig(
-        n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=20, kp_init=tuple(kp_scale * k for k in base.kp_init)
+        plant="evaporator",
+        n_layer=1,
+        n_head=2,
+        n_embd=8,
+        d_mlp=16,
+        n_ctx=20,
+        kp_init=tuple(kp_scale * k for k in base.kp_init),
     )
     path.parent.mkdir(parents=True, exist_ok=True)
     save_model(ContextualControllerModel(config), path, meta={"stage": 1, "iter": 1})

@@ -55,7 +55,7 @@ class OnnxController:
 def test_exported_step_equals_the_controller_over_a_200_sample_closed_loop(tmp_path, ki_schedule, observe):
     torch.manual_seed(0)
     config = ControllerConfig(
-        n_layer=2, n_head=2, n_embd=8, d_mlp=16, n_ctx=30, ki_schedule=ki_schedule, observe=observe
+        plant="evaporator", n_layer=2, n_head=2, n_embd=8, d_mlp=16, n_ctx=30, ki_schedule=ki_schedule, observe=observe
     )
     model = ContextualControllerModel(config)
     for p in model.transformer.head.parameters():  # a Transformer that matters
@@ -92,7 +92,9 @@ def test_export_refuses_a_wrong_suffix_and_a_missing_checkpoint(tmp_path, capsys
 def _tiny_checkpoint(path):
     """A one-block controller whose Transformer matters (its head not zero), saved at ``path``."""
     torch.manual_seed(0)
-    model = ContextualControllerModel(ControllerConfig(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=10))
+    model = ContextualControllerModel(
+        ControllerConfig(plant="evaporator", n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=10)
+    )
     for p in model.transformer.head.parameters():
         torch.nn.init.normal_(p, std=0.3)
     save_model(model, path)
@@ -202,7 +204,11 @@ def test_an_edited_json_is_refused(exported, edit):
 
 def test_an_onnx_without_a_description_is_refused_naming_what_to_do(exported, tmp_path):
     graph = tmp_path / "bare.onnx"
-    graph.write_bytes(export.onnx_graph(ContextualControllerModel(ControllerConfig(n_layer=1, n_head=2, n_embd=8))))
+    graph.write_bytes(
+        export.onnx_graph(
+            ContextualControllerModel(ControllerConfig(plant="evaporator", n_layer=1, n_head=2, n_embd=8))
+        )
+    )
     with pytest.raises(ValueError, match="holds no ctxctrl description.*ctxctrl export --out"):
         export.load_onnx(graph)
     (tmp_path / "link.onnx").symlink_to(exported)

@@ -35,7 +35,7 @@ TINY_RUN = {
 
 def _tiny_controller(path: Path) -> Path:
     torch.manual_seed(0)
-    save_model(ContextualControllerModel(ControllerConfig(**TINY)), path, meta={"stage": 1})
+    save_model(ContextualControllerModel(ControllerConfig(plant="evaporator", **TINY)), path, meta={"stage": 1})
     return path
 
 
@@ -216,7 +216,7 @@ def test_export_pair_from_different_runs_is_detected(tmp_path, monkeypatch):
 
     torch.manual_seed(1)
     other = tmp_path / "b.pt"
-    save_model(ContextualControllerModel(ControllerConfig(**{**TINY, "n_ctx": 8})), other)
+    save_model(ContextualControllerModel(ControllerConfig(plant="evaporator", **{**TINY, "n_ctx": 8})), other)
     monkeypatch.setattr(os, "replace", killed_after_first)
     with pytest.raises(KeyboardInterrupt):
         export.export_onnx(other, out)
@@ -298,7 +298,7 @@ def test_a_checkpoint_and_a_log_on_a_full_disk_stay_as_they_were(tmp_path, monke
     before = _snapshot(tmp_path)
     _disk_full(monkeypatch)
     with pytest.raises(OSError):
-        save_model(ContextualControllerModel(ControllerConfig(**TINY)), ckpt, meta={"stage": 2})
+        save_model(ContextualControllerModel(ControllerConfig(plant="evaporator", **TINY)), ckpt, meta={"stage": 2})
     with pytest.raises(OSError):
         run_folder.JsonlLog(log).truncate_after(1)
     assert _snapshot(tmp_path) == before

@@ -8,7 +8,7 @@ TINY = dict(n_layer=2, n_head=2, n_embd=8, d_mlp=16, n_ctx=12)
 
 def _model(seed=0, **kw):
     torch.manual_seed(seed)
-    m = ContextualControllerModel(ControllerConfig(**{**TINY, **kw})).double()
+    m = ContextualControllerModel(ControllerConfig(plant="evaporator", **{**TINY, **kw})).double()
     heads = [h for h in (m.transformer.head, m.transformer.schedule) if h is not None]
     for p in (p for head in heads for p in head.parameters()):  # leave the PI start so the Transformer matters
         torch.nn.init.normal_(p, std=0.3)
@@ -50,7 +50,7 @@ def test_past_the_context_only_the_last_window_matters():
 
 def test_untrained_controller_is_the_initial_pi():
     torch.manual_seed(0)
-    m = ContextualControllerModel(ControllerConfig(**TINY)).double()
+    m = ContextualControllerModel(ControllerConfig(plant="evaporator", **TINY)).double()
     e = torch.randn(2, 10, dtype=torch.float64)
     u0 = torch.tensor([[191.7, 215.9]] * 2, dtype=torch.float64)
     u = _incremental(m, e, u0)
@@ -86,7 +86,7 @@ def test_bumpless_shifts_the_proportional_term_by_the_output_at_rest_only():
 
 
 def test_paper_size_is_about_1e5_parameters():
-    n = ContextualControllerModel(ControllerConfig()).num_parameters()
+    n = ContextualControllerModel(ControllerConfig(plant="evaporator")).num_parameters()
     assert 0.9e5 < n < 1.1e5
 
 
@@ -105,11 +105,25 @@ def test_paper_size_is_about_1e5_parameters():
 )
 def test_config_rejects_bad_values(kw, match):
     with pytest.raises(ValueError, match=match):
-        ControllerConfig(**kw)
+        ControllerConfig(plant="evaporator", **kw)
+
+
+def test_a_config_built_in_python_names_its_class_and_one_read_from_an_old_file_is_the_evaporators():
+    from ctxctrl import plants
+
+    with pytest.raises(TypeError, match="plant"):
+        ControllerConfig(**TINY)  # no default class
+    with pytest.raises(ValueError, match="model.plant must be the plant class"):
+        ControllerConfig(plant=None, **TINY)  # not the evaporator either
+    assert ControllerConfig(plant=plants.get("cstr"), **TINY).plant == "cstr"  # a class object, kept by its name
+    old = ControllerConfig(plant="evaporator", **TINY).to_dict()
+    del old["plant"]  # a checkpoint written before the field: every one was the evaporator's
+    assert ControllerConfig.from_dict(old).plant == "evaporator"
+    assert ControllerConfig.from_checked_dict(old).plant == "evaporator"
 
 
 def test_config_round_trip_and_unknown_keys():
-    c = ControllerConfig(**TINY)
+    c = ControllerConfig(plant="evaporator", **TINY)
     assert ControllerConfig.from_dict(c.to_dict()) == c
     with pytest.raises(ValueError, match="unknown model setting"):
         ControllerConfig.from_dict({"n_layers": 3})
@@ -207,7 +221,7 @@ def test_config_takes_its_scales_and_sizes_from_the_plant_class():
     from ctxctrl import plants
 
     evap, cstr = plants.get("evaporator"), plants.get("cstr")
-    c = ControllerConfig(**TINY)
+    c = ControllerConfig(plant="evaporator", **TINY)
     assert c.plant == "evaporator" and c.plant_class is evap and c.n_inputs == 2
     assert c.u_nominal == tuple(evap.u0) and c.u_scale == evap.controller.u_scale
     assert c.kp_init == evap.controller.kp_init and c.kd_init == (0.0, 0.0)
@@ -304,7 +318,7 @@ def test_observed_output_token_and_its_normalisation():
         m.tokens(torch.tensor([0.5]), torch.tensor([[191.7, 215.9]]))
     for bad in (("T",), ("y", "y")):
         with pytest.raises(ValueError, match="model.observe"):
-            ControllerConfig(**TINY, observe=bad)
+            ControllerConfig(plant="evaporator", **TINY, observe=bad)
 
 
 def test_observed_output_at_rest_stays_at_rest():

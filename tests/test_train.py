@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from ctxctrl import plants
 from ctxctrl.training import train as train_mod
 from ctxctrl.controllers.contextual import load_controller, read_checkpoint
 from ctxctrl.plants.evaporator import EVAPORATOR
@@ -213,6 +214,21 @@ def test_non_finite_loss_rolls_back_and_never_reaches_a_checkpoint(tmp_path, mon
 def test_bad_config_is_refused_with_a_clear_message(overrides, match):
     with pytest.raises(ValueError, match=match):
         load_config(None, overrides)
+
+
+def test_a_train_config_built_in_python_names_its_class_and_an_old_or_classless_file_is_the_evaporators(tmp_path):
+    with pytest.raises(TypeError, match="plant"):
+        TrainConfig()  # no default class
+    with pytest.raises(ValueError, match="plant must be the plant class"):
+        TrainConfig(None)
+    cstr = TrainConfig(plants.get("cstr"))  # a class object, kept by its name; the model follows it
+    assert cstr.plant == "cstr" and cstr.model.plant == "cstr"
+    old = TrainConfig(EVAPORATOR).to_dict()
+    del old["plant"], old["model"]["plant"]  # a checkpoint's config written before the field
+    assert TrainConfig.from_dict(old).plant == "evaporator"
+    file = tmp_path / "classless.toml"
+    file.write_text("batch_size = 3\n")
+    assert load_config(file).plant == "evaporator"  # a config file naming no class: the format's default
 
 
 def test_config_file_unknown_keys_and_bad_syntax(tmp_path):
@@ -426,7 +442,7 @@ def test_regulation_weight_weighs_each_regulation_episode_against_a_tracking_one
     assert train_mod.draw_episodes(tiny_config(regulation_fraction=0.5), 3, 16, [0, 3, 1]).weight is None
     y, y_d = torch.tensor([[0.2, 0.2], [0.1, -0.1]]), torch.zeros(2, 2)
     two = Episodes(theta=None, r=None, x0=None, u_init=torch.zeros(2, 2), y_d=y_d, weight=torch.tensor([3.0, 1.0]))
-    got = episode_loss(TrainConfig(abs_error_weight=1.0), y, torch.full((2, 2, 2), 200.0), two)
+    got = episode_loss(TrainConfig(EVAPORATOR, abs_error_weight=1.0), y, torch.full((2, 2, 2), 200.0), two)
     assert torch.isclose(got, torch.tensor((3 * 0.04 + 0.01) / 4 + (3 * 0.2 + 0.1) / 4))
     with pytest.raises(ValueError, match="regulation_weight"):
         tiny_config(regulation_weight=0.0)
@@ -483,10 +499,10 @@ def test_episode_loss_can_add_an_absolute_error_term():
     y_d, y = torch.zeros(1, 4), torch.tensor([[0.0, 0.1, -0.2, 0.0]])
     ep = Episodes(theta=None, r=None, x0=None, u_init=torch.zeros(1, 2), y_d=y_d)
     u = torch.full((1, 4, 2), 200.0)
-    got = episode_loss(TrainConfig(abs_error_weight=2.0), y, u, ep)
+    got = episode_loss(TrainConfig(EVAPORATOR, abs_error_weight=2.0), y, u, ep)
     assert torch.isclose(got, torch.mean(y**2) + 2.0 * torch.mean(y.abs()))
     with pytest.raises(ValueError, match="abs_error_weight"):
-        TrainConfig(abs_error_weight=-1.0)
+        TrainConfig(EVAPORATOR, abs_error_weight=-1.0)
 
 
 def test_training_rollout_equals_the_deployed_controller_in_the_runner(tiny_config):
@@ -563,19 +579,21 @@ def test_episode_loss_adds_the_move_and_headroom_penalties_in_units_of_u_scale()
     u = torch.tensor([[[200.0, 200.0], [250.0, 200.0], [250.0, 350.0], [90.0, 200.0]]])
     ep = Episodes(theta=None, r=None, x0=None, u_init=torch.tensor([[200.0, 150.0]]), y_d=y_d)
     mse = torch.mean(y**2)
-    assert torch.isclose(episode_loss(TrainConfig(), y, u, ep), mse)
+    assert torch.isclose(episode_loss(TrainConfig(EVAPORATOR), y, u, ep), mse)
     moves = torch.tensor([[0.0, 50.0], [50.0, 0.0], [0.0, 150.0], [-160.0, -150.0]]) / 50.0
-    got = episode_loss(TrainConfig(move_penalty=0.5), y, u, ep)
+    got = episode_loss(TrainConfig(EVAPORATOR, move_penalty=0.5), y, u, ep)
     assert torch.isclose(got, mse + 0.5 * torch.mean(moves**2))
     low, high = headroom_band(0.25, plant=EVAPORATOR)
     np.testing.assert_allclose(low, [100.0, 100.0])
     np.testing.assert_allclose(high, [300.0, 300.0])
     excursion = torch.zeros(n, 2)
     excursion[2, 1], excursion[3, 0] = 50.0 / 50.0, 10.0 / 50.0  # F200 at 350 and P100 at 90
-    got = episode_loss(TrainConfig(headroom_penalty=3.0), y, u, ep)
+    got = episode_loss(TrainConfig(EVAPORATOR, headroom_penalty=3.0), y, u, ep)
     assert torch.isclose(got, mse + 3.0 * torch.mean(excursion**2))
     inside = torch.full_like(u, 200.0)
-    assert torch.isclose(episode_loss(TrainConfig(headroom_penalty=3.0), y, inside, ep), mse)  # no cost inside
+    assert torch.isclose(
+        episode_loss(TrainConfig(EVAPORATOR, headroom_penalty=3.0), y, inside, ep), mse
+    )  # no cost inside
 
 
 def test_a_run_killed_before_its_first_checkpoint_starts_again_and_keeps_its_files(tmp_path):

@@ -181,7 +181,9 @@ def test_train_command_is_an_argument_list_with_validated_options(tmp_path):
     from ctxctrl.model.transformer import ContextualControllerModel, ControllerConfig
 
     init = tmp_path / "controller.pt"
-    save_model(ContextualControllerModel(ControllerConfig(n_layer=3, n_head=2, n_embd=8, d_mlp=16)), init)
+    save_model(
+        ContextualControllerModel(ControllerConfig(plant="evaporator", n_layer=3, n_head=2, n_embd=8, d_mlp=16)), init
+    )
     argv = training_jobs.train_command(
         tmp_path / "r", stages=2, max_iters=3, batch_size=4, init=init, overrides={"model.n_head": 2, "val_size": "8"}
     )

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import reprlib
-from dataclasses import fields
+from dataclasses import MISSING, fields
 
 import numpy as np
 
@@ -228,6 +228,9 @@ def from_plain_dict(cls, d, what: str):
     unknown = sorted(set(d) - set(known))
     if unknown:
         raise ValueError(f"unknown {what} setting(s) {unknown}; allowed: {sorted(known)}")
+    missing = [name for name in _required(cls) if name not in d]
+    if missing:
+        raise ValueError(f"{what} settings must give {', '.join(_setting(what, n) for n in missing)} (no default)")
     for name, value in d.items():  # a per-input tuple given one number: the dataclass would iterate it
         if _kind(known[name].type) == "tuple" and isinstance(value, (int, float, dict)):
             raise ValueError(
@@ -242,12 +245,18 @@ def from_plain_dict(cls, d, what: str):
         raise ValueError(_culprit(cls, d, what, exc)) from None
 
 
+def _required(cls) -> list[str]:
+    """The fields of a settings dataclass without a default (a config's plant class)."""
+    return [f.name for f in fields(cls) if f.default is MISSING and f.default_factory is MISSING]
+
+
 def _culprit(cls, d: dict, what: str, exc: Exception) -> str:
     """The message for ``exc`` raised by ``cls(**d)`` without naming a setting: the first setting whose value
-    alone (the others at their defaults) raises too, named with its value and kind."""
+    alone (the others at their defaults, the required ones as given) raises too, named with its value and kind."""
+    given = {name: d[name] for name in _required(cls) if name in d}
     for name, value in d.items():
         try:
-            cls(**{name: value})
+            cls(**{**given, name: value})
         except (TypeError, ValueError):
             kind = _kind(next(f.type for f in fields(cls) if f.name == name))
             takes = f" must be {_KIND_WORDS[kind]}" if kind else " is refused"

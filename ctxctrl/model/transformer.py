@@ -30,7 +30,7 @@ compiled and exported steps).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 
 import torch
 import torch.nn as nn
@@ -124,12 +124,21 @@ class Block(nn.Module):
         return x + self.mlp(self.ln_2(x))
 
 
+def _with_format_plant(d):
+    """A model config read from a file with its ``plant``: the checkpoint format's default, the evaporator, where it
+    names none (every checkpoint and config written before the field was for the evaporator); a config built in
+    Python names its class."""
+    return {"plant": _plants.DEFAULT, **d} if isinstance(d, dict) else d
+
+
 @dataclass
 class ControllerConfig:
     """Architecture and fixed normalisation of the contextual controller (defaults: the paper's Table 2).
 
     The normalisation and the initial PI default to the plant class's
     (:class:`~ctxctrl.plants.ControllerDefaults`); every per-input tuple has one entry per input of the class.
+    ``plant`` is required (keyword): a :class:`~ctxctrl.plants.PlantClass` or its name, kept as the name; only
+    :meth:`from_dict` / :meth:`from_checked_dict` fill in the evaporator, for the files written before it existed.
     """
 
     n_layer: int = 8  #: Transformer blocks (paper: 8)
@@ -137,7 +146,7 @@ class ControllerConfig:
     n_embd: int = 32  #: width of the residual stream (paper: 32)
     d_mlp: int = 128  #: hidden width of each MLP (paper: 128)
     n_ctx: int = 100  #: attention window in samples (paper: context 100 = one episode)
-    plant: str = _plants.DEFAULT  #: the plant class it controls: its signals size the token and the head
+    plant: str = field(kw_only=True)  #: the plant class it controls (its name): its signals size the token and head
     e_scale: float | None = None  #: tracking error [output unit] that maps to 1.0 in the token and the PID skip
     u_nominal: tuple | None = None  #: input that maps to 0 in the token (default: the class's nominal rest)
     u_scale: tuple | None = None  #: input change per unit of the PID layer's output, per input
@@ -166,7 +175,14 @@ class ControllerConfig:
         self.ki_schedule = check_number(
             "model.ki_schedule (range of the scheduled integral gain; 1: fixed)", self.ki_schedule, 1.0, MAX_KI_SCHEDULE
         )
+        if not isinstance(self.plant, (str, _plants.PlantClass)):  # never None: no class is meant by default
+            raise ValueError(
+                f"model.plant must be the plant class (a PlantClass or one of {', '.join(_plants.names())}); "
+                f"got {str(self.plant)[:100]!r}"
+            )
         cls = _plants.get(self.plant)  # justified: a model config names its class (the checkpoint format's text)
+        if isinstance(self.plant, _plants.PlantClass):
+            self.plant = cls.name  # the config is plain data (a checkpoint's JSON): the class by its name
         defaults = cls.controller
         if self.e_scale is None:
             self.e_scale = defaults.e_scale
@@ -239,7 +255,7 @@ class ControllerConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ControllerConfig":
-        return from_plain_dict(cls, d, "model")
+        return from_plain_dict(cls, _with_format_plant(d), "model")
 
     @classmethod
     def from_checked_dict(cls, d, what: str = "model") -> "ControllerConfig":
@@ -251,7 +267,7 @@ class ControllerConfig:
             raise ValueError(f"{what} must be a table of model settings; got {type(d).__name__}")
         if d.get("e_scale") is not None:  # __post_init__ checks > 0 only, and fails on a non-number
             check_number("model.e_scale (output unit)", d["e_scale"], 0.0, low_open=True)
-        config = from_plain_dict(cls, d, "model")  # builds no model: a dataclass of settings
+        config = from_plain_dict(cls, _with_format_plant(d), "model")  # builds no model: a dataclass of settings
         n_layer, n_embd, d_mlp = config.n_layer, config.n_embd, config.d_mlp
         weights = n_layer * (4 * n_embd * n_embd + 2 * n_embd * d_mlp)
         if weights > MAX_MODEL_PARAMETERS:

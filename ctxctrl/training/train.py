@@ -27,7 +27,7 @@ import os
 import signal
 import sys
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -162,9 +162,14 @@ def _default_stages(plant) -> list:
 
 @dataclass
 class TrainConfig:
-    """Everything a training run depends on; saved in every checkpoint as a plain dict."""
+    """Everything a training run depends on; saved in every checkpoint as a plain dict.
 
-    plant: str = _plants.DEFAULT  #: the plant class trained on (``ctxctrl plants`` lists them)
+    ``plant`` is required: a :class:`~ctxctrl.plants.PlantClass` or its name or file (kept as the name); only
+    :meth:`from_dict` (a checkpoint's config) and :func:`load_config` (a config file) fill in the evaporator, for the
+    files written before the field existed or that name no class.
+    """
+
+    plant: str  #: the plant class trained on (``ctxctrl plants`` lists them), by name
     model: ControllerConfig | None = None  #: architecture (paper's by default), normalised for the class
     stages: list | None = None  #: the curriculum stages, in order: up to four tables, the stages not listed the class's
     #: default ones (None: the class's default curriculum)
@@ -233,8 +238,15 @@ class TrainConfig:
     #: stages (those of run_stages share the budget in these proportions)
 
     def __post_init__(self):
+        if not isinstance(self.plant, (str, _plants.PlantClass)):  # never None: no class is meant by default
+            raise ValueError(
+                f"plant must be the plant class (a PlantClass or one of {', '.join(_plants.names())}); "
+                f"got {str(self.plant)[:100]!r}"
+            )
         # justified: a training config names its class (the text of a file or of --set); resolved once, here
         plant = _plants.get(self.plant)  # a known class, else a ValueError listing them
+        if isinstance(self.plant, _plants.PlantClass):
+            self.plant = plant.name  # the config is plain data (config.json, a checkpoint's): the class by its name
         self._plant_class = plant
         if self.model is None:
             self.model = ControllerConfig(plant=plant.name)
@@ -388,7 +400,9 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
-        return from_plain_dict(cls, d, "training")
+        """A config from a plain dict (a checkpoint's, a config file's); one without ``plant`` is the evaporator's,
+        the format's default (every run before the field trained the evaporator)."""
+        return from_plain_dict(cls, {"plant": _plants.DEFAULT, **d} if isinstance(d, dict) else d, "training")
 
 
 def _stage_from_dict(d, i) -> StageConfig:
@@ -452,7 +466,7 @@ def load_config(path=None, overrides=(), budget_s: float | None = None, *, plant
     budget ``budget_s`` [s], :data:`BUDGET_RECIPE` over them, and the PID layer started as the class's best fixed
     PID (:func:`fixed_pid_start`) unless a gain is given (the file and the overrides still win).
     """
-    d = TrainConfig().to_dict()
+    d = {f.name: None for f in fields(TrainConfig)}  # the settings' names (the class's defaults come below)
     loaded = {}
     if path is not None:
         path = Path(path)
@@ -462,7 +476,7 @@ def load_config(path=None, overrides=(), budget_s: float | None = None, *, plant
             raise ValueError(f"unknown training setting(s) {unknown} in {path}; allowed: {sorted(d)}")
     given = plant is not None
     if not given:  # the file's or an override's name: the config parsing is the edge, resolved once here
-        name = loaded.get("plant", d["plant"])
+        name = loaded.get("plant", _plants.DEFAULT)  # a config file naming no class: the format's default
         for item in overrides:
             if isinstance(item, str) and item.startswith("plant="):
                 name = item.split("=", 1)[1].strip().strip('"')
