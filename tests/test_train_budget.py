@@ -89,3 +89,70 @@ def test_a_budget_run_starts_as_the_class_best_fixed_pid():
     assert config.model.kd_init == pytest.approx(cstr.kd_init, rel=0.02)
     mine = load_config(None, ["plant=cstr", "model.kp_init=[-1.0]"], budget_s=60.0)
     assert mine.model.kp_init == (-1.0,) and mine.model.ki_init == cstr.ki_init  # a gain given: the class's start
+
+
+@pytest.fixture
+def tuned_on_demand(tmp_path, monkeypatch):
+    """The CSTR as a class without committed fixed-PID gains whose tuning is counted (and quick: it hands back the
+    committed gains); returns the list of the classes tuned."""
+    from ctxctrl import plants
+    from ctxctrl.controllers import fixed_pid
+
+    committed = fixed_pid.load_gains(plants.get("cstr"))
+    tunings = []
+
+    class Tuned:
+        def to_json(self):
+            return json.dumps(committed)
+
+    def tune(cls, **_):
+        tunings.append(cls.name)
+        return Tuned()
+
+    monkeypatch.setattr(fixed_pid, "gains_path", lambda plant: tmp_path / "no-committed" / fixed_pid.FILE)
+    monkeypatch.setattr(fixed_pid, "tune_fixed_pid", tune)
+    monkeypatch.setattr(fixed_pid, "_ON_DEMAND", {})
+    return tunings
+
+
+def test_a_budget_start_is_tuned_once_into_the_run_folder_and_a_resume_reads_it(tmp_path, monkeypatch, tuned_on_demand):
+    from ctxctrl.controllers import fixed_pid
+
+    run = tmp_path / "run"
+    first = load_config(None, ["plant=cstr"], budget_s=60.0, gains_folder=run)
+    assert tuned_on_demand == ["cstr"] and (run / fixed_pid.FILE).is_file()
+    monkeypatch.setattr(fixed_pid, "_ON_DEMAND", {})  # a fresh process: a rank, or the resume
+    again = load_config(None, ["plant=cstr"], budget_s=60.0, gains_folder=run)
+    assert tuned_on_demand == ["cstr"] and again.model == first.model  # read, not tuned again
+
+
+def test_the_ranks_are_launched_with_the_parsed_arguments_after_the_start_is_tuned(
+    tmp_path, monkeypatch, tuned_on_demand
+):
+    import argparse
+    import subprocess
+    import sys
+    import types
+
+    from ctxctrl.controllers import fixed_pid
+
+    parser = argparse.ArgumentParser()
+    train.configure_parser(parser)
+    run = tmp_path / "run"
+    given = ["--out", str(run), "--plant", "cstr", "--set", "seed=2", "--set", "lr=1e-3", "--budget", "10min"]
+    args = parser.parse_args([*given, "--ranks", "2", "--quiet"])
+    monkeypatch.setattr(sys, "argv", ["python", "-c", "not a train command"])  # what the ranks must not read
+    monkeypatch.delenv("WORLD_SIZE", raising=False)
+    launched = []
+
+    def launch(command, env):
+        launched.append((command, (run / fixed_pid.FILE).is_file()))
+        return types.SimpleNamespace(returncode=0)
+
+    monkeypatch.setattr(subprocess, "run", launch)
+    assert train.run(args) == 0
+    ((command, tuned_before),) = launched
+    assert tuned_before and tuned_on_demand == ["cstr"]  # once, by the process that starts the ranks
+    assert "--nproc_per_node=2" in command and command[command.index("ctxctrl") + 1] == "train"
+    assert parser.parse_args(command[command.index("ctxctrl") + 2 :]) == args  # the ranks parse the same arguments
+    assert "not a train command" not in command

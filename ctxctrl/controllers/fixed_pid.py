@@ -280,9 +280,10 @@ def on_demand_gains(plant) -> dict:
 
 
 def provide_gains(plant, folder) -> Path | None:
-    """For an evaluation written into ``folder``: None for a class with committed gains; else the gains in
-    ``folder/fixed_pid.json`` (those of an earlier run there, when they are this version of the class's, or
-    tuned on demand now) written there, and known to :func:`fixed_pid` in this process; returns that file."""
+    """For an evaluation or a training run written into ``folder``: None for a class with committed gains; else
+    the gains in ``folder/fixed_pid.json`` (those of an earlier run there, when they are this version of the
+    class's, left as they are; else tuned on demand now and written there), known to :func:`fixed_pid` in this
+    process; returns that file."""
     cls = _plants.require(plant, "provide_gains")
     if gains_path(cls).is_file():
         return None
@@ -294,6 +295,7 @@ def provide_gains(plant, folder) -> Path | None:
             data = None
         if data is not None and not _plants.fingerprint_changes(cls, data.get("fingerprint")):
             _ON_DEMAND[_key(cls)] = data
+            return path  # read, not tuned: nothing to write (a rank or a resume reading the run's gains)
     atomic_write_text(path, json.dumps(on_demand_gains(cls), indent=1) + "\n")
     return path
 

@@ -71,7 +71,7 @@ from ..core.validation import (
     from_plain_dict,
 )
 from ..sim.simulate import constants_at, loop_step
-from ..controllers.fixed_pid import fixed_pid
+from ..controllers.fixed_pid import fixed_pid, provide_gains
 from .run_folder import TrainingBusyError, training_lock
 from ..core.safe_io import parse_json
 
@@ -437,15 +437,16 @@ def _override_keys(overrides, prefix: str) -> list:
     return [item.split("=", 1)[0] for item in overrides if isinstance(item, str) and item.startswith(prefix)]
 
 
-def fixed_pid_start(plant, model: dict) -> dict:
+def fixed_pid_start(plant, model: dict, gains_file=None) -> dict:
     """``kp_init``, ``ki_init``, ``kd_init`` that start the contextual controller as the class's best fixed PID
     (:func:`~ctxctrl.controllers.fixed_pid.fixed_pid`: its committed gains, else tuned now with a small budget), in
     the layer's units with the model's ``e_scale`` and ``u_scale`` (``kp e_scale / u_scale``, ``ki ts e_scale /
     u_scale``, ``kd e_scale / (ts u_scale)``; the other inputs start at zero): a start that tracks every member of
     the class as well as one fixed controller can, which training then improves (on the CSTR this start, untrained,
-    beat the previous trained controller)."""
+    beat the previous trained controller). ``gains_file``: a ``fixed_pid.json`` to read the gains from instead (a
+    run folder's, :func:`~ctxctrl.controllers.fixed_pid.provide_gains`)."""
 
-    pid = fixed_pid(plant)
+    pid = fixed_pid(plant, gains_file)
     e_scale = float(model.get("e_scale") or plant.controller.e_scale)
     u_scale = [float(x) for x in (model.get("u_scale") or plant.controller.u_scale)]
     ts = plant.ts
@@ -457,14 +458,20 @@ def fixed_pid_start(plant, model: dict) -> dict:
     }
 
 
-def load_config(path=None, overrides=(), budget_s: float | None = None, *, plant=None) -> TrainConfig:
+def load_config(
+    path=None, overrides=(), budget_s: float | None = None, *, plant=None, gains_folder=None
+) -> TrainConfig:
     """Config from a TOML or JSON file (optional) plus ``key=value`` overrides (dotted keys, JSON values).
 
     The defaults are those of the config's plant class: ``plant`` (a PlantClass: ``--plant`` resolved by the
     caller, winning over the file), else the file's or an override's ``plant`` (a name or file, resolved here: the
     config parsing is the edge), else the config format's default, :data:`ctxctrl.plants.DEFAULT`; with a wall-clock
     budget ``budget_s`` [s], :data:`BUDGET_RECIPE` over them, and the PID layer started as the class's best fixed
-    PID (:func:`fixed_pid_start`) unless a gain is given (the file and the overrides still win).
+    PID (:func:`fixed_pid_start`) unless a gain is given (the file and the overrides still win). ``gains_folder``
+    (the run folder): for a class without committed fixed-PID gains, that start's gains are read from its
+    ``fixed_pid.json``, tuned into it first where it has none (:func:`~ctxctrl.controllers.fixed_pid.provide_gains`),
+    so a run tunes them once: its torchrun ranks and every resume read them (without it: tuned in this process).
+    ``plant`` None: the class the file or an override names (the config format's default where none does).
     """
     d = {f.name: None for f in fields(TrainConfig)}  # the settings' names (the class's defaults come below)
     loaded = {}
@@ -490,7 +497,8 @@ def load_config(path=None, overrides=(), budget_s: float | None = None, *, plant
         d.update(recipe, budget_s=budget_s)
         gains = set(loaded.get("model", {})) | {k.split(".", 1)[1] for k in _override_keys(overrides, "model.")}
         if not gains & {f"{g}_init" for g in GAINS}:  # the start: the class's best fixed PID
-            d["model"].update(fixed_pid_start(plant, d["model"]))
+            file = None if gains_folder is None else provide_gains(plant, gains_folder)  # None: committed gains
+            d["model"].update(fixed_pid_start(plant, d["model"], file))
     if path is not None:
         for k, v in loaded.items():
             if k == "model":
@@ -1453,17 +1461,35 @@ def parse_budget(text) -> float:
     return check_number("--budget (seconds)", value * units[unit], 0.0, MAX_BUDGET_S, low_open=True)
 
 
-def _relaunch_ranks(ranks: int) -> int | None:
-    """Run this ``ctxctrl train`` command again under torchrun with ``ranks`` processes, and its exit status; None
-    where it cannot be (already a rank, one rank asked, or not run from the command line)."""
+def train_argv(args) -> list[str]:
+    """The ``ctxctrl train`` command line (from ``train`` on) that gives the parsed ``args`` again: each option of
+    :func:`configure_parser` whose value is not its default, flags as flags, ``--set`` once per item."""
+    parser = argparse.ArgumentParser(add_help=False)
+    configure_parser(parser)
+    argv = ["train"]
+    for action in parser._actions:
+        option, value = action.option_strings[-1], getattr(args, action.dest, action.default)
+        if value is None or value == action.default:
+            continue
+        if action.nargs == 0:  # a flag (store_true)
+            argv.append(option)
+        elif isinstance(value, list):  # --set, once per item
+            for item in value:
+                argv += [option, str(item)]
+        else:
+            argv += [option, str(value)]
+    return argv
+
+
+def _relaunch_ranks(args, ranks: int) -> int | None:
+    """Run the ``ctxctrl train`` command of the parsed ``args`` (:func:`train_argv`) again under torchrun with
+    ``ranks`` processes, and its exit status; None where it is not to be (already a rank, or one rank asked)."""
     import subprocess
 
-    argv = sys.argv[1:]
-    if ranks <= 1 or "WORLD_SIZE" in os.environ or "train" not in argv:
+    if ranks <= 1 or "WORLD_SIZE" in os.environ:
         return None
-    argv = argv[argv.index("train") :]
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={ranks}"]
-    command += ["-m", "ctxctrl", *argv]
+    command += ["-m", "ctxctrl", *train_argv(args)]
     print(f"ctxctrl train: {ranks} ranks (torchrun), one thread each", file=sys.stderr, flush=True)
     return subprocess.run(command, env={**os.environ, "OMP_NUM_THREADS": "1"}).returncode
 
@@ -1475,9 +1501,6 @@ def run(args) -> int:
         check_int("--ranks (training processes)", ranks, 1, MAX_SIZE["workers"])
     elif budget_s is not None:
         ranks = min(2, os.cpu_count() or 1)
-    code = _relaunch_ranks(ranks or 1)
-    if code is not None:
-        return code
     overrides = list(args.set)
     plant = _plants.get(args.plant) if getattr(args, "plant", None) else None  # the edge: --plant, once
     if args.stages is not None:  # "" is refused by TrainConfig, not read as "all stages"
@@ -1486,7 +1509,13 @@ def run(args) -> int:
         overrides.append(f"batch_size={args.batch_size}")
     if args.device:
         overrides.append(f"device={json.dumps(args.device)}")
-    config = load_config(args.config, overrides, budget_s=budget_s, plant=plant)
+    check_run_folder(args.out, force=args.force)  # before the fixed-PID gains of the budget's start are written there
+    # the config checked, and a class's on-demand fixed-PID gains tuned, once, before the ranks start: they and a
+    # resume read the gains from the run folder
+    config = load_config(args.config, overrides, budget_s=budget_s, plant=plant, gains_folder=args.out)
+    code = _relaunch_ranks(args, ranks or 1)
+    if code is not None:
+        return code
     if budget_s is not None and os.environ.get("RANK", "0") == "0":  # rank 0 alone (before the process group)
         plan = ", ".join(f"stage {s} ends by {config.deadline_s(s) / 60:.1f} min" for s in config.run_stages)
         print(f"ctxctrl train: budget {budget_s / 60:.1f} min: {plan}", file=sys.stderr, flush=True)
