@@ -30,7 +30,7 @@ def _random_inputs(plant, n, rng):
 # ---- every class ------------------------------------------------------------------------------------------
 def test_both_shipped_classes_are_registered():
     assert {"evaporator", "cstr"} <= set(CLASSES) and plants.DEFAULT == "evaporator"
-    assert plants.get("evaporator") is EVAPORATOR and plants.get("cstr") is CSTR and plants.get() is EVAPORATOR
+    assert plants.get("evaporator") is EVAPORATOR and plants.get("cstr") is CSTR and plants.get(None) is EVAPORATOR
 
 
 @pytest.mark.parametrize("name", CLASSES)

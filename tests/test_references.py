@@ -12,7 +12,7 @@ from ctxctrl.sim.references import (
 )
 from ctxctrl.plants.evaporator import EVAPORATOR
 
-REFERENCE_MODEL = plants.get().reference_model  # the evaporator's: the paper's M
+REFERENCE_MODEL = plants.get("evaporator").reference_model  # the evaporator's: the paper's M
 
 
 def test_reference_model_is_the_papers_and_has_unit_dc_gain():
@@ -105,7 +105,7 @@ def test_random_references_reject_bad_ranges():
 
 
 def test_default_class_is_the_evaporator():
-    assert plants.get() is plants.get("evaporator") and plants.DEFAULT == "evaporator"
+    assert plants.get(None) is plants.get("evaporator") and plants.DEFAULT == "evaporator"
     np.testing.assert_array_equal(
         random_step_references(4, seed=2, plant=EVAPORATOR), random_step_references(4, seed=2, plant="evaporator")
     )

@@ -128,13 +128,14 @@ def unregister(name: str) -> None:
             sys.modules.pop(module_name(file), None)
 
 
-def get(plant: str | PlantClass | None = None) -> PlantClass:
+def get(plant: str | PlantClass | None) -> PlantClass:
     """Look up a plant class by name, or load it from a user's file.
 
     Parameters
     ----------
     plant : str, PlantClass or None
-        A registered name (:func:`names`), a class (returned as it is), None for :data:`DEFAULT`, the name of
+        Required: a registered name (:func:`names`), a class (returned as it is), None for :data:`DEFAULT` (written
+        out by the edge that reads a user's omitted choice: a page or a file naming no class), the name of
         an installed package's class (entry-point group :data:`ENTRY_POINT_GROUP`), or a user's file
         ``"my_plant.py"`` / ``"my_plant.py:name"``: the file is imported once per process as a module of a
         stable name (:func:`module_name`; worker processes and pickling find it again) and the class it
