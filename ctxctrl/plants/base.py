@@ -955,8 +955,8 @@ def require(plant, what: str) -> PlantClass:
     Parameters
     ----------
     plant : PlantClass
-        The class the caller got from :func:`get` (the command line, the dashboard, a config) or from an object
-        it already holds (a :class:`PlantBatch`, a Trajectory, a checkpoint).
+        The class the caller got from :func:`ctxctrl.plants.get` (the command line, the dashboard, a config) or
+        from an object it already holds (a :class:`PlantBatch`, a Trajectory, a checkpoint).
     what : str
         What needs it, for the message (e.g. ``"check_reference"``).
 
