@@ -48,7 +48,9 @@ def _checkpoint_file(tmp, kind):
         return path
     torch.manual_seed(0)
     good = tmp / "good.pt"
-    save_model(ContextualControllerModel(ControllerConfig(n_layer=1, n_head=2, n_embd=8, d_mlp=16)), good)
+    save_model(
+        ContextualControllerModel(ControllerConfig(plant="evaporator", n_layer=1, n_head=2, n_embd=8, d_mlp=16)), good
+    )
     if kind == "truncated":
         path.write_bytes(good.read_bytes()[:300])
     elif kind == "corrupt":
@@ -95,7 +97,7 @@ def _scenario(data: bytes):
     """The dashboard's scenario reader (the upload callback's), its errors raised as the page shows them."""
     from ctxctrl.apps.dashboard import scenario_from_json
 
-    errors = scenario_from_json(data).errors
+    errors = scenario_from_json(data, EVAPORATOR).errors
     if errors:
         raise ValueError("; ".join(errors))
 
@@ -200,9 +202,14 @@ LIBRARY = [
     ),
     ("zero plants", lambda t: ctxctrl.sample_plants(0, plant=EVAPORATOR), ValueError, ">= 1"),
     ("unknown constant", lambda t: ctxctrl.sample_plants(3, only=["gama"], plant=EVAPORATOR), ValueError, "allowed"),
-    ("plant constants wrong shape", lambda t: PlantBatch(np.ones((2, 7))), ValueError, "shape"),
-    ("plant constant negative", lambda t: PlantBatch(-EVAPORATOR.nominal), ValueError, "keep the sign"),
-    ("initial input out of range", lambda t: InitialConditions([[25, 50]], [[500, 200]]), ValueError, "[0, 400]"),
+    ("plant constants wrong shape", lambda t: PlantBatch(np.ones((2, 7)), EVAPORATOR), ValueError, "shape"),
+    ("plant constant negative", lambda t: PlantBatch(-EVAPORATOR.nominal, EVAPORATOR), ValueError, "keep the sign"),
+    (
+        "initial input out of range",
+        lambda t: InitialConditions([[25, 50]], [[500, 200]], EVAPORATOR),
+        ValueError,
+        "[0, 400]",
+    ),
     ("noise variance negative", lambda t: ctxctrl.Noise(process_var=-0.1), ValueError, ">= 0"),
     ("noise variance inf", lambda t: ctxctrl.Noise(measurement_var=float("inf")), ValueError, "finite"),
     (
@@ -306,7 +313,7 @@ LIBRARY = [
     (
         "rollout 64 layers x 64 heads x 256 x 10000 x 10 episodes",
         lambda t: validation.check_rollout_memory(
-            ControllerConfig(n_layer=64, n_head=64, n_embd=256, n_ctx=10_000), 10
+            ControllerConfig(plant="evaporator", n_layer=64, n_head=64, n_embd=256, n_ctx=10_000), 10
         ),
         ValueError,
         "MAX_MEMORY_BYTES",
