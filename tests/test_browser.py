@@ -838,8 +838,8 @@ def test_closed_loop_inputs_survive_a_long_visit_to_training_and_a_class_switch(
     nav(browser, "Training")
     time.sleep(25)  # longer than any of the Training page's refreshes (its idle monitor reruns every 10 s)
     wait(browser, settled(), what="the Training page")
-    other = next(p.title for p in map(plants.get, plants.names()) if p.name != plants.DEFAULT)
-    for title in (other, plants.get(plants.DEFAULT).title):  # another class and back
+    other = next(name for name in plants.names() if name != plants.DEFAULT)
+    for title in (other, plants.DEFAULT):  # another class and back, by the name the selector shows
 
         def pick(d, title=title):  # a real click opens the list (a script's click does not); tried until it does
             box = d.find_element(By.CSS_SELECTOR, '[data-testid="stSidebar"] [data-testid="stSelectbox"] input')

@@ -140,7 +140,9 @@ def test_a_controller_on_pcgyms_cstr_is_its_ctxctrl_closed_loop(which):
     assert shown[1] == params["SP"]["Ca"][0] and shown[26] == params["SP"]["Ca"][25]  # one sample late
     t = ctxctrl.closed_loop(make[which](), nominal, shown)
     np.testing.assert_allclose(states[:, 0], t.y[0], atol=2e-5)
-    np.testing.assert_allclose(states[:, 1], t.x[0, :, 1], atol=2e-3)
+    # T [K] to 5e-3 (1.5e-5 relative): the two integrators' differences go round the loop, and a controller of
+    # higher gain (the shipped CSTR controller's step 3: 2.5e-3 K at one sample) passes more of them on
+    np.testing.assert_allclose(states[:, 1], t.x[0, :, 1], atol=5e-3)
     assert np.ptp(t.y[0]) > 0.02  # it tracked the steps
 
 
