@@ -152,9 +152,9 @@ class ConstantInput(Controller):
     >>> import numpy as np
     >>> from ctxctrl import nominal_plant
     >>> c = ConstantInput()  # any class: that of the plants it is reset with
-    >>> c.reset(2, u_prev=[[200.0, 200.0], [210.0, 190.0]], plants=nominal_plant(2, plant="evaporator"))
+    >>> c.reset(2, u_prev=[[300.0], [301.5]], plants=nominal_plant(2, plant="cstr"))
     >>> c.step(np.zeros(2), np.zeros(2)).tolist()
-    [[200.0, 200.0], [210.0, 190.0]]
+    [[300.0], [301.5]]
     """
 
     name = "constant input"

@@ -51,9 +51,9 @@ class PID(Controller):
 
     Examples
     --------
-    >>> pi = PID(kp=[1.0, 0.0], ki=[0.1, 0.0], plant="evaporator")  # a PI on P100, F200 held
+    >>> pi = PID(kp=[1.0], ki=[0.1], plant="cstr")  # a PI on the coolant temperature
     >>> pi.kd.tolist()
-    [0.0, 0.0]
+    [0.0]
     """
 
     name = "PID"

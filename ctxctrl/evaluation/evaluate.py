@@ -9,8 +9,8 @@ Library API (the dashboard and the CLI call the same functions)::
 
     from ctxctrl import plants
     from ctxctrl.evaluation import evaluate
-    evap = plants.get("evaporator")  # the class, resolved once (every function below takes the object)
-    res = evaluate.paper_protocol(controllers=("pid", "nmpc-oracle-10"), plant=evap, seed=0, progress=cb)
+    cls = plants.get(name)  # the class, resolved once (every function below takes the object)
+    res = evaluate.paper_protocol(controllers=("pid", "nmpc-oracle-10"), plant=cls, seed=0, progress=cb)
     res.summary_frame(); res.boxplot_figure(); res.responses_figure(); res.band_figure(); res.save("out/")
     evaluate.noise_free_comparison(...)   # many held-out plants and random references, no noise
     evaluate.robustness_map(...)          # error vs perturbation level of the plant class -> RobustnessResult

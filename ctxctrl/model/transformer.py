@@ -124,13 +124,6 @@ class Block(nn.Module):
         return x + self.mlp(self.ln_2(x))
 
 
-def _with_format_plant(d):
-    """A model config read from a file with its ``plant``: the checkpoint format's default, the evaporator, where it
-    names none (every checkpoint and config written before the field was for the evaporator); a config built in
-    Python names its class."""
-    return {"plant": _plants.DEFAULT, **d} if isinstance(d, dict) else d
-
-
 @dataclass
 class ControllerConfig:
     """Architecture and fixed normalisation of the contextual controller (defaults: the paper's Table 2).
@@ -138,7 +131,7 @@ class ControllerConfig:
     The normalisation and the initial PI default to the plant class's
     (:class:`~ctxctrl.plants.ControllerDefaults`); every per-input tuple has one entry per input of the class.
     ``plant`` is required (keyword): a :class:`~ctxctrl.plants.PlantClass` or its name, kept as the name; only
-    :meth:`from_dict` / :meth:`from_checked_dict` fill in the evaporator, for the files written before it existed.
+    :meth:`from_dict` / :meth:`from_checked_dict` fill in ``plants.DEFAULT``, for the files written before it existed.
     """
 
     n_layer: int = 8  #: Transformer blocks (paper: 8)
@@ -255,7 +248,7 @@ class ControllerConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ControllerConfig":
-        return from_plain_dict(cls, _with_format_plant(d), "model")
+        return from_plain_dict(cls, _plants.with_format_default(d), "model")
 
     @classmethod
     def from_checked_dict(cls, d, what: str = "model") -> "ControllerConfig":
@@ -267,7 +260,9 @@ class ControllerConfig:
             raise ValueError(f"{what} must be a table of model settings; got {type(d).__name__}")
         if d.get("e_scale") is not None:  # __post_init__ checks > 0 only, and fails on a non-number
             check_number("model.e_scale (output unit)", d["e_scale"], 0.0, low_open=True)
-        config = from_plain_dict(cls, _with_format_plant(d), "model")  # builds no model: a dataclass of settings
+        config = from_plain_dict(
+            cls, _plants.with_format_default(d), "model"
+        )  # builds no model: a dataclass of settings
         n_layer, n_embd, d_mlp = config.n_layer, config.n_embd, config.d_mlp
         weights = n_layer * (4 * n_embd * n_embd + 2 * n_embd * d_mlp)
         if weights > MAX_MODEL_PARAMETERS:

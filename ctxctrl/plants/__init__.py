@@ -34,6 +34,7 @@ from .cstr import CSTR as _CSTR  # the built-in classes (registered below)
 from .evaporator import EVAPORATOR as _EVAPORATOR
 
 __all__ = [
+    "with_format_default",
     "PlantClass",
     "Signal",
     "Constant",
@@ -126,6 +127,13 @@ def unregister(name: str) -> None:
         if name in found:
             del _LOADED_FILES[file]
             sys.modules.pop(module_name(file), None)
+
+
+def with_format_default(settings):
+    """A settings dict read from a file (a checkpoint's model or training config) with its ``plant``, the files'
+    default class :data:`DEFAULT` where it names none: every file written before the field existed was for that
+    class. Anything else is returned as it is (its reader names what is wrong with it)."""
+    return {"plant": DEFAULT, **settings} if isinstance(settings, dict) else settings
 
 
 def get(plant: str | PlantClass | None) -> PlantClass:

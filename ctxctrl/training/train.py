@@ -165,8 +165,8 @@ class TrainConfig:
     """Everything a training run depends on; saved in every checkpoint as a plain dict.
 
     ``plant`` is required: a :class:`~ctxctrl.plants.PlantClass` or its name or file (kept as the name); only
-    :meth:`from_dict` (a checkpoint's config) and :func:`load_config` (a config file) fill in the evaporator, for the
-    files written before the field existed or that name no class.
+    :meth:`from_dict` (a checkpoint's config) and :func:`load_config` (a config file) fill in the format's default class
+    (``plants.DEFAULT``), for the files written before the field existed or that name no class.
     """
 
     plant: str  #: the plant class trained on (``ctxctrl plants`` lists them), by name
@@ -424,9 +424,9 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
-        """A config from a plain dict (a checkpoint's, a config file's); one without ``plant`` is the evaporator's,
-        the format's default (every run before the field trained the evaporator)."""
-        return from_plain_dict(cls, {"plant": _plants.DEFAULT, **d} if isinstance(d, dict) else d, "training")
+        """A config from a plain dict (a checkpoint's, a config file's); one without ``plant`` is the format's
+        default class's (:func:`ctxctrl.plants.with_format_default`)."""
+        return from_plain_dict(cls, _plants.with_format_default(d), "training")
 
 
 def _stage_from_dict(d, i) -> StageConfig:
