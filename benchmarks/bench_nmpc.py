@@ -16,7 +16,7 @@ import torch
 from ctxctrl import closed_loop, random_step_references, sample_plants
 from ctxctrl.controllers.nmpc import NMPC
 from ctxctrl.controllers.pid import PID
-from ctxctrl.evaluation.evaluate import contextual_status
+from ctxctrl.controllers.registry import contextual_status
 
 
 def step_times_ms(controller, plants, refs) -> np.ndarray:

@@ -13,9 +13,9 @@ Groups:
 - results: :class:`Trajectory`, :func:`metrics_frame`, :func:`comparison_figure`
 - controllers: :class:`Controller`, :class:`ConstantInput`, :class:`Handover`, :class:`PID`, :class:`NMPC`,
   :class:`ContextualController` and :func:`load_controller` (a checkpoint, or a class's shipped one: ``plant=``)
-- experiments (submodules): :mod:`ctxctrl.controllers.identify`, :mod:`ctxctrl.evaluation.evaluate` (controllers by
-  name in :mod:`ctxctrl.controllers.registry`, result objects in :mod:`ctxctrl.evaluation.results`),
-  :mod:`ctxctrl.evaluation.reproduce`
+- experiments (submodules): :mod:`ctxctrl.controllers.identify`, :mod:`ctxctrl.evaluation.evaluate` (the sections;
+  any comparison: :mod:`ctxctrl.evaluation.comparison`; controllers by name in :mod:`ctxctrl.controllers.registry`,
+  result objects in :mod:`ctxctrl.evaluation.results`), :mod:`ctxctrl.evaluation.reproduce`
 """
 
 from . import plants

@@ -13,6 +13,7 @@ import torch
 import ctxctrl
 from ctxctrl.evaluation import folder as evaluation_folder
 from ctxctrl.evaluation import evaluate
+from ctxctrl.controllers import registry
 from ctxctrl.apps import export
 from ctxctrl.core import safe_io
 from ctxctrl.training import run_folder
@@ -221,7 +222,7 @@ LIBRARY = [
     ("RK4 sub-steps zero", lambda t: _closed(substeps=0), ValueError, "substeps"),
     ("NMPC horizon zero", lambda t: ctxctrl.NMPC(0, plant=EVAPORATOR), ValueError, "horizon"),
     ("NMPC horizon negative", lambda t: ctxctrl.NMPC(-5, plant=EVAPORATOR), ValueError, "horizon"),
-    ("unknown controller name", lambda t: evaluate.parse_controller_name("lqr"), ValueError, "allowed"),
+    ("unknown controller name", lambda t: registry.parse_controller_name("lqr"), ValueError, "allowed"),
     (
         "checkpoint missing",
         lambda t: load_controller(_checkpoint_file(t, "missing")),
@@ -395,7 +396,7 @@ LIBRARY = [
     ),
     (
         "NMPC horizon without an upper bound",
-        lambda t: evaluate.parse_controller_name("nmpc-oracle-99999999"),
+        lambda t: registry.parse_controller_name("nmpc-oracle-99999999"),
         ValueError,
         "[1, 100]",
     ),
@@ -455,7 +456,7 @@ LIBRARY = [
         ValueError,
         "tolerance",
     ),
-    ("controller name not a string", lambda t: evaluate.parse_controller_name(5), ValueError, "string"),
+    ("controller name not a string", lambda t: registry.parse_controller_name(5), ValueError, "string"),
     (
         "train into a folder with run files but no ckpt.pt",
         lambda t: train.check_run_folder(t / "shipped"),

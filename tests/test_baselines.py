@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from ctxctrl import plants
-from ctxctrl.evaluation import evaluate
+from ctxctrl.evaluation import comparison, evaluate
 from ctxctrl.controllers import registry
 from ctxctrl.controllers import fixed_pid, robust_nmpc, simc
 from ctxctrl.controllers.nmpc import NMPC, _scales
@@ -100,7 +100,7 @@ def test_tune_fixed_pid_tiny_reports_its_set_and_time_and_round_trips(tmp_path):
 def test_tuning_plants_are_not_the_evaluations():
     tuning = EVAP.sample_plants(16, seed=fixed_pid._seed(1)).theta
     for seed in range(6):  # the sections' seeds for --seed 0
-        evaluation = EVAP.sample_plants(20, seed=evaluate._sub_seed(seed, 1)).theta
+        evaluation = EVAP.sample_plants(20, seed=comparison.sub_seed(seed, 1)).theta
         assert not np.isclose(tuning[:, None, :], evaluation[None]).all(axis=2).any()
 
 

@@ -387,10 +387,10 @@ def run_comparison(driver, url, seed, nmpc_horizon=None):
 
 def expected_pid_frame(seed):
     from ctxctrl import sample_plants, step_reference
-    from ctxctrl.evaluation import evaluate
+    from ctxctrl.evaluation import comparison
 
     ref = step_reference([(0, 25.0), (20, 21.0), (60, 23.5)], length=100, plant=EVAPORATOR)
-    result = evaluate.compare(["pid"], sample_plants(4, 0.05, seed=seed, plant=EVAPORATOR), ref, seed=seed, workers=1)
+    result = comparison.compare(["pid"], sample_plants(4, 0.05, seed=seed, plant=EVAPORATOR), ref, seed=seed, workers=1)
     return result.trajectories["PID"].to_frame()
 
 

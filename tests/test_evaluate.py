@@ -5,7 +5,8 @@ import pytest
 
 from ctxctrl import sample_plants
 from ctxctrl.apps import cli
-from ctxctrl.evaluation import evaluate
+from ctxctrl.controllers import registry
+from ctxctrl.evaluation import comparison, evaluate
 from ctxctrl.controllers.nmpc import NMPC
 from ctxctrl.controllers.pid import PID
 from ctxctrl.plants.evaporator import EVAPORATOR
@@ -23,7 +24,7 @@ TINY_ID = {"n_samples": 60, "max_steps": 3}
     ],
 )
 def test_parse_controller_name(name, kind, horizon):
-    assert evaluate.parse_controller_name(name) == (kind, horizon)
+    assert registry.parse_controller_name(name) == (kind, horizon)
 
 
 @pytest.mark.parametrize(
@@ -32,15 +33,15 @@ def test_parse_controller_name(name, kind, horizon):
 )
 def test_bad_controller_names_raise(name, word):
     with pytest.raises(ValueError, match=word):
-        evaluate.make_controller(name, plant=EVAPORATOR)
+        registry.make_controller(name, plant=EVAPORATOR)
 
 
 def test_make_controller_builds_the_standard_set():
-    assert isinstance(evaluate.make_controller("pid", plant=EVAPORATOR), PID)
-    c = evaluate.make_controller("nmpc-oracle-5", plant=EVAPORATOR)
+    assert isinstance(registry.make_controller("pid", plant=EVAPORATOR), PID)
+    c = registry.make_controller("nmpc-oracle-5", plant=EVAPORATOR)
     assert isinstance(c, NMPC) and c.horizon == 5
     with pytest.raises(ValueError, match="identified"):
-        evaluate.make_controller("nmpc-id-5", plant=EVAPORATOR)
+        registry.make_controller("nmpc-id-5", plant=EVAPORATOR)
 
 
 def test_paper_protocol_tiny_end_to_end(tmp_path):
@@ -69,7 +70,7 @@ def test_paper_protocol_tiny_end_to_end(tmp_path):
 
 
 def test_a_contextual_checkpoint_that_does_not_load_is_skipped_with_a_note(tmp_path):
-    res = evaluate.compare(
+    res = comparison.compare(
         ("pid", "contextual"),
         sample_plants(2, seed=0, plant=EVAPORATOR),
         np.full(8, 24.0),
@@ -91,7 +92,7 @@ def test_identified_nmpc_gets_its_own_rows_in_blocks_of_episodes(noisy, monkeypa
 
     monkeypatch.setattr(NMPC, "reset", spy)
     plants = sample_plants(5, seed=0, plant=EVAPORATOR)
-    res = evaluate.compare(
+    res = comparison.compare(
         ("nmpc-id-2",),
         plants,
         np.full(8, 24.0),
@@ -114,8 +115,8 @@ def test_preview_option_gives_each_episode_its_own_future_reference():
         sample_plants(3, seed=0, plant=EVAPORATOR),
         np.array([[25.0] * 5 + [21.0] * 10, [25.0] * 8 + [23.0] * 7, [25.0] * 15]),
     )
-    plain = evaluate.compare(("nmpc-oracle-3",), plants, refs, workers=1)
-    ahead = evaluate.compare(("nmpc-oracle-3",), plants, refs, workers=1, nmpc_options={"preview": True})
+    plain = comparison.compare(("nmpc-oracle-3",), plants, refs, workers=1)
+    ahead = comparison.compare(("nmpc-oracle-3",), plants, refs, workers=1, nmpc_options={"preview": True})
     a, b = plain.trajectories["NMPC oracle N=3"].m_rmse, ahead.trajectories["NMPC oracle N=3"].m_rmse
     assert np.all(b[:2] < a[:2]) and b[2] == pytest.approx(a[2], abs=1e-6)
 
@@ -152,7 +153,7 @@ def test_bad_experiment_settings_raise(kwargs, word):
 
 def test_compare_checks_reference_rows():
     with pytest.raises(ValueError, match="references"):
-        evaluate.compare(("pid",), sample_plants(3, seed=0, plant=EVAPORATOR), np.full((2, 5), 24.0))
+        comparison.compare(("pid",), sample_plants(3, seed=0, plant=EVAPORATOR), np.full((2, 5), 24.0))
 
 
 def test_cli_evaluate_tiny(tmp_path, capsys):
@@ -212,7 +213,7 @@ def test_cli_evaluate_tiny(tmp_path, capsys):
 
 def test_two_names_for_one_controller_run_once_with_a_note():
     """Under state_estimate="ekf", nmpc-oracle-2 and nmpc-oracle-2-ekf are one controller: one row, a note."""
-    from ctxctrl.evaluation.evaluate import compare
+    from ctxctrl.evaluation.comparison import compare
     from ctxctrl.plants import sample_plants
 
     res = compare(
@@ -228,7 +229,7 @@ def test_two_names_for_one_controller_run_once_with_a_note():
 
 def test_switch_on_frame_separates_the_first_seconds_from_the_tracking():
     """The oracle holds the drifting plant from its first input; the PID meets the drift a sample later."""
-    res = evaluate.compare(
+    res = comparison.compare(
         ("pid", "nmpc-oracle-3"), sample_plants(3, seed=4, plant=EVAPORATOR), np.full(15, 23.0), workers=1
     )
     table = res.switch_on_frame().set_index("controller")
@@ -276,19 +277,19 @@ def test_two_contextual_checkpoints_compare_side_by_side_and_a_bad_one_is_a_note
     a = tiny_checkpoint(tmp_path / "runs" / "a" / "controller.pt")
     b = tiny_checkpoint(tmp_path / "runs" / "b" / "controller.pt", kp_scale=3.0)
     names = [registry.contextual_name(a), registry.contextual_name(b), registry.contextual_name(tmp_path / "gone.pt")]
-    res = evaluate.compare([*names, "pid"], sample_plants(2, seed=0, plant=EVAPORATOR), np.full(20, 24.0), workers=1)
+    res = comparison.compare([*names, "pid"], sample_plants(2, seed=0, plant=EVAPORATOR), np.full(20, 24.0), workers=1)
     assert list(res.trajectories) == ["contextual (runs/a)", "contextual (runs/b)", "PID"]
     frame = res.summary_frame().set_index("controller")
     assert frame.loc["contextual (runs/a)", "M-RMSE mean [%]"] != frame.loc["contextual (runs/b)", "M-RMSE mean [%]"]
     assert len(res.notes) == 1 and "gone.pt) skipped: no checkpoint loaded (FileNotFoundError" in res.notes[0]
-    both = evaluate.compare(
+    both = comparison.compare(
         ["contextual", names[1]], sample_plants(2, seed=0, plant=EVAPORATOR), np.full(20, 24.0), contextual_path=a
     )
     assert list(both.trajectories) == ["contextual", "contextual (runs/b)"]
     np.testing.assert_array_equal(both.trajectories["contextual"].u, res.trajectories["contextual (runs/a)"].u)
     twin = tiny_checkpoint(tmp_path / "other" / "runs" / "a" / "controller.pt")
     with pytest.raises(ValueError, match=r"would all be shown as 'contextual \(runs/a\)'.*last two folders"):
-        evaluate.compare(
+        comparison.compare(
             [names[0], registry.contextual_name(twin)], sample_plants(1, plant=EVAPORATOR), np.full(20, 24.0)
         )
 
@@ -300,7 +301,7 @@ def test_progress_names_each_controller_as_the_pages_show_it(tmp_path):
 
     a = registry.contextual_name(tiny_checkpoint(tmp_path / "runs" / "a" / "controller.pt"))
     messages = []
-    evaluate.compare(
+    comparison.compare(
         ["pid", "nmpc-oracle-2", "nmpc-id-2-of", a],
         sample_plants(1, seed=0, plant=EVAPORATOR),
         np.full(6, 24.0),

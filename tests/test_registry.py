@@ -6,7 +6,8 @@ import pytest
 
 from ctxctrl import plants
 from ctxctrl.controllers import names as display_names
-from ctxctrl.evaluation import evaluate
+from ctxctrl.apps import evaluate_cli
+from ctxctrl.evaluation import comparison, evaluate
 from ctxctrl.evaluation import experiments
 from ctxctrl.controllers import registry
 from ctxctrl.controllers.base import ConstantInput
@@ -41,7 +42,7 @@ def test_unknown_names_are_errors_never_dropped():
     with pytest.raises(ValueError, match="horizon"):
         registry.make_controller("nmpc-robust-0", plant=EVAPORATOR)
     with pytest.raises(ValueError, match="unknown controller 'lqr'"):
-        evaluate.compare(["pid", "lqr"], EVAPORATOR.nominal_plant(), np.full(5, 25.0), workers=1)
+        comparison.compare(["pid", "lqr"], EVAPORATOR.nominal_plant(), np.full(5, 25.0), workers=1)
     assert display_names.kind_of("LQR") is None and display_names.display_name("LQR") == "LQR"
 
 
@@ -128,10 +129,10 @@ def test_comparison_markdown_has_the_best_non_oracle_line():
 def test_paper_protocol_under_the_authors_noise_reading_shows_their_figures():
     res = evaluate.paper_protocol(["pid"], n_plants=2, length=10, workers=1, noise_reading="sd", plant=EVAPORATOR)
     assert (res.settings["process_var"], res.settings["measurement_var"]) == pytest.approx((0.01, 0.01))
-    text = evaluate._section_text(res)
+    text = evaluate_cli._section_text(res)
     assert "| authors (published) | 0.2344 (0.0369) | 0.4097 (0.5288) | 0.5071 (0.3984) |" in text
     assert "best non-oracle" in text
-    assert "authors (published)" not in evaluate._section_text(
+    assert "authors (published)" not in evaluate_cli._section_text(
         evaluate.paper_protocol(["pid"], n_plants=2, length=10, workers=1, plant=EVAPORATOR)
     )
     with pytest.raises(ValueError, match="noise_reading"):

@@ -6,7 +6,7 @@ reads a display name back), its colours, how it is built (``build(name, *, plant
 contextual_path, noise, **options)``), the default controller sets of the ``ctxctrl evaluate`` sections it
 joins (:func:`section_controllers`), whether it runs in the evaluation's NMPC process pool, whether it knows
 the true plant (an oracle: left out of the "best non-oracle" comparison) and whether it needs identified
-constants. :mod:`ctxctrl.controllers.names`, :mod:`ctxctrl.evaluation.evaluate` and the dashboard's pages read it.
+constants. :mod:`ctxctrl.controllers.names`, :mod:`ctxctrl.evaluation.comparison` and the dashboard's pages read it.
 
 The kinds are registered by the modules of :mod:`ctxctrl.controllers`, which its ``__init__`` imports (so
 they are registered once anything of the package is: :mod:`~ctxctrl.controllers.standard` holds ``contextual``,

@@ -1,9 +1,11 @@
-"""Evaluation: the paper's protocol (and under the authors' noise reading), a noise-free comparison, a robustness
-map, a noise sweep, a long run and disturbance rejection, as result objects.
+"""The evaluation sections: the paper's protocol (and under the authors' noise reading), a noise-free comparison, a
+robustness map, a noise sweep, a long run and disturbance rejection, as result objects; each registered in
+:mod:`ctxctrl.evaluation.experiments` (bottom of this module).
 
-This module holds the experiments and the ``ctxctrl evaluate`` command; the controller registry is
-:mod:`ctxctrl.controllers.registry`, the result objects are :mod:`ctxctrl.evaluation.results` (both re-exported
-here), and the output folder's layout is :mod:`ctxctrl.evaluation.folder`.
+Every section draws its plants, references and noise and hands them to the comparison engine
+(:func:`ctxctrl.evaluation.comparison.compare`, where the fairness and the worker pool are described); the result
+objects are :mod:`ctxctrl.evaluation.results` (re-exported here), the output folder's layout is
+:mod:`ctxctrl.evaluation.folder`, and the ``ctxctrl evaluate`` command is :mod:`ctxctrl.apps.evaluate_cli`.
 
 Library API (the dashboard and the CLI call the same functions)::
 
@@ -15,71 +17,41 @@ Library API (the dashboard and the CLI call the same functions)::
     evaluate.noise_free_comparison(...)   # many held-out plants and random references, no noise
     evaluate.robustness_map(...)          # error vs perturbation level of the plant class -> RobustnessResult
 
-Controllers are named by the kinds registered in :mod:`ctxctrl.controllers.registry` (:func:`make_controller`;
-``registry.allowed_forms()``): ``"contextual"``, ``"pid"``, ``"nmpc-oracle-<N>"``, ``"nmpc-id-<N>"``, the
-baselines ``"pi-simc"``, ``"pid-fixed"``, ``"nmpc-robust-<N>"``, ... Each section is registered in
-:mod:`ctxctrl.evaluation.experiments` (bottom of this module); ``ctxctrl evaluate`` and the Benchmark page dispatch
-through it, and each section's markdown ends with its "best non-oracle" line. The contextual controller is
-included when ``ctxctrl.load_controller`` exists and its checkpoint loads; otherwise it is skipped and
-the result's ``notes`` say why (no result is ever made up).
-
-Fairness and reproducibility:
-
-- Every controller sees the same plants, references and initial condition; with noise, every episode is
-  run on its own with a seed derived from ``(seed, episode)``, so all controllers see the same noise
-  realisation in episode ``i`` whatever the batching or the worker count.
-- NMPC episodes run in a bounded pool of ``workers`` processes (default :func:`default_workers`,
-  ``min(2, cpu count)``; ``workers=1`` runs in-process). The PID and the contextual controller run in
-  the main process meanwhile.
-- "time per step [ms]" is the controller's wall time per sample and episode. On noisy runs every
-  controller runs one episode at a time, so it is the latency of one control step; on noise-free runs
-  the batched controllers (PID, contextual) share each call across the batch, so theirs is amortised.
+Controllers are named by the kinds registered in :mod:`ctxctrl.controllers.registry`
+(:func:`~ctxctrl.controllers.registry.make_controller`; ``registry.allowed_forms()``): ``"contextual"``, ``"pid"``,
+``"nmpc-oracle-<N>"``, ``"nmpc-id-<N>"``, the baselines ``"pi-simc"``, ``"pid-fixed"``, ``"nmpc-robust-<N>"``, ...,
+or given as those names parsed once (:func:`ctxctrl.controllers.registry.parse`, as ``ctxctrl evaluate`` does).
+``ctxctrl evaluate`` and the Benchmark page dispatch through the registered sections, and each section's markdown
+ends with its "best non-oracle" line.
 """
 
 from __future__ import annotations
 
 import functools
-import math
-import os
-from concurrent.futures import Future, ProcessPoolExecutor
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
 
-from . import folder as evaluation_folder
 from . import experiments
+from .comparison import ProgressCallback, compare, sub_seed
 from .folder import SECTION_PREFIX
 from .. import plants as _plants
 from ..sim.disturbances import (
     DISTURBANCE_CHANGES,
     MAX_EPISODE_S,
     MIN_DISTURBANCE_LENGTH,
-    constants_over_time,
     disturbance_scenarios,
 )
-from ..plants import MAX_PERTURBATION, InitialConditions, PlantBatch
+from ..plants import MAX_PERTURBATION, PlantBatch
 from ..sim.references import random_step_references
 from ..controllers import registry
-from ..controllers.registry import contextual_status, make_controller, parse_controller_name
 from .results import ComparisonResult, DisturbanceResult, LongRunResult, NoiseSweepResult, RobustnessResult
-from ..controllers.names import display_name
-from ..sim.trajectory import Trajectory
-from ..sim.simulate import Noise, closed_loop
-from ..core.validation import MAX_SIZE, check_int, check_number, check_seed
-from ..controllers.identify import identify
-from ..controllers.contextual import check_device
-from ..controllers import fixed_pid
+from ..sim.simulate import Noise
+from ..core.validation import check_int, check_number
 
 __all__ = [
     "CONTROLLER_NAMES",
     "ROBUSTNESS_LEVELS",
-    "make_controller",
-    "parse_controller_name",
-    "contextual_status",
-    "default_workers",
-    "compare",
     "paper_protocol",
     "noise_free_comparison",
     "robustness_map",
@@ -87,10 +59,9 @@ __all__ = [
     "ComparisonResult",
     "RobustnessResult",
     "SECTIONS",
-    "configure_parser",
-    "run",
     "NOISE_LEVELS",
     "DISTURBANCE_CHANGES",
+    "MIN_DISTURBANCE_LENGTH",
     "check_noise_levels",
     "noise_sweep",
     "long_run_references",
@@ -105,7 +76,11 @@ __all__ = [
 
 ROBUSTNESS_LEVELS = (0.0, 0.05, 0.10, 0.15, 0.20, 0.25)  #: perturbation levels of the map (0.05 = ±5 %)
 
-ProgressCallback = Callable[[float, str], None]  #: ``progress(fraction_done in [0, 1], message)``
+SECTIONS = tuple(SECTION_PREFIX)  #: ("paper", "noise-free", "robustness", "noise-sweep", "long-run", "disturbances")
+# Controllers of each section when ``--controllers`` is not given: SECTION_CONTROLLERS, what every registered
+# kind adds to it (ctxctrl.controllers.registry.section_controllers): the paper protocol shows the NMPCs with the EKF
+# beside the true-state rows; the noise sweep compares output-feedback controllers (plus the true-state oracle as a
+# bound); the disturbance section adds the offset-free NMPCs; every section the baselines.
 
 
 def __getattr__(attr):  # read from the controller registry when asked (a kind may register after this import)
@@ -116,456 +91,10 @@ def __getattr__(attr):  # read from the controller registry when asked (a kind m
     raise AttributeError(f"module {__name__!r} has no attribute {attr!r}")
 
 
-def default_workers() -> int:
-    """Default size of the NMPC worker pool: ``min(2, os.cpu_count())``."""
-    return max(1, min(2, os.cpu_count() or 1))
-
-
-def _sub_seed(seed, *keys) -> int:
-    seed = 0 if seed is None else check_seed("seed", seed)  # numpy's "expected non-negative integer" names nothing
-    return int(np.random.SeedSequence([seed, *keys]).generate_state(1)[0])
-
-
-# ------------------------------------------------------------------------------------------- running
-
-
-def _concat(trajectories: Sequence[Trajectory], name: str) -> Trajectory:
-    """Episodes of several runs as one Trajectory; per-sample times add up (one batch after another)."""
-    if len(trajectories) == 1:
-        t = trajectories[0]
-        return Trajectory(**{**t.__dict__, "name": name})
-    cat = lambda key: np.concatenate([getattr(t, key) for t in trajectories], axis=0)  # noqa: E731
-    keys = set().union(*(t.episode_info.keys() for t in trajectories))
-    info = {
-        k: np.concatenate([np.asarray(t.episode_info.get(k, np.full(t.batch_size, np.nan))) for t in trajectories])
-        for k in sorted(keys)
-    }
-    constants = None
-    if any(t.constants is not None for t in trajectories):  # undisturbed parts: their constants held
-        nc = trajectories[0].plant.n_constants
-        constants = np.concatenate(
-            [t.constants if t.constants is not None else np.full(t.x.shape[:2] + (nc,), np.nan) for t in trajectories]
-        )
-    return Trajectory(
-        name=name,
-        time_s=trajectories[0].time_s,
-        x=cat("x"),
-        y=cat("y"),
-        u=cat("u"),
-        saturated=cat("saturated"),
-        r=cat("r"),
-        y_d=cat("y_d"),
-        diverged_at=cat("diverged_at"),
-        step_time_s=np.sum([t.step_time_s for t in trajectories], axis=0),
-        episode_info=info,
-        constants=constants,
-        plant=trajectories[0].plant,
-    )
-
-
-def _run_episodes(
-    make,
-    plants: PlantBatch,
-    refs: np.ndarray,
-    initial: InitialConditions,
-    noise: Noise,
-    seeds,
-    constants: np.ndarray | None = None,
-) -> Trajectory:
-    """Closed loop of a block of episodes: batched when noise-free, one episode per seed otherwise.
-
-    ``make(index)`` returns the controller for the episodes ``index`` (an index array), so controllers
-    with per-episode constants (identified NMPC) get the right rows. ``constants`` ``(B, N, n_c)`` are the
-    plants' constants over time when disturbed (see :mod:`ctxctrl.sim.disturbances`).
-    """
-    if not noise.active:
-        return closed_loop(make(np.arange(len(plants))), plants, refs, initial=initial, disturbances=constants)
-    runs = [
-        closed_loop(
-            make(np.array([i])),
-            plants[i],
-            refs[i : i + 1],
-            initial=InitialConditions(initial.x0[i : i + 1], initial.u_prev[i : i + 1], plants.plant),
-            noise=noise,
-            seed=int(seeds[i]),
-            disturbances=None if constants is None else constants[i : i + 1],
-        )
-        for i in range(len(plants))
-    ]
-    return _concat(runs, runs[0].name)
-
-
-def _nmpc_task(name, plant, theta, refs, x0, u_prev, identified_theta, noise, seeds, constants, nmpc_options):
-    """Worker entry: one block of NMPC episodes of the PlantClass ``plant`` (module-level so it pickles; a class
-    pickles as the way to find it again, :func:`ctxctrl.plants.source`, so a worker gets the same object)."""
-    import torch
-
-    torch.set_num_threads(1)
-    options = dict(nmpc_options)
-    preview = options.pop("preview", None)
-
-    def make(index):
-        identified = None if identified_theta is None else PlantBatch(identified_theta[index], plant)
-        kw = dict(options, preview=refs[index]) if preview is True else dict(options, preview=preview)
-        return make_controller(name, plant=plant, identified=identified, noise=noise, **kw)  # the solver is cached
-
-    return _run_episodes(
-        make, PlantBatch(theta, plant), refs, InitialConditions(x0, u_prev, plant), noise, seeds, constants
-    )
-
-
-def _blocks(n: int, workers: int) -> list[np.ndarray]:
-    size = max(1, math.ceil(n / (4 * workers)))
-    return [np.arange(i, min(n, i + size)) for i in range(0, n, size)]
-
-
-@dataclass(frozen=True)
-class _SectionEpisodes:
-    """What every controller of one comparison runs on: ``B`` plants, ``(B, N)`` references, the
-    initial condition, the noise, one noise seed per episode and the constants over time ``(B, N, n_c)``
-    when disturbed (else None)."""
-
-    plants: PlantBatch
-    refs: np.ndarray
-    initial: InitialConditions
-    noise: Noise
-    seeds: list
-    constants: np.ndarray | None = None
-
-    def __len__(self) -> int:
-        return len(self.plants)
-
-    def block(self, index: np.ndarray, identified_theta=None) -> tuple:
-        """The episodes ``index`` as picklable arguments of :func:`_nmpc_task` (after the names)."""
-        return (
-            self.plants.theta[index],
-            self.refs[index],
-            self.initial.x0[index],
-            self.initial.u_prev[index],
-            None if identified_theta is None else identified_theta[index],
-            self.noise,
-            [self.seeds[i] for i in index],
-            None if self.constants is None else self.constants[index],
-        )
-
-
-def _episodes(plants, references, noise, seed, initial, disturbances=None) -> _SectionEpisodes:
-    """Check the inputs of :func:`compare` and broadcast them to one row per episode."""
-    if not isinstance(plants, PlantBatch):
-        raise TypeError(f"plants must be a PlantBatch (see ctxctrl.sample_plants); got {type(plants).__name__}")
-    noise = Noise() if noise is None else noise
-    refs = plants.plant.check_reference(references)
-    n = len(plants)
-    if refs.shape[0] not in (1, n):
-        raise ValueError(f"references have {refs.shape[0]} rows for {n} plants: give 1 or {n}")
-    refs = np.broadcast_to(refs, (n, refs.shape[1])).copy()
-    initial = (plants.plant.initial_conditions(n) if initial is None else initial).broadcast(n)
-    constants = (
-        None if disturbances is None else constants_over_time(plants.theta, refs.shape[1], disturbances, plants.plant)
-    )
-    return _SectionEpisodes(plants, refs, initial, noise, [_sub_seed(seed, 7, i) for i in range(n)], constants)
-
-
-class _ComparisonProgress:
-    """Counts finished work items and reports ``progress(done / total, message)`` (``ekf``: the NMPCs' state comes
-    from an EKF, so their names are shown with its suffix)."""
-
-    def __init__(self, report: ProgressCallback | None, total: int, ekf: bool = False):
-        self.report = report or (lambda fraction, message: None)
-        self.total, self.done, self.ekf = max(total, 1), 0, ekf
-
-    def tick(self, message: str) -> None:
-        self.done += 1
-        self.report(self.done / self.total, message)
-
-    def episodes(self, name: str, done: int, total: int) -> None:
-        """Tick with ``"<display name>: <done>/<total> episodes"`` (a user reads display names, not registry ones)."""
-        self.tick(f"{display_name(name, self.ekf)}: {done}/{total} episode{'s' if total != 1 else ''}")
-
-
-class _InProcess:
-    """The part of an executor :func:`compare` uses, running each task at once in this process."""
-
-    def submit(self, fn, *args) -> Future:
-        fut = Future()
-        fut.set_result(fn(*args))
-        return fut
-
-    def shutdown(self, cancel_futures: bool = False) -> None:
-        pass
-
-
-def _run_local(specs, episodes: _SectionEpisodes, contextual_path, contextual_device, notes, progress) -> dict:
-    """The controllers outside the NMPC pool (PID, contextual, fixed PIDs;
-    :class:`~ctxctrl.controllers.registry.ControllerSpec` objects), batched in this process; a contextual controller
-    that does not load is skipped with a note."""
-    out = {}
-    plant = episodes.plants.plant
-    for spec in specs:
-        nm = spec.name
-        if spec.kind.kind == "contextual":  # "contextual@<path>": its own checkpoint, parsed once
-            path = spec.checkpoint or contextual_path
-            ctrl, note = contextual_status(path, contextual_device, plant=plant, name=display_name(nm))
-            if ctrl is None:
-                notes.append(note)
-                progress.tick(note)
-                continue
-        else:
-            ctrl = make_controller(nm, plant=plant, noise=episodes.noise)
-        out[nm] = _run_episodes(
-            lambda index, c=ctrl: c,
-            episodes.plants,
-            episodes.refs,
-            episodes.initial,
-            episodes.noise,
-            episodes.seeds,
-            episodes.constants,
-        )
-        progress.episodes(nm, len(episodes), len(episodes))
-    return out
-
-
-def _drop_twins(specs: Sequence[registry.ControllerSpec], state_estimate: str, notes: list) -> list:
-    """``specs`` without those that would run the same controller as an earlier one (e.g. ``nmpc-oracle-10``
-    under ``state_estimate="ekf"`` and ``nmpc-oracle-10-ekf``: one result row, one would silently replace the
-    other); each dropped one gets a note."""
-    seen, kept = {}, []
-    for spec in specs:
-        name, kind, horizon = spec.name, spec.kind.kind, spec.horizon
-        estimate = spec.kind.state_estimate(spec.params) if spec.kind.state_estimate else None
-        key = (kind, horizon, (estimate or state_estimate) if horizon else None)
-        if kind == "contextual":  # each checkpoint its own controller
-            key += (spec.checkpoint,)
-        elif not horizon:  # a kind without a horizon: its name's parameters (nmpc-handover-<k>) make it
-            key += (name,)
-        if key in seen:
-            notes.append(f"{name} skipped: the same controller as {seen[key]} here (NMPC state {key[2]!r})")
-            continue
-        seen[key] = name
-        kept.append(spec)
-    return kept
-
-
-def _kept_controllers(parsed: list, state_estimate: str, notes: list[str]) -> list:
-    """``parsed`` without its twins (noted in ``notes``); ValueError for two shown alike or one it cannot place."""
-    parsed = _drop_twins(parsed, state_estimate, notes)
-    names = [s.name for s in parsed]
-    specs = {s.name: s.kind for s in parsed}
-    shown = [display_name(nm) for nm in names]
-    twins = sorted({s for s in shown if shown.count(s) > 1})
-    if twins:  # one row per display name: two checkpoints shown alike would silently replace each other
-        raise ValueError(
-            f"controllers {', '.join(nm for nm in names if display_name(nm) in twins)} would all be shown as "
-            f"{', '.join(map(repr, twins))}: give checkpoints whose last two folders differ"
-        )
-    unplaced = [nm for nm in names if specs[nm].needs_identified and not specs[nm].pool]
-    if unplaced:  # the identification feeds the pool only: refuse rather than run without constants
-        raise ValueError(f"{unplaced}: a kind built from identified constants must run in the NMPC pool (pool=True)")
-    return parsed
-
-
-def _run_controllers(
-    parsed: list,
-    plants: PlantBatch,
-    episodes: _SectionEpisodes,
-    workers: int,
-    seed,
-    identification: dict | None,
-    nmpc_options: dict,
-    contextual_path,
-    contextual_device: str,
-    notes: list[str],
-    progress: ProgressCallback | None,
-):
-    """``({name: Trajectory}, identification or None)``: every controller of ``parsed`` run on ``episodes``.
-
-    The NMPC kinds run in a pool of ``workers`` processes (one task per block of episodes), the oracle ones
-    submitted first so that they run while the identification of the ``nmpc-id-*`` ones runs here; the rest
-    run batched in this process meanwhile.
-    """
-    names = [s.name for s in parsed]
-    specs = {s.name: s.kind for s in parsed}
-    n = len(episodes)
-    oracle = [nm for nm in names if specs[nm].pool and not specs[nm].needs_identified]
-    identified = [nm for nm in names if specs[nm].pool and specs[nm].needs_identified]
-    local = [s for s in parsed if not s.kind.pool]  # the rest run in this process, batched
-    blocks = _blocks(n, workers)
-    progress = _ComparisonProgress(
-        progress,
-        (len(oracle) + len(identified)) * len(blocks) + len(local) + bool(identified),
-        ekf=nmpc_options.get("state_estimate") == "ekf",
-    )
-    pool = (
-        ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context())
-        if workers > 1 and (oracle or identified)
-        else _InProcess()
-    )
-    pending: dict[str, list[Future]] = {}
-
-    def submit(nm, identified_theta=None):
-        pending[nm] = []
-        for index in blocks:
-            pending[nm].append(
-                pool.submit(_nmpc_task, nm, plants.plant, *episodes.block(index, identified_theta), nmpc_options)
-            )
-            if isinstance(pool, _InProcess):
-                progress.episodes(nm, index[-1] + 1, n)
-
-    ident = None
-    try:
-        for nm in oracle:  # the pool starts on these while the identification runs here
-            submit(nm)
-        if identified:
-            ident = _identify(episodes, seed, identification, progress)
-            for nm in identified:
-                submit(nm, ident.identified.theta)
-        runs = _run_local(local, episodes, contextual_path, contextual_device, notes, progress)
-        for nm, futures in pending.items():
-            parts = []
-            for fut in futures:
-                parts.append(fut.result())
-                if not isinstance(pool, _InProcess):
-                    progress.episodes(nm, sum(t.batch_size for t in parts), n)
-            runs[nm] = _concat(parts, parts[0].name)
-    finally:
-        pool.shutdown(cancel_futures=True)
-    return runs, ident
-
-
-def compare(
-    controllers: Sequence[str],
-    plants: PlantBatch,
-    references,
-    *,
-    noise: Noise | None = None,
-    seed: int | None = 0,
-    initial: InitialConditions | None = None,
-    title: str = "comparison",
-    workers: int | None = None,
-    contextual_path=None,
-    contextual_device: str = "cpu",
-    identification: dict | None = None,
-    nmpc_options: dict | None = None,
-    progress: ProgressCallback | None = None,
-    settings: dict | None = None,
-    disturbances=None,
-) -> ComparisonResult:
-    """Run named controllers on the same plants, references and noise; the core of every experiment.
-
-    Parameters
-    ----------
-    controllers : sequence of str or ControllerSpec
-        Names (see :func:`make_controller`), or the names parsed once (:func:`ctxctrl.controllers.registry.parse`);
-        duplicates are ignored.
-    plants : PlantBatch
-        ``B`` plants (one episode each).
-    references : array_like
-        ``(N,)`` shared or ``(B, N)`` references [%].
-    noise : Noise, optional
-        Process and measurement noise (default none).
-    seed : int, optional
-        Seeds the noise of each episode (and the identification).
-    initial : InitialConditions, optional
-        Default the paper's fixed initial condition.
-    title : str
-        Name of the experiment (figure titles, file names).
-    workers : int, optional
-        Size of the NMPC process pool, >= 1 (default :func:`default_workers`).
-    contextual_path : path, optional
-        Checkpoint of ``"contextual"``; ``"contextual@<path>"`` names its own (several compare side by side).
-    contextual_device : str
-        Where the contextual controller runs: ``"cpu"`` (default), ``"cuda"`` or ``"cuda:N"``.
-    identification : dict, optional
-        Keyword arguments of :func:`ctxctrl.controllers.identify.identify` for the ``nmpc-id-*`` controllers
-        (default: the paper's recipe with the experiment's noise).
-    nmpc_options : dict, optional
-        Extra :class:`~ctxctrl.controllers.nmpc.NMPC` options for every NMPC; ``preview=True`` gives each
-        NMPC episode its own true future reference.
-    progress : callable, optional
-        ``progress(fraction_done, message)``.
-    settings : dict, optional
-        Extra entries of the result's ``settings`` (what produced it).
-    disturbances : DisturbanceSchedule, list of them, or array, optional
-        Unmeasured changes of the plants' constants: a schedule (rows of time, constant, change) applied
-        to every episode, a list of one schedule per episode, or the constants of every episode and sample
-        ``(B, N, 19)`` (see :func:`~ctxctrl.sim.disturbances.constants_over_time`); never told to the
-        controllers.
-
-    Returns
-    -------
-    ComparisonResult
-        One Trajectory per controller that ran, in the order asked; ``notes`` say which were skipped and why.
-
-    Notes
-    -----
-    Long because the numpydoc docstring documents all sixteen parameters; the body is three phases, each a
-    helper: check the controllers (:func:`_kept_controllers`), run them (:func:`_run_controllers`), and
-    record the settings.
-    """
-    parsed = list({s.name: s for s in map(registry.parse, controllers)}.values())  # an unknown name raises here
-    if not parsed:
-        raise ValueError("controllers is empty; allowed names: " + registry.allowed_forms())
-    workers = check_int("workers (NMPC worker processes)", default_workers() if workers is None else workers)
-    episodes = _episodes(plants, references, noise, seed, initial, disturbances)
-    n = len(episodes)
-    nmpc_options = dict(nmpc_options or {})
-    notes: list[str] = []
-    parsed = _kept_controllers(parsed, nmpc_options.get("state_estimate", "true"), notes)
-    names = [s.name for s in parsed]
-    runs, ident = _run_controllers(
-        parsed,
-        plants,
-        episodes,
-        workers,
-        seed,
-        identification,
-        nmpc_options,
-        contextual_path,
-        contextual_device,
-        notes,
-        progress,
-    )
-    info = dict(settings or {})
-    info.update(
-        title=title,
-        plant=plants.plant.name,
-        controllers=names,
-        n_plants=n,
-        length=int(episodes.refs.shape[1]),
-        seed=seed,
-        process_var=episodes.noise.process_var,
-        measurement_var=episodes.noise.measurement_var,
-        workers=workers,
-    )
-    return ComparisonResult(
-        title=title,
-        trajectories={runs[nm].name: runs[nm] for nm in names if nm in runs},
-        plants=plants,
-        settings=info,
-        identification=ident,
-        notes=notes,
-    )
-
-
-def _identify(episodes: _SectionEpisodes, seed, identification: dict | None, progress: _ComparisonProgress):
-    """Grey-box identification of every episode's plant, with the experiment's noise (nmpc-id controllers)."""
-
-    kwargs = {"noise": episodes.noise, "seed": _sub_seed(seed, 11), **(identification or {})}
-    ident = identify(episodes.plants, **kwargs)
-    progress.tick(
-        f"identified {len(episodes)} plant{'s' if len(episodes) != 1 else ''} for the NMPC id (fresh RMSE "
-        f"{ident.pooled_fresh_rmse:.4g} {episodes.plants.plant.output.unit})"
-    )
-    return ident
-
-
-def _mp_context():
-    import multiprocessing
-
-    # fork where available: spawn/forkserver re-import the caller's __main__, which breaks plain scripts
-    # without a main guard and Streamlit pages; workers set torch to one thread before any work.
-    methods = multiprocessing.get_all_start_methods()
-    return multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+def _names(controllers) -> list:
+    """The controllers' registry names, as given: a name, or a name parsed once
+    (:class:`~ctxctrl.controllers.registry.ControllerSpec`), what a result's settings record."""
+    return [c.name if isinstance(c, registry.ControllerSpec) else c for c in controllers]
 
 
 # ------------------------------------------------------------------------------------------ experiments
@@ -606,9 +135,9 @@ def paper_protocol(
     plant = _plants.require(plant, "paper_protocol")
     check_int("n_plants", n_plants)
     check_int("length", length)
-    plants = plant.sample_plants(n_plants, seed=_sub_seed(seed, 1))
+    plants = plant.sample_plants(n_plants, seed=sub_seed(seed, 1))
     ref = (
-        random_step_references(1, length=length, seed=_sub_seed(seed, 2), plant=plant)[0]
+        random_step_references(1, length=length, seed=sub_seed(seed, 2), plant=plant)[0]
         if reference is None
         else plant.check_reference(reference)[0]
     )
@@ -654,8 +183,8 @@ def noise_free_comparison(
     plant = _plants.require(plant, "noise_free_comparison")
     check_int("n_plants", n_plants)
     check_int("length", length)
-    plants = plant.sample_plants(n_plants, perturbation, seed=_sub_seed(seed, 1))
-    refs = random_step_references(n_plants, length=length, seed=_sub_seed(seed, 2), plant=plant)
+    plants = plant.sample_plants(n_plants, perturbation, seed=sub_seed(seed, 1))
+    refs = random_step_references(n_plants, length=length, seed=sub_seed(seed, 2), plant=plant)
     return compare(
         controllers,
         plants,
@@ -722,7 +251,7 @@ def robustness_map(
     if levels is None:
         levels = tuple(min(MAX_PERTURBATION, round(v * widest / 0.05, 6)) for v in ROBUSTNESS_LEVELS)
     levels = check_levels(levels)
-    refs = random_step_references(n_plants, length=length, seed=_sub_seed(seed, 2), plant=plant)
+    refs = random_step_references(n_plants, length=length, seed=sub_seed(seed, 2), plant=plant)
     results, notes = [], []
     for j, level in enumerate(levels):
         share = (
@@ -730,7 +259,7 @@ def robustness_map(
             if widest > 0
             else {}
         )
-        plants = plant.sample_plants(n_plants, 0.0, seed=_sub_seed(seed, 1, j), levels=share)
+        plants = plant.sample_plants(n_plants, 0.0, seed=sub_seed(seed, 1, j), levels=share)
         sub = (
             None
             if progress is None
@@ -741,7 +270,7 @@ def robustness_map(
             plants,
             refs,
             noise=noise,
-            seed=_sub_seed(seed, 3, j),
+            seed=sub_seed(seed, 3, j),
             title=f"robustness ±{level * 100:g} %",
             progress=sub,
             settings={"perturbation": level},
@@ -757,7 +286,7 @@ def robustness_map(
             "n_plants": n_plants,
             "seed": seed,
             "length": length,
-            "controllers": list(controllers),
+            "controllers": _names(controllers),
         },
         notes=notes,
     )
@@ -801,8 +330,8 @@ def noise_sweep(
     check_int("n_plants", n_plants)
     check_int("length [samples]", length)
     levels = check_noise_levels(levels)
-    plants = plant.sample_plants(n_plants, seed=_sub_seed(seed, 1))
-    refs = random_step_references(n_plants, length=length, seed=_sub_seed(seed, 2), plant=plant)
+    plants = plant.sample_plants(n_plants, seed=sub_seed(seed, 1))
+    refs = random_step_references(n_plants, length=length, seed=sub_seed(seed, 2), plant=plant)
     results, notes = [], []
     for j, level in enumerate(levels):
         noise = plant.noise.scaled(level)
@@ -816,7 +345,7 @@ def noise_sweep(
             plants,
             refs,
             noise=noise,
-            seed=_sub_seed(seed, 3),
+            seed=sub_seed(seed, 3),
             progress=sub,
             title=f"noise ×{level:g}",
             settings={"noise level [× class]": level, "perturbation": _perturbation_setting(plant, None)},
@@ -834,7 +363,7 @@ def noise_sweep(
             "seed": seed,
             "length": length,
             "class variances": [plant.noise.process_var, plant.noise.measurement_var],
-            "controllers": list(controllers),
+            "controllers": _names(controllers),
         },
         notes=notes,
     )
@@ -893,11 +422,11 @@ def long_run(
     block_s = check_int("block_s [s]", block_s)
     warmup_s = check_int("warmup_s [s]", warmup_s, 0)
     refs, moments = long_run_references(
-        n_plants, length=length, step_s=step_s, drift_start_s=drift_start_s, seed=_sub_seed(seed, 2), plant=plant
+        n_plants, length=length, step_s=step_s, drift_start_s=drift_start_s, seed=sub_seed(seed, 2), plant=plant
     )
     if warmup_s >= length or block_s > length:
         raise ValueError(f"warmup_s ({warmup_s} s) and block_s ({block_s} s) must be shorter than the run ({length} s)")
-    plants = plant.sample_plants(n_plants, perturbation, seed=_sub_seed(seed, 1))
+    plants = plant.sample_plants(n_plants, perturbation, seed=sub_seed(seed, 1))
     res = compare(
         controllers,
         plants,
@@ -918,7 +447,7 @@ def long_run(
         "drift_s": list(moments),
         "perturbation": _perturbation_setting(plant, perturbation),
         "seed": seed,
-        "controllers": list(controllers),
+        "controllers": _names(controllers),
     }
     return LongRunResult(comparison=res, settings=settings, notes=list(res.notes))
 
@@ -946,14 +475,14 @@ def disturbance_rejection(
     controllers = registry.section_controllers("disturbances") if controllers is None else controllers
     cls = _plants.require(plant, "disturbance_rejection")
     rows, refs, schedules = disturbance_scenarios(
-        n_plants, plant=cls, length=length, constants=constants, changes=changes, seed=_sub_seed(seed, 2)
+        n_plants, plant=cls, length=length, constants=constants, changes=changes, seed=sub_seed(seed, 2)
     )
     band_pct = 0.1 * cls.controller.e_scale if band_pct is None else band_pct
     band_pct = check_number(f"band_pct (settling band) [{cls.output.unit}]", band_pct, 0, low_open=True)
     tail_s = min(30, length // 3) if tail_s is None else check_int("tail_s (window of the steady offset) [s]", tail_s)
     if tail_s > length // 3:
         raise ValueError(f"tail_s must be at most a third of the episode ({length // 3} s); got {tail_s}")
-    base = cls.sample_plants(n_plants, perturbation, seed=_sub_seed(seed, 1))
+    base = cls.sample_plants(n_plants, perturbation, seed=sub_seed(seed, 1))
     index = np.array([r["plant"] for r in rows])
     plants = PlantBatch(base.theta[index], cls)
     res = compare(
@@ -977,375 +506,9 @@ def disturbance_rejection(
         "seed": seed,
         "band_pct": float(band_pct),
         "tail_s": tail_s,
-        "controllers": list(controllers),
+        "controllers": _names(controllers),
     }
     return DisturbanceResult(comparison=res, scenarios=rows, settings=settings, notes=list(res.notes))
-
-
-# ------------------------------------------------------------------------------------------------- CLI
-
-SECTIONS = tuple(SECTION_PREFIX)  #: ("paper", "noise-free", "robustness", "noise-sweep", "long-run", "disturbances")
-# Controllers of each section when ``--controllers`` is not given: SECTION_CONTROLLERS, what every registered
-# kind adds to it (ctxctrl.controllers.registry.section_controllers): the paper protocol shows the NMPCs with the EKF
-# beside the true-state rows; the noise sweep compares output-feedback controllers (plus the true-state oracle as a
-# bound); the disturbance section adds the offset-free NMPCs; every section the baselines.
-
-
-def configure_parser(parser) -> None:
-    """Arguments of ``ctxctrl evaluate``.
-
-    Long because it is one ``add_argument`` call per flag, each with its help text, best read in the order
-    ``--help`` shows them.
-    """
-    parser.add_argument(
-        "--plant",
-        default=None,
-        help=f"plant class to evaluate (`ctxctrl plants` lists them; default {_plants.DEFAULT})",
-    )
-    parser.add_argument(
-        "--out", default=None, help="output folder (JSON, CSV, HTML); default results/evaluate/<plant class>"
-    )
-    parser.add_argument(
-        "--sections",
-        default=None,
-        help=f"comma-separated subset of {', '.join(SECTIONS)}; default every section that applies "
-        "to the class (paper-sd: the paper protocol under the authors' noise reading, for a "
-        "class with the authors' published figures)",
-    )
-    parser.add_argument(
-        "--controllers",
-        default=None,
-        help="comma-separated names: " + registry.allowed_forms().replace("%", "%%") + " (NMPC "
-        "suffixes: -ekf, an EKF on the measured output; -of, offset-free); default: each "
-        "section's own set (ctxctrl.evaluation.evaluate.SECTION_CONTROLLERS)",
-    )
-    parser.add_argument("--seed", type=int, default=0, help="base seed; each section derives its own")
-    parser.add_argument("--paper-plants", type=int, default=20, help="plants of the paper protocol")
-    parser.add_argument("--noise-free-plants", type=int, default=100, help="plants of the noise-free comparison")
-    parser.add_argument("--robustness-plants", type=int, default=50, help="plants per perturbation level")
-    parser.add_argument(
-        "--levels",
-        default=None,
-        help="perturbation levels of the robustness map [± %%, the widest constant's], comma-"
-        "separated; default "
-        + ",".join(f"{v * 100:g}" for v in ROBUSTNESS_LEVELS)
-        + " scaled to the class's widest level over 5 %%",
-    )
-    parser.add_argument(
-        "--length",
-        type=int,
-        default=100,
-        help="episode length [samples] of paper, noise-free, robustness and noise-sweep",
-    )
-    parser.add_argument(
-        "--noise-levels",
-        default=",".join(f"{v:g}" for v in NOISE_LEVELS),
-        help="noise sweep: multiples of the class's noise variances (`ctxctrl plants` shows them), comma-separated",
-    )
-    parser.add_argument("--noise-plants", type=int, default=20, help="plants of the noise sweep")
-    parser.add_argument("--long-plants", type=int, default=50, help="plants of the long run")
-    parser.add_argument("--long-length", type=int, default=3600, help="long run length [samples]")
-    parser.add_argument("--long-step", type=int, default=120, help="long run: hold of each reference level [samples]")
-    parser.add_argument("--long-block", type=int, default=600, help="long run: block of the M-RMSE table [samples]")
-    parser.add_argument(
-        "--drift-start",
-        type=int,
-        default=600,
-        help="long run: first moment of the input drift [samples] (a multiple of --long-step)",
-    )
-    parser.add_argument("--disturbance-plants", type=int, default=5, help="plants of the disturbance section")
-    parser.add_argument(
-        "--disturbance-length",
-        type=int,
-        default=600,
-        help=f"disturbance episode length [samples], >= {MIN_DISTURBANCE_LENGTH}",
-    )
-    parser.add_argument(
-        "--workers",
-        type=int,
-        default=None,
-        help=f"NMPC worker processes (default min(2, cpu count) = {default_workers()})",
-    )
-    parser.add_argument("--contextual", default=None, help="checkpoint of the contextual controller")
-    parser.add_argument("--device", default="cpu", help="where the contextual controller runs: cpu, cuda or cuda:N")
-    parser.add_argument(
-        "--state-estimate",
-        default="true",
-        choices=("true", "ekf"),
-        help="NMPC initial state: the true plant state (paper) or an EKF on the measurement",
-    )
-    parser.add_argument(
-        "--preview",
-        action="store_true",
-        help="NMPC sees the true future reference (default: reference held over the horizon)",
-    )
-    parser.add_argument("--no-html", action="store_true", help="skip the HTML figures")
-
-
-def _split(text: str) -> list[str]:
-    return [s.strip() for s in str(text).split(",") if s.strip()]
-
-
-def _checked_sections(args, plant) -> list[str]:
-    """``--sections`` (default every section that applies to ``plant``), once each; ValueError for a bad one."""
-    sections = (
-        [e.section for e in experiments.experiments() if e.applies(plant)]
-        if args.sections is None
-        else _split(args.sections)
-    )
-    bad = [s for s in sections if s not in SECTIONS]
-    if bad or not sections:
-        raise ValueError(f"--sections: unknown {bad or sections}; allowed: {', '.join(SECTIONS)}")
-    sections = list(dict.fromkeys(sections))
-    refused = [s for s in sections if not experiments.get(s).applies(plant)]
-    if refused:
-        raise ValueError(f"--sections: {refused} do not apply to the {plant.name}")
-    return sections
-
-
-def _checked_controllers(args, sections: list[str]):
-    """``(controllers by section, all controllers once)`` from ``--controllers`` (default each section's own)."""
-    chosen = None if args.controllers is None else list(dict.fromkeys(_split(args.controllers)))
-    if chosen is not None and not chosen:
-        raise ValueError(f"--controllers is empty; allowed: {registry.allowed_forms()}")
-    for name in chosen or ():
-        parse_controller_name(name)
-    per_section = {s: list(chosen or registry.section_controllers(s)) for s in sections}
-    controllers = list(dict.fromkeys(n for s in sections for n in per_section[s]))
-    if args.contextual is not None and "contextual" not in controllers:  # given, then silently unused
-        raise ValueError(
-            f"--contextual {args.contextual} is given but no chosen controller is the contextual one "
-            f"(--controllers {','.join(controllers)}): add contextual to --controllers or drop --contextual"
-        )
-    return per_section, controllers
-
-
-def _checked_levels(args, sections: list[str]):
-    """``(perturbation levels as fractions or None, noise multiples or None)`` from ``--levels``/``--noise-levels``."""
-    if args.levels is not None and "robustness" not in sections:
-        raise ValueError(
-            f"--levels {args.levels} is given but --sections {','.join(sections)} has no robustness section, "
-            "the one that uses it: add robustness to --sections or drop --levels"
-        )
-    try:
-        levels = None if args.levels is None else [float(v) / 100 for v in _split(args.levels)]
-    except ValueError:
-        raise ValueError(f"--levels must be numbers in % separated by commas; got {args.levels!r}") from None
-    if "robustness" in sections and levels is not None:
-        try:
-            check_levels(levels)
-        except ValueError:
-            raise ValueError(
-                f"--levels must be distinct perturbation levels in [0, {MAX_PERTURBATION * 100:g}] %, "
-                f"comma-separated; got {args.levels!r}"
-            ) from None
-    noise_levels = None
-    if "noise-sweep" in sections:
-        try:
-            given = [float(v) for v in _split(args.noise_levels)]
-        except ValueError:
-            raise ValueError(
-                f"--noise-levels must be numbers separated by commas (multiples of the class's noise variances, "
-                f"1 = its test noise, e.g. 0,0.5,1,2); got {args.noise_levels!r}"
-            ) from None
-        try:
-            noise_levels = check_noise_levels(given)
-        except ValueError as exc:
-            raise ValueError(f"--noise-levels {args.noise_levels!r}: {exc}") from None
-    return levels, noise_levels
-
-
-def _check_sizes(args, sections: list[str], plant) -> None:
-    """ValueError for a bad plant count, seed, length, long-run or disturbance setting, worker count, or a
-    section that would simulate more plant-samples per controller than ``MAX_SIZE`` allows."""
-    arg = lambda name: (name, getattr(args, name.lstrip("-").replace("-", "_")))  # noqa: E731  ("--x-y" -> args.x_y)
-    plants = {s: arg(experiments.get(s).plants_flag) for s in sections}
-    for section in sections:
-        check_int(*plants[section])
-    check_seed("--seed", args.seed)
-    check_int("--length [samples]", args.length)
-    if "long-run" in sections:  # the same checks the experiment makes, before --out is touched
-        check_int("--long-length [samples]", args.long_length, 1, MAX_EPISODE_S)
-        check_int("--long-step [s]", args.long_step)
-        check_int("--drift-start [s]", args.drift_start)
-        try:
-            long_run_references(
-                1, length=args.long_length, step_s=args.long_step, drift_start_s=args.drift_start, plant=plant
-            )
-        except ValueError as exc:  # the library names length, step_s, drift_start_s: say which flags they are
-            raise ValueError(
-                f"--long-length {args.long_length} s, --long-step {args.long_step} s and --drift-start "
-                f"{args.drift_start} s (length, step_s, drift_start_s) do not fit together: {exc}"
-            ) from None
-        block = check_int("--long-block [s]", args.long_block)
-        if block > args.long_length:
-            raise ValueError(f"--long-block ({block} s) must not exceed --long-length ({args.long_length} s)")
-    if "disturbances" in sections:
-        check_int("--disturbance-length [samples]", args.disturbance_length, MIN_DISTURBANCE_LENGTH, MAX_EPISODE_S)
-    for section in sections:  # what one controller simulates, bounded before anything is allocated
-        (flag, n), (length_flag, length) = plants[section], arg(experiments.get(section).length_flag)
-        if n * length > MAX_SIZE["evaluate.plant_samples"]:
-            raise ValueError(
-                f"{flag} x {length_flag} = {n} x {length} = {n * length} plant-samples per controller; "
-                f"at most {MAX_SIZE['evaluate.plant_samples']} (MAX_SIZE['evaluate.plant_samples']) "
-                "are allowed: use fewer plants or shorter episodes"
-            )
-    if args.workers is not None:
-        check_int("--workers", args.workers, 1, MAX_SIZE["workers"])
-
-
-def _contextual_note(args, controllers: list[str], plant) -> str | None:
-    """The contextual controller's note (None when it loads or is not chosen); ValueError for a checkpoint
-    given with ``--contextual`` or ``contextual@<path>`` that does not load."""
-    for name in controllers:  # "contextual@<path>": refused as --contextual is, before anything is written
-        path = registry.parse(name).checkpoint  # the command line's name read once, here at the edge
-        ctrl, note = (None, "") if path is None else contextual_status(path, args.device, plant=plant)
-        if path is not None and ctrl is None:
-            raise ValueError(f"--controllers {name}: {note.split(': ', 1)[-1]}; nothing was written")
-    if "contextual" in controllers:
-        ctrl, note = contextual_status(args.contextual, args.device, plant=plant)
-        if ctrl is None and args.contextual is not None:
-            raise ValueError(f"--contextual {args.contextual}: {note.split(': ', 1)[-1]}; nothing was written")
-        if ctrl is None and controllers == ["contextual"]:
-            raise ValueError(f"no controller to run: {note}")
-        return note or None
-    return None
-
-
-def _check_args(args) -> dict:
-    """Everything ``ctxctrl evaluate`` needs, checked before ``--out`` is touched: sections, controller
-    names, numbers in range, the device, and that a contextual checkpoint given with ``--contextual``
-    loads. Returns the parsed pieces; ValueError naming the argument otherwise."""
-
-    plant = _plants.get(args.plant)
-    if args.out is None:
-        args.out = f"results/evaluate/{plant.name}"
-    sections = _checked_sections(args, plant)
-    per_section, controllers = _checked_controllers(args, sections)
-    levels, noise_levels = _checked_levels(args, sections)
-    _check_sizes(args, sections, plant)
-    check_device(args.device)  # a bad --device is an error, not a skipped controller
-    contextual = _contextual_note(args, controllers, plant)
-    evaluation_folder.check_out(args.out, plant.name)  # a foreign, linked, shipped or other class's --out: refused
-    return {
-        "plant": plant,
-        "sections": sections,
-        "controllers": controllers,
-        "per_section": per_section,
-        "levels": levels,
-        "noise_levels": noise_levels,
-        "contextual_note": contextual,
-    }
-
-
-def _run_section(section: str, args, checked: dict, common: dict, progress, folder: Path):
-    """Run one section (its registered runner) and save its files into ``folder``; returns ``(result, paths
-    by kind)``."""
-    experiment = experiments.get(section)
-    res = experiment.run(checked["per_section"][section], args, checked, common, progress)
-    return res, res.save(folder, experiment.prefix, html=not args.no_html)
-
-
-def _section_text(res) -> str:
-    text = res.markdown()
-    best = experiments.best_non_oracle_line(res)
-    if best:
-        text += "\n\n" + best
-    learning = res.in_context_text() if isinstance(res, ComparisonResult) else ""
-    if learning:
-        text += "\n\n" + learning
-    anchor = _authors_anchor(res)
-    if anchor:
-        text += "\n\n" + anchor
-    if getattr(res, "identification", None) is not None:
-        s = res.identification.summary()
-        u = res.unit
-        paper = s.get(f"paper fresh RMSE [{u}]")
-        text += (
-            f"\n\nidentification ({s['plants']} plants): fresh-data RMSE {s[f'fresh RMSE pooled [{u}]']:.4g} {u}"
-            + ("" if paper is None else f" (paper {paper})")
-            + ", noise-free prediction RMSE "
-            f"{s[f'fresh RMSE noise-free pooled [{u}]']:.4g} {u} (nominal model "
-            f"{s[f'nominal model fresh RMSE noise-free pooled [{u}]']:.4g} {u})"
-        )
-    return text
-
-
-def run(args) -> int:
-    """``ctxctrl evaluate``: check every argument, run the chosen sections, swap the files into ``--out``.
-
-    Nothing in ``--out`` changes until every section has run and every file is written (see
-    :mod:`ctxctrl.evaluation.folder`); sections not chosen keep their files; a second concurrent run into the same
-    ``--out`` is refused.
-    """
-    import sys
-    import time
-
-    checked = _check_args(args)
-    if checked["contextual_note"]:
-        print(f"note: {checked['contextual_note']}")
-    common = dict(
-        plant=checked["plant"],
-        workers=args.workers,
-        contextual_path=args.contextual,
-        contextual_device=args.device,
-        length=args.length,
-        nmpc_options={"state_estimate": args.state_estimate, **({"preview": True} if args.preview else {})},
-    )
-
-    def progress(fraction, message):
-        if not os.environ.get("CTXCTRL_QUIET"):
-            print(f"\r  [{fraction * 100:5.1f} %] {message[:90]:<90}", end="", file=sys.stderr, flush=True)
-
-    printed = []
-    with evaluation_folder.writing(args.out, checked["sections"], checked["plant"].name) as staged:
-        staged.set_args({k: v for k, v in vars(args).items() if not k.startswith("_")})
-        _plants.warn_if_changed(checked["plant"], staged.index.get("plant_fingerprint"), f"the results in {args.out}")
-        staged.index["plant_fingerprint"] = _plants.fingerprint(checked["plant"])  # what the results were made with
-        if "pid-fixed" in checked["controllers"]:  # a class without committed gains: tuned into --out
-            fixed_pid.provide_gains(checked["plant"], staged.path)
-        for section in checked["sections"]:
-            t0 = time.perf_counter()
-            print(f"== {section} ==", flush=True)
-            res, paths = _run_section(section, args, checked, common, progress, staged.path)
-            if not os.environ.get("CTXCTRL_QUIET"):
-                print(file=sys.stderr)
-            text = _section_text(res)
-            wall = time.perf_counter() - t0
-            print(text, flush=True)
-            staged.add_section(section, paths, text, wall)
-            printed.append(f"({wall:.0f} s; files: {', '.join(str(staged.final_path(p)) for p in paths.values())})")
-    print("\n".join(printed) + f"\nwritten: {args.out}", flush=True)
-    return 0
-
-
-def _authors_anchor(res) -> str:
-    """The authors' published figures beside this run's, for a paper protocol under their noise reading."""
-    pub = getattr(res, "plant", None) and res.plant.published
-    if (
-        not isinstance(res, ComparisonResult)
-        or res.settings.get("noise reading") != "sd"
-        or "authors contextual mean RMSE" not in (pub or {})
-    ):
-        return ""
-    summary = res.summary_frame().set_index("controller") if res.trajectories else None
-    u = res.unit
-    rows = [("contextual", "contextual"), ("oracle NMPC", "NMPC oracle N=5"), ("identified NMPC", "NMPC id N=5")]
-    ours = []
-    for key, name in rows:
-        ok = summary is not None and name in summary.index
-        ours.append(
-            f"{summary.loc[name, f'M-RMSE mean [{u}]']:.4g} ({summary.loc[name, f'M-RMSE std [{u}]']:.4g})"
-            if ok
-            else "–"
-        )
-    theirs = [f"{pub[f'authors {k} mean RMSE']:.4g} ({pub[f'authors {k} std RMSE']:.4g})" for k, _ in rows]
-    return (
-        "anchor: the authors' notebook (20 plants, noise standard deviation 0.1 = variance 0.01, their NMPCs "
-        "Adam over 5 samples without input bounds, forward Euler; quoted, not re-run), mean (std) RMSE to y_d "
-        f"[{u}]\n\n| | contextual | oracle NMPC (N=5) | identified NMPC (N=5) |\n|---|---|---|---|\n"
-        f"| authors (published) | {' | '.join(theirs)} |\n| this run, same noise reading | {' | '.join(ours)} |"
-    )
 
 
 # ------------------------------------------------------------------------------------------ the sections

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ctxctrl import sample_plants
-from ctxctrl.evaluation import evaluate
+from ctxctrl.evaluation import comparison
 from ctxctrl.sim.disturbances import DisturbanceSchedule
 from ctxctrl.sim.trajectory import comparison_figure, style_figure
 
@@ -35,7 +35,7 @@ FLAGS = [
 def disturbance_figure():
     plants = sample_plants(1, 0.05, seed=11)
     reference = np.full(300, 25.0)
-    result = evaluate.compare(
+    result = comparison.compare(
         ["contextual", "pid", "nmpc-id-10", "nmpc-id-10-of"],
         plants,
         reference,

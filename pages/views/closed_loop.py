@@ -3,7 +3,7 @@
 import pandas as pd
 import streamlit as st
 
-from ctxctrl.evaluation import evaluate
+from ctxctrl.evaluation import comparison
 from ctxctrl.apps.dashboard import (
     CLOSED_LOOP_LIMITS,
     PLANT_KINDS,
@@ -303,7 +303,7 @@ with st.form("cl_form"):
 
 
 def controller_names() -> list[str]:
-    """The form's choice as names of :func:`ctxctrl.evaluation.evaluate.make_controller`."""
+    """The form's choice as names of :func:`ctxctrl.controllers.registry.make_controller`."""
     return [registry.kind(k).example(int(ss.cl_horizon)) for k in ss.cl_controllers] + [
         registry.contextual_name(CHECKPOINTS[label]) for label in ss.cl_checkpoints if label in CHECKPOINTS
     ]
@@ -428,7 +428,7 @@ if run:
             bar = st.progress(0.0, text="starting…")
             with solver_turn(names, bar):
                 # workers=1: NMPC solves in this process (never fork the server); the lock serialises IPOPT
-                result = evaluate.compare(
+                result = comparison.compare(
                     names,
                     plants,
                     reference,
