@@ -7,7 +7,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from ctxctrl.training.train import read_log
+from ctxctrl.training.run_folder import read_log
 
 
 def episodes_per_s(nproc: int, batch: int, iters: int, out: Path, compile: bool = False) -> float:

@@ -30,7 +30,8 @@ from ctxctrl.plants import nominal_plant
 from ctxctrl.plants.evaporator import EVAPORATOR
 from ctxctrl.sim.references import step_reference
 from ctxctrl.sim.simulate import closed_loop, loop_step
-from ctxctrl.training.train import ClosedLoopRollout, TrainConfig, draw_episodes
+from ctxctrl.training.config import TrainConfig
+from ctxctrl.training.rollout import ClosedLoopRollout, draw_episodes
 
 
 def recompute_rollout(model, theta, r, x0, u_init):

@@ -22,7 +22,7 @@ from ctxctrl.model.checkpoint import load_model
 from ctxctrl.sim.disturbances import constants_over_time
 from ctxctrl.evaluation.evaluate import disturbance_scenarios
 from ctxctrl.sim.references import random_step_references
-from ctxctrl.training.train import ClosedLoopRollout
+from ctxctrl.training.rollout import ClosedLoopRollout
 
 
 def _factor(model, r, y, u, u_init, v=None):

@@ -204,7 +204,7 @@ def tiny_training() -> dict:
 def tiny_config():
     """``make(**settings) -> TrainConfig``: :data:`TINY_CURRICULUM` (a fresh copy) for the evaporator, with
     ``settings`` over it (``plant="cstr"`` for another class)."""
-    from ctxctrl.training.train import TrainConfig
+    from ctxctrl.training.config import TrainConfig
 
     def make(**settings):
         return TrainConfig.from_dict({"plant": "evaporator", **copy.deepcopy(TINY_CURRICULUM), **settings})

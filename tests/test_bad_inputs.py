@@ -19,7 +19,7 @@ from ctxctrl.core import safe_io
 from ctxctrl.training import run_folder
 from ctxctrl.training import jobs as training_jobs
 from ctxctrl.core import validation
-from ctxctrl.training import train
+from ctxctrl.training.config import load_config
 from ctxctrl.model.checkpoint import shipped_checkpoints_dir
 from ctxctrl.apps.cli import main as cli_main
 from ctxctrl.controllers.contextual import load_controller, save_model
@@ -321,11 +321,11 @@ LIBRARY = [
     ),
     (
         "setting batch 16384 x episode_length 10000",
-        lambda t: train.load_config(None, ["batch_size=16384", "episode_length=10000"]),
+        lambda t: load_config(None, ["batch_size=16384", "episode_length=10000"]),
         ValueError,
         "batch_size x episode_length",
     ),
-    ("setting run_stages empty", lambda t: train.load_config(None, ['run_stages=""']), ValueError, "run_stages"),
+    ("setting run_stages empty", lambda t: load_config(None, ['run_stages=""']), ValueError, "run_stages"),
     (
         "run log that is a FIFO (never waits)",
         lambda t: (os.mkfifo(t / "log.jsonl"), run_folder.read_log(t / "log.jsonl")),
@@ -373,24 +373,24 @@ LIBRARY = [
     ("reference bool", lambda t: _closed(reference=np.ones(20, bool)), ValueError, "real numbers"),
     (
         "setting stages.0 (no stage 0)",
-        lambda t: train.load_config(None, ["stages.0.max_iters=7"]),
+        lambda t: load_config(None, ["stages.0.max_iters=7"]),
         ValueError,
         "from 1 to 4",
     ),
-    ("setting stages.5", lambda t: train.load_config(None, ["stages.5.max_iters=3"]), ValueError, "from 1 to 4"),
-    ("setting into a number (lr.foo)", lambda t: train.load_config(None, ["lr.foo=1"]), ValueError, "single value"),
-    ("setting model=5", lambda t: train.load_config(None, ["model=5"]), ValueError, "is a table"),
-    ("setting model.n_layer=1e6", lambda t: train.load_config(None, ["model.n_layer=1000000"]), ValueError, "[1, 64]"),
+    ("setting stages.5", lambda t: load_config(None, ["stages.5.max_iters=3"]), ValueError, "from 1 to 4"),
+    ("setting into a number (lr.foo)", lambda t: load_config(None, ["lr.foo=1"]), ValueError, "single value"),
+    ("setting model=5", lambda t: load_config(None, ["model=5"]), ValueError, "is a table"),
+    ("setting model.n_layer=1e6", lambda t: load_config(None, ["model.n_layer=1000000"]), ValueError, "[1, 64]"),
     (
         "setting episode_length=1e8",
-        lambda t: train.load_config(None, ["episode_length=100000000"]),
+        lambda t: load_config(None, ["episode_length=100000000"]),
         ValueError,
         "[1, 10000]",
     ),
-    ("setting model.e_scale=inf", lambda t: train.load_config(None, ["model.e_scale=1e999"]), ValueError, "finite"),
+    ("setting model.e_scale=inf", lambda t: load_config(None, ["model.e_scale=1e999"]), ValueError, "finite"),
     (
         "unknown model setting",
-        lambda t: train.load_config(None, ["model.n_layers=4"]),
+        lambda t: load_config(None, ["model.n_layers=4"]),
         ValueError,
         "unknown model setting",
     ),
@@ -403,88 +403,88 @@ LIBRARY = [
     ("NMPC object horizon 101", lambda t: ctxctrl.NMPC(101, plant=EVAPORATOR), ValueError, "[1, 100]"),
     (
         "setting stages.2.episode_length=1e8",
-        lambda t: train.load_config(None, ["stages.2.episode_length=100000000"]),
+        lambda t: load_config(None, ["stages.2.episode_length=100000000"]),
         ValueError,
         "[1, 10000]",
     ),
     (
         "setting stages.3.batch_size=1e9",
-        lambda t: train.load_config(None, ["stages.3.batch_size=1000000000"]),
+        lambda t: load_config(None, ["stages.3.batch_size=1000000000"]),
         ValueError,
         "[1, 16384]",
     ),
-    ("setting max_process_var=1e9", lambda t: train.load_config(None, ["max_process_var=1e9"]), ValueError, "<= 100.0"),
+    ("setting max_process_var=1e9", lambda t: load_config(None, ["max_process_var=1e9"]), ValueError, "<= 100.0"),
     (
         "setting max_measurement_var=true",
-        lambda t: train.load_config(None, ["max_measurement_var=true"]),
+        lambda t: load_config(None, ["max_measurement_var=true"]),
         ValueError,
         "finite number",
     ),
-    ("setting noise_fraction=1.5", lambda t: train.load_config(None, ["noise_fraction=1.5"]), ValueError, "<= 1.0"),
+    ("setting noise_fraction=1.5", lambda t: load_config(None, ["noise_fraction=1.5"]), ValueError, "<= 1.0"),
     (
         "setting disturbance_fraction=-0.1",
-        lambda t: train.load_config(None, ["disturbance_fraction=-0.1"]),
+        lambda t: load_config(None, ["disturbance_fraction=-0.1"]),
         ValueError,
         ">= 0.0",
     ),
     (
         "setting disturbance_max_change=1",
-        lambda t: train.load_config(None, ["disturbance_max_change=1"]),
+        lambda t: load_config(None, ["disturbance_max_change=1"]),
         ValueError,
         "< 1.0",
     ),
-    ("setting noise_from_stage=5", lambda t: train.load_config(None, ["noise_from_stage=5"]), ValueError, "[1, 4]"),
+    ("setting noise_from_stage=5", lambda t: load_config(None, ["noise_from_stage=5"]), ValueError, "[1, 4]"),
     (
         "setting disturbance_from_stage=0",
-        lambda t: train.load_config(None, ["disturbance_from_stage=0"]),
+        lambda t: load_config(None, ["disturbance_from_stage=0"]),
         ValueError,
         "[1, 4]",
     ),
-    ("setting move_penalty=-1", lambda t: train.load_config(None, ["move_penalty=-1"]), ValueError, ">= 0.0"),
-    ("setting headroom_penalty=-1", lambda t: train.load_config(None, ["headroom_penalty=-1"]), ValueError, ">= 0.0"),
+    ("setting move_penalty=-1", lambda t: load_config(None, ["move_penalty=-1"]), ValueError, ">= 0.0"),
+    ("setting headroom_penalty=-1", lambda t: load_config(None, ["headroom_penalty=-1"]), ValueError, ">= 0.0"),
     (
         "setting headroom=0.5 (no band left)",
-        lambda t: train.load_config(None, ["headroom=0.5"]),
+        lambda t: load_config(None, ["headroom=0.5"]),
         ValueError,
         "headroom",
     ),
-    ("setting compile=1 (not a bool)", lambda t: train.load_config(None, ["compile=1"]), ValueError, "true or false"),
-    ("setting lr=true", lambda t: train.load_config(None, ["lr=true"]), ValueError, "lr must be a finite number"),
+    ("setting compile=1 (not a bool)", lambda t: load_config(None, ["compile=1"]), ValueError, "true or false"),
+    ("setting lr=true", lambda t: load_config(None, ["lr=true"]), ValueError, "lr must be a finite number"),
     (
         "setting stages.1.tolerance a string",
-        lambda t: train.load_config(None, ['stages.1.tolerance="x"']),
+        lambda t: load_config(None, ['stages.1.tolerance="x"']),
         ValueError,
         "tolerance",
     ),
     ("controller name not a string", lambda t: registry.parse_controller_name(5), ValueError, "string"),
     (
         "train into a folder with run files but no ckpt.pt",
-        lambda t: train.check_run_folder(t / "shipped"),
+        lambda t: run_folder.check_run_folder(t / "shipped"),
         ValueError,
         "--force",
     ),
     (
         "train into the shipped checkpoints folder",
-        lambda t: train.check_run_folder(shipped_checkpoints_dir() / "evaporator", force=True),
+        lambda t: run_folder.check_run_folder(shipped_checkpoints_dir() / "evaporator", force=True),
         ValueError,
         "never writes",
     ),
     ("run name traversal", lambda t: training_jobs.run_path("../../etc", root=t), ValueError, "not allowed"),
     ("run name absolute path", lambda t: training_jobs.run_path("/tmp/x", root=t), ValueError, "not allowed"),
     # issue 34: bounded readers, folders of a class, an export that is one thing, messages that name the setting
-    ("train config TOML nested 5000 deep", lambda t: train.load_config(t / "deep.toml"), ValueError, "nests deeper"),
-    ("train config dotted key 5000 deep", lambda t: train.load_config(t / "dotted.toml"), ValueError, "nests deeper"),
-    ("train config JSON nested 5000 deep", lambda t: train.load_config(t / "deep.json"), ValueError, "nests deeper"),
-    ("train config binary", lambda t: train.load_config(t / "binary.toml"), ValueError, "binary.toml is not a text"),
-    ("train config over 1 MiB", lambda t: train.load_config(t / "big.toml"), ValueError, "at most 1048576"),
+    ("train config TOML nested 5000 deep", lambda t: load_config(t / "deep.toml"), ValueError, "nests deeper"),
+    ("train config dotted key 5000 deep", lambda t: load_config(t / "dotted.toml"), ValueError, "nests deeper"),
+    ("train config JSON nested 5000 deep", lambda t: load_config(t / "deep.json"), ValueError, "nests deeper"),
+    ("train config binary", lambda t: load_config(t / "binary.toml"), ValueError, "binary.toml is not a text"),
+    ("train config over 1 MiB", lambda t: load_config(t / "big.toml"), ValueError, "at most 1048576"),
     ("config TOML inf", lambda t: safe_io.parse_toml("lr = inf", "x.toml"), ValueError, "x.toml: number inf"),
     ("scenario nested 50 000 deep", lambda t: _scenario(b"[" * 50_000 + b"]" * 50_000), ValueError, "nests deeper"),
     ("scenario number 1e999", lambda t: _scenario(b'{"a": 1e999}'), ValueError, "1e999"),
-    ("[model] u_nominal = 5", lambda t: train.load_config(t / "u5.toml"), ValueError, "model.u_nominal must be a list"),
-    ("[model] u_nominal = 'ab'", lambda t: train.load_config(None, ['model.u_nominal="ab"']), ValueError, "u_nominal"),
-    ("[model] kp_init = {}", lambda t: train.load_config(None, ["model.kp_init={}"]), ValueError, "model.kp_init"),
-    ("seed 1e20", lambda t: train.load_config(None, ["seed=100000000000000000000"]), ValueError, "[0, 4294967295]"),
-    ("val_seed -1", lambda t: train.load_config(None, ["val_seed=-1"]), ValueError, "val_seed must be an integer"),
+    ("[model] u_nominal = 5", lambda t: load_config(t / "u5.toml"), ValueError, "model.u_nominal must be a list"),
+    ("[model] u_nominal = 'ab'", lambda t: load_config(None, ['model.u_nominal="ab"']), ValueError, "u_nominal"),
+    ("[model] kp_init = {}", lambda t: load_config(None, ["model.kp_init={}"]), ValueError, "model.kp_init"),
+    ("seed 1e20", lambda t: load_config(None, ["seed=100000000000000000000"]), ValueError, "[0, 4294967295]"),
+    ("val_seed -1", lambda t: load_config(None, ["val_seed=-1"]), ValueError, "val_seed must be an integer"),
     (
         "library seed -1",
         lambda t: evaluate.noise_free_comparison(["pid"], n_plants=1, length=5, seed=-1, plant=EVAPORATOR),
@@ -1040,9 +1040,9 @@ def test_force_starts_a_clean_run_and_keeps_the_old_one_aside(tmp_path, capsys):
 def test_a_set_value_beyond_the_json_bounds_is_refused_naming_the_setting(value, words):
     """`--set model.u_nominal=[[[[...` raised RecursionError out of json.loads."""
     with pytest.raises(ValueError, match="setting 'model.u_nominal'") as info:
-        train.load_config(None, [f"model.u_nominal={value}"])
+        load_config(None, [f"model.u_nominal={value}"])
     assert words in str(info.value)
-    assert train.load_config(None, ["plant=cstr"]).plant == "cstr"  # text that is not JSON stays text
+    assert load_config(None, ["plant=cstr"]).plant == "cstr"  # text that is not JSON stays text
 
 
 def test_a_gpu_index_beyond_the_machine_is_refused_naming_the_range(monkeypatch):

@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from ctxctrl.controllers.contextual import load_controller
-from ctxctrl.training.train import read_log
+from ctxctrl.training.run_folder import read_log
 
 TINY = [
     "--set",

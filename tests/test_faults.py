@@ -17,7 +17,6 @@ import torch
 from conftest import TINY_MODEL as TINY, snapshot as _snapshot
 from ctxctrl.core import safe_io
 from ctxctrl.training import run_folder
-from ctxctrl.training import train
 from ctxctrl.model.checkpoint import save_model, shipped_checkpoints_dir
 from ctxctrl.apps.cli import main as cli_main
 from ctxctrl.model.transformer import ContextualControllerModel, ControllerConfig
@@ -244,11 +243,11 @@ def test_force_interrupted_while_moving_the_old_run_aside_loses_nothing(tmp_path
 
     monkeypatch.setattr(os, "rename", killed)
     with pytest.raises(KeyboardInterrupt):
-        train.set_aside(run)
+        run_folder.set_aside(run)
     monkeypatch.setattr(os, "rename", real)
     found = {p.name: p.read_bytes() for p in run.rglob("*") if p.is_file()}
     assert found == before  # every file in the run folder or in the staging folder, unchanged
-    moved = train.set_aside(run)  # the next --force finishes the job
+    moved = run_folder.set_aside(run)  # the next --force finishes the job
     assert {p.name for p in moved.iterdir()} | {p.name for p in run.glob(".replaced-*/*")} == set(before)
 
 

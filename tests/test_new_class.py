@@ -22,7 +22,9 @@ from ctxctrl.model.transformer import ContextualControllerModel, ControllerConfi
 from ctxctrl.plants import Constant, ControllerDefaults, Noise, PlantClass, Signal
 from ctxctrl.plants.reference_model import ReferenceModel
 from ctxctrl.sim.references import random_step_references, step_reference
-from ctxctrl.training.train import TrainConfig, Trainer, read_log
+from ctxctrl.training.config import TrainConfig
+from ctxctrl.training.run_folder import read_log
+from ctxctrl.training.train import Trainer
 
 NAME = "twotank_test"
 

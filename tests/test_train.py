@@ -5,10 +5,16 @@ import pytest
 import torch
 
 from ctxctrl import plants
+from ctxctrl.training import config as config_mod
+from ctxctrl.training import rollout as rollout_mod
 from ctxctrl.training import train as train_mod
 from ctxctrl.controllers.contextual import load_controller, read_checkpoint
 from ctxctrl.plants.evaporator import EVAPORATOR
-from ctxctrl.training.train import TrainConfig, Trainer, learning_rate, load_config, read_log
+from ctxctrl.model.transformer import ContextualControllerModel
+from ctxctrl.training.config import TrainConfig, load_config
+from ctxctrl.training.rollout import learning_rate
+from ctxctrl.training.run_folder import read_log
+from ctxctrl.training.train import Trainer
 
 
 def test_loss_decreases_on_stage_one(tmp_path, tiny_config):
@@ -180,13 +186,13 @@ def test_learning_rate_warmup_and_restarts(tiny_config):
 
 def test_non_finite_loss_rolls_back_and_never_reaches_a_checkpoint(tmp_path, monkeypatch, tiny_config):
     cfg = tiny_config(run_stages=[1], max_rollbacks=2)
-    real = train_mod.ClosedLoopRollout.forward
+    real = rollout_mod.ClosedLoopRollout.forward
 
     def nan_forward(self, *args):
         y, u = real(self, *args)
         return y * float("nan"), u
 
-    monkeypatch.setattr(train_mod.ClosedLoopRollout, "forward", nan_forward)
+    monkeypatch.setattr(rollout_mod.ClosedLoopRollout, "forward", nan_forward)
     with pytest.raises(train_mod.TrainingDiverged, match="diverged"):
         Trainer(cfg, tmp_path, progress=False).train()
     events = [e["event"] for e in read_log(tmp_path / "log.jsonl")]
@@ -371,17 +377,17 @@ def test_a_second_training_in_the_same_runs_folder_is_refused(tmp_path, capsys):
 
 def test_training_noise_levels_are_drawn_per_episode_seeded_and_start_at_their_stage(tiny_config):
     cfg = tiny_config(max_process_var=0.15, max_measurement_var=0.15, noise_fraction=0.5, batch_size=64)
-    a = train_mod.draw_episodes(cfg, 3, 64, [0, 3, 7])
-    b = train_mod.draw_episodes(cfg, 3, 64, [0, 3, 7])
+    a = rollout_mod.draw_episodes(cfg, 3, 64, [0, 3, 7])
+    b = rollout_mod.draw_episodes(cfg, 3, 64, [0, 3, 7])
     assert torch.equal(a.v, b.v) and torch.equal(a.w, b.w)
     sd = a.v.std(dim=1)  # per-episode measurement-noise level
     quiet = sd == 0
     assert 15 < int(quiet.sum()) < 49  # about half the episodes are noise-free
     assert float(sd.max()) < 0.15**0.5 * 1.4 and float(sd[~quiet].std()) > 0.03  # levels differ
-    assert train_mod.draw_episodes(cfg, 2, 4, [0, 2, 7]).v is None  # noise from noise_from_stage (3) on
-    assert train_mod.draw_episodes(tiny_config(), 3, 4, [0, 3, 7]).v is None
-    torch.testing.assert_close(train_mod.draw_episodes(tiny_config(), 3, 64, [0, 3, 7]).r, a.r)
-    rollout = train_mod.ClosedLoopRollout(train_mod.ContextualControllerModel(cfg.model))
+    assert rollout_mod.draw_episodes(cfg, 2, 4, [0, 2, 7]).v is None  # noise from noise_from_stage (3) on
+    assert rollout_mod.draw_episodes(tiny_config(), 3, 4, [0, 3, 7]).v is None
+    torch.testing.assert_close(rollout_mod.draw_episodes(tiny_config(), 3, 64, [0, 3, 7]).r, a.r)
+    rollout = rollout_mod.ClosedLoopRollout(ContextualControllerModel(cfg.model))
     with torch.no_grad():
         clean, _ = rollout(a.theta, a.r, a.x0, a.u_init)
         noisy, _ = rollout(a.theta, a.r, a.x0, a.u_init, a.w, a.v)
@@ -390,16 +396,16 @@ def test_training_noise_levels_are_drawn_per_episode_seeded_and_start_at_their_s
 
 def test_two_seeds_draw_different_batches_in_every_stage_one_seed_the_same(tiny_config):
     for stage in (1, 2, 3, 4):
-        a = train_mod.draw_episodes(tiny_config(seed=1, disturbance_fraction=1.0), stage, 4, [0, stage, 5])
-        b = train_mod.draw_episodes(tiny_config(seed=1, disturbance_fraction=1.0), stage, 4, [0, stage, 5])
-        c = train_mod.draw_episodes(tiny_config(seed=2, disturbance_fraction=1.0), stage, 4, [0, stage, 5])
+        a = rollout_mod.draw_episodes(tiny_config(seed=1, disturbance_fraction=1.0), stage, 4, [0, stage, 5])
+        b = rollout_mod.draw_episodes(tiny_config(seed=1, disturbance_fraction=1.0), stage, 4, [0, stage, 5])
+        c = rollout_mod.draw_episodes(tiny_config(seed=2, disturbance_fraction=1.0), stage, 4, [0, stage, 5])
         assert all(torch.equal(getattr(a, f), getattr(b, f)) for f in ("theta", "r", "x0"))
         assert not all(torch.equal(getattr(a, f), getattr(c, f)) for f in ("theta", "r", "x0")), stage
 
 
 def test_disturbance_episodes_change_a_feed_constant_once(tiny_config):
     cfg = tiny_config(disturbance_fraction=1.0, disturbance_max_change=0.2)
-    ep = train_mod.draw_episodes(cfg, 3, 8, [0, 3, 1])
+    ep = rollout_mod.draw_episodes(cfg, 3, 8, [0, 3, 1])
     assert ep.theta.shape == (8, 30, 19)
     changed = (ep.theta != ep.theta[:, :1]).any(dim=1)  # (B, 19) constants that moved
     from ctxctrl.plants.evaporator import EVAPORATOR
@@ -407,7 +413,7 @@ def test_disturbance_episodes_change_a_feed_constant_once(tiny_config):
     assert EVAPORATOR.disturbances == ("F1", "X1", "T1", "T200")
     allowed = torch.tensor([n in EVAPORATOR.disturbances for n in EVAPORATOR.constant_names])
     assert not changed[:, ~allowed].any() and (changed.sum(1) <= 1).all() and changed.any()
-    assert train_mod.draw_episodes(cfg, 2, 8, [0, 2, 1]).theta.dim() == 2  # from disturbance_from_stage on
+    assert rollout_mod.draw_episodes(cfg, 2, 8, [0, 2, 1]).theta.dim() == 2  # from disturbance_from_stage on
 
     with pytest.raises(ValueError, match="noise_fraction"):
         tiny_config(noise_fraction=2.0)
@@ -417,8 +423,8 @@ def test_regulation_episodes_hold_one_set_point_and_take_one_early_step(tiny_con
     """A regulation share holds its first set-point (y_d follows it) and takes one disturbance step in its first
     third; the other episodes and the draws without regulation are untouched."""
     cfg = tiny_config(regulation_fraction=0.5, episode_length=60)
-    plain = train_mod.draw_episodes(tiny_config(episode_length=60), 3, 16, [0, 3, 1])
-    ep = train_mod.draw_episodes(cfg, 3, 16, [0, 3, 1])
+    plain = rollout_mod.draw_episodes(tiny_config(episode_length=60), 3, 16, [0, 3, 1])
+    ep = rollout_mod.draw_episodes(cfg, 3, 16, [0, 3, 1])
     held = (ep.r == ep.r[:, :1]).all(dim=1)
     assert 0 < held.sum() < 16 and torch.equal(ep.r[~held], plain.r[~held]) and torch.equal(ep.r[:, 0], plain.r[:, 0])
     moved = (ep.theta != ep.theta[:, :1]).any(dim=2)  # (B, N) samples after a step
@@ -427,19 +433,19 @@ def test_regulation_episodes_hold_one_set_point_and_take_one_early_step(tiny_con
     assert (first >= 10).all() and (first <= 20).all()
     expected = plant_reference(ep.r, ep.x0)
     assert torch.allclose(ep.y_d, expected, atol=1e-4)
-    assert train_mod.draw_episodes(cfg, 2, 16, [0, 2, 1]).theta.dim() == 2  # from disturbance_from_stage on
+    assert rollout_mod.draw_episodes(cfg, 2, 16, [0, 2, 1]).theta.dim() == 2  # from disturbance_from_stage on
 
 
 def test_regulation_weight_weighs_each_regulation_episode_against_a_tracking_one(tiny_config):
     """regulation_weight: the held episodes carry it as their loss weight (the others 1), the loss is the
     weighted mean over episodes, and at 1 the draw carries no weight at all (the plain mean)."""
-    from ctxctrl.training.train import Episodes, episode_loss
+    from ctxctrl.training.rollout import Episodes, episode_loss
 
     cfg = tiny_config(regulation_fraction=0.5, regulation_weight=4.0, episode_length=60)
-    ep = train_mod.draw_episodes(cfg, 3, 16, [0, 3, 1])
+    ep = rollout_mod.draw_episodes(cfg, 3, 16, [0, 3, 1])
     held = (ep.r == ep.r[:, :1]).all(dim=1)
     assert 0 < held.sum() < 16 and torch.equal(ep.weight, torch.where(held, 4.0, 1.0))
-    assert train_mod.draw_episodes(tiny_config(regulation_fraction=0.5), 3, 16, [0, 3, 1]).weight is None
+    assert rollout_mod.draw_episodes(tiny_config(regulation_fraction=0.5), 3, 16, [0, 3, 1]).weight is None
     y, y_d = torch.tensor([[0.2, 0.2], [0.1, -0.1]]), torch.zeros(2, 2)
     two = Episodes(theta=None, r=None, x0=None, u_init=torch.zeros(2, 2), y_d=y_d, weight=torch.tensor([3.0, 1.0]))
     got = episode_loss(TrainConfig(EVAPORATOR, abs_error_weight=1.0), y, torch.full((2, 2, 2), 200.0), two)
@@ -450,8 +456,8 @@ def test_regulation_weight_weighs_each_regulation_episode_against_a_tracking_one
 
 def test_regulation_episodes_can_be_noise_free_and_the_others_keep_their_noise(tiny_config):
     noisy = dict(regulation_fraction=0.5, episode_length=60, max_process_var=0.1, max_measurement_var=0.1)
-    ep = train_mod.draw_episodes(tiny_config(**noisy), 3, 16, [0, 3, 1])
-    quiet = train_mod.draw_episodes(tiny_config(**noisy, regulation_noise=False), 3, 16, [0, 3, 1])
+    ep = rollout_mod.draw_episodes(tiny_config(**noisy), 3, 16, [0, 3, 1])
+    quiet = rollout_mod.draw_episodes(tiny_config(**noisy, regulation_noise=False), 3, 16, [0, 3, 1])
     held = (quiet.r == quiet.r[:, :1]).all(dim=1)
     assert (ep.v[held] != 0).any() and not quiet.v[held].any() and not quiet.w[held].any()
     assert torch.equal(quiet.v[~held], ep.v[~held]) and torch.equal(quiet.w[~held], ep.w[~held])
@@ -494,7 +500,7 @@ def plant_reference(r, x0):
 
 
 def test_episode_loss_can_add_an_absolute_error_term():
-    from ctxctrl.training.train import Episodes, TrainConfig, episode_loss
+    from ctxctrl.training.rollout import Episodes, episode_loss
 
     y_d, y = torch.zeros(1, 4), torch.tensor([[0.0, 0.1, -0.2, 0.0]])
     ep = Episodes(theta=None, r=None, x0=None, u_init=torch.zeros(1, 2), y_d=y_d)
@@ -516,12 +522,12 @@ def test_training_rollout_equals_the_deployed_controller_in_the_runner(tiny_conf
 
     cfg = tiny_config(disturbance_fraction=1.0, max_process_var=0.1, max_measurement_var=0.1, episode_length=40)
     torch.manual_seed(0)
-    model = train_mod.ContextualControllerModel(cfg.model)
+    model = ContextualControllerModel(cfg.model)
     with torch.no_grad():
         model.pid.kp[1] = 2.0  # drive F200 hard so that some samples saturate
-    ep = train_mod.draw_episodes(cfg, 4, 3, [0, 4, 0])
+    ep = rollout_mod.draw_episodes(cfg, 4, 3, [0, 4, 0])
     with torch.no_grad():
-        y, u = train_mod.ClosedLoopRollout(model)(ep.theta, ep.r, ep.x0, ep.u_init, ep.w, ep.v)
+        y, u = rollout_mod.ClosedLoopRollout(model)(ep.theta, ep.r, ep.x0, ep.u_init, ep.w, ep.v)
 
     class Replay(ContextualController):  # the runner's noise is its own: feed the rollout's instead
         def step(self, r, y, *, u_prev=None, x=None):
@@ -538,7 +544,7 @@ def test_training_rollout_equals_the_deployed_controller_in_the_runner(tiny_conf
     )
     # the process noise enters as a state offset each sample: compare with it removed from the rollout
     with torch.no_grad():
-        y0, u0 = train_mod.ClosedLoopRollout(model)(ep.theta, ep.r, ep.x0, ep.u_init, None, ep.v)
+        y0, u0 = rollout_mod.ClosedLoopRollout(model)(ep.theta, ep.r, ep.x0, ep.u_init, None, ep.v)
     assert traj.saturated.any()
     np.testing.assert_allclose(traj.x[..., 0], y0.double().numpy(), atol=1e-4)
     np.testing.assert_allclose(traj.u, u0.double().numpy(), atol=1e-3, rtol=1e-5)
@@ -551,18 +557,18 @@ def test_compiled_rollout_equals_the_eager_one(tiny_config):
 
     cfg = tiny_config(episode_length=20)
     torch.manual_seed(0)
-    model = train_mod.ContextualControllerModel(cfg.model)
-    ep = train_mod.draw_episodes(cfg, 3, 3, [0, 3, 0])
+    model = ContextualControllerModel(cfg.model)
+    ep = rollout_mod.draw_episodes(cfg, 3, 3, [0, 3, 0])
 
     def run(compile):
         model.zero_grad()
-        y, _ = train_mod.ClosedLoopRollout(model, compile=compile)(ep.theta, ep.r, ep.x0, ep.u_init)
+        y, _ = rollout_mod.ClosedLoopRollout(model, compile=compile)(ep.theta, ep.r, ep.x0, ep.u_init)
         ((y - ep.y_d) ** 2).mean().backward()
         return y.detach(), [p.grad.clone() for p in model.parameters()]
 
     y_eager, g_eager = run(False)
     y_comp, g_comp = run(True)
-    assert train_mod.ClosedLoopRollout(model, compile=True).kernels is kv_cache.compiled_kernels() is not None
+    assert rollout_mod.ClosedLoopRollout(model, compile=True).kernels is kv_cache.compiled_kernels() is not None
     assert model.start(ep.u_init)["cache"].kernels is kv_cache.EAGER_KERNELS  # nothing global was switched
     torch.testing.assert_close(y_comp, y_eager, rtol=1e-5, atol=1e-5)
     for a, b in zip(g_comp, g_eager):
@@ -572,7 +578,7 @@ def test_compiled_rollout_equals_the_eager_one(tiny_config):
 def test_episode_loss_adds_the_move_and_headroom_penalties_in_units_of_u_scale():
     """The matching error alone by default; a move penalty on every input change (the first from u_{-1}); a
     headroom penalty only where an input leaves the band that keeps 25 % of its range free (100-300)."""
-    from ctxctrl.training.train import Episodes, TrainConfig, episode_loss, headroom_band
+    from ctxctrl.training.rollout import Episodes, episode_loss, headroom_band
 
     n = 4
     y_d, y = torch.zeros(1, n), torch.tensor([[0.0, 0.1, 0.2, 0.0]])
@@ -599,7 +605,7 @@ def test_episode_loss_adds_the_move_and_headroom_penalties_in_units_of_u_scale()
 def test_a_run_killed_before_its_first_checkpoint_starts_again_and_keeps_its_files(tmp_path):
     import json as _json
 
-    from ctxctrl.training.train import check_run_folder, stopped_before_first_checkpoint
+    from ctxctrl.training.run_folder import check_run_folder, stopped_before_first_checkpoint
 
     out = tmp_path / "run"
     out.mkdir()
@@ -625,7 +631,7 @@ def test_a_config_listing_three_stages_runs_three(tmp_path):
     )
     config = load_config(path)
     assert config.run_stages == [1, 2, 3] and [s.max_iters for s in config.stages[:3]] == [1, 1, 1]
-    assert config.stages[3] == train_mod._default_stages(EVAPORATOR)[3]  # the curriculum's own stage 4
+    assert config.stages[3] == config_mod._default_stages(EVAPORATOR)[3]  # the curriculum's own stage 4
     state = Trainer(config, tmp_path / "run", progress=False).train()
     assert [r["stage"] for r in state.stages] == [1, 2, 3] and state.done
 

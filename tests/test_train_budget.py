@@ -7,8 +7,12 @@ import json
 import pytest
 import torch
 
-from ctxctrl.training import train
-from ctxctrl.training.train import BUDGET_RECIPE, TrainConfig, Trainer, episode_loss, load_config, parse_budget
+from ctxctrl.apps import train_cli
+from ctxctrl.apps.train_cli import parse_budget
+from ctxctrl.training import config as config_mod
+from ctxctrl.training.config import BUDGET_RECIPE, TrainConfig, load_config
+from ctxctrl.training.rollout import draw_episodes, episode_loss
+from ctxctrl.training.train import Trainer
 
 
 def _config(tiny_training, **kw):
@@ -18,7 +22,7 @@ def _config(tiny_training, **kw):
 @pytest.mark.parametrize("plant", ["evaporator", "cstr"])
 def test_the_loss_is_in_units_of_e_scale(tiny_training, plant):
     config = _config(tiny_training, plant=plant, abs_error_weight=0.5)
-    ep = train.draw_episodes(config, 3, 2, [0], "cpu")
+    ep = draw_episodes(config, 3, 2, [0], "cpu")
     y = ep.y_d + 3.0 * config.model.e_scale  # three error scales off at every sample
     u = ep.u_init[:, None].expand(2, ep.r.shape[1], -1)
     assert float(episode_loss(config, y, u, ep)) == pytest.approx(9.0 + 0.5 * 3.0, rel=1e-5)
@@ -44,7 +48,7 @@ def test_a_budget_is_shared_by_the_stages_run():
             assert getattr(config, key) == value, key
     assert config.model.observe == ("y",) and config.model.n_layer == 4
     assert [config.deadline_s(s) for s in (3, 4)] == pytest.approx([600.0 * 0.5 / 0.8, 600.0])
-    assert config.stages[2].max_iters == train.BUDGET_MAX_ITERS  # the clock ends it, not the iterations
+    assert config.stages[2].max_iters == config_mod.BUDGET_MAX_ITERS  # the clock ends it, not the iterations
     explicit = load_config(None, ["run_stages=[3]", "lr=1e-3", "model.observe=[]"], budget_s=60.0)
     assert explicit.lr == 1e-3 and explicit.model.observe == ()  # --set wins over the recipe
     with pytest.raises(ValueError, match="stage_shares"):
@@ -137,7 +141,7 @@ def test_the_ranks_are_launched_with_the_parsed_arguments_after_the_start_is_tun
     from ctxctrl.controllers import fixed_pid
 
     parser = argparse.ArgumentParser()
-    train.configure_parser(parser)
+    train_cli.configure_parser(parser)
     run = tmp_path / "run"
     given = ["--out", str(run), "--plant", "cstr", "--set", "seed=2", "--set", "lr=1e-3", "--budget", "10min"]
     args = parser.parse_args([*given, "--ranks", "2", "--quiet"])
@@ -150,7 +154,7 @@ def test_the_ranks_are_launched_with_the_parsed_arguments_after_the_start_is_tun
         return types.SimpleNamespace(returncode=0)
 
     monkeypatch.setattr(subprocess, "run", launch)
-    assert train.run(args) == 0
+    assert train_cli.run(args) == 0
     ((command, tuned_before),) = launched
     assert tuned_before and tuned_on_demand == ["cstr"]  # once, by the process that starts the ranks
     assert "--nproc_per_node=2" in command and command[command.index("ctxctrl") + 1] == "train"

@@ -4,7 +4,9 @@ import torch
 
 from ctxctrl.training import train as train_mod
 from ctxctrl.controllers.contextual import load_model
-from ctxctrl.training.train import TrainConfig, Trainer, read_log
+from ctxctrl.training.config import TrainConfig
+from ctxctrl.training.run_folder import read_log
+from ctxctrl.training.train import Trainer
 
 TINY_MODEL = dict(n_layer=1, n_head=2, n_embd=8, d_mlp=16, n_ctx=16)
 

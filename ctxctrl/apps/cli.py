@@ -17,7 +17,7 @@ __all__ = ["main", "COMMANDS", "PLANT_AT_THE_EDGE", "resolve_plant"]
 
 #: command -> (module, one-line help)
 COMMANDS = {
-    "train": ("ctxctrl.training.train", "train a contextual controller through the curriculum (resumable)"),
+    "train": ("ctxctrl.apps.train_cli", "train a contextual controller through the curriculum (resumable)"),
     "evaluate": ("ctxctrl.apps.evaluate_cli", "paper protocol, noise-free comparison and robustness map"),
     "reproduce": ("ctxctrl.evaluation.reproduce", "regenerate the paper's Fig. 3 and Table 3"),
     "plants": ("ctxctrl.plants.listing", "list the plant classes: signals, units, ranges and defaults"),

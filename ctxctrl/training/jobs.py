@@ -33,7 +33,7 @@ from typing import Iterable, Mapping, Sequence
 
 from ..core.safe_io import atomic_write_text, read_json, read_tail
 from ..core.validation import MAX_SIZE, check_int
-from .train import STAGE_NAMES, load_config  # the trainer's own config checks (train imports nothing of runs)
+from .config import STAGE_NAMES, load_config  # the trainer's own config checks (config imports nothing of runs)
 from .run_folder import (
     CHECKPOINTS_DIR,
     CONTROLLER_NAME,
@@ -160,7 +160,7 @@ def train_command(
     Raises
     ------
     ValueError
-        For a bad option or a setting the trainer's config (:func:`ctxctrl.training.train.load_config`) refuses.
+        For a bad option or a setting the trainer's config (:func:`ctxctrl.training.config.load_config`) refuses.
     """
     argv = [sys.executable, "-m", "ctxctrl", "train", "--out", str(out)]
     if config is not None:

@@ -1,4 +1,5 @@
-"""The run folder: its file names, its event names, the JSONL log (writer and defensive reader), the lock.
+"""The run folder: its file names, its event names, the JSONL log (writer and defensive reader), the lock, and which
+folders training may write into (:func:`check_run_folder`; :func:`set_aside` moves a replaced run's files aside).
 
 One owner for the layout of a training run folder, imported by :mod:`ctxctrl.training.train` (which writes it),
 :mod:`ctxctrl.training.jobs` (which launches and lists runs), :mod:`ctxctrl.evaluation.reproduce` and the dashboard
@@ -17,8 +18,8 @@ be that very lock file and to hold its ``flock``.
 Every file here is written through :mod:`ctxctrl.core.safe_io` (never through a link, atomic or appended with
 ``O_NOFOLLOW``) and read back defensively: only regular files (a FIFO named ``log.jsonl`` never hangs a
 reader), bounded in size, line length and JSON nesting, non-finite numbers refused
-(:func:`~ctxctrl.core.safe_io.json_lines`). This module imports only :mod:`ctxctrl.core.safe_io` and
-:mod:`ctxctrl.model.checkpoint` of ctxctrl, so it can be imported from anywhere.
+(:func:`~ctxctrl.core.safe_io.json_lines`). This module imports only :mod:`ctxctrl.core` of ctxctrl, so it
+can be imported from anywhere.
 """
 
 from __future__ import annotations
@@ -29,12 +30,21 @@ import fcntl
 import json
 import os
 import stat
+import tempfile
 import time
 from datetime import datetime, timezone
 from pathlib import Path
 
 from ..core.paths import shipped_checkpoints_dir
-from ..core.safe_io import append_text, atomic_write_text, check_target, json_lines, make_folder, read_json
+from ..core.safe_io import (
+    append_text,
+    atomic_write_text,
+    check_target,
+    fsync_dir,
+    json_lines,
+    make_folder,
+    read_json,
+)
 
 __all__ = [
     "CKPT_NAME",
@@ -68,6 +78,9 @@ __all__ = [
     "exclusive_lock",
     "inherited_lock",
     "check_run_files",
+    "check_run_folder",
+    "stopped_before_first_checkpoint",
+    "set_aside",
 ]
 
 RUNS_DIR = "runs"  #: default runs folder, relative to the working directory (env CTXCTRL_RUNS)
@@ -140,6 +153,84 @@ def read_log(path) -> list[dict]:
     string. A missing log gives []; a log that is not a regular file (a FIFO, a link) or is larger than
     ``MAX_SIZE["log_bytes"]`` raises :class:`~ctxctrl.core.safe_io.BadFileError` (a ValueError) naming it."""
     return [e for e in json_lines(path) if isinstance(e.get("event", ""), str)]
+
+
+def check_run_folder(out, force: bool = False) -> None:
+    """Refuse to train into a folder this trainer did not create.
+
+    A folder with a ``ckpt.pt`` is resumed. A new or empty folder is trained into. A folder holding other
+    run files (``controller.pt``, ``log.jsonl``, ``stages.json``, ``config.json``) but no ``ckpt.pt`` (a
+    shipped controller, a run whose checkpoint was deleted) is refused unless ``force``, which trains from
+    scratch, first moving them aside (:func:`set_aside`). The shipped checkpoints folder (and anything
+    inside it, by real path, whatever ``CTXCTRL_CHECKPOINTS`` says) and a link are refused always.
+    A run to resume whose files are links or not regular files is refused before anything is written
+    (:func:`~ctxctrl.training.run_folder.check_run_files`).
+
+    Raises
+    ------
+    ValueError
+        Naming the folder, what is in it and what to do instead.
+    """
+    out = Path(out)
+    try:
+        check_target(out, folder=True)  # the shipped checkpoints (by real path, whatever the environment)
+    except ValueError as exc:
+        raise ValueError(
+            f"{exc}; training never writes there: train into runs/<name> and start from it with --init"
+        ) from None
+    if not out.is_dir():
+        return
+    if (out / CKPT_NAME).exists():
+        if not force:  # a resume rewrites the log, config and checkpoint in place: each checked before the first
+            check_run_files(out)
+        return
+    found = [name for name in RUN_MARKERS if name != CKPT_NAME and (out / name).exists()]
+    if found and not force and not stopped_before_first_checkpoint(out):
+        raise ValueError(
+            f"{out} holds {', '.join(found)} but no {CKPT_NAME}: it is not a run this trainer can "
+            f"resume; training there would replace them. Pick a new --out, start from its "
+            f"controller with --init {out / CONTROLLER_NAME}, or pass --force to train from scratch "
+            "and overwrite"
+        )
+
+
+def stopped_before_first_checkpoint(out) -> bool:
+    """Whether ``out`` holds only the start of a run of this trainer that stopped before its first checkpoint
+    (killed during start-up or its first iterations): a ``config.json`` and a ``log.jsonl`` whose events
+    (if any line of it is whole) start with the run's start and include no checkpoint. Nothing of such a run is
+    worth keeping: training there starts it again (its files moved aside first)."""
+    out = Path(out)
+    present = {name for name in RUN_MARKERS if os.path.lexists(out / name)}
+    if not present or not present <= {CONFIG_NAME, LOG_NAME} or LOG_NAME not in present:
+        return False
+    try:
+        events = read_log(out / LOG_NAME)
+    except (OSError, ValueError):
+        return False
+    return (not events or events[0].get("event") == "start") and not any(
+        e.get("event") in ("checkpoint", STAGE_END, "done") for e in events
+    )
+
+
+def set_aside(out: Path) -> Path | None:
+    """Move a folder's run files (:data:`RUN_MARKERS`) into ``out/replaced-<UTC time>/`` as one unit: they
+    are gathered in a hidden staging folder that is renamed once complete (a kill meanwhile leaves every
+    file in ``out`` or in that staging folder, none lost). Returns the new folder, None if nothing moved."""
+    found = [name for name in RUN_MARKERS if os.path.lexists(out / name)]
+    if not found:
+        return None
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    staging = Path(tempfile.mkdtemp(prefix=f".replaced-{stamp}-", dir=out))
+    for name in found:
+        os.rename(out / name, staging / name)
+    target = out / f"replaced-{stamp}"
+    n = 1
+    while os.path.lexists(target):
+        n += 1
+        target = out / f"replaced-{stamp}-{n}"
+    os.rename(staging, target)
+    fsync_dir(out)
+    return target
 
 
 class JsonlLog:

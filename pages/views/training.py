@@ -9,7 +9,7 @@ import streamlit as st
 from ctxctrl.training import jobs as training_jobs
 from ctxctrl.evaluation.reproduce import table3_from_events
 from ctxctrl.training.run_folder import STAGE_END
-from ctxctrl.training.train import STAGE_NAMES
+from ctxctrl.training.config import STAGE_NAMES
 from pages import (
     PERSIST,
     checkpoint_meta,
