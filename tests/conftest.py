@@ -238,7 +238,7 @@ def two_tank_file(tmp_path_factory, monkeypatch) -> Path:
     path.write_text(TWO_TANK_FILE)
     monkeypatch.setenv(plants.ENV_FILES, "")  # (setenv, not delenv: the value the import adds is undone too)
     yield path
-    if "twotank" in plants._REGISTRY:
+    if "twotank" in plants.registry._REGISTRY:
         plants.unregister("twotank")
 
 

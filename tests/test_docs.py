@@ -76,7 +76,8 @@ def test_public_callable_has_numpydoc_sections_its_signature_needs(name):
 
 
 def test_the_public_classes_methods_are_collected():
-    assert {"PlantClass.casadi_step", "ReferenceModel.tustin", "Trajectory.m_rmse", "Controller.step"} <= set(MEMBERS)
+    wanted = {"ClassEquations.casadi_step", "ReferenceModel.tustin", "Trajectory.m_rmse", "Controller.step"}
+    assert wanted <= set(MEMBERS)  # PlantClass.casadi_step: checked on ClassEquations, where it is defined
     assert "PID.step" in MEMBERS and "PID.plant_class" not in MEMBERS  # inherited: checked on Controller
     assert not [name for name in MEMBERS if name.split(".")[-1].startswith("_")]
 

@@ -9,7 +9,7 @@ import torch
 import ctxctrl
 from ctxctrl import plants
 from ctxctrl.plants import InitialConditions, PlantBatch, nominal_plant, sample_plants
-from ctxctrl.plants.base import _newton_rest_point
+from ctxctrl.plants.rest_points import _newton_rest_point
 from ctxctrl.plants.cstr import CSTR, admissible
 from ctxctrl.plants.evaporator import EVAPORATOR, derivatives
 

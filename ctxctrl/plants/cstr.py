@@ -30,7 +30,9 @@ from __future__ import annotations
 import numpy as np
 
 from .reference_model import ReferenceModel
-from .base import Constant, ControllerDefaults, Noise, PlantClass, Signal
+from .defaults import ControllerDefaults, Noise
+from .plant_class import PlantClass
+from .signals import Constant, Signal
 
 __all__ = ["CSTR", "derivatives", "operating_point", "admissible"]
 

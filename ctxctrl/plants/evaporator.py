@@ -10,7 +10,9 @@ Ts = 1 s, as the paper does (its flows are per minute: the paper's time scale, k
 from __future__ import annotations
 
 from .reference_model import ReferenceModel
-from .base import Constant, ControllerDefaults, Noise, PlantClass, Signal
+from .defaults import ControllerDefaults, Noise
+from .plant_class import PlantClass
+from .signals import Constant, Signal
 
 __all__ = ["EVAPORATOR", "derivatives", "operating_point"]
 

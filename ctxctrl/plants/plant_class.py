@@ -11,211 +11,39 @@ row of constants per plant, the class attached); initial states and previous inp
 
 Times are seconds everywhere in ctxctrl. A class whose equations are written per minute says so with
 ``equation_time_unit_s = 60``; the integrator converts.
+
+This module holds the class's constructor and what makes its members (:meth:`PlantClass.sample_plants`, the
+rest points, the initial conditions) together with the objects they make (:class:`PlantBatch` and
+:class:`InitialConditions` check their class with :func:`require`, so they and the class live in one module);
+:class:`PlantClass` inherits the rest: its checked description (:mod:`ctxctrl.plants.description`), its torch
+and CasADi steps (:mod:`ctxctrl.plants.equations`) and its tracking task (:mod:`ctxctrl.plants.tracking`). The
+rows of its tables are in :mod:`ctxctrl.plants.signals`, its noise and controller defaults in
+:mod:`ctxctrl.plants.defaults`.
 """
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass, field
 from typing import Callable, Mapping, Sequence
 
 import numpy as np
 import torch
 
+from .defaults import ControllerDefaults, Noise
+from .description import ClassDescription
+from .equations import ClassEquations
 from .reference_model import ReferenceModel
+from .rest_points import _newton_rest_point
+from .signals import FRACTION, MAX_PERTURBATION, Constant, Signal
+from .tracking import ClassTracking
 from ..core.validation import check_int, check_number, random_generator
 
-__all__ = [
-    "Signal",
-    "Constant",
-    "Noise",
-    "ControllerDefaults",
-    "PlantClass",
-    "PlantBatch",
-    "InitialConditions",
-    "rk4",
-    "MAX_PERTURBATION",
-]
+__all__ = ["PlantClass", "PlantBatch", "InitialConditions", "require"]
 
 MAX_REDRAWS = 50  #: batches a sampler draws before it gives up finding enough admissible plants
-MAX_PERTURBATION = 0.5  #: largest relative perturbation a sampler accepts (beyond it constants may change sign)
-_FRACTION = "{} (a fraction, 0.05 = ±5 %)"  #: label of a perturbation setting in its error message
 
 
-@dataclass(frozen=True)
-class Signal:
-    """A state or an input of a plant class: its name, unit, physical range and display label.
-
-    For a state, leaving ``(low, high]`` stops an episode (the plant left its physical range); for an
-    input, ``[low, high]`` is the actuator's range the closed loop saturates to. ``scale`` is a typical size
-    of a change of the signal (same unit): the NMPC scales its decision variables by it.
-    """
-
-    name: str  #: identifier (columns, CasADi symbols, OPC UA tags)
-    unit: str  #: physical unit, e.g. "%" or "kPa"
-    low: float  #: physical lower bound
-    high: float  #: physical upper bound
-    label: str  #: what it is, e.g. "product composition"
-    scale: float = 1.0  #: typical size of a change [unit]
-
-    def __post_init__(self):
-        check_number(f"{self.name}: low", self.low)
-        check_number(f"{self.name}: high", self.high, self.low, low_open=True)
-        check_number(f"{self.name}: scale", self.scale, 0.0, low_open=True)
-
-    @property
-    def column(self) -> str:
-        """Its column name in tables and CSVs, ``"name [unit]"``."""
-        return f"{self.name} [{self.unit}]"
-
-    @property
-    def title(self) -> str:
-        """Its figure title, ``"label name [unit]"``."""
-        return f"{self.label} {self.name} [{self.unit}]"
-
-
-@dataclass(frozen=True)
-class Constant:
-    """One constant of a plant class's model."""
-
-    name: str  #: identifier (tables, CSVs, CasADi symbols, disturbance rows)
-    nominal: float  #: value of the nominal plant (nonzero: members are ``nominal * (1 + δ)``)
-    unit: str  #: physical unit
-    meaning: str  #: what it stands for
-    perturbation: float | None = None  #: its own default half-width δ (a fraction); None: the class's level
-
-    def __post_init__(self):
-        check_number(f"constant {self.name}: nominal", self.nominal)
-        if self.nominal == 0:
-            raise ValueError(f"constant {self.name}: nominal must be nonzero (members are nominal * (1 + δ))")
-        if self.perturbation is not None:
-            check_number(
-                _FRACTION.format(f"constant {self.name}: perturbation"), self.perturbation, 0, MAX_PERTURBATION
-            )
-
-
-@dataclass(frozen=True)
-class Noise:
-    """Gaussian white noise of a simulation; off by default.
-
-    Parameters
-    ----------
-    process_var : float or tuple of float
-        Variance added to the state every sample, >= 0: one number for every state, or one per state (each
-        in its state's unit squared).
-    measurement_var : float
-        Variance of the noise on the measured output, >= 0 [output unit²].
-
-    Raises
-    ------
-    ValueError
-        For a negative or non-finite variance, or an empty tuple.
-
-    Examples
-    --------
-    >>> Noise(process_var=(0.1, 0.2), measurement_var=0.1).process_sd(2).round(3).tolist()
-    [0.316, 0.447]
-    >>> Noise().active
-    False
-    """
-
-    process_var: float | tuple = 0.0
-    measurement_var: float = 0.0
-
-    def __post_init__(self):
-        pv = self.process_var
-        if isinstance(pv, (list, tuple, np.ndarray)):
-            pv = tuple(check_number(f"process_var[{i}] (a variance)", v, 0) for i, v in enumerate(pv))
-            if not pv:
-                raise ValueError("process_var must be a variance or one variance per state; got an empty list")
-            object.__setattr__(self, "process_var", pv)
-        else:
-            check_number("process_var (a variance)", pv, 0)
-        check_number("measurement_var (a variance)", self.measurement_var, 0)
-
-    @property
-    def active(self) -> bool:
-        """Whether any variance is positive (False: a noise-free simulation)."""
-        return bool(np.any(np.asarray(self.process_var) > 0)) or self.measurement_var > 0
-
-    def process_sd(self, n_states: int) -> np.ndarray:
-        """Standard deviations of the process noise, one per state.
-
-        Parameters
-        ----------
-        n_states : int
-            Number of states of the plant class.
-
-        Returns
-        -------
-        numpy.ndarray
-            ``(n_states,)`` standard deviations, each in its state's unit.
-
-        Raises
-        ------
-        ValueError
-            If ``process_var`` holds one variance per state of another number of states.
-        """
-        pv = np.asarray(self.process_var, dtype=float)
-        if pv.ndim and pv.shape != (n_states,):
-            raise ValueError(f"process_var has {pv.size} variances for a plant of {n_states} states")
-        return np.sqrt(np.broadcast_to(pv, (n_states,)))
-
-    def scaled(self, factor: float) -> "Noise":
-        """Both variances times ``factor``.
-
-        Parameters
-        ----------
-        factor : float
-            Multiplier of both variances, >= 0 (the standard deviations scale by its square root).
-
-        Returns
-        -------
-        Noise
-            A new noise, ``process_var * factor`` and ``measurement_var * factor``.
-
-        Raises
-        ------
-        ValueError
-            For a negative or non-finite ``factor``.
-        """
-        check_number("noise factor", factor, 0)
-        pv = self.process_var
-        pv = tuple(v * factor for v in pv) if isinstance(pv, tuple) else pv * factor
-        return Noise(pv, self.measurement_var * factor)
-
-
-@dataclass(frozen=True)
-class ControllerDefaults:
-    """How controllers of a class are scaled and started: the contextual controller's normalisation and
-    initial PI, and the pairing and gains of the class's PID baseline.
-
-    Every tuple has one entry per input. Gains of the PID are in input units per output unit (per second
-    for the integral, times seconds for the derivative).
-    """
-
-    e_scale: float  #: tracking error [output unit] that maps to 1.0 in the token
-    u_scale: tuple  #: input change [input units] per unit of the PID layer's output
-    kp_init: tuple  #: the contextual controller's initial proportional gain per input (normalised)
-    ki_init: tuple  #: its initial integral gain per input and sample (normalised)
-    pid_gains: tuple  #: the class's nominal-tuned PID, ``(kp, ki, kd)`` per input (zeros: input held)
-    kd_init: tuple | None = None  #: the contextual controller's initial derivative gain per input (None: zeros)
-
-
-def rk4(f, x, h: float, substeps: int):
-    """Classical Runge-Kutta over ``h`` (in the equations' time unit) in ``substeps`` equal steps; ``f``
-    maps a tuple state to a tuple of derivatives."""
-    h = h / substeps
-    for _ in range(substeps):
-        k1 = f(x)
-        k2 = f(tuple(xi + 0.5 * h * ki for xi, ki in zip(x, k1)))
-        k3 = f(tuple(xi + 0.5 * h * ki for xi, ki in zip(x, k2)))
-        k4 = f(tuple(xi + h * ki for xi, ki in zip(x, k3)))
-        x = tuple(xi + h / 6 * (a + 2 * b + 2 * c + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4))
-    return x
-
-
-class PlantClass:
+class PlantClass(ClassDescription, ClassEquations, ClassTracking):
     """A class of plants: signals, constants, equations and the defaults of its control task.
 
     Parameters
@@ -335,74 +163,6 @@ class PlantClass:
         self.admissible = admissible
         self._set_excitation_and_x0(excitation, x0)
 
-    def _set_signals(self, states, inputs, constants, output: str) -> None:
-        """The states, inputs and constants (none missing, no duplicate names) and the output among the states."""
-        name = self.name
-        self.states, self.inputs, self.constants = tuple(states), tuple(inputs), tuple(constants)
-        for what, items in (("states", self.states), ("inputs", self.inputs), ("constants", self.constants)):
-            if not items:
-                raise ValueError(f"plant class {name}: needs at least one of {what}")
-            names = [s.name for s in items]
-            if len(set(names)) != len(names):
-                raise ValueError(f"plant class {name}: duplicate names in {what}: {names}")
-        self.state_names = tuple(s.name for s in self.states)
-        self.input_names = tuple(s.name for s in self.inputs)
-        self.constant_names = tuple(c.name for c in self.constants)
-        if output not in self.state_names:
-            raise ValueError(f"plant class {name}: output {output!r} must be one of its states {self.state_names}")
-        self.output_index = self.state_names.index(output)
-        self.output = self.states[self.output_index]
-
-    def _set_ranges(self, ts, equation_time_unit_s, perturbation, setpoint_range, hold_range) -> None:
-        """The sample time, the nominal constants, the signals' ranges, the perturbations and the references'."""
-        name = self.name
-        self.ts = check_number(f"plant class {name}: ts [s]", ts, 0, low_open=True)
-        self.equation_time_unit_s = check_number(
-            f"plant class {name}: equation_time_unit_s", equation_time_unit_s, 0, low_open=True
-        )
-        self.nominal = np.array([c.nominal for c in self.constants], dtype=float)
-        self.nominal.setflags(write=False)
-        self.state_low = np.array([s.low for s in self.states])
-        self.state_high = np.array([s.high for s in self.states])
-        self.input_low = np.array([s.low for s in self.inputs])
-        self.input_high = np.array([s.high for s in self.inputs])
-        for a in (self.state_low, self.state_high, self.input_low, self.input_high):
-            a.setflags(write=False)
-        self.perturbation = check_number(
-            _FRACTION.format(f"plant class {name}: perturbation"), perturbation, 0, MAX_PERTURBATION
-        )
-        self.perturbation_levels = np.array(
-            [self.perturbation if c.perturbation is None else c.perturbation for c in self.constants]
-        )
-        self.perturbation_levels.setflags(write=False)
-        lo, hi = (float(v) for v in setpoint_range)
-        if not (self.output.low <= lo <= hi <= self.output.high):
-            raise ValueError(
-                f"plant class {name}: setpoint_range {setpoint_range} must lie inside the output's "
-                f"range [{self.output.low}, {self.output.high}] {self.output.unit}"
-            )
-        self.setpoint_range = (lo, hi)
-        self.hold_range = (
-            check_int(f"plant class {name}: hold_range[0]", hold_range[0]),
-            check_int(f"plant class {name}: hold_range[1]", hold_range[1], hold_range[0]),
-        )
-
-    def _set_disturbances(self, disturbances, free_states, output: str) -> None:
-        """The disturbance constants (with their largest relative steps) and the free states (not the output)."""
-        name = self.name
-        disturbances = dict(disturbances or {})
-        unknown = sorted(set(disturbances) - set(self.constant_names))
-        if unknown:
-            raise ValueError(f"plant class {name}: disturbances {unknown} are not constants of the class")
-        for k, v in disturbances.items():
-            check_number(f"plant class {name}: largest relative step of disturbance {k}", v, 0, 0.9, low_open=True)
-        self.disturbances = tuple(disturbances)  #: names of the disturbance constants
-        self.disturbance_sizes = disturbances  #: name -> largest relative step
-        self.free_states = dict(free_states or {})
-        unknown = sorted(set(self.free_states) - set(self.state_names) | ({output} & set(self.free_states)))
-        if unknown:
-            raise ValueError(f"plant class {name}: free_states {unknown} must be states other than the output")
-
     def _set_excitation_and_x0(self, excitation, x0) -> None:
         """The excitation ranges, ``x0`` and the input ``u0`` that holds it (inside the inputs' range)."""
         name = self.name
@@ -423,184 +183,8 @@ class PlantClass:
         if not (np.all(self.u0 >= self.input_low) and np.all(self.u0 <= self.input_high)):
             raise ValueError(f"plant class {name}: the input {self.u0} holding x0 lies outside the inputs' range")
 
-    # ---- sizes and names
-    @property
-    def n_states(self) -> int:
-        """Number of states ``n_x``."""
-        return len(self.states)
-
-    @property
-    def n_inputs(self) -> int:
-        """Number of inputs ``n_u``."""
-        return len(self.inputs)
-
-    @property
-    def n_constants(self) -> int:
-        """Number of constants ``n_c`` (the width of a row of :attr:`PlantBatch.theta`)."""
-        return len(self.constants)
-
     def __repr__(self) -> str:
         return f"PlantClass({self.name!r}: {', '.join(self.state_names)} <- {', '.join(self.input_names)})"
-
-    def constant(self, name: str) -> Constant:
-        """The constant called ``name``.
-
-        Parameters
-        ----------
-        name : str
-            One of :attr:`constant_names`.
-
-        Returns
-        -------
-        Constant
-            Its row of the constants table.
-
-        Raises
-        ------
-        ValueError
-            For an unknown name (the message lists the allowed ones).
-        """
-        if name not in self.constant_names:
-            raise ValueError(f"unknown constant {name!r} of the {self.name}; allowed: {', '.join(self.constant_names)}")
-        return self.constants[self.constant_names.index(name)]
-
-    def signal_layout(self) -> dict:
-        """Plain description of the signals (stored in checkpoints, shown by ``ctxctrl plants``).
-
-        Returns
-        -------
-        dict
-            ``"plant"`` (the class's name), ``"states"`` and ``"inputs"`` (lists of names), ``"output"`` (its
-            name) and ``"units"`` (name -> unit of every state and input).
-        """
-        return {
-            "plant": self.name,
-            "states": list(self.state_names),
-            "inputs": list(self.input_names),
-            "output": self.output.name,
-            "units": {s.name: s.unit for s in self.states + self.inputs},
-        }
-
-    # ---- the equations, for torch and CasADi
-    def columns(self, theta) -> dict:
-        """The constants of ``theta`` by name, as :attr:`derivatives` takes them.
-
-        Parameters
-        ----------
-        theta : torch.Tensor, numpy.ndarray or CasADi vector
-            ``(..., n_c)`` constants (a CasADi vector: ``(n_c,)``), in the order of :attr:`constant_names`.
-
-        Returns
-        -------
-        dict
-            ``{constant name: theta[..., i]}`` (a CasADi vector: ``theta[i]``).
-        """
-        return {
-            name: theta[..., i] if not _is_casadi(theta) else theta[i] for i, name in enumerate(self.constant_names)
-        }
-
-    def torch_step(self, x: torch.Tensor, u: torch.Tensor, theta: torch.Tensor, substeps: int = 1) -> torch.Tensor:
-        """One sample of a batch of plants, ``x_k -> x_{k+1}``: RK4 with the input held over the sample.
-
-        Differentiable; any float dtype; the same step as :meth:`casadi_step`.
-
-        Parameters
-        ----------
-        x : torch.Tensor
-            ``(B, n_x)`` states at sample ``k``, in the states' units.
-        u : torch.Tensor
-            ``(B, n_u)`` inputs, held from ``k`` to ``k + 1`` (zero-order hold), in the inputs' units.
-        theta : torch.Tensor
-            ``(B, n_c)`` constants (:meth:`PlantBatch.torch`).
-        substeps : int
-            Equal RK4 steps per sample time :attr:`ts`.
-
-        Returns
-        -------
-        torch.Tensor
-            ``(B, n_x)`` states at sample ``k + 1``.
-        """
-        th = self.columns(theta)
-        us = tuple(u[..., j] for j in range(self.n_inputs))
-        xs = tuple(x[..., i] for i in range(self.n_states))
-        out = rk4(lambda s: self.derivatives(s, us, th), xs, self.ts / self.equation_time_unit_s, substeps)
-        return torch.stack(out, dim=-1)
-
-    @functools.lru_cache(maxsize=8)
-    def casadi_step(self, substeps: int = 1):
-        """The step of :meth:`torch_step` as a CasADi function, built once per ``substeps`` (cached).
-
-        Parameters
-        ----------
-        substeps : int
-            Equal RK4 steps per sample time :attr:`ts`.
-
-        Returns
-        -------
-        casadi.Function
-            ``<name>_step(x (n_x), u (n_u), theta (n_c)) -> x_next (n_x)``.
-        """
-        import casadi as ca
-
-        x, u = ca.SX.sym("x", self.n_states), ca.SX.sym("u", self.n_inputs)
-        theta = ca.SX.sym("theta", self.n_constants)
-        th = {name: theta[i] for i, name in enumerate(self.constant_names)}
-        out = rk4(
-            lambda s: self.derivatives(s, tuple(u[j] for j in range(self.n_inputs)), th),
-            tuple(x[i] for i in range(self.n_states)),
-            self.ts / self.equation_time_unit_s,
-            substeps,
-        )
-        return ca.Function(f"{self.name}_step", [x, u, theta], [ca.vertcat(*out)], ["x", "u", "theta"], ["x_next"])
-
-    def saturate(self, u):
-        """Clip inputs to the actuators' range, ``[low, high]`` of each input.
-
-        Parameters
-        ----------
-        u : numpy.ndarray or torch.Tensor
-            ``(..., n_u)`` inputs, in the inputs' units.
-
-        Returns
-        -------
-        numpy.ndarray or torch.Tensor
-            The clipped inputs, of the type of ``u`` (a tensor stays differentiable inside the range).
-        """
-        if isinstance(u, torch.Tensor):
-            if torch.compiler.is_compiling():  # traced once: constants of the graph
-                return u.clip(
-                    torch.tensor(self.input_low, dtype=u.dtype, device=u.device),
-                    torch.tensor(self.input_high, dtype=u.dtype, device=u.device),
-                )
-            return u.clip(*self._input_range(u.dtype, u.device))
-        return np.clip(u, self.input_low, self.input_high)
-
-    @functools.lru_cache(maxsize=None)
-    def _input_range(self, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-        """The input range as tensors, made once per dtype and device (at batch 1 building them would cost as
-        much as clipping); normal tensors even when first asked for inside ``torch.inference_mode``."""
-        with torch.inference_mode(False):
-            return (
-                torch.tensor(self.input_low, dtype=dtype, device=device),
-                torch.tensor(self.input_high, dtype=dtype, device=device),
-            )
-
-    def physical_ok(self, x: torch.Tensor) -> torch.Tensor:
-        """Which states are finite and inside every state's physical range ``(low, high]``.
-
-        Parameters
-        ----------
-        x : torch.Tensor
-            ``(B, n_x)`` states, in the states' units.
-
-        Returns
-        -------
-        torch.Tensor
-            ``(B,)`` bool, True where every state is finite and inside its range.
-        """
-        lo = torch.tensor(self.state_low, dtype=x.dtype, device=x.device)
-        hi = torch.tensor(self.state_high, dtype=x.dtype, device=x.device)
-        return torch.isfinite(x).all(-1) & (x > lo).all(-1) & (x <= hi).all(-1)
 
     # ---- members of the class
     def nominal_plant(self, n: int = 1) -> "PlantBatch":
@@ -660,12 +244,12 @@ class PlantClass:
             half = self.perturbation_levels.copy()
         else:
             half = np.full(
-                self.n_constants, check_number(_FRACTION.format("perturbation"), perturbation, 0, MAX_PERTURBATION)
+                self.n_constants, check_number(FRACTION.format("perturbation"), perturbation, 0, MAX_PERTURBATION)
             )
         for name, level in (levels or {}).items():
             self.constant(name)
             half[self.constant_names.index(name)] = check_number(
-                _FRACTION.format(f"level of {name}"), level, 0, MAX_PERTURBATION
+                FRACTION.format(f"level of {name}"), level, 0, MAX_PERTURBATION
             )
         if isinstance(only, str):
             raise ValueError(
@@ -828,130 +412,6 @@ class PlantClass:
             f"{self.name}: no consistent initial condition in {ranges} has its holding input inside "
             "the actuators' range"
         )
-
-    # ---- references
-    def check_reference(self, r, name: str = "reference") -> np.ndarray:
-        """Check references against the output's physical range, as a ``(B, N)`` array.
-
-        Parameters
-        ----------
-        r : array_like
-            ``(N,)`` or ``(B, N)`` levels of the output, ``N >= 1`` [output unit].
-        name : str
-            What ``r`` is called in the error messages.
-
-        Returns
-        -------
-        numpy.ndarray
-            ``(B, N)`` float array (``(1, N)`` for one reference).
-
-        Raises
-        ------
-        ValueError
-            For values that are not real numbers, another shape, NaN or inf, or a level outside the output's
-            range ``[low, high]``.
-        """
-        out = self.output
-        raw = np.asarray(r)
-        if raw.dtype.kind not in "iuf":  # bool, complex, strings, objects: not levels
-            raise ValueError(
-                f"{name} must hold real numbers (levels of {out.name} in {out.unit}); got dtype {raw.dtype}"
-            )
-        arr = raw.astype(float)
-        if arr.ndim == 1:
-            arr = arr[None]
-        if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] == 0:
-            raise ValueError(f"{name} must have shape (N,) or (B, N) with B, N >= 1; got {np.shape(r)}")
-        if not np.all(np.isfinite(arr)):
-            raise ValueError(f"{name} must be finite; it holds NaN or inf")
-        if np.any(arr < out.low) or np.any(arr > out.high):
-            raise ValueError(
-                f"{name} must lie in [{out.low:g}, {out.high:g}] {out.unit} ({out.name}); got "
-                f"{arr.min():.4g} to {arr.max():.4g}"
-            )
-        return arr
-
-    def desired_output(self, r, y0):
-        """The desired output ``y_d`` of the class's reference model (:meth:`ReferenceModel.simulate`).
-
-        Parameters
-        ----------
-        r : numpy.ndarray or torch.Tensor
-            ``(B, N)`` references [output unit].
-        y0 : array_like or torch.Tensor
-            ``(B,)`` initial outputs [output unit]: M starts at rest there.
-
-        Returns
-        -------
-        numpy.ndarray or torch.Tensor
-            ``(B, N)`` desired output [output unit], of the type of ``r``.
-        """
-        return self.reference_model.simulate(r, y0)
-
-
-def _is_casadi(a) -> bool:
-    return type(a).__module__.startswith("casadi")
-
-
-def _newton_rest_point(plant: PlantClass, theta: np.ndarray, y: np.ndarray, free: Mapping[str, np.ndarray]):
-    """Rest points by damped Newton (least norm where underdetermined) on ``derivatives = 0``, unknowns the
-    states other than the output and the free ones, and the inputs; started at the nominal rest point."""
-    fixed = {plant.output_index: y, **{plant.state_names.index(k): v for k, v in free.items()}}
-    unknown_x = [i for i in range(plant.n_states) if i not in fixed]
-    b = theta.shape[0]
-    th = {name: torch.tensor(theta[:, i], dtype=torch.float64) for i, name in enumerate(plant.constant_names)}
-    z = torch.tensor(
-        np.hstack(
-            [
-                np.tile(plant.x0[unknown_x], (b, 1)),
-                np.tile(getattr(plant, "u0", (plant.input_low + plant.input_high) / 2), (b, 1)),
-            ]
-        )
-    )
-    scale = torch.tensor(
-        [plant.states[i].scale for i in unknown_x] + [s.scale for s in plant.inputs], dtype=torch.float64
-    )
-
-    def residual(zb):  # zb (B, n_unknown) scaled
-        zz = zb * scale
-        xs, k = [], 0
-        for i in range(plant.n_states):
-            if i in fixed:
-                xs.append(torch.tensor(np.array(fixed[i], dtype=float)))  # a copy: fixed values may be read-only views
-            else:
-                xs.append(zz[:, k])
-                k += 1
-        us = tuple(zz[:, len(unknown_x) + j] for j in range(plant.n_inputs))
-        dx = plant.derivatives(tuple(xs), us, th)
-        return torch.stack([d / plant.states[i].scale for i, d in enumerate(dx)], dim=-1)
-
-    zb = z / scale
-    for _ in range(50):
-        res = residual(zb)
-        if float(res.abs().max()) < 1e-12:
-            break
-        jac = _batched_jacobian(residual, zb)  # (B, n_x, n_unknown)
-        zb = zb + (torch.linalg.pinv(jac) @ -res[..., None])[..., 0]  # least norm where underdetermined
-    res = residual(zb)
-    if not bool(torch.isfinite(res).all()) or float(res.abs().max()) > 1e-6:
-        raise ValueError(
-            f"{plant.name}: no rest point found for output {y.min():.4g}..{y.max():.4g} "
-            f"{plant.output.unit} (Newton's method did not converge)"
-        )
-    zz = (zb * scale).numpy()
-    x = np.empty((b, plant.n_states))
-    for i, v in fixed.items():
-        x[:, i] = v
-    x[:, unknown_x] = zz[:, : len(unknown_x)]
-    return x, zz[:, len(unknown_x) :]
-
-
-def _batched_jacobian(f, z: torch.Tensor) -> torch.Tensor:
-    """``(B, m, n)`` Jacobians of a row-wise function ``f (B, n) -> (B, m)``."""
-    z = z.detach().requires_grad_(True)
-    out = f(z)
-    rows = [torch.autograd.grad(out[:, i].sum(), z, retain_graph=True)[0] for i in range(out.shape[1])]
-    return torch.stack(rows, dim=1).detach()
 
 
 def _check_finite(name: str, value: np.ndarray) -> None:
