@@ -111,7 +111,7 @@ def checkpoint_meta(path: str) -> dict:
     """Metadata of a controller checkpoint (stage, iteration, validation M-RMSE …, and ``plant``, the class
     it was trained for), loading it once per file version into the shared cache; raises FileNotFoundError or
     ValueError (naming the file) if invalid."""
-    from ctxctrl.apps.dashboard import checkpoint_class
+    from ctxctrl.apps.dashboard.checkpoints import checkpoint_class
 
     if not path or not os.path.isfile(path):
         raise FileNotFoundError(f"checkpoint {path} does not exist; choose another one in the sidebar")
@@ -121,23 +121,23 @@ def checkpoint_meta(path: str) -> dict:
 
 @st.cache_data(max_entries=64, show_spinner=False)
 def _training_record(path: str, mtime: float) -> dict:
-    from ctxctrl.apps.dashboard import training_record
+    from ctxctrl.apps.dashboard.checkpoints import training_record
 
     return training_record(path)
 
 
 @st.cache_data(max_entries=16, show_spinner=False)
 def _held_out(plant_name: str) -> str | None:
-    from ctxctrl.apps.dashboard import held_out_figure
+    from ctxctrl.apps.dashboard.results import held_out_figure
 
     return held_out_figure(plant_name)
 
 
 def checkpoint_caption(meta: dict, path: str | None = None) -> str:
-    """The sidebar's line under a checkpoint (:func:`ctxctrl.apps.dashboard.checkpoint_caption`): stage, iteration,
-    validation M-RMSE and on which validation set; with ``path``, the training date from the run's log and,
-    for a shipped checkpoint, the committed held-out figure."""
-    from ctxctrl.apps.dashboard import checkpoint_caption as caption
+    """The sidebar's line under a checkpoint (:func:`ctxctrl.apps.dashboard.checkpoints.checkpoint_caption`): stage,
+    iteration, validation M-RMSE and on which validation set; with ``path``, the training date from the run's log
+    and, for a shipped checkpoint, the committed held-out figure."""
+    from ctxctrl.apps.dashboard.checkpoints import checkpoint_caption as caption
 
     record, held_out = {}, None
     if path:
@@ -182,8 +182,8 @@ def error(what: str, exc: BaseException) -> None:
 
 def csv_download(label: str, frame, file_name: str, key: str, scenario: dict | None = None) -> None:
     """A download button for a DataFrame as CSV (no index); with ``scenario``, the CSV starts with it as
-    ``# key: value`` lines (:func:`ctxctrl.apps.dashboard.csv_with_scenario`)."""
-    from ctxctrl.apps.dashboard import csv_with_scenario
+    ``# key: value`` lines (:func:`ctxctrl.apps.dashboard.downloads.csv_with_scenario`)."""
+    from ctxctrl.apps.dashboard.downloads import csv_with_scenario
 
     text = frame.to_csv(index=False) if scenario is None else csv_with_scenario(frame, scenario)
     st.download_button(label, text.encode(), file_name=file_name, mime="text/csv", key=key, icon=":material/download:")
@@ -306,10 +306,10 @@ def checkpoint_label_of(path, offered: dict) -> str | None:
 
 def pending_scenario(page: str):
     """The frame, before any widget: the scenario a new query string gives (a reload, a shared link), read
-    with the page's own form (:data:`ctxctrl.apps.dashboard.SCENARIO_FORMS`; a page without one reads none), or that
-    a page's file upload left for this run; None when there is none. ``page``: the url path of the page it is
-    for (a scenario for another page is dropped)."""
-    from ctxctrl.apps.dashboard import SCENARIO_FORMS, scenario_from_params
+    with the page's own form (:data:`ctxctrl.apps.dashboard.scenario.SCENARIO_FORMS`; a page without one reads
+    none), or that a page's file upload left for this run; None when there is none. ``page``: the url path of the
+    page it is for (a scenario for another page is dropped)."""
+    from ctxctrl.apps.dashboard.scenario import SCENARIO_FORMS, scenario_from_params
 
     ss = st.session_state
     ss[_PAGE] = page
@@ -378,7 +378,7 @@ def scenario_refused(refused: list[str]) -> None:
 def _load_scenario_file(page: str, key: str) -> None:
     """A scenario uploader's callback: the file's scenario is applied on the next run (class and seed by the
     frame)."""
-    from ctxctrl.apps.dashboard import scenario_from_json
+    from ctxctrl.apps.dashboard.scenario import scenario_from_json
 
     upload = st.session_state.get(key)
     if upload is not None:
@@ -386,10 +386,10 @@ def _load_scenario_file(page: str, key: str) -> None:
 
 
 def scenario_controls(page: str, scenario: dict, prefix: str, help: str) -> None:
-    """A page's scenario (fields of :data:`ctxctrl.apps.dashboard.SCENARIO_FORMS` ``[page]``) into the URL, a button
-    that saves it as a JSON file and an uploader that loads one (widget keys ``<prefix>_scenario_json`` and
+    """A page's scenario (fields of :data:`ctxctrl.apps.dashboard.scenario.SCENARIO_FORMS` ``[page]``) into the URL, a
+    button that saves it as a JSON file and an uploader that loads one (widget keys ``<prefix>_scenario_json`` and
     ``<prefix>_scenario_file``)."""
-    from ctxctrl.apps.dashboard import scenario_to_json, scenario_to_params
+    from ctxctrl.apps.dashboard.scenario import scenario_to_json, scenario_to_params
 
     write_url(scenario_to_params(scenario, page))  # a reload or a shared link restores these inputs
     c1, c2 = st.columns(2)
@@ -481,7 +481,7 @@ def download_name(page: str, *parts, scenario: dict | None = None, ext: str = "c
     """A download's file name from the page, what made it, a short hash of its whole scenario and today's
     date, e.g. ``closed_loop_trajectories_evaporator_nominal_noisy_pid+nmpc-oracle-10_seed0_3fa2c1d0_2026-12-14.csv``
     (two runs that differ in anything get different names)."""
-    from ctxctrl.apps.dashboard import scenario_hash
+    from ctxctrl.apps.dashboard.downloads import scenario_hash
 
     stamp = scenario_hash(scenario) if scenario is not None else ""
     words = [page, *map(str, parts), stamp, datetime.date.today().isoformat()]

@@ -722,7 +722,7 @@ def test_overview_and_benchmark_show_the_committed_results_and_the_metrics(app):
 
 
 def test_saturation_is_shown_and_downloads_carry_their_scenario(app):
-    from ctxctrl.apps.dashboard import saturation_message
+    from ctxctrl.apps.dashboard.display import saturation_message
 
     app.switch_page("pages/views/closed_loop.py").run()
     app.multiselect(key="cl_controllers").set_value(["pid"])
@@ -1016,9 +1016,9 @@ def test_closed_loop_item_10_details(app, monkeypatch):
 def test_the_plants_page_takes_its_plant_limit_from_the_library(app):
     """Issue 27 item 10: the number of plants was limited to 1-100 on Plants, 1-32 on Closed loop (which runs
     the Plants page's plants as "previously sampled") and 1-200 on Benchmark. Plants now states and checks
-    the library's limit (ctxctrl.apps.dashboard.CLOSED_LOOP_LIMITS); and plants that leave their range are listed
+    the library's limit (ctxctrl.apps.dashboard.limits.CLOSED_LOOP_LIMITS); and plants that leave their range are listed
     as words, not a Python list."""
-    from ctxctrl.apps.dashboard import CLOSED_LOOP_LIMITS
+    from ctxctrl.apps.dashboard.limits import CLOSED_LOOP_LIMITS
 
     low, high = CLOSED_LOOP_LIMITS["n"]
     app.switch_page("pages/views/plants.py").run()
@@ -1053,7 +1053,7 @@ def test_two_checkpoints_compare_on_the_benchmark(tmp_path, monkeypatch):
 def test_the_benchmark_form_lives_in_the_url_and_a_file_and_a_bad_field_is_named(tmp_path, monkeypatch):
     """Issue 27: the Benchmark page's form (experiment and its fields, plants, seed, controllers, checkpoints) in
     the URL and in a JSON file, read by the same code as the Closed loop's scenario."""
-    from ctxctrl.apps.dashboard import scenario_from_json
+    from ctxctrl.apps.dashboard.scenario import scenario_from_json
 
     bench = "pages/views/benchmark.py"
     query = {
@@ -1081,7 +1081,7 @@ def test_the_benchmark_form_lives_in_the_url_and_a_file_and_a_bad_field_is_named
     again = two_runs_app(tmp_path, monkeypatch, shared, page=bench)  # a shared link: a fresh session, the same form
     ok(again)
     assert again.number_input(key="bench_long_s").value == 900 and dict(again.query_params) == shared
-    from ctxctrl.apps.dashboard import scenario_from_params, scenario_to_json
+    from ctxctrl.apps.dashboard.scenario import scenario_from_params, scenario_to_json
 
     text = scenario_to_json(scenario_from_params(shared, EVAPORATOR, "benchmark").values, "benchmark")
     assert scenario_from_json(text, EVAPORATOR, "benchmark").values["long_length"] == 900
@@ -1090,8 +1090,8 @@ def test_the_benchmark_form_lives_in_the_url_and_a_file_and_a_bad_field_is_named
 def test_the_benchmark_takes_its_limits_from_the_library(app):
     """Issue 27 item 10: Benchmark allowed 1-200 plants and long runs of 240-3600 s of its own (a run of less than
     720 s was refused by ctxctrl.evaluation.evaluate.long_run only after the press); both now come from
-    ctxctrl.apps.dashboard.BENCHMARK_LIMITS, drawn from what the library enforces."""
-    from ctxctrl.apps.dashboard import BENCHMARK_LIMITS
+    ctxctrl.apps.dashboard.limits.BENCHMARK_LIMITS, drawn from what the library enforces."""
+    from ctxctrl.apps.dashboard.limits import BENCHMARK_LIMITS
 
     app.switch_page("pages/views/benchmark.py").run()
     low, high = BENCHMARK_LIMITS["n"]

@@ -95,7 +95,7 @@ def _checkpoint_file(tmp, kind):
 
 def _scenario(data: bytes):
     """The dashboard's scenario reader (the upload callback's), its errors raised as the page shows them."""
-    from ctxctrl.apps.dashboard import scenario_from_json
+    from ctxctrl.apps.dashboard.scenario import scenario_from_json
 
     errors = scenario_from_json(data, EVAPORATOR).errors
     if errors:

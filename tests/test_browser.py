@@ -489,7 +489,7 @@ def nav(driver, title):
 
 
 def test_inputs_and_results_survive_navigation(server, browser):
-    from ctxctrl.apps.dashboard import CLOSED_LOOP_LIMITS
+    from ctxctrl.apps.dashboard.limits import CLOSED_LOOP_LIMITS
 
     label = "number of plants ({}-{})".format(*CLOSED_LOOP_LIMITS["n"])  # the Plants page's limit is the library's
     open_page(browser, server, "plants")
@@ -822,7 +822,7 @@ def test_closed_loop_inputs_survive_a_long_visit_to_training_and_a_class_switch(
     number of plants, survive 25 s on Training (past its 10-s idle refresh, a fragment rerun) and a switch to
     another class and back."""
     from ctxctrl import plants
-    from ctxctrl.apps.dashboard import CLOSED_LOOP_LIMITS
+    from ctxctrl.apps.dashboard.limits import CLOSED_LOOP_LIMITS
 
     level, n_plants = "perturbation level [± %]", "number of plants ({}-{})".format(*CLOSED_LOOP_LIMITS["n"])
     open_page(browser, server, "plants")
@@ -866,7 +866,7 @@ def test_closed_loop_inputs_survive_a_long_visit_to_training_and_a_class_switch(
 def test_unsubmitted_form_edits_survive_a_change_outside_the_form(server, browser):
     """Issue 35: changing the episode length (outside the Closed loop form) threw away the form's unsubmitted
     number of plants."""
-    from ctxctrl.apps.dashboard import CLOSED_LOOP_LIMITS
+    from ctxctrl.apps.dashboard.limits import CLOSED_LOOP_LIMITS
 
     n_plants = "number of plants ({}-{})".format(*CLOSED_LOOP_LIMITS["n"])
     open_page(browser, server, "closed_loop")

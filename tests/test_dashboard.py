@@ -8,7 +8,19 @@ import pandas as pd
 import pytest
 
 from ctxctrl import plants
-from ctxctrl.apps import dashboard
+from ctxctrl.apps.dashboard.checkpoints import checkpoint_caption, training_record
+from ctxctrl.apps.dashboard.display import saturation_frame, saturation_message
+from ctxctrl.apps.dashboard.downloads import csv_with_scenario, scenario_hash
+from ctxctrl.apps.dashboard.limits import BENCHMARK_LIMITS, default_steps, robustness_levels
+from ctxctrl.apps.dashboard.results import committed_evaluation, floor_frame, held_out_figure
+from ctxctrl.apps.dashboard.scenario import (
+    scenario_from_json,
+    scenario_from_params,
+    scenario_to_json,
+    scenario_to_params,
+    ScenarioReading,
+)
+from ctxctrl.apps.dashboard.text import metrics_help, perturbation_text
 from ctxctrl.sim.trajectory import Trajectory
 from ctxctrl.plants.evaporator import EVAPORATOR
 
@@ -31,39 +43,39 @@ def test_saturation_counts_per_controller_and_input():
     sat = np.zeros((2, 10, 2), bool)
     sat[0, 3:7, 0] = True  # P100 for 4 samples in episode 0
     sat[1, 5, 1] = True  # F200 once in episode 1
-    frame = dashboard.saturation_frame([trajectory("PID", sat), trajectory("NMPC", np.zeros((2, 10, 2), bool))])
+    frame = saturation_frame([trajectory("PID", sat), trajectory("NMPC", np.zeros((2, 10, 2), bool))])
     row = frame.iloc[0]
     assert (row["saturated samples"], row["episodes saturated"], row["most in one episode"]) == (5, 2, 4)
     assert (row["P100 saturated samples"], row["F200 saturated samples"]) == (4, 1)
-    message = dashboard.saturation_message([trajectory("PID", sat), trajectory("NMPC", np.zeros((2, 10, 2), bool))])
+    message = saturation_message([trajectory("PID", sat), trajectory("NMPC", np.zeros((2, 10, 2), bool))])
     assert "PID: 5 samples in 2 of 2 episodes (P100, F200; at most 4 in one)" in message and "NMPC" not in message
-    assert dashboard.saturation_message([trajectory("NMPC", np.zeros((1, 4, 2), bool))]) is None
+    assert saturation_message([trajectory("NMPC", np.zeros((1, 4, 2), bool))]) is None
 
 
 def test_saturation_of_a_one_input_class():
     sat = np.ones((1, 3, 1), bool)
-    frame = dashboard.saturation_frame([trajectory("PID", sat, "cstr")])
+    frame = saturation_frame([trajectory("PID", sat, "cstr")])
     assert list(frame["Tc saturated samples"]) == [3]
 
 
 def test_a_csv_carries_its_scenario_and_reads_back():
     frame = pd.DataFrame({"a": [1, 2]})
     scenario = {"plant class": "cstr", "noise": "off", "controllers": ["PID", "contextual"], "seed": 3}
-    text = dashboard.csv_with_scenario(frame, scenario)
+    text = csv_with_scenario(frame, scenario)
     assert text.startswith("# plant class: cstr\n# noise: off\n# controllers: PID; contextual\n# seed: 3\n")
-    assert f"# scenario hash: {dashboard.scenario_hash(scenario)}" in text
+    assert f"# scenario hash: {scenario_hash(scenario)}" in text
     assert pd.read_csv(io.StringIO(text), comment="#").equals(frame)
-    table = dashboard.csv_with_scenario(frame, {"reference": ((0, 25.0), (20, 21.0)), "disturbances": "none"})
+    table = csv_with_scenario(frame, {"reference": ((0, 25.0), (20, 21.0)), "disturbances": "none"})
     assert table.startswith("# reference:\n#   0, 25.0\n#   20, 21.0\n# disturbances: none\n")  # a row a line
     assert pd.read_csv(io.StringIO(table), comment="#").equals(frame)
-    assert dashboard.scenario_hash(scenario) != dashboard.scenario_hash({**scenario, "noise": "0.1, 0.1"})
-    assert dashboard.scenario_hash(scenario) == dashboard.scenario_hash(dict(reversed(list(scenario.items()))))
+    assert scenario_hash(scenario) != scenario_hash({**scenario, "noise": "0.1, 0.1"})
+    assert scenario_hash(scenario) == scenario_hash(dict(reversed(list(scenario.items()))))
 
 
 @pytest.mark.parametrize("name", plants.names())
 def test_default_steps_are_whole_samples_inside_the_set_point_range(name):
     cls = plants.get(name)
-    steps = dashboard.default_steps(cls)
+    steps = default_steps(cls)
     lo, hi = cls.setpoint_range
     assert [t for t, _ in steps] == [0.0, 20 * cls.ts, 60 * cls.ts]
     assert all(lo <= v <= hi for _, v in steps)
@@ -73,8 +85,8 @@ def test_default_steps_are_whole_samples_inside_the_set_point_range(name):
 
 
 def test_metrics_help_speaks_the_class_units():
-    assert "[mol/L]" in dashboard.metrics_help("cstr") and "Tc 295-302 K" in dashboard.metrics_help("cstr")
-    assert "[%]" in dashboard.metrics_help("evaporator")
+    assert "[mol/L]" in metrics_help("cstr") and "Tc 295-302 K" in metrics_help("cstr")
+    assert "[%]" in metrics_help("evaporator")
 
 
 def test_committed_evaluation_and_held_out_figure(tmp_path):
@@ -91,14 +103,11 @@ def test_committed_evaluation_and_held_out_figure(tmp_path):
     pd.DataFrame(
         {"controller": ["contextual", "PID"], "episodes": [100, 100], "M-RMSE median [%]": [0.16, 0.2]}
     ).to_csv(folder / "noise_free_summary.csv", index=False)
-    found = dashboard.committed_evaluation("evaporator", root=tmp_path)
+    found = committed_evaluation("evaporator", root=tmp_path)
     assert list(found.sections) == ["noise-free"] and found.args == {"seed": 0}
-    assert (
-        dashboard.held_out_figure("evaporator", root=tmp_path)
-        == "0.16 % median M-RMSE on 100 held-out plants, noise-free"
-    )
-    assert dashboard.committed_evaluation("cstr", root=tmp_path) is None
-    assert dashboard.held_out_figure("cstr", root=tmp_path) is None
+    assert held_out_figure("evaporator", root=tmp_path) == "0.16 % median M-RMSE on 100 held-out plants, noise-free"
+    assert committed_evaluation("cstr", root=tmp_path) is None
+    assert held_out_figure("cstr", root=tmp_path) is None
 
 
 def test_the_checkpoint_caption_names_its_validation_set_date_and_held_out_figure(tmp_path):
@@ -106,16 +115,16 @@ def test_the_checkpoint_caption_names_its_validation_set_date_and_held_out_figur
     (tmp_path / "log.jsonl").write_text(
         json.dumps({"event": "start", "time": 1797287140.0, "config": {"val_size": 128}}) + "\nnot json\n"
     )
-    record = dashboard.training_record(tmp_path / "controller.pt")
+    record = training_record(tmp_path / "controller.pt")
     assert record["val_size"] == 128 and record["date"].startswith("2026-12")
-    caption = dashboard.checkpoint_caption(meta, record, "0.16 % median M-RMSE on 100 held-out plants")
+    caption = checkpoint_caption(meta, record, "0.16 % median M-RMSE on 100 held-out plants")
     assert "validation M-RMSE 0.304 % on stage 4's validation set" in caption and "128 episodes" in caption
     assert "trained 2026-12" in caption and caption.endswith("held-out: 0.16 % median M-RMSE on 100 held-out plants")
-    assert dashboard.checkpoint_caption({"stage": 2, "iter": 3, "validated": False}).endswith(
+    assert checkpoint_caption({"stage": 2, "iter": 3, "validated": False}).endswith(
         "not validated (stopped before its first validation)"
     )
-    assert "mol/L" in dashboard.checkpoint_caption({**meta, "plant": "cstr"})
-    assert dashboard.training_record(tmp_path / "missing" / "controller.pt") == {}
+    assert "mol/L" in checkpoint_caption({**meta, "plant": "cstr"})
+    assert training_record(tmp_path / "missing" / "controller.pt") == {}
 
 
 SCENARIO = {
@@ -140,31 +149,29 @@ SCENARIO = {
 
 
 def test_a_scenario_survives_the_url_and_a_file():
-    params = dashboard.scenario_to_params(SCENARIO)
+    params = scenario_to_params(SCENARIO)
     assert all(isinstance(v, str) for v in params.values())
     assert params["steps"] == "0:25,20:21.5" and params["noise"] == "1" and params["controllers"] == "contextual,pid"
-    assert dashboard.scenario_from_params(params, EVAPORATOR) == dashboard.ScenarioReading(SCENARIO)
-    assert dashboard.scenario_from_json(dashboard.scenario_to_json(SCENARIO), EVAPORATOR) == dashboard.ScenarioReading(
-        SCENARIO
-    )
+    assert scenario_from_params(params, EVAPORATOR) == ScenarioReading(SCENARIO)
+    assert scenario_from_json(scenario_to_json(SCENARIO), EVAPORATOR) == ScenarioReading(SCENARIO)
     cstr = {"plant": "cstr", "pvar": [0.0, 0.5], "length": 150.0, "steps": [[0.0, 0.87]]}
-    assert dashboard.scenario_from_params(dashboard.scenario_to_params(cstr), EVAPORATOR).values == cstr
+    assert scenario_from_params(scenario_to_params(cstr), EVAPORATOR).values == cstr
 
 
 def test_a_scenario_is_read_for_the_class_it_names_else_for_the_pages_and_a_page_names_its_class():
     cstr = plants.get("cstr")
     two = {"pvar": "0,0.5"}  # the CSTR has two states, the evaporator one
-    assert dashboard.scenario_from_params(two, cstr).values == {"pvar": [0.0, 0.5]}  # the page's class
-    assert "needs 1 number" in dashboard.scenario_from_params(two, EVAPORATOR).errors[0]
-    named = dashboard.scenario_from_params({"plant": "cstr", **two}, EVAPORATOR)  # the frame switches to it
-    assert named == dashboard.ScenarioReading({"plant": "cstr", "pvar": [0.0, 0.5]})
-    text = dashboard.scenario_to_json({"plant": "cstr", "pvar": [0.0, 0.5]})
-    assert dashboard.scenario_from_json(text, EVAPORATOR).values["plant"] == "cstr"
-    for read in (dashboard.scenario_from_params, dashboard.scenario_from_json):  # a name is not the class
+    assert scenario_from_params(two, cstr).values == {"pvar": [0.0, 0.5]}  # the page's class
+    assert "needs 1 number" in scenario_from_params(two, EVAPORATOR).errors[0]
+    named = scenario_from_params({"plant": "cstr", **two}, EVAPORATOR)  # the frame switches to it
+    assert named == ScenarioReading({"plant": "cstr", "pvar": [0.0, 0.5]})
+    text = scenario_to_json({"plant": "cstr", "pvar": [0.0, 0.5]})
+    assert scenario_from_json(text, EVAPORATOR).values["plant"] == "cstr"
+    for read in (scenario_from_params, scenario_from_json):  # a name is not the class
         with pytest.raises(TypeError, match=r"PlantClass object.*ctxctrl\.plants\.get"):
-            read({} if read is dashboard.scenario_from_params else text, "evaporator")
+            read({} if read is scenario_from_params else text, "evaporator")
     with pytest.raises(TypeError, match="floor_frame takes the plant class"):
-        dashboard.floor_frame(None)
+        floor_frame(None)
 
 
 @pytest.mark.parametrize(
@@ -195,20 +202,20 @@ def test_a_scenario_is_read_for_the_class_it_names_else_for_the_pages_and_a_page
     ],
 )
 def test_a_bad_scenario_field_names_itself_and_what_is_allowed_and_the_others_stay(params, text):
-    reading = dashboard.scenario_from_params({**params, "seed": "4", "ekf": "on"}, EVAPORATOR)
+    reading = scenario_from_params({**params, "seed": "4", "ekf": "on"}, EVAPORATOR)
     assert len(reading.errors) == 1 and text in reading.errors[0], reading.errors
     assert reading.values["seed"] == 4 and reading.values["ekf"] is True  # the good fields are kept
     assert reading.errors[0].split(" ")[0] not in reading.values  # the bad field is not
 
 
 def test_a_bad_scenario_file_is_one_clear_error():
-    assert "not JSON" in dashboard.scenario_from_json(b"{nope", EVAPORATOR).errors[0]
+    assert "not JSON" in scenario_from_json(b"{nope", EVAPORATOR).errors[0]
     assert (
         'must be a JSON object with "ctxctrl closed-loop scenario": 1'
-        in dashboard.scenario_from_json("[1]", EVAPORATOR).errors[0]
+        in scenario_from_json("[1]", EVAPORATOR).errors[0]
     )
     text = json.dumps({"ctxctrl closed-loop scenario": 1, "n": 0, "seed": 2})
-    assert dashboard.scenario_from_json(text, EVAPORATOR) == dashboard.ScenarioReading(
+    assert scenario_from_json(text, EVAPORATOR) == ScenarioReading(
         {"seed": 2}, ("n (the number of plants): must be a whole number in [1, 32]; got 0",)
     )
 
@@ -226,19 +233,16 @@ BENCHMARK = {
 
 
 def test_a_benchmark_scenario_survives_the_url_and_a_file_with_the_closed_loops_code():
-    params = dashboard.scenario_to_params(BENCHMARK, "benchmark")
+    params = scenario_to_params(BENCHMARK, "benchmark")
     assert params["levels"] == "0,5,10" and params["controllers"] == "contextual,nmpc-oracle-10-ekf"
-    assert dashboard.scenario_from_params(params, EVAPORATOR, "benchmark") == dashboard.ScenarioReading(BENCHMARK)
-    text = dashboard.scenario_to_json(BENCHMARK, "benchmark")
+    assert scenario_from_params(params, EVAPORATOR, "benchmark") == ScenarioReading(BENCHMARK)
+    text = scenario_to_json(BENCHMARK, "benchmark")
     assert json.loads(text)["ctxctrl benchmark scenario"] == 1
-    assert dashboard.scenario_from_json(text, EVAPORATOR, "benchmark") == dashboard.ScenarioReading(BENCHMARK)
+    assert scenario_from_json(text, EVAPORATOR, "benchmark") == ScenarioReading(BENCHMARK)
     long = {"plant": "cstr", "experiment": "long-run", "long_length": 720 * 15.0, "disturbance_length": 900.0}
-    assert (
-        dashboard.scenario_from_params(dashboard.scenario_to_params(long, "benchmark"), EVAPORATOR, "benchmark").values
-        == long
-    )
+    assert scenario_from_params(scenario_to_params(long, "benchmark"), EVAPORATOR, "benchmark").values == long
     # a file of one page is refused by the other, saying where it belongs
-    refused = dashboard.scenario_from_json(text, EVAPORATOR).errors
+    refused = scenario_from_json(text, EVAPORATOR).errors
     assert refused and "this is a Benchmark scenario: load it on that page" in refused[0]
 
 
@@ -255,9 +259,7 @@ def test_a_benchmark_scenario_survives_the_url_and_a_file_with_the_closed_loops_
     ],
 )
 def test_a_bad_benchmark_field_names_itself_and_the_others_stay(params, text):
-    reading = dashboard.scenario_from_params(
-        {**params, "seed": "4", "experiment": "paper", **params}, EVAPORATOR, "benchmark"
-    )
+    reading = scenario_from_params({**params, "seed": "4", "experiment": "paper", **params}, EVAPORATOR, "benchmark")
     assert len(reading.errors) == 1 and text in reading.errors[0], reading.errors
     assert reading.values["seed"] == 4
 
@@ -266,20 +268,20 @@ def test_the_benchmark_limits_are_what_the_library_enforces():
     """Issue 27 item 10: the Benchmark page allowed long runs of 240-719 samples that evaluate.long_run refuses."""
     from ctxctrl.evaluation import evaluate
 
-    low, high = dashboard.BENCHMARK_LIMITS["long_samples"]
+    low, high = BENCHMARK_LIMITS["long_samples"]
     evaluate.long_run_references(1, length=low, plant=EVAPORATOR)
     with pytest.raises(ValueError, match="drift_start_s"):
         evaluate.long_run_references(1, length=low - 1, plant=EVAPORATOR)
-    low, high = dashboard.BENCHMARK_LIMITS["disturbance_samples"]
+    low, high = BENCHMARK_LIMITS["disturbance_samples"]
     with pytest.raises(ValueError, match="length"):
         evaluate.disturbance_rejection(["pid"], n_plants=1, length=low - 1, plant=EVAPORATOR)
-    assert dashboard.robustness_levels("evaporator")[:4] == [0, 2.5, 5, 10]
+    assert robustness_levels("evaporator")[:4] == [0, 2.5, 5, 10]
 
 
 def test_the_perturbation_text_comes_from_the_class():
     """Issue 35: the CSTR Overview said "± 5 %" (its k0's level) where the class is ± 2 %."""
-    assert dashboard.perturbation_text("cstr") == "± 2 % (k0 ± 5 %, EA_over_R and Ti ± 0.2 %)"
-    assert dashboard.perturbation_text("evaporator") == "± 5 %"
+    assert perturbation_text("cstr") == "± 2 % (k0 ± 5 %, EA_over_R and Ti ± 0.2 %)"
+    assert perturbation_text("evaporator") == "± 5 %"
 
 
 def test_comparison_charts_draw_the_actuator_range_and_mark_saturated_samples():
@@ -300,8 +302,6 @@ def test_comparison_charts_draw_the_actuator_range_and_mark_saturated_samples():
 def test_the_floor_frame_puts_each_controllers_score_beside_the_oracles(tmp_path):
     """Issue 35 item 3: the Overview's numbers: the excess over the oracle's M-RMSE (about the feed-through floor)
     and the share of the PID-to-oracle gap closed, from the committed summary; None where nothing is committed."""
-    from ctxctrl.apps.dashboard import floor_frame
-
     folder = tmp_path / "cstr"
     folder.mkdir()
     (folder / "noise_free_summary.csv").write_text(

@@ -134,7 +134,7 @@ def test_the_episode_legend_colour_is_apart_from_every_signal_and_controller():
     colors = [display_names.color(n) for n in controller_names()] + list(CHECKPOINT_COLORS)
     colors += [*display_names.OTHER_COLORS, *SIGNALS.values()]
     assert min(difference(display_names.EPISODE_COLOR, c) for c in colors) >= APART
-    from ctxctrl.apps.dashboard import episode_styles
+    from ctxctrl.apps.dashboard.display import episode_styles
 
     plants = ctxctrl.sample_plants(2, seed=0, plant=EVAPORATOR)
     traj = ctxctrl.closed_loop(

@@ -8,15 +8,15 @@ import streamlit as st
 from ctxctrl.evaluation import evaluate
 from ctxctrl.evaluation import experiments
 from ctxctrl.controllers import registry
-from ctxctrl.apps.dashboard import (
+from ctxctrl.apps.dashboard.display import saturation_message
+from ctxctrl.apps.dashboard.limits import (
     BENCHMARK_LIMITS,
     benchmark_controllers,
     benchmark_experiments,
-    committed_evaluation,
-    metrics_help,
     robustness_levels,
-    saturation_message,
 )
+from ctxctrl.apps.dashboard.results import committed_evaluation
+from ctxctrl.apps.dashboard.text import metrics_help
 from ctxctrl.controllers.names import display_name
 from ctxctrl.plants import DEFAULT
 from ctxctrl.sim.trajectory import metric_column

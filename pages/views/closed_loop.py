@@ -4,16 +4,9 @@ import pandas as pd
 import streamlit as st
 
 from ctxctrl.evaluation import evaluate
-from ctxctrl.apps.dashboard import (
-    CLOSED_LOOP_LIMITS,
-    PLANT_KINDS,
-    default_steps,
-    episode_styles,
-    metrics_help,
-    saturation_frame,
-    saturation_message,
-    squared,
-)
+from ctxctrl.apps.dashboard.display import episode_styles, saturation_frame, saturation_message
+from ctxctrl.apps.dashboard.limits import CLOSED_LOOP_LIMITS, PLANT_KINDS, default_steps
+from ctxctrl.apps.dashboard.text import metrics_help, squared
 from ctxctrl.sim.disturbances import TABLE_COLUMNS, schedule_from_table
 from ctxctrl.controllers import registry
 from ctxctrl.controllers.names import display_name, kind_labels
@@ -372,7 +365,8 @@ def current_inputs() -> dict:
 
 
 def current_scenario() -> dict:
-    """The page's inputs as a scenario (:mod:`ctxctrl.apps.dashboard`): the URL and the scenario file hold it."""
+    """The page's inputs as a scenario (:mod:`ctxctrl.apps.dashboard.scenario`): the URL and the scenario file
+    hold it."""
     return {
         "plant": cls.name,
         "seed": seed(),

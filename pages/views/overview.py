@@ -3,7 +3,8 @@
 import streamlit as st
 
 import ctxctrl
-from ctxctrl.apps.dashboard import committed_evaluation, floor_frame, metrics_help, perturbation_text
+from ctxctrl.apps.dashboard.results import committed_evaluation, floor_frame
+from ctxctrl.apps.dashboard.text import metrics_help, perturbation_text
 from pages import plant
 
 cls = plant()

@@ -7,7 +7,7 @@ import numpy as np
 import pandas as pd
 import streamlit as st
 
-from ctxctrl.apps.dashboard import CLOSED_LOOP_LIMITS
+from ctxctrl.apps.dashboard.limits import CLOSED_LOOP_LIMITS
 from ctxctrl.plants import MAX_PERTURBATION
 from ctxctrl.evaluation.reproduce import fig3_figure
 from ctxctrl.sim.simulate import open_loop
