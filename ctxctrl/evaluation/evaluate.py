@@ -39,7 +39,6 @@ from .. import plants as _plants
 from ..sim.disturbances import (
     DISTURBANCE_CHANGES,
     MAX_EPISODE_S,
-    MIN_DISTURBANCE_LENGTH,
     disturbance_scenarios,
 )
 from ..plants import MAX_PERTURBATION, PlantBatch
@@ -61,7 +60,6 @@ __all__ = [
     "SECTIONS",
     "NOISE_LEVELS",
     "DISTURBANCE_CHANGES",
-    "MIN_DISTURBANCE_LENGTH",
     "check_noise_levels",
     "noise_sweep",
     "long_run_references",
