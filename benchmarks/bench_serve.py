@@ -61,7 +61,8 @@ def onnx_speedup():
 
 def loop_latency(samples: int, controller: str):
     from ctxctrl.apps.plant_server import PlantServer, tag_ids
-    from ctxctrl.apps.serve import ServeLoop, parse_config
+    from ctxctrl.apps.serve.config import parse_config
+    from ctxctrl.apps.serve.loop import ServeLoop
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -802,7 +802,7 @@ def test_live_requests_exist_only_for_a_logged_in_operator_and_reach_the_loop_as
     """Issue 35 items 2 and 5: without a login configured no request control is drawn; with one, a logged-in
     operator of a loop that reads requests sends manual/auto and a set-point as a file beside the log (checked
     against the class's set-point range), named after them; the page writes nothing else."""
-    from ctxctrl.apps.serve import read_request, request_path
+    from ctxctrl.apps.serve.requests import read_request, request_path
 
     monkeypatch.setenv("CTXCTRL_LIVE_LOGS", str(tmp_path))
     monkeypatch.chdir(ROOT)

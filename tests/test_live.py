@@ -171,7 +171,7 @@ def test_only_a_logged_in_user_of_a_configured_login_is_an_operator_and_only_the
     """Issue 35 item 5: the gate below the Live page: no login configured, nobody; a logged-out user, nobody; a
     request reaches the file beside the log only for an operator and a loop that reads requests."""
     from ctxctrl.apps.live import accepts_requests, operator, request_outcome, send_request
-    from ctxctrl.apps.serve import read_request, request_path
+    from ctxctrl.apps.serve.requests import read_request, request_path
 
     ana = {"is_logged_in": True, "email": "ana@plant.example", "name": "Ana"}
     assert operator(ana, auth_configured=False) is None

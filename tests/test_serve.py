@@ -30,19 +30,11 @@ from ctxctrl import plants
 from ctxctrl.core.safe_io import json_lines
 from ctxctrl.apps.plant_server import PlantServer, tag_ids
 from ctxctrl.apps.live import read_serve_log
-from ctxctrl.apps.serve import (
-    INT_RANGES,
-    ConfigurationError,
-    GuardRefused,
-    LoopLock,
-    MVGuard,
-    Scale,
-    ServeLoop,
-    parse_config,
-    parse_request,
-    request_path,
-    write_request,
-)
+from ctxctrl.apps.serve.config import parse_config
+from ctxctrl.apps.serve.guard import INT_RANGES, GuardRefused, MVGuard, Scale
+from ctxctrl.apps.serve.lock import LoopLock
+from ctxctrl.apps.serve.loop import ConfigurationError, ServeLoop
+from ctxctrl.apps.serve.requests import parse_request, request_path, write_request
 from ctxctrl.sim.simulate import closed_loop
 
 from opcua_hostile import HostileServer  # noqa: E402

@@ -22,7 +22,10 @@ COMMANDS = {
     "reproduce": ("ctxctrl.evaluation.reproduce", "regenerate the paper's Fig. 3 and Table 3"),
     "plants": ("ctxctrl.plants.listing", "list the plant classes: signals, units, ranges and defaults"),
     "export": ("ctxctrl.apps.export", "write a controller as a standalone ONNX step (runs with numpy + onnxruntime)"),
-    "serve": ("ctxctrl.apps.serve", "run a controller against an OPC UA server (asyncua), safely; --config loop.toml"),
+    "serve": (
+        "ctxctrl.apps.serve.cli",
+        "run a controller against an OPC UA server (asyncua), safely; --config loop.toml",
+    ),
     "plant-server": ("ctxctrl.apps.plant_server", "an OPC UA server simulating one plant of a class, to try serve on"),
 }
 

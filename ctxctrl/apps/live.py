@@ -13,8 +13,9 @@ the MVs, and marks manual samples, holds and fallbacks. :func:`read_serve_log` i
 Operator requests (manual/auto, a set-point) are the one thing a page may send a loop, and only through
 :func:`send_request`: it needs an :func:`operator` (an authenticated user: a page without authentication
 configured has none and shows no control) and a loop that reads requests (``[loop] requests = true``, announced
-in its ``start`` event); it writes the request file beside the log (:func:`ctxctrl.apps.serve.write_request`), and
-the loop applies it within its own rules and logs who asked (:func:`request_outcome` reads what it did).
+in its ``start`` event); it writes the request file beside the log
+(:func:`ctxctrl.apps.serve.requests.write_request`), and the loop applies it within its own rules and logs who
+asked (:func:`request_outcome` reads what it did).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ import pandas as pd
 from ..core.safe_io import open_regular, parse_json
 from ..core.validation import MAX_SIZE
 from .. import plants as _plants
-from .serve import OperatorRequest, read_request, write_request
+from .serve.requests import OperatorRequest, read_request, write_request
 
 __all__ = [
     "ServeLogTail",

@@ -23,7 +23,7 @@ from ctxctrl.apps.live import (
     send_request,
     serve_figure,
 )
-from ctxctrl.apps.serve import REQUEST_MODES
+from ctxctrl.apps.serve.requests import REQUEST_MODES
 from ctxctrl.core.safe_io import BadFileError
 from pages import PERSIST, out_of_range, remember, show_figure
 
