@@ -204,10 +204,36 @@ def test_non_finite_loss_rolls_back_and_never_reaches_a_checkpoint(tmp_path, mon
     assert all(torch.isfinite(v).all() for v in saved["model"].values())
 
 
+def test_a_gradient_spike_is_skipped_and_the_run_goes_on(tmp_path, monkeypatch, tiny_config):
+    stages = [dict(tolerance=0.0, max_iters=14, batch_size=1)] + [dict(tolerance=0.0, max_iters=1)] * 3
+    cfg = tiny_config(run_stages=[1], stages=stages, max_grad_ratio=100.0)
+    real, calls = rollout_mod.ClosedLoopRollout.forward, []
+
+    def spiking_forward(self, *args):  # the 12th training rollout's error is 1e6 times larger (its gradient too)
+        y, u = real(self, *args)
+        if torch.is_grad_enabled():
+            calls.append(1)
+            if len(calls) == 12:
+                return y + 1e6 * (y - y.detach()) + 1.0, u
+        return y, u
+
+    monkeypatch.setattr(rollout_mod.ClosedLoopRollout, "forward", spiking_forward)
+    trainer = Trainer(cfg, tmp_path, progress=False)
+    steps, step = [], trainer.opt.step
+    monkeypatch.setattr(trainer.opt, "step", lambda *a, **k: (steps.append(1), step(*a, **k))[1])
+    state = trainer.train()
+    iters = [e for e in read_log(tmp_path / "log.jsonl") if e["event"] == "iter"]
+    assert [e["iter"] for e in iters if e.get("skipped")] == [12] and state.skipped == 1
+    assert len(iters) == 14 and len(steps) == 13  # the batch is spent, the weights stay
+    assert iters[11]["grad_norm"] > 100 * max(e["grad_norm"] for e in iters[:11])
+    assert len(state.grad_norms) == 13 and json.loads(read_checkpoint(tmp_path / "ckpt.pt")["state"])["skipped"] == 1
+
+
 @pytest.mark.parametrize(
     "overrides, match",
     [
         (["nope=1"], "unknown training setting"),
+        (["max_grad_ratio=0.5"], "max_grad_ratio"),
         (["batch_size=0"], "batch_size"),
         (["lr=-1"], "lr"),
         (["run_stages=[5]"], "run_stages"),

@@ -29,6 +29,7 @@ from ..controllers.fixed_pid import fixed_pid, provide_gains
 __all__ = [
     "STAGE_NAMES",
     "GAINS",
+    "GRAD_HISTORY",
     "BUDGET_SHARES",
     "MAX_BUDGET_S",
     "BUDGET_MAX_ITERS",
@@ -50,6 +51,8 @@ STAGE_NAMES = {
 
 #: the PID layer's gains, by their parameter names
 GAINS = ("kp", "ki", "kd")
+#: accepted gradient norms whose median max_grad_ratio is relative to (the trainer skips no update before it has 10)
+GRAD_HISTORY = 50
 #: how a wall-clock budget is shared by the stages 1-4 by default: the fixed plant and the fixed reference are quick
 #: to learn; the random references (stage 3) and initial conditions (stage 4) are the task
 BUDGET_SHARES = (0.05, 0.15, 0.5, 0.3)
@@ -141,6 +144,10 @@ class TrainConfig:
     restart_iters: int = 400  #: first cosine period (SGDR T_0), iterations
     restart_mult: int = 2  #: period multiplier after each warm restart (SGDR T_mult)
     grad_clip: float = 1.0  #: max global gradient norm
+    max_grad_ratio: float = 0.0  #: skip the update of an iteration whose gradient norm (before clipping) is above
+    #: this many times the median of the last GRAD_HISTORY accepted ones (0: never skip). A rollout through a
+    #: runaway (the CSTR's Arrhenius term) can give norms of 1e9-1e16: clipping bounds such a step, but its direction
+    #: is the exploding term's; skipped, the batch is spent and the weights stay
     val_size: int = 128  #: validation episodes (fixed, seeded)
     val_every: int = 25  #: iterations between validations (and checks of the tolerance)
     validate_start: bool = False  #: also validate the weights a stage starts from, so that its best may be
@@ -276,6 +283,8 @@ class TrainConfig:
         for name in ("lr", "grad_clip"):
             check_number(name, getattr(self, name), 0.0, low_open=True)
         check_number("min_lr_ratio", self.min_lr_ratio, 0.0, 1.0)
+        if self.max_grad_ratio != 0:
+            check_number("max_grad_ratio (0: off, else > 1)", self.max_grad_ratio, 1.0, low_open=True)
         check_number("weight_decay", self.weight_decay, 0.0)
         check_number("gain_lr_scale", self.gain_lr_scale, 0.0, 1000.0, low_open=True)
         check_number("schedule_lr_scale", self.schedule_lr_scale, 0.0, 1000.0, low_open=True)

@@ -26,6 +26,7 @@ import copy
 import json
 import math
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -37,7 +38,7 @@ import torch
 from ..model.checkpoint import CHECKPOINT_VERSION, TRAIN_FORMAT, load_model, read_versioned, save_model
 from ..core.safe_io import atomic_torch_save, atomic_write_text, make_folder, parse_json
 from ..model.transformer import ContextualControllerModel, add_gain_schedule, add_observed
-from .config import STAGE_NAMES, StageConfig, TrainConfig, changed_settings
+from .config import GRAD_HISTORY, STAGE_NAMES, StageConfig, TrainConfig, changed_settings
 from .rollout import ClosedLoopRollout, draw_episodes, episode_loss, learning_rate, m_rmse
 from .run_folder import (
     CKPT_NAME,
@@ -89,6 +90,8 @@ class TrainState:
     weights_iter: int | None = None  #: the iteration of the weights in the model now
     first_val: float | None = None  #: the stage's first validation M-RMSE (output unit): what tolerance_ratio is of
     stale_vals: int = 0  #: validations in a row without a new best (patience)
+    grad_norms: list = field(default_factory=list)  #: the last GRAD_HISTORY accepted gradient norms (max_grad_ratio)
+    skipped: int = 0  #: updates skipped for a gradient norm above max_grad_ratio x the median (the whole run)
     done: bool = False  #: every stage finished
 
     def to_json(self) -> str:
@@ -108,6 +111,7 @@ class TrainState:
             "stage_iter": int,
             "rollbacks": int,
             "stale_vals": int,
+            "skipped": int,
             "stage_wall_s": float,
             "wall_s": float,
             "lr_scale": float,
@@ -129,6 +133,11 @@ class TrainState:
                 )
                 if not ok:
                     raise ValueError(f"training-state field {name} must be a {kind.__name__} >= 0; got {v!r}")
+        norms = d.get("grad_norms", [])
+        if not isinstance(norms, list) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0 for v in norms
+        ):
+            raise ValueError(f"training-state field grad_norms must be a list of numbers >= 0; got {norms!r}")
         for name in ("best_val", "best_iter", "weights_iter", "first_val"):
             v = d.get(name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)):
@@ -400,8 +409,7 @@ class Trainer:
                 step = self._train_step(stage, batch, good)
                 if step is None:  # not finite: rolled back to the last good weights
                     continue
-                loss, lr, grad_norm, dt = step
-                self._report_iteration(bar, stage, batch, loss, lr, grad_norm, dt)
+                self._report_iteration(bar, stage, batch, *step)
                 reached = False
                 if (
                     state.stage_iter % cfg.val_every == 0
@@ -438,8 +446,9 @@ class Trainer:
             )
 
     def _train_step(self, stage: int, batch: int, good: tuple):
-        """One optimiser step on fresh episodes: ``(loss, lr, grad norm, wall time [s])``, or None when the loss
-        or gradient was not finite (rolled back to ``good``, the last good weights and optimiser state)."""
+        """One optimiser step on fresh episodes: ``(loss, lr, grad norm, wall time [s], skipped)``, or None when the
+        loss or gradient was not finite (rolled back to ``good``, the last good weights and optimiser state).
+        ``skipped``: the gradient norm was a spike (:meth:`_spike`), so the batch was spent without an update."""
         cfg, state = self.config, self.state
         t0 = time.perf_counter()
         ep = draw_episodes(cfg, stage, batch, [self.rank, stage, state.stage_iter], self.device)
@@ -455,7 +464,12 @@ class Trainer:
         if not (math.isfinite(loss) and math.isfinite(grad_norm)):
             self._rollback(good, loss, grad_norm)
             return None
-        self.opt.step()
+        skipped = self._spike(grad_norm)
+        if skipped:
+            state.skipped += 1
+        else:
+            self.opt.step()
+            state.grad_norms = (state.grad_norms + [grad_norm])[-GRAD_HISTORY:]
         state.rollbacks = 0
         dt = time.perf_counter() - t0
         state.iter += 1
@@ -463,10 +477,19 @@ class Trainer:
         state.stage_iter += 1
         state.stage_wall_s += dt
         state.wall_s += dt
-        return loss, lr, grad_norm, dt
+        return loss, lr, grad_norm, dt, skipped
 
-    def _report_iteration(self, bar, stage: int, batch: int, loss: float, lr: float, grad_norm: float, dt: float):
-        """Log one iteration (main rank) and advance the progress bar, if any."""
+    def _spike(self, grad_norm: float) -> bool:
+        """Whether ``grad_norm`` (before clipping) is above ``max_grad_ratio`` times the median of the last accepted
+        ones (off at 0, and until 10 are known). Every rank holds the same all-reduced gradient, so all agree."""
+        ratio, norms = self.config.max_grad_ratio, self.state.grad_norms
+        return bool(ratio) and len(norms) >= 10 and grad_norm > ratio * statistics.median(norms)
+
+    def _report_iteration(
+        self, bar, stage: int, batch: int, loss: float, lr: float, grad_norm: float, dt: float, skipped: bool
+    ):
+        """Log one iteration (main rank; ``"skipped": true`` on one whose update was skipped) and advance the
+        progress bar, if any."""
         cfg, state = self.config, self.state
         if self.is_main:
             self.log.write(
@@ -479,6 +502,7 @@ class Trainer:
                 grad_norm=grad_norm,
                 episodes_per_s=batch * self.world / dt,
                 elapsed_s=state.wall_s,
+                **({"skipped": True} if skipped else {}),
             )
         if bar is not None:  # one line per iteration: the figures first, then the step that shows them
             left = {} if not cfg.budget_s else {"left": f"{max(cfg.budget_s - state.wall_s, 0) / 60:.1f} min"}
