@@ -226,7 +226,20 @@ def test_a_gradient_spike_is_skipped_and_the_run_goes_on(tmp_path, monkeypatch, 
     assert [e["iter"] for e in iters if e.get("skipped")] == [12] and state.skipped == 1
     assert len(iters) == 14 and len(steps) == 13  # the batch is spent, the weights stay
     assert iters[11]["grad_norm"] > 100 * max(e["grad_norm"] for e in iters[:11])
-    assert len(state.grad_norms) == 13 and json.loads(read_checkpoint(tmp_path / "ckpt.pt")["state"])["skipped"] == 1
+    assert state.grad_norms == []  # the stage's norms end with it
+    assert json.loads(read_checkpoint(tmp_path / "ckpt.pt")["state"])["skipped"] == 1
+
+
+def test_a_lasting_rise_of_the_gradient_norm_is_taken_as_its_new_level_not_skipped_forever(tmp_path, tiny_config):
+    trainer = Trainer(tiny_config(run_stages=[1], max_grad_ratio=10.0), tmp_path, progress=False)
+    state = trainer.state
+    state.grad_norms = [1.0] * 9
+    assert not trainer._spike(1e6)  # fewer than 10 known: no skip
+    state.grad_norms.append(1.0)
+    assert trainer._spike(11.0) and not trainer._spike(9.0)
+    state.skips_in_row = train_mod.MAX_SKIPS_IN_ROW
+    assert not trainer._spike(1e6)  # five in a row: the norm's new level
+    assert not Trainer(tiny_config(run_stages=[1]), tmp_path / "off", progress=False)._spike(1e6)  # off by default
 
 
 @pytest.mark.parametrize(

@@ -30,6 +30,7 @@ __all__ = [
     "STAGE_NAMES",
     "GAINS",
     "GRAD_HISTORY",
+    "MAX_SKIPS_IN_ROW",
     "BUDGET_SHARES",
     "MAX_BUDGET_S",
     "BUDGET_MAX_ITERS",
@@ -51,8 +52,10 @@ STAGE_NAMES = {
 
 #: the PID layer's gains, by their parameter names
 GAINS = ("kp", "ki", "kd")
-#: accepted gradient norms whose median max_grad_ratio is relative to (the trainer skips no update before it has 10)
+#: accepted gradient norms (of the stage) whose median max_grad_ratio is relative to (no skip before 10 are known)
 GRAD_HISTORY = 50
+#: skipped updates in a row after which a gradient norm is the norm's new level (taken; the median restarts from it)
+MAX_SKIPS_IN_ROW = 5
 #: how a wall-clock budget is shared by the stages 1-4 by default: the fixed plant and the fixed reference are quick
 #: to learn; the random references (stage 3) and initial conditions (stage 4) are the task
 BUDGET_SHARES = (0.05, 0.15, 0.5, 0.3)
@@ -145,9 +148,10 @@ class TrainConfig:
     restart_mult: int = 2  #: period multiplier after each warm restart (SGDR T_mult)
     grad_clip: float = 1.0  #: max global gradient norm
     max_grad_ratio: float = 0.0  #: skip the update of an iteration whose gradient norm (before clipping) is above
-    #: this many times the median of the last GRAD_HISTORY accepted ones (0: never skip). A rollout through a
-    #: runaway (the CSTR's Arrhenius term) can give norms of 1e9-1e16: clipping bounds such a step, but its direction
-    #: is the exploding term's; skipped, the batch is spent and the weights stay
+    #: this many times the median of the stage's last GRAD_HISTORY accepted ones (0: never skip; after
+    #: MAX_SKIPS_IN_ROW skips in a row the norm is taken as its new level). A rollout through a runaway (the CSTR's
+    #: Arrhenius term) can give norms of 1e9-1e16: clipping bounds such a step, but its direction is the exploding
+    #: term's; skipped, the batch is spent and the weights stay
     val_size: int = 128  #: validation episodes (fixed, seeded)
     val_every: int = 25  #: iterations between validations (and checks of the tolerance)
     validate_start: bool = False  #: also validate the weights a stage starts from, so that its best may be

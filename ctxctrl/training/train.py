@@ -38,7 +38,7 @@ import torch
 from ..model.checkpoint import CHECKPOINT_VERSION, TRAIN_FORMAT, load_model, read_versioned, save_model
 from ..core.safe_io import atomic_torch_save, atomic_write_text, make_folder, parse_json
 from ..model.transformer import ContextualControllerModel, add_gain_schedule, add_observed
-from .config import GRAD_HISTORY, STAGE_NAMES, StageConfig, TrainConfig, changed_settings
+from .config import GRAD_HISTORY, MAX_SKIPS_IN_ROW, STAGE_NAMES, StageConfig, TrainConfig, changed_settings
 from .rollout import ClosedLoopRollout, draw_episodes, episode_loss, learning_rate, m_rmse
 from .run_folder import (
     CKPT_NAME,
@@ -92,6 +92,7 @@ class TrainState:
     stale_vals: int = 0  #: validations in a row without a new best (patience)
     grad_norms: list = field(default_factory=list)  #: the last GRAD_HISTORY accepted gradient norms (max_grad_ratio)
     skipped: int = 0  #: updates skipped for a gradient norm above max_grad_ratio x the median (the whole run)
+    skips_in_row: int = 0  #: consecutive skipped updates (after MAX_SKIPS_IN_ROW the norm's new level is taken)
     done: bool = False  #: every stage finished
 
     def to_json(self) -> str:
@@ -112,6 +113,7 @@ class TrainState:
             "rollbacks": int,
             "stale_vals": int,
             "skipped": int,
+            "skips_in_row": int,
             "stage_wall_s": float,
             "wall_s": float,
             "lr_scale": float,
@@ -467,9 +469,12 @@ class Trainer:
         skipped = self._spike(grad_norm)
         if skipped:
             state.skipped += 1
+            state.skips_in_row += 1
         else:
             self.opt.step()
-            state.grad_norms = (state.grad_norms + [grad_norm])[-GRAD_HISTORY:]
+            level_shift = state.skips_in_row >= MAX_SKIPS_IN_ROW  # a new normal, not a spike: the median restarts
+            state.grad_norms = [grad_norm] if level_shift else (state.grad_norms + [grad_norm])[-GRAD_HISTORY:]
+            state.skips_in_row = 0
         state.rollbacks = 0
         dt = time.perf_counter() - t0
         state.iter += 1
@@ -480,10 +485,13 @@ class Trainer:
         return loss, lr, grad_norm, dt, skipped
 
     def _spike(self, grad_norm: float) -> bool:
-        """Whether ``grad_norm`` (before clipping) is above ``max_grad_ratio`` times the median of the last accepted
-        ones (off at 0, and until 10 are known). Every rank holds the same all-reduced gradient, so all agree."""
-        ratio, norms = self.config.max_grad_ratio, self.state.grad_norms
-        return bool(ratio) and len(norms) >= 10 and grad_norm > ratio * statistics.median(norms)
+        """Whether ``grad_norm`` (before clipping) is above ``max_grad_ratio`` times the median of the stage's last
+        accepted ones (off at 0, and until 10 are known); after ``MAX_SKIPS_IN_ROW`` skips in a row it is the
+        norm's new level and is taken. Every rank holds the same all-reduced gradient, so all ranks agree."""
+        ratio, state = self.config.max_grad_ratio, self.state
+        if not ratio or len(state.grad_norms) < 10 or state.skips_in_row >= MAX_SKIPS_IN_ROW:
+            return False
+        return grad_norm > ratio * statistics.median(state.grad_norms)
 
     def _report_iteration(
         self, bar, stage: int, batch: int, loss: float, lr: float, grad_norm: float, dt: float, skipped: bool
@@ -604,7 +612,7 @@ class Trainer:
             self.model.load_state_dict(self.best_weights)
             state.weights_iter = state.best_iter
         state.stage_index, state.stage_iter, state.stage_wall_s, state.best_val = state.stage_index + 1, 0, 0.0, None
-        state.first_val, state.stale_vals = None, 0
+        state.first_val, state.stale_vals, state.grad_norms, state.skips_in_row = None, 0, [], 0
         self.best_weights = None
         self.opt = self._optimizer()
         self._checkpoint()
