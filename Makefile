@@ -58,7 +58,8 @@ results-doc: $(STAMP)
 # curriculum, checkpoints/cstr/config.toml (about 6 minutes on one thread), then stage 3 again with the measured
 # output in the token on 200-sample episodes, checkpoints/cstr/observe.toml (about 15 minutes on a quiet core), then
 # the same for 300 more iterations on fresh batches (about 70 minutes on a shared machine, 30 on a quiet core), then
-# once more on fresh batches with a fresh learning-rate schedule on both cores (2 ranks x 48 episodes, 20 minutes).
+# once more on fresh batches with a fresh learning-rate schedule on both cores (2 ranks x 48 episodes, 20 minutes),
+# then once more, skipping the updates of gradient spikes (max_grad_ratio; 12 minutes on a quiet machine).
 # Any other class (a file or an installed one): its config.toml; or `ctxctrl train --plant X --budget 60min`.
 PLANT ?= evaporator
 controller: $(STAMP)
@@ -78,6 +79,9 @@ else ifeq ($(PLANT),cstr)
 	  --out runs/cstr-continue --set seed=6 --set stages.3.max_iters=300 --quiet
 	$(VENV)/bin/ctxctrl train --config checkpoints/cstr/observe.toml --init runs/cstr-continue/controller.pt \
 	  --out runs/cstr-continue-2 --set seed=7 --set stages.3.max_iters=300 --ranks 2 --batch-size 48 --quiet
+	$(VENV)/bin/ctxctrl train --config checkpoints/cstr/observe.toml --init runs/cstr-continue-2/controller.pt \
+	  --out runs/cstr-continue-3 --set seed=8 --set stages.3.max_iters=300 --set max_grad_ratio=20 --ranks 2 \
+	  --batch-size 48 --quiet
 else
 	$(VENV)/bin/ctxctrl train --config checkpoints/$(PLANT)/config.toml --out runs/$(PLANT)-ship --quiet
 endif
