@@ -237,9 +237,11 @@ def test_a_lasting_rise_of_the_gradient_norm_is_taken_as_its_new_level_not_skipp
     assert not trainer._spike(1e6)  # fewer than 10 known: no skip
     state.grad_norms.append(1.0)
     assert trainer._spike(11.0) and not trainer._spike(9.0)
-    state.skips_in_row = train_mod.MAX_SKIPS_IN_ROW
+    state.skips_in_row = config_mod.MAX_SKIPS_IN_ROW
     assert not trainer._spike(1e6)  # five in a row: the norm's new level
-    assert not Trainer(tiny_config(run_stages=[1]), tmp_path / "off", progress=False)._spike(1e6)  # off by default
+    off = Trainer(tiny_config(run_stages=[1]), tmp_path / "off", progress=False)
+    off.state.grad_norms = [1.0] * 10
+    assert not off._spike(1e6)  # off by default
 
 
 @pytest.mark.parametrize(

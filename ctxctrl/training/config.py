@@ -30,6 +30,7 @@ __all__ = [
     "STAGE_NAMES",
     "GAINS",
     "GRAD_HISTORY",
+    "MIN_GRAD_HISTORY",
     "MAX_SKIPS_IN_ROW",
     "BUDGET_SHARES",
     "MAX_BUDGET_S",
@@ -52,8 +53,8 @@ STAGE_NAMES = {
 
 #: the PID layer's gains, by their parameter names
 GAINS = ("kp", "ki", "kd")
-#: accepted gradient norms (of the stage) whose median max_grad_ratio is relative to (no skip before 10 are known)
-GRAD_HISTORY = 50
+#: accepted gradient norms (of the stage) whose median max_grad_ratio is relative to, and how many it needs at least
+GRAD_HISTORY, MIN_GRAD_HISTORY = 50, 10
 #: skipped updates in a row after which a gradient norm is the norm's new level (taken; the median restarts from it)
 MAX_SKIPS_IN_ROW = 5
 #: how a wall-clock budget is shared by the stages 1-4 by default: the fixed plant and the fixed reference are quick

@@ -38,7 +38,15 @@ import torch
 from ..model.checkpoint import CHECKPOINT_VERSION, TRAIN_FORMAT, load_model, read_versioned, save_model
 from ..core.safe_io import atomic_torch_save, atomic_write_text, make_folder, parse_json
 from ..model.transformer import ContextualControllerModel, add_gain_schedule, add_observed
-from .config import GRAD_HISTORY, MAX_SKIPS_IN_ROW, STAGE_NAMES, StageConfig, TrainConfig, changed_settings
+from .config import (
+    GRAD_HISTORY,
+    MAX_SKIPS_IN_ROW,
+    MIN_GRAD_HISTORY,
+    STAGE_NAMES,
+    StageConfig,
+    TrainConfig,
+    changed_settings,
+)
 from .rollout import ClosedLoopRollout, draw_episodes, episode_loss, learning_rate, m_rmse
 from .run_folder import (
     CKPT_NAME,
@@ -54,7 +62,6 @@ from .run_folder import (
 )
 
 __all__ = [
-    "STAGE_NAMES",
     "Trainer",
     "TrainState",
     "TrainingDiverged",
@@ -472,13 +479,15 @@ class Trainer:
             state.skips_in_row += 1
         else:
             self.opt.step()
-            level_shift = state.skips_in_row >= MAX_SKIPS_IN_ROW  # a new normal, not a spike: the median restarts
-            state.grad_norms = [grad_norm] if level_shift else (state.grad_norms + [grad_norm])[-GRAD_HISTORY:]
+            if cfg.max_grad_ratio:
+                level_shift = state.skips_in_row >= MAX_SKIPS_IN_ROW  # a new normal, not a spike: restart the median
+                state.grad_norms = [grad_norm] if level_shift else (state.grad_norms + [grad_norm])[-GRAD_HISTORY:]
             state.skips_in_row = 0
         state.rollbacks = 0
         dt = time.perf_counter() - t0
         state.iter += 1
-        state.weights_iter = state.iter
+        if not skipped:  # a skipped iteration leaves the weights of the one before
+            state.weights_iter = state.iter
         state.stage_iter += 1
         state.stage_wall_s += dt
         state.wall_s += dt
@@ -486,10 +495,10 @@ class Trainer:
 
     def _spike(self, grad_norm: float) -> bool:
         """Whether ``grad_norm`` (before clipping) is above ``max_grad_ratio`` times the median of the stage's last
-        accepted ones (off at 0, and until 10 are known); after ``MAX_SKIPS_IN_ROW`` skips in a row it is the
-        norm's new level and is taken. Every rank holds the same all-reduced gradient, so all ranks agree."""
+        accepted ones (off at 0, and until MIN_GRAD_HISTORY are known); after ``MAX_SKIPS_IN_ROW`` skips in a row
+        it is the norm's new level and is taken. Every rank holds the same all-reduced gradient: all ranks agree."""
         ratio, state = self.config.max_grad_ratio, self.state
-        if not ratio or len(state.grad_norms) < 10 or state.skips_in_row >= MAX_SKIPS_IN_ROW:
+        if not ratio or len(state.grad_norms) < MIN_GRAD_HISTORY or state.skips_in_row >= MAX_SKIPS_IN_ROW:
             return False
         return grad_norm > ratio * statistics.median(state.grad_norms)
 
