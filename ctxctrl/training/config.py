@@ -32,6 +32,7 @@ __all__ = [
     "GRAD_HISTORY",
     "MIN_GRAD_HISTORY",
     "MAX_SKIPS_IN_ROW",
+    "RELATIVE_WEIGHT_CAP",
     "BUDGET_SHARES",
     "MAX_BUDGET_S",
     "BUDGET_MAX_ITERS",
@@ -57,6 +58,9 @@ GAINS = ("kp", "ki", "kd")
 GRAD_HISTORY, MIN_GRAD_HISTORY = 50, 10
 #: skipped updates in a row after which a gradient norm is the norm's new level (taken; the median restarts from it)
 MAX_SKIPS_IN_ROW = 5
+#: with relative_loss: the largest weight an episode gets over the batch's mean (an episode the loop already matches
+#: almost exactly must not take the whole step)
+RELATIVE_WEIGHT_CAP = 20.0
 #: how a wall-clock budget is shared by the stages 1-4 by default: the fixed plant and the fixed reference are quick
 #: to learn; the random references (stage 3) and initial conditions (stage 4) are the task
 BUDGET_SHARES = (0.05, 0.15, 0.5, 0.3)
@@ -186,6 +190,11 @@ class TrainConfig:
     abs_error_weight: float = 0.0  #: weight of the mean absolute matching error beside the mean squared one (both
     #: in units of model.e_scale, so a weight means the same on every class): an IAE-like term that keeps weight on
     #: small, slow errors (the tails)
+    relative_loss: bool = False  #: weigh each episode's squared matching error by the batch's mean over its own
+    #: (held constant; at most RELATIVE_WEIGHT_CAP): the loss's value is unchanged, its gradient is that of the mean
+    #: log error, so every episode counts by its relative improvement, as the median-of-ratios targets do. Off, the
+    #: noisy episodes' larger errors make most of the gradient (on the evaporator's stage 4, 3 in 4 episodes are
+    #: noisy, with 3 x a noise-free one's M-RMSE), and noise-free tracking has a small share of it
     move_penalty: float = 0.0  #: weight of the mean squared input move (units of u_scale) in the loss
     headroom_penalty: float = (
         0.0  #: weight of the mean squared input excursion beyond the headroom band (units of u_scale)
@@ -227,7 +236,7 @@ class TrainConfig:
         self._check_episode_mix()
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device must be 'cpu' or 'cuda'; got {self.device!r}")
-        for name in ("compile", "validate_start", "regulation_noise", "keep_best"):
+        for name in ("compile", "validate_start", "regulation_noise", "keep_best", "relative_loss"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false; got {getattr(self, name)!r}")
         self._check_memory()

@@ -21,7 +21,7 @@ from ..sim.disturbances import random_feed_disturbances
 from .. import plants as _plants
 from ..sim.references import random_step_references
 from ..sim.simulate import constants_at, loop_step
-from .config import TrainConfig
+from .config import RELATIVE_WEIGHT_CAP, TrainConfig
 
 __all__ = [
     "ClosedLoopRollout",
@@ -173,7 +173,8 @@ def _regulation_episodes(config: TrainConfig, plant, r: np.ndarray, theta: np.nd
 
 def episode_loss(config: TrainConfig, y: torch.Tensor, u: torch.Tensor, ep: Episodes) -> torch.Tensor:
     """Mean squared matching error in units of the class's ``e_scale`` (so that every weight below means the same on
-    every class, and Adam's gradients are of order one whatever the output's unit), plus ``abs_error_weight`` times the
+    every class, and Adam's gradients are of order one whatever the output's unit; with ``relative_loss`` each episode's
+    term weighed by the mean over its own, held constant, so that its gradient is the mean log error's), plus ``abs_error_weight`` times the
     mean absolute one (both means over the episodes weighted by ``ep.weight`` when given), plus ``move_penalty`` times
     the mean squared input move (the first move taken from ``u_{-1}``), plus ``headroom_penalty`` times the mean
     squared excursion of the inputs outside the band that keeps ``headroom`` of their range free at both ends; moves
@@ -184,6 +185,10 @@ def episode_loss(config: TrainConfig, y: torch.Tensor, u: torch.Tensor, ep: Epis
 
     error = (ep.y_d - y) / config.model.e_scale  # (B, N) in units of e_scale: one weight means one thing per class
     loss = mean(error**2)
+    if config.relative_loss:  # the same value; each episode's gradient scaled by the mean over its own error
+        per_episode = (error**2).mean(dim=1)  # (B,)
+        relative = (loss / per_episode.clamp_min(1e-12)).detach().clamp(max=RELATIVE_WEIGHT_CAP)  # (B,)
+        loss = mean(error**2 * relative[:, None])
     if config.abs_error_weight > 0:
         loss = loss + config.abs_error_weight * mean(torch.abs(error))
     scale = torch.as_tensor(config.model.u_scale, dtype=u.dtype, device=u.device)
