@@ -62,6 +62,7 @@ results-doc: $(STAMP)
 # then once more, skipping the updates of gradient spikes (max_grad_ratio; 12 minutes on a quiet machine).
 # Any other class (a file or an installed one): its config.toml; or `ctxctrl train --plant X --budget 60min`.
 PLANT ?= evaporator
+CSTR_OBSERVE = $(VENV)/bin/ctxctrl train --config checkpoints/cstr/observe.toml --quiet
 controller: $(STAMP)
 ifeq ($(PLANT),evaporator)
 	$(VENV)/bin/ctxctrl train --config checkpoints/evaporator/config.toml --out runs/ship --quiet
@@ -73,15 +74,13 @@ ifeq ($(PLANT),evaporator)
 	  --out runs/ship-schedule --quiet
 else ifeq ($(PLANT),cstr)
 	$(VENV)/bin/ctxctrl train --config checkpoints/cstr/config.toml --out runs/cstr-ship --quiet
-	$(VENV)/bin/ctxctrl train --config checkpoints/cstr/observe.toml --init runs/cstr-ship/controller.pt \
-	  --out runs/cstr-observe --quiet
-	$(VENV)/bin/ctxctrl train --config checkpoints/cstr/observe.toml --init runs/cstr-observe/controller.pt \
-	  --out runs/cstr-continue --set seed=6 --set stages.3.max_iters=300 --quiet
-	$(VENV)/bin/ctxctrl train --config checkpoints/cstr/observe.toml --init runs/cstr-continue/controller.pt \
-	  --out runs/cstr-continue-2 --set seed=7 --set stages.3.max_iters=300 --ranks 2 --batch-size 48 --quiet
-	$(VENV)/bin/ctxctrl train --config checkpoints/cstr/observe.toml --init runs/cstr-continue-2/controller.pt \
-	  --out runs/cstr-continue-3 --set seed=8 --set stages.3.max_iters=300 --set max_grad_ratio=20 --ranks 2 \
-	  --batch-size 48 --quiet
+	$(CSTR_OBSERVE) --init runs/cstr-ship/controller.pt --out runs/cstr-observe
+	$(CSTR_OBSERVE) --init runs/cstr-observe/controller.pt --out runs/cstr-continue --set seed=6 \
+	  --set stages.3.max_iters=300
+	$(CSTR_OBSERVE) --init runs/cstr-continue/controller.pt --out runs/cstr-continue-2 --set seed=7 \
+	  --set stages.3.max_iters=300 --ranks 2 --batch-size 48
+	$(CSTR_OBSERVE) --init runs/cstr-continue-2/controller.pt --out runs/cstr-continue-3 --set seed=8 \
+	  --set stages.3.max_iters=300 --set max_grad_ratio=20 --ranks 2 --batch-size 48
 else
 	$(VENV)/bin/ctxctrl train --config checkpoints/$(PLANT)/config.toml --out runs/$(PLANT)-ship --quiet
 endif

@@ -552,6 +552,35 @@ def test_episode_loss_can_add_an_absolute_error_term():
         TrainConfig(EVAPORATOR, abs_error_weight=-1.0)
 
 
+def test_relative_loss_keeps_the_value_and_weighs_each_episode_by_the_mean_over_its_own():
+    from ctxctrl.training.config import RELATIVE_WEIGHT_CAP
+    from ctxctrl.training.rollout import Episodes, episode_loss
+
+    # squared errors of 4.0 (a noisy episode), 1.0 and 0.0025 (one the loop matches almost exactly): mean 1.667
+    y_d = torch.zeros(3, 2)
+    base = torch.tensor([[2.0, -2.0], [1.0, 1.0], [0.05, -0.05]])
+    u = torch.full((3, 2, 2), 200.0)
+    ep = Episodes(theta=None, r=None, x0=None, u_init=torch.zeros(3, 2), y_d=y_d)
+
+    def loss_and_grad(relative: bool):
+        y = base.clone().requires_grad_(True)
+        loss = episode_loss(TrainConfig(EVAPORATOR, relative_loss=relative), y, u, ep)
+        loss.backward()
+        return float(loss), y.grad
+
+    plain, plain_grad = loss_and_grad(False)
+    got, got_grad = loss_and_grad(True)
+    mean = float(torch.mean(base**2))
+    assert plain == pytest.approx(mean, rel=1e-6)
+    scale = got_grad / plain_grad  # (B, N) each episode's factor on its gradient
+    assert torch.allclose(scale[0], torch.tensor(mean / 4.0)) and torch.allclose(scale[1], torch.tensor(mean / 1.0))
+    assert torch.allclose(scale[2], torch.tensor(RELATIVE_WEIGHT_CAP))  # 667 x its own, capped
+    # the value is the mean where no episode is capped; the capped one counts its error times the cap
+    assert got == pytest.approx((mean + mean + 0.0025 * RELATIVE_WEIGHT_CAP) / 3, rel=1e-5)
+    with pytest.raises(ValueError, match="relative_loss"):
+        TrainConfig(EVAPORATOR, relative_loss=1)
+
+
 def test_training_rollout_equals_the_deployed_controller_in_the_runner(tiny_config):
     """One closed-loop step: the training rollout and closed_loop(ContextualController) agree (noise, disturbance,
     saturation)."""

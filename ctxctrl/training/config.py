@@ -191,10 +191,14 @@ class TrainConfig:
     #: in units of model.e_scale, so a weight means the same on every class): an IAE-like term that keeps weight on
     #: small, slow errors (the tails)
     relative_loss: bool = False  #: weigh each episode's squared matching error by the batch's mean over its own
-    #: (held constant; at most RELATIVE_WEIGHT_CAP): the loss's value is unchanged, its gradient is that of the mean
-    #: log error, so every episode counts by its relative improvement, as the median-of-ratios targets do. Off, the
-    #: noisy episodes' larger errors make most of the gradient (on the evaporator's stage 4, 3 in 4 episodes are
-    #: noisy, with 3 x a noise-free one's M-RMSE), and noise-free tracking has a small share of it
+    #: (held constant; at most RELATIVE_WEIGHT_CAP): the loss's value is unchanged where none is capped, and its
+    #: gradient is the mean log error's, so every episode counts by its relative improvement, as the
+    #: median-of-ratios targets do. Off, the noisy episodes make most of the gradient (the evaporator's stage 4
+    #: mix: 77 of 128 episodes noisy, 90 % of the loss, a median squared error 14 x a noise-free one's)
+    later_steps_weight: float = 1.0  #: weight of the samples after an episode's first reference change against
+    #: those of its first hold (1: every sample alike): the later holds are where the controller has seen the plant
+    #: and in-context learning pays, while the first one starts from the class's common state, the same in every
+    #: episode, and is learned first (a start-up)
     move_penalty: float = 0.0  #: weight of the mean squared input move (units of u_scale) in the loss
     headroom_penalty: float = (
         0.0  #: weight of the mean squared input excursion beyond the headroom band (units of u_scale)
@@ -324,6 +328,7 @@ class TrainConfig:
     def _check_episode_mix(self) -> None:
         """Check the loss weights, the shares of noisy, disturbed and regulation episodes and their stages."""
         check_number("abs_error_weight", self.abs_error_weight, 0.0)
+        check_number("later_steps_weight (against the first hold's 1)", self.later_steps_weight, 0.0, low_open=True)
         check_number("regulation_weight (against a tracking episode's 1)", self.regulation_weight, 0.0, low_open=True)
         for name in ("noise_fraction", "disturbance_fraction", "regulation_fraction"):
             check_number(f"{name} (a share of the episodes)", getattr(self, name), 0.0, 1.0)

@@ -173,24 +173,29 @@ def _regulation_episodes(config: TrainConfig, plant, r: np.ndarray, theta: np.nd
 
 def episode_loss(config: TrainConfig, y: torch.Tensor, u: torch.Tensor, ep: Episodes) -> torch.Tensor:
     """Mean squared matching error in units of the class's ``e_scale`` (so that every weight below means the same on
-    every class, and Adam's gradients are of order one whatever the output's unit; with ``relative_loss`` each episode's
-    term weighed by the mean over its own, held constant, so that its gradient is the mean log error's), plus ``abs_error_weight`` times the
-    mean absolute one (both means over the episodes weighted by ``ep.weight`` when given), plus ``move_penalty`` times
-    the mean squared input move (the first move taken from ``u_{-1}``), plus ``headroom_penalty`` times the mean
-    squared excursion of the inputs outside the band that keeps ``headroom`` of their range free at both ends; moves
-    and excursions in units of ``u_scale``."""
+    every class, and Adam's gradients are of order one whatever the output's unit; with ``relative_loss`` each
+    episode's term weighed by the mean over its own, held constant, so that its gradient is the mean log error's; the
+    samples from an episode's first reference change on weighing ``later_steps_weight``),
+    plus ``abs_error_weight`` times the mean absolute one (both means over the episodes weighted by ``ep.weight`` when
+    given), plus ``move_penalty`` times the mean squared input move (the first move taken from ``u_{-1}``), plus
+    ``headroom_penalty`` times the mean squared excursion of the inputs outside the band that keeps ``headroom`` of
+    their range free at both ends; moves and excursions in units of ``u_scale``."""
 
     def mean(x):  # (B, N) -> (), each episode weighted by ep.weight
         return torch.mean(x) if ep.weight is None else torch.sum(x.mean(dim=1) * ep.weight) / torch.sum(ep.weight)
 
     error = (ep.y_d - y) / config.model.e_scale  # (B, N) in units of e_scale: one weight means one thing per class
-    loss = mean(error**2)
+    squared, absolute = error**2, torch.abs(error)  # (B, N)
+    if config.later_steps_weight != 1.0:  # the samples from the first reference change on weigh later_steps_weight
+        later = torch.cumsum((ep.r != ep.r[:, :1]).to(error.dtype), dim=1) > 0  # (B, N)
+        weight = torch.where(later, config.later_steps_weight, 1.0).to(error.dtype)
+        squared, absolute = squared * weight, absolute * weight
+    loss = mean(squared)
     if config.relative_loss:  # the same value; each episode's gradient scaled by the mean over its own error
-        per_episode = (error**2).mean(dim=1)  # (B,)
-        relative = (loss / per_episode.clamp_min(1e-12)).detach().clamp(max=RELATIVE_WEIGHT_CAP)  # (B,)
-        loss = mean(error**2 * relative[:, None])
+        relative = (loss / squared.mean(dim=1).clamp_min(1e-12)).detach().clamp(max=RELATIVE_WEIGHT_CAP)  # (B,)
+        loss = mean(squared * relative[:, None])
     if config.abs_error_weight > 0:
-        loss = loss + config.abs_error_weight * mean(torch.abs(error))
+        loss = loss + config.abs_error_weight * mean(absolute)
     scale = torch.as_tensor(config.model.u_scale, dtype=u.dtype, device=u.device)
     if config.move_penalty > 0:
         moves = torch.diff(torch.cat((ep.u_init[:, None], u), dim=1), dim=1) / scale
