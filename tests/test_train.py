@@ -581,6 +581,23 @@ def test_relative_loss_keeps_the_value_and_weighs_each_episode_by_the_mean_over_
         TrainConfig(EVAPORATOR, relative_loss=1)
 
 
+def test_later_steps_weight_weighs_the_samples_from_the_first_reference_change_on():
+    from ctxctrl.training.rollout import Episodes, episode_loss
+
+    # episode 0 changes its reference at sample 2 (and back at 3: still a later hold); episode 1 holds its set-point
+    r = torch.tensor([[20.0, 20.0, 22.0, 20.0], [25.0, 25.0, 25.0, 25.0]])
+    y = torch.tensor([[0.1, 0.2, 0.3, 0.4], [0.1, 0.2, 0.3, 0.4]])
+    ep = Episodes(theta=None, r=r, x0=None, u_init=torch.zeros(2, 2), y_d=torch.zeros(2, 4))
+    u = torch.full((2, 4, 2), 200.0)
+    weight = torch.tensor([[1.0, 1.0, 3.0, 3.0], [1.0, 1.0, 1.0, 1.0]])
+    got = episode_loss(TrainConfig(EVAPORATOR, later_steps_weight=3.0, abs_error_weight=0.5), y, u, ep)
+    want = torch.mean(weight * y**2) + 0.5 * torch.mean(weight * y.abs())
+    assert torch.isclose(got, want)
+    assert torch.isclose(episode_loss(TrainConfig(EVAPORATOR), y, u, ep), torch.mean(y**2))  # 1: every sample alike
+    with pytest.raises(ValueError, match="later_steps_weight"):
+        TrainConfig(EVAPORATOR, later_steps_weight=0.0)
+
+
 def test_training_rollout_equals_the_deployed_controller_in_the_runner(tiny_config):
     """One closed-loop step: the training rollout and closed_loop(ContextualController) agree (noise, disturbance,
     saturation)."""

@@ -72,7 +72,9 @@ BUDGET_MAX_ITERS = 1_000_000  #: the iteration cap of a stage that a wall-clock 
 #: cores: 96); lr 3e-4 on the loss in units of e_scale; the start validated and every stage handing back its best
 #: weights, ending after 5 validations without a new best; from stage 3 on, the class's noise drawn per episode up to
 #: 1 x on half the episodes and an unmeasured step in a disturbance constant on a quarter, so that one controller
-#: serves every regime; the rollout compiled (falls back to eager where it cannot be).
+#: serves every regime; the rollout compiled (falls back to eager where it cannot be); an update whose gradient norm is
+#: above 20 x the stage's median skipped (a rollout through a runaway, as the CSTR's Arrhenius term gave, steers
+#: the step by its exploding term).
 BUDGET_RECIPE = {
     "model": {"n_layer": 4, "n_head": 4, "n_embd": 32, "d_mlp": 128, "n_ctx": 100, "observe": ["y"]},
     "batch_size": 48,
@@ -92,6 +94,7 @@ BUDGET_RECIPE = {
     "noise_from_stage": 3,
     "disturbance_fraction": 0.25,
     "disturbance_from_stage": 3,
+    "max_grad_ratio": 20.0,
 }
 
 
