@@ -59,7 +59,8 @@ results-doc: $(STAMP)
 # output in the token on 200-sample episodes, checkpoints/cstr/observe.toml (about 15 minutes on a quiet core), then
 # the same for 300 more iterations on fresh batches (about 70 minutes on a shared machine, 30 on a quiet core), then
 # once more on fresh batches with a fresh learning-rate schedule on both cores (2 ranks x 48 episodes, 20 minutes),
-# then once more, skipping the updates of gradient spikes (max_grad_ratio; 12 minutes on a quiet machine).
+# then once more, skipping the updates of gradient spikes (max_grad_ratio; 12 minutes on a quiet machine), then the
+# same once more on fresh batches (11 minutes).
 # Any other class (a file or an installed one): its config.toml; or `ctxctrl train --plant X --budget 60min`.
 PLANT ?= evaporator
 CSTR_OBSERVE = $(VENV)/bin/ctxctrl train --config checkpoints/cstr/observe.toml --quiet
@@ -80,6 +81,8 @@ else ifeq ($(PLANT),cstr)
 	$(CSTR_OBSERVE) --init runs/cstr-continue/controller.pt --out runs/cstr-continue-2 --set seed=7 \
 	  --set stages.3.max_iters=300 --ranks 2 --batch-size 48
 	$(CSTR_OBSERVE) --init runs/cstr-continue-2/controller.pt --out runs/cstr-continue-3 --set seed=8 \
+	  --set stages.3.max_iters=300 --set max_grad_ratio=20 --ranks 2 --batch-size 48
+	$(CSTR_OBSERVE) --init runs/cstr-continue-3/controller.pt --out runs/cstr-continue-4 --set seed=9 \
 	  --set stages.3.max_iters=300 --set max_grad_ratio=20 --ranks 2 --batch-size 48
 else
 	$(VENV)/bin/ctxctrl train --config checkpoints/$(PLANT)/config.toml --out runs/$(PLANT)-ship --quiet
