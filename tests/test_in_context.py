@@ -7,7 +7,8 @@ import pytest
 from ctxctrl import closed_loop, plants
 from ctxctrl.evaluation import evaluate
 from ctxctrl.controllers.nmpc import NMPC
-from ctxctrl.evaluation.results import ComparisonResult, hold_numbers
+from ctxctrl.evaluation.results import ComparisonResult
+from ctxctrl.sim.references import hold_numbers
 from ctxctrl.sim.references import step_reference
 from ctxctrl.sim.trajectory import Trajectory
 

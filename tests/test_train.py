@@ -582,20 +582,38 @@ def test_relative_loss_keeps_the_value_and_weighs_each_episode_by_the_mean_over_
 
 
 def test_later_steps_weight_weighs_the_samples_from_the_first_reference_change_on():
-    from ctxctrl.training.rollout import Episodes, episode_loss
+    import dataclasses
+
+    from ctxctrl.training.rollout import Episodes, episode_loss, later_steps_weights
 
     # episode 0 changes its reference at sample 2 (and back at 3: still a later hold); episode 1 holds its set-point
     r = torch.tensor([[20.0, 20.0, 22.0, 20.0], [25.0, 25.0, 25.0, 25.0]])
     y = torch.tensor([[0.1, 0.2, 0.3, 0.4], [0.1, 0.2, 0.3, 0.4]])
+    config = TrainConfig(EVAPORATOR, later_steps_weight=3.0, abs_error_weight=0.5)
+    weight = torch.tensor([[1.0, 1.0, 3.0, 3.0], [1.0, 1.0, 1.0, 1.0]])
+    got_weight = later_steps_weights(config, r.numpy())
+    np.testing.assert_array_equal(got_weight, weight.numpy())
+    assert later_steps_weights(TrainConfig(EVAPORATOR), r.numpy()) is None  # 1: every sample alike
     ep = Episodes(theta=None, r=r, x0=None, u_init=torch.zeros(2, 2), y_d=torch.zeros(2, 4))
     u = torch.full((2, 4, 2), 200.0)
-    weight = torch.tensor([[1.0, 1.0, 3.0, 3.0], [1.0, 1.0, 1.0, 1.0]])
-    got = episode_loss(TrainConfig(EVAPORATOR, later_steps_weight=3.0, abs_error_weight=0.5), y, u, ep)
+    weighted = dataclasses.replace(ep, sample_weight=torch.tensor(got_weight, dtype=torch.float32))
+    got = episode_loss(config, y, u, weighted)
     want = torch.mean(weight * y**2) + 0.5 * torch.mean(weight * y.abs())
     assert torch.isclose(got, want)
     assert torch.isclose(episode_loss(TrainConfig(EVAPORATOR), y, u, ep), torch.mean(y**2))  # 1: every sample alike
     with pytest.raises(ValueError, match="later_steps_weight"):
         TrainConfig(EVAPORATOR, later_steps_weight=0.0)
+
+
+def test_draw_episodes_carries_the_later_steps_weights_of_its_references():
+    from ctxctrl.sim.references import hold_numbers
+    from ctxctrl.training.rollout import draw_episodes
+
+    ep = draw_episodes(TrainConfig(EVAPORATOR, later_steps_weight=2.0), 3, 4, [0])
+    assert ep.sample_weight is not None and ep.sample_weight.shape == ep.r.shape
+    np.testing.assert_array_equal(ep.sample_weight.numpy(), np.where(hold_numbers(ep.r.numpy()) > 1, 2.0, 1.0))
+    assert (ep.sample_weight == 2.0).any() and (ep.sample_weight == 1.0).any()  # stage 3's references step
+    assert draw_episodes(TrainConfig(EVAPORATOR), 3, 4, [0]).sample_weight is None
 
 
 def test_training_rollout_equals_the_deployed_controller_in_the_runner(tiny_config):

@@ -24,6 +24,7 @@ from ..sim import style
 from .folder import FILE_SUFFIXES
 from ..core.safe_io import atomic_write_frame, atomic_write_text
 from ..plants import PlantBatch
+from ..sim.references import hold_numbers
 from ..sim.trajectory import metric_column
 from ..sim.trajectory import comparison_figure, metrics_frame, style_figure
 from ..core.validation import check_int
@@ -50,13 +51,6 @@ SWITCH_ON_STARTS = (0, 5, 10)
 FIXED_PID = "pid-fixed"
 ORACLES = ("nmpc-oracle-10", "nmpc-oracle-5")  #: registry names of the oracle of the gap closed, the first present
 LEARNING_STEPS = 4  #: the learning curve's last row pools this reference step and the later ones
-
-
-def hold_numbers(r: np.ndarray) -> np.ndarray:
-    """``(B, N)`` the number of the set-point hold each sample of the references ``r (B, N)`` is in: 1 for the
-    first level of an episode, 2 after its first step, and so on."""
-    r = np.asarray(r, dtype=float)
-    return 1 + np.concatenate([np.zeros((r.shape[0], 1), int), np.cumsum(np.diff(r, axis=1) != 0, axis=1)], axis=1)
 
 
 def _built_once(method):

@@ -23,7 +23,15 @@ __all__ = [
     "step_reference_from_rows",
     "preview_figure",
     "check_reference",
+    "hold_numbers",
 ]
+
+
+def hold_numbers(r: np.ndarray) -> np.ndarray:
+    """``(B, N)`` the number of the set-point hold each sample of the references ``r (B, N)`` is in: 1 for the
+    first level of an episode, 2 after its first step, and so on."""
+    r = np.asarray(r, dtype=float)
+    return 1 + np.concatenate([np.zeros((r.shape[0], 1), int), np.cumsum(np.diff(r, axis=1) != 0, axis=1)], axis=1)
 
 
 def check_reference(r, plant, name: str = "reference") -> np.ndarray:

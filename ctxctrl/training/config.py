@@ -196,8 +196,8 @@ class TrainConfig:
     relative_loss: bool = False  #: weigh each episode's squared matching error by the batch's mean over its own
     #: (held constant; at most RELATIVE_WEIGHT_CAP): the loss's value is unchanged where none is capped, and its
     #: gradient is the mean log error's, so every episode counts by its relative improvement, as the
-    #: median-of-ratios targets do. Off, the noisy episodes make most of the gradient (the evaporator's stage 4
-    #: mix: 77 of 128 episodes noisy, 90 % of the loss, a median squared error 14 x a noise-free one's)
+    #: median-of-ratios targets do. Off, the episodes with the largest errors (the noisy ones, where a class's
+    #: training mix has noise) make most of the gradient (measured in docs/contextual.md)
     later_steps_weight: float = 1.0  #: weight of the samples after an episode's first reference change against
     #: those of its first hold (1: every sample alike): the later holds are where the controller has seen the plant
     #: and in-context learning pays, while the first one starts from the class's common state, the same in every

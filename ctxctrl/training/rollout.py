@@ -19,7 +19,7 @@ from ..model.kv_cache import EAGER_KERNELS, compiled_kernels
 from ..model.transformer import ContextualControllerModel
 from ..sim.disturbances import random_feed_disturbances
 from .. import plants as _plants
-from ..sim.references import random_step_references
+from ..sim.references import hold_numbers, random_step_references
 from ..sim.simulate import constants_at, loop_step
 from .config import RELATIVE_WEIGHT_CAP, TrainConfig
 
@@ -29,6 +29,7 @@ __all__ = [
     "draw_episodes",
     "episode_loss",
     "headroom_band",
+    "later_steps_weights",
     "learning_rate",
     "m_rmse",
 ]
@@ -87,6 +88,7 @@ class Episodes:
     w: torch.Tensor | None = None  # (B, N, n_x) process noise, or None
     v: torch.Tensor | None = None  # (B, N) measurement noise, or None
     weight: torch.Tensor | None = None  # (B,) loss weight of each episode, or None (all alike)
+    sample_weight: torch.Tensor | None = None  # (B, N) loss weight of each sample, or None (all alike)
 
 
 def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="cpu") -> Episodes:
@@ -128,6 +130,7 @@ def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="c
         if config.regulation_weight != 1.0:
             weight = t(np.where(held, config.regulation_weight, 1.0))
     y_d = plant.reference_model.simulate(r, ic.x0[:, plant.output_index])  # of the final references
+    sample_weight = later_steps_weights(config, r)  # (B, N) or None
     w = v = None
     noisy_stage = stage >= config.noise_from_stage and config.noise_fraction > 0
     if noisy_stage and (config.max_process_var > 0 or config.max_measurement_var > 0 or config.max_noise_level > 0):
@@ -144,7 +147,25 @@ def draw_episodes(config: TrainConfig, stage: int, n: int, seed_words, device="c
             sd_v = np.sqrt(rng.uniform(0, config.max_measurement_var, n) * noisy)
         w = t(rng.standard_normal((n, length, plant.n_states)) * sd_w[:, None, :])
         v = t(rng.standard_normal((n, length)) * sd_v[:, None])
-    return Episodes(t(theta), t(r), t(ic.x0), t(ic.u_prev), t(y_d), w, v, weight)
+    return Episodes(
+        t(theta),
+        t(r),
+        t(ic.x0),
+        t(ic.u_prev),
+        t(y_d),
+        w,
+        v,
+        weight,
+        None if sample_weight is None else t(sample_weight),
+    )
+
+
+def later_steps_weights(config: TrainConfig, r: np.ndarray) -> np.ndarray | None:
+    """``(B, N)`` each sample's loss weight for the references ``r (B, N)``: ``later_steps_weight`` in an episode's
+    2nd and later set-point holds, 1 in its first; None where ``later_steps_weight`` is 1 (every sample alike)."""
+    if config.later_steps_weight == 1.0:
+        return None
+    return np.where(hold_numbers(r) > 1, config.later_steps_weight, 1.0)
 
 
 def _regulation_episodes(config: TrainConfig, plant, r: np.ndarray, theta: np.ndarray, seed) -> tuple:
@@ -174,8 +195,8 @@ def _regulation_episodes(config: TrainConfig, plant, r: np.ndarray, theta: np.nd
 def episode_loss(config: TrainConfig, y: torch.Tensor, u: torch.Tensor, ep: Episodes) -> torch.Tensor:
     """Mean squared matching error in units of the class's ``e_scale`` (so that every weight below means the same on
     every class, and Adam's gradients are of order one whatever the output's unit; with ``relative_loss`` each
-    episode's term weighed by the mean over its own, held constant, so that its gradient is the mean log error's; the
-    samples from an episode's first reference change on weighing ``later_steps_weight``),
+    episode's term weighed by the mean over its own, held constant, so that its gradient is the mean log error's;
+    each sample weighed by ``ep.sample_weight`` when given: :func:`later_steps_weights`),
     plus ``abs_error_weight`` times the mean absolute one (both means over the episodes weighted by ``ep.weight`` when
     given), plus ``move_penalty`` times the mean squared input move (the first move taken from ``u_{-1}``), plus
     ``headroom_penalty`` times the mean squared excursion of the inputs outside the band that keeps ``headroom`` of
@@ -186,10 +207,8 @@ def episode_loss(config: TrainConfig, y: torch.Tensor, u: torch.Tensor, ep: Epis
 
     error = (ep.y_d - y) / config.model.e_scale  # (B, N) in units of e_scale: one weight means one thing per class
     squared, absolute = error**2, torch.abs(error)  # (B, N)
-    if config.later_steps_weight != 1.0:  # the samples from the first reference change on weigh later_steps_weight
-        later = torch.cumsum((ep.r != ep.r[:, :1]).to(error.dtype), dim=1) > 0  # (B, N)
-        weight = torch.where(later, config.later_steps_weight, 1.0).to(error.dtype)
-        squared, absolute = squared * weight, absolute * weight
+    if ep.sample_weight is not None:  # later_steps_weight: the 2nd and later holds weigh more
+        squared, absolute = squared * ep.sample_weight, absolute * ep.sample_weight
     loss = mean(squared)
     if config.relative_loss:  # the same value; each episode's gradient scaled by the mean over its own error
         relative = (loss / squared.mean(dim=1).clamp_min(1e-12)).detach().clamp(max=RELATIVE_WEIGHT_CAP)  # (B,)
