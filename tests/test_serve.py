@@ -515,6 +515,19 @@ def test_guard_never_approves_a_wrong_value(scales, types, period, rate, steps):
             assert eng == approved.eng[i]
 
 
+def test_guard_never_steps_past_an_integer_nodes_range():
+    """Found by the loop's property test: with gain -2.5 and offset -1 the input range [0, 400] is raw [-160.4,
+    -0.4], none of it a UInt16 value. Stepping inwards from 0 must not reach -1 (raw -1 is eng 1.5, in range, but no
+    UInt16 node holds it): the guard writes nothing to that MV."""
+    scale = Scale(gain=-2.5, offset=-1.0)
+    guard = MVGuard([0.0, 0.0], [400.0, 400.0], [3.0, 3.0], 0.01, [scale, scale], types=["UInt16", "Double"])
+    with pytest.raises(GuardRefused, match="UInt16"):
+        guard.approve(np.array([0.0, 0.0]), np.array([-1.0, -1.0]), 0.0)
+    signed = MVGuard([0.0], [400.0], [3.0], 0.01, [scale], types=["Int16"])  # an Int16 node holds -1: approved
+    approved = signed.approve(np.array([0.0]), np.array([-1.0]), 0.0)
+    assert approved.raw[0] == -1 and approved.eng[0] == 1.5
+
+
 def test_guard_rate_is_per_wall_second():
     """period_s 0.2 and 5 kPa/s: 1 kPa per sample (the class's ts of 1 s gave 5, i.e. 25 kPa per wall second)."""
     guard = MVGuard([0, 0], [400, 400], [5.0, 5.0], 0.2, [Scale(), Scale()])

@@ -66,12 +66,15 @@ def _typed(raw: float, vt: str):
 
 
 def _neighbour(value, vt: str, toward: float):
-    """The next value a node of type ``vt`` can hold after ``value``, in the direction of ``toward``."""
+    """The next value a node of type ``vt`` can hold after ``value``, in the direction of ``toward``, or None where
+    there is none (past the type's range: a UInt16 node has no value below 0)."""
     if vt in INT_RANGES:
-        return value + (1 if toward > value else -1 if toward < value else 0)
-    if vt == "Float":
-        return float(np.nextafter(np.float32(value), np.float32(toward)))
-    return float(np.nextafter(value, toward))
+        step = value + (1 if toward > value else -1 if toward < value else 0)
+    elif vt == "Float":
+        step = float(np.nextafter(np.float32(value), np.float32(toward)))
+    else:
+        step = float(np.nextafter(value, toward))
+    return _typed(step, vt)
 
 
 class GuardRefused(Exception):
