@@ -55,6 +55,18 @@ def test_a_budget_is_shared_by_the_stages_run():
         load_config(None, ["stage_shares=[1,1,0,0]", "run_stages=[3,4]"], budget_s=60.0)
 
 
+def test_under_a_budget_the_later_stages_keep_no_absolute_tolerance():
+    """The class's tolerances are multiples of e_scale that a good start can meet at once (the bioreactor example's
+    run ended on them after 13 of its 60 minutes); a budget's stages 2-4 end on the clock or on their patience."""
+    default = load_config(None, ["plant=cstr"])
+    budget = load_config(None, ["plant=cstr"], budget_s=600.0)
+    assert all(s.tolerance > 0 for s in default.stages)
+    assert budget.stages[0].tolerance == default.stages[0].tolerance  # stage 1 keeps its own and its 100 iterations
+    assert [s.tolerance for s in budget.stages[1:]] == [0.0, 0.0, 0.0]
+    mine = load_config(None, ["plant=cstr", "stages.2.tolerance=0.001"], budget_s=600.0)
+    assert mine.stages[1].tolerance == 0.001  # --set still wins (stages.N counts from 1)
+
+
 def test_a_stage_ends_on_its_wall_clock_share(tiny_training, tmp_path):
     config = _config(tiny_training, budget_s=1e-3, val_every=50)  # every iteration is past the share
     state = Trainer(config, tmp_path / "run", progress=False).train()

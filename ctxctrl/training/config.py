@@ -74,7 +74,9 @@ BUDGET_MAX_ITERS = 1_000_000  #: the iteration cap of a stage that a wall-clock 
 #: 1 x on half the episodes and an unmeasured step in a disturbance constant on a quarter, so that one controller
 #: serves every regime; the rollout compiled (falls back to eager where it cannot be); an update whose gradient norm is
 #: above 20 x the stage's median skipped (a rollout through a runaway, as the CSTR's Arrhenius term gave, steers
-#: the step by its exploding term).
+#: the step by its exploding term). Stages 2-4 lose the class's absolute tolerances (multiples of e_scale, which a
+#: good start can meet at once: a run of docs/examples/bioreactor.py ended on them after 13 of its 60 minutes): under a
+#: budget a stage ends on its share of the clock or on its patience (:func:`load_config`).
 BUDGET_RECIPE = {
     "model": {"n_layer": 4, "n_head": 4, "n_embd": 32, "d_mlp": 128, "n_ctx": 100, "observe": ["y"]},
     "batch_size": 48,
@@ -501,6 +503,8 @@ def load_config(
         recipe = copy.deepcopy(BUDGET_RECIPE)
         d["model"].update(recipe.pop("model"))
         d.update(recipe, budget_s=budget_s)
+        for stage in d["stages"][1:]:  # stages 2-4 end on their deadline or patience, not at a multiple of e_scale
+            stage["tolerance"] = 0.0
         gains = set(loaded.get("model", {})) | {k.split(".", 1)[1] for k in _override_keys(overrides, "model.")}
         if not gains & {f"{g}_init" for g in GAINS}:  # the start: the class's best fixed PID
             file = None if gains_folder is None else provide_gains(plant, gains_folder)  # None: committed gains
