@@ -52,9 +52,9 @@ figures: $(STAMP) browser
 results-doc: $(STAMP)
 	$(PY) docs/make_results.py
 
-# A shipped controller from scratch (checkpoints/<class>/README.md). PLANT=evaporator (default): the four-stage
-# curriculum, stage 4 again with the headroom penalty, then with the bumpless proportional term, then with the
-# scheduled integral gain; about 2.7 h on this 2-core CPU (one thread each). PLANT=cstr: stages 1-3 of the
+# A shipped controller from scratch (checkpoints/<class>/README.md). PLANT=evaporator (default): the budget recipe
+# every class gets (ctxctrl train --budget 60min, both cores), then stage 4 again with the scheduled integral gain
+# (checkpoints/evaporator/schedule.toml); about 35 minutes on this 2-core CPU. PLANT=cstr: stages 1-3 of the
 # curriculum, checkpoints/cstr/config.toml (about 6 minutes on one thread), then stage 3 again with the measured
 # output in the token on 200-sample episodes, checkpoints/cstr/observe.toml (about 15 minutes on a quiet core), then
 # the same for 300 more iterations on fresh batches (about 70 minutes on a shared machine, 30 on a quiet core), then
@@ -66,13 +66,9 @@ PLANT ?= evaporator
 CSTR_OBSERVE = $(VENV)/bin/ctxctrl train --config checkpoints/cstr/observe.toml --quiet
 controller: $(STAMP)
 ifeq ($(PLANT),evaporator)
-	$(VENV)/bin/ctxctrl train --config checkpoints/evaporator/config.toml --out runs/ship --quiet
-	$(VENV)/bin/ctxctrl train --config checkpoints/evaporator/finetune.toml --init runs/ship/controller.pt \
-	  --out runs/ship-finetune --quiet
-	$(VENV)/bin/ctxctrl train --config checkpoints/evaporator/bumpless.toml --init runs/ship-finetune/controller.pt \
-	  --out runs/ship-bumpless --quiet
-	$(VENV)/bin/ctxctrl train --config checkpoints/evaporator/schedule.toml --init runs/ship-bumpless/controller.pt \
-	  --out runs/ship-schedule --quiet
+	$(VENV)/bin/ctxctrl train --plant evaporator --budget 60min --out runs/evap-budget --quiet
+	$(VENV)/bin/ctxctrl train --config checkpoints/evaporator/schedule.toml --init runs/evap-budget/controller.pt \
+	  --ranks 2 --batch-size 64 --set 'model.observe=["y"]' --set seed=11 --out runs/evap-budget-schedule --quiet
 else ifeq ($(PLANT),cstr)
 	$(VENV)/bin/ctxctrl train --config checkpoints/cstr/config.toml --out runs/cstr-ship --quiet
 	$(CSTR_OBSERVE) --init runs/cstr-ship/controller.pt --out runs/cstr-observe
