@@ -20,8 +20,10 @@ EXAMPLES = sorted((Path(__file__).resolve().parents[1] / "docs" / "examples").gl
 
 
 @pytest.fixture(params=EXAMPLES, ids=lambda p: p.stem)
-def example(request):
-    """The class of one example file, loaded as a user's file; unregistered afterwards (no test leaves it behind)."""
+def example(request, monkeypatch):
+    """The class of one example file, loaded as a user's file; forgotten afterwards, its file too (loading adds it to
+    ``CTXCTRL_PLANTS``, which every later lookup would read again): no test leaves it behind."""
+    monkeypatch.setenv(plants.ENV_FILES, "")  # (setenv, not delenv: the value the import adds is undone too)
     plant = plants.get(str(request.param))
     yield request.param, plant
     plants.unregister(plant.name)

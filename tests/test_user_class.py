@@ -127,14 +127,14 @@ def test_an_evaluation_folder_records_the_fingerprint_and_warns_when_the_class_c
 
 
 def test_a_checkpoint_without_a_fingerprint_loads_silently():
-    assert (
-        "plant_fingerprint" not in read_versioned(shipped_checkpoint(plants.get("evaporator")))["meta"]
-    )  # shipped before it
-    assert (
-        "plant_fingerprint" in read_versioned(shipped_checkpoint(plants.get("cstr")))["meta"]
-    )  # shipped with one, matching
+    evaporator = plants.get("evaporator")
+    step4 = shipped_checkpoint(evaporator).parent / "schedule" / "controller.pt"  # the evaporator's step 4
+    assert "plant_fingerprint" not in read_versioned(step4)["meta"]  # written before fingerprints
+    for name in ("evaporator", "cstr"):  # shipped with one, matching
+        assert "plant_fingerprint" in read_versioned(shipped_checkpoint(plants.get(name)))["meta"]
     with warnings.catch_warnings():
         warnings.simplefilter("error")
+        assert load_model(step4, plant=evaporator)[0].config.plant == "evaporator"
         for name in ("evaporator", "cstr"):
             assert load_model(plant=plants.get(name))[0].config.plant == name
 
