@@ -8,8 +8,7 @@ from ctxctrl import closed_loop, plants
 from ctxctrl.evaluation import evaluate
 from ctxctrl.controllers.nmpc import NMPC
 from ctxctrl.evaluation.results import ComparisonResult
-from ctxctrl.sim.references import hold_numbers
-from ctxctrl.sim.references import step_reference
+from ctxctrl.sim.references import hold_numbers, step_reference
 from ctxctrl.sim.trajectory import Trajectory
 
 
